@@ -1,0 +1,404 @@
+//! What the views need from the relevancy core over a whole episode: the readout row of one
+//! step, the T x N relevancy timeline per (target, params), modality shares, and a cache.
+//!
+//! The terminal app and the exports both take their numbers from here, so a figure and a
+//! screen never disagree.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use ndarray::{Array1, Array2};
+
+use crate::episode::{Episode, EpisodeError, Modality, StepAttn, StepTensors, Tokens};
+use crate::relevancy::{self, EncDec, Params, RelevancyError};
+
+/// Why a number could not be computed.
+#[derive(Debug)]
+pub enum AnalysisError {
+    /// The file could not be read.
+    Episode(EpisodeError),
+    /// The episode has no attention (a LIBERO demonstration).
+    NoAttention { address: String },
+    /// The core refused the step (NaN in attention, wrong shapes, ...).
+    Step { step: usize, error: RelevancyError },
+}
+
+impl std::fmt::Display for AnalysisError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            AnalysisError::Episode(e) => write!(f, "{e}"),
+            AnalysisError::NoAttention { address } => {
+                write!(f, "{address}: the episode has no attention to explain")
+            }
+            AnalysisError::Step { step, error } => write!(f, "step {step} is invalid: {error}"),
+        }
+    }
+}
+
+impl std::error::Error for AnalysisError {}
+
+impl From<EpisodeError> for AnalysisError {
+    fn from(e: EpisodeError) -> Self {
+        AnalysisError::Episode(e)
+    }
+}
+
+/// The row that is explained and the tokens it runs over.
+pub fn readout_of(ep: &Episode) -> Option<usize> {
+    match (&ep.decoder_tokens, &ep.tokens) {
+        (Some(d), _) => Some(d.readout),
+        (None, Some(t)) => Some(t.readout),
+        _ => None,
+    }
+}
+
+fn step_views(attn: &StepAttn) -> StepView<'_> {
+    match attn {
+        StepAttn::SelfAttn(a) => StepView::SelfAttn(a.view()),
+        StepAttn::EncDec {
+            encoder,
+            decoder,
+            cross,
+        } => StepView::EncDec(EncDec {
+            encoder: encoder.view(),
+            decoder: decoder.view(),
+            cross: cross.view(),
+        }),
+    }
+}
+
+enum StepView<'a> {
+    SelfAttn(ndarray::ArrayView4<'a, f64>),
+    EncDec(EncDec<'a>),
+}
+
+/// Reads one step with what `params` needs.
+pub fn read_step(
+    ep: &Episode,
+    step: usize,
+    target: &str,
+    params: &Params,
+) -> Result<StepTensors, AnalysisError> {
+    if ep.layout.is_none() {
+        return Err(AnalysisError::NoAttention {
+            address: ep.address.clone(),
+        });
+    }
+    let target = if params.method.needs_grad() {
+        Some(target)
+    } else {
+        None
+    };
+    Ok(ep.read_step(step, target)?)
+}
+
+/// The whole relevancy matrix of one step, untouched: N x N for a single-stream model, `R_de`
+/// (Q x N) for an encoder-decoder one.
+pub fn full_matrix(st: &StepTensors, params: &Params) -> Result<Array2<f64>, AnalysisError> {
+    let err = |error| AnalysisError::Step {
+        step: st.step,
+        error,
+    };
+    let attn = step_views(&st.attn);
+    let grad = st.grad.as_ref().map(|g| step_views(g));
+    match (attn, grad) {
+        (StepView::SelfAttn(a), g) => {
+            let g = match g {
+                Some(StepView::SelfAttn(g)) => Some(g),
+                _ => None,
+            };
+            relevancy::self_attn_full(a, g, params).map_err(err)
+        }
+        (StepView::EncDec(a), g) => {
+            let g = match g {
+                Some(StepView::EncDec(g)) => Some(g),
+                _ => None,
+            };
+            relevancy::encdec_full(&a, g.as_ref(), params).map_err(err)
+        }
+    }
+}
+
+/// The readout row of one step, with the readout token's own entry set to 0 (single-stream
+/// models; an encoder-decoder query row has no such entry). Computed by vector-matrix products.
+pub fn readout_row(
+    st: &StepTensors,
+    params: &Params,
+    readout: usize,
+    self_entry_zeroed: bool,
+) -> Result<Array1<f64>, AnalysisError> {
+    let err = |error| AnalysisError::Step {
+        step: st.step,
+        error,
+    };
+    let attn = step_views(&st.attn);
+    let grad = st.grad.as_ref().map(|g| step_views(g));
+    let mut row = match (attn, grad) {
+        (StepView::SelfAttn(a), g) => {
+            let g = match g {
+                Some(StepView::SelfAttn(g)) => Some(g),
+                _ => None,
+            };
+            let n = a.shape()[2];
+            // With n_tokens padding, the readout may sit past the valid tokens: use the last.
+            let r = readout.min(n.saturating_sub(1));
+            let mut row = relevancy::self_attn_row(a, g, params, r).map_err(err)?;
+            if self_entry_zeroed && r < row.len() {
+                row[r] = 0.0;
+            }
+            row
+        }
+        (StepView::EncDec(a), g) => {
+            let g = match g {
+                Some(StepView::EncDec(g)) => Some(g),
+                _ => None,
+            };
+            relevancy::encdec_row(&a, g.as_ref(), params, readout).map_err(err)?
+        }
+    };
+    row.mapv_inplace(|x| if x.is_finite() { x } else { 0.0 });
+    Ok(row)
+}
+
+/// The readout row of `step` of an episode, read and computed.
+pub fn step_row(
+    ep: &Episode,
+    step: usize,
+    target: &str,
+    params: &Params,
+) -> Result<Array1<f64>, AnalysisError> {
+    let st = read_step(ep, step, target, params)?;
+    let readout = readout_of(ep).unwrap_or(0);
+    readout_row(&st, params, readout, ep.decoder_tokens.is_none())
+}
+
+/// The T x N timeline of readout rows. Steps the core refused are rows of NaN, listed in
+/// `invalid` with the reason.
+#[derive(Debug, Clone)]
+pub struct Timeline {
+    pub target: String,
+    pub params: Params,
+    /// [T, N]; a step with fewer tokens (`n_tokens`) has zeros past them.
+    pub rows: Array2<f64>,
+    pub invalid: Vec<(usize, String)>,
+}
+
+impl Timeline {
+    pub fn steps(&self) -> usize {
+        self.rows.nrows()
+    }
+    /// Whether step `t` was computed.
+    pub fn is_valid(&self, t: usize) -> bool {
+        !self.invalid.iter().any(|(s, _)| *s == t)
+    }
+}
+
+/// Computes the timeline of a target: one readout row per step. `progress(done, total)` is
+/// called after each step; returning false stops early with `None`.
+pub fn timeline(
+    ep: &Episode,
+    target: &str,
+    params: &Params,
+    mut progress: impl FnMut(usize, usize) -> bool,
+) -> Result<Option<Timeline>, AnalysisError> {
+    let n = match (&ep.decoder_tokens, &ep.tokens) {
+        (Some(_), Some(t)) => t.len(),
+        (None, Some(t)) => t.len(),
+        _ => {
+            return Err(AnalysisError::NoAttention {
+                address: ep.address.clone(),
+            })
+        }
+    };
+    if params.method.needs_grad() && ep.target(target).is_none() {
+        return Err(AnalysisError::Episode(EpisodeError::NotFound {
+            address: ep.address.clone(),
+            what: "target",
+            name: target.to_string(),
+            valid: ep.targets.iter().map(|t| t.name.clone()).collect(),
+        }));
+    }
+    let mut rows = Array2::<f64>::zeros((ep.steps, n));
+    let mut invalid = Vec::new();
+    for t in 0..ep.steps {
+        match step_row(ep, t, target, params) {
+            Ok(row) => {
+                let m = row.len().min(n);
+                rows.row_mut(t)
+                    .slice_mut(ndarray::s![..m])
+                    .assign(&row.slice(ndarray::s![..m]));
+            }
+            Err(AnalysisError::Step { step, error }) => {
+                rows.row_mut(t).fill(f64::NAN);
+                invalid.push((step, error.to_string()));
+            }
+            Err(e) => return Err(e),
+        }
+        if !progress(t + 1, ep.steps) {
+            return Ok(None);
+        }
+    }
+    Ok(Some(Timeline {
+        target: target.to_string(),
+        params: *params,
+        rows,
+        invalid,
+    }))
+}
+
+/// How a row is normalised for display.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Normalisation {
+    /// Each step's row divided by its maximum.
+    PerStep,
+    /// Every value divided by the episode's maximum.
+    PerEpisode,
+}
+
+/// The timeline scaled to [0, 1] for colouring (NaN stays NaN), and the numeric range
+/// `(min, max)` the scale stands for.
+pub fn normalised(tl: &Timeline, norm: Normalisation) -> (Array2<f64>, (f64, f64)) {
+    let mut out = tl.rows.clone();
+    let finite_max = |it: &mut dyn Iterator<Item = f64>| {
+        it.filter(|x| x.is_finite())
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
+    match norm {
+        Normalisation::PerEpisode => {
+            let max = finite_max(&mut tl.rows.iter().copied());
+            let max = if max > 0.0 { max } else { 1.0 };
+            out.mapv_inplace(|x| x / max);
+            (out, (0.0, max))
+        }
+        Normalisation::PerStep => {
+            for mut row in out.rows_mut() {
+                let max = finite_max(&mut row.iter().copied());
+                if max > 0.0 {
+                    row.mapv_inplace(|x| x / max);
+                }
+            }
+            (out, (0.0, 1.0))
+        }
+    }
+}
+
+/// The share of each input group of a row: groups of the tokens (BAKU: one token each for
+/// lang, agentview, eye_in_hand, proprio), each the group's sum over the row's total, readout
+/// excluded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Shares {
+    /// Group names, in token order of first appearance.
+    pub groups: Vec<String>,
+    /// [T, G]
+    pub values: Array2<f64>,
+}
+
+/// The group a token belongs to: its camera for image tokens, its modality otherwise, with
+/// single-token modalities keeping the token's own label.
+pub fn token_groups(tokens: &Tokens) -> (Vec<String>, Vec<usize>) {
+    let mut count: HashMap<(Modality, &str), usize> = HashMap::new();
+    for i in 0..tokens.len() {
+        *count
+            .entry((tokens.modality[i], tokens.camera[i].as_str()))
+            .or_default() += 1;
+    }
+    let mut groups: Vec<String> = Vec::new();
+    let mut of = Vec::with_capacity(tokens.len());
+    for i in 0..tokens.len() {
+        let key = (tokens.modality[i], tokens.camera[i].as_str());
+        let name = if count[&key] == 1 || tokens.modality[i] == Modality::Other {
+            tokens.label[i].clone()
+        } else if !tokens.camera[i].is_empty() {
+            tokens.camera[i].clone()
+        } else {
+            tokens.modality[i].as_str().to_string()
+        };
+        let g = match groups.iter().position(|g| *g == name) {
+            Some(g) => g,
+            None => {
+                groups.push(name);
+                groups.len() - 1
+            }
+        };
+        of.push(g);
+    }
+    (groups, of)
+}
+
+/// Shares of each input group per step, the readout token excluded.
+pub fn modality_shares(tl: &Timeline, tokens: &Tokens, readout: Option<usize>) -> Shares {
+    let (mut groups, of) = token_groups(tokens);
+    let readout_group = readout.filter(|&r| r < of.len()).map(|r| of[r]);
+    let n = tl.rows.ncols().min(of.len());
+    let mut values = Array2::<f64>::zeros((tl.steps(), groups.len()));
+    for (t, row) in tl.rows.rows().into_iter().enumerate() {
+        let mut total = 0.0;
+        for i in 0..n {
+            if Some(i) == readout || !row[i].is_finite() {
+                continue;
+            }
+            values[[t, of[i]]] += row[i];
+            total += row[i];
+        }
+        if !row.iter().all(|x| !x.is_nan()) {
+            values.row_mut(t).fill(f64::NAN);
+        } else if total > 0.0 {
+            values.row_mut(t).mapv_inplace(|x| x / total);
+        }
+    }
+    // The readout group, if it holds only the readout token, carries no share: drop it.
+    if let Some(g) = readout_group {
+        if of.iter().filter(|&&x| x == g).count() == 1 {
+            groups.remove(g);
+            values = values.select(
+                ndarray::Axis(1),
+                &(0..values.ncols()).filter(|&c| c != g).collect::<Vec<_>>(),
+            );
+        }
+    }
+    Shares { groups, values }
+}
+
+/// Timelines computed once per (episode, target, params) and shared.
+#[derive(Debug, Default)]
+pub struct Cache {
+    map: Mutex<HashMap<(String, String, Params), Arc<Timeline>>>,
+}
+
+impl Cache {
+    pub fn new() -> Self {
+        Self::default()
+    }
+    pub fn get(&self, ep: &Episode, target: &str, params: &Params) -> Option<Arc<Timeline>> {
+        let key = (ep.address.clone(), target.to_string(), *params);
+        self.map.lock().ok()?.get(&key).cloned()
+    }
+    pub fn insert(&self, ep: &Episode, tl: Timeline) -> Arc<Timeline> {
+        let key = (ep.address.clone(), tl.target.clone(), tl.params);
+        let tl = Arc::new(tl);
+        if let Ok(mut m) = self.map.lock() {
+            m.insert(key, tl.clone());
+        }
+        tl
+    }
+    /// Computes (or returns the cached) timeline.
+    pub fn timeline(
+        &self,
+        ep: &Episode,
+        target: &str,
+        params: &Params,
+    ) -> Result<Arc<Timeline>, AnalysisError> {
+        if let Some(tl) = self.get(ep, target, params) {
+            return Ok(tl);
+        }
+        let tl = timeline(ep, target, params, |_, _| true)?.expect("not cancelled");
+        Ok(self.insert(ep, tl))
+    }
+    /// Forgets everything of one episode (on reload).
+    pub fn forget(&self, address: &str) {
+        if let Ok(mut m) = self.map.lock() {
+            m.retain(|k, _| k.0 != address);
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! A directory, recursively, as a list of episodes.

@@ -1,0 +1,1 @@
+//! The episode format of FORMAT.md, read over a [`super::tree::Tree`].

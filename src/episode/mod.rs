@@ -1,0 +1,472 @@
+//! The data model and where it comes from.
+//!
+//! An [`Episode`] knows its metadata, tokens, number of steps, targets, series and cameras from
+//! the moment it is opened (metadata only); one step's tensors, one frame or one series are read
+//! on demand through its [`Source`]. One module per kind of source:
+//!
+//! - [`hdf5file`]: the HDF5 episode format of FORMAT.md;
+//! - [`pickle`]: a pickle machine that never executes anything, and [`pytree`], the episode
+//!   format over the decoded tree;
+//! - [`libero`]: LIBERO / robomimic demonstration files (`FILE#demo_<i>`);
+//! - [`catalog`]: a directory, recursively, as a list of episodes.
+//!
+//! Readers know nothing of relevancy or the terminal.
+
+pub mod catalog;
+pub mod error;
+pub mod format;
+pub mod hdf5file;
+pub mod libero;
+pub mod pickle;
+pub mod pytree;
+pub mod tree;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use ndarray::{Array2, Array3, Array4, ArrayD};
+
+pub use error::EpisodeError;
+
+/// What kind of file an episode came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Kind {
+    /// An attnscope episode file (HDF5 or pickle).
+    Episode,
+    /// One `data/demo_<i>` of a LIBERO / robomimic demonstration file.
+    LiberoDemo,
+}
+
+impl Kind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Kind::Episode => "episode",
+            Kind::LiberoDemo => "libero-demo",
+        }
+    }
+}
+
+/// A metadata value, as stored in an attribute.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(untagged)]
+pub enum MetaValue {
+    Str(String),
+    Int(i64),
+    Float(f64),
+    Bool(bool),
+    /// Anything else (arrays of numbers or strings), shown verbatim.
+    Other(String),
+}
+
+impl std::fmt::Display for MetaValue {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            MetaValue::Str(s) | MetaValue::Other(s) => f.write_str(s),
+            MetaValue::Int(i) => write!(f, "{i}"),
+            MetaValue::Float(x) => write!(f, "{x}"),
+            MetaValue::Bool(b) => write!(f, "{b}"),
+        }
+    }
+}
+
+/// The input modality of a token (FORMAT.md `/tokens/modality`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Modality {
+    Lang,
+    Image,
+    Proprio,
+    Action,
+    Other,
+}
+
+impl Modality {
+    pub fn parse(s: &str) -> Option<Modality> {
+        Some(match s {
+            "lang" => Modality::Lang,
+            "image" => Modality::Image,
+            "proprio" => Modality::Proprio,
+            "action" => Modality::Action,
+            "other" => Modality::Other,
+            _ => return None,
+        })
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Modality::Lang => "lang",
+            Modality::Image => "image",
+            Modality::Proprio => "proprio",
+            Modality::Action => "action",
+            Modality::Other => "other",
+        }
+    }
+}
+
+/// The N tokens of the attention sequence (`/tokens`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tokens {
+    pub label: Vec<String>,
+    pub modality: Vec<Modality>,
+    /// The camera an image token comes from, `""` otherwise.
+    pub camera: Vec<String>,
+    /// (row, col) in the camera's patch grid, `None` for non-patch tokens.
+    pub patch: Vec<Option<(usize, usize)>>,
+    pub patch_grid: Option<(usize, usize)>,
+    pub step_offset: Vec<i64>,
+    /// The token whose row is explained.
+    pub readout: usize,
+    /// `causal`, `none`, or absent.
+    pub mask: Option<String>,
+}
+
+impl Tokens {
+    pub fn len(&self) -> usize {
+        self.label.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.label.is_empty()
+    }
+}
+
+/// The decoder queries of an encoder-decoder model (`/tokens/decoder`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecoderTokens {
+    pub label: Vec<String>,
+    pub readout: usize,
+}
+
+/// The shape of the attention an episode carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// `steps/attn/self` [T, L, H, N, N].
+    SelfAttn { layers: usize, heads: usize, n: usize },
+    /// `steps/attn/encoder` [T, Le, H, N, N], `decoder` [T, Ld, H, Q, Q], `cross` [T, Ld, H, Q, N].
+    EncDec {
+        enc_layers: usize,
+        dec_layers: usize,
+        heads: usize,
+        n: usize,
+        q: usize,
+    },
+}
+
+impl Layout {
+    /// The number of layers (encoder + decoder for an encoder-decoder model).
+    pub fn layers(&self) -> usize {
+        match *self {
+            Layout::SelfAttn { layers, .. } => layers,
+            Layout::EncDec {
+                enc_layers,
+                dec_layers,
+                ..
+            } => enc_layers + dec_layers,
+        }
+    }
+    pub fn heads(&self) -> usize {
+        match *self {
+            Layout::SelfAttn { heads, .. } | Layout::EncDec { heads, .. } => heads,
+        }
+    }
+}
+
+/// A scalar target whose gradient with respect to the attention was recorded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Target {
+    pub name: String,
+    pub description: Option<String>,
+}
+
+/// Where a camera's row 0 is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Origin {
+    Upper,
+    Lower,
+}
+
+/// A camera with frames under `/frames/<name>`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Camera {
+    pub name: String,
+    pub height: usize,
+    pub width: usize,
+    /// 3 for RGB, 1 for greyscale.
+    pub channels: usize,
+    pub origin: Origin,
+}
+
+/// A per-step series: `[T, D]` numbers with a name per column.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeriesInfo {
+    /// `proprio`, `action`, `action_features`, `reward`, `success`, ...
+    pub name: String,
+    pub width: usize,
+    /// Column names from the file (attr `names`), or `name[i]` where the file has none.
+    pub columns: Vec<String>,
+}
+
+/// A series read whole: `data[t, d]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Series {
+    pub info: SeriesInfo,
+    pub data: Array2<f64>,
+}
+
+/// One frame, upright (row 0 at the top), `[H, W, C]` with C = 1 or 3.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub camera: String,
+    pub step: usize,
+    pub pixels: Array3<u8>,
+}
+
+/// The attention (or its gradient) of one step, in the layout of the episode, as f64.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StepAttn {
+    /// [L, H, N, N]
+    SelfAttn(Array4<f64>),
+    /// [Le, H, N, N], [Ld, H, Q, Q], [Ld, H, Q, N]
+    EncDec {
+        encoder: Array4<f64>,
+        decoder: Array4<f64>,
+        cross: Array4<f64>,
+    },
+}
+
+/// One step's tensors: the attention, and the gradient of the requested target.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepTensors {
+    pub step: usize,
+    /// The number of valid tokens at this step (`n_tokens`; N where the file has none). The
+    /// arrays are already cut to it: padding never leaves the reader.
+    pub n_tokens: usize,
+    pub attn: StepAttn,
+    pub grad: Option<StepAttn>,
+}
+
+/// A relevancy computed elsewhere (`steps/relevancy/<name>`): [T, N] or [T, N, N].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Precomputed {
+    pub name: String,
+    pub data: ArrayD<f64>,
+}
+
+/// How an episode reads what it does not hold: implemented once per kind of source.
+pub trait Source: Send + Sync + std::fmt::Debug {
+    /// The attention of `step` and, when `target` is given, that target's gradient.
+    fn read_step(&self, step: usize, target: Option<&str>) -> Result<StepTensors, EpisodeError>;
+    /// One frame, flipped upright where the file stores it upside down.
+    fn read_frame(&self, camera: &str, step: usize) -> Result<Frame, EpisodeError>;
+    /// One whole series (small: [T, D]).
+    fn read_series(&self, name: &str) -> Result<Series, EpisodeError>;
+    /// A precomputed relevancy.
+    fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError>;
+}
+
+/// One episode: what it is, from metadata only, and a source for the rest.
+#[derive(Debug, Clone)]
+pub struct Episode {
+    /// The file.
+    pub path: PathBuf,
+    /// How the user addresses it: the path, with `#demo_<i>` for a demonstration.
+    pub address: String,
+    pub kind: Kind,
+    pub file_size: u64,
+    /// `/meta` attrs in file order, the known ones and any other.
+    pub meta: Vec<(String, MetaValue)>,
+    /// `None` for sources without attention (LIBERO demonstrations).
+    pub tokens: Option<Tokens>,
+    pub decoder_tokens: Option<DecoderTokens>,
+    pub layout: Option<Layout>,
+    /// In the order of `/steps/grad` attr `targets`, or by name.
+    pub targets: Vec<Target>,
+    pub steps: usize,
+    /// The environment step of each recorded step.
+    pub t: Vec<i64>,
+    /// Valid tokens per step, where it varies.
+    pub n_tokens: Option<Vec<usize>>,
+    pub series: Vec<SeriesInfo>,
+    pub cameras: Vec<Camera>,
+    /// Names under `/steps/relevancy`.
+    pub precomputed: Vec<String>,
+    /// Goal achieved after each step, where the file says.
+    pub success: Option<Vec<bool>>,
+    pub source: Arc<dyn Source>,
+}
+
+impl Episode {
+    /// A metadata value by key.
+    pub fn meta(&self, key: &str) -> Option<&MetaValue> {
+        self.meta.iter().find(|(k, _)| k == key).map(|(_, v)| v)
+    }
+    /// A metadata string by key (numbers are formatted).
+    pub fn meta_str(&self, key: &str) -> Option<String> {
+        self.meta(key).map(|v| v.to_string())
+    }
+    pub fn task_name(&self) -> Option<String> {
+        self.meta_str("task_name")
+    }
+    pub fn language_instruction(&self) -> Option<String> {
+        self.meta_str("language_instruction")
+    }
+    /// Whether the goal was reached at any step (`None` where the file does not say).
+    pub fn succeeded(&self) -> Option<bool> {
+        self.success.as_ref().map(|s| s.iter().any(|&b| b))
+    }
+    /// The first step after which the goal was achieved.
+    pub fn first_success(&self) -> Option<usize> {
+        self.success.as_ref().and_then(|s| s.iter().position(|&b| b))
+    }
+    pub fn target(&self, name: &str) -> Option<&Target> {
+        self.targets.iter().find(|t| t.name == name)
+    }
+    pub fn series_info(&self, name: &str) -> Option<&SeriesInfo> {
+        self.series.iter().find(|s| s.name == name)
+    }
+    pub fn camera(&self, name: &str) -> Option<&Camera> {
+        self.cameras.iter().find(|c| c.name == name)
+    }
+    pub fn read_step(&self, step: usize, target: Option<&str>) -> Result<StepTensors, EpisodeError> {
+        if step >= self.steps {
+            return Err(EpisodeError::StepOutOfRange {
+                address: self.address.clone(),
+                step,
+                steps: self.steps,
+            });
+        }
+        self.source.read_step(step, target)
+    }
+    pub fn read_frame(&self, camera: &str, step: usize) -> Result<Frame, EpisodeError> {
+        if step >= self.steps {
+            return Err(EpisodeError::StepOutOfRange {
+                address: self.address.clone(),
+                step,
+                steps: self.steps,
+            });
+        }
+        self.source.read_frame(camera, step)
+    }
+    pub fn read_series(&self, name: &str) -> Result<Series, EpisodeError> {
+        self.source.read_series(name)
+    }
+    pub fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError> {
+        self.source.read_precomputed(name)
+    }
+}
+
+/// Opens whatever `address` names: an episode file (HDF5 or pickle), `FILE#demo_<i>`, or a
+/// LIBERO demonstration file (every demo in it). Directories go through [`catalog`].
+pub fn open(address: &str) -> Result<Vec<Episode>, EpisodeError> {
+    let (file, fragment) = split_address(address);
+    let path = Path::new(file);
+    let kind = sniff(path)?;
+    match kind {
+        FileKind::Hdf5 => {
+            if fragment.is_some() || libero::is_demo_file(path)? {
+                libero::open(path, fragment)
+            } else {
+                if fragment.is_some() {
+                    return Err(EpisodeError::BadAddress {
+                        address: address.to_string(),
+                        reason: "only LIBERO demonstration files have #demo_<i> parts".into(),
+                    });
+                }
+                Ok(vec![hdf5file::open(path)?])
+            }
+        }
+        FileKind::Pickle => {
+            if fragment.is_some() {
+                return Err(EpisodeError::BadAddress {
+                    address: address.to_string(),
+                    reason: "a pickle holds one episode: it has no #demo_<i> parts".into(),
+                });
+            }
+            Ok(vec![pytree::open(path)?])
+        }
+    }
+}
+
+/// Opens exactly one episode: a file holding one, or `FILE#demo_<i>`.
+pub fn open_one(address: &str) -> Result<Episode, EpisodeError> {
+    let mut eps = open(address)?;
+    match eps.len() {
+        1 => Ok(eps.remove(0)),
+        0 => Err(EpisodeError::BadAddress {
+            address: address.into(),
+            reason: "the file holds no episode".into(),
+        }),
+        n => Err(EpisodeError::BadAddress {
+            address: address.into(),
+            reason: format!(
+                "the file holds {n} episodes: name one, e.g. {}",
+                eps[0].address
+            ),
+        }),
+    }
+}
+
+/// `FILE#frag` -> (`FILE`, Some(`frag`)). A `#` is only a separator when what follows it names
+/// a demo, so paths with `#` in them still open.
+pub fn split_address(address: &str) -> (&str, Option<&str>) {
+    if let Some(i) = address.rfind('#') {
+        let frag = &address[i + 1..];
+        if frag.starts_with("demo_") && !Path::new(address).exists() {
+            return (&address[..i], Some(frag));
+        }
+    }
+    (address, None)
+}
+
+/// What a file's first bytes say it is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FileKind {
+    Hdf5,
+    Pickle,
+}
+
+/// Tells HDF5 from pickle by the first bytes, and refuses anything else by name.
+pub fn sniff(path: &Path) -> Result<FileKind, EpisodeError> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).map_err(|e| EpisodeError::io(path, e))?;
+    let meta = f.metadata().map_err(|e| EpisodeError::io(path, e))?;
+    if meta.is_dir() {
+        return Err(EpisodeError::NotAnEpisode {
+            path: path.to_path_buf(),
+            reason: "it is a directory (open it as a catalog)".into(),
+        });
+    }
+    let mut head = [0u8; 8];
+    let n = f.read(&mut head).map_err(|e| EpisodeError::io(path, e))?;
+    let head = &head[..n];
+    if head.starts_with(b"\x89HDF\r\n\x1a\n") {
+        return Ok(FileKind::Hdf5);
+    }
+    // Protocol 2+ starts with PROTO; protocols 0-1 start with an opcode such as '(' or '}'.
+    if head.first() == Some(&0x80) || matches!(head.first(), Some(b'(' | b'}' | b']' | b'c')) {
+        return Ok(FileKind::Pickle);
+    }
+    if n == 0 {
+        return Err(EpisodeError::NotAnEpisode {
+            path: path.to_path_buf(),
+            reason: "the file is empty".into(),
+        });
+    }
+    // HDF5 allows a user block: the signature may sit at 512, 1024, 2048, ...
+    let mut off = 512u64;
+    while off < meta.len() {
+        use std::io::Seek;
+        let mut sig = [0u8; 8];
+        if f.seek(std::io::SeekFrom::Start(off)).is_ok()
+            && f.read_exact(&mut sig).is_ok()
+            && &sig == b"\x89HDF\r\n\x1a\n"
+        {
+            return Ok(FileKind::Hdf5);
+        }
+        off *= 2;
+    }
+    Err(EpisodeError::NotAnEpisode {
+        path: path.to_path_buf(),
+        reason: "it is neither HDF5 nor a pickle".into(),
+    })
+}

@@ -1,0 +1,172 @@
+//! A tree of groups, attributes and datasets: what HDF5 files and decoded pickles have in
+//! common. The episode format ([`super::format`]) and LIBERO files ([`super::libero`]) are read
+//! over it, so each rule of FORMAT.md is written once for both storages.
+
+use std::path::Path;
+
+use ndarray::ArrayD;
+
+use super::EpisodeError;
+
+/// The element type of a dataset.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Dtype {
+    /// IEEE float of this many bytes (2, 4, 8).
+    Float(usize),
+    Int(usize),
+    UInt(usize),
+    Bool,
+    Str,
+    Other(String),
+}
+
+impl Dtype {
+    pub fn is_numeric(&self) -> bool {
+        matches!(
+            self,
+            Dtype::Float(_) | Dtype::Int(_) | Dtype::UInt(_) | Dtype::Bool
+        )
+    }
+    pub fn describe(&self) -> String {
+        match self {
+            Dtype::Float(b) => format!("float{}", b * 8),
+            Dtype::Int(b) => format!("int{}", b * 8),
+            Dtype::UInt(b) => format!("uint{}", b * 8),
+            Dtype::Bool => "bool".into(),
+            Dtype::Str => "string".into(),
+            Dtype::Other(s) => s.clone(),
+        }
+    }
+    /// Bytes per element once read as f64 (what the readers widen floats to).
+    pub fn size(&self) -> usize {
+        match self {
+            Dtype::Float(b) | Dtype::Int(b) | Dtype::UInt(b) => *b,
+            Dtype::Bool => 1,
+            _ => 8,
+        }
+    }
+}
+
+/// What a path names.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Node {
+    Group,
+    Dataset { shape: Vec<usize>, dtype: Dtype },
+    Absent,
+}
+
+/// An attribute value.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Attr {
+    Str(String),
+    Int(i64),
+    Float(f64),
+    Bool(bool),
+    Ints(Vec<i64>),
+    Floats(Vec<f64>),
+    Strs(Vec<String>),
+    /// Something this reader does not interpret, described.
+    Other(String),
+}
+
+impl Attr {
+    pub fn as_str(&self) -> Option<&str> {
+        match self {
+            Attr::Str(s) => Some(s),
+            _ => None,
+        }
+    }
+    pub fn as_int(&self) -> Option<i64> {
+        match self {
+            Attr::Int(i) => Some(*i),
+            Attr::Bool(b) => Some(*b as i64),
+            Attr::Ints(v) if v.len() == 1 => Some(v[0]),
+            Attr::Float(f) if f.fract() == 0.0 && f.abs() < 9.0e15 => Some(*f as i64),
+            _ => None,
+        }
+    }
+    pub fn as_ints(&self) -> Option<Vec<i64>> {
+        match self {
+            Attr::Ints(v) => Some(v.clone()),
+            Attr::Int(i) => Some(vec![*i]),
+            _ => None,
+        }
+    }
+    pub fn as_strs(&self) -> Option<Vec<String>> {
+        match self {
+            Attr::Strs(v) => Some(v.clone()),
+            Attr::Str(s) => Some(vec![s.clone()]),
+            _ => None,
+        }
+    }
+    /// A short description of the type, for error messages.
+    pub fn describe(&self) -> String {
+        match self {
+            Attr::Str(s) => format!("string {s:?}"),
+            Attr::Int(i) => format!("int {i}"),
+            Attr::Float(f) => format!("float {f}"),
+            Attr::Bool(b) => format!("bool {b}"),
+            Attr::Ints(v) => format!("int array of {}", v.len()),
+            Attr::Floats(v) => format!("float array of {}", v.len()),
+            Attr::Strs(v) => format!("string array of {}", v.len()),
+            Attr::Other(s) => s.clone(),
+        }
+    }
+}
+
+impl std::fmt::Display for Attr {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Attr::Str(s) | Attr::Other(s) => f.write_str(s),
+            Attr::Int(i) => write!(f, "{i}"),
+            Attr::Float(x) => write!(f, "{x}"),
+            Attr::Bool(b) => write!(f, "{b}"),
+            Attr::Ints(v) => write!(f, "{v:?}"),
+            Attr::Floats(v) => write!(f, "{v:?}"),
+            Attr::Strs(v) => write!(f, "{v:?}"),
+        }
+    }
+}
+
+/// Which part of a dataset to read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sel {
+    /// Everything.
+    All,
+    /// One index along the first axis (the step): the rank drops by one.
+    Index(usize),
+}
+
+/// A tree of groups, datasets and attributes. Paths are `/`-separated, without a leading `/`
+/// (`""` is the root).
+pub trait Tree: Send + Sync + std::fmt::Debug {
+    /// The file this tree was read from.
+    fn file(&self) -> &Path;
+    fn node(&self, path: &str) -> Result<Node, EpisodeError>;
+    /// The names of a group's members, in the storage's order (HDF5: by name).
+    fn members(&self, group: &str) -> Result<Vec<String>, EpisodeError>;
+    /// The attributes of a group or dataset, in the storage's order.
+    fn attrs(&self, path: &str) -> Result<Vec<(String, Attr)>, EpisodeError>;
+    fn attr(&self, path: &str, name: &str) -> Result<Option<Attr>, EpisodeError> {
+        Ok(self
+            .attrs(path)?
+            .into_iter()
+            .find(|(k, _)| k == name)
+            .map(|(_, v)| v))
+    }
+    /// A numeric dataset (any float, int or bool type) as f64.
+    fn read_f64(&self, path: &str, sel: Sel) -> Result<ArrayD<f64>, EpisodeError>;
+    /// A uint8 dataset (frames).
+    fn read_u8(&self, path: &str, sel: Sel) -> Result<ArrayD<u8>, EpisodeError>;
+    /// A 1-d dataset of strings (variable-length UTF-8 or fixed-length ASCII).
+    fn read_strings(&self, path: &str) -> Result<Vec<String>, EpisodeError>;
+}
+
+/// Joins tree paths.
+pub fn join(a: &str, b: &str) -> String {
+    if a.is_empty() {
+        b.to_string()
+    } else {
+        format!("{a}/{b}")
+    }
+}
