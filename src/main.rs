@@ -1,1 +1,581 @@
-fn main() {}
+//! The command line: the only place that prints results or exits.
+//!
+//! Exit codes: 0 success, 1 unreadable input, 2 a wrong command line (an unknown target,
+//! method or step included).
+
+use std::io::Write;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use serde_json::{json, Value};
+
+use attnscope::analysis;
+use attnscope::episode::{self, catalog, Episode, EpisodeError};
+use attnscope::relevancy::{Fusion, Heads, Method, Params};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "attnscope",
+    version,
+    about = "Terminal inspector for attention in multi-task robot-control transformers",
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// What each episode holds: steps, tokens, layers, heads, targets, cameras, series.
+    Info(InfoArgs),
+    /// Relevancy of the readout token, per step, as a table or JSON.
+    Relevancy(RelevancyArgs),
+}
+
+#[derive(Args, Debug)]
+struct InfoArgs {
+    /// Episode files, FILE#demo_<i>, LIBERO demonstration files or directories.
+    #[arg(required = true)]
+    paths: Vec<String>,
+    /// One JSON list of objects.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum MethodArg {
+    Chefer,
+    Raw,
+    Rollout,
+    GradRollout,
+    Gradcam,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum HeadsArg {
+    Mean,
+    Gradnorm,
+    Max,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum FusionArg {
+    Mean,
+    Max,
+    Min,
+}
+
+#[derive(Args, Debug)]
+struct RelevancyArgs {
+    /// An episode file with attention (HDF5 or pickle).
+    file: String,
+    /// The scalar target whose gradient is used (default: the first target).
+    #[arg(long)]
+    target: Option<String>,
+    #[arg(long, value_enum, default_value = "chefer")]
+    method: MethodArg,
+    /// Head weighting of the Chefer rules.
+    #[arg(long, value_enum, default_value = "mean")]
+    heads: HeadsArg,
+    /// Head fusion of rollout.
+    #[arg(long, value_enum, default_value = "mean")]
+    fusion: FusionArg,
+    /// Chefer: use layers K..L-1 only (negative: from the end; -1 = the last layer).
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
+    start_layer: i64,
+    /// Raw and Grad-CAM: the layer shown (negative: from the end).
+    #[arg(long, default_value_t = -1, allow_negative_numbers = true)]
+    layer: i64,
+    /// One step (default: all steps).
+    #[arg(long, conflicts_with = "all")]
+    step: Option<usize>,
+    /// Every step (the default).
+    #[arg(long)]
+    all: bool,
+    /// The whole relevancy matrix, untouched, instead of the readout row.
+    #[arg(long)]
+    full: bool,
+    #[arg(long)]
+    json: bool,
+}
+
+/// A failure and its exit code.
+struct Failure {
+    code: u8,
+    message: String,
+}
+
+impl From<EpisodeError> for Failure {
+    fn from(e: EpisodeError) -> Self {
+        Failure {
+            code: if e.is_usage() { 2 } else { 1 },
+            message: e.to_string(),
+        }
+    }
+}
+
+impl From<analysis::AnalysisError> for Failure {
+    fn from(e: analysis::AnalysisError) -> Self {
+        match e {
+            analysis::AnalysisError::Episode(e) => e.into(),
+            other => Failure {
+                code: 1,
+                message: other.to_string(),
+            },
+        }
+    }
+}
+
+fn usage(message: impl Into<String>) -> Failure {
+    Failure {
+        code: 2,
+        message: message.into(),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Some(Command::Info(a)) => cmd_info(&a),
+        Some(Command::Relevancy(a)) => cmd_relevancy(&a),
+        None => Err(usage("no command given: try `attnscope --help`")),
+    };
+    match result {
+        Ok(code) => ExitCode::from(code),
+        Err(f) => {
+            let _ = writeln!(std::io::stderr(), "attnscope: {}", f.message);
+            ExitCode::from(f.code)
+        }
+    }
+}
+
+fn out(s: &str) {
+    let mut o = std::io::stdout().lock();
+    // A closed pipe (`| head`) is not an error worth a panic.
+    let _ = o.write_all(s.as_bytes());
+}
+
+fn success_json(s: Option<bool>) -> Value {
+    s.map(Value::Bool).unwrap_or(Value::Null)
+}
+
+fn info_json(ep: &Episode) -> Value {
+    json!({
+        "path": ep.address,
+        "kind": ep.kind.as_str(),
+        "steps": ep.steps,
+        "tokens": ep.tokens.as_ref().map(|t| t.label.clone()).unwrap_or_default(),
+        "layers": ep.layout.map(|l| l.layers()),
+        "heads": ep.layout.map(|l| l.heads()),
+        "targets": ep.targets.iter().map(|t| t.name.clone()).collect::<Vec<_>>(),
+        "cameras": ep.cameras.iter().map(|c| json!({
+            "name": c.name, "height": c.height, "width": c.width, "channels": c.channels,
+        })).collect::<Vec<_>>(),
+        "series": ep.series.iter().map(|s| json!({"name": s.name, "width": s.width}))
+            .collect::<Vec<_>>(),
+        "success": success_json(ep.succeeded()),
+        "first_success_step": ep.first_success(),
+        "task_name": ep.task_name(),
+        "language_instruction": ep.language_instruction(),
+        "file_size": ep.file_size,
+    })
+}
+
+fn human_size(bytes: u64) -> String {
+    let units = ["B", "KiB", "MiB", "GiB", "TiB"];
+    let mut v = bytes as f64;
+    let mut u = 0;
+    while v >= 1024.0 && u + 1 < units.len() {
+        v /= 1024.0;
+        u += 1;
+    }
+    if u == 0 {
+        format!("{bytes} B")
+    } else {
+        format!("{v:.1} {}", units[u])
+    }
+}
+
+fn success_str(s: Option<bool>) -> &'static str {
+    match s {
+        Some(true) => "success",
+        Some(false) => "failure",
+        None => "unknown",
+    }
+}
+
+fn info_block(ep: &Episode) -> String {
+    let mut s = String::new();
+    let na = || "-".to_string();
+    s += &format!("{}\n", ep.address);
+    s += &format!("  kind          {}\n", ep.kind.as_str());
+    s += &format!("  task          {}\n", ep.task_name().unwrap_or_else(na));
+    s += &format!(
+        "  instruction   {}\n",
+        ep.language_instruction().unwrap_or_else(na)
+    );
+    s += &format!("  steps         {}\n", ep.steps);
+    if let Some(t) = &ep.tokens {
+        s += &format!("  tokens        {} ({})\n", t.len(), t.label.join(", "));
+        s += &format!("  readout       {} ({})\n", t.label[t.readout], t.readout);
+    }
+    if let Some(l) = ep.layout {
+        match l {
+            episode::Layout::SelfAttn { layers, heads, .. } => {
+                s += &format!("  attention     self: {layers} layers x {heads} heads\n")
+            }
+            episode::Layout::EncDec {
+                enc_layers,
+                dec_layers,
+                heads,
+                q,
+                ..
+            } => {
+                s += &format!(
+                    "  attention     encoder-decoder: {enc_layers} + {dec_layers} layers x \
+                     {heads} heads, {q} queries\n"
+                )
+            }
+        }
+    } else {
+        s += "  attention     none\n";
+    }
+    let targets: Vec<String> = ep.targets.iter().map(|t| t.name.clone()).collect();
+    s += &format!(
+        "  targets       {}\n",
+        if targets.is_empty() {
+            "-".into()
+        } else {
+            targets.join(", ")
+        }
+    );
+    let cams: Vec<String> = ep
+        .cameras
+        .iter()
+        .map(|c| {
+            format!(
+                "{} {}x{}{}",
+                c.name,
+                c.width,
+                c.height,
+                if c.channels == 1 { " grey" } else { "" }
+            )
+        })
+        .collect();
+    s += &format!(
+        "  cameras       {}\n",
+        if cams.is_empty() {
+            "-".into()
+        } else {
+            cams.join(", ")
+        }
+    );
+    let series: Vec<String> = ep
+        .series
+        .iter()
+        .map(|x| format!("{}[{}]", x.name, x.width))
+        .collect();
+    s += &format!("  series        {}\n", series.join(", "));
+    if !ep.precomputed.is_empty() {
+        s += &format!("  precomputed   {}\n", ep.precomputed.join(", "));
+    }
+    s += &format!(
+        "  success       {}{}\n",
+        success_str(ep.succeeded()),
+        ep.first_success()
+            .map(|t| format!(" (first at step {t})"))
+            .unwrap_or_default()
+    );
+    let known = [
+        "task_name",
+        "language_instruction",
+        "env_name",
+        "suite",
+        "agent",
+        "task_id",
+        "episode_index",
+        "seed",
+        "checkpoint",
+        "recorder",
+    ];
+    for (k, v) in &ep.meta {
+        if known.contains(&k.as_str()) && !matches!(k.as_str(), "task_name" | "language_instruction")
+        {
+            s += &format!("  {k:<13} {v}\n");
+        }
+    }
+    for (k, v) in &ep.meta {
+        if !known.contains(&k.as_str()) {
+            s += &format!("  {k:<13} {v}\n");
+        }
+    }
+    s += &format!("  file size     {}\n", human_size(ep.file_size));
+    s
+}
+
+fn cmd_info(a: &InfoArgs) -> Result<u8, Failure> {
+    let entries = catalog::expand(&a.paths);
+    let mut episodes: Vec<&Episode> = Vec::new();
+    let mut errors: Vec<String> = Vec::new();
+    let mut json_items = Vec::new();
+    for e in &entries {
+        match &e.result {
+            Ok(eps) => {
+                for ep in eps {
+                    json_items.push(info_json(ep));
+                    episodes.push(ep);
+                }
+            }
+            Err(err) => {
+                json_items.push(json!({"path": e.path.display().to_string(), "error": err.to_string()}));
+                errors.push(err.to_string());
+            }
+        }
+    }
+    let any_dir = a.paths.iter().any(|p| std::path::Path::new(p).is_dir());
+    if a.json {
+        out(&(serde_json::to_string_pretty(&Value::Array(json_items)).unwrap_or_default() + "\n"));
+    } else if episodes.len() == 1 && !any_dir {
+        out(&info_block(episodes[0]));
+    } else if !episodes.is_empty() || any_dir {
+        let pw = episodes
+            .iter()
+            .map(|e| e.address.chars().count())
+            .max()
+            .unwrap_or(4)
+            .max(4);
+        let mut s = String::new();
+        s += &format!(
+            "{:<pw$} {:<12} {:>6} {:>6} {:<8} {}\n",
+            "path", "kind", "steps", "tokens", "success", "task"
+        );
+        for ep in &episodes {
+            s += &format!(
+                "{:<pw$} {:<12} {:>6} {:>6} {:<8} {}\n",
+                ep.address,
+                ep.kind.as_str(),
+                ep.steps,
+                ep.tokens.as_ref().map(|t| t.len()).unwrap_or(0),
+                success_str(ep.succeeded()),
+                ep.task_name().unwrap_or_default()
+            );
+        }
+        let ok = episodes.iter().filter(|e| e.succeeded() == Some(true)).count();
+        let steps: usize = episodes.iter().map(|e| e.steps).sum();
+        let files = entries.iter().filter(|e| e.result.is_ok()).count();
+        let bytes: u64 = entries
+            .iter()
+            .filter_map(|e| e.result.as_ref().ok().and_then(|v| v.first()))
+            .map(|e| e.file_size)
+            .sum();
+        s += &format!(
+            "total: {} episodes in {} files ({}), {} steps, {} succeeded, {} unreadable\n",
+            episodes.len(),
+            files,
+            human_size(bytes),
+            steps,
+            ok,
+            errors.len()
+        );
+        out(&s);
+    }
+    for e in &errors {
+        let _ = writeln!(std::io::stderr(), "attnscope: {e}");
+    }
+    Ok(if errors.is_empty() { 0 } else { 1 })
+}
+
+fn params_of(a: &RelevancyArgs) -> Params {
+    Params {
+        method: match a.method {
+            MethodArg::Chefer => Method::Chefer,
+            MethodArg::Raw => Method::Raw,
+            MethodArg::Rollout => Method::Rollout,
+            MethodArg::GradRollout => Method::GradRollout,
+            MethodArg::Gradcam => Method::GradCam,
+        },
+        heads: match a.heads {
+            HeadsArg::Mean => Heads::Mean,
+            HeadsArg::Gradnorm => Heads::GradNorm,
+            HeadsArg::Max => Heads::Max,
+        },
+        fusion: match a.fusion {
+            FusionArg::Mean => Fusion::Mean,
+            FusionArg::Max => Fusion::Max,
+            FusionArg::Min => Fusion::Min,
+        },
+        start_layer: a.start_layer,
+        layer: a.layer,
+    }
+}
+
+fn fmt_row(labels_w: &[usize], row: &[f64]) -> String {
+    row.iter()
+        .zip(labels_w)
+        .map(|(x, w)| format!(" {:>w$.6}", x, w = *w))
+        .collect()
+}
+
+fn cmd_relevancy(a: &RelevancyArgs) -> Result<u8, Failure> {
+    let ep = episode::open_one(&a.file)?;
+    let Some(tokens) = ep.tokens.clone() else {
+        return Err(Failure {
+            code: 1,
+            message: format!("{}: the episode has no attention to explain", ep.address),
+        });
+    };
+    let params = params_of(a);
+    let target = match &a.target {
+        Some(t) => {
+            if ep.target(t).is_none() {
+                return Err(usage(format!(
+                    "{}: unknown target {t:?} (valid: {})",
+                    ep.address,
+                    if ep.targets.is_empty() {
+                        "none".to_string()
+                    } else {
+                        ep.targets
+                            .iter()
+                            .map(|t| t.name.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    }
+                )));
+            }
+            Some(t.clone())
+        }
+        None => ep.targets.first().map(|t| t.name.clone()),
+    };
+    if params.method.needs_grad() && target.is_none() {
+        return Err(Failure {
+            code: 1,
+            message: format!(
+                "{}: method {} needs a target's gradient, and the file has no steps/grad \
+                 (methods without one: raw, rollout)",
+                ep.address,
+                params.method.name()
+            ),
+        });
+    }
+    let steps: Vec<usize> = match a.step {
+        Some(s) if s >= ep.steps => {
+            return Err(usage(format!(
+                "{}: step {s} out of range (valid: {})",
+                ep.address,
+                if ep.steps == 0 {
+                    "none".to_string()
+                } else {
+                    format!("0..={}", ep.steps - 1)
+                }
+            )))
+        }
+        Some(s) => vec![s],
+        None => (0..ep.steps).collect(),
+    };
+    let target_name = target.clone().unwrap_or_default();
+    let readout = analysis::readout_of(&ep).unwrap_or(0);
+    let (readout_label, col_labels): (String, Vec<String>) = match &ep.decoder_tokens {
+        Some(d) => (d.label[d.readout].clone(), tokens.label.clone()),
+        None => (tokens.label[readout].clone(), tokens.label.clone()),
+    };
+    let mut items = Vec::new();
+    let mut text = String::new();
+    let widths: Vec<usize> = col_labels.iter().map(|l| l.len().max(10)).collect();
+    text += &format!(
+        "method {} · heads {} · target {} · readout {} ({})\n",
+        params.method.name(),
+        params.heads.name(),
+        if params.method.needs_grad() {
+            target_name.as_str()
+        } else {
+            "-"
+        },
+        readout_label,
+        readout
+    );
+    if !a.full {
+        text += &format!(
+            "{:>6}{}\n",
+            "step",
+            col_labels
+                .iter()
+                .zip(&widths)
+                .map(|(l, w)| format!(" {l:>w$}"))
+                .collect::<String>()
+        );
+    }
+    for &s in &steps {
+        let st = analysis::read_step(&ep, s, &target_name, &params)?;
+        let result = if a.full {
+            analysis::full_matrix(&st, &params).map(|m| {
+                let rows: Vec<Vec<f64>> = m.rows().into_iter().map(|r| r.to_vec()).collect();
+                (None, Some(rows))
+            })
+        } else {
+            analysis::readout_row(&st, &params, readout, ep.decoder_tokens.is_none())
+                .map(|r| (Some(r.to_vec()), None))
+        };
+        match result {
+            Ok((row, matrix)) => {
+                let mut item = json!({"step": s, "t": ep.t.get(s)});
+                if let Some(row) = &row {
+                    item["row"] = json!(row);
+                    text += &format!("{s:>6}{}\n", fmt_row(&widths, row));
+                }
+                if let Some(m) = &matrix {
+                    item["matrix"] = json!(m);
+                    text += &format!("step {s}\n");
+                    let row_labels: Vec<String> = match &ep.decoder_tokens {
+                        Some(d) => d.label.clone(),
+                        None => tokens.label.clone(),
+                    };
+                    let lw = row_labels.iter().map(|l| l.len()).max().unwrap_or(4);
+                    text += &format!(
+                        "{:>lw$}{}\n",
+                        "",
+                        col_labels
+                            .iter()
+                            .zip(&widths)
+                            .map(|(l, w)| format!(" {l:>w$}"))
+                            .collect::<String>()
+                    );
+                    for (i, r) in m.iter().enumerate() {
+                        let label = row_labels.get(i).cloned().unwrap_or_else(|| i.to_string());
+                        text += &format!("{label:>lw$}{}\n", fmt_row(&widths, r));
+                    }
+                }
+                items.push(item);
+            }
+            Err(analysis::AnalysisError::Step { step, error }) => {
+                let msg = error.to_string();
+                text += &format!("{step:>6} invalid: {msg}\n");
+                let _ = writeln!(
+                    std::io::stderr(),
+                    "attnscope: {}: step {step} is invalid: {msg}",
+                    ep.address
+                );
+                items.push(json!({"step": step, "t": ep.t.get(step), "invalid": msg}));
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
+    if a.json {
+        let obj = json!({
+            "method": params.method.name(),
+            "heads": params.heads.name(),
+            "fusion": params.fusion.name(),
+            "start_layer": params.start_layer,
+            "layer": params.layer,
+            "target": if params.method.needs_grad() { Value::from(target_name) } else { Value::Null },
+            "readout": readout,
+            "readout_label": readout_label,
+            "tokens": col_labels,
+            "steps": items,
+        });
+        out(&(serde_json::to_string(&obj).unwrap_or_default() + "\n"));
+    } else {
+        out(&text);
+    }
+    Ok(0)
+}

@@ -1,8 +1,481 @@
-//! HDF5 episode files.
-use std::path::Path;
+//! HDF5 files as a [`Tree`]: the episode format ([`open`]) and, through [`H5Tree`], LIBERO
+//! demonstration files. Opening reads metadata only; a step is one hyperslab read.
 
-use super::{Episode, EpisodeError};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
+use hdf5::types::{FloatSize, IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode};
+use hdf5::{Hyperslab, Selection, SliceOrIndex};
+use ndarray::{ArrayD, IxDyn};
+
+use super::tree::{Attr, Dtype, Node, Sel, Tree};
+use super::{format, Episode, EpisodeError};
+
+/// Opens an HDF5 episode file (FORMAT.md).
 pub fn open(path: &Path) -> Result<Episode, EpisodeError> {
-    Err(EpisodeError::missing(path, "HDF5 reader (in progress)"))
+    let tree = H5Tree::open(path)?;
+    let size = tree.file_size;
+    format::parse(Arc::new(tree), size)
+}
+
+/// An open HDF5 file.
+#[derive(Debug)]
+pub struct H5Tree {
+    path: PathBuf,
+    file: hdf5::File,
+    pub file_size: u64,
+}
+
+fn h5err(path: &Path, what: impl Into<String>, e: hdf5::Error) -> EpisodeError {
+    let msg = e.to_string();
+    let message = if msg.contains("truncated file") {
+        format!("the file is truncated ({msg})")
+    } else if msg.contains("file signature not found") {
+        "not an HDF5 file (no HDF5 signature)".to_string()
+    } else {
+        msg
+    };
+    EpisodeError::Hdf5 {
+        path: path.to_path_buf(),
+        what: what.into(),
+        message,
+    }
+}
+
+fn float_size(s: FloatSize) -> usize {
+    match s {
+        FloatSize::U4 => 4,
+        FloatSize::U8 => 8,
+        #[allow(unreachable_patterns)]
+        _ => 2,
+    }
+}
+
+fn int_size(s: IntSize) -> usize {
+    match s {
+        IntSize::U1 => 1,
+        IntSize::U2 => 2,
+        IntSize::U4 => 4,
+        IntSize::U8 => 8,
+    }
+}
+
+fn dtype_of(desc: &TypeDescriptor) -> Dtype {
+    match desc {
+        TypeDescriptor::Float(s) => Dtype::Float(float_size(*s)),
+        TypeDescriptor::Integer(s) => Dtype::Int(int_size(*s)),
+        TypeDescriptor::Unsigned(s) => Dtype::UInt(int_size(*s)),
+        TypeDescriptor::Boolean => Dtype::Bool,
+        TypeDescriptor::FixedAscii(_)
+        | TypeDescriptor::FixedUnicode(_)
+        | TypeDescriptor::VarLenAscii
+        | TypeDescriptor::VarLenUnicode => Dtype::Str,
+        other => Dtype::Other(format!("{other}")),
+    }
+}
+
+/// The most bytes one read may allocate: refused before allocating past it. Half the
+/// available memory, at most 16 GiB; `ATTNSCOPE_MAX_READ_BYTES` overrides.
+pub fn max_read_bytes() -> u128 {
+    if let Some(v) = std::env::var("ATTNSCOPE_MAX_READ_BYTES")
+        .ok()
+        .and_then(|v| v.parse::<u128>().ok())
+    {
+        return v;
+    }
+    let avail = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("MemAvailable:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<u128>().ok())
+        })
+        .map(|kb| kb * 1024)
+        .unwrap_or(8 << 30);
+    (avail / 2).min(16 << 30)
+}
+
+/// Checks that reading `shape` elements of `elem` bytes stays within [`max_read_bytes`].
+pub fn check_size(path: &Path, what: &str, shape: &[usize], elem: usize) -> Result<(), EpisodeError> {
+    let bytes = shape
+        .iter()
+        .fold(elem as u128, |acc, &d| acc.saturating_mul(d as u128));
+    let limit = max_read_bytes();
+    if bytes > limit {
+        return Err(EpisodeError::TooLarge {
+            path: path.to_path_buf(),
+            what: what.to_string(),
+            bytes,
+            limit,
+        });
+    }
+    Ok(())
+}
+
+/// Reads a fixed-length string dataset or attribute as raw bytes (its in-memory layout is the
+/// file's), split into `n` strings, NUL padding removed.
+fn fixed_strings(
+    id: hdf5_sys::h5i::hid_t,
+    is_attr: bool,
+    len: usize,
+    n: usize,
+) -> Result<Vec<String>, String> {
+    use hdf5_sys::{h5a, h5d, h5p::H5P_DEFAULT, h5s::H5S_ALL, h5t};
+    let total = len.checked_mul(n).ok_or("string array too large")?;
+    let mut buf = vec![0u8; total.max(1)];
+    let _guard = hdf5_sys::LOCK.lock();
+    // SAFETY: `buf` holds n * len bytes, the size of n fixed-length strings of `len` bytes in
+    // the file's own type, which is the memory type passed.
+    let rc = unsafe {
+        let ft = if is_attr {
+            h5a::H5Aget_type(id)
+        } else {
+            h5d::H5Dget_type(id)
+        };
+        if ft < 0 {
+            return Err("cannot get the string type".into());
+        }
+        let rc = if is_attr {
+            h5a::H5Aread(id, ft, buf.as_mut_ptr().cast())
+        } else {
+            h5d::H5Dread(id, ft, H5S_ALL, H5S_ALL, H5P_DEFAULT, buf.as_mut_ptr().cast())
+        };
+        h5t::H5Tclose(ft);
+        rc
+    };
+    if rc < 0 {
+        return Err("cannot read the fixed-length strings".into());
+    }
+    Ok((0..n)
+        .map(|i| {
+            let s = &buf[i * len..(i + 1) * len];
+            let end = s.iter().position(|&b| b == 0).unwrap_or(len);
+            String::from_utf8_lossy(&s[..end]).trim_end().to_string()
+        })
+        .collect())
+}
+
+impl H5Tree {
+    pub fn open(path: &Path) -> Result<H5Tree, EpisodeError> {
+        let meta = std::fs::metadata(path).map_err(|e| EpisodeError::io(path, e))?;
+        let file = hdf5::File::open(path).map_err(|e| h5err(path, "opening the file", e))?;
+        Ok(H5Tree {
+            path: path.to_path_buf(),
+            file,
+            file_size: meta.len(),
+        })
+    }
+
+    fn exists(&self, path: &str) -> bool {
+        if path.is_empty() {
+            return true;
+        }
+        // H5Lexists fails where an intermediate link is missing: check each prefix.
+        let mut prefix = String::new();
+        for part in path.split('/') {
+            if !prefix.is_empty() {
+                prefix.push('/');
+            }
+            prefix.push_str(part);
+            if !self.file.link_exists(&prefix) {
+                return false;
+            }
+        }
+        true
+    }
+
+    fn dataset(&self, path: &str) -> Result<hdf5::Dataset, EpisodeError> {
+        if !self.exists(path) {
+            return Err(EpisodeError::missing(&self.path, format!("dataset '{path}'")));
+        }
+        self.file
+            .dataset(path)
+            .map_err(|e| h5err(&self.path, format!("dataset '{path}'"), e))
+    }
+
+    fn location(&self, path: &str) -> Result<hdf5::Location, EpisodeError> {
+        if path.is_empty() {
+            return Ok((**self.file).clone());
+        }
+        match self.node(path)? {
+            Node::Group => Ok((*self
+                .file
+                .group(path)
+                .map_err(|e| h5err(&self.path, format!("group '{path}'"), e))?)
+            .clone()),
+            Node::Dataset { .. } => Ok((**self.dataset(path)?).clone()),
+            Node::Absent => Err(EpisodeError::missing(&self.path, format!("'{path}'"))),
+        }
+    }
+
+    fn selection(&self, path: &str, shape: &[usize], sel: Sel) -> Result<Selection, EpisodeError> {
+        match sel {
+            Sel::All => Ok(Selection::All),
+            Sel::Index(i) => {
+                if shape.is_empty() || i >= shape[0] {
+                    return Err(EpisodeError::invalid(
+                        &self.path,
+                        format!("dataset '{path}'"),
+                        format!("index {i} along its first axis"),
+                        format!("shape {shape:?}"),
+                    ));
+                }
+                let mut parts = vec![SliceOrIndex::from(i)];
+                parts.extend((1..shape.len()).map(|_| SliceOrIndex::from(..)));
+                Ok(Selection::from(Hyperslab::from(parts)))
+            }
+        }
+    }
+
+    fn read_numeric<T>(&self, path: &str, sel: Sel) -> Result<ArrayD<T>, EpisodeError>
+    where
+        T: hdf5::H5Type,
+    {
+        let ds = self.dataset(path)?;
+        let shape = ds.shape();
+        let out: Vec<usize> = match sel {
+            Sel::All => shape.clone(),
+            Sel::Index(_) => shape.iter().skip(1).copied().collect(),
+        };
+        check_size(&self.path, &format!("reading '{path}'"), &out, 8)?;
+        let selection = self.selection(path, &shape, sel)?;
+        ds.read_slice::<T, _, IxDyn>(selection)
+            .map_err(|e| h5err(&self.path, format!("reading dataset '{path}'"), e))
+    }
+}
+
+fn read_attr(a: &hdf5::Attribute) -> Attr {
+    let desc = match a.dtype().and_then(|t| t.to_descriptor()) {
+        Ok(d) => d,
+        Err(e) => return Attr::Other(format!("<unreadable: {e}>")),
+    };
+    let scalar = a.is_scalar() || a.shape().iter().product::<usize>() == 1 && a.ndim() <= 1;
+    let n = a.shape().iter().product::<usize>();
+    let res: Result<Attr, String> = (|| {
+        Ok(match &desc {
+            TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => {
+                let v = a.read_raw::<i64>().map_err(|e| e.to_string())?;
+                if scalar {
+                    Attr::Int(v[0])
+                } else {
+                    Attr::Ints(v)
+                }
+            }
+            TypeDescriptor::Float(_) => {
+                let v = a.read_raw::<f64>().map_err(|e| e.to_string())?;
+                if scalar {
+                    Attr::Float(v[0])
+                } else {
+                    Attr::Floats(v)
+                }
+            }
+            TypeDescriptor::Boolean => {
+                let v = a.read_raw::<bool>().map_err(|e| e.to_string())?;
+                if scalar {
+                    Attr::Bool(v[0])
+                } else {
+                    Attr::Ints(v.into_iter().map(i64::from).collect())
+                }
+            }
+            TypeDescriptor::VarLenUnicode => {
+                let v = a.read_raw::<VarLenUnicode>().map_err(|e| e.to_string())?;
+                let v: Vec<String> = v.iter().map(|s| s.as_str().to_string()).collect();
+                if scalar {
+                    Attr::Str(v.into_iter().next().unwrap_or_default())
+                } else {
+                    Attr::Strs(v)
+                }
+            }
+            TypeDescriptor::VarLenAscii => {
+                let v = a.read_raw::<VarLenAscii>().map_err(|e| e.to_string())?;
+                let v: Vec<String> = v.iter().map(|s| s.as_str().to_string()).collect();
+                if scalar {
+                    Attr::Str(v.into_iter().next().unwrap_or_default())
+                } else {
+                    Attr::Strs(v)
+                }
+            }
+            TypeDescriptor::FixedAscii(len) | TypeDescriptor::FixedUnicode(len) => {
+                let v = fixed_strings(a.id(), true, *len, n.max(1))?;
+                if scalar {
+                    Attr::Str(v.into_iter().next().unwrap_or_default())
+                } else {
+                    Attr::Strs(v)
+                }
+            }
+            other => Attr::Other(format!("<{other}>")),
+        })
+    })();
+    match res {
+        Ok(Attr::Ints(v)) if v.is_empty() => Attr::Ints(v),
+        Ok(a) => a,
+        Err(e) => Attr::Other(format!("<unreadable: {e}>")),
+    }
+}
+
+impl Tree for H5Tree {
+    fn file(&self) -> &Path {
+        &self.path
+    }
+
+    fn node(&self, path: &str) -> Result<Node, EpisodeError> {
+        if !self.exists(path) {
+            return Ok(Node::Absent);
+        }
+        if path.is_empty() {
+            return Ok(Node::Group);
+        }
+        if let Ok(ds) = self.file.dataset(path) {
+            let dtype = ds
+                .dtype()
+                .and_then(|t| t.to_descriptor())
+                .map(|d| dtype_of(&d))
+                .unwrap_or_else(|e| Dtype::Other(format!("unreadable type: {e}")));
+            return Ok(Node::Dataset {
+                shape: ds.shape(),
+                dtype,
+            });
+        }
+        if self.file.group(path).is_ok() {
+            return Ok(Node::Group);
+        }
+        Err(EpisodeError::Hdf5 {
+            path: self.path.clone(),
+            what: format!("'{path}'"),
+            message: "neither a group nor a dataset (a broken link?)".into(),
+        })
+    }
+
+    fn members(&self, group: &str) -> Result<Vec<String>, EpisodeError> {
+        let g = if group.is_empty() {
+            self.file.group("/")
+        } else {
+            self.file.group(group)
+        }
+        .map_err(|e| h5err(&self.path, format!("group '{group}'"), e))?;
+        let mut names = g
+            .member_names()
+            .map_err(|e| h5err(&self.path, format!("listing group '{group}'"), e))?;
+        names.sort();
+        Ok(names)
+    }
+
+    fn attrs(&self, path: &str) -> Result<Vec<(String, Attr)>, EpisodeError> {
+        let loc = self.location(path)?;
+        let names = loc
+            .attr_names()
+            .map_err(|e| h5err(&self.path, format!("attributes of '{path}'"), e))?;
+        let mut out = Vec::with_capacity(names.len());
+        for name in names {
+            let value = match loc.attr(&name) {
+                Ok(a) => read_attr(&a),
+                Err(e) => Attr::Other(format!("<unreadable: {e}>")),
+            };
+            out.push((name, value));
+        }
+        Ok(out)
+    }
+
+    fn attr(&self, path: &str, name: &str) -> Result<Option<Attr>, EpisodeError> {
+        let loc = self.location(path)?;
+        let names = loc
+            .attr_names()
+            .map_err(|e| h5err(&self.path, format!("attributes of '{path}'"), e))?;
+        if !names.iter().any(|n| n == name) {
+            return Ok(None);
+        }
+        Ok(Some(match loc.attr(name) {
+            Ok(a) => read_attr(&a),
+            Err(e) => Attr::Other(format!("<unreadable: {e}>")),
+        }))
+    }
+
+    fn read_f64(&self, path: &str, sel: Sel) -> Result<ArrayD<f64>, EpisodeError> {
+        let ds = self.dataset(path)?;
+        let desc = ds
+            .dtype()
+            .and_then(|t| t.to_descriptor())
+            .map_err(|e| h5err(&self.path, format!("type of dataset '{path}'"), e))?;
+        match desc {
+            TypeDescriptor::Boolean => Ok(self.read_numeric::<bool>(path, sel)?.mapv(f64::from)),
+            TypeDescriptor::Float(FloatSize::U8) => self.read_numeric::<f64>(path, sel),
+            TypeDescriptor::Float(_) => Ok(self.read_numeric::<f32>(path, sel)?.mapv(f64::from)),
+            TypeDescriptor::Integer(_) => Ok(self.read_numeric::<i64>(path, sel)?.mapv(|x| x as f64)),
+            TypeDescriptor::Unsigned(_) => {
+                Ok(self.read_numeric::<u64>(path, sel)?.mapv(|x| x as f64))
+            }
+            other => Err(EpisodeError::invalid(
+                &self.path,
+                format!("dataset '{path}'"),
+                "numbers (float, int or bool)",
+                format!("{other}"),
+            )),
+        }
+    }
+
+    fn read_u8(&self, path: &str, sel: Sel) -> Result<ArrayD<u8>, EpisodeError> {
+        let ds = self.dataset(path)?;
+        let desc = ds
+            .dtype()
+            .and_then(|t| t.to_descriptor())
+            .map_err(|e| h5err(&self.path, format!("type of dataset '{path}'"), e))?;
+        match desc {
+            TypeDescriptor::Unsigned(IntSize::U1) => self.read_numeric::<u8>(path, sel),
+            other => Err(EpisodeError::invalid(
+                &self.path,
+                format!("dataset '{path}'"),
+                "uint8 pixels",
+                format!("{other}"),
+            )),
+        }
+    }
+
+    fn read_strings(&self, path: &str) -> Result<Vec<String>, EpisodeError> {
+        let ds = self.dataset(path)?;
+        let shape = ds.shape();
+        if shape.len() > 1 {
+            return Err(EpisodeError::invalid(
+                &self.path,
+                format!("dataset '{path}'"),
+                "a 1-d array of strings",
+                format!("shape {shape:?}"),
+            ));
+        }
+        let n = shape.first().copied().unwrap_or(1);
+        check_size(&self.path, &format!("reading '{path}'"), &[n], 64)?;
+        let desc = ds
+            .dtype()
+            .and_then(|t| t.to_descriptor())
+            .map_err(|e| h5err(&self.path, format!("type of dataset '{path}'"), e))?;
+        let err = |e: hdf5::Error| h5err(&self.path, format!("reading dataset '{path}'"), e);
+        match desc {
+            TypeDescriptor::VarLenUnicode => Ok(ds
+                .read_raw::<VarLenUnicode>()
+                .map_err(err)?
+                .iter()
+                .map(|s| s.as_str().to_string())
+                .collect()),
+            TypeDescriptor::VarLenAscii => Ok(ds
+                .read_raw::<VarLenAscii>()
+                .map_err(err)?
+                .iter()
+                .map(|s| s.as_str().to_string())
+                .collect()),
+            TypeDescriptor::FixedAscii(len) | TypeDescriptor::FixedUnicode(len) => {
+                check_size(&self.path, &format!("reading '{path}'"), &[n, len], 1)?;
+                fixed_strings(ds.id(), false, len, n).map_err(|message| EpisodeError::Hdf5 {
+                    path: self.path.clone(),
+                    what: format!("reading dataset '{path}'"),
+                    message,
+                })
+            }
+            other => Err(EpisodeError::invalid(
+                &self.path,
+                format!("dataset '{path}'"),
+                "strings",
+                format!("{other}"),
+            )),
+        }
+    }
 }
