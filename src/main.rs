@@ -87,9 +87,9 @@ struct RelevancyArgs {
     /// Raw and Grad-CAM: the layer shown (negative: from the end).
     #[arg(long, default_value_t = -1, allow_negative_numbers = true)]
     layer: i64,
-    /// One step (default: all steps).
+    /// A step to show; repeat for several (default: all steps).
     #[arg(long, conflicts_with = "all")]
-    step: Option<usize>,
+    step: Vec<usize>,
     /// Every step (the default).
     #[arg(long)]
     all: bool,
@@ -458,20 +458,21 @@ fn cmd_relevancy(a: &RelevancyArgs) -> Result<u8, Failure> {
             ),
         });
     }
-    let steps: Vec<usize> = match a.step {
-        Some(s) if s >= ep.steps => {
-            return Err(usage(format!(
-                "{}: step {s} out of range (valid: {})",
-                ep.address,
-                if ep.steps == 0 {
-                    "none".to_string()
-                } else {
-                    format!("0..={}", ep.steps - 1)
-                }
-            )))
-        }
-        Some(s) => vec![s],
-        None => (0..ep.steps).collect(),
+    if let Some(&s) = a.step.iter().find(|&&s| s >= ep.steps) {
+        return Err(usage(format!(
+            "{}: step {s} out of range (valid: {})",
+            ep.address,
+            if ep.steps == 0 {
+                "none".to_string()
+            } else {
+                format!("0..={}", ep.steps - 1)
+            }
+        )));
+    }
+    let steps: Vec<usize> = if a.step.is_empty() {
+        (0..ep.steps).collect()
+    } else {
+        a.step.clone()
     };
     let target_name = target.clone().unwrap_or_default();
     let readout = analysis::readout_of(&ep).unwrap_or(0);

@@ -13,16 +13,24 @@ use super::{format, Episode, EpisodeError};
 
 /// Opens an HDF5 episode file (FORMAT.md).
 pub fn open(path: &Path) -> Result<Episode, EpisodeError> {
-    let tree = H5Tree::open(path)?;
+    open_tree(Arc::new(H5Tree::open(path)?))
+}
+
+/// The episode format over an open file.
+pub fn open_tree(tree: Arc<H5Tree>) -> Result<Episode, EpisodeError> {
     let size = tree.file_size;
-    format::parse(Arc::new(tree), size)
+    let ep = format::parse(tree.clone(), size);
+    tree.close();
+    ep
 }
 
 /// An open HDF5 file.
 #[derive(Debug)]
 pub struct H5Tree {
     path: PathBuf,
-    file: hdf5::File,
+    /// Open while reads happen; closed after parsing (a catalog of thousands of files keeps
+    /// none open) and reopened on the next read.
+    file: std::sync::Mutex<Option<hdf5::File>>,
     pub file_size: u64,
 }
 
@@ -77,6 +85,11 @@ fn dtype_of(desc: &TypeDescriptor) -> Dtype {
 /// The most bytes one read may allocate: refused before allocating past it. Half the
 /// available memory, at most 16 GiB; `ATTNSCOPE_MAX_READ_BYTES` overrides.
 pub fn max_read_bytes() -> u128 {
+    static LIMIT: std::sync::OnceLock<u128> = std::sync::OnceLock::new();
+    *LIMIT.get_or_init(read_limit)
+}
+
+fn read_limit() -> u128 {
     if let Some(v) = std::env::var("ATTNSCOPE_MAX_READ_BYTES")
         .ok()
         .and_then(|v| v.parse::<u128>().ok())
@@ -156,51 +169,63 @@ fn fixed_strings(
         .collect())
 }
 
+/// Whether `path` names a link (H5Lexists, which is false where a parent is missing).
+fn exists_in(file: &hdf5::File, path: &str) -> bool {
+    path.is_empty() || file.link_exists(path)
+}
+
 impl H5Tree {
     pub fn open(path: &Path) -> Result<H5Tree, EpisodeError> {
         let meta = std::fs::metadata(path).map_err(|e| EpisodeError::io(path, e))?;
         let file = hdf5::File::open(path).map_err(|e| h5err(path, "opening the file", e))?;
         Ok(H5Tree {
             path: path.to_path_buf(),
-            file,
+            file: std::sync::Mutex::new(Some(file)),
             file_size: meta.len(),
         })
     }
 
+    /// The open file, reopened if it was closed.
+    fn handle(&self) -> Result<hdf5::File, EpisodeError> {
+        let mut g = self.file.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(f) = g.as_ref() {
+            return Ok(f.clone());
+        }
+        let f = hdf5::File::open(&self.path)
+            .map_err(|e| h5err(&self.path, "reopening the file", e))?;
+        *g = Some(f.clone());
+        Ok(f)
+    }
+
+    /// Closes the file until the next read.
+    pub fn close(&self) {
+        let mut g = self.file.lock().unwrap_or_else(|e| e.into_inner());
+        *g = None;
+    }
+
     fn exists(&self, path: &str) -> bool {
-        if path.is_empty() {
-            return true;
+        match self.handle() {
+            Ok(f) => exists_in(&f, path),
+            Err(_) => false,
         }
-        // H5Lexists fails where an intermediate link is missing: check each prefix.
-        let mut prefix = String::new();
-        for part in path.split('/') {
-            if !prefix.is_empty() {
-                prefix.push('/');
-            }
-            prefix.push_str(part);
-            if !self.file.link_exists(&prefix) {
-                return false;
-            }
-        }
-        true
     }
 
     fn dataset(&self, path: &str) -> Result<hdf5::Dataset, EpisodeError> {
-        if !self.exists(path) {
+        let file = self.handle()?;
+        if !exists_in(&file, path) {
             return Err(EpisodeError::missing(&self.path, format!("dataset '{path}'")));
         }
-        self.file
-            .dataset(path)
+        file.dataset(path)
             .map_err(|e| h5err(&self.path, format!("dataset '{path}'"), e))
     }
 
     fn location(&self, path: &str) -> Result<hdf5::Location, EpisodeError> {
         if path.is_empty() {
-            return Ok((**self.file).clone());
+            return Ok((*self.handle()?.group("/").map_err(|e| h5err(&self.path, "the root group", e))?).clone());
         }
         match self.node(path)? {
             Node::Group => Ok((*self
-                .file
+                .handle()?
                 .group(path)
                 .map_err(|e| h5err(&self.path, format!("group '{path}'"), e))?)
             .clone()),
@@ -326,7 +351,12 @@ impl Tree for H5Tree {
         if path.is_empty() {
             return Ok(Node::Group);
         }
-        if let Ok(ds) = self.file.dataset(path) {
+        let file = self.handle()?;
+        let kind = file.loc_type_by_name(path).map_err(|e| h5err(&self.path, format!("'{path}'"), e))?;
+        if kind == hdf5::LocationType::Dataset {
+            let ds = file
+                .dataset(path)
+                .map_err(|e| h5err(&self.path, format!("dataset '{path}'"), e))?;
             let dtype = ds
                 .dtype()
                 .and_then(|t| t.to_descriptor())
@@ -337,7 +367,7 @@ impl Tree for H5Tree {
                 dtype,
             });
         }
-        if self.file.group(path).is_ok() {
+        if kind == hdf5::LocationType::Group {
             return Ok(Node::Group);
         }
         Err(EpisodeError::Hdf5 {
@@ -348,10 +378,11 @@ impl Tree for H5Tree {
     }
 
     fn members(&self, group: &str) -> Result<Vec<String>, EpisodeError> {
+        let file = self.handle()?;
         let g = if group.is_empty() {
-            self.file.group("/")
+            file.group("/")
         } else {
-            self.file.group(group)
+            file.group(group)
         }
         .map_err(|e| h5err(&self.path, format!("group '{group}'"), e))?;
         let mut names = g

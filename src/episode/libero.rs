@@ -31,7 +31,8 @@ pub fn is_demo_file(path: &Path) -> Result<bool, EpisodeError> {
     is_demo_tree(&tree)
 }
 
-fn is_demo_tree(tree: &dyn Tree) -> Result<bool, EpisodeError> {
+/// Whether an open HDF5 file is a demonstration file.
+pub fn is_demo_tree(tree: &dyn Tree) -> Result<bool, EpisodeError> {
     if tree.attr("", "format")?.is_some() {
         return Ok(false);
     }
@@ -50,7 +51,13 @@ fn demo_number(name: &str) -> Option<u64> {
 
 /// Opens every demo of a file (ordered by number), or the one `demo` names.
 pub fn open(path: &Path, demo: Option<&str>) -> Result<Vec<Episode>, EpisodeError> {
-    let tree = Arc::new(H5Tree::open(path)?);
+    open_tree(Arc::new(H5Tree::open(path)?), demo)
+}
+
+/// Opens the demos of an open file.
+pub fn open_tree(tree: Arc<H5Tree>, demo: Option<&str>) -> Result<Vec<Episode>, EpisodeError> {
+    let path = tree.file().to_path_buf();
+    let path = path.as_path();
     let file_size = tree.file_size;
     if !is_demo_tree(tree.as_ref())? {
         return Err(EpisodeError::NotAnEpisode {
@@ -78,10 +85,12 @@ pub fn open(path: &Path, demo: Option<&str>) -> Result<Vec<Episode>, EpisodeErro
         demos = vec![want.to_string()];
     }
     let common = common_meta(tree.as_ref())?;
-    demos
+    let eps = demos
         .iter()
         .map(|d| open_demo(tree.clone(), file_size, d, &common))
-        .collect()
+        .collect();
+    tree.close();
+    eps
 }
 
 struct Common {

@@ -363,16 +363,16 @@ pub fn open(address: &str) -> Result<Vec<Episode>, EpisodeError> {
     let kind = sniff(path)?;
     match kind {
         FileKind::Hdf5 => {
-            if fragment.is_some() || libero::is_demo_file(path)? {
-                libero::open(path, fragment)
+            let tree = std::sync::Arc::new(hdf5file::H5Tree::open(path)?);
+            if libero::is_demo_tree(tree.as_ref())? {
+                libero::open_tree(tree, fragment)
+            } else if fragment.is_some() {
+                Err(EpisodeError::BadAddress {
+                    address: address.to_string(),
+                    reason: "only LIBERO demonstration files have #demo_<i> parts".into(),
+                })
             } else {
-                if fragment.is_some() {
-                    return Err(EpisodeError::BadAddress {
-                        address: address.to_string(),
-                        reason: "only LIBERO demonstration files have #demo_<i> parts".into(),
-                    });
-                }
-                Ok(vec![hdf5file::open(path)?])
+                Ok(vec![hdf5file::open_tree(tree)?])
             }
         }
         FileKind::Pickle => {
