@@ -3,8 +3,42 @@
 //! Inputs for one step are as FORMAT.md stores them: `attn[L, H, N, N]` post-softmax
 //! probabilities and `grad[L, H, N, N]` = d target / d attn, row = query, layer 0 first.
 //! No files, no terminal, no global state.
+//!
+//! Modules, one per family of rules: [`self_attn`] (Chefer rules 5-6 and head fusion),
+//! [`encdec`] (encoder-decoder, co-attention rule 10 with the normalisation of eqs 8-9),
+//! [`bimodal`] (two-stream co-attention rules 10-11), [`baselines`] (raw attention, rollout,
+//! gradient rollout, attention Grad-CAM). The functions below pick the rule from [`Params`].
+//!
+//! Which parameters apply: `heads` to chefer only; `fusion` to rollout only; `start_layer` to
+//! chefer, rollout and grad-rollout (for encoder-decoder models it selects the decoder layers,
+//! the encoder is always used whole); `layer` to raw and gradcam (for encoder-decoder models:
+//! the decoder layer whose cross-attention is shown).
+//!
+//! Input checks, all before anything is computed, in this order:
+//! 1. Shapes ([`RelevancyError::Shape`]): maps square where they must be, the gradient exactly
+//!    the attention's shape, at least one head where there is a layer, `row`/`query` < N (Q).
+//! 2. A gradient method without a gradient: [`RelevancyError::NoGradient`]. Methods that do not
+//!    use the gradient ignore it entirely (its shape and values).
+//! 3. NaN or Inf: [`RelevancyError::NonFinite`], the first in (tensor, layer, head) order;
+//!    tensors `attn`/`grad`, or `attn/encoder`, `grad/cross`, ... for encoder-decoder models.
+//! 4. Layer indices ([`RelevancyError::Layer`]): `0..L` or `-L..=-1`; `start_layer = 0` is
+//!    valid for any `L`.
+//!
+//! Edge cases: `L = 0` (or a start layer past every layer) gives the identity for chefer and
+//! rollout, and `R_de = 0` for encoder-decoder chefer; raw, gradcam and the encoder-decoder
+//! rollouts need a layer and give [`RelevancyError::Layer`]. `N = 0` gives a 0 x 0 matrix
+//! (and no valid row). Finite inputs so large that products overflow give `NonFinite` with
+//! tensor `"result (overflow of finite inputs)"`: no NaN or Inf ever leaves the core.
 
 use ndarray::{Array1, Array2, ArrayView4};
+
+pub mod baselines;
+pub mod bimodal;
+pub mod encdec;
+mod kernel;
+pub mod self_attn;
+
+use kernel::{need_grad, need_heads, one_layer, same_shape, shape_err, start_layer, Stack};
 
 /// How a relevancy map is computed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
@@ -133,7 +167,11 @@ pub enum RelevancyError {
     /// A gradient-based method called without a gradient.
     NoGradient { method: Method },
     /// A layer index outside 0..L (or -L..-1).
-    Layer { what: String, index: i64, layers: usize },
+    Layer {
+        what: String,
+        index: i64,
+        layers: usize,
+    },
 }
 
 impl std::fmt::Display for RelevancyError {
@@ -178,14 +216,77 @@ pub struct EncDec<'a> {
     pub cross: ArrayView4<'a, f64>,
 }
 
+/// The validated stacks of a single-stream step.
+struct Single<'a> {
+    attn: Stack<'a>,
+    grad: Option<Stack<'a>>,
+}
+
+fn single<'a>(
+    attn: ArrayView4<'a, f64>,
+    grad: Option<ArrayView4<'a, f64>>,
+    p: &Params,
+) -> Result<Single<'a>, RelevancyError> {
+    let a = Stack::new(attn);
+    if a.nq != a.nk {
+        return Err(shape_err(
+            "attn",
+            format!("expected [L, H, N, N], got {:?}", a.shape()),
+        ));
+    }
+    need_heads("attn", &a)?;
+    let g = if p.method.needs_grad() {
+        let g = Stack::new(grad.ok_or(RelevancyError::NoGradient { method: p.method })?);
+        same_shape("grad", &a, &g)?;
+        Some(g)
+    } else {
+        None
+    };
+    a.check_finite("attn")?;
+    if let Some(g) = &g {
+        g.check_finite("grad")?;
+    }
+    Ok(Single { attn: a, grad: g })
+}
+
+/// What one single-stream computation needs, resolved: the method and its layer.
+enum Plan {
+    Chefer(usize),
+    Rollout(usize),
+    GradRollout(usize),
+    Raw(usize),
+    GradCam(usize),
+}
+
+fn plan(s: &Single, p: &Params) -> Result<Plan, RelevancyError> {
+    let l = s.attn.layers;
+    Ok(match p.method {
+        Method::Chefer => Plan::Chefer(start_layer("start layer", p.start_layer, l)?),
+        Method::Rollout => Plan::Rollout(start_layer("start layer", p.start_layer, l)?),
+        Method::GradRollout => Plan::GradRollout(start_layer("start layer", p.start_layer, l)?),
+        Method::Raw => Plan::Raw(one_layer("layer", p.layer, l)?),
+        Method::GradCam => Plan::GradCam(one_layer("layer", p.layer, l)?),
+    })
+}
+
 /// The whole N x N relevancy of a single-stream model.
 pub fn self_attn_full(
     attn: ArrayView4<f64>,
     grad: Option<ArrayView4<f64>>,
     p: &Params,
 ) -> Result<Array2<f64>, RelevancyError> {
-    let _ = (attn, grad, p);
-    unimplemented!("relevancy core in progress")
+    let s = single(attn, grad, p)?;
+    let n = s.attn.nq;
+    let a = &s.attn;
+    let g = s.grad.as_ref();
+    let m = match plan(&s, p)? {
+        Plan::Chefer(k) => self_attn::chefer_full(a, need_grad(p.method, g)?, p.heads, k),
+        Plan::Rollout(k) => baselines::rollout_full(a, None, baselines::rollout_fuse(p.fusion), k),
+        Plan::GradRollout(k) => baselines::rollout_full(a, g, kernel::Fuse::GradMean, k),
+        Plan::Raw(l) => baselines::raw_full(a, l),
+        Plan::GradCam(l) => baselines::gradcam_full(a, need_grad(p.method, g)?, l),
+    };
+    kernel::to_array2(m, n, n)
 }
 
 /// Row `row` of [`self_attn_full`], by vector-matrix products.
@@ -195,8 +296,146 @@ pub fn self_attn_row(
     p: &Params,
     row: usize,
 ) -> Result<Array1<f64>, RelevancyError> {
-    let _ = (attn, grad, p, row);
-    unimplemented!("relevancy core in progress")
+    let s = single(attn, grad, p)?;
+    let n = s.attn.nq;
+    if row >= n {
+        return Err(shape_err("row", format!("row {row} of {n} tokens")));
+    }
+    let a = &s.attn;
+    let g = s.grad.as_ref();
+    let r = match plan(&s, p)? {
+        Plan::Chefer(k) => self_attn::chefer_row(a, need_grad(p.method, g)?, p.heads, k, row),
+        Plan::Rollout(k) => {
+            baselines::rollout_row(a, None, baselines::rollout_fuse(p.fusion), k, row)
+        }
+        Plan::GradRollout(k) => baselines::rollout_row(a, g, kernel::Fuse::GradMean, k, row),
+        Plan::Raw(l) => baselines::raw_row(a, l, row),
+        Plan::GradCam(l) => baselines::gradcam_row(a, need_grad(p.method, g)?, l, row),
+    };
+    kernel::to_array1(r)
+}
+
+/// The validated stacks of an encoder-decoder step.
+struct EdStacks<'a> {
+    enc: Stack<'a>,
+    dec: Stack<'a>,
+    cross: Stack<'a>,
+}
+
+fn ed_stacks<'a>(t: &'a EncDec<'_>) -> EdStacks<'a> {
+    // Reborrowed views: `EncDec` is invariant in its lifetime, the borrow is all we need.
+    EdStacks {
+        enc: Stack::new(t.encoder.view()),
+        dec: Stack::new(t.decoder.view()),
+        cross: Stack::new(t.cross.view()),
+    }
+}
+
+fn encdec_checked<'a>(
+    attn: &'a EncDec<'_>,
+    grad: Option<&'a EncDec<'_>>,
+    p: &Params,
+) -> Result<(EdStacks<'a>, Option<EdStacks<'a>>), RelevancyError> {
+    let a = ed_stacks(attn);
+    let (e, d, c) = (&a.enc, &a.dec, &a.cross);
+    if e.nq != e.nk {
+        return Err(shape_err(
+            "encoder",
+            format!("expected [Le, H, N, N], got {:?}", e.shape()),
+        ));
+    }
+    if d.nq != d.nk {
+        return Err(shape_err(
+            "decoder",
+            format!("expected [Ld, H, Q, Q], got {:?}", d.shape()),
+        ));
+    }
+    if c.layers != d.layers || c.nq != d.nq || c.nk != e.nq {
+        return Err(shape_err(
+            "cross",
+            format!(
+                "expected [Ld, H, Q, N] = [{}, H, {}, {}], got {:?}",
+                d.layers,
+                d.nq,
+                e.nq,
+                c.shape()
+            ),
+        ));
+    }
+    need_heads("encoder", e)?;
+    need_heads("decoder", d)?;
+    need_heads("cross", c)?;
+    let g = if p.method.needs_grad() {
+        let g = ed_stacks(grad.ok_or(RelevancyError::NoGradient { method: p.method })?);
+        same_shape("grad/encoder", e, &g.enc)?;
+        same_shape("grad/decoder", d, &g.dec)?;
+        same_shape("grad/cross", c, &g.cross)?;
+        Some(g)
+    } else {
+        None
+    };
+    e.check_finite("attn/encoder")?;
+    d.check_finite("attn/decoder")?;
+    c.check_finite("attn/cross")?;
+    if let Some(g) = &g {
+        g.enc.check_finite("grad/encoder")?;
+        g.dec.check_finite("grad/decoder")?;
+        g.cross.check_finite("grad/cross")?;
+    }
+    Ok((a, g))
+}
+
+/// What one encoder-decoder computation needs, resolved.
+enum EdPlan<'s, 'a> {
+    Chefer(encdec::Ed<'s, 'a>),
+    Rollout(baselines::EdRollout<'s, 'a>),
+    Raw(usize),
+    GradCam(usize),
+}
+
+fn ed_plan<'s, 'a>(
+    a: &'s EdStacks<'a>,
+    g: Option<&'s EdStacks<'a>>,
+    p: &Params,
+) -> Result<EdPlan<'s, 'a>, RelevancyError> {
+    let ld = a.dec.layers;
+    Ok(match p.method {
+        Method::Chefer => {
+            let g = need_grad(p.method, g)?;
+            EdPlan::Chefer(encdec::Ed {
+                enc: &a.enc,
+                dec: &a.dec,
+                cross: &a.cross,
+                genc: &g.enc,
+                gdec: &g.dec,
+                gcross: &g.cross,
+                heads: p.heads,
+                k0: start_layer("start layer", p.start_layer, ld)?,
+            })
+        }
+        Method::Rollout | Method::GradRollout => {
+            let k0 = start_layer("start layer", p.start_layer, ld)?;
+            let cl = one_layer("cross layer (the last)", -1, ld)?;
+            let (fuse, g) = if p.method == Method::Rollout {
+                (baselines::rollout_fuse(p.fusion), None)
+            } else {
+                (kernel::Fuse::GradMean, Some(need_grad(p.method, g)?))
+            };
+            EdPlan::Rollout(baselines::EdRollout {
+                enc: &a.enc,
+                dec: &a.dec,
+                cross: &a.cross,
+                genc: g.map(|g| &g.enc),
+                gdec: g.map(|g| &g.dec),
+                gcross: g.map(|g| &g.cross),
+                fuse,
+                k0,
+                cl,
+            })
+        }
+        Method::Raw => EdPlan::Raw(one_layer("layer", p.layer, ld)?),
+        Method::GradCam => EdPlan::GradCam(one_layer("layer", p.layer, ld)?),
+    })
 }
 
 /// `R_de` (Q x N) of an encoder-decoder model.
@@ -205,8 +444,17 @@ pub fn encdec_full(
     grad: Option<&EncDec>,
     p: &Params,
 ) -> Result<Array2<f64>, RelevancyError> {
-    let _ = (attn, grad, p);
-    unimplemented!("relevancy core in progress")
+    let (a, g) = encdec_checked(attn, grad, p)?;
+    let (q, n) = (a.cross.nq, a.cross.nk);
+    let m = match ed_plan(&a, g.as_ref(), p)? {
+        EdPlan::Chefer(ed) => ed.full(),
+        EdPlan::Rollout(r) => r.full(),
+        EdPlan::Raw(l) => baselines::raw_full(&a.cross, l),
+        EdPlan::GradCam(l) => {
+            baselines::gradcam_full(&a.cross, &need_grad(p.method, g.as_ref())?.cross, l)
+        }
+    };
+    kernel::to_array2(m, q, n)
 }
 
 /// Row `query` of [`encdec_full`].
@@ -216,6 +464,21 @@ pub fn encdec_row(
     p: &Params,
     query: usize,
 ) -> Result<Array1<f64>, RelevancyError> {
-    let _ = (attn, grad, p, query);
-    unimplemented!("relevancy core in progress")
+    let (a, g) = encdec_checked(attn, grad, p)?;
+    let q = a.cross.nq;
+    if query >= q {
+        return Err(shape_err(
+            "query",
+            format!("query {query} of {q} decoder queries"),
+        ));
+    }
+    let r = match ed_plan(&a, g.as_ref(), p)? {
+        EdPlan::Chefer(ed) => ed.row(query),
+        EdPlan::Rollout(r) => r.row(query),
+        EdPlan::Raw(l) => baselines::raw_row(&a.cross, l, query),
+        EdPlan::GradCam(l) => {
+            baselines::gradcam_row(&a.cross, &need_grad(p.method, g.as_ref())?.cross, l, query)
+        }
+    };
+    kernel::to_array1(r)
 }
