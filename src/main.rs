@@ -410,10 +410,16 @@ fn params_of(a: &RelevancyArgs) -> Params {
     }
 }
 
+/// One row of numbers under the labels; columns past the row (padding at steps with fewer
+/// tokens, `n_tokens`) show as `-`.
 fn fmt_row(labels_w: &[usize], row: &[f64]) -> String {
-    row.iter()
-        .zip(labels_w)
-        .map(|(x, w)| format!(" {:>w$.6}", x, w = *w))
+    labels_w
+        .iter()
+        .enumerate()
+        .map(|(i, w)| match row.get(i) {
+            Some(x) => format!(" {:>w$.6}", x, w = *w),
+            None => format!(" {:>w$}", "-", w = *w),
+        })
         .collect()
 }
 
@@ -520,6 +526,9 @@ fn cmd_relevancy(a: &RelevancyArgs) -> Result<u8, Failure> {
         match result {
             Ok((row, matrix)) => {
                 let mut item = json!({"step": s, "t": ep.t.get(s)});
+                if st.n_tokens != tokens.len() {
+                    item["n_tokens"] = json!(st.n_tokens);
+                }
                 if let Some(row) = &row {
                     item["row"] = json!(row);
                     text += &format!("{s:>6}{}\n", fmt_row(&widths, row));

@@ -1,0 +1,306 @@
+//! The command line, through the real binary: `info` and `relevancy` on h5py fixtures, exit
+//! codes and messages, and `relevancy --json` against the NumPy reference reading the same
+//! file with h5py (tests/reference/episode_ref.py).
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_attnscope"))
+}
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn fixture(name: &str) -> String {
+    root()
+        .join("tests/fixtures/episodes")
+        .join(name)
+        .to_string_lossy()
+        .into_owned()
+}
+
+fn bad(name: &str) -> String {
+    root()
+        .join("tests/fixtures/bad")
+        .join(name)
+        .to_string_lossy()
+        .into_owned()
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("run attnscope")
+}
+
+fn stdout_json(o: &Output) -> Value {
+    assert!(
+        o.status.success(),
+        "exit {:?}: {}",
+        o.status.code(),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).expect("JSON on stdout")
+}
+
+fn python() -> PathBuf {
+    if let Some(p) = std::env::var_os("ATTNSCOPE_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let venv = root().join(".venv/bin/python");
+    if venv.exists() {
+        return venv;
+    }
+    PathBuf::from("python3")
+}
+
+#[test]
+fn info_json_has_every_field() {
+    let o = run(&["info", &fixture("baku_small.h5"), "--json"]);
+    let v = stdout_json(&o);
+    let e = &v[0];
+    for key in [
+        "path",
+        "kind",
+        "steps",
+        "tokens",
+        "layers",
+        "heads",
+        "targets",
+        "cameras",
+        "series",
+        "success",
+        "task_name",
+        "language_instruction",
+        "file_size",
+    ] {
+        assert!(e.get(key).is_some(), "missing {key}");
+    }
+    assert_eq!(e["kind"], "episode");
+    assert_eq!(e["steps"], 12);
+    assert_eq!(e["layers"], 2);
+    assert_eq!(e["heads"], 2);
+    assert_eq!(e["tokens"][4], "action");
+    assert_eq!(e["targets"][1], "action_features");
+    assert_eq!(e["cameras"][0]["name"], "agentview");
+    assert_eq!(e["cameras"][0]["width"], 20);
+    assert_eq!(e["success"], true);
+    assert_eq!(e["language_instruction"], "turn on the stove");
+    let size = std::fs::metadata(fixture("baku_small.h5")).unwrap().len();
+    assert_eq!(e["file_size"].as_u64(), Some(size));
+}
+
+#[test]
+fn info_on_a_directory_lists_every_episode_and_totals() {
+    let dir = root().join("tests/fixtures/episodes");
+    let o = run(&["info", &dir.to_string_lossy()]);
+    assert!(o.status.success());
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(s.contains("#demo_10"), "{s}");
+    assert!(s.contains("libero-demo"));
+    assert!(s.contains("total: 7 episodes in 5 files"), "{s}");
+    let v = stdout_json(&run(&["info", &dir.to_string_lossy(), "--json"]));
+    assert_eq!(v.as_array().unwrap().len(), 7);
+    let demo = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["path"].as_str().unwrap().ends_with("#demo_0"))
+        .unwrap();
+    assert_eq!(demo["kind"], "libero-demo");
+    assert_eq!(demo["layers"], Value::Null);
+    assert_eq!(demo["success"], true);
+    assert_eq!(demo["task_name"], "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate");
+}
+
+#[test]
+fn relevancy_json_matches_numpy_reading_the_same_file() {
+    let files = ["baku_small.h5", "baku_f16_lzf.h5", "baku_f64_padded.h5"];
+    let combos: &[(&str, &str, &str, &str, &str)] = &[
+        ("chefer", "mean", "mean", "0", "-1"),
+        ("chefer", "gradnorm", "mean", "0", "-1"),
+        ("chefer", "max", "mean", "1", "-1"),
+        ("chefer", "mean", "mean", "-1", "-1"),
+        ("raw", "mean", "mean", "0", "0"),
+        ("rollout", "mean", "max", "0", "-1"),
+        ("rollout", "mean", "min", "0", "-1"),
+        ("grad-rollout", "mean", "mean", "0", "-1"),
+        ("gradcam", "mean", "mean", "0", "-1"),
+    ];
+    for file in files {
+        for &(method, heads, fusion, start, layer) in combos {
+            for target in ["action", "action_features"] {
+                let path = fixture(file);
+                let rust = stdout_json(&run(&[
+                    "relevancy",
+                    &path,
+                    "--json",
+                    "--method",
+                    method,
+                    "--heads",
+                    heads,
+                    "--fusion",
+                    fusion,
+                    "--start-layer",
+                    start,
+                    "--layer",
+                    layer,
+                    "--target",
+                    target,
+                ]));
+                let py = Command::new(python())
+                    .arg(root().join("tests/reference/episode_ref.py"))
+                    .args([&path, method, heads, fusion, start, layer, target])
+                    .output()
+                    .expect("run the NumPy reference");
+                assert!(
+                    py.status.success(),
+                    "reference failed: {}",
+                    String::from_utf8_lossy(&py.stderr)
+                );
+                let py: Value = serde_json::from_slice(&py.stdout).unwrap();
+                let rs = rust["steps"].as_array().unwrap();
+                let ps = py.as_array().unwrap();
+                assert_eq!(rs.len(), ps.len());
+                for (r, p) in rs.iter().zip(ps) {
+                    let a: Vec<f64> = r["row"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|x| x.as_f64().unwrap())
+                        .collect();
+                    let b: Vec<f64> = p["row"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|x| x.as_f64().unwrap())
+                        .collect();
+                    assert_eq!(a.len(), b.len(), "{file} {method} step {}", r["step"]);
+                    for (x, y) in a.iter().zip(&b) {
+                        assert!(
+                            (x - y).abs() <= 1e-9 * y.abs() + 1e-12,
+                            "{file} {method} {heads} {fusion} {start} {layer} {target} step {}: \
+                             {x} vs {y}",
+                            r["step"]
+                        );
+                    }
+                }
+                assert_eq!(rust["method"], method);
+                assert_eq!(rust["readout"], 4);
+                assert_eq!(rust["tokens"].as_array().unwrap().len(), 5);
+            }
+        }
+    }
+}
+
+#[test]
+fn relevancy_full_and_single_step() {
+    let v = stdout_json(&run(&[
+        "relevancy",
+        &fixture("baku_small.h5"),
+        "--step",
+        "3",
+        "--full",
+        "--json",
+    ]));
+    let steps = v["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), 1);
+    assert_eq!(steps[0]["step"], 3);
+    let m = steps[0]["matrix"].as_array().unwrap();
+    assert_eq!(m.len(), 5);
+    // Untouched: the readout's own entry is the identity's 1 plus what the layers added.
+    assert!(m[4][4].as_f64().unwrap() >= 1.0);
+    let row = stdout_json(&run(&[
+        "relevancy",
+        &fixture("baku_small.h5"),
+        "--step",
+        "3",
+        "--json",
+    ]));
+    let r = row["steps"][0]["row"].as_array().unwrap();
+    for i in 0..4 {
+        let (a, b) = (r[i].as_f64().unwrap(), m[4][i].as_f64().unwrap());
+        // The row path sums in another order than the full product: equal to rounding.
+        assert!((a - b).abs() <= 1e-12 * b.abs(), "row equals the matrix's readout row");
+    }
+    assert_eq!(r[4].as_f64(), Some(0.0));
+    // Encoder-decoder: R_de, queries x encoder tokens.
+    let v = stdout_json(&run(&["relevancy", &fixture("encdec.h5"), "--full", "--json"]));
+    let m = v["steps"][0]["matrix"].as_array().unwrap();
+    assert_eq!((m.len(), m[0].as_array().unwrap().len()), (3, 6));
+    // The text table names the tokens.
+    let o = run(&["relevancy", &fixture("baku_small.h5"), "--step", "0"]);
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(s.contains("eye_in_hand") && s.contains("method chefer"), "{s}");
+}
+
+#[test]
+fn wrong_command_lines_exit_2_listing_valid_values() {
+    let f = fixture("baku_small.h5");
+    let o = run(&["relevancy", &f, "--target", "nope"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("unknown target \"nope\"") && e.contains("action, action_features"), "{e}");
+    let o = run(&["relevancy", &f, "--method", "lrp"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("chefer") && e.contains("gradcam"), "{e}");
+    let o = run(&["relevancy", &f, "--step", "12"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("step 12 out of range (valid: 0..=11)"), "{e}");
+    let o = run(&["relevancy", &f, "--heads", "min"]);
+    assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
+fn unreadable_input_exits_1_naming_the_file() {
+    for (file, msg) in [
+        ("truncated.h5", "truncated"),
+        ("not_an_episode.h5", "neither HDF5 nor a pickle"),
+        ("newer_version.h5", "format_version 2 is newer"),
+        ("grad_shape.h5", "shapes disagree"),
+        ("terabyte.h5", "refusing to allocate"),
+    ] {
+        for cmd in ["info", "relevancy"] {
+            let o = run(&[cmd, &bad(file)]);
+            assert_eq!(o.status.code(), Some(1), "{cmd} {file}");
+            let e = String::from_utf8_lossy(&o.stderr);
+            assert!(e.contains(file) && e.contains(msg), "{cmd} {file}: {e}");
+        }
+    }
+    let o = run(&["relevancy", "/nonexistent/file.h5"]);
+    assert_eq!(o.status.code(), Some(1));
+}
+
+#[test]
+fn nan_attention_is_reported_per_step_with_layer_and_head() {
+    let o = run(&["relevancy", &bad("nan_attn.h5"), "--json"]);
+    let v = stdout_json(&o);
+    let steps = v["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), 12);
+    let bad_steps: Vec<&Value> = steps.iter().filter(|s| s.get("invalid").is_some()).collect();
+    assert_eq!(bad_steps.len(), 1);
+    assert_eq!(bad_steps[0]["step"], 4);
+    let msg = bad_steps[0]["invalid"].as_str().unwrap();
+    assert!(msg.contains("NaN") && msg.contains("layer 1") && msg.contains("head 0"), "{msg}");
+    // Every other step is a finite row.
+    for s in steps.iter().filter(|s| s.get("row").is_some()) {
+        assert!(s["row"].as_array().unwrap().iter().all(|x| x.is_f64()));
+    }
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("step 4 is invalid"), "{e}");
+}
+
+#[test]
+fn libero_demo_has_no_attention_to_explain() {
+    let f = format!(
+        "{}#demo_0",
+        fixture("KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5")
+    );
+    let o = run(&["relevancy", &f]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no attention"));
+}

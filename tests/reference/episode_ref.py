@@ -1,0 +1,44 @@
+#!/usr/bin/env python3
+"""The readout rows of an episode file, read with h5py and computed with the NumPy reference
+(relevancy_ref.py): what `attnscope relevancy FILE --json` must print, found independently.
+
+    episode_ref.py FILE METHOD HEADS FUSION START_LAYER LAYER TARGET  -> JSON on stdout
+"""
+import json
+import os
+import sys
+
+import h5py
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import relevancy_ref as ref  # noqa: E402
+
+
+def main(path, method, heads, fusion, start, layer, target):
+    start, layer = int(start), int(layer)
+    out = []
+    with h5py.File(path, "r") as f:
+        n = f["tokens/label"].shape[0]
+        readout = int(f["tokens"].attrs.get("readout", n - 1))
+        attn = f["steps/attn/self"]
+        grad = f[f"steps/grad/{target}/self"] if target in f.get("steps/grad", {}) else None
+        n_tokens = f["steps/n_tokens"][()] if "steps/n_tokens" in f else None
+        for s in range(attn.shape[0]):
+            A = attn[s].astype(np.float64)
+            G = grad[s].astype(np.float64) if grad is not None else np.zeros_like(A)
+            k = int(n_tokens[s]) if n_tokens is not None else n
+            A, G = A[:, :, :k, :k], G[:, :, :k, :k]
+            if not np.isfinite(A).all():
+                out.append({"step": s, "invalid": True})
+                continue
+            R = ref.self_attn(method, A, G, heads, fusion, start, layer)
+            r = min(readout, k - 1)
+            row = R[r].copy()
+            row[r] = 0.0
+            out.append({"step": s, "row": row.tolist()})
+    json.dump(out, sys.stdout)
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:8])
