@@ -791,8 +791,18 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
     })
 }
 
+/// A camera's `origin`; where the dataset has none, an `origin` attr on `/frames` applies to
+/// every camera (how a pickle, whose arrays carry no attributes, says it).
 pub(crate) fn read_origin(tree: &dyn Tree, path: &str) -> Result<Origin, EpisodeError> {
-    match tree.attr(path, "origin")? {
+    let own = tree.attr(path, "origin")?;
+    let own = match own {
+        Some(a) => Some(a),
+        None => match path.rsplit_once('/') {
+            Some((parent, _)) => tree.attr(parent, "origin")?,
+            None => None,
+        },
+    };
+    match own {
         None => Ok(Origin::Upper),
         Some(a) => match a.as_str() {
             Some("upper") => Ok(Origin::Upper),
