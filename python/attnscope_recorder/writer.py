@@ -1,0 +1,396 @@
+"""Episode files as FORMAT.md (version 1) describes them: HDF5 through h5py, or a pickle.
+
+`EpisodeWriter` takes one step at a time (`append`) and writes it at once in the HDF5 case,
+into datasets chunked one step per chunk along T, gzip + shuffle, so a long rollout never sits
+in memory. The pickle writer keeps the steps and dumps the nested-dict tree on `close`.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+
+FORMAT = "attnscope.episode"
+FORMAT_VERSION = 1
+
+MODALITIES = ("lang", "image", "proprio", "action", "other")
+
+# Step keys and the HDF5 path each goes to; anything else given as `series` goes to /steps/<name>.
+_ATTN_KINDS = ("self", "encoder", "decoder", "cross")
+
+
+class FormatError(ValueError):
+    """What the caller gave does not fit FORMAT.md."""
+
+
+class Tokens:
+    """The /tokens group: labels and, optionally, modality, camera, readout and mask."""
+
+    def __init__(
+        self,
+        label: Sequence[str],
+        modality: Optional[Sequence[str]] = None,
+        camera: Optional[Sequence[str]] = None,
+        readout: Optional[int] = None,
+        mask: Optional[str] = None,
+        step_offset: Optional[Sequence[int]] = None,
+        patch: Optional[Sequence[Sequence[int]]] = None,
+        patch_grid: Optional[Sequence[int]] = None,
+    ):
+        self.label = [str(x) for x in label]
+        n = len(self.label)
+        if n == 0:
+            raise FormatError("tokens: `label` is empty; a sequence needs at least one token")
+        self.modality = None if modality is None else [str(x) for x in modality]
+        self.camera = None if camera is None else [str(x) for x in camera]
+        for name, col in (("modality", self.modality), ("camera", self.camera)):
+            if col is not None and len(col) != n:
+                raise FormatError(f"tokens: `{name}` has {len(col)} entries, `label` has {n}")
+        if self.modality is not None:
+            bad = [m for m in self.modality if m not in MODALITIES]
+            if bad:
+                raise FormatError(f"tokens: modality {bad!r} is not one of {MODALITIES}")
+        self.readout = n - 1 if readout is None else int(readout)
+        if not 0 <= self.readout < n:
+            raise FormatError(f"tokens: readout {self.readout} is outside 0..{n - 1}")
+        if mask is not None and mask not in ("causal", "none"):
+            raise FormatError(f"tokens: mask must be 'causal' or 'none', not {mask!r}")
+        self.mask = mask
+        self.step_offset = None if step_offset is None else [int(x) for x in step_offset]
+        self.patch = None if patch is None else np.asarray(patch, dtype=np.int64).reshape(n, 2)
+        self.patch_grid = None if patch_grid is None else [int(x) for x in patch_grid]
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def as_tree(self) -> Dict[str, Any]:
+        out: Dict[str, Any] = {"label": list(self.label), "readout": self.readout}
+        if self.modality is not None:
+            out["modality"] = list(self.modality)
+        if self.camera is not None:
+            out["camera"] = list(self.camera)
+        if self.mask is not None:
+            out["mask"] = self.mask
+        if self.step_offset is not None:
+            out["step_offset"] = np.asarray(self.step_offset, dtype=np.int64)
+        if self.patch is not None:
+            out["patch"] = self.patch
+        if self.patch_grid is not None:
+            out["patch_grid"] = np.asarray(self.patch_grid, dtype=np.int64)
+        return out
+
+
+def _as_tokens(tokens: Any) -> Tokens:
+    if isinstance(tokens, Tokens):
+        return tokens
+    if isinstance(tokens, Mapping):
+        return Tokens(**tokens)
+    return Tokens(label=list(tokens))
+
+
+def _meta_value(key: str, v: Any):
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        return float(v)
+    if isinstance(v, str):
+        return v
+    if v is None:
+        return None
+    raise FormatError(f"meta: `{key}` is a {type(v).__name__}; /meta holds strings and numbers")
+
+
+class EpisodeWriter:
+    """Writes one episode file.
+
+    Parameters
+    ----------
+    path: the file to write (".pkl"/".pickle" picks the pickle format unless `kind` says).
+    tokens: `Tokens`, a dict of its arguments, or a list of labels.
+    meta: /meta attrs (str, int, float or bool).
+    targets: the target names in viewer order, with `descriptions` for each.
+    frames_origin: `upper` or `lower` per camera (a str applies to all cameras).
+    names: column names per series, e.g. {"proprio": [...], "action": [...]}.
+    attn_dtype: float dtype for attention and gradients (float32 by default).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        tokens: Any,
+        meta: Optional[Mapping[str, Any]] = None,
+        targets: Sequence[str] = (),
+        descriptions: Optional[Mapping[str, str]] = None,
+        frames_origin: Any = "upper",
+        names: Optional[Mapping[str, Sequence[str]]] = None,
+        kind: Optional[str] = None,
+        attn_dtype: Any = np.float32,
+        compression_level: int = 4,
+    ):
+        self.path = os.fspath(path)
+        if kind is None:
+            kind = "pickle" if self.path.endswith((".pkl", ".pickle")) else "hdf5"
+        if kind not in ("hdf5", "pickle"):
+            raise FormatError(f"kind must be 'hdf5' or 'pickle', not {kind!r}")
+        self.kind = kind
+        self.tokens = _as_tokens(tokens)
+        self.meta = {k: _meta_value(k, v) for k, v in (meta or {}).items()}
+        self.meta = {k: v for k, v in self.meta.items() if v is not None}
+        self.targets = list(targets)
+        if len(set(self.targets)) != len(self.targets):
+            raise FormatError(f"targets: duplicate names in {self.targets}")
+        for t in self.targets:
+            if not t or "/" in t:
+                raise FormatError(f"target name {t!r} must be non-empty and contain no '/'")
+        self.descriptions = dict(descriptions or {})
+        self.frames_origin = frames_origin
+        self.names = {k: [str(x) for x in v] for k, v in (names or {}).items()}
+        self.attn_dtype = np.dtype(attn_dtype)
+        self.compression_level = compression_level
+        self.steps = 0
+        self._keys: Optional[tuple] = None
+        self._shapes: Dict[str, tuple] = {}
+        self._closed = False
+        if self.kind == "hdf5":
+            import h5py
+
+            self._h5py = h5py
+            tmp = self.path + ".part"
+            self._tmp = tmp
+            self._f = h5py.File(tmp, "w")
+            self._ds: Dict[str, Any] = {}
+        else:
+            self._rows: List[Dict[str, np.ndarray]] = []
+
+    # ---- one step -------------------------------------------------------------------------
+
+    def append(
+        self,
+        attn: Mapping[str, np.ndarray],
+        grad: Mapping[str, Mapping[str, np.ndarray]],
+        series: Optional[Mapping[str, Any]] = None,
+        frames: Optional[Mapping[str, np.ndarray]] = None,
+        t: Optional[int] = None,
+    ) -> None:
+        """One step. `attn` = {"self": [L, H, N, N]} (or encoder/decoder/cross);
+        `grad` = {target: {"self": [L, H, N, N]}}; `series` = {"proprio": [P], "action": [A],
+        "action_chunk": [K, A], "action_features": [D], "reward": x, "success": b, ...};
+        `frames` = {camera: uint8 [H, W, 3] or [H, W]}."""
+        if self._closed:
+            raise FormatError(f"{self.path}: the episode is closed")
+        row: Dict[str, np.ndarray] = {}
+        for kind, a in attn.items():
+            if kind not in _ATTN_KINDS:
+                raise FormatError(f"attn: unknown kind {kind!r}, expected one of {_ATTN_KINDS}")
+            row[f"steps/attn/{kind}"] = np.asarray(a, dtype=self.attn_dtype)
+        if set(grad) != set(self.targets):
+            raise FormatError(
+                f"step {self.steps}: gradients for targets {sorted(grad)}, the episode declares {self.targets}"
+            )
+        for target, g in grad.items():
+            if set(g) != set(attn):
+                raise FormatError(
+                    f"step {self.steps}: grad/{target} has {sorted(g)}, attn has {sorted(attn)}"
+                )
+            for kind, a in g.items():
+                row[f"steps/grad/{target}/{kind}"] = np.asarray(a, dtype=self.attn_dtype)
+        for name, v in (series or {}).items():
+            if v is None:
+                continue
+            if name in ("attn", "grad", "relevancy") or ("/" in name and not name.startswith("relevancy/")):
+                raise FormatError(f"series name {name!r} is reserved or not a plain name")
+            if name == "success":
+                arr = np.asarray(bool(np.asarray(v).item()), dtype=np.uint8)
+            elif name in ("n_tokens", "t"):
+                arr = np.asarray(v, dtype=np.int64)
+            else:
+                arr = np.asarray(v)
+                if arr.dtype == np.bool_:
+                    arr = arr.astype(np.uint8)
+                elif arr.dtype.kind == "f" and arr.dtype != np.float16:
+                    arr = arr.astype(np.float32)
+                elif arr.dtype.kind not in "biuf":
+                    raise FormatError(f"series {name!r}: dtype {arr.dtype} is not numeric")
+            row[f"steps/{name}"] = arr
+        for cam, img in (frames or {}).items():
+            img = np.asarray(img)
+            if img.dtype != np.uint8:
+                raise FormatError(f"frames/{cam}: dtype {img.dtype}, expected uint8")
+            if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
+                raise FormatError(f"frames/{cam}: shape {img.shape}, expected [H, W, 3] or [H, W]")
+            row[f"frames/{cam}"] = img
+        row["steps/t"] = np.asarray(self.steps if t is None else int(t), dtype=np.int64)
+        self._check_row(row)
+        if self.kind == "hdf5":
+            self._write_row(row)
+        else:
+            self._rows.append(row)
+        self.steps += 1
+
+    def _check_row(self, row: Dict[str, np.ndarray]) -> None:
+        keys = tuple(sorted(row))
+        if self._keys is None:
+            self._keys = keys
+            self._shapes = {k: v.shape for k, v in row.items()}
+            n = len(self.tokens)
+            for k, v in row.items():
+                if k.endswith("/self") and v.shape[-2:] != (n, n):
+                    raise FormatError(f"{k}: per-step shape {v.shape}, expected [L, H, {n}, {n}] for {n} tokens")
+                if k.endswith("/encoder") and v.shape[-1] != n:
+                    raise FormatError(f"{k}: per-step shape {v.shape}, expected [Le, H, {n}, {n}]")
+            return
+        if keys != self._keys:
+            missing = sorted(set(self._keys) - set(keys))
+            extra = sorted(set(keys) - set(self._keys))
+            raise FormatError(
+                f"step {self.steps}: every step must carry the same datasets; missing {missing}, new {extra}"
+            )
+        for k, v in row.items():
+            if v.shape != self._shapes[k]:
+                raise FormatError(
+                    f"step {self.steps}: {k} has per-step shape {v.shape}, earlier steps {self._shapes[k]}"
+                )
+
+    def _write_row(self, row: Dict[str, np.ndarray]) -> None:
+        f = self._f
+        for k, v in row.items():
+            ds = self._ds.get(k)
+            if ds is None:
+                ds = f.create_dataset(
+                    k,
+                    shape=(0,) + v.shape,
+                    maxshape=(None,) + v.shape,
+                    chunks=(1,) + v.shape,
+                    dtype=v.dtype,
+                    compression="gzip",
+                    compression_opts=self.compression_level,
+                    shuffle=True,
+                )
+                self._ds[k] = ds
+            ds.resize(self.steps + 1, axis=0)
+            ds[self.steps] = v
+
+    # ---- the end --------------------------------------------------------------------------
+
+    def _origin(self, cam: str) -> str:
+        o = self.frames_origin
+        if isinstance(o, Mapping):
+            o = o.get(cam, "upper")
+        if o not in ("upper", "lower"):
+            raise FormatError(f"frames/{cam}: origin must be 'upper' or 'lower', not {o!r}")
+        return o
+
+    def close(self) -> str:
+        """Write the attrs and the file; returns its path."""
+        if self._closed:
+            return self.path
+        if self.steps == 0:
+            self.abort()
+            raise FormatError(f"{self.path}: no step was recorded; an episode needs at least one")
+        self._closed = True
+        if self.kind == "hdf5":
+            self._close_hdf5()
+        else:
+            self._close_pickle()
+        return self.path
+
+    def abort(self) -> None:
+        """Drop what was written (nothing is left at `path`)."""
+        self._closed = True
+        if self.kind == "hdf5":
+            try:
+                self._f.close()
+            finally:
+                if os.path.exists(self._tmp):
+                    os.remove(self._tmp)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    def _close_hdf5(self) -> None:
+        h5py = self._h5py
+        f = self._f
+        s = h5py.string_dtype("utf-8")
+        try:
+            f.attrs["format"] = FORMAT
+            f.attrs["format_version"] = np.int64(FORMAT_VERSION)
+            m = f.require_group("meta")
+            for k, v in self.meta.items():
+                m.attrs[k] = np.int64(v) if isinstance(v, int) and not isinstance(v, bool) else v
+            tok = f.create_group("tokens")
+            for k, v in self.tokens.as_tree().items():
+                if k in ("readout",):
+                    tok.attrs[k] = np.int64(v)
+                elif k == "mask":
+                    tok.attrs[k] = v
+                elif k == "patch_grid":
+                    tok.attrs[k] = v
+                elif isinstance(v, list):
+                    tok.create_dataset(k, data=np.array(v, dtype=object), dtype=s)
+                else:
+                    tok.create_dataset(k, data=v)
+            steps = f.require_group("steps")
+            if self.targets:
+                g = steps.require_group("grad")
+                g.attrs["targets"] = np.array(self.targets, dtype=object).astype(s)
+                for t in self.targets:
+                    tg = g.require_group(t)
+                    if t in self.descriptions:
+                        tg.attrs["description"] = str(self.descriptions[t])
+            for name, cols in self.names.items():
+                key = f"steps/{name}"
+                if key in f:
+                    width = f[key].shape[1] if f[key].ndim > 1 else 1
+                    if len(cols) != width:
+                        raise FormatError(f"{key}: {len(cols)} names for {width} columns")
+                    f[key].attrs["names"] = np.array(cols, dtype=object).astype(s)
+            if "frames" in f:
+                for cam in f["frames"]:
+                    f["frames"][cam].attrs["origin"] = self._origin(cam)
+                if isinstance(self.frames_origin, str):
+                    f["frames"].attrs["origin"] = self.frames_origin
+        finally:
+            f.close()
+        os.replace(self._tmp, self.path)
+
+    def tree(self) -> Dict[str, Any]:
+        """The nested-dict tree of FORMAT.md's pickle section (pickle writer only)."""
+        root: Dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION}
+        root["meta"] = dict(self.meta)
+        root["tokens"] = self.tokens.as_tree()
+        stacked = {k: np.stack([r[k] for r in self._rows]) for k in self._rows[0]}
+        for k, v in stacked.items():
+            parts = k.split("/")
+            d = root
+            for p in parts[:-1]:
+                d = d.setdefault(p, {})
+            d[parts[-1]] = v
+        if self.targets:
+            g = root["steps"].setdefault("grad", {})
+            # A list of str is a dataset in the pickle tree: `targets` is the one list in
+            # /steps/grad, beside the target dicts.
+            g["targets"] = list(self.targets)
+            for t in self.targets:
+                if t in self.descriptions:
+                    g[t]["description"] = str(self.descriptions[t])
+        if "frames" in root and isinstance(self.frames_origin, str):
+            root["frames"]["origin"] = self._origin("")
+        return root
+
+    def _close_pickle(self) -> None:
+        tree = self.tree()
+        tmp = self.path + ".part"
+        with open(tmp, "wb") as fh:
+            pickle.dump(tree, fh, protocol=4)
+        os.replace(tmp, self.path)
