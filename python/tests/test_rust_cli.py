@@ -1,0 +1,145 @@
+"""A file the recorder writes opens in `attnscope info` and `attnscope relevancy`, and the Rust
+relevancy equals the Chefer relevancy computed here from the same tensors.
+
+The binary: $ATTNSCOPE_BIN, else <repo>/target/debug/attnscope or <repo>/target/release/attnscope.
+Without one the tests skip, unless ATTNSCOPE_REQUIRE_BIN=1 (CI), where they fail.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import subprocess
+
+import h5py
+import numpy as np
+import pytest
+
+from attnscope_recorder.relevancy import readout_row
+
+from test_format import LABELS, record
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def find_bin():
+    env = os.environ.get("ATTNSCOPE_BIN")
+    if env:
+        if not os.access(env, os.X_OK):
+            pytest.fail(f"ATTNSCOPE_BIN={env} is not an executable file")
+        return env
+    for kind in ("debug", "release"):
+        p = os.path.join(REPO, "target", kind, "attnscope")
+        if os.access(p, os.X_OK):
+            return p
+    msg = (f"no attnscope binary: set ATTNSCOPE_BIN or build {REPO}/target/debug/attnscope "
+           "(cargo build)")
+    if os.environ.get("ATTNSCOPE_REQUIRE_BIN") == "1":
+        pytest.fail(msg + "; ATTNSCOPE_REQUIRE_BIN=1 says it must be there")
+    pytest.skip(msg)
+
+
+def run_json(args):
+    p = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, f"{' '.join(args)} exited {p.returncode}:\n{p.stderr}"
+    try:
+        return json.loads(p.stdout)
+    except json.JSONDecodeError as e:
+        raise AssertionError(f"{' '.join(args)} printed no JSON ({e}):\n{p.stdout[:2000]}")
+
+
+def _names(xs):
+    """A list of names, or of objects with a `name` (or `label`)."""
+    out = []
+    for x in xs:
+        if isinstance(x, dict):
+            out.append(x.get("name", x.get("label")))
+        else:
+            out.append(x)
+    return out
+
+
+@pytest.fixture(scope="module")
+def episode(tmp_path_factory):
+    p = tmp_path_factory.mktemp("cli") / "ep.h5"
+    record(p, steps=5)
+    return str(p)
+
+
+def check_info(binary, path):
+    info = run_json([binary, "info", path, "--json"])
+    assert isinstance(info, list) and len(info) == 1, info
+    e = info[0]
+    with h5py.File(path, "r") as f:
+        T, L, H, N, _ = f["steps/attn/self"].shape
+        labels = [x.decode() if isinstance(x, bytes) else x for x in f["tokens/label"][()]]
+        targets = [x.decode() if isinstance(x, bytes) else x for x in f["steps/grad"].attrs["targets"]]
+        cams = sorted(f["frames"].keys()) if "frames" in f else []
+        success = bool(f["steps/success"][()].any()) if "steps/success" in f else None
+        task = f["meta"].attrs.get("task_name")
+        lang = f["meta"].attrs.get("language_instruction")
+    assert os.path.samefile(e["path"], path)
+    assert e["kind"]
+    assert e["steps"] == T
+    toks = e["tokens"]
+    assert (toks == N) if isinstance(toks, int) else (_names(toks) == labels), toks
+    assert e["layers"] == L and e["heads"] == H
+    assert _names(e["targets"]) == targets
+    assert sorted(_names(e["cameras"])) == cams
+    assert "series" in e
+    assert e["success"] == success
+    assert e["task_name"] == task and e["language_instruction"] == lang
+    assert e["file_size"] == os.path.getsize(path)
+    return e
+
+
+def check_relevancy(binary, path, target=None):
+    args = [binary, "relevancy", path, "--json"]
+    if target is not None:
+        args += ["--target", target]
+    out = run_json(args)
+    assert out["method"] == "chefer", out["method"]
+    assert out["heads"] == "mean", out["heads"]
+    with h5py.File(path, "r") as f:
+        labels = [x.decode() if isinstance(x, bytes) else x for x in f["tokens/label"][()]]
+        readout = int(f["tokens"].attrs["readout"])
+        tgt = out["target"]
+        if target is not None:
+            assert tgt == target
+        a = f["steps/attn/self"]
+        g = f[f"steps/grad/{tgt}/self"]
+        assert out["tokens"] == labels and out["readout"] == readout
+        assert [s["step"] for s in out["steps"]] == list(range(a.shape[0]))
+        for s in out["steps"]:
+            want = readout_row(a[s["step"]], g[s["step"]], readout)
+            got = np.asarray(s["row"], dtype=np.float64)
+            assert got.shape == want.shape
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12,
+                                       err_msg=f"{path} step {s['step']} target {tgt}")
+    return out
+
+
+def test_info(episode):
+    check_info(find_bin(), episode)
+
+
+def test_relevancy_equals_python_chefer(episode):
+    b = find_bin()
+    out = check_relevancy(b, episode)
+    assert out["tokens"] == LABELS
+    # The other target too, where the CLI takes --target.
+    help_text = subprocess.run([b, "relevancy", "--help"], capture_output=True, text=True).stdout
+    if "--target" in help_text:
+        other = "action_features" if out["target"] == "action" else "action"
+        check_relevancy(b, episode, other)
+
+
+def test_samples_open():
+    samples = sorted(glob.glob(os.path.join(REPO, "samples", "*.h5")))
+    if not samples:
+        pytest.skip("no samples/*.h5 in the checkout")
+    b = find_bin()
+    for p in samples:
+        check_info(b, p)
+        check_relevancy(b, p)
