@@ -31,6 +31,29 @@ enum Command {
     Info(InfoArgs),
     /// Relevancy of the readout token, per step, as a table or JSON.
     Relevancy(RelevancyArgs),
+    /// A row per episode: task, steps, success, and per target the mean and final relevancy
+    /// share of each input token.
+    Summary(SummaryArgs),
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum SummaryFormat {
+    Table,
+    Csv,
+    Json,
+}
+
+#[derive(Args, Debug)]
+struct SummaryArgs {
+    /// Episode files, FILE#demo_<i>, LIBERO demonstration files or directories.
+    #[arg(required = true)]
+    paths: Vec<String>,
+    #[arg(long, value_enum, default_value = "table")]
+    format: SummaryFormat,
+    #[arg(long, value_enum, default_value = "chefer")]
+    method: MethodArg,
+    #[arg(long, value_enum, default_value = "mean")]
+    heads: HeadsArg,
 }
 
 #[derive(Args, Debug)]
@@ -139,6 +162,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Some(Command::Info(a)) => cmd_info(&a),
         Some(Command::Relevancy(a)) => cmd_relevancy(&a),
+        Some(Command::Summary(a)) => cmd_summary(&a),
         None => Err(usage("no command given: try `attnscope --help`")),
     };
     match result {
@@ -386,20 +410,28 @@ fn cmd_info(a: &InfoArgs) -> Result<u8, Failure> {
     Ok(if errors.is_empty() { 0 } else { 1 })
 }
 
+fn method_of(m: MethodArg) -> Method {
+    match m {
+        MethodArg::Chefer => Method::Chefer,
+        MethodArg::Raw => Method::Raw,
+        MethodArg::Rollout => Method::Rollout,
+        MethodArg::GradRollout => Method::GradRollout,
+        MethodArg::Gradcam => Method::GradCam,
+    }
+}
+
+fn heads_of(h: HeadsArg) -> Heads {
+    match h {
+        HeadsArg::Mean => Heads::Mean,
+        HeadsArg::Gradnorm => Heads::GradNorm,
+        HeadsArg::Max => Heads::Max,
+    }
+}
+
 fn params_of(a: &RelevancyArgs) -> Params {
     Params {
-        method: match a.method {
-            MethodArg::Chefer => Method::Chefer,
-            MethodArg::Raw => Method::Raw,
-            MethodArg::Rollout => Method::Rollout,
-            MethodArg::GradRollout => Method::GradRollout,
-            MethodArg::Gradcam => Method::GradCam,
-        },
-        heads: match a.heads {
-            HeadsArg::Mean => Heads::Mean,
-            HeadsArg::Gradnorm => Heads::GradNorm,
-            HeadsArg::Max => Heads::Max,
-        },
+        method: method_of(a.method),
+        heads: heads_of(a.heads),
         fusion: match a.fusion {
             FusionArg::Mean => Fusion::Mean,
             FusionArg::Max => Fusion::Max,
@@ -409,6 +441,7 @@ fn params_of(a: &RelevancyArgs) -> Params {
         layer: a.layer,
     }
 }
+
 
 /// One row of numbers under the labels; columns past the row (padding at steps with fewer
 /// tokens, `n_tokens`) show as `-`.
@@ -588,4 +621,213 @@ fn cmd_relevancy(a: &RelevancyArgs) -> Result<u8, Failure> {
         out(&text);
     }
     Ok(0)
+}
+
+fn share_cell(x: f64) -> String {
+    if x.is_finite() {
+        format!("{x:.4}")
+    } else {
+        String::new()
+    }
+}
+
+fn cmd_summary(a: &SummaryArgs) -> Result<u8, Failure> {
+    let entries = catalog::expand(&a.paths);
+    let mut errors = Vec::new();
+    let mut episodes = Vec::new();
+    for e in entries {
+        match e.result {
+            Ok(eps) => episodes.extend(eps),
+            Err(err) => errors.push(err.to_string()),
+        }
+    }
+    let params = Params {
+        method: method_of(a.method),
+        heads: heads_of(a.heads),
+        ..Params::default()
+    };
+    let rows = summarise_all(&episodes, &params);
+    let mut ok = Vec::new();
+    for (ep, r) in episodes.iter().zip(rows) {
+        match r {
+            Ok(s) => ok.push(s),
+            Err(e) => errors.push(format!("{}: {e}", ep.address)),
+        }
+    }
+    match a.format {
+        SummaryFormat::Json => {
+            let v = json!({
+                "method": params.method.name(),
+                "heads": params.heads.name(),
+                "episodes": ok,
+            });
+            out(&(serde_json::to_string_pretty(&v).unwrap_or_default() + "\n"));
+        }
+        SummaryFormat::Csv => out(&summary_csv(&ok)),
+        SummaryFormat::Table => out(&summary_table(&ok, &params)),
+    }
+    for e in &errors {
+        let _ = writeln!(std::io::stderr(), "attnscope: {e}");
+    }
+    Ok(if errors.is_empty() { 0 } else { 1 })
+}
+
+/// Summaries of many episodes, on every core: relevancy is computed in parallel (HDF5 reads
+/// are serialised by the library's lock, the arithmetic is not).
+fn summarise_all(
+    episodes: &[Episode],
+    params: &Params,
+) -> Vec<Result<analysis::EpisodeSummary, analysis::AnalysisError>> {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Mutex;
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(2)
+        .clamp(1, 16)
+        .min(episodes.len().max(1));
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<analysis::EpisodeSummary, analysis::AnalysisError>>>> =
+        Mutex::new((0..episodes.len()).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..threads {
+            s.spawn(|| {
+                // One cache per worker: a summary computes each timeline once.
+                let cache = analysis::Cache::new();
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(ep) = episodes.get(i) else { break };
+                    let r = analysis::summarise(ep, &cache, params);
+                    cache.forget(&ep.address);
+                    if let Ok(mut v) = results.lock() {
+                        v[i] = Some(r);
+                    }
+                }
+            });
+        }
+    });
+    results
+        .into_inner()
+        .unwrap_or_default()
+        .into_iter()
+        .map(|r| {
+            r.unwrap_or_else(|| {
+                Err(analysis::AnalysisError::NoAttention {
+                    address: "(worker stopped)".into(),
+                })
+            })
+        })
+        .collect()
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+/// CSV with the union of every episode's (target, group) columns, blank where an episode has
+/// none.
+fn summary_csv(rows: &[analysis::EpisodeSummary]) -> String {
+    let mut cols: Vec<(String, String)> = Vec::new();
+    for r in rows {
+        for t in &r.targets {
+            for g in &t.groups {
+                let c = (t.target.clone(), g.clone());
+                if !cols.contains(&c) {
+                    cols.push(c);
+                }
+            }
+        }
+    }
+    let mut s = String::from("path,kind,task_name,steps,success,first_success_step");
+    for (t, g) in &cols {
+        s += &format!(",{},{}", csv_field(&format!("{t}.mean.{g}")), csv_field(&format!("{t}.final.{g}")));
+    }
+    s.push('\n');
+    for r in rows {
+        s += &format!(
+            "{},{},{},{},{},{}",
+            csv_field(&r.path),
+            r.kind,
+            csv_field(r.task_name.as_deref().unwrap_or("")),
+            r.steps,
+            r.success.map(|b| b.to_string()).unwrap_or_default(),
+            r.first_success_step.map(|b| b.to_string()).unwrap_or_default()
+        );
+        for (t, g) in &cols {
+            let cell = r
+                .targets
+                .iter()
+                .find(|x| &x.target == t)
+                .and_then(|x| x.groups.iter().position(|y| y == g).map(|j| (x, j)));
+            match cell {
+                Some((x, j)) => {
+                    let full = |v: f64| if v.is_finite() { v.to_string() } else { String::new() };
+                    s += &format!(",{},{}", full(x.mean_share[j]), full(x.final_share[j]))
+                }
+                None => s += ",,",
+            }
+        }
+        s.push('\n');
+    }
+    s
+}
+
+fn summary_table(rows: &[analysis::EpisodeSummary], params: &Params) -> String {
+    let pw = rows
+        .iter()
+        .map(|r| r.path.chars().count())
+        .max()
+        .unwrap_or(4)
+        .max(4);
+    let mut s = format!(
+        "relevancy shares: method {}, heads {}; mean over steps / final step\n",
+        params.method.name(),
+        params.heads.name()
+    );
+    s += &format!(
+        "{:<pw$} {:>6} {:<8} {:>6}  {}\n",
+        "path", "steps", "success", "first", "target: group mean/final ..."
+    );
+    for r in rows {
+        let first = r
+            .first_success_step
+            .map(|x| x.to_string())
+            .unwrap_or_else(|| "-".into());
+        let lead = format!(
+            "{:<pw$} {:>6} {:<8} {:>6}",
+            r.path,
+            r.steps,
+            success_str(r.success),
+            first
+        );
+        if r.targets.is_empty() {
+            s += &format!("{lead}  (no attention)\n");
+        }
+        for (k, t) in r.targets.iter().enumerate() {
+            let cells: Vec<String> = t
+                .groups
+                .iter()
+                .enumerate()
+                .map(|(j, g)| {
+                    format!(
+                        "{g} {}/{}",
+                        share_cell(t.mean_share[j]),
+                        share_cell(t.final_share[j])
+                    )
+                })
+                .collect();
+            let head = if k == 0 {
+                lead.clone()
+            } else {
+                " ".repeat(lead.chars().count())
+            };
+            s += &format!("{head}  {}: {}\n", t.target, cells.join("  "));
+        }
+    }
+    let ok = rows.iter().filter(|r| r.success == Some(true)).count();
+    s += &format!("total: {} episodes, {} succeeded\n", rows.len(), ok);
+    s
 }

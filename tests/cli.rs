@@ -304,3 +304,95 @@ fn libero_demo_has_no_attention_to_explain() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no attention"));
 }
+
+/// Shares of each input token from a readout row: the row over its sum, readout excluded.
+fn shares(row: &[f64], readout: usize) -> Vec<f64> {
+    let total: f64 = row
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| *i != readout)
+        .map(|(_, x)| x)
+        .sum();
+    row.iter()
+        .enumerate()
+        .filter(|(i, _)| *i != readout)
+        .map(|(_, x)| x / total)
+        .collect()
+}
+
+#[test]
+fn summary_json_equals_shares_of_relevancy_rows() {
+    let f = fixture("baku_small.h5");
+    let sum = stdout_json(&run(&["summary", &f, "--format", "json"]));
+    let ep = &sum["episodes"][0];
+    assert_eq!(ep["steps"], 12);
+    assert_eq!(ep["success"], true);
+    assert_eq!(ep["first_success_step"], 8);
+    assert_eq!(ep["task_name"], "KITCHEN_SCENE3_turn_on_the_stove");
+    for (k, target) in ["action", "action_features"].iter().enumerate() {
+        let t = &ep["targets"][k];
+        assert_eq!(t["target"], *target);
+        assert_eq!(t["groups"], serde_json::json!(["lang", "agentview", "eye_in_hand", "proprio"]));
+        let rel = stdout_json(&run(&["relevancy", &f, "--target", target, "--json"]));
+        let rows: Vec<Vec<f64>> = rel["steps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| {
+                s["row"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect()
+            })
+            .collect();
+        let per_step: Vec<Vec<f64>> = rows.iter().map(|r| shares(r, 4)).collect();
+        for g in 0..4 {
+            let mean = per_step.iter().map(|s| s[g]).sum::<f64>() / per_step.len() as f64;
+            let fin = per_step.last().unwrap()[g];
+            let got_mean = t["mean_share"][g].as_f64().unwrap();
+            let got_final = t["final_share"][g].as_f64().unwrap();
+            assert!((got_mean - mean).abs() < 1e-12, "{target} {g}: {got_mean} vs {mean}");
+            assert!((got_final - fin).abs() < 1e-12, "{target} {g}: {got_final} vs {fin}");
+        }
+    }
+}
+
+#[test]
+fn summary_csv_schema_and_directories() {
+    let dir = root().join("tests/fixtures/episodes");
+    let o = run(&["summary", &dir.to_string_lossy(), "--format", "csv"]);
+    assert!(o.status.success());
+    let text = String::from_utf8(o.stdout).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(
+        &header[..6],
+        ["path", "kind", "task_name", "steps", "success", "first_success_step"]
+    );
+    assert!(header.contains(&"action.mean.lang") && header.contains(&"action_features.final.proprio"));
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 7);
+    for r in &rows {
+        assert_eq!(r.len(), header.len(), "ragged row {r:?}");
+    }
+    // A demo has no attention: its share cells are empty.
+    let demo = rows.iter().find(|r| r[0].ends_with("#demo_0")).unwrap();
+    assert_eq!(demo[1], "libero-demo");
+    assert!(demo[6..].iter().all(|c| c.is_empty()));
+    // A BAKU row's shares of a target sum to 1.
+    let baku = rows.iter().find(|r| r[0].ends_with("baku_small.h5")).unwrap();
+    let idx: Vec<usize> = header
+        .iter()
+        .enumerate()
+        .filter(|(i, h)| h.starts_with("action.mean.") && !baku[*i].is_empty())
+        .map(|(i, _)| i)
+        .collect();
+    assert_eq!(idx.len(), 4, "lang, agentview, eye_in_hand, proprio");
+    let total: f64 = idx.iter().map(|&i| baku[i].parse::<f64>().unwrap()).sum();
+    assert!((total - 1.0).abs() < 1e-9, "{total}");
+    let t = run(&["summary", &dir.to_string_lossy()]);
+    let s = String::from_utf8_lossy(&t.stdout);
+    assert!(s.contains("total: 7 episodes, 4 succeeded") && s.contains("(no attention)"), "{s}");
+}
