@@ -313,3 +313,39 @@ fn bad_files_are_refused_by_name() {
         assert!(err.contains(msg), "{file}: expected {msg:?} in {err:?}");
     }
 }
+
+/// A file another process still has open for writing (h5py's lock): a clear message, not a
+/// crash or a hang.
+#[test]
+fn a_file_being_written_is_refused_clearly() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("being_written.h5");
+    let py = std::env::var_os("ATTNSCOPE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python"));
+    let mut child = std::process::Command::new(py)
+        .args([
+            "-c",
+            "import h5py, sys, time\n\
+             f = h5py.File(sys.argv[1], 'w')\n\
+             f.attrs['format'] = 'attnscope.episode'\n\
+             f.flush()\n\
+             print('ready', flush=True)\n\
+             time.sleep(60)\n",
+        ])
+        .arg(&p)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("python with h5py");
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert_eq!(line.trim(), "ready");
+    let err = episode::open(&p.to_string_lossy());
+    let _ = child.kill();
+    let _ = child.wait();
+    let msg = err.unwrap_err().to_string();
+    assert!(msg.contains("being_written.h5") && msg.contains("locked by another process"), "{msg}");
+}

@@ -38,6 +38,11 @@ fn h5err(path: &Path, what: impl Into<String>, e: hdf5::Error) -> EpisodeError {
     let msg = e.to_string();
     let message = if msg.contains("truncated file") {
         format!("the file is truncated ({msg})")
+    } else if msg.contains("unable to lock file") {
+        format!(
+            "the file is locked by another process (a recorder still writing it?): open it again \
+             once it is closed, or set HDF5_USE_FILE_LOCKING=FALSE to read it as it is ({msg})"
+        )
     } else if msg.contains("file signature not found") {
         "not an HDF5 file (no HDF5 signature)".to_string()
     } else {

@@ -1,0 +1,88 @@
+//! The corpus of bad files (tests/fixtures/bad/, written by tests/fixtures/make_episodes.py):
+//! each kind of breakage, through the binary, with the exact message and exit code expected.
+
+use std::process::Command;
+
+fn run(args: &[&str]) -> (Option<i32>, String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_attnscope"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        // The memory limit is the machine's otherwise: fixed here so the message is exact.
+        .env("ATTNSCOPE_MAX_READ_BYTES", "1073741824")
+        .output()
+        .expect("run attnscope");
+    (
+        o.status.code(),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+const CASES: &[(&str, &str)] = &[
+    ("empty.h5", "not an episode file: the file is empty"),
+    ("not_an_episode.h5", "not an episode file: it is neither HDF5 nor a pickle"),
+    (
+        "truncated.h5",
+        "opening the file: the file is truncated (H5Fopen(): unable to synchronously open file: \
+         truncated file: eof = 44266, sblock->base_addr = 0, stored_eof = 88532)",
+    ),
+    (
+        "wrong_format.h5",
+        "root attr 'format' is \"something.else\", expected \"attnscope.episode\"",
+    ),
+    ("no_format.h5", "missing root attr 'format' (\"attnscope.episode\")"),
+    (
+        "newer_version.h5",
+        "format_version 2 is newer than this attnscope reads (up to 1): upgrade attnscope",
+    ),
+    (
+        "missing_attn.h5",
+        "missing dataset 'steps/attn/self' [T, L, H, N, N] (or, for an encoder-decoder model, \
+         'steps/attn/encoder', 'steps/attn/decoder' and 'steps/attn/cross')",
+    ),
+    ("missing_tokens.h5", "missing dataset '/tokens/label' (string[N])"),
+    (
+        "grad_shape.h5",
+        "shapes disagree: steps/grad/action/self is [12, 2, 2, 4, 4] but steps/attn/self is \
+         [12, 2, 2, 5, 5] (a gradient has the shape of its attention)",
+    ),
+    (
+        "proprio_t.h5",
+        "shapes disagree: steps/proprio is [11, 9] but steps/attn/self is [12, 2, 2, 5, 5] \
+         (every [T, ...] dataset has the same T)",
+    ),
+    (
+        "terabyte.h5",
+        "one step of attention and gradient would need 77309411328 bytes, more than the limit \
+         of 1073741824 bytes: refusing to allocate",
+    ),
+];
+
+#[test]
+fn every_bad_file_has_its_exact_message() {
+    for (file, msg) in CASES {
+        let path = format!("tests/fixtures/bad/{file}");
+        for cmd in ["info", "relevancy", "summary"] {
+            let (code, out, err) = run(&[cmd, &path]);
+            assert_eq!(code, Some(1), "{cmd} {file}: exit code; stderr {err}");
+            let want = format!("attnscope: {path}: {msg}\n");
+            assert!(err.ends_with(&want), "{cmd} {file}:\n got: {err}\nwant: {want}");
+            assert!(!err.contains("panicked"), "{cmd} {file}: {err}");
+            if cmd == "relevancy" {
+                assert!(out.is_empty(), "{cmd} {file}: nothing on stdout, got {out}");
+            }
+        }
+    }
+}
+
+#[test]
+fn nan_in_attention_is_a_reported_step_not_a_failure() {
+    let (code, out, err) = run(&["relevancy", "tests/fixtures/bad/nan_attn.h5", "--step", "4"]);
+    assert_eq!(code, Some(0));
+    assert!(out.contains("     4 invalid: NaN in attn at layer 1, head 0"), "{out}");
+    assert_eq!(
+        err,
+        "attnscope: tests/fixtures/bad/nan_attn.h5: step 4 is invalid: NaN in attn at layer 1, \
+         head 0\n"
+    );
+}
