@@ -1,1 +1,0 @@
-//! A pickle machine that never executes anything.
