@@ -419,7 +419,13 @@ fn unsupported_arrays_are_refused_by_dtype() {
 fn every_truncation_of_every_fixture_is_refused_as_truncated() {
     for file in small_fixture_names() {
         let bytes = read(&file);
-        for n in 0..bytes.len() {
+        // Every length of the small files; about a thousand evenly spread of the larger ones
+        // (the tests run unoptimised).
+        let step = bytes.len().div_ceil(1000);
+        for n in (0..bytes.len())
+            .step_by(step)
+            .chain(bytes.len().saturating_sub(64)..bytes.len())
+        {
             match pickle::load(&bytes[..n]) {
                 Err(PickleError::Truncated {
                     offset,
@@ -457,7 +463,7 @@ fn broken_streams_get_their_own_messages() {
         (b"(.", "bad pickle at byte 1 (STOP): stack underflow: nothing on the stack above the last MARK"),
         (b"N\x85\x86.", "bad pickle at byte 2 (TUPLE2): stack underflow: the stack is empty"),
         (b"Na.", "bad pickle at byte 1 (APPEND): stack underflow: the stack is empty"),
-        (b"NNa.", "bad pickle at byte 2 (APPEND): cannot append to a Nonx"),
+        (b"NNa.", "bad pickle at byte 2 (APPEND): cannot append to a None"),
         (b"t.", "bad pickle at byte 0 (TUPLE): no MARK on the stack"),
         (b"1.", "bad pickle at byte 0 (POP_MARK): no MARK on the stack"),
         (b"0.", "bad pickle at byte 0 (POP): stack underflow: the stack is empty"),
@@ -482,7 +488,7 @@ fn broken_streams_get_their_own_messages() {
         (b"NQ.", "refusing to load pickle: persistent id (BINPERSID): objects stored outside the pickle are not supported (at byte 1)"),
         (b"\x82\x07.", "refusing to load pickle: extension code 7 (EXT1): the copyreg extension registry is not supported (at byte 0)"),
         (b"cbuiltins\ndict\n.", "refusing to load pickle: a class or function ('builtins.dict') as a value is not supported (at byte 15)"),
-        (b"NNR.", "bad pickle at byte 2 (REDUCE): the arguments are a None, not a tuple"),
+        (b"NNR.", "bad pickle at byte 2 (REDUCE): the arguments must be a tuple, found a None"),
         (b"N)R.", "bad pickle at byte 2 (REDUCE): a None is not callable"),
         (b"cnumpy\nndarray\n)R.", "refusing to load pickle: calling numpy.ndarray directly is not supported (only through _reconstruct) (at byte 16)"),
         (b"\x8c\x02os\x8c\x06system\x93.", "refusing to load pickle: global 'os.system' is not allowed"),
@@ -490,4 +496,340 @@ fn broken_streams_get_their_own_messages() {
     for (bytes, want) in cases {
         assert_eq!(err(bytes), *want, "{:?}", String::from_utf8_lossy(bytes));
     }
+}
+
+#[test]
+fn allowed_numpy_globals_with_wrong_arguments_are_refused() {
+    let cases = [
+        (
+            "frombuffer_size",
+            "array data has 3 bytes but shape [1] of float32 needs 4",
+        ),
+        ("frombuffer_order", "the order must be 'C' or 'F'"),
+        ("frombuffer_dtype", "expected a numpy.dtype, found a str"),
+        (
+            "reconstruct_size",
+            "array data has 3 bytes but shape [5] of float32 needs 20",
+        ),
+        (
+            "reconstruct_shape",
+            "a shape must be a tuple of non-negative ints, found a tuple",
+        ),
+        (
+            "reconstruct_state",
+            "an ndarray state has 4 or 5 items, not 2",
+        ),
+        (
+            "reconstruct_class",
+            "_reconstruct of a class or function, not numpy.ndarray",
+        ),
+        (
+            "reconstruct_no_build",
+            "an ndarray that never received its state",
+        ),
+        (
+            "scalar_object",
+            "refusing to load pickle: object arrays (dtype 'O')",
+        ),
+        (
+            "scalar_size",
+            "array data has 3 bytes but shape [] of float64 needs 8",
+        ),
+        ("codecs_rot13", "encoding \"rot13\" is not supported"),
+    ];
+    for major in [1, 2] {
+        for (name, want) in cases {
+            let e = err(&read(&format!("bad_np{major}_{name}.pkl")));
+            assert!(e.contains(want), "{name}: {e}");
+        }
+    }
+}
+
+// ----- limits -----
+
+fn repeat(parts: &[(&[u8], usize)]) -> Vec<u8> {
+    parts.iter().flat_map(|(b, n)| b.repeat(*n)).collect()
+}
+
+#[test]
+fn nesting_is_bounded() {
+    let limit = Limits::DEFAULT_MAX_DEPTH;
+    // Marks.
+    let e = pickle::load(&repeat(&[(b"(", limit + 1)])).unwrap_err();
+    assert_eq!(
+        e,
+        PickleError::TooDeep {
+            offset: limit,
+            limit
+        }
+    );
+    // Lists in lists, built with APPEND: refused when the tree is built.
+    let deep = repeat(&[(b"]", 2000), (b"a", 1999), (b".", 1)]);
+    let e = pickle::load(&deep).unwrap_err();
+    assert!(matches!(e, PickleError::TooDeep { .. }), "{e}");
+    assert!(e.to_string().contains("nesting deeper than 1000 levels"));
+    // Tuples in tuples.
+    let deep = repeat(&[(b"N", 1), (b"\x85", 5000), (b".", 1)]);
+    assert!(matches!(
+        pickle::load(&deep),
+        Err(PickleError::TooDeep { .. })
+    ));
+    // Just inside the limit is fine, and so is dropping it.
+    let ok = repeat(&[(b"]", limit), (b"a", limit - 1), (b".", 1)]);
+    let mut v = &pickle::load(&ok).unwrap();
+    let mut depth = 1;
+    while let Value::List(items) = v {
+        match items.first() {
+            Some(x) => v = x,
+            None => break,
+        }
+        depth += 1;
+    }
+    assert_eq!(depth, limit);
+}
+
+#[test]
+fn a_small_pickle_that_expands_is_refused() {
+    // A billion laughs: level k is a list of ten references to level k - 1.
+    let mut p = b"\x80\x02]q\x00".to_vec();
+    for _ in 0..30 {
+        p.push(b'(');
+        p.extend(b"h\x00".repeat(10));
+        p.extend(b"lq\x00");
+    }
+    p.push(b'.');
+    let t = std::time::Instant::now();
+    let e = pickle::load(&p).unwrap_err();
+    assert!(matches!(e, PickleError::TooLarge { .. }), "{e}");
+    assert!(t.elapsed().as_secs() < 10);
+    // The same, sharing 1 MB of bytes a thousand times.
+    let mut p = b"\x80\x04B\x00\x00\x10\x00".to_vec();
+    p.extend(vec![7u8; 1 << 20]);
+    p.extend(b"\x94(");
+    p.extend(b"h\x00".repeat(1000));
+    p.extend(b"l.");
+    let e = pickle::load(&p).unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with("refusing to load pickle: a bytes object at byte"),
+        "{e}"
+    );
+    // With room enough, it loads.
+    let v = pickle::load_with(
+        &p,
+        Limits {
+            max_bytes: 2 << 30,
+            ..Limits::for_input(p.len())
+        },
+    );
+    assert_eq!(v.unwrap().as_list().map(<[Value]>::len), Some(1000));
+}
+
+#[test]
+fn limits_are_configurable() {
+    let bytes = read("np2_big_p5.pkl");
+    let small = Limits {
+        max_bytes: 1 << 20,
+        ..Limits::for_input(bytes.len())
+    };
+    let e = pickle::load_with(&bytes, small).unwrap_err();
+    assert!(e.to_string().contains("decoding an array"), "{e}");
+    assert!(e.to_string().contains("past the limit of 1048576"), "{e}");
+    let memo = Limits {
+        max_memo: 2,
+        ..Limits::for_input(10)
+    };
+    let e = pickle::load_with(b"N\x94\x94q\x00\x94.", memo).unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "refusing to load pickle: the memo at byte 5 would need 3 memo entries, past the limit of 2"
+    );
+    let depth = Limits {
+        max_depth: 3,
+        ..Limits::for_input(10)
+    };
+    assert!(pickle::load_with(b"]]]]aaa.", depth).is_err());
+    assert!(pickle::load_with(b"]]]aa.", depth).is_ok());
+}
+
+#[test]
+fn cycles_are_refused() {
+    // l = []; l.append(l)
+    let e = err(b"]q\x00h\x00a.");
+    assert!(e.contains("reference cycle"), "{e}");
+    // d = {}; d['x'] = [d]
+    let e = err(b"}q\x00X\x01\x00\x00\x00x]h\x00as.");
+    assert!(e.contains("reference cycle"), "{e}");
+}
+
+#[test]
+fn dicts_and_sets_behave_as_in_python() {
+    let s = |t: &str| Value::Str(t.into());
+    // {'a': 1, 'b': 2, 'a': 3} -> {'a': 3, 'b': 2}
+    let v =
+        pickle::load(b"}(X\x01\x00\x00\x00aK\x01X\x01\x00\x00\x00bK\x02X\x01\x00\x00\x00aK\x03u.")
+            .unwrap();
+    assert_eq!(
+        v,
+        Value::Dict(vec![(s("a"), Value::Int(3)), (s("b"), Value::Int(2))])
+    );
+    // {1: 'x', True: 'y', 1.0: 'z'} -> {1: 'z'}
+    let v = pickle::load(b"}(K\x01X\x01\x00\x00\x00x\x88X\x01\x00\x00\x00yG?\xf0\x00\x00\x00\x00\x00\x00X\x01\x00\x00\x00zu.").unwrap();
+    assert_eq!(v, Value::Dict(vec![(Value::Int(1), s("z"))]));
+    // {1, 1, 2, True}
+    let v = pickle::load(b"\x8f(K\x01K\x01K\x02\x88\x90.").unwrap();
+    assert_eq!(v, Value::Set(vec![Value::Int(1), Value::Int(2)]));
+    let e = err(b"}(]K\x01u.");
+    assert!(e.contains("unhashable type 'list'"), "{e}");
+    // POP with nothing above the MARK pops the MARK, as pickle.py does.
+    assert_eq!(pickle::load(b"(0N.").unwrap(), Value::None);
+    assert_eq!(
+        pickle::load(b"NI01\n\x86.").unwrap(),
+        Value::Tuple(vec![Value::None, Value::Bool(true)])
+    );
+    // INST and OBJ with allowed classes.
+    assert_eq!(
+        pickle::load(b"(K\x01K\x02lp0\n(g0\nibuiltins\nset\n.").unwrap(),
+        Value::Set(vec![Value::Int(1), Value::Int(2)])
+    );
+    assert_eq!(
+        pickle::load(b"(ccollections\nOrderedDict\no.").unwrap(),
+        Value::Dict(vec![])
+    );
+    // NEWOBJ_EX with no keyword arguments.
+    assert_eq!(
+        pickle::load(b"cbuiltins\nlist\n)}\x92.").unwrap(),
+        Value::List(vec![])
+    );
+    assert!(err(b"cbuiltins\nlist\n)}K\x01K\x02s\x92.").contains("keyword arguments"));
+}
+
+#[test]
+fn sniffing() {
+    assert!(pickle::looks_like_pickle(b"\x80\x04\x95"));
+    assert!(pickle::looks_like_pickle(b"(dp0\n"));
+    assert!(!pickle::looks_like_pickle(b"\x80\x07"));
+    assert!(!pickle::looks_like_pickle(b"\x89HDF\r\n\x1a\n"));
+    assert!(!pickle::looks_like_pickle(b""));
+}
+
+// ----- mutation -----
+
+#[derive(Debug, Clone)]
+enum Edit {
+    Flip(usize, u8),
+    Set(usize, u8),
+    Insert(usize, u8),
+    Delete(usize),
+    Truncate(usize),
+}
+
+fn edit() -> impl Strategy<Value = Edit> {
+    prop_oneof![
+        (any::<usize>(), 1..=255u8).prop_map(|(i, b)| Edit::Flip(i, b)),
+        (any::<usize>(), any::<u8>()).prop_map(|(i, b)| Edit::Set(i, b)),
+        (any::<usize>(), any::<u8>()).prop_map(|(i, b)| Edit::Insert(i, b)),
+        any::<usize>().prop_map(Edit::Delete),
+        any::<usize>().prop_map(Edit::Truncate),
+    ]
+}
+
+fn apply(bytes: &mut Vec<u8>, edits: &[Edit]) {
+    for e in edits {
+        let n = bytes.len().max(1);
+        match *e {
+            Edit::Flip(i, b) => {
+                if let Some(x) = bytes.get_mut(i % n) {
+                    *x ^= b;
+                }
+            }
+            Edit::Set(i, b) => {
+                if let Some(x) = bytes.get_mut(i % n) {
+                    *x = b;
+                }
+            }
+            Edit::Insert(i, b) => bytes.insert(i % (bytes.len() + 1), b),
+            Edit::Delete(i) => {
+                if !bytes.is_empty() {
+                    bytes.remove(i % n);
+                }
+            }
+            Edit::Truncate(i) => bytes.truncate(i % n),
+        }
+    }
+}
+
+/// The opcodes that take lengths, where a mutation is most likely to find something.
+fn interesting_byte() -> impl Strategy<Value = u8> {
+    prop_oneof![
+        any::<u8>(),
+        prop::sample::select(vec![
+            b'(', b'.', b'0', b'1', b'2', b'a', b'b', b'e', b'h', b'q', b'R', b's', b't', b'u',
+            0x85, 0x86, 0x87, 0x8c, 0x8d, 0x8e, 0x93, 0x94, 0x95, 0x96, 0xff, 0x7f, 0x80, 0x00
+        ]),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 1500, .. ProptestConfig::default() })]
+
+    #[test]
+    fn mutated_fixtures_never_panic(
+        file in prop::sample::select(small_fixture_names()),
+        edits in prop::collection::vec(edit(), 1..8),
+    ) {
+        let mut bytes = read(&file);
+        apply(&mut bytes, &edits);
+        let t = std::time::Instant::now();
+        let _ = pickle::load(&bytes);
+        prop_assert!(t.elapsed().as_secs() < 5, "{file}: {edits:?} took {:?}", t.elapsed());
+    }
+
+    #[test]
+    fn fixtures_with_opcodes_spliced_in_never_panic(
+        file in prop::sample::select(small_fixture_names()),
+        at in any::<usize>(),
+        splice in prop::collection::vec(interesting_byte(), 1..24),
+    ) {
+        let mut bytes = read(&file);
+        let at = at % (bytes.len() + 1);
+        bytes.splice(at..at, splice);
+        let _ = pickle::load(&bytes);
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, .. ProptestConfig::default() })]
+
+    #[test]
+    fn the_big_fixture_mutated_never_panics(
+        file in prop::sample::select(vec!["np1_big_p4.pkl", "np2_big_p5.pkl"]),
+        // Mostly in the header and the tail, where the structure is.
+        edits in prop::collection::vec(
+            prop_oneof![(0..2048usize, any::<u8>()), (3_144_000..3_146_636usize, any::<u8>())],
+            1..4,
+        ),
+    ) {
+        let mut bytes = read(file);
+        for (i, b) in edits {
+            if let Some(x) = bytes.get_mut(i) {
+                *x = b;
+            }
+        }
+        let _ = pickle::load(&bytes);
+    }
+}
+
+#[test]
+fn deep_trees_display_shortened() {
+    let limit = Limits::DEFAULT_MAX_DEPTH;
+    let v = pickle::load(&repeat(&[(b"]", limit), (b"a", limit - 1), (b".", 1)])).unwrap();
+    let shown = v.to_string();
+    assert!(
+        shown.starts_with("[[[[") && shown.contains("[...]"),
+        "{shown}"
+    );
+    assert!(shown.len() < 100);
+    let clone = v.clone();
+    assert_eq!(clone, v);
 }

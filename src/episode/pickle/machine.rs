@@ -308,7 +308,7 @@ pub(crate) fn run(input: &[u8], limits: Limits) -> R<Value> {
         max_depth: limits.max_depth,
         open: HashSet::new(),
     };
-    b.value(top, 0)
+    b.value(top)
 }
 
 impl<'a> Machine<'a> {
@@ -528,13 +528,49 @@ impl<'a> Machine<'a> {
         }
     }
 
-    /// Raw bytes for array data: bytes, bytearray, or a str of Latin-1 characters (what
-    /// `encoding='latin1'` makes of a Python 2 str).
-    fn raw_of(&self, it: Item) -> Option<Cow<'_, [u8]>> {
-        match self.obj(it)? {
-            Obj::Bytes(b) => Some(Cow::Borrowed(b)),
-            Obj::Str(s) => latin1(s).map(Cow::Owned),
+    /// Runs `f` on raw bytes for array data: bytes, bytearray, or a str of Latin-1
+    /// characters (what `encoding='latin1'` makes of a Python 2 str; converting it is
+    /// charged).
+    fn with_raw<T>(
+        &mut self,
+        it: Item,
+        what: &str,
+        f: impl FnOnce(&[u8], &mut Budget) -> Result<T, DecodeError>,
+    ) -> R<T> {
+        let Machine { arena, budget, .. } = &mut *self;
+        let r = match it {
+            Item::Obj(id) => match arena.get(id) {
+                Some(Obj::Bytes(b)) => Some(f(b, budget)),
+                Some(Obj::Str(s)) => match budget.charge(s.len(), "converting a str to bytes") {
+                    Err(e) => Some(Err(DecodeError::Budget(e))),
+                    Ok(()) => latin1(s).map(|raw| f(&raw, budget)),
+                },
+                _ => None,
+            },
             _ => None,
+        };
+        match r {
+            Some(r) => r.map_err(|e| self.decode_error(e)),
+            None => Err(self.malformed(format!(
+                "{what} must be bytes, found a {}",
+                self.type_name(it)
+            ))),
+        }
+    }
+
+    /// The items of a tuple or list argument, copied (and charged).
+    fn args_of(&mut self, it: Item, what: &str) -> R<Vec<Item>> {
+        let n = self.seq_of(it).map(<[Item]>::len);
+        match n {
+            Some(n) => {
+                self.budget
+                    .charge(n.saturating_mul(size_of::<Item>()), "arguments")?;
+                Ok(self.seq_of(it).map(<[Item]>::to_vec).unwrap_or_default())
+            }
+            None => Err(self.malformed(format!(
+                "{what} must be a tuple, found a {}",
+                self.type_name(it)
+            ))),
         }
     }
 
@@ -571,7 +607,7 @@ impl<'a> Machine<'a> {
             }
             if self.memo.len() == self.memo.capacity() {
                 // A hash table doubles; count its entries and control bytes generously.
-                let grow = self.memo.capacity().max(4).saturating_mul(2);
+                let grow = self.memo.capacity().max(4).saturating_mul(3);
                 self.budget.charge(
                     grow.saturating_mul(size_of::<(u64, Item)>() + 1),
                     "the memo",
@@ -633,25 +669,28 @@ impl<'a> Machine<'a> {
         }
     }
 
-    fn global(&mut self, module: &str, name: &str) -> R<Item> {
-        match Global::resolve(module, name) {
-            Some(g) => self.new_obj(Obj::Global(g), 0),
-            None => Err(PickleError::GlobalNotAllowed {
-                offset: self.at,
-                module: text::lossy(module.as_bytes()),
-                name: text::lossy(name.as_bytes()),
-            }),
-        }
+    fn resolve(&self, module: &str, name: &str) -> R<Global> {
+        Global::resolve(module, name).ok_or_else(|| PickleError::GlobalNotAllowed {
+            offset: self.at,
+            module: text::lossy(module.as_bytes()),
+            name: text::lossy(name.as_bytes()),
+        })
     }
 
     fn global_line(&mut self) -> R<Item> {
         let module = self.line("module name")?;
         let name = self.line("global name")?;
-        let (module, name) = (
-            String::from_utf8_lossy(module),
-            String::from_utf8_lossy(name),
-        );
-        self.global(&module, &name)
+        let g = match (std::str::from_utf8(module), std::str::from_utf8(name)) {
+            (Ok(module), Ok(name)) => self.resolve(module, name)?,
+            _ => {
+                return Err(PickleError::GlobalNotAllowed {
+                    offset: self.at,
+                    module: text::lossy(module),
+                    name: text::lossy(name),
+                })
+            }
+        };
+        self.new_obj(Obj::Global(g), 0)
     }
 
     // ----- the loop -----
@@ -744,8 +783,8 @@ impl<'a> Machine<'a> {
                 // ----- strings -----
                 b'S' => {
                     let line = self.line("STRING")?;
+                    self.budget.charge(line.len(), "a string")?;
                     let b = text::unquote_string(line).map_err(|e| self.text_error(e))?;
-                    self.budget.charge(b.len(), "a string")?;
                     self.push_py2_str(Cow::Owned(b))?;
                 }
                 b'T' | b'U' => {
@@ -759,9 +798,10 @@ impl<'a> Machine<'a> {
                 }
                 b'V' => {
                     let line = self.line("UNICODE")?;
+                    // Latin-1 characters take up to 2 bytes in UTF-8; the String grows once.
+                    self.budget.charge(line.len().saturating_mul(3), "a str")?;
                     let s = text::raw_unicode_escape(line).map_err(|e| self.text_error(e))?;
-                    let n = s.len();
-                    self.push_obj(Obj::Str(Cow::Owned(s)), n)?;
+                    self.push_obj(Obj::Str(Cow::Owned(s)), 0)?;
                 }
                 b'X' | 0x8c | 0x8d => {
                     let n = match op {
@@ -891,19 +931,14 @@ impl<'a> Machine<'a> {
                     else {
                         return Err(self.malformed("STACK_GLOBAL needs two str"));
                     };
-                    let (module, name) = (module.to_string(), name.to_string());
-                    let g = self.global(&module, &name)?;
+                    let g = self.resolve(module, name)?;
+                    let g = self.new_obj(Obj::Global(g), 0)?;
                     self.push(g)?;
                 }
                 b'R' | 0x81 => {
                     let args = self.pop()?;
                     let callable = self.pop()?;
-                    let Some(args) = self.seq_of(args).map(<[Item]>::to_vec) else {
-                        return Err(self.malformed(format!(
-                            "the arguments are a {}, not a tuple",
-                            self.type_name(args)
-                        )));
-                    };
+                    let args = self.args_of(args, "the arguments")?;
                     let r = self.call(callable, args)?;
                     self.push(r)?;
                 }
@@ -914,9 +949,7 @@ impl<'a> Machine<'a> {
                     if !matches!(self.obj(kwargs), Some(Obj::Dict(d)) if d.is_empty()) {
                         return Err(self.malformed("keyword arguments are not supported"));
                     }
-                    let Some(args) = self.seq_of(args).map(<[Item]>::to_vec) else {
-                        return Err(self.malformed("the arguments are not a tuple"));
-                    };
+                    let args = self.args_of(args, "the arguments")?;
                     let r = self.call(cls, args)?;
                     self.push(r)?;
                 }
@@ -997,7 +1030,7 @@ impl<'a> Machine<'a> {
     }
 
     fn pairs(&self, items: Vec<Item>) -> R<Vec<(Item, Item)>> {
-        if items.len() % 2 != 0 {
+        if !items.len().is_multiple_of(2) {
             return Err(self.malformed(format!(
                 "{} items above the MARK: keys and values must pair up",
                 items.len()
@@ -1163,32 +1196,17 @@ impl<'a> Machine<'a> {
                     Some("F") => true,
                     _ => return Err(self.malformed("the order must be 'C' or 'F'")),
                 };
-                let array = {
-                    let Machine { arena, budget, .. } = &mut *self;
-                    let raw = match arg(0) {
-                        Item::Obj(id) => match arena.get(id) {
-                            Some(Obj::Bytes(b)) => Some(&**b),
-                            _ => None,
-                        },
-                        _ => None,
-                    };
-                    match raw {
-                        Some(raw) => numpy::decode_array(dtype, big, shape, fortran, raw, budget),
-                        None => Err(DecodeError::Bad("the buffer is not bytes".into())),
-                    }
-                };
-                let array = array.map_err(|e| self.decode_error(e))?;
+                let array = self.with_raw(arg(0), "the buffer", |raw, budget| {
+                    numpy::decode_array(dtype, big, shape, fortran, raw, budget)
+                })?;
                 self.new_obj(Obj::Array(Box::new(array)), 0)
             }
             Global::Scalar => {
                 nargs(1, 2)?;
                 let (dtype, big) = self.dtype_of(arg(0))?;
-                let raw = self
-                    .raw_of(arg(1))
-                    .map(Cow::into_owned)
-                    .ok_or_else(|| self.malformed("the scalar's data is not bytes"))?;
-                let s = numpy::decode_scalar(dtype, big, &raw, &mut self.budget)
-                    .map_err(|e| self.decode_error(e))?;
+                let s = self.with_raw(arg(1), "the scalar's data", |raw, budget| {
+                    numpy::decode_scalar(dtype, big, raw, budget)
+                })?;
                 match s {
                     Scalar::Bool(b) => Ok(Item::Bool(b)),
                     Scalar::Int(i) => Ok(Item::Int(i)),
@@ -1330,12 +1348,7 @@ impl<'a> Machine<'a> {
                 )))
             }
         };
-        let Some(st) = self.seq_of(state).map(<[Item]>::to_vec) else {
-            return Err(self.malformed(format!(
-                "the state is a {}, not a tuple",
-                self.type_name(state)
-            )));
-        };
+        let st = self.args_of(state, "the state")?;
         if matches!(self.obj(target), Some(Obj::Dtype(_))) {
             // (version, byteorder, subarray, names, fields, elsize, alignment, flags[, metadata])
             let byteorder = st
@@ -1370,22 +1383,9 @@ impl<'a> Machine<'a> {
             .int_of(fortran)
             .ok_or_else(|| self.malformed("is_fortran must be a bool"))?
             != 0;
-        let array = {
-            let Machine { arena, budget, .. } = &mut *self;
-            let raw: Option<Cow<'_, [u8]>> = match data {
-                Item::Obj(id) => match arena.get(id) {
-                    Some(Obj::Bytes(b)) => Some(Cow::Borrowed(&**b)),
-                    Some(Obj::Str(s)) => latin1(s).map(Cow::Owned),
-                    _ => None,
-                },
-                _ => None,
-            };
-            match raw {
-                Some(raw) => numpy::decode_array(dtype, big, shape, fortran, &raw, budget),
-                None => Err(DecodeError::Bad("the array data is not bytes".into())),
-            }
-        };
-        let array = array.map_err(|e| self.decode_error(e))?;
+        let array = self.with_raw(data, "the array data", |raw, budget| {
+            numpy::decode_array(dtype, big, shape, fortran, raw, budget)
+        })?;
         if let Some(slot) = self.arena.get_mut(id) {
             *slot = Obj::Array(Box::new(array));
         }
@@ -1417,43 +1417,157 @@ struct Builder<'m, 'a> {
     open: HashSet<usize>,
 }
 
-impl Builder<'_, '_> {
-    fn value(&mut self, it: Item, depth: usize) -> R<Value> {
+/// A container being built: its items are visited one at a time, without recursion (a tree
+/// as deep as the limit must not overflow a thread's stack).
+struct Frame<'m> {
+    id: usize,
+    kind: Kind<'m>,
+    /// The next item (for a dict: keys and values alternate, `2 * pair + is_value`).
+    next: usize,
+    items: Vec<Value>,
+    entries: Vec<(Value, Value)>,
+    key: Option<Value>,
+    index: HashMap<Vec<u8>, usize>,
+}
+
+enum Kind<'m> {
+    List(&'m [Item]),
+    Tuple(&'m [Item]),
+    Set(&'m [Item]),
+    Dict(&'m [(Item, Item)]),
+}
+
+/// What one arena item turns into: a finished value, or a container to fill.
+enum Step<'m> {
+    Done(Value),
+    Open(Frame<'m>),
+}
+
+impl<'m> Builder<'m, '_> {
+    /// The tree under `root`.
+    fn value(&mut self, root: Item) -> R<Value> {
+        let mut frames: Vec<Frame<'m>> = Vec::new();
+        let mut next = Some(root);
+        loop {
+            let mut done = None;
+            if let Some(it) = next.take() {
+                match self.step(it, frames.len())? {
+                    Step::Done(v) => done = Some(v),
+                    Step::Open(f) => {
+                        reserve(&mut frames, 1, self.budget, "building the tree")?;
+                        frames.push(f);
+                    }
+                }
+            }
+            loop {
+                let Some(top) = frames.last_mut() else {
+                    return done.ok_or_else(|| self.malformed("nothing was built"));
+                };
+                if let Some(v) = done.take() {
+                    self.accept(top, v)?;
+                }
+                if let Some(it) = Self::next_item(top) {
+                    next = Some(it);
+                    break;
+                }
+                let Some(f) = frames.pop() else { break };
+                self.open.remove(&f.id);
+                done = Some(self.finish(f)?);
+            }
+        }
+    }
+
+    fn next_item(f: &mut Frame<'m>) -> Option<Item> {
+        let i = f.next;
+        let it = match f.kind {
+            Kind::List(v) | Kind::Tuple(v) | Kind::Set(v) => v.get(i).copied(),
+            Kind::Dict(p) => p
+                .get(i / 2)
+                .map(|&(k, v)| if i.is_multiple_of(2) { k } else { v }),
+        };
+        if it.is_some() {
+            f.next += 1;
+        }
+        it
+    }
+
+    /// Takes the value just built for the item `f.next - 1` of `f`.
+    fn accept(&mut self, f: &mut Frame<'m>, v: Value) -> R<()> {
+        match f.kind {
+            Kind::Dict(_) => match f.key.take() {
+                None => f.key = Some(v),
+                Some(k) => {
+                    let key = self.key(&k)?;
+                    match f.index.get(&key) {
+                        Some(&i) => {
+                            if let Some(slot) = f.entries.get_mut(i) {
+                                slot.1 = v;
+                            }
+                        }
+                        None => {
+                            f.index.insert(key, f.entries.len());
+                            f.entries.push((k, v));
+                        }
+                    }
+                }
+            },
+            Kind::Set(_) => {
+                let key = self.key(&v)?;
+                if !f.index.contains_key(&key) {
+                    f.index.insert(key, f.items.len());
+                    f.items.push(v);
+                }
+            }
+            Kind::List(_) | Kind::Tuple(_) => f.items.push(v),
+        }
+        Ok(())
+    }
+
+    fn finish(&mut self, f: Frame<'m>) -> R<Value> {
+        Ok(match f.kind {
+            Kind::List(_) => Value::List(f.items),
+            Kind::Tuple(_) => Value::Tuple(f.items),
+            Kind::Set(_) => Value::Set(f.items),
+            Kind::Dict(_) => Value::Dict(f.entries),
+        })
+    }
+
+    /// A leaf value, or a container to fill at nesting `depth`.
+    fn step(&mut self, it: Item, depth: usize) -> R<Step<'m>> {
         let id = match it {
-            Item::None => return Ok(Value::None),
-            Item::Bool(b) => return Ok(Value::Bool(b)),
-            Item::Int(i) => return Ok(Value::Int(i)),
-            Item::Float(x) => return Ok(Value::Float(x)),
+            Item::None => return Ok(Step::Done(Value::None)),
+            Item::Bool(b) => return Ok(Step::Done(Value::Bool(b))),
+            Item::Int(i) => return Ok(Step::Done(Value::Int(i))),
+            Item::Float(x) => return Ok(Step::Done(Value::Float(x))),
             Item::Obj(id) => id,
         };
-        let arena = self.arena;
+        let arena: &'m [Obj<'_>] = self.arena;
         let Some(obj) = arena.get(id) else {
             return Err(self.malformed("an object that does not exist"));
         };
-        Ok(match obj {
+        let kind = match obj {
             Obj::BigInt(s) => {
                 self.budget.charge(s.len(), "a big int")?;
-                Value::BigInt(s.clone())
+                return Ok(Step::Done(Value::BigInt(s.clone())));
             }
             Obj::Str(s) => {
                 self.budget.charge(s.len(), "a str")?;
-                Value::Str(s.to_string())
+                return Ok(Step::Done(Value::Str(s.to_string())));
             }
             Obj::Bytes(b) => {
                 self.budget.charge(b.len(), "a bytes object")?;
-                Value::Bytes(b.to_vec())
+                return Ok(Step::Done(Value::Bytes(b.to_vec())));
             }
             Obj::Array(a) => {
-                self.budget
-                    .charge(a.shape().len() * size_of::<usize>(), "an array")?;
-                Value::Array((**a).clone())
+                self.budget.charge(size_of_val(a.shape()), "an array")?;
+                return Ok(Step::Done(Value::Array((**a).clone())));
             }
             Obj::Dtype(spec) => {
                 let name = numpy::resolve(spec)
                     .map(|(d, _)| d.name())
                     .unwrap_or_else(|_| spec.descr.clone());
                 self.budget.charge(name.len(), "a dtype")?;
-                Value::Str(name)
+                return Ok(Step::Done(Value::Str(name)));
             }
             Obj::NewArray => {
                 return Err(self.malformed(
@@ -1469,55 +1583,11 @@ impl Builder<'_, '_> {
                     ),
                 })
             }
-            Obj::List(v) | Obj::Tuple(v) | Obj::Set(v) | Obj::FrozenSet(v) => {
-                self.enter(id, depth)?;
-                let items = self.values(v, depth)?;
-                self.open.remove(&id);
-                match obj {
-                    Obj::List(_) => Value::List(items),
-                    Obj::Tuple(_) => Value::Tuple(items),
-                    _ => Value::Set(self.dedup_set(items)?),
-                }
-            }
-            Obj::Dict(pairs) => {
-                self.enter(id, depth)?;
-                self.budget.charge(
-                    pairs.len().saturating_mul(size_of::<(Value, Value)>()),
-                    "a dict",
-                )?;
-                let mut out: Vec<(Value, Value)> = Vec::with_capacity(pairs.len());
-                let mut index: HashMap<Vec<u8>, usize> = HashMap::new();
-                for &(k, v) in pairs {
-                    let k = self.value(k, depth + 1)?;
-                    let v = self.value(v, depth + 1)?;
-                    let key = self.key(&k)?;
-                    match index.get(&key) {
-                        Some(&i) => {
-                            if let Some(slot) = out.get_mut(i) {
-                                slot.1 = v;
-                            }
-                        }
-                        None => {
-                            index.insert(key, out.len());
-                            out.push((k, v));
-                        }
-                    }
-                }
-                self.open.remove(&id);
-                Value::Dict(out)
-            }
-        })
-    }
-
-    fn malformed(&self, message: &str) -> PickleError {
-        PickleError::Malformed {
-            offset: self.at,
-            opcode: "STOP",
-            message: message.to_string(),
-        }
-    }
-
-    fn enter(&mut self, id: usize, depth: usize) -> R<()> {
+            Obj::List(v) => Kind::List(v),
+            Obj::Tuple(v) => Kind::Tuple(v),
+            Obj::Set(v) | Obj::FrozenSet(v) => Kind::Set(v),
+            Obj::Dict(p) => Kind::Dict(p),
+        };
         if depth >= self.max_depth {
             return Err(PickleError::TooDeep {
                 offset: self.at,
@@ -1529,30 +1599,34 @@ impl Builder<'_, '_> {
                 "a container holds itself (a reference cycle), which a tree cannot represent",
             ));
         }
-        Ok(())
-    }
-
-    fn values(&mut self, items: &[Item], depth: usize) -> R<Vec<Value>> {
+        let (n_items, n_entries) = match kind {
+            Kind::List(v) | Kind::Tuple(v) | Kind::Set(v) => (v.len(), 0),
+            Kind::Dict(p) => (0, p.len()),
+        };
         self.budget.charge(
-            items.len().saturating_mul(size_of::<Value>()),
+            n_items
+                .saturating_mul(size_of::<Value>())
+                .saturating_add(n_entries.saturating_mul(size_of::<(Value, Value)>()))
+                .saturating_add(size_of::<Frame>()),
             "a container",
         )?;
-        let mut out = Vec::with_capacity(items.len());
-        for &it in items {
-            out.push(self.value(it, depth + 1)?);
-        }
-        Ok(out)
+        Ok(Step::Open(Frame {
+            id,
+            kind,
+            next: 0,
+            items: Vec::with_capacity(n_items),
+            entries: Vec::with_capacity(n_entries),
+            key: None,
+            index: HashMap::new(),
+        }))
     }
 
-    fn dedup_set(&mut self, items: Vec<Value>) -> R<Vec<Value>> {
-        let mut seen = HashSet::new();
-        let mut out = Vec::with_capacity(items.len());
-        for v in items {
-            if seen.insert(self.key(&v)?) {
-                out.push(v);
-            }
+    fn malformed(&self, message: &str) -> PickleError {
+        PickleError::Malformed {
+            offset: self.at,
+            opcode: "STOP",
+            message: message.to_string(),
         }
-        Ok(out)
     }
 
     /// A byte string equal for values Python's `==` and `hash` treat as the same key
@@ -1565,7 +1639,8 @@ impl Builder<'_, '_> {
             message: format!("unhashable type '{t}' as a dict key or set element"),
         })?;
         self.budget.charge(
-            out.len().saturating_add(size_of::<(Vec<u8>, usize)>() * 2),
+            out.capacity()
+                .saturating_add(size_of::<(Vec<u8>, usize)>() * 3),
             "a dict key",
         )?;
         Ok(out)

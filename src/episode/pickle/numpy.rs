@@ -240,31 +240,37 @@ fn decode_elements(
                 _ => ArrayData::F64(fixed!(raw, big, f64, 8)),
             }
         }
+        // A decoded element takes at most as many bytes as its raw form (a UCS-4 character is
+        // at most 4 bytes of UTF-8): charge the raw size up front.
         DType::Str { chars } => {
-            budget.charge(n.saturating_mul(std::mem::size_of::<String>()), what)?;
+            budget.charge(
+                n.saturating_mul(std::mem::size_of::<String>())
+                    .saturating_add(raw.len()),
+                what,
+            )?;
             let mut out = Vec::with_capacity(n);
             if chars == 0 {
                 out.resize(n, String::new());
             } else {
                 for c in raw.chunks_exact(chars.saturating_mul(4)) {
-                    let s = ucs4(c, big)?;
-                    budget.charge(s.len(), what)?;
-                    out.push(s);
+                    out.push(ucs4(c, big)?);
                 }
             }
             ArrayData::Str(out)
         }
         DType::Bytes { len } => {
-            budget.charge(n.saturating_mul(std::mem::size_of::<Vec<u8>>()), what)?;
+            budget.charge(
+                n.saturating_mul(std::mem::size_of::<Vec<u8>>())
+                    .saturating_add(raw.len()),
+                what,
+            )?;
             let mut out = Vec::with_capacity(n);
             if len == 0 {
                 out.resize(n, Vec::new());
             } else {
                 for c in raw.chunks_exact(len) {
                     let end = c.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
-                    let s = c.get(..end).unwrap_or_default();
-                    budget.charge(s.len(), what)?;
-                    out.push(s.to_vec());
+                    out.push(c.get(..end).unwrap_or_default().to_vec());
                 }
             }
             ArrayData::Bytes(out)
@@ -274,18 +280,25 @@ fn decode_elements(
 
 /// One `U` element: UCS-4 code units, trailing NULs stripped.
 fn ucs4(c: &[u8], big: bool) -> Result<String, DecodeError> {
-    let units: Vec<u32> = fixed!(c, big, u32, 4);
-    let end = units.iter().rposition(|&u| u != 0).map_or(0, |i| i + 1);
-    units
-        .get(..end)
-        .unwrap_or_default()
-        .iter()
-        .map(|&u| {
-            char::from_u32(u).ok_or_else(|| {
-                DecodeError::Bad(format!("'U' array holds 0x{u:x}, which is not a character"))
-            })
-        })
-        .collect()
+    let end = c
+        .chunks_exact(4)
+        .rposition(|u| u != [0, 0, 0, 0])
+        .map_or(0, |i| (i + 1) * 4);
+    let units = c.get(..end).unwrap_or_default().chunks_exact(4).map(|u| {
+        let a = <[u8; 4]>::try_from(u).unwrap_or([0; 4]);
+        if big {
+            u32::from_be_bytes(a)
+        } else {
+            u32::from_le_bytes(a)
+        }
+    });
+    let mut s = String::with_capacity(end);
+    for u in units {
+        s.push(char::from_u32(u).ok_or_else(|| {
+            DecodeError::Bad(format!("'U' array holds 0x{u:x}, which is not a character"))
+        })?);
+    }
+    Ok(s)
 }
 
 macro_rules! each_variant {
@@ -312,9 +325,9 @@ macro_rules! each_variant {
 /// Elements in Fortran order to C order. On a length that does not match `shape` (which the
 /// caller has ruled out) the result is empty, and the array is then refused.
 fn to_c_order(data: ArrayData, shape: &[usize]) -> ArrayData {
-    fn reorder<T: Clone>(v: Vec<T>, shape: &[usize]) -> Vec<T> {
+    fn reorder<T>(v: Vec<T>, shape: &[usize]) -> Vec<T> {
         match ArrayD::from_shape_vec(IxDyn(shape).f(), v) {
-            Ok(a) => a.iter().cloned().collect(),
+            Ok(a) => a.into_iter().collect(),
             Err(_) => Vec::new(),
         }
     }

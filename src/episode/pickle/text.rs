@@ -54,7 +54,7 @@ pub(crate) fn parse_float(text: &[u8]) -> Result<f64, TextError> {
     let t = std::str::from_utf8(text.trim_ascii())
         .map_err(|_| TextError::Invalid(format!("{:?} is not a float", lossy(text))))?;
     t.parse::<f64>()
-        .map_err(|_| TextError::Invalid(format!("{t:?} is not a float")))
+        .map_err(|_| TextError::Invalid(format!("{:?} is not a float", lossy(t.as_bytes()))))
 }
 
 /// The argument of LONG1 and LONG4: a little-endian two's complement int.

@@ -148,28 +148,35 @@ impl Value {
     }
 }
 
-/// Python-like, shortened: arrays show dtype and shape, long containers are cut.
+/// Python-like, shortened: arrays show dtype and shape, long containers are cut, and so is
+/// nesting past 16 levels (`...`).
 impl fmt::Display for Value {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        self.show(f, 0)
+    }
+}
+
+impl Value {
+    fn show(&self, f: &mut fmt::Formatter<'_>, depth: usize) -> fmt::Result {
         const MAX_ITEMS: usize = 16;
-        fn seq(
-            f: &mut fmt::Formatter<'_>,
-            open: &str,
-            close: &str,
-            items: &[Value],
-        ) -> fmt::Result {
+        const MAX_DEPTH: usize = 16;
+        let seq = |f: &mut fmt::Formatter<'_>, open: &str, close: &str, items: &[Value]| {
             f.write_str(open)?;
+            if depth >= MAX_DEPTH && !items.is_empty() {
+                f.write_str("...")?;
+                return f.write_str(close);
+            }
             for (i, v) in items.iter().take(MAX_ITEMS).enumerate() {
                 if i > 0 {
                     f.write_str(", ")?;
                 }
-                write!(f, "{v}")?;
+                v.show(f, depth + 1)?;
             }
             if items.len() > MAX_ITEMS {
                 write!(f, ", ... ({} items)", items.len())?;
             }
             f.write_str(close)
-        }
+        };
         match self {
             Value::None => f.write_str("None"),
             Value::Bool(true) => f.write_str("True"),
@@ -195,11 +202,16 @@ impl fmt::Display for Value {
             Value::Set(v) => seq(f, "{", "}", v),
             Value::Dict(entries) => {
                 f.write_str("{")?;
+                if depth >= MAX_DEPTH && !entries.is_empty() {
+                    return f.write_str("...}");
+                }
                 for (i, (k, v)) in entries.iter().take(MAX_ITEMS).enumerate() {
                     if i > 0 {
                         f.write_str(", ")?;
                     }
-                    write!(f, "{k}: {v}")?;
+                    k.show(f, depth + 1)?;
+                    f.write_str(": ")?;
+                    v.show(f, depth + 1)?;
                 }
                 if entries.len() > MAX_ITEMS {
                     write!(f, ", ... ({} entries)", entries.len())?;
@@ -493,23 +505,23 @@ impl NdArray {
     /// product of `shape`, or its variant does not match `dtype`.
     pub fn new(dtype: DType, shape: Vec<usize>, data: ArrayData) -> Option<NdArray> {
         let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d))?;
-        let matches = match (&data, dtype) {
+        let matches = matches!(
+            (&data, dtype),
             (ArrayData::Bool(_), DType::Bool)
-            | (ArrayData::I8(_), DType::I8)
-            | (ArrayData::I16(_), DType::I16)
-            | (ArrayData::I32(_), DType::I32)
-            | (ArrayData::I64(_), DType::I64)
-            | (ArrayData::U8(_), DType::U8)
-            | (ArrayData::U16(_), DType::U16)
-            | (ArrayData::U32(_), DType::U32)
-            | (ArrayData::U64(_), DType::U64)
-            | (ArrayData::F16(_), DType::F16)
-            | (ArrayData::F32(_), DType::F32)
-            | (ArrayData::F64(_), DType::F64)
-            | (ArrayData::Str(_), DType::Str { .. })
-            | (ArrayData::Bytes(_), DType::Bytes { .. }) => true,
-            _ => false,
-        };
+                | (ArrayData::I8(_), DType::I8)
+                | (ArrayData::I16(_), DType::I16)
+                | (ArrayData::I32(_), DType::I32)
+                | (ArrayData::I64(_), DType::I64)
+                | (ArrayData::U8(_), DType::U8)
+                | (ArrayData::U16(_), DType::U16)
+                | (ArrayData::U32(_), DType::U32)
+                | (ArrayData::U64(_), DType::U64)
+                | (ArrayData::F16(_), DType::F16)
+                | (ArrayData::F32(_), DType::F32)
+                | (ArrayData::F64(_), DType::F64)
+                | (ArrayData::Str(_), DType::Str { .. })
+                | (ArrayData::Bytes(_), DType::Bytes { .. })
+        );
         (matches && data.len() == n).then(|| NdArray {
             dtype,
             shape,
