@@ -324,7 +324,8 @@ fn info_block(ep: &Episode) -> String {
         "recorder",
     ];
     for (k, v) in &ep.meta {
-        if known.contains(&k.as_str()) && !matches!(k.as_str(), "task_name" | "language_instruction")
+        if known.contains(&k.as_str())
+            && !matches!(k.as_str(), "task_name" | "language_instruction")
         {
             s += &format!("  {k:<13} {v}\n");
         }
@@ -352,7 +353,8 @@ fn cmd_info(a: &InfoArgs) -> Result<u8, Failure> {
                 }
             }
             Err(err) => {
-                json_items.push(json!({"path": e.path.display().to_string(), "error": err.to_string()}));
+                json_items
+                    .push(json!({"path": e.path.display().to_string(), "error": err.to_string()}));
                 errors.push(err.to_string());
             }
         }
@@ -385,7 +387,10 @@ fn cmd_info(a: &InfoArgs) -> Result<u8, Failure> {
                 ep.task_name().unwrap_or_default()
             );
         }
-        let ok = episodes.iter().filter(|e| e.succeeded() == Some(true)).count();
+        let ok = episodes
+            .iter()
+            .filter(|e| e.succeeded() == Some(true))
+            .count();
         let steps: usize = episodes.iter().map(|e| e.steps).sum();
         let files = entries.iter().filter(|e| e.result.is_ok()).count();
         let bytes: u64 = entries
@@ -441,7 +446,6 @@ fn params_of(a: &RelevancyArgs) -> Params {
         layer: a.layer,
     }
 }
-
 
 /// One row of numbers under the labels; columns past the row (padding at steps with fewer
 /// tokens, `n_tokens`) show as `-`.
@@ -743,7 +747,11 @@ fn summary_csv(rows: &[analysis::EpisodeSummary]) -> String {
     }
     let mut s = String::from("path,kind,task_name,steps,success,first_success_step");
     for (t, g) in &cols {
-        s += &format!(",{},{}", csv_field(&format!("{t}.mean.{g}")), csv_field(&format!("{t}.final.{g}")));
+        s += &format!(
+            ",{},{}",
+            csv_field(&format!("{t}.mean.{g}")),
+            csv_field(&format!("{t}.final.{g}"))
+        );
     }
     s.push('\n');
     for r in rows {
@@ -754,7 +762,9 @@ fn summary_csv(rows: &[analysis::EpisodeSummary]) -> String {
             csv_field(r.task_name.as_deref().unwrap_or("")),
             r.steps,
             r.success.map(|b| b.to_string()).unwrap_or_default(),
-            r.first_success_step.map(|b| b.to_string()).unwrap_or_default()
+            r.first_success_step
+                .map(|b| b.to_string())
+                .unwrap_or_default()
         );
         for (t, g) in &cols {
             let cell = r
@@ -764,7 +774,13 @@ fn summary_csv(rows: &[analysis::EpisodeSummary]) -> String {
                 .and_then(|x| x.groups.iter().position(|y| y == g).map(|j| (x, j)));
             match cell {
                 Some((x, j)) => {
-                    let full = |v: f64| if v.is_finite() { v.to_string() } else { String::new() };
+                    let full = |v: f64| {
+                        if v.is_finite() {
+                            v.to_string()
+                        } else {
+                            String::new()
+                        }
+                    };
                     s += &format!(",{},{}", full(x.mean_share[j]), full(x.final_share[j]))
                 }
                 None => s += ",,",

@@ -20,7 +20,10 @@ fn run(args: &[&str]) -> (Option<i32>, String, String) {
 
 const CASES: &[(&str, &str)] = &[
     ("empty.h5", "not an episode file: the file is empty"),
-    ("not_an_episode.h5", "not an episode file: it is neither HDF5 nor a pickle"),
+    (
+        "not_an_episode.h5",
+        "not an episode file: it is neither HDF5 nor a pickle",
+    ),
     (
         "truncated.h5",
         "opening the file: the file is truncated (H5Fopen(): unable to synchronously open file: \
@@ -30,7 +33,10 @@ const CASES: &[(&str, &str)] = &[
         "wrong_format.h5",
         "root attr 'format' is \"something.else\", expected \"attnscope.episode\"",
     ),
-    ("no_format.h5", "missing root attr 'format' (\"attnscope.episode\")"),
+    (
+        "no_format.h5",
+        "missing root attr 'format' (\"attnscope.episode\")",
+    ),
     (
         "newer_version.h5",
         "format_version 2 is newer than this attnscope reads (up to 1): upgrade attnscope",
@@ -40,7 +46,10 @@ const CASES: &[(&str, &str)] = &[
         "missing dataset 'steps/attn/self' [T, L, H, N, N] (or, for an encoder-decoder model, \
          'steps/attn/encoder', 'steps/attn/decoder' and 'steps/attn/cross')",
     ),
-    ("missing_tokens.h5", "missing dataset '/tokens/label' (string[N])"),
+    (
+        "missing_tokens.h5",
+        "missing dataset '/tokens/label' (string[N])",
+    ),
     (
         "grad_shape.h5",
         "shapes disagree: steps/grad/action/self is [12, 2, 2, 4, 4] but steps/attn/self is \
@@ -66,7 +75,10 @@ fn every_bad_file_has_its_exact_message() {
             let (code, out, err) = run(&[cmd, &path]);
             assert_eq!(code, Some(1), "{cmd} {file}: exit code; stderr {err}");
             let want = format!("attnscope: {path}: {msg}\n");
-            assert!(err.ends_with(&want), "{cmd} {file}:\n got: {err}\nwant: {want}");
+            assert!(
+                err.ends_with(&want),
+                "{cmd} {file}:\n got: {err}\nwant: {want}"
+            );
             assert!(!err.contains("panicked"), "{cmd} {file}: {err}");
             if cmd == "relevancy" {
                 assert!(out.is_empty(), "{cmd} {file}: nothing on stdout, got {out}");
@@ -79,7 +91,10 @@ fn every_bad_file_has_its_exact_message() {
 fn nan_in_attention_is_a_reported_step_not_a_failure() {
     let (code, out, err) = run(&["relevancy", "tests/fixtures/bad/nan_attn.h5", "--step", "4"]);
     assert_eq!(code, Some(0));
-    assert!(out.contains("     4 invalid: NaN in attn at layer 1, head 0"), "{out}");
+    assert!(
+        out.contains("     4 invalid: NaN in attn at layer 1, head 0"),
+        "{out}"
+    );
     assert_eq!(
         err,
         "attnscope: tests/fixtures/bad/nan_attn.h5: step 4 is invalid: NaN in attn at layer 1, \

@@ -100,9 +100,9 @@ fn info_on_a_directory_lists_every_episode_and_totals() {
     let s = String::from_utf8_lossy(&o.stdout);
     assert!(s.contains("#demo_10"), "{s}");
     assert!(s.contains("libero-demo"));
-    assert!(s.contains("total: 7 episodes in 5 files"), "{s}");
+    assert!(s.contains("total: 9 episodes in 7 files"), "{s}");
     let v = stdout_json(&run(&["info", &dir.to_string_lossy(), "--json"]));
-    assert_eq!(v.as_array().unwrap().len(), 7);
+    assert_eq!(v.as_array().unwrap().len(), 9);
     let demo = v
         .as_array()
         .unwrap()
@@ -112,7 +112,10 @@ fn info_on_a_directory_lists_every_episode_and_totals() {
     assert_eq!(demo["kind"], "libero-demo");
     assert_eq!(demo["layers"], Value::Null);
     assert_eq!(demo["success"], true);
-    assert_eq!(demo["task_name"], "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate");
+    assert_eq!(
+        demo["task_name"],
+        "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate"
+    );
 }
 
 #[test]
@@ -223,17 +226,28 @@ fn relevancy_full_and_single_step() {
     for i in 0..4 {
         let (a, b) = (r[i].as_f64().unwrap(), m[4][i].as_f64().unwrap());
         // The row path sums in another order than the full product: equal to rounding.
-        assert!((a - b).abs() <= 1e-12 * b.abs(), "row equals the matrix's readout row");
+        assert!(
+            (a - b).abs() <= 1e-12 * b.abs(),
+            "row equals the matrix's readout row"
+        );
     }
     assert_eq!(r[4].as_f64(), Some(0.0));
     // Encoder-decoder: R_de, queries x encoder tokens.
-    let v = stdout_json(&run(&["relevancy", &fixture("encdec.h5"), "--full", "--json"]));
+    let v = stdout_json(&run(&[
+        "relevancy",
+        &fixture("encdec.h5"),
+        "--full",
+        "--json",
+    ]));
     let m = v["steps"][0]["matrix"].as_array().unwrap();
     assert_eq!((m.len(), m[0].as_array().unwrap().len()), (3, 6));
     // The text table names the tokens.
     let o = run(&["relevancy", &fixture("baku_small.h5"), "--step", "0"]);
     let s = String::from_utf8_lossy(&o.stdout);
-    assert!(s.contains("eye_in_hand") && s.contains("method chefer"), "{s}");
+    assert!(
+        s.contains("eye_in_hand") && s.contains("method chefer"),
+        "{s}"
+    );
 }
 
 #[test]
@@ -242,7 +256,10 @@ fn wrong_command_lines_exit_2_listing_valid_values() {
     let o = run(&["relevancy", &f, "--target", "nope"]);
     assert_eq!(o.status.code(), Some(2));
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(e.contains("unknown target \"nope\"") && e.contains("action, action_features"), "{e}");
+    assert!(
+        e.contains("unknown target \"nope\"") && e.contains("action, action_features"),
+        "{e}"
+    );
     let o = run(&["relevancy", &f, "--method", "lrp"]);
     assert_eq!(o.status.code(), Some(2));
     let e = String::from_utf8_lossy(&o.stderr);
@@ -281,11 +298,17 @@ fn nan_attention_is_reported_per_step_with_layer_and_head() {
     let v = stdout_json(&o);
     let steps = v["steps"].as_array().unwrap();
     assert_eq!(steps.len(), 12);
-    let bad_steps: Vec<&Value> = steps.iter().filter(|s| s.get("invalid").is_some()).collect();
+    let bad_steps: Vec<&Value> = steps
+        .iter()
+        .filter(|s| s.get("invalid").is_some())
+        .collect();
     assert_eq!(bad_steps.len(), 1);
     assert_eq!(bad_steps[0]["step"], 4);
     let msg = bad_steps[0]["invalid"].as_str().unwrap();
-    assert!(msg.contains("NaN") && msg.contains("layer 1") && msg.contains("head 0"), "{msg}");
+    assert!(
+        msg.contains("NaN") && msg.contains("layer 1") && msg.contains("head 0"),
+        "{msg}"
+    );
     // Every other step is a finite row.
     for s in steps.iter().filter(|s| s.get("row").is_some()) {
         assert!(s["row"].as_array().unwrap().iter().all(|x| x.is_f64()));
@@ -332,7 +355,10 @@ fn summary_json_equals_shares_of_relevancy_rows() {
     for (k, target) in ["action", "action_features"].iter().enumerate() {
         let t = &ep["targets"][k];
         assert_eq!(t["target"], *target);
-        assert_eq!(t["groups"], serde_json::json!(["lang", "agentview", "eye_in_hand", "proprio"]));
+        assert_eq!(
+            t["groups"],
+            serde_json::json!(["lang", "agentview", "eye_in_hand", "proprio"])
+        );
         let rel = stdout_json(&run(&["relevancy", &f, "--target", target, "--json"]));
         let rows: Vec<Vec<f64>> = rel["steps"]
             .as_array()
@@ -353,8 +379,14 @@ fn summary_json_equals_shares_of_relevancy_rows() {
             let fin = per_step.last().unwrap()[g];
             let got_mean = t["mean_share"][g].as_f64().unwrap();
             let got_final = t["final_share"][g].as_f64().unwrap();
-            assert!((got_mean - mean).abs() < 1e-12, "{target} {g}: {got_mean} vs {mean}");
-            assert!((got_final - fin).abs() < 1e-12, "{target} {g}: {got_final} vs {fin}");
+            assert!(
+                (got_mean - mean).abs() < 1e-12,
+                "{target} {g}: {got_mean} vs {mean}"
+            );
+            assert!(
+                (got_final - fin).abs() < 1e-12,
+                "{target} {g}: {got_final} vs {fin}"
+            );
         }
     }
 }
@@ -369,11 +401,20 @@ fn summary_csv_schema_and_directories() {
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     assert_eq!(
         &header[..6],
-        ["path", "kind", "task_name", "steps", "success", "first_success_step"]
+        [
+            "path",
+            "kind",
+            "task_name",
+            "steps",
+            "success",
+            "first_success_step"
+        ]
     );
-    assert!(header.contains(&"action.mean.lang") && header.contains(&"action_features.final.proprio"));
+    assert!(
+        header.contains(&"action.mean.lang") && header.contains(&"action_features.final.proprio")
+    );
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
-    assert_eq!(rows.len(), 7);
+    assert_eq!(rows.len(), 9);
     for r in &rows {
         assert_eq!(r.len(), header.len(), "ragged row {r:?}");
     }
@@ -382,7 +423,10 @@ fn summary_csv_schema_and_directories() {
     assert_eq!(demo[1], "libero-demo");
     assert!(demo[6..].iter().all(|c| c.is_empty()));
     // A BAKU row's shares of a target sum to 1.
-    let baku = rows.iter().find(|r| r[0].ends_with("baku_small.h5")).unwrap();
+    let baku = rows
+        .iter()
+        .find(|r| r[0].ends_with("baku_small.h5"))
+        .unwrap();
     let idx: Vec<usize> = header
         .iter()
         .enumerate()
@@ -394,5 +438,8 @@ fn summary_csv_schema_and_directories() {
     assert!((total - 1.0).abs() < 1e-9, "{total}");
     let t = run(&["summary", &dir.to_string_lossy()]);
     let s = String::from_utf8_lossy(&t.stdout);
-    assert!(s.contains("total: 7 episodes, 4 succeeded") && s.contains("(no attention)"), "{s}");
+    assert!(
+        s.contains("total: 9 episodes, 5 succeeded") && s.contains("(no attention)"),
+        "{s}"
+    );
 }

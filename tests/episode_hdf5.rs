@@ -7,9 +7,15 @@ use attnscope::episode::{self, catalog, Kind, Layout, Modality, Origin, StepAttn
 use serde_json::Value;
 
 fn fixture(name: &str) -> String {
-    let p: PathBuf = [env!("CARGO_MANIFEST_DIR"), "tests", "fixtures", "episodes", name]
-        .iter()
-        .collect();
+    let p: PathBuf = [
+        env!("CARGO_MANIFEST_DIR"),
+        "tests",
+        "fixtures",
+        "episodes",
+        name,
+    ]
+    .iter()
+    .collect();
     p.to_string_lossy().into_owned()
 }
 
@@ -36,7 +42,10 @@ fn floats(v: &Value) -> Vec<f64> {
 fn close(a: &[f64], b: &[f64], tol: f64) {
     assert_eq!(a.len(), b.len(), "lengths differ");
     for (i, (x, y)) in a.iter().zip(b).enumerate() {
-        assert!((x - y).abs() <= tol * (1.0 + y.abs()), "element {i}: {x} vs {y}");
+        assert!(
+            (x - y).abs() <= tol * (1.0 + y.abs()),
+            "element {i}: {x} vs {y}"
+        );
     }
 }
 
@@ -78,13 +87,25 @@ fn baku_episode_metadata_and_step() {
         .as_deref()
         .unwrap()
         .contains("predicted action"));
-    assert_eq!(ep.t, floats(&ex["t"]).iter().map(|&x| x as i64).collect::<Vec<_>>());
+    assert_eq!(
+        ep.t,
+        floats(&ex["t"])
+            .iter()
+            .map(|&x| x as i64)
+            .collect::<Vec<_>>()
+    );
     assert_eq!(
         ep.first_success(),
         ex["first_success"].as_u64().map(|x| x as usize)
     );
-    assert_eq!(ep.task_name().as_deref(), Some("KITCHEN_SCENE3_turn_on_the_stove"));
-    assert_eq!(ep.language_instruction().as_deref(), Some("turn on the stove"));
+    assert_eq!(
+        ep.task_name().as_deref(),
+        Some("KITCHEN_SCENE3_turn_on_the_stove")
+    );
+    assert_eq!(
+        ep.language_instruction().as_deref(),
+        Some("turn on the stove")
+    );
     // An unknown meta attr is kept for display.
     assert_eq!(
         ep.meta_str("operator_note").as_deref(),
@@ -98,7 +119,11 @@ fn baku_episode_metadata_and_step() {
         panic!("self attention expected")
     };
     assert_eq!(a.shape(), &[2, 2, 5, 5]);
-    close(&a.iter().copied().collect::<Vec<_>>(), &floats(&ex["attn_probe"]), 0.0);
+    close(
+        &a.iter().copied().collect::<Vec<_>>(),
+        &floats(&ex["attn_probe"]),
+        0.0,
+    );
     let Some(StepAttn::SelfAttn(g)) = &st.grad else {
         panic!("gradient expected")
     };
@@ -122,11 +147,17 @@ fn series_have_names_and_values() {
     let sum: f64 = p.data.sum();
     assert!((sum - ex["proprio_sum"].as_f64().unwrap()).abs() < 1e-9);
     let a = ep.read_series("action").unwrap();
-    assert_eq!(a.info.columns, ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]);
+    assert_eq!(
+        a.info.columns,
+        ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
+    );
     let r = ep.read_series("reward").unwrap();
     assert_eq!(r.data.shape(), &[12, 1]);
     let err = ep.read_series("nope").unwrap_err().to_string();
-    assert!(err.contains("unknown series \"nope\"") && err.contains("proprio"), "{err}");
+    assert!(
+        err.contains("unknown series \"nope\"") && err.contains("proprio"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -142,7 +173,11 @@ fn frames_are_upright_colour_and_grey() {
     // Stored upside down; read upright: the upright image's top row is 255.
     let px: Vec<f64> = f.pixels.iter().map(|&x| x as f64).collect();
     close(&px, &floats(&ex["agentview_step"]), 0.0);
-    assert!(f.pixels.index_axis(ndarray::Axis(0), 0).iter().all(|&x| x == 255));
+    assert!(f
+        .pixels
+        .index_axis(ndarray::Axis(0), 0)
+        .iter()
+        .all(|&x| x == 255));
     let g = ep.read_frame("eye_in_hand", step).unwrap();
     assert_eq!(g.pixels.shape(), &[12, 12, 1]);
     let px: Vec<f64> = g.pixels.iter().map(|&x| x as f64).collect();
@@ -162,7 +197,11 @@ fn float16_lzf_fixed_strings_latest_libver() {
         panic!()
     };
     // float16 widened exactly: the sidecar holds the float16 values as float64.
-    close(&a.iter().copied().collect::<Vec<_>>(), &floats(&ex["attn_probe"]), 0.0);
+    close(
+        &a.iter().copied().collect::<Vec<_>>(),
+        &floats(&ex["attn_probe"]),
+        0.0,
+    );
     assert_eq!(ep.succeeded(), Some(false));
     assert_eq!(ep.first_success(), None);
 }
@@ -171,7 +210,10 @@ fn float16_lzf_fixed_strings_latest_libver() {
 fn padding_is_cut_and_precomputed_listed() {
     let ex = expect("baku_f64_padded.h5");
     let ep = episode::open_one(&fixture("baku_f64_padded.h5")).unwrap();
-    let nt: Vec<usize> = floats(&ex["n_tokens"]).iter().map(|&x| x as usize).collect();
+    let nt: Vec<usize> = floats(&ex["n_tokens"])
+        .iter()
+        .map(|&x| x as usize)
+        .collect();
     assert_eq!(ep.n_tokens.as_ref().unwrap(), &nt);
     for (s, &n) in nt.iter().enumerate() {
         let st = ep.read_step(s, Some("action")).unwrap();
@@ -251,7 +293,13 @@ fn libero_demos() {
         let f = ep.read_frame("agentview", 1).unwrap();
         let px: Vec<f64> = f.pixels.iter().map(|&x| x as f64).collect();
         close(&px, &floats(&d["agentview_step1"]), 0.0);
-        assert!(f.pixels.index_axis(ndarray::Axis(0), 0).iter().all(|&x| x == 255), "not upright");
+        assert!(
+            f.pixels
+                .index_axis(ndarray::Axis(0), 0)
+                .iter()
+                .all(|&x| x == 255),
+            "not upright"
+        );
         let p = ep.read_series("proprio").unwrap();
         assert_eq!(p.data.shape()[1], 9);
         assert_eq!(p.info.columns[0], "joint_0");
@@ -266,7 +314,10 @@ fn libero_demos() {
     let err = episode::open(&format!("{}#demo_7", fixture(name)))
         .unwrap_err()
         .to_string();
-    assert!(err.contains("unknown demo \"demo_7\"") && err.contains("demo_10"), "{err}");
+    assert!(
+        err.contains("unknown demo \"demo_7\"") && err.contains("demo_10"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -275,12 +326,12 @@ fn catalog_lists_every_episode() {
         .iter()
         .collect();
     let entries = catalog::scan(&dir).unwrap();
-    assert_eq!(entries.len(), 5, "five files");
+    assert_eq!(entries.len(), 7, "seven files");
     let eps: usize = entries
         .iter()
         .map(|e| e.result.as_ref().map(|v| v.len()).unwrap_or(0))
         .sum();
-    assert_eq!(eps, 4 + 3);
+    assert_eq!(eps, 6 + 3);
     assert!(entries.iter().all(|e| e.result.is_ok()));
 }
 
@@ -292,7 +343,10 @@ fn bad_files_are_refused_by_name() {
         ("empty.h5", "the file is empty"),
         ("not_an_episode.h5", "neither HDF5 nor a pickle"),
         ("truncated.h5", "the file is truncated"),
-        ("wrong_format.h5", "root attr 'format' is \"something.else\""),
+        (
+            "wrong_format.h5",
+            "root attr 'format' is \"something.else\"",
+        ),
         ("no_format.h5", "missing root attr 'format'"),
         ("newer_version.h5", "format_version 2 is newer"),
         ("missing_attn.h5", "missing dataset 'steps/attn/self'"),
@@ -309,7 +363,10 @@ fn bad_files_are_refused_by_name() {
     ];
     for (file, msg) in cases {
         let err = episode::open(&bad(file)).unwrap_err().to_string();
-        assert!(err.contains(file), "{file}: message does not name the file: {err}");
+        assert!(
+            err.contains(file),
+            "{file}: message does not name the file: {err}"
+        );
         assert!(err.contains(msg), "{file}: expected {msg:?} in {err:?}");
     }
 }
@@ -347,5 +404,8 @@ fn a_file_being_written_is_refused_clearly() {
     let _ = child.kill();
     let _ = child.wait();
     let msg = err.unwrap_err().to_string();
-    assert!(msg.contains("being_written.h5") && msg.contains("locked by another process"), "{msg}");
+    assert!(
+        msg.contains("being_written.h5") && msg.contains("locked by another process"),
+        "{msg}"
+    );
 }

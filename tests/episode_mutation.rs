@@ -7,9 +7,15 @@ use attnscope::episode::{self, Episode};
 use proptest::prelude::*;
 
 fn fixture(name: &str) -> PathBuf {
-    [env!("CARGO_MANIFEST_DIR"), "tests", "fixtures", "episodes", name]
-        .iter()
-        .collect()
+    [
+        env!("CARGO_MANIFEST_DIR"),
+        "tests",
+        "fixtures",
+        "episodes",
+        name,
+    ]
+    .iter()
+    .collect()
 }
 
 /// Reads every part of an episode, ignoring errors: only panics fail.
@@ -53,8 +59,9 @@ fn mutated(src: &[u8], edits: &[(usize, u8)], cut: Option<usize>) -> Vec<u8> {
     b
 }
 
-const FILES: [&str; 4] = [
+const FILES: [&str; 5] = [
     "baku_small.h5",
+    "baku_small.pkl",
     "baku_f16_lzf.h5",
     "encdec.h5",
     "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5",

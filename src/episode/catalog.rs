@@ -59,11 +59,16 @@ pub fn open_all(files: &[PathBuf]) -> Vec<Entry> {
             Some("pkl" | "pickle" | "p")
         )
     };
-    let (pickles, others): (Vec<usize>, Vec<usize>) = (0..files.len()).partition(|&i| is_pickle(&files[i]));
+    let (pickles, others): (Vec<usize>, Vec<usize>) =
+        (0..files.len()).partition(|&i| is_pickle(&files[i]));
     let threads = std::env::var("ATTNSCOPE_THREADS")
         .ok()
         .and_then(|v| v.parse::<usize>().ok())
-        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2))
+        .unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(2)
+        })
         .clamp(1, 8);
     let results: Mutex<Vec<Option<Entry>>> = Mutex::new((0..files.len()).map(|_| None).collect());
     let put = |i: usize| {

@@ -10,7 +10,10 @@ pub enum EpisodeError {
         source: std::io::Error,
     },
     /// Neither HDF5 nor a pickle, or a directory where a file was expected.
-    NotAnEpisode { path: PathBuf, reason: String },
+    NotAnEpisode {
+        path: PathBuf,
+        reason: String,
+    },
     /// HDF5 refused the file (truncated, corrupt).
     Hdf5 {
         path: PathBuf,
@@ -18,13 +21,26 @@ pub enum EpisodeError {
         message: String,
     },
     /// The pickle machine refused the stream.
-    Pickle { path: PathBuf, message: String },
+    Pickle {
+        path: PathBuf,
+        message: String,
+    },
     /// Root attr `format` is not `attnscope.episode`.
-    WrongFormat { path: PathBuf, found: String },
+    WrongFormat {
+        path: PathBuf,
+        found: String,
+    },
     /// A newer major `format_version` than this reader knows.
-    NewerVersion { path: PathBuf, found: i64, known: i64 },
+    NewerVersion {
+        path: PathBuf,
+        found: i64,
+        known: i64,
+    },
     /// A required dataset, group or attribute is absent.
-    Missing { path: PathBuf, what: String },
+    Missing {
+        path: PathBuf,
+        what: String,
+    },
     /// A dataset or attribute whose type, rank or values are not what FORMAT.md says.
     Invalid {
         path: PathBuf,
@@ -60,7 +76,10 @@ pub enum EpisodeError {
         step: usize,
         steps: usize,
     },
-    BadAddress { address: String, reason: String },
+    BadAddress {
+        address: String,
+        reason: String,
+    },
 }
 
 impl EpisodeError {
@@ -185,7 +204,10 @@ impl std::fmt::Display for EpisodeError {
                 steps,
             } => {
                 if *steps == 0 {
-                    write!(f, "{address}: step {step} out of range: the episode has no steps")
+                    write!(
+                        f,
+                        "{address}: step {step} out of range: the episode has no steps"
+                    )
                 } else {
                     write!(
                         f,

@@ -10,8 +10,8 @@ use ndarray::{Array2, Array3, Array4, ArrayD, Axis, Ix4};
 use super::hdf5file::check_size;
 use super::tree::{join, Attr, Dtype, Node, Sel, Tree};
 use super::{
-    Camera, DecoderTokens, Episode, EpisodeError, Frame, Kind, Layout, MetaValue, Modality,
-    Origin, Precomputed, Series, SeriesInfo, Source, StepAttn, StepTensors, Target, Tokens,
+    Camera, DecoderTokens, Episode, EpisodeError, Frame, Kind, Layout, MetaValue, Modality, Origin,
+    Precomputed, Series, SeriesInfo, Source, StepAttn, StepTensors, Target, Tokens,
 };
 
 /// The newest `format_version` this reader knows.
@@ -125,7 +125,14 @@ fn strings_of_len(
         Some((shape, _)) => {
             let v = tree.read_strings(path)?;
             if v.len() != n {
-                return Err(mismatch(tree, path, &shape, label_path, &[n], "one per token"));
+                return Err(mismatch(
+                    tree,
+                    path,
+                    &shape,
+                    label_path,
+                    &[n],
+                    "one per token",
+                ));
             }
             Ok(Some(v))
         }
@@ -138,11 +145,19 @@ fn read_tokens(tree: &dyn Tree) -> Result<Tokens, EpisodeError> {
         Node::Group => {}
         Node::Absent => return Err(EpisodeError::missing(file, "group '/tokens'")),
         Node::Dataset { .. } => {
-            return Err(EpisodeError::invalid(file, "'/tokens'", "a group", "a dataset"))
+            return Err(EpisodeError::invalid(
+                file,
+                "'/tokens'",
+                "a group",
+                "a dataset",
+            ))
         }
     }
     if shape_of(tree, "tokens/label")?.is_none() {
-        return Err(EpisodeError::missing(file, "dataset '/tokens/label' (string[N])"));
+        return Err(EpisodeError::missing(
+            file,
+            "dataset '/tokens/label' (string[N])",
+        ));
     }
     let label = tree.read_strings("tokens/label")?;
     let n = label.len();
@@ -545,9 +560,9 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
     let tr: &dyn Tree = tree.as_ref();
     let file = tr.file().to_path_buf();
     // Root attrs.
-    let format = tr
-        .attr("", "format")?
-        .ok_or_else(|| EpisodeError::missing(&file, "root attr 'format' (\"attnscope.episode\")"))?;
+    let format = tr.attr("", "format")?.ok_or_else(|| {
+        EpisodeError::missing(&file, "root attr 'format' (\"attnscope.episode\")")
+    })?;
     match format.as_str() {
         Some(FORMAT_NAME) => {}
         _ => {
@@ -561,7 +576,12 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         .attr("", "format_version")?
         .ok_or_else(|| EpisodeError::missing(&file, "root attr 'format_version' (int)"))?;
     let version = version.as_int().ok_or_else(|| {
-        EpisodeError::invalid(&file, "root attr 'format_version'", "an int", version.describe())
+        EpisodeError::invalid(
+            &file,
+            "root attr 'format_version'",
+            "an int",
+            version.describe(),
+        )
     })?;
     if version > FORMAT_VERSION {
         return Err(EpisodeError::NewerVersion {
@@ -603,7 +623,12 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         .iter()
         .map(|p| expected_shape(&layout, 1, p).iter().product::<usize>())
         .sum();
-    check_size(&file, "one step of attention and gradient", &[step_elems, 3], 8)?;
+    check_size(
+        &file,
+        "one step of attention and gradient",
+        &[step_elems, 3],
+        8,
+    )?;
     let targets = read_targets(tr, &layout, t)?;
 
     let n = tokens.len();
@@ -933,7 +958,12 @@ impl Source for FormatSource {
             None => None,
             Some(name) => {
                 if !self.targets.iter().any(|t| t == name) {
-                    return Err(not_found(&self.address, "target", name, self.targets.clone()));
+                    return Err(not_found(
+                        &self.address,
+                        "target",
+                        name,
+                        self.targets.clone(),
+                    ));
                 }
                 Some(self.read_attn(&join("steps/grad", name), step)?)
             }
@@ -951,14 +981,18 @@ impl Source for FormatSource {
     }
 
     fn read_frame(&self, camera: &str, step: usize) -> Result<Frame, EpisodeError> {
-        let cam = self.cameras.iter().find(|c| c.name == camera).ok_or_else(|| {
-            not_found(
-                &self.address,
-                "camera",
-                camera,
-                self.cameras.iter().map(|c| c.name.clone()).collect(),
-            )
-        })?;
+        let cam = self
+            .cameras
+            .iter()
+            .find(|c| c.name == camera)
+            .ok_or_else(|| {
+                not_found(
+                    &self.address,
+                    "camera",
+                    camera,
+                    self.cameras.iter().map(|c| c.name.clone()).collect(),
+                )
+            })?;
         read_frame_upright(
             self.tree.as_ref(),
             &join("frames", camera),

@@ -115,7 +115,12 @@ fn read_limit() -> u128 {
 }
 
 /// Checks that reading `shape` elements of `elem` bytes stays within [`max_read_bytes`].
-pub fn check_size(path: &Path, what: &str, shape: &[usize], elem: usize) -> Result<(), EpisodeError> {
+pub fn check_size(
+    path: &Path,
+    what: &str,
+    shape: &[usize],
+    elem: usize,
+) -> Result<(), EpisodeError> {
     let bytes = shape
         .iter()
         .fold(elem as u128, |acc, &d| acc.saturating_mul(d as u128));
@@ -157,7 +162,14 @@ fn fixed_strings(
         let rc = if is_attr {
             h5a::H5Aread(id, ft, buf.as_mut_ptr().cast())
         } else {
-            h5d::H5Dread(id, ft, H5S_ALL, H5S_ALL, H5P_DEFAULT, buf.as_mut_ptr().cast())
+            h5d::H5Dread(
+                id,
+                ft,
+                H5S_ALL,
+                H5S_ALL,
+                H5P_DEFAULT,
+                buf.as_mut_ptr().cast(),
+            )
         };
         h5t::H5Tclose(ft);
         rc
@@ -196,8 +208,8 @@ impl H5Tree {
         if let Some(f) = g.as_ref() {
             return Ok(f.clone());
         }
-        let f = hdf5::File::open(&self.path)
-            .map_err(|e| h5err(&self.path, "reopening the file", e))?;
+        let f =
+            hdf5::File::open(&self.path).map_err(|e| h5err(&self.path, "reopening the file", e))?;
         *g = Some(f.clone());
         Ok(f)
     }
@@ -218,7 +230,10 @@ impl H5Tree {
     fn dataset(&self, path: &str) -> Result<hdf5::Dataset, EpisodeError> {
         let file = self.handle()?;
         if !exists_in(&file, path) {
-            return Err(EpisodeError::missing(&self.path, format!("dataset '{path}'")));
+            return Err(EpisodeError::missing(
+                &self.path,
+                format!("dataset '{path}'"),
+            ));
         }
         file.dataset(path)
             .map_err(|e| h5err(&self.path, format!("dataset '{path}'"), e))
@@ -226,7 +241,11 @@ impl H5Tree {
 
     fn location(&self, path: &str) -> Result<hdf5::Location, EpisodeError> {
         if path.is_empty() {
-            return Ok((*self.handle()?.group("/").map_err(|e| h5err(&self.path, "the root group", e))?).clone());
+            return Ok((*self
+                .handle()?
+                .group("/")
+                .map_err(|e| h5err(&self.path, "the root group", e))?)
+            .clone());
         }
         match self.node(path)? {
             Node::Group => Ok((*self
@@ -357,7 +376,9 @@ impl Tree for H5Tree {
             return Ok(Node::Group);
         }
         let file = self.handle()?;
-        let kind = file.loc_type_by_name(path).map_err(|e| h5err(&self.path, format!("'{path}'"), e))?;
+        let kind = file
+            .loc_type_by_name(path)
+            .map_err(|e| h5err(&self.path, format!("'{path}'"), e))?;
         if kind == hdf5::LocationType::Dataset {
             let ds = file
                 .dataset(path)
@@ -437,7 +458,9 @@ impl Tree for H5Tree {
             TypeDescriptor::Boolean => Ok(self.read_numeric::<bool>(path, sel)?.mapv(f64::from)),
             TypeDescriptor::Float(FloatSize::U8) => self.read_numeric::<f64>(path, sel),
             TypeDescriptor::Float(_) => Ok(self.read_numeric::<f32>(path, sel)?.mapv(f64::from)),
-            TypeDescriptor::Integer(_) => Ok(self.read_numeric::<i64>(path, sel)?.mapv(|x| x as f64)),
+            TypeDescriptor::Integer(_) => {
+                Ok(self.read_numeric::<i64>(path, sel)?.mapv(|x| x as f64))
+            }
             TypeDescriptor::Unsigned(_) => {
                 Ok(self.read_numeric::<u64>(path, sel)?.mapv(|x| x as f64))
             }

@@ -15,8 +15,8 @@ use super::format::{meta_value, read_frame_upright, read_series_2d};
 use super::hdf5file::H5Tree;
 use super::tree::{join, Dtype, Node, Sel, Tree};
 use super::{
-    Camera, Episode, EpisodeError, Frame, Kind, MetaValue, Origin, Precomputed, Series,
-    SeriesInfo, Source, StepTensors,
+    Camera, Episode, EpisodeError, Frame, Kind, MetaValue, Origin, Precomputed, Series, SeriesInfo,
+    Source, StepTensors,
 };
 
 const CAMERAS: [(&str, &str); 2] = [
@@ -39,10 +39,7 @@ pub fn is_demo_tree(tree: &dyn Tree) -> Result<bool, EpisodeError> {
     if tree.node("data")? != Node::Group {
         return Ok(false);
     }
-    Ok(tree
-        .members("data")?
-        .iter()
-        .any(|m| m.starts_with("demo_")))
+    Ok(tree.members("data")?.iter().any(|m| m.starts_with("demo_")))
 }
 
 fn demo_number(name: &str) -> Option<u64> {
@@ -103,16 +100,12 @@ fn common_meta(tree: &dyn Tree) -> Result<Common, EpisodeError> {
     let attrs = tree.attrs("data")?;
     let get = |k: &str| attrs.iter().find(|(n, _)| n == k).map(|(_, v)| v.clone());
     let env = get("env_name").and_then(|a| a.as_str().map(str::to_string));
-    let task = tree
-        .file()
-        .file_name()
-        .and_then(|f| f.to_str())
-        .map(|f| {
-            f.trim_end_matches(".hdf5")
-                .trim_end_matches(".h5")
-                .trim_end_matches("_demo")
-                .to_string()
-        });
+    let task = tree.file().file_name().and_then(|f| f.to_str()).map(|f| {
+        f.trim_end_matches(".hdf5")
+            .trim_end_matches(".h5")
+            .trim_end_matches("_demo")
+            .to_string()
+    });
     if let Some(e) = &env {
         meta.push(("env_name".to_string(), MetaValue::Str(e.clone())));
     }
@@ -200,16 +193,15 @@ fn open_demo(
     let file = tr.file().to_path_buf();
     let g = join("data", demo);
     let address = format!("{}#{demo}", file.display());
-    let mismatch = |a: &str, a_shape: &[usize], b: &str, b_shape: &[usize]| {
-        EpisodeError::ShapeMismatch {
+    let mismatch =
+        |a: &str, a_shape: &[usize], b: &str, b_shape: &[usize]| EpisodeError::ShapeMismatch {
             path: file.clone(),
             a: a.to_string(),
             a_shape: a_shape.to_vec(),
             b: b.to_string(),
             b_shape: b_shape.to_vec(),
             reason: "every [T, ...] dataset of a demo has the same T".into(),
-        }
-    };
+        };
     let actions = join(&g, "actions");
     let (a_shape, _) = shape(tr, &actions)?
         .ok_or_else(|| EpisodeError::missing(&file, format!("dataset '{actions}'")))?;
@@ -343,14 +335,16 @@ impl Source for DemoSource {
     }
 
     fn read_frame(&self, camera: &str, step: usize) -> Result<Frame, EpisodeError> {
-        let cam = self.cameras.iter().find(|c| c.name == camera).ok_or_else(|| {
-            EpisodeError::NotFound {
+        let cam = self
+            .cameras
+            .iter()
+            .find(|c| c.name == camera)
+            .ok_or_else(|| EpisodeError::NotFound {
                 address: self.address.clone(),
                 what: "camera",
                 name: camera.to_string(),
                 valid: self.cameras.iter().map(|c| c.name.clone()).collect(),
-            }
-        })?;
+            })?;
         let rel = CAMERAS
             .iter()
             .find(|(n, _)| *n == camera)
@@ -388,7 +382,12 @@ impl Source for DemoSource {
         }
         let views: Vec<_> = blocks.iter().map(|b| b.view()).collect();
         let data = concatenate(Axis(1), &views).map_err(|e| {
-            EpisodeError::invalid(self.tree.file(), name, "columns of equal length", e.to_string())
+            EpisodeError::invalid(
+                self.tree.file(),
+                name,
+                "columns of equal length",
+                e.to_string(),
+            )
         })?;
         Ok(Series {
             info: info.clone(),

@@ -140,7 +140,11 @@ pub struct DecoderTokens {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Layout {
     /// `steps/attn/self` [T, L, H, N, N].
-    SelfAttn { layers: usize, heads: usize, n: usize },
+    SelfAttn {
+        layers: usize,
+        heads: usize,
+        n: usize,
+    },
     /// `steps/attn/encoder` [T, Le, H, N, N], `decoder` [T, Ld, H, Q, Q], `cross` [T, Ld, H, Q, N].
     EncDec {
         enc_layers: usize,
@@ -316,7 +320,9 @@ impl Episode {
     }
     /// The first step after which the goal was achieved.
     pub fn first_success(&self) -> Option<usize> {
-        self.success.as_ref().and_then(|s| s.iter().position(|&b| b))
+        self.success
+            .as_ref()
+            .and_then(|s| s.iter().position(|&b| b))
     }
     pub fn target(&self, name: &str) -> Option<&Target> {
         self.targets.iter().find(|t| t.name == name)
@@ -327,7 +333,11 @@ impl Episode {
     pub fn camera(&self, name: &str) -> Option<&Camera> {
         self.cameras.iter().find(|c| c.name == name)
     }
-    pub fn read_step(&self, step: usize, target: Option<&str>) -> Result<StepTensors, EpisodeError> {
+    pub fn read_step(
+        &self,
+        step: usize,
+        target: Option<&str>,
+    ) -> Result<StepTensors, EpisodeError> {
         if step >= self.steps {
             return Err(EpisodeError::StepOutOfRange {
                 address: self.address.clone(),
