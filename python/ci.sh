@@ -28,7 +28,7 @@ if [ "$need_apt" = 1 ]; then
   apt-get install -y -q --no-install-recommends python3-torch python3-h5py python3-venv python3-pytest
 fi
 
-stamp="$VENV/.attnscope-recorder-$(sha1sum "$HERE/pyproject.toml" | cut -c1-12)"
+stamp="$VENV/.attnscope-recorder-$(cat "$HERE/pyproject.toml" "$HERE/ci.sh" | sha1sum | cut -c1-12)"
 if [ ! -x "$VENV/bin/python" ] || [ ! -f "$stamp" ]; then
   echo "ci.sh: making $VENV and installing attnscope-recorder into it ..." >&2
   "$PY" -m venv --system-site-packages "$VENV"

@@ -104,7 +104,8 @@ def check_episode(path):
         assert f["steps/action"].shape[1] == len(_strs(f["steps/action"].attrs["names"]))
         assert f["steps/action_chunk"].ndim == 3 and f["steps/action_chunk"].shape[2] == f["steps/action"].shape[1]
         assert f["steps/success"].dtype in (np.uint8, np.bool_)
-        assert list(f["steps/t"][()]) == list(range(T))
+        t = f["steps/t"][()]
+        assert t.dtype.kind in "iu" and np.all(np.diff(t) > 0), "steps/t: increasing integers"
         # /frames: a dataset per camera the tokens name
         for cam in {c for c in cams if c}:
             fr = f[f"frames/{cam}"]
@@ -135,6 +136,7 @@ def test_hdf5_follows_format(tmp_path):
         np.testing.assert_array_equal(f["steps/attn/self"][-1], rec.last["attn"]["self"])
         np.testing.assert_array_equal(f["steps/grad/action/self"][-1], rec.last["grad"]["action"]["self"])
         assert list(f["steps/success"][()]) == [0, 0, 0, 1]
+        assert list(f["steps/t"][()]) == [0, 1, 2, 3]
         # Rows of post-softmax attention sum to one; causal: nothing above the diagonal.
         a = f["steps/attn/self"][()]
         np.testing.assert_allclose(a.sum(-1), 1.0, atol=1e-5)
@@ -185,3 +187,26 @@ def test_writer_refuses_ragged_steps(tmp_path):
     assert not (tmp_path / "x.h5").exists() and not (tmp_path / "x.h5.part").exists()
     with pytest.raises(FormatError, match="readout"):
         EpisodeWriter(tmp_path / "y.h5", tokens=dict(label=["a"], readout=3))
+
+
+def test_committed_samples_follow_format():
+    import glob
+    import os
+
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    paths = sorted(glob.glob(os.path.join(repo, "samples", "*.h5")))
+    if not paths:
+        pytest.skip("no samples/*.h5 in the checkout")
+    tasks = set()
+    total = 0
+    for p in paths:
+        T, L, H, N = check_episode(p)
+        assert (L, H, N) == (8, 4, 5) and T >= 100, (p, T, L, H, N)
+        with h5py.File(p, "r") as f:
+            assert f["meta"].attrs["suite"] == "libero_90"
+            assert f["meta"].attrs["task_name"].startswith("KITCHEN_SCENE")
+            assert f["meta"].attrs["checkpoint"]
+            tasks.add(f["meta"].attrs["task_name"])
+        total += os.path.getsize(p)
+    assert len(paths) >= 3 and len(tasks) >= 2
+    assert total < 40e6, f"samples/ holds {total / 1e6:.1f} MB"
