@@ -315,6 +315,13 @@ class Recorder:
             self._flush()
             self._caps = {}
             self._depth += 1
+            # torch >= 2.2: keep TransformerEncoderLayer & co. off their native fast path, which
+            # skips the self_attn module (the gradient check keeps them off it otherwise).
+            mha_backend = getattr(getattr(torch, "backends", None), "mha", None)
+            fast = None
+            if mha_backend is not None and hasattr(mha_backend, "set_fastpath_enabled"):
+                fast = mha_backend.get_fastpath_enabled()
+                mha_backend.set_fastpath_enabled(False)
             try:
                 with torch.enable_grad():
                     out = inner(*args, **kwargs)
@@ -322,6 +329,8 @@ class Recorder:
             finally:
                 self._depth -= 1
                 self._caps = {}
+                if fast is not None:
+                    mha_backend.set_fastpath_enabled(fast)
             return out if grad_was else _detach(out)
 
         e.forward = forward

@@ -196,3 +196,50 @@ def test_layer_not_run_is_reported():
     with Recorder(policy, ["blocks.0.attn", "unused"], TARGETS):
         with pytest.raises(RecorderError, match="unused"):
             policy(torch.randn(1, 5, 6))
+
+
+class EncoderPolicy(nn.Module):
+    """torch's own nn.TransformerEncoder, whose layers call self_attn with need_weights=False."""
+
+    def __init__(self, d=32, h=4, layers=2, n=5):
+        super().__init__()
+        self.inp = nn.Linear(6, d)
+        layer = nn.TransformerEncoderLayer(d, h, dim_feedforward=64, dropout=0.1, batch_first=True)
+        self.enc = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
+        self.head = nn.Linear(d, 7)
+
+    def forward(self, x):
+        f = self.enc(self.inp(x))[:, -1]
+        return {"action": self.head(f), "features": f}
+
+
+def test_transformer_encoder_layers():
+    torch.manual_seed(7)
+    policy = EncoderPolicy().eval()
+    x = torch.randn(1, 5, 6)
+    with torch.no_grad():
+        plain = policy(x)["action"]        # may take torch's fused encoder kernel
+    # The reference: the same stack with every self_attn's softmax exposed by mha_forward, its
+    # gradient taken by hand.
+    from attnscope_recorder.mha import mha_forward
+    import types
+    ref = copy.deepcopy(policy)
+    kept = []
+    for layer in ref.enc.layers:
+        def fwd(mod, *a, **kw):
+            return mha_forward(mod, lambda p: kept.append(p), *a, **kw)
+        layer.self_attn.forward = types.MethodType(fwd, layer.self_attn)
+    with torch.enable_grad():
+        out_ref = ref(x)
+        g_ref = torch.autograd.grad(target_action(out_ref), kept)
+    rec = Recorder(policy, "enc.layers.*.self_attn", TARGETS)
+    with rec, torch.no_grad():
+        out = policy(x)
+    _close(out["action"], plain, 1e-6, 1e-5, "action")
+    a = rec.last["attn"]["self"]
+    assert a.shape == (2, 4, 5, 5)
+    np.testing.assert_allclose(a.sum(-1), 1.0, atol=1e-6)
+    for l in range(2):
+        _close(a[l], kept[l][0], 1e-7, 1e-6, f"attn {l}")
+        _close(rec.last["grad"]["action"]["self"][l], g_ref[l][0], 1e-7, 1e-5, f"grad {l}")
+    assert np.abs(rec.last["grad"]["action"]["self"]).max() > 0
