@@ -61,17 +61,26 @@ def _names(xs):
 
 
 @pytest.fixture(scope="module")
-def episode(tmp_path_factory):
-    p = tmp_path_factory.mktemp("cli") / "ep.h5"
-    record(p, steps=5)
-    return str(p)
+def recorded(tmp_path_factory):
+    """The same episode (same seed) as HDF5 and as a pickle."""
+    d = tmp_path_factory.mktemp("cli")
+    record(d / "ep.h5", steps=5)
+    record(d / "ep.pkl", steps=5)
+    return str(d / "ep.h5"), str(d / "ep.pkl")
 
 
-def check_info(binary, path):
+@pytest.fixture(params=["hdf5", "pickle"])
+def episode(request, recorded):
+    """(the file the CLI opens, its HDF5 twin that h5py reads)."""
+    h5, pkl = recorded
+    return (h5, h5) if request.param == "hdf5" else (pkl, h5)
+
+
+def check_info(binary, path, ref=None):
     info = run_json([binary, "info", path, "--json"])
     assert isinstance(info, list) and len(info) == 1, info
     e = info[0]
-    with h5py.File(path, "r") as f:
+    with h5py.File(ref or path, "r") as f:
         T, L, H, N, _ = f["steps/attn/self"].shape
         labels = [x.decode() if isinstance(x, bytes) else x for x in f["tokens/label"][()]]
         targets = [x.decode() if isinstance(x, bytes) else x for x in f["steps/grad"].attrs["targets"]]
@@ -94,14 +103,14 @@ def check_info(binary, path):
     return e
 
 
-def check_relevancy(binary, path, target=None):
+def check_relevancy(binary, path, target=None, ref=None):
     args = [binary, "relevancy", path, "--json"]
     if target is not None:
         args += ["--target", target]
     out = run_json(args)
     assert out["method"] == "chefer", out["method"]
     assert out["heads"] == "mean", out["heads"]
-    with h5py.File(path, "r") as f:
+    with h5py.File(ref or path, "r") as f:
         labels = [x.decode() if isinstance(x, bytes) else x for x in f["tokens/label"][()]]
         readout = int(f["tokens"].attrs["readout"])
         tgt = out["target"]
@@ -121,18 +130,20 @@ def check_relevancy(binary, path, target=None):
 
 
 def test_info(episode):
-    check_info(find_bin(), episode)
+    path, ref = episode
+    check_info(find_bin(), path, ref)
 
 
 def test_relevancy_equals_python_chefer(episode):
+    path, ref = episode
     b = find_bin()
-    out = check_relevancy(b, episode)
+    out = check_relevancy(b, path, ref=ref)
     assert out["tokens"] == LABELS
     # The other target too, where the CLI takes --target.
     help_text = subprocess.run([b, "relevancy", "--help"], capture_output=True, text=True).stdout
     if "--target" in help_text:
         other = "action_features" if out["target"] == "action" else "action"
-        check_relevancy(b, episode, other)
+        check_relevancy(b, path, other, ref=ref)
 
 
 def test_samples_open():
