@@ -31,6 +31,10 @@ pub struct H5Tree {
     /// Open while reads happen; closed after parsing (a catalog of thousands of files keeps
     /// none open) and reopened on the next read.
     file: std::sync::Mutex<Option<hdf5::File>>,
+    /// Datasets and nodes looked up while the file is open: each is opened once (H5Dopen is
+    /// most of the cost of reading an episode's metadata), dropped with the file.
+    datasets: std::sync::Mutex<std::collections::HashMap<String, hdf5::Dataset>>,
+    nodes: std::sync::Mutex<std::collections::HashMap<String, Node>>,
     pub file_size: u64,
 }
 
@@ -198,6 +202,8 @@ impl H5Tree {
         Ok(H5Tree {
             path: path.to_path_buf(),
             file: std::sync::Mutex::new(Some(file)),
+            datasets: Default::default(),
+            nodes: Default::default(),
             file_size: meta.len(),
         })
     }
@@ -216,6 +222,11 @@ impl H5Tree {
 
     /// Closes the file until the next read.
     pub fn close(&self) {
+        self.datasets
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clear();
+        self.nodes.lock().unwrap_or_else(|e| e.into_inner()).clear();
         let mut g = self.file.lock().unwrap_or_else(|e| e.into_inner());
         *g = None;
     }
@@ -239,6 +250,39 @@ impl H5Tree {
             .map_err(|e| h5err(&self.path, format!("dataset '{path}'"), e))
     }
 
+    fn node_uncached(&self, path: &str) -> Result<Node, EpisodeError> {
+        if !self.exists(path) {
+            return Ok(Node::Absent);
+        }
+        if path.is_empty() {
+            return Ok(Node::Group);
+        }
+        let file = self.handle()?;
+        let kind = file
+            .loc_type_by_name(path)
+            .map_err(|e| h5err(&self.path, format!("'{path}'"), e))?;
+        if kind == hdf5::LocationType::Dataset {
+            let ds = self.dataset(path)?;
+            let dtype = ds
+                .dtype()
+                .and_then(|t| t.to_descriptor())
+                .map(|d| dtype_of(&d))
+                .unwrap_or_else(|e| Dtype::Other(format!("unreadable type: {e}")));
+            return Ok(Node::Dataset {
+                shape: ds.shape(),
+                dtype,
+            });
+        }
+        if kind == hdf5::LocationType::Group {
+            return Ok(Node::Group);
+        }
+        Err(EpisodeError::Hdf5 {
+            path: self.path.clone(),
+            what: format!("'{path}'"),
+            message: "neither a group nor a dataset (a broken link?)".into(),
+        })
+    }
+
     fn location(&self, path: &str) -> Result<hdf5::Location, EpisodeError> {
         if path.is_empty() {
             return Ok((*self
@@ -247,14 +291,19 @@ impl H5Tree {
                 .map_err(|e| h5err(&self.path, "the root group", e))?)
             .clone());
         }
-        match self.node(path)? {
-            Node::Group => Ok((*self
-                .handle()?
+        let file = self.handle()?;
+        if !exists_in(&file, path) {
+            return Err(EpisodeError::missing(&self.path, format!("'{path}'")));
+        }
+        let kind = file
+            .loc_type_by_name(path)
+            .map_err(|e| h5err(&self.path, format!("'{path}'"), e))?;
+        match kind {
+            hdf5::LocationType::Dataset => Ok((**self.dataset(path)?).clone()),
+            _ => Ok((*file
                 .group(path)
                 .map_err(|e| h5err(&self.path, format!("group '{path}'"), e))?)
             .clone()),
-            Node::Dataset { .. } => Ok((**self.dataset(path)?).clone()),
-            Node::Absent => Err(EpisodeError::missing(&self.path, format!("'{path}'"))),
         }
     }
 
@@ -277,11 +326,15 @@ impl H5Tree {
         }
     }
 
-    fn read_numeric<T>(&self, path: &str, sel: Sel) -> Result<ArrayD<T>, EpisodeError>
+    fn read_numeric<T>(
+        &self,
+        ds: &hdf5::Dataset,
+        path: &str,
+        sel: Sel,
+    ) -> Result<ArrayD<T>, EpisodeError>
     where
         T: hdf5::H5Type,
     {
-        let ds = self.dataset(path)?;
         let shape = ds.shape();
         let out: Vec<usize> = match sel {
             Sel::All => shape.clone(),
@@ -369,38 +422,15 @@ impl Tree for H5Tree {
     }
 
     fn node(&self, path: &str) -> Result<Node, EpisodeError> {
-        if !self.exists(path) {
-            return Ok(Node::Absent);
+        if let Some(n) = self.nodes.lock().unwrap_or_else(|e| e.into_inner()).get(path) {
+            return Ok(n.clone());
         }
-        if path.is_empty() {
-            return Ok(Node::Group);
-        }
-        let file = self.handle()?;
-        let kind = file
-            .loc_type_by_name(path)
-            .map_err(|e| h5err(&self.path, format!("'{path}'"), e))?;
-        if kind == hdf5::LocationType::Dataset {
-            let ds = file
-                .dataset(path)
-                .map_err(|e| h5err(&self.path, format!("dataset '{path}'"), e))?;
-            let dtype = ds
-                .dtype()
-                .and_then(|t| t.to_descriptor())
-                .map(|d| dtype_of(&d))
-                .unwrap_or_else(|e| Dtype::Other(format!("unreadable type: {e}")));
-            return Ok(Node::Dataset {
-                shape: ds.shape(),
-                dtype,
-            });
-        }
-        if kind == hdf5::LocationType::Group {
-            return Ok(Node::Group);
-        }
-        Err(EpisodeError::Hdf5 {
-            path: self.path.clone(),
-            what: format!("'{path}'"),
-            message: "neither a group nor a dataset (a broken link?)".into(),
-        })
+        let n = self.node_uncached(path)?;
+        self.nodes
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(path.to_string(), n.clone());
+        Ok(n)
     }
 
     fn members(&self, group: &str) -> Result<Vec<String>, EpisodeError> {
@@ -455,14 +485,14 @@ impl Tree for H5Tree {
             .and_then(|t| t.to_descriptor())
             .map_err(|e| h5err(&self.path, format!("type of dataset '{path}'"), e))?;
         match desc {
-            TypeDescriptor::Boolean => Ok(self.read_numeric::<bool>(path, sel)?.mapv(f64::from)),
-            TypeDescriptor::Float(FloatSize::U8) => self.read_numeric::<f64>(path, sel),
-            TypeDescriptor::Float(_) => Ok(self.read_numeric::<f32>(path, sel)?.mapv(f64::from)),
+            TypeDescriptor::Boolean => Ok(self.read_numeric::<bool>(&ds, path, sel)?.mapv(f64::from)),
+            TypeDescriptor::Float(FloatSize::U8) => self.read_numeric::<f64>(&ds, path, sel),
+            TypeDescriptor::Float(_) => Ok(self.read_numeric::<f32>(&ds, path, sel)?.mapv(f64::from)),
             TypeDescriptor::Integer(_) => {
-                Ok(self.read_numeric::<i64>(path, sel)?.mapv(|x| x as f64))
+                Ok(self.read_numeric::<i64>(&ds, path, sel)?.mapv(|x| x as f64))
             }
             TypeDescriptor::Unsigned(_) => {
-                Ok(self.read_numeric::<u64>(path, sel)?.mapv(|x| x as f64))
+                Ok(self.read_numeric::<u64>(&ds, path, sel)?.mapv(|x| x as f64))
             }
             other => Err(EpisodeError::invalid(
                 &self.path,
@@ -480,7 +510,7 @@ impl Tree for H5Tree {
             .and_then(|t| t.to_descriptor())
             .map_err(|e| h5err(&self.path, format!("type of dataset '{path}'"), e))?;
         match desc {
-            TypeDescriptor::Unsigned(IntSize::U1) => self.read_numeric::<u8>(path, sel),
+            TypeDescriptor::Unsigned(IntSize::U1) => self.read_numeric::<u8>(&ds, path, sel),
             other => Err(EpisodeError::invalid(
                 &self.path,
                 format!("dataset '{path}'"),
