@@ -2,6 +2,9 @@
 //!
 //! Data flows one way: file -> [`episode`] (lazy source) -> [`relevancy`] core -> [`analysis`]
 //! (timelines, cached) -> view -> terminal | PNG/text.
+// Errors carry the file, the dataset and both shapes: large, and only on the cold path.
+#![allow(clippy::result_large_err)]
+
 pub mod analysis;
 pub mod episode;
 pub mod relevancy;
