@@ -833,3 +833,62 @@ fn deep_trees_display_shortened() {
     let clone = v.clone();
     assert_eq!(clone, v);
 }
+
+/// `cargo test --test pickle -- --ignored --nocapture bench` (best with
+/// `CARGO_PROFILE_DEV_OPT_LEVEL=3`): the 3 MB episode loaded here and by Python's
+/// `pickle.loads` (with the NumPy of `.venv`, or `$PYTHON`), best of 20 each, and the ratio.
+#[test]
+#[ignore]
+fn bench_big_load_against_python() {
+    for (file, python) in [
+        ("np1_big_p4.pkl", ".venv-np1/bin/python"),
+        ("np2_big_p5.pkl", ".venv/bin/python"),
+    ] {
+        let path = dir().join(file);
+        let bytes = read(file);
+        let mut best = f64::INFINITY;
+        for _ in 0..20 {
+            let t = std::time::Instant::now();
+            let v = pickle::load(&bytes).unwrap();
+            best = best.min(t.elapsed().as_secs_f64());
+            drop(v);
+        }
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let python = std::env::var("PYTHON").unwrap_or_else(|_| {
+            let p = root.join(python);
+            // Worktrees share the main checkout's venvs.
+            if p.exists() {
+                p
+            } else {
+                root.join("..").join("main").join(python)
+            }
+            .display()
+            .to_string()
+        });
+        let script = "import pickle, sys, time\n\
+                      data = open(sys.argv[1], 'rb').read()\n\
+                      best = min((lambda t: (pickle.loads(data), time.perf_counter() - t)[1])(time.perf_counter()) for _ in range(20))\n\
+                      print(best)";
+        let out = std::process::Command::new(&python)
+            .args(["-c", script, path.to_str().unwrap()])
+            .output();
+        let py = out
+            .ok()
+            .filter(|o| o.status.success())
+            .and_then(|o| String::from_utf8(o.stdout).ok())
+            .and_then(|s| s.trim().parse::<f64>().ok());
+        match py {
+            Some(py) => eprintln!(
+                "{file} ({} bytes): attnscope {:.2} ms, Python pickle.loads {:.2} ms: {:.2}x Python's time",
+                bytes.len(),
+                best * 1e3,
+                py * 1e3,
+                best / py
+            ),
+            None => eprintln!(
+                "{file}: attnscope {:.2} ms (no Python with NumPy at {python})",
+                best * 1e3
+            ),
+        }
+    }
+}

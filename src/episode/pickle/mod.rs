@@ -51,8 +51,9 @@ impl Limits {
     pub const DEFAULT_MAX_MEMO: usize = 1 << 22;
 
     /// The default limits for an input of `len` bytes: 32 bytes per input byte plus 16 MiB.
-    /// A decoded array takes about as many bytes as its raw data (a real episode pickle
-    /// needs about twice its size); only a pickle of many tiny objects comes near the bound.
+    /// A decoded array takes as many bytes as its raw data (the peak heap of loading a 3 MB
+    /// episode pickle is 1.0 times its size: tests/pickle_alloc.rs); only a pickle of many
+    /// tiny objects comes near the bound.
     pub fn for_input(len: usize) -> Limits {
         Limits {
             max_bytes: len.saturating_mul(32).saturating_add(16 << 20),
