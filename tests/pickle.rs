@@ -892,3 +892,38 @@ fn bench_big_load_against_python() {
         }
     }
 }
+
+#[test]
+fn values_can_cross_threads() {
+    fn send_sync<T: Send + Sync>() {}
+    send_sync::<Value>();
+    send_sync::<PickleError>();
+}
+
+#[test]
+fn every_protocol_and_both_numpy_majors_give_the_same_tree() {
+    // Debug strings, so that NaN compares equal to NaN.
+    for fixture in [
+        "episode",
+        "dtypes",
+        "layouts",
+        "scalars",
+        "strings",
+        "containers",
+    ] {
+        let mut trees = Vec::new();
+        for major in [1, 2] {
+            for p in 0..=5 {
+                let file = format!("np{major}_{fixture}_p{p}.pkl");
+                trees.push((
+                    file.clone(),
+                    format!("{:?}", pickle::load(&read(&file)).unwrap()),
+                ));
+            }
+        }
+        let (first, want) = &trees[0];
+        for (file, got) in &trees[1..] {
+            assert!(got == want, "{file} differs from {first}");
+        }
+    }
+}
