@@ -452,8 +452,7 @@ pub fn sniff(path: &Path) -> Result<FileKind, EpisodeError> {
     if head.starts_with(b"\x89HDF\r\n\x1a\n") {
         return Ok(FileKind::Hdf5);
     }
-    // Protocol 2+ starts with PROTO; protocols 0-1 start with an opcode such as '(' or '}'.
-    if head.first() == Some(&0x80) || matches!(head.first(), Some(b'(' | b'}' | b']' | b'c')) {
+    if pickle::looks_like_pickle(head) {
         return Ok(FileKind::Pickle);
     }
     if n == 0 {
