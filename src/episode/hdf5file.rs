@@ -36,6 +36,9 @@ pub struct H5Tree {
     datasets: std::sync::Mutex<std::collections::HashMap<String, hdf5::Dataset>>,
     nodes: std::sync::Mutex<std::collections::HashMap<String, Node>>,
     pub file_size: u64,
+    /// When the file was last modified as it was opened: a reopen of a changed file is refused
+    /// (its metadata no longer describes it) and the user told to reload.
+    modified: Option<std::time::SystemTime>,
 }
 
 fn h5err(path: &Path, what: impl Into<String>, e: hdf5::Error) -> EpisodeError {
@@ -205,6 +208,7 @@ impl H5Tree {
             datasets: Default::default(),
             nodes: Default::default(),
             file_size: meta.len(),
+            modified: meta.modified().ok(),
         })
     }
 
@@ -213,6 +217,17 @@ impl H5Tree {
         let mut g = self.file.lock().unwrap_or_else(|e| e.into_inner());
         if let Some(f) = g.as_ref() {
             return Ok(f.clone());
+        }
+        let changed = |message: String| EpisodeError::Hdf5 {
+            path: self.path.clone(),
+            what: "reopening the file".into(),
+            message,
+        };
+        let now = std::fs::metadata(&self.path).map_err(|e| changed(e.to_string()))?;
+        if now.len() != self.file_size || now.modified().ok() != self.modified {
+            return Err(changed(
+                "the file changed since it was opened: reload it (r in the inspector)".into(),
+            ));
         }
         let f =
             hdf5::File::open(&self.path).map_err(|e| h5err(&self.path, "reopening the file", e))?;
