@@ -21,6 +21,8 @@ pub enum AnalysisError {
     NoAttention { address: String },
     /// The core refused the step (NaN in attention, wrong shapes, ...).
     Step { step: usize, error: RelevancyError },
+    /// Finite inputs whose relevancy overflowed (gradients past f64's range).
+    Overflow { step: usize },
 }
 
 impl std::fmt::Display for AnalysisError {
@@ -31,6 +33,10 @@ impl std::fmt::Display for AnalysisError {
                 write!(f, "{address}: the episode has no attention to explain")
             }
             AnalysisError::Step { step, error } => write!(f, "step {step} is invalid: {error}"),
+            AnalysisError::Overflow { step } => write!(
+                f,
+                "step {step} is invalid: its relevancy overflowed (gradients too large for f64)"
+            ),
         }
     }
 }
@@ -156,7 +162,9 @@ pub fn readout_row(
             relevancy::encdec_row(&a, g.as_ref(), params, readout).map_err(err)?
         }
     };
-    row.mapv_inplace(|x| if x.is_finite() { x } else { 0.0 });
+    if !row.iter().all(|x| x.is_finite()) {
+        return Err(AnalysisError::Overflow { step: st.step });
+    }
     Ok(row)
 }
 
@@ -231,6 +239,10 @@ pub fn timeline(
             Err(AnalysisError::Step { step, error }) => {
                 rows.row_mut(t).fill(f64::NAN);
                 invalid.push((step, error.to_string()));
+            }
+            Err(e @ AnalysisError::Overflow { step }) => {
+                rows.row_mut(t).fill(f64::NAN);
+                invalid.push((step, e.to_string()));
             }
             Err(e) => return Err(e),
         }

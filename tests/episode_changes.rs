@@ -7,9 +7,15 @@ use std::path::{Path, PathBuf};
 use attnscope::episode::{self, Episode};
 
 fn fixture(name: &str) -> PathBuf {
-    [env!("CARGO_MANIFEST_DIR"), "tests", "fixtures", "episodes", name]
-        .iter()
-        .collect()
+    [
+        env!("CARGO_MANIFEST_DIR"),
+        "tests",
+        "fixtures",
+        "episodes",
+        name,
+    ]
+    .iter()
+    .collect()
 }
 
 fn open(p: &Path) -> Episode {
@@ -34,7 +40,10 @@ fn removed_before_the_first_read() {
     let ep = open(&p);
     std::fs::remove_file(&p).unwrap();
     let err = ep.read_step(0, Some("action")).unwrap_err().to_string();
-    assert!(err.contains("ep.h5") && err.contains("reopening the file"), "{err}");
+    assert!(
+        err.contains("ep.h5") && err.contains("reopening the file"),
+        "{err}"
+    );
     assert!(episode::open(&p.to_string_lossy()).is_err());
 }
 
@@ -63,7 +72,10 @@ fn replaced_by_a_longer_episode_reload_sees_the_new_steps() {
     std::fs::rename(&part, &p).unwrap();
     // The old episode's metadata no longer describes the file: it says so.
     let err = read_all(&ep).unwrap_err();
-    assert!(err.contains("ep.h5") && err.contains("changed since it was opened"), "{err}");
+    assert!(
+        err.contains("ep.h5") && err.contains("changed since it was opened"),
+        "{err}"
+    );
     let again = open(&p);
     assert_eq!(again.steps, 12);
     read_all(&again).unwrap();
@@ -85,7 +97,10 @@ fn truncated_in_place_after_opening() {
             .set_len(keep as u64)
             .unwrap();
         let e = read_all(&ep).unwrap_err();
-        assert!(e.contains("ep.h5") && e.contains("changed since it was opened"), "{e}");
+        assert!(
+            e.contains("ep.h5") && e.contains("changed since it was opened"),
+            "{e}"
+        );
         let err = episode::open(&p.to_string_lossy()).unwrap_err().to_string();
         assert!(err.contains("truncated"), "{err}");
     }

@@ -26,7 +26,11 @@ fn tree() -> impl Strategy<Value = SV> {
             proptest::collection::vec(inner.clone(), 0..6).prop_map(SV::List),
             proptest::collection::vec(inner.clone(), 0..6).prop_map(SV::Tuple),
             proptest::collection::btree_map("[a-z]{1,6}", inner, 0..6).prop_map(|m| {
-                SV::Dict(m.into_iter().map(|(k, v)| (HV::String(k), v)).collect::<BTreeMap<_, _>>())
+                SV::Dict(
+                    m.into_iter()
+                        .map(|(k, v)| (HV::String(k), v))
+                        .collect::<BTreeMap<_, _>>(),
+                )
             }),
         ]
     })

@@ -437,7 +437,12 @@ impl Tree for H5Tree {
     }
 
     fn node(&self, path: &str) -> Result<Node, EpisodeError> {
-        if let Some(n) = self.nodes.lock().unwrap_or_else(|e| e.into_inner()).get(path) {
+        if let Some(n) = self
+            .nodes
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(path)
+        {
             return Ok(n.clone());
         }
         let n = self.node_uncached(path)?;
@@ -500,9 +505,13 @@ impl Tree for H5Tree {
             .and_then(|t| t.to_descriptor())
             .map_err(|e| h5err(&self.path, format!("type of dataset '{path}'"), e))?;
         match desc {
-            TypeDescriptor::Boolean => Ok(self.read_numeric::<bool>(&ds, path, sel)?.mapv(f64::from)),
+            TypeDescriptor::Boolean => {
+                Ok(self.read_numeric::<bool>(&ds, path, sel)?.mapv(f64::from))
+            }
             TypeDescriptor::Float(FloatSize::U8) => self.read_numeric::<f64>(&ds, path, sel),
-            TypeDescriptor::Float(_) => Ok(self.read_numeric::<f32>(&ds, path, sel)?.mapv(f64::from)),
+            TypeDescriptor::Float(_) => {
+                Ok(self.read_numeric::<f32>(&ds, path, sel)?.mapv(f64::from))
+            }
             TypeDescriptor::Integer(_) => {
                 Ok(self.read_numeric::<i64>(&ds, path, sel)?.mapv(|x| x as f64))
             }
