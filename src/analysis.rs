@@ -139,7 +139,7 @@ pub fn readout_row(
     };
     let attn = step_views(&st.attn);
     let grad = st.grad.as_ref().map(|g| step_views(g));
-    let mut row = match (attn, grad) {
+    let row = match (attn, grad) {
         (StepView::SelfAttn(a), g) => {
             let g = match g {
                 Some(StepView::SelfAttn(g)) => Some(g),
