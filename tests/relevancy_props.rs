@@ -1,0 +1,330 @@
+//! Properties of the relevancy core on random inputs (proptest).
+//!
+//! - the row path equals that row of the full matrix, for every method, head weighting,
+//!   fusion, start layer and layer (single-stream and encoder-decoder);
+//! - causal (lower-triangular) attention and gradients give lower-triangular R;
+//! - with one head, mean, gradnorm and max are the same;
+//! - rollout and grad-rollout rows sum to 1;
+//! - all-negative gradients give R = I (chefer), and R_de = 0 for encoder-decoder models;
+//! - no NaN or Inf ever comes out for finite inputs, zero rows and negative values included.
+
+use attnscope::relevancy::{self, bimodal, EncDec, Fusion, Heads, Method, Params};
+use ndarray::{Array2, Array3, Array4};
+use proptest::prelude::*;
+
+/// One single-stream step: attention `[L, H, N, N]`, gradient of the same shape.
+#[derive(Debug, Clone)]
+struct Step {
+    a: Array4<f64>,
+    g: Array4<f64>,
+}
+
+/// Random values with exact zeros (about one in four) and some whole zero rows.
+fn values(len: usize, lo: f64, hi: f64) -> impl Strategy<Value = Vec<f64>> {
+    prop::collection::vec((lo..hi, 0u8..8), len).prop_map(|v| {
+        v.into_iter()
+            .map(|(x, k)| if k < 2 { 0.0 } else { x })
+            .collect()
+    })
+}
+
+fn zero_rows(a: &mut Array4<f64>, rows: &[bool]) {
+    let (l, h, n, _) = a.dim();
+    let mut k = 0;
+    for li in 0..l {
+        for hi in 0..h {
+            for r in 0..n {
+                if rows.get(k).copied().unwrap_or(false) {
+                    a.slice_mut(ndarray::s![li, hi, r, ..]).fill(0.0);
+                }
+                k += 1;
+            }
+        }
+    }
+}
+
+/// Attention in [0, 1) (optionally row-normalised like a softmax), gradients in [-2, 2).
+fn step(max_l: usize, max_h: usize, max_n: usize) -> impl Strategy<Value = Step> {
+    (0..=max_l, 1..=max_h, 1..=max_n)
+        .prop_flat_map(|(l, h, n)| {
+            let len = l * h * n * n;
+            (
+                Just((l, h, n)),
+                values(len, 0.0, 1.0),
+                values(len, -2.0, 2.0),
+                prop::collection::vec(prop::bool::weighted(0.15), l * h * n),
+                any::<bool>(),
+            )
+        })
+        .prop_map(|((l, h, n), a, g, rows, softmax)| {
+            let mut a = Array4::from_shape_vec((l, h, n, n), a).unwrap();
+            let g = Array4::from_shape_vec((l, h, n, n), g).unwrap();
+            zero_rows(&mut a, &rows);
+            if softmax {
+                for mut row in a.rows_mut() {
+                    let s: f64 = row.sum();
+                    if s > 0.0 {
+                        row /= s;
+                    }
+                }
+            }
+            Step { a, g }
+        })
+}
+
+fn all_params(layers: usize) -> Vec<Params> {
+    let mut v = vec![];
+    let l = layers as i64;
+    let starts: Vec<i64> = (0..l.max(1)).chain(-l..0).collect();
+    let one: Vec<i64> = (0..l).chain(-l..0).collect();
+    for method in Method::ALL {
+        for heads in Heads::ALL {
+            for fusion in Fusion::ALL {
+                let (ss, ls): (&[i64], &[i64]) = match method {
+                    Method::Raw | Method::GradCam => (&[0], &one),
+                    _ => (&starts, &[-1]),
+                };
+                for &start_layer in ss {
+                    for &layer in ls {
+                        v.push(Params {
+                            method,
+                            heads,
+                            fusion,
+                            start_layer,
+                            layer,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    v
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-10 * a.abs().max(b.abs()) + 1e-12
+}
+
+fn full(s: &Step, p: &Params) -> Array2<f64> {
+    relevancy::self_attn_full(s.a.view(), Some(s.g.view()), p)
+        .unwrap_or_else(|e| panic!("{p:?}: {e}"))
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(96))]
+
+    #[test]
+    fn row_path_equals_full_row(s in step(3, 3, 6)) {
+        let n = s.a.dim().2;
+        for p in all_params(s.a.dim().0) {
+            let m = full(&s, &p);
+            for i in 0..n {
+                let r = relevancy::self_attn_row(s.a.view(), Some(s.g.view()), &p, i).unwrap();
+                for j in 0..n {
+                    prop_assert!(close(r[j], m[[i, j]]), "{:?} row {} col {}: {} vs {}", p, i, j, r[j], m[[i, j]]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn causal_attention_gives_lower_triangular_r(mut s in step(3, 3, 6)) {
+        let n = s.a.dim().2;
+        for ((_, _, i, j), x) in s.a.indexed_iter_mut() { if j > i { *x = 0.0; } }
+        for ((_, _, i, j), x) in s.g.indexed_iter_mut() { if j > i { *x = 0.0; } }
+        for p in all_params(s.a.dim().0) {
+            let m = full(&s, &p);
+            for i in 0..n {
+                for j in i + 1..n {
+                    prop_assert_eq!(m[[i, j]], 0.0, "{:?} at ({}, {})", p, i, j);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn one_head_makes_the_weightings_equal(s in step(3, 1, 6)) {
+        let base = Params::default();
+        let mean = full(&s, &base);
+        for heads in [Heads::GradNorm, Heads::Max] {
+            let other = full(&s, &Params { heads, ..base });
+            for (a, b) in mean.iter().zip(other.iter()) {
+                prop_assert!(close(*a, *b), "{:?}: {} vs {}", heads, a, b);
+            }
+        }
+    }
+
+    #[test]
+    fn rollout_rows_sum_to_one(s in step(3, 3, 6)) {
+        for p in all_params(s.a.dim().0) {
+            if !matches!(p.method, Method::Rollout | Method::GradRollout) { continue; }
+            let m = full(&s, &p);
+            for row in m.rows() {
+                prop_assert!((row.sum() - 1.0).abs() < 1e-12, "{:?}: {}", p, row.sum());
+            }
+        }
+    }
+
+    #[test]
+    fn negative_gradients_give_identity(mut s in step(3, 3, 6)) {
+        s.g.mapv_inplace(|x| -x.abs() - 1e-3);
+        let n = s.a.dim().2;
+        for heads in Heads::ALL {
+            for k in [0, -1] {
+                if k == -1 && s.a.dim().0 == 0 { continue; }
+                let m = full(&s, &Params { heads, start_layer: k, ..Params::default() });
+                prop_assert_eq!(&m, &Array2::eye(n));
+            }
+        }
+    }
+
+    #[test]
+    fn finite_inputs_never_give_nan(
+        (l, h, n) in (0..=3usize, 1..=3usize, 1..=5usize),
+        seed in any::<u64>(),
+    ) {
+        // Arbitrary signs, zero rows: every method returns a finite result.
+        let mut x = seed | 1;
+        let mut next = || {
+            x ^= x << 13; x ^= x >> 7; x ^= x << 17;
+            let u = (x >> 11) as f64 / (1u64 << 53) as f64;
+            if u < 0.25 { 0.0 } else { 6.0 * u - 3.0 }
+        };
+        let mut a = Array4::from_shape_simple_fn((l, h, n, n), &mut next);
+        let g = Array4::from_shape_simple_fn((l, h, n, n), &mut next);
+        if n > 1 && l > 0 { a.slice_mut(ndarray::s![.., .., 0, ..]).fill(0.0); }
+        let s = Step { a, g };
+        for p in all_params(l) {
+            let m = full(&s, &p);
+            prop_assert!(m.iter().all(|v| v.is_finite()), "{:?}", p);
+            for i in 0..n {
+                let r = relevancy::self_attn_row(s.a.view(), Some(s.g.view()), &p, i).unwrap();
+                prop_assert!(r.iter().all(|v| v.is_finite()), "{:?}", p);
+            }
+        }
+    }
+}
+
+/// One encoder-decoder step.
+#[derive(Debug, Clone)]
+struct EdStep {
+    a: [Array4<f64>; 3],
+    g: [Array4<f64>; 3],
+}
+
+impl EdStep {
+    fn views(t: &[Array4<f64>; 3]) -> EncDec<'_> {
+        EncDec {
+            encoder: t[0].view(),
+            decoder: t[1].view(),
+            cross: t[2].view(),
+        }
+    }
+}
+
+fn ed_step() -> impl Strategy<Value = EdStep> {
+    (0..=2usize, 0..=3usize, 1..=3usize, 1..=5usize, 1..=4usize)
+        .prop_flat_map(|(le, ld, h, n, q)| {
+            let sizes = [le * h * n * n, ld * h * q * q, ld * h * q * n];
+            (
+                Just((le, ld, h, n, q)),
+                sizes.map(|k| values(k, 0.0, 1.0)),
+                sizes.map(|k| values(k, -2.0, 2.0)),
+            )
+        })
+        .prop_map(|((le, ld, h, n, q), a, g)| {
+            let shapes = [(le, h, n, n), (ld, h, q, q), (ld, h, q, n)];
+            let mk = |v: [Vec<f64>; 3]| {
+                let [x, y, z] = v;
+                [
+                    Array4::from_shape_vec(shapes[0], x).unwrap(),
+                    Array4::from_shape_vec(shapes[1], y).unwrap(),
+                    Array4::from_shape_vec(shapes[2], z).unwrap(),
+                ]
+            };
+            EdStep { a: mk(a), g: mk(g) }
+        })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(96))]
+
+    #[test]
+    fn encdec_row_path_equals_full_row(s in ed_step()) {
+        let (attn, grad) = (EdStep::views(&s.a), EdStep::views(&s.g));
+        let ld = s.a[1].dim().0;
+        let q = s.a[1].dim().2;
+        for p in all_params(ld) {
+            let needs_layer = !matches!(p.method, Method::Chefer);
+            let m = relevancy::encdec_full(&attn, Some(&grad), &p);
+            if ld == 0 && needs_layer {
+                prop_assert!(m.is_err());
+                continue;
+            }
+            let m = m.unwrap_or_else(|e| panic!("{p:?}: {e}"));
+            prop_assert!(m.iter().all(|v| v.is_finite()));
+            for i in 0..q {
+                let r = relevancy::encdec_row(&attn, Some(&grad), &p, i).unwrap();
+                for j in 0..m.ncols() {
+                    prop_assert!(close(r[j], m[[i, j]]), "{:?} row {} col {}: {} vs {}", p, i, j, r[j], m[[i, j]]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn encdec_negative_gradients_give_zero(mut s in ed_step()) {
+        for g in s.g.iter_mut() { g.mapv_inplace(|x| -x.abs() - 1e-3); }
+        let (attn, grad) = (EdStep::views(&s.a), EdStep::views(&s.g));
+        for heads in Heads::ALL {
+            let m = relevancy::encdec_full(&attn, Some(&grad), &Params { heads, ..Params::default() }).unwrap();
+            prop_assert!(m.iter().all(|&v| v == 0.0));
+        }
+    }
+
+    #[test]
+    fn bimodal_is_finite_and_needs_co_attention_to_mix(
+        (t, i, h) in (1..=4usize, 1..=4usize, 1..=2usize),
+        seed in any::<u64>(),
+        kinds in prop::collection::vec(0u8..4, 0..6),
+    ) {
+        let mut x = seed | 1;
+        let mut next = || {
+            x ^= x << 13; x ^= x >> 7; x ^= x << 17;
+            let u = (x >> 11) as f64 / (1u64 << 53) as f64;
+            if u < 0.25 { 0.0 } else { 4.0 * u - 2.0 }
+        };
+        let mut mods: Vec<(u8, Array3<f64>, Array3<f64>, Array3<f64>, Array3<f64>)> = vec![];
+        for &k in &kinds {
+            let (q1, k1, q2, k2) = match k { 0 => (t, t, 1, 1), 1 => (i, i, 1, 1), _ => (t, i, i, t) };
+            let a1 = Array3::from_shape_simple_fn((h, q1, k1), &mut next).mapv(f64::abs);
+            let g1 = Array3::from_shape_simple_fn((h, q1, k1), &mut next);
+            let a2 = Array3::from_shape_simple_fn((h, q2, k2), &mut next).mapv(f64::abs);
+            let g2 = Array3::from_shape_simple_fn((h, q2, k2), &mut next);
+            mods.push((k, a1, g1, a2, g2));
+        }
+        let blocks: Vec<bimodal::Block> = mods.iter().map(|(k, a1, g1, a2, g2)| {
+            let m1 = bimodal::Attention { attn: a1.view(), grad: g1.view() };
+            let m2 = bimodal::Attention { attn: a2.view(), grad: g2.view() };
+            match k {
+                0 => bimodal::Block::SelfT(m1),
+                1 => bimodal::Block::SelfI(m1),
+                2 => bimodal::Block::Co { ti: Some(m1), it: Some(m2) },
+                _ => bimodal::Block::Co { ti: Some(m1), it: None },
+            }
+        }).collect();
+        for heads in Heads::ALL {
+            let r = bimodal::relevancy(t, i, &blocks, heads).unwrap();
+            for m in [&r.tt, &r.ti, &r.it, &r.ii] {
+                prop_assert!(m.iter().all(|v| v.is_finite()));
+            }
+            if kinds.iter().all(|&k| k < 2) {
+                prop_assert!(r.ti.iter().all(|&v| v == 0.0));
+                prop_assert!(r.it.iter().all(|&v| v == 0.0));
+            }
+            // R ≥ I on the diagonal streams: relevancy only accumulates.
+            for k in 0..t { prop_assert!(r.tt[[k, k]] >= 1.0); }
+            for k in 0..i { prop_assert!(r.ii[[k, k]] >= 1.0); }
+        }
+    }
+}
