@@ -328,3 +328,57 @@ proptest! {
         }
     }
 }
+
+/// The first non-finite value in (tensor, layer, head) order, attention before gradient.
+fn first_bad(s: &Step, with_grad: bool) -> Option<(&'static str, usize, usize)> {
+    let scan = |t: &Array4<f64>, name: &'static str| {
+        t.indexed_iter()
+            .find(|(_, v)| !v.is_finite())
+            .map(|((l, h, _, _), _)| (name, l, h))
+    };
+    scan(&s.a, "attn").or_else(|| if with_grad { scan(&s.g, "grad") } else { None })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(96))]
+
+    /// A NaN or Inf anywhere (rows and layers a method does not use included) is refused, and
+    /// the error names the first one, for the full and the row path of every method.
+    #[test]
+    fn any_non_finite_value_is_refused(
+        mut s in step(3, 3, 5).prop_filter("layers", |s| s.a.dim().0 > 0),
+        spots in prop::collection::vec((any::<bool>(), any::<prop::sample::Index>(), 0u8..3), 1..3),
+    ) {
+        for (in_grad, idx, kind) in spots {
+            let v = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY][kind as usize];
+            let t = if in_grad { &mut s.g } else { &mut s.a };
+            let k = idx.index(t.len());
+            *t.iter_mut().nth(k).unwrap() = v;
+        }
+        let n = s.a.dim().2;
+        for p in all_params(s.a.dim().0) {
+            let want = first_bad(&s, p.method.needs_grad());
+            let full = relevancy::self_attn_full(s.a.view(), Some(s.g.view()), &p);
+            let rows: Vec<_> = (0..n)
+                .map(|i| relevancy::self_attn_row(s.a.view(), Some(s.g.view()), &p, i))
+                .collect();
+            match want {
+                None => {
+                    prop_assert!(full.is_ok(), "{:?}: {:?}", p, full);
+                    for r in &rows { prop_assert!(r.is_ok()); }
+                }
+                Some((tensor, layer, head)) => {
+                    let errs = std::iter::once(full.err()).chain(rows.into_iter().map(|r| r.err()));
+                    for e in errs {
+                        match e {
+                            Some(relevancy::RelevancyError::NonFinite { tensor: t, layer: l, head: h, .. }) => {
+                                prop_assert_eq!((t.as_str(), l, h), (tensor, layer, head), "{:?}", p);
+                            }
+                            other => prop_assert!(false, "{:?}: {:?}", p, other),
+                        }
+                    }
+                }
+            }
+        }
+    }
+}

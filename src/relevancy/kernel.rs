@@ -81,11 +81,7 @@ impl<'a> Stack<'a> {
             return Ok(());
         }
         for (i, map) in self.data.chunks(m).enumerate() {
-            // A branch-free fold per chunk (vectorises); locate the value only on failure.
-            let ok = map
-                .chunks(64)
-                .all(|c| c.iter().fold(true, |acc, x| acc & x.is_finite()));
-            if !ok {
+            if !all_finite(map) {
                 let value = map.iter().copied().find(|x| !x.is_finite()).unwrap_or(0.0);
                 return Err(RelevancyError::NonFinite {
                     tensor: tensor.to_string(),
@@ -97,6 +93,42 @@ impl<'a> Stack<'a> {
         }
         Ok(())
     }
+}
+
+/// Whether every value is finite: `x − x` is 0 for finite `x` and NaN otherwise, summed in
+/// eight independent lanes (vectorises; no branch per value).
+pub(crate) fn all_finite(x: &[f64]) -> bool {
+    let mut acc = [0.0f64; 8];
+    let mut chunks = x.chunks_exact(8);
+    for c in &mut chunks {
+        for k in 0..8 {
+            acc[k] += c[k] - c[k];
+        }
+    }
+    let mut s: f64 = acc.iter().sum();
+    for &v in chunks.remainder() {
+        s += v - v;
+    }
+    s == 0.0
+}
+
+/// Whether row `j` of layer `l` is finite in every head of `attn` (and `grad`).
+#[inline]
+pub(crate) fn rows_finite(attn: &Stack, grad: Option<&Stack>, l: usize, j: usize) -> bool {
+    (0..attn.heads)
+        .all(|h| all_finite(attn.row(l, h, j)) && grad.is_none_or(|g| all_finite(g.row(l, h, j))))
+}
+
+/// Whether the layers `range` are finite in `attn` (and `grad`).
+pub(crate) fn layers_finite(
+    attn: &Stack,
+    grad: Option<&Stack>,
+    range: std::ops::Range<usize>,
+) -> bool {
+    range.into_iter().all(|l| {
+        (0..attn.heads)
+            .all(|h| all_finite(attn.head(l, h)) && grad.is_none_or(|g| all_finite(g.head(l, h))))
+    })
 }
 
 pub(crate) fn shape_err(what: &str, detail: String) -> RelevancyError {
@@ -178,8 +210,18 @@ pub(crate) enum Fuse<'w> {
     GradCam(&'w [f64]),
 }
 
+/// `max(0, x)` as one `maxsd` (inputs are checked finite before any fusion).
+#[inline(always)]
+fn pos(x: f64) -> f64 {
+    if x > 0.0 {
+        x
+    } else {
+        0.0
+    }
+}
+
 /// Row `j` of layer `l`, heads fused by `f`, written to `out` (length `Nk`).
-/// `grad` must be given when `f.needs_grad()`; the callers guarantee it.
+/// `grad` must be given for the gradient fusions; the callers guarantee it.
 #[inline]
 pub(crate) fn fuse_row(
     f: Fuse,
@@ -193,18 +235,27 @@ pub(crate) fn fuse_row(
     let inv_h = 1.0 / hn as f64;
     let g = |h: usize| grad.expect("fusion needs the gradient").row(l, h, j);
     match f {
-        Fuse::CheferMean | Fuse::CheferWeighted(_) => {
+        Fuse::CheferMean => {
+            for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, 0, j)).zip(g(0)) {
+                *o = pos(a * d);
+            }
+            for h in 1..hn {
+                for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, h, j)).zip(g(h)) {
+                    *o += pos(a * d);
+                }
+            }
+            if hn > 1 {
+                out.iter_mut().for_each(|o| *o *= inv_h);
+            }
+        }
+        Fuse::CheferWeighted(w) => {
             out.fill(0.0);
-            for h in 0..hn {
-                let w = match f {
-                    Fuse::CheferWeighted(w) => w[h],
-                    _ => inv_h,
-                };
-                if w == 0.0 {
+            for (h, &wh) in w.iter().enumerate().take(hn) {
+                if wh == 0.0 {
                     continue;
                 }
                 for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, h, j)).zip(g(h)) {
-                    *o += w * (a * d).max(0.0);
+                    *o += wh * pos(a * d);
                 }
             }
         }
@@ -212,7 +263,8 @@ pub(crate) fn fuse_row(
             out.fill(0.0);
             for h in 0..hn {
                 for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, h, j)).zip(g(h)) {
-                    *o = o.max(a * d);
+                    let x = a * d;
+                    *o = if x > *o { x } else { *o };
                 }
             }
         }
@@ -225,12 +277,19 @@ pub(crate) fn fuse_row(
             }
             out.iter_mut().for_each(|o| *o *= inv_h);
         }
-        Fuse::Max | Fuse::Min => {
+        Fuse::Max => {
             out.copy_from_slice(attn.row(l, 0, j));
-            let is_max = matches!(f, Fuse::Max);
             for h in 1..hn {
                 for (o, &a) in out.iter_mut().zip(attn.row(l, h, j)) {
-                    *o = if is_max { o.max(a) } else { o.min(a) };
+                    *o = if a > *o { a } else { *o };
+                }
+            }
+        }
+        Fuse::Min => {
+            out.copy_from_slice(attn.row(l, 0, j));
+            for h in 1..hn {
+                for (o, &a) in out.iter_mut().zip(attn.row(l, h, j)) {
+                    *o = if a < *o { a } else { *o };
                 }
             }
         }
@@ -241,17 +300,16 @@ pub(crate) fn fuse_row(
                     *o += a * d;
                 }
             }
-            out.iter_mut().for_each(|o| *o = (*o * inv_h).max(0.0));
+            out.iter_mut().for_each(|o| *o = pos(*o * inv_h));
         }
         Fuse::GradCam(w) => {
             out.fill(0.0);
-            for h in 0..hn {
-                let wh = w[h];
+            for (h, &wh) in w.iter().enumerate().take(hn) {
                 for (o, &a) in out.iter_mut().zip(attn.row(l, h, j)) {
                     *o += wh * a;
                 }
             }
-            out.iter_mut().for_each(|o| *o = (*o * inv_h).max(0.0));
+            out.iter_mut().for_each(|o| *o = pos(*o * inv_h));
         }
     }
 }

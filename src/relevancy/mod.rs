@@ -19,10 +19,14 @@
 //!    the attention's shape, at least one head where there is a layer, `row`/`query` < N (Q).
 //! 2. A gradient method without a gradient: [`RelevancyError::NoGradient`]. Methods that do not
 //!    use the gradient ignore it entirely (its shape and values).
-//! 3. NaN or Inf: [`RelevancyError::NonFinite`], the first in (tensor, layer, head) order;
-//!    tensors `attn`/`grad`, or `attn/encoder`, `grad/cross`, ... for encoder-decoder models.
-//! 4. Layer indices ([`RelevancyError::Layer`]): `0..L` or `-L..=-1`; `start_layer = 0` is
+//! 3. Layer indices ([`RelevancyError::Layer`]): `0..L` or `-L..=-1`; `start_layer = 0` is
 //!    valid for any `L`.
+//! 4. NaN or Inf anywhere in the attention or the gradient the method uses (unused layers and
+//!    rows included): [`RelevancyError::NonFinite`], the first in (tensor, layer, head) order;
+//!    tensors `attn`/`grad`, or `attn/encoder`, `grad/cross`, ... for encoder-decoder models.
+//!    No result is ever computed from such inputs. (The single-stream chefer paths test each
+//!    row just before they fuse it, while it is in cache, instead of in a separate pass over
+//!    the step: one pass over memory instead of two. On a failure the error is the same.)
 //!
 //! Edge cases: `L = 0` (or a start layer past every layer) gives the identity for chefer and
 //! rollout, and `R_de = 0` for encoder-decoder chefer; raw, gradcam and the encoder-decoder
@@ -242,11 +246,34 @@ fn single<'a>(
     } else {
         None
     };
-    a.check_finite("attn")?;
-    if let Some(g) = &g {
+    Ok(Single { attn: a, grad: g })
+}
+
+/// The first NaN or Inf of a single-stream step, attention before gradient.
+fn check_single(s: &Single) -> Result<(), RelevancyError> {
+    s.attn.check_finite("attn")?;
+    if let Some(g) = &s.grad {
         g.check_finite("grad")?;
     }
-    Ok(Single { attn: a, grad: g })
+    Ok(())
+}
+
+/// A result of a rule that checks its inputs as it reads them (`None`: a value was not
+/// finite): the same error a check before computing gives.
+fn checked(s: &Single, r: Option<Vec<f64>>) -> Result<Vec<f64>, RelevancyError> {
+    match r {
+        Some(v) => Ok(v),
+        None => {
+            check_single(s)?;
+            // The two checks test the same values with the same predicate.
+            Err(RelevancyError::NonFinite {
+                tensor: "attn or grad".into(),
+                layer: 0,
+                head: 0,
+                value: f64::NAN,
+            })
+        }
+    }
 }
 
 /// What one single-stream computation needs, resolved: the method and its layer.
@@ -279,8 +306,15 @@ pub fn self_attn_full(
     let n = s.attn.nq;
     let a = &s.attn;
     let g = s.grad.as_ref();
-    let m = match plan(&s, p)? {
-        Plan::Chefer(k) => self_attn::chefer_full(a, need_grad(p.method, g)?, p.heads, k),
+    let plan = plan(&s, p)?;
+    if !matches!(plan, Plan::Chefer(_)) {
+        check_single(&s)?;
+    }
+    let m = match plan {
+        Plan::Chefer(k) => checked(
+            &s,
+            self_attn::chefer_full(a, need_grad(p.method, g)?, p.heads, k),
+        )?,
         Plan::Rollout(k) => baselines::rollout_full(a, None, baselines::rollout_fuse(p.fusion), k),
         Plan::GradRollout(k) => baselines::rollout_full(a, g, kernel::Fuse::GradMean, k),
         Plan::Raw(l) => baselines::raw_full(a, l),
@@ -303,8 +337,15 @@ pub fn self_attn_row(
     }
     let a = &s.attn;
     let g = s.grad.as_ref();
-    let r = match plan(&s, p)? {
-        Plan::Chefer(k) => self_attn::chefer_row(a, need_grad(p.method, g)?, p.heads, k, row),
+    let plan = plan(&s, p)?;
+    if !matches!(plan, Plan::Chefer(_)) {
+        check_single(&s)?;
+    }
+    let r = match plan {
+        Plan::Chefer(k) => checked(
+            &s,
+            self_attn::chefer_row(a, need_grad(p.method, g)?, p.heads, k, row),
+        )?,
         Plan::Rollout(k) => {
             baselines::rollout_row(a, None, baselines::rollout_fuse(p.fusion), k, row)
         }
@@ -374,15 +415,20 @@ fn encdec_checked<'a>(
     } else {
         None
     };
-    e.check_finite("attn/encoder")?;
-    d.check_finite("attn/decoder")?;
-    c.check_finite("attn/cross")?;
-    if let Some(g) = &g {
+    Ok((a, g))
+}
+
+/// The first NaN or Inf of an encoder-decoder step, every attention before every gradient.
+fn check_ed(a: &EdStacks, g: Option<&EdStacks>) -> Result<(), RelevancyError> {
+    a.enc.check_finite("attn/encoder")?;
+    a.dec.check_finite("attn/decoder")?;
+    a.cross.check_finite("attn/cross")?;
+    if let Some(g) = g {
         g.enc.check_finite("grad/encoder")?;
         g.dec.check_finite("grad/decoder")?;
         g.cross.check_finite("grad/cross")?;
     }
-    Ok((a, g))
+    Ok(())
 }
 
 /// What one encoder-decoder computation needs, resolved.
@@ -446,7 +492,9 @@ pub fn encdec_full(
 ) -> Result<Array2<f64>, RelevancyError> {
     let (a, g) = encdec_checked(attn, grad, p)?;
     let (q, n) = (a.cross.nq, a.cross.nk);
-    let m = match ed_plan(&a, g.as_ref(), p)? {
+    let plan = ed_plan(&a, g.as_ref(), p)?;
+    check_ed(&a, g.as_ref())?;
+    let m = match plan {
         EdPlan::Chefer(ed) => ed.full(),
         EdPlan::Rollout(r) => r.full(),
         EdPlan::Raw(l) => baselines::raw_full(&a.cross, l),
@@ -472,7 +520,9 @@ pub fn encdec_row(
             format!("query {query} of {q} decoder queries"),
         ));
     }
-    let r = match ed_plan(&a, g.as_ref(), p)? {
+    let plan = ed_plan(&a, g.as_ref(), p)?;
+    check_ed(&a, g.as_ref())?;
+    let r = match plan {
         EdPlan::Chefer(ed) => ed.row(query),
         EdPlan::Rollout(r) => r.row(query),
         EdPlan::Raw(l) => baselines::raw_row(&a.cross, l, query),

@@ -11,7 +11,10 @@
 //! the left, last layer first, `r ← r + r·Ā`. Only the rows `j` of `Ā` with `r_j ≠ 0` are ever
 //! fused, so the last layer costs `O(H·N)` and every other `O(H·N²)`.
 
-use super::kernel::{axpy, fuse_map, fuse_row, gemm, gradnorm_weights, identity, Fuse, Stack};
+use super::kernel::{
+    axpy, fuse_map, fuse_row, gemm, gradnorm_weights, identity, layers_finite, rows_finite, Fuse,
+    Stack,
+};
 use super::Heads;
 
 /// The fusion of one layer for a head weighting; `w` holds the gradnorm weights of that layer
@@ -35,7 +38,14 @@ pub(crate) fn chefer_map(heads: Heads, attn: &Stack, grad: &Stack, l: usize, out
 }
 
 /// `R = (I + Ā_{L-1}) ⋯ (I + Ā_K)`, N x N row-major.
-pub(crate) fn chefer_full(attn: &Stack, grad: &Stack, heads: Heads, k0: usize) -> Vec<f64> {
+///
+/// Checks its inputs as it goes (each row just before it is fused, while it is in cache, and
+/// the layers before `K`): `None` when any attention or gradient value is not finite. The
+/// caller then reports the first one in order, exactly as a check before computing would.
+pub(crate) fn chefer_full(attn: &Stack, grad: &Stack, heads: Heads, k0: usize) -> Option<Vec<f64>> {
+    if !layers_finite(attn, Some(grad), 0..k0) {
+        return None;
+    }
     let n = attn.nq;
     let mut r = identity(n);
     let mut tmp = vec![0.0; n * n];
@@ -43,23 +53,34 @@ pub(crate) fn chefer_full(attn: &Stack, grad: &Stack, heads: Heads, k0: usize) -
     let mut w = vec![0.0; attn.heads];
     for l in k0..attn.layers {
         let fu = chefer_fuse(heads, grad, l, &mut w);
-        fuse_map(fu, attn, Some(grad), l, &mut f);
+        if n > 0 {
+            for (j, row) in f.chunks_mut(n).enumerate() {
+                if !rows_finite(attn, Some(grad), l, j) {
+                    return None;
+                }
+                fuse_row(fu, attn, Some(grad), l, j, row);
+            }
+        }
         // tmp = R + Ā·R
         tmp.copy_from_slice(&r);
         gemm(1.0, &f, &r, 1.0, &mut tmp, n, n, n);
         std::mem::swap(&mut r, &mut tmp);
     }
-    r
+    Some(r)
 }
 
-/// `vᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)` for a start row vector `v` (length N).
+/// `vᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)` for a start row vector `v` (length N). Checks its inputs
+/// as [`chefer_full`] does, rows it does not need included.
 pub(crate) fn chefer_vec(
     attn: &Stack,
     grad: &Stack,
     heads: Heads,
     k0: usize,
     mut r: Vec<f64>,
-) -> Vec<f64> {
+) -> Option<Vec<f64>> {
+    if !layers_finite(attn, Some(grad), 0..k0) {
+        return None;
+    }
     let n = attn.nk;
     let mut acc = vec![0.0; n];
     let mut buf = vec![0.0; n];
@@ -68,6 +89,9 @@ pub(crate) fn chefer_vec(
         let fu = chefer_fuse(heads, grad, l, &mut w);
         acc.copy_from_slice(&r);
         for (j, &rj) in r.iter().enumerate() {
+            if !rows_finite(attn, Some(grad), l, j) {
+                return None;
+            }
             if rj != 0.0 {
                 fuse_row(fu, attn, Some(grad), l, j, &mut buf);
                 axpy(&mut acc, rj, &buf);
@@ -75,7 +99,7 @@ pub(crate) fn chefer_vec(
         }
         std::mem::swap(&mut r, &mut acc);
     }
-    r
+    Some(r)
 }
 
 /// Row `i` of [`chefer_full`].
@@ -85,7 +109,7 @@ pub(crate) fn chefer_row(
     heads: Heads,
     k0: usize,
     i: usize,
-) -> Vec<f64> {
+) -> Option<Vec<f64>> {
     let mut e = vec![0.0; attn.nq];
     e[i] = 1.0;
     chefer_vec(attn, grad, heads, k0, e)

@@ -1,0 +1,139 @@
+//! Times the relevancy core (chefer, mean heads): the row path (`self_attn_row`, the readout
+//! row) and the full path (`self_attn_full`), per step.
+//!
+//!     cargo bench --bench relevancy -- [INPUT.h5 ...]
+//!
+//! Each input file (written by benches/relevancy_vs_numpy.py) holds `attn` and `grad`
+//! `[D, L, H, N, N]` float64 (D distinct steps), attrs `name`, `steps` (how many steps to time;
+//! step t uses inputs t % D) and `readout`. Prints one JSON line per (input, path) with the
+//! best seconds per step over several repetitions and a checksum (the sum of every readout
+//! row) that the Python side compares with NumPy's. Without files it times synthetic inputs at
+//! the three sizes of issue 2.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use attnscope::relevancy::{self, Params};
+use ndarray::{s, Array5};
+
+struct Input {
+    name: String,
+    steps: usize,
+    readout: usize,
+    attn: Array5<f64>,
+    grad: Array5<f64>,
+}
+
+fn load(path: &str) -> Input {
+    let f = hdf5::File::open(path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let read = |name: &str| {
+        let ds = f
+            .dataset(name)
+            .unwrap_or_else(|e| panic!("{path}/{name}: {e}"));
+        let sh = ds.shape();
+        assert_eq!(
+            sh.len(),
+            5,
+            "{path}/{name}: expected [D, L, H, N, N], got {sh:?}"
+        );
+        Array5::from_shape_vec(
+            (sh[0], sh[1], sh[2], sh[3], sh[4]),
+            ds.read_raw::<f64>().unwrap(),
+        )
+        .unwrap()
+    };
+    let attr = |name: &str| f.attr(name).unwrap().read_scalar::<i64>().unwrap();
+    let name: hdf5::types::VarLenUnicode = f.attr("name").unwrap().read_scalar().unwrap();
+    Input {
+        name: name.as_str().to_string(),
+        steps: attr("steps") as usize,
+        readout: attr("readout") as usize,
+        attn: read("attn"),
+        grad: read("grad"),
+    }
+}
+
+/// Softmax rows of a xorshift stream; gradients in [-1, 1).
+fn synthetic(name: &str, n: usize, l: usize, h: usize, steps: usize, distinct: usize) -> Input {
+    let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+    let mut next = move || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let shape = (distinct, l, h, n, n);
+    let mut attn = Array5::from_shape_simple_fn(shape, || (3.0 * next()).exp());
+    for mut row in attn.rows_mut() {
+        let s = row.sum();
+        row /= s;
+    }
+    let grad = Array5::from_shape_simple_fn(shape, || 2.0 * next() - 1.0);
+    Input {
+        name: name.to_string(),
+        steps,
+        readout: n - 1,
+        attn,
+        grad,
+    }
+}
+
+/// One pass over every step; returns the checksum.
+fn pass(inp: &Input, full: bool, p: &Params) -> f64 {
+    let d = inp.attn.dim().0;
+    let mut sum = 0.0;
+    for t in 0..inp.steps {
+        let a = inp.attn.slice(s![t % d, .., .., .., ..]);
+        let g = inp.grad.slice(s![t % d, .., .., .., ..]);
+        if full {
+            let m = relevancy::self_attn_full(black_box(a), Some(black_box(g)), p).unwrap();
+            sum += m.row(inp.readout).sum();
+        } else {
+            let r =
+                relevancy::self_attn_row(black_box(a), Some(black_box(g)), p, inp.readout).unwrap();
+            sum += r.sum();
+        }
+    }
+    black_box(sum)
+}
+
+fn main() {
+    let files: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with("--"))
+        .collect();
+    let inputs: Vec<Input> = if files.is_empty() {
+        vec![
+            synthetic("baku", 5, 8, 4, 600, 600),
+            synthetic("baku-history", 41, 8, 4, 600, 60),
+            synthetic("large", 256, 12, 12, 20, 2),
+        ]
+    } else {
+        files.iter().map(|f| load(f)).collect()
+    };
+    let p = Params::default();
+    for inp in &inputs {
+        let (_, l, h, n, _) = inp.attn.dim();
+        for (path, full) in [("row", false), ("full", true)] {
+            let mut best = f64::INFINITY;
+            let mut checksum = 0.0;
+            let started = Instant::now();
+            let mut reps = 0;
+            // At least 3 repetitions and 1 s, at most 50 repetitions.
+            while reps < 3 || (started.elapsed().as_secs_f64() < 1.0 && reps < 50) {
+                let t0 = Instant::now();
+                checksum = pass(inp, full, &p);
+                best = best.min(t0.elapsed().as_secs_f64());
+                reps += 1;
+            }
+            println!(
+                "{{\"name\": \"{}\", \"path\": \"{path}\", \"n\": {n}, \"l\": {l}, \"h\": {h}, \
+                 \"steps\": {}, \"reps\": {reps}, \"seconds_per_step\": {:e}, \"checksum\": {:e}}}",
+                inp.name,
+                inp.steps,
+                best / inp.steps as f64,
+                checksum
+            );
+        }
+    }
+}

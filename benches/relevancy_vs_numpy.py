@@ -1,0 +1,128 @@
+#!/usr/bin/env python3
+"""The relevancy core against NumPy, on the same inputs, in one run.
+
+    .venv/bin/python benches/relevancy_vs_numpy.py [--out DIR] [--quick]
+
+Writes the inputs (HDF5, float64) to DIR (default bench-out/), runs the Rust bench binary on
+them (`cargo bench --bench relevancy -- FILES`; set CARGO_TARGET_DIR as usual), times the
+NumPy reference (tests/reference/relevancy_ref.py: `chefer_row`, vector-matrix, and `chefer`,
+the full matrix) itself, checks that both computed the same readout rows (checksums), and
+prints a table with the ratios. Chefer, mean heads, dense (non-causal) attention: the row
+path's worst case. Each size cycles over D distinct steps to keep the files small.
+"""
+import argparse
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# name, N, L, H, steps timed, distinct steps stored
+SIZES = [
+    ("baku", 5, 8, 4, 600, 600),
+    ("baku-history", 41, 8, 4, 600, 60),
+    ("large", 256, 12, 12, 20, 2),
+]
+
+
+def reference():
+    spec = importlib.util.spec_from_file_location(
+        "relevancy_ref", os.path.join(ROOT, "tests", "reference", "relevancy_ref.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def make_inputs(path, name, n, l, h, steps, distinct, rng):
+    logits = rng.normal(size=(distinct, l, h, n, n)) * 1.5
+    attn = np.exp(logits - logits.max(axis=-1, keepdims=True))
+    attn /= attn.sum(axis=-1, keepdims=True)
+    grad = rng.normal(size=(distinct, l, h, n, n))
+    with h5py.File(path, "w") as f:
+        f["attn"], f["grad"] = attn, grad
+        f.attrs["name"], f.attrs["steps"], f.attrs["readout"] = name, steps, n - 1
+    return attn, grad
+
+
+def time_numpy(fn, attn, grad, steps, min_seconds=1.0, max_reps=50):
+    """Best seconds per step over repetitions (at least 3, and at least min_seconds)."""
+    d = attn.shape[0]
+    best, reps, checksum, started = float("inf"), 0, 0.0, time.perf_counter()
+    while reps < 3 or (time.perf_counter() - started < min_seconds and reps < max_reps):
+        t0 = time.perf_counter()
+        s = 0.0
+        for t in range(steps):
+            s += fn(attn[t % d], grad[t % d]).sum()
+        best = min(best, time.perf_counter() - t0)
+        checksum = s
+        reps += 1
+    return best / steps, checksum
+
+
+def fmt(sec):
+    return f"{sec * 1e6:10.1f}"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default=os.path.join(ROOT, "bench-out"))
+    ap.add_argument("--quick", action="store_true", help="the two BAKU sizes only")
+    args = ap.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    ref = reference()
+    rng = np.random.default_rng(7)
+    sizes = SIZES[:2] if args.quick else SIZES
+
+    data, files = {}, []
+    for name, n, l, h, steps, distinct in sizes:
+        path = os.path.join(args.out, f"relevancy-{name}.h5")
+        data[name] = make_inputs(path, name, n, l, h, steps, distinct, rng)
+        files.append(path)
+
+    cmd = ["cargo", "bench", "--quiet", "--bench", "relevancy", "--"] + files
+    print("running:", " ".join(cmd), file=sys.stderr)
+    out = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True, check=True).stdout
+    rust = {}
+    for line in out.splitlines():
+        line = line.strip()
+        if line.startswith("{"):
+            r = json.loads(line)
+            rust[(r["name"], r["path"])] = r
+
+    rows, ok = [], True
+    for name, n, l, h, steps, distinct in sizes:
+        attn, grad = data[name]
+        readout = n - 1
+        np_row, c_row = time_numpy(lambda a, g: ref.chefer_row(a, g, readout), attn, grad, steps)
+        np_full, c_full = time_numpy(lambda a, g: ref.chefer(a, g)[readout], attn, grad, steps)
+        rr, rf = rust[(name, "row")], rust[(name, "full")]
+        for what, c_np, c_rs in (("row", c_row, rr["checksum"]), ("full", c_full, rf["checksum"])):
+            if abs(c_np - c_rs) > 1e-9 * max(abs(c_np), abs(c_rs)):
+                print(f"CHECKSUM MISMATCH {name} {what}: numpy {c_np!r} rust {c_rs!r}")
+                ok = False
+        rows.append((name, n, l, h, steps, distinct, rr["seconds_per_step"], np_row,
+                     rf["seconds_per_step"], np_full))
+
+    print()
+    print("chefer, mean heads; microseconds per step (best of several runs); ratio = NumPy / Rust")
+    print(f"{'size':<13} {'N':>4} {'L':>3} {'H':>3} {'steps':>6} {'(distinct)':>10} | "
+          f"{'rust row':>10} {'numpy row':>10} {'ratio':>7} | "
+          f"{'rust full':>10} {'numpy full':>10} {'ratio':>7}")
+    for name, n, l, h, steps, distinct, rrow, nrow, rfull, nfull in rows:
+        print(f"{name:<13} {n:>4} {l:>3} {h:>3} {steps:>6} {('(' + str(distinct) + ')'):>10} | "
+              f"{fmt(rrow)} {fmt(nrow)} {nrow / rrow:>6.1f}x | "
+              f"{fmt(rfull)} {fmt(nfull)} {nfull / rfull:>6.1f}x")
+    print()
+    print("checksums (sum of all readout rows) agree: " + ("yes" if ok else "NO"))
+    print(f"numpy {np.__version__}, {os.cpu_count()} cpus")
+    sys.exit(0 if ok else 1)
+
+
+if __name__ == "__main__":
+    main()
