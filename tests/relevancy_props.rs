@@ -382,3 +382,78 @@ proptest! {
         }
     }
 }
+
+/// Big steps (past the cache threshold) are checked row by row as the chefer paths read
+/// them: the rows and layers they skip still count, and the error is the first in order.
+#[test]
+fn big_steps_check_every_value_too() {
+    let (l, h, n) = (3, 2, 160); // 153 600 values per tensor
+    let mut x = 12345u64;
+    let mut next = || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let a = Array4::from_shape_simple_fn((l, h, n, n), &mut next);
+    let g = Array4::from_shape_simple_fn((l, h, n, n), || next() - 0.5);
+    let readout = n - 1;
+    let spots: &[(&[(bool, [usize; 4])], (&str, usize, usize))] = &[
+        // A row of the last layer the row path never fuses.
+        (&[(false, [2, 1, 3, 7])], ("attn", 2, 1)),
+        // A layer before the start layer.
+        (&[(true, [0, 0, 5, 5])], ("grad", 0, 0)),
+        // Two: the row path meets layer 2 first, but layer 1 comes first in order.
+        (
+            &[(false, [2, 0, readout, 0]), (false, [1, 1, 9, 9])],
+            ("attn", 1, 1),
+        ),
+        // Attention before gradient, whatever the layers.
+        (
+            &[(true, [0, 0, 0, 0]), (false, [2, 1, 0, 0])],
+            ("attn", 2, 1),
+        ),
+    ];
+    for (bad, want) in spots {
+        let (mut a, mut g) = (a.clone(), g.clone());
+        for &(in_grad, idx) in bad.iter() {
+            if in_grad {
+                g[idx] = f64::NAN;
+            } else {
+                a[idx] = f64::INFINITY;
+            }
+        }
+        for heads in Heads::ALL {
+            for start_layer in [0, 1, -1] {
+                let p = Params {
+                    heads,
+                    start_layer,
+                    ..Params::default()
+                };
+                let errs = [
+                    relevancy::self_attn_full(a.view(), Some(g.view()), &p).err(),
+                    relevancy::self_attn_row(a.view(), Some(g.view()), &p, readout).err(),
+                    relevancy::self_attn_row(a.view(), Some(g.view()), &p, 0).err(),
+                ];
+                for e in errs {
+                    match e {
+                        Some(relevancy::RelevancyError::NonFinite {
+                            tensor,
+                            layer,
+                            head,
+                            ..
+                        }) => assert_eq!((tensor.as_str(), layer, head), *want, "{p:?}"),
+                        other => panic!("{p:?}: {other:?}"),
+                    }
+                }
+            }
+        }
+    }
+    // And clean, the big step agrees with itself: row == full row.
+    let p = Params::default();
+    let m = relevancy::self_attn_full(a.view(), Some(g.view()), &p).unwrap();
+    let r = relevancy::self_attn_row(a.view(), Some(g.view()), &p, readout).unwrap();
+    for j in 0..n {
+        assert!(close(r[j], m[[readout, j]]));
+    }
+}

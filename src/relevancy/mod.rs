@@ -258,6 +258,14 @@ fn check_single(s: &Single) -> Result<(), RelevancyError> {
     Ok(())
 }
 
+/// Whether the chefer paths check each row as they read it rather than the step up front: for
+/// steps too big for the cache (a separate pass would read them from memory twice). Small
+/// steps are checked up front, in one vectorised sweep.
+fn checks_as_it_reads(s: &Single) -> bool {
+    let a = &s.attn;
+    a.layers * a.heads * a.nq * a.nk > 1 << 16
+}
+
 /// A result of a rule that checks its inputs as it reads them (`None`: a value was not
 /// finite): the same error a check before computing gives.
 fn checked(s: &Single, r: Option<Vec<f64>>) -> Result<Vec<f64>, RelevancyError> {
@@ -307,13 +315,14 @@ pub fn self_attn_full(
     let a = &s.attn;
     let g = s.grad.as_ref();
     let plan = plan(&s, p)?;
-    if !matches!(plan, Plan::Chefer(_)) {
+    let fused = matches!(plan, Plan::Chefer(_)) && checks_as_it_reads(&s);
+    if !fused {
         check_single(&s)?;
     }
     let m = match plan {
         Plan::Chefer(k) => checked(
             &s,
-            self_attn::chefer_full(a, need_grad(p.method, g)?, p.heads, k),
+            self_attn::chefer_full(a, need_grad(p.method, g)?, p.heads, k, fused),
         )?,
         Plan::Rollout(k) => baselines::rollout_full(a, None, baselines::rollout_fuse(p.fusion), k),
         Plan::GradRollout(k) => baselines::rollout_full(a, g, kernel::Fuse::GradMean, k),
@@ -338,13 +347,14 @@ pub fn self_attn_row(
     let a = &s.attn;
     let g = s.grad.as_ref();
     let plan = plan(&s, p)?;
-    if !matches!(plan, Plan::Chefer(_)) {
+    let fused = matches!(plan, Plan::Chefer(_)) && checks_as_it_reads(&s);
+    if !fused {
         check_single(&s)?;
     }
     let r = match plan {
         Plan::Chefer(k) => checked(
             &s,
-            self_attn::chefer_row(a, need_grad(p.method, g)?, p.heads, k, row),
+            self_attn::chefer_row(a, need_grad(p.method, g)?, p.heads, k, fused, row),
         )?,
         Plan::Rollout(k) => {
             baselines::rollout_row(a, None, baselines::rollout_fuse(p.fusion), k, row)

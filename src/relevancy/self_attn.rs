@@ -39,11 +39,17 @@ pub(crate) fn chefer_map(heads: Heads, attn: &Stack, grad: &Stack, l: usize, out
 
 /// `R = (I + Ā_{L-1}) ⋯ (I + Ā_K)`, N x N row-major.
 ///
-/// Checks its inputs as it goes (each row just before it is fused, while it is in cache, and
+/// With `check`, tests its inputs as it goes (each row just before it is fused, while it is in cache, and
 /// the layers before `K`): `None` when any attention or gradient value is not finite. The
 /// caller then reports the first one in order, exactly as a check before computing would.
-pub(crate) fn chefer_full(attn: &Stack, grad: &Stack, heads: Heads, k0: usize) -> Option<Vec<f64>> {
-    if !layers_finite(attn, Some(grad), 0..k0) {
+pub(crate) fn chefer_full(
+    attn: &Stack,
+    grad: &Stack,
+    heads: Heads,
+    k0: usize,
+    check: bool,
+) -> Option<Vec<f64>> {
+    if check && !layers_finite(attn, Some(grad), 0..k0) {
         return None;
     }
     let n = attn.nq;
@@ -55,7 +61,7 @@ pub(crate) fn chefer_full(attn: &Stack, grad: &Stack, heads: Heads, k0: usize) -
         let fu = chefer_fuse(heads, grad, l, &mut w);
         if n > 0 {
             for (j, row) in f.chunks_mut(n).enumerate() {
-                if !rows_finite(attn, Some(grad), l, j) {
+                if check && !rows_finite(attn, Some(grad), l, j) {
                     return None;
                 }
                 fuse_row(fu, attn, Some(grad), l, j, row);
@@ -76,9 +82,10 @@ pub(crate) fn chefer_vec(
     grad: &Stack,
     heads: Heads,
     k0: usize,
+    check: bool,
     mut r: Vec<f64>,
 ) -> Option<Vec<f64>> {
-    if !layers_finite(attn, Some(grad), 0..k0) {
+    if check && !layers_finite(attn, Some(grad), 0..k0) {
         return None;
     }
     let n = attn.nk;
@@ -89,7 +96,7 @@ pub(crate) fn chefer_vec(
         let fu = chefer_fuse(heads, grad, l, &mut w);
         acc.copy_from_slice(&r);
         for (j, &rj) in r.iter().enumerate() {
-            if !rows_finite(attn, Some(grad), l, j) {
+            if check && !rows_finite(attn, Some(grad), l, j) {
                 return None;
             }
             if rj != 0.0 {
@@ -108,9 +115,10 @@ pub(crate) fn chefer_row(
     grad: &Stack,
     heads: Heads,
     k0: usize,
+    check: bool,
     i: usize,
 ) -> Option<Vec<f64>> {
     let mut e = vec![0.0; attn.nq];
     e[i] = 1.0;
-    chefer_vec(attn, grad, heads, k0, e)
+    chefer_vec(attn, grad, heads, k0, check, e)
 }
