@@ -5,10 +5,15 @@
 //!
 //! Each input file (written by benches/relevancy_vs_numpy.py) holds `attn` and `grad`
 //! `[D, L, H, N, N]` float64 (D distinct steps), attrs `name`, `steps` (how many steps to time;
-//! step t uses inputs t % D) and `readout`. Prints one JSON line per (input, path) with the
-//! best seconds per step over several repetitions and a checksum (the sum of every readout
-//! row) that the Python side compares with NumPy's. Without files it times synthetic inputs at
-//! the three sizes of issue 2.
+//! step t uses inputs t % D) and `readout`. Prints one JSON line per (input, path, regime)
+//! with the best seconds per step over several repetitions and a checksum (the sum of every
+//! readout row) that the Python side compares with NumPy's. Without files it times synthetic
+//! inputs at the three sizes of issue 2.
+//!
+//! Two regimes: `cold` times the steps one after the other as they come from memory (D
+//! distinct steps cycled: the row path must still read, and check, nearly all of each step);
+//! `hot` computes each step once untimed and times the second call, the step's tensors in
+//! cache, as they are right after a reader decoded them from the file.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -78,23 +83,48 @@ fn synthetic(name: &str, n: usize, l: usize, h: usize, steps: usize, distinct: u
     }
 }
 
-/// One pass over every step; returns the checksum.
-fn pass(inp: &Input, full: bool, p: &Params) -> f64 {
+/// What is timed: the row path, the full path, or a plain read of the step (the sum of every
+/// attention and gradient value: the memory floor of any method that must look at them all).
+#[derive(Clone, Copy, PartialEq)]
+enum What {
+    Row,
+    Full,
+    Read,
+}
+
+fn one(inp: &Input, t: usize, what: What, p: &Params) -> f64 {
     let d = inp.attn.dim().0;
-    let mut sum = 0.0;
-    for t in 0..inp.steps {
-        let a = inp.attn.slice(s![t % d, .., .., .., ..]);
-        let g = inp.grad.slice(s![t % d, .., .., .., ..]);
-        if full {
-            let m = relevancy::self_attn_full(black_box(a), Some(black_box(g)), p).unwrap();
-            sum += m.row(inp.readout).sum();
-        } else {
-            let r =
-                relevancy::self_attn_row(black_box(a), Some(black_box(g)), p, inp.readout).unwrap();
-            sum += r.sum();
-        }
+    let a = inp.attn.slice(s![t % d, .., .., .., ..]);
+    let g = inp.grad.slice(s![t % d, .., .., .., ..]);
+    if what == What::Read {
+        black_box(black_box(a).sum() + black_box(g).sum())
+    } else if what == What::Full {
+        let m = relevancy::self_attn_full(black_box(a), Some(black_box(g)), p).unwrap();
+        m.row(inp.readout).sum()
+    } else {
+        let r = relevancy::self_attn_row(black_box(a), Some(black_box(g)), p, inp.readout).unwrap();
+        r.sum()
     }
-    black_box(sum)
+}
+
+/// One pass over every step: (seconds, checksum).
+fn pass(inp: &Input, full: What, hot: bool, p: &Params) -> (f64, f64) {
+    let mut sum = 0.0;
+    if !hot {
+        let t0 = Instant::now();
+        for t in 0..inp.steps {
+            sum += one(inp, t, full, p);
+        }
+        return (t0.elapsed().as_secs_f64(), black_box(sum));
+    }
+    let mut secs = 0.0;
+    for t in 0..inp.steps {
+        black_box(one(inp, t, full, p));
+        let t0 = Instant::now();
+        sum += one(inp, t, full, p);
+        secs += t0.elapsed().as_secs_f64();
+    }
+    (secs, black_box(sum))
 }
 
 fn main() {
@@ -114,20 +144,27 @@ fn main() {
     let p = Params::default();
     for inp in &inputs {
         let (_, l, h, n, _) = inp.attn.dim();
-        for (path, full) in [("row", false), ("full", true)] {
+        for (path, full, regime, hot) in [
+            ("row", What::Row, "cold", false),
+            ("full", What::Full, "cold", false),
+            ("read", What::Read, "cold", false),
+            ("row", What::Row, "hot", true),
+            ("full", What::Full, "hot", true),
+            ("read", What::Read, "hot", true),
+        ] {
             let mut best = f64::INFINITY;
             let mut checksum = 0.0;
             let started = Instant::now();
             let mut reps = 0;
             // At least 3 repetitions and 1 s, at most 50 repetitions.
             while reps < 3 || (started.elapsed().as_secs_f64() < 1.0 && reps < 50) {
-                let t0 = Instant::now();
-                checksum = pass(inp, full, &p);
-                best = best.min(t0.elapsed().as_secs_f64());
+                let (secs, sum) = pass(inp, full, hot, &p);
+                checksum = sum;
+                best = best.min(secs);
                 reps += 1;
             }
             println!(
-                "{{\"name\": \"{}\", \"path\": \"{path}\", \"n\": {n}, \"l\": {l}, \"h\": {h}, \
+                "{{\"name\": \"{}\", \"path\": \"{path}\", \"regime\": \"{regime}\", \"n\": {n}, \"l\": {l}, \"h\": {h}, \
                  \"steps\": {}, \"reps\": {reps}, \"seconds_per_step\": {:e}, \"checksum\": {:e}}}",
                 inp.name,
                 inp.steps,

@@ -9,6 +9,10 @@ NumPy reference (tests/reference/relevancy_ref.py: `chefer_row`, vector-matrix, 
 the full matrix) itself, checks that both computed the same readout rows (checksums), and
 prints a table with the ratios. Chefer, mean heads, dense (non-causal) attention: the row
 path's worst case. Each size cycles over D distinct steps to keep the files small.
+
+Two regimes, for both sides alike: `cold` times the steps one after the other as they come
+from memory; `hot` computes each step once untimed and times the second call, the step's
+tensors in cache (as right after a reader decoded them from the file).
 """
 import argparse
 import importlib.util
@@ -50,16 +54,26 @@ def make_inputs(path, name, n, l, h, steps, distinct, rng):
     return attn, grad
 
 
-def time_numpy(fn, attn, grad, steps, min_seconds=1.0, max_reps=50):
+def time_numpy(fn, attn, grad, steps, hot, min_seconds=1.0, max_reps=50):
     """Best seconds per step over repetitions (at least 3, and at least min_seconds)."""
     d = attn.shape[0]
     best, reps, checksum, started = float("inf"), 0, 0.0, time.perf_counter()
-    while reps < 3 or (time.perf_counter() - started < min_seconds and reps < max_reps):
-        t0 = time.perf_counter()
-        s = 0.0
-        for t in range(steps):
-            s += fn(attn[t % d], grad[t % d]).sum()
-        best = min(best, time.perf_counter() - t0)
+    clock = time.perf_counter
+    while reps < 3 or (clock() - started < min_seconds and reps < max_reps):
+        s, secs = 0.0, 0.0
+        if hot:
+            for t in range(steps):
+                a, g = attn[t % d], grad[t % d]
+                fn(a, g)
+                t0 = clock()
+                s += fn(a, g).sum()
+                secs += clock() - t0
+        else:
+            t0 = clock()
+            for t in range(steps):
+                s += fn(attn[t % d], grad[t % d]).sum()
+            secs = clock() - t0
+        best = min(best, secs)
         checksum = s
         reps += 1
     return best / steps, checksum
@@ -93,34 +107,51 @@ def main():
         line = line.strip()
         if line.startswith("{"):
             r = json.loads(line)
-            rust[(r["name"], r["path"])] = r
+            rust[(r["name"], r["path"], r["regime"])] = r
 
     rows, ok = [], True
-    for name, n, l, h, steps, distinct in sizes:
-        attn, grad = data[name]
-        readout = n - 1
-        np_row, c_row = time_numpy(lambda a, g: ref.chefer_row(a, g, readout), attn, grad, steps)
-        np_full, c_full = time_numpy(lambda a, g: ref.chefer(a, g)[readout], attn, grad, steps)
-        rr, rf = rust[(name, "row")], rust[(name, "full")]
-        for what, c_np, c_rs in (("row", c_row, rr["checksum"]), ("full", c_full, rf["checksum"])):
-            if abs(c_np - c_rs) > 1e-9 * max(abs(c_np), abs(c_rs)):
-                print(f"CHECKSUM MISMATCH {name} {what}: numpy {c_np!r} rust {c_rs!r}")
-                ok = False
-        rows.append((name, n, l, h, steps, distinct, rr["seconds_per_step"], np_row,
-                     rf["seconds_per_step"], np_full))
+    for regime in ("cold", "hot"):
+        for name, n, l, h, steps, distinct in sizes:
+            attn, grad = data[name]
+            readout = n - 1
+            hot = regime == "hot"
+            np_row, c_row = time_numpy(
+                lambda a, g: ref.chefer_row(a, g, readout), attn, grad, steps, hot)
+            np_full, c_full = time_numpy(
+                lambda a, g: ref.chefer(a, g)[readout], attn, grad, steps, hot)
+            rr, rf = rust[(name, "row", regime)], rust[(name, "full", regime)]
+            for what, c_np, c_rs in (("row", c_row, rr["checksum"]),
+                                     ("full", c_full, rf["checksum"])):
+                if abs(c_np - c_rs) > 1e-9 * max(abs(c_np), abs(c_rs)):
+                    print(f"CHECKSUM MISMATCH {name} {what} {regime}: numpy {c_np!r} "
+                          f"rust {c_rs!r}")
+                    ok = False
+            rows.append((regime, name, n, l, h, steps, distinct, rr["seconds_per_step"],
+                         np_row, rf["seconds_per_step"], np_full,
+                         rust[(name, "read", regime)]["seconds_per_step"]))
 
     print()
-    print("chefer, mean heads; microseconds per step (best of several runs); ratio = NumPy / Rust")
-    print(f"{'size':<13} {'N':>4} {'L':>3} {'H':>3} {'steps':>6} {'(distinct)':>10} | "
+    print("chefer, mean heads; microseconds per step, best of several runs; ratios NumPy / Rust:")
+    print("row = Rust row path vs NumPy row (vector-matrix), full = full vs full, "
+          "row/full = Rust row path vs NumPy full matrix;")
+    print("read = Rust summing every attention and gradient value of the step once: the memory "
+          "floor of anything that must check them all")
+    print(f"{'regime':<6} {'size':<13} {'N':>4} {'L':>3} {'H':>3} {'steps':>6} {'(D)':>6} | "
           f"{'rust row':>10} {'numpy row':>10} {'ratio':>7} | "
-          f"{'rust full':>10} {'numpy full':>10} {'ratio':>7}")
-    for name, n, l, h, steps, distinct, rrow, nrow, rfull, nfull in rows:
-        print(f"{name:<13} {n:>4} {l:>3} {h:>3} {steps:>6} {('(' + str(distinct) + ')'):>10} | "
+          f"{'rust full':>10} {'numpy full':>10} {'ratio':>7} | {'row/full':>8} | "
+          f"{'read':>10}")
+    for regime, name, n, l, h, steps, distinct, rrow, nrow, rfull, nfull, read in rows:
+        print(f"{regime:<6} {name:<13} {n:>4} {l:>3} {h:>3} {steps:>6} "
+              f"{('(' + str(distinct) + ')'):>6} | "
               f"{fmt(rrow)} {fmt(nrow)} {nrow / rrow:>6.1f}x | "
-              f"{fmt(rfull)} {fmt(nfull)} {nfull / rfull:>6.1f}x")
+              f"{fmt(rfull)} {fmt(nfull)} {nfull / rfull:>6.1f}x | {nfull / rrow:>7.1f}x | "
+              f"{fmt(read)}")
     print()
+    with open("/proc/loadavg") as f:
+        print("load average (1, 5, 15 min):", " ".join(f.read().split()[:3]),
+              f"on {os.cpu_count()} cpus")
     print("checksums (sum of all readout rows) agree: " + ("yes" if ok else "NO"))
-    print(f"numpy {np.__version__}, {os.cpu_count()} cpus")
+    print(f"numpy {np.__version__}")
     sys.exit(0 if ok else 1)
 
 

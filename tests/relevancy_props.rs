@@ -449,6 +449,25 @@ fn big_steps_check_every_value_too() {
             }
         }
     }
+    // Finite values whose products overflow: refused as an overflow, not blamed on an input.
+    let huge = a.mapv(|v| v * 1e300);
+    for heads in Heads::ALL {
+        let p = Params {
+            heads,
+            ..Params::default()
+        };
+        for e in [
+            relevancy::self_attn_full(huge.view(), Some(huge.view()), &p).err(),
+            relevancy::self_attn_row(huge.view(), Some(huge.view()), &p, readout).err(),
+        ] {
+            match e {
+                Some(relevancy::RelevancyError::NonFinite { tensor, .. }) => {
+                    assert!(tensor.starts_with("result"), "{tensor}")
+                }
+                other => panic!("{p:?}: {other:?}"),
+            }
+        }
+    }
     // And clean, the big step agrees with itself: row == full row.
     let p = Params::default();
     let m = relevancy::self_attn_full(a.view(), Some(g.view()), &p).unwrap();

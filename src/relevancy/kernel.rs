@@ -314,6 +314,85 @@ pub(crate) fn fuse_row(
     }
 }
 
+/// The chefer map `Ā` of layer `l` into `out` (`Nq * Nk`), head by head: each head's map is
+/// one contiguous stream, so this is the memory-friendly order for whole layers. With `check`,
+/// returns `false` when a product `∇A ⊙ A` is not finite (a NaN or Inf in either, or an
+/// overflow), leaving `out` unspecified.
+/// For the chefer fusions only (anything else is taken as `CheferMean`).
+pub(crate) fn chefer_layer(
+    f: Fuse,
+    attn: &Stack,
+    grad: &Stack,
+    l: usize,
+    out: &mut [f64],
+    check: bool,
+) -> bool {
+    debug_assert!(matches!(
+        f,
+        Fuse::CheferMean | Fuse::CheferWeighted(_) | Fuse::CheferMax
+    ));
+    let hn = attn.heads;
+    out.fill(0.0);
+    let max = matches!(f, Fuse::CheferMax);
+    for h in 0..hn {
+        let (a, d) = (attn.head(l, h), grad.head(l, h));
+        let w = match f {
+            Fuse::CheferWeighted(w) => w[h],
+            _ => 1.0 / hn as f64,
+        };
+        if !max && w == 0.0 {
+            if check && !(all_finite(a) && all_finite(d)) {
+                return false;
+            }
+            continue;
+        }
+        // One read of each map: the check rides along as `p − p` (0 for a finite product,
+        // NaN when `a` or `d` is NaN or infinite, or the product overflows), eight lanes.
+        let mut chk = [0.0f64; 8];
+        let mut oc = out.chunks_exact_mut(8);
+        let mut ac = a.chunks_exact(8);
+        let mut dc = d.chunks_exact(8);
+        for ((o8, a8), d8) in (&mut oc).zip(&mut ac).zip(&mut dc) {
+            for k in 0..8 {
+                let p = a8[k] * d8[k];
+                o8[k] = if max {
+                    if p > o8[k] {
+                        p
+                    } else {
+                        o8[k]
+                    }
+                } else {
+                    o8[k] + w * pos(p)
+                };
+                chk[k] += p - p;
+            }
+        }
+        let mut c: f64 = chk.iter().sum();
+        for ((o, &a), &d) in oc
+            .into_remainder()
+            .iter_mut()
+            .zip(ac.remainder())
+            .zip(dc.remainder())
+        {
+            let p = a * d;
+            *o = if max {
+                if p > *o {
+                    p
+                } else {
+                    *o
+                }
+            } else {
+                *o + w * pos(p)
+            };
+            c += p - p;
+        }
+        if check && c != 0.0 {
+            return false;
+        }
+    }
+    true
+}
+
 /// The whole fused map of layer `l` into `out` (`Nq * Nk`, row-major).
 pub(crate) fn fuse_map(f: Fuse, attn: &Stack, grad: Option<&Stack>, l: usize, out: &mut [f64]) {
     let nk = attn.nk;

@@ -258,24 +258,31 @@ fn check_single(s: &Single) -> Result<(), RelevancyError> {
     Ok(())
 }
 
-/// Whether the chefer paths check each row as they read it rather than the step up front: for
-/// steps too big for the cache (a separate pass would read them from memory twice). Small
-/// steps are checked up front, in one vectorised sweep.
+/// Whether the chefer paths check each row as they read it rather than the step up front:
+/// one pass over memory instead of two, worth it once rows are long enough to amortise the
+/// per-row test, or the step is too big for the cache. Steps of short rows (BAKU: N = 5) are
+/// checked up front in one vectorised sweep.
 fn checks_as_it_reads(s: &Single) -> bool {
     let a = &s.attn;
-    a.layers * a.heads * a.nq * a.nk > 1 << 16
+    a.nk >= 32 || a.layers * a.heads * a.nq * a.nk > 1 << 16
 }
 
-/// A result of a rule that checks its inputs as it reads them (`None`: a value was not
-/// finite): the same error a check before computing gives.
-fn checked(s: &Single, r: Option<Vec<f64>>) -> Result<Vec<f64>, RelevancyError> {
+/// A result of a rule that checks its inputs as it reads them (`None`: it met a value that
+/// was not finite): the same error a check before computing gives. A product that overflowed
+/// from finite inputs also stops the rule; then `again` computes without the check and the
+/// final guard refuses the overflow.
+fn checked(
+    s: &Single,
+    r: Option<Vec<f64>>,
+    again: impl FnOnce() -> Option<Vec<f64>>,
+) -> Result<Vec<f64>, RelevancyError> {
     match r {
         Some(v) => Ok(v),
         None => {
             check_single(s)?;
-            // The two checks test the same values with the same predicate.
-            Err(RelevancyError::NonFinite {
-                tensor: "attn or grad".into(),
+            // Without the check the rules always return a value.
+            again().ok_or_else(|| RelevancyError::NonFinite {
+                tensor: "result (overflow of finite inputs)".into(),
                 layer: 0,
                 head: 0,
                 value: f64::NAN,
@@ -320,10 +327,12 @@ pub fn self_attn_full(
         check_single(&s)?;
     }
     let m = match plan {
-        Plan::Chefer(k) => checked(
-            &s,
-            self_attn::chefer_full(a, need_grad(p.method, g)?, p.heads, k, fused),
-        )?,
+        Plan::Chefer(k) => {
+            let g = need_grad(p.method, g)?;
+            checked(&s, self_attn::chefer_full(a, g, p.heads, k, fused), || {
+                self_attn::chefer_full(a, g, p.heads, k, false)
+            })?
+        }
         Plan::Rollout(k) => baselines::rollout_full(a, None, baselines::rollout_fuse(p.fusion), k),
         Plan::GradRollout(k) => baselines::rollout_full(a, g, kernel::Fuse::GradMean, k),
         Plan::Raw(l) => baselines::raw_full(a, l),
@@ -352,10 +361,14 @@ pub fn self_attn_row(
         check_single(&s)?;
     }
     let r = match plan {
-        Plan::Chefer(k) => checked(
-            &s,
-            self_attn::chefer_row(a, need_grad(p.method, g)?, p.heads, k, fused, row),
-        )?,
+        Plan::Chefer(k) => {
+            let g = need_grad(p.method, g)?;
+            checked(
+                &s,
+                self_attn::chefer_row(a, g, p.heads, k, fused, row),
+                || self_attn::chefer_row(a, g, p.heads, k, false, row),
+            )?
+        }
         Plan::Rollout(k) => {
             baselines::rollout_row(a, None, baselines::rollout_fuse(p.fusion), k, row)
         }

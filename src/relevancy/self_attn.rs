@@ -8,12 +8,13 @@
 //! the layer is zero); `max` takes the elementwise maximum over heads of `max(0, ∇A_h ⊙ A_h)`.
 //!
 //! The row path uses `e_iᵀ R = e_iᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)`: a row vector multiplied from
-//! the left, last layer first, `r ← r + r·Ā`. Only the rows `j` of `Ā` with `r_j ≠ 0` are ever
-//! fused, so the last layer costs `O(H·N)` and every other `O(H·N²)`.
+//! the left, last layer first, `r ← r + r·Ā`: `O(L·H·N²)`, no matrix product. Where `r` is
+//! sparse (the last layer: `r = e_i`) only the rows `j` of `Ā` with `r_j ≠ 0` are fused;
+//! elsewhere the whole layer is fused head by head (contiguous streams) and `r·Ā` follows.
 
 use super::kernel::{
-    axpy, fuse_map, fuse_row, gemm, gradnorm_weights, identity, layers_finite, rows_finite, Fuse,
-    Stack,
+    axpy, chefer_layer, fuse_map, fuse_row, gemm, gradnorm_weights, identity, layers_finite,
+    rows_finite, vecmat, Fuse, Stack,
 };
 use super::Heads;
 
@@ -39,9 +40,10 @@ pub(crate) fn chefer_map(heads: Heads, attn: &Stack, grad: &Stack, l: usize, out
 
 /// `R = (I + Ā_{L-1}) ⋯ (I + Ā_K)`, N x N row-major.
 ///
-/// With `check`, tests its inputs as it goes (each row just before it is fused, while it is in cache, and
-/// the layers before `K`): `None` when any attention or gradient value is not finite. The
-/// caller then reports the first one in order, exactly as a check before computing would.
+/// With `check`, tests its inputs as it goes (each head's maps just before they are fused,
+/// while they are in cache, and the layers before `K`): `None` when any attention or gradient
+/// value is not finite. The caller then reports the first one in order, exactly as a check
+/// before computing would.
 pub(crate) fn chefer_full(
     attn: &Stack,
     grad: &Stack,
@@ -59,13 +61,8 @@ pub(crate) fn chefer_full(
     let mut w = vec![0.0; attn.heads];
     for l in k0..attn.layers {
         let fu = chefer_fuse(heads, grad, l, &mut w);
-        if n > 0 {
-            for (j, row) in f.chunks_mut(n).enumerate() {
-                if check && !rows_finite(attn, Some(grad), l, j) {
-                    return None;
-                }
-                fuse_row(fu, attn, Some(grad), l, j, row);
-            }
+        if !chefer_layer(fu, attn, grad, l, &mut f, check) {
+            return None;
         }
         // tmp = R + Ā·R
         tmp.copy_from_slice(&r);
@@ -92,16 +89,29 @@ pub(crate) fn chefer_vec(
     let mut acc = vec![0.0; n];
     let mut buf = vec![0.0; n];
     let mut w = vec![0.0; attn.heads];
+    let mut f = Vec::new();
     for l in (k0..attn.layers).rev() {
         let fu = chefer_fuse(heads, grad, l, &mut w);
-        acc.copy_from_slice(&r);
-        for (j, &rj) in r.iter().enumerate() {
-            if check && !rows_finite(attn, Some(grad), l, j) {
+        let nnz = r.iter().filter(|&&x| x != 0.0).count();
+        if 4 * nnz >= n {
+            // Most rows needed: the whole layer, head by head (contiguous streams), then r·Ā.
+            f.resize(n * n, 0.0);
+            if !chefer_layer(fu, attn, grad, l, &mut f, check) {
                 return None;
             }
-            if rj != 0.0 {
-                fuse_row(fu, attn, Some(grad), l, j, &mut buf);
-                axpy(&mut acc, rj, &buf);
+            vecmat(&r, &f, n, &mut acc);
+            axpy(&mut acc, 1.0, &r);
+        } else {
+            // A few rows (the last layer: one): those rows only, the others just checked.
+            acc.copy_from_slice(&r);
+            for (j, &rj) in r.iter().enumerate() {
+                if check && !rows_finite(attn, Some(grad), l, j) {
+                    return None;
+                }
+                if rj != 0.0 {
+                    fuse_row(fu, attn, Some(grad), l, j, &mut buf);
+                    axpy(&mut acc, rj, &buf);
+                }
             }
         }
         std::mem::swap(&mut r, &mut acc);
