@@ -314,6 +314,36 @@ pub(crate) fn fuse_row(
     }
 }
 
+/// `out[k] = step(out[k], a[k] * d[k])` over a head's map, returning `Σ (p − p)` over the
+/// products: 0 when every product is finite, NaN otherwise. Eight independent lanes, so the
+/// loop vectorises.
+#[inline(always)]
+fn fused_pass(out: &mut [f64], a: &[f64], d: &[f64], step: impl Fn(f64, f64) -> f64) -> f64 {
+    let mut chk = [0.0f64; 8];
+    let mut oc = out.chunks_exact_mut(8);
+    let mut ac = a.chunks_exact(8);
+    let mut dc = d.chunks_exact(8);
+    for ((o8, a8), d8) in (&mut oc).zip(&mut ac).zip(&mut dc) {
+        for k in 0..8 {
+            let p = a8[k] * d8[k];
+            o8[k] = step(o8[k], p);
+            chk[k] += p - p;
+        }
+    }
+    let mut c: f64 = chk.iter().sum();
+    for ((o, &a), &d) in oc
+        .into_remainder()
+        .iter_mut()
+        .zip(ac.remainder())
+        .zip(dc.remainder())
+    {
+        let p = a * d;
+        *o = step(*o, p);
+        c += p - p;
+    }
+    c
+}
+
 /// The chefer map `Ā` of layer `l` into `out` (`Nq * Nk`), head by head: each head's map is
 /// one contiguous stream, so this is the memory-friendly order for whole layers. With `check`,
 /// returns `false` when a product `∇A ⊙ A` is not finite (a NaN or Inf in either, or an
@@ -348,44 +378,11 @@ pub(crate) fn chefer_layer(
         }
         // One read of each map: the check rides along as `p − p` (0 for a finite product,
         // NaN when `a` or `d` is NaN or infinite, or the product overflows), eight lanes.
-        let mut chk = [0.0f64; 8];
-        let mut oc = out.chunks_exact_mut(8);
-        let mut ac = a.chunks_exact(8);
-        let mut dc = d.chunks_exact(8);
-        for ((o8, a8), d8) in (&mut oc).zip(&mut ac).zip(&mut dc) {
-            for k in 0..8 {
-                let p = a8[k] * d8[k];
-                o8[k] = if max {
-                    if p > o8[k] {
-                        p
-                    } else {
-                        o8[k]
-                    }
-                } else {
-                    o8[k] + w * pos(p)
-                };
-                chk[k] += p - p;
-            }
-        }
-        let mut c: f64 = chk.iter().sum();
-        for ((o, &a), &d) in oc
-            .into_remainder()
-            .iter_mut()
-            .zip(ac.remainder())
-            .zip(dc.remainder())
-        {
-            let p = a * d;
-            *o = if max {
-                if p > *o {
-                    p
-                } else {
-                    *o
-                }
-            } else {
-                *o + w * pos(p)
-            };
-            c += p - p;
-        }
+        let c = if max {
+            fused_pass(out, a, d, |o, p| if p > o { p } else { o })
+        } else {
+            fused_pass(out, a, d, |o, p| o + w * pos(p))
+        };
         if check && c != 0.0 {
             return false;
         }
