@@ -78,6 +78,9 @@ fn read3(f: &hdf5::Group, name: &str) -> Array3<f64> {
     Array3::from_shape_vec((s[0], s[1], s[2]), ds.read_raw::<f64>().unwrap()).unwrap()
 }
 
+/// A named attention module of a bi-modal fixture block: (name, attention, gradient).
+type Module = (String, Array3<f64>, Array3<f64>);
+
 fn matrix(v: &Value) -> Array2<f64> {
     let rows: Vec<Vec<f64>> = v
         .as_array()
@@ -199,7 +202,7 @@ fn every_method_matches_the_numpy_reference() {
                 let n_i = g.attr("n_i").unwrap().read_scalar::<i64>().unwrap() as usize;
                 let nb = g.attr("blocks").unwrap().read_scalar::<i64>().unwrap() as usize;
                 // Owned tensors first, views after.
-                let mut owned: Vec<(String, Vec<(String, Array3<f64>, Array3<f64>)>)> = vec![];
+                let mut owned: Vec<(String, Vec<Module>)> = vec![];
                 for b in 0..nb {
                     let bg = g.group(&format!("block{b}")).unwrap();
                     let kind: hdf5::types::VarLenUnicode =

@@ -222,6 +222,9 @@ impl EdStep {
     }
 }
 
+/// One bi-modal block's tensors: (kind, attention, gradient, second attention, its gradient).
+type BiMods = (u8, Array3<f64>, Array3<f64>, Array3<f64>, Array3<f64>);
+
 fn ed_step() -> impl Strategy<Value = EdStep> {
     (0..=2usize, 0..=3usize, 1..=3usize, 1..=5usize, 1..=4usize)
         .prop_flat_map(|(le, ld, h, n, q)| {
@@ -294,7 +297,7 @@ proptest! {
             let u = (x >> 11) as f64 / (1u64 << 53) as f64;
             if u < 0.25 { 0.0 } else { 4.0 * u - 2.0 }
         };
-        let mut mods: Vec<(u8, Array3<f64>, Array3<f64>, Array3<f64>, Array3<f64>)> = vec![];
+        let mut mods: Vec<BiMods> = vec![];
         for &k in &kinds {
             let (q1, k1, q2, k2) = match k { 0 => (t, t, 1, 1), 1 => (i, i, 1, 1), _ => (t, i, i, t) };
             let a1 = Array3::from_shape_simple_fn((h, q1, k1), &mut next).mapv(f64::abs);
@@ -398,7 +401,9 @@ fn big_steps_check_every_value_too() {
     let a = Array4::from_shape_simple_fn((l, h, n, n), &mut next);
     let g = Array4::from_shape_simple_fn((l, h, n, n), || next() - 0.5);
     let readout = n - 1;
-    let spots: &[(&[(bool, [usize; 4])], (&str, usize, usize))] = &[
+    // (where: in the gradient?, index), and the error expected: (tensor, layer, head).
+    type Spot<'a> = (&'a [(bool, [usize; 4])], (&'a str, usize, usize));
+    let spots: &[Spot] = &[
         // A row of the last layer the row path never fuses.
         (&[(false, [2, 1, 3, 7])], ("attn", 2, 1)),
         // A layer before the start layer.

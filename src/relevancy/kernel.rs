@@ -97,6 +97,7 @@ impl<'a> Stack<'a> {
 
 /// Whether every value is finite: `x − x` is 0 for finite `x` and NaN otherwise, summed in
 /// eight independent lanes (vectorises; no branch per value).
+#[allow(clippy::eq_op)] // `x - x` is the point: it is NaN for NaN and ±Inf.
 pub(crate) fn all_finite(x: &[f64]) -> bool {
     let mut acc = [0.0f64; 8];
     let mut chunks = x.chunks_exact(8);
@@ -318,6 +319,7 @@ pub(crate) fn fuse_row(
 /// products: 0 when every product is finite, NaN otherwise. Eight independent lanes, so the
 /// loop vectorises.
 #[inline(always)]
+#[allow(clippy::eq_op)] // `p - p`: NaN for a NaN or infinite product, 0 otherwise.
 fn fused_pass(out: &mut [f64], a: &[f64], d: &[f64], step: impl Fn(f64, f64) -> f64) -> f64 {
     let mut chk = [0.0f64; 8];
     let mut oc = out.chunks_exact_mut(8);
@@ -475,6 +477,7 @@ pub(crate) fn vecmat(x: &[f64], m: &[f64], cols: usize, out: &mut [f64]) {
 }
 
 /// `c = alpha · a · b + beta · c` on row-major slices (`a`: m x k, `b`: k x n, `c`: m x n).
+#[allow(clippy::too_many_arguments)] // BLAS's shape: alpha, a, b, beta, c, m, k, n.
 pub(crate) fn gemm(
     alpha: f64,
     a: &[f64],
