@@ -113,13 +113,6 @@ pub(crate) fn all_finite(x: &[f64]) -> bool {
     s == 0.0
 }
 
-/// Whether row `j` of layer `l` is finite in every head of `attn` (and `grad`).
-#[inline]
-pub(crate) fn rows_finite(attn: &Stack, grad: Option<&Stack>, l: usize, j: usize) -> bool {
-    (0..attn.heads)
-        .all(|h| all_finite(attn.row(l, h, j)) && grad.is_none_or(|g| all_finite(g.row(l, h, j))))
-}
-
 /// Whether the layers `range` are finite in `attn` (and `grad`).
 pub(crate) fn layers_finite(
     attn: &Stack,

@@ -14,7 +14,7 @@
 
 use super::kernel::{
     axpy, chefer_layer, fuse_map, fuse_row, gemm, gradnorm_weights, identity, layers_finite,
-    rows_finite, vecmat, Fuse, Stack,
+    vecmat, Fuse, Stack,
 };
 use super::Heads;
 
@@ -102,12 +102,13 @@ pub(crate) fn chefer_vec(
             vecmat(&r, &f, n, &mut acc);
             axpy(&mut acc, 1.0, &r);
         } else {
-            // A few rows (the last layer: one): those rows only, the others just checked.
+            // A few rows (the last layer: one): the layer is checked in one sweep per head map,
+            // then only those rows are fused (from cache).
+            if check && !layers_finite(attn, Some(grad), l..l + 1) {
+                return None;
+            }
             acc.copy_from_slice(&r);
             for (j, &rj) in r.iter().enumerate() {
-                if check && !rows_finite(attn, Some(grad), l, j) {
-                    return None;
-                }
                 if rj != 0.0 {
                     fuse_row(fu, attn, Some(grad), l, j, &mut buf);
                     axpy(&mut acc, rj, &buf);
