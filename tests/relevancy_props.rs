@@ -473,11 +473,55 @@ fn big_steps_check_every_value_too() {
             }
         }
     }
-    // And clean, the big step agrees with itself: row == full row.
-    let p = Params::default();
-    let m = relevancy::self_attn_full(a.view(), Some(g.view()), &p).unwrap();
-    let r = relevancy::self_attn_row(a.view(), Some(g.view()), &p, readout).unwrap();
-    for j in 0..n {
-        assert!(close(r[j], m[[readout, j]]));
+    // And clean, the big step (checked as it is read, head by head) agrees with a plain
+    // ndarray transcription of the rule, full and row, for every head weighting.
+    for heads in Heads::ALL {
+        for start_layer in [0i64, 1] {
+            let p = Params {
+                heads,
+                start_layer,
+                ..Params::default()
+            };
+            let mut want = Array2::<f64>::eye(n);
+            for li in start_layer as usize..l {
+                let pos = (&a.slice(ndarray::s![li, .., .., ..])
+                    * &g.slice(ndarray::s![li, .., .., ..]))
+                    .mapv(|x| x.max(0.0));
+                let abar = match heads {
+                    Heads::Mean => pos.mean_axis(ndarray::Axis(0)).unwrap(),
+                    Heads::Max => {
+                        pos.fold_axis(ndarray::Axis(0), 0.0f64, |&m: &f64, &x: &f64| m.max(x))
+                    }
+                    Heads::GradNorm => {
+                        let gl = g.slice(ndarray::s![li, .., .., ..]);
+                        let norms: Vec<f64> = (0..h)
+                            .map(|hh| {
+                                gl.slice(ndarray::s![hh, .., ..])
+                                    .mapv(|x| x * x)
+                                    .sum()
+                                    .sqrt()
+                            })
+                            .collect();
+                        let total: f64 = norms.iter().sum();
+                        let mut acc = Array2::<f64>::zeros((n, n));
+                        for (hh, w) in norms.iter().enumerate() {
+                            acc.scaled_add(w / total, &pos.slice(ndarray::s![hh, .., ..]));
+                        }
+                        acc
+                    }
+                };
+                want = &want + &abar.dot(&want);
+            }
+            let m = relevancy::self_attn_full(a.view(), Some(g.view()), &p).unwrap();
+            for (x, y) in m.iter().zip(want.iter()) {
+                assert!(close(*x, *y), "{p:?}: {x} vs {y}");
+            }
+            for i in [0, 77, readout] {
+                let r = relevancy::self_attn_row(a.view(), Some(g.view()), &p, i).unwrap();
+                for j in 0..n {
+                    assert!(close(r[j], want[[i, j]]), "{p:?} row {i}");
+                }
+            }
+        }
     }
 }

@@ -204,7 +204,8 @@ pub(crate) enum Fuse<'w> {
     GradCam(&'w [f64]),
 }
 
-/// `max(0, x)` as one `maxsd` (inputs are checked finite before any fusion).
+/// `max(0, x)` as one `maxsd` (NaN gives 0: inputs are checked finite, before or as they are
+/// fused, and a result from a non-finite input is never returned).
 #[inline(always)]
 fn pos(x: f64) -> f64 {
     if x > 0.0 {

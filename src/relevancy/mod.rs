@@ -24,9 +24,10 @@
 //! 4. NaN or Inf anywhere in the attention or the gradient the method uses (unused layers and
 //!    rows included): [`RelevancyError::NonFinite`], the first in (tensor, layer, head) order;
 //!    tensors `attn`/`grad`, or `attn/encoder`, `grad/cross`, ... for encoder-decoder models.
-//!    No result is ever computed from such inputs. (The single-stream chefer paths test each
-//!    row just before they fuse it, while it is in cache, instead of in a separate pass over
-//!    the step: one pass over memory instead of two. On a failure the error is the same.)
+//!    No result is ever returned from such inputs. (For steps with rows of 32 tokens or more
+//!    the single-stream chefer paths test the values as they fuse them, head map by head map,
+//!    instead of in a separate pass over the step: one pass over memory instead of two. On a
+//!    failure they stop and the error is the same as a check beforehand gives.)
 //!
 //! Edge cases: `L = 0` (or a start layer past every layer) gives the identity for chefer and
 //! rollout, and `R_de = 0` for encoder-decoder chefer; raw, gradcam and the encoder-decoder
