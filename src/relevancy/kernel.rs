@@ -81,11 +81,7 @@ impl<'a> Stack<'a> {
             return Ok(());
         }
         for (i, map) in self.data.chunks(m).enumerate() {
-            // A branch-free fold per chunk (vectorises); locate the value only on failure.
-            let ok = map
-                .chunks(64)
-                .all(|c| c.iter().fold(true, |acc, x| acc & x.is_finite()));
-            if !ok {
+            if !all_finite(map) {
                 let value = map.iter().copied().find(|x| !x.is_finite()).unwrap_or(0.0);
                 return Err(RelevancyError::NonFinite {
                     tensor: tensor.to_string(),
@@ -97,6 +93,36 @@ impl<'a> Stack<'a> {
         }
         Ok(())
     }
+}
+
+/// Whether every value is finite: `x − x` is 0 for finite `x` and NaN otherwise, summed in
+/// eight independent lanes (vectorises; no branch per value).
+#[allow(clippy::eq_op)] // `x - x` is the point: it is NaN for NaN and ±Inf.
+pub(crate) fn all_finite(x: &[f64]) -> bool {
+    let mut acc = [0.0f64; 8];
+    let mut chunks = x.chunks_exact(8);
+    for c in &mut chunks {
+        for k in 0..8 {
+            acc[k] += c[k] - c[k];
+        }
+    }
+    let mut s: f64 = acc.iter().sum();
+    for &v in chunks.remainder() {
+        s += v - v;
+    }
+    s == 0.0
+}
+
+/// Whether the layers `range` are finite in `attn` (and `grad`).
+pub(crate) fn layers_finite(
+    attn: &Stack,
+    grad: Option<&Stack>,
+    range: std::ops::Range<usize>,
+) -> bool {
+    range.into_iter().all(|l| {
+        (0..attn.heads)
+            .all(|h| all_finite(attn.head(l, h)) && grad.is_none_or(|g| all_finite(g.head(l, h))))
+    })
 }
 
 pub(crate) fn shape_err(what: &str, detail: String) -> RelevancyError {
@@ -178,8 +204,19 @@ pub(crate) enum Fuse<'w> {
     GradCam(&'w [f64]),
 }
 
+/// `max(0, x)` as one `maxsd` (NaN gives 0: inputs are checked finite, before or as they are
+/// fused, and a result from a non-finite input is never returned).
+#[inline(always)]
+fn pos(x: f64) -> f64 {
+    if x > 0.0 {
+        x
+    } else {
+        0.0
+    }
+}
+
 /// Row `j` of layer `l`, heads fused by `f`, written to `out` (length `Nk`).
-/// `grad` must be given when `f.needs_grad()`; the callers guarantee it.
+/// `grad` must be given for the gradient fusions; the callers guarantee it.
 #[inline]
 pub(crate) fn fuse_row(
     f: Fuse,
@@ -193,18 +230,27 @@ pub(crate) fn fuse_row(
     let inv_h = 1.0 / hn as f64;
     let g = |h: usize| grad.expect("fusion needs the gradient").row(l, h, j);
     match f {
-        Fuse::CheferMean | Fuse::CheferWeighted(_) => {
+        Fuse::CheferMean => {
+            for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, 0, j)).zip(g(0)) {
+                *o = pos(a * d);
+            }
+            for h in 1..hn {
+                for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, h, j)).zip(g(h)) {
+                    *o += pos(a * d);
+                }
+            }
+            if hn > 1 {
+                out.iter_mut().for_each(|o| *o *= inv_h);
+            }
+        }
+        Fuse::CheferWeighted(w) => {
             out.fill(0.0);
-            for h in 0..hn {
-                let w = match f {
-                    Fuse::CheferWeighted(w) => w[h],
-                    _ => inv_h,
-                };
-                if w == 0.0 {
+            for (h, &wh) in w.iter().enumerate().take(hn) {
+                if wh == 0.0 {
                     continue;
                 }
                 for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, h, j)).zip(g(h)) {
-                    *o += w * (a * d).max(0.0);
+                    *o += wh * pos(a * d);
                 }
             }
         }
@@ -212,7 +258,8 @@ pub(crate) fn fuse_row(
             out.fill(0.0);
             for h in 0..hn {
                 for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, h, j)).zip(g(h)) {
-                    *o = o.max(a * d);
+                    let x = a * d;
+                    *o = if x > *o { x } else { *o };
                 }
             }
         }
@@ -225,12 +272,19 @@ pub(crate) fn fuse_row(
             }
             out.iter_mut().for_each(|o| *o *= inv_h);
         }
-        Fuse::Max | Fuse::Min => {
+        Fuse::Max => {
             out.copy_from_slice(attn.row(l, 0, j));
-            let is_max = matches!(f, Fuse::Max);
             for h in 1..hn {
                 for (o, &a) in out.iter_mut().zip(attn.row(l, h, j)) {
-                    *o = if is_max { o.max(a) } else { o.min(a) };
+                    *o = if a > *o { a } else { *o };
+                }
+            }
+        }
+        Fuse::Min => {
+            out.copy_from_slice(attn.row(l, 0, j));
+            for h in 1..hn {
+                for (o, &a) in out.iter_mut().zip(attn.row(l, h, j)) {
+                    *o = if a < *o { a } else { *o };
                 }
             }
         }
@@ -241,19 +295,95 @@ pub(crate) fn fuse_row(
                     *o += a * d;
                 }
             }
-            out.iter_mut().for_each(|o| *o = (*o * inv_h).max(0.0));
+            out.iter_mut().for_each(|o| *o = pos(*o * inv_h));
         }
         Fuse::GradCam(w) => {
             out.fill(0.0);
-            for h in 0..hn {
-                let wh = w[h];
+            for (h, &wh) in w.iter().enumerate().take(hn) {
                 for (o, &a) in out.iter_mut().zip(attn.row(l, h, j)) {
                     *o += wh * a;
                 }
             }
-            out.iter_mut().for_each(|o| *o = (*o * inv_h).max(0.0));
+            out.iter_mut().for_each(|o| *o = pos(*o * inv_h));
         }
     }
+}
+
+/// `out[k] = step(out[k], a[k] * d[k])` over a head's map, returning `Σ (p − p)` over the
+/// products: 0 when every product is finite, NaN otherwise. Eight independent lanes, so the
+/// loop vectorises.
+#[inline(always)]
+#[allow(clippy::eq_op)] // `p - p`: NaN for a NaN or infinite product, 0 otherwise.
+fn fused_pass(out: &mut [f64], a: &[f64], d: &[f64], step: impl Fn(f64, f64) -> f64) -> f64 {
+    let mut chk = [0.0f64; 8];
+    let mut oc = out.chunks_exact_mut(8);
+    let mut ac = a.chunks_exact(8);
+    let mut dc = d.chunks_exact(8);
+    for ((o8, a8), d8) in (&mut oc).zip(&mut ac).zip(&mut dc) {
+        for k in 0..8 {
+            let p = a8[k] * d8[k];
+            o8[k] = step(o8[k], p);
+            chk[k] += p - p;
+        }
+    }
+    let mut c: f64 = chk.iter().sum();
+    for ((o, &a), &d) in oc
+        .into_remainder()
+        .iter_mut()
+        .zip(ac.remainder())
+        .zip(dc.remainder())
+    {
+        let p = a * d;
+        *o = step(*o, p);
+        c += p - p;
+    }
+    c
+}
+
+/// The chefer map `Ā` of layer `l` into `out` (`Nq * Nk`), head by head: each head's map is
+/// one contiguous stream, so this is the memory-friendly order for whole layers. With `check`,
+/// returns `false` when a product `∇A ⊙ A` is not finite (a NaN or Inf in either, or an
+/// overflow), leaving `out` unspecified.
+/// For the chefer fusions only (anything else is taken as `CheferMean`).
+pub(crate) fn chefer_layer(
+    f: Fuse,
+    attn: &Stack,
+    grad: &Stack,
+    l: usize,
+    out: &mut [f64],
+    check: bool,
+) -> bool {
+    debug_assert!(matches!(
+        f,
+        Fuse::CheferMean | Fuse::CheferWeighted(_) | Fuse::CheferMax
+    ));
+    let hn = attn.heads;
+    out.fill(0.0);
+    let max = matches!(f, Fuse::CheferMax);
+    for h in 0..hn {
+        let (a, d) = (attn.head(l, h), grad.head(l, h));
+        let w = match f {
+            Fuse::CheferWeighted(w) => w[h],
+            _ => 1.0 / hn as f64,
+        };
+        if !max && w == 0.0 {
+            if check && !(all_finite(a) && all_finite(d)) {
+                return false;
+            }
+            continue;
+        }
+        // One read of each map: the check rides along as `p − p` (0 for a finite product,
+        // NaN when `a` or `d` is NaN or infinite, or the product overflows), eight lanes.
+        let c = if max {
+            fused_pass(out, a, d, |o, p| if p > o { p } else { o })
+        } else {
+            fused_pass(out, a, d, |o, p| o + w * pos(p))
+        };
+        if check && c != 0.0 {
+            return false;
+        }
+    }
+    true
 }
 
 /// The whole fused map of layer `l` into `out` (`Nq * Nk`, row-major).
@@ -341,6 +471,7 @@ pub(crate) fn vecmat(x: &[f64], m: &[f64], cols: usize, out: &mut [f64]) {
 }
 
 /// `c = alpha · a · b + beta · c` on row-major slices (`a`: m x k, `b`: k x n, `c`: m x n).
+#[allow(clippy::too_many_arguments)] // BLAS's shape: alpha, a, b, beta, c, m, k, n.
 pub(crate) fn gemm(
     alpha: f64,
     a: &[f64],

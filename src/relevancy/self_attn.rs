@@ -8,10 +8,14 @@
 //! the layer is zero); `max` takes the elementwise maximum over heads of `max(0, ∇A_h ⊙ A_h)`.
 //!
 //! The row path uses `e_iᵀ R = e_iᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)`: a row vector multiplied from
-//! the left, last layer first, `r ← r + r·Ā`. Only the rows `j` of `Ā` with `r_j ≠ 0` are ever
-//! fused, so the last layer costs `O(H·N)` and every other `O(H·N²)`.
+//! the left, last layer first, `r ← r + r·Ā`: `O(L·H·N²)`, no matrix product. Where `r` is
+//! sparse (the last layer: `r = e_i`) only the rows `j` of `Ā` with `r_j ≠ 0` are fused;
+//! elsewhere the whole layer is fused head by head (contiguous streams) and `r·Ā` follows.
 
-use super::kernel::{axpy, fuse_map, fuse_row, gemm, gradnorm_weights, identity, Fuse, Stack};
+use super::kernel::{
+    axpy, chefer_layer, fuse_map, fuse_row, gemm, gradnorm_weights, identity, layers_finite,
+    vecmat, Fuse, Stack,
+};
 use super::Heads;
 
 /// The fusion of one layer for a head weighting; `w` holds the gradnorm weights of that layer
@@ -35,7 +39,21 @@ pub(crate) fn chefer_map(heads: Heads, attn: &Stack, grad: &Stack, l: usize, out
 }
 
 /// `R = (I + Ā_{L-1}) ⋯ (I + Ā_K)`, N x N row-major.
-pub(crate) fn chefer_full(attn: &Stack, grad: &Stack, heads: Heads, k0: usize) -> Vec<f64> {
+///
+/// With `check`, tests its inputs as it goes (each head's maps just before they are fused,
+/// while they are in cache, and the layers before `K`): `None` when any attention or gradient
+/// value is not finite. The caller then reports the first one in order, exactly as a check
+/// before computing would.
+pub(crate) fn chefer_full(
+    attn: &Stack,
+    grad: &Stack,
+    heads: Heads,
+    k0: usize,
+    check: bool,
+) -> Option<Vec<f64>> {
+    if check && !layers_finite(attn, Some(grad), 0..k0) {
+        return None;
+    }
     let n = attn.nq;
     let mut r = identity(n);
     let mut tmp = vec![0.0; n * n];
@@ -43,39 +61,63 @@ pub(crate) fn chefer_full(attn: &Stack, grad: &Stack, heads: Heads, k0: usize) -
     let mut w = vec![0.0; attn.heads];
     for l in k0..attn.layers {
         let fu = chefer_fuse(heads, grad, l, &mut w);
-        fuse_map(fu, attn, Some(grad), l, &mut f);
+        if !chefer_layer(fu, attn, grad, l, &mut f, check) {
+            return None;
+        }
         // tmp = R + Ā·R
         tmp.copy_from_slice(&r);
         gemm(1.0, &f, &r, 1.0, &mut tmp, n, n, n);
         std::mem::swap(&mut r, &mut tmp);
     }
-    r
+    Some(r)
 }
 
-/// `vᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)` for a start row vector `v` (length N).
+/// `vᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)` for a start row vector `v` (length N). Checks its inputs
+/// as [`chefer_full`] does, rows it does not need included.
 pub(crate) fn chefer_vec(
     attn: &Stack,
     grad: &Stack,
     heads: Heads,
     k0: usize,
+    check: bool,
     mut r: Vec<f64>,
-) -> Vec<f64> {
+) -> Option<Vec<f64>> {
+    if check && !layers_finite(attn, Some(grad), 0..k0) {
+        return None;
+    }
     let n = attn.nk;
     let mut acc = vec![0.0; n];
     let mut buf = vec![0.0; n];
     let mut w = vec![0.0; attn.heads];
+    let mut f = Vec::new();
     for l in (k0..attn.layers).rev() {
         let fu = chefer_fuse(heads, grad, l, &mut w);
-        acc.copy_from_slice(&r);
-        for (j, &rj) in r.iter().enumerate() {
-            if rj != 0.0 {
-                fuse_row(fu, attn, Some(grad), l, j, &mut buf);
-                axpy(&mut acc, rj, &buf);
+        let nnz = r.iter().filter(|&&x| x != 0.0).count();
+        if 4 * nnz >= n {
+            // Most rows needed: the whole layer, head by head (contiguous streams), then r·Ā.
+            f.resize(n * n, 0.0);
+            if !chefer_layer(fu, attn, grad, l, &mut f, check) {
+                return None;
+            }
+            vecmat(&r, &f, n, &mut acc);
+            axpy(&mut acc, 1.0, &r);
+        } else {
+            // A few rows (the last layer: one): the layer is checked in one sweep per head map,
+            // then only those rows are fused (from cache).
+            if check && !layers_finite(attn, Some(grad), l..l + 1) {
+                return None;
+            }
+            acc.copy_from_slice(&r);
+            for (j, &rj) in r.iter().enumerate() {
+                if rj != 0.0 {
+                    fuse_row(fu, attn, Some(grad), l, j, &mut buf);
+                    axpy(&mut acc, rj, &buf);
+                }
             }
         }
         std::mem::swap(&mut r, &mut acc);
     }
-    r
+    Some(r)
 }
 
 /// Row `i` of [`chefer_full`].
@@ -84,9 +126,10 @@ pub(crate) fn chefer_row(
     grad: &Stack,
     heads: Heads,
     k0: usize,
+    check: bool,
     i: usize,
-) -> Vec<f64> {
+) -> Option<Vec<f64>> {
     let mut e = vec![0.0; attn.nq];
     e[i] = 1.0;
-    chefer_vec(attn, grad, heads, k0, e)
+    chefer_vec(attn, grad, heads, k0, check, e)
 }
