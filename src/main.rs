@@ -2,6 +2,7 @@
 //!
 //! Exit codes: 0 success, 1 unreadable input, 2 a wrong command line (an unknown target,
 //! method or step included).
+#![allow(clippy::result_large_err)] // as in the library: rich errors on the cold path
 
 use std::io::Write;
 use std::process::ExitCode;

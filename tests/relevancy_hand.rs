@@ -135,7 +135,7 @@ fn chefer_gradnorm_zero_gradients_is_uniform() {
         heads: Heads::GradNorm,
         ..p(Method::Chefer)
     };
-    check_self(&a, &g, params, Array2::eye(2));
+    check_self(&a, &g, params, Array2::<f64>::eye(2));
 }
 
 #[test]
@@ -148,7 +148,7 @@ fn chefer_all_negative_gradients_give_identity() {
             heads,
             ..p(Method::Chefer)
         };
-        check_self(&a, &g, params, Array2::eye(2));
+        check_self(&a, &g, params, Array2::<f64>::eye(2));
     }
 }
 
@@ -196,7 +196,7 @@ fn rollout_max_and_min_fusion() {
         fusion: Fusion::Min,
         ..max
     };
-    check_self(&a, &g, min, Array2::eye(2));
+    check_self(&a, &g, min, Array2::<f64>::eye(2));
 }
 
 #[test]
@@ -236,7 +236,7 @@ fn gradcam_weights_heads_by_mean_gradient() {
     check_self(&a, &g, params, array![[0.25, 0.125], [0.125, 0.25]]);
     // All-negative gradients: negative weights, the map clamps to 0.
     let neg = g.mapv(|_| -1.0);
-    check_self(&a, &neg, p(Method::GradCam), Array2::zeros((2, 2)));
+    check_self(&a, &neg, p(Method::GradCam), Array2::<f64>::zeros((2, 2)));
 }
 
 #[test]
@@ -377,7 +377,7 @@ fn empty_inputs() {
     let a = Array4::<f64>::zeros((0, 2, 3, 3));
     for m in [Method::Chefer, Method::Rollout, Method::GradRollout] {
         let r = relevancy::self_attn_full(a.view(), Some(a.view()), &p(m)).unwrap();
-        assert_eq!(r, Array2::eye(3));
+        assert_eq!(r, Array2::<f64>::eye(3));
         let row = relevancy::self_attn_row(a.view(), Some(a.view()), &p(m), 2).unwrap();
         assert_eq!(row.to_vec(), vec![0.0, 0.0, 1.0]);
     }
@@ -485,7 +485,7 @@ fn encdec_chefer_negative_gradients_give_zero() {
     for x in [&mut e.enc.1, &mut e.dec.1, &mut e.cross.1] {
         x.mapv_inplace(|v| -v.abs() - 1.0);
     }
-    check_ed(&e, p(Method::Chefer), Array2::zeros((2, 2)));
+    check_ed(&e, p(Method::Chefer), Array2::<f64>::zeros((2, 2)));
 }
 
 #[test]
@@ -569,7 +569,7 @@ fn encdec_errors_and_edges() {
         cross: d0.view(),
     };
     let r = relevancy::encdec_full(&attn, Some(&attn), &p(Method::Chefer)).unwrap();
-    assert_eq!(r, Array2::zeros((2, 2)));
+    assert_eq!(r, Array2::<f64>::zeros((2, 2)));
     let r = relevancy::encdec_row(&attn, Some(&attn), &p(Method::Chefer), 1).unwrap();
     assert_eq!(r.to_vec(), vec![0.0, 0.0]);
     for m in [
@@ -637,9 +637,9 @@ fn bimodal_rules_10_and_11() {
     }
     // No blocks: identities and zeros.
     let r = bimodal::relevancy(2, 3, &[], Heads::Mean).unwrap();
-    assert_eq!(r.tt, Array2::eye(2));
-    assert_eq!(r.ii, Array2::eye(3));
-    assert_eq!(r.ti, Array2::zeros((2, 3)));
+    assert_eq!(r.tt, Array2::<f64>::eye(2));
+    assert_eq!(r.ii, Array2::<f64>::eye(3));
+    assert_eq!(r.ti, Array2::<f64>::zeros((2, 3)));
     // A module of the wrong shape, and a NaN, name the block.
     let bad = [bimodal::Block::SelfT(at(&self_i))];
     assert!(matches!(

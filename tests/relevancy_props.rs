@@ -173,7 +173,7 @@ proptest! {
             for k in [0, -1] {
                 if k == -1 && s.a.dim().0 == 0 { continue; }
                 let m = full(&s, &Params { heads, start_layer: k, ..Params::default() });
-                prop_assert_eq!(&m, &Array2::eye(n));
+                prop_assert_eq!(&m, &Array2::<f64>::eye(n));
             }
         }
     }
