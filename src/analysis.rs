@@ -402,3 +402,127 @@ impl Cache {
         }
     }
 }
+
+/// The attention of one layer at one step, untouched by any relevancy rule: one head, or the
+/// head mean (`head: None`). Layers run over the episode's self-attention; for an
+/// encoder-decoder model, over the encoder's layers first, then the decoder's self-attention.
+/// Data access for the plain attention view, not a relevancy method.
+pub fn layer_attention(
+    st: &StepTensors,
+    layer: usize,
+    head: Option<usize>,
+) -> Result<Array2<f64>, AnalysisError> {
+    let a = match &st.attn {
+        StepAttn::SelfAttn(a) => a.view(),
+        StepAttn::EncDec {
+            encoder, decoder, ..
+        } => {
+            let le = encoder.shape()[0];
+            if layer < le {
+                encoder.view()
+            } else {
+                return layer_of(st.step, decoder.view(), layer - le, head, le);
+            }
+        }
+    };
+    layer_of(st.step, a, layer, head, 0)
+}
+
+fn layer_of(
+    step: usize,
+    a: ndarray::ArrayView4<f64>,
+    layer: usize,
+    head: Option<usize>,
+    offset: usize,
+) -> Result<Array2<f64>, AnalysisError> {
+    let (l, h) = (a.shape()[0], a.shape()[1]);
+    if layer >= l {
+        return Err(AnalysisError::Step {
+            step,
+            error: RelevancyError::Layer {
+                what: "layer".into(),
+                index: (layer + offset) as i64,
+                layers: l + offset,
+            },
+        });
+    }
+    let la = a.index_axis(ndarray::Axis(0), layer);
+    match head {
+        Some(hd) if hd >= h => Err(AnalysisError::Step {
+            step,
+            error: RelevancyError::Shape {
+                what: "head".into(),
+                detail: format!("head {hd} is out of range for {h} heads"),
+            },
+        }),
+        Some(hd) => Ok(la.index_axis(ndarray::Axis(0), hd).to_owned()),
+        None => Ok(la
+            .mean_axis(ndarray::Axis(0))
+            .unwrap_or_else(|| Array2::zeros((la.shape()[1], la.shape()[2])))),
+    }
+}
+
+/// A timeline whose columns are summed into groups (`of[i]` is token i's group, as
+/// [`token_groups`] returns it): many tokens shown as a few rows. A NaN step stays NaN.
+pub fn group_columns(tl: &Timeline, of: &[usize], groups: usize) -> Timeline {
+    let mut rows = Array2::<f64>::zeros((tl.steps(), groups));
+    for (t, row) in tl.rows.rows().into_iter().enumerate() {
+        for (i, &x) in row.iter().enumerate() {
+            if let Some(&g) = of.get(i) {
+                if g < groups {
+                    rows[[t, g]] += x;
+                }
+            }
+        }
+    }
+    Timeline {
+        target: tl.target.clone(),
+        params: tl.params,
+        rows,
+        invalid: tl.invalid.clone(),
+    }
+}
+
+/// The relevancy of a camera's image-patch tokens laid out on the patch grid (FORMAT.md
+/// `/tokens/patch` and attr `patch_grid`), each divided by the largest of them: `[rows, cols]` in
+/// [0, 1], NaN where no token covers a patch. `None` where no token of `camera` carries a patch
+/// or the row has no finite value there (an invalid step).
+pub fn patch_relevancy(
+    tokens: &Tokens,
+    row: ndarray::ArrayView1<f64>,
+    camera: &str,
+) -> Option<Array2<f64>> {
+    let (rows, cols) = tokens.patch_grid?;
+    if rows == 0 || cols == 0 {
+        return None;
+    }
+    let mut grid = Array2::<f64>::from_elem((rows, cols), f64::NAN);
+    let mut any = false;
+    for i in 0..tokens.len().min(row.len()) {
+        if tokens.camera[i] != camera {
+            continue;
+        }
+        if let Some((r, c)) = tokens.patch[i] {
+            if r < rows && c < cols && row[i].is_finite() {
+                let cell = &mut grid[[r, c]];
+                *cell = if cell.is_nan() {
+                    row[i]
+                } else {
+                    *cell + row[i]
+                };
+                any = true;
+            }
+        }
+    }
+    if !any {
+        return None;
+    }
+    let max = grid
+        .iter()
+        .filter(|x| x.is_finite())
+        .fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+    if max > 0.0 {
+        grid.mapv_inplace(|x| x / max);
+    }
+    Some(grid)
+}

@@ -4,4 +4,5 @@
 //! (timelines, cached) -> view -> terminal | PNG/text.
 pub mod analysis;
 pub mod episode;
+pub mod export;
 pub mod relevancy;

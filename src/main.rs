@@ -11,6 +11,7 @@ use serde_json::{json, Value};
 
 use attnscope::analysis;
 use attnscope::episode::{self, catalog, Episode, EpisodeError};
+use attnscope::export;
 use attnscope::relevancy::{Fusion, Heads, Method, Params};
 
 #[derive(Parser, Debug)]
@@ -31,6 +32,8 @@ enum Command {
     Info(InfoArgs),
     /// Relevancy of the readout token, per step, as a table or JSON.
     Relevancy(RelevancyArgs),
+    /// The views of one or more steps as PNG/SVG figures and a text file.
+    Export(ExportArgs),
 }
 
 #[derive(Args, Debug)]
@@ -100,6 +103,63 @@ struct RelevancyArgs {
     json: bool,
 }
 
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum FormatArg {
+    Png,
+    Svg,
+    Both,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum NormArg {
+    PerStep,
+    PerEpisode,
+}
+
+#[derive(Args, Debug)]
+struct ExportArgs {
+    /// An episode file (HDF5 or pickle) or FILE#demo_<i>.
+    file: String,
+    /// The step to export (default: 0).
+    #[arg(long, conflicts_with_all = ["steps", "all_steps"])]
+    step: Option<usize>,
+    /// A range of steps, both ends included.
+    #[arg(long, value_name = "A:B", conflicts_with = "all_steps")]
+    steps: Option<String>,
+    /// Every step.
+    #[arg(long)]
+    all_steps: bool,
+    /// The target of the modality plot and the frame overlay (default: the first); the two
+    /// main targets always get a heatmap.
+    #[arg(long)]
+    target: Option<String>,
+    #[arg(long, value_enum, default_value = "chefer")]
+    method: MethodArg,
+    /// Head weighting of the Chefer rules.
+    #[arg(long, value_enum, default_value = "mean")]
+    heads: HeadsArg,
+    /// Head fusion of rollout.
+    #[arg(long, value_enum, default_value = "mean")]
+    fusion: FusionArg,
+    /// Chefer: use layers K..L-1 only (negative: from the end).
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
+    start_layer: i64,
+    /// The layer of the attention matrix, and of raw and Grad-CAM (negative: from the end).
+    #[arg(long, default_value_t = -1, allow_negative_numbers = true)]
+    layer: i64,
+    /// The head of the attention matrix: a number, or `mean`.
+    #[arg(long, default_value = "mean")]
+    head: String,
+    /// How heatmaps are normalised.
+    #[arg(long, value_enum, default_value = "per-step")]
+    norm: NormArg,
+    /// The directory to write into (created if missing).
+    #[arg(long)]
+    out: std::path::PathBuf,
+    #[arg(long, value_enum, default_value = "png")]
+    format: FormatArg,
+}
+
 /// A failure and its exit code.
 struct Failure {
     code: u8,
@@ -127,6 +187,18 @@ impl From<analysis::AnalysisError> for Failure {
     }
 }
 
+impl From<export::ExportError> for Failure {
+    fn from(e: export::ExportError) -> Self {
+        match e {
+            export::ExportError::Analysis(a) => a.into(),
+            other => Failure {
+                code: if other.is_usage() { 2 } else { 1 },
+                message: other.to_string(),
+            },
+        }
+    }
+}
+
 fn usage(message: impl Into<String>) -> Failure {
     Failure {
         code: 2,
@@ -139,6 +211,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Some(Command::Info(a)) => cmd_info(&a),
         Some(Command::Relevancy(a)) => cmd_relevancy(&a),
+        Some(Command::Export(a)) => cmd_export(&a),
         None => Err(usage("no command given: try `attnscope --help`")),
     };
     match result {
@@ -300,7 +373,8 @@ fn info_block(ep: &Episode) -> String {
         "recorder",
     ];
     for (k, v) in &ep.meta {
-        if known.contains(&k.as_str()) && !matches!(k.as_str(), "task_name" | "language_instruction")
+        if known.contains(&k.as_str())
+            && !matches!(k.as_str(), "task_name" | "language_instruction")
         {
             s += &format!("  {k:<13} {v}\n");
         }
@@ -328,7 +402,8 @@ fn cmd_info(a: &InfoArgs) -> Result<u8, Failure> {
                 }
             }
             Err(err) => {
-                json_items.push(json!({"path": e.path.display().to_string(), "error": err.to_string()}));
+                json_items
+                    .push(json!({"path": e.path.display().to_string(), "error": err.to_string()}));
                 errors.push(err.to_string());
             }
         }
@@ -361,7 +436,10 @@ fn cmd_info(a: &InfoArgs) -> Result<u8, Failure> {
                 ep.task_name().unwrap_or_default()
             );
         }
-        let ok = episodes.iter().filter(|e| e.succeeded() == Some(true)).count();
+        let ok = episodes
+            .iter()
+            .filter(|e| e.succeeded() == Some(true))
+            .count();
         let steps: usize = episodes.iter().map(|e| e.steps).sum();
         let files = entries.iter().filter(|e| e.result.is_ok()).count();
         let bytes: u64 = entries
@@ -387,26 +465,36 @@ fn cmd_info(a: &InfoArgs) -> Result<u8, Failure> {
 }
 
 fn params_of(a: &RelevancyArgs) -> Params {
+    params_from(a.method, a.heads, a.fusion, a.start_layer, a.layer)
+}
+
+fn params_from(
+    method: MethodArg,
+    heads: HeadsArg,
+    fusion: FusionArg,
+    start_layer: i64,
+    layer: i64,
+) -> Params {
     Params {
-        method: match a.method {
+        method: match method {
             MethodArg::Chefer => Method::Chefer,
             MethodArg::Raw => Method::Raw,
             MethodArg::Rollout => Method::Rollout,
             MethodArg::GradRollout => Method::GradRollout,
             MethodArg::Gradcam => Method::GradCam,
         },
-        heads: match a.heads {
+        heads: match heads {
             HeadsArg::Mean => Heads::Mean,
             HeadsArg::Gradnorm => Heads::GradNorm,
             HeadsArg::Max => Heads::Max,
         },
-        fusion: match a.fusion {
+        fusion: match fusion {
             FusionArg::Mean => Fusion::Mean,
             FusionArg::Max => Fusion::Max,
             FusionArg::Min => Fusion::Min,
         },
-        start_layer: a.start_layer,
-        layer: a.layer,
+        start_layer,
+        layer,
     }
 }
 
@@ -587,5 +675,115 @@ fn cmd_relevancy(a: &RelevancyArgs) -> Result<u8, Failure> {
     } else {
         out(&text);
     }
+    Ok(0)
+}
+
+/// `A:B`, both ends included.
+fn parse_range(s: &str) -> Option<(usize, usize)> {
+    let (a, b) = s.split_once(':')?;
+    let (a, b) = (a.trim().parse().ok()?, b.trim().parse().ok()?);
+    (a <= b).then_some((a, b))
+}
+
+/// A progress bar on stderr, drawn only when stderr is a terminal.
+struct Bar {
+    on: bool,
+    last: String,
+}
+
+impl Bar {
+    fn new(on: bool) -> Self {
+        Bar {
+            on,
+            last: String::new(),
+        }
+    }
+    fn show(&mut self, what: &str, done: usize, total: usize) {
+        if !self.on || total == 0 {
+            return;
+        }
+        let w = 30;
+        let filled = done * w / total;
+        let line = format!(
+            "\r{what:<28} [{}{}] {done}/{total}",
+            "#".repeat(filled),
+            " ".repeat(w - filled)
+        );
+        if line != self.last {
+            let _ = write!(std::io::stderr(), "{line}");
+            self.last = line;
+        }
+    }
+    fn done(&self) {
+        if self.on && !self.last.is_empty() {
+            let _ = writeln!(std::io::stderr());
+        }
+    }
+}
+
+fn cmd_export(a: &ExportArgs) -> Result<u8, Failure> {
+    use std::io::IsTerminal;
+    let ep = episode::open_one(&a.file)?;
+    let steps: Vec<usize> = if a.all_steps {
+        (0..ep.steps).collect()
+    } else if let Some(r) = &a.steps {
+        let Some((lo, hi)) = parse_range(r) else {
+            return Err(usage(format!(
+                "--steps {r:?}: expected A:B with A <= B, e.g. 0:9 (both included; valid steps: {})",
+                if ep.steps == 0 {
+                    "none".to_string()
+                } else {
+                    format!("0..={}", ep.steps - 1)
+                }
+            )));
+        };
+        (lo..=hi).collect()
+    } else {
+        vec![a.step.unwrap_or(0)]
+    };
+    let head = match a.head.as_str() {
+        "mean" => None,
+        h => match h.parse::<usize>() {
+            Ok(h) => Some(h),
+            Err(_) => {
+                return Err(usage(format!(
+                    "--head {h:?}: expected a head number or `mean`"
+                )))
+            }
+        },
+    };
+    let opts = export::ExportOptions {
+        params: params_from(a.method, a.heads, a.fusion, a.start_layer, a.layer),
+        target: a.target.clone(),
+        layer: a.layer,
+        head,
+        norm: match a.norm {
+            NormArg::PerStep => analysis::Normalisation::PerStep,
+            NormArg::PerEpisode => analysis::Normalisation::PerEpisode,
+        },
+        format: match a.format {
+            FormatArg::Png => export::Format::Png,
+            FormatArg::Svg => export::Format::Svg,
+            FormatArg::Both => export::Format::Both,
+        },
+        ..Default::default()
+    };
+    let cache = analysis::Cache::new();
+    let mut bar = Bar::new(std::io::stderr().is_terminal() && (steps.len() > 1 || ep.steps > 50));
+    let written = export::export_steps(&ep, &cache, &opts, &steps, &a.out, &mut |p| match p {
+        export::Progress::Timeline {
+            target,
+            done,
+            total,
+        } => bar.show(&format!("relevancy {target}"), done, total),
+        export::Progress::Step { done, total } => bar.show("writing steps", done, total),
+    });
+    bar.done();
+    let written = written?;
+    let mut s = String::new();
+    for p in &written {
+        s += &format!("{}\n", p.display());
+    }
+    out(&s);
     Ok(0)
 }

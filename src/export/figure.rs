@@ -1,0 +1,636 @@
+//! The figures, as data plus a drawing over any plotters backend (bitmap for PNG, SVG).
+//!
+//! A figure holds only numbers that [`crate::analysis`] computed; drawing them never changes
+//! them. Grid figures (heatmap, attention matrix) lay out their cells with [`Grid`], which is
+//! public so tests can find a cell's pixel.
+
+use ndarray::{Array2, Array3};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use plotters::style::FontTransform;
+
+use super::font::FAMILY;
+use super::ramp::{self, Ramp, Rgb};
+
+/// What a drawing returns.
+pub type DrawResult<DB> = Result<(), DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>>;
+
+/// Something that draws itself on a plotters drawing area of its own size.
+pub trait Figure {
+    /// Width and height in pixels.
+    fn size(&self) -> (u32, u32);
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB>;
+    /// Whether the figure has an SVG rendering (raster figures do not).
+    fn has_svg(&self) -> bool {
+        true
+    }
+}
+
+fn col(c: Rgb) -> RGBColor {
+    RGBColor(c.0, c.1, c.2)
+}
+
+const INK: RGBColor = RGBColor(ramp::INK.0, ramp::INK.1, ramp::INK.2);
+
+fn text(size: f64) -> TextStyle<'static> {
+    TextStyle::from((FAMILY, size).into_font()).color(&INK)
+}
+
+fn text_at(size: f64, h: HPos, v: VPos) -> TextStyle<'static> {
+    text(size).pos(Pos::new(h, v))
+}
+
+/// The width of a text in pixels, by the shipped font (an estimate where it cannot be measured).
+fn text_width(s: &str, size: f64) -> i32 {
+    (FAMILY, size)
+        .into_font()
+        .box_size(s)
+        .map(|(w, _)| w as i32)
+        .unwrap_or((s.chars().count() as f64 * size * 0.6) as i32)
+}
+
+/// A number for a label: 3 significant figures, exponent form when tiny or huge.
+pub fn fmt_num(x: f64) -> String {
+    if !x.is_finite() {
+        return format!("{x}");
+    }
+    let a = x.abs();
+    if a == 0.0 {
+        "0".into()
+    } else if (0.01..10000.0).contains(&a) {
+        let digits = (2 - a.log10().floor() as i32).max(0) as usize;
+        let s = format!("{x:.digits$}");
+        if s.contains('.') {
+            s.trim_end_matches('0').trim_end_matches('.').to_string()
+        } else {
+            s
+        }
+    } else {
+        format!("{x:.2e}")
+    }
+}
+
+/// Cells of a grid figure: `cols` x `rows` cells in the pixel rectangle at `(x0, y0)` of size
+/// `w` x `h`. Cell `(c, r)` spans `x0 + c*w/cols .. x0 + (c+1)*w/cols` (and likewise in y).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Grid {
+    pub x0: i32,
+    pub y0: i32,
+    pub w: i32,
+    pub h: i32,
+    pub cols: usize,
+    pub rows: usize,
+}
+
+impl Grid {
+    /// The pixel rectangle of a cell: `(x_start, y_start, x_end, y_end)`, ends excluded.
+    pub fn cell(&self, c: usize, r: usize) -> (i32, i32, i32, i32) {
+        let cols = self.cols.max(1) as i64;
+        let rows = self.rows.max(1) as i64;
+        let xs = self.x0 + (c as i64 * self.w as i64 / cols) as i32;
+        let xe = self.x0 + ((c as i64 + 1) * self.w as i64 / cols) as i32;
+        let ys = self.y0 + (r as i64 * self.h as i64 / rows) as i32;
+        let ye = self.y0 + ((r as i64 + 1) * self.h as i64 / rows) as i32;
+        (xs, ys, xe.max(xs + 1), ye.max(ys + 1))
+    }
+    /// The centre pixel of a cell.
+    pub fn centre(&self, c: usize, r: usize) -> (i32, i32) {
+        let (xs, ys, xe, ye) = self.cell(c, r);
+        ((xs + xe - 1) / 2, (ys + ye - 1) / 2)
+    }
+    fn col_centre(&self, c: usize) -> i32 {
+        let (xs, _, xe, _) = self.cell(c, 0);
+        (xs + xe - 1) / 2
+    }
+    fn row_centre(&self, r: usize) -> i32 {
+        let (_, ys, _, ye) = self.cell(0, r);
+        (ys + ye - 1) / 2
+    }
+}
+
+/// What one grid cell shows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Cell {
+    Value(f64),
+    Invalid,
+    Padding,
+}
+
+fn fill_rect<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    (xs, ys, xe, ye): (i32, i32, i32, i32),
+    c: Rgb,
+) -> DrawResult<DB> {
+    // Filled rectangles end before their second corner (bitmap and SVG alike).
+    root.draw(&Rectangle::new([(xs, ys), (xe, ye)], col(c).filled()))
+}
+
+/// Grey with diagonal hatching: a number that could not be computed.
+fn hatch<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    (xs, ys, xe, ye): (i32, i32, i32, i32),
+) -> DrawResult<DB> {
+    fill_rect(root, (xs, ys, xe, ye), ramp::INVALID)?;
+    let (w, h) = (xe - xs, ye - ys);
+    let mut d = -h;
+    while d < w {
+        let s0 = 0.max(-d);
+        let s1 = h.min(w - d);
+        if s0 < s1 {
+            root.draw(&PathElement::new(
+                vec![(xs + d + s0, ys + s0), (xs + d + s1 - 1, ys + s1 - 1)],
+                col(ramp::INVALID_HATCH),
+            ))?;
+        }
+        d += 6;
+    }
+    Ok(())
+}
+
+fn draw_cell<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    rect: (i32, i32, i32, i32),
+    cell: Cell,
+    ramp: &Ramp,
+) -> DrawResult<DB> {
+    match cell {
+        Cell::Value(v) if v.is_finite() => fill_rect(root, rect, ramp.rgb(v)),
+        Cell::Value(_) | Cell::Invalid => hatch(root, rect),
+        Cell::Padding => fill_rect(root, rect, ramp::PADDING),
+    }
+}
+
+/// A vertical colour bar at `(x, y)` of height `h`, high at the top, with the numeric range.
+fn colour_bar<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    (x, y, h): (i32, i32, i32),
+    range: (f64, f64),
+    ramp: &Ramp,
+) -> DrawResult<DB> {
+    let w = 14;
+    let h = h.max(2);
+    for k in 0..h {
+        let v = 1.0 - k as f64 / (h - 1) as f64;
+        fill_rect(root, (x, y + k, x + w, y + k + 1), ramp.rgb(v))?;
+    }
+    root.draw(&Rectangle::new(
+        [(x, y), (x + w - 1, y + h - 1)],
+        col(ramp::INK),
+    ))?;
+    let (lo, hi) = range;
+    let labels = [(y, hi), (y + h / 2, (lo + hi) / 2.0), (y + h - 1, lo)];
+    for (py, v) in labels {
+        root.draw(&PathElement::new(
+            vec![(x + w, py), (x + w + 3, py)],
+            col(ramp::INK),
+        ))?;
+        root.draw_text(
+            &fmt_num(v),
+            &text_at(11.0, HPos::Left, VPos::Center),
+            (x + w + 6, py),
+        )?;
+    }
+    Ok(())
+}
+
+/// A step spacing for tick labels at least `min_px` apart over `n` steps in `w` pixels.
+fn tick_every(n: usize, w: i32, min_px: i32) -> usize {
+    let per = w as f64 / n.max(1) as f64;
+    for k in [
+        1usize, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000,
+    ] {
+        if per * k as f64 >= min_px as f64 {
+            return k;
+        }
+    }
+    (n / 10).max(1)
+}
+
+/// The relevancy heatmap of one target: tokens (rows) x steps (columns).
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeatmapFig {
+    pub title: String,
+    pub subtitle: String,
+    /// Row labels, token order, top to bottom.
+    pub labels: Vec<String>,
+    /// [T, N], normalised to [0, 1]; NaN for an invalid step.
+    pub values: Array2<f64>,
+    /// What 0 and 1 stand for.
+    pub range: (f64, f64),
+    /// Valid tokens per step (`n_tokens`); cells past them are padding.
+    pub valid_tokens: Vec<usize>,
+    /// The step marked.
+    pub step: usize,
+    pub ramp: Ramp,
+}
+
+const HEAT_W: i32 = 960;
+const TOP: i32 = 58;
+
+fn row_height(n: usize) -> i32 {
+    match n {
+        0..=20 => 24,
+        21..=60 => 10,
+        _ => (640 / n.max(1) as i32).max(2),
+    }
+}
+
+fn label_column(labels: &[String]) -> i32 {
+    let w = labels
+        .iter()
+        .map(|l| text_width(l, 12.0))
+        .max()
+        .unwrap_or(0);
+    (w + 14).clamp(40, 260)
+}
+
+impl HeatmapFig {
+    /// Where the cells are: columns are steps, rows tokens.
+    pub fn grid(&self) -> Grid {
+        let x0 = 10 + label_column(&self.labels);
+        let n = self.labels.len();
+        Grid {
+            x0,
+            y0: TOP,
+            w: HEAT_W - x0 - 100,
+            h: row_height(n) * n.max(1) as i32,
+            cols: self.values.nrows(),
+            rows: n,
+        }
+    }
+    fn cell_of(&self, t: usize, i: usize) -> Cell {
+        if self.valid_tokens.get(t).is_some_and(|&k| i >= k) {
+            return Cell::Padding;
+        }
+        match self.values.get([t, i]) {
+            Some(v) if v.is_nan() => Cell::Invalid,
+            Some(&v) => Cell::Value(v),
+            None => Cell::Padding,
+        }
+    }
+}
+
+impl Figure for HeatmapFig {
+    fn size(&self) -> (u32, u32) {
+        let g = self.grid();
+        (HEAT_W as u32, (g.y0 + g.h.max(100) + 56) as u32)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
+        root.fill(&col(ramp::PAPER))?;
+        let g = self.grid();
+        root.draw_text(&self.title, &text(16.0), (10, 8))?;
+        root.draw_text(&self.subtitle, &text(12.0), (10, 30))?;
+        let (t_n, n) = (g.cols, g.rows);
+        for t in 0..t_n {
+            for i in 0..n {
+                draw_cell(root, g.cell(t, i), self.cell_of(t, i), &self.ramp)?;
+            }
+        }
+        // Token labels, thinned so they do not overlap.
+        let every = ((14 + row_height(n) - 1) / row_height(n)).max(1) as usize;
+        for (i, l) in self.labels.iter().enumerate().step_by(every) {
+            root.draw_text(
+                l,
+                &text_at(12.0, HPos::Right, VPos::Center),
+                (g.x0 - 6, g.row_centre(i)),
+            )?;
+        }
+        // Step ticks.
+        let k = tick_every(t_n, g.w, 36);
+        let yb = g.y0 + g.h;
+        for t in (0..t_n).step_by(k) {
+            let x = g.col_centre(t);
+            root.draw(&PathElement::new(
+                vec![(x, yb), (x, yb + 4)],
+                col(ramp::INK),
+            ))?;
+            root.draw_text(
+                &t.to_string(),
+                &text_at(11.0, HPos::Center, VPos::Top),
+                (x, yb + 6),
+            )?;
+        }
+        root.draw_text(
+            "step",
+            &text_at(12.0, HPos::Center, VPos::Top),
+            (g.x0 + g.w / 2, yb + 24),
+        )?;
+        root.draw(&Rectangle::new(
+            [(g.x0 - 1, g.y0 - 1), (g.x0 + g.w, yb)],
+            col(ramp::INK),
+        ))?;
+        // The current step: an outline around its column and a mark above it.
+        if self.step < t_n {
+            let (xs, _, xe, _) = g.cell(self.step, 0);
+            root.draw(&Rectangle::new(
+                [(xs - 1, g.y0 - 2), (xe, yb + 1)],
+                ShapeStyle::from(col(ramp::MARK)).stroke_width(2),
+            ))?;
+            let xc = (xs + xe - 1) / 2;
+            root.draw(&Polygon::new(
+                vec![(xc - 5, g.y0 - 11), (xc + 5, g.y0 - 11), (xc, g.y0 - 4)],
+                col(ramp::MARK).filled(),
+            ))?;
+        }
+        colour_bar(
+            root,
+            (g.x0 + g.w + 18, g.y0, g.h.max(100)),
+            self.range,
+            &self.ramp,
+        )
+    }
+}
+
+/// The attention of one layer and head (or the head mean) at one step: query rows x key columns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MatrixFig {
+    pub title: String,
+    pub subtitle: String,
+    pub labels: Vec<String>,
+    /// [N, N] normalised to [0, 1] (NaN where the file has NaN).
+    pub values: Array2<f64>,
+    pub range: (f64, f64),
+    pub ramp: Ramp,
+}
+
+impl MatrixFig {
+    fn cell_px(&self) -> i32 {
+        (480 / self.labels.len().max(1) as i32).clamp(3, 48)
+    }
+    /// Where the cells are: columns are keys, rows queries.
+    pub fn grid(&self) -> Grid {
+        let n = self.values.nrows().max(self.values.ncols());
+        let lab = label_column(&self.labels);
+        Grid {
+            x0: 10 + lab,
+            y0: TOP,
+            w: self.cell_px() * n as i32,
+            h: self.cell_px() * n as i32,
+            cols: self.values.ncols(),
+            rows: self.values.nrows(),
+        }
+    }
+}
+
+impl Figure for MatrixFig {
+    fn size(&self) -> (u32, u32) {
+        let g = self.grid();
+        let lab = label_column(&self.labels);
+        let w = (g.x0 + g.w + 100).max(text_width(&self.title, 16.0) + 20);
+        (w as u32, (g.y0 + g.h.max(100) + lab + 24) as u32)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
+        root.fill(&col(ramp::PAPER))?;
+        let g = self.grid();
+        root.draw_text(&self.title, &text(16.0), (10, 8))?;
+        root.draw_text(&self.subtitle, &text(12.0), (10, 30))?;
+        for r in 0..g.rows {
+            for c in 0..g.cols {
+                let v = self.values[[r, c]];
+                let cell = if v.is_finite() {
+                    Cell::Value(v)
+                } else {
+                    Cell::Invalid
+                };
+                draw_cell(root, g.cell(c, r), cell, &self.ramp)?;
+            }
+        }
+        let every = ((14 + self.cell_px() - 1) / self.cell_px()).max(1) as usize;
+        let yb = g.y0 + g.h;
+        for (i, l) in self.labels.iter().enumerate().step_by(every) {
+            if i < g.rows {
+                root.draw_text(
+                    l,
+                    &text_at(12.0, HPos::Right, VPos::Center),
+                    (g.x0 - 6, g.row_centre(i)),
+                )?;
+            }
+            if i < g.cols {
+                let style =
+                    text_at(12.0, HPos::Left, VPos::Center).transform(FontTransform::Rotate90);
+                root.draw_text(l, &style, (g.col_centre(i), yb + 6))?;
+            }
+        }
+        root.draw_text(
+            "query (row) \u{2193}  key (column) \u{2192}",
+            &text(11.0),
+            (10, 44),
+        )?;
+        root.draw(&Rectangle::new(
+            [(g.x0 - 1, g.y0 - 1), (g.x0 + g.w, yb)],
+            col(ramp::INK),
+        ))?;
+        colour_bar(
+            root,
+            (g.x0 + g.w + 18, g.y0, g.h.max(100)),
+            self.range,
+            &self.ramp,
+        )
+    }
+}
+
+/// Lines over steps: one per column of `data` (a modality share, a proprio or action dimension).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinesFig {
+    pub title: String,
+    pub y_desc: String,
+    pub names: Vec<String>,
+    /// [T, D]; NaN breaks a line.
+    pub data: Array2<f64>,
+    pub step: usize,
+    /// Steps drawn as grey bands (invalid).
+    pub invalid: Vec<usize>,
+    /// A fixed y range (shares: 0..1); `None`: the data's.
+    pub y_range: Option<(f64, f64)>,
+}
+
+const LEGEND_W: u32 = 190;
+
+impl LinesFig {
+    fn y_range(&self) -> (f64, f64) {
+        if let Some(r) = self.y_range {
+            return r;
+        }
+        let (lo, hi) = self
+            .data
+            .iter()
+            .filter(|x| x.is_finite())
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+                (a.min(x), b.max(x))
+            });
+        if !lo.is_finite() {
+            (0.0, 1.0)
+        } else if hi - lo < 1e-12 {
+            (lo - 0.5, hi + 0.5)
+        } else {
+            let pad = (hi - lo) * 0.05;
+            (lo - pad, hi + pad)
+        }
+    }
+}
+
+impl Figure for LinesFig {
+    fn size(&self) -> (u32, u32) {
+        let legend_h = 40 + 18 * self.names.len() as u32;
+        (960, 420u32.max(legend_h))
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
+        root.fill(&col(ramp::PAPER))?;
+        let (w, _) = self.size();
+        let (plot, legend) = root.split_horizontally(w - LEGEND_W);
+        let t_n = self.data.nrows();
+        let (ylo, yhi) = self.y_range();
+        let xhi = (t_n as f64 - 0.5).max(0.5);
+        let mut chart = ChartBuilder::on(&plot)
+            .caption(&self.title, text(16.0))
+            .margin(10)
+            .x_label_area_size(40)
+            .y_label_area_size(64)
+            .build_cartesian_2d(-0.5f64..xhi, ylo..yhi)?;
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .y_desc(self.y_desc.as_str())
+            .label_style(text(11.0))
+            .axis_desc_style(text(12.0))
+            .x_label_formatter(&|x| {
+                if (x - x.round()).abs() < 1e-9 {
+                    format!("{}", x.round() as i64)
+                } else {
+                    String::new()
+                }
+            })
+            .y_label_formatter(&|y| fmt_num(*y))
+            .light_line_style(col(ramp::PAPER))
+            .bold_line_style(RGBColor(230, 230, 230))
+            .draw()?;
+        chart.draw_series(self.invalid.iter().map(|&t| {
+            Rectangle::new(
+                [(t as f64 - 0.5, ylo), (t as f64 + 0.5, yhi)],
+                RGBColor(215, 215, 215).filled(),
+            )
+        }))?;
+        for d in 0..self.data.ncols() {
+            let style = ShapeStyle::from(col(ramp::line_colour(d))).stroke_width(2);
+            let mut seg: Vec<(f64, f64)> = Vec::new();
+            for t in 0..=t_n {
+                let v = if t < t_n { self.data[[t, d]] } else { f64::NAN };
+                if v.is_finite() {
+                    seg.push((t as f64, v));
+                } else if !seg.is_empty() {
+                    if seg.len() == 1 {
+                        chart.draw_series(std::iter::once(Circle::new(
+                            seg[0],
+                            2,
+                            style.filled(),
+                        )))?;
+                    } else {
+                        chart.draw_series(LineSeries::new(seg.drain(..), style))?;
+                    }
+                    seg.clear();
+                }
+            }
+        }
+        if self.step < t_n {
+            let s = self.step as f64;
+            chart.draw_series(LineSeries::new(
+                [(s, ylo), (s, yhi)],
+                ShapeStyle::from(col(ramp::MARK)).stroke_width(2),
+            ))?;
+        }
+        // The legend, beside the plot.
+        let mut y = 40;
+        for (d, name) in self.names.iter().enumerate() {
+            let c = col(ramp::line_colour(d));
+            legend.draw(&PathElement::new(
+                vec![(4, y), (26, y)],
+                ShapeStyle::from(c).stroke_width(3),
+            ))?;
+            legend.draw_text(name, &text_at(12.0, HPos::Left, VPos::Center), (32, y))?;
+            y += 18;
+        }
+        legend.draw(&PathElement::new(
+            vec![(4, y + 6), (26, y + 6)],
+            ShapeStyle::from(col(ramp::MARK)).stroke_width(2),
+        ))?;
+        legend.draw_text(
+            &format!("step {}", self.step),
+            &text_at(12.0, HPos::Left, VPos::Center),
+            (32, y + 6),
+        )?;
+        Ok(())
+    }
+}
+
+/// A camera frame, upright, scaled up by an integer factor (nearest neighbour), with the
+/// relevancy of its patch tokens blended over it where there are any.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameFig {
+    pub caption: String,
+    /// [H, W, C], C = 1 or 3, row 0 at the top.
+    pub pixels: Array3<u8>,
+    pub scale: usize,
+    /// [rows, cols] in [0, 1] (NaN: no token there), from `analysis::patch_relevancy`.
+    pub overlay: Option<Array2<f64>>,
+    pub ramp: Ramp,
+}
+
+/// How much of the ramp colour an overlaid pixel takes.
+pub const OVERLAY_ALPHA: f64 = 0.5;
+const CAPTION_H: usize = 24;
+
+impl FrameFig {
+    /// The scale that brings a frame of `h` x `w` to about 384 pixels on its longer side.
+    pub fn scale_for(h: usize, w: usize) -> usize {
+        (384 / h.max(w).max(1)).clamp(1, 64)
+    }
+    /// The colour of frame pixel `(y, x)` (frame coordinates), overlay blended in.
+    pub fn pixel(&self, y: usize, x: usize) -> Rgb {
+        let (h, w, c) = self.pixels.dim();
+        let p = |k: usize| self.pixels[[y, x, if c >= 3 { k } else { 0 }]];
+        let base = (p(0), p(1), p(2));
+        let Some(ov) = &self.overlay else {
+            return base;
+        };
+        let (gr, gc) = ov.dim();
+        let (r, cc) = (y * gr / h.max(1), x * gc / w.max(1));
+        match ov.get([r, cc]) {
+            Some(&v) if v.is_finite() => {
+                let o = self.ramp.rgb(v);
+                let mix = |a: u8, b: u8| {
+                    (a as f64 * (1.0 - OVERLAY_ALPHA) + b as f64 * OVERLAY_ALPHA).round() as u8
+                };
+                (mix(base.0, o.0), mix(base.1, o.1), mix(base.2, o.2))
+            }
+            _ => base,
+        }
+    }
+}
+
+impl Figure for FrameFig {
+    fn size(&self) -> (u32, u32) {
+        let (h, w, _) = self.pixels.dim();
+        let s = self.scale.max(1);
+        (((w * s).max(160)) as u32, (h * s + CAPTION_H) as u32)
+    }
+    fn has_svg(&self) -> bool {
+        false
+    }
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
+        root.fill(&col(ramp::PAPER))?;
+        root.draw_text(&self.caption, &text(12.0), (4, 5))?;
+        let (h, w, _) = self.pixels.dim();
+        let s = self.scale.max(1) as i32;
+        for y in 0..h {
+            for x in 0..w {
+                let (x0, y0) = (x as i32 * s, y as i32 * s + CAPTION_H as i32);
+                fill_rect(root, (x0, y0, x0 + s, y0 + s), self.pixel(y, x))?;
+            }
+        }
+        Ok(())
+    }
+}
