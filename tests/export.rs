@@ -1,0 +1,630 @@
+//! The export: golden images, figures' numbers against `attnscope relevancy --json`, the file
+//! name scheme, error cases and bad input.
+//!
+//! Golden images live in tests/golden/. A PNG matches its golden when both have the same size
+//! and at most `MAX_FRACTION` of the pixels differ by more than `PIXEL_TOL` in a channel. On a
+//! mismatch the test writes the new image and a diff image under the target's temp directory
+//! and names them. `ATTNSCOPE_BLESS=1 cargo test --test export` rewrites the goldens.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use attnscope::analysis::{Cache, Normalisation};
+use attnscope::episode::{self, Episode};
+use attnscope::export::{self, ramp, ExportError, ExportOptions, Format};
+use attnscope::relevancy::Method;
+use serde_json::Value;
+
+const PIXEL_TOL: u8 = 24;
+const MAX_FRACTION: f64 = 0.003;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn fixture(rel: &str) -> String {
+    root()
+        .join("tests/fixtures")
+        .join(rel)
+        .to_string_lossy()
+        .into_owned()
+}
+
+fn open(rel: &str) -> Episode {
+    episode::open_one(&fixture(rel)).expect("open fixture")
+}
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_attnscope"))
+        .args(args)
+        .output()
+        .expect("run attnscope")
+}
+
+fn out_dir(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join("export")
+        .join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn names(paths: &[PathBuf]) -> BTreeSet<String> {
+    paths
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect()
+}
+
+/// Compares a PNG with its golden; returns a message (naming the diff image) on a mismatch.
+fn compare_golden(out: &Path, golden: &Path) -> Result<(), String> {
+    let bless = std::env::var("ATTNSCOPE_BLESS").is_ok_and(|v| v == "1");
+    if bless {
+        std::fs::create_dir_all(golden.parent().unwrap()).unwrap();
+        std::fs::copy(out, golden).unwrap();
+        return Ok(());
+    }
+    let got = image::open(out)
+        .map_err(|e| format!("{}: {e}", out.display()))?
+        .to_rgb8();
+    let want = image::open(golden)
+        .map_err(|e| {
+            format!(
+                "{}: {e} (run with ATTNSCOPE_BLESS=1 to write it)",
+                golden.display()
+            )
+        })?
+        .to_rgb8();
+    if got.dimensions() != want.dimensions() {
+        return Err(format!(
+            "{}: size {:?}, golden {} has {:?}",
+            out.display(),
+            got.dimensions(),
+            golden.display(),
+            want.dimensions()
+        ));
+    }
+    let (w, h) = got.dimensions();
+    let mut diff = image::RgbImage::new(w, h);
+    let mut bad = 0usize;
+    let mut worst = 0u8;
+    for (x, y, p) in got.enumerate_pixels() {
+        let q = want.get_pixel(x, y);
+        let d = (0..3).map(|c| p[c].abs_diff(q[c])).max().unwrap();
+        worst = worst.max(d);
+        if d > PIXEL_TOL {
+            bad += 1;
+            diff.put_pixel(x, y, image::Rgb([255, 0, 0]));
+        } else {
+            let g = 255 - (255 - p[0].min(p[1]).min(p[2])) / 4;
+            diff.put_pixel(x, y, image::Rgb([g, g, g]));
+        }
+    }
+    let fraction = bad as f64 / (w as f64 * h as f64);
+    if fraction > MAX_FRACTION {
+        let diff_path = out.with_extension("diff.png");
+        diff.save(&diff_path).unwrap();
+        return Err(format!(
+            "{} differs from {}: {bad} pixels ({:.3}%) differ by more than {PIXEL_TOL} (worst \
+             {worst}); diff image: {}",
+            out.display(),
+            golden.display(),
+            fraction * 100.0,
+            diff_path.display()
+        ));
+    }
+    Ok(())
+}
+
+fn check_goldens(dir: &Path, prefix: &str, files: &[&str]) {
+    let mut errors = Vec::new();
+    for f in files {
+        let golden = root().join("tests/golden").join(format!("{prefix}{f}"));
+        if let Err(e) = compare_golden(&dir.join(f), &golden) {
+            errors.push(e);
+        }
+    }
+    assert!(errors.is_empty(), "{}", errors.join("\n"));
+}
+
+#[test]
+fn pngs_match_their_goldens() {
+    let cache = Cache::new();
+    let opts = ExportOptions::default();
+    let dir = out_dir("golden_baku");
+    let ep = open("episodes/baku_small.h5");
+    export::export_step(&ep, &cache, &opts, 3, &dir).unwrap();
+    check_goldens(
+        &dir,
+        "baku_small_",
+        &[
+            "heatmap_action_chefer_mean_step0003.png",
+            "modality_action_chefer_mean_step0003.png",
+            "action_step0003.png",
+            "frame_agentview_step0003.png",
+            "frame_eye_in_hand_step0003.png",
+            "attention_layer1_headmean_step0003.png",
+        ],
+    );
+    // Invalid steps hatched, padding, a patch overlay.
+    let dir = out_dir("golden_nan");
+    let ep = open("bad/nan_attn.h5");
+    export::export_step(&ep, &cache, &opts, 4, &dir).unwrap();
+    check_goldens(
+        &dir,
+        "nan_attn_",
+        &["heatmap_action_chefer_mean_step0004.png"],
+    );
+    let dir = out_dir("golden_padded");
+    let ep = open("episodes/baku_f64_padded.h5");
+    let per_episode = ExportOptions {
+        norm: Normalisation::PerEpisode,
+        ..Default::default()
+    };
+    export::export_step(&ep, &cache, &per_episode, 3, &dir).unwrap();
+    check_goldens(
+        &dir,
+        "padded_",
+        &["heatmap_action_chefer_mean_step0003.png"],
+    );
+    let dir = out_dir("golden_patches");
+    let ep = open("export/patches.h5");
+    export::export_step(&ep, &cache, &opts, 1, &dir).unwrap();
+    check_goldens(&dir, "patches_", &["frame_agentview_step0001.png"]);
+}
+
+#[test]
+fn the_golden_comparison_catches_a_changed_image() {
+    let dir = out_dir("golden_self");
+    let ep = open("episodes/baku_small.h5");
+    let opts = ExportOptions::default();
+    let files = export::export_step(&ep, &Cache::new(), &opts, 3, &dir).unwrap();
+    let png = files
+        .iter()
+        .find(|p| p.ends_with("heatmap_action_chefer_mean_step0003.png"))
+        .unwrap();
+    let mut img = image::open(png).unwrap().to_rgb8();
+    let (w, h) = img.dimensions();
+    for y in h / 4..h / 2 {
+        for x in w / 4..w / 2 {
+            img.put_pixel(x, y, image::Rgb([255, 0, 255]));
+        }
+    }
+    let changed = dir.join("changed.png");
+    img.save(&changed).unwrap();
+    if std::env::var("ATTNSCOPE_BLESS").is_ok_and(|v| v == "1") {
+        return;
+    }
+    let golden = root().join("tests/golden/baku_small_heatmap_action_chefer_mean_step0003.png");
+    let err = compare_golden(&changed, &golden).unwrap_err();
+    assert!(err.contains("diff image"), "{err}");
+    assert!(dir.join("changed.diff.png").exists());
+}
+
+fn relevancy_json(file: &str, method: &str, target: &str, steps: Option<usize>) -> Value {
+    let mut args = vec![
+        "relevancy",
+        file,
+        "--json",
+        "--method",
+        method,
+        "--target",
+        target,
+    ];
+    let s;
+    if let Some(step) = steps {
+        s = step.to_string();
+        args.extend(["--step", s.as_str()]);
+    }
+    let o = run(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+/// The readout rows of a step's text file: (target, method) -> numbers.
+fn text_rows(txt: &str) -> Vec<(String, String, Vec<f64>)> {
+    let mut rows = Vec::new();
+    let mut in_rows = false;
+    for line in txt.lines() {
+        if line.starts_with("## readout rows") {
+            in_rows = true;
+            continue;
+        }
+        if !in_rows || line.starts_with("target ") || line.trim().is_empty() {
+            continue;
+        }
+        let parts: Vec<&str> = line.split_whitespace().collect();
+        let nums: Vec<f64> = parts[2..].iter().filter_map(|x| x.parse().ok()).collect();
+        rows.push((parts[0].to_string(), parts[1].to_string(), nums));
+    }
+    rows
+}
+
+#[test]
+fn the_text_files_rows_equal_relevancy_json() {
+    for (rel, step) in [
+        ("episodes/baku_small.h5", 3usize),
+        ("episodes/encdec.h5", 2),
+        ("episodes/baku_f64_padded.h5", 3),
+    ] {
+        let file = fixture(rel);
+        let dir = out_dir(&format!("text_{}", rel.replace('/', "_")));
+        let o = run(&["export", &file, "--step", &step.to_string(), "--out"])
+            .status
+            .code();
+        assert_eq!(o, Some(2), "--out without a value is a usage error");
+        let d = dir.to_string_lossy().into_owned();
+        let o = run(&["export", &file, "--step", &step.to_string(), "--out", &d]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let txt = std::fs::read_to_string(dir.join(format!("step{step:04}.txt"))).unwrap();
+        let rows = text_rows(&txt);
+        let ep = open(rel);
+        let targets: Vec<String> = ep.targets.iter().map(|t| t.name.clone()).collect();
+        let mut seen = 0;
+        for t in &targets {
+            for m in Method::ALL {
+                let shown = if m.needs_grad() { t.as_str() } else { "-" };
+                if !m.needs_grad() && t != &targets[0] {
+                    continue;
+                }
+                let row = rows
+                    .iter()
+                    .find(|(rt, rm, _)| rt == shown && rm == m.name())
+                    .unwrap_or_else(|| panic!("{rel}: no row {shown} {} in\n{txt}", m.name()));
+                let j = relevancy_json(&file, m.name(), t, Some(step));
+                let want: Vec<f64> = j["steps"][0]["row"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect();
+                assert_eq!(row.2.len(), want.len(), "{rel} {t} {}", m.name());
+                for (a, b) in row.2.iter().zip(&want) {
+                    assert!((a - b).abs() <= 1e-12, "{rel} {t} {}: {a} vs {b}", m.name());
+                }
+                seen += 1;
+            }
+        }
+        assert_eq!(seen, rows.len(), "{rel}: rows listed once each");
+        assert!(txt.contains("first success step"), "{txt}");
+        for (k, v) in &ep.meta {
+            assert!(
+                txt.contains(k.as_str()) && txt.contains(&v.to_string()),
+                "{k}"
+            );
+        }
+    }
+}
+
+/// Samples every heatmap cell of an exported PNG and maps it back through the ramp.
+#[test]
+fn heatmap_cells_are_the_normalised_values_of_relevancy_json() {
+    for (rel, norm, step) in [
+        ("episodes/baku_small.h5", Normalisation::PerStep, 3usize),
+        ("episodes/baku_small.h5", Normalisation::PerEpisode, 0),
+        ("bad/nan_attn.h5", Normalisation::PerStep, 4),
+        ("episodes/baku_f64_padded.h5", Normalisation::PerEpisode, 2),
+    ] {
+        let ep = open(rel);
+        let cache = Cache::new();
+        let opts = ExportOptions {
+            norm,
+            ..Default::default()
+        };
+        let dir = out_dir(&format!("cells_{}_{step}", rel.replace('/', "_")));
+        export::export_step(&ep, &cache, &opts, step, &dir).unwrap();
+        for target in ["action", "action_features"] {
+            let j = relevancy_json(&fixture(rel), "chefer", target, None);
+            let steps = j["steps"].as_array().unwrap();
+            let rows: Vec<Option<Vec<f64>>> = steps
+                .iter()
+                .map(|s| {
+                    s["row"]
+                        .as_array()
+                        .map(|r| r.iter().map(|x| x.as_f64().unwrap()).collect())
+                })
+                .collect();
+            let ep_max = rows
+                .iter()
+                .flatten()
+                .flatten()
+                .fold(0.0f64, |a, &b| a.max(b));
+            let tl = cache.timeline(&ep, target, &opts.params).unwrap();
+            let fig = export::heatmap_figure(&ep, &tl, &opts, step);
+            let grid = fig.grid();
+            let png = dir.join(format!(
+                "{}.png",
+                export::heatmap_stem(target, &opts.params, step, ep.steps)
+            ));
+            let img = image::open(&png).unwrap().to_rgb8();
+            let n = ep.tokens.as_ref().unwrap().len();
+            for (t, row) in rows.iter().enumerate() {
+                for i in 0..n {
+                    let (x, y) = grid.centre(t, i);
+                    let p = img.get_pixel(x as u32, y as u32);
+                    let px = (p[0], p[1], p[2]);
+                    let what = format!("{rel} {target} step {t} token {i}: pixel {px:?}");
+                    match row {
+                        None => assert_eq!(px, ramp::INVALID, "{what}: invalid step"),
+                        Some(r) if i >= r.len() => {
+                            assert_eq!(px, ramp::PADDING, "{what}: padding")
+                        }
+                        Some(r) => {
+                            let max = match norm {
+                                Normalisation::PerStep => r.iter().fold(0.0f64, |a, &b| a.max(b)),
+                                Normalisation::PerEpisode => ep_max,
+                            };
+                            let want = if max > 0.0 { r[i] / max } else { r[i] };
+                            let (got, d) = ramp::VIRIDIS.invert(px);
+                            assert!(d <= 1, "{what}: not a ramp colour");
+                            assert!((got - want).abs() < 0.01, "{what}: {got} vs {want}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn the_overlay_blends_the_patch_relevancy_over_the_frame() {
+    let ep = open("export/patches.h5");
+    let dir = out_dir("overlay");
+    let opts = ExportOptions::default();
+    export::export_step(&ep, &Cache::new(), &opts, 1, &dir).unwrap();
+    let j = relevancy_json(&fixture("export/patches.h5"), "chefer", "action", Some(1));
+    let row: Vec<f64> = j["steps"][0]["row"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let patches = &row[1..5];
+    let max = patches.iter().fold(0.0f64, |a, &b| a.max(b));
+    let img = image::open(dir.join("frame_agentview_step0001.png"))
+        .unwrap()
+        .to_rgb8();
+    // 8 x 12 frame scaled by 32 under a 24-pixel caption; patch (r, c) covers a 4 x 6 block.
+    let scale = export::figure::FrameFig::scale_for(8, 12) as u32;
+    assert_eq!(img.dimensions(), (12 * scale, 8 * scale + 24));
+    for (k, v) in patches.iter().enumerate() {
+        let (r, c) = ((k / 2) as u32, (k % 2) as u32);
+        let p = img.get_pixel(c * 6 * scale + 3 * scale, 24 + r * 4 * scale + 2 * scale);
+        let o = ramp::VIRIDIS.rgb(v / max);
+        let mix = |a: u8| ((128.0 + a as f64) / 2.0).round() as u8;
+        assert_eq!(
+            (p[0], p[1], p[2]),
+            (mix(o.0), mix(o.1), mix(o.2)),
+            "patch {k}"
+        );
+    }
+}
+
+#[test]
+fn file_names_follow_the_scheme() {
+    let ep = open("episodes/baku_small.h5");
+    let dir = out_dir("names");
+    let opts = ExportOptions {
+        format: Format::Both,
+        ..Default::default()
+    };
+    let files = export::export_step(&ep, &Cache::new(), &opts, 7, &dir).unwrap();
+    let mut want: BTreeSet<String> = BTreeSet::new();
+    for stem in [
+        "heatmap_action_chefer_mean_step0007",
+        "heatmap_action_features_chefer_mean_step0007",
+        "modality_action_chefer_mean_step0007",
+        "proprio_step0007",
+        "action_step0007",
+        "attention_layer1_headmean_step0007",
+    ] {
+        want.insert(format!("{stem}.png"));
+        want.insert(format!("{stem}.svg"));
+    }
+    want.insert("frame_agentview_step0007.png".into());
+    want.insert("frame_eye_in_hand_step0007.png".into());
+    want.insert("step0007.txt".into());
+    assert_eq!(names(&files), want);
+    for f in &files {
+        assert!(f.exists(), "{}", f.display());
+        if f.extension().is_some_and(|e| e == "svg") {
+            let s = std::fs::read_to_string(f).unwrap();
+            assert!(
+                s.starts_with("<svg") && s.trim_end().ends_with("</svg>"),
+                "{}",
+                f.display()
+            );
+        }
+    }
+    let svg = std::fs::read_to_string(dir.join("heatmap_action_chefer_mean_step0007.svg")).unwrap();
+    assert!(
+        svg.contains("relevancy of action"),
+        "the title is text in the SVG"
+    );
+
+    // Other methods, heads and layers; a chosen third target; a demo without attention.
+    let opts = ExportOptions {
+        params: attnscope::relevancy::Params {
+            method: Method::Rollout,
+            ..Default::default()
+        },
+        layer: 0,
+        head: Some(1),
+        ..Default::default()
+    };
+    let files = export::export_step(&ep, &Cache::new(), &opts, 11, &dir).unwrap();
+    let got = names(&files);
+    for n in [
+        "heatmap_rollout_step0011.png",
+        "modality_rollout_step0011.png",
+        "attention_layer0_head1_step0011.png",
+    ] {
+        assert!(got.contains(n), "{n} in {got:?}");
+    }
+    assert_eq!(got.iter().filter(|n| n.starts_with("heatmap_")).count(), 1);
+    let demo = open("episodes/KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5#demo_0");
+    let files =
+        export::export_step(&demo, &Cache::new(), &ExportOptions::default(), 2, &dir).unwrap();
+    let got = names(&files);
+    let want: BTreeSet<String> = [
+        "proprio_step0002.png",
+        "action_step0002.png",
+        "frame_agentview_step0002.png",
+        "frame_eye_in_hand_step0002.png",
+        "step0002.txt",
+    ]
+    .into_iter()
+    .map(String::from)
+    .collect();
+    assert_eq!(got, want);
+    assert_eq!(export::step_part(3, 12), "step0003");
+    assert_eq!(export::step_part(3, 123_457), "step000003");
+}
+
+#[test]
+fn a_range_of_steps_writes_each_step_and_reports_progress() {
+    let ep = open("episodes/baku_small.h5");
+    let dir = out_dir("range");
+    let mut timeline_calls = 0;
+    let mut step_done = Vec::new();
+    let files = export::export_steps(
+        &ep,
+        &Cache::new(),
+        &ExportOptions::default(),
+        &[2, 3, 4],
+        &dir,
+        &mut |p| match p {
+            export::Progress::Timeline { .. } => timeline_calls += 1,
+            export::Progress::Step { done, total } => step_done.push((done, total)),
+        },
+    )
+    .unwrap();
+    assert_eq!(step_done, vec![(1, 3), (2, 3), (3, 3)]);
+    assert_eq!(
+        timeline_calls,
+        2 * ep.steps,
+        "two main targets, one call per step"
+    );
+    for s in ["step0002.txt", "step0003.txt", "step0004.txt"] {
+        assert!(names(&files).contains(s));
+    }
+    // Through the binary: --steps A:B includes both ends; nothing on stderr off a terminal.
+    let d = out_dir("range_cli");
+    let o = run(&[
+        "export",
+        &fixture("episodes/baku_small.h5"),
+        "--steps",
+        "9:11",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    assert!(o.status.success());
+    assert!(
+        o.stderr.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let listed = String::from_utf8_lossy(&o.stdout);
+    for s in ["step0009.txt", "step0010.txt", "step0011.txt"] {
+        assert!(listed.contains(s) && d.join(s).exists(), "{s}");
+    }
+    assert!(!d.join("step0008.txt").exists());
+}
+
+#[test]
+fn wrong_requests_exit_2_listing_the_valid_values() {
+    let f = fixture("episodes/baku_small.h5");
+    let d = out_dir("errors");
+    let d = d.to_str().unwrap();
+    for (args, needle) in [
+        (vec!["--step", "12"], "valid: 0..=11"),
+        (vec!["--steps", "10:12"], "valid: 0..=11"),
+        (vec!["--steps", "3-4"], "A:B"),
+        (vec!["--target", "nope"], "valid: action, action_features"),
+        (vec!["--layer", "2"], "valid: 0..=1"),
+        (vec!["--head", "2"], "valid: 0..=1 or mean"),
+        (vec!["--head", "first"], "mean"),
+        (vec!["--method", "lrp"], "chefer"),
+        (vec!["--format", "jpg"], "png"),
+        (vec!["--step", "1", "--all-steps"], "cannot be used"),
+    ] {
+        let mut a = vec!["export", f.as_str(), "--out", d];
+        a.extend(args.iter().copied());
+        let o = run(&a);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(needle), "{args:?}: {err}");
+    }
+    assert!(
+        std::fs::read_dir(d).unwrap().next().is_none(),
+        "nothing written on a wrong request"
+    );
+    // The library says the same, without a process.
+    let ep = open("episodes/baku_small.h5");
+    let bad_target = ExportOptions {
+        target: Some("nope".into()),
+        ..Default::default()
+    };
+    let e = export::export_step(&ep, &Cache::new(), &bad_target, 0, Path::new(d)).unwrap_err();
+    assert!(matches!(e, ExportError::Usage(_)) && e.is_usage(), "{e}");
+    let e = export::export_step(
+        &ep,
+        &Cache::new(),
+        &ExportOptions::default(),
+        12,
+        Path::new(d),
+    )
+    .unwrap_err();
+    assert!(e.is_usage() && e.to_string().contains("0..=11"), "{e}");
+}
+
+#[test]
+fn unreadable_input_exits_1_and_bad_files_never_panic() {
+    let d = out_dir("bad");
+    let d = d.to_str().unwrap();
+    let o = run(&["export", &fixture("bad/truncated.h5"), "--out", d]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("truncated.h5"));
+    let o = run(&[
+        "export",
+        &fixture("episodes/baku_small.h5"),
+        "--out",
+        "/dev/null/x",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    for entry in std::fs::read_dir(root().join("tests/fixtures/bad")).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().is_some_and(|e| e == "json") {
+            continue;
+        }
+        let o = run(&[
+            "export",
+            p.to_str().unwrap(),
+            "--all-steps",
+            "--out",
+            d,
+            "--format",
+            "both",
+        ]);
+        let code = o.status.code();
+        assert!(
+            matches!(code, Some(0) | Some(1)),
+            "{}: exit {code:?}: {}",
+            p.display(),
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    // NaN steps export (hatched), every step, both formats.
+    let o = run(&[
+        "export",
+        &fixture("bad/nan_attn.h5"),
+        "--all-steps",
+        "--out",
+        d,
+        "--format",
+        "both",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
