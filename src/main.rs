@@ -373,8 +373,7 @@ fn info_block(ep: &Episode) -> String {
         "recorder",
     ];
     for (k, v) in &ep.meta {
-        if known.contains(&k.as_str())
-            && !matches!(k.as_str(), "task_name" | "language_instruction")
+        if known.contains(&k.as_str()) && !matches!(k.as_str(), "task_name" | "language_instruction")
         {
             s += &format!("  {k:<13} {v}\n");
         }
@@ -402,8 +401,7 @@ fn cmd_info(a: &InfoArgs) -> Result<u8, Failure> {
                 }
             }
             Err(err) => {
-                json_items
-                    .push(json!({"path": e.path.display().to_string(), "error": err.to_string()}));
+                json_items.push(json!({"path": e.path.display().to_string(), "error": err.to_string()}));
                 errors.push(err.to_string());
             }
         }
@@ -436,10 +434,7 @@ fn cmd_info(a: &InfoArgs) -> Result<u8, Failure> {
                 ep.task_name().unwrap_or_default()
             );
         }
-        let ok = episodes
-            .iter()
-            .filter(|e| e.succeeded() == Some(true))
-            .count();
+        let ok = episodes.iter().filter(|e| e.succeeded() == Some(true)).count();
         let steps: usize = episodes.iter().map(|e| e.steps).sum();
         let files = entries.iter().filter(|e| e.result.is_ok()).count();
         let bytes: u64 = entries
