@@ -213,7 +213,7 @@ impl From<analysis::AnalysisError> for Failure {
 impl From<export::ExportError> for Failure {
     fn from(e: export::ExportError) -> Self {
         match e {
-            export::ExportError::Analysis(a) => a.into(),
+            export::ExportError::Analysis(a) => (*a).into(),
             other => Failure {
                 code: if other.is_usage() { 2 } else { 1 },
                 message: other.to_string(),

@@ -95,8 +95,8 @@ pub enum ExportError {
     Usage(String),
     /// The method needs a target's gradient and the file has none.
     NoGradient(String),
-    /// The episode could not be read, or a number not computed.
-    Analysis(AnalysisError),
+    /// The episode could not be read, or a number not computed (boxed: it is large).
+    Analysis(Box<AnalysisError>),
     /// A file could not be written.
     Write { path: PathBuf, message: String },
     /// A figure could not be drawn.
@@ -108,7 +108,10 @@ impl ExportError {
     pub fn is_usage(&self) -> bool {
         match self {
             ExportError::Usage(_) => true,
-            ExportError::Analysis(AnalysisError::Episode(e)) => e.is_usage(),
+            ExportError::Analysis(a) => match a.as_ref() {
+                AnalysisError::Episode(e) => e.is_usage(),
+                _ => false,
+            },
             _ => false,
         }
     }
@@ -133,7 +136,7 @@ impl std::error::Error for ExportError {}
 
 impl From<AnalysisError> for ExportError {
     fn from(e: AnalysisError) -> Self {
-        ExportError::Analysis(e)
+        ExportError::Analysis(Box::new(e))
     }
 }
 
@@ -687,13 +690,16 @@ fn write_step(
     Ok(w)
 }
 
+/// One readout row of the text file: target, method, and the row or why the core refused it.
+pub type ReadoutRow = (String, Method, Result<Vec<f64>, String>);
+
 /// The readout rows of one step: per target, per method (head mean; raw and rollout once, under
 /// the first target), with `Err` for a step the core refused. For episodes without attention: none. What the text file prints.
 pub fn readout_rows(
     ep: &Episode,
     opts: &ExportOptions,
     step: usize,
-) -> Result<Vec<(String, Method, Result<Vec<f64>, String>)>, ExportError> {
+) -> Result<Vec<ReadoutRow>, ExportError> {
     let mut rows = Vec::new();
     if ep.layout.is_none() {
         return Ok(rows);
