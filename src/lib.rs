@@ -7,4 +7,5 @@
 
 pub mod analysis;
 pub mod episode;
+pub mod export;
 pub mod relevancy;
