@@ -358,7 +358,7 @@ pub fn heatmap_figure(
     };
     let mut subtitle = format!(
         "{} · {} marked · normalised {norm}",
-        ep.address,
+        figure_name(ep),
         step_desc(ep, step)
     );
     if !tl.invalid.is_empty() {
@@ -434,7 +434,7 @@ pub fn attention_figure(
             "attention · layer {layer} · {head} · {}",
             step_desc(ep, step)
         ),
-        subtitle: format!("{} · colour: probability / its maximum", ep.address),
+        subtitle: format!("{} · colour: probability / its maximum", figure_name(ep)),
         labels,
         values,
         range: (0.0, scale),
@@ -459,7 +459,7 @@ pub fn series_figure(
     }
     let s = ep.read_series(name).map_err(AnalysisError::from)?;
     Ok(Some(LinesFig {
-        title: format!("{name} · {} · {}", ep.address, step_desc(ep, step)),
+        title: format!("{name} · {} · {}", figure_name(ep), step_desc(ep, step)),
         y_desc: name.to_string(),
         names: s.info.columns.clone(),
         data: s.data,
@@ -731,4 +731,18 @@ pub fn readout_rows(
         }
     }
     Ok(rows)
+}
+
+/// How a figure names its episode: the file name (with `#demo_<i>`), not the whole path, so a
+/// figure reads the same wherever the file lives.
+fn figure_name(ep: &Episode) -> String {
+    let base = ep
+        .path
+        .file_name()
+        .map(|f| f.to_string_lossy().into_owned())
+        .unwrap_or_else(|| ep.address.clone());
+    match ep.address.rsplit_once('#') {
+        Some((_, frag)) if ep.kind == crate::episode::Kind::LiberoDemo => format!("{base}#{frag}"),
+        _ => base,
+    }
 }
