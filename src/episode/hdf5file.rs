@@ -35,6 +35,8 @@ pub struct H5Tree {
     /// most of the cost of reading an episode's metadata), dropped with the file.
     datasets: std::sync::Mutex<std::collections::HashMap<String, hdf5::Dataset>>,
     nodes: std::sync::Mutex<std::collections::HashMap<String, Node>>,
+    /// Every attribute of a location, read at its first use.
+    attrs: std::sync::Mutex<std::collections::HashMap<String, Vec<(String, Attr)>>>,
     pub file_size: u64,
     /// When the file was last modified as it was opened: a reopen of a changed file is refused
     /// (its metadata no longer describes it) and the user told to reload.
@@ -207,6 +209,7 @@ impl H5Tree {
             file: std::sync::Mutex::new(Some(file)),
             datasets: Default::default(),
             nodes: Default::default(),
+            attrs: Default::default(),
             file_size: meta.len(),
             modified: meta.modified().ok(),
         })
@@ -242,6 +245,7 @@ impl H5Tree {
             .unwrap_or_else(|e| e.into_inner())
             .clear();
         self.nodes.lock().unwrap_or_else(|e| e.into_inner()).clear();
+        self.attrs.lock().unwrap_or_else(|e| e.into_inner()).clear();
         let mut g = self.file.lock().unwrap_or_else(|e| e.into_inner());
         *g = None;
     }
@@ -469,6 +473,9 @@ impl Tree for H5Tree {
     }
 
     fn attrs(&self, path: &str) -> Result<Vec<(String, Attr)>, EpisodeError> {
+        if let Some(a) = self.attrs.lock().unwrap_or_else(|e| e.into_inner()).get(path) {
+            return Ok(a.clone());
+        }
         let loc = self.location(path)?;
         let names = loc
             .attr_names()
@@ -481,21 +488,11 @@ impl Tree for H5Tree {
             };
             out.push((name, value));
         }
+        self.attrs
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(path.to_string(), out.clone());
         Ok(out)
-    }
-
-    fn attr(&self, path: &str, name: &str) -> Result<Option<Attr>, EpisodeError> {
-        let loc = self.location(path)?;
-        let names = loc
-            .attr_names()
-            .map_err(|e| h5err(&self.path, format!("attributes of '{path}'"), e))?;
-        if !names.iter().any(|n| n == name) {
-            return Ok(None);
-        }
-        Ok(Some(match loc.attr(name) {
-            Ok(a) => read_attr(&a),
-            Err(e) => Attr::Other(format!("<unreadable: {e}>")),
-        }))
     }
 
     fn read_f64(&self, path: &str, sel: Sel) -> Result<ArrayD<f64>, EpisodeError> {
