@@ -402,3 +402,83 @@ impl Cache {
         }
     }
 }
+
+/// The attention of one layer at one step, untouched by any relevancy rule: one head, or the
+/// head mean (`head: None`). Layers run over the episode's self-attention; for an
+/// encoder-decoder model, over the encoder's layers first, then the decoder's self-attention.
+/// Data access for the plain attention view, not a relevancy method.
+pub fn layer_attention(
+    st: &StepTensors,
+    layer: usize,
+    head: Option<usize>,
+) -> Result<Array2<f64>, AnalysisError> {
+    let a = match &st.attn {
+        StepAttn::SelfAttn(a) => a.view(),
+        StepAttn::EncDec {
+            encoder, decoder, ..
+        } => {
+            let le = encoder.shape()[0];
+            if layer < le {
+                encoder.view()
+            } else {
+                return layer_of(st.step, decoder.view(), layer - le, head, le);
+            }
+        }
+    };
+    layer_of(st.step, a, layer, head, 0)
+}
+
+fn layer_of(
+    step: usize,
+    a: ndarray::ArrayView4<f64>,
+    layer: usize,
+    head: Option<usize>,
+    offset: usize,
+) -> Result<Array2<f64>, AnalysisError> {
+    let (l, h) = (a.shape()[0], a.shape()[1]);
+    if layer >= l {
+        return Err(AnalysisError::Step {
+            step,
+            error: RelevancyError::Layer {
+                what: "layer".into(),
+                index: (layer + offset) as i64,
+                layers: l + offset,
+            },
+        });
+    }
+    let la = a.index_axis(ndarray::Axis(0), layer);
+    match head {
+        Some(hd) if hd >= h => Err(AnalysisError::Step {
+            step,
+            error: RelevancyError::Shape {
+                what: "head".into(),
+                detail: format!("head {hd} is out of range for {h} heads"),
+            },
+        }),
+        Some(hd) => Ok(la.index_axis(ndarray::Axis(0), hd).to_owned()),
+        None => Ok(la
+            .mean_axis(ndarray::Axis(0))
+            .unwrap_or_else(|| Array2::zeros((la.shape()[1], la.shape()[2])))),
+    }
+}
+
+/// A timeline whose columns are summed into groups (`of[i]` is token i's group, as
+/// [`token_groups`] returns it): many tokens shown as a few rows. A NaN step stays NaN.
+pub fn group_columns(tl: &Timeline, of: &[usize], groups: usize) -> Timeline {
+    let mut rows = Array2::<f64>::zeros((tl.steps(), groups));
+    for (t, row) in tl.rows.rows().into_iter().enumerate() {
+        for (i, &x) in row.iter().enumerate() {
+            if let Some(&g) = of.get(i) {
+                if g < groups {
+                    rows[[t, g]] += x;
+                }
+            }
+        }
+    }
+    Timeline {
+        target: tl.target.clone(),
+        params: tl.params,
+        rows,
+        invalid: tl.invalid.clone(),
+    }
+}

@@ -5,3 +5,4 @@
 pub mod analysis;
 pub mod episode;
 pub mod relevancy;
+pub mod tui;

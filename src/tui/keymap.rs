@@ -1,0 +1,428 @@
+//! Keys: each component lists its own key commands (gitui-style), and that one list drives
+//! the key lookup, the key bar and the help popup, so they never disagree. A user keymap file
+//! (TOML) overrides only the actions it lists:
+//!
+//! ```toml
+//! [timeline]
+//! step-next = ["right", "n"]
+//! play-pause = "p"
+//! ```
+
+use std::fmt;
+
+use crossterm::event::{KeyCode, KeyEvent, KeyModifiers};
+use serde::{Deserialize, Serialize};
+
+use super::action::Action;
+
+/// A part of the app with key commands of its own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Component {
+    Global,
+    Timeline,
+    Relevancy,
+    Camera,
+    Attention,
+    Browser,
+    Help,
+}
+
+impl Component {
+    pub const ALL: [Component; 7] = [
+        Component::Global,
+        Component::Timeline,
+        Component::Relevancy,
+        Component::Camera,
+        Component::Attention,
+        Component::Browser,
+        Component::Help,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            Component::Global => "global",
+            Component::Timeline => "timeline",
+            Component::Relevancy => "relevancy",
+            Component::Camera => "camera",
+            Component::Attention => "attention",
+            Component::Browser => "browser",
+            Component::Help => "help",
+        }
+    }
+    pub fn parse(s: &str) -> Option<Component> {
+        Component::ALL.into_iter().find(|c| c.name() == s)
+    }
+}
+
+/// One key with its modifiers. Shift is part of a character (`H`), not a modifier.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Key {
+    pub code: KeyCode,
+    pub mods: KeyModifiers,
+}
+
+impl Key {
+    pub const fn plain(code: KeyCode) -> Key {
+        Key {
+            code,
+            mods: KeyModifiers::NONE,
+        }
+    }
+    pub const fn ch(c: char) -> Key {
+        Key::plain(KeyCode::Char(c))
+    }
+    /// `q`, `Q`, `?`, `space`, `esc`, `enter`, `tab`, `backtab`, `left`, `right`, `up`, `down`,
+    /// `pgup`, `pgdn`, `home`, `end`, `f1`..`f12`, with `ctrl-` / `alt-` prefixes.
+    pub fn parse(s: &str) -> Option<Key> {
+        let mut mods = KeyModifiers::NONE;
+        let mut rest = s;
+        loop {
+            let lower = rest.to_ascii_lowercase();
+            if rest.len() > 5 && lower.starts_with("ctrl-") {
+                mods |= KeyModifiers::CONTROL;
+                rest = &rest[5..];
+            } else if rest.len() > 4 && lower.starts_with("alt-") {
+                mods |= KeyModifiers::ALT;
+                rest = &rest[4..];
+            } else {
+                break;
+            }
+        }
+        let code = match rest.to_ascii_lowercase().as_str() {
+            "space" => KeyCode::Char(' '),
+            "esc" | "escape" => KeyCode::Esc,
+            "enter" | "return" => KeyCode::Enter,
+            "tab" => KeyCode::Tab,
+            "backtab" | "shift-tab" => KeyCode::BackTab,
+            "left" => KeyCode::Left,
+            "right" => KeyCode::Right,
+            "up" => KeyCode::Up,
+            "down" => KeyCode::Down,
+            "pgup" | "pageup" => KeyCode::PageUp,
+            "pgdn" | "pagedown" => KeyCode::PageDown,
+            "home" => KeyCode::Home,
+            "end" => KeyCode::End,
+            "backspace" => KeyCode::Backspace,
+            "delete" | "del" => KeyCode::Delete,
+            f if f.len() >= 2 && f.starts_with('f') && f[1..].parse::<u8>().is_ok() => {
+                let n: u8 = f[1..].parse().ok()?;
+                if !(1..=12).contains(&n) {
+                    return None;
+                }
+                KeyCode::F(n)
+            }
+            _ => {
+                let mut chars = rest.chars();
+                let c = chars.next()?;
+                if chars.next().is_some() {
+                    return None;
+                }
+                KeyCode::Char(c)
+            }
+        };
+        Some(Key { code, mods })
+    }
+    /// Whether a key event is this key.
+    pub fn matches(&self, ev: &KeyEvent) -> bool {
+        let relevant = KeyModifiers::CONTROL | KeyModifiers::ALT;
+        let ev_mods = ev.modifiers & relevant;
+        match (self.code, ev.code) {
+            // crossterm reports shift-tab as BackTab (sometimes with SHIFT).
+            (KeyCode::BackTab, KeyCode::BackTab) => ev_mods == self.mods,
+            (KeyCode::Char(a), KeyCode::Char(b)) => {
+                let same = if self.mods.contains(KeyModifiers::CONTROL) {
+                    a.eq_ignore_ascii_case(&b)
+                } else {
+                    a == b
+                };
+                same && ev_mods == self.mods
+            }
+            (a, b) => a == b && ev_mods == self.mods,
+        }
+    }
+}
+
+impl fmt::Display for Key {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.mods.contains(KeyModifiers::CONTROL) {
+            f.write_str("ctrl-")?;
+        }
+        if self.mods.contains(KeyModifiers::ALT) {
+            f.write_str("alt-")?;
+        }
+        match self.code {
+            KeyCode::Char(' ') => f.write_str("space"),
+            KeyCode::Char(c) => write!(f, "{c}"),
+            KeyCode::Esc => f.write_str("esc"),
+            KeyCode::Enter => f.write_str("enter"),
+            KeyCode::Tab => f.write_str("tab"),
+            KeyCode::BackTab => f.write_str("shift-tab"),
+            KeyCode::Left => f.write_str("←"),
+            KeyCode::Right => f.write_str("→"),
+            KeyCode::Up => f.write_str("↑"),
+            KeyCode::Down => f.write_str("↓"),
+            KeyCode::PageUp => f.write_str("pgup"),
+            KeyCode::PageDown => f.write_str("pgdn"),
+            KeyCode::Home => f.write_str("home"),
+            KeyCode::End => f.write_str("end"),
+            KeyCode::Backspace => f.write_str("backspace"),
+            KeyCode::Delete => f.write_str("del"),
+            KeyCode::F(n) => write!(f, "f{n}"),
+            other => write!(f, "{other:?}"),
+        }
+    }
+}
+
+/// One key command of a component.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Binding {
+    pub action: Action,
+    pub keys: Vec<Key>,
+    /// What it does, for the help popup.
+    pub help: &'static str,
+    /// A short label for the key bar; `None`: help only.
+    pub bar: Option<&'static str>,
+}
+
+impl Binding {
+    /// The keys as the help and the key bar show them: `←/h`.
+    pub fn keys_label(&self) -> String {
+        self.keys
+            .iter()
+            .map(|k| k.to_string())
+            .collect::<Vec<_>>()
+            .join("/")
+    }
+}
+
+/// Every component's key commands.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Keymap {
+    pub components: Vec<(Component, Vec<Binding>)>,
+}
+
+fn keys(spec: &[&str]) -> Vec<Key> {
+    spec.iter().filter_map(|s| Key::parse(s)).collect()
+}
+
+impl Default for Keymap {
+    fn default() -> Self {
+        use Action as A;
+        let b = |action, k: &[&str], help, bar| Binding {
+            action,
+            keys: keys(k),
+            help,
+            bar,
+        };
+        Keymap {
+            components: vec![
+                (
+                    Component::Global,
+                    vec![
+                        b(A::Quit, &["q"], "quit", Some("quit")),
+                        b(A::Back, &["esc"], "back / close / quit", None),
+                        b(A::Help, &["?"], "help: every key", Some("help")),
+                        b(A::Save, &["s"], "save the current view", Some("save")),
+                        b(A::Reload, &["r"], "reload the episode from its file", Some("reload")),
+                        b(A::FocusNext, &["tab"], "focus the next panel", None),
+                        b(A::FocusPrev, &["backtab"], "focus the previous panel", None),
+                        b(A::Browser, &["b"], "episode browser", Some("browse")),
+                        b(A::Compare, &["c"], "compare methods side by side", Some("compare")),
+                        b(A::Attention, &["a"], "plain attention of one layer", Some("attn")),
+                        b(A::Grid, &["A"], "layers x heads grid of attention", None),
+                    ],
+                ),
+                (
+                    Component::Timeline,
+                    vec![
+                        b(A::StepPrev, &["left", "h"], "one step back", Some("step")),
+                        b(A::StepNext, &["right", "l"], "one step on", None),
+                        b(A::StepBack10, &["H", "pgup"], "ten steps back", None),
+                        b(A::StepForward10, &["L", "pgdn"], "ten steps on", None),
+                        b(A::First, &["home", "g"], "first step", None),
+                        b(A::Last, &["end", "G"], "last step", None),
+                        b(A::PlayPause, &["space"], "play / pause", Some("play")),
+                        b(A::Faster, &["+", "="], "play faster", None),
+                        b(A::Slower, &["-"], "play slower", None),
+                    ],
+                ),
+                (
+                    Component::Relevancy,
+                    vec![
+                        b(A::MethodNext, &["m"], "next relevancy method", Some("method")),
+                        b(A::MethodPrev, &["M"], "previous relevancy method", None),
+                        b(A::HeadsNext, &["w"], "next head weighting", Some("heads")),
+                        b(A::NormToggle, &["n"], "normalise per step / per episode", Some("norm")),
+                        b(A::BinToggle, &["z"], "long episodes: scroll / bin", None),
+                        b(A::ExpandToggle, &["e"], "expand / group tokens", None),
+                        b(A::TargetNext, &["t"], "next target (comparison view)", None),
+                    ],
+                ),
+                (
+                    Component::Camera,
+                    vec![b(
+                        A::OverlayToggle,
+                        &["o"],
+                        "lay patch relevancy over the frames",
+                        None,
+                    )],
+                ),
+                (
+                    Component::Attention,
+                    vec![
+                        b(A::LayerPrev, &["["], "previous layer", Some("layer")),
+                        b(A::LayerNext, &["]"], "next layer", None),
+                        b(A::HeadPrev, &["{"], "previous head (or the mean)", Some("head")),
+                        b(A::HeadNext, &["}"], "next head (or the mean)", None),
+                    ],
+                ),
+                (
+                    Component::Browser,
+                    vec![
+                        b(A::Up, &["up", "k"], "select the previous episode", None),
+                        b(A::Down, &["down", "j"], "select the next episode", None),
+                        b(A::Open, &["enter"], "open the selected episode", Some("open")),
+                        b(A::Filter, &["/"], "filter by text", Some("filter")),
+                        b(
+                            A::SuccessFilter,
+                            &["f"],
+                            "filter by success: all / success / failure",
+                            Some("success"),
+                        ),
+                    ],
+                ),
+                (
+                    Component::Help,
+                    vec![
+                        b(A::ScrollUp, &["up", "k"], "scroll up", Some("scroll")),
+                        b(A::ScrollDown, &["down", "j"], "scroll down", None),
+                    ],
+                ),
+            ],
+        }
+    }
+}
+
+/// Why a keymap file was refused.
+#[derive(Debug)]
+pub struct KeymapError(pub String);
+
+impl fmt::Display for KeymapError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for KeymapError {}
+
+impl Keymap {
+    /// The bindings of one component.
+    pub fn of(&self, c: Component) -> &[Binding] {
+        self.components
+            .iter()
+            .find(|(k, _)| *k == c)
+            .map(|(_, b)| b.as_slice())
+            .unwrap_or(&[])
+    }
+
+    /// The action a key event names in the first of `active` components that binds it.
+    pub fn lookup(&self, active: &[Component], ev: &KeyEvent) -> Option<Action> {
+        active.iter().find_map(|&c| {
+            self.of(c)
+                .iter()
+                .find(|b| b.keys.iter().any(|k| k.matches(ev)))
+                .map(|b| b.action)
+        })
+    }
+
+    /// The keys bound to an action in a component, for messages.
+    pub fn keys_for(&self, c: Component, a: Action) -> String {
+        self.of(c)
+            .iter()
+            .find(|b| b.action == a)
+            .map(|b| b.keys_label())
+            .unwrap_or_default()
+    }
+
+    /// The default keymap with a user file's overrides (`source` names the file in errors).
+    pub fn with_overrides(text: &str, source: &str) -> Result<Keymap, KeymapError> {
+        let mut km = Keymap::default();
+        km.apply(text, source)?;
+        Ok(km)
+    }
+
+    /// Applies a user keymap: each listed action gets exactly the listed keys; a key the user
+    /// gives to one action is taken from the other actions of the same component.
+    pub fn apply(&mut self, text: &str, source: &str) -> Result<(), KeymapError> {
+        let table: toml::Table = toml::from_str(text)
+            .map_err(|e| KeymapError(format!("{source}: not a keymap TOML file: {e}")))?;
+        for (section, value) in table {
+            let comp = Component::parse(&section).ok_or_else(|| {
+                KeymapError(format!(
+                    "{source}: unknown section [{section}]; valid: {}",
+                    Component::ALL.map(|c| c.name()).join(", ")
+                ))
+            })?;
+            let entries = value.as_table().ok_or_else(|| {
+                KeymapError(format!("{source}: [{section}] must be a table of action = keys"))
+            })?;
+            for (name, keys) in entries {
+                let action = Action::parse(name).ok_or_else(|| {
+                    KeymapError(format!(
+                        "{source}: [{section}] {name}: unknown action; valid here: {}",
+                        self.of(comp)
+                            .iter()
+                            .map(|b| b.action.name())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ))
+                })?;
+                let specs: Vec<String> = match keys {
+                    toml::Value::String(s) => vec![s.clone()],
+                    toml::Value::Array(a) => a
+                        .iter()
+                        .map(|v| {
+                            v.as_str().map(str::to_string).ok_or_else(|| {
+                                KeymapError(format!(
+                                    "{source}: [{section}] {name}: keys must be strings"
+                                ))
+                            })
+                        })
+                        .collect::<Result<_, _>>()?,
+                    _ => {
+                        return Err(KeymapError(format!(
+                            "{source}: [{section}] {name}: expected a key or a list of keys"
+                        )))
+                    }
+                };
+                let parsed: Vec<Key> = specs
+                    .iter()
+                    .map(|s| {
+                        Key::parse(s).ok_or_else(|| {
+                            KeymapError(format!(
+                                "{source}: [{section}] {name}: unknown key {s:?} (e.g. \"q\", \"ctrl-c\", \"left\", \"pgdn\", \"space\")"
+                            ))
+                        })
+                    })
+                    .collect::<Result<_, _>>()?;
+                let bindings = match self.components.iter_mut().find(|(c, _)| *c == comp) {
+                    Some((_, b)) => b,
+                    None => continue,
+                };
+                if !bindings.iter().any(|b| b.action == action) {
+                    return Err(KeymapError(format!(
+                        "{source}: [{section}] {name}: this action belongs to another component"
+                    )));
+                }
+                for b in bindings.iter_mut() {
+                    if b.action == action {
+                        b.keys = parsed.clone();
+                    } else {
+                        b.keys.retain(|k| !parsed.contains(k));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}

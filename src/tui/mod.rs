@@ -1,0 +1,185 @@
+//! The terminal app.
+//!
+//! - [`app`]: the state and `update(action)`; input becomes an [`action::Action`] through the
+//!   [`keymap`]; results of the [`worker`] threads come in through `App::pump`;
+//! - [`draw`]: `draw(&App, frame)`, which only reads; one widget per panel in [`widgets`];
+//!   [`layout`] places them (drawing and mouse hit-testing share it);
+//! - [`theme`]: `themes/*.toml` and the one place colours are converted;
+//! - [`terminal`]: setup, restore, the panic hook, and the graphics protocol;
+//! - [`snapshot`]: a buffer rendering with colours, for tests.
+//!
+//! The app never opens files: it receives [`Episode`]s, reloads through an [`Opener`] and
+//! saves through a [`Saver`] that the command line provides, and takes every number from
+//! [`crate::analysis`].
+
+pub mod action;
+pub mod app;
+pub mod draw;
+pub mod keymap;
+pub mod layout;
+pub mod snapshot;
+pub mod terminal;
+pub mod theme;
+pub mod widgets;
+pub mod worker;
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use crossterm::event::{self, Event, KeyEventKind};
+use ratatui::layout::Rect;
+
+pub use action::Action;
+pub use app::{App, AppConfig, View};
+pub use draw::draw;
+pub use keymap::Keymap;
+pub use terminal::Graphics;
+pub use theme::{ColorDepth, Theme};
+
+use crate::analysis::Normalisation;
+use crate::episode::Episode;
+use crate::relevancy::Params;
+
+/// Opens episodes again (`r`): the command line's episode readers, behind a trait so that the
+/// app stays free of file I/O.
+pub trait Opener {
+    /// What `address` names now (a file, `FILE#demo_<i>`, ...).
+    fn open(&self, address: &str) -> anyhow::Result<Vec<Episode>>;
+}
+
+/// An opener that refuses (tests, or a caller without readers).
+pub struct NoOpener;
+
+impl Opener for NoOpener {
+    fn open(&self, address: &str) -> anyhow::Result<Vec<Episode>> {
+        anyhow::bail!("{address}: reloading is not available here")
+    }
+}
+
+impl<F: Fn(&str) -> anyhow::Result<Vec<Episode>>> Opener for F {
+    fn open(&self, address: &str) -> anyhow::Result<Vec<Episode>> {
+        self(address)
+    }
+}
+
+/// What `s` asks to save: the current view, as the export module renders it.
+#[derive(Debug, Clone)]
+pub struct SaveRequest<'a> {
+    pub episode: &'a Episode,
+    pub view: View,
+    pub step: usize,
+    /// The target shown (the first main target; the compared one in the comparison view).
+    pub target: Option<String>,
+    pub params: Params,
+    pub norm: Normalisation,
+    /// The attention view's layer and head (`None`: the head mean).
+    pub layer: usize,
+    pub head: Option<usize>,
+}
+
+/// Saves the current view (`s`): filled by the command line with the export module. Returns a
+/// short message for the status line (e.g. the files written).
+pub trait Saver {
+    fn save(&self, req: &SaveRequest) -> anyhow::Result<String>;
+}
+
+/// A saver that says saving is not wired up.
+pub struct NoSaver;
+
+impl Saver for NoSaver {
+    fn save(&self, _req: &SaveRequest) -> anyhow::Result<String> {
+        anyhow::bail!("saving is not available in this build")
+    }
+}
+
+/// How the app looks and reads keys.
+#[derive(Debug, Clone)]
+pub struct TuiOptions {
+    /// A built-in theme (`dark`, `light`, `viridis`, `mono`) or a path to a theme TOML file.
+    pub theme: String,
+    pub graphics: Graphics,
+    /// A user keymap TOML file: overrides only the actions it lists.
+    pub keymap: Option<PathBuf>,
+}
+
+impl Default for TuiOptions {
+    fn default() -> Self {
+        TuiOptions {
+            theme: "dark".into(),
+            graphics: Graphics::Auto,
+            keymap: None,
+        }
+    }
+}
+
+/// Loads a keymap file over the defaults.
+pub fn load_keymap(path: Option<&std::path::Path>) -> anyhow::Result<Keymap> {
+    match path {
+        None => Ok(Keymap::default()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| anyhow::anyhow!("{}: cannot read the keymap: {e}", p.display()))?;
+            Ok(Keymap::with_overrides(&text, &p.display().to_string())?)
+        }
+    }
+}
+
+/// Runs the app over `episodes` (one opens straight into the inspector, more start in the
+/// browser) until the user quits. The terminal is restored on every way out, panics included.
+pub fn run(
+    episodes: Vec<Episode>,
+    opener: Box<dyn Opener>,
+    saver: Box<dyn Saver>,
+    opts: TuiOptions,
+) -> anyhow::Result<()> {
+    let depth = ColorDepth::from_env();
+    let theme = Theme::resolve(&opts.theme, depth).map_err(anyhow::Error::msg)?;
+    let keymap = load_keymap(opts.keymap.as_deref())?;
+    // Before raw mode and the event reader: the query reads the terminal's answer from stdin.
+    let (picker, graphics) = terminal::pick_graphics(opts.graphics);
+    let mut tui = terminal::Tui::enter()?;
+    let size = tui.terminal.size()?;
+    let mut app = App::new(
+        episodes,
+        AppConfig {
+            theme,
+            keymap,
+            picker,
+            graphics,
+            opener,
+            saver,
+        },
+        Rect::new(0, 0, size.width, size.height),
+    );
+    app.on_resize(size.width, size.height);
+    let mut dirty = true;
+    loop {
+        if app.pump() {
+            dirty = true;
+        }
+        app.tick(Instant::now());
+        if dirty {
+            tui.terminal.draw(|f| draw(&app, f))?;
+            dirty = false;
+        }
+        if app.should_quit {
+            break;
+        }
+        if event::poll(app.idle_timeout())? {
+            match event::read()? {
+                Event::Key(k) if k.kind != KeyEventKind::Release => app.on_key(k),
+                Event::Mouse(m) => app.on_mouse(m),
+                Event::Resize(w, h) => {
+                    app.on_resize(w, h);
+                    tui.terminal.autoresize()?;
+                }
+                _ => {}
+            }
+            dirty = true;
+        } else if app.playing || app.pending_jobs() > 0 || app.status.is_some() {
+            dirty = true;
+        }
+    }
+    drop(tui);
+    Ok(())
+}

@@ -1,0 +1,290 @@
+//! The plain attention view: the N×N attention of the current step for one layer and one head
+//! (or the head mean), token labels on both axes; and a layers × heads grid of small maps.
+
+use ndarray::Array2;
+use ratatui::buffer::Buffer;
+use ratatui::layout::Rect;
+use ratatui::style::Style;
+use ratatui::text::{Line, Span};
+
+use super::util::{cell, fit, num, panel, put};
+use crate::tui::app::{App, MapsState, View};
+use crate::tui::theme::Theme;
+
+/// Labels of the rows and columns of a map of size (rows, cols).
+fn labels(app: &App, n: usize) -> Vec<String> {
+    let ep = app.episode();
+    if let Some(t) = ep.and_then(|e| e.tokens.as_ref()) {
+        if t.len() == n {
+            return t.label.clone();
+        }
+    }
+    if let Some(d) = ep.and_then(|e| e.decoder_tokens.as_ref()) {
+        if d.label.len() == n {
+            return d.label.clone();
+        }
+    }
+    (0..n).map(|i| i.to_string()).collect()
+}
+
+/// A matrix binned down (by max) to at most (rows, cols) cells.
+pub fn binned(m: &Array2<f64>, rows: usize, cols: usize) -> (Array2<f64>, usize, usize) {
+    let (r, c) = m.dim();
+    let br = r.div_ceil(rows.max(1)).max(1);
+    let bc = c.div_ceil(cols.max(1)).max(1);
+    if br == 1 && bc == 1 {
+        return (m.clone(), 1, 1);
+    }
+    let mut out = Array2::from_elem((r.div_ceil(br), c.div_ceil(bc)), f64::NEG_INFINITY);
+    for ((i, j), &v) in m.indexed_iter() {
+        let o = &mut out[[i / br, j / bc]];
+        if v.is_nan() || o.is_nan() {
+            *o = f64::NAN;
+        } else {
+            *o = o.max(v);
+        }
+    }
+    (out, br, bc)
+}
+
+fn max_finite(m: &Array2<f64>) -> f64 {
+    let mx = m
+        .iter()
+        .copied()
+        .filter(|x| x.is_finite())
+        .fold(0.0, f64::max);
+    if mx > 0.0 {
+        mx
+    } else {
+        1.0
+    }
+}
+
+pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
+    let th = &app.theme;
+    let Some(ep) = app.episode() else { return };
+    let (layers, heads) = ep
+        .layout
+        .map(|l| (l.layers(), l.heads()))
+        .unwrap_or((0, 0));
+    let head_name = match app.attn_head {
+        Some(h) => format!("head {h}/{}", heads.saturating_sub(1)),
+        None => "head mean".to_string(),
+    };
+    let title = if app.view == View::Grid {
+        Line::from(vec![
+            Span::styled(" attention: layers × heads ", th.bold()),
+            Span::styled(format!("step {} ", app.step), th.dim()),
+        ])
+    } else {
+        Line::from(vec![
+            Span::styled(" attention ", th.bold()),
+            Span::styled(
+                format!(
+                    "layer {}/{} · {head_name} ",
+                    app.attn_layer,
+                    layers.saturating_sub(1)
+                ),
+                th.accent(),
+            ),
+            Span::styled(format!("step {} ", app.step), th.dim()),
+        ])
+    };
+    let right = Line::from(Span::styled("row = query, column = key ", th.dim()));
+    let inner = panel(buf, area, th, title, Some(right), true);
+    if inner.width == 0 {
+        return;
+    }
+    let maps = match app.step_maps() {
+        Some(MapsState::Ready(m)) => m,
+        Some(MapsState::Failed(e)) => {
+            super::util::paragraph(buf, inner, &[(format!("cannot read: {e}"), th.warn())]);
+            return;
+        }
+        _ => {
+            put(buf, inner, inner.x, inner.y, "reading the step…", th.warn());
+            return;
+        }
+    };
+    if maps.maps.is_empty() {
+        put(buf, inner, inner.x, inner.y, "no layers", th.dim());
+        return;
+    }
+    if app.view == View::Grid {
+        draw_grid(buf, inner, app, &maps.maps);
+        return;
+    }
+    let l = app.attn_layer.min(maps.maps.len() - 1);
+    let row = &maps.maps[l];
+    let h = app.attn_head.unwrap_or(row.len() - 1).min(row.len() - 1);
+    draw_matrix(buf, inner, th, &row[h], &labels(app, row[h].nrows()), &labels(app, row[h].ncols()));
+}
+
+/// One matrix with labels on both axes and a colour scale.
+pub fn draw_matrix(
+    buf: &mut Buffer,
+    inner: Rect,
+    th: &Theme,
+    m: &Array2<f64>,
+    row_labels: &[String],
+    col_labels: &[String],
+) {
+    let lw = row_labels
+        .iter()
+        .map(|s| s.chars().count())
+        .max()
+        .unwrap_or(1)
+        .clamp(3, 16) as u16;
+    let header_h = col_labels
+        .iter()
+        .map(|s| s.chars().count())
+        .max()
+        .unwrap_or(1)
+        .clamp(1, 10) as u16;
+    let gx = inner.x + lw + 1;
+    let gy = inner.y + header_h;
+    let avail_w = inner.right().saturating_sub(gx) as usize;
+    let avail_h = inner.bottom().saturating_sub(gy + 1) as usize;
+    if avail_w == 0 || avail_h == 0 {
+        return;
+    }
+    let (b, br, bc) = binned(m, avail_h, avail_w);
+    let (r, c) = b.dim();
+    let cw = (avail_w / c.max(1)).clamp(1, 4) as u16;
+    let mx = max_finite(m);
+    // Column labels, vertical, one character per row.
+    for j in 0..c {
+        let label = if bc == 1 {
+            col_labels.get(j).cloned().unwrap_or_default()
+        } else {
+            format!("{}", j * bc)
+        };
+        let x = gx + j as u16 * cw + cw / 2;
+        for (k, ch) in label.chars().take(header_h as usize).enumerate() {
+            cell(buf, inner, x, inner.y + k as u16, ch, th.dim());
+        }
+    }
+    for i in 0..r {
+        let y = gy + i as u16;
+        let label = if br == 1 {
+            row_labels.get(i).cloned().unwrap_or_default()
+        } else {
+            format!("{}", i * br)
+        };
+        put(
+            buf,
+            inner,
+            inner.x,
+            y,
+            &format!("{:>w$}", fit(&label, lw as usize), w = lw as usize),
+            th.text(),
+        );
+        for j in 0..c {
+            let v = b[[i, j]];
+            let v = if v.is_finite() { v / mx } else { v };
+            let (ch, st) = th.heat_cell(v);
+            for dx in 0..cw {
+                cell(buf, inner, gx + j as u16 * cw + dx, y, ch, st);
+            }
+        }
+    }
+    let y = (gy + r as u16).min(inner.bottom().saturating_sub(1));
+    let mut x = put(buf, inner, inner.x, y, &format!("{:>w$} ", "0", w = lw as usize), th.dim());
+    for i in 0..10u16 {
+        let (ch, st) = th.heat_cell(i as f64 / 9.0);
+        cell(buf, inner, x, y, ch, st);
+        x += 1;
+    }
+    let note = if br > 1 || bc > 1 {
+        format!(" {}   binned ({}×{} per cell, max)", num(mx), br, bc)
+    } else {
+        format!(" {}", num(mx))
+    };
+    put(buf, inner, x, y, &note, th.dim());
+}
+
+fn draw_grid(buf: &mut Buffer, inner: Rect, app: &App, maps: &[Vec<Array2<f64>>]) {
+    let th = &app.theme;
+    let layers = maps.len();
+    let cols = maps[0].len();
+    let n = maps[0][0].nrows().max(1);
+    let cell_w = (inner.width as usize / cols).max(4);
+    let cell_h = (inner.height.saturating_sub(1) as usize / layers).max(3);
+    let glyph = th.glyph_mode();
+    let mw = (cell_w - 1).min(n.max(1) * 2).min(n * 2);
+    let mh_rows = cell_h - 1;
+    let sel_l = app.attn_layer.min(layers - 1);
+    let sel_h = app.attn_head.unwrap_or(cols - 1).min(cols - 1);
+    for (l, row) in maps.iter().enumerate() {
+        for (h, m) in row.iter().enumerate() {
+            let x0 = inner.x + (h * cell_w) as u16;
+            let y0 = inner.y + (l * cell_h) as u16;
+            if y0 >= inner.bottom() || x0 >= inner.right() {
+                continue;
+            }
+            let name = if h + 1 == cols {
+                format!("L{l} mean")
+            } else {
+                format!("L{l} H{h}")
+            };
+            let sel = l == sel_l && h == sel_h;
+            let style = if sel { th.cursor() } else { th.dim() };
+            put(buf, inner, x0, y0, &fit(&name, cell_w - 1), style);
+            let mx = max_finite(m);
+            let rows_avail = if glyph { mh_rows } else { mh_rows * 2 };
+            let cols_avail = mw.max(1) / if n * 2 <= mw { 2 } else { 1 };
+            let (b, _, _) = binned(m, rows_avail.max(1), cols_avail.max(1));
+            let (r, c) = b.dim();
+            let wide = if c * 2 <= mw { 2 } else { 1 };
+            let val = |i: usize, j: usize| {
+                let v = b[[i, j]];
+                if v.is_finite() {
+                    v / mx
+                } else {
+                    v
+                }
+            };
+            if glyph {
+                for i in 0..r.min(mh_rows) {
+                    for j in 0..c {
+                        let (ch, st) = th.heat_cell(val(i, j));
+                        for dx in 0..wide {
+                            cell(buf, inner, x0 + (j * wide + dx) as u16, y0 + 1 + i as u16, ch, st);
+                        }
+                    }
+                }
+            } else {
+                for i in (0..r).step_by(2) {
+                    let y = y0 + 1 + (i / 2) as u16;
+                    for j in 0..c {
+                        let top = th.ramp_color(val(i, j));
+                        let bottom = if i + 1 < r {
+                            th.ramp_color(val(i + 1, j))
+                        } else {
+                            th.color(th.bg)
+                        };
+                        for dx in 0..wide {
+                            cell(
+                                buf,
+                                inner,
+                                x0 + (j * wide + dx) as u16,
+                                y,
+                                '▀',
+                                Style::new().fg(top).bg(bottom),
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let y = inner.bottom() - 1;
+    put(
+        buf,
+        inner,
+        inner.x,
+        y,
+        "each map scaled to its own maximum · [ ] layer · { } head · enter: open",
+        th.dim(),
+    );
+}

@@ -1,0 +1,110 @@
+//! The episode browser: the catalog of what was opened (task, steps, success, kind); Enter
+//! opens one; filter by text and by success.
+
+use ratatui::buffer::Buffer;
+use ratatui::layout::Rect;
+use ratatui::text::{Line, Span};
+
+use super::util::{fit, panel, put};
+use crate::tui::app::App;
+
+/// Rows of episodes that fit (border, header and filter line excluded).
+fn capacity(r: Rect) -> usize {
+    r.height.saturating_sub(4) as usize
+}
+
+/// The first row shown, so that the selection stays in view.
+pub fn first_row(r: Rect, selected: usize, n: usize) -> usize {
+    let cap = capacity(r).max(1);
+    if selected < cap {
+        0
+    } else {
+        (selected + 1 - cap).min(n.saturating_sub(cap))
+    }
+}
+
+pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
+    let th = &app.theme;
+    let b = &app.browser;
+    let title = Line::from(Span::styled(" episodes ", th.bold()));
+    let right = Line::from(Span::styled(
+        format!("{}/{} shown ", b.visible.len(), app.entries.len()),
+        th.dim(),
+    ));
+    let inner = panel(buf, area, th, title, Some(right), true);
+    if inner.width == 0 || inner.height < 2 {
+        return;
+    }
+    let w = inner.width as usize;
+    let file_w = w.saturating_sub(4 + 12 + 34 + 7 + 9 + 5).max(8);
+    let header = format!(
+        "{:>3} {:<12} {:<34} {:>6} {:<8} {}",
+        "#", "kind", "task", "steps", "success", "file"
+    );
+    put(buf, inner, inner.x, inner.y, &header, th.dim());
+    let first = first_row(area, b.selected, b.visible.len());
+    let cap = capacity(area);
+    for (row, &i) in b.visible.iter().enumerate().skip(first).take(cap) {
+        let e = &app.entries[i];
+        let y = inner.y + 1 + (row - first) as u16;
+        let (succ, sst) = match e.succeeded() {
+            Some(true) => ("✓ yes", th.good()),
+            Some(false) => ("✗ no", th.bad()),
+            None => ("?", th.dim()),
+        };
+        let task = e
+            .task_name()
+            .or_else(|| e.language_instruction())
+            .unwrap_or_else(|| "—".into());
+        let style = if row == b.selected {
+            th.selected()
+        } else {
+            th.text()
+        };
+        let line = format!(
+            "{:>3} {:<12} {:<34} {:>6} ",
+            i,
+            e.kind.as_str(),
+            fit(&task, 34),
+            e.steps
+        );
+        let x = put(buf, inner, inner.x, y, &line, style);
+        let x = put(buf, inner, x, y, &format!("{succ:<8} "), sst.patch(style));
+        let mut x = put(buf, inner, x, y, &fit(&e.address, file_w), style);
+        if row == b.selected {
+            while x < inner.right() {
+                x = put(buf, inner, x, y, " ", style);
+            }
+        }
+    }
+    if b.visible.is_empty() {
+        put(
+            buf,
+            inner,
+            inner.x,
+            inner.y + 1,
+            if app.entries.is_empty() {
+                "nothing was opened"
+            } else {
+                "no episode passes the filters"
+            },
+            th.dim(),
+        );
+    }
+    let y = inner.bottom() - 1;
+    let cursor = if b.editing { "_" } else { "" };
+    let filter = format!(
+        "filter: {}{}   success: {}   (/ text, f success, enter open)",
+        b.filter,
+        cursor,
+        b.success.name()
+    );
+    put(
+        buf,
+        inner,
+        inner.x,
+        y,
+        &filter,
+        if b.editing { th.warn() } else { th.dim() },
+    );
+}

@@ -1,0 +1,74 @@
+//! The help popup, generated from the keymap: each component lists its key commands.
+
+use ratatui::buffer::Buffer;
+use ratatui::layout::Rect;
+use ratatui::text::{Line, Span};
+use ratatui::widgets::{Clear, Widget};
+
+use super::util::{fit, panel, put};
+use crate::tui::app::App;
+use crate::tui::keymap::Component;
+
+/// The help's lines: (is heading, keys, text).
+pub fn lines(app: &App) -> Vec<(bool, String, String)> {
+    let mut out = Vec::new();
+    for (c, bindings) in &app.keymap.components {
+        out.push((true, c.name().to_string(), String::new()));
+        for b in bindings {
+            let keys = if b.keys.is_empty() {
+                "(unbound)".to_string()
+            } else {
+                b.keys_label()
+            };
+            out.push((false, keys, format!("{}  [{}]", b.help, b.action.name())));
+        }
+        if *c == Component::Timeline {
+            out.push((false, "0-9 enter".into(), "jump to a step".into()));
+            out.push((false, "click".into(), "jump (timeline, heatmap column)".into()));
+        }
+        if *c == Component::Global {
+            out.push((false, "ctrl-c".into(), "quit, always".into()));
+        }
+    }
+    out
+}
+
+pub fn draw(buf: &mut Buffer, screen: Rect, app: &App) {
+    let th = &app.theme;
+    let w = 76.min(screen.width.saturating_sub(4));
+    let h = screen.height.saturating_sub(4);
+    let area = Rect::new(
+        screen.x + (screen.width - w) / 2,
+        screen.y + 2,
+        w,
+        h.min(screen.height.saturating_sub(3)),
+    );
+    Clear.render(area, buf);
+    let title = Line::from(Span::styled(" help: every key ", th.bold()));
+    let right = Line::from(Span::styled("esc/? close · ↑/↓ scroll ", th.dim()));
+    let inner = panel(buf, area, th, title, Some(right), true);
+    if inner.width == 0 {
+        return;
+    }
+    let all = lines(app);
+    let skip = (app.help_scroll as usize).min(all.len().saturating_sub(1));
+    for (i, (head, keys, text)) in all.iter().skip(skip).enumerate() {
+        let y = inner.y + i as u16;
+        if y >= inner.bottom() {
+            break;
+        }
+        if *head {
+            put(buf, inner, inner.x, y, &format!("{keys}"), th.accent().patch(th.bold()));
+        } else {
+            put(buf, inner, inner.x + 2, y, &fit(keys, 18), th.bold());
+            put(
+                buf,
+                inner,
+                inner.x + 21,
+                y,
+                &fit(text, inner.width.saturating_sub(21) as usize),
+                th.text(),
+            );
+        }
+    }
+}

@@ -1,0 +1,115 @@
+//! The metadata panel: what the episode is, and the goal status at the current step.
+
+use ratatui::buffer::Buffer;
+use ratatui::layout::Rect;
+use ratatui::style::Style;
+use ratatui::text::{Line, Span};
+
+use super::util::{fit, panel, put};
+use crate::tui::app::{App, Panel, TlState};
+
+const KNOWN: [&str; 6] = [
+    "env_name",
+    "task_name",
+    "language_instruction",
+    "agent",
+    "suite",
+    "checkpoint",
+];
+
+pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
+    let th = &app.theme;
+    let Some(ep) = app.episode() else { return };
+    let title = Line::from(Span::styled(" episode ", th.bold()));
+    let right = Line::from(Span::styled(format!("{} ", ep.kind.as_str()), th.dim()));
+    let inner = panel(buf, area, th, title, Some(right), app.focus == Panel::Meta);
+    if inner.width == 0 {
+        return;
+    }
+    let missing = "—".to_string();
+    let m = |k: &str| ep.meta_str(k).unwrap_or_else(|| missing.clone());
+    let mut rows: Vec<(&str, String, Style)> = vec![
+        ("env", m("env_name"), th.text()),
+        ("task", m("task_name"), th.text()),
+        ("instr", m("language_instruction"), th.text()),
+        (
+            "agent",
+            format!("{}   suite {}", m("agent"), m("suite")),
+            th.text(),
+        ),
+        ("file", ep.address.clone(), th.dim()),
+    ];
+    let goal = match &ep.success {
+        None => ("unknown (the file does not say)".to_string(), th.dim()),
+        Some(s) => match s.get(app.step) {
+            Some(true) => ("✓ achieved at this step".to_string(), th.good()),
+            Some(false) => ("✗ not achieved at this step".to_string(), th.bad()),
+            None => ("—".to_string(), th.dim()),
+        },
+    };
+    rows.push(("goal", goal.0, goal.1));
+    rows.push((
+        "success",
+        match (ep.first_success(), &ep.success) {
+            (Some(s), _) => format!("first at step {s}"),
+            (None, Some(_)) => "never reached".to_string(),
+            (None, None) => "—".to_string(),
+        },
+        th.text(),
+    ));
+    let layout = match ep.layout {
+        Some(l) => format!(
+            "{} steps · L={} H={} N={} · targets: {}",
+            ep.steps,
+            l.layers(),
+            l.heads(),
+            ep.tokens.as_ref().map(|t| t.len()).unwrap_or(0),
+            if ep.targets.is_empty() {
+                "none".to_string()
+            } else {
+                ep.targets
+                    .iter()
+                    .map(|t| t.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            }
+        ),
+        None => format!("{} steps · no attention", ep.steps),
+    };
+    rows.push(("data", layout, th.text()));
+    if let Some(t) = app.main_targets().first() {
+        if let Some(TlState::Ready(tl)) = app.timeline_state(t, app.params) {
+            if let Some((s, why)) = tl.invalid.first() {
+                rows.push((
+                    "invalid",
+                    format!("{} steps; step {s}: {why}", tl.invalid.len()),
+                    th.invalid(),
+                ));
+            }
+        }
+    }
+    for (k, v) in &ep.meta {
+        if !KNOWN.contains(&k.as_str()) {
+            rows.push(("", format!("{k} = {v}"), th.dim()));
+        }
+    }
+    let mut y = inner.y;
+    let vw = inner.width.saturating_sub(9) as usize;
+    for (k, v, st) in rows {
+        if y >= inner.bottom() {
+            break;
+        }
+        put(buf, inner, inner.x, y, &format!("{k:<8}"), th.dim());
+        // The instruction may take two lines.
+        if k == "instr" && v.chars().count() > vw && y + 1 < inner.bottom() && vw > 0 {
+            let first: String = v.chars().take(vw).collect();
+            let rest: String = v.chars().skip(vw).collect();
+            put(buf, inner, inner.x + 9, y, &first, st);
+            y += 1;
+            put(buf, inner, inner.x + 9, y, &fit(&rest, vw), st);
+        } else {
+            put(buf, inner, inner.x + 9, y, &fit(&v, vw), st);
+        }
+        y += 1;
+    }
+}

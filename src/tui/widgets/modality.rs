@@ -1,0 +1,210 @@
+//! Modality relevance over time: the share of each input group (lang, agentview, eye_in_hand,
+//! proprio, ...) of the readout row, a braille line per group, the current step marked.
+
+use ratatui::buffer::Buffer;
+use ratatui::layout::Rect;
+use ratatui::style::Style;
+use ratatui::text::{Line, Span};
+
+use super::util::{cell, fit, num, panel, put};
+use crate::analysis::Shares;
+use crate::tui::theme::Theme;
+
+const LEGEND_W: u16 = 20;
+
+/// A braille canvas: 2 x 4 dots per cell, a colour per cell.
+pub struct Braille {
+    pub w: usize,
+    pub h: usize,
+    bits: Vec<u8>,
+    color: Vec<Option<usize>>,
+}
+
+impl Braille {
+    pub fn new(w: usize, h: usize) -> Braille {
+        Braille {
+            w,
+            h,
+            bits: vec![0; w * h],
+            color: vec![None; w * h],
+        }
+    }
+    pub fn dot(&mut self, x: i64, y: i64, series: usize) {
+        if x < 0 || y < 0 {
+            return;
+        }
+        let (x, y) = (x as usize, y as usize);
+        let (cx, cy) = (x / 2, y / 4);
+        if cx >= self.w || cy >= self.h {
+            return;
+        }
+        const BITS: [[u8; 4]; 2] = [[0x01, 0x02, 0x04, 0x40], [0x08, 0x10, 0x20, 0x80]];
+        self.bits[cy * self.w + cx] |= BITS[x % 2][y % 4];
+        self.color[cy * self.w + cx] = Some(series);
+    }
+    pub fn line(&mut self, (x0, y0): (i64, i64), (x1, y1): (i64, i64), series: usize) {
+        let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
+        let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
+        let (mut x, mut y, mut err) = (x0, y0, dx + dy);
+        for _ in 0..4096 {
+            self.dot(x, y, series);
+            if x == x1 && y == y1 {
+                break;
+            }
+            let e2 = 2 * err;
+            if e2 >= dy {
+                err += dy;
+                x += sx;
+            }
+            if e2 <= dx {
+                err += dx;
+                y += sy;
+            }
+        }
+    }
+    /// The character and series of a cell.
+    pub fn at(&self, cx: usize, cy: usize) -> Option<(char, usize)> {
+        let i = cy * self.w + cx;
+        let b = *self.bits.get(i)?;
+        if b == 0 {
+            return None;
+        }
+        Some((char::from_u32(0x2800 + b as u32)?, self.color[i]?))
+    }
+}
+
+/// Plots series (each `values[t]` in [lo, hi], NaN = gap) over steps into a braille canvas.
+pub fn plot(series: &[Vec<f64>], w: usize, h: usize, lo: f64, hi: f64) -> Braille {
+    let mut c = Braille::new(w, h);
+    let xd = (2 * w).saturating_sub(1) as f64;
+    let yd = (4 * h).saturating_sub(1) as f64;
+    let span = if hi > lo { hi - lo } else { 1.0 };
+    for (si, vals) in series.iter().enumerate() {
+        let n = vals.len();
+        let mut prev: Option<(i64, i64)> = None;
+        for (t, &v) in vals.iter().enumerate() {
+            if !v.is_finite() {
+                prev = None;
+                continue;
+            }
+            let x = if n <= 1 {
+                0.0
+            } else {
+                t as f64 / (n - 1) as f64 * xd
+            };
+            let y = (1.0 - ((v - lo) / span).clamp(0.0, 1.0)) * yd;
+            let p = (x.round() as i64, y.round() as i64);
+            match prev {
+                Some(q) => c.line(q, p, si),
+                None => c.dot(p.0, p.1, si),
+            }
+            prev = Some(p);
+        }
+    }
+    c
+}
+
+/// The cell column of a step in a plot of `w` cells over `n` steps.
+pub fn column_of(step: usize, n: usize, w: usize) -> usize {
+    if n <= 1 || w == 0 {
+        return 0;
+    }
+    let xd = (2 * w).saturating_sub(1) as f64;
+    ((step as f64 / (n - 1) as f64 * xd).round() as usize / 2).min(w - 1)
+}
+
+pub struct ModalityView<'a> {
+    pub target: String,
+    pub shares: Option<&'a Shares>,
+    pub status: Option<String>,
+    pub cursor: usize,
+    pub focused: bool,
+}
+
+pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityView) {
+    let title = Line::from(vec![
+        Span::styled(" modality relevance ", theme.bold()),
+        Span::styled(format!("{} ", v.target), theme.accent()),
+    ]);
+    let right = Line::from(Span::styled("share of the readout row ", theme.dim()));
+    let inner = panel(buf, area, theme, title, Some(right), v.focused);
+    if inner.width == 0 || inner.height == 0 {
+        return;
+    }
+    let Some(sh) = v.shares else {
+        put(
+            buf,
+            inner,
+            inner.x,
+            inner.y,
+            v.status.as_deref().unwrap_or("computing…"),
+            theme.warn(),
+        );
+        return;
+    };
+    let t = v.cursor.min(sh.values.nrows().saturating_sub(1));
+    for (g, name) in sh.groups.iter().enumerate() {
+        let y = inner.y + g as u16;
+        if y >= inner.bottom() {
+            break;
+        }
+        let val = sh.values.get((t, g)).copied().unwrap_or(f64::NAN);
+        cell(buf, inner, inner.x, y, '■', Style::new().fg(theme.line(g)));
+        put(
+            buf,
+            inner,
+            inner.x + 2,
+            y,
+            &format!("{:<11} {:>6}", fit(name, 11), num(val)),
+            theme.text(),
+        );
+    }
+    let cx = inner.x + LEGEND_W.min(inner.width);
+    let w = inner.right().saturating_sub(cx) as usize;
+    let h = inner.height.saturating_sub(1) as usize;
+    if w < 4 || h < 1 {
+        return;
+    }
+    // axis labels
+    put(buf, inner, cx.saturating_sub(4), inner.y, "1.0", theme.dim());
+    put(
+        buf,
+        inner,
+        cx.saturating_sub(4),
+        inner.y + h as u16 - 1,
+        "0.0",
+        theme.dim(),
+    );
+    let series: Vec<Vec<f64>> = (0..sh.groups.len())
+        .map(|g| sh.values.column(g).to_vec())
+        .collect();
+    let n = sh.values.nrows();
+    let canvas = plot(&series, w, h, 0.0, 1.0);
+    let cur = column_of(t, n, w);
+    for cy in 0..h {
+        for cxx in 0..w {
+            let x = cx + cxx as u16;
+            let y = inner.y + cy as u16;
+            match canvas.at(cxx, cy) {
+                Some((ch, s)) => cell(buf, inner, x, y, ch, Style::new().fg(theme.line(s))),
+                None if cxx == cur => cell(buf, inner, x, y, '┊', theme.cursor()),
+                None => {}
+            }
+        }
+    }
+    // step axis
+    let y = inner.y + h as u16;
+    put(buf, inner, cx, y, "0", theme.dim());
+    let last = format!("{}", n.saturating_sub(1));
+    put(
+        buf,
+        inner,
+        (cx + w as u16).saturating_sub(last.len() as u16),
+        y,
+        &last,
+        theme.dim(),
+    );
+    let mark = format!("▲{t}");
+    let mx = (cx + cur as u16).min((cx + w as u16).saturating_sub(mark.chars().count() as u16));
+    put(buf, inner, mx, y, &mark, theme.cursor());
+}

@@ -1,0 +1,419 @@
+//! Work off the UI thread: relevancy timelines (through [`analysis::Cache`]), one step's
+//! attention maps, series, and camera frames (decoded and encoded for the terminal's graphics
+//! protocol). Jobs go in on channels, results come back on one channel the app drains.
+
+use std::collections::HashSet;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{channel, Receiver, Sender, TryRecvError};
+use std::sync::Arc;
+use std::thread;
+use std::time::{Duration, Instant};
+
+use image::{DynamicImage, RgbImage};
+use ndarray::Array2;
+use ratatui::layout::Size;
+use ratatui_image::picker::Picker;
+use ratatui_image::protocol::Protocol;
+use ratatui_image::Resize;
+
+use crate::analysis::{self, Cache, Timeline};
+use crate::episode::{Episode, Series};
+use crate::relevancy::Params;
+
+/// Worker threads are named with this prefix.
+pub const THREAD_PREFIX: &str = "attnscope-";
+
+/// A timeline is known by its episode, target and parameters.
+pub type TlKey = (String, String, Params);
+
+/// A frame as the terminal shows it: episode, camera, step, cell size, overlay id (0: none).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct FrameKey {
+    pub address: String,
+    pub camera: String,
+    pub step: usize,
+    pub cols: u16,
+    pub rows: u16,
+    pub overlay: u64,
+}
+
+/// Patch relevancy to lay over a frame: per patch (row, col) an RGB colour and an alpha.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Overlay {
+    pub grid: (usize, usize),
+    pub cells: Vec<((usize, usize), (u8, u8, u8), f32)>,
+}
+
+/// All the attention maps of one step: `maps[layer][head]`, the head mean last.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepMaps {
+    pub step: usize,
+    pub maps: Vec<Vec<Array2<f64>>>,
+}
+
+pub enum Job {
+    Timeline {
+        ep: Episode,
+        target: String,
+        params: Params,
+    },
+    Series {
+        ep: Episode,
+    },
+    StepMaps {
+        ep: Episode,
+        step: usize,
+    },
+    Frame {
+        ep: Episode,
+        key: FrameKey,
+        overlay: Option<Overlay>,
+        generation: u64,
+    },
+}
+
+/// What comes back.
+pub enum Done {
+    Progress {
+        key: TlKey,
+        done: usize,
+        total: usize,
+    },
+    Timeline {
+        key: TlKey,
+        result: Result<Arc<Timeline>, String>,
+    },
+    Series {
+        address: String,
+        series: Vec<Series>,
+        errors: Vec<String>,
+    },
+    StepMaps {
+        key: (String, usize),
+        result: Result<Arc<StepMaps>, String>,
+    },
+    Frame {
+        key: FrameKey,
+        /// `None`: skipped because the cursor moved on.
+        result: Option<Result<Arc<Protocol>, String>>,
+    },
+}
+
+/// The worker threads and their channels.
+pub struct Worker {
+    compute: Sender<Job>,
+    maps: Sender<Job>,
+    frames: Sender<Job>,
+    rx: Receiver<Done>,
+    pub cache: Arc<Cache>,
+    /// Frames requested for an older cursor position are skipped.
+    pub generation: Arc<AtomicU64>,
+    /// Jobs sent whose final answer has not come back yet.
+    pending: usize,
+}
+
+fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
+    if let Some(s) = p.downcast_ref::<&str>() {
+        format!("internal error: {s}")
+    } else if let Some(s) = p.downcast_ref::<String>() {
+        format!("internal error: {s}")
+    } else {
+        "internal error".to_string()
+    }
+}
+
+impl Worker {
+    /// Starts the threads. `picker` encodes frames; `None` decodes nothing (graphics off).
+    pub fn start(picker: Option<Picker>) -> Worker {
+        let (done_tx, rx) = channel::<Done>();
+        let cache = Arc::new(Cache::new());
+        let generation = Arc::new(AtomicU64::new(0));
+
+        let (compute, compute_rx) = channel::<Job>();
+        {
+            let tx = done_tx.clone();
+            let cache = cache.clone();
+            thread::Builder::new()
+                .name("attnscope-timelines".into())
+                .spawn(move || compute_loop(compute_rx, tx, cache))
+                .ok();
+        }
+        let (maps, maps_rx) = channel::<Job>();
+        {
+            let tx = done_tx.clone();
+            thread::Builder::new()
+                .name("attnscope-maps".into())
+                .spawn(move || compute_loop(maps_rx, tx, Arc::new(Cache::new())))
+                .ok();
+        }
+        let (frames, frames_rx) = channel::<Job>();
+        {
+            let tx = done_tx;
+            let generation = generation.clone();
+            thread::Builder::new()
+                .name("attnscope-frames".into())
+                .spawn(move || frame_loop(frames_rx, tx, picker, generation))
+                .ok();
+        }
+        Worker {
+            compute,
+            maps,
+            frames,
+            rx,
+            cache,
+            generation,
+            pending: 0,
+        }
+    }
+
+    pub fn send(&mut self, job: Job) {
+        let ch = match job {
+            Job::Timeline { .. } | Job::Series { .. } => &self.compute,
+            Job::StepMaps { .. } => &self.maps,
+            Job::Frame { .. } => &self.frames,
+        };
+        if ch.send(job).is_ok() {
+            self.pending += 1;
+        }
+    }
+
+    /// Results ready now, without waiting.
+    pub fn try_recv(&mut self) -> Option<Done> {
+        match self.rx.try_recv() {
+            Ok(d) => {
+                if !matches!(d, Done::Progress { .. }) {
+                    self.pending = self.pending.saturating_sub(1);
+                }
+                Some(d)
+            }
+            Err(TryRecvError::Empty | TryRecvError::Disconnected) => None,
+        }
+    }
+
+    /// Waits up to `timeout` for a result.
+    pub fn recv_timeout(&mut self, timeout: Duration) -> Option<Done> {
+        match self.rx.recv_timeout(timeout) {
+            Ok(d) => {
+                if !matches!(d, Done::Progress { .. }) {
+                    self.pending = self.pending.saturating_sub(1);
+                }
+                Some(d)
+            }
+            Err(_) => None,
+        }
+    }
+
+    pub fn pending(&self) -> usize {
+        self.pending
+    }
+}
+
+fn compute_loop(rx: Receiver<Job>, tx: Sender<Done>, cache: Arc<Cache>) {
+    let mut done_keys: HashSet<TlKey> = HashSet::new();
+    while let Ok(job) = rx.recv() {
+        let out = match job {
+            Job::Timeline { ep, target, params } => {
+                let key: TlKey = (ep.address.clone(), target.clone(), params);
+                let result = if let Some(tl) = cache.get(&ep, &target, &params) {
+                    Ok(tl)
+                } else {
+                    let mut last = Instant::now();
+                    let progress_tx = tx.clone();
+                    let pkey = key.clone();
+                    let r = catch_unwind(AssertUnwindSafe(|| {
+                        analysis::timeline(&ep, &target, &params, |done, total| {
+                            if last.elapsed() > Duration::from_millis(50) || done == total {
+                                last = Instant::now();
+                                let _ = progress_tx.send(Done::Progress {
+                                    key: pkey.clone(),
+                                    done,
+                                    total,
+                                });
+                            }
+                            true
+                        })
+                    }));
+                    match r {
+                        Ok(Ok(Some(tl))) => Ok(cache.insert(&ep, tl)),
+                        Ok(Ok(None)) => Err("cancelled".to_string()),
+                        Ok(Err(e)) => Err(e.to_string()),
+                        Err(p) => Err(panic_message(p)),
+                    }
+                };
+                done_keys.insert(key.clone());
+                Done::Timeline { key, result }
+            }
+            Job::Series { ep } => {
+                let mut series = Vec::new();
+                let mut errors = Vec::new();
+                for info in &ep.series {
+                    match catch_unwind(AssertUnwindSafe(|| ep.read_series(&info.name))) {
+                        Ok(Ok(s)) => series.push(s),
+                        Ok(Err(e)) => errors.push(e.to_string()),
+                        Err(p) => errors.push(panic_message(p)),
+                    }
+                }
+                Done::Series {
+                    address: ep.address.clone(),
+                    series,
+                    errors,
+                }
+            }
+            Job::StepMaps { ep, step } => {
+                let key = (ep.address.clone(), step);
+                let r = catch_unwind(AssertUnwindSafe(|| step_maps(&ep, step)));
+                let result = match r {
+                    Ok(r) => r.map(Arc::new),
+                    Err(p) => Err(panic_message(p)),
+                };
+                Done::StepMaps { key, result }
+            }
+            Job::Frame { key, .. } => Done::Frame { key, result: None },
+        };
+        if tx.send(out).is_err() {
+            return;
+        }
+    }
+}
+
+/// Every layer's maps of one step: each head, then the head mean.
+pub fn step_maps(ep: &Episode, step: usize) -> Result<StepMaps, String> {
+    let params = Params {
+        method: crate::relevancy::Method::Raw,
+        ..Params::default()
+    };
+    let st = analysis::read_step(ep, step, "", &params).map_err(|e| e.to_string())?;
+    let layers = ep.layout.map(|l| l.layers()).unwrap_or(0);
+    let heads = ep.layout.map(|l| l.heads()).unwrap_or(0);
+    let mut maps = Vec::with_capacity(layers);
+    for l in 0..layers {
+        let mut row = Vec::with_capacity(heads + 1);
+        for h in 0..heads {
+            row.push(analysis::layer_attention(&st, l, Some(h)).map_err(|e| e.to_string())?);
+        }
+        row.push(analysis::layer_attention(&st, l, None).map_err(|e| e.to_string())?);
+        maps.push(row);
+    }
+    Ok(StepMaps { step, maps })
+}
+
+fn frame_loop(
+    rx: Receiver<Job>,
+    tx: Sender<Done>,
+    picker: Option<Picker>,
+    generation: Arc<AtomicU64>,
+) {
+    while let Ok(job) = rx.recv() {
+        let out = match job {
+            Job::Frame {
+                ep,
+                key,
+                overlay,
+                generation: g,
+            } => {
+                if g < generation.load(Ordering::Relaxed) {
+                    Done::Frame { key, result: None }
+                } else {
+                    let r = catch_unwind(AssertUnwindSafe(|| {
+                        encode_frame(&ep, &key, overlay.as_ref(), picker.as_ref())
+                    }));
+                    let result = match r {
+                        Ok(r) => r.map(Arc::new),
+                        Err(p) => Err(panic_message(p)),
+                    };
+                    Done::Frame {
+                        key,
+                        result: Some(result),
+                    }
+                }
+            }
+            Job::Timeline { ep, target, params } => Done::Timeline {
+                key: (ep.address.clone(), target, params),
+                result: Err("misrouted".into()),
+            },
+            Job::Series { ep } => Done::Series {
+                address: ep.address.clone(),
+                series: vec![],
+                errors: vec![],
+            },
+            Job::StepMaps { ep, step } => Done::StepMaps {
+                key: (ep.address.clone(), step),
+                result: Err("misrouted".into()),
+            },
+        };
+        if tx.send(out).is_err() {
+            return;
+        }
+    }
+}
+
+/// Frame pixels as an RGB image, greyscale expanded.
+pub fn frame_image(pixels: &ndarray::Array3<u8>) -> Result<RgbImage, String> {
+    let (h, w, c) = pixels.dim();
+    if h == 0 || w == 0 || !(c == 1 || c == 3) {
+        return Err(format!("a frame of shape [{h}, {w}, {c}] cannot be shown"));
+    }
+    let mut img = RgbImage::new(w as u32, h as u32);
+    for (x, y, p) in img.enumerate_pixels_mut() {
+        let (yy, xx) = (y as usize, x as usize);
+        *p = if c == 3 {
+            image::Rgb([
+                pixels[[yy, xx, 0]],
+                pixels[[yy, xx, 1]],
+                pixels[[yy, xx, 2]],
+            ])
+        } else {
+            let v = pixels[[yy, xx, 0]];
+            image::Rgb([v, v, v])
+        };
+    }
+    Ok(img)
+}
+
+/// Lays patch colours over an image.
+pub fn apply_overlay(img: &mut RgbImage, ov: &Overlay) {
+    let (gr, gc) = ov.grid;
+    if gr == 0 || gc == 0 {
+        return;
+    }
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let mut cell = vec![None; gr * gc];
+    for &((r, c), rgb, a) in &ov.cells {
+        if r < gr && c < gc {
+            cell[r * gc + c] = Some((rgb, a.clamp(0.0, 1.0)));
+        }
+    }
+    for (x, y, p) in img.enumerate_pixels_mut() {
+        let r = (y as usize * gr / h.max(1)).min(gr - 1);
+        let c = (x as usize * gc / w.max(1)).min(gc - 1);
+        if let Some(((cr, cg, cb), a)) = cell[r * gc + c] {
+            let mix = |v: u8, o: u8| (v as f32 * (1.0 - a) + o as f32 * a).round() as u8;
+            p.0 = [mix(p.0[0], cr), mix(p.0[1], cg), mix(p.0[2], cb)];
+        }
+    }
+}
+
+fn encode_frame(
+    ep: &Episode,
+    key: &FrameKey,
+    overlay: Option<&Overlay>,
+    picker: Option<&Picker>,
+) -> Result<Protocol, String> {
+    let picker = picker.ok_or("graphics are off")?;
+    let frame = ep
+        .read_frame(&key.camera, key.step)
+        .map_err(|e| e.to_string())?;
+    let mut img = frame_image(&frame.pixels)?;
+    if let Some(ov) = overlay {
+        apply_overlay(&mut img, ov);
+    }
+    let img = DynamicImage::ImageRgb8(img);
+    picker
+        .new_protocol(
+            img,
+            Size::new(key.cols, key.rows),
+            Resize::Scale(Some(ratatui_image::FilterType::Nearest)),
+        )
+        .map_err(|e| format!("cannot encode the frame: {e}"))
+}
