@@ -522,7 +522,11 @@ pub fn summarise(
             ep.targets.iter().map(|t| t.name.clone()).collect()
         } else {
             // Methods without a gradient give one map whatever the target.
-            vec![ep.targets.first().map(|t| t.name.clone()).unwrap_or_default()]
+            vec![ep
+                .targets
+                .first()
+                .map(|t| t.name.clone())
+                .unwrap_or_default()]
         };
         let readout = if ep.decoder_tokens.is_some() {
             None

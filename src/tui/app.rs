@@ -281,7 +281,9 @@ impl App {
 
     /// The last valid step (0 for an empty episode).
     pub fn last_step(&self) -> usize {
-        self.episode().map(|e| e.steps.saturating_sub(1)).unwrap_or(0)
+        self.episode()
+            .map(|e| e.steps.saturating_sub(1))
+            .unwrap_or(0)
     }
 
     /// The names of the two main targets (fewer where the episode has fewer). Methods without
@@ -380,11 +382,9 @@ impl App {
                 Component::Global,
             ],
             View::Compare => vec![Component::Timeline, Component::Relevancy, Component::Global],
-            View::Attention | View::Grid => vec![
-                Component::Attention,
-                Component::Timeline,
-                Component::Global,
-            ],
+            View::Attention | View::Grid => {
+                vec![Component::Attention, Component::Timeline, Component::Global]
+            }
         }
     }
 
@@ -422,8 +422,7 @@ impl App {
         let timeline_active = self.active_components().contains(&Component::Timeline);
         if timeline_active {
             if let KeyCode::Char(c) = ev.code {
-                if c.is_ascii_digit() && ev.modifiers & !KeyModifiers::SHIFT == KeyModifiers::NONE
-                {
+                if c.is_ascii_digit() && ev.modifiers & !KeyModifiers::SHIFT == KeyModifiers::NONE {
                     if self.jump.len() < 9 {
                         self.jump.push(c);
                     }
@@ -479,8 +478,7 @@ impl App {
                     if hit(*r) {
                         let steps = self.episode().map(|e| e.steps).unwrap_or(0);
                         let inner = heatmap::grid_rect(*r);
-                        if let Some(s) =
-                            heatmap::step_at(inner, steps, self.step, self.col_mode, x)
+                        if let Some(s) = heatmap::step_at(inner, steps, self.step, self.col_mode, x)
                         {
                             self.set_step(s);
                         }
@@ -658,7 +656,10 @@ impl App {
             }
             A::MethodNext | A::MethodPrev => {
                 let all = Method::ALL;
-                let i = all.iter().position(|m| *m == self.params.method).unwrap_or(0);
+                let i = all
+                    .iter()
+                    .position(|m| *m == self.params.method)
+                    .unwrap_or(0);
                 let n = all.len();
                 self.params.method = if action == A::MethodNext {
                     all[(i + 1) % n]
@@ -668,7 +669,10 @@ impl App {
             }
             A::HeadsNext => {
                 let all = Heads::ALL;
-                let i = all.iter().position(|m| *m == self.params.heads).unwrap_or(0);
+                let i = all
+                    .iter()
+                    .position(|m| *m == self.params.heads)
+                    .unwrap_or(0);
                 self.params.heads = all[(i + 1) % all.len()];
             }
             A::NormToggle => {
@@ -696,7 +700,9 @@ impl App {
                 if has_patches {
                     self.overlay = !self.overlay;
                 } else {
-                    self.say("no image-patch tokens in this episode: nothing to lay over the frames");
+                    self.say(
+                        "no image-patch tokens in this episode: nothing to lay over the frames",
+                    );
                 }
             }
             A::LayerPrev => self.attn_layer = self.attn_layer.saturating_sub(1),
@@ -998,7 +1004,8 @@ impl App {
             if self.frames.len() > 160 {
                 let step = self.step;
                 self.frames.retain(|k, v| {
-                    matches!(v, FrameState::Pending) || (k.step + 4 >= step && k.step <= step + 2 * PREFETCH)
+                    matches!(v, FrameState::Pending)
+                        || (k.step + 4 >= step && k.step <= step + 2 * PREFETCH)
                 });
             }
         }
@@ -1083,7 +1090,10 @@ impl App {
             if left.is_zero() {
                 return false;
             }
-            if let Some(d) = self.worker.recv_timeout(left.min(Duration::from_millis(50))) {
+            if let Some(d) = self
+                .worker
+                .recv_timeout(left.min(Duration::from_millis(50)))
+            {
                 self.accept(d);
             }
         }
@@ -1194,11 +1204,7 @@ impl App {
                 invalid: tl.invalid.len(),
             };
             // Expanded shows every token; otherwise many tokens show as groups.
-            let collapsed = if many {
-                group_data
-            } else {
-                token_data.clone()
-            };
+            let collapsed = if many { group_data } else { token_data.clone() };
             self.heat
                 .insert((key.clone(), norm, true), token_data.clone());
             self.heat.insert((key.clone(), norm, false), collapsed);

@@ -87,7 +87,11 @@ pub fn draw_buffer(app: &App, area: Rect, buf: &mut Buffer) {
             r,
             th,
             &modality::ModalityView {
-                target: format!("{target} · {}·{}", app.params.method.name(), app.params.heads.name()),
+                target: format!(
+                    "{target} · {}·{}",
+                    app.params.method.name(),
+                    app.params.heads.name()
+                ),
                 shares: app.shares_of(&target, app.params),
                 status,
                 cursor: app.step,
@@ -146,7 +150,14 @@ pub fn draw_buffer(app: &App, area: Rect, buf: &mut Buffer) {
 fn header(buf: &mut Buffer, areas: &Areas, app: &App) {
     let th = &app.theme;
     let r = areas.header;
-    let mut x = put(buf, r, r.x, r.y, " attnscope ", th.accent().patch(th.bold()));
+    let mut x = put(
+        buf,
+        r,
+        r.x,
+        r.y,
+        " attnscope ",
+        th.accent().patch(th.bold()),
+    );
     let what = match app.episode() {
         Some(ep) if app.view != View::Browser => {
             let task = ep
@@ -174,7 +185,14 @@ fn header(buf: &mut Buffer, areas: &Areas, app: &App) {
     let avail = r.right().saturating_sub(x).saturating_sub(rw + 1) as usize;
     x = put(buf, r, x, r.y, &fit(&what, avail), th.bold());
     let _ = x;
-    put(buf, r, r.right().saturating_sub(rw), r.y, &right, th.accent());
+    put(
+        buf,
+        r,
+        r.right().saturating_sub(rw),
+        r.y,
+        &right,
+        th.accent(),
+    );
 }
 
 fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {

@@ -223,12 +223,27 @@ impl Default for Keymap {
                         b(A::Back, &["esc"], "back / close / quit", None),
                         b(A::Help, &["?"], "help: every key", Some("help")),
                         b(A::Save, &["s"], "save the current view", Some("save")),
-                        b(A::Reload, &["r"], "reload the episode from its file", Some("reload")),
+                        b(
+                            A::Reload,
+                            &["r"],
+                            "reload the episode from its file",
+                            Some("reload"),
+                        ),
                         b(A::FocusNext, &["tab"], "focus the next panel", None),
                         b(A::FocusPrev, &["backtab"], "focus the previous panel", None),
                         b(A::Browser, &["b"], "episode browser", Some("browse")),
-                        b(A::Compare, &["c"], "compare methods side by side", Some("compare")),
-                        b(A::Attention, &["a"], "plain attention of one layer", Some("attn")),
+                        b(
+                            A::Compare,
+                            &["c"],
+                            "compare methods side by side",
+                            Some("compare"),
+                        ),
+                        b(
+                            A::Attention,
+                            &["a"],
+                            "plain attention of one layer",
+                            Some("attn"),
+                        ),
                         b(A::Grid, &["A"], "layers x heads grid of attention", None),
                     ],
                 ),
@@ -249,10 +264,20 @@ impl Default for Keymap {
                 (
                     Component::Relevancy,
                     vec![
-                        b(A::MethodNext, &["m"], "next relevancy method", Some("method")),
+                        b(
+                            A::MethodNext,
+                            &["m"],
+                            "next relevancy method",
+                            Some("method"),
+                        ),
                         b(A::MethodPrev, &["M"], "previous relevancy method", None),
                         b(A::HeadsNext, &["w"], "next head weighting", Some("heads")),
-                        b(A::NormToggle, &["n"], "normalise per step / per episode", Some("norm")),
+                        b(
+                            A::NormToggle,
+                            &["n"],
+                            "normalise per step / per episode",
+                            Some("norm"),
+                        ),
                         b(A::BinToggle, &["z"], "long episodes: scroll / bin", None),
                         b(A::ExpandToggle, &["e"], "expand / group tokens", None),
                         b(A::TargetNext, &["t"], "next target (comparison view)", None),
@@ -272,7 +297,12 @@ impl Default for Keymap {
                     vec![
                         b(A::LayerPrev, &["["], "previous layer", Some("layer")),
                         b(A::LayerNext, &["]"], "next layer", None),
-                        b(A::HeadPrev, &["{"], "previous head (or the mean)", Some("head")),
+                        b(
+                            A::HeadPrev,
+                            &["{"],
+                            "previous head (or the mean)",
+                            Some("head"),
+                        ),
                         b(A::HeadNext, &["}"], "next head (or the mean)", None),
                     ],
                 ),
@@ -281,7 +311,12 @@ impl Default for Keymap {
                     vec![
                         b(A::Up, &["up", "k"], "select the previous episode", None),
                         b(A::Down, &["down", "j"], "select the next episode", None),
-                        b(A::Open, &["enter"], "open the selected episode", Some("open")),
+                        b(
+                            A::Open,
+                            &["enter"],
+                            "open the selected episode",
+                            Some("open"),
+                        ),
                         b(A::Filter, &["/"], "filter by text", Some("filter")),
                         b(
                             A::SuccessFilter,
@@ -364,7 +399,9 @@ impl Keymap {
                 ))
             })?;
             let entries = value.as_table().ok_or_else(|| {
-                KeymapError(format!("{source}: [{section}] must be a table of action = keys"))
+                KeymapError(format!(
+                    "{source}: [{section}] must be a table of action = keys"
+                ))
             })?;
             for (name, keys) in entries {
                 let action = Action::parse(name).ok_or_else(|| {

@@ -82,7 +82,14 @@ pub fn render(buf: &Buffer) -> String {
     out.push_str(&grid);
     out.push_str("---- legend (fg bg modifiers)\n");
     for (i, (fg, bg, m)) in legend.iter().enumerate() {
-        let _ = writeln!(out, "{} {} {}{}", letter(i), color(*fg), color(*bg), modifier(*m));
+        let _ = writeln!(
+            out,
+            "{} {} {}{}",
+            letter(i),
+            color(*fg),
+            color(*bg),
+            modifier(*m)
+        );
     }
     out
 }

@@ -109,7 +109,10 @@ impl Theme {
             toml::from_str(text).map_err(|e| format!("{source}: not a theme file: {e}"))?;
         let c = |s: &str, field: &str| parse_rgb(s, field, source);
         let list = |v: &[String], field: &str| -> Result<Vec<Rgb>, String> {
-            let out = v.iter().map(|s| c(s, field)).collect::<Result<Vec<_>, _>>()?;
+            let out = v
+                .iter()
+                .map(|s| c(s, field))
+                .collect::<Result<Vec<_>, _>>()?;
             if out.is_empty() {
                 return Err(format!("{source}: {field} must list at least one colour"));
             }
@@ -191,7 +194,11 @@ impl Theme {
 
     /// The ramp colour of a value in [0, 1] (clamped), interpolated between the stops.
     pub fn ramp_rgb(&self, v: f64) -> Rgb {
-        let v = if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 };
+        let v = if v.is_finite() {
+            v.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         let n = self.ramp.len();
         if n == 1 {
             return self.ramp[0];
@@ -222,7 +229,11 @@ impl Theme {
     pub fn ramp_glyph(&self, v: f64) -> char {
         match &self.glyphs {
             Some(g) => {
-                let v = if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 };
+                let v = if v.is_finite() {
+                    v.clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
                 let i = (v * (g.len() - 1) as f64).round() as usize;
                 g[i.min(g.len() - 1)]
             }

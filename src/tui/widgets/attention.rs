@@ -63,10 +63,7 @@ fn max_finite(m: &Array2<f64>) -> f64 {
 pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
     let th = &app.theme;
     let Some(ep) = app.episode() else { return };
-    let (layers, heads) = ep
-        .layout
-        .map(|l| (l.layers(), l.heads()))
-        .unwrap_or((0, 0));
+    let (layers, heads) = ep.layout.map(|l| (l.layers(), l.heads())).unwrap_or((0, 0));
     let head_name = match app.attn_head {
         Some(h) => format!("head {h}/{}", heads.saturating_sub(1)),
         None => "head mean".to_string(),
@@ -117,7 +114,14 @@ pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
     let l = app.attn_layer.min(maps.maps.len() - 1);
     let row = &maps.maps[l];
     let h = app.attn_head.unwrap_or(row.len() - 1).min(row.len() - 1);
-    draw_matrix(buf, inner, th, &row[h], &labels(app, row[h].nrows()), &labels(app, row[h].ncols()));
+    draw_matrix(
+        buf,
+        inner,
+        th,
+        &row[h],
+        &labels(app, row[h].nrows()),
+        &labels(app, row[h].ncols()),
+    );
 }
 
 /// One matrix with labels on both axes and a colour scale.
@@ -150,7 +154,8 @@ pub fn draw_matrix(
     }
     let (b, br, bc) = binned(m, avail_h, avail_w);
     let (r, c) = b.dim();
-    let cw = (avail_w / c.max(1)).clamp(1, 4) as u16;
+    let chh = (avail_h / r.max(1)).clamp(1, 4) as u16;
+    let cw = (avail_w / c.max(1)).clamp(1, 2 * chh as usize) as u16;
     let mx = max_finite(m);
     // Column labels, vertical, one character per row.
     for j in 0..c {
@@ -165,7 +170,7 @@ pub fn draw_matrix(
         }
     }
     for i in 0..r {
-        let y = gy + i as u16;
+        let y = gy + i as u16 * chh;
         let label = if br == 1 {
             row_labels.get(i).cloned().unwrap_or_default()
         } else {
@@ -183,13 +188,22 @@ pub fn draw_matrix(
             let v = b[[i, j]];
             let v = if v.is_finite() { v / mx } else { v };
             let (ch, st) = th.heat_cell(v);
-            for dx in 0..cw {
-                cell(buf, inner, gx + j as u16 * cw + dx, y, ch, st);
+            for dy in 0..chh {
+                for dx in 0..cw {
+                    cell(buf, inner, gx + j as u16 * cw + dx, y + dy, ch, st);
+                }
             }
         }
     }
-    let y = (gy + r as u16).min(inner.bottom().saturating_sub(1));
-    let mut x = put(buf, inner, inner.x, y, &format!("{:>w$} ", "0", w = lw as usize), th.dim());
+    let y = (gy + r as u16 * chh).min(inner.bottom().saturating_sub(1));
+    let mut x = put(
+        buf,
+        inner,
+        inner.x,
+        y,
+        &format!("{:>w$} ", "0", w = lw as usize),
+        th.dim(),
+    );
     for i in 0..10u16 {
         let (ch, st) = th.heat_cell(i as f64 / 9.0);
         cell(buf, inner, x, y, ch, st);
@@ -203,16 +217,71 @@ pub fn draw_matrix(
     put(buf, inner, x, y, &note, th.dim());
 }
 
+/// Draws a matrix into `r` as square pixels: halfblocks (two pixels per cell, one above the
+/// other), or one glyph per cell in glyph mode; scaled up to fit, or binned down by max.
+pub fn pixel_map(buf: &mut Buffer, r: Rect, th: &Theme, m: &Array2<f64>) {
+    let glyph = th.glyph_mode();
+    let px_w = r.width as usize;
+    let px_h = if glyph {
+        r.height as usize
+    } else {
+        2 * r.height as usize
+    };
+    if px_w == 0 || px_h == 0 || m.is_empty() {
+        return;
+    }
+    let mx = max_finite(m);
+    let (b, _, _) = binned(m, px_h, px_w);
+    let (rows, cols) = b.dim();
+    let k = (px_w / cols).min(px_h / rows).max(1);
+    // In glyph mode a cell is twice as tall as wide: two columns per value.
+    let kx = if glyph {
+        (2 * k).min(px_w / cols).max(1)
+    } else {
+        k
+    };
+    let val = |py: usize, px: usize| -> Option<f64> {
+        let (i, j) = (py / k, px / kx);
+        if i >= rows || j >= cols {
+            return None;
+        }
+        let v = b[[i, j]];
+        Some(if v.is_finite() { v / mx } else { v })
+    };
+    for cy in 0..r.height as usize {
+        for cx in 0..px_w {
+            let x = r.x + cx as u16;
+            let y = r.y + cy as u16;
+            if glyph {
+                if let Some(v) = val(cy, cx) {
+                    let (ch, st) = th.heat_cell(v);
+                    cell(buf, r, x, y, ch, st);
+                }
+            } else {
+                let top = val(2 * cy, cx);
+                let bottom = val(2 * cy + 1, cx);
+                match (top, bottom) {
+                    (None, None) => {}
+                    (t, b) => {
+                        let c = |v: Option<f64>| match v {
+                            Some(v) if v.is_finite() => th.ramp_color(v),
+                            Some(_) => th.color(th.invalid),
+                            None => th.color(th.bg),
+                        };
+                        cell(buf, r, x, y, '▀', Style::new().fg(c(t)).bg(c(b)));
+                    }
+                }
+            }
+        }
+    }
+}
+
 fn draw_grid(buf: &mut Buffer, inner: Rect, app: &App, maps: &[Vec<Array2<f64>>]) {
     let th = &app.theme;
     let layers = maps.len();
-    let cols = maps[0].len();
-    let n = maps[0][0].nrows().max(1);
+    let cols = maps[0].len().max(1);
     let cell_w = (inner.width as usize / cols).max(4);
     let cell_h = (inner.height.saturating_sub(1) as usize / layers).max(3);
-    let glyph = th.glyph_mode();
-    let mw = (cell_w - 1).min(n.max(1) * 2).min(n * 2);
-    let mh_rows = cell_h - 1;
     let sel_l = app.attn_layer.min(layers - 1);
     let sel_h = app.attn_head.unwrap_or(cols - 1).min(cols - 1);
     for (l, row) in maps.iter().enumerate() {
@@ -229,53 +298,11 @@ fn draw_grid(buf: &mut Buffer, inner: Rect, app: &App, maps: &[Vec<Array2<f64>>]
             };
             let sel = l == sel_l && h == sel_h;
             let style = if sel { th.cursor() } else { th.dim() };
+            let name = if sel { format!("▶ {name}") } else { name };
             put(buf, inner, x0, y0, &fit(&name, cell_w - 1), style);
-            let mx = max_finite(m);
-            let rows_avail = if glyph { mh_rows } else { mh_rows * 2 };
-            let cols_avail = mw.max(1) / if n * 2 <= mw { 2 } else { 1 };
-            let (b, _, _) = binned(m, rows_avail.max(1), cols_avail.max(1));
-            let (r, c) = b.dim();
-            let wide = if c * 2 <= mw { 2 } else { 1 };
-            let val = |i: usize, j: usize| {
-                let v = b[[i, j]];
-                if v.is_finite() {
-                    v / mx
-                } else {
-                    v
-                }
-            };
-            if glyph {
-                for i in 0..r.min(mh_rows) {
-                    for j in 0..c {
-                        let (ch, st) = th.heat_cell(val(i, j));
-                        for dx in 0..wide {
-                            cell(buf, inner, x0 + (j * wide + dx) as u16, y0 + 1 + i as u16, ch, st);
-                        }
-                    }
-                }
-            } else {
-                for i in (0..r).step_by(2) {
-                    let y = y0 + 1 + (i / 2) as u16;
-                    for j in 0..c {
-                        let top = th.ramp_color(val(i, j));
-                        let bottom = if i + 1 < r {
-                            th.ramp_color(val(i + 1, j))
-                        } else {
-                            th.color(th.bg)
-                        };
-                        for dx in 0..wide {
-                            cell(
-                                buf,
-                                inner,
-                                x0 + (j * wide + dx) as u16,
-                                y,
-                                '▀',
-                                Style::new().fg(top).bg(bottom),
-                            );
-                        }
-                    }
-                }
-            }
+            let r =
+                Rect::new(x0, y0 + 1, (cell_w - 2) as u16, (cell_h - 2) as u16).intersection(inner);
+            pixel_map(buf, r, th, m);
         }
     }
     let y = inner.bottom() - 1;

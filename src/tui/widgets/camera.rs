@@ -25,7 +25,14 @@ pub fn draw(buf: &mut Buffer, area: Rect, cams: &[(String, Rect)], app: &App) {
         ),
         th.dim(),
     ));
-    let inner = panel(buf, area, th, title, Some(right), app.focus == Panel::Camera);
+    let inner = panel(
+        buf,
+        area,
+        th,
+        title,
+        Some(right),
+        app.focus == Panel::Camera,
+    );
     if inner.width == 0 {
         return;
     }

@@ -218,7 +218,14 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapView) {
             return;
         }
         _ => {
-            put(buf, inner, inner.x, inner.y, "computing… (queued)", theme.warn());
+            put(
+                buf,
+                inner,
+                inner.x,
+                inner.y,
+                "computing… (queued)",
+                theme.warn(),
+            );
             return;
         }
     };
@@ -269,7 +276,11 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapView) {
             inner,
             inner.x,
             y,
-            &format!("{:>w$}", fit(&label, LABEL_W as usize), w = LABEL_W as usize),
+            &format!(
+                "{:>w$}",
+                fit(&label, LABEL_W as usize),
+                w = LABEL_W as usize
+            ),
             lstyle,
         );
         if r + 1 == shown && shown < nrows {
@@ -298,7 +309,14 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapView) {
     let y = inner.bottom() - 1;
     if y > inner.y {
         let (lo, hi) = data.range;
-        let mut x = put(buf, inner, inner.x, y, &format!("{:>w$} ", num(lo), w = 6), theme.dim());
+        let mut x = put(
+            buf,
+            inner,
+            inner.x,
+            y,
+            &format!("{:>w$} ", num(lo), w = 6),
+            theme.dim(),
+        );
         let n = 12u16.min(inner.right().saturating_sub(x + 30)).max(4);
         for i in 0..n {
             let f = i as f64 / (n - 1).max(1) as f64;

@@ -24,7 +24,11 @@ pub fn lines(app: &App) -> Vec<(bool, String, String)> {
         }
         if *c == Component::Timeline {
             out.push((false, "0-9 enter".into(), "jump to a step".into()));
-            out.push((false, "click".into(), "jump (timeline, heatmap column)".into()));
+            out.push((
+                false,
+                "click".into(),
+                "jump (timeline, heatmap column)".into(),
+            ));
         }
         if *c == Component::Global {
             out.push((false, "ctrl-c".into(), "quit, always".into()));
@@ -58,7 +62,14 @@ pub fn draw(buf: &mut Buffer, screen: Rect, app: &App) {
             break;
         }
         if *head {
-            put(buf, inner, inner.x, y, &format!("{keys}"), th.accent().patch(th.bold()));
+            put(
+                buf,
+                inner,
+                inner.x,
+                y,
+                &format!("{keys}"),
+                th.accent().patch(th.bold()),
+            );
         } else {
             put(buf, inner, inner.x + 2, y, &fit(keys, 18), th.bold());
             put(

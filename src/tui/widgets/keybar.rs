@@ -53,7 +53,14 @@ pub fn draw(buf: &mut Buffer, r: Rect, app: &App) {
         if x + need > limit {
             break;
         }
-        x = put(buf, clip, x, r.y, &format!(" {k}"), th.accent().patch(th.bold()));
+        x = put(
+            buf,
+            clip,
+            x,
+            r.y,
+            &format!(" {k}"),
+            th.accent().patch(th.bold()),
+        );
         x = put(buf, clip, x, r.y, &format!(" {label} "), th.dim());
     }
     if let Some(s) = &app.status {

@@ -3,8 +3,8 @@
 pub mod attention;
 pub mod browser;
 pub mod camera;
-pub mod help;
 pub mod heatmap;
+pub mod help;
 pub mod keybar;
 pub mod meta;
 pub mod modality;

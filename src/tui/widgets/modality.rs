@@ -10,7 +10,7 @@ use super::util::{cell, fit, num, panel, put};
 use crate::analysis::Shares;
 use crate::tui::theme::Theme;
 
-const LEGEND_W: u16 = 20;
+const LEGEND_W: u16 = 25;
 
 /// A braille canvas: 2 x 4 dots per cell, a colour per cell.
 pub struct Braille {
@@ -166,7 +166,14 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityView) {
         return;
     }
     // axis labels
-    put(buf, inner, cx.saturating_sub(4), inner.y, "1.0", theme.dim());
+    put(
+        buf,
+        inner,
+        cx.saturating_sub(4),
+        inner.y,
+        "1.0",
+        theme.dim(),
+    );
     put(
         buf,
         inner,

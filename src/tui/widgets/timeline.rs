@@ -7,7 +7,7 @@ use ratatui::layout::Rect;
 use super::util::{cell, put};
 use crate::tui::app::App;
 
-const PREFIX: u16 = 30;
+const PREFIX: u16 = 34;
 const SUFFIX: u16 = 14;
 
 /// The cells of the bar itself.
@@ -41,7 +41,7 @@ pub fn draw(buf: &mut Buffer, r: Rect, app: &App) {
     let t = ep.t.get(app.step).copied().unwrap_or(app.step as i64);
     let play = if app.playing { "▶" } else { "‖" };
     let prefix = format!(
-        " step {:>4}/{:<4} t={:<5} {} {}/s",
+        " step {:>4}/{:<4} t={:<5} {} {:>2}/s",
         app.step,
         steps.saturating_sub(1),
         t,
@@ -61,7 +61,14 @@ pub fn draw(buf: &mut Buffer, r: Rect, app: &App) {
         if let Some(succ) = &ep.success {
             for (s, &ok) in succ.iter().enumerate() {
                 if ok {
-                    cell(buf, r, col_of(b, steps, s), r.y, '━', th.good());
+                    let end = if s + 1 < steps {
+                        col_of(b, steps, s + 1)
+                    } else {
+                        col_of(b, steps, s) + 1
+                    };
+                    for x in col_of(b, steps, s)..end.max(col_of(b, steps, s) + 1) {
+                        cell(buf, r, x, r.y, '━', th.good());
+                    }
                 }
             }
         }
