@@ -34,6 +34,25 @@ enum Command {
     /// A row per episode: task, steps, success, and per target the mean and final relevancy
     /// share of each input token.
     Summary(SummaryArgs),
+    /// The inspector: the terminal app over episode files, demonstrations or directories.
+    Open(OpenArgs),
+}
+
+// Minimal wiring of the terminal app (tui branch); the lead owns the final CLI.
+#[derive(Args, Debug)]
+struct OpenArgs {
+    /// Episode files, FILE#demo_<i>, LIBERO demonstration files or directories.
+    #[arg(required = true)]
+    paths: Vec<String>,
+    /// A built-in theme (dark, light, viridis, mono) or a theme TOML file.
+    #[arg(long, default_value = "dark")]
+    theme: String,
+    /// How camera frames are drawn.
+    #[arg(long, value_enum, default_value = "auto")]
+    graphics: attnscope::tui::Graphics,
+    /// A keymap TOML file: overrides only the actions it lists.
+    #[arg(long)]
+    keymap: Option<std::path::PathBuf>,
 }
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
@@ -163,6 +182,7 @@ fn main() -> ExitCode {
         Some(Command::Info(a)) => cmd_info(&a),
         Some(Command::Relevancy(a)) => cmd_relevancy(&a),
         Some(Command::Summary(a)) => cmd_summary(&a),
+        Some(Command::Open(a)) => cmd_open(&a),
         None => Err(usage("no command given: try `attnscope --help`")),
     };
     match result {
@@ -336,6 +356,43 @@ fn info_block(ep: &Episode) -> String {
     }
     s += &format!("  file size     {}\n", human_size(ep.file_size));
     s
+}
+
+fn cmd_open(a: &OpenArgs) -> Result<u8, Failure> {
+    let mut episodes = Vec::new();
+    let mut errors = Vec::new();
+    for e in catalog::expand(&a.paths) {
+        match e.result {
+            Ok(eps) => episodes.extend(eps),
+            Err(err) => errors.push(err.to_string()),
+        }
+    }
+    for e in &errors {
+        let _ = writeln!(std::io::stderr(), "attnscope: {e}");
+    }
+    if episodes.is_empty() {
+        return Err(Failure {
+            code: 1,
+            message: "nothing to open".into(),
+        });
+    }
+    let opener = |address: &str| -> anyhow::Result<Vec<Episode>> { Ok(episode::open(address)?) };
+    let opts = attnscope::tui::TuiOptions {
+        theme: a.theme.clone(),
+        graphics: a.graphics,
+        keymap: a.keymap.clone(),
+    };
+    attnscope::tui::run(
+        episodes,
+        Box::new(opener),
+        Box::new(attnscope::tui::NoSaver),
+        opts,
+    )
+    .map_err(|e| Failure {
+        code: 1,
+        message: format!("{e:#}"),
+    })?;
+    Ok(0)
 }
 
 fn cmd_info(a: &InfoArgs) -> Result<u8, Failure> {

@@ -939,8 +939,8 @@ impl App {
         if ep.layout.is_some() {
             for (target, params) in self.needed_timelines() {
                 let key = (ep.address.clone(), target.clone(), params);
-                if !self.timelines.contains_key(&key) {
-                    self.timelines.insert(key, TlState::Queued);
+                if let std::collections::hash_map::Entry::Vacant(v) = self.timelines.entry(key) {
+                    v.insert(TlState::Queued);
                     self.worker.send(Job::Timeline {
                         ep: ep.clone(),
                         target,
@@ -950,8 +950,8 @@ impl App {
             }
             if matches!(self.view, View::Attention | View::Grid) {
                 let key = (ep.address.clone(), self.step);
-                if !self.maps.contains_key(&key) {
-                    self.maps.insert(key, MapsState::Pending);
+                if let std::collections::hash_map::Entry::Vacant(v) = self.maps.entry(key) {
+                    v.insert(MapsState::Pending);
                     self.worker.send(Job::StepMaps {
                         ep: ep.clone(),
                         step: self.step,

@@ -103,9 +103,8 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
     // Right column: cameras, metadata (and series when there is no attention).
     let ncam = ep.cameras.len() as u16;
     let mut y = right.y;
-    if ncam > 0 {
-        let inner_w = right.width.saturating_sub(2);
-        let cw = (inner_w / ncam).max(1);
+    if let Some(cw) = right.width.saturating_sub(2).checked_div(ncam) {
+        let cw = cw.max(1);
         // Halfblock cells are about twice as tall as wide: a square frame of cw columns
         // takes cw/2 rows.
         let img_rows = (cw / 2).max(3);

@@ -38,11 +38,14 @@ pub struct FrameKey {
     pub overlay: u64,
 }
 
-/// Patch relevancy to lay over a frame: per patch (row, col) an RGB colour and an alpha.
+/// One patch of an overlay: its (row, col), an RGB colour and an alpha.
+pub type OverlayCell = ((usize, usize), (u8, u8, u8), f32);
+
+/// Patch relevancy to lay over a frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Overlay {
     pub grid: (usize, usize),
-    pub cells: Vec<((usize, usize), (u8, u8, u8), f32)>,
+    pub cells: Vec<OverlayCell>,
 }
 
 /// All the attention maps of one step: `maps[layer][head]`, the head mean last.

@@ -62,14 +62,7 @@ pub fn draw(buf: &mut Buffer, screen: Rect, app: &App) {
             break;
         }
         if *head {
-            put(
-                buf,
-                inner,
-                inner.x,
-                y,
-                &format!("{keys}"),
-                th.accent().patch(th.bold()),
-            );
+            put(buf, inner, inner.x, y, keys, th.accent().patch(th.bold()));
         } else {
             put(buf, inner, inner.x + 2, y, &fit(keys, 18), th.bold());
             put(

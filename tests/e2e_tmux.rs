@@ -1,0 +1,118 @@
+//! The real binary in tmux: start `attnscope open <fixture>`, send keys, capture the pane,
+//! check that the step and the panels change, and that `q` leaves the shell usable.
+//! Skipped (with a message) where tmux is not installed.
+
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+struct Tmux {
+    socket: String,
+}
+
+impl Tmux {
+    fn run(&self, args: &[&str]) -> Output {
+        Command::new("tmux")
+            .arg("-L")
+            .arg(&self.socket)
+            .arg("-f")
+            .arg("/dev/null")
+            .args(args)
+            .output()
+            .expect("tmux runs")
+    }
+    fn send(&self, keys: &[&str]) {
+        let mut args = vec!["send-keys", "-t", "e2e"];
+        args.extend_from_slice(keys);
+        assert!(self.run(&args).status.success());
+    }
+    fn capture(&self) -> String {
+        let o = self.run(&["capture-pane", "-p", "-t", "e2e"]);
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    }
+    /// Waits until the pane shows `what`, and returns the pane.
+    fn wait_for(&self, what: &str) -> String {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            let pane = self.capture();
+            if pane.contains(what) {
+                return pane;
+            }
+            if Instant::now() > deadline {
+                panic!("timed out waiting for {what:?}; the pane shows:\n{pane}");
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+impl Drop for Tmux {
+    fn drop(&mut self) {
+        let _ = self.run(&["kill-server"]);
+    }
+}
+
+#[test]
+fn the_binary_steps_switches_views_and_quits_cleanly() {
+    if Command::new("tmux").arg("-V").output().is_err() {
+        eprintln!("skipping the tmux end-to-end test: tmux is not installed");
+        return;
+    }
+    let bin = env!("CARGO_BIN_EXE_attnscope");
+    let fixture = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/episodes/baku_small.h5"
+    );
+    let t = Tmux {
+        socket: format!("attnscope-e2e-{}", std::process::id()),
+    };
+    let started = t.run(&[
+        "new-session",
+        "-d",
+        "-s",
+        "e2e",
+        "-x",
+        "120",
+        "-y",
+        "40",
+        "env PS1='e2e$ ' TERM=xterm-256color sh",
+    ]);
+    assert!(started.status.success(), "{started:?}");
+    t.wait_for("e2e$");
+    // auto: the graphics query must fall back within its timeout, whatever tmux answers.
+    t.send(&[
+        &format!("'{bin}' open --graphics auto '{fixture}'"),
+        "Enter",
+    ]);
+    let first = t.wait_for("step    0/");
+    assert!(first.contains("attnscope"), "{first}");
+    assert!(first.contains("modality relevance"), "{first}");
+    assert!(first.contains("method chefer"), "{first}");
+
+    t.send(&["l", "l", "l"]);
+    t.wait_for("step    3/");
+    t.send(&["L"]);
+    t.wait_for("step   13/");
+    t.send(&["5", "Enter"]);
+    t.wait_for("step    5/");
+
+    t.send(&["m"]);
+    t.wait_for("method raw");
+    t.send(&["a"]);
+    let attn = t.wait_for("row = query, column = key");
+    assert!(attn.contains("attention"), "{attn}");
+    t.send(&["Escape"]);
+    t.wait_for("modality relevance");
+    t.send(&["?"]);
+    t.wait_for("help: every key");
+    t.send(&["Escape"]);
+
+    t.send(&["q"]);
+    let back = t.wait_for("e2e$");
+    assert!(
+        !back.contains("modality relevance"),
+        "the alternate screen is left: {back}"
+    );
+    // The shell is usable: it echoes what it is given.
+    t.send(&["echo usable-$((40+2))", "Enter"]);
+    t.wait_for("usable-42");
+}
