@@ -45,6 +45,22 @@ impl Tmux {
     }
 }
 
+impl Tmux {
+    /// Waits until the pane no longer shows `what`.
+    fn wait_gone(&self, what: &str) {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while self.capture().contains(what) {
+            if Instant::now() > deadline {
+                panic!(
+                    "timed out waiting for {what:?} to go; the pane shows:\n{}",
+                    self.capture()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
 impl Drop for Tmux {
     fn drop(&mut self) {
         let _ = self.run(&["kill-server"]);
@@ -90,8 +106,9 @@ fn the_binary_steps_switches_views_and_quits_cleanly() {
 
     t.send(&["l", "l", "l"]);
     t.wait_for("step    3/");
+    // The fixture has 12 steps: ten on stops at the last.
     t.send(&["L"]);
-    t.wait_for("step   13/");
+    t.wait_for("step   11/");
     t.send(&["5", "Enter"]);
     t.wait_for("step    5/");
 
@@ -100,11 +117,15 @@ fn the_binary_steps_switches_views_and_quits_cleanly() {
     t.send(&["a"]);
     let attn = t.wait_for("row = query, column = key");
     assert!(attn.contains("attention"), "{attn}");
+    // An escape followed at once by a key reads as alt-key: wait for each to land.
     t.send(&["Escape"]);
     t.wait_for("modality relevance");
+    std::thread::sleep(Duration::from_millis(200));
     t.send(&["?"]);
     t.wait_for("help: every key");
     t.send(&["Escape"]);
+    t.wait_gone("help: every key");
+    std::thread::sleep(Duration::from_millis(200));
 
     t.send(&["q"]);
     let back = t.wait_for("e2e$");

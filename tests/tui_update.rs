@@ -324,3 +324,11 @@ fn mouse_clicks_on_the_timeline_jump() {
     assert_eq!(a.step, 17);
     assert_eq!(a.focus, Panel::HeatB);
 }
+
+#[test]
+fn action_names_are_the_serde_names() {
+    for (a, name) in Action::ALL {
+        assert_eq!(serde_json::to_value(a).unwrap(), serde_json::json!(name));
+        assert_eq!(Action::parse(name), Some(a));
+    }
+}

@@ -57,14 +57,57 @@ pub enum Action {
 }
 
 impl Action {
+    /// Every action with the name the keymap file uses (serde's kebab-case names).
+    pub const ALL: [(Action, &'static str); 39] = [
+        (Action::Quit, "quit"),
+        (Action::Back, "back"),
+        (Action::Help, "help"),
+        (Action::Save, "save"),
+        (Action::Reload, "reload"),
+        (Action::FocusNext, "focus-next"),
+        (Action::FocusPrev, "focus-prev"),
+        (Action::Browser, "browser"),
+        (Action::Compare, "compare"),
+        (Action::Attention, "attention"),
+        (Action::Grid, "grid"),
+        (Action::StepPrev, "step-prev"),
+        (Action::StepNext, "step-next"),
+        (Action::StepBack10, "step-back10"),
+        (Action::StepForward10, "step-forward10"),
+        (Action::First, "first"),
+        (Action::Last, "last"),
+        (Action::PlayPause, "play-pause"),
+        (Action::Faster, "faster"),
+        (Action::Slower, "slower"),
+        (Action::MethodNext, "method-next"),
+        (Action::MethodPrev, "method-prev"),
+        (Action::HeadsNext, "heads-next"),
+        (Action::NormToggle, "norm-toggle"),
+        (Action::BinToggle, "bin-toggle"),
+        (Action::ExpandToggle, "expand-toggle"),
+        (Action::TargetNext, "target-next"),
+        (Action::OverlayToggle, "overlay-toggle"),
+        (Action::LayerPrev, "layer-prev"),
+        (Action::LayerNext, "layer-next"),
+        (Action::HeadPrev, "head-prev"),
+        (Action::HeadNext, "head-next"),
+        (Action::Up, "up"),
+        (Action::Down, "down"),
+        (Action::Open, "open"),
+        (Action::Filter, "filter"),
+        (Action::SuccessFilter, "success-filter"),
+        (Action::ScrollUp, "scroll-up"),
+        (Action::ScrollDown, "scroll-down"),
+    ];
     /// The name the keymap file uses.
-    pub fn name(self) -> String {
-        serde_json::to_value(self)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_string))
-            .unwrap_or_default()
+    pub fn name(self) -> &'static str {
+        Action::ALL
+            .iter()
+            .find(|(a, _)| *a == self)
+            .map(|(_, n)| *n)
+            .unwrap_or("")
     }
     pub fn parse(s: &str) -> Option<Action> {
-        serde_json::from_value(serde_json::Value::String(s.to_string())).ok()
+        Action::ALL.iter().find(|(_, n)| *n == s).map(|(a, _)| *a)
     }
 }

@@ -132,7 +132,7 @@ impl Source for Synth {
         let s = self.size;
         // Four flat quadrants, and a bright square that moves with the step.
         let px = Array3::from_shape_fn((s, s, 3), |(y, x, c)| {
-            let sq = (step % (s / 2)) as usize;
+            let sq = step % (s / 2);
             if y >= sq && y < sq + 3 && x >= sq && x < sq + 3 {
                 return 250;
             }
