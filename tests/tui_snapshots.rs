@@ -258,3 +258,56 @@ fn no_panic_on_odd_input() {
         let _ = draw(&a);
     }
 }
+
+#[test]
+fn many_tokens_are_grouped_expandable_and_patches_overlay_the_frame() {
+    use attnscope::tui::app::FrameState;
+    let mut a = app(vec![common::patch_episode(30)], 120, 40);
+    keys(&mut a, "4<enter>");
+    settle(&mut a);
+    let d = a.heat_data("action", a.params).expect("heat data");
+    assert!(d.grouped);
+    assert_eq!(d.labels, ["lang", "agentview", "proprio", "action"]);
+    let t = attnscope::tui::snapshot::text(&draw(&a));
+    assert!(t.contains("grouped (e: expand)"), "{t}");
+    snap("patches_grouped", &a);
+
+    keys(&mut a, "e");
+    settle(&mut a);
+    let d = a.heat_data("action", a.params).unwrap();
+    assert!(!d.grouped);
+    assert_eq!(d.labels.len(), 19);
+    assert_eq!(d.labels[1], "av_00");
+
+    let (_, cam) = a.areas().cameras[0].clone();
+    let plain = draw(&a);
+    assert!(matches!(
+        a.frame_state("agentview", cam.width, cam.height),
+        Some(FrameState::Ready(_))
+    ));
+    keys(&mut a, "o");
+    assert!(a.overlay);
+    assert_ne!(a.overlay_id("agentview", a.step), 0);
+    settle(&mut a);
+    assert!(matches!(
+        a.frame_state("agentview", cam.width, cam.height),
+        Some(FrameState::Ready(_))
+    ));
+    let over = draw(&a);
+    let differs = (cam.y..cam.bottom())
+        .flat_map(|y| (cam.x..cam.right()).map(move |x| (x, y)))
+        .any(|p| plain[p].fg != over[p].fg || plain[p].bg != over[p].bg);
+    assert!(differs, "the overlay changes the frame's colours");
+}
+
+#[test]
+fn overlay_needs_patch_tokens() {
+    let mut a = app(vec![baku_episode(10)], 120, 40);
+    keys(&mut a, "o");
+    assert!(!a.overlay);
+    assert!(a
+        .status
+        .as_deref()
+        .unwrap_or("")
+        .contains("no image-patch tokens"));
+}

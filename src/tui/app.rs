@@ -111,6 +111,8 @@ pub struct HeatData {
     pub range: (f64, f64),
     pub grouped: bool,
     pub invalid: usize,
+    /// Valid tokens per step where it varies: cells of rows at or past it are padding.
+    pub n_tokens: Option<Vec<usize>>,
 }
 
 /// A frame's state.
@@ -1188,6 +1190,7 @@ impl App {
                 range,
                 grouped: false,
                 invalid: tl.invalid.len(),
+                n_tokens: ep.n_tokens.clone(),
             };
             let many = n > heatmap::GROUP_ABOVE && groups.len() < n;
             let (gvalues, grange) = analysis::normalised(&grouped_tl, norm);
@@ -1202,6 +1205,7 @@ impl App {
                 range: grange,
                 grouped: true,
                 invalid: tl.invalid.len(),
+                n_tokens: None,
             };
             // Expanded shows every token; otherwise many tokens show as groups.
             let collapsed = if many { group_data } else { token_data.clone() };

@@ -469,3 +469,76 @@ pub mod harness {
         tui::snapshot::text(&draw(app))
     }
 }
+
+/// An episode whose agentview tokens are a 4 × 4 grid of image patches: N = 19 (lang, 16
+/// patches, proprio, action), L = 1, H = 2, one target. Many tokens: shown grouped.
+pub fn patch_episode(steps: usize) -> Episode {
+    let address = "runs/vit_patches.h5".to_string();
+    let n = 19;
+    let src = Synth {
+        address: address.clone(),
+        steps,
+        layers: 1,
+        heads: 2,
+        n,
+        targets: vec!["action".into()],
+        attention: true,
+        nan_step: None,
+        features: 4,
+        size: 16,
+    };
+    let mut label = vec!["lang".to_string()];
+    let mut modality = vec![Modality::Lang];
+    let mut camera = vec![String::new()];
+    let mut patch = vec![None];
+    for r in 0..4 {
+        for c in 0..4 {
+            label.push(format!("av_{r}{c}"));
+            modality.push(Modality::Image);
+            camera.push("agentview".into());
+            patch.push(Some((r, c)));
+        }
+    }
+    for (l, m) in [("proprio", Modality::Proprio), ("action", Modality::Action)] {
+        label.push(l.into());
+        modality.push(m);
+        camera.push(String::new());
+        patch.push(None);
+    }
+    let tokens = Tokens {
+        label,
+        modality,
+        camera,
+        patch,
+        patch_grid: Some((4, 4)),
+        step_offset: vec![0; n],
+        readout: n - 1,
+        mask: Some("causal".into()),
+    };
+    Episode {
+        path: PathBuf::from(&address),
+        address,
+        kind: Kind::Episode,
+        file_size: 1,
+        meta: vec![("task_name".into(), MetaValue::Str("patch test".into()))],
+        tokens: Some(tokens),
+        decoder_tokens: None,
+        layout: Some(Layout::SelfAttn {
+            layers: 1,
+            heads: 2,
+            n,
+        }),
+        targets: vec![Target {
+            name: "action".into(),
+            description: None,
+        }],
+        steps,
+        t: (0..steps as i64).collect(),
+        n_tokens: None,
+        series: vec![],
+        cameras: cameras(16, Origin::Upper).into_iter().take(1).collect(),
+        precomputed: vec![],
+        success: None,
+        source: Arc::new(src),
+    }
+}

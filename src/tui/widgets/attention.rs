@@ -14,14 +14,15 @@ use crate::tui::theme::Theme;
 /// Labels of the rows and columns of a map of size (rows, cols).
 fn labels(app: &App, n: usize) -> Vec<String> {
     let ep = app.episode();
+    // Steps with fewer valid tokens (n_tokens) are cut to the first n.
     if let Some(t) = ep.and_then(|e| e.tokens.as_ref()) {
-        if t.len() == n {
-            return t.label.clone();
+        if t.len() >= n && (t.len() == n || ep.is_some_and(|e| e.n_tokens.is_some())) {
+            return t.label[..n].to_vec();
         }
     }
     if let Some(d) = ep.and_then(|e| e.decoder_tokens.as_ref()) {
-        if d.label.len() == n {
-            return d.label.clone();
+        if d.label.len() >= n {
+            return d.label[..n].to_vec();
         }
     }
     (0..n).map(|i| i.to_string()).collect()

@@ -148,6 +148,17 @@ pub fn cell_value(d: &HeatData, cols: &Columns, c: usize, row: usize) -> f64 {
     }
 }
 
+/// Whether row `row` is padding at every step of column `c` (`n_tokens`).
+pub fn is_padding(d: &HeatData, cols: &Columns, c: usize, row: usize) -> bool {
+    match &d.n_tokens {
+        None => false,
+        Some(n) => cols
+            .steps_of(c)
+            .filter(|&s| s < n.len())
+            .all(|s| row >= n[s]),
+    }
+}
+
 /// What a heatmap panel shows.
 pub struct HeatmapView<'a> {
     pub title: String,
@@ -288,12 +299,18 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapView) {
         }
         let readout = data.readout_row.get(r).copied().unwrap_or(false);
         for c in 0..cols.count {
+            let x = grid.x + c as u16 * cols.cell_w;
+            if is_padding(data, &cols, c, r) {
+                for dx in 0..cols.cell_w {
+                    cell(buf, grid, x + dx, y, ' ', theme.text());
+                }
+                continue;
+            }
             let val = cell_value(data, &cols, c, r);
             let (mut ch, style) = theme.heat_cell(val);
             if readout && val.is_finite() {
                 ch = '·';
             }
-            let x = grid.x + c as u16 * cols.cell_w;
             let style = if readout && !theme.glyph_mode() {
                 style.fg(theme.color(theme.dim))
             } else {

@@ -13,7 +13,15 @@ pub fn entries(app: &App) -> Vec<(String, &'static str)> {
     for c in app.active_components() {
         for b in app.keymap.of(c) {
             if let Some(label) = b.bar {
-                if b.keys.is_empty() {
+                use crate::tui::action::Action as A;
+                let needs_episode = matches!(b.action, A::Compare | A::Attention | A::Save);
+                let pointless = match app.view {
+                    crate::tui::app::View::Browser => {
+                        b.action == A::Browser || (needs_episode && app.current.is_none())
+                    }
+                    _ => false,
+                };
+                if b.keys.is_empty() || pointless {
                     continue;
                 }
                 let keys = match b.action {
