@@ -11,6 +11,8 @@ use crate::analysis::Shares;
 use crate::tui::theme::Theme;
 
 const LEGEND_W: u16 = 25;
+/// Without colours the lines are told apart by a glyph each.
+const MONO_MARKS: [char; 8] = ['●', '○', '◆', '◇', '▲', '△', '■', '□'];
 
 /// A braille canvas: 2 x 4 dots per cell, a colour per cell.
 pub struct Braille {
@@ -149,7 +151,12 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityView) {
             break;
         }
         let val = sh.values.get((t, g)).copied().unwrap_or(f64::NAN);
-        cell(buf, inner, inner.x, y, '■', Style::new().fg(theme.line(g)));
+        let mark = if theme.monochrome() {
+            MONO_MARKS[g % MONO_MARKS.len()]
+        } else {
+            '■'
+        };
+        cell(buf, inner, inner.x, y, mark, Style::new().fg(theme.line(g)));
         put(
             buf,
             inner,
@@ -186,8 +193,62 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityView) {
         .map(|g| sh.values.column(g).to_vec())
         .collect();
     let n = sh.values.nrows();
-    let canvas = plot(&series, w, h, 0.0, 1.0);
     let cur = column_of(t, n, w);
+    if theme.monochrome() {
+        // One glyph per series and column, at the column's mean.
+        for cxx in 0..w {
+            let x = cx + cxx as u16;
+            if cxx == cur {
+                for cy in 0..h {
+                    cell(buf, inner, x, inner.y + cy as u16, '┊', theme.cursor());
+                }
+            }
+            for (g, vals) in series.iter().enumerate() {
+                let (a, b) = if n <= w {
+                    let s = ((cxx * n.saturating_sub(1)) as f64 / (w - 1).max(1) as f64).round()
+                        as usize;
+                    (s, s + 1)
+                } else {
+                    (cxx * n / w, ((cxx + 1) * n / w).max(cxx * n / w + 1))
+                };
+                let (mut sum, mut k) = (0.0, 0);
+                for v in vals[a.min(n)..b.min(n)].iter().filter(|v| v.is_finite()) {
+                    sum += v;
+                    k += 1;
+                }
+                if k == 0 {
+                    continue;
+                }
+                let v = (sum / k as f64).clamp(0.0, 1.0);
+                let cy = ((1.0 - v) * (h - 1) as f64).round() as u16;
+                cell(
+                    buf,
+                    inner,
+                    x,
+                    inner.y + cy,
+                    MONO_MARKS[g % MONO_MARKS.len()],
+                    theme.text(),
+                );
+            }
+        }
+    } else {
+        let canvas = plot(&series, w, h, 0.0, 1.0);
+        draw_canvas(buf, inner, theme, &canvas, cx, w, h, cur);
+    }
+    draw_axis(buf, inner, theme, cx, w, h, n, t, cur);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn draw_canvas(
+    buf: &mut Buffer,
+    inner: Rect,
+    theme: &Theme,
+    canvas: &Braille,
+    cx: u16,
+    w: usize,
+    h: usize,
+    cur: usize,
+) {
     for cy in 0..h {
         for cxx in 0..w {
             let x = cx + cxx as u16;
@@ -199,7 +260,20 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityView) {
             }
         }
     }
-    // step axis
+}
+
+#[allow(clippy::too_many_arguments)]
+fn draw_axis(
+    buf: &mut Buffer,
+    inner: Rect,
+    theme: &Theme,
+    cx: u16,
+    w: usize,
+    h: usize,
+    n: usize,
+    t: usize,
+    cur: usize,
+) {
     let y = inner.y + h as u16;
     put(buf, inner, cx, y, "0", theme.dim());
     let last = format!("{}", n.saturating_sub(1));
