@@ -9,3 +9,4 @@ pub mod analysis;
 pub mod episode;
 pub mod export;
 pub mod relevancy;
+pub mod tui;

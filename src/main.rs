@@ -25,6 +25,9 @@ use attnscope::relevancy::{Fusion, Heads, Method, Params};
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
+    /// `attnscope PATH...` is `attnscope open PATH...`.
+    #[command(flatten)]
+    open: OpenArgs,
 }
 
 #[derive(Subcommand, Debug)]
@@ -38,6 +41,69 @@ enum Command {
     /// A row per episode: task, steps, success, and per target the mean and final relevancy
     /// share of each input token.
     Summary(SummaryArgs),
+    /// The inspector: the terminal app over episode files, demonstrations or directories.
+    Open(OpenArgs),
+    /// The inspector on the bundled sample episodes.
+    Demo(DemoArgs),
+    /// The inspector's screen for one step, printed once (ANSI colours on a terminal).
+    Print(PrintArgs),
+}
+
+#[derive(Args, Debug)]
+struct DemoArgs {
+    #[command(flatten)]
+    ui: UiArgs,
+}
+
+#[derive(Args, Debug)]
+struct PrintArgs {
+    /// An episode file or FILE#demo_<i>.
+    file: String,
+    #[arg(long, default_value_t = 0)]
+    step: usize,
+    /// Columns (default: the terminal's width, or 160).
+    #[arg(long)]
+    width: Option<u16>,
+    /// Rows (default: the terminal's height, or 48).
+    #[arg(long)]
+    height: Option<u16>,
+    /// A built-in theme (dark, light, viridis, mono) or a theme TOML file.
+    #[arg(long, default_value = "dark")]
+    theme: String,
+    /// Colour: auto (a terminal, and NO_COLOR unset), always or never.
+    #[arg(long, value_enum, default_value = "auto")]
+    color: ColorArg,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum, PartialEq)]
+enum ColorArg {
+    Auto,
+    Always,
+    Never,
+}
+
+#[derive(Args, Debug, Default)]
+struct OpenArgs {
+    /// Episode files, FILE#demo_<i>, LIBERO demonstration files or directories.
+    paths: Vec<String>,
+    #[command(flatten)]
+    ui: UiArgs,
+}
+
+#[derive(Args, Debug, Default)]
+struct UiArgs {
+    /// A built-in theme (dark, light, viridis, mono) or a theme TOML file.
+    #[arg(long, default_value = "dark")]
+    theme: String,
+    /// How camera frames are drawn.
+    #[arg(long, value_enum, default_value = "auto")]
+    graphics: attnscope::tui::Graphics,
+    /// A keymap TOML file: overrides only the actions it lists.
+    #[arg(long)]
+    keymap: Option<std::path::PathBuf>,
+    /// Where `s` saves the current view's files.
+    #[arg(long, default_value = "attnscope-export")]
+    out: std::path::PathBuf,
 }
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
@@ -237,7 +303,13 @@ fn main() -> ExitCode {
         Some(Command::Relevancy(a)) => cmd_relevancy(&a),
         Some(Command::Export(a)) => cmd_export(&a),
         Some(Command::Summary(a)) => cmd_summary(&a),
-        None => Err(usage("no command given: try `attnscope --help`")),
+        Some(Command::Open(a)) => cmd_open(&a.paths, &a.ui),
+        Some(Command::Demo(a)) => cmd_demo(&a),
+        Some(Command::Print(a)) => cmd_print(&a),
+        None if !cli.open.paths.is_empty() => cmd_open(&cli.open.paths, &cli.open.ui),
+        None => Err(usage(
+            "no command or file given: try `attnscope demo`, `attnscope FILE...` or `attnscope --help`",
+        )),
     };
     match result {
         Ok(code) => ExitCode::from(code),
@@ -411,6 +483,150 @@ fn info_block(ep: &Episode) -> String {
     }
     s += &format!("  file size     {}\n", human_size(ep.file_size));
     s
+}
+
+/// Where the bundled sample episodes are: `$ATTNSCOPE_SAMPLES`, `samples/` beside the
+/// checkout the binary was built in, or `samples/` in the current directory.
+fn samples_dir() -> Option<std::path::PathBuf> {
+    let mut candidates = Vec::new();
+    if let Some(p) = std::env::var_os("ATTNSCOPE_SAMPLES") {
+        candidates.push(std::path::PathBuf::from(p));
+    }
+    candidates.push(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("samples"));
+    if let Ok(exe) = std::env::current_exe() {
+        // target/<profile>/attnscope -> the checkout.
+        if let Some(root) = exe.ancestors().nth(3) {
+            candidates.push(root.join("samples"));
+        }
+    }
+    candidates.push(std::path::PathBuf::from("samples"));
+    candidates.into_iter().find(|p| p.is_dir())
+}
+
+fn cmd_demo(a: &DemoArgs) -> Result<u8, Failure> {
+    let dir = samples_dir().ok_or_else(|| Failure {
+        code: 1,
+        message: "the sample episodes are not where this build expects them (samples/ of the \
+                  checkout): set ATTNSCOPE_SAMPLES to their directory"
+            .into(),
+    })?;
+    cmd_open(&[dir.to_string_lossy().into_owned()], &a.ui)
+}
+
+/// The app's `s`: the export module's files for the current step, into `--out`.
+struct ExportSaver {
+    out: std::path::PathBuf,
+}
+
+impl attnscope::tui::Saver for ExportSaver {
+    fn save(&self, req: &attnscope::tui::SaveRequest) -> anyhow::Result<String> {
+        let opts = attnscope::export::ExportOptions {
+            params: req.params,
+            target: req.target.clone(),
+            layer: req.layer as i64,
+            head: req.head,
+            norm: req.norm,
+            ..Default::default()
+        };
+        let cache = analysis::Cache::new();
+        let files = attnscope::export::export_step(req.episode, &cache, &opts, req.step, &self.out)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(format!(
+            "saved {} files to {}",
+            files.len(),
+            self.out.display()
+        ))
+    }
+}
+
+fn cmd_open(paths: &[String], ui: &UiArgs) -> Result<u8, Failure> {
+    let mut episodes = Vec::new();
+    let mut errors = Vec::new();
+    for e in catalog::expand(paths) {
+        match e.result {
+            Ok(eps) => episodes.extend(eps),
+            Err(err) => errors.push(err.to_string()),
+        }
+    }
+    for e in &errors {
+        let _ = writeln!(std::io::stderr(), "attnscope: {e}");
+    }
+    if episodes.is_empty() {
+        return Err(Failure {
+            code: 1,
+            message: format!("nothing to open in {}", paths.join(" ")),
+        });
+    }
+    let opener = |address: &str| -> anyhow::Result<Vec<Episode>> { Ok(episode::open(address)?) };
+    let opts = attnscope::tui::TuiOptions {
+        theme: if ui.theme.is_empty() {
+            "dark".into()
+        } else {
+            ui.theme.clone()
+        },
+        graphics: ui.graphics,
+        keymap: ui.keymap.clone(),
+    };
+    attnscope::tui::run(
+        episodes,
+        Box::new(opener),
+        Box::new(ExportSaver {
+            out: ui.out.clone(),
+        }),
+        opts,
+    )
+    .map_err(|e| Failure {
+        code: 1,
+        message: format!("{e:#}"),
+    })?;
+    Ok(0)
+}
+
+fn cmd_print(a: &PrintArgs) -> Result<u8, Failure> {
+    use std::io::IsTerminal;
+    let ep = episode::open_one(&a.file)?;
+    if a.step >= ep.steps.max(1) {
+        return Err(usage(format!(
+            "{}: step {} out of range (valid: 0..={})",
+            ep.address,
+            a.step,
+            ep.steps.saturating_sub(1)
+        )));
+    }
+    let tty = std::io::stdout().is_terminal();
+    let no_color = std::env::var("NO_COLOR").is_ok_and(|v| !v.is_empty());
+    let color = match a.color {
+        ColorArg::Always => true,
+        ColorArg::Never => false,
+        ColorArg::Auto => tty && !no_color,
+    };
+    let (tw, th) = if tty {
+        crossterm::terminal::size().unwrap_or((160, 48))
+    } else {
+        (160, 48)
+    };
+    let width = a.width.unwrap_or(tw).clamp(20, 1000);
+    let height = a.height.unwrap_or(th).clamp(10, 1000);
+    let depth = if color {
+        attnscope::tui::ColorDepth::from_vars(None, std::env::var("COLORTERM").ok().as_deref())
+    } else {
+        attnscope::tui::ColorDepth::None
+    };
+    let buf = attnscope::tui::render_once(
+        ep,
+        a.step,
+        width,
+        height,
+        &a.theme,
+        depth,
+        std::time::Duration::from_secs(120),
+    )
+    .map_err(|e| Failure {
+        code: 1,
+        message: format!("{e:#}"),
+    })?;
+    out(&attnscope::export::ansi::buffer_to_ansi(&buf, color));
+    Ok(0)
 }
 
 fn cmd_info(a: &InfoArgs) -> Result<u8, Failure> {

@@ -473,7 +473,12 @@ impl Tree for H5Tree {
     }
 
     fn attrs(&self, path: &str) -> Result<Vec<(String, Attr)>, EpisodeError> {
-        if let Some(a) = self.attrs.lock().unwrap_or_else(|e| e.into_inner()).get(path) {
+        if let Some(a) = self
+            .attrs
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(path)
+        {
             return Ok(a.clone());
         }
         let loc = self.location(path)?;

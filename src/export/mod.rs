@@ -20,6 +20,7 @@
 //! its head weighting) and `<method>` for raw and rollout, which use no target. With
 //! [`Format::Svg`] or [`Format::Both`], each figure but the raster frames is written as SVG too.
 
+pub mod ansi;
 pub mod figure;
 pub mod font;
 pub mod ramp;
