@@ -531,11 +531,7 @@ impl attnscope::tui::Saver for ExportSaver {
         let cache = analysis::Cache::new();
         let files = attnscope::export::export_step(req.episode, &cache, &opts, req.step, &self.out)
             .map_err(|e| anyhow::anyhow!("{e}"))?;
-        Ok(format!(
-            "saved {} files to {}",
-            files.len(),
-            self.out.display()
-        ))
+        Ok(format!("{} files in {}", files.len(), self.out.display()))
     }
 }
 

@@ -1,6 +1,7 @@
 //! The real binary in tmux: start `attnscope open <fixture>`, send keys, capture the pane,
 //! check that the step and the panels change, and that `q` leaves the shell usable.
-//! Skipped (with a message) where tmux is not installed.
+//! Skipped (with a message) where tmux is not installed, except under CI (`CI` set), where
+//! a missing tmux fails: scripts/test installs it.
 
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
@@ -67,19 +68,30 @@ impl Drop for Tmux {
     }
 }
 
-#[test]
-fn the_binary_steps_switches_views_and_quits_cleanly() {
-    if Command::new("tmux").arg("-V").output().is_err() {
-        eprintln!("skipping the tmux end-to-end test: tmux is not installed");
-        return;
+/// Whether tmux can run here; under CI its absence is a failure.
+fn have_tmux() -> bool {
+    if Command::new("tmux").arg("-V").output().is_ok() {
+        return true;
     }
-    let bin = env!("CARGO_BIN_EXE_attnscope");
-    let fixture = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/episodes/baku_small.h5"
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "tmux is not installed (scripts/test installs it)"
     );
+    eprintln!("skipping the tmux end-to-end test: tmux is not installed");
+    false
+}
+
+/// A shell in a fresh tmux server, waiting at its prompt.
+fn shell(w: u16, h: u16) -> Tmux {
     let t = Tmux {
-        socket: format!("attnscope-e2e-{}", std::process::id()),
+        socket: format!(
+            "attnscope-e2e-{}-{}",
+            std::process::id(),
+            std::thread::current()
+                .name()
+                .unwrap_or("t")
+                .replace(':', "_")
+        ),
     };
     let started = t.run(&[
         "new-session",
@@ -87,13 +99,72 @@ fn the_binary_steps_switches_views_and_quits_cleanly() {
         "-s",
         "e2e",
         "-x",
-        "120",
+        &w.to_string(),
         "-y",
-        "40",
+        &h.to_string(),
         "env PS1='e2e$ ' TERM=xterm-256color sh",
     ]);
     assert!(started.status.success(), "{started:?}");
     t.wait_for("e2e$");
+    t
+}
+
+/// `s` writes the export module's files for the current step into `--out`; `demo` opens the
+/// bundled samples.
+#[test]
+fn s_saves_the_current_step_and_demo_opens_the_samples() {
+    if !have_tmux() {
+        return;
+    }
+    let bin = env!("CARGO_BIN_EXE_attnscope");
+    let fixture = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/episodes/baku_small.h5"
+    );
+    let out = tempfile::tempdir().unwrap();
+    let t = shell(120, 40);
+    t.send(&[
+        &format!(
+            "'{bin}' open --graphics none --out '{}' '{fixture}'",
+            out.path().display()
+        ),
+        "Enter",
+    ]);
+    t.wait_for("step    0/");
+    t.send(&["7", "Enter"]);
+    t.wait_for("step    7/");
+    t.send(&["s"]);
+    t.wait_for("9 files in");
+    let mut names: Vec<String> = std::fs::read_dir(out.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert!(names.contains(&"step0007.txt".to_string()), "{names:?}");
+    assert!(
+        names.contains(&"heatmap_action_chefer_mean_step0007.png".to_string()),
+        "{names:?}"
+    );
+    t.send(&["q"]);
+    t.wait_for("e2e$");
+    t.send(&[&format!("'{bin}' demo --graphics none"), "Enter"]);
+    let pane = t.wait_for("4/4 shown");
+    assert!(pane.contains("KITCHEN_SCENE3_turn_on_the_stove"), "{pane}");
+    t.send(&["q"]);
+    t.wait_for("e2e$");
+}
+
+#[test]
+fn the_binary_steps_switches_views_and_quits_cleanly() {
+    if !have_tmux() {
+        return;
+    }
+    let bin = env!("CARGO_BIN_EXE_attnscope");
+    let fixture = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/episodes/baku_small.h5"
+    );
+    let t = shell(120, 40);
     // auto: the graphics query must fall back within its timeout, whatever tmux answers.
     t.send(&[
         &format!("'{bin}' open --graphics auto '{fixture}'"),

@@ -18,8 +18,34 @@ pub fn draw(app: &App, frame: &mut Frame) {
     draw_buffer(app, area, frame.buffer_mut());
 }
 
+/// Colours that did not come through the theme (halfblock camera frames are true colour):
+/// converted to the terminal's depth, so a 256-colour or NO_COLOR terminal gets what it can show.
+fn convert_colours(app: &App, area: Rect, buf: &mut Buffer) {
+    let depth = app.theme.depth;
+    if depth == super::theme::ColorDepth::TrueColor {
+        return;
+    }
+    let conv = |c: ratatui::style::Color| match c {
+        ratatui::style::Color::Rgb(r, g, b) => app.theme.color(Some((r, g, b))),
+        other => other,
+    };
+    for y in area.y..area.y + area.height {
+        for x in area.x..area.x + area.width {
+            if let Some(cell) = buf.cell_mut((x, y)) {
+                cell.fg = conv(cell.fg);
+                cell.bg = conv(cell.bg);
+            }
+        }
+    }
+}
+
 /// Draws the whole screen into a buffer.
 pub fn draw_buffer(app: &App, area: Rect, buf: &mut Buffer) {
+    draw_screen(app, area, buf);
+    convert_colours(app, area, buf);
+}
+
+fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
     let th = &app.theme;
     Block::new().style(th.text()).render(area, buf);
     let areas = layout::compute(app, area);
