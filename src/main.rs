@@ -159,13 +159,9 @@ enum FusionArg {
     Min,
 }
 
+/// What picks one relevancy map (`relevancy` and `export`).
 #[derive(Args, Debug)]
-struct RelevancyArgs {
-    /// An episode file with attention (HDF5 or pickle).
-    file: String,
-    /// The scalar target whose gradient is used (default: the first target).
-    #[arg(long)]
-    target: Option<String>,
+struct MethodArgs {
     #[arg(long, value_enum, default_value = "chefer")]
     method: MethodArg,
     /// Head weighting of the Chefer rules.
@@ -174,12 +170,35 @@ struct RelevancyArgs {
     /// Head fusion of rollout.
     #[arg(long, value_enum, default_value = "mean")]
     fusion: FusionArg,
-    /// Chefer: use layers K..L-1 only (negative: from the end; -1 = the last layer).
+    /// Chefer and rollouts: use layers K..L-1 only (negative: from the end; -1 = the last).
     #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
     start_layer: i64,
-    /// Raw and Grad-CAM: the layer shown (negative: from the end).
+    /// Raw and Grad-CAM (and export's attention matrix): the layer (negative: from the end).
     #[arg(long, default_value_t = -1, allow_negative_numbers = true)]
     layer: i64,
+}
+
+impl MethodArgs {
+    fn params(&self) -> Params {
+        params_from(
+            self.method,
+            self.heads,
+            self.fusion,
+            self.start_layer,
+            self.layer,
+        )
+    }
+}
+
+#[derive(Args, Debug)]
+struct RelevancyArgs {
+    /// An episode file with attention (HDF5 or pickle).
+    file: String,
+    /// The scalar target whose gradient is used (default: the first target).
+    #[arg(long)]
+    target: Option<String>,
+    #[command(flatten)]
+    m: MethodArgs,
     /// A step to show; repeat for several (default: all steps).
     #[arg(long, conflicts_with = "all")]
     step: Vec<usize>,
@@ -223,20 +242,8 @@ struct ExportArgs {
     /// main targets always get a heatmap.
     #[arg(long)]
     target: Option<String>,
-    #[arg(long, value_enum, default_value = "chefer")]
-    method: MethodArg,
-    /// Head weighting of the Chefer rules.
-    #[arg(long, value_enum, default_value = "mean")]
-    heads: HeadsArg,
-    /// Head fusion of rollout.
-    #[arg(long, value_enum, default_value = "mean")]
-    fusion: FusionArg,
-    /// Chefer: use layers K..L-1 only (negative: from the end).
-    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
-    start_layer: i64,
-    /// The layer of the attention matrix, and of raw and Grad-CAM (negative: from the end).
-    #[arg(long, default_value_t = -1, allow_negative_numbers = true)]
-    layer: i64,
+    #[command(flatten)]
+    m: MethodArgs,
     /// The head of the attention matrix: a number, or `mean`.
     #[arg(long, default_value = "mean")]
     head: String,
@@ -719,10 +726,6 @@ fn heads_of(h: HeadsArg) -> Heads {
     }
 }
 
-fn params_of(a: &RelevancyArgs) -> Params {
-    params_from(a.method, a.heads, a.fusion, a.start_layer, a.layer)
-}
-
 fn params_from(
     method: MethodArg,
     heads: HeadsArg,
@@ -764,22 +767,14 @@ fn cmd_relevancy(a: &RelevancyArgs) -> Result<u8, Failure> {
             message: format!("{}: the episode has no attention to explain", ep.address),
         });
     };
-    let params = params_of(a);
+    let params = a.m.params();
     let target = match &a.target {
         Some(t) => {
             if ep.target(t).is_none() {
                 return Err(usage(format!(
                     "{}: unknown target {t:?} (valid: {})",
                     ep.address,
-                    if ep.targets.is_empty() {
-                        "none".to_string()
-                    } else {
-                        ep.targets
-                            .iter()
-                            .map(|t| t.name.as_str())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    }
+                    ep.target_names()
                 )));
             }
             Some(t.clone())
@@ -1007,9 +1002,9 @@ fn cmd_export(a: &ExportArgs) -> Result<u8, Failure> {
         },
     };
     let opts = export::ExportOptions {
-        params: params_from(a.method, a.heads, a.fusion, a.start_layer, a.layer),
+        params: a.m.params(),
         target: a.target.clone(),
-        layer: a.layer,
+        layer: a.m.layer,
         head,
         norm: match a.norm {
             NormArg::PerStep => analysis::Normalisation::PerStep,

@@ -324,6 +324,14 @@ impl Episode {
             .as_ref()
             .and_then(|s| s.iter().position(|&b| b))
     }
+    /// The targets' names, comma-separated, or `none` (for messages).
+    pub fn target_names(&self) -> String {
+        if self.targets.is_empty() {
+            return "none".to_string();
+        }
+        let names: Vec<&str> = self.targets.iter().map(|t| t.name.as_str()).collect();
+        names.join(", ")
+    }
     pub fn target(&self, name: &str) -> Option<&Target> {
         self.targets.iter().find(|t| t.name == name)
     }

@@ -64,15 +64,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
             l.layers(),
             l.heads(),
             ep.tokens.as_ref().map(|t| t.len()).unwrap_or(0),
-            if ep.targets.is_empty() {
-                "none".to_string()
-            } else {
-                ep.targets
-                    .iter()
-                    .map(|t| t.name.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            }
+            ep.target_names()
         ),
         None => format!("{} steps · no attention", ep.steps),
     };
