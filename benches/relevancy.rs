@@ -132,7 +132,17 @@ fn main() {
         .skip(1)
         .filter(|a| !a.starts_with("--"))
         .collect();
-    let inputs: Vec<Input> = if files.is_empty() {
+    // `cargo test --all-targets` runs this unoptimised: a smoke run, not a measurement.
+    let smoke = cfg!(debug_assertions);
+    if smoke {
+        println!("smoke run (unoptimised build): the figures below mean nothing; use cargo bench");
+    }
+    let inputs: Vec<Input> = if smoke {
+        vec![
+            synthetic("baku", 5, 8, 4, 20, 20),
+            synthetic("baku-history", 41, 8, 4, 4, 4),
+        ]
+    } else if files.is_empty() {
         vec![
             synthetic("baku", 5, 8, 4, 600, 600),
             synthetic("baku-history", 41, 8, 4, 600, 60),
@@ -157,7 +167,9 @@ fn main() {
             let started = Instant::now();
             let mut reps = 0;
             // At least 3 repetitions and 1 s, at most 50 repetitions.
-            while reps < 3 || (started.elapsed().as_secs_f64() < 1.0 && reps < 50) {
+            while (reps < 3 || (started.elapsed().as_secs_f64() < 1.0 && reps < 50))
+                && !(smoke && reps >= 1)
+            {
                 let (secs, sum) = pass(inp, full, hot, &p);
                 checksum = sum;
                 best = best.min(secs);
