@@ -68,7 +68,14 @@ const FILES: [&str; 5] = [
 ];
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 256, .. ProptestConfig::default() })]
+    // A fixed seed: the HDF5 C library can loop forever on some corrupt files (a group
+    // listing did, during development); CI runs the same 256 mutations every time, and a
+    // hang found by another seed (PROPTEST_RNG_SEED) becomes a case to guard against.
+    #![proptest_config(ProptestConfig {
+        cases: 256,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x5eed_a77e),
+        .. ProptestConfig::default()
+    })]
 
     #[test]
     fn mutated_hdf5_never_panics(

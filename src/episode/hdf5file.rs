@@ -35,6 +35,8 @@ pub struct H5Tree {
     /// most of the cost of reading an episode's metadata), dropped with the file.
     datasets: std::sync::Mutex<std::collections::HashMap<String, hdf5::Dataset>>,
     nodes: std::sync::Mutex<std::collections::HashMap<String, Node>>,
+    /// Each group's sorted member names, listed at first use.
+    members: std::sync::Mutex<std::collections::HashMap<String, Vec<String>>>,
     /// Every attribute of a location, read at its first use.
     attrs: std::sync::Mutex<std::collections::HashMap<String, Vec<(String, Attr)>>>,
     pub file_size: u64,
@@ -195,11 +197,6 @@ fn fixed_strings(
         .collect())
 }
 
-/// Whether `path` names a link (H5Lexists, which is false where a parent is missing).
-fn exists_in(file: &hdf5::File, path: &str) -> bool {
-    path.is_empty() || file.link_exists(path)
-}
-
 impl H5Tree {
     pub fn open(path: &Path) -> Result<H5Tree, EpisodeError> {
         let meta = std::fs::metadata(path).map_err(|e| EpisodeError::io(path, e))?;
@@ -210,6 +207,7 @@ impl H5Tree {
             datasets: Default::default(),
             nodes: Default::default(),
             attrs: Default::default(),
+            members: Default::default(),
             file_size: meta.len(),
             modified: meta.modified().ok(),
         })
@@ -246,30 +244,85 @@ impl H5Tree {
             .clear();
         self.nodes.lock().unwrap_or_else(|e| e.into_inner()).clear();
         self.attrs.lock().unwrap_or_else(|e| e.into_inner()).clear();
+        self.members
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clear();
         let mut g = self.file.lock().unwrap_or_else(|e| e.into_inner());
         *g = None;
     }
 
+    /// Whether `path` names a link: H5Lexists, which is false where a parent is missing.
+    /// (Not by listing the parent group: on corrupt files H5Literate can loop forever, which
+    /// the mutation tests found; H5Lexists has not.)
     fn exists(&self, path: &str) -> bool {
+        if path.is_empty() {
+            return true;
+        }
         match self.handle() {
-            Ok(f) => exists_in(&f, path),
+            Ok(f) => f.link_exists(path),
             Err(_) => false,
         }
     }
 
-    fn dataset(&self, path: &str) -> Result<hdf5::Dataset, EpisodeError> {
+    /// A group's members, sorted, listed once while the file is open.
+    fn member_list(&self, group: &str) -> Result<Vec<String>, EpisodeError> {
+        if let Some(m) = self
+            .members
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(group)
+        {
+            return Ok(m.clone());
+        }
         let file = self.handle()?;
-        if !exists_in(&file, path) {
+        let g = if group.is_empty() {
+            file.group("/")
+        } else {
+            file.group(group)
+        }
+        .map_err(|e| h5err(&self.path, format!("group '{group}'"), e))?;
+        let mut names = g
+            .member_names()
+            .map_err(|e| h5err(&self.path, format!("listing group '{group}'"), e))?;
+        names.sort();
+        self.members
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(group.to_string(), names.clone());
+        Ok(names)
+    }
+
+    /// A dataset, opened once while the file is open.
+    fn dataset(&self, path: &str) -> Result<hdf5::Dataset, EpisodeError> {
+        if let Some(ds) = self
+            .datasets
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(path)
+        {
+            return Ok(ds.clone());
+        }
+        // The file first: a reopen that fails says why, not "missing".
+        let file = self.handle()?;
+        if !self.exists(path) {
             return Err(EpisodeError::missing(
                 &self.path,
                 format!("dataset '{path}'"),
             ));
         }
-        file.dataset(path)
-            .map_err(|e| h5err(&self.path, format!("dataset '{path}'"), e))
+        let ds = file
+            .dataset(path)
+            .map_err(|e| h5err(&self.path, format!("dataset '{path}'"), e))?;
+        self.datasets
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(path.to_string(), ds.clone());
+        Ok(ds)
     }
 
     fn node_uncached(&self, path: &str) -> Result<Node, EpisodeError> {
+        self.handle()?;
         if !self.exists(path) {
             return Ok(Node::Absent);
         }
@@ -311,7 +364,7 @@ impl H5Tree {
             .clone());
         }
         let file = self.handle()?;
-        if !exists_in(&file, path) {
+        if !self.exists(path) {
             return Err(EpisodeError::missing(&self.path, format!("'{path}'")));
         }
         let kind = file
@@ -458,18 +511,7 @@ impl Tree for H5Tree {
     }
 
     fn members(&self, group: &str) -> Result<Vec<String>, EpisodeError> {
-        let file = self.handle()?;
-        let g = if group.is_empty() {
-            file.group("/")
-        } else {
-            file.group(group)
-        }
-        .map_err(|e| h5err(&self.path, format!("group '{group}'"), e))?;
-        let mut names = g
-            .member_names()
-            .map_err(|e| h5err(&self.path, format!("listing group '{group}'"), e))?;
-        names.sort();
-        Ok(names)
+        self.member_list(group)
     }
 
     fn attrs(&self, path: &str) -> Result<Vec<(String, Attr)>, EpisodeError> {
