@@ -576,7 +576,11 @@ fn cmd_open(paths: &[String], ui: &UiArgs) -> Result<u8, Failure> {
         opts,
     )
     .map_err(|e| Failure {
-        code: 1,
+        // Ended by a signal (the terminal restored): the status a shell gives a killed process.
+        code: match e.downcast_ref::<attnscope::tui::terminal::Terminated>() {
+            Some(t) => (128 + t.0) as u8,
+            None => 1,
+        },
         message: format!("{e:#}"),
     })?;
     Ok(0)

@@ -1,5 +1,7 @@
 //! `draw(&App, frame)`: reads the state, changes nothing.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
 use ratatui::text::{Line, Span};
@@ -13,7 +15,26 @@ use super::widgets::{
     attention, browser, camera, heatmap, help, keybar, meta, modality, series, timeline,
 };
 
+/// A test hook: `ATTNSCOPE_TEST_PANIC=draw` in the environment of `attnscope open` makes
+/// drawing panic once the step has left 0 (the first screen draws normally), so that the
+/// end-to-end tests can check the panic hook restores the terminal. Read once when the app
+/// starts; nothing else looks at it.
+pub const TEST_PANIC_VAR: &str = "ATTNSCOPE_TEST_PANIC";
+
+static TEST_PANIC: AtomicBool = AtomicBool::new(false);
+
+/// Arms (or disarms) the [`TEST_PANIC_VAR`] hook.
+pub fn arm_test_panic(on: bool) {
+    TEST_PANIC.store(on, Ordering::Relaxed);
+}
+
 pub fn draw(app: &App, frame: &mut Frame) {
+    if app.step > 0 && TEST_PANIC.load(Ordering::Relaxed) {
+        panic!(
+            "{TEST_PANIC_VAR}=draw: a panic injected while drawing step {}",
+            app.step
+        );
+    }
     let area = frame.area();
     draw_buffer(app, area, frame.buffer_mut());
 }
@@ -24,10 +45,17 @@ pub fn draw_buffer(app: &App, area: Rect, buf: &mut Buffer) {
     Block::new().style(th.text()).render(area, buf);
     let areas = layout::compute(app, area);
     if areas.too_small {
-        let msg = format!(
-            "terminal too small: {}×{}, attnscope needs {}×{}",
-            area.width, area.height, MIN_SIZE.0, MIN_SIZE.1
-        );
+        let (w, h, (mw, mh)) = (area.width, area.height, MIN_SIZE);
+        // The longest wording that fits: a tiny terminal still reads "too small".
+        let msg = [
+            format!("terminal too small: {w}×{h}, attnscope needs {mw}×{mh}"),
+            format!("too small: {w}×{h}, needs {mw}×{mh}"),
+            format!("too small: {w}×{h}"),
+            "too small".to_string(),
+        ]
+        .into_iter()
+        .find(|m| m.chars().count() <= w as usize)
+        .unwrap_or_else(|| "too small".to_string());
         let y = area.y + area.height / 2;
         let x = area.x + area.width.saturating_sub(msg.chars().count() as u16) / 2;
         put(buf, area, x, y, &msg, th.warn());

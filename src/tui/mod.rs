@@ -125,7 +125,8 @@ pub fn load_keymap(path: Option<&std::path::Path>) -> anyhow::Result<Keymap> {
 }
 
 /// Runs the app over `episodes` (one opens straight into the inspector, more start in the
-/// browser) until the user quits. The terminal is restored on every way out, panics included.
+/// browser) until the user quits. The terminal is restored on every way out, panics included;
+/// SIGTERM, SIGHUP and SIGINT restore it and return [`terminal::Terminated`].
 pub fn run(
     episodes: Vec<Episode>,
     opener: Box<dyn Opener>,
@@ -135,6 +136,8 @@ pub fn run(
     let depth = ColorDepth::from_env();
     let theme = Theme::resolve(&opts.theme, depth).map_err(anyhow::Error::msg)?;
     let keymap = load_keymap(opts.keymap.as_deref())?;
+    draw::arm_test_panic(std::env::var_os(draw::TEST_PANIC_VAR).is_some_and(|v| v == "draw"));
+    let signals = terminal::watch_signals()?;
     // Before raw mode and the event reader: the query reads the terminal's answer from stdin.
     let (picker, graphics) = terminal::pick_graphics(opts.graphics);
     let mut tui = terminal::Tui::enter()?;
@@ -154,6 +157,10 @@ pub fn run(
     app.on_resize(size.width, size.height);
     let mut dirty = true;
     loop {
+        if let Some(sig) = terminal::caught(&signals) {
+            drop(tui);
+            return Err(sig.into());
+        }
         if app.pump() {
             dirty = true;
         }

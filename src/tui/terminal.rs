@@ -2,12 +2,13 @@
 //! detected once at start with a timeout.
 
 use std::io::{self, IsTerminal, Stdout};
-use std::sync::Once;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Once};
 
 use crossterm::event::{DisableMouseCapture, EnableMouseCapture};
 use crossterm::execute;
 use crossterm::terminal::{
-    disable_raw_mode, enable_raw_mode, EnterAlternateScreen, LeaveAlternateScreen,
+    disable_raw_mode, enable_raw_mode, Clear, ClearType, EnterAlternateScreen, LeaveAlternateScreen,
 };
 use ratatui::backend::CrosstermBackend;
 use ratatui::Terminal;
@@ -86,11 +87,19 @@ pub fn pick_graphics(choice: Graphics) -> (Option<Picker>, String) {
     }
     let tty = io::stdin().is_terminal() && io::stdout().is_terminal();
     let queried = if tty {
-        Picker::from_query_stdio_with_options(QueryStdioOptions {
+        // The query sets the tty's modes itself and, when nothing answers, returns without
+        // putting them back (no echo, no line editing). Raw mode around it saves the modes
+        // first and restores them after, whatever the query did.
+        let raw = enable_raw_mode().is_ok();
+        let picker = Picker::from_query_stdio_with_options(QueryStdioOptions {
             timeout_ms: QUERY_TIMEOUT_MS,
             ..Default::default()
         })
-        .ok()
+        .ok();
+        if raw {
+            let _ = disable_raw_mode();
+        }
+        picker
     } else {
         None
     };
@@ -108,9 +117,18 @@ pub fn pick_graphics(choice: Graphics) -> (Option<Picker>, String) {
     (Some(picker), name)
 }
 
+/// Whether the app's terminal is set up (raw mode, the alternate screen), so that [`restore`]
+/// acts once: a second `LeaveAlternateScreen` is not harmless, terminals (tmux, xterm) move
+/// the cursor back to where it was saved and the shell then writes over the panic message.
+static ACTIVE: AtomicBool = AtomicBool::new(false);
+
 /// Leaves raw mode, the alternate screen and mouse capture; shows the cursor. Safe to call
-/// more than once, and from a panic.
+/// more than once, and from a panic or after a signal: only the first call after
+/// [`Tui::enter`] acts.
 pub fn restore() {
+    if !ACTIVE.swap(false, Ordering::SeqCst) {
+        return;
+    }
     let _ = disable_raw_mode();
     let _ = execute!(
         io::stdout(),
@@ -150,12 +168,19 @@ impl Tui {
     pub fn enter() -> io::Result<Tui> {
         install_panic_hook();
         enable_raw_mode()?;
+        ACTIVE.store(true, Ordering::SeqCst);
         let setup = (|| -> io::Result<Terminal<CrosstermBackend<Stdout>>> {
             let mut out = io::stdout();
-            execute!(out, EnterAlternateScreen, EnableMouseCapture)?;
+            // Not `Terminal::clear`: it asks the terminal where the cursor is, and one that
+            // does not answer makes that fail after two seconds.
+            execute!(
+                out,
+                EnterAlternateScreen,
+                EnableMouseCapture,
+                Clear(ClearType::All)
+            )?;
             let mut t = Terminal::new(CrosstermBackend::new(out))?;
             t.hide_cursor()?;
-            t.clear()?;
             Ok(t)
         })();
         match setup {
@@ -171,5 +196,51 @@ impl Tui {
 impl Drop for Tui {
     fn drop(&mut self) {
         restore();
+    }
+}
+
+/// The signals that end the app with the terminal restored: `kill` (TERM), the terminal going
+/// away (HUP), and INT from outside (in raw mode ctrl-c is a key, not a signal).
+pub const SIGNALS: [i32; 3] = [
+    signal_hook::consts::SIGTERM,
+    signal_hook::consts::SIGHUP,
+    signal_hook::consts::SIGINT,
+];
+
+/// The app was ended by a signal (the terminal restored first). The command line exits with
+/// 128 + the signal's number, as a shell reports a process killed by it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Terminated(pub i32);
+
+impl std::fmt::Display for Terminated {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let name = signal_hook::low_level::signal_name(self.0).unwrap_or("a signal");
+        write!(f, "terminated by {name}")
+    }
+}
+
+impl std::error::Error for Terminated {}
+
+/// Notes [`SIGNALS`] instead of dying of them, so that the event loop can restore the
+/// terminal and return: [`caught`] then tells which came. A second signal while the first is
+/// being handled ends the process at once (exit status 128 + the signal).
+pub fn watch_signals() -> io::Result<Arc<AtomicUsize>> {
+    use signal_hook::flag;
+    let caught = Arc::new(AtomicUsize::new(0));
+    let once = Arc::new(AtomicBool::new(false));
+    for sig in SIGNALS {
+        // Registered first, so it sees the flag as it was before this signal set it.
+        flag::register_conditional_shutdown(sig, 128 + sig, Arc::clone(&once))?;
+        flag::register(sig, Arc::clone(&once))?;
+        flag::register_usize(sig, Arc::clone(&caught), sig as usize)?;
+    }
+    Ok(caught)
+}
+
+/// The signal [`watch_signals`] has seen, if any.
+pub fn caught(flag: &AtomicUsize) -> Option<Terminated> {
+    match flag.load(Ordering::SeqCst) {
+        0 => None,
+        sig => Some(Terminated(sig as i32)),
     }
 }
