@@ -7,8 +7,9 @@
 mod tmux;
 
 use std::process::Command;
+use std::time::Instant;
 
-use tmux::{bin, exit_code, fixture, shell, Tmux};
+use tmux::{alive, bin, exit_code, fixture, shell, Tmux};
 
 /// The app's command line, followed by its exit status (`EXIT=<n>`).
 fn open_cmd(env: &str, graphics: &str) -> String {
@@ -198,5 +199,34 @@ fn signals_restore_the_terminal() {
         );
         assert!(!pane.contains("modality relevance"), "{pane}");
         t.assert_shell_usable();
+    }
+}
+
+/// The terminal going away under the app (the tmux server killed, as when an ssh connection
+/// drops): the app must end, not spin on the dead terminal. Once as the shell's foreground
+/// job (SIGHUP comes when the shell dies), once in a session of its own (`setsid`: no
+/// signal at all, only its reads see the hang-up).
+#[test]
+fn the_app_ends_when_its_terminal_goes_away() {
+    if !tmux::available() {
+        return;
+    }
+    for (name, prefix) in [("hangup", ""), ("hangup-setsid", "setsid -w ")] {
+        let t = Tmux::start(name, 120, 40, &shell());
+        t.command(&open_cmd(prefix, "halfblocks"));
+        t.wait_for("step    0/");
+        let pid = t.wait_app_pid();
+        let _ = t.run(&["kill-server"]);
+        let deadline = Instant::now() + tmux::DEADLINE;
+        while alive(pid) {
+            if Instant::now() > deadline {
+                let _ = Command::new("kill")
+                    .arg("-KILL")
+                    .arg(pid.to_string())
+                    .status();
+                panic!("{name}: the app still runs with its terminal gone");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
     }
 }

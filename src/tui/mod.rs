@@ -126,7 +126,8 @@ pub fn load_keymap(path: Option<&std::path::Path>) -> anyhow::Result<Keymap> {
 
 /// Runs the app over `episodes` (one opens straight into the inspector, more start in the
 /// browser) until the user quits. The terminal is restored on every way out, panics included;
-/// SIGTERM, SIGHUP and SIGINT restore it and return [`terminal::Terminated`].
+/// SIGTERM, SIGHUP, SIGINT and a hang-up restore it and return [`terminal::Terminated`]
+/// (see [`terminal::Watch`]).
 pub fn run(
     episodes: Vec<Episode>,
     opener: Box<dyn Opener>,
@@ -137,7 +138,7 @@ pub fn run(
     let theme = Theme::resolve(&opts.theme, depth).map_err(anyhow::Error::msg)?;
     let keymap = load_keymap(opts.keymap.as_deref())?;
     draw::arm_test_panic(std::env::var_os(draw::TEST_PANIC_VAR).is_some_and(|v| v == "draw"));
-    let signals = terminal::watch_signals()?;
+    let watch = terminal::Watch::start()?;
     // Before raw mode and the event reader: the query reads the terminal's answer from stdin.
     let (picker, graphics) = terminal::pick_graphics(opts.graphics);
     let mut tui = terminal::Tui::enter()?;
@@ -157,7 +158,7 @@ pub fn run(
     app.on_resize(size.width, size.height);
     let mut dirty = true;
     loop {
-        if let Some(sig) = terminal::caught(&signals) {
+        if let Some(sig) = watch.caught() {
             drop(tui);
             return Err(sig.into());
         }

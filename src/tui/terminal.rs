@@ -4,6 +4,7 @@
 use std::io::{self, IsTerminal, Stdout};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Once};
+use std::time::{Duration, Instant};
 
 use crossterm::event::{DisableMouseCapture, EnableMouseCapture};
 use crossterm::execute;
@@ -207,8 +208,13 @@ pub const SIGNALS: [i32; 3] = [
     signal_hook::consts::SIGINT,
 ];
 
-/// The app was ended by a signal (the terminal restored first). The command line exits with
-/// 128 + the signal's number, as a shell reports a process killed by it.
+/// How long the event loop has to come round and restore the terminal itself after a signal
+/// before [`Watch`] does it and ends the process.
+pub const GRACE: Duration = Duration::from_secs(2);
+
+/// The app was ended by a signal or by its terminal going away (reported as SIGHUP), the
+/// terminal restored first. The command line exits with 128 + the signal's number, as a shell
+/// reports a process killed by it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Terminated(pub i32);
 
@@ -221,26 +227,71 @@ impl std::fmt::Display for Terminated {
 
 impl std::error::Error for Terminated {}
 
-/// Notes [`SIGNALS`] instead of dying of them, so that the event loop can restore the
-/// terminal and return: [`caught`] then tells which came. A second signal while the first is
-/// being handled ends the process at once (exit status 128 + the signal).
-pub fn watch_signals() -> io::Result<Arc<AtomicUsize>> {
-    use signal_hook::flag;
-    let caught = Arc::new(AtomicUsize::new(0));
-    let once = Arc::new(AtomicBool::new(false));
-    for sig in SIGNALS {
-        // Registered first, so it sees the flag as it was before this signal set it.
-        flag::register_conditional_shutdown(sig, 128 + sig, Arc::clone(&once))?;
-        flag::register(sig, Arc::clone(&once))?;
-        flag::register_usize(sig, Arc::clone(&caught), sig as usize)?;
-    }
-    Ok(caught)
+/// Watches, on a thread of its own, for [`SIGNALS`] and for the terminal going away (a
+/// hang-up: stdin stops being a terminal). The event loop asks [`Watch::caught`] each time
+/// round and returns, restoring the terminal. Where it does not come round within [`GRACE`]
+/// (crossterm's reader spins on the end-of-file of a hung-up terminal and never returns), or
+/// at a second signal, the watch restores the terminal itself and ends the process with
+/// 128 + the signal. Stops when dropped.
+pub struct Watch {
+    caught: Arc<AtomicUsize>,
+    stop: Arc<AtomicBool>,
+    handle: signal_hook::iterator::Handle,
 }
 
-/// The signal [`watch_signals`] has seen, if any.
-pub fn caught(flag: &AtomicUsize) -> Option<Terminated> {
-    match flag.load(Ordering::SeqCst) {
-        0 => None,
-        sig => Some(Terminated(sig as i32)),
+impl Watch {
+    pub fn start() -> io::Result<Watch> {
+        let mut signals = signal_hook::iterator::Signals::new(SIGNALS)?;
+        let handle = signals.handle();
+        let caught = Arc::new(AtomicUsize::new(0));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (seen, stopped) = (Arc::clone(&caught), Arc::clone(&stop));
+        let tty = io::stdin().is_terminal();
+        let end = |sig: usize| -> ! {
+            restore();
+            std::process::exit(128 + sig as i32)
+        };
+        std::thread::Builder::new()
+            .name(format!("{}watch", crate::tui::worker::THREAD_PREFIX))
+            .spawn(move || {
+                let mut since: Option<Instant> = None;
+                while !stopped.load(Ordering::SeqCst) {
+                    for sig in signals.pending() {
+                        if since.is_some() {
+                            end(sig as usize);
+                        }
+                        seen.store(sig as usize, Ordering::SeqCst);
+                        since = Some(Instant::now());
+                    }
+                    if since.is_none() && tty && !io::stdin().is_terminal() {
+                        seen.store(signal_hook::consts::SIGHUP as usize, Ordering::SeqCst);
+                        since = Some(Instant::now());
+                    }
+                    if since.is_some_and(|t| t.elapsed() > GRACE) {
+                        end(seen.load(Ordering::SeqCst));
+                    }
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+            })?;
+        Ok(Watch {
+            caught,
+            stop,
+            handle,
+        })
+    }
+
+    /// The signal seen, if any.
+    pub fn caught(&self) -> Option<Terminated> {
+        match self.caught.load(Ordering::SeqCst) {
+            0 => None,
+            sig => Some(Terminated(sig as i32)),
+        }
+    }
+}
+
+impl Drop for Watch {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        self.handle.close();
     }
 }

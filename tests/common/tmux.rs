@@ -213,8 +213,29 @@ impl Tmux {
 
 impl Drop for Tmux {
     fn drop(&mut self) {
+        // The app first, by its pid: a test that fails must not leave it running.
+        if let Some(pid) = self.app_pid() {
+            let _ = Command::new("kill")
+                .arg("-KILL")
+                .arg(pid.to_string())
+                .status();
+        }
         let _ = self.run(&["kill-server"]);
     }
+}
+
+/// Whether a process runs (exists and is not a zombie).
+pub fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| {
+            let state = s[s.rfind(')')? + 1..]
+                .split_whitespace()
+                .next()?
+                .to_string();
+            Some(state != "Z" && state != "X")
+        })
+        .unwrap_or(false)
 }
 
 fn comm(pid: u32) -> Option<String> {
