@@ -230,3 +230,26 @@ fn the_app_ends_when_its_terminal_goes_away() {
         }
     }
 }
+
+/// A burst of keys past the event reader's 1 KiB read (a paste, a held key, a script): all of
+/// it is handled without waiting for another key. (crossterm's default mio source is
+/// edge-triggered and leaves the rest unread until new input comes.)
+#[test]
+fn a_burst_of_keys_is_handled_without_another_key() {
+    if !tmux::available() {
+        return;
+    }
+    let t = Tmux::start("burst", 120, 40, &shell());
+    t.command(&open_cmd("", "halfblocks"));
+    t.wait_for("step    0/");
+    t.send(&["G"]);
+    t.wait_for("step   11/");
+    // 700 x Right (3 bytes each), then ten steps back: step 1 once everything is read.
+    let mut keys = vec!["Right"; 700];
+    keys.push("H");
+    t.send(&keys);
+    t.wait_for("step    1/");
+    t.send(&["q"]);
+    let (code, pane) = wait_exit(&t);
+    assert_eq!(code, 0, "{pane}");
+}
