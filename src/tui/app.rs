@@ -895,6 +895,7 @@ impl App {
 
     fn forget(&mut self, address: &str) {
         self.worker.cache.forget(address);
+        self.worker.reloads.bump(address);
         self.timelines.retain(|k, _| k.0 != address);
         self.heat.retain(|k, _| k.0 .0 != address);
         self.shares.retain(|k, _| k.0 != address);
@@ -1139,6 +1140,7 @@ impl App {
                 };
                 self.maps.insert(key, state);
             }
+            Done::Skipped => {}
             Done::Frame { key, result } => match result {
                 None => {
                     self.frames.remove(&key);

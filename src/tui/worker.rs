@@ -2,11 +2,11 @@
 //! attention maps, series, and camera frames (decoded and encoded for the terminal's graphics
 //! protocol). Jobs go in on channels, results come back on one channel the app drains.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{channel, Receiver, Sender, TryRecvError};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::thread;
 use std::time::{Duration, Instant};
 
@@ -101,17 +101,54 @@ pub enum Done {
         /// `None`: skipped because the cursor moved on.
         result: Option<Result<Arc<Protocol>, String>>,
     },
+    /// A job for an episode as it was before a reload: dropped (a timeline being computed
+    /// for it is cancelled). The app has already forgotten it and asked again.
+    Skipped,
+}
+
+/// How many times each episode (by address) has been reloaded. A job carries the count of
+/// its episode when sent; the compute threads skip it once the count has moved on, so that
+/// reloads never leave the old file's work queued (each timeline job holds its episode, and
+/// with it the open file, until it runs).
+#[derive(Debug, Clone, Default)]
+pub struct Reloads(Arc<Mutex<HashMap<String, u64>>>);
+
+impl Reloads {
+    pub fn of(&self, address: &str) -> u64 {
+        self.0
+            .lock()
+            .map(|m| m.get(address).copied().unwrap_or(0))
+            .unwrap_or(0)
+    }
+    pub fn bump(&self, address: &str) {
+        if let Ok(mut m) = self.0.lock() {
+            *m.entry(address.to_string()).or_insert(0) += 1;
+        }
+    }
+}
+
+impl Job {
+    fn address(&self) -> &str {
+        match self {
+            Job::Timeline { ep, .. }
+            | Job::Series { ep }
+            | Job::StepMaps { ep, .. }
+            | Job::Frame { ep, .. } => &ep.address,
+        }
+    }
 }
 
 /// The worker threads and their channels.
 pub struct Worker {
-    compute: Sender<Job>,
-    maps: Sender<Job>,
+    compute: Sender<(u64, Job)>,
+    maps: Sender<(u64, Job)>,
     frames: Sender<Job>,
     rx: Receiver<Done>,
     pub cache: Arc<Cache>,
     /// Frames requested for an older cursor position are skipped.
     pub generation: Arc<AtomicU64>,
+    /// Jobs sent for an episode before its last reload are skipped.
+    pub reloads: Reloads,
     /// Jobs sent whose final answer has not come back yet.
     pending: usize,
 }
@@ -132,22 +169,25 @@ impl Worker {
         let (done_tx, rx) = channel::<Done>();
         let cache = Arc::new(Cache::new());
         let generation = Arc::new(AtomicU64::new(0));
+        let reloads = Reloads::default();
 
-        let (compute, compute_rx) = channel::<Job>();
+        let (compute, compute_rx) = channel::<(u64, Job)>();
         {
             let tx = done_tx.clone();
             let cache = cache.clone();
+            let reloads = reloads.clone();
             thread::Builder::new()
                 .name("attnscope-timelines".into())
-                .spawn(move || compute_loop(compute_rx, tx, cache))
+                .spawn(move || compute_loop(compute_rx, tx, cache, reloads))
                 .ok();
         }
-        let (maps, maps_rx) = channel::<Job>();
+        let (maps, maps_rx) = channel::<(u64, Job)>();
         {
             let tx = done_tx.clone();
+            let reloads = reloads.clone();
             thread::Builder::new()
                 .name("attnscope-maps".into())
-                .spawn(move || compute_loop(maps_rx, tx, Arc::new(Cache::new())))
+                .spawn(move || compute_loop(maps_rx, tx, Arc::new(Cache::new()), reloads))
                 .ok();
         }
         let (frames, frames_rx) = channel::<Job>();
@@ -166,17 +206,19 @@ impl Worker {
             rx,
             cache,
             generation,
+            reloads,
             pending: 0,
         }
     }
 
     pub fn send(&mut self, job: Job) {
-        let ch = match job {
-            Job::Timeline { .. } | Job::Series { .. } => &self.compute,
-            Job::StepMaps { .. } => &self.maps,
-            Job::Frame { .. } => &self.frames,
+        let reloads = self.reloads.of(job.address());
+        let sent = match job {
+            Job::Timeline { .. } | Job::Series { .. } => self.compute.send((reloads, job)).is_ok(),
+            Job::StepMaps { .. } => self.maps.send((reloads, job)).is_ok(),
+            Job::Frame { .. } => self.frames.send(job).is_ok(),
         };
-        if ch.send(job).is_ok() {
+        if sent {
             self.pending += 1;
         }
     }
@@ -212,9 +254,17 @@ impl Worker {
     }
 }
 
-fn compute_loop(rx: Receiver<Job>, tx: Sender<Done>, cache: Arc<Cache>) {
+fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, reloads: Reloads) {
     let mut done_keys: HashSet<TlKey> = HashSet::new();
-    while let Ok(job) = rx.recv() {
+    while let Ok((sent_at, job)) = rx.recv() {
+        let address = job.address().to_string();
+        let stale = || reloads.of(&address) != sent_at;
+        if stale() {
+            if tx.send(Done::Skipped).is_err() {
+                return;
+            }
+            continue;
+        }
         let out = match job {
             Job::Timeline { ep, target, params } => {
                 let key: TlKey = (ep.address.clone(), target.clone(), params);
@@ -234,12 +284,18 @@ fn compute_loop(rx: Receiver<Job>, tx: Sender<Done>, cache: Arc<Cache>) {
                                     total,
                                 });
                             }
-                            true
+                            // Cancelled once its episode is reloaded.
+                            !stale()
                         })
                     }));
                     match r {
                         Ok(Ok(Some(tl))) => Ok(cache.insert(&ep, tl)),
-                        Ok(Ok(None)) => Err("cancelled".to_string()),
+                        Ok(Ok(None)) => {
+                            if tx.send(Done::Skipped).is_err() {
+                                return;
+                            }
+                            continue;
+                        }
                         Ok(Err(e)) => Err(e.to_string()),
                         Err(p) => Err(panic_message(p)),
                     }
