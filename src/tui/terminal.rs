@@ -2,12 +2,14 @@
 //! detected once at start with a timeout.
 
 use std::io::{self, IsTerminal, Stdout};
-use std::sync::Once;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Once};
+use std::time::{Duration, Instant};
 
 use crossterm::event::{DisableMouseCapture, EnableMouseCapture};
 use crossterm::execute;
 use crossterm::terminal::{
-    disable_raw_mode, enable_raw_mode, EnterAlternateScreen, LeaveAlternateScreen,
+    disable_raw_mode, enable_raw_mode, Clear, ClearType, EnterAlternateScreen, LeaveAlternateScreen,
 };
 use ratatui::backend::CrosstermBackend;
 use ratatui::Terminal;
@@ -86,11 +88,19 @@ pub fn pick_graphics(choice: Graphics) -> (Option<Picker>, String) {
     }
     let tty = io::stdin().is_terminal() && io::stdout().is_terminal();
     let queried = if tty {
-        Picker::from_query_stdio_with_options(QueryStdioOptions {
+        // The query sets the tty's modes itself and, when nothing answers, returns without
+        // putting them back (no echo, no line editing). Raw mode around it saves the modes
+        // first and restores them after, whatever the query did.
+        let raw = enable_raw_mode().is_ok();
+        let picker = Picker::from_query_stdio_with_options(QueryStdioOptions {
             timeout_ms: QUERY_TIMEOUT_MS,
             ..Default::default()
         })
-        .ok()
+        .ok();
+        if raw {
+            let _ = disable_raw_mode();
+        }
+        picker
     } else {
         None
     };
@@ -108,9 +118,18 @@ pub fn pick_graphics(choice: Graphics) -> (Option<Picker>, String) {
     (Some(picker), name)
 }
 
+/// Whether the app's terminal is set up (raw mode, the alternate screen), so that [`restore`]
+/// acts once: a second `LeaveAlternateScreen` is not harmless, terminals (tmux, xterm) move
+/// the cursor back to where it was saved and the shell then writes over the panic message.
+static ACTIVE: AtomicBool = AtomicBool::new(false);
+
 /// Leaves raw mode, the alternate screen and mouse capture; shows the cursor. Safe to call
-/// more than once, and from a panic.
+/// more than once, and from a panic or after a signal: only the first call after
+/// [`Tui::enter`] acts.
 pub fn restore() {
+    if !ACTIVE.swap(false, Ordering::SeqCst) {
+        return;
+    }
     let _ = disable_raw_mode();
     let _ = execute!(
         io::stdout(),
@@ -150,12 +169,19 @@ impl Tui {
     pub fn enter() -> io::Result<Tui> {
         install_panic_hook();
         enable_raw_mode()?;
+        ACTIVE.store(true, Ordering::SeqCst);
         let setup = (|| -> io::Result<Terminal<CrosstermBackend<Stdout>>> {
             let mut out = io::stdout();
-            execute!(out, EnterAlternateScreen, EnableMouseCapture)?;
+            // Not `Terminal::clear`: it asks the terminal where the cursor is, and one that
+            // does not answer makes that fail after two seconds.
+            execute!(
+                out,
+                EnterAlternateScreen,
+                EnableMouseCapture,
+                Clear(ClearType::All)
+            )?;
             let mut t = Terminal::new(CrosstermBackend::new(out))?;
             t.hide_cursor()?;
-            t.clear()?;
             Ok(t)
         })();
         match setup {
@@ -171,5 +197,101 @@ impl Tui {
 impl Drop for Tui {
     fn drop(&mut self) {
         restore();
+    }
+}
+
+/// The signals that end the app with the terminal restored: `kill` (TERM), the terminal going
+/// away (HUP), and INT from outside (in raw mode ctrl-c is a key, not a signal).
+pub const SIGNALS: [i32; 3] = [
+    signal_hook::consts::SIGTERM,
+    signal_hook::consts::SIGHUP,
+    signal_hook::consts::SIGINT,
+];
+
+/// How long the event loop has to come round and restore the terminal itself after a signal
+/// before [`Watch`] does it and ends the process.
+pub const GRACE: Duration = Duration::from_secs(2);
+
+/// The app was ended by a signal or by its terminal going away (reported as SIGHUP), the
+/// terminal restored first. The command line exits with 128 + the signal's number, as a shell
+/// reports a process killed by it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Terminated(pub i32);
+
+impl std::fmt::Display for Terminated {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let name = signal_hook::low_level::signal_name(self.0).unwrap_or("a signal");
+        write!(f, "terminated by {name}")
+    }
+}
+
+impl std::error::Error for Terminated {}
+
+/// Watches, on a thread of its own, for [`SIGNALS`] and for the terminal going away (a
+/// hang-up: stdin stops being a terminal). The event loop asks [`Watch::caught`] each time
+/// round and returns, restoring the terminal. Where it does not come round within [`GRACE`]
+/// (crossterm's reader spins on the end-of-file of a hung-up terminal and never returns), or
+/// at a second signal, the watch restores the terminal itself and ends the process with
+/// 128 + the signal. Stops when dropped.
+pub struct Watch {
+    caught: Arc<AtomicUsize>,
+    stop: Arc<AtomicBool>,
+    handle: signal_hook::iterator::Handle,
+}
+
+impl Watch {
+    pub fn start() -> io::Result<Watch> {
+        let mut signals = signal_hook::iterator::Signals::new(SIGNALS)?;
+        let handle = signals.handle();
+        let caught = Arc::new(AtomicUsize::new(0));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (seen, stopped) = (Arc::clone(&caught), Arc::clone(&stop));
+        let tty = io::stdin().is_terminal();
+        let end = |sig: usize| -> ! {
+            restore();
+            std::process::exit(128 + sig as i32)
+        };
+        std::thread::Builder::new()
+            .name(format!("{}watch", crate::tui::worker::THREAD_PREFIX))
+            .spawn(move || {
+                let mut since: Option<Instant> = None;
+                while !stopped.load(Ordering::SeqCst) {
+                    for sig in signals.pending() {
+                        if since.is_some() {
+                            end(sig as usize);
+                        }
+                        seen.store(sig as usize, Ordering::SeqCst);
+                        since = Some(Instant::now());
+                    }
+                    if since.is_none() && tty && !io::stdin().is_terminal() {
+                        seen.store(signal_hook::consts::SIGHUP as usize, Ordering::SeqCst);
+                        since = Some(Instant::now());
+                    }
+                    if since.is_some_and(|t| t.elapsed() > GRACE) {
+                        end(seen.load(Ordering::SeqCst));
+                    }
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+            })?;
+        Ok(Watch {
+            caught,
+            stop,
+            handle,
+        })
+    }
+
+    /// The signal seen, if any.
+    pub fn caught(&self) -> Option<Terminated> {
+        match self.caught.load(Ordering::SeqCst) {
+            0 => None,
+            sig => Some(Terminated(sig as i32)),
+        }
+    }
+}
+
+impl Drop for Watch {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        self.handle.close();
     }
 }
