@@ -87,6 +87,60 @@ fn every_bad_file_has_its_exact_message() {
     }
 }
 
+/// The pickle machine's refusals, through the binary.
+const PICKLES: &[(&str, &str)] = &[
+    (
+        "evil_os_system.pkl",
+        "refusing to load pickle: global 'os.system' is not allowed",
+    ),
+    (
+        "evil_nested_in_episode.pkl",
+        "refusing to load pickle: global 'posix.system' is not allowed",
+    ),
+    (
+        "evil_np2_object_array.pkl",
+        "refusing to load pickle: object arrays (dtype 'O') are not supported: their elements \
+         would need executing pickled code (at byte 154)",
+    ),
+    (
+        "bad_np2_frombuffer_size.pkl",
+        "bad pickle at byte 120 (REDUCE): array data has 3 bytes but shape [1] of float32 needs 4",
+    ),
+];
+
+#[test]
+fn every_bad_pickle_has_its_exact_message() {
+    for (file, msg) in PICKLES {
+        let path = format!("tests/fixtures/pickles/{file}");
+        for cmd in ["info", "relevancy"] {
+            let (code, out, err) = run(&[cmd, &path]);
+            assert_eq!(code, Some(1), "{cmd} {file}: {err}");
+            assert_eq!(err, format!("attnscope: {path}: {msg}\n"), "{cmd} {file}");
+            assert!(out.is_empty() || cmd == "info", "{cmd} {file}: {out}");
+        }
+    }
+    // A pickle that ends mid-stream.
+    let src = std::fs::read(format!(
+        "{}/tests/fixtures/episodes/baku_small.pkl",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let cut = dir.path().join("cut.pkl");
+    std::fs::write(&cut, &src[..500]).unwrap();
+    let cut = cut.to_string_lossy().into_owned();
+    let (code, _, err) = run(&["info", &cut]);
+    assert_eq!(code, Some(1));
+    assert_eq!(
+        err,
+        format!(
+            "attnscope: {cut}: pickle ends mid-stream at byte 500: expected a frame of {} bytes \
+             from byte 11, only 489 left\n",
+            src.len() - 11
+        )
+    );
+}
+
 #[test]
 fn nan_in_attention_is_a_reported_step_not_a_failure() {
     let (code, out, err) = run(&["relevancy", "tests/fixtures/bad/nan_attn.h5", "--step", "4"]);
