@@ -3,117 +3,23 @@
 //! Skipped (with a message) where tmux is not installed, except under CI (`CI` set), where
 //! a missing tmux fails: scripts/test installs it.
 
-use std::process::{Command, Output};
-use std::time::{Duration, Instant};
+#[path = "common/tmux.rs"]
+mod tmux;
 
-struct Tmux {
-    socket: String,
-}
+use std::time::Duration;
 
-impl Tmux {
-    fn run(&self, args: &[&str]) -> Output {
-        Command::new("tmux")
-            .arg("-L")
-            .arg(&self.socket)
-            .arg("-f")
-            .arg("/dev/null")
-            .args(args)
-            .output()
-            .expect("tmux runs")
-    }
-    fn send(&self, keys: &[&str]) {
-        let mut args = vec!["send-keys", "-t", "e2e"];
-        args.extend_from_slice(keys);
-        assert!(self.run(&args).status.success());
-    }
-    fn capture(&self) -> String {
-        let o = self.run(&["capture-pane", "-p", "-t", "e2e"]);
-        String::from_utf8_lossy(&o.stdout).into_owned()
-    }
-    /// Waits until the pane shows `what`, and returns the pane.
-    fn wait_for(&self, what: &str) -> String {
-        let deadline = Instant::now() + Duration::from_secs(30);
-        loop {
-            let pane = self.capture();
-            if pane.contains(what) {
-                return pane;
-            }
-            if Instant::now() > deadline {
-                panic!("timed out waiting for {what:?}; the pane shows:\n{pane}");
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-}
-
-impl Tmux {
-    /// Waits until the pane no longer shows `what`.
-    fn wait_gone(&self, what: &str) {
-        let deadline = Instant::now() + Duration::from_secs(30);
-        while self.capture().contains(what) {
-            if Instant::now() > deadline {
-                panic!(
-                    "timed out waiting for {what:?} to go; the pane shows:\n{}",
-                    self.capture()
-                );
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-}
-
-impl Drop for Tmux {
-    fn drop(&mut self) {
-        let _ = self.run(&["kill-server"]);
-    }
-}
-
-/// Whether tmux can run here; under CI its absence is a failure.
-fn have_tmux() -> bool {
-    if Command::new("tmux").arg("-V").output().is_ok() {
-        return true;
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "tmux is not installed (scripts/test installs it)"
-    );
-    eprintln!("skipping the tmux end-to-end test: tmux is not installed");
-    false
-}
+use tmux::{shell, Tmux};
 
 /// A shell in a fresh tmux server, waiting at its prompt.
-fn shell(w: u16, h: u16) -> Tmux {
-    let t = Tmux {
-        socket: format!(
-            "attnscope-e2e-{}-{}",
-            std::process::id(),
-            std::thread::current()
-                .name()
-                .unwrap_or("t")
-                .replace(':', "_")
-        ),
-    };
-    let started = t.run(&[
-        "new-session",
-        "-d",
-        "-s",
-        "e2e",
-        "-x",
-        &w.to_string(),
-        "-y",
-        &h.to_string(),
-        "env PS1='e2e$ ' TERM=xterm-256color sh",
-    ]);
-    assert!(started.status.success(), "{started:?}");
-    t.wait_for("e2e$");
-    t
+fn start(name: &str, w: u16, h: u16) -> Tmux {
+    Tmux::start(name, w, h, &shell())
 }
 
 /// `s` writes the export module's files for the current step into `--out`; `demo` opens the
 /// bundled samples.
 #[test]
 fn s_saves_the_current_step_and_demo_opens_the_samples() {
-    if !have_tmux() {
+    if !tmux::available() {
         return;
     }
     let bin = env!("CARGO_BIN_EXE_attnscope");
@@ -122,7 +28,7 @@ fn s_saves_the_current_step_and_demo_opens_the_samples() {
         "/tests/fixtures/episodes/baku_small.h5"
     );
     let out = tempfile::tempdir().unwrap();
-    let t = shell(120, 40);
+    let t = start("e2e-save", 120, 40);
     t.send(&[
         &format!(
             "'{bin}' open --graphics none --out '{}' '{fixture}'",
@@ -146,17 +52,19 @@ fn s_saves_the_current_step_and_demo_opens_the_samples() {
         "{names:?}"
     );
     t.send(&["q"]);
-    t.wait_for("e2e$");
+    t.wait_gone("9 files in");
+    t.assert_shell_usable();
     t.send(&[&format!("'{bin}' demo --graphics none"), "Enter"]);
     let pane = t.wait_for("4/4 shown");
     assert!(pane.contains("KITCHEN_SCENE3_turn_on_the_stove"), "{pane}");
     t.send(&["q"]);
-    t.wait_for("e2e$");
+    t.wait_gone("4/4 shown");
+    t.assert_shell_usable();
 }
 
 #[test]
 fn the_binary_steps_switches_views_and_quits_cleanly() {
-    if !have_tmux() {
+    if !tmux::available() {
         return;
     }
     let bin = env!("CARGO_BIN_EXE_attnscope");
@@ -164,7 +72,7 @@ fn the_binary_steps_switches_views_and_quits_cleanly() {
         env!("CARGO_MANIFEST_DIR"),
         "/tests/fixtures/episodes/baku_small.h5"
     );
-    let t = shell(120, 40);
+    let t = start("e2e-main", 120, 40);
     // auto: the graphics query must fall back within its timeout, whatever tmux answers.
     t.send(&[
         &format!("'{bin}' open --graphics auto '{fixture}'"),
@@ -199,12 +107,6 @@ fn the_binary_steps_switches_views_and_quits_cleanly() {
     std::thread::sleep(Duration::from_millis(200));
 
     t.send(&["q"]);
-    let back = t.wait_for("e2e$");
-    assert!(
-        !back.contains("modality relevance"),
-        "the alternate screen is left: {back}"
-    );
-    // The shell is usable: it echoes what it is given.
-    t.send(&["echo usable-$((40+2))", "Enter"]);
-    t.wait_for("usable-42");
+    t.wait_gone("modality relevance");
+    t.assert_shell_usable();
 }

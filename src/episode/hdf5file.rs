@@ -24,6 +24,35 @@ pub fn open_tree(tree: Arc<H5Tree>) -> Result<Episode, EpisodeError> {
     ep
 }
 
+/// Values looked up once per key while a file is open, dropped when it closes.
+#[derive(Debug)]
+struct Memo<T>(std::sync::Mutex<std::collections::HashMap<String, T>>);
+
+impl<T> Default for Memo<T> {
+    fn default() -> Self {
+        Memo(Default::default())
+    }
+}
+
+impl<T: Clone> Memo<T> {
+    fn get_or<E>(&self, key: &str, make: impl FnOnce() -> Result<T, E>) -> Result<T, E> {
+        if let Some(v) = self.0.lock().unwrap_or_else(|e| e.into_inner()).get(key) {
+            return Ok(v.clone());
+        }
+        // Not held while `make` runs: it may look other keys up.
+        let v = make()?;
+        self.0
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(key.to_string(), v.clone());
+        Ok(v)
+    }
+
+    fn clear(&self) {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).clear();
+    }
+}
+
 /// An open HDF5 file.
 #[derive(Debug)]
 pub struct H5Tree {
@@ -33,12 +62,12 @@ pub struct H5Tree {
     file: std::sync::Mutex<Option<hdf5::File>>,
     /// Datasets and nodes looked up while the file is open: each is opened once (H5Dopen is
     /// most of the cost of reading an episode's metadata), dropped with the file.
-    datasets: std::sync::Mutex<std::collections::HashMap<String, hdf5::Dataset>>,
-    nodes: std::sync::Mutex<std::collections::HashMap<String, Node>>,
+    datasets: Memo<hdf5::Dataset>,
+    nodes: Memo<Node>,
     /// Each group's sorted member names, listed at first use.
-    members: std::sync::Mutex<std::collections::HashMap<String, Vec<String>>>,
+    members: Memo<Vec<String>>,
     /// Every attribute of a location, read at its first use.
-    attrs: std::sync::Mutex<std::collections::HashMap<String, Vec<(String, Attr)>>>,
+    attrs: Memo<Vec<(String, Attr)>>,
     pub file_size: u64,
     /// When the file was last modified as it was opened: a reopen of a changed file is refused
     /// (its metadata no longer describes it) and the user told to reload.
@@ -238,16 +267,10 @@ impl H5Tree {
 
     /// Closes the file until the next read.
     pub fn close(&self) {
-        self.datasets
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .clear();
-        self.nodes.lock().unwrap_or_else(|e| e.into_inner()).clear();
-        self.attrs.lock().unwrap_or_else(|e| e.into_inner()).clear();
-        self.members
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .clear();
+        self.datasets.clear();
+        self.nodes.clear();
+        self.attrs.clear();
+        self.members.clear();
         let mut g = self.file.lock().unwrap_or_else(|e| e.into_inner());
         *g = None;
     }
@@ -267,14 +290,10 @@ impl H5Tree {
 
     /// A group's members, sorted, listed once while the file is open.
     fn member_list(&self, group: &str) -> Result<Vec<String>, EpisodeError> {
-        if let Some(m) = self
-            .members
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .get(group)
-        {
-            return Ok(m.clone());
-        }
+        self.members.get_or(group, || self.list_members(group))
+    }
+
+    fn list_members(&self, group: &str) -> Result<Vec<String>, EpisodeError> {
         let file = self.handle()?;
         let g = if group.is_empty() {
             file.group("/")
@@ -286,23 +305,15 @@ impl H5Tree {
             .member_names()
             .map_err(|e| h5err(&self.path, format!("listing group '{group}'"), e))?;
         names.sort();
-        self.members
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .insert(group.to_string(), names.clone());
         Ok(names)
     }
 
     /// A dataset, opened once while the file is open.
     fn dataset(&self, path: &str) -> Result<hdf5::Dataset, EpisodeError> {
-        if let Some(ds) = self
-            .datasets
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .get(path)
-        {
-            return Ok(ds.clone());
-        }
+        self.datasets.get_or(path, || self.open_dataset(path))
+    }
+
+    fn open_dataset(&self, path: &str) -> Result<hdf5::Dataset, EpisodeError> {
         // The file first: a reopen that fails says why, not "missing".
         let file = self.handle()?;
         if !self.exists(path) {
@@ -311,14 +322,25 @@ impl H5Tree {
                 format!("dataset '{path}'"),
             ));
         }
-        let ds = file
-            .dataset(path)
-            .map_err(|e| h5err(&self.path, format!("dataset '{path}'"), e))?;
-        self.datasets
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .insert(path.to_string(), ds.clone());
-        Ok(ds)
+        file.dataset(path)
+            .map_err(|e| h5err(&self.path, format!("dataset '{path}'"), e))
+    }
+
+    /// Every attribute of a location.
+    fn read_attrs(&self, path: &str) -> Result<Vec<(String, Attr)>, EpisodeError> {
+        let loc = self.location(path)?;
+        let names = loc
+            .attr_names()
+            .map_err(|e| h5err(&self.path, format!("attributes of '{path}'"), e))?;
+        let mut out = Vec::with_capacity(names.len());
+        for name in names {
+            let value = match loc.attr(&name) {
+                Ok(a) => read_attr(&a),
+                Err(e) => Attr::Other(format!("<unreadable: {e}>")),
+            };
+            out.push((name, value));
+        }
+        Ok(out)
     }
 
     fn node_uncached(&self, path: &str) -> Result<Node, EpisodeError> {
@@ -494,20 +516,7 @@ impl Tree for H5Tree {
     }
 
     fn node(&self, path: &str) -> Result<Node, EpisodeError> {
-        if let Some(n) = self
-            .nodes
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .get(path)
-        {
-            return Ok(n.clone());
-        }
-        let n = self.node_uncached(path)?;
-        self.nodes
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .insert(path.to_string(), n.clone());
-        Ok(n)
+        self.nodes.get_or(path, || self.node_uncached(path))
     }
 
     fn members(&self, group: &str) -> Result<Vec<String>, EpisodeError> {
@@ -515,31 +524,7 @@ impl Tree for H5Tree {
     }
 
     fn attrs(&self, path: &str) -> Result<Vec<(String, Attr)>, EpisodeError> {
-        if let Some(a) = self
-            .attrs
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .get(path)
-        {
-            return Ok(a.clone());
-        }
-        let loc = self.location(path)?;
-        let names = loc
-            .attr_names()
-            .map_err(|e| h5err(&self.path, format!("attributes of '{path}'"), e))?;
-        let mut out = Vec::with_capacity(names.len());
-        for name in names {
-            let value = match loc.attr(&name) {
-                Ok(a) => read_attr(&a),
-                Err(e) => Attr::Other(format!("<unreadable: {e}>")),
-            };
-            out.push((name, value));
-        }
-        self.attrs
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .insert(path.to_string(), out.clone());
-        Ok(out)
+        self.attrs.get_or(path, || self.read_attrs(path))
     }
 
     fn read_f64(&self, path: &str, sel: Sel) -> Result<ArrayD<f64>, EpisodeError> {

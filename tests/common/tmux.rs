@@ -21,6 +21,11 @@ pub fn available() -> bool {
         .arg("-V")
         .output()
         .is_ok_and(|o| o.status.success());
+    // Under CI a missing tmux is a failure: scripts/test installs it.
+    assert!(
+        ok || std::env::var_os("CI").is_none(),
+        "tmux is not installed (scripts/test installs it)"
+    );
     if !ok {
         eprintln!("skipping: tmux is not installed");
     }
