@@ -535,9 +535,9 @@ impl attnscope::tui::Saver for ExportSaver {
             norm: req.norm,
             ..Default::default()
         };
-        let cache = analysis::Cache::new();
-        let files = attnscope::export::export_step(req.episode, &cache, &opts, req.step, &self.out)
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let files =
+            attnscope::export::export_step(req.episode, req.cache, &opts, req.step, &self.out)
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(format!("{} files in {}", files.len(), self.out.display()))
     }
 }

@@ -846,6 +846,7 @@ impl App {
             norm: self.norm,
             layer: self.attn_layer,
             head: self.attn_head,
+            cache: &self.worker.cache,
         };
         let msg = match self.saver.save(&req) {
             Ok(m) => format!("saved: {m}"),

@@ -75,6 +75,8 @@ pub struct SaveRequest<'a> {
     /// The attention view's layer and head (`None`: the head mean).
     pub layer: usize,
     pub head: Option<usize>,
+    /// The app's timelines: what is on screen is not computed again for the files.
+    pub cache: &'a crate::analysis::Cache,
 }
 
 /// Saves the current view (`s`): filled by the command line with the export module. Returns a
