@@ -409,3 +409,35 @@ fn a_file_being_written_is_refused_clearly() {
         "{msg}"
     );
 }
+
+/// Empty attributes (h5py's `Empty`: a null dataspace) are shown as such, not indexed.
+#[test]
+fn empty_attributes_do_not_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("empty_attr.h5");
+    std::fs::copy(fixture("baku_small.h5"), &p).unwrap();
+    let py = std::env::var_os("ATTNSCOPE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python"));
+    let ok = std::process::Command::new(py)
+        .args([
+            "-c",
+            "import h5py, sys\n\
+             with h5py.File(sys.argv[1], 'r+') as f:\n\
+             \x20   f['meta'].attrs['nothing'] = h5py.Empty('f8')\n\
+             \x20   f['meta'].attrs['nostr'] = h5py.Empty(h5py.string_dtype())\n",
+        ])
+        .arg(&p)
+        .status()
+        .expect("python with h5py");
+    assert!(ok.success());
+    let ep = episode::open_one(&p.to_string_lossy()).unwrap();
+    for key in ["nothing", "nostr"] {
+        let v = ep.meta_str(key).unwrap();
+        assert_eq!(v, "<empty>", "{key}");
+    }
+    assert_eq!(
+        ep.language_instruction().as_deref(),
+        Some("turn on the stove")
+    );
+}

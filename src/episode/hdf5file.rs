@@ -441,73 +441,73 @@ impl H5Tree {
     }
 }
 
+/// One value for a scalar attribute, all of them otherwise. An empty attribute (h5py's
+/// `Empty`, a null dataspace) has no value: shown as `<empty>`, never indexed.
+fn one_or_all<T>(
+    v: Vec<T>,
+    scalar: bool,
+    one: impl FnOnce(T) -> Attr,
+    all: impl FnOnce(Vec<T>) -> Attr,
+) -> Result<Attr, String> {
+    if scalar {
+        Ok(v.into_iter()
+            .next()
+            .map(one)
+            .unwrap_or_else(|| Attr::Other("<empty>".into())))
+    } else {
+        Ok(all(v))
+    }
+}
+
+/// A variable-length string attribute or dataset, UTF-8 or ASCII, as h5py writes them.
+fn var_len_strings(c: &hdf5::Container, unicode: bool) -> hdf5::Result<Vec<String>> {
+    Ok(if unicode {
+        c.read_raw::<VarLenUnicode>()?
+            .iter()
+            .map(|s| s.as_str().to_string())
+            .collect()
+    } else {
+        c.read_raw::<VarLenAscii>()?
+            .iter()
+            .map(|s| s.as_str().to_string())
+            .collect()
+    })
+}
+
 fn read_attr(a: &hdf5::Attribute) -> Attr {
     let desc = match a.dtype().and_then(|t| t.to_descriptor()) {
         Ok(d) => d,
         Err(e) => return Attr::Other(format!("<unreadable: {e}>")),
     };
-    let scalar = a.is_scalar() || a.shape().iter().product::<usize>() == 1 && a.ndim() <= 1;
     let n = a.shape().iter().product::<usize>();
-    let res: Result<Attr, String> = (|| {
-        Ok(match &desc {
-            TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => {
-                let v = a.read_raw::<i64>().map_err(|e| e.to_string())?;
-                if scalar {
-                    Attr::Int(v[0])
-                } else {
-                    Attr::Ints(v)
-                }
-            }
-            TypeDescriptor::Float(_) => {
-                let v = a.read_raw::<f64>().map_err(|e| e.to_string())?;
-                if scalar {
-                    Attr::Float(v[0])
-                } else {
-                    Attr::Floats(v)
-                }
-            }
-            TypeDescriptor::Boolean => {
-                let v = a.read_raw::<bool>().map_err(|e| e.to_string())?;
-                if scalar {
-                    Attr::Bool(v[0])
-                } else {
-                    Attr::Ints(v.into_iter().map(i64::from).collect())
-                }
-            }
-            TypeDescriptor::VarLenUnicode => {
-                let v = a.read_raw::<VarLenUnicode>().map_err(|e| e.to_string())?;
-                let v: Vec<String> = v.iter().map(|s| s.as_str().to_string()).collect();
-                if scalar {
-                    Attr::Str(v.into_iter().next().unwrap_or_default())
-                } else {
-                    Attr::Strs(v)
-                }
-            }
-            TypeDescriptor::VarLenAscii => {
-                let v = a.read_raw::<VarLenAscii>().map_err(|e| e.to_string())?;
-                let v: Vec<String> = v.iter().map(|s| s.as_str().to_string()).collect();
-                if scalar {
-                    Attr::Str(v.into_iter().next().unwrap_or_default())
-                } else {
-                    Attr::Strs(v)
-                }
-            }
-            TypeDescriptor::FixedAscii(len) | TypeDescriptor::FixedUnicode(len) => {
-                let v = fixed_strings(a.id(), true, *len, n.max(1))?;
-                if scalar {
-                    Attr::Str(v.into_iter().next().unwrap_or_default())
-                } else {
-                    Attr::Strs(v)
-                }
-            }
-            other => Attr::Other(format!("<{other}>")),
-        })
-    })();
-    match res {
-        Ok(Attr::Ints(v)) if v.is_empty() => Attr::Ints(v),
-        Ok(a) => a,
-        Err(e) => Attr::Other(format!("<unreadable: {e}>")),
-    }
+    let scalar = a.is_scalar() || n == 1 && a.ndim() <= 1;
+    let e = |e: hdf5::Error| e.to_string();
+    let res = match &desc {
+        TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => a
+            .read_raw::<i64>()
+            .map_err(e)
+            .and_then(|v| one_or_all(v, scalar, Attr::Int, Attr::Ints)),
+        TypeDescriptor::Float(_) => a
+            .read_raw::<f64>()
+            .map_err(e)
+            .and_then(|v| one_or_all(v, scalar, Attr::Float, Attr::Floats)),
+        TypeDescriptor::Boolean => a.read_raw::<bool>().map_err(e).and_then(|v| {
+            one_or_all(v, scalar, Attr::Bool, |v| {
+                Attr::Ints(v.into_iter().map(i64::from).collect())
+            })
+        }),
+        TypeDescriptor::VarLenUnicode | TypeDescriptor::VarLenAscii => {
+            var_len_strings(a, desc == TypeDescriptor::VarLenUnicode)
+                .map_err(e)
+                .and_then(|v| one_or_all(v, scalar, Attr::Str, Attr::Strs))
+        }
+        TypeDescriptor::FixedAscii(len) | TypeDescriptor::FixedUnicode(len) => {
+            fixed_strings(a.id(), true, *len, n.max(1))
+                .and_then(|v| one_or_all(v, scalar, Attr::Str, Attr::Strs))
+        }
+        other => Ok(Attr::Other(format!("<{other}>"))),
+    };
+    res.unwrap_or_else(|e| Attr::Other(format!("<unreadable: {e}>")))
 }
 
 impl Tree for H5Tree {
@@ -592,18 +592,9 @@ impl Tree for H5Tree {
             .map_err(|e| h5err(&self.path, format!("type of dataset '{path}'"), e))?;
         let err = |e: hdf5::Error| h5err(&self.path, format!("reading dataset '{path}'"), e);
         match desc {
-            TypeDescriptor::VarLenUnicode => Ok(ds
-                .read_raw::<VarLenUnicode>()
-                .map_err(err)?
-                .iter()
-                .map(|s| s.as_str().to_string())
-                .collect()),
-            TypeDescriptor::VarLenAscii => Ok(ds
-                .read_raw::<VarLenAscii>()
-                .map_err(err)?
-                .iter()
-                .map(|s| s.as_str().to_string())
-                .collect()),
+            TypeDescriptor::VarLenUnicode | TypeDescriptor::VarLenAscii => {
+                var_len_strings(&ds, desc == TypeDescriptor::VarLenUnicode).map_err(err)
+            }
             TypeDescriptor::FixedAscii(len) | TypeDescriptor::FixedUnicode(len) => {
                 check_size(&self.path, &format!("reading '{path}'"), &[n, len], 1)?;
                 fixed_strings(ds.id(), false, len, n).map_err(|message| EpisodeError::Hdf5 {
