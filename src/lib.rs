@@ -8,5 +8,6 @@
 pub mod analysis;
 pub mod episode;
 pub mod export;
+pub mod par;
 pub mod relevancy;
 pub mod tui;

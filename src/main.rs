@@ -1096,45 +1096,10 @@ fn summarise_all(
     episodes: &[Episode],
     params: &Params,
 ) -> Vec<Result<analysis::EpisodeSummary, analysis::AnalysisError>> {
-    use std::sync::atomic::{AtomicUsize, Ordering};
-    use std::sync::Mutex;
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(2)
-        .clamp(1, 16)
-        .min(episodes.len().max(1));
-    let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<analysis::EpisodeSummary, analysis::AnalysisError>>>> =
-        Mutex::new((0..episodes.len()).map(|_| None).collect());
-    std::thread::scope(|s| {
-        for _ in 0..threads {
-            s.spawn(|| {
-                // One cache per worker: a summary computes each timeline once.
-                let cache = analysis::Cache::new();
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(ep) = episodes.get(i) else { break };
-                    let r = analysis::summarise(ep, &cache, params);
-                    cache.forget(&ep.address);
-                    if let Ok(mut v) = results.lock() {
-                        v[i] = Some(r);
-                    }
-                }
-            });
-        }
-    });
-    results
-        .into_inner()
-        .unwrap_or_default()
-        .into_iter()
-        .map(|r| {
-            r.unwrap_or_else(|| {
-                Err(analysis::AnalysisError::NoAttention {
-                    address: "(worker stopped)".into(),
-                })
-            })
-        })
-        .collect()
+    // A cache per episode: a summary computes each of its timelines once, and keeps none.
+    attnscope::par::map(episodes, attnscope::par::threads(), |ep| {
+        analysis::summarise(ep, &analysis::Cache::new(), params)
+    })
 }
 
 fn csv_field(s: &str) -> String {

@@ -1,11 +1,10 @@
 //! A directory, recursively, as the list of its episodes, from metadata only.
 //!
-//! Files are opened in parallel (a thread per core); a file that does not open is listed with
-//! its error rather than stopping the listing.
+//! Pickles are decoded in parallel, HDF5 files opened on one thread beside them (the HDF5
+//! library serialises every call); a file that does not open is listed with its error rather
+//! than stopping the listing.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
 
 use super::{format, open, Episode, EpisodeError};
 
@@ -61,45 +60,26 @@ pub fn open_all(files: &[PathBuf]) -> Vec<Entry> {
     };
     let (pickles, others): (Vec<usize>, Vec<usize>) =
         (0..files.len()).partition(|&i| is_pickle(&files[i]));
-    let threads = std::env::var("ATTNSCOPE_THREADS")
-        .ok()
-        .and_then(|v| v.parse::<usize>().ok())
-        .unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(2)
-        })
-        .clamp(1, 8);
-    let results: Mutex<Vec<Option<Entry>>> = Mutex::new((0..files.len()).map(|_| None).collect());
-    let put = |i: usize| {
+    let entry = |&i: &usize| {
         let path = &files[i];
-        let result = open(&path.to_string_lossy());
-        if let Ok(mut r) = results.lock() {
-            r[i] = Some(Entry {
-                path: path.clone(),
-                result,
-            });
+        Entry {
+            path: path.clone(),
+            result: open(&path.to_string_lossy()),
         }
     };
-    let next = AtomicUsize::new(0);
-    std::thread::scope(|s| {
-        for _ in 0..threads.min(pickles.len()) {
-            s.spawn(|| loop {
-                let k = next.fetch_add(1, Ordering::Relaxed);
-                let Some(&i) = pickles.get(k) else { break };
-                put(i);
-            });
-        }
-        for &i in &others {
-            put(i);
-        }
+    // Pickles on worker threads while this one opens the HDF5 files.
+    let (mut out, hdf5) = std::thread::scope(|s| {
+        let p = s.spawn(|| crate::par::map(&pickles, crate::par::threads(), entry));
+        let hdf5: Vec<Entry> = others.iter().map(entry).collect();
+        let p = p.join().unwrap_or_else(|e| std::panic::resume_unwind(e));
+        (p, hdf5)
     });
-    results
-        .into_inner()
-        .unwrap_or_default()
-        .into_iter()
-        .flatten()
-        .collect()
+    let mut order: Vec<usize> = pickles;
+    order.extend(others);
+    out.extend(hdf5);
+    let mut indexed: Vec<(usize, Entry)> = order.into_iter().zip(out).collect();
+    indexed.sort_by_key(|(i, _)| *i);
+    indexed.into_iter().map(|(_, e)| e).collect()
 }
 
 /// Expands what the user named (files, `FILE#demo_<i>`, directories) into catalog entries.
