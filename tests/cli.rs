@@ -2,6 +2,9 @@
 //! codes and messages, and `relevancy --json` against the NumPy reference reading the same
 //! file with h5py (tests/reference/episode_ref.py).
 
+#[path = "common/python.rs"]
+mod python;
+use python::python;
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
@@ -43,17 +46,6 @@ fn stdout_json(o: &Output) -> Value {
         String::from_utf8_lossy(&o.stderr)
     );
     serde_json::from_slice(&o.stdout).expect("JSON on stdout")
-}
-
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("ATTNSCOPE_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let venv = root().join(".venv/bin/python");
-    if venv.exists() {
-        return venv;
-    }
-    PathBuf::from("python3")
 }
 
 #[test]

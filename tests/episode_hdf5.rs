@@ -1,6 +1,8 @@
 //! The HDF5 and LIBERO readers on fixtures written by h5py (tests/fixtures/make_episodes.py),
 //! checked against the sidecar each fixture carries.
 
+#[path = "common/python.rs"]
+mod python;
 use std::path::PathBuf;
 
 use attnscope::episode::{self, catalog, Kind, Layout, Modality, Origin, StepAttn};
@@ -378,9 +380,7 @@ fn a_file_being_written_is_refused_clearly() {
     use std::io::BufRead;
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("being_written.h5");
-    let py = std::env::var_os("ATTNSCOPE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python"));
+    let py = python::python();
     let mut child = std::process::Command::new(py)
         .args([
             "-c",
@@ -416,9 +416,7 @@ fn empty_attributes_do_not_panic() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("empty_attr.h5");
     std::fs::copy(fixture("baku_small.h5"), &p).unwrap();
-    let py = std::env::var_os("ATTNSCOPE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python"));
+    let py = python::python();
     let ok = std::process::Command::new(py)
         .args([
             "-c",

@@ -5,6 +5,9 @@
 //! The reference runs at test time: `$ATTNSCOPE_PYTHON`, else `<crate>/.venv/bin/python`, else
 //! `python3`. Without NumPy and h5py the test fails, saying so; it never skips.
 
+#[path = "common/python.rs"]
+mod python;
+use python::python;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -17,17 +20,6 @@ const ATOL: f64 = 1e-12;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("ATTNSCOPE_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let venv = root().join(".venv/bin/python");
-    if venv.exists() {
-        return venv;
-    }
-    PathBuf::from("python3")
 }
 
 /// Runs the reference on the fixtures and returns its JSON.
