@@ -7,7 +7,7 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use ndarray::{Array1, Array2};
+use ndarray::{Array1, Array2, ArrayView4};
 
 use crate::episode::{Episode, EpisodeError, Modality, StepAttn, StepTensors, Tokens};
 use crate::relevancy::{self, EncDec, Params, RelevancyError};
@@ -19,10 +19,8 @@ pub enum AnalysisError {
     Episode(EpisodeError),
     /// The episode has no attention (a LIBERO demonstration).
     NoAttention { address: String },
-    /// The core refused the step (NaN in attention, wrong shapes, ...).
+    /// The core refused the step (NaN in attention, wrong shapes, a result that overflowed).
     Step { step: usize, error: RelevancyError },
-    /// Finite inputs whose relevancy overflowed (gradients past f64's range).
-    Overflow { step: usize },
 }
 
 impl std::fmt::Display for AnalysisError {
@@ -33,10 +31,6 @@ impl std::fmt::Display for AnalysisError {
                 write!(f, "{address}: the episode has no attention to explain")
             }
             AnalysisError::Step { step, error } => write!(f, "step {step} is invalid: {error}"),
-            AnalysisError::Overflow { step } => write!(
-                f,
-                "step {step} is invalid: its relevancy overflowed (gradients too large for f64)"
-            ),
         }
     }
 }
@@ -58,24 +52,55 @@ pub fn readout_of(ep: &Episode) -> Option<usize> {
     }
 }
 
-fn step_views(attn: &StepAttn) -> StepView<'_> {
-    match attn {
-        StepAttn::SelfAttn(a) => StepView::SelfAttn(a.view()),
+/// One step's attention and gradient as the core takes them (a gradient of the other layout
+/// cannot come from a reader; it is dropped).
+// A temporary of one call, on the stack: boxing the larger variant would only add an allocation.
+#[allow(clippy::large_enum_variant)]
+enum Views<'a> {
+    SelfAttn(ArrayView4<'a, f64>, Option<ArrayView4<'a, f64>>),
+    EncDec(EncDec<'a>, Option<EncDec<'a>>),
+}
+
+fn views(st: &StepTensors) -> Views<'_> {
+    match (&st.attn, &st.grad) {
+        (StepAttn::SelfAttn(a), g) => Views::SelfAttn(
+            a.view(),
+            match g {
+                Some(StepAttn::SelfAttn(g)) => Some(g.view()),
+                _ => None,
+            },
+        ),
+        (
+            StepAttn::EncDec {
+                encoder,
+                decoder,
+                cross,
+            },
+            g,
+        ) => Views::EncDec(
+            EncDec {
+                encoder: encoder.view(),
+                decoder: decoder.view(),
+                cross: cross.view(),
+            },
+            g.as_ref().and_then(encdec_view),
+        ),
+    }
+}
+
+fn encdec_view(a: &StepAttn) -> Option<EncDec<'_>> {
+    match a {
         StepAttn::EncDec {
             encoder,
             decoder,
             cross,
-        } => StepView::EncDec(EncDec {
+        } => Some(EncDec {
             encoder: encoder.view(),
             decoder: decoder.view(),
             cross: cross.view(),
         }),
+        StepAttn::SelfAttn(_) => None,
     }
-}
-
-enum StepView<'a> {
-    SelfAttn(ndarray::ArrayView4<'a, f64>),
-    EncDec(EncDec<'a>),
 }
 
 /// Reads one step with what `params` needs.
@@ -105,23 +130,9 @@ pub fn full_matrix(st: &StepTensors, params: &Params) -> Result<Array2<f64>, Ana
         step: st.step,
         error,
     };
-    let attn = step_views(&st.attn);
-    let grad = st.grad.as_ref().map(|g| step_views(g));
-    match (attn, grad) {
-        (StepView::SelfAttn(a), g) => {
-            let g = match g {
-                Some(StepView::SelfAttn(g)) => Some(g),
-                _ => None,
-            };
-            relevancy::self_attn_full(a, g, params).map_err(err)
-        }
-        (StepView::EncDec(a), g) => {
-            let g = match g {
-                Some(StepView::EncDec(g)) => Some(g),
-                _ => None,
-            };
-            relevancy::encdec_full(&a, g.as_ref(), params).map_err(err)
-        }
+    match views(st) {
+        Views::SelfAttn(a, g) => relevancy::self_attn_full(a, g, params).map_err(err),
+        Views::EncDec(a, g) => relevancy::encdec_full(&a, g.as_ref(), params).map_err(err),
     }
 }
 
@@ -137,14 +148,8 @@ pub fn readout_row(
         step: st.step,
         error,
     };
-    let attn = step_views(&st.attn);
-    let grad = st.grad.as_ref().map(|g| step_views(g));
-    let row = match (attn, grad) {
-        (StepView::SelfAttn(a), g) => {
-            let g = match g {
-                Some(StepView::SelfAttn(g)) => Some(g),
-                _ => None,
-            };
+    match views(st) {
+        Views::SelfAttn(a, g) => {
             let n = a.shape()[2];
             // With n_tokens padding, the readout may sit past the valid tokens: use the last.
             let r = readout.min(n.saturating_sub(1));
@@ -152,20 +157,10 @@ pub fn readout_row(
             if self_entry_zeroed && r < row.len() {
                 row[r] = 0.0;
             }
-            row
+            Ok(row)
         }
-        (StepView::EncDec(a), g) => {
-            let g = match g {
-                Some(StepView::EncDec(g)) => Some(g),
-                _ => None,
-            };
-            relevancy::encdec_row(&a, g.as_ref(), params, readout).map_err(err)?
-        }
-    };
-    if !row.iter().all(|x| x.is_finite()) {
-        return Err(AnalysisError::Overflow { step: st.step });
+        Views::EncDec(a, g) => relevancy::encdec_row(&a, g.as_ref(), params, readout).map_err(err),
     }
-    Ok(row)
 }
 
 /// The readout row of `step` of an episode, read and computed.
@@ -239,10 +234,6 @@ pub fn timeline(
             Err(AnalysisError::Step { step, error }) => {
                 rows.row_mut(t).fill(f64::NAN);
                 invalid.push((step, error.to_string()));
-            }
-            Err(e @ AnalysisError::Overflow { step }) => {
-                rows.row_mut(t).fill(f64::NAN);
-                invalid.push((step, e.to_string()));
             }
             Err(e) => return Err(e),
         }

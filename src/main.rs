@@ -889,17 +889,8 @@ fn cmd_relevancy(a: &RelevancyArgs) -> Result<u8, Failure> {
                 }
                 items.push(item);
             }
-            Err(
-                e @ (analysis::AnalysisError::Step { .. }
-                | analysis::AnalysisError::Overflow { .. }),
-            ) => {
-                let (step, msg) = match e {
-                    analysis::AnalysisError::Step { step, error } => (step, error.to_string()),
-                    _ => (
-                        s,
-                        "its relevancy overflowed (gradients too large for f64)".into(),
-                    ),
-                };
+            Err(analysis::AnalysisError::Step { step, error }) => {
+                let msg = error.to_string();
                 text += &format!("{step:>6} invalid: {msg}\n");
                 let _ = writeln!(
                     std::io::stderr(),
