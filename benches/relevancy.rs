@@ -130,7 +130,7 @@ fn pass(inp: &Input, full: What, hot: bool, p: &Params) -> (f64, f64) {
 fn main() {
     let files: Vec<String> = std::env::args()
         .skip(1)
-        .filter(|a| !a.starts_with("--"))
+        .filter(|a| !a.starts_with("--") && !a.contains(':'))
         .collect();
     // `cargo test --all-targets` runs this unoptimised: a smoke run, not a measurement.
     let smoke = cfg!(debug_assertions);
@@ -152,6 +152,13 @@ fn main() {
         files.iter().map(|f| load(f)).collect()
     };
     let p = Params::default();
+    // For profiling: `--only row:hot` times that path and regime alone.
+    let args: Vec<String> = std::env::args().collect();
+    let only = args
+        .iter()
+        .position(|a| a == "--only")
+        .and_then(|i| args.get(i + 1))
+        .cloned();
     for inp in &inputs {
         let (_, l, h, n, _) = inp.attn.dim();
         for (path, full, regime, hot) in [
@@ -162,6 +169,12 @@ fn main() {
             ("full", What::Full, "hot", true),
             ("read", What::Read, "hot", true),
         ] {
+            if only
+                .as_ref()
+                .is_some_and(|o| *o != format!("{path}:{regime}"))
+            {
+                continue;
+            }
             let mut best = f64::INFINITY;
             let mut checksum = 0.0;
             let started = Instant::now();
@@ -177,11 +190,12 @@ fn main() {
             }
             println!(
                 "{{\"name\": \"{}\", \"path\": \"{path}\", \"regime\": \"{regime}\", \"n\": {n}, \"l\": {l}, \"h\": {h}, \
-                 \"steps\": {}, \"reps\": {reps}, \"seconds_per_step\": {:e}, \"checksum\": {:e}}}",
+                 \"steps\": {}, \"reps\": {reps}, \"seconds_per_step\": {:e}, \"checksum\": {:e}, \"simd\": \"{}\"}}",
                 inp.name,
                 inp.steps,
                 best / inp.steps as f64,
-                checksum
+                checksum,
+                relevancy::simd_level().name()
             );
         }
     }

@@ -1,7 +1,13 @@
 //! Work spread over threads, results in the order of the input.
 
 /// How many threads parallel work uses: `ATTNSCOPE_THREADS`, else the machine's cores, 1 to 8.
+/// Decided once per process.
 pub fn threads() -> usize {
+    static THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *THREADS.get_or_init(threads_now)
+}
+
+fn threads_now() -> usize {
     std::env::var("ATTNSCOPE_THREADS")
         .ok()
         .and_then(|v| v.parse::<usize>().ok())
@@ -11,6 +17,16 @@ pub fn threads() -> usize {
                 .unwrap_or(2)
         })
         .clamp(1, 8)
+}
+
+thread_local! {
+    static WORKER: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether this thread is a worker of [`map`]: work inside it stays on one thread rather than
+/// spreading over cores the map already keeps busy.
+pub fn in_worker() -> bool {
+    WORKER.with(|w| w.get())
 }
 
 /// `f` over `items` on up to `threads` threads (each taking the next item as it finishes one),
@@ -26,6 +42,7 @@ pub fn map<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T) -> R + 
         let workers: Vec<_> = (0..threads)
             .map(|_| {
                 s.spawn(|| {
+                    WORKER.with(|w| w.set(true));
                     let mut mine = Vec::new();
                     loop {
                         let i = next.fetch_add(1, Ordering::Relaxed);

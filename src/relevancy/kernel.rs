@@ -10,6 +10,126 @@ use ndarray::{linalg::general_mat_mul, Array1, Array2, ArrayView2, ArrayView3, A
 
 use super::{Method, RelevancyError};
 
+/// The vector extensions a multiversioned kernel is compiled for. The crate is built for the
+/// baseline of its target (x86-64: SSE2, two `f64` lanes), so that one binary runs on any
+/// machine; the hot loops are compiled again for AVX2 + FMA and for AVX-512 and chosen at run
+/// time ([`level`]). The versions compute bit-identical results: no reduction is reordered and
+/// nothing is contracted into an FMA, so the choice changes the speed only.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Level {
+    /// The target's baseline.
+    Baseline,
+    /// x86-64-v3: AVX2, FMA, BMI.
+    V3,
+    /// x86-64-v4: AVX-512 F/VL/DQ/BW/CD on top of v3.
+    V4,
+}
+
+impl Level {
+    /// Whether this CPU can run the level.
+    #[inline]
+    pub fn supported(self) -> bool {
+        match self {
+            Level::Baseline => true,
+            #[cfg(target_arch = "x86_64")]
+            Level::V3 => v3_detected(),
+            #[cfg(target_arch = "x86_64")]
+            Level::V4 => v3_detected() && v4_detected(),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// Every level this CPU can run, baseline first.
+    pub fn available() -> Vec<Level> {
+        [Level::Baseline, Level::V3, Level::V4]
+            .into_iter()
+            .filter(|l| l.supported())
+            .collect()
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Level::Baseline => "baseline",
+            Level::V3 => "avx2",
+            Level::V4 => "avx512",
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline]
+fn v3_detected() -> bool {
+    is_x86_feature_detected!("avx2")
+        && is_x86_feature_detected!("fma")
+        && is_x86_feature_detected!("bmi1")
+        && is_x86_feature_detected!("bmi2")
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline]
+fn v4_detected() -> bool {
+    is_x86_feature_detected!("avx512f")
+        && is_x86_feature_detected!("avx512vl")
+        && is_x86_feature_detected!("avx512dq")
+        && is_x86_feature_detected!("avx512bw")
+        && is_x86_feature_detected!("avx512cd")
+}
+
+/// The best level this CPU runs, unless `ATTNSCOPE_SIMD` (`baseline`, `avx2`, `avx512`) asks
+/// for a lower one. Decided once per process.
+pub fn level() -> Level {
+    static LEVEL: std::sync::OnceLock<Level> = std::sync::OnceLock::new();
+    *LEVEL.get_or_init(|| {
+        let best = *Level::available().last().unwrap_or(&Level::Baseline);
+        let asked = std::env::var("ATTNSCOPE_SIMD").ok();
+        match asked.as_deref().map(str::trim) {
+            Some("baseline") | Some("off") | Some("0") => Level::Baseline,
+            Some("avx2") if best == Level::V4 => Level::V3,
+            _ => best,
+        }
+    })
+}
+
+/// Defines `fn $name(args) -> R` that runs `$body(args)` compiled for [`level`], and
+/// `fn ${name}_at(level, args)` for a given level (tests compare the levels). `$body` and
+/// everything hot it calls must be `#[inline(always)]`, so that it is compiled again inside
+/// each versioned wrapper; a level this CPU lacks falls back to the baseline.
+macro_rules! multiversion {
+    ($(#[$m:meta])* $vis:vis fn $name:ident / $at:ident ($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty = $body:path;) => {
+        $(#[$m])*
+        $vis fn $name($($arg: $ty),*) -> $ret {
+            $at($crate::relevancy::kernel::level(), $($arg),*)
+        }
+
+        #[allow(dead_code)]
+        $vis fn $at(level: $crate::relevancy::kernel::Level, $($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx512cd,avx2,fma,bmi1,bmi2")]
+                fn v4($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma,bmi1,bmi2")]
+                fn v3($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                if level == $crate::relevancy::kernel::Level::V4 && level.supported() {
+                    // SAFETY: the CPU has every feature v4 is compiled for (checked above).
+                    return unsafe { v4($($arg),*) };
+                }
+                if level == $crate::relevancy::kernel::Level::V3 && level.supported() {
+                    // SAFETY: the CPU has every feature v3 is compiled for (checked above).
+                    return unsafe { v3($($arg),*) };
+                }
+            }
+            let _ = level;
+            $body($($arg),*)
+        }
+    };
+}
+pub(crate) use multiversion;
+
 /// One attention (or gradient) stack `[L, H, Nq, Nk]`, contiguous in standard order.
 #[derive(Debug, Clone)]
 pub(crate) struct Stack<'a> {
@@ -55,12 +175,18 @@ impl<'a> Stack<'a> {
         }
     }
 
+    /// Every value, in standard order.
+    #[cfg(test)]
+    pub fn data(&self) -> &[f64] {
+        &self.data
+    }
+
     pub fn shape(&self) -> [usize; 4] {
         [self.layers, self.heads, self.nq, self.nk]
     }
 
     /// The `[Nq, Nk]` map of head `h` of layer `l`.
-    #[inline]
+    #[inline(always)]
     pub fn head(&self, l: usize, h: usize) -> &[f64] {
         let m = self.nq * self.nk;
         let off = (l * self.heads + h) * m;
@@ -68,7 +194,7 @@ impl<'a> Stack<'a> {
     }
 
     /// Row `j` of head `h` of layer `l`.
-    #[inline]
+    #[inline(always)]
     pub fn row(&self, l: usize, h: usize, j: usize) -> &[f64] {
         let off = ((l * self.heads + h) * self.nq + j) * self.nk;
         &self.data[off..off + self.nk]
@@ -80,8 +206,9 @@ impl<'a> Stack<'a> {
         if m == 0 {
             return Ok(());
         }
-        for (i, map) in self.data.chunks(m).enumerate() {
-            if !all_finite(map) {
+        if let Some(i) = first_non_finite_map(&self.data, m) {
+            {
+                let map = &self.data[i * m..(i + 1) * m];
                 let value = map.iter().copied().find(|x| !x.is_finite()).unwrap_or(0.0);
                 return Err(RelevancyError::NonFinite {
                     tensor: tensor.to_string(),
@@ -95,34 +222,61 @@ impl<'a> Stack<'a> {
     }
 }
 
-/// Whether every value is finite: `x − x` is 0 for finite `x` and NaN otherwise, summed in
-/// eight independent lanes (vectorises; no branch per value).
-#[allow(clippy::eq_op)] // `x - x` is the point: it is NaN for NaN and ±Inf.
-pub(crate) fn all_finite(x: &[f64]) -> bool {
-    let mut acc = [0.0f64; 8];
-    let mut chunks = x.chunks_exact(8);
-    for c in &mut chunks {
-        for k in 0..8 {
-            acc[k] += c[k] - c[k];
+multiversion! {
+    /// The index of the first `m`-long map of `data` that holds a NaN or Inf.
+    pub(crate) fn first_non_finite_map / first_non_finite_map_at (data: &[f64], m: usize) -> Option<usize>
+        = first_non_finite_map_body;
+}
+
+// Plain loops, not iterator adaptors: `Iterator::all` and friends are generic functions
+// outside the versioned wrapper, compiled (and not always inlined) for the baseline.
+#[inline(always)]
+fn first_non_finite_map_body(data: &[f64], m: usize) -> Option<usize> {
+    // One sweep over everything (the common case, and one long loop even for tiny maps), then,
+    // only when something is wrong, the map that holds it.
+    if all_finite(data) {
+        return None;
+    }
+    for (i, map) in data.chunks(m.max(1)).enumerate() {
+        if !all_finite(map) {
+            return Some(i);
         }
     }
-    let mut s: f64 = acc.iter().sum();
-    for &v in chunks.remainder() {
-        s += v - v;
+    None
+}
+
+/// Whether every value is finite: `x − x` is 0 for finite `x` and NaN otherwise. An OR of
+/// comparisons, not a floating-point sum, so the loop vectorises without reordering anything.
+#[inline(always)]
+#[allow(clippy::eq_op)] // `x - x` is the point: it is NaN for NaN and ±Inf.
+pub(crate) fn all_finite(x: &[f64]) -> bool {
+    let mut bad = false;
+    for &v in x {
+        bad |= v - v != 0.0;
     }
-    s == 0.0
+    !bad
 }
 
 /// Whether the layers `range` are finite in `attn` (and `grad`).
+#[inline(always)]
 pub(crate) fn layers_finite(
     attn: &Stack,
     grad: Option<&Stack>,
     range: std::ops::Range<usize>,
 ) -> bool {
-    range.into_iter().all(|l| {
-        (0..attn.heads)
-            .all(|h| all_finite(attn.head(l, h)) && grad.is_none_or(|g| all_finite(g.head(l, h))))
-    })
+    for l in range {
+        for h in 0..attn.heads {
+            if !all_finite(attn.head(l, h)) {
+                return false;
+            }
+            if let Some(g) = grad {
+                if !all_finite(g.head(l, h)) {
+                    return false;
+                }
+            }
+        }
+    }
+    true
 }
 
 pub(crate) fn shape_err(what: &str, detail: String) -> RelevancyError {
@@ -217,7 +371,7 @@ fn pos(x: f64) -> f64 {
 
 /// Row `j` of layer `l`, heads fused by `f`, written to `out` (length `Nk`).
 /// `grad` must be given for the gradient fusions; the callers guarantee it.
-#[inline]
+#[inline(always)]
 pub(crate) fn fuse_row(
     f: Fuse,
     attn: &Stack,
@@ -309,35 +463,21 @@ pub(crate) fn fuse_row(
     }
 }
 
-/// `out[k] = step(out[k], a[k] * d[k])` over a head's map, returning `Σ (p − p)` over the
-/// products: 0 when every product is finite, NaN otherwise. Eight independent lanes, so the
-/// loop vectorises.
+/// `out[k] = step(out[k], a[k] * d[k])` over a head's map; `false` when a product is not
+/// finite (NaN or infinite `a` or `d`, or an overflow), found as `p − p ≠ 0` in an OR that
+/// rides along: one plain indexed loop over slices cut to one length, which vectorises.
 #[inline(always)]
 #[allow(clippy::eq_op)] // `p - p`: NaN for a NaN or infinite product, 0 otherwise.
-fn fused_pass(out: &mut [f64], a: &[f64], d: &[f64], step: impl Fn(f64, f64) -> f64) -> f64 {
-    let mut chk = [0.0f64; 8];
-    let mut oc = out.chunks_exact_mut(8);
-    let mut ac = a.chunks_exact(8);
-    let mut dc = d.chunks_exact(8);
-    for ((o8, a8), d8) in (&mut oc).zip(&mut ac).zip(&mut dc) {
-        for k in 0..8 {
-            let p = a8[k] * d8[k];
-            o8[k] = step(o8[k], p);
-            chk[k] += p - p;
-        }
+fn fused_pass(out: &mut [f64], a: &[f64], d: &[f64], step: impl Fn(f64, f64) -> f64) -> bool {
+    let n = out.len().min(a.len()).min(d.len());
+    let (out, a, d) = (&mut out[..n], &a[..n], &d[..n]);
+    let mut bad = false;
+    for k in 0..n {
+        let p = a[k] * d[k];
+        out[k] = step(out[k], p);
+        bad |= p - p != 0.0;
     }
-    let mut c: f64 = chk.iter().sum();
-    for ((o, &a), &d) in oc
-        .into_remainder()
-        .iter_mut()
-        .zip(ac.remainder())
-        .zip(dc.remainder())
-    {
-        let p = a * d;
-        *o = step(*o, p);
-        c += p - p;
-    }
-    c
+    !bad
 }
 
 /// The chefer map `Ā` of layer `l` into `out` (`Nq * Nk`), head by head: each head's map is
@@ -345,6 +485,7 @@ fn fused_pass(out: &mut [f64], a: &[f64], d: &[f64], step: impl Fn(f64, f64) -> 
 /// returns `false` when a product `∇A ⊙ A` is not finite (a NaN or Inf in either, or an
 /// overflow), leaving `out` unspecified.
 /// For the chefer fusions only (anything else is taken as `CheferMean`).
+#[inline(always)]
 pub(crate) fn chefer_layer(
     f: Fuse,
     attn: &Stack,
@@ -353,15 +494,35 @@ pub(crate) fn chefer_layer(
     out: &mut [f64],
     check: bool,
 ) -> bool {
+    chefer_layer_rows(f, attn, grad, l, 0..attn.nq, out, check)
+}
+
+/// Rows `rows` of [`chefer_layer`] into `out` (`rows.len() * Nk`): each head's block of rows
+/// is one contiguous stream, and every value gets the same operations in the same order as in
+/// the whole map, so maps put together from row blocks have the same bits.
+#[inline(always)]
+pub(crate) fn chefer_layer_rows(
+    f: Fuse,
+    attn: &Stack,
+    grad: &Stack,
+    l: usize,
+    rows: std::ops::Range<usize>,
+    out: &mut [f64],
+    check: bool,
+) -> bool {
     debug_assert!(matches!(
         f,
         Fuse::CheferMean | Fuse::CheferWeighted(_) | Fuse::CheferMax
     ));
     let hn = attn.heads;
+    let span = rows.start * attn.nk..rows.end * attn.nk;
     out.fill(0.0);
     let max = matches!(f, Fuse::CheferMax);
     for h in 0..hn {
-        let (a, d) = (attn.head(l, h), grad.head(l, h));
+        let (a, d) = (
+            &attn.head(l, h)[span.clone()],
+            &grad.head(l, h)[span.clone()],
+        );
         let w = match f {
             Fuse::CheferWeighted(w) => w[h],
             _ => 1.0 / hn as f64,
@@ -373,20 +534,36 @@ pub(crate) fn chefer_layer(
             continue;
         }
         // One read of each map: the check rides along as `p − p` (0 for a finite product,
-        // NaN when `a` or `d` is NaN or infinite, or the product overflows), eight lanes.
-        let c = if max {
+        // NaN when `a` or `d` is NaN or infinite, or the product overflows).
+        let finite = if max {
             fused_pass(out, a, d, |o, p| if p > o { p } else { o })
         } else {
             fused_pass(out, a, d, |o, p| o + w * pos(p))
         };
-        if check && c != 0.0 {
+        if check && !finite {
             return false;
         }
     }
     true
 }
 
+multiversion! {
+    /// [`chefer_layer_rows`], compiled for [`level`] (for callers outside a versioned function).
+    pub(crate) fn chefer_layer_rows_mv / chefer_layer_rows_at (
+        f: Fuse, attn: &Stack, grad: &Stack, l: usize, rows: std::ops::Range<usize>,
+        out: &mut [f64], check: bool,
+    ) -> bool = chefer_layer_rows;
+}
+
+multiversion! {
+    /// [`layers_finite`], compiled for [`level`].
+    pub(crate) fn layers_finite_mv / layers_finite_at (
+        attn: &Stack, grad: Option<&Stack>, range: std::ops::Range<usize>,
+    ) -> bool = layers_finite;
+}
+
 /// The whole fused map of layer `l` into `out` (`Nq * Nk`, row-major).
+#[inline(always)]
 pub(crate) fn fuse_map(f: Fuse, attn: &Stack, grad: Option<&Stack>, l: usize, out: &mut [f64]) {
     let nk = attn.nk;
     if nk == 0 {
@@ -398,6 +575,7 @@ pub(crate) fn fuse_map(f: Fuse, attn: &Stack, grad: Option<&Stack>, l: usize, ou
 }
 
 /// Frobenius norm of a slice, without overflow for large finite values.
+#[inline(always)]
 fn frobenius(x: &[f64]) -> f64 {
     let s: f64 = x.iter().map(|v| v * v).sum();
     if s.is_finite() {
@@ -413,6 +591,7 @@ fn frobenius(x: &[f64]) -> f64 {
 
 /// Gradnorm head weights of layer `l`: `‖∇A_h‖_F / Σ_h' ‖∇A_h'‖_F`, uniform when every
 /// gradient of the layer is zero. Written to `w` (length H).
+#[inline(always)]
 pub(crate) fn gradnorm_weights(grad: &Stack, l: usize, w: &mut [f64]) {
     for (h, wh) in w.iter_mut().enumerate() {
         *wh = frobenius(grad.head(l, h));
@@ -429,6 +608,7 @@ pub(crate) fn gradnorm_weights(grad: &Stack, l: usize, w: &mut [f64]) {
 }
 
 /// Grad-CAM head weights of layer `l`: the mean of `∇A_h` over the whole map.
+#[inline(always)]
 pub(crate) fn gradcam_weights(grad: &Stack, l: usize, w: &mut [f64]) {
     let m = (grad.nq * grad.nk).max(1) as f64;
     for (h, wh) in w.iter_mut().enumerate() {
@@ -437,7 +617,7 @@ pub(crate) fn gradcam_weights(grad: &Stack, l: usize, w: &mut [f64]) {
 }
 
 /// `acc += c * x`.
-#[inline]
+#[inline(always)]
 pub(crate) fn axpy(acc: &mut [f64], c: f64, x: &[f64]) {
     for (a, &v) in acc.iter_mut().zip(x) {
         *a += c * v;
@@ -445,7 +625,7 @@ pub(crate) fn axpy(acc: &mut [f64], c: f64, x: &[f64]) {
 }
 
 /// `out = m · x` for a row-major `rows x cols` matrix `m` and a column vector `x`.
-#[inline]
+#[inline(always)]
 pub(crate) fn matvec(m: &[f64], cols: usize, x: &[f64], out: &mut [f64]) {
     if cols == 0 {
         out.fill(0.0);
@@ -457,7 +637,7 @@ pub(crate) fn matvec(m: &[f64], cols: usize, x: &[f64], out: &mut [f64]) {
 }
 
 /// `out = xᵀ · m` for a row-major `rows x cols` matrix `m` and a row vector `x`.
-#[inline]
+#[inline(always)]
 pub(crate) fn vecmat(x: &[f64], m: &[f64], cols: usize, out: &mut [f64]) {
     out.fill(0.0);
     if cols == 0 {
@@ -508,7 +688,7 @@ pub(crate) fn rollout_normalise(f: &mut [f64], n: usize) {
 }
 
 /// One row of rollout's per-layer matrix, in place (see [`rollout_normalise`]).
-#[inline]
+#[inline(always)]
 pub(crate) fn rollout_normalise_row(row: &mut [f64], j: usize) {
     row[j] += 1.0;
     let s: f64 = row.iter().sum();

@@ -43,6 +43,8 @@ pub mod encdec;
 mod kernel;
 pub mod self_attn;
 
+pub use kernel::{level as simd_level, Level as SimdLevel};
+
 use kernel::{need_grad, need_heads, one_layer, same_shape, shape_err, start_layer, Stack};
 
 /// How a relevancy map is computed.

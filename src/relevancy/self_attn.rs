@@ -13,8 +13,8 @@
 //! elsewhere the whole layer is fused head by head (contiguous streams) and `r·Ā` follows.
 
 use super::kernel::{
-    axpy, chefer_layer, fuse_map, fuse_row, gemm, gradnorm_weights, identity, layers_finite,
-    vecmat, Fuse, Stack,
+    axpy, chefer_layer, chefer_layer_rows_mv, fuse_map, fuse_row, gemm, gradnorm_weights, identity,
+    layers_finite, layers_finite_mv, multiversion, vecmat, Fuse, Stack,
 };
 use super::Heads;
 
@@ -38,13 +38,20 @@ pub(crate) fn chefer_map(heads: Heads, attn: &Stack, grad: &Stack, l: usize, out
     fuse_map(f, attn, Some(grad), l, out);
 }
 
-/// `R = (I + Ā_{L-1}) ⋯ (I + Ā_K)`, N x N row-major.
-///
-/// With `check`, tests its inputs as it goes (each head's maps just before they are fused,
-/// while they are in cache, and the layers before `K`): `None` when any attention or gradient
-/// value is not finite. The caller then reports the first one in order, exactly as a check
-/// before computing would.
-pub(crate) fn chefer_full(
+multiversion! {
+    /// `R = (I + Ā_{L-1}) ⋯ (I + Ā_K)`, N x N row-major.
+    ///
+    /// With `check`, tests its inputs as it goes (each head's maps just before they are fused,
+    /// while they are in cache, and the layers before `K`): `None` when any attention or
+    /// gradient value is not finite. The caller then reports the first one in order, exactly as
+    /// a check before computing would.
+    pub(crate) fn chefer_full / chefer_full_at (
+        attn: &Stack, grad: &Stack, heads: Heads, k0: usize, check: bool,
+    ) -> Option<Vec<f64>> = chefer_full_body;
+}
+
+#[inline(always)]
+fn chefer_full_body(
     attn: &Stack,
     grad: &Stack,
     heads: Heads,
@@ -72,52 +79,236 @@ pub(crate) fn chefer_full(
     Some(r)
 }
 
-/// `vᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)` for a start row vector `v` (length N). Checks its inputs
-/// as [`chefer_full`] does, rows it does not need included.
-pub(crate) fn chefer_vec(
+multiversion! {
+    /// `vᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)` for a start row vector `v` (length N). Checks its
+    /// inputs as [`chefer_full`] does, rows it does not need included.
+    pub(crate) fn chefer_vec / chefer_vec_at (
+        attn: &Stack, grad: &Stack, heads: Heads, k0: usize, check: bool, r: Vec<f64>,
+    ) -> Option<Vec<f64>> = chefer_vec_body;
+}
+
+#[inline(always)]
+fn chefer_vec_body(
     attn: &Stack,
     grad: &Stack,
     heads: Heads,
     k0: usize,
     check: bool,
-    mut r: Vec<f64>,
+    r: Vec<f64>,
+) -> Option<Vec<f64>> {
+    let threads = par_threads(attn, k0);
+    if threads > 1 {
+        return chefer_vec_par(attn, grad, heads, k0, check, r, threads);
+    }
+    chefer_vec_serial(attn, grad, heads, k0, check, r)
+}
+
+/// [`chefer_vec_body`] on this thread alone.
+#[inline(always)]
+fn chefer_vec_serial(
+    attn: &Stack,
+    grad: &Stack,
+    heads: Heads,
+    k0: usize,
+    check: bool,
+    r: Vec<f64>,
 ) -> Option<Vec<f64>> {
     if check && !layers_finite(attn, Some(grad), 0..k0) {
         return None;
     }
-    let n = attn.nk;
-    let mut acc = vec![0.0; n];
-    let mut buf = vec![0.0; n];
-    let mut w = vec![0.0; attn.heads];
-    let mut f = Vec::new();
+    let mut row = RowState::new(attn, r);
     for l in (k0..attn.layers).rev() {
-        let fu = chefer_fuse(heads, grad, l, &mut w);
-        let nnz = r.iter().filter(|&&x| x != 0.0).count();
+        if !row.layer(heads, attn, grad, l, check, None) {
+            return None;
+        }
+    }
+    Some(row.r)
+}
+
+/// Steps at least this big (attention values, `L·H·N²`; as many again of gradient) have their
+/// layers' maps fused on several threads: the row path is bound by memory bandwidth there, and
+/// one core alone does not draw all of it.
+pub(crate) const PAR_MIN_VALUES: usize = 1 << 19;
+
+/// The most memory the parallel row path holds in fused maps at once.
+const PAR_MAX_BYTES: usize = 64 << 20;
+
+/// How many threads the row path of this step uses: 1 below [`PAR_MIN_VALUES`], with fewer than
+/// two layers to fuse, or inside a [`crate::par::map`] worker (the caller is parallel already).
+fn par_threads(attn: &Stack, k0: usize) -> usize {
+    let values = attn.layers * attn.heads * attn.nq * attn.nk;
+    let layers = attn.layers.saturating_sub(k0);
+    if values < PAR_MIN_VALUES || layers < 2 || crate::par::in_worker() {
+        return 1;
+    }
+    crate::par::threads().min(layers)
+}
+
+/// The row vector of the row path, with its buffers.
+struct RowState {
+    r: Vec<f64>,
+    acc: Vec<f64>,
+    buf: Vec<f64>,
+    w: Vec<f64>,
+    f: Vec<f64>,
+}
+
+impl RowState {
+    fn new(attn: &Stack, r: Vec<f64>) -> RowState {
+        let n = attn.nk;
+        RowState {
+            r,
+            acc: vec![0.0; n],
+            buf: vec![0.0; n],
+            w: vec![0.0; attn.heads],
+            f: Vec::new(),
+        }
+    }
+
+    /// `r ← r + r·Ā_l`. `fused`: `Ā_l` computed (and, with `check`, checked) already; else it
+    /// is computed here. `false` when `check` meets a value that is not finite.
+    #[inline(always)]
+    fn layer(
+        &mut self,
+        heads: Heads,
+        attn: &Stack,
+        grad: &Stack,
+        l: usize,
+        check: bool,
+        fused: Option<&[f64]>,
+    ) -> bool {
+        let n = attn.nk;
+        let fu = chefer_fuse(heads, grad, l, &mut self.w);
+        let mut nnz = 0;
+        for &x in &self.r {
+            nnz += (x != 0.0) as usize;
+        }
         if 4 * nnz >= n {
             // Most rows needed: the whole layer, head by head (contiguous streams), then r·Ā.
-            f.resize(n * n, 0.0);
-            if !chefer_layer(fu, attn, grad, l, &mut f, check) {
-                return None;
-            }
-            vecmat(&r, &f, n, &mut acc);
-            axpy(&mut acc, 1.0, &r);
+            let f = match fused {
+                Some(f) => f,
+                None => {
+                    self.f.resize(n * n, 0.0);
+                    if !chefer_layer(fu, attn, grad, l, &mut self.f, check) {
+                        return false;
+                    }
+                    &self.f
+                }
+            };
+            vecmat(&self.r, f, n, &mut self.acc);
+            axpy(&mut self.acc, 1.0, &self.r);
         } else {
-            // A few rows (the last layer: one): the layer is checked in one sweep per head map,
-            // then only those rows are fused (from cache).
-            if check && !layers_finite(attn, Some(grad), l..l + 1) {
-                return None;
+            // A few rows (the last layer: one): the layer is checked in one sweep per head map
+            // (unless it was fused, and so checked, already), then only those rows are fused.
+            if check && fused.is_none() && !layers_finite(attn, Some(grad), l..l + 1) {
+                return false;
             }
-            acc.copy_from_slice(&r);
-            for (j, &rj) in r.iter().enumerate() {
+            self.acc.copy_from_slice(&self.r);
+            for (j, &rj) in self.r.iter().enumerate() {
                 if rj != 0.0 {
-                    fuse_row(fu, attn, Some(grad), l, j, &mut buf);
-                    axpy(&mut acc, rj, &buf);
+                    fuse_row(fu, attn, Some(grad), l, j, &mut self.buf);
+                    axpy(&mut self.acc, rj, &self.buf);
                 }
             }
         }
-        std::mem::swap(&mut r, &mut acc);
+        std::mem::swap(&mut self.r, &mut self.acc);
+        true
     }
-    Some(r)
+}
+
+/// [`chefer_vec_body`] with the layers' maps `Ā_l` fused `threads` at a time, last layer
+/// first, one on this thread and the others on scoped threads, each into its own `N²` buffer;
+/// then `r` goes through them in order here. The same operations in the same order as the
+/// serial path, so the same bits, whatever the thread count.
+fn chefer_vec_par(
+    attn: &Stack,
+    grad: &Stack,
+    heads: Heads,
+    k0: usize,
+    check: bool,
+    r: Vec<f64>,
+    threads: usize,
+) -> Option<Vec<f64>> {
+    if check && !layers_finite_mv(attn, Some(grad), 0..k0) {
+        return None;
+    }
+    let (n, hn) = (attn.nk, attn.heads);
+    let layers: Vec<usize> = (k0..attn.layers).rev().collect();
+    // Up to `PAR_MAX_BYTES` of maps at once: every layer for the sizes this is for (N = 256,
+    // 12 layers: 6 MiB), in waves beyond.
+    let per_wave = (PAR_MAX_BYTES / (8 * n * n).max(1)).clamp(1, layers.len());
+    // Each thread fuses one band of rows of every layer of a wave: the same work for each, no
+    // barrier until the wave is done.
+    let band = n.div_ceil(threads).max(1);
+    let mut maps = vec![vec![0.0; n * n]; per_wave];
+    let mut weights = vec![vec![0.0; hn]; per_wave];
+    let mut row = RowState::new(attn, r);
+    for wave in layers.chunks(per_wave) {
+        for (&l, w) in wave.iter().zip(weights.iter_mut()) {
+            chefer_fuse(heads, grad, l, w);
+        }
+        // jobs[t]: thread t's (layer, its weights, its band of that layer's map).
+        let mut jobs: Vec<Vec<(usize, &[f64], &mut [f64])>> =
+            (0..threads).map(|_| Vec::new()).collect();
+        for ((&l, map), w) in wave.iter().zip(maps.iter_mut()).zip(&weights) {
+            for (t, part) in map.chunks_mut(band * n).enumerate() {
+                jobs[t].push((l, w.as_slice(), part));
+            }
+        }
+        let work = |t: usize, mine: Vec<(usize, &[f64], &mut [f64])>| {
+            let mut ok = true;
+            for (l, w, part) in mine {
+                let fu = match heads {
+                    Heads::Mean => Fuse::CheferMean,
+                    Heads::Max => Fuse::CheferMax,
+                    Heads::GradNorm => Fuse::CheferWeighted(w),
+                };
+                let rows = t * band..(t * band + part.len() / n);
+                ok &= chefer_layer_rows_mv(fu, attn, grad, l, rows, part, check);
+            }
+            ok
+        };
+        let mut jobs = jobs.into_iter().enumerate();
+        let first = jobs.next();
+        let ok = std::thread::scope(|s| {
+            let others: Vec<_> = jobs
+                .map(|(t, mine)| s.spawn(move || work(t, mine)))
+                .collect();
+            let here = first.is_none_or(|(t, mine)| work(t, mine));
+            others
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .fold(here, |a, b| a & b)
+        });
+        if !ok {
+            return None;
+        }
+        for (&l, map) in wave.iter().zip(&maps) {
+            // The map is checked (with `check`) and complete: no failure is left to meet.
+            row_layer_mv(&mut row, heads, attn, grad, l, check, map);
+        }
+    }
+    Some(row.r)
+}
+
+multiversion! {
+    fn row_layer_mv / row_layer_at (
+        row: &mut RowState, heads: Heads, attn: &Stack, grad: &Stack, l: usize, check: bool,
+        map: &[f64],
+    ) -> bool = row_layer_body;
+}
+
+#[inline(always)]
+fn row_layer_body(
+    row: &mut RowState,
+    heads: Heads,
+    attn: &Stack,
+    grad: &Stack,
+    l: usize,
+    check: bool,
+    map: &[f64],
+) -> bool {
+    row.layer(heads, attn, grad, l, check, Some(map))
 }
 
 /// Row `i` of [`chefer_full`].
@@ -132,4 +323,121 @@ pub(crate) fn chefer_row(
     let mut e = vec![0.0; attn.nq];
     e[i] = 1.0;
     chefer_vec(attn, grad, heads, k0, check, e)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::relevancy::kernel::{first_non_finite_map_at, Level};
+    use ndarray::Array4;
+
+    /// Softmax-like rows and signed gradients from a xorshift stream.
+    fn step(l: usize, h: usize, n: usize, seed: u64) -> (Array4<f64>, Array4<f64>) {
+        let mut x = seed | 1;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut a = Array4::from_shape_simple_fn((l, h, n, n), || (3.0 * next()).exp());
+        for mut row in a.rows_mut() {
+            let s = row.sum();
+            row /= s;
+        }
+        let g = Array4::from_shape_simple_fn((l, h, n, n), || 2.0 * next() - 1.0);
+        (a, g)
+    }
+
+    fn e(n: usize, i: usize) -> Vec<f64> {
+        let mut v = vec![0.0; n];
+        v[i] = 1.0;
+        v
+    }
+
+    const HEADS: [Heads; 3] = [Heads::Mean, Heads::GradNorm, Heads::Max];
+
+    #[test]
+    fn every_simd_level_gives_the_same_bits() {
+        let levels = Level::available();
+        assert_eq!(levels[0], Level::Baseline);
+        for (n, l, h) in [(1, 1, 1), (5, 8, 4), (7, 3, 3), (41, 4, 2), (67, 2, 5)] {
+            let (a, g) = step(l, h, n, 7 + n as u64);
+            let (sa, sg) = (Stack::new(a.view()), Stack::new(g.view()));
+            for heads in HEADS {
+                for k0 in 0..l {
+                    for check in [false, true] {
+                        let base =
+                            chefer_vec_at(Level::Baseline, &sa, &sg, heads, k0, check, e(n, n - 1));
+                        let full = chefer_full_at(Level::Baseline, &sa, &sg, heads, k0, check);
+                        for &lv in &levels[1..] {
+                            let v = chefer_vec_at(lv, &sa, &sg, heads, k0, check, e(n, n - 1));
+                            assert_eq!(v, base, "row, {lv:?} N={n} {heads:?} K={k0}");
+                            let f = chefer_full_at(lv, &sa, &sg, heads, k0, check);
+                            assert_eq!(f, full, "full, {lv:?} N={n} {heads:?} K={k0}");
+                        }
+                    }
+                }
+            }
+            // A NaN is found at every level, in the same map.
+            let mut bad = a.clone();
+            bad[[l - 1, h - 1, n / 2, n - 1]] = f64::NAN;
+            let sb = Stack::new(bad.view());
+            let m = n * n;
+            for &lv in &levels {
+                assert_eq!(first_non_finite_map_at(lv, sa_data(&sa), m), None);
+                assert_eq!(
+                    first_non_finite_map_at(lv, sa_data(&sb), m),
+                    Some(l * h - 1),
+                    "{lv:?}"
+                );
+                assert_eq!(
+                    chefer_vec_at(lv, &sb, &sg, Heads::Mean, 0, true, e(n, 0)),
+                    None
+                );
+            }
+        }
+    }
+
+    fn sa_data<'s>(s: &'s Stack) -> &'s [f64] {
+        s.data()
+    }
+
+    #[test]
+    fn the_parallel_row_path_gives_the_serial_bits() {
+        // Just at the size where the row path goes parallel.
+        let (n, l, h) = (128, 4, 8);
+        assert!(l * h * n * n >= PAR_MIN_VALUES);
+        let (a, g) = step(l, h, n, 99);
+        let (sa, sg) = (Stack::new(a.view()), Stack::new(g.view()));
+        for heads in HEADS {
+            for k0 in [0, 1, 2] {
+                for check in [false, true] {
+                    let serial = chefer_vec_serial(&sa, &sg, heads, k0, check, e(n, 3));
+                    assert!(serial.is_some());
+                    for threads in [2, 3, 5] {
+                        let p = chefer_vec_par(&sa, &sg, heads, k0, check, e(n, 3), threads);
+                        assert_eq!(p, serial, "{threads} threads, {heads:?} K={k0}");
+                    }
+                }
+            }
+        }
+        // A NaN in any layer, fused on any thread, stops it as it stops the serial path.
+        for (li, row) in [(0, 0), (2, 70), (3, 127)] {
+            let mut bad = g.clone();
+            bad[[li, 5, row, 9]] = f64::INFINITY;
+            let sb = Stack::new(bad.view());
+            assert_eq!(
+                chefer_vec_serial(&sa, &sb, Heads::Mean, 0, true, e(n, 3)),
+                None
+            );
+            for threads in [2, 3] {
+                assert_eq!(
+                    chefer_vec_par(&sa, &sb, Heads::Mean, 0, true, e(n, 3), threads),
+                    None,
+                    "layer {li} row {row}, {threads} threads"
+                );
+            }
+        }
+    }
 }
