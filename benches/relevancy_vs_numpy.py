@@ -10,6 +10,11 @@ the full matrix) itself, checks that both computed the same readout rows (checks
 prints a table with the ratios. Chefer, mean heads, dense (non-causal) attention: the row
 path's worst case. Each size cycles over D distinct steps to keep the files small.
 
+The Rust side runs twice: on one thread (`ATTNSCOPE_THREADS=1`, NumPy's footing: its
+elementwise work is single-threaded) and on every core (the default: the row path fuses a big
+step's layers in row bands on several threads; steps under 2^19 attention values stay on one).
+Both use the best vector extension the CPU has (`ATTNSCOPE_SIMD` can lower it).
+
 Two regimes, for both sides alike: `cold` times the steps one after the other as they come
 from memory; `hot` computes each step once untimed and times the second call, the step's
 tensors in cache (as right after a reader decoded them from the file).
@@ -79,8 +84,8 @@ def time_numpy(fn, attn, grad, steps, hot, min_seconds=1.0, max_reps=50):
     return best / steps, checksum
 
 
-def fmt(sec):
-    return f"{sec * 1e6:10.1f}"
+def fmt(sec, width=10):
+    return f"{sec * 1e6:{width}.1f}"
 
 
 def main():
@@ -100,14 +105,19 @@ def main():
         files.append(path)
 
     cmd = ["cargo", "bench", "--quiet", "--bench", "relevancy", "--"] + files
-    print("running:", " ".join(cmd), file=sys.stderr)
-    out = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True, check=True).stdout
     rust = {}
-    for line in out.splitlines():
-        line = line.strip()
-        if line.startswith("{"):
-            r = json.loads(line)
-            rust[(r["name"], r["path"], r["regime"])] = r
+    for threads in ("1", str(os.cpu_count() or 1)):
+        print(f"running (ATTNSCOPE_THREADS={threads}):", " ".join(cmd), file=sys.stderr)
+        env = dict(os.environ, ATTNSCOPE_THREADS=threads)
+        out = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True, check=True,
+                             env=env).stdout
+        for line in out.splitlines():
+            line = line.strip()
+            if line.startswith("{"):
+                r = json.loads(line)
+                rust[(r["name"], r["path"], r["regime"], threads)] = r
+    one, many = "1", str(os.cpu_count() or 1)
+    simd = next(iter(rust.values()))["simd"] if rust else "?"
 
     rows, ok = [], True
     for regime in ("cold", "hot"):
@@ -119,33 +129,40 @@ def main():
                 lambda a, g: ref.chefer_row(a, g, readout), attn, grad, steps, hot)
             np_full, c_full = time_numpy(
                 lambda a, g: ref.chefer(a, g)[readout], attn, grad, steps, hot)
-            rr, rf = rust[(name, "row", regime)], rust[(name, "full", regime)]
+            rr1, rr = rust[(name, "row", regime, one)], rust[(name, "row", regime, many)]
+            rf = rust[(name, "full", regime, many)]
             for what, c_np, c_rs in (("row", c_row, rr["checksum"]),
+                                     ("row, 1 thread", c_row, rr1["checksum"]),
                                      ("full", c_full, rf["checksum"])):
                 if abs(c_np - c_rs) > 1e-9 * max(abs(c_np), abs(c_rs)):
                     print(f"CHECKSUM MISMATCH {name} {what} {regime}: numpy {c_np!r} "
                           f"rust {c_rs!r}")
                     ok = False
-            rows.append((regime, name, n, l, h, steps, distinct, rr["seconds_per_step"],
-                         np_row, rf["seconds_per_step"], np_full,
-                         rust[(name, "read", regime)]["seconds_per_step"]))
+            if rr1["checksum"] != rr["checksum"]:
+                print(f"THREADS CHANGED THE BITS {name} {regime}: {rr1['checksum']!r} "
+                      f"{rr['checksum']!r}")
+                ok = False
+            rows.append((regime, name, n, l, h, steps, distinct, rr1["seconds_per_step"],
+                         rr["seconds_per_step"], np_row, rf["seconds_per_step"], np_full,
+                         rust[(name, "read", regime, one)]["seconds_per_step"]))
 
     print()
-    print("chefer, mean heads; microseconds per step, best of several runs; ratios NumPy / Rust:")
-    print("row = Rust row path vs NumPy row (vector-matrix), full = full vs full, "
-          "row/full = Rust row path vs NumPy full matrix;")
-    print("read = Rust summing every attention and gradient value of the step once: the memory "
-          "floor of anything that must check them all")
+    print(f"chefer, mean heads; microseconds per step, best of several runs; ratios NumPy / Rust; "
+          f"Rust vectors: {simd}")
+    print(f"row 1T = Rust row path on one thread, row {many}T = on {many} threads (the default), "
+          "against NumPy's row (vector-matrix); full = full matrix, both sides;")
+    print("read = Rust summing every attention and gradient value of the step once, one thread: "
+          "the memory floor of one core for anything that must check them all")
     print(f"{'regime':<6} {'size':<13} {'N':>4} {'L':>3} {'H':>3} {'steps':>6} {'(D)':>6} | "
-          f"{'rust row':>10} {'numpy row':>10} {'ratio':>7} | "
-          f"{'rust full':>10} {'numpy full':>10} {'ratio':>7} | {'row/full':>8} | "
-          f"{'read':>10}")
-    for regime, name, n, l, h, steps, distinct, rrow, nrow, rfull, nfull, read in rows:
+          f"{'row 1T':>9} {'row ' + many + 'T':>9} {'numpy row':>10} {'ratio 1T':>8} "
+          f"{'ratio ' + many + 'T':>8} | {'rust full':>10} {'numpy full':>10} {'ratio':>7} | "
+          f"{'read':>9}")
+    for regime, name, n, l, h, steps, distinct, r1, rn, nrow, rfull, nfull, read in rows:
         print(f"{regime:<6} {name:<13} {n:>4} {l:>3} {h:>3} {steps:>6} "
               f"{('(' + str(distinct) + ')'):>6} | "
-              f"{fmt(rrow)} {fmt(nrow)} {nrow / rrow:>6.1f}x | "
-              f"{fmt(rfull)} {fmt(nfull)} {nfull / rfull:>6.1f}x | {nfull / rrow:>7.1f}x | "
-              f"{fmt(read)}")
+              f"{fmt(r1, 9)} {fmt(rn, 9)} {fmt(nrow, 10)} {nrow / r1:>7.1f}x "
+              f"{nrow / rn:>7.1f}x | {fmt(rfull, 10)} {fmt(nfull, 10)} {nfull / rfull:>6.1f}x | "
+              f"{fmt(read, 9)}")
     print()
     with open("/proc/loadavg") as f:
         print("load average (1, 5, 15 min):", " ".join(f.read().split()[:3]),
