@@ -253,3 +253,38 @@ fn a_burst_of_keys_is_handled_without_another_key() {
     let (code, pane) = wait_exit(&t);
     assert_eq!(code, 0, "{pane}");
 }
+
+/// A terminal (over a slow link) answers the graphics query after the app gave up waiting: the
+/// answers arrive as input in the event loop. They must not be read as keys: kitty's
+/// `ESC _Gi=31;OK ESC \` would otherwise jump to the last step (`G`) and start a jump to step
+/// 31; an OSC answer ends with BEL. After them a key typed by hand works as ever.
+#[test]
+fn late_answers_to_the_graphics_query_are_not_keys() {
+    if !tmux::available() {
+        return;
+    }
+    let t = Tmux::start("late", 120, 40, &shell());
+    t.command(&open_cmd("", "halfblocks"));
+    t.wait_for("step    0/");
+    let hex = |s: &[u8]| s.iter().map(|b| format!("{b:02x}")).collect::<Vec<_>>();
+    for answer in [
+        &b"\x1b_Gi=31;OK\x1b\\"[..],
+        &b"\x1b]11;rgb:0000/0000/0000\x07"[..],
+        &b"\x1bP1+r544e=787465726d\x1b\\"[..],
+    ] {
+        let keys = hex(answer);
+        let mut args = vec!["send-keys", "-t", "e2e", "-H"];
+        args.extend(keys.iter().map(String::as_str));
+        let o = t.run(&args);
+        assert!(o.status.success(), "tmux send-keys -H: {o:?}");
+    }
+    // Past the filter's window, so `l` is a key whatever the timing.
+    std::thread::sleep(std::time::Duration::from_millis(400));
+    t.send(&["l"]);
+    let pane = t.wait_for("step    1/");
+    assert!(pane.contains("method chefer"), "{pane}");
+    t.send(&["q"]);
+    let (code, pane) = wait_exit(&t);
+    assert_eq!(code, 0, "{pane}");
+    t.assert_shell_usable();
+}

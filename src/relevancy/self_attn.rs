@@ -144,6 +144,10 @@ fn par_threads(attn: &Stack, k0: usize) -> usize {
     crate::par::threads().min(layers)
 }
 
+/// One thread's share of a layer in [`chefer_vec_par`]: the layer, its head weights (gradnorm)
+/// and the band of rows of its fused map.
+type Band<'m> = (usize, &'m [f64], &'m mut [f64]);
+
 /// The row vector of the row path, with its buffers.
 struct RowState {
     r: Vec<f64>,
@@ -248,14 +252,13 @@ fn chefer_vec_par(
             chefer_fuse(heads, grad, l, w);
         }
         // jobs[t]: thread t's (layer, its weights, its band of that layer's map).
-        let mut jobs: Vec<Vec<(usize, &[f64], &mut [f64])>> =
-            (0..threads).map(|_| Vec::new()).collect();
+        let mut jobs: Vec<Vec<Band>> = (0..threads).map(|_| Vec::new()).collect();
         for ((&l, map), w) in wave.iter().zip(maps.iter_mut()).zip(&weights) {
             for (t, part) in map.chunks_mut(band * n).enumerate() {
                 jobs[t].push((l, w.as_slice(), part));
             }
         }
-        let work = |t: usize, mine: Vec<(usize, &[f64], &mut [f64])>| {
+        let work = |t: usize, mine: Vec<Band>| {
             let mut ok = true;
             for (l, w, part) in mine {
                 let fu = match heads {

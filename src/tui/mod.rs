@@ -158,6 +158,7 @@ pub fn run(
         Rect::new(0, 0, size.width, size.height),
     );
     app.on_resize(size.width, size.height);
+    let mut replies = terminal::ReplyFilter::default();
     let mut dirty = true;
     loop {
         if let Some(sig) = watch.caught() {
@@ -177,7 +178,11 @@ pub fn run(
         }
         if event::poll(app.idle_timeout())? {
             match event::read()? {
-                Event::Key(k) if k.kind != KeyEventKind::Release => app.on_key(k),
+                Event::Key(k)
+                    if k.kind != KeyEventKind::Release && replies.pass(&k, Instant::now()) =>
+                {
+                    app.on_key(k)
+                }
                 Event::Mouse(m) => app.on_mouse(m),
                 Event::Resize(w, h) => {
                     app.on_resize(w, h);

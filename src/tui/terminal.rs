@@ -118,6 +118,57 @@ pub fn pick_graphics(choice: Graphics) -> (Option<Picker>, String) {
     (Some(picker), name)
 }
 
+/// Drops a terminal's answer that arrives after the graphics query gave up on it.
+///
+/// Over a slow SSH link the answer to the start-up query (kitty's `ESC _ G ... ESC \`, an OSC
+/// or DCS report) can land after [`QUERY_TIMEOUT_MS`], in the event loop. crossterm reads its
+/// `ESC _` as Alt+`_` and the rest as plain keys: `ESC _Gi=31;OK ESC \` would jump to the last
+/// step (`G`), play faster (`=`), start a jump to step 31 ... This filter swallows everything
+/// from Alt+`_`, Alt+`]` or Alt+`P` (APC, OSC, DCS) to the string terminator (Alt+`\`, or BEL,
+/// read as Ctrl+G), for at most [`ReplyFilter::WINDOW`] and [`ReplyFilter::MAX_KEYS`]: a reply
+/// comes in one burst, and a key pressed by hand after the window reaches the app again. So
+/// those three Alt keys are not available for key bindings.
+#[derive(Debug, Default)]
+pub struct ReplyFilter {
+    since: Option<Instant>,
+    swallowed: usize,
+}
+
+impl ReplyFilter {
+    pub const WINDOW: Duration = Duration::from_millis(300);
+    pub const MAX_KEYS: usize = 4096;
+
+    /// Whether `k`, read at `now`, is a key for the app (`false`: part of a terminal reply).
+    pub fn pass(&mut self, k: &crossterm::event::KeyEvent, now: Instant) -> bool {
+        use crossterm::event::{KeyCode, KeyModifiers};
+        let alt = k.modifiers.contains(KeyModifiers::ALT);
+        if let Some(t) = self.since {
+            if now.saturating_duration_since(t) <= Self::WINDOW && self.swallowed < Self::MAX_KEYS {
+                self.swallowed += 1;
+                let st = alt && k.code == KeyCode::Char('\\');
+                let bel = k.modifiers.contains(KeyModifiers::CONTROL)
+                    && matches!(k.code, KeyCode::Char('g') | KeyCode::Char('G'));
+                if st || bel {
+                    self.since = None;
+                }
+                return false;
+            }
+            self.since = None;
+        }
+        if alt
+            && matches!(
+                k.code,
+                KeyCode::Char('_') | KeyCode::Char(']') | KeyCode::Char('P')
+            )
+        {
+            self.since = Some(now);
+            self.swallowed = 0;
+            return false;
+        }
+        true
+    }
+}
+
 /// Whether the app's terminal is set up (raw mode, the alternate screen), so that [`restore`]
 /// acts once: a second `LeaveAlternateScreen` is not harmless, terminals (tmux, xterm) move
 /// the cursor back to where it was saved and the shell then writes over the panic message.
@@ -293,5 +344,73 @@ impl Drop for Watch {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::SeqCst);
         self.handle.close();
+    }
+}
+
+#[cfg(test)]
+mod reply_tests {
+    use super::ReplyFilter;
+    use crossterm::event::{KeyCode, KeyEvent, KeyModifiers};
+    use std::time::{Duration, Instant};
+
+    fn key(c: char, m: KeyModifiers) -> KeyEvent {
+        KeyEvent::new(KeyCode::Char(c), m)
+    }
+
+    /// The events crossterm makes of `ESC _ <body> ESC \`: Alt+_, the body, Alt+\.
+    fn reply(intro: char, body: &str, bel: bool) -> Vec<KeyEvent> {
+        let mut v = vec![key(intro, KeyModifiers::ALT)];
+        v.extend(body.chars().map(|c| key(c, KeyModifiers::NONE)));
+        v.push(if bel {
+            key('g', KeyModifiers::CONTROL)
+        } else {
+            key('\\', KeyModifiers::ALT)
+        });
+        v
+    }
+
+    #[test]
+    fn late_replies_are_swallowed_and_keys_after_them_pass() {
+        let mut f = ReplyFilter::default();
+        let t0 = Instant::now();
+        let mut events = vec![key('l', KeyModifiers::NONE)];
+        events.extend(reply('_', "Gi=31;OK", false));
+        events.extend(reply(']', "1337;ReportCellSize=17.0;8.0", false));
+        events.extend(reply(']', "11;rgb:0000/0000/0000", true));
+        events.extend(reply('P', "1+r544e=787465726d", false));
+        events.push(key('G', KeyModifiers::SHIFT));
+        let passed: Vec<_> = events
+            .iter()
+            .filter(|k| f.pass(k, t0))
+            .map(|k| k.code)
+            .collect();
+        assert_eq!(passed, vec![KeyCode::Char('l'), KeyCode::Char('G')]);
+    }
+
+    #[test]
+    fn an_unterminated_intro_stops_swallowing_after_the_window() {
+        let mut f = ReplyFilter::default();
+        let t0 = Instant::now();
+        assert!(!f.pass(&key('_', KeyModifiers::ALT), t0));
+        assert!(!f.pass(
+            &key('x', KeyModifiers::NONE),
+            t0 + Duration::from_millis(10)
+        ));
+        let later = t0 + ReplyFilter::WINDOW + Duration::from_millis(1);
+        assert!(f.pass(&key('l', KeyModifiers::NONE), later));
+        assert!(f.pass(&key('l', KeyModifiers::NONE), later));
+        // Other Alt keys are keys.
+        assert!(f.pass(&key('x', KeyModifiers::ALT), later));
+    }
+
+    #[test]
+    fn a_flood_is_cut_off() {
+        let mut f = ReplyFilter::default();
+        let t0 = Instant::now();
+        assert!(!f.pass(&key('_', KeyModifiers::ALT), t0));
+        for _ in 0..ReplyFilter::MAX_KEYS {
+            assert!(!f.pass(&key('a', KeyModifiers::NONE), t0));
+        }
+        assert!(f.pass(&key('a', KeyModifiers::NONE), t0));
     }
 }
