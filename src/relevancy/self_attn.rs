@@ -11,6 +11,9 @@
 //! the left, last layer first, `r ← r + r·Ā`: `O(L·H·N²)`, no matrix product. Where `r` is
 //! sparse (the last layer: `r = e_i`) only the rows `j` of `Ā` with `r_j ≠ 0` are fused;
 //! elsewhere the whole layer is fused head by head (contiguous streams) and `r·Ā` follows.
+//! The loops are compiled for AVX2 and AVX-512 too (`kernel::multiversion!`), and a big step's
+//! maps are fused in bands of rows on several threads ([`PAR_MIN_VALUES`]); neither changes a
+//! bit of the result.
 
 use super::kernel::{
     axpy, chefer_layer, chefer_layer_rows_mv, fuse_map, fuse_row, gemm, gradnorm_weights, identity,
@@ -182,7 +185,6 @@ impl RowState {
         fused: Option<&[f64]>,
     ) -> bool {
         let n = attn.nk;
-        let fu = chefer_fuse(heads, grad, l, &mut self.w);
         let mut nnz = 0;
         for &x in &self.r {
             nnz += (x != 0.0) as usize;
@@ -192,6 +194,7 @@ impl RowState {
             let f = match fused {
                 Some(f) => f,
                 None => {
+                    let fu = chefer_fuse(heads, grad, l, &mut self.w);
                     self.f.resize(n * n, 0.0);
                     if !chefer_layer(fu, attn, grad, l, &mut self.f, check) {
                         return false;
@@ -207,6 +210,7 @@ impl RowState {
             if check && fused.is_none() && !layers_finite(attn, Some(grad), l..l + 1) {
                 return false;
             }
+            let fu = chefer_fuse(heads, grad, l, &mut self.w);
             self.acc.copy_from_slice(&self.r);
             for (j, &rj) in self.r.iter().enumerate() {
                 if rj != 0.0 {
@@ -220,10 +224,10 @@ impl RowState {
     }
 }
 
-/// [`chefer_vec_body`] with the layers' maps `Ā_l` fused `threads` at a time, last layer
-/// first, one on this thread and the others on scoped threads, each into its own `N²` buffer;
-/// then `r` goes through them in order here. The same operations in the same order as the
-/// serial path, so the same bits, whatever the thread count.
+/// [`chefer_vec_body`] on `threads` threads: each fuses one band of rows of every layer's map
+/// `Ā_l` (a wave of layers at a time, at most [`PAR_MAX_BYTES`] of maps), this thread among
+/// them; then `r` goes through the maps in order here. Every value gets the same operations in
+/// the same order as on the serial path, so the same bits, whatever the thread count.
 fn chefer_vec_par(
     attn: &Stack,
     grad: &Stack,
