@@ -536,7 +536,7 @@ impl attnscope::tui::Saver for ExportSaver {
             ..Default::default()
         };
         let files =
-            attnscope::export::export_step(req.episode, req.cache, &opts, req.step, &self.out)
+            attnscope::export::export_step(&req.episode, &req.cache, &opts, req.step, &self.out)
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(format!("{} files in {}", files.len(), self.out.display()))
     }

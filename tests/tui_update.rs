@@ -249,6 +249,9 @@ fn save_and_reload_go_through_the_callbacks() {
         ratatui::layout::Rect::new(0, 0, 120, 40),
     );
     keys(&mut a, "Ls");
+    // The save runs on a thread of its own; the app says so until it answers.
+    assert_eq!(a.status.as_deref(), Some("saving step 10 ..."));
+    assert!(a.settle(std::time::Duration::from_secs(10)));
     assert_eq!(
         saved.lock().unwrap().as_slice(),
         ["inspect 10 Some(\"action\")"]
@@ -331,4 +334,64 @@ fn action_names_are_the_serde_names() {
         assert_eq!(serde_json::to_value(a).unwrap(), serde_json::json!(name));
         assert_eq!(Action::parse(name), Some(a));
     }
+}
+
+/// `s` runs the saver off the UI thread: while a slow save is in flight the app steps on, a
+/// second `s` is refused with a message, and a saver that panics is reported, not fatal.
+#[test]
+fn a_slow_or_panicking_save_does_not_hold_the_app() {
+    use attnscope::tui::{AppConfig, SaveRequest, Saver};
+    use std::sync::{mpsc, Mutex};
+    use std::time::Duration;
+    /// Waits for a go from the test before answering; panics on step 3.
+    struct Slow(Mutex<mpsc::Receiver<()>>);
+    impl Saver for Slow {
+        fn save(&self, r: &SaveRequest) -> anyhow::Result<String> {
+            if r.step == 3 {
+                panic!("a saver bug");
+            }
+            self.0.lock().unwrap().recv().ok();
+            Ok(format!("step {}", r.step))
+        }
+    }
+    let (go, wait) = mpsc::channel();
+    let theme =
+        attnscope::tui::Theme::builtin("dark", attnscope::tui::ColorDepth::TrueColor).unwrap();
+    let mut a = attnscope::tui::App::new(
+        vec![baku_episode(40)],
+        AppConfig {
+            theme,
+            keymap: Keymap::default(),
+            picker: None,
+            graphics: "none".into(),
+            opener: Box::new(
+                |_: &str| -> anyhow::Result<Vec<attnscope::episode::Episode>> {
+                    anyhow::bail!("no reopening here")
+                },
+            ),
+            saver: Box::new(Slow(Mutex::new(wait))),
+        },
+        ratatui::layout::Rect::new(0, 0, 120, 40),
+    );
+    keys(&mut a, "s");
+    assert_eq!(a.status.as_deref(), Some("saving step 0 ..."));
+    keys(&mut a, "ll");
+    assert_eq!(a.step, 2, "the app steps while the save is in flight");
+    keys(&mut a, "s");
+    assert_eq!(
+        a.status.as_deref(),
+        Some("still saving the last view: one save at a time")
+    );
+    std::thread::sleep(Duration::from_millis(50));
+    a.pump();
+    assert!(a.pending_jobs() > 0, "still waiting for the go");
+    go.send(()).unwrap();
+    assert!(a.settle(Duration::from_secs(10)));
+    assert_eq!(a.status.as_deref(), Some("saved: step 0"));
+    keys(&mut a, "ls");
+    assert!(a.settle(Duration::from_secs(10)));
+    assert_eq!(
+        a.status.as_deref(),
+        Some("save failed: internal error: a saver bug")
+    );
 }

@@ -210,7 +210,9 @@ pub struct App {
     pub frames: HashMap<FrameKey, FrameState>,
     worker: Worker,
     opener: Box<dyn Opener>,
-    saver: Box<dyn Saver>,
+    saver: std::sync::Arc<dyn Saver>,
+    /// The save in flight (`s`): its answer, from the saving thread.
+    saving: Option<std::sync::mpsc::Receiver<anyhow::Result<String>>>,
     play_anchor: Option<(Instant, usize)>,
     status_at: Option<Instant>,
     has_picker: bool,
@@ -263,7 +265,8 @@ impl App {
             frames: HashMap::new(),
             worker,
             opener: cfg.opener,
-            saver: cfg.saver,
+            saver: std::sync::Arc::from(cfg.saver),
+            saving: None,
             play_anchor: None,
             status_at: None,
             has_picker,
@@ -395,7 +398,7 @@ impl App {
     }
 
     pub fn pending_jobs(&self) -> usize {
-        self.worker.pending()
+        self.worker.pending() + self.saving.is_some() as usize
     }
 
     // ----- input -----
@@ -556,7 +559,7 @@ impl App {
     pub fn idle_timeout(&self) -> Duration {
         if self.playing {
             Duration::from_millis((1000.0 / self.playing_rate()).clamp(10.0, 100.0) as u64)
-        } else if self.worker.pending() > 0 {
+        } else if self.pending_jobs() > 0 {
             Duration::from_millis(30)
         } else {
             Duration::from_millis(250)
@@ -837,8 +840,12 @@ impl App {
         } else {
             targets.first().cloned()
         };
+        if self.saving.is_some() {
+            self.say("still saving the last view: one save at a time");
+            return;
+        }
         let req = SaveRequest {
-            episode: ep,
+            episode: ep.clone(),
             view: self.view,
             step: self.step,
             target,
@@ -846,13 +853,46 @@ impl App {
             norm: self.norm,
             layer: self.attn_layer,
             head: self.attn_head,
-            cache: &self.worker.cache,
+            cache: self.worker.cache.clone(),
         };
-        let msg = match self.saver.save(&req) {
-            Ok(m) => format!("saved: {m}"),
-            Err(e) => format!("save failed: {e:#}"),
+        // Off the UI thread: the app keeps drawing and stepping while the files are written.
+        let (tx, rx) = std::sync::mpsc::channel();
+        let saver = self.saver.clone();
+        // The name's prefix keeps the panic hook from restoring the terminal over a saver bug;
+        // the panic comes back here as an error instead.
+        let spawned = std::thread::Builder::new()
+            .name(format!("{}save", super::worker::THREAD_PREFIX))
+            .spawn(move || {
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| saver.save(&req)))
+                    .unwrap_or_else(|p| {
+                        Err(anyhow::anyhow!("{}", super::worker::panic_message(p)))
+                    });
+                let _ = tx.send(r);
+            });
+        match spawned {
+            Ok(_) => {
+                self.saving = Some(rx);
+                self.say(format!("saving step {} ...", self.step));
+            }
+            Err(e) => self.say(format!("save failed: cannot start a thread: {e}")),
+        }
+    }
+
+    /// The answer of the save in flight, if it came: `true` when the status changed.
+    fn poll_save(&mut self) -> bool {
+        use std::sync::mpsc::TryRecvError;
+        let Some(rx) = &self.saving else {
+            return false;
         };
+        let msg = match rx.try_recv() {
+            Ok(Ok(m)) => format!("saved: {m}"),
+            Ok(Err(e)) => format!("save failed: {e:#}"),
+            Err(TryRecvError::Empty) => return false,
+            Err(TryRecvError::Disconnected) => "save failed: the saving thread stopped".into(),
+        };
+        self.saving = None;
         self.say(msg);
+        true
     }
 
     fn reload(&mut self) {
@@ -1074,7 +1114,7 @@ impl App {
 
     /// Takes in whatever the worker has finished. Returns whether anything changed.
     pub fn pump(&mut self) -> bool {
-        let mut changed = false;
+        let mut changed = self.poll_save();
         while let Some(d) = self.worker.try_recv() {
             self.accept(d);
             changed = true;
@@ -1087,7 +1127,7 @@ impl App {
         let deadline = Instant::now() + timeout;
         loop {
             self.pump();
-            if self.worker.pending() == 0 {
+            if self.pending_jobs() == 0 {
                 return true;
             }
             let left = deadline.saturating_duration_since(Instant::now());

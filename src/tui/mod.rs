@@ -62,10 +62,11 @@ impl<F: Fn(&str) -> anyhow::Result<Vec<Episode>>> Opener for F {
     }
 }
 
-/// What `s` asks to save: the current view, as the export module renders it.
+/// What `s` asks to save: the current view, as the export module renders it. Owned, for the
+/// saver runs on a thread of its own while the app goes on.
 #[derive(Debug, Clone)]
-pub struct SaveRequest<'a> {
-    pub episode: &'a Episode,
+pub struct SaveRequest {
+    pub episode: Episode,
     pub view: View,
     pub step: usize,
     /// The target shown (the first main target; the compared one in the comparison view).
@@ -76,12 +77,12 @@ pub struct SaveRequest<'a> {
     pub layer: usize,
     pub head: Option<usize>,
     /// The app's timelines: what is on screen is not computed again for the files.
-    pub cache: &'a crate::analysis::Cache,
+    pub cache: std::sync::Arc<crate::analysis::Cache>,
 }
 
 /// Saves the current view (`s`): filled by the command line with the export module. Returns a
-/// short message for the status line (e.g. the files written).
-pub trait Saver {
+/// short message for the status line (e.g. the files written). Called off the UI thread.
+pub trait Saver: Send + Sync {
     fn save(&self, req: &SaveRequest) -> anyhow::Result<String>;
 }
 

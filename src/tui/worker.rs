@@ -153,7 +153,7 @@ pub struct Worker {
     pending: usize,
 }
 
-fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
+pub(crate) fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
     if let Some(s) = p.downcast_ref::<&str>() {
         format!("internal error: {s}")
     } else if let Some(s) = p.downcast_ref::<String>() {
