@@ -92,6 +92,23 @@ enum What {
     Read,
 }
 
+/// The core's threads and vector extension: `ATTNSCOPE_THREADS` (default: every core, at most
+/// 8) and `ATTNSCOPE_SIMD` (`baseline`, `avx2`, `avx512`; default: the best this CPU has).
+fn exec() -> relevancy::Exec {
+    static EXEC: std::sync::OnceLock<relevancy::Exec> = std::sync::OnceLock::new();
+    *EXEC.get_or_init(|| {
+        let simd = std::env::var("ATTNSCOPE_SIMD")
+            .ok()
+            .and_then(|s| relevancy::SimdLevel::parse(s.trim()))
+            .filter(|l| l.supported())
+            .unwrap_or_else(relevancy::SimdLevel::best);
+        relevancy::Exec {
+            threads: attnscope::par::threads(),
+            simd,
+        }
+    })
+}
+
 fn one(inp: &Input, t: usize, what: What, p: &Params) -> f64 {
     let d = inp.attn.dim().0;
     let a = inp.attn.slice(s![t % d, .., .., .., ..]);
@@ -102,7 +119,9 @@ fn one(inp: &Input, t: usize, what: What, p: &Params) -> f64 {
         let m = relevancy::self_attn_full(black_box(a), Some(black_box(g)), p).unwrap();
         m.row(inp.readout).sum()
     } else {
-        let r = relevancy::self_attn_row(black_box(a), Some(black_box(g)), p, inp.readout).unwrap();
+        let r =
+            relevancy::self_attn_row_with(black_box(a), Some(black_box(g)), p, inp.readout, exec())
+                .unwrap();
         r.sum()
     }
 }
@@ -195,7 +214,7 @@ fn main() {
                 inp.steps,
                 best / inp.steps as f64,
                 checksum,
-                relevancy::simd_level().name()
+                exec().simd.name()
             );
         }
     }

@@ -153,7 +153,9 @@ pub fn readout_row(
             let n = a.shape()[2];
             // With n_tokens padding, the readout may sit past the valid tokens: use the last.
             let r = readout.min(n.saturating_sub(1));
-            let mut row = relevancy::self_attn_row(a, g, params, r).map_err(err)?;
+            let mut row =
+                relevancy::self_attn_row_with(a, g, params, r, crate::par::relevancy_exec())
+                    .map_err(err)?;
             if self_entry_zeroed && r < row.len() {
                 row[r] = 0.0;
             }

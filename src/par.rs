@@ -29,6 +29,15 @@ pub fn in_worker() -> bool {
     WORKER.with(|w| w.get())
 }
 
+/// How the relevancy core may run here: [`threads`] threads, or one inside a [`map`] worker
+/// (the caller keeps the cores busy already); the CPU's best vector extension.
+pub fn relevancy_exec() -> crate::relevancy::Exec {
+    crate::relevancy::Exec {
+        threads: if in_worker() { 1 } else { threads() },
+        ..Default::default()
+    }
+}
+
 /// `f` over `items` on up to `threads` threads (each taking the next item as it finishes one),
 /// the results in the order of `items`. A panic in `f` propagates.
 pub fn map<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T) -> R + Sync) -> Vec<R> {

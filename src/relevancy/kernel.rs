@@ -13,7 +13,7 @@ use super::{Method, RelevancyError};
 /// The vector extensions a multiversioned kernel is compiled for. The crate is built for the
 /// baseline of its target (x86-64: SSE2, two `f64` lanes), so that one binary runs on any
 /// machine; the hot loops are compiled again for AVX2 + FMA and for AVX-512 and chosen at run
-/// time ([`level`]). The versions compute bit-identical results: no reduction is reordered and
+/// time ([`Level::best`], or the caller's [`super::Exec`]). The versions compute bit-identical results: no reduction is reordered and
 /// nothing is contracted into an FMA, so the choice changes the speed only.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Level {
@@ -38,6 +38,25 @@ impl Level {
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }
+    }
+
+    /// The best level this CPU runs (a property of the machine: no setting, no state).
+    #[inline]
+    pub fn best() -> Level {
+        if Level::V4.supported() {
+            Level::V4
+        } else if Level::V3.supported() {
+            Level::V3
+        } else {
+            Level::Baseline
+        }
+    }
+
+    /// A level by [`Level::name`].
+    pub fn parse(s: &str) -> Option<Level> {
+        [Level::Baseline, Level::V3, Level::V4]
+            .into_iter()
+            .find(|l| l.name() == s)
     }
 
     /// Every level this CPU can run, baseline first.
@@ -76,31 +95,16 @@ fn v4_detected() -> bool {
         && is_x86_feature_detected!("avx512cd")
 }
 
-/// The best level this CPU runs, unless `ATTNSCOPE_SIMD` (`baseline`, `avx2`, `avx512`) asks
-/// for a lower one. Decided once per process.
-pub fn level() -> Level {
-    static LEVEL: std::sync::OnceLock<Level> = std::sync::OnceLock::new();
-    *LEVEL.get_or_init(|| {
-        let best = *Level::available().last().unwrap_or(&Level::Baseline);
-        let asked = std::env::var("ATTNSCOPE_SIMD").ok();
-        match asked.as_deref().map(str::trim) {
-            Some("baseline") | Some("off") | Some("0") => Level::Baseline,
-            Some("avx2") if best == Level::V4 => Level::V3,
-            _ => best,
-        }
-    })
-}
-
-/// Defines `fn $name(args) -> R` that runs `$body(args)` compiled for [`level`], and
+/// Defines `fn $name(args) -> R` that runs `$body(args)` compiled for [`Level::best`], and
 /// `fn ${name}_at(level, args)` for a given level (tests compare the levels). `$body` and
 /// everything hot it calls must be `#[inline(always)]`, so that it is compiled again inside
 /// each versioned wrapper; a level this CPU lacks falls back to the baseline.
 macro_rules! multiversion {
     ($(#[$m:meta])* $vis:vis fn $name:ident / $at:ident ($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty = $body:path;) => {
         $(#[$m])*
-        #[allow(clippy::too_many_arguments)]
+        #[allow(dead_code, clippy::too_many_arguments)]
         $vis fn $name($($arg: $ty),*) -> $ret {
-            $at($crate::relevancy::kernel::level(), $($arg),*)
+            $at($crate::relevancy::kernel::Level::best(), $($arg),*)
         }
 
         #[allow(dead_code, clippy::too_many_arguments)]
@@ -551,7 +555,7 @@ pub(crate) fn chefer_layer_rows(
 }
 
 multiversion! {
-    /// [`chefer_layer_rows`], compiled for [`level`] (for callers outside a versioned function).
+    /// [`chefer_layer_rows`], compiled for the best level (for callers outside a versioned function).
     pub(crate) fn chefer_layer_rows_mv / chefer_layer_rows_at (
         f: Fuse, attn: &Stack, grad: &Stack, l: usize, rows: std::ops::Range<usize>,
         out: &mut [f64], check: bool,
@@ -559,7 +563,7 @@ multiversion! {
 }
 
 multiversion! {
-    /// [`layers_finite`], compiled for [`level`].
+    /// [`layers_finite`], compiled for the best level.
     pub(crate) fn layers_finite_mv / layers_finite_at (
         attn: &Stack, grad: Option<&Stack>, range: std::ops::Range<usize>,
     ) -> bool = layers_finite;

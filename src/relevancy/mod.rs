@@ -43,7 +43,28 @@ pub mod encdec;
 mod kernel;
 pub mod self_attn;
 
-pub use kernel::{level as simd_level, Level as SimdLevel};
+pub use kernel::Level as SimdLevel;
+
+/// How the core may run a computation: never what it computes (every choice gives the same
+/// bits). The caller decides; the core keeps no setting of its own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Exec {
+    /// Threads the row path may use for a big step (2^19 attention values and up); 1 keeps
+    /// everything on the calling thread.
+    pub threads: usize,
+    /// The vector extension the hot loops run with; a level the CPU lacks runs the baseline.
+    pub simd: SimdLevel,
+}
+
+impl Default for Exec {
+    /// One thread, the best vector extension of this CPU.
+    fn default() -> Self {
+        Exec {
+            threads: 1,
+            simd: SimdLevel::best(),
+        }
+    }
+}
 
 use kernel::{need_grad, need_heads, one_layer, same_shape, shape_err, start_layer, Stack};
 
@@ -344,12 +365,23 @@ pub fn self_attn_full(
     kernel::to_array2(m, n, n)
 }
 
-/// Row `row` of [`self_attn_full`], by vector-matrix products.
+/// Row `row` of [`self_attn_full`], by vector-matrix products, on the calling thread.
 pub fn self_attn_row(
     attn: ArrayView4<f64>,
     grad: Option<ArrayView4<f64>>,
     p: &Params,
     row: usize,
+) -> Result<Array1<f64>, RelevancyError> {
+    self_attn_row_with(attn, grad, p, row, Exec::default())
+}
+
+/// [`self_attn_row`] run as `exec` says (threads for big steps, the vector extension).
+pub fn self_attn_row_with(
+    attn: ArrayView4<f64>,
+    grad: Option<ArrayView4<f64>>,
+    p: &Params,
+    row: usize,
+    exec: Exec,
 ) -> Result<Array1<f64>, RelevancyError> {
     let s = single(attn, grad, p)?;
     let n = s.attn.nq;
@@ -368,8 +400,8 @@ pub fn self_attn_row(
             let g = need_grad(p.method, g)?;
             checked(
                 &s,
-                self_attn::chefer_row(a, g, p.heads, k, fused, row),
-                || self_attn::chefer_row(a, g, p.heads, k, false, row),
+                self_attn::chefer_row(a, g, p.heads, k, fused, row, exec.simd, exec.threads),
+                || self_attn::chefer_row(a, g, p.heads, k, false, row, exec.simd, exec.threads),
             )?
         }
         Plan::Rollout(k) => {

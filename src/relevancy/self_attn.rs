@@ -17,7 +17,7 @@
 
 use super::kernel::{
     axpy, chefer_layer, chefer_layer_rows_mv, fuse_map, fuse_row, gemm, gradnorm_weights, identity,
-    layers_finite, layers_finite_mv, multiversion, vecmat, Fuse, Stack,
+    layers_finite, layers_finite_mv, multiversion, vecmat, Fuse, Level, Stack,
 };
 use super::Heads;
 
@@ -85,8 +85,10 @@ fn chefer_full_body(
 multiversion! {
     /// `vᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)` for a start row vector `v` (length N). Checks its
     /// inputs as [`chefer_full`] does, rows it does not need included.
+    /// Up to `threads` threads for a big step ([`PAR_MIN_VALUES`]).
     pub(crate) fn chefer_vec / chefer_vec_at (
         attn: &Stack, grad: &Stack, heads: Heads, k0: usize, check: bool, r: Vec<f64>,
+        threads: usize,
     ) -> Option<Vec<f64>> = chefer_vec_body;
 }
 
@@ -98,8 +100,9 @@ fn chefer_vec_body(
     k0: usize,
     check: bool,
     r: Vec<f64>,
+    threads: usize,
 ) -> Option<Vec<f64>> {
-    let threads = par_threads(attn, k0);
+    let threads = par_threads(attn, k0, threads);
     if threads > 1 {
         return chefer_vec_par(attn, grad, heads, k0, check, r, threads);
     }
@@ -136,15 +139,15 @@ pub(crate) const PAR_MIN_VALUES: usize = 1 << 19;
 /// The most memory the parallel row path holds in fused maps at once.
 const PAR_MAX_BYTES: usize = 64 << 20;
 
-/// How many threads the row path of this step uses: 1 below [`PAR_MIN_VALUES`], with fewer than
-/// two layers to fuse, or inside a [`crate::par::map`] worker (the caller is parallel already).
-fn par_threads(attn: &Stack, k0: usize) -> usize {
+/// How many of the caller's `threads` the row path of this step uses: 1 below
+/// [`PAR_MIN_VALUES`] or with fewer than two layers to fuse.
+fn par_threads(attn: &Stack, k0: usize, threads: usize) -> usize {
     let values = attn.layers * attn.heads * attn.nq * attn.nk;
     let layers = attn.layers.saturating_sub(k0);
-    if values < PAR_MIN_VALUES || layers < 2 || crate::par::in_worker() {
+    if values < PAR_MIN_VALUES || layers < 2 {
         return 1;
     }
-    crate::par::threads().min(layers)
+    threads.clamp(1, layers)
 }
 
 /// One thread's share of a layer in [`chefer_vec_par`]: the layer, its head weights (gradnorm)
@@ -318,7 +321,8 @@ fn row_layer_body(
     row.layer(heads, attn, grad, l, check, Some(map))
 }
 
-/// Row `i` of [`chefer_full`].
+/// Row `i` of [`chefer_full`], compiled for `level`, on up to `threads` threads.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn chefer_row(
     attn: &Stack,
     grad: &Stack,
@@ -326,16 +330,18 @@ pub(crate) fn chefer_row(
     k0: usize,
     check: bool,
     i: usize,
+    level: Level,
+    threads: usize,
 ) -> Option<Vec<f64>> {
     let mut e = vec![0.0; attn.nq];
     e[i] = 1.0;
-    chefer_vec(attn, grad, heads, k0, check, e)
+    chefer_vec_at(level, attn, grad, heads, k0, check, e, threads)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::relevancy::kernel::{first_non_finite_map_at, Level};
+    use crate::relevancy::kernel::first_non_finite_map_at;
     use ndarray::Array4;
 
     /// Softmax-like rows and signed gradients from a xorshift stream.
@@ -374,11 +380,19 @@ mod tests {
             for heads in HEADS {
                 for k0 in 0..l {
                     for check in [false, true] {
-                        let base =
-                            chefer_vec_at(Level::Baseline, &sa, &sg, heads, k0, check, e(n, n - 1));
+                        let base = chefer_vec_at(
+                            Level::Baseline,
+                            &sa,
+                            &sg,
+                            heads,
+                            k0,
+                            check,
+                            e(n, n - 1),
+                            1,
+                        );
                         let full = chefer_full_at(Level::Baseline, &sa, &sg, heads, k0, check);
                         for &lv in &levels[1..] {
-                            let v = chefer_vec_at(lv, &sa, &sg, heads, k0, check, e(n, n - 1));
+                            let v = chefer_vec_at(lv, &sa, &sg, heads, k0, check, e(n, n - 1), 1);
                             assert_eq!(v, base, "row, {lv:?} N={n} {heads:?} K={k0}");
                             let f = chefer_full_at(lv, &sa, &sg, heads, k0, check);
                             assert_eq!(f, full, "full, {lv:?} N={n} {heads:?} K={k0}");
@@ -399,7 +413,7 @@ mod tests {
                     "{lv:?}"
                 );
                 assert_eq!(
-                    chefer_vec_at(lv, &sb, &sg, Heads::Mean, 0, true, e(n, 0)),
+                    chefer_vec_at(lv, &sb, &sg, Heads::Mean, 0, true, e(n, 0), 1),
                     None
                 );
             }
