@@ -525,3 +525,59 @@ fn big_steps_check_every_value_too() {
         }
     }
 }
+
+/// A step big enough for the row path's threads (2^19 attention values): every thread count
+/// and vector extension gives the bits of the default call, and that row of the full matrix.
+#[test]
+fn threads_and_vector_extensions_do_not_change_the_row() {
+    use relevancy::{Exec, SimdLevel};
+    let (l, h, n) = (4, 8, 128);
+    let mut x: u64 = 0x2545_F491_4F6C_DD1D;
+    let mut next = move || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let mut a = Array4::from_shape_simple_fn((l, h, n, n), || (2.0 * next()).exp());
+    for mut row in a.rows_mut() {
+        let s = row.sum();
+        row /= s;
+    }
+    let g = Array4::from_shape_simple_fn((l, h, n, n), || 2.0 * next() - 1.0);
+    for heads in [Heads::Mean, Heads::GradNorm, Heads::Max] {
+        let p = Params {
+            heads,
+            ..Params::default()
+        };
+        let base = relevancy::self_attn_row(a.view(), Some(g.view()), &p, n - 1).unwrap();
+        let full = relevancy::self_attn_full(a.view(), Some(g.view()), &p).unwrap();
+        for (b, f) in base.iter().zip(full.row(n - 1)) {
+            assert!(
+                (b - f).abs() <= 1e-12 * f.abs().max(1.0),
+                "{heads:?}: {b} vs {f}"
+            );
+        }
+        for threads in [1, 2, 3, 8] {
+            for simd in SimdLevel::available() {
+                let exec = Exec { threads, simd };
+                let r = relevancy::self_attn_row_with(a.view(), Some(g.view()), &p, n - 1, exec)
+                    .unwrap();
+                assert_eq!(r, base, "{exec:?} {heads:?}");
+            }
+        }
+    }
+    // A NaN is found on any thread.
+    let mut bad = g.clone();
+    bad[[2, 7, 100, 3]] = f64::NAN;
+    let exec = Exec {
+        threads: 2,
+        simd: SimdLevel::best(),
+    };
+    let e = relevancy::self_attn_row_with(a.view(), Some(bad.view()), &Params::default(), 0, exec)
+        .unwrap_err();
+    assert!(
+        e.to_string().contains("grad") && e.to_string().contains("layer 2"),
+        "{e}"
+    );
+}

@@ -13,8 +13,9 @@ use super::{Method, RelevancyError};
 /// The vector extensions a multiversioned kernel is compiled for. The crate is built for the
 /// baseline of its target (x86-64: SSE2, two `f64` lanes), so that one binary runs on any
 /// machine; the hot loops are compiled again for AVX2 + FMA and for AVX-512 and chosen at run
-/// time ([`Level::best`], or the caller's [`super::Exec`]). The versions compute bit-identical results: no reduction is reordered and
-/// nothing is contracted into an FMA, so the choice changes the speed only.
+/// time ([`Level::best`], or the caller's [`super::Exec`]). The versions compute bit-identical
+/// results: no reduction is reordered and nothing is contracted into an FMA, so the choice
+/// changes the speed only.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Level {
     /// The target's baseline.
@@ -213,19 +214,17 @@ impl<'a> Stack<'a> {
         if m == 0 {
             return Ok(());
         }
-        if let Some(i) = first_non_finite_map(&self.data, m) {
-            {
-                let map = &self.data[i * m..(i + 1) * m];
-                let value = map.iter().copied().find(|x| !x.is_finite()).unwrap_or(0.0);
-                return Err(RelevancyError::NonFinite {
-                    tensor: tensor.to_string(),
-                    layer: i / self.heads.max(1),
-                    head: i % self.heads.max(1),
-                    value,
-                });
-            }
-        }
-        Ok(())
+        let Some(i) = first_non_finite_map(&self.data, m) else {
+            return Ok(());
+        };
+        let map = &self.data[i * m..(i + 1) * m];
+        let value = map.iter().copied().find(|x| !x.is_finite()).unwrap_or(0.0);
+        Err(RelevancyError::NonFinite {
+            tensor: tensor.to_string(),
+            layer: i / self.heads.max(1),
+            head: i % self.heads.max(1),
+            value,
+        })
     }
 }
 
@@ -555,7 +554,7 @@ pub(crate) fn chefer_layer_rows(
 }
 
 multiversion! {
-    /// [`chefer_layer_rows`], compiled for the best level (for callers outside a versioned function).
+    /// [`chefer_layer_rows`] for callers outside a versioned function.
     pub(crate) fn chefer_layer_rows_mv / chefer_layer_rows_at (
         f: Fuse, attn: &Stack, grad: &Stack, l: usize, rows: std::ops::Range<usize>,
         out: &mut [f64], check: bool,
@@ -563,7 +562,7 @@ multiversion! {
 }
 
 multiversion! {
-    /// [`layers_finite`], compiled for the best level.
+    /// [`layers_finite`] for callers outside a versioned function.
     pub(crate) fn layers_finite_mv / layers_finite_at (
         attn: &Stack, grad: Option<&Stack>, range: std::ops::Range<usize>,
     ) -> bool = layers_finite;

@@ -16,8 +16,8 @@
 //! bit of the result.
 
 use super::kernel::{
-    axpy, chefer_layer, chefer_layer_rows_mv, fuse_map, fuse_row, gemm, gradnorm_weights, identity,
-    layers_finite, layers_finite_mv, multiversion, vecmat, Fuse, Level, Stack,
+    axpy, chefer_layer, chefer_layer_rows_at, fuse_map, fuse_row, gemm, gradnorm_weights, identity,
+    layers_finite, layers_finite_at, multiversion, vecmat, Fuse, Level, Stack,
 };
 use super::Heads;
 
@@ -85,10 +85,8 @@ fn chefer_full_body(
 multiversion! {
     /// `vᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)` for a start row vector `v` (length N). Checks its
     /// inputs as [`chefer_full`] does, rows it does not need included.
-    /// Up to `threads` threads for a big step ([`PAR_MIN_VALUES`]).
     pub(crate) fn chefer_vec / chefer_vec_at (
         attn: &Stack, grad: &Stack, heads: Heads, k0: usize, check: bool, r: Vec<f64>,
-        threads: usize,
     ) -> Option<Vec<f64>> = chefer_vec_body;
 }
 
@@ -100,16 +98,11 @@ fn chefer_vec_body(
     k0: usize,
     check: bool,
     r: Vec<f64>,
-    threads: usize,
 ) -> Option<Vec<f64>> {
-    let threads = par_threads(attn, k0, threads);
-    if threads > 1 {
-        return chefer_vec_par(attn, grad, heads, k0, check, r, threads);
-    }
     chefer_vec_serial(attn, grad, heads, k0, check, r)
 }
 
-/// [`chefer_vec_body`] on this thread alone.
+/// The row path on this thread alone.
 #[inline(always)]
 fn chefer_vec_serial(
     attn: &Stack,
@@ -227,10 +220,11 @@ impl RowState {
     }
 }
 
-/// [`chefer_vec_body`] on `threads` threads: each fuses one band of rows of every layer's map
+/// The row path on `threads` threads: each fuses one band of rows of every layer's map
 /// `Ā_l` (a wave of layers at a time, at most [`PAR_MAX_BYTES`] of maps), this thread among
 /// them; then `r` goes through the maps in order here. Every value gets the same operations in
 /// the same order as on the serial path, so the same bits, whatever the thread count.
+#[allow(clippy::too_many_arguments)]
 fn chefer_vec_par(
     attn: &Stack,
     grad: &Stack,
@@ -239,8 +233,9 @@ fn chefer_vec_par(
     check: bool,
     r: Vec<f64>,
     threads: usize,
+    level: Level,
 ) -> Option<Vec<f64>> {
-    if check && !layers_finite_mv(attn, Some(grad), 0..k0) {
+    if check && !layers_finite_at(level, attn, Some(grad), 0..k0) {
         return None;
     }
     let (n, hn) = (attn.nk, attn.heads);
@@ -274,7 +269,7 @@ fn chefer_vec_par(
                     Heads::GradNorm => Fuse::CheferWeighted(w),
                 };
                 let rows = t * band..(t * band + part.len() / n);
-                ok &= chefer_layer_rows_mv(fu, attn, grad, l, rows, part, check);
+                ok &= chefer_layer_rows_at(level, fu, attn, grad, l, rows, part, check);
             }
             ok
         };
@@ -295,7 +290,7 @@ fn chefer_vec_par(
         }
         for (&l, map) in wave.iter().zip(&maps) {
             // The map is checked (with `check`) and complete: no failure is left to meet.
-            row_layer_mv(&mut row, heads, attn, grad, l, check, map);
+            row_layer_at(level, &mut row, heads, attn, grad, l, check, map);
         }
     }
     Some(row.r)
@@ -335,7 +330,10 @@ pub(crate) fn chefer_row(
 ) -> Option<Vec<f64>> {
     let mut e = vec![0.0; attn.nq];
     e[i] = 1.0;
-    chefer_vec_at(level, attn, grad, heads, k0, check, e, threads)
+    match par_threads(attn, k0, threads) {
+        1 => chefer_vec_at(level, attn, grad, heads, k0, check, e),
+        t => chefer_vec_par(attn, grad, heads, k0, check, e, t, level),
+    }
 }
 
 #[cfg(test)]
@@ -380,19 +378,11 @@ mod tests {
             for heads in HEADS {
                 for k0 in 0..l {
                     for check in [false, true] {
-                        let base = chefer_vec_at(
-                            Level::Baseline,
-                            &sa,
-                            &sg,
-                            heads,
-                            k0,
-                            check,
-                            e(n, n - 1),
-                            1,
-                        );
+                        let base =
+                            chefer_vec_at(Level::Baseline, &sa, &sg, heads, k0, check, e(n, n - 1));
                         let full = chefer_full_at(Level::Baseline, &sa, &sg, heads, k0, check);
                         for &lv in &levels[1..] {
-                            let v = chefer_vec_at(lv, &sa, &sg, heads, k0, check, e(n, n - 1), 1);
+                            let v = chefer_vec_at(lv, &sa, &sg, heads, k0, check, e(n, n - 1));
                             assert_eq!(v, base, "row, {lv:?} N={n} {heads:?} K={k0}");
                             let f = chefer_full_at(lv, &sa, &sg, heads, k0, check);
                             assert_eq!(f, full, "full, {lv:?} N={n} {heads:?} K={k0}");
@@ -413,7 +403,7 @@ mod tests {
                     "{lv:?}"
                 );
                 assert_eq!(
-                    chefer_vec_at(lv, &sb, &sg, Heads::Mean, 0, true, e(n, 0), 1),
+                    chefer_vec_at(lv, &sb, &sg, Heads::Mean, 0, true, e(n, 0)),
                     None
                 );
             }
@@ -437,8 +427,11 @@ mod tests {
                     let serial = chefer_vec_serial(&sa, &sg, heads, k0, check, e(n, 3));
                     assert!(serial.is_some());
                     for threads in [2, 3, 5] {
-                        let p = chefer_vec_par(&sa, &sg, heads, k0, check, e(n, 3), threads);
-                        assert_eq!(p, serial, "{threads} threads, {heads:?} K={k0}");
+                        for lv in Level::available() {
+                            let p =
+                                chefer_vec_par(&sa, &sg, heads, k0, check, e(n, 3), threads, lv);
+                            assert_eq!(p, serial, "{threads} threads, {lv:?}, {heads:?} K={k0}");
+                        }
                     }
                 }
             }
@@ -454,7 +447,16 @@ mod tests {
             );
             for threads in [2, 3] {
                 assert_eq!(
-                    chefer_vec_par(&sa, &sb, Heads::Mean, 0, true, e(n, 3), threads),
+                    chefer_vec_par(
+                        &sa,
+                        &sb,
+                        Heads::Mean,
+                        0,
+                        true,
+                        e(n, 3),
+                        threads,
+                        Level::best()
+                    ),
                     None,
                     "layer {li} row {row}, {threads} threads"
                 );
