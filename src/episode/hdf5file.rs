@@ -537,10 +537,9 @@ impl Tree for H5Tree {
             TypeDescriptor::Boolean => {
                 Ok(self.read_numeric::<bool>(&ds, path, sel)?.mapv(f64::from))
             }
-            TypeDescriptor::Float(FloatSize::U8) => self.read_numeric::<f64>(&ds, path, sel),
-            TypeDescriptor::Float(_) => {
-                Ok(self.read_numeric::<f32>(&ds, path, sel)?.mapv(f64::from))
-            }
+            // float16/32/64 alike: HDF5 widens into the f64 buffer as it reads (exact), with
+            // no second buffer of the file's type and no pass to convert it.
+            TypeDescriptor::Float(_) => self.read_numeric::<f64>(&ds, path, sel),
             TypeDescriptor::Integer(_) => {
                 Ok(self.read_numeric::<i64>(&ds, path, sel)?.mapv(|x| x as f64))
             }
