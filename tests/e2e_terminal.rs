@@ -257,15 +257,27 @@ fn a_burst_of_keys_is_handled_without_another_key() {
 /// A terminal (over a slow link) answers the graphics query after the app gave up waiting: the
 /// answers arrive as input in the event loop. They must not be read as keys: kitty's
 /// `ESC _Gi=31;OK ESC \` would otherwise jump to the last step (`G`) and start a jump to step
-/// 31; an OSC answer ends with BEL. After them a key typed by hand works as ever.
+/// 31; an OSC answer ends with BEL. After them a key typed by hand works as ever. The query
+/// goes unanswered through `tests/e2e/noanswer.py`; the answers are typed into the pane.
 #[test]
 fn late_answers_to_the_graphics_query_are_not_keys() {
     if !tmux::available() {
         return;
     }
-    let t = Tmux::start("late", 120, 40, &shell());
-    t.command(&open_cmd("", "halfblocks"));
-    t.wait_for("step    0/");
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("dropped.log");
+    let proxy = tmux::root().join("tests/e2e/noanswer.py");
+    let cmd = format!(
+        "env -u TMUX -u TERM_PROGRAM TERM=xterm-256color python3 '{}' '{}' -- {}",
+        proxy.display(),
+        log.display(),
+        shell()
+    );
+    let t = Tmux::start("late", 120, 40, &cmd);
+    t.command(&open_cmd("", "auto"));
+    t.wait_until("the first screen, with halfblocks", |p| {
+        p.contains("step    0/") && p.contains("halfblocks")
+    });
     let hex = |s: &[u8]| s.iter().map(|b| format!("{b:02x}")).collect::<Vec<_>>();
     for answer in [
         &b"\x1b_Gi=31;OK\x1b\\"[..],

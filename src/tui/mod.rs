@@ -143,7 +143,8 @@ pub fn run(
     draw::arm_test_panic(std::env::var_os(draw::TEST_PANIC_VAR).is_some_and(|v| v == "draw"));
     let watch = terminal::Watch::start()?;
     // Before raw mode and the event reader: the query reads the terminal's answer from stdin.
-    let (picker, graphics) = terminal::pick_graphics(opts.graphics);
+    let (picker, graphics, unanswered) = terminal::pick_graphics(opts.graphics);
+    let mut replies = terminal::ReplyFilter::after_query(unanswered, Instant::now());
     let mut tui = terminal::Tui::enter()?;
     let size = tui.terminal.size()?;
     let mut app = App::new(
@@ -159,7 +160,6 @@ pub fn run(
         Rect::new(0, 0, size.width, size.height),
     );
     app.on_resize(size.width, size.height);
-    let mut replies = terminal::ReplyFilter::default();
     let mut dirty = true;
     loop {
         if let Some(sig) = watch.caught() {

@@ -78,20 +78,23 @@ fn protocol_name(p: ProtocolType) -> &'static str {
 }
 
 /// Picks the image protocol. Must run before the event loop reads stdin. A terminal that
-/// answers nothing gets halfblocks within [`QUERY_TIMEOUT_MS`].
-pub fn pick_graphics(choice: Graphics) -> (Option<Picker>, String) {
+/// answers nothing gets halfblocks within [`QUERY_TIMEOUT_MS`]. The third value: whether a
+/// query went out and its answer did not come in time (it may still, as input: see
+/// [`ReplyFilter`]).
+pub fn pick_graphics(choice: Graphics) -> (Option<Picker>, String, bool) {
     if choice == Graphics::None {
-        return (None, "none".into());
+        return (None, "none".into(), false);
     }
     if choice == Graphics::Halfblocks {
-        return (Some(Picker::halfblocks()), "halfblocks".into());
+        return (Some(Picker::halfblocks()), "halfblocks".into(), false);
     }
     let tty = io::stdin().is_terminal() && io::stdout().is_terminal();
-    let queried = if tty {
+    let (queried, timed_out) = if tty {
         // The query sets the tty's modes itself and, when nothing answers, returns without
         // putting them back (no echo, no line editing). Raw mode around it saves the modes
         // first and restores them after, whatever the query did.
         let raw = enable_raw_mode().is_ok();
+        let asked = Instant::now();
         let picker = Picker::from_query_stdio_with_options(QueryStdioOptions {
             timeout_ms: QUERY_TIMEOUT_MS,
             ..Default::default()
@@ -100,10 +103,15 @@ pub fn pick_graphics(choice: Graphics) -> (Option<Picker>, String) {
         if raw {
             let _ = disable_raw_mode();
         }
-        picker
+        // The query ends at the terminal's answer to its last question, or at the timeout;
+        // on a timeout it still returns a (halfblocks) picker, so the clock tells the two
+        // apart.
+        let timed_out = asked.elapsed() >= Duration::from_millis(QUERY_TIMEOUT_MS as u64 - 20);
+        (picker, timed_out)
     } else {
-        None
+        (None, false)
     };
+    let unanswered = tty && (queried.is_none() || timed_out);
     let mut picker = queried.unwrap_or_else(Picker::halfblocks);
     let forced = match choice {
         Graphics::Kitty => Some(ProtocolType::Kitty),
@@ -115,7 +123,7 @@ pub fn pick_graphics(choice: Graphics) -> (Option<Picker>, String) {
         picker.set_protocol_type(p);
     }
     let name = protocol_name(picker.protocol_type()).to_string();
-    (Some(picker), name)
+    (Some(picker), name, unanswered)
 }
 
 /// Drops a terminal's answer that arrives after the graphics query gave up on it.
@@ -123,13 +131,15 @@ pub fn pick_graphics(choice: Graphics) -> (Option<Picker>, String) {
 /// Over a slow SSH link the answer to the start-up query (kitty's `ESC _ G ... ESC \`, an OSC
 /// or DCS report) can land after [`QUERY_TIMEOUT_MS`], in the event loop. crossterm reads its
 /// `ESC _` as Alt+`_` and the rest as plain keys: `ESC _Gi=31;OK ESC \` would jump to the last
-/// step (`G`), play faster (`=`), start a jump to step 31 ... This filter swallows everything
-/// from Alt+`_`, Alt+`]` or Alt+`P` (APC, OSC, DCS) to the string terminator (Alt+`\`, or BEL,
-/// read as Ctrl+G), for at most [`ReplyFilter::WINDOW`] and [`ReplyFilter::MAX_KEYS`]: a reply
-/// comes in one burst, and a key pressed by hand after the window reaches the app again. So
-/// those three Alt keys are not available for key bindings.
+/// step (`G`), play faster (`=`), start a jump to step 31 ... For [`ReplyFilter::LATE`] after
+/// a query that went unanswered (and never otherwise), this filter swallows everything from
+/// Alt+`_`, Alt+`]` or Alt+`P` (APC, OSC, DCS) to the string terminator (Alt+`\`, or BEL,
+/// read as Ctrl+G), for at most [`ReplyFilter::WINDOW`] and [`ReplyFilter::MAX_KEYS`] each: an
+/// answer comes in one burst, and a key pressed by hand after the window reaches the app.
 #[derive(Debug, Default)]
 pub struct ReplyFilter {
+    /// Until when a late answer may come (`None`: nothing is outstanding, every key passes).
+    until: Option<Instant>,
     since: Option<Instant>,
     swallowed: usize,
 }
@@ -137,10 +147,25 @@ pub struct ReplyFilter {
 impl ReplyFilter {
     pub const WINDOW: Duration = Duration::from_millis(300);
     pub const MAX_KEYS: usize = 4096;
+    /// How long after an unanswered query its answer is still looked for.
+    pub const LATE: Duration = Duration::from_secs(10);
+
+    /// A filter for a query that went unanswered at `now` (`unanswered` false: a filter that
+    /// passes everything).
+    pub fn after_query(unanswered: bool, now: Instant) -> ReplyFilter {
+        ReplyFilter {
+            until: unanswered.then(|| now + Self::LATE),
+            ..Default::default()
+        }
+    }
 
     /// Whether `k`, read at `now`, is a key for the app (`false`: part of a terminal reply).
     pub fn pass(&mut self, k: &crossterm::event::KeyEvent, now: Instant) -> bool {
         use crossterm::event::{KeyCode, KeyModifiers};
+        match self.until {
+            Some(until) if now <= until || self.since.is_some() => {}
+            _ => return true,
+        }
         let alt = k.modifiers.contains(KeyModifiers::ALT);
         if let Some(t) = self.since {
             if now.saturating_duration_since(t) <= Self::WINDOW && self.swallowed < Self::MAX_KEYS {
@@ -371,8 +396,8 @@ mod reply_tests {
 
     #[test]
     fn late_replies_are_swallowed_and_keys_after_them_pass() {
-        let mut f = ReplyFilter::default();
         let t0 = Instant::now();
+        let mut f = ReplyFilter::after_query(true, t0);
         let mut events = vec![key('l', KeyModifiers::NONE)];
         events.extend(reply('_', "Gi=31;OK", false));
         events.extend(reply(']', "1337;ReportCellSize=17.0;8.0", false));
@@ -389,8 +414,8 @@ mod reply_tests {
 
     #[test]
     fn an_unterminated_intro_stops_swallowing_after_the_window() {
-        let mut f = ReplyFilter::default();
         let t0 = Instant::now();
+        let mut f = ReplyFilter::after_query(true, t0);
         assert!(!f.pass(&key('_', KeyModifiers::ALT), t0));
         assert!(!f.pass(
             &key('x', KeyModifiers::NONE),
@@ -405,12 +430,41 @@ mod reply_tests {
 
     #[test]
     fn a_flood_is_cut_off() {
-        let mut f = ReplyFilter::default();
         let t0 = Instant::now();
+        let mut f = ReplyFilter::after_query(true, t0);
         assert!(!f.pass(&key('_', KeyModifiers::ALT), t0));
         for _ in 0..ReplyFilter::MAX_KEYS {
             assert!(!f.pass(&key('a', KeyModifiers::NONE), t0));
         }
         assert!(f.pass(&key('a', KeyModifiers::NONE), t0));
+    }
+
+    #[test]
+    fn without_an_unanswered_query_or_after_a_while_alt_keys_are_keys() {
+        let t0 = Instant::now();
+        for mut f in [ReplyFilter::after_query(false, t0), ReplyFilter::default()] {
+            assert!(f.pass(&key('_', KeyModifiers::ALT), t0));
+            assert!(f.pass(&key('G', KeyModifiers::SHIFT), t0));
+        }
+        let mut f = ReplyFilter::after_query(true, t0);
+        let late = t0 + ReplyFilter::LATE + Duration::from_millis(1);
+        assert!(f.pass(&key('_', KeyModifiers::ALT), late));
+        assert!(f.pass(&key('G', KeyModifiers::SHIFT), late));
+        // An answer that began inside the time is swallowed to its end.
+        let mut f = ReplyFilter::after_query(true, t0);
+        let edge = t0 + ReplyFilter::LATE;
+        assert!(!f.pass(&key('_', KeyModifiers::ALT), edge));
+        assert!(!f.pass(
+            &key('G', KeyModifiers::SHIFT),
+            edge + Duration::from_millis(5)
+        ));
+        assert!(!f.pass(
+            &key('\\', KeyModifiers::ALT),
+            edge + Duration::from_millis(6)
+        ));
+        assert!(f.pass(
+            &key('l', KeyModifiers::NONE),
+            edge + Duration::from_millis(7)
+        ));
     }
 }
