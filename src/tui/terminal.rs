@@ -162,10 +162,9 @@ impl ReplyFilter {
     /// Whether `k`, read at `now`, is a key for the app (`false`: part of a terminal reply).
     pub fn pass(&mut self, k: &crossterm::event::KeyEvent, now: Instant) -> bool {
         use crossterm::event::{KeyCode, KeyModifiers};
-        match self.until {
-            Some(until) if now <= until || self.since.is_some() => {}
-            _ => return true,
-        }
+        let Some(until) = self.until else {
+            return true;
+        };
         let alt = k.modifiers.contains(KeyModifiers::ALT);
         if let Some(t) = self.since {
             if now.saturating_duration_since(t) <= Self::WINDOW && self.swallowed < Self::MAX_KEYS {
@@ -179,6 +178,10 @@ impl ReplyFilter {
                 return false;
             }
             self.since = None;
+        }
+        // An answer that began in time is swallowed to its end; none begins after it.
+        if now > until {
+            return true;
         }
         if alt
             && matches!(
