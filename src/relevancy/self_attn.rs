@@ -234,9 +234,9 @@ fn chefer_vec_par(
     r: Vec<f64>,
     threads: usize,
     level: Level,
-) -> Option<Vec<f64>> {
+) -> Result<Option<Vec<f64>>, NoThread> {
     if check && !layers_finite_at(level, attn, Some(grad), 0..k0) {
-        return None;
+        return Ok(None);
     }
     let (n, hn) = (attn.nk, attn.heads);
     let layers: Vec<usize> = (k0..attn.layers).rev().collect();
@@ -276,25 +276,34 @@ fn chefer_vec_par(
         let mut jobs = jobs.into_iter().enumerate();
         let first = jobs.next();
         let ok = std::thread::scope(|s| {
-            let others: Vec<_> = jobs
-                .map(|(t, mine)| s.spawn(move || work(t, mine)))
-                .collect();
+            let mut others = Vec::new();
+            for (t, mine) in jobs {
+                match std::thread::Builder::new().spawn_scoped(s, move || work(t, mine)) {
+                    Ok(h) => others.push(h),
+                    // The system gives no thread: the caller goes serial.
+                    Err(_) => return Err(NoThread),
+                }
+            }
             let here = first.is_none_or(|(t, mine)| work(t, mine));
-            others
+            Ok(others
                 .into_iter()
                 .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-                .fold(here, |a, b| a & b)
-        });
+                .fold(here, |a, b| a & b))
+        })?;
         if !ok {
-            return None;
+            return Ok(None);
         }
         for (&l, map) in wave.iter().zip(&maps) {
             // The map is checked (with `check`) and complete: no failure is left to meet.
             row_layer_at(level, &mut row, heads, attn, grad, l, check, map);
         }
     }
-    Some(row.r)
+    Ok(Some(row.r))
 }
+
+/// The system would not start a thread for [`chefer_vec_par`].
+#[derive(Debug)]
+struct NoThread;
 
 multiversion! {
     fn row_layer_mv / row_layer_at (
@@ -330,10 +339,13 @@ pub(crate) fn chefer_row(
 ) -> Option<Vec<f64>> {
     let mut e = vec![0.0; attn.nq];
     e[i] = 1.0;
-    match par_threads(attn, k0, threads) {
-        1 => chefer_vec_at(level, attn, grad, heads, k0, check, e),
-        t => chefer_vec_par(attn, grad, heads, k0, check, e, t, level),
+    let t = par_threads(attn, k0, threads);
+    if t > 1 {
+        if let Ok(r) = chefer_vec_par(attn, grad, heads, k0, check, e.clone(), t, level) {
+            return r;
+        }
     }
+    chefer_vec_at(level, attn, grad, heads, k0, check, e)
 }
 
 #[cfg(test)]
@@ -429,7 +441,8 @@ mod tests {
                     for threads in [2, 3, 5] {
                         for lv in Level::available() {
                             let p =
-                                chefer_vec_par(&sa, &sg, heads, k0, check, e(n, 3), threads, lv);
+                                chefer_vec_par(&sa, &sg, heads, k0, check, e(n, 3), threads, lv)
+                                    .expect("threads");
                             assert_eq!(p, serial, "{threads} threads, {lv:?}, {heads:?} K={k0}");
                         }
                     }
@@ -456,7 +469,8 @@ mod tests {
                         e(n, 3),
                         threads,
                         Level::best()
-                    ),
+                    )
+                    .expect("threads"),
                     None,
                     "layer {li} row {row}, {threads} threads"
                 );
