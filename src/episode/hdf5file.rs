@@ -226,6 +226,45 @@ fn fixed_strings(
         .collect())
 }
 
+/// The most links a group may list: far beyond any episode or LIBERO file, and a bound on
+/// what a corrupt link index can make the listing collect.
+const MAX_MEMBERS: usize = 1 << 20;
+
+/// A group's names as HDF5 lists them, stopped with a message at a name listed twice (a link
+/// index that loops: on corrupt files the listing could otherwise go round for ever) or past
+/// `cap` names.
+struct MemberList {
+    names: Vec<String>,
+    seen: std::collections::HashSet<String>,
+    cap: usize,
+}
+
+impl MemberList {
+    fn new(cap: usize) -> MemberList {
+        MemberList {
+            names: Vec::new(),
+            seen: Default::default(),
+            cap,
+        }
+    }
+
+    fn add(&mut self, name: &str) -> Result<(), String> {
+        if self.names.len() >= self.cap {
+            return Err(format!(
+                "more than {} links: refusing to list the rest",
+                self.cap
+            ));
+        }
+        if !self.seen.insert(name.to_string()) {
+            return Err(format!(
+                "'{name}' is listed twice: the group's link index is corrupt"
+            ));
+        }
+        self.names.push(name.to_string());
+        Ok(())
+    }
+}
+
 impl H5Tree {
     pub fn open(path: &Path) -> Result<H5Tree, EpisodeError> {
         let meta = std::fs::metadata(path).map_err(|e| EpisodeError::io(path, e))?;
@@ -301,9 +340,10 @@ impl H5Tree {
             file.group(group)
         }
         .map_err(|e| h5err(&self.path, format!("group '{group}'"), e))?;
-        let mut names = g
-            .member_names()
+        let mut list = MemberList::new(MAX_MEMBERS);
+        g.iter_visit_default(|name, _| list.add(name).map_err(hdf5::Error::from))
             .map_err(|e| h5err(&self.path, format!("listing group '{group}'"), e))?;
+        let mut names = list.names;
         names.sort();
         Ok(names)
     }
@@ -609,5 +649,23 @@ impl Tree for H5Tree {
                 format!("{other}"),
             )),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::MemberList;
+
+    #[test]
+    fn a_listing_that_repeats_or_runs_on_is_stopped_with_a_message() {
+        let mut l = MemberList::new(3);
+        assert!(l.add("a").is_ok());
+        assert!(l.add("b").is_ok());
+        let e = l.add("a").unwrap_err();
+        assert!(e.contains("'a' is listed twice"), "{e}");
+        assert!(l.add("c").is_ok());
+        let e = l.add("d").unwrap_err();
+        assert!(e.contains("more than 3 links"), "{e}");
+        assert_eq!(l.names, ["a", "b", "c"]);
     }
 }
