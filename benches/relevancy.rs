@@ -1,7 +1,10 @@
 //! Times the relevancy core (chefer, mean heads): the row path (`self_attn_row`, the readout
 //! row) and the full path (`self_attn_full`), per step.
 //!
-//!     cargo bench --bench relevancy -- [INPUT.h5 ...]
+//!     cargo bench --bench relevancy -- [INPUT.h5 ...] [--only row|full|read:cold|hot]
+//!
+//! `ATTNSCOPE_THREADS` and `ATTNSCOPE_SIMD` (`baseline`, `avx2`, `avx512`) set the core's
+//! [`relevancy::Exec`]; each line says which vector extension ran.
 //!
 //! Each input file (written by benches/relevancy_vs_numpy.py) holds `attn` and `grad`
 //! `[D, L, H, N, N]` float64 (D distinct steps), attrs `name`, `steps` (how many steps to time;
@@ -147,10 +150,19 @@ fn pass(inp: &Input, full: What, hot: bool, p: &Params) -> (f64, f64) {
 }
 
 fn main() {
-    let files: Vec<String> = std::env::args()
-        .skip(1)
-        .filter(|a| !a.starts_with("--") && !a.contains(':'))
-        .collect();
+    // Files, then flags: `--only PATH:REGIME` (for profiling: that path and regime alone);
+    // other `--` arguments (cargo bench's own) are ignored.
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut files = Vec::new();
+    let mut only = None;
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        if a == "--only" {
+            only = it.next().cloned();
+        } else if !a.starts_with("--") {
+            files.push(a.clone());
+        }
+    }
     // `cargo test --all-targets` runs this unoptimised: a smoke run, not a measurement.
     let smoke = cfg!(debug_assertions);
     if smoke {
@@ -171,13 +183,6 @@ fn main() {
         files.iter().map(|f| load(f)).collect()
     };
     let p = Params::default();
-    // For profiling: `--only row:hot` times that path and regime alone.
-    let args: Vec<String> = std::env::args().collect();
-    let only = args
-        .iter()
-        .position(|a| a == "--only")
-        .and_then(|i| args.get(i + 1))
-        .cloned();
     for inp in &inputs {
         let (_, l, h, n, _) = inp.attn.dim();
         for (path, full, regime, hot) in [
