@@ -385,8 +385,15 @@ fn a_slow_or_panicking_save_does_not_hold_the_app() {
     std::thread::sleep(Duration::from_millis(50));
     a.pump();
     assert!(a.pending_jobs() > 0, "still waiting for the go");
+    assert!(a.saving());
+    assert!(
+        !a.wait_save(Duration::from_millis(20)),
+        "no go yet: still saving"
+    );
     go.send(()).unwrap();
-    assert!(a.settle(Duration::from_secs(10)));
+    // What quitting does: wait for the files.
+    assert!(a.wait_save(Duration::from_secs(10)));
+    assert!(!a.saving());
     assert_eq!(a.status.as_deref(), Some("saved: step 0"));
     keys(&mut a, "ls");
     assert!(a.settle(Duration::from_secs(10)));

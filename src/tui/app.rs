@@ -566,7 +566,8 @@ impl App {
         }
     }
 
-    fn say(&mut self, msg: impl Into<String>) {
+    /// Puts `msg` on the status line.
+    pub(crate) fn say(&mut self, msg: impl Into<String>) {
         self.status = Some(msg.into());
         self.status_at = Some(Instant::now());
     }
@@ -876,6 +877,30 @@ impl App {
             }
             Err(e) => self.say(format!("save failed: cannot start a thread: {e}")),
         }
+    }
+
+    /// Whether a save (`s`) is still writing its files.
+    pub fn saving(&self) -> bool {
+        self.saving.is_some()
+    }
+
+    /// Waits up to `timeout` for the save in flight (before quitting: its files are not cut
+    /// off half written). `true` when none is left.
+    pub fn wait_save(&mut self, timeout: Duration) -> bool {
+        let Some(rx) = &self.saving else {
+            return true;
+        };
+        let msg = match rx.recv_timeout(timeout) {
+            Ok(Ok(m)) => format!("saved: {m}"),
+            Ok(Err(e)) => format!("save failed: {e:#}"),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => return false,
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                "save failed: the saving thread stopped".into()
+            }
+        };
+        self.saving = None;
+        self.say(msg);
+        true
     }
 
     /// The answer of the save in flight, if it came: `true` when the status changed.

@@ -127,6 +127,9 @@ pub fn load_keymap(path: Option<&std::path::Path>) -> anyhow::Result<Keymap> {
     }
 }
 
+/// How long quitting waits for a save in flight.
+const SAVE_GRACE: std::time::Duration = std::time::Duration::from_secs(30);
+
 /// Runs the app over `episodes` (one opens straight into the inspector, more start in the
 /// browser) until the user quits. The terminal is restored on every way out, panics included;
 /// SIGTERM, SIGHUP, SIGINT and a hang-up restore it and return [`terminal::Terminated`]
@@ -175,6 +178,12 @@ pub fn run(
             dirty = false;
         }
         if app.should_quit {
+            if app.saving() {
+                // Quitting does not cut a save's files off half written.
+                app.say("finishing the save before quitting ...");
+                tui.terminal.draw(|f| draw(&app, f))?;
+                app.wait_save(SAVE_GRACE);
+            }
             break;
         }
         if event::poll(app.idle_timeout())? {
