@@ -110,3 +110,43 @@ fn the_binary_steps_switches_views_and_quits_cleanly() {
     t.wait_gone("modality relevance");
     t.assert_shell_usable();
 }
+
+/// `s` then `q` at once: quitting waits for the save, so every file is there and whole.
+#[test]
+fn quitting_right_after_s_keeps_the_files_whole() {
+    if !tmux::available() {
+        return;
+    }
+    let bin = env!("CARGO_BIN_EXE_attnscope");
+    let fixture = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/episodes/baku_small.h5"
+    );
+    let out = tempfile::tempdir().unwrap();
+    let t = start("e2e-save-quit", 120, 40);
+    t.send(&[
+        &format!(
+            "'{bin}' open --graphics none --out '{}' '{fixture}'; echo EXIT=$?",
+            out.path().display()
+        ),
+        "Enter",
+    ]);
+    t.wait_for("step    0/");
+    t.send(&["s", "q"]);
+    let pane = t.wait_for("EXIT=0");
+    assert!(!pane.contains("modality relevance"), "{pane}");
+    let files: Vec<std::path::PathBuf> = std::fs::read_dir(out.path())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(files.len(), 9, "{files:?}");
+    for f in &files {
+        if f.extension().is_some_and(|e| e == "png") {
+            image::open(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        } else {
+            let text = std::fs::read_to_string(f).unwrap();
+            assert!(!text.is_empty(), "{}", f.display());
+        }
+    }
+    t.assert_shell_usable();
+}
