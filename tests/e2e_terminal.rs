@@ -20,6 +20,25 @@ fn open_cmd(env: &str, graphics: &str) -> String {
     )
 }
 
+/// The app with `--graphics auto` in a pane whose terminal answers no query
+/// (`tests/e2e/noanswer.py`, logging what it drops to `log`), at its first screen.
+fn open_unanswered(name: &str, log: &std::path::Path) -> Tmux {
+    let proxy = tmux::root().join("tests/e2e/noanswer.py");
+    // Not inside tmux as far as the app can tell: no tmux passthrough either.
+    let cmd = format!(
+        "env -u TMUX -u TERM_PROGRAM TERM=xterm-256color python3 '{}' '{}' -- {}",
+        proxy.display(),
+        log.display(),
+        shell()
+    );
+    let t = Tmux::start(name, 120, 40, &cmd);
+    t.command(&open_cmd("", "auto"));
+    t.wait_until("the first screen, with halfblocks", |p| {
+        p.contains("step    0/") && p.contains("halfblocks")
+    });
+    t
+}
+
 fn wait_exit(t: &Tmux) -> (i32, String) {
     let pane = t.wait_until("the app to exit (EXIT=<n>)", |p| exit_code(p).is_some());
     (exit_code(&pane).unwrap(), pane)
@@ -37,19 +56,8 @@ fn a_terminal_that_answers_no_query_gets_halfblocks_and_its_tty_back() {
     }
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("dropped.log");
-    let proxy = tmux::root().join("tests/e2e/noanswer.py");
-    // Not inside tmux as far as the app can tell: no tmux passthrough either.
-    let cmd = format!(
-        "env -u TMUX -u TERM_PROGRAM TERM=xterm-256color python3 '{}' '{}' -- {}",
-        proxy.display(),
-        log.display(),
-        shell()
-    );
-    let t = Tmux::start("noanswer", 120, 40, &cmd);
-    t.command(&open_cmd("", "auto"));
-    let first = t.wait_until("the first screen, with halfblocks", |p| {
-        p.contains("step    0/") && p.contains("halfblocks")
-    });
+    let t = open_unanswered("noanswer", &log);
+    let first = t.capture();
     assert!(first.contains("modality relevance"), "{first}");
     let dropped = std::fs::read_to_string(&log).unwrap();
     for q in ["\\x1b_G", "\\x1b[c", "\\x1b[5n"] {
@@ -265,19 +273,7 @@ fn late_answers_to_the_graphics_query_are_not_keys() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let log = dir.path().join("dropped.log");
-    let proxy = tmux::root().join("tests/e2e/noanswer.py");
-    let cmd = format!(
-        "env -u TMUX -u TERM_PROGRAM TERM=xterm-256color python3 '{}' '{}' -- {}",
-        proxy.display(),
-        log.display(),
-        shell()
-    );
-    let t = Tmux::start("late", 120, 40, &cmd);
-    t.command(&open_cmd("", "auto"));
-    t.wait_until("the first screen, with halfblocks", |p| {
-        p.contains("step    0/") && p.contains("halfblocks")
-    });
+    let t = open_unanswered("late", &dir.path().join("dropped.log"));
     let hex = |s: &[u8]| s.iter().map(|b| format!("{b:02x}")).collect::<Vec<_>>();
     for answer in [
         &b"\x1b_Gi=31;OK\x1b\\"[..],

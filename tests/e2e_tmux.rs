@@ -10,6 +10,26 @@ use std::time::Duration;
 
 use tmux::{shell, Tmux};
 
+/// The binary on the small BAKU fixture, `s` saving into `out`, at its first screen; the
+/// shell prints `EXIT=<status>` when it ends.
+fn open_saving_to(name: &str, out: &std::path::Path) -> Tmux {
+    let bin = env!("CARGO_BIN_EXE_attnscope");
+    let fixture = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/episodes/baku_small.h5"
+    );
+    let t = start(name, 120, 40);
+    t.send(&[
+        &format!(
+            "'{bin}' open --graphics none --out '{}' '{fixture}'; echo EXIT=$?",
+            out.display()
+        ),
+        "Enter",
+    ]);
+    t.wait_for("step    0/");
+    t
+}
+
 /// A shell in a fresh tmux server, waiting at its prompt.
 fn start(name: &str, w: u16, h: u16) -> Tmux {
     Tmux::start(name, w, h, &shell())
@@ -23,20 +43,8 @@ fn s_saves_the_current_step_and_demo_opens_the_samples() {
         return;
     }
     let bin = env!("CARGO_BIN_EXE_attnscope");
-    let fixture = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/episodes/baku_small.h5"
-    );
     let out = tempfile::tempdir().unwrap();
-    let t = start("e2e-save", 120, 40);
-    t.send(&[
-        &format!(
-            "'{bin}' open --graphics none --out '{}' '{fixture}'",
-            out.path().display()
-        ),
-        "Enter",
-    ]);
-    t.wait_for("step    0/");
+    let t = open_saving_to("e2e-save", out.path());
     t.send(&["7", "Enter"]);
     t.wait_for("step    7/");
     t.send(&["s"]);
@@ -117,21 +125,8 @@ fn quitting_right_after_s_keeps_the_files_whole() {
     if !tmux::available() {
         return;
     }
-    let bin = env!("CARGO_BIN_EXE_attnscope");
-    let fixture = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/episodes/baku_small.h5"
-    );
     let out = tempfile::tempdir().unwrap();
-    let t = start("e2e-save-quit", 120, 40);
-    t.send(&[
-        &format!(
-            "'{bin}' open --graphics none --out '{}' '{fixture}'; echo EXIT=$?",
-            out.path().display()
-        ),
-        "Enter",
-    ]);
-    t.wait_for("step    0/");
+    let t = open_saving_to("e2e-save-quit", out.path());
     t.send(&["s", "q"]);
     let pane = t.wait_for("EXIT=0");
     assert!(!pane.contains("modality relevance"), "{pane}");

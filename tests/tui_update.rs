@@ -214,9 +214,30 @@ fn play_advances_with_time_and_stops_at_the_end() {
     assert!(!a.playing, "stepping pauses");
 }
 
+/// The app over a 40-step BAKU episode at 120 x 40 with these callbacks.
+fn app_with(
+    opener: Box<dyn attnscope::tui::Opener>,
+    saver: Box<dyn attnscope::tui::Saver>,
+) -> attnscope::tui::App {
+    let theme =
+        attnscope::tui::Theme::builtin("dark", attnscope::tui::ColorDepth::TrueColor).unwrap();
+    attnscope::tui::App::new(
+        vec![baku_episode(40)],
+        attnscope::tui::AppConfig {
+            theme,
+            keymap: Keymap::default(),
+            picker: None,
+            graphics: "none".into(),
+            opener,
+            saver,
+        },
+        ratatui::layout::Rect::new(0, 0, 120, 40),
+    )
+}
+
 #[test]
 fn save_and_reload_go_through_the_callbacks() {
-    use attnscope::tui::{AppConfig, SaveRequest, Saver};
+    use attnscope::tui::{SaveRequest, Saver};
     use std::sync::{Arc, Mutex};
     struct Rec(Arc<Mutex<Vec<String>>>);
     impl Saver for Rec {
@@ -234,20 +255,7 @@ fn save_and_reload_go_through_the_callbacks() {
         assert_eq!(addr, "runs/baku_kitchen3_seed0.h5");
         Ok(vec![baku_episode(20)])
     };
-    let theme =
-        attnscope::tui::Theme::builtin("dark", attnscope::tui::ColorDepth::TrueColor).unwrap();
-    let mut a = attnscope::tui::App::new(
-        vec![baku_episode(40)],
-        AppConfig {
-            theme,
-            keymap: Keymap::default(),
-            picker: None,
-            graphics: "none".into(),
-            opener: Box::new(opener),
-            saver: Box::new(Rec(saved.clone())),
-        },
-        ratatui::layout::Rect::new(0, 0, 120, 40),
-    );
+    let mut a = app_with(Box::new(opener), Box::new(Rec(saved.clone())));
     keys(&mut a, "Ls");
     // The save runs on a thread of its own; the app says so until it answers.
     assert_eq!(a.status.as_deref(), Some("saving step 10 ..."));
@@ -340,7 +348,7 @@ fn action_names_are_the_serde_names() {
 /// second `s` is refused with a message, and a saver that panics is reported, not fatal.
 #[test]
 fn a_slow_or_panicking_save_does_not_hold_the_app() {
-    use attnscope::tui::{AppConfig, SaveRequest, Saver};
+    use attnscope::tui::{SaveRequest, Saver};
     use std::sync::{mpsc, Mutex};
     use std::time::Duration;
     /// Waits for a go from the test before answering; panics on step 3.
@@ -355,24 +363,10 @@ fn a_slow_or_panicking_save_does_not_hold_the_app() {
         }
     }
     let (go, wait) = mpsc::channel();
-    let theme =
-        attnscope::tui::Theme::builtin("dark", attnscope::tui::ColorDepth::TrueColor).unwrap();
-    let mut a = attnscope::tui::App::new(
-        vec![baku_episode(40)],
-        AppConfig {
-            theme,
-            keymap: Keymap::default(),
-            picker: None,
-            graphics: "none".into(),
-            opener: Box::new(
-                |_: &str| -> anyhow::Result<Vec<attnscope::episode::Episode>> {
-                    anyhow::bail!("no reopening here")
-                },
-            ),
-            saver: Box::new(Slow(Mutex::new(wait))),
-        },
-        ratatui::layout::Rect::new(0, 0, 120, 40),
-    );
+    let no_reopening = |_: &str| -> anyhow::Result<Vec<attnscope::episode::Episode>> {
+        anyhow::bail!("no reopening here")
+    };
+    let mut a = app_with(Box::new(no_reopening), Box::new(Slow(Mutex::new(wait))));
     keys(&mut a, "s");
     assert_eq!(a.status.as_deref(), Some("saving step 0 ..."));
     keys(&mut a, "ll");

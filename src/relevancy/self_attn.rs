@@ -87,19 +87,7 @@ multiversion! {
     /// inputs as [`chefer_full`] does, rows it does not need included.
     pub(crate) fn chefer_vec / chefer_vec_at (
         attn: &Stack, grad: &Stack, heads: Heads, k0: usize, check: bool, r: Vec<f64>,
-    ) -> Option<Vec<f64>> = chefer_vec_body;
-}
-
-#[inline(always)]
-fn chefer_vec_body(
-    attn: &Stack,
-    grad: &Stack,
-    heads: Heads,
-    k0: usize,
-    check: bool,
-    r: Vec<f64>,
-) -> Option<Vec<f64>> {
-    chefer_vec_serial(attn, grad, heads, k0, check, r)
+    ) -> Option<Vec<f64>> = chefer_vec_serial;
 }
 
 /// The row path on this thread alone.
