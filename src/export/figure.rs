@@ -161,6 +161,37 @@ fn draw_cell<DB: DrawingBackend>(
     }
 }
 
+/// A figure's paper, its title and its subtitle.
+fn header<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    title: &str,
+    subtitle: &str,
+) -> DrawResult<DB> {
+    root.fill(&col(ramp::PAPER))?;
+    root.draw_text(title, &text(16.0), (10, 8))?;
+    root.draw_text(subtitle, &text(12.0), (10, 30))?;
+    Ok(())
+}
+
+/// The outline around a grid of cells.
+fn frame<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, g: &Grid) -> DrawResult<DB> {
+    root.draw(&Rectangle::new(
+        [(g.x0 - 1, g.y0 - 1), (g.x0 + g.w, g.y0 + g.h)],
+        col(ramp::INK),
+    ))?;
+    Ok(())
+}
+
+/// The colour bar to the right of a grid of cells.
+fn grid_colour_bar<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    g: &Grid,
+    range: (f64, f64),
+    ramp: &Ramp,
+) -> DrawResult<DB> {
+    colour_bar(root, (g.x0 + g.w + 18, g.y0, g.h.max(100)), range, ramp)
+}
+
 /// A vertical colour bar at `(x, y)` of height `h`, high at the top, with the numeric range.
 fn colour_bar<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
@@ -278,10 +309,8 @@ impl Figure for HeatmapFig {
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
-        root.fill(&col(ramp::PAPER))?;
+        header(root, &self.title, &self.subtitle)?;
         let g = self.grid();
-        root.draw_text(&self.title, &text(16.0), (10, 8))?;
-        root.draw_text(&self.subtitle, &text(12.0), (10, 30))?;
         let (t_n, n) = (g.cols, g.rows);
         for t in 0..t_n {
             for i in 0..n {
@@ -317,10 +346,7 @@ impl Figure for HeatmapFig {
             &text_at(12.0, HPos::Center, VPos::Top),
             (g.x0 + g.w / 2, yb + 24),
         )?;
-        root.draw(&Rectangle::new(
-            [(g.x0 - 1, g.y0 - 1), (g.x0 + g.w, yb)],
-            col(ramp::INK),
-        ))?;
+        frame(root, &g)?;
         // The current step: an outline around its column and a mark above it.
         if self.step < t_n {
             let (xs, _, xe, _) = g.cell(self.step, 0);
@@ -334,12 +360,7 @@ impl Figure for HeatmapFig {
                 col(ramp::MARK).filled(),
             ))?;
         }
-        colour_bar(
-            root,
-            (g.x0 + g.w + 18, g.y0, g.h.max(100)),
-            self.range,
-            &self.ramp,
-        )
+        grid_colour_bar(root, &g, self.range, &self.ramp)
     }
 }
 
@@ -383,10 +404,8 @@ impl Figure for MatrixFig {
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
-        root.fill(&col(ramp::PAPER))?;
+        header(root, &self.title, &self.subtitle)?;
         let g = self.grid();
-        root.draw_text(&self.title, &text(16.0), (10, 8))?;
-        root.draw_text(&self.subtitle, &text(12.0), (10, 30))?;
         for r in 0..g.rows {
             for c in 0..g.cols {
                 let v = self.values[[r, c]];
@@ -419,16 +438,8 @@ impl Figure for MatrixFig {
             &text(11.0),
             (10, 44),
         )?;
-        root.draw(&Rectangle::new(
-            [(g.x0 - 1, g.y0 - 1), (g.x0 + g.w, yb)],
-            col(ramp::INK),
-        ))?;
-        colour_bar(
-            root,
-            (g.x0 + g.w + 18, g.y0, g.h.max(100)),
-            self.range,
-            &self.ramp,
-        )
+        frame(root, &g)?;
+        grid_colour_bar(root, &g, self.range, &self.ramp)
     }
 }
 
