@@ -460,6 +460,13 @@ impl H5Tree {
         }
     }
 
+    /// The element type of dataset `path`.
+    fn type_of(&self, ds: &hdf5::Dataset, path: &str) -> Result<TypeDescriptor, EpisodeError> {
+        ds.dtype()
+            .and_then(|t| t.to_descriptor())
+            .map_err(|e| h5err(&self.path, format!("type of dataset '{path}'"), e))
+    }
+
     fn read_numeric<T>(
         &self,
         ds: &hdf5::Dataset,
@@ -569,10 +576,7 @@ impl Tree for H5Tree {
 
     fn read_f64(&self, path: &str, sel: Sel) -> Result<ArrayD<f64>, EpisodeError> {
         let ds = self.dataset(path)?;
-        let desc = ds
-            .dtype()
-            .and_then(|t| t.to_descriptor())
-            .map_err(|e| h5err(&self.path, format!("type of dataset '{path}'"), e))?;
+        let desc = self.type_of(&ds, path)?;
         match desc {
             TypeDescriptor::Boolean => {
                 Ok(self.read_numeric::<bool>(&ds, path, sel)?.mapv(f64::from))
@@ -597,10 +601,7 @@ impl Tree for H5Tree {
 
     fn read_u8(&self, path: &str, sel: Sel) -> Result<ArrayD<u8>, EpisodeError> {
         let ds = self.dataset(path)?;
-        let desc = ds
-            .dtype()
-            .and_then(|t| t.to_descriptor())
-            .map_err(|e| h5err(&self.path, format!("type of dataset '{path}'"), e))?;
+        let desc = self.type_of(&ds, path)?;
         match desc {
             TypeDescriptor::Unsigned(IntSize::U1) => self.read_numeric::<u8>(&ds, path, sel),
             other => Err(EpisodeError::invalid(
@@ -625,10 +626,7 @@ impl Tree for H5Tree {
         }
         let n = shape.first().copied().unwrap_or(1);
         check_size(&self.path, &format!("reading '{path}'"), &[n], 64)?;
-        let desc = ds
-            .dtype()
-            .and_then(|t| t.to_descriptor())
-            .map_err(|e| h5err(&self.path, format!("type of dataset '{path}'"), e))?;
+        let desc = self.type_of(&ds, path)?;
         let err = |e: hdf5::Error| h5err(&self.path, format!("reading dataset '{path}'"), e);
         match desc {
             TypeDescriptor::VarLenUnicode | TypeDescriptor::VarLenAscii => {
