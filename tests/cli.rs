@@ -18,13 +18,9 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn fixture(name: &str) -> String {
-    root()
-        .join("tests/fixtures/episodes")
-        .join(name)
-        .to_string_lossy()
-        .into_owned()
-}
+#[path = "common/fixtures.rs"]
+mod fixtures;
+use fixtures::episode as fixture;
 
 fn bad(name: &str) -> String {
     root()

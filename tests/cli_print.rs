@@ -17,12 +17,9 @@ fn print(args: &[&str], envs: &[(&str, &str)]) -> (Option<i32>, String, String) 
     )
 }
 
-fn fixture(name: &str) -> String {
-    format!(
-        "{}/tests/fixtures/episodes/{name}",
-        env!("CARGO_MANIFEST_DIR")
-    )
-}
+#[path = "common/fixtures.rs"]
+mod fixtures;
+use fixtures::episode as fixture;
 
 /// Removes SGR sequences.
 fn strip(s: &str) -> String {

@@ -2,21 +2,13 @@
 //! with more steps. Reads fail with a message naming the file, never a crash; opening again
 //! (the app's reload) picks up what the file holds now.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use attnscope::episode::{self, Episode};
 
-fn fixture(name: &str) -> PathBuf {
-    [
-        env!("CARGO_MANIFEST_DIR"),
-        "tests",
-        "fixtures",
-        "episodes",
-        name,
-    ]
-    .iter()
-    .collect()
-}
+#[path = "common/fixtures.rs"]
+mod fixtures;
+use fixtures::episode_path as fixture;
 
 fn open(p: &Path) -> Episode {
     episode::open_one(&p.to_string_lossy()).unwrap()

@@ -8,18 +8,9 @@ use std::path::PathBuf;
 use attnscope::episode::{self, catalog, Kind, Layout, Modality, Origin, StepAttn};
 use serde_json::Value;
 
-fn fixture(name: &str) -> String {
-    let p: PathBuf = [
-        env!("CARGO_MANIFEST_DIR"),
-        "tests",
-        "fixtures",
-        "episodes",
-        name,
-    ]
-    .iter()
-    .collect();
-    p.to_string_lossy().into_owned()
-}
+#[path = "common/fixtures.rs"]
+mod fixtures;
+use fixtures::episode as fixture;
 
 fn bad(name: &str) -> String {
     let p: PathBuf = [env!("CARGO_MANIFEST_DIR"), "tests", "fixtures", "bad", name]

@@ -1,22 +1,14 @@
 //! Real fixture files, mutated and truncated: every reader returns an error or an episode, and
 //! reading everything of that episode never panics.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use attnscope::episode::{self, Episode};
 use proptest::prelude::*;
 
-fn fixture(name: &str) -> PathBuf {
-    [
-        env!("CARGO_MANIFEST_DIR"),
-        "tests",
-        "fixtures",
-        "episodes",
-        name,
-    ]
-    .iter()
-    .collect()
-}
+#[path = "common/fixtures.rs"]
+mod fixtures;
+use fixtures::episode_path as fixture;
 
 /// Reads every part of an episode, ignoring errors: only panics fail.
 fn exercise(ep: &Episode) {

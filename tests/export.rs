@@ -23,13 +23,9 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn fixture(rel: &str) -> String {
-    root()
-        .join("tests/fixtures")
-        .join(rel)
-        .to_string_lossy()
-        .into_owned()
-}
+#[path = "common/fixtures.rs"]
+mod fixtures;
+use fixtures::address as fixture;
 
 fn open(rel: &str) -> Episode {
     episode::open_one(&fixture(rel)).expect("open fixture")
