@@ -96,19 +96,14 @@ fn v4_detected() -> bool {
         && is_x86_feature_detected!("avx512cd")
 }
 
-/// Defines `fn $name(args) -> R` that runs `$body(args)` compiled for [`Level::best`], and
-/// `fn ${name}_at(level, args)` for a given level (tests compare the levels). `$body` and
-/// everything hot it calls must be `#[inline(always)]`, so that it is compiled again inside
-/// each versioned wrapper; a level this CPU lacks falls back to the baseline.
+/// Defines `fn $at(level, args) -> R`, which runs `$body(args)` compiled for `level` (the
+/// caller's [`super::Exec`], or [`Level::best`]). `$body` and everything hot it calls must be
+/// `#[inline(always)]`, so that it is compiled again inside each versioned wrapper; a level
+/// this CPU lacks falls back to the baseline.
 macro_rules! multiversion {
-    ($(#[$m:meta])* $vis:vis fn $name:ident / $at:ident ($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty = $body:path;) => {
+    ($(#[$m:meta])* $vis:vis fn $at:ident ($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty = $body:path;) => {
         $(#[$m])*
-        #[allow(dead_code, clippy::too_many_arguments)]
-        $vis fn $name($($arg: $ty),*) -> $ret {
-            $at($crate::relevancy::kernel::Level::best(), $($arg),*)
-        }
-
-        #[allow(dead_code, clippy::too_many_arguments)]
+        #[allow(clippy::too_many_arguments)]
         $vis fn $at(level: $crate::relevancy::kernel::Level, $($arg: $ty),*) -> $ret {
             #[cfg(target_arch = "x86_64")]
             {
@@ -214,7 +209,7 @@ impl<'a> Stack<'a> {
         if m == 0 {
             return Ok(());
         }
-        let Some(i) = first_non_finite_map(&self.data, m) else {
+        let Some(i) = first_non_finite_map_at(Level::best(), &self.data, m) else {
             return Ok(());
         };
         let map = &self.data[i * m..(i + 1) * m];
@@ -230,7 +225,7 @@ impl<'a> Stack<'a> {
 
 multiversion! {
     /// The index of the first `m`-long map of `data` that holds a NaN or Inf.
-    pub(crate) fn first_non_finite_map / first_non_finite_map_at (data: &[f64], m: usize) -> Option<usize>
+    pub(crate) fn first_non_finite_map_at (data: &[f64], m: usize) -> Option<usize>
         = first_non_finite_map_body;
 }
 
@@ -555,7 +550,7 @@ pub(crate) fn chefer_layer_rows(
 
 multiversion! {
     /// [`chefer_layer_rows`] for callers outside a versioned function.
-    pub(crate) fn chefer_layer_rows_mv / chefer_layer_rows_at (
+    pub(crate) fn chefer_layer_rows_at (
         f: Fuse, attn: &Stack, grad: &Stack, l: usize, rows: std::ops::Range<usize>,
         out: &mut [f64], check: bool,
     ) -> bool = chefer_layer_rows;
@@ -563,7 +558,7 @@ multiversion! {
 
 multiversion! {
     /// [`layers_finite`] for callers outside a versioned function.
-    pub(crate) fn layers_finite_mv / layers_finite_at (
+    pub(crate) fn layers_finite_at (
         attn: &Stack, grad: Option<&Stack>, range: std::ops::Range<usize>,
     ) -> bool = layers_finite;
 }

@@ -353,9 +353,12 @@ pub fn self_attn_full(
     let m = match plan {
         Plan::Chefer(k) => {
             let g = need_grad(p.method, g)?;
-            checked(&s, self_attn::chefer_full(a, g, p.heads, k, fused), || {
-                self_attn::chefer_full(a, g, p.heads, k, false)
-            })?
+            let simd = SimdLevel::best();
+            checked(
+                &s,
+                self_attn::chefer_full_at(simd, a, g, p.heads, k, fused),
+                || self_attn::chefer_full_at(simd, a, g, p.heads, k, false),
+            )?
         }
         Plan::Rollout(k) => baselines::rollout_full(a, None, baselines::rollout_fuse(p.fusion), k),
         Plan::GradRollout(k) => baselines::rollout_full(a, g, kernel::Fuse::GradMean, k),

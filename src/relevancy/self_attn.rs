@@ -12,7 +12,7 @@
 //! sparse (the last layer: `r = e_i`) only the rows `j` of `Ā` with `r_j ≠ 0` are fused;
 //! elsewhere the whole layer is fused head by head (contiguous streams) and `r·Ā` follows.
 //! The loops are compiled for AVX2 and AVX-512 too (`kernel::multiversion!`), and a big step's
-//! maps are fused in bands of rows on several threads ([`PAR_MIN_VALUES`]); neither changes a
+//! maps are fused in bands of rows on several threads (2^19 attention values and up); neither changes a
 //! bit of the result.
 
 use super::kernel::{
@@ -48,7 +48,7 @@ multiversion! {
     /// while they are in cache, and the layers before `K`): `None` when any attention or
     /// gradient value is not finite. The caller then reports the first one in order, exactly as
     /// a check before computing would.
-    pub(crate) fn chefer_full / chefer_full_at (
+    pub(crate) fn chefer_full_at (
         attn: &Stack, grad: &Stack, heads: Heads, k0: usize, check: bool,
     ) -> Option<Vec<f64>> = chefer_full_body;
 }
@@ -84,8 +84,8 @@ fn chefer_full_body(
 
 multiversion! {
     /// `vᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)` for a start row vector `v` (length N). Checks its
-    /// inputs as [`chefer_full`] does, rows it does not need included.
-    pub(crate) fn chefer_vec / chefer_vec_at (
+    /// inputs as [`chefer_full_at`] does, rows it does not need included.
+    pub(crate) fn chefer_vec_at (
         attn: &Stack, grad: &Stack, heads: Heads, k0: usize, check: bool, r: Vec<f64>,
     ) -> Option<Vec<f64>> = chefer_vec_serial;
 }
@@ -294,7 +294,7 @@ fn chefer_vec_par(
 struct NoThread;
 
 multiversion! {
-    fn row_layer_mv / row_layer_at (
+    fn row_layer_at (
         row: &mut RowState, heads: Heads, attn: &Stack, grad: &Stack, l: usize, check: bool,
         map: &[f64],
     ) -> bool = row_layer_body;
@@ -313,7 +313,7 @@ fn row_layer_body(
     row.layer(heads, attn, grad, l, check, Some(map))
 }
 
-/// Row `i` of [`chefer_full`], compiled for `level`, on up to `threads` threads.
+/// Row `i` of [`chefer_full_at`], compiled for `level`, on up to `threads` threads.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn chefer_row(
     attn: &Stack,
