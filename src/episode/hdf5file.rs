@@ -230,20 +230,18 @@ fn fixed_strings(
 /// what a corrupt link index can make the listing collect.
 const MAX_MEMBERS: usize = 1 << 20;
 
-/// A group's names as HDF5 lists them, stopped with a message at a name listed twice (a link
-/// index that loops: on corrupt files the listing could otherwise go round for ever) or past
-/// `cap` names.
+/// A group's names as HDF5 lists them, in order, stopped with a message at a name listed
+/// twice (a link index that loops: on corrupt files the listing could otherwise go round for
+/// ever) or past `cap` names.
 struct MemberList {
-    names: Vec<String>,
-    seen: std::collections::HashSet<String>,
+    names: std::collections::BTreeSet<String>,
     cap: usize,
 }
 
 impl MemberList {
     fn new(cap: usize) -> MemberList {
         MemberList {
-            names: Vec::new(),
-            seen: Default::default(),
+            names: Default::default(),
             cap,
         }
     }
@@ -255,12 +253,11 @@ impl MemberList {
                 self.cap
             ));
         }
-        if !self.seen.insert(name.to_string()) {
+        if !self.names.insert(name.to_string()) {
             return Err(format!(
                 "'{name}' is listed twice: the group's link index is corrupt"
             ));
         }
-        self.names.push(name.to_string());
         Ok(())
     }
 }
@@ -343,9 +340,7 @@ impl H5Tree {
         let mut list = MemberList::new(MAX_MEMBERS);
         g.iter_visit_default(|name, _| list.add(name).map_err(hdf5::Error::from))
             .map_err(|e| h5err(&self.path, format!("listing group '{group}'"), e))?;
-        let mut names = list.names;
-        names.sort();
-        Ok(names)
+        Ok(list.names.into_iter().collect())
     }
 
     /// A dataset, opened once while the file is open.
@@ -664,6 +659,6 @@ mod tests {
         assert!(l.add("c").is_ok());
         let e = l.add("d").unwrap_err();
         assert!(e.contains("more than 3 links"), "{e}");
-        assert_eq!(l.names, ["a", "b", "c"]);
+        assert_eq!(l.names.into_iter().collect::<Vec<_>>(), ["a", "b", "c"]);
     }
 }

@@ -12,8 +12,8 @@
 //! sparse (the last layer: `r = e_i`) only the rows `j` of `Ā` with `r_j ≠ 0` are fused;
 //! elsewhere the whole layer is fused head by head (contiguous streams) and `r·Ā` follows.
 //! The loops are compiled for AVX2 and AVX-512 too (`kernel::multiversion!`), and a big step's
-//! maps are fused in bands of rows on several threads (2^19 attention values and up); neither changes a
-//! bit of the result.
+//! maps are fused in bands of rows on several threads (2^19 attention values and up); neither
+//! changes a bit of the result.
 
 use super::kernel::{
     axpy, chefer_layer, chefer_layer_rows_at, fuse_map, fuse_row, gemm, gradnorm_weights, identity,
