@@ -887,19 +887,15 @@ impl App {
     /// Waits up to `timeout` for the save in flight (before quitting: its files are not cut
     /// off half written). `true` when none is left.
     pub fn wait_save(&mut self, timeout: Duration) -> bool {
+        use std::sync::mpsc::RecvTimeoutError;
         let Some(rx) = &self.saving else {
             return true;
         };
-        let msg = match rx.recv_timeout(timeout) {
-            Ok(Ok(m)) => format!("saved: {m}"),
-            Ok(Err(e)) => format!("save failed: {e:#}"),
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => return false,
-            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
-                "save failed: the saving thread stopped".into()
-            }
-        };
-        self.saving = None;
-        self.say(msg);
+        match rx.recv_timeout(timeout) {
+            Ok(answer) => self.save_done(Some(answer)),
+            Err(RecvTimeoutError::Timeout) => return false,
+            Err(RecvTimeoutError::Disconnected) => self.save_done(None),
+        }
         true
     }
 
@@ -909,15 +905,22 @@ impl App {
         let Some(rx) = &self.saving else {
             return false;
         };
-        let msg = match rx.try_recv() {
-            Ok(Ok(m)) => format!("saved: {m}"),
-            Ok(Err(e)) => format!("save failed: {e:#}"),
+        match rx.try_recv() {
+            Ok(answer) => self.save_done(Some(answer)),
             Err(TryRecvError::Empty) => return false,
-            Err(TryRecvError::Disconnected) => "save failed: the saving thread stopped".into(),
-        };
-        self.saving = None;
-        self.say(msg);
+            Err(TryRecvError::Disconnected) => self.save_done(None),
+        }
         true
+    }
+
+    /// The save in flight has answered (`None`: its thread stopped without a word).
+    fn save_done(&mut self, answer: Option<anyhow::Result<String>>) {
+        self.saving = None;
+        self.say(match answer {
+            Some(Ok(m)) => format!("saved: {m}"),
+            Some(Err(e)) => format!("save failed: {e:#}"),
+            None => "save failed: the saving thread stopped".into(),
+        });
     }
 
     fn reload(&mut self) {
