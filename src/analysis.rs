@@ -216,12 +216,12 @@ pub fn timeline(
         }
     };
     if params.method.needs_grad() && ep.target(target).is_none() {
-        return Err(AnalysisError::Episode(EpisodeError::NotFound {
-            address: ep.address.clone(),
-            what: "target",
-            name: target.to_string(),
-            valid: ep.targets.iter().map(|t| t.name.clone()).collect(),
-        }));
+        return Err(AnalysisError::Episode(EpisodeError::not_found(
+            ep.address.clone(),
+            "target",
+            target,
+            ep.targets.iter().map(|t| t.name.clone()).collect(),
+        )));
     }
     let mut rows = Array2::<f64>::zeros((ep.steps, n));
     let mut invalid = Vec::new();

@@ -108,6 +108,20 @@ impl EpisodeError {
             found: found.into(),
         }
     }
+    /// `name` is not among the `valid` names of this kind (`what`: "camera", "target", ...).
+    pub fn not_found(
+        address: impl Into<String>,
+        what: &'static str,
+        name: &str,
+        valid: Vec<String>,
+    ) -> Self {
+        EpisodeError::NotFound {
+            address: address.into(),
+            what,
+            name: name.to_string(),
+            valid,
+        }
+    }
     /// Whether the error is about what the user asked for (a name or step), not the file.
     pub fn is_usage(&self) -> bool {
         matches!(

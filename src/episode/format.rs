@@ -923,15 +923,6 @@ pub(crate) fn read_series_2d(
     })
 }
 
-fn not_found(address: &str, what: &'static str, name: &str, valid: Vec<String>) -> EpisodeError {
-    EpisodeError::NotFound {
-        address: address.to_string(),
-        what,
-        name: name.to_string(),
-        valid,
-    }
-}
-
 impl FormatSource {
     fn read_attn(&self, base: &str, step: usize) -> Result<StepAttn, EpisodeError> {
         let tree = self.tree.as_ref();
@@ -958,7 +949,7 @@ impl Source for FormatSource {
             None => None,
             Some(name) => {
                 if !self.targets.iter().any(|t| t == name) {
-                    return Err(not_found(
+                    return Err(EpisodeError::not_found(
                         &self.address,
                         "target",
                         name,
@@ -986,7 +977,7 @@ impl Source for FormatSource {
             .iter()
             .find(|c| c.name == camera)
             .ok_or_else(|| {
-                not_found(
+                EpisodeError::not_found(
                     &self.address,
                     "camera",
                     camera,
@@ -1004,7 +995,7 @@ impl Source for FormatSource {
 
     fn read_series(&self, name: &str) -> Result<Series, EpisodeError> {
         let info = self.series.iter().find(|s| s.name == name).ok_or_else(|| {
-            not_found(
+            EpisodeError::not_found(
                 &self.address,
                 "series",
                 name,
@@ -1016,7 +1007,7 @@ impl Source for FormatSource {
 
     fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError> {
         if !self.precomputed.iter().any(|p| p == name) {
-            return Err(not_found(
+            return Err(EpisodeError::not_found(
                 &self.address,
                 "precomputed relevancy",
                 name,

@@ -72,12 +72,12 @@ pub fn open_tree(tree: Arc<H5Tree>, demo: Option<&str>) -> Result<Vec<Episode>, 
     demos.sort_by_key(|d| (demo_number(d).unwrap_or(u64::MAX), d.clone()));
     if let Some(want) = demo {
         if !demos.iter().any(|d| d == want) {
-            return Err(EpisodeError::NotFound {
-                address: path.display().to_string(),
-                what: "demo",
-                name: want.to_string(),
-                valid: demos,
-            });
+            return Err(EpisodeError::not_found(
+                path.display().to_string(),
+                "demo",
+                want,
+                demos,
+            ));
         }
         demos = vec![want.to_string()];
     }
@@ -339,11 +339,13 @@ impl Source for DemoSource {
             .cameras
             .iter()
             .find(|c| c.name == camera)
-            .ok_or_else(|| EpisodeError::NotFound {
-                address: self.address.clone(),
-                what: "camera",
-                name: camera.to_string(),
-                valid: self.cameras.iter().map(|c| c.name.clone()).collect(),
+            .ok_or_else(|| {
+                EpisodeError::not_found(
+                    self.address.clone(),
+                    "camera",
+                    camera,
+                    self.cameras.iter().map(|c| c.name.clone()).collect(),
+                )
             })?;
         let rel = CAMERAS
             .iter()
@@ -359,11 +361,13 @@ impl Source for DemoSource {
             .series
             .iter()
             .position(|s| s.name == name)
-            .ok_or_else(|| EpisodeError::NotFound {
-                address: self.address.clone(),
-                what: "series",
-                name: name.to_string(),
-                valid: self.series.iter().map(|s| s.name.clone()).collect(),
+            .ok_or_else(|| {
+                EpisodeError::not_found(
+                    self.address.clone(),
+                    "series",
+                    name,
+                    self.series.iter().map(|s| s.name.clone()).collect(),
+                )
             })?;
         let info = &self.series[i];
         let mut blocks: Vec<Array2<f64>> = Vec::new();
@@ -396,11 +400,11 @@ impl Source for DemoSource {
     }
 
     fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError> {
-        Err(EpisodeError::NotFound {
-            address: self.address.clone(),
-            what: "precomputed relevancy",
-            name: name.to_string(),
-            valid: Vec::new(),
-        })
+        Err(EpisodeError::not_found(
+            self.address.clone(),
+            "precomputed relevancy",
+            name,
+            Vec::new(),
+        ))
     }
 }

@@ -98,12 +98,7 @@ impl Source for Synth {
             None => None,
             Some(t) => {
                 let k = self.targets.iter().position(|x| x == t).ok_or_else(|| {
-                    EpisodeError::NotFound {
-                        address: self.address.clone(),
-                        what: "target",
-                        name: t.to_string(),
-                        valid: self.targets.clone(),
-                    }
+                    EpisodeError::not_found(self.address.clone(), "target", t, self.targets.clone())
                 })?;
                 Some(StepAttn::SelfAttn(self.grad(step, k)))
             }
@@ -121,12 +116,12 @@ impl Source for Synth {
             "agentview" => 0usize,
             "eye_in_hand" => 1,
             _ => {
-                return Err(EpisodeError::NotFound {
-                    address: self.address.clone(),
-                    what: "camera",
-                    name: camera.into(),
-                    valid: vec!["agentview".into(), "eye_in_hand".into()],
-                })
+                return Err(EpisodeError::not_found(
+                    self.address.clone(),
+                    "camera",
+                    camera,
+                    vec!["agentview".into(), "eye_in_hand".into()],
+                ))
             }
         };
         let s = self.size;
@@ -183,12 +178,12 @@ impl Source for Synth {
                 }),
             ),
             _ => {
-                return Err(EpisodeError::NotFound {
-                    address: self.address.clone(),
-                    what: "series",
-                    name: name.into(),
-                    valid: vec!["proprio".into(), "action".into()],
-                })
+                return Err(EpisodeError::not_found(
+                    self.address.clone(),
+                    "series",
+                    name,
+                    vec!["proprio".into(), "action".into()],
+                ))
             }
         };
         Ok(Series {
@@ -202,12 +197,12 @@ impl Source for Synth {
     }
 
     fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError> {
-        Err(EpisodeError::NotFound {
-            address: self.address.clone(),
-            what: "precomputed relevancy",
-            name: name.into(),
-            valid: vec![],
-        })
+        Err(EpisodeError::not_found(
+            self.address.clone(),
+            "precomputed relevancy",
+            name,
+            vec![],
+        ))
     }
 }
 
