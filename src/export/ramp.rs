@@ -1,7 +1,8 @@
 //! Colour ramps and the few fixed colours of the figures, defined once.
 //!
 //! The viridis stops are those of the terminal app's `themes/viridis.toml`, and [`Ramp::rgb`]
-//! interpolates between them the same way, so a figure and a screen colour a value alike.
+//! interpolates between them as the screen does ([`crate::analysis::ramp_position`]), so a
+//! figure and a screen colour a value alike.
 
 /// An sRGB colour.
 pub type Rgb = (u8, u8, u8);
@@ -80,23 +81,13 @@ impl Ramp {
 
     /// The colour of a value in [0, 1] (clamped; NaN as 0).
     pub fn rgb(&self, v: f64) -> Rgb {
-        let v = if v.is_finite() {
-            v.clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
-        let n = self.stops.len();
-        match n {
+        match self.stops.len() {
             0 => return INVALID,
             1 => return self.stops[0],
             _ => {}
         }
-        let x = v * (n - 1) as f64;
-        let i = (x.floor() as usize).min(n - 2);
-        let f = x - i as f64;
-        let (a, b) = (self.stops[i], self.stops[i + 1]);
-        let mix = |p: u8, q: u8| (p as f64 + (q as f64 - p as f64) * f).round() as u8;
-        (mix(a.0, b.0), mix(a.1, b.1), mix(a.2, b.2))
+        let (i, f) = crate::analysis::ramp_position(v, self.stops.len());
+        crate::analysis::ramp_mix(self.stops[i], self.stops[i + 1], f)
     }
 
     /// The value in [0, 1] whose colour is nearest to `c` (to 1/1000), and the distance (the

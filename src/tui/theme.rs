@@ -194,23 +194,12 @@ impl Theme {
 
     /// The ramp colour of a value in [0, 1] (clamped), interpolated between the stops.
     pub fn ramp_rgb(&self, v: f64) -> Rgb {
-        let v = if v.is_finite() {
-            v.clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
-        let n = self.ramp.len();
-        if n == 1 {
+        if self.ramp.len() == 1 {
             return self.ramp[0];
         }
-        let x = v * (n - 1) as f64;
-        let i = (x.floor() as usize).min(n - 2);
-        let f = x - i as f64;
+        let (i, f) = crate::analysis::ramp_position(v, self.ramp.len());
         match (self.ramp[i], self.ramp[i + 1]) {
-            (Some(a), Some(b)) => {
-                let mix = |p: u8, q: u8| (p as f64 + (q as f64 - p as f64) * f).round() as u8;
-                Some((mix(a.0, b.0), mix(a.1, b.1), mix(a.2, b.2)))
-            }
+            (Some(a), Some(b)) => Some(crate::analysis::ramp_mix(a, b, f)),
             (a, b) => {
                 if f < 0.5 {
                     a
