@@ -39,7 +39,7 @@ import torch
 from torch import nn
 
 from . import __version__
-from .mha import mha_forward
+from .capture.mha import mha_forward
 from .writer import EpisodeWriter, Tokens
 
 LayerSpec = Union[str, Sequence[str], Callable[[str, nn.Module], bool]]

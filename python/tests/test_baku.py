@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from attnscope_recorder import baku
+from attnscope_recorder.policies import baku_arch as baku
 
 from models import Keep
 from test_format import check_episode

@@ -138,7 +138,7 @@ def test_mha_returned_weights_have_no_gradient_path():
 
 
 def test_mha_forward_matches_module_with_masks_and_options():
-    from attnscope_recorder.mha import mha_forward
+    from attnscope_recorder.capture.mha import mha_forward
 
     torch.manual_seed(5)
     for kw in [dict(), dict(add_bias_kv=True), dict(add_zero_attn=True), dict(kdim=8, vdim=12)]:
@@ -221,7 +221,7 @@ def test_transformer_encoder_layers():
         plain = policy(x)["action"]        # may take torch's fused encoder kernel
     # The reference: the same stack with every self_attn's softmax exposed by mha_forward, its
     # gradient taken by hand.
-    from attnscope_recorder.mha import mha_forward
+    from attnscope_recorder.capture.mha import mha_forward
     import types
     ref = copy.deepcopy(policy)
     kept = []

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .writer import Tokens
+from ..writer import Tokens
 
 TOKEN_LABELS = ["lang", "agentview", "eye_in_hand", "proprio", "action"]
 TOKEN_MODALITIES = ["lang", "image", "image", "proprio", "action"]
@@ -267,7 +267,7 @@ SERIES = {
 
 def recorder(policy: BAKUPolicy, **kw):
     """A `Recorder` on the policy's 8 attention layers with the default targets and series."""
-    from .recorder import Recorder
+    from ..recorder import Recorder
 
     return Recorder(policy, ATTENTION_LAYERS, TARGETS, series=SERIES, **kw)
 
