@@ -5,7 +5,7 @@
 
 Writes the inputs (HDF5, float64) to DIR (default bench-out/), runs the Rust bench binary on
 them (`cargo bench --bench relevancy -- FILES`; set CARGO_TARGET_DIR as usual), times the
-NumPy reference (tests/reference/relevancy_ref.py: `chefer_row`, vector-matrix, and `chefer`,
+NumPy reference (python/attnscope_recorder/relevancy.py: `chefer_row`, vector-matrix, and `chefer`,
 the full matrix) itself, checks that both computed the same readout rows (checksums), and
 prints a table with the ratios. Chefer, mean heads, dense (non-causal) attention: the row
 path's worst case. Each size cycles over D distinct steps to keep the files small.
@@ -42,7 +42,7 @@ SIZES = [
 
 def reference():
     spec = importlib.util.spec_from_file_location(
-        "relevancy_ref", os.path.join(ROOT, "tests", "reference", "relevancy_ref.py"))
+        "attnscope_relevancy", os.path.join(ROOT, "python", "attnscope_recorder", "relevancy.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod

@@ -1,51 +1,251 @@
-"""Chefer, Gur & Wolf (2021) relevancy for single-stream self-attention, in NumPy (float64).
+"""The NumPy reference for attnscope's relevancy core: every rule the Rust core has, written
+plainly from the papers (Chefer, Gur & Wolf 2021; Abnar & Zuidema 2020), one function per rule,
+without regard to how the Rust does it. NumPy only (no torch, no package imports): the Rust
+tests load this file by path (tests/reference/relevancy_ref.py, episode_ref.py) with a Python
+that has NumPy and h5py and nothing else.
 
-The reference the Rust core is checked against (python/tests/test_rust_cli.py), and a quick way to
-look at a recorded file from Python:
+Arrays are float64; attention and gradients of one step are `[L, H, N, N]`, row = query,
+layer 0 first. Layer indices may count from the end (-1 = the last).
 
-    per layer  Ā = mean_h max(0, ∇A_h ⊙ A_h)
-    R = I;  R ← R + Ā · R   for layers first to last
-    readout row = R[readout], with the readout's own entry set to 0 by `readout_row`.
+    chefer        per layer  Abar = fuse_h max(0, G_h * A_h)   (heads: mean, gradnorm, max)
+                  R = I;  R <- R + Abar R   for layers start..L-1   (rules 5-6)
+    raw           mean_h A_h of one layer
+    rollout       heads fused (mean, max, min), + I, rows normalised, J = Ahat_{L-1} ... Ahat_start
+    grad-rollout  the rollout of max(0, mean_h(A_h * G_h))
+    gradcam       max(0, mean_h(w_h A_h)), w_h = the mean of G_h, one layer
+    encoder-decoder (rule 10, eqs 8-9) and bi-modal (rules 10-11) Chefer
+
+`readout_row` is the row the views show: the readout's row of a method's map, its own entry set
+to 0. `episode_rows` reads an episode file with h5py, one step at a time.
+
+Steps with fewer tokens than the file lays out (FORMAT.md: `steps/token_mask`) hold zeros in the
+rows and columns of the absent tokens; every method here gives them 0 in the readout row and
+leaves the other entries as they would be without them (tested).
 """
-
-from __future__ import annotations
 
 import numpy as np
 
+HEADS = ["mean", "gradnorm", "max"]
+FUSIONS = ["mean", "max", "min"]
+METHODS = ["chefer", "raw", "rollout", "grad-rollout", "gradcam"]
 
-def chefer(attn: np.ndarray, grad: np.ndarray) -> np.ndarray:
-    """[L, H, N, N] attention and gradient of one step -> R [N, N]."""
-    a = np.asarray(attn, dtype=np.float64)
-    g = np.asarray(grad, dtype=np.float64)
-    if a.ndim != 4 or a.shape != g.shape or a.shape[-1] != a.shape[-2]:
-        raise ValueError(f"expected attn and grad [L, H, N, N] of one shape, got {a.shape} and {g.shape}")
-    n = a.shape[-1]
-    r = np.eye(n)
-    for layer in range(a.shape[0]):
-        abar = np.maximum(0.0, g[layer] * a[layer]).mean(axis=0)
-        r = r + abar @ r
+
+def layer_index(k, n_layers):
+    """A layer index that may count from the end (-1 = last)."""
+    return k + n_layers if k < 0 else k
+
+
+# ---------------------------------------------------------------- head fusion (rule 5)
+
+def chefer_layer(A, G, heads="mean"):
+    """Abar of one layer, A and G [H, Nq, Nk]."""
+    pos = np.maximum(G * A, 0.0)  # clamp each head before fusing
+    if heads == "mean":
+        return pos.mean(axis=0)
+    if heads == "max":
+        return pos.max(axis=0)
+    if heads == "gradnorm":
+        norms = np.sqrt((G ** 2).sum(axis=(1, 2)))
+        if norms.sum() == 0:
+            w = np.full(len(norms), 1.0 / len(norms))
+        else:
+            w = norms / norms.sum()
+        return np.einsum("h,hij->ij", w, pos)
+    raise ValueError(heads)
+
+
+# ---------------------------------------------------------------- chefer, rule 6
+
+def chefer(A, G, heads="mean", start=0):
+    """R [N, N] of one step."""
+    A = np.asarray(A, dtype=np.float64)
+    G = np.asarray(G, dtype=np.float64)
+    if A.ndim != 4 or A.shape != G.shape or A.shape[-1] != A.shape[-2]:
+        raise ValueError(f"expected attn and grad [L, H, N, N] of one shape, got {A.shape} and {G.shape}")
+    L, _, N, _ = A.shape
+    R = np.eye(N)
+    for l in range(layer_index(start, L), L):
+        Abar = chefer_layer(A[l], G[l], heads)
+        R = R + Abar @ R
+    return R
+
+
+def chefer_row(A, G, i, heads="mean", start=0):
+    """Row i of chefer(): e_i^T (I + Abar_{L-1}) ... (I + Abar_K), last layer first."""
+    L, _, N, _ = A.shape
+    r = np.zeros(N)
+    r[i] = 1.0
+    for l in reversed(range(layer_index(start, L), L)):
+        r = r + r @ chefer_layer(A[l], G[l], heads)
     return r
 
 
-def readout_row(attn: np.ndarray, grad: np.ndarray, readout: int) -> np.ndarray:
-    """The readout's row of the Chefer relevancy, its own entry set to 0."""
-    row = chefer(attn, grad)[readout].copy()
+# ---------------------------------------------------------------- baselines
+
+def raw(A, layer=-1):
+    return A[layer].mean(axis=0)
+
+
+def fuse_heads(A_l, fusion):
+    return {"mean": A_l.mean(axis=0), "max": A_l.max(axis=0), "min": A_l.min(axis=0)}[fusion]
+
+
+def add_identity_and_normalise(M):
+    """(M + I) with rows divided by their sums; a zero-sum row becomes an identity row."""
+    M = M + np.eye(M.shape[0])
+    s = M.sum(axis=1, keepdims=True)
+    out = np.divide(M, s, out=np.zeros_like(M), where=s != 0)
+    zero = s[:, 0] == 0
+    out[zero] = np.eye(M.shape[0])[zero]
+    return out
+
+
+def rollout_of(maps, N, start=0):
+    """maps: the per-layer fused N x N maps, layer 0 first. J = Ahat_{L-1} ... Ahat_K."""
+    J = np.eye(N)
+    for M in maps[layer_index(start, len(maps)):]:
+        J = add_identity_and_normalise(M) @ J
+    return J
+
+
+def rollout(A, fusion="mean", start=0):
+    return rollout_of([fuse_heads(A[l], fusion) for l in range(A.shape[0])], A.shape[2], start)
+
+
+def grad_rollout_layer(A_l, G_l):
+    return np.maximum((A_l * G_l).mean(axis=0), 0.0)  # clamp after the mean
+
+
+def grad_rollout(A, G, start=0):
+    maps = [grad_rollout_layer(A[l], G[l]) for l in range(A.shape[0])]
+    return rollout_of(maps, A.shape[2], start)
+
+
+def gradcam_layer(A_l, G_l):
+    w = G_l.mean(axis=(1, 2))  # one weight per head: the gradient's mean over the map
+    return np.maximum((w[:, None, None] * A_l).mean(axis=0), 0.0)
+
+
+def gradcam(A, G, layer=-1):
+    return gradcam_layer(A[layer], G[layer])
+
+
+def self_attn(method, A, G, heads, fusion, start, layer):
+    if method == "chefer":
+        return chefer(A, G, heads, start)
+    if method == "raw":
+        return raw(A, layer)
+    if method == "rollout":
+        return rollout(A, fusion, start)
+    if method == "grad-rollout":
+        return grad_rollout(A, G, start)
+    if method == "gradcam":
+        return gradcam(A, G, layer)
+    raise ValueError(method)
+
+
+# ---------------------------------------------------------------- encoder-decoder (rule 10, eqs 8-9)
+
+def normalise_residual(R):
+    """n(R) = (R - I), each row divided by its sum, + I. A zero-sum row of R - I stays an
+    identity row."""
+    n = R.shape[0]
+    Rh = R - np.eye(n)
+    s = Rh.sum(axis=1, keepdims=True)
+    Rh = np.divide(Rh, s, out=np.zeros_like(Rh), where=s != 0)
+    return Rh + np.eye(n)
+
+
+def encdec_chefer(enc, dec, cross, genc, gdec, gcross, heads="mean", start=0):
+    N = enc.shape[2]
+    Q = dec.shape[2]
+    R_ee = np.eye(N)
+    R_dd = np.eye(Q)
+    R_de = np.zeros((Q, N))
+    for l in range(enc.shape[0]):
+        R_ee = R_ee + chefer_layer(enc[l], genc[l], heads) @ R_ee
+    for l in range(layer_index(start, dec.shape[0]), dec.shape[0]):
+        Abar = chefer_layer(dec[l], gdec[l], heads)
+        R_dd = R_dd + Abar @ R_dd
+        R_de = R_de + Abar @ R_de
+        C = chefer_layer(cross[l], gcross[l], heads)
+        R_de = R_de + normalise_residual(R_dd).T @ C @ normalise_residual(R_ee)
+    return R_de
+
+
+def encdec(method, enc, dec, cross, genc, gdec, gcross, heads, fusion, start, layer):
+    """The baselines follow Chefer's DETR code: raw / gradcam on one cross layer, rollouts
+    R_dd^T . C_last . R_ee."""
+    if method == "chefer":
+        return encdec_chefer(enc, dec, cross, genc, gdec, gcross, heads, start)
+    if method == "raw":
+        return raw(cross, layer)
+    if method == "gradcam":
+        return gradcam(cross, gcross, layer)
+    if method == "rollout":
+        R_ee = rollout(enc, fusion, 0)
+        R_dd = rollout(dec, fusion, start)
+        C = fuse_heads(cross[-1], fusion)
+    elif method == "grad-rollout":
+        R_ee = grad_rollout(enc, genc, 0)
+        R_dd = grad_rollout(dec, gdec, start)
+        C = grad_rollout_layer(cross[-1], gcross[-1])
+    else:
+        raise ValueError(method)
+    return R_dd.T @ C @ R_ee
+
+
+# ---------------------------------------------------------------- bi-modal (rules 10-11)
+
+def bimodal(blocks, n_t, n_i, heads="mean"):
+    """blocks: a list of ("self_t", A, G), ("self_i", A, G) or ("co", ti, it) with ti / it
+    None or (A, G). Returns R_tt, R_ti, R_it, R_ii."""
+    R_tt, R_ii = np.eye(n_t), np.eye(n_i)
+    R_ti, R_it = np.zeros((n_t, n_i)), np.zeros((n_i, n_t))
+    for b in blocks:
+        if b[0] == "self_t":
+            Abar = chefer_layer(b[1], b[2], heads)
+            R_tt, R_ti = R_tt + Abar @ R_tt, R_ti + Abar @ R_ti
+        elif b[0] == "self_i":
+            Abar = chefer_layer(b[1], b[2], heads)
+            R_ii, R_it = R_ii + Abar @ R_ii, R_it + Abar @ R_it
+        else:
+            _, ti, it = b
+            n_tt, n_ii = normalise_residual(R_tt), normalise_residual(R_ii)
+            d_ti = d_tt = d_it = d_ii = 0.0
+            if ti is not None:
+                C = chefer_layer(ti[0], ti[1], heads)
+                d_ti = n_tt.T @ C @ n_ii      # rule 10
+                d_tt = C @ R_it               # rule 11
+            if it is not None:
+                C = chefer_layer(it[0], it[1], heads)
+                d_it = n_ii.T @ C @ n_tt
+                d_ii = C @ R_ti
+            R_ti, R_tt, R_it, R_ii = R_ti + d_ti, R_tt + d_tt, R_it + d_it, R_ii + d_ii
+    return R_tt, R_ti, R_it, R_ii
+
+
+# ---------------------------------------------------------------- readout rows
+
+def method_map(method, A, G, heads="mean", fusion="mean", start=0, layer=-1):
+    """The N x N map of a single-stream method."""
+    return self_attn(method, A, G, heads, fusion, start, layer)
+
+
+def readout_row(attn, grad, readout, method="chefer", heads="mean", fusion="mean", start=0, layer=-1):
+    """The readout's row of `method`'s map of one step, its own entry set to 0."""
+    A = np.asarray(attn, dtype=np.float64)
+    G = np.asarray(grad, dtype=np.float64)
+    if A.ndim != 4 or A.shape != G.shape or A.shape[-1] != A.shape[-2]:
+        raise ValueError(f"expected attn and grad [L, H, N, N] of one shape, got {A.shape} and {G.shape}")
+    row = method_map(method, A, G, heads, fusion, start, layer)[readout].copy()
     row[readout] = 0.0
     return row
 
 
-def rollout(attn: np.ndarray) -> np.ndarray:
-    """Abnar & Zuidema's attention rollout (head mean, residual 0.5 I + 0.5 A), for comparison."""
-    a = np.asarray(attn, dtype=np.float64).mean(axis=1)
-    n = a.shape[-1]
-    r = np.eye(n)
-    for layer in range(a.shape[0]):
-        r = (0.5 * np.eye(n) + 0.5 * a[layer]) @ r
-    return r
-
-
-def episode_rows(path: str, target: str = "action", readout=None) -> np.ndarray:
-    """[T, N] Chefer readout rows of an HDF5 episode file, read one step at a time."""
+def episode_rows(path, target="action", readout=None, method="chefer", heads="mean", fusion="mean",
+                 start=0, layer=-1):
+    """[T, N] readout rows of an HDF5 episode file, read one step at a time (h5py)."""
     import h5py
 
     with h5py.File(path, "r") as f:
@@ -53,4 +253,5 @@ def episode_rows(path: str, target: str = "action", readout=None) -> np.ndarray:
         g = f[f"steps/grad/{target}/self"]
         if readout is None:
             readout = int(f["tokens"].attrs.get("readout", a.shape[-1] - 1))
-        return np.stack([readout_row(a[t], g[t], readout) for t in range(a.shape[0])])
+        return np.stack([readout_row(a[t], g[t], readout, method, heads, fusion, start, layer)
+                         for t in range(a.shape[0])])

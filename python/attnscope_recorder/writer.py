@@ -9,9 +9,13 @@ from __future__ import annotations
 
 import os
 import pickle
+import warnings
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
+
+from .checks import TargetWarning, target_warnings
+from .recording import place, token_mask as _token_mask
 
 FORMAT = "attnscope.episode"
 FORMAT_VERSION = 1
@@ -117,6 +121,12 @@ class EpisodeWriter:
     frames_origin: `upper` or `lower` per camera (a str applies to all cameras).
     names: column names per series, e.g. {"proprio": [...], "action": [...]}.
     attn_dtype: float dtype for attention and gradients (float32 by default).
+    token_mask: steps may have fewer tokens than `tokens` lays out (history that fills up):
+        `append` takes each step's `positions`, writes its attention there (zeros elsewhere) and
+        writes `steps/token_mask`.
+
+    After `close`, `warnings` holds {target: message} for the targets `checks` found degenerate
+    (also written as attr `warning` on /steps/grad/<target>, and raised as `TargetWarning`).
     """
 
     def __init__(
@@ -131,6 +141,7 @@ class EpisodeWriter:
         kind: Optional[str] = None,
         attn_dtype: Any = np.float32,
         compression_level: int = 4,
+        token_mask: bool = False,
     ):
         self.path = os.fspath(path)
         if kind is None:
@@ -152,6 +163,10 @@ class EpisodeWriter:
         self.names = {k: [str(x) for x in v] for k, v in (names or {}).items()}
         self.attn_dtype = np.dtype(attn_dtype)
         self.compression_level = compression_level
+        self.token_mask = bool(token_mask)
+        self.warnings: Dict[str, str] = {}
+        self._values: Dict[str, List[float]] = {t: [] for t in self.targets}
+        self._grad_sq: Dict[str, List[float]] = {t: [0.0, 0.0] for t in self.targets}  # sum of squares, count
         self.steps = 0
         self._keys: Optional[tuple] = None
         self._shapes: Dict[str, tuple] = {}
@@ -176,18 +191,34 @@ class EpisodeWriter:
         series: Optional[Mapping[str, Any]] = None,
         frames: Optional[Mapping[str, np.ndarray]] = None,
         t: Optional[int] = None,
+        targets: Optional[Mapping[str, float]] = None,
+        positions: Optional[Sequence[int]] = None,
     ) -> None:
         """One step. `attn` = {"self": [L, H, N, N]} (or encoder/decoder/cross);
         `grad` = {target: {"self": [L, H, N, N]}}; `series` = {"proprio": [P], "action": [A],
         "action_chunk": [K, A], "action_features": [D], "reward": x, "success": b, ...};
-        `frames` = {camera: uint8 [H, W, 3] or [H, W]}."""
+        `frames` = {camera: uint8 [H, W, 3] or [H, W]}; `targets` = {target: its value at this
+        step} (-> steps/target/<name>); `positions` (with `token_mask=True`): where this step's
+        k tokens sit among the N, its attention and gradients being [L, H, k, k]."""
         if self._closed:
             raise FormatError(f"{self.path}: the episode is closed")
+        n = len(self.tokens)
+        if positions is not None and not self.token_mask:
+            raise FormatError(f"step {self.steps}: positions given, but the writer was made without token_mask=True")
+        if self.token_mask and set(attn) != {"self"}:
+            raise FormatError(f"token_mask is for single-stream attention (attn/self), not {sorted(attn)}")
+        if positions is not None and (len(positions) == 0 or min(positions) < 0 or max(positions) >= n):
+            raise FormatError(f"step {self.steps}: positions {list(positions)} outside the {n} tokens 0..{n - 1}")
+
+        def placed(a):
+            a = np.asarray(a, dtype=self.attn_dtype)
+            return a if positions is None else place(a, positions, n)
+
         row: Dict[str, np.ndarray] = {}
         for kind, a in attn.items():
             if kind not in _ATTN_KINDS:
                 raise FormatError(f"attn: unknown kind {kind!r}, expected one of {_ATTN_KINDS}")
-            row[f"steps/attn/{kind}"] = np.asarray(a, dtype=self.attn_dtype)
+            row[f"steps/attn/{kind}"] = placed(a)
         if set(grad) != set(self.targets):
             raise FormatError(
                 f"step {self.steps}: gradients for targets {sorted(grad)}, the episode declares {self.targets}"
@@ -198,11 +229,21 @@ class EpisodeWriter:
                     f"step {self.steps}: grad/{target} has {sorted(g)}, attn has {sorted(attn)}"
                 )
             for kind, a in g.items():
-                row[f"steps/grad/{target}/{kind}"] = np.asarray(a, dtype=self.attn_dtype)
+                row[f"steps/grad/{target}/{kind}"] = placed(a)
+        if self.token_mask:
+            row["steps/token_mask"] = _token_mask(positions, n)
+        if targets is not None:
+            if set(targets) != set(self.targets):
+                raise FormatError(
+                    f"step {self.steps}: values for targets {sorted(targets)}, the episode declares {self.targets}"
+                )
+            for target, v in targets.items():
+                row[f"steps/target/{target}"] = np.asarray(float(v), dtype=np.float32)
         for name, v in (series or {}).items():
             if v is None:
                 continue
-            if name in ("attn", "grad", "relevancy") or ("/" in name and not name.startswith("relevancy/")):
+            if name in ("attn", "grad", "relevancy", "target", "token_mask") or (
+                    "/" in name and not name.startswith("relevancy/")):
                 raise FormatError(f"series name {name!r} is reserved or not a plain name")
             if name == "success":
                 arr = np.asarray(bool(np.asarray(v).item()), dtype=np.uint8)
@@ -230,6 +271,14 @@ class EpisodeWriter:
             self._write_row(row)
         else:
             self._rows.append(row)
+        for target in self.targets:
+            if targets is not None:
+                self._values[target].append(float(targets[target]))
+            acc = self._grad_sq[target]
+            for kind in attn:
+                g = row[f"steps/grad/{target}/{kind}"].astype(np.float64)
+                acc[0] += float(np.square(g).sum())
+                acc[1] += g.size
         self.steps += 1
 
     def _check_row(self, row: Dict[str, np.ndarray]) -> None:
@@ -293,10 +342,14 @@ class EpisodeWriter:
             self.abort()
             raise FormatError(f"{self.path}: no step was recorded; an episode needs at least one")
         self._closed = True
+        rms = {t: (s / c) ** 0.5 if c else 0.0 for t, (s, c) in self._grad_sq.items()}
+        self.warnings = target_warnings({t: v for t, v in self._values.items() if v}, rms)
         if self.kind == "hdf5":
             self._close_hdf5()
         else:
             self._close_pickle()
+        for t, msg in self.warnings.items():
+            warnings.warn(f"{self.path}: target {t!r}: {msg}", TargetWarning, stacklevel=3)
         return self.path
 
     def abort(self) -> None:
@@ -348,6 +401,8 @@ class EpisodeWriter:
                     tg = g.require_group(t)
                     if t in self.descriptions:
                         tg.attrs["description"] = str(self.descriptions[t])
+                    if t in self.warnings:
+                        tg.attrs["warning"] = self.warnings[t]
             for name, cols in self.names.items():
                 key = f"steps/{name}"
                 if key in f:
@@ -384,8 +439,22 @@ class EpisodeWriter:
             for t in self.targets:
                 if t in self.descriptions:
                     g[t]["description"] = str(self.descriptions[t])
-        if "frames" in root and isinstance(self.frames_origin, str):
-            root["frames"]["origin"] = self._origin("")
+                if t in self.warnings:
+                    g[t]["warning"] = self.warnings[t]
+        # A dataset with attributes is a dict {"data": array, <attr>: ...} (FORMAT.md).
+        for name, cols in self.names.items():
+            if name in root["steps"]:
+                arr = root["steps"][name]
+                width = arr.shape[1] if arr.ndim > 1 else 1
+                if len(cols) != width:
+                    raise FormatError(f"steps/{name}: {len(cols)} names for {width} columns")
+                root["steps"][name] = {"data": arr, "names": list(cols)}
+        if "frames" in root:
+            if isinstance(self.frames_origin, str):
+                root["frames"]["origin"] = self._origin("")
+            else:
+                for cam in list(root["frames"]):
+                    root["frames"][cam] = {"data": root["frames"][cam], "origin": self._origin(cam)}
         return root
 
     def _close_pickle(self) -> None:

@@ -243,3 +243,21 @@ def test_transformer_encoder_layers():
         _close(a[l], kept[l][0], 1e-7, 1e-6, f"attn {l}")
         _close(rec.last["grad"]["action"]["self"][l], g_ref[l][0], 1e-7, 1e-5, f"grad {l}")
     assert np.abs(rec.last["grad"]["action"]["self"]).max() > 0
+
+
+def test_last_step_is_a_typed_record():
+    from attnscope_recorder import StepRecord
+
+    torch.manual_seed(8)
+    policy = NanoPolicy().eval()
+    x = torch.randn(1, 5, 6)
+    with Recorder(policy, "blocks.*.attn", TARGETS) as rec, torch.no_grad():
+        out = policy(x)
+    last = rec.last
+    assert isinstance(last, StepRecord)
+    assert last["attn"] is last.attn and last["grad"] is last.grad and last.n_tokens == 5
+    # The target values are the targets' own values on this output.
+    assert last.targets["action"] == pytest.approx(float(target_action(out)), rel=1e-6)
+    assert last.targets["action_features"] == pytest.approx(float(target_features(out)), rel=1e-6)
+    with pytest.raises(KeyError, match="no field"):
+        last["nothing"]

@@ -1,6 +1,7 @@
 """The Python Chefer reference on cases worked by hand."""
 
 import numpy as np
+import pytest
 
 from attnscope_recorder.relevancy import chefer, readout_row
 
@@ -35,3 +36,57 @@ def test_two_layers_two_heads_first_to_last():
     assert not np.allclose(r, r2)
     row = readout_row(a, g, 1)
     assert row[1] == 0.0 and row[0] == r[1, 0]
+
+
+# ---- the rest of the reference (attnscope_recorder.relevancy is the one NumPy reference)
+
+from attnscope_recorder import relevancy as ref  # noqa: E402
+
+
+def _step(rng, L=3, H=2, N=4):
+    logits = rng.normal(size=(L, H, N, N))
+    a = np.exp(logits)
+    a /= a.sum(-1, keepdims=True)
+    return a, rng.normal(size=(L, H, N, N))
+
+
+def test_rollout_normalises_rows_after_adding_identity():
+    """Rows that do not sum to one (max fusion): (A + I) / rowsum, not 0.5 I + 0.5 A."""
+    a = np.array([[[[0.5, 0.5], [0.2, 0.8]], [[1.0, 0.0], [0.6, 0.4]]]])   # [L=1, H=2, 2, 2]
+    fused = a[0].max(axis=0)                                              # [[1, .5], [.6, .8]]
+    m = fused + np.eye(2)
+    want = m / m.sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(ref.rollout(a, "max"), want)
+    assert not np.allclose(want, 0.5 * np.eye(2) + 0.5 * fused)
+    # Mean fusion: rows sum to one, and the two agree.
+    mean = a[0].mean(axis=0)
+    np.testing.assert_allclose(ref.rollout(a, "mean"), 0.5 * np.eye(2) + 0.5 * mean)
+
+
+def test_start_layer_and_row_form():
+    rng = np.random.default_rng(0)
+    a, g = _step(rng)
+    full = ref.chefer(a, g, "gradnorm", start=1)
+    manual = np.eye(4)
+    for l in (1, 2):
+        manual = manual + ref.chefer_layer(a[l], g[l], "gradnorm") @ manual
+    np.testing.assert_allclose(full, manual)
+    for i in range(4):
+        np.testing.assert_allclose(ref.chefer_row(a, g, i, "gradnorm", 1), full[i], rtol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["chefer", "raw", "rollout", "grad-rollout", "gradcam"])
+@pytest.mark.parametrize("heads,fusion", [("mean", "mean"), ("gradnorm", "max"), ("max", "min")])
+def test_absent_tokens_change_no_readout_row(method, heads, fusion):
+    """A step whose tokens sit at some of N positions, zeros in the rest (steps/token_mask):
+    every method's readout row is the step's own row at those positions and 0 elsewhere."""
+    from attnscope_recorder.recording import place
+
+    rng = np.random.default_rng(1)
+    a, g = _step(rng, N=3)
+    pos = [0, 3, 4]                                                       # of N = 5
+    own = ref.readout_row(a, g, 2, method, heads, fusion, 0, -1)
+    big = ref.readout_row(place(a, pos, 5), place(g, pos, 5), 4, method, heads, fusion, 0, -1)
+    np.testing.assert_allclose(big[pos], own, rtol=1e-12, atol=1e-15)
+    assert np.all(big[[1, 2]] == 0.0)
+    assert np.abs(own).max() > 0 or method in ("gradcam", "raw")

@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """The readout rows of an episode file, read with h5py and computed with the NumPy reference
-(relevancy_ref.py): what `attnscope relevancy FILE --json` must print, found independently.
+(python/attnscope_recorder/relevancy.py, loaded by relevancy_ref.py): what
+`attnscope relevancy FILE --json` must print, found independently.
 
     episode_ref.py FILE METHOD HEADS FUSION START_LAYER LAYER TARGET  -> JSON on stdout
 """
@@ -12,7 +13,7 @@ import h5py
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import relevancy_ref as ref  # noqa: E402
+from relevancy_ref import ref  # noqa: E402
 
 
 def main(path, method, heads, fusion, start, layer, target):

@@ -1,220 +1,42 @@
 #!/usr/bin/env python3
-"""An independent NumPy reference for attnscope's relevancy core.
+"""The NumPy reference for attnscope's relevancy core, as a script for the Rust tests.
 
-Written from the rules (issue 2, Chefer, Gur & Wolf 2021, Abnar & Zuidema 2020), plainly,
-one function per rule, without regard to how the Rust does it. Arrays are float64;
-attention and gradients of one step are `[L, H, N, N]`, row = query, layer 0 first.
+The rules are in one place, `python/attnscope_recorder/relevancy.py` (written from the papers,
+NumPy only); this script loads that file by path (no package import: the Python that runs it
+has NumPy and h5py, not torch or the recorder installed) and exposes it as `ref`.
 
 As a script: `relevancy_ref.py INPUTS.h5 OUT.json` reads the fixture cases written by
 `tests/fixtures/make_relevancy_fixtures.py`, computes every method x heads x fusion x
 start-layer x layer combination, and writes them as JSON for `tests/relevancy_numpy.rs`.
 """
+import importlib.util
 import json
+import os
 import sys
 
 import numpy as np
 
-HEADS = ["mean", "gradnorm", "max"]
-FUSIONS = ["mean", "max", "min"]
-METHODS = ["chefer", "raw", "rollout", "grad-rollout", "gradcam"]
+MODULE = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+                      "python", "attnscope_recorder", "relevancy.py")
 
 
-def layer_index(k, n_layers):
-    """A layer index that may count from the end (-1 = last)."""
-    return k + n_layers if k < 0 else k
+def load():
+    """python/attnscope_recorder/relevancy.py as a module of its own."""
+    spec = importlib.util.spec_from_file_location("attnscope_relevancy", MODULE)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
-# ---------------------------------------------------------------- head fusion (rule 5)
-
-def chefer_layer(A, G, heads="mean"):
-    """Abar of one layer, A and G [H, Nq, Nk]."""
-    pos = np.maximum(G * A, 0.0)  # clamp each head before fusing
-    if heads == "mean":
-        return pos.mean(axis=0)
-    if heads == "max":
-        return pos.max(axis=0)
-    if heads == "gradnorm":
-        norms = np.sqrt((G ** 2).sum(axis=(1, 2)))
-        if norms.sum() == 0:
-            w = np.full(len(norms), 1.0 / len(norms))
-        else:
-            w = norms / norms.sum()
-        return np.einsum("h,hij->ij", w, pos)
-    raise ValueError(heads)
-
-
-# ---------------------------------------------------------------- chefer, rule 6
-
-def chefer(A, G, heads="mean", start=0):
-    L, _, N, _ = A.shape
-    R = np.eye(N)
-    for l in range(layer_index(start, L), L):
-        Abar = chefer_layer(A[l], G[l], heads)
-        R = R + Abar @ R
-    return R
-
-
-def chefer_row(A, G, i, heads="mean", start=0):
-    """Row i of chefer(): e_i^T (I + Abar_{L-1}) ... (I + Abar_K), last layer first."""
-    L, _, N, _ = A.shape
-    r = np.zeros(N)
-    r[i] = 1.0
-    for l in reversed(range(layer_index(start, L), L)):
-        r = r + r @ chefer_layer(A[l], G[l], heads)
-    return r
-
-
-# ---------------------------------------------------------------- baselines
-
-def raw(A, layer=-1):
-    return A[layer].mean(axis=0)
-
-
-def fuse_heads(A_l, fusion):
-    return {"mean": A_l.mean(axis=0), "max": A_l.max(axis=0), "min": A_l.min(axis=0)}[fusion]
-
-
-def add_identity_and_normalise(M):
-    """(M + I) with rows divided by their sums; a zero-sum row becomes an identity row."""
-    M = M + np.eye(M.shape[0])
-    s = M.sum(axis=1, keepdims=True)
-    out = np.divide(M, s, out=np.zeros_like(M), where=s != 0)
-    zero = s[:, 0] == 0
-    out[zero] = np.eye(M.shape[0])[zero]
-    return out
-
-
-def rollout_of(maps, N, start=0):
-    """maps: the per-layer fused N x N maps, layer 0 first. J = Ahat_{L-1} ... Ahat_K."""
-    J = np.eye(N)
-    for M in maps[layer_index(start, len(maps)):]:
-        J = add_identity_and_normalise(M) @ J
-    return J
-
-
-def rollout(A, fusion="mean", start=0):
-    return rollout_of([fuse_heads(A[l], fusion) for l in range(A.shape[0])], A.shape[2], start)
-
-
-def grad_rollout_layer(A_l, G_l):
-    return np.maximum((A_l * G_l).mean(axis=0), 0.0)  # clamp after the mean
-
-
-def grad_rollout(A, G, start=0):
-    maps = [grad_rollout_layer(A[l], G[l]) for l in range(A.shape[0])]
-    return rollout_of(maps, A.shape[2], start)
-
-
-def gradcam_layer(A_l, G_l):
-    w = G_l.mean(axis=(1, 2))  # one weight per head: the gradient's mean over the map
-    return np.maximum((w[:, None, None] * A_l).mean(axis=0), 0.0)
-
-
-def gradcam(A, G, layer=-1):
-    return gradcam_layer(A[layer], G[layer])
-
-
-def self_attn(method, A, G, heads, fusion, start, layer):
-    if method == "chefer":
-        return chefer(A, G, heads, start)
-    if method == "raw":
-        return raw(A, layer)
-    if method == "rollout":
-        return rollout(A, fusion, start)
-    if method == "grad-rollout":
-        return grad_rollout(A, G, start)
-    if method == "gradcam":
-        return gradcam(A, G, layer)
-    raise ValueError(method)
-
-
-# ---------------------------------------------------------------- encoder-decoder (rule 10, eqs 8-9)
-
-def normalise_residual(R):
-    """n(R) = (R - I), each row divided by its sum, + I. A zero-sum row of R - I stays an
-    identity row."""
-    n = R.shape[0]
-    Rh = R - np.eye(n)
-    s = Rh.sum(axis=1, keepdims=True)
-    Rh = np.divide(Rh, s, out=np.zeros_like(Rh), where=s != 0)
-    return Rh + np.eye(n)
-
-
-def encdec_chefer(enc, dec, cross, genc, gdec, gcross, heads="mean", start=0):
-    N = enc.shape[2]
-    Q = dec.shape[2]
-    R_ee = np.eye(N)
-    R_dd = np.eye(Q)
-    R_de = np.zeros((Q, N))
-    for l in range(enc.shape[0]):
-        R_ee = R_ee + chefer_layer(enc[l], genc[l], heads) @ R_ee
-    for l in range(layer_index(start, dec.shape[0]), dec.shape[0]):
-        Abar = chefer_layer(dec[l], gdec[l], heads)
-        R_dd = R_dd + Abar @ R_dd
-        R_de = R_de + Abar @ R_de
-        C = chefer_layer(cross[l], gcross[l], heads)
-        R_de = R_de + normalise_residual(R_dd).T @ C @ normalise_residual(R_ee)
-    return R_de
-
-
-def encdec(method, enc, dec, cross, genc, gdec, gcross, heads, fusion, start, layer):
-    """The baselines follow Chefer's DETR code: raw / gradcam on one cross layer, rollouts
-    R_dd^T . C_last . R_ee."""
-    if method == "chefer":
-        return encdec_chefer(enc, dec, cross, genc, gdec, gcross, heads, start)
-    if method == "raw":
-        return raw(cross, layer)
-    if method == "gradcam":
-        return gradcam(cross, gcross, layer)
-    if method == "rollout":
-        R_ee = rollout(enc, fusion, 0)
-        R_dd = rollout(dec, fusion, start)
-        C = fuse_heads(cross[-1], fusion)
-    elif method == "grad-rollout":
-        R_ee = grad_rollout(enc, genc, 0)
-        R_dd = grad_rollout(dec, gdec, start)
-        C = grad_rollout_layer(cross[-1], gcross[-1])
-    else:
-        raise ValueError(method)
-    return R_dd.T @ C @ R_ee
-
-
-# ---------------------------------------------------------------- bi-modal (rules 10-11)
-
-def bimodal(blocks, n_t, n_i, heads="mean"):
-    """blocks: a list of ("self_t", A, G), ("self_i", A, G) or ("co", ti, it) with ti / it
-    None or (A, G). Returns R_tt, R_ti, R_it, R_ii."""
-    R_tt, R_ii = np.eye(n_t), np.eye(n_i)
-    R_ti, R_it = np.zeros((n_t, n_i)), np.zeros((n_i, n_t))
-    for b in blocks:
-        if b[0] == "self_t":
-            Abar = chefer_layer(b[1], b[2], heads)
-            R_tt, R_ti = R_tt + Abar @ R_tt, R_ti + Abar @ R_ti
-        elif b[0] == "self_i":
-            Abar = chefer_layer(b[1], b[2], heads)
-            R_ii, R_it = R_ii + Abar @ R_ii, R_it + Abar @ R_it
-        else:
-            _, ti, it = b
-            n_tt, n_ii = normalise_residual(R_tt), normalise_residual(R_ii)
-            d_ti = d_tt = d_it = d_ii = 0.0
-            if ti is not None:
-                C = chefer_layer(ti[0], ti[1], heads)
-                d_ti = n_tt.T @ C @ n_ii      # rule 10
-                d_tt = C @ R_it               # rule 11
-            if it is not None:
-                C = chefer_layer(it[0], it[1], heads)
-                d_it = n_ii.T @ C @ n_tt
-                d_ii = C @ R_ti
-            R_ti, R_tt, R_it, R_ii = R_ti + d_ti, R_tt + d_tt, R_it + d_it, R_ii + d_ii
-    return R_tt, R_ti, R_it, R_ii
+ref = load()
 
 
 # ---------------------------------------------------------------- fixtures -> JSON
 
 def combos():
-    for method in METHODS:
-        for heads in HEADS:
-            for fusion in FUSIONS:
+    for method in ref.METHODS:
+        for heads in ref.HEADS:
+            for fusion in ref.FUSIONS:
                 for start in (0, 1, -1):
                     for layer in (0, -1):
                         yield method, heads, fusion, start, layer
@@ -228,10 +50,10 @@ def main(inp, out):
         for name, g in f["self"].items():
             A, G = g["attn"][()], g["grad"][()]
             for method, heads, fusion, start, layer in combos():
-                M = self_attn(method, A, G, heads, fusion, start, layer)
+                M = ref.self_attn(method, A, G, heads, fusion, start, layer)
                 if method == "chefer":  # the reference's own row form agrees with its full form
                     for i in range(A.shape[2]):
-                        r = chefer_row(A, G, i, heads, start)
+                        r = ref.chefer_row(A, G, i, heads, start)
                         assert np.allclose(r, M[i], rtol=1e-12, atol=1e-14), (name, i)
                 results.append(dict(kind="self", case=name, method=method, heads=heads,
                                     fusion=fusion, start_layer=start, layer=layer,
@@ -240,7 +62,7 @@ def main(inp, out):
             t = {k: g["attn"][k][()] for k in ("encoder", "decoder", "cross")}
             gt = {k: g["grad"][k][()] for k in ("encoder", "decoder", "cross")}
             for method, heads, fusion, start, layer in combos():
-                M = encdec(method, t["encoder"], t["decoder"], t["cross"], gt["encoder"],
+                M = ref.encdec(method, t["encoder"], t["decoder"], t["cross"], gt["encoder"],
                            gt["decoder"], gt["cross"], heads, fusion, start, layer)
                 results.append(dict(kind="encdec", case=name, method=method, heads=heads,
                                     fusion=fusion, start_layer=start, layer=layer,
@@ -258,8 +80,8 @@ def main(inp, out):
                     blocks.append(("co", pair("ti"), pair("it")))
                 else:
                     blocks.append((kind, bg["attn"][()], bg["grad"][()]))
-            for heads in HEADS:
-                tt, ti, it, ii = bimodal(blocks, n_t, n_i, heads)
+            for heads in ref.HEADS:
+                tt, ti, it, ii = ref.bimodal(blocks, n_t, n_i, heads)
                 results.append(dict(kind="bimodal", case=name, heads=heads, tt=tt.tolist(),
                                     ti=ti.tolist(), it=it.tolist(), ii=ii.tolist()))
     with open(out, "w") as fh:

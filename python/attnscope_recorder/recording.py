@@ -1,0 +1,100 @@
+"""What one recorded step holds (`StepRecord`), and the helpers that turn the step's tensors into
+what the writer stores.
+
+`Recorder.last` is the `StepRecord` of the last step. Its fields are attributes
+(`rec.last.attn["self"]`) and, for scripts written against the earlier dict, items
+(`rec.last["attn"]["self"]`).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field, fields
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import distributions as _dist
+
+
+@dataclass
+class StepRecord:
+    """One step, as the policy side computed it.
+
+    attn: kind ("self", "encoder", "decoder", "cross") -> [L, H, n, n] float32 post-softmax
+        attention of this step, n = the tokens this step had.
+    grad: target -> kind -> d target / d attention, the same shapes.
+    targets: target -> its value at this step.
+    series: name -> the policy-side series of this step (`series=` functions).
+    positions: where this step's n tokens sit among the episode's N tokens (`token_positions=`),
+        or None when every step has all N.
+    tensors: the captured attention tensors, layer order (on the graph while the caller's
+        grad mode keeps it).
+    grads: target -> the gradient tensors, layer order.
+    env: what `Recorder.log` added: frames, per-step series, t.
+    """
+
+    attn: Dict[str, np.ndarray]
+    grad: Dict[str, Dict[str, np.ndarray]]
+    targets: Dict[str, float]
+    series: Dict[str, np.ndarray]
+    positions: Optional[List[int]] = None
+    tensors: List[torch.Tensor] = field(default_factory=list, repr=False)
+    grads: Dict[str, List[torch.Tensor]] = field(default_factory=dict, repr=False)
+    env: Dict[str, Any] = field(default_factory=lambda: {"series": {}, "frames": {}, "t": None})
+
+    def __getitem__(self, key: str) -> Any:
+        if key in {f.name for f in fields(self)}:
+            return getattr(self, key)
+        raise KeyError(f"StepRecord has no field {key!r}")
+
+    @property
+    def n_tokens(self) -> int:
+        """The tokens this step had (the last axis of its attention)."""
+        a = self.attn.get("self", self.attn.get("encoder"))
+        return int(a.shape[-1])
+
+
+def to_numpy(x: Any) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def detach(x: Any) -> Any:
+    """`x` with every tensor detached: tensors, (named) tuples, lists, dicts, and
+    `torch.distributions.Distribution` objects (a shallow copy whose tensor attributes, `loc`
+    and `scale` of a Normal, BAKU's TruncatedNormal, are detached; others are shared)."""
+    if isinstance(x, torch.Tensor):
+        return x.detach()
+    if isinstance(x, _dist.Distribution):
+        d = copy.copy(x)
+        for k, v in vars(x).items():
+            if isinstance(v, torch.Tensor):
+                setattr(d, k, v.detach())
+        return d
+    if isinstance(x, tuple) and hasattr(x, "_fields"):
+        return type(x)(*(detach(v) for v in x))
+    if isinstance(x, (list, tuple)):
+        return type(x)(detach(v) for v in x)
+    if isinstance(x, dict):
+        return type(x)((k, detach(v)) for k, v in x.items())
+    return x
+
+
+def place(a: np.ndarray, positions: Sequence[int], n: int) -> np.ndarray:
+    """[..., k, k] -> [..., n, n]: row and column i of `a` go to positions[i]; zeros elsewhere."""
+    k = a.shape[-1]
+    if a.shape[-2] != k or len(positions) != k:
+        raise ValueError(f"{len(positions)} positions for a [..., {a.shape[-2]}, {k}] map")
+    out = np.zeros(a.shape[:-2] + (n, n), dtype=a.dtype)
+    idx = np.asarray(positions, dtype=np.int64)
+    out[..., idx[:, None], idx[None, :]] = a
+    return out
+
+
+def token_mask(positions: Optional[Sequence[int]], n: int) -> np.ndarray:
+    """uint8 [n]: 1 where this step has a token."""
+    m = np.zeros(n, dtype=np.uint8)
+    m[np.arange(n) if positions is None else np.asarray(positions, dtype=np.int64)] = 1
+    return m
