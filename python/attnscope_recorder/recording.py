@@ -64,14 +64,15 @@ def to_numpy(x: Any) -> np.ndarray:
 def detach(x: Any) -> Any:
     """`x` with every tensor detached: tensors, (named) tuples, lists, dicts, and
     `torch.distributions.Distribution` objects (a shallow copy whose tensor attributes, `loc`
-    and `scale` of a Normal, BAKU's TruncatedNormal, are detached; others are shared)."""
+    and `scale` of a Normal or BAKU's TruncatedNormal, and inner distributions, those of a
+    MixtureSameFamily, are detached in turn; other attributes are shared)."""
     if isinstance(x, torch.Tensor):
         return x.detach()
     if isinstance(x, _dist.Distribution):
         d = copy.copy(x)
         for k, v in vars(x).items():
-            if isinstance(v, torch.Tensor):
-                setattr(d, k, v.detach())
+            if isinstance(v, (torch.Tensor, _dist.Distribution)):
+                setattr(d, k, detach(v))
         return d
     if isinstance(x, tuple) and hasattr(x, "_fields"):
         return type(x)(*(detach(v) for v in x))

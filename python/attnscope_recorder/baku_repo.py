@@ -1,0 +1,342 @@
+"""The adapter for BAKU's own code (github.com/siddhanthaldar/BAKU): record a real `BCAgent`
+inside BAKU's unchanged evaluation loop.
+
+    import sys; sys.path.insert(0, "BAKU/baku")       # BAKU's code imports `agent`, `utils`
+    from attnscope_recorder import baku_repo
+
+    rec = baku_repo.recorder(agent)                     # agent: BAKU's BCAgent
+    with rec:
+        rec.begin_episode("ep.h5", meta={"task_name": ...})
+        while not time_step.last():
+            with torch.no_grad(), utils.eval_mode(agent):          # BAKU's loop, unchanged
+                action = agent.act(obs, prompt, norm_stats, step, global_step, eval_mode=True)
+            time_step = env.step(action)
+            rec.log(obs=obs, action=action, reward=time_step.reward,
+                    success=time_step.observation["goal_achieved"])
+        rec.end_episode()
+
+Nothing of BAKU is imported here: the user's checkout is on their `sys.path`, and everything is
+read from the agent itself. What is recorded (python/README.md, "Recording BAKU"):
+
+- the entry is `agent.actor` (the GPT trunk and the action head); BAKU's `act()` runs the image,
+  proprio and language encoders before it, under the caller's `no_grad`. The gradient with
+  respect to an attention tensor only flows downstream of it, through the actor, so running the
+  actor alone with gradients enabled gives the same gradients as running all of `act()` so.
+- layers: every `_policy.transformer.h.<i>.attn` (any `n_layer`).
+- tokens, from the agent's `pixel_keys`, `proprio_key`, `use_language` and `prompt`: `lang`
+  first, then per step of the window (oldest first, as BAKU orders them) one token per pixel key,
+  the proprio token and the action token; the readout is the current step's action token (the
+  last). With `history`, the window fills up over the first steps: the file lays out the full
+  window and `steps/token_mask` says which tokens a step had (FORMAT.md).
+- targets: `action` = 0.5*||a_t||^2 of the first action of the chunk predicted at this step,
+  before temporal aggregation, in the network's output space (before BAKU's `post_process`);
+  `action_features` = 0.5*||h_t||^2 of the action head's first hidden layer at the current action
+  token (`feature_target="head_hidden"`, the default; see the README for why not the head's
+  input, which LayerNorm and an orthogonal projection keep at norm 16 at every step).
+- series: `action_chunk` [K, A] (the chunk predicted at this step, network space),
+  `action_features` [D] (the action head's input at the current action token) and, from
+  `log`, the executed action `act()` returned, the proprio as the environment gave it (`act()`
+  normalises `obs[proprio_key]` in its dict: the adapter keeps a copy from before), the frames
+  of the pixel keys (CHW, already upright in BAKU's LIBERO wrapper) as HWC.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import distributions as _dist
+from torch import nn
+
+from .capture.select import attention_paths
+from .errors import RecorderError
+from .recorder import Recorder
+from .targets import Target
+from .writer import Tokens
+
+TRUNK_LAYER = re.compile(r"_policy\.transformer\.h\.(\d+)\.attn")
+FEATURE_TARGETS = ("head_hidden", "pre_ln_f", "head_input")
+LIBERO_PROPRIO_NAMES = [f"joint_{i}" for i in range(7)] + ["gripper_left", "gripper_right"]
+LIBERO_ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+
+
+# ---- where BAKU is --------------------------------------------------------------------------
+
+def locate(root: Optional[str] = None) -> Optional[str]:
+    """A BAKU checkout (the folder holding baku/agent/baku.py): `root`, else $ATTNSCOPE_BAKU_ROOT,
+    else ../shared/third_party/BAKU beside this repository, else /work/shared/third_party/BAKU.
+    None where none of them holds BAKU."""
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    cands = [root] if root else [
+        os.environ.get("ATTNSCOPE_BAKU_ROOT"),
+        os.path.join(os.path.dirname(repo), "shared", "third_party", "BAKU"),
+        "/work/shared/third_party/BAKU",
+    ]
+    for c in cands:
+        if c and os.path.isfile(os.path.join(c, "baku", "agent", "baku.py")):
+            return os.path.abspath(c)
+    return None
+
+
+def add_to_path(root: str) -> str:
+    """Puts `root`/baku first on sys.path (BAKU imports `agent`, `utils` as top-level modules)."""
+    import sys
+
+    code = os.path.join(root, "baku")
+    if not os.path.isfile(os.path.join(code, "agent", "baku.py")):
+        raise RecorderError(f"{root} is not a BAKU checkout: no baku/agent/baku.py in it")
+    if code not in sys.path:
+        sys.path.insert(0, code)
+    return code
+
+
+# ---- the agent's layout ---------------------------------------------------------------------
+
+def _require(agent: Any, names: Sequence[str]) -> None:
+    missing = [n for n in names if not hasattr(agent, n)]
+    if missing:
+        raise RecorderError(
+            f"{type(agent).__name__} is not BAKU's BCAgent: it has no {', '.join(missing)} "
+            "(baku_repo records agent.baku.BCAgent)"
+        )
+
+
+def trunk_layers(actor: nn.Module) -> List[str]:
+    """The actor's GPT attention modules, layer 0 first."""
+    hits = sorted(((int(m.group(1)), n) for n in attention_paths(actor) if (m := TRUNK_LAYER.fullmatch(n))))
+    if not hits:
+        raise RecorderError(
+            f"no _policy.transformer.h.<i>.attn in {type(actor).__name__}; the modules that hold "
+            f"attention are: {', '.join(attention_paths(actor)) or 'none'}"
+        )
+    return [n for _, n in hits]
+
+
+class TokenLayout:
+    """BAKU's token sequence for its actor: the prompt tokens, then per step of the window the
+    observation tokens and the action token, oldest step first."""
+
+    def __init__(self, agent: Any):
+        _require(agent, ("actor", "obs_type", "use_language", "prompt", "eval_history_len"))
+        if agent.obs_type != "pixels":
+            raise RecorderError(f"obs_type {agent.obs_type!r}: baku_repo records pixel agents (obs_type 'pixels')")
+        self.pixel_keys = list(agent.pixel_keys)
+        self.proprio_key = agent.proprio_key if agent.use_proprio else None
+        prompt: List[tuple] = []
+        if agent.use_language:
+            prompt.append(("lang", "lang", ""))
+        if agent.prompt not in (None, "text", "one_hot"):
+            prompt += [(f"prompt_{k}", "image", "") for k in self.pixel_keys]
+            if self.proprio_key:
+                prompt.append((f"prompt_{self.proprio_key}", "proprio", ""))
+        step = [(k, "image", k) for k in self.pixel_keys]
+        if self.proprio_key:
+            step.append((self.proprio_key, "proprio", ""))
+        step.append(("action", "action", ""))
+        self.prompt, self.step = prompt, step
+        self.window = int(agent.eval_history_len)
+        self.n = len(prompt) + self.window * len(step)
+
+    def tokens(self) -> Tokens:
+        rows = list(self.prompt)
+        offsets = [0] * len(self.prompt)
+        for j in range(self.window):
+            rows += self.step
+            offsets += [j - (self.window - 1)] * len(self.step)
+        return Tokens(label=[r[0] for r in rows], modality=[r[1] for r in rows],
+                      camera=[r[2] for r in rows], readout=self.n - 1, mask="causal", step_offset=offsets)
+
+    def steps_in(self, n: int) -> int:
+        p, s = len(self.prompt), len(self.step)
+        w, rem = divmod(n - p, s)
+        if rem or not 1 <= w <= self.window:
+            raise RecorderError(
+                f"the actor saw {n} tokens; BAKU's layout here is {p} prompt tokens + 1..{self.window} "
+                f"steps of {s} (labels {[r[0] for r in self.step]})"
+            )
+        return w
+
+    def positions(self, n: int) -> List[int]:
+        """Where a step's n tokens sit in the full window: the prompt, then the last w steps."""
+        p, s = len(self.prompt), len(self.step)
+        w = self.steps_in(n)
+        return list(range(p)) + list(range(p + (self.window - w) * s, self.n))
+
+
+# ---- targets and series ---------------------------------------------------------------------
+
+def _mean(out: Any) -> torch.Tensor:
+    """The actor's prediction: the mean of the distribution its head returns."""
+    if isinstance(out, _dist.Distribution):
+        return out.mean
+    raise RecorderError(
+        f"the actor returned a {type(out).__name__}; baku_repo reads a distribution's mean "
+        "(policy_head deterministic or gmm)"
+    )
+
+
+def first_relu(head: nn.Module) -> str:
+    for n, m in head.named_modules():
+        if isinstance(m, nn.ReLU):
+            return n
+    raise RecorderError(f"{type(head).__name__} has no ReLU: no hidden layer to take action_features from")
+
+
+def baku_targets(agent: Any, feature_target: str) -> Dict[str, Any]:
+    """The two targets and the taps they read."""
+    A, K = int(agent._act_dim), int(agent.num_queries)
+    if feature_target not in FEATURE_TARGETS:
+        raise RecorderError(f"feature_target must be one of {', '.join(FEATURE_TARGETS)}, not {feature_target!r}")
+    action = Target(
+        "action",
+        lambda out: 0.5 * _mean(out)[0, -1, :A].pow(2).sum(),
+        "0.5*||a_t||^2 of the first action of the chunk the actor predicts at step t (before temporal "
+        "aggregation), in the network's output space (before post_process)",
+    )
+    hidden = "_action_head." + first_relu(agent.actor._action_head)
+    taps = {
+        "head_hidden": (hidden, "output"),
+        "pre_ln_f": ("_policy.transformer.ln_f", "input"),
+        "head_input": ("_action_head", "input"),
+    }
+    about = {
+        "head_hidden": f"the action head's first hidden layer ({hidden}, after its ReLU)",
+        "pre_ln_f": "the GPT's residual stream before ln_f",
+        "head_input": "the action head's input (after ln_f and lm_head; its norm is the same at every step)",
+    }
+    features = Target(
+        "action_features",
+        lambda out, taps: 0.5 * taps[feature_target][0, -1].pow(2).sum(),
+        f"0.5*||h_t||^2, h_t = {about[feature_target]} at the current action token, step t",
+    )
+    series = {
+        "action_chunk": lambda out: _mean(out)[0, -1].reshape(K, A),
+        "action_features": lambda out, taps: taps["head_input"][0, -1],
+    }
+    return {"targets": [action, features], "taps": taps, "series": series}
+
+
+def _frame(x: Any, key: str) -> np.ndarray:
+    """A pixel key's observation, CHW uint8 (frame-stacked: the last 3 channels are the current
+    frame), as HWC."""
+    a = np.asarray(x)
+    if a.ndim != 3 or a.shape[0] % 3 != 0 or a.dtype != np.uint8:
+        raise RecorderError(f"obs[{key!r}]: expected uint8 [3k, H, W] (CHW), got {a.dtype} {a.shape}")
+    return np.ascontiguousarray(a[-3:].transpose(1, 2, 0))
+
+
+# ---- the recorder ---------------------------------------------------------------------------
+
+class BakuRecorder(Recorder):
+    """A `Recorder` on a BCAgent's actor that also wraps `agent.act` while attached, to keep the
+    observation as the environment gave it and what `act()` returned. See the module docstring."""
+
+    def __init__(self, agent: Any, feature_target: str = "head_hidden",
+                 extra_targets: Optional[Mapping[str, Any]] = None,
+                 extra_series: Optional[Mapping[str, Any]] = None, **options: Any):
+        _require(agent, ("actor", "act", "_act_dim", "num_queries", "pixel_keys"))
+        if getattr(agent.actor, "_policy_type", "gpt") != "gpt":
+            raise RecorderError(f"policy_type {agent.actor._policy_type!r} has no attention: baku_repo records 'gpt'")
+        self.agent = agent
+        self.layout = TokenLayout(agent)
+        parts = baku_targets(agent, feature_target)
+        targets = list(parts["targets"])
+        if extra_targets:
+            from .targets import as_targets
+
+            targets += as_targets(extra_targets)
+        series = dict(parts["series"], **dict(extra_series or {}))
+        options.setdefault("tokens", self.layout.tokens())
+        if self.layout.window > 1:
+            options.setdefault("token_positions", self.layout.positions)
+        super().__init__(agent.actor, trunk_layers(agent.actor), targets, series=series,
+                         taps=parts["taps"], **options)
+        self.feature_target = feature_target
+        self._act_obs: Any = None
+        self._raw_proprio: Optional[np.ndarray] = None
+        self._act_out: Optional[np.ndarray] = None
+        self._act_step: Optional[int] = None
+
+    def attach(self) -> "BakuRecorder":
+        if self.attached:
+            return self
+        if "act" in vars(self.agent):
+            raise RecorderError("agent.act is already wrapped (another recorder attached?)")
+        real = self.agent.act
+
+        def act(obs, prompt, norm_stats, step, global_step, eval_mode=False):
+            key = self.layout.proprio_key
+            self._act_obs = obs
+            self._raw_proprio = np.array(obs[key], copy=True) if key and key in obs else None
+            out = real(obs, prompt, norm_stats, step, global_step, eval_mode=eval_mode)
+            self._act_out = np.array(out, copy=True)
+            self._act_step = int(step)
+            return out
+
+        self.agent.act = act
+        try:
+            super().attach()
+        except BaseException:
+            vars(self.agent).pop("act", None)
+            raise
+        return self
+
+    def detach(self) -> None:
+        vars(self.agent).pop("act", None)
+        super().detach()
+
+    def log(self, obs: Optional[Mapping[str, Any]] = None, frames: Optional[Mapping[str, np.ndarray]] = None,
+            t: Optional[int] = None, **series: Any) -> None:
+        """`obs`: BAKU's observation dict of the step (the one `act()` got): frames of the pixel
+        keys and the proprio as the environment gave it. `action` defaults to what `act()`
+        returned, `t` to its `step`."""
+        frames = dict(frames or {})
+        if obs is not None:
+            for k in self.layout.pixel_keys:
+                if k not in obs:
+                    raise RecorderError(f"log(obs=...): no {k!r} in the observation (pixel_keys {self.layout.pixel_keys})")
+                frames.setdefault(k, _frame(obs[k], k))
+            key = self.layout.proprio_key
+            if key and "proprio" not in series:
+                if obs is self._act_obs and self._raw_proprio is not None:
+                    series["proprio"] = self._raw_proprio          # as the env gave it, not normalised
+                elif key in obs:
+                    series["proprio"] = np.asarray(obs[key])
+        if series.get("action") is None and self._act_out is not None:
+            series["action"] = self._act_out
+        if t is None:
+            t = self._act_step
+        super().log(frames=frames, t=t, **series)
+
+    def begin_episode(self, path: str, tokens: Any = None, meta: Optional[Mapping[str, Any]] = None,
+                      names: Optional[Mapping[str, Sequence[str]]] = None, frames_origin: Any = "upper",
+                      kind: Optional[str] = None, attn_dtype: Any = np.float32):
+        m = dict(agent_meta(self.agent), **dict(meta or {}))
+        m.setdefault("action_features_target", self.feature_target)
+        return super().begin_episode(path, tokens=tokens, meta=m, names=names, frames_origin=frames_origin,
+                                     kind=kind, attn_dtype=attn_dtype)
+
+
+def agent_meta(agent: Any) -> Dict[str, Any]:
+    """What a file should say about the agent."""
+    keys = ("policy_head", "temporal_agg", "num_queries", "eval_history_len", "use_language", "use_proprio",
+            "prompt", "film", "norm", "separate_encoders", "encoder_type", "max_episode_len")
+    out: Dict[str, Any] = {"agent": "BAKU BCAgent (siddhanthaldar/BAKU)"}
+    for k in keys:
+        v = getattr(agent, k, None)
+        if isinstance(v, (bool, int, float, str)):
+            out[f"baku_{k}"] = v
+    out["baku_history"] = int(getattr(agent, "eval_history_len", 1)) > 1
+    n_layer = len(trunk_layers(agent.actor))
+    out["baku_n_layer"] = n_layer
+    return out
+
+
+def recorder(agent: Any, **options: Any) -> BakuRecorder:
+    """A configured `BakuRecorder` for BAKU's `BCAgent` (see the module docstring). Options:
+    `feature_target` ("head_hidden", "pre_ln_f" or "head_input"), `extra_targets`,
+    `extra_series`, and `Recorder`'s own (`tokens`, `token_positions`, `batch_index`, ...)."""
+    return BakuRecorder(agent, **options)
