@@ -210,3 +210,64 @@ def test_committed_samples_follow_format():
         total += os.path.getsize(p)
     assert len(paths) >= 3 and len(tasks) >= 2
     assert total < 40e6, f"samples/ holds {total / 1e6:.1f} MB"
+
+
+def test_pickle_writes_names_and_per_camera_origin(tmp_path):
+    """A dataset with attributes is a dict {"data": array, <attr>: ...} in the pickle
+    (FORMAT.md): the series' names and, where cameras differ, each camera's origin."""
+    w = EpisodeWriter(tmp_path / "x.pkl", tokens=["a", "b"], targets=["t"],
+                      names={"proprio": ["p0", "p1", "p2"]}, frames_origin={"cam_up": "upper", "cam_gl": "lower"})
+    a = np.full((1, 1, 2, 2), 0.5, np.float32)
+    img = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
+    for _ in range(2):
+        w.append({"self": a}, {"t": {"self": a}}, series={"proprio": np.arange(3.0)},
+                 frames={"cam_up": img, "cam_gl": img})
+    w.close()
+    with open(tmp_path / "x.pkl", "rb") as fh:
+        tree = pickle.load(fh)
+    pro = tree["steps"]["proprio"]
+    assert pro["names"] == ["p0", "p1", "p2"] and pro["data"].shape == (2, 3)
+    assert tree["frames"]["cam_up"]["origin"] == "upper" and tree["frames"]["cam_gl"]["origin"] == "lower"
+    np.testing.assert_array_equal(tree["frames"]["cam_gl"]["data"][1], img)
+    assert "origin" not in tree["frames"]              # no origin for every camera: each has its own
+    # The HDF5 twin has the same as attributes.
+    w = EpisodeWriter(tmp_path / "x.h5", tokens=["a", "b"], targets=["t"],
+                      names={"proprio": ["p0", "p1", "p2"]}, frames_origin={"cam_up": "upper", "cam_gl": "lower"})
+    w.append({"self": a}, {"t": {"self": a}}, series={"proprio": np.arange(3.0)}, frames={"cam_up": img, "cam_gl": img})
+    w.close()
+    with h5py.File(tmp_path / "x.h5", "r") as f:
+        assert _strs(f["steps/proprio"].attrs["names"]) == ["p0", "p1", "p2"]
+        assert f["frames/cam_gl"].attrs["origin"] == "lower" and f["frames/cam_up"].attrs["origin"] == "upper"
+
+
+@pytest.mark.parametrize("kind", ["hdf5", "pickle"])
+def test_token_mask_places_a_short_step(tmp_path, kind):
+    """A step with k of the N tokens: its attention and gradients at `positions`, zeros in the
+    other rows and columns, and steps/token_mask."""
+    p = tmp_path / ("x.h5" if kind == "hdf5" else "x.pkl")
+    w = EpisodeWriter(p, tokens=["lang", "o[-1]", "a[-1]", "o", "a"], targets=["t"], token_mask=True)
+    rng = np.random.default_rng(0)
+    short = rng.random((2, 3, 3, 3)).astype(np.float32)
+    full = rng.random((2, 3, 5, 5)).astype(np.float32)
+    w.append({"self": short}, {"t": {"self": 2 * short}}, positions=[0, 3, 4], targets={"t": 1.0})
+    w.append({"self": full}, {"t": {"self": 2 * full}}, targets={"t": 2.0})
+    with pytest.raises(FormatError, match="outside the 5 tokens"):
+        w.append({"self": short}, {"t": {"self": short}}, positions=[0, 3, 5], targets={"t": 1.0})
+    w.close()
+    if kind == "hdf5":
+        with h5py.File(p, "r") as f:
+            attn, grad, mask = f["steps/attn/self"][()], f["steps/grad/t/self"][()], f["steps/token_mask"][()]
+            assert f["steps/token_mask"].dtype == np.uint8
+    else:
+        with open(p, "rb") as fh:
+            tree = pickle.load(fh)
+        attn, grad, mask = tree["steps"]["attn"]["self"], tree["steps"]["grad"]["t"]["self"], tree["steps"]["token_mask"]
+    assert mask.tolist() == [[1, 0, 0, 1, 1], [1, 1, 1, 1, 1]]
+    idx = np.array([0, 3, 4])
+    np.testing.assert_array_equal(attn[0][:, :, idx[:, None], idx[None, :]], short)
+    np.testing.assert_array_equal(grad[0][:, :, idx[:, None], idx[None, :]], 2 * short)
+    assert not attn[0][:, :, [1, 2], :].any() and not attn[0][:, :, :, [1, 2]].any()
+    np.testing.assert_array_equal(attn[1], full)
+    with pytest.raises(FormatError, match="without token_mask"):
+        EpisodeWriter(tmp_path / "y.h5", tokens=["a", "b"], targets=["t"]).append(
+            {"self": short[:, :, :2, :2]}, {"t": {"self": short[:, :, :2, :2]}}, positions=[0, 1])
