@@ -93,6 +93,41 @@ def add_to_path(root: str) -> str:
     return code
 
 
+LIBERO_OBS_SHAPES = {"pixels": (3, 128, 128), "pixels_egocentric": (3, 128, 128), "proprioceptive": (9,)}
+
+
+def compose(root: str, overrides: Sequence[str] = (), config_name: str = "config_eval"):
+    """BAKU's hydra config, composed as `eval.py`'s `@hydra.main(config_path="cfgs",
+    config_name="config_eval")` does, with command-line style overrides
+    (e.g. "suite.history=true", "device=cpu"). `root_dir` is set to `root`."""
+    from hydra import compose as _compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    add_to_path(root)
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=os.path.join(root, "baku", "cfgs"), version_base=None):
+        return _compose(config_name=config_name, overrides=[f"root_dir={root}", *overrides])
+
+
+def make_agent(cfg: Any, obs_shapes: Mapping[str, Sequence[int]], action_shape: Sequence[int],
+               max_episode_len: int, max_state_dim: int):
+    """BAKU's `BCAgent` from a composed config, as `eval.py`'s `make_agent` builds it (the obs
+    and action shapes the environment's specs give; the episode length and state size its
+    dataset gives)."""
+    import hydra
+
+    cfg.suite.task_make_fn.max_episode_len = int(max_episode_len)
+    cfg.suite.task_make_fn.max_state_dim = int(max_state_dim)
+    shapes = {k: tuple(int(x) for x in obs_shapes[k]) for k in cfg.suite.pixel_keys}
+    if cfg.use_proprio:
+        shapes[cfg.suite.proprio_key] = tuple(int(x) for x in obs_shapes[cfg.suite.proprio_key])
+    shapes[cfg.suite.feature_key] = (int(max_state_dim),)
+    cfg.agent.obs_shape = shapes
+    cfg.agent.action_shape = tuple(int(x) for x in action_shape)
+    return hydra.utils.instantiate(cfg.agent)
+
+
 # ---- the agent's layout ---------------------------------------------------------------------
 
 def _require(agent: Any, names: Sequence[str]) -> None:
