@@ -108,6 +108,12 @@ def _setup(spec: Dict[str, Any]) -> Dict[str, Any]:
 
 def _env_for(st: Dict[str, Any], scene: str, task_name: str):
     if st["env_task"] != task_name:
+        from libero.libero import benchmark
+
+        suite = st["cfg"].suite.task.suite
+        if task_name not in benchmark.get_benchmark_dict()[suite]().get_task_names():
+            # (BAKU's make() would build every task of the suite for a name it does not know.)
+            raise RuntimeError(f"no task {task_name!r} in LIBERO's {suite}")
         if st["env"] is not None:
             with contextlib.suppress(Exception):
                 st["env"].close()
@@ -153,10 +159,13 @@ def run_rollout(spec: Dict[str, Any], rollout: Dict[str, Any]) -> Dict[str, Any]
     t0 = time.time()
     out = dict(rollout, ok=False, path=None, pid=os.getpid())
     try:
-        st = _setup(spec)
-        env = _env_for(st, rollout["scene"], rollout["task_name"])
-        agent = _agent_for(st, env, spec)
-        out.update(_record(st, env, agent, spec, rollout))
+        # BAKU prints as it builds (parameters, environments): to stderr, so that stdout holds
+        # only the paths written.
+        with contextlib.redirect_stdout(sys.stderr):
+            st = _setup(spec)
+            env = _env_for(st, rollout["scene"], rollout["task_name"])
+            agent = _agent_for(st, env, spec)
+            out.update(_record(st, env, agent, spec, rollout))
         out["ok"] = True
     except BaseException as e:  # noqa: BLE001 - reported, the other rollouts go on
         if isinstance(e, KeyboardInterrupt):
@@ -172,6 +181,7 @@ def _record(st, env, agent, spec, r) -> Dict[str, Any]:
 
     cfg, utils, torch = st["cfg"], st["utils"], st["torch"]
     ext = ".h5" if spec["format"] == "hdf5" else ".pkl"
+    os.makedirs(spec["out"], exist_ok=True)
     path = os.path.join(spec["out"], f"{r['suite']}-task{r['task_id']:02d}-{r['task_name']}-ep{r['episode']}{ext}")
     utils.set_seed_everywhere(cfg.seed + r["episode"])
     env.seed(cfg.seed + r["episode"])
@@ -365,7 +375,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                 data=os.path.abspath(args.data) if args.data else None, seed=args.seed, device=args.device,
                 max_steps=args.max_steps, max_state_dim=args.max_state_dim, out=os.path.abspath(args.out),
                 format=args.format, threads=args.threads, progress=not args.quiet)
-    rollouts = plan(args)
+    with contextlib.redirect_stdout(sys.stderr):
+        rollouts = plan(args)
     print(f"{len(rollouts)} rollouts ({len({r['task_name'] for r in rollouts})} tasks) -> {spec['out']}",
           file=sys.stderr, flush=True)
     if args.ray:

@@ -32,6 +32,7 @@ if _missing:
 
 from attnscope_recorder import baku_eval  # noqa: E402
 
+PKG = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))   # this checkout's package, not an installed copy
 STEPS = 3
 TASKS = ["KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet", "KITCHEN_SCENE3_turn_on_the_stove"]
 TASK_IDS = [7, 20]            # their LIBERO-90 ids
@@ -74,7 +75,8 @@ def test_cli_random_init_one_rollout(tmp_path):
     p = subprocess.run([sys.executable, "-m", "attnscope_recorder.baku_eval", "--baku-root", ROOT, "--random-init",
                         "--tasks", "7", "--episodes", "1", "--max-steps", str(STEPS), "--out", str(out),
                         "--report", str(report), "--quiet"],
-                       capture_output=True, text=True, timeout=900, cwd=str(tmp_path))
+                       capture_output=True, text=True, timeout=900, cwd=str(tmp_path),
+                       env=dict(os.environ, PYTHONPATH=PKG + os.pathsep + os.environ.get("PYTHONPATH", "")))
     assert p.returncode == 0, p.stderr[-4000:]
     path = out / f"libero_90-task07-{TASKS[0]}-ep0.h5"
     assert p.stdout.split() == [str(path)]
@@ -86,16 +88,16 @@ def test_cli_random_init_one_rollout(tmp_path):
 
 
 def test_workers_run_in_parallel_and_a_failure_is_reported(tmp_path):
-    """Two worker processes: two tasks recorded, and a rollout that cannot run (a scene BAKU's
-    config does not have) reported with its error while the others go on. The same seed and
-    episode give the same actions in whichever process ran them."""
-    bad = dict(_rollout(0), scene="kitchen99", episode=1)
+    """Two worker processes: two tasks recorded, and a rollout that cannot run (a task LIBERO
+    does not have) reported with its error while the others go on. The same seed and episode
+    give the same actions in whichever process ran them."""
+    bad = dict(_rollout(0), task_name="KITCHEN_SCENE1_no_such_task", episode=1)
     rollouts = [_rollout(0), bad, _rollout(1)]
     results = baku_eval.run_local(_spec(tmp_path), rollouts, workers=2)
     by = {(r["task_name"], r["episode"]): r for r in results}
     assert len(results) == 3
-    failed = by[(TASKS[0], 1)]
-    assert not failed["ok"] and "kitchen99" in failed["error"]
+    failed = by[("KITCHEN_SCENE1_no_such_task", 1)]
+    assert not failed["ok"] and "no task 'KITCHEN_SCENE1_no_such_task' in LIBERO's libero_90" in failed["error"]
     assert not os.path.exists(os.path.join(tmp_path, f"libero_90-task07-{TASKS[0]}-ep1.h5"))
     for i in (0, 1):
         r = by[(TASKS[i], 0)]
@@ -116,7 +118,7 @@ def test_ray_local_instance(tmp_path):
     task per rollout, each writing its file; a failure is reported and the others go on."""
     if importlib.util.find_spec("ray") is None:
         pytest.skip("ray is not installed here (python/ci.sh installs it in .venv-baku)")
-    bad = dict(_rollout(1), scene="kitchen99", episode=3)
+    bad = dict(_rollout(1), task_name="KITCHEN_SCENE3_no_such_task", episode=3)
     results = baku_eval.run_ray(_spec(tmp_path), [_rollout(0), _rollout(1), bad], "local", 1.0, 0.0, 2)
     ok = [r for r in results if r["ok"]]
     assert len(ok) == 2, [r.get("error") for r in results]
@@ -125,4 +127,4 @@ def test_ray_local_instance(tmp_path):
     for r in ok:
         _check_file(r["path"], r["task_name"], 0)
     (f,) = [r for r in results if not r["ok"]]
-    assert "kitchen99" in f["error"]
+    assert "no task 'KITCHEN_SCENE3_no_such_task'" in f["error"]
