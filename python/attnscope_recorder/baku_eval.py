@@ -38,7 +38,6 @@ import time
 import traceback
 from typing import Any, Dict, List, Optional
 
-import numpy as np
 
 SNAPSHOT_WORKSPACE_KEYS = ("timer", "_global_step", "_global_episode")  # WorkspaceIL's, not the agent's
 

@@ -15,7 +15,7 @@ from torch import nn
 
 from attnscope_recorder import Recorder, RecorderError, TargetWarning
 
-from models import TARGETS, Keep, NanoPolicy, target_action
+from models import TARGETS, Keep, NanoPolicy
 
 torch.set_num_threads(1)
 
