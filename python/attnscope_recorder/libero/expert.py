@@ -100,6 +100,7 @@ class Phase:
     speed: float = 1.0  # cap on the position action's norm
     gain: float = 1.0
     done: Optional[Callable[["Expert"], bool]] = None  # an extra way to end it
+    stall: bool = False  # also end it when the site has stopped (moved < 2 mm in 4 steps)
 
 
 class Expert:
@@ -117,6 +118,7 @@ class Expert:
         self.k = 0
         self.log: List[str] = []
         self.memo: Dict[str, np.ndarray] = {}
+        self.trail: List[np.ndarray] = []
 
     # privileged state --------------------------------------------------------------------
     def body_pos(self, name: str) -> np.ndarray:
@@ -145,6 +147,35 @@ class Expert:
         """The hand's orientation (the grip site's frame is the hand's turned 90 degrees about
         z; the hand's y axis is the one the fingers close along, world y at rest)."""
         return self.body_mat("robot0_right_hand")
+
+    def obstacles(self, exclude=(), above: float = -np.inf) -> List[np.ndarray]:
+        """World AABBs ([2, 3]: min, max) of the collision geoms of every body whose name starts
+        with none of `exclude` and whose top is above `above` (the table and the floor are
+        left out)."""
+        m, d = self.sim.model, self.sim.data
+        out = []
+        for g in range(m.ngeom):
+            if not m.geom_contype[g] and not m.geom_conaffinity[g]:
+                continue
+            body = m.body_id2name(m.geom_bodyid[g]) or ""
+            if body in ("world", "table") or any(body.startswith(x) for x in exclude):
+                continue
+            R = np.array(d.geom_xmat[g]).reshape(3, 3)
+            size = np.array(m.geom_size[g])
+            ext = np.abs(R) @ size if m.geom_type[g] == 6 else np.full(3, m.geom_rbound[g])
+            c = np.array(d.geom_xpos[g])
+            if c[2] + ext[2] > above:
+                out.append(np.stack([c - ext, c + ext]))
+        return out
+
+    @staticmethod
+    def clearance(xy: np.ndarray, boxes: List[np.ndarray]) -> float:
+        """Horizontal distance from a point to the nearest box."""
+        best = np.inf
+        for b in boxes:
+            dx = np.maximum(np.maximum(b[0, :2] - xy, xy - b[1, :2]), 0.0)
+            best = min(best, float(np.linalg.norm(dx)))
+        return best
 
     def _nearest(self, ori: np.ndarray) -> np.ndarray:
         """Of the two grasps 180 degrees apart about z, the one nearer the current wrist."""
@@ -180,11 +211,15 @@ class Expert:
         a[3:6] = np.clip(rot_error(ori, self.eef_mat()) / ROT_SCALE, -1, 1)
         a[6] = ph.gripper
         self.k += 1
+        self.trail.append(self.eef())
         reached = np.linalg.norm(err) < ph.tol and self.k >= ph.min_steps
-        if reached or self.k >= ph.max_steps or (ph.done is not None and ph.done(self)):
-            self.log.append(f"{ph.name}:{self.k}{'' if reached else '!'}")
+        stalled = (ph.stall and self.k >= 8
+                   and np.linalg.norm(self.trail[-1] - self.trail[-5]) < 0.002)
+        if reached or stalled or self.k >= ph.max_steps or (ph.done is not None and ph.done(self)):
+            self.log.append(f"{ph.name}:{self.k}{'' if reached else '~' if stalled else '!'}")
             self.i += 1
             self.k = 0
+            self.trail = []
         return np.clip(a, -1, 1)
 
 
@@ -218,7 +253,7 @@ class OpenTopDrawer(Expert):
             Phase("above_handle", lambda e: h(e) + [0, 0, above] + jitter * lateral + 0.005 * self.pull,
                   OPEN, tol=0.015, max_steps=60),
             Phase("down_to_handle", lambda e: h(e) + [0, 0, -0.005] + 0.005 * self.pull,
-                  OPEN, tol=0.008, max_steps=40, speed=0.6),
+                  OPEN, tol=0.008, max_steps=40, speed=0.6),  # pressing on settles the fingers
             Phase("grasp", lambda e: h(e) + [0, 0, -0.005] + 0.005 * self.pull, CLOSE, min_steps=10,
                   tol=1.0, max_steps=10),
             Phase("pull", lambda e: h(e) + 0.20 * self.pull + [0, 0, -0.005], CLOSE, tol=0.01,
@@ -262,7 +297,7 @@ class TurnOnStove(Expert):
         twisted = rotz(self.turn) @ self.ori
         self.phases = [
             Phase("above_knob", at(0.10), OPEN, tol=0.015, max_steps=60),
-            Phase("down_to_knob", at(0.0), OPEN, tol=0.006, max_steps=40, speed=0.6),
+            Phase("down_to_knob", at(0.0), OPEN, tol=0.006, max_steps=40, speed=0.6, stall=True),
             Phase("grasp", at(0.0), CLOSE, tol=1.0, min_steps=10, max_steps=10),
             Phase("twist", at(0.0), CLOSE, ori=lambda e: twisted, tol=1.0, min_steps=60, max_steps=60,
                   done=lambda e: e.qpos(self.JOINT) > 0.7),
@@ -287,11 +322,26 @@ class BowlOnPlate(Expert):
         super().__init__(env, rng)
         bowl = self.body_pos(self.BOWL)
         plate = self.body_pos(self.PLATE)
-        # Grasp where the rim faces the plate's side away... simply: the rim point on the
-        # bowl-to-robot-base side, turned a little at random.
+        # The rim point to grasp: of 24 around the rim, the one whose fingers (open, 4 cm either
+        # side of the wall along the radius) and hand keep farthest from every other object's
+        # tall collision geoms (the ketchup, the cabinet), the hand well away from fixtures taller
+        # than the bowl by 15 cm (the arm's elbow hits them), favouring the robot's side.
         base = self.body_pos("robot0_base")
-        toward = base[:2] - bowl[:2]
-        ang = np.arctan2(toward[1], toward[0]) + rng.uniform(-0.3, 0.3)
+        boxes = self.obstacles(exclude=(self.BOWL, self.PLATE, "robot0", "gripper0", "mount0"),
+                               above=bowl[2] + 0.03)
+        tall = [b for b in boxes if b[1, 2] > bowl[2] + 0.15]
+        toward = np.arctan2(*(base[:2] - bowl[:2])[::-1])
+        best, best_score = toward, -np.inf
+        for cand in np.linspace(-np.pi, np.pi, 24, endpoint=False):
+            u = np.array([np.cos(cand), np.sin(cand)])
+            pts = [bowl[:2] + r * u for r in (self.RIM_R + 0.045, self.RIM_R + 0.02, self.RIM_R)]
+            clear = min([self.clearance(q, boxes) for q in pts] + [0.2])
+            # The elbow swings out beside the hand: keep the hand well away from tall fixtures.
+            far = min([self.clearance(pts[-1], tall)] + [0.2])
+            score = min(clear, 0.06) + 0.5 * min(far, 0.16) + 0.02 * np.cos(cand - toward)
+            if score > best_score:
+                best, best_score = cand, score
+        ang = best + rng.uniform(-0.15, 0.15)
         off = self.RIM_R * np.array([np.cos(ang), np.sin(ang), 0.0])
         # Fingers close along the radius (across the wall): gripper y along `off`.
         self.ori = down_yaw(ang - np.pi / 2)
@@ -305,13 +355,13 @@ class BowlOnPlate(Expert):
         self.phases = [
             Phase("above_rim", lambda e: rim(e, 0.10), OPEN, tol=0.015, max_steps=60),
             Phase("down_to_rim", lambda e: rim(e, -grasp_dz - 0.01), OPEN, tol=0.008, max_steps=40,
-                  speed=0.6),
+                  speed=0.6, stall=True),
             Phase("grasp", lambda e: e.eef(), CLOSE, tol=1.0, min_steps=10, max_steps=10),
             Phase("lift", lambda e: e.eef() + [0, 0, lift], CLOSE, tol=0.015, max_steps=40, speed=0.8),
             Phase("over_plate", lambda e: np.r_[e.body_pos(self.PLATE)[:2] + (e.eef() - b(e))[:2],
                                                  e.eef()[2]], CLOSE, tol=0.01, max_steps=60, speed=0.8),
             Phase("lower", lambda e: np.r_[e.body_pos(self.PLATE)[:2] + (e.eef() - b(e))[:2],
-                                           self.place_z], CLOSE, tol=0.01, max_steps=40, speed=0.5),
+                                           self.place_z], CLOSE, tol=0.01, max_steps=40, speed=0.5, stall=True),
             Phase("release", lambda e: e.eef(), OPEN, tol=1.0, min_steps=8, max_steps=8),
             Phase("retreat", lambda e: e.eef() + [0, 0, 0.10], OPEN, tol=0.02, max_steps=30),
         ]
