@@ -10,4 +10,5 @@ pub mod episode;
 pub mod export;
 pub mod par;
 pub mod relevancy;
+pub mod report;
 pub mod tui;

@@ -10,9 +10,10 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use attnscope::analysis::views::{AttentionChoice, Heatmap, Rows};
 use attnscope::analysis::{Cache, Normalisation};
 use attnscope::episode::{self, Episode};
-use attnscope::export::{self, ramp, ExportError, ExportOptions, Format};
+use attnscope::export::{self, ramp, ExportError, ExportOptions, FigureFormat as Format};
 use attnscope::relevancy::Method;
 use serde_json::Value;
 
@@ -328,7 +329,8 @@ fn heatmap_cells_are_the_normalised_values_of_relevancy_json() {
                 .flatten()
                 .fold(0.0f64, |a, &b| a.max(b));
             let tl = cache.timeline(&ep, target, &opts.params).unwrap();
-            let fig = export::heatmap_figure(&ep, &tl, &opts, step);
+            let map = Heatmap::new(&ep, &tl, opts.norm, Rows::Tokens);
+            let fig = export::heatmap_figure(&ep, &map, step, opts.ramp);
             let grid = fig.grid();
             let png = dir.join(format!(
                 "{}.png",
@@ -422,6 +424,7 @@ fn file_names_follow_the_scheme() {
     want.insert("frame_agentview_step0007.png".into());
     want.insert("frame_eye_in_hand_step0007.png".into());
     want.insert("step0007.txt".into());
+    want.insert("step0007.json".into());
     assert_eq!(names(&files), want);
     for f in &files {
         assert!(f.exists(), "{}", f.display());
@@ -446,8 +449,10 @@ fn file_names_follow_the_scheme() {
             method: Method::Rollout,
             ..Default::default()
         },
-        layer: 0,
-        head: Some(1),
+        attention: AttentionChoice {
+            layer: 0,
+            head: Some(1),
+        },
         ..Default::default()
     };
     let files = export::export_step(&ep, &Cache::new(), &opts, 11, &dir).unwrap();
@@ -468,6 +473,7 @@ fn file_names_follow_the_scheme() {
         "proprio_step0002.png",
         "action_step0002.png",
         "frame_agentview_step0002.png",
+        "step0002.json",
         "frame_eye_in_hand_step0002.png",
         "step0002.txt",
     ]

@@ -9,7 +9,7 @@ use crossterm::event::{KeyModifiers, MouseButton, MouseEvent, MouseEventKind};
 use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
 
-use attnscope::tui::app::MIN_SIZE;
+use attnscope::tui::layout::MIN_SIZE;
 use attnscope::tui::{draw, App};
 use common::harness::{app, keys, settle};
 use common::{baku_episode, libero_demo, patch_episode};

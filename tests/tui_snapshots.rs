@@ -7,7 +7,7 @@ mod common;
 use attnscope::analysis::{self, Normalisation};
 use attnscope::relevancy::Params;
 use attnscope::tui::app::App;
-use attnscope::tui::widgets::heatmap::{self, ColMode};
+use attnscope::tui::layout::{self as heatmap, ColMode};
 use attnscope::tui::{ColorDepth, Theme};
 use common::harness::{app, app_with, draw, keys, screen, settle};
 use common::{baku_episode, baku_episode_with, libero_demo};
@@ -117,8 +117,8 @@ fn invalid_steps_are_shown_as_such() {
     let t = attnscope::tui::snapshot::text(&buf);
     assert!(t.contains("× 1 invalid"), "{t}");
     let (_, r) = a.areas().heatmaps[0];
-    let grid = heatmap::grid_rect(r);
-    let cols = heatmap::columns(40, grid.width, a.step, ColMode::Scroll);
+    let grid = heatmap::heatmap_grid(r);
+    let cols = heatmap::columns(40, grid.width, a.step(), ColMode::Scroll);
     let x = grid.x + 7 * cols.cell_w;
     assert_eq!(buf[(x, grid.y + 1)].symbol(), "×");
 }
@@ -143,8 +143,8 @@ fn heatmap_cells_are_coloured_by_the_analysis_numbers() {
                 .unwrap();
             let (vals, _) = analysis::normalised(&tl, norm);
             let (_, r) = a.areas().heatmaps[ti];
-            let grid = heatmap::grid_rect(r);
-            let cols = heatmap::columns(40, grid.width, a.step, ColMode::Scroll);
+            let grid = heatmap::heatmap_grid(r);
+            let cols = heatmap::columns(40, grid.width, a.step(), ColMode::Scroll);
             assert_eq!(cols.count, 40);
             for s in 0..40 {
                 for tok in 0..4 {
@@ -176,7 +176,7 @@ fn monochrome_cells_are_glyphs_of_the_analysis_numbers() {
         .unwrap();
     let (vals, _) = analysis::normalised(&tl, Normalisation::PerStep);
     let (_, r) = a.areas().heatmaps[0];
-    let grid = heatmap::grid_rect(r);
+    let grid = heatmap::heatmap_grid(r);
     let cols = heatmap::columns(40, grid.width, 0, ColMode::Scroll);
     for s in 0..40 {
         for tok in 0..4 {
@@ -261,12 +261,13 @@ fn no_panic_on_odd_input() {
 
 #[test]
 fn many_tokens_are_grouped_expandable_and_patches_overlay_the_frame() {
-    use attnscope::tui::app::FrameState;
+    use attnscope::analysis::views::Rows;
+    use attnscope::tui::state::FrameState;
     let mut a = app(vec![common::patch_episode(30)], 120, 40);
     keys(&mut a, "4<enter>");
     settle(&mut a);
-    let d = a.heat_data("action", a.params).expect("heat data");
-    assert!(d.grouped);
+    let d = a.heatmap("action", a.choice.params).expect("heat data");
+    assert!(d.rows == Rows::Groups);
     assert_eq!(d.labels, ["lang", "agentview", "proprio", "action"]);
     let t = attnscope::tui::snapshot::text(&draw(&a));
     assert!(t.contains("grouped (e: expand)"), "{t}");
@@ -274,8 +275,8 @@ fn many_tokens_are_grouped_expandable_and_patches_overlay_the_frame() {
 
     keys(&mut a, "e");
     settle(&mut a);
-    let d = a.heat_data("action", a.params).unwrap();
-    assert!(!d.grouped);
+    let d = a.heatmap("action", a.choice.params).unwrap();
+    assert!(d.rows != Rows::Groups);
     assert_eq!(d.labels.len(), 19);
     assert_eq!(d.labels[1], "av_00");
 
@@ -286,8 +287,8 @@ fn many_tokens_are_grouped_expandable_and_patches_overlay_the_frame() {
         Some(FrameState::Ready(_))
     ));
     keys(&mut a, "o");
-    assert!(a.overlay);
-    assert_ne!(a.overlay_id("agentview", a.step), 0);
+    assert!(a.choice.overlay);
+    assert_ne!(a.overlay_id("agentview", a.step()), 0);
     settle(&mut a);
     assert!(matches!(
         a.frame_state("agentview", cam.width, cam.height),
@@ -304,7 +305,7 @@ fn many_tokens_are_grouped_expandable_and_patches_overlay_the_frame() {
 fn overlay_needs_patch_tokens() {
     let mut a = app(vec![baku_episode(10)], 120, 40);
     keys(&mut a, "o");
-    assert!(!a.overlay);
+    assert!(!a.choice.overlay);
     assert!(a
         .status
         .as_deref()

@@ -4,9 +4,9 @@ mod common;
 
 use attnscope::analysis::Normalisation;
 use attnscope::relevancy::{Heads, Method};
-use attnscope::tui::app::{Panel, SuccessFilter, View};
 use attnscope::tui::keymap::Keymap;
-use attnscope::tui::widgets::heatmap::ColMode;
+use attnscope::tui::layout::ColMode;
+use attnscope::tui::state::{Panel, Screen, SuccessFilter};
 use attnscope::tui::Action;
 use common::harness::{app, keys};
 use common::{baku_episode, libero_demo};
@@ -14,115 +14,118 @@ use common::{baku_episode, libero_demo};
 #[test]
 fn stepping_keys_move_the_cursor_and_stay_in_range() {
     let mut a = app(vec![baku_episode(40)], 120, 40);
-    assert_eq!(a.view, View::Inspect);
-    assert_eq!(a.step, 0);
+    assert_eq!(a.screen, Screen::Inspect);
+    assert_eq!(a.step(), 0);
     keys(&mut a, "<right>l");
-    assert_eq!(a.step, 2);
+    assert_eq!(a.step(), 2);
     keys(&mut a, "h");
-    assert_eq!(a.step, 1);
+    assert_eq!(a.step(), 1);
     keys(&mut a, "L");
-    assert_eq!(a.step, 11);
+    assert_eq!(a.step(), 11);
     keys(&mut a, "<pgdn><pgdn>");
-    assert_eq!(a.step, 31);
+    assert_eq!(a.step(), 31);
     keys(&mut a, "H<pgup>");
-    assert_eq!(a.step, 11);
+    assert_eq!(a.step(), 11);
     keys(&mut a, "G");
-    assert_eq!(a.step, 39);
+    assert_eq!(a.step(), 39);
     keys(&mut a, "l<right>L");
-    assert_eq!(a.step, 39, "never past the last step");
+    assert_eq!(a.step(), 39, "never past the last step");
     keys(&mut a, "g");
-    assert_eq!(a.step, 0);
+    assert_eq!(a.step(), 0);
     keys(&mut a, "<left>h<pgup>");
-    assert_eq!(a.step, 0, "never before the first");
+    assert_eq!(a.step(), 0, "never before the first");
     keys(&mut a, "<end>");
-    assert_eq!(a.step, 39);
+    assert_eq!(a.step(), 39);
     keys(&mut a, "<home>");
-    assert_eq!(a.step, 0);
+    assert_eq!(a.step(), 0);
 }
 
 #[test]
 fn digits_then_enter_jump() {
     let mut a = app(vec![baku_episode(40)], 120, 40);
     keys(&mut a, "25");
-    assert_eq!(a.jump, "25");
-    assert_eq!(a.step, 0);
+    assert_eq!(a.playback.jump, "25");
+    assert_eq!(a.step(), 0);
     keys(&mut a, "<enter>");
-    assert_eq!(a.step, 25);
-    assert!(a.jump.is_empty());
+    assert_eq!(a.step(), 25);
+    assert!(a.playback.jump.is_empty());
     keys(&mut a, "999<enter>");
-    assert_eq!(a.step, 39, "a jump past the end lands on the last step");
+    assert_eq!(a.step(), 39, "a jump past the end lands on the last step");
     keys(&mut a, "12<esc>");
-    assert_eq!(a.step, 39, "esc cancels a jump");
+    assert_eq!(a.step(), 39, "esc cancels a jump");
     assert!(!a.should_quit, "esc with a pending jump does not quit");
     keys(&mut a, "7<backspace>3<enter>");
-    assert_eq!(a.step, 3);
+    assert_eq!(a.step(), 3);
 }
 
 #[test]
 fn method_heads_norm_and_columns_switch() {
     let mut a = app(vec![baku_episode(40)], 120, 40);
-    assert_eq!(a.params.method, Method::Chefer);
+    assert_eq!(a.choice.params.method, Method::Chefer);
     keys(&mut a, "m");
-    assert_eq!(a.params.method, Method::Raw);
+    assert_eq!(a.choice.params.method, Method::Raw);
     keys(&mut a, "mmm");
-    assert_eq!(a.params.method, Method::GradCam);
+    assert_eq!(a.choice.params.method, Method::GradCam);
     keys(&mut a, "m");
-    assert_eq!(a.params.method, Method::Chefer, "the methods cycle");
+    assert_eq!(a.choice.params.method, Method::Chefer, "the methods cycle");
     keys(&mut a, "M");
-    assert_eq!(a.params.method, Method::GradCam);
+    assert_eq!(a.choice.params.method, Method::GradCam);
     keys(&mut a, "w");
-    assert_eq!(a.params.heads, Heads::GradNorm);
+    assert_eq!(a.choice.params.heads, Heads::GradNorm);
     keys(&mut a, "ww");
-    assert_eq!(a.params.heads, Heads::Mean);
+    assert_eq!(a.choice.params.heads, Heads::Mean);
     keys(&mut a, "n");
-    assert_eq!(a.norm, Normalisation::PerEpisode);
+    assert_eq!(a.choice.norm, Normalisation::PerEpisode);
     keys(&mut a, "n");
-    assert_eq!(a.norm, Normalisation::PerStep);
+    assert_eq!(a.choice.norm, Normalisation::PerStep);
     keys(&mut a, "z");
-    assert_eq!(a.col_mode, ColMode::Bin);
+    assert_eq!(a.choice.columns, ColMode::Bin);
     keys(&mut a, "e");
-    assert!(a.expanded);
+    assert!(a.choice.every_token);
 }
 
 #[test]
 fn focus_cycles_with_tab() {
     let mut a = app(vec![baku_episode(40)], 120, 40);
-    assert_eq!(a.focus, Panel::HeatA);
+    assert_eq!(a.focus, Panel::Heatmap(0));
     keys(&mut a, "<tab>");
-    assert_eq!(a.focus, Panel::HeatB);
+    assert_eq!(a.focus, Panel::Heatmap(1));
     keys(&mut a, "<tab><tab>");
-    assert_eq!(a.focus, Panel::Camera);
+    assert_eq!(a.focus, Panel::Cameras);
     keys(&mut a, "<backtab><backtab><backtab>");
-    assert_eq!(a.focus, Panel::HeatA);
+    assert_eq!(a.focus, Panel::Heatmap(0));
     keys(&mut a, "<backtab>");
-    assert_eq!(a.focus, Panel::Timeline);
+    assert_eq!(a.focus, Panel::Scrubber);
 }
 
 #[test]
 fn views_open_and_esc_goes_back_then_quits() {
     let mut a = app(vec![baku_episode(40)], 120, 40);
     keys(&mut a, "c");
-    assert_eq!(a.view, View::Compare);
+    assert_eq!(a.screen, Screen::Compare);
     keys(&mut a, "<esc>");
-    assert_eq!(a.view, View::Inspect);
+    assert_eq!(a.screen, Screen::Inspect);
     keys(&mut a, "a");
-    assert_eq!(a.view, View::Attention);
+    assert_eq!(a.screen, Screen::Attention);
     keys(&mut a, "]]]");
-    assert_eq!(a.attn_layer, 1, "two layers: stops at the last");
+    assert_eq!(a.attention_layer(), 1, "two layers: stops at the last");
     keys(&mut a, "}");
-    assert_eq!(a.attn_head, Some(0));
+    assert_eq!(a.choice.attention.head, Some(0));
     keys(&mut a, "}}");
-    assert_eq!(a.attn_head, None, "after the last head comes the mean");
+    assert_eq!(
+        a.choice.attention.head, None,
+        "after the last head comes the mean"
+    );
     keys(&mut a, "{");
-    assert_eq!(a.attn_head, Some(1));
+    assert_eq!(a.choice.attention.head, Some(1));
     keys(&mut a, "A");
-    assert_eq!(a.view, View::Grid);
+    assert_eq!(a.screen, Screen::Grid);
     keys(&mut a, "<esc>");
-    assert_eq!(a.view, View::Inspect);
+    assert_eq!(a.screen, Screen::Inspect);
     keys(&mut a, "?");
-    assert!(a.help);
+    assert!(a.help.open);
     keys(&mut a, "<esc>");
-    assert!(!a.help);
+    assert!(!a.help.open);
     assert!(!a.should_quit);
     keys(&mut a, "<esc>");
     assert!(a.should_quit);
@@ -145,8 +148,8 @@ fn browser_filters_and_opens() {
         40,
     );
     assert_eq!(
-        a.view,
-        View::Browser,
+        a.screen,
+        Screen::Browser,
         "several entries start in the browser"
     );
     assert_eq!(a.browser.visible, vec![0, 1, 2]);
@@ -171,23 +174,23 @@ fn browser_filters_and_opens() {
     keys(&mut a, "ff");
     assert_eq!(a.browser.success, SuccessFilter::All);
     keys(&mut a, "k<enter>");
-    assert_eq!(a.view, View::Inspect);
+    assert_eq!(a.screen, Screen::Inspect);
     assert_eq!(a.current, Some(0));
     keys(&mut a, "b");
-    assert_eq!(a.view, View::Browser);
+    assert_eq!(a.screen, Screen::Browser);
     keys(&mut a, "j<enter>");
     assert_eq!(a.current, Some(1));
-    assert_eq!(a.step, 0);
+    assert_eq!(a.step(), 0);
 }
 
 #[test]
 fn demo_without_attention_refuses_attention_views() {
     let mut a = app(vec![libero_demo(30, 0)], 120, 40);
     keys(&mut a, "a");
-    assert_eq!(a.view, View::Inspect);
+    assert_eq!(a.screen, Screen::Inspect);
     assert!(a.status.as_deref().unwrap_or("").contains("no attention"));
     keys(&mut a, "l");
-    assert_eq!(a.step, 1);
+    assert_eq!(a.step(), 1);
     keys(&mut a, "mo");
     assert!(!a.should_quit);
 }
@@ -197,21 +200,21 @@ fn play_advances_with_time_and_stops_at_the_end() {
     use std::time::{Duration, Instant};
     let mut a = app(vec![baku_episode(40)], 120, 40);
     keys(&mut a, " ");
-    assert!(a.playing);
+    assert!(a.playback.playing);
     let t0 = Instant::now();
     a.tick(t0);
     a.tick(t0 + Duration::from_millis(1000));
-    assert_eq!(a.step, 10, "10 steps per second by default");
+    assert_eq!(a.step(), 10, "10 steps per second by default");
     keys(&mut a, "+");
     a.tick(t0 + Duration::from_millis(1100));
     a.tick(t0 + Duration::from_secs(60));
-    assert_eq!(a.step, 39);
-    assert!(!a.playing, "stops at the end");
+    assert_eq!(a.step(), 39);
+    assert!(!a.playback.playing, "stops at the end");
     keys(&mut a, " ");
-    assert!(a.playing);
-    assert_eq!(a.step, 0, "play at the end starts over");
+    assert!(a.playback.playing);
+    assert_eq!(a.step(), 0, "play at the end starts over");
     keys(&mut a, "l");
-    assert!(!a.playing, "stepping pauses");
+    assert!(!a.playback.playing, "stepping pauses");
 }
 
 /// The app over a 40-step BAKU episode at 120 x 40 with these callbacks.
@@ -242,7 +245,7 @@ fn save_and_reload_go_through_the_callbacks() {
     struct Rec(Arc<Mutex<Vec<String>>>);
     impl Saver for Rec {
         fn save(&self, r: &SaveRequest) -> anyhow::Result<String> {
-            let s = format!("{} {} {:?}", r.view.name(), r.step, r.target);
+            let s = format!("{} {} {:?}", r.screen.name(), r.step, r.target);
             self.0.lock().unwrap().push(s.clone());
             Ok(format!("out/{}.png", r.step))
         }
@@ -268,7 +271,7 @@ fn save_and_reload_go_through_the_callbacks() {
     keys(&mut a, "Lr");
     assert_eq!(*reopened.lock().unwrap(), 1);
     assert_eq!(a.entries[0].steps, 20);
-    assert_eq!(a.step, 19, "the cursor stays inside the reloaded episode");
+    assert_eq!(a.step(), 19, "the cursor stays inside the reloaded episode");
     assert!(a.status.as_deref().unwrap().starts_with("reloaded"));
     a.update(Action::Quit);
     assert!(a.should_quit);
@@ -282,16 +285,16 @@ fn user_keymap_overrides_only_what_it_lists() {
     )
     .unwrap();
     let def = Keymap::default();
-    use attnscope::tui::keymap::Component;
-    assert_eq!(km.keys_for(Component::Timeline, Action::StepNext), "n/→");
-    assert_eq!(km.keys_for(Component::Timeline, Action::PlayPause), "p");
+    use attnscope::tui::keymap::Section;
+    assert_eq!(km.keys_for(Section::Steps, Action::StepNext), "n/→");
+    assert_eq!(km.keys_for(Section::Steps, Action::PlayPause), "p");
     assert_eq!(
-        km.keys_for(Component::Timeline, Action::StepPrev),
-        def.keys_for(Component::Timeline, Action::StepPrev)
+        km.keys_for(Section::Steps, Action::StepPrev),
+        def.keys_for(Section::Steps, Action::StepPrev)
     );
     assert_eq!(
-        km.keys_for(Component::Global, Action::Quit),
-        def.keys_for(Component::Global, Action::Quit)
+        km.keys_for(Section::Global, Action::Quit),
+        def.keys_for(Section::Global, Action::Quit)
     );
     let e = Keymap::with_overrides("[timeline]\nfly = \"x\"\n", "k.toml").unwrap_err();
     assert!(e.to_string().contains("k.toml") && e.to_string().contains("unknown action"));
@@ -305,35 +308,35 @@ fn user_keymap_overrides_only_what_it_lists() {
 fn mouse_clicks_on_the_timeline_jump() {
     use crossterm::event::{KeyModifiers, MouseButton, MouseEvent, MouseEventKind};
     let mut a = app(vec![baku_episode(40)], 120, 40);
-    let r = a.areas().timeline.unwrap();
-    let bar = attnscope::tui::widgets::timeline::bar_rect(r);
+    let r = a.areas().scrubber.unwrap();
+    let bar = attnscope::tui::layout::scrubber_bar(r);
     a.on_mouse(MouseEvent {
         kind: MouseEventKind::Down(MouseButton::Left),
         column: bar.right() - 1,
         row: r.y,
         modifiers: KeyModifiers::NONE,
     });
-    assert_eq!(a.step, 39);
+    assert_eq!(a.step(), 39);
     a.on_mouse(MouseEvent {
         kind: MouseEventKind::Down(MouseButton::Left),
         column: bar.x,
         row: r.y,
         modifiers: KeyModifiers::NONE,
     });
-    assert_eq!(a.step, 0);
-    assert_eq!(a.focus, Panel::Timeline);
+    assert_eq!(a.step(), 0);
+    assert_eq!(a.focus, Panel::Scrubber);
     // A heatmap column: 40 steps in a wide panel are 1-3 cells each.
     let (_, hr) = a.areas().heatmaps[1];
-    let grid = attnscope::tui::widgets::heatmap::grid_rect(hr);
-    let cols = attnscope::tui::widgets::heatmap::columns(40, grid.width, 0, ColMode::Scroll);
+    let grid = attnscope::tui::layout::heatmap_grid(hr);
+    let cols = attnscope::tui::layout::columns(40, grid.width, 0, ColMode::Scroll);
     a.on_mouse(MouseEvent {
         kind: MouseEventKind::Down(MouseButton::Left),
         column: grid.x + 17 * cols.cell_w,
         row: grid.y + 2,
         modifiers: KeyModifiers::NONE,
     });
-    assert_eq!(a.step, 17);
-    assert_eq!(a.focus, Panel::HeatB);
+    assert_eq!(a.step(), 17);
+    assert_eq!(a.focus, Panel::Heatmap(1));
 }
 
 #[test]
@@ -370,7 +373,7 @@ fn a_slow_or_panicking_save_does_not_hold_the_app() {
     keys(&mut a, "s");
     assert_eq!(a.status.as_deref(), Some("saving step 0 ..."));
     keys(&mut a, "ll");
-    assert_eq!(a.step, 2, "the app steps while the save is in flight");
+    assert_eq!(a.step(), 2, "the app steps while the save is in flight");
     keys(&mut a, "s");
     assert_eq!(
         a.status.as_deref(),

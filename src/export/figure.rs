@@ -369,8 +369,10 @@ impl Figure for HeatmapFig {
 pub struct MatrixFig {
     pub title: String,
     pub subtitle: String,
-    pub labels: Vec<String>,
-    /// [N, N] normalised to [0, 1] (NaN where the file has NaN).
+    /// The queries (rows, top to bottom) and the keys (columns, left to right).
+    pub row_labels: Vec<String>,
+    pub col_labels: Vec<String>,
+    /// [Q, K] normalised to [0, 1] (NaN where the file has NaN).
     pub values: Array2<f64>,
     pub range: (f64, f64),
     pub ramp: Ramp,
@@ -378,17 +380,17 @@ pub struct MatrixFig {
 
 impl MatrixFig {
     fn cell_px(&self) -> i32 {
-        (480 / self.labels.len().max(1) as i32).clamp(3, 48)
+        let n = self.values.nrows().max(self.values.ncols());
+        (480 / n.max(1) as i32).clamp(3, 48)
     }
     /// Where the cells are: columns are keys, rows queries.
     pub fn grid(&self) -> Grid {
-        let n = self.values.nrows().max(self.values.ncols());
-        let lab = label_column(&self.labels);
+        let lab = label_column(&self.row_labels);
         Grid {
             x0: 10 + lab,
             y0: TOP,
-            w: self.cell_px() * n as i32,
-            h: self.cell_px() * n as i32,
+            w: self.cell_px() * self.values.ncols() as i32,
+            h: self.cell_px() * self.values.nrows() as i32,
             cols: self.values.ncols(),
             rows: self.values.nrows(),
         }
@@ -398,7 +400,7 @@ impl MatrixFig {
 impl Figure for MatrixFig {
     fn size(&self) -> (u32, u32) {
         let g = self.grid();
-        let lab = label_column(&self.labels);
+        let lab = label_column(&self.col_labels);
         let w = (g.x0 + g.w + 100).max(text_width(&self.title, 16.0) + 20);
         (w as u32, (g.y0 + g.h.max(100) + lab + 24) as u32)
     }
@@ -419,7 +421,7 @@ impl Figure for MatrixFig {
         }
         let every = ((14 + self.cell_px() - 1) / self.cell_px()).max(1) as usize;
         let yb = g.y0 + g.h;
-        for (i, l) in self.labels.iter().enumerate().step_by(every) {
+        for (i, l) in self.row_labels.iter().enumerate().step_by(every) {
             if i < g.rows {
                 root.draw_text(
                     l,
@@ -427,6 +429,8 @@ impl Figure for MatrixFig {
                     (g.x0 - 6, g.row_centre(i)),
                 )?;
             }
+        }
+        for (i, l) in self.col_labels.iter().enumerate().step_by(every) {
             if i < g.cols {
                 let style =
                     text_at(12.0, HPos::Left, VPos::Center).transform(FontTransform::Rotate90);

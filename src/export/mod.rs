@@ -1,8 +1,8 @@
 //! PNG, SVG and text renderings of the inspector's views, for scripts and papers.
 //!
-//! Every number drawn comes from [`crate::analysis`] (timelines, normalisation, modality shares,
-//! readout rows, layer attention, patch relevancy): a figure and the terminal app's screen never
-//! disagree. Library code: it prints nothing and returns the paths it wrote. The terminal app
+//! Every figure is drawn from a view model of [`crate::analysis::views`] (heatmap, share lines,
+//! patch overlay, attention matrix) and the step files from a [`StepReport`]: a figure and the
+//! terminal app's screen never disagree. Library code: it prints nothing and returns the paths it wrote. The terminal app
 //! calls [`export_step`] for its `s` key; the `export` command calls [`export_steps`].
 //!
 //! Files, named after what they show and the step (`step` zero-padded to at least 4 digits):
@@ -14,44 +14,63 @@
 //! | `proprio_stepNNNN.png`, `action_stepNNNN.png` | a line per dimension |
 //! | `frame_<camera>_stepNNNN.png` | the camera frame, upright, scaled up, patch overlay |
 //! | `attention_layer<K>_head<H or mean>_stepNNNN.png` | one layer's attention, N x N |
-//! | `stepNNNN.txt` | metadata, goal status, readout rows of every target and method |
+//! | `attention_<stack>_layer<K>_head<H>_stepNNNN.png` | the same per stack of an encoder-decoder (`encoder`, `decoder`, `cross`) |
+//! | `stepNNNN.txt`, `stepNNNN.json` | metadata, goal status, readout rows of every target and method (one [`StepReport`], twice) |
 //!
 //! `<key>` is `<target>_<method>` for gradient methods (`action_chefer_mean` for chefer, with
 //! its head weighting) and `<method>` for raw and rollout, which use no target. With
-//! [`Format::Svg`] or [`Format::Both`], each figure but the raster frames is written as SVG too.
+//! [`FigureFormat::Svg`] or [`FigureFormat::Both`], each figure but the raster frames is written as SVG too.
 
 pub mod ansi;
 pub mod figure;
 pub mod font;
 pub mod ramp;
-mod text;
 
 use std::path::{Path, PathBuf};
 
+use crate::analysis::views::{
+    self, resolve_layer, stacks, AttentionChoice, Heatmap, Rows, ShareLines, Stack, StackInfo,
+};
 use crate::analysis::{self, AnalysisError, Cache, Normalisation, Timeline};
 use crate::episode::Episode;
-use crate::relevancy::{Heads, Method, Params};
+use crate::relevancy::{Method, Params};
+use crate::report::StepReport;
 
 use figure::{Figure, FrameFig, HeatmapFig, LinesFig, MatrixFig};
 use ramp::Ramp;
 
-pub use text::step_text;
-
 /// Which files a figure is written as.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Format {
+pub enum FigureFormat {
     #[default]
     Png,
     Svg,
     Both,
 }
 
-impl Format {
+impl std::fmt::Display for FigureFormat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FigureFormat {
+    pub const ALL: [FigureFormat; 3] = [FigureFormat::Png, FigureFormat::Svg, FigureFormat::Both];
+    pub fn name(self) -> &'static str {
+        match self {
+            FigureFormat::Png => "png",
+            FigureFormat::Svg => "svg",
+            FigureFormat::Both => "both",
+        }
+    }
+    pub fn parse(s: &str) -> Option<FigureFormat> {
+        FigureFormat::ALL.into_iter().find(|f| f.name() == s)
+    }
     fn png(self) -> bool {
-        matches!(self, Format::Png | Format::Both)
+        matches!(self, FigureFormat::Png | FigureFormat::Both)
     }
     fn svg(self) -> bool {
-        matches!(self, Format::Svg | Format::Both)
+        matches!(self, FigureFormat::Svg | FigureFormat::Both)
     }
 }
 
@@ -64,13 +83,11 @@ pub struct ExportOptions {
     /// The target of the modality plot and the frame overlay (a heatmap is drawn for it too
     /// when it is not one of the two main targets). `None`: the first target.
     pub target: Option<String>,
-    /// The layer of the attention matrix; negative counts from the end (-1: the last).
-    pub layer: i64,
-    /// The head of the attention matrix; `None`: the head mean.
-    pub head: Option<usize>,
+    /// The layer and head of the attention figures.
+    pub attention: AttentionChoice,
     /// How the heatmaps are normalised (the terminal app's default: per step).
     pub norm: Normalisation,
-    pub format: Format,
+    pub format: FigureFormat,
     pub ramp: Ramp,
 }
 
@@ -79,28 +96,32 @@ impl Default for ExportOptions {
         ExportOptions {
             params: Params::default(),
             target: None,
-            layer: -1,
-            head: None,
+            attention: AttentionChoice::default(),
             norm: Normalisation::PerStep,
-            format: Format::Png,
+            format: FigureFormat::Png,
             ramp: ramp::VIRIDIS,
         }
     }
 }
 
 /// Why an export failed.
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
 pub enum ExportError {
     /// A wrong request: an unknown target, a step, layer or head out of range. The message
     /// lists the valid ones.
+    #[error("{0}")]
     Usage(String),
     /// The method needs a target's gradient and the file has none.
+    #[error("{0}")]
     NoGradient(String),
     /// The episode could not be read, or a number not computed (boxed: it is large).
+    #[error("{0}")]
     Analysis(Box<AnalysisError>),
     /// A file could not be written.
+    #[error("{}: cannot write: {message}", path.display())]
     Write { path: PathBuf, message: String },
     /// A figure could not be drawn.
+    #[error("{}: cannot draw: {message}", path.display())]
     Draw { path: PathBuf, message: String },
 }
 
@@ -117,23 +138,6 @@ impl ExportError {
         }
     }
 }
-
-impl std::fmt::Display for ExportError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            ExportError::Usage(m) | ExportError::NoGradient(m) => f.write_str(m),
-            ExportError::Analysis(e) => write!(f, "{e}"),
-            ExportError::Write { path, message } => {
-                write!(f, "{}: cannot write: {message}", path.display())
-            }
-            ExportError::Draw { path, message } => {
-                write!(f, "{}: cannot draw: {message}", path.display())
-            }
-        }
-    }
-}
-
-impl std::error::Error for ExportError {}
 
 impl From<AnalysisError> for ExportError {
     fn from(e: AnalysisError) -> Self {
@@ -173,43 +177,53 @@ fn valid_steps(ep: &Episode) -> String {
 
 /// The target of the modality plot and the overlay: the chosen one, or the first.
 pub fn chosen_target(ep: &Episode, opts: &ExportOptions) -> String {
-    opts.target
-        .clone()
-        .or_else(|| ep.targets.first().map(|t| t.name.clone()))
-        .unwrap_or_default()
+    analysis::chosen_target(ep, opts.target.as_deref())
 }
 
-/// The targets whose heatmaps are drawn: the two main targets (the first two) and the chosen
-/// one; a single entry (the first target) for methods that use no gradient.
+/// The targets whose heatmaps are drawn: the main targets and the chosen one; a single entry
+/// (the chosen target) for methods that use no gradient.
 pub fn heatmap_targets(ep: &Episode, opts: &ExportOptions) -> Vec<String> {
+    let chosen = chosen_target(ep, opts);
     if !opts.params.method.needs_grad() {
-        return vec![chosen_target(ep, opts)];
+        return vec![chosen];
     }
     let mut v: Vec<String> = ep.targets.iter().take(2).map(|t| t.name.clone()).collect();
-    let chosen = chosen_target(ep, opts);
     if !chosen.is_empty() && !v.contains(&chosen) {
         v.push(chosen);
     }
     v
 }
 
-/// The attention layer as an index, checked against the episode.
-pub fn resolve_layer(ep: &Episode, layer: i64) -> Result<usize, ExportError> {
-    let Some(l) = ep.layout.map(|l| l.layers()) else {
+/// The layer of the attention figures in each stack, checked against the episode.
+pub fn attention_layers(
+    ep: &Episode,
+    choice: &AttentionChoice,
+) -> Result<Vec<(StackInfo, usize)>, ExportError> {
+    let all = stacks(ep);
+    if all.is_empty() {
         return Err(ExportError::Usage(format!(
             "{}: the episode has no attention layers",
             ep.address
         )));
-    };
-    let idx = if layer < 0 { l as i64 + layer } else { layer };
-    if idx < 0 || idx >= l as i64 {
-        return Err(ExportError::Usage(format!(
-            "{}: layer {layer} out of range (valid: 0..={}, or -{l}..=-1)",
-            ep.address,
-            l.saturating_sub(1)
-        )));
     }
-    Ok(idx as usize)
+    let mut out = Vec::new();
+    for info in all {
+        let l = info.layers;
+        let what = match info.stack {
+            Stack::SelfAttn => String::new(),
+            s => format!(" of the {} stack", s.name()),
+        };
+        let Some(idx) = resolve_layer(choice.layer, l) else {
+            return Err(ExportError::Usage(format!(
+                "{}: layer {} out of range{what} (valid: 0..={}, or -{l}..=-1)",
+                ep.address,
+                choice.layer,
+                l.saturating_sub(1)
+            )));
+        };
+        out.push((info, idx));
+    }
+    Ok(out)
 }
 
 /// Checks a request against the episode: steps, target, layer and head, and whether the method
@@ -244,9 +258,9 @@ pub fn check(ep: &Episode, opts: &ExportOptions, steps: &[usize]) -> Result<(), 
             opts.params.method.name()
         )));
     }
-    resolve_layer(ep, opts.layer)?;
+    attention_layers(ep, &opts.attention)?;
     let heads = ep.layout.map(|l| l.heads()).unwrap_or(0);
-    if let Some(h) = opts.head {
+    if let Some(h) = opts.attention.head {
         if h >= heads {
             return Err(ExportError::Usage(format!(
                 "{}: head {h} out of range (valid: 0..={} or mean)",
@@ -297,42 +311,6 @@ pub fn heatmap_stem(target: &str, params: &Params, step: usize, steps: usize) ->
     )
 }
 
-/// The labels of the tokens, with `[-k]` for tokens of earlier steps (as the terminal app
-/// shows them).
-pub fn token_labels(ep: &Episode) -> Vec<String> {
-    let Some(t) = &ep.tokens else {
-        return Vec::new();
-    };
-    (0..t.len())
-        .map(|i| match t.step_offset.get(i).copied().unwrap_or(0) {
-            0 => t.label[i].clone(),
-            off => format!("{}[{off}]", t.label[i]),
-        })
-        .collect()
-}
-
-fn readout_label(ep: &Episode) -> String {
-    match (&ep.decoder_tokens, &ep.tokens) {
-        (Some(d), _) => d.label.get(d.readout).cloned().unwrap_or_default(),
-        (None, Some(t)) => t.label.get(t.readout).cloned().unwrap_or_default(),
-        _ => String::new(),
-    }
-}
-
-fn params_desc(target: &str, params: &Params) -> String {
-    let mut s = format!("method {}", params.method.name());
-    match params.method {
-        Method::Chefer => s += &format!(" · heads {}", params.heads.name()),
-        Method::Rollout => s += &format!(" · fusion {}", params.fusion.name()),
-        Method::Raw | Method::GradCam => s += &format!(" · layer {}", params.layer),
-        Method::GradRollout => {}
-    }
-    if params.method.needs_grad() {
-        s = format!("target {target} · {s}");
-    }
-    s
-}
-
 fn step_desc(ep: &Episode, step: usize) -> String {
     match ep.t.get(step) {
         Some(t) => format!("step {step} (t={t})"),
@@ -340,113 +318,81 @@ fn step_desc(ep: &Episode, step: usize) -> String {
     }
 }
 
-/// The heatmap of a timeline at a step, as the export draws it.
-pub fn heatmap_figure(
-    ep: &Episode,
-    tl: &Timeline,
-    opts: &ExportOptions,
-    step: usize,
-) -> HeatmapFig {
-    let (values, range) = analysis::normalised(tl, opts.norm);
-    let n = values.ncols();
-    let valid_tokens = match &ep.n_tokens {
-        Some(v) => v.clone(),
-        None => vec![n; values.nrows()],
-    };
-    let norm = match opts.norm {
-        Normalisation::PerStep => "per step (each step's max = 1)",
-        Normalisation::PerEpisode => "per episode",
-    };
+/// The heatmap figure of a heatmap at a step.
+pub fn heatmap_figure(ep: &Episode, map: &Heatmap, step: usize, ramp: Ramp) -> HeatmapFig {
     let mut subtitle = format!(
-        "{} · {} marked · normalised {norm}",
+        "{} · {} marked · normalised {}",
         figure_name(ep),
-        step_desc(ep, step)
+        step_desc(ep, step),
+        map.norm.describe()
     );
-    if !tl.invalid.is_empty() {
-        subtitle += &format!(" · {} invalid steps hatched", tl.invalid.len());
+    if !map.invalid.is_empty() {
+        subtitle += &format!(" · {} invalid steps hatched", map.invalid.len());
     }
-    let mut labels = token_labels(ep);
-    labels.truncate(n);
+    let rows = map.values.ncols();
     HeatmapFig {
-        title: format!(
-            "relevancy of {} · {}",
-            readout_label(ep),
-            params_desc(&tl.target, &tl.params)
-        ),
+        title: map.title.clone(),
         subtitle,
-        labels,
-        values,
-        range,
-        valid_tokens,
+        labels: map.labels.clone(),
+        values: map.values.clone(),
+        range: map.range,
+        valid_tokens: match &map.valid_tokens {
+            Some(v) => v.clone(),
+            None => vec![rows; map.steps()],
+        },
         step,
-        ramp: opts.ramp,
+        ramp,
     }
 }
 
-fn shares_readout(ep: &Episode) -> Option<usize> {
-    analysis::readout_of(ep).filter(|_| ep.decoder_tokens.is_none())
-}
-
-/// The modality plot of a timeline at a step.
-pub fn modality_figure(ep: &Episode, tl: &Timeline, step: usize) -> Option<LinesFig> {
-    let tokens = ep.tokens.as_ref()?;
-    let shares = analysis::modality_shares(tl, tokens, shares_readout(ep));
-    Some(LinesFig {
+/// The modality plot of share lines at a step.
+pub fn modality_figure(ep: &Episode, lines: &ShareLines, step: usize) -> LinesFig {
+    LinesFig {
         title: format!(
             "share of relevancy per input · {} · {}",
-            params_desc(&tl.target, &tl.params),
+            lines.title,
             step_desc(ep, step)
         ),
         y_desc: "share of the readout row".into(),
-        names: shares.groups,
-        data: shares.values,
+        names: lines.groups.clone(),
+        data: lines.values.clone(),
         step,
-        invalid: tl.invalid.iter().map(|(s, _)| *s).collect(),
+        invalid: lines.invalid.clone(),
         y_range: Some((0.0, 1.0)),
-    })
-}
-
-/// The attention matrix of a step, as the export draws it.
-pub fn attention_figure(
-    ep: &Episode,
-    opts: &ExportOptions,
-    step: usize,
-) -> Result<Option<MatrixFig>, ExportError> {
-    if ep.layout.is_none() {
-        return Ok(None);
     }
-    let layer = resolve_layer(ep, opts.layer)?;
-    let st = ep.read_step(step, None).map_err(AnalysisError::from)?;
-    let m = analysis::layer_attention(&st, layer, opts.head)?;
-    let max = m
-        .iter()
-        .filter(|x| x.is_finite())
-        .fold(0.0f64, |a, &b| a.max(b));
-    let scale = if max > 0.0 { max } else { 1.0 };
-    let values = m.mapv(|x| x / scale);
-    let mut labels = token_labels(ep);
-    labels.truncate(values.nrows().max(values.ncols()));
-    let head = opts
-        .head
-        .map(|h| format!("head {h}"))
-        .unwrap_or_else(|| "head mean".into());
-    Ok(Some(MatrixFig {
-        title: format!(
-            "attention · layer {layer} · {head} · {}",
-            step_desc(ep, step)
-        ),
-        subtitle: format!("{} · colour: probability / its maximum", figure_name(ep)),
-        labels,
-        values,
-        range: (0.0, scale),
-        ramp: opts.ramp,
-    }))
 }
 
-/// The attention matrix's file stem.
-pub fn attention_stem(layer: usize, head: Option<usize>, step: usize, steps: usize) -> String {
+/// The attention figure of one stack at a step.
+pub fn attention_figure(ep: &Episode, m: &views::AttentionMatrix, ramp: Ramp) -> MatrixFig {
+    MatrixFig {
+        title: format!("{} · {}", m.describe(), step_desc(ep, m.step)),
+        subtitle: format!("{} · colour: probability / its maximum", figure_name(ep)),
+        row_labels: m.rows.clone(),
+        col_labels: m.cols.clone(),
+        values: m.scaled(),
+        range: (0.0, m.max),
+        ramp,
+    }
+}
+
+/// An attention figure's file stem: `attention_layer<K>_head<H>` for a single-stream model,
+/// `attention_<stack>_layer<K>_head<H>` for each stack of an encoder-decoder one.
+pub fn attention_stem(
+    stack: Stack,
+    layer: usize,
+    head: Option<usize>,
+    step: usize,
+    steps: usize,
+) -> String {
     let h = head.map(|h| h.to_string()).unwrap_or_else(|| "mean".into());
-    format!("attention_layer{layer}_head{h}_{}", step_part(step, steps))
+    let s = match stack {
+        Stack::SelfAttn => String::new(),
+        other => format!("{}_", other.name()),
+    };
+    format!(
+        "attention_{s}layer{layer}_head{h}_{}",
+        step_part(step, steps)
+    )
 }
 
 /// A series plot (`proprio`, `action`, ...) at a step.
@@ -470,8 +416,8 @@ pub fn series_figure(
     }))
 }
 
-/// A camera frame of a step, with the overlay of `tl` (the chosen target's timeline) where the
-/// camera's tokens carry patches.
+/// A camera frame of a step, with the patch overlay of `tl` (the chosen target's timeline)
+/// where the camera's tokens carry patches.
 pub fn frame_figure(
     ep: &Episode,
     camera: &str,
@@ -481,12 +427,7 @@ pub fn frame_figure(
 ) -> Result<FrameFig, ExportError> {
     let f = ep.read_frame(camera, step).map_err(AnalysisError::from)?;
     let (h, w, _) = f.pixels.dim();
-    let overlay = match (tl, &ep.tokens) {
-        (Some(tl), Some(tokens)) if step < tl.steps() => {
-            analysis::patch_relevancy(tokens, tl.rows.row(step), camera)
-        }
-        _ => None,
-    };
+    let overlay = tl.and_then(|tl| views::patch_overlay(ep, tl, camera, step));
     let mut caption = format!("{camera} · {}", step_desc(ep, step));
     if let (Some(_), Some(tl)) = (&overlay, tl) {
         caption += &format!(" · overlay {}", relevancy_key(&tl.target, &tl.params));
@@ -495,7 +436,7 @@ pub fn frame_figure(
         caption,
         pixels: f.pixels,
         scale: FrameFig::scale_for(h, w),
-        overlay,
+        overlay: overlay.map(|o| o.values),
         ramp: opts.ramp,
     })
 }
@@ -505,7 +446,7 @@ pub fn write_figure(
     fig: &impl Figure,
     out: &Path,
     stem: &str,
-    format: Format,
+    format: FigureFormat,
 ) -> Result<Vec<PathBuf>, ExportError> {
     font::ensure();
     let mut written = Vec::new();
@@ -656,15 +597,18 @@ fn write_step(
     let sp = step_part(step, ep.steps);
     let fmt = opts.format;
     for tl in tls {
-        let fig = heatmap_figure(ep, tl, opts, step);
+        let map = Heatmap::new(ep, tl, opts.norm, Rows::Tokens);
+        let fig = heatmap_figure(ep, &map, step, opts.ramp);
         let stem = heatmap_stem(&tl.target, &tl.params, step, ep.steps);
         w.extend(write_figure(&fig, out, &stem, fmt)?);
     }
-    if let Some(tl) = chosen_tl {
-        if let Some(fig) = modality_figure(ep, tl, step) {
-            let stem = format!("modality_{}_{sp}", relevancy_key(&tl.target, &tl.params));
-            w.extend(write_figure(&fig, out, &stem, fmt)?);
-        }
+    if let Some(lines) = chosen_tl.and_then(|tl| ShareLines::new(ep, tl)) {
+        let fig = modality_figure(ep, &lines, step);
+        let stem = format!(
+            "modality_{}_{sp}",
+            relevancy_key(&lines.target, &lines.params)
+        );
+        w.extend(write_figure(&fig, out, &stem, fmt)?);
     }
     for name in ["proprio", "action"] {
         if let Some(fig) = series_figure(ep, name, step)? {
@@ -676,62 +620,31 @@ fn write_step(
         let stem = format!("frame_{}_{sp}", safe(&cam.name));
         w.extend(write_figure(&fig, out, &stem, fmt)?);
     }
-    if let Some(fig) = attention_figure(ep, opts, step)? {
-        let layer = resolve_layer(ep, opts.layer)?;
-        let stem = attention_stem(layer, opts.head, step, ep.steps);
-        w.extend(write_figure(&fig, out, &stem, fmt)?);
-    }
-    let path = out.join(format!("{sp}.txt"));
-    let txt = step_text(ep, opts, step)?;
-    std::fs::write(&path, txt).map_err(|e| ExportError::Write {
-        path: path.clone(),
-        message: e.to_string(),
-    })?;
-    w.push(path);
-    Ok(w)
-}
-
-/// One readout row of the text file: target, method, and the row or why the core refused it.
-pub type ReadoutRow = (String, Method, Result<Vec<f64>, String>);
-
-/// The readout rows of one step: per target, per method (head mean; raw and rollout once, under
-/// the first target), with `Err` for a step the core refused. For episodes without attention: none. What the text file prints.
-pub fn readout_rows(
-    ep: &Episode,
-    opts: &ExportOptions,
-    step: usize,
-) -> Result<Vec<ReadoutRow>, ExportError> {
-    let mut rows = Vec::new();
-    if ep.layout.is_none() {
-        return Ok(rows);
-    }
-    let targets: Vec<String> = if ep.targets.is_empty() {
-        vec![String::new()]
-    } else {
-        ep.targets.iter().map(|t| t.name.clone()).collect()
-    };
-    for target in &targets {
-        for method in Method::ALL {
-            // Methods without a gradient give one row whatever the target: listed once.
-            if (method.needs_grad() && target.is_empty())
-                || (!method.needs_grad() && *target != targets[0])
-            {
-                continue;
-            }
-            let params = Params {
-                method,
-                heads: Heads::Mean,
-                ..opts.params
-            };
-            let row = match analysis::step_row(ep, step, target, &params) {
-                Ok(r) => Ok(r.to_vec()),
-                Err(AnalysisError::Step { error, .. }) => Err(error.to_string()),
-                Err(e) => return Err(e.into()),
-            };
-            rows.push((target.clone(), method, row));
+    if ep.layout.is_some() {
+        let st = ep.read_step(step, None).map_err(AnalysisError::from)?;
+        for (info, layer) in attention_layers(ep, &opts.attention)? {
+            let head = opts.attention.head;
+            let m = views::attention_matrix(&info, &st, layer, head)?;
+            let fig = attention_figure(ep, &m, opts.ramp);
+            let stem = attention_stem(info.stack, layer, head, step, ep.steps);
+            w.extend(write_figure(&fig, out, &stem, fmt)?);
         }
     }
-    Ok(rows)
+    let report = StepReport::new(ep, &opts.params, step)?;
+    let write = |path: PathBuf, body: String| -> Result<PathBuf, ExportError> {
+        std::fs::write(&path, body).map_err(|e| ExportError::Write {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        Ok(path)
+    };
+    w.push(write(out.join(format!("{sp}.txt")), report.text())?);
+    let json = serde_json::to_string_pretty(&report).map_err(|e| ExportError::Write {
+        path: out.join(format!("{sp}.json")),
+        message: e.to_string(),
+    })?;
+    w.push(write(out.join(format!("{sp}.json")), json + "\n")?);
+    Ok(w)
 }
 
 /// How a figure names its episode: the file name (with `#demo_<i>`), not the whole path, so a

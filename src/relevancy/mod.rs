@@ -81,6 +81,7 @@ pub enum Method {
     /// Rollout of `max(0, mean_h(A ⊙ ∇A))`.
     GradRollout,
     /// Attention Grad-CAM.
+    #[serde(rename = "gradcam")]
     GradCam,
 }
 
@@ -115,6 +116,7 @@ impl Method {
 #[serde(rename_all = "kebab-case")]
 pub enum Heads {
     Mean,
+    #[serde(rename = "gradnorm")]
     GradNorm,
     Max,
 }
@@ -156,6 +158,17 @@ impl Fusion {
     }
 }
 
+macro_rules! display_by_name {
+    ($($t:ty),*) => {$(
+        impl std::fmt::Display for $t {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+    )*};
+}
+display_by_name!(Method, Heads, Fusion);
+
 /// Everything that picks one relevancy map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
 pub struct Params {
@@ -168,15 +181,21 @@ pub struct Params {
     pub layer: i64,
 }
 
+impl Params {
+    /// The defaults, for the app and the command line alike: Chefer, head mean, rollout's
+    /// fusion by mean, every layer from the first, the last layer for raw and Grad-CAM.
+    pub const DEFAULT: Params = Params {
+        method: Method::Chefer,
+        heads: Heads::Mean,
+        fusion: Fusion::Mean,
+        start_layer: 0,
+        layer: -1,
+    };
+}
+
 impl Default for Params {
     fn default() -> Self {
-        Params {
-            method: Method::Chefer,
-            heads: Heads::Mean,
-            fusion: Fusion::Mean,
-            start_layer: 0,
-            layer: -1,
-        }
+        Params::DEFAULT
     }
 }
 

@@ -1,6 +1,10 @@
-//! What a key can do: one serde enum the keymap file names (kebab-case).
+//! What input can do: one serde enum the keymap file names (kebab-case). Typed text, digits
+//! of a jump and mouse clicks are actions too (internal: no keymap file names them), so that
+//! `App::update` is the one way the state changes.
 
 use serde::{Deserialize, Serialize};
+
+use super::state::Panel;
 
 /// Everything the app does in response to input. The keymap file names these, e.g.
 /// `step-next = ["right", "l"]`.
@@ -41,10 +45,13 @@ pub enum Action {
     // camera
     OverlayToggle,
     // attention view
+    StackNext,
     LayerPrev,
     LayerNext,
     HeadPrev,
     HeadNext,
+    /// The grid's selected map in the attention view.
+    OpenMap,
     // browser
     Up,
     Down,
@@ -54,11 +61,39 @@ pub enum Action {
     // help
     ScrollUp,
     ScrollDown,
+    // internal: not in a keymap file
+    /// A character typed into the browser's filter.
+    #[serde(skip)]
+    Type(char),
+    /// Backspace in the filter.
+    #[serde(skip)]
+    Erase,
+    /// Enter or Esc in the filter: typing ends.
+    #[serde(skip)]
+    EndTyping,
+    /// A digit of a step to jump to.
+    #[serde(skip)]
+    Digit(u8),
+    /// Enter after digits: jump.
+    #[serde(skip)]
+    JumpCommit,
+    /// Backspace after digits.
+    #[serde(skip)]
+    JumpErase,
+    /// A click on the scrubber or a heatmap column: the step, and the panel to focus.
+    #[serde(skip)]
+    ClickStep(usize, Option<Panel>),
+    /// A click on a panel.
+    #[serde(skip)]
+    Focus(Panel),
+    /// A click on a browser row (an index into the visible rows).
+    #[serde(skip)]
+    Select(usize),
 }
 
 impl Action {
     /// Every action with the name the keymap file uses (serde's kebab-case names).
-    pub const ALL: [(Action, &'static str); 39] = [
+    pub const ALL: [(Action, &'static str); 41] = [
         (Action::Quit, "quit"),
         (Action::Back, "back"),
         (Action::Help, "help"),
@@ -87,10 +122,12 @@ impl Action {
         (Action::ExpandToggle, "expand-toggle"),
         (Action::TargetNext, "target-next"),
         (Action::OverlayToggle, "overlay-toggle"),
+        (Action::StackNext, "stack-next"),
         (Action::LayerPrev, "layer-prev"),
         (Action::LayerNext, "layer-next"),
         (Action::HeadPrev, "head-prev"),
         (Action::HeadNext, "head-next"),
+        (Action::OpenMap, "open-map"),
         (Action::Up, "up"),
         (Action::Down, "down"),
         (Action::Open, "open"),
@@ -109,5 +146,12 @@ impl Action {
     }
     pub fn parse(s: &str) -> Option<Action> {
         Action::ALL.iter().find(|(_, n)| *n == s).map(|(a, _)| *a)
+    }
+    /// The other direction of a pair the key bar shows as one entry (`←/→ step`).
+    pub fn pair(self) -> Option<Action> {
+        match self {
+            Action::StepPrev => Some(Action::StepNext),
+            _ => None,
+        }
     }
 }

@@ -1,6 +1,11 @@
 //! The app's state and `update(action)`: everything that changes lives here, apart from
-//! drawing. Input becomes an [`Action`] through the keymap, results of the worker threads come
-//! in through [`App::pump`], and drawing ([`super::draw`]) only reads.
+//! drawing. Input (keys, typed text, digits, mouse clicks) becomes an [`Action`] in
+//! [`App::on_key`] and [`App::on_mouse`], results of the worker threads come in through
+//! [`App::pump`], and drawing ([`super::draw`]) only reads.
+//!
+//! The state is grouped: what is open ([`App::entries`], [`App::current`], the [`Screen`]),
+//! the [`Playback`], the [`ViewParams`] (what the maps show), and one [`EpisodeCache`] per
+//! episode, so that forgetting an episode is one removal.
 
 use std::collections::HashMap;
 use std::sync::atomic::Ordering;
@@ -8,158 +13,23 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crossterm::event::{KeyCode, KeyEvent, KeyModifiers, MouseButton, MouseEvent, MouseEventKind};
-use ndarray::Array2;
 use ratatui::layout::Rect;
 use ratatui_image::picker::Picker;
-use ratatui_image::protocol::Protocol;
 
 use super::action::Action;
-use super::keymap::{Component, Keymap};
+use super::keymap::{Keymap, Section};
 use super::layout::{self, Areas};
+pub use super::state::*;
 use super::theme::Theme;
-use super::widgets::heatmap::{self, ColMode};
-use super::worker::{Done, FrameKey, Job, Overlay, StepMaps, TlKey, Worker};
+use super::worker::{Done, FrameKey, Job, Overlay, Worker};
 use super::{Opener, SaveRequest, Saver};
-use crate::analysis::{self, Normalisation, Shares, Timeline};
-use crate::episode::{Episode, Series};
+use crate::analysis::views::{self, AttentionChoice, Heatmap, Rows, ShareLines, StackInfo};
+use crate::analysis::{self, Normalisation, Timeline};
+use crate::episode::Episode;
 use crate::relevancy::{Heads, Method, Params};
-
-/// The screens.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum View {
-    Browser,
-    Inspect,
-    Compare,
-    Attention,
-    Grid,
-}
-
-impl View {
-    pub fn name(self) -> &'static str {
-        match self {
-            View::Browser => "browser",
-            View::Inspect => "inspect",
-            View::Compare => "compare",
-            View::Attention => "attention",
-            View::Grid => "grid",
-        }
-    }
-}
-
-/// The panels of the inspect view, in focus order.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Panel {
-    HeatA,
-    HeatB,
-    Modality,
-    Camera,
-    Meta,
-    Series,
-    Timeline,
-}
-
-impl Panel {
-    pub const ORDER: [Panel; 7] = [
-        Panel::HeatA,
-        Panel::HeatB,
-        Panel::Modality,
-        Panel::Camera,
-        Panel::Meta,
-        Panel::Series,
-        Panel::Timeline,
-    ];
-}
-
-/// Success filter of the browser.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SuccessFilter {
-    All,
-    Success,
-    Failure,
-}
-
-impl SuccessFilter {
-    pub fn name(self) -> &'static str {
-        match self {
-            SuccessFilter::All => "all",
-            SuccessFilter::Success => "success",
-            SuccessFilter::Failure => "failure",
-        }
-    }
-}
-
-/// Where a timeline stands.
-#[derive(Debug, Clone)]
-pub enum TlState {
-    Queued,
-    Computing { done: usize, total: usize },
-    Ready(Arc<Timeline>),
-    Failed(String),
-}
-
-/// What a heatmap shows, derived once when its timeline arrives.
-#[derive(Debug, Clone)]
-pub struct HeatData {
-    /// Row labels (tokens or groups).
-    pub labels: Vec<String>,
-    /// Whether a row is the readout token (zero by construction).
-    pub readout_row: Vec<bool>,
-    /// [T, R] in [0, 1]; NaN marks an invalid step.
-    pub values: Array2<f64>,
-    /// The numeric range the colour scale stands for.
-    pub range: (f64, f64),
-    pub grouped: bool,
-    pub invalid: usize,
-    /// Valid tokens per step where it varies: cells of rows at or past it are padding.
-    pub n_tokens: Option<Vec<usize>>,
-}
-
-/// A frame's state.
-#[derive(Clone)]
-pub enum FrameState {
-    Pending,
-    Ready(Arc<Protocol>),
-    Failed(String),
-}
-
-impl std::fmt::Debug for FrameState {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            FrameState::Pending => f.write_str("Pending"),
-            FrameState::Ready(_) => f.write_str("Ready"),
-            FrameState::Failed(e) => write!(f, "Failed({e:?})"),
-        }
-    }
-}
-
-/// One step's attention maps.
-#[derive(Debug, Clone)]
-pub enum MapsState {
-    Pending,
-    Ready(Arc<StepMaps>),
-    Failed(String),
-}
-
-/// Browser state.
-#[derive(Debug, Clone)]
-pub struct BrowserState {
-    pub selected: usize,
-    pub filter: String,
-    pub editing: bool,
-    pub success: SuccessFilter,
-    /// Indices into the entries that pass the filters.
-    pub visible: Vec<usize>,
-}
-
-/// Playback rates, steps per second.
-pub const RATES: [f64; 7] = [1.0, 2.0, 5.0, 10.0, 15.0, 20.0, 30.0];
 
 /// How many steps ahead of the cursor frames are decoded.
 pub const PREFETCH: usize = 6;
-
-/// Below this the app says the terminal is too small.
-pub const MIN_SIZE: (u16, u16) = (80, 24);
 
 /// Everything the app needs besides the episodes.
 pub struct AppConfig {
@@ -177,23 +47,11 @@ pub struct AppConfig {
 pub struct App {
     pub entries: Vec<Episode>,
     pub current: Option<usize>,
-    pub view: View,
-    pub help: bool,
-    pub help_scroll: u16,
+    pub screen: Screen,
+    pub help: HelpState,
     pub focus: Panel,
-    pub step: usize,
-    pub jump: String,
-    pub playing: bool,
-    pub rate: usize,
-    pub params: Params,
-    pub norm: Normalisation,
-    pub col_mode: ColMode,
-    pub expanded: bool,
-    pub overlay: bool,
-    pub compare_target: usize,
-    pub attn_layer: usize,
-    /// `None`: the head mean.
-    pub attn_head: Option<usize>,
+    pub playback: Playback,
+    pub choice: ViewParams,
     pub browser: BrowserState,
     pub status: Option<String>,
     pub area: Rect,
@@ -201,19 +59,13 @@ pub struct App {
     pub keymap: Keymap,
     pub graphics: String,
     pub should_quit: bool,
-    pub timelines: HashMap<TlKey, TlState>,
-    pub heat: HashMap<(TlKey, Normalisation, bool), HeatData>,
-    pub shares: HashMap<TlKey, Shares>,
-    pub series: HashMap<String, Vec<Series>>,
-    pub series_errors: HashMap<String, Vec<String>>,
-    pub maps: HashMap<(String, usize), MapsState>,
-    pub frames: HashMap<FrameKey, FrameState>,
+    /// Per episode, by address.
+    pub caches: HashMap<String, EpisodeCache>,
     worker: Worker,
     opener: Box<dyn Opener>,
     saver: std::sync::Arc<dyn Saver>,
     /// The save in flight (`s`): its answer, from the saving thread.
     saving: Option<std::sync::mpsc::Receiver<anyhow::Result<String>>>,
-    play_anchor: Option<(Instant, usize)>,
     status_at: Option<Instant>,
     has_picker: bool,
 }
@@ -227,22 +79,17 @@ impl App {
         let mut app = App {
             entries,
             current: None,
-            view: View::Browser,
-            help: false,
-            help_scroll: 0,
-            focus: Panel::HeatA,
-            step: 0,
-            jump: String::new(),
-            playing: false,
-            rate: 3,
-            params: Params::default(),
-            norm: Normalisation::PerStep,
-            col_mode: ColMode::Scroll,
-            expanded: false,
-            overlay: false,
-            compare_target: 0,
-            attn_layer: 0,
-            attn_head: None,
+            screen: Screen::Browser,
+            help: HelpState::default(),
+            focus: Panel::Heatmap(0),
+            playback: Playback {
+                step: 0,
+                jump: String::new(),
+                playing: false,
+                rate: 3,
+                anchor: None,
+            },
+            choice: ViewParams::default(),
             browser: BrowserState {
                 selected: 0,
                 filter: String::new(),
@@ -256,18 +103,11 @@ impl App {
             keymap: cfg.keymap,
             graphics: cfg.graphics,
             should_quit: false,
-            timelines: HashMap::new(),
-            heat: HashMap::new(),
-            shares: HashMap::new(),
-            series: HashMap::new(),
-            series_errors: HashMap::new(),
-            maps: HashMap::new(),
-            frames: HashMap::new(),
+            caches: HashMap::new(),
             worker,
             opener: cfg.opener,
             saver: std::sync::Arc::from(cfg.saver),
             saving: None,
-            play_anchor: None,
             status_at: None,
             has_picker,
         };
@@ -284,6 +124,15 @@ impl App {
         self.current.and_then(|i| self.entries.get(i))
     }
 
+    /// The cache of the open episode.
+    pub fn cache(&self) -> Option<&EpisodeCache> {
+        self.caches.get(&self.episode()?.address)
+    }
+
+    pub fn step(&self) -> usize {
+        self.playback.step
+    }
+
     /// The last valid step (0 for an empty episode).
     pub fn last_step(&self) -> usize {
         self.episode()
@@ -291,78 +140,93 @@ impl App {
             .unwrap_or(0)
     }
 
-    /// The names of the two main targets (fewer where the episode has fewer). Methods without
-    /// gradients need no target: an episode without targets still shows one map.
+    /// The names of the main targets of the open episode ([`analysis::main_targets`]).
     pub fn main_targets(&self) -> Vec<String> {
-        match self.episode() {
-            Some(ep) if ep.layout.is_some() => {
-                let t: Vec<String> = ep.targets.iter().take(2).map(|t| t.name.clone()).collect();
-                if t.is_empty() {
-                    vec![String::new()]
-                } else {
-                    t
-                }
-            }
-            _ => vec![],
-        }
+        self.episode()
+            .map(analysis::main_targets)
+            .unwrap_or_default()
     }
 
+    /// The target of the comparison screen.
     pub fn compare_target_name(&self) -> Option<String> {
         let t = self.main_targets();
-        if t.is_empty() {
-            None
-        } else {
-            Some(t[self.compare_target % t.len()].clone())
+        (!t.is_empty()).then(|| t[self.choice.compare_target % t.len()].clone())
+    }
+
+    /// The target the shares, the overlay and the scrubber follow: the focused heatmap's.
+    pub fn focused_target(&self) -> Option<String> {
+        let t = self.main_targets();
+        let i = match self.focus {
+            Panel::Heatmap(i) if i < t.len() => i,
+            _ => 0,
+        };
+        t.get(i).cloned()
+    }
+
+    /// The state of a timeline of the open episode.
+    pub fn timeline_state(&self, target: &str, params: Params) -> Option<&TimelineState> {
+        self.cache()?.timelines.get(&(target.to_string(), params))
+    }
+
+    /// The ready timeline of a target with the current parameters.
+    pub fn ready_timeline(&self, target: &str) -> Option<&Arc<Timeline>> {
+        match self.timeline_state(target, self.choice.params)? {
+            TimelineState::Ready(tl) => Some(tl),
+            _ => None,
         }
     }
 
-    pub fn tl_key(&self, target: &str, params: Params) -> Option<TlKey> {
+    /// The rows the heatmaps of the open episode have now.
+    pub fn rows(&self) -> Rows {
         self.episode()
-            .map(|ep| (ep.address.clone(), target.to_string(), params))
+            .map(|ep| Rows::default_for(ep, self.choice.every_token))
+            .unwrap_or(Rows::Tokens)
     }
 
-    /// The state of a timeline.
-    pub fn timeline_state(&self, target: &str, params: Params) -> Option<&TlState> {
-        self.tl_key(target, params)
-            .and_then(|k| self.timelines.get(&k))
+    /// The heatmap of a timeline, for the current normalisation and rows.
+    pub fn heatmap(&self, target: &str, params: Params) -> Option<&Heatmap> {
+        let key = ((target.to_string(), params), self.choice.norm, self.rows());
+        self.cache()?.heatmaps.get(&key)
     }
 
-    /// The derived heatmap of a timeline, for the current normalisation and grouping.
-    pub fn heat_data(&self, target: &str, params: Params) -> Option<&HeatData> {
-        let k = self.tl_key(target, params)?;
-        self.heat.get(&(k, self.norm, self.expanded))
+    pub fn shares_of(&self, target: &str, params: Params) -> Option<&ShareLines> {
+        self.cache()?.shares.get(&(target.to_string(), params))
     }
 
-    pub fn shares_of(&self, target: &str, params: Params) -> Option<&Shares> {
-        let k = self.tl_key(target, params)?;
-        self.shares.get(&k)
-    }
-
-    pub fn series_of(&self, name: &str) -> Option<&Series> {
-        let ep = self.episode()?;
-        self.series
-            .get(&ep.address)?
-            .iter()
-            .find(|s| s.info.name == name)
+    pub fn series_state(&self) -> Option<&SeriesState> {
+        self.cache().map(|c| &c.series)
     }
 
     pub fn step_maps(&self) -> Option<&MapsState> {
-        let ep = self.episode()?;
-        self.maps.get(&(ep.address.clone(), self.step))
+        self.cache()?.maps.get(&self.playback.step)
+    }
+
+    /// The stack the attention screens show.
+    pub fn stack(&self) -> Option<StackInfo> {
+        let all = views::stacks(self.episode()?);
+        let n = all.len();
+        (n > 0)
+            .then(|| all.into_iter().nth(self.choice.stack % n))
+            .flatten()
+    }
+
+    /// The attention layer shown, resolved (the choice may count from the end).
+    pub fn attention_layer(&self) -> usize {
+        self.stack()
+            .and_then(|s| views::resolve_layer(self.choice.attention.layer, s.layers))
+            .unwrap_or(0)
     }
 
     /// The state of a frame at the size the layout gives it.
     pub fn frame_state(&self, camera: &str, cols: u16, rows: u16) -> Option<&FrameState> {
-        let ep = self.episode()?;
         let key = FrameKey {
-            address: ep.address.clone(),
             camera: camera.to_string(),
-            step: self.step,
+            step: self.playback.step,
             cols,
             rows,
-            overlay: self.overlay_id(camera, self.step),
+            overlay: self.overlay_id(camera, self.playback.step),
         };
-        self.frames.get(&key)
+        self.cache()?.frames.get(&key)
     }
 
     pub fn has_graphics(&self) -> bool {
@@ -373,28 +237,119 @@ impl App {
         layout::compute(self, self.area)
     }
 
-    /// The components whose keys work now, in lookup order.
-    pub fn active_components(&self) -> Vec<Component> {
-        if self.help {
-            return vec![Component::Help, Component::Global];
+    /// The key sections whose keys work now, in lookup order.
+    pub fn active_sections(&self) -> Vec<Section> {
+        if self.help.open {
+            return vec![Section::Help, Section::Global];
         }
-        match self.view {
-            View::Browser => vec![Component::Browser, Component::Global],
-            View::Inspect => vec![
-                Component::Timeline,
-                Component::Relevancy,
-                Component::Camera,
-                Component::Global,
+        match self.screen_shown() {
+            Screen::Browser => vec![Section::Browser, Section::Global],
+            Screen::Inspect => vec![
+                Section::Steps,
+                Section::Relevancy,
+                Section::Camera,
+                Section::Global,
             ],
-            View::Compare => vec![Component::Timeline, Component::Relevancy, Component::Global],
-            View::Attention | View::Grid => {
-                vec![Component::Attention, Component::Timeline, Component::Global]
+            Screen::Compare => vec![Section::Steps, Section::Relevancy, Section::Global],
+            Screen::Attention | Screen::Grid => {
+                vec![Section::Attention, Section::Steps, Section::Global]
             }
         }
     }
 
-    pub fn playing_rate(&self) -> f64 {
-        RATES[self.rate.min(RATES.len() - 1)]
+    /// The screen on view: the browser while nothing is open.
+    pub fn screen_shown(&self) -> Screen {
+        if self.episode().is_none() {
+            Screen::Browser
+        } else {
+            self.screen
+        }
+    }
+
+    /// Why `action` does nothing now (`None`: it is available). Decided here once: the key
+    /// bar lists only what is available, and [`App::update`] says the reason for the rest.
+    pub fn unavailable(&self, action: &Action) -> Option<&'static str> {
+        use Action as A;
+        let ep = self.episode();
+        let screen = self.screen_shown();
+        match action {
+            A::Compare | A::Attention | A::Grid => match ep {
+                None => Some("open an episode first (enter in the browser)"),
+                Some(e) if e.layout.is_none() => Some("this episode has no attention to show"),
+                _ => None,
+            },
+            A::Save => ep
+                .is_none()
+                .then_some("nothing to save: open an episode first"),
+            A::Browser => {
+                (screen == Screen::Browser && !self.help.open).then_some("this is the browser")
+            }
+            A::OverlayToggle => (!ep.is_some_and(views::overlay::has_patches))
+                .then_some("no image-patch tokens in this episode: nothing to lay over the frames"),
+            A::Open => self
+                .browser
+                .visible
+                .is_empty()
+                .then_some("no episode to open"),
+            A::MethodNext | A::MethodPrev | A::HeadsNext | A::NormToggle | A::ExpandToggle
+                if ep.is_some_and(|e| e.layout.is_none()) =>
+            {
+                Some("this episode has no attention: no relevancy to change")
+            }
+            A::TargetNext => (self.main_targets().len() < 2)
+                .then_some("the episode has one target: nothing to switch to"),
+            A::StackNext => {
+                (self.stack_count() < 2).then_some("the episode has one attention stack")
+            }
+            A::OpenMap => (screen != Screen::Grid).then_some("only in the grid"),
+            A::StepPrev
+            | A::StepNext
+            | A::StepBack10
+            | A::StepForward10
+            | A::First
+            | A::Last
+            | A::PlayPause
+            | A::ClickStep(..)
+            | A::Digit(_)
+            | A::JumpCommit
+            | A::JumpErase => ep.is_none().then_some("open an episode first"),
+            _ => None,
+        }
+    }
+
+    fn stack_count(&self) -> usize {
+        self.episode().map(|e| views::stacks(e).len()).unwrap_or(0)
+    }
+
+    /// The key bar's entries now: (keys, label) of the available actions of the active
+    /// sections that have a label.
+    pub fn key_bar(&self) -> Vec<(String, &'static str)> {
+        let mut out = Vec::new();
+        for s in self.active_sections() {
+            for b in self.keymap.of(s) {
+                let Some(label) = b.bar else { continue };
+                if b.keys.is_empty() || self.unavailable(&b.action).is_some() {
+                    continue;
+                }
+                // A pair shows both directions: `←/→ step`.
+                let keys = match b.action.pair() {
+                    Some(other) => format!(
+                        "{}/{}",
+                        b.keys[0],
+                        self.keymap
+                            .of(s)
+                            .iter()
+                            .find(|x| x.action == other)
+                            .and_then(|x| x.keys.first())
+                            .map(|k| k.to_string())
+                            .unwrap_or_default()
+                    ),
+                    None => b.keys[0].to_string(),
+                };
+                out.push((keys, label));
+            }
+        }
+        out
     }
 
     pub fn pending_jobs(&self) -> usize {
@@ -403,128 +358,118 @@ impl App {
 
     // ----- input -----
 
-    /// A key press: text entry first (filter, digits), then the keymap.
-    pub fn on_key(&mut self, ev: KeyEvent) {
+    /// The action a key press means now: text entry first (the filter, digits of a jump),
+    /// then the keymap.
+    pub fn action_for_key(&self, ev: &KeyEvent) -> Option<Action> {
         if ev.modifiers.contains(KeyModifiers::CONTROL) && ev.code == KeyCode::Char('c') {
-            self.should_quit = true;
-            return;
+            return Some(Action::Quit);
         }
-        if self.view == View::Browser && self.browser.editing && !self.help {
-            match ev.code {
-                KeyCode::Enter | KeyCode::Esc => self.browser.editing = false,
-                KeyCode::Backspace => {
-                    self.browser.filter.pop();
-                    self.refilter();
-                }
+        if self.screen_shown() == Screen::Browser && self.browser.editing && !self.help.open {
+            return match ev.code {
+                KeyCode::Enter | KeyCode::Esc => Some(Action::EndTyping),
+                KeyCode::Backspace => Some(Action::Erase),
                 KeyCode::Char(c) if !ev.modifiers.contains(KeyModifiers::CONTROL) => {
-                    self.browser.filter.push(c);
-                    self.refilter();
+                    Some(Action::Type(c))
                 }
-                _ => {}
-            }
-            return;
+                _ => None,
+            };
         }
-        let timeline_active = self.active_components().contains(&Component::Timeline);
-        if timeline_active {
+        let active = self.active_sections();
+        if active.contains(&Section::Steps) {
             if let KeyCode::Char(c) = ev.code {
-                if c.is_ascii_digit() && ev.modifiers & !KeyModifiers::SHIFT == KeyModifiers::NONE {
-                    if self.jump.len() < 9 {
-                        self.jump.push(c);
+                if let Some(d) = c.to_digit(10) {
+                    if ev.modifiers & !KeyModifiers::SHIFT == KeyModifiers::NONE {
+                        return Some(Action::Digit(d as u8));
                     }
-                    return;
                 }
             }
-            if !self.jump.is_empty() {
+            if !self.playback.jump.is_empty() {
                 match ev.code {
-                    KeyCode::Enter => {
-                        let target = self.jump.parse::<usize>().unwrap_or(0);
-                        self.jump.clear();
-                        self.set_step(target);
-                        return;
-                    }
-                    KeyCode::Backspace => {
-                        self.jump.pop();
-                        return;
-                    }
-                    KeyCode::Esc => {
-                        self.jump.clear();
-                        return;
-                    }
-                    _ => self.jump.clear(),
+                    KeyCode::Enter => return Some(Action::JumpCommit),
+                    KeyCode::Backspace => return Some(Action::JumpErase),
+                    KeyCode::Esc => return Some(Action::Back),
+                    _ => {}
                 }
             }
         }
-        let active = self.active_components();
-        if let Some(a) = self.keymap.lookup(&active, &ev) {
+        self.keymap.lookup(&active, ev)
+    }
+
+    /// A key press.
+    pub fn on_key(&mut self, ev: KeyEvent) {
+        let action = self.action_for_key(&ev);
+        // Any other key ends a jump being typed.
+        if !matches!(
+            action,
+            Some(Action::Digit(_) | Action::JumpCommit | Action::JumpErase | Action::Back)
+        ) {
+            self.playback.jump.clear();
+        }
+        if let Some(a) = action {
             self.update(a);
-        } else if self.view == View::Grid && ev.code == KeyCode::Enter {
-            self.update(Action::Attention);
         }
     }
 
-    /// A mouse event: clicks on the timeline, heatmap columns, browser rows and panels.
-    pub fn on_mouse(&mut self, ev: MouseEvent) {
+    /// The action a mouse event means: clicks on the scrubber, heatmap columns, browser rows
+    /// and panels; the wheel steps (or moves the browser's selection).
+    pub fn action_for_mouse(&self, ev: &MouseEvent) -> Option<Action> {
         let (x, y) = (ev.column, ev.row);
         match ev.kind {
             MouseEventKind::Down(MouseButton::Left) | MouseEventKind::Drag(MouseButton::Left) => {
                 let areas = self.areas();
+                let steps = self.episode().map(|e| e.steps).unwrap_or(0);
                 let hit = |r: Rect| x >= r.x && x < r.right() && y >= r.y && y < r.bottom();
-                if let Some(r) = areas.timeline {
-                    if hit(r) {
-                        let steps = self.episode().map(|e| e.steps).unwrap_or(0);
-                        if let Some(s) = super::widgets::timeline::step_at(r, steps, x) {
-                            self.set_step(s);
-                        }
-                        self.focus = Panel::Timeline;
-                        return;
-                    }
+                if let Some(r) = areas.scrubber.filter(|r| hit(*r)) {
+                    return Some(match layout::scrubber_step_at(r, steps, x) {
+                        Some(s) => Action::ClickStep(s, Some(Panel::Scrubber)),
+                        None => Action::Focus(Panel::Scrubber),
+                    });
                 }
                 for (panel, r) in &areas.heatmaps {
                     if hit(*r) {
-                        let steps = self.episode().map(|e| e.steps).unwrap_or(0);
-                        let inner = heatmap::grid_rect(*r);
-                        if let Some(s) = heatmap::step_at(inner, steps, self.step, self.col_mode, x)
-                        {
-                            self.set_step(s);
-                        }
-                        if let Some(p) = panel {
-                            self.focus = *p;
-                        }
-                        return;
-                    }
-                }
-                if let Some(r) = areas.browser {
-                    if hit(r) && y >= r.y + 2 {
-                        let first = super::widgets::browser::first_row(
-                            r,
-                            self.browser.selected,
-                            self.browser.visible.len(),
+                        let grid = layout::heatmap_grid(*r);
+                        let s = layout::heatmap_step_at(
+                            grid,
+                            steps,
+                            self.playback.step,
+                            self.choice.columns,
+                            x,
                         );
-                        let i = first + (y - r.y - 2) as usize;
-                        if i < self.browser.visible.len() {
-                            self.browser.selected = i;
-                        }
-                        return;
+                        return match (s, panel) {
+                            (Some(s), p) => Some(Action::ClickStep(s, *p)),
+                            (None, Some(p)) => Some(Action::Focus(*p)),
+                            (None, None) => None,
+                        };
                     }
                 }
-                for (panel, r) in &areas.panels {
-                    if hit(*r) {
-                        self.focus = *panel;
-                        return;
-                    }
+                if let Some(r) = areas.browser.filter(|r| hit(*r)) {
+                    let n = self.browser.visible.len();
+                    return layout::browser_row_at(r, self.browser.selected, n, y)
+                        .map(Action::Select);
                 }
+                areas
+                    .panels
+                    .iter()
+                    .find(|(_, r)| hit(*r))
+                    .map(|(p, _)| Action::Focus(*p))
             }
-            MouseEventKind::ScrollUp => self.update(if self.view == View::Browser {
+            MouseEventKind::ScrollUp => Some(if self.screen_shown() == Screen::Browser {
                 Action::Up
             } else {
                 Action::StepPrev
             }),
-            MouseEventKind::ScrollDown => self.update(if self.view == View::Browser {
+            MouseEventKind::ScrollDown => Some(if self.screen_shown() == Screen::Browser {
                 Action::Down
             } else {
                 Action::StepNext
             }),
-            _ => {}
+            _ => None,
+        }
+    }
+
+    pub fn on_mouse(&mut self, ev: MouseEvent) {
+        if let Some(a) = self.action_for_mouse(&ev) {
+            self.update(a);
         }
     }
 
@@ -541,24 +486,27 @@ impl App {
                 self.status_at = None;
             }
         }
-        if self.playing {
-            let (t0, s0) = *self.play_anchor.get_or_insert((now, self.step));
-            let adv = (now.duration_since(t0).as_secs_f64() * self.playing_rate()) as usize;
+        if self.playback.playing {
+            let (t0, s0) = *self
+                .playback
+                .anchor
+                .get_or_insert((now, self.playback.step));
+            let adv = (now.duration_since(t0).as_secs_f64() * self.playback.rate()) as usize;
             let target = (s0 + adv).min(self.last_step());
-            if target != self.step {
-                self.set_step_keep_playing(target);
+            if target != self.playback.step {
+                self.move_to(target);
             }
             if target >= self.last_step() {
-                self.playing = false;
-                self.play_anchor = None;
+                self.playback.playing = false;
+                self.playback.anchor = None;
             }
         }
     }
 
     /// How long the event loop may sleep.
     pub fn idle_timeout(&self) -> Duration {
-        if self.playing {
-            Duration::from_millis((1000.0 / self.playing_rate()).clamp(10.0, 100.0) as u64)
+        if self.playback.playing {
+            Duration::from_millis((1000.0 / self.playback.rate()).clamp(10.0, 100.0) as u64)
         } else if self.pending_jobs() > 0 {
             Duration::from_millis(30)
         } else {
@@ -574,39 +522,22 @@ impl App {
 
     // ----- update -----
 
-    /// Applies one action.
+    /// Applies one action: the one way the state changes.
     pub fn update(&mut self, action: Action) {
         use Action as A;
+        if let Some(why) = self.unavailable(&action) {
+            self.say(why);
+            return;
+        }
         match action {
             A::Quit => self.should_quit = true,
-            A::Back => {
-                if self.help {
-                    self.help = false;
-                } else if !self.jump.is_empty() {
-                    self.jump.clear();
-                } else {
-                    match self.view {
-                        View::Compare | View::Attention | View::Grid => self.view = View::Inspect,
-                        View::Browser => {
-                            if !self.browser.filter.is_empty() {
-                                self.browser.filter.clear();
-                                self.refilter();
-                            } else if self.current.is_some() {
-                                self.view = View::Inspect;
-                            } else {
-                                self.should_quit = true;
-                            }
-                        }
-                        View::Inspect => self.should_quit = true,
-                    }
-                }
-            }
+            A::Back => self.back(),
             A::Help => {
-                self.help = !self.help;
-                self.help_scroll = 0;
+                self.help.open = !self.help.open;
+                self.help.scroll = 0;
             }
-            A::ScrollUp => self.help_scroll = self.help_scroll.saturating_sub(1),
-            A::ScrollDown => self.help_scroll = self.help_scroll.saturating_add(1).min(500),
+            A::ScrollUp => self.help.scroll = self.help.scroll.saturating_sub(1),
+            A::ScrollDown => self.help.scroll = self.help.scroll.saturating_add(1).min(500),
             A::Save => self.save(),
             A::Reload => self.reload(),
             A::FocusNext | A::FocusPrev => {
@@ -619,122 +550,97 @@ impl App {
                     order[(i + n - 1) % n]
                 };
             }
+            A::Focus(p) => self.focus = p,
             A::Browser => {
-                self.view = View::Browser;
-                self.help = false;
+                self.screen = Screen::Browser;
+                self.help.open = false;
             }
-            A::Compare | A::Attention | A::Grid => {
-                if self.episode().is_none() {
-                    self.say("open an episode first (enter in the browser)");
-                } else if self.episode().is_some_and(|e| e.layout.is_none()) {
-                    self.say("this episode has no attention to show");
-                } else {
-                    self.view = match action {
-                        A::Compare => View::Compare,
-                        A::Attention => View::Attention,
-                        _ => View::Grid,
-                    };
-                }
-            }
-            A::StepPrev => self.set_step(self.step.saturating_sub(1)),
-            A::StepNext => self.set_step(self.step.saturating_add(1)),
-            A::StepBack10 => self.set_step(self.step.saturating_sub(10)),
-            A::StepForward10 => self.set_step(self.step.saturating_add(10)),
+            A::Compare => self.screen = Screen::Compare,
+            A::Attention => self.screen = Screen::Attention,
+            A::Grid => self.screen = Screen::Grid,
+            A::OpenMap => self.screen = Screen::Attention,
+            A::StepPrev => self.set_step(self.playback.step.saturating_sub(1)),
+            A::StepNext => self.set_step(self.playback.step.saturating_add(1)),
+            A::StepBack10 => self.set_step(self.playback.step.saturating_sub(10)),
+            A::StepForward10 => self.set_step(self.playback.step.saturating_add(10)),
             A::First => self.set_step(0),
             A::Last => self.set_step(self.last_step()),
-            A::PlayPause => {
-                if self.episode().is_some() {
-                    self.playing = !self.playing;
-                    if self.playing && self.step >= self.last_step() {
-                        self.set_step(0);
-                        self.playing = true;
-                    }
-                    self.play_anchor = None;
+            A::ClickStep(s, panel) => {
+                self.set_step(s);
+                if let Some(p) = panel {
+                    self.focus = p;
                 }
+            }
+            A::Digit(d) => {
+                if self.playback.jump.len() < 9 {
+                    self.playback.jump.push(char::from(b'0' + d.min(9)));
+                }
+            }
+            A::JumpErase => {
+                self.playback.jump.pop();
+            }
+            A::JumpCommit => {
+                let target = self.playback.jump.parse::<usize>().unwrap_or(0);
+                self.playback.jump.clear();
+                self.set_step(target);
+            }
+            A::PlayPause => {
+                self.playback.playing = !self.playback.playing;
+                if self.playback.playing && self.playback.step >= self.last_step() {
+                    self.set_step(0);
+                    self.playback.playing = true;
+                }
+                self.playback.anchor = None;
             }
             A::Faster => {
-                self.rate = (self.rate + 1).min(RATES.len() - 1);
-                self.play_anchor = None;
+                self.playback.rate = (self.playback.rate + 1).min(RATES.len() - 1);
+                self.playback.anchor = None;
             }
             A::Slower => {
-                self.rate = self.rate.saturating_sub(1);
-                self.play_anchor = None;
+                self.playback.rate = self.playback.rate.saturating_sub(1);
+                self.playback.anchor = None;
             }
             A::MethodNext | A::MethodPrev => {
-                let all = Method::ALL;
-                let i = all
-                    .iter()
-                    .position(|m| *m == self.params.method)
-                    .unwrap_or(0);
-                let n = all.len();
-                self.params.method = if action == A::MethodNext {
-                    all[(i + 1) % n]
-                } else {
-                    all[(i + n - 1) % n]
-                };
+                let p = &mut self.choice.params;
+                p.method = cycle(&Method::ALL, p.method, action == A::MethodNext);
             }
             A::HeadsNext => {
-                let all = Heads::ALL;
-                let i = all
-                    .iter()
-                    .position(|m| *m == self.params.heads)
-                    .unwrap_or(0);
-                self.params.heads = all[(i + 1) % all.len()];
+                let p = &mut self.choice.params;
+                p.heads = cycle(&Heads::ALL, p.heads, true);
             }
-            A::NormToggle => {
-                self.norm = match self.norm {
-                    Normalisation::PerStep => Normalisation::PerEpisode,
-                    Normalisation::PerEpisode => Normalisation::PerStep,
-                }
-            }
-            A::BinToggle => {
-                self.col_mode = match self.col_mode {
-                    ColMode::Scroll => ColMode::Bin,
-                    ColMode::Bin => ColMode::Scroll,
-                }
-            }
-            A::ExpandToggle => self.expanded = !self.expanded,
+            A::NormToggle => self.choice.norm = self.choice.norm.toggled(),
+            A::BinToggle => self.choice.columns = self.choice.columns.toggled(),
+            A::ExpandToggle => self.choice.every_token = !self.choice.every_token,
             A::TargetNext => {
                 let n = self.main_targets().len().max(1);
-                self.compare_target = (self.compare_target + 1) % n;
+                self.choice.compare_target = (self.choice.compare_target + 1) % n;
             }
-            A::OverlayToggle => {
-                let has_patches = self
-                    .episode()
-                    .and_then(|e| e.tokens.as_ref())
-                    .is_some_and(|t| t.patch.iter().any(|p| p.is_some()));
-                if has_patches {
-                    self.overlay = !self.overlay;
+            A::OverlayToggle => self.choice.overlay = !self.choice.overlay,
+            A::StackNext => {
+                self.choice.stack = (self.choice.stack + 1) % self.stack_count().max(1);
+                self.choice.attention.layer = AttentionChoice::default().layer;
+            }
+            A::LayerPrev | A::LayerNext => {
+                let layers = self.stack().map(|s| s.layers).unwrap_or(1);
+                let l = self.attention_layer();
+                let l = if action == A::LayerNext {
+                    (l + 1).min(layers.saturating_sub(1))
                 } else {
-                    self.say(
-                        "no image-patch tokens in this episode: nothing to lay over the frames",
-                    );
-                }
-            }
-            A::LayerPrev => self.attn_layer = self.attn_layer.saturating_sub(1),
-            A::LayerNext => {
-                let l = self
-                    .episode()
-                    .and_then(|e| e.layout)
-                    .map(|l| l.layers())
-                    .unwrap_or(1);
-                self.attn_layer = (self.attn_layer + 1).min(l.saturating_sub(1));
+                    l.saturating_sub(1)
+                };
+                self.choice.attention.layer = l as i64;
             }
             A::HeadPrev | A::HeadNext => {
-                let h = self
-                    .episode()
-                    .and_then(|e| e.layout)
-                    .map(|l| l.heads())
-                    .unwrap_or(0);
+                let h = self.stack().map(|s| s.heads).unwrap_or(0);
                 // The cycle: mean, 0, 1, ..., H-1, mean.
-                let pos = self.attn_head.map(|x| x + 1).unwrap_or(0);
+                let pos = self.choice.attention.head.map(|x| x + 1).unwrap_or(0);
                 let n = h + 1;
                 let next = if action == A::HeadNext {
                     (pos + 1) % n
                 } else {
                     (pos + n - 1) % n
                 };
-                self.attn_head = if next == 0 { None } else { Some(next - 1) };
+                self.choice.attention.head = if next == 0 { None } else { Some(next - 1) };
             }
             A::Up => self.browser.selected = self.browser.selected.saturating_sub(1),
             A::Down => {
@@ -743,12 +649,26 @@ impl App {
                     self.browser.selected = (self.browser.selected + 1).min(n - 1);
                 }
             }
+            A::Select(i) => {
+                if i < self.browser.visible.len() {
+                    self.browser.selected = i;
+                }
+            }
             A::Open => {
                 if let Some(&i) = self.browser.visible.get(self.browser.selected) {
                     self.open(i);
                 }
             }
             A::Filter => self.browser.editing = true,
+            A::Type(c) => {
+                self.browser.filter.push(c);
+                self.refilter();
+            }
+            A::Erase => {
+                self.browser.filter.pop();
+                self.refilter();
+            }
+            A::EndTyping => self.browser.editing = false,
             A::SuccessFilter => {
                 self.browser.success = match self.browser.success {
                     SuccessFilter::All => SuccessFilter::Success,
@@ -761,35 +681,63 @@ impl App {
         self.request();
     }
 
-    fn set_step(&mut self, s: usize) {
-        self.playing = false;
-        self.play_anchor = None;
-        self.set_step_keep_playing(s);
+    /// Esc: close the help, cancel a jump, leave a sub-screen, clear the filter; quit at the
+    /// top.
+    fn back(&mut self) {
+        if self.help.open {
+            self.help.open = false;
+        } else if !self.playback.jump.is_empty() {
+            self.playback.jump.clear();
+        } else {
+            match self.screen_shown() {
+                Screen::Compare | Screen::Attention | Screen::Grid => self.screen = Screen::Inspect,
+                Screen::Browser => {
+                    if !self.browser.filter.is_empty() {
+                        self.browser.filter.clear();
+                        self.refilter();
+                    } else if self.current.is_some() {
+                        self.screen = Screen::Inspect;
+                    } else {
+                        self.should_quit = true;
+                    }
+                }
+                Screen::Inspect => self.should_quit = true,
+            }
+        }
     }
 
-    fn set_step_keep_playing(&mut self, s: usize) {
-        self.step = s.min(self.last_step());
+    /// Moves the cursor and stops playback.
+    fn set_step(&mut self, s: usize) {
+        self.playback.playing = false;
+        self.playback.anchor = None;
+        self.move_to(s);
+    }
+
+    /// Moves the cursor (playback goes on).
+    fn move_to(&mut self, s: usize) {
+        self.playback.step = s.min(self.last_step());
         self.worker.generation.fetch_add(1, Ordering::Relaxed);
         self.request();
     }
 
-    /// Opens entry `i` in the inspect view.
+    /// Opens entry `i` in the inspect screen.
     pub fn open(&mut self, i: usize) {
         if i >= self.entries.len() {
             return;
         }
         self.current = Some(i);
-        self.view = View::Inspect;
-        self.step = 0;
-        self.jump.clear();
-        self.playing = false;
-        self.compare_target = 0;
-        self.attn_layer = 0;
-        self.attn_head = None;
-        self.overlay = false;
+        self.screen = Screen::Inspect;
+        self.playback.step = 0;
+        self.playback.jump.clear();
+        self.playback.playing = false;
+        self.choice.compare_target = 0;
+        self.choice.stack = 0;
+        self.choice.attention = AttentionChoice::default();
+        self.choice.overlay = false;
         let ep = self.entries[i].clone();
-        if !self.series.contains_key(&ep.address) {
-            self.series.insert(ep.address.clone(), Vec::new());
+        if !self.caches.contains_key(&ep.address) {
+            self.caches
+                .insert(ep.address.clone(), EpisodeCache::default());
             self.worker.send(Job::Series { ep });
         }
         self.request();
@@ -830,39 +778,42 @@ impl App {
         self.browser.selected = self.browser.selected.min(n.saturating_sub(1));
     }
 
-    fn save(&mut self) {
-        let Some(ep) = self.episode() else {
-            self.say("nothing to save: open an episode first");
-            return;
-        };
-        let targets = self.main_targets();
-        let target = if self.view == View::Compare {
+    /// What `s` saves now: the screen's target, parameters and attention choice.
+    pub fn save_request(&self) -> Option<SaveRequest> {
+        let ep = self.episode()?;
+        let target = if self.screen == Screen::Compare {
             self.compare_target_name()
         } else {
-            targets.first().cloned()
+            self.focused_target()
         };
+        Some(SaveRequest {
+            episode: ep.clone(),
+            screen: self.screen,
+            step: self.playback.step,
+            target: target.filter(|t| !t.is_empty()),
+            params: self.choice.params,
+            norm: self.choice.norm,
+            attention: AttentionChoice {
+                layer: self.attention_layer() as i64,
+                head: self.choice.attention.head,
+            },
+            cache: self.worker.cache.clone(),
+        })
+    }
+
+    fn save(&mut self) {
         if self.saving.is_some() {
             self.say("still saving the last view: one save at a time");
             return;
         }
-        let req = SaveRequest {
-            episode: ep.clone(),
-            view: self.view,
-            step: self.step,
-            target,
-            params: self.params,
-            norm: self.norm,
-            layer: self.attn_layer,
-            head: self.attn_head,
-            cache: self.worker.cache.clone(),
+        let Some(req) = self.save_request() else {
+            return;
         };
         // Off the UI thread: the app keeps drawing and stepping while the files are written.
         let (tx, rx) = std::sync::mpsc::channel();
         let saver = self.saver.clone();
-        // The name's prefix keeps the panic hook from restoring the terminal over a saver bug;
-        // the panic comes back here as an error instead.
         let spawned = std::thread::Builder::new()
-            .name(format!("{}save", super::worker::THREAD_PREFIX))
+            .name("attnscope-save".into())
             .spawn(move || {
                 let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| saver.save(&req)))
                     .unwrap_or_else(|p| {
@@ -873,7 +824,7 @@ impl App {
         match spawned {
             Ok(_) => {
                 self.saving = Some(rx);
-                self.say(format!("saving step {} ...", self.step));
+                self.say(format!("saving step {} ...", self.playback.step));
             }
             Err(e) => self.say(format!("save failed: cannot start a thread: {e}")),
         }
@@ -924,8 +875,8 @@ impl App {
     }
 
     fn reload(&mut self) {
-        let idx = match self.view {
-            View::Browser => self.browser.visible.get(self.browser.selected).copied(),
+        let idx = match self.screen_shown() {
+            Screen::Browser => self.browser.visible.get(self.browser.selected).copied(),
             _ => self.current,
         };
         let Some(idx) = idx else {
@@ -933,209 +884,168 @@ impl App {
             return;
         };
         let address = self.entries[idx].address.clone();
-        match self.opener.open(&address) {
+        let fresh = match self.opener.open(&address) {
             Ok(eps) => {
-                let fresh = eps
+                let j = eps
                     .iter()
                     .position(|e| e.address == address)
                     .or(if eps.is_empty() { None } else { Some(0) });
-                match fresh {
-                    Some(j) => {
-                        let ep = eps.into_iter().nth(j);
-                        if let Some(ep) = ep {
-                            self.forget(&address);
-                            self.entries[idx] = ep;
-                            self.refilter();
-                            if self.current == Some(idx) {
-                                self.step = self.step.min(self.last_step());
-                                let ep = self.entries[idx].clone();
-                                self.series.insert(ep.address.clone(), Vec::new());
-                                self.worker.send(Job::Series { ep });
-                            }
-                            self.say(format!("reloaded {address}"));
-                        }
-                    }
-                    None => self.say(format!("reload: {address} holds no episode now")),
-                }
+                j.and_then(|j| eps.into_iter().nth(j))
             }
-            Err(e) => self.say(format!("reload failed: {e:#}")),
+            Err(e) => {
+                self.say(format!("reload failed: {e:#}"));
+                return;
+            }
+        };
+        let Some(ep) = fresh else {
+            self.say(format!("reload: {address} holds no episode now"));
+            return;
+        };
+        self.forget(&address);
+        self.entries[idx] = ep;
+        self.refilter();
+        if self.current == Some(idx) {
+            self.playback.step = self.playback.step.min(self.last_step());
+            let ep = self.entries[idx].clone();
+            self.caches
+                .insert(ep.address.clone(), EpisodeCache::default());
+            self.worker.send(Job::Series { ep });
         }
+        self.say(format!("reloaded {address}"));
     }
 
     fn forget(&mut self, address: &str) {
         self.worker.cache.forget(address);
         self.worker.reloads.bump(address);
-        self.timelines.retain(|k, _| k.0 != address);
-        self.heat.retain(|k, _| k.0 .0 != address);
-        self.shares.retain(|k, _| k.0 != address);
-        self.series.remove(address);
-        self.series_errors.remove(address);
-        self.maps.retain(|k, _| k.0 != address);
-        self.frames.retain(|k, _| k.address != address);
+        self.caches.remove(address);
     }
 
     // ----- requests to the worker -----
 
-    /// The timelines the current view needs.
+    /// The timelines the current screen needs.
     pub fn needed_timelines(&self) -> Vec<(String, Params)> {
-        let mut out = Vec::new();
-        match self.view {
-            View::Inspect => {
-                for t in self.main_targets() {
-                    out.push((t, self.params));
-                }
-            }
-            View::Compare => {
-                if let Some(t) = self.compare_target_name() {
-                    for m in Method::ALL {
-                        out.push((
-                            t.clone(),
-                            Params {
-                                method: m,
-                                ..self.params
-                            },
-                        ));
-                    }
-                }
-            }
-            _ => {}
+        let params = self.choice.params;
+        match self.screen_shown() {
+            Screen::Inspect => self
+                .main_targets()
+                .into_iter()
+                .map(|t| (t, params))
+                .collect(),
+            Screen::Compare => match self.compare_target_name() {
+                Some(t) => Method::ALL
+                    .into_iter()
+                    .map(|method| (t.clone(), Params { method, ..params }))
+                    .collect(),
+                None => Vec::new(),
+            },
+            _ => Vec::new(),
         }
-        out
     }
 
-    /// Asks the worker for what the current view needs and does not have.
+    /// Asks the worker for what the current screen needs and does not have.
     pub fn request(&mut self) {
         let Some(ep) = self.episode().cloned() else {
             return;
         };
+        let screen = self.screen_shown();
+        let step = self.playback.step;
+        let needed = self.needed_timelines();
+        let frames = self.frames_wanted(&ep);
+        let cache = self.caches.entry(ep.address.clone()).or_default();
+        let mut jobs = Vec::new();
         if ep.layout.is_some() {
-            for (target, params) in self.needed_timelines() {
-                let key = (ep.address.clone(), target.clone(), params);
-                if let std::collections::hash_map::Entry::Vacant(v) = self.timelines.entry(key) {
-                    v.insert(TlState::Queued);
-                    self.worker.send(Job::Timeline {
+            for (target, params) in needed {
+                let key = (target.clone(), params);
+                if let std::collections::hash_map::Entry::Vacant(v) = cache.timelines.entry(key) {
+                    v.insert(TimelineState::Queued);
+                    jobs.push(Job::Timeline {
                         ep: ep.clone(),
                         target,
                         params,
                     });
                 }
             }
-            if matches!(self.view, View::Attention | View::Grid) {
-                let key = (ep.address.clone(), self.step);
-                if let std::collections::hash_map::Entry::Vacant(v) = self.maps.entry(key) {
+            if matches!(screen, Screen::Attention | Screen::Grid) {
+                if let std::collections::hash_map::Entry::Vacant(v) = cache.maps.entry(step) {
                     v.insert(MapsState::Pending);
-                    self.worker.send(Job::StepMaps {
+                    jobs.push(Job::StepMaps {
                         ep: ep.clone(),
-                        step: self.step,
+                        step,
                     });
                 }
                 // Keep a few steps around the cursor.
-                let step = self.step;
-                let addr = ep.address.clone();
-                if self.maps.len() > 24 {
-                    self.maps
-                        .retain(|k, _| k.0 != addr || k.1 + 8 >= step && k.1 <= step + 8);
+                if cache.maps.len() > 24 {
+                    cache.maps.retain(|&k, _| k + 8 >= step && k <= step + 8);
                 }
             }
         }
-        if self.has_picker && matches!(self.view, View::Inspect) && !ep.cameras.is_empty() {
-            let areas = self.areas();
-            let gen = self.worker.generation.load(Ordering::Relaxed);
-            let steps: Vec<usize> = (self.step..(self.step + 1 + PREFETCH).min(ep.steps)).collect();
-            for (camera, r) in &areas.cameras {
-                if r.width == 0 || r.height == 0 {
-                    continue;
-                }
-                for &s in &steps {
-                    let overlay_id = self.overlay_id(camera, s);
-                    let key = FrameKey {
-                        address: ep.address.clone(),
-                        camera: camera.clone(),
-                        step: s,
-                        cols: r.width,
-                        rows: r.height,
-                        overlay: overlay_id,
-                    };
-                    if !self.frames.contains_key(&key) {
-                        let overlay = if overlay_id != 0 {
-                            self.overlay_for(camera, s)
-                        } else {
-                            None
-                        };
-                        self.frames.insert(key.clone(), FrameState::Pending);
-                        self.worker.send(Job::Frame {
-                            ep: ep.clone(),
-                            key,
-                            overlay,
-                            generation: gen,
-                        });
-                    }
-                }
-            }
-            // Drop frames far from the cursor.
-            if self.frames.len() > 160 {
-                let step = self.step;
-                self.frames.retain(|k, v| {
-                    matches!(v, FrameState::Pending)
-                        || (k.step + 4 >= step && k.step <= step + 2 * PREFETCH)
+        let gen = self.worker.generation.load(Ordering::Relaxed);
+        for (key, overlay) in frames {
+            if !cache.frames.contains_key(&key) {
+                cache.frames.insert(key.clone(), FrameState::Pending);
+                jobs.push(Job::Frame {
+                    ep: ep.clone(),
+                    key,
+                    overlay,
+                    generation: gen,
                 });
             }
         }
+        // Drop frames far from the cursor.
+        if cache.frames.len() > 160 {
+            cache.frames.retain(|k, v| {
+                matches!(v, FrameState::Pending)
+                    || (k.step + 4 >= step && k.step <= step + 2 * PREFETCH)
+            });
+        }
+        for job in jobs {
+            self.worker.send(job);
+        }
+    }
+
+    /// The frames the inspect screen shows now and next (the cursor and [`PREFETCH`] ahead),
+    /// with their overlays.
+    fn frames_wanted(&self, ep: &Episode) -> Vec<(FrameKey, Option<Overlay>)> {
+        let mut out = Vec::new();
+        if !self.has_picker || self.screen_shown() != Screen::Inspect || ep.cameras.is_empty() {
+            return out;
+        }
+        let step = self.playback.step;
+        let areas = self.areas();
+        for (camera, r) in &areas.cameras {
+            if r.width == 0 || r.height == 0 {
+                continue;
+            }
+            for s in step..(step + 1 + PREFETCH).min(ep.steps) {
+                let overlay = self.overlay_for(camera, s);
+                let key = FrameKey {
+                    camera: camera.clone(),
+                    step: s,
+                    cols: r.width,
+                    rows: r.height,
+                    overlay: overlay.as_ref().map(Overlay::id).unwrap_or(0),
+                };
+                out.push((key, overlay));
+            }
+        }
+        out
     }
 
     /// An id for the overlay of a camera at a step: 0 where there is none.
     pub fn overlay_id(&self, camera: &str, step: usize) -> u64 {
-        if !self.overlay {
-            return 0;
-        }
-        match self.overlay_for(camera, step) {
-            None => 0,
-            Some(ov) => {
-                use std::hash::{Hash, Hasher};
-                let mut h = std::collections::hash_map::DefaultHasher::new();
-                ov.grid.hash(&mut h);
-                for (rc, rgb, a) in &ov.cells {
-                    rc.hash(&mut h);
-                    rgb.hash(&mut h);
-                    a.to_bits().hash(&mut h);
-                }
-                h.finish() | 1
-            }
-        }
+        self.overlay_for(camera, step).map(|o| o.id()).unwrap_or(0)
     }
 
-    /// The patch relevancy of the first main target at a step, for one camera.
+    /// The patch overlay of the focused target at a step, for one camera, coloured by the
+    /// theme (`None` while the overlay is off, or where the camera has no patch tokens).
     pub fn overlay_for(&self, camera: &str, step: usize) -> Option<Overlay> {
+        if !self.choice.overlay {
+            return None;
+        }
         let ep = self.episode()?;
-        let tokens = ep.tokens.as_ref()?;
-        let grid = tokens.patch_grid?;
-        let target = self.main_targets().into_iter().next()?;
-        let key = self.tl_key(&target, self.params)?;
-        let TlState::Ready(tl) = self.timelines.get(&key)? else {
-            return None;
-        };
-        let (norm, _) = analysis::normalised(tl, Normalisation::PerStep);
-        if step >= norm.nrows() {
-            return None;
-        }
-        let row = norm.row(step);
-        let mut cells = Vec::new();
-        for i in 0..tokens.len().min(row.len()) {
-            if tokens.camera[i] == camera {
-                if let Some(rc) = tokens.patch[i] {
-                    let v = row[i];
-                    if v.is_finite() {
-                        let rgb = self.theme.ramp_rgb(v).unwrap_or((255, 64, 0));
-                        cells.push((rc, rgb, (0.15 + 0.6 * v) as f32));
-                    }
-                }
-            }
-        }
-        if cells.is_empty() {
-            None
-        } else {
-            Some(Overlay { grid, cells })
-        }
+        let tl = self.ready_timeline(&self.focused_target()?)?;
+        let patches = views::patch_overlay(ep, tl, camera, step)?;
+        Some(Overlay::new(&patches, |v| self.theme.ramp_rgb(v)))
     }
 
     // ----- results -----
@@ -1172,119 +1082,88 @@ impl App {
     }
 
     fn accept(&mut self, d: Done) {
+        let address = d.address().to_string();
+        let Some(ep) = self.entries.iter().find(|e| e.address == address).cloned() else {
+            return;
+        };
+        let Some(cache) = self.caches.get_mut(&address) else {
+            return;
+        };
+        let mut again = false;
         match d {
-            Done::Progress { key, done, total } => {
-                if let Some(s) = self.timelines.get_mut(&key) {
-                    if !matches!(s, TlState::Ready(_) | TlState::Failed(_)) {
-                        *s = TlState::Computing { done, total };
+            Done::Progress {
+                key, done, total, ..
+            } => {
+                if let Some(s) = cache.timelines.get_mut(&key) {
+                    if !matches!(s, TimelineState::Ready(_) | TimelineState::Failed(_)) {
+                        *s = TimelineState::Computing { done, total };
                     }
                 }
             }
-            Done::Timeline { key, result } => match result {
+            Done::Timeline { key, result, .. } => match result {
                 Ok(tl) => {
-                    self.derive(&key, &tl);
-                    self.timelines.insert(key, TlState::Ready(tl));
-                    if self.overlay {
-                        self.request();
-                    }
+                    derive(&ep, cache, &key, &tl);
+                    cache.timelines.insert(key, TimelineState::Ready(tl));
+                    again = self.choice.overlay;
                 }
                 Err(e) => {
-                    self.timelines.insert(key, TlState::Failed(e));
+                    cache.timelines.insert(key, TimelineState::Failed(e));
                 }
             },
-            Done::Series {
-                address,
-                series,
-                errors,
-            } => {
-                if self.entries.iter().any(|e| e.address == address) {
-                    self.series.insert(address.clone(), series);
-                    self.series_errors.insert(address, errors);
-                }
+            Done::Series { series, errors, .. } => {
+                cache.series = SeriesState::Ready { series, errors };
             }
-            Done::StepMaps { key, result } => {
+            Done::StepMaps { step, result, .. } => {
                 let state = match result {
                     Ok(m) => MapsState::Ready(m),
                     Err(e) => MapsState::Failed(e),
                 };
-                self.maps.insert(key, state);
+                cache.maps.insert(step, state);
             }
-            Done::Skipped => {}
-            Done::Frame { key, result } => match result {
+            Done::Frame { key, result, .. } => match result {
                 None => {
-                    self.frames.remove(&key);
+                    cache.frames.remove(&key);
                     // Still wanted? Ask again.
-                    if key.step >= self.step && key.step <= self.step + PREFETCH {
-                        self.request();
-                    }
+                    let step = self.playback.step;
+                    again = key.step >= step && key.step <= step + PREFETCH;
                 }
                 Some(Ok(p)) => {
-                    self.frames.insert(key, FrameState::Ready(p));
+                    cache.frames.insert(key, FrameState::Ready(p));
                 }
                 Some(Err(e)) => {
-                    self.frames.insert(key, FrameState::Failed(e));
+                    cache.frames.insert(key, FrameState::Failed(e));
                 }
             },
+            Done::Skipped { .. } => {}
+        }
+        if again {
+            self.request();
         }
     }
+}
 
-    /// Heatmap data and modality shares of a fresh timeline, for both normalisations and
-    /// groupings, so that drawing only looks up.
-    fn derive(&mut self, key: &TlKey, tl: &Arc<Timeline>) {
-        let Some(ep) = self.entries.iter().find(|e| e.address == key.0) else {
-            return;
-        };
-        let Some(tokens) = ep.tokens.as_ref() else {
-            return;
-        };
-        let readout = analysis::readout_of(ep).filter(|_| ep.decoder_tokens.is_none());
-        let n = tokens.len();
-        let labels: Vec<String> = (0..n)
-            .map(|i| {
-                let off = tokens.step_offset.get(i).copied().unwrap_or(0);
-                if off != 0 {
-                    format!("{}[{off}]", tokens.label[i])
-                } else {
-                    tokens.label[i].clone()
-                }
-            })
-            .collect();
-        let (groups, of) = analysis::token_groups(tokens);
-        let grouped_tl = analysis::group_columns(tl, &of, groups.len());
-        let readout_group = readout.and_then(|r| of.get(r).copied());
-        for norm in [Normalisation::PerStep, Normalisation::PerEpisode] {
-            let (values, range) = analysis::normalised(tl, norm);
-            let token_data = HeatData {
-                labels: labels.clone(),
-                readout_row: (0..n).map(|i| Some(i) == readout).collect(),
-                values,
-                range,
-                grouped: false,
-                invalid: tl.invalid.len(),
-                n_tokens: ep.n_tokens.clone(),
-            };
-            let many = n > heatmap::GROUP_ABOVE && groups.len() < n;
-            let (gvalues, grange) = analysis::normalised(&grouped_tl, norm);
-            let group_data = HeatData {
-                labels: groups.clone(),
-                readout_row: (0..groups.len())
-                    .map(|g| {
-                        Some(g) == readout_group && of.iter().filter(|&&x| x == g).count() == 1
-                    })
-                    .collect(),
-                values: gvalues,
-                range: grange,
-                grouped: true,
-                invalid: tl.invalid.len(),
-                n_tokens: None,
-            };
-            // Expanded shows every token; otherwise many tokens show as groups.
-            let collapsed = if many { group_data } else { token_data.clone() };
-            self.heat
-                .insert((key.clone(), norm, true), token_data.clone());
-            self.heat.insert((key.clone(), norm, false), collapsed);
+/// Heatmaps and shares of a fresh timeline, for both normalisations and kinds of rows, so that
+/// drawing only looks up.
+fn derive(ep: &Episode, cache: &mut EpisodeCache, key: &TimelineKey, tl: &Timeline) {
+    for norm in Normalisation::ALL {
+        for rows in [Rows::Tokens, Rows::Groups] {
+            cache
+                .heatmaps
+                .insert((key.clone(), norm, rows), Heatmap::new(ep, tl, norm, rows));
         }
-        let shares = analysis::modality_shares(tl, tokens, readout);
-        self.shares.insert(key.clone(), shares);
+    }
+    if let Some(lines) = ShareLines::new(ep, tl) {
+        cache.shares.insert(key.clone(), lines);
+    }
+}
+
+/// The next (or previous) of `all` after `x`, round.
+fn cycle<T: Copy + PartialEq>(all: &[T], x: T, forward: bool) -> T {
+    let n = all.len();
+    let i = all.iter().position(|m| *m == x).unwrap_or(0);
+    if forward {
+        all[(i + 1) % n]
+    } else {
+        all[(i + n - 1) % n]
     }
 }

@@ -1,4 +1,5 @@
-//! `draw(&App, frame)`: reads the state, changes nothing.
+//! `draw(&App, frame)`: reads the state, changes nothing. Here the app's state becomes each
+//! widget's props; the widgets never see the app.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -8,11 +9,12 @@ use ratatui::text::{Line, Span};
 use ratatui::widgets::{Block, Widget};
 use ratatui::Frame;
 
-use super::app::{App, Panel, TlState, View, MIN_SIZE};
-use super::layout::{self, Areas};
+use super::app::App;
+use super::layout::{self, Areas, MIN_SIZE};
+use super::state::{Panel, Screen, SeriesState, TimelineState};
 use super::widgets::util::{fit, put};
 use super::widgets::{
-    attention, browser, camera, heatmap, help, keybar, meta, modality, series, timeline,
+    attention, browser, camera, heatmap, help, keybar, meta, modality, scrubber, series,
 };
 
 /// A test hook: `ATTNSCOPE_TEST_PANIC=draw` in the environment of `attnscope open` makes
@@ -29,10 +31,10 @@ pub fn arm_test_panic(on: bool) {
 }
 
 pub fn draw(app: &App, frame: &mut Frame) {
-    if app.step > 0 && TEST_PANIC.load(Ordering::Relaxed) {
+    if app.step() > 0 && TEST_PANIC.load(Ordering::Relaxed) {
         panic!(
             "{TEST_PANIC_VAR}=draw: a panic injected while drawing step {}",
-            app.step
+            app.step()
         );
     }
     let area = frame.area();
@@ -88,12 +90,12 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
         return;
     }
     header(buf, &areas, app);
+    let step = app.step();
     if let Some(r) = areas.browser {
-        browser::draw(buf, r, app);
+        browser::draw(buf, r, th, &app.entries, &app.browser);
     }
-    match app.view {
-        View::Inspect | View::Compare => heatmaps(buf, &areas, app),
-        _ => {}
+    if matches!(app.screen_shown(), Screen::Inspect | Screen::Compare) {
+        heatmaps(buf, &areas, app);
     }
     if let Some(r) = areas.notice {
         let ep = app.episode();
@@ -123,81 +125,152 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
             th.dim(),
         );
     }
-    if let Some(r) = areas.modality {
-        let targets = app.main_targets();
-        let ti = if app.focus == Panel::HeatB && targets.len() > 1 {
-            1
-        } else {
-            0
-        };
-        let target = targets.get(ti).cloned().unwrap_or_default();
-        let status = match app.timeline_state(&target, app.params) {
-            Some(TlState::Failed(e)) => Some(format!("cannot compute: {e}")),
-            Some(TlState::Computing { done, total }) => Some(format!("computing… {done}/{total}")),
+    let focused = app.focused_target();
+    let params = app.choice.params;
+    if let Some(r) = areas.shares {
+        let target = focused.clone().unwrap_or_default();
+        let status = match app.timeline_state(&target, params) {
+            Some(TimelineState::Failed(e)) => Some(format!("cannot compute: {e}")),
+            Some(TimelineState::Computing { done, total }) => {
+                Some(format!("computing… {done}/{total}"))
+            }
             _ => None,
         };
         modality::draw(
             buf,
             r,
             th,
-            &modality::ModalityView {
+            &modality::ModalityProps {
                 target: format!(
                     "{target} · {}·{}",
-                    app.params.method.name(),
-                    app.params.heads.name()
+                    params.method.name(),
+                    params.heads.name()
                 ),
-                shares: app.shares_of(&target, app.params),
+                shares: app.shares_of(&target, params),
                 status,
-                cursor: app.step,
-                focused: app.focus == Panel::Modality,
+                cursor: step,
+                focused: app.focus == Panel::Shares,
             },
         );
     }
-    if let Some(r) = areas.camera_panel {
-        camera::draw(buf, r, &areas.cameras, app);
+    if let (Some(r), Some(ep)) = (areas.camera_panel, app.episode()) {
+        let cameras = areas
+            .cameras
+            .iter()
+            .map(|(name, rect)| camera::CameraSlot {
+                label: match ep.camera(name) {
+                    Some(c) => format!("{name} {}×{}", c.width, c.height),
+                    None => name.clone(),
+                },
+                rect: *rect,
+                state: app.frame_state(name, rect.width, rect.height),
+            })
+            .collect();
+        camera::draw(
+            buf,
+            r,
+            th,
+            &camera::CameraProps {
+                step,
+                graphics: &app.graphics,
+                has_graphics: app.has_graphics(),
+                overlay: app.choice.overlay,
+                focused: app.focus == Panel::Cameras,
+                cameras,
+            },
+        );
     }
-    if let Some(r) = areas.meta {
-        meta::draw(buf, r, app);
+    let shown_timeline = focused.as_deref().and_then(|t| app.ready_timeline(t));
+    if let (Some(r), Some(ep)) = (areas.meta, app.episode()) {
+        let invalid = shown_timeline.and_then(|tl| {
+            tl.invalid
+                .first()
+                .map(|(s, why)| (tl.invalid.len(), *s, why.as_str()))
+        });
+        meta::draw(
+            buf,
+            r,
+            th,
+            &meta::MetaProps {
+                episode: ep,
+                step,
+                focused: app.focus == Panel::Episode,
+                invalid,
+            },
+        );
     }
-    if let Some(r) = areas.series {
-        let ep = app.episode();
-        let addr = ep.map(|e| e.address.clone()).unwrap_or_default();
-        let list: Vec<_> = app
-            .series
-            .get(&addr)
-            .map(|v| v.iter().collect())
-            .unwrap_or_default();
-        let loading = app.series.get(&addr).is_some_and(|v| v.is_empty())
-            && !app.series_errors.contains_key(&addr);
-        let errors = app
-            .series_errors
-            .get(&addr)
-            .map(|v| v.as_slice())
-            .unwrap_or(&[]);
+    if let (Some(r), Some(ep)) = (areas.series, app.episode()) {
+        let (list, errors, loading): (Vec<_>, &[String], bool) = match app.series_state() {
+            Some(SeriesState::Ready { series, errors }) => (series.iter().collect(), errors, false),
+            _ => (Vec::new(), &[], true),
+        };
         series::draw(
             buf,
             r,
             th,
-            &series::SeriesView {
+            &series::SeriesProps {
                 series: list,
                 loading,
                 errors,
-                steps: ep.map(|e| e.steps).unwrap_or(0),
-                cursor: app.step,
-                mode: app.col_mode,
+                steps: ep.steps,
+                cursor: step,
+                mode: app.choice.columns,
                 focused: app.focus == Panel::Series,
             },
         );
     }
     if let Some(r) = areas.attention {
-        attention::draw(buf, r, app);
+        let stack = app.stack();
+        attention::draw(
+            buf,
+            r,
+            th,
+            &attention::AttentionProps {
+                grid: app.screen_shown() == Screen::Grid,
+                stack: stack.as_ref(),
+                stack_index: app.choice.stack,
+                stacks: app
+                    .episode()
+                    .map(|e| crate::analysis::views::stacks(e).len())
+                    .unwrap_or(0),
+                layer: app.attention_layer(),
+                head: app.choice.attention.head,
+                step,
+                maps: app.step_maps(),
+            },
+        );
     }
-    if let Some(r) = areas.timeline {
-        timeline::draw(buf, r, app);
+    if let (Some(r), Some(ep)) = (areas.scrubber, app.episode()) {
+        scrubber::draw(
+            buf,
+            r,
+            th,
+            &scrubber::ScrubberProps {
+                steps: ep.steps,
+                step,
+                t: ep.t.get(step).copied().unwrap_or(step as i64),
+                playing: app.playback.playing,
+                rate: app.playback.rate(),
+                success: ep.success.as_deref(),
+                first_success: ep.first_success(),
+                invalid: shown_timeline
+                    .map(|tl| tl.invalid.iter().map(|(s, _)| *s).collect())
+                    .unwrap_or_default(),
+                jump: &app.playback.jump,
+            },
+        );
     }
-    keybar::draw(buf, areas.keybar, app);
-    if app.help {
-        help::draw(buf, area, app);
+    keybar::draw(
+        buf,
+        areas.keybar,
+        th,
+        &keybar::KeybarProps {
+            entries: app.key_bar(),
+            status: app.status.as_deref(),
+        },
+    );
+    if app.help.open {
+        help::draw(buf, area, th, &app.keymap, app.help.scroll);
     }
 }
 
@@ -213,27 +286,22 @@ fn header(buf: &mut Buffer, areas: &Areas, app: &App) {
         th.accent().patch(th.bold()),
     );
     let what = match app.episode() {
-        Some(ep) if app.view != View::Browser => {
+        Some(ep) if app.screen_shown() != Screen::Browser => {
             let task = ep
                 .task_name()
                 .or_else(|| ep.language_instruction())
                 .unwrap_or_else(|| ep.address.clone());
-            format!("{} · {}", app.view.name(), task)
+            format!("{} · {}", app.screen_shown().name(), task)
         }
         _ => format!("browser · {} episodes", app.entries.len()),
     };
+    let c = &app.choice;
     let right = format!(
         " method {} · heads {} · norm {} · {} ",
-        app.params.method.name(),
-        app.params.heads.name(),
-        match app.norm {
-            crate::analysis::Normalisation::PerStep => "per-step",
-            crate::analysis::Normalisation::PerEpisode => "per-episode",
-        },
-        match app.col_mode {
-            heatmap::ColMode::Scroll => "scroll",
-            heatmap::ColMode::Bin => "bin",
-        }
+        c.params.method.name(),
+        c.params.heads.name(),
+        c.norm.name(),
+        c.columns.name()
     );
     let rw = right.chars().count() as u16;
     let avail = r.right().saturating_sub(x).saturating_sub(rw + 1) as usize;
@@ -252,58 +320,50 @@ fn header(buf: &mut Buffer, areas: &Areas, app: &App) {
 fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
     let th = &app.theme;
     let Some(ep) = app.episode() else { return };
-    let steps = ep.steps;
-    if app.view == View::Compare {
+    let c = &app.choice;
+    let props = |title: String, params, focused| heatmap::HeatmapProps {
+        title,
+        params,
+        norm: c.norm,
+        state: None,
+        data: None,
+        steps: ep.steps,
+        cursor: app.step(),
+        mode: c.columns,
+        focused,
+        every_token: c.every_token,
+    };
+    if app.screen_shown() == Screen::Compare {
         let Some(target) = app.compare_target_name() else {
             return;
         };
         for ((_, r), m) in areas.heatmaps.iter().zip(crate::relevancy::Method::ALL) {
             let params = crate::relevancy::Params {
                 method: m,
-                ..app.params
+                ..c.params
             };
-            heatmap::draw(
-                buf,
-                *r,
-                th,
-                &heatmap::HeatmapView {
-                    title: format!("{} →", if target.is_empty() { "—" } else { &target }),
-                    params,
-                    norm: app.norm,
-                    state: app.timeline_state(&target, params),
-                    data: app.heat_data(&target, params),
-                    steps,
-                    cursor: app.step,
-                    mode: app.col_mode,
-                    focused: m == app.params.method,
-                    expanded: app.expanded,
-                },
-            );
+            let title = format!("{} →", if target.is_empty() { "—" } else { &target });
+            let p = heatmap::HeatmapProps {
+                state: app.timeline_state(&target, params),
+                data: app.heatmap(&target, params),
+                ..props(title, params, m == c.params.method)
+            };
+            heatmap::draw(buf, *r, th, &p);
         }
         return;
     }
     let targets = app.main_targets();
     for ((panel, r), target) in areas.heatmaps.iter().zip(targets.iter()) {
-        heatmap::draw(
-            buf,
-            *r,
-            th,
-            &heatmap::HeatmapView {
-                title: if target.is_empty() {
-                    "no target".into()
-                } else {
-                    format!("{target} →")
-                },
-                params: app.params,
-                norm: app.norm,
-                state: app.timeline_state(target, app.params),
-                data: app.heat_data(target, app.params),
-                steps,
-                cursor: app.step,
-                mode: app.col_mode,
-                focused: Some(app.focus) == *panel,
-                expanded: app.expanded,
-            },
-        );
+        let title = if target.is_empty() {
+            "no target".into()
+        } else {
+            format!("{target} →")
+        };
+        let p = heatmap::HeatmapProps {
+            state: app.timeline_state(target, c.params),
+            data: app.heatmap(target, c.params),
+            ..props(title, c.params, Some(app.focus) == *panel)
+        };
+        heatmap::draw(buf, *r, th, &p);
     }
 }

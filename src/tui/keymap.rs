@@ -1,9 +1,10 @@
-//! Keys: each component lists its own key commands (gitui-style), and that one list drives
-//! the key lookup, the key bar and the help popup, so they never disagree. A user keymap file
-//! (TOML) overrides only the actions it lists:
+//! Keys: each section of the app lists its own key commands (gitui-style), and that one table
+//! drives the key lookup, the key bar and the help popup, so they never disagree. Input that
+//! is not one key (digits of a jump, typed text, clicks) is listed in the same table as a fixed
+//! entry. A user keymap file (TOML) overrides only the actions it lists:
 //!
 //! ```toml
-//! [timeline]
+//! [steps]
 //! step-next = ["right", "n"]
 //! play-pause = "p"
 //! ```
@@ -15,12 +16,13 @@ use serde::{Deserialize, Serialize};
 
 use super::action::Action;
 
-/// A part of the app with key commands of its own.
+/// A section of the keymap: a part of the app with key commands of its own.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-pub enum Component {
+pub enum Section {
     Global,
-    Timeline,
+    /// Stepping through the episode.
+    Steps,
     Relevancy,
     Camera,
     Attention,
@@ -28,29 +30,31 @@ pub enum Component {
     Help,
 }
 
-impl Component {
-    pub const ALL: [Component; 7] = [
-        Component::Global,
-        Component::Timeline,
-        Component::Relevancy,
-        Component::Camera,
-        Component::Attention,
-        Component::Browser,
-        Component::Help,
+impl Section {
+    pub const ALL: [Section; 7] = [
+        Section::Global,
+        Section::Steps,
+        Section::Relevancy,
+        Section::Camera,
+        Section::Attention,
+        Section::Browser,
+        Section::Help,
     ];
     pub fn name(self) -> &'static str {
         match self {
-            Component::Global => "global",
-            Component::Timeline => "timeline",
-            Component::Relevancy => "relevancy",
-            Component::Camera => "camera",
-            Component::Attention => "attention",
-            Component::Browser => "browser",
-            Component::Help => "help",
+            Section::Global => "global",
+            Section::Steps => "steps",
+            Section::Relevancy => "relevancy",
+            Section::Camera => "camera",
+            Section::Attention => "attention",
+            Section::Browser => "browser",
+            Section::Help => "help",
         }
     }
-    pub fn parse(s: &str) -> Option<Component> {
-        Component::ALL.into_iter().find(|c| c.name() == s)
+    pub fn parse(s: &str) -> Option<Section> {
+        // `timeline` was the section's name before it was `steps`.
+        let s = if s == "timeline" { "steps" } else { s };
+        Section::ALL.into_iter().find(|c| c.name() == s)
     }
 }
 
@@ -173,7 +177,7 @@ impl fmt::Display for Key {
     }
 }
 
-/// One key command of a component.
+/// One key command of a section.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Binding {
     pub action: Action,
@@ -182,11 +186,17 @@ pub struct Binding {
     pub help: &'static str,
     /// A short label for the key bar; `None`: help only.
     pub bar: Option<&'static str>,
+    /// Input that is not a key of `keys` (digits, typed text, clicks), as the help shows it;
+    /// such an entry cannot be rebound.
+    pub fixed: Option<&'static str>,
 }
 
 impl Binding {
     /// The keys as the help and the key bar show them: `←/h`.
     pub fn keys_label(&self) -> String {
+        if let Some(f) = self.fixed {
+            return f.to_string();
+        }
         self.keys
             .iter()
             .map(|k| k.to_string())
@@ -195,10 +205,10 @@ impl Binding {
     }
 }
 
-/// Every component's key commands.
+/// Every section's key commands.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Keymap {
-    pub components: Vec<(Component, Vec<Binding>)>,
+    pub sections: Vec<(Section, Vec<Binding>)>,
 }
 
 fn keys(spec: &[&str]) -> Vec<Key> {
@@ -213,11 +223,19 @@ impl Default for Keymap {
             keys: keys(k),
             help,
             bar,
+            fixed: None,
+        };
+        let fixed = |action, input, help| Binding {
+            action,
+            keys: Vec::new(),
+            help,
+            bar: None,
+            fixed: Some(input),
         };
         Keymap {
-            components: vec![
+            sections: vec![
                 (
-                    Component::Global,
+                    Section::Global,
                     vec![
                         b(A::Quit, &["q"], "quit", Some("quit")),
                         b(A::Back, &["esc"], "back / close / quit", None),
@@ -245,10 +263,16 @@ impl Default for Keymap {
                             Some("attn"),
                         ),
                         b(A::Grid, &["A"], "layers x heads grid of attention", None),
+                        fixed(A::Quit, "ctrl-c", "quit, always"),
+                        fixed(
+                            A::Focus(crate::tui::state::Panel::Scrubber),
+                            "click",
+                            "focus a panel",
+                        ),
                     ],
                 ),
                 (
-                    Component::Timeline,
+                    Section::Steps,
                     vec![
                         b(A::StepPrev, &["left", "h"], "one step back", Some("step")),
                         b(A::StepNext, &["right", "l"], "one step on", None),
@@ -259,10 +283,16 @@ impl Default for Keymap {
                         b(A::PlayPause, &["space"], "play / pause", Some("play")),
                         b(A::Faster, &["+", "="], "play faster", None),
                         b(A::Slower, &["-"], "play slower", None),
+                        fixed(A::Digit(0), "0-9 enter", "jump to a step"),
+                        fixed(
+                            A::ClickStep(0, None),
+                            "click",
+                            "jump (scrubber, heatmap column)",
+                        ),
                     ],
                 ),
                 (
-                    Component::Relevancy,
+                    Section::Relevancy,
                     vec![
                         b(
                             A::MethodNext,
@@ -284,7 +314,7 @@ impl Default for Keymap {
                     ],
                 ),
                 (
-                    Component::Camera,
+                    Section::Camera,
                     vec![b(
                         A::OverlayToggle,
                         &["o"],
@@ -293,7 +323,7 @@ impl Default for Keymap {
                     )],
                 ),
                 (
-                    Component::Attention,
+                    Section::Attention,
                     vec![
                         b(A::LayerPrev, &["["], "previous layer", Some("layer")),
                         b(A::LayerNext, &["]"], "next layer", None),
@@ -304,10 +334,17 @@ impl Default for Keymap {
                             Some("head"),
                         ),
                         b(A::HeadNext, &["}"], "next head (or the mean)", None),
+                        b(
+                            A::StackNext,
+                            &["v"],
+                            "next stack (encoder, decoder, cross)",
+                            None,
+                        ),
+                        b(A::OpenMap, &["enter"], "grid: open the selected map", None),
                     ],
                 ),
                 (
-                    Component::Browser,
+                    Section::Browser,
                     vec![
                         b(A::Up, &["up", "k"], "select the previous episode", None),
                         b(A::Down, &["down", "j"], "select the next episode", None),
@@ -324,10 +361,16 @@ impl Default for Keymap {
                             "filter by success: all / success / failure",
                             Some("success"),
                         ),
+                        fixed(
+                            A::Type(' '),
+                            "text enter",
+                            "while filtering: the filter, enter ends",
+                        ),
+                        fixed(A::Select(0), "click", "select an episode"),
                     ],
                 ),
                 (
-                    Component::Help,
+                    Section::Help,
                     vec![
                         b(A::ScrollUp, &["up", "k"], "scroll up", Some("scroll")),
                         b(A::ScrollDown, &["down", "j"], "scroll down", None),
@@ -351,17 +394,17 @@ impl fmt::Display for KeymapError {
 impl std::error::Error for KeymapError {}
 
 impl Keymap {
-    /// The bindings of one component.
-    pub fn of(&self, c: Component) -> &[Binding] {
-        self.components
+    /// The bindings of one section.
+    pub fn of(&self, c: Section) -> &[Binding] {
+        self.sections
             .iter()
             .find(|(k, _)| *k == c)
             .map(|(_, b)| b.as_slice())
             .unwrap_or(&[])
     }
 
-    /// The action a key event names in the first of `active` components that binds it.
-    pub fn lookup(&self, active: &[Component], ev: &KeyEvent) -> Option<Action> {
+    /// The action a key event names in the first of the `active` sections that binds it.
+    pub fn lookup(&self, active: &[Section], ev: &KeyEvent) -> Option<Action> {
         active.iter().find_map(|&c| {
             self.of(c)
                 .iter()
@@ -370,8 +413,8 @@ impl Keymap {
         })
     }
 
-    /// The keys bound to an action in a component, for messages.
-    pub fn keys_for(&self, c: Component, a: Action) -> String {
+    /// The keys bound to an action in a section, for messages.
+    pub fn keys_for(&self, c: Section, a: Action) -> String {
         self.of(c)
             .iter()
             .find(|b| b.action == a)
@@ -387,15 +430,15 @@ impl Keymap {
     }
 
     /// Applies a user keymap: each listed action gets exactly the listed keys; a key the user
-    /// gives to one action is taken from the other actions of the same component.
+    /// gives to one action is taken from the other actions of the same section.
     pub fn apply(&mut self, text: &str, source: &str) -> Result<(), KeymapError> {
         let table: toml::Table = toml::from_str(text)
             .map_err(|e| KeymapError(format!("{source}: not a keymap TOML file: {e}")))?;
         for (section, value) in table {
-            let comp = Component::parse(&section).ok_or_else(|| {
+            let comp = Section::parse(&section).ok_or_else(|| {
                 KeymapError(format!(
                     "{source}: unknown section [{section}]; valid: {}",
-                    Component::ALL.map(|c| c.name()).join(", ")
+                    Section::ALL.map(|c| c.name()).join(", ")
                 ))
             })?;
             let entries = value.as_table().ok_or_else(|| {
@@ -442,16 +485,19 @@ impl Keymap {
                         })
                     })
                     .collect::<Result<_, _>>()?;
-                let bindings = match self.components.iter_mut().find(|(c, _)| *c == comp) {
+                let bindings = match self.sections.iter_mut().find(|(c, _)| *c == comp) {
                     Some((_, b)) => b,
                     None => continue,
                 };
-                if !bindings.iter().any(|b| b.action == action) {
+                if !bindings
+                    .iter()
+                    .any(|b| b.action == action && b.fixed.is_none())
+                {
                     return Err(KeymapError(format!(
-                        "{source}: [{section}] {name}: this action belongs to another component"
+                        "{source}: [{section}] {name}: this action belongs to another section"
                     )));
                 }
-                for b in bindings.iter_mut() {
+                for b in bindings.iter_mut().filter(|b| b.fixed.is_none()) {
                     if b.action == action {
                         b.keys = parsed.clone();
                     } else {

@@ -1,10 +1,20 @@
-//! Where every panel goes, from the terminal size and the app's view. Drawing and mouse
-//! hit-testing both use this, so a click lands where the eye sees it.
+//! Screen geometry, in one place: where every panel goes, from the terminal size and the app's
+//! screen, and the geometry inside panels that both drawing and mouse hit-testing need (a
+//! heatmap's columns, the scrubber's bar, the browser's rows), so a click lands where the eye
+//! sees it.
 
 use ratatui::layout::Rect;
 
-use super::app::{App, Panel, View, MIN_SIZE};
-use super::widgets::heatmap;
+use super::app::App;
+use super::state::{Panel, Screen};
+
+/// Below this the app says the terminal is too small.
+pub const MIN_SIZE: (u16, u16) = (80, 24);
+
+/// Rows a heatmap panel needs besides its rows: borders, the step marker, the scale.
+pub const HEATMAP_CHROME: u16 = 4;
+/// The width of a heatmap's row labels.
+pub const LABEL_W: u16 = 14;
 
 /// The rectangles of one screen.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -12,10 +22,10 @@ pub struct Areas {
     pub too_small: bool,
     pub header: Rect,
     pub keybar: Rect,
-    pub timeline: Option<Rect>,
+    pub scrubber: Option<Rect>,
     /// Heatmap panels (with borders): inspect: the main targets; compare: one per method.
     pub heatmaps: Vec<(Option<Panel>, Rect)>,
-    pub modality: Option<Rect>,
+    pub shares: Option<Rect>,
     pub series: Option<Rect>,
     pub meta: Option<Rect>,
     pub camera_panel: Option<Rect>,
@@ -33,20 +43,10 @@ fn rows(r: Rect, y: u16, h: u16) -> Rect {
     Rect::new(r.x, y, r.width, h.min(r.bottom().saturating_sub(y)))
 }
 
-/// The rows a heatmap of the current episode needs for its tokens (before a timeline exists).
+/// The rows a heatmap of the open episode has (before a timeline exists).
 fn heat_rows(app: &App) -> u16 {
     let Some(ep) = app.episode() else { return 1 };
-    let Some(t) = ep.tokens.as_ref() else {
-        return 1;
-    };
-    let n = t.len();
-    let groups = crate::analysis::token_groups(t).0.len();
-    let r = if app.expanded || n <= heatmap::GROUP_ABOVE || groups >= n {
-        n
-    } else {
-        groups
-    };
-    r.max(1) as u16
+    app.rows().count(ep).max(1) as u16
 }
 
 pub fn compute(app: &App, area: Rect) -> Areas {
@@ -59,26 +59,22 @@ pub fn compute(app: &App, area: Rect) -> Areas {
     let h = area.height;
     a.header = Rect::new(area.x, area.y, w, 1);
     a.keybar = Rect::new(area.x, area.bottom() - 1, w, 1);
-    let view = if app.episode().is_none() {
-        View::Browser
-    } else {
-        app.view
-    };
-    if view == View::Browser {
+    let screen = app.screen_shown();
+    if screen == Screen::Browser {
         let body = Rect::new(area.x, area.y + 1, w, h - 2);
         a.browser = Some(body);
         return a;
     }
-    let timeline = Rect::new(area.x, area.bottom() - 2, w, 1);
-    a.timeline = Some(timeline);
+    let scrubber = Rect::new(area.x, area.bottom() - 2, w, 1);
+    a.scrubber = Some(scrubber);
     let body = Rect::new(area.x, area.y + 1, w, h - 3);
-    match view {
-        View::Browser => {}
-        View::Inspect => inspect(app, body, &mut a),
-        View::Compare => {
+    match screen {
+        Screen::Browser => {}
+        Screen::Inspect => inspect(app, body, &mut a),
+        Screen::Compare => {
             let n = crate::relevancy::Method::ALL.len() as u16;
-            let need = heat_rows(app) + heatmap::CHROME;
-            let each = (body.height / n).min(need).max(heatmap::CHROME + 1);
+            let need = heat_rows(app) + HEATMAP_CHROME;
+            let each = (body.height / n).min(need).max(HEATMAP_CHROME + 1);
             for i in 0..n {
                 let r = rows(body, body.y + i * each, each);
                 if r.height > 0 {
@@ -86,7 +82,7 @@ pub fn compute(app: &App, area: Rect) -> Areas {
                 }
             }
         }
-        View::Attention | View::Grid => {
+        Screen::Attention | Screen::Grid => {
             a.attention = Some(body);
         }
     }
@@ -112,7 +108,7 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
         let panel_h = (img_rows + 3).min(max_h).max(5);
         let panel = rows(right, y, panel_h);
         a.camera_panel = Some(panel);
-        a.panels.push((Panel::Camera, panel));
+        a.panels.push((Panel::Cameras, panel));
         let img_h = panel.height.saturating_sub(3);
         for (i, cam) in ep.cameras.iter().enumerate() {
             let x = panel.x + 1 + i as u16 * cw;
@@ -131,7 +127,7 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
         let meta_h = 12.min(remaining / 2).max(remaining.min(6));
         let meta = rows(right, y, meta_h);
         a.meta = Some(meta);
-        a.panels.push((Panel::Meta, meta));
+        a.panels.push((Panel::Episode, meta));
         y += meta.height;
         let series = rows(right, y, right.bottom().saturating_sub(y));
         if series.height >= 3 {
@@ -141,20 +137,20 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
     } else {
         let meta = rows(right, y, remaining);
         a.meta = Some(meta);
-        a.panels.push((Panel::Meta, meta));
+        a.panels.push((Panel::Episode, meta));
     }
 
     // Left column: heatmaps and modality shares, or a notice and the series.
     if has_attn {
         let ntargets = app.main_targets().len().max(1) as u16;
-        let need = heat_rows(app) + heatmap::CHROME;
-        let min_modality = 7;
-        let each = ((left.height.saturating_sub(min_modality)) / ntargets)
+        let need = heat_rows(app) + HEATMAP_CHROME;
+        let min_shares = 7;
+        let each = ((left.height.saturating_sub(min_shares)) / ntargets)
             .min(need)
-            .max(heatmap::CHROME + 1);
+            .max(HEATMAP_CHROME + 1);
         let mut y = left.y;
         for i in 0..ntargets {
-            let panel = if i == 0 { Panel::HeatA } else { Panel::HeatB };
+            let panel = Panel::Heatmap(i as usize);
             let r = rows(left, y, each);
             a.heatmaps.push((Some(panel), r));
             a.panels.push((panel, r));
@@ -162,8 +158,8 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
         }
         let m = rows(left, y, left.bottom().saturating_sub(y));
         if m.height >= 3 {
-            a.modality = Some(m);
-            a.panels.push((Panel::Modality, m));
+            a.shares = Some(m);
+            a.panels.push((Panel::Shares, m));
         }
     } else {
         let notice = rows(left, left.y, 4);
@@ -172,4 +168,191 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
         a.series = Some(s);
         a.panels.push((Panel::Series, s));
     }
+}
+
+// ----- inside a heatmap panel -----
+
+/// How a long episode fits a heatmap panel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ColMode {
+    /// One column per step; the window follows the cursor.
+    Scroll,
+    /// Several steps per column (their mean).
+    Bin,
+}
+
+impl ColMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            ColMode::Scroll => "scroll",
+            ColMode::Bin => "bin",
+        }
+    }
+    pub fn toggled(self) -> ColMode {
+        match self {
+            ColMode::Scroll => ColMode::Bin,
+            ColMode::Bin => ColMode::Scroll,
+        }
+    }
+}
+
+/// Which steps the columns show.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Columns {
+    /// The first step shown.
+    pub start: usize,
+    /// Steps per column.
+    pub bin: usize,
+    /// Cells per column.
+    pub cell_w: u16,
+    /// Columns shown.
+    pub count: usize,
+}
+
+impl Columns {
+    /// The column of a step, if shown.
+    pub fn column_of(&self, step: usize) -> Option<usize> {
+        if step < self.start {
+            return None;
+        }
+        let c = (step - self.start) / self.bin.max(1);
+        (c < self.count).then_some(c)
+    }
+    /// The steps of column `c`.
+    pub fn steps_of(&self, c: usize) -> std::ops::Range<usize> {
+        let a = self.start + c * self.bin;
+        a..a + self.bin
+    }
+}
+
+/// The columns of `steps` steps in `width` cells around the cursor.
+pub fn columns(steps: usize, width: u16, cursor: usize, mode: ColMode) -> Columns {
+    let width = width as usize;
+    if steps == 0 || width == 0 {
+        return Columns {
+            start: 0,
+            bin: 1,
+            cell_w: 1,
+            count: 0,
+        };
+    }
+    if steps <= width {
+        return Columns {
+            start: 0,
+            bin: 1,
+            cell_w: (width / steps).clamp(1, 3) as u16,
+            count: steps,
+        };
+    }
+    match mode {
+        ColMode::Scroll => Columns {
+            start: cursor.saturating_sub(width / 2).min(steps - width),
+            bin: 1,
+            cell_w: 1,
+            count: width,
+        },
+        ColMode::Bin => {
+            let bin = steps.div_ceil(width);
+            Columns {
+                start: 0,
+                bin,
+                cell_w: 1,
+                count: steps.div_ceil(bin),
+            }
+        }
+    }
+}
+
+/// Where the columns are drawn inside a heatmap panel: right of the labels, below the marker
+/// row, above the scale row.
+pub fn heatmap_grid(panel: Rect) -> Rect {
+    let inner = Rect::new(
+        panel.x.saturating_add(1),
+        panel.y.saturating_add(1),
+        panel.width.saturating_sub(2),
+        panel.height.saturating_sub(2),
+    );
+    let x = inner.x + (LABEL_W + 1).min(inner.width);
+    Rect::new(
+        x,
+        inner.y,
+        inner.right().saturating_sub(x),
+        inner.height.saturating_sub(1),
+    )
+}
+
+/// The step under a click at column `x` of a heatmap's grid.
+pub fn heatmap_step_at(
+    grid: Rect,
+    steps: usize,
+    cursor: usize,
+    mode: ColMode,
+    x: u16,
+) -> Option<usize> {
+    if x < grid.x || x >= grid.right() {
+        return None;
+    }
+    let cols = columns(steps, grid.width, cursor, mode);
+    let c = ((x - grid.x) / cols.cell_w.max(1)) as usize;
+    if c >= cols.count {
+        return None;
+    }
+    Some(cols.steps_of(c).start.min(steps.saturating_sub(1)))
+}
+
+// ----- the scrubber -----
+
+const SCRUBBER_PREFIX: u16 = 34;
+const SCRUBBER_SUFFIX: u16 = 14;
+
+/// The cells of the scrubber's bar.
+pub fn scrubber_bar(r: Rect) -> Rect {
+    let x = r.x + SCRUBBER_PREFIX.min(r.width);
+    let w = r.right().saturating_sub(SCRUBBER_SUFFIX).saturating_sub(x);
+    Rect::new(x, r.y, w, r.height.min(1))
+}
+
+/// The step at column `x` of the scrubber.
+pub fn scrubber_step_at(r: Rect, steps: usize, x: u16) -> Option<usize> {
+    let b = scrubber_bar(r);
+    if steps == 0 || b.width == 0 || x < b.x || x >= b.right() {
+        return None;
+    }
+    let f = (x - b.x) as f64 / (b.width.saturating_sub(1)).max(1) as f64;
+    Some(((f * (steps - 1) as f64).round() as usize).min(steps - 1))
+}
+
+/// The column of step `s` on the scrubber's bar `b`.
+pub fn scrubber_col(b: Rect, steps: usize, s: usize) -> u16 {
+    if steps <= 1 {
+        return b.x;
+    }
+    b.x + ((s as f64 / (steps - 1) as f64) * (b.width.saturating_sub(1)) as f64).round() as u16
+}
+
+// ----- the browser -----
+
+/// Rows of episodes that fit the browser panel (border, header and filter line excluded).
+pub fn browser_capacity(r: Rect) -> usize {
+    r.height.saturating_sub(4) as usize
+}
+
+/// The first row shown, so that the selection stays in view.
+pub fn browser_first_row(r: Rect, selected: usize, n: usize) -> usize {
+    let cap = browser_capacity(r).max(1);
+    if selected < cap {
+        0
+    } else {
+        (selected + 1 - cap).min(n.saturating_sub(cap))
+    }
+}
+
+/// The visible row under a click at screen row `y` of the browser panel `r`.
+pub fn browser_row_at(r: Rect, selected: usize, n: usize, y: u16) -> Option<usize> {
+    if y < r.y + 2 {
+        return None;
+    }
+    let i = browser_first_row(r, selected, n) + (y - r.y - 2) as usize;
+    (i < n).then_some(i)
 }

@@ -1,9 +1,10 @@
 //! The terminal app.
 //!
-//! - [`app`]: the state and `update(action)`; input becomes an [`action::Action`] through the
-//!   [`keymap`]; results of the [`worker`] threads come in through `App::pump`;
-//! - [`draw`]: `draw(&App, frame)`, which only reads; one widget per panel in [`widgets`];
-//!   [`layout`] places them (drawing and mouse hit-testing share it);
+//! - [`app`]: the `App` and `update(action)`, the one way its state ([`state`]) changes; keys,
+//!   typed text, digits and clicks become an [`action::Action`] (through the [`keymap`] for
+//!   keys); results of the [`worker`] threads come in through `App::pump`;
+//! - [`draw`]: `draw(&App, frame)`, which only reads and hands each widget of [`widgets`] its
+//!   props; [`layout`] is the screen's geometry (drawing and mouse hit-testing share it);
 //! - [`theme`]: `themes/*.toml` and the one place colours are converted;
 //! - [`terminal`]: setup, restore, the panic hook, and the graphics protocol;
 //! - [`snapshot`]: a buffer rendering with colours, for tests.
@@ -18,24 +19,26 @@ pub mod draw;
 pub mod keymap;
 pub mod layout;
 pub mod snapshot;
+pub mod state;
 pub mod terminal;
 pub mod theme;
 pub mod widgets;
 pub mod worker;
 
-use std::path::PathBuf;
 use std::time::Instant;
 
 use crossterm::event::{self, Event, KeyEventKind};
 use ratatui::layout::Rect;
 
 pub use action::Action;
-pub use app::{App, AppConfig, View};
+pub use app::{App, AppConfig};
 pub use draw::draw;
 pub use keymap::Keymap;
+pub use state::Screen;
 pub use terminal::Graphics;
 pub use theme::{ColorDepth, Theme};
 
+use crate::analysis::views::AttentionChoice;
 use crate::analysis::Normalisation;
 use crate::episode::Episode;
 use crate::relevancy::Params;
@@ -67,15 +70,14 @@ impl<F: Fn(&str) -> anyhow::Result<Vec<Episode>>> Opener for F {
 #[derive(Debug, Clone)]
 pub struct SaveRequest {
     pub episode: Episode,
-    pub view: View,
+    pub screen: Screen,
     pub step: usize,
-    /// The target shown (the first main target; the compared one in the comparison view).
+    /// The target shown (the focused heatmap's; the compared one in the comparison screen).
     pub target: Option<String>,
     pub params: Params,
     pub norm: Normalisation,
-    /// The attention view's layer and head (`None`: the head mean).
-    pub layer: usize,
-    pub head: Option<usize>,
+    /// The attention screen's layer (resolved) and head.
+    pub attention: AttentionChoice,
     /// The app's timelines: what is on screen is not computed again for the files.
     pub cache: std::sync::Arc<crate::analysis::Cache>,
 }
@@ -95,36 +97,13 @@ impl Saver for NoSaver {
     }
 }
 
-/// How the app looks and reads keys.
+/// How the app looks and reads keys: resolved by the caller (the command line reads the theme
+/// and keymap files; the app reads none).
 #[derive(Debug, Clone)]
 pub struct TuiOptions {
-    /// A built-in theme (`dark`, `light`, `viridis`, `mono`) or a path to a theme TOML file.
-    pub theme: String,
+    pub theme: Theme,
+    pub keymap: Keymap,
     pub graphics: Graphics,
-    /// A user keymap TOML file: overrides only the actions it lists.
-    pub keymap: Option<PathBuf>,
-}
-
-impl Default for TuiOptions {
-    fn default() -> Self {
-        TuiOptions {
-            theme: "dark".into(),
-            graphics: Graphics::Auto,
-            keymap: None,
-        }
-    }
-}
-
-/// Loads a keymap file over the defaults.
-pub fn load_keymap(path: Option<&std::path::Path>) -> anyhow::Result<Keymap> {
-    match path {
-        None => Ok(Keymap::default()),
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .map_err(|e| anyhow::anyhow!("{}: cannot read the keymap: {e}", p.display()))?;
-            Ok(Keymap::with_overrides(&text, &p.display().to_string())?)
-        }
-    }
 }
 
 /// How long quitting waits for a save in flight.
@@ -140,13 +119,15 @@ pub fn run(
     saver: Box<dyn Saver>,
     opts: TuiOptions,
 ) -> anyhow::Result<()> {
-    let depth = ColorDepth::from_env();
-    let theme = Theme::resolve(&opts.theme, depth).map_err(anyhow::Error::msg)?;
-    let keymap = load_keymap(opts.keymap.as_deref())?;
+    let TuiOptions {
+        theme,
+        keymap,
+        graphics,
+    } = opts;
     draw::arm_test_panic(std::env::var_os(draw::TEST_PANIC_VAR).is_some_and(|v| v == "draw"));
     let watch = terminal::Watch::start()?;
     // Before raw mode and the event reader: the query reads the terminal's answer from stdin.
-    let (picker, graphics, unanswered) = terminal::pick_graphics(opts.graphics);
+    let (picker, graphics, unanswered) = terminal::pick_graphics(graphics);
     let mut replies = terminal::ReplyFilter::after_query(unanswered, Instant::now());
     let mut tui = terminal::Tui::enter()?;
     let size = tui.terminal.size()?;
@@ -201,7 +182,7 @@ pub fn run(
                 _ => {}
             }
             dirty = true;
-        } else if app.playing || app.pending_jobs() > 0 || app.status.is_some() {
+        } else if app.playback.playing || app.pending_jobs() > 0 || app.status.is_some() {
             dirty = true;
         }
     }
@@ -211,18 +192,18 @@ pub fn run(
 
 /// The inspector's screen for one episode at one step, drawn once into a buffer without a
 /// terminal (`attnscope print`): the same state, widgets and numbers as the app, frames as
-/// halfblocks. Waits up to `timeout` for the timelines and frames.
+/// halfblocks. `actions` are applied first (the method, heads and target chosen); then the
+/// step is jumped to as the app's own digits and Enter do. Waits up to `timeout` for the
+/// timelines and frames.
 pub fn render_once(
     episode: Episode,
     step: usize,
     width: u16,
     height: u16,
-    theme: &str,
-    depth: ColorDepth,
+    theme: Theme,
+    actions: &[Action],
     timeout: std::time::Duration,
 ) -> anyhow::Result<ratatui::buffer::Buffer> {
-    use crossterm::event::{KeyCode, KeyEvent, KeyModifiers};
-    let theme = Theme::resolve(theme, depth).map_err(anyhow::Error::msg)?;
     let mut app = App::new(
         vec![episode],
         AppConfig {
@@ -236,11 +217,13 @@ pub fn render_once(
         Rect::new(0, 0, width, height),
     );
     app.on_resize(width, height);
-    // Digits then Enter: the app's own jump, so every panel follows as it does on screen.
-    for c in step.to_string().chars() {
-        app.on_key(KeyEvent::new(KeyCode::Char(c), KeyModifiers::NONE));
+    for a in actions {
+        app.update(*a);
     }
-    app.on_key(KeyEvent::new(KeyCode::Enter, KeyModifiers::NONE));
+    for c in step.to_string().bytes() {
+        app.update(Action::Digit(c - b'0'));
+    }
+    app.update(Action::JumpCommit);
     if !app.settle(timeout) {
         anyhow::bail!("the timelines were not computed within {timeout:?}");
     }

@@ -220,17 +220,19 @@ pub fn restore() {
 
 static HOOK: Once = Once::new();
 
-/// Restores the terminal before the previous panic hook prints the message. Panics on the
-/// worker threads are caught there and come back as error messages: they neither restore the
-/// terminal nor print over the screen.
+/// The thread that draws: the one that installed the panic hook.
+static UI_THREAD: std::sync::OnceLock<std::thread::ThreadId> = std::sync::OnceLock::new();
+
+/// Restores the terminal before the previous panic hook prints the message, for a panic on the
+/// UI thread (the one that calls this). Panics on every other thread (the workers, the saver,
+/// the relevancy core's helper threads) are caught where they run and come back as error
+/// messages: they neither restore the terminal nor print over the screen.
 pub fn install_panic_hook() {
+    let _ = UI_THREAD.set(std::thread::current().id());
     HOOK.call_once(|| {
         let prev = std::panic::take_hook();
         std::panic::set_hook(Box::new(move |info| {
-            let worker = std::thread::current()
-                .name()
-                .is_some_and(|n| n.starts_with(crate::tui::worker::THREAD_PREFIX));
-            if worker {
+            if UI_THREAD.get() != Some(&std::thread::current().id()) {
                 return;
             }
             restore();
@@ -331,7 +333,7 @@ impl Watch {
             std::process::exit(128 + sig as i32)
         };
         std::thread::Builder::new()
-            .name(format!("{}watch", crate::tui::worker::THREAD_PREFIX))
+            .name("attnscope-watch".into())
             .spawn(move || {
                 let mut since: Option<Instant> = None;
                 while !stopped.load(Ordering::SeqCst) {

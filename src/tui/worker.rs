@@ -2,7 +2,7 @@
 //! attention maps, series, and camera frames (decoded and encoded for the terminal's graphics
 //! protocol). Jobs go in on channels, results come back on one channel the app drains.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{channel, Receiver, Sender, TryRecvError};
@@ -17,20 +17,16 @@ use ratatui_image::picker::Picker;
 use ratatui_image::protocol::Protocol;
 use ratatui_image::Resize;
 
+use super::state::TimelineKey;
+use crate::analysis::views::{self, overlay, PatchOverlay};
 use crate::analysis::{self, Cache, Timeline};
 use crate::episode::{Episode, Series};
 use crate::relevancy::Params;
 
-/// Worker threads are named with this prefix.
-pub const THREAD_PREFIX: &str = "attnscope-";
-
-/// A timeline is known by its episode, target and parameters.
-pub type TlKey = (String, String, Params);
-
-/// A frame as the terminal shows it: episode, camera, step, cell size, overlay id (0: none).
+/// A frame of an episode as the terminal shows it: camera, step, cell size, overlay id (0:
+/// none).
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct FrameKey {
-    pub address: String,
     pub camera: String,
     pub step: usize,
     pub cols: u16,
@@ -41,18 +37,51 @@ pub struct FrameKey {
 /// One patch of an overlay: its (row, col), an RGB colour and an alpha.
 pub type OverlayCell = ((usize, usize), (u8, u8, u8), f32);
 
-/// Patch relevancy to lay over a frame.
+/// Patch relevancy to lay over a frame, coloured: a [`PatchOverlay`] with the theme's colours.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Overlay {
     pub grid: (usize, usize),
     pub cells: Vec<OverlayCell>,
 }
 
-/// All the attention maps of one step: `maps[layer][head]`, the head mean last.
+impl Overlay {
+    /// The cells of a patch overlay, each coloured by `colour(value)` (the theme's ramp) at the
+    /// overlay's one alpha.
+    pub fn new(p: &PatchOverlay, colour: impl Fn(f64) -> Option<(u8, u8, u8)>) -> Overlay {
+        let cells = p
+            .values
+            .indexed_iter()
+            .filter(|(_, v)| v.is_finite())
+            .map(|((r, c), &v)| {
+                let rgb = colour(v).unwrap_or((255, 64, 0));
+                ((r, c), rgb, overlay::ALPHA as f32)
+            })
+            .collect();
+        Overlay {
+            grid: p.values.dim(),
+            cells,
+        }
+    }
+    /// An id of what is drawn (never 0), for the frame cache.
+    pub fn id(&self) -> u64 {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        self.grid.hash(&mut h);
+        for (rc, rgb, a) in &self.cells {
+            rc.hash(&mut h);
+            rgb.hash(&mut h);
+            a.to_bits().hash(&mut h);
+        }
+        h.finish() | 1
+    }
+}
+
+/// All the attention maps of one step: `maps[stack][layer][head]`, the head mean last, the
+/// stacks in the order of [`views::stacks`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepMaps {
     pub step: usize,
-    pub maps: Vec<Vec<Array2<f64>>>,
+    pub maps: Vec<Vec<Vec<Array2<f64>>>>,
 }
 
 pub enum Job {
@@ -76,15 +105,17 @@ pub enum Job {
     },
 }
 
-/// What comes back.
+/// What comes back, for the episode at `address`.
 pub enum Done {
     Progress {
-        key: TlKey,
+        address: String,
+        key: TimelineKey,
         done: usize,
         total: usize,
     },
     Timeline {
-        key: TlKey,
+        address: String,
+        key: TimelineKey,
         result: Result<Arc<Timeline>, String>,
     },
     Series {
@@ -93,17 +124,33 @@ pub enum Done {
         errors: Vec<String>,
     },
     StepMaps {
-        key: (String, usize),
+        address: String,
+        step: usize,
         result: Result<Arc<StepMaps>, String>,
     },
     Frame {
+        address: String,
         key: FrameKey,
         /// `None`: skipped because the cursor moved on.
         result: Option<Result<Arc<Protocol>, String>>,
     },
     /// A job for an episode as it was before a reload: dropped (a timeline being computed
     /// for it is cancelled). The app has already forgotten it and asked again.
-    Skipped,
+    Skipped { address: String },
+}
+
+impl Done {
+    /// The episode the answer is for.
+    pub fn address(&self) -> &str {
+        match self {
+            Done::Progress { address, .. }
+            | Done::Timeline { address, .. }
+            | Done::Series { address, .. }
+            | Done::StepMaps { address, .. }
+            | Done::Frame { address, .. }
+            | Done::Skipped { address } => address,
+        }
+    }
 }
 
 /// How many times each episode (by address) has been reloaded. A job carries the count of
@@ -255,31 +302,30 @@ impl Worker {
 }
 
 fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, reloads: Reloads) {
-    let mut done_keys: HashSet<TlKey> = HashSet::new();
     while let Ok((sent_at, job)) = rx.recv() {
         let address = job.address().to_string();
         let stale = || reloads.of(&address) != sent_at;
         if stale() {
-            if tx.send(Done::Skipped).is_err() {
+            if tx.send(Done::Skipped { address }).is_err() {
                 return;
             }
             continue;
         }
         let out = match job {
             Job::Timeline { ep, target, params } => {
-                let key: TlKey = (ep.address.clone(), target.clone(), params);
+                let key: TimelineKey = (target.clone(), params);
                 let result = if let Some(tl) = cache.get(&ep, &target, &params) {
                     Ok(tl)
                 } else {
                     let mut last = Instant::now();
                     let progress_tx = tx.clone();
-                    let pkey = key.clone();
                     let r = catch_unwind(AssertUnwindSafe(|| {
                         analysis::timeline(&ep, &target, &params, |done, total| {
                             if last.elapsed() > Duration::from_millis(50) || done == total {
                                 last = Instant::now();
                                 let _ = progress_tx.send(Done::Progress {
-                                    key: pkey.clone(),
+                                    address: address.clone(),
+                                    key: key.clone(),
                                     done,
                                     total,
                                 });
@@ -291,7 +337,7 @@ fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, r
                     match r {
                         Ok(Ok(Some(tl))) => Ok(cache.insert(&ep, tl)),
                         Ok(Ok(None)) => {
-                            if tx.send(Done::Skipped).is_err() {
+                            if tx.send(Done::Skipped { address }).is_err() {
                                 return;
                             }
                             continue;
@@ -300,8 +346,11 @@ fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, r
                         Err(p) => Err(panic_message(p)),
                     }
                 };
-                done_keys.insert(key.clone());
-                Done::Timeline { key, result }
+                Done::Timeline {
+                    address,
+                    key,
+                    result,
+                }
             }
             Job::Series { ep } => {
                 let mut series = Vec::new();
@@ -314,21 +363,28 @@ fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, r
                     }
                 }
                 Done::Series {
-                    address: ep.address.clone(),
+                    address,
                     series,
                     errors,
                 }
             }
             Job::StepMaps { ep, step } => {
-                let key = (ep.address.clone(), step);
                 let r = catch_unwind(AssertUnwindSafe(|| step_maps(&ep, step)));
                 let result = match r {
                     Ok(r) => r.map(Arc::new),
                     Err(p) => Err(panic_message(p)),
                 };
-                Done::StepMaps { key, result }
+                Done::StepMaps {
+                    address,
+                    step,
+                    result,
+                }
             }
-            Job::Frame { key, .. } => Done::Frame { key, result: None },
+            Job::Frame { key, .. } => Done::Frame {
+                address,
+                key,
+                result: None,
+            },
         };
         if tx.send(out).is_err() {
             return;
@@ -336,23 +392,22 @@ fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, r
     }
 }
 
-/// Every layer's maps of one step: each head, then the head mean.
+/// Every stack's and layer's maps of one step: each head, then the head mean.
 pub fn step_maps(ep: &Episode, step: usize) -> Result<StepMaps, String> {
-    let params = Params {
-        method: crate::relevancy::Method::Raw,
-        ..Params::default()
-    };
-    let st = analysis::read_step(ep, step, "", &params).map_err(|e| e.to_string())?;
-    let layers = ep.layout.map(|l| l.layers()).unwrap_or(0);
-    let heads = ep.layout.map(|l| l.heads()).unwrap_or(0);
-    let mut maps = Vec::with_capacity(layers);
-    for l in 0..layers {
-        let mut row = Vec::with_capacity(heads + 1);
-        for h in 0..heads {
-            row.push(analysis::layer_attention(&st, l, Some(h)).map_err(|e| e.to_string())?);
+    let st = ep.read_step(step, None).map_err(|e| e.to_string())?;
+    let mut maps = Vec::new();
+    for info in views::stacks(ep) {
+        let mut layers = Vec::with_capacity(info.layers);
+        for l in 0..info.layers {
+            let mut row = Vec::with_capacity(info.heads + 1);
+            for h in (0..info.heads).map(Some).chain([None]) {
+                let m =
+                    analysis::layer_attention(&st, info.stack, l, h).map_err(|e| e.to_string())?;
+                row.push(m);
+            }
+            layers.push(row);
         }
-        row.push(analysis::layer_attention(&st, l, None).map_err(|e| e.to_string())?);
-        maps.push(row);
+        maps.push(layers);
     }
     Ok(StepMaps { step, maps })
 }
@@ -364,6 +419,7 @@ fn frame_loop(
     generation: Arc<AtomicU64>,
 ) {
     while let Ok(job) = rx.recv() {
+        let address = job.address().to_string();
         let out = match job {
             Job::Frame {
                 ep,
@@ -371,35 +427,23 @@ fn frame_loop(
                 overlay,
                 generation: g,
             } => {
-                if g < generation.load(Ordering::Relaxed) {
-                    Done::Frame { key, result: None }
-                } else {
+                let result = (g >= generation.load(Ordering::Relaxed)).then(|| {
                     let r = catch_unwind(AssertUnwindSafe(|| {
                         encode_frame(&ep, &key, overlay.as_ref(), picker.as_ref())
                     }));
-                    let result = match r {
+                    match r {
                         Ok(r) => r.map(Arc::new),
                         Err(p) => Err(panic_message(p)),
-                    };
-                    Done::Frame {
-                        key,
-                        result: Some(result),
                     }
+                });
+                Done::Frame {
+                    address,
+                    key,
+                    result,
                 }
             }
-            Job::Timeline { ep, target, params } => Done::Timeline {
-                key: (ep.address.clone(), target, params),
-                result: Err("misrouted".into()),
-            },
-            Job::Series { ep } => Done::Series {
-                address: ep.address.clone(),
-                series: vec![],
-                errors: vec![],
-            },
-            Job::StepMaps { ep, step } => Done::StepMaps {
-                key: (ep.address.clone(), step),
-                result: Err("misrouted".into()),
-            },
+            // Only frames come here (`Worker::send` routes the rest).
+            _ => Done::Skipped { address },
         };
         if tx.send(out).is_err() {
             return;

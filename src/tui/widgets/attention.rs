@@ -8,24 +8,30 @@ use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
 use super::util::{cell, fit, num, panel, put};
-use crate::tui::app::{App, MapsState, View};
+use crate::analysis::views::StackInfo;
+use crate::tui::state::MapsState;
 use crate::tui::theme::Theme;
 
-/// Labels of the rows and columns of a map of size (rows, cols).
-fn labels(app: &App, n: usize) -> Vec<String> {
-    let ep = app.episode();
-    // Steps with fewer valid tokens (n_tokens) are cut to the first n.
-    if let Some(t) = ep.and_then(|e| e.tokens.as_ref()) {
-        if t.len() >= n && (t.len() == n || ep.is_some_and(|e| e.n_tokens.is_some())) {
-            return t.label[..n].to_vec();
-        }
-    }
-    if let Some(d) = ep.and_then(|e| e.decoder_tokens.as_ref()) {
-        if d.label.len() >= n {
-            return d.label[..n].to_vec();
-        }
-    }
-    (0..n).map(|i| i.to_string()).collect()
+/// The first `n` of `labels`, numbered past them.
+fn cut(labels: &[String], n: usize) -> Vec<String> {
+    (0..n)
+        .map(|i| labels.get(i).cloned().unwrap_or_else(|| i.to_string()))
+        .collect()
+}
+
+/// What the attention screens draw.
+pub struct AttentionProps<'a> {
+    /// The layers x heads grid (else one map).
+    pub grid: bool,
+    pub stack: Option<&'a StackInfo>,
+    /// The stack's index in the episode's stacks, and how many there are.
+    pub stack_index: usize,
+    pub stacks: usize,
+    pub layer: usize,
+    /// `None`: the head mean.
+    pub head: Option<usize>,
+    pub step: usize,
+    pub maps: Option<&'a MapsState>,
 }
 
 /// A matrix binned down (by max) to at most (rows, cols) cells.
@@ -61,31 +67,41 @@ fn max_finite(m: &Array2<f64>) -> f64 {
     }
 }
 
-pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
-    let th = &app.theme;
-    let Some(ep) = app.episode() else { return };
-    let (layers, heads) = ep.layout.map(|l| (l.layers(), l.heads())).unwrap_or((0, 0));
-    let head_name = match app.attn_head {
+pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &AttentionProps) {
+    let Some(info) = p.stack else { return };
+    let (layers, heads) = (info.layers, info.heads);
+    let head_name = match p.head {
         Some(h) => format!("head {h}/{}", heads.saturating_sub(1)),
         None => "head mean".to_string(),
     };
-    let title = if app.view == View::Grid {
+    let stack = if p.stacks > 1 {
+        format!(
+            "{} ({}/{}, v: next) · ",
+            info.stack.name(),
+            p.stack_index + 1,
+            p.stacks
+        )
+    } else {
+        String::new()
+    };
+    let title = if p.grid {
         Line::from(vec![
             Span::styled(" attention: layers × heads ", th.bold()),
-            Span::styled(format!("step {} ", app.step), th.dim()),
+            Span::styled(stack, th.accent()),
+            Span::styled(format!("step {} ", p.step), th.dim()),
         ])
     } else {
         Line::from(vec![
             Span::styled(" attention ", th.bold()),
             Span::styled(
                 format!(
-                    "layer {}/{} · {head_name} ",
-                    app.attn_layer,
+                    "{stack}layer {}/{} · {head_name} ",
+                    p.layer,
                     layers.saturating_sub(1)
                 ),
                 th.accent(),
             ),
-            Span::styled(format!("step {} ", app.step), th.dim()),
+            Span::styled(format!("step {} ", p.step), th.dim()),
         ])
     };
     let right = Line::from(Span::styled("row = query, column = key ", th.dim()));
@@ -93,7 +109,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
     if inner.width == 0 {
         return;
     }
-    let maps = match app.step_maps() {
+    let all = match p.maps {
         Some(MapsState::Ready(m)) => m,
         Some(MapsState::Failed(e)) => {
             super::util::paragraph(buf, inner, &[(format!("cannot read: {e}"), th.warn())]);
@@ -104,24 +120,27 @@ pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
             return;
         }
     };
-    if maps.maps.is_empty() {
-        put(buf, inner, inner.x, inner.y, "no layers", th.dim());
+    let maps = match all.maps.get(p.stack_index) {
+        Some(m) if !m.is_empty() => m,
+        _ => {
+            put(buf, inner, inner.x, inner.y, "no layers", th.dim());
+            return;
+        }
+    };
+    if p.grid {
+        draw_grid(buf, inner, th, p, maps);
         return;
     }
-    if app.view == View::Grid {
-        draw_grid(buf, inner, app, &maps.maps);
-        return;
-    }
-    let l = app.attn_layer.min(maps.maps.len() - 1);
-    let row = &maps.maps[l];
-    let h = app.attn_head.unwrap_or(row.len() - 1).min(row.len() - 1);
+    let l = p.layer.min(maps.len() - 1);
+    let row = &maps[l];
+    let h = p.head.unwrap_or(row.len() - 1).min(row.len() - 1);
     draw_matrix(
         buf,
         inner,
         th,
         &row[h],
-        &labels(app, row[h].nrows()),
-        &labels(app, row[h].ncols()),
+        &cut(&info.rows, row[h].nrows()),
+        &cut(&info.cols, row[h].ncols()),
     );
 }
 
@@ -277,14 +296,19 @@ pub fn pixel_map(buf: &mut Buffer, r: Rect, th: &Theme, m: &Array2<f64>) {
     }
 }
 
-fn draw_grid(buf: &mut Buffer, inner: Rect, app: &App, maps: &[Vec<Array2<f64>>]) {
-    let th = &app.theme;
+fn draw_grid(
+    buf: &mut Buffer,
+    inner: Rect,
+    th: &Theme,
+    p: &AttentionProps,
+    maps: &[Vec<Array2<f64>>],
+) {
     let layers = maps.len();
     let cols = maps[0].len().max(1);
     let cell_w = (inner.width as usize / cols).max(4);
     let cell_h = (inner.height.saturating_sub(1) as usize / layers).max(3);
-    let sel_l = app.attn_layer.min(layers - 1);
-    let sel_h = app.attn_head.unwrap_or(cols - 1).min(cols - 1);
+    let sel_l = p.layer.min(layers - 1);
+    let sel_h = p.head.unwrap_or(cols - 1).min(cols - 1);
     for (l, row) in maps.iter().enumerate() {
         for (h, m) in row.iter().enumerate() {
             let x0 = inner.x + (h * cell_w) as u16;

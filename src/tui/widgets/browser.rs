@@ -6,29 +6,15 @@ use ratatui::layout::Rect;
 use ratatui::text::{Line, Span};
 
 use super::util::{fit, panel, put};
-use crate::tui::app::App;
+use crate::episode::Episode;
+use crate::tui::layout::{browser_capacity, browser_first_row};
+use crate::tui::state::BrowserState;
+use crate::tui::theme::Theme;
 
-/// Rows of episodes that fit (border, header and filter line excluded).
-fn capacity(r: Rect) -> usize {
-    r.height.saturating_sub(4) as usize
-}
-
-/// The first row shown, so that the selection stays in view.
-pub fn first_row(r: Rect, selected: usize, n: usize) -> usize {
-    let cap = capacity(r).max(1);
-    if selected < cap {
-        0
-    } else {
-        (selected + 1 - cap).min(n.saturating_sub(cap))
-    }
-}
-
-pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
-    let th = &app.theme;
-    let b = &app.browser;
+pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, entries: &[Episode], b: &BrowserState) {
     let title = Line::from(Span::styled(" episodes ", th.bold()));
     let right = Line::from(Span::styled(
-        format!("{}/{} shown ", b.visible.len(), app.entries.len()),
+        format!("{}/{} shown ", b.visible.len(), entries.len()),
         th.dim(),
     ));
     let inner = panel(buf, area, th, title, Some(right), true);
@@ -42,10 +28,10 @@ pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
         "#", "kind", "task", "steps", "success", "file"
     );
     put(buf, inner, inner.x, inner.y, &header, th.dim());
-    let first = first_row(area, b.selected, b.visible.len());
-    let cap = capacity(area);
+    let first = browser_first_row(area, b.selected, b.visible.len());
+    let cap = browser_capacity(area);
     for (row, &i) in b.visible.iter().enumerate().skip(first).take(cap) {
-        let e = &app.entries[i];
+        let e = &entries[i];
         let y = inner.y + 1 + (row - first) as u16;
         let (succ, sst) = match e.succeeded() {
             Some(true) => ("✓ yes", th.good()),
@@ -83,7 +69,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
             inner,
             inner.x,
             inner.y + 1,
-            if app.entries.is_empty() {
+            if entries.is_empty() {
                 "nothing was opened"
             } else {
                 "no episode passes the filters"

@@ -8,47 +8,56 @@ use ratatui::widgets::Widget;
 use ratatui_image::Image;
 
 use super::util::{fit, panel, put};
-use crate::tui::app::{App, FrameState, Panel};
+use crate::tui::state::FrameState;
+use crate::tui::theme::Theme;
 
-pub fn draw(buf: &mut Buffer, area: Rect, cams: &[(String, Rect)], app: &App) {
-    let th = &app.theme;
-    let Some(ep) = app.episode() else { return };
+/// One camera's place in the panel and its frame.
+pub struct CameraSlot<'a> {
+    /// `agentview 128×128`.
+    pub label: String,
+    /// The image area (the label goes on the row above).
+    pub rect: Rect,
+    pub state: Option<&'a FrameState>,
+}
+
+/// What the camera panel draws.
+pub struct CameraProps<'a> {
+    pub step: usize,
+    /// The graphics in use (`halfblocks`, `kitty`, ...).
+    pub graphics: &'a str,
+    /// Whether frames can be drawn at all.
+    pub has_graphics: bool,
+    pub overlay: bool,
+    pub focused: bool,
+    pub cameras: Vec<CameraSlot<'a>>,
+}
+
+pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &CameraProps) {
     let title = Line::from(vec![
         Span::styled(" cameras ", th.bold()),
-        Span::styled(format!("step {} ", app.step), th.dim()),
+        Span::styled(format!("step {} ", p.step), th.dim()),
     ]);
     let right = Line::from(Span::styled(
         format!(
             "{}{} ",
-            app.graphics,
-            if app.overlay { " · overlay" } else { "" }
+            p.graphics,
+            if p.overlay { " · overlay" } else { "" }
         ),
         th.dim(),
     ));
-    let inner = panel(
-        buf,
-        area,
-        th,
-        title,
-        Some(right),
-        app.focus == Panel::Camera,
-    );
+    let inner = panel(buf, area, th, title, Some(right), p.focused);
     if inner.width == 0 {
         return;
     }
     let screen_bottom = buf.area.bottom();
-    for (name, r) in cams {
-        let cam = ep.camera(name);
-        let label = match cam {
-            Some(c) => format!("{name} {}×{}", c.width, c.height),
-            None => name.clone(),
-        };
+    for cam in &p.cameras {
+        let r = cam.rect;
         put(
             buf,
             inner,
             r.x,
             r.y.saturating_sub(1),
-            &fit(&label, r.width as usize),
+            &fit(&cam.label, r.width as usize),
             th.accent(),
         );
         // Never on the last row of the screen (sixel scrolls there).
@@ -59,12 +68,12 @@ pub fn draw(buf: &mut Buffer, area: Rect, cams: &[(String, Rect)], app: &App) {
         if r.width == 0 || r.height == 0 {
             continue;
         }
-        if !app.has_graphics() {
+        if !p.has_graphics {
             put(buf, r, r.x, r.y, "graphics off", th.dim());
             continue;
         }
-        match app.frame_state(name, r.width, r.height) {
-            Some(FrameState::Ready(p)) => Image::new(p).render(r, buf),
+        match cam.state {
+            Some(FrameState::Ready(proto)) => Image::new(proto).render(r, buf),
             Some(FrameState::Failed(e)) => {
                 super::util::paragraph(buf, r, &[(e.clone(), th.warn())]);
             }

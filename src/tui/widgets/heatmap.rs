@@ -5,131 +5,19 @@
 
 use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
-use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
 use super::util::{bar, cell, fit, num, panel, put};
+use crate::analysis::views::heatmap::GROUP_ABOVE;
+use crate::analysis::views::{Heatmap, Rows};
 use crate::analysis::Normalisation;
 use crate::relevancy::Params;
-use crate::tui::app::{HeatData, TlState};
+use crate::tui::layout::{columns, heatmap_grid, ColMode, Columns, LABEL_W};
+use crate::tui::state::TimelineState;
 use crate::tui::theme::Theme;
 
-/// More tokens than this are shown grouped (by camera or modality) until expanded.
-pub const GROUP_ABOVE: usize = 16;
-/// Rows a heatmap panel needs besides its token rows: borders, the step marker, the scale.
-pub const CHROME: u16 = 4;
-/// The width of the row labels.
-pub const LABEL_W: u16 = 14;
-
-/// How a long episode fits the panel.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum ColMode {
-    /// One column per step; the window follows the cursor.
-    Scroll,
-    /// Several steps per column (their mean).
-    Bin,
-}
-
-/// Which steps the columns show.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Columns {
-    /// The first step shown.
-    pub start: usize,
-    /// Steps per column.
-    pub bin: usize,
-    /// Cells per column.
-    pub cell_w: u16,
-    /// Columns shown.
-    pub count: usize,
-}
-
-impl Columns {
-    /// The column of a step, if shown.
-    pub fn column_of(&self, step: usize) -> Option<usize> {
-        if step < self.start {
-            return None;
-        }
-        let c = (step - self.start) / self.bin.max(1);
-        (c < self.count).then_some(c)
-    }
-    /// The steps of column `c`.
-    pub fn steps_of(&self, c: usize) -> std::ops::Range<usize> {
-        let a = self.start + c * self.bin;
-        a..a + self.bin
-    }
-}
-
-pub fn columns(steps: usize, width: u16, cursor: usize, mode: ColMode) -> Columns {
-    let width = width as usize;
-    if steps == 0 || width == 0 {
-        return Columns {
-            start: 0,
-            bin: 1,
-            cell_w: 1,
-            count: 0,
-        };
-    }
-    if steps <= width {
-        return Columns {
-            start: 0,
-            bin: 1,
-            cell_w: (width / steps).clamp(1, 3) as u16,
-            count: steps,
-        };
-    }
-    match mode {
-        ColMode::Scroll => Columns {
-            start: cursor.saturating_sub(width / 2).min(steps - width),
-            bin: 1,
-            cell_w: 1,
-            count: width,
-        },
-        ColMode::Bin => {
-            let bin = steps.div_ceil(width);
-            Columns {
-                start: 0,
-                bin,
-                cell_w: 1,
-                count: steps.div_ceil(bin),
-            }
-        }
-    }
-}
-
-/// Where the columns are drawn inside a heatmap panel: right of the labels, below the marker
-/// row, above the scale row.
-pub fn grid_rect(panel: Rect) -> Rect {
-    let inner = Rect::new(
-        panel.x.saturating_add(1),
-        panel.y.saturating_add(1),
-        panel.width.saturating_sub(2),
-        panel.height.saturating_sub(2),
-    );
-    let x = inner.x + (LABEL_W + 1).min(inner.width);
-    Rect::new(
-        x,
-        inner.y,
-        inner.right().saturating_sub(x),
-        inner.height.saturating_sub(1),
-    )
-}
-
-/// The step under a click at column `x` of the grid.
-pub fn step_at(grid: Rect, steps: usize, cursor: usize, mode: ColMode, x: u16) -> Option<usize> {
-    if x < grid.x || x >= grid.right() {
-        return None;
-    }
-    let cols = columns(steps, grid.width, cursor, mode);
-    let c = ((x - grid.x) / cols.cell_w.max(1)) as usize;
-    if c >= cols.count {
-        return None;
-    }
-    Some(cols.steps_of(c).start.min(steps.saturating_sub(1)))
-}
-
 /// The value of one cell: the mean of the finite values of its steps (NaN: none valid).
-pub fn cell_value(d: &HeatData, cols: &Columns, c: usize, row: usize) -> f64 {
+pub fn cell_value(d: &Heatmap, cols: &Columns, c: usize, row: usize) -> f64 {
     let (mut sum, mut n) = (0.0, 0usize);
     for s in cols.steps_of(c) {
         if s >= d.values.nrows() || row >= d.values.ncols() {
@@ -149,32 +37,30 @@ pub fn cell_value(d: &HeatData, cols: &Columns, c: usize, row: usize) -> f64 {
 }
 
 /// Whether row `row` is padding at every step of column `c` (`n_tokens`).
-pub fn is_padding(d: &HeatData, cols: &Columns, c: usize, row: usize) -> bool {
-    match &d.n_tokens {
-        None => false,
-        Some(n) => cols
+pub fn is_padding(d: &Heatmap, cols: &Columns, c: usize, row: usize) -> bool {
+    d.valid_tokens.is_some()
+        && cols
             .steps_of(c)
-            .filter(|&s| s < n.len())
-            .all(|s| row >= n[s]),
-    }
+            .filter(|&s| s < d.steps())
+            .all(|s| d.is_padding(s, row))
 }
 
-/// What a heatmap panel shows.
-pub struct HeatmapView<'a> {
+/// What a heatmap panel draws.
+pub struct HeatmapProps<'a> {
     pub title: String,
     pub params: Params,
     pub norm: Normalisation,
-    pub state: Option<&'a TlState>,
-    pub data: Option<&'a HeatData>,
+    pub state: Option<&'a TimelineState>,
+    pub data: Option<&'a Heatmap>,
     pub steps: usize,
     pub cursor: usize,
     pub mode: ColMode,
     pub focused: bool,
-    pub expanded: bool,
+    pub every_token: bool,
 }
 
-pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapView) {
-    let grid = grid_rect(area);
+pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
+    let grid = heatmap_grid(area);
     let cols = columns(v.steps, grid.width, v.cursor, v.mode);
     let mode_label = if cols.bin > 1 {
         format!("binned ×{} ", cols.bin)
@@ -202,7 +88,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapView) {
     }
     let data = match (v.state, v.data) {
         (_, Some(d)) => d,
-        (Some(TlState::Failed(e)), _) => {
+        (Some(TimelineState::Failed(e)), _) => {
             put(buf, inner, inner.x, inner.y, "cannot compute:", theme.bad());
             super::util::paragraph(
                 buf,
@@ -216,7 +102,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapView) {
             );
             return;
         }
-        (Some(TlState::Computing { done, total }), _) => {
+        (Some(TimelineState::Computing { done, total }), _) => {
             let w = inner.width.saturating_sub(30).clamp(4, 30) as usize;
             put(
                 buf,
@@ -346,16 +232,14 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapView) {
             Normalisation::PerEpisode => "per episode",
         };
         let mut text = format!(" {}  {norm}", num(hi));
-        if data.grouped {
+        if data.rows == Rows::Groups {
             text.push_str("  grouped (e: expand)");
-        } else if v.expanded && nrows > GROUP_ABOVE {
+        } else if v.every_token && nrows > GROUP_ABOVE {
             text.push_str("  expanded");
         }
-        if data.invalid > 0 {
-            text.push_str(&format!("  × {} invalid", data.invalid));
+        if !data.invalid.is_empty() {
+            text.push_str(&format!("  × {} invalid", data.invalid.len()));
         }
-        let x = put(buf, inner, x, y, &text, theme.dim());
-        let _ = x;
-        let _ = Style::new();
+        put(buf, inner, x, y, &text, theme.dim());
     }
 }

@@ -1,4 +1,4 @@
-//! The help popup, generated from the keymap: each component lists its key commands.
+//! The help popup, generated from the keymap: each section lists its key commands.
 
 use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
@@ -6,39 +6,31 @@ use ratatui::text::{Line, Span};
 use ratatui::widgets::{Clear, Widget};
 
 use super::util::{fit, panel, put};
-use crate::tui::app::App;
-use crate::tui::keymap::Component;
+use crate::tui::keymap::Keymap;
+use crate::tui::theme::Theme;
 
-/// The help's lines: (is heading, keys, text).
-pub fn lines(app: &App) -> Vec<(bool, String, String)> {
+/// The help's lines: (is heading, keys, text), every entry of the keymap's one table.
+pub fn lines(keymap: &Keymap) -> Vec<(bool, String, String)> {
     let mut out = Vec::new();
-    for (c, bindings) in &app.keymap.components {
+    for (c, bindings) in &keymap.sections {
         out.push((true, c.name().to_string(), String::new()));
         for b in bindings {
-            let keys = if b.keys.is_empty() {
+            let keys = if b.keys.is_empty() && b.fixed.is_none() {
                 "(unbound)".to_string()
             } else {
                 b.keys_label()
             };
-            out.push((false, keys, format!("{}  [{}]", b.help, b.action.name())));
-        }
-        if *c == Component::Timeline {
-            out.push((false, "0-9 enter".into(), "jump to a step".into()));
-            out.push((
-                false,
-                "click".into(),
-                "jump (timeline, heatmap column)".into(),
-            ));
-        }
-        if *c == Component::Global {
-            out.push((false, "ctrl-c".into(), "quit, always".into()));
+            let text = match b.fixed {
+                Some(_) => b.help.to_string(),
+                None => format!("{}  [{}]", b.help, b.action.name()),
+            };
+            out.push((false, keys, text));
         }
     }
     out
 }
 
-pub fn draw(buf: &mut Buffer, screen: Rect, app: &App) {
-    let th = &app.theme;
+pub fn draw(buf: &mut Buffer, screen: Rect, th: &Theme, keymap: &Keymap, scroll: u16) {
     let w = 76.min(screen.width.saturating_sub(4));
     let h = screen.height.saturating_sub(4);
     let area = Rect::new(
@@ -54,8 +46,8 @@ pub fn draw(buf: &mut Buffer, screen: Rect, app: &App) {
     if inner.width == 0 {
         return;
     }
-    let all = lines(app);
-    let skip = (app.help_scroll as usize).min(all.len().saturating_sub(1));
+    let all = lines(keymap);
+    let skip = (scroll as usize).min(all.len().saturating_sub(1));
     for (i, (head, keys, text)) in all.iter().skip(skip).enumerate() {
         let y = inner.y + i as u16;
         if y >= inner.bottom() {

@@ -6,7 +6,8 @@ use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
 use super::util::{fit, panel, put};
-use crate::tui::app::{App, Panel, TlState};
+use crate::episode::Episode;
+use crate::tui::theme::Theme;
 
 const KNOWN: [&str; 6] = [
     "env_name",
@@ -17,12 +18,20 @@ const KNOWN: [&str; 6] = [
     "checkpoint",
 ];
 
-pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
-    let th = &app.theme;
-    let Some(ep) = app.episode() else { return };
+/// What the episode panel draws.
+pub struct MetaProps<'a> {
+    pub episode: &'a Episode,
+    pub step: usize,
+    pub focused: bool,
+    /// The refused steps of the shown timeline: how many, and the first with its reason.
+    pub invalid: Option<(usize, usize, &'a str)>,
+}
+
+pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &MetaProps) {
+    let ep = p.episode;
     let title = Line::from(Span::styled(" episode ", th.bold()));
     let right = Line::from(Span::styled(format!("{} ", ep.kind.as_str()), th.dim()));
-    let inner = panel(buf, area, th, title, Some(right), app.focus == Panel::Meta);
+    let inner = panel(buf, area, th, title, Some(right), p.focused);
     if inner.width == 0 {
         return;
     }
@@ -41,7 +50,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
     ];
     let goal = match &ep.success {
         None => ("unknown (the file does not say)".to_string(), th.dim()),
-        Some(s) => match s.get(app.step) {
+        Some(s) => match s.get(p.step) {
             Some(true) => ("✓ achieved at this step".to_string(), th.good()),
             Some(false) => ("✗ not achieved at this step".to_string(), th.bad()),
             None => ("—".to_string(), th.dim()),
@@ -69,16 +78,12 @@ pub fn draw(buf: &mut Buffer, area: Rect, app: &App) {
         None => format!("{} steps · no attention", ep.steps),
     };
     rows.push(("data", layout, th.text()));
-    if let Some(t) = app.main_targets().first() {
-        if let Some(TlState::Ready(tl)) = app.timeline_state(t, app.params) {
-            if let Some((s, why)) = tl.invalid.first() {
-                rows.push((
-                    "invalid",
-                    format!("{} steps; step {s}: {why}", tl.invalid.len()),
-                    th.invalid(),
-                ));
-            }
-        }
+    if let Some((n, s, why)) = p.invalid {
+        rows.push((
+            "invalid",
+            format!("{n} steps; step {s}: {why}"),
+            th.invalid(),
+        ));
     }
     for (k, v) in &ep.meta {
         if !KNOWN.contains(&k.as_str()) {

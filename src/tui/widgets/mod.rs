@@ -1,4 +1,5 @@
-//! One widget per panel. Each draws from `&App` into a frame's buffer and changes nothing.
+//! One widget per panel. Each draws what it is given (a props struct or a view model) into a
+//! buffer and changes nothing; none of them sees the app.
 
 pub mod attention;
 pub mod browser;
@@ -8,6 +9,7 @@ pub mod help;
 pub mod keybar;
 pub mod meta;
 pub mod modality;
+pub mod scrubber;
 pub mod series;
-pub mod timeline;
+
 pub mod util;

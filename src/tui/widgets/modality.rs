@@ -7,7 +7,7 @@ use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
 use super::util::{cell, fit, num, panel, put};
-use crate::analysis::Shares;
+use crate::analysis::views::ShareLines;
 use crate::tui::theme::Theme;
 
 const LEGEND_W: u16 = 25;
@@ -115,15 +115,16 @@ pub fn column_of(step: usize, n: usize, w: usize) -> usize {
     ((step as f64 / (n - 1) as f64 * xd).round() as usize / 2).min(w - 1)
 }
 
-pub struct ModalityView<'a> {
+/// What the modality plot draws.
+pub struct ModalityProps<'a> {
     pub target: String,
-    pub shares: Option<&'a Shares>,
+    pub shares: Option<&'a ShareLines>,
     pub status: Option<String>,
     pub cursor: usize,
     pub focused: bool,
 }
 
-pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityView) {
+pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
     let title = Line::from(vec![
         Span::styled(" modality relevance ", theme.bold()),
         Span::styled(format!("{} ", v.target), theme.accent()),

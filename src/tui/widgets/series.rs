@@ -6,16 +6,17 @@ use ratatui::layout::Rect;
 use ratatui::style::{Modifier, Style};
 use ratatui::text::{Line, Span};
 
-use super::heatmap::{columns, ColMode};
 use super::util::{cell, fit, num, panel, put};
 use crate::episode::Series;
+use crate::tui::layout::{columns, ColMode};
 use crate::tui::theme::Theme;
 
 const NAME_W: usize = 12;
 const VALUE_W: u16 = 8;
 const BARS: [char; 8] = ['▁', '▂', '▃', '▄', '▅', '▆', '▇', '█'];
 
-pub struct SeriesView<'a> {
+/// What the series panel draws.
+pub struct SeriesProps<'a> {
     pub series: Vec<&'a Series>,
     pub loading: bool,
     pub errors: &'a [String],
@@ -38,7 +39,7 @@ fn finite_range(it: impl Iterator<Item = f64>) -> (f64, f64) {
     }
 }
 
-pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SeriesView) {
+pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SeriesProps) {
     let title = Line::from(Span::styled(" proprio & actions ", theme.bold()));
     let right = Line::from(Span::styled(format!("step {} ", v.cursor), theme.dim()));
     let inner = panel(buf, area, theme, title, Some(right), v.focused);

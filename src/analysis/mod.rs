@@ -1,0 +1,41 @@
+//! What the views need from the relevancy core over a whole episode: the readout row of one
+//! step, the T x N relevancy timeline per (target, params), modality shares, and a cache.
+//!
+//! The terminal app and the exports both take their numbers from here, so a figure and a
+//! screen never disagree.
+
+mod colour;
+mod groups;
+mod readout;
+mod step;
+mod summary;
+mod timeline;
+pub mod views;
+
+pub use colour::{ramp_mix, ramp_position};
+pub use groups::{modality_shares, token_groups, Shares};
+pub use readout::{
+    chosen_target, main_targets, query_labels, readout, readout_of, token_labels, Readout,
+};
+pub use step::{full_matrix, layer_attention, read_step, readout_row, step_row};
+pub use summary::{summarise, EpisodeSummary, TargetSummary};
+pub use timeline::{
+    group_columns, normalised, normalised_row, timeline, Cache, Normalisation, Timeline,
+};
+
+use crate::episode::EpisodeError;
+use crate::relevancy::RelevancyError;
+
+/// Why a number could not be computed.
+#[derive(Debug, thiserror::Error)]
+pub enum AnalysisError {
+    /// The file could not be read.
+    #[error("{0}")]
+    Episode(#[from] EpisodeError),
+    /// The episode has no attention (a LIBERO demonstration).
+    #[error("{address}: the episode has no attention to explain")]
+    NoAttention { address: String },
+    /// The core refused the step (NaN in attention, wrong shapes, a result that overflowed).
+    #[error("step {step} is invalid: {error}")]
+    Step { step: usize, error: RelevancyError },
+}

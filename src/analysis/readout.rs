@@ -1,0 +1,92 @@
+//! What an episode's relevancy explains, written once: the readout (the row explained), the
+//! token labels every view shows, the main targets and the target a view picks by default.
+
+use crate::episode::Episode;
+
+/// The readout: the row of the relevancy map that is explained.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct Readout {
+    /// Its index: a token for a single-stream model, a decoder query for an encoder-decoder.
+    pub index: usize,
+    pub label: String,
+    /// Whether the readout is one of the tokens of its own row (single-stream models). Then its
+    /// own entry of the row is set to 0, and it is left out of the shares.
+    #[serde(skip)]
+    pub in_row: bool,
+}
+
+impl Readout {
+    /// The token left out of the shares (the readout, where it is one of the row's tokens).
+    pub fn excluded(&self) -> Option<usize> {
+        self.in_row.then_some(self.index)
+    }
+}
+
+/// The readout of an episode with attention (`None` without).
+pub fn readout(ep: &Episode) -> Option<Readout> {
+    match (&ep.decoder_tokens, &ep.tokens) {
+        (Some(d), _) => Some(Readout {
+            index: d.readout,
+            label: d.label.get(d.readout).cloned().unwrap_or_default(),
+            in_row: false,
+        }),
+        (None, Some(t)) => Some(Readout {
+            index: t.readout,
+            label: t.label.get(t.readout).cloned().unwrap_or_default(),
+            in_row: true,
+        }),
+        _ => None,
+    }
+}
+
+/// The readout's index (`None` without attention).
+pub fn readout_of(ep: &Episode) -> Option<usize> {
+    readout(ep).map(|r| r.index)
+}
+
+/// The labels of the tokens (the columns of a readout row), with `[-k]` for tokens of `k`
+/// steps back: what every view and report shows.
+pub fn token_labels(ep: &Episode) -> Vec<String> {
+    let Some(t) = &ep.tokens else {
+        return Vec::new();
+    };
+    (0..t.len())
+        .map(|i| match t.step_offset.get(i).copied().unwrap_or(0) {
+            0 => t.label[i].clone(),
+            off => format!("{}[{off}]", t.label[i]),
+        })
+        .collect()
+}
+
+/// The labels of the rows of a full relevancy matrix: the decoder queries of an
+/// encoder-decoder model, the tokens otherwise.
+pub fn query_labels(ep: &Episode) -> Vec<String> {
+    match &ep.decoder_tokens {
+        Some(d) => d.label.clone(),
+        None => token_labels(ep),
+    }
+}
+
+/// The main targets: the first two (FORMAT.md: the two main maps of a viewer; BAKU's `action`
+/// and `action_features`). An episode with attention but no targets has one map under the
+/// empty name (methods without a gradient need none); one without attention has none.
+pub fn main_targets(ep: &Episode) -> Vec<String> {
+    if ep.layout.is_none() {
+        return Vec::new();
+    }
+    let t: Vec<String> = ep.targets.iter().take(2).map(|t| t.name.clone()).collect();
+    if t.is_empty() {
+        vec![String::new()]
+    } else {
+        t
+    }
+}
+
+/// The target a view shows when none is chosen: the given one, or the first (empty where the
+/// episode has none).
+pub fn chosen_target(ep: &Episode, chosen: Option<&str>) -> String {
+    chosen
+        .map(str::to_string)
+        .or_else(|| ep.targets.first().map(|t| t.name.clone()))
+        .unwrap_or_default()
+}

@@ -1,0 +1,188 @@
+//! One step's numbers: the step read with what a method needs, the readout row, the full
+//! matrix, and a layer's plain attention.
+
+use ndarray::{Array1, Array2, ArrayView4};
+
+use super::views::Stack;
+use super::{readout, AnalysisError, Readout};
+use crate::episode::{Episode, StepAttn, StepTensors};
+use crate::relevancy::{self, EncDec, Params, RelevancyError};
+
+/// One step's attention and gradient as the core takes them (a gradient of the other layout
+/// cannot come from a reader; it is dropped).
+// A temporary of one call, on the stack: boxing the larger variant would only add an allocation.
+#[allow(clippy::large_enum_variant)]
+enum Views<'a> {
+    SelfAttn(ArrayView4<'a, f64>, Option<ArrayView4<'a, f64>>),
+    EncDec(EncDec<'a>, Option<EncDec<'a>>),
+}
+
+fn views(st: &StepTensors) -> Views<'_> {
+    match (&st.attn, &st.grad) {
+        (StepAttn::SelfAttn(a), g) => Views::SelfAttn(
+            a.view(),
+            match g {
+                Some(StepAttn::SelfAttn(g)) => Some(g.view()),
+                _ => None,
+            },
+        ),
+        (
+            StepAttn::EncDec {
+                encoder,
+                decoder,
+                cross,
+            },
+            g,
+        ) => Views::EncDec(
+            EncDec {
+                encoder: encoder.view(),
+                decoder: decoder.view(),
+                cross: cross.view(),
+            },
+            g.as_ref().and_then(encdec_view),
+        ),
+    }
+}
+
+fn encdec_view(a: &StepAttn) -> Option<EncDec<'_>> {
+    match a {
+        StepAttn::EncDec {
+            encoder,
+            decoder,
+            cross,
+        } => Some(EncDec {
+            encoder: encoder.view(),
+            decoder: decoder.view(),
+            cross: cross.view(),
+        }),
+        StepAttn::SelfAttn(_) => None,
+    }
+}
+
+/// Reads one step with what `params` needs.
+pub fn read_step(
+    ep: &Episode,
+    step: usize,
+    target: &str,
+    params: &Params,
+) -> Result<StepTensors, AnalysisError> {
+    if ep.layout.is_none() {
+        return Err(AnalysisError::NoAttention {
+            address: ep.address.clone(),
+        });
+    }
+    let target = if params.method.needs_grad() {
+        Some(target)
+    } else {
+        None
+    };
+    Ok(ep.read_step(step, target)?)
+}
+
+/// The whole relevancy matrix of one step, untouched: N x N for a single-stream model, `R_de`
+/// (Q x N) for an encoder-decoder one.
+pub fn full_matrix(st: &StepTensors, params: &Params) -> Result<Array2<f64>, AnalysisError> {
+    let err = |error| AnalysisError::Step {
+        step: st.step,
+        error,
+    };
+    match views(st) {
+        Views::SelfAttn(a, g) => relevancy::self_attn_full(a, g, params).map_err(err),
+        Views::EncDec(a, g) => relevancy::encdec_full(&a, g.as_ref(), params).map_err(err),
+    }
+}
+
+/// The readout row of one step, with the readout token's own entry set to 0 (single-stream
+/// models; an encoder-decoder query row has no such entry). Computed by vector-matrix products.
+pub fn readout_row(
+    st: &StepTensors,
+    params: &Params,
+    readout: &Readout,
+) -> Result<Array1<f64>, AnalysisError> {
+    let err = |error| AnalysisError::Step {
+        step: st.step,
+        error,
+    };
+    match views(st) {
+        Views::SelfAttn(a, g) => {
+            let n = a.shape()[2];
+            // With n_tokens padding, the readout may sit past the valid tokens: use the last.
+            let r = readout.index.min(n.saturating_sub(1));
+            let mut row =
+                relevancy::self_attn_row_with(a, g, params, r, crate::par::relevancy_exec())
+                    .map_err(err)?;
+            if readout.in_row && r < row.len() {
+                row[r] = 0.0;
+            }
+            Ok(row)
+        }
+        Views::EncDec(a, g) => {
+            relevancy::encdec_row(&a, g.as_ref(), params, readout.index).map_err(err)
+        }
+    }
+}
+
+/// The readout row of `step` of an episode, read and computed.
+pub fn step_row(
+    ep: &Episode,
+    step: usize,
+    target: &str,
+    params: &Params,
+) -> Result<Array1<f64>, AnalysisError> {
+    let st = read_step(ep, step, target, params)?;
+    let readout = readout(ep).ok_or_else(|| AnalysisError::NoAttention {
+        address: ep.address.clone(),
+    })?;
+    readout_row(&st, params, &readout)
+}
+
+/// The attention of one layer of one stack at one step, untouched by any relevancy rule: one
+/// head, or the head mean (`head: None`). Data access for the plain attention view, not a
+/// relevancy method.
+pub fn layer_attention(
+    st: &StepTensors,
+    stack: Stack,
+    layer: usize,
+    head: Option<usize>,
+) -> Result<Array2<f64>, AnalysisError> {
+    let a = match (&st.attn, stack) {
+        (StepAttn::SelfAttn(a), Stack::SelfAttn) => a.view(),
+        (StepAttn::EncDec { encoder, .. }, Stack::Encoder) => encoder.view(),
+        (StepAttn::EncDec { decoder, .. }, Stack::Decoder) => decoder.view(),
+        (StepAttn::EncDec { cross, .. }, Stack::Cross) => cross.view(),
+        _ => {
+            return Err(AnalysisError::Step {
+                step: st.step,
+                error: RelevancyError::Shape {
+                    what: "stack".into(),
+                    detail: format!("the episode has no {} attention", stack.name()),
+                },
+            })
+        }
+    };
+    let (l, h) = (a.shape()[0], a.shape()[1]);
+    if layer >= l {
+        return Err(AnalysisError::Step {
+            step: st.step,
+            error: RelevancyError::Layer {
+                what: format!("{} layer", stack.name()),
+                index: layer as i64,
+                layers: l,
+            },
+        });
+    }
+    let la = a.index_axis(ndarray::Axis(0), layer);
+    match head {
+        Some(hd) if hd >= h => Err(AnalysisError::Step {
+            step: st.step,
+            error: RelevancyError::Shape {
+                what: "head".into(),
+                detail: format!("head {hd} is out of range for {h} heads"),
+            },
+        }),
+        Some(hd) => Ok(la.index_axis(ndarray::Axis(0), hd).to_owned()),
+        None => Ok(la
+            .mean_axis(ndarray::Axis(0))
+            .unwrap_or_else(|| Array2::zeros((la.shape()[1], la.shape()[2])))),
+    }
+}

@@ -1,0 +1,91 @@
+//! `attnscope summary`'s numbers: per episode and target, the mean and final share of each
+//! input group.
+
+use super::{modality_shares, readout, AnalysisError, Cache};
+use crate::episode::Episode;
+use crate::relevancy::Params;
+
+/// The relevancy shares of one target over an episode.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TargetSummary {
+    pub target: String,
+    /// Input groups ([`token_groups`], the readout excluded).
+    pub groups: Vec<String>,
+    /// Mean share of each group over the valid steps.
+    pub mean_share: Vec<f64>,
+    /// Share of each group at the last valid step.
+    pub final_share: Vec<f64>,
+    /// Steps the core refused (NaN in attention, ...).
+    pub invalid_steps: usize,
+}
+
+/// One row of `attnscope summary`: what the episode is, and per target the shares.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct EpisodeSummary {
+    pub path: String,
+    pub kind: &'static str,
+    pub task_name: Option<String>,
+    pub steps: usize,
+    pub success: Option<bool>,
+    pub first_success_step: Option<usize>,
+    pub targets: Vec<TargetSummary>,
+}
+
+/// Summarises an episode with `params` for each of its targets (none for episodes without
+/// attention); the timelines go through `cache`.
+pub fn summarise(
+    ep: &Episode,
+    cache: &Cache,
+    params: &Params,
+) -> Result<EpisodeSummary, AnalysisError> {
+    let mut targets = Vec::new();
+    if let (Some(tokens), Some(_)) = (&ep.tokens, ep.layout) {
+        let names: Vec<String> = if params.method.needs_grad() {
+            ep.targets.iter().map(|t| t.name.clone()).collect()
+        } else {
+            // Methods without a gradient give one map whatever the target.
+            vec![ep
+                .targets
+                .first()
+                .map(|t| t.name.clone())
+                .unwrap_or_default()]
+        };
+        let excluded = readout(ep).and_then(|r| r.excluded());
+        for name in names {
+            let tl = cache.timeline(ep, &name, params)?;
+            let shares = modality_shares(&tl, tokens, excluded);
+            let g = shares.groups.len();
+            let valid: Vec<usize> = (0..shares.values.nrows())
+                .filter(|&t| shares.values.row(t).iter().all(|x| x.is_finite()))
+                .collect();
+            let mut mean = vec![f64::NAN; g];
+            let mut last = vec![f64::NAN; g];
+            if !valid.is_empty() {
+                for (j, m) in mean.iter_mut().enumerate() {
+                    *m = valid.iter().map(|&t| shares.values[[t, j]]).sum::<f64>()
+                        / valid.len() as f64;
+                }
+                let t = *valid.last().expect("non-empty");
+                for (j, l) in last.iter_mut().enumerate() {
+                    *l = shares.values[[t, j]];
+                }
+            }
+            targets.push(TargetSummary {
+                target: name,
+                groups: shares.groups,
+                mean_share: mean,
+                final_share: last,
+                invalid_steps: tl.invalid.len(),
+            });
+        }
+    }
+    Ok(EpisodeSummary {
+        path: ep.address.clone(),
+        kind: ep.kind.as_str(),
+        task_name: ep.task_name(),
+        steps: ep.steps,
+        success: ep.succeeded(),
+        first_success_step: ep.first_success(),
+        targets,
+    })
+}

@@ -1,0 +1,239 @@
+//! Timelines: the T x N matrix of readout rows of one (target, params), how it is normalised
+//! for display, its columns summed into groups, and the cache that computes each once.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use ndarray::{Array1, Array2};
+
+use super::{step_row, AnalysisError};
+use crate::episode::{Episode, EpisodeError};
+use crate::relevancy::Params;
+
+/// The T x N timeline of readout rows. Steps the core refused are rows of NaN, listed in
+/// `invalid` with the reason.
+#[derive(Debug, Clone)]
+pub struct Timeline {
+    pub target: String,
+    pub params: Params,
+    /// [T, N]; a step with fewer tokens (`n_tokens`) has zeros past them.
+    pub rows: Array2<f64>,
+    pub invalid: Vec<(usize, String)>,
+}
+
+impl Timeline {
+    pub fn steps(&self) -> usize {
+        self.rows.nrows()
+    }
+    /// Whether step `t` was computed.
+    pub fn is_valid(&self, t: usize) -> bool {
+        !self.invalid.iter().any(|(s, _)| *s == t)
+    }
+}
+
+/// Computes the timeline of a target: one readout row per step. `progress(done, total)` is
+/// called after each step; returning false stops early with `None`.
+pub fn timeline(
+    ep: &Episode,
+    target: &str,
+    params: &Params,
+    mut progress: impl FnMut(usize, usize) -> bool,
+) -> Result<Option<Timeline>, AnalysisError> {
+    let n = match (&ep.decoder_tokens, &ep.tokens) {
+        (Some(_), Some(t)) => t.len(),
+        (None, Some(t)) => t.len(),
+        _ => {
+            return Err(AnalysisError::NoAttention {
+                address: ep.address.clone(),
+            })
+        }
+    };
+    if params.method.needs_grad() && ep.target(target).is_none() {
+        return Err(AnalysisError::Episode(EpisodeError::not_found(
+            ep.address.clone(),
+            "target",
+            target,
+            ep.targets.iter().map(|t| t.name.clone()).collect(),
+        )));
+    }
+    let mut rows = Array2::<f64>::zeros((ep.steps, n));
+    let mut invalid = Vec::new();
+    for t in 0..ep.steps {
+        match step_row(ep, t, target, params) {
+            Ok(row) => {
+                let m = row.len().min(n);
+                rows.row_mut(t)
+                    .slice_mut(ndarray::s![..m])
+                    .assign(&row.slice(ndarray::s![..m]));
+            }
+            Err(AnalysisError::Step { step, error }) => {
+                rows.row_mut(t).fill(f64::NAN);
+                invalid.push((step, error.to_string()));
+            }
+            Err(e) => return Err(e),
+        }
+        if !progress(t + 1, ep.steps) {
+            return Ok(None);
+        }
+    }
+    Ok(Some(Timeline {
+        target: target.to_string(),
+        params: *params,
+        rows,
+        invalid,
+    }))
+}
+
+/// How a row is normalised for display.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Normalisation {
+    /// Each step's row divided by its maximum.
+    PerStep,
+    /// Every value divided by the episode's maximum.
+    PerEpisode,
+}
+
+impl std::fmt::Display for Normalisation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl Normalisation {
+    pub const ALL: [Normalisation; 2] = [Normalisation::PerStep, Normalisation::PerEpisode];
+    /// The name the command line and the screen use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Normalisation::PerStep => "per-step",
+            Normalisation::PerEpisode => "per-episode",
+        }
+    }
+    pub fn parse(s: &str) -> Option<Normalisation> {
+        Normalisation::ALL.into_iter().find(|n| n.name() == s)
+    }
+    /// What a figure says of it.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Normalisation::PerStep => "per step (each step's max = 1)",
+            Normalisation::PerEpisode => "per episode",
+        }
+    }
+    /// The other one.
+    pub fn toggled(self) -> Normalisation {
+        match self {
+            Normalisation::PerStep => Normalisation::PerEpisode,
+            Normalisation::PerEpisode => Normalisation::PerStep,
+        }
+    }
+}
+
+/// The timeline scaled to [0, 1] for colouring (NaN stays NaN), and the numeric range
+/// `(min, max)` the scale stands for.
+pub fn normalised(tl: &Timeline, norm: Normalisation) -> (Array2<f64>, (f64, f64)) {
+    let mut out = tl.rows.clone();
+    match norm {
+        Normalisation::PerEpisode => {
+            let max = scale(finite_max(tl.rows.iter().copied()));
+            out.mapv_inplace(|x| x / max);
+            (out, (0.0, max))
+        }
+        Normalisation::PerStep => {
+            for mut row in out.rows_mut() {
+                let max = scale(finite_max(row.iter().copied()));
+                row.mapv_inplace(|x| x / max);
+            }
+            (out, (0.0, 1.0))
+        }
+    }
+}
+
+/// One step's row of [`normalised`], without normalising the rest.
+pub fn normalised_row(tl: &Timeline, norm: Normalisation, step: usize) -> Array1<f64> {
+    let row = tl.rows.row(step);
+    let max = match norm {
+        Normalisation::PerEpisode => finite_max(tl.rows.iter().copied()),
+        Normalisation::PerStep => finite_max(row.iter().copied()),
+    };
+    let max = scale(max);
+    row.mapv(|x| x / max)
+}
+
+/// The largest finite value (-inf where there is none).
+fn finite_max(it: impl Iterator<Item = f64>) -> f64 {
+    it.filter(|x| x.is_finite())
+        .fold(f64::NEG_INFINITY, f64::max)
+}
+
+/// What a maximum divides by: itself where positive, 1 otherwise (an all-zero row stays 0).
+fn scale(max: f64) -> f64 {
+    if max > 0.0 {
+        max
+    } else {
+        1.0
+    }
+}
+
+/// Timelines computed once per (episode, target, params) and shared.
+#[derive(Debug, Default)]
+pub struct Cache {
+    map: Mutex<HashMap<(String, String, Params), Arc<Timeline>>>,
+}
+
+impl Cache {
+    pub fn new() -> Self {
+        Self::default()
+    }
+    pub fn get(&self, ep: &Episode, target: &str, params: &Params) -> Option<Arc<Timeline>> {
+        let key = (ep.address.clone(), target.to_string(), *params);
+        self.map.lock().ok()?.get(&key).cloned()
+    }
+    pub fn insert(&self, ep: &Episode, tl: Timeline) -> Arc<Timeline> {
+        let key = (ep.address.clone(), tl.target.clone(), tl.params);
+        let tl = Arc::new(tl);
+        if let Ok(mut m) = self.map.lock() {
+            m.insert(key, tl.clone());
+        }
+        tl
+    }
+    /// Computes (or returns the cached) timeline.
+    pub fn timeline(
+        &self,
+        ep: &Episode,
+        target: &str,
+        params: &Params,
+    ) -> Result<Arc<Timeline>, AnalysisError> {
+        if let Some(tl) = self.get(ep, target, params) {
+            return Ok(tl);
+        }
+        let tl = timeline(ep, target, params, |_, _| true)?.expect("not cancelled");
+        Ok(self.insert(ep, tl))
+    }
+    /// Forgets everything of one episode (on reload).
+    pub fn forget(&self, address: &str) {
+        if let Ok(mut m) = self.map.lock() {
+            m.retain(|k, _| k.0 != address);
+        }
+    }
+}
+
+/// A timeline whose columns are summed into groups (`of[i]` is token i's group, as
+/// [`token_groups`] returns it): many tokens shown as a few rows. A NaN step stays NaN.
+pub fn group_columns(tl: &Timeline, of: &[usize], groups: usize) -> Timeline {
+    let mut rows = Array2::<f64>::zeros((tl.steps(), groups));
+    for (t, row) in tl.rows.rows().into_iter().enumerate() {
+        for (i, &x) in row.iter().enumerate() {
+            if let Some(&g) = of.get(i) {
+                if g < groups {
+                    rows[[t, g]] += x;
+                }
+            }
+        }
+    }
+    Timeline {
+        target: tl.target.clone(),
+        params: tl.params,
+        rows,
+        invalid: tl.invalid.clone(),
+    }
+}

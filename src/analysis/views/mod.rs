@@ -1,0 +1,41 @@
+//! View models: what each view shows, computed once. The terminal app, the figures, `print`
+//! and the JSON reports all take these and only draw or serialise them, so a screen and a
+//! figure of the same step never disagree.
+//!
+//! - [`heatmap`]: rows (tokens or groups) x steps, normalised, the readout row marked;
+//! - [`shares`]: the share of each input group over steps;
+//! - [`overlay`]: patch relevancy laid over a camera frame (one scaling rule);
+//! - [`attention`]: one layer and head of a stack, with its own row and column labels;
+//! - [`readout_rows`]: a step's readout rows per target and method.
+
+pub mod attention;
+pub mod heatmap;
+pub mod overlay;
+pub mod readout_rows;
+pub mod shares;
+
+pub use attention::{
+    attention_matrix, resolve_layer, stacks, AttentionChoice, AttentionMatrix, Stack, StackInfo,
+};
+pub use heatmap::{Heatmap, Rows};
+pub use overlay::{patch_overlay, PatchOverlay};
+pub use readout_rows::{readout_rows, ReadoutRow};
+pub use shares::ShareLines;
+
+use crate::relevancy::{Method, Params};
+
+/// What a map is, in words: `target action · method chefer · heads mean` (the target only
+/// where the method uses one; the one parameter besides the method that changes it).
+pub fn describe(target: &str, params: &Params) -> String {
+    let mut s = format!("method {}", params.method.name());
+    match params.method {
+        Method::Chefer => s += &format!(" · heads {}", params.heads.name()),
+        Method::Rollout => s += &format!(" · fusion {}", params.fusion.name()),
+        Method::Raw | Method::GradCam => s += &format!(" · layer {}", params.layer),
+        Method::GradRollout => {}
+    }
+    if params.method.needs_grad() {
+        s = format!("target {target} · {s}");
+    }
+    s
+}

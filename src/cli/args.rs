@@ -1,0 +1,260 @@
+//! The command line's flags, declared in one place. Relevancy choices parse into the core's
+//! own types by their own names (`Method::parse`, ...): no mirror enums, and every default is
+//! the library's (`Params::default()`, `AttentionChoice::default()`).
+
+use std::path::PathBuf;
+
+use clap::builder::{PossibleValuesParser, TypedValueParser};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+use attnscope::analysis::views::AttentionChoice;
+use attnscope::analysis::Normalisation;
+use attnscope::export::FigureFormat;
+use attnscope::relevancy::{Fusion, Heads, Method, Params};
+
+/// A parser for a type with `ALL`, `name()` and `parse()`: its names are the possible values.
+macro_rules! named_parser {
+    ($fn_name:ident, $t:ty) => {
+        pub fn $fn_name() -> impl TypedValueParser<Value = $t> {
+            PossibleValuesParser::new(<$t>::ALL.map(<$t>::name))
+                .map(|s| <$t>::parse(&s).expect("a possible value parses"))
+        }
+    };
+}
+named_parser!(method, Method);
+named_parser!(heads, Heads);
+named_parser!(fusion, Fusion);
+named_parser!(norm, Normalisation);
+named_parser!(figure_format, FigureFormat);
+
+const DEFAULT: Params = Params::DEFAULT;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "attnscope",
+    version,
+    about = "Terminal inspector for attention in multi-task robot-control transformers",
+    args_conflicts_with_subcommands = true
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    /// `attnscope PATH...` is `attnscope open PATH...`.
+    #[command(flatten)]
+    pub open: OpenArgs,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// What each episode holds: steps, tokens, layers, heads, targets, cameras, series.
+    Info(InfoArgs),
+    /// Relevancy of the readout token, per step, as a table or JSON.
+    Relevancy(RelevancyArgs),
+    /// The views of one or more steps as PNG/SVG figures and a text and JSON file.
+    Export(ExportArgs),
+    /// A row per episode: task, steps, success, and per target the mean and final relevancy
+    /// share of each input token.
+    Summary(SummaryArgs),
+    /// The inspector: the terminal app over episode files, demonstrations or directories.
+    Open(OpenArgs),
+    /// The inspector on the bundled sample episodes.
+    Demo(DemoArgs),
+    /// The inspector's screen for one step, printed once (ANSI colours on a terminal).
+    Print(PrintArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct DemoArgs {
+    #[command(flatten)]
+    pub ui: UiArgs,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum, PartialEq)]
+pub enum ColorArg {
+    Auto,
+    Always,
+    Never,
+}
+
+#[derive(Args, Debug)]
+pub struct PrintArgs {
+    /// An episode file or FILE#demo_<i>.
+    pub file: String,
+    #[arg(long, default_value_t = 0)]
+    pub step: usize,
+    /// The scalar target of the shares and overlay (default: the first target).
+    #[arg(long)]
+    pub target: Option<String>,
+    #[arg(long, value_parser = method(), default_value_t = DEFAULT.method)]
+    pub method: Method,
+    #[arg(long, value_parser = heads(), default_value_t = DEFAULT.heads)]
+    pub heads: Heads,
+    /// Columns (default: the terminal's width, or 160).
+    #[arg(long)]
+    pub width: Option<u16>,
+    /// Rows (default: the terminal's height, or 48).
+    #[arg(long)]
+    pub height: Option<u16>,
+    /// A built-in theme (dark, light, viridis, mono) or a theme TOML file.
+    #[arg(long, default_value = "dark")]
+    pub theme: String,
+    /// Colour: auto (a terminal, and NO_COLOR unset), always or never.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub color: ColorArg,
+}
+
+#[derive(Args, Debug, Default)]
+pub struct OpenArgs {
+    /// Episode files, FILE#demo_<i>, LIBERO demonstration files or directories.
+    pub paths: Vec<String>,
+    #[command(flatten)]
+    pub ui: UiArgs,
+}
+
+#[derive(Args, Debug, Default)]
+pub struct UiArgs {
+    /// A built-in theme (dark, light, viridis, mono) or a theme TOML file.
+    #[arg(long, default_value = "dark")]
+    pub theme: String,
+    /// How camera frames are drawn.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub graphics: attnscope::tui::Graphics,
+    /// A keymap TOML file: overrides only the actions it lists.
+    #[arg(long)]
+    pub keymap: Option<PathBuf>,
+    /// Where `s` saves the current view's files.
+    #[arg(long, default_value = "attnscope-export")]
+    pub out: PathBuf,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+pub enum SummaryFormat {
+    Table,
+    Csv,
+    Json,
+}
+
+#[derive(Args, Debug)]
+pub struct SummaryArgs {
+    /// Episode files, FILE#demo_<i>, LIBERO demonstration files or directories.
+    #[arg(required = true)]
+    pub paths: Vec<String>,
+    #[arg(long, value_enum, default_value = "table")]
+    pub format: SummaryFormat,
+    #[arg(long, value_parser = method(), default_value_t = DEFAULT.method)]
+    pub method: Method,
+    #[arg(long, value_parser = heads(), default_value_t = DEFAULT.heads)]
+    pub heads: Heads,
+}
+
+#[derive(Args, Debug)]
+pub struct InfoArgs {
+    /// Episode files, FILE#demo_<i>, LIBERO demonstration files or directories.
+    #[arg(required = true)]
+    pub paths: Vec<String>,
+    /// One JSON list of objects.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// What picks one relevancy map (`relevancy` and `export`).
+#[derive(Args, Debug)]
+pub struct MethodArgs {
+    #[arg(long, value_parser = method(), default_value_t = DEFAULT.method)]
+    pub method: Method,
+    /// Head weighting of the Chefer rules.
+    #[arg(long, value_parser = heads(), default_value_t = DEFAULT.heads)]
+    pub heads: Heads,
+    /// Head fusion of rollout.
+    #[arg(long, value_parser = fusion(), default_value_t = DEFAULT.fusion)]
+    pub fusion: Fusion,
+    /// Chefer and rollouts: use layers K..L-1 only (negative: from the end; -1 = the last).
+    #[arg(long, default_value_t = DEFAULT.start_layer, allow_negative_numbers = true)]
+    pub start_layer: i64,
+    /// Raw and Grad-CAM (and export's attention figures): the layer (negative: from the end).
+    #[arg(long, default_value_t = DEFAULT.layer, allow_negative_numbers = true)]
+    pub layer: i64,
+}
+
+impl MethodArgs {
+    pub fn params(&self) -> Params {
+        Params {
+            method: self.method,
+            heads: self.heads,
+            fusion: self.fusion,
+            start_layer: self.start_layer,
+            layer: self.layer,
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct RelevancyArgs {
+    /// An episode file with attention (HDF5 or pickle).
+    pub file: String,
+    /// The scalar target whose gradient is used (default: the first target).
+    #[arg(long)]
+    pub target: Option<String>,
+    #[command(flatten)]
+    pub m: MethodArgs,
+    /// A step to show; repeat for several (default: all steps).
+    #[arg(long, conflicts_with = "all")]
+    pub step: Vec<usize>,
+    /// Every step (the default).
+    #[arg(long)]
+    pub all: bool,
+    /// The whole relevancy matrix, untouched, instead of the readout row.
+    #[arg(long)]
+    pub full: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// An episode file (HDF5 or pickle) or FILE#demo_<i>.
+    pub file: String,
+    /// The step to export (default: 0).
+    #[arg(long, conflicts_with_all = ["steps", "all_steps"])]
+    pub step: Option<usize>,
+    /// A range of steps, both ends included.
+    #[arg(long, value_name = "A:B", conflicts_with = "all_steps")]
+    pub steps: Option<String>,
+    /// Every step.
+    #[arg(long)]
+    pub all_steps: bool,
+    /// The target of the modality plot and the frame overlay (default: the first); the two
+    /// main targets always get a heatmap.
+    #[arg(long)]
+    pub target: Option<String>,
+    #[command(flatten)]
+    pub m: MethodArgs,
+    /// The head of the attention figures: a number, or `mean`.
+    #[arg(long, default_value = "mean")]
+    pub head: String,
+    /// How heatmaps are normalised.
+    #[arg(long, value_parser = norm(), default_value_t = Normalisation::PerStep)]
+    pub norm: Normalisation,
+    /// The directory to write into (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, value_parser = figure_format(), default_value_t = FigureFormat::Png)]
+    pub format: FigureFormat,
+}
+
+impl ExportArgs {
+    /// The attention figures' layer and head.
+    pub fn attention(&self) -> Result<AttentionChoice, String> {
+        let head = match self.head.as_str() {
+            "mean" => None,
+            h => Some(
+                h.parse::<usize>()
+                    .map_err(|_| format!("--head {h:?}: expected a head number or `mean`"))?,
+            ),
+        };
+        Ok(AttentionChoice {
+            layer: self.m.layer,
+            head,
+        })
+    }
+}

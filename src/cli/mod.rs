@@ -1,0 +1,175 @@
+//! The commands: each in a module of its own, over the library's typed reports. Only this
+//! module (with `main.rs`) prints results or sets the exit code.
+//!
+//! Exit codes: 0 success, 1 unreadable input, 2 a wrong command line (an unknown target,
+//! method or step included).
+
+pub mod args;
+mod export;
+mod info;
+mod open;
+mod print;
+mod relevancy;
+mod summary;
+
+use std::io::Write;
+
+use attnscope::analysis::AnalysisError;
+use attnscope::episode::{catalog, Episode, EpisodeError};
+use attnscope::export::ExportError;
+
+use args::{Cli, Command};
+
+/// A failure and its exit code.
+pub struct Failure {
+    pub code: u8,
+    pub message: String,
+}
+
+impl From<EpisodeError> for Failure {
+    fn from(e: EpisodeError) -> Self {
+        Failure {
+            code: if e.is_usage() { 2 } else { 1 },
+            message: e.to_string(),
+        }
+    }
+}
+
+impl From<AnalysisError> for Failure {
+    fn from(e: AnalysisError) -> Self {
+        match e {
+            AnalysisError::Episode(e) => e.into(),
+            other => Failure {
+                code: 1,
+                message: other.to_string(),
+            },
+        }
+    }
+}
+
+impl From<ExportError> for Failure {
+    fn from(e: ExportError) -> Self {
+        match e {
+            ExportError::Analysis(a) => (*a).into(),
+            other => Failure {
+                code: if other.is_usage() { 2 } else { 1 },
+                message: other.to_string(),
+            },
+        }
+    }
+}
+
+/// A wrong command line (exit 2).
+pub fn usage(message: impl Into<String>) -> Failure {
+    Failure {
+        code: 2,
+        message: message.into(),
+    }
+}
+
+/// Unreadable input (exit 1).
+pub fn unreadable(message: impl Into<String>) -> Failure {
+    Failure {
+        code: 1,
+        message: message.into(),
+    }
+}
+
+/// Runs a parsed command line; the exit code on success.
+pub fn run(cli: Cli) -> Result<u8, Failure> {
+    match cli.command {
+        Some(Command::Info(a)) => info::run(&a),
+        Some(Command::Relevancy(a)) => relevancy::run(&a),
+        Some(Command::Export(a)) => export::run(&a),
+        Some(Command::Summary(a)) => summary::run(&a),
+        Some(Command::Open(a)) => open::run(&a.paths, &a.ui),
+        Some(Command::Demo(a)) => open::demo(&a),
+        Some(Command::Print(a)) => print::run(&a),
+        None if !cli.open.paths.is_empty() => open::run(&cli.open.paths, &cli.open.ui),
+        None => Err(usage(
+            "no command or file given: try `attnscope demo`, `attnscope FILE...` or `attnscope --help`",
+        )),
+    }
+}
+
+/// Writes to stdout; a closed pipe (`| head`) is not an error worth a panic.
+pub fn out(s: &str) {
+    let mut o = std::io::stdout().lock();
+    let _ = o.write_all(s.as_bytes());
+}
+
+/// A line on stderr, prefixed `attnscope: `.
+pub fn warn(s: &str) {
+    let _ = writeln!(std::io::stderr(), "attnscope: {s}");
+}
+
+/// Every episode under `paths`, and the messages of what did not open.
+pub fn expand(paths: &[String]) -> (Vec<Episode>, Vec<String>) {
+    let mut episodes = Vec::new();
+    let mut errors = Vec::new();
+    for e in catalog::expand(paths) {
+        match e.result {
+            Ok(eps) => episodes.extend(eps),
+            Err(err) => errors.push(err.to_string()),
+        }
+    }
+    (episodes, errors)
+}
+
+/// `0..=N-1`, or `none`, for messages.
+pub fn valid_steps(ep: &Episode) -> String {
+    if ep.steps == 0 {
+        "none".to_string()
+    } else {
+        format!("0..={}", ep.steps - 1)
+    }
+}
+
+/// A target the user named, checked; or the first target.
+pub fn target_of(ep: &Episode, target: Option<&str>) -> Result<Option<String>, Failure> {
+    match target {
+        Some(t) if ep.target(t).is_none() => Err(usage(format!(
+            "{}: unknown target {t:?} (valid: {})",
+            ep.address,
+            ep.target_names()
+        ))),
+        Some(t) => Ok(Some(t.to_string())),
+        None => Ok(ep.targets.first().map(|t| t.name.clone())),
+    }
+}
+
+/// A progress bar on stderr, drawn only when stderr is a terminal.
+pub struct Bar {
+    on: bool,
+    last: String,
+}
+
+impl Bar {
+    pub fn new(on: bool) -> Self {
+        Bar {
+            on,
+            last: String::new(),
+        }
+    }
+    pub fn show(&mut self, what: &str, done: usize, total: usize) {
+        if !self.on || total == 0 {
+            return;
+        }
+        let w = 30;
+        let filled = done * w / total;
+        let line = format!(
+            "\r{what:<28} [{}{}] {done}/{total}",
+            "#".repeat(filled),
+            " ".repeat(w - filled)
+        );
+        if line != self.last {
+            let _ = write!(std::io::stderr(), "{line}");
+            self.last = line;
+        }
+    }
+    pub fn done(&self) {
+        if self.on && !self.last.is_empty() {
+            let _ = writeln!(std::io::stderr());
+        }
+    }
+}

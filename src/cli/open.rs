@@ -1,0 +1,107 @@
+//! `attnscope open` and `attnscope demo`: the inspector.
+
+use attnscope::episode::{self, Episode};
+use attnscope::export::{self, ExportOptions};
+use attnscope::tui::{self, ColorDepth, Keymap, SaveRequest, Saver, Theme, TuiOptions};
+
+use super::args::{DemoArgs, UiArgs};
+use super::{expand, unreadable, usage, warn, Failure};
+
+/// Where the bundled sample episodes are: `$ATTNSCOPE_SAMPLES`, `samples/` beside the
+/// checkout the binary was built in, or `samples/` in the current directory.
+fn samples_dir() -> Option<std::path::PathBuf> {
+    let mut candidates = Vec::new();
+    if let Some(p) = std::env::var_os("ATTNSCOPE_SAMPLES") {
+        candidates.push(std::path::PathBuf::from(p));
+    }
+    candidates.push(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("samples"));
+    if let Ok(exe) = std::env::current_exe() {
+        // target/<profile>/attnscope -> the checkout.
+        if let Some(root) = exe.ancestors().nth(3) {
+            candidates.push(root.join("samples"));
+        }
+    }
+    candidates.push(std::path::PathBuf::from("samples"));
+    candidates.into_iter().find(|p| p.is_dir())
+}
+
+pub fn demo(a: &DemoArgs) -> Result<u8, Failure> {
+    let dir = samples_dir().ok_or_else(|| {
+        unreadable(
+            "the sample episodes are not where this build expects them (samples/ of the \
+             checkout): set ATTNSCOPE_SAMPLES to their directory",
+        )
+    })?;
+    run(&[dir.to_string_lossy().into_owned()], &a.ui)
+}
+
+/// The app's `s`: the export module's files for the current step, into `--out`.
+struct ExportSaver {
+    out: std::path::PathBuf,
+}
+
+impl Saver for ExportSaver {
+    fn save(&self, req: &SaveRequest) -> anyhow::Result<String> {
+        let opts = ExportOptions {
+            params: req.params,
+            target: req.target.clone(),
+            attention: req.attention,
+            norm: req.norm,
+            ..Default::default()
+        };
+        let files = export::export_step(&req.episode, &req.cache, &opts, req.step, &self.out)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(format!("{} files in {}", files.len(), self.out.display()))
+    }
+}
+
+/// The theme by name or file, for the terminal's colour depth.
+pub fn theme(name: &str, depth: ColorDepth) -> Result<Theme, Failure> {
+    Theme::resolve(name, depth).map_err(usage)
+}
+
+/// The default keymap with a keymap file's overrides.
+fn keymap(path: Option<&std::path::Path>) -> Result<Keymap, Failure> {
+    let Some(p) = path else {
+        return Ok(Keymap::default());
+    };
+    let text = std::fs::read_to_string(p)
+        .map_err(|e| usage(format!("{}: cannot read the keymap: {e}", p.display())))?;
+    Keymap::with_overrides(&text, &p.display().to_string()).map_err(|e| usage(e.to_string()))
+}
+
+pub fn run(paths: &[String], ui: &UiArgs) -> Result<u8, Failure> {
+    let opts = TuiOptions {
+        theme: theme(&ui.theme, ColorDepth::from_env())?,
+        keymap: keymap(ui.keymap.as_deref())?,
+        graphics: ui.graphics,
+    };
+    let (episodes, errors) = expand(paths);
+    for e in &errors {
+        warn(e);
+    }
+    if episodes.is_empty() {
+        return Err(unreadable(format!(
+            "nothing to open in {}",
+            paths.join(" ")
+        )));
+    }
+    let opener = |address: &str| -> anyhow::Result<Vec<Episode>> { Ok(episode::open(address)?) };
+    tui::run(
+        episodes,
+        Box::new(opener),
+        Box::new(ExportSaver {
+            out: ui.out.clone(),
+        }),
+        opts,
+    )
+    .map_err(|e| Failure {
+        // Ended by a signal (the terminal restored): the status a shell gives a killed process.
+        code: match e.downcast_ref::<tui::terminal::Terminated>() {
+            Some(t) => (128 + t.0) as u8,
+            None => 1,
+        },
+        message: format!("{e:#}"),
+    })?;
+    Ok(0)
+}

@@ -1,0 +1,50 @@
+//! `attnscope relevancy`.
+
+use attnscope::episode;
+use attnscope::report::RelevancyReport;
+
+use super::args::RelevancyArgs;
+use super::{out, target_of, unreadable, usage, valid_steps, warn, Failure};
+
+pub fn run(a: &RelevancyArgs) -> Result<u8, Failure> {
+    let ep = episode::open_one(&a.file)?;
+    if ep.tokens.is_none() {
+        return Err(unreadable(format!(
+            "{}: the episode has no attention to explain",
+            ep.address
+        )));
+    }
+    let params = a.m.params();
+    let target = target_of(&ep, a.target.as_deref())?;
+    if params.method.needs_grad() && target.is_none() {
+        return Err(unreadable(format!(
+            "{}: method {} needs a target's gradient, and the file has no steps/grad \
+             (methods without one: raw, rollout)",
+            ep.address,
+            params.method.name()
+        )));
+    }
+    if let Some(&s) = a.step.iter().find(|&&s| s >= ep.steps) {
+        return Err(usage(format!(
+            "{}: step {s} out of range (valid: {})",
+            ep.address,
+            valid_steps(&ep)
+        )));
+    }
+    let steps: Vec<usize> = if a.step.is_empty() {
+        (0..ep.steps).collect()
+    } else {
+        a.step.clone()
+    };
+    let target = target.unwrap_or_default();
+    let report = RelevancyReport::new(&ep, &target, &params, &steps, a.full)?;
+    for (step, msg) in report.invalid() {
+        warn(&format!("{}: step {step} is invalid: {msg}", ep.address));
+    }
+    if a.json {
+        out(&(serde_json::to_string(&report).unwrap_or_default() + "\n"));
+    } else {
+        out(&report.text());
+    }
+    Ok(0)
+}

@@ -1,0 +1,300 @@
+//! `attnscope info`: what each episode holds.
+
+use serde::Serialize;
+
+use super::ordered_map;
+use crate::episode::{Episode, Layout, MetaValue};
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CameraInfo {
+    pub name: String,
+    pub height: usize,
+    pub width: usize,
+    pub channels: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SeriesWidth {
+    pub name: String,
+    pub width: usize,
+}
+
+/// The attention an episode carries.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum AttentionInfo {
+    #[serde(rename = "self")]
+    SelfAttn { layers: usize, heads: usize },
+    EncoderDecoder {
+        encoder_layers: usize,
+        decoder_layers: usize,
+        heads: usize,
+        queries: usize,
+    },
+}
+
+/// One episode, as `info` lists it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeInfo {
+    pub path: String,
+    pub kind: &'static str,
+    pub steps: usize,
+    /// The tokens' labels as the file gives them.
+    pub tokens: Vec<String>,
+    /// Layers (encoder + decoder for an encoder-decoder model) and heads.
+    pub layers: Option<usize>,
+    pub heads: Option<usize>,
+    pub attention: Option<AttentionInfo>,
+    pub readout: Option<usize>,
+    pub targets: Vec<String>,
+    pub cameras: Vec<CameraInfo>,
+    pub series: Vec<SeriesWidth>,
+    pub precomputed: Vec<String>,
+    pub success: Option<bool>,
+    pub first_success_step: Option<usize>,
+    pub task_name: Option<String>,
+    pub language_instruction: Option<String>,
+    #[serde(serialize_with = "ordered_map")]
+    pub meta: Vec<(String, MetaValue)>,
+    pub file_size: u64,
+}
+
+/// An entry of the listing: an episode, or a file that did not open.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum InfoEntry {
+    Episode(Box<EpisodeInfo>),
+    Error { path: String, error: String },
+}
+
+impl EpisodeInfo {
+    pub fn new(ep: &Episode) -> EpisodeInfo {
+        EpisodeInfo {
+            path: ep.address.clone(),
+            kind: ep.kind.as_str(),
+            steps: ep.steps,
+            tokens: ep
+                .tokens
+                .as_ref()
+                .map(|t| t.label.clone())
+                .unwrap_or_default(),
+            layers: ep.layout.map(|l| l.layers()),
+            heads: ep.layout.map(|l| l.heads()),
+            attention: ep.layout.map(|l| match l {
+                Layout::SelfAttn { layers, heads, .. } => AttentionInfo::SelfAttn { layers, heads },
+                Layout::EncDec {
+                    enc_layers,
+                    dec_layers,
+                    heads,
+                    q,
+                    ..
+                } => AttentionInfo::EncoderDecoder {
+                    encoder_layers: enc_layers,
+                    decoder_layers: dec_layers,
+                    heads,
+                    queries: q,
+                },
+            }),
+            readout: crate::analysis::readout_of(ep),
+            targets: ep.targets.iter().map(|t| t.name.clone()).collect(),
+            cameras: ep
+                .cameras
+                .iter()
+                .map(|c| CameraInfo {
+                    name: c.name.clone(),
+                    height: c.height,
+                    width: c.width,
+                    channels: c.channels,
+                })
+                .collect(),
+            series: ep
+                .series
+                .iter()
+                .map(|s| SeriesWidth {
+                    name: s.name.clone(),
+                    width: s.width,
+                })
+                .collect(),
+            precomputed: ep.precomputed.clone(),
+            success: ep.succeeded(),
+            first_success_step: ep.first_success(),
+            task_name: ep.task_name(),
+            language_instruction: ep.language_instruction(),
+            meta: ep.meta.clone(),
+            file_size: ep.file_size,
+        }
+    }
+
+    /// The block `info FILE` prints for one episode.
+    pub fn block(&self) -> String {
+        let mut s = String::new();
+        let or_dash = |v: &Option<String>| v.clone().unwrap_or_else(|| "-".into());
+        let list = |v: Vec<String>| {
+            if v.is_empty() {
+                "-".to_string()
+            } else {
+                v.join(", ")
+            }
+        };
+        s += &format!("{}\n", self.path);
+        s += &format!("  kind          {}\n", self.kind);
+        s += &format!("  task          {}\n", or_dash(&self.task_name));
+        s += &format!("  instruction   {}\n", or_dash(&self.language_instruction));
+        s += &format!("  steps         {}\n", self.steps);
+        if !self.tokens.is_empty() {
+            s += &format!(
+                "  tokens        {} ({})\n",
+                self.tokens.len(),
+                self.tokens.join(", ")
+            );
+        }
+        match (self.readout, &self.attention) {
+            (Some(r), Some(AttentionInfo::EncoderDecoder { .. })) => {
+                s += &format!("  readout       decoder query {r}\n")
+            }
+            (Some(r), _) => {
+                if let Some(l) = self.tokens.get(r) {
+                    s += &format!("  readout       {l} ({r})\n");
+                }
+            }
+            (None, _) => {}
+        }
+        match &self.attention {
+            Some(AttentionInfo::SelfAttn { layers, heads }) => {
+                s += &format!("  attention     self: {layers} layers x {heads} heads\n")
+            }
+            Some(AttentionInfo::EncoderDecoder {
+                encoder_layers,
+                decoder_layers,
+                heads,
+                queries,
+            }) => {
+                s += &format!(
+                    "  attention     encoder-decoder: {encoder_layers} + {decoder_layers} layers \
+                     x {heads} heads, {queries} queries\n"
+                )
+            }
+            None => s += "  attention     none\n",
+        }
+        s += &format!("  targets       {}\n", list(self.targets.clone()));
+        let cams = self
+            .cameras
+            .iter()
+            .map(|c| {
+                format!(
+                    "{} {}x{}{}",
+                    c.name,
+                    c.width,
+                    c.height,
+                    if c.channels == 1 { " grey" } else { "" }
+                )
+            })
+            .collect();
+        s += &format!("  cameras       {}\n", list(cams));
+        let series: Vec<String> = self
+            .series
+            .iter()
+            .map(|x| format!("{}[{}]", x.name, x.width))
+            .collect();
+        s += &format!("  series        {}\n", series.join(", "));
+        if !self.precomputed.is_empty() {
+            s += &format!("  precomputed   {}\n", self.precomputed.join(", "));
+        }
+        s += &format!(
+            "  success       {}{}\n",
+            success_word(self.success),
+            self.first_success_step
+                .map(|t| format!(" (first at step {t})"))
+                .unwrap_or_default()
+        );
+        let known = [
+            "task_name",
+            "language_instruction",
+            "env_name",
+            "suite",
+            "agent",
+            "task_id",
+            "episode_index",
+            "seed",
+            "checkpoint",
+            "recorder",
+        ];
+        for (k, v) in &self.meta {
+            if known.contains(&k.as_str())
+                && !matches!(k.as_str(), "task_name" | "language_instruction")
+            {
+                s += &format!("  {k:<13} {v}\n");
+            }
+        }
+        for (k, v) in &self.meta {
+            if !known.contains(&k.as_str()) {
+                s += &format!("  {k:<13} {v}\n");
+            }
+        }
+        s += &format!("  file size     {}\n", human_size(self.file_size));
+        s
+    }
+}
+
+/// `success`, `failure` or `unknown`.
+pub fn success_word(s: Option<bool>) -> &'static str {
+    match s {
+        Some(true) => "success",
+        Some(false) => "failure",
+        None => "unknown",
+    }
+}
+
+/// `5.6 MiB`.
+pub fn human_size(bytes: u64) -> String {
+    let units = ["B", "KiB", "MiB", "GiB", "TiB"];
+    let mut v = bytes as f64;
+    let mut u = 0;
+    while v >= 1024.0 && u + 1 < units.len() {
+        v /= 1024.0;
+        u += 1;
+    }
+    if u == 0 {
+        format!("{bytes} B")
+    } else {
+        format!("{v:.1} {}", units[u])
+    }
+}
+
+/// The listing of many episodes: a line each, then the totals. `files` is the number of files
+/// that opened, `bytes` their size, `unreadable` the number that did not.
+pub fn listing(eps: &[EpisodeInfo], files: usize, bytes: u64, unreadable: usize) -> String {
+    let pw = eps
+        .iter()
+        .map(|e| e.path.chars().count())
+        .max()
+        .unwrap_or(4)
+        .max(4);
+    let mut s = format!(
+        "{:<pw$} {:<12} {:>6} {:>6} {:<8} {}\n",
+        "path", "kind", "steps", "tokens", "success", "task"
+    );
+    for e in eps {
+        s += &format!(
+            "{:<pw$} {:<12} {:>6} {:>6} {:<8} {}\n",
+            e.path,
+            e.kind,
+            e.steps,
+            e.tokens.len(),
+            success_word(e.success),
+            e.task_name.clone().unwrap_or_default()
+        );
+    }
+    let ok = eps.iter().filter(|e| e.success == Some(true)).count();
+    let steps: usize = eps.iter().map(|e| e.steps).sum();
+    s += &format!(
+        "total: {} episodes in {} files ({}), {} steps, {} succeeded, {} unreadable\n",
+        eps.len(),
+        files,
+        human_size(bytes),
+        steps,
+        ok,
+        unreadable
+    );
+    s
+}

@@ -1,0 +1,188 @@
+//! `attnscope relevancy`: the readout row (or the whole matrix) at each step asked for.
+
+use serde::Serialize;
+
+use crate::analysis::{
+    full_matrix, query_labels, read_step, readout, readout_row, token_labels, AnalysisError,
+};
+use crate::episode::Episode;
+use crate::relevancy::{Fusion, Heads, Method, Params};
+
+/// What one step gave.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StepResult {
+    /// The readout row, its own entry 0.
+    Row(Vec<f64>),
+    /// The whole matrix, untouched (`--full`).
+    Matrix(Vec<Vec<f64>>),
+    /// Why the core refused the step (NaN or Inf in the attention, ...).
+    Invalid(String),
+}
+
+/// One step of the report.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RelevancyStep {
+    pub step: usize,
+    pub t: Option<i64>,
+    /// The valid tokens, where the step has fewer than the file declares.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub n_tokens: Option<usize>,
+    #[serde(flatten)]
+    pub result: StepResult,
+}
+
+/// The report: the parameters, what is explained, and a result per step.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RelevancyReport {
+    pub method: Method,
+    pub heads: Heads,
+    pub fusion: Fusion,
+    pub start_layer: i64,
+    pub layer: i64,
+    /// `None` for methods without a gradient.
+    pub target: Option<String>,
+    pub readout: usize,
+    pub readout_label: String,
+    /// The columns: the tokens' labels as the file gives them.
+    pub tokens: Vec<String>,
+    /// The columns as the views show them (`label[-k]` for earlier steps).
+    #[serde(skip)]
+    pub shown: Vec<String>,
+    /// The rows of a full matrix (the decoder queries of an encoder-decoder model).
+    #[serde(skip)]
+    pub queries: Vec<String>,
+    pub steps: Vec<RelevancyStep>,
+}
+
+impl RelevancyReport {
+    /// Computes `steps` of `ep` (checked by the caller) with `params` for `target`.
+    pub fn new(
+        ep: &Episode,
+        target: &str,
+        params: &Params,
+        steps: &[usize],
+        full: bool,
+    ) -> Result<RelevancyReport, AnalysisError> {
+        let ro = readout(ep).ok_or_else(|| AnalysisError::NoAttention {
+            address: ep.address.clone(),
+        })?;
+        let shown = token_labels(ep);
+        let tokens: Vec<String> = ep
+            .tokens
+            .as_ref()
+            .map(|t| t.label.clone())
+            .unwrap_or_default();
+        let mut out = Vec::with_capacity(steps.len());
+        for &s in steps {
+            let computed = read_step(ep, s, target, params).and_then(|st| {
+                let n = (st.n_tokens != tokens.len()).then_some(st.n_tokens);
+                let r = if full {
+                    full_matrix(&st, params).map(|m| {
+                        StepResult::Matrix(m.rows().into_iter().map(|r| r.to_vec()).collect())
+                    })
+                } else {
+                    readout_row(&st, params, &ro).map(|r| StepResult::Row(r.to_vec()))
+                };
+                Ok((n, r?))
+            });
+            let (n_tokens, result) = match computed {
+                Ok(x) => x,
+                Err(AnalysisError::Step { error, .. }) => {
+                    (None, StepResult::Invalid(error.to_string()))
+                }
+                Err(e) => return Err(e),
+            };
+            out.push(RelevancyStep {
+                step: s,
+                t: ep.t.get(s).copied(),
+                n_tokens,
+                result,
+            });
+        }
+        Ok(RelevancyReport {
+            method: params.method,
+            heads: params.heads,
+            fusion: params.fusion,
+            start_layer: params.start_layer,
+            layer: params.layer,
+            target: params.method.needs_grad().then(|| target.to_string()),
+            readout: ro.index,
+            readout_label: ro.label,
+            tokens,
+            shown,
+            queries: query_labels(ep),
+            steps: out,
+        })
+    }
+
+    /// The steps the core refused, with why.
+    pub fn invalid(&self) -> impl Iterator<Item = (usize, &str)> {
+        self.steps.iter().filter_map(|s| match &s.result {
+            StepResult::Invalid(e) => Some((s.step, e.as_str())),
+            _ => None,
+        })
+    }
+
+    /// A table: a row per step under the token labels, or each step's matrix.
+    pub fn text(&self) -> String {
+        let widths: Vec<usize> = self.shown.iter().map(|l| l.len().max(10)).collect();
+        let header = |labels: &[String]| -> String {
+            labels
+                .iter()
+                .zip(&widths)
+                .map(|(l, w)| format!(" {l:>w$}"))
+                .collect()
+        };
+        let mut text = format!(
+            "method {} · heads {} · target {} · readout {} ({})\n",
+            self.method.name(),
+            self.heads.name(),
+            self.target.as_deref().unwrap_or("-"),
+            self.readout_label,
+            self.readout
+        );
+        let full = self
+            .steps
+            .iter()
+            .any(|s| matches!(s.result, StepResult::Matrix(_)));
+        if !full {
+            text += &format!("{:>6}{}\n", "step", header(&self.shown));
+        }
+        for s in &self.steps {
+            match &s.result {
+                StepResult::Row(row) => {
+                    text += &format!("{:>6}{}\n", s.step, fmt_row(&widths, row))
+                }
+                StepResult::Matrix(m) => {
+                    text += &format!("step {}\n", s.step);
+                    let lw = self.queries.iter().map(|l| l.len()).max().unwrap_or(4);
+                    text += &format!("{:>lw$}{}\n", "", header(&self.shown));
+                    for (i, r) in m.iter().enumerate() {
+                        let label = self
+                            .queries
+                            .get(i)
+                            .cloned()
+                            .unwrap_or_else(|| i.to_string());
+                        text += &format!("{label:>lw$}{}\n", fmt_row(&widths, r));
+                    }
+                }
+                StepResult::Invalid(msg) => text += &format!("{:>6} invalid: {msg}\n", s.step),
+            }
+        }
+        text
+    }
+}
+
+/// One row of numbers under the labels; columns past the row (padding at steps with fewer
+/// tokens, `n_tokens`) show as `-`.
+fn fmt_row(widths: &[usize], row: &[f64]) -> String {
+    widths
+        .iter()
+        .enumerate()
+        .map(|(i, w)| match row.get(i) {
+            Some(x) => format!(" {:>w$.6}", x, w = *w),
+            None => format!(" {:>w$}", "-", w = *w),
+        })
+        .collect()
+}
