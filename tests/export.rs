@@ -630,3 +630,152 @@ fn unreadable_input_exits_1_and_bad_files_never_panic() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+/// `stepNNNN.json`'s readout rows are `relevancy --json`'s, bit for bit, for every method and
+/// head weighting, and under a changed fusion, start layer and layer.
+#[test]
+fn the_step_json_rows_equal_relevancy_json_bit_for_bit() {
+    for (rel, step) in [
+        ("episodes/baku_small.h5", 3usize),
+        ("episodes/encdec.h5", 2),
+        ("episodes/baku_f64_padded.h5", 3),
+    ] {
+        let file = fixture(rel);
+        let ep = open(rel);
+        let mut variants: Vec<Vec<String>> = ["mean", "gradnorm", "max"]
+            .iter()
+            .map(|h| vec!["--heads".to_string(), h.to_string()])
+            .collect();
+        variants.push(
+            [
+                "--heads",
+                "max",
+                "--fusion",
+                "min",
+                "--start-layer",
+                "1",
+                "--layer",
+                "0",
+            ]
+            .map(String::from)
+            .to_vec(),
+        );
+        for flags in variants {
+            let dir = out_dir(&format!(
+                "json_{}_{}",
+                rel.replace('/', "_"),
+                flags.join("")
+            ));
+            let d = dir.to_string_lossy().into_owned();
+            let s = step.to_string();
+            let mut args = vec!["export", &file, "--step", &s, "--out", &d];
+            args.extend(flags.iter().map(String::as_str));
+            let o = run(&args);
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            let report: Value = serde_json::from_str(
+                &std::fs::read_to_string(dir.join(format!("step{step:04}.json"))).unwrap(),
+            )
+            .unwrap();
+            let rows = report["rows"].as_array().unwrap();
+            let grad_methods = Method::ALL.iter().filter(|m| m.needs_grad()).count();
+            let others = Method::ALL.len() - grad_methods;
+            assert_eq!(
+                rows.len(),
+                ep.targets.len() * grad_methods + others,
+                "{rel} {flags:?}: a row per target and gradient method, and one per other method"
+            );
+            for row in rows {
+                let method = row["method"].as_str().unwrap();
+                let target = row["target"]
+                    .as_str()
+                    .map(str::to_string)
+                    .unwrap_or_else(|| ep.targets[0].name.clone());
+                let mut rargs = vec![
+                    "relevancy",
+                    &file,
+                    "--json",
+                    "--method",
+                    method,
+                    "--target",
+                    &target,
+                    "--step",
+                    &s,
+                ];
+                rargs.extend(flags.iter().map(String::as_str));
+                let o = run(&rargs);
+                assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+                let j: Value = serde_json::from_slice(&o.stdout).unwrap();
+                let want = &j["steps"][0]["row"];
+                assert!(want.is_array(), "{rel} {method}: {j}");
+                let bits = |v: &Value| -> Vec<u64> {
+                    v.as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|x| x.as_f64().unwrap().to_bits())
+                        .collect()
+                };
+                assert_eq!(
+                    bits(&row["row"]),
+                    bits(want),
+                    "{rel} {method} {target} {flags:?}"
+                );
+                for k in ["heads", "fusion", "start_layer", "layer"] {
+                    assert_eq!(report["params"][k], j[k], "{rel} {flags:?}: {k}");
+                }
+            }
+        }
+    }
+}
+
+/// An encoder-decoder export writes one attention figure per stack, named after it, each
+/// labelled with its own queries and keys; the cross-attention is among them.
+#[test]
+fn an_encoder_decoder_export_names_and_labels_each_stack() {
+    use attnscope::analysis::views::{attention_matrix, stacks, Stack};
+    let ep = open("episodes/encdec.h5");
+    let dir = out_dir("encdec_stacks");
+    let opts = ExportOptions {
+        format: Format::Both,
+        ..Default::default()
+    };
+    let files = names(&export::export_step(&ep, &Cache::new(), &opts, 2, &dir).unwrap());
+    for stem in [
+        "attention_encoder_layer1_headmean_step0002",
+        "attention_decoder_layer1_headmean_step0002",
+        "attention_cross_layer1_headmean_step0002",
+    ] {
+        assert!(
+            files.contains(&format!("{stem}.png")),
+            "{stem} in {files:?}"
+        );
+    }
+    assert!(
+        !files.iter().any(|f| f.starts_with("attention_layer")),
+        "{files:?}"
+    );
+    let enc: Vec<String> = (0..6).map(|i| format!("enc{i}")).collect();
+    let queries: Vec<String> = (0..3).map(|i| format!("query{i}")).collect();
+    let st = ep.read_step(2, None).unwrap();
+    for info in stacks(&ep) {
+        let m = attention_matrix(&info, &st, 1, None).unwrap();
+        let fig = export::attention_figure(&ep, &m, ramp::VIRIDIS);
+        let (rows, cols) = match info.stack {
+            Stack::Encoder => (&enc, &enc),
+            Stack::Decoder => (&queries, &queries),
+            Stack::Cross => (&queries, &enc),
+            Stack::SelfAttn => panic!("an encoder-decoder has no self stack"),
+        };
+        assert_eq!(&fig.row_labels, rows, "{:?}", info.stack);
+        assert_eq!(&fig.col_labels, cols, "{:?}", info.stack);
+        assert_eq!(fig.values.dim(), (rows.len(), cols.len()));
+        assert!(fig
+            .title
+            .starts_with(&format!("{} attention", info.stack.name())));
+        let svg = std::fs::read_to_string(dir.join(format!(
+            "attention_{}_layer1_headmean_step0002.svg",
+            info.stack.name()
+        )))
+        .unwrap();
+        assert!(svg.contains(&rows[0]) && svg.contains(&cols[cols.len() - 1]));
+    }
+}

@@ -312,3 +312,35 @@ fn overlay_needs_patch_tokens() {
         .unwrap_or("")
         .contains("no image-patch tokens"));
 }
+
+/// The overlay the app lays over a frame is the figure's: the same patches, each the theme's
+/// colour of the figure's value.
+#[test]
+fn the_apps_overlay_cells_are_the_figures_overlay() {
+    use attnscope::export::{self, ExportOptions};
+    let ep = common::patch_episode(30);
+    let mut a = app(vec![ep.clone()], 120, 40);
+    keys(&mut a, "4<enter>o");
+    settle(&mut a);
+    let tl = analysis::timeline(&ep, "action", &Params::default(), |_, _| true)
+        .unwrap()
+        .unwrap();
+    let fig =
+        export::frame_figure(&ep, "agentview", Some(&tl), &ExportOptions::default(), 4).unwrap();
+    let want = fig.overlay.expect("the figure has an overlay");
+    let got = a
+        .overlay_for("agentview", 4)
+        .expect("the app has an overlay");
+    assert_eq!(got.grid, want.dim());
+    let finite = want.iter().filter(|v| v.is_finite()).count();
+    assert!(finite > 0);
+    assert_eq!(got.cells.len(), finite, "one cell per patch with a value");
+    for ((r, c), rgb, alpha) in &got.cells {
+        let v = want[[*r, *c]];
+        assert_eq!(Some(*rgb), a.theme.ramp_rgb(v), "patch ({r}, {c}) = {v}");
+        assert_eq!(
+            *alpha as f64,
+            attnscope::analysis::views::overlay::ALPHA as f32 as f64
+        );
+    }
+}

@@ -399,3 +399,25 @@ fn a_slow_or_panicking_save_does_not_hold_the_app() {
         Some("save failed: internal error: a saver bug")
     );
 }
+
+/// The attention screen and `attnscope export` share one default (the last layer, head mean),
+/// so `s` saves what the command line would draw.
+#[test]
+fn the_attention_screen_starts_where_the_command_line_does() {
+    use attnscope::analysis::views::{resolve_layer, AttentionChoice};
+    let mut a = app(vec![baku_episode(40)], 120, 40);
+    keys(&mut a, "a");
+    let layers = a.stack().unwrap().layers;
+    let d = AttentionChoice::default();
+    assert_eq!(Some(a.attention_layer()), resolve_layer(d.layer, layers));
+    assert_eq!(a.attention_layer(), layers - 1);
+    let req = a.save_request().unwrap();
+    assert_eq!(req.attention.layer, (layers - 1) as i64);
+    assert_eq!(req.attention.head, d.head);
+    keys(&mut a, "[}");
+    let req = a.save_request().unwrap();
+    assert_eq!(
+        (req.attention.layer, req.attention.head),
+        (layers as i64 - 2, Some(0))
+    );
+}

@@ -3,45 +3,45 @@
 
 use std::path::{Path, PathBuf};
 
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
 pub enum EpisodeError {
+    #[error("{}: {source}", path.display())]
     Io {
         path: PathBuf,
         source: std::io::Error,
     },
     /// Neither HDF5 nor a pickle, or a directory where a file was expected.
-    NotAnEpisode {
-        path: PathBuf,
-        reason: String,
-    },
+    #[error("{}: not an episode file: {reason}", path.display())]
+    NotAnEpisode { path: PathBuf, reason: String },
     /// HDF5 refused the file (truncated, corrupt).
+    #[error("{}: {what}: {message}", path.display())]
     Hdf5 {
         path: PathBuf,
         what: String,
         message: String,
     },
     /// The pickle machine refused the stream.
-    Pickle {
-        path: PathBuf,
-        message: String,
-    },
+    #[error("{}: {message}", path.display())]
+    Pickle { path: PathBuf, message: String },
     /// Root attr `format` is not `attnscope.episode`.
-    WrongFormat {
-        path: PathBuf,
-        found: String,
-    },
+    #[error("{}: root attr 'format' is {found:?}, expected \"attnscope.episode\"", path.display())]
+    WrongFormat { path: PathBuf, found: String },
     /// A newer major `format_version` than this reader knows.
+    #[error(
+        "{}: format_version {found} is newer than this attnscope reads (up to {known}): \
+         upgrade attnscope",
+        path.display()
+    )]
     NewerVersion {
         path: PathBuf,
         found: i64,
         known: i64,
     },
     /// A required dataset, group or attribute is absent.
-    Missing {
-        path: PathBuf,
-        what: String,
-    },
+    #[error("{}: missing {what}", path.display())]
+    Missing { path: PathBuf, what: String },
     /// A dataset or attribute whose type, rank or values are not what FORMAT.md says.
+    #[error("{}: {what}: expected {expected}, found {found}", path.display())]
     Invalid {
         path: PathBuf,
         what: String,
@@ -49,6 +49,12 @@ pub enum EpisodeError {
         found: String,
     },
     /// Two datasets whose sizes must agree and do not.
+    #[error(
+        "{}: shapes disagree: {a} is {} but {b} is {} ({reason})",
+        path.display(),
+        shape(a_shape),
+        shape(b_shape)
+    )]
     ShapeMismatch {
         path: PathBuf,
         a: String,
@@ -58,6 +64,11 @@ pub enum EpisodeError {
         reason: String,
     },
     /// A declared size that would need more memory than allowed, refused before allocating.
+    #[error(
+        "{}: {what} would need {bytes} bytes, more than the limit of {limit} bytes: \
+         refusing to allocate",
+        path.display()
+    )]
     TooLarge {
         path: PathBuf,
         what: String,
@@ -65,21 +76,21 @@ pub enum EpisodeError {
         limit: u128,
     },
     /// A target, camera, series or step the episode does not have.
+    #[error("{address}: unknown {what} {name:?} (valid: {})", list_or_none(valid))]
     NotFound {
         address: String,
         what: &'static str,
         name: String,
         valid: Vec<String>,
     },
+    #[error("{address}: step {step} out of range{}", step_range(*steps))]
     StepOutOfRange {
         address: String,
         step: usize,
         steps: usize,
     },
-    BadAddress {
-        address: String,
-        reason: String,
-    },
+    #[error("{address}: {reason}")]
+    BadAddress { address: String, reason: String },
 }
 
 impl EpisodeError {
@@ -138,108 +149,18 @@ fn shape(s: &[usize]) -> String {
     format!("[{}]", parts.join(", "))
 }
 
-impl std::fmt::Display for EpisodeError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        use EpisodeError::*;
-        match self {
-            Io { path, source } => write!(f, "{}: {source}", path.display()),
-            NotAnEpisode { path, reason } => {
-                write!(f, "{}: not an episode file: {reason}", path.display())
-            }
-            Hdf5 {
-                path,
-                what,
-                message,
-            } => write!(f, "{}: {what}: {message}", path.display()),
-            Pickle { path, message } => write!(f, "{}: {message}", path.display()),
-            WrongFormat { path, found } => write!(
-                f,
-                "{}: root attr 'format' is {found:?}, expected \"attnscope.episode\"",
-                path.display()
-            ),
-            NewerVersion { path, found, known } => write!(
-                f,
-                "{}: format_version {found} is newer than this attnscope reads (up to {known}): \
-                 upgrade attnscope",
-                path.display()
-            ),
-            Missing { path, what } => write!(f, "{}: missing {what}", path.display()),
-            Invalid {
-                path,
-                what,
-                expected,
-                found,
-            } => write!(
-                f,
-                "{}: {what}: expected {expected}, found {found}",
-                path.display()
-            ),
-            ShapeMismatch {
-                path,
-                a,
-                a_shape,
-                b,
-                b_shape,
-                reason,
-            } => write!(
-                f,
-                "{}: shapes disagree: {a} is {} but {b} is {} ({reason})",
-                path.display(),
-                shape(a_shape),
-                shape(b_shape)
-            ),
-            TooLarge {
-                path,
-                what,
-                bytes,
-                limit,
-            } => write!(
-                f,
-                "{}: {what} would need {bytes} bytes, more than the limit of {limit} bytes: \
-                 refusing to allocate",
-                path.display()
-            ),
-            NotFound {
-                address,
-                what,
-                name,
-                valid,
-            } => {
-                let valid = if valid.is_empty() {
-                    "none".to_string()
-                } else {
-                    valid.join(", ")
-                };
-                write!(f, "{address}: unknown {what} {name:?} (valid: {valid})")
-            }
-            StepOutOfRange {
-                address,
-                step,
-                steps,
-            } => {
-                if *steps == 0 {
-                    write!(
-                        f,
-                        "{address}: step {step} out of range: the episode has no steps"
-                    )
-                } else {
-                    write!(
-                        f,
-                        "{address}: step {step} out of range (valid: 0..={})",
-                        steps - 1
-                    )
-                }
-            }
-            BadAddress { address, reason } => write!(f, "{address}: {reason}"),
-        }
+fn list_or_none(v: &[String]) -> String {
+    if v.is_empty() {
+        "none".to_string()
+    } else {
+        v.join(", ")
     }
 }
 
-impl std::error::Error for EpisodeError {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        match self {
-            EpisodeError::Io { source, .. } => Some(source),
-            _ => None,
-        }
+fn step_range(steps: usize) -> String {
+    if steps == 0 {
+        ": the episode has no steps".to_string()
+    } else {
+        format!(" (valid: 0..={})", steps - 1)
     }
 }

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use ndarray::{Array2, Array3, Array4, ArrayD, Axis, Ix4};
 
-use super::hdf5file::check_size;
+use super::limits::check_size;
 use super::tree::{join, Attr, Dtype, Node, Sel, Tree};
 use super::{
     Camera, DecoderTokens, Episode, EpisodeError, Frame, Kind, Layout, MetaValue, Modality, Origin,

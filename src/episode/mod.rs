@@ -17,6 +17,7 @@ pub mod error;
 pub mod format;
 pub mod hdf5file;
 pub mod libero;
+pub mod limits;
 pub mod pickle;
 pub mod pytree;
 pub mod tree;

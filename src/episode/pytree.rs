@@ -16,7 +16,7 @@ use std::sync::Arc;
 use ndarray::ArrayD;
 
 use super::format;
-use super::hdf5file::check_size;
+use super::limits::check_size;
 use super::pickle::{self, DType, NdArray, Value};
 use super::tree::{Attr, Dtype, Node, Sel, Tree};
 use super::{Episode, EpisodeError};

@@ -200,9 +200,10 @@ impl Default for Params {
 }
 
 /// Why the core refused a step.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RelevancyError {
     /// NaN or Inf in an input tensor.
+    #[error("{value} in {tensor} at layer {layer}, head {head}")]
     NonFinite {
         tensor: String,
         layer: usize,
@@ -210,47 +211,22 @@ pub enum RelevancyError {
         value: f64,
     },
     /// Inputs whose shapes are not [L, H, N, N] or disagree.
+    #[error("{what}: {detail}")]
     Shape { what: String, detail: String },
     /// A gradient-based method called without a gradient.
+    #[error("method {} needs the gradient of a target, and none was given", method.name())]
     NoGradient { method: Method },
     /// A layer index outside 0..L (or -L..-1).
+    #[error(
+        "{what} {index} is out of range for {layers} layers (valid: 0..={}, or -{layers}..=-1)",
+        layers.saturating_sub(1)
+    )]
     Layer {
         what: String,
         index: i64,
         layers: usize,
     },
 }
-
-impl std::fmt::Display for RelevancyError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            RelevancyError::NonFinite {
-                tensor,
-                layer,
-                head,
-                value,
-            } => write!(f, "{value} in {tensor} at layer {layer}, head {head}"),
-            RelevancyError::Shape { what, detail } => write!(f, "{what}: {detail}"),
-            RelevancyError::NoGradient { method } => write!(
-                f,
-                "method {} needs the gradient of a target, and none was given",
-                method.name()
-            ),
-            RelevancyError::Layer {
-                what,
-                index,
-                layers,
-            } => write!(
-                f,
-                "{what} {index} is out of range for {layers} layers (valid: {}..={}, or -{layers}..=-1)",
-                0,
-                layers.saturating_sub(1)
-            ),
-        }
-    }
-}
-
-impl std::error::Error for RelevancyError {}
 
 /// The attention (or gradient) tensors of an encoder-decoder model for one step.
 #[derive(Debug, Clone, Copy)]

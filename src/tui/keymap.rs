@@ -382,16 +382,9 @@ impl Default for Keymap {
 }
 
 /// Why a keymap file was refused.
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
 pub struct KeymapError(pub String);
-
-impl fmt::Display for KeymapError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for KeymapError {}
 
 impl Keymap {
     /// The bindings of one section.

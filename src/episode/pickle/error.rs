@@ -1,12 +1,11 @@
 //! Why the pickle machine refused a stream.
 
-use std::fmt;
-
 /// Why a pickle was refused. Every variant names the byte offset of the opcode (or of the end
-/// of the input) where it happened; [`fmt::Display`] gives the message shown to the user.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// of the input) where it happened; its `Display` is the message shown to the user.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum PickleError {
     /// The input ends before an opcode's argument, a declared length, or STOP.
+    #[error("pickle ends mid-stream at byte {offset}: expected {expected}")]
     Truncated {
         /// Where the input ends (its length).
         offset: usize,
@@ -14,8 +13,10 @@ pub enum PickleError {
         expected: String,
     },
     /// A byte that is no opcode of protocols 0 to 5.
+    #[error("refusing to load pickle: unknown opcode 0x{byte:02x}{} at byte {offset}", printable(*byte))]
     UnknownOpcode { offset: usize, byte: u8 },
     /// A global (a class or function) outside the allowed NumPy and builtin constructs.
+    #[error("refusing to load pickle: global '{module}.{name}' is not allowed")]
     GlobalNotAllowed {
         offset: usize,
         module: String,
@@ -23,11 +24,17 @@ pub enum PickleError {
     },
     /// A construct this reader refuses by design: persistent ids, out-of-band buffers,
     /// extension codes, object arrays, a protocol newer than 5.
+    #[error("refusing to load pickle: {what} (at byte {offset})")]
     Refused { offset: usize, what: String },
     /// A NumPy dtype this reader does not decode (complex, datetime, structured, ...).
+    #[error(
+        "refusing to load pickle: unsupported dtype {dtype} at byte {offset} (supported: \
+         bool, int8 to int64, uint8 to uint64, float16, float32, float64, str 'U', bytes 'S')"
+    )]
     UnsupportedDtype { offset: usize, dtype: String },
     /// A structurally wrong stream: stack underflow, a missing MARK, a memo reference to
     /// nothing, arguments of the wrong type, array data of the wrong size.
+    #[error("bad pickle at byte {offset} ({opcode}): {message}")]
     Malformed {
         offset: usize,
         opcode: &'static str,
@@ -35,6 +42,10 @@ pub enum PickleError {
     },
     /// Decoding would allocate more than [`super::Limits::max_bytes`], or the memo would
     /// grow past [`super::Limits::max_memo`] entries.
+    #[error(
+        "refusing to load pickle: {what} at byte {offset} would need {needed} {unit}, past the \
+         limit of {limit}"
+    )]
     TooLarge {
         offset: usize,
         what: String,
@@ -45,6 +56,7 @@ pub enum PickleError {
         unit: &'static str,
     },
     /// Nesting deeper than [`super::Limits::max_depth`] levels.
+    #[error("refusing to load pickle: nesting deeper than {limit} levels at byte {offset}")]
     TooDeep { offset: usize, limit: usize },
 }
 
@@ -64,63 +76,11 @@ impl PickleError {
     }
 }
 
-impl fmt::Display for PickleError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            PickleError::Truncated { offset, expected } => {
-                write!(
-                    f,
-                    "pickle ends mid-stream at byte {offset}: expected {expected}"
-                )
-            }
-            PickleError::UnknownOpcode { offset, byte } => {
-                write!(
-                    f,
-                    "refusing to load pickle: unknown opcode 0x{byte:02x}{} at byte {offset}",
-                    if byte.is_ascii_graphic() {
-                        format!(" ('{}')", *byte as char)
-                    } else {
-                        String::new()
-                    }
-                )
-            }
-            PickleError::GlobalNotAllowed { module, name, .. } => {
-                write!(
-                    f,
-                    "refusing to load pickle: global '{module}.{name}' is not allowed"
-                )
-            }
-            PickleError::Refused { offset, what } => {
-                write!(f, "refusing to load pickle: {what} (at byte {offset})")
-            }
-            PickleError::UnsupportedDtype { offset, dtype } => write!(
-                f,
-                "refusing to load pickle: unsupported dtype {dtype} at byte {offset} (supported: \
-                 bool, int8 to int64, uint8 to uint64, float16, float32, float64, str 'U', \
-                 bytes 'S')"
-            ),
-            PickleError::Malformed {
-                offset,
-                opcode,
-                message,
-            } => write!(f, "bad pickle at byte {offset} ({opcode}): {message}"),
-            PickleError::TooLarge {
-                offset,
-                what,
-                needed,
-                limit,
-                unit,
-            } => write!(
-                f,
-                "refusing to load pickle: {what} at byte {offset} would need {needed} {unit}, \
-                 past the limit of {limit}"
-            ),
-            PickleError::TooDeep { offset, limit } => write!(
-                f,
-                "refusing to load pickle: nesting deeper than {limit} levels at byte {offset}"
-            ),
-        }
+/// ` ('c')` for a printable byte.
+fn printable(byte: u8) -> String {
+    if byte.is_ascii_graphic() {
+        format!(" ('{}')", byte as char)
+    } else {
+        String::new()
     }
 }
-
-impl std::error::Error for PickleError {}

@@ -22,6 +22,7 @@
 //! terabyte costs nothing. No input makes it panic or loop: every opcode consumes input, and
 //! building the tree is charged to the same budget.
 
+mod budget;
 mod error;
 mod machine;
 mod numpy;

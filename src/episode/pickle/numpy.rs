@@ -4,7 +4,7 @@
 use half::f16;
 use ndarray::{ArrayD, IxDyn, ShapeBuilder};
 
-use super::machine::Budget;
+use super::budget::Budget;
 use super::value::{ArrayData, DType, NdArray};
 
 /// What `numpy.dtype(descr, align, copy)` and the BUILD that follows it said.

@@ -373,7 +373,8 @@ pub struct NdArray {
 }
 
 /// An array's dtype is not what the caller asked for.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("expected an array of {expected}, found dtype {found}")]
 pub struct WrongDtype {
     /// What was asked for: `"a numeric dtype"`, `"uint8"`, ...
     pub expected: &'static str,
@@ -381,41 +382,22 @@ pub struct WrongDtype {
     pub found: String,
 }
 
-impl fmt::Display for WrongDtype {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "expected an array of {}, found dtype {}",
-            self.expected, self.found
-        )
-    }
-}
-
-impl std::error::Error for WrongDtype {}
-
 /// `index` is past the first axis of the array (or the array is 0-d).
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum SelectError {
+    #[error("{0}")]
     WrongDtype(WrongDtype),
+    #[error("{}", out_of_range(*index, shape))]
     OutOfRange { index: usize, shape: Vec<usize> },
 }
 
-impl fmt::Display for SelectError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            SelectError::WrongDtype(e) => write!(f, "{e}"),
-            SelectError::OutOfRange { index, shape } if shape.is_empty() => {
-                write!(f, "cannot take index {index} of a 0-d array")
-            }
-            SelectError::OutOfRange { index, shape } => write!(
-                f,
-                "index {index} is out of range for the first axis of an array of shape {shape:?}"
-            ),
-        }
+fn out_of_range(index: usize, shape: &[usize]) -> String {
+    if shape.is_empty() {
+        format!("cannot take index {index} of a 0-d array")
+    } else {
+        format!("index {index} is out of range for the first axis of an array of shape {shape:?}")
     }
 }
-
-impl std::error::Error for SelectError {}
 
 impl From<WrongDtype> for SelectError {
     fn from(e: WrongDtype) -> Self {
