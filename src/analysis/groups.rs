@@ -51,12 +51,12 @@ pub fn token_groups(tokens: &Tokens) -> (Vec<String>, Vec<usize>) {
 }
 
 /// Shares of each input group per step, the readout token excluded.
-pub fn modality_shares(tl: &Timeline, tokens: &Tokens, readout: Option<usize>) -> Shares {
+pub fn modality_shares(timeline: &Timeline, tokens: &Tokens, readout: Option<usize>) -> Shares {
     let (mut groups, of) = token_groups(tokens);
     let readout_group = readout.filter(|&r| r < of.len()).map(|r| of[r]);
-    let n = tl.rows.ncols().min(of.len());
-    let mut values = Array2::<f64>::zeros((tl.steps(), groups.len()));
-    for (t, row) in tl.rows.rows().into_iter().enumerate() {
+    let n = timeline.rows.ncols().min(of.len());
+    let mut values = Array2::<f64>::zeros((timeline.steps(), groups.len()));
+    for (t, row) in timeline.rows.rows().into_iter().enumerate() {
         let mut total = 0.0;
         for i in 0..n {
             if Some(i) == readout || !row[i].is_finite() {

@@ -17,8 +17,8 @@ enum Views<'a> {
     EncDec(EncDec<'a>, Option<EncDec<'a>>),
 }
 
-fn views(st: &StepTensors) -> Views<'_> {
-    match (&st.attn, &st.grad) {
+fn views(tensors: &StepTensors) -> Views<'_> {
+    match (&tensors.attn, &tensors.grad) {
         (StepAttn::SelfAttn(a), g) => Views::SelfAttn(
             a.view(),
             match g {
@@ -81,12 +81,12 @@ pub fn read_step(
 
 /// The whole relevancy matrix of one step, untouched: N x N for a single-stream model, `R_de`
 /// (Q x N) for an encoder-decoder one.
-pub fn full_matrix(st: &StepTensors, params: &Params) -> Result<Array2<f64>, AnalysisError> {
+pub fn full_matrix(tensors: &StepTensors, params: &Params) -> Result<Array2<f64>, AnalysisError> {
     let err = |error| AnalysisError::Step {
-        step: st.step,
+        step: tensors.step,
         error,
     };
-    match views(st) {
+    match views(tensors) {
         Views::SelfAttn(a, g) => relevancy::self_attn_full(a, g, params).map_err(err),
         Views::EncDec(a, g) => relevancy::encdec_full(&a, g.as_ref(), params).map_err(err),
     }
@@ -95,15 +95,15 @@ pub fn full_matrix(st: &StepTensors, params: &Params) -> Result<Array2<f64>, Ana
 /// The readout row of one step, with the readout token's own entry set to 0 (single-stream
 /// models; an encoder-decoder query row has no such entry). Computed by vector-matrix products.
 pub fn readout_row(
-    st: &StepTensors,
+    tensors: &StepTensors,
     params: &Params,
     readout: &Readout,
 ) -> Result<Array1<f64>, AnalysisError> {
     let err = |error| AnalysisError::Step {
-        step: st.step,
+        step: tensors.step,
         error,
     };
-    match views(st) {
+    match views(tensors) {
         Views::SelfAttn(a, g) => {
             let n = a.shape()[2];
             // With n_tokens padding, the readout may sit past the valid tokens: use the last.
@@ -129,30 +129,30 @@ pub fn step_row(
     target: &str,
     params: &Params,
 ) -> Result<Array1<f64>, AnalysisError> {
-    let st = read_step(ep, step, target, params)?;
+    let tensors = read_step(ep, step, target, params)?;
     let readout = readout(ep).ok_or_else(|| AnalysisError::NoAttention {
         address: ep.address.clone(),
     })?;
-    readout_row(&st, params, &readout)
+    readout_row(&tensors, params, &readout)
 }
 
 /// The attention of one layer of one stack at one step, untouched by any relevancy rule: one
 /// head, or the head mean (`head: None`). Data access for the plain attention view, not a
 /// relevancy method.
 pub fn layer_attention(
-    st: &StepTensors,
+    tensors: &StepTensors,
     stack: Stack,
     layer: usize,
     head: Option<usize>,
 ) -> Result<Array2<f64>, AnalysisError> {
-    let a = match (&st.attn, stack) {
+    let a = match (&tensors.attn, stack) {
         (StepAttn::SelfAttn(a), Stack::SelfAttn) => a.view(),
         (StepAttn::EncDec { encoder, .. }, Stack::Encoder) => encoder.view(),
         (StepAttn::EncDec { decoder, .. }, Stack::Decoder) => decoder.view(),
         (StepAttn::EncDec { cross, .. }, Stack::Cross) => cross.view(),
         _ => {
             return Err(AnalysisError::Step {
-                step: st.step,
+                step: tensors.step,
                 error: RelevancyError::Shape {
                     what: "stack".into(),
                     detail: format!("the episode has no {} attention", stack.name()),
@@ -163,7 +163,7 @@ pub fn layer_attention(
     let (l, h) = (a.shape()[0], a.shape()[1]);
     if layer >= l {
         return Err(AnalysisError::Step {
-            step: st.step,
+            step: tensors.step,
             error: RelevancyError::Layer {
                 what: format!("{} layer", stack.name()),
                 index: layer as i64,
@@ -174,7 +174,7 @@ pub fn layer_attention(
     let la = a.index_axis(ndarray::Axis(0), layer);
     match head {
         Some(hd) if hd >= h => Err(AnalysisError::Step {
-            step: st.step,
+            step: tensors.step,
             error: RelevancyError::Shape {
                 what: "head".into(),
                 detail: format!("head {hd} is out of range for {h} heads"),

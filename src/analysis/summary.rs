@@ -52,8 +52,8 @@ pub fn summarise(
         };
         let excluded = readout(ep).and_then(|r| r.excluded());
         for name in names {
-            let tl = cache.timeline(ep, &name, params)?;
-            let shares = modality_shares(&tl, tokens, excluded);
+            let timeline = cache.timeline(ep, &name, params)?;
+            let shares = modality_shares(&timeline, tokens, excluded);
             let g = shares.groups.len();
             let valid: Vec<usize> = (0..shares.values.nrows())
                 .filter(|&t| shares.values.row(t).iter().all(|x| x.is_finite()))
@@ -75,7 +75,7 @@ pub fn summarise(
                 groups: shares.groups,
                 mean_share: mean,
                 final_share: last,
-                invalid_steps: tl.invalid.len(),
+                invalid_steps: timeline.invalid.len(),
             });
         }
     }

@@ -130,11 +130,11 @@ impl Normalisation {
 
 /// The timeline scaled to [0, 1] for colouring (NaN stays NaN), and the numeric range
 /// `(min, max)` the scale stands for.
-pub fn normalised(tl: &Timeline, norm: Normalisation) -> (Array2<f64>, (f64, f64)) {
-    let mut out = tl.rows.clone();
+pub fn normalised(timeline: &Timeline, norm: Normalisation) -> (Array2<f64>, (f64, f64)) {
+    let mut out = timeline.rows.clone();
     match norm {
         Normalisation::PerEpisode => {
-            let max = scale(finite_max(tl.rows.iter().copied()));
+            let max = scale(finite_max(timeline.rows.iter().copied()));
             out.mapv_inplace(|x| x / max);
             (out, (0.0, max))
         }
@@ -149,10 +149,10 @@ pub fn normalised(tl: &Timeline, norm: Normalisation) -> (Array2<f64>, (f64, f64
 }
 
 /// One step's row of [`normalised`], without normalising the rest.
-pub fn normalised_row(tl: &Timeline, norm: Normalisation, step: usize) -> Array1<f64> {
-    let row = tl.rows.row(step);
+pub fn normalised_row(timeline: &Timeline, norm: Normalisation, step: usize) -> Array1<f64> {
+    let row = timeline.rows.row(step);
     let max = match norm {
-        Normalisation::PerEpisode => finite_max(tl.rows.iter().copied()),
+        Normalisation::PerEpisode => finite_max(timeline.rows.iter().copied()),
         Normalisation::PerStep => finite_max(row.iter().copied()),
     };
     let max = scale(max);
@@ -188,13 +188,13 @@ impl Cache {
         let key = (ep.address.clone(), target.to_string(), *params);
         self.map.lock().ok()?.get(&key).cloned()
     }
-    pub fn insert(&self, ep: &Episode, tl: Timeline) -> Arc<Timeline> {
-        let key = (ep.address.clone(), tl.target.clone(), tl.params);
-        let tl = Arc::new(tl);
+    pub fn insert(&self, ep: &Episode, timeline: Timeline) -> Arc<Timeline> {
+        let key = (ep.address.clone(), timeline.target.clone(), timeline.params);
+        let timeline = Arc::new(timeline);
         if let Ok(mut m) = self.map.lock() {
-            m.insert(key, tl.clone());
+            m.insert(key, timeline.clone());
         }
-        tl
+        timeline
     }
     /// Computes (or returns the cached) timeline.
     pub fn timeline(
@@ -203,11 +203,11 @@ impl Cache {
         target: &str,
         params: &Params,
     ) -> Result<Arc<Timeline>, AnalysisError> {
-        if let Some(tl) = self.get(ep, target, params) {
-            return Ok(tl);
+        if let Some(timeline) = self.get(ep, target, params) {
+            return Ok(timeline);
         }
-        let tl = timeline(ep, target, params, |_, _| true)?.expect("not cancelled");
-        Ok(self.insert(ep, tl))
+        let timeline = timeline(ep, target, params, |_, _| true)?.expect("not cancelled");
+        Ok(self.insert(ep, timeline))
     }
     /// Forgets everything of one episode (on reload).
     pub fn forget(&self, address: &str) {
@@ -219,9 +219,9 @@ impl Cache {
 
 /// A timeline whose columns are summed into groups (`of[i]` is token i's group, as
 /// [`token_groups`] returns it): many tokens shown as a few rows. A NaN step stays NaN.
-pub fn group_columns(tl: &Timeline, of: &[usize], groups: usize) -> Timeline {
-    let mut rows = Array2::<f64>::zeros((tl.steps(), groups));
-    for (t, row) in tl.rows.rows().into_iter().enumerate() {
+pub fn group_columns(timeline: &Timeline, of: &[usize], groups: usize) -> Timeline {
+    let mut rows = Array2::<f64>::zeros((timeline.steps(), groups));
+    for (t, row) in timeline.rows.rows().into_iter().enumerate() {
         for (i, &x) in row.iter().enumerate() {
             if let Some(&g) = of.get(i) {
                 if g < groups {
@@ -231,9 +231,9 @@ pub fn group_columns(tl: &Timeline, of: &[usize], groups: usize) -> Timeline {
         }
     }
     Timeline {
-        target: tl.target.clone(),
-        params: tl.params,
+        target: timeline.target.clone(),
+        params: timeline.params,
         rows,
-        invalid: tl.invalid.clone(),
+        invalid: timeline.invalid.clone(),
     }
 }

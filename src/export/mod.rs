@@ -416,21 +416,24 @@ pub fn series_figure(
     }))
 }
 
-/// A camera frame of a step, with the patch overlay of `tl` (the chosen target's timeline)
+/// A camera frame of a step, with the patch overlay of `timeline` (the chosen target's timeline)
 /// where the camera's tokens carry patches.
 pub fn frame_figure(
     ep: &Episode,
     camera: &str,
-    tl: Option<&Timeline>,
+    timeline: Option<&Timeline>,
     opts: &ExportOptions,
     step: usize,
 ) -> Result<FrameFig, ExportError> {
     let f = ep.read_frame(camera, step).map_err(AnalysisError::from)?;
     let (h, w, _) = f.pixels.dim();
-    let overlay = tl.and_then(|tl| views::patch_overlay(ep, tl, camera, step));
+    let overlay = timeline.and_then(|timeline| views::patch_overlay(ep, timeline, camera, step));
     let mut caption = format!("{camera} · {}", step_desc(ep, step));
-    if let (Some(_), Some(tl)) = (&overlay, tl) {
-        caption += &format!(" · overlay {}", relevancy_key(&tl.target, &tl.params));
+    if let (Some(_), Some(timeline)) = (&overlay, timeline) {
+        caption += &format!(
+            " · overlay {}",
+            relevancy_key(&timeline.target, &timeline.params)
+        );
     }
     Ok(FrameFig {
         caption,
@@ -514,10 +517,10 @@ fn timelines(
     }
     let mut out = Vec::new();
     for target in heatmap_targets(ep, opts) {
-        let tl = match cache.get(ep, &target, &opts.params) {
-            Some(tl) => tl,
+        let timeline = match cache.get(ep, &target, &opts.params) {
+            Some(timeline) => timeline,
             None => {
-                let tl = analysis::timeline(ep, &target, &opts.params, |done, total| {
+                let timeline = analysis::timeline(ep, &target, &opts.params, |done, total| {
                     progress(Progress::Timeline {
                         target: &target,
                         done,
@@ -525,13 +528,13 @@ fn timelines(
                     });
                     true
                 })?;
-                match tl {
-                    Some(tl) => cache.insert(ep, tl),
+                match timeline {
+                    Some(timeline) => cache.insert(ep, timeline),
                     None => continue,
                 }
             }
         };
-        out.push(tl);
+        out.push(timeline);
     }
     Ok(out)
 }
@@ -567,16 +570,23 @@ pub fn export_steps(
 ) -> Result<Vec<PathBuf>, ExportError> {
     check(ep, opts, steps)?;
     create_dir(out)?;
-    let tls = timelines(ep, cache, opts, progress)?;
+    let timelines = timelines(ep, cache, opts, progress)?;
     let chosen = chosen_target(ep, opts);
-    let chosen_tl = tls
+    let chosen_tl = timelines
         .iter()
         .find(|t| t.target == chosen)
-        .or_else(|| tls.first())
+        .or_else(|| timelines.first())
         .cloned();
     let mut written = Vec::new();
     for (k, &step) in steps.iter().enumerate() {
-        written.extend(write_step(ep, opts, &tls, chosen_tl.as_deref(), step, out)?);
+        written.extend(write_step(
+            ep,
+            opts,
+            &timelines,
+            chosen_tl.as_deref(),
+            step,
+            out,
+        )?);
         progress(Progress::Step {
             done: k + 1,
             total: steps.len(),
@@ -588,7 +598,7 @@ pub fn export_steps(
 fn write_step(
     ep: &Episode,
     opts: &ExportOptions,
-    tls: &[std::sync::Arc<Timeline>],
+    timelines: &[std::sync::Arc<Timeline>],
     chosen_tl: Option<&Timeline>,
     step: usize,
     out: &Path,
@@ -596,13 +606,13 @@ fn write_step(
     let mut w = Vec::new();
     let sp = step_part(step, ep.steps);
     let fmt = opts.format;
-    for tl in tls {
-        let map = Heatmap::new(ep, tl, opts.norm, Rows::Tokens);
+    for timeline in timelines {
+        let map = Heatmap::new(ep, timeline, opts.norm, Rows::Tokens);
         let fig = heatmap_figure(ep, &map, step, opts.ramp);
-        let stem = heatmap_stem(&tl.target, &tl.params, step, ep.steps);
+        let stem = heatmap_stem(&timeline.target, &timeline.params, step, ep.steps);
         w.extend(write_figure(&fig, out, &stem, fmt)?);
     }
-    if let Some(lines) = chosen_tl.and_then(|tl| ShareLines::new(ep, tl)) {
+    if let Some(lines) = chosen_tl.and_then(|timeline| ShareLines::new(ep, timeline)) {
         let fig = modality_figure(ep, &lines, step);
         let stem = format!(
             "modality_{}_{sp}",
@@ -621,10 +631,10 @@ fn write_step(
         w.extend(write_figure(&fig, out, &stem, fmt)?);
     }
     if ep.layout.is_some() {
-        let st = ep.read_step(step, None).map_err(AnalysisError::from)?;
+        let tensors = ep.read_step(step, None).map_err(AnalysisError::from)?;
         for (info, layer) in attention_layers(ep, &opts.attention)? {
             let head = opts.attention.head;
-            let m = views::attention_matrix(&info, &st, layer, head)?;
+            let m = views::attention_matrix(&info, &tensors, layer, head)?;
             let fig = attention_figure(ep, &m, opts.ramp);
             let stem = attention_stem(info.stack, layer, head, step, ep.steps);
             w.extend(write_figure(&fig, out, &stem, fmt)?);

@@ -75,14 +75,14 @@ impl RelevancyReport {
             .unwrap_or_default();
         let mut out = Vec::with_capacity(steps.len());
         for &s in steps {
-            let computed = read_step(ep, s, target, params).and_then(|st| {
-                let n = (st.n_tokens != tokens.len()).then_some(st.n_tokens);
+            let computed = read_step(ep, s, target, params).and_then(|tensors| {
+                let n = (tensors.n_tokens != tokens.len()).then_some(tensors.n_tokens);
                 let r = if full {
-                    full_matrix(&st, params).map(|m| {
+                    full_matrix(&tensors, params).map(|m| {
                         StepResult::Matrix(m.rows().into_iter().map(|r| r.to_vec()).collect())
                     })
                 } else {
-                    readout_row(&st, params, &ro).map(|r| StepResult::Row(r.to_vec()))
+                    readout_row(&tensors, params, &ro).map(|r| StepResult::Row(r.to_vec()))
                 };
                 Ok((n, r?))
             });

@@ -171,7 +171,7 @@ impl App {
     /// The ready timeline of a target with the current parameters.
     pub fn ready_timeline(&self, target: &str) -> Option<&Arc<Timeline>> {
         match self.timeline_state(target, self.choice.params)? {
-            TimelineState::Ready(tl) => Some(tl),
+            TimelineState::Ready(timeline) => Some(timeline),
             _ => None,
         }
     }
@@ -1043,8 +1043,8 @@ impl App {
             return None;
         }
         let ep = self.episode()?;
-        let tl = self.ready_timeline(&self.focused_target()?)?;
-        let patches = views::patch_overlay(ep, tl, camera, step)?;
+        let timeline = self.ready_timeline(&self.focused_target()?)?;
+        let patches = views::patch_overlay(ep, timeline, camera, step)?;
         Some(Overlay::new(&patches, |v| self.theme.ramp_rgb(v)))
     }
 
@@ -1101,9 +1101,9 @@ impl App {
                 }
             }
             Done::Timeline { key, result, .. } => match result {
-                Ok(tl) => {
-                    derive(&ep, cache, &key, &tl);
-                    cache.timelines.insert(key, TimelineState::Ready(tl));
+                Ok(timeline) => {
+                    derive(&ep, cache, &key, &timeline);
+                    cache.timelines.insert(key, TimelineState::Ready(timeline));
                     again = self.choice.overlay;
                 }
                 Err(e) => {
@@ -1144,15 +1144,16 @@ impl App {
 
 /// Heatmaps and shares of a fresh timeline, for both normalisations and kinds of rows, so that
 /// drawing only looks up.
-fn derive(ep: &Episode, cache: &mut EpisodeCache, key: &TimelineKey, tl: &Timeline) {
+fn derive(ep: &Episode, cache: &mut EpisodeCache, key: &TimelineKey, timeline: &Timeline) {
     for norm in Normalisation::ALL {
         for rows in [Rows::Tokens, Rows::Groups] {
-            cache
-                .heatmaps
-                .insert((key.clone(), norm, rows), Heatmap::new(ep, tl, norm, rows));
+            cache.heatmaps.insert(
+                (key.clone(), norm, rows),
+                Heatmap::new(ep, timeline, norm, rows),
+            );
         }
     }
-    if let Some(lines) = ShareLines::new(ep, tl) {
+    if let Some(lines) = ShareLines::new(ep, timeline) {
         cache.shares.insert(key.clone(), lines);
     }
 }

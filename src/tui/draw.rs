@@ -182,10 +182,11 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
     }
     let shown_timeline = focused.as_deref().and_then(|t| app.ready_timeline(t));
     if let (Some(r), Some(ep)) = (areas.meta, app.episode()) {
-        let invalid = shown_timeline.and_then(|tl| {
-            tl.invalid
+        let invalid = shown_timeline.and_then(|timeline| {
+            timeline
+                .invalid
                 .first()
-                .map(|(s, why)| (tl.invalid.len(), *s, why.as_str()))
+                .map(|(s, why)| (timeline.invalid.len(), *s, why.as_str()))
         });
         meta::draw(
             buf,
@@ -254,7 +255,7 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
                 success: ep.success.as_deref(),
                 first_success: ep.first_success(),
                 invalid: shown_timeline
-                    .map(|tl| tl.invalid.iter().map(|(s, _)| *s).collect())
+                    .map(|timeline| timeline.invalid.iter().map(|(s, _)| *s).collect())
                     .unwrap_or_default(),
                 jump: &app.playback.jump,
             },

@@ -314,8 +314,8 @@ fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, r
         let out = match job {
             Job::Timeline { ep, target, params } => {
                 let key: TimelineKey = (target.clone(), params);
-                let result = if let Some(tl) = cache.get(&ep, &target, &params) {
-                    Ok(tl)
+                let result = if let Some(timeline) = cache.get(&ep, &target, &params) {
+                    Ok(timeline)
                 } else {
                     let mut last = Instant::now();
                     let progress_tx = tx.clone();
@@ -335,7 +335,7 @@ fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, r
                         })
                     }));
                     match r {
-                        Ok(Ok(Some(tl))) => Ok(cache.insert(&ep, tl)),
+                        Ok(Ok(Some(timeline))) => Ok(cache.insert(&ep, timeline)),
                         Ok(Ok(None)) => {
                             if tx.send(Done::Skipped { address }).is_err() {
                                 return;
@@ -394,15 +394,15 @@ fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, r
 
 /// Every stack's and layer's maps of one step: each head, then the head mean.
 pub fn step_maps(ep: &Episode, step: usize) -> Result<StepMaps, String> {
-    let st = ep.read_step(step, None).map_err(|e| e.to_string())?;
+    let tensors = ep.read_step(step, None).map_err(|e| e.to_string())?;
     let mut maps = Vec::new();
     for info in views::stacks(ep) {
         let mut layers = Vec::with_capacity(info.layers);
         for l in 0..info.layers {
             let mut row = Vec::with_capacity(info.heads + 1);
             for h in (0..info.heads).map(Some).chain([None]) {
-                let m =
-                    analysis::layer_attention(&st, info.stack, l, h).map_err(|e| e.to_string())?;
+                let m = analysis::layer_attention(&tensors, info.stack, l, h)
+                    .map_err(|e| e.to_string())?;
                 row.push(m);
             }
             layers.push(row);

@@ -169,14 +169,14 @@ impl AttentionMatrix {
     }
 }
 
-/// The attention of `layer` (resolved) and `head` of `stack` at the step of `st`.
+/// The attention of `layer` (resolved) and `head` of `stack` at the step of `tensors`.
 pub fn attention_matrix(
     info: &StackInfo,
-    st: &StepTensors,
+    tensors: &StepTensors,
     layer: usize,
     head: Option<usize>,
 ) -> Result<AttentionMatrix, AnalysisError> {
-    let values = layer_attention(st, info.stack, layer, head)?;
+    let values = layer_attention(tensors, info.stack, layer, head)?;
     let max = values
         .iter()
         .filter(|x| x.is_finite())
@@ -189,7 +189,7 @@ pub fn attention_matrix(
         stack: info.stack,
         layer,
         head,
-        step: st.step,
+        step: tensors.step,
         rows,
         cols,
         values,

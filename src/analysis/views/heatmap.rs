@@ -73,7 +73,7 @@ pub struct Heatmap {
 
 impl Heatmap {
     /// The heatmap of a timeline.
-    pub fn new(ep: &Episode, tl: &Timeline, norm: Normalisation, rows: Rows) -> Heatmap {
+    pub fn new(ep: &Episode, timeline: &Timeline, norm: Normalisation, rows: Rows) -> Heatmap {
         let ro = readout(ep);
         let excluded = ro.as_ref().and_then(|r| r.excluded());
         let (labels, readout_row, grid, valid_tokens) = match (&ep.tokens, rows) {
@@ -84,37 +84,37 @@ impl Heatmap {
                 let readout_row = (0..groups.len())
                     .map(|g| Some(g) == readout_group && alone(g))
                     .collect();
-                let grouped = group_columns(tl, &of, groups.len());
+                let grouped = group_columns(timeline, &of, groups.len());
                 (groups, readout_row, normalised(&grouped, norm), None)
             }
             _ => {
                 let mut labels = token_labels(ep);
-                labels.truncate(tl.rows.ncols());
+                labels.truncate(timeline.rows.ncols());
                 let readout_row = (0..labels.len()).map(|i| Some(i) == excluded).collect();
                 (
                     labels,
                     readout_row,
-                    normalised(tl, norm),
+                    normalised(timeline, norm),
                     ep.n_tokens.clone(),
                 )
             }
         };
         let (values, range) = grid;
         Heatmap {
-            target: tl.target.clone(),
-            params: tl.params,
+            target: timeline.target.clone(),
+            params: timeline.params,
             norm,
             rows,
             labels,
             readout_row,
             values,
             range,
-            invalid: tl.invalid.iter().map(|(s, _)| *s).collect(),
+            invalid: timeline.invalid.iter().map(|(s, _)| *s).collect(),
             valid_tokens,
             title: format!(
                 "relevancy of {} · {}",
                 ro.map(|r| r.label).unwrap_or_default(),
-                describe(&tl.target, &tl.params)
+                describe(&timeline.target, &timeline.params)
             ),
         }
     }

@@ -38,20 +38,20 @@ pub fn has_patches(ep: &Episode) -> bool {
         .is_some_and(|t| t.patch_grid.is_some() && t.patch.iter().any(|p| p.is_some()))
 }
 
-/// The overlay of `camera` at `step` from the timeline `tl`. `None` where no token of the
+/// The overlay of `camera` at `step` from the timeline `timeline`. `None` where no token of the
 /// camera carries a patch, or none of them has a finite value (a refused step).
 pub fn patch_overlay(
     ep: &Episode,
-    tl: &Timeline,
+    timeline: &Timeline,
     camera: &str,
     step: usize,
 ) -> Option<PatchOverlay> {
     let tokens = ep.tokens.as_ref()?;
     let (rows, cols) = tokens.patch_grid?;
-    if rows == 0 || cols == 0 || step >= tl.steps() {
+    if rows == 0 || cols == 0 || step >= timeline.steps() {
         return None;
     }
-    let row = tl.rows.row(step);
+    let row = timeline.rows.row(step);
     let mut values = Array2::<f64>::from_elem((rows, cols), f64::NAN);
     let mut any = false;
     for i in 0..tokens.len().min(row.len()) {

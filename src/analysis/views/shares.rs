@@ -23,17 +23,17 @@ pub struct ShareLines {
 
 impl ShareLines {
     /// The shares of a timeline (`None` for an episode without tokens).
-    pub fn new(ep: &Episode, tl: &Timeline) -> Option<ShareLines> {
+    pub fn new(ep: &Episode, timeline: &Timeline) -> Option<ShareLines> {
         let tokens = ep.tokens.as_ref()?;
         let excluded = readout(ep).and_then(|r| r.excluded());
-        let shares = modality_shares(tl, tokens, excluded);
+        let shares = modality_shares(timeline, tokens, excluded);
         Some(ShareLines {
-            target: tl.target.clone(),
-            params: tl.params,
+            target: timeline.target.clone(),
+            params: timeline.params,
             groups: shares.groups,
             values: shares.values,
-            invalid: tl.invalid.iter().map(|(s, _)| *s).collect(),
-            title: describe(&tl.target, &tl.params),
+            invalid: timeline.invalid.iter().map(|(s, _)| *s).collect(),
+            title: describe(&timeline.target, &timeline.params),
         })
     }
 }
