@@ -1,0 +1,278 @@
+"""Behaviour cloning of the BAKU-architecture policy on LIBERO demonstration files.
+
+    python -m attnscope_recorder.libero.train --demos /work/data/libero_scripted \\
+        --out /work/data/train/run0 --steps 3000 --batch 32 --threads 2
+
+Multi-task and language-conditioned as BAKU: one policy for every task in the files, each
+sample conditioned on the all-MiniLM-L6-v2 embedding of its file's `language_instruction`
+(`problem_info`), both cameras (`obs/agentview_rgb`, `obs/eye_in_hand_rgb`, flipped upright as
+the rollouts feed them), proprio = `obs/joint_states` + `obs/gripper_states` (9 values, raw, as
+the rollouts feed them). The target at step t is the chunk of the demo's next 10 actions
+(`actions[t:t+10]`, the last action repeated past the end); the loss is the mean squared error
+over the chunk. Images get a random shift (pad 4, random crop: DrQ's augmentation, as BAKU).
+AdamW, lr `--lr` with a linear warm-up over 100 steps and a cosine decay to a tenth over
+`--steps`; gradients clipped to norm 1.
+
+Seeded (`--seed`: the init, the sampling, the augmentation) and resumable: every
+`--save-every` steps `<out>/state.pt` holds the model, the optimiser, the step, the RNG states
+and the loss log; a rerun with the same `--out` continues from it (the data and the arguments
+must match: they are checked). Progress every `--log-every` steps on stderr: step, loss
+(mean since the last line), samples per second, time left. At the end `<out>/policy.pt` is the
+policy in float16 in `policies.baku_arch.save`'s format (`config`, `model`) plus `meta`: how it
+was trained (data, steps, final loss, seed, wall time); `libero.evaluate` adds the success.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from typing import Dict, List
+
+import numpy as np
+
+CHUNK = 10
+
+
+class DemoError(ValueError):
+    pass
+
+
+def demo_files(spec: List[str]) -> List[str]:
+    out: List[str] = []
+    for s in spec:
+        if os.path.isdir(s):
+            out.extend(sorted(glob.glob(os.path.join(s, "*_demo.hdf5"))))
+        elif os.path.isfile(s):
+            out.append(s)
+        else:
+            raise DemoError(f"{s}: no such file or directory")
+    if not out:
+        raise DemoError(f"no *_demo.hdf5 files in {spec}")
+    return out
+
+
+def load_demos(paths: List[str], max_demos: int = 0) -> Dict:
+    """Every demo of the files, concatenated: frames upright, proprio, action chunks, the task
+    index of each sample and the instruction of each task."""
+    import h5py
+
+    av, eh, prop, chunks, task_of, instr, names, demo_lens = [], [], [], [], [], [], [], []
+    for ti, path in enumerate(paths):
+        with h5py.File(path, "r") as f:
+            if "data" not in f:
+                raise DemoError(f"{path}: no 'data' group (not a LIBERO demonstration file)")
+            data = f["data"]
+            try:
+                info = json.loads(data.attrs["problem_info"])
+                lang = info["language_instruction"]
+            except (KeyError, ValueError) as e:
+                raise DemoError(f"{path}: attr 'problem_info' of 'data' is not JSON with "
+                                f"'language_instruction' ({e})") from None
+            demos = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k[5:]))
+            if max_demos:
+                demos = demos[:max_demos]
+            if not demos:
+                raise DemoError(f"{path}: no data/demo_<i> groups")
+            for k in demos:
+                g = data[k]
+                for need in ("obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/joint_states",
+                             "obs/gripper_states", "actions"):
+                    if need not in g:
+                        raise DemoError(f"{path}: dataset 'data/{k}/{need}' is missing")
+                a = np.asarray(g["actions"], dtype=np.float32)
+                T = len(a)
+                if a.ndim != 2 or a.shape[1] != 7:
+                    raise DemoError(f"{path}: 'data/{k}/actions' is {a.shape}, expected [T, 7]")
+                conv = data.attrs.get("macros_image_convention", "opengl")
+                flip = (lambda x: x[:, ::-1]) if conv != "opencv" else (lambda x: x)
+                x1 = flip(np.asarray(g["obs/agentview_rgb"]))
+                x2 = flip(np.asarray(g["obs/eye_in_hand_rgb"]))
+                p = np.concatenate([g["obs/joint_states"], g["obs/gripper_states"]], 1).astype(np.float32)
+                for nm, arr in (("agentview_rgb", x1), ("eye_in_hand_rgb", x2), ("proprio", p)):
+                    if len(arr) != T:
+                        raise DemoError(f"{path}: data/{k}: {nm} has {len(arr)} steps, actions {T}")
+                idx = np.minimum(np.arange(T)[:, None] + np.arange(CHUNK)[None], T - 1)
+                av.append(np.ascontiguousarray(x1))
+                eh.append(np.ascontiguousarray(x2))
+                prop.append(p)
+                chunks.append(a[idx])
+                task_of.append(np.full(T, ti, dtype=np.int64))
+                demo_lens.append(T)
+        instr.append(lang)
+        names.append(os.path.basename(path).replace("_demo.hdf5", ""))
+    sizes = {x.shape[1:] for x in av + eh}
+    if len(sizes) != 1:
+        raise DemoError(f"frames of different sizes in {paths}: {sorted(sizes)}")
+    return dict(agentview=np.concatenate(av), eye_in_hand=np.concatenate(eh),
+                proprio=np.concatenate(prop), chunks=np.concatenate(chunks),
+                task=np.concatenate(task_of), instructions=instr, task_names=names,
+                demo_lens=demo_lens, image_size=int(av[0].shape[1]))
+
+
+def random_shift(x, pad: int, gen):
+    """DrQ's random shift: replicate-pad by `pad`, crop back at a random offset (per sample)."""
+    import torch
+    import torch.nn.functional as F
+
+    n, c, h, w = x.shape
+    xp = F.pad(x, (pad, pad, pad, pad), mode="replicate")
+    ox = torch.randint(0, 2 * pad + 1, (n,), generator=gen)
+    oy = torch.randint(0, 2 * pad + 1, (n,), generator=gen)
+    rows = (oy[:, None] + torch.arange(h)[None])  # [n, h]
+    cols = (ox[:, None] + torch.arange(w)[None])  # [n, w]
+    idx_r = rows[:, None, :, None].expand(n, c, h, w + 2 * pad)
+    xp = torch.gather(xp, 2, idx_r)
+    idx_c = cols[:, None, None, :].expand(n, c, h, w)
+    return torch.gather(xp, 3, idx_c)
+
+
+def fingerprint(paths: List[str]) -> str:
+    h = hashlib.sha1()
+    for p in paths:
+        st = os.stat(p)
+        h.update(f"{os.path.basename(p)}:{st.st_size}".encode())
+    return h.hexdigest()[:12]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demos", nargs="+", required=True, help="demo files or directories of *_demo.hdf5")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--weight-decay", type=float, default=1e-4)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--max-demos", type=int, default=0, help="per file (0: all)")
+    ap.add_argument("--pad", type=int, default=4, help="random-shift augmentation (0: none)")
+    ap.add_argument("--save-every", type=int, default=100)
+    ap.add_argument("--log-every", type=int, default=20)
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from ..encoders.minilm import MiniLM
+    from ..policies import baku_arch as baku
+
+    torch.set_num_threads(args.threads)
+    paths = demo_files(args.demos)
+    t_load = time.time()
+    D = load_demos(paths, args.max_demos)
+    n = len(D["chunks"])
+    print(f"loaded {len(paths)} files, {len(D['demo_lens'])} demos, {n} samples, "
+          f"{D['image_size']}x{D['image_size']} frames in {time.time() - t_load:.0f} s: "
+          + ", ".join(f"{nm} ({int((D['task'] == i).sum())} samples)" for i, nm in enumerate(D["task_names"])),
+          file=sys.stderr, flush=True)
+    lm = MiniLM()
+    lang = torch.from_numpy(np.stack([np.asarray(lm(s), dtype=np.float32).reshape(-1) for s in D["instructions"]]))
+
+    os.makedirs(args.out, exist_ok=True)
+    state_path = os.path.join(args.out, "state.pt")
+    run_args = {k: v for k, v in vars(args).items() if k not in ("threads", "save-every", "log_every", "save_every", "out")}
+    run_args["demos"] = [os.path.abspath(p) for p in paths]
+    run_args["data"] = fingerprint(paths)
+
+    torch.manual_seed(args.seed)
+    policy = baku.BAKUPolicy(image_size=D["image_size"])
+    opt = torch.optim.AdamW(policy.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    gen = torch.Generator().manual_seed(args.seed + 1)
+    rng = np.random.default_rng(args.seed + 2)
+    step, log, wall = 0, [], 0.0
+    if os.path.exists(state_path):
+        st = torch.load(state_path, map_location="cpu")
+        if st["args"] != run_args:
+            diff = {k: (st["args"].get(k), v) for k, v in run_args.items() if st["args"].get(k) != v}
+            raise SystemExit(f"{state_path} was made with other arguments or data {diff}: use another --out")
+        policy.load_state_dict(st["model"])
+        opt.load_state_dict(st["opt"])
+        gen.set_state(st["gen"])
+        rng.bit_generator.state = st["rng"]
+        torch.set_rng_state(st["torch_rng"])
+        step, log, wall = st["step"], st["log"], st["wall"]
+        print(f"resumed from {state_path} at step {step}", file=sys.stderr, flush=True)
+
+    def lr_at(s):
+        if s < 100:
+            return args.lr * (s + 1) / 100
+        p = (s - 100) / max(1, args.steps - 100)
+        return args.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+    def save_state():
+        tmp = state_path + ".tmp"
+        torch.save({"args": run_args, "model": policy.state_dict(), "opt": opt.state_dict(),
+                    "gen": gen.get_state(), "rng": rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state(), "step": step, "log": log, "wall": wall}, tmp)
+        os.replace(tmp, state_path)
+
+    av = torch.from_numpy(D["agentview"])  # [N, H, W, 3] uint8, upright
+    eh = torch.from_numpy(D["eye_in_hand"])
+    prop = torch.from_numpy(D["proprio"])
+    chunks = torch.from_numpy(D["chunks"])
+    task = torch.from_numpy(D["task"])
+
+    def img(x, idx):
+        b = x[idx].permute(0, 3, 1, 2).float().div_(255.0)
+        return random_shift(b, args.pad, gen) if args.pad else b
+
+    policy.train()
+    t0, seen, acc, acc_n = time.time(), 0, 0.0, 0
+    wall0 = wall
+    while step < args.steps:
+        idx = torch.from_numpy(rng.integers(0, n, args.batch))
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step)
+        out = policy(lang[task[idx]], img(av, idx), img(eh, idx), prop[idx])
+        loss = torch.nn.functional.mse_loss(out["action_chunk"], chunks[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        step += 1
+        seen += args.batch
+        acc += float(loss)
+        acc_n += 1
+        wall = wall0 + time.time() - t0
+        if step % args.log_every == 0 or step == args.steps:
+            el = time.time() - t0
+            sps = seen / el
+            left = (args.steps - step) * args.batch / sps
+            log.append([step, acc / acc_n, round(wall, 1)])
+            print(f"step {step}/{args.steps}  loss {acc / acc_n:.4f}  lr {lr_at(step - 1):.2e}  "
+                  f"{sps:.1f} samples/s  epoch {step * args.batch / n:.2f}  "
+                  f"{wall / 60:.1f} min, ~{left / 60:.1f} min left", file=sys.stderr, flush=True)
+            acc, acc_n = 0.0, 0
+        if step % args.save_every == 0 or step == args.steps:
+            save_state()
+
+    final = float(np.mean([l[1] for l in log[-5:]])) if log else float("nan")
+    meta = {
+        "trained": "behaviour cloning (MSE on 10-step action chunks) with attnscope_recorder.libero.train",
+        "data": [os.path.basename(p) for p in paths],
+        "data_dir": os.path.dirname(os.path.abspath(paths[0])),
+        "demos": len(D["demo_lens"]), "samples": n, "image_size": D["image_size"],
+        "tasks": D["task_names"], "instructions": D["instructions"],
+        "steps": step, "batch": args.batch, "lr": args.lr, "seed": args.seed, "augment": f"random shift {args.pad}",
+        "final_loss": round(final, 5), "loss_log": [[int(a), round(float(b), 5)] for a, b, _ in log[:: max(1, len(log) // 50)]],
+        "wall_minutes": round(wall / 60, 1), "threads": args.threads,
+        "command": "python -m attnscope_recorder.libero.train " + " ".join(sys.argv[1:] if argv is None else argv),
+    }
+    policy.eval()
+    half = {k: (v.half() if v.is_floating_point() else v) for k, v in policy.state_dict().items()}
+    path = os.path.join(args.out, "policy.pt")
+    torch.save({"config": policy.config, "model": half, "meta": meta}, path + ".tmp")
+    os.replace(path + ".tmp", path)
+    print(f"wrote {path} ({os.path.getsize(path) / 1e6:.1f} MB): final loss {final:.4f}, "
+          f"{wall / 60:.1f} min", file=sys.stderr, flush=True)
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
