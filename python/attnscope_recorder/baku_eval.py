@@ -156,7 +156,7 @@ def _task_index(cfg, task_name: str) -> int:
 def run_rollout(spec: Dict[str, Any], rollout: Dict[str, Any]) -> Dict[str, Any]:
     """One rollout, recorded; never raises: the result says ok or the error."""
     t0 = time.time()
-    out = dict(rollout, ok=False, path=None, pid=os.getpid())
+    out = dict(rollout, ok=False, path=None, pid=os.getpid(), code=os.path.abspath(__file__))
     try:
         # BAKU prints as it builds (parameters, environments): to stderr, so that stdout holds
         # only the paths written.
@@ -300,10 +300,14 @@ def run_ray(spec, rollouts, address: str, cpus: float, gpus: float, local_cpus: 
     """As BAKU's eval_ray.py: ray.init(), one remote task per rollout, results gathered."""
     import ray
 
+    # The workers import this package from where the driver did (the nodes of a cluster need
+    # the same paths, as for BAKU's own eval_ray.py).
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)}}
     if address == "local":
-        ray.init(num_cpus=local_cpus, include_dashboard=False, log_to_driver=False)
+        ray.init(num_cpus=local_cpus, include_dashboard=False, log_to_driver=False, runtime_env=env)
     else:
-        ray.init(address=address, log_to_driver=False)
+        ray.init(address=address, log_to_driver=False, runtime_env=env)
     try:
         remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=0)(run_rollout)
         futures = [(remote.remote(spec, r), r) for r in rollouts]

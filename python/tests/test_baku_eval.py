@@ -103,7 +103,8 @@ def test_workers_run_in_parallel_and_a_failure_is_reported(tmp_path):
         r = by[(TASKS[i], 0)]
         assert r["ok"], r.get("error")
         _check_file(r["path"], TASKS[i], 0)
-    assert len({r["pid"] for r in results if r["ok"]}) >= 1
+    assert all(r["pid"] != os.getpid() for r in results)          # in the worker processes
+    assert all(r["code"] == baku_eval.__file__ for r in results)    # this checkout's code
     # Reproducible across processes: task 0 episode 0 again, here, alone.
     again = baku_eval.run_local(_spec(tmp_path / "again"), [_rollout(0)], workers=1)[0]
     assert again["ok"], again.get("error")
@@ -126,5 +127,6 @@ def test_ray_local_instance(tmp_path):
         f"libero_90-task07-{TASKS[0]}-ep0.h5", f"libero_90-task20-{TASKS[1]}-ep0.h5"}
     for r in ok:
         _check_file(r["path"], r["task_name"], 0)
+        assert r["pid"] != os.getpid() and r["code"] == baku_eval.__file__   # a Ray worker, this checkout's code
     (f,) = [r for r in results if not r["ok"]]
     assert "no task 'KITCHEN_SCENE3_no_such_task'" in f["error"]
