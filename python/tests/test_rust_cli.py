@@ -154,3 +154,38 @@ def test_samples_open():
     for p in samples:
         check_info(b, p)
         check_relevancy(b, p)
+
+
+def test_pickle_names_and_per_camera_origin_read_as_the_hdf5_twin(tmp_path):
+    """The pickle writer's dataset dicts ({"data", "names"}, {"data", "origin"}): the CLI reads
+    them as it reads the HDF5 twin's attributes; the frames exported from both are the same
+    files, and a lower-origin camera holding the same stored frame comes out flipped."""
+    from attnscope_recorder import EpisodeWriter
+
+    b = find_bin()
+    paths = {}
+    for ext in ("h5", "pkl"):
+        rng = np.random.default_rng(0)
+        w = EpisodeWriter(tmp_path / f"ep.{ext}",
+                          tokens=dict(label=["lang", "up", "gl", "proprio", "action"], camera=["", "up", "gl", "", ""],
+                                      modality=["lang", "image", "image", "proprio", "action"]),
+                          targets=["action"], names={"proprio": ["p0", "p1"]},
+                          frames_origin={"up": "upper", "gl": "lower"})
+        img = np.zeros((8, 8, 3), np.uint8)
+        img[0] = 255
+        for t in range(2):
+            a = rng.random((1, 2, 5, 5)).astype(np.float32)
+            a /= a.sum(-1, keepdims=True)
+            w.append({"self": a}, {"action": {"self": rng.normal(size=a.shape)}},
+                     series={"proprio": rng.normal(size=2)}, frames={"up": img, "gl": img}, targets={"action": float(t)})
+        w.close()
+        paths[ext] = str(tmp_path / f"ep.{ext}")
+    out = {}
+    for ext, p in paths.items():
+        d = tmp_path / f"export_{ext}"
+        r = subprocess.run([b, "export", p, "--step", "0", "--out", str(d)], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        out[ext] = {c: (d / f"frame_{c}_step0000.png").read_bytes() for c in ("up", "gl")}
+    assert out["pkl"] == out["h5"]
+    assert out["h5"]["up"] != out["h5"]["gl"]
+    check_info(b, paths["pkl"], paths["h5"])
