@@ -48,7 +48,7 @@ fn s_saves_the_current_step_and_demo_opens_the_samples() {
     t.send(&["7", "Enter"]);
     t.wait_for("step    7/");
     t.send(&["s"]);
-    t.wait_for("10 files in");
+    t.wait_for("11 files in");
     let mut names: Vec<String> = std::fs::read_dir(out.path())
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
@@ -60,7 +60,7 @@ fn s_saves_the_current_step_and_demo_opens_the_samples() {
         "{names:?}"
     );
     t.send(&["q"]);
-    t.wait_gone("10 files in");
+    t.wait_gone("11 files in");
     t.assert_shell_usable();
     t.send(&[&format!("'{bin}' demo --graphics none"), "Enter"]);
     let pane = t.wait_for("4/4 shown");
@@ -134,7 +134,7 @@ fn quitting_right_after_s_keeps_the_files_whole() {
         .unwrap()
         .map(|e| e.unwrap().path())
         .collect();
-    assert_eq!(files.len(), 10, "{files:?}");
+    assert_eq!(files.len(), 11, "{files:?}");
     for f in &files {
         if f.extension().is_some_and(|e| e == "png") {
             image::open(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));

@@ -416,6 +416,7 @@ fn file_names_follow_the_scheme() {
         "modality_action_chefer_mean_step0007",
         "proprio_step0007",
         "action_step0007",
+        "action_chunk_step0007",
         "attention_layer1_headmean_step0007",
     ] {
         want.insert(format!("{stem}.png"));

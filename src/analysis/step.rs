@@ -1,7 +1,7 @@
 //! One step's numbers: the step read with what a method needs, the readout row, the full
 //! matrix, and a layer's plain attention.
 
-use ndarray::{Array1, Array2, ArrayView4};
+use ndarray::{Array1, Array2, Array4, ArrayView4};
 
 use super::views::Stack;
 use super::{readout, AnalysisError, Readout};
@@ -86,9 +86,51 @@ pub fn full_matrix(tensors: &StepTensors, params: &Params) -> Result<Array2<f64>
         step: tensors.step,
         error,
     };
+    if let Some((idx, a, g)) = compact(tensors) {
+        let m = relevancy::self_attn_full(a.view(), g.as_ref().map(|g| g.view()), params)
+            .map_err(err)?;
+        let n = full_n(tensors);
+        let mut out = Array2::zeros((n, n));
+        for (i, &p) in idx.iter().enumerate() {
+            for (j, &q) in idx.iter().enumerate() {
+                out[[p, q]] = m[[i, j]];
+            }
+        }
+        return Ok(out);
+    }
     match views(tensors) {
         Views::SelfAttn(a, g) => relevancy::self_attn_full(a, g, params).map_err(err),
         Views::EncDec(a, g) => relevancy::encdec_full(&a, g.as_ref(), params).map_err(err),
+    }
+}
+
+/// The number of tokens in a step's arrays.
+fn full_n(tensors: &StepTensors) -> usize {
+    match &tensors.attn {
+        StepAttn::SelfAttn(a) => a.shape()[2],
+        StepAttn::EncDec { encoder, .. } => encoder.shape()[2],
+    }
+}
+
+/// A single-stream step whose tokens are not all there (`token_mask`), cut to the tokens it
+/// has: their indices, the attention and the gradient. Relevancy is computed over these, so
+/// that a rule that averages over entries (Grad-CAM's head weights) averages over the step's
+/// own tokens, as the model saw them.
+fn compact(tensors: &StepTensors) -> Option<(Vec<usize>, Array4<f64>, Option<Array4<f64>>)> {
+    let idx = tensors.present.as_ref()?;
+    let cut = |a: &Array4<f64>| {
+        a.select(ndarray::Axis(2), idx)
+            .select(ndarray::Axis(3), idx)
+    };
+    match (&tensors.attn, &tensors.grad) {
+        (StepAttn::SelfAttn(a), g) => {
+            let g = match g {
+                Some(StepAttn::SelfAttn(g)) => Some(cut(g)),
+                _ => None,
+            };
+            Some((idx.clone(), cut(a), g))
+        }
+        _ => None,
     }
 }
 
@@ -103,14 +145,32 @@ pub fn readout_row(
         step: tensors.step,
         error,
     };
+    let exec = crate::par::relevancy_exec();
+    if let Some((idx, a, g)) = compact(tensors) {
+        let Some(r) = idx.iter().position(|&i| i == readout.index) else {
+            return Err(err(RelevancyError::Shape {
+                what: "token_mask".into(),
+                detail: format!("the readout token {} is absent at this step", readout.index),
+            }));
+        };
+        let own =
+            relevancy::self_attn_row_with(a.view(), g.as_ref().map(|g| g.view()), params, r, exec)
+                .map_err(err)?;
+        let mut row = Array1::zeros(full_n(tensors));
+        for (j, &i) in idx.iter().enumerate() {
+            row[i] = own[j];
+        }
+        if readout.in_row {
+            row[readout.index] = 0.0;
+        }
+        return Ok(row);
+    }
     match views(tensors) {
         Views::SelfAttn(a, g) => {
             let n = a.shape()[2];
             // With n_tokens padding, the readout may sit past the valid tokens: use the last.
             let r = readout.index.min(n.saturating_sub(1));
-            let mut row =
-                relevancy::self_attn_row_with(a, g, params, r, crate::par::relevancy_exec())
-                    .map_err(err)?;
+            let mut row = relevancy::self_attn_row_with(a, g, params, r, exec).map_err(err)?;
             if readout.in_row && r < row.len() {
                 row[r] = 0.0;
             }

@@ -513,10 +513,16 @@ fn read_targets(tree: &dyn Tree, layout: &Layout, t: usize) -> Result<Vec<Target
                 }
             }
         }
-        let description = tree
-            .attr(&g, "description")?
-            .and_then(|a| a.as_str().map(str::to_string));
-        targets.push(Target { name, description });
+        let text = |attr: &str| -> Result<Option<String>, EpisodeError> {
+            Ok(tree
+                .attr(&g, attr)?
+                .and_then(|a| a.as_str().map(str::to_string)))
+        };
+        targets.push(Target {
+            description: text("description")?,
+            warning: text("warning")?,
+            name,
+        });
     }
     Ok(targets)
 }
@@ -549,6 +555,7 @@ pub struct FormatSource {
     address: String,
     layout: Layout,
     n_tokens: Option<Vec<usize>>,
+    token_mask: Option<ndarray::Array2<bool>>,
     targets: Vec<String>,
     cameras: Vec<Camera>,
     series: Vec<SeriesInfo>,
@@ -653,6 +660,48 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
             Some(out)
         }
     };
+    let token_mask = match shape_of(tr, "steps/token_mask")? {
+        None => None,
+        Some((shape, dtype)) => {
+            let p = "steps/token_mask";
+            require_rank(tr, p, &shape, 2, "[T, N]")?;
+            check_t(tr, p, &shape, t, attn_name, &attn_shape)?;
+            if shape[1] != n {
+                return Err(mismatch(
+                    tr,
+                    p,
+                    &shape,
+                    "tokens/label",
+                    &[n],
+                    "a flag per token",
+                ));
+            }
+            if !dtype.is_numeric() {
+                return Err(EpisodeError::invalid(
+                    &file,
+                    format!("dataset '{p}'"),
+                    "uint8 or bool flags",
+                    dtype.describe(),
+                ));
+            }
+            let v = tr.read_f64(p, Sel::All)?;
+            let mut m = ndarray::Array2::from_elem((t, n), false);
+            for ((i, j), x) in m.indexed_iter_mut() {
+                *x = v[[i, j]] != 0.0;
+            }
+            for (i, row) in m.rows().into_iter().enumerate() {
+                if !row.iter().any(|&x| x) {
+                    return Err(EpisodeError::invalid(
+                        &file,
+                        format!("dataset '{p}' at step {i}"),
+                        "at least one token present",
+                        "none",
+                    ));
+                }
+            }
+            Some(m)
+        }
+    };
     let steps_t = match shape_of(tr, "steps/t")? {
         None => (0..t as i64).collect(),
         Some((shape, _)) => {
@@ -662,7 +711,7 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         }
     };
     // Series.
-    let mut series = Vec::new();
+    let mut series: Vec<SeriesInfo> = Vec::new();
     let mut success = None;
     for name in SERIES.iter().chain(["action_chunk"].iter()) {
         let p = join("steps", name);
@@ -691,10 +740,14 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
             let v = tr.read_f64(&p, Sel::All)?;
             success = Some(v.iter().map(|&x| x != 0.0).collect::<Vec<bool>>());
         }
-        if *name == "action_chunk" {
-            continue;
-        }
-        let width = shape.get(1).copied().unwrap_or(1);
+        let (rows, width) = if *name == "action_chunk" {
+            (
+                shape.get(1).copied().unwrap_or(1),
+                shape.get(2).copied().unwrap_or(1),
+            )
+        } else {
+            (1, shape.get(1).copied().unwrap_or(1))
+        };
         let columns = match tr.attr(&p, "names")?.and_then(|a| a.as_strs()) {
             Some(c) if c.len() == width => c,
             Some(c) => {
@@ -707,14 +760,33 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
                     "one name per column",
                 ))
             }
+            // A chunk's columns are the executed action's, where those are named.
+            None if *name == "action_chunk" => match series.iter().find(|s| s.name == "action") {
+                Some(a) if a.width == width => a.columns.clone(),
+                _ => (0..width).map(|i| format!("action[{i}]")).collect(),
+            },
             None if width == 1 => vec![name.to_string()],
             None => (0..width).map(|i| format!("{name}[{i}]")).collect(),
         };
         series.push(SeriesInfo {
             name: name.to_string(),
             width,
+            rows,
             columns,
         });
+    }
+    // Target values: `steps/target/<name>` [T], a series `target/<name>` each.
+    if tr.node("steps/target")? == Node::Group {
+        for name in tr.members("steps/target")? {
+            let p = join("steps/target", &name);
+            let Some((shape, dtype)) = shape_of(tr, &p)? else {
+                continue;
+            };
+            require_float(tr, &p, &dtype)?;
+            require_rank(tr, &p, &shape, 1, "[T]")?;
+            check_t(tr, &p, &shape, t, attn_name, &attn_shape)?;
+            series.push(SeriesInfo::plain(format!("target/{name}"), vec![name]));
+        }
     }
     // Precomputed relevancy.
     let mut precomputed = Vec::new();
@@ -790,6 +862,7 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         address: address.clone(),
         layout,
         n_tokens: n_tokens.clone(),
+        token_mask: token_mask.clone(),
         targets: targets.iter().map(|t| t.name.clone()).collect(),
         cameras: cameras.clone(),
         series: series.clone(),
@@ -808,6 +881,7 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         steps: t,
         t: steps_t,
         n_tokens,
+        token_mask,
         series,
         cameras,
         precomputed,
@@ -905,7 +979,7 @@ pub(crate) fn read_frame_upright(
     })
 }
 
-/// Reads a [T] or [T, D] series as [T, D].
+/// Reads a [T], [T, D] or [T, K, D] series as [T, D] or [T, K * D].
 pub(crate) fn read_series_2d(
     tree: &dyn Tree,
     path: &str,
@@ -915,7 +989,7 @@ pub(crate) fn read_series_2d(
     let shape = a.shape().to_vec();
     let t = shape.first().copied().unwrap_or(0);
     let data: Array2<f64> = a
-        .into_shape_with_order((t, info.width))
+        .into_shape_with_order((t, info.rows * info.width))
         .map_err(|e| EpisodeError::invalid(tree.file(), path, "[T, D]", e.to_string()))?;
     Ok(Series {
         info: info.clone(),
@@ -963,9 +1037,15 @@ impl Source for FormatSource {
             (Some(v), _) => v[step],
             (None, Layout::SelfAttn { n, .. } | Layout::EncDec { n, .. }) => n,
         };
+        let present = self.token_mask.as_ref().and_then(|m| {
+            let row = m.row(step);
+            let idx: Vec<usize> = (0..row.len()).filter(|&i| row[i]).collect();
+            (idx.len() < row.len()).then_some(idx)
+        });
         Ok(StepTensors {
             step,
             n_tokens,
+            present,
             attn,
             grad,
         })

@@ -261,6 +261,7 @@ fn open_demo(
         series.push(SeriesInfo {
             name: "proprio".into(),
             width: proprio_cols.len(),
+            rows: 1,
             columns: proprio_cols,
         });
         parts.push(proprio_parts);
@@ -269,6 +270,7 @@ fn open_demo(
     series.push(SeriesInfo {
         name: "action".into(),
         width: a_shape[1],
+        rows: 1,
         columns: if a_shape[1] == 7 {
             action_names.iter().map(|s| s.to_string()).collect()
         } else {
@@ -290,6 +292,7 @@ fn open_demo(
             series.push(SeriesInfo {
                 name: name.into(),
                 width: 1,
+                rows: 1,
                 columns: vec![name.into()],
             });
             parts.push(vec![p]);
@@ -318,6 +321,7 @@ fn open_demo(
         steps: t,
         t: (0..t as i64).collect(),
         n_tokens: None,
+        token_mask: None,
         series,
         cameras,
         precomputed: Vec::new(),
@@ -380,6 +384,7 @@ impl Source for DemoSource {
             let part_info = SeriesInfo {
                 name: p.clone(),
                 width: w,
+                rows: 1,
                 columns: Vec::new(),
             };
             blocks.push(read_series_2d(tree, p, &part_info)?.data);

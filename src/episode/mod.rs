@@ -180,6 +180,9 @@ impl Layout {
 pub struct Target {
     pub name: String,
     pub description: Option<String>,
+    /// The recorder's word that the target is degenerate over the episode (constant, or its
+    /// gradients far below another target's): attr `warning` of its group.
+    pub warning: Option<String>,
 }
 
 /// Where a camera's row 0 is.
@@ -201,17 +204,34 @@ pub struct Camera {
     pub origin: Origin,
 }
 
-/// A per-step series: `[T, D]` numbers with a name per column.
+/// A per-step series: `[T, D]` numbers with a name per column, or `[T, K, D]` (a chunk of `K`
+/// rows per step: `action_chunk`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SeriesInfo {
-    /// `proprio`, `action`, `action_features`, `reward`, `success`, ...
+    /// `proprio`, `action`, `action_features`, `reward`, `success`, `action_chunk`,
+    /// `target/<name>` (a target's value), ...
     pub name: String,
+    /// Columns per row.
     pub width: usize,
+    /// Rows per step: 1, or the `K` of a chunk.
+    pub rows: usize,
     /// Column names from the file (attr `names`), or `name[i]` where the file has none.
     pub columns: Vec<String>,
 }
 
-/// A series read whole: `data[t, d]`.
+impl SeriesInfo {
+    /// A plain `[T, D]` series.
+    pub fn plain(name: impl Into<String>, columns: Vec<String>) -> SeriesInfo {
+        SeriesInfo {
+            name: name.into(),
+            width: columns.len(),
+            rows: 1,
+            columns,
+        }
+    }
+}
+
+/// A series read whole: `data[t, d]` (`data[t, k * width + d]` for a chunk).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Series {
     pub info: SeriesInfo,
@@ -246,6 +266,9 @@ pub struct StepTensors {
     /// The number of valid tokens at this step (`n_tokens`; N where the file has none). The
     /// arrays are already cut to it: padding never leaves the reader.
     pub n_tokens: usize,
+    /// The tokens this step has, where some are absent in between (`token_mask`): the arrays
+    /// still hold every token (zeros at the absent ones), and relevancy is computed over these.
+    pub present: Option<Vec<usize>>,
     pub attn: StepAttn,
     pub grad: Option<StepAttn>,
 }
@@ -289,8 +312,11 @@ pub struct Episode {
     pub steps: usize,
     /// The environment step of each recorded step.
     pub t: Vec<i64>,
-    /// Valid tokens per step, where it varies.
+    /// Valid tokens per step, where it varies (the rest are padding at the end).
     pub n_tokens: Option<Vec<usize>>,
+    /// Which tokens exist at each step, [T, N], where that varies other than at the end
+    /// (`steps/token_mask`: BAKU's history window filling up).
+    pub token_mask: Option<ndarray::Array2<bool>>,
     pub series: Vec<SeriesInfo>,
     pub cameras: Vec<Camera>,
     /// Names under `/steps/relevancy`.
@@ -332,6 +358,24 @@ impl Episode {
         }
         let names: Vec<&str> = self.targets.iter().map(|t| t.name.as_str()).collect();
         names.join(", ")
+    }
+    /// Whether token `i` exists at `step` (not padding, not masked out).
+    pub fn has_token(&self, step: usize, i: usize) -> bool {
+        let within = self
+            .n_tokens
+            .as_ref()
+            .and_then(|v| v.get(step))
+            .is_none_or(|&n| i < n);
+        let unmasked = self
+            .token_mask
+            .as_ref()
+            .and_then(|m| m.get([step, i]).copied())
+            .unwrap_or(true);
+        within && unmasked
+    }
+    /// Whether some token is absent at some step.
+    pub fn tokens_vary(&self) -> bool {
+        self.n_tokens.is_some() || self.token_mask.is_some()
     }
     pub fn target(&self, name: &str) -> Option<&Target> {
         self.targets.iter().find(|t| t.name == name)

@@ -249,8 +249,9 @@ pub struct HeatmapFig {
     pub values: Array2<f64>,
     /// What 0 and 1 stand for.
     pub range: (f64, f64),
-    /// Valid tokens per step (`n_tokens`); cells past them are padding.
-    pub valid_tokens: Vec<usize>,
+    /// Which rows exist at each step, [T, R] (`None`: all of them); the others are drawn as
+    /// padding.
+    pub present: Option<Array2<bool>>,
     /// The step marked.
     pub step: usize,
     pub ramp: Ramp,
@@ -291,7 +292,12 @@ impl HeatmapFig {
         }
     }
     fn cell_of(&self, t: usize, i: usize) -> Cell {
-        if self.valid_tokens.get(t).is_some_and(|&k| i >= k) {
+        if self
+            .present
+            .as_ref()
+            .and_then(|p| p.get([t, i]))
+            .is_some_and(|&x| !x)
+        {
             return Cell::Padding;
         }
         match self.values.get([t, i]) {
@@ -451,6 +457,8 @@ impl Figure for MatrixFig {
 #[derive(Debug, Clone, PartialEq)]
 pub struct LinesFig {
     pub title: String,
+    /// What the x axis counts: `step`, or `k (steps ahead)` for a chunk.
+    pub x_desc: &'static str,
     pub y_desc: String,
     pub names: Vec<String>,
     /// [T, D]; NaN breaks a line.
@@ -508,7 +516,7 @@ impl Figure for LinesFig {
             .build_cartesian_2d(-0.5f64..xhi, ylo..yhi)?;
         chart
             .configure_mesh()
-            .x_desc("step")
+            .x_desc(self.x_desc)
             .y_desc(self.y_desc.as_str())
             .label_style(text(11.0))
             .axis_desc_style(text(12.0))
@@ -568,15 +576,17 @@ impl Figure for LinesFig {
             legend.draw_text(name, &text_at(12.0, HPos::Left, VPos::Center), (32, y))?;
             y += 18;
         }
-        legend.draw(&PathElement::new(
-            vec![(4, y + 6), (26, y + 6)],
-            ShapeStyle::from(col(ramp::MARK)).stroke_width(2),
-        ))?;
-        legend.draw_text(
-            &format!("step {}", self.step),
-            &text_at(12.0, HPos::Left, VPos::Center),
-            (32, y + 6),
-        )?;
+        if self.step < t_n {
+            legend.draw(&PathElement::new(
+                vec![(4, y + 6), (26, y + 6)],
+                ShapeStyle::from(col(ramp::MARK)).stroke_width(2),
+            ))?;
+            legend.draw_text(
+                &format!("{} {}", self.x_desc, self.step),
+                &text_at(12.0, HPos::Left, VPos::Center),
+                (32, y + 6),
+            )?;
+        }
         Ok(())
     }
 }

@@ -12,6 +12,7 @@
 //! | `heatmap_<key>_stepNNNN.png` | relevancy, tokens x steps, for each main target |
 //! | `modality_<key>_stepNNNN.png` | the share of each input group over steps |
 //! | `proprio_stepNNNN.png`, `action_stepNNNN.png` | a line per dimension |
+//! | `action_chunk_stepNNNN.png` | the chunk predicted at the step, a line per dimension over k |
 //! | `frame_<camera>_stepNNNN.png` | the camera frame, upright, scaled up, patch overlay |
 //! | `attention_layer<K>_head<H or mean>_stepNNNN.png` | one layer's attention, N x N |
 //! | `attention_<stack>_layer<K>_head<H>_stepNNNN.png` | the same per stack of an encoder-decoder (`encoder`, `decoder`, `cross`) |
@@ -329,17 +330,17 @@ pub fn heatmap_figure(ep: &Episode, map: &Heatmap, step: usize, ramp: Ramp) -> H
     if !map.invalid.is_empty() {
         subtitle += &format!(" · {} invalid steps hatched", map.invalid.len());
     }
-    let rows = map.values.ncols();
+    if let Some(w) = ep.target(&map.target).and_then(|t| t.warning.as_ref()) {
+        let w: String = w.chars().take(90).collect();
+        subtitle += &format!(" · recorder warning: {w}");
+    }
     HeatmapFig {
         title: map.title.clone(),
         subtitle,
         labels: map.labels.clone(),
         values: map.values.clone(),
         range: map.range,
-        valid_tokens: match &map.valid_tokens {
-            Some(v) => v.clone(),
-            None => vec![rows; map.steps()],
-        },
+        present: map.present.clone(),
         step,
         ramp,
     }
@@ -353,6 +354,7 @@ pub fn modality_figure(ep: &Episode, lines: &ShareLines, step: usize) -> LinesFi
             lines.title,
             step_desc(ep, step)
         ),
+        x_desc: "step",
         y_desc: "share of the readout row".into(),
         names: lines.groups.clone(),
         data: lines.values.clone(),
@@ -407,10 +409,40 @@ pub fn series_figure(
     let s = ep.read_series(name).map_err(AnalysisError::from)?;
     Ok(Some(LinesFig {
         title: format!("{name} · {} · {}", figure_name(ep), step_desc(ep, step)),
+        x_desc: "step",
         y_desc: name.to_string(),
         names: s.info.columns.clone(),
         data: s.data,
         step,
+        invalid: Vec::new(),
+        y_range: None,
+    }))
+}
+
+/// The action chunk predicted at a step (`action_chunk` [T, K, A]): a line per action dimension
+/// over the chunk's `K` rows (k = 0 is this step's own).
+pub fn chunk_figure(ep: &Episode, step: usize) -> Result<Option<LinesFig>, ExportError> {
+    let Some(info) = ep.series_info("action_chunk") else {
+        return Ok(None);
+    };
+    let s = ep
+        .read_series("action_chunk")
+        .map_err(AnalysisError::from)?;
+    let (k, w) = (info.rows, info.width);
+    let data = ndarray::Array2::from_shape_fn((k, w), |(j, d)| {
+        s.data.get([step, j * w + d]).copied().unwrap_or(f64::NAN)
+    });
+    Ok(Some(LinesFig {
+        title: format!(
+            "action chunk predicted at {} · {}",
+            step_desc(ep, step),
+            figure_name(ep)
+        ),
+        x_desc: "k (steps ahead)",
+        y_desc: "action".into(),
+        names: info.columns.clone(),
+        data,
+        step: usize::MAX,
         invalid: Vec::new(),
         y_range: None,
     }))
@@ -624,6 +656,9 @@ fn write_step(
         if let Some(fig) = series_figure(ep, name, step)? {
             w.extend(write_figure(&fig, out, &format!("{name}_{sp}"), fmt)?);
         }
+    }
+    if let Some(fig) = chunk_figure(ep, step)? {
+        w.extend(write_figure(&fig, out, &format!("action_chunk_{sp}"), fmt)?);
     }
     for cam in &ep.cameras {
         let fig = frame_figure(ep, &cam.name, chosen_tl, opts, step)?;

@@ -17,6 +17,15 @@ pub struct CameraInfo {
 pub struct SeriesWidth {
     pub name: String,
     pub width: usize,
+    /// Rows per step: 1, or the chunk length `K` of `action_chunk` [T, K, width].
+    pub rows: usize,
+}
+
+/// A target the recorder found degenerate, and what it said.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TargetWarning {
+    pub target: String,
+    pub warning: String,
 }
 
 /// The attention an episode carries.
@@ -47,6 +56,9 @@ pub struct EpisodeInfo {
     pub attention: Option<AttentionInfo>,
     pub readout: Option<usize>,
     pub targets: Vec<String>,
+    /// The recorder's warnings on its targets (constant over the episode, gradients far below
+    /// another target's).
+    pub warnings: Vec<TargetWarning>,
     pub cameras: Vec<CameraInfo>,
     pub series: Vec<SeriesWidth>,
     pub precomputed: Vec<String>,
@@ -97,6 +109,16 @@ impl EpisodeInfo {
             }),
             readout: crate::analysis::readout_of(ep),
             targets: ep.targets.iter().map(|t| t.name.clone()).collect(),
+            warnings: ep
+                .targets
+                .iter()
+                .filter_map(|t| {
+                    t.warning.as_ref().map(|w| TargetWarning {
+                        target: t.name.clone(),
+                        warning: w.clone(),
+                    })
+                })
+                .collect(),
             cameras: ep
                 .cameras
                 .iter()
@@ -113,6 +135,7 @@ impl EpisodeInfo {
                 .map(|s| SeriesWidth {
                     name: s.name.clone(),
                     width: s.width,
+                    rows: s.rows,
                 })
                 .collect(),
             precomputed: ep.precomputed.clone(),
@@ -177,6 +200,9 @@ impl EpisodeInfo {
             None => s += "  attention     none\n",
         }
         s += &format!("  targets       {}\n", list(self.targets.clone()));
+        for w in &self.warnings {
+            s += &format!("  warning       {}: {}\n", w.target, w.warning);
+        }
         let cams = self
             .cameras
             .iter()
@@ -194,7 +220,10 @@ impl EpisodeInfo {
         let series: Vec<String> = self
             .series
             .iter()
-            .map(|x| format!("{}[{}]", x.name, x.width))
+            .map(|x| match x.rows {
+                1 => format!("{}[{}]", x.name, x.width),
+                k => format!("{}[{k}x{}]", x.name, x.width),
+            })
             .collect();
         s += &format!("  series        {}\n", series.join(", "));
         if !self.precomputed.is_empty() {

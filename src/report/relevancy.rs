@@ -28,6 +28,9 @@ pub struct RelevancyStep {
     /// The valid tokens, where the step has fewer than the file declares.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub n_tokens: Option<usize>,
+    /// The tokens this step lacks (`token_mask`): their entries are 0 by construction.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub absent: Vec<usize>,
     #[serde(flatten)]
     pub result: StepResult,
 }
@@ -93,10 +96,15 @@ impl RelevancyReport {
                 }
                 Err(e) => return Err(e),
             };
+            let absent = match &ep.token_mask {
+                Some(_) => (0..tokens.len()).filter(|&i| !ep.has_token(s, i)).collect(),
+                None => Vec::new(),
+            };
             out.push(RelevancyStep {
                 step: s,
                 t: ep.t.get(s).copied(),
                 n_tokens,
+                absent,
                 result,
             });
         }
@@ -152,7 +160,7 @@ impl RelevancyReport {
         for s in &self.steps {
             match &s.result {
                 StepResult::Row(row) => {
-                    text += &format!("{:>6}{}\n", s.step, fmt_row(&widths, row))
+                    text += &format!("{:>6}{}\n", s.step, fmt_row(&widths, row, &s.absent))
                 }
                 StepResult::Matrix(m) => {
                     text += &format!("step {}\n", s.step);
@@ -164,7 +172,7 @@ impl RelevancyReport {
                             .get(i)
                             .cloned()
                             .unwrap_or_else(|| i.to_string());
-                        text += &format!("{label:>lw$}{}\n", fmt_row(&widths, r));
+                        text += &format!("{label:>lw$}{}\n", fmt_row(&widths, r, &[]));
                     }
                 }
                 StepResult::Invalid(msg) => text += &format!("{:>6} invalid: {msg}\n", s.step),
@@ -175,14 +183,14 @@ impl RelevancyReport {
 }
 
 /// One row of numbers under the labels; columns past the row (padding at steps with fewer
-/// tokens, `n_tokens`) show as `-`.
-fn fmt_row(widths: &[usize], row: &[f64]) -> String {
+/// tokens, `n_tokens`) and `absent` tokens (`token_mask`) show as `-`.
+fn fmt_row(widths: &[usize], row: &[f64], absent: &[usize]) -> String {
     widths
         .iter()
         .enumerate()
         .map(|(i, w)| match row.get(i) {
-            Some(x) => format!(" {:>w$.6}", x, w = *w),
-            None => format!(" {:>w$}", "-", w = *w),
+            Some(x) if !absent.contains(&i) => format!(" {:>w$.6}", x, w = *w),
+            _ => format!(" {:>w$}", "-", w = *w),
         })
         .collect()
 }

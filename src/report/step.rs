@@ -69,6 +69,8 @@ pub struct StepReport {
     /// Valid tokens at this step, where the count varies (`n_tokens`).
     pub valid_tokens: Option<usize>,
     pub params: RowParams,
+    /// The recorder's warnings on degenerate targets.
+    pub warnings: Vec<crate::report::info::TargetWarning>,
     /// Per target and method (see [`readout_rows`]).
     pub rows: Vec<ReadoutRow>,
 }
@@ -104,6 +106,7 @@ impl StepReport {
             readout: readout(ep),
             valid_tokens: ep.n_tokens.as_ref().and_then(|v| v.get(step).copied()),
             params: RowParams::from(params),
+            warnings: crate::report::info::EpisodeInfo::new(ep).warnings,
             rows: readout_rows(ep, params, step)?,
         })
     }
@@ -175,6 +178,9 @@ impl StepReport {
         kv(&mut s, "readout", &readout);
         if let Some(n) = self.valid_tokens {
             kv(&mut s, "valid tokens", &n.to_string());
+        }
+        for w in &self.warnings {
+            kv(&mut s, &format!("warning ({})", w.target), &w.warning);
         }
         let p = &self.params;
         s += &format!(

@@ -322,8 +322,10 @@ fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
     let th = &app.theme;
     let Some(ep) = app.episode() else { return };
     let c = &app.choice;
+    let warned = |target: &str| ep.target(target).is_some_and(|t| t.warning.is_some());
     let props = |title: String, params, focused| heatmap::HeatmapProps {
         title,
+        warned: false,
         params,
         norm: c.norm,
         state: None,
@@ -347,6 +349,7 @@ fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
             let p = heatmap::HeatmapProps {
                 state: app.timeline_state(&target, params),
                 data: app.heatmap(&target, params),
+                warned: warned(&target),
                 ..props(title, params, m == c.params.method)
             };
             heatmap::draw(buf, *r, th, &p);
@@ -363,6 +366,7 @@ fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
         let p = heatmap::HeatmapProps {
             state: app.timeline_state(target, c.params),
             data: app.heatmap(target, c.params),
+            warned: warned(target),
             ..props(title, c.params, Some(app.focus) == *panel)
         };
         heatmap::draw(buf, *r, th, &p);

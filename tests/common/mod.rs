@@ -104,6 +104,7 @@ impl Source for Synth {
             }
         };
         Ok(StepTensors {
+            present: None,
             step,
             n_tokens: self.n,
             attn: StepAttn::SelfAttn(self.attn(step)),
@@ -190,6 +191,7 @@ impl Source for Synth {
             info: SeriesInfo {
                 name: name.into(),
                 width: cols.len(),
+                rows: 1,
                 columns: cols,
             },
             data,
@@ -210,6 +212,7 @@ fn series_info(name: &str, cols: Vec<String>) -> SeriesInfo {
     SeriesInfo {
         name: name.into(),
         width: cols.len(),
+        rows: 1,
         columns: cols,
     }
 }
@@ -312,15 +315,18 @@ pub fn baku_episode_with(steps: usize, nan_step: Option<usize>) -> Episode {
             Target {
                 name: "action".into(),
                 description: Some("0.5*||a_t||^2 of the predicted action at step t".into()),
+                warning: None,
             },
             Target {
                 name: "action_features".into(),
                 description: Some("0.5*||f_t||^2 of the trunk's output".into()),
+                warning: None,
             },
         ],
         steps,
         t: (0..steps as i64).collect(),
         n_tokens: None,
+        token_mask: None,
         series: vec![
             series_info("proprio", PROPRIO.iter().map(|s| s.to_string()).collect()),
             series_info("action", ACTION.iter().map(|s| s.to_string()).collect()),
@@ -373,6 +379,7 @@ pub fn libero_demo(steps: usize, index: usize) -> Episode {
         steps,
         t: (0..steps as i64).collect(),
         n_tokens: None,
+        token_mask: None,
         series: vec![
             series_info("proprio", PROPRIO.iter().map(|s| s.to_string()).collect()),
             series_info("action", ACTION.iter().map(|s| s.to_string()).collect()),
@@ -526,10 +533,12 @@ pub fn patch_episode(steps: usize) -> Episode {
         targets: vec![Target {
             name: "action".into(),
             description: None,
+            warning: None,
         }],
         steps,
         t: (0..steps as i64).collect(),
         n_tokens: None,
+        token_mask: None,
         series: vec![],
         cameras: cameras(16, Origin::Upper).into_iter().take(1).collect(),
         precomputed: vec![],

@@ -64,9 +64,10 @@ pub struct Heatmap {
     pub range: (f64, f64),
     /// The steps the core refused.
     pub invalid: Vec<usize>,
-    /// Valid tokens per step where it varies (`n_tokens`): cells of rows at or past it are
-    /// padding. `None` for groups.
-    pub valid_tokens: Option<Vec<usize>>,
+    /// Which rows exist at each step, [T, R], where that varies (`n_tokens` padding, a
+    /// `token_mask`): the other cells are drawn as absent. `None` for groups (a group exists
+    /// wherever one of its tokens does) and where every token is there at every step.
+    pub present: Option<Array2<bool>>,
     /// What the map shows: `relevancy of <readout> · target <t> · method <m> · heads <h>`.
     pub title: String,
 }
@@ -76,7 +77,7 @@ impl Heatmap {
     pub fn new(ep: &Episode, timeline: &Timeline, norm: Normalisation, rows: Rows) -> Heatmap {
         let ro = readout(ep);
         let excluded = ro.as_ref().and_then(|r| r.excluded());
-        let (labels, readout_row, grid, valid_tokens) = match (&ep.tokens, rows) {
+        let (labels, readout_row, grid, present) = match (&ep.tokens, rows) {
             (Some(tokens), Rows::Groups) => {
                 let (groups, of) = token_groups(tokens);
                 let readout_group = excluded.and_then(|r| of.get(r).copied());
@@ -91,12 +92,12 @@ impl Heatmap {
                 let mut labels = token_labels(ep);
                 labels.truncate(timeline.rows.ncols());
                 let readout_row = (0..labels.len()).map(|i| Some(i) == excluded).collect();
-                (
-                    labels,
-                    readout_row,
-                    normalised(timeline, norm),
-                    ep.n_tokens.clone(),
-                )
+                let present = ep.tokens_vary().then(|| {
+                    Array2::from_shape_fn((timeline.steps(), labels.len()), |(t, i)| {
+                        ep.has_token(t, i)
+                    })
+                });
+                (labels, readout_row, normalised(timeline, norm), present)
             }
         };
         let (values, range) = grid;
@@ -110,7 +111,7 @@ impl Heatmap {
             values,
             range,
             invalid: timeline.invalid.iter().map(|(s, _)| *s).collect(),
-            valid_tokens,
+            present,
             title: format!(
                 "relevancy of {} · {}",
                 ro.map(|r| r.label).unwrap_or_default(),
@@ -123,11 +124,11 @@ impl Heatmap {
         self.values.nrows()
     }
 
-    /// Whether the cell of `row` at `step` is padding (the step has fewer tokens).
-    pub fn is_padding(&self, step: usize, row: usize) -> bool {
-        self.valid_tokens
+    /// Whether the cell of `row` at `step` is absent (padding, or a token the step lacks).
+    pub fn is_absent(&self, step: usize, row: usize) -> bool {
+        self.present
             .as_ref()
-            .and_then(|v| v.get(step))
-            .is_some_and(|&n| row >= n)
+            .and_then(|p| p.get([step, row]))
+            .is_some_and(|&x| !x)
     }
 }

@@ -36,18 +36,21 @@ pub fn cell_value(d: &Heatmap, cols: &Columns, c: usize, row: usize) -> f64 {
     }
 }
 
-/// Whether row `row` is padding at every step of column `c` (`n_tokens`).
-pub fn is_padding(d: &Heatmap, cols: &Columns, c: usize, row: usize) -> bool {
-    d.valid_tokens.is_some()
+/// Whether row `row` is absent at every step of column `c` (padding, a masked token).
+pub fn is_absent(d: &Heatmap, cols: &Columns, c: usize, row: usize) -> bool {
+    d.present.is_some()
         && cols
             .steps_of(c)
             .filter(|&s| s < d.steps())
-            .all(|s| d.is_padding(s, row))
+            .all(|s| d.is_absent(s, row))
 }
 
 /// What a heatmap panel draws.
 pub struct HeatmapProps<'a> {
     pub title: String,
+    /// The recorder's warning on the target (a degenerate target), shown as a mark in the title
+    /// (the episode panel has the words).
+    pub warned: bool,
     pub params: Params,
     pub norm: Normalisation,
     pub state: Option<&'a TimelineState>,
@@ -74,13 +77,17 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
     } else {
         format!("{} steps ", v.steps)
     };
-    let title = Line::from(vec![
+    let mut title = vec![
         Span::styled(format!(" {} ", v.title), theme.bold()),
         Span::styled(
             format!("{}·{} ", v.params.method.name(), v.params.heads.name()),
             theme.accent(),
         ),
-    ]);
+    ];
+    if v.warned {
+        title.push(Span::styled("⚠ degenerate target ", theme.warn()));
+    }
+    let title = Line::from(title);
     let right = Line::from(Span::styled(mode_label, theme.dim()));
     let inner = panel(buf, area, theme, title, Some(right), v.focused);
     if inner.width == 0 || inner.height == 0 {
@@ -186,7 +193,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
         let readout = data.readout_row.get(r).copied().unwrap_or(false);
         for c in 0..cols.count {
             let x = grid.x + c as u16 * cols.cell_w;
-            if is_padding(data, &cols, c, r) {
+            if is_absent(data, &cols, c, r) {
                 for dx in 0..cols.cell_w {
                     cell(buf, grid, x + dx, y, ' ', theme.text());
                 }

@@ -85,6 +85,11 @@ pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &MetaProps) {
             th.invalid(),
         ));
     }
+    for t in &ep.targets {
+        if let Some(w) = &t.warning {
+            rows.push(("⚠ target", format!("{}: {w}", t.name), th.warn()));
+        }
+    }
     for (k, v) in &ep.meta {
         if !KNOWN.contains(&k.as_str()) {
             rows.push(("", format!("{k} = {v}"), th.dim()));

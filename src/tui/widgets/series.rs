@@ -1,5 +1,6 @@
 //! Proprioception and actions: a sparkline per dimension, named from the file, with the
-//! current value; action features as a heat strip of the current step.
+//! current value; the action chunk predicted at the current step as a heat strip per dimension
+//! over the chunk; action features as a heat strip of the current step.
 
 use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
@@ -64,8 +65,9 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SeriesProps) {
     let order = |s: &&Series| match s.info.name.as_str() {
         "proprio" => 0,
         "action" => 1,
-        "action_features" => 2,
-        _ => 3,
+        "action_chunk" => 2,
+        "action_features" => 3,
+        _ => 4,
     };
     let mut list = v.series.clone();
     list.sort_by_key(order);
@@ -113,6 +115,10 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SeriesProps) {
                 }
             }
             y += 1;
+            continue;
+        }
+        if s.info.rows > 1 {
+            y = chunk(buf, inner, theme, s, t, spark_x, y);
             continue;
         }
         // Header of the series.
@@ -191,4 +197,78 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SeriesProps) {
             y += 1;
         }
     }
+}
+
+/// The chunk of `K` actions predicted at step `t`: a row per action dimension, a cell per
+/// chunk row (0 = this step), coloured over the dimension's range in the whole series, the
+/// first row's value at the end. Returns the next free row.
+fn chunk(
+    buf: &mut Buffer,
+    inner: Rect,
+    theme: &Theme,
+    s: &Series,
+    t: usize,
+    spark_x: u16,
+    mut y: u16,
+) -> u16 {
+    let (k, w) = (s.info.rows, s.info.width);
+    put(
+        buf,
+        inner,
+        inner.x,
+        y,
+        &format!(
+            "{} [{k}×{w}] predicted at this step, k = 0..{}",
+            s.info.name,
+            k - 1
+        ),
+        theme.accent(),
+    );
+    y += 1;
+    let avail = inner.right().saturating_sub(spark_x + VALUE_W + 1) as usize;
+    let cell_w = (avail / k.max(1)).clamp(1, 3) as u16;
+    for d in 0..w {
+        if y >= inner.bottom() {
+            break;
+        }
+        if y + 1 == inner.bottom() && d + 1 < w {
+            put(
+                buf,
+                inner,
+                inner.x,
+                y,
+                &format!("  +{} more", w - d),
+                theme.dim(),
+            );
+            return y + 1;
+        }
+        let name = s
+            .info
+            .columns
+            .get(d)
+            .cloned()
+            .unwrap_or_else(|| format!("[{d}]"));
+        put(buf, inner, inner.x, y, &fit(&name, NAME_W), theme.text());
+        let (lo, hi) = finite_range(
+            (0..s.data.nrows()).flat_map(|r| (0..k).map(move |j| s.data[[r, j * w + d]])),
+        );
+        for j in 0..k.min(avail) {
+            let x = s.data.get([t, j * w + d]).copied().unwrap_or(f64::NAN);
+            let (ch, st) = theme.heat_cell((x - lo) / (hi - lo).max(1e-12));
+            for dx in 0..cell_w {
+                cell(buf, inner, spark_x + j as u16 * cell_w + dx, y, ch, st);
+            }
+        }
+        let first = s.data.get([t, d]).copied().unwrap_or(f64::NAN);
+        put(
+            buf,
+            inner,
+            inner.right().saturating_sub(VALUE_W),
+            y,
+            &format!("{:>w$}", num(first), w = VALUE_W as usize),
+            theme.text(),
+        );
+        y += 1;
+    }
+    y
 }
