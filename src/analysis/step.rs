@@ -112,11 +112,14 @@ fn full_n(tensors: &StepTensors) -> usize {
     }
 }
 
+/// A step cut to its present tokens: their indices, the attention, the gradient.
+type Compact = (Vec<usize>, Array4<f64>, Option<Array4<f64>>);
+
 /// A single-stream step whose tokens are not all there (`token_mask`), cut to the tokens it
 /// has: their indices, the attention and the gradient. Relevancy is computed over these, so
 /// that a rule that averages over entries (Grad-CAM's head weights) averages over the step's
 /// own tokens, as the model saw them.
-fn compact(tensors: &StepTensors) -> Option<(Vec<usize>, Array4<f64>, Option<Array4<f64>>)> {
+fn compact(tensors: &StepTensors) -> Option<Compact> {
     let idx = tensors.present.as_ref()?;
     let cut = |a: &Array4<f64>| {
         a.select(ndarray::Axis(2), idx)
