@@ -19,8 +19,11 @@ layer 0 first. Layer indices may count from the end (-1 = the last).
 to 0. `episode_rows` reads an episode file with h5py, one step at a time.
 
 Steps with fewer tokens than the file lays out (FORMAT.md: `steps/token_mask`) hold zeros in the
-rows and columns of the absent tokens; every method here gives them 0 in the readout row and
-leaves the other entries as they would be without them (tested).
+rows and columns of the absent tokens. Computed over the whole N x N step, every method here
+gives them 0 in the readout row, and Chefer, raw, rollout and grad-rollout leave the other
+entries as the step's own tokens alone give them; Grad-CAM does not: its head weights are the
+gradient's mean over the map, and the absent zeros scale them, and the row, by (m/N)^2 for m
+tokens present (tested). Compute a masked step over its own tokens.
 """
 
 import numpy as np

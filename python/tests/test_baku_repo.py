@@ -194,7 +194,8 @@ def test_recorded_and_unrecorded_actions_identical(tmp_path):
 def test_history_window_fills_up(tmp_path, temporal_agg):
     """history=True: 5, 9, 13 tokens as BAKU's deque fills (window 3), then 13; the file lays out
     the full window, oldest first, and steps/token_mask says which tokens each step had. A
-    reader that ignores the mask computes the same readout rows."""
+    reader that ignores the mask computes the same Chefer and rollout readout rows (not
+    Grad-CAM's: FORMAT.md, test_relevancy.py)."""
     ov = ["suite.history=true", "suite.eval_history_len=3", f"temporal_agg={str(temporal_agg).lower()}"]
     agent = agent_for(*ov)
     rec = baku_repo.recorder(agent)

@@ -77,16 +77,20 @@ def test_start_layer_and_row_form():
 
 @pytest.mark.parametrize("method", ["chefer", "raw", "rollout", "grad-rollout", "gradcam"])
 @pytest.mark.parametrize("heads,fusion", [("mean", "mean"), ("gradnorm", "max"), ("max", "min")])
-def test_absent_tokens_change_no_readout_row(method, heads, fusion):
-    """A step whose tokens sit at some of N positions, zeros in the rest (steps/token_mask):
-    every method's readout row is the step's own row at those positions and 0 elsewhere."""
+def test_absent_tokens_in_the_readout_row(method, heads, fusion):
+    """A step whose m = 3 tokens sit at some of N = 5 positions, zeros in the rest
+    (steps/token_mask): every method's readout row is 0 at the absent tokens, and at the
+    present ones the step's own row, except Grad-CAM's, whose head weights (the gradient's mean
+    over the map) count the absent zeros: scaled by (m/N)^2."""
     from attnscope_recorder.recording import place
 
     rng = np.random.default_rng(1)
     a, g = _step(rng, N=3)
-    pos = [0, 3, 4]                                                       # of N = 5
+    g = np.abs(g) + 0.1                      # positive gradients: no method's row is all clamped to 0
+    pos = [0, 3, 4]
     own = ref.readout_row(a, g, 2, method, heads, fusion, 0, -1)
     big = ref.readout_row(place(a, pos, 5), place(g, pos, 5), 4, method, heads, fusion, 0, -1)
-    np.testing.assert_allclose(big[pos], own, rtol=1e-12, atol=1e-15)
+    assert np.abs(own).max() > 0
     assert np.all(big[[1, 2]] == 0.0)
-    assert np.abs(own).max() > 0 or method in ("gradcam", "raw")
+    scale = (3 / 5) ** 2 if method == "gradcam" else 1.0
+    np.testing.assert_allclose(big[pos], own * scale, rtol=1e-12, atol=1e-15)
