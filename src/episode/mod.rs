@@ -8,10 +8,12 @@
 //! - [`pickle`]: a pickle machine that never executes anything, and [`pytree`], the episode
 //!   format over the decoded tree;
 //! - [`libero`]: LIBERO / robomimic demonstration files (`FILE#demo_<i>`);
+//! - [`bakudata`]: BAKU's LIBERO data pickles (`FILE.pkl#demo_<i>`);
 //! - [`catalog`]: a directory, recursively, as a list of episodes.
 //!
 //! Readers know nothing of relevancy or the terminal.
 
+pub mod bakudata;
 pub mod catalog;
 pub mod error;
 pub mod format;
@@ -37,6 +39,8 @@ pub enum Kind {
     Episode,
     /// One `data/demo_<i>` of a LIBERO / robomimic demonstration file.
     LiberoDemo,
+    /// One demonstration of a BAKU data pickle (`generate_libero.py`), `FILE.pkl#demo_<i>`.
+    BakuDemo,
 }
 
 impl Kind {
@@ -44,6 +48,7 @@ impl Kind {
         match self {
             Kind::Episode => "episode",
             Kind::LiberoDemo => "libero-demo",
+            Kind::BakuDemo => "baku-demo",
         }
     }
 }
@@ -439,13 +444,31 @@ pub fn open(address: &str) -> Result<Vec<Episode>, EpisodeError> {
             }
         }
         FileKind::Pickle => {
+            let (root, size) = pytree::load(path)?;
+            if bakudata::is_baku_data(&root) {
+                return bakudata::open(path, root, fragment, size);
+            }
+            if !pytree::is_episode(&root) {
+                let keys: Vec<String> = root.str_entries().map(|(k, _)| k.to_string()).collect();
+                return Err(EpisodeError::NotAnEpisode {
+                    path: path.to_path_buf(),
+                    reason: format!(
+                        "a pickle attnscope reads is an episode tree (FORMAT.md: a dict with \
+                         'format' = \"attnscope.episode\") or a BAKU data pickle (a dict with \
+                         'observations' and 'actions' lists, as generate_libero.py writes); \
+                         this one is a {} with keys [{}]",
+                        root.type_name(),
+                        keys.join(", ")
+                    ),
+                });
+            }
             if fragment.is_some() {
                 return Err(EpisodeError::BadAddress {
                     address: address.to_string(),
-                    reason: "a pickle holds one episode: it has no #demo_<i> parts".into(),
+                    reason: "an episode pickle holds one episode: it has no #demo_<i> parts".into(),
                 });
             }
-            Ok(vec![pytree::open(path)?])
+            Ok(vec![pytree::open_root(path, root, size)?])
         }
     }
 }

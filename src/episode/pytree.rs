@@ -21,8 +21,9 @@ use super::pickle::{self, DType, NdArray, Value};
 use super::tree::{Attr, Dtype, Node, Sel, Tree};
 use super::{Episode, EpisodeError};
 
-/// Opens a pickled episode.
-pub fn open(path: &Path) -> Result<Episode, EpisodeError> {
+/// Decodes a pickle file (never executing anything) and returns its top-level object and the
+/// file's size.
+pub fn load(path: &Path) -> Result<(Value, u64), EpisodeError> {
     let meta = std::fs::metadata(path).map_err(|e| EpisodeError::io(path, e))?;
     // The decoded tree is at most a small multiple of the file: refuse what cannot fit.
     check_size(path, "loading the pickle", &[meta.len() as usize], 2)?;
@@ -31,7 +32,16 @@ pub fn open(path: &Path) -> Result<Episode, EpisodeError> {
         path: path.to_path_buf(),
         message: e.to_string(),
     })?;
-    drop(bytes);
+    Ok((root, meta.len()))
+}
+
+/// Whether a decoded pickle says it is an attnscope episode (a dict with `format`).
+pub fn is_episode(root: &Value) -> bool {
+    root.is_dict() && root.get("format").is_some()
+}
+
+/// The episode of a decoded episode pickle.
+pub fn open_root(path: &Path, root: Value, file_size: u64) -> Result<Episode, EpisodeError> {
     if !root.is_dict() {
         return Err(EpisodeError::invalid(
             path,
@@ -44,7 +54,13 @@ pub fn open(path: &Path) -> Result<Episode, EpisodeError> {
         path: path.to_path_buf(),
         root,
     };
-    format::parse(Arc::new(tree), meta.len())
+    format::parse(Arc::new(tree), file_size)
+}
+
+/// Opens a pickled episode.
+pub fn open(path: &Path) -> Result<Episode, EpisodeError> {
+    let (root, size) = load(path)?;
+    open_root(path, root, size)
 }
 
 /// A decoded pickle as a [`Tree`].

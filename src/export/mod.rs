@@ -701,7 +701,7 @@ fn figure_name(ep: &Episode) -> String {
         .map(|f| f.to_string_lossy().into_owned())
         .unwrap_or_else(|| ep.address.clone());
     match ep.address.rsplit_once('#') {
-        Some((_, frag)) if ep.kind == crate::episode::Kind::LiberoDemo => format!("{base}#{frag}"),
+        Some((_, frag)) if ep.kind != crate::episode::Kind::Episode => format!("{base}#{frag}"),
         _ => base,
     }
 }
