@@ -246,15 +246,35 @@ def readout_row(attn, grad, readout, method="chefer", heads="mean", fusion="mean
     return row
 
 
+def present_row(attn, grad, readout, present, method="chefer", heads="mean", fusion="mean", start=0, layer=-1):
+    """The readout row of a step computed over the tokens it has (`present`, indices into its N),
+    put back at their places, 0 at the absent ones (FORMAT.md: steps/token_mask)."""
+    A = np.asarray(attn, dtype=np.float64)
+    G = np.asarray(grad, dtype=np.float64)
+    p = np.asarray(present, dtype=np.int64)
+    if readout not in p:
+        raise ValueError(f"the readout token {readout} is not among the step's tokens {p.tolist()}")
+    own = readout_row(A[:, :, p[:, None], p[None, :]], G[:, :, p[:, None], p[None, :]],
+                      int(np.flatnonzero(p == readout)[0]), method, heads, fusion, start, layer)
+    row = np.zeros(A.shape[-1])
+    row[p] = own
+    return row
+
+
 def episode_rows(path, target="action", readout=None, method="chefer", heads="mean", fusion="mean",
                  start=0, layer=-1):
-    """[T, N] readout rows of an HDF5 episode file, read one step at a time (h5py)."""
+    """[T, N] readout rows of an HDF5 episode file, read one step at a time (h5py); a step
+    with `steps/token_mask` over the tokens it has."""
     import h5py
 
     with h5py.File(path, "r") as f:
         a = f["steps/attn/self"]
         g = f[f"steps/grad/{target}/self"]
+        mask = f["steps/token_mask"][()] if "steps/token_mask" in f else None
         if readout is None:
             readout = int(f["tokens"].attrs.get("readout", a.shape[-1] - 1))
-        return np.stack([readout_row(a[t], g[t], readout, method, heads, fusion, start, layer)
-                         for t in range(a.shape[0])])
+        if mask is None:
+            return np.stack([readout_row(a[t], g[t], readout, method, heads, fusion, start, layer)
+                             for t in range(a.shape[0])])
+        return np.stack([present_row(a[t], g[t], readout, np.flatnonzero(mask[t]), method, heads, fusion,
+                                     start, layer) for t in range(a.shape[0])])

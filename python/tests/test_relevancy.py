@@ -94,3 +94,20 @@ def test_absent_tokens_in_the_readout_row(method, heads, fusion):
     assert np.all(big[[1, 2]] == 0.0)
     scale = (3 / 5) ** 2 if method == "gradcam" else 1.0
     np.testing.assert_allclose(big[pos], own * scale, rtol=1e-12, atol=1e-15)
+
+
+def test_masked_episode_rows_are_computed_over_the_present_tokens(tmp_path):
+    """episode_rows on a file with steps/token_mask: Grad-CAM too equals the step's own row."""
+    from attnscope_recorder import EpisodeWriter
+
+    rng = np.random.default_rng(2)
+    a, g = _step(rng, N=3)
+    g = np.abs(g) + 0.1
+    w = EpisodeWriter(tmp_path / "m.h5", tokens=["l", "o1", "a1", "o", "a"], targets=["t"], token_mask=True)
+    w.append({"self": a}, {"t": {"self": g}}, positions=[0, 3, 4], targets={"t": 1.0})
+    w.close()
+    for method in ("chefer", "gradcam", "rollout"):
+        rows = ref.episode_rows(str(tmp_path / "m.h5"), "t", method=method)
+        own = ref.readout_row(a.astype(np.float32), g.astype(np.float32), 2, method)
+        np.testing.assert_allclose(rows[0][[0, 3, 4]], own, rtol=1e-12)
+        assert np.all(rows[0][[1, 2]] == 0)
