@@ -26,7 +26,10 @@ them together around the entry call.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union
+import contextlib
+import inspect
+import json
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -34,10 +37,12 @@ from torch import nn
 
 from . import __version__
 from .capture.hooks import Capture, Layer, Taps, TapSpec, resolve
+from .capture.inner import CallTap, InnerTaps
 from .capture.select import LayerSpec, as_module, find_module, select_modules
 from .errors import RecorderError
 from .recording import StepRecord, detach, to_numpy
-from .targets import Target, as_targets, series_values
+from .spatial import DESCRIPTIONS as SPATIAL_DESCRIPTIONS, SpatialPlan, film_share
+from .targets import Target, as_targets, call as call_fn, series_values
 from .writer import EpisodeWriter
 
 __all__ = ["Recorder", "RecorderError", "Target", "select_modules"]
@@ -69,6 +74,19 @@ class Recorder:
         fn(n) -> the n positions of this step's tokens among the episode's N tokens. The step's
         attention and gradients are written at those rows and columns, zeros elsewhere, with
         `steps/token_mask` (FORMAT.md).
+    replay: True (the entry's call) or an inner module (its path, or the module) whose output
+        is what the entry returns: its call arguments are stored per step under `steps/inputs/`
+        (tensors as float32, plain values beside them), so the step can be run again without the
+        environment (`replay.py`, `faithfulness.py`). BAKU and the bundled policy name their
+        trunk (the token features after the encoders): a replay costs one trunk forward.
+    action: fn(output) (or fn(output, taps)) -> the step's action vector, in the network's space:
+        stored with the replay inputs (`steps/inputs/_action`), which a replay must reproduce, and
+        what the faithfulness measures' action deviation is taken of.
+    spatial: {camera: module spec}: per camera, the feature map of a module and its gradient for
+        each target -> `steps/spatial/<method>/<target>/<camera>` (see `spatial.py`).
+    spatial_pixels: also `input_x_grad` on the pixels (each spec's `pixels=` module).
+    film: the FiLM'd module and its conditioning argument (and the trunk's token input):
+        gradient x input of each -> `steps/film/<target>/` (see `spatial.py`).
     """
 
     def __init__(
@@ -84,6 +102,11 @@ class Recorder:
         taps: Optional[Mapping[str, TapSpec]] = None,
         tokens: Any = None,
         token_positions: Optional[Callable[[int], Sequence[int]]] = None,
+        replay: Union[bool, str, nn.Module] = False,
+        action: Optional[Callable[..., Any]] = None,
+        spatial: Optional[Mapping[str, Any]] = None,
+        spatial_pixels: bool = False,
+        film: Any = None,
     ):
         self.model = as_module(model)
         self.targets: List[Target] = as_targets(targets)
@@ -112,6 +135,34 @@ class Recorder:
         self.layers = found
         self.kinds = list(dict.fromkeys(l.kind for l in found))
         self.taps = Taps(self.model, taps)
+        self.action_fn = action
+        if action is not None and not callable(action):
+            raise RecorderError(f"action: {type(action).__name__} is not callable")
+        self.plan = SpatialPlan(self.model, spatial, spatial_pixels, film)
+        self.inner = InnerTaps(self.plan.wants)
+        self.replay_module: Optional[nn.Module] = None
+        self.replay_path: Optional[str] = None
+        self.replay_tap: Optional[CallTap] = None
+        if replay is not False and replay is not None:
+            if replay is True:
+                mod = self.entry
+            elif isinstance(replay, str):
+                mod = find_module(self.model, replay, "replay")
+            elif isinstance(replay, nn.Module):
+                mod = replay
+            else:
+                raise RecorderError(f"replay must be True, a module path or a module, not {type(replay).__name__}")
+            self.replay_module = mod
+            self.replay_path = _path_of(self.model, mod)
+            if self.replay_path is None:
+                raise RecorderError(f"replay: the {type(mod).__name__} given is not a module of {type(self.model).__name__}")
+            if mod is not self.entry:
+                self.replay_tap = CallTap(mod, self.replay_path)
+        self._replay_sig: Optional[inspect.Signature] = None
+        self._replay_consts: Dict[str, Any] = {}
+        self._replay_layout: Optional[Dict[str, Any]] = None
+        self._outer = False
+        self._outer_grad = False
         self.attached = False
         self.writer: Optional[EpisodeWriter] = None
         self.last: Optional[StepRecord] = None
@@ -127,6 +178,15 @@ class Recorder:
             return self
         self.capture.attach()
         self.taps.attach()
+        try:
+            self.inner.attach()
+            if self.replay_tap is not None:
+                self.replay_tap.attach()
+        except BaseException:
+            self.inner.detach()
+            self.taps.detach()
+            self.capture.detach()
+            raise
         self._wrap_entry()
         self.attached = True
         return self
@@ -136,6 +196,9 @@ class Recorder:
             return
         self.capture.detach()
         self.taps.detach()
+        self.inner.detach()
+        if self.replay_tap is not None:
+            self.replay_tap.detach()
         self.entry.__dict__.pop("forward", None)
         if self._orig_entry_forward is not None:
             self.entry.forward = self._orig_entry_forward
@@ -159,6 +222,10 @@ class Recorder:
         e = self.entry
         self._orig_entry_forward = e.__dict__.get("forward")
         inner = e.forward
+        if self.replay_module is e:
+            self._replay_sig = _signature(inner)
+        elif self.replay_tap is not None:
+            self._replay_sig = _signature(self.replay_tap.inner)
 
         def forward(*args, **kwargs):
             if self._depth > 0:
@@ -168,10 +235,15 @@ class Recorder:
                     "the policy runs under torch.inference_mode(): its tensors cannot take part in "
                     "autograd; use torch.no_grad() in the evaluation loop while recording"
                 )
-            grad_was = torch.is_grad_enabled()
-            self._flush()
+            outer = self._outer
+            grad_was = self._outer_grad if outer else torch.is_grad_enabled()
+            if not outer:
+                self._flush()
+                self.inner.begin()
             self.capture.begin()
             self.taps.begin()
+            if self.replay_tap is not None:
+                self.replay_tap.begin()
             self._depth += 1
             # torch >= 2.2: keep TransformerEncoderLayer & co. off their native fast path, which
             # skips the self_attn module (the gradient check keeps them off it otherwise).
@@ -184,17 +256,47 @@ class Recorder:
                 with torch.enable_grad():
                     out = inner(*args, **kwargs)
                     self.taps.end()
-                    self._finish(out, keep_graph=grad_was)
+                    if self.replay_tap is not None:
+                        self.replay_tap.end()
+                    self._finish(out, keep_graph=grad_was, call=(args, kwargs))
             finally:
                 self._depth -= 1
                 self.capture.end()
                 self.taps.end()
                 self.taps.values = {}
+                if self.replay_tap is not None:
+                    self.replay_tap.end()
+                    self.replay_tap.calls = []
+                if not outer:
+                    self.inner.end()
+                    self.inner.clear()
                 if fast is not None:
                     mha_backend.set_fastpath_enabled(fast)
             return out if grad_was else detach(out)
 
         e.forward = forward
+
+    @contextlib.contextmanager
+    def outer_step(self):
+        """Opens the step before the entry is called, with gradients enabled, for a policy whose
+        encoders run outside the recorded entry (BAKU's act() encodes the images, then calls the
+        actor): the spatial maps' and FiLM's modules are then part of the step. The entry's call
+        inside closes the step as usual; its output goes back detached when the caller had
+        gradients off (as without this)."""
+        if self._outer or self._depth > 0:
+            yield
+            return
+        self._flush()
+        self._outer = True
+        self._outer_grad = torch.is_grad_enabled()
+        self.inner.begin()
+        try:
+            with torch.enable_grad():
+                yield
+        finally:
+            self._outer = False
+            self.inner.end()
+            self.inner.clear()
 
     # ---- one step -------------------------------------------------------------------------
 
@@ -218,7 +320,7 @@ class Recorder:
             raise RecorderError(f"token_positions({n}) gave {pos}: expected {n} distinct positions >= 0")
         return pos
 
-    def _finish(self, out: Any, keep_graph: bool) -> None:
+    def _finish(self, out: Any, keep_graph: bool, call: Tuple[tuple, dict] = ((), {})) -> None:
         missing = self.capture.missing()
         if missing:
             raise RecorderError(
@@ -229,17 +331,29 @@ class Recorder:
         caps = self.capture.tensors()
         taps = self.taps.read() if self.taps else {}
         attn = [self._shape(l, p) for l, p in zip(self.layers, caps)]
+        replay = self._replay_step(out, call, taps) if self.replay_module is not None else None
         grads: Dict[str, List[torch.Tensor]] = {}
         values: Dict[str, float] = {}
+        inner_t = self.inner.tensors() if self.plan else []
+        need = list(caps) + inner_t
+        spatial: Dict[str, Dict[str, Dict[str, np.ndarray]]] = {}
+        film: Dict[str, Dict[str, Any]] = {}
         for j, t in enumerate(self.targets):
             y = t.value(out, taps)
             values[t.name] = float(y.detach())
             last = j == len(self.targets) - 1
-            g = torch.autograd.grad(y, caps, retain_graph=keep_graph or not last, allow_unused=True)
+            g = torch.autograd.grad(y, need, retain_graph=keep_graph or not last, allow_unused=True)
             grads[t.name] = [
                 self._shape(l, torch.zeros_like(p) if gi is None else gi)
-                for l, p, gi in zip(self.layers, caps, g)
+                for l, p, gi in zip(self.layers, caps, g[: len(caps)])
             ]
+            if self.plan:
+                gx = {id(x): gi for x, gi in zip(inner_t, g[len(caps):])}
+                maps, f = self.plan.compute(self.inner.kept, gx, self.batch_index)
+                for m, cams in maps.items():
+                    spatial.setdefault(m, {})[t.name] = cams
+                if f is not None:
+                    film[t.name] = f
         rec_attn: Dict[str, np.ndarray] = {}
         rec_grad: Dict[str, Dict[str, np.ndarray]] = {t.name: {} for t in self.targets}
         for kind in self.kinds:
@@ -254,10 +368,78 @@ class Recorder:
         series = {k: to_numpy(v) for k, v in series_values(self.series_fns, out, taps).items()}
         positions = self._positions(rec_attn["self"].shape[-1]) if "self" in rec_attn else None
         self.last = StepRecord(attn=rec_attn, grad=rec_grad, targets=values, series=series,
-                               positions=positions, tensors=caps, grads=grads)
+                               positions=positions, tensors=caps, grads=grads, spatial=spatial, film=film,
+                               inputs=replay[0] if replay else {}, replay_action=replay[1] if replay else None)
         self.steps_recorded += 1
         if self.writer is not None:
             self._pending = self.last
+
+    def _replay_step(self, out: Any, call: Tuple[tuple, dict], taps: Mapping[str, torch.Tensor]):
+        """The replayed module's arguments of this step, by name, and the action."""
+        if self.replay_tap is not None:
+            calls = self.replay_tap.calls
+            if len(calls) != 1:
+                raise RecorderError(f"replay={self.replay_path!r}: the module ran {len(calls)} times in the step; "
+                                    "a replay runs one call of it")
+            args, kwargs, rout = calls[0]
+            if rout is not out:
+                raise RecorderError(
+                    f"replay={self.replay_path!r}: what the module returned is not what the policy returned, so the "
+                    "targets could not be evaluated on a replay of it; name a module whose output the entry returns "
+                    "(or replay=True for the entry itself)")
+        else:
+            args, kwargs = call
+        sig = self._replay_sig
+        if sig is None:
+            raise RecorderError(f"replay: {self.replay_path or 'the entry'}'s forward has no signature")
+        try:
+            bound = sig.bind(*args, **kwargs)
+        except TypeError as e:
+            raise RecorderError(f"replay: {e}") from e
+        for name, p in sig.parameters.items():
+            if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) and name in bound.arguments:
+                raise RecorderError(f"replay: {self.replay_path or 'the entry'}'s forward takes *{name}; replay stores "
+                                    "named tensor and plain arguments only")
+        n_pos = len(bound.args)
+        names = list(bound.arguments)
+        layout = {"args": names[:n_pos], "kwargs": names[n_pos:]}
+        inputs: Dict[str, Any] = {}
+        tensors, scalars, consts = [], {}, {}
+        for name, v in bound.arguments.items():
+            if name.startswith("_"):
+                raise RecorderError(f"replay: argument {name!r}: names starting with '_' are reserved in steps/inputs")
+            if isinstance(v, torch.Tensor):
+                a = np.array(v.detach().cpu().numpy(), copy=True)
+                if a.dtype.kind == "f":
+                    a = a.astype(np.float32)
+                inputs[name] = a
+                tensors.append(name)
+            elif isinstance(v, (bool, int, float, np.integer, np.floating, np.bool_)):
+                kind = "bool" if isinstance(v, (bool, np.bool_)) else "int" if isinstance(v, (int, np.integer)) else "float"
+                inputs[name] = v.item() if isinstance(v, np.generic) else v
+                scalars[name] = kind
+            elif v is None or isinstance(v, str):
+                consts[name] = v
+            else:
+                raise RecorderError(f"replay: argument {name!r} is a {type(v).__name__}; replay stores tensors, "
+                                    "numbers, strings and None")
+        for name, v in consts.items():
+            if name in self._replay_consts and self._replay_consts[name] != v:
+                raise RecorderError(f"replay: argument {name!r} changed from {self._replay_consts[name]!r} to {v!r} "
+                                    "within the episode; a string or None argument must stay the same")
+            self._replay_consts[name] = v
+        layout.update(tensors=tensors, scalars=scalars)
+        if self._replay_layout is None:
+            self._replay_layout = layout
+        elif self._replay_layout != layout:
+            raise RecorderError(f"replay: the call's arguments changed within the episode: {self._replay_layout} "
+                                f"then {layout}")
+        action = None
+        if self.action_fn is not None:
+            with torch.no_grad():
+                a = call_fn(self.action_fn, out, taps)
+            action = np.asarray(to_numpy(a), dtype=np.float32).reshape(-1)
+        return inputs, action
 
     def log(self, frames: Optional[Mapping[str, np.ndarray]] = None, t: Optional[int] = None, **series: Any) -> None:
         """Adds what the environment side knows to the current step: frames, proprio, action
@@ -281,7 +463,78 @@ class Recorder:
         series = dict(p.series)
         series.update(p.env["series"])
         self.writer.append(p.attn, p.grad, series=series, frames=p.env["frames"], t=p.env["t"],
-                           targets=p.targets, positions=p.positions)
+                           targets=p.targets, positions=p.positions, extra=self._extra(p))
+
+    def _extra(self, p: StepRecord) -> Dict[str, np.ndarray]:
+        """The step's replay inputs, spatial maps and FiLM attribution as writer datasets."""
+        w = self.writer
+        out: Dict[str, np.ndarray] = {}
+        if self.replay_module is not None:
+            scalars = (self._replay_layout or {}).get("scalars", {})
+            for name, v in p.inputs.items():
+                if name in scalars:
+                    out[f"steps/inputs/{name}"] = np.asarray(v, dtype=np.float64)
+                else:
+                    out[f"steps/inputs/{name}"] = v
+                    out[f"steps/inputs/_shape_{name}"] = np.asarray(v.shape, dtype=np.int64)
+            if p.replay_action is not None:
+                out["steps/inputs/_action"] = p.replay_action
+        for method, by_target in p.spatial.items():
+            for target, cams in by_target.items():
+                for cam, m in cams.items():
+                    spec = next(s for s in self.plan.specs if s.camera == cam)
+                    if spec.input_origin != w._origin(cam):
+                        m = m[::-1]
+                    out[f"steps/spatial/{method}/{target}/{cam}"] = np.ascontiguousarray(m, dtype=np.float16)
+        n = len(w.tokens)
+        present = np.zeros(n, dtype=bool)
+        present[np.arange(n) if p.positions is None else np.asarray(p.positions)] = True
+        for target, f in p.film.items():
+            out[f"steps/film/{target}/film"] = np.asarray(f["film"], dtype=np.float32)
+            if "tokens" in f:
+                tok = np.zeros(n, dtype=np.float64)
+                tok[np.arange(n) if p.positions is None else np.asarray(p.positions)] = f["tokens"]
+                out[f"steps/film/{target}/tokens"] = tok.astype(np.float32)
+                out[f"steps/film/{target}/share"] = np.asarray(
+                    film_share(f["film"], tok, present, w.tokens.readout), dtype=np.float32)
+        return out
+
+    def _extra_attrs(self) -> None:
+        """The attrs FORMAT.md gives the replay, spatial and FiLM groups."""
+        w = self.writer
+        if w.steps == 0:
+            return
+        if self.replay_module is not None and self._replay_layout is not None:
+            lay = self._replay_layout
+            w.set_attrs("steps/inputs", module=self.replay_path, args=lay["args"], kwargs=lay["kwargs"],
+                        tensors=lay["tensors"], scalars=sorted(lay["scalars"]),
+                        constants=json.dumps(self._replay_consts, sort_keys=True),
+                        layers=[l.name for l in self.layers],
+                        action="yes" if self.action_fn is not None else "no")
+            for name, kind in lay["scalars"].items():
+                w.set_attrs(f"steps/inputs/{name}", kind=kind)
+        if self.plan.specs:
+            cams = [s.camera for s in self.plan.specs]
+            w.set_attrs("steps/spatial", methods=self.plan.methods, targets=[t.name for t in self.targets], cameras=cams)
+            for m in self.plan.methods:
+                w.set_attrs(f"steps/spatial/{m}", description=SPATIAL_DESCRIPTIONS[m])
+                for t in self.targets:
+                    for s in self.plan.specs:
+                        path = f"steps/spatial/{m}/{t.name}/{s.camera}"
+                        a = dict(module=s.pixels_path if m == "input_x_grad" else s.path,
+                                 where="input" if m == "input_x_grad" else s.where, call=s.call, index=s.index,
+                                 origin=w._origin(s.camera), input_origin=s.input_origin, geometry="full-frame")
+                        fs = w._shapes.get(f"frames/{s.camera}")
+                        if fs is not None:
+                            a.update(frame_height=int(fs[0]), frame_width=int(fs[1]))
+                        w.set_attrs(path, **a)
+        if self.plan.film is not None:
+            fl = self.plan.film
+            w.set_attrs("steps/film", module=fl.path, argument=str(fl.arg), tokens_module=fl.tokens_path or "",
+                        targets=[t.name for t in self.targets],
+                        description="gradient x input of the FiLM conditioning (film) and of each token's vector at "
+                                    "the trunk's input (tokens); share = |film| / (|film| + sum over the present "
+                                    "tokens but the readout of |tokens|)")
 
     # ---- episodes -------------------------------------------------------------------------
 
@@ -315,6 +568,8 @@ class Recorder:
             token_mask=self.token_positions is not None,
         )
         self._pending = None
+        self._replay_consts = {}
+        self._replay_layout = None
         return self.writer
 
     def end_episode(self) -> str:
@@ -322,6 +577,7 @@ class Recorder:
             raise RecorderError("no episode is open")
         try:
             self._flush()
+            self._extra_attrs()
             path = self.writer.close()
         except BaseException:
             self.writer.abort()
@@ -330,3 +586,17 @@ class Recorder:
             self.writer = None
             self._pending = None
         return path
+
+
+def _signature(fn) -> Optional[inspect.Signature]:
+    try:
+        return inspect.signature(fn)
+    except (TypeError, ValueError):
+        return None
+
+
+def _path_of(model: nn.Module, mod: nn.Module) -> Optional[str]:
+    for n, m in model.named_modules():
+        if m is mod:
+            return n
+    return None

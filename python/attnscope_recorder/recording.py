@@ -31,6 +31,13 @@ class StepRecord:
     tensors: the captured attention tensors, layer order (on the graph while the caller's
         grad mode keeps it).
     grads: target -> the gradient tensors, layer order.
+    spatial: method -> target -> camera -> [h, w] map, oriented as the module saw its image
+        (`Recorder(spatial=...)`; `spatial.py`).
+    film: target -> {"film": gradient x input of the FiLM conditioning, "tokens": [n] the same of
+        each token at the trunk's input} (`Recorder(film=...)`).
+    inputs: the replayed module's arguments of this step (`Recorder(replay=...)`): name -> array
+        (tensors) or a plain value.
+    replay_action: the action (`Recorder(action=...)`) the step's output gives, network space.
     env: what `Recorder.log` added: frames, per-step series, t.
     """
 
@@ -41,6 +48,10 @@ class StepRecord:
     positions: Optional[List[int]] = None
     tensors: List[torch.Tensor] = field(default_factory=list, repr=False)
     grads: Dict[str, List[torch.Tensor]] = field(default_factory=dict, repr=False)
+    spatial: Dict[str, Dict[str, Dict[str, np.ndarray]]] = field(default_factory=dict)
+    film: Dict[str, Dict[str, Any]] = field(default_factory=dict)
+    inputs: Dict[str, Any] = field(default_factory=dict, repr=False)
+    replay_action: Optional[np.ndarray] = None
     env: Dict[str, Any] = field(default_factory=lambda: {"series": {}, "frames": {}, "t": None})
 
     def __getitem__(self, key: str) -> Any:

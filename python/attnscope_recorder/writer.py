@@ -24,10 +24,30 @@ MODALITIES = ("lang", "image", "proprio", "action", "other")
 
 # Step keys and the HDF5 path each goes to; anything else given as `series` goes to /steps/<name>.
 _ATTN_KINDS = ("self", "encoder", "decoder", "cross")
+# Groups under /steps that `append(extra=...)` writes (the recorder's replay inputs, spatial maps
+# and FiLM attribution); a series may not take their names.
+EXTRA_GROUPS = ("inputs", "spatial", "film")
+# Per-step datasets under this prefix may change size from step to step (not rank): they are
+# written into datasets that grow to the largest step, zeros beyond each step's own extent
+# (steps/inputs/_shape_<name> says the extent; FORMAT.md).
+VARSHAPE_PREFIX = "steps/inputs/"
 
 
 class FormatError(ValueError):
     """What the caller gave does not fit FORMAT.md."""
+
+
+def _stack_padded(arrs: List[np.ndarray]) -> np.ndarray:
+    """np.stack, zero-padding each array to the largest extent along every axis (the steps of a
+    `VARSHAPE_PREFIX` dataset)."""
+    shapes = {a.shape for a in arrs}
+    if len(shapes) == 1:
+        return np.stack(arrs)
+    big = tuple(max(s[i] for s in shapes) for i in range(arrs[0].ndim))
+    out = np.zeros((len(arrs),) + big, dtype=arrs[0].dtype)
+    for i, a in enumerate(arrs):
+        out[(i,) + tuple(slice(0, x) for x in a.shape)] = a
+    return out
 
 
 class Tokens:
@@ -170,6 +190,7 @@ class EpisodeWriter:
         self.steps = 0
         self._keys: Optional[tuple] = None
         self._shapes: Dict[str, tuple] = {}
+        self._attrs: Dict[str, Dict[str, Any]] = {}
         self._closed = False
         if self.kind == "hdf5":
             import h5py
@@ -193,6 +214,7 @@ class EpisodeWriter:
         t: Optional[int] = None,
         targets: Optional[Mapping[str, float]] = None,
         positions: Optional[Sequence[int]] = None,
+        extra: Optional[Mapping[str, np.ndarray]] = None,
     ) -> None:
         """One step. `attn` = {"self": [L, H, N, N]} (or encoder/decoder/cross);
         `grad` = {target: {"self": [L, H, N, N]}}; `series` = {"proprio": [P], "action": [A],
@@ -242,7 +264,7 @@ class EpisodeWriter:
         for name, v in (series or {}).items():
             if v is None:
                 continue
-            if name in ("attn", "grad", "relevancy", "target", "token_mask") or (
+            if name in ("attn", "grad", "relevancy", "target", "token_mask") + EXTRA_GROUPS or (
                     "/" in name and not name.startswith("relevancy/")):
                 raise FormatError(f"series name {name!r} is reserved or not a plain name")
             if name == "success":
@@ -265,6 +287,16 @@ class EpisodeWriter:
             if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
                 raise FormatError(f"frames/{cam}: shape {img.shape}, expected [H, W, 3] or [H, W]")
             row[f"frames/{cam}"] = img
+        for k, v in (extra or {}).items():
+            parts = k.split("/")
+            if len(parts) < 3 or parts[0] != "steps" or parts[1] not in EXTRA_GROUPS or "" in parts:
+                raise FormatError(f"extra dataset {k!r}: expected steps/<{'|'.join(EXTRA_GROUPS)}>/<name>...")
+            if k in row:
+                raise FormatError(f"extra dataset {k!r} is written already")
+            arr = np.asarray(v)
+            if arr.dtype.kind not in "biuf":
+                raise FormatError(f"extra dataset {k!r}: dtype {arr.dtype} is not numeric")
+            row[k] = arr
         row["steps/t"] = np.asarray(self.steps if t is None else int(t), dtype=np.int64)
         self._check_row(row)
         if self.kind == "hdf5":
@@ -300,6 +332,8 @@ class EpisodeWriter:
                 f"step {self.steps}: every step must carry the same datasets; missing {missing}, new {extra}"
             )
         for k, v in row.items():
+            if k.startswith(VARSHAPE_PREFIX) and v.ndim == len(self._shapes[k]):
+                continue
             if v.shape != self._shapes[k]:
                 raise FormatError(
                     f"step {self.steps}: {k} has per-step shape {v.shape}, earlier steps {self._shapes[k]}"
@@ -309,20 +343,40 @@ class EpisodeWriter:
         f = self._f
         for k, v in row.items():
             ds = self._ds.get(k)
+            var = k.startswith(VARSHAPE_PREFIX) and v.ndim > 0
             if ds is None:
                 ds = f.create_dataset(
                     k,
                     shape=(0,) + v.shape,
-                    maxshape=(None,) + v.shape,
-                    chunks=(1,) + v.shape,
+                    maxshape=(None,) * (1 + v.ndim) if var else (None,) + v.shape,
+                    chunks=(1,) + tuple(max(1, x) for x in v.shape),
                     dtype=v.dtype,
                     compression="gzip",
                     compression_opts=self.compression_level,
                     shuffle=True,
                 )
                 self._ds[k] = ds
-            ds.resize(self.steps + 1, axis=0)
-            ds[self.steps] = v
+            if var:
+                grown = tuple(max(a, b) for a, b in zip(ds.shape[1:], v.shape))
+                ds.resize((self.steps + 1,) + grown)
+                ds[(self.steps,) + tuple(slice(0, x) for x in v.shape)] = v
+            else:
+                ds.resize(self.steps + 1, axis=0)
+                ds[self.steps] = v
+
+    def set_attrs(self, path: str, **attrs: Any) -> None:
+        """Attributes to write on `path` (a group or a dataset of the file, e.g.
+        "steps/spatial") when the episode closes: str, int, float, bool, or a list of str."""
+        for k, v in attrs.items():
+            if isinstance(v, (list, tuple)):
+                if not all(isinstance(x, str) for x in v):
+                    raise FormatError(f"attr {k!r} of {path}: a list attr holds str only")
+                v = [str(x) for x in v]
+            elif isinstance(v, (np.integer, np.floating, np.bool_)):
+                v = v.item()
+            elif not isinstance(v, (str, int, float, bool)):
+                raise FormatError(f"attr {k!r} of {path}: {type(v).__name__} is not str, int, float, bool or a list of str")
+            self._attrs.setdefault(path, {})[k] = v
 
     # ---- the end --------------------------------------------------------------------------
 
@@ -415,6 +469,15 @@ class EpisodeWriter:
                     f["frames"][cam].attrs["origin"] = self._origin(cam)
                 if isinstance(self.frames_origin, str):
                     f["frames"].attrs["origin"] = self.frames_origin
+            for path, attrs in self._attrs.items():
+                node = f[path] if path in f else f.require_group(path)
+                for k, v in attrs.items():
+                    if isinstance(v, list):
+                        node.attrs[k] = np.array(v, dtype=object).astype(s)
+                    elif isinstance(v, int) and not isinstance(v, bool):
+                        node.attrs[k] = np.int64(v)
+                    else:
+                        node.attrs[k] = v
         finally:
             f.close()
         os.replace(self._tmp, self.path)
@@ -424,7 +487,7 @@ class EpisodeWriter:
         root: Dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION}
         root["meta"] = dict(self.meta)
         root["tokens"] = self.tokens.as_tree()
-        stacked = {k: np.stack([r[k] for r in self._rows]) for k in self._rows[0]}
+        stacked = {k: _stack_padded([r[k] for r in self._rows]) for k in self._rows[0]}
         for k, v in stacked.items():
             parts = k.split("/")
             d = root
@@ -455,6 +518,17 @@ class EpisodeWriter:
             else:
                 for cam in list(root["frames"]):
                     root["frames"][cam] = {"data": root["frames"][cam], "origin": self._origin(cam)}
+        for path, attrs in self._attrs.items():
+            parts = path.split("/")
+            d = root
+            for p in parts[:-1]:
+                d = d.setdefault(p, {})
+            node = d.get(parts[-1])
+            if isinstance(node, np.ndarray):
+                node = d[parts[-1]] = {"data": node}
+            elif node is None:
+                node = d[parts[-1]] = {}
+            node.update({k: (list(v) if isinstance(v, list) else v) for k, v in attrs.items()})
         return root
 
     def _close_pickle(self) -> None:

@@ -67,6 +67,9 @@ class Capture:
         self.layers = layers
         self.open = False
         self.kept: Dict[int, torch.Tensor] = {}
+        # Replay: edit(layer, p) -> the probabilities to use in place of p (a knockout), applied
+        # before anything is kept; None when not replaying.
+        self.edit = None
 
     # ---- a step ---------------------------------------------------------------------------
 
@@ -79,7 +82,13 @@ class Capture:
         self.open = False
 
     def keep(self, layer: Layer, p: torch.Tensor) -> Optional[torch.Tensor]:
-        """Keep `p` for this step; returns a stand-in to use when `p` has no autograd history."""
+        """Keep `p` for this step; returns a stand-in to use when `p` has no autograd history
+        (or, while replaying, the edited probabilities)."""
+        if self.edit is not None:
+            q = self.edit(layer, p)
+            if not self.open:
+                return q
+            p = q
         if not self.open:
             return None
         key = id(layer)
@@ -87,7 +96,7 @@ class Capture:
             raise RecorderError(
                 f"layer {layer.name} ran twice in one step; name each call of a shared module separately"
             )
-        replaced = None
+        replaced = p if self.edit is not None else None
         if not p.requires_grad:
             # Nothing upstream requires grad (frozen weights, a first layer): the same values as
             # a leaf, so the gradient with respect to them can still be taken.

@@ -21,6 +21,12 @@ Tokens per step, in order: [lang, agentview, eye_in_hand, proprio, action] (N = 
 action predicted for the current step), "features": [B, 256] (the trunk's output at the action
 token)}. The default targets are `action` = 0.5 * ||a_t||^2 and `action_features` =
 0.5 * ||f_t||^2 of those.
+
+`forward` is `encode` (language, both cameras through the shared encoder, proprio: the four
+observation tokens [B, 4, 512]) then `actor` (the action token appended, the trunk, the action
+head). `actor` is a module without parameters of its own (the checkpoints' keys are unchanged):
+what a replay runs again (`recorder(policy, replay=True)` stores its input per step, so a replay
+costs one trunk forward).
 """
 
 from __future__ import annotations
@@ -198,6 +204,26 @@ class GPT(nn.Module):
         return self.head(self.ln_f(h))
 
 
+class Actor(nn.Module):
+    """The action token appended, the trunk and the action head of a `BAKUPolicy`, as one module
+    call: obs tokens [B, 4, 512] -> the policy's output dict. It holds no parameters: the
+    policy's own `action_token`, `trunk` and `action_head` are used (not registered here, so the
+    policy's state dict is what it was)."""
+
+    def __init__(self, policy: "BAKUPolicy"):
+        super().__init__()
+        object.__setattr__(self, "_owner", policy)
+
+    def forward(self, obs_tokens: torch.Tensor) -> Dict[str, torch.Tensor]:
+        p = self._owner
+        b = obs_tokens.shape[0]
+        tokens = torch.cat([obs_tokens, p.action_token.expand(b, -1, -1)], dim=1)
+        h = p.trunk(tokens)
+        f = h[:, -1]
+        chunk = torch.tanh(p.action_head(f)).view(b, p.num_queries, p.action_dim)
+        return {"action_chunk": chunk, "action": chunk[:, 0], "features": f}
+
+
 class BAKUPolicy(nn.Module):
     def __init__(
         self,
@@ -224,21 +250,22 @@ class BAKUPolicy(nn.Module):
         self.action_token = nn.Parameter(torch.randn(1, 1, repr_dim) * 0.02)
         self.trunk = GPT(repr_dim, hidden_dim, n_layer, n_head, len(TOKEN_LABELS), hidden_dim, dropout)
         self.action_head = mlp(hidden_dim, [hidden_dim, hidden_dim], num_queries * action_dim)
+        self.actor = Actor(self)
+
+    def encode(self, lang: torch.Tensor, agentview: torch.Tensor, eye_in_hand: torch.Tensor,
+               proprio: torch.Tensor) -> torch.Tensor:
+        """The observation tokens [B, 4, 512]: lang, agentview, eye_in_hand, proprio."""
+        b = lang.shape[0]
+        lf = self.lang_proj(lang)
+        # One shared encoder for both cameras: one batched call (agentview first, then eye_in_hand).
+        img = self.encoder(torch.cat([agentview, eye_in_hand], 0), torch.cat([lf, lf], 0))
+        av, eh = img[:b], img[b:]
+        return torch.stack([lf, av, eh, self.proprio_proj(proprio)], dim=1)
 
     def forward(self, lang: torch.Tensor, agentview: torch.Tensor, eye_in_hand: torch.Tensor,
                 proprio: torch.Tensor) -> Dict[str, torch.Tensor]:
         """lang [B, 384]; agentview, eye_in_hand [B, 3, H, W] in [0, 1], upright; proprio [B, 9]."""
-        b = lang.shape[0]
-        lf = self.lang_proj(lang)
-        # One shared trunk for both cameras: one batched call.
-        img = self.encoder(torch.cat([agentview, eye_in_hand], 0), torch.cat([lf, lf], 0))
-        av, eh = img[:b], img[b:]
-        tokens = torch.stack([lf, av, eh, self.proprio_proj(proprio)], dim=1)
-        tokens = torch.cat([tokens, self.action_token.expand(b, -1, -1)], dim=1)
-        h = self.trunk(tokens)
-        f = h[:, -1]
-        chunk = torch.tanh(self.action_head(f)).view(b, self.num_queries, self.action_dim)
-        return {"action_chunk": chunk, "action": chunk[:, 0], "features": f}
+        return self.actor(self.encode(lang, agentview, eye_in_hand, proprio))
 
 
 def tokens() -> Tokens:
@@ -265,10 +292,41 @@ SERIES = {
 }
 
 
-def recorder(policy: BAKUPolicy, **kw):
-    """A `Recorder` on the policy's 8 attention layers with the default targets and series."""
+def network_action(out) -> torch.Tensor:
+    """The action of the step in the network's space: the chunk's first action (before temporal
+    aggregation)."""
+    return out["action"][0]
+
+
+# Per camera: the FiLM-conditioned map the spatial softmax reads ([128, 16, 16] for 128 x 128
+# images), from the encoder's one batched call (agentview at batch element 0, eye_in_hand at 1:
+# a rollout's batch of one); the pixels are the encoder's input. The policy sees upright images.
+SPATIAL = {
+    "agentview": dict(module="encoder.spatial", where="input", call=0, index=0, pixels="encoder"),
+    "eye_in_hand": dict(module="encoder.spatial", where="input", call=0, index=1, pixels="encoder"),
+}
+# FiLM: the encoder's language argument (the projected instruction, as the encoder sees it); the
+# trunk's input is the token sequence.
+FILM = dict(module="encoder", arg="lang", tokens="trunk")
+
+
+def recorder(policy: BAKUPolicy, replay: bool = False, spatial: bool = False, spatial_pixels: bool = False,
+             film: bool = False, **kw):
+    """A `Recorder` on the policy's 8 attention layers with the default targets and series.
+    `replay=True`: the actor's input per step (`steps/inputs/obs_tokens`, FORMAT.md); `spatial`:
+    both cameras' maps (`SPATIAL`), `spatial_pixels` also on the pixels; `film`: the FiLM
+    conditioning's gradient x input (`FILM`). The encoder runs inside the policy's forward, so
+    inside the recorded step: nothing else is needed."""
     from ..recorder import Recorder
 
+    kw.setdefault("action", network_action)
+    if replay:
+        kw.setdefault("replay", "actor")
+    if spatial or spatial_pixels:
+        kw.setdefault("spatial", SPATIAL)
+        kw.setdefault("spatial_pixels", spatial_pixels)
+    if film:
+        kw.setdefault("film", FILM)
     return Recorder(policy, ATTENTION_LAYERS, TARGETS, series=SERIES, **kw)
 
 

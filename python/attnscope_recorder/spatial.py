@@ -1,0 +1,241 @@
+"""Image-space attribution inside each camera token, and what attention cannot see (FiLM).
+
+A camera token of BAKU is one vector made from a whole image: attention relevancy can say how
+much `agentview` mattered, not where in the image. The recorder keeps, per camera, the feature
+map F [C, h, w] of a named module (BAKU: the FiLM-conditioned ResNet map the spatial-softmax
+projection reads) and, for each target y, dy/dF, and stores per step (FORMAT.md,
+`steps/spatial/<method>/<target>/<camera>`, float16 [T, h, w]):
+
+    grad_x_act    relu(sum_c dy/dF_c * F_c)              per position (the default; the image-space
+                                                           analogue of Chefer's grad x attention)
+    gradcam       relu(sum_c w_c F_c), w_c = mean_hw dy/dF_c  (Selvaraju et al.; spreads wherever a
+                                                           channel with a positive weight is active)
+    input_x_grad  |sum_c x_c * dy/dx_c|                   on the pixels x the encoder got, full
+                                                           resolution (`spatial_pixels=True`)
+
+FiLM (`film=`): the language embedding reaches BAKU's image tokens through FiLM, before any
+attention runs, so no attention map credits it to `lang`. The recorder takes the gradient x input
+of the conditioning argument of the FiLM'd module (BAKU: `lang` of the image encoder), summed
+over its entries and every call in the step, and, with `tokens=`, the gradient x input of each
+token's vector at the trunk's input (the attention path), so that the two paths of the language
+are on one scale (`steps/film/<target>/{film,tokens,share}`).
+
+Specs:
+    spatial={"agentview": "encoder.layer3"}                     the module's output, call 0, batch 0
+    spatial={"agentview": ("encoder.spatial", "input")}         its first input
+    spatial={"agentview": dict(module="encoder.spatial", where="input", call=0, index=0,
+                               pixels="encoder", input_origin="upper")}
+    film=dict(module="encoder", arg="lang", tokens="trunk")
+`module` (and `pixels`, `tokens`) is a path in the recorded model or an `nn.Module` itself (an
+encoder that is not part of it, as BAKU's). `call`: which call of the module in the step (a shared
+encoder runs once per camera); `index`: the batch element of that call (-1: the last, BAKU's
+current frame of its history window). `pixels`: the module whose argument `pixels_arg` (default 0)
+is the image, for `input_x_grad`. `input_origin`: how the image the module got is oriented,
+"upper" (row 0 at the top: upright, the default) or "lower"; the stored map follows the stored
+frame's `origin` (flipped where the two differ).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
+
+import numpy as np
+import torch
+from torch import nn
+
+from .capture.inner import OUTPUT, Want
+from .capture.select import find_module
+from .errors import RecorderError
+
+METHODS = ("grad_x_act", "gradcam")
+PIXEL_METHOD = "input_x_grad"
+ORIGINS = ("upper", "lower")
+
+DESCRIPTIONS = {
+    "grad_x_act": "relu(sum_c dy/dF_c * F_c) per position of the feature map F [C, h, w]",
+    "gradcam": "relu(sum_c w_c * F_c), w_c = the spatial mean of dy/dF_c (Grad-CAM)",
+    "input_x_grad": "|sum_c x_c * dy/dx_c| per pixel of the image x the encoder got",
+}
+
+ModuleRef = Union[str, nn.Module]
+
+
+def _resolve(model: nn.Module, ref: ModuleRef, what: str) -> Tuple[nn.Module, str]:
+    if isinstance(ref, nn.Module):
+        for n, m in model.named_modules():
+            if m is ref:
+                return ref, n
+        return ref, type(ref).__name__
+    if not isinstance(ref, str):
+        raise RecorderError(f"{what}: expected a module path or an nn.Module, not {type(ref).__name__}")
+    return find_module(model, ref, what), ref
+
+
+class SpatialSpec:
+    """Where one camera's feature map (and, optionally, its pixels) comes from."""
+
+    def __init__(self, camera: str, module: ModuleRef, where: str = "output", call: int = 0, index: int = 0,
+                 pixels: Optional[ModuleRef] = None, pixels_arg: Union[int, str] = 0,
+                 input_origin: str = "upper"):
+        if not camera or "/" in camera:
+            raise RecorderError(f"spatial: camera name {camera!r} must be non-empty and contain no '/'")
+        if where not in ("output", "input"):
+            raise RecorderError(f"spatial[{camera!r}]: where must be 'output' or 'input', not {where!r}")
+        if input_origin not in ORIGINS:
+            raise RecorderError(f"spatial[{camera!r}]: input_origin must be 'upper' or 'lower', not {input_origin!r}")
+        self.camera, self.module, self.where = camera, module, where
+        self.call, self.index = int(call), int(index)
+        self.pixels, self.pixels_arg, self.input_origin = pixels, pixels_arg, input_origin
+        self.path = ""
+        self.pixels_path = ""
+        self.key = ""
+        self.pixels_key = ""
+
+    @classmethod
+    def parse(cls, camera: str, spec: Any) -> "SpatialSpec":
+        if isinstance(spec, SpatialSpec):
+            return spec
+        if isinstance(spec, (str, nn.Module)):
+            return cls(camera, spec)
+        if isinstance(spec, (tuple, list)) and len(spec) == 2:
+            return cls(camera, spec[0], where=spec[1])
+        if isinstance(spec, Mapping):
+            try:
+                return cls(camera, **dict(spec))
+            except TypeError as e:
+                raise RecorderError(f"spatial[{camera!r}]: {e}") from e
+        raise RecorderError(f"spatial[{camera!r}]: expected a module path, (path, where) or a dict, "
+                            f"not {type(spec).__name__}")
+
+
+class FilmSpec:
+    """The FiLM'd module and its conditioning argument; `tokens`: the module whose first input
+    is the trunk's token sequence [B, n, D] (attention order)."""
+
+    def __init__(self, module: ModuleRef, arg: Union[int, str] = "lang", tokens: Optional[ModuleRef] = None):
+        self.module, self.arg, self.tokens = module, arg, tokens
+        self.path = self.tokens_path = ""
+
+    @classmethod
+    def parse(cls, spec: Any) -> "FilmSpec":
+        if isinstance(spec, FilmSpec):
+            return spec
+        if isinstance(spec, (str, nn.Module)):
+            return cls(spec)
+        if isinstance(spec, Mapping):
+            try:
+                return cls(**dict(spec))
+            except TypeError as e:
+                raise RecorderError(f"film: {e}") from e
+        raise RecorderError(f"film: expected a module path or a dict(module=, arg=, tokens=), not {type(spec).__name__}")
+
+
+class SpatialPlan:
+    """The inner tensors the spatial maps and FiLM need, and what to compute from them."""
+
+    def __init__(self, model: nn.Module, spatial: Optional[Mapping[str, Any]], pixels: bool, film: Any):
+        self.specs: List[SpatialSpec] = [SpatialSpec.parse(c, s) for c, s in (spatial or {}).items()]
+        self.pixels = bool(pixels)
+        self.film: Optional[FilmSpec] = FilmSpec.parse(film) if film is not None else None
+        wants: Dict[Tuple[int, Any], Want] = {}
+
+        def want(mod: nn.Module, path: str, what) -> str:
+            k = (id(mod), what)
+            if k not in wants:
+                wants[k] = Want(f"{path}:{what}", mod, path, what, leaf=True)
+            return wants[k].key
+
+        for s in self.specs:
+            mod, s.path = _resolve(model, s.module, f"spatial[{s.camera!r}]")
+            s.key = want(mod, s.path, OUTPUT if s.where == "output" else 0)
+            if self.pixels:
+                if s.pixels is None:
+                    raise RecorderError(f"spatial[{s.camera!r}]: spatial_pixels=True needs pixels= (the module "
+                                        "whose input is the image)")
+                pm, s.pixels_path = _resolve(model, s.pixels, f"spatial[{s.camera!r}] pixels")
+                s.pixels_key = want(pm, s.pixels_path, s.pixels_arg)
+        self.film_key = self.tokens_key = ""
+        if self.film is not None:
+            fm, self.film.path = _resolve(model, self.film.module, "film")
+            self.film_key = want(fm, self.film.path, self.film.arg)
+            if self.film.tokens is not None:
+                tm, self.film.tokens_path = _resolve(model, self.film.tokens, "film tokens")
+                self.tokens_key = want(tm, self.film.tokens_path, 0)
+        self.wants = list(wants.values())
+        if self.pixels and not self.specs:
+            raise RecorderError("spatial_pixels=True without spatial=: name the cameras' modules")
+
+    def __bool__(self) -> bool:
+        return bool(self.wants)
+
+    @property
+    def methods(self) -> List[str]:
+        return list(METHODS) + ([PIXEL_METHOD] if self.pixels else [])
+
+    def _pick(self, kept: Dict[str, List[torch.Tensor]], key: str, call: int, index: int, cam: str,
+              what: str) -> torch.Tensor:
+        calls = kept.get(key, [])
+        if not -len(calls) <= call < len(calls):
+            raise RecorderError(f"spatial[{cam!r}]: {what} ran {len(calls)} time(s) in the step; call {call} was "
+                                "asked for (is the encoder inside the recorded step?)")
+        x = calls[call]
+        if x.dim() < 3 or not -x.shape[0] <= index < x.shape[0]:
+            raise RecorderError(f"spatial[{cam!r}]: {what} gave {tuple(x.shape)}; expected [B, C, h, w] with "
+                                f"batch element {index}")
+        return x
+
+    def compute(self, kept: Dict[str, List[torch.Tensor]], grads: Dict[int, Optional[torch.Tensor]],
+                batch_index: int) -> Tuple[Dict[str, Dict[str, np.ndarray]], Optional[Dict[str, Any]]]:
+        """For one target: ({method: {camera: [h, w] float64}}, film) from the kept tensors and
+        the target's gradients with respect to them (by tensor id)."""
+        maps: Dict[str, Dict[str, np.ndarray]] = {m: {} for m in self.methods}
+        for s in self.specs:
+            X = self._pick(kept, s.key, s.call, s.index, s.camera, s.path)
+            G = grads.get(id(X))
+            F = X[s.index].detach().double()
+            g = torch.zeros_like(F) if G is None else G[s.index].double()
+            if F.dim() != 3:
+                raise RecorderError(f"spatial[{s.camera!r}]: {s.path} gave {tuple(X.shape)}; expected [B, C, h, w]")
+            maps["grad_x_act"][s.camera] = torch.relu((g * F).sum(0)).numpy()
+            w = g.mean(dim=(1, 2))
+            maps["gradcam"][s.camera] = torch.relu((w[:, None, None] * F).sum(0)).numpy()
+            if self.pixels:
+                P = self._pick(kept, s.pixels_key, s.call, s.index, s.camera, s.pixels_path)
+                GP = grads.get(id(P))
+                x = P[s.index].detach().double()
+                gp = torch.zeros_like(x) if GP is None else GP[s.index].double()
+                maps[PIXEL_METHOD][s.camera] = (gp * x).sum(0).abs().numpy()
+        film = None
+        if self.film is not None:
+            xs = kept.get(self.film_key, [])
+            if not xs:
+                raise RecorderError(f"film: {self.film.path} did not run in the step (is the encoder inside the "
+                                    "recorded step?)")
+            total = 0.0
+            for x in xs:
+                gx = grads.get(id(x))
+                if gx is not None:
+                    total += float((gx.double() * x.detach().double()).sum())
+            film = {"film": total}
+            if self.tokens_key:
+                ts = kept.get(self.tokens_key, [])
+                if len(ts) != 1:
+                    raise RecorderError(f"film tokens: {self.film.tokens_path} ran {len(ts)} times in the step; "
+                                        "expected once")
+                x = ts[0]
+                gx = grads.get(id(x))
+                if x.dim() != 3:
+                    raise RecorderError(f"film tokens: {self.film.tokens_path} got {tuple(x.shape)}; expected [B, n, D]")
+                xb = x[batch_index].detach().double()
+                gb = torch.zeros_like(xb) if gx is None else gx[batch_index].double()
+                film["tokens"] = (gb * xb).sum(-1).numpy()
+        return maps, film
+
+
+def film_share(film: float, tokens: np.ndarray, present: np.ndarray, readout: int) -> float:
+    """|film| / (|film| + sum of |tokens| over the present tokens but the readout); 0 when all
+    are 0."""
+    m = np.asarray(present, dtype=bool).copy()
+    m[readout] = False
+    den = abs(film) + float(np.abs(np.asarray(tokens, dtype=np.float64)[m]).sum())
+    return abs(film) / den if den > 0 else 0.0
