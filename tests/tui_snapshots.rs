@@ -12,7 +12,8 @@ use attnscope::tui::{ColorDepth, Theme};
 use common::harness::{app, app_with, draw, keys, screen, settle};
 use common::{baku_episode, baku_episode_with, libero_demo};
 
-const SIZES: [(u16, u16); 2] = [(120, 40), (200, 60)];
+/// The sizes people's terminals have (issue 13): every screen is snapshotted at each.
+const SIZES: [(u16, u16); 3] = [(80, 24), (120, 40), (200, 60)];
 
 fn snap(name: &str, a: &App) {
     let (w, h) = (a.area.width, a.area.height);
@@ -76,10 +77,12 @@ fn attention_view_and_grid() {
 
 #[test]
 fn comparison_view() {
-    let mut a = app(vec![baku_episode(40)], 200, 60);
-    keys(&mut a, "20<enter>c");
-    settle(&mut a);
-    snap("compare", &a);
+    for (w, h) in SIZES {
+        let mut a = app(vec![baku_episode(40)], w, h);
+        keys(&mut a, "20<enter>c");
+        settle(&mut a);
+        snap("compare", &a);
+    }
 }
 
 #[test]
@@ -91,15 +94,16 @@ fn monochrome_theme_draws_glyphs() {
 }
 
 #[test]
-fn long_episode_scrolls_and_bins() {
+fn long_episode_fits_and_zooms() {
+    // Issue 13: the whole episode by default (binned, the bin width said), z zooms and scrolls.
     let mut a = app(vec![baku_episode(600)], 120, 40);
     keys(&mut a, "300<enter>");
     settle(&mut a);
     let t = attnscope::tui::snapshot::text(&draw(&a));
-    assert!(t.contains("scroll "), "{t}");
+    assert!(t.contains("fit ≤11/col · z: zoom"), "{t}");
     keys(&mut a, "z");
     let t = attnscope::tui::snapshot::text(&draw(&a));
-    assert!(t.contains("binned ×"), "{t}");
+    assert!(t.contains("· zoom ") && t.contains("/600 · z: fit"), "{t}");
 }
 
 #[test]
@@ -118,9 +122,9 @@ fn invalid_steps_are_shown_as_such() {
     assert!(t.contains("× 1 invalid"), "{t}");
     let (_, r) = a.areas().heatmaps[0];
     let grid = heatmap::heatmap_grid(r);
-    let cols = heatmap::columns(40, grid.width, a.step(), ColMode::Scroll);
+    let cols = heatmap::columns(40, grid.width, a.step(), ColMode::Zoom);
     let x = grid.x + 7 * cols.cell_w;
-    assert_eq!(buf[(x, grid.y + 1)].symbol(), "×");
+    assert_eq!(buf[(x, grid.y)].symbol(), "×");
 }
 
 /// Every heatmap cell's colour is the theme's ramp at the value `analysis` computes.
@@ -144,12 +148,12 @@ fn heatmap_cells_are_coloured_by_the_analysis_numbers() {
             let (vals, _) = analysis::normalised(&tl, norm);
             let (_, r) = a.areas().heatmaps[ti];
             let grid = heatmap::heatmap_grid(r);
-            let cols = heatmap::columns(40, grid.width, a.step(), ColMode::Scroll);
+            let cols = heatmap::columns(40, grid.width, a.step(), ColMode::Zoom);
             assert_eq!(cols.count, 40);
             for s in 0..40 {
                 for tok in 0..4 {
                     let x = grid.x + s as u16 * cols.cell_w;
-                    let y = grid.y + 1 + tok as u16;
+                    let y = grid.y + tok as u16;
                     let want = a.theme.ramp_color(vals[[s, tok]]);
                     assert_eq!(
                         buf[(x, y)].bg,
@@ -158,9 +162,12 @@ fn heatmap_cells_are_coloured_by_the_analysis_numbers() {
                     );
                 }
             }
-            // The cursor column is marked on the row above the cells.
+            // The cursor's column is marked inside the cells, their colour kept (issue 13).
             let x = grid.x + 7 * cols.cell_w;
-            assert_eq!(buf[(x, grid.y)].symbol(), "▼");
+            for tok in 0..4 {
+                assert_eq!(buf[(x, grid.y + tok)].symbol(), "┃");
+            }
+            assert_ne!(buf[(grid.x, grid.y)].symbol(), "┃");
         }
     }
 }
@@ -177,11 +184,11 @@ fn monochrome_cells_are_glyphs_of_the_analysis_numbers() {
     let (vals, _) = analysis::normalised(&tl, Normalisation::PerStep);
     let (_, r) = a.areas().heatmaps[0];
     let grid = heatmap::heatmap_grid(r);
-    let cols = heatmap::columns(40, grid.width, 0, ColMode::Scroll);
+    let cols = heatmap::columns(40, grid.width, 0, ColMode::Zoom);
     for s in 0..40 {
         for tok in 0..4 {
             let x = grid.x + s as u16 * cols.cell_w;
-            let c = &buf[(x, grid.y + 1 + tok as u16)];
+            let c = &buf[(x, grid.y + tok as u16)];
             assert_eq!(
                 c.symbol(),
                 a.theme.ramp_glyph(vals[[s, tok]]).to_string(),

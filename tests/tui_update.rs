@@ -79,7 +79,7 @@ fn method_heads_norm_and_columns_switch() {
     keys(&mut a, "n");
     assert_eq!(a.choice.norm, Normalisation::PerStep);
     keys(&mut a, "z");
-    assert_eq!(a.choice.columns, ColMode::Bin);
+    assert_eq!(a.choice.columns, ColMode::Zoom);
     keys(&mut a, "e");
     assert!(a.choice.every_token);
 }
@@ -99,7 +99,7 @@ fn focus_cycles_with_tab() {
 }
 
 #[test]
-fn views_open_and_esc_goes_back_then_quits() {
+fn views_open_and_esc_goes_back_and_never_quits() {
     let mut a = app(vec![baku_episode(40)], 120, 40);
     keys(&mut a, "c");
     assert_eq!(a.screen, Screen::Compare);
@@ -127,17 +127,34 @@ fn views_open_and_esc_goes_back_then_quits() {
     keys(&mut a, "<esc>");
     assert!(!a.help.open);
     assert!(!a.should_quit);
-    keys(&mut a, "<esc>");
+    // Issue 13: esc at the top does not quit (a second esc lost your place); q does.
+    keys(&mut a, "<esc><esc>");
+    assert!(!a.should_quit);
+    assert!(a.status.as_deref().unwrap_or("").contains("q quits"));
+    keys(&mut a, "q");
     assert!(a.should_quit);
 }
 
 #[test]
-fn q_quits_from_anywhere() {
-    for seq in ["q", "cq", "aq", "bq", "?q"] {
+fn q_quits_from_anywhere_but_closes_the_help() {
+    for seq in ["q", "cq", "aq", "bq", "?qq"] {
         let mut a = app(vec![baku_episode(40)], 120, 40);
         keys(&mut a, seq);
         assert!(a.should_quit, "{seq}");
     }
+    let mut a = app(vec![baku_episode(40)], 120, 40);
+    keys(&mut a, "?q");
+    assert!(
+        !a.should_quit && !a.help.open,
+        "q inside the help closes it"
+    );
+    let mut a = app(vec![baku_episode(40)], 120, 40);
+    keys(&mut a, "?");
+    a.on_key(crossterm::event::KeyEvent::new(
+        crossterm::event::KeyCode::Char('c'),
+        crossterm::event::KeyModifiers::CONTROL,
+    ));
+    assert!(a.should_quit, "ctrl-c quits from the help");
 }
 
 #[test]
@@ -233,6 +250,7 @@ fn app_with(
             graphics: "none".into(),
             opener,
             saver,
+            unreadable: Vec::new(),
         },
         ratatui::layout::Rect::new(0, 0, 120, 40),
     )
@@ -328,7 +346,7 @@ fn mouse_clicks_on_the_timeline_jump() {
     // A heatmap column: 40 steps in a wide panel are 1-3 cells each.
     let (_, hr) = a.areas().heatmaps[1];
     let grid = attnscope::tui::layout::heatmap_grid(hr);
-    let cols = attnscope::tui::layout::columns(40, grid.width, 0, ColMode::Scroll);
+    let cols = attnscope::tui::layout::columns(40, grid.width, 0, ColMode::Zoom);
     a.on_mouse(MouseEvent {
         kind: MouseEventKind::Down(MouseButton::Left),
         column: grid.x + 17 * cols.cell_w,
@@ -420,4 +438,142 @@ fn the_attention_screen_starts_where_the_command_line_does() {
         (req.attention.layer, req.attention.head),
         (layers as i64 - 2, Some(0))
     );
+}
+
+/// Issue 13: a keymap file that binds one key to two actions is refused with both named; the
+/// defaults never do.
+#[test]
+fn a_keymap_binding_one_key_twice_is_refused_naming_both() {
+    assert!(
+        Keymap::default().clash(None).is_none(),
+        "the defaults are unambiguous"
+    );
+    let e = Keymap::with_overrides("[steps]\nstep-next = \"x\"\nplay-pause = \"x\"\n", "k.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("k.toml") && e.contains("step-next") && e.contains("play-pause"),
+        "{e}"
+    );
+    let e = Keymap::with_overrides(
+        "[global]\nquit = \"x\"\n[steps]\nstep-next = \"x\"\n",
+        "k.toml",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("[global] quit") && e.contains("[steps] step-next"),
+        "{e}"
+    );
+    // A default of another section that works at the same time gives the key up.
+    let km = Keymap::with_overrides("[steps]\nstep-next = \"n\"\n", "k.toml").unwrap();
+    assert!(km.clash(None).is_none());
+    // Rebinding within a section still takes the key from the default owner.
+    let km = Keymap::with_overrides("[steps]\nstep-next = \"h\"\n", "k.toml").unwrap();
+    use attnscope::tui::keymap::Section;
+    assert_eq!(km.keys_for(Section::Steps, Action::StepNext), "h");
+    assert_eq!(km.keys_for(Section::Steps, Action::StepPrev), "←");
+}
+
+/// Files that did not open are listed in the browser with why, and the status line names them
+/// when the inspector opens straight into an episode.
+#[test]
+fn unreadable_files_are_listed_with_their_reason() {
+    use attnscope::tui::{self, AppConfig, ColorDepth, Theme};
+    let make = |entries| {
+        let mut a = attnscope::tui::App::new(
+            entries,
+            AppConfig {
+                theme: Theme::builtin("dark", ColorDepth::TrueColor).unwrap(),
+                keymap: Keymap::default(),
+                picker: None,
+                graphics: "none".into(),
+                opener: Box::new(tui::NoOpener),
+                saver: Box::new(tui::NoSaver),
+                unreadable: vec![(
+                    "bad/x.h5".into(),
+                    "not an HDF5 file: no HDF5 signature".into(),
+                )],
+            },
+            ratatui::layout::Rect::new(0, 0, 120, 40),
+        );
+        a.on_resize(120, 40);
+        a
+    };
+    let a = make(vec![baku_episode(40)]);
+    assert_eq!(a.screen, Screen::Inspect);
+    assert_eq!(
+        a.status.as_deref(),
+        Some("did not open bad/x.h5: not an HDF5 file: no HDF5 signature")
+    );
+    let a = make(vec![baku_episode(40), libero_demo(20, 0)]);
+    let t = common::harness::text(&a);
+    assert!(t.contains("2/2 shown · 1 unreadable"), "{t}");
+    assert!(
+        t.contains("✗ unreadable") && t.contains("bad/x.h5: not an HDF5 file"),
+        "{t}"
+    );
+}
+
+/// Issue 13: f jumps to the first success; > and < to the steps where the readout row changes
+/// most; the start layer, fusion and raw/gradcam layer are set in the app.
+#[test]
+fn jumps_and_relevancy_settings_in_the_app() {
+    let ep = baku_episode(40);
+    let mut a = app(vec![ep.clone()], 120, 40);
+    keys(&mut a, "f");
+    assert_eq!(Some(a.step()), ep.first_success());
+    // The change into each step, computed here from the rows: L1 between consecutive shares.
+    let tl = attnscope::analysis::timeline(&ep, "action", &Default::default(), |_, _| true)
+        .unwrap()
+        .unwrap();
+    let share = |t: usize| {
+        let r = tl.rows.row(t);
+        let s: f64 = r.iter().sum();
+        r.iter().map(|x| x / s).collect::<Vec<f64>>()
+    };
+    let change: Vec<f64> = (0..40)
+        .map(|t| {
+            if t == 0 {
+                0.0
+            } else {
+                share(t)
+                    .iter()
+                    .zip(share(t - 1))
+                    .map(|(x, y)| (x - y).abs())
+                    .sum()
+            }
+        })
+        .collect();
+    let mut sorted = change.clone();
+    sorted.sort_by(|x, y| y.total_cmp(x));
+    let top_tenth = 39 / 10; // 39 positive changes
+    let threshold = sorted[top_tenth - 1];
+    keys(&mut a, "g>");
+    let s = a.step();
+    assert!(
+        s > 0 && change[s] >= threshold,
+        "step {s}: {} < {threshold}",
+        change[s]
+    );
+    assert!((1..s).all(|t| change[t] < threshold), "the first such step");
+    keys(&mut a, "G<<>");
+    assert!(change[a.step()] >= threshold && a.step() < 39);
+    // Start layer, fusion, layer.
+    keys(&mut a, "}");
+    assert_eq!(a.choice.params.start_layer, 1);
+    keys(&mut a, "}}");
+    assert_eq!(a.choice.params.start_layer, 1, "two layers: 1 is the last");
+    keys(&mut a, "{");
+    assert_eq!(a.choice.params.start_layer, 0);
+    keys(&mut a, "u");
+    assert_eq!(a.choice.params.fusion, attnscope::relevancy::Fusion::Max);
+    keys(&mut a, "[");
+    assert_eq!(
+        a.choice.params.layer, 0,
+        "from the last layer (-1) down one"
+    );
+    assert!(!common::harness::text(&a).contains("from layer"));
+    keys(&mut a, "}");
+    assert!(common::harness::text(&a).contains("from layer 1"));
 }

@@ -4,6 +4,7 @@
 //! The terminal app and the exports both take their numbers from here, so a figure and a
 //! screen never disagree.
 
+mod blank;
 mod colour;
 mod groups;
 mod readout;
@@ -12,6 +13,7 @@ mod summary;
 mod timeline;
 pub mod views;
 
+pub use blank::why_blank;
 pub use colour::{ramp_mix, ramp_position};
 pub use groups::{modality_shares, token_groups, Shares};
 pub use readout::{
@@ -20,7 +22,8 @@ pub use readout::{
 pub use step::{full_matrix, layer_attention, read_step, readout_row, step_row};
 pub use summary::{summarise, EpisodeSummary, TargetSummary};
 pub use timeline::{
-    group_columns, normalised, normalised_row, timeline, Cache, Normalisation, Timeline,
+    big_changes, group_columns, normalised, normalised_row, row_changes, timeline, Cache,
+    Normalisation, Timeline,
 };
 
 use crate::episode::EpisodeError;

@@ -19,6 +19,8 @@ pub struct Timeline {
     /// [T, N]; a step with fewer tokens (`n_tokens`) has zeros past them.
     pub rows: Array2<f64>,
     pub invalid: Vec<(usize, String)>,
+    /// Why every value is 0, where every valid row is all zero ([`super::why_blank`]).
+    pub blank: Option<String>,
 }
 
 impl Timeline {
@@ -76,11 +78,19 @@ pub fn timeline(
             return Ok(None);
         }
     }
+    let first_valid = (0..ep.steps).find(|t| !invalid.iter().any(|(s, _)| s == t));
+    let blank = match first_valid {
+        Some(t) if rows.iter().all(|x| *x == 0.0 || x.is_nan()) => {
+            Some(super::why_blank(ep, target, params, t))
+        }
+        _ => None,
+    };
     Ok(Some(Timeline {
         target: target.to_string(),
         params: *params,
         rows,
         invalid,
+        blank,
     }))
 }
 
@@ -235,5 +245,39 @@ pub fn group_columns(timeline: &Timeline, of: &[usize], groups: usize) -> Timeli
         params: timeline.params,
         rows,
         invalid: timeline.invalid.clone(),
+        blank: timeline.blank.clone(),
     }
+}
+
+/// How much the readout row changes into each step: the L1 distance between the step's row and
+/// the one before, each over its sum (the share of each token), so that a row that only grows
+/// does not count as a change. 0 at step 0, and where either row is refused or all zero.
+pub fn row_changes(timeline: &Timeline) -> Vec<f64> {
+    let shares = |t: usize| -> Option<Vec<f64>> {
+        let row = timeline.rows.row(t);
+        let sum: f64 = row.iter().sum();
+        (sum.is_finite() && sum > 0.0).then(|| row.iter().map(|x| x / sum).collect())
+    };
+    (0..timeline.steps())
+        .map(|t| match (t.checked_sub(1).and_then(shares), shares(t)) {
+            (Some(a), Some(b)) => a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum(),
+            _ => 0.0,
+        })
+        .collect()
+}
+
+/// The steps where the readout row changes most: those whose [`row_changes`] is among the
+/// largest tenth of the episode's (and not 0), in step order.
+pub fn big_changes(timeline: &Timeline) -> Vec<usize> {
+    let c = row_changes(timeline);
+    let mut sorted: Vec<f64> = c.iter().copied().filter(|x| *x > 0.0).collect();
+    if sorted.is_empty() {
+        return Vec::new();
+    }
+    sorted.sort_by(|a, b| b.total_cmp(a));
+    let k = (sorted.len() / 10).max(1);
+    let threshold = sorted[k - 1];
+    (0..c.len())
+        .filter(|&t| c[t] > 0.0 && c[t] >= threshold)
+        .collect()
 }

@@ -105,15 +105,34 @@ pub fn warn(s: &str) {
 
 /// Every episode under `paths`, and the messages of what did not open.
 pub fn expand(paths: &[String]) -> (Vec<Episode>, Vec<String>) {
+    let (episodes, failed) = expand_failed(paths);
+    let errors = failed
+        .into_iter()
+        .map(|(path, why)| format!("{path}: {why}"))
+        .collect();
+    (episodes, errors)
+}
+
+/// Every episode under `paths`, and what did not open: (path, why).
+pub fn expand_failed(paths: &[String]) -> (Vec<Episode>, Vec<(String, String)>) {
     let mut episodes = Vec::new();
-    let mut errors = Vec::new();
+    let mut failed = Vec::new();
     for e in catalog::expand(paths) {
         match e.result {
             Ok(eps) => episodes.extend(eps),
-            Err(err) => errors.push(err.to_string()),
+            Err(err) => {
+                let path = e.path.display().to_string();
+                let msg = err.to_string();
+                // The messages name their file first; the path is said once.
+                let why = msg
+                    .strip_prefix(&format!("{path}: "))
+                    .map(str::to_string)
+                    .unwrap_or(msg);
+                failed.push((path, why));
+            }
         }
     }
-    (episodes, errors)
+    (episodes, failed)
 }
 
 /// `0..=N-1`, or `none`, for messages.

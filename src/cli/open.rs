@@ -5,7 +5,7 @@ use attnscope::export::{self, ExportOptions};
 use attnscope::tui::{self, ColorDepth, Keymap, SaveRequest, Saver, Theme, TuiOptions};
 
 use super::args::{DemoArgs, UiArgs};
-use super::{expand, unreadable, usage, warn, Failure};
+use super::{expand_failed, unreadable, usage, warn, Failure};
 
 /// Where the bundled sample episodes are: `$ATTNSCOPE_SAMPLES`, `samples/` beside the
 /// checkout the binary was built in, or `samples/` in the current directory.
@@ -71,15 +71,18 @@ fn keymap(path: Option<&std::path::Path>) -> Result<Keymap, Failure> {
 }
 
 pub fn run(paths: &[String], ui: &UiArgs) -> Result<u8, Failure> {
-    let opts = TuiOptions {
-        theme: theme(&ui.theme, ColorDepth::from_env())?,
-        keymap: keymap(ui.keymap.as_deref())?,
-        graphics: ui.graphics,
-    };
-    let (episodes, errors) = expand(paths);
-    for e in &errors {
-        warn(e);
+    let theme = theme(&ui.theme, ColorDepth::from_env())?;
+    let keymap = keymap(ui.keymap.as_deref())?;
+    let (episodes, failed) = expand_failed(paths);
+    for (path, why) in &failed {
+        warn(&format!("{path}: {why}"));
     }
+    let opts = TuiOptions {
+        theme,
+        keymap,
+        graphics: ui.graphics,
+        unreadable: failed,
+    };
     if episodes.is_empty() {
         return Err(unreadable(format!(
             "nothing to open in {}",

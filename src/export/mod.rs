@@ -330,6 +330,9 @@ pub fn heatmap_figure(ep: &Episode, map: &Heatmap, step: usize, ramp: Ramp) -> H
     if !map.invalid.is_empty() {
         subtitle += &format!(" · {} invalid steps hatched", map.invalid.len());
     }
+    if let Some(why) = &map.blank {
+        subtitle += &format!(" · all zero: {why}");
+    }
     if let Some(w) = ep.target(&map.target).and_then(|t| t.warning.as_ref()) {
         let w: String = w.chars().take(90).collect();
         subtitle += &format!(" · recorder warning: {w}");
@@ -355,12 +358,15 @@ pub fn modality_figure(ep: &Episode, lines: &ShareLines, step: usize) -> LinesFi
             step_desc(ep, step)
         ),
         x_desc: "step",
-        y_desc: "share of the readout row".into(),
+        y_desc: {
+            let (lo, hi) = lines.y_range();
+            format!("share of the readout row (axis {lo:.2}–{hi:.2})")
+        },
         names: lines.groups.clone(),
         data: lines.values.clone(),
         step,
         invalid: lines.invalid.clone(),
-        y_range: Some((0.0, 1.0)),
+        y_range: Some(lines.y_range()),
     }
 }
 

@@ -24,6 +24,9 @@ pub enum Action {
     Compare,
     Attention,
     Grid,
+    /// Scroll the focused panel's list (token rows, series) or the help.
+    RowsUp,
+    RowsDown,
     // timeline
     StepPrev,
     StepNext,
@@ -34,6 +37,11 @@ pub enum Action {
     PlayPause,
     Faster,
     Slower,
+    /// The first step after which the goal is achieved.
+    FirstSuccess,
+    /// The next (previous) step where the readout row changes most.
+    NextChange,
+    PrevChange,
     // relevancy
     MethodNext,
     MethodPrev,
@@ -42,6 +50,14 @@ pub enum Action {
     BinToggle,
     ExpandToggle,
     TargetNext,
+    /// Chefer and the rollouts: start one layer later (earlier).
+    StartLayerNext,
+    StartLayerPrev,
+    /// Rollout's head fusion: mean, max, min.
+    FusionNext,
+    /// Raw and Grad-CAM: the layer.
+    MethodLayerNext,
+    MethodLayerPrev,
     // camera
     OverlayToggle,
     // attention view
@@ -62,6 +78,9 @@ pub enum Action {
     ScrollUp,
     ScrollDown,
     // internal: not in a keymap file
+    /// ctrl-c: quit from anywhere, at once.
+    #[serde(skip)]
+    QuitNow,
     /// A character typed into the browser's filter.
     #[serde(skip)]
     Type(char),
@@ -93,7 +112,7 @@ pub enum Action {
 
 impl Action {
     /// Every action with the name the keymap file uses (serde's kebab-case names).
-    pub const ALL: [(Action, &'static str); 41] = [
+    pub const ALL: [(Action, &'static str); 51] = [
         (Action::Quit, "quit"),
         (Action::Back, "back"),
         (Action::Help, "help"),
@@ -105,6 +124,8 @@ impl Action {
         (Action::Compare, "compare"),
         (Action::Attention, "attention"),
         (Action::Grid, "grid"),
+        (Action::RowsUp, "rows-up"),
+        (Action::RowsDown, "rows-down"),
         (Action::StepPrev, "step-prev"),
         (Action::StepNext, "step-next"),
         (Action::StepBack10, "step-back10"),
@@ -114,6 +135,9 @@ impl Action {
         (Action::PlayPause, "play-pause"),
         (Action::Faster, "faster"),
         (Action::Slower, "slower"),
+        (Action::FirstSuccess, "first-success"),
+        (Action::NextChange, "next-change"),
+        (Action::PrevChange, "prev-change"),
         (Action::MethodNext, "method-next"),
         (Action::MethodPrev, "method-prev"),
         (Action::HeadsNext, "heads-next"),
@@ -121,6 +145,11 @@ impl Action {
         (Action::BinToggle, "bin-toggle"),
         (Action::ExpandToggle, "expand-toggle"),
         (Action::TargetNext, "target-next"),
+        (Action::StartLayerNext, "start-layer-next"),
+        (Action::StartLayerPrev, "start-layer-prev"),
+        (Action::FusionNext, "fusion-next"),
+        (Action::MethodLayerNext, "method-layer-next"),
+        (Action::MethodLayerPrev, "method-layer-prev"),
         (Action::OverlayToggle, "overlay-toggle"),
         (Action::StackNext, "stack-next"),
         (Action::LayerPrev, "layer-prev"),
@@ -151,6 +180,8 @@ impl Action {
     pub fn pair(self) -> Option<Action> {
         match self {
             Action::StepPrev => Some(Action::StepNext),
+            Action::ScrollUp => Some(Action::ScrollDown),
+            Action::NextChange => Some(Action::PrevChange),
             _ => None,
         }
     }

@@ -41,11 +41,15 @@ pub struct AppConfig {
     pub graphics: String,
     pub opener: Box<dyn Opener>,
     pub saver: Box<dyn Saver>,
+    /// What was asked for and did not open: (path, why). The browser lists them.
+    pub unreadable: Vec<(String, String)>,
 }
 
 /// The app.
 pub struct App {
     pub entries: Vec<Episode>,
+    /// Files that did not open: (path, why).
+    pub unreadable: Vec<(String, String)>,
     pub current: Option<usize>,
     pub screen: Screen,
     pub help: HelpState,
@@ -76,8 +80,10 @@ impl App {
         let has_picker = cfg.picker.is_some();
         let worker = Worker::start(cfg.picker);
         let single = entries.len() == 1;
+        let unreadable = cfg.unreadable;
         let mut app = App {
             entries,
+            unreadable,
             current: None,
             screen: Screen::Browser,
             help: HelpState::default(),
@@ -114,6 +120,15 @@ impl App {
         app.refilter();
         if single {
             app.open(0);
+        }
+        if !app.unreadable.is_empty() {
+            let n = app.unreadable.len();
+            let (path, why) = &app.unreadable[0];
+            app.say(if n == 1 {
+                format!("did not open {path}: {why}")
+            } else {
+                format!("{n} files did not open (b: the browser lists them); {path}: {why}")
+            });
         }
         app
     }
@@ -217,6 +232,77 @@ impl App {
             .unwrap_or(0)
     }
 
+    /// How far the help scrolls: its lines past what the popup shows.
+    fn help_max(&self) -> u16 {
+        let n = super::widgets::help::lines(&self.keymap).len();
+        let cap = layout::help_area(self.area).height.saturating_sub(2) as usize;
+        layout::window(n, cap, usize::MAX).first as u16
+    }
+
+    /// The first row shown of a panel's list.
+    pub fn scroll_of(&self, panel: Panel) -> usize {
+        self.choice.scroll.get(&panel).copied().unwrap_or(0)
+    }
+
+    /// The panel whose rows J/K scroll now: the focused heatmap or the series on the inspect
+    /// screen, the heatmaps (together) on the comparison screen.
+    fn scrolled_panel(&self) -> Option<Panel> {
+        match (self.screen_shown(), self.focus) {
+            (Screen::Compare, _) => Some(Panel::Heatmap(0)),
+            (Screen::Inspect, p @ (Panel::Heatmap(_) | Panel::Series | Panel::Episode)) => Some(p),
+            _ => None,
+        }
+    }
+
+    /// How far a panel's list can scroll: its rows past what its area shows.
+    fn scroll_max(&self, panel: Panel) -> usize {
+        let areas = self.areas();
+        let (n, capacity) = match panel {
+            Panel::Heatmap(i) => {
+                let Some(ep) = self.episode() else { return 0 };
+                let rect = areas
+                    .heatmaps
+                    .iter()
+                    .find(|(p, _)| *p == Some(Panel::Heatmap(i)) || p.is_none())
+                    .map(|(_, r)| *r);
+                let n = self.rows().count(ep);
+                (n, rect.map(layout::heatmap_capacity).unwrap_or(0))
+            }
+            Panel::Series => {
+                let n = match self.series_state() {
+                    Some(SeriesState::Ready { series, .. }) => {
+                        super::widgets::series::rows(&series.iter().collect::<Vec<_>>()).len()
+                    }
+                    _ => 0,
+                };
+                let cap = areas.series.map(|r| r.height.saturating_sub(2) as usize);
+                (n, cap.unwrap_or(0))
+            }
+            Panel::Episode => {
+                let Some(ep) = self.episode() else { return 0 };
+                // Rows of the episode panel: its eight fixed rows, the refused steps, the
+                // warnings and the meta it does not show in the fixed rows.
+                let known = &super::widgets::meta::KNOWN;
+                let n = 9
+                    + ep.targets.iter().filter(|t| t.warning.is_some()).count()
+                    + ep.meta
+                        .iter()
+                        .filter(|(k, _)| !known.contains(&k.as_str()))
+                        .count();
+                (
+                    n,
+                    areas
+                        .meta
+                        .map(|r| r.height.saturating_sub(2) as usize)
+                        .unwrap_or(0),
+                )
+            }
+            _ => return 0,
+        };
+        let w = layout::window(n, capacity, usize::MAX);
+        w.first
+    }
+
     /// The state of a frame at the size the layout gives it.
     pub fn frame_state(&self, camera: &str, cols: u16, rows: u16) -> Option<&FrameState> {
         let key = FrameKey {
@@ -291,17 +377,34 @@ impl App {
                 .visible
                 .is_empty()
                 .then_some("no episode to open"),
-            A::MethodNext | A::MethodPrev | A::HeadsNext | A::NormToggle | A::ExpandToggle
+            A::MethodNext
+            | A::MethodPrev
+            | A::HeadsNext
+            | A::NormToggle
+            | A::ExpandToggle
+            | A::StartLayerNext
+            | A::StartLayerPrev
+            | A::FusionNext
+            | A::MethodLayerNext
+            | A::MethodLayerPrev
+            | A::NextChange
+            | A::PrevChange
                 if ep.is_some_and(|e| e.layout.is_none()) =>
             {
                 Some("this episode has no attention: no relevancy to change")
             }
+            A::FirstSuccess => (ep.is_some_and(|e| e.first_success().is_none()))
+                .then_some("the goal is never achieved in this episode"),
             A::TargetNext => (self.main_targets().len() < 2)
                 .then_some("the episode has one target: nothing to switch to"),
             A::StackNext => {
                 (self.stack_count() < 2).then_some("the episode has one attention stack")
             }
             A::OpenMap => (screen != Screen::Grid).then_some("only in the grid"),
+            A::RowsUp | A::RowsDown => (!self.help.open && self.scrolled_panel().is_none())
+                .then_some(
+                    "nothing to scroll here: focus a heatmap, the episode or the series (tab)",
+                ),
             A::StepPrev
             | A::StepNext
             | A::StepBack10
@@ -362,7 +465,7 @@ impl App {
     /// then the keymap.
     pub fn action_for_key(&self, ev: &KeyEvent) -> Option<Action> {
         if ev.modifiers.contains(KeyModifiers::CONTROL) && ev.code == KeyCode::Char('c') {
-            return Some(Action::Quit);
+            return Some(Action::QuitNow);
         }
         if self.screen_shown() == Screen::Browser && self.browser.editing && !self.help.open {
             return match ev.code {
@@ -530,14 +633,16 @@ impl App {
             return;
         }
         match action {
-            A::Quit => self.should_quit = true,
+            // Inside the help, q closes it; elsewhere it quits.
+            A::Quit if self.help.open => self.help.open = false,
+            A::Quit | A::QuitNow => self.should_quit = true,
             A::Back => self.back(),
             A::Help => {
                 self.help.open = !self.help.open;
                 self.help.scroll = 0;
             }
             A::ScrollUp => self.help.scroll = self.help.scroll.saturating_sub(1),
-            A::ScrollDown => self.help.scroll = self.help.scroll.saturating_add(1).min(500),
+            A::ScrollDown => self.help.scroll = (self.help.scroll + 1).min(self.help_max()),
             A::Save => self.save(),
             A::Reload => self.reload(),
             A::FocusNext | A::FocusPrev => {
@@ -551,6 +656,24 @@ impl App {
                 };
             }
             A::Focus(p) => self.focus = p,
+            A::RowsUp | A::RowsDown => {
+                if self.help.open {
+                    self.help.scroll = if action == A::RowsDown {
+                        (self.help.scroll + 1).min(self.help_max())
+                    } else {
+                        self.help.scroll.saturating_sub(1)
+                    };
+                } else if let Some(p) = self.scrolled_panel() {
+                    let max = self.scroll_max(p);
+                    let cur = self.scroll_of(p).min(max);
+                    let next = if action == A::RowsDown {
+                        (cur + 1).min(max)
+                    } else {
+                        cur.saturating_sub(1)
+                    };
+                    self.choice.scroll.insert(p, next);
+                }
+            }
             A::Browser => {
                 self.screen = Screen::Browser;
                 self.help.open = false;
@@ -591,6 +714,64 @@ impl App {
                     self.playback.playing = true;
                 }
                 self.playback.anchor = None;
+            }
+            A::FirstSuccess => {
+                if let Some(s) = self.episode().and_then(|e| e.first_success()) {
+                    self.set_step(s);
+                }
+            }
+            A::NextChange | A::PrevChange => {
+                let big = self
+                    .focused_target()
+                    .and_then(|t| self.ready_timeline(&t).cloned())
+                    .map(|tl| analysis::big_changes(&tl))
+                    .unwrap_or_default();
+                let cur = self.playback.step;
+                let to = if action == A::NextChange {
+                    big.iter().copied().find(|&s| s > cur)
+                } else {
+                    big.iter().rev().copied().find(|&s| s < cur)
+                };
+                match to {
+                    Some(s) => self.set_step(s),
+                    None => self.say(if action == A::NextChange {
+                        "no later step where the readout row changes much"
+                    } else {
+                        "no earlier step where the readout row changes much"
+                    }),
+                }
+            }
+            A::StartLayerNext | A::StartLayerPrev => {
+                let layers = self.stack().map(|s| s.layers as i64).unwrap_or(1);
+                let p = &mut self.choice.params;
+                let cur = if p.start_layer < 0 {
+                    layers + p.start_layer
+                } else {
+                    p.start_layer
+                };
+                p.start_layer = if action == A::StartLayerNext {
+                    (cur + 1).min(layers - 1)
+                } else {
+                    (cur - 1).max(0)
+                };
+            }
+            A::FusionNext => {
+                let p = &mut self.choice.params;
+                p.fusion = cycle(&crate::relevancy::Fusion::ALL, p.fusion, true);
+            }
+            A::MethodLayerNext | A::MethodLayerPrev => {
+                let layers = self.stack().map(|s| s.layers as i64).unwrap_or(1);
+                let p = &mut self.choice.params;
+                let cur = if p.layer < 0 {
+                    layers + p.layer
+                } else {
+                    p.layer
+                };
+                p.layer = if action == A::MethodLayerNext {
+                    (cur + 1).min(layers - 1)
+                } else {
+                    (cur - 1).max(0)
+                };
             }
             A::Faster => {
                 self.playback.rate = (self.playback.rate + 1).min(RATES.len() - 1);
@@ -681,8 +862,8 @@ impl App {
         self.request();
     }
 
-    /// Esc: close the help, cancel a jump, leave a sub-screen, clear the filter; quit at the
-    /// top.
+    /// Esc: close the help, cancel a jump, leave a sub-screen, clear the filter, go back to
+    /// the open episode. Never quits (q does).
     fn back(&mut self) {
         if self.help.open {
             self.help.open = false;
@@ -698,10 +879,10 @@ impl App {
                     } else if self.current.is_some() {
                         self.screen = Screen::Inspect;
                     } else {
-                        self.should_quit = true;
+                        self.say("esc goes back; q quits");
                     }
                 }
-                Screen::Inspect => self.should_quit = true,
+                Screen::Inspect => self.say("esc goes back; q quits"),
             }
         }
     }

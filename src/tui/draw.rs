@@ -92,7 +92,7 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
     header(buf, &areas, app);
     let step = app.step();
     if let Some(r) = areas.browser {
-        browser::draw(buf, r, th, &app.entries, &app.browser);
+        browser::draw(buf, r, th, &app.entries, &app.unreadable, &app.browser);
     }
     if matches!(app.screen_shown(), Screen::Inspect | Screen::Compare) {
         heatmaps(buf, &areas, app);
@@ -197,6 +197,7 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
                 step,
                 focused: app.focus == Panel::Episode,
                 invalid,
+                offset: app.scroll_of(Panel::Episode),
             },
         );
     }
@@ -217,6 +218,7 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
                 cursor: step,
                 mode: app.choice.columns,
                 focused: app.focus == Panel::Series,
+                offset: app.scroll_of(Panel::Series),
             },
         );
     }
@@ -297,13 +299,23 @@ fn header(buf: &mut Buffer, areas: &Areas, app: &App) {
         _ => format!("browser · {} episodes", app.entries.len()),
     };
     let c = &app.choice;
-    let right = format!(
-        " method {} · heads {} · norm {} · {} ",
+    let mut params = format!(
+        "method {} · heads {}",
         c.params.method.name(),
-        c.params.heads.name(),
-        c.norm.name(),
-        c.columns.name()
+        c.params.heads.name()
     );
+    let p = &c.params;
+    use crate::relevancy::Method as M;
+    if p.start_layer != 0 && matches!(p.method, M::Chefer | M::Rollout | M::GradRollout) {
+        params += &format!(" · from layer {}", p.start_layer);
+    }
+    if p.method == M::Rollout && p.fusion != crate::relevancy::Fusion::Mean {
+        params += &format!(" · fusion {}", p.fusion.name());
+    }
+    if matches!(p.method, M::Raw | M::GradCam) && p.layer != -1 {
+        params += &format!(" · layer {}", p.layer);
+    }
+    let right = format!(" {params} · norm {} · {} ", c.norm.name(), c.columns.name());
     let rw = right.chars().count() as u16;
     let avail = r.right().saturating_sub(x).saturating_sub(rw + 1) as usize;
     x = put(buf, r, x, r.y, &fit(&what, avail), th.bold());
@@ -335,6 +347,8 @@ fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
         mode: c.columns,
         focused,
         every_token: c.every_token,
+        offset: 0,
+        blank: None,
     };
     if app.screen_shown() == Screen::Compare {
         let Some(target) = app.compare_target_name() else {
@@ -346,9 +360,12 @@ fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
                 ..c.params
             };
             let title = format!("{} →", if target.is_empty() { "—" } else { &target });
+            let data = app.heatmap(&target, params);
             let p = heatmap::HeatmapProps {
                 state: app.timeline_state(&target, params),
-                data: app.heatmap(&target, params),
+                data,
+                blank: data.and_then(|d| d.blank.as_deref()),
+                offset: app.scroll_of(Panel::Heatmap(0)),
                 warned: warned(&target),
                 ..props(title, params, m == c.params.method)
             };
@@ -363,9 +380,12 @@ fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
         } else {
             format!("{target} →")
         };
+        let data = app.heatmap(target, c.params);
         let p = heatmap::HeatmapProps {
             state: app.timeline_state(target, c.params),
-            data: app.heatmap(target, c.params),
+            data,
+            blank: data.and_then(|d| d.blank.as_deref()),
+            offset: panel.map(|p| app.scroll_of(p)).unwrap_or(0),
             warned: warned(target),
             ..props(title, c.params, Some(app.focus) == *panel)
         };

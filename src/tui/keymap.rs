@@ -237,8 +237,18 @@ impl Default for Keymap {
                 (
                     Section::Global,
                     vec![
-                        b(A::Quit, &["q"], "quit", Some("quit")),
-                        b(A::Back, &["esc"], "back / close / quit", None),
+                        b(
+                            A::Quit,
+                            &["q"],
+                            "quit (inside the help: close it)",
+                            Some("quit"),
+                        ),
+                        b(
+                            A::Back,
+                            &["esc"],
+                            "back: close the help, leave a screen, clear the filter",
+                            None,
+                        ),
                         b(A::Help, &["?"], "help: every key", Some("help")),
                         b(A::Save, &["s"], "save the current view", Some("save")),
                         b(
@@ -263,7 +273,19 @@ impl Default for Keymap {
                             Some("attn"),
                         ),
                         b(A::Grid, &["A"], "layers x heads grid of attention", None),
-                        fixed(A::Quit, "ctrl-c", "quit, always"),
+                        b(
+                            A::RowsDown,
+                            &["J"],
+                            "scroll the focused panel's rows down (or the help)",
+                            None,
+                        ),
+                        b(
+                            A::RowsUp,
+                            &["K"],
+                            "scroll the focused panel's rows up",
+                            None,
+                        ),
+                        fixed(A::QuitNow, "ctrl-c", "quit, always"),
                         fixed(
                             A::Focus(crate::tui::state::Panel::Scrubber),
                             "click",
@@ -283,6 +305,14 @@ impl Default for Keymap {
                         b(A::PlayPause, &["space"], "play / pause", Some("play")),
                         b(A::Faster, &["+", "="], "play faster", None),
                         b(A::Slower, &["-"], "play slower", None),
+                        b(A::FirstSuccess, &["f"], "jump to the first success", None),
+                        b(
+                            A::NextChange,
+                            &[">"],
+                            "next step where the readout row changes most (top tenth)",
+                            Some("change"),
+                        ),
+                        b(A::PrevChange, &["<"], "previous such step", None),
                         fixed(A::Digit(0), "0-9 enter", "jump to a step"),
                         fixed(
                             A::ClickStep(0, None),
@@ -311,6 +341,26 @@ impl Default for Keymap {
                         b(A::BinToggle, &["z"], "long episodes: scroll / bin", None),
                         b(A::ExpandToggle, &["e"], "expand / group tokens", None),
                         b(A::TargetNext, &["t"], "next target (comparison view)", None),
+                        b(
+                            A::StartLayerNext,
+                            &["}"],
+                            "chefer, rollouts: start one layer later",
+                            None,
+                        ),
+                        b(A::StartLayerPrev, &["{"], "start one layer earlier", None),
+                        b(
+                            A::FusionNext,
+                            &["u"],
+                            "rollout: head fusion mean / max / min",
+                            None,
+                        ),
+                        b(A::MethodLayerNext, &["]"], "raw, gradcam: next layer", None),
+                        b(
+                            A::MethodLayerPrev,
+                            &["["],
+                            "raw, gradcam: previous layer",
+                            None,
+                        ),
                     ],
                 ),
                 (
@@ -381,6 +431,9 @@ impl Default for Keymap {
     }
 }
 
+/// Two (section, action) pairs one key names at once, and the key.
+pub type Clash = ((Section, Action), (Section, Action), Key);
+
 /// Why a keymap file was refused.
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
@@ -422,11 +475,52 @@ impl Keymap {
         Ok(km)
     }
 
+    /// Sections whose keys work at the same time (one set per screen): a key may mean one
+    /// action in each set.
+    pub const ACTIVE_TOGETHER: [&'static [Section]; 5] = [
+        &[Section::Help, Section::Global],
+        &[Section::Browser, Section::Global],
+        &[
+            Section::Steps,
+            Section::Relevancy,
+            Section::Camera,
+            Section::Global,
+        ],
+        &[Section::Attention, Section::Steps, Section::Global],
+        &[Section::Steps, Section::Relevancy, Section::Global],
+    ];
+
+    /// Two actions that one key names at the same time, where one of the keys is in `only`
+    /// (`None`: any): ((section, action), (section, action), key).
+    pub fn clash(&self, only: Option<&[Key]>) -> Option<Clash> {
+        for set in Keymap::ACTIVE_TOGETHER {
+            let mut seen: Vec<(Key, Section, Action)> = Vec::new();
+            for &sec in set {
+                for b in self.of(sec).iter().filter(|b| b.fixed.is_none()) {
+                    for &k in &b.keys {
+                        if let Some(&(_, s0, a0)) =
+                            seen.iter().find(|(k0, _, a0)| *k0 == k && *a0 != b.action)
+                        {
+                            if only.is_none_or(|o| o.contains(&k)) {
+                                return Some(((s0, a0), (sec, b.action), k));
+                            }
+                        }
+                        seen.push((k, sec, b.action));
+                    }
+                }
+            }
+        }
+        None
+    }
+
     /// Applies a user keymap: each listed action gets exactly the listed keys; a key the user
-    /// gives to one action is taken from the other actions of the same section.
+    /// gives to one action is taken from the other actions of the same section. A key the file
+    /// binds to two actions that work at the same time is refused, with both named.
     pub fn apply(&mut self, text: &str, source: &str) -> Result<(), KeymapError> {
         let table: toml::Table = toml::from_str(text)
             .map_err(|e| KeymapError(format!("{source}: not a keymap TOML file: {e}")))?;
+        // What the file itself binds: (section, action, keys).
+        let mut user: Vec<(Section, Action, Vec<Key>)> = Vec::new();
         for (section, value) in table {
             let comp = Section::parse(&section).ok_or_else(|| {
                 KeymapError(format!(
@@ -478,7 +572,7 @@ impl Keymap {
                         })
                     })
                     .collect::<Result<_, _>>()?;
-                let bindings = match self.sections.iter_mut().find(|(c, _)| *c == comp) {
+                let bindings = match self.sections.iter().find(|(c, _)| *c == comp) {
                     Some((_, b)) => b,
                     None => continue,
                 };
@@ -490,11 +584,45 @@ impl Keymap {
                         "{source}: [{section}] {name}: this action belongs to another section"
                     )));
                 }
+                user.push((comp, action, parsed));
+            }
+        }
+        // Two of the file's own bindings that give one key to two actions working at the same
+        // time: refused, both named.
+        for (i, (s0, a0, k0)) in user.iter().enumerate() {
+            for (s1, a1, k1) in &user[i + 1..] {
+                let together = s0 == s1
+                    || Keymap::ACTIVE_TOGETHER
+                        .iter()
+                        .any(|set| set.contains(s0) && set.contains(s1));
+                if let Some(k) = k0
+                    .iter()
+                    .find(|k| k1.contains(k))
+                    .filter(|_| together && a0 != a1)
+                {
+                    return Err(KeymapError(format!(
+                        "{source}: {k} is bound to both [{}] {} and [{}] {}: a key names one action",
+                        s0.name(),
+                        a0.name(),
+                        s1.name(),
+                        a1.name()
+                    )));
+                }
+            }
+        }
+        // Each listed action gets exactly its keys; a default binding of the same key to
+        // another action that works at the same time loses it.
+        for (sec, action, keys) in &user {
+            for (s, bindings) in self.sections.iter_mut() {
+                let together = *s == *sec
+                    || Keymap::ACTIVE_TOGETHER
+                        .iter()
+                        .any(|set| set.contains(s) && set.contains(sec));
                 for b in bindings.iter_mut().filter(|b| b.fixed.is_none()) {
-                    if b.action == action {
-                        b.keys = parsed.clone();
-                    } else {
-                        b.keys.retain(|k| !parsed.contains(k));
+                    if *s == *sec && b.action == *action {
+                        b.keys = keys.clone();
+                    } else if together {
+                        b.keys.retain(|k| !keys.contains(k));
                     }
                 }
             }

@@ -11,10 +11,12 @@ use super::state::{Panel, Screen};
 /// Below this the app says the terminal is too small.
 pub const MIN_SIZE: (u16, u16) = (80, 24);
 
-/// Rows a heatmap panel needs besides its rows: borders, the step marker, the scale.
-pub const HEATMAP_CHROME: u16 = 4;
+/// Rows a heatmap panel needs besides its rows: borders and the scale.
+pub const HEATMAP_CHROME: u16 = 3;
 /// The width of a heatmap's row labels.
 pub const LABEL_W: u16 = 14;
+/// The narrowest a heatmap panel of the comparison screen is made.
+pub const COMPARE_MIN_W: u16 = 40;
 
 /// The rectangles of one screen.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -72,13 +74,25 @@ pub fn compute(app: &App, area: Rect) -> Areas {
         Screen::Browser => {}
         Screen::Inspect => inspect(app, body, &mut a),
         Screen::Compare => {
+            // The methods side by side where the width allows, in rows otherwise: every
+            // method on screen, as many token rows as fit (the rest scroll).
             let n = crate::relevancy::Method::ALL.len() as u16;
+            let per_row = (body.width / COMPARE_MIN_W).clamp(1, n);
+            let nrows = n.div_ceil(per_row);
             let need = heat_rows(app) + HEATMAP_CHROME;
-            let each = (body.height / n).min(need).max(HEATMAP_CHROME + 1);
+            let h = (body.height / nrows).min(need).max(HEATMAP_CHROME + 1);
+            let w = body.width / per_row;
             for i in 0..n {
-                let r = rows(body, body.y + i * each, each);
-                if r.height > 0 {
-                    a.heatmaps.push((None, r));
+                let (r, c) = (i / per_row, i % per_row);
+                let x = body.x + c * w;
+                let width = if c + 1 == per_row {
+                    body.right() - x
+                } else {
+                    w
+                };
+                let rect = Rect::new(x, body.y + r * h, width, h).intersection(body);
+                if rect.height > 0 {
+                    a.heatmaps.push((None, rect));
                 }
             }
         }
@@ -144,7 +158,7 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
     if has_attn {
         let ntargets = app.main_targets().len().max(1) as u16;
         let need = heat_rows(app) + HEATMAP_CHROME;
-        let min_shares = 7;
+        let min_shares = 5;
         let each = ((left.height.saturating_sub(min_shares)) / ntargets)
             .min(need)
             .max(HEATMAP_CHROME + 1);
@@ -176,23 +190,24 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ColMode {
+    /// The whole episode: several steps per column (their mean) where it is longer than the
+    /// panel is wide. The default.
+    Fit,
     /// One column per step; the window follows the cursor.
-    Scroll,
-    /// Several steps per column (their mean).
-    Bin,
+    Zoom,
 }
 
 impl ColMode {
     pub fn name(self) -> &'static str {
         match self {
-            ColMode::Scroll => "scroll",
-            ColMode::Bin => "bin",
+            ColMode::Fit => "fit",
+            ColMode::Zoom => "zoom",
         }
     }
     pub fn toggled(self) -> ColMode {
         match self {
-            ColMode::Scroll => ColMode::Bin,
-            ColMode::Bin => ColMode::Scroll,
+            ColMode::Fit => ColMode::Zoom,
+            ColMode::Zoom => ColMode::Fit,
         }
     }
 }
@@ -202,8 +217,8 @@ impl ColMode {
 pub struct Columns {
     /// The first step shown.
     pub start: usize,
-    /// Steps per column.
-    pub bin: usize,
+    /// The steps the columns cover from `start` (all of them when fitting).
+    pub span: usize,
     /// Cells per column.
     pub cell_w: u16,
     /// Columns shown.
@@ -211,18 +226,23 @@ pub struct Columns {
 }
 
 impl Columns {
+    /// Steps per column at most (1 when every step has its own).
+    pub fn bin(&self) -> usize {
+        self.span.div_ceil(self.count.max(1)).max(1)
+    }
     /// The column of a step, if shown.
     pub fn column_of(&self, step: usize) -> Option<usize> {
-        if step < self.start {
+        if step < self.start || step >= self.start + self.span || self.count == 0 {
             return None;
         }
-        let c = (step - self.start) / self.bin.max(1);
-        (c < self.count).then_some(c)
+        Some(((step - self.start) * self.count / self.span.max(1)).min(self.count - 1))
     }
-    /// The steps of column `c`.
+    /// The steps of column `c`: an even share of the span (some columns one step more).
     pub fn steps_of(&self, c: usize) -> std::ops::Range<usize> {
-        let a = self.start + c * self.bin;
-        a..a + self.bin
+        let n = self.count.max(1);
+        let a = self.start + c * self.span / n;
+        let b = self.start + (c + 1) * self.span / n;
+        a..b.max(a + 1)
     }
 }
 
@@ -232,7 +252,7 @@ pub fn columns(steps: usize, width: u16, cursor: usize, mode: ColMode) -> Column
     if steps == 0 || width == 0 {
         return Columns {
             start: 0,
-            bin: 1,
+            span: 0,
             cell_w: 1,
             count: 0,
         };
@@ -240,32 +260,29 @@ pub fn columns(steps: usize, width: u16, cursor: usize, mode: ColMode) -> Column
     if steps <= width {
         return Columns {
             start: 0,
-            bin: 1,
+            span: steps,
             cell_w: (width / steps).clamp(1, 3) as u16,
             count: steps,
         };
     }
     match mode {
-        ColMode::Scroll => Columns {
+        ColMode::Zoom => Columns {
             start: cursor.saturating_sub(width / 2).min(steps - width),
-            bin: 1,
+            span: width,
             cell_w: 1,
             count: width,
         },
-        ColMode::Bin => {
-            let bin = steps.div_ceil(width);
-            Columns {
-                start: 0,
-                bin,
-                cell_w: 1,
-                count: steps.div_ceil(bin),
-            }
-        }
+        ColMode::Fit => Columns {
+            start: 0,
+            span: steps,
+            cell_w: 1,
+            count: width,
+        },
     }
 }
 
-/// Where the columns are drawn inside a heatmap panel: right of the labels, below the marker
-/// row, above the scale row.
+/// Where the cells are drawn inside a heatmap panel: right of the labels, above the scale row;
+/// its first row is the first token row shown.
 pub fn heatmap_grid(panel: Rect) -> Rect {
     let inner = Rect::new(
         panel.x.saturating_add(1),
@@ -355,4 +372,66 @@ pub fn browser_row_at(r: Rect, selected: usize, n: usize, y: u16) -> Option<usiz
     }
     let i = browser_first_row(r, selected, n) + (y - r.y - 2) as usize;
     (i < n).then_some(i)
+}
+
+// ----- lists longer than their panel -----
+
+/// The part of a list of `n` rows that a panel of `capacity` rows shows, from `offset`
+/// (clamped): the first row shown and how many, and how many are hidden above and below.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Window {
+    pub first: usize,
+    pub shown: usize,
+    pub above: usize,
+    pub below: usize,
+}
+
+/// The window of `n` rows in `capacity` rows from `offset`. When some are hidden, one row of
+/// the capacity is kept for the line that says so.
+pub fn window(n: usize, capacity: usize, offset: usize) -> Window {
+    if n <= capacity {
+        return Window {
+            first: 0,
+            shown: n,
+            above: 0,
+            below: 0,
+        };
+    }
+    let shown = capacity.saturating_sub(1).max(1).min(n);
+    let first = offset.min(n - shown);
+    Window {
+        first,
+        shown,
+        above: first,
+        below: n - first - shown,
+    }
+}
+
+impl Window {
+    /// `+7 more, J/K` (or with the rows above), where rows are hidden.
+    pub fn hint(&self, keys: &str) -> Option<String> {
+        match (self.above, self.below) {
+            (0, 0) => None,
+            (0, b) => Some(format!("+{b} more, {keys}")),
+            (a, 0) => Some(format!("{a} above, {keys}")),
+            (a, b) => Some(format!("{a} above, +{b} more, {keys}")),
+        }
+    }
+}
+
+/// The rows a heatmap panel has for its tokens (or groups).
+pub fn heatmap_capacity(panel: Rect) -> usize {
+    heatmap_grid(panel).height as usize
+}
+
+/// The help popup's rectangle on a screen.
+pub fn help_area(screen: Rect) -> Rect {
+    let w = 76.min(screen.width.saturating_sub(4));
+    let h = screen.height.saturating_sub(4);
+    Rect::new(
+        screen.x + (screen.width - w) / 2,
+        screen.y + 2,
+        w,
+        h.min(screen.height.saturating_sub(3)),
+    )
 }

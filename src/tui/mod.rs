@@ -104,6 +104,8 @@ pub struct TuiOptions {
     pub theme: Theme,
     pub keymap: Keymap,
     pub graphics: Graphics,
+    /// What was asked for and did not open: (path, why), for the browser and the status line.
+    pub unreadable: Vec<(String, String)>,
 }
 
 /// How long quitting waits for a save in flight.
@@ -123,6 +125,7 @@ pub fn run(
         theme,
         keymap,
         graphics,
+        unreadable,
     } = opts;
     draw::arm_test_panic(std::env::var_os(draw::TEST_PANIC_VAR).is_some_and(|v| v == "draw"));
     let watch = terminal::Watch::start()?;
@@ -140,6 +143,7 @@ pub fn run(
             graphics,
             opener,
             saver,
+            unreadable,
         },
         Rect::new(0, 0, size.width, size.height),
     );
@@ -213,6 +217,7 @@ pub fn render_once(
             graphics: "halfblocks".into(),
             opener: Box::new(NoOpener),
             saver: Box::new(NoSaver),
+            unreadable: Vec::new(),
         },
         Rect::new(0, 0, width, height),
     );

@@ -191,6 +191,9 @@ pub struct ViewParams {
     /// The stack of the attention screens (index into [`views::stacks`]).
     pub stack: usize,
     pub attention: AttentionChoice,
+    /// The first row shown of a panel's list that is longer than the panel (token rows of a
+    /// heatmap, the series); the comparison screen's panels share `Heatmap(0)`'s.
+    pub scroll: HashMap<Panel, usize>,
 }
 
 impl Default for ViewParams {
@@ -198,12 +201,13 @@ impl Default for ViewParams {
         ViewParams {
             params: Params::default(),
             norm: Normalisation::PerStep,
-            columns: ColMode::Scroll,
+            columns: ColMode::Fit,
             every_token: false,
             overlay: false,
             compare_target: 0,
             stack: 0,
             attention: AttentionChoice::default(),
+            scroll: HashMap::new(),
         }
     }
 }

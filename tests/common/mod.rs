@@ -415,6 +415,7 @@ pub mod harness {
                 graphics: "halfblocks".into(),
                 opener: Box::new(tui::NoOpener),
                 saver: Box::new(tui::NoSaver),
+                unreadable: Vec::new(),
             },
             Rect::new(0, 0, w, h),
         );

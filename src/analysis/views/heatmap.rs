@@ -70,6 +70,8 @@ pub struct Heatmap {
     pub present: Option<Array2<bool>>,
     /// What the map shows: `relevancy of <readout> · target <t> · method <m> · heads <h>`.
     pub title: String,
+    /// Why every value is 0, where the map is blank.
+    pub blank: Option<String>,
 }
 
 impl Heatmap {
@@ -112,6 +114,7 @@ impl Heatmap {
             range,
             invalid: timeline.invalid.iter().map(|(s, _)| *s).collect(),
             present,
+            blank: timeline.blank.clone(),
             title: format!(
                 "relevancy of {} · {}",
                 ro.map(|r| r.label).unwrap_or_default(),

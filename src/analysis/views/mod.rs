@@ -34,6 +34,14 @@ pub fn describe(target: &str, params: &Params) -> String {
         Method::Raw | Method::GradCam => s += &format!(" · layer {}", params.layer),
         Method::GradRollout => {}
     }
+    if params.start_layer != 0
+        && matches!(
+            params.method,
+            Method::Chefer | Method::Rollout | Method::GradRollout
+        )
+    {
+        s += &format!(" · from layer {}", params.start_layer);
+    }
     if params.method.needs_grad() {
         s = format!("target {target} · {s}");
     }

@@ -22,6 +22,30 @@ pub struct ShareLines {
 }
 
 impl ShareLines {
+    /// The y range a plot of the shares uses: the data's, padded by a twentieth, within
+    /// [0, 1], at least 0.02 tall, so that lines between 0.19 and 0.35 do not overlap in one
+    /// band of a 0..1 axis. The screen and the figures both use it, and say it.
+    pub fn y_range(&self) -> (f64, f64) {
+        let (lo, hi) = self
+            .values
+            .iter()
+            .filter(|x| x.is_finite())
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+                (a.min(x), b.max(x))
+            });
+        if lo > hi {
+            return (0.0, 1.0);
+        }
+        let pad = ((hi - lo) * 0.05).max(0.01);
+        let (mut lo, mut hi) = ((lo - pad).max(0.0), (hi + pad).min(1.0));
+        if hi - lo < 0.02 {
+            let mid = (lo + hi) / 2.0;
+            lo = (mid - 0.01).max(0.0);
+            hi = (lo + 0.02).min(1.0);
+        }
+        (lo, hi)
+    }
+
     /// The shares of a timeline (`None` for an episode without tokens).
     pub fn new(ep: &Episode, timeline: &Timeline) -> Option<ShareLines> {
         let tokens = ep.tokens.as_ref()?;

@@ -7,7 +7,7 @@ use ratatui::layout::Rect;
 use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
-use super::util::{cell, fit, num, panel, put};
+use super::util::{cell, fit, fit as fit_str, num, panel, put};
 use crate::analysis::views::StackInfo;
 use crate::tui::state::MapsState;
 use crate::tui::theme::Theme;
@@ -175,7 +175,7 @@ pub fn draw_matrix(
     let (b, br, bc) = binned(m, avail_h, avail_w);
     let (r, c) = b.dim();
     let chh = (avail_h / r.max(1)).clamp(1, 4) as u16;
-    let cw = (avail_w / c.max(1)).clamp(1, 2 * chh as usize) as u16;
+    let cw = (avail_w / c.max(1)).clamp(1, (2 * chh as usize).max(6)) as u16;
     let mx = max_finite(m);
     // Column labels, vertical, one character per row.
     for j in 0..c {
@@ -213,6 +213,28 @@ pub fn draw_matrix(
                     cell(buf, inner, gx + j as u16 * cw + dx, y + dy, ch, st);
                 }
             }
+            // The probability itself, where the cell has room for it.
+            if cw >= 5 && br == 1 && bc == 1 && !th.glyph_mode() {
+                let p = b[[i, j]];
+                let text = if p.is_finite() {
+                    format!("{p:.2}")
+                } else {
+                    "nan".into()
+                };
+                let fg = if v.is_finite() && v >= 0.55 {
+                    ratatui::style::Color::Black
+                } else {
+                    ratatui::style::Color::White
+                };
+                put(
+                    buf,
+                    inner,
+                    gx + j as u16 * cw + 1,
+                    y + chh / 2,
+                    &text,
+                    st.fg(fg),
+                );
+            }
         }
     }
     let y = (gy + r as u16 * chh).min(inner.bottom().saturating_sub(1));
@@ -240,6 +262,56 @@ pub fn draw_matrix(
 /// Draws a matrix into `r` as square pixels: halfblocks (two pixels per cell, one above the
 /// other), or one glyph per cell in glyph mode; scaled up to fit, or binned down by max.
 pub fn pixel_map(buf: &mut Buffer, r: Rect, th: &Theme, m: &Array2<f64>) {
+    // Room for a number in every value: a block per value, its colour, the value over it.
+    let (rows, cols) = m.dim();
+    if rows > 0 && cols > 0 && r.width as usize / cols >= 5 && r.height as usize >= rows {
+        let mx = max_finite(m);
+        let cw = (r.width as usize / cols).min(8) as u16;
+        let chh = (r.height as usize / rows).min(3) as u16;
+        for i in 0..rows {
+            for j in 0..cols {
+                let v = m[[i, j]];
+                let f = if v.is_finite() { v / mx } else { v };
+                let (x, y) = (r.x + j as u16 * cw, r.y + i as u16 * chh);
+                let (bg, fg) = if !v.is_finite() {
+                    (th.color(th.invalid), th.color(th.fg))
+                } else if th.glyph_mode() {
+                    (th.color(None), th.color(th.fg))
+                } else {
+                    let dark = f < 0.55;
+                    (
+                        th.ramp_color(f),
+                        if dark {
+                            ratatui::style::Color::White
+                        } else {
+                            ratatui::style::Color::Black
+                        },
+                    )
+                };
+                let style = Style::new().bg(bg).fg(fg);
+                for dy in 0..chh {
+                    for dx in 0..cw {
+                        cell(buf, r, x + dx, y + dy, ' ', style);
+                    }
+                }
+                let text = if v.is_finite() {
+                    format!("{v:.2}")
+                } else {
+                    "nan".into()
+                };
+                let text = text.trim_start_matches('0').to_string();
+                put(
+                    buf,
+                    r,
+                    x,
+                    y + chh / 2,
+                    &fit_str(&text, cw.saturating_sub(1) as usize),
+                    style,
+                );
+            }
+        }
+        return;
+    }
     let glyph = th.glyph_mode();
     let px_w = r.width as usize;
     let px_h = if glyph {
@@ -306,13 +378,18 @@ fn draw_grid(
     let layers = maps.len();
     let cols = maps[0].len().max(1);
     let cell_w = (inner.width as usize / cols).max(4);
-    let cell_h = (inner.height.saturating_sub(1) as usize / layers).max(3);
+    let avail = inner.height.saturating_sub(1) as usize;
+    // At least a name row and two map rows a layer; the layers that do not fit scroll with
+    // the selection (and are said).
+    let cell_h = (avail / layers).max(3);
+    let fit = (avail / cell_h).max(1).min(layers);
     let sel_l = p.layer.min(layers - 1);
     let sel_h = p.head.unwrap_or(cols - 1).min(cols - 1);
-    for (l, row) in maps.iter().enumerate() {
-        for (h, m) in row.iter().enumerate() {
+    let first = sel_l.saturating_sub(fit / 2).min(layers - fit);
+    for (k, l) in (first..first + fit).enumerate() {
+        for (h, m) in maps[l].iter().enumerate() {
             let x0 = inner.x + (h * cell_w) as u16;
-            let y0 = inner.y + (l * cell_h) as u16;
+            let y0 = inner.y + (k * cell_h) as u16;
             if y0 >= inner.bottom() || x0 >= inner.right() {
                 continue;
             }
@@ -324,19 +401,27 @@ fn draw_grid(
             let sel = l == sel_l && h == sel_h;
             let style = if sel { th.cursor() } else { th.dim() };
             let name = if sel { format!("▶ {name}") } else { name };
-            put(buf, inner, x0, y0, &fit(&name, cell_w - 1), style);
+            put(buf, inner, x0, y0, &fit_str(&name, cell_w - 1), style);
             let r =
                 Rect::new(x0, y0 + 1, (cell_w - 2) as u16, (cell_h - 2) as u16).intersection(inner);
             pixel_map(buf, r, th, m);
         }
     }
     let y = inner.bottom() - 1;
+    let mut foot =
+        String::from("each map scaled to its own maximum · [ ] layer · { } head · enter: open");
+    if fit < layers {
+        foot = format!(
+            "layers {first}–{} of {layers} shown ([ ] move) · {foot}",
+            first + fit - 1
+        );
+    }
     put(
         buf,
         inner,
         inner.x,
         y,
-        "each map scaled to its own maximum · [ ] layer · { } head · enter: open",
-        th.dim(),
+        &foot,
+        if fit < layers { th.warn() } else { th.dim() },
     );
 }

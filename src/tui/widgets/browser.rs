@@ -5,16 +5,34 @@ use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
 use ratatui::text::{Line, Span};
 
-use super::util::{fit, panel, put};
+use super::util::{fit, fit_middle, panel, put};
 use crate::episode::Episode;
 use crate::tui::layout::{browser_capacity, browser_first_row};
 use crate::tui::state::BrowserState;
 use crate::tui::theme::Theme;
 
-pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, entries: &[Episode], b: &BrowserState) {
+/// Draws the browser: the episodes that pass the filters, then the files that did not open
+/// (`unreadable`: path and why), which cannot be opened.
+pub fn draw(
+    buf: &mut Buffer,
+    area: Rect,
+    th: &Theme,
+    entries: &[Episode],
+    unreadable: &[(String, String)],
+    b: &BrowserState,
+) {
     let title = Line::from(Span::styled(" episodes ", th.bold()));
     let right = Line::from(Span::styled(
-        format!("{}/{} shown ", b.visible.len(), entries.len()),
+        if unreadable.is_empty() {
+            format!("{}/{} shown ", b.visible.len(), entries.len())
+        } else {
+            format!(
+                "{}/{} shown · {} unreadable ",
+                b.visible.len(),
+                entries.len(),
+                unreadable.len()
+            )
+        },
         th.dim(),
     ));
     let inner = panel(buf, area, th, title, Some(right), true);
@@ -56,14 +74,27 @@ pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, entries: &[Episode], b: &B
         );
         let x = put(buf, inner, inner.x, y, &line, style);
         let x = put(buf, inner, x, y, &format!("{succ:<8} "), sst.patch(style));
-        let mut x = put(buf, inner, x, y, &fit(&e.address, file_w), style);
+        // Cut in the middle: the end of an address (`#demo_12`) tells entries apart.
+        let mut x = put(buf, inner, x, y, &fit_middle(&e.address, file_w), style);
         if row == b.selected {
             while x < inner.right() {
                 x = put(buf, inner, x, y, " ", style);
             }
         }
     }
-    if b.visible.is_empty() {
+    // The files that did not open, after the episodes, in the rows left.
+    let used = b.visible.len().saturating_sub(first).min(cap);
+    for (k, (path, why)) in unreadable.iter().enumerate() {
+        if used + k >= cap {
+            break;
+        }
+        let y = inner.y + 1 + (used + k) as u16;
+        let x = put(buf, inner, inner.x, y, "  ✗ unreadable  ", th.bad());
+        let rest = inner.right().saturating_sub(x) as usize;
+        let text = format!("{}: {why}", fit_middle(path, rest / 2));
+        put(buf, inner, x, y, &fit(&text, rest), th.dim());
+    }
+    if b.visible.is_empty() && unreadable.is_empty() {
         put(
             buf,
             inner,

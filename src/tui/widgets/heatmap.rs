@@ -7,12 +7,12 @@ use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
 use ratatui::text::{Line, Span};
 
-use super::util::{bar, cell, fit, num, panel, put};
+use super::util::{bar, cell, fit, fit_middle, num, panel, put};
 use crate::analysis::views::heatmap::GROUP_ABOVE;
 use crate::analysis::views::{Heatmap, Rows};
 use crate::analysis::Normalisation;
 use crate::relevancy::Params;
-use crate::tui::layout::{columns, heatmap_grid, ColMode, Columns, LABEL_W};
+use crate::tui::layout::{columns, heatmap_grid, window, ColMode, Columns, LABEL_W};
 use crate::tui::state::TimelineState;
 use crate::tui::theme::Theme;
 
@@ -60,22 +60,27 @@ pub struct HeatmapProps<'a> {
     pub mode: ColMode,
     pub focused: bool,
     pub every_token: bool,
+    /// The first token row shown, where there are more rows than room (J/K scroll).
+    pub offset: usize,
+    /// Why the map is blank, where it is (every value 0).
+    pub blank: Option<&'a str>,
 }
 
 pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
     let grid = heatmap_grid(area);
     let cols = columns(v.steps, grid.width, v.cursor, v.mode);
-    let mode_label = if cols.bin > 1 {
-        format!("binned ×{} ", cols.bin)
+    let mode_label = if cols.bin() > 1 {
+        format!("step {} · fit ≤{}/col · z: zoom ", v.cursor, cols.bin())
     } else if cols.count < v.steps {
         format!(
-            "scroll {}–{}/{} ",
+            "step {} · zoom {}–{}/{} · z: fit ",
+            v.cursor,
             cols.start,
             cols.start + cols.count.saturating_sub(1),
             v.steps
         )
     } else {
-        format!("{} steps ", v.steps)
+        format!("step {} of {} ", v.cursor, v.steps)
     };
     let mut title = vec![
         Span::styled(format!(" {} ", v.title), theme.bold()),
@@ -134,47 +139,16 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
         }
     };
 
-    // Step marker row.
-    put(buf, inner, inner.x, inner.y, "step", theme.dim());
+    // The cursor's column is marked inside the cells (below); its step is in the title.
     let cur_col = cols.column_of(v.cursor);
-    if let Some(c) = cur_col {
-        let x = grid.x + c as u16 * cols.cell_w;
-        for dx in 0..cols.cell_w {
-            cell(buf, inner, x + dx, inner.y, '▼', theme.cursor());
-        }
-    }
-    let step_label = format!("{}", v.cursor);
-    if let Some(c) = cur_col {
-        let x = grid.x + c as u16 * cols.cell_w + cols.cell_w;
-        if x + step_label.len() as u16 + 1 < grid.right() {
-            put(buf, inner, x + 1, inner.y, &step_label, theme.cursor());
-        } else if x > grid.x + step_label.len() as u16 + 1 {
-            put(
-                buf,
-                inner,
-                x - cols.cell_w - step_label.len() as u16 - 1,
-                inner.y,
-                &step_label,
-                theme.cursor(),
-            );
-        }
-    }
 
-    // Token rows.
+    // Token rows: a window of them where there are more than room.
     let nrows = data.labels.len();
-    let avail = grid.height.saturating_sub(1) as usize;
-    let shown = nrows.min(avail);
-    for r in 0..shown {
-        let y = grid.y + 1 + r as u16;
-        let mut label = data.labels[r].clone();
-        if r + 1 == shown && shown < nrows {
-            label = format!("+{} more", nrows - shown + 1);
-        }
-        let lstyle = if data.readout_row.get(r).copied().unwrap_or(false) {
-            theme.dim()
-        } else {
-            theme.text()
-        };
+    let win = window(nrows, grid.height as usize, v.offset);
+    for (k, r) in (win.first..win.first + win.shown).enumerate() {
+        let y = grid.y + k as u16;
+        let readout = data.readout_row.get(r).copied().unwrap_or(false);
+        let lstyle = if readout { theme.dim() } else { theme.text() };
         put(
             buf,
             inner,
@@ -182,15 +156,11 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
             y,
             &format!(
                 "{:>w$}",
-                fit(&label, LABEL_W as usize),
+                fit_middle(&data.labels[r], LABEL_W as usize),
                 w = LABEL_W as usize
             ),
             lstyle,
         );
-        if r + 1 == shown && shown < nrows {
-            continue;
-        }
-        let readout = data.readout_row.get(r).copied().unwrap_or(false);
         for c in 0..cols.count {
             let x = grid.x + c as u16 * cols.cell_w;
             if is_absent(data, &cols, c, r) {
@@ -200,19 +170,54 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
                 continue;
             }
             let val = cell_value(data, &cols, c, r);
-            let (mut ch, style) = theme.heat_cell(val);
+            let (mut ch, mut style) = theme.heat_cell(val);
             if readout && val.is_finite() {
                 ch = '·';
             }
-            let style = if readout && !theme.glyph_mode() {
-                style.fg(theme.color(theme.dim))
-            } else {
-                style
-            };
+            if readout && !theme.glyph_mode() {
+                style = style.fg(theme.color(theme.dim));
+            }
+            // The cursor's column is marked inside the cells, the value's colour kept.
+            if Some(c) == cur_col && val.is_finite() {
+                if theme.glyph_mode() {
+                    style = style.add_modifier(ratatui::style::Modifier::REVERSED);
+                } else {
+                    ch = '┃';
+                    style = style.fg(theme.color(theme.cursor));
+                }
+            }
             for dx in 0..cols.cell_w {
                 cell(buf, grid, x + dx, y, ch, style);
             }
         }
+    }
+    if let Some(h) = win.hint("J/K") {
+        let y = grid.y + win.shown as u16;
+        put(
+            buf,
+            inner,
+            inner.x,
+            y,
+            &format!(
+                "{:>w$}",
+                fit(&h, LABEL_W as usize + 20),
+                w = LABEL_W as usize
+            ),
+            theme.warn(),
+        );
+    }
+    if let Some(why) = v.blank {
+        // Over the (blank) cells: why they are blank, wrapped.
+        super::util::paragraph(
+            buf,
+            Rect::new(
+                grid.x,
+                grid.y,
+                grid.width,
+                grid.height.min(win.shown.max(1) as u16),
+            ),
+            &[(format!("all zero: {why}"), theme.warn())],
+        );
     }
 
     // Scale row.

@@ -31,14 +31,7 @@ pub fn lines(keymap: &Keymap) -> Vec<(bool, String, String)> {
 }
 
 pub fn draw(buf: &mut Buffer, screen: Rect, th: &Theme, keymap: &Keymap, scroll: u16) {
-    let w = 76.min(screen.width.saturating_sub(4));
-    let h = screen.height.saturating_sub(4);
-    let area = Rect::new(
-        screen.x + (screen.width - w) / 2,
-        screen.y + 2,
-        w,
-        h.min(screen.height.saturating_sub(3)),
-    );
+    let area = crate::tui::layout::help_area(screen);
     Clear.render(area, buf);
     let title = Line::from(Span::styled(" help: every key ", th.bold()));
     let right = Line::from(Span::styled("esc/? close · ↑/↓ scroll ", th.dim()));
@@ -47,12 +40,13 @@ pub fn draw(buf: &mut Buffer, screen: Rect, th: &Theme, keymap: &Keymap, scroll:
         return;
     }
     let all = lines(keymap);
-    let skip = (scroll as usize).min(all.len().saturating_sub(1));
-    for (i, (head, keys, text)) in all.iter().skip(skip).enumerate() {
+    let win = crate::tui::layout::window(all.len(), inner.height as usize, scroll as usize);
+    if let Some(h) = win.hint("↑/↓ or j/k") {
+        let y = inner.y + win.shown as u16;
+        put(buf, inner, inner.x, y, &format!("  {h}"), th.warn());
+    }
+    for (i, (head, keys, text)) in all.iter().skip(win.first).take(win.shown).enumerate() {
         let y = inner.y + i as u16;
-        if y >= inner.bottom() {
-            break;
-        }
         if *head {
             put(buf, inner, inner.x, y, keys, th.accent().patch(th.bold()));
         } else {

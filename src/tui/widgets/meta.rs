@@ -9,7 +9,7 @@ use super::util::{fit, panel, put};
 use crate::episode::Episode;
 use crate::tui::theme::Theme;
 
-const KNOWN: [&str; 6] = [
+pub const KNOWN: [&str; 6] = [
     "env_name",
     "task_name",
     "language_instruction",
@@ -25,6 +25,8 @@ pub struct MetaProps<'a> {
     pub focused: bool,
     /// The refused steps of the shown timeline: how many, and the first with its reason.
     pub invalid: Option<(usize, usize, &'a str)>,
+    /// The first row shown, where there are more rows than room (J/K scroll).
+    pub offset: usize,
 }
 
 pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &MetaProps) {
@@ -95,15 +97,40 @@ pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &MetaProps) {
             rows.push(("", format!("{k} = {v}"), th.dim()));
         }
     }
+    // Long values (LIBERO's bddl_file_content) are folded to their first line.
+    let rows: Vec<(&str, String, Style)> = rows
+        .into_iter()
+        .map(|(k, v, st)| {
+            let lines = v.lines().count();
+            if lines > 1 {
+                let first = v.lines().next().unwrap_or_default().to_string();
+                (k, format!("{first} (+{} lines)", lines - 1), st)
+            } else {
+                (k, v, st)
+            }
+        })
+        .collect();
+    let win = crate::tui::layout::window(rows.len(), inner.height as usize, p.offset);
+    if let Some(h) = win.hint("J/K") {
+        put(
+            buf,
+            inner,
+            inner.x,
+            inner.y + win.shown as u16,
+            &format!("  {h}"),
+            th.warn(),
+        );
+    }
+    let bottom = inner.y + win.shown as u16;
     let mut y = inner.y;
     let vw = inner.width.saturating_sub(9) as usize;
-    for (k, v, st) in rows {
-        if y >= inner.bottom() {
+    for (k, v, st) in rows.into_iter().skip(win.first).take(win.shown) {
+        if y >= bottom {
             break;
         }
         put(buf, inner, inner.x, y, &format!("{k:<8}"), th.dim());
         // The instruction may take two lines.
-        if k == "instr" && v.chars().count() > vw && y + 1 < inner.bottom() && vw > 0 {
+        if k == "instr" && v.chars().count() > vw && y + 1 < bottom && vw > 0 {
             let first: String = v.chars().take(vw).collect();
             let rest: String = v.chars().skip(vw).collect();
             put(buf, inner, inner.x + 9, y, &first, st);

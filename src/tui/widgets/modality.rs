@@ -10,7 +10,7 @@ use super::util::{cell, fit, num, panel, put};
 use crate::analysis::views::ShareLines;
 use crate::tui::theme::Theme;
 
-const LEGEND_W: u16 = 25;
+const LEGEND_W: u16 = 27;
 /// Without colours the lines are told apart by a glyph each.
 const MONO_MARKS: [char; 8] = ['●', '○', '◆', '◇', '▲', '△', '■', '□'];
 
@@ -129,7 +129,16 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
         Span::styled(" modality relevance ", theme.bold()),
         Span::styled(format!("{} ", v.target), theme.accent()),
     ]);
-    let right = Line::from(Span::styled("share of the readout row ", theme.dim()));
+    let right = Line::from(Span::styled(
+        match v.shares {
+            Some(sh) => {
+                let (lo, hi) = sh.y_range();
+                format!("share of the readout row · axis {lo:.2}–{hi:.2} ")
+            }
+            None => "share of the readout row ".to_string(),
+        },
+        theme.dim(),
+    ));
     let inner = panel(buf, area, theme, title, Some(right), v.focused);
     if inner.width == 0 || inner.height == 0 {
         return;
@@ -146,11 +155,20 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
         return;
     };
     let t = v.cursor.min(sh.values.nrows().saturating_sub(1));
-    for (g, name) in sh.groups.iter().enumerate() {
+    let win = crate::tui::layout::window(sh.groups.len(), inner.height as usize, 0);
+    if win.below > 0 {
+        let y = inner.y + win.shown as u16;
+        put(
+            buf,
+            inner,
+            inner.x,
+            y,
+            &format!("+{} more groups", win.below),
+            theme.warn(),
+        );
+    }
+    for (g, name) in sh.groups.iter().enumerate().take(win.shown) {
         let y = inner.y + g as u16;
-        if y >= inner.bottom() {
-            break;
-        }
         let val = sh.values.get((t, g)).copied().unwrap_or(f64::NAN);
         let mark = if theme.monochrome() {
             MONO_MARKS[g % MONO_MARKS.len()]
@@ -173,21 +191,22 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
     if w < 4 || h < 1 {
         return;
     }
-    // axis labels
+    // The y axis spans the data's range (said at its ends), not 0..1.
+    let (lo, hi) = sh.y_range();
     put(
         buf,
         inner,
-        cx.saturating_sub(4),
+        cx.saturating_sub(5),
         inner.y,
-        "1.0",
+        &format!("{hi:.2}"),
         theme.dim(),
     );
     put(
         buf,
         inner,
-        cx.saturating_sub(4),
+        cx.saturating_sub(5),
         inner.y + h as u16 - 1,
-        "0.0",
+        &format!("{lo:.2}"),
         theme.dim(),
     );
     let series: Vec<Vec<f64>> = (0..sh.groups.len())
@@ -220,7 +239,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
                 if k == 0 {
                     continue;
                 }
-                let v = (sum / k as f64).clamp(0.0, 1.0);
+                let v = ((sum / k as f64 - lo) / (hi - lo)).clamp(0.0, 1.0);
                 let cy = ((1.0 - v) * (h - 1) as f64).round() as u16;
                 cell(
                     buf,
@@ -233,7 +252,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
             }
         }
     } else {
-        let canvas = plot(&series, w, h, 0.0, 1.0);
+        let canvas = plot(&series, w, h, lo, hi);
         draw_canvas(buf, inner, theme, &canvas, cx, w, h, cur);
     }
     draw_axis(buf, inner, theme, cx, w, h, n, t, cur);

@@ -43,15 +43,25 @@ pub fn panel(
     if area.width < 2 || area.height < 2 {
         return Rect::new(area.x, area.y, 0, 0);
     }
-    let mut b = Block::bordered()
+    let title_w = title.width() as u16;
+    let b = Block::bordered()
         .border_style(theme.border(focused))
         .style(theme.text())
         .title(title);
-    if let Some(r) = right {
-        b = b.title_top(r.right_aligned());
-    }
     let inner = b.inner(area);
     b.render(area, buf);
+    // The right-hand title only where it fits beside the left one (cut, never over it).
+    if let Some(r) = right {
+        let room = area.width.saturating_sub(title_w + 4) as usize;
+        let text: String = r.spans.iter().map(|s| s.content.as_ref()).collect();
+        let style = r.spans.first().map(|s| s.style).unwrap_or_default();
+        if room >= 6 {
+            let shown = fit(&text, room);
+            let w = shown.chars().count() as u16;
+            let x = area.right().saturating_sub(1 + w);
+            put(buf, area, x, area.y, &shown, style);
+        }
+    }
     inner
 }
 
@@ -118,4 +128,23 @@ pub fn paragraph(buf: &mut Buffer, area: Rect, lines: &[(String, Style)]) {
             }
         }
     }
+}
+
+/// `s` in at most `n` characters, cut in the middle (`eye_in…nd_03`) so that the end, which
+/// tells rows of one group apart, stays visible.
+pub fn fit_middle(s: &str, n: usize) -> String {
+    let count = s.chars().count();
+    if count <= n {
+        return s.to_string();
+    }
+    if n <= 1 {
+        return "…".chars().take(n).collect();
+    }
+    let tail = (n - 1) / 2;
+    let head = n - 1 - tail;
+    let chars: Vec<char> = s.chars().collect();
+    let mut out: String = chars[..head].iter().collect();
+    out.push('…');
+    out.extend(&chars[count - tail..]);
+    out
 }
