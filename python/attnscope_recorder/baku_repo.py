@@ -271,7 +271,8 @@ class BakuRecorder(Recorder):
 
     def __init__(self, agent: Any, feature_target: str = "head_hidden",
                  extra_targets: Optional[Mapping[str, Any]] = None,
-                 extra_series: Optional[Mapping[str, Any]] = None, **options: Any):
+                 extra_series: Optional[Mapping[str, Any]] = None, replay: bool = False,
+                 spatial: bool = False, spatial_pixels: bool = False, film: bool = False, **options: Any):
         _require(agent, ("actor", "act", "_act_dim", "num_queries", "pixel_keys"))
         if getattr(agent.actor, "_policy_type", "gpt") != "gpt":
             raise RecorderError(f"policy_type {agent.actor._policy_type!r} has no attention: baku_repo records 'gpt'")
@@ -287,6 +288,15 @@ class BakuRecorder(Recorder):
         options.setdefault("tokens", self.layout.tokens())
         if self.layout.window > 1:
             options.setdefault("token_positions", self.layout.positions)
+        A = int(agent._act_dim)
+        options.setdefault("action", lambda out: _mean(out)[0, -1, :A])
+        if replay:
+            options.setdefault("replay", True)
+        if spatial or spatial_pixels:
+            options.setdefault("spatial", spatial_specs(agent, self.layout))
+            options.setdefault("spatial_pixels", spatial_pixels)
+        if film:
+            options.setdefault("film", film_spec(agent))
         super().__init__(agent.actor, trunk_layers(agent.actor), targets, series=series,
                          taps=parts["taps"], **options)
         self.feature_target = feature_target
@@ -306,7 +316,14 @@ class BakuRecorder(Recorder):
             key = self.layout.proprio_key
             self._act_obs = obs
             self._raw_proprio = np.array(obs[key], copy=True) if key and key in obs else None
-            out = real(obs, prompt, norm_stats, step, global_step, eval_mode=eval_mode)
+            if self.plan:
+                # The encoders run in act(), before the actor: the spatial maps' and FiLM's modules
+                # must be in the step (gradients enabled from here; the actor's output still goes
+                # back detached under the loop's no_grad).
+                with self.outer_step():
+                    out = real(obs, prompt, norm_stats, step, global_step, eval_mode=eval_mode)
+            else:
+                out = real(obs, prompt, norm_stats, step, global_step, eval_mode=eval_mode)
             self._act_out = np.array(out, copy=True)
             self._act_step = int(step)
             return out
@@ -355,6 +372,43 @@ class BakuRecorder(Recorder):
                                      kind=kind, attn_dtype=attn_dtype)
 
 
+def _encoders(agent: Any) -> Dict[str, Any]:
+    """pixel key -> (its encoder, the encoder's name, its call index in act())."""
+    keys = list(agent.pixel_keys)
+    if getattr(agent, "encoder_type", "resnet") != "resnet":
+        raise RecorderError(f"encoder_type {agent.encoder_type!r}: spatial maps and FiLM are recorded from BAKU's "
+                            "ResnetEncoder (encoder_type resnet)")
+    if agent.separate_encoders:
+        return {k: (agent.encoder[k], f"encoder[{k!r}]", 0) for k in keys}
+    # One shared encoder, called once per pixel key in order (act()), before any prompt image.
+    return {k: (agent.encoder, "encoder", i) for i, k in enumerate(keys)}
+
+
+def spatial_specs(agent: Any, layout: "TokenLayout") -> Dict[str, Dict[str, Any]]:
+    """Per pixel key: the FiLM-conditioned map the encoder's spatial projection reads (the input
+    of `projection_layer`: [128, 16, 16] for 128 x 128 frames), of the current frame (the last of
+    the history window), and the encoder's pixels (for `input_x_grad`). BAKU's frames are upright."""
+    out = {}
+    for k, (enc, name, call) in _encoders(agent).items():
+        if not hasattr(enc, "projection_layer"):
+            raise RecorderError(f"{name} has no projection_layer: not BAKU's ResnetEncoder")
+        out[k] = dict(module=enc.projection_layer, name=f"{name}.projection_layer", where="input", call=call,
+                      index=-1, pixels=enc, pixels_name=name, input_origin="upper")
+    return out
+
+
+def film_spec(agent: Any) -> Dict[str, Any]:
+    """BAKU's FiLM: the `lang` argument of the (shared) image encoder, the projected instruction
+    as the encoder sees it; the GPT's input (`_policy`) is the token sequence."""
+    if not (agent.use_language and agent.film):
+        raise RecorderError("film=True: this agent has no FiLM (use_language and film must be true)")
+    if agent.separate_encoders:
+        raise RecorderError("film=True: separate_encoders=true gives one FiLM'd encoder per camera; "
+                            "record film with the shared encoder (BAKU's default)")
+    return dict(module=agent.encoder, name="encoder", arg="lang", tokens=agent.actor._policy,
+                tokens_name="_policy")
+
+
 def agent_meta(agent: Any) -> Dict[str, Any]:
     """What a file should say about the agent."""
     keys = ("policy_head", "temporal_agg", "num_queries", "eval_history_len", "use_language", "use_proprio",
@@ -373,5 +427,9 @@ def agent_meta(agent: Any) -> Dict[str, Any]:
 def recorder(agent: Any, **options: Any) -> BakuRecorder:
     """A configured `BakuRecorder` for BAKU's `BCAgent` (see the module docstring). Options:
     `feature_target` ("head_hidden", "pre_ln_f" or "head_input"), `extra_targets`,
-    `extra_series`, and `Recorder`'s own (`tokens`, `token_positions`, `batch_index`, ...)."""
+    `extra_series`, `replay` (the actor's arguments per step: the features after the encoders,
+    the prompt count, the stddev), `spatial` (both cameras' maps, `spatial_specs`),
+    `spatial_pixels`, `film` (`film_spec`), and `Recorder`'s own (`tokens`, `token_positions`,
+    `batch_index`, ...). With spatial or film, act() runs inside the recorded step
+    (`Recorder.outer_step`), so the encoders are part of it."""
     return BakuRecorder(agent, **options)

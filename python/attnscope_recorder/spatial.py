@@ -27,7 +27,8 @@ Specs:
                                pixels="encoder", input_origin="upper")}
     film=dict(module="encoder", arg="lang", tokens="trunk")
 `module` (and `pixels`, `tokens`) is a path in the recorded model or an `nn.Module` itself (an
-encoder that is not part of it, as BAKU's). `call`: which call of the module in the step (a shared
+encoder that is not part of it, as BAKU's; `name=`, `pixels_name=`, `tokens_name=` then say what
+the file calls it). `call`: which call of the module in the step (a shared
 encoder runs once per camera); `index`: the batch element of that call (-1: the last, BAKU's
 current frame of its history window). `pixels`: the module whose argument `pixels_arg` (default 0)
 is the image, for `input_x_grad`. `input_origin`: how the image the module got is oriented,
@@ -60,12 +61,14 @@ DESCRIPTIONS = {
 ModuleRef = Union[str, nn.Module]
 
 
-def _resolve(model: nn.Module, ref: ModuleRef, what: str) -> Tuple[nn.Module, str]:
+def _resolve(model: nn.Module, ref: ModuleRef, what: str, name: Optional[str] = None) -> Tuple[nn.Module, str]:
+    """The module and the name the file gives it (its path in the model, else `name`, else its
+    class name)."""
     if isinstance(ref, nn.Module):
         for n, m in model.named_modules():
             if m is ref:
-                return ref, n
-        return ref, type(ref).__name__
+                return ref, name or n
+        return ref, name or type(ref).__name__
     if not isinstance(ref, str):
         raise RecorderError(f"{what}: expected a module path or an nn.Module, not {type(ref).__name__}")
     return find_module(model, ref, what), ref
@@ -76,7 +79,7 @@ class SpatialSpec:
 
     def __init__(self, camera: str, module: ModuleRef, where: str = "output", call: int = 0, index: int = 0,
                  pixels: Optional[ModuleRef] = None, pixels_arg: Union[int, str] = 0,
-                 input_origin: str = "upper"):
+                 input_origin: str = "upper", name: Optional[str] = None, pixels_name: Optional[str] = None):
         if not camera or "/" in camera:
             raise RecorderError(f"spatial: camera name {camera!r} must be non-empty and contain no '/'")
         if where not in ("output", "input"):
@@ -86,6 +89,7 @@ class SpatialSpec:
         self.camera, self.module, self.where = camera, module, where
         self.call, self.index = int(call), int(index)
         self.pixels, self.pixels_arg, self.input_origin = pixels, pixels_arg, input_origin
+        self.name, self.pixels_name = name, pixels_name
         self.path = ""
         self.pixels_path = ""
         self.key = ""
@@ -112,8 +116,10 @@ class FilmSpec:
     """The FiLM'd module and its conditioning argument; `tokens`: the module whose first input
     is the trunk's token sequence [B, n, D] (attention order)."""
 
-    def __init__(self, module: ModuleRef, arg: Union[int, str] = "lang", tokens: Optional[ModuleRef] = None):
+    def __init__(self, module: ModuleRef, arg: Union[int, str] = "lang", tokens: Optional[ModuleRef] = None,
+                 name: Optional[str] = None, tokens_name: Optional[str] = None):
         self.module, self.arg, self.tokens = module, arg, tokens
+        self.name, self.tokens_name = name, tokens_name
         self.path = self.tokens_path = ""
 
     @classmethod
@@ -146,20 +152,20 @@ class SpatialPlan:
             return wants[k].key
 
         for s in self.specs:
-            mod, s.path = _resolve(model, s.module, f"spatial[{s.camera!r}]")
+            mod, s.path = _resolve(model, s.module, f"spatial[{s.camera!r}]", s.name)
             s.key = want(mod, s.path, OUTPUT if s.where == "output" else 0)
             if self.pixels:
                 if s.pixels is None:
                     raise RecorderError(f"spatial[{s.camera!r}]: spatial_pixels=True needs pixels= (the module "
                                         "whose input is the image)")
-                pm, s.pixels_path = _resolve(model, s.pixels, f"spatial[{s.camera!r}] pixels")
+                pm, s.pixels_path = _resolve(model, s.pixels, f"spatial[{s.camera!r}] pixels", s.pixels_name)
                 s.pixels_key = want(pm, s.pixels_path, s.pixels_arg)
         self.film_key = self.tokens_key = ""
         if self.film is not None:
-            fm, self.film.path = _resolve(model, self.film.module, "film")
+            fm, self.film.path = _resolve(model, self.film.module, "film", self.film.name)
             self.film_key = want(fm, self.film.path, self.film.arg)
             if self.film.tokens is not None:
-                tm, self.film.tokens_path = _resolve(model, self.film.tokens, "film tokens")
+                tm, self.film.tokens_path = _resolve(model, self.film.tokens, "film tokens", self.film.tokens_name)
                 self.tokens_key = want(tm, self.film.tokens_path, 0)
         self.wants = list(wants.values())
         if self.pixels and not self.specs:
