@@ -245,3 +245,28 @@ def film_share(film: float, tokens: np.ndarray, present: np.ndarray, readout: in
     m[readout] = False
     den = abs(film) + float(np.abs(np.asarray(tokens, dtype=np.float64)[m]).sum())
     return abs(film) / den if den > 0 else 0.0
+
+
+def load(path: str, camera: str, method: str = "grad_x_act", target: Optional[str] = None) -> np.ndarray:
+    """The stored maps [T, h, w] (float32) of one camera, oriented as its frames are stored (the
+    dataset's `origin`); `target` defaults to the file's first. A camera without a map, or a file
+    without maps, is refused by name."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        if "steps/spatial" not in f:
+            raise RecorderError(f"{path}: no spatial maps (steps/spatial): record with Recorder(..., spatial=...)")
+        g = f["steps/spatial"]
+        cams = [c.decode() if isinstance(c, bytes) else str(c) for c in g.attrs.get("cameras", [])]
+        methods = [m.decode() if isinstance(m, bytes) else str(m) for m in g.attrs.get("methods", list(g))]
+        targets = [t.decode() if isinstance(t, bytes) else str(t) for t in g.attrs.get("targets", [])]
+        if camera not in cams:
+            raise RecorderError(f"{path}: camera {camera!r} has no spatial map; steps/spatial has maps of "
+                                f"{', '.join(cams) or 'no camera'}")
+        if method not in methods:
+            raise RecorderError(f"{path}: no spatial method {method!r}; the file has {', '.join(methods)}")
+        target = target or (targets[0] if targets else None)
+        key = f"{method}/{target}/{camera}"
+        if target is None or key not in g:
+            raise RecorderError(f"{path}: no steps/spatial/{key}; targets: {', '.join(targets)}")
+        return g[key][()].astype(np.float32)

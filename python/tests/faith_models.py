@@ -121,3 +121,36 @@ def nano_knockout_forward(policy, x, removed: Optional[torch.Tensor]):
         z = z + b.mlp(b.ln_2(z))
     f = policy.ln_f(z)[:, -1]
     return {"action": policy.head(f), "features": f}
+
+
+class ConvPolicy(nn.Module):
+    """A camera image [B, 3, 32, 32] through a 4 x 4, stride-4 convolution (non-overlapping
+    receptive fields: map cell (i, j) sees pixels 4i..4i+3, 4j..4j+3) and a ReLU, a bias that keeps
+    every channel active everywhere: F [B, C, 8, 8] (`enc`'s output). The camera token is made
+    from F's top-left quarter alone (the image's top-left 16 x 16), so the target depends on
+    nothing else of the image. Tokens: [other, cam, action]; one attention layer; the action from
+    the action token."""
+
+    def __init__(self, C: int = 8, d: int = 16, seed: int = 0):
+        super().__init__()
+        from models import NanoAttention
+
+        torch.manual_seed(seed)
+        self.enc = nn.Sequential(nn.Conv2d(3, C, 4, 4), nn.ReLU())
+        with torch.no_grad():
+            self.enc[0].weight.mul_(0.2)
+            self.enc[0].bias.fill_(0.5)
+        self.to_tok = nn.Linear(C * 16, d)
+        self.other = nn.Linear(5, d)
+        self.action_token = nn.Parameter(torch.randn(1, 1, d))
+        self.attn = NanoAttention(d, 2, 3)
+        self.head = nn.Linear(d, 3)
+
+    def forward(self, img, other):
+        fm = self.enc(img)
+        tok = self.to_tok(fm[:, :, :4, :4].flatten(1))
+        b = img.shape[0]
+        x = torch.stack([self.other(other), tok, self.action_token[:, 0].expand(b, -1)], dim=1)
+        z = x + self.attn(x)
+        f = z[:, -1]
+        return {"action": self.head(f), "features": f}
