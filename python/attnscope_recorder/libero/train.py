@@ -154,6 +154,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pad", type=int, default=4, help="random-shift augmentation (0: none)")
     ap.add_argument("--save-every", type=int, default=100)
     ap.add_argument("--log-every", type=int, default=20)
+    ap.add_argument("--until-step", type=int, default=0,
+                    help="stop at this step (0: --steps) and write policy.pt there; the schedule stays --steps'")
     args = ap.parse_args(argv)
 
     import torch
@@ -175,7 +177,7 @@ def main(argv=None) -> int:
 
     os.makedirs(args.out, exist_ok=True)
     state_path = os.path.join(args.out, "state.pt")
-    run_args = {k: v for k, v in vars(args).items() if k not in ("threads", "save-every", "log_every", "save_every", "out")}
+    run_args = {k: v for k, v in vars(args).items() if k not in ("threads", "log_every", "save_every", "out", "until_step")}
     run_args["demos"] = [os.path.abspath(p) for p in paths]
     run_args["data"] = fingerprint(paths)
 
@@ -224,7 +226,8 @@ def main(argv=None) -> int:
     policy.train()
     t0, seen, acc, acc_n = time.time(), 0, 0.0, 0
     wall0 = wall
-    while step < args.steps:
+    stop = min(args.steps, args.until_step) if args.until_step else args.steps
+    while step < stop:
         idx = torch.from_numpy(rng.integers(0, n, args.batch))
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
@@ -258,7 +261,7 @@ def main(argv=None) -> int:
         "data_dir": os.path.dirname(os.path.abspath(paths[0])),
         "demos": len(D["demo_lens"]), "samples": n, "image_size": D["image_size"],
         "tasks": D["task_names"], "instructions": D["instructions"],
-        "steps": step, "batch": args.batch, "lr": args.lr, "seed": args.seed, "augment": f"random shift {args.pad}",
+        "steps": step, "planned_steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed, "augment": f"random shift {args.pad}",
         "final_loss": round(final, 5), "loss_log": [[int(a), round(float(b), 5)] for a, b, _ in log[:: max(1, len(log) // 50)]],
         "wall_minutes": round(wall / 60, 1), "threads": args.threads,
         "command": "python -m attnscope_recorder.libero.train " + " ".join(sys.argv[1:] if argv is None else argv),
