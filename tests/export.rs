@@ -261,7 +261,8 @@ fn the_text_files_rows_equal_relevancy_json() {
         let targets: Vec<String> = ep.targets.iter().map(|t| t.name.clone()).collect();
         let mut seen = 0;
         for t in &targets {
-            for m in Method::ALL {
+            // The core's methods and the file's precomputed maps (issue 13).
+            for m in attnscope::analysis::methods(&ep) {
                 let shown = if m.needs_grad() { t.as_str() } else { "-" };
                 if !m.needs_grad() && t != &targets[0] {
                     continue;
@@ -678,8 +679,9 @@ fn the_step_json_rows_equal_relevancy_json_bit_for_bit() {
             )
             .unwrap();
             let rows = report["rows"].as_array().unwrap();
-            let grad_methods = Method::ALL.iter().filter(|m| m.needs_grad()).count();
-            let others = Method::ALL.len() - grad_methods;
+            let all = attnscope::analysis::methods(&ep);
+            let grad_methods = all.iter().filter(|m| m.needs_grad()).count();
+            let others = all.len() - grad_methods;
             assert_eq!(
                 rows.len(),
                 ep.targets.len() * grad_methods + others,

@@ -21,6 +21,11 @@ fn diagnose(
     params: &Params,
     step: usize,
 ) -> Result<String, AnalysisError> {
+    if let Method::Precomputed(name) = params.method {
+        return Ok(format!(
+            "the file's precomputed map {name:?} is 0 everywhere"
+        ));
+    }
     let tensors = read_step(ep, step, target, params)?;
     let layers = |a: &StepAttn| match a {
         StepAttn::SelfAttn(a) => a.clone(),
@@ -31,6 +36,9 @@ fn diagnose(
     let l = a.shape()[0];
     let layer = super::views::resolve_layer(params.layer, l).unwrap_or(l.saturating_sub(1));
     Ok(match (params.method, g) {
+        (Method::Precomputed(name), _) => {
+            format!("the file's precomputed map {name:?} is 0 everywhere")
+        }
         (Method::Raw | Method::Rollout, _) => {
             format!("the attention itself is 0 on the readout's row at layer {layer}, step {step}")
         }

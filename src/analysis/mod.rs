@@ -17,9 +17,10 @@ pub use blank::why_blank;
 pub use colour::{ramp_mix, ramp_position};
 pub use groups::{modality_shares, token_groups, Shares};
 pub use readout::{
-    chosen_target, main_targets, query_labels, readout, readout_of, token_labels, Readout,
+    chosen_target, main_targets, method_named, methods, query_labels, readout, readout_of,
+    token_labels, Readout,
 };
-pub use step::{full_matrix, layer_attention, read_step, readout_row, step_row};
+pub use step::{full_matrix, layer_attention, precomputed_rows, read_step, readout_row, step_row};
 pub use summary::{summarise, EpisodeSummary, TargetSummary};
 pub use timeline::{
     big_changes, group_columns, normalised, normalised_row, row_changes, timeline, Cache,

@@ -90,3 +90,21 @@ pub fn chosen_target(ep: &Episode, chosen: Option<&str>) -> String {
         .or_else(|| ep.targets.first().map(|t| t.name.clone()))
         .unwrap_or_default()
 }
+
+/// The methods an episode's maps can be drawn with: the core's, then the file's precomputed
+/// maps (`relevancy/<name>`).
+pub fn methods(ep: &Episode) -> Vec<crate::relevancy::Method> {
+    use crate::relevancy::Method;
+    let mut out = Method::ALL.to_vec();
+    out.extend(
+        ep.precomputed
+            .iter()
+            .map(|n| Method::Precomputed(crate::episode::intern(n))),
+    );
+    out
+}
+
+/// A method of the episode by name (a core method or a precomputed map).
+pub fn method_named(ep: &Episode, name: &str) -> Option<crate::relevancy::Method> {
+    methods(ep).into_iter().find(|m| m.name() == name)
+}

@@ -192,6 +192,24 @@ pub fn step_row(
     target: &str,
     params: &Params,
 ) -> Result<Array1<f64>, AnalysisError> {
+    if let crate::relevancy::Method::Precomputed(name) = params.method {
+        let rows = precomputed_rows(ep, name)?;
+        let row = rows
+            .row(step.min(rows.nrows().saturating_sub(1)))
+            .to_owned();
+        if let Some(i) = row.iter().position(|x| !x.is_finite()) {
+            return Err(AnalysisError::Step {
+                step,
+                error: RelevancyError::NonFinite {
+                    tensor: format!("relevancy/{name}"),
+                    layer: 0,
+                    head: i,
+                    value: row[i],
+                },
+            });
+        }
+        return Ok(row);
+    }
     let tensors = read_step(ep, step, target, params)?;
     let readout = readout(ep).ok_or_else(|| AnalysisError::NoAttention {
         address: ep.address.clone(),
@@ -248,4 +266,49 @@ pub fn layer_attention(
             .mean_axis(ndarray::Axis(0))
             .unwrap_or_else(|| Array2::zeros((la.shape()[1], la.shape()[2])))),
     }
+}
+
+/// A precomputed map's readout rows, [T, N]: the stored rows of a [T, N] map, or the readout's
+/// row of each step of a [T, N, N] one; the readout's own entry 0 as for a computed row.
+pub fn precomputed_rows(ep: &Episode, name: &str) -> Result<Array2<f64>, AnalysisError> {
+    let ro = readout(ep).ok_or_else(|| AnalysisError::NoAttention {
+        address: ep.address.clone(),
+    })?;
+    let map = ep.read_precomputed(name)?;
+    let d = map.data;
+    let mut rows = match d.ndim() {
+        2 => d
+            .into_dimensionality::<ndarray::Ix2>()
+            .map_err(|e| shape_error(ep, name, e))?,
+        3 => {
+            let d = d
+                .into_dimensionality::<ndarray::Ix3>()
+                .map_err(|e| shape_error(ep, name, e))?;
+            let r = ro.index.min(d.shape()[1].saturating_sub(1));
+            d.index_axis(ndarray::Axis(1), r).to_owned()
+        }
+        _ => {
+            return Err(AnalysisError::Episode(
+                crate::episode::EpisodeError::invalid(
+                    &ep.path,
+                    format!("dataset 'steps/relevancy/{name}'"),
+                    "[T, N] or [T, N, N]",
+                    format!("shape {:?}", d.shape()),
+                ),
+            ))
+        }
+    };
+    if ro.in_row && ro.index < rows.ncols() {
+        rows.column_mut(ro.index).fill(0.0);
+    }
+    Ok(rows)
+}
+
+fn shape_error(ep: &Episode, name: &str, e: ndarray::ShapeError) -> AnalysisError {
+    AnalysisError::Episode(crate::episode::EpisodeError::invalid(
+        &ep.path,
+        format!("dataset 'steps/relevancy/{name}'"),
+        "[T, N] or [T, N, N]",
+        e.to_string(),
+    ))
 }

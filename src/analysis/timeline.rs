@@ -60,7 +60,24 @@ pub fn timeline(
     }
     let mut rows = Array2::<f64>::zeros((ep.steps, n));
     let mut invalid = Vec::new();
-    for t in 0..ep.steps {
+    if let crate::relevancy::Method::Precomputed(name) = params.method {
+        // Read once, whole: the file holds the rows.
+        let pre = super::precomputed_rows(ep, name)?;
+        for t in 0..ep.steps.min(pre.nrows()) {
+            let row = pre.row(t);
+            if let Some(i) = row.iter().position(|x| !x.is_finite()) {
+                rows.row_mut(t).fill(f64::NAN);
+                invalid.push((t, format!("{} in relevancy/{name} at token {i}", row[i])));
+            } else {
+                let m = row.len().min(n);
+                rows.row_mut(t)
+                    .slice_mut(ndarray::s![..m])
+                    .assign(&row.slice(ndarray::s![..m]));
+            }
+        }
+        progress(ep.steps, ep.steps);
+    }
+    for t in (0..ep.steps).filter(|_| !params.method.is_precomputed()) {
         match step_row(ep, t, target, params) {
             Ok(row) => {
                 let m = row.len().min(n);

@@ -9,8 +9,11 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use attnscope::analysis::views::AttentionChoice;
 use attnscope::analysis::Normalisation;
+use attnscope::episode::Episode;
 use attnscope::export::FigureFormat;
 use attnscope::relevancy::{Fusion, Heads, Method, Params};
+
+use super::{usage, Failure};
 
 /// A parser for a type with `ALL`, `name()` and `parse()`: its names are the possible values.
 macro_rules! named_parser {
@@ -21,7 +24,6 @@ macro_rules! named_parser {
         }
     };
 }
-named_parser!(method, Method);
 named_parser!(heads, Heads);
 named_parser!(fusion, Fusion);
 named_parser!(norm, Normalisation);
@@ -85,8 +87,10 @@ pub struct PrintArgs {
     /// The scalar target of the shares and overlay (default: the first target).
     #[arg(long)]
     pub target: Option<String>,
-    #[arg(long, value_parser = method(), default_value_t = DEFAULT.method)]
-    pub method: Method,
+    /// A relevancy method (chefer, raw, rollout, grad-rollout, gradcam) or the name of a map
+    /// the file holds (`relevancy/<name>`).
+    #[arg(long, default_value = DEFAULT.method.name())]
+    pub method: String,
     #[arg(long, value_parser = heads(), default_value_t = DEFAULT.heads)]
     pub heads: Heads,
     /// Columns (default: the terminal's width, or 160).
@@ -141,8 +145,10 @@ pub struct SummaryArgs {
     pub paths: Vec<String>,
     #[arg(long, value_enum, default_value = "table")]
     pub format: SummaryFormat,
-    #[arg(long, value_parser = method(), default_value_t = DEFAULT.method)]
-    pub method: Method,
+    /// A relevancy method (chefer, raw, rollout, grad-rollout, gradcam) or the name of a map
+    /// the file holds (`relevancy/<name>`).
+    #[arg(long, default_value = DEFAULT.method.name())]
+    pub method: String,
     #[arg(long, value_parser = heads(), default_value_t = DEFAULT.heads)]
     pub heads: Heads,
 }
@@ -160,8 +166,10 @@ pub struct InfoArgs {
 /// What picks one relevancy map (`relevancy` and `export`).
 #[derive(Args, Debug)]
 pub struct MethodArgs {
-    #[arg(long, value_parser = method(), default_value_t = DEFAULT.method)]
-    pub method: Method,
+    /// A relevancy method (chefer, raw, rollout, grad-rollout, gradcam) or the name of a map
+    /// the file holds (`relevancy/<name>`).
+    #[arg(long, default_value = DEFAULT.method.name())]
+    pub method: String,
     /// Head weighting of the Chefer rules.
     #[arg(long, value_parser = heads(), default_value_t = DEFAULT.heads)]
     pub heads: Heads,
@@ -177,15 +185,34 @@ pub struct MethodArgs {
 }
 
 impl MethodArgs {
-    pub fn params(&self) -> Params {
-        Params {
-            method: self.method,
+    /// The parameters for `ep` (whose precomputed maps may be named as methods).
+    pub fn params(&self, ep: &Episode) -> Result<Params, Failure> {
+        Ok(Params {
+            method: method_of(ep, &self.method)?,
             heads: self.heads,
             fusion: self.fusion,
             start_layer: self.start_layer,
             layer: self.layer,
-        }
+        })
     }
+}
+
+/// A method by name: one of the core's, or a precomputed map of `ep`; a usage error listing
+/// the valid ones otherwise.
+pub fn method_of(ep: &Episode, name: &str) -> Result<Method, Failure> {
+    Method::parse(name)
+        .or_else(|| attnscope::analysis::method_named(ep, name))
+        .ok_or_else(|| {
+            let valid: Vec<&str> = attnscope::analysis::methods(ep)
+                .into_iter()
+                .map(|m| m.name())
+                .collect();
+            usage(format!(
+                "{}: unknown method {name:?} (valid: {})",
+                ep.address,
+                valid.join(", ")
+            ))
+        })
 }
 
 #[derive(Args, Debug)]

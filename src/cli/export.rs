@@ -32,7 +32,7 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
         vec![a.step.unwrap_or(0)]
     };
     let opts = ExportOptions {
-        params: a.m.params(),
+        params: a.m.params(&ep)?,
         target: a.target.clone(),
         attention: a.attention().map_err(usage)?,
         norm: a.norm,

@@ -4,7 +4,7 @@ use std::io::IsTerminal;
 
 use attnscope::episode;
 use attnscope::export::ansi::buffer_to_ansi;
-use attnscope::relevancy::{Heads, Method};
+use attnscope::relevancy::Heads;
 use attnscope::tui::{self, Action, ColorDepth};
 
 use super::args::{ColorArg, PrintArgs};
@@ -42,11 +42,10 @@ pub fn run(a: &PrintArgs) -> Result<u8, Failure> {
     };
     // The app's own actions pick the method, the heads and the target, as keys would.
     let mut actions = Vec::new();
-    let steps_to = |all: &[Method], m: Method| all.iter().position(|x| *x == m).unwrap_or(0);
-    actions.extend(std::iter::repeat_n(
-        Action::MethodNext,
-        steps_to(&Method::ALL, a.method),
-    ));
+    let method = super::args::method_of(&ep, &a.method)?;
+    let all = attnscope::analysis::methods(&ep);
+    let to = all.iter().position(|x| *x == method).unwrap_or(0);
+    actions.extend(std::iter::repeat_n(Action::MethodNext, to));
     let heads = Heads::ALL.iter().position(|x| *x == a.heads).unwrap_or(0);
     actions.extend(std::iter::repeat_n(Action::HeadsNext, heads));
     if let Some(t) = target_of(&ep, a.target.as_deref())? {

@@ -14,7 +14,7 @@ pub fn run(a: &RelevancyArgs) -> Result<u8, Failure> {
             ep.address
         )));
     }
-    let params = a.m.params();
+    let params = a.m.params(&ep)?;
     let target = target_of(&ep, a.target.as_deref())?;
     if params.method.needs_grad() && target.is_none() {
         return Err(unreadable(format!(

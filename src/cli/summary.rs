@@ -2,7 +2,7 @@
 
 use attnscope::analysis::{self, EpisodeSummary};
 use attnscope::episode::Episode;
-use attnscope::relevancy::Params;
+use attnscope::relevancy::{Method, Params};
 use attnscope::report::SummaryReport;
 
 use super::args::{SummaryArgs, SummaryFormat};
@@ -10,8 +10,11 @@ use super::{expand, out, warn, Failure};
 
 pub fn run(a: &SummaryArgs) -> Result<u8, Failure> {
     let (episodes, mut errors) = expand(&a.paths);
+    // A core method, or a precomputed map each episode names (an episode without it is an
+    // error of its own).
+    let core = Method::parse(&a.method);
     let params = Params {
-        method: a.method,
+        method: core.unwrap_or(Method::Precomputed(attnscope::episode::intern(&a.method))),
         heads: a.heads,
         ..Params::default()
     };
@@ -39,12 +42,22 @@ pub fn run(a: &SummaryArgs) -> Result<u8, Failure> {
 
 /// Summaries of many episodes, on every core: relevancy is computed in parallel (HDF5 reads
 /// are serialised by the library's lock, the arithmetic is not).
-fn summarise_all(
-    episodes: &[Episode],
-    params: &Params,
-) -> Vec<Result<EpisodeSummary, analysis::AnalysisError>> {
+fn summarise_all(episodes: &[Episode], params: &Params) -> Vec<Result<EpisodeSummary, String>> {
     // A cache per episode: a summary computes each of its timelines once, and keeps none.
     attnscope::par::map(episodes, attnscope::par::threads(), |ep| {
-        analysis::summarise(ep, &analysis::Cache::new(), params)
+        if let Method::Precomputed(name) = params.method {
+            if ep.layout.is_some() && !ep.precomputed.iter().any(|p| p == name) {
+                return Err(format!(
+                    "no method {name:?}: not a relevancy method, and the file holds no such \
+                     precomputed map (valid: {})",
+                    analysis::methods(ep)
+                        .iter()
+                        .map(|m| m.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ));
+            }
+        }
+        analysis::summarise(ep, &analysis::Cache::new(), params).map_err(|e| e.to_string())
     })
 }

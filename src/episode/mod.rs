@@ -423,6 +423,24 @@ impl Episode {
     }
 }
 
+/// A name that lives as long as the program (a precomputed map's, so that a relevancy method
+/// can name it and stay `Copy`): each distinct name is stored once.
+pub fn intern(name: &str) -> &'static str {
+    use std::collections::HashSet;
+    use std::sync::{Mutex, OnceLock};
+    static NAMES: OnceLock<Mutex<HashSet<&'static str>>> = OnceLock::new();
+    let mut set = match NAMES.get_or_init(Default::default).lock() {
+        Ok(s) => s,
+        Err(poisoned) => poisoned.into_inner(),
+    };
+    if let Some(&s) = set.get(name) {
+        return s;
+    }
+    let s: &'static str = Box::leak(name.to_string().into_boxed_str());
+    set.insert(s);
+    s
+}
+
 /// Opens whatever `address` names: an episode file (HDF5 or pickle), `FILE#demo_<i>`, or a
 /// LIBERO demonstration file (every demo in it). Directories go through [`catalog`].
 pub fn open(address: &str) -> Result<Vec<Episode>, EpisodeError> {

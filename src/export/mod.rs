@@ -300,6 +300,7 @@ pub fn relevancy_key(target: &str, params: &Params) -> String {
         Method::Chefer => format!("{}_{m}_{}", safe(target), params.heads.name()),
         Method::GradRollout | Method::GradCam => format!("{}_{m}", safe(target)),
         Method::Raw | Method::Rollout => m.to_string(),
+        Method::Precomputed(name) => format!("precomputed_{}", safe(name)),
     }
 }
 

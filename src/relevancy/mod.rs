@@ -69,8 +69,7 @@ impl Default for Exec {
 use kernel::{need_grad, need_heads, one_layer, same_shape, shape_err, start_layer, Stack};
 
 /// How a relevancy map is computed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Method {
     /// Chefer, Gur & Wolf (2021), rules 5-6 (and 10-11 for encoder-decoder models).
     Chefer,
@@ -81,8 +80,16 @@ pub enum Method {
     /// Rollout of `max(0, mean_h(A ⊙ ∇A))`.
     GradRollout,
     /// Attention Grad-CAM.
-    #[serde(rename = "gradcam")]
     GradCam,
+    /// A map computed elsewhere and stored with the episode (FORMAT.md `relevancy/<name>`): read,
+    /// never computed by the core. The name is the file's.
+    Precomputed(&'static str),
+}
+
+impl serde::Serialize for Method {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
+    }
 }
 
 impl Method {
@@ -93,17 +100,24 @@ impl Method {
         Method::GradRollout,
         Method::GradCam,
     ];
-    pub fn name(self) -> &'static str {
+    pub const fn name(self) -> &'static str {
         match self {
             Method::Chefer => "chefer",
             Method::Raw => "raw",
             Method::Rollout => "rollout",
             Method::GradRollout => "grad-rollout",
             Method::GradCam => "gradcam",
+            Method::Precomputed(name) => name,
         }
     }
+    /// One of the core's methods by name ([`Method::ALL`]; a precomputed map is named by its
+    /// episode).
     pub fn parse(s: &str) -> Option<Method> {
         Method::ALL.into_iter().find(|m| m.name() == s)
+    }
+    /// Whether the map is read from the file rather than computed.
+    pub fn is_precomputed(self) -> bool {
+        matches!(self, Method::Precomputed(_))
     }
     /// Whether the method needs the gradient of a target.
     pub fn needs_grad(self) -> bool {
@@ -155,6 +169,14 @@ impl Fusion {
     }
     pub fn parse(s: &str) -> Option<Fusion> {
         Fusion::ALL.into_iter().find(|m| m.name() == s)
+    }
+}
+
+/// The core was asked to compute a map that is read from the file.
+fn precomputed(name: &str) -> RelevancyError {
+    RelevancyError::Shape {
+        what: "method".into(),
+        detail: format!("{name} is a precomputed map: it is read from the file, not computed"),
     }
 }
 
@@ -327,6 +349,7 @@ fn plan(s: &Single, p: &Params) -> Result<Plan, RelevancyError> {
         Method::GradRollout => Plan::GradRollout(start_layer("start layer", p.start_layer, l)?),
         Method::Raw => Plan::Raw(one_layer("layer", p.layer, l)?),
         Method::GradCam => Plan::GradCam(one_layer("layer", p.layer, l)?),
+        Method::Precomputed(name) => return Err(precomputed(name)),
     })
 }
 
@@ -537,6 +560,7 @@ fn ed_plan<'s, 'a>(
         }
         Method::Raw => EdPlan::Raw(one_layer("layer", p.layer, ld)?),
         Method::GradCam => EdPlan::GradCam(one_layer("layer", p.layer, ld)?),
+        Method::Precomputed(name) => return Err(precomputed(name)),
     })
 }
 

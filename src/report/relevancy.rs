@@ -77,18 +77,44 @@ impl RelevancyReport {
             .map(|t| t.label.clone())
             .unwrap_or_default();
         let mut out = Vec::with_capacity(steps.len());
+        let precomputed_full = match (params.method, full) {
+            (Method::Precomputed(name), true) => Some(ep.read_precomputed(name)?.data),
+            _ => None,
+        };
         for &s in steps {
-            let computed = read_step(ep, s, target, params).and_then(|tensors| {
-                let n = (tensors.n_tokens != tokens.len()).then_some(tensors.n_tokens);
-                let r = if full {
-                    full_matrix(&tensors, params).map(|m| {
-                        StepResult::Matrix(m.rows().into_iter().map(|r| r.to_vec()).collect())
-                    })
-                } else {
-                    readout_row(&tensors, params, &ro).map(|r| StepResult::Row(r.to_vec()))
-                };
-                Ok((n, r?))
-            });
+            let computed = if let Method::Precomputed(name) = params.method {
+                match &precomputed_full {
+                    Some(d) if d.ndim() == 3 => {
+                        let m = d.index_axis(ndarray::Axis(0), s);
+                        let rows = m
+                            .outer_iter()
+                            .map(|r| r.iter().copied().collect())
+                            .collect();
+                        Ok((None, StepResult::Matrix(rows)))
+                    }
+                    Some(d) => Ok((
+                        None,
+                        StepResult::Invalid(format!(
+                            "the precomputed map {name:?} is {:?}: rows only, no full matrix",
+                            d.shape()
+                        )),
+                    )),
+                    None => crate::analysis::step_row(ep, s, target, params)
+                        .map(|r| (None, StepResult::Row(r.to_vec()))),
+                }
+            } else {
+                read_step(ep, s, target, params).and_then(|tensors| {
+                    let n = (tensors.n_tokens != tokens.len()).then_some(tensors.n_tokens);
+                    let r = if full {
+                        full_matrix(&tensors, params).map(|m| {
+                            StepResult::Matrix(m.rows().into_iter().map(|r| r.to_vec()).collect())
+                        })
+                    } else {
+                        readout_row(&tensors, params, &ro).map(|r| StepResult::Row(r.to_vec()))
+                    };
+                    Ok((n, r?))
+                })
+            };
             let (n_tokens, result) = match computed {
                 Ok(x) => x,
                 Err(AnalysisError::Step { error, .. }) => {

@@ -26,7 +26,7 @@ use super::{Opener, SaveRequest, Saver};
 use crate::analysis::views::{self, AttentionChoice, Heatmap, Rows, ShareLines, StackInfo};
 use crate::analysis::{self, Normalisation, Timeline};
 use crate::episode::Episode;
-use crate::relevancy::{Heads, Method, Params};
+use crate::relevancy::{Heads, Params};
 
 /// How many steps ahead of the cursor frames are decoded.
 pub const PREFETCH: usize = 6;
@@ -782,8 +782,9 @@ impl App {
                 self.playback.anchor = None;
             }
             A::MethodNext | A::MethodPrev => {
+                let all = self.episode().map(analysis::methods).unwrap_or_default();
                 let p = &mut self.choice.params;
-                p.method = cycle(&Method::ALL, p.method, action == A::MethodNext);
+                p.method = cycle(&all, p.method, action == A::MethodNext);
             }
             A::HeadsNext => {
                 let p = &mut self.choice.params;
@@ -1113,7 +1114,10 @@ impl App {
                 .map(|t| (t, params))
                 .collect(),
             Screen::Compare => match self.compare_target_name() {
-                Some(t) => Method::ALL
+                Some(t) => self
+                    .episode()
+                    .map(analysis::methods)
+                    .unwrap_or_default()
                     .into_iter()
                     .map(|method| (t.clone(), Params { method, ..params }))
                     .collect(),

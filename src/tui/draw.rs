@@ -354,7 +354,7 @@ fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
         let Some(target) = app.compare_target_name() else {
             return;
         };
-        for ((_, r), m) in areas.heatmaps.iter().zip(crate::relevancy::Method::ALL) {
+        for ((_, r), m) in areas.heatmaps.iter().zip(crate::analysis::methods(ep)) {
             let params = crate::relevancy::Params {
                 method: m,
                 ..c.params

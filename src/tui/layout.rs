@@ -76,7 +76,10 @@ pub fn compute(app: &App, area: Rect) -> Areas {
         Screen::Compare => {
             // The methods side by side where the width allows, in rows otherwise: every
             // method on screen, as many token rows as fit (the rest scroll).
-            let n = crate::relevancy::Method::ALL.len() as u16;
+            let n = app
+                .episode()
+                .map(|e| crate::analysis::methods(e).len())
+                .unwrap_or(1) as u16;
             let per_row = (body.width / COMPARE_MIN_W).clamp(1, n);
             let nrows = n.div_ceil(per_row);
             let need = heat_rows(app) + HEATMAP_CHROME;

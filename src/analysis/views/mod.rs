@@ -33,6 +33,7 @@ pub fn describe(target: &str, params: &Params) -> String {
         Method::Rollout => s += &format!(" · fusion {}", params.fusion.name()),
         Method::Raw | Method::GradCam => s += &format!(" · layer {}", params.layer),
         Method::GradRollout => {}
+        Method::Precomputed(_) => s += " (precomputed, from the file)",
     }
     if params.start_layer != 0
         && matches!(

@@ -31,7 +31,7 @@ mod row_or_invalid {
 }
 
 /// The readout rows of `step`: for each target, each method with a gradient, then once each
-/// method without one, all under `params` (its head weighting, fusion, start layer and layer
+/// method without one (precomputed maps included), all under `params` (its head weighting, fusion, start layer and layer
 /// apply to every method; only the method changes). Episodes without attention have none.
 pub fn readout_rows(
     ep: &Episode,
@@ -61,7 +61,10 @@ pub fn readout_rows(
             add(Some(&t.name), m)?;
         }
     }
-    for m in Method::ALL.into_iter().filter(|m| !m.needs_grad()) {
+    for m in crate::analysis::methods(ep)
+        .into_iter()
+        .filter(|m| !m.needs_grad())
+    {
         add(None, m)?;
     }
     Ok(rows)
