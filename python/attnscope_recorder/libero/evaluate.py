@@ -186,13 +186,23 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="directory for results.json")
     ap.add_argument("--write-meta", action="store_true", help="store the success in the checkpoint's meta")
     ap.add_argument("--record", metavar="DIR", help="record a success and a failure per task into DIR")
-    ap.add_argument("--from-results", metavar="JSON", help="skip the evaluation: record from these results")
+    ap.add_argument("--from-results", metavar="JSON", nargs="+",
+                    help="skip the evaluation: use these results (merged; --tasks picks what to record)")
     args = ap.parse_args(argv)
     if not os.path.isfile(args.checkpoint):
         raise SystemExit(f"{args.checkpoint}: no such checkpoint")
     if args.from_results:
-        with open(args.from_results) as fh:
-            res = json.load(fh)
+        res = None
+        for p in args.from_results:
+            with open(p) as fh:
+                r = json.load(fh)
+            if res is None:
+                res = r
+            else:
+                for k in ("seed", "steps", "settle"):
+                    if r.get(k) != res.get(k):
+                        raise SystemExit(f"{p}: {k} {r.get(k)} differs from {args.from_results[0]}'s {res.get(k)}")
+                res["results"].update(r["results"])
     else:
         res = evaluate(args.checkpoint, args.tasks, args.episodes, args.seed, args.steps, args.settle,
                        args.threads, args.first_init)
@@ -204,17 +214,19 @@ def main(argv=None) -> int:
             print(f"task {tid} {r['task']}: {r['successes']}/{r['episodes']} "
                   f"(init states {r['rollouts'][0]['init']}-{r['rollouts'][-1]['init']}, seed {args.seed}, "
                   f"<= {args.steps} steps)")
-        if args.write_meta:
-            import torch
+    if args.write_meta:
+        import torch
 
-            st = torch.load(args.checkpoint, map_location="cpu")
-            st.setdefault("meta", {})["success"] = {
-                tid: {"successes": r["successes"], "episodes": r["episodes"],
-                      "init_states": [x["init"] for x in r["rollouts"]]} for tid, r in res["results"].items()}
-            st["meta"]["success_protocol"] = res["protocol"] + f"; <= {args.steps} steps; seed {args.seed}"
-            torch.save(st, args.checkpoint + ".tmp")
-            os.replace(args.checkpoint + ".tmp", args.checkpoint)
+        st = torch.load(args.checkpoint, map_location="cpu")
+        st.setdefault("meta", {}).setdefault("success", {}).update({
+            tid: {"successes": r["successes"], "episodes": r["episodes"],
+                  "init_states": [x["init"] for x in r["rollouts"]]} for tid, r in res["results"].items()})
+        st["meta"]["success_protocol"] = res["protocol"] + f"; <= {res['steps']} steps; seed {res['seed']}"
+        torch.save(st, args.checkpoint + ".tmp")
+        os.replace(args.checkpoint + ".tmp", args.checkpoint)
     if args.record:
+        if args.from_results:
+            res = dict(res, results={k: v for k, v in res["results"].items() if int(k) in args.tasks})
         for p in record(args.checkpoint, res, args.record, res.get("seed", args.seed), res.get("steps", args.steps),
                         res.get("settle", args.settle), args.threads):
             print(p)
