@@ -318,3 +318,88 @@ def test_pickle_episode_has_names_and_origin(tmp_path):
     assert tree["steps"]["proprio"]["names"] == baku_repo.LIBERO_PROPRIO_NAMES
     assert tree["steps"]["action"]["names"] == baku_repo.LIBERO_ACTION_NAMES
     assert tree["frames"]["pixels"]["origin"] == "upper" and tree["frames"]["pixels"]["data"].shape == (2, SIZE, SIZE, 3)
+
+
+def _spatial_reference(agent, obs_list):
+    """BAKU's act() under enable_grad, unrecorded: the projection layer's input (F) kept by a
+    pre-hook at each encoder call, the actor's output kept by a wrapper that hands act() a
+    detached copy, and torch.autograd.grad of the action target with respect to each F. Per
+    step: {pixel key: grad_x_act of the current frame}."""
+    import utils   # BAKU's own
+    from attnscope_recorder.recording import detach
+
+    maps = []
+    for step, obs in enumerate(obs_list):
+        kept, outs = [], []
+        h = agent.encoder.projection_layer.register_forward_pre_hook(lambda m, a: kept.append(a[0]))
+        real = agent.actor.forward
+
+        def fwd(*a, **k):
+            o = real(*a, **k)
+            outs.append(o)
+            return detach(o)
+
+        agent.actor.forward = fwd
+        try:
+            with torch.enable_grad(), utils.eval_mode(agent):
+                agent.act(dict(obs), PROMPT, STATS, step, 0, eval_mode=True)
+        finally:
+            del agent.actor.forward
+            h.remove()
+        y = 0.5 * outs[0].mean[0, -1, :7].pow(2).sum()
+        gs = torch.autograd.grad(y, kept[:2])
+        maps.append({k: torch.relu((g[-1].double() * F[-1].detach().double()).sum(0)).numpy()
+                     for k, F, g in zip(["pixels", "pixels_egocentric"], kept, gs)})
+    return maps
+
+
+@pytest.mark.parametrize("overrides", [(), ("suite.history=true", "suite.eval_history_len=3")],
+                         ids=["no-history", "history"])
+def test_replay_spatial_and_film_on_bakus_agent(tmp_path, overrides):
+    """With replay, spatial maps and FiLM: act() runs inside the recorded step, its actions are
+    still bit-equal to an unrecorded agent's, the maps equal plain autograd's, and the faithfulness
+    of the episode replays BAKU's actor to the recording."""
+    from attnscope_recorder.faithfulness import evaluate
+
+    steps = 4
+    plain, obs_list = run(agent_for(*overrides), steps)
+    agent = agent_for(*overrides)
+    rec = baku_repo.recorder(agent, replay=True, spatial=True, film=True)
+    p = tmp_path / "ep.h5"
+    with rec:
+        rec.begin_episode(str(p))
+        got, _ = run(agent, steps, path=p, rec=rec)
+        rec.end_episode()
+    for a, b in zip(plain, got):
+        np.testing.assert_array_equal(a, b)
+    want = _spatial_reference(agent_for(*overrides), obs_list)
+    with h5py.File(p, "r") as f:
+        g = f["steps/spatial"]
+        assert list(g.attrs["cameras"]) == ["pixels", "pixels_egocentric"]
+        for t in range(steps):
+            for k in ("pixels", "pixels_egocentric"):
+                m = g[f"grad_x_act/action/{k}"]
+                assert m.shape == (steps, SIZE // 8, SIZE // 8) and m.attrs["module"] == "encoder.projection_layer"
+                np.testing.assert_allclose(m[t], want[t][k], rtol=5e-3, atol=2e-3 * want[t][k].max())
+        share = f["steps/film/action/share"][()]
+        assert ((share > 0) & (share < 1)).all()
+        assert f["steps/inputs"].attrs["module"] == "" and list(f["steps/inputs"].attrs["args"])[0] == "obs"
+        shapes = f["steps/inputs/_shape_obs"][()]
+        if overrides:
+            assert [int(s[1]) for s in shapes] == [4, 7, 10, 10]     # lang + 1, 2, 3, 3 steps of 3 features
+        else:
+            assert (shapes[:, 1] == 4).all()
+    # (Shapley sampled past 5 tokens, with few permutations: quick; its exactness is test_faithfulness's.)
+    evaluate(str(p), baku_repo.recorder(agent_for(*overrides), replay=True), methods=["chefer_mean", "raw"],
+             exact_max_tokens=5, shapley_permutations=4, random_orders=4)
+    with h5py.File(p, "r") as f:
+        g = f["faithfulness"]
+        assert g.attrs["replay"] == "passed" and g.attrs["replay_target_action"] <= 1e-6
+        n = len(f["tokens/label"])
+        mask = f["steps/token_mask"][()] if "steps/token_mask" in f else np.ones((steps, n), np.uint8)
+        np.testing.assert_array_equal(g["n_removable"][()], mask.sum(1) - 1)
+        for t in range(steps):
+            m = int(g["n_removable"][t])
+            order = g["action/chefer_mean/order"][t]
+            assert set(order[:m]) == set(np.flatnonzero(mask[t])) - {mask.shape[1] - 1} and (order[m:] == -1).all()
+            assert np.isfinite(g["action/chefer_mean/deletion"][t]).all()

@@ -176,6 +176,23 @@ def test_areas_curves_and_shapley_against_plain_numpy(tmp_path):
             assert g["action/random/deletion_mean"][t][0] == 0
 
 
+def test_sampled_shapley_agrees_with_exact_within_its_stated_error(tmp_path):
+    p = tmp_path / "ep.h5"
+    policy, rec, xs = record_nano(p, steps=2)
+    evaluate(str(p), nano_recorder(policy), methods=["raw"])
+    with h5py.File(p, "r") as f:
+        exact = f["faithfulness/action/shapley/values"][()]
+    evaluate(str(p), nano_recorder(policy), methods=["raw"], exact_max_tokens=0, shapley_permutations=400)
+    with h5py.File(p, "r") as f:
+        g = f["faithfulness/action/shapley"]
+        assert (g["exact"][()] == 0).all() and f["faithfulness"].attrs["shapley_permutations"] == 400
+        est, se = g["values"][()], g["stderr"][()]
+    assert (se[:, :4] > 0).all() and (se[:, 4] == 0).all()
+    assert (np.abs(est - exact) <= 4 * se + 1e-9).all(), (est, exact, se)
+    # Efficiency holds for every permutation, so for their mean: sum phi = y(all) - y(none).
+    np.testing.assert_allclose(est.sum(1), exact.sum(1), rtol=1e-4)
+
+
 def test_a_model_whose_output_depends_on_one_token(tmp_path):
     policy, x = one_token_policy(n=6, j=2)
     p = tmp_path / "one.h5"
