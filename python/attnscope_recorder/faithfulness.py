@@ -400,9 +400,9 @@ def evaluate(episode_path: str, module: Any, targets: Optional[Sequence[str]] = 
                             f"(relative difference {d:.2e} > {TOLERANCE:g}). Is it the policy, with the weights, "
                             "that recorded the episode? Refused: no knockout was run")
                     base_act[s] = o.action[0]
-            say(f"{path}: replay reproduces the recording ({len(sel)} steps; largest relative difference "
-                + ", ".join(f"{t} {worst[t][0]:.1e}" for t in valued)
-                + (f", action {worst_a[0]:.1e}" if has_action else "") + ")")
+            say(f"{path}: replay reproduces the recording ({len(sel)} steps; largest relative difference: "
+                + ", ".join(f"target {t} {worst[t][0]:.1e}" for t in valued)
+                + (f", the action {worst_a[0]:.1e}" if has_action else "") + ")")
 
             # 2. Knockouts, step by step.
             for s in sel:

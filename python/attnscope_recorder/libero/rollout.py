@@ -13,6 +13,15 @@ then up to `--steps` recorded policy steps, stopping early when the task succeed
 the environment step counted from the reset, so it starts at `--settle`). The policy sees
 both cameras upright; the frames are stored as rendered (OpenGL order, row 0 at the bottom) with
 origin = lower.
+
+Recording options (docs/FORMAT.md): `--replay` stores the actor's input per step (steps/inputs:
+what `attnscope_recorder.faithfulness` replays); `--spatial` both cameras' image-space maps
+(steps/spatial: grad_x_act and gradcam, 16 x 16 for 128 x 128 frames, flipped with the frames),
+`--spatial-pixels` also input_x_grad at full resolution; `--film` the FiLM conditioning's
+gradient x input (steps/film); `--faithfulness` (implies --replay) runs the faithfulness
+evaluation on each file once it is written (the /faithfulness group). `--fast-render` renders
+as `libero.render.fast_render` does (no shadows, no reflections), as a policy trained on such
+frames (`libero.train`) was.
 """
 
 from __future__ import annotations
@@ -86,15 +95,32 @@ def main(argv: List[str] = None) -> int:
     ap.add_argument("--init", type=int, default=None, help="init state index (default: the episode index)")
     ap.add_argument("--seed", type=int, default=0, help="the policy's init seed and the env seed")
     ap.add_argument("--checkpoint", default=None, help="a checkpoint written by attnscope_recorder.policies.baku_arch.save")
-    ap.add_argument("--size", type=int, default=128, help="camera height and width")
+    ap.add_argument("--size", type=int, default=None,
+                    help="camera height and width (default: the checkpoint's image size, else 128)")
     ap.add_argument("--out", default="episodes")
     ap.add_argument("--format", choices=["hdf5", "pickle"], default="hdf5")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the machine is shared)")
     ap.add_argument("--allow-non-kitchen", action="store_true")
+    ap.add_argument("--replay", action="store_true", help="store replay inputs (steps/inputs)")
+    ap.add_argument("--spatial", action="store_true", help="record both cameras' spatial maps (steps/spatial)")
+    ap.add_argument("--spatial-pixels", action="store_true", help="also input_x_grad on the pixels (full resolution)")
+    ap.add_argument("--film", action="store_true", help="record the FiLM conditioning's gradient x input (steps/film)")
+    ap.add_argument("--faithfulness", action="store_true",
+                    help="after each episode, add the /faithfulness group (implies --replay)")
+    ap.add_argument("--fast-render", action="store_true", help="no shadows or reflections (libero.render.fast_render)")
     args = ap.parse_args(argv)
+    if args.faithfulness:
+        args.replay = True
+    if args.faithfulness and args.format != "hdf5":
+        raise SystemExit("--faithfulness reads HDF5 episodes: use --format hdf5")
 
     prepare_libero()
     import torch
+
+    if args.size is None:
+        args.size = 128
+        if args.checkpoint:
+            args.size = int(torch.load(args.checkpoint, map_location="cpu")["config"].get("image_size", 128))
 
     torch.set_num_threads(args.threads)
     from libero.libero import benchmark, get_libero_path
@@ -133,6 +159,10 @@ def main(argv: List[str] = None) -> int:
             init = ep if args.init is None else args.init
             env.seed(args.seed + ep)
             env.reset()
+            if args.fast_render:
+                from .render import fast_render
+
+                fast_render(env)
             obs = env.set_init_state(init_states[init % len(init_states)])
             for _ in range(args.settle):
                 obs, _, _, _ = env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
@@ -157,9 +187,14 @@ def main(argv: List[str] = None) -> int:
                 "action_execution": "exponential temporal aggregation of 10-step chunks, k = 0.01",
                 "stack": f"libero {_version('libero')}, robosuite {_version('robosuite')}, mujoco {_version('mujoco')}, torch {torch.__version__}",
             }
+            if args.fast_render:
+                from .render import RENDER_NOTE
+
+                meta["render"] = RENDER_NOTE
             t_env = t_pol = 0.0
             success_any = False
-            with baku.recorder(policy) as rec:
+            with baku.recorder(policy, replay=args.replay, spatial=args.spatial, spatial_pixels=args.spatial_pixels,
+                               film=args.film) as rec:
                 rec.begin_episode(path, tokens=baku.tokens(), meta=meta,
                                   names={"proprio": baku.PROPRIO_NAMES, "action": baku.ACTION_NAMES},
                                   frames_origin="lower", kind=args.format)
@@ -193,6 +228,14 @@ def main(argv: List[str] = None) -> int:
                 rec.writer.meta["mean_policy_ms_per_step"] = round(1000 * t_pol / n, 1)
                 rec.writer.meta["mean_env_ms_per_step"] = round(1000 * t_env / n, 1)
                 rec.writer.meta["outcome"] = "success" if success_any else f"failure (not solved in {n} steps)"
+            if args.faithfulness:
+                from ..faithfulness import evaluate
+
+                summary = evaluate(path, policy, policy=checkpoint, log=sys.stderr)
+                for tname, sm in summary.items():
+                    best = sm["ranking"][0]
+                    print(f"[{args.suite} task {tid} ep {ep}] faithfulness, {tname}: most faithful {best} "
+                          f"(gap {sm[best]['gap']:.4f})", file=sys.stderr, flush=True)
             size = os.path.getsize(path)
             print(f"wrote {path}: {n} steps, {size / 1e6:.1f} MB, {'success' if success_any else 'failure'}",
                   file=sys.stderr, flush=True)
