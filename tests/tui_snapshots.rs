@@ -351,3 +351,15 @@ fn the_apps_overlay_cells_are_the_figures_overlay() {
         );
     }
 }
+
+#[test]
+fn pair_view() {
+    for (w, h) in SIZES {
+        let mut b = baku_episode(30);
+        b.address = "paired.h5".into();
+        let mut a = app(vec![baku_episode(40), b], w, h);
+        keys(&mut a, "<enter>12<enter>p");
+        settle(&mut a);
+        snap("pair", &a);
+    }
+}

@@ -577,3 +577,48 @@ fn jumps_and_relevancy_settings_in_the_app() {
     keys(&mut a, "}");
     assert!(common::harness::text(&a).contains("from layer 1"));
 }
+
+/// Issue 13: two episodes side by side. With two open, p pairs them; with more, p picks the
+/// pair in the browser. Both sides' heatmaps come from their own timelines, aligned by step.
+#[test]
+fn p_pairs_two_episodes_side_by_side() {
+    let short = || {
+        let mut e = baku_episode(25);
+        e.address = "short-episode.h5".into();
+        e
+    };
+    let mut a = app(vec![baku_episode(40), short()], 120, 40);
+    keys(&mut a, "<enter>");
+    assert_eq!(a.current, Some(0));
+    keys(&mut a, "p");
+    assert_eq!(a.screen, Screen::Pair);
+    assert_eq!(a.pair, Some(1));
+    common::harness::settle(&mut a);
+    let params = a.choice.params;
+    assert!(a.heatmap("action", params).is_some());
+    let b = a
+        .pair_heatmap("action", params)
+        .expect("the pair's heatmap");
+    assert_eq!(b.steps(), 25, "the pair's own timeline");
+    keys(&mut a, "30<enter>");
+    let t = common::harness::text(&a);
+    assert!(t.contains("A: ") && t.contains("B: "), "{t}");
+    assert!(t.contains("ends at step 24"), "B is shorter: {t}");
+    keys(&mut a, "<esc>");
+    assert_eq!(a.screen, Screen::Inspect);
+    // Three episodes: p opens the browser to pick; enter pairs.
+    let mut a = app(vec![baku_episode(40), short(), libero_demo(20, 0)], 120, 40);
+    keys(&mut a, "<enter>p");
+    assert_eq!(a.screen, Screen::Browser);
+    assert!(a.browser.picking);
+    keys(&mut a, "j<enter>");
+    assert_eq!(
+        (a.screen, a.pair, a.current),
+        (Screen::Pair, Some(1), Some(0))
+    );
+    // A demo without attention cannot be the pair.
+    keys(&mut a, "p");
+    keys(&mut a, "jj<enter>");
+    assert_ne!(a.screen, Screen::Pair);
+    assert!(a.status.as_deref().unwrap_or("").contains("no attention"));
+}

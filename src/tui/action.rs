@@ -24,6 +24,9 @@ pub enum Action {
     Compare,
     Attention,
     Grid,
+    /// Pair the open episode with another (the other of two, or pick one in the browser):
+    /// both side by side, aligned by step.
+    Pair,
     /// Scroll the focused panel's list (token rows, series) or the help.
     RowsUp,
     RowsDown,
@@ -112,7 +115,7 @@ pub enum Action {
 
 impl Action {
     /// Every action with the name the keymap file uses (serde's kebab-case names).
-    pub const ALL: [(Action, &'static str); 51] = [
+    pub const ALL: [(Action, &'static str); 52] = [
         (Action::Quit, "quit"),
         (Action::Back, "back"),
         (Action::Help, "help"),
@@ -124,6 +127,7 @@ impl Action {
         (Action::Compare, "compare"),
         (Action::Attention, "attention"),
         (Action::Grid, "grid"),
+        (Action::Pair, "pair"),
         (Action::RowsUp, "rows-up"),
         (Action::RowsDown, "rows-down"),
         (Action::StepPrev, "step-prev"),

@@ -48,6 +48,8 @@ pub struct AppConfig {
 /// The app.
 pub struct App {
     pub entries: Vec<Episode>,
+    /// The episode shown beside the open one on the pair screen.
+    pub pair: Option<usize>,
     /// Files that did not open: (path, why).
     pub unreadable: Vec<(String, String)>,
     pub current: Option<usize>,
@@ -83,6 +85,7 @@ impl App {
         let unreadable = cfg.unreadable;
         let mut app = App {
             entries,
+            pair: None,
             unreadable,
             current: None,
             screen: Screen::Browser,
@@ -102,6 +105,7 @@ impl App {
                 editing: false,
                 success: SuccessFilter::All,
                 visible: vec![],
+                picking: false,
             },
             status: None,
             area,
@@ -336,7 +340,9 @@ impl App {
                 Section::Camera,
                 Section::Global,
             ],
-            Screen::Compare => vec![Section::Steps, Section::Relevancy, Section::Global],
+            Screen::Compare | Screen::Pair => {
+                vec![Section::Steps, Section::Relevancy, Section::Global]
+            }
             Screen::Attention | Screen::Grid => {
                 vec![Section::Attention, Section::Steps, Section::Global]
             }
@@ -359,6 +365,12 @@ impl App {
         let ep = self.episode();
         let screen = self.screen_shown();
         match action {
+            A::Pair => match ep {
+                None => Some("open an episode first (enter in the browser)"),
+                Some(e) if e.layout.is_none() => Some("this episode has no attention to compare"),
+                _ if self.entries.len() < 2 => Some("one episode is open: nothing to pair it with"),
+                _ => None,
+            },
             A::Compare | A::Attention | A::Grid => match ep {
                 None => Some("open an episode first (enter in the browser)"),
                 Some(e) if e.layout.is_none() => Some("this episode has no attention to show"),
@@ -681,6 +693,16 @@ impl App {
             A::Compare => self.screen = Screen::Compare,
             A::Attention => self.screen = Screen::Attention,
             A::Grid => self.screen = Screen::Grid,
+            A::Pair => {
+                let cur = self.current.unwrap_or(0);
+                if self.entries.len() == 2 {
+                    self.pair_with(1 - cur.min(1));
+                } else {
+                    self.browser.picking = true;
+                    self.screen = Screen::Browser;
+                    self.say("pick the episode to pair with (enter); esc: back");
+                }
+            }
             A::OpenMap => self.screen = Screen::Attention,
             A::StepPrev => self.set_step(self.playback.step.saturating_sub(1)),
             A::StepNext => self.set_step(self.playback.step.saturating_add(1)),
@@ -838,7 +860,11 @@ impl App {
             }
             A::Open => {
                 if let Some(&i) = self.browser.visible.get(self.browser.selected) {
-                    self.open(i);
+                    if self.browser.picking {
+                        self.pair_with(i);
+                    } else {
+                        self.open(i);
+                    }
                 }
             }
             A::Filter => self.browser.editing = true,
@@ -872,9 +898,14 @@ impl App {
             self.playback.jump.clear();
         } else {
             match self.screen_shown() {
-                Screen::Compare | Screen::Attention | Screen::Grid => self.screen = Screen::Inspect,
+                Screen::Compare | Screen::Attention | Screen::Grid | Screen::Pair => {
+                    self.screen = Screen::Inspect
+                }
                 Screen::Browser => {
-                    if !self.browser.filter.is_empty() {
+                    if self.browser.picking {
+                        self.browser.picking = false;
+                        self.screen = Screen::Inspect;
+                    } else if !self.browser.filter.is_empty() {
                         self.browser.filter.clear();
                         self.refilter();
                     } else if self.current.is_some() {
@@ -900,6 +931,60 @@ impl App {
         self.playback.step = s.min(self.last_step());
         self.worker.generation.fetch_add(1, Ordering::Relaxed);
         self.request();
+    }
+
+    /// Shows entry `i` beside the open episode (the pair screen).
+    fn pair_with(&mut self, i: usize) {
+        self.browser.picking = false;
+        if Some(i) == self.current {
+            self.say("that is the open episode: pick another");
+            self.screen = Screen::Inspect;
+            return;
+        }
+        if self.entries.get(i).is_some_and(|e| e.layout.is_none()) {
+            self.say("that episode has no attention to compare");
+            self.screen = Screen::Inspect;
+            return;
+        }
+        self.pair = Some(i);
+        self.screen = Screen::Pair;
+        if let Some(ep) = self.entries.get(i).cloned() {
+            if !self.caches.contains_key(&ep.address) {
+                self.caches
+                    .insert(ep.address.clone(), EpisodeCache::default());
+            }
+        }
+    }
+
+    /// The paired episode.
+    pub fn pair_episode(&self) -> Option<&Episode> {
+        self.pair.and_then(|i| self.entries.get(i))
+    }
+
+    /// The state of a timeline of the paired episode.
+    pub fn pair_timeline_state(&self, target: &str, params: Params) -> Option<&TimelineState> {
+        let ep = self.pair_episode()?;
+        self.caches
+            .get(&ep.address)?
+            .timelines
+            .get(&(target.to_string(), params))
+    }
+
+    /// A heatmap of the paired episode (the current normalisation and rows).
+    pub fn pair_heatmap(&self, target: &str, params: Params) -> Option<&Heatmap> {
+        let ep = self.pair_episode()?;
+        let rows = Rows::default_for(ep, self.choice.every_token);
+        let key = ((target.to_string(), params), self.choice.norm, rows);
+        self.caches.get(&ep.address)?.heatmaps.get(&key)
+    }
+
+    /// The shares of the paired episode.
+    pub fn pair_shares(&self, target: &str, params: Params) -> Option<&ShareLines> {
+        let ep = self.pair_episode()?;
+        self.caches
+            .get(&ep.address)?
+            .shares
+            .get(&(target.to_string(), params))
     }
 
     /// Opens entry `i` in the inspect screen.
@@ -1182,6 +1267,25 @@ impl App {
                 matches!(v, FrameState::Pending)
                     || (k.step + 4 >= step && k.step <= step + 2 * PREFETCH)
             });
+        }
+        // The paired episode's timelines of the same targets and parameters.
+        if screen == Screen::Pair {
+            if let Some(pair) = self.pair_episode().cloned() {
+                let targets = analysis::main_targets(&pair);
+                let params = self.choice.params;
+                let pc = self.caches.entry(pair.address.clone()).or_default();
+                for target in targets {
+                    let key = (target.clone(), params);
+                    if let std::collections::hash_map::Entry::Vacant(v) = pc.timelines.entry(key) {
+                        v.insert(TimelineState::Queued);
+                        jobs.push(Job::Timeline {
+                            ep: pair.clone(),
+                            target,
+                            params,
+                        });
+                    }
+                }
+            }
         }
         for job in jobs {
             self.worker.send(job);

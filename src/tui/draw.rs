@@ -97,6 +97,9 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
     if matches!(app.screen_shown(), Screen::Inspect | Screen::Compare) {
         heatmaps(buf, &areas, app);
     }
+    if app.screen_shown() == Screen::Pair {
+        pair(buf, &areas, app);
+    }
     if let Some(r) = areas.notice {
         let ep = app.episode();
         let inner = super::widgets::util::panel(
@@ -390,5 +393,101 @@ fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
             ..props(title, c.params, Some(app.focus) == *panel)
         };
         heatmap::draw(buf, *r, th, &p);
+    }
+}
+
+/// The pair screen: the open episode (A) and its pair (B) side by side, the focused target's
+/// heatmap over its shares each, one cursor step (B's clamped to its length).
+fn pair(buf: &mut Buffer, areas: &Areas, app: &App) {
+    let th = &app.theme;
+    let (Some(a), Some(b)) = (app.episode(), app.pair_episode()) else {
+        return;
+    };
+    let c = &app.choice;
+    let target = app.focused_target().unwrap_or_default();
+    let step = app.step();
+    let describe = |ep: &crate::episode::Episode| {
+        let ok = match ep.succeeded() {
+            Some(true) => "success",
+            Some(false) => "failure",
+            None => "?",
+        };
+        format!(
+            "{} · {ok} · {} steps",
+            ep.task_name().unwrap_or_else(|| ep.address.clone()),
+            ep.steps
+        )
+    };
+    let sides = [("A", a, false), ("B", b, true)];
+    for (k, (name, ep, is_pair)) in sides.iter().enumerate() {
+        let Some((_, heat)) = areas.heatmaps.get(k) else {
+            continue;
+        };
+        let cursor = step.min(ep.steps.saturating_sub(1));
+        let line = Rect::new(heat.x, heat.y.saturating_sub(1), heat.width, 1);
+        put(
+            buf,
+            line,
+            line.x,
+            line.y,
+            &fit(&format!(" {name}: {}", describe(ep)), heat.width as usize),
+            if k == 0 { th.bold() } else { th.accent() },
+        );
+        let (state, data, shares) = if *is_pair {
+            (
+                app.pair_timeline_state(&target, c.params),
+                app.pair_heatmap(&target, c.params),
+                app.pair_shares(&target, c.params),
+            )
+        } else {
+            (
+                app.timeline_state(&target, c.params),
+                app.heatmap(&target, c.params),
+                app.shares_of(&target, c.params),
+            )
+        };
+        let mut title = format!("{name} · {target} →");
+        if step >= ep.steps {
+            title = format!(
+                "{name} · {target} (ends at step {}) →",
+                ep.steps.saturating_sub(1)
+            );
+        }
+        heatmap::draw(
+            buf,
+            *heat,
+            th,
+            &heatmap::HeatmapProps {
+                title,
+                warned: ep.target(&target).is_some_and(|t| t.warning.is_some()),
+                params: c.params,
+                norm: c.norm,
+                state,
+                data,
+                steps: ep.steps,
+                cursor,
+                mode: c.columns,
+                focused: k == 0,
+                every_token: c.every_token,
+                offset: app.scroll_of(Panel::Heatmap(0)),
+                blank: data.and_then(|d| d.blank.as_deref()),
+            },
+        );
+        if let Some(r) = areas.pair_shares.get(k) {
+            if r.height >= 3 {
+                modality::draw(
+                    buf,
+                    *r,
+                    th,
+                    &modality::ModalityProps {
+                        target: format!("{name} · {target}"),
+                        shares,
+                        status: None,
+                        cursor,
+                        focused: false,
+                    },
+                );
+            }
+        }
     }
 }

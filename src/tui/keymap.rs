@@ -274,6 +274,12 @@ impl Default for Keymap {
                         ),
                         b(A::Grid, &["A"], "layers x heads grid of attention", None),
                         b(
+                            A::Pair,
+                            &["p"],
+                            "pair with another episode: both side by side, by step",
+                            Some("pair"),
+                        ),
+                        b(
                             A::RowsDown,
                             &["J"],
                             "scroll the focused panel's rows down (or the help)",

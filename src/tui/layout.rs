@@ -36,6 +36,9 @@ pub struct Areas {
     pub notice: Option<Rect>,
     pub browser: Option<Rect>,
     pub attention: Option<Rect>,
+    /// The pair screen's share plots: the open episode's, then its pair's (their heatmaps are
+    /// `heatmaps[0]` and `heatmaps[1]`).
+    pub pair_shares: Vec<Rect>,
     /// Panels that take focus on a click.
     pub panels: Vec<(Panel, Rect)>,
 }
@@ -101,6 +104,23 @@ pub fn compute(app: &App, area: Rect) -> Areas {
         }
         Screen::Attention | Screen::Grid => {
             a.attention = Some(body);
+        }
+        Screen::Pair => {
+            // Two columns, the open episode left and its pair right: each the focused target's
+            // heatmap over its shares, so a step reads across.
+            let half = body.width / 2;
+            let need = heat_rows(app) + HEATMAP_CHROME;
+            let heat_h = need
+                .min(body.height.saturating_sub(6))
+                .max(HEATMAP_CHROME + 1);
+            for (i, x) in [body.x, body.x + half].into_iter().enumerate() {
+                let w = if i == 0 { half } else { body.right() - x };
+                let heat = Rect::new(x, body.y + 1, w, heat_h).intersection(body);
+                let sy = heat.bottom();
+                let shares = Rect::new(x, sy, w, body.bottom().saturating_sub(sy));
+                a.heatmaps.push((None, heat));
+                a.pair_shares.push(shares);
+            }
         }
     }
     a

@@ -24,6 +24,8 @@ pub enum Screen {
     Compare,
     Attention,
     Grid,
+    /// Two episodes side by side (the open one and its pair), aligned by step.
+    Pair,
 }
 
 impl Screen {
@@ -34,6 +36,7 @@ impl Screen {
             Screen::Compare => "compare",
             Screen::Attention => "attention",
             Screen::Grid => "grid",
+            Screen::Pair => "pair",
         }
     }
 }
@@ -154,6 +157,8 @@ pub struct BrowserState {
     pub success: SuccessFilter,
     /// Indices into the entries that pass the filters.
     pub visible: Vec<usize>,
+    /// Picking the episode to pair the open one with: Enter pairs instead of opening.
+    pub picking: bool,
 }
 
 /// Where the cursor is and how it moves.
