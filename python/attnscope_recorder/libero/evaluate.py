@@ -202,7 +202,16 @@ def main(argv=None) -> int:
                 for k in ("seed", "steps", "settle"):
                     if r.get(k) != res.get(k):
                         raise SystemExit(f"{p}: {k} {r.get(k)} differs from {args.from_results[0]}'s {res.get(k)}")
-                res["results"].update(r["results"])
+                for tid, v in r["results"].items():  # a task split over runs: its rollouts joined
+                    if tid in res["results"]:
+                        w = res["results"][tid]
+                        seen = {x["init"] for x in w["rollouts"]}
+                        w["rollouts"] = sorted(w["rollouts"] + [x for x in v["rollouts"] if x["init"] not in seen],
+                                               key=lambda x: x["init"])
+                        w["episodes"] = len(w["rollouts"])
+                        w["successes"] = sum(x["success"] for x in w["rollouts"])
+                    else:
+                        res["results"][tid] = v
     else:
         res = evaluate(args.checkpoint, args.tasks, args.episodes, args.seed, args.steps, args.settle,
                        args.threads, args.first_init)
