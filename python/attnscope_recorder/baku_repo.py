@@ -392,8 +392,9 @@ def spatial_specs(agent: Any, layout: "TokenLayout") -> Dict[str, Dict[str, Any]
     for k, (enc, name, call) in _encoders(agent).items():
         if not hasattr(enc, "projection_layer"):
             raise RecorderError(f"{name} has no projection_layer: not BAKU's ResnetEncoder")
+        # The projection is the encoder's last step: with maps alone, the ResNet runs without a graph.
         out[k] = dict(module=enc.projection_layer, name=f"{name}.projection_layer", where="input", call=call,
-                      index=-1, pixels=enc, pixels_name=name, input_origin="upper")
+                      index=-1, pixels=enc, pixels_name=name, input_origin="upper", quiet=[enc])
     return out
 
 

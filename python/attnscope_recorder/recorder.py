@@ -139,7 +139,7 @@ class Recorder:
         if action is not None and not callable(action):
             raise RecorderError(f"action: {type(action).__name__} is not callable")
         self.plan = SpatialPlan(self.model, spatial, spatial_pixels, film)
-        self.inner = InnerTaps(self.plan.wants)
+        self.inner = InnerTaps(self.plan.wants, self.plan.quiet)
         self.replay_module: Optional[nn.Module] = None
         self.replay_path: Optional[str] = None
         self.replay_tap: Optional[CallTap] = None

@@ -33,12 +33,15 @@ encoder runs once per camera); `index`: the batch element of that call (-1: the 
 current frame of its history window). `pixels`: the module whose argument `pixels_arg` (default 0)
 is the image, for `input_x_grad`. `input_origin`: how the image the module got is oriented,
 "upper" (row 0 at the top: upright, the default) or "lower"; the stored map follows the stored
-frame's `origin` (flipped where the two differ).
+frame's `origin` (flipped where the two differ). `quiet`: modules that, when only the maps are
+recorded (no pixels, no FiLM), run without gradients: an encoder whose last step is the map's
+module (BAKU's ResnetEncoder ends in its projection), so that recording the maps builds no graph
+of the ResNet (a map taken at a module's input is then a leaf).
 """
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -79,7 +82,8 @@ class SpatialSpec:
 
     def __init__(self, camera: str, module: ModuleRef, where: str = "output", call: int = 0, index: int = 0,
                  pixels: Optional[ModuleRef] = None, pixels_arg: Union[int, str] = 0,
-                 input_origin: str = "upper", name: Optional[str] = None, pixels_name: Optional[str] = None):
+                 input_origin: str = "upper", name: Optional[str] = None, pixels_name: Optional[str] = None,
+                 quiet: Sequence[ModuleRef] = ()):
         if not camera or "/" in camera:
             raise RecorderError(f"spatial: camera name {camera!r} must be non-empty and contain no '/'")
         if where not in ("output", "input"):
@@ -90,6 +94,7 @@ class SpatialSpec:
         self.call, self.index = int(call), int(index)
         self.pixels, self.pixels_arg, self.input_origin = pixels, pixels_arg, input_origin
         self.name, self.pixels_name = name, pixels_name
+        self.quiet = list(quiet)
         self.path = ""
         self.pixels_path = ""
         self.key = ""
@@ -144,16 +149,27 @@ class SpatialPlan:
         self.pixels = bool(pixels)
         self.film: Optional[FilmSpec] = FilmSpec.parse(film) if film is not None else None
         wants: Dict[Tuple[int, Any], Want] = {}
+        # Maps alone need the graph from the feature map on, not the encoder's below it: a map
+        # taken at a module's input becomes a leaf, and each spec's `quiet` modules (the encoder
+        # that computes it, when the map's module is the encoder's last step) run without
+        # gradients.
+        self.cut = not self.pixels and self.film is None
+        self.quiet: List[Tuple[nn.Module, str]] = []
 
-        def want(mod: nn.Module, path: str, what) -> str:
+        def want(mod: nn.Module, path: str, what, cut: bool = False) -> str:
             k = (id(mod), what)
             if k not in wants:
-                wants[k] = Want(f"{path}:{what}", mod, path, what, leaf=True)
+                wants[k] = Want(f"{path}:{what}", mod, path, what, leaf=True, cut=cut)
             return wants[k].key
 
         for s in self.specs:
             mod, s.path = _resolve(model, s.module, f"spatial[{s.camera!r}]", s.name)
-            s.key = want(mod, s.path, OUTPUT if s.where == "output" else 0)
+            cut = self.cut and s.where == "input"
+            s.key = want(mod, s.path, OUTPUT if s.where == "output" else 0, cut=cut)
+            for q in (s.quiet if cut else []):
+                qm, qname = _resolve(model, q, f"spatial[{s.camera!r}] quiet")
+                if all(x is not qm for x, _ in self.quiet):
+                    self.quiet.append((qm, qname))
             if self.pixels:
                 if s.pixels is None:
                     raise RecorderError(f"spatial[{s.camera!r}]: spatial_pixels=True needs pixels= (the module "

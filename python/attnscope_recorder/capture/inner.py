@@ -28,8 +28,12 @@ class Want:
     replace it, where it has no autograd history, by a leaf with the same values that requires
     grad."""
 
-    def __init__(self, key: str, module: nn.Module, path: str, what: Union[int, str], leaf: bool = True):
+    def __init__(self, key: str, module: nn.Module, path: str, what: Union[int, str], leaf: bool = True,
+                 cut: bool = False):
         self.key, self.module, self.path, self.what, self.leaf = key, module, path, what, leaf
+        # cut: the argument always becomes a leaf (the graph starts here), and the module runs with
+        # gradients enabled even inside a `quiet` module.
+        self.cut = cut
 
     def __repr__(self) -> str:
         return f"Want({self.key!r}: {self.path} {self.what!r})"
@@ -63,7 +67,9 @@ class InnerTaps:
     """Keeps, while a step is open, the wanted tensors of each call of the wanted modules:
     `kept[key]` is a list with one tensor per call, in call order."""
 
-    def __init__(self, wants: List[Want]):
+    def __init__(self, wants: List[Want], quiet: Optional[List[Tuple[nn.Module, str]]] = None):
+        """`quiet`: modules that run without gradients while a step is open (an encoder whose
+        graph nothing needs below a `cut` want inside it)."""
         keys = [w.key for w in wants]
         if len(set(keys)) != len(keys):
             raise RecorderError(f"duplicate inner tensor keys: {keys}")
@@ -73,6 +79,13 @@ class InnerTaps:
         for w in wants:
             self.by_module.setdefault(id(w.module), []).append(w)
             self.modules[id(w.module)] = (w.module, w.path)
+        self.quiet = set()
+        for m, path in quiet or []:
+            if id(m) in self.modules:
+                raise RecorderError(f"{path}: a module whose tensors are kept cannot run without gradients")
+            self.quiet.add(id(m))
+            self.modules[id(m)] = (m, path)
+            self.by_module[id(m)] = []
         self.kept: Dict[str, List[torch.Tensor]] = {}
         self.open = False
         self.attached = False
@@ -93,7 +106,16 @@ class InnerTaps:
     def _call(self, mid: int, inner, args, kwargs):
         if not self.open:
             return inner(*args, **kwargs)
+        if mid in self.quiet:
+            with torch.no_grad():
+                return inner(*args, **kwargs)
         wants = self.by_module[mid]
+        if any(w.cut for w in wants):
+            with torch.enable_grad():
+                return self._keep(mid, wants, inner, args, kwargs)
+        return self._keep(mid, wants, inner, args, kwargs)
+
+    def _keep(self, mid: int, wants: List[Want], inner, args, kwargs):
         _, path = self.modules[mid]
         arg_wants = [w for w in wants if w.what != OUTPUT]
         if arg_wants:
@@ -119,7 +141,7 @@ class InnerTaps:
                 if not isinstance(x, torch.Tensor):
                     raise RecorderError(f"{path}: argument {name!r} is a {type(x).__name__}, not a tensor "
                                         f"(for {w.key})")
-                if w.leaf and not x.requires_grad:
+                if w.cut or (w.leaf and not x.requires_grad):
                     x = x.detach().requires_grad_(True)
                     bound.arguments[name] = x
                 self.kept[w.key].append(x)
