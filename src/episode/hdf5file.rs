@@ -214,10 +214,29 @@ impl MemberList {
     }
 }
 
+/// Opens a file read-only; a file a writer still holds (a recorder writing it in SWMR mode, or
+/// with `libver="latest"`) is opened again in HDF5's SWMR read mode, where the file allows it.
+fn open_file(path: &Path, what: &str) -> Result<hdf5::File, EpisodeError> {
+    match hdf5::File::open(path) {
+        Ok(f) => Ok(f),
+        Err(e) => {
+            let msg = e.to_string();
+            let held =
+                msg.contains("unable to lock file") || msg.contains("already open for write");
+            if held {
+                if let Ok(f) = hdf5::File::open_as(path, hdf5::file::OpenMode::ReadSWMR) {
+                    return Ok(f);
+                }
+            }
+            Err(h5err(path, what, e))
+        }
+    }
+}
+
 impl H5Tree {
     pub fn open(path: &Path) -> Result<H5Tree, EpisodeError> {
         let meta = std::fs::metadata(path).map_err(|e| EpisodeError::io(path, e))?;
-        let file = hdf5::File::open(path).map_err(|e| h5err(path, "opening the file", e))?;
+        let file = open_file(path, "opening the file")?;
         Ok(H5Tree {
             path: path.to_path_buf(),
             file: std::sync::Mutex::new(Some(file)),
@@ -247,8 +266,7 @@ impl H5Tree {
                 "the file changed since it was opened: reload it (r in the inspector)".into(),
             ));
         }
-        let f =
-            hdf5::File::open(&self.path).map_err(|e| h5err(&self.path, "reopening the file", e))?;
+        let f = open_file(&self.path, "reopening the file")?;
         *g = Some(f.clone());
         Ok(f)
     }

@@ -423,6 +423,13 @@ impl Episode {
     }
 }
 
+/// What a file is on disk now: its size and modification time (`None` where it cannot be
+/// read). Compared to tell a file that changed since it was opened.
+pub fn stamp(path: &Path) -> Option<(u64, Option<std::time::SystemTime>)> {
+    let m = std::fs::metadata(path).ok()?;
+    Some((m.len(), m.modified().ok()))
+}
+
 /// A name that lives as long as the program (a precomputed map's, so that a relevancy method
 /// can name it and stay `Copy`): each distinct name is stored once.
 pub fn intern(name: &str) -> &'static str {

@@ -73,6 +73,9 @@ pub struct App {
     /// The save in flight (`s`): its answer, from the saving thread.
     saving: Option<std::sync::mpsc::Receiver<anyhow::Result<String>>>,
     status_at: Option<Instant>,
+    /// When the open file was last checked, and whether it changed since it was opened.
+    watched_at: Option<Instant>,
+    stale: bool,
     has_picker: bool,
 }
 
@@ -119,6 +122,8 @@ impl App {
             saver: std::sync::Arc::from(cfg.saver),
             saving: None,
             status_at: None,
+            watched_at: None,
+            stale: false,
             has_picker,
         };
         app.refilter();
@@ -593,12 +598,29 @@ impl App {
         self.request();
     }
 
-    /// Playback and status expiry; call often with the current time.
+    /// Playback, status expiry and the open file's watch; call often with the current time.
     pub fn tick(&mut self, now: Instant) {
         if let Some(at) = self.status_at {
-            if now.duration_since(at) > Duration::from_secs(6) {
+            if now.duration_since(at) > Duration::from_secs(6) && !self.stale {
                 self.status = None;
                 self.status_at = None;
+            }
+        }
+        // Every two seconds: has the open episode's file changed on disk? Said at once (and
+        // until reloaded), before a read fails on it.
+        if self
+            .watched_at
+            .is_none_or(|t| now.duration_since(t) >= Duration::from_secs(2))
+        {
+            self.watched_at = Some(now);
+            if let Some(ep) = self.episode() {
+                let then = self.caches.get(&ep.address).and_then(|c| c.stamp);
+                let changed = then.is_some() && crate::episode::stamp(&ep.path) != then;
+                if changed && !self.stale {
+                    let msg = format!("{} changed on disk: r to reload", ep.address);
+                    self.stale = true;
+                    self.say(msg);
+                }
             }
         }
         if self.playback.playing {
@@ -1003,8 +1025,11 @@ impl App {
         self.choice.overlay = false;
         let ep = self.entries[i].clone();
         if !self.caches.contains_key(&ep.address) {
-            self.caches
-                .insert(ep.address.clone(), EpisodeCache::default());
+            let cache = EpisodeCache {
+                stamp: crate::episode::stamp(&ep.path),
+                ..Default::default()
+            };
+            self.caches.insert(ep.address.clone(), cache);
             self.worker.send(Job::Series { ep });
         }
         self.request();
@@ -1169,13 +1194,17 @@ impl App {
             return;
         };
         self.forget(&address);
+        self.stale = false;
         self.entries[idx] = ep;
         self.refilter();
         if self.current == Some(idx) {
             self.playback.step = self.playback.step.min(self.last_step());
             let ep = self.entries[idx].clone();
-            self.caches
-                .insert(ep.address.clone(), EpisodeCache::default());
+            let cache = EpisodeCache {
+                stamp: crate::episode::stamp(&ep.path),
+                ..Default::default()
+            };
+            self.caches.insert(ep.address.clone(), cache);
             self.worker.send(Job::Series { ep });
         }
         self.say(format!("reloaded {address}"));

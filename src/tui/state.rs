@@ -145,6 +145,9 @@ pub struct EpisodeCache {
     /// Per step.
     pub maps: HashMap<usize, MapsState>,
     pub frames: HashMap<FrameKey, FrameState>,
+    /// The file's size and modification time when the app opened the episode, to tell when it
+    /// changes on disk.
+    pub stamp: Option<(u64, Option<std::time::SystemTime>)>,
 }
 
 /// Browser state.
