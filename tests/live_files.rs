@@ -1,6 +1,6 @@
 //! Issue 13: files a recorder still writes. A file held open by an h5py writer in SWMR mode is
-#![allow(clippy::result_large_err)] // EpisodeError is rich by design (as in the library)
 //! read through HDF5's SWMR read mode; the app notices a file that changed on disk by itself.
+#![allow(clippy::result_large_err)] // EpisodeError is rich by design (as in the library)
 
 #[path = "common/fixtures.rs"]
 mod fixtures;
