@@ -189,3 +189,39 @@ def test_pickle_names_and_per_camera_origin_read_as_the_hdf5_twin(tmp_path):
     assert out["pkl"] == out["h5"]
     assert out["h5"]["up"] != out["h5"]["gl"]
     check_info(b, paths["pkl"], paths["h5"])
+
+
+def test_files_with_replay_spatial_film_and_faithfulness_read_as_before(tmp_path):
+    """The additive groups (steps/inputs, steps/spatial, steps/film, /faithfulness): a reader that
+    does not know them reads the file as before; the HDF5 file and its pickle twin (no
+    faithfulness) give `attnscope info` and the Python Chefer rows, as any file."""
+    import torch
+
+    from attnscope_recorder.faithfulness import evaluate
+    from attnscope_recorder.policies import baku_arch as baku
+
+    b = find_bin()
+    torch.manual_seed(0)
+    policy = baku.build(seed=0, image_size=32)
+    paths = []
+    for ext in ("h5", "pkl"):
+        rng = np.random.default_rng(0)
+        torch.manual_seed(1)
+        p = tmp_path / f"ep.{ext}"
+        with baku.recorder(policy, replay=True, spatial=True, film=True) as rec:
+            rec.begin_episode(str(p), tokens=baku.tokens(), frames_origin="lower")
+            for _ in range(3):
+                av, eh = (rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for _ in range(2))
+                with torch.no_grad():
+                    policy(torch.randn(1, 384), baku.image_to_tensor(av, "lower"), baku.image_to_tensor(eh, "lower"),
+                           torch.randn(1, 9))
+                rec.log(frames={"agentview": av, "eye_in_hand": eh})
+            rec.end_episode()
+        paths.append(str(p))
+    evaluate(paths[0], baku.recorder(policy, replay=True))
+    with h5py.File(paths[0], "r") as f:
+        assert "faithfulness" in f and "steps/spatial" in f and "steps/film" in f and "steps/inputs" in f
+    check_info(b, paths[0])
+    check_relevancy(b, paths[0])
+    check_info(b, paths[1], paths[0])
+    check_relevancy(b, paths[1], ref=paths[0])
