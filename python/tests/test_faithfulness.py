@@ -289,3 +289,45 @@ def test_messages(tmp_path):
         Replayer(r)
     with pytest.raises(FaithfulnessError, match="no such file"):
         evaluate(str(tmp_path / "none.h5"), nano_recorder(policy))
+
+
+@pytest.mark.parametrize("kind", ["hdf5", "pickle"])
+def test_replay_inputs_of_a_growing_window(tmp_path, kind):
+    """A step's inputs of another size than the first's (a history window that fills up): stored
+    from index 0, zeros past the step's extent, `_shape_<name>` per step; HDF5 and pickle alike;
+    and the faithfulness of the HDF5 file over each step's present tokens."""
+    import pickle
+
+    torch.manual_seed(0)
+    policy = NanoPolicy().eval()
+    rec = nano_recorder(policy, token_positions=lambda n: list(range(5 - n, 5)))
+    p = tmp_path / ("ep.h5" if kind == "hdf5" else "ep.pkl")
+    xs = [torch.randn(1, n, 6) for n in (3, 4, 5, 5)]
+    with rec:
+        rec.begin_episode(str(p), tokens=N5)
+        for x in xs:
+            with torch.no_grad():
+                policy(x)
+        rec.end_episode()
+    if kind == "hdf5":
+        with h5py.File(p, "r") as f:
+            x, shapes, mask = f["steps/inputs/x"][()], f["steps/inputs/_shape_x"][()], f["steps/token_mask"][()]
+    else:
+        with open(p, "rb") as fh:
+            tree = pickle.load(fh)
+        x, shapes, mask = tree["steps"]["inputs"]["x"], tree["steps"]["inputs"]["_shape_x"], tree["steps"]["token_mask"]
+        assert list(tree["steps"]["inputs"]["args"]) == ["x"]
+    assert x.shape == (4, 1, 5, 6)
+    np.testing.assert_array_equal(shapes, [[1, 3, 6], [1, 4, 6], [1, 5, 6], [1, 5, 6]])
+    for t, xt in enumerate(xs):
+        n = xt.shape[1]
+        np.testing.assert_array_equal(x[t, :, :n], xt.numpy())
+        assert (x[t, :, n:] == 0).all()
+    if kind == "hdf5":
+        evaluate(str(p), nano_recorder(policy, token_positions=lambda n: list(range(5 - n, 5))))
+        with h5py.File(p, "r") as f:
+            g = f["faithfulness"]
+            np.testing.assert_array_equal(g["n_removable"][()], mask.sum(1) - 1)
+            assert list(g["k"][0]) == [0, 1, 2, -1, -1]
+            assert set(g["action/raw/order"][0][:2]) == {2, 3} and g["action/raw/order"][0][2] == -1
+            assert (g["action/shapley/values"][0][:2] == 0).all()
