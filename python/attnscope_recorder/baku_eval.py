@@ -185,7 +185,9 @@ def _record(st, env, agent, spec, r) -> Dict[str, Any]:
     utils.set_seed_everywhere(cfg.seed + r["episode"])
     env.seed(cfg.seed + r["episode"])
     env_idx = _task_index(cfg, r["task_name"])
-    rec = baku_repo.recorder(agent)
+    rec = baku_repo.recorder(agent, replay=bool(spec.get("replay") or spec.get("faithfulness")),
+                             spatial=bool(spec.get("spatial")), spatial_pixels=bool(spec.get("spatial_pixels")),
+                             film=bool(spec.get("film")))
     checkpoint = spec["snapshot"] or f"none: random init, seed {cfg.seed} (untrained)"
     meta = {
         "env_name": type(env.env).__name__,
@@ -240,7 +242,15 @@ def _record(st, env, agent, spec, r) -> Dict[str, Any]:
         rec.writer.meta["mean_policy_ms_per_step"] = round(1000 * t_pol / max(steps, 1), 1)
         rec.writer.meta["mean_env_ms_per_step"] = round(1000 * t_env / max(steps, 1), 1)
         rec.writer.meta["outcome"] = "success" if success else f"failure (not solved in {steps} steps)"
-    return {"path": path, "steps": steps, "success": success, "reward": total}
+    out = {"path": path, "steps": steps, "success": success, "reward": total}
+    if spec.get("faithfulness"):
+        from .faithfulness import evaluate
+
+        summary = evaluate(path, baku_repo.recorder(agent, replay=True), policy=checkpoint,
+                           log=sys.stderr if spec["progress"] else None)
+        out["faithfulness"] = {t: {"ranking": s["ranking"], "gap": {k: s[k]["gap"] for k in s["ranking"]}}
+                               for t, s in summary.items()}
+    return out
 
 
 def _text_prompt(cfg, time_step) -> Dict[str, Any]:
@@ -360,6 +370,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--ray-local-cpus", type=int, default=None, help="CPUs of a --ray local instance")
     ap.add_argument("--report", default=None, help="write the results as JSON here")
     ap.add_argument("--quiet", action="store_true", help="no per-step progress")
+    ap.add_argument("--replay", action="store_true", help="store the actor's inputs per step (steps/inputs)")
+    ap.add_argument("--spatial", action="store_true", help="both cameras' spatial maps (steps/spatial)")
+    ap.add_argument("--spatial-pixels", action="store_true", help="also input_x_grad on the pixels")
+    ap.add_argument("--film", action="store_true", help="FiLM's gradient x input (steps/film)")
+    ap.add_argument("--faithfulness", action="store_true", help="add /faithfulness to each file (implies --replay)")
     ap.add_argument("overrides", nargs="*", help="hydra overrides of BAKU's config (e.g. suite.history=true)")
     args = ap.parse_args(argv)
 
@@ -377,7 +392,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     spec = dict(baku_root=root, overrides=list(args.overrides), snapshot=os.path.abspath(args.snapshot) if args.snapshot else None,
                 data=os.path.abspath(args.data) if args.data else None, seed=args.seed, device=args.device,
                 max_steps=args.max_steps, max_state_dim=args.max_state_dim, out=os.path.abspath(args.out),
-                format=args.format, threads=args.threads, progress=not args.quiet)
+                format=args.format, threads=args.threads, progress=not args.quiet, replay=args.replay,
+                spatial=args.spatial, spatial_pixels=args.spatial_pixels, film=args.film,
+                faithfulness=args.faithfulness)
+    if args.faithfulness and args.format != "hdf5":
+        raise SystemExit("--faithfulness reads HDF5 episodes: use --format hdf5")
     with contextlib.redirect_stdout(sys.stderr):
         rollouts = plan(args)
     print(f"{len(rollouts)} rollouts ({len({r['task_name'] for r in rollouts})} tasks) -> {spec['out']}",

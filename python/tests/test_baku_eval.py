@@ -74,7 +74,7 @@ def test_cli_random_init_one_rollout(tmp_path):
     report = tmp_path / "report.json"
     p = subprocess.run([sys.executable, "-m", "attnscope_recorder.baku_eval", "--baku-root", ROOT, "--random-init",
                         "--tasks", "7", "--episodes", "1", "--max-steps", str(STEPS), "--out", str(out),
-                        "--report", str(report), "--quiet"],
+                        "--report", str(report), "--quiet", "--spatial", "--film", "--faithfulness"],
                        capture_output=True, text=True, timeout=900, cwd=str(tmp_path),
                        env=dict(os.environ, PYTHONPATH=PKG + os.pathsep + os.environ.get("PYTHONPATH", "")))
     assert p.returncode == 0, p.stderr[-4000:]
@@ -83,6 +83,16 @@ def test_cli_random_init_one_rollout(tmp_path):
     _check_file(path, TASKS[0], 0)
     res = json.loads(report.read_text())
     assert len(res) == 1 and res[0]["ok"] and res[0]["steps"] == STEPS
+    # --spatial --film --faithfulness: the maps of both cameras, FiLM, the replay inputs and their group.
+    with h5py.File(path, "r") as f:
+        assert f["steps/spatial/grad_x_act/action/pixels"].shape == (STEPS, 16, 16)
+        assert f["steps/spatial/gradcam/action_features/pixels_egocentric"].shape == (STEPS, 16, 16)
+        assert f["steps/film/action/share"].shape == (STEPS,)
+        assert f["steps/inputs/obs"].shape == (STEPS, 1, 4, 512)
+        g = f["faithfulness"]
+        assert g.attrs["replay"] == "passed" and g.attrs["replay_target_action"] <= 1e-6
+        assert g["action/chefer_mean/deletion"].shape == (STEPS, 5)
+    assert set(res[0]["faithfulness"]) == {"action", "action_features"}
     # BAKU's make() writes task_names_env.txt into its working folder: not into the caller's.
     assert not (tmp_path / "task_names_env.txt").exists()
 
