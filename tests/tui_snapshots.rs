@@ -335,9 +335,13 @@ fn the_apps_overlay_cells_are_the_figures_overlay() {
     let fig =
         export::frame_figure(&ep, "agentview", Some(&tl), &ExportOptions::default(), 4).unwrap();
     let want = fig.overlay.expect("the figure has an overlay");
-    let got = a
+    let got = match a
         .overlay_for("agentview", 4)
-        .expect("the app has an overlay");
+        .expect("the app has an overlay")
+    {
+        attnscope::tui::worker::OverlaySpec::Cells(o) => o,
+        other => panic!("patch tokens give cells, not {other:?}"),
+    };
     assert_eq!(got.grid, want.dim());
     let finite = want.iter().filter(|v| v.is_finite()).count();
     assert!(finite > 0);

@@ -233,6 +233,12 @@ pub struct RelevancyArgs {
     /// The whole relevancy matrix, untouched, instead of the readout row.
     #[arg(long)]
     pub full: bool,
+    /// Instead: the image-space map of this camera at each step asked for (`--step`).
+    #[arg(long, value_name = "CAMERA", conflicts_with = "full")]
+    pub spatial: Option<String>,
+    /// The method of the image-space map: grad_x_act, gradcam or input_x_grad.
+    #[arg(long, default_value = "grad_x_act", requires = "spatial")]
+    pub spatial_method: String,
     #[arg(long)]
     pub json: bool,
 }

@@ -14,6 +14,9 @@ pub fn run(a: &RelevancyArgs) -> Result<u8, Failure> {
             ep.address
         )));
     }
+    if let Some(camera) = &a.spatial {
+        return spatial(a, &ep, camera);
+    }
     let params = a.m.params(&ep)?;
     let target = target_of(&ep, a.target.as_deref())?;
     if params.method.needs_grad() && target.is_none() {
@@ -45,6 +48,51 @@ pub fn run(a: &RelevancyArgs) -> Result<u8, Failure> {
         out(&(serde_json::to_string(&report).unwrap_or_default() + "\n"));
     } else {
         out(&report.text());
+    }
+    Ok(0)
+}
+
+/// `--spatial CAMERA`: the image-space map at each step asked for (one JSON object per step,
+/// a list where several).
+fn spatial(
+    a: &RelevancyArgs,
+    ep: &attnscope::episode::Episode,
+    camera: &str,
+) -> Result<u8, Failure> {
+    let target = target_of(ep, a.target.as_deref())?.unwrap_or_default();
+    if let Some(&s) = a.step.iter().find(|&&s| s >= ep.steps) {
+        return Err(usage(format!(
+            "{}: step {s} out of range (valid: {})",
+            ep.address,
+            valid_steps(ep)
+        )));
+    }
+    let steps: Vec<usize> = if a.step.is_empty() {
+        vec![0]
+    } else {
+        a.step.clone()
+    };
+    let mut reports = Vec::new();
+    for &s in &steps {
+        reports.push(attnscope::report::SpatialReport::new(
+            ep,
+            camera,
+            &a.spatial_method,
+            &target,
+            s,
+        )?);
+    }
+    if a.json {
+        let text = if reports.len() == 1 {
+            serde_json::to_string(&reports[0])
+        } else {
+            serde_json::to_string(&reports)
+        };
+        out(&(text.unwrap_or_default() + "\n"));
+    } else {
+        for r in &reports {
+            out(&r.text());
+        }
     }
     Ok(0)
 }

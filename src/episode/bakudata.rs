@@ -286,6 +286,7 @@ fn open_demo(
         series,
         cameras,
         precomputed: Vec::new(),
+        spatial: Vec::new(),
         success,
         source: Arc::new(source),
     })

@@ -11,7 +11,7 @@ use super::limits::check_size;
 use super::tree::{join, Attr, Dtype, Node, Sel, Tree};
 use super::{
     Camera, DecoderTokens, Episode, EpisodeError, Frame, Kind, Layout, MetaValue, Modality, Origin,
-    Precomputed, Series, SeriesInfo, Source, StepAttn, StepTensors, Target, Tokens,
+    Precomputed, Series, SeriesInfo, Source, SpatialMap, StepAttn, StepTensors, Target, Tokens,
 };
 
 /// The newest `format_version` this reader knows.
@@ -560,6 +560,7 @@ pub struct FormatSource {
     cameras: Vec<Camera>,
     series: Vec<SeriesInfo>,
     precomputed: Vec<String>,
+    spatial: Vec<SpatialMap>,
 }
 
 /// Parses an episode file's metadata and checks its sizes.
@@ -816,6 +817,42 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
             precomputed.push(name);
         }
     }
+    // Image-space maps: steps/spatial/<method>/<target>/<camera> [T, h, w].
+    let mut spatial = Vec::new();
+    if tr.node("steps/spatial")? == Node::Group {
+        for method in tr.members("steps/spatial")? {
+            let mg = join("steps/spatial", &method);
+            if tr.node(&mg)? != Node::Group {
+                continue;
+            }
+            for target in tr.members(&mg)? {
+                let tg = join(&mg, &target);
+                if tr.node(&tg)? != Node::Group {
+                    continue;
+                }
+                for camera in tr.members(&tg)? {
+                    let p = join(&tg, &camera);
+                    let Some((shape, dtype)) = shape_of(tr, &p)? else {
+                        continue;
+                    };
+                    require_float(tr, &p, &dtype)?;
+                    require_rank(tr, &p, &shape, 3, "[T, h, w]")?;
+                    check_t(tr, &p, &shape, t, attn_name, &attn_shape)?;
+                    let module = tr
+                        .attr(&p, "module")?
+                        .and_then(|a| a.as_str().map(str::to_string));
+                    spatial.push(SpatialMap {
+                        method: method.clone(),
+                        target: target.clone(),
+                        camera,
+                        height: shape[1],
+                        width: shape[2],
+                        module,
+                    });
+                }
+            }
+        }
+    }
     // Frames.
     let mut cameras = Vec::new();
     if tr.node("frames")? == Node::Group {
@@ -867,6 +904,7 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         cameras: cameras.clone(),
         series: series.clone(),
         precomputed: precomputed.clone(),
+        spatial: spatial.clone(),
     };
     Ok(Episode {
         path: file,
@@ -885,6 +923,7 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         series,
         cameras,
         precomputed,
+        spatial,
         success,
         source: Arc::new(source),
     })
@@ -1083,6 +1122,45 @@ impl Source for FormatSource {
             )
         })?;
         read_series_2d(self.tree.as_ref(), &join("steps", name), info)
+    }
+
+    fn read_spatial(&self, map: &SpatialMap, step: usize) -> Result<Array2<f64>, EpisodeError> {
+        if !self.spatial.contains(map) {
+            return Err(EpisodeError::not_found(
+                &self.address,
+                "image-space map",
+                &format!("{}/{}/{}", map.method, map.target, map.camera),
+                self.spatial
+                    .iter()
+                    .map(|m| format!("{}/{}/{}", m.method, m.target, m.camera))
+                    .collect(),
+            ));
+        }
+        let p = join(
+            &join(&join("steps/spatial", &map.method), &map.target),
+            &map.camera,
+        );
+        let tree = self.tree.as_ref();
+        let a = tree.read_f64(&p, Sel::Index(step))?;
+        let mut a: Array2<f64> = a.into_dimensionality().map_err(|e| {
+            EpisodeError::invalid(
+                tree.file(),
+                format!("one step of '{p}'"),
+                "[h, w]",
+                e.to_string(),
+            )
+        })?;
+        // A map follows its frame's orientation: a camera stored upside down has its maps so.
+        let lower = self
+            .cameras
+            .iter()
+            .find(|c| c.name == map.camera)
+            .is_some_and(|c| c.origin == Origin::Lower);
+        if lower {
+            a.invert_axis(Axis(0));
+            a = a.as_standard_layout().to_owned();
+        }
+        Ok(a)
     }
 
     fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError> {

@@ -325,6 +325,7 @@ fn open_demo(
         series,
         cameras,
         precomputed: Vec::new(),
+        spatial: Vec::new(),
         success,
         source: Arc::new(source),
     })

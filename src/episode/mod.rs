@@ -285,6 +285,19 @@ pub struct Precomputed {
     pub data: ArrayD<f64>,
 }
 
+/// An image-space attribution map of one camera for one target by one method, [T, h, w]
+/// (`steps/spatial/<method>/<target>/<camera>`: `grad_x_act`, `gradcam`, `input_x_grad`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpatialMap {
+    pub method: String,
+    pub target: String,
+    pub camera: String,
+    pub height: usize,
+    pub width: usize,
+    /// The module whose feature map it is (attr `module`), where the file says.
+    pub module: Option<String>,
+}
+
 /// How an episode reads what it does not hold: implemented once per kind of source.
 pub trait Source: Send + Sync + std::fmt::Debug {
     /// The attention of `step` and, when `target` is given, that target's gradient.
@@ -295,6 +308,18 @@ pub trait Source: Send + Sync + std::fmt::Debug {
     fn read_series(&self, name: &str) -> Result<Series, EpisodeError>;
     /// A precomputed relevancy.
     fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError>;
+    /// One step's image-space map (`steps/spatial/<method>/<target>/<camera>`), [h, w], upright
+    /// as its frame is shown. Sources without such maps have none.
+    fn read_spatial(&self, map: &SpatialMap, step: usize) -> Result<Array2<f64>, EpisodeError> {
+        let _ = step;
+        Err(EpisodeError::Missing {
+            path: PathBuf::new(),
+            what: format!(
+                "image-space map '{}/{}/{}' (this kind of file has none)",
+                map.method, map.target, map.camera
+            ),
+        })
+    }
 }
 
 /// One episode: what it is, from metadata only, and a source for the rest.
@@ -326,6 +351,8 @@ pub struct Episode {
     pub cameras: Vec<Camera>,
     /// Names under `/steps/relevancy`.
     pub precomputed: Vec<String>,
+    /// The image-space maps under `/steps/spatial` (FORMAT.md): per method, target and camera.
+    pub spatial: Vec<SpatialMap>,
     /// Goal achieved after each step, where the file says.
     pub success: Option<Vec<bool>>,
     pub source: Arc<dyn Source>,
@@ -420,6 +447,27 @@ impl Episode {
     }
     pub fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError> {
         self.source.read_precomputed(name)
+    }
+    /// The image-space maps of a camera (every method and target).
+    pub fn spatial_of<'a>(&'a self, camera: &'a str) -> impl Iterator<Item = &'a SpatialMap> {
+        self.spatial.iter().filter(move |m| m.camera == camera)
+    }
+    /// The image-space map of `method`, `target` and `camera`, if the file has it.
+    pub fn spatial_map(&self, method: &str, target: &str, camera: &str) -> Option<&SpatialMap> {
+        self.spatial
+            .iter()
+            .find(|m| m.method == method && m.target == target && m.camera == camera)
+    }
+    /// One step of an image-space map, [h, w], upright.
+    pub fn read_spatial(&self, map: &SpatialMap, step: usize) -> Result<Array2<f64>, EpisodeError> {
+        if step >= self.steps {
+            return Err(EpisodeError::StepOutOfRange {
+                address: self.address.clone(),
+                step,
+                steps: self.steps,
+            });
+        }
+        self.source.read_spatial(map, step)
     }
 }
 

@@ -599,14 +599,18 @@ pub struct FrameFig {
     /// [H, W, C], C = 1 or 3, row 0 at the top.
     pub pixels: Array3<u8>,
     pub scale: usize,
-    /// [rows, cols] in [0, 1] (NaN: no token there), from `analysis::patch_relevancy`.
+    /// [rows, cols] in [0, 1] (NaN: nothing there) covering the frame, upright: a
+    /// `views::FrameOverlay`'s values, resampled to the pixels by nearest cell.
     pub overlay: Option<Array2<f64>>,
     pub ramp: Ramp,
+    /// A colour bar under the frame with this label (the overlay's source and scale).
+    pub legend: Option<String>,
 }
 
 /// How much of the ramp colour an overlaid pixel takes.
 pub const OVERLAY_ALPHA: f64 = 0.5;
 const CAPTION_H: usize = 24;
+const LEGEND_H: usize = 30;
 
 impl FrameFig {
     /// The scale that brings a frame of `h` x `w` to about 384 pixels on its longer side.
@@ -640,7 +644,15 @@ impl Figure for FrameFig {
     fn size(&self) -> (u32, u32) {
         let (h, w, _) = self.pixels.dim();
         let s = self.scale.max(1);
-        (((w * s).max(160)) as u32, (h * s + CAPTION_H) as u32)
+        let (legend, min_w) = if self.legend.is_some() {
+            (LEGEND_H, 460)
+        } else {
+            (0, 160)
+        };
+        (
+            ((w * s).max(min_w)) as u32,
+            (h * s + CAPTION_H + legend) as u32,
+        )
     }
     fn has_svg(&self) -> bool {
         false
@@ -655,6 +667,18 @@ impl Figure for FrameFig {
                 let (x0, y0) = (x as i32 * s, y as i32 * s + CAPTION_H as i32);
                 fill_rect(root, (x0, y0, x0 + s, y0 + s), self.pixel(y, x))?;
             }
+        }
+        if let Some(label) = &self.legend {
+            // The colour bar: 0 to 1 of the overlay's scale, blended as over the frame.
+            let y0 = (h as i32) * s + CAPTION_H as i32 + 6;
+            let bar_w = 160;
+            for i in 0..bar_w {
+                let o = self.ramp.rgb(i as f64 / (bar_w - 1) as f64);
+                fill_rect(root, (4 + i, y0, 5 + i, y0 + 12), o)?;
+            }
+            root.draw_text("0", &text(11.0), (4, y0 + 14))?;
+            root.draw_text("1", &text(11.0), (bar_w, y0 + 14))?;
+            root.draw_text(label, &text(11.0), (bar_w + 14, y0))?;
         }
         Ok(())
     }

@@ -480,7 +480,63 @@ pub fn frame_figure(
         scale: FrameFig::scale_for(h, w),
         overlay: overlay.map(|o| o.values),
         ramp: opts.ramp,
+        legend: None,
     })
+}
+
+/// A camera frame of a step with an image-space map of `target` by `method` over it
+/// (`views::frame_overlay`, each map over its own maximum), and its colour bar.
+pub fn spatial_frame_figure(
+    ep: &Episode,
+    camera: &str,
+    method: &str,
+    target: &str,
+    opts: &ExportOptions,
+    step: usize,
+) -> Result<Option<FrameFig>, ExportError> {
+    let source = views::OverlaySource::Spatial(crate::episode::intern(method));
+    let Some(ov) = views::frame_overlay(
+        ep,
+        None,
+        source,
+        views::OverlayScale::CameraMax,
+        target,
+        camera,
+        step,
+    )?
+    else {
+        return Ok(None);
+    };
+    let f = ep.read_frame(camera, step).map_err(AnalysisError::from)?;
+    let (h, w, _) = f.pixels.dim();
+    let (mh, mw) = ov.values.dim();
+    Ok(Some(FrameFig {
+        caption: format!(
+            "{camera} · {} · {method} of {target} ({mh}×{mw} map)",
+            step_desc(ep, step)
+        ),
+        pixels: f.pixels,
+        scale: FrameFig::scale_for(h, w),
+        overlay: Some(ov.values),
+        ramp: opts.ramp,
+        legend: Some(format!("{method} · target {target} · over the map's max")),
+    }))
+}
+
+/// A spatial frame's file stem: `frame_<camera>_spatial_<target>_stepNNNN` for the default
+/// method (`grad_x_act`), `frame_<camera>_spatial_<method>_<target>_stepNNNN` for the others.
+pub fn spatial_stem(camera: &str, method: &str, target: &str, step: usize, steps: usize) -> String {
+    let m = if method == "grad_x_act" {
+        String::new()
+    } else {
+        format!("{}_", safe(method))
+    };
+    format!(
+        "frame_{}_spatial_{m}{}_{}",
+        safe(camera),
+        safe(target),
+        step_part(step, steps)
+    )
 }
 
 /// Draws a figure into a file per format: `<out>/<stem>.png` and/or `.svg`.
@@ -667,10 +723,23 @@ fn write_step(
     if let Some(fig) = chunk_figure(ep, step)? {
         w.extend(write_figure(&fig, out, &format!("action_chunk_{sp}"), fmt)?);
     }
+    let target = chosen_target(ep, opts);
     for cam in &ep.cameras {
         let fig = frame_figure(ep, &cam.name, chosen_tl, opts, step)?;
         let stem = format!("frame_{}_{sp}", safe(&cam.name));
         w.extend(write_figure(&fig, out, &stem, fmt)?);
+        // The image-space maps of the chosen target over the frame, one figure per method.
+        let methods: Vec<String> = ep
+            .spatial_of(&cam.name)
+            .filter(|m| m.target == target)
+            .map(|m| m.method.clone())
+            .collect();
+        for method in methods {
+            if let Some(fig) = spatial_frame_figure(ep, &cam.name, &method, &target, opts, step)? {
+                let stem = spatial_stem(&cam.name, &method, &target, step, ep.steps);
+                w.extend(write_figure(&fig, out, &stem, fmt)?);
+            }
+        }
     }
     if ep.layout.is_some() {
         let tensors = ep.read_step(step, None).map_err(AnalysisError::from)?;

@@ -21,6 +21,16 @@ pub struct SeriesWidth {
     pub rows: usize,
 }
 
+/// An image-space map the file holds (`steps/spatial/<method>/<target>/<camera>`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SpatialInfo {
+    pub method: String,
+    pub target: String,
+    pub camera: String,
+    pub height: usize,
+    pub width: usize,
+}
+
 /// A target the recorder found degenerate, and what it said.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TargetWarning {
@@ -62,6 +72,8 @@ pub struct EpisodeInfo {
     pub cameras: Vec<CameraInfo>,
     pub series: Vec<SeriesWidth>,
     pub precomputed: Vec<String>,
+    /// Image-space maps inside the camera tokens.
+    pub spatial: Vec<SpatialInfo>,
     pub success: Option<bool>,
     pub first_success_step: Option<usize>,
     pub task_name: Option<String>,
@@ -139,6 +151,17 @@ impl EpisodeInfo {
                 })
                 .collect(),
             precomputed: ep.precomputed.clone(),
+            spatial: ep
+                .spatial
+                .iter()
+                .map(|m| SpatialInfo {
+                    method: m.method.clone(),
+                    target: m.target.clone(),
+                    camera: m.camera.clone(),
+                    height: m.height,
+                    width: m.width,
+                })
+                .collect(),
             success: ep.succeeded(),
             first_success_step: ep.first_success(),
             task_name: ep.task_name(),
@@ -228,6 +251,19 @@ impl EpisodeInfo {
         s += &format!("  series        {}\n", series.join(", "));
         if !self.precomputed.is_empty() {
             s += &format!("  precomputed   {}\n", self.precomputed.join(", "));
+        }
+        if !self.spatial.is_empty() {
+            let maps: Vec<String> = self
+                .spatial
+                .iter()
+                .map(|m| {
+                    format!(
+                        "{}/{}/{} {}x{}",
+                        m.method, m.target, m.camera, m.width, m.height
+                    )
+                })
+                .collect();
+            s += &format!("  spatial maps  {}\n", maps.join(", "));
         }
         s += &format!(
             "  success       {}{}\n",

@@ -9,11 +9,13 @@
 
 pub mod info;
 pub mod relevancy;
+pub mod spatial;
 pub mod step;
 pub mod summary;
 
 pub use info::{EpisodeInfo, InfoEntry};
 pub use relevancy::{RelevancyReport, RelevancyStep, StepResult};
+pub use spatial::SpatialReport;
 pub use step::StepReport;
 pub use summary::SummaryReport;
 

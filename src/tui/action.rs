@@ -63,6 +63,10 @@ pub enum Action {
     MethodLayerPrev,
     // camera
     OverlayToggle,
+    /// The next thing to lay over the frames: patch tokens, each method of image-space maps.
+    OverlayNext,
+    /// Each camera's map over its own maximum, or scaled by the camera's share.
+    OverlayScale,
     // attention view
     StackNext,
     LayerPrev,
@@ -115,7 +119,7 @@ pub enum Action {
 
 impl Action {
     /// Every action with the name the keymap file uses (serde's kebab-case names).
-    pub const ALL: [(Action, &'static str); 52] = [
+    pub const ALL: [(Action, &'static str); 54] = [
         (Action::Quit, "quit"),
         (Action::Back, "back"),
         (Action::Help, "help"),
@@ -155,6 +159,8 @@ impl Action {
         (Action::MethodLayerNext, "method-layer-next"),
         (Action::MethodLayerPrev, "method-layer-prev"),
         (Action::OverlayToggle, "overlay-toggle"),
+        (Action::OverlayNext, "overlay-next"),
+        (Action::OverlayScale, "overlay-scale"),
         (Action::StackNext, "stack-next"),
         (Action::LayerPrev, "layer-prev"),
         (Action::LayerNext, "layer-next"),

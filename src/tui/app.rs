@@ -21,7 +21,7 @@ use super::keymap::{Keymap, Section};
 use super::layout::{self, Areas};
 pub use super::state::*;
 use super::theme::Theme;
-use super::worker::{Done, FrameKey, Job, Overlay, Worker};
+use super::worker::{Done, FrameKey, Job, Overlay, OverlaySpec, Worker};
 use super::{Opener, SaveRequest, Saver};
 use crate::analysis::views::{self, AttentionChoice, Heatmap, Rows, ShareLines, StackInfo};
 use crate::analysis::{self, Normalisation, Timeline};
@@ -387,8 +387,12 @@ impl App {
             A::Browser => {
                 (screen == Screen::Browser && !self.help.open).then_some("this is the browser")
             }
-            A::OverlayToggle => (!ep.is_some_and(views::overlay::has_patches))
-                .then_some("no image-patch tokens in this episode: nothing to lay over the frames"),
+            A::OverlayToggle | A::OverlayNext | A::OverlayScale => ep
+                .is_none_or(|e| views::overlay::sources(e).is_empty())
+                .then_some(
+                    "no image-patch tokens and no image-space maps in this episode: nothing to \
+                     lay over the frames",
+                ),
             A::Open => self
                 .browser
                 .visible
@@ -842,6 +846,18 @@ impl App {
                 self.choice.compare_target = (self.choice.compare_target + 1) % n;
             }
             A::OverlayToggle => self.choice.overlay = !self.choice.overlay,
+            A::OverlayNext => {
+                let n = self
+                    .episode()
+                    .map(|e| views::overlay::sources(e).len())
+                    .unwrap_or(1);
+                self.choice.overlay_source = (self.choice.overlay_source + 1) % n.max(1);
+                self.choice.overlay = true;
+            }
+            A::OverlayScale => {
+                self.choice.overlay_scale = self.choice.overlay_scale.toggled();
+                self.choice.overlay = true;
+            }
             A::StackNext => {
                 self.choice.stack = (self.choice.stack + 1) % self.stack_count().max(1);
                 self.choice.attention.layer = AttentionChoice::default().layer;
@@ -1323,7 +1339,7 @@ impl App {
 
     /// The frames the inspect screen shows now and next (the cursor and [`PREFETCH`] ahead),
     /// with their overlays.
-    fn frames_wanted(&self, ep: &Episode) -> Vec<(FrameKey, Option<Overlay>)> {
+    fn frames_wanted(&self, ep: &Episode) -> Vec<(FrameKey, Option<OverlaySpec>)> {
         let mut out = Vec::new();
         if !self.has_picker || self.screen_shown() != Screen::Inspect || ep.cameras.is_empty() {
             return out;
@@ -1341,7 +1357,7 @@ impl App {
                     step: s,
                     cols: r.width,
                     rows: r.height,
-                    overlay: overlay.as_ref().map(Overlay::id).unwrap_or(0),
+                    overlay: overlay.as_ref().map(OverlaySpec::id).unwrap_or(0),
                 };
                 out.push((key, overlay));
             }
@@ -1354,16 +1370,57 @@ impl App {
         self.overlay_for(camera, step).map(|o| o.id()).unwrap_or(0)
     }
 
-    /// The patch overlay of the focused target at a step, for one camera, coloured by the
-    /// theme (`None` while the overlay is off, or where the camera has no patch tokens).
-    pub fn overlay_for(&self, camera: &str, step: usize) -> Option<Overlay> {
+    /// What the overlay lays over the frames now (`None` while it is off).
+    pub fn overlay_source(&self) -> Option<views::OverlaySource> {
         if !self.choice.overlay {
             return None;
         }
+        let all = views::overlay::sources(self.episode()?);
+        (!all.is_empty()).then(|| all[self.choice.overlay_source % all.len()])
+    }
+
+    /// The overlay of the focused target at a step, for one camera: patch cells coloured by the
+    /// theme (from the timeline in memory), or the image-space map to read (off the UI thread).
+    /// `None` while the overlay is off, or where the camera has nothing of that source.
+    pub fn overlay_for(&self, camera: &str, step: usize) -> Option<OverlaySpec> {
+        let source = self.overlay_source()?;
         let ep = self.episode()?;
-        let timeline = self.ready_timeline(&self.focused_target()?)?;
-        let patches = views::patch_overlay(ep, timeline, camera, step)?;
-        Some(Overlay::new(&patches, |v| self.theme.ramp_rgb(v)))
+        let target = self.focused_target()?;
+        let timeline = self.ready_timeline(&target);
+        match source {
+            views::OverlaySource::Patches => {
+                let cells = views::patch_overlay(ep, timeline?, camera, step)?;
+                let fo = match self.choice.overlay_scale {
+                    views::OverlayScale::CameraMax => cells,
+                    views::OverlayScale::Share => {
+                        let f = views::overlay::camera_share_factor(ep, timeline?, camera, step);
+                        views::FrameOverlay {
+                            values: cells.values.mapv(|x| x * f),
+                            factor: f,
+                            scale: views::OverlayScale::Share,
+                            ..cells
+                        }
+                    }
+                };
+                Some(OverlaySpec::Cells(Overlay::new(&fo, |v| {
+                    self.theme.ramp_rgb(v)
+                })))
+            }
+            views::OverlaySource::Spatial(method) => {
+                let map = ep.spatial_map(method, &target, camera)?.clone();
+                let factor = match (self.choice.overlay_scale, timeline) {
+                    (views::OverlayScale::Share, Some(t)) => {
+                        views::overlay::camera_share_factor(ep, t, camera, step)
+                    }
+                    _ => 1.0,
+                };
+                Some(OverlaySpec::Spatial {
+                    map,
+                    factor,
+                    ramp: self.theme.ramp.clone(),
+                })
+            }
+        }
     }
 
     // ----- results -----

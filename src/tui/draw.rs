@@ -156,6 +156,7 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
             },
         );
     }
+    let shown_ready = focused.as_deref().and_then(|t| app.ready_timeline(t));
     if let (Some(r), Some(ep)) = (areas.camera_panel, app.episode()) {
         let cameras = areas
             .cameras
@@ -167,6 +168,20 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
                 },
                 rect: *rect,
                 state: app.frame_state(name, rect.width, rect.height),
+                note: match app.overlay_source() {
+                    Some(src) if app.overlay_id(name, step) == 0 && shown_ready.is_some() => {
+                        Some(match src {
+                            crate::analysis::views::OverlaySource::Patches => {
+                                "no patch tokens".to_string()
+                            }
+                            // The panel's title names the source.
+                            crate::analysis::views::OverlaySource::Spatial(_) => {
+                                "no map".to_string()
+                            }
+                        })
+                    }
+                    _ => None,
+                },
             })
             .collect();
         camera::draw(
@@ -177,7 +192,9 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
                 step,
                 graphics: &app.graphics,
                 has_graphics: app.has_graphics(),
-                overlay: app.choice.overlay,
+                overlay: app
+                    .overlay_source()
+                    .map(|s| format!("{} · {}", s.name(), app.choice.overlay_scale.name())),
                 focused: app.focus == Panel::Cameras,
                 cameras,
             },

@@ -371,12 +371,26 @@ impl Default for Keymap {
                 ),
                 (
                     Section::Camera,
-                    vec![b(
-                        A::OverlayToggle,
-                        &["o"],
-                        "lay patch relevancy over the frames",
-                        None,
-                    )],
+                    vec![
+                        b(
+                            A::OverlayToggle,
+                            &["o"],
+                            "lay relevancy over the frames (patch tokens, image-space maps)",
+                            Some("overlay"),
+                        ),
+                        b(
+                            A::OverlayNext,
+                            &["O"],
+                            "next overlay: patches, grad_x_act, gradcam, input_x_grad",
+                            None,
+                        ),
+                        b(
+                            A::OverlayScale,
+                            &["i"],
+                            "overlay: each camera's own maximum / scaled by its share",
+                            None,
+                        ),
+                    ],
                 ),
                 (
                     Section::Attention,

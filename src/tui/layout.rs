@@ -146,7 +146,10 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
         let panel = rows(right, y, panel_h);
         a.camera_panel = Some(panel);
         a.panels.push((Panel::Cameras, panel));
-        let img_h = panel.height.saturating_sub(3);
+        // Borders, the cameras' names and, where there is something to lay over the frames,
+        // a row for the overlay's colour scale.
+        let scale_row = !crate::analysis::views::overlay::sources(ep).is_empty() as u16;
+        let img_h = panel.height.saturating_sub(3 + scale_row);
         for (i, cam) in ep.cameras.iter().enumerate() {
             let x = panel.x + 1 + i as u16 * cw;
             let width = if i as u16 == ncam - 1 {

@@ -194,6 +194,9 @@ pub struct ViewParams {
     /// Every token a row, never grouped.
     pub every_token: bool,
     pub overlay: bool,
+    /// What the overlay lays over the frames: an index into `views::overlay::sources`.
+    pub overlay_source: usize,
+    pub overlay_scale: crate::analysis::views::OverlayScale,
     /// The main target of the comparison screen.
     pub compare_target: usize,
     /// The stack of the attention screens (index into [`views::stacks`]).
@@ -212,6 +215,8 @@ impl Default for ViewParams {
             columns: ColMode::Fit,
             every_token: false,
             overlay: false,
+            overlay_source: 0,
+            overlay_scale: crate::analysis::views::OverlayScale::CameraMax,
             compare_target: 0,
             stack: 0,
             attention: AttentionChoice::default(),

@@ -194,20 +194,7 @@ impl Theme {
 
     /// The ramp colour of a value in [0, 1] (clamped), interpolated between the stops.
     pub fn ramp_rgb(&self, v: f64) -> Rgb {
-        if self.ramp.len() == 1 {
-            return self.ramp[0];
-        }
-        let (i, f) = crate::analysis::ramp_position(v, self.ramp.len());
-        match (self.ramp[i], self.ramp[i + 1]) {
-            (Some(a), Some(b)) => Some(crate::analysis::ramp_mix(a, b, f)),
-            (a, b) => {
-                if f < 0.5 {
-                    a
-                } else {
-                    b
-                }
-            }
-        }
+        ramp_rgb_of(&self.ramp, v)
     }
 
     pub fn ramp_color(&self, v: f64) -> Color {
@@ -325,5 +312,26 @@ pub fn to_ansi256(r: u8, g: u8, b: u8) -> u8 {
         232 + gi_
     } else {
         16 + 36 * ri as u8 + 6 * gi as u8 + bi as u8
+    }
+}
+
+/// The colour of `v` in [0, 1] on a ramp of stops (a theme's `ramp`).
+pub fn ramp_rgb_of(ramp: &[Rgb], v: f64) -> Rgb {
+    match ramp.len() {
+        0 => None,
+        1 => ramp[0],
+        n => {
+            let (i, f) = crate::analysis::ramp_position(v, n);
+            match (ramp[i], ramp[i + 1]) {
+                (Some(a), Some(b)) => Some(crate::analysis::ramp_mix(a, b, f)),
+                (a, b) => {
+                    if f < 0.5 {
+                        a
+                    } else {
+                        b
+                    }
+                }
+            }
+        }
     }
 }

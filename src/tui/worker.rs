@@ -20,7 +20,7 @@ use ratatui_image::Resize;
 use super::state::TimelineKey;
 use crate::analysis::views::{self, overlay, PatchOverlay};
 use crate::analysis::{self, Cache, Timeline};
-use crate::episode::{Episode, Series};
+use crate::episode::{Episode, Series, SpatialMap};
 use crate::relevancy::Params;
 
 /// A frame of an episode as the terminal shows it: camera, step, cell size, overlay id (0:
@@ -44,8 +44,66 @@ pub struct Overlay {
     pub cells: Vec<OverlayCell>,
 }
 
+/// What to lay over a frame, as the frame job carries it: cells ready to blend (patch tokens:
+/// their relevancy is in memory), or an image-space map the worker reads and colours.
+#[derive(Debug, Clone, PartialEq)]
+pub enum OverlaySpec {
+    Cells(Overlay),
+    Spatial {
+        map: SpatialMap,
+        /// The share scaling's factor (1: each map over its own maximum).
+        factor: f64,
+        /// The theme's ramp.
+        ramp: Vec<Option<(u8, u8, u8)>>,
+    },
+}
+
+impl OverlaySpec {
+    /// An id of what is drawn at `step` (never 0), for the frame cache.
+    pub fn id(&self) -> u64 {
+        use std::hash::{Hash, Hasher};
+        match self {
+            OverlaySpec::Cells(o) => o.id(),
+            OverlaySpec::Spatial { map, factor, ramp } => {
+                let mut h = std::collections::hash_map::DefaultHasher::new();
+                (&map.method, &map.target, &map.camera).hash(&mut h);
+                factor.to_bits().hash(&mut h);
+                ramp.hash(&mut h);
+                h.finish() | 1
+            }
+        }
+    }
+    /// The coloured cells at `step` (a spatial map read from the file).
+    pub fn resolve(&self, ep: &Episode, step: usize) -> Result<Option<Overlay>, String> {
+        match self {
+            OverlaySpec::Cells(o) => Ok(Some(o.clone())),
+            OverlaySpec::Spatial { map, factor, ramp } => {
+                let mut values = ep.read_spatial(map, step).map_err(|e| e.to_string())?;
+                let max = values
+                    .iter()
+                    .filter(|x| x.is_finite())
+                    .fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+                if max > 0.0 {
+                    values.mapv_inplace(|x| x / max * factor);
+                }
+                let fo = views::FrameOverlay {
+                    camera: map.camera.clone(),
+                    step,
+                    source: views::OverlaySource::Spatial(crate::episode::intern(&map.method)),
+                    scale: views::OverlayScale::CameraMax,
+                    values,
+                    factor: *factor,
+                };
+                Ok(Some(Overlay::new(&fo, |v| {
+                    crate::tui::theme::ramp_rgb_of(ramp, v)
+                })))
+            }
+        }
+    }
+}
+
 impl Overlay {
-    /// The cells of a patch overlay, each coloured by `colour(value)` (the theme's ramp) at the
+    /// The cells of an overlay, each coloured by `colour(value)` (the theme's ramp) at the
     /// overlay's one alpha.
     pub fn new(p: &PatchOverlay, colour: impl Fn(f64) -> Option<(u8, u8, u8)>) -> Overlay {
         let cells = p
@@ -100,7 +158,7 @@ pub enum Job {
     Frame {
         ep: Episode,
         key: FrameKey,
-        overlay: Option<Overlay>,
+        overlay: Option<OverlaySpec>,
         generation: u64,
     },
 }
@@ -500,7 +558,7 @@ pub fn apply_overlay(img: &mut RgbImage, ov: &Overlay) {
 fn encode_frame(
     ep: &Episode,
     key: &FrameKey,
-    overlay: Option<&Overlay>,
+    overlay: Option<&OverlaySpec>,
     picker: Option<&Picker>,
 ) -> Result<Protocol, String> {
     let picker = picker.ok_or("graphics are off")?;
@@ -508,8 +566,10 @@ fn encode_frame(
         .read_frame(&key.camera, key.step)
         .map_err(|e| e.to_string())?;
     let mut img = frame_image(&frame.pixels)?;
-    if let Some(ov) = overlay {
-        apply_overlay(&mut img, ov);
+    if let Some(spec) = overlay {
+        if let Some(ov) = spec.resolve(ep, key.step)? {
+            apply_overlay(&mut img, &ov);
+        }
     }
     let img = DynamicImage::ImageRgb8(img);
     picker

@@ -18,7 +18,9 @@ pub use attention::{
     attention_matrix, resolve_layer, stacks, AttentionChoice, AttentionMatrix, Stack, StackInfo,
 };
 pub use heatmap::{Heatmap, Rows};
-pub use overlay::{patch_overlay, PatchOverlay};
+pub use overlay::{
+    frame_overlay, patch_overlay, FrameOverlay, OverlayScale, OverlaySource, PatchOverlay,
+};
 pub use readout_rows::{readout_rows, ReadoutRow};
 pub use shares::ShareLines;
 

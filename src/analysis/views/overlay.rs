@@ -1,35 +1,81 @@
-//! Relevancy laid over a camera frame: the patch tokens of a camera on its patch grid.
+//! Relevancy laid over a camera frame, one view for both kinds: the relevancy of a camera's
+//! patch tokens on its patch grid (ViT-style models, FORMAT.md `/tokens/patch`), and the
+//! image-space maps recorded inside a camera token (`steps/spatial/<method>/<target>/<camera>`:
+//! where in the image, for models such as BAKU that turn each camera into one token).
 //!
-//! One scaling rule, for the screen and the figures alike ([`OverlayScale::CameraMax`]): each
-//! patch's relevancy over the largest of that camera's patches at that step, so the camera's
-//! most relevant patch is the top of the scale whatever the other tokens hold. Colours are
-//! blended over the frame at [`ALPHA`].
+//! One scaling rule, for the screen and the figures alike. By default
+//! ([`OverlayScale::CameraMax`]) each cell is over the largest cell of that camera's map at
+//! that step, so the camera's most relevant place is the top of the scale. With
+//! [`OverlayScale::Share`] the map is then multiplied by the camera's share of the readout row
+//! over the largest camera share at that step, so brightness compares across cameras: the
+//! camera that mattered more is brighter. Colours are blended over the frame at [`ALPHA`].
 
 use ndarray::Array2;
 
-use crate::analysis::Timeline;
+use crate::analysis::{AnalysisError, Timeline};
 use crate::episode::Episode;
 
+/// What is laid over a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum OverlaySource {
+    /// The camera's patch tokens' relevancy.
+    Patches,
+    /// An image-space map by its method (`grad_x_act`, `gradcam`, `input_x_grad`).
+    Spatial(&'static str),
+}
+
+impl OverlaySource {
+    pub fn name(self) -> &'static str {
+        match self {
+            OverlaySource::Patches => "patches",
+            OverlaySource::Spatial(m) => m,
+        }
+    }
+}
+
 /// How an overlay's values are scaled (see the module docs).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum OverlayScale {
-    /// Each patch over the camera's largest patch at the step.
+    /// Each cell over the camera's largest cell at the step.
     CameraMax,
+    /// Also times the camera's share of the readout row over the largest camera's share.
+    Share,
+}
+
+impl OverlayScale {
+    pub fn name(self) -> &'static str {
+        match self {
+            OverlayScale::CameraMax => "max",
+            OverlayScale::Share => "share",
+        }
+    }
+    pub fn toggled(self) -> OverlayScale {
+        match self {
+            OverlayScale::CameraMax => OverlayScale::Share,
+            OverlayScale::Share => OverlayScale::CameraMax,
+        }
+    }
 }
 
 /// How much of the ramp's colour an overlaid pixel takes.
 pub const ALPHA: f64 = 0.5;
 
-/// The patch relevancy of one camera at one step.
+/// What lies over one camera's frame at one step.
 #[derive(Debug, Clone, PartialEq)]
-pub struct PatchOverlay {
+pub struct FrameOverlay {
     pub camera: String,
     pub step: usize,
+    pub source: OverlaySource,
     pub scale: OverlayScale,
-    /// [rows, cols] of the patch grid, in [0, 1]; NaN where no token covers a patch.
+    /// [rows, cols] covering the frame, upright, in [0, 1]; NaN where nothing covers a cell.
     pub values: Array2<f64>,
+    /// The factor the share scaling applied (1 for [`OverlayScale::CameraMax`]).
+    pub factor: f64,
 }
+
+/// The patch overlay (the name kept: the figures and tests use it).
+pub type PatchOverlay = FrameOverlay;
 
 /// Whether any token of the episode carries an image patch.
 pub fn has_patches(ep: &Episode) -> bool {
@@ -38,14 +84,133 @@ pub fn has_patches(ep: &Episode) -> bool {
         .is_some_and(|t| t.patch_grid.is_some() && t.patch.iter().any(|p| p.is_some()))
 }
 
-/// The overlay of `camera` at `step` from the timeline `timeline`. `None` where no token of the
-/// camera carries a patch, or none of them has a finite value (a refused step).
+/// What can be laid over the episode's frames: its patch tokens, then each method of
+/// image-space maps it has.
+pub fn sources(ep: &Episode) -> Vec<OverlaySource> {
+    let mut out = Vec::new();
+    if has_patches(ep) {
+        out.push(OverlaySource::Patches);
+    }
+    for m in &ep.spatial {
+        let s = OverlaySource::Spatial(crate::episode::intern(&m.method));
+        if !out.contains(&s) {
+            out.push(s);
+        }
+    }
+    out
+}
+
+/// Each cell over the largest finite one (where that is positive).
+fn over_max(values: &mut Array2<f64>) {
+    let max = values
+        .iter()
+        .filter(|x| x.is_finite())
+        .fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+    if max > 0.0 {
+        values.mapv_inplace(|x| x / max);
+    }
+}
+
+/// The camera's share of the readout row at `step` over the largest camera's share (1 where
+/// the row says nothing of the cameras).
+pub fn camera_share_factor(ep: &Episode, timeline: &Timeline, camera: &str, step: usize) -> f64 {
+    let Some(tokens) = &ep.tokens else { return 1.0 };
+    if step >= timeline.steps() {
+        return 1.0;
+    }
+    let row = timeline.rows.row(step);
+    let mut per: Vec<(String, f64)> = Vec::new();
+    for i in 0..tokens.len().min(row.len()) {
+        let cam = &tokens.camera[i];
+        if cam.is_empty() || !row[i].is_finite() {
+            continue;
+        }
+        match per.iter_mut().find(|(c, _)| c == cam) {
+            Some((_, v)) => *v += row[i],
+            None => per.push((cam.clone(), row[i])),
+        }
+    }
+    let max = per.iter().map(|(_, v)| *v).fold(0.0f64, f64::max);
+    let mine = per.iter().find(|(c, _)| c == camera).map(|(_, v)| *v);
+    match mine {
+        Some(v) if max > 0.0 => v / max,
+        _ => 1.0,
+    }
+}
+
+/// The overlay of `source` for `camera` at `step`: the patches from the target's `timeline`,
+/// an image-space map of `target` read from the file. `None` where the camera has none (no
+/// patch tokens; no map of that method and target), or none of its values is finite.
+#[allow(clippy::too_many_arguments)]
+pub fn frame_overlay(
+    ep: &Episode,
+    timeline: Option<&Timeline>,
+    source: OverlaySource,
+    scale: OverlayScale,
+    target: &str,
+    camera: &str,
+    step: usize,
+) -> Result<Option<FrameOverlay>, AnalysisError> {
+    let mut values = match source {
+        OverlaySource::Patches => match timeline.and_then(|t| patch_values(ep, t, camera, step)) {
+            Some(v) => v,
+            None => return Ok(None),
+        },
+        OverlaySource::Spatial(method) => match ep.spatial_map(method, target, camera) {
+            Some(map) => ep.read_spatial(map, step)?,
+            None => return Ok(None),
+        },
+    };
+    if !values.iter().any(|x| x.is_finite()) {
+        return Ok(None);
+    }
+    over_max(&mut values);
+    let factor = match (scale, timeline) {
+        (OverlayScale::Share, Some(t)) => camera_share_factor(ep, t, camera, step),
+        _ => 1.0,
+    };
+    if factor != 1.0 {
+        values.mapv_inplace(|x| x * factor);
+    }
+    Ok(Some(FrameOverlay {
+        camera: camera.to_string(),
+        step,
+        source,
+        scale,
+        values,
+        factor,
+    }))
+}
+
+/// The patch overlay of `camera` at `step` from `timeline`, scaled to the camera's largest
+/// patch ([`OverlayScale::CameraMax`]).
 pub fn patch_overlay(
     ep: &Episode,
     timeline: &Timeline,
     camera: &str,
     step: usize,
 ) -> Option<PatchOverlay> {
+    frame_overlay(
+        ep,
+        Some(timeline),
+        OverlaySource::Patches,
+        OverlayScale::CameraMax,
+        "",
+        camera,
+        step,
+    )
+    .ok()
+    .flatten()
+}
+
+/// The raw relevancy of a camera's patch tokens on the patch grid (two tokens on one patch add
+/// up); NaN where no token covers a patch.
+fn patch_values(
+    ep: &Episode,
+    timeline: &Timeline,
+    camera: &str,
+    step: usize,
+) -> Option<Array2<f64>> {
     let tokens = ep.tokens.as_ref()?;
     let (rows, cols) = tokens.patch_grid?;
     if rows == 0 || cols == 0 || step >= timeline.steps() {
@@ -61,7 +226,6 @@ pub fn patch_overlay(
         if let Some((r, c)) = tokens.patch[i] {
             if r < rows && c < cols && row[i].is_finite() {
                 let cell = &mut values[[r, c]];
-                // Two tokens on one patch add up.
                 *cell = if cell.is_nan() {
                     row[i]
                 } else {
@@ -71,20 +235,5 @@ pub fn patch_overlay(
             }
         }
     }
-    if !any {
-        return None;
-    }
-    let max = values
-        .iter()
-        .filter(|x| x.is_finite())
-        .fold(f64::NEG_INFINITY, |a, &b| a.max(b));
-    if max > 0.0 {
-        values.mapv_inplace(|x| x / max);
-    }
-    Some(PatchOverlay {
-        camera: camera.to_string(),
-        step,
-        scale: OverlayScale::CameraMax,
-        values,
-    })
+    any.then_some(values)
 }

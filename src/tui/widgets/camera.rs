@@ -18,6 +18,8 @@ pub struct CameraSlot<'a> {
     /// The image area (the label goes on the row above).
     pub rect: Rect,
     pub state: Option<&'a FrameState>,
+    /// Why the overlay is not on this camera's frame, where it is on and is not.
+    pub note: Option<String>,
 }
 
 /// What the camera panel draws.
@@ -27,7 +29,8 @@ pub struct CameraProps<'a> {
     pub graphics: &'a str,
     /// Whether frames can be drawn at all.
     pub has_graphics: bool,
-    pub overlay: bool,
+    /// What the overlay lays over the frames (`grad_x_act · camera max`), while it is on.
+    pub overlay: Option<String>,
     pub focused: bool,
     pub cameras: Vec<CameraSlot<'a>>,
 }
@@ -38,11 +41,10 @@ pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &CameraProps) {
         Span::styled(format!("step {} ", p.step), th.dim()),
     ]);
     let right = Line::from(Span::styled(
-        format!(
-            "{}{} ",
-            p.graphics,
-            if p.overlay { " · overlay" } else { "" }
-        ),
+        match &p.overlay {
+            Some(o) => format!("overlay {o} "),
+            None => format!("{} ", p.graphics),
+        },
         th.dim(),
     ));
     let inner = panel(buf, area, th, title, Some(right), p.focused);
@@ -52,14 +54,31 @@ pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &CameraProps) {
     let screen_bottom = buf.area.bottom();
     for cam in &p.cameras {
         let r = cam.rect;
-        put(
+        let label_row = Rect::new(r.x, r.y.saturating_sub(1), r.width, 1);
+        // With a note, the name alone (not the size) leaves room for it.
+        let label = match &cam.note {
+            Some(_) => cam.label.split(' ').next().unwrap_or_default().to_string(),
+            None => cam.label.clone(),
+        };
+        let x = put(
             buf,
-            inner,
+            label_row,
             r.x,
-            r.y.saturating_sub(1),
-            &fit(&cam.label, r.width as usize),
+            label_row.y,
+            &fit(&label, r.width as usize),
             th.accent(),
         );
+        // Why this frame has no overlay, beside its name.
+        if let Some(n) = &cam.note {
+            put(
+                buf,
+                label_row,
+                x,
+                label_row.y,
+                &format!(" · {n}"),
+                th.warn(),
+            );
+        }
         // Never on the last row of the screen (sixel scrolls there).
         let mut r = r.intersection(inner);
         if r.bottom() >= screen_bottom {
@@ -72,6 +91,27 @@ pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &CameraProps) {
             put(buf, r, r.x, r.y, "graphics off", th.dim());
             continue;
         }
+        draw_frame(buf, r, th, cam);
+    }
+    // The overlay's colour scale, on the panel's last row.
+    if p.overlay.is_some() && inner.height > 2 {
+        let y = inner.bottom() - 1;
+        let mut x = put(buf, inner, inner.x, y, "0 ", th.dim());
+        for i in 0..10u16 {
+            let (ch, st) = th.heat_cell(i as f64 / 9.0);
+            super::util::cell(buf, inner, x, y, ch, st);
+            x += 1;
+        }
+        put(buf, inner, x, y, " 1 (over the map's max)", th.dim());
+    }
+}
+
+/// One camera's frame (or why it has none).
+fn draw_frame(buf: &mut Buffer, r: Rect, th: &Theme, cam: &CameraSlot) {
+    if r.width == 0 || r.height == 0 {
+        return;
+    }
+    {
         match cam.state {
             Some(FrameState::Ready(proto)) => Image::new(proto).render(r, buf),
             Some(FrameState::Failed(e)) => {

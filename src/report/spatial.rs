@@ -1,0 +1,81 @@
+//! `attnscope relevancy FILE --spatial CAMERA`: one step's image-space map of a camera, upright.
+
+use serde::Serialize;
+
+use crate::analysis::AnalysisError;
+use crate::episode::{Episode, EpisodeError};
+
+/// The map of one step.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SpatialReport {
+    pub camera: String,
+    pub method: String,
+    pub target: String,
+    pub step: usize,
+    pub t: Option<i64>,
+    pub height: usize,
+    pub width: usize,
+    /// The module whose feature map it is, where the file says.
+    pub module: Option<String>,
+    /// [height][width], row 0 at the top of the frame as it is shown.
+    pub map: Vec<Vec<f64>>,
+}
+
+impl SpatialReport {
+    pub fn new(
+        ep: &Episode,
+        camera: &str,
+        method: &str,
+        target: &str,
+        step: usize,
+    ) -> Result<SpatialReport, AnalysisError> {
+        let Some(info) = ep.spatial_map(method, target, camera) else {
+            let have: Vec<String> = ep
+                .spatial
+                .iter()
+                .map(|m| format!("{}/{}/{}", m.method, m.target, m.camera))
+                .collect();
+            return Err(AnalysisError::Episode(EpisodeError::not_found(
+                ep.address.clone(),
+                "image-space map (method/target/camera)",
+                &format!("{method}/{target}/{camera}"),
+                have,
+            )));
+        };
+        let a = ep.read_spatial(info, step)?;
+        Ok(SpatialReport {
+            camera: camera.into(),
+            method: method.into(),
+            target: target.into(),
+            step,
+            t: ep.t.get(step).copied(),
+            height: info.height,
+            width: info.width,
+            module: info.module.clone(),
+            map: a.rows().into_iter().map(|r| r.to_vec()).collect(),
+        })
+    }
+
+    /// The map as rows of numbers.
+    pub fn text(&self) -> String {
+        let mut s = format!(
+            "{} of target {} · camera {} · step {} · {}x{}{}\n",
+            self.method,
+            self.target,
+            self.camera,
+            self.step,
+            self.height,
+            self.width,
+            self.module
+                .as_ref()
+                .map(|m| format!(" · module {m}"))
+                .unwrap_or_default()
+        );
+        for row in &self.map {
+            let cells: Vec<String> = row.iter().map(|x| format!("{x:9.3e}")).collect();
+            s += &cells.join(" ");
+            s.push('\n');
+        }
+        s
+    }
+}

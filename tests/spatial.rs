@@ -1,0 +1,211 @@
+//! Issue 15: image-space maps inside the camera tokens (FORMAT.md `steps/spatial`). The fixture
+//! (`tests/fixtures/make_spatial_episode.py`) puts every map's mass in the top-left quarter of
+//! the frame as shown; agentview is stored upside down, its maps with it.
+
+mod common;
+#[path = "common/python.rs"]
+mod python;
+
+use std::process::Command;
+
+use attnscope::analysis::views::{frame_overlay, OverlayScale, OverlaySource};
+use attnscope::export::{self, ramp, ExportOptions};
+use common::harness::{app, keys, settle};
+use serde_json::Value;
+
+fn file() -> String {
+    format!(
+        "{}/tests/fixtures/spatial/spatial.h5",
+        env!("CARGO_MANIFEST_DIR")
+    )
+}
+
+fn run(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_attnscope"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+/// The share of a map's mass in its top-left quarter.
+fn top_left(map: &[Vec<f64>]) -> f64 {
+    let (h, w) = (map.len(), map[0].len());
+    let all: f64 = map.iter().flatten().sum();
+    let tl: f64 = map[..h / 2]
+        .iter()
+        .map(|r| r[..w / 2].iter().sum::<f64>())
+        .sum();
+    tl / all
+}
+
+#[test]
+fn the_map_is_read_upright_with_its_frame_and_its_mass_is_where_the_target_looked() {
+    for cam in ["agentview", "eye_in_hand"] {
+        let o = run(&[
+            "relevancy",
+            &file(),
+            "--spatial",
+            cam,
+            "--step",
+            "1",
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(
+            (v["height"].as_u64(), v["width"].as_u64()),
+            (Some(8), Some(8))
+        );
+        assert_eq!(v["method"], "grad_x_act");
+        let map: Vec<Vec<f64>> = serde_json::from_value(v["map"].clone()).unwrap();
+        let share = top_left(&map);
+        assert!(
+            share > 0.9,
+            "{cam}: {share} of the mass in the top-left quarter"
+        );
+    }
+    // A camera without the map says so, naming what the file has.
+    let o = run(&[
+        "relevancy",
+        &file(),
+        "--spatial",
+        "eye_in_hand",
+        "--spatial-method",
+        "gradcam",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("gradcam/action/eye_in_hand") && e.contains("gradcam/action/agentview"),
+        "{e}"
+    );
+}
+
+/// The export's spatial frame is the frame with the stored map resampled over it: each pixel
+/// the blend of the frame's pixel and the ramp at the map's value (over its max) at the cell
+/// the pixel falls in. The map is read here by h5py, flipped as its frame is.
+#[test]
+fn the_exported_overlay_is_the_stored_map_resampled() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_string_lossy().into_owned();
+    let o = run(&["export", &file(), "--step", "2", "--out", &d]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for name in [
+        "frame_agentview_spatial_action_step0002.png",
+        "frame_agentview_spatial_gradcam_action_step0002.png",
+        "frame_eye_in_hand_spatial_action_step0002.png",
+    ] {
+        assert!(dir.path().join(name).exists(), "{name}");
+    }
+    assert!(!dir
+        .path()
+        .join("frame_eye_in_hand_spatial_gradcam_action_step0002.png")
+        .exists());
+    let script = format!(
+        "import h5py, json, numpy as np\n\
+         f = h5py.File({:?})\n\
+         m = f['steps/spatial/grad_x_act/action/agentview'][2].astype(float)[::-1]\n\
+         px = f['frames/agentview'][2][::-1]\n\
+         print(json.dumps({{'map': (m / m.max()).tolist(), 'px': px.astype(int).tolist()}}))",
+        file()
+    );
+    let o = Command::new(python::python())
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let map: Vec<Vec<f64>> = serde_json::from_value(v["map"].clone()).unwrap();
+    let px: Vec<Vec<Vec<i64>>> = serde_json::from_value(v["px"].clone()).unwrap();
+    let img = image::open(
+        dir.path()
+            .join("frame_agentview_spatial_action_step0002.png"),
+    )
+    .unwrap()
+    .to_rgb8();
+    let scale = export::figure::FrameFig::scale_for(32, 32) as u32;
+    for (y, x) in [
+        (0usize, 0usize),
+        (5, 9),
+        (12, 3),
+        (20, 20),
+        (31, 31),
+        (15, 16),
+    ] {
+        let v = map[y * 8 / 32][x * 8 / 32];
+        let o = ramp::VIRIDIS.rgb(v);
+        let p = &px[y][x];
+        let mix = |a: i64, b: u8| ((a as f64 + b as f64) / 2.0).round() as u8;
+        let want = (mix(p[0], o.0), mix(p[1], o.1), mix(p[2], o.2));
+        let got = img.get_pixel(
+            x as u32 * scale + scale / 2,
+            24 + y as u32 * scale + scale / 2,
+        );
+        assert_eq!(
+            (got[0], got[1], got[2]),
+            want,
+            "pixel ({y}, {x}), map value {v}"
+        );
+    }
+}
+
+/// In the app: o lays the map over the frames, O cycles the sources, a camera without that
+/// map says so, i scales by the camera's share; the view model is the export's.
+#[test]
+fn the_app_overlays_the_map_and_says_where_there_is_none() {
+    let ep = attnscope::episode::open_one(&file()).unwrap();
+    let mut a = app(vec![ep.clone()], 120, 40);
+    settle(&mut a);
+    keys(&mut a, "o");
+    assert_eq!(
+        a.overlay_source(),
+        Some(OverlaySource::Spatial("grad_x_act"))
+    );
+    settle(&mut a);
+    let t = common::harness::text(&a);
+    assert!(t.contains("overlay grad_x_act · max"), "{t}");
+    keys(&mut a, "O");
+    assert_eq!(a.overlay_source(), Some(OverlaySource::Spatial("gradcam")));
+    settle(&mut a);
+    let t = common::harness::text(&a);
+    assert!(t.contains("eye_in_hand · no map"), "{t}");
+    // Share scaling: the camera with the smaller share of the readout row is dimmer.
+    let tl = attnscope::analysis::timeline(&ep, "action", &Default::default(), |_, _| true)
+        .unwrap()
+        .unwrap();
+    let src = OverlaySource::Spatial("grad_x_act");
+    let plain = frame_overlay(
+        &ep,
+        Some(&tl),
+        src,
+        OverlayScale::CameraMax,
+        "action",
+        "eye_in_hand",
+        1,
+    )
+    .unwrap()
+    .unwrap();
+    let shared = frame_overlay(
+        &ep,
+        Some(&tl),
+        src,
+        OverlayScale::Share,
+        "action",
+        "eye_in_hand",
+        1,
+    )
+    .unwrap()
+    .unwrap();
+    let row = tl.rows.row(1);
+    let (av, eih) = (row[1], row[2]);
+    let want = eih / av.max(eih);
+    assert!(
+        (shared.factor - want).abs() < 1e-12,
+        "{} vs {want}",
+        shared.factor
+    );
+    let max = |m: &ndarray::Array2<f64>| m.iter().fold(0.0f64, |x, &y| x.max(y));
+    assert!((max(&plain.values) - 1.0).abs() < 1e-12);
+    assert!((max(&shared.values) - want).abs() < 1e-12);
+    let _ = ExportOptions::default();
+}
