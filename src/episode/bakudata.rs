@@ -287,6 +287,8 @@ fn open_demo(
         cameras,
         precomputed: Vec::new(),
         spatial: Vec::new(),
+        faithfulness: None,
+        film: Vec::new(),
         success,
         source: Arc::new(source),
     })

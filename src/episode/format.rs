@@ -11,7 +11,8 @@ use super::limits::check_size;
 use super::tree::{join, Attr, Dtype, Node, Sel, Tree};
 use super::{
     Camera, DecoderTokens, Episode, EpisodeError, Frame, Kind, Layout, MetaValue, Modality, Origin,
-    Precomputed, Series, SeriesInfo, Source, SpatialMap, StepAttn, StepTensors, Target, Tokens,
+    FaithMeans, Faithfulness, Precomputed, Series, SeriesInfo, Source, SpatialMap, StepAttn,
+    StepTensors, Target, Tokens,
 };
 
 /// The newest `format_version` this reader knows.
@@ -853,6 +854,19 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
             }
         }
     }
+    let faithfulness = read_faithfulness(tr)?;
+    // FiLM attribution: steps/film/<target>/share [T].
+    let mut film = Vec::new();
+    if tr.node("steps/film")? == Node::Group {
+        for target in tr.members("steps/film")? {
+            let p = join(&join("steps/film", &target), "share");
+            if let Some((shape, dtype)) = shape_of(tr, &p)? {
+                require_float(tr, &p, &dtype)?;
+                check_t(tr, &p, &shape, t, attn_name, &attn_shape)?;
+                film.push(target);
+            }
+        }
+    }
     // Frames.
     let mut cameras = Vec::new();
     if tr.node("frames")? == Node::Group {
@@ -924,9 +938,79 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         cameras,
         precomputed,
         spatial,
+        faithfulness,
+        film,
         success,
         source: Arc::new(source),
     })
+}
+
+/// The faithfulness group's metadata (FORMAT.md `/faithfulness`); its arrays are read on
+/// demand. `None` where the file has none.
+fn read_faithfulness(tr: &dyn Tree) -> Result<Option<Faithfulness>, EpisodeError> {
+    if tr.node("faithfulness")? != Node::Group {
+        return Ok(None);
+    }
+    let g = "faithfulness";
+    let strs = |path: &str, name: &str| -> Result<Vec<String>, EpisodeError> {
+        Ok(tr
+            .attr(path, name)?
+            .and_then(|a| a.as_strs())
+            .unwrap_or_default())
+    };
+    let num = |path: &str, name: &str| -> Result<f64, EpisodeError> {
+        Ok(tr
+            .attr(path, name)?
+            .and_then(|a| a.as_f64())
+            .unwrap_or(f64::NAN))
+    };
+    let targets = strs(g, "targets")?;
+    let methods = strs(g, "methods")?;
+    let mut f = Faithfulness {
+        points: num(g, "points")? as usize,
+        random_orders: num(g, "random_orders")?.max(0.0) as usize,
+        policy: tr
+            .attr(g, "policy")?
+            .and_then(|a| a.as_str().map(str::to_string))
+            .unwrap_or_default(),
+        steps_evaluated: num(g, "steps_evaluated")?.max(0.0) as usize,
+        ..Default::default()
+    };
+    for target in &targets {
+        let tg = join(g, target);
+        if tr.node(&tg)? != Node::Group {
+            return Err(EpisodeError::missing(
+                tr.file(),
+                format!("group '{tg}' (listed in attr 'targets' of '/faithfulness')"),
+            ));
+        }
+        f.ranking.push((target.clone(), strs(&tg, "ranking")?));
+        let rg = join(&tg, "random");
+        if tr.node(&rg)? == Node::Group {
+            f.random
+                .push((target.clone(), num(&rg, "area_mean")?, num(&rg, "area_std")?));
+        }
+        for key in &methods {
+            let mg = join(&tg, key);
+            if tr.node(&mg)? != Node::Group {
+                continue;
+            }
+            let rank = tr.attr(&mg, "rank")?.and_then(|a| a.as_int());
+            f.means.push(FaithMeans {
+                target: target.clone(),
+                key: key.clone(),
+                deletion_area: num(&mg, "deletion_area")?,
+                insertion_area: num(&mg, "insertion_area")?,
+                gap: num(&mg, "gap")?,
+                spearman: num(&mg, "spearman")?,
+                top1: num(&mg, "top1")?,
+                rank,
+            });
+        }
+    }
+    f.targets = targets;
+    f.methods = methods;
+    Ok(Some(f))
 }
 
 /// A camera's `origin`; where the dataset has none, an `origin` attr on `/frames` applies to
@@ -1122,6 +1206,13 @@ impl Source for FormatSource {
             )
         })?;
         read_series_2d(self.tree.as_ref(), &join("steps", name), info)
+    }
+
+    fn read_array(&self, path: &str) -> Result<ArrayD<f64>, EpisodeError> {
+        match self.tree.node(path)? {
+            Node::Dataset { .. } => self.tree.read_f64(path, Sel::All),
+            _ => Err(EpisodeError::missing(self.tree.file(), format!("dataset '{path}'"))),
+        }
     }
 
     fn read_spatial(&self, map: &SpatialMap, step: usize) -> Result<Array2<f64>, EpisodeError> {

@@ -326,6 +326,8 @@ fn open_demo(
         cameras,
         precomputed: Vec::new(),
         spatial: Vec::new(),
+        faithfulness: None,
+        film: Vec::new(),
         success,
         source: Arc::new(source),
     })

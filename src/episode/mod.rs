@@ -285,6 +285,61 @@ pub struct Precomputed {
     pub data: ArrayD<f64>,
 }
 
+/// What a file's faithfulness evaluation holds (FORMAT.md `/faithfulness`): per target and
+/// method key, the episode's means; the per-step arrays are read on demand.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Faithfulness {
+    pub targets: Vec<String>,
+    /// The method keys in order (`chefer_mean`, ..., `relevancy/<name>`, `shapley`).
+    pub methods: Vec<String>,
+    /// Points per curve (K).
+    pub points: usize,
+    pub random_orders: usize,
+    /// What was replayed: a checkpoint, or a random init.
+    pub policy: String,
+    pub steps_evaluated: usize,
+    /// Per target and method key: the means over the evaluated steps.
+    pub means: Vec<FaithMeans>,
+    /// Per target: the method keys by decreasing mean gap.
+    pub ranking: Vec<(String, Vec<String>)>,
+    /// Per target: the random orders' mean area (target value) and its spread.
+    pub random: Vec<(String, f64, f64)>,
+}
+
+/// One method's means over an episode's evaluated steps, for one target.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize)]
+pub struct FaithMeans {
+    pub target: String,
+    pub key: String,
+    pub deletion_area: f64,
+    pub insertion_area: f64,
+    pub gap: f64,
+    pub spearman: f64,
+    pub top1: f64,
+    /// 1 = the largest mean gap (`shapley` has none).
+    pub rank: Option<i64>,
+}
+
+impl Faithfulness {
+    /// The means of `key` for `target`.
+    pub fn means(&self, target: &str, key: &str) -> Option<&FaithMeans> {
+        self.means.iter().find(|m| m.target == target && m.key == key)
+    }
+    pub fn ranking(&self, target: &str) -> &[String] {
+        self.ranking
+            .iter()
+            .find(|(t, _)| t == target)
+            .map(|(_, r)| r.as_slice())
+            .unwrap_or(&[])
+    }
+    pub fn random(&self, target: &str) -> Option<(f64, f64)> {
+        self.random
+            .iter()
+            .find(|(t, _, _)| t == target)
+            .map(|(_, m, s)| (*m, *s))
+    }
+}
+
 /// An image-space attribution map of one camera for one target by one method, [T, h, w]
 /// (`steps/spatial/<method>/<target>/<camera>`: `grad_x_act`, `gradcam`, `input_x_grad`).
 #[derive(Debug, Clone, PartialEq)]
@@ -308,6 +363,14 @@ pub trait Source: Send + Sync + std::fmt::Debug {
     fn read_series(&self, name: &str) -> Result<Series, EpisodeError>;
     /// A precomputed relevancy.
     fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError>;
+    /// A whole dataset of one of the additive groups a viewer reads as they are (`faithfulness/`,
+    /// `steps/film/`), widened to f64. Sources without them have none.
+    fn read_array(&self, path: &str) -> Result<ArrayD<f64>, EpisodeError> {
+        Err(EpisodeError::Missing {
+            path: PathBuf::new(),
+            what: format!("dataset '{path}' (this kind of file has none)"),
+        })
+    }
     /// One step's image-space map (`steps/spatial/<method>/<target>/<camera>`), [h, w], upright
     /// as its frame is shown. Sources without such maps have none.
     fn read_spatial(&self, map: &SpatialMap, step: usize) -> Result<Array2<f64>, EpisodeError> {
@@ -353,6 +416,10 @@ pub struct Episode {
     pub precomputed: Vec<String>,
     /// The image-space maps under `/steps/spatial` (FORMAT.md): per method, target and camera.
     pub spatial: Vec<SpatialMap>,
+    /// The faithfulness evaluation (`/faithfulness`), where the file has one.
+    pub faithfulness: Option<Faithfulness>,
+    /// Targets with a FiLM attribution (`/steps/film/<target>`).
+    pub film: Vec<String>,
     /// Goal achieved after each step, where the file says.
     pub success: Option<Vec<bool>>,
     pub source: Arc<dyn Source>,
@@ -447,6 +514,16 @@ impl Episode {
     }
     pub fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError> {
         self.source.read_precomputed(name)
+    }
+    /// A dataset of `faithfulness/` or `steps/film/`, whole.
+    pub fn read_array(&self, path: &str) -> Result<ArrayD<f64>, EpisodeError> {
+        if !(path.starts_with("faithfulness/") || path.starts_with("steps/film/")) {
+            return Err(EpisodeError::BadAddress {
+                address: self.address.clone(),
+                reason: format!("'{path}' is not a faithfulness or FiLM dataset"),
+            });
+        }
+        self.source.read_array(path)
     }
     /// The image-space maps of a camera (every method and target).
     pub fn spatial_of<'a>(&'a self, camera: &'a str) -> impl Iterator<Item = &'a SpatialMap> {

@@ -85,6 +85,16 @@ impl Attr {
             _ => None,
         }
     }
+    /// A number (int or float).
+    pub fn as_f64(&self) -> Option<f64> {
+        match self {
+            Attr::Float(f) => Some(*f),
+            Attr::Int(i) => Some(*i as f64),
+            Attr::Floats(v) if v.len() == 1 => Some(v[0]),
+            Attr::Ints(v) if v.len() == 1 => Some(v[0] as f64),
+            _ => None,
+        }
+    }
     pub fn as_ints(&self) -> Option<Vec<i64>> {
         match self {
             Attr::Ints(v) => Some(v.clone()),

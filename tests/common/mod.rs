@@ -338,6 +338,8 @@ pub fn baku_episode_with(steps: usize, nan_step: Option<usize>) -> Episode {
         cameras: cameras(16, Origin::Upper),
         precomputed: vec![],
         spatial: Vec::new(),
+        faithfulness: None,
+        film: Vec::new(),
         success: Some((0..steps).map(|s| s >= 30).collect()),
         source: Arc::new(src),
     }
@@ -388,6 +390,8 @@ pub fn libero_demo(steps: usize, index: usize) -> Episode {
         cameras: cameras(16, Origin::Lower),
         precomputed: vec![],
         spatial: Vec::new(),
+        faithfulness: None,
+        film: Vec::new(),
         success: Some((0..steps).map(|s| s + 1 == steps).collect()),
         source: Arc::new(src),
     }
@@ -546,6 +550,8 @@ pub fn patch_episode(steps: usize) -> Episode {
         cameras: cameras(16, Origin::Upper).into_iter().take(1).collect(),
         precomputed: vec![],
         spatial: Vec::new(),
+        faithfulness: None,
+        film: Vec::new(),
         success: None,
         source: Arc::new(src),
     }
