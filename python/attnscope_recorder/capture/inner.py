@@ -87,6 +87,7 @@ class InnerTaps:
             self.modules[id(m)] = (m, path)
             self.by_module[id(m)] = []
         self.kept: Dict[str, List[torch.Tensor]] = {}
+        self._sigs: Dict[int, Optional[inspect.Signature]] = {}
         self.open = False
         self.attached = False
 
@@ -119,7 +120,9 @@ class InnerTaps:
         _, path = self.modules[mid]
         arg_wants = [w for w in wants if w.what != OUTPUT]
         if arg_wants:
-            sig = _signature(inner)
+            sig = self._sigs.get(mid)
+            if sig is None:
+                sig = self._sigs[mid] = _signature(inner)
             if sig is None:
                 raise RecorderError(f"{path}: its forward has no signature to find the arguments in")
             try:
