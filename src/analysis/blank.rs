@@ -26,6 +26,11 @@ fn diagnose(
             "the file's precomputed map {name:?} is 0 everywhere"
         ));
     }
+    if params.method == Method::Shapley {
+        return Ok(format!(
+            "the Shapley values of {target:?} are 0 everywhere: knocking tokens out never moved it"
+        ));
+    }
     let tensors = read_step(ep, step, target, params)?;
     let layers = |a: &StepAttn| match a {
         StepAttn::SelfAttn(a) => a.clone(),
@@ -36,6 +41,7 @@ fn diagnose(
     let l = a.shape()[0];
     let layer = super::views::resolve_layer(params.layer, l).unwrap_or(l.saturating_sub(1));
     Ok(match (params.method, g) {
+        (Method::Shapley, _) => format!("the Shapley values of {target:?} are 0 everywhere"),
         (Method::Precomputed(name), _) => {
             format!("the file's precomputed map {name:?} is 0 everywhere")
         }

@@ -6,6 +6,7 @@
 
 mod blank;
 mod colour;
+pub mod faith;
 mod groups;
 mod readout;
 mod step;
@@ -42,4 +43,12 @@ pub enum AnalysisError {
     /// The core refused the step (NaN in attention, wrong shapes, a result that overflowed).
     #[error("step {step} is invalid: {error}")]
     Step { step: usize, error: RelevancyError },
+    /// The file has no faithfulness evaluation.
+    #[error(
+        "{address}: no faithfulness group: record the episode with replay inputs \
+         (Recorder(..., replay=True), or baku_eval --replay), then run \
+         `python -m attnscope_recorder.faithfulness FILE --policy baku-arch` (or \
+         baku_eval --faithfulness; python/README.md)"
+    )]
+    NoFaithfulness { address: String },
 }

@@ -101,6 +101,13 @@ pub fn methods(ep: &Episode) -> Vec<crate::relevancy::Method> {
             .iter()
             .map(|n| Method::Precomputed(crate::episode::intern(n))),
     );
+    if ep
+        .faithfulness
+        .as_ref()
+        .is_some_and(|f| f.methods.iter().any(|m| m == super::faith::SHAPLEY))
+    {
+        out.push(Method::Shapley);
+    }
     out
 }
 

@@ -192,8 +192,17 @@ pub fn step_row(
     target: &str,
     params: &Params,
 ) -> Result<Array1<f64>, AnalysisError> {
-    if let crate::relevancy::Method::Precomputed(name) = params.method {
-        let rows = precomputed_rows(ep, name)?;
+    let file_rows = match params.method {
+        crate::relevancy::Method::Precomputed(name) => {
+            Some((precomputed_rows(ep, name)?, format!("relevancy/{name}")))
+        }
+        crate::relevancy::Method::Shapley => Some((
+            super::faith::shapley_rows(ep, target)?,
+            format!("faithfulness/{target}/shapley/values"),
+        )),
+        _ => None,
+    };
+    if let Some((rows, name)) = file_rows {
         let row = rows
             .row(step.min(rows.nrows().saturating_sub(1)))
             .to_owned();
@@ -201,7 +210,7 @@ pub fn step_row(
             return Err(AnalysisError::Step {
                 step,
                 error: RelevancyError::NonFinite {
-                    tensor: format!("relevancy/{name}"),
+                    tensor: name,
                     layer: 0,
                     head: i,
                     value: row[i],

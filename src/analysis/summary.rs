@@ -40,7 +40,7 @@ pub fn summarise(
 ) -> Result<EpisodeSummary, AnalysisError> {
     let mut targets = Vec::new();
     if let (Some(tokens), Some(_)) = (&ep.tokens, ep.layout) {
-        let names: Vec<String> = if params.method.needs_grad() {
+        let names: Vec<String> = if params.method.per_target() {
             ep.targets.iter().map(|t| t.name.clone()).collect()
         } else {
             // Methods without a gradient give one map whatever the target.

@@ -50,7 +50,7 @@ pub fn timeline(
             })
         }
     };
-    if params.method.needs_grad() && ep.target(target).is_none() {
+    if params.method.per_target() && ep.target(target).is_none() {
         return Err(AnalysisError::Episode(EpisodeError::not_found(
             ep.address.clone(),
             "target",
@@ -60,14 +60,24 @@ pub fn timeline(
     }
     let mut rows = Array2::<f64>::zeros((ep.steps, n));
     let mut invalid = Vec::new();
-    if let crate::relevancy::Method::Precomputed(name) = params.method {
+    let file_rows = match params.method {
+        crate::relevancy::Method::Precomputed(name) => Some((
+            super::precomputed_rows(ep, name)?,
+            format!("relevancy/{name}"),
+        )),
+        crate::relevancy::Method::Shapley => Some((
+            super::faith::shapley_rows(ep, target)?,
+            format!("faithfulness/{target}/shapley/values"),
+        )),
+        _ => None,
+    };
+    if let Some((pre, name)) = file_rows {
         // Read once, whole: the file holds the rows.
-        let pre = super::precomputed_rows(ep, name)?;
         for t in 0..ep.steps.min(pre.nrows()) {
             let row = pre.row(t);
             if let Some(i) = row.iter().position(|x| !x.is_finite()) {
                 rows.row_mut(t).fill(f64::NAN);
-                invalid.push((t, format!("{} in relevancy/{name} at token {i}", row[i])));
+                invalid.push((t, format!("{} in {name} at token {i}", row[i])));
             } else {
                 let m = row.len().min(n);
                 rows.row_mut(t)

@@ -57,6 +57,10 @@ pub enum Command {
     /// A row per episode: task, steps, success, and per target the mean and final relevancy
     /// share of each input token.
     Summary(SummaryArgs),
+    /// Which map is right: the file's faithfulness evaluation (deletion and insertion curves,
+    /// their gap, the random baseline, agreement with the Shapley values), per method, over
+    /// the episode and per step.
+    Faithfulness(FaithArgs),
     /// The inspector: the terminal app over episode files, demonstrations or directories.
     Open(OpenArgs),
     /// The inspector on the bundled sample episodes.
@@ -151,6 +155,27 @@ pub struct SummaryArgs {
     pub method: String,
     #[arg(long, value_parser = heads(), default_value_t = DEFAULT.heads)]
     pub heads: Heads,
+}
+
+#[derive(Args, Debug)]
+pub struct FaithArgs {
+    /// An episode file with a faithfulness group (HDF5).
+    pub file: String,
+    /// One target (default: every evaluated target).
+    #[arg(long)]
+    pub target: Option<String>,
+    /// A step to show in full (its deletion curves); repeat for several (default: every
+    /// step's gap, no curves).
+    #[arg(long)]
+    pub step: Vec<usize>,
+    #[arg(long, value_enum, default_value = "table")]
+    pub format: FaithFormat,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum, PartialEq)]
+pub enum FaithFormat {
+    Table,
+    Json,
 }
 
 #[derive(Args, Debug)]

@@ -6,6 +6,7 @@
 
 pub mod args;
 mod export;
+mod faithfulness;
 mod info;
 mod open;
 mod print;
@@ -82,6 +83,7 @@ pub fn run(cli: Cli) -> Result<u8, Failure> {
         Some(Command::Relevancy(a)) => relevancy::run(&a),
         Some(Command::Export(a)) => export::run(&a),
         Some(Command::Summary(a)) => summary::run(&a),
+        Some(Command::Faithfulness(a)) => faithfulness::run(&a),
         Some(Command::Open(a)) => open::run(&a.paths, &a.ui),
         Some(Command::Demo(a)) => open::demo(&a),
         Some(Command::Print(a)) => print::run(&a),

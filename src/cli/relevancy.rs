@@ -19,7 +19,7 @@ pub fn run(a: &RelevancyArgs) -> Result<u8, Failure> {
     }
     let params = a.m.params(&ep)?;
     let target = target_of(&ep, a.target.as_deref())?;
-    if params.method.needs_grad() && target.is_none() {
+    if params.method.per_target() && target.is_none() {
         return Err(unreadable(format!(
             "{}: method {} needs a target's gradient, and the file has no steps/grad \
              (methods without one: raw, rollout)",

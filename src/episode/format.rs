@@ -10,8 +10,8 @@ use ndarray::{Array2, Array3, Array4, ArrayD, Axis, Ix4};
 use super::limits::check_size;
 use super::tree::{join, Attr, Dtype, Node, Sel, Tree};
 use super::{
-    Camera, DecoderTokens, Episode, EpisodeError, Frame, Kind, Layout, MetaValue, Modality, Origin,
-    FaithMeans, Faithfulness, Precomputed, Series, SeriesInfo, Source, SpatialMap, StepAttn,
+    Camera, DecoderTokens, Episode, EpisodeError, FaithMeans, Faithfulness, Frame, Kind, Layout,
+    MetaValue, Modality, Origin, Precomputed, Series, SeriesInfo, Source, SpatialMap, StepAttn,
     StepTensors, Target, Tokens,
 };
 
@@ -974,6 +974,10 @@ fn read_faithfulness(tr: &dyn Tree) -> Result<Option<Faithfulness>, EpisodeError
             .and_then(|a| a.as_str().map(str::to_string))
             .unwrap_or_default(),
         steps_evaluated: num(g, "steps_evaluated")?.max(0.0) as usize,
+        action: tr
+            .attr(g, "action")?
+            .and_then(|a| a.as_str().map(|s| s == "yes"))
+            .unwrap_or(false),
         ..Default::default()
     };
     for target in &targets {
@@ -987,8 +991,11 @@ fn read_faithfulness(tr: &dyn Tree) -> Result<Option<Faithfulness>, EpisodeError
         f.ranking.push((target.clone(), strs(&tg, "ranking")?));
         let rg = join(&tg, "random");
         if tr.node(&rg)? == Node::Group {
-            f.random
-                .push((target.clone(), num(&rg, "area_mean")?, num(&rg, "area_std")?));
+            f.random.push((
+                target.clone(),
+                num(&rg, "area_mean")?,
+                num(&rg, "area_std")?,
+            ));
         }
         for key in &methods {
             let mg = join(&tg, key);
@@ -1211,7 +1218,10 @@ impl Source for FormatSource {
     fn read_array(&self, path: &str) -> Result<ArrayD<f64>, EpisodeError> {
         match self.tree.node(path)? {
             Node::Dataset { .. } => self.tree.read_f64(path, Sel::All),
-            _ => Err(EpisodeError::missing(self.tree.file(), format!("dataset '{path}'"))),
+            _ => Err(EpisodeError::missing(
+                self.tree.file(),
+                format!("dataset '{path}'"),
+            )),
         }
     }
 

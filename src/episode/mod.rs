@@ -298,6 +298,8 @@ pub struct Faithfulness {
     /// What was replayed: a checkpoint, or a random init.
     pub policy: String,
     pub steps_evaluated: usize,
+    /// Whether the curves of the action vector (`*_action`) are there.
+    pub action: bool,
     /// Per target and method key: the means over the evaluated steps.
     pub means: Vec<FaithMeans>,
     /// Per target: the method keys by decreasing mean gap.
@@ -323,7 +325,9 @@ pub struct FaithMeans {
 impl Faithfulness {
     /// The means of `key` for `target`.
     pub fn means(&self, target: &str, key: &str) -> Option<&FaithMeans> {
-        self.means.iter().find(|m| m.target == target && m.key == key)
+        self.means
+            .iter()
+            .find(|m| m.target == target && m.key == key)
     }
     pub fn ranking(&self, target: &str) -> &[String] {
         self.ranking

@@ -185,7 +185,7 @@ pub fn chosen_target(ep: &Episode, opts: &ExportOptions) -> String {
 /// (the chosen target) for methods that use no gradient.
 pub fn heatmap_targets(ep: &Episode, opts: &ExportOptions) -> Vec<String> {
     let chosen = chosen_target(ep, opts);
-    if !opts.params.method.needs_grad() {
+    if !opts.params.method.per_target() {
         return vec![chosen];
     }
     let mut v: Vec<String> = ep.targets.iter().take(2).map(|t| t.name.clone()).collect();
@@ -251,7 +251,7 @@ pub fn check(ep: &Episode, opts: &ExportOptions, steps: &[usize]) -> Result<(), 
             )));
         }
     }
-    if opts.params.method.needs_grad() && ep.targets.is_empty() {
+    if opts.params.method.per_target() && ep.targets.is_empty() {
         return Err(ExportError::NoGradient(format!(
             "{}: method {} needs a target's gradient, and the file has no steps/grad \
              (methods without one: raw, rollout)",
@@ -301,6 +301,7 @@ pub fn relevancy_key(target: &str, params: &Params) -> String {
         Method::GradRollout | Method::GradCam => format!("{}_{m}", safe(target)),
         Method::Raw | Method::Rollout => m.to_string(),
         Method::Precomputed(name) => format!("precomputed_{}", safe(name)),
+        Method::Shapley => format!("{}_shapley", safe(target)),
     }
 }
 

@@ -84,6 +84,10 @@ pub enum Method {
     /// A map computed elsewhere and stored with the episode (FORMAT.md `relevancy/<name>`): read,
     /// never computed by the core. The name is the file's.
     Precomputed(&'static str),
+    /// The Shapley values of the tokens for a target, |value| per token, from the file's
+    /// faithfulness evaluation (FORMAT.md `/faithfulness`): the ground truth the maps are
+    /// ranked against, shown as one more map; read, never computed by the core.
+    Shapley,
 }
 
 impl serde::Serialize for Method {
@@ -108,6 +112,7 @@ impl Method {
             Method::GradRollout => "grad-rollout",
             Method::GradCam => "gradcam",
             Method::Precomputed(name) => name,
+            Method::Shapley => "shapley",
         }
     }
     /// One of the core's methods by name ([`Method::ALL`]; a precomputed map is named by its
@@ -117,7 +122,12 @@ impl Method {
     }
     /// Whether the map is read from the file rather than computed.
     pub fn is_precomputed(self) -> bool {
-        matches!(self, Method::Precomputed(_))
+        matches!(self, Method::Precomputed(_) | Method::Shapley)
+    }
+    /// Whether the map is of one target (the gradient methods, and the Shapley values);
+    /// the others give one map whatever the target.
+    pub fn per_target(self) -> bool {
+        self.needs_grad() || self == Method::Shapley
     }
     /// Whether the method needs the gradient of a target.
     pub fn needs_grad(self) -> bool {
@@ -350,6 +360,7 @@ fn plan(s: &Single, p: &Params) -> Result<Plan, RelevancyError> {
         Method::Raw => Plan::Raw(one_layer("layer", p.layer, l)?),
         Method::GradCam => Plan::GradCam(one_layer("layer", p.layer, l)?),
         Method::Precomputed(name) => return Err(precomputed(name)),
+        Method::Shapley => return Err(precomputed("shapley")),
     })
 }
 
@@ -561,6 +572,7 @@ fn ed_plan<'s, 'a>(
         Method::Raw => EdPlan::Raw(one_layer("layer", p.layer, ld)?),
         Method::GradCam => EdPlan::GradCam(one_layer("layer", p.layer, ld)?),
         Method::Precomputed(name) => return Err(precomputed(name)),
+        Method::Shapley => return Err(precomputed("shapley")),
     })
 }
 

@@ -5,14 +5,17 @@
 //! - [`relevancy`]: `attnscope relevancy` (rows or matrices per step);
 //! - [`info`]: `attnscope info` (what each episode holds);
 //! - [`summary`]: `attnscope summary` (shares per episode and target);
+//! - [`faithfulness`]: `attnscope faithfulness` (the file's evaluation of each map);
 //! - [`step`]: a step's text and JSON file, as `export` writes them.
 
+pub mod faithfulness;
 pub mod info;
 pub mod relevancy;
 pub mod spatial;
 pub mod step;
 pub mod summary;
 
+pub use faithfulness::FaithReport;
 pub use info::{EpisodeInfo, InfoEntry};
 pub use relevancy::{RelevancyReport, RelevancyStep, StepResult};
 pub use spatial::SpatialReport;

@@ -82,7 +82,21 @@ impl RelevancyReport {
             _ => None,
         };
         for &s in steps {
-            let computed = if let Method::Precomputed(name) = params.method {
+            let computed = if params.method == Method::Shapley {
+                if full {
+                    Ok((
+                        None,
+                        StepResult::Invalid(
+                            "the Shapley values are one value per token: rows only, no full \
+                             matrix"
+                                .into(),
+                        ),
+                    ))
+                } else {
+                    crate::analysis::step_row(ep, s, target, params)
+                        .map(|r| (None, StepResult::Row(r.to_vec())))
+                }
+            } else if let Method::Precomputed(name) = params.method {
                 match &precomputed_full {
                     Some(d) if d.ndim() == 3 => {
                         let m = d.index_axis(ndarray::Axis(0), s);
@@ -140,7 +154,7 @@ impl RelevancyReport {
             fusion: params.fusion,
             start_layer: params.start_layer,
             layer: params.layer,
-            target: params.method.needs_grad().then(|| target.to_string()),
+            target: params.method.per_target().then(|| target.to_string()),
             readout: ro.index,
             readout_label: ro.label,
             tokens,

@@ -36,6 +36,7 @@ pub fn describe(target: &str, params: &Params) -> String {
         Method::Raw | Method::GradCam => s += &format!(" · layer {}", params.layer),
         Method::GradRollout => {}
         Method::Precomputed(_) => s += " (precomputed, from the file)",
+        Method::Shapley => s += " (|Shapley value| by knockout, from the file)",
     }
     if params.start_layer != 0
         && matches!(
@@ -45,7 +46,7 @@ pub fn describe(target: &str, params: &Params) -> String {
     {
         s += &format!(" · from layer {}", params.start_layer);
     }
-    if params.method.needs_grad() {
+    if params.method.per_target() {
         s = format!("target {target} · {s}");
     }
     s

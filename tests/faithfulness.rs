@@ -1,0 +1,409 @@
+//! Issue 14, the inspector's side: the faithfulness group (FORMAT.md `/faithfulness`) as the
+//! recorder wrote it for a real replay of the bundled policy
+//! (`tests/fixtures/make_faithfulness_episode.py`): read, checked against the inspector's own
+//! maps, printed, shown.
+
+mod common;
+#[path = "common/python.rs"]
+mod python;
+
+use std::process::Command;
+
+use attnscope::analysis::faith::{self, key_of, trapezoid, FaithTarget, SHAPLEY};
+use attnscope::analysis::{self, readout, Cache};
+use attnscope::episode;
+use attnscope::relevancy::{Heads, Method, Params};
+use serde_json::Value;
+
+fn file() -> String {
+    format!(
+        "{}/tests/fixtures/faithfulness/baku_arch.h5",
+        env!("CARGO_MANIFEST_DIR")
+    )
+}
+
+fn run(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_attnscope"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+/// The inspector's map for a faithfulness key.
+fn params_of(key: &str) -> Params {
+    let method = match key {
+        "chefer_mean" | "chefer_gradnorm" | "chefer_max" => Method::Chefer,
+        "shapley" => Method::Shapley,
+        k => Method::parse(k).unwrap(),
+    };
+    let heads = match key {
+        "chefer_gradnorm" => Heads::GradNorm,
+        "chefer_max" => Heads::Max,
+        _ => Heads::Mean,
+    };
+    Params {
+        method,
+        heads,
+        ..Params::default()
+    }
+}
+
+/// Spearman's rank correlation with mean ranks for ties (0 when either side is constant).
+fn spearman(a: &[f64], b: &[f64]) -> f64 {
+    fn ranks(v: &[f64]) -> Vec<f64> {
+        let mut idx: Vec<usize> = (0..v.len()).collect();
+        idx.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
+        let mut r = vec![0.0; v.len()];
+        let mut i = 0;
+        while i < idx.len() {
+            let mut j = i;
+            while j + 1 < idx.len() && v[idx[j + 1]] == v[idx[i]] {
+                j += 1;
+            }
+            for &k in &idx[i..=j] {
+                r[k] = (i + j) as f64 / 2.0;
+            }
+            i = j + 1;
+        }
+        r
+    }
+    let (ra, rb) = (ranks(a), ranks(b));
+    let n = a.len() as f64;
+    let (ma, mb) = (ra.iter().sum::<f64>() / n, rb.iter().sum::<f64>() / n);
+    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let va: f64 = ra.iter().map(|x| (x - ma).powi(2)).sum();
+    let vb: f64 = rb.iter().map(|y| (y - mb).powi(2)).sum();
+    if va == 0.0 || vb == 0.0 {
+        0.0
+    } else {
+        cov / (va * vb).sqrt()
+    }
+}
+
+#[test]
+fn the_group_is_read_with_its_means_and_ranking() {
+    let ep = episode::open_one(&file()).unwrap();
+    let f = ep.faithfulness.as_ref().expect("the fixture has the group");
+    assert_eq!(f.targets, ["action", "action_features"]);
+    assert_eq!(f.methods.first().map(String::as_str), Some("chefer_mean"));
+    assert_eq!(f.methods.last().map(String::as_str), Some(SHAPLEY));
+    assert_eq!(f.points, 5);
+    assert!(f.action);
+    // The ranking is by decreasing mean gap, and each method's rank is its place in it.
+    for t in &f.targets {
+        let r = f.ranking(t);
+        assert_eq!(
+            r.len(),
+            f.methods.len() - 1,
+            "every method but shapley is ranked"
+        );
+        let gaps: Vec<f64> = r.iter().map(|k| f.means(t, k).unwrap().gap).collect();
+        assert!(gaps.windows(2).all(|w| w[0] >= w[1]), "{t}: {gaps:?}");
+        for (i, k) in r.iter().enumerate() {
+            assert_eq!(f.means(t, k).unwrap().rank, Some(i as i64 + 1));
+        }
+    }
+    assert_eq!(ep.film, ["action", "action_features"]);
+}
+
+/// The areas the recorder stored (NumPy's trapezoid) are the areas of the stored curves over
+/// x = k / M; each gap is deletion minus insertion; the per-step means are the attrs.
+#[test]
+fn the_areas_equal_the_rust_trapezoid_of_the_curves() {
+    let ep = episode::open_one(&file()).unwrap();
+    let f = ep.faithfulness.as_ref().unwrap();
+    let mut checked = 0;
+    for target in &f.targets {
+        let data = FaithTarget::load(&ep, target).unwrap();
+        let mut sums = vec![0.0; f.methods.len()];
+        for t in 0..ep.steps {
+            let st = data.step(t);
+            assert_eq!(st.x.first(), Some(&0.0));
+            assert_eq!(
+                st.x.last(),
+                Some(&1.0),
+                "the last point removes every token"
+            );
+            for (i, m) in st.methods.iter().enumerate() {
+                let d = trapezoid(&st.x, &m.deletion);
+                let ins = trapezoid(&st.x, &m.insertion);
+                assert!((d - m.deletion_area).abs() < 1e-6, "{target} {} {t}", m.key);
+                assert!((ins - m.insertion_area).abs() < 1e-6);
+                assert!((m.gap - (d - ins)).abs() < 1e-6);
+                let a = m
+                    .action
+                    .as_ref()
+                    .expect("the fixture has the action curves");
+                assert!((trapezoid(&st.x, &a.deletion) - a.deletion_area).abs() < 1e-6);
+                sums[i] += m.gap;
+                checked += 1;
+            }
+            let r = st.random.as_ref().unwrap();
+            assert_eq!(r.deletion_mean.len(), st.x.len());
+            // Every order removes every token at the end: the same last point.
+            let last = st.methods[0].deletion.last().unwrap();
+            assert!((r.deletion_mean.last().unwrap() - last).abs() < 1e-6);
+        }
+        for (i, key) in f.methods.iter().enumerate() {
+            let mean = f.means(target, key).unwrap().gap;
+            assert!((sums[i] / ep.steps as f64 - mean).abs() < 1e-6, "{key}");
+        }
+    }
+    assert_eq!(checked, 2 * 6 * 8);
+}
+
+/// The orders the evaluation knocked out by are the inspector's own rows (what `relevancy`
+/// prints), sorted by decreasing value, ties by token index, the readout left out; and the
+/// rank correlation with |Shapley| recomputed from those rows is the stored one.
+#[test]
+fn the_orders_are_the_inspectors_maps() {
+    let ep = episode::open_one(&file()).unwrap();
+    let f = ep.faithfulness.as_ref().unwrap();
+    let ro = readout(&ep).unwrap().index;
+    for target in &f.targets {
+        let data = FaithTarget::load(&ep, target).unwrap();
+        for t in 0..ep.steps {
+            let st = data.step(t);
+            let shap: Vec<f64> = st
+                .shapley
+                .as_ref()
+                .unwrap()
+                .values
+                .iter()
+                .map(|v| v.abs())
+                .collect();
+            for m in st.methods.iter().filter(|m| m.key != SHAPLEY) {
+                let p = params_of(&m.key);
+                assert_eq!(key_of(&p).as_deref(), Some(m.key.as_str()));
+                let row = analysis::step_row(&ep, t, target, &p).unwrap();
+                let mut order: Vec<usize> = (0..row.len()).filter(|&i| i != ro).collect();
+                order.sort_by(|&i, &j| row[j].total_cmp(&row[i]).then(i.cmp(&j)));
+                assert_eq!(order, m.order, "{target} {} step {t}: {row}", m.key);
+                let kept: Vec<usize> = (0..row.len()).filter(|&i| i != ro).collect();
+                let a: Vec<f64> = kept.iter().map(|&i| row[i]).collect();
+                let b: Vec<f64> = kept.iter().map(|&i| shap[i]).collect();
+                assert!(
+                    (spearman(&a, &b) - m.spearman).abs() < 1e-5,
+                    "{target} {} step {t}",
+                    m.key
+                );
+            }
+        }
+    }
+}
+
+/// The Shapley values as a map: |value| per token, and efficient: their sum is the change of
+/// the (scalar) target from nothing to everything knocked out, which the last point of every
+/// deletion curve measures relative to y0.
+#[test]
+fn the_shapley_map_is_the_abs_values_and_they_add_up() {
+    let ep = episode::open_one(&file()).unwrap();
+    assert!(analysis::methods(&ep).contains(&Method::Shapley));
+    let data = FaithTarget::load(&ep, "action").unwrap();
+    let p = params_of(SHAPLEY);
+    let tl = Cache::new().timeline(&ep, "action", &p).unwrap();
+    for t in 0..ep.steps {
+        let st = data.step(t);
+        let sh = st.shapley.as_ref().unwrap();
+        assert!(sh.exact, "5 tokens: exact");
+        for (i, v) in sh.values.iter().enumerate() {
+            assert!((tl.rows[[t, i]] - v.abs()).abs() < 1e-12);
+        }
+        let sum: f64 = sh.values.iter().sum();
+        let last = st
+            .method(SHAPLEY)
+            .unwrap()
+            .deletion
+            .last()
+            .copied()
+            .unwrap();
+        assert!(
+            (sum.abs() / st.y0.abs() - last).abs() < 1e-4,
+            "step {t}: sum {sum} y0 {} d_M {last}",
+            st.y0
+        );
+    }
+    // The step row reads the same numbers (what `relevancy --method shapley` prints).
+    let o = run(&[
+        "relevancy",
+        &file(),
+        "--method",
+        "shapley",
+        "--target",
+        "action",
+        "--step",
+        "3",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let row: Vec<f64> = serde_json::from_value(v["steps"][0]["row"].clone()).unwrap();
+    for (i, x) in row.iter().enumerate() {
+        assert!((x - tl.rows[[3, i]]).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn key_of_covers_the_evaluated_parameters_only() {
+    assert_eq!(key_of(&Params::default()).as_deref(), Some("chefer_mean"));
+    let later = Params {
+        start_layer: 1,
+        ..Params::default()
+    };
+    assert_eq!(key_of(&later), None);
+    assert!(faith::not_evaluated(&later).contains("start layer 1"));
+    let raw0 = Params {
+        method: Method::Raw,
+        layer: 0,
+        ..Params::default()
+    };
+    assert_eq!(key_of(&raw0), None);
+    assert_eq!(
+        key_of(&Params {
+            method: Method::Precomputed("lrp"),
+            ..Params::default()
+        })
+        .as_deref(),
+        Some("relevancy/lrp")
+    );
+}
+
+#[test]
+fn the_command_prints_the_ranking_over_the_episode_and_per_step() {
+    let o = run(&["faithfulness", &file(), "--target", "action"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    let ep = episode::open_one(&file()).unwrap();
+    let f = ep.faithfulness.as_ref().unwrap();
+    // The methods in rank order, each with its mean gap to 4 places.
+    let mut at = 0;
+    for (i, key) in f.ranking("action").iter().enumerate() {
+        let m = f.means("action", key).unwrap();
+        let line = format!("{:>4}  {:<20}", i + 1, key);
+        let pos = text[at..]
+            .find(&line)
+            .unwrap_or_else(|| panic!("{line:?} in\n{text}"));
+        at += pos;
+        let row = text[at..].lines().next().unwrap();
+        assert!(row.contains(&format!("{:.4}", m.gap)), "{row}");
+    }
+    assert!(text.contains("random"));
+    assert!(text.contains("gap per step"));
+    assert_eq!(
+        text.lines()
+            .skip_while(|l| !l.starts_with("gap per step"))
+            .skip(2)
+            .take_while(|l| !l.is_empty())
+            .count(),
+        6,
+        "a row per step:\n{text}"
+    );
+
+    let o = run(&["faithfulness", &file(), "--format", "json", "--step", "4"]);
+    assert!(o.status.success());
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["targets"].as_array().unwrap().len(), 2);
+    let st = &v["targets"][0]["steps"][0];
+    assert_eq!(st["step"], 4);
+    let data = FaithTarget::load(&ep, "action").unwrap().step(4);
+    let raw = st["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["key"] == "raw")
+        .unwrap();
+    let want = data.method("raw").unwrap();
+    let got: Vec<f64> = serde_json::from_value(raw["deletion"].clone()).unwrap();
+    assert_eq!(got, want.deletion);
+
+    // With --step, the table has the step's curves.
+    let o = run(&["faithfulness", &file(), "--target", "action", "--step", "4"]);
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(text.contains("step 4 deletion curves"), "{text}");
+    assert!(text.contains("shapley values (exact)"));
+}
+
+#[test]
+fn bad_requests_and_files_without_the_group_say_what_to_do() {
+    let o = run(&["faithfulness", &file(), "--target", "nope"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("\"nope\"") && e.contains("action, action_features"),
+        "{e}"
+    );
+    let o = run(&["faithfulness", &file(), "--step", "6"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("0..=5"));
+
+    // A file without the group: how to make one.
+    let plain = format!(
+        "{}/tests/fixtures/spatial/spatial.h5",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let o = run(&["faithfulness", &plain]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("no faithfulness group") && e.contains("replay=True"),
+        "{e}"
+    );
+    assert!(
+        e.contains("python -m attnscope_recorder.faithfulness"),
+        "{e}"
+    );
+    let ep = episode::open_one(&plain).unwrap();
+    assert!(FaithTarget::load(&ep, "action").is_err());
+    assert!(!analysis::methods(&ep).contains(&Method::Shapley));
+}
+
+/// A misshapen dataset is named; a NaN in a curve is shown as a dash, not a number.
+#[test]
+fn a_damaged_group_is_named_and_nan_is_no_number() {
+    let dir = std::env::temp_dir().join(format!("attnscope-faith-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("bad.h5");
+    let nan = dir.join("nan.h5");
+    std::fs::copy(file(), &bad).unwrap();
+    std::fs::copy(file(), &nan).unwrap();
+    let script = format!(
+        "import h5py, numpy as np\n\
+         with h5py.File({bad:?}, 'r+') as f:\n\
+         \x20   del f['faithfulness/action/raw/gap']\n\
+         \x20   f['faithfulness/action/raw/gap'] = np.zeros(3, np.float32)\n\
+         with h5py.File({nan:?}, 'r+') as f:\n\
+         \x20   f['faithfulness/action/gradcam/deletion'][2, 1] = np.nan\n\
+         \x20   f['faithfulness/action/gradcam/gap'][2] = np.nan\n",
+        bad = bad.display().to_string(),
+        nan = nan.display().to_string()
+    );
+    let st = Command::new(python::python())
+        .args(["-c", &script])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let o = run(&["faithfulness", bad.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("faithfulness/action/raw/gap") && e.contains("[6]") && e.contains("[3]"),
+        "{e}"
+    );
+    let o = run(&[
+        "faithfulness",
+        nan.to_str().unwrap(),
+        "--target",
+        "action",
+        "--step",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    let row = text
+        .lines()
+        .skip_while(|l| !l.starts_with("step 2 deletion curves"))
+        .find(|l| l.starts_with("gradcam"))
+        .unwrap();
+    assert!(row.contains('—') && !row.contains("NaN"), "{row}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
