@@ -407,3 +407,54 @@ fn a_damaged_group_is_named_and_nan_is_no_number() {
     assert!(row.contains('—') && !row.contains("NaN"), "{row}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `summary` gains the evaluation of the map it summarises: the rank, gap and agreement of
+/// that method for each target, in the table, the CSV and the JSON.
+#[test]
+fn summary_has_the_faithfulness_of_its_map() {
+    let ep = episode::open_one(&file()).unwrap();
+    let f = ep.faithfulness.as_ref().unwrap();
+    for (method, heads, key) in [
+        ("chefer", "gradnorm", "chefer_gradnorm"),
+        ("raw", "mean", "raw"),
+        ("shapley", "mean", "shapley"),
+    ] {
+        let o = run(&[
+            "summary",
+            &file(),
+            "--method",
+            method,
+            "--heads",
+            heads,
+            "--format",
+            "json",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+        for t in v["episodes"][0]["targets"].as_array().unwrap() {
+            let name = t["target"].as_str().unwrap();
+            let want = f.means(name, key).unwrap();
+            assert_eq!(t["faithfulness"]["key"], key);
+            assert_eq!(t["faithfulness"]["gap"].as_f64(), Some(want.gap));
+            assert_eq!(t["faithfulness"]["rank"].as_i64(), want.rank);
+        }
+    }
+    let o = run(&["summary", &file(), "--method", "raw", "--format", "csv"]);
+    let csv = String::from_utf8(o.stdout).unwrap();
+    let mut lines = csv.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let row: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = head
+        .iter()
+        .position(|h| *h == "action.faithfulness.gap")
+        .unwrap();
+    let gap: f64 = row[col].parse().unwrap();
+    assert_eq!(gap, f.means("action", "raw").unwrap().gap);
+    let o = run(&["summary", &file()]);
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(text.contains("faithfulness: rank 4 gap"), "{text}");
+    // The default map (chefer, heads mean) has its numbers too.
+    let o = run(&["summary", &file(), "--format", "json"]);
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["episodes"][0]["targets"][0]["faithfulness"].is_object());
+}

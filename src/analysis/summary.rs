@@ -2,7 +2,7 @@
 //! input group.
 
 use super::{modality_shares, readout, AnalysisError, Cache};
-use crate::episode::Episode;
+use crate::episode::{Episode, FaithMeans};
 use crate::relevancy::Params;
 
 /// The relevancy shares of one target over an episode.
@@ -17,6 +17,9 @@ pub struct TargetSummary {
     pub final_share: Vec<f64>,
     /// Steps the core refused (NaN in attention, ...).
     pub invalid_steps: usize,
+    /// The file's faithfulness evaluation of this map for this target, where it has one
+    /// (means over the evaluated steps, and the map's rank among the methods).
+    pub faithfulness: Option<FaithMeans>,
 }
 
 /// One row of `attnscope summary`: what the episode is, and per target the shares.
@@ -71,11 +74,16 @@ pub fn summarise(
                 }
             }
             targets.push(TargetSummary {
-                target: name,
                 groups: shares.groups,
                 mean_share: mean,
                 final_share: last,
                 invalid_steps: timeline.invalid.len(),
+                faithfulness: super::faith::key_of(params).and_then(|key| {
+                    ep.faithfulness
+                        .as_ref()
+                        .and_then(|f| f.means(&name, &key).cloned())
+                }),
+                target: name,
             });
         }
     }

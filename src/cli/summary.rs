@@ -10,9 +10,10 @@ use super::{expand, out, warn, Failure};
 
 pub fn run(a: &SummaryArgs) -> Result<u8, Failure> {
     let (episodes, mut errors) = expand(&a.paths);
-    // A core method, or a precomputed map each episode names (an episode without it is an
+    // A core method, the Shapley values of a faithfulness group, or a precomputed map each episode names (an episode without it is an
     // error of its own).
-    let core = Method::parse(&a.method);
+    let core = Method::parse(&a.method)
+        .or((a.method == Method::Shapley.name()).then_some(Method::Shapley));
     let params = Params {
         method: core.unwrap_or(Method::Precomputed(attnscope::episode::intern(&a.method))),
         heads: a.heads,

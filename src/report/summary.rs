@@ -38,6 +38,15 @@ impl SummaryReport {
                 }
             }
         }
+        // Faithfulness columns for the targets some episode has them of.
+        let mut faith: Vec<String> = Vec::new();
+        for r in rows {
+            for t in r.targets.iter().filter(|t| t.faithfulness.is_some()) {
+                if !faith.contains(&t.target) {
+                    faith.push(t.target.clone());
+                }
+            }
+        }
         let mut s = String::from("path,kind,task_name,steps,success,first_success_step");
         for (t, g) in &cols {
             s += &format!(
@@ -45,6 +54,11 @@ impl SummaryReport {
                 csv_field(&format!("{t}.mean.{g}")),
                 csv_field(&format!("{t}.final.{g}"))
             );
+        }
+        for t in &faith {
+            for m in FAITH_COLUMNS {
+                s += &format!(",{}", csv_field(&format!("{t}.faithfulness.{m}")));
+            }
         }
         s.push('\n');
         let full = |v: f64| {
@@ -77,6 +91,27 @@ impl SummaryReport {
                         s += &format!(",{},{}", full(x.mean_share[j]), full(x.final_share[j]))
                     }
                     None => s += ",,",
+                }
+            }
+            for t in &faith {
+                let m = r
+                    .targets
+                    .iter()
+                    .find(|x| &x.target == t)
+                    .and_then(|x| x.faithfulness.as_ref());
+                match m {
+                    Some(m) => {
+                        s += &format!(
+                            ",{},{},{},{},{},{}",
+                            m.rank.map(|r| r.to_string()).unwrap_or_default(),
+                            full(m.gap),
+                            full(m.deletion_area),
+                            full(m.insertion_area),
+                            full(m.spearman),
+                            full(m.top1)
+                        )
+                    }
+                    None => s += &",".repeat(FAITH_COLUMNS.len()),
                 }
             }
             s.push('\n');
@@ -135,7 +170,17 @@ impl SummaryReport {
                 } else {
                     " ".repeat(lead.chars().count())
                 };
-                s += &format!("{head}  {}: {}\n", t.target, cells.join("  "));
+                let faith = match &t.faithfulness {
+                    Some(m) => format!(
+                        "  | faithfulness: rank {} gap {} spearman {} top1 {}",
+                        m.rank.map(|r| r.to_string()).unwrap_or_else(|| "-".into()),
+                        share_cell(m.gap),
+                        share_cell(m.spearman),
+                        share_cell(m.top1)
+                    ),
+                    None => String::new(),
+                };
+                s += &format!("{head}  {}: {}{faith}\n", t.target, cells.join("  "));
             }
         }
         let ok = rows.iter().filter(|r| r.success == Some(true)).count();
@@ -143,6 +188,16 @@ impl SummaryReport {
         s
     }
 }
+
+/// The faithfulness columns of the CSV, after `<target>.faithfulness.`.
+const FAITH_COLUMNS: [&str; 6] = [
+    "rank",
+    "gap",
+    "deletion_area",
+    "insertion_area",
+    "spearman",
+    "top1",
+];
 
 fn share_cell(x: f64) -> String {
     if x.is_finite() {
