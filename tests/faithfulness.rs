@@ -458,3 +458,138 @@ fn summary_has_the_faithfulness_of_its_map() {
     let v: Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["episodes"][0]["targets"][0]["faithfulness"].is_object());
 }
+
+mod app {
+    use super::*;
+    use common::harness::{app, keys, screen, settle, text};
+
+    fn open(w: u16, h: u16) -> attnscope::tui::App {
+        let ep = episode::open_one(&file()).unwrap();
+        let mut a = app(vec![ep], w, h);
+        keys(&mut a, "<enter>");
+        settle(&mut a);
+        a
+    }
+
+    /// The comparison ranks the methods' panels by the file's ranking (mean gap over the
+    /// episode), ends with the Shapley values as one more map, and under them the step's
+    /// curves panel ranks the methods by the step's gap, with its numbers.
+    #[test]
+    fn the_comparison_ranks_the_maps_and_shows_the_steps_curves() {
+        let ep = episode::open_one(&file()).unwrap();
+        let f = ep.faithfulness.as_ref().unwrap();
+        for (w, h) in [(120, 40), (200, 60)] {
+            let mut a = open(w, h);
+            keys(&mut a, "cll");
+            settle(&mut a);
+            let s = text(&a);
+            // Titles in rank order, the map of each rank being that method.
+            let mut at = 0;
+            for (rank, key) in f.ranking("action").iter().enumerate() {
+                let p = params_of(key);
+                if p.heads != Heads::Mean {
+                    continue; // the comparison shows the header's head weighting
+                }
+                let m = f.means("action", key).unwrap();
+                let title = format!("#{} gap {:.3} {}·mean", rank + 1, m.gap, p.method.name());
+                let pos = s
+                    .find(&title)
+                    .unwrap_or_else(|| panic!("{title:?} in\n{s}"));
+                assert!(pos >= at, "{title} out of order");
+                at = pos;
+            }
+            assert!(s.contains("ground truth shapley·mean"), "{s}");
+            // The step's table: the methods by this step's gap.
+            let st = FaithTarget::load(&ep, "action").unwrap().step(2);
+            assert!(s.contains("faithfulness action"));
+            assert!(s.contains("step 2 · deletion curves · 4 tokens"), "{s}");
+            let mut at = 0;
+            for (i, m) in st.ranked().iter().enumerate() {
+                let row = format!(
+                    "{} {:<15}{:>7.3}{:>7.3}",
+                    i + 1,
+                    m.key,
+                    m.gap,
+                    m.deletion_area
+                );
+                let pos = s.find(&row).unwrap_or_else(|| panic!("{row:?} in\n{s}"));
+                assert!(pos > at);
+                at = pos;
+            }
+            assert!(s.contains("random (mean)") && s.contains("exact"));
+            snap("compare_faith", &a);
+        }
+    }
+
+    /// F shows the panel alone (where the heatmaps leave no room, at 80x24), and back.
+    #[test]
+    fn f_shows_the_faithfulness_panel_alone() {
+        let mut a = open(80, 24);
+        keys(&mut a, "c");
+        settle(&mut a);
+        let s = text(&a);
+        assert!(s.contains("#1 gap") && !s.contains("at this step"), "{s}");
+        keys(&mut a, "F");
+        settle(&mut a);
+        let s = text(&a);
+        assert!(s.contains("at this step") && !s.contains("#1 gap"), "{s}");
+        snap("faith_full", &a);
+        keys(&mut a, "F");
+        assert!(text(&a).contains("#1 gap"));
+        // From the inspector, F goes straight to it.
+        keys(&mut a, "<esc>F");
+        settle(&mut a);
+        assert!(text(&a).contains("at this step"));
+    }
+
+    /// A start layer the evaluation did not use: the panel says its numbers are not of the
+    /// map on screen.
+    #[test]
+    fn parameters_the_evaluation_did_not_use_are_said() {
+        let mut a = open(120, 40);
+        keys(&mut a, "}F");
+        settle(&mut a);
+        let s = text(&a);
+        assert!(s.contains("not evaluated at start layer 1"), "{s}");
+    }
+
+    /// The modality panel has the FiLM share as a line of its own, "lang via FiLM", with the
+    /// step's value from steps/film/<target>/share.
+    #[test]
+    fn the_modality_panel_has_lang_via_film() {
+        let ep = episode::open_one(&file()).unwrap();
+        let film = faith::film_share(&ep, "action").unwrap();
+        let mut a = open(120, 40);
+        keys(&mut a, "lll");
+        settle(&mut a);
+        let s = text(&a);
+        let line = s
+            .lines()
+            .find(|l| l.contains("lang via FiLM"))
+            .unwrap_or_else(|| panic!("{s}"));
+        let want = attnscope::tui::widgets::util::num(film[3]);
+        assert!(line.contains(&want), "{line} / {want}");
+        assert!(s.contains("FiLM: grad×input"));
+    }
+
+    /// An episode without the group: F says how to make one.
+    #[test]
+    fn without_an_evaluation_f_says_how_to_make_one() {
+        let ep = episode::open_one(&format!(
+            "{}/tests/fixtures/spatial/spatial.h5",
+            env!("CARGO_MANIFEST_DIR")
+        ))
+        .unwrap();
+        let mut a = app(vec![ep], 120, 40);
+        keys(&mut a, "<enter>F");
+        settle(&mut a);
+        let s = text(&a);
+        assert!(s.contains("no faithfulness evaluation"), "{s}");
+        let _ = screen(&a);
+    }
+
+    fn snap(name: &str, a: &attnscope::tui::App) {
+        let (w, h) = (a.area.width, a.area.height);
+        insta::assert_snapshot!(format!("{name}_{w}x{h}"), screen(a));
+    }
+}

@@ -441,3 +441,60 @@ impl FaithTarget {
         }
     }
 }
+
+/// `steps/film/<target>/share` [T]: the share of the FiLM path (language through the image
+/// encoder's conditioning) in the gradient x input of the step, shown as "lang via FiLM"
+/// beside the attention relevancy's shares. NaN stays NaN (a gap in a plot).
+pub fn film_share(ep: &Episode, target: &str) -> Result<Vec<f64>, AnalysisError> {
+    if !ep.film.iter().any(|t| t == target) {
+        return Err(EpisodeError::not_found(
+            ep.address.clone(),
+            "FiLM target",
+            target,
+            ep.film.clone(),
+        )
+        .into());
+    }
+    Ok(read1(ep, &format!("steps/film/{target}/share"), ep.steps)?.to_vec())
+}
+
+/// An episode's faithfulness evaluation and FiLM shares, read once (the app reads them off
+/// its UI thread; a figure reads them for its target).
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeFaith {
+    pub targets: Vec<FaithTarget>,
+    /// Per target: the FiLM share at each step.
+    pub film: Vec<(String, Vec<f64>)>,
+    /// What could not be read (each names its dataset).
+    pub errors: Vec<String>,
+}
+
+impl EpisodeFaith {
+    pub fn load(ep: &Episode) -> EpisodeFaith {
+        let mut out = EpisodeFaith::default();
+        if let Some(f) = &ep.faithfulness {
+            for t in &f.targets {
+                match FaithTarget::load(ep, t) {
+                    Ok(d) => out.targets.push(d),
+                    Err(e) => out.errors.push(e.to_string()),
+                }
+            }
+        }
+        for t in &ep.film {
+            match film_share(ep, t) {
+                Ok(s) => out.film.push((t.clone(), s)),
+                Err(e) => out.errors.push(e.to_string()),
+            }
+        }
+        out
+    }
+    pub fn target(&self, target: &str) -> Option<&FaithTarget> {
+        self.targets.iter().find(|t| t.target == target)
+    }
+    pub fn film(&self, target: &str) -> Option<&[f64]> {
+        self.film
+            .iter()
+            .find(|(t, _)| t == target)
+            .map(|(_, s)| s.as_slice())
+    }
+}

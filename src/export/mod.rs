@@ -364,8 +364,8 @@ pub fn modality_figure(ep: &Episode, lines: &ShareLines, step: usize) -> LinesFi
             let (lo, hi) = lines.y_range();
             format!("share of the readout row (axis {lo:.2}–{hi:.2})")
         },
-        names: lines.groups.clone(),
-        data: lines.values.clone(),
+        names: lines.lines().0,
+        data: lines.lines().1,
         step,
         invalid: lines.invalid.clone(),
         y_range: Some(lines.y_range()),
@@ -708,7 +708,16 @@ fn write_step(
         let stem = heatmap_stem(&timeline.target, &timeline.params, step, ep.steps);
         w.extend(write_figure(&fig, out, &stem, fmt)?);
     }
-    if let Some(lines) = chosen_tl.and_then(|timeline| ShareLines::new(ep, timeline)) {
+    let film = match chosen_tl {
+        Some(tl) if ep.film.contains(&tl.target) => Some(
+            crate::analysis::faith::film_share(ep, &tl.target)
+                .map_err(|e| ExportError::Analysis(Box::new(e)))?,
+        ),
+        _ => None,
+    };
+    if let Some(lines) =
+        chosen_tl.and_then(|timeline| ShareLines::new(ep, timeline).map(|l| l.with_film(film)))
+    {
         let fig = modality_figure(ep, &lines, step);
         let stem = format!(
             "modality_{}_{sp}",

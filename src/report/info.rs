@@ -21,6 +21,16 @@ pub struct SeriesWidth {
     pub rows: usize,
 }
 
+/// What a file's faithfulness evaluation covers (`attnscope faithfulness` has its numbers).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FaithInfo {
+    pub policy: String,
+    pub steps_evaluated: usize,
+    pub methods: Vec<String>,
+    /// Per target, the method keys by decreasing mean gap.
+    pub ranking: Vec<(String, Vec<String>)>,
+}
+
 /// An image-space map the file holds (`steps/spatial/<method>/<target>/<camera>`).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SpatialInfo {
@@ -74,6 +84,10 @@ pub struct EpisodeInfo {
     pub precomputed: Vec<String>,
     /// Image-space maps inside the camera tokens.
     pub spatial: Vec<SpatialInfo>,
+    /// Targets with a FiLM attribution (`steps/film`).
+    pub film: Vec<String>,
+    /// The faithfulness evaluation: per target, the method keys by decreasing mean gap.
+    pub faithfulness: Option<FaithInfo>,
     pub success: Option<bool>,
     pub first_success_step: Option<usize>,
     pub task_name: Option<String>,
@@ -162,6 +176,13 @@ impl EpisodeInfo {
                     width: m.width,
                 })
                 .collect(),
+            film: ep.film.clone(),
+            faithfulness: ep.faithfulness.as_ref().map(|f| FaithInfo {
+                policy: f.policy.clone(),
+                steps_evaluated: f.steps_evaluated,
+                methods: f.methods.clone(),
+                ranking: f.ranking.clone(),
+            }),
             success: ep.succeeded(),
             first_success_step: ep.first_success(),
             task_name: ep.task_name(),
@@ -264,6 +285,22 @@ impl EpisodeInfo {
                 })
                 .collect();
             s += &format!("  spatial maps  {}\n", maps.join(", "));
+        }
+        if !self.film.is_empty() {
+            s += &format!("  FiLM          {} (lang via FiLM)\n", self.film.join(", "));
+        }
+        if let Some(f) = &self.faithfulness {
+            let best: Vec<String> = f
+                .ranking
+                .iter()
+                .map(|(t, r)| format!("{t}: {}", r.first().map(String::as_str).unwrap_or("-")))
+                .collect();
+            s += &format!(
+                "  faithfulness  {} steps, {} methods; most faithful {} (attnscope faithfulness)\n",
+                f.steps_evaluated,
+                f.methods.len(),
+                best.join(", ")
+            );
         }
         s += &format!(
             "  success       {}{}\n",

@@ -61,6 +61,8 @@ pub enum Action {
     /// Raw and Grad-CAM: the layer.
     MethodLayerNext,
     MethodLayerPrev,
+    /// The comparison screen's faithfulness panel alone, or with the heatmaps.
+    FaithToggle,
     // camera
     OverlayToggle,
     /// The next thing to lay over the frames: patch tokens, each method of image-space maps.
@@ -119,7 +121,7 @@ pub enum Action {
 
 impl Action {
     /// Every action with the name the keymap file uses (serde's kebab-case names).
-    pub const ALL: [(Action, &'static str); 54] = [
+    pub const ALL: [(Action, &'static str); 55] = [
         (Action::Quit, "quit"),
         (Action::Back, "back"),
         (Action::Help, "help"),
@@ -158,6 +160,7 @@ impl Action {
         (Action::FusionNext, "fusion-next"),
         (Action::MethodLayerNext, "method-layer-next"),
         (Action::MethodLayerPrev, "method-layer-prev"),
+        (Action::FaithToggle, "faith-toggle"),
         (Action::OverlayToggle, "overlay-toggle"),
         (Action::OverlayNext, "overlay-next"),
         (Action::OverlayScale, "overlay-scale"),

@@ -172,6 +172,47 @@ impl App {
     }
 
     /// The target of the comparison screen.
+    /// The episode's faithfulness evaluation and FiLM shares, once read.
+    pub fn faith(&self) -> Option<&crate::analysis::faith::EpisodeFaith> {
+        self.cache()?.faith.as_deref()
+    }
+
+    /// Whether the comparison's target has a faithfulness evaluation in the file.
+    pub fn compare_faith_available(&self) -> bool {
+        match (self.episode(), self.compare_target_name()) {
+            (Some(ep), Some(t)) => ep
+                .faithfulness
+                .as_ref()
+                .is_some_and(|f| f.targets.contains(&t)),
+            _ => false,
+        }
+    }
+
+    /// The comparison's methods in the order its panels show them: by the file's
+    /// faithfulness ranking for the target where it has one (the ranked methods first, then
+    /// the others, the Shapley values last), else the episode's order.
+    pub fn compare_methods(&self) -> Vec<crate::relevancy::Method> {
+        use crate::relevancy::Method;
+        let Some(ep) = self.episode() else {
+            return Vec::new();
+        };
+        let mut ms = analysis::methods(ep);
+        if let (Some(f), Some(t)) = (&ep.faithfulness, self.compare_target_name()) {
+            let ranking = f.ranking(&t);
+            let params = self.choice.params;
+            let rank = |m: &Method| {
+                crate::analysis::faith::key_of(&Params {
+                    method: *m,
+                    ..params
+                })
+                .and_then(|k| ranking.iter().position(|r| *r == k))
+                .unwrap_or(usize::MAX)
+            };
+            ms.sort_by_key(|m| (*m == Method::Shapley, rank(m)));
+        }
+        ms
+    }
+
     pub fn compare_target_name(&self) -> Option<String> {
         let t = self.main_targets();
         (!t.is_empty()).then(|| t[self.choice.compare_target % t.len()].clone())
@@ -387,6 +428,10 @@ impl App {
             A::Browser => {
                 (screen == Screen::Browser && !self.help.open).then_some("this is the browser")
             }
+            A::FaithToggle => ep.is_none_or(|e| e.faithfulness.is_none()).then_some(
+                "no faithfulness evaluation in this episode: record it with replay inputs and \
+                 run python -m attnscope_recorder.faithfulness (python/README.md)",
+            ),
             A::OverlayToggle | A::OverlayNext | A::OverlayScale => ep
                 .is_none_or(|e| views::overlay::sources(e).is_empty())
                 .then_some(
@@ -844,6 +889,14 @@ impl App {
             A::TargetNext => {
                 let n = self.main_targets().len().max(1);
                 self.choice.compare_target = (self.choice.compare_target + 1) % n;
+            }
+            A::FaithToggle => {
+                if self.screen == Screen::Compare {
+                    self.choice.faith_full = !self.choice.faith_full;
+                } else {
+                    self.screen = Screen::Compare;
+                    self.choice.faith_full = true;
+                }
             }
             A::OverlayToggle => self.choice.overlay = !self.choice.overlay,
             A::OverlayNext => {
@@ -1485,8 +1538,23 @@ impl App {
                     cache.timelines.insert(key, TimelineState::Failed(e));
                 }
             },
-            Done::Series { series, errors, .. } => {
+            Done::Series {
+                series,
+                errors,
+                faith,
+                ..
+            } => {
                 cache.series = SeriesState::Ready { series, errors };
+                // Shares already derived gain their FiLM line.
+                for ((target, _), lines) in cache.shares.iter_mut() {
+                    if lines.film.is_none() {
+                        lines.film = faith
+                            .film(target)
+                            .filter(|f| f.len() == lines.values.nrows())
+                            .map(<[f64]>::to_vec);
+                    }
+                }
+                cache.faith = Some(faith);
             }
             Done::StepMaps { step, result, .. } => {
                 let state = match result {
@@ -1529,7 +1597,12 @@ fn derive(ep: &Episode, cache: &mut EpisodeCache, key: &TimelineKey, timeline: &
         }
     }
     if let Some(lines) = ShareLines::new(ep, timeline) {
-        cache.shares.insert(key.clone(), lines);
+        let film = cache
+            .faith
+            .as_ref()
+            .and_then(|f| f.film(&key.0))
+            .map(<[f64]>::to_vec);
+        cache.shares.insert(key.clone(), lines.with_film(film));
     }
 }
 

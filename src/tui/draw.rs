@@ -100,6 +100,9 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
     if app.screen_shown() == Screen::Pair {
         pair(buf, &areas, app);
     }
+    if let Some(r) = areas.faith {
+        faith(buf, r, app);
+    }
     if let Some(r) = areas.notice {
         let ep = app.episode();
         let inner = super::widgets::util::panel(
@@ -374,12 +377,24 @@ fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
         let Some(target) = app.compare_target_name() else {
             return;
         };
-        for ((_, r), m) in areas.heatmaps.iter().zip(crate::analysis::methods(ep)) {
+        for ((_, r), m) in areas.heatmaps.iter().zip(app.compare_methods()) {
             let params = crate::relevancy::Params {
                 method: m,
                 ..c.params
             };
-            let title = format!("{} →", if target.is_empty() { "—" } else { &target });
+            // Ranked by the file's faithfulness evaluation where it has one: the rank and
+            // mean gap over the episode (the faithfulness panel has the step's).
+            let means = ep.faithfulness.as_ref().and_then(|f| {
+                crate::analysis::faith::key_of(&params).and_then(|k| f.means(&target, &k))
+            });
+            let title = match means {
+                Some(_) if m == crate::relevancy::Method::Shapley => "ground truth".to_string(),
+                Some(f) => match f.rank {
+                    Some(r) => format!("#{r} gap {:.3}", f.gap),
+                    None => format!("gap {:.3}", f.gap),
+                },
+                None => format!("{} →", if target.is_empty() { "—" } else { &target }),
+            };
             let data = app.heatmap(&target, params);
             let p = heatmap::HeatmapProps {
                 state: app.timeline_state(&target, params),
@@ -411,6 +426,50 @@ fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
         };
         heatmap::draw(buf, *r, th, &p);
     }
+}
+
+/// The comparison's faithfulness panel: the step's deletion curves and ranking.
+fn faith(buf: &mut Buffer, r: Rect, app: &App) {
+    use crate::analysis::faith::key_of;
+    let Some(ep) = app.episode() else { return };
+    let target = app.compare_target_name().unwrap_or_default();
+    let data = app.faith().map(|f| f.target(&target));
+    let step = match data {
+        Some(Some(d)) => Some(d.step(app.step())),
+        _ => None,
+    };
+    let status = match data {
+        None => Some("reading the evaluation…".to_string()),
+        Some(None) => Some(format!(
+            "cannot read the evaluation of {target:?}: {}",
+            app.faith().map(|f| f.errors.join("; ")).unwrap_or_default()
+        )),
+        Some(Some(_)) => None,
+    };
+    let keys = ep
+        .faithfulness
+        .as_ref()
+        .map(|f| f.methods.clone())
+        .unwrap_or_default();
+    let current = key_of(&app.choice.params);
+    let note = match &current {
+        None => Some(crate::analysis::faith::not_evaluated(&app.choice.params)),
+        Some(_) => None,
+    };
+    super::widgets::faith::draw(
+        buf,
+        r,
+        &app.theme,
+        &super::widgets::faith::FaithProps {
+            target,
+            step: step.as_ref(),
+            status,
+            keys,
+            current,
+            note,
+            focused: false,
+        },
+    );
 }
 
 /// The pair screen: the open episode (A) and its pair (B) side by side, the focused target's

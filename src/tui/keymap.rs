@@ -367,6 +367,13 @@ impl Default for Keymap {
                             "raw, gradcam: previous layer",
                             None,
                         ),
+                        b(
+                            A::FaithToggle,
+                            &["F"],
+                            "faithfulness: the step's deletion curves and ranking alone / with \
+                             the comparison's heatmaps",
+                            Some("faith"),
+                        ),
                     ],
                 ),
                 (

@@ -15,6 +15,8 @@ pub const MIN_SIZE: (u16, u16) = (80, 24);
 pub const HEATMAP_CHROME: u16 = 3;
 /// The width of a heatmap's row labels.
 pub const LABEL_W: u16 = 14;
+/// The fewest rows the faithfulness panel is shown under the heatmaps in (F shows it alone).
+pub const FAITH_MIN_H: u16 = 8;
 /// The narrowest a heatmap panel of the comparison screen is made.
 pub const COMPARE_MIN_W: u16 = 40;
 
@@ -39,6 +41,8 @@ pub struct Areas {
     /// The pair screen's share plots: the open episode's, then its pair's (their heatmaps are
     /// `heatmaps[0]` and `heatmaps[1]`).
     pub pair_shares: Vec<Rect>,
+    /// The comparison screen's faithfulness panel (the step's curves and ranking).
+    pub faith: Option<Rect>,
     /// Panels that take focus on a click.
     pub panels: Vec<(Panel, Rect)>,
 }
@@ -77,6 +81,13 @@ pub fn compute(app: &App, area: Rect) -> Areas {
         Screen::Browser => {}
         Screen::Inspect => inspect(app, body, &mut a),
         Screen::Compare => {
+            // With a faithfulness evaluation of the target: its panel alone (F), or under the
+            // heatmaps where they leave room.
+            let faith = app.compare_faith_available();
+            if faith && app.choice.faith_full {
+                a.faith = Some(body);
+                return a;
+            }
             // The methods side by side where the width allows, in rows otherwise: every
             // method on screen, as many token rows as fit (the rest scroll).
             let n = app
@@ -100,6 +111,11 @@ pub fn compute(app: &App, area: Rect) -> Areas {
                 if rect.height > 0 {
                     a.heatmaps.push((None, rect));
                 }
+            }
+            let used = (nrows * h).min(body.height);
+            let left = body.height - used;
+            if faith && left >= FAITH_MIN_H {
+                a.faith = Some(Rect::new(body.x, body.y + used, body.width, left.min(24)));
             }
         }
         Screen::Attention | Screen::Grid => {

@@ -142,6 +142,8 @@ pub struct EpisodeCache {
     pub heatmaps: HashMap<(TimelineKey, Normalisation, Rows), Heatmap>,
     pub shares: HashMap<TimelineKey, ShareLines>,
     pub series: SeriesState,
+    /// The faithfulness evaluation and FiLM shares (`None` until read, with the series).
+    pub faith: Option<std::sync::Arc<crate::analysis::faith::EpisodeFaith>>,
     /// Per step.
     pub maps: HashMap<usize, MapsState>,
     pub frames: HashMap<FrameKey, FrameState>,
@@ -199,6 +201,8 @@ pub struct ViewParams {
     pub overlay_scale: crate::analysis::views::OverlayScale,
     /// The main target of the comparison screen.
     pub compare_target: usize,
+    /// The comparison screen shows its faithfulness panel alone.
+    pub faith_full: bool,
     /// The stack of the attention screens (index into [`views::stacks`]).
     pub stack: usize,
     pub attention: AttentionChoice,
@@ -218,6 +222,7 @@ impl Default for ViewParams {
             overlay_source: 0,
             overlay_scale: crate::analysis::views::OverlayScale::CameraMax,
             compare_target: 0,
+            faith_full: false,
             stack: 0,
             attention: AttentionChoice::default(),
             scroll: HashMap::new(),

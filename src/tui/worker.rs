@@ -176,10 +176,13 @@ pub enum Done {
         key: TimelineKey,
         result: Result<Arc<Timeline>, String>,
     },
+    /// The episode's series, and its faithfulness evaluation and FiLM shares (read with
+    /// them, once per opening).
     Series {
         address: String,
         series: Vec<Series>,
         errors: Vec<String>,
+        faith: Arc<crate::analysis::faith::EpisodeFaith>,
     },
     StepMaps {
         address: String,
@@ -420,10 +423,21 @@ fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, r
                         Err(p) => errors.push(panic_message(p)),
                     }
                 }
+                let faith = match catch_unwind(AssertUnwindSafe(|| {
+                    crate::analysis::faith::EpisodeFaith::load(&ep)
+                })) {
+                    Ok(f) => f,
+                    Err(p) => crate::analysis::faith::EpisodeFaith {
+                        errors: vec![panic_message(p)],
+                        ..Default::default()
+                    },
+                };
+                errors.extend(faith.errors.iter().cloned());
                 Done::Series {
                     address,
                     series,
                     errors,
+                    faith: Arc::new(faith),
                 }
             }
             Job::StepMaps { ep, step } => {

@@ -19,16 +19,25 @@ pub struct ShareLines {
     pub invalid: Vec<usize>,
     /// `target <t> · method <m> · heads <h>`.
     pub title: String,
+    /// The FiLM share of the target at each step (`steps/film/<target>/share`), shown beside
+    /// the groups as "lang via FiLM": language through the image encoder's conditioning, which
+    /// no attention map sees. Gradient x input, not relevancy: a line of its own.
+    pub film: Option<Vec<f64>>,
 }
+
+/// The FiLM line's name.
+pub const FILM_LINE: &str = "lang via FiLM";
 
 impl ShareLines {
     /// The y range a plot of the shares uses: the data's, padded by a twentieth, within
     /// [0, 1], at least 0.02 tall, so that lines between 0.19 and 0.35 do not overlap in one
     /// band of a 0..1 axis. The screen and the figures both use it, and say it.
     pub fn y_range(&self) -> (f64, f64) {
+        let film = self.film.iter().flatten();
         let (lo, hi) = self
             .values
             .iter()
+            .chain(film)
             .filter(|x| x.is_finite())
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
                 (a.min(x), b.max(x))
@@ -58,6 +67,35 @@ impl ShareLines {
             values: shares.values,
             invalid: timeline.invalid.iter().map(|(s, _)| *s).collect(),
             title: describe(&timeline.target, &timeline.params),
+            film: None,
         })
+    }
+
+    /// With the target's FiLM share (a series of the episode's length, or none).
+    pub fn with_film(mut self, film: Option<Vec<f64>>) -> ShareLines {
+        self.film = film.filter(|f| f.len() == self.values.nrows());
+        self
+    }
+
+    /// The names and [T, lines] values of every line: the groups, then the FiLM share.
+    pub fn lines(&self) -> (Vec<String>, Array2<f64>) {
+        let mut names = self.groups.clone();
+        let Some(f) = &self.film else {
+            return (names, self.values.clone());
+        };
+        names.push(FILM_LINE.to_string());
+        let (t, g) = self.values.dim();
+        let data =
+            Array2::from_shape_fn(
+                (t, g + 1),
+                |(i, j)| {
+                    if j < g {
+                        self.values[[i, j]]
+                    } else {
+                        f[i]
+                    }
+                },
+            );
+        (names, data)
     }
 }

@@ -4,6 +4,7 @@
 pub mod attention;
 pub mod browser;
 pub mod camera;
+pub mod faith;
 pub mod heatmap;
 pub mod help;
 pub mod keybar;

@@ -133,7 +133,11 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
         match v.shares {
             Some(sh) => {
                 let (lo, hi) = sh.y_range();
-                format!("share of the readout row · axis {lo:.2}–{hi:.2} ")
+                if sh.film.is_some() {
+                    format!("shares · FiLM: grad×input · axis {lo:.2}–{hi:.2} ")
+                } else {
+                    format!("share of the readout row · axis {lo:.2}–{hi:.2} ")
+                }
             }
             None => "share of the readout row ".to_string(),
         },
@@ -155,7 +159,9 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
         return;
     };
     let t = v.cursor.min(sh.values.nrows().saturating_sub(1));
-    let win = crate::tui::layout::window(sh.groups.len(), inner.height as usize, 0);
+    // The groups' shares, and the FiLM share where the file has it.
+    let (names, values) = sh.lines();
+    let win = crate::tui::layout::window(names.len(), inner.height as usize, 0);
     if win.below > 0 {
         let y = inner.y + win.shown as u16;
         put(
@@ -167,9 +173,9 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
             theme.warn(),
         );
     }
-    for (g, name) in sh.groups.iter().enumerate().take(win.shown) {
+    for (g, name) in names.iter().enumerate().take(win.shown) {
         let y = inner.y + g as u16;
-        let val = sh.values.get((t, g)).copied().unwrap_or(f64::NAN);
+        let val = values.get((t, g)).copied().unwrap_or(f64::NAN);
         let mark = if theme.monochrome() {
             MONO_MARKS[g % MONO_MARKS.len()]
         } else {
@@ -181,7 +187,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
             inner,
             inner.x + 2,
             y,
-            &format!("{:<11} {:>6}", fit(name, 11), num(val)),
+            &format!("{:<13} {:>6}", fit(name, 13), num(val)),
             theme.text(),
         );
     }
@@ -209,10 +215,10 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
         &format!("{lo:.2}"),
         theme.dim(),
     );
-    let series: Vec<Vec<f64>> = (0..sh.groups.len())
-        .map(|g| sh.values.column(g).to_vec())
+    let series: Vec<Vec<f64>> = (0..names.len())
+        .map(|g| values.column(g).to_vec())
         .collect();
-    let n = sh.values.nrows();
+    let n = values.nrows();
     let cur = column_of(t, n, w);
     if theme.monochrome() {
         // One glyph per series and column, at the column's mean.
