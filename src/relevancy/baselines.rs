@@ -28,7 +28,7 @@
 
 use super::kernel::{
     axpy, fuse_map, fuse_row, gemm, gradcam_weights, identity, rollout_normalise,
-    rollout_normalise_row, Fuse, Stack,
+    rollout_normalise_row, Fuse, Stack, Value,
 };
 use super::Fusion;
 
@@ -42,21 +42,21 @@ pub(crate) fn rollout_fuse(f: Fusion) -> Fuse<'static> {
 }
 
 /// Raw attention: the head mean of layer `l`, `Nq x Nk`.
-pub(crate) fn raw_full(attn: &Stack, l: usize) -> Vec<f64> {
+pub(crate) fn raw_full<T: Value>(attn: &Stack<T>, l: usize) -> Vec<f64> {
     let mut out = vec![0.0; attn.nq * attn.nk];
     fuse_map(Fuse::Mean, attn, None, l, &mut out);
     out
 }
 
 /// Row `i` of [`raw_full`].
-pub(crate) fn raw_row(attn: &Stack, l: usize, i: usize) -> Vec<f64> {
+pub(crate) fn raw_row<T: Value>(attn: &Stack<T>, l: usize, i: usize) -> Vec<f64> {
     let mut out = vec![0.0; attn.nk];
     fuse_row(Fuse::Mean, attn, None, l, i, &mut out);
     out
 }
 
 /// Attention Grad-CAM of layer `l`, `Nq x Nk`.
-pub(crate) fn gradcam_full(attn: &Stack, grad: &Stack, l: usize) -> Vec<f64> {
+pub(crate) fn gradcam_full<T: Value>(attn: &Stack<T>, grad: &Stack<T>, l: usize) -> Vec<f64> {
     let mut w = vec![0.0; attn.heads];
     gradcam_weights(grad, l, &mut w);
     let mut out = vec![0.0; attn.nq * attn.nk];
@@ -65,7 +65,12 @@ pub(crate) fn gradcam_full(attn: &Stack, grad: &Stack, l: usize) -> Vec<f64> {
 }
 
 /// Row `i` of [`gradcam_full`].
-pub(crate) fn gradcam_row(attn: &Stack, grad: &Stack, l: usize, i: usize) -> Vec<f64> {
+pub(crate) fn gradcam_row<T: Value>(
+    attn: &Stack<T>,
+    grad: &Stack<T>,
+    l: usize,
+    i: usize,
+) -> Vec<f64> {
     let mut w = vec![0.0; attn.heads];
     gradcam_weights(grad, l, &mut w);
     let mut out = vec![0.0; attn.nk];
@@ -74,7 +79,12 @@ pub(crate) fn gradcam_row(attn: &Stack, grad: &Stack, l: usize, i: usize) -> Vec
 }
 
 /// `J = Â_{L-1} ⋯ Â_K`, N x N (the identity when no layer is used).
-pub(crate) fn rollout_full(attn: &Stack, grad: Option<&Stack>, fuse: Fuse, k0: usize) -> Vec<f64> {
+pub(crate) fn rollout_full<T: Value>(
+    attn: &Stack<T>,
+    grad: Option<&Stack<T>>,
+    fuse: Fuse,
+    k0: usize,
+) -> Vec<f64> {
     let n = attn.nq;
     let mut j = identity(n);
     let mut f = vec![0.0; n * n];
@@ -93,9 +103,9 @@ pub(crate) fn rollout_full(attn: &Stack, grad: Option<&Stack>, fuse: Fuse, k0: u
 }
 
 /// `vᵀ Â_{L-1} ⋯ Â_K` for a start row vector `v`.
-pub(crate) fn rollout_vec(
-    attn: &Stack,
-    grad: Option<&Stack>,
+pub(crate) fn rollout_vec<T: Value>(
+    attn: &Stack<T>,
+    grad: Option<&Stack<T>>,
     fuse: Fuse,
     k0: usize,
     mut r: Vec<f64>,
@@ -118,9 +128,9 @@ pub(crate) fn rollout_vec(
 }
 
 /// `Â_{L-1} ⋯ Â_K x` for a start column vector `x`.
-pub(crate) fn rollout_colvec(
-    attn: &Stack,
-    grad: Option<&Stack>,
+pub(crate) fn rollout_colvec<T: Value>(
+    attn: &Stack<T>,
+    grad: Option<&Stack<T>>,
     fuse: Fuse,
     k0: usize,
     mut x: Vec<f64>,
@@ -140,9 +150,9 @@ pub(crate) fn rollout_colvec(
 }
 
 /// Row `i` of [`rollout_full`].
-pub(crate) fn rollout_row(
-    attn: &Stack,
-    grad: Option<&Stack>,
+pub(crate) fn rollout_row<T: Value>(
+    attn: &Stack<T>,
+    grad: Option<&Stack<T>>,
     fuse: Fuse,
     k0: usize,
     i: usize,

@@ -10,6 +10,29 @@ use ndarray::{linalg::general_mat_mul, Array1, Array2, ArrayView2, ArrayView3, A
 
 use super::{Method, RelevancyError};
 
+/// An input value type of the core: `f64`, or `f32` as episode files store attention.
+/// Every operation widens it to `f64` first (exactly) and accumulates in `f64`, so an `f32`
+/// input gives the same bits as the same values widened to `f64` beforehand: half the bytes
+/// read, nothing changed.
+pub trait Value: Copy + Send + Sync + std::fmt::Debug + 'static {
+    /// The value as `f64` (exact).
+    fn f(self) -> f64;
+}
+
+impl Value for f64 {
+    #[inline(always)]
+    fn f(self) -> f64 {
+        self
+    }
+}
+
+impl Value for f32 {
+    #[inline(always)]
+    fn f(self) -> f64 {
+        self as f64
+    }
+}
+
 /// The vector extensions a multiversioned kernel is compiled for. The crate is built for the
 /// baseline of its target (x86-64: SSE2, two `f64` lanes), so that one binary runs on any
 /// machine; the hot loops are compiled again for AVX2 + FMA and for AVX-512 and chosen at run
@@ -97,24 +120,25 @@ fn v4_detected() -> bool {
 }
 
 /// Defines `fn $at(level, args) -> R`, which runs `$body(args)` compiled for `level` (the
-/// caller's [`super::Exec`], or [`Level::best`]). `$body` and everything hot it calls must be
+/// caller's [`super::Exec`], or [`Level::best`]), generic over the input [`Value`] `T` (the
+/// arguments' types may name it). `$body` and everything hot it calls must be
 /// `#[inline(always)]`, so that it is compiled again inside each versioned wrapper; a level
 /// this CPU lacks falls back to the baseline.
 macro_rules! multiversion {
     ($(#[$m:meta])* $vis:vis fn $at:ident ($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty = $body:path;) => {
         $(#[$m])*
         #[allow(clippy::too_many_arguments)]
-        $vis fn $at(level: $crate::relevancy::kernel::Level, $($arg: $ty),*) -> $ret {
+        $vis fn $at<T: $crate::relevancy::kernel::Value>(level: $crate::relevancy::kernel::Level, $($arg: $ty),*) -> $ret {
             #[cfg(target_arch = "x86_64")]
             {
                 #[allow(clippy::too_many_arguments)]
                 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx512cd,avx2,fma,bmi1,bmi2")]
-                fn v4($($arg: $ty),*) -> $ret {
+                fn v4<T: $crate::relevancy::kernel::Value>($($arg: $ty),*) -> $ret {
                     $body($($arg),*)
                 }
                 #[allow(clippy::too_many_arguments)]
                 #[target_feature(enable = "avx2,fma,bmi1,bmi2")]
-                fn v3($($arg: $ty),*) -> $ret {
+                fn v3<T: $crate::relevancy::kernel::Value>($($arg: $ty),*) -> $ret {
                     $body($($arg),*)
                 }
                 if level == $crate::relevancy::kernel::Level::V4 && level.supported() {
@@ -135,8 +159,8 @@ pub(crate) use multiversion;
 
 /// One attention (or gradient) stack `[L, H, Nq, Nk]`, contiguous in standard order.
 #[derive(Debug, Clone)]
-pub(crate) struct Stack<'a> {
-    data: Cow<'a, [f64]>,
+pub(crate) struct Stack<'a, T: Value = f64> {
+    data: Cow<'a, [T]>,
     pub layers: usize,
     pub heads: usize,
     /// Query count (rows of each map).
@@ -145,9 +169,9 @@ pub(crate) struct Stack<'a> {
     pub nk: usize,
 }
 
-impl<'a> Stack<'a> {
+impl<'a, T: Value> Stack<'a, T> {
     /// Borrows a standard-layout view; copies anything else (once) into standard order.
-    pub fn new(v: ArrayView4<'a, f64>) -> Stack<'a> {
+    pub fn new(v: ArrayView4<'a, T>) -> Stack<'a, T> {
         let (layers, heads, nq, nk) = v.dim();
         let data = match v.to_slice() {
             Some(s) => Cow::Borrowed(s),
@@ -163,7 +187,7 @@ impl<'a> Stack<'a> {
     }
 
     /// A one-layer stack from a `[H, Nq, Nk]` view.
-    pub fn from3(v: ArrayView3<'a, f64>) -> Stack<'a> {
+    pub fn from3(v: ArrayView3<'a, T>) -> Stack<'a, T> {
         let (heads, nq, nk) = v.dim();
         let data = match v.to_slice() {
             Some(s) => Cow::Borrowed(s),
@@ -180,7 +204,7 @@ impl<'a> Stack<'a> {
 
     /// Every value, in standard order.
     #[cfg(test)]
-    pub fn data(&self) -> &[f64] {
+    pub fn data(&self) -> &[T] {
         &self.data
     }
 
@@ -190,7 +214,7 @@ impl<'a> Stack<'a> {
 
     /// The `[Nq, Nk]` map of head `h` of layer `l`.
     #[inline(always)]
-    pub fn head(&self, l: usize, h: usize) -> &[f64] {
+    pub fn head(&self, l: usize, h: usize) -> &[T] {
         let m = self.nq * self.nk;
         let off = (l * self.heads + h) * m;
         &self.data[off..off + m]
@@ -198,7 +222,7 @@ impl<'a> Stack<'a> {
 
     /// Row `j` of head `h` of layer `l`.
     #[inline(always)]
-    pub fn row(&self, l: usize, h: usize, j: usize) -> &[f64] {
+    pub fn row(&self, l: usize, h: usize, j: usize) -> &[T] {
         let off = ((l * self.heads + h) * self.nq + j) * self.nk;
         &self.data[off..off + self.nk]
     }
@@ -213,7 +237,11 @@ impl<'a> Stack<'a> {
             return Ok(());
         };
         let map = &self.data[i * m..(i + 1) * m];
-        let value = map.iter().copied().find(|x| !x.is_finite()).unwrap_or(0.0);
+        let value = map
+            .iter()
+            .map(|x| x.f())
+            .find(|x| !x.is_finite())
+            .unwrap_or(0.0);
         Err(RelevancyError::NonFinite {
             tensor: tensor.to_string(),
             layer: i / self.heads.max(1),
@@ -225,14 +253,14 @@ impl<'a> Stack<'a> {
 
 multiversion! {
     /// The index of the first `m`-long map of `data` that holds a NaN or Inf.
-    pub(crate) fn first_non_finite_map_at (data: &[f64], m: usize) -> Option<usize>
+    pub(crate) fn first_non_finite_map_at (data: &[T], m: usize) -> Option<usize>
         = first_non_finite_map_body;
 }
 
 // Plain loops, not iterator adaptors: `Iterator::all` and friends are generic functions
 // outside the versioned wrapper, compiled (and not always inlined) for the baseline.
 #[inline(always)]
-fn first_non_finite_map_body(data: &[f64], m: usize) -> Option<usize> {
+fn first_non_finite_map_body<T: Value>(data: &[T], m: usize) -> Option<usize> {
     // One sweep over everything (the common case, and one long loop even for tiny maps), then,
     // only when something is wrong, the map that holds it.
     if all_finite(data) {
@@ -250,9 +278,10 @@ fn first_non_finite_map_body(data: &[f64], m: usize) -> Option<usize> {
 /// comparisons, not a floating-point sum, so the loop vectorises without reordering anything.
 #[inline(always)]
 #[allow(clippy::eq_op)] // `x - x` is the point: it is NaN for NaN and ±Inf.
-pub(crate) fn all_finite(x: &[f64]) -> bool {
+pub(crate) fn all_finite<T: Value>(x: &[T]) -> bool {
     let mut bad = false;
     for &v in x {
+        let v = v.f();
         bad |= v - v != 0.0;
     }
     !bad
@@ -260,9 +289,9 @@ pub(crate) fn all_finite(x: &[f64]) -> bool {
 
 /// Whether the layers `range` are finite in `attn` (and `grad`).
 #[inline(always)]
-pub(crate) fn layers_finite(
-    attn: &Stack,
-    grad: Option<&Stack>,
+pub(crate) fn layers_finite<T: Value>(
+    attn: &Stack<T>,
+    grad: Option<&Stack<T>>,
     range: std::ops::Range<usize>,
 ) -> bool {
     for l in range {
@@ -288,7 +317,11 @@ pub(crate) fn shape_err(what: &str, detail: String) -> RelevancyError {
 }
 
 /// Checks that `grad` has exactly the shape of `attn`.
-pub(crate) fn same_shape(what: &str, attn: &Stack, grad: &Stack) -> Result<(), RelevancyError> {
+pub(crate) fn same_shape<T: Value>(
+    what: &str,
+    attn: &Stack<T>,
+    grad: &Stack<T>,
+) -> Result<(), RelevancyError> {
     if attn.shape() != grad.shape() {
         return Err(shape_err(
             what,
@@ -303,7 +336,7 @@ pub(crate) fn same_shape(what: &str, attn: &Stack, grad: &Stack) -> Result<(), R
 }
 
 /// Heads must exist wherever layers do.
-pub(crate) fn need_heads(what: &str, s: &Stack) -> Result<(), RelevancyError> {
+pub(crate) fn need_heads<T: Value>(what: &str, s: &Stack<T>) -> Result<(), RelevancyError> {
     if s.layers > 0 && s.heads == 0 {
         return Err(shape_err(what, format!("{} layers with 0 heads", s.layers)));
     }
@@ -373,10 +406,10 @@ fn pos(x: f64) -> f64 {
 /// Row `j` of layer `l`, heads fused by `f`, written to `out` (length `Nk`).
 /// `grad` must be given for the gradient fusions; the callers guarantee it.
 #[inline(always)]
-pub(crate) fn fuse_row(
+pub(crate) fn fuse_row<T: Value>(
     f: Fuse,
-    attn: &Stack,
-    grad: Option<&Stack>,
+    attn: &Stack<T>,
+    grad: Option<&Stack<T>>,
     l: usize,
     j: usize,
     out: &mut [f64],
@@ -387,11 +420,11 @@ pub(crate) fn fuse_row(
     match f {
         Fuse::CheferMean => {
             for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, 0, j)).zip(g(0)) {
-                *o = pos(a * d);
+                *o = pos(a.f() * d.f());
             }
             for h in 1..hn {
                 for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, h, j)).zip(g(h)) {
-                    *o += pos(a * d);
+                    *o += pos(a.f() * d.f());
                 }
             }
             if hn > 1 {
@@ -405,7 +438,7 @@ pub(crate) fn fuse_row(
                     continue;
                 }
                 for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, h, j)).zip(g(h)) {
-                    *o += wh * pos(a * d);
+                    *o += wh * pos(a.f() * d.f());
                 }
             }
         }
@@ -413,32 +446,34 @@ pub(crate) fn fuse_row(
             out.fill(0.0);
             for h in 0..hn {
                 for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, h, j)).zip(g(h)) {
-                    let x = a * d;
+                    let x = a.f() * d.f();
                     *o = if x > *o { x } else { *o };
                 }
             }
         }
         Fuse::Mean => {
-            out.copy_from_slice(attn.row(l, 0, j));
+            widen_into(out, attn.row(l, 0, j));
             for h in 1..hn {
                 for (o, &a) in out.iter_mut().zip(attn.row(l, h, j)) {
-                    *o += a;
+                    *o += a.f();
                 }
             }
             out.iter_mut().for_each(|o| *o *= inv_h);
         }
         Fuse::Max => {
-            out.copy_from_slice(attn.row(l, 0, j));
+            widen_into(out, attn.row(l, 0, j));
             for h in 1..hn {
                 for (o, &a) in out.iter_mut().zip(attn.row(l, h, j)) {
+                    let a = a.f();
                     *o = if a > *o { a } else { *o };
                 }
             }
         }
         Fuse::Min => {
-            out.copy_from_slice(attn.row(l, 0, j));
+            widen_into(out, attn.row(l, 0, j));
             for h in 1..hn {
                 for (o, &a) in out.iter_mut().zip(attn.row(l, h, j)) {
+                    let a = a.f();
                     *o = if a < *o { a } else { *o };
                 }
             }
@@ -447,7 +482,7 @@ pub(crate) fn fuse_row(
             out.fill(0.0);
             for h in 0..hn {
                 for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, h, j)).zip(g(h)) {
-                    *o += a * d;
+                    *o += a.f() * d.f();
                 }
             }
             out.iter_mut().for_each(|o| *o = pos(*o * inv_h));
@@ -456,11 +491,21 @@ pub(crate) fn fuse_row(
             out.fill(0.0);
             for (h, &wh) in w.iter().enumerate().take(hn) {
                 for (o, &a) in out.iter_mut().zip(attn.row(l, h, j)) {
-                    *o += wh * a;
+                    *o += wh * a.f();
                 }
             }
             out.iter_mut().for_each(|o| *o = pos(*o * inv_h));
         }
+    }
+}
+
+/// `out[i] = x[i]` widened (exact), the lengths cut to one.
+#[inline(always)]
+fn widen_into<T: Value>(out: &mut [f64], x: &[T]) {
+    let n = out.len().min(x.len());
+    let (out, x) = (&mut out[..n], &x[..n]);
+    for k in 0..n {
+        out[k] = x[k].f();
     }
 }
 
@@ -469,12 +514,12 @@ pub(crate) fn fuse_row(
 /// rides along: one plain indexed loop over slices cut to one length, which vectorises.
 #[inline(always)]
 #[allow(clippy::eq_op)] // `p - p`: NaN for a NaN or infinite product, 0 otherwise.
-fn fused_pass(out: &mut [f64], a: &[f64], d: &[f64], step: impl Fn(f64, f64) -> f64) -> bool {
+fn fused_pass<T: Value>(out: &mut [f64], a: &[T], d: &[T], step: impl Fn(f64, f64) -> f64) -> bool {
     let n = out.len().min(a.len()).min(d.len());
     let (out, a, d) = (&mut out[..n], &a[..n], &d[..n]);
     let mut bad = false;
     for k in 0..n {
-        let p = a[k] * d[k];
+        let p = a[k].f() * d[k].f();
         out[k] = step(out[k], p);
         bad |= p - p != 0.0;
     }
@@ -487,10 +532,10 @@ fn fused_pass(out: &mut [f64], a: &[f64], d: &[f64], step: impl Fn(f64, f64) -> 
 /// overflow), leaving `out` unspecified.
 /// For the chefer fusions only (anything else is taken as `CheferMean`).
 #[inline(always)]
-pub(crate) fn chefer_layer(
+pub(crate) fn chefer_layer<T: Value>(
     f: Fuse,
-    attn: &Stack,
-    grad: &Stack,
+    attn: &Stack<T>,
+    grad: &Stack<T>,
     l: usize,
     out: &mut [f64],
     check: bool,
@@ -502,10 +547,10 @@ pub(crate) fn chefer_layer(
 /// is one contiguous stream, and every value gets the same operations in the same order as in
 /// the whole map, so maps put together from row blocks have the same bits.
 #[inline(always)]
-pub(crate) fn chefer_layer_rows(
+pub(crate) fn chefer_layer_rows<T: Value>(
     f: Fuse,
-    attn: &Stack,
-    grad: &Stack,
+    attn: &Stack<T>,
+    grad: &Stack<T>,
     l: usize,
     rows: std::ops::Range<usize>,
     out: &mut [f64],
@@ -551,7 +596,7 @@ pub(crate) fn chefer_layer_rows(
 multiversion! {
     /// [`chefer_layer_rows`] for callers outside a versioned function.
     pub(crate) fn chefer_layer_rows_at (
-        f: Fuse, attn: &Stack, grad: &Stack, l: usize, rows: std::ops::Range<usize>,
+        f: Fuse, attn: &Stack<T>, grad: &Stack<T>, l: usize, rows: std::ops::Range<usize>,
         out: &mut [f64], check: bool,
     ) -> bool = chefer_layer_rows;
 }
@@ -559,13 +604,19 @@ multiversion! {
 multiversion! {
     /// [`layers_finite`] for callers outside a versioned function.
     pub(crate) fn layers_finite_at (
-        attn: &Stack, grad: Option<&Stack>, range: std::ops::Range<usize>,
+        attn: &Stack<T>, grad: Option<&Stack<T>>, range: std::ops::Range<usize>,
     ) -> bool = layers_finite;
 }
 
 /// The whole fused map of layer `l` into `out` (`Nq * Nk`, row-major).
 #[inline(always)]
-pub(crate) fn fuse_map(f: Fuse, attn: &Stack, grad: Option<&Stack>, l: usize, out: &mut [f64]) {
+pub(crate) fn fuse_map<T: Value>(
+    f: Fuse,
+    attn: &Stack<T>,
+    grad: Option<&Stack<T>>,
+    l: usize,
+    out: &mut [f64],
+) {
     let nk = attn.nk;
     if nk == 0 {
         return;
@@ -577,23 +628,23 @@ pub(crate) fn fuse_map(f: Fuse, attn: &Stack, grad: Option<&Stack>, l: usize, ou
 
 /// Frobenius norm of a slice, without overflow for large finite values.
 #[inline(always)]
-fn frobenius(x: &[f64]) -> f64 {
-    let s: f64 = x.iter().map(|v| v * v).sum();
+fn frobenius<T: Value>(x: &[T]) -> f64 {
+    let s: f64 = x.iter().map(|v| v.f() * v.f()).sum();
     if s.is_finite() {
         return s.sqrt();
     }
-    let m = x.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let m = x.iter().fold(0.0f64, |m, v| m.max(v.f().abs()));
     if m == 0.0 {
         return 0.0;
     }
-    let s: f64 = x.iter().map(|v| (v / m) * (v / m)).sum();
+    let s: f64 = x.iter().map(|v| (v.f() / m) * (v.f() / m)).sum();
     m * s.sqrt()
 }
 
 /// Gradnorm head weights of layer `l`: `‖∇A_h‖_F / Σ_h' ‖∇A_h'‖_F`, uniform when every
 /// gradient of the layer is zero. Written to `w` (length H).
 #[inline(always)]
-pub(crate) fn gradnorm_weights(grad: &Stack, l: usize, w: &mut [f64]) {
+pub(crate) fn gradnorm_weights<T: Value>(grad: &Stack<T>, l: usize, w: &mut [f64]) {
     for (h, wh) in w.iter_mut().enumerate() {
         *wh = frobenius(grad.head(l, h));
     }
@@ -610,10 +661,10 @@ pub(crate) fn gradnorm_weights(grad: &Stack, l: usize, w: &mut [f64]) {
 
 /// Grad-CAM head weights of layer `l`: the mean of `∇A_h` over the whole map.
 #[inline(always)]
-pub(crate) fn gradcam_weights(grad: &Stack, l: usize, w: &mut [f64]) {
+pub(crate) fn gradcam_weights<T: Value>(grad: &Stack<T>, l: usize, w: &mut [f64]) {
     let m = (grad.nq * grad.nk).max(1) as f64;
     for (h, wh) in w.iter_mut().enumerate() {
-        *wh = grad.head(l, h).iter().sum::<f64>() / m;
+        *wh = grad.head(l, h).iter().map(|v| v.f()).sum::<f64>() / m;
     }
 }
 

@@ -44,6 +44,7 @@ mod kernel;
 pub mod self_attn;
 
 pub use kernel::Level as SimdLevel;
+pub use kernel::Value;
 
 /// How the core may run a computation: never what it computes (every choice gives the same
 /// bits). The caller decides; the core keeps no setting of its own.
@@ -262,16 +263,16 @@ pub struct EncDec<'a> {
 }
 
 /// The validated stacks of a single-stream step.
-struct Single<'a> {
-    attn: Stack<'a>,
-    grad: Option<Stack<'a>>,
+struct Single<'a, T: Value> {
+    attn: Stack<'a, T>,
+    grad: Option<Stack<'a, T>>,
 }
 
-fn single<'a>(
-    attn: ArrayView4<'a, f64>,
-    grad: Option<ArrayView4<'a, f64>>,
+fn single<'a, T: Value>(
+    attn: ArrayView4<'a, T>,
+    grad: Option<ArrayView4<'a, T>>,
     p: &Params,
-) -> Result<Single<'a>, RelevancyError> {
+) -> Result<Single<'a, T>, RelevancyError> {
     let a = Stack::new(attn);
     if a.nq != a.nk {
         return Err(shape_err(
@@ -291,7 +292,7 @@ fn single<'a>(
 }
 
 /// The first NaN or Inf of a single-stream step, attention before gradient.
-fn check_single(s: &Single) -> Result<(), RelevancyError> {
+fn check_single<T: Value>(s: &Single<T>) -> Result<(), RelevancyError> {
     s.attn.check_finite("attn")?;
     if let Some(g) = &s.grad {
         g.check_finite("grad")?;
@@ -303,7 +304,7 @@ fn check_single(s: &Single) -> Result<(), RelevancyError> {
 /// one pass over memory instead of two, worth it once rows are long enough to amortise the
 /// per-row test, or the step is too big for the cache. Steps of short rows (BAKU: N = 5) are
 /// checked up front in one vectorised sweep.
-fn checks_as_it_reads(s: &Single) -> bool {
+fn checks_as_it_reads<T: Value>(s: &Single<T>) -> bool {
     let a = &s.attn;
     a.nk >= 32 || a.layers * a.heads * a.nq * a.nk > 1 << 16
 }
@@ -312,8 +313,8 @@ fn checks_as_it_reads(s: &Single) -> bool {
 /// was not finite): the same error a check before computing gives. A product that overflowed
 /// from finite inputs also stops the rule; then `again` computes without the check and the
 /// final guard refuses the overflow.
-fn checked(
-    s: &Single,
+fn checked<T: Value>(
+    s: &Single<T>,
     r: Option<Vec<f64>>,
     again: impl FnOnce() -> Option<Vec<f64>>,
 ) -> Result<Vec<f64>, RelevancyError> {
@@ -341,7 +342,7 @@ enum Plan {
     GradCam(usize),
 }
 
-fn plan(s: &Single, p: &Params) -> Result<Plan, RelevancyError> {
+fn plan<T: Value>(s: &Single<T>, p: &Params) -> Result<Plan, RelevancyError> {
     let l = s.attn.layers;
     Ok(match p.method {
         Method::Chefer => Plan::Chefer(start_layer("start layer", p.start_layer, l)?),
@@ -353,10 +354,11 @@ fn plan(s: &Single, p: &Params) -> Result<Plan, RelevancyError> {
     })
 }
 
-/// The whole N x N relevancy of a single-stream model.
-pub fn self_attn_full(
-    attn: ArrayView4<f64>,
-    grad: Option<ArrayView4<f64>>,
+/// The whole N x N relevancy of a single-stream model, from `f64` or `f32` inputs (the same
+/// bits for the same values: see [`Value`]).
+pub fn self_attn_full<T: Value>(
+    attn: ArrayView4<T>,
+    grad: Option<ArrayView4<T>>,
     p: &Params,
 ) -> Result<Array2<f64>, RelevancyError> {
     let s = single(attn, grad, p)?;
@@ -387,9 +389,9 @@ pub fn self_attn_full(
 }
 
 /// Row `row` of [`self_attn_full`], by vector-matrix products, on the calling thread.
-pub fn self_attn_row(
-    attn: ArrayView4<f64>,
-    grad: Option<ArrayView4<f64>>,
+pub fn self_attn_row<T: Value>(
+    attn: ArrayView4<T>,
+    grad: Option<ArrayView4<T>>,
     p: &Params,
     row: usize,
 ) -> Result<Array1<f64>, RelevancyError> {
@@ -397,9 +399,9 @@ pub fn self_attn_row(
 }
 
 /// [`self_attn_row`] run as `exec` says (threads for big steps, the vector extension).
-pub fn self_attn_row_with(
-    attn: ArrayView4<f64>,
-    grad: Option<ArrayView4<f64>>,
+pub fn self_attn_row_with<T: Value>(
+    attn: ArrayView4<T>,
+    grad: Option<ArrayView4<T>>,
     p: &Params,
     row: usize,
     exec: Exec,

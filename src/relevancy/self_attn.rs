@@ -17,13 +17,18 @@
 
 use super::kernel::{
     axpy, chefer_layer, chefer_layer_rows_at, fuse_map, fuse_row, gemm, gradnorm_weights, identity,
-    layers_finite, layers_finite_at, multiversion, vecmat, Fuse, Level, Stack,
+    layers_finite, layers_finite_at, multiversion, vecmat, Fuse, Level, Stack, Value,
 };
 use super::Heads;
 
 /// The fusion of one layer for a head weighting; `w` holds the gradnorm weights of that layer
 /// (filled here when needed, length H).
-pub(crate) fn chefer_fuse<'w>(heads: Heads, grad: &Stack, l: usize, w: &'w mut [f64]) -> Fuse<'w> {
+pub(crate) fn chefer_fuse<'w, T: Value>(
+    heads: Heads,
+    grad: &Stack<T>,
+    l: usize,
+    w: &'w mut [f64],
+) -> Fuse<'w> {
     match heads {
         Heads::Mean => Fuse::CheferMean,
         Heads::Max => Fuse::CheferMax,
@@ -35,7 +40,13 @@ pub(crate) fn chefer_fuse<'w>(heads: Heads, grad: &Stack, l: usize, w: &'w mut [
 }
 
 /// The fused map `Ā` of layer `l` (`Nq x Nk`, row-major) for a head weighting.
-pub(crate) fn chefer_map(heads: Heads, attn: &Stack, grad: &Stack, l: usize, out: &mut [f64]) {
+pub(crate) fn chefer_map<T: Value>(
+    heads: Heads,
+    attn: &Stack<T>,
+    grad: &Stack<T>,
+    l: usize,
+    out: &mut [f64],
+) {
     let mut w = vec![0.0; attn.heads];
     let f = chefer_fuse(heads, grad, l, &mut w);
     fuse_map(f, attn, Some(grad), l, out);
@@ -49,14 +60,14 @@ multiversion! {
     /// gradient value is not finite. The caller then reports the first one in order, exactly as
     /// a check before computing would.
     pub(crate) fn chefer_full_at (
-        attn: &Stack, grad: &Stack, heads: Heads, k0: usize, check: bool,
+        attn: &Stack<T>, grad: &Stack<T>, heads: Heads, k0: usize, check: bool,
     ) -> Option<Vec<f64>> = chefer_full_body;
 }
 
 #[inline(always)]
-fn chefer_full_body(
-    attn: &Stack,
-    grad: &Stack,
+fn chefer_full_body<T: Value>(
+    attn: &Stack<T>,
+    grad: &Stack<T>,
     heads: Heads,
     k0: usize,
     check: bool,
@@ -86,15 +97,15 @@ multiversion! {
     /// `vᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)` for a start row vector `v` (length N). Checks its
     /// inputs as [`chefer_full_at`] does, rows it does not need included.
     pub(crate) fn chefer_vec_at (
-        attn: &Stack, grad: &Stack, heads: Heads, k0: usize, check: bool, r: Vec<f64>,
+        attn: &Stack<T>, grad: &Stack<T>, heads: Heads, k0: usize, check: bool, r: Vec<f64>,
     ) -> Option<Vec<f64>> = chefer_vec_serial;
 }
 
 /// The row path on this thread alone.
 #[inline(always)]
-fn chefer_vec_serial(
-    attn: &Stack,
-    grad: &Stack,
+fn chefer_vec_serial<T: Value>(
+    attn: &Stack<T>,
+    grad: &Stack<T>,
     heads: Heads,
     k0: usize,
     check: bool,
@@ -122,7 +133,7 @@ const PAR_MAX_BYTES: usize = 64 << 20;
 
 /// How many of the caller's `threads` the row path of this step uses: 1 below
 /// [`PAR_MIN_VALUES`] or with fewer than two layers to fuse.
-fn par_threads(attn: &Stack, k0: usize, threads: usize) -> usize {
+fn par_threads<T: Value>(attn: &Stack<T>, k0: usize, threads: usize) -> usize {
     let values = attn.layers * attn.heads * attn.nq * attn.nk;
     let layers = attn.layers.saturating_sub(k0);
     if values < PAR_MIN_VALUES || layers < 2 {
@@ -145,7 +156,7 @@ struct RowState {
 }
 
 impl RowState {
-    fn new(attn: &Stack, r: Vec<f64>) -> RowState {
+    fn new<T: Value>(attn: &Stack<T>, r: Vec<f64>) -> RowState {
         let n = attn.nk;
         RowState {
             r,
@@ -159,11 +170,11 @@ impl RowState {
     /// `r ← r + r·Ā_l`. `fused`: `Ā_l` computed (and, with `check`, checked) already; else it
     /// is computed here. `false` when `check` meets a value that is not finite.
     #[inline(always)]
-    fn layer(
+    fn layer<T: Value>(
         &mut self,
         heads: Heads,
-        attn: &Stack,
-        grad: &Stack,
+        attn: &Stack<T>,
+        grad: &Stack<T>,
         l: usize,
         check: bool,
         fused: Option<&[f64]>,
@@ -213,9 +224,9 @@ impl RowState {
 /// them; then `r` goes through the maps in order here. Every value gets the same operations in
 /// the same order as on the serial path, so the same bits, whatever the thread count.
 #[allow(clippy::too_many_arguments)]
-fn chefer_vec_par(
-    attn: &Stack,
-    grad: &Stack,
+fn chefer_vec_par<T: Value>(
+    attn: &Stack<T>,
+    grad: &Stack<T>,
     heads: Heads,
     k0: usize,
     check: bool,
@@ -295,17 +306,17 @@ struct NoThread;
 
 multiversion! {
     fn row_layer_at (
-        row: &mut RowState, heads: Heads, attn: &Stack, grad: &Stack, l: usize, check: bool,
-        map: &[f64],
+        row: &mut RowState, heads: Heads, attn: &Stack<T>, grad: &Stack<T>, l: usize,
+        check: bool, map: &[f64],
     ) -> bool = row_layer_body;
 }
 
 #[inline(always)]
-fn row_layer_body(
+fn row_layer_body<T: Value>(
     row: &mut RowState,
     heads: Heads,
-    attn: &Stack,
-    grad: &Stack,
+    attn: &Stack<T>,
+    grad: &Stack<T>,
     l: usize,
     check: bool,
     map: &[f64],
@@ -315,9 +326,9 @@ fn row_layer_body(
 
 /// Row `i` of [`chefer_full_at`], compiled for `level`, on up to `threads` threads.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn chefer_row(
-    attn: &Stack,
-    grad: &Stack,
+pub(crate) fn chefer_row<T: Value>(
+    attn: &Stack<T>,
+    grad: &Stack<T>,
     heads: Heads,
     k0: usize,
     check: bool,
