@@ -10,9 +10,9 @@ use ndarray::{Array2, Array3, Array4, ArrayD, Axis, Ix4};
 use super::limits::check_size;
 use super::tree::{join, Attr, Dtype, Node, Sel, Tree};
 use super::{
-    Camera, DecoderTokens, Episode, EpisodeError, Frame, Kind, Layout, MetaValue, Modality, Origin,
-    FaithMeans, Faithfulness, Precomputed, Series, SeriesInfo, Source, SpatialMap, StepAttn,
-    StepTensors, Target, Tokens,
+    read_steps_each, BlockData, Camera, DecoderTokens, Episode, EpisodeError, FaithMeans,
+    Faithfulness, Floats, Frame, Kind, Layout, MetaValue, Modality, Origin, Precomputed, Series,
+    SeriesInfo, Source, SpatialMap, StepAttn, StepBlock, StepTensors, Target, Tokens,
 };
 
 /// The newest `format_version` this reader knows.
@@ -1139,7 +1139,83 @@ impl FormatSource {
     }
 }
 
+impl FormatSource {
+    /// The tokens `step` has, where `token_mask` says some are absent.
+    fn present(&self, step: usize) -> Option<Vec<usize>> {
+        self.token_mask.as_ref().and_then(|m| {
+            let row = m.row(step);
+            let idx: Vec<usize> = (0..row.len()).filter(|&i| row[i]).collect();
+            (idx.len() < row.len()).then_some(idx)
+        })
+    }
+
+    fn check_target(&self, name: &str) -> Result<(), EpisodeError> {
+        if self.targets.iter().any(|t| t == name) {
+            return Ok(());
+        }
+        Err(EpisodeError::not_found(
+            &self.address,
+            "target",
+            name,
+            self.targets.clone(),
+        ))
+    }
+}
+
 impl Source for FormatSource {
+    fn read_steps(
+        &self,
+        steps: std::ops::Range<usize>,
+        targets: &[&str],
+    ) -> Result<StepBlock, EpisodeError> {
+        let Layout::SelfAttn { layers, heads, n } = self.layout else {
+            return read_steps_each(self, steps, targets);
+        };
+        for t in targets {
+            self.check_target(t)?;
+        }
+        let tree = self.tree.as_ref();
+        let shape = [layers, heads, n, n];
+        let read = |p: &str| -> Result<Floats, EpisodeError> {
+            let (data, got) = tree.read_floats(p, steps.clone())?;
+            if !steps.is_empty() && got != shape {
+                return Err(EpisodeError::invalid(
+                    tree.file(),
+                    format!("one step of '{p}'"),
+                    format!("{shape:?}"),
+                    format!("shape {got:?}"),
+                ));
+            }
+            Ok(data)
+        };
+        let attn = read("steps/attn/self")?;
+        let mut grads = targets
+            .iter()
+            .map(|t| read(&join(&join("steps/grad", t), "self")))
+            .collect::<Result<Vec<_>, _>>()?;
+        // One width for the step: a float64 tensor beside float32 ones widens them.
+        let mut attn = attn;
+        if matches!(attn, Floats::F64(_)) || grads.iter().any(|g| matches!(g, Floats::F64(_))) {
+            attn = widen(attn);
+            grads = grads.into_iter().map(widen).collect();
+        }
+        let n_tokens = match &self.n_tokens {
+            Some(v) => v[steps.clone()].to_vec(),
+            None => vec![n; steps.len()],
+        };
+        let present = steps.clone().map(|s| self.present(s)).collect();
+        Ok(StepBlock {
+            start: steps.start,
+            n_tokens,
+            present,
+            data: BlockData::SelfAttn { shape, attn, grads },
+        })
+    }
+
+    fn close(&self) {
+        self.tree.close();
+    }
+
     fn read_step(&self, step: usize, target: Option<&str>) -> Result<StepTensors, EpisodeError> {
         let attn = self.read_attn("steps/attn", step)?;
         let grad = match target {
@@ -1160,11 +1236,7 @@ impl Source for FormatSource {
             (Some(v), _) => v[step],
             (None, Layout::SelfAttn { n, .. } | Layout::EncDec { n, .. }) => n,
         };
-        let present = self.token_mask.as_ref().and_then(|m| {
-            let row = m.row(step);
-            let idx: Vec<usize> = (0..row.len()).filter(|&i| row[i]).collect();
-            (idx.len() < row.len()).then_some(idx)
-        });
+        let present = self.present(step);
         Ok(StepTensors {
             step,
             n_tokens,
@@ -1270,6 +1342,13 @@ impl Source for FormatSource {
             name: name.to_string(),
             data,
         })
+    }
+}
+
+fn widen(f: Floats) -> Floats {
+    match f {
+        Floats::F32(v) => Floats::F64(v.into_iter().map(f64::from).collect()),
+        f => f,
     }
 }
 

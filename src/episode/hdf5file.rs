@@ -8,9 +8,10 @@ use hdf5::types::{FloatSize, IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode
 use hdf5::{Hyperslab, Selection, SliceOrIndex};
 use ndarray::{ArrayD, IxDyn};
 
+use super::chunks::{Decoder, Elem, Out, Pipeline};
 use super::limits::check_size;
 use super::tree::{Attr, Dtype, Node, Sel, Tree};
-use super::{format, Episode, EpisodeError};
+use super::{format, Episode, EpisodeError, Floats};
 
 /// Opens an HDF5 episode file (FORMAT.md).
 pub fn open(path: &Path) -> Result<Episode, EpisodeError> {
@@ -52,6 +53,10 @@ impl<T: Clone> Memo<T> {
     fn clear(&self) {
         self.0.lock().unwrap_or_else(|e| e.into_inner()).clear();
     }
+
+    fn forget(&self, key: &str) {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).remove(key);
+    }
 }
 
 /// An open HDF5 file.
@@ -69,6 +74,11 @@ pub struct H5Tree {
     members: Memo<Vec<String>>,
     /// Every attribute of a location, read at its first use.
     attrs: Memo<Vec<(String, Attr)>>,
+    /// How the steps of each float dataset read so far are read (see [`StepPlan`]).
+    plans: Memo<StepPlan>,
+    /// Opened in SWMR read mode (a writer still has it): its chunks are read by HDF5 only,
+    /// since a table of them would go stale as the writer adds steps.
+    swmr: std::sync::atomic::AtomicBool,
     pub file_size: u64,
     /// When the file was last modified as it was opened: a reopen of a changed file is refused
     /// (its metadata no longer describes it) and the user told to reload.
@@ -215,17 +225,25 @@ impl MemberList {
 }
 
 /// Opens a file read-only; a file a writer still holds (a recorder writing it in SWMR mode, or
-/// with `libver="latest"`) is opened again in HDF5's SWMR read mode, where the file allows it.
-fn open_file(path: &Path, what: &str) -> Result<hdf5::File, EpisodeError> {
-    match hdf5::File::open(path) {
-        Ok(f) => Ok(f),
+/// with `libver="latest"`) is opened again in HDF5's SWMR read mode, where the file allows it
+/// (the second value: true). Otherwise with HDF5's evict-on-close: an object's metadata leaves
+/// the library's cache when the object is closed, so the chunk index of a step dataset (its
+/// B-tree, about 0.5 KB of memory per chunk, which the cache would keep while the file is
+/// open) goes as soon as the reader has its chunk table, and memory does not grow with an
+/// episode's length. (HDF5 does not allow evict-on-close with SWMR.)
+fn open_file(path: &Path, what: &str) -> Result<(hdf5::File, bool), EpisodeError> {
+    let evicting = hdf5::File::with_options()
+        .with_fapl(|p| p.evict_on_close(true))
+        .open(path);
+    match evicting {
+        Ok(f) => Ok((f, false)),
         Err(e) => {
             let msg = e.to_string();
             let held =
                 msg.contains("unable to lock file") || msg.contains("already open for write");
             if held {
                 if let Ok(f) = hdf5::File::open_as(path, hdf5::file::OpenMode::ReadSWMR) {
-                    return Ok(f);
+                    return Ok((f, true));
                 }
             }
             Err(h5err(path, what, e))
@@ -236,7 +254,7 @@ fn open_file(path: &Path, what: &str) -> Result<hdf5::File, EpisodeError> {
 impl H5Tree {
     pub fn open(path: &Path) -> Result<H5Tree, EpisodeError> {
         let meta = std::fs::metadata(path).map_err(|e| EpisodeError::io(path, e))?;
-        let file = open_file(path, "opening the file")?;
+        let (file, swmr) = open_file(path, "opening the file")?;
         Ok(H5Tree {
             path: path.to_path_buf(),
             file: std::sync::Mutex::new(Some(file)),
@@ -244,6 +262,8 @@ impl H5Tree {
             nodes: Default::default(),
             attrs: Default::default(),
             members: Default::default(),
+            plans: Default::default(),
+            swmr: std::sync::atomic::AtomicBool::new(swmr),
             file_size: meta.len(),
             modified: meta.modified().ok(),
         })
@@ -266,7 +286,8 @@ impl H5Tree {
                 "the file changed since it was opened: reload it (r in the inspector)".into(),
             ));
         }
-        let f = open_file(&self.path, "reopening the file")?;
+        let (f, swmr) = open_file(&self.path, "reopening the file")?;
+        self.swmr.store(swmr, std::sync::atomic::Ordering::Relaxed);
         *g = Some(f.clone());
         Ok(f)
     }
@@ -277,6 +298,7 @@ impl H5Tree {
         self.nodes.clear();
         self.attrs.clear();
         self.members.clear();
+        self.plans.clear();
         let mut g = self.file.lock().unwrap_or_else(|e| e.into_inner());
         *g = None;
     }
@@ -453,6 +475,467 @@ impl H5Tree {
     }
 }
 
+/// How the steps of a float dataset are read: its chunks decoded by attnscope, outside the
+/// HDF5 library's lock, or an ordinary HDF5 read of a block of steps.
+#[derive(Debug, Clone)]
+enum StepPlan {
+    Direct(Arc<DirectPlan>),
+    /// Other layouts (contiguous, compact, chunks that cut a step), filters (fletcher32, szip,
+    /// n-bit, scale-offset, ...), types (big-endian, non-IEEE), chunks never written (fill
+    /// values): HDF5 reads the block, converting to f32 (`narrow`, a float16/32 file) or f64.
+    Hdf5 {
+        narrow: bool,
+    },
+}
+
+/// Where a chunk is stored.
+#[derive(Debug, Clone, Copy)]
+struct ChunkLoc {
+    addr: u64,
+    size: u64,
+    /// Bit `i`: filter `i` of the pipeline was skipped for this chunk.
+    mask: u32,
+}
+
+/// A chunked float dataset whose chunks each hold whole steps, filtered by gzip, shuffle and
+/// lzf only: its chunk table, looked up once (one `H5Dchunk_iter`), and the file to read the
+/// stored bytes from.
+#[derive(Debug)]
+struct DirectPlan {
+    elem: Elem,
+    pipeline: Pipeline,
+    /// The dataset's rank, and the shape of one step.
+    rank: usize,
+    step_shape: Vec<usize>,
+    /// Values in one step, and steps in one chunk.
+    step_elems: usize,
+    chunk_steps: usize,
+    steps: usize,
+    /// By chunk number along the first axis.
+    chunks: Vec<ChunkLoc>,
+    /// Read with `pread`, without the HDF5 lock. `None`: the addresses did not check out
+    /// against `H5Dread_chunk`, which then reads each chunk (under the lock).
+    file: Option<std::fs::File>,
+    /// For `H5Dread_chunk` reads.
+    dataset: Option<hdf5::Dataset>,
+}
+
+/// The most bytes one read of adjacent chunks spans.
+const MAX_SPAN: u64 = 8 << 20;
+
+/// Chunks closer than this in the file are read in one call, the gap read and dropped.
+const MAX_GAP: u64 = 4096;
+
+impl H5Tree {
+    /// How the steps of dataset `path` are read, decided at its first block read.
+    fn step_plan(&self, path: &str) -> Result<StepPlan, EpisodeError> {
+        self.plans.get_or(path, || {
+            let plan = self.make_plan(path)?;
+            if let StepPlan::Direct(p) = &plan {
+                if p.dataset.is_none() {
+                    // Read by pread from now on: the dataset is closed, and with it its chunk
+                    // index leaves HDF5's cache (evict-on-close, see `open_file`).
+                    self.datasets.forget(path);
+                }
+            }
+            Ok(plan)
+        })
+    }
+
+    fn make_plan(&self, path: &str) -> Result<StepPlan, EpisodeError> {
+        let ds = self.dataset(path)?;
+        let desc = self.type_of(&ds, path)?;
+        let narrow = !matches!(desc, TypeDescriptor::Float(FloatSize::U8));
+        let fallback = StepPlan::Hdf5 { narrow };
+        if self.swmr.load(std::sync::atomic::Ordering::Relaxed) {
+            return Ok(fallback);
+        }
+        let Ok(dtype) = ds.dtype() else {
+            return Ok(fallback);
+        };
+        // Only the IEEE little-endian types the decoder converts: H5Tequal with the native
+        // type (x86-64 and aarch64 are little-endian) rules out big-endian and custom floats.
+        let native = |d: hdf5::Result<hdf5::Datatype>| d.is_ok_and(|d| d == dtype);
+        let elem = if native(hdf5::Datatype::from_type::<f32>()) {
+            Elem::F32
+        } else if native(hdf5::Datatype::from_type::<f64>()) {
+            Elem::F64
+        } else if native(hdf5::Datatype::from_type::<half::f16>()) {
+            Elem::F16
+        } else {
+            return Ok(fallback);
+        };
+        let shape = ds.shape();
+        let Some(chunk) = ds.chunk() else {
+            return Ok(fallback);
+        };
+        if shape.is_empty() || shape[0] == 0 || chunk.len() != shape.len() || chunk[0] == 0 {
+            return Ok(fallback);
+        }
+        if chunk[1..] != shape[1..] {
+            return Ok(fallback);
+        }
+        let Some(pipeline) = Pipeline::of(&ds.filters()) else {
+            return Ok(fallback);
+        };
+        let step_elems: usize = shape[1..].iter().product();
+        let chunk_steps = chunk[0];
+        let n_chunks = shape[0].div_ceil(chunk_steps);
+        let mut table: Vec<Option<ChunkLoc>> = vec![None; n_chunks];
+        let mut odd = false;
+        let file = self.handle()?;
+        let small = SmallCache::new(file.id());
+        let visited = ds.chunks_visit(|c| {
+            let k = (c.offset[0] as usize) / chunk_steps;
+            let whole = c.offset[1..].iter().all(|&o| o == 0)
+                && (c.offset[0] as usize).is_multiple_of(chunk_steps);
+            match table.get_mut(k) {
+                Some(slot @ None) if whole => {
+                    *slot = Some(ChunkLoc {
+                        addr: c.addr,
+                        size: c.size,
+                        mask: c.filter_mask,
+                    })
+                }
+                _ => odd = true,
+            }
+            0
+        });
+        drop(small);
+        if visited.is_err() || odd {
+            return Ok(fallback);
+        }
+        // Chunks never written hold the fill value: HDF5 knows it.
+        let Some(chunks) = table.into_iter().collect::<Option<Vec<ChunkLoc>>>() else {
+            return Ok(fallback);
+        };
+        // A table that points past the file is a corrupt file: HDF5 says so in its own words.
+        if chunks.iter().any(|c| {
+            c.size == 0
+                || c.addr
+                    .checked_add(c.size)
+                    .is_none_or(|e| e > self.file_size)
+        }) {
+            return Ok(fallback);
+        }
+        let mut plan = DirectPlan {
+            elem,
+            pipeline,
+            rank: shape.len(),
+            step_shape: shape[1..].to_vec(),
+            step_elems,
+            chunk_steps,
+            steps: shape[0],
+            chunks,
+            file: None,
+            dataset: None,
+        };
+        // The addresses are the library's; the bytes at them must be what H5Dread_chunk reads
+        // (a user block, or a library that reports addresses otherwise, would differ).
+        let first = plan.chunks[0];
+        let Ok(by_hdf5) = read_chunk_hdf5(&ds, &chunk_offset(shape.len(), 0), first.size) else {
+            return Ok(fallback);
+        };
+        let file = std::fs::File::open(&self.path).map_err(|e| EpisodeError::io(&self.path, e))?;
+        let mut by_pread = vec![0u8; first.size as usize];
+        use std::os::unix::fs::FileExt;
+        if file.read_exact_at(&mut by_pread, first.addr).is_ok() && by_pread == by_hdf5 {
+            plan.file = Some(file);
+        } else {
+            plan.dataset = Some(ds);
+        }
+        Ok(StepPlan::Direct(Arc::new(plan)))
+    }
+
+    /// Steps `steps` of `path` by HDF5's own read: one hyperslab for the block.
+    fn read_floats_hdf5(
+        &self,
+        path: &str,
+        steps: std::ops::Range<usize>,
+        narrow: bool,
+    ) -> Result<(Floats, Vec<usize>), EpisodeError> {
+        let ds = self.dataset(path)?;
+        let shape = ds.shape();
+        if shape.is_empty() || steps.end > shape[0] {
+            return Err(EpisodeError::invalid(
+                &self.path,
+                format!("dataset '{path}'"),
+                format!("steps {}..{} along its first axis", steps.start, steps.end),
+                format!("shape {shape:?}"),
+            ));
+        }
+        let mut out = vec![steps.len()];
+        out.extend(&shape[1..]);
+        check_size(
+            &self.path,
+            &format!("reading '{path}'"),
+            &out,
+            if narrow { 4 } else { 8 },
+        )?;
+        let mut parts = vec![SliceOrIndex::from(steps.clone())];
+        parts.extend((1..shape.len()).map(|_| SliceOrIndex::from(..)));
+        let sel = Selection::from(Hyperslab::from(parts));
+        let err = |e| h5err(&self.path, format!("reading dataset '{path}'"), e);
+        let data = if narrow {
+            Floats::F32(
+                ds.read_slice::<f32, _, IxDyn>(sel)
+                    .map_err(err)?
+                    .into_raw_vec_and_offset()
+                    .0,
+            )
+        } else {
+            Floats::F64(
+                ds.read_slice::<f64, _, IxDyn>(sel)
+                    .map_err(err)?
+                    .into_raw_vec_and_offset()
+                    .0,
+            )
+        };
+        Ok((data, shape[1..].to_vec()))
+    }
+
+    /// Steps `steps` of a dataset read by `plan`: the stored bytes of the chunks that hold
+    /// them (adjacent chunks in one read), decoded on this thread.
+    fn read_floats_direct(
+        &self,
+        path: &str,
+        plan: &DirectPlan,
+        steps: std::ops::Range<usize>,
+    ) -> Result<Floats, EpisodeError> {
+        let se = plan.step_elems;
+        let wide = plan.elem == Elem::F64;
+        check_size(
+            &self.path,
+            &format!("reading '{path}'"),
+            &[steps.len(), se],
+            if wide { 8 } else { 4 },
+        )?;
+        let n = steps.len() * se;
+        let mut data = if wide {
+            Floats::F64(vec![0.0; n])
+        } else {
+            Floats::F32(vec![0.0; n])
+        };
+        if steps.is_empty() {
+            return Ok(data);
+        }
+        if steps.end > plan.steps {
+            return Err(EpisodeError::invalid(
+                &self.path,
+                format!("dataset '{path}'"),
+                format!("steps {}..{} along its first axis", steps.start, steps.end),
+                format!("{} steps", plan.steps),
+            ));
+        }
+        let cs = plan.chunk_steps;
+        let chunk_elems = cs * se;
+        let (k0, k1) = (steps.start / cs, (steps.end - 1) / cs);
+        let fail = |c: usize, message: String| EpisodeError::Hdf5 {
+            path: self.path.clone(),
+            what: format!(
+                "reading dataset '{path}' (the chunk of steps {}..{})",
+                c * cs,
+                ((c + 1) * cs).min(plan.steps)
+            ),
+            message,
+        };
+        let mut k = k0;
+        while k <= k1 {
+            // A run k..=j of chunks close together in the file: one read.
+            let first = plan.chunks[k];
+            let (start, mut end, mut j) = (first.addr, first.addr + first.size, k);
+            if plan.file.is_some() {
+                while j < k1 {
+                    let next = plan.chunks[j + 1];
+                    let close = next.addr >= end && next.addr - end <= MAX_GAP;
+                    if !close || next.addr + next.size - start > MAX_SPAN {
+                        break;
+                    }
+                    end = next.addr + next.size;
+                    j += 1;
+                }
+            }
+            let bytes = match (&plan.file, &plan.dataset) {
+                (Some(file), _) => {
+                    use std::os::unix::fs::FileExt;
+                    let mut b = vec![0u8; (end - start) as usize];
+                    file.read_exact_at(&mut b, start).map_err(|e| {
+                        fail(
+                            k,
+                            format!(
+                                "its stored bytes could not be read ({e}): is the file truncated?"
+                            ),
+                        )
+                    })?;
+                    b
+                }
+                (None, Some(ds)) => {
+                    read_chunk_hdf5(ds, &chunk_offset(plan.rank, k * cs), first.size)
+                        .map_err(|m| fail(k, m))?
+                }
+                (None, None) => unreachable!("a direct plan reads by pread or by HDF5"),
+            };
+            DECODER.with_borrow_mut(|dec| -> Result<(), EpisodeError> {
+                for c in k..=j {
+                    let loc = plan.chunks[c];
+                    let off = (loc.addr - start) as usize;
+                    let stored = &bytes[off..off + loc.size as usize];
+                    let c_first = c * cs;
+                    let a = steps.start.max(c_first);
+                    let b = steps.end.min(c_first + cs);
+                    let (out_off, len) = ((a - steps.start) * se, (b - a) * se);
+                    let skip = (a - c_first) * se;
+                    let res = match &mut data {
+                        Floats::F32(d) => {
+                            let d = &mut d[out_off..out_off + len];
+                            if skip == 0 {
+                                dec.decode(
+                                    stored,
+                                    &plan.pipeline,
+                                    loc.mask,
+                                    plan.elem,
+                                    chunk_elems,
+                                    Out::F32(d),
+                                )
+                            } else {
+                                let mut tmp = vec![0f32; skip + len];
+                                let r = dec.decode(
+                                    stored,
+                                    &plan.pipeline,
+                                    loc.mask,
+                                    plan.elem,
+                                    chunk_elems,
+                                    Out::F32(&mut tmp),
+                                );
+                                d.copy_from_slice(&tmp[skip..]);
+                                r
+                            }
+                        }
+                        Floats::F64(d) => {
+                            let d = &mut d[out_off..out_off + len];
+                            if skip == 0 {
+                                dec.decode(
+                                    stored,
+                                    &plan.pipeline,
+                                    loc.mask,
+                                    plan.elem,
+                                    chunk_elems,
+                                    Out::F64(d),
+                                )
+                            } else {
+                                let mut tmp = vec![0f64; skip + len];
+                                let r = dec.decode(
+                                    stored,
+                                    &plan.pipeline,
+                                    loc.mask,
+                                    plan.elem,
+                                    chunk_elems,
+                                    Out::F64(&mut tmp),
+                                );
+                                d.copy_from_slice(&tmp[skip..]);
+                                r
+                            }
+                        }
+                    };
+                    res.map_err(|e| fail(c, e.0))?;
+                }
+                Ok(())
+            })?;
+            k = j + 1;
+        }
+        Ok(data)
+    }
+}
+
+thread_local! {
+    /// Each reading thread's inflater and scratch buffers, kept between blocks.
+    static DECODER: std::cell::RefCell<Decoder> = std::cell::RefCell::new(Decoder::default());
+}
+
+/// The offset of the chunk that starts at step `first_step`.
+fn chunk_offset(rank: usize, first_step: usize) -> Vec<u64> {
+    let mut o = vec![0u64; rank];
+    o[0] = first_step as u64;
+    o
+}
+
+/// The file's HDF5 metadata cache held small while it lives, restored after: listing a long
+/// episode's chunk index loads every node of its B-tree, and the cache (adaptive, up to
+/// 32 MiB, which counts a node by its size on disk, a tenth of what it takes in memory) would
+/// keep them all. Small, it evicts each node once the listing has moved past it.
+struct SmallCache {
+    file: hdf5_sys::h5i::hid_t,
+    old: Option<hdf5_sys::h5ac::H5AC_cache_config_t>,
+}
+
+impl SmallCache {
+    fn new(file: hdf5_sys::h5i::hid_t) -> SmallCache {
+        use hdf5_sys::h5ac::{H5AC_cache_config_t, H5AC__CURR_CACHE_CONFIG_VERSION};
+        let _guard = hdf5_sys::LOCK.lock();
+        // SAFETY: H5AC_cache_config_t is a plain C struct (integers, doubles, a char array);
+        // all zeros is a valid value to fill in. H5Fget_mdc_config reads `version` and writes
+        // the rest; H5Fset_mdc_config validates the whole config and changes nothing when it
+        // refuses it (HDF5's documented contract). `file` is an open file identifier.
+        unsafe {
+            let mut cfg: H5AC_cache_config_t = std::mem::zeroed();
+            cfg.version = H5AC__CURR_CACHE_CONFIG_VERSION;
+            if hdf5_sys::h5f::H5Fget_mdc_config(file, &mut cfg) < 0 {
+                return SmallCache { file, old: None };
+            }
+            let old = cfg;
+            cfg.set_initial_size = 1;
+            cfg.initial_size = 64 << 10;
+            cfg.min_size = 32 << 10;
+            cfg.max_size = 64 << 10;
+            let ok = hdf5_sys::h5f::H5Fset_mdc_config(file, &mut cfg) >= 0;
+            SmallCache {
+                file,
+                old: ok.then_some(old),
+            }
+        }
+    }
+}
+
+impl Drop for SmallCache {
+    fn drop(&mut self) {
+        if let Some(mut old) = self.old.take() {
+            let _guard = hdf5_sys::LOCK.lock();
+            old.set_initial_size = 1;
+            old.initial_size = old.initial_size.clamp(old.min_size, old.max_size);
+            // SAFETY: as in `new`: the config the library gave, restored on the same file.
+            unsafe {
+                hdf5_sys::h5f::H5Fset_mdc_config(self.file, &mut old);
+            }
+        }
+    }
+}
+
+/// A chunk's stored bytes as `H5Dread_chunk` reads them (no filter undone).
+fn read_chunk_hdf5(ds: &hdf5::Dataset, offset: &[u64], size: u64) -> Result<Vec<u8>, String> {
+    let mut buf = vec![0u8; usize::try_from(size).map_err(|_| "chunk too large")?];
+    let mut filters: u32 = 0;
+    let mut n: usize = buf.len();
+    let _guard = hdf5_sys::LOCK.lock();
+    // SAFETY: `offset` has one entry per dimension of the dataset (the callers build it from
+    // its rank) and names a chunk boundary; `buf` is `n` writable bytes, and H5Dread_chunk2
+    // writes nothing when `*buf_size` is smaller than the chunk (it then sets `n` to the size
+    // needed). `filters` is a plain out-parameter. HDF5 2.0's documented contract.
+    let rc = unsafe {
+        hdf5_sys::h5d::H5Dread_chunk2(
+            ds.id(),
+            hdf5_sys::h5p::H5P_DEFAULT,
+            offset.as_ptr(),
+            &mut filters,
+            buf.as_mut_ptr().cast(),
+            &mut n,
+        )
+    };
+    if rc < 0 || n != buf.len() {
+        return Err(format!("H5Dread_chunk failed (rc {rc}, {n} bytes)"));
+    }
+    Ok(buf)
+}
+
 /// One value for a scalar attribute, all of them otherwise. An empty attribute (h5py's
 /// `Empty`, a null dataspace) has no value: shown as `<empty>`, never indexed.
 fn one_or_all<T>(
@@ -562,6 +1045,24 @@ impl Tree for H5Tree {
                 format!("{other}"),
             )),
         }
+    }
+
+    fn read_floats(
+        &self,
+        path: &str,
+        steps: std::ops::Range<usize>,
+    ) -> Result<(Floats, Vec<usize>), EpisodeError> {
+        match self.step_plan(path)? {
+            StepPlan::Direct(plan) => Ok((
+                self.read_floats_direct(path, &plan, steps)?,
+                plan.step_shape.clone(),
+            )),
+            StepPlan::Hdf5 { narrow } => self.read_floats_hdf5(path, steps, narrow),
+        }
+    }
+
+    fn close(&self) {
+        H5Tree::close(self)
     }
 
     fn read_u8(&self, path: &str, sel: Sel) -> Result<ArrayD<u8>, EpisodeError> {

@@ -15,6 +15,7 @@
 
 pub mod bakudata;
 pub mod catalog;
+pub mod chunks;
 pub mod error;
 pub mod format;
 pub mod hdf5file;
@@ -27,7 +28,7 @@ pub mod tree;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use ndarray::{Array2, Array3, Array4, ArrayD};
+use ndarray::{Array2, Array3, Array4, ArrayD, ArrayView4};
 
 pub use error::EpisodeError;
 
@@ -278,6 +279,140 @@ pub struct StepTensors {
     pub grad: Option<StepAttn>,
 }
 
+/// Floats in the width the file stores them: float16 and float32 as f32 (float16 widened
+/// exactly), float64 as f64.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Floats {
+    F32(Vec<f32>),
+    F64(Vec<f64>),
+}
+
+impl Floats {
+    pub fn len(&self) -> usize {
+        match self {
+            Floats::F32(v) => v.len(),
+            Floats::F64(v) => v.len(),
+        }
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Several consecutive steps read at once: `start..start + n_tokens.len()`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepBlock {
+    pub start: usize,
+    /// The valid tokens of each step (N where the file has no `n_tokens`).
+    pub n_tokens: Vec<usize>,
+    /// The tokens each step has, where some are absent in between (`token_mask`): as
+    /// [`StepTensors::present`].
+    pub present: Vec<Option<Vec<usize>>>,
+    pub data: BlockData,
+}
+
+/// The tensors of a [`StepBlock`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum BlockData {
+    /// A single-stream model: `attn` [B, L, H, N, N] and the gradient of each target asked
+    /// for, in that order, of the same shape; `shape` is [L, H, N, N]. Not cut to
+    /// `n_tokens`: [`StepBlock::step`] cuts.
+    SelfAttn {
+        shape: [usize; 4],
+        attn: Floats,
+        grads: Vec<Floats>,
+    },
+    /// Any other layout, step by step as f64, already cut: `grads[target][step]`.
+    Steps {
+        attn: Vec<StepAttn>,
+        grads: Vec<Vec<StepAttn>>,
+    },
+}
+
+/// One step of a [`StepBlock`], with the gradient of one target (or none), cut to its valid
+/// tokens.
+#[derive(Debug, Clone)]
+pub enum StepRef<'a> {
+    F32(ArrayView4<'a, f32>, Option<ArrayView4<'a, f32>>),
+    F64(ArrayView4<'a, f64>, Option<ArrayView4<'a, f64>>),
+    /// An encoder-decoder step (or a source that reads step by step).
+    Tensors(&'a StepAttn, Option<&'a StepAttn>),
+}
+
+impl StepBlock {
+    /// How many steps the block holds.
+    pub fn len(&self) -> usize {
+        self.n_tokens.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.n_tokens.is_empty()
+    }
+
+    /// Step `start + i`, with the gradient of the `target`-th target asked for.
+    pub fn step(&self, i: usize, target: Option<usize>) -> StepRef<'_> {
+        let nt = self.n_tokens[i];
+        match &self.data {
+            BlockData::SelfAttn { shape, attn, grads } => match attn {
+                Floats::F32(a) => StepRef::F32(
+                    step_view(a, i, shape, nt),
+                    target.and_then(|t| match grads.get(t) {
+                        Some(Floats::F32(g)) => Some(step_view(g, i, shape, nt)),
+                        _ => None,
+                    }),
+                ),
+                Floats::F64(a) => StepRef::F64(
+                    step_view(a, i, shape, nt),
+                    target.and_then(|t| match grads.get(t) {
+                        Some(Floats::F64(g)) => Some(step_view(g, i, shape, nt)),
+                        _ => None,
+                    }),
+                ),
+            },
+            BlockData::Steps { attn, grads } => {
+                StepRef::Tensors(&attn[i], target.and_then(|t| grads.get(t)).map(|g| &g[i]))
+            }
+        }
+    }
+
+    /// Step `start + i` as [`StepTensors`] (f64, cut), with the `target`-th gradient.
+    pub fn tensors(&self, i: usize, target: Option<usize>) -> StepTensors {
+        let widen32 = |v: ArrayView4<f32>| v.mapv(f64::from);
+        let (attn, grad) = match self.step(i, target) {
+            StepRef::F32(a, g) => (
+                StepAttn::SelfAttn(widen32(a)),
+                g.map(|g| StepAttn::SelfAttn(widen32(g))),
+            ),
+            StepRef::F64(a, g) => (
+                StepAttn::SelfAttn(a.to_owned()),
+                g.map(|g| StepAttn::SelfAttn(g.to_owned())),
+            ),
+            StepRef::Tensors(a, g) => (a.clone(), g.cloned()),
+        };
+        StepTensors {
+            step: self.start + i,
+            n_tokens: self.n_tokens[i],
+            present: self.present[i].clone(),
+            attn,
+            grad,
+        }
+    }
+}
+
+/// Step `i` of a block of `[L, H, N, N]` steps, cut to its `nt` valid tokens.
+fn step_view<'a, T>(v: &'a [T], i: usize, shape: &[usize; 4], nt: usize) -> ArrayView4<'a, T> {
+    let m: usize = shape.iter().product();
+    let v = ArrayView4::from_shape(
+        (shape[0], shape[1], shape[2], shape[3]),
+        &v[i * m..(i + 1) * m],
+    )
+    .expect("a block holds whole steps");
+    if nt < shape[2] || nt < shape[3] {
+        v.slice_move(ndarray::s![.., .., ..nt.min(shape[2]), ..nt.min(shape[3])])
+    } else {
+        v
+    }
+}
+
 /// A relevancy computed elsewhere (`steps/relevancy/<name>`): [T, N] or [T, N, N].
 #[derive(Debug, Clone, PartialEq)]
 pub struct Precomputed {
@@ -357,6 +492,17 @@ pub struct SpatialMap {
 pub trait Source: Send + Sync + std::fmt::Debug {
     /// The attention of `step` and, when `target` is given, that target's gradient.
     fn read_step(&self, step: usize, target: Option<&str>) -> Result<StepTensors, EpisodeError>;
+    /// Steps `steps` at once, with the gradient of each of `targets` (unknown targets are an
+    /// error). The default reads them one by one.
+    fn read_steps(
+        &self,
+        steps: std::ops::Range<usize>,
+        targets: &[&str],
+    ) -> Result<StepBlock, EpisodeError> {
+        read_steps_each(self, steps, targets)
+    }
+    /// Lets go of what the source holds open (files, caches) until the next read.
+    fn close(&self) {}
     /// One frame, flipped upright where the file stores it upside down.
     fn read_frame(&self, camera: &str, step: usize) -> Result<Frame, EpisodeError>;
     /// One whole series (small: [T, D]).
@@ -383,6 +529,42 @@ pub trait Source: Send + Sync + std::fmt::Debug {
             ),
         })
     }
+}
+
+/// Steps `steps` read one by one through [`Source::read_step`], with each target's gradient
+/// (the attention read once per step).
+pub fn read_steps_each<S: Source + ?Sized>(
+    src: &S,
+    steps: std::ops::Range<usize>,
+    targets: &[&str],
+) -> Result<StepBlock, EpisodeError> {
+    let mut attn = Vec::with_capacity(steps.len());
+    let mut grads: Vec<Vec<StepAttn>> = vec![Vec::with_capacity(steps.len()); targets.len()];
+    let mut n_tokens = Vec::with_capacity(steps.len());
+    let mut present = Vec::with_capacity(steps.len());
+    for s in steps.clone() {
+        let mut names = targets.iter();
+        let first = src.read_step(s, names.next().copied())?;
+        n_tokens.push(first.n_tokens);
+        present.push(first.present);
+        attn.push(first.attn);
+        let mut gs = first.grad.into_iter().chain(
+            names
+                .map(|name| Ok(src.read_step(s, Some(name))?.grad))
+                .collect::<Result<Vec<_>, EpisodeError>>()?
+                .into_iter()
+                .flatten(),
+        );
+        for g in grads.iter_mut() {
+            g.push(gs.next().expect("a gradient per target asked for"));
+        }
+    }
+    Ok(StepBlock {
+        start: steps.start,
+        n_tokens,
+        present,
+        data: BlockData::Steps { attn, grads },
+    })
 }
 
 /// One episode: what it is, from metadata only, and a source for the rest.
@@ -498,6 +680,26 @@ impl Episode {
             });
         }
         self.source.read_step(step, target)
+    }
+    /// Steps `steps` at once, with the gradient of each of `targets`.
+    pub fn read_steps(
+        &self,
+        steps: std::ops::Range<usize>,
+        targets: &[&str],
+    ) -> Result<StepBlock, EpisodeError> {
+        if steps.end > self.steps {
+            return Err(EpisodeError::StepOutOfRange {
+                address: self.address.clone(),
+                step: steps.end.saturating_sub(1).max(steps.start),
+                steps: self.steps,
+            });
+        }
+        self.source.read_steps(steps, targets)
+    }
+    /// Closes the file (and drops its caches) until the next read: an episode whose work is
+    /// done holds nothing open.
+    pub fn release(&self) {
+        self.source.close();
     }
     pub fn read_frame(&self, camera: &str, step: usize) -> Result<Frame, EpisodeError> {
         if step >= self.steps {

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use ndarray::ArrayD;
 
-use super::EpisodeError;
+use super::{EpisodeError, Floats};
 
 /// The element type of a dataset.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -166,6 +166,25 @@ pub trait Tree: Send + Sync + std::fmt::Debug {
     }
     /// A numeric dataset (any float, int or bool type) as f64.
     fn read_f64(&self, path: &str, sel: Sel) -> Result<ArrayD<f64>, EpisodeError>;
+    /// Steps `steps` (indices along the first axis) of a float dataset, in the file's own
+    /// width (float16 widened to f32, exactly), row-major; with the shape of one step.
+    /// The default reads step by step as f64; HDF5 reads a block at once.
+    fn read_floats(
+        &self,
+        path: &str,
+        steps: std::ops::Range<usize>,
+    ) -> Result<(Floats, Vec<usize>), EpisodeError> {
+        let mut data = Vec::new();
+        let mut shape = Vec::new();
+        for s in steps {
+            let a = self.read_f64(path, Sel::Index(s))?;
+            shape = a.shape().to_vec();
+            data.extend(a.iter().copied());
+        }
+        Ok((Floats::F64(data), shape))
+    }
+    /// Closes what the tree holds open until the next read.
+    fn close(&self) {}
     /// A uint8 dataset (frames).
     fn read_u8(&self, path: &str, sel: Sel) -> Result<ArrayD<u8>, EpisodeError>;
     /// A 1-d dataset of strings (variable-length UTF-8 or fixed-length ASCII).
