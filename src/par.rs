@@ -71,6 +71,69 @@ pub fn map<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T) -> R + 
     done.into_iter().map(|(_, r)| r).collect()
 }
 
+/// `work(i)` for every `i` in `0..n` on up to `threads` worker threads (each taking the next
+/// `i` as it finishes one), every result handed to `done(i, r)` on the calling thread as it
+/// arrives, in any order. `done` returning false stops the work: nothing more is started, and
+/// `run` returns false once the workers have finished what they had. One thread: all on the
+/// calling thread, in order. A panic in `work` propagates.
+pub fn run<R: Send>(
+    n: usize,
+    threads: usize,
+    work: impl Fn(usize) -> R + Sync,
+    mut done: impl FnMut(usize, R) -> bool,
+) -> bool {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    let threads = threads.clamp(1, n.max(1));
+    if threads == 1 {
+        for i in 0..n {
+            if !done(i, work(i)) {
+                return false;
+            }
+        }
+        return true;
+    }
+    let next = AtomicUsize::new(0);
+    let stop = AtomicBool::new(false);
+    let (tx, rx) = std::sync::mpsc::channel::<(usize, R)>();
+    std::thread::scope(|s| {
+        let workers: Vec<_> = (0..threads)
+            .map(|_| {
+                let tx = tx.clone();
+                let (next, stop, work) = (&next, &stop, &work);
+                s.spawn(move || {
+                    WORKER.with(|w| w.set(true));
+                    loop {
+                        if stop.load(Ordering::Relaxed) {
+                            break;
+                        }
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        if i >= n {
+                            break;
+                        }
+                        if tx.send((i, work(i))).is_err() {
+                            break;
+                        }
+                    }
+                })
+            })
+            .collect();
+        drop(tx);
+        let mut complete = true;
+        for (i, r) in rx.iter() {
+            if complete && !done(i, r) {
+                complete = false;
+                stop.store(true, Ordering::Relaxed);
+            }
+        }
+        for w in workers {
+            if let Err(e) = w.join() {
+                std::panic::resume_unwind(e);
+            }
+        }
+        complete
+    })
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -81,5 +144,35 @@ mod tests {
             assert_eq!(out, items.iter().map(|x| x * x).collect::<Vec<_>>());
         }
         assert!(super::map(&[] as &[u8], 4, |x| *x).is_empty());
+    }
+
+    #[test]
+    fn run_hands_every_result_over_once_and_stops_when_told() {
+        for t in [1, 2, 5] {
+            let mut seen = vec![0u32; 100];
+            assert!(super::run(
+                100,
+                t,
+                |i| i * 3,
+                |i, r| {
+                    assert_eq!(r, i * 3);
+                    seen[i] += 1;
+                    true
+                }
+            ));
+            assert!(seen.iter().all(|&c| c == 1), "{t} threads");
+            let mut got = 0;
+            let done = super::run(
+                100,
+                t,
+                |i| i,
+                |_, _| {
+                    got += 1;
+                    got < 10
+                },
+            );
+            assert!(!done);
+            assert_eq!(got, 10, "{t} threads: nothing handed over once stopped");
+        }
     }
 }

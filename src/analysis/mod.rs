@@ -9,6 +9,7 @@ mod colour;
 mod groups;
 mod readout;
 mod step;
+pub mod stream;
 mod summary;
 mod timeline;
 pub mod views;
@@ -20,11 +21,14 @@ pub use readout::{
     chosen_target, main_targets, method_named, methods, query_labels, readout, readout_of,
     token_labels, Readout,
 };
-pub use step::{full_matrix, layer_attention, precomputed_rows, read_step, readout_row, step_row};
-pub use summary::{summarise, EpisodeSummary, TargetSummary};
+pub use step::{
+    block_row, full_matrix, layer_attention, precomputed_rows, read_step, readout_row, step_row,
+};
+pub use stream::map_steps;
+pub use summary::{summarise, summarise_with, EpisodeSummary, TargetSummary};
 pub use timeline::{
-    big_changes, group_columns, normalised, normalised_row, row_changes, timeline, Cache,
-    Normalisation, Timeline,
+    big_changes, group_columns, normalised, normalised_row, row_changes, timeline, timelines,
+    Cache, Normalisation, Timeline,
 };
 
 use crate::episode::EpisodeError;

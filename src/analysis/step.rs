@@ -5,8 +5,8 @@ use ndarray::{Array1, Array2, Array4, ArrayView4};
 
 use super::views::Stack;
 use super::{readout, AnalysisError, Readout};
-use crate::episode::{Episode, StepAttn, StepTensors};
-use crate::relevancy::{self, EncDec, Params, RelevancyError};
+use crate::episode::{Episode, StepAttn, StepBlock, StepRef, StepTensors};
+use crate::relevancy::{self, EncDec, Params, RelevancyError, Value};
 
 /// One step's attention and gradient as the core takes them (a gradient of the other layout
 /// cannot come from a reader; it is dropped).
@@ -18,7 +18,11 @@ enum Views<'a> {
 }
 
 fn views(tensors: &StepTensors) -> Views<'_> {
-    match (&tensors.attn, &tensors.grad) {
+    views_of(&tensors.attn, tensors.grad.as_ref())
+}
+
+fn views_of<'a>(attn: &'a StepAttn, grad: Option<&'a StepAttn>) -> Views<'a> {
+    match (attn, grad) {
         (StepAttn::SelfAttn(a), g) => Views::SelfAttn(
             a.view(),
             match g {
@@ -39,7 +43,7 @@ fn views(tensors: &StepTensors) -> Views<'_> {
                 decoder: decoder.view(),
                 cross: cross.view(),
             },
-            g.as_ref().and_then(encdec_view),
+            g.and_then(encdec_view),
         ),
     }
 }
@@ -148,7 +152,6 @@ pub fn readout_row(
         step: tensors.step,
         error,
     };
-    let exec = crate::par::relevancy_exec();
     if let Some((idx, a, g)) = compact(tensors) {
         let Some(r) = idx.iter().position(|&i| i == readout.index) else {
             return Err(err(RelevancyError::Shape {
@@ -156,6 +159,7 @@ pub fn readout_row(
                 detail: format!("the readout token {} is absent at this step", readout.index),
             }));
         };
+        let exec = crate::par::relevancy_exec();
         let own =
             relevancy::self_attn_row_with(a.view(), g.as_ref().map(|g| g.view()), params, r, exec)
                 .map_err(err)?;
@@ -168,21 +172,55 @@ pub fn readout_row(
         }
         return Ok(row);
     }
-    match views(tensors) {
-        Views::SelfAttn(a, g) => {
-            let n = a.shape()[2];
-            // With n_tokens padding, the readout may sit past the valid tokens: use the last.
-            let r = readout.index.min(n.saturating_sub(1));
-            let mut row = relevancy::self_attn_row_with(a, g, params, r, exec).map_err(err)?;
-            if readout.in_row && r < row.len() {
-                row[r] = 0.0;
-            }
-            Ok(row)
-        }
-        Views::EncDec(a, g) => {
-            relevancy::encdec_row(&a, g.as_ref(), params, readout.index).map_err(err)
-        }
+    row_of(views(tensors), params, readout).map_err(err)
+}
+
+/// The readout row of step `block.start + i` of a block, with the `target`-th gradient read
+/// (float32 files straight from their f32 values: the same bits as through f64). A step with
+/// absent tokens (`token_mask`) goes through [`readout_row`] (as f64, cut to its tokens).
+pub fn block_row(
+    block: &StepBlock,
+    i: usize,
+    target: Option<usize>,
+    params: &Params,
+    readout: &Readout,
+) -> Result<Array1<f64>, AnalysisError> {
+    if block.present[i].is_some() {
+        return readout_row(&block.tensors(i, target), params, readout);
     }
+    let r = match block.step(i, target) {
+        StepRef::F32(a, g) => self_row(a, g, params, readout),
+        StepRef::F64(a, g) => self_row(a, g, params, readout),
+        StepRef::Tensors(a, g) => row_of(views_of(a, g), params, readout),
+    };
+    r.map_err(|error| AnalysisError::Step {
+        step: block.start + i,
+        error,
+    })
+}
+
+fn row_of(v: Views, params: &Params, readout: &Readout) -> Result<Array1<f64>, RelevancyError> {
+    match v {
+        Views::SelfAttn(a, g) => self_row(a, g, params, readout),
+        Views::EncDec(a, g) => relevancy::encdec_row(&a, g.as_ref(), params, readout.index),
+    }
+}
+
+/// The readout row of a single-stream step, its own entry 0.
+fn self_row<T: Value>(
+    a: ArrayView4<T>,
+    g: Option<ArrayView4<T>>,
+    params: &Params,
+    readout: &Readout,
+) -> Result<Array1<f64>, RelevancyError> {
+    let n = a.shape()[2];
+    // With n_tokens padding, the readout may sit past the valid tokens: use the last.
+    let r = readout.index.min(n.saturating_sub(1));
+    let mut row = relevancy::self_attn_row_with(a, g, params, r, crate::par::relevancy_exec())?;
+    if readout.in_row && r < row.len() {
+        row[r] = 0.0;
+    }
+    Ok(row)
 }
 
 /// The readout row of `step` of an episode, read and computed.

@@ -1,7 +1,7 @@
 //! `attnscope summary`'s numbers: per episode and target, the mean and final share of each
 //! input group.
 
-use super::{modality_shares, readout, AnalysisError, Cache};
+use super::{modality_shares, readout, timelines, AnalysisError, Cache};
 use crate::episode::Episode;
 use crate::relevancy::Params;
 
@@ -38,6 +38,17 @@ pub fn summarise(
     cache: &Cache,
     params: &Params,
 ) -> Result<EpisodeSummary, AnalysisError> {
+    summarise_with(ep, cache, params, |_, _| true).map(|s| s.expect("never stopped"))
+}
+
+/// [`summarise`], the timelines of every target computed in one pass over the episode;
+/// `progress(done, total)` over its steps, returning false to stop (`None`).
+pub fn summarise_with(
+    ep: &Episode,
+    cache: &Cache,
+    params: &Params,
+    progress: impl FnMut(usize, usize) -> bool,
+) -> Result<Option<EpisodeSummary>, AnalysisError> {
     let mut targets = Vec::new();
     if let (Some(tokens), Some(_)) = (&ep.tokens, ep.layout) {
         let names: Vec<String> = if params.method.needs_grad() {
@@ -51,6 +62,19 @@ pub fn summarise(
                 .unwrap_or_default()]
         };
         let excluded = readout(ep).and_then(|r| r.excluded());
+        let missing: Vec<&str> = names
+            .iter()
+            .filter(|n| cache.get(ep, n, params).is_none())
+            .map(String::as_str)
+            .collect();
+        if !missing.is_empty() {
+            match timelines(ep, &missing, params, progress)? {
+                Some(ts) => ts.into_iter().for_each(|t| {
+                    cache.insert(ep, t);
+                }),
+                None => return Ok(None),
+            }
+        }
         for name in names {
             let timeline = cache.timeline(ep, &name, params)?;
             let shares = modality_shares(&timeline, tokens, excluded);
@@ -79,7 +103,7 @@ pub fn summarise(
             });
         }
     }
-    Ok(EpisodeSummary {
+    Ok(Some(EpisodeSummary {
         path: ep.address.clone(),
         kind: ep.kind.as_str(),
         task_name: ep.task_name(),
@@ -87,5 +111,5 @@ pub fn summarise(
         success: ep.succeeded(),
         first_success_step: ep.first_success(),
         targets,
-    })
+    }))
 }

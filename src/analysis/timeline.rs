@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 
 use ndarray::{Array1, Array2};
 
-use super::{step_row, AnalysisError};
+use super::{block_row, map_steps, readout, AnalysisError};
 use crate::episode::{Episode, EpisodeError};
 use crate::relevancy::Params;
 
@@ -34,35 +34,52 @@ impl Timeline {
 }
 
 /// Computes the timeline of a target: one readout row per step. `progress(done, total)` is
-/// called after each step; returning false stops early with `None`.
+/// called as steps are done; returning false stops early with `None`.
 pub fn timeline(
     ep: &Episode,
     target: &str,
     params: &Params,
-    mut progress: impl FnMut(usize, usize) -> bool,
+    progress: impl FnMut(usize, usize) -> bool,
 ) -> Result<Option<Timeline>, AnalysisError> {
-    let n = match (&ep.decoder_tokens, &ep.tokens) {
-        (Some(_), Some(t)) => t.len(),
-        (None, Some(t)) => t.len(),
-        _ => {
-            return Err(AnalysisError::NoAttention {
-                address: ep.address.clone(),
-            })
-        }
+    Ok(timelines(ep, &[target], params, progress)?.map(|mut v| v.remove(0)))
+}
+
+/// The timelines of several targets in one pass over the episode: each block of steps is read
+/// once (the attention once, each target's gradient once) and computed on worker threads
+/// ([`super::map_steps`]).
+pub fn timelines(
+    ep: &Episode,
+    targets: &[&str],
+    params: &Params,
+    progress: impl FnMut(usize, usize) -> bool,
+) -> Result<Option<Vec<Timeline>>, AnalysisError> {
+    let no_attention = || AnalysisError::NoAttention {
+        address: ep.address.clone(),
     };
-    if params.method.needs_grad() && ep.target(target).is_none() {
-        return Err(AnalysisError::Episode(EpisodeError::not_found(
-            ep.address.clone(),
-            "target",
-            target,
-            ep.targets.iter().map(|t| t.name.clone()).collect(),
-        )));
+    let n = ep
+        .tokens
+        .as_ref()
+        .map(|t| t.len())
+        .ok_or_else(no_attention)?;
+    let readout = readout(ep).ok_or_else(no_attention)?;
+    let needs_grad = params.method.needs_grad();
+    if needs_grad {
+        for target in targets {
+            if ep.target(target).is_none() {
+                return Err(AnalysisError::Episode(EpisodeError::not_found(
+                    ep.address.clone(),
+                    "target",
+                    target,
+                    ep.targets.iter().map(|t| t.name.clone()).collect(),
+                )));
+            }
+        }
     }
-    let mut rows = Array2::<f64>::zeros((ep.steps, n));
-    let mut invalid = Vec::new();
     if let crate::relevancy::Method::Precomputed(name) = params.method {
-        // Read once, whole: the file holds the rows.
+        // Read once, whole: the file holds the rows, the same for every target.
         let pre = super::precomputed_rows(ep, name)?;
+        let mut rows = Array2::<f64>::zeros((ep.steps, n));
+        let mut invalid = Vec::new();
         for t in 0..ep.steps.min(pre.nrows()) {
             let row = pre.row(t);
             if let Some(i) = row.iter().position(|x| !x.is_finite()) {
@@ -75,40 +92,88 @@ pub fn timeline(
                     .assign(&row.slice(ndarray::s![..m]));
             }
         }
+        let mut progress = progress;
         progress(ep.steps, ep.steps);
+        let mut out: Vec<Timeline> = targets
+            .iter()
+            .map(|t| Timeline {
+                target: t.to_string(),
+                params: *params,
+                rows: rows.clone(),
+                invalid: invalid.clone(),
+                blank: None,
+            })
+            .collect();
+        set_blank(ep, params, &mut out);
+        return Ok(Some(out));
     }
-    for t in (0..ep.steps).filter(|_| !params.method.is_precomputed()) {
-        match step_row(ep, t, target, params) {
-            Ok(row) => {
-                let m = row.len().min(n);
-                rows.row_mut(t)
-                    .slice_mut(ndarray::s![..m])
-                    .assign(&row.slice(ndarray::s![..m]));
+    // Methods without a gradient read none, and give every target the same rows.
+    let grads: &[&str] = if needs_grad { targets } else { &[] };
+    let steps: Vec<usize> = (0..ep.steps).collect();
+    let rows = map_steps(
+        ep,
+        grads,
+        &steps,
+        |block, i| -> Vec<Result<Array1<f64>, String>> {
+            let row = |t| match block_row(block, i, t, params, &readout) {
+                Ok(r) => Ok(r),
+                Err(AnalysisError::Step { error, .. }) => Err(error.to_string()),
+                Err(other) => Err(other.to_string()),
+            };
+            if needs_grad {
+                (0..targets.len()).map(|t| row(Some(t))).collect()
+            } else {
+                vec![row(None)]
             }
-            Err(AnalysisError::Step { step, error }) => {
-                rows.row_mut(t).fill(f64::NAN);
-                invalid.push((step, error.to_string()));
-            }
-            Err(e) => return Err(e),
-        }
-        if !progress(t + 1, ep.steps) {
-            return Ok(None);
-        }
-    }
-    let first_valid = (0..ep.steps).find(|t| !invalid.iter().any(|(s, _)| s == t));
-    let blank = match first_valid {
-        Some(t) if rows.iter().all(|x| *x == 0.0 || x.is_nan()) => {
-            Some(super::why_blank(ep, target, params, t))
-        }
-        _ => None,
+        },
+        progress,
+    )?;
+    let Some(rows) = rows else {
+        return Ok(None);
     };
-    Ok(Some(Timeline {
-        target: target.to_string(),
-        params: *params,
-        rows,
-        invalid,
-        blank,
-    }))
+    let mut out: Vec<Timeline> = targets
+        .iter()
+        .map(|t| Timeline {
+            target: t.to_string(),
+            params: *params,
+            rows: Array2::<f64>::zeros((ep.steps, n)),
+            invalid: Vec::new(),
+            blank: None,
+        })
+        .collect();
+    for (t, per_target) in rows.into_iter().enumerate() {
+        for (k, timeline) in out.iter_mut().enumerate() {
+            let r = &per_target[if needs_grad { k } else { 0 }];
+            match r {
+                Ok(row) => {
+                    let m = row.len().min(n);
+                    timeline
+                        .rows
+                        .row_mut(t)
+                        .slice_mut(ndarray::s![..m])
+                        .assign(&row.slice(ndarray::s![..m]));
+                }
+                Err(why) => {
+                    timeline.rows.row_mut(t).fill(f64::NAN);
+                    timeline.invalid.push((t, why.clone()));
+                }
+            }
+        }
+    }
+    set_blank(ep, params, &mut out);
+    Ok(Some(out))
+}
+
+/// Says why, in each timeline whose every valid row is all zero ([`super::why_blank`]).
+fn set_blank(ep: &Episode, params: &Params, timelines: &mut [Timeline]) {
+    for timeline in timelines {
+        let first_valid = (0..ep.steps).find(|&t| timeline.is_valid(t));
+        if let Some(t) = first_valid {
+            if timeline.rows.iter().all(|x| *x == 0.0 || x.is_nan()) {
+                timeline.blank = Some(super::why_blank(ep, &timeline.target, params, t));
+            }
+        }
+    }
 }
 
 /// How a row is normalised for display.
