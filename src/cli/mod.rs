@@ -157,21 +157,31 @@ pub fn target_of(ep: &Episode, target: Option<&str>) -> Result<Option<String>, F
     }
 }
 
-/// A progress bar on stderr, drawn only when stderr is a terminal.
+/// A progress bar on stderr, drawn only when stderr is a terminal, and only once the work has
+/// taken [`Bar::DELAY`]: quick commands print nothing.
 pub struct Bar {
     on: bool,
     last: String,
+    start: std::time::Instant,
 }
 
 impl Bar {
+    pub const DELAY: std::time::Duration = std::time::Duration::from_secs(1);
+
     pub fn new(on: bool) -> Self {
         Bar {
             on,
             last: String::new(),
+            start: std::time::Instant::now(),
         }
     }
+    /// A bar that draws where stderr is a terminal.
+    pub fn stderr() -> Self {
+        use std::io::IsTerminal;
+        Bar::new(std::io::stderr().is_terminal())
+    }
     pub fn show(&mut self, what: &str, done: usize, total: usize) {
-        if !self.on || total == 0 {
+        if !self.on || total == 0 || self.start.elapsed() < Self::DELAY {
             return;
         }
         let w = 30;

@@ -4,7 +4,7 @@ use attnscope::episode;
 use attnscope::report::RelevancyReport;
 
 use super::args::RelevancyArgs;
-use super::{out, target_of, unreadable, usage, valid_steps, warn, Failure};
+use super::{out, target_of, unreadable, usage, valid_steps, warn, Bar, Failure};
 
 pub fn run(a: &RelevancyArgs) -> Result<u8, Failure> {
     let ep = episode::open_one(&a.file)?;
@@ -40,7 +40,11 @@ pub fn run(a: &RelevancyArgs) -> Result<u8, Failure> {
         a.step.clone()
     };
     let target = target.unwrap_or_default();
-    let report = RelevancyReport::new(&ep, &target, &params, &steps, a.full)?;
+    let mut bar = Bar::stderr();
+    let report = RelevancyReport::new_with(&ep, &target, &params, &steps, a.full, |d, t| {
+        bar.show("relevancy", d, t)
+    })?;
+    bar.done();
     for (step, msg) in report.invalid() {
         warn(&format!("{}: step {step} is invalid: {msg}", ep.address));
     }

@@ -6,7 +6,7 @@ use attnscope::relevancy::{Method, Params};
 use attnscope::report::SummaryReport;
 
 use super::args::{SummaryArgs, SummaryFormat};
-use super::{expand, out, warn, Failure};
+use super::{expand, out, warn, Bar, Failure};
 
 pub fn run(a: &SummaryArgs) -> Result<u8, Failure> {
     let (episodes, mut errors) = expand(&a.paths);
@@ -40,11 +40,15 @@ pub fn run(a: &SummaryArgs) -> Result<u8, Failure> {
     Ok(if errors.is_empty() { 0 } else { 1 })
 }
 
-/// Summaries of many episodes, on every core: relevancy is computed in parallel (HDF5 reads
-/// are serialised by the library's lock, the arithmetic is not).
+/// Summaries of many episodes: episodes in parallel on every core (each read block by block
+/// on its worker, decoded there, and closed when done: memory does not grow with the number
+/// of episodes), or a single episode's steps in parallel. A progress bar on stderr.
 fn summarise_all(episodes: &[Episode], params: &Params) -> Vec<Result<EpisodeSummary, String>> {
+    let mut bar = Bar::stderr();
+    let mut out: Vec<Option<Result<EpisodeSummary, String>>> =
+        episodes.iter().map(|_| None).collect();
     // A cache per episode: a summary computes each of its timelines once, and keeps none.
-    attnscope::par::map(episodes, attnscope::par::threads(), |ep| {
+    let one = |ep: &Episode, progress: &mut dyn FnMut(usize, usize) -> bool| {
         if let Method::Precomputed(name) = params.method {
             if ep.layout.is_some() && !ep.precomputed.iter().any(|p| p == name) {
                 return Err(format!(
@@ -58,6 +62,33 @@ fn summarise_all(episodes: &[Episode], params: &Params) -> Vec<Result<EpisodeSum
                 ));
             }
         }
-        analysis::summarise(ep, &analysis::Cache::new(), params).map_err(|e| e.to_string())
-    })
+        let r = analysis::summarise_with(ep, &analysis::Cache::new(), params, progress)
+            .map(|s| s.expect("never stopped"))
+            .map_err(|e| e.to_string());
+        ep.release();
+        r
+    };
+    if let [ep] = episodes {
+        out[0] = Some(one(ep, &mut |d, t| {
+            bar.show("summary (steps)", d, t);
+            true
+        }));
+    } else {
+        let mut done = 0;
+        attnscope::par::run(
+            episodes.len(),
+            attnscope::par::threads(),
+            |i| one(&episodes[i], &mut |_, _| true),
+            |i, r| {
+                out[i] = Some(r);
+                done += 1;
+                bar.show("summary (episodes)", done, episodes.len());
+                true
+            },
+        );
+    }
+    bar.done();
+    out.into_iter()
+        .map(|r| r.expect("every episode summarised"))
+        .collect()
 }

@@ -3,7 +3,8 @@
 use serde::Serialize;
 
 use crate::analysis::{
-    full_matrix, query_labels, read_step, readout, readout_row, token_labels, AnalysisError,
+    block_row, full_matrix, map_steps, query_labels, readout, step_row, token_labels,
+    AnalysisError,
 };
 use crate::episode::Episode;
 use crate::relevancy::{Fusion, Heads, Method, Params};
@@ -67,6 +68,19 @@ impl RelevancyReport {
         steps: &[usize],
         full: bool,
     ) -> Result<RelevancyReport, AnalysisError> {
+        Self::new_with(ep, target, params, steps, full, |_, _| {})
+    }
+
+    /// [`RelevancyReport::new`], the steps read in blocks and computed on worker threads,
+    /// `progress(done, total)` called as they finish.
+    pub fn new_with(
+        ep: &Episode,
+        target: &str,
+        params: &Params,
+        steps: &[usize],
+        full: bool,
+        mut progress: impl FnMut(usize, usize),
+    ) -> Result<RelevancyReport, AnalysisError> {
         let ro = readout(ep).ok_or_else(|| AnalysisError::NoAttention {
             address: ep.address.clone(),
         })?;
@@ -76,44 +90,115 @@ impl RelevancyReport {
             .as_ref()
             .map(|t| t.label.clone())
             .unwrap_or_default();
+        let out = if params.method.is_precomputed() {
+            Self::precomputed_steps(ep, target, params, steps, full, &tokens, &mut progress)?
+        } else {
+            if ep.layout.is_none() {
+                return Err(AnalysisError::NoAttention {
+                    address: ep.address.clone(),
+                });
+            }
+            let grads: Vec<&str> = if params.method.needs_grad() {
+                vec![target]
+            } else {
+                Vec::new()
+            };
+            let grad = params.method.needs_grad().then_some(0);
+            let n_declared = tokens.len();
+            let computed = map_steps(
+                ep,
+                &grads,
+                steps,
+                |block, i| {
+                    let nt = block.n_tokens[i];
+                    let n = (nt != n_declared).then_some(nt);
+                    let r = if full {
+                        full_matrix(&block.tensors(i, grad), params).map(|m| {
+                            StepResult::Matrix(m.rows().into_iter().map(|r| r.to_vec()).collect())
+                        })
+                    } else {
+                        block_row(block, i, grad, params, &ro).map(|r| StepResult::Row(r.to_vec()))
+                    };
+                    match r {
+                        Ok(r) => (n, r),
+                        Err(AnalysisError::Step { error, .. }) => {
+                            (None, StepResult::Invalid(error.to_string()))
+                        }
+                        Err(other) => (None, StepResult::Invalid(other.to_string())),
+                    }
+                },
+                |d, t| {
+                    progress(d, t);
+                    true
+                },
+            )?
+            .expect("never stopped");
+            let out = steps
+                .iter()
+                .zip(computed)
+                .map(|(&s, (n_tokens, result))| RelevancyStep {
+                    step: s,
+                    t: ep.t.get(s).copied(),
+                    n_tokens,
+                    absent: match &ep.token_mask {
+                        Some(_) => (0..tokens.len()).filter(|&i| !ep.has_token(s, i)).collect(),
+                        None => Vec::new(),
+                    },
+                    result,
+                })
+                .collect();
+            out
+        };
+        Ok(RelevancyReport {
+            method: params.method,
+            heads: params.heads,
+            fusion: params.fusion,
+            start_layer: params.start_layer,
+            layer: params.layer,
+            target: params.method.needs_grad().then(|| target.to_string()),
+            readout: ro.index,
+            readout_label: ro.label,
+            tokens,
+            shown,
+            queries: query_labels(ep),
+            steps: out,
+        })
+    }
+
+    /// The steps of a precomputed map (`relevancy/<name>`), as the file holds them.
+    fn precomputed_steps(
+        ep: &Episode,
+        target: &str,
+        params: &Params,
+        steps: &[usize],
+        full: bool,
+        tokens: &[String],
+        progress: &mut impl FnMut(usize, usize),
+    ) -> Result<Vec<RelevancyStep>, AnalysisError> {
         let mut out = Vec::with_capacity(steps.len());
         let precomputed_full = match (params.method, full) {
             (Method::Precomputed(name), true) => Some(ep.read_precomputed(name)?.data),
             _ => None,
         };
         for &s in steps {
-            let computed = if let Method::Precomputed(name) = params.method {
-                match &precomputed_full {
-                    Some(d) if d.ndim() == 3 => {
-                        let m = d.index_axis(ndarray::Axis(0), s);
-                        let rows = m
-                            .outer_iter()
-                            .map(|r| r.iter().copied().collect())
-                            .collect();
-                        Ok((None, StepResult::Matrix(rows)))
-                    }
-                    Some(d) => Ok((
-                        None,
-                        StepResult::Invalid(format!(
-                            "the precomputed map {name:?} is {:?}: rows only, no full matrix",
-                            d.shape()
-                        )),
-                    )),
-                    None => crate::analysis::step_row(ep, s, target, params)
-                        .map(|r| (None, StepResult::Row(r.to_vec()))),
+            let computed = match &precomputed_full {
+                Some(d) if d.ndim() == 3 => {
+                    let m = d.index_axis(ndarray::Axis(0), s);
+                    let rows = m
+                        .outer_iter()
+                        .map(|r| r.iter().copied().collect())
+                        .collect();
+                    Ok((None, StepResult::Matrix(rows)))
                 }
-            } else {
-                read_step(ep, s, target, params).and_then(|tensors| {
-                    let n = (tensors.n_tokens != tokens.len()).then_some(tensors.n_tokens);
-                    let r = if full {
-                        full_matrix(&tensors, params).map(|m| {
-                            StepResult::Matrix(m.rows().into_iter().map(|r| r.to_vec()).collect())
-                        })
-                    } else {
-                        readout_row(&tensors, params, &ro).map(|r| StepResult::Row(r.to_vec()))
-                    };
-                    Ok((n, r?))
-                })
+                Some(d) => Ok((
+                    None,
+                    StepResult::Invalid(format!(
+                        "the precomputed map {:?} is {:?}: rows only, no full matrix",
+                        params.method.name(),
+                        d.shape()
+                    )),
+                )),
+                None => step_row(ep, s, target, params).map(|r| (None, StepResult::Row(r.to_vec()))),
             };
             let (n_tokens, result) = match computed {
                 Ok(x) => x,
@@ -133,21 +218,9 @@ impl RelevancyReport {
                 absent,
                 result,
             });
+            progress(out.len(), steps.len());
         }
-        Ok(RelevancyReport {
-            method: params.method,
-            heads: params.heads,
-            fusion: params.fusion,
-            start_layer: params.start_layer,
-            layer: params.layer,
-            target: params.method.needs_grad().then(|| target.to_string()),
-            readout: ro.index,
-            readout_label: ro.label,
-            tokens,
-            shown,
-            queries: query_labels(ep),
-            steps: out,
-        })
+        Ok(out)
     }
 
     /// The steps the core refused, with why.
