@@ -887,7 +887,7 @@ impl SmallCache {
             cfg.initial_size = 64 << 10;
             cfg.min_size = 32 << 10;
             cfg.max_size = 64 << 10;
-            let ok = hdf5_sys::h5f::H5Fset_mdc_config(file, &mut cfg) >= 0;
+            let ok = hdf5_sys::h5f::H5Fset_mdc_config(file, &cfg) >= 0;
             SmallCache {
                 file,
                 old: ok.then_some(old),
@@ -904,7 +904,7 @@ impl Drop for SmallCache {
             old.initial_size = old.initial_size.clamp(old.min_size, old.max_size);
             // SAFETY: as in `new`: the config the library gave, restored on the same file.
             unsafe {
-                hdf5_sys::h5f::H5Fset_mdc_config(self.file, &mut old);
+                hdf5_sys::h5f::H5Fset_mdc_config(self.file, &old);
             }
         }
     }
