@@ -12,6 +12,11 @@ use fixtures::episode_path as fixture;
 
 /// Reads every part of an episode, ignoring errors: only panics fail.
 fn exercise(ep: &Episode) {
+    // The block reader too (HDF5 chunks decoded by attnscope), whole and in parts.
+    let names: Vec<&str> = ep.targets.iter().map(|t| t.name.as_str()).collect();
+    let t = ep.steps.min(16);
+    let _ = ep.read_steps(0..t, &names);
+    let _ = ep.read_steps(t / 2..t, &names[..names.len().min(1)]);
     for s in 0..ep.steps.min(16) {
         let _ = ep.read_step(s, None);
         for t in &ep.targets {
