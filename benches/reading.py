@@ -33,7 +33,8 @@ import resource, subprocess, sys, time
 t0 = time.perf_counter()
 p = subprocess.run(sys.argv[2:], stdout=open(sys.argv[1], "wb"), stderr=subprocess.DEVNULL)
 dt = time.perf_counter() - t0
-print(p.returncode, dt, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
+ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+print(p.returncode, dt, ru.ru_maxrss, ru.ru_utime + ru.ru_stime)
 """
 
 READ_FLOOR = r"""
@@ -66,12 +67,22 @@ json.dump(rows, sys.stdout)
 """
 
 
+CPU = {}
+
+
 def run(cmd, out="/dev/null"):
+    """Wall time (s) and peak RSS (MB) of `cmd` in a fresh process; its CPU time (user +
+    system, s) is kept in CPU[cmd[1]] (the binary's subcommand or the script)."""
     p = subprocess.run([PY, "-c", MEASURE, out] + cmd, capture_output=True, text=True)
-    rc, dt, rss = p.stdout.split()
+    rc, dt, rss, cpu = p.stdout.split()
     if rc != "0":
         sys.exit(f"failed: {' '.join(cmd)}")
+    CPU.setdefault((cmd[0], cmd[1], cmd[2]), []).append(float(cpu))
     return float(dt), int(rss) / 1024.0
+
+
+def cpu(cmd3):
+    return rng(CPU[cmd3], "{:.2f}")
 
 
 def make(out, **kw):
@@ -134,9 +145,13 @@ def main():
             rn.append(r)
         n = check_summary(os.path.join(out, "summary.csv"), os.path.join(out, "summary_numpy.txt"))
         ratios = [y / x for x, y in zip(ts, tn)]
-        rows.append(("summary, 100 episodes x 600 steps, N=5", f"{rng(ts)} s, {rng(rs, '{:.0f}')} MB peak",
-                     f"h5py + NumPy (bulk, einsum) {rng(tn)} s, {rng(rn, '{:.0f}')} MB",
-                     f"{rng(ratios, '{:.1f}')}x", f"{n} shares agree to 1e-9"))
+        ca = CPU[(a.bin, "summary", s100)]
+        cn = CPU[(PY, os.path.join(ROOT, "benches/summary_numpy.py"), s100)]
+        rows.append(("summary, 100 episodes x 600 steps, N=5",
+                     f"{rng(ts)} s ({rng(ca, '{:.2f}')} s CPU), {rng(rs, '{:.0f}')} MB peak",
+                     f"h5py + NumPy (bulk, einsum) {rng(tn)} s ({rng(cn, '{:.2f}')} s CPU), {rng(rn, '{:.0f}')} MB",
+                     f"{rng(ratios, '{:.1f}')}x (CPU {rng([y / x for x, y in zip(ca, cn)], '{:.1f}')}x)",
+                     f"{n} shares agree to 1e-9"))
 
     if a.only in (None, "all"):
         ts, tf = [], []
@@ -146,7 +161,8 @@ def main():
             p = subprocess.run([PY, "-c", READ_FLOOR, ep41], capture_output=True, text=True, check=True)
             tf.append(float(p.stdout.split()[0]))
         ratios = [x / y for x, y in zip(ts, tf)]
-        rows.append(("relevancy --all, 600 steps, N=41", f"{rng(ts)} s (whole process)",
+        rows.append(("relevancy --all, 600 steps, N=41",
+                     f"{rng(ts)} s (whole process; {cpu((a.bin, 'relevancy', ep41))} s CPU)",
                      f"h5py read floor {rng(tf)} s (reads only)", f"{rng(ratios, '{:.2f}')}x the floor", ""))
 
     if a.only in (None, "process"):
@@ -157,9 +173,11 @@ def main():
             t, _ = run([PY, "-c", PER_STEP, ep5])
             tn.append(t)
         ratios = [y / x for x, y in zip(ts, tn)]
-        rows.append(("whole process, 600 steps, N=5", f"{rng([t * 1e3 for t in ts], '{:.0f}')} ms",
-                     f"per-step NumPy {rng([t * 1e3 for t in tn], '{:.0f}')} ms",
-                     f"{rng(ratios, '{:.1f}')}x", ""))
+        ca, cn = CPU[(a.bin, "relevancy", ep5)], CPU[(PY, "-c", PER_STEP)]
+        rows.append(("whole process, 600 steps, N=5",
+                     f"{rng([t * 1e3 for t in ts], '{:.0f}')} ms ({rng([c * 1e3 for c in ca], '{:.0f}')} ms CPU)",
+                     f"per-step NumPy {rng([t * 1e3 for t in tn], '{:.0f}')} ms ({rng([c * 1e3 for c in cn], '{:.0f}')} ms CPU)",
+                     f"{rng(ratios, '{:.1f}')}x (CPU {rng([y / x for x, y in zip(ca, cn)], '{:.1f}')}x)", ""))
 
     load = os.getloadavg()
     print(f"| what | attnscope | the other side | ratio | check |   (load {load[0]:.1f})")
