@@ -3,8 +3,7 @@
 use serde::Serialize;
 
 use crate::analysis::{
-    block_row, full_matrix, map_steps, query_labels, readout, step_row, token_labels,
-    AnalysisError,
+    block_row, full_matrix, map_steps, query_labels, readout, step_row, token_labels, AnalysisError,
 };
 use crate::episode::Episode;
 use crate::relevancy::{Fusion, Heads, Method, Params};
@@ -198,7 +197,9 @@ impl RelevancyReport {
                         d.shape()
                     )),
                 )),
-                None => step_row(ep, s, target, params).map(|r| (None, StepResult::Row(r.to_vec()))),
+                None => {
+                    step_row(ep, s, target, params).map(|r| (None, StepResult::Row(r.to_vec())))
+                }
             };
             let (n_tokens, result) = match computed {
                 Ok(x) => x,
