@@ -50,8 +50,10 @@ impl<T: Clone> Memo<T> {
         Ok(v)
     }
 
+    /// Drops every value and the table's memory (a cleared map would keep its capacity: a
+    /// catalog of many closed files would hold it for each).
     fn clear(&self) {
-        self.0.lock().unwrap_or_else(|e| e.into_inner()).clear();
+        *self.0.lock().unwrap_or_else(|e| e.into_inner()) = Default::default();
     }
 
     fn forget(&self, key: &str) {
