@@ -987,8 +987,11 @@ fn read_faithfulness(tr: &dyn Tree) -> Result<Option<Faithfulness>, EpisodeError
         f.ranking.push((target.clone(), strs(&tg, "ranking")?));
         let rg = join(&tg, "random");
         if tr.node(&rg)? == Node::Group {
-            f.random
-                .push((target.clone(), num(&rg, "area_mean")?, num(&rg, "area_std")?));
+            f.random.push((
+                target.clone(),
+                num(&rg, "area_mean")?,
+                num(&rg, "area_std")?,
+            ));
         }
         for key in &methods {
             let mg = join(&tg, key);
@@ -1283,7 +1286,10 @@ impl Source for FormatSource {
     fn read_array(&self, path: &str) -> Result<ArrayD<f64>, EpisodeError> {
         match self.tree.node(path)? {
             Node::Dataset { .. } => self.tree.read_f64(path, Sel::All),
-            _ => Err(EpisodeError::missing(self.tree.file(), format!("dataset '{path}'"))),
+            _ => Err(EpisodeError::missing(
+                self.tree.file(),
+                format!("dataset '{path}'"),
+            )),
         }
     }
 

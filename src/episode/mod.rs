@@ -458,7 +458,9 @@ pub struct FaithMeans {
 impl Faithfulness {
     /// The means of `key` for `target`.
     pub fn means(&self, target: &str, key: &str) -> Option<&FaithMeans> {
-        self.means.iter().find(|m| m.target == target && m.key == key)
+        self.means
+            .iter()
+            .find(|m| m.target == target && m.key == key)
     }
     pub fn ranking(&self, target: &str) -> &[String] {
         self.ranking
