@@ -593,3 +593,67 @@ mod app {
         insta::assert_snapshot!(format!("{name}_{w}x{h}"), screen(a));
     }
 }
+
+/// Export writes the step's curves figure per target and the step's table in its text and
+/// JSON, the numbers the file holds.
+#[test]
+fn export_writes_the_curves_and_the_table() {
+    let dir = std::env::temp_dir().join(format!("attnscope-faith-export-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let o = run(&[
+        "export",
+        &file(),
+        "--step",
+        "2",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ep = episode::open_one(&file()).unwrap();
+    let st = FaithTarget::load(&ep, "action").unwrap().step(2);
+    // The figure: every method's line is drawn (its legend colour appears in the plot).
+    let img = image::open(dir.join("faithfulness_action_step0002.png"))
+        .unwrap()
+        .to_rgb8();
+    assert!(img.width() >= 900 && img.height() >= 400);
+    let plot_w = img.width() - 190;
+    for (d, m) in st.methods.iter().enumerate() {
+        // Lines hidden under an identical curve drawn later are not required to show.
+        let hidden = st.methods[d + 1..].iter().any(|o| o.deletion == m.deletion);
+        if hidden {
+            continue;
+        }
+        let c = attnscope::export::ramp::line_colour(d);
+        let n = img
+            .enumerate_pixels()
+            .filter(|(x, _, p)| *x < plot_w && p.0 == [c.0, c.1, c.2])
+            .count();
+        assert!(n > 50, "{}: {n} pixels of its colour", m.key);
+    }
+    let json: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("step0002.json")).unwrap()).unwrap();
+    let f = &json["faithfulness"][0];
+    assert_eq!(f["target"], "action");
+    let raw = f["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["key"] == "raw")
+        .unwrap();
+    assert_eq!(raw["gap"].as_f64(), Some(st.method("raw").unwrap().gap));
+    let text = std::fs::read_to_string(dir.join("step0002.txt")).unwrap();
+    let first = st.ranked()[0];
+    assert!(
+        text.contains(&format!(
+            "1     {:<20} {:>10.6}",
+            first.key, first.deletion_area
+        )),
+        "{text}"
+    );
+    assert!(text.contains("shapley values (exact)"));
+    // The Shapley values are a readout row of the step, as `relevancy --method shapley`.
+    assert!(text
+        .lines()
+        .any(|l| l.starts_with("action             shapley")));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -372,6 +372,53 @@ pub fn modality_figure(ep: &Episode, lines: &ShareLines, step: usize) -> LinesFi
     }
 }
 
+/// A step's deletion curves: each method's in the file's order (a method keeps its colour
+/// from step to step), with its rank and gap at the step in the legend, the Shapley order's,
+/// and the random orders' mean.
+pub fn faithfulness_figure(ep: &Episode, st: &crate::analysis::faith::FaithStep) -> LinesFig {
+    use crate::analysis::faith::SHAPLEY;
+    let ranked: Vec<&str> = st.ranked().iter().map(|m| m.key.as_str()).collect();
+    let mut names = Vec::new();
+    let mut cols: Vec<&[f64]> = Vec::new();
+    for m in &st.methods {
+        names.push(match ranked.iter().position(|k| *k == m.key) {
+            Some(r) => format!("{} #{} {:.3}", m.key, r + 1, m.gap),
+            None if m.key == SHAPLEY => format!("{SHAPLEY} (truth) {:.3}", m.gap),
+            None => format!("{} {:.3}", m.key, m.gap),
+        });
+        cols.push(&m.deletion);
+    }
+    if let Some(r) = &st.random {
+        names.push(format!("random (mean) area {:.3}", r.area_mean));
+        cols.push(&r.deletion_mean);
+    }
+    let k = st.k.len();
+    let data = ndarray::Array2::from_shape_fn((k, cols.len()), |(i, j)| {
+        cols[j].get(i).copied().unwrap_or(f64::NAN)
+    });
+    // x: the points; they are k itself where every count of tokens is a point.
+    let every_k = st.k.iter().enumerate().all(|(i, &k)| i == k);
+    LinesFig {
+        title: format!(
+            "deletion curves · target {} · {} · {} · legend: rank and gap at the step",
+            st.target,
+            step_desc(ep, st.step),
+            figure_name(ep)
+        ),
+        x_desc: if every_k {
+            "tokens knocked out, most relevant first"
+        } else {
+            "tenths of the tokens knocked out, most relevant first"
+        },
+        y_desc: "output deviation |y_k - y_0| / |y_0|".to_string(),
+        names,
+        data,
+        step: usize::MAX,
+        invalid: Vec::new(),
+        y_range: None,
+    }
+}
+
 /// The attention figure of one stack at a step.
 pub fn attention_figure(ep: &Episode, m: &views::AttentionMatrix, ramp: Ramp) -> MatrixFig {
     MatrixFig {
@@ -673,6 +720,16 @@ pub fn export_steps(
         .find(|t| t.target == chosen)
         .or_else(|| timelines.first())
         .cloned();
+    // The faithfulness evaluation, read once for every step.
+    let faith: Vec<crate::analysis::faith::FaithTarget> = match &ep.faithfulness {
+        Some(f) => f
+            .targets
+            .iter()
+            .map(|t| crate::analysis::faith::FaithTarget::load(ep, t))
+            .collect::<Result<_, _>>()
+            .map_err(|e| ExportError::Analysis(Box::new(e)))?,
+        None => Vec::new(),
+    };
     let mut written = Vec::new();
     for (k, &step) in steps.iter().enumerate() {
         written.extend(write_step(
@@ -680,6 +737,7 @@ pub fn export_steps(
             opts,
             &timelines,
             chosen_tl.as_deref(),
+            &faith,
             step,
             out,
         )?);
@@ -696,6 +754,7 @@ fn write_step(
     opts: &ExportOptions,
     timelines: &[std::sync::Arc<Timeline>],
     chosen_tl: Option<&Timeline>,
+    faith: &[crate::analysis::faith::FaithTarget],
     step: usize,
     out: &Path,
 ) -> Result<Vec<PathBuf>, ExportError> {
@@ -761,7 +820,13 @@ fn write_step(
             w.extend(write_figure(&fig, out, &stem, fmt)?);
         }
     }
-    let report = StepReport::new(ep, &opts.params, step)?;
+    for data in faith {
+        let st = data.step(step);
+        let fig = faithfulness_figure(ep, &st);
+        let stem = format!("faithfulness_{}_{sp}", safe(&st.target));
+        w.extend(write_figure(&fig, out, &stem, fmt)?);
+    }
+    let report = StepReport::new(ep, &opts.params, step)?.with_faithfulness(faith);
     let write = |path: PathBuf, body: String| -> Result<PathBuf, ExportError> {
         std::fs::write(&path, body).map_err(|e| ExportError::Write {
             path: path.clone(),

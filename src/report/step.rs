@@ -73,6 +73,9 @@ pub struct StepReport {
     pub warnings: Vec<crate::report::info::TargetWarning>,
     /// Per target and method (see [`readout_rows`]).
     pub rows: Vec<ReadoutRow>,
+    /// The file's faithfulness evaluation at this step, per evaluated target (empty without
+    /// one).
+    pub faithfulness: Vec<crate::analysis::faith::FaithStep>,
 }
 
 impl StepReport {
@@ -108,7 +111,15 @@ impl StepReport {
             params: RowParams::from(params),
             warnings: crate::report::info::EpisodeInfo::new(ep).warnings,
             rows: readout_rows(ep, params, step)?,
+            faithfulness: Vec::new(),
         })
+    }
+
+    /// With the faithfulness evaluation's numbers at the step (`data`: each evaluated
+    /// target's, read once for every step exported).
+    pub fn with_faithfulness(mut self, data: &[crate::analysis::faith::FaithTarget]) -> Self {
+        self.faithfulness = data.iter().map(|d| d.step(self.step)).collect();
+        self
     }
 
     /// `step 3 (t=3)`.
@@ -218,6 +229,86 @@ impl StepReport {
             }
             s += "\n";
         }
+        for f in &self.faithfulness {
+            s += &faith_text(f);
+        }
         s
     }
+}
+
+/// A step's faithfulness table: the methods by the step's gap, the random orders, Shapley.
+fn faith_text(f: &crate::analysis::faith::FaithStep) -> String {
+    use crate::analysis::faith::SHAPLEY;
+    let n = |x: f64| {
+        if x.is_finite() {
+            format!("{x:.6}")
+        } else {
+            "-".to_string()
+        }
+    };
+    let mut s = format!(
+        "\n## faithfulness of {} (knockout: {} removable tokens, y0 {}; gap = deletion - \
+         insertion area)\n",
+        f.target,
+        f.n_removable,
+        n(f.y0)
+    );
+    if f.zero_rows > 0 {
+        s += &format!(
+            "warning: {} attention rows of kept queries were left all zero by a knockout\n",
+            f.zero_rows
+        );
+    }
+    s += &format!(
+        "{:<5} {:<20} {:>10} {:>10} {:>10} {:>10} {:>10}  deletion curve at k = {:?}\n",
+        "rank", "method", "deletion", "insertion", "gap", "spearman", "top1", f.k
+    );
+    let curve = |c: &[f64]| c.iter().map(|&x| n(x)).collect::<Vec<_>>().join(" ");
+    for (i, m) in f.ranked().into_iter().enumerate() {
+        s += &format!(
+            "{:<5} {:<20} {:>10} {:>10} {:>10} {:>10} {:>10}  {}\n",
+            i + 1,
+            m.key,
+            n(m.deletion_area),
+            n(m.insertion_area),
+            n(m.gap),
+            n(m.spearman),
+            n(m.top1),
+            curve(&m.deletion)
+        );
+    }
+    if let Some(m) = f.method(SHAPLEY) {
+        s += &format!(
+            "{:<5} {:<20} {:>10} {:>10} {:>10} {:>10} {:>10}  {}\n",
+            "-",
+            SHAPLEY,
+            n(m.deletion_area),
+            n(m.insertion_area),
+            n(m.gap),
+            n(m.spearman),
+            n(m.top1),
+            curve(&m.deletion)
+        );
+    }
+    if let Some(r) = &f.random {
+        s += &format!(
+            "{:<5} {:<20} {:>10} (± {} over the orders)  {}\n",
+            "-",
+            "random (mean)",
+            n(r.area_mean),
+            n(r.area_std),
+            curve(&r.deletion_mean)
+        );
+    }
+    if let Some(sh) = &f.shapley {
+        s += &format!(
+            "shapley values ({}): {}\n",
+            if sh.exact { "exact" } else { "sampled" },
+            curve(&sh.values)
+        );
+        if !sh.exact {
+            s += &format!("shapley stderr: {}\n", curve(&sh.stderr));
+        }
+    }
+    s
 }

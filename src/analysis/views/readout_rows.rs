@@ -56,15 +56,25 @@ pub fn readout_rows(
         });
         Ok(())
     };
+    // Per target: the gradient methods, and the Shapley values where the file has them.
+    let all = crate::analysis::methods(ep);
     for t in &ep.targets {
-        for m in Method::ALL.into_iter().filter(|m| m.needs_grad()) {
+        let evaluated = |m: &Method| {
+            *m != Method::Shapley
+                || ep
+                    .faithfulness
+                    .as_ref()
+                    .is_some_and(|f| f.targets.contains(&t.name))
+        };
+        for m in all
+            .iter()
+            .copied()
+            .filter(|m| m.per_target() && evaluated(m))
+        {
             add(Some(&t.name), m)?;
         }
     }
-    for m in crate::analysis::methods(ep)
-        .into_iter()
-        .filter(|m| !m.needs_grad())
-    {
+    for m in all.into_iter().filter(|m| !m.per_target()) {
         add(None, m)?;
     }
     Ok(rows)
