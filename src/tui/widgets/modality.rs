@@ -10,7 +10,7 @@ use super::util::{cell, fit, num, panel, put};
 use crate::analysis::views::ShareLines;
 use crate::tui::theme::Theme;
 
-const LEGEND_W: u16 = 27;
+const LEGEND_W: u16 = 29;
 /// Without colours the lines are told apart by a glyph each.
 const MONO_MARKS: [char; 8] = ['●', '○', '◆', '◇', '▲', '△', '■', '□'];
 
