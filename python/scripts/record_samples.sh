@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
-# Records the bundled samples (LIBERO-90: task 7 twice, tasks 20 and 30; 120 steps; both cameras)
-# with replay inputs, their faithfulness group, both cameras' spatial maps for both targets and the
-# FiLM attribution, into a staging folder (never samples/ itself), and prints the sizes.
+# Records the bundled samples (LIBERO-90 tasks 7, 20 and 30, one rollout each of at most 120 steps;
+# both cameras) with replay inputs, their faithfulness group, both cameras' spatial maps for both
+# targets and the FiLM attribution, into a staging folder (never samples/ itself), and prints the
+# sizes.
 #
 #   python/scripts/record_samples.sh STAGING_DIR                         # the untrained policy, seed 0
 #   python/scripts/record_samples.sh STAGING_DIR --checkpoint P          # a trained policy (libero.train's
-#                                                                         # policy.pt): its image size, and
-#                                                                         # --fast-render, as it was trained
+#                                                                         # checkpoint): its image size and
+#                                                                         # --fast-render, as it was trained;
+#                                                                         # then the untrained policy on task 20
+#                                                                         # as the contrast (untrained-*.h5)
 #   extra arguments go to python -m attnscope_recorder.libero.rollout (e.g. --steps 60)
 #
 # Env: ATTNSCOPE_LIBERO_PY (default $REPO/.venv-libero/bin/python: the LIBERO stack of
@@ -28,8 +31,16 @@ done
 COMMON=(--steps 120 --replay --spatial --film --faithfulness --out "$OUT" --threads 1 "${EXTRA[@]}")
 mkdir -p "$OUT"
 t0=$(date +%s)
-nice -n 10 "$PY" -m attnscope_recorder.libero.rollout --tasks 7 --episodes 2 "${COMMON[@]}"
-nice -n 10 "$PY" -m attnscope_recorder.libero.rollout --tasks 20 30 --episodes 1 "${COMMON[@]}"
+nice -n 10 "$PY" -m attnscope_recorder.libero.rollout --tasks 7 20 30 --episodes 1 "${COMMON[@]}"
+if [ "${#EXTRA[@]}" -gt 0 ] && printf '%s\n' "${EXTRA[@]}" | grep -qx -- --checkpoint; then
+  # The contrast: the same task 20 start by the untrained policy (random init, seed 0).
+  tmp="$OUT/untrained.tmp"
+  mkdir -p "$tmp"
+  nice -n 10 "$PY" -m attnscope_recorder.libero.rollout --tasks 20 --episodes 1 --steps 120 --replay --spatial \
+    --film --faithfulness --out "$tmp" --threads 1
+  for f in "$tmp"/*.h5; do mv "$f" "$OUT/untrained-$(basename "$f")"; done
+  rmdir "$tmp"
+fi
 echo "record_samples.sh: $(( $(date +%s) - t0 )) s" >&2
 ls -l "$OUT"/*.h5 >&2
 total=$(du -cb "$OUT"/*.h5 | tail -1 | cut -f1)

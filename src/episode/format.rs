@@ -1011,6 +1011,9 @@ fn read_faithfulness(tr: &dyn Tree) -> Result<Option<Faithfulness>, EpisodeError
                 gap: num(&mg, "gap")?,
                 spearman: num(&mg, "spearman")?,
                 top1: num(&mg, "top1")?,
+                deletion_area_action: num(&mg, "deletion_area_action")?,
+                insertion_area_action: num(&mg, "insertion_area_action")?,
+                gap_action: num(&mg, "gap_action")?,
                 rank,
             });
         }

@@ -453,6 +453,10 @@ pub struct FaithMeans {
     pub gap: f64,
     pub spearman: f64,
     pub top1: f64,
+    /// The same areas of the action vector's deviation (NaN where the file has none).
+    pub deletion_area_action: f64,
+    pub insertion_area_action: f64,
+    pub gap_action: f64,
     /// 1 = the largest mean gap (`shapley` has none).
     pub rank: Option<i64>,
 }

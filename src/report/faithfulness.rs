@@ -84,7 +84,7 @@ impl FaithReport {
     /// deletion curves.
     pub fn table(&self, curves: bool) -> String {
         let mut s = format!(
-            "faithfulness of {}: policy {}, {} steps evaluated, {} points per curve, {} random \
+            "faithfulness of {}\npolicy: {}\n{} steps evaluated, {} points per curve, {} random \
              orders\n",
             self.address,
             if self.policy.is_empty() {
@@ -96,14 +96,15 @@ impl FaithReport {
             self.points,
             self.random_orders
         );
-        s += "deletion/insertion: area under the output's deviation as the most/least relevant \
-              tokens are knocked out first; gap = deletion - insertion (large: faithful; about 0: \
-              random); spearman, top1: agreement with |Shapley|\n";
+        s += "deletion/insertion: area under the target's deviation |y_k - y_0| / |y_0| as the \
+              most/least relevant tokens are knocked out first; gap = deletion - insertion (large: \
+              faithful; about 0: random); spearman, top1: agreement with |Shapley|; gap(act): the \
+              gap of the action vector's deviation\n";
         for t in &self.targets {
             s += &format!("\ntarget {}\n", t.target);
             s += &format!(
-                "{:>4}  {:<20} {:>9} {:>9} {:>8} {:>8} {:>6}\n",
-                "rank", "method", "deletion", "insertion", "gap", "spearman", "top1"
+                "{:>4}  {:<20} {:>9} {:>9} {:>8} {:>8} {:>6} {:>10}\n",
+                "rank", "method", "deletion", "insertion", "gap", "spearman", "top1", "gap(act)"
             );
             let mut keys: Vec<&str> = t.ranking.iter().map(String::as_str).collect();
             for m in &t.means {
@@ -122,13 +123,14 @@ impl FaithReport {
                     ""
                 };
                 s += &format!(
-                    "{rank:>4}  {:<20} {:>9} {:>9} {:>8} {:>8} {:>6}{note}\n",
+                    "{rank:>4}  {:<20} {:>9} {:>9} {:>8} {:>8} {:>6} {:>10}{note}\n",
                     key,
                     num(m.deletion_area),
                     num(m.insertion_area),
                     num(m.gap),
                     num(m.spearman),
-                    num(m.top1)
+                    num(m.top1),
+                    num(m.gap_action)
                 );
             }
             if let (Some(mean), Some(std)) = (t.random_area_mean, t.random_area_std) {

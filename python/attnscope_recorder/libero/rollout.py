@@ -141,7 +141,14 @@ def main(argv: List[str] = None) -> int:
         task_ids.append(tid)
 
     policy = baku.build(seed=args.seed, image_size=args.size, checkpoint=args.checkpoint)
-    checkpoint = args.checkpoint or f"none: random init, seed {args.seed} (untrained)"
+    checkpoint = f"none: random init, seed {args.seed} (untrained)"
+    if args.checkpoint:
+        # How the policy was trained and how it did, from the checkpoint's own meta (not this
+        # machine's path).
+        from .evaluate import describe
+
+        ck_meta = torch.load(args.checkpoint, map_location="cpu").get("meta") or {}
+        checkpoint = describe(ck_meta, args.checkpoint) if ck_meta else os.path.basename(args.checkpoint)
     lm = MiniLM()
     os.makedirs(args.out, exist_ok=True)
     ext = ".h5" if args.format == "hdf5" else ".pkl"
