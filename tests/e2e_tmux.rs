@@ -63,10 +63,18 @@ fn s_saves_the_current_step_and_demo_opens_the_samples() {
     t.wait_gone("11 files in");
     t.assert_shell_usable();
     t.send(&[&format!("'{bin}' demo --graphics none"), "Enter"]);
-    let pane = t.wait_for("4/4 shown");
+    let n = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/samples"))
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .is_ok_and(|e| e.path().extension().is_some_and(|x| x == "h5"))
+        })
+        .count();
+    let shown = format!("{n}/{n} shown");
+    let pane = t.wait_for(&shown);
     assert!(pane.contains("KITCHEN_SCENE3_turn_on_the_stove"), "{pane}");
     t.send(&["q"]);
-    t.wait_gone("4/4 shown");
+    t.wait_gone(&shown);
     t.assert_shell_usable();
 }
 

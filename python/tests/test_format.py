@@ -201,7 +201,8 @@ def test_committed_samples_follow_format():
     total = 0
     for p in paths:
         T, L, H, N = check_episode(p)
-        assert (L, H, N) == (8, 4, 5) and T >= 100, (p, T, L, H, N)
+        # A rollout ends at its success (the trained policy's stove episode: 82 steps).
+        assert (L, H, N) == (8, 4, 5) and T >= 50, (p, T, L, H, N)
         with h5py.File(p, "r") as f:
             assert f["meta"].attrs["suite"] == "libero_90"
             assert f["meta"].attrs["task_name"].startswith("KITCHEN_SCENE")
