@@ -20,9 +20,21 @@ fn run(args: &[&str]) -> (Option<i32>, String, String) {
 
 const CASES: &[(&str, &str)] = &[
     ("empty.h5", "not an episode file: the file is empty"),
+    ("empty.pkl", "not an episode file: the file is empty"),
     (
         "not_an_episode.h5",
-        "not an episode file: it is neither HDF5 nor a pickle",
+        "not an HDF5 file: no HDF5 signature (it is text)",
+    ),
+    // Random bytes whose first byte is a pickle opcode ('('): named .h5, they are not HDF5.
+    ("random.h5", "not an HDF5 file: no HDF5 signature"),
+    (
+        "random.pkl",
+        "not a pickle: it does not start as one (a pickle of protocol 2 to 5 starts with byte \
+         0x80 and the protocol; this one starts with 0xcc 0x34 0x5d 0xe5)",
+    ),
+    (
+        "gzipped.h5",
+        "not an HDF5 file: no HDF5 signature (it is gzip-compressed data: decompress it first)",
     ),
     (
         "truncated.h5",
@@ -154,4 +166,54 @@ fn nan_in_attention_is_a_reported_step_not_a_failure() {
         "attnscope: tests/fixtures/bad/nan_attn.h5: step 4 is invalid: NaN in attn at layer 1, \
          head 0\n"
     );
+}
+
+/// What a file is named and what its bytes say, together: a pickle named `.h5` still opens
+/// (its bytes say pickle, and decode); text that starts with a pickle opcode is text.
+#[test]
+fn a_file_is_reported_by_its_name_and_its_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = format!(
+        "{}/tests/fixtures/episodes/baku_small.pkl",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let renamed = dir.path().join("episode.h5");
+    std::fs::copy(&src, &renamed).unwrap();
+    let renamed = renamed.to_string_lossy().into_owned();
+    let (code, out, err) = run(&["info", &renamed, "--json"]);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(out.contains("\"steps\": 12"), "{out}");
+    // 'c' is the pickle opcode GLOBAL: as a pickle this is "global 'laim...' is not allowed".
+    let notes = dir.path().join("notes.txt");
+    std::fs::write(&notes, "claims: the policy attends to the gripper\n").unwrap();
+    let notes = notes.to_string_lossy().into_owned();
+    let (code, _, err) = run(&["info", &notes]);
+    assert_eq!(code, Some(1));
+    assert_eq!(
+        err,
+        format!(
+            "attnscope: {notes}: not an episode file: it is neither HDF5 nor a pickle (it is \
+             text)\n"
+        )
+    );
+    // A zip (NumPy's .npz) named as nothing in particular.
+    let npz = dir.path().join("arrays.npz");
+    std::fs::write(&npz, b"PK\x03\x04\x14\x00\x00\x00\x00\x00").unwrap();
+    let npz = npz.to_string_lossy().into_owned();
+    let (code, _, err) = run(&["info", &npz]);
+    assert_eq!(code, Some(1));
+    assert_eq!(
+        err,
+        format!(
+            "attnscope: {npz}: not an episode file: it is neither HDF5 nor a pickle (it is a \
+             zip archive, such as NumPy's .npz)\n"
+        )
+    );
+    // A pickle named as one whose stream is bad keeps the pickle machine's words.
+    let cut = dir.path().join("cut.pkl");
+    std::fs::write(&cut, b"(\xcc").unwrap();
+    let cut = cut.to_string_lossy().into_owned();
+    let (code, _, err) = run(&["info", &cut]);
+    assert_eq!(code, Some(1));
+    assert!(err.contains("pickle") && !err.contains("HDF5"), "{err}");
 }

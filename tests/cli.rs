@@ -264,7 +264,7 @@ fn wrong_command_lines_exit_2_listing_valid_values() {
 fn unreadable_input_exits_1_naming_the_file() {
     for (file, msg) in [
         ("truncated.h5", "truncated"),
-        ("not_an_episode.h5", "neither HDF5 nor a pickle"),
+        ("not_an_episode.h5", "not an HDF5 file: no HDF5 signature"),
         ("newer_version.h5", "format_version 2 is newer"),
         ("grad_shape.h5", "shapes disagree"),
         ("terabyte.h5", "refusing to allocate"),
@@ -430,4 +430,289 @@ fn summary_csv_schema_and_directories() {
         s.contains("total: 9 episodes, 5 succeeded") && s.contains("(no attention)"),
         "{s}"
     );
+}
+
+/// The rows of `relevancy --json` for a file and target.
+fn relevancy_rows(file: &str, target: &str) -> (Vec<String>, usize, Vec<Vec<f64>>) {
+    let rel = stdout_json(&run(&["relevancy", file, "--target", target, "--json"]));
+    let tokens = rel["tokens"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_str().unwrap().to_string())
+        .collect();
+    let rows = rel["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            s["row"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect()
+        })
+        .collect();
+    (tokens, rel["readout"].as_u64().unwrap() as usize, rows)
+}
+
+/// Mean and final share per group, from readout rows: `group_of` maps a token label to its
+/// group.
+fn group_shares(
+    tokens: &[String],
+    readout: usize,
+    rows: &[Vec<f64>],
+    group_of: &dyn Fn(&str) -> String,
+) -> Vec<(String, f64, f64)> {
+    let mut groups: Vec<String> = Vec::new();
+    for (i, t) in tokens.iter().enumerate() {
+        let g = group_of(t);
+        if i != readout && !groups.contains(&g) {
+            groups.push(g);
+        }
+    }
+    let per_step: Vec<Vec<f64>> = rows
+        .iter()
+        .map(|r| {
+            let total: f64 = (0..r.len()).filter(|&i| i != readout).map(|i| r[i]).sum();
+            groups
+                .iter()
+                .map(|g| {
+                    (0..r.len())
+                        .filter(|&i| i != readout && group_of(&tokens[i]) == *g)
+                        .map(|i| r[i] / total)
+                        .sum()
+                })
+                .collect()
+        })
+        .collect();
+    groups
+        .iter()
+        .enumerate()
+        .map(|(j, g)| {
+            let mean = per_step.iter().map(|s| s[j]).sum::<f64>() / per_step.len() as f64;
+            (g.clone(), mean, per_step.last().unwrap()[j])
+        })
+        .collect()
+}
+
+fn close_to(got: &Value, want: f64, what: &str) {
+    let g = got.as_f64().unwrap_or_else(|| panic!("{what}: {got}"));
+    assert!((g - want).abs() < 1e-12, "{what}: {g} vs {want}");
+}
+
+/// `diff A B`: per group the mean and final share in A and B and B - A, equal to shares
+/// computed here from `relevancy --json`'s rows; a group only one side has is blank on the
+/// other.
+#[test]
+fn diff_equals_shares_of_relevancy_rows_matched_by_group() {
+    let samples = root().join("samples");
+    let a = samples
+        .join("libero_90-task07-KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet-ep0.h5")
+        .to_string_lossy()
+        .into_owned();
+    let b = samples
+        .join("libero_90-task07-KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet-ep1.h5")
+        .to_string_lossy()
+        .into_owned();
+    let patches = root()
+        .join("tests/fixtures/export/patches.h5")
+        .to_string_lossy()
+        .into_owned();
+    let small = fixture("baku_small.h5");
+    // BAKU's tokens are their own groups; patches.h5's p00..p11 are patches of agentview.
+    let label = |t: &str| t.to_string();
+    let camera = |t: &str| {
+        if t.starts_with('p') && t.len() == 3 {
+            "agentview".to_string()
+        } else {
+            t.to_string()
+        }
+    };
+    let cases: [(&str, &str, &str, &dyn Fn(&str) -> String, &dyn Fn(&str) -> String); 3] = [
+        (&a, &b, "action", &label, &label),
+        (&a, &b, "action_features", &label, &label),
+        (&small, &patches, "action", &label, &camera),
+    ];
+    for (fa, fb, target, ga, gb) in cases {
+        let v = stdout_json(&run(&[
+            "diff", fa, fb, "--target", target, "--format", "json",
+        ]));
+        assert_eq!(v["target"], target);
+        assert_eq!(v["method"], "chefer");
+        assert_eq!(v["a"]["path"], fa);
+        assert_eq!(v["b"]["path"], fb);
+        let (ta, ra, rows_a) = relevancy_rows(fa, target);
+        let (tb, rb, rows_b) = relevancy_rows(fb, target);
+        let sa = group_shares(&ta, ra, &rows_a, ga);
+        let sb = group_shares(&tb, rb, &rows_b, gb);
+        let mut names: Vec<String> = sa.iter().map(|x| x.0.clone()).collect();
+        for (g, _, _) in &sb {
+            if !names.contains(g) {
+                names.push(g.clone());
+            }
+        }
+        let groups = v["groups"].as_array().unwrap();
+        let got: Vec<&str> = groups.iter().map(|g| g["group"].as_str().unwrap()).collect();
+        assert_eq!(got, names, "{target}: A's groups, then B's others");
+        for g in groups {
+            let name = g["group"].as_str().unwrap();
+            let what = format!("{fb} {target} {name}");
+            let one = |s: &[(String, f64, f64)]| s.iter().find(|x| x.0 == name).cloned();
+            match (one(&sa), one(&sb)) {
+                (Some((_, ma, fa_)), Some((_, mb, fb_))) => {
+                    close_to(&g["mean_a"], ma, &what);
+                    close_to(&g["mean_b"], mb, &what);
+                    close_to(&g["final_a"], fa_, &what);
+                    close_to(&g["final_b"], fb_, &what);
+                    close_to(&g["mean_diff"], mb - ma, &what);
+                    close_to(&g["final_diff"], fb_ - fa_, &what);
+                }
+                (Some((_, ma, fa_)), None) => {
+                    close_to(&g["mean_a"], ma, &what);
+                    close_to(&g["final_a"], fa_, &what);
+                    for k in ["mean_b", "final_b", "mean_diff", "final_diff"] {
+                        assert_eq!(g[k], Value::Null, "{what} {k}");
+                    }
+                }
+                (None, Some((_, mb, fb_))) => {
+                    close_to(&g["mean_b"], mb, &what);
+                    close_to(&g["final_b"], fb_, &what);
+                    for k in ["mean_a", "final_a", "mean_diff", "final_diff"] {
+                        assert_eq!(g[k], Value::Null, "{what} {k}");
+                    }
+                }
+                (None, None) => panic!("{what}: a group neither side has"),
+            }
+        }
+    }
+    // baku_small has eye_in_hand, patches.h5 does not: blank on B's side in the CSV.
+    let o = run(&["diff", &small, &patches, "--format", "csv"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let csv = String::from_utf8(o.stdout).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(
+        lines[0],
+        "group,mean_a,mean_b,mean_diff,final_a,final_b,final_diff"
+    );
+    assert_eq!(lines.len(), 5, "{csv}");
+    let eye: Vec<&str> = lines
+        .iter()
+        .find(|l| l.starts_with("eye_in_hand,"))
+        .unwrap()
+        .split(',')
+        .collect();
+    assert!(!eye[1].is_empty() && eye[2].is_empty() && eye[3].is_empty(), "{eye:?}");
+    // The table's header names both episodes, their tasks and outcomes.
+    let o = run(&["diff", &a, &b]);
+    assert!(o.status.success());
+    let table = String::from_utf8(o.stdout).unwrap();
+    for want in [
+        "relevancy shares, B - A: target action · method chefer · heads mean",
+        a.as_str(),
+        b.as_str(),
+        "task KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet · failure · 120 steps",
+        "eye_in_hand",
+    ] {
+        assert!(table.contains(want), "{want} in\n{table}");
+    }
+}
+
+#[test]
+fn diff_refuses_what_it_cannot_compare() {
+    let small = fixture("baku_small.h5");
+    let patches = root()
+        .join("tests/fixtures/export/patches.h5")
+        .to_string_lossy()
+        .into_owned();
+    // A target only A has: B's targets listed, exit 2.
+    let o = run(&["diff", &small, &patches, "--target", "action_features"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("patches.h5: unknown target \"action_features\" (valid: action)"),
+        "{e}"
+    );
+    // A demonstration has no attention: exit 1.
+    let demo = format!(
+        "{}#demo_0",
+        fixture("KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5")
+    );
+    let o = run(&["diff", &small, &demo]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no attention"));
+    let o = run(&["diff", &small]);
+    assert_eq!(o.status.code(), Some(2), "B is required");
+    // Methods without a target compare all the same, and say no target.
+    let v = stdout_json(&run(&[
+        "diff", &small, &patches, "--method", "rollout", "--format", "json",
+    ]));
+    assert_eq!(v["target"], Value::Null);
+    assert_eq!(v["method"], "rollout");
+}
+
+/// `--theme NAME` that is no theme is a wrong command line (exit 2) listing the themes; a theme
+/// file may define only what it changes.
+#[test]
+fn an_unknown_theme_exits_2_and_a_partial_theme_works() {
+    let f = fixture("baku_small.h5");
+    for args in [
+        vec!["print", f.as_str(), "--theme", "solarized"],
+        vec!["open", f.as_str(), "--theme", "solarized"],
+        vec!["demo", "--theme", "solarized"],
+    ] {
+        let o = bin().args(&args).stdin(std::process::Stdio::null()).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{args:?}");
+        assert_eq!(
+            String::from_utf8_lossy(&o.stderr),
+            "attnscope: unknown theme \"solarized\": built-in themes are dark, light, viridis, \
+             mono, or give a path to a .toml file\n",
+            "{args:?}"
+        );
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let theme = dir.path().join("mine.toml");
+    std::fs::write(&theme, "accent = \"#ff0000\"\n").unwrap();
+    let o = run(&[
+        "print", &f, "--theme", theme.to_str().unwrap(), "--color", "never", "--width", "120",
+        "--height", "40",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    std::fs::write(&theme, "acent = \"#ff0000\"\n").unwrap();
+    let o = run(&["print", &f, "--theme", theme.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("acent"));
+}
+
+/// Long metadata (LIBERO's `bddl_file_content`) is one line in `info` and the step text, its
+/// first line and how many more; whole in the JSON.
+#[test]
+fn long_metadata_is_folded_in_text_and_whole_in_json() {
+    let name = "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5";
+    let ex: Value = serde_json::from_str(
+        &std::fs::read_to_string(root().join("tests/fixtures/episodes").join(format!("{name}.expect.json")))
+            .unwrap(),
+    )
+    .unwrap();
+    let bddl = ex["bddl_file_content"].as_str().unwrap();
+    let lines: Vec<&str> = bddl.trim().lines().collect();
+    assert!(lines.len() > 20);
+    let folded = format!("{} (+{} lines)", lines[0], lines.len() - 1);
+    let demo = format!("{}#demo_0", fixture(name));
+    let o = run(&["info", &demo]);
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(text.contains(&format!("bddl_file_content {folded}\n")), "{text}");
+    assert!(!text.contains(lines[1]), "{text}");
+    let v = stdout_json(&run(&["info", &demo, "--json"]));
+    assert_eq!(v[0]["meta"]["bddl_file_content"], bddl);
+    let dir = tempfile::tempdir().unwrap();
+    let o = run(&["export", &demo, "--step", "1", "--out", dir.path().to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let txt = std::fs::read_to_string(dir.path().join("step0001.txt")).unwrap();
+    assert!(txt.contains(&folded) && !txt.contains(lines[1]), "{txt}");
+    let json: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("step0001.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["meta"]["bddl_file_content"], bddl);
 }

@@ -334,7 +334,9 @@ fn catalog_lists_every_episode() {
 fn bad_files_are_refused_by_name() {
     let cases = [
         ("empty.h5", "the file is empty"),
-        ("not_an_episode.h5", "neither HDF5 nor a pickle"),
+        ("not_an_episode.h5", "not an HDF5 file: no HDF5 signature (it is text)"),
+        ("random.h5", "not an HDF5 file: no HDF5 signature"),
+        ("gzipped.h5", "no HDF5 signature (it is gzip-compressed data"),
         ("truncated.h5", "the file is truncated"),
         (
             "wrong_format.h5",
@@ -429,4 +431,74 @@ fn empty_attributes_do_not_panic() {
         ep.language_instruction().as_deref(),
         Some("turn on the stove")
     );
+}
+
+/// LIBERO's actions are end-effector deltas where the file's env_args says the controller takes
+/// them (`control_delta`, as create_dataset.py writes LIBERO's OSC_POSE config), absolute
+/// otherwise; the 70-odd-line `bddl_file_content` is kept whole.
+#[test]
+fn libero_actions_are_named_as_deltas_where_env_args_says_so() {
+    let name = "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5";
+    let ex = expect(name);
+    assert_eq!(ex["control_delta"], true);
+    let ep = episode::open_one(&format!("{}#demo_0", fixture(name))).unwrap();
+    let cols = &ep.series_info("action").unwrap().columns;
+    assert_eq!(
+        cols,
+        &["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+    );
+    assert_eq!(
+        ep.meta_str("controller").as_deref(),
+        Some("OSC_POSE (actions are deltas)")
+    );
+    assert_eq!(
+        ep.meta_str("bddl_file_content").as_deref(),
+        ex["bddl_file_content"].as_str()
+    );
+    // The same file with control_delta false, and with env_args gone.
+    let dir = tempfile::tempdir().unwrap();
+    for (case, script, want, controller) in [
+        (
+            "absolute",
+            "import h5py, json, sys\n\
+             with h5py.File(sys.argv[1], 'r+') as f:\n\
+             \x20   a = json.loads(f['data'].attrs['env_args'])\n\
+             \x20   a['env_kwargs']['controller_configs']['control_delta'] = False\n\
+             \x20   f['data'].attrs['env_args'] = json.dumps(a)\n",
+            ["x", "y", "z", "roll", "pitch", "yaw", "gripper"],
+            Some("OSC_POSE (actions are absolute)"),
+        ),
+        (
+            "robosuite15",
+            "import h5py, json, sys\n\
+             with h5py.File(sys.argv[1], 'r+') as f:\n\
+             \x20   a = json.loads(f['data'].attrs['env_args'])\n\
+             \x20   c = a['env_kwargs']['controller_configs']\n\
+             \x20   del c['control_delta']\n\
+             \x20   c['body_parts'] = {'right': {'type': 'OSC_POSE', 'input_type': 'delta'}}\n\
+             \x20   f['data'].attrs['env_args'] = json.dumps(a)\n",
+            ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"],
+            Some("OSC_POSE (actions are deltas)"),
+        ),
+        (
+            "no_env_args",
+            "import h5py, sys\n\
+             with h5py.File(sys.argv[1], 'r+') as f:\n\
+             \x20   del f['data'].attrs['env_args']\n",
+            ["x", "y", "z", "roll", "pitch", "yaw", "gripper"],
+            None,
+        ),
+    ] {
+        let p = dir.path().join(format!("{case}_demo.hdf5"));
+        std::fs::copy(fixture(name), &p).unwrap();
+        let ok = std::process::Command::new(python::python())
+            .args(["-c", script])
+            .arg(&p)
+            .status()
+            .expect("python with h5py");
+        assert!(ok.success(), "{case}");
+        let ep = episode::open_one(&format!("{}#demo_0", p.display())).unwrap();
+        assert_eq!(ep.series_info("action").unwrap().columns, want, "{case}");
+        assert_eq!(ep.meta_str("controller").as_deref(), controller, "{case}");
+    }
 }

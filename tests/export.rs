@@ -782,3 +782,328 @@ fn an_encoder_decoder_export_names_and_labels_each_stack() {
         assert!(svg.contains(&rows[0]) && svg.contains(&cols[cols.len() - 1]));
     }
 }
+
+fn rgb_at(img: &image::RgbaImage, x: i32, y: i32) -> (u8, u8, u8) {
+    let p = img.get_pixel(x as u32, y as u32);
+    (p[0], p[1], p[2])
+}
+
+fn decode_gif(path: &Path) -> Vec<image::Frame> {
+    use image::AnimationDecoder;
+    let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
+    image::codecs::gif::GifDecoder::new(file)
+        .unwrap()
+        .into_frames()
+        .collect_frames()
+        .unwrap()
+}
+
+/// The mean absolute channel difference between a camera figure's pixels (scaled) and the
+/// frame image's region at `at`.
+fn camera_error(img: &image::RgbaImage, at: (i32, i32), fig: &export::figure::FrameFig) -> f64 {
+    let (h, w, _) = fig.pixels.dim();
+    let s = fig.scale as i32;
+    let mut sum = 0u64;
+    for y in 0..h {
+        for x in 0..w {
+            let want = fig.pixel(y, x);
+            // The centre of the scaled pixel, below the 24-pixel caption.
+            let got = rgb_at(
+                img,
+                at.0 + x as i32 * s + s / 2,
+                at.1 + 24 + y as i32 * s + s / 2,
+            );
+            sum += want.0.abs_diff(got.0) as u64
+                + want.1.abs_diff(got.1) as u64
+                + want.2.abs_diff(got.2) as u64;
+        }
+    }
+    sum as f64 / (3 * h * w) as f64
+}
+
+/// `export --format gif`: one GIF, a frame per step of the figures' size; frame k marks step k
+/// on every heatmap and shows step k's camera frames.
+#[test]
+fn an_animation_has_a_frame_per_step_with_that_step_marked() {
+    use attnscope::export::animation::{self, AnimationFormat};
+    let ep = open("episodes/baku_small.h5");
+    let dir = out_dir("gif");
+    let cache = Cache::new();
+    let opts = ExportOptions::default();
+    let steps: Vec<usize> = (0..ep.steps).collect();
+    let mut done = Vec::new();
+    let path = animation::export_animation(
+        &ep,
+        &cache,
+        &opts,
+        &steps,
+        &dir,
+        AnimationFormat::Gif,
+        10,
+        &mut |p| {
+            if let export::Progress::Step { done: d, .. } = p {
+                done.push(d)
+            }
+        },
+    )
+    .unwrap();
+    assert_eq!(done, (1..=ep.steps).collect::<Vec<_>>());
+    assert_eq!(
+        path.file_name().unwrap(),
+        "animation_action_chefer_mean_step0000-0011.gif"
+    );
+    let frames = decode_gif(&path);
+    assert_eq!(frames.len(), ep.steps, "a frame per step");
+    let figs: Vec<_> = steps
+        .iter()
+        .map(|&k| animation::episode_frame(&ep, &cache, &opts, k).unwrap())
+        .collect();
+    for (k, frame) in frames.iter().enumerate() {
+        let fig = &figs[k];
+        let l = fig.layout();
+        let img = frame.buffer();
+        assert_eq!(img.dimensions(), (l.width, l.height), "frame {k}");
+        assert_eq!(frame.delay().numer_denom_ms(), (100, 1), "10 frames a second");
+        assert_eq!(fig.heatmaps.len(), 2, "both main targets");
+        assert_eq!(fig.lines.len(), 1, "the modality plot");
+        for (h, &(ox, oy)) in fig.heatmaps.iter().zip(&l.heatmaps) {
+            // The triangle above the marked column, 8 pixels above the cells.
+            let g = h.grid();
+            let marked: Vec<usize> = (0..g.cols)
+                .filter(|&c| {
+                    let (xs, _, xe, _) = g.cell(c, 0);
+                    rgb_at(img, ox + (xs + xe - 1) / 2, oy + g.y0 - 8) == ramp::MARK
+                })
+                .collect();
+            assert_eq!(marked, vec![k], "frame {k}: {}", h.title);
+            // Every cell of the marked step's column, inside the outline, is the heatmap's own.
+            let (xs, _, xe, _) = g.cell(k, 0);
+            for i in 0..g.rows {
+                let (_, ys, _, ye) = g.cell(k, i);
+                let got = rgb_at(img, ox + (xs + xe - 1) / 2, oy + (ys + ye - 1) / 2);
+                let want = ramp::VIRIDIS.rgb(h.values[[k, i]]);
+                let d = ramp::distance(got, want);
+                assert!(d < 16.0, "frame {k} cell {i}: {got:?} vs {want:?}");
+            }
+        }
+        // The cameras are step k's: nearer to its frames than to any other step's.
+        for (c, (cam, &at)) in fig.cameras.iter().zip(&l.cameras).enumerate() {
+            let own = camera_error(img, at, cam);
+            for (j, other) in figs.iter().enumerate() {
+                if j != k {
+                    let e = camera_error(img, at, &other.cameras[c]);
+                    assert!(own < 0.5 * e, "frame {k} camera {c}: {own} vs step {j}'s {e}");
+                }
+            }
+        }
+    }
+}
+
+/// Through the binary: `--format gif` animates every step by default, `--steps` a range.
+#[test]
+fn export_format_gif_through_the_binary() {
+    let d = out_dir("gif_cli");
+    let file = fixture("episodes/baku_small.h5");
+    let o = run(&["export", &file, "--format", "gif", "--out", d.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let listed = String::from_utf8_lossy(&o.stdout);
+    let path = d.join("animation_action_chefer_mean_step0000-0011.gif");
+    assert_eq!(listed.trim(), path.to_string_lossy());
+    assert_eq!(decode_gif(&path).len(), 12);
+    let o = run(&[
+        "export", &file, "--format", "gif", "--steps", "3:5", "--fps", "5", "--method",
+        "rollout", "--out", d.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let frames = decode_gif(&d.join("animation_rollout_step0003-0005.gif"));
+    assert_eq!(frames.len(), 3);
+    assert_eq!(frames[0].delay().numer_denom_ms(), (200, 1));
+    // A demonstration without attention: its cameras and series.
+    let demo = fixture("episodes/KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5#demo_1");
+    let o = run(&["export", &demo, "--format", "gif", "--out", d.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(decode_gif(&d.join("animation_step0000-0010.gif")).len(), 11);
+    for bad in [["--fps", "0"], ["--steps", "5:99"]] {
+        let o = run(&[
+            "export", &file, "--format", "gif", bad[0], bad[1], "--out", d.to_str().unwrap(),
+        ]);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}");
+    }
+}
+
+/// `--format mp4` pipes raw RGB frames to ffmpeg (here a stand-in that keeps them), and says
+/// clearly, with exit 2, where there is no ffmpeg.
+#[test]
+fn export_format_mp4_pipes_frames_to_ffmpeg() {
+    use attnscope::export::animation;
+    use std::os::unix::fs::PermissionsExt;
+    let d = out_dir("mp4");
+    let file = fixture("episodes/baku_small.h5");
+    let bin_dir = d.join("bin");
+    std::fs::create_dir_all(&bin_dir).unwrap();
+    let fake = bin_dir.join("ffmpeg");
+    // PATH holds only this directory: the stand-in names what it runs by full path.
+    let cat = ["/bin/cat", "/usr/bin/cat"]
+        .into_iter()
+        .find(|p| Path::new(p).exists())
+        .unwrap();
+    std::fs::write(
+        &fake,
+        format!(
+            "#!/bin/sh\necho \"$@\" > '{}'\nfor last; do :; done\n{cat} > \"$last\"\n",
+            bin_dir.join("args.txt").display()
+        ),
+    )
+    .unwrap();
+    std::fs::set_permissions(&fake, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let out = d.join("out");
+    let o = Command::new(env!("CARGO_BIN_EXE_attnscope"))
+        .args(["export", &file, "--format", "mp4", "--out", out.to_str().unwrap()])
+        .env("PATH", &bin_dir)
+        .env_remove("ATTNSCOPE_FFMPEG")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mp4 = out.join("animation_action_chefer_mean_step0000-0011.mp4");
+    let ep = open("episodes/baku_small.h5");
+    let l = animation::episode_frame(&ep, &Cache::new(), &ExportOptions::default(), 0)
+        .unwrap()
+        .layout();
+    let raw = std::fs::read(&mp4).unwrap();
+    assert_eq!(raw.len(), (l.width * l.height * 3) as usize * ep.steps);
+    assert!(l.width % 2 == 0 && l.height % 2 == 0, "even, for yuv420p");
+    let args = std::fs::read_to_string(bin_dir.join("args.txt")).unwrap();
+    for a in [
+        "-f rawvideo -pix_fmt rgb24".to_string(),
+        format!("-s {}x{}", l.width, l.height),
+        "-framerate 10".into(),
+        "-i -".into(),
+    ] {
+        assert!(args.contains(&a), "{a} in {args}");
+    }
+    // Frame k of the stream is the figure of step k, byte for byte.
+    for k in [0usize, 7] {
+        let fig = animation::episode_frame(&ep, &Cache::new(), &ExportOptions::default(), k)
+            .unwrap();
+        let (_, _, rgb) = animation::render_rgb(&fig).unwrap();
+        let n = rgb.len();
+        assert!(raw[k * n..(k + 1) * n] == rgb[..], "frame {k}");
+    }
+    // An ffmpeg that fails: its words, exit 1.
+    std::fs::write(&fake, "#!/bin/sh\necho 'Unknown encoder' >&2\nexit 1\n").unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_attnscope"))
+        .args(["export", &file, "--format", "mp4", "--out", out.to_str().unwrap()])
+        .env("PATH", &bin_dir)
+        .env_remove("ATTNSCOPE_FFMPEG")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("ffmpeg said: Unknown encoder"), "{err}");
+    // No ffmpeg at all: a wrong command line for this machine, said before anything is read.
+    let empty = d.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_attnscope"))
+        .args(["export", "no-such-file.h5", "--format", "mp4", "--out", out.to_str().unwrap()])
+        .env("PATH", &empty)
+        .env_remove("ATTNSCOPE_FFMPEG")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert_eq!(
+        String::from_utf8_lossy(&o.stderr),
+        format!("attnscope: {}\n", animation::no_ffmpeg())
+    );
+}
+
+/// The text of every `<text>` element of an SVG, trimmed.
+fn svg_texts(svg: &str) -> Vec<String> {
+    svg.split("</text>")
+        .filter_map(|t| t.rsplit_once('>').map(|(_, s)| s.trim().to_string()))
+        .collect()
+}
+
+/// Every row of a heatmap figure is labelled up to 120 rows (BAKU with history has 35 tokens
+/// and more), each label once in the SVG's text; above that they are thinned.
+#[test]
+fn a_heatmap_figure_labels_every_row() {
+    use attnscope::export::figure::HeatmapFig;
+    let dir = out_dir("labels");
+    for n in [5usize, 35, 41, 100, 120, 200] {
+        let labels: Vec<String> = (0..n).map(|i| format!("tok{i}")).collect();
+        let fig = HeatmapFig {
+            title: "t".into(),
+            subtitle: "s".into(),
+            labels: labels.clone(),
+            values: ndarray::Array2::from_shape_fn((6, n), |(t, i)| ((t + i) % 7) as f64 / 6.0),
+            range: (0.0, 1.0),
+            present: None,
+            step: 2,
+            ramp: ramp::VIRIDIS,
+        };
+        let stem = format!("rows{n}");
+        export::write_figure(&fig, &dir, &stem, Format::Svg).unwrap();
+        let svg = std::fs::read_to_string(dir.join(format!("{stem}.svg"))).unwrap();
+        let texts = svg_texts(&svg);
+        let drawn = labels
+            .iter()
+            .filter(|l| texts.iter().filter(|t| t == l).count() == 1)
+            .count();
+        if n <= 120 {
+            assert_eq!(drawn, n, "{n} rows: every label drawn");
+            // Rows at least as tall as the labels' font.
+            let g = fig.grid();
+            assert!(g.h / n as i32 >= 10, "{n} rows of {} px", g.h / n as i32);
+        } else {
+            assert!(drawn < n && drawn >= n / 3, "{n} rows: {drawn} labels");
+        }
+    }
+}
+
+/// A tick at zero reads `0`, not the float residue of summed steps (`-2.22e-16`), on the ±1
+/// gripper action's axis and any other.
+#[test]
+fn a_tick_at_zero_reads_zero() {
+    use attnscope::export::figure::{fmt_tick, LinesFig};
+    assert_eq!(fmt_tick(-2.220446049250313e-16, 2.2), "0");
+    assert_eq!(fmt_tick(-5.551115123125783e-17, 0.5), "0");
+    assert_eq!(fmt_tick(0.25, 0.5), "0.25");
+    assert_eq!(fmt_tick(1e-5, 1e-4), "1.00e-5", "a real small value keeps its digits");
+    let dir = out_dir("ticks");
+    let gripper = ndarray::Array2::from_shape_fn((40, 2), |(t, d)| {
+        if d == 0 {
+            if (t / 7) % 2 == 0 {
+                -1.0
+            } else {
+                1.0
+            }
+        } else {
+            0.3 * (t as f64 / 5.0).sin()
+        }
+    });
+    for (stem, data) in [
+        ("gripper", gripper.clone()),
+        ("tenths", gripper.mapv(|x| x * 0.1 + 0.05)),
+    ] {
+        let fig = LinesFig {
+            title: "action".into(),
+            x_desc: "step",
+            y_desc: "action".into(),
+            names: vec!["gripper".into(), "dz".into()],
+            data,
+            step: 3,
+            invalid: Vec::new(),
+            y_range: None,
+        };
+        export::write_figure(&fig, &dir, stem, Format::Svg).unwrap();
+        let svg = std::fs::read_to_string(dir.join(format!("{stem}.svg"))).unwrap();
+        let texts = svg_texts(&svg);
+        assert!(
+            !texts.iter().any(|t| t.contains("e-1") || t.contains("e-2")),
+            "{stem}: {texts:?}"
+        );
+        if stem == "gripper" {
+            assert!(texts.iter().any(|t| t == "0"), "{stem}: {texts:?}");
+        }
+    }
+}

@@ -26,7 +26,7 @@ pub use step::{
     block_row, full_matrix, layer_attention, precomputed_rows, read_step, readout_row, step_row,
 };
 pub use stream::map_steps;
-pub use summary::{summarise, summarise_with, EpisodeSummary, TargetSummary};
+pub use summary::{summarise, summarise_target, summarise_with, EpisodeSummary, TargetSummary};
 pub use timeline::{
     big_changes, group_columns, normalised, normalised_row, row_changes, timeline, timelines,
     Cache, Normalisation, Timeline,

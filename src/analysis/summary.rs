@@ -53,7 +53,7 @@ pub fn summarise_with(
     progress: impl FnMut(usize, usize) -> bool,
 ) -> Result<Option<EpisodeSummary>, AnalysisError> {
     let mut targets = Vec::new();
-    if let (Some(tokens), Some(_)) = (&ep.tokens, ep.layout) {
+    if ep.tokens.is_some() && ep.layout.is_some() {
         let names: Vec<String> = if params.method.per_target() {
             ep.targets.iter().map(|t| t.name.clone()).collect()
         } else {
@@ -64,7 +64,6 @@ pub fn summarise_with(
                 .map(|t| t.name.clone())
                 .unwrap_or_default()]
         };
-        let excluded = readout(ep).and_then(|r| r.excluded());
         let missing: Vec<&str> = names
             .iter()
             .filter(|n| cache.get(ep, n, params).is_none())
@@ -79,36 +78,9 @@ pub fn summarise_with(
             }
         }
         for name in names {
-            let timeline = cache.timeline(ep, &name, params)?;
-            let shares = modality_shares(&timeline, tokens, excluded);
-            let g = shares.groups.len();
-            let valid: Vec<usize> = (0..shares.values.nrows())
-                .filter(|&t| shares.values.row(t).iter().all(|x| x.is_finite()))
-                .collect();
-            let mut mean = vec![f64::NAN; g];
-            let mut last = vec![f64::NAN; g];
-            if !valid.is_empty() {
-                for (j, m) in mean.iter_mut().enumerate() {
-                    *m = valid.iter().map(|&t| shares.values[[t, j]]).sum::<f64>()
-                        / valid.len() as f64;
-                }
-                let t = *valid.last().expect("non-empty");
-                for (j, l) in last.iter_mut().enumerate() {
-                    *l = shares.values[[t, j]];
-                }
+            if let Some(t) = summarise_target(ep, cache, &name, params)? {
+                targets.push(t);
             }
-            targets.push(TargetSummary {
-                groups: shares.groups,
-                mean_share: mean,
-                final_share: last,
-                invalid_steps: timeline.invalid.len(),
-                faithfulness: super::faith::key_of(params).and_then(|key| {
-                    ep.faithfulness
-                        .as_ref()
-                        .and_then(|f| f.means(&name, &key).cloned())
-                }),
-                target: name,
-            });
         }
     }
     Ok(Some(EpisodeSummary {
@@ -119,5 +91,50 @@ pub fn summarise_with(
         success: ep.succeeded(),
         first_success_step: ep.first_success(),
         targets,
+    }))
+}
+
+/// The shares of one target over an episode (`None` for an episode without attention): the
+/// mean over the valid steps and the last valid step's, per input group, and the file's
+/// faithfulness of the map. What [`summarise`] computes for each target (its timelines computed
+/// first, in one pass), and `attnscope diff` for the one it compares.
+pub fn summarise_target(
+    ep: &Episode,
+    cache: &Cache,
+    target: &str,
+    params: &Params,
+) -> Result<Option<TargetSummary>, AnalysisError> {
+    let (Some(tokens), Some(_)) = (&ep.tokens, ep.layout) else {
+        return Ok(None);
+    };
+    let excluded = readout(ep).and_then(|r| r.excluded());
+    let timeline = cache.timeline(ep, target, params)?;
+    let shares = modality_shares(&timeline, tokens, excluded);
+    let g = shares.groups.len();
+    let valid: Vec<usize> = (0..shares.values.nrows())
+        .filter(|&t| shares.values.row(t).iter().all(|x| x.is_finite()))
+        .collect();
+    let mut mean = vec![f64::NAN; g];
+    let mut last = vec![f64::NAN; g];
+    if !valid.is_empty() {
+        for (j, m) in mean.iter_mut().enumerate() {
+            *m = valid.iter().map(|&t| shares.values[[t, j]]).sum::<f64>() / valid.len() as f64;
+        }
+        let t = *valid.last().expect("non-empty");
+        for (j, l) in last.iter_mut().enumerate() {
+            *l = shares.values[[t, j]];
+        }
+    }
+    Ok(Some(TargetSummary {
+        target: target.to_string(),
+        groups: shares.groups,
+        mean_share: mean,
+        final_share: last,
+        invalid_steps: timeline.invalid.len(),
+        faithfulness: super::faith::key_of(params).and_then(|key| {
+            ep.faithfulness
+                .as_ref()
+                .and_then(|f| f.means(target, &key).cloned())
+        }),
     }))
 }

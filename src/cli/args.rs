@@ -10,7 +10,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use attnscope::analysis::views::AttentionChoice;
 use attnscope::analysis::Normalisation;
 use attnscope::episode::Episode;
-use attnscope::export::FigureFormat;
+use attnscope::export::{ExportFormat, FigureFormat};
 use attnscope::relevancy::{Fusion, Heads, Method, Params};
 
 use super::{usage, Failure};
@@ -27,7 +27,7 @@ macro_rules! named_parser {
 named_parser!(heads, Heads);
 named_parser!(fusion, Fusion);
 named_parser!(norm, Normalisation);
-named_parser!(figure_format, FigureFormat);
+named_parser!(export_format, ExportFormat);
 
 const DEFAULT: Params = Params::DEFAULT;
 
@@ -61,6 +61,9 @@ pub enum Command {
     /// their gap, the random baseline, agreement with the Shapley values), per method, over
     /// the episode and per step.
     Faithfulness(FaithArgs),
+    /// Two episodes' relevancy shares per token group (mean and final step) and their
+    /// difference, B - A.
+    Diff(DiffArgs),
     /// The inspector: the terminal app over episode files, demonstrations or directories.
     Open(OpenArgs),
     /// The inspector on the bundled sample episodes.
@@ -176,6 +179,22 @@ pub struct FaithArgs {
 pub enum FaithFormat {
     Table,
     Json,
+}
+
+#[derive(Args, Debug)]
+pub struct DiffArgs {
+    /// The first episode (A): an episode file or FILE#demo_<i>.
+    pub a: String,
+    /// The second episode (B); differences are B - A.
+    pub b: String,
+    /// The scalar target whose shares are compared (default: A's first target); both episodes
+    /// must have it.
+    #[arg(long)]
+    pub target: Option<String>,
+    #[command(flatten)]
+    pub m: MethodArgs,
+    #[arg(long, value_enum, default_value = "table")]
+    pub format: SummaryFormat,
 }
 
 #[derive(Args, Debug)]
@@ -296,8 +315,14 @@ pub struct ExportArgs {
     /// The directory to write into (created if missing).
     #[arg(long)]
     pub out: PathBuf,
-    #[arg(long, value_parser = figure_format(), default_value_t = FigureFormat::Png)]
-    pub format: FigureFormat,
+    /// Figures per step (png, svg, both), or one animation of the steps (gif, or mp4 through
+    /// an ffmpeg on PATH): every step unless --step or --steps says otherwise.
+    #[arg(long, value_parser = export_format(), default_value_t = ExportFormat::Figures(FigureFormat::Png))]
+    pub format: ExportFormat,
+    /// Frames a second of an animation (gif, mp4).
+    #[arg(long, default_value_t = attnscope::export::animation::DEFAULT_FPS,
+          value_parser = clap::value_parser!(u32).range(1..=50))]
+    pub fps: u32,
 }
 
 impl ExportArgs {

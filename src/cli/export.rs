@@ -4,7 +4,8 @@ use std::io::IsTerminal;
 
 use attnscope::analysis::Cache;
 use attnscope::episode;
-use attnscope::export::{self, ExportOptions, Progress};
+use attnscope::export::animation::{self, AnimationFormat};
+use attnscope::export::{self, ExportFormat, ExportOptions, FigureFormat, Progress};
 
 use super::args::ExportArgs;
 use super::{out, usage, valid_steps, Bar, Failure};
@@ -17,8 +18,15 @@ fn parse_range(s: &str) -> Option<(usize, usize)> {
 }
 
 pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
+    let animation = match a.format {
+        ExportFormat::Animation(f) => Some(f),
+        ExportFormat::Figures(_) => None,
+    };
+    if animation == Some(AnimationFormat::Mp4) && animation::find_ffmpeg().is_none() {
+        return Err(usage(animation::no_ffmpeg()));
+    }
     let ep = episode::open_one(&a.file)?;
-    let steps: Vec<usize> = if a.all_steps {
+    let steps: Vec<usize> = if a.all_steps || (animation.is_some() && a.steps.is_none() && a.step.is_none()) {
         (0..ep.steps).collect()
     } else if let Some(r) = &a.steps {
         let Some((lo, hi)) = parse_range(r) else {
@@ -36,19 +44,41 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
         target: a.target.clone(),
         attention: a.attention().map_err(usage)?,
         norm: a.norm,
-        format: a.format,
+        format: match a.format {
+            ExportFormat::Figures(f) => f,
+            ExportFormat::Animation(_) => FigureFormat::Png,
+        },
         ..Default::default()
     };
     let cache = Cache::new();
     let mut bar = Bar::new(std::io::stderr().is_terminal() && (steps.len() > 1 || ep.steps > 50));
-    let written = export::export_steps(&ep, &cache, &opts, &steps, &a.out, &mut |p| match p {
+    let what = if animation.is_some() {
+        "drawing frames"
+    } else {
+        "writing steps"
+    };
+    let mut progress = |p: Progress| match p {
         Progress::Timeline {
             target,
             done,
             total,
         } => bar.show(&format!("relevancy {target}"), done, total),
-        Progress::Step { done, total } => bar.show("writing steps", done, total),
-    });
+        Progress::Step { done, total } => bar.show(what, done, total),
+    };
+    let written = match animation {
+        Some(f) => animation::export_animation(
+            &ep,
+            &cache,
+            &opts,
+            &steps,
+            &a.out,
+            f,
+            a.fps,
+            &mut progress,
+        )
+        .map(|p| vec![p]),
+        None => export::export_steps(&ep, &cache, &opts, &steps, &a.out, &mut progress),
+    };
     bar.done();
     let mut s = String::new();
     for p in written? {

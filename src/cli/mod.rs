@@ -5,6 +5,7 @@
 //! method or step included).
 
 pub mod args;
+mod diff;
 mod export;
 mod faithfulness;
 mod info;
@@ -84,6 +85,7 @@ pub fn run(cli: Cli) -> Result<u8, Failure> {
         Some(Command::Export(a)) => export::run(&a),
         Some(Command::Summary(a)) => summary::run(&a),
         Some(Command::Faithfulness(a)) => faithfulness::run(&a),
+        Some(Command::Diff(a)) => diff::run(&a),
         Some(Command::Open(a)) => open::run(&a.paths, &a.ui),
         Some(Command::Demo(a)) => open::demo(&a),
         Some(Command::Print(a)) => print::run(&a),

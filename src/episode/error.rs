@@ -13,6 +13,14 @@ pub enum EpisodeError {
     /// Neither HDF5 nor a pickle, or a directory where a file was expected.
     #[error("{}: not an episode file: {reason}", path.display())]
     NotAnEpisode { path: PathBuf, reason: String },
+    /// The file's name says what it is (`.h5`, `.pkl`) and its bytes say it is not.
+    #[error("{}: not {what}: {reason}", path.display())]
+    NotWhatItsNameSays {
+        path: PathBuf,
+        /// `an HDF5 file`, `a pickle`.
+        what: &'static str,
+        reason: String,
+    },
     /// HDF5 refused the file (truncated, corrupt).
     #[error("{}: {what}: {message}", path.display())]
     Hdf5 {

@@ -4,7 +4,9 @@
 //! Frames `obs/agentview_rgb` and `obs/eye_in_hand_rgb` are stored upside down (`data` attr
 //! `macros_image_convention` = `opengl`) and shown upright; `obs/joint_states` +
 //! `obs/gripper_states` are the proprio; `actions`, `rewards`, `dones` (as success); `data`
-//! attrs `env_name` and `problem_info` (JSON with `language_instruction`).
+//! attrs `env_name` and `problem_info` (JSON with `language_instruction`). The actions are named
+//! `dx, dy, dz, droll, dpitch, dyaw, gripper` where `env_args` says the controller takes deltas
+//! (`control_delta`, as LIBERO's OSC_POSE does), `x ... yaw, gripper` otherwise.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -93,6 +95,52 @@ pub fn open_tree(tree: Arc<H5Tree>, demo: Option<&str>) -> Result<Vec<Episode>, 
 struct Common {
     meta: Vec<(String, MetaValue)>,
     origin: Origin,
+    /// Whether `env_args` says the controller takes deltas (`control_delta`).
+    control_delta: Option<bool>,
+}
+
+/// What `data` attr `env_args` says of the controller's actions: LIBERO's create_dataset.py
+/// writes `{"type", "env_name", "problem_name", "bddl_file", "env_kwargs"}`, the env kwargs
+/// holding robosuite's `controller_configs` (`"control_delta": true` for LIBERO's OSC_POSE;
+/// robosuite 1.5 moves it under `body_parts.<arm>`, or says `"input_type": "delta"`).
+/// `None` where it says nothing (or is not JSON: the names are all it is read for).
+fn control_delta(env_args: &str) -> Option<bool> {
+    fn find(v: &serde_json::Value) -> Option<bool> {
+        let obj = v.as_object()?;
+        if let Some(b) = obj.get("control_delta").and_then(|x| x.as_bool()) {
+            return Some(b);
+        }
+        match obj.get("input_type").and_then(|x| x.as_str()) {
+            Some("delta") => return Some(true),
+            Some("absolute") => return Some(false),
+            _ => {}
+        }
+        obj.values().find_map(find)
+    }
+    let v: serde_json::Value = serde_json::from_str(env_args).ok()?;
+    find(v.get("env_kwargs")?.get("controller_configs")?)
+}
+
+/// The controller `env_args` names (`OSC_POSE`).
+fn controller_type(env_args: &str) -> Option<String> {
+    let v: serde_json::Value = serde_json::from_str(env_args).ok()?;
+    let t = v.get("env_kwargs")?.get("controller_configs")?.get("type")?;
+    t.as_str().map(str::to_string)
+}
+
+/// The names of a LIBERO action of `width` columns: OSC_POSE's end-effector pose and the
+/// gripper, as deltas (`dx` ... `dyaw`) where `env_args` says the controller takes them.
+fn action_names(width: usize, delta: Option<bool>) -> Vec<String> {
+    let names: [&str; 7] = if delta == Some(true) {
+        ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+    } else {
+        ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
+    };
+    if width == names.len() {
+        names.iter().map(|s| s.to_string()).collect()
+    } else {
+        (0..width).map(|i| format!("action[{i}]")).collect()
+    }
 }
 
 fn common_meta(tree: &dyn Tree) -> Result<Common, EpisodeError> {
@@ -154,6 +202,16 @@ fn common_meta(tree: &dyn Tree) -> Result<Common, EpisodeError> {
         // LIBERO's default (and what files without the attr hold) is OpenGL order.
         _ => Origin::Lower,
     };
+    let env_args = get("env_args").and_then(|a| a.as_str().map(str::to_string));
+    let control_delta = env_args.as_deref().and_then(control_delta);
+    if let Some(kind) = env_args.as_deref().and_then(controller_type) {
+        let how = match control_delta {
+            Some(true) => " (actions are deltas)",
+            Some(false) => " (actions are absolute)",
+            None => "",
+        };
+        meta.push(("controller".into(), MetaValue::Str(format!("{kind}{how}"))));
+    }
     for (k, v) in &attrs {
         if !matches!(
             k.as_str(),
@@ -162,7 +220,11 @@ fn common_meta(tree: &dyn Tree) -> Result<Common, EpisodeError> {
             meta.push((k.clone(), meta_value(v)));
         }
     }
-    Ok(Common { meta, origin })
+    Ok(Common {
+        meta,
+        origin,
+        control_delta,
+    })
 }
 
 #[derive(Debug)]
@@ -266,16 +328,11 @@ fn open_demo(
         });
         parts.push(proprio_parts);
     }
-    let action_names = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"];
     series.push(SeriesInfo {
         name: "action".into(),
         width: a_shape[1],
         rows: 1,
-        columns: if a_shape[1] == 7 {
-            action_names.iter().map(|s| s.to_string()).collect()
-        } else {
-            (0..a_shape[1]).map(|i| format!("action[{i}]")).collect()
-        },
+        columns: action_names(a_shape[1], common.control_delta),
     });
     parts.push(vec![actions.clone()]);
     let mut success = None;

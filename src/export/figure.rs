@@ -71,6 +71,16 @@ pub fn fmt_num(x: f64) -> String {
     }
 }
 
+/// A tick label on an axis that spans `span`: [`fmt_num`], except that a value within
+/// `span * 1e-9` of zero is `0`. Tick positions are sums of float steps, so the tick at zero
+/// is often `-2.2e-16` or `5.6e-17`, which [`fmt_num`] alone would print in exponent form.
+pub fn fmt_tick(x: f64, span: f64) -> String {
+    if x.is_finite() && span.is_finite() && x.abs() <= span.abs() * 1e-9 {
+        return "0".into();
+    }
+    fmt_num(x)
+}
+
 /// Cells of a grid figure: `cols` x `rows` cells in the pixel rectangle at `(x0, y0)` of size
 /// `w` x `h`. Cell `(c, r)` spans `x0 + c*w/cols .. x0 + (c+1)*w/cols` (and likewise in y).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -211,13 +221,14 @@ fn colour_bar<DB: DrawingBackend>(
     ))?;
     let (lo, hi) = range;
     let labels = [(y, hi), (y + h / 2, (lo + hi) / 2.0), (y + h - 1, lo)];
+    let span = (hi - lo).abs();
     for (py, v) in labels {
         root.draw(&PathElement::new(
             vec![(x + w, py), (x + w + 3, py)],
             col(ramp::INK),
         ))?;
         root.draw_text(
-            &fmt_num(v),
+            &fmt_tick(v, span),
             &text_at(11.0, HPos::Left, VPos::Center),
             (x + w + 6, py),
         )?;
@@ -260,11 +271,27 @@ pub struct HeatmapFig {
 const HEAT_W: i32 = 960;
 const TOP: i32 = 58;
 
+/// The height of a heatmap row: tall enough for a label on every row up to
+/// [`LABEL_EVERY_ROW_UP_TO`] rows; above that the rows share 1,320 pixels and the labels are
+/// thinned.
 fn row_height(n: usize) -> i32 {
     match n {
         0..=20 => 24,
-        21..=60 => 10,
-        _ => (640 / n.max(1) as i32).max(2),
+        21..=60 => 14,
+        61..=LABEL_EVERY_ROW_UP_TO => 11,
+        _ => (1320 / n.max(1) as i32).max(2),
+    }
+}
+
+/// Up to this many rows, a heatmap figure labels every row.
+pub const LABEL_EVERY_ROW_UP_TO: usize = 120;
+
+/// The font size of a heatmap's row labels, for rows `row_h` pixels tall.
+fn row_label_size(row_h: i32) -> f64 {
+    if row_h >= 14 {
+        12.0
+    } else {
+        10.0
     }
 }
 
@@ -323,12 +350,19 @@ impl Figure for HeatmapFig {
                 draw_cell(root, g.cell(t, i), self.cell_of(t, i), &self.ramp)?;
             }
         }
-        // Token labels, thinned so they do not overlap.
-        let every = ((14 + row_height(n) - 1) / row_height(n)).max(1) as usize;
+        // Token labels: every row up to LABEL_EVERY_ROW_UP_TO rows, thinned above so they
+        // do not overlap.
+        let rh = row_height(n);
+        let size = row_label_size(rh);
+        let every = if n <= LABEL_EVERY_ROW_UP_TO {
+            1
+        } else {
+            ((12 + rh - 1) / rh).max(1) as usize
+        };
         for (i, l) in self.labels.iter().enumerate().step_by(every) {
             root.draw_text(
                 l,
-                &text_at(12.0, HPos::Right, VPos::Center),
+                &text_at(size, HPos::Right, VPos::Center),
                 (g.x0 - 6, g.row_centre(i)),
             )?;
         }
@@ -527,7 +561,7 @@ impl Figure for LinesFig {
                     String::new()
                 }
             })
-            .y_label_formatter(&|y| fmt_num(*y))
+            .y_label_formatter(&|y| fmt_tick(*y, yhi - ylo))
             .light_line_style(col(ramp::PAPER))
             .bold_line_style(RGBColor(230, 230, 230))
             .draw()?;

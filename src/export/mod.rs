@@ -22,6 +22,7 @@
 //! its head weighting) and `<method>` for raw and rollout, which use no target. With
 //! [`FigureFormat::Svg`] or [`FigureFormat::Both`], each figure but the raster frames is written as SVG too.
 
+pub mod animation;
 pub mod ansi;
 pub mod figure;
 pub mod font;
@@ -72,6 +73,38 @@ impl FigureFormat {
     }
     fn svg(self) -> bool {
         matches!(self, FigureFormat::Svg | FigureFormat::Both)
+    }
+}
+
+/// What `export --format` writes: figures per step, or one animation of every step asked for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExportFormat {
+    Figures(FigureFormat),
+    Animation(animation::AnimationFormat),
+}
+
+impl std::fmt::Display for ExportFormat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl ExportFormat {
+    pub const ALL: [ExportFormat; 5] = [
+        ExportFormat::Figures(FigureFormat::Png),
+        ExportFormat::Figures(FigureFormat::Svg),
+        ExportFormat::Figures(FigureFormat::Both),
+        ExportFormat::Animation(animation::AnimationFormat::Gif),
+        ExportFormat::Animation(animation::AnimationFormat::Mp4),
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            ExportFormat::Figures(f) => f.name(),
+            ExportFormat::Animation(a) => a.name(),
+        }
+    }
+    pub fn parse(s: &str) -> Option<ExportFormat> {
+        ExportFormat::ALL.into_iter().find(|f| f.name() == s)
     }
 }
 
@@ -599,17 +632,10 @@ pub fn write_figure(
     let (w, h) = fig.size();
     if format.png() || !fig.has_svg() {
         let path = out.join(format!("{stem}.png"));
-        let draw_err = |e: String| ExportError::Draw {
+        let (w, h, buf) = animation::render_rgb(fig).map_err(|e| ExportError::Draw {
             path: path.clone(),
             message: e,
-        };
-        let mut buf = vec![255u8; w as usize * h as usize * 3];
-        {
-            let root =
-                plotters::backend::BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-            fig.draw(&root).map_err(|e| draw_err(e.to_string()))?;
-            root.present().map_err(|e| draw_err(e.to_string()))?;
-        }
+        })?;
         image::save_buffer_with_format(
             &path,
             &buf,

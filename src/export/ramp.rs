@@ -45,8 +45,12 @@ pub const INVALID: Rgb = (0x9a, 0x9a, 0x9a);
 pub const INVALID_HATCH: Rgb = (0x5a, 0x5a, 0x5a);
 /// A token past a step's `n_tokens` (padding).
 pub const PADDING: Rgb = (0xee, 0xee, 0xee);
-/// The mark of the current step.
-pub const MARK: Rgb = (0xd5, 0x5e, 0x00);
+/// The mark of the current step: magenta, a colour no line of [`PALETTE`] and no cell of a
+/// ramp has (the tests keep it at least [`MARK_DISTANCE`] from each), so the step line is
+/// never read as a series.
+pub const MARK: Rgb = (0xff, 0x00, 0xcc);
+/// The least RGB (Euclidean) distance of [`MARK`] from every palette and ramp colour.
+pub const MARK_DISTANCE: f64 = 100.0;
 /// Text and axes.
 pub const INK: Rgb = (0x20, 0x20, 0x20);
 /// Background.
@@ -109,9 +113,31 @@ impl Ramp {
     }
 }
 
+/// The Euclidean distance of two colours in RGB.
+pub fn distance(a: Rgb, b: Rgb) -> f64 {
+    let d = |x: u8, y: u8| (x as f64 - y as f64).powi(2);
+    (d(a.0, b.0) + d(a.1, b.1) + d(a.2, b.2)).sqrt()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_step_mark_is_no_line_colour_and_no_ramp_colour() {
+        for (i, &c) in PALETTE.iter().enumerate() {
+            let d = distance(MARK, c);
+            assert!(d >= MARK_DISTANCE, "palette entry {i} {c:?} is {d:.0} from the mark");
+        }
+        for ramp in ALL {
+            for k in 0..=100 {
+                let c = ramp.rgb(k as f64 / 100.0);
+                let d = distance(MARK, c);
+                assert!(d >= MARK_DISTANCE, "{} at {k}% {c:?} is {d:.0} from the mark", ramp.name);
+            }
+        }
+        assert!(distance(MARK, INK) >= MARK_DISTANCE && distance(MARK, PAPER) >= MARK_DISTANCE);
+    }
 
     #[test]
     fn ends_and_inverse() {

@@ -325,12 +325,12 @@ impl EpisodeInfo {
             if known.contains(&k.as_str())
                 && !matches!(k.as_str(), "task_name" | "language_instruction")
             {
-                s += &format!("  {k:<13} {v}\n");
+                s += &format!("  {k:<13} {}\n", super::fold(&v.to_string()));
             }
         }
         for (k, v) in &self.meta {
             if !known.contains(&k.as_str()) {
-                s += &format!("  {k:<13} {v}\n");
+                s += &format!("  {k:<13} {}\n", super::fold(&v.to_string()));
             }
         }
         s += &format!("  file size     {}\n", human_size(self.file_size));

@@ -152,7 +152,7 @@ impl StepReport {
             s += "(none)\n";
         }
         for (k, v) in &self.meta {
-            kv(&mut s, k, &v.to_string().replace('\n', " "));
+            kv(&mut s, k, &super::fold(&v.to_string()));
         }
         s += "\n## goal\n";
         kv(

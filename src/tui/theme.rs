@@ -44,25 +44,68 @@ pub const BUILTIN: [(&str, &str); 4] = [
     ("mono", include_str!("../../themes/mono.toml")),
 ];
 
+/// A theme file: every field optional, the ones it leaves out taken from [`BASE`].
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ThemeFile {
-    name: String,
-    fg: String,
-    bg: String,
-    dim: String,
-    accent: String,
-    border: String,
-    focus: String,
-    select_bg: String,
-    success: String,
-    failure: String,
-    invalid: String,
-    warn: String,
-    cursor: String,
-    palette: Vec<String>,
-    ramp: Vec<String>,
+    name: Option<String>,
+    fg: Option<String>,
+    bg: Option<String>,
+    dim: Option<String>,
+    accent: Option<String>,
+    border: Option<String>,
+    focus: Option<String>,
+    select_bg: Option<String>,
+    success: Option<String>,
+    failure: Option<String>,
+    invalid: Option<String>,
+    warn: Option<String>,
+    cursor: Option<String>,
+    palette: Option<Vec<String>>,
+    ramp: Option<Vec<String>>,
     glyphs: Option<String>,
+}
+
+/// The built-in theme a theme file's missing fields come from.
+pub const BASE: &str = "dark";
+
+impl ThemeFile {
+    /// This file, with what it leaves out taken from `base` (the glyph ramp only where the
+    /// file gives one: it switches the heatmap to glyphs).
+    fn over(self, base: ThemeFile) -> ThemeFile {
+        ThemeFile {
+            name: self.name.or(base.name),
+            fg: self.fg.or(base.fg),
+            bg: self.bg.or(base.bg),
+            dim: self.dim.or(base.dim),
+            accent: self.accent.or(base.accent),
+            border: self.border.or(base.border),
+            focus: self.focus.or(base.focus),
+            select_bg: self.select_bg.or(base.select_bg),
+            success: self.success.or(base.success),
+            failure: self.failure.or(base.failure),
+            invalid: self.invalid.or(base.invalid),
+            warn: self.warn.or(base.warn),
+            cursor: self.cursor.or(base.cursor),
+            palette: self.palette.or(base.palette),
+            ramp: self.ramp.or(base.ramp),
+            glyphs: self.glyphs,
+        }
+    }
+}
+
+fn base_file() -> ThemeFile {
+    let text = BUILTIN
+        .iter()
+        .find(|(n, _)| *n == BASE)
+        .map(|(_, t)| *t)
+        .unwrap_or_default();
+    toml::from_str(text).unwrap_or_else(|e| panic!("themes/{BASE}.toml does not parse: {e}"))
+}
+
+/// The built-in themes' names, for messages.
+fn builtin_names() -> String {
+    BUILTIN.map(|(n, _)| n).join(", ")
 }
 
 /// A theme, resolved for one colour depth.
@@ -103,27 +146,40 @@ fn parse_rgb(s: &str, field: &str, source: &str) -> Result<Rgb, String> {
 }
 
 impl Theme {
-    /// A theme from TOML text; `source` names it in errors.
+    /// A theme from TOML text; `source` names it in errors. Fields the text leaves out are
+    /// [`BASE`]'s; a theme without a `name` is named after its file.
     pub fn from_toml(text: &str, source: &str, depth: ColorDepth) -> Result<Theme, String> {
-        let f: ThemeFile =
+        let mut f: ThemeFile =
             toml::from_str(text).map_err(|e| format!("{source}: not a theme file: {e}"))?;
-        let c = |s: &str, field: &str| parse_rgb(s, field, source);
-        let list = |v: &[String], field: &str| -> Result<Vec<Rgb>, String> {
+        let own_name = f.name.take();
+        let f = f.over(base_file());
+        let name = own_name.unwrap_or_else(|| {
+            std::path::Path::new(source)
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| source.to_string())
+        });
+        let c = |s: &Option<String>, field: &str| match s {
+            Some(s) => parse_rgb(s, field, source),
+            None => Err(format!("{source}: {field} is missing")),
+        };
+        let list = |v: &Option<Vec<String>>, field: &str| -> Result<Vec<Rgb>, String> {
             let out = v
                 .iter()
-                .map(|s| c(s, field))
+                .flatten()
+                .map(|s| parse_rgb(s, field, source))
                 .collect::<Result<Vec<_>, _>>()?;
             if out.is_empty() {
                 return Err(format!("{source}: {field} must list at least one colour"));
             }
             Ok(out)
         };
-        let glyphs = f.glyphs.map(|g| g.chars().collect::<Vec<_>>());
+        let glyphs = f.glyphs.as_ref().map(|g| g.chars().collect::<Vec<_>>());
         if glyphs.as_ref().is_some_and(|g| g.len() < 2) {
             return Err(format!("{source}: glyphs needs at least two characters"));
         }
         let mut t = Theme {
-            name: f.name,
+            name,
             depth,
             fg: c(&f.fg, "fg")?,
             bg: c(&f.bg, "bg")?,
@@ -163,13 +219,17 @@ impl Theme {
         }
         let p = std::path::Path::new(name_or_path);
         if p.extension().is_some_and(|e| e == "toml") || p.exists() {
-            let text = std::fs::read_to_string(p)
-                .map_err(|e| format!("{name_or_path}: cannot read the theme: {e}"))?;
+            let text = std::fs::read_to_string(p).map_err(|e| {
+                format!(
+                    "{name_or_path}: cannot read the theme: {e} (built-in themes are {})",
+                    builtin_names()
+                )
+            })?;
             return Theme::from_toml(&text, name_or_path, depth);
         }
         Err(format!(
             "unknown theme {name_or_path:?}: built-in themes are {}, or give a path to a .toml file",
-            BUILTIN.map(|(n, _)| n).join(", ")
+            builtin_names()
         ))
     }
 
@@ -333,5 +393,99 @@ pub fn ramp_rgb_of(ramp: &[Rgb], v: f64) -> Rgb {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dark() -> Theme {
+        Theme::builtin("dark", ColorDepth::TrueColor).unwrap()
+    }
+
+    #[test]
+    fn every_builtin_theme_defines_every_field() {
+        // A built-in theme must not lean on the base: parse each without it.
+        for (name, text) in BUILTIN {
+            let f: ThemeFile = toml::from_str(text).unwrap();
+            let missing: Vec<&str> = [
+                ("name", f.name.is_none()),
+                ("fg", f.fg.is_none()),
+                ("bg", f.bg.is_none()),
+                ("dim", f.dim.is_none()),
+                ("accent", f.accent.is_none()),
+                ("border", f.border.is_none()),
+                ("focus", f.focus.is_none()),
+                ("select_bg", f.select_bg.is_none()),
+                ("success", f.success.is_none()),
+                ("failure", f.failure.is_none()),
+                ("invalid", f.invalid.is_none()),
+                ("warn", f.warn.is_none()),
+                ("cursor", f.cursor.is_none()),
+                ("palette", f.palette.is_none()),
+                ("ramp", f.ramp.is_none()),
+            ]
+            .into_iter()
+            .filter(|(_, m)| *m)
+            .map(|(k, _)| k)
+            .collect();
+            assert!(missing.is_empty(), "themes/{name}.toml lacks {missing:?}");
+            assert!(Theme::builtin(name, ColorDepth::TrueColor).is_some(), "{name}");
+        }
+    }
+
+    #[test]
+    fn a_theme_file_defines_only_what_it_changes() {
+        let t = Theme::from_toml(
+            "accent = \"#ff0000\"\npalette = [\"#010203\"]\n",
+            "/tmp/mine.toml",
+            ColorDepth::TrueColor,
+        )
+        .unwrap();
+        assert_eq!(t.accent, Some((0xff, 0, 0)));
+        assert_eq!(t.palette, vec![Some((1, 2, 3))]);
+        assert_eq!(t.name, "mine", "named after its file");
+        let want = Theme {
+            name: "mine".into(),
+            accent: Some((0xff, 0, 0)),
+            palette: vec![Some((1, 2, 3))],
+            ..dark()
+        };
+        assert_eq!(t, want, "everything else is dark's");
+        // An empty file is dark under another name.
+        let empty = Theme::from_toml("", "x.toml", ColorDepth::TrueColor).unwrap();
+        assert_eq!(
+            empty,
+            Theme {
+                name: "x".into(),
+                ..dark()
+            }
+        );
+        let named = Theme::from_toml("name = \"sol\"", "x.toml", ColorDepth::TrueColor).unwrap();
+        assert_eq!(named.name, "sol");
+    }
+
+    #[test]
+    fn a_theme_file_is_still_checked() {
+        let err = Theme::from_toml("acent = \"#ff0000\"", "t.toml", ColorDepth::TrueColor)
+            .unwrap_err();
+        assert!(err.starts_with("t.toml: not a theme file: ") && err.contains("acent"), "{err}");
+        let err = Theme::from_toml("fg = \"red\"", "t.toml", ColorDepth::TrueColor).unwrap_err();
+        assert_eq!(err, "t.toml: fg = \"red\": expected \"#rrggbb\" or \"default\"");
+        let err = Theme::from_toml("ramp = []", "t.toml", ColorDepth::TrueColor).unwrap_err();
+        assert_eq!(err, "t.toml: ramp must list at least one colour");
+    }
+
+    #[test]
+    fn an_unknown_theme_lists_the_builtin_ones() {
+        let err = Theme::resolve("solarized", ColorDepth::TrueColor).unwrap_err();
+        assert_eq!(
+            err,
+            "unknown theme \"solarized\": built-in themes are dark, light, viridis, mono, or give \
+             a path to a .toml file"
+        );
+        let err = Theme::resolve("/nonexistent/solarized.toml", ColorDepth::TrueColor).unwrap_err();
+        assert!(err.contains("cannot read the theme") && err.contains("dark, light, viridis, mono"), "{err}");
     }
 }

@@ -1,0 +1,733 @@
+//! An animated picture of an episode: one frame per step, each the step's camera frames, the
+//! relevancy heatmaps with the step marked and the modality plot, composed from the same
+//! figures (and so the same view models) as the PNGs. Written as one GIF, or as an MP4 through
+//! an `ffmpeg` found on `PATH` (the frames piped to it as raw RGB).
+//!
+//! The GIF has one global palette of 255 colours and a transparent index: the colour ramp's
+//! stops and the figures' fixed colours exactly, greys for the anti-aliased text, and the rest
+//! picked by NeuQuant from the camera frames of a sample of steps. After the first, each frame
+//! holds only the rectangle that changed, its unchanged pixels transparent: the figures'
+//! paper, axes and legends are written once.
+
+use std::borrow::Cow;
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+
+use super::figure::{DrawResult, Figure, FrameFig, HeatmapFig, LinesFig};
+use super::font::FAMILY;
+use super::ramp::{self, Rgb};
+use super::{
+    check, chosen_target, create_dir, frame_figure, heatmap_figure, modality_figure,
+    relevancy_key, series_figure, step_part, timelines, ExportError, ExportOptions, Progress,
+};
+use crate::analysis::views::{Heatmap, Rows, ShareLines};
+use crate::analysis::Timeline;
+use crate::episode::Episode;
+
+/// How an animation is written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AnimationFormat {
+    /// One GIF (the `gif` crate's encoder, a palette of our own).
+    Gif,
+    /// One MP4, encoded by an `ffmpeg` on `PATH`.
+    Mp4,
+}
+
+impl AnimationFormat {
+    pub fn name(self) -> &'static str {
+        match self {
+            AnimationFormat::Gif => "gif",
+            AnimationFormat::Mp4 => "mp4",
+        }
+    }
+}
+
+/// The default frame rate of an animation, in steps per second.
+pub const DEFAULT_FPS: u32 = 10;
+/// The longer side of a camera frame in an animation, about (128 x 128 cameras are drawn at
+/// 256 x 256: two thirds of the PNGs' size, to keep the frames and the file small).
+pub const CAMERA_SIDE: usize = 256;
+/// The width the figures of a frame are drawn at.
+const WIDTH: i32 = 960;
+const HEADER_H: i32 = 30;
+const GAP: i32 = 8;
+
+/// One frame of an animation: the figures of a step, laid out top to bottom: a header line,
+/// the camera frames side by side, the heatmaps, the modality plot (or, for an episode without
+/// attention, the series plots).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeFrameFig {
+    /// `file · task · step k of T · outcome`.
+    pub header: String,
+    pub cameras: Vec<FrameFig>,
+    pub heatmaps: Vec<HeatmapFig>,
+    /// The modality plot, then (without attention) the series plots.
+    pub lines: Vec<LinesFig>,
+}
+
+/// Where each figure of an [`EpisodeFrameFig`] sits: the top-left corner of each, in the
+/// frame's pixels.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FrameLayout {
+    pub width: u32,
+    pub height: u32,
+    pub cameras: Vec<(i32, i32)>,
+    pub heatmaps: Vec<(i32, i32)>,
+    pub lines: Vec<(i32, i32)>,
+}
+
+impl EpisodeFrameFig {
+    /// Where the figures go. The size is rounded up to even numbers (what an MP4's chroma
+    /// subsampling needs).
+    pub fn layout(&self) -> FrameLayout {
+        let mut y = HEADER_H;
+        let mut x = 0;
+        let mut cameras = Vec::new();
+        let mut row_h = 0;
+        for c in &self.cameras {
+            let (w, h) = c.size();
+            cameras.push((x, y));
+            x += w as i32 + GAP;
+            row_h = row_h.max(h as i32);
+        }
+        let mut width = WIDTH.max(x - GAP);
+        if !self.cameras.is_empty() {
+            y += row_h + GAP;
+        }
+        let mut place = |sizes: Vec<(u32, u32)>| -> Vec<(i32, i32)> {
+            sizes
+                .into_iter()
+                .map(|(w, h)| {
+                    let at = (0, y);
+                    y += h as i32;
+                    width = width.max(w as i32);
+                    at
+                })
+                .collect()
+        };
+        let heatmaps = place(self.heatmaps.iter().map(|f| f.size()).collect());
+        let lines = place(self.lines.iter().map(|f| f.size()).collect());
+        let even = |v: i32| (v + 1) / 2 * 2;
+        FrameLayout {
+            width: even(width) as u32,
+            height: even(y) as u32,
+            cameras,
+            heatmaps,
+            lines,
+        }
+    }
+}
+
+fn sub<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    at: (i32, i32),
+    size: (u32, u32),
+) -> DrawingArea<DB, Shift> {
+    root.clone().shrink(at, size)
+}
+
+impl Figure for EpisodeFrameFig {
+    fn size(&self) -> (u32, u32) {
+        let l = self.layout();
+        (l.width, l.height)
+    }
+    fn has_svg(&self) -> bool {
+        false
+    }
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
+        let l = self.layout();
+        root.fill(&RGBColor(ramp::PAPER.0, ramp::PAPER.1, ramp::PAPER.2))?;
+        let ink = RGBColor(ramp::INK.0, ramp::INK.1, ramp::INK.2);
+        let style = TextStyle::from((FAMILY, 15.0).into_font())
+            .color(&ink)
+            .pos(Pos::new(HPos::Left, VPos::Center));
+        root.draw_text(&self.header, &style, (10, HEADER_H / 2))?;
+        for (f, &at) in self.cameras.iter().zip(&l.cameras) {
+            f.draw(&sub(root, at, f.size()))?;
+        }
+        for (f, &at) in self.heatmaps.iter().zip(&l.heatmaps) {
+            f.draw(&sub(root, at, f.size()))?;
+        }
+        for (f, &at) in self.lines.iter().zip(&l.lines) {
+            f.draw(&sub(root, at, f.size()))?;
+        }
+        Ok(())
+    }
+}
+
+/// The file an animation of `steps` is written to: `animation_<key>_stepAAAA-BBBB.<ext>`, the
+/// key of the chosen target's map (`animation_action_chefer_mean_step0000-0119.gif`), or
+/// `animation_stepAAAA-BBBB` for an episode without attention.
+pub fn animation_path(
+    ep: &Episode,
+    opts: &ExportOptions,
+    steps: &[usize],
+    out: &Path,
+    format: AnimationFormat,
+) -> PathBuf {
+    let first = steps.first().copied().unwrap_or(0);
+    let last = steps.last().copied().unwrap_or(0);
+    let range = format!(
+        "{}-{}",
+        step_part(first, ep.steps),
+        step_part(last, ep.steps).trim_start_matches("step")
+    );
+    let stem = if ep.layout.is_some() {
+        format!(
+            "animation_{}_{range}",
+            relevancy_key(&chosen_target(ep, opts), &opts.params)
+        )
+    } else {
+        format!("animation_{range}")
+    };
+    out.join(format!("{stem}.{}", format.name()))
+}
+
+/// What every frame of an animation is drawn from: the heatmaps and share lines of the
+/// episode's timelines, computed once.
+struct Views {
+    heatmaps: Vec<Heatmap>,
+    shares: Option<ShareLines>,
+    chosen: Option<std::sync::Arc<Timeline>>,
+}
+
+impl Views {
+    fn new(ep: &Episode, opts: &ExportOptions, timelines: &[std::sync::Arc<Timeline>]) -> Views {
+        let chosen = chosen_target(ep, opts);
+        let chosen_tl = timelines
+            .iter()
+            .find(|t| t.target == chosen)
+            .or_else(|| timelines.first())
+            .cloned();
+        Views {
+            heatmaps: timelines
+                .iter()
+                .map(|t| Heatmap::new(ep, t, opts.norm, Rows::Tokens))
+                .collect(),
+            shares: chosen_tl.as_ref().and_then(|t| ShareLines::new(ep, t)),
+            chosen: chosen_tl,
+        }
+    }
+}
+
+/// The frame of one step, as [`export_animation`] draws it (timelines through `cache`).
+pub fn episode_frame(
+    ep: &Episode,
+    cache: &crate::analysis::Cache,
+    opts: &ExportOptions,
+    step: usize,
+) -> Result<EpisodeFrameFig, ExportError> {
+    check(ep, opts, &[step])?;
+    let timelines = timelines(ep, cache, opts, &mut |_| {})?;
+    let views = Views::new(ep, opts, &timelines);
+    frame_of(ep, opts, &views, step)
+}
+
+fn frame_of(
+    ep: &Episode,
+    opts: &ExportOptions,
+    views: &Views,
+    step: usize,
+) -> Result<EpisodeFrameFig, ExportError> {
+    let mut cameras = Vec::new();
+    for cam in &ep.cameras {
+        let mut f = frame_figure(ep, &cam.name, views.chosen.as_deref(), opts, step)?;
+        let (h, w, _) = f.pixels.dim();
+        f.scale = (CAMERA_SIDE / h.max(w).max(1)).clamp(1, 64);
+        cameras.push(f);
+    }
+    let heatmaps = views
+        .heatmaps
+        .iter()
+        .map(|m| heatmap_figure(ep, m, step, opts.ramp))
+        .collect();
+    let mut lines = Vec::new();
+    if let Some(s) = &views.shares {
+        lines.push(modality_figure(ep, s, step));
+    }
+    if ep.layout.is_none() {
+        for name in ["proprio", "action"] {
+            if let Some(f) = series_figure(ep, name, step)? {
+                lines.push(f);
+            }
+        }
+    }
+    let outcome = match (ep.succeeded(), ep.first_success()) {
+        (Some(true), Some(t)) => format!("success (first at step {t})"),
+        (Some(true), None) => "success".into(),
+        (Some(false), _) => "failure".into(),
+        (None, _) => "outcome unknown".into(),
+    };
+    let header = format!(
+        "{} · {} · step {step} of {} · {outcome}",
+        super::figure_name(ep),
+        ep.task_name().unwrap_or_else(|| "-".into()),
+        ep.steps
+    );
+    Ok(EpisodeFrameFig {
+        header,
+        cameras,
+        heatmaps,
+        lines,
+    })
+}
+
+/// Draws a figure into an RGB buffer of its own size.
+pub fn render_rgb(fig: &impl Figure) -> Result<(u32, u32, Vec<u8>), String> {
+    super::font::ensure();
+    let (w, h) = fig.size();
+    let mut buf = vec![255u8; w as usize * h as usize * 3];
+    {
+        let root =
+            plotters::backend::BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        fig.draw(&root).map_err(|e| e.to_string())?;
+        root.present().map_err(|e| e.to_string())?;
+    }
+    Ok((w, h, buf))
+}
+
+/// Writes an animation of `steps` into `out` (created if missing) and returns its path. Every
+/// frame has the size of the first; `fps` frames a second.
+#[allow(clippy::too_many_arguments)]
+pub fn export_animation(
+    ep: &Episode,
+    cache: &crate::analysis::Cache,
+    opts: &ExportOptions,
+    steps: &[usize],
+    out: &Path,
+    format: AnimationFormat,
+    fps: u32,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<PathBuf, ExportError> {
+    check(ep, opts, steps)?;
+    if steps.is_empty() {
+        return Err(ExportError::Usage(format!(
+            "{}: no steps to animate",
+            ep.address
+        )));
+    }
+    let ffmpeg = match format {
+        AnimationFormat::Mp4 => Some(find_ffmpeg().ok_or_else(|| ExportError::Usage(no_ffmpeg()))?),
+        AnimationFormat::Gif => None,
+    };
+    create_dir(out)?;
+    let timelines = timelines(ep, cache, opts, progress)?;
+    let views = Views::new(ep, opts, &timelines);
+    let path = animation_path(ep, opts, steps, out, format);
+    let draw_err = |e: String| ExportError::Draw {
+        path: path.clone(),
+        message: e,
+    };
+    let first = frame_of(ep, opts, &views, steps[0])?;
+    let layout = first.layout();
+    let (w, h) = (layout.width, layout.height);
+    let mut sink: Box<dyn FrameSink> = match ffmpeg {
+        Some(bin) => Box::new(Mp4Sink::start(&bin, &path, w, h, fps)?),
+        None => Box::new(GifSink::new(ep, opts, &views, steps, &path, w, h, fps)?),
+    };
+    let mut fig = Some(first);
+    for (k, &step) in steps.iter().enumerate() {
+        let f = match fig.take() {
+            Some(f) => f,
+            None => frame_of(ep, opts, &views, step)?,
+        };
+        let (fw, fh, rgb) = render_rgb(&f).map_err(draw_err)?;
+        // A later frame may differ in size (a longer title); every frame is the first's size.
+        let rgb = if (fw, fh) == (w, h) {
+            rgb
+        } else {
+            fit(&rgb, fw, fh, w, h)
+        };
+        sink.frame(&rgb)?;
+        progress(Progress::Step {
+            done: k + 1,
+            total: steps.len(),
+        });
+    }
+    sink.finish()?;
+    Ok(path)
+}
+
+/// `rgb` (`w` x `h`) cut or padded with paper to `tw` x `th`.
+fn fit(rgb: &[u8], w: u32, h: u32, tw: u32, th: u32) -> Vec<u8> {
+    let mut out = vec![255u8; tw as usize * th as usize * 3];
+    let cw = w.min(tw) as usize * 3;
+    for y in 0..h.min(th) as usize {
+        let src = y * w as usize * 3;
+        let dst = y * tw as usize * 3;
+        out[dst..dst + cw].copy_from_slice(&rgb[src..src + cw]);
+    }
+    out
+}
+
+trait FrameSink {
+    fn frame(&mut self, rgb: &[u8]) -> Result<(), ExportError>;
+    fn finish(self: Box<Self>) -> Result<(), ExportError>;
+}
+
+fn write_err(path: &Path, e: impl std::fmt::Display) -> ExportError {
+    ExportError::Write {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// The palette index left transparent (a pixel the frame does not change).
+const TRANSPARENT: u8 = 255;
+/// Colours NeuQuant may add from the camera frames, at most.
+const CAMERA_COLOURS: usize = 128;
+
+/// A GIF palette: the colours, and a lookup from any RGB to its nearest entry (exact for the
+/// entries themselves), filled in as colours are met.
+struct Palette {
+    colours: Vec<Rgb>,
+    exact: HashMap<Rgb, u8>,
+    /// 6 bits a channel: `u16::MAX` where not yet computed.
+    lut: Vec<u16>,
+}
+
+impl Palette {
+    /// The ramp's colours at 64 values, the figures' fixed colours, 16 greys between ink and
+    /// paper, and up to [`CAMERA_COLOURS`] from `samples` (RGB pixels of camera frames).
+    fn new(ramp: &ramp::Ramp, samples: &[u8]) -> Palette {
+        let mut colours: Vec<Rgb> = Vec::with_capacity(255);
+        let add = |c: Rgb, colours: &mut Vec<Rgb>| {
+            if !colours.contains(&c) && colours.len() < 255 {
+                colours.push(c);
+            }
+        };
+        for c in [
+            ramp::PAPER,
+            ramp::INK,
+            ramp::MARK,
+            ramp::INVALID,
+            ramp::INVALID_HATCH,
+            ramp::PADDING,
+            (230, 230, 230),
+            (215, 215, 215),
+        ] {
+            add(c, &mut colours);
+        }
+        for &c in &ramp::PALETTE {
+            add(c, &mut colours);
+        }
+        for &c in ramp.stops {
+            add(c, &mut colours);
+        }
+        for k in 0..64 {
+            add(ramp.rgb(k as f64 / 63.0), &mut colours);
+        }
+        for k in 1..16 {
+            let mix = |a: u8, b: u8| (a as f64 + (b as f64 - a as f64) * k as f64 / 16.0) as u8;
+            let (i, p) = (ramp::INK, ramp::PAPER);
+            add((mix(i.0, p.0), mix(i.1, p.1), mix(i.2, p.2)), &mut colours);
+        }
+        let room = (255 - colours.len()).min(CAMERA_COLOURS);
+        if room > 0 && samples.len() >= 3 * 64 {
+            let rgba: Vec<u8> = samples
+                .chunks_exact(3)
+                .flat_map(|p| [p[0], p[1], p[2], 255])
+                .collect();
+            let nq = color_quant::NeuQuant::new(10, room.max(4), &rgba);
+            for c in nq.color_map_rgb().chunks_exact(3) {
+                add((c[0], c[1], c[2]), &mut colours);
+            }
+        }
+        let exact = colours
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| (c, i as u8))
+            .collect();
+        Palette {
+            colours,
+            exact,
+            lut: vec![u16::MAX; 1 << 18],
+        }
+    }
+
+    fn index(&mut self, c: Rgb) -> u8 {
+        if let Some(&i) = self.exact.get(&c) {
+            return i;
+        }
+        let key = ((c.0 as usize >> 2) << 12) | ((c.1 as usize >> 2) << 6) | (c.2 as usize >> 2);
+        if self.lut[key] == u16::MAX {
+            // The bucket's centre, matched to the nearest colour (squared RGB distance).
+            let centre = |v: u8| (v & !3) as i32 + 2;
+            let (r, g, b) = (centre(c.0), centre(c.1), centre(c.2));
+            let mut best = (0usize, i32::MAX);
+            for (i, p) in self.colours.iter().enumerate() {
+                let d = (p.0 as i32 - r).pow(2) + (p.1 as i32 - g).pow(2) + (p.2 as i32 - b).pow(2);
+                if d < best.1 {
+                    best = (i, d);
+                }
+            }
+            self.lut[key] = best.0 as u16;
+        }
+        self.lut[key] as u8
+    }
+
+    /// The palette as the GIF's global colour table: 256 entries, the last transparent.
+    fn table(&self) -> Vec<u8> {
+        let mut t = Vec::with_capacity(256 * 3);
+        for c in &self.colours {
+            t.extend([c.0, c.1, c.2]);
+        }
+        t.resize(256 * 3, 255);
+        t
+    }
+}
+
+struct GifSink {
+    path: PathBuf,
+    encoder: gif::Encoder<std::io::BufWriter<std::fs::File>>,
+    palette: Palette,
+    prev: Option<Vec<u8>>,
+    w: u32,
+    h: u32,
+    delay: u16,
+}
+
+impl GifSink {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        ep: &Episode,
+        opts: &ExportOptions,
+        views: &Views,
+        steps: &[usize],
+        path: &Path,
+        w: u32,
+        h: u32,
+        fps: u32,
+    ) -> Result<GifSink, ExportError> {
+        if w > u16::MAX as u32 || h > u16::MAX as u32 {
+            return Err(ExportError::Draw {
+                path: path.to_path_buf(),
+                message: format!("a frame of {w}x{h} pixels is larger than a GIF can hold"),
+            });
+        }
+        // Camera pixels of up to 12 steps spread over the animation, as the frames show them
+        // (overlay blended in).
+        let every = steps.len().div_ceil(12).max(1);
+        let mut samples = Vec::new();
+        for &step in steps.iter().step_by(every) {
+            for cam in &ep.cameras {
+                let f = frame_figure(ep, &cam.name, views.chosen.as_deref(), opts, step)?;
+                let (fh, fw, _) = f.pixels.dim();
+                for y in 0..fh {
+                    for x in 0..fw {
+                        let p = f.pixel(y, x);
+                        samples.extend([p.0, p.1, p.2]);
+                    }
+                }
+            }
+        }
+        let palette = Palette::new(&opts.ramp, &samples);
+        let file = std::fs::File::create(path).map_err(|e| write_err(path, e))?;
+        let mut encoder = gif::Encoder::new(
+            std::io::BufWriter::new(file),
+            w as u16,
+            h as u16,
+            &palette.table(),
+        )
+        .map_err(|e| write_err(path, e))?;
+        encoder
+            .set_repeat(gif::Repeat::Infinite)
+            .map_err(|e| write_err(path, e))?;
+        Ok(GifSink {
+            path: path.to_path_buf(),
+            encoder,
+            palette,
+            prev: None,
+            w,
+            h,
+            delay: (100 / fps.max(1)).clamp(2, 65535) as u16,
+        })
+    }
+}
+
+impl FrameSink for GifSink {
+    fn frame(&mut self, rgb: &[u8]) -> Result<(), ExportError> {
+        let (w, h) = (self.w as usize, self.h as usize);
+        let px = |buf: &[u8], i: usize| (buf[3 * i], buf[3 * i + 1], buf[3 * i + 2]);
+        // The rectangle that changed since the last frame (all of it for the first).
+        let (x0, y0, x1, y1) = match &self.prev {
+            None => (0, 0, w, h),
+            Some(prev) => {
+                let (mut x0, mut y0, mut x1, mut y1) = (w, h, 0, 0);
+                for y in 0..h {
+                    let row = &rgb[3 * y * w..3 * (y + 1) * w];
+                    let old = &prev[3 * y * w..3 * (y + 1) * w];
+                    if row == old {
+                        continue;
+                    }
+                    y0 = y0.min(y);
+                    y1 = y + 1;
+                    let first = (0..w).find(|&x| row[3 * x..3 * x + 3] != old[3 * x..3 * x + 3]);
+                    let last = (0..w).rfind(|&x| row[3 * x..3 * x + 3] != old[3 * x..3 * x + 3]);
+                    if let (Some(a), Some(b)) = (first, last) {
+                        x0 = x0.min(a);
+                        x1 = x1.max(b + 1);
+                    }
+                }
+                if y1 == 0 {
+                    // Nothing changed: one transparent pixel keeps the frame (and its delay).
+                    (0, 0, 1, 1)
+                } else {
+                    (x0, y0, x1, y1)
+                }
+            }
+        };
+        let (fw, fh) = (x1 - x0, y1 - y0);
+        let mut indices = Vec::with_capacity(fw * fh);
+        for y in y0..y1 {
+            for x in x0..x1 {
+                let i = y * w + x;
+                let c = px(rgb, i);
+                let same = self.prev.as_ref().is_some_and(|p| px(p, i) == c);
+                indices.push(if same {
+                    TRANSPARENT
+                } else {
+                    self.palette.index(c)
+                });
+            }
+        }
+        let frame = gif::Frame {
+            delay: self.delay,
+            dispose: gif::DisposalMethod::Keep,
+            transparent: self.prev.is_some().then_some(TRANSPARENT),
+            left: x0 as u16,
+            top: y0 as u16,
+            width: fw as u16,
+            height: fh as u16,
+            buffer: Cow::Owned(indices),
+            ..gif::Frame::default()
+        };
+        self.encoder
+            .write_frame(&frame)
+            .map_err(|e| write_err(&self.path, e))?;
+        self.prev = Some(rgb.to_vec());
+        Ok(())
+    }
+
+    fn finish(self: Box<Self>) -> Result<(), ExportError> {
+        let path = self.path.clone();
+        let mut w = self.encoder.into_inner().map_err(|e| write_err(&path, e))?;
+        w.flush().map_err(|e| write_err(&path, e))
+    }
+}
+
+/// The `ffmpeg` on `PATH` (`ATTNSCOPE_FFMPEG` names another), if there is one.
+pub fn find_ffmpeg() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("ATTNSCOPE_FFMPEG") {
+        let p = PathBuf::from(p);
+        return p.is_file().then_some(p);
+    }
+    let path = std::env::var_os("PATH")?;
+    std::env::split_paths(&path)
+        .map(|d| d.join("ffmpeg"))
+        .find(|p| is_executable(p))
+}
+
+fn is_executable(p: &Path) -> bool {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::metadata(p).is_ok_and(|m| m.is_file() && m.permissions().mode() & 0o111 != 0)
+}
+
+/// What is said where `--format mp4` finds no `ffmpeg`.
+pub fn no_ffmpeg() -> String {
+    "--format mp4 needs an ffmpeg binary on PATH, and there is none (install ffmpeg, e.g. \
+     `apt-get install ffmpeg`, or set ATTNSCOPE_FFMPEG to one; --format gif needs nothing)"
+        .to_string()
+}
+
+/// An `ffmpeg` reading raw RGB frames on its standard input.
+struct Mp4Sink {
+    path: PathBuf,
+    child: std::process::Child,
+    stdin: Option<std::process::ChildStdin>,
+    stderr: Option<std::thread::JoinHandle<String>>,
+}
+
+impl Mp4Sink {
+    fn start(bin: &Path, path: &Path, w: u32, h: u32, fps: u32) -> Result<Mp4Sink, ExportError> {
+        use std::process::{Command, Stdio};
+        let mut child = Command::new(bin)
+            .args(["-hide_banner", "-loglevel", "error", "-y"])
+            .args(["-f", "rawvideo", "-pix_fmt", "rgb24"])
+            .args(["-s", &format!("{w}x{h}")])
+            .args(["-framerate", &fps.to_string()])
+            .args(["-i", "-"])
+            .args(["-pix_fmt", "yuv420p", "-movflags", "+faststart"])
+            .arg(path)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .map_err(|e| ExportError::Write {
+                path: path.to_path_buf(),
+                message: format!("cannot start {}: {e}", bin.display()),
+            })?;
+        let stdin = child.stdin.take();
+        let stderr = child.stderr.take().map(|mut s| {
+            std::thread::spawn(move || {
+                let mut text = String::new();
+                let _ = std::io::Read::read_to_string(&mut s, &mut text);
+                text
+            })
+        });
+        Ok(Mp4Sink {
+            path: path.to_path_buf(),
+            child,
+            stdin,
+            stderr,
+        })
+    }
+
+    /// ffmpeg's own words, for a failure.
+    fn failed(&mut self, what: String) -> ExportError {
+        self.stdin = None;
+        let _ = self.child.wait();
+        let said = self
+            .stderr
+            .take()
+            .and_then(|h| h.join().ok())
+            .unwrap_or_default();
+        let said = said.trim();
+        ExportError::Write {
+            path: self.path.clone(),
+            message: if said.is_empty() {
+                what
+            } else {
+                format!("{what}: ffmpeg said: {said}")
+            },
+        }
+    }
+}
+
+impl FrameSink for Mp4Sink {
+    fn frame(&mut self, rgb: &[u8]) -> Result<(), ExportError> {
+        let r = match self.stdin.as_mut() {
+            Some(s) => s.write_all(rgb),
+            None => Ok(()),
+        };
+        r.map_err(|e| self.failed(format!("ffmpeg stopped reading frames ({e})")))
+    }
+
+    fn finish(mut self: Box<Self>) -> Result<(), ExportError> {
+        self.stdin = None;
+        let status = self
+            .child
+            .wait()
+            .map_err(|e| write_err(&self.path, format!("waiting for ffmpeg: {e}")))?;
+        if status.success() {
+            return Ok(());
+        }
+        let what = format!("ffmpeg exited with {status}");
+        Err(self.failed(what))
+    }
+}
