@@ -530,7 +530,8 @@ fn diff_equals_shares_of_relevancy_rows_matched_by_group() {
             t.to_string()
         }
     };
-    let cases: [(&str, &str, &str, &dyn Fn(&str) -> String, &dyn Fn(&str) -> String); 3] = [
+    type GroupOf<'a> = &'a dyn Fn(&str) -> String;
+    let cases: [(&str, &str, &str, GroupOf, GroupOf); 3] = [
         (&a, &b, "action", &label, &label),
         (&a, &b, "action_features", &label, &label),
         (&small, &patches, "action", &label, &camera),
@@ -554,7 +555,10 @@ fn diff_equals_shares_of_relevancy_rows_matched_by_group() {
             }
         }
         let groups = v["groups"].as_array().unwrap();
-        let got: Vec<&str> = groups.iter().map(|g| g["group"].as_str().unwrap()).collect();
+        let got: Vec<&str> = groups
+            .iter()
+            .map(|g| g["group"].as_str().unwrap())
+            .collect();
         assert_eq!(got, names, "{target}: A's groups, then B's others");
         for g in groups {
             let name = g["group"].as_str().unwrap();
@@ -603,7 +607,10 @@ fn diff_equals_shares_of_relevancy_rows_matched_by_group() {
         .unwrap()
         .split(',')
         .collect();
-    assert!(!eye[1].is_empty() && eye[2].is_empty() && eye[3].is_empty(), "{eye:?}");
+    assert!(
+        !eye[1].is_empty() && eye[2].is_empty() && eye[3].is_empty(),
+        "{eye:?}"
+    );
     // The table's header names both episodes, their tasks and outcomes.
     let o = run(&["diff", &a, &b]);
     assert!(o.status.success());
@@ -662,7 +669,11 @@ fn an_unknown_theme_exits_2_and_a_partial_theme_works() {
         vec!["open", f.as_str(), "--theme", "solarized"],
         vec!["demo", "--theme", "solarized"],
     ] {
-        let o = bin().args(&args).stdin(std::process::Stdio::null()).output().unwrap();
+        let o = bin()
+            .args(&args)
+            .stdin(std::process::Stdio::null())
+            .output()
+            .unwrap();
         assert_eq!(o.status.code(), Some(2), "{args:?}");
         assert_eq!(
             String::from_utf8_lossy(&o.stderr),
@@ -675,8 +686,16 @@ fn an_unknown_theme_exits_2_and_a_partial_theme_works() {
     let theme = dir.path().join("mine.toml");
     std::fs::write(&theme, "accent = \"#ff0000\"\n").unwrap();
     let o = run(&[
-        "print", &f, "--theme", theme.to_str().unwrap(), "--color", "never", "--width", "120",
-        "--height", "40",
+        "print",
+        &f,
+        "--theme",
+        theme.to_str().unwrap(),
+        "--color",
+        "never",
+        "--width",
+        "120",
+        "--height",
+        "40",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     std::fs::write(&theme, "acent = \"#ff0000\"\n").unwrap();
@@ -691,8 +710,12 @@ fn an_unknown_theme_exits_2_and_a_partial_theme_works() {
 fn long_metadata_is_folded_in_text_and_whole_in_json() {
     let name = "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5";
     let ex: Value = serde_json::from_str(
-        &std::fs::read_to_string(root().join("tests/fixtures/episodes").join(format!("{name}.expect.json")))
-            .unwrap(),
+        &std::fs::read_to_string(
+            root()
+                .join("tests/fixtures/episodes")
+                .join(format!("{name}.expect.json")),
+        )
+        .unwrap(),
     )
     .unwrap();
     let bddl = ex["bddl_file_content"].as_str().unwrap();
@@ -702,12 +725,22 @@ fn long_metadata_is_folded_in_text_and_whole_in_json() {
     let demo = format!("{}#demo_0", fixture(name));
     let o = run(&["info", &demo]);
     let text = String::from_utf8(o.stdout).unwrap();
-    assert!(text.contains(&format!("bddl_file_content {folded}\n")), "{text}");
+    assert!(
+        text.contains(&format!("bddl_file_content {folded}\n")),
+        "{text}"
+    );
     assert!(!text.contains(lines[1]), "{text}");
     let v = stdout_json(&run(&["info", &demo, "--json"]));
     assert_eq!(v[0]["meta"]["bddl_file_content"], bddl);
     let dir = tempfile::tempdir().unwrap();
-    let o = run(&["export", &demo, "--step", "1", "--out", dir.path().to_str().unwrap()]);
+    let o = run(&[
+        "export",
+        &demo,
+        "--step",
+        "1",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let txt = std::fs::read_to_string(dir.path().join("step0001.txt")).unwrap();
     assert!(txt.contains(&folded) && !txt.contains(lines[1]), "{txt}");

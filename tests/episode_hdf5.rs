@@ -334,9 +334,15 @@ fn catalog_lists_every_episode() {
 fn bad_files_are_refused_by_name() {
     let cases = [
         ("empty.h5", "the file is empty"),
-        ("not_an_episode.h5", "not an HDF5 file: no HDF5 signature (it is text)"),
+        (
+            "not_an_episode.h5",
+            "not an HDF5 file: no HDF5 signature (it is text)",
+        ),
         ("random.h5", "not an HDF5 file: no HDF5 signature"),
-        ("gzipped.h5", "no HDF5 signature (it is gzip-compressed data"),
+        (
+            "gzipped.h5",
+            "no HDF5 signature (it is gzip-compressed data",
+        ),
         ("truncated.h5", "the file is truncated"),
         (
             "wrong_format.h5",

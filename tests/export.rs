@@ -863,7 +863,11 @@ fn an_animation_has_a_frame_per_step_with_that_step_marked() {
         let l = fig.layout();
         let img = frame.buffer();
         assert_eq!(img.dimensions(), (l.width, l.height), "frame {k}");
-        assert_eq!(frame.delay().numer_denom_ms(), (100, 1), "10 frames a second");
+        assert_eq!(
+            frame.delay().numer_denom_ms(),
+            (100, 1),
+            "10 frames a second"
+        );
         assert_eq!(fig.heatmaps.len(), 2, "both main targets");
         assert_eq!(fig.lines.len(), 1, "the modality plot");
         for (h, &(ox, oy)) in fig.heatmaps.iter().zip(&l.heatmaps) {
@@ -892,7 +896,10 @@ fn an_animation_has_a_frame_per_step_with_that_step_marked() {
             for (j, other) in figs.iter().enumerate() {
                 if j != k {
                     let e = camera_error(img, at, &other.cameras[c]);
-                    assert!(own < 0.5 * e, "frame {k} camera {c}: {own} vs step {j}'s {e}");
+                    assert!(
+                        own < 0.5 * e,
+                        "frame {k} camera {c}: {own} vs step {j}'s {e}"
+                    );
                 }
             }
         }
@@ -904,15 +911,32 @@ fn an_animation_has_a_frame_per_step_with_that_step_marked() {
 fn export_format_gif_through_the_binary() {
     let d = out_dir("gif_cli");
     let file = fixture("episodes/baku_small.h5");
-    let o = run(&["export", &file, "--format", "gif", "--out", d.to_str().unwrap()]);
+    let o = run(&[
+        "export",
+        &file,
+        "--format",
+        "gif",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let listed = String::from_utf8_lossy(&o.stdout);
     let path = d.join("animation_action_chefer_mean_step0000-0011.gif");
     assert_eq!(listed.trim(), path.to_string_lossy());
     assert_eq!(decode_gif(&path).len(), 12);
     let o = run(&[
-        "export", &file, "--format", "gif", "--steps", "3:5", "--fps", "5", "--method",
-        "rollout", "--out", d.to_str().unwrap(),
+        "export",
+        &file,
+        "--format",
+        "gif",
+        "--steps",
+        "3:5",
+        "--fps",
+        "5",
+        "--method",
+        "rollout",
+        "--out",
+        d.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let frames = decode_gif(&d.join("animation_rollout_step0003-0005.gif"));
@@ -920,12 +944,26 @@ fn export_format_gif_through_the_binary() {
     assert_eq!(frames[0].delay().numer_denom_ms(), (200, 1));
     // A demonstration without attention: its cameras and series.
     let demo = fixture("episodes/KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5#demo_1");
-    let o = run(&["export", &demo, "--format", "gif", "--out", d.to_str().unwrap()]);
+    let o = run(&[
+        "export",
+        &demo,
+        "--format",
+        "gif",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(decode_gif(&d.join("animation_step0000-0010.gif")).len(), 11);
     for bad in [["--fps", "0"], ["--steps", "5:99"]] {
         let o = run(&[
-            "export", &file, "--format", "gif", bad[0], bad[1], "--out", d.to_str().unwrap(),
+            "export",
+            &file,
+            "--format",
+            "gif",
+            bad[0],
+            bad[1],
+            "--out",
+            d.to_str().unwrap(),
         ]);
         assert_eq!(o.status.code(), Some(2), "{bad:?}");
     }
@@ -958,7 +996,14 @@ fn export_format_mp4_pipes_frames_to_ffmpeg() {
     std::fs::set_permissions(&fake, std::fs::Permissions::from_mode(0o755)).unwrap();
     let out = d.join("out");
     let o = Command::new(env!("CARGO_BIN_EXE_attnscope"))
-        .args(["export", &file, "--format", "mp4", "--out", out.to_str().unwrap()])
+        .args([
+            "export",
+            &file,
+            "--format",
+            "mp4",
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .env("PATH", &bin_dir)
         .env_remove("ATTNSCOPE_FFMPEG")
         .output()
@@ -971,7 +1016,10 @@ fn export_format_mp4_pipes_frames_to_ffmpeg() {
         .layout();
     let raw = std::fs::read(&mp4).unwrap();
     assert_eq!(raw.len(), (l.width * l.height * 3) as usize * ep.steps);
-    assert!(l.width % 2 == 0 && l.height % 2 == 0, "even, for yuv420p");
+    assert!(
+        l.width.is_multiple_of(2) && l.height.is_multiple_of(2),
+        "even, for yuv420p"
+    );
     let args = std::fs::read_to_string(bin_dir.join("args.txt")).unwrap();
     for a in [
         "-f rawvideo -pix_fmt rgb24".to_string(),
@@ -983,8 +1031,8 @@ fn export_format_mp4_pipes_frames_to_ffmpeg() {
     }
     // Frame k of the stream is the figure of step k, byte for byte.
     for k in [0usize, 7] {
-        let fig = animation::episode_frame(&ep, &Cache::new(), &ExportOptions::default(), k)
-            .unwrap();
+        let fig =
+            animation::episode_frame(&ep, &Cache::new(), &ExportOptions::default(), k).unwrap();
         let (_, _, rgb) = animation::render_rgb(&fig).unwrap();
         let n = rgb.len();
         assert!(raw[k * n..(k + 1) * n] == rgb[..], "frame {k}");
@@ -992,7 +1040,14 @@ fn export_format_mp4_pipes_frames_to_ffmpeg() {
     // An ffmpeg that fails: its words, exit 1.
     std::fs::write(&fake, "#!/bin/sh\necho 'Unknown encoder' >&2\nexit 1\n").unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_attnscope"))
-        .args(["export", &file, "--format", "mp4", "--out", out.to_str().unwrap()])
+        .args([
+            "export",
+            &file,
+            "--format",
+            "mp4",
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .env("PATH", &bin_dir)
         .env_remove("ATTNSCOPE_FFMPEG")
         .output()
@@ -1004,7 +1059,14 @@ fn export_format_mp4_pipes_frames_to_ffmpeg() {
     let empty = d.join("empty");
     std::fs::create_dir_all(&empty).unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_attnscope"))
-        .args(["export", "no-such-file.h5", "--format", "mp4", "--out", out.to_str().unwrap()])
+        .args([
+            "export",
+            "no-such-file.h5",
+            "--format",
+            "mp4",
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .env("PATH", &empty)
         .env_remove("ATTNSCOPE_FFMPEG")
         .output()
@@ -1068,7 +1130,11 @@ fn a_tick_at_zero_reads_zero() {
     assert_eq!(fmt_tick(-2.220446049250313e-16, 2.2), "0");
     assert_eq!(fmt_tick(-5.551115123125783e-17, 0.5), "0");
     assert_eq!(fmt_tick(0.25, 0.5), "0.25");
-    assert_eq!(fmt_tick(1e-5, 1e-4), "1.00e-5", "a real small value keeps its digits");
+    assert_eq!(
+        fmt_tick(1e-5, 1e-4),
+        "1.00e-5",
+        "a real small value keeps its digits"
+    );
     let dir = out_dir("ticks");
     let gripper = ndarray::Array2::from_shape_fn((40, 2), |(t, d)| {
         if d == 0 {

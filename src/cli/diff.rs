@@ -11,7 +11,11 @@ use super::{out, unreadable, usage, Failure};
 fn target(a: &Episode, b: &Episode, named: Option<&str>) -> Result<String, Failure> {
     let t = match named {
         Some(t) => t.to_string(),
-        None => a.targets.first().map(|t| t.name.clone()).unwrap_or_default(),
+        None => a
+            .targets
+            .first()
+            .map(|t| t.name.clone())
+            .unwrap_or_default(),
     };
     for ep in [a, b] {
         if ep.target(&t).is_none() {
@@ -54,9 +58,8 @@ pub fn run(args: &DiffArgs) -> Result<u8, Failure> {
     };
     let name = target.clone().unwrap_or_default();
     let shares = |ep: &Episode| -> Result<analysis::TargetSummary, Failure> {
-        analysis::summarise_target(ep, &Cache::new(), &name, &params)?.ok_or_else(|| {
-            unreadable(format!("{}: the episode has no attention", ep.address))
-        })
+        analysis::summarise_target(ep, &Cache::new(), &name, &params)?
+            .ok_or_else(|| unreadable(format!("{}: the episode has no attention", ep.address)))
     };
     let (sa, sb) = (shares(&a)?, shares(&b)?);
     let report = DiffReport::new(&params, target, (&a, &sa), (&b, &sb));

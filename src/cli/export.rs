@@ -26,7 +26,9 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
         return Err(usage(animation::no_ffmpeg()));
     }
     let ep = episode::open_one(&a.file)?;
-    let steps: Vec<usize> = if a.all_steps || (animation.is_some() && a.steps.is_none() && a.step.is_none()) {
+    let steps: Vec<usize> = if a.all_steps
+        || (animation.is_some() && a.steps.is_none() && a.step.is_none())
+    {
         (0..ep.steps).collect()
     } else if let Some(r) = &a.steps {
         let Some((lo, hi)) = parse_range(r) else {
@@ -66,17 +68,10 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
         Progress::Step { done, total } => bar.show(what, done, total),
     };
     let written = match animation {
-        Some(f) => animation::export_animation(
-            &ep,
-            &cache,
-            &opts,
-            &steps,
-            &a.out,
-            f,
-            a.fps,
-            &mut progress,
-        )
-        .map(|p| vec![p]),
+        Some(f) => {
+            animation::export_animation(&ep, &cache, &opts, &steps, &a.out, f, a.fps, &mut progress)
+                .map(|p| vec![p])
+        }
         None => export::export_steps(&ep, &cache, &opts, &steps, &a.out, &mut progress),
     };
     bar.done();

@@ -124,7 +124,10 @@ fn control_delta(env_args: &str) -> Option<bool> {
 /// The controller `env_args` names (`OSC_POSE`).
 fn controller_type(env_args: &str) -> Option<String> {
     let v: serde_json::Value = serde_json::from_str(env_args).ok()?;
-    let t = v.get("env_kwargs")?.get("controller_configs")?.get("type")?;
+    let t = v
+        .get("env_kwargs")?
+        .get("controller_configs")?
+        .get("type")?;
     t.as_str().map(str::to_string)
 }
 

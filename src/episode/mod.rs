@@ -1008,7 +1008,10 @@ pub fn sniff(path: &Path) -> Result<FileKind, EpisodeError> {
         },
         Named::Other => EpisodeError::NotAnEpisode {
             path: path.to_path_buf(),
-            reason: format!("it is neither HDF5 nor a pickle{}", what_the_bytes_are(head)),
+            reason: format!(
+                "it is neither HDF5 nor a pickle{}",
+                what_the_bytes_are(head)
+            ),
         },
     })
 }
@@ -1042,7 +1045,10 @@ fn pickle_failed(path: &Path, e: EpisodeError) -> EpisodeError {
         (Ok(_), Named::Hdf5) => not_hdf5(path, &head),
         (Ok(_), _) if looks_like_text(&head) => EpisodeError::NotAnEpisode {
             path: path.to_path_buf(),
-            reason: format!("it is neither HDF5 nor a pickle{}", what_the_bytes_are(&head)),
+            reason: format!(
+                "it is neither HDF5 nor a pickle{}",
+                what_the_bytes_are(&head)
+            ),
         },
         (Ok(_), _) => e,
     }

@@ -22,8 +22,8 @@ use super::figure::{DrawResult, Figure, FrameFig, HeatmapFig, LinesFig};
 use super::font::FAMILY;
 use super::ramp::{self, Rgb};
 use super::{
-    check, chosen_target, create_dir, frame_figure, heatmap_figure, modality_figure,
-    relevancy_key, series_figure, step_part, timelines, ExportError, ExportOptions, Progress,
+    check, chosen_target, create_dir, frame_figure, heatmap_figure, modality_figure, relevancy_key,
+    series_figure, step_part, timelines, ExportError, ExportOptions, Progress,
 };
 use crate::analysis::views::{Heatmap, Rows, ShareLines};
 use crate::analysis::Timeline;

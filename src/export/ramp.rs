@@ -127,13 +127,20 @@ mod tests {
     fn the_step_mark_is_no_line_colour_and_no_ramp_colour() {
         for (i, &c) in PALETTE.iter().enumerate() {
             let d = distance(MARK, c);
-            assert!(d >= MARK_DISTANCE, "palette entry {i} {c:?} is {d:.0} from the mark");
+            assert!(
+                d >= MARK_DISTANCE,
+                "palette entry {i} {c:?} is {d:.0} from the mark"
+            );
         }
         for ramp in ALL {
             for k in 0..=100 {
                 let c = ramp.rgb(k as f64 / 100.0);
                 let d = distance(MARK, c);
-                assert!(d >= MARK_DISTANCE, "{} at {k}% {c:?} is {d:.0} from the mark", ramp.name);
+                assert!(
+                    d >= MARK_DISTANCE,
+                    "{} at {k}% {c:?} is {d:.0} from the mark",
+                    ramp.name
+                );
             }
         }
         assert!(distance(MARK, INK) >= MARK_DISTANCE && distance(MARK, PAPER) >= MARK_DISTANCE);

@@ -431,7 +431,10 @@ mod tests {
             .map(|(k, _)| k)
             .collect();
             assert!(missing.is_empty(), "themes/{name}.toml lacks {missing:?}");
-            assert!(Theme::builtin(name, ColorDepth::TrueColor).is_some(), "{name}");
+            assert!(
+                Theme::builtin(name, ColorDepth::TrueColor).is_some(),
+                "{name}"
+            );
         }
     }
 
@@ -468,11 +471,17 @@ mod tests {
 
     #[test]
     fn a_theme_file_is_still_checked() {
-        let err = Theme::from_toml("acent = \"#ff0000\"", "t.toml", ColorDepth::TrueColor)
-            .unwrap_err();
-        assert!(err.starts_with("t.toml: not a theme file: ") && err.contains("acent"), "{err}");
+        let err =
+            Theme::from_toml("acent = \"#ff0000\"", "t.toml", ColorDepth::TrueColor).unwrap_err();
+        assert!(
+            err.starts_with("t.toml: not a theme file: ") && err.contains("acent"),
+            "{err}"
+        );
         let err = Theme::from_toml("fg = \"red\"", "t.toml", ColorDepth::TrueColor).unwrap_err();
-        assert_eq!(err, "t.toml: fg = \"red\": expected \"#rrggbb\" or \"default\"");
+        assert_eq!(
+            err,
+            "t.toml: fg = \"red\": expected \"#rrggbb\" or \"default\""
+        );
         let err = Theme::from_toml("ramp = []", "t.toml", ColorDepth::TrueColor).unwrap_err();
         assert_eq!(err, "t.toml: ramp must list at least one colour");
     }
@@ -486,6 +495,9 @@ mod tests {
              a path to a .toml file"
         );
         let err = Theme::resolve("/nonexistent/solarized.toml", ColorDepth::TrueColor).unwrap_err();
-        assert!(err.contains("cannot read the theme") && err.contains("dark, light, viridis, mono"), "{err}");
+        assert!(
+            err.contains("cannot read the theme") && err.contains("dark, light, viridis, mono"),
+            "{err}"
+        );
     }
 }
