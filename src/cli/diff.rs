@@ -40,7 +40,9 @@ pub fn run(args: &DiffArgs) -> Result<u8, Failure> {
             )));
         }
     }
-    let params = args.m.params();
+    // A method by name for each (a precomputed map must be in both files).
+    let params = args.m.params(&a)?;
+    let params_b = args.m.params(&b)?;
     let target = if params.method.needs_grad() {
         for ep in [&a, &b] {
             if ep.targets.is_empty() {
@@ -57,11 +59,11 @@ pub fn run(args: &DiffArgs) -> Result<u8, Failure> {
         None
     };
     let name = target.clone().unwrap_or_default();
-    let shares = |ep: &Episode| -> Result<analysis::TargetSummary, Failure> {
-        analysis::summarise_target(ep, &Cache::new(), &name, &params)?
+    let shares = |ep: &Episode, params| -> Result<analysis::TargetSummary, Failure> {
+        analysis::summarise_target(ep, &Cache::new(), &name, params)?
             .ok_or_else(|| unreadable(format!("{}: the episode has no attention", ep.address)))
     };
-    let (sa, sb) = (shares(&a)?, shares(&b)?);
+    let (sa, sb) = (shares(&a, &params)?, shares(&b, &params_b)?);
     let report = DiffReport::new(&params, target, (&a, &sa), (&b, &sb));
     match args.format {
         SummaryFormat::Json => {
