@@ -651,6 +651,19 @@ fn diff_refuses_what_it_cannot_compare() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("no attention"));
     let o = run(&["diff", &small]);
     assert_eq!(o.status.code(), Some(2), "B is required");
+    // A precomputed map (relevancy/<name>) is a method by name: both files must hold it.
+    let padded = fixture("baku_f64_padded.h5");
+    let v = stdout_json(&run(&[
+        "diff", &padded, &padded, "--method", "lrp", "--format", "json",
+    ]));
+    assert_eq!(v["method"], "lrp");
+    for g in v["groups"].as_array().unwrap() {
+        assert_eq!(g["mean_diff"], 0.0, "{g}");
+    }
+    let o = run(&["diff", &padded, &small, "--method", "lrp"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("baku_small.h5: unknown method \"lrp\""), "{e}");
     // Methods without a target compare all the same, and say no target.
     let v = stdout_json(&run(&[
         "diff", &small, &patches, "--method", "rollout", "--format", "json",

@@ -55,6 +55,7 @@ pub const CAMERA_SIDE: usize = 256;
 /// The width the figures of a frame are drawn at.
 const WIDTH: i32 = 960;
 const HEADER_H: i32 = 30;
+const HEADER_SIZE: f64 = 15.0;
 const GAP: i32 = 8;
 
 /// One frame of an animation: the figures of a step, laid out top to bottom: a header line,
@@ -143,7 +144,7 @@ impl Figure for EpisodeFrameFig {
         let l = self.layout();
         root.fill(&RGBColor(ramp::PAPER.0, ramp::PAPER.1, ramp::PAPER.2))?;
         let ink = RGBColor(ramp::INK.0, ramp::INK.1, ramp::INK.2);
-        let style = TextStyle::from((FAMILY, 15.0).into_font())
+        let style = TextStyle::from((FAMILY, HEADER_SIZE).into_font())
             .color(&ink)
             .pos(Pos::new(HPos::Left, VPos::Center));
         root.draw_text(&self.header, &style, (10, HEADER_H / 2))?;
@@ -263,18 +264,51 @@ fn frame_of(
         (Some(false), _) => "failure".into(),
         (None, _) => "outcome unknown".into(),
     };
-    let header = format!(
-        "{} · {} · step {step} of {} · {outcome}",
-        super::figure_name(ep),
-        ep.task_name().unwrap_or_else(|| "-".into()),
-        ep.steps
-    );
-    Ok(EpisodeFrameFig {
-        header,
+    let mut fig = EpisodeFrameFig {
+        header: String::new(),
         cameras,
         heatmaps,
         lines,
-    })
+    };
+    let room = fig.layout().width as i32 - 20;
+    fig.header = header(
+        &super::figure_name(ep),
+        ep.task_name().as_deref(),
+        &format!("step {step} of {} · {outcome}", ep.steps),
+        room,
+    );
+    Ok(fig)
+}
+
+/// `name · task · rest` in at most `room` pixels at the header's size: the task left out where
+/// the name already says it (a LIBERO file is named after its task) or there is no room, then
+/// the name cut in the middle.
+fn header(name: &str, task: Option<&str>, rest: &str, room: i32) -> String {
+    super::font::ensure();
+    let width = |s: &str| super::figure::text_width(s, HEADER_SIZE);
+    if let Some(task) = task.filter(|t| !name.contains(t)) {
+        let full = format!("{name} · {task} · {rest}");
+        if width(&full) <= room {
+            return full;
+        }
+    }
+    let mut chars: Vec<char> = name.chars().collect();
+    loop {
+        let shown: String = if chars.len() == name.chars().count() {
+            name.to_string()
+        } else {
+            let half = chars.len() / 2;
+            let head: String = chars[..half].iter().collect();
+            let tail: String = chars[half..].iter().collect();
+            format!("{head}…{tail}")
+        };
+        let line = format!("{shown} · {rest}");
+        if width(&line) <= room || chars.len() <= 8 {
+            return line;
+        }
+        // Drop the middle character.
+        chars.remove(chars.len() / 2);
+    }
 }
 
 /// Draws a figure into an RGB buffer of its own size.
@@ -729,5 +763,39 @@ impl FrameSink for Mp4Sink {
         }
         let what = format!("ffmpeg exited with {status}");
         Err(self.failed(what))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::header;
+
+    #[test]
+    fn the_header_fits_its_frame() {
+        let w = |s: &str| super::super::figure::text_width(s, super::HEADER_SIZE);
+        let h = header(
+            "ep.h5",
+            Some("KITCHEN_SCENE3_turn_on_the_stove"),
+            "step 3 of 9",
+            940,
+        );
+        assert_eq!(h, "ep.h5 · KITCHEN_SCENE3_turn_on_the_stove · step 3 of 9");
+        // A LIBERO demo is named after its task: said once.
+        let name = "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5#demo_0";
+        let h = header(
+            name,
+            Some("KITCHEN_SCENE1_put_the_black_bowl_on_the_plate"),
+            "step 4",
+            940,
+        );
+        assert_eq!(h, format!("{name} · step 4"));
+        // Too long: the name is cut in the middle, the step and outcome kept whole.
+        let long = format!("{}{}", "a".repeat(150), "_tail.h5");
+        let h = header(&long, None, "step 4 of 10 · success", 400);
+        assert!(w(&h) <= 400, "{h}");
+        assert!(
+            h.contains('…') && h.ends_with("_tail.h5 · step 4 of 10 · success"),
+            "{h}"
+        );
     }
 }

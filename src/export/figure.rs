@@ -42,7 +42,7 @@ fn text_at(size: f64, h: HPos, v: VPos) -> TextStyle<'static> {
 }
 
 /// The width of a text in pixels, by the shipped font (an estimate where it cannot be measured).
-fn text_width(s: &str, size: f64) -> i32 {
+pub(crate) fn text_width(s: &str, size: f64) -> i32 {
     (FAMILY, size)
         .into_font()
         .box_size(s)

@@ -17,6 +17,7 @@
 //! | `attention_layer<K>_head<H or mean>_stepNNNN.png` | one layer's attention, N x N |
 //! | `attention_<stack>_layer<K>_head<H>_stepNNNN.png` | the same per stack of an encoder-decoder (`encoder`, `decoder`, `cross`) |
 //! | `stepNNNN.txt`, `stepNNNN.json` | metadata, goal status, readout rows of every target and method (one [`StepReport`], twice) |
+//! | `animation_<key>_stepAAAA-BBBB.gif` (or `.mp4`) | [`animation`]: a frame per step of the cameras, the heatmaps and the modality plot |
 //!
 //! `<key>` is `<target>_<method>` for gradient methods (`action_chefer_mean` for chefer, with
 //! its head weighting) and `<method>` for raw and rollout, which use no target. With
