@@ -43,7 +43,7 @@ pub fn run(args: &DiffArgs) -> Result<u8, Failure> {
     // A method by name for each (a precomputed map must be in both files).
     let params = args.m.params(&a)?;
     let params_b = args.m.params(&b)?;
-    let target = if params.method.needs_grad() {
+    if params.method.needs_grad() {
         for ep in [&a, &b] {
             if ep.targets.is_empty() {
                 return Err(unreadable(format!(
@@ -54,6 +54,9 @@ pub fn run(args: &DiffArgs) -> Result<u8, Failure> {
                 )));
             }
         }
+    }
+    // Maps of one target (the gradient methods, Shapley values) compare that target.
+    let target = if params.method.per_target() {
         Some(target(&a, &b, args.target.as_deref())?)
     } else {
         None

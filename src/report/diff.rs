@@ -231,6 +231,7 @@ mod tests {
             mean_share: mean.to_vec(),
             final_share: fin.to_vec(),
             invalid_steps: 0,
+            faithfulness: None,
         }
     }
 
