@@ -507,13 +507,14 @@ fn close_to(got: &Value, want: f64, what: &str) {
 /// other.
 #[test]
 fn diff_equals_shares_of_relevancy_rows_matched_by_group() {
+    // The trained policy's success on task 20 against the untrained policy on the same task.
     let samples = root().join("samples");
     let a = samples
-        .join("libero_90-task07-KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet-ep0.h5")
+        .join("libero_90-task20-KITCHEN_SCENE3_turn_on_the_stove-ep0.h5")
         .to_string_lossy()
         .into_owned();
     let b = samples
-        .join("libero_90-task07-KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet-ep1.h5")
+        .join("untrained-libero_90-task20-KITCHEN_SCENE3_turn_on_the_stove-ep0.h5")
         .to_string_lossy()
         .into_owned();
     let patches = root()
@@ -611,18 +612,31 @@ fn diff_equals_shares_of_relevancy_rows_matched_by_group() {
         !eye[1].is_empty() && eye[2].is_empty() && eye[3].is_empty(),
         "{eye:?}"
     );
-    // The table's header names both episodes, their tasks and outcomes.
+    // The table's header names both episodes, their tasks and outcomes, as info reads them.
     let o = run(&["diff", &a, &b]);
     assert!(o.status.success());
     let table = String::from_utf8(o.stdout).unwrap();
-    for want in [
-        "relevancy shares, B - A: target action · method chefer · heads mean",
-        a.as_str(),
-        b.as_str(),
-        "task KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet · failure · 120 steps",
-        "eye_in_hand",
-    ] {
-        assert!(table.contains(want), "{want} in\n{table}");
+    let mut want = vec![
+        "relevancy shares, B - A: target action · method chefer · heads mean".to_string(),
+        "eye_in_hand".into(),
+    ];
+    for (k, f) in [("A", &a), ("B", &b)] {
+        let i = &stdout_json(&run(&["info", f, "--json"]))[0];
+        let outcome = match (i["success"].as_bool(), i["first_success_step"].as_u64()) {
+            (Some(true), Some(t)) => format!("success (first at step {t})"),
+            (Some(true), None) => "success".into(),
+            (Some(false), _) => "failure".into(),
+            _ => "unknown".into(),
+        };
+        want.push(format!("{k}  {f}\n"));
+        want.push(format!(
+            "   task {} · {outcome} · {} steps",
+            i["task_name"].as_str().unwrap(),
+            i["steps"]
+        ));
+    }
+    for w in want {
+        assert!(table.contains(&w), "{w} in\n{table}");
     }
 }
 
