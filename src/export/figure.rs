@@ -50,6 +50,32 @@ pub(crate) fn text_width(s: &str, size: f64) -> i32 {
         .unwrap_or((s.chars().count() as f64 * size * 0.6) as i32)
 }
 
+/// `s` cut at the end with `…` so that it is at most `room` pixels wide at `size`.
+pub fn fit_text(s: &str, size: f64, room: i32) -> String {
+    super::font::ensure();
+    if text_width(s, size) <= room {
+        return s.to_string();
+    }
+    let chars: Vec<char> = s.chars().collect();
+    // The longest prefix that fits with the ellipsis (binary search on the character count).
+    let (mut lo, mut hi) = (0usize, chars.len());
+    while lo < hi {
+        let mid = (lo + hi).div_ceil(2);
+        let t: String = chars[..mid].iter().collect::<String>() + "…";
+        if text_width(&t, size) <= room {
+            lo = mid;
+        } else {
+            hi = mid - 1;
+        }
+    }
+    chars[..lo]
+        .iter()
+        .collect::<String>()
+        .trim_end()
+        .to_string()
+        + "…"
+}
+
 /// A number for a label: 3 significant figures, exponent form when tiny or huge.
 pub fn fmt_num(x: f64) -> String {
     if !x.is_finite() {
@@ -268,7 +294,8 @@ pub struct HeatmapFig {
     pub ramp: Ramp,
 }
 
-const HEAT_W: i32 = 960;
+/// The width of a heatmap figure.
+pub const HEAT_W: i32 = 960;
 const TOP: i32 = 58;
 
 /// The height of a heatmap row: tall enough for a label on every row up to
@@ -715,5 +742,23 @@ impl Figure for FrameFig {
             root.draw_text(label, &text(11.0), (bar_w + 14, y0))?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{fit_text, text_width};
+
+    #[test]
+    fn fit_text_cuts_to_the_room() {
+        assert_eq!(fit_text("short", 12.0, 500), "short");
+        let long = "recorder warning: its gradients (RMS 0.00828) are 1234x below ".repeat(4);
+        let cut = fit_text(&long, 12.0, 300);
+        assert!(cut.ends_with('…') && text_width(&cut, 12.0) <= 300, "{cut}");
+        assert!(long.starts_with(cut.trim_end_matches('…')));
+        assert!(
+            text_width(&fit_text(&long, 12.0, 300), 12.0) > 250,
+            "uses the room"
+        );
     }
 }

@@ -370,9 +370,9 @@ pub fn heatmap_figure(ep: &Episode, map: &Heatmap, step: usize, ramp: Ramp) -> H
         subtitle += &format!(" · all zero: {why}");
     }
     if let Some(w) = ep.target(&map.target).and_then(|t| t.warning.as_ref()) {
-        let w: String = w.chars().take(90).collect();
         subtitle += &format!(" · recorder warning: {w}");
     }
+    let subtitle = figure::fit_text(&subtitle, 12.0, figure::HEAT_W - 20);
     HeatmapFig {
         title: map.title.clone(),
         subtitle,
