@@ -106,6 +106,31 @@ fn the_group_is_read_with_its_means_and_ranking() {
     assert_eq!(ep.film, ["action", "action_features"]);
 }
 
+/// The animation's modality plot, like the step's figure and the app's panel, carries the FiLM
+/// share as a line of its own with steps/film/<target>/share's values.
+#[test]
+fn the_animation_frame_has_lang_via_film() {
+    let ep = episode::open_one(&file()).unwrap();
+    let film = faith::film_share(&ep, "action").unwrap();
+    let fig = attnscope::export::animation::episode_frame(
+        &ep,
+        &attnscope::analysis::Cache::new(),
+        &attnscope::export::ExportOptions::default(),
+        3,
+    )
+    .unwrap();
+    let plot = &fig.lines[0];
+    let i = plot
+        .names
+        .iter()
+        .position(|n| n == "lang via FiLM")
+        .unwrap_or_else(|| panic!("{:?}", plot.names));
+    assert_eq!(film.len(), ep.steps);
+    for (t, &v) in film.iter().enumerate() {
+        assert_eq!(plot.data[[t, i]], v, "step {t}");
+    }
+}
+
 /// The areas the recorder stored (NumPy's trapezoid) are the areas of the stored curves over
 /// x = k / M; each gap is deletion minus insertion; the per-step means are the attrs.
 #[test]

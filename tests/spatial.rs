@@ -209,3 +209,125 @@ fn the_app_overlays_the_map_and_says_where_there_is_none() {
     assert!((max(&shared.values) - want).abs() < 1e-12);
     let _ = ExportOptions::default();
 }
+
+/// The GIF of an episode carries the image-space map over its frames (issue 15): each camera of
+/// an animation frame is the spatial figure of that step (the stored map over the frame, the
+/// export's one view), nearer to it than to the plain frame; `--frame-map none` draws the plain
+/// frame; a method the file does not hold is refused, naming the ones it does.
+#[test]
+fn the_animation_carries_the_map_over_the_frames() {
+    use attnscope::analysis::Cache;
+    use attnscope::export::animation::{self, AnimationFormat};
+    use image::AnimationDecoder;
+    let ep = attnscope::episode::open_one(&file()).unwrap();
+    let cache = Cache::new();
+    let opts = ExportOptions::default();
+    let plain = ExportOptions {
+        frame_map: None,
+        ..Default::default()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let steps: Vec<usize> = (0..ep.steps).collect();
+    let path = animation::export_animation(
+        &ep,
+        &cache,
+        &opts,
+        &steps,
+        dir.path(),
+        AnimationFormat::Gif,
+        10,
+        &mut |_| {},
+    )
+    .unwrap();
+    let frames = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
+        std::fs::File::open(&path).unwrap(),
+    ))
+    .unwrap()
+    .into_frames()
+    .collect_frames()
+    .unwrap();
+    assert_eq!(frames.len(), ep.steps);
+    // Mean channel difference between a camera figure and the frame image at `at`.
+    let err = |img: &image::RgbaImage, at: (i32, i32), fig: &export::figure::FrameFig| {
+        let (h, w, _) = fig.pixels.dim();
+        let s = fig.scale as i32;
+        let mut sum = 0u64;
+        for y in 0..h {
+            for x in 0..w {
+                let want = fig.pixel(y, x);
+                let p = img.get_pixel(
+                    (at.0 + x as i32 * s + s / 2) as u32,
+                    (at.1 + 24 + y as i32 * s + s / 2) as u32,
+                );
+                sum += want.0.abs_diff(p[0]) as u64
+                    + want.1.abs_diff(p[1]) as u64
+                    + want.2.abs_diff(p[2]) as u64;
+            }
+        }
+        sum as f64 / (3 * h * w) as f64
+    };
+    for (k, frame) in frames.iter().enumerate() {
+        let fig = animation::episode_frame(&ep, &cache, &opts, k).unwrap();
+        let bare = animation::episode_frame(&ep, &cache, &plain, k).unwrap();
+        let l = fig.layout();
+        for (c, cam) in ep.cameras.iter().enumerate() {
+            let want = frame_overlay(
+                &ep,
+                None,
+                OverlaySource::Spatial(attnscope::episode::intern("grad_x_act")),
+                OverlayScale::CameraMax,
+                "action",
+                &cam.name,
+                k,
+            )
+            .unwrap()
+            .expect("the fixture has grad_x_act maps of both cameras")
+            .values;
+            assert_eq!(
+                fig.cameras[c].overlay.as_ref(),
+                Some(&want),
+                "step {k} {}",
+                cam.name
+            );
+            assert!(
+                bare.cameras[c].overlay.is_none(),
+                "frame_map none: the plain frame"
+            );
+            let own = err(frame.buffer(), l.cameras[c], &fig.cameras[c]);
+            let other = err(frame.buffer(), l.cameras[c], &bare.cameras[c]);
+            assert!(
+                own < 0.5 * other,
+                "step {k} {}: {own} vs the plain frame's {other}",
+                cam.name
+            );
+        }
+    }
+    let d = dir.path().to_string_lossy().into_owned();
+    let o = run(&[
+        "export",
+        &file(),
+        "--format",
+        "gif",
+        "--frame-map",
+        "none",
+        "--out",
+        &d,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&[
+        "export",
+        &file(),
+        "--format",
+        "gif",
+        "--frame-map",
+        "saliency",
+        "--out",
+        &d,
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("--frame-map \"saliency\"") && e.contains("it holds grad_x_act, gradcam"),
+        "{e}"
+    );
+}

@@ -323,6 +323,11 @@ pub struct ExportArgs {
     #[arg(long, default_value_t = attnscope::export::animation::DEFAULT_FPS,
           value_parser = clap::value_parser!(u32).range(1..=50))]
     pub fps: u32,
+    /// The image-space map an animation lays over the camera frames where the file holds it
+    /// for the target (grad_x_act, gradcam, input_x_grad), or `none`: the patch overlay (patch
+    /// tokens) or the plain frame.
+    #[arg(long, value_name = "METHOD|none", default_value = attnscope::export::DEFAULT_FRAME_MAP)]
+    pub frame_map: String,
 }
 
 impl ExportArgs {

@@ -50,6 +50,7 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
             ExportFormat::Figures(f) => f,
             ExportFormat::Animation(_) => FigureFormat::Png,
         },
+        frame_map: frame_map(&ep, a)?,
         ..Default::default()
     };
     let cache = Cache::new();
@@ -81,4 +82,28 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
     }
     out(&s);
     Ok(0)
+}
+
+/// `--frame-map`: `none`, the default (used where the file holds it), or a method the file holds
+/// for some camera (else a usage error naming the ones it holds).
+fn frame_map(ep: &attnscope::episode::Episode, a: &ExportArgs) -> Result<Option<String>, Failure> {
+    let m = a.frame_map.as_str();
+    if m == "none" {
+        return Ok(None);
+    }
+    if m != attnscope::export::DEFAULT_FRAME_MAP && !ep.spatial.iter().any(|s| s.method == m) {
+        let mut held: Vec<&str> = ep.spatial.iter().map(|s| s.method.as_str()).collect();
+        held.sort_unstable();
+        held.dedup();
+        let held = if held.is_empty() {
+            "it holds no image-space maps".to_string()
+        } else {
+            format!("it holds {}", held.join(", "))
+        };
+        return Err(usage(format!(
+            "--frame-map {m:?}: {} has no image-space map by that method ({held}; or `none`)",
+            ep.address
+        )));
+    }
+    Ok(Some(m.to_string()))
 }

@@ -23,7 +23,8 @@ use super::font::FAMILY;
 use super::ramp::{self, Rgb};
 use super::{
     check, chosen_target, create_dir, frame_figure, heatmap_figure, modality_figure, relevancy_key,
-    series_figure, step_part, timelines, ExportError, ExportOptions, Progress,
+    series_figure, share_lines, spatial_frame_figure, step_part, timelines, ExportError,
+    ExportOptions, Progress,
 };
 use crate::analysis::views::{Heatmap, Rows, ShareLines};
 use crate::analysis::Timeline;
@@ -198,21 +199,25 @@ struct Views {
 }
 
 impl Views {
-    fn new(ep: &Episode, opts: &ExportOptions, timelines: &[std::sync::Arc<Timeline>]) -> Views {
+    fn new(
+        ep: &Episode,
+        opts: &ExportOptions,
+        timelines: &[std::sync::Arc<Timeline>],
+    ) -> Result<Views, ExportError> {
         let chosen = chosen_target(ep, opts);
         let chosen_tl = timelines
             .iter()
             .find(|t| t.target == chosen)
             .or_else(|| timelines.first())
             .cloned();
-        Views {
+        Ok(Views {
             heatmaps: timelines
                 .iter()
                 .map(|t| Heatmap::new(ep, t, opts.norm, Rows::Tokens))
                 .collect(),
-            shares: chosen_tl.as_ref().and_then(|t| ShareLines::new(ep, t)),
+            shares: share_lines(ep, chosen_tl.as_deref())?,
             chosen: chosen_tl,
-        }
+        })
     }
 }
 
@@ -225,7 +230,7 @@ pub fn episode_frame(
 ) -> Result<EpisodeFrameFig, ExportError> {
     check(ep, opts, &[step])?;
     let timelines = timelines(ep, cache, opts, &mut |_| {})?;
-    let views = Views::new(ep, opts, &timelines);
+    let views = Views::new(ep, opts, &timelines)?;
     frame_of(ep, opts, &views, step)
 }
 
@@ -237,7 +242,7 @@ fn frame_of(
 ) -> Result<EpisodeFrameFig, ExportError> {
     let mut cameras = Vec::new();
     for cam in &ep.cameras {
-        let mut f = frame_figure(ep, &cam.name, views.chosen.as_deref(), opts, step)?;
+        let mut f = camera_frame(ep, opts, views, &cam.name, step)?;
         let (h, w, _) = f.pixels.dim();
         f.scale = (CAMERA_SIDE / h.max(w).max(1)).clamp(1, 64);
         cameras.push(f);
@@ -278,6 +283,27 @@ fn frame_of(
         room,
     );
     Ok(fig)
+}
+
+/// A camera's frame in an animation: the image-space map `opts.frame_map` of the chosen target
+/// over it where the file holds that map for this camera, else the frame with the patch overlay
+/// of the chosen target's timeline (patch tokens) or none.
+fn camera_frame(
+    ep: &Episode,
+    opts: &ExportOptions,
+    views: &Views,
+    camera: &str,
+    step: usize,
+) -> Result<FrameFig, ExportError> {
+    if let Some(method) = &opts.frame_map {
+        let target = chosen_target(ep, opts);
+        if ep.spatial_map(method, &target, camera).is_some() {
+            if let Some(f) = spatial_frame_figure(ep, camera, method, &target, opts, step)? {
+                return Ok(f);
+            }
+        }
+    }
+    frame_figure(ep, camera, views.chosen.as_deref(), opts, step)
 }
 
 /// `name · task · rest` in at most `room` pixels at the header's size: the task left out where
@@ -351,7 +377,7 @@ pub fn export_animation(
     };
     create_dir(out)?;
     let timelines = timelines(ep, cache, opts, progress)?;
-    let views = Views::new(ep, opts, &timelines);
+    let views = Views::new(ep, opts, &timelines)?;
     let path = animation_path(ep, opts, steps, out, format);
     let draw_err = |e: String| ExportError::Draw {
         path: path.clone(),
@@ -550,7 +576,7 @@ impl GifSink {
         let mut samples = Vec::new();
         for &step in steps.iter().step_by(every) {
             for cam in &ep.cameras {
-                let f = frame_figure(ep, &cam.name, views.chosen.as_deref(), opts, step)?;
+                let f = camera_frame(ep, opts, views, &cam.name, step)?;
                 let (fh, fw, _) = f.pixels.dim();
                 for y in 0..fh {
                     for x in 0..fw {

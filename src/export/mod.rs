@@ -109,6 +109,9 @@ impl ExportFormat {
     }
 }
 
+/// The image-space map an animation's frames carry by default.
+pub const DEFAULT_FRAME_MAP: &str = "grad_x_act";
+
 /// What to export: the relevancy parameters and the views' choices, as the terminal app holds
 /// them.
 #[derive(Debug, Clone, PartialEq)]
@@ -124,6 +127,10 @@ pub struct ExportOptions {
     pub norm: Normalisation,
     pub format: FigureFormat,
     pub ramp: Ramp,
+    /// The image-space map (a `steps/spatial/<method>` method) an animation lays over its
+    /// camera frames where the file holds it for the chosen target; elsewhere, or with `None`,
+    /// the frame carries the patch overlay (patch tokens) or nothing.
+    pub frame_map: Option<String>,
 }
 
 impl Default for ExportOptions {
@@ -135,6 +142,7 @@ impl Default for ExportOptions {
             norm: Normalisation::PerStep,
             format: FigureFormat::Png,
             ramp: ramp::VIRIDIS,
+            frame_map: Some(DEFAULT_FRAME_MAP.to_string()),
         }
     }
 }
@@ -537,6 +545,26 @@ pub fn chunk_figure(ep: &Episode, step: usize) -> Result<Option<LinesFig>, Expor
     }))
 }
 
+/// The modality shares of the chosen target's timeline, with the language-via-FiLM line where
+/// the file holds the FiLM attribution of that target.
+pub(crate) fn share_lines(
+    ep: &Episode,
+    chosen_tl: Option<&Timeline>,
+) -> Result<Option<ShareLines>, ExportError> {
+    let Some(tl) = chosen_tl else {
+        return Ok(None);
+    };
+    let film = if ep.film.contains(&tl.target) {
+        Some(
+            crate::analysis::faith::film_share(ep, &tl.target)
+                .map_err(|e| ExportError::Analysis(Box::new(e)))?,
+        )
+    } else {
+        None
+    };
+    Ok(ShareLines::new(ep, tl).map(|l| l.with_film(film)))
+}
+
 /// A camera frame of a step, with the patch overlay of `timeline` (the chosen target's timeline)
 /// where the camera's tokens carry patches.
 pub fn frame_figure(
@@ -794,16 +822,7 @@ fn write_step(
         let stem = heatmap_stem(&timeline.target, &timeline.params, step, ep.steps);
         w.extend(write_figure(&fig, out, &stem, fmt)?);
     }
-    let film = match chosen_tl {
-        Some(tl) if ep.film.contains(&tl.target) => Some(
-            crate::analysis::faith::film_share(ep, &tl.target)
-                .map_err(|e| ExportError::Analysis(Box::new(e)))?,
-        ),
-        _ => None,
-    };
-    if let Some(lines) =
-        chosen_tl.and_then(|timeline| ShareLines::new(ep, timeline).map(|l| l.with_film(film)))
-    {
+    if let Some(lines) = share_lines(ep, chosen_tl)? {
         let fig = modality_figure(ep, &lines, step);
         let stem = format!(
             "modality_{}_{sp}",
