@@ -21,7 +21,20 @@ pub fn draw(
     unreadable: &[(String, String)],
     b: &BrowserState,
 ) {
-    let title = Line::from(Span::styled(" episodes ", th.bold()));
+    // Files are named relative to the directory they share (said in the title): the part of a
+    // path that tells them apart gets the column.
+    let dir = common_dir(entries.iter().map(|e| e.address.as_str()));
+    let title = Line::from(vec![
+        Span::styled(" episodes ", th.bold()),
+        Span::styled(
+            if dir.is_empty() {
+                String::new()
+            } else {
+                format!("in {} ", fit_middle(dir, (area.width as usize / 2).max(8)))
+            },
+            th.dim(),
+        ),
+    ]);
     let right = Line::from(Span::styled(
         if unreadable.is_empty() {
             format!("{}/{} shown ", b.visible.len(), entries.len())
@@ -73,9 +86,10 @@ pub fn draw(
             e.steps
         );
         let x = put(buf, inner, inner.x, y, &line, style);
-        let x = put(buf, inner, x, y, &format!("{succ:<8} "), sst.patch(style));
+        let x = put(buf, inner, x, y, &format!("{succ:<8} "), style.patch(sst));
         // Cut in the middle: the end of an address (`#demo_12`) tells entries apart.
-        let mut x = put(buf, inner, x, y, &fit_middle(&e.address, file_w), style);
+        let name = e.address.strip_prefix(dir).unwrap_or(&e.address);
+        let mut x = put(buf, inner, x, y, &fit_middle(name, file_w), style);
         if row == b.selected {
             while x < inner.right() {
                 x = put(buf, inner, x, y, " ", style);
@@ -124,4 +138,47 @@ pub fn draw(
         &filter,
         if b.editing { th.warn() } else { th.dim() },
     );
+}
+
+/// The directory (ending in `/`) every address lies under, or `""`: `/d/a.h5` and `/d/e/b.h5`
+/// share `/d/`.
+pub fn common_dir<'a>(mut addresses: impl Iterator<Item = &'a str>) -> &'a str {
+    let Some(first) = addresses.next() else {
+        return "";
+    };
+    let dir_of = |a: &'a str| -> &'a str {
+        let path = a.split_once('#').map_or(a, |(p, _)| p);
+        path.rfind('/').map_or("", |i| &path[..=i])
+    };
+    let mut dir = dir_of(first);
+    for a in addresses {
+        let d = dir_of(a);
+        let same = dir
+            .char_indices()
+            .zip(d.chars())
+            .take_while(|((_, x), y)| x == y)
+            .last()
+            .map_or(0, |((i, c), _)| i + c.len_utf8());
+        dir = dir[..same].rfind('/').map_or("", |i| &dir[..=i]);
+    }
+    dir
+}
+
+#[cfg(test)]
+mod tests {
+    use super::common_dir;
+
+    #[test]
+    fn the_common_directory_ends_at_a_separator() {
+        assert_eq!(common_dir(["/d/a.h5", "/d/e/b.h5"].into_iter()), "/d/");
+        assert_eq!(common_dir(["/d/ab.h5", "/d/ac.h5"].into_iter()), "/d/");
+        assert_eq!(
+            common_dir(["/d/x#demo_1", "/d/x#demo_2"].into_iter()),
+            "/d/"
+        );
+        assert_eq!(common_dir(["/dx/a", "/dy/b"].into_iter()), "/");
+        assert_eq!(common_dir(["a.h5", "/d/b.h5"].into_iter()), "");
+        assert_eq!(common_dir(["/d/é/a", "/d/é/b"].into_iter()), "/d/é/");
+        assert_eq!(common_dir(std::iter::empty()), "");
+    }
 }
