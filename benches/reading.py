@@ -153,6 +153,26 @@ def main():
                      f"{rng(ratios, '{:.1f}')}x (CPU {rng([y / x for x, y in zip(ca, cn)], '{:.1f}')}x)",
                      f"{n} shares agree to 1e-9"))
 
+        # The floor: what any reader of these files must do at least, inflate every stored
+        # chunk once. libdeflate (the fastest inflater measured, benches/inflate.rs) on the
+        # stored chunks of one episode's three datasets, best of 20, times 100 episodes, shared
+        # over this machine's cores (perfectly parallel, no reading, no compute).
+        import re
+        per_ep = 0.0
+        for ds in ["steps/attn/self", "steps/grad/action/self", "steps/grad/action_features/self"]:
+            dump = os.path.join(out, "floor_chunks.bin")
+            subprocess.run([PY, os.path.join(ROOT, "benches/dump_chunks.py"), ep5, ds, dump],
+                           check=True, capture_output=True)
+            p = subprocess.run(["cargo", "bench", "--quiet", "--bench", "inflate", "--", dump,
+                                "3200", "20"], cwd=ROOT, check=True, capture_output=True, text=True)
+            per_ep += float(re.search(r"libdeflate\s+([0-9.]+) ms", p.stdout).group(1)) / 1e3
+        cores = os.cpu_count() or 1
+        floor = per_ep * 100 / cores
+        rows.append((f"summary's floor: inflate every stored chunk once (libdeflate, {cores} cores)",
+                     f"{floor:.3f} s: attnscope at {rng([t / floor for t in ts], '{:.1f}')}x the floor",
+                     f"h5py + NumPy at {rng([t / floor for t in tn], '{:.1f}')}x the floor",
+                     f"at most {rng([t / floor for t in tn], '{:.1f}')}x for any reader", ""))
+
     if a.only in (None, "all"):
         ts, tf = [], []
         for _ in range(a.rounds):
