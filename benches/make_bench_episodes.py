@@ -44,7 +44,7 @@ def tokens(n):
     return label, modality, camera
 
 
-def write(path, seed, steps, layers, heads, n, targets):
+def write(path, seed, steps, layers, heads, n, targets, spc=1):
     rng = np.random.default_rng(seed)
     label, modality, camera = tokens(n)
     tmp = path + ".part"
@@ -56,7 +56,7 @@ def write(path, seed, steps, layers, heads, n, targets):
         m = f.create_group("meta")
         m.attrs["task_name"] = f"bench_task_{seed % 30}"
         m.attrs["agent"] = "BAKU"
-        m.attrs["bench_params"] = json.dumps([steps, layers, heads, n, targets])
+        m.attrs["bench_params"] = json.dumps([steps, layers, heads, n, targets] + ([spc] if spc != 1 else []))
         tok = f.create_group("tokens")
         s = h5py.string_dtype()
         tok.create_dataset("label", data=label, dtype=s)
@@ -67,12 +67,12 @@ def write(path, seed, steps, layers, heads, n, targets):
         logits = rng.standard_normal(shape, dtype=np.float32) * 2
         a = np.exp(logits)
         a /= a.sum(-1, keepdims=True)
-        st.create_dataset("attn/self", data=a.astype(np.float32), chunks=(1,) + shape[1:], **kw)
+        st.create_dataset("attn/self", data=a.astype(np.float32), chunks=(spc,) + shape[1:], **kw)
         g = st.create_group("grad")
         g.attrs["targets"] = targets
         for t in targets:
             x = rng.standard_normal(shape, dtype=np.float32)
-            g.create_dataset(f"{t}/self", data=x, chunks=(1,) + shape[1:], **kw)
+            g.create_dataset(f"{t}/self", data=x, chunks=(spc,) + shape[1:], **kw)
         st.create_dataset("t", data=np.arange(steps, dtype=np.int64))
         succ = np.zeros(steps, dtype=np.uint8)
         if seed % 3 == 0:
@@ -91,10 +91,13 @@ def main():
     ap.add_argument("--tokens", type=int, default=5)
     ap.add_argument("--targets", default="action,action_features")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps-per-chunk", type=int, default=1,
+                    help="steps stored per chunk (the recorder writes 1)")
     a = ap.parse_args()
     targets = a.targets.split(",")
     os.makedirs(a.out, exist_ok=True)
-    want = json.dumps([a.steps, a.layers, a.heads, a.tokens, targets])
+    spc = a.steps_per_chunk
+    want = json.dumps([a.steps, a.layers, a.heads, a.tokens, targets] + ([spc] if spc != 1 else []))
     for i in range(a.episodes):
         p = os.path.join(a.out, f"ep_{i:04d}.h5")
         if os.path.exists(p):
@@ -104,7 +107,7 @@ def main():
                         continue
             except OSError:
                 pass
-        write(p, a.seed + i, a.steps, a.layers, a.heads, a.tokens, targets)
+        write(p, a.seed + i, a.steps, a.layers, a.heads, a.tokens, targets, spc)
     print(f"{a.episodes} episodes in {a.out}", file=sys.stderr)
 
 
