@@ -622,3 +622,36 @@ fn p_pairs_two_episodes_side_by_side() {
     assert_ne!(a.screen, Screen::Pair);
     assert!(a.status.as_deref().unwrap_or("").contains("no attention"));
 }
+
+/// The pair screen shares one step axis: the cursor runs to the longer episode's end (the
+/// open one may be the shorter), both plots mark the same step on the same axis, the shorter
+/// says where it ends; back on the open episode alone the step is its own again. The picker's
+/// prompt gives way to what was paired.
+#[test]
+fn the_pair_screen_runs_to_the_longer_episodes_end() {
+    let mut short = baku_episode(25);
+    short.address = "/d/short.h5".into();
+    let mut long = baku_episode(40);
+    long.address = "/d/long.h5".into();
+    let mut a = app(vec![short, long, baku_episode(10)], 120, 40);
+    keys(&mut a, "<enter>p");
+    assert!(a
+        .status
+        .as_deref()
+        .unwrap_or("")
+        .contains("pick the episode"));
+    keys(&mut a, "j<enter>");
+    assert_eq!((a.screen, a.pair), (Screen::Pair, Some(1)));
+    let status = a.status.clone().unwrap_or_default();
+    assert!(status.contains("B: long.h5, aligned by step"), "{status}");
+    common::harness::settle(&mut a);
+    keys(&mut a, "<end>");
+    assert_eq!(a.step(), 39, "the longer episode's last step");
+    let t = common::harness::text(&a);
+    assert!(t.contains("A · action (ends at step 24)"), "{t}");
+    assert_eq!(t.matches("▲39").count(), 2, "both plots mark step 39: {t}");
+    assert!(t.contains("39/39"), "{t}");
+    keys(&mut a, "<esc>");
+    assert_eq!(a.screen, Screen::Inspect);
+    assert_eq!(a.step(), 24, "back to the open episode's own steps");
+}

@@ -157,11 +157,15 @@ impl App {
         self.playback.step
     }
 
-    /// The last valid step (0 for an empty episode).
+    /// The last valid step (0 for an empty episode): of the open episode, or on the pair
+    /// screen of the longer of the two.
     pub fn last_step(&self) -> usize {
-        self.episode()
-            .map(|e| e.steps.saturating_sub(1))
-            .unwrap_or(0)
+        let steps = self.episode().map_or(0, |e| e.steps);
+        let steps = match self.pair_episode() {
+            Some(b) if self.screen_shown() == Screen::Pair => steps.max(b.steps),
+            _ => steps,
+        };
+        steps.saturating_sub(1)
     }
 
     /// The names of the main targets of the open episode ([`analysis::main_targets`]).
@@ -977,6 +981,9 @@ impl App {
                 self.refilter();
             }
         }
+        // The pair screen's steps run to the longer episode's end; anywhere else, to the open
+        // one's.
+        self.playback.step = self.playback.step.min(self.last_step());
         self.request();
     }
 
@@ -1039,6 +1046,16 @@ impl App {
         }
         self.pair = Some(i);
         self.screen = Screen::Pair;
+        // The picker's prompt is done with: say what is paired instead.
+        if let Some(ep) = self.entries.get(i) {
+            let name = ep
+                .address
+                .rsplit('/')
+                .next()
+                .unwrap_or(&ep.address)
+                .to_string();
+            self.say(format!("B: {name}, aligned by step with A; esc: back"));
+        }
         if let Some(ep) = self.entries.get(i).cloned() {
             if !self.caches.contains_key(&ep.address) {
                 self.caches

@@ -156,6 +156,7 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
                 status,
                 cursor: step,
                 focused: app.focus == Panel::Shares,
+                axis: None,
             },
         );
     }
@@ -272,7 +273,7 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
             r,
             th,
             &scrubber::ScrubberProps {
-                steps: ep.steps,
+                steps: ep.steps.max(app.last_step() + 1),
                 step,
                 t: ep.t.get(step).copied().unwrap_or(step as i64),
                 playing: app.playback.playing,
@@ -495,11 +496,23 @@ fn pair(buf: &mut Buffer, areas: &Areas, app: &App) {
         )
     };
     let sides = [("A", a, false), ("B", b, true)];
+    // One x axis for both (the longer episode's steps), one y axis for both plots of shares:
+    // a column, a height mean the same step and share on either side.
+    let span = a.steps.max(b.steps);
+    let range = [
+        app.shares_of(&target, c.params),
+        app.pair_shares(&target, c.params),
+    ]
+    .into_iter()
+    .flatten()
+    .map(|s| s.y_range())
+    .reduce(|x, y| (x.0.min(y.0), x.1.max(y.1)));
+    let axis = range.map(|range| modality::SharedAxis { steps: span, range });
     for (k, (name, ep, is_pair)) in sides.iter().enumerate() {
         let Some((_, heat)) = areas.heatmaps.get(k) else {
             continue;
         };
-        let cursor = step.min(ep.steps.saturating_sub(1));
+        let cursor = step.min(span.saturating_sub(1));
         let line = Rect::new(heat.x, heat.y.saturating_sub(1), heat.width, 1);
         put(
             buf,
@@ -523,7 +536,7 @@ fn pair(buf: &mut Buffer, areas: &Areas, app: &App) {
             )
         };
         let mut title = format!("{name} · {target} →");
-        if step >= ep.steps {
+        if ep.steps < span {
             title = format!(
                 "{name} · {target} (ends at step {}) →",
                 ep.steps.saturating_sub(1)
@@ -540,7 +553,7 @@ fn pair(buf: &mut Buffer, areas: &Areas, app: &App) {
                 norm: c.norm,
                 state,
                 data,
-                steps: ep.steps,
+                steps: span,
                 cursor,
                 mode: c.columns,
                 focused: k == 0,
@@ -561,6 +574,7 @@ fn pair(buf: &mut Buffer, areas: &Areas, app: &App) {
                         status: None,
                         cursor,
                         focused: false,
+                        axis,
                     },
                 );
             }

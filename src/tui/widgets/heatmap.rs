@@ -163,7 +163,8 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
         );
         for c in 0..cols.count {
             let x = grid.x + c as u16 * cols.cell_w;
-            if is_absent(data, &cols, c, r) {
+            // Past the data's last step (the shorter episode of a pair): nothing, not "invalid".
+            if is_absent(data, &cols, c, r) || cols.steps_of(c).all(|s| s >= data.steps()) {
                 for dx in 0..cols.cell_w {
                     cell(buf, grid, x + dx, y, ' ', theme.text());
                 }

@@ -77,12 +77,25 @@ impl Braille {
 
 /// Plots series (each `values[t]` in [lo, hi], NaN = gap) over steps into a braille canvas.
 pub fn plot(series: &[Vec<f64>], w: usize, h: usize, lo: f64, hi: f64) -> Braille {
+    plot_over(series, None, w, h, lo, hi)
+}
+
+/// [`plot`] over an x axis of `steps` steps (`None`: each series' own length), so that plots of
+/// episodes of different lengths put a step at the same column.
+pub fn plot_over(
+    series: &[Vec<f64>],
+    steps: Option<usize>,
+    w: usize,
+    h: usize,
+    lo: f64,
+    hi: f64,
+) -> Braille {
     let mut c = Braille::new(w, h);
     let xd = (2 * w).saturating_sub(1) as f64;
     let yd = (4 * h).saturating_sub(1) as f64;
     let span = if hi > lo { hi - lo } else { 1.0 };
     for (si, vals) in series.iter().enumerate() {
-        let n = vals.len();
+        let n = steps.unwrap_or(vals.len()).max(vals.len());
         let mut prev: Option<(i64, i64)> = None;
         for (t, &v) in vals.iter().enumerate() {
             if !v.is_finite() {
@@ -122,6 +135,15 @@ pub struct ModalityProps<'a> {
     pub status: Option<String>,
     pub cursor: usize,
     pub focused: bool,
+    /// An axis shared with another plot (the pair screen's A and B); `None`: the data's own.
+    pub axis: Option<SharedAxis>,
+}
+
+/// The x extent (steps) and y range of a plot drawn beside another, so both read alike.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SharedAxis {
+    pub steps: usize,
+    pub range: (f64, f64),
 }
 
 pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
@@ -132,7 +154,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
     let right = Line::from(Span::styled(
         match v.shares {
             Some(sh) => {
-                let (lo, hi) = sh.y_range();
+                let (lo, hi) = v.axis.map_or_else(|| sh.y_range(), |a| a.range);
                 if sh.film.is_some() {
                     format!("shares · FiLM: grad×input · axis {lo:.2}–{hi:.2} ")
                 } else {
@@ -198,7 +220,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
         return;
     }
     // The y axis spans the data's range (said at its ends), not 0..1.
-    let (lo, hi) = sh.y_range();
+    let (lo, hi) = v.axis.map_or_else(|| sh.y_range(), |a| a.range);
     put(
         buf,
         inner,
@@ -218,8 +240,17 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
     let series: Vec<Vec<f64>> = (0..names.len())
         .map(|g| values.column(g).to_vec())
         .collect();
-    let n = values.nrows();
-    let cur = column_of(t, n, w);
+    let rows = values.nrows();
+    // The x axis: the data's steps, or the shared axis's (where the cursor may be past the
+    // data's end: it is drawn where the step falls, the legend holding the last step's values).
+    let (n, cursor) = match v.axis {
+        Some(a) => (
+            a.steps.max(rows),
+            v.cursor.min(a.steps.max(rows).saturating_sub(1)),
+        ),
+        None => (rows, t),
+    };
+    let cur = column_of(cursor, n, w);
     if theme.monochrome() {
         // One glyph per series and column, at the column's mean.
         for cxx in 0..w {
@@ -238,7 +269,10 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
                     (cxx * n / w, ((cxx + 1) * n / w).max(cxx * n / w + 1))
                 };
                 let (mut sum, mut k) = (0.0, 0);
-                for v in vals[a.min(n)..b.min(n)].iter().filter(|v| v.is_finite()) {
+                for v in vals[a.min(rows)..b.min(rows)]
+                    .iter()
+                    .filter(|v| v.is_finite())
+                {
                     sum += v;
                     k += 1;
                 }
@@ -258,10 +292,10 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
             }
         }
     } else {
-        let canvas = plot(&series, w, h, lo, hi);
+        let canvas = plot_over(&series, Some(n), w, h, lo, hi);
         draw_canvas(buf, inner, theme, &canvas, cx, w, h, cur);
     }
-    draw_axis(buf, inner, theme, cx, w, h, n, t, cur);
+    draw_axis(buf, inner, theme, cx, w, h, n, cursor, cur);
 }
 
 #[allow(clippy::too_many_arguments)]
