@@ -69,18 +69,29 @@ pub struct HeatmapProps<'a> {
 pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
     let grid = heatmap_grid(area);
     let cols = columns(v.steps, grid.width, v.cursor, v.mode);
-    let mode_label = if cols.bin() > 1 {
-        format!("step {} · fit ≤{}/col · z: zoom ", v.cursor, cols.bin())
+    // What the columns show, in full and short (a narrow panel keeps the bin width or the
+    // zoomed range over the key hint).
+    let (mode_label, mode_short) = if cols.bin() > 1 {
+        (
+            format!("step {} · fit ≤{}/col · z: zoom ", v.cursor, cols.bin()),
+            format!("≤{}/col ", cols.bin()),
+        )
     } else if cols.count < v.steps {
-        format!(
-            "step {} · zoom {}–{}/{} · z: fit ",
-            v.cursor,
+        let range = format!(
+            "{}–{}/{}",
             cols.start,
             cols.start + cols.count.saturating_sub(1),
             v.steps
+        );
+        (
+            format!("step {} · zoom {range} · z: fit ", v.cursor),
+            format!("{range} "),
         )
     } else {
-        format!("step {} of {} ", v.cursor, v.steps)
+        (
+            format!("step {} of {} ", v.cursor, v.steps),
+            format!("{}/{} ", v.cursor, v.steps),
+        )
     };
     let mut title = vec![
         Span::styled(format!(" {} ", v.title), theme.bold()),
@@ -89,11 +100,27 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
             theme.accent(),
         ),
     ];
-    if v.warned {
-        title.push(Span::styled("⚠ degenerate target ", theme.warn()));
+    let used: usize = title.iter().map(|s| s.content.chars().count()).sum();
+    let width = (area.width as usize).saturating_sub(5);
+    let fits = |extra: usize, label: &str| used + extra + label.chars().count() <= width;
+    let words = "⚠ degenerate target ";
+    let warn_w = |w: &str| if v.warned { w.chars().count() } else { 0 };
+    // The words where the title has room beside the columns' label; else the mark alone (the
+    // episode panel has the words), then the short label, then the short label alone.
+    let (warning, label) = if fits(warn_w(words), &mode_label) {
+        (words, mode_label)
+    } else if fits(warn_w("⚠ "), &mode_label) {
+        ("⚠ ", mode_label)
+    } else if fits(warn_w("⚠ "), &mode_short) {
+        ("⚠ ", mode_short)
+    } else {
+        ("", mode_short)
+    };
+    if v.warned && !warning.is_empty() {
+        title.push(Span::styled(warning, theme.warn()));
     }
     let title = Line::from(title);
-    let right = Line::from(Span::styled(mode_label, theme.dim()));
+    let right = Line::from(Span::styled(label, theme.dim()));
     let inner = panel(buf, area, theme, title, Some(right), v.focused);
     if inner.width == 0 || inner.height == 0 {
         return;
