@@ -75,7 +75,10 @@ fn s_saves_the_current_step_and_demo_opens_the_samples() {
     assert!(pane.contains("KITCHEN_SCENE3_turn_on_the_stove"), "{pane}");
     // Files are named relative to the directory they share, said in the title: the untrained
     // policy's sample is told apart from the trained one's on the same task by its name.
-    assert!(pane.contains("episodes in ") && pane.contains("samples/ "), "{pane}");
+    assert!(
+        pane.contains("episodes in ") && pane.contains("samples/ "),
+        "{pane}"
+    );
     assert!(pane.contains(" untrained-libero_90-"), "{pane}");
     t.send(&["q"]);
     t.wait_gone(&shown);
