@@ -3,6 +3,8 @@
 //! the frame as shown; agentview is stored upside down, its maps with it.
 
 mod common;
+#[path = "common/gif.rs"]
+mod gif;
 #[path = "common/python.rs"]
 mod python;
 
@@ -218,7 +220,6 @@ fn the_app_overlays_the_map_and_says_where_there_is_none() {
 fn the_animation_carries_the_map_over_the_frames() {
     use attnscope::analysis::Cache;
     use attnscope::export::animation::{self, AnimationFormat};
-    use image::AnimationDecoder;
     let ep = attnscope::episode::open_one(&file()).unwrap();
     let cache = Cache::new();
     let opts = ExportOptions::default();
@@ -239,33 +240,8 @@ fn the_animation_carries_the_map_over_the_frames() {
         &mut |_| {},
     )
     .unwrap();
-    let frames = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
-        std::fs::File::open(&path).unwrap(),
-    ))
-    .unwrap()
-    .into_frames()
-    .collect_frames()
-    .unwrap();
+    let frames = gif::decode_gif(&path);
     assert_eq!(frames.len(), ep.steps);
-    // Mean channel difference between a camera figure and the frame image at `at`.
-    let err = |img: &image::RgbaImage, at: (i32, i32), fig: &export::figure::FrameFig| {
-        let (h, w, _) = fig.pixels.dim();
-        let s = fig.scale as i32;
-        let mut sum = 0u64;
-        for y in 0..h {
-            for x in 0..w {
-                let want = fig.pixel(y, x);
-                let p = img.get_pixel(
-                    (at.0 + x as i32 * s + s / 2) as u32,
-                    (at.1 + 24 + y as i32 * s + s / 2) as u32,
-                );
-                sum += want.0.abs_diff(p[0]) as u64
-                    + want.1.abs_diff(p[1]) as u64
-                    + want.2.abs_diff(p[2]) as u64;
-            }
-        }
-        sum as f64 / (3 * h * w) as f64
-    };
     for (k, frame) in frames.iter().enumerate() {
         let fig = animation::episode_frame(&ep, &cache, &opts, k).unwrap();
         let bare = animation::episode_frame(&ep, &cache, &plain, k).unwrap();
@@ -293,8 +269,8 @@ fn the_animation_carries_the_map_over_the_frames() {
                 bare.cameras[c].overlay.is_none(),
                 "frame_map none: the plain frame"
             );
-            let own = err(frame.buffer(), l.cameras[c], &fig.cameras[c]);
-            let other = err(frame.buffer(), l.cameras[c], &bare.cameras[c]);
+            let own = gif::camera_error(frame.buffer(), l.cameras[c], &fig.cameras[c]);
+            let other = gif::camera_error(frame.buffer(), l.cameras[c], &bare.cameras[c]);
             assert!(
                 own < 0.5 * other,
                 "step {k} {}: {own} vs the plain frame's {other}",
