@@ -569,8 +569,10 @@ impl Figure for LinesFig {
         let t_n = self.data.nrows();
         let (ylo, yhi) = self.y_range();
         let xhi = (t_n as f64 - 0.5).max(0.5);
+        // A title longer than the plot is wide is cut at its end (centred, it would lose both).
+        let title = fit_text(&self.title, 16.0, (w - LEGEND_W) as i32 - 20);
         let mut chart = ChartBuilder::on(&plot)
-            .caption(&self.title, text(16.0))
+            .caption(&title, text(16.0))
             .margin(10)
             .x_label_area_size(40)
             .y_label_area_size(64)

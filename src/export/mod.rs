@@ -442,7 +442,7 @@ pub fn faithfulness_figure(ep: &Episode, st: &crate::analysis::faith::FaithStep)
     let every_k = st.k.iter().enumerate().all(|(i, &k)| i == k);
     LinesFig {
         title: format!(
-            "deletion curves · target {} · {} · {} · legend: rank and gap at the step",
+            "deletion curves · target {} · {} · legend: rank and gap at the step · {}",
             st.target,
             step_desc(ep, st.step),
             figure_name(ep)
