@@ -1138,3 +1138,39 @@ fn a_tick_at_zero_reads_zero() {
         }
     }
 }
+
+/// A line figure's title longer than its plot is cut at its end with an ellipsis (its start,
+/// what the figure is of, kept), a short one drawn whole.
+#[test]
+fn a_long_line_figure_title_is_cut_at_its_end() {
+    use attnscope::export::figure::LinesFig;
+    let dir = out_dir("long_title");
+    let long = format!(
+        "deletion curves · target action · {}",
+        "a_long_file_name_".repeat(12)
+    );
+    for (stem, title) in [("long", long.clone()), ("short", "action".to_string())] {
+        let fig = LinesFig {
+            title: title.clone(),
+            x_desc: "step",
+            y_desc: "action".into(),
+            names: vec!["dx".into()],
+            data: ndarray::Array2::from_shape_fn((10, 1), |(t, _)| t as f64),
+            step: 3,
+            invalid: Vec::new(),
+            y_range: None,
+        };
+        export::write_figure(&fig, &dir, stem, Format::Svg).unwrap();
+        let svg = std::fs::read_to_string(dir.join(format!("{stem}.svg"))).unwrap();
+        let texts = svg_texts(&svg);
+        if stem == "short" {
+            assert!(texts.iter().any(|t| *t == title), "{texts:?}");
+        } else {
+            let cut = texts
+                .iter()
+                .find(|t| t.starts_with("deletion curves · target action · a_long"))
+                .unwrap_or_else(|| panic!("{texts:?}"));
+            assert!(cut.ends_with('…') && cut.len() < long.len() / 2, "{cut}");
+        }
+    }
+}
