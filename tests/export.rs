@@ -1164,7 +1164,7 @@ fn a_long_line_figure_title_is_cut_at_its_end() {
         let svg = std::fs::read_to_string(dir.join(format!("{stem}.svg"))).unwrap();
         let texts = svg_texts(&svg);
         if stem == "short" {
-            assert!(texts.iter().any(|t| *t == title), "{texts:?}");
+            assert!(texts.contains(&title), "{texts:?}");
         } else {
             let cut = texts
                 .iter()
