@@ -515,6 +515,22 @@ fn unreadable_files_are_listed_with_their_reason() {
     );
 }
 
+/// A catalog longer than the browser says which rows it shows and how to reach the rest; the
+/// window follows the selection.
+#[test]
+fn a_long_catalog_says_which_rows_it_shows() {
+    let entries: Vec<_> = (0..30).map(|i| libero_demo(10, i)).collect();
+    let mut a = app(entries, 80, 24);
+    let t = common::harness::text(&a);
+    assert!(t.contains("rows 1–18 of 30, j/k · 30/30 shown"), "{t}");
+    keys(&mut a, &"j".repeat(25));
+    let t = common::harness::text(&a);
+    assert!(t.contains("of 30, j/k") && !t.contains("rows 1–18"), "{t}");
+    let a = app((0..3).map(|i| libero_demo(10, i)).collect(), 80, 24);
+    let t = common::harness::text(&a);
+    assert!(t.contains("3/3 shown") && !t.contains("rows "), "{t}");
+}
+
 /// Issue 13: f jumps to the first success; > and < to the steps where the readout row changes
 /// most; the start layer, fusion and raw/gradcam layer are set in the app.
 #[test]

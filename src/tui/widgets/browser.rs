@@ -35,18 +35,31 @@ pub fn draw(
             th.dim(),
         ),
     ]);
+    let first = browser_first_row(area, b.selected, b.visible.len());
+    let cap = browser_capacity(area);
+    // Rows that do not fit are said (they scroll with the selection).
+    let rows = if b.visible.len() > cap {
+        format!(
+            "rows {}–{} of {}, j/k · ",
+            first + 1,
+            (first + cap).min(b.visible.len()),
+            b.visible.len()
+        )
+    } else {
+        String::new()
+    };
     let right = Line::from(Span::styled(
         if unreadable.is_empty() {
-            format!("{}/{} shown ", b.visible.len(), entries.len())
+            format!("{rows}{}/{} shown ", b.visible.len(), entries.len())
         } else {
             format!(
-                "{}/{} shown · {} unreadable ",
+                "{rows}{}/{} shown · {} unreadable ",
                 b.visible.len(),
                 entries.len(),
                 unreadable.len()
             )
         },
-        th.dim(),
+        if rows.is_empty() { th.dim() } else { th.warn() },
     ));
     let inner = panel(buf, area, th, title, Some(right), true);
     if inner.width == 0 || inner.height < 2 {
@@ -59,8 +72,6 @@ pub fn draw(
         "#", "kind", "task", "steps", "success", "file"
     );
     put(buf, inner, inner.x, inner.y, &header, th.dim());
-    let first = browser_first_row(area, b.selected, b.visible.len());
-    let cap = browser_capacity(area);
     for (row, &i) in b.visible.iter().enumerate().skip(first).take(cap) {
         let e = &entries[i];
         let y = inner.y + 1 + (row - first) as u16;
