@@ -487,6 +487,17 @@ fn libero_actions_are_named_as_deltas_where_env_args_says_so() {
             Some("OSC_POSE (actions are deltas)"),
         ),
         (
+            "controller_kwarg",
+            "import h5py, json, sys\n\
+             with h5py.File(sys.argv[1], 'r+') as f:\n\
+             \x20   a = json.loads(f['data'].attrs['env_args'])\n\
+             \x20   del a['env_kwargs']['controller_configs']\n\
+             \x20   a['env_kwargs']['controller'] = 'OSC_POSE'\n\
+             \x20   f['data'].attrs['env_args'] = json.dumps(a)\n",
+            ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"],
+            Some("OSC_POSE (actions are deltas)"),
+        ),
+        (
             "no_env_args",
             "import h5py, sys\n\
              with h5py.File(sys.argv[1], 'r+') as f:\n\

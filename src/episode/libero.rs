@@ -103,6 +103,9 @@ struct Common {
 /// writes `{"type", "env_name", "problem_name", "bddl_file", "env_kwargs"}`, the env kwargs
 /// holding robosuite's `controller_configs` (`"control_delta": true` for LIBERO's OSC_POSE;
 /// robosuite 1.5 moves it under `body_parts.<arm>`, or says `"input_type": "delta"`).
+/// Without `controller_configs`, LIBERO's env kwarg `"controller": "OSC_POSE"` (what
+/// `OffScreenRenderEnv` takes: LIBERO's ControlEnv loads robosuite's default config of that
+/// controller, `"control_delta": true` for OSC_POSE and OSC_POSITION) says deltas too.
 /// `None` where it says nothing (or is not JSON: the names are all it is read for).
 fn control_delta(env_args: &str) -> Option<bool> {
     fn find(v: &serde_json::Value) -> Option<bool> {
@@ -118,16 +121,24 @@ fn control_delta(env_args: &str) -> Option<bool> {
         obj.values().find_map(find)
     }
     let v: serde_json::Value = serde_json::from_str(env_args).ok()?;
-    find(v.get("env_kwargs")?.get("controller_configs")?)
+    let kwargs = v.get("env_kwargs")?;
+    match kwargs.get("controller_configs") {
+        Some(c) => find(c),
+        None => match kwargs.get("controller").and_then(|x| x.as_str()) {
+            Some("OSC_POSE" | "OSC_POSITION") => Some(true),
+            _ => None,
+        },
+    }
 }
 
 /// The controller `env_args` names (`OSC_POSE`).
 fn controller_type(env_args: &str) -> Option<String> {
     let v: serde_json::Value = serde_json::from_str(env_args).ok()?;
-    let t = v
-        .get("env_kwargs")?
-        .get("controller_configs")?
-        .get("type")?;
+    let kwargs = v.get("env_kwargs")?;
+    let t = match kwargs.get("controller_configs") {
+        Some(c) => c.get("type")?,
+        None => kwargs.get("controller")?,
+    };
     t.as_str().map(str::to_string)
 }
 
