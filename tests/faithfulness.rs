@@ -516,7 +516,13 @@ mod app {
                     continue; // the comparison shows the header's head weighting
                 }
                 let m = f.means("action", key).unwrap();
-                let title = format!("#{} gap {:.3} {}·mean", rank + 1, m.gap, p.method.name());
+                let n = f.ranking("action").len();
+                let title = format!(
+                    "#{}/{n} gap {:.3} {}·mean",
+                    rank + 1,
+                    m.gap,
+                    p.method.name()
+                );
                 let pos = s
                     .find(&title)
                     .unwrap_or_else(|| panic!("{title:?} in\n{s}"));
@@ -553,14 +559,14 @@ mod app {
         keys(&mut a, "c");
         settle(&mut a);
         let s = text(&a);
-        assert!(s.contains("#1 gap") && !s.contains("at this step"), "{s}");
+        assert!(s.contains("#1/7 gap") && !s.contains("at this step"), "{s}");
         keys(&mut a, "F");
         settle(&mut a);
         let s = text(&a);
-        assert!(s.contains("at this step") && !s.contains("#1 gap"), "{s}");
+        assert!(s.contains("at this step") && !s.contains("#1/7 gap"), "{s}");
         snap("faith_full", &a);
         keys(&mut a, "F");
-        assert!(text(&a).contains("#1 gap"));
+        assert!(text(&a).contains("#1/7 gap"));
         // From the inspector, F goes straight to it.
         keys(&mut a, "<esc>F");
         settle(&mut a);

@@ -388,9 +388,16 @@ fn heatmaps(buf: &mut Buffer, areas: &Areas, app: &App) {
             let means = ep.faithfulness.as_ref().and_then(|f| {
                 crate::analysis::faith::key_of(&params).and_then(|k| f.means(&target, &k))
             });
+            // The rank counts every method x head weighting the file ranked (`#2/7`): the
+            // panels of other weightings are not on screen.
+            let ranked = ep
+                .faithfulness
+                .as_ref()
+                .map_or(0, |f| f.ranking(&target).len());
             let title = match means {
                 Some(_) if m == crate::relevancy::Method::Shapley => "ground truth".to_string(),
                 Some(f) => match f.rank {
+                    Some(r) if ranked > 0 => format!("#{r}/{ranked} gap {:.3}", f.gap),
                     Some(r) => format!("#{r} gap {:.3}", f.gap),
                     None => format!("gap {:.3}", f.gap),
                 },
