@@ -515,6 +515,43 @@ fn unreadable_files_are_listed_with_their_reason() {
     );
 }
 
+/// The layers x heads grid prints every probability of its maps where a slot is wide enough
+/// (120x40 for a 2-layer, 2-head, 5-token episode: three 5x5 maps across, each value 5
+/// columns; 200x60 for BAKU's 8 x 4), and draws them as pixels where it is not (80x24).
+#[test]
+fn the_grid_shows_the_values_where_its_slots_have_room() {
+    let values = |ep: attnscope::episode::Episode, w, h| {
+        let mut a = app(vec![ep], w, h);
+        keys(&mut a, "<enter>A");
+        common::harness::settle(&mut a);
+        let t = common::harness::text(&a);
+        // Numbers like 0.42 or .42 (two decimals after a point).
+        let b = t.as_bytes();
+        (1..b.len().saturating_sub(2))
+            .filter(|&i| b[i] == b'.' && b[i + 1].is_ascii_digit() && b[i + 2].is_ascii_digit())
+            .count()
+    };
+    let (layers, heads, n) = match baku_episode(40).layout {
+        Some(attnscope::episode::Layout::SelfAttn { layers, heads, n }) => (layers, heads, n),
+        other => panic!("{other:?}"),
+    };
+    let wide = values(baku_episode(40), 120, 40);
+    assert!(
+        wide >= layers * (heads + 1) * n * n,
+        "every value of every map (heads and their mean) at 120x40: {wide}"
+    );
+    assert_eq!(values(baku_episode(40), 80, 24), 0, "pixels only at 80x24");
+    // A BAKU-size sample (8 layers x 4 heads, 5 tokens) at 200x60: five maps across, a row
+    // per map row, every layer on screen with its values.
+    let sample = attnscope::episode::open_one(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/samples/libero_90-task20-KITCHEN_SCENE3_turn_on_the_stove-ep0.h5"
+    ))
+    .unwrap();
+    let got = values(sample, 200, 60);
+    assert!(got >= 8 * 5 * 25, "all 40 maps' values at 200x60: {got}");
+}
+
 /// A catalog longer than the browser says which rows it shows and how to reach the rest; the
 /// window follows the selection.
 #[test]

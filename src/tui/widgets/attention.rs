@@ -380,8 +380,13 @@ fn draw_grid(
     let cell_w = (inner.width as usize / cols).max(4);
     let avail = inner.height.saturating_sub(1) as usize;
     // At least a name row and two map rows a layer; the layers that do not fit scroll with
-    // the selection (and are said).
-    let cell_h = (avail / layers).max(3);
+    // the selection (and are said). Where a slot is wide enough for every value of a map
+    // (5 columns each), a layer gets a row per map row, so the values are drawn.
+    let (mr, mc) = maps[0].first().map_or((0, 0), |m| m.dim());
+    let mut cell_h = (avail / layers).max(3);
+    if mr > 0 && cell_w.saturating_sub(2) / mc.max(1) >= 5 && cell_h < mr + 1 && avail > mr {
+        cell_h = mr + 1;
+    }
     let fit = (avail / cell_h).max(1).min(layers);
     let sel_l = p.layer.min(layers - 1);
     let sel_h = p.head.unwrap_or(cols - 1).min(cols - 1);
@@ -402,8 +407,14 @@ fn draw_grid(
             let style = if sel { th.cursor() } else { th.dim() };
             let name = if sel { format!("▶ {name}") } else { name };
             put(buf, inner, x0, y0, &fit_str(&name, cell_w - 1), style);
-            let r =
-                Rect::new(x0, y0 + 1, (cell_w - 2) as u16, (cell_h - 2) as u16).intersection(inner);
+            // Below the name, the map; a blank row before the next layer's name where the
+            // slot has a row to spare.
+            let map_h = if cell_h >= mr + 2 {
+                cell_h - 2
+            } else {
+                cell_h - 1
+            };
+            let r = Rect::new(x0, y0 + 1, (cell_w - 2) as u16, map_h as u16).intersection(inner);
             pixel_map(buf, r, th, m);
         }
     }
