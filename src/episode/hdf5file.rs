@@ -787,57 +787,29 @@ impl H5Tree {
                     let b = steps.end.min(c_first + cs);
                     let (out_off, len) = ((a - steps.start) * se, (b - a) * se);
                     let skip = (a - c_first) * se;
+                    let decode = |out: Out| {
+                        dec.decode(
+                            stored,
+                            &plan.pipeline,
+                            loc.mask,
+                            plan.elem,
+                            chunk_elems,
+                            out,
+                        )
+                    };
                     let res = match &mut data {
-                        Floats::F32(d) => {
-                            let d = &mut d[out_off..out_off + len];
-                            if skip == 0 {
-                                dec.decode(
-                                    stored,
-                                    &plan.pipeline,
-                                    loc.mask,
-                                    plan.elem,
-                                    chunk_elems,
-                                    Out::F32(d),
-                                )
-                            } else {
-                                let mut tmp = vec![0f32; skip + len];
-                                let r = dec.decode(
-                                    stored,
-                                    &plan.pipeline,
-                                    loc.mask,
-                                    plan.elem,
-                                    chunk_elems,
-                                    Out::F32(&mut tmp),
-                                );
-                                d.copy_from_slice(&tmp[skip..]);
-                                r
-                            }
-                        }
-                        Floats::F64(d) => {
-                            let d = &mut d[out_off..out_off + len];
-                            if skip == 0 {
-                                dec.decode(
-                                    stored,
-                                    &plan.pipeline,
-                                    loc.mask,
-                                    plan.elem,
-                                    chunk_elems,
-                                    Out::F64(d),
-                                )
-                            } else {
-                                let mut tmp = vec![0f64; skip + len];
-                                let r = dec.decode(
-                                    stored,
-                                    &plan.pipeline,
-                                    loc.mask,
-                                    plan.elem,
-                                    chunk_elems,
-                                    Out::F64(&mut tmp),
-                                );
-                                d.copy_from_slice(&tmp[skip..]);
-                                r
-                            }
-                        }
+                        Floats::F32(d) => decode_part(
+                            &mut d[out_off..out_off + len],
+                            skip,
+                            |x: &mut [f32]| Out::F32(x),
+                            decode,
+                        ),
+                        Floats::F64(d) => decode_part(
+                            &mut d[out_off..out_off + len],
+                            skip,
+                            |x: &mut [f64]| Out::F64(x),
+                            decode,
+                        ),
                     };
                     res.map_err(|e| fail(c, e.0))?;
                 }
@@ -1116,6 +1088,24 @@ impl Tree for H5Tree {
             )),
         }
     }
+}
+
+/// Decodes a chunk into `d`, the part of the output from the chunk's value `skip` on: straight
+/// into `d` where the part starts the chunk, else through a scratch buffer of `skip + d.len()`
+/// values (a decoder writes a chunk's first values).
+fn decode_part<T: Copy + Default, E>(
+    d: &mut [T],
+    skip: usize,
+    wrap: impl Fn(&mut [T]) -> Out<'_>,
+    decode: impl FnOnce(Out) -> Result<(), E>,
+) -> Result<(), E> {
+    if skip == 0 {
+        return decode(wrap(d));
+    }
+    let mut tmp = vec![T::default(); skip + d.len()];
+    let r = decode(wrap(&mut tmp));
+    d.copy_from_slice(&tmp[skip..]);
+    r
 }
 
 #[cfg(test)]
