@@ -688,3 +688,53 @@ fn export_writes_the_curves_and_the_table() {
         .any(|l| l.starts_with("action             shapley")));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The figure's legend words each map's standing with the one label function the screen uses
+/// (`views::format::standing`): the step's rank out of the step's ranked maps and its gap, the
+/// Shapley values as the ground truth; the random orders' area by `format::number`.
+#[test]
+fn the_deletion_figure_labels_come_from_the_format_module() {
+    use attnscope::analysis::views::format;
+    let ep = episode::open_one(&file()).unwrap();
+    let st = FaithTarget::load(&ep, "action").unwrap().step(3);
+    let fig = attnscope::export::faithfulness_figure(&ep, &st);
+    let ranked = st.ranked();
+    assert!(ranked.len() > 2, "{}", ranked.len());
+    for (i, m) in ranked.iter().enumerate() {
+        let want = format!(
+            "{} {}",
+            m.key,
+            format::standing(Some(i + 1), ranked.len(), m.gap, false)
+        );
+        assert!(fig.names.contains(&want), "{want:?} not in {:?}", fig.names);
+        assert!(want.contains(&format!("#{}/{} gap ", i + 1, ranked.len())));
+    }
+    let sh = st.method(SHAPLEY).unwrap();
+    let truth = format!("{SHAPLEY} ground truth {}", format::gap_label(sh.gap));
+    assert!(
+        fig.names.contains(&truth),
+        "{truth:?} not in {:?}",
+        fig.names
+    );
+    let r = st.random.as_ref().unwrap();
+    let random = format!("random (mean) area {}", format::number(r.area_mean));
+    assert_eq!(fig.names.last(), Some(&random));
+}
+
+/// The share plot's axis is said in the figure as the view model words it
+/// (`ShareLines::axis_label`, which the screen's panel title takes too).
+#[test]
+fn the_share_figure_says_the_axis_of_the_view_model() {
+    let ep = episode::open_one(&file()).unwrap();
+    let tl = analysis::timeline(&ep, "action", &Params::default(), |_, _| true)
+        .unwrap()
+        .unwrap();
+    let film = faith::film_share(&ep, "action").unwrap();
+    let lines = analysis::views::ShareLines::new(&ep, &tl)
+        .unwrap()
+        .with_film(Some(film));
+    let fig = attnscope::export::share_figure(&ep, &lines, 2);
+    let axis = lines.axis_label();
+    assert!(axis.starts_with("axis ") && axis.contains('–'), "{axis}");
+    assert_eq!(fig.y_desc, format!("share of the readout row ({axis})"));
+}

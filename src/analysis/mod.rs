@@ -1,4 +1,4 @@
-//! What the views need from the relevancy core over a whole episode: the readout row of one
+//! What the screens and figures need from the relevancy core over a whole episode: the readout row of one
 //! step, the T x N relevancy timeline per (target, params), modality shares, and a cache.
 //!
 //! The terminal app and the exports both take their numbers from here, so a figure and a

@@ -1,5 +1,6 @@
 //! What an episode's relevancy explains, written once: the readout (the row explained), the
-//! token labels every view shows, the main targets and the target a view picks by default.
+//! token labels every screen, figure and report shows, the main targets and the target shown
+//! by default.
 
 use crate::episode::Episode;
 
@@ -45,7 +46,7 @@ pub fn readout_of(ep: &Episode) -> Option<usize> {
 }
 
 /// The labels of the tokens (the columns of a readout row), with `[-k]` for tokens of `k`
-/// steps back: what every view and report shows.
+/// steps back: what every screen, figure and report shows.
 pub fn token_labels(ep: &Episode) -> Vec<String> {
     let Some(t) = &ep.tokens else {
         return Vec::new();
@@ -82,7 +83,7 @@ pub fn main_targets(ep: &Episode) -> Vec<String> {
     }
 }
 
-/// The target a view shows when none is chosen: the given one, or the first (empty where the
+/// The target a screen or figure shows when none is chosen: the given one, or the first (empty where the
 /// episode has none).
 pub fn chosen_target(ep: &Episode, chosen: Option<&str>) -> String {
     chosen

@@ -265,7 +265,7 @@ pub fn step_row(
 }
 
 /// The attention of one layer of one stack at one step, untouched by any relevancy rule: one
-/// head, or the head mean (`head: None`). Data access for the plain attention view, not a
+/// head, or the head mean (`head: None`). Data access for the attention screen, not a
 /// relevancy method.
 pub fn layer_attention(
     tensors: &StepTensors,

@@ -52,7 +52,8 @@ pub enum Command {
     Info(InfoArgs),
     /// Relevancy of the readout token, per step, as a table or JSON.
     Relevancy(RelevancyArgs),
-    /// The views of one or more steps as PNG/SVG figures and a text and JSON file.
+    /// What the inspector shows at one or more steps, as PNG/SVG figures and a text and JSON
+    /// file.
     Export(ExportArgs),
     /// A row per episode: task, steps, success, and per target the mean and final relevancy
     /// share of each input token.
@@ -133,7 +134,7 @@ pub struct UiArgs {
     /// A keymap TOML file: overrides only the actions it lists.
     #[arg(long)]
     pub keymap: Option<PathBuf>,
-    /// Where `s` saves the current view's files.
+    /// Where `s` saves the current screen's files.
     #[arg(long, default_value = "attnscope-export")]
     pub out: PathBuf,
 }
@@ -300,7 +301,7 @@ pub struct ExportArgs {
     /// Every step.
     #[arg(long)]
     pub all_steps: bool,
-    /// The target of the modality plot and the frame overlay (default: the first); the two
+    /// The target of the share plot and the frame overlay (default: the first); the two
     /// main targets always get a heatmap.
     #[arg(long)]
     pub target: Option<String>,

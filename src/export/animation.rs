@@ -1,5 +1,5 @@
 //! An animated picture of an episode: one frame per step, each the step's camera frames, the
-//! relevancy heatmaps with the step marked and the modality plot, composed from the same
+//! relevancy heatmaps with the step marked and the share plot, composed from the same
 //! figures (and so the same view models) as the PNGs. Written as one GIF, or as an MP4 through
 //! an `ffmpeg` found on `PATH` (the frames piped to it as raw RGB).
 //!
@@ -22,10 +22,11 @@ use super::figure::{DrawResult, Figure, FrameFig, HeatmapFig, LinesFig};
 use super::font::FAMILY;
 use super::ramp::{self, Rgb};
 use super::{
-    check, chosen_target, create_dir, frame_figure, heatmap_figure, modality_figure, relevancy_key,
-    series_figure, share_lines, spatial_frame_figure, step_part, timelines, ExportError,
+    check, chosen_target, create_dir, frame_figure, heatmap_figure, relevancy_key, series_figure,
+    share_figure, share_lines, spatial_frame_figure, step_part, timelines, ExportError,
     ExportOptions, Progress,
 };
+use crate::analysis::views::format::{self, Cut};
 use crate::analysis::views::{Heatmap, Rows, ShareLines};
 use crate::analysis::Timeline;
 use crate::episode::Episode;
@@ -60,7 +61,7 @@ const HEADER_SIZE: f64 = 15.0;
 const GAP: i32 = 8;
 
 /// One frame of an animation: the figures of a step, laid out top to bottom: a header line,
-/// the camera frames side by side, the heatmaps, the modality plot (or, for an episode without
+/// the camera frames side by side, the heatmaps, the share plot (or, for an episode without
 /// attention, the series plots).
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeFrameFig {
@@ -68,7 +69,7 @@ pub struct EpisodeFrameFig {
     pub header: String,
     pub cameras: Vec<FrameFig>,
     pub heatmaps: Vec<HeatmapFig>,
-    /// The modality plot, then (without attention) the series plots.
+    /// The share plot, then (without attention) the series plots.
     pub lines: Vec<LinesFig>,
 }
 
@@ -254,7 +255,7 @@ fn frame_of(
         .collect();
     let mut lines = Vec::new();
     if let Some(s) = &views.shares {
-        lines.push(modality_figure(ep, s, step));
+        lines.push(share_figure(ep, s, step));
     }
     if ep.layout.is_none() {
         for name in ["proprio", "action"] {
@@ -263,12 +264,7 @@ fn frame_of(
             }
         }
     }
-    let outcome = match (ep.succeeded(), ep.first_success()) {
-        (Some(true), Some(t)) => format!("success (first at step {t})"),
-        (Some(true), None) => "success".into(),
-        (Some(false), _) => "failure".into(),
-        (None, _) => "outcome unknown".into(),
-    };
+    let outcome = format::outcome_line(ep.succeeded(), ep.first_success());
     let mut fig = EpisodeFrameFig {
         header: String::new(),
         cameras,
@@ -318,23 +314,9 @@ fn header(name: &str, task: Option<&str>, rest: &str, room: i32) -> String {
             return full;
         }
     }
-    let mut chars: Vec<char> = name.chars().collect();
-    loop {
-        let shown: String = if chars.len() == name.chars().count() {
-            name.to_string()
-        } else {
-            let half = chars.len() / 2;
-            let head: String = chars[..half].iter().collect();
-            let tail: String = chars[half..].iter().collect();
-            format!("{head}…{tail}")
-        };
-        let line = format!("{shown} · {rest}");
-        if width(&line) <= room || chars.len() <= 8 {
-            return line;
-        }
-        // Drop the middle character.
-        chars.remove(chars.len() / 2);
-    }
+    let rest = format!(" · {rest}");
+    let name = super::figure::fit_pixels(name, HEADER_SIZE, room - width(&rest), Cut::Middle);
+    format!("{name}{rest}")
 }
 
 /// Draws a figure into an RGB buffer of its own size.

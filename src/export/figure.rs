@@ -12,6 +12,10 @@ use plotters::style::FontTransform;
 
 use super::font::FAMILY;
 use super::ramp::{self, Ramp, Rgb};
+use crate::analysis::views::{
+    self,
+    format::{number, Cut},
+};
 
 /// What a drawing returns.
 pub type DrawResult<DB> = Result<(), DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>>;
@@ -50,61 +54,27 @@ pub(crate) fn text_width(s: &str, size: f64) -> i32 {
         .unwrap_or((s.chars().count() as f64 * size * 0.6) as i32)
 }
 
-/// `s` cut at the end with `…` so that it is at most `room` pixels wide at `size`.
+/// `s` cut at the end with `…` so that it is at most `room` pixels wide at `size`: the one
+/// text fitter ([`views::format::fit_with`]), measured in the shipped font's pixels.
 pub fn fit_text(s: &str, size: f64, room: i32) -> String {
+    fit_pixels(s, size, room, Cut::End)
+}
+
+/// [`fit_text`], cut where `cut` says.
+pub fn fit_pixels(s: &str, size: f64, room: i32, cut: Cut) -> String {
     super::font::ensure();
-    if text_width(s, size) <= room {
-        return s.to_string();
-    }
-    let chars: Vec<char> = s.chars().collect();
-    // The longest prefix that fits with the ellipsis (binary search on the character count).
-    let (mut lo, mut hi) = (0usize, chars.len());
-    while lo < hi {
-        let mid = (lo + hi).div_ceil(2);
-        let t: String = chars[..mid].iter().collect::<String>() + "…";
-        if text_width(&t, size) <= room {
-            lo = mid;
-        } else {
-            hi = mid - 1;
-        }
-    }
-    chars[..lo]
-        .iter()
-        .collect::<String>()
-        .trim_end()
-        .to_string()
-        + "…"
+    let room = room.max(0) as usize;
+    views::format::fit_with(s, room, cut, |t| text_width(t, size).max(0) as usize)
 }
 
-/// A number for a label: 3 significant figures, exponent form when tiny or huge.
-pub fn fmt_num(x: f64) -> String {
-    if !x.is_finite() {
-        return format!("{x}");
-    }
-    let a = x.abs();
-    if a == 0.0 {
-        "0".into()
-    } else if (0.01..10000.0).contains(&a) {
-        let digits = (2 - a.log10().floor() as i32).max(0) as usize;
-        let s = format!("{x:.digits$}");
-        if s.contains('.') {
-            s.trim_end_matches('0').trim_end_matches('.').to_string()
-        } else {
-            s
-        }
-    } else {
-        format!("{x:.2e}")
-    }
-}
-
-/// A tick label on an axis that spans `span`: [`fmt_num`], except that a value within
+/// A tick label on an axis that spans `span`: [`number`], except that a value within
 /// `span * 1e-9` of zero is `0`. Tick positions are sums of float steps, so the tick at zero
-/// is often `-2.2e-16` or `5.6e-17`, which [`fmt_num`] alone would print in exponent form.
+/// is often `-2.2e-16` or `5.6e-17`, which [`number`] alone would print in exponent form.
 pub fn fmt_tick(x: f64, span: f64) -> String {
     if x.is_finite() && span.is_finite() && x.abs() <= span.abs() * 1e-9 {
         return "0".into();
     }
-    fmt_num(x)
+    number(x)
 }
 
 /// Cells of a grid figure: `cols` x `rows` cells in the pixel rectangle at `(x0, y0)` of size

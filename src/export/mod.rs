@@ -1,4 +1,5 @@
-//! PNG, SVG and text renderings of the inspector's views, for scripts and papers.
+//! PNG, SVG and text renderings of the view models the inspector's screens draw, for scripts
+//! and papers.
 //!
 //! Every figure is drawn from a view model of [`crate::analysis::views`] (heatmap, share lines,
 //! patch overlay, attention matrix) and the step files from a [`StepReport`]: a figure and the
@@ -10,14 +11,14 @@
 //! | file | what |
 //! | --- | --- |
 //! | `heatmap_<key>_stepNNNN.png` | relevancy, tokens x steps, for each main target |
-//! | `modality_<key>_stepNNNN.png` | the share of each input group over steps |
+//! | `modality_<key>_stepNNNN.png` | the share plot: the share of each input group over steps |
 //! | `proprio_stepNNNN.png`, `action_stepNNNN.png` | a line per dimension |
 //! | `action_chunk_stepNNNN.png` | the chunk predicted at the step, a line per dimension over k |
 //! | `frame_<camera>_stepNNNN.png` | the camera frame, upright, scaled up, patch overlay |
 //! | `attention_layer<K>_head<H or mean>_stepNNNN.png` | one layer's attention, N x N |
 //! | `attention_<stack>_layer<K>_head<H>_stepNNNN.png` | the same per stack of an encoder-decoder (`encoder`, `decoder`, `cross`) |
 //! | `stepNNNN.txt`, `stepNNNN.json` | metadata, goal status, readout rows of every target and method (one [`StepReport`], twice) |
-//! | `animation_<key>_stepAAAA-BBBB.gif` (or `.mp4`) | [`animation`]: a frame per step of the cameras, the heatmaps and the modality plot |
+//! | `animation_<key>_stepAAAA-BBBB.gif` (or `.mp4`) | [`animation`]: a frame per step of the cameras, the heatmaps and the share plot |
 //!
 //! `<key>` is `<target>_<method>` for gradient methods (`action_chefer_mean` for chefer, with
 //! its head weighting) and `<method>` for raw and rollout, which use no target. With
@@ -32,7 +33,8 @@ pub mod ramp;
 use std::path::{Path, PathBuf};
 
 use crate::analysis::views::{
-    self, resolve_layer, stacks, AttentionChoice, Heatmap, Rows, ShareLines, Stack, StackInfo,
+    self, format, resolve_layer, stacks, AttentionChoice, Heatmap, Rows, ShareLines, Stack,
+    StackInfo,
 };
 use crate::analysis::{self, AnalysisError, Cache, Normalisation, Timeline};
 use crate::episode::Episode;
@@ -112,13 +114,13 @@ impl ExportFormat {
 /// The image-space map an animation's frames carry by default.
 pub const DEFAULT_FRAME_MAP: &str = "grad_x_act";
 
-/// What to export: the relevancy parameters and the views' choices, as the terminal app holds
+/// What to export: the relevancy parameters and the screens' choices, as the terminal app holds
 /// them.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExportOptions {
     /// Method, head weighting, fusion, start layer and layer of the relevancy figures.
     pub params: Params,
-    /// The target of the modality plot and the frame overlay (a heatmap is drawn for it too
+    /// The target of the share plot and the frame overlay (a heatmap is drawn for it too
     /// when it is not one of the two main targets). `None`: the first target.
     pub target: Option<String>,
     /// The layer and head of the attention figures.
@@ -218,7 +220,7 @@ fn valid_steps(ep: &Episode) -> String {
     }
 }
 
-/// The target of the modality plot and the overlay: the chosen one, or the first.
+/// The target of the share plot and the overlay: the chosen one, or the first.
 pub fn chosen_target(ep: &Episode, opts: &ExportOptions) -> String {
     analysis::chosen_target(ep, opts.target.as_deref())
 }
@@ -393,8 +395,8 @@ pub fn heatmap_figure(ep: &Episode, map: &Heatmap, step: usize, ramp: Ramp) -> H
     }
 }
 
-/// The modality plot of share lines at a step.
-pub fn modality_figure(ep: &Episode, lines: &ShareLines, step: usize) -> LinesFig {
+/// The share plot of share lines at a step (written as `modality_<key>_stepNNNN`).
+pub fn share_figure(ep: &Episode, lines: &ShareLines, step: usize) -> LinesFig {
     LinesFig {
         title: format!(
             "share of relevancy per input · {} · {}",
@@ -402,10 +404,7 @@ pub fn modality_figure(ep: &Episode, lines: &ShareLines, step: usize) -> LinesFi
             step_desc(ep, step)
         ),
         x_desc: "step",
-        y_desc: {
-            let (lo, hi) = lines.y_range();
-            format!("share of the readout row (axis {lo:.2}–{hi:.2})")
-        },
+        y_desc: format!("share of the readout row ({})", lines.axis_label()),
         names: lines.lines().0,
         data: lines.lines().1,
         step,
@@ -423,15 +422,16 @@ pub fn faithfulness_figure(ep: &Episode, st: &crate::analysis::faith::FaithStep)
     let mut names = Vec::new();
     let mut cols: Vec<&[f64]> = Vec::new();
     for m in &st.methods {
-        names.push(match ranked.iter().position(|k| *k == m.key) {
-            Some(r) => format!("{} #{} {:.3}", m.key, r + 1, m.gap),
-            None if m.key == SHAPLEY => format!("{SHAPLEY} (truth) {:.3}", m.gap),
-            None => format!("{} {:.3}", m.key, m.gap),
-        });
+        let rank = ranked.iter().position(|k| *k == m.key).map(|r| r + 1);
+        let standing = format::standing(rank, ranked.len(), m.gap, m.key == SHAPLEY);
+        names.push(format!("{} {standing}", m.key));
         cols.push(&m.deletion);
     }
     if let Some(r) = &st.random {
-        names.push(format!("random (mean) area {:.3}", r.area_mean));
+        names.push(format!(
+            "random (mean) area {}",
+            format::number(r.area_mean)
+        ));
         cols.push(&r.deletion_mean);
     }
     let k = st.k.len();
@@ -745,7 +745,7 @@ fn create_dir(out: &Path) -> Result<(), ExportError> {
 }
 
 /// Writes every file of one step into `out` (created if missing) and returns their paths: what
-/// the terminal app's `s` key calls with its episode, cache and view choices. Timelines missing
+/// the terminal app's `s` key calls with its episode, cache and choices. Timelines missing
 /// from the cache are computed and cached.
 pub fn export_step(
     ep: &Episode,
@@ -823,7 +823,7 @@ fn write_step(
         w.extend(write_figure(&fig, out, &stem, fmt)?);
     }
     if let Some(lines) = share_lines(ep, chosen_tl)? {
-        let fig = modality_figure(ep, &lines, step);
+        let fig = share_figure(ep, &lines, step);
         let stem = format!(
             "modality_{}_{sp}",
             relevancy_key(&lines.target, &lines.params)

@@ -7,7 +7,7 @@
 
 use serde::Serialize;
 
-use super::info::success_word;
+use crate::analysis::views::format::outcome;
 use crate::analysis::TargetSummary;
 use crate::episode::Episode;
 use crate::relevancy::{Fusion, Heads, Method, Params};
@@ -161,7 +161,7 @@ impl DiffReport {
                 "{k}  {}\n   task {} · {}{first} · {} steps{invalid}\n",
                 side.path,
                 side.task_name.as_deref().unwrap_or("-"),
-                success_word(side.success),
+                outcome(side.success),
                 side.steps
             );
         }

@@ -3,6 +3,7 @@
 use serde::Serialize;
 
 use super::ordered_map;
+use crate::analysis::views::format::{fold, outcome};
 use crate::episode::{Episode, Layout, MetaValue};
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -304,7 +305,7 @@ impl EpisodeInfo {
         }
         s += &format!(
             "  success       {}{}\n",
-            success_word(self.success),
+            outcome(self.success),
             self.first_success_step
                 .map(|t| format!(" (first at step {t})"))
                 .unwrap_or_default()
@@ -325,25 +326,16 @@ impl EpisodeInfo {
             if known.contains(&k.as_str())
                 && !matches!(k.as_str(), "task_name" | "language_instruction")
             {
-                s += &format!("  {k:<13} {}\n", super::fold(&v.to_string()));
+                s += &format!("  {k:<13} {}\n", fold(&v.to_string()));
             }
         }
         for (k, v) in &self.meta {
             if !known.contains(&k.as_str()) {
-                s += &format!("  {k:<13} {}\n", super::fold(&v.to_string()));
+                s += &format!("  {k:<13} {}\n", fold(&v.to_string()));
             }
         }
         s += &format!("  file size     {}\n", human_size(self.file_size));
         s
-    }
-}
-
-/// `success`, `failure` or `unknown`.
-pub fn success_word(s: Option<bool>) -> &'static str {
-    match s {
-        Some(true) => "success",
-        Some(false) => "failure",
-        None => "unknown",
     }
 }
 
@@ -383,7 +375,7 @@ pub fn listing(eps: &[EpisodeInfo], files: usize, bytes: u64, unreadable: usize)
             e.kind,
             e.steps,
             e.tokens.len(),
-            success_word(e.success),
+            outcome(e.success),
             e.task_name.clone().unwrap_or_default()
         );
     }

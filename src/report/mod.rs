@@ -25,21 +25,6 @@ pub use spatial::SpatialReport;
 pub use step::StepReport;
 pub use summary::SummaryReport;
 
-/// A metadata value as one line of text: a value of several lines (LIBERO's 70-line
-/// `bddl_file_content`) by its first line and how many more there are,
-/// `(define (problem LIBERO_Kitchen_Tabletop_Manipulation) (+69 lines)`. The JSON reports keep
-/// the value whole; `info` and the step text show this.
-pub fn fold(value: &str) -> String {
-    let v = value.trim();
-    let mut lines = v.lines();
-    let first = lines.next().unwrap_or("").trim_end();
-    match lines.count() {
-        0 => first.to_string(),
-        1 => format!("{first} (+1 line)"),
-        n => format!("{first} (+{n} lines)"),
-    }
-}
-
 use serde::ser::SerializeMap;
 use serde::{Serialize, Serializer};
 
@@ -53,19 +38,4 @@ pub(crate) fn ordered_map<S: Serializer, V: Serialize>(
         m.serialize_entry(k, v)?;
     }
     m.end()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::fold;
-
-    #[test]
-    fn fold_keeps_the_first_line_and_counts_the_rest() {
-        assert_eq!(fold("one line"), "one line");
-        assert_eq!(fold("a\nb"), "a (+1 line)");
-        let bddl: String = (0..70).map(|i| format!("line {i}\n")).collect();
-        assert_eq!(fold(&bddl), "line 0 (+69 lines)");
-        assert_eq!(fold("\n\n  (define x)\r\n  (y)\n"), "(define x) (+1 line)");
-        assert_eq!(fold(""), "");
-    }
 }

@@ -49,7 +49,7 @@ pub struct RelevancyReport {
     pub readout_label: String,
     /// The columns: the tokens' labels as the file gives them.
     pub tokens: Vec<String>,
-    /// The columns as the views show them (`label[-k]` for earlier steps).
+    /// The columns as the screens and figures show them (`label[-k]` for earlier steps).
     #[serde(skip)]
     pub shown: Vec<String>,
     /// The rows of a full matrix (the decoder queries of an encoder-decoder model).

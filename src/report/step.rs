@@ -24,7 +24,7 @@ pub struct Goal {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TokenInfo {
     pub index: usize,
-    /// As every view shows it (`label[-k]` for earlier steps).
+    /// As every screen and figure shows it (`label[-k]` for earlier steps).
     pub label: String,
     pub modality: &'static str,
     pub camera: String,
@@ -152,7 +152,11 @@ impl StepReport {
             s += "(none)\n";
         }
         for (k, v) in &self.meta {
-            kv(&mut s, k, &super::fold(&v.to_string()));
+            kv(
+                &mut s,
+                k,
+                &crate::analysis::views::format::fold(&v.to_string()),
+            );
         }
         s += "\n## goal\n";
         kv(

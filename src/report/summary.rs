@@ -2,7 +2,7 @@
 
 use serde::Serialize;
 
-use super::info::success_word;
+use crate::analysis::views::format::outcome;
 use crate::analysis::EpisodeSummary;
 use crate::relevancy::{Heads, Method, Params};
 
@@ -146,7 +146,7 @@ impl SummaryReport {
                 "{:<pw$} {:>6} {:<8} {:>6}",
                 r.path,
                 r.steps,
-                success_word(r.success),
+                outcome(r.success),
                 first
             );
             if r.targets.is_empty() {

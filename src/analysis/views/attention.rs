@@ -99,7 +99,7 @@ pub fn stacks(ep: &Episode) -> Vec<StackInfo> {
     }
 }
 
-/// Which attention the attention view and figure show: the one default for the app and the
+/// Which attention the attention screen and figure show: the one default for the app and the
 /// command line is the last layer of the first stack, head mean.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct AttentionChoice {

@@ -1,14 +1,17 @@
-//! View models: what each view shows, computed once. The terminal app, the figures, `print`
-//! and the JSON reports all take these and only draw or serialise them, so a screen and a
-//! figure of the same step never disagree.
+//! View models: what each thing shown is, computed once. The terminal app's screens, the
+//! figures, `print` and the JSON reports all take these and only draw or serialise them, so a
+//! screen and a figure of the same step never disagree.
 //!
 //! - [`heatmap`]: rows (tokens or groups) x steps, normalised, the readout row marked;
-//! - [`shares`]: the share of each input group over steps;
+//! - [`shares`]: the share plot's lines, the share of each input group over steps;
 //! - [`overlay`]: patch relevancy laid over a camera frame (one scaling rule);
 //! - [`attention`]: one layer and head of a stack, with its own row and column labels;
-//! - [`readout_rows`]: a step's readout rows per target and method.
+//! - [`readout_rows`]: a step's readout rows per target and method;
+//! - [`format`]: numbers and words (fitted text, outcomes, ranks and gaps, folded metadata) as
+//!   every screen, figure and report writes them.
 
 pub mod attention;
+pub mod format;
 pub mod heatmap;
 pub mod overlay;
 pub mod readout_rows;

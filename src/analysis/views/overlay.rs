@@ -1,4 +1,4 @@
-//! Relevancy laid over a camera frame, one view for both kinds: the relevancy of a camera's
+//! Relevancy laid over a camera frame, one view model for both kinds: the relevancy of a camera's
 //! patch tokens on its patch grid (ViT-style models, FORMAT.md `/tokens/patch`), and the
 //! image-space maps recorded inside a camera token (`steps/spatial/<method>/<target>/<camera>`:
 //! where in the image, for models such as BAKU that turn each camera into one token).

@@ -1,4 +1,4 @@
-//! The modality plot: the share of each input group in the readout row at every step.
+//! The share plot's view model: the share of each input group in the readout row at every step.
 
 use ndarray::Array2;
 
@@ -53,6 +53,16 @@ impl ShareLines {
             hi = (lo + 0.02).min(1.0);
         }
         (lo, hi)
+    }
+
+    /// The y range in words, as the screen and the figures say it: `axis 0.15–0.38`.
+    pub fn axis_label(&self) -> String {
+        let (lo, hi) = self.y_range();
+        format!(
+            "axis {}–{}",
+            super::format::number(lo),
+            super::format::number(hi)
+        )
     }
 
     /// The shares of a timeline (`None` for an episode without tokens).
