@@ -295,7 +295,7 @@ fn many_tokens_are_grouped_expandable_and_patches_overlay_the_frame() {
     ));
     keys(&mut a, "o");
     assert!(a.choice.overlay);
-    assert_ne!(a.overlay_id("agentview", a.step()), 0);
+    assert_ne!(a.overlay_id(), 0);
     settle(&mut a);
     assert!(matches!(
         a.frame_state("agentview", cam.width, cam.height),
@@ -335,13 +335,13 @@ fn the_apps_overlay_cells_are_the_figures_overlay() {
     let fig =
         export::frame_figure(&ep, "agentview", Some(&tl), &ExportOptions::default(), 4).unwrap();
     let want = fig.overlay.expect("the figure has an overlay");
-    let got = match a
-        .overlay_for("agentview", 4)
+    // What the frame job lays over the camera's frame at step 4.
+    let got = a
+        .overlay_spec()
         .expect("the app has an overlay")
-    {
-        attnscope::tui::worker::OverlaySpec::Cells(o) => o,
-        other => panic!("patch tokens give cells, not {other:?}"),
-    };
+        .resolve(&ep, "agentview", 4)
+        .unwrap()
+        .expect("the camera has patch tokens");
     assert_eq!(got.grid, want.dim());
     let finite = want.iter().filter(|v| v.is_finite()).count();
     assert!(finite > 0);

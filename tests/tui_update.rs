@@ -708,3 +708,52 @@ fn the_pair_screen_runs_to_the_longer_episodes_end() {
     assert_eq!(a.screen, Screen::Inspect);
     assert_eq!(a.step(), 24, "back to the open episode's own steps");
 }
+
+/// J/K scroll a panel's rows as far as its widget says its content goes: at the end of the
+/// episode panel one K moves back up at once (the app once counted a row the panel does not
+/// draw, so the first K after the end did nothing).
+#[test]
+fn the_episode_panel_scrolls_to_its_last_row_and_back() {
+    // The panel's rows as drawn, inside its borders.
+    let panel = |a: &attnscope::tui::App| -> Vec<String> {
+        let r = a.areas().meta.expect("the episode panel");
+        common::harness::text(a)
+            .lines()
+            .skip(r.y as usize + 1)
+            .take(r.height as usize - 2)
+            .map(|l| {
+                l.chars()
+                    .skip(r.x as usize + 1)
+                    .take(r.width as usize - 2)
+                    .collect()
+            })
+            .collect()
+    };
+    let first_shown = |a: &attnscope::tui::App| panel(a)[0].clone();
+    let mut ep = baku_episode(40);
+    for i in 0..12 {
+        ep.meta.push((
+            format!("extra_{i:02}"),
+            attnscope::episode::MetaValue::Str(format!("v{i}")),
+        ));
+    }
+    let mut a = app(vec![ep], 80, 24);
+    keys(&mut a, "<tab><tab><tab><tab>");
+    assert_eq!(a.focus, Panel::Episode);
+    let top = first_shown(&a);
+    keys(&mut a, &"J".repeat(60));
+    let rows = panel(&a);
+    assert!(
+        rows.iter().any(|r| r.contains("extra_11 = v11")),
+        "the last row is shown: {rows:?}"
+    );
+    assert!(
+        rows.iter().all(|r| !r.contains("more, J/K")),
+        "nothing is hidden below: {rows:?}"
+    );
+    let bottom = first_shown(&a);
+    keys(&mut a, "K");
+    assert_ne!(first_shown(&a), bottom, "one K moves up from the end");
+    keys(&mut a, &"K".repeat(60));
+    assert_eq!(first_shown(&a), top);
+}

@@ -21,7 +21,7 @@ use super::keymap::{Keymap, Section};
 use super::layout::{self, Areas};
 pub use super::state::*;
 use super::theme::Theme;
-use super::worker::{Done, FrameKey, Job, Overlay, OverlaySpec, Worker};
+use super::worker::{Done, FrameKey, Job, OverlaySpec, Worker};
 use super::{Opener, SaveRequest, Saver};
 use crate::analysis::views::{self, AttentionChoice, Heatmap, Rows, ShareLines, StackInfo};
 use crate::analysis::{self, Normalisation, Timeline};
@@ -288,9 +288,9 @@ impl App {
 
     /// How far the help scrolls: its lines past what the popup shows.
     fn help_max(&self) -> u16 {
-        let n = super::widgets::help::lines(&self.keymap).len();
-        let cap = layout::help_area(self.area).height.saturating_sub(2) as usize;
-        layout::window(n, cap, usize::MAX).first as u16
+        use super::widgets::help;
+        let n = help::content_rows(&self.keymap);
+        layout::window(n, help::capacity(self.area), usize::MAX).first as u16
     }
 
     /// The first row shown of a panel's list.
@@ -308,8 +308,10 @@ impl App {
         }
     }
 
-    /// How far a panel's list can scroll: its rows past what its area shows.
+    /// How far a panel's list can scroll: its rows past what its area shows. Each widget says
+    /// how many rows its content takes and how many its area shows.
     fn scroll_max(&self, panel: Panel) -> usize {
+        use super::widgets::{heatmap, meta, series};
         let areas = self.areas();
         let (n, capacity) = match panel {
             Panel::Heatmap(i) => {
@@ -319,42 +321,52 @@ impl App {
                     .iter()
                     .find(|(p, _)| *p == Some(Panel::Heatmap(i)) || p.is_none())
                     .map(|(_, r)| *r);
-                let n = self.rows().count(ep);
-                (n, rect.map(layout::heatmap_capacity).unwrap_or(0))
+                // The heatmap's own rows once it is computed; the episode's before.
+                let target = self.main_targets().get(i).cloned().unwrap_or_default();
+                let n = match self.heatmap(&target, self.choice.params) {
+                    Some(d) => heatmap::content_rows(d),
+                    None => self.rows().count(ep),
+                };
+                (n, rect.map(heatmap::capacity).unwrap_or(0))
             }
             Panel::Series => {
                 let n = match self.series_state() {
                     Some(SeriesState::Ready { series, .. }) => {
-                        super::widgets::series::rows(&series.iter().collect::<Vec<_>>()).len()
+                        series::content_rows(&series.iter().collect::<Vec<_>>())
                     }
                     _ => 0,
                 };
-                let cap = areas.series.map(|r| r.height.saturating_sub(2) as usize);
-                (n, cap.unwrap_or(0))
+                (n, areas.series.map(series::capacity).unwrap_or(0))
             }
             Panel::Episode => {
-                let Some(ep) = self.episode() else { return 0 };
-                // Rows of the episode panel: its eight fixed rows, the refused steps, the
-                // warnings and the meta it does not show in the fixed rows.
-                let known = &super::widgets::meta::KNOWN;
-                let n = 9
-                    + ep.targets.iter().filter(|t| t.warning.is_some()).count()
-                    + ep.meta
-                        .iter()
-                        .filter(|(k, _)| !known.contains(&k.as_str()))
-                        .count();
-                (
-                    n,
-                    areas
-                        .meta
-                        .map(|r| r.height.saturating_sub(2) as usize)
-                        .unwrap_or(0),
-                )
+                let Some(p) = self.meta_props() else { return 0 };
+                let n = meta::content_rows(&self.theme, &p);
+                (n, areas.meta.map(meta::capacity).unwrap_or(0))
             }
             _ => return 0,
         };
-        let w = layout::window(n, capacity, usize::MAX);
-        w.first
+        layout::window(n, capacity, usize::MAX).first
+    }
+
+    /// What the episode panel draws: the open episode at the cursor, the refused steps of the
+    /// focused target's timeline.
+    pub fn meta_props(&self) -> Option<super::widgets::meta::MetaProps<'_>> {
+        let episode = self.episode()?;
+        let timeline = self
+            .focused_target()
+            .and_then(|t| self.ready_timeline(&t).cloned());
+        let invalid = timeline.and_then(|tl| {
+            tl.invalid
+                .first()
+                .map(|(s, why)| (tl.invalid.len(), *s, why.clone()))
+        });
+        Some(super::widgets::meta::MetaProps {
+            episode,
+            step: self.playback.step,
+            focused: self.focus == Panel::Episode,
+            invalid,
+            offset: self.scroll_of(Panel::Episode),
+        })
     }
 
     /// The state of a frame at the size the layout gives it.
@@ -364,7 +376,7 @@ impl App {
             step: self.playback.step,
             cols,
             rows,
-            overlay: self.overlay_id(camera, self.playback.step),
+            overlay: self.overlay_id(),
         };
         self.cache()?.frames.get(&key)
     }
@@ -374,7 +386,30 @@ impl App {
     }
 
     pub fn areas(&self) -> Areas {
-        layout::compute(self, self.area)
+        layout::compute(&self.shape(), self.area)
+    }
+
+    /// What the layout needs to know of what is shown now.
+    pub fn shape(&self) -> layout::Shape {
+        let screen = self.screen_shown();
+        let Some(ep) = self.episode() else {
+            return layout::Shape {
+                screen,
+                heat_rows: 1,
+                ..Default::default()
+            };
+        };
+        layout::Shape {
+            screen,
+            attention: ep.layout.is_some(),
+            cameras: ep.cameras.iter().map(|c| c.name.clone()).collect(),
+            overlay_row: !views::overlay::sources(ep).is_empty(),
+            targets: self.main_targets().len(),
+            heat_rows: self.rows().count(ep),
+            methods: analysis::methods(ep).len(),
+            faith: screen == Screen::Compare && self.compare_faith_available(),
+            faith_alone: self.choice.faith_full,
+        }
     }
 
     /// The key sections whose keys work now, in lookup order.
@@ -1416,28 +1451,29 @@ impl App {
         }
         let step = self.playback.step;
         let areas = self.areas();
+        let overlay = self.overlay_spec();
+        let id = overlay.as_ref().map(OverlaySpec::id).unwrap_or(0);
         for (camera, r) in &areas.cameras {
             if r.width == 0 || r.height == 0 {
                 continue;
             }
             for s in step..(step + 1 + PREFETCH).min(ep.steps) {
-                let overlay = self.overlay_for(camera, s);
                 let key = FrameKey {
                     camera: camera.clone(),
                     step: s,
                     cols: r.width,
                     rows: r.height,
-                    overlay: overlay.as_ref().map(OverlaySpec::id).unwrap_or(0),
+                    overlay: id,
                 };
-                out.push((key, overlay));
+                out.push((key, overlay.clone()));
             }
         }
         out
     }
 
-    /// An id for the overlay of a camera at a step: 0 where there is none.
-    pub fn overlay_id(&self, camera: &str, step: usize) -> u64 {
-        self.overlay_for(camera, step).map(|o| o.id()).unwrap_or(0)
+    /// An id for the overlay laid over the frames now: 0 where there is none.
+    pub fn overlay_id(&self) -> u64 {
+        self.overlay_spec().map(|o| o.id()).unwrap_or(0)
     }
 
     /// What the overlay lays over the frames now (`None` while it is off).
@@ -1449,48 +1485,24 @@ impl App {
         (!all.is_empty()).then(|| all[self.choice.overlay_source % all.len()])
     }
 
-    /// The overlay of the focused target at a step, for one camera: patch cells coloured by the
-    /// theme (from the timeline in memory), or the image-space map to read (off the UI thread).
-    /// `None` while the overlay is off, or where the camera has nothing of that source.
-    pub fn overlay_for(&self, camera: &str, step: usize) -> Option<OverlaySpec> {
+    /// What the frame jobs lay over the frames now: the focused target's overlay of the chosen
+    /// source and scale, which the worker computes per camera and step through
+    /// [`views::frame_overlay`] (the figures' function). `None` while the overlay is off, and
+    /// for patch tokens until the target's timeline is ready.
+    pub fn overlay_spec(&self) -> Option<OverlaySpec> {
         let source = self.overlay_source()?;
-        let ep = self.episode()?;
         let target = self.focused_target()?;
-        let timeline = self.ready_timeline(&target);
-        match source {
-            views::OverlaySource::Patches => {
-                let cells = views::patch_overlay(ep, timeline?, camera, step)?;
-                let fo = match self.choice.overlay_scale {
-                    views::OverlayScale::CameraMax => cells,
-                    views::OverlayScale::Share => {
-                        let f = views::overlay::camera_share_factor(ep, timeline?, camera, step);
-                        views::FrameOverlay {
-                            values: cells.values.mapv(|x| x * f),
-                            factor: f,
-                            scale: views::OverlayScale::Share,
-                            ..cells
-                        }
-                    }
-                };
-                Some(OverlaySpec::Cells(Overlay::new(&fo, |v| {
-                    self.theme.ramp_rgb(v)
-                })))
-            }
-            views::OverlaySource::Spatial(method) => {
-                let map = ep.spatial_map(method, &target, camera)?.clone();
-                let factor = match (self.choice.overlay_scale, timeline) {
-                    (views::OverlayScale::Share, Some(t)) => {
-                        views::overlay::camera_share_factor(ep, t, camera, step)
-                    }
-                    _ => 1.0,
-                };
-                Some(OverlaySpec::Spatial {
-                    map,
-                    factor,
-                    ramp: self.theme.ramp.clone(),
-                })
-            }
+        let timeline = self.ready_timeline(&target).cloned();
+        if source == views::OverlaySource::Patches && timeline.is_none() {
+            return None;
         }
+        Some(OverlaySpec {
+            source,
+            scale: self.choice.overlay_scale,
+            target,
+            timeline,
+            ramp: self.theme.ramp.clone(),
+        })
     }
 
     // ----- results -----

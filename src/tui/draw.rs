@@ -11,7 +11,7 @@ use ratatui::Frame;
 
 use super::app::App;
 use super::layout::{self, Areas, MIN_SIZE};
-use super::state::{Panel, Screen, SeriesState, TimelineState};
+use super::state::{FrameState, Panel, Screen, SeriesState, TimelineState};
 use super::widgets::util::{fit, put};
 use super::widgets::{
     attention, browser, camera, heatmap, help, keybar, meta, modality, scrubber, series,
@@ -71,7 +71,7 @@ pub fn draw_buffer(app: &App, area: Rect, buf: &mut Buffer) {
 fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
     let th = &app.theme;
     Block::new().style(th.text()).render(area, buf);
-    let areas = layout::compute(app, area);
+    let areas = layout::compute(&app.shape(), area);
     if areas.too_small {
         let (w, h, (mw, mh)) = (area.width, area.height, MIN_SIZE);
         // The longest wording that fits: a tiny terminal still reads "too small".
@@ -165,16 +165,19 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
         let cameras = areas
             .cameras
             .iter()
-            .map(|(name, rect)| camera::CameraSlot {
-                label: match ep.camera(name) {
-                    Some(c) => format!("{name} {}×{}", c.width, c.height),
-                    None => name.clone(),
-                },
-                rect: *rect,
-                state: app.frame_state(name, rect.width, rect.height),
-                note: match app.overlay_source() {
-                    Some(src) if app.overlay_id(name, step) == 0 && shown_ready.is_some() => {
-                        Some(match src {
+            .map(|(name, rect)| {
+                let state = app.frame_state(name, rect.width, rect.height);
+                // The overlay is on and this camera's frame has none: why, beside its name.
+                let bare = matches!(state, Some(FrameState::Ready(f)) if !f.overlaid);
+                camera::CameraSlot {
+                    label: match ep.camera(name) {
+                        Some(c) => format!("{name} {}×{}", c.width, c.height),
+                        None => name.clone(),
+                    },
+                    rect: *rect,
+                    state,
+                    note: match app.overlay_source() {
+                        Some(src) if bare && shown_ready.is_some() => Some(match src {
                             crate::analysis::views::OverlaySource::Patches => {
                                 "no patch tokens".to_string()
                             }
@@ -182,10 +185,10 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
                             crate::analysis::views::OverlaySource::Spatial(_) => {
                                 "no map".to_string()
                             }
-                        })
-                    }
-                    _ => None,
-                },
+                        }),
+                        _ => None,
+                    },
+                }
             })
             .collect();
         camera::draw(
@@ -205,25 +208,8 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
         );
     }
     let shown_timeline = focused.as_deref().and_then(|t| app.ready_timeline(t));
-    if let (Some(r), Some(ep)) = (areas.meta, app.episode()) {
-        let invalid = shown_timeline.and_then(|timeline| {
-            timeline
-                .invalid
-                .first()
-                .map(|(s, why)| (timeline.invalid.len(), *s, why.as_str()))
-        });
-        meta::draw(
-            buf,
-            r,
-            th,
-            &meta::MetaProps {
-                episode: ep,
-                step,
-                focused: app.focus == Panel::Episode,
-                invalid,
-                offset: app.scroll_of(Panel::Episode),
-            },
-        );
+    if let (Some(r), Some(p)) = (areas.meta, app.meta_props()) {
+        meta::draw(buf, r, th, &p);
     }
     if let (Some(r), Some(ep)) = (areas.series, app.episode()) {
         let (list, errors, loading): (Vec<_>, &[String], bool) = match app.series_state() {

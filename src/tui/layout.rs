@@ -1,11 +1,11 @@
-//! Screen geometry, in one place: where every panel goes, from the terminal size and the app's
-//! screen, and the geometry inside panels that both drawing and mouse hit-testing need (a
-//! heatmap's columns, the scrubber's bar, the browser's rows), so a click lands where the eye
-//! sees it.
+//! Screen geometry, in one place: where every panel goes, from the terminal size and a few
+//! facts of what is shown ([`Shape`]), and the geometry inside panels that both drawing and
+//! mouse hit-testing need (a heatmap's columns, the scrubber's bar, the browser's rows), so a
+//! click lands where the eye sees it. Pure functions of small inputs: nothing here sees the app.
 
 use ratatui::layout::Rect;
 
-use super::app::App;
+pub use super::state::ColMode;
 use super::state::{Panel, Screen};
 
 /// Below this the app says the terminal is too small.
@@ -52,13 +52,29 @@ fn rows(r: Rect, y: u16, h: u16) -> Rect {
     Rect::new(r.x, y, r.width, h.min(r.bottom().saturating_sub(y)))
 }
 
-/// The rows a heatmap of the open episode has (before a timeline exists).
-fn heat_rows(app: &App) -> u16 {
-    let Some(ep) = app.episode() else { return 1 };
-    app.rows().count(ep).max(1) as u16
+/// What the layout needs to know of what is shown: the screen, and for it the counts and
+/// flags that size its panels. The app fills it ([`super::app::App::shape`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Shape {
+    pub screen: Screen,
+    /// The open episode has attention (else the inspect screen shows a notice and the series).
+    pub attention: bool,
+    /// The cameras' names, in the episode's order.
+    pub cameras: Vec<String>,
+    /// Something can be laid over the frames: the camera panel keeps a row for its scale.
+    pub overlay_row: bool,
+    /// The inspect screen's heatmaps (the main targets).
+    pub targets: usize,
+    /// The rows a heatmap has (tokens or groups), before a timeline exists.
+    pub heat_rows: usize,
+    /// The comparison screen's panels (one per method).
+    pub methods: usize,
+    /// The comparison's target has a faithfulness evaluation; and it is shown alone (F).
+    pub faith: bool,
+    pub faith_alone: bool,
 }
 
-pub fn compute(app: &App, area: Rect) -> Areas {
+pub fn compute(shape: &Shape, area: Rect) -> Areas {
     let mut a = Areas::default();
     if area.width < MIN_SIZE.0 || area.height < MIN_SIZE.1 {
         a.too_small = true;
@@ -68,7 +84,7 @@ pub fn compute(app: &App, area: Rect) -> Areas {
     let h = area.height;
     a.header = Rect::new(area.x, area.y, w, 1);
     a.keybar = Rect::new(area.x, area.bottom() - 1, w, 1);
-    let screen = app.screen_shown();
+    let screen = shape.screen;
     if screen == Screen::Browser {
         let body = Rect::new(area.x, area.y + 1, w, h - 2);
         a.browser = Some(body);
@@ -79,24 +95,21 @@ pub fn compute(app: &App, area: Rect) -> Areas {
     let body = Rect::new(area.x, area.y + 1, w, h - 3);
     match screen {
         Screen::Browser => {}
-        Screen::Inspect => inspect(app, body, &mut a),
+        Screen::Inspect => inspect(shape, body, &mut a),
         Screen::Compare => {
             // With a faithfulness evaluation of the target: its panel alone (F), or under the
             // heatmaps where they leave room.
-            let faith = app.compare_faith_available();
-            if faith && app.choice.faith_full {
+            let faith = shape.faith;
+            if faith && shape.faith_alone {
                 a.faith = Some(body);
                 return a;
             }
             // The methods side by side where the width allows, in rows otherwise: every
             // method on screen, as many token rows as fit (the rest scroll).
-            let n = app
-                .episode()
-                .map(|e| crate::analysis::methods(e).len())
-                .unwrap_or(1) as u16;
+            let n = shape.methods.max(1) as u16;
             let per_row = (body.width / COMPARE_MIN_W).clamp(1, n);
             let nrows = n.div_ceil(per_row);
-            let need = heat_rows(app) + HEATMAP_CHROME;
+            let need = heat_rows(shape) + HEATMAP_CHROME;
             let h = (body.height / nrows).min(need).max(HEATMAP_CHROME + 1);
             let w = body.width / per_row;
             for i in 0..n {
@@ -125,7 +138,7 @@ pub fn compute(app: &App, area: Rect) -> Areas {
             // Two columns, the open episode left and its pair right: each the focused target's
             // heatmap over its shares, so a step reads across.
             let half = body.width / 2;
-            let need = heat_rows(app) + HEATMAP_CHROME;
+            let need = heat_rows(shape) + HEATMAP_CHROME;
             let heat_h = need
                 .min(body.height.saturating_sub(6))
                 .max(HEATMAP_CHROME + 1);
@@ -142,15 +155,19 @@ pub fn compute(app: &App, area: Rect) -> Areas {
     a
 }
 
-fn inspect(app: &App, body: Rect, a: &mut Areas) {
-    let Some(ep) = app.episode() else { return };
-    let has_attn = ep.layout.is_some();
+/// The rows a heatmap panel's tokens (or groups) take, at least one.
+fn heat_rows(shape: &Shape) -> u16 {
+    shape.heat_rows.clamp(1, u16::MAX as usize) as u16
+}
+
+fn inspect(shape: &Shape, body: Rect, a: &mut Areas) {
+    let has_attn = shape.attention;
     let left_w = (body.width as u32 * 3 / 5) as u16;
     let left = Rect::new(body.x, body.y, left_w, body.height);
     let right = Rect::new(body.x + left_w, body.y, body.width - left_w, body.height);
 
     // Right column: cameras, metadata (and series when there is no attention).
-    let ncam = ep.cameras.len() as u16;
+    let ncam = shape.cameras.len() as u16;
     let mut y = right.y;
     if let Some(cw) = right.width.saturating_sub(2).checked_div(ncam) {
         let cw = cw.max(1);
@@ -164,9 +181,9 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
         a.panels.push((Panel::Cameras, panel));
         // Borders, the cameras' names and, where there is something to lay over the frames,
         // a row for the overlay's colour scale.
-        let scale_row = !crate::analysis::views::overlay::sources(ep).is_empty() as u16;
+        let scale_row = shape.overlay_row as u16;
         let img_h = panel.height.saturating_sub(3 + scale_row);
-        for (i, cam) in ep.cameras.iter().enumerate() {
+        for (i, cam) in shape.cameras.iter().enumerate() {
             let x = panel.x + 1 + i as u16 * cw;
             let width = if i as u16 == ncam - 1 {
                 panel.right().saturating_sub(1).saturating_sub(x)
@@ -174,7 +191,7 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
                 cw.saturating_sub(1)
             };
             a.cameras
-                .push((cam.name.clone(), Rect::new(x, panel.y + 2, width, img_h)));
+                .push((cam.clone(), Rect::new(x, panel.y + 2, width, img_h)));
         }
         y += panel.height;
     }
@@ -198,8 +215,8 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
 
     // Left column: heatmaps and modality shares, or a notice and the series.
     if has_attn {
-        let ntargets = app.main_targets().len().max(1) as u16;
-        let need = heat_rows(app) + HEATMAP_CHROME;
+        let ntargets = shape.targets.max(1) as u16;
+        let need = heat_rows(shape) + HEATMAP_CHROME;
         let min_shares = 5;
         let each = ((left.height.saturating_sub(min_shares)) / ntargets)
             .min(need)
@@ -227,32 +244,6 @@ fn inspect(app: &App, body: Rect, a: &mut Areas) {
 }
 
 // ----- inside a heatmap panel -----
-
-/// How a long episode fits a heatmap panel.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum ColMode {
-    /// The whole episode: several steps per column (their mean) where it is longer than the
-    /// panel is wide. The default.
-    Fit,
-    /// One column per step; the window follows the cursor.
-    Zoom,
-}
-
-impl ColMode {
-    pub fn name(self) -> &'static str {
-        match self {
-            ColMode::Fit => "fit",
-            ColMode::Zoom => "zoom",
-        }
-    }
-    pub fn toggled(self) -> ColMode {
-        match self {
-            ColMode::Fit => ColMode::Zoom,
-            ColMode::Zoom => ColMode::Fit,
-        }
-    }
-}
 
 /// Which steps the columns show.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -459,11 +450,6 @@ impl Window {
             (a, b) => Some(format!("{a} above, +{b} more, {keys}")),
         }
     }
-}
-
-/// The rows a heatmap panel has for its tokens (or groups).
-pub fn heatmap_capacity(panel: Rect) -> usize {
-    heatmap_grid(panel).height as usize
 }
 
 /// The help popup's rectangle on a screen.

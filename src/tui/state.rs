@@ -6,19 +6,17 @@ use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Instant;
 
-use ratatui_image::protocol::Protocol;
-
-use super::layout::ColMode;
-use super::worker::{FrameKey, StepMaps};
+use super::worker::{FrameImage, FrameKey, StepMaps};
 use crate::analysis::views::{AttentionChoice, Heatmap, Rows, ShareLines};
 use crate::analysis::{Normalisation, Timeline};
 use crate::episode::Series;
 use crate::relevancy::Params;
 
 /// The screens.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Screen {
+    #[default]
     Browser,
     Inspect,
     Compare,
@@ -67,6 +65,32 @@ impl Panel {
     ];
 }
 
+/// How a long episode fits a heatmap panel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ColMode {
+    /// The whole episode: several steps per column (their mean) where it is longer than the
+    /// panel is wide. The default.
+    Fit,
+    /// One column per step; the window follows the cursor.
+    Zoom,
+}
+
+impl ColMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            ColMode::Fit => "fit",
+            ColMode::Zoom => "zoom",
+        }
+    }
+    pub fn toggled(self) -> ColMode {
+        match self {
+            ColMode::Fit => ColMode::Zoom,
+            ColMode::Zoom => ColMode::Fit,
+        }
+    }
+}
+
 /// Success filter of the browser.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SuccessFilter {
@@ -98,7 +122,7 @@ pub enum TimelineState {
 #[derive(Clone)]
 pub enum FrameState {
     Pending,
-    Ready(Arc<Protocol>),
+    Ready(Arc<FrameImage>),
     Failed(String),
 }
 

@@ -11,7 +11,6 @@ use std::thread;
 use std::time::{Duration, Instant};
 
 use image::{DynamicImage, RgbImage};
-use ndarray::Array2;
 use ratatui::layout::Size;
 use ratatui_image::picker::Picker;
 use ratatui_image::protocol::Protocol;
@@ -20,7 +19,7 @@ use ratatui_image::Resize;
 use super::state::TimelineKey;
 use crate::analysis::views::{self, overlay, PatchOverlay};
 use crate::analysis::{self, Cache, Timeline};
-use crate::episode::{Episode, Series, SpatialMap};
+use crate::episode::{Episode, Series};
 use crate::relevancy::Params;
 
 /// A frame of an episode as the terminal shows it: camera, step, cell size, overlay id (0:
@@ -44,61 +43,51 @@ pub struct Overlay {
     pub cells: Vec<OverlayCell>,
 }
 
-/// What to lay over a frame, as the frame job carries it: cells ready to blend (patch tokens:
-/// their relevancy is in memory), or an image-space map the worker reads and colours.
-#[derive(Debug, Clone, PartialEq)]
-pub enum OverlaySpec {
-    Cells(Overlay),
-    Spatial {
-        map: SpatialMap,
-        /// The share scaling's factor (1: each map over its own maximum).
-        factor: f64,
-        /// The theme's ramp.
-        ramp: Vec<Option<(u8, u8, u8)>>,
-    },
+/// What to lay over a camera's frames, as the frame job carries it: the inputs of the one
+/// overlay view model ([`views::frame_overlay`], which scales the values, computed here off the
+/// UI thread for every source alike) and the theme's ramp that colours them.
+#[derive(Debug, Clone)]
+pub struct OverlaySpec {
+    pub source: views::OverlaySource,
+    pub scale: views::OverlayScale,
+    /// The target whose relevancy is laid over (its image-space maps, its patch tokens).
+    pub target: String,
+    /// The target's timeline: the patches' relevancy, and the cameras' shares for the share
+    /// scaling (`None` while it is computed: the image-space maps over their own maximum).
+    pub timeline: Option<Arc<Timeline>>,
+    /// The theme's ramp.
+    pub ramp: Vec<Option<(u8, u8, u8)>>,
 }
 
 impl OverlaySpec {
-    /// An id of what is drawn at `step` (never 0), for the frame cache.
+    /// An id of what is drawn (never 0), for the frame cache (whose keys have the camera and
+    /// the step).
     pub fn id(&self) -> u64 {
         use std::hash::{Hash, Hasher};
-        match self {
-            OverlaySpec::Cells(o) => o.id(),
-            OverlaySpec::Spatial { map, factor, ramp } => {
-                let mut h = std::collections::hash_map::DefaultHasher::new();
-                (&map.method, &map.target, &map.camera).hash(&mut h);
-                factor.to_bits().hash(&mut h);
-                ramp.hash(&mut h);
-                h.finish() | 1
-            }
-        }
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        (self.source, self.scale, &self.target, &self.ramp).hash(&mut h);
+        self.timeline.as_ref().map(|t| t.params).hash(&mut h);
+        h.finish() | 1
     }
-    /// The coloured cells at `step` (a spatial map read from the file).
-    pub fn resolve(&self, ep: &Episode, step: usize) -> Result<Option<Overlay>, String> {
-        match self {
-            OverlaySpec::Cells(o) => Ok(Some(o.clone())),
-            OverlaySpec::Spatial { map, factor, ramp } => {
-                let mut values = ep.read_spatial(map, step).map_err(|e| e.to_string())?;
-                let max = values
-                    .iter()
-                    .filter(|x| x.is_finite())
-                    .fold(f64::NEG_INFINITY, |a, &b| a.max(b));
-                if max > 0.0 {
-                    values.mapv_inplace(|x| x / max * factor);
-                }
-                let fo = views::FrameOverlay {
-                    camera: map.camera.clone(),
-                    step,
-                    source: views::OverlaySource::Spatial(crate::episode::intern(&map.method)),
-                    scale: views::OverlayScale::CameraMax,
-                    values,
-                    factor: *factor,
-                };
-                Ok(Some(Overlay::new(&fo, |v| {
-                    crate::tui::theme::ramp_rgb_of(ramp, v)
-                })))
-            }
-        }
+    /// The coloured cells over `camera`'s frame at `step`: `None` where the camera has nothing
+    /// of the source (no patch tokens, no map of that method and target).
+    pub fn resolve(
+        &self,
+        ep: &Episode,
+        camera: &str,
+        step: usize,
+    ) -> Result<Option<Overlay>, String> {
+        let fo = views::frame_overlay(
+            ep,
+            self.timeline.as_deref(),
+            self.source,
+            self.scale,
+            &self.target,
+            camera,
+            step,
+        )
+        .map_err(|e| e.to_string())?;
+        Ok(fo.map(|fo| Overlay::new(&fo, |v| crate::tui::theme::ramp_rgb_of(&self.ramp, v))))
     }
 }
 
@@ -135,11 +124,11 @@ impl Overlay {
 }
 
 /// All the attention maps of one step: `maps[stack][layer][head]`, the head mean last, the
-/// stacks in the order of [`views::stacks`].
+/// stacks in the order of [`views::stacks`]; each the view model the attention figure draws.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepMaps {
     pub step: usize,
-    pub maps: Vec<Vec<Vec<Array2<f64>>>>,
+    pub maps: Vec<Vec<Vec<views::AttentionMatrix>>>,
 }
 
 pub enum Job {
@@ -193,7 +182,7 @@ pub enum Done {
         address: String,
         key: FrameKey,
         /// `None`: skipped because the cursor moved on.
-        result: Option<Result<Arc<Protocol>, String>>,
+        result: Option<Result<Arc<FrameImage>, String>>,
     },
     /// A job for an episode as it was before a reload: dropped (a timeline being computed
     /// for it is cancelled). The app has already forgotten it and asked again.
@@ -473,8 +462,8 @@ pub fn step_maps(ep: &Episode, step: usize) -> Result<StepMaps, String> {
         for l in 0..info.layers {
             let mut row = Vec::with_capacity(info.heads + 1);
             for h in (0..info.heads).map(Some).chain([None]) {
-                let m = analysis::layer_attention(&tensors, info.stack, l, h)
-                    .map_err(|e| e.to_string())?;
+                let m =
+                    views::attention_matrix(&info, &tensors, l, h).map_err(|e| e.to_string())?;
                 row.push(m);
             }
             layers.push(row);
@@ -569,28 +558,38 @@ pub fn apply_overlay(img: &mut RgbImage, ov: &Overlay) {
     }
 }
 
+/// A frame encoded for the terminal, and whether an overlay lies over it.
+pub struct FrameImage {
+    pub protocol: Protocol,
+    /// The overlay asked for covered this camera's frame (else the camera says why not).
+    pub overlaid: bool,
+}
+
 fn encode_frame(
     ep: &Episode,
     key: &FrameKey,
     overlay: Option<&OverlaySpec>,
     picker: Option<&Picker>,
-) -> Result<Protocol, String> {
+) -> Result<FrameImage, String> {
     let picker = picker.ok_or("graphics are off")?;
     let frame = ep
         .read_frame(&key.camera, key.step)
         .map_err(|e| e.to_string())?;
     let mut img = frame_image(&frame.pixels)?;
+    let mut overlaid = false;
     if let Some(spec) = overlay {
-        if let Some(ov) = spec.resolve(ep, key.step)? {
+        if let Some(ov) = spec.resolve(ep, &key.camera, key.step)? {
             apply_overlay(&mut img, &ov);
+            overlaid = true;
         }
     }
     let img = DynamicImage::ImageRgb8(img);
-    picker
+    let protocol = picker
         .new_protocol(
             img,
             Size::new(key.cols, key.rows),
             Resize::Scale(Some(ratatui_image::FilterType::Nearest)),
         )
-        .map_err(|e| format!("cannot encode the frame: {e}"))
+        .map_err(|e| format!("cannot encode the frame: {e}"))?;
+    Ok(FrameImage { protocol, overlaid })
 }

@@ -8,7 +8,7 @@ use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
 use super::util::{cell, fit, fit as fit_str, num, panel, put};
-use crate::analysis::views::StackInfo;
+use crate::analysis::views::{AttentionMatrix, StackInfo};
 use crate::tui::state::MapsState;
 use crate::tui::theme::Theme;
 
@@ -52,19 +52,6 @@ pub fn binned(m: &Array2<f64>, rows: usize, cols: usize) -> (Array2<f64>, usize,
         }
     }
     (out, br, bc)
-}
-
-fn max_finite(m: &Array2<f64>) -> f64 {
-    let mx = m
-        .iter()
-        .copied()
-        .filter(|x| x.is_finite())
-        .fold(0.0, f64::max);
-    if mx > 0.0 {
-        mx
-    } else {
-        1.0
-    }
 }
 
 pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &AttentionProps) {
@@ -134,25 +121,15 @@ pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &AttentionProps) {
     let l = p.layer.min(maps.len() - 1);
     let row = &maps[l];
     let h = p.head.unwrap_or(row.len() - 1).min(row.len() - 1);
-    draw_matrix(
-        buf,
-        inner,
-        th,
-        &row[h],
-        &cut(&info.rows, row[h].nrows()),
-        &cut(&info.cols, row[h].ncols()),
-    );
+    draw_matrix(buf, inner, th, &row[h]);
 }
 
-/// One matrix with labels on both axes and a colour scale.
-pub fn draw_matrix(
-    buf: &mut Buffer,
-    inner: Rect,
-    th: &Theme,
-    m: &Array2<f64>,
-    row_labels: &[String],
-    col_labels: &[String],
-) {
+/// One matrix with its labels on both axes (numbered past them) and a colour scale up to its
+/// largest probability.
+pub fn draw_matrix(buf: &mut Buffer, inner: Rect, th: &Theme, am: &AttentionMatrix) {
+    let m = &am.values;
+    let row_labels = &cut(&am.rows, m.nrows());
+    let col_labels = &cut(&am.cols, m.ncols());
     let lw = row_labels
         .iter()
         .map(|s| s.chars().count())
@@ -176,7 +153,7 @@ pub fn draw_matrix(
     let (r, c) = b.dim();
     let chh = (avail_h / r.max(1)).clamp(1, 4) as u16;
     let cw = (avail_w / c.max(1)).clamp(1, (2 * chh as usize).max(6)) as u16;
-    let mx = max_finite(m);
+    let mx = am.max;
     // Column labels, vertical, one character per row.
     for j in 0..c {
         let label = if bc == 1 {
@@ -261,11 +238,12 @@ pub fn draw_matrix(
 
 /// Draws a matrix into `r` as square pixels: halfblocks (two pixels per cell, one above the
 /// other), or one glyph per cell in glyph mode; scaled up to fit, or binned down by max.
-pub fn pixel_map(buf: &mut Buffer, r: Rect, th: &Theme, m: &Array2<f64>) {
+pub fn pixel_map(buf: &mut Buffer, r: Rect, th: &Theme, am: &AttentionMatrix) {
+    let m = &am.values;
+    let mx = am.max;
     // Room for a number in every value: a block per value, its colour, the value over it.
     let (rows, cols) = m.dim();
     if rows > 0 && cols > 0 && r.width as usize / cols >= 5 && r.height as usize >= rows {
-        let mx = max_finite(m);
         let cw = (r.width as usize / cols).min(8) as u16;
         let chh = (r.height as usize / rows).min(3) as u16;
         for i in 0..rows {
@@ -322,7 +300,6 @@ pub fn pixel_map(buf: &mut Buffer, r: Rect, th: &Theme, m: &Array2<f64>) {
     if px_w == 0 || px_h == 0 || m.is_empty() {
         return;
     }
-    let mx = max_finite(m);
     let (b, _, _) = binned(m, px_h, px_w);
     let (rows, cols) = b.dim();
     let k = (px_w / cols).min(px_h / rows).max(1);
@@ -373,7 +350,7 @@ fn draw_grid(
     inner: Rect,
     th: &Theme,
     p: &AttentionProps,
-    maps: &[Vec<Array2<f64>>],
+    maps: &[Vec<AttentionMatrix>],
 ) {
     let layers = maps.len();
     let cols = maps[0].len().max(1);
@@ -382,7 +359,7 @@ fn draw_grid(
     // At least a name row and two map rows a layer; the layers that do not fit scroll with
     // the selection (and are said). Where a slot is wide enough for every value of a map
     // (5 columns each), a layer gets a row per map row, so the values are drawn.
-    let (mr, mc) = maps[0].first().map_or((0, 0), |m| m.dim());
+    let (mr, mc) = maps[0].first().map_or((0, 0), |m| m.values.dim());
     let mut cell_h = (avail / layers).max(3);
     if mr > 0 && cell_w.saturating_sub(2) / mc.max(1) >= 5 && cell_h < mr + 1 && avail > mr {
         cell_h = mr + 1;

@@ -113,7 +113,7 @@ fn draw_frame(buf: &mut Buffer, r: Rect, th: &Theme, cam: &CameraSlot) {
     }
     {
         match cam.state {
-            Some(FrameState::Ready(proto)) => Image::new(proto).render(r, buf),
+            Some(FrameState::Ready(frame)) => Image::new(&frame.protocol).render(r, buf),
             Some(FrameState::Failed(e)) => {
                 super::util::paragraph(buf, r, &[(e.clone(), th.warn())]);
             }

@@ -12,8 +12,8 @@ use crate::analysis::views::heatmap::GROUP_ABOVE;
 use crate::analysis::views::{Heatmap, Rows};
 use crate::analysis::Normalisation;
 use crate::relevancy::Params;
-use crate::tui::layout::{columns, heatmap_grid, window, ColMode, Columns, LABEL_W};
-use crate::tui::state::TimelineState;
+use crate::tui::layout::{columns, heatmap_grid, window, Columns, LABEL_W};
+use crate::tui::state::{ColMode, TimelineState};
 use crate::tui::theme::Theme;
 
 /// The value of one cell: the mean of the finite values of its steps (NaN: none valid).
@@ -64,6 +64,16 @@ pub struct HeatmapProps<'a> {
     pub offset: usize,
     /// Why the map is blank, where it is (every value 0).
     pub blank: Option<&'a str>,
+}
+
+/// The token (or group) rows of a heatmap (they scroll where the panel has fewer).
+pub fn content_rows(d: &Heatmap) -> usize {
+    d.labels.len()
+}
+
+/// The token rows a heatmap panel of `area` shows (between its title and its scale).
+pub fn capacity(area: Rect) -> usize {
+    heatmap_grid(area).height as usize
 }
 
 pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {

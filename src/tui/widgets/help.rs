@@ -30,6 +30,18 @@ pub fn lines(keymap: &Keymap) -> Vec<(bool, String, String)> {
     out
 }
 
+/// The rows the help's content takes (it scrolls where the popup has fewer).
+pub fn content_rows(keymap: &Keymap) -> usize {
+    lines(keymap).len()
+}
+
+/// The rows the popup shows on a screen of `screen` (inside its borders).
+pub fn capacity(screen: Rect) -> usize {
+    crate::tui::layout::help_area(screen)
+        .height
+        .saturating_sub(2) as usize
+}
+
 pub fn draw(buf: &mut Buffer, screen: Rect, th: &Theme, keymap: &Keymap, scroll: u16) {
     let area = crate::tui::layout::help_area(screen);
     Clear.render(area, buf);

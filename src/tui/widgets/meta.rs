@@ -9,7 +9,8 @@ use super::util::{fit, panel, put};
 use crate::episode::Episode;
 use crate::tui::theme::Theme;
 
-pub const KNOWN: [&str; 6] = [
+/// The metadata the fixed rows show.
+const KNOWN: [&str; 6] = [
     "env_name",
     "task_name",
     "language_instruction",
@@ -24,22 +25,21 @@ pub struct MetaProps<'a> {
     pub step: usize,
     pub focused: bool,
     /// The refused steps of the shown timeline: how many, and the first with its reason.
-    pub invalid: Option<(usize, usize, &'a str)>,
+    pub invalid: Option<(usize, usize, String)>,
     /// The first row shown, where there are more rows than room (J/K scroll).
     pub offset: usize,
 }
 
-pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &MetaProps) {
+/// One row of the panel: its key, its value (folded to one line), its style.
+type Row<'a> = (&'a str, String, Style);
+
+/// Every row the panel would show, in order: the fixed rows, the refused steps, the targets'
+/// warnings, the metadata the fixed rows do not show.
+fn rows<'a>(th: &Theme, p: &MetaProps<'a>) -> Vec<Row<'a>> {
     let ep = p.episode;
-    let title = Line::from(Span::styled(" episode ", th.bold()));
-    let right = Line::from(Span::styled(format!("{} ", ep.kind.as_str()), th.dim()));
-    let inner = panel(buf, area, th, title, Some(right), p.focused);
-    if inner.width == 0 {
-        return;
-    }
     let missing = "—".to_string();
     let m = |k: &str| ep.meta_str(k).unwrap_or_else(|| missing.clone());
-    let mut rows: Vec<(&str, String, Style)> = vec![
+    let mut rows: Vec<Row<'a>> = vec![
         ("env", m("env_name"), th.text()),
         ("task", m("task_name"), th.text()),
         ("instr", m("language_instruction"), th.text()),
@@ -80,7 +80,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &MetaProps) {
         None => format!("{} steps · no attention", ep.steps),
     };
     rows.push(("data", layout, th.text()));
-    if let Some((n, s, why)) = p.invalid {
+    if let Some((n, s, why)) = &p.invalid {
         rows.push((
             "invalid",
             format!("{n} steps; step {s}: {why}"),
@@ -98,8 +98,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &MetaProps) {
         }
     }
     // Long values (LIBERO's bddl_file_content) are folded to their first line.
-    let rows: Vec<(&str, String, Style)> = rows
-        .into_iter()
+    rows.into_iter()
         .map(|(k, v, st)| {
             let lines = v.lines().count();
             if lines > 1 {
@@ -109,7 +108,28 @@ pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &MetaProps) {
                 (k, v, st)
             }
         })
-        .collect();
+        .collect()
+}
+
+/// The rows the panel's content takes (it scrolls where the panel has fewer).
+pub fn content_rows(th: &Theme, p: &MetaProps) -> usize {
+    rows(th, p).len()
+}
+
+/// The rows the panel shows in `area` (inside its borders).
+pub fn capacity(area: Rect) -> usize {
+    area.height.saturating_sub(2) as usize
+}
+
+pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &MetaProps) {
+    let ep = p.episode;
+    let title = Line::from(Span::styled(" episode ", th.bold()));
+    let right = Line::from(Span::styled(format!("{} ", ep.kind.as_str()), th.dim()));
+    let inner = panel(buf, area, th, title, Some(right), p.focused);
+    if inner.width == 0 {
+        return;
+    }
+    let rows = rows(th, p);
     let win = crate::tui::layout::window(rows.len(), inner.height as usize, p.offset);
     if let Some(h) = win.hint("J/K") {
         put(

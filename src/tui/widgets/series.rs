@@ -9,7 +9,8 @@ use ratatui::text::{Line, Span};
 
 use super::util::{cell, fit, fit_middle, num, panel, put};
 use crate::episode::Series;
-use crate::tui::layout::{columns, window, ColMode};
+use crate::tui::layout::{columns, window};
+use crate::tui::state::ColMode;
 use crate::tui::theme::Theme;
 
 const NAME_W: usize = 12;
@@ -89,6 +90,16 @@ pub fn rows<'a>(series: &[&'a Series]) -> Vec<SeriesRow<'a>> {
         }
     }
     out
+}
+
+/// The rows the panel's content takes (it scrolls where the panel has fewer).
+pub fn content_rows(series: &[&Series]) -> usize {
+    rows(series).len()
+}
+
+/// The rows the panel shows in `area` (inside its borders).
+pub fn capacity(area: Rect) -> usize {
+    area.height.saturating_sub(2) as usize
 }
 
 pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SeriesProps) {
