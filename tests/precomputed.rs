@@ -80,7 +80,9 @@ fn relevancy_and_summary_take_the_maps_name_as_a_method() {
     );
     let o = run(&["summary", &other, "--method", "lrp"]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("no method \"lrp\""));
+    // The one message of an unknown method (summary had its own wording before the request
+    // layer: `no method "lrp": ...`).
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown method \"lrp\""));
 }
 
 #[test]

@@ -219,6 +219,12 @@ pub fn faithfulness(ep: &Episode) -> Result<&Faithfulness, AnalysisError> {
         })
 }
 
+/// What a file without a faithfulness group lacks, and how to make one.
+pub const NO_GROUP: &str = "no faithfulness group: record the episode with replay inputs \
+     (Recorder(..., replay=True), or baku_eval --replay), then run \
+     `python -m attnscope_recorder.faithfulness FILE --policy baku-arch` (or \
+     baku_eval --faithfulness; python/README.md)";
+
 fn read(ep: &Episode, path: &str, dims: &[usize]) -> Result<ArrayD<f64>, AnalysisError> {
     let a = ep.read_array(path)?;
     let ok = a.ndim() == dims.len()

@@ -8,7 +8,9 @@ mod blank;
 mod colour;
 pub mod faith;
 mod groups;
+mod maps;
 mod readout;
+pub mod request;
 mod step;
 pub mod stream;
 mod summary;
@@ -18,6 +20,7 @@ pub mod views;
 pub use blank::why_blank;
 pub use colour::{ramp_mix, ramp_position};
 pub use groups::{modality_shares, token_groups, Shares};
+pub use maps::{step_maps, StepMap, StepResult};
 pub use readout::{
     chosen_target, main_targets, method_named, methods, query_labels, readout, readout_of,
     token_labels, Readout,
@@ -48,11 +51,6 @@ pub enum AnalysisError {
     #[error("step {step} is invalid: {error}")]
     Step { step: usize, error: RelevancyError },
     /// The file has no faithfulness evaluation.
-    #[error(
-        "{address}: no faithfulness group: record the episode with replay inputs \
-         (Recorder(..., replay=True), or baku_eval --replay), then run \
-         `python -m attnscope_recorder.faithfulness FILE --policy baku-arch` (or \
-         baku_eval --faithfulness; python/README.md)"
-    )]
+    #[error("{address}: {}", faith::NO_GROUP)]
     NoFaithfulness { address: String },
 }

@@ -7,13 +7,9 @@ use std::path::PathBuf;
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
-use attnscope::analysis::views::AttentionChoice;
 use attnscope::analysis::Normalisation;
-use attnscope::episode::Episode;
 use attnscope::export::{ExportFormat, FigureFormat};
-use attnscope::relevancy::{Fusion, Heads, Method, Params};
-
-use super::{usage, Failure};
+use attnscope::relevancy::{Fusion, Heads, Params};
 
 /// A parser for a type with `ALL`, `name()` and `parse()`: its names are the possible values.
 macro_rules! named_parser {
@@ -229,37 +225,6 @@ pub struct MethodArgs {
     pub layer: i64,
 }
 
-impl MethodArgs {
-    /// The parameters for `ep` (whose precomputed maps may be named as methods).
-    pub fn params(&self, ep: &Episode) -> Result<Params, Failure> {
-        Ok(Params {
-            method: method_of(ep, &self.method)?,
-            heads: self.heads,
-            fusion: self.fusion,
-            start_layer: self.start_layer,
-            layer: self.layer,
-        })
-    }
-}
-
-/// A method by name: one of the core's, or a precomputed map of `ep`; a usage error listing
-/// the valid ones otherwise.
-pub fn method_of(ep: &Episode, name: &str) -> Result<Method, Failure> {
-    Method::parse(name)
-        .or_else(|| attnscope::analysis::method_named(ep, name))
-        .ok_or_else(|| {
-            let valid: Vec<&str> = attnscope::analysis::methods(ep)
-                .into_iter()
-                .map(|m| m.name())
-                .collect();
-            usage(format!(
-                "{}: unknown method {name:?} (valid: {})",
-                ep.address,
-                valid.join(", ")
-            ))
-        })
-}
-
 #[derive(Args, Debug)]
 pub struct RelevancyArgs {
     /// An episode file with attention (HDF5 or pickle).
@@ -329,21 +294,4 @@ pub struct ExportArgs {
     /// tokens) or the plain frame.
     #[arg(long, value_name = "METHOD|none", default_value = attnscope::export::DEFAULT_FRAME_MAP)]
     pub frame_map: String,
-}
-
-impl ExportArgs {
-    /// The attention figures' layer and head.
-    pub fn attention(&self) -> Result<AttentionChoice, String> {
-        let head = match self.head.as_str() {
-            "mean" => None,
-            h => Some(
-                h.parse::<usize>()
-                    .map_err(|_| format!("--head {h:?}: expected a head number or `mean`"))?,
-            ),
-        };
-        Ok(AttentionChoice {
-            layer: self.m.layer,
-            head,
-        })
-    }
 }

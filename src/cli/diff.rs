@@ -1,73 +1,46 @@
 //! `attnscope diff A B`.
 
+use attnscope::analysis::request::{Need, Request, Steps};
 use attnscope::analysis::{self, Cache};
 use attnscope::episode::{self, Episode};
+use attnscope::relevancy::Params;
 use attnscope::report::DiffReport;
 
 use super::args::{DiffArgs, SummaryFormat};
-use super::{out, unreadable, usage, Failure};
-
-/// The target both episodes are compared on: the one named (each must have it), or A's first.
-fn target(a: &Episode, b: &Episode, named: Option<&str>) -> Result<String, Failure> {
-    let t = match named {
-        Some(t) => t.to_string(),
-        None => a
-            .targets
-            .first()
-            .map(|t| t.name.clone())
-            .unwrap_or_default(),
-    };
-    for ep in [a, b] {
-        if ep.target(&t).is_none() {
-            return Err(usage(format!(
-                "{}: unknown target {t:?} (valid: {})",
-                ep.address,
-                ep.target_names()
-            )));
-        }
-    }
-    Ok(t)
-}
+use super::{out, unreadable, Failure};
 
 pub fn run(args: &DiffArgs) -> Result<u8, Failure> {
     let a = episode::open_one(&args.a)?;
     let b = episode::open_one(&args.b)?;
-    for ep in [&a, &b] {
-        if ep.layout.is_none() {
-            return Err(unreadable(format!(
-                "{}: the episode has no attention: its relevancy shares cannot be compared",
-                ep.address
-            )));
-        }
-    }
-    // A method by name for each (a precomputed map must be in both files).
-    let params = args.m.params(&a)?;
-    let params_b = args.m.params(&b)?;
-    if params.method.needs_grad() {
-        for ep in [&a, &b] {
-            if ep.targets.is_empty() {
-                return Err(unreadable(format!(
-                    "{}: method {} needs a target's gradient, and the file has no steps/grad \
-                     (methods without one: raw, rollout)",
-                    ep.address,
-                    params.method.name()
-                )));
-            }
-        }
-    }
-    // Maps of one target (the gradient methods, Shapley values) compare that target.
-    let target = if params.method.per_target() {
-        Some(target(&a, &b, args.target.as_deref())?)
-    } else {
-        None
+    let request = Request {
+        steps: Steps::Listed(Vec::new()),
+        target: args.target.clone(),
+        map: Some(args.m.asked()),
+        gradient: true,
+        need: Some(Need::Compare),
+        ..Request::default()
     };
+    // The method by name in each (a precomputed map must be in both files); the target named
+    // (each must have it), or A's first where the map is of one target.
+    let ra = request.resolve(&a)?;
+    let per_target = ra.params.method.per_target();
+    let rb = Request {
+        target: if per_target {
+            ra.target.clone()
+        } else {
+            args.target.clone()
+        },
+        ..request
+    }
+    .resolve(&b)?;
+    let target = per_target.then(|| ra.target.clone().unwrap_or_default());
     let name = target.clone().unwrap_or_default();
-    let shares = |ep: &Episode, params| -> Result<analysis::TargetSummary, Failure> {
+    let shares = |ep: &Episode, params: &Params| -> Result<analysis::TargetSummary, Failure> {
         analysis::summarise_target(ep, &Cache::new(), &name, params)?
             .ok_or_else(|| unreadable(format!("{}: the episode has no attention", ep.address)))
     };
-    let (sa, sb) = (shares(&a, &params)?, shares(&b, &params_b)?);
-    let report = DiffReport::new(&params, target, (&a, &sa), (&b, &sb));
+    let (sa, sb) = (shares(&a, &ra.params)?, shares(&b, &rb.params)?);
+    let report = DiffReport::new(&ra.params, target, (&a, &sa), (&b, &sb));
     match args.format {
         SummaryFormat::Json => {
             out(&(serde_json::to_string_pretty(&report).unwrap_or_default() + "\n"))

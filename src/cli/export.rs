@@ -2,20 +2,15 @@
 
 use std::io::IsTerminal;
 
+use attnscope::analysis::request::{parse_head, Request, RequestError, Steps};
+use attnscope::analysis::views::AttentionChoice;
 use attnscope::analysis::Cache;
 use attnscope::episode;
 use attnscope::export::animation::{self, AnimationFormat};
 use attnscope::export::{self, ExportFormat, ExportOptions, FigureFormat, Progress};
 
 use super::args::ExportArgs;
-use super::{out, usage, valid_steps, Bar, Failure};
-
-/// `A:B`, both ends included.
-fn parse_range(s: &str) -> Option<(usize, usize)> {
-    let (a, b) = s.split_once(':')?;
-    let (a, b) = (a.trim().parse().ok()?, b.trim().parse().ok()?);
-    (a <= b).then_some((a, b))
-}
+use super::{out, Bar, Failure};
 
 pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
     let animation = match a.format {
@@ -23,36 +18,44 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
         ExportFormat::Figures(_) => None,
     };
     if animation == Some(AnimationFormat::Mp4) && animation::find_ffmpeg().is_none() {
-        return Err(usage(animation::no_ffmpeg()));
+        return Err(RequestError::NoFfmpeg.into());
     }
     let ep = episode::open_one(&a.file)?;
-    let steps: Vec<usize> = if a.all_steps
-        || (animation.is_some() && a.steps.is_none() && a.step.is_none())
-    {
-        (0..ep.steps).collect()
+    // An animation is of every step unless told otherwise; figures of step 0.
+    let steps = if a.all_steps || (animation.is_some() && a.steps.is_none() && a.step.is_none()) {
+        Steps::All
     } else if let Some(r) = &a.steps {
-        let Some((lo, hi)) = parse_range(r) else {
-            return Err(usage(format!(
-                "--steps {r:?}: expected A:B with A <= B, e.g. 0:9 (both included; valid steps: {})",
-                valid_steps(&ep)
-            )));
-        };
-        (lo..=hi).collect()
+        Steps::Range(r.clone())
     } else {
-        vec![a.step.unwrap_or(0)]
+        Steps::Listed(vec![a.step.unwrap_or(0)])
     };
-    let opts = ExportOptions {
-        params: a.m.params(&ep)?,
+    let attention = AttentionChoice {
+        layer: a.m.layer,
+        head: parse_head(&a.head)?,
+    };
+    let r = Request {
+        steps,
         target: a.target.clone(),
-        attention: a.attention().map_err(usage)?,
+        map: Some(a.m.asked()),
+        gradient: true,
+        attention: Some(attention),
+        frame_map: Some(a.frame_map.clone()),
+        ..Request::default()
+    }
+    .resolve(&ep)?;
+    let opts = ExportOptions {
+        params: r.params,
+        target: a.target.clone(),
+        attention,
         norm: a.norm,
         format: match a.format {
             ExportFormat::Figures(f) => f,
             ExportFormat::Animation(_) => FigureFormat::Png,
         },
-        frame_map: frame_map(&ep, a)?,
+        frame_map: r.frame_map.clone(),
         ..Default::default()
     };
+    let steps = r.steps;
     let cache = Cache::new();
     let mut bar = Bar::new(std::io::stderr().is_terminal() && (steps.len() > 1 || ep.steps > 50));
     let what = if animation.is_some() {
@@ -82,28 +85,4 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
     }
     out(&s);
     Ok(0)
-}
-
-/// `--frame-map`: `none`, the default (used where the file holds it), or a method the file holds
-/// for some camera (else a usage error naming the ones it holds).
-fn frame_map(ep: &attnscope::episode::Episode, a: &ExportArgs) -> Result<Option<String>, Failure> {
-    let m = a.frame_map.as_str();
-    if m == "none" {
-        return Ok(None);
-    }
-    if m != attnscope::export::DEFAULT_FRAME_MAP && !ep.spatial.iter().any(|s| s.method == m) {
-        let mut held: Vec<&str> = ep.spatial.iter().map(|s| s.method.as_str()).collect();
-        held.sort_unstable();
-        held.dedup();
-        let held = if held.is_empty() {
-            "it holds no image-space maps".to_string()
-        } else {
-            format!("it holds {}", held.join(", "))
-        };
-        return Err(usage(format!(
-            "--frame-map {m:?}: {} has no image-space map by that method ({held}; or `none`)",
-            ep.address
-        )));
-    }
-    Ok(Some(m.to_string()))
 }

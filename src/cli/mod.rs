@@ -1,5 +1,8 @@
-//! The commands: each in a module of its own, over the library's typed reports. Only this
-//! module (with `main.rs`) prints results or sets the exit code.
+//! The commands: each in a module of its own, over the library's typed reports. Each builds
+//! one request from its flags ([`request`]), resolved against the episode once by the
+//! library's request layer (`analysis::request`, which the export uses too), and takes every
+//! step, target and map from it. Only this module (with `main.rs`) prints results or sets the
+//! exit code.
 //!
 //! Exit codes: 0 success, 1 unreadable input, 2 a wrong command line (an unknown target,
 //! method or step included).
@@ -12,6 +15,7 @@ mod info;
 mod open;
 mod print;
 mod relevancy;
+mod request;
 mod summary;
 
 use std::io::Write;
@@ -53,6 +57,7 @@ impl From<ExportError> for Failure {
     fn from(e: ExportError) -> Self {
         match e {
             ExportError::Analysis(a) => (*a).into(),
+            ExportError::Usage(r) | ExportError::Unmet(r) => r.into(),
             other => Failure {
                 code: if other.is_usage() { 2 } else { 1 },
                 message: other.to_string(),
@@ -137,28 +142,6 @@ pub fn expand_failed(paths: &[String]) -> (Vec<Episode>, Vec<(String, String)>) 
         }
     }
     (episodes, failed)
-}
-
-/// `0..=N-1`, or `none`, for messages.
-pub fn valid_steps(ep: &Episode) -> String {
-    if ep.steps == 0 {
-        "none".to_string()
-    } else {
-        format!("0..={}", ep.steps - 1)
-    }
-}
-
-/// A target the user named, checked; or the first target.
-pub fn target_of(ep: &Episode, target: Option<&str>) -> Result<Option<String>, Failure> {
-    match target {
-        Some(t) if ep.target(t).is_none() => Err(usage(format!(
-            "{}: unknown target {t:?} (valid: {})",
-            ep.address,
-            ep.target_names()
-        ))),
-        Some(t) => Ok(Some(t.to_string())),
-        None => Ok(ep.targets.first().map(|t| t.name.clone())),
-    }
 }
 
 /// A progress bar on stderr, drawn only when stderr is a terminal, and only once the work has

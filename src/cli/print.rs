@@ -2,6 +2,7 @@
 
 use std::io::IsTerminal;
 
+use attnscope::analysis::request::{MapAsked, Request, Steps, TargetRule};
 use attnscope::episode;
 use attnscope::export::ansi::buffer_to_ansi;
 use attnscope::relevancy::Heads;
@@ -9,18 +10,22 @@ use attnscope::tui::{self, Action, ColorDepth};
 
 use super::args::{ColorArg, PrintArgs};
 use super::open::theme;
-use super::{out, target_of, unreadable, usage, Failure};
+use super::{out, unreadable, Failure};
 
 pub fn run(a: &PrintArgs) -> Result<u8, Failure> {
     let ep = episode::open_one(&a.file)?;
-    if a.step >= ep.steps.max(1) {
-        return Err(usage(format!(
-            "{}: step {} out of range (valid: 0..={})",
-            ep.address,
-            a.step,
-            ep.steps.saturating_sub(1)
-        )));
+    let r = Request {
+        steps: Steps::Cursor(a.step),
+        target: a.target.clone(),
+        target_rule: TargetRule::Main,
+        map: Some(MapAsked {
+            method: a.method.clone(),
+            heads: a.heads,
+            ..MapAsked::default()
+        }),
+        ..Request::default()
     }
+    .resolve(&ep)?;
     let tty = std::io::stdout().is_terminal();
     let no_color = std::env::var("NO_COLOR").is_ok_and(|v| !v.is_empty());
     let color = match a.color {
@@ -42,30 +47,21 @@ pub fn run(a: &PrintArgs) -> Result<u8, Failure> {
     };
     // The app's own actions pick the method, the heads and the target, as keys would.
     let mut actions = Vec::new();
-    let method = super::args::method_of(&ep, &a.method)?;
     let all = attnscope::analysis::methods(&ep);
-    let to = all.iter().position(|x| *x == method).unwrap_or(0);
+    let to = all.iter().position(|x| *x == r.params.method).unwrap_or(0);
     actions.extend(std::iter::repeat_n(Action::MethodNext, to));
-    let heads = Heads::ALL.iter().position(|x| *x == a.heads).unwrap_or(0);
+    let heads = Heads::ALL
+        .iter()
+        .position(|x| *x == r.params.heads)
+        .unwrap_or(0);
     actions.extend(std::iter::repeat_n(Action::HeadsNext, heads));
-    if let Some(t) = target_of(&ep, a.target.as_deref())? {
-        let i = attnscope::analysis::main_targets(&ep)
-            .iter()
-            .position(|x| *x == t);
-        match i {
-            Some(i) => actions.push(Action::Focus(tui::state::Panel::Heatmap(i))),
-            None => {
-                return Err(usage(format!(
-                    "{}: --target {t}: the screen shows the main targets ({})",
-                    ep.address,
-                    attnscope::analysis::main_targets(&ep).join(", ")
-                )))
-            }
-        }
+    let main = attnscope::analysis::main_targets(&ep);
+    if let Some(i) = r.target.and_then(|t| main.iter().position(|x| *x == t)) {
+        actions.push(Action::Focus(tui::state::Panel::Heatmap(i)));
     }
     let buf = tui::render_once(
         ep,
-        a.step,
+        r.steps[0],
         width,
         height,
         theme(&a.theme, depth)?,

@@ -1,50 +1,52 @@
 //! `attnscope relevancy`.
 
-use attnscope::episode;
-use attnscope::report::RelevancyReport;
+use attnscope::analysis::request::{Need, Request, Resolved, Steps};
+use attnscope::analysis::step_maps;
+use attnscope::episode::{self, Episode};
+use attnscope::report::{RelevancyReport, SpatialReport};
 
 use super::args::RelevancyArgs;
-use super::{out, target_of, unreadable, usage, valid_steps, warn, Bar, Failure};
+use super::request::listed;
+use super::{out, warn, Bar, Failure};
 
 pub fn run(a: &RelevancyArgs) -> Result<u8, Failure> {
     let ep = episode::open_one(&a.file)?;
-    if ep.tokens.is_none() {
-        return Err(unreadable(format!(
-            "{}: the episode has no attention to explain",
-            ep.address
-        )));
+    let spatial = a
+        .spatial
+        .as_ref()
+        .map(|camera| (camera.clone(), a.spatial_method.clone()));
+    let r = Request {
+        // The table: every step by default; the image-space map: the first.
+        steps: listed(
+            &a.step,
+            if spatial.is_some() {
+                Steps::Listed(vec![0])
+            } else {
+                Steps::All
+            },
+        ),
+        target: a.target.clone(),
+        map: spatial.is_none().then(|| a.m.asked()),
+        gradient: spatial.is_none(),
+        spatial,
+        need: Some(Need::Explain),
+        ..Request::default()
     }
-    if let Some(camera) = &a.spatial {
-        return spatial(a, &ep, camera);
+    .resolve(&ep)?;
+    if r.spatial.is_some() {
+        return spatial_maps(a, &ep, &r);
     }
-    let params = a.m.params(&ep)?;
-    let target = target_of(&ep, a.target.as_deref())?;
-    if params.method.per_target() && target.is_none() {
-        return Err(unreadable(format!(
-            "{}: method {} needs a target's gradient, and the file has no steps/grad \
-             (methods without one: raw, rollout)",
-            ep.address,
-            params.method.name()
-        )));
-    }
-    if let Some(&s) = a.step.iter().find(|&&s| s >= ep.steps) {
-        return Err(usage(format!(
-            "{}: step {s} out of range (valid: {})",
-            ep.address,
-            valid_steps(&ep)
-        )));
-    }
-    let steps: Vec<usize> = if a.step.is_empty() {
-        (0..ep.steps).collect()
-    } else {
-        a.step.clone()
-    };
-    let target = target.unwrap_or_default();
     let mut bar = Bar::stderr();
-    let report = RelevancyReport::new_with(&ep, &target, &params, &steps, a.full, |d, t| {
-        bar.show("relevancy", d, t)
-    })?;
+    let maps = step_maps(
+        &ep,
+        r.target_or_empty(),
+        &r.params,
+        &r.steps,
+        a.full,
+        |d, t| bar.show("relevancy", d, t),
+    )?;
     bar.done();
+    let report = RelevancyReport::new(&ep, r.target_or_empty(), &r.params, maps)?;
     for (step, msg) in report.invalid() {
         warn(&format!("{}: step {step} is invalid: {msg}", ep.address));
     }
@@ -58,33 +60,11 @@ pub fn run(a: &RelevancyArgs) -> Result<u8, Failure> {
 
 /// `--spatial CAMERA`: the image-space map at each step asked for (one JSON object per step,
 /// a list where several).
-fn spatial(
-    a: &RelevancyArgs,
-    ep: &attnscope::episode::Episode,
-    camera: &str,
-) -> Result<u8, Failure> {
-    let target = target_of(ep, a.target.as_deref())?.unwrap_or_default();
-    if let Some(&s) = a.step.iter().find(|&&s| s >= ep.steps) {
-        return Err(usage(format!(
-            "{}: step {s} out of range (valid: {})",
-            ep.address,
-            valid_steps(ep)
-        )));
-    }
-    let steps: Vec<usize> = if a.step.is_empty() {
-        vec![0]
-    } else {
-        a.step.clone()
-    };
+fn spatial_maps(a: &RelevancyArgs, ep: &Episode, r: &Resolved) -> Result<u8, Failure> {
+    let info = r.spatial.as_ref().expect("resolved with a map");
     let mut reports = Vec::new();
-    for &s in &steps {
-        reports.push(attnscope::report::SpatialReport::new(
-            ep,
-            camera,
-            &a.spatial_method,
-            &target,
-            s,
-        )?);
+    for &s in &r.steps {
+        reports.push(SpatialReport::new(ep, info, s)?);
     }
     if a.json {
         let text = if reports.len() == 1 {

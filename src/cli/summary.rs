@@ -1,8 +1,9 @@
 //! `attnscope summary`.
 
+use attnscope::analysis::request::{method_by_name, MapAsked, Request, Steps};
 use attnscope::analysis::{self, EpisodeSummary};
 use attnscope::episode::Episode;
-use attnscope::relevancy::{Method, Params};
+use attnscope::relevancy::Params;
 use attnscope::report::SummaryReport;
 
 use super::args::{SummaryArgs, SummaryFormat};
@@ -10,21 +11,29 @@ use super::{expand, out, warn, Bar, Failure};
 
 pub fn run(a: &SummaryArgs) -> Result<u8, Failure> {
     let (episodes, mut errors) = expand(&a.paths);
-    // A core method, the Shapley values of a faithfulness group, or a precomputed map each episode names (an episode without it is an
-    // error of its own).
-    let core = Method::parse(&a.method)
-        .or((a.method == Method::Shapley.name()).then_some(Method::Shapley));
+    // One method by name for every episode (a core method, the Shapley values of a
+    // faithfulness group, or a precomputed map), resolved against each: an episode without it
+    // is an error of its own.
+    let request = Request {
+        steps: Steps::Listed(Vec::new()),
+        map: Some(MapAsked {
+            method: a.method.clone(),
+            heads: a.heads,
+            ..MapAsked::default()
+        }),
+        ..Request::default()
+    };
     let params = Params {
-        method: core.unwrap_or(Method::Precomputed(attnscope::episode::intern(&a.method))),
+        method: method_by_name(&a.method),
         heads: a.heads,
         ..Params::default()
     };
-    let rows = summarise_all(&episodes, &params);
+    let rows = summarise_all(&episodes, &request);
     let mut ok = Vec::new();
-    for (ep, r) in episodes.iter().zip(rows) {
+    for r in rows {
         match r {
             Ok(s) => ok.push(s),
-            Err(e) => errors.push(format!("{}: {e}", ep.address)),
+            Err(e) => errors.push(e),
         }
     }
     let report = SummaryReport::new(&params, ok);
@@ -44,28 +53,17 @@ pub fn run(a: &SummaryArgs) -> Result<u8, Failure> {
 /// Summaries of many episodes: episodes in parallel on every core (each read block by block
 /// on its worker, decoded there, and closed when done: memory does not grow with the number
 /// of episodes), or a single episode's steps in parallel. A progress bar on stderr.
-fn summarise_all(episodes: &[Episode], params: &Params) -> Vec<Result<EpisodeSummary, String>> {
+fn summarise_all(episodes: &[Episode], request: &Request) -> Vec<Result<EpisodeSummary, String>> {
     let mut bar = Bar::stderr();
     let mut out: Vec<Option<Result<EpisodeSummary, String>>> =
         episodes.iter().map(|_| None).collect();
     // A cache per episode: a summary computes each of its timelines once, and keeps none.
     let one = |ep: &Episode, progress: &mut dyn FnMut(usize, usize) -> bool| {
-        if let Method::Precomputed(name) = params.method {
-            if ep.layout.is_some() && !ep.precomputed.iter().any(|p| p == name) {
-                return Err(format!(
-                    "no method {name:?}: not a relevancy method, and the file holds no such \
-                     precomputed map (valid: {})",
-                    analysis::methods(ep)
-                        .iter()
-                        .map(|m| m.name())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ));
-            }
-        }
-        let r = analysis::summarise_with(ep, &analysis::Cache::new(), params, progress)
+        // The request's errors name the episode; the analysis's are said after its address.
+        let params = request.resolve(ep).map_err(|e| e.to_string())?.params;
+        let r = analysis::summarise_with(ep, &analysis::Cache::new(), &params, progress)
             .map(|s| s.expect("never stopped"))
-            .map_err(|e| e.to_string());
+            .map_err(|e| format!("{}: {e}", ep.address));
         ep.release();
         r
     };

@@ -26,6 +26,7 @@ use super::{
     share_figure, share_lines, spatial_frame_figure, step_part, timelines, ExportError,
     ExportOptions, Progress,
 };
+use crate::analysis::request::RequestError;
 use crate::analysis::views::format::{self, Cut};
 use crate::analysis::views::{Heatmap, Rows, ShareLines};
 use crate::analysis::Timeline;
@@ -348,13 +349,15 @@ pub fn export_animation(
 ) -> Result<PathBuf, ExportError> {
     check(ep, opts, steps)?;
     if steps.is_empty() {
-        return Err(ExportError::Usage(format!(
-            "{}: no steps to animate",
-            ep.address
-        )));
+        return Err(RequestError::NoSteps {
+            address: ep.address.clone(),
+        }
+        .into());
     }
     let ffmpeg = match format {
-        AnimationFormat::Mp4 => Some(find_ffmpeg().ok_or_else(|| ExportError::Usage(no_ffmpeg()))?),
+        AnimationFormat::Mp4 => {
+            Some(find_ffmpeg().ok_or(ExportError::Usage(RequestError::NoFfmpeg))?)
+        }
         AnimationFormat::Gif => None,
     };
     create_dir(out)?;
@@ -680,11 +683,9 @@ fn is_executable(p: &Path) -> bool {
     std::fs::metadata(p).is_ok_and(|m| m.is_file() && m.permissions().mode() & 0o111 != 0)
 }
 
-/// What is said where `--format mp4` finds no `ffmpeg`.
+/// What is said where `--format mp4` finds no `ffmpeg` ([`RequestError::NoFfmpeg`]).
 pub fn no_ffmpeg() -> String {
-    "--format mp4 needs an ffmpeg binary on PATH, and there is none (install ffmpeg, e.g. \
-     `apt-get install ffmpeg`, or set ATTNSCOPE_FFMPEG to one; --format gif needs nothing)"
-        .to_string()
+    RequestError::NoFfmpeg.to_string()
 }
 
 /// An `ffmpeg` reading raw RGB frames on its standard input.

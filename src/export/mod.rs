@@ -32,10 +32,8 @@ pub mod ramp;
 
 use std::path::{Path, PathBuf};
 
-use crate::analysis::views::{
-    self, format, resolve_layer, stacks, AttentionChoice, Heatmap, Rows, ShareLines, Stack,
-    StackInfo,
-};
+use crate::analysis::request::{self, MapAsked, Request, RequestError, Resolved, Steps};
+use crate::analysis::views::{self, format, AttentionChoice, Heatmap, Rows, ShareLines, Stack};
 use crate::analysis::{self, AnalysisError, Cache, Normalisation, Timeline};
 use crate::episode::Episode;
 use crate::relevancy::{Method, Params};
@@ -111,8 +109,7 @@ impl ExportFormat {
     }
 }
 
-/// The image-space map an animation's frames carry by default.
-pub const DEFAULT_FRAME_MAP: &str = "grad_x_act";
+pub use crate::analysis::request::DEFAULT_FRAME_MAP;
 
 /// What to export: the relevancy parameters and the screens' choices, as the terminal app holds
 /// them.
@@ -155,10 +152,11 @@ pub enum ExportError {
     /// A wrong request: an unknown target, a step, layer or head out of range. The message
     /// lists the valid ones.
     #[error("{0}")]
-    Usage(String),
-    /// The method needs a target's gradient and the file has none.
+    Usage(RequestError),
+    /// A right request the episode cannot answer: the method needs a target's gradient and the
+    /// file has none.
     #[error("{0}")]
-    NoGradient(String),
+    Unmet(RequestError),
     /// The episode could not be read, or a number not computed (boxed: it is large).
     #[error("{0}")]
     Analysis(Box<AnalysisError>),
@@ -184,6 +182,16 @@ impl ExportError {
     }
 }
 
+impl From<RequestError> for ExportError {
+    fn from(e: RequestError) -> Self {
+        if e.is_usage() {
+            ExportError::Usage(e)
+        } else {
+            ExportError::Unmet(e)
+        }
+    }
+}
+
 impl From<AnalysisError> for ExportError {
     fn from(e: AnalysisError) -> Self {
         ExportError::Analysis(Box::new(e))
@@ -201,23 +209,6 @@ pub enum Progress<'a> {
     },
     /// Writing the files of `done` of `total` steps.
     Step { done: usize, total: usize },
-}
-
-fn list(v: &[String]) -> String {
-    if v.is_empty() {
-        "none".into()
-    } else {
-        v.join(", ")
-    }
-}
-
-/// The valid steps, for messages.
-fn valid_steps(ep: &Episode) -> String {
-    if ep.steps == 0 {
-        "none".into()
-    } else {
-        format!("0..={}", ep.steps - 1)
-    }
 }
 
 /// The target of the share plot and the overlay: the chosen one, or the first.
@@ -239,82 +230,21 @@ pub fn heatmap_targets(ep: &Episode, opts: &ExportOptions) -> Vec<String> {
     v
 }
 
-/// The layer of the attention figures in each stack, checked against the episode.
-pub fn attention_layers(
-    ep: &Episode,
-    choice: &AttentionChoice,
-) -> Result<Vec<(StackInfo, usize)>, ExportError> {
-    let all = stacks(ep);
-    if all.is_empty() {
-        return Err(ExportError::Usage(format!(
-            "{}: the episode has no attention layers",
-            ep.address
-        )));
+/// Checks a request against the episode (through the one request layer,
+/// [`crate::analysis::request`]): steps, target, layer and head, and whether the method has the
+/// gradient it needs. Episodes without attention (LIBERO demonstrations) accept any relevancy
+/// choice: they export frames, series and metadata only. The command line resolves its flags
+/// with the same layer; the terminal app's `s` enters here.
+pub fn check(ep: &Episode, opts: &ExportOptions, steps: &[usize]) -> Result<Resolved, ExportError> {
+    Ok(Request {
+        steps: Steps::Listed(steps.to_vec()),
+        target: opts.target.clone(),
+        map: Some(MapAsked::of(&opts.params)),
+        gradient: true,
+        attention: Some(opts.attention),
+        ..Request::default()
     }
-    let mut out = Vec::new();
-    for info in all {
-        let l = info.layers;
-        let what = match info.stack {
-            Stack::SelfAttn => String::new(),
-            s => format!(" of the {} stack", s.name()),
-        };
-        let Some(idx) = resolve_layer(choice.layer, l) else {
-            return Err(ExportError::Usage(format!(
-                "{}: layer {} out of range{what} (valid: 0..={}, or -{l}..=-1)",
-                ep.address,
-                choice.layer,
-                l.saturating_sub(1)
-            )));
-        };
-        out.push((info, idx));
-    }
-    Ok(out)
-}
-
-/// Checks a request against the episode: steps, target, layer and head, and whether the method
-/// has the gradient it needs. Episodes without attention (LIBERO demonstrations) accept any
-/// relevancy choice: they export frames, series and metadata only.
-pub fn check(ep: &Episode, opts: &ExportOptions, steps: &[usize]) -> Result<(), ExportError> {
-    if let Some(&s) = steps.iter().find(|&&s| s >= ep.steps) {
-        return Err(ExportError::Usage(format!(
-            "{}: step {s} out of range (valid: {})",
-            ep.address,
-            valid_steps(ep)
-        )));
-    }
-    if ep.layout.is_none() {
-        return Ok(());
-    }
-    let names: Vec<String> = ep.targets.iter().map(|t| t.name.clone()).collect();
-    if let Some(t) = &opts.target {
-        if ep.target(t).is_none() {
-            return Err(ExportError::Usage(format!(
-                "{}: unknown target {t:?} (valid: {})",
-                ep.address,
-                list(&names)
-            )));
-        }
-    }
-    if opts.params.method.per_target() && ep.targets.is_empty() {
-        return Err(ExportError::NoGradient(format!(
-            "{}: method {} needs a target's gradient, and the file has no steps/grad \
-             (methods without one: raw, rollout)",
-            ep.address,
-            opts.params.method.name()
-        )));
-    }
-    attention_layers(ep, &opts.attention)?;
-    let heads = ep.layout.map(|l| l.heads()).unwrap_or(0);
-    if let Some(h) = opts.attention.head {
-        if h >= heads {
-            return Err(ExportError::Usage(format!(
-                "{}: head {h} out of range (valid: 0..={} or mean)",
-                ep.address,
-                heads.saturating_sub(1)
-            )));
-        }
-    }
-    Ok(())
+    .resolve(ep)?)
 }
 
 /// A name part safe in a file name.
@@ -858,7 +788,7 @@ fn write_step(
     }
     if ep.layout.is_some() {
         let tensors = ep.read_step(step, None).map_err(AnalysisError::from)?;
-        for (info, layer) in attention_layers(ep, &opts.attention)? {
+        for (info, layer) in request::attention_layers(ep, &opts.attention)? {
             let head = opts.attention.head;
             let m = views::attention_matrix(&info, &tensors, layer, head)?;
             let fig = attention_figure(ep, &m, opts.ramp);

@@ -3,7 +3,7 @@
 use serde::Serialize;
 
 use crate::analysis::AnalysisError;
-use crate::episode::{Episode, EpisodeError};
+use crate::episode::{Episode, SpatialMap};
 
 /// The map of one step.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -22,31 +22,17 @@ pub struct SpatialReport {
 }
 
 impl SpatialReport {
+    /// The map `info` (found by the request: [`crate::analysis::request`]) at `step`.
     pub fn new(
         ep: &Episode,
-        camera: &str,
-        method: &str,
-        target: &str,
+        info: &SpatialMap,
         step: usize,
     ) -> Result<SpatialReport, AnalysisError> {
-        let Some(info) = ep.spatial_map(method, target, camera) else {
-            let have: Vec<String> = ep
-                .spatial
-                .iter()
-                .map(|m| format!("{}/{}/{}", m.method, m.target, m.camera))
-                .collect();
-            return Err(AnalysisError::Episode(EpisodeError::not_found(
-                ep.address.clone(),
-                "image-space map (method/target/camera)",
-                &format!("{method}/{target}/{camera}"),
-                have,
-            )));
-        };
         let a = ep.read_spatial(info, step)?;
         Ok(SpatialReport {
-            camera: camera.into(),
-            method: method.into(),
-            target: target.into(),
+            camera: info.camera.clone(),
+            method: info.method.clone(),
+            target: info.target.clone(),
             step,
             t: ep.t.get(step).copied(),
             height: info.height,

@@ -1,0 +1,175 @@
+//! The map of chosen steps, as `attnscope relevancy` asks for them: each step's readout row (or
+//! its whole relevancy matrix), read in blocks and computed on worker threads, or read from
+//! the file where the map is precomputed. A step the core refuses is a result of its own, with
+//! why; the others go on.
+
+use serde::Serialize;
+
+use super::{block_row, full_matrix, map_steps, readout, step_row, AnalysisError};
+use crate::episode::Episode;
+use crate::relevancy::{Method, Params};
+
+/// What one step gave.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StepResult {
+    /// The readout row, its own entry 0.
+    Row(Vec<f64>),
+    /// The whole matrix, untouched (`--full`).
+    Matrix(Vec<Vec<f64>>),
+    /// Why the core refused the step (NaN or Inf in the attention, ...).
+    Invalid(String),
+}
+
+/// One step's map.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StepMap {
+    pub step: usize,
+    pub t: Option<i64>,
+    /// The valid tokens, where the step has fewer than the file declares.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub n_tokens: Option<usize>,
+    /// The tokens this step lacks (`token_mask`): their entries are 0 by construction.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub absent: Vec<usize>,
+    #[serde(flatten)]
+    pub result: StepResult,
+}
+
+/// The tokens step `s` lacks (`token_mask`).
+fn absent(ep: &Episode, s: usize, n: usize) -> Vec<usize> {
+    match &ep.token_mask {
+        Some(_) => (0..n).filter(|&i| !ep.has_token(s, i)).collect(),
+        None => Vec::new(),
+    }
+}
+
+/// The map of `target` by `params` at each of `steps` (checked by the caller: see
+/// [`super::request`]): the readout row, or with `full` the whole matrix. `progress(done,
+/// total)` is called as steps finish.
+pub fn step_maps(
+    ep: &Episode,
+    target: &str,
+    params: &Params,
+    steps: &[usize],
+    full: bool,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Vec<StepMap>, AnalysisError> {
+    let ro = readout(ep).ok_or_else(|| AnalysisError::NoAttention {
+        address: ep.address.clone(),
+    })?;
+    let n_declared = ep.tokens.as_ref().map(|t| t.len()).unwrap_or(0);
+    if params.method.is_precomputed() {
+        return precomputed_maps(ep, target, params, steps, full, &mut progress);
+    }
+    if ep.layout.is_none() {
+        return Err(AnalysisError::NoAttention {
+            address: ep.address.clone(),
+        });
+    }
+    let grads: Vec<&str> = if params.method.needs_grad() {
+        vec![target]
+    } else {
+        Vec::new()
+    };
+    let grad = params.method.needs_grad().then_some(0);
+    let computed = map_steps(
+        ep,
+        &grads,
+        steps,
+        |block, i| {
+            let nt = block.n_tokens[i];
+            let n = (nt != n_declared).then_some(nt);
+            let r = if full {
+                full_matrix(&block.tensors(i, grad), params)
+                    .map(|m| StepResult::Matrix(m.rows().into_iter().map(|r| r.to_vec()).collect()))
+            } else {
+                block_row(block, i, grad, params, &ro).map(|r| StepResult::Row(r.to_vec()))
+            };
+            match r {
+                Ok(r) => (n, r),
+                Err(AnalysisError::Step { error, .. }) => {
+                    (None, StepResult::Invalid(error.to_string()))
+                }
+                Err(other) => (None, StepResult::Invalid(other.to_string())),
+            }
+        },
+        |d, t| {
+            progress(d, t);
+            true
+        },
+    )?
+    .expect("never stopped");
+    Ok(steps
+        .iter()
+        .zip(computed)
+        .map(|(&s, (n_tokens, result))| StepMap {
+            step: s,
+            t: ep.t.get(s).copied(),
+            n_tokens,
+            absent: absent(ep, s, n_declared),
+            result,
+        })
+        .collect())
+}
+
+/// The steps of a map the file holds (`relevancy/<name>`, the Shapley values), as it holds
+/// them.
+fn precomputed_maps(
+    ep: &Episode,
+    target: &str,
+    params: &Params,
+    steps: &[usize],
+    full: bool,
+    progress: &mut impl FnMut(usize, usize),
+) -> Result<Vec<StepMap>, AnalysisError> {
+    let n_declared = ep.tokens.as_ref().map(|t| t.len()).unwrap_or(0);
+    let mut out = Vec::with_capacity(steps.len());
+    let precomputed_full = match (params.method, full) {
+        (Method::Precomputed(name), true) => Some(ep.read_precomputed(name)?.data),
+        _ => None,
+    };
+    for &s in steps {
+        let computed = match &precomputed_full {
+            _ if full && params.method == Method::Shapley => Ok((
+                None,
+                StepResult::Invalid(
+                    "the Shapley values are one value per token: rows only, no full matrix".into(),
+                ),
+            )),
+            Some(d) if d.ndim() == 3 => {
+                let m = d.index_axis(ndarray::Axis(0), s);
+                let rows = m
+                    .outer_iter()
+                    .map(|r| r.iter().copied().collect())
+                    .collect();
+                Ok((None, StepResult::Matrix(rows)))
+            }
+            Some(d) => Ok((
+                None,
+                StepResult::Invalid(format!(
+                    "the precomputed map {:?} is {:?}: rows only, no full matrix",
+                    params.method.name(),
+                    d.shape()
+                )),
+            )),
+            None => step_row(ep, s, target, params).map(|r| (None, StepResult::Row(r.to_vec()))),
+        };
+        let (n_tokens, result) = match computed {
+            Ok(x) => x,
+            Err(AnalysisError::Step { error, .. }) => {
+                (None, StepResult::Invalid(error.to_string()))
+            }
+            Err(e) => return Err(e),
+        };
+        out.push(StepMap {
+            step: s,
+            t: ep.t.get(s).copied(),
+            n_tokens,
+            absent: absent(ep, s, n_declared),
+            result,
+        });
+        progress(out.len(), steps.len());
+    }
+    Ok(out)
+}
