@@ -119,3 +119,21 @@ fn print_of_a_demo_and_bad_requests() {
     assert_eq!(code, Some(1));
     assert!(err.contains("truncated"), "{err}");
 }
+
+/// `--method` and `--heads` set the screen's parameters (as the app's own action), so the
+/// heatmaps and the header show the map asked for.
+#[test]
+fn print_shows_the_method_and_heads_asked_for() {
+    let f = fixture("baku_small.h5");
+    let (code, out, err) = print(
+        &[
+            &f, "--step", "5", "--width", "140", "--height", "44", "--method", "rollout",
+            "--heads", "max",
+        ],
+        &[],
+    );
+    assert_eq!(code, Some(0), "{err}");
+    assert!(out.contains("action → rollout·max"), "{out}");
+    assert!(out.contains("action_features → rollout·max"), "{out}");
+    assert!(out.contains("method rollout"), "{out}");
+}

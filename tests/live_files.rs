@@ -60,7 +60,7 @@ fn the_app_says_when_the_open_file_changed_on_disk() {
     let path = dir.path().join("ep.h5");
     std::fs::copy(fixtures::path("episodes/baku_small.h5"), &path).unwrap();
     let ep = attnscope::episode::open_one(&path.to_string_lossy()).unwrap();
-    let opener = |a: &str| -> anyhow::Result<Vec<attnscope::episode::Episode>> {
+    let opener = |a: &str| -> Result<Vec<attnscope::episode::Episode>, tui::OpenError> {
         Ok(attnscope::episode::open(a)?)
     };
     let mut a = tui::App::new(

@@ -262,7 +262,7 @@ fn save_and_reload_go_through_the_callbacks() {
     use std::sync::{Arc, Mutex};
     struct Rec(Arc<Mutex<Vec<String>>>);
     impl Saver for Rec {
-        fn save(&self, r: &SaveRequest) -> anyhow::Result<String> {
+        fn save(&self, r: &SaveRequest) -> Result<String, attnscope::tui::SaveError> {
             let s = format!("{} {} {:?}", r.screen.name(), r.step, r.target);
             self.0.lock().unwrap().push(s.clone());
             Ok(format!("out/{}.png", r.step))
@@ -271,11 +271,12 @@ fn save_and_reload_go_through_the_callbacks() {
     let saved = Arc::new(Mutex::new(vec![]));
     let reopened = Arc::new(Mutex::new(0));
     let r2 = reopened.clone();
-    let opener = move |addr: &str| -> anyhow::Result<Vec<attnscope::episode::Episode>> {
-        *r2.lock().unwrap() += 1;
-        assert_eq!(addr, "runs/baku_kitchen3_seed0.h5");
-        Ok(vec![baku_episode(20)])
-    };
+    let opener =
+        move |addr: &str| -> Result<Vec<attnscope::episode::Episode>, attnscope::tui::OpenError> {
+            *r2.lock().unwrap() += 1;
+            assert_eq!(addr, "runs/baku_kitchen3_seed0.h5");
+            Ok(vec![baku_episode(20)])
+        };
     let mut a = app_with(Box::new(opener), Box::new(Rec(saved.clone())));
     keys(&mut a, "Ls");
     // The save runs on a thread of its own; the app says so until it answers.
@@ -360,7 +361,7 @@ fn mouse_clicks_on_the_timeline_jump() {
 #[test]
 fn action_names_are_the_serde_names() {
     for (a, name) in Action::ALL {
-        assert_eq!(serde_json::to_value(a).unwrap(), serde_json::json!(name));
+        assert_eq!(serde_json::to_value(&a).unwrap(), serde_json::json!(name));
         assert_eq!(Action::parse(name), Some(a));
     }
 }
@@ -375,7 +376,7 @@ fn a_slow_or_panicking_save_does_not_hold_the_app() {
     /// Waits for a go from the test before answering; panics on step 3.
     struct Slow(Mutex<mpsc::Receiver<()>>);
     impl Saver for Slow {
-        fn save(&self, r: &SaveRequest) -> anyhow::Result<String> {
+        fn save(&self, r: &SaveRequest) -> Result<String, attnscope::tui::SaveError> {
             if r.step == 3 {
                 panic!("a saver bug");
             }
@@ -384,9 +385,10 @@ fn a_slow_or_panicking_save_does_not_hold_the_app() {
         }
     }
     let (go, wait) = mpsc::channel();
-    let no_reopening = |_: &str| -> anyhow::Result<Vec<attnscope::episode::Episode>> {
-        anyhow::bail!("no reopening here")
-    };
+    let no_reopening =
+        |a: &str| -> Result<Vec<attnscope::episode::Episode>, attnscope::tui::OpenError> {
+            Err(attnscope::tui::OpenError::Unavailable(a.to_string()))
+        };
     let mut a = app_with(Box::new(no_reopening), Box::new(Slow(Mutex::new(wait))));
     keys(&mut a, "s");
     assert_eq!(a.status.as_deref(), Some("saving step 0 ..."));
@@ -756,4 +758,45 @@ fn the_episode_panel_scrolls_to_its_last_row_and_back() {
     assert_ne!(first_shown(&a), bottom, "one K moves up from the end");
     keys(&mut a, &"K".repeat(60));
     assert_eq!(first_shown(&a), top);
+}
+
+/// Time, resizes, the threads' answers and `print`'s parameters are actions too, internal
+/// ones: no keymap file names them, and they change the app only through `update`.
+#[test]
+fn time_resizes_and_answers_are_internal_actions() {
+    use attnscope::relevancy::Params;
+    use attnscope::tui::SaveError;
+    use std::time::{Duration, Instant};
+    let now = Instant::now();
+    let internal = [
+        Action::Tick(now),
+        Action::Resize(80, 24),
+        Action::SetParams(Params::default()),
+        Action::Saved(Ok("x".into())),
+    ];
+    for a in &internal {
+        assert_eq!(a.name(), "", "{a:?}");
+        assert!(serde_json::to_value(a).is_err(), "{a:?} has a name");
+        assert!(!Action::ALL.iter().any(|(b, _)| b == a));
+    }
+    let mut a = app(vec![baku_episode(40)], 120, 40);
+    a.update(Action::Resize(80, 24));
+    assert_eq!((a.area.width, a.area.height), (80, 24));
+    a.update(Action::Resize(120, 40));
+    keys(&mut a, " ");
+    a.update(Action::Tick(now));
+    a.update(Action::Tick(now + Duration::from_millis(500)));
+    assert_eq!(a.step(), 5, "ten steps a second");
+    let params = Params {
+        method: Method::Rollout,
+        heads: Heads::Max,
+        ..Params::default()
+    };
+    a.update(Action::SetParams(params));
+    assert_eq!(a.choice.params, params);
+    a.update(Action::Saved(Err(SaveError::Export("disk full".into()))));
+    assert_eq!(a.status(), Some("save failed: disk full"));
+    // Answers come in through pump/settle, each as an action.
+    assert!(a.settle(Duration::from_secs(30)));
+    assert!(a.heatmap("action", params).is_some());
 }

@@ -2,7 +2,9 @@
 
 use attnscope::episode::{self, Episode};
 use attnscope::export::{self, ExportOptions};
-use attnscope::tui::{self, ColorDepth, Keymap, SaveRequest, Saver, Theme, TuiOptions};
+use attnscope::tui::{
+    self, ColorDepth, Keymap, OpenError, SaveError, SaveRequest, Saver, Theme, TuiOptions,
+};
 
 use super::args::{DemoArgs, UiArgs};
 use super::{expand_failed, unreadable, usage, warn, Failure};
@@ -41,7 +43,7 @@ struct ExportSaver {
 }
 
 impl Saver for ExportSaver {
-    fn save(&self, req: &SaveRequest) -> anyhow::Result<String> {
+    fn save(&self, req: &SaveRequest) -> Result<String, SaveError> {
         let opts = ExportOptions {
             params: req.params,
             target: req.target.clone(),
@@ -50,7 +52,7 @@ impl Saver for ExportSaver {
             ..Default::default()
         };
         let files = export::export_step(&req.episode, &req.cache, &opts, req.step, &self.out)
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
+            .map_err(|e| SaveError::Export(e.to_string()))?;
         Ok(format!("{} files in {}", files.len(), self.out.display()))
     }
 }
@@ -89,7 +91,7 @@ pub fn run(paths: &[String], ui: &UiArgs) -> Result<u8, Failure> {
             paths.join(" ")
         )));
     }
-    let opener = |address: &str| -> anyhow::Result<Vec<Episode>> { Ok(episode::open(address)?) };
+    let opener = |address: &str| -> Result<Vec<Episode>, OpenError> { Ok(episode::open(address)?) };
     tui::run(
         episodes,
         Box::new(opener),

@@ -5,7 +5,7 @@ use std::io::IsTerminal;
 use attnscope::analysis::request::{MapAsked, Request, Steps, TargetRule};
 use attnscope::episode;
 use attnscope::export::ansi::buffer_to_ansi;
-use attnscope::relevancy::Heads;
+use attnscope::relevancy::Params;
 use attnscope::tui::{self, Action, ColorDepth};
 
 use super::args::{ColorArg, PrintArgs};
@@ -45,16 +45,11 @@ pub fn run(a: &PrintArgs) -> Result<u8, Failure> {
     } else {
         ColorDepth::None
     };
-    // The app's own actions pick the method, the heads and the target, as keys would.
+    // The app's own actions set the method, the heads and the target.
     let mut actions = Vec::new();
-    let all = attnscope::analysis::methods(&ep);
-    let to = all.iter().position(|x| *x == r.params.method).unwrap_or(0);
-    actions.extend(std::iter::repeat_n(Action::MethodNext, to));
-    let heads = Heads::ALL
-        .iter()
-        .position(|x| *x == r.params.heads)
-        .unwrap_or(0);
-    actions.extend(std::iter::repeat_n(Action::HeadsNext, heads));
+    if r.params != Params::default() {
+        actions.push(Action::SetParams(r.params));
+    }
     let main = attnscope::analysis::main_targets(&ep);
     if let Some(i) = r.target.and_then(|t| main.iter().position(|x| *x == t)) {
         actions.push(Action::Focus(tui::state::Panel::Heatmap(i)));

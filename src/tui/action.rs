@@ -1,14 +1,21 @@
-//! What input can do: one serde enum the keymap file names (kebab-case). Typed text, digits
-//! of a jump and mouse clicks are actions too (internal: no keymap file names them), so that
-//! `App::update` is the one way the state changes.
+//! What can change the app: one serde enum the keymap file names (kebab-case). Typed text,
+//! digits of a jump, mouse clicks, time, resizes and the worker threads' answers are actions
+//! too (internal, `#[serde(skip)]`: no keymap file names them), so that `App::update` is the
+//! one way the state changes.
+
+use std::sync::Arc;
+use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
 use super::state::Panel;
+use super::worker::Done;
+use super::SaveError;
+use crate::relevancy::Params;
 
-/// Everything the app does in response to input. The keymap file names these, e.g.
+/// Everything that changes the app. The keymap file names the input ones, e.g.
 /// `step-next = ["right", "l"]`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Action {
     // global
@@ -117,6 +124,50 @@ pub enum Action {
     /// A click on a browser row (an index into the visible rows).
     #[serde(skip)]
     Select(usize),
+    /// The relevancy parameters, all at once (`attnscope print --method --heads`).
+    #[serde(skip)]
+    SetParams(Params),
+    /// Time passes: playback moves on, the status line expires, the open file is checked.
+    #[serde(skip)]
+    Tick(Instant),
+    /// The terminal's new size (columns, rows).
+    #[serde(skip)]
+    Resize(u16, u16),
+    /// A worker thread's answer (a timeline, its progress, a step's maps, a frame, ...).
+    #[serde(skip)]
+    Done(Answer),
+    /// The save in flight answered: the files written, or why not.
+    #[serde(skip)]
+    Saved(Result<String, SaveError>),
+}
+
+/// A worker thread's answer, as [`Action::Done`] carries it. Answers compare by identity: an
+/// answer is equal to itself only.
+#[derive(Clone)]
+pub struct Answer(Arc<Done>);
+
+impl Answer {
+    pub fn new(done: Done) -> Answer {
+        Answer(Arc::new(done))
+    }
+    /// The answer itself (a copy only where the action was cloned).
+    pub fn into_inner(self) -> Done {
+        Arc::try_unwrap(self.0).unwrap_or_else(|shared| (*shared).clone())
+    }
+}
+
+impl PartialEq for Answer {
+    fn eq(&self, other: &Answer) -> bool {
+        Arc::ptr_eq(&self.0, &other.0)
+    }
+}
+
+impl Eq for Answer {}
+
+impl std::fmt::Debug for Answer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Answer({} for {})", self.0.kind(), self.0.address())
+    }
 }
 
 impl Action {
@@ -179,18 +230,21 @@ impl Action {
         (Action::ScrollDown, "scroll-down"),
     ];
     /// The name the keymap file uses.
-    pub fn name(self) -> &'static str {
+    pub fn name(&self) -> &'static str {
         Action::ALL
             .iter()
-            .find(|(a, _)| *a == self)
+            .find(|(a, _)| a == self)
             .map(|(_, n)| *n)
             .unwrap_or("")
     }
     pub fn parse(s: &str) -> Option<Action> {
-        Action::ALL.iter().find(|(_, n)| *n == s).map(|(a, _)| *a)
+        Action::ALL
+            .iter()
+            .find(|(_, n)| *n == s)
+            .map(|(a, _)| a.clone())
     }
     /// The other direction of a pair the key bar shows as one entry (`←/→ step`).
-    pub fn pair(self) -> Option<Action> {
+    pub fn pair(&self) -> Option<Action> {
         match self {
             Action::StepPrev => Some(Action::StepNext),
             Action::ScrollUp => Some(Action::ScrollDown),

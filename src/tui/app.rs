@@ -17,12 +17,13 @@ use ratatui::layout::Rect;
 use ratatui_image::picker::Picker;
 
 use super::action::Action;
+use super::action::Answer;
 use super::keymap::{Keymap, Section};
 use super::layout::{self, Areas};
 pub use super::state::*;
 use super::theme::Theme;
 use super::worker::{Done, FrameKey, Job, OverlaySpec, Worker};
-use super::{Opener, SaveRequest, Saver};
+use super::{Opener, SaveError, SaveRequest, Saver};
 use crate::analysis::views::{self, AttentionChoice, Heatmap, Rows, ShareLines, StackInfo};
 use crate::analysis::{self, Normalisation, Timeline};
 use crate::episode::Episode;
@@ -30,6 +31,9 @@ use crate::relevancy::{Heads, Params};
 
 /// How many steps ahead of the cursor frames are decoded.
 pub const PREFETCH: usize = 6;
+
+/// What a save's thread that stopped without a word says.
+const STOPPED: &str = "the saving thread stopped";
 
 /// Everything the app needs besides the episodes.
 pub struct AppConfig {
@@ -71,7 +75,7 @@ pub struct App {
     opener: Box<dyn Opener>,
     saver: std::sync::Arc<dyn Saver>,
     /// The save in flight (`s`): its answer, from the saving thread.
-    saving: Option<std::sync::mpsc::Receiver<anyhow::Result<String>>>,
+    saving: Option<std::sync::mpsc::Receiver<Result<String, SaveError>>>,
     status_at: Option<Instant>,
     /// When the open file was last checked, and whether it changed since it was opened.
     watched_at: Option<Instant>,
@@ -155,6 +159,21 @@ impl App {
 
     pub fn step(&self) -> usize {
         self.playback.step
+    }
+
+    /// Whether playback is running.
+    pub fn playing(&self) -> bool {
+        self.playback.playing
+    }
+
+    /// What the status line says.
+    pub fn status(&self) -> Option<&str> {
+        self.status.as_deref()
+    }
+
+    /// Whether the user asked to quit.
+    pub fn should_quit(&self) -> bool {
+        self.should_quit
     }
 
     /// The last valid step (0 for an empty episode): of the open episode, or on the pair
@@ -494,6 +513,7 @@ impl App {
             | A::MethodLayerPrev
             | A::NextChange
             | A::PrevChange
+            | A::SetParams(_)
                 if ep.is_some_and(|e| e.layout.is_none()) =>
             {
                 Some("this episode has no attention: no relevancy to change")
@@ -681,13 +701,18 @@ impl App {
         }
     }
 
+    /// The terminal's new size ([`Action::Resize`]).
     pub fn on_resize(&mut self, w: u16, h: u16) {
-        self.area = Rect::new(0, 0, w, h);
-        self.request();
+        self.update(Action::Resize(w, h));
     }
 
-    /// Playback, status expiry and the open file's watch; call often with the current time.
+    /// Time passes ([`Action::Tick`]): call often with the current time.
     pub fn tick(&mut self, now: Instant) {
+        self.update(Action::Tick(now));
+    }
+
+    /// Playback, status expiry and the open file's watch, at `now`.
+    fn on_tick(&mut self, now: Instant) {
         if let Some(at) = self.status_at {
             if now.duration_since(at) > Duration::from_secs(6) && !self.stale {
                 self.status = None;
@@ -740,7 +765,7 @@ impl App {
     }
 
     /// Puts `msg` on the status line.
-    pub(crate) fn say(&mut self, msg: impl Into<String>) {
+    fn say(&mut self, msg: impl Into<String>) {
         self.status = Some(msg.into());
         self.status_at = Some(Instant::now());
     }
@@ -750,6 +775,17 @@ impl App {
     /// Applies one action: the one way the state changes.
     pub fn update(&mut self, action: Action) {
         use Action as A;
+        // What does not come from the user: time, the terminal, the threads' answers.
+        match action {
+            A::Tick(now) => return self.on_tick(now),
+            A::Resize(w, h) => {
+                self.area = Rect::new(0, 0, w, h);
+                return self.request();
+            }
+            A::Done(answer) => return self.accept(answer.into_inner()),
+            A::Saved(answer) => return self.save_done(answer),
+            _ => {}
+        }
         if let Some(why) = self.unavailable(&action) {
             self.say(why);
             return;
@@ -757,7 +793,15 @@ impl App {
         match action {
             // Inside the help, q closes it; elsewhere it quits.
             A::Quit if self.help.open => self.help.open = false,
-            A::Quit | A::QuitNow => self.should_quit = true,
+            A::Quit | A::QuitNow => {
+                self.should_quit = true;
+                if self.saving.is_some() {
+                    // The loop waits for the files before it leaves.
+                    self.say("finishing the save before quitting ...");
+                }
+            }
+            A::SetParams(p) => self.choice.params = p,
+            A::Tick(_) | A::Resize(..) | A::Done(_) | A::Saved(_) => {}
             A::Back => self.back(),
             A::Help => {
                 self.help.open = !self.help.open;
@@ -1229,9 +1273,7 @@ impl App {
             .name("attnscope-save".into())
             .spawn(move || {
                 let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| saver.save(&req)))
-                    .unwrap_or_else(|p| {
-                        Err(anyhow::anyhow!("{}", super::worker::panic_message(p)))
-                    });
+                    .unwrap_or_else(|p| Err(SaveError::Panicked(super::worker::panic_message(p))));
                 let _ = tx.send(r);
             });
         match spawned {
@@ -1255,35 +1297,31 @@ impl App {
         let Some(rx) = &self.saving else {
             return true;
         };
-        match rx.recv_timeout(timeout) {
-            Ok(answer) => self.save_done(Some(answer)),
+        let answer = match rx.recv_timeout(timeout) {
+            Ok(answer) => answer,
             Err(RecvTimeoutError::Timeout) => return false,
-            Err(RecvTimeoutError::Disconnected) => self.save_done(None),
-        }
-        true
-    }
-
-    /// The answer of the save in flight, if it came: `true` when the status changed.
-    fn poll_save(&mut self) -> bool {
-        use std::sync::mpsc::TryRecvError;
-        let Some(rx) = &self.saving else {
-            return false;
+            Err(RecvTimeoutError::Disconnected) => Err(SaveError::Thread(STOPPED.into())),
         };
-        match rx.try_recv() {
-            Ok(answer) => self.save_done(Some(answer)),
-            Err(TryRecvError::Empty) => return false,
-            Err(TryRecvError::Disconnected) => self.save_done(None),
-        }
+        self.update(Action::Saved(answer));
         true
     }
 
-    /// The save in flight has answered (`None`: its thread stopped without a word).
-    fn save_done(&mut self, answer: Option<anyhow::Result<String>>) {
+    /// The answer of the save in flight, if it came.
+    fn poll_save(&self) -> Option<Result<String, SaveError>> {
+        use std::sync::mpsc::TryRecvError;
+        match self.saving.as_ref()?.try_recv() {
+            Ok(answer) => Some(answer),
+            Err(TryRecvError::Empty) => None,
+            Err(TryRecvError::Disconnected) => Some(Err(SaveError::Thread(STOPPED.into()))),
+        }
+    }
+
+    /// The save in flight has answered.
+    fn save_done(&mut self, answer: Result<String, SaveError>) {
         self.saving = None;
         self.say(match answer {
-            Some(Ok(m)) => format!("saved: {m}"),
-            Some(Err(e)) => format!("save failed: {e:#}"),
-            None => "save failed: the saving thread stopped".into(),
+            Ok(m) => format!("saved: {m}"),
+            Err(e) => format!("save failed: {e}"),
         });
     }
 
@@ -1306,7 +1344,7 @@ impl App {
                 j.and_then(|j| eps.into_iter().nth(j))
             }
             Err(e) => {
-                self.say(format!("reload failed: {e:#}"));
+                self.say(format!("reload failed: {e}"));
                 return;
             }
         };
@@ -1507,11 +1545,16 @@ impl App {
 
     // ----- results -----
 
-    /// Takes in whatever the worker has finished. Returns whether anything changed.
+    /// Takes in whatever the worker and the saver have finished, as actions
+    /// ([`Action::Done`], [`Action::Saved`]). Returns whether anything changed.
     pub fn pump(&mut self) -> bool {
-        let mut changed = self.poll_save();
+        let mut changed = false;
+        if let Some(answer) = self.poll_save() {
+            self.update(Action::Saved(answer));
+            changed = true;
+        }
         while let Some(d) = self.worker.try_recv() {
-            self.accept(d);
+            self.update(Action::Done(Answer::new(d)));
             changed = true;
         }
         changed
@@ -1533,7 +1576,7 @@ impl App {
                 .worker
                 .recv_timeout(left.min(Duration::from_millis(50)))
             {
-                self.accept(d);
+                self.update(Action::Done(Answer::new(d)));
             }
         }
     }

@@ -482,7 +482,7 @@ impl Keymap {
             self.of(c)
                 .iter()
                 .find(|b| b.keys.iter().any(|k| k.matches(ev)))
-                .map(|b| b.action)
+                .map(|b| b.action.clone())
         })
     }
 
@@ -525,14 +525,14 @@ impl Keymap {
             for &sec in set {
                 for b in self.of(sec).iter().filter(|b| b.fixed.is_none()) {
                     for &k in &b.keys {
-                        if let Some(&(_, s0, a0)) =
+                        if let Some((_, s0, a0)) =
                             seen.iter().find(|(k0, _, a0)| *k0 == k && *a0 != b.action)
                         {
                             if only.is_none_or(|o| o.contains(&k)) {
-                                return Some(((s0, a0), (sec, b.action), k));
+                                return Some(((*s0, a0.clone()), (sec, b.action.clone()), k));
                             }
                         }
-                        seen.push((k, sec, b.action));
+                        seen.push((k, sec, b.action.clone()));
                     }
                 }
             }

@@ -2,7 +2,8 @@
 //!
 //! - [`app`]: the `App` and `update(action)`, the one way its state ([`state`]) changes; keys,
 //!   typed text, digits and clicks become an [`action::Action`] (through the [`keymap`] for
-//!   keys); results of the [`worker`] threads come in through `App::pump`;
+//!   keys), and so do time, resizes and the answers of the [`worker`] threads and the saver
+//!   (`App::pump` turns those into actions);
 //! - [`draw`]: `draw(&App, frame)`, which only reads and hands each widget of [`widgets`] its
 //!   props; [`layout`] is the screen's geometry (drawing and mouse hit-testing share it);
 //! - [`theme`]: `themes/*.toml` and the one place colours are converted;
@@ -43,26 +44,60 @@ use crate::analysis::Normalisation;
 use crate::episode::Episode;
 use crate::relevancy::Params;
 
+/// Why reopening an episode (`r`) failed.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenError {
+    /// The episode readers refused what the address names now.
+    #[error(transparent)]
+    Episode(Box<crate::episode::EpisodeError>),
+    /// There are no readers here (tests, a caller without them): the address.
+    #[error("{0}: reloading is not available here")]
+    Unavailable(String),
+}
+
+impl From<crate::episode::EpisodeError> for OpenError {
+    fn from(e: crate::episode::EpisodeError) -> OpenError {
+        OpenError::Episode(Box::new(e))
+    }
+}
+
 /// Opens episodes again (`r`): the command line's episode readers, behind a trait so that the
 /// app stays free of file I/O.
 pub trait Opener {
     /// What `address` names now (a file, `FILE#demo_<i>`, ...).
-    fn open(&self, address: &str) -> anyhow::Result<Vec<Episode>>;
+    fn open(&self, address: &str) -> Result<Vec<Episode>, OpenError>;
 }
 
 /// An opener that refuses (tests, or a caller without readers).
 pub struct NoOpener;
 
 impl Opener for NoOpener {
-    fn open(&self, address: &str) -> anyhow::Result<Vec<Episode>> {
-        anyhow::bail!("{address}: reloading is not available here")
+    fn open(&self, address: &str) -> Result<Vec<Episode>, OpenError> {
+        Err(OpenError::Unavailable(address.to_string()))
     }
 }
 
-impl<F: Fn(&str) -> anyhow::Result<Vec<Episode>>> Opener for F {
-    fn open(&self, address: &str) -> anyhow::Result<Vec<Episode>> {
+impl<F: Fn(&str) -> Result<Vec<Episode>, OpenError>> Opener for F {
+    fn open(&self, address: &str) -> Result<Vec<Episode>, OpenError> {
         self(address)
     }
+}
+
+/// Why saving the view (`s`) failed; the status line says it after `save failed: `.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SaveError {
+    /// No saver here.
+    #[error("saving is not available in this build")]
+    Unavailable,
+    /// The export refused or failed: its message.
+    #[error("{0}")]
+    Export(String),
+    /// The saver panicked: the panic's message.
+    #[error("{0}")]
+    Panicked(String),
+    /// The saving thread could not start, or stopped without a word.
+    #[error("{0}")]
+    Thread(String),
 }
 
 /// What `s` asks to save: the current view, as the export module renders it. Owned, for the
@@ -85,15 +120,15 @@ pub struct SaveRequest {
 /// Saves the current view (`s`): filled by the command line with the export module. Returns a
 /// short message for the status line (e.g. the files written). Called off the UI thread.
 pub trait Saver: Send + Sync {
-    fn save(&self, req: &SaveRequest) -> anyhow::Result<String>;
+    fn save(&self, req: &SaveRequest) -> Result<String, SaveError>;
 }
 
 /// A saver that says saving is not wired up.
 pub struct NoSaver;
 
 impl Saver for NoSaver {
-    fn save(&self, _req: &SaveRequest) -> anyhow::Result<String> {
-        anyhow::bail!("saving is not available in this build")
+    fn save(&self, _req: &SaveRequest) -> Result<String, SaveError> {
+        Err(SaveError::Unavailable)
     }
 }
 
@@ -147,7 +182,7 @@ pub fn run(
         },
         Rect::new(0, 0, size.width, size.height),
     );
-    app.on_resize(size.width, size.height);
+    app.update(Action::Resize(size.width, size.height));
     let mut dirty = true;
     loop {
         if let Some(sig) = watch.caught() {
@@ -157,15 +192,15 @@ pub fn run(
         if app.pump() {
             dirty = true;
         }
-        app.tick(Instant::now());
+        app.update(Action::Tick(Instant::now()));
         if dirty {
             tui.terminal.draw(|f| draw(&app, f))?;
             dirty = false;
         }
-        if app.should_quit {
+        if app.should_quit() {
             if app.saving() {
-                // Quitting does not cut a save's files off half written.
-                app.say("finishing the save before quitting ...");
+                // Quitting does not cut a save's files off half written (the status line
+                // says so).
                 tui.terminal.draw(|f| draw(&app, f))?;
                 app.wait_save(SAVE_GRACE);
             }
@@ -180,13 +215,13 @@ pub fn run(
                 }
                 Event::Mouse(m) => app.on_mouse(m),
                 Event::Resize(w, h) => {
-                    app.on_resize(w, h);
+                    app.update(Action::Resize(w, h));
                     tui.terminal.autoresize()?;
                 }
                 _ => {}
             }
             dirty = true;
-        } else if app.playback.playing || app.pending_jobs() > 0 || app.status.is_some() {
+        } else if app.playing() || app.pending_jobs() > 0 || app.status().is_some() {
             dirty = true;
         }
     }
@@ -196,9 +231,9 @@ pub fn run(
 
 /// The inspector's screen for one episode at one step, drawn once into a buffer without a
 /// terminal (`attnscope print`): the same state, widgets and numbers as the app, frames as
-/// halfblocks. `actions` are applied first (the method, heads and target chosen); then the
-/// step is jumped to as the app's own digits and Enter do. Waits up to `timeout` for the
-/// timelines and frames.
+/// halfblocks. `actions` are applied first (the parameters and target chosen, as
+/// [`Action::SetParams`] and [`Action::Focus`]); then the step is jumped to as the app's own
+/// digits and Enter do. Waits up to `timeout` for the timelines and frames.
 pub fn render_once(
     episode: Episode,
     step: usize,
@@ -221,9 +256,9 @@ pub fn render_once(
         },
         Rect::new(0, 0, width, height),
     );
-    app.on_resize(width, height);
+    app.update(Action::Resize(width, height));
     for a in actions {
-        app.update(*a);
+        app.update(a.clone());
     }
     for c in step.to_string().bytes() {
         app.update(Action::Digit(c - b'0'));

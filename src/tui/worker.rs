@@ -153,6 +153,7 @@ pub enum Job {
 }
 
 /// What comes back, for the episode at `address`.
+#[derive(Clone)]
 pub enum Done {
     Progress {
         address: String,
@@ -190,6 +191,17 @@ pub enum Done {
 }
 
 impl Done {
+    /// What kind of answer it is, for messages.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Done::Progress { .. } => "progress",
+            Done::Timeline { .. } => "timeline",
+            Done::Series { .. } => "series",
+            Done::StepMaps { .. } => "step maps",
+            Done::Frame { .. } => "frame",
+            Done::Skipped { .. } => "skipped",
+        }
+    }
     /// The episode the answer is for.
     pub fn address(&self) -> &str {
         match self {
