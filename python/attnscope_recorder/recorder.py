@@ -213,8 +213,7 @@ class Recorder:
                 if exc_type is None:
                     self.end_episode()
                 else:
-                    self.writer.abort()
-                    self.writer = None
+                    self.stop_episode(exc)
         finally:
             self.detach()
 
@@ -449,6 +448,7 @@ class Recorder:
         if self._pending is None:
             raise RecorderError("log() before the policy was called for this step")
         env = self._pending.env
+        env["logged"] = True
         for k, v in series.items():
             env["series"][k] = to_numpy(v) if v is not None else None
         for k, v in (frames or {}).items():
@@ -460,6 +460,9 @@ class Recorder:
         if self._pending is None or self.writer is None:
             return
         p, self._pending = self._pending, None
+        if self.writer.steps == 0:
+            # Before the first step is written: the durable file has every attr from its start.
+            self._extra_attrs(p)
         series = dict(p.series)
         series.update(p.env["series"])
         self.writer.append(p.attn, p.grad, series=series, frames=p.env["frames"], t=p.env["t"],
@@ -499,11 +502,9 @@ class Recorder:
                     film_share(f["film"], tok, present, w.tokens.readout), dtype=np.float32)
         return out
 
-    def _extra_attrs(self) -> None:
-        """The attrs FORMAT.md gives the replay, spatial and FiLM groups."""
+    def _extra_attrs(self, p: StepRecord) -> None:
+        """The attrs FORMAT.md gives the replay, spatial and FiLM groups, from the first step."""
         w = self.writer
-        if w.steps == 0:
-            return
         if self.replay_module is not None and self._replay_layout is not None:
             lay = self._replay_layout
             w.set_attrs("steps/inputs", module=self.replay_path, args=lay["args"], kwargs=lay["kwargs"],
@@ -524,7 +525,8 @@ class Recorder:
                         a = dict(module=s.pixels_path if m == "input_x_grad" else s.path,
                                  where="input" if m == "input_x_grad" else s.where, call=s.call, index=s.index,
                                  origin=w._origin(s.camera), input_origin=s.input_origin, geometry="full-frame")
-                        fs = w._shapes.get(f"frames/{s.camera}")
+                        fr = p.env["frames"].get(s.camera)
+                        fs = None if fr is None else np.shape(fr)
                         if fs is not None:
                             a.update(frame_height=int(fs[0]), frame_width=int(fs[1]))
                         w.set_attrs(path, **a)
@@ -547,7 +549,13 @@ class Recorder:
         frames_origin: Any = "upper",
         kind: Optional[str] = None,
         attn_dtype: Any = np.float32,
+        durable: bool = True,
+        flush_interval: float = 1.0,
+        fsync: bool = False,
     ) -> EpisodeWriter:
+        """Opens the episode file (`EpisodeWriter`; `durable`, `flush_interval` and `fsync` are
+        its durability knobs: by default the file is readable, and survives the process, from
+        the first step on)."""
         if self.writer is not None:
             raise RecorderError(f"an episode is open ({self.writer.path}); end it first")
         tokens = self.tokens if tokens is None else tokens
@@ -566,6 +574,9 @@ class Recorder:
             kind=kind,
             attn_dtype=attn_dtype,
             token_mask=self.token_positions is not None,
+            durable=durable,
+            flush_interval=flush_interval,
+            fsync=fsync,
         )
         self._pending = None
         self._replay_consts = {}
@@ -573,19 +584,37 @@ class Recorder:
         return self.writer
 
     def end_episode(self) -> str:
+        """Writes the last step and closes the file, marked complete; returns its path."""
         if self.writer is None:
             raise RecorderError("no episode is open")
         try:
             self._flush()
-            self._extra_attrs()
             path = self.writer.close()
-        except BaseException:
-            self.writer.abort()
+        except BaseException as e:
+            self.writer.stop(e)
             raise
         finally:
             self.writer = None
             self._pending = None
         return path
+
+    def stop_episode(self, exc: Optional[BaseException] = None, reason: Optional[str] = None) -> Optional[str]:
+        """Ends an episode that did not finish (the rollout raised `exc`): the steps recorded stay
+        in the file, marked incomplete with the reason (`EpisodeWriter.stop`). The last step is
+        kept if `log()` ran for it. Returns the path, or None where no step was recorded."""
+        if self.writer is None:
+            return None
+        w = self.writer
+        try:
+            if self._pending is not None and self._pending.env.get("logged"):
+                try:
+                    self._flush()
+                except Exception:  # noqa: BLE001 - the step is dropped; the episode stops anyway
+                    pass
+            return w.stop(exc, reason)
+        finally:
+            self.writer = None
+            self._pending = None
 
 
 def _signature(fn) -> Optional[inspect.Signature]:

@@ -3,13 +3,30 @@
 `EpisodeWriter` takes one step at a time (`append`) and writes it at once in the HDF5 case,
 into datasets chunked one step per chunk along T, gzip + shuffle, so a long rollout never sits
 in memory. The pickle writer keeps the steps and dumps the nested-dict tree on `close`.
+
+Durability (HDF5, `durable=True`, the default): the file is written under its own name from the
+start, in HDF5's SWMR mode (single writer, multiple readers; `libver` 1.10 or later). After each
+step, once `flush_interval` seconds (default 1) have passed since the last flush, what was written
+is flushed (and a step left waiting longer than that by a slow next step is flushed by a timer),
+so a process killed at any moment leaves a file that opens with every step up to the last flush,
+each equal to what a clean close would have written. /meta attr `complete` is false until
+`close` sets it true; an exception inside the episode (`stop`, or leaving a `with` block by an
+exception) keeps the steps written, with `complete = false`, `stopped` (the exception) and
+`last_step`. A file a killed writer left still says that a writer has it open: h5py opens it
+with `h5py.File(path, "r", swmr=True)` (or after HDF5's `h5clear -s path`); attnscope opens it
+as it is. FORMAT.md, "Recordings that stopped".
 """
 
 from __future__ import annotations
 
 import os
 import pickle
+import socket
+import threading
+import time
+import traceback
 import warnings
+import weakref
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
@@ -27,6 +44,8 @@ _ATTN_KINDS = ("self", "encoder", "decoder", "cross")
 # Groups under /steps that `append(extra=...)` writes (the recorder's replay inputs, spatial maps
 # and FiLM attribution); a series may not take their names.
 EXTRA_GROUPS = ("inputs", "spatial", "film")
+# /meta attrs the writer sets: whether the recording finished (FORMAT.md).
+_STATUS_KEYS = ("complete", "stopped", "last_step")
 # Per-step datasets under this prefix may change size from step to step (not rank): they are
 # written into datasets that grow to the largest step, zeros beyond each step's own extent
 # (steps/inputs/_shape_<name> says the extent; FORMAT.md).
@@ -35,6 +54,100 @@ VARSHAPE_PREFIX = "steps/inputs/"
 
 class FormatError(ValueError):
     """What the caller gave does not fit FORMAT.md."""
+
+
+class WriteError(OSError):
+    """Writing the file failed (a full disk, a lost mount, ...): the message names the file, the
+    step and what the file keeps. `errno` is the system's, where it said one; `steps` is the
+    number of steps the file keeps."""
+
+    def __init__(self, message: str, errno: Optional[int] = None, steps: int = 0):
+        super().__init__(message)
+        self.errno = errno
+        self.steps = steps
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+# The h5py file's library versions: 1.10's format at least (SWMR needs it), newer only where a
+# feature needs it (so HDF5 1.10 and later read the files).
+LIBVER = ("v110", "latest")
+
+# What h5py raises when HDF5 cannot write (OSError, or RuntimeError from a flush or a close).
+_IO_ERRORS = (OSError, RuntimeError)
+
+
+def _errno_of(e: BaseException) -> Optional[int]:
+    """The system error number of a failed write: h5py's OSError carries it in its message
+    ("errno = 28, error message = 'No space left on device'")."""
+    if getattr(e, "errno", None):
+        return e.errno
+    import re
+
+    m = re.search(r"errno = (\d+)", str(e))
+    return int(m.group(1)) if m else None
+
+
+def _why(e: BaseException) -> str:
+    """What a failed write's error says, shortly: the system's words where it gave an errno."""
+    n = _errno_of(e)
+    if n:
+        return f"{os.strerror(n)} (errno {n})"
+    return str(e) or type(e).__name__
+
+
+def stopped_reason(exc: BaseException) -> str:
+    """`Type: message (at file:line in function)` of an exception, the innermost frame of its
+    traceback: what attr `stopped` holds."""
+    msg = str(exc).strip().splitlines()
+    out = f"{type(exc).__name__}: {msg[0]}" if msg and msg[0] else type(exc).__name__
+    if len(msg) > 1:
+        out += " ..."
+    tb = traceback.extract_tb(exc.__traceback__) if exc.__traceback__ is not None else []
+    if tb:
+        fr = tb[-1]
+        out += f" (at {os.path.basename(fr.filename)}:{fr.lineno} in {fr.name})"
+    return out
+
+
+def _process_identity() -> Dict[str, Any]:
+    """Root attrs that say which process writes the file, so a reader on the same machine can
+    tell a recording still being written from one whose writer died: host name, pid, and on
+    Linux the boot id and the process's start time (clock ticks since boot), which a reused pid
+    does not share."""
+    out: Dict[str, Any] = {"writer_host": socket.gethostname(), "writer_pid": os.getpid()}
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as fh:
+            out["writer_boot_id"] = fh.read().strip()
+        with open("/proc/self/stat") as fh:
+            # Field 22 (starttime); fields after the parenthesised command name start at 3.
+            out["writer_start"] = int(fh.read().rsplit(")", 1)[1].split()[19])
+    except (OSError, ValueError, IndexError):
+        pass
+    return out
+
+
+# Writers with a timer thread: their locks are taken around a fork, so a child never starts
+# with HDF5 in the middle of a flush.
+_LIVE: "weakref.WeakSet[EpisodeWriter]" = weakref.WeakSet()
+
+
+def _before_fork() -> None:
+    for w in list(_LIVE):
+        w._lock.acquire()
+
+
+def _after_fork() -> None:
+    for w in list(_LIVE):
+        try:
+            w._lock.release()
+        except RuntimeError:
+            pass
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(before=_before_fork, after_in_parent=_after_fork, after_in_child=_after_fork)
 
 
 def _stack_padded(arrs: List[np.ndarray]) -> np.ndarray:
@@ -144,9 +257,22 @@ class EpisodeWriter:
     token_mask: steps may have fewer tokens than `tokens` lays out (history that fills up):
         `append` takes each step's `positions`, writes its attention there (zeros elsewhere) and
         writes `steps/token_mask`.
+    durable: (HDF5) write the file under `path` from the start in SWMR mode, readable and
+        consistent after every flush (the module's docstring); False: write `path + ".part"`
+        and rename it at `close`, nothing readable before (and a killed process leaves nothing
+        readable; an exception still keeps the steps, as `stop` says).
+    flush_interval: (durable HDF5) seconds between flushes, at step boundaries: after a step,
+        when this long has passed since the last flush (0: after every step). A step left
+        unflushed this long (the next one is slow) is flushed by a timer. What a kill loses is
+        at most the steps of the last interval.
+    fsync: (durable HDF5) also ask the OS to put each flush on the disk (`os.fsync`): what a
+        power loss or a kernel crash would otherwise lose, and what a reader on another machine
+        of a network file system sees sooner. Off by default: a killed process loses nothing
+        the OS was given.
 
     After `close`, `warnings` holds {target: message} for the targets `checks` found degenerate
     (also written as attr `warning` on /steps/grad/<target>, and raised as `TargetWarning`).
+    A write that fails (a full disk) raises `WriteError`, naming the file and the steps it keeps.
     """
 
     def __init__(
@@ -162,6 +288,9 @@ class EpisodeWriter:
         attn_dtype: Any = np.float32,
         compression_level: int = 4,
         token_mask: bool = False,
+        durable: bool = True,
+        flush_interval: float = 1.0,
+        fsync: bool = False,
     ):
         self.path = os.fspath(path)
         if kind is None:
@@ -172,6 +301,9 @@ class EpisodeWriter:
         self.tokens = _as_tokens(tokens)
         self.meta = {k: _meta_value(k, v) for k, v in (meta or {}).items()}
         self.meta = {k: v for k, v in self.meta.items() if v is not None}
+        for k in _STATUS_KEYS:
+            if k in self.meta:
+                raise FormatError(f"meta: `{k}` is the writer's (whether the recording finished)")
         self.targets = list(targets)
         if len(set(self.targets)) != len(self.targets):
             raise FormatError(f"targets: duplicate names in {self.targets}")
@@ -184,22 +316,46 @@ class EpisodeWriter:
         self.attn_dtype = np.dtype(attn_dtype)
         self.compression_level = compression_level
         self.token_mask = bool(token_mask)
+        if flush_interval is None or not flush_interval >= 0:
+            raise FormatError(f"flush_interval must be a number of seconds >= 0, not {flush_interval!r}")
+        self.flush_interval = float(flush_interval)
+        self.durable = bool(durable) and kind == "hdf5"
+        self.fsync = bool(fsync)
         self.warnings: Dict[str, str] = {}
         self._values: Dict[str, List[float]] = {t: [] for t in self.targets}
         self._grad_sq: Dict[str, List[float]] = {t: [0.0, 0.0] for t in self.targets}  # sum of squares, count
         self.steps = 0
+        # Steps on disk as of the last flush (durable HDF5), and when that was.
+        self.flushed = 0
+        self._flushed_at = 0.0
         self._keys: Optional[tuple] = None
         self._shapes: Dict[str, tuple] = {}
         self._attrs: Dict[str, Dict[str, Any]] = {}
+        self._late: Dict[str, Dict[str, Any]] = {}
         self._closed = False
+        self._failed: Optional[WriteError] = None
+        self._swmr = False
+        self._lock = threading.RLock()
+        self._timer: Optional[threading.Thread] = None
+        self._wake = threading.Event()
         if self.kind == "hdf5":
             import h5py
 
             self._h5py = h5py
-            tmp = self.path + ".part"
-            self._tmp = tmp
-            self._f = h5py.File(tmp, "w")
             self._ds: Dict[str, Any] = {}
+            self._tmp = self.path if self.durable else self.path + ".part"
+            try:
+                self._f = h5py.File(self._tmp, "w", libver=LIBVER) if self.durable else h5py.File(self._tmp, "w")
+            except _IO_ERRORS as e:
+                raise WriteError(f"{self.path}: cannot create the episode file: {_why(e)}", _errno_of(e)) from e
+            if self.durable:
+                try:
+                    self._write_header(self._f)
+                    self._f.flush()
+                except _IO_ERRORS as e:
+                    self._close_quietly()
+                    os.remove(self._tmp)
+                    raise WriteError(f"{self.path}: cannot write the episode file: {_why(e)}", _errno_of(e)) from e
         else:
             self._rows: List[Dict[str, np.ndarray]] = []
 
@@ -298,20 +454,32 @@ class EpisodeWriter:
                 raise FormatError(f"extra dataset {k!r}: dtype {arr.dtype} is not numeric")
             row[k] = arr
         row["steps/t"] = np.asarray(self.steps if t is None else int(t), dtype=np.int64)
+        # Each target's gradient: sum of squares and entries of this step (its RMS is written per
+        # step, so a reader can redo the faint check of a file whose writer never closed it).
+        sq: Dict[str, tuple] = {}
+        for target in self.targets:
+            s2, n_ = 0.0, 0
+            for kind in attn:
+                g = row[f"steps/grad/{target}/{kind}"].astype(np.float64)
+                s2 += float(np.square(g).sum())
+                n_ += g.size
+            sq[target] = (s2, n_)
+            row[f"steps/grad/{target}/rms"] = np.asarray((s2 / n_) ** 0.5 if n_ else 0.0, dtype=np.float64)
         self._check_row(row)
         if self.kind == "hdf5":
-            self._write_row(row)
+            with self._lock:
+                self._write_row(row)
         else:
             self._rows.append(row)
         for target in self.targets:
             if targets is not None:
                 self._values[target].append(float(targets[target]))
             acc = self._grad_sq[target]
-            for kind in attn:
-                g = row[f"steps/grad/{target}/{kind}"].astype(np.float64)
-                acc[0] += float(np.square(g).sum())
-                acc[1] += g.size
+            acc[0] += sq[target][0]
+            acc[1] += sq[target][1]
         self.steps += 1
+        if self.durable:
+            self._maybe_flush()
 
     def _check_row(self, row: Dict[str, np.ndarray]) -> None:
         keys = tuple(sorted(row))
@@ -324,6 +492,14 @@ class EpisodeWriter:
                     raise FormatError(f"{k}: per-step shape {v.shape}, expected [L, H, {n}, {n}] for {n} tokens")
                 if k.endswith("/encoder") and v.shape[-1] != n:
                     raise FormatError(f"{k}: per-step shape {v.shape}, expected [Le, H, {n}, {n}]")
+            for name, cols in self.names.items():
+                v = row.get(f"steps/{name}")
+                width = 1 if v is None or v.ndim == 0 else v.shape[0]
+                if v is not None and len(cols) != width:
+                    raise FormatError(f"steps/{name}: {len(cols)} names for {width} columns")
+            for k in row:
+                if k.startswith("frames/"):
+                    self._origin(k.split("/", 1)[1])
             return
         if keys != self._keys:
             missing = sorted(set(self._keys) - set(keys))
@@ -340,33 +516,146 @@ class EpisodeWriter:
                 )
 
     def _write_row(self, row: Dict[str, np.ndarray]) -> None:
+        if self._failed is not None:
+            raise self._failed
+        try:
+            if not self._ds:
+                self._create(row)
+            for k, v in row.items():
+                ds = self._ds[k]
+                if k.startswith(VARSHAPE_PREFIX) and v.ndim > 0:
+                    grown = tuple(max(a, b) for a, b in zip(ds.shape[1:], v.shape))
+                    ds.resize((self.steps + 1,) + grown)
+                    ds[(self.steps,) + tuple(slice(0, x) for x in v.shape)] = v
+                else:
+                    ds.resize(self.steps + 1, axis=0)
+                    ds[self.steps] = v
+            if self.durable and not self._swmr:
+                # Every dataset exists: from here on the file is only extended (SWMR), and
+                # readers may open it while it grows.
+                self._f.swmr_mode = True
+                self._swmr = True
+        except _IO_ERRORS as e:
+            raise self._fail(e, f"writing step {self.steps}") from e
+
+    def _create(self, row: Dict[str, np.ndarray]) -> None:
+        """The datasets of every per-step key (the first row), and what is known of them up front."""
         f = self._f
         for k, v in row.items():
-            ds = self._ds.get(k)
             var = k.startswith(VARSHAPE_PREFIX) and v.ndim > 0
-            if ds is None:
-                ds = f.create_dataset(
-                    k,
-                    shape=(0,) + v.shape,
-                    maxshape=(None,) * (1 + v.ndim) if var else (None,) + v.shape,
-                    chunks=(1,) + tuple(max(1, x) for x in v.shape),
-                    dtype=v.dtype,
-                    compression="gzip",
-                    compression_opts=self.compression_level,
-                    shuffle=True,
-                )
-                self._ds[k] = ds
-            if var:
-                grown = tuple(max(a, b) for a, b in zip(ds.shape[1:], v.shape))
-                ds.resize((self.steps + 1,) + grown)
-                ds[(self.steps,) + tuple(slice(0, x) for x in v.shape)] = v
-            else:
-                ds.resize(self.steps + 1, axis=0)
-                ds[self.steps] = v
+            self._ds[k] = f.create_dataset(
+                k,
+                shape=(0,) + v.shape,
+                maxshape=(None,) * (1 + v.ndim) if var else (None,) + v.shape,
+                chunks=(1,) + tuple(max(1, x) for x in v.shape),
+                dtype=v.dtype,
+                compression="gzip",
+                compression_opts=self.compression_level,
+                shuffle=True,
+            )
+        if self.durable:
+            self._write_statics(f)
+
+    def _fail(self, e: BaseException, doing: str) -> WriteError:
+        """The error of a failed write, kept: every later call raises it again. The file is
+        closed at once (HDF5 would try the failed writes again at every call, and at exit)."""
+        if self._failed is not None:
+            return self._failed
+        self._close_quietly()
+        kept = self.flushed if self.durable else 0
+        what = (f"the file keeps the {kept} step{'s' if kept != 1 else ''} flushed before, readable"
+                if self.durable else "nothing of it is readable (durable=False)")
+        err = WriteError(f"{self.path}: {doing} failed: {_why(e)}; {what}", _errno_of(e), kept)
+        self._failed = err
+        return err
+
+    def _close_quietly(self) -> None:
+        """Closes the HDF5 file after a failed write, leaving it as it is on disk. HDF5 would try
+        its pending writes again at every close and at exit (where a library that cannot close a
+        file crashes the process), so the file's descriptor is first pointed at /dev/null: what
+        could not be written goes nowhere, and the library lets go of the file."""
+        f = self._f
+        try:
+            fd = f.id.get_vfd_handle()
+            null = os.open(os.devnull, os.O_RDWR)
+            try:
+                os.dup2(null, fd)
+            finally:
+                os.close(null)
+        except Exception:  # noqa: BLE001 - closing as it is, then
+            pass
+        self._ds = {}  # (closing each dataset flushes its chunks: after the dup2)
+        try:
+            f.close()
+        except Exception:  # noqa: BLE001 - the write error is the one to report
+            pass
+
+    # ---- flushing (durable HDF5) ---------------------------------------------------------------
+
+    def _maybe_flush(self) -> None:
+        now = time.monotonic()
+        if self.flushed == 0 or now - self._flushed_at >= self.flush_interval:
+            self.flush()
+        elif self._timer is None:
+            self._start_timer()
+
+    def flush(self) -> None:
+        """Puts every step appended so far on disk, consistent (durable HDF5; else nothing)."""
+        if not self.durable or self._closed:
+            return
+        with self._lock:
+            if self._failed is not None:
+                raise self._failed
+            if self.flushed == self.steps and self.flushed > 0:
+                return
+            try:
+                self._f.flush()
+                if self.fsync:
+                    os.fsync(self._f.id.get_vfd_handle())
+            except _IO_ERRORS as e:
+                raise self._fail(e, f"flushing steps {self.flushed}-{self.steps - 1}") from e
+            self.flushed = self.steps
+            self._flushed_at = time.monotonic()
+
+    def _start_timer(self) -> None:
+        ref = weakref.ref(self)
+
+        def run() -> None:
+            while True:
+                w = ref()
+                if w is None or w._closed or w._failed is not None:
+                    return
+                wake, interval = w._wake, w.flush_interval
+                due = w._flushed_at + interval - time.monotonic()
+                del w
+                wake.wait(max(due, 0.05))
+                w = ref()
+                if w is None or w._closed or w._timer is None:
+                    return
+                wake.clear()
+                if w.flushed < w.steps and time.monotonic() - w._flushed_at >= interval:
+                    try:
+                        w.flush()
+                    except (OSError, FormatError):
+                        return  # kept in w._failed: the next append raises it
+                del w
+
+        self._timer = threading.Thread(target=run, name=f"attnscope flush {os.path.basename(self.path)}", daemon=True)
+        _LIVE.add(self)
+        self._timer.start()
+
+    def _stop_timer(self) -> None:
+        _LIVE.discard(self)
+        t, self._timer = self._timer, None  # None: the thread's signal to end
+        if t is not None and t is not threading.current_thread():
+            self._wake.set()
+            t.join(timeout=5)
 
     def set_attrs(self, path: str, **attrs: Any) -> None:
         """Attributes to write on `path` (a group or a dataset of the file, e.g.
-        "steps/spatial") when the episode closes: str, int, float, bool, or a list of str."""
+        "steps/spatial"): str, int, float, bool, or a list of str. Given before the first step,
+        they are written with it (durable HDF5: in every file, a crashed one too); given later,
+        when the episode closes or stops."""
         for k, v in attrs.items():
             if isinstance(v, (list, tuple)):
                 if not all(isinstance(x, str) for x in v):
@@ -377,6 +666,8 @@ class EpisodeWriter:
             elif not isinstance(v, (str, int, float, bool)):
                 raise FormatError(f"attr {k!r} of {path}: {type(v).__name__} is not str, int, float, bool or a list of str")
             self._attrs.setdefault(path, {})[k] = v
+            if self.durable and self._ds:
+                self._late.setdefault(path, {})[k] = v
 
     # ---- the end --------------------------------------------------------------------------
 
@@ -389,29 +680,50 @@ class EpisodeWriter:
         return o
 
     def close(self) -> str:
-        """Write the attrs and the file; returns its path."""
+        """Writes what is left, marks the episode complete; returns its path."""
         if self._closed:
             return self.path
         if self.steps == 0:
             self.abort()
             raise FormatError(f"{self.path}: no step was recorded; an episode needs at least one")
-        self._closed = True
         rms = {t: (s / c) ** 0.5 if c else 0.0 for t, (s, c) in self._grad_sq.items()}
         self.warnings = target_warnings({t: v for t, v in self._values.items() if v}, rms)
         if self.kind == "hdf5":
-            self._close_hdf5()
+            self._end_hdf5(None)
         else:
-            self._close_pickle()
+            self._closed = True
+            self._close_pickle(None)
         for t, msg in self.warnings.items():
             warnings.warn(f"{self.path}: target {t!r}: {msg}", TargetWarning, stacklevel=3)
         return self.path
 
+    def stop(self, exc: Optional[BaseException] = None, reason: Optional[str] = None) -> Optional[str]:
+        """Ends an episode that did not finish (an exception in the rollout): the steps appended
+        stay in the file, marked `complete = false` with `stopped` = `reason` (by default the
+        exception's type, message and where it was raised) and `last_step`. Returns the path, or
+        None where nothing was kept (no step was appended: the file is removed)."""
+        if self._closed:
+            return self.path if os.path.exists(self.path) else None
+        if self.steps == 0:
+            self.abort()
+            return None
+        why = reason if reason is not None else stopped_reason(exc) if exc is not None else "stopped"
+        rms = {t: (s / c) ** 0.5 if c else 0.0 for t, (s, c) in self._grad_sq.items()}
+        self.warnings = target_warnings({t: v for t, v in self._values.items() if v}, rms)
+        if self.kind == "hdf5":
+            self._end_hdf5(why)
+        else:
+            self._closed = True
+            self._close_pickle(why)
+        return self.path
+
     def abort(self) -> None:
-        """Drop what was written (nothing is left at `path`)."""
+        """Drops what was written (nothing is left at `path`)."""
         self._closed = True
         if self.kind == "hdf5":
+            self._stop_timer()
             try:
-                self._f.close()
+                self._close_quietly()
             finally:
                 if os.path.exists(self._tmp):
                     os.remove(self._tmp)
@@ -423,63 +735,125 @@ class EpisodeWriter:
         if exc_type is None:
             self.close()
         else:
-            self.abort()
+            self.stop(exc)
 
-    def _close_hdf5(self) -> None:
-        h5py = self._h5py
-        f = self._f
-        s = h5py.string_dtype("utf-8")
-        try:
-            f.attrs["format"] = FORMAT
-            f.attrs["format_version"] = np.int64(FORMAT_VERSION)
-            m = f.require_group("meta")
-            for k, v in self.meta.items():
-                m.attrs[k] = np.int64(v) if isinstance(v, int) and not isinstance(v, bool) else v
-            tok = f.create_group("tokens")
-            for k, v in self.tokens.as_tree().items():
-                if k in ("readout",):
-                    tok.attrs[k] = np.int64(v)
-                elif k == "mask":
-                    tok.attrs[k] = v
-                elif k == "patch_grid":
-                    tok.attrs[k] = v
-                elif isinstance(v, list):
-                    tok.create_dataset(k, data=np.array(v, dtype=object), dtype=s)
+    def _status(self, stopped: Optional[str]) -> Dict[str, Any]:
+        """The /meta attrs that say whether the recording finished."""
+        if stopped is None:
+            return {"complete": True}
+        return {"complete": False, "stopped": stopped, "last_step": np.int64(self.steps - 1)}
+
+    def _write_header(self, f) -> None:
+        """Root attrs, /meta (with `complete`), /tokens."""
+        s = self._h5py.string_dtype("utf-8")
+        f.attrs["format"] = FORMAT
+        f.attrs["format_version"] = np.int64(FORMAT_VERSION)
+        if self.durable:
+            for k, v in _process_identity().items():
+                f.attrs[k] = np.int64(v) if isinstance(v, int) else v
+        m = f.require_group("meta")
+        for k, v in self.meta.items():
+            m.attrs[k] = np.int64(v) if isinstance(v, int) and not isinstance(v, bool) else v
+        if self.durable:
+            m.attrs["complete"] = False
+        tok = f.create_group("tokens")
+        for k, v in self.tokens.as_tree().items():
+            if k in ("readout",):
+                tok.attrs[k] = np.int64(v)
+            elif k == "mask":
+                tok.attrs[k] = v
+            elif k == "patch_grid":
+                tok.attrs[k] = v
+            elif isinstance(v, list):
+                tok.create_dataset(k, data=np.array(v, dtype=object), dtype=s)
+            else:
+                tok.create_dataset(k, data=v)
+
+    def _write_statics(self, f) -> None:
+        """What is known once the first step is: the targets' attrs, column names, frame origins
+        and the attrs given by `set_attrs`."""
+        s = self._h5py.string_dtype("utf-8")
+        steps = f.require_group("steps")
+        if self.targets:
+            g = steps.require_group("grad")
+            g.attrs["targets"] = np.array(self.targets, dtype=object).astype(s)
+            for t in self.targets:
+                tg = g.require_group(t)
+                if t in self.descriptions:
+                    tg.attrs["description"] = str(self.descriptions[t])
+        for name, cols in self.names.items():
+            key = f"steps/{name}"
+            if key in f:
+                width = f[key].shape[1] if f[key].ndim > 1 else 1
+                if len(cols) != width:
+                    raise FormatError(f"{key}: {len(cols)} names for {width} columns")
+                f[key].attrs["names"] = np.array(cols, dtype=object).astype(s)
+        if "frames" in f:
+            for cam in f["frames"]:
+                f["frames"][cam].attrs["origin"] = self._origin(cam)
+            if isinstance(self.frames_origin, str):
+                f["frames"].attrs["origin"] = self.frames_origin
+        self._write_attrs(f, self._attrs)
+
+    def _write_attrs(self, f, table: Dict[str, Dict[str, Any]]) -> None:
+        s = self._h5py.string_dtype("utf-8")
+        for path, attrs in table.items():
+            node = f[path] if path in f else f.require_group(path)
+            for k, v in attrs.items():
+                if isinstance(v, list):
+                    node.attrs[k] = np.array(v, dtype=object).astype(s)
+                elif isinstance(v, int) and not isinstance(v, bool):
+                    node.attrs[k] = np.int64(v)
                 else:
-                    tok.create_dataset(k, data=v)
-            steps = f.require_group("steps")
-            if self.targets:
-                g = steps.require_group("grad")
-                g.attrs["targets"] = np.array(self.targets, dtype=object).astype(s)
-                for t in self.targets:
-                    tg = g.require_group(t)
-                    if t in self.descriptions:
-                        tg.attrs["description"] = str(self.descriptions[t])
-                    if t in self.warnings:
-                        tg.attrs["warning"] = self.warnings[t]
-            for name, cols in self.names.items():
-                key = f"steps/{name}"
-                if key in f:
-                    width = f[key].shape[1] if f[key].ndim > 1 else 1
-                    if len(cols) != width:
-                        raise FormatError(f"{key}: {len(cols)} names for {width} columns")
-                    f[key].attrs["names"] = np.array(cols, dtype=object).astype(s)
-            if "frames" in f:
-                for cam in f["frames"]:
-                    f["frames"][cam].attrs["origin"] = self._origin(cam)
-                if isinstance(self.frames_origin, str):
-                    f["frames"].attrs["origin"] = self.frames_origin
-            for path, attrs in self._attrs.items():
-                node = f[path] if path in f else f.require_group(path)
-                for k, v in attrs.items():
-                    if isinstance(v, list):
-                        node.attrs[k] = np.array(v, dtype=object).astype(s)
-                    elif isinstance(v, int) and not isinstance(v, bool):
-                        node.attrs[k] = np.int64(v)
-                    else:
-                        node.attrs[k] = v
-        finally:
-            f.close()
+                    node.attrs[k] = v
+
+    def _write_finals(self, f, stopped: Optional[str]) -> None:
+        """What only the end knows: the targets' warnings and whether the episode finished."""
+        for t in self.targets:
+            if t in self.warnings:
+                f["steps/grad"][t].attrs["warning"] = self.warnings[t]
+        for k, v in self._status(stopped).items():
+            f["meta"].attrs[k] = v
+
+    def _end_hdf5(self, stopped: Optional[str]) -> None:
+        self._stop_timer()
+        with self._lock:
+            self._closed = True
+            if self._failed is not None:
+                # A write failed (a full disk, a lost mount): the file keeps its last flush and
+                # is left as it is (marking it would write again); a reader says its writer did
+                # not close it.
+                if stopped is None:
+                    raise self._failed
+                return
+            if not self.durable:
+                self._end_plain(stopped)
+                return
+            # The SWMR file is closed (everything flushed), then opened again, no longer in SWMR
+            # mode, for the attributes (SWMR writers may only extend datasets): `complete`,
+            # written false at the start, is changed in place.
+            doing = "marking the episode " + ("complete" if stopped is None else "stopped")
+            try:
+                self._f.close()
+            except _IO_ERRORS as e:
+                raise self._fail(e, "closing the file") from e
+            try:
+                self._f = self._h5py.File(self.path, "r+", libver=LIBVER)
+                self._write_attrs(self._f, self._late)
+                self._write_finals(self._f, stopped)
+                self._f.close()
+            except _IO_ERRORS as e:
+                raise self._fail(e, doing) from e
+
+    def _end_plain(self, stopped: Optional[str]) -> None:
+        """durable=False: everything is written at the end, then the file renamed into place."""
+        try:
+            self._write_header(self._f)
+            self._write_statics(self._f)
+            self._write_finals(self._f, stopped)
+            self._f.close()
+        except _IO_ERRORS as e:
+            raise self._fail(e, "writing the file") from e
         os.replace(self._tmp, self.path)
 
     def tree(self) -> Dict[str, Any]:
@@ -531,9 +905,17 @@ class EpisodeWriter:
             node.update({k: (list(v) if isinstance(v, list) else v) for k, v in attrs.items()})
         return root
 
-    def _close_pickle(self) -> None:
+    def _close_pickle(self, stopped: Optional[str]) -> None:
         tree = self.tree()
+        tree["meta"].update({k: (int(v) if isinstance(v, np.integer) else v)
+                             for k, v in self._status(stopped).items()})
         tmp = self.path + ".part"
-        with open(tmp, "wb") as fh:
-            pickle.dump(tree, fh, protocol=4)
+        try:
+            with open(tmp, "wb") as fh:
+                pickle.dump(tree, fh, protocol=4)
+        except OSError as e:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise WriteError(f"{self.path}: writing the pickle failed: {_why(e)}; nothing was written "
+                             f"(a pickle is written whole at the end)", _errno_of(e)) from e
         os.replace(tmp, self.path)
