@@ -540,6 +540,8 @@ def _write(path: str, out: Dict[str, np.ndarray], per: Dict[str, Dict[str, np.nd
            attrs: Dict[str, Any]) -> None:
     import h5py
 
+    from .writer import LIBVER  # the recorder's file format: the copy's sizes are the original's
+
     s = h5py.string_dtype("utf-8")
     tmp = path + ".faithfulness.part"
     try:
@@ -547,7 +549,7 @@ def _write(path: str, out: Dict[str, np.ndarray], per: Dict[str, Dict[str, np.nd
             redo = "faithfulness" in src
         if redo:
             # Copy everything else into a new file (deleting a group leaves its space behind).
-            with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
+            with h5py.File(path, "r") as src, h5py.File(tmp, "w", libver=LIBVER) as dst:
                 for k, v in src.attrs.items():
                     dst.attrs[k] = v
                 for name in src:

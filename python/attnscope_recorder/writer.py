@@ -163,6 +163,44 @@ def _stack_padded(arrs: List[np.ndarray]) -> np.ndarray:
     return out
 
 
+def per_step_datasets(f) -> List[Any]:
+    """The [T, ...] datasets of an open episode file (h5py): under /steps (but /steps/inputs'
+    attrs-only groups) and /frames."""
+    import h5py
+
+    out: List[Any] = []
+    for top in ("steps", "frames"):
+        if top in f:
+            f[top].visititems(lambda _, o: out.append(o) if isinstance(o, h5py.Dataset) and o.ndim > 0 else None)
+    return out
+
+
+def readable_steps(f) -> int:
+    """How many steps an episode file holds whole (h5py, open): the first T steps for which
+    every per-step dataset has stored the chunk of the step's first element. A file whose writer
+    closed it holds them all; one whose writer was killed, or whose disk filled up, may have a
+    dataset extended past its last stored chunk (which reads as zeros, the fill value).
+    FORMAT.md, "Recordings that stopped"."""
+    sets = per_step_datasets(f)
+    if not sets:
+        return 0
+    t = min(ds.shape[0] for ds in sets)
+    for ds in sets:
+        if ds.chunks is None or any(x == 0 for x in ds.shape[1:]):
+            continue
+        per_step = 1
+        for n, c in zip(ds.shape[1:], ds.chunks[1:]):
+            per_step *= -(-n // c)
+        if per_step == 1 and ds.chunks[0] == 1 and ds.id.get_num_chunks() >= ds.shape[0]:
+            continue  # a chunk per step, all stored
+        zeros = (0,) * (ds.ndim - 1)
+        for k in range(t):
+            if ds.id.get_chunk_info_by_coord((k,) + zeros).byte_offset is None:
+                t = k
+                break
+    return t
+
+
 class Tokens:
     """The /tokens group: labels and, optionally, modality, camera, readout and mask."""
 
@@ -331,7 +369,6 @@ class EpisodeWriter:
         self._keys: Optional[tuple] = None
         self._shapes: Dict[str, tuple] = {}
         self._attrs: Dict[str, Dict[str, Any]] = {}
-        self._late: Dict[str, Dict[str, Any]] = {}
         self._closed = False
         self._failed: Optional[WriteError] = None
         self._swmr = False
@@ -343,7 +380,9 @@ class EpisodeWriter:
 
             self._h5py = h5py
             self._ds: Dict[str, Any] = {}
-            self._tmp = self.path if self.durable else self.path + ".part"
+            # Written as `<path>.part` until its first step is on disk (durable: then renamed, and
+            # from then on the file under `path` always opens with a step or more; else at the end).
+            self._tmp = self.path + ".part"
             try:
                 self._f = h5py.File(self._tmp, "w", libver=LIBVER) if self.durable else h5py.File(self._tmp, "w")
             except _IO_ERRORS as e:
@@ -572,16 +611,17 @@ class EpisodeWriter:
     def _close_quietly(self) -> None:
         """Closes the HDF5 file after a failed write, leaving it as it is on disk. HDF5 would try
         its pending writes again at every close and at exit (where a library that cannot close a
-        file crashes the process), so the file's descriptor is first pointed at /dev/null: what
-        could not be written goes nowhere, and the library lets go of the file."""
+        file crashes the process), so the file's descriptor is first pointed at a scratch file
+        (unlinked, in /dev/shm where there is one): what could not be written goes there, and
+        the library lets go of the file."""
+        import tempfile
+
         f = self._f
         try:
             fd = f.id.get_vfd_handle()
-            null = os.open(os.devnull, os.O_RDWR)
-            try:
-                os.dup2(null, fd)
-            finally:
-                os.close(null)
+            shm = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+            with tempfile.TemporaryFile(dir=shm) as scratch:
+                os.dup2(scratch.fileno(), fd)
         except Exception:  # noqa: BLE001 - closing as it is, then
             pass
         self._ds = {}  # (closing each dataset flushes its chunks: after the dup2)
@@ -612,6 +652,10 @@ class EpisodeWriter:
                 self._f.flush()
                 if self.fsync:
                     os.fsync(self._f.id.get_vfd_handle())
+                if self._tmp != self.path:
+                    # The first step is on disk: the file takes its name (HDF5 keeps it open).
+                    os.replace(self._tmp, self.path)
+                    self._tmp = self.path
             except _IO_ERRORS as e:
                 raise self._fail(e, f"flushing steps {self.flushed}-{self.steps - 1}") from e
             self.flushed = self.steps
@@ -655,7 +699,7 @@ class EpisodeWriter:
         """Attributes to write on `path` (a group or a dataset of the file, e.g.
         "steps/spatial"): str, int, float, bool, or a list of str. Given before the first step,
         they are written with it (durable HDF5: in every file, a crashed one too); given later,
-        when the episode closes or stops."""
+        at once (durable HDF5: on a group or dataset the file has) or at the end (otherwise)."""
         for k, v in attrs.items():
             if isinstance(v, (list, tuple)):
                 if not all(isinstance(x, str) for x in v):
@@ -666,8 +710,17 @@ class EpisodeWriter:
             elif not isinstance(v, (str, int, float, bool)):
                 raise FormatError(f"attr {k!r} of {path}: {type(v).__name__} is not str, int, float, bool or a list of str")
             self._attrs.setdefault(path, {})[k] = v
-            if self.durable and self._ds:
-                self._late.setdefault(path, {})[k] = v
+        if self.durable and self._ds and not self._closed and self._failed is None:
+            # After the first step (SWMR): written at once (HDF5 lets a SWMR writer change
+            # attributes; a reader sees them at its next open).
+            if path not in self._f:
+                raise FormatError(f"attrs of {path}: the file has no such group or dataset, and a SWMR writer "
+                                  "creates none after the first step; set them before it")
+            with self._lock:
+                try:
+                    self._write_attrs(self._f, {path: {k: self._attrs[path][k] for k in attrs}})
+                except _IO_ERRORS as e:
+                    raise self._fail(e, f"writing attrs of {path}") from e
 
     # ---- the end --------------------------------------------------------------------------
 
@@ -723,7 +776,12 @@ class EpisodeWriter:
         if self.kind == "hdf5":
             self._stop_timer()
             try:
-                self._close_quietly()
+                if self._failed is None:
+                    try:
+                        self._ds = {}
+                        self._f.close()
+                    except _IO_ERRORS:
+                        self._close_quietly()
             finally:
                 if os.path.exists(self._tmp):
                     os.remove(self._tmp)
@@ -829,21 +887,16 @@ class EpisodeWriter:
             if not self.durable:
                 self._end_plain(stopped)
                 return
-            # The SWMR file is closed (everything flushed), then opened again, no longer in SWMR
-            # mode, for the attributes (SWMR writers may only extend datasets): `complete`,
-            # written false at the start, is changed in place.
-            doing = "marking the episode " + ("complete" if stopped is None else "stopped")
+            # Still in SWMR mode (HDF5 lets a SWMR writer change attributes): `complete`, written
+            # false at the start, is changed in place; the close flushes everything and clears the
+            # superblock's note that a writer has the file open.
             try:
-                self._f.close()
-            except _IO_ERRORS as e:
-                raise self._fail(e, "closing the file") from e
-            try:
-                self._f = self._h5py.File(self.path, "r+", libver=LIBVER)
-                self._write_attrs(self._f, self._late)
                 self._write_finals(self._f, stopped)
                 self._f.close()
+                if self._tmp != self.path:  # (a flush always renames it; not if none ran)
+                    os.replace(self._tmp, self.path)
             except _IO_ERRORS as e:
-                raise self._fail(e, doing) from e
+                raise self._fail(e, "marking the episode " + ("complete" if stopped is None else "stopped")) from e
 
     def _end_plain(self, stopped: Optional[str]) -> None:
         """durable=False: everything is written at the end, then the file renamed into place."""

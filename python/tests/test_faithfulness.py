@@ -254,7 +254,9 @@ def test_the_bundled_policy_command_line_and_a_rerun_replaces_the_group(tmp_path
     assert faith_main([str(p), "--policy", "baku-arch", "--seed", "0", "--json"]) == 0
     size1 = os.path.getsize(p)
     assert faith_main([str(p), "--policy", "baku-arch", "--seed", "0"]) == 0
-    assert abs(os.path.getsize(p) - size1) < 4096
+    # The group is replaced, not added again (the rewritten file may be smaller: the recorder's
+    # SWMR file keeps some free space that a copy leaves out).
+    assert os.path.getsize(p) < size1 + 4096
     with h5py.File(p, "r") as f:
         assert f["faithfulness"].attrs["module"] == "actor"
         assert f["faithfulness/action/chefer_mean/deletion"].shape == (2, 5)

@@ -1,0 +1,303 @@
+"""Issue 21: a recording survives its process dying. A real recording (the Recorder on a small
+policy, a few ms a step) killed with SIGKILL at random moments leaves a file with every step but
+those of the last flush interval, equal bit for bit to a clean recording of the same inputs; an
+exception keeps the steps, marked incomplete with the reason; a full disk gives an error naming
+the file, and the steps before it stay readable."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from attnscope_recorder import EpisodeWriter, Recorder
+from attnscope_recorder.writer import WriteError, per_step_datasets, readable_steps
+
+from models import TARGETS, NanoPolicy
+
+torch.set_num_threads(1)
+
+LABELS = ["lang", "agentview", "eye_in_hand", "proprio", "action"]
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def rollout(path, steps, interval=1.0, raise_at=None, after_log=False, progress=None, durable=True, kind=None):
+    """A recorded rollout of NanoPolicy on seeded inputs (replay inputs, frames, series): the same
+    inputs give the same file. `raise_at`: the loop raises at that step (before its log, or after
+    it with `after_log`). `progress(i)`: called after each step's log."""
+    torch.manual_seed(0)
+    policy = NanoPolicy().eval()
+    rng = np.random.default_rng(0)
+    rec = Recorder(policy, "blocks.*.attn", TARGETS, replay=True,
+                   series={"action_features": lambda out: out["features"][0]})
+    with rec:
+        rec.begin_episode(str(path), tokens=LABELS, meta={"task_name": "durable", "seed": 0},
+                          names={"action": [f"a{i}" for i in range(7)]}, frames_origin="lower",
+                          flush_interval=interval, durable=durable, kind=kind)
+        for i in range(steps):
+            x = torch.from_numpy(rng.normal(size=(1, 5, 6)).astype(np.float32))
+            if raise_at == i and not after_log:
+                raise RuntimeError(f"the simulation diverged at step {i}")
+            with torch.no_grad():
+                out = policy(x)
+            rec.log(frames={"agentview": rng.integers(0, 255, (16, 16, 3), dtype=np.uint8)},
+                    action=out["action"][0].numpy(), proprio=rng.normal(size=9), reward=float(i),
+                    success=False)
+            if progress is not None:
+                progress(i)
+            if raise_at == i and after_log:
+                raise RuntimeError(f"the simulation diverged after step {i}")
+        rec.end_episode()
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    p = tmp_path_factory.mktemp("ref") / "ref.h5"
+    t0 = time.monotonic()
+    with pytest.warns(Warning):
+        rollout(p, 120, interval=0.1)
+    return p, time.monotonic() - t0
+
+
+def _open(path):
+    """An episode file in h5py: a plain open, or SWMR read mode for one whose writer did not
+    close it (FORMAT.md, "Recordings that stopped")."""
+    try:
+        return h5py.File(path, "r")
+    except OSError:
+        return h5py.File(path, "r", swmr=True)
+
+
+def _same_steps(path, ref_path, t):
+    """Every per-step dataset's first t steps equal the reference's, bit for bit; the attrs the
+    writer writes up front are there."""
+    with _open(path) as f, h5py.File(ref_path, "r") as r:
+        got = {ds.name: ds for ds in per_step_datasets(f)}
+        want = {ds.name: ds for ds in per_step_datasets(r)}
+        assert set(got) == set(want)
+        for name, ds in want.items():
+            a, b = got[name][:t], ds[:t]
+            assert a.dtype == b.dtype and a.shape == b.shape, name
+            assert a.tobytes() == b.tobytes(), f"{path}: {name} differs within the first {t} steps"
+        for node in ("steps/inputs", "steps/action", "frames", "frames/agentview", "steps/grad", "tokens",
+                     "steps/grad/action", "steps/grad/action_features"):
+            # (the targets' warnings are written at the end, over the steps there are)
+            a = {k: v for k, v in f[node].attrs.items() if k != "warning"}
+            b = {k: v for k, v in r[node].attrs.items() if k != "warning"}
+            assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), node
+
+
+def test_sigkill_at_random_moments_keeps_every_flushed_step(tmp_path, reference):
+    """20 recordings of the same inputs, each killed at a random moment (a fork of this process:
+    torch imported once): each file opens (h5py in SWMR read mode) with at
+    least the steps logged one interval (plus a margin for a loaded machine) before the kill, but
+    the step in progress, each equal to the reference's."""
+    ref_path, ref_seconds = reference
+    interval, margin = 0.1, 0.5
+    rnd = random.Random(21)
+    results = []
+    for trial in range(20):
+        path = tmp_path / f"kill{trial}.h5"
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the recording process
+            try:
+                os.close(r)
+                out = os.fdopen(w, "w", buffering=1)
+                out.write(f"start {time.monotonic()}\n")
+                rollout(path, 120, interval=interval, progress=lambda i: out.write(f"{i} {time.monotonic()}\n"))
+                out.write("done\n")
+            finally:
+                os._exit(0)
+        os.close(w)
+        reader = os.fdopen(r)
+        first = reader.readline()
+        assert first.startswith("start"), first
+        delay = rnd.uniform(0.0, ref_seconds * 1.1)
+        time.sleep(delay)
+        os.kill(pid, signal.SIGKILL)
+        killed_at = time.monotonic()
+        os.waitpid(pid, 0)
+        logged = [line.split() for line in reader.read().splitlines()]
+        reader.close()
+        done = bool(logged) and logged[-1] == ["done"]
+        times = [float(x[1]) for x in logged if len(x) == 2]
+        # Steps logged well before the kill; the last of them may still be the recorder's step in
+        # progress (handed to the writer when the next one starts).
+        sure = sum(1 for t in times if t <= killed_at - interval - margin) - 1
+        if not path.exists():
+            assert sure <= 0, f"trial {trial}: no file, {sure} steps were logged well before the kill"
+            results.append((trial, len(times), None))
+            continue
+        with _open(path) as f:
+            t = readable_steps(f)
+            complete = bool(f["meta"].attrs["complete"])
+            assert "stopped" not in f["meta"].attrs
+            assert f.attrs["writer_pid"] == pid
+        assert complete == done, f"trial {trial}: complete={complete}, done={done}"
+        assert t >= sure, f"trial {trial}: {t} steps in the file, {sure} were logged more than {interval + margin} s before the kill"
+        assert t <= len(times)
+        if t:
+            _same_steps(path, ref_path, t)
+        results.append((trial, len(times), t))
+    # The kills were spread over the recording: some early, some late, some after the end.
+    seen = [t for _, _, t in results if t]
+    assert len(seen) >= 10 and max(seen) > 60, results
+
+
+@pytest.mark.parametrize("after_log", [False, True])
+def test_an_exception_keeps_the_steps_marked_incomplete(tmp_path, reference, after_log):
+    ref_path, _ = reference
+    p = tmp_path / "ep.h5"
+    k = 37
+    with pytest.raises(RuntimeError, match="diverged"):
+        rollout(p, 120, interval=1.0, raise_at=k, after_log=after_log)
+    kept = k + 1 if after_log else k  # a step whose log ran is kept
+    with h5py.File(p, "r") as f:  # closed normally: a plain open
+        m = f["meta"].attrs
+        assert not m["complete"]
+        assert m["stopped"].startswith("RuntimeError: the simulation diverged")
+        assert "test_durable.py" in m["stopped"] and "in rollout" in m["stopped"], m["stopped"]
+        assert m["last_step"] == kept - 1
+        assert readable_steps(f) == kept == f["steps/attn/self"].shape[0]
+        # The targets' checks were made on the steps there are.
+        assert "warning" in f["steps/grad/action_features"].attrs
+    _same_steps(p, ref_path, kept)
+
+
+def test_a_normal_end_marks_the_file_complete(reference):
+    ref_path, _ = reference
+    with h5py.File(ref_path, "r") as f:
+        assert f["meta"].attrs["complete"] and "stopped" not in f["meta"].attrs
+        assert readable_steps(f) == 120
+        # The per-step RMS averages to the whole episode's (the faint check's number).
+        for t in ("action", "action_features"):
+            rms = f[f"steps/grad/{t}/rms"][()]
+            g = f[f"steps/grad/{t}/self"][()].astype(np.float64)
+            np.testing.assert_allclose(rms, np.sqrt((g ** 2).reshape(len(g), -1).mean(1)), rtol=1e-12)
+
+
+def test_an_exception_before_the_first_step_leaves_no_file(tmp_path):
+    p = tmp_path / "ep.h5"
+    with pytest.raises(RuntimeError):
+        rollout(p, 10, raise_at=0)
+    assert not p.exists() and not (tmp_path / "ep.h5.part").exists()
+
+
+def test_not_durable_writes_at_the_end_and_still_keeps_an_exception(tmp_path):
+    p = tmp_path / "ep.h5"
+    seen = []
+    with pytest.raises(RuntimeError):
+        rollout(p, 10, raise_at=6, durable=False, progress=lambda i: seen.append((p.exists(), (tmp_path / "ep.h5.part").exists())))
+    assert seen and all(s == (False, True) for s in seen), seen
+    with h5py.File(p, "r") as f:
+        assert not f["meta"].attrs["complete"] and f["steps/attn/self"].shape[0] == 6
+        assert "writer_pid" not in f.attrs
+    assert not (tmp_path / "ep.h5.part").exists()
+
+
+def test_a_pickle_keeps_an_exception_too(tmp_path):
+    import pickle
+
+    p = tmp_path / "ep.pkl"
+    with pytest.raises(RuntimeError):
+        rollout(p, 10, raise_at=4)
+    with open(p, "rb") as fh:
+        tree = pickle.load(fh)
+    assert tree["meta"]["complete"] is False and tree["meta"]["last_step"] == 3
+    assert tree["meta"]["stopped"].startswith("RuntimeError")
+    assert tree["steps"]["attn"]["self"].shape[0] == 4
+    assert tree["steps"]["grad"]["action"]["rms"].shape == (4,)
+
+
+WATCH = r"""
+import sys, time, h5py
+sys.path.insert(0, sys.argv[2])
+from attnscope_recorder.writer import readable_steps
+with h5py.File(sys.argv[1], "r", swmr=True) as f:
+    print(readable_steps(f))
+"""
+
+
+def test_a_step_waiting_longer_than_the_interval_is_flushed_by_the_timer(tmp_path):
+    """Two steps in quick succession, then a slow third: the second is on disk within the
+    interval anyway (another process reads it while the writer waits)."""
+    p = tmp_path / "ep.h5"
+    a = np.full((1, 1, 2, 2), 0.5, np.float32)
+    w = EpisodeWriter(p, tokens=["a", "b"], targets=["t"], flush_interval=0.3)
+    w.append({"self": a}, {"t": {"self": a}})
+    w.append({"self": a}, {"t": {"self": a}})  # within the interval: not flushed by the append
+
+    def steps_on_disk():
+        out = subprocess.run([sys.executable, "-c", WATCH, str(p), os.path.dirname(HERE)],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        return int(out.stdout)
+
+    deadline = time.monotonic() + 10
+    while steps_on_disk() < 2:
+        assert time.monotonic() < deadline, "the second step never reached the disk"
+        time.sleep(0.1)
+    assert w.flushed == 2
+    w.close()
+    with h5py.File(p, "r") as f:
+        assert f["meta"].attrs["complete"]
+
+
+FULL = r"""
+import sys
+sys.path.insert(0, sys.argv[3]); sys.path.insert(0, sys.argv[4])
+from attnscope_recorder.writer import WriteError
+import test_durable
+try:
+    test_durable.rollout(sys.argv[1], 100000, interval=float(sys.argv[2]))
+except WriteError as e:
+    print("WRITEERROR", e.errno, e.steps, str(e), flush=True)
+    # The process goes on: the next rollout, on another disk, is written whole.
+    test_durable.rollout(sys.argv[5], 5)
+    print("NEXT OK", flush=True)
+    sys.exit(0)
+print("NO ERROR", flush=True)
+sys.exit(3)
+"""
+
+
+@pytest.mark.parametrize("interval", [0.0, 0.2])
+def test_a_full_disk_names_the_file_and_keeps_the_steps(tmp_path, reference, interval):
+    """A small tmpfs filled during a recording (mount needs root: CI runs as root; elsewhere the
+    test says why it skips). The recording process ends normally (no crash at exit, which HDF5
+    does when it cannot let go of a file)."""
+    ref_path, _ = reference
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    m = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if m.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here (needs root): {m.stderr.strip()}")
+    try:
+        p = mnt / "ep.h5"
+        nxt = tmp_path / "next.h5"
+        out = subprocess.run([sys.executable, "-c", FULL, str(p), str(interval), os.path.dirname(HERE), HERE, str(nxt)],
+                             capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, (out.returncode, out.stdout, out.stderr[-3000:])
+        assert "NEXT OK" in out.stdout
+        with h5py.File(nxt, "r") as f:
+            assert f["meta"].attrs["complete"] and readable_steps(f) == 5
+        line = [x for x in out.stdout.splitlines() if x.startswith("WRITEERROR")][0]
+        _, errno, kept, msg = line.split(" ", 3)
+        assert int(errno) == 28, line
+        assert str(p) in msg and "No space left on device" in msg and f"keeps the {kept} steps" in msg, msg
+        with _open(p) as f:
+            t = readable_steps(f)
+            assert not f["meta"].attrs["complete"]
+        assert t >= int(kept) > 5, (t, kept)
+        _same_steps(p, ref_path, min(t, 120))
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
