@@ -361,7 +361,7 @@ class EpisodeWriter:
         self.fsync = bool(fsync)
         self.warnings: Dict[str, str] = {}
         self._values: Dict[str, List[float]] = {t: [] for t in self.targets}
-        self._grad_sq: Dict[str, List[float]] = {t: [0.0, 0.0] for t in self.targets}  # sum of squares, count
+        self._rms: Dict[str, List[float]] = {t: [] for t in self.targets}  # each step's gradient RMS
         self.steps = 0
         # Steps on disk as of the last flush (durable HDF5), and when that was.
         self.flushed = 0
@@ -493,17 +493,18 @@ class EpisodeWriter:
                 raise FormatError(f"extra dataset {k!r}: dtype {arr.dtype} is not numeric")
             row[k] = arr
         row["steps/t"] = np.asarray(self.steps if t is None else int(t), dtype=np.int64)
-        # Each target's gradient: sum of squares and entries of this step (its RMS is written per
-        # step, so a reader can redo the faint check of a file whose writer never closed it).
-        sq: Dict[str, tuple] = {}
+        # Each target's gradient RMS over this step's entries, written per step: the faint check
+        # is made on it (and the constant check on the stored target values), so a reader redoes
+        # both on a file whose writer never closed it, with the same numbers.
+        rms: Dict[str, float] = {}
         for target in self.targets:
             s2, n_ = 0.0, 0
             for kind in attn:
                 g = row[f"steps/grad/{target}/{kind}"].astype(np.float64)
                 s2 += float(np.square(g).sum())
                 n_ += g.size
-            sq[target] = (s2, n_)
-            row[f"steps/grad/{target}/rms"] = np.asarray((s2 / n_) ** 0.5 if n_ else 0.0, dtype=np.float64)
+            rms[target] = (s2 / n_) ** 0.5 if n_ else 0.0
+            row[f"steps/grad/{target}/rms"] = np.asarray(rms[target], dtype=np.float64)
         self._check_row(row)
         if self.kind == "hdf5":
             with self._lock:
@@ -512,10 +513,8 @@ class EpisodeWriter:
             self._rows.append(row)
         for target in self.targets:
             if targets is not None:
-                self._values[target].append(float(targets[target]))
-            acc = self._grad_sq[target]
-            acc[0] += sq[target][0]
-            acc[1] += sq[target][1]
+                self._values[target].append(float(row[f"steps/target/{target}"]))
+            self._rms[target].append(rms[target])
         self.steps += 1
         if self.durable:
             self._maybe_flush()
@@ -739,8 +738,7 @@ class EpisodeWriter:
         if self.steps == 0:
             self.abort()
             raise FormatError(f"{self.path}: no step was recorded; an episode needs at least one")
-        rms = {t: (s / c) ** 0.5 if c else 0.0 for t, (s, c) in self._grad_sq.items()}
-        self.warnings = target_warnings({t: v for t, v in self._values.items() if v}, rms)
+        self.warnings = self._check_targets()
         if self.kind == "hdf5":
             self._end_hdf5(None)
         else:
@@ -761,14 +759,20 @@ class EpisodeWriter:
             self.abort()
             return None
         why = reason if reason is not None else stopped_reason(exc) if exc is not None else "stopped"
-        rms = {t: (s / c) ** 0.5 if c else 0.0 for t, (s, c) in self._grad_sq.items()}
-        self.warnings = target_warnings({t: v for t, v in self._values.items() if v}, rms)
+        self.warnings = self._check_targets()
         if self.kind == "hdf5":
             self._end_hdf5(why)
         else:
             self._closed = True
             self._close_pickle(why)
         return self.path
+
+    def _check_targets(self) -> Dict[str, str]:
+        """`checks.target_warnings` on what the file stores: the float32 target values and each
+        step's gradient RMS (the episode's: the root of the mean of their squares, summed in step
+        order), so a reader computes the same from the file."""
+        rms = {t: (sum(r * r for r in v) / len(v)) ** 0.5 if v else 0.0 for t, v in self._rms.items()}
+        return target_warnings({t: v for t, v in self._values.items() if v}, rms)
 
     def abort(self) -> None:
         """Drops what was written (nothing is left at `path`)."""
