@@ -27,7 +27,7 @@
 //! then `· C`, then the encoder rollout from the left.
 
 use super::kernel::{
-    axpy, fuse_map, fuse_row, gemm, gradcam_weights, identity, rollout_normalise,
+    axpy, fuse_map, fuse_row, gemm, gradcam_weights, identity, multiversion, rollout_normalise,
     rollout_normalise_row, Fuse, Stack, Value,
 };
 use super::Fusion;
@@ -108,23 +108,62 @@ pub(crate) fn rollout_vec<T: Value>(
     grad: Option<&Stack<T>>,
     fuse: Fuse,
     k0: usize,
-    mut r: Vec<f64>,
+    r: Vec<f64>,
 ) -> Vec<f64> {
+    let mut rs = vec![r];
+    rollout_vecs(attn, grad, fuse, k0, &mut rs, &mut |_, _| {});
+    rs.pop().expect("one vector")
+}
+
+multiversion! {
+    /// [`rollout_vecs`] compiled for `level`.
+    pub(crate) fn rollout_vecs_at (
+        attn: &Stack<T>, grad: Option<&Stack<T>>, fuse: Fuse, k0: usize, rs: &mut [Vec<f64>],
+        after: &mut dyn FnMut(usize, &[Vec<f64>]),
+    ) -> () = rollout_vecs;
+}
+
+/// `vᵀ Â_{L-1} ⋯ Â_K` for several start row vectors at once, last layer first; `after(l, vs)`
+/// sees the vectors after layer `l` (each the row of start layer `l`). Each layer's rows
+/// `Â_l[j]` are fused and normalised once, for the `j` some vector needs (non-zero), and every
+/// vector takes them in increasing `j`: the operations of a vector alone, the same bits.
+#[inline(always)]
+pub(crate) fn rollout_vecs<T: Value>(
+    attn: &Stack<T>,
+    grad: Option<&Stack<T>>,
+    fuse: Fuse,
+    k0: usize,
+    rs: &mut [Vec<f64>],
+    after: &mut dyn FnMut(usize, &[Vec<f64>]),
+) {
     let n = attn.nk;
     let mut acc = vec![0.0; n];
-    let mut buf = vec![0.0; n];
+    let mut map = vec![0.0; n * n];
+    let mut need = vec![false; n];
     for l in (k0..attn.layers).rev() {
-        acc.fill(0.0);
-        for (j, &rj) in r.iter().enumerate() {
-            if rj != 0.0 {
-                fuse_row(fuse, attn, grad, l, j, &mut buf);
-                rollout_normalise_row(&mut buf, j);
-                axpy(&mut acc, rj, &buf);
+        need.fill(false);
+        for r in rs.iter() {
+            for (j, &rj) in r.iter().enumerate() {
+                need[j] |= rj != 0.0;
             }
         }
-        std::mem::swap(&mut r, &mut acc);
+        for (j, row) in map.chunks_mut(n.max(1)).enumerate().take(n) {
+            if need[j] {
+                fuse_row(fuse, attn, grad, l, j, row);
+                rollout_normalise_row(row, j);
+            }
+        }
+        for r in rs.iter_mut() {
+            acc.fill(0.0);
+            for (j, &rj) in r.iter().enumerate() {
+                if rj != 0.0 {
+                    axpy(&mut acc, rj, &map[j * n..(j + 1) * n]);
+                }
+            }
+            std::mem::swap(r, &mut acc);
+        }
+        after(l, rs);
     }
-    r
 }
 
 /// `Â_{L-1} ⋯ Â_K x` for a start column vector `x`.

@@ -33,6 +33,36 @@ impl Value for f32 {
     }
 }
 
+/// float16, as π0-size episodes store attention: widened exactly as it is loaded, so a step
+/// stays float16 in memory (a quarter of its f64 bytes) and gives the bits of the same values
+/// widened beforehand.
+impl Value for half::f16 {
+    #[inline(always)]
+    fn f(self) -> f64 {
+        f16_bits_to_f32(self.to_bits()) as f64
+    }
+}
+
+/// The float16 with bits `h` as an f32, exactly (every float16 is an f32): branch-free integer
+/// and float operations that vectorise inside the kernels' loops (`half`'s own conversion asks
+/// the CPU for F16C at every call, which keeps a loop scalar). The magnitude's bits shifted
+/// into an f32's place are the value times 2^-112, normal or subnormal; one exact
+/// multiplication by 2^112 rescales it. Infinities and NaNs (exponent 31) take the f32
+/// exponent 255 with their payload.
+#[inline(always)]
+pub fn f16_bits_to_f32(h: u16) -> f32 {
+    let h = h as u32;
+    let sign = (h & 0x8000) << 16;
+    let mag = (h & 0x7fff) << 13;
+    let scaled = (f32::from_bits(mag) * f32::from_bits(0x7780_0000)).to_bits();
+    let bits = if h & 0x7c00 == 0x7c00 {
+        mag | 0x7f80_0000
+    } else {
+        scaled
+    };
+    f32::from_bits(bits | sign)
+}
+
 /// The vector extensions a multiversioned kernel is compiled for. The crate is built for the
 /// baseline of its target (x86-64: SSE2, two `f64` lanes), so that one binary runs on any
 /// machine; the hot loops are compiled again for AVX2 + FMA and for AVX-512 and chosen at run
@@ -788,4 +818,24 @@ pub(crate) fn to_array2(
 pub(crate) fn to_array1(v: Vec<f64>) -> Result<Array1<f64>, RelevancyError> {
     finite_out(&v)?;
     Ok(Array1::from(v))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_float16_widens_exactly() {
+        for h in 0..=u16::MAX {
+            let want = half::f16::from_bits(h).to_f64();
+            let got = half::f16::from_bits(h).f();
+            if want.is_nan() {
+                // NaN stays NaN with its sign (the checks refuse it whatever its payload).
+                assert!(got.is_nan(), "{h:#06x}");
+                assert_eq!(got.is_sign_negative(), h & 0x8000 != 0, "{h:#06x}");
+            } else {
+                assert_eq!(got.to_bits(), want.to_bits(), "{h:#06x}");
+            }
+        }
+    }
 }

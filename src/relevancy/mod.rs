@@ -41,6 +41,7 @@ pub mod baselines;
 pub mod bimodal;
 pub mod encdec;
 mod kernel;
+pub mod reduce;
 pub mod self_attn;
 
 pub use kernel::Level as SimdLevel;

@@ -93,6 +93,7 @@ fn chefer_full_body<T: Value>(
     Some(r)
 }
 
+#[cfg(test)]
 multiversion! {
     /// `vᵀ (I + Ā_{L-1}) ⋯ (I + Ā_K)` for a start row vector `v` (length N). Checks its
     /// inputs as [`chefer_full_at`] does, rows it does not need included.
@@ -102,6 +103,7 @@ multiversion! {
 }
 
 /// The row path on this thread alone.
+#[cfg(test)]
 #[inline(always)]
 fn chefer_vec_serial<T: Value>(
     attn: &Stack<T>,
@@ -111,16 +113,67 @@ fn chefer_vec_serial<T: Value>(
     check: bool,
     r: Vec<f64>,
 ) -> Option<Vec<f64>> {
-    if check && !layers_finite(attn, Some(grad), 0..k0) {
+    let mut states = [RowState::new(attn, r)];
+    if !chefer_states_serial(attn, grad, heads, k0, check, &mut states, &mut |_, _| {}) {
         return None;
     }
-    let mut row = RowState::new(attn, r);
-    for l in (k0..attn.layers).rev() {
-        if !row.layer(heads, attn, grad, l, check, None) {
-            return None;
-        }
-    }
+    let [row] = states;
     Some(row.r)
+}
+
+multiversion! {
+    /// [`chefer_states_serial`] compiled for `level`.
+    fn chefer_states_at (
+        attn: &Stack<T>, grad: &Stack<T>, heads: Heads, k0: usize, check: bool,
+        states: &mut [RowState], after: &mut dyn FnMut(usize, &[RowState]),
+    ) -> bool = chefer_states_serial;
+}
+
+/// The row path of several start vectors at once, on this thread alone: `r ← r + r·Ā_l` for
+/// each, last layer first, down to layer `k0`; `after(l, states)` sees the vectors after layer
+/// `l` (each the row of start layer `l`). Where more than one vector needs a layer's whole map
+/// it is fused once for them all, by the same function a vector alone fuses it with (the same
+/// bits). `false` when `check` meets a value that is not finite.
+#[inline(always)]
+fn chefer_states_serial<T: Value>(
+    attn: &Stack<T>,
+    grad: &Stack<T>,
+    heads: Heads,
+    k0: usize,
+    check: bool,
+    states: &mut [RowState],
+    after: &mut dyn FnMut(usize, &[RowState]),
+) -> bool {
+    if check && !layers_finite(attn, Some(grad), 0..k0) {
+        return false;
+    }
+    let n = attn.nk;
+    let mut w = vec![0.0; attn.heads];
+    let mut map: Vec<f64> = Vec::new();
+    for l in (k0..attn.layers).rev() {
+        let mut dense = 0;
+        for s in states.iter() {
+            dense += s.dense() as usize;
+        }
+        let shared = if dense > 1 {
+            let fu = chefer_fuse(heads, grad, l, &mut w);
+            map.resize(n * n, 0.0);
+            if !chefer_layer(fu, attn, grad, l, &mut map, check) {
+                return false;
+            }
+            true
+        } else {
+            false
+        };
+        for s in states.iter_mut() {
+            let fused = (shared && s.dense()).then_some(map.as_slice());
+            if !s.layer(heads, attn, grad, l, check, fused) {
+                return false;
+            }
+        }
+        after(l, states);
+    }
+    true
 }
 
 /// Steps at least this big (attention values, `L·H·N²`; as many again of gradient) have their
@@ -142,13 +195,13 @@ fn par_threads<T: Value>(attn: &Stack<T>, k0: usize, threads: usize) -> usize {
     threads.clamp(1, layers)
 }
 
-/// One thread's share of a layer in [`chefer_vec_par`]: the layer, its head weights (gradnorm)
-/// and the band of rows of its fused map.
+/// One thread's share of a layer in [`chefer_states_par`]: the layer, its head weights
+/// (gradnorm) and the band of rows of its fused map.
 type Band<'m> = (usize, &'m [f64], &'m mut [f64]);
 
 /// The row vector of the row path, with its buffers.
-struct RowState {
-    r: Vec<f64>,
+pub(crate) struct RowState {
+    pub(crate) r: Vec<f64>,
     acc: Vec<f64>,
     buf: Vec<f64>,
     w: Vec<f64>,
@@ -156,7 +209,7 @@ struct RowState {
 }
 
 impl RowState {
-    fn new<T: Value>(attn: &Stack<T>, r: Vec<f64>) -> RowState {
+    pub(crate) fn new<T: Value>(attn: &Stack<T>, r: Vec<f64>) -> RowState {
         let n = attn.nk;
         RowState {
             r,
@@ -165,6 +218,17 @@ impl RowState {
             w: vec![0.0; attn.heads],
             f: Vec::new(),
         }
+    }
+
+    /// Whether the next layer needs its whole map (most of `r` non-zero) rather than the rows
+    /// of `r`'s non-zero entries.
+    #[inline(always)]
+    fn dense(&self) -> bool {
+        let mut nnz = 0;
+        for &x in &self.r {
+            nnz += (x != 0.0) as usize;
+        }
+        4 * nnz >= self.r.len()
     }
 
     /// `r ← r + r·Ā_l`. `fused`: `Ā_l` computed (and, with `check`, checked) already; else it
@@ -180,11 +244,7 @@ impl RowState {
         fused: Option<&[f64]>,
     ) -> bool {
         let n = attn.nk;
-        let mut nnz = 0;
-        for &x in &self.r {
-            nnz += (x != 0.0) as usize;
-        }
-        if 4 * nnz >= n {
+        if self.dense() {
             // Most rows needed: the whole layer, head by head (contiguous streams), then r·Ā.
             let f = match fused {
                 Some(f) => f,
@@ -219,23 +279,26 @@ impl RowState {
     }
 }
 
-/// The row path on `threads` threads: each fuses one band of rows of every layer's map
-/// `Ā_l` (a wave of layers at a time, at most [`PAR_MAX_BYTES`] of maps), this thread among
-/// them; then `r` goes through the maps in order here. Every value gets the same operations in
+/// The row path of several start vectors on `threads` threads: each fuses one band of rows of
+/// every layer's map `Ā_l` (a wave of layers at a time, at most [`PAR_MAX_BYTES`] of maps),
+/// this thread among them; then every vector goes through the maps in order here, and
+/// `after(l, states)` sees them after each layer `l`. Every value gets the same operations in
 /// the same order as on the serial path, so the same bits, whatever the thread count.
+/// `Ok(false)` when `check` meets a value that is not finite.
 #[allow(clippy::too_many_arguments)]
-fn chefer_vec_par<T: Value>(
+fn chefer_states_par<T: Value>(
     attn: &Stack<T>,
     grad: &Stack<T>,
     heads: Heads,
     k0: usize,
     check: bool,
-    r: Vec<f64>,
+    states: &mut [RowState],
+    after: &mut dyn FnMut(usize, &[RowState]),
     threads: usize,
     level: Level,
-) -> Result<Option<Vec<f64>>, NoThread> {
+) -> Result<bool, NoThread> {
     if check && !layers_finite_at(level, attn, Some(grad), 0..k0) {
-        return Ok(None);
+        return Ok(false);
     }
     let (n, hn) = (attn.nk, attn.heads);
     let layers: Vec<usize> = (k0..attn.layers).rev().collect();
@@ -247,7 +310,6 @@ fn chefer_vec_par<T: Value>(
     let band = n.div_ceil(threads).max(1);
     let mut maps = vec![vec![0.0; n * n]; per_wave];
     let mut weights = vec![vec![0.0; hn]; per_wave];
-    let mut row = RowState::new(attn, r);
     for wave in layers.chunks(per_wave) {
         for (&l, w) in wave.iter().zip(weights.iter_mut()) {
             chefer_fuse(heads, grad, l, w);
@@ -290,17 +352,20 @@ fn chefer_vec_par<T: Value>(
                 .fold(here, |a, b| a & b))
         })?;
         if !ok {
-            return Ok(None);
+            return Ok(false);
         }
         for (&l, map) in wave.iter().zip(&maps) {
             // The map is checked (with `check`) and complete: no failure is left to meet.
-            row_layer_at(level, &mut row, heads, attn, grad, l, check, map);
+            for row in states.iter_mut() {
+                row_layer_at(level, row, heads, attn, grad, l, check, map);
+            }
+            after(l, states);
         }
     }
-    Ok(Some(row.r))
+    Ok(true)
 }
 
-/// The system would not start a thread for [`chefer_vec_par`].
+/// The system would not start a thread for [`chefer_states_par`].
 #[derive(Debug)]
 struct NoThread;
 
@@ -338,13 +403,54 @@ pub(crate) fn chefer_row<T: Value>(
 ) -> Option<Vec<f64>> {
     let mut e = vec![0.0; attn.nq];
     e[i] = 1.0;
+    let mut states = [RowState::new(attn, e)];
+    chefer_states(
+        attn,
+        grad,
+        heads,
+        k0,
+        check,
+        &mut states,
+        &mut |_, _| {},
+        level,
+        threads,
+    )
+    .then(|| {
+        let [row] = states;
+        row.r
+    })
+}
+
+/// The row path of several start vectors (each a [`RowState`]), compiled for `level`, on up to
+/// `threads` threads: `after(l, states)` sees the vectors after each layer `l`, last first (a
+/// layer may be seen twice: where the system gives no thread, the serial path starts over
+/// from the start vectors, so `after` must write by layer, not append). `false` when `check`
+/// meets a value that is not finite.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn chefer_states<T: Value>(
+    attn: &Stack<T>,
+    grad: &Stack<T>,
+    heads: Heads,
+    k0: usize,
+    check: bool,
+    states: &mut [RowState],
+    after: &mut dyn FnMut(usize, &[RowState]),
+    level: Level,
+    threads: usize,
+) -> bool {
     let t = par_threads(attn, k0, threads);
     if t > 1 {
-        if let Ok(r) = chefer_vec_par(attn, grad, heads, k0, check, e.clone(), t, level) {
-            return r;
+        let start: Vec<Vec<f64>> = states.iter().map(|s| s.r.clone()).collect();
+        match chefer_states_par(attn, grad, heads, k0, check, states, after, t, level) {
+            Ok(ok) => return ok,
+            Err(NoThread) => {
+                for (s, r) in states.iter_mut().zip(start) {
+                    s.r = r;
+                }
+            }
         }
     }
-    chefer_vec_at(level, attn, grad, heads, k0, check, e)
+    chefer_states_at(level, attn, grad, heads, k0, check, states, after)
 }
 
 #[cfg(test)]
@@ -419,6 +525,36 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The parallel row path of one start vector.
+    #[allow(clippy::too_many_arguments)]
+    fn chefer_vec_par(
+        attn: &Stack,
+        grad: &Stack,
+        heads: Heads,
+        k0: usize,
+        check: bool,
+        r: Vec<f64>,
+        threads: usize,
+        level: Level,
+    ) -> Result<Option<Vec<f64>>, NoThread> {
+        let mut states = [RowState::new(attn, r)];
+        let ok = chefer_states_par(
+            attn,
+            grad,
+            heads,
+            k0,
+            check,
+            &mut states,
+            &mut |_, _| {},
+            threads,
+            level,
+        )?;
+        Ok(ok.then(|| {
+            let [s] = states;
+            s.r
+        }))
     }
 
     fn sa_data<'s>(s: &'s Stack) -> &'s [f64] {
