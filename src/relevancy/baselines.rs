@@ -27,7 +27,7 @@
 //! then `· C`, then the encoder rollout from the left.
 
 use super::kernel::{
-    axpy, fuse_map, fuse_row, gemm, gradcam_weights, identity, multiversion, rollout_normalise,
+    axpy, fuse_map, fuse_row, gemm, gradcam_weights_at, identity, multiversion, rollout_normalise,
     rollout_normalise_row, Fuse, Stack, Value,
 };
 use super::Fusion;
@@ -58,7 +58,7 @@ pub(crate) fn raw_row<T: Value>(attn: &Stack<T>, l: usize, i: usize) -> Vec<f64>
 /// Attention Grad-CAM of layer `l`, `Nq x Nk`.
 pub(crate) fn gradcam_full<T: Value>(attn: &Stack<T>, grad: &Stack<T>, l: usize) -> Vec<f64> {
     let mut w = vec![0.0; attn.heads];
-    gradcam_weights(grad, l, &mut w);
+    gradcam_weights_at(super::kernel::Level::best(), grad, l, &mut w);
     let mut out = vec![0.0; attn.nq * attn.nk];
     fuse_map(Fuse::GradCam(&w), attn, Some(grad), l, &mut out);
     out
@@ -72,7 +72,7 @@ pub(crate) fn gradcam_row<T: Value>(
     i: usize,
 ) -> Vec<f64> {
     let mut w = vec![0.0; attn.heads];
-    gradcam_weights(grad, l, &mut w);
+    gradcam_weights_at(super::kernel::Level::best(), grad, l, &mut w);
     let mut out = vec![0.0; attn.nk];
     fuse_row(Fuse::GradCam(&w), attn, Some(grad), l, i, &mut out);
     out

@@ -15,11 +15,14 @@ use super::{Method, RelevancyError};
 /// input gives the same bits as the same values widened to `f64` beforehand: half the bytes
 /// read, nothing changed.
 pub trait Value: Copy + Send + Sync + std::fmt::Debug + 'static {
+    /// The NumPy name of the type (`float16`, `float32`, `float64`).
+    const NAME: &'static str;
     /// The value as `f64` (exact).
     fn f(self) -> f64;
 }
 
 impl Value for f64 {
+    const NAME: &'static str = "float64";
     #[inline(always)]
     fn f(self) -> f64 {
         self
@@ -27,6 +30,7 @@ impl Value for f64 {
 }
 
 impl Value for f32 {
+    const NAME: &'static str = "float32";
     #[inline(always)]
     fn f(self) -> f64 {
         self as f64
@@ -37,6 +41,7 @@ impl Value for f32 {
 /// stays float16 in memory (a quarter of its f64 bytes) and gives the bits of the same values
 /// widened beforehand.
 impl Value for half::f16 {
+    const NAME: &'static str = "float16";
     #[inline(always)]
     fn f(self) -> f64 {
         f16_bits_to_f32(self.to_bits()) as f64
@@ -573,11 +578,38 @@ pub(crate) fn chefer_layer<T: Value>(
     chefer_layer_rows(f, attn, grad, l, 0..attn.nq, out, check)
 }
 
-/// Rows `rows` of [`chefer_layer`] into `out` (`rows.len() * Nk`): each head's block of rows
-/// is one contiguous stream, and every value gets the same operations in the same order as in
-/// the whole map, so maps put together from row blocks have the same bits.
+/// Rows `rows` of [`chefer_layer`] into `out` (`rows.len() * Nk`), fused in bands of rows
+/// ([`BAND_BYTES`] of the map at a time), every head over one band before the next: the band
+/// stays in cache while the heads stream past it, where a whole map (6 MiB at N = 868) would go
+/// to memory and back once per head. Every value gets the same operations in the same order
+/// whatever the banding, so maps put together from row blocks have the same bits.
 #[inline(always)]
 pub(crate) fn chefer_layer_rows<T: Value>(
+    f: Fuse,
+    attn: &Stack<T>,
+    grad: &Stack<T>,
+    l: usize,
+    rows: std::ops::Range<usize>,
+    out: &mut [f64],
+    check: bool,
+) -> bool {
+    let nk = attn.nk.max(1);
+    let band = (BAND_BYTES / (8 * nk)).max(1);
+    let mut start = rows.start;
+    for part in out[..rows.len() * attn.nk].chunks_mut(band * nk) {
+        let n = part.len() / nk;
+        if !chefer_band(f, attn, grad, l, start..start + n, part, check) {
+            return false;
+        }
+        start += n;
+    }
+    true
+}
+
+/// Rows `rows` of [`chefer_layer`], head by head over the whole range: each head's block of rows
+/// is one contiguous stream.
+#[inline(always)]
+fn chefer_band<T: Value>(
     f: Fuse,
     attn: &Stack<T>,
     grad: &Stack<T>,
@@ -623,6 +655,9 @@ pub(crate) fn chefer_layer_rows<T: Value>(
     true
 }
 
+/// The bytes of a fused map [`chefer_layer`] fills at a time: about half of a core's L2.
+pub(crate) const BAND_BYTES: usize = 256 << 10;
+
 multiversion! {
     /// [`chefer_layer_rows`] for callers outside a versioned function.
     pub(crate) fn chefer_layer_rows_at (
@@ -656,10 +691,30 @@ pub(crate) fn fuse_map<T: Value>(
     }
 }
 
+/// `Σ g(x_i)` in eight running sums (lanes `i mod 8`), added pairwise at the end, then the
+/// remainder in order: a fixed order, so the same bits on every path and level, and a loop that
+/// vectorises (one running sum is a chain of dependent additions that cannot).
+#[inline(always)]
+pub(crate) fn lane_sum<T: Value>(x: &[T], g: impl Fn(f64) -> f64) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for k in 0..8 {
+            acc[k] += g(c[k].f());
+        }
+    }
+    let mut s = ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
+    for &v in rest {
+        s += g(v.f());
+    }
+    s
+}
+
 /// Frobenius norm of a slice, without overflow for large finite values.
 #[inline(always)]
 fn frobenius<T: Value>(x: &[T]) -> f64 {
-    let s: f64 = x.iter().map(|v| v.f() * v.f()).sum();
+    let s = lane_sum(x, |v| v * v);
     if s.is_finite() {
         return s.sqrt();
     }
@@ -667,7 +722,7 @@ fn frobenius<T: Value>(x: &[T]) -> f64 {
     if m == 0.0 {
         return 0.0;
     }
-    let s: f64 = x.iter().map(|v| (v.f() / m) * (v.f() / m)).sum();
+    let s = lane_sum(x, |v| (v / m) * (v / m));
     m * s.sqrt()
 }
 
@@ -694,8 +749,20 @@ pub(crate) fn gradnorm_weights<T: Value>(grad: &Stack<T>, l: usize, w: &mut [f64
 pub(crate) fn gradcam_weights<T: Value>(grad: &Stack<T>, l: usize, w: &mut [f64]) {
     let m = (grad.nq * grad.nk).max(1) as f64;
     for (h, wh) in w.iter_mut().enumerate() {
-        *wh = grad.head(l, h).iter().map(|v| v.f()).sum::<f64>() / m;
+        *wh = lane_sum(grad.head(l, h), |v| v) / m;
     }
+}
+
+multiversion! {
+    /// [`gradcam_weights`] for callers outside a versioned function.
+    pub(crate) fn gradcam_weights_at (grad: &Stack<T>, l: usize, w: &mut [f64]) -> ()
+        = gradcam_weights;
+}
+
+multiversion! {
+    /// [`gradnorm_weights`] for callers outside a versioned function.
+    pub(crate) fn gradnorm_weights_at (grad: &Stack<T>, l: usize, w: &mut [f64]) -> ()
+        = gradnorm_weights;
 }
 
 /// `acc += c * x`.

@@ -19,7 +19,7 @@ use ndarray::{Array2, Array3, Array4, ArrayView4};
 
 use super::baselines::{rollout_fuse, rollout_vecs_at};
 use super::kernel::{
-    fuse_row, gradcam_weights, need_heads, one_layer, same_shape, shape_err, start_layer, Fuse,
+    fuse_row, gradcam_weights_at, need_heads, one_layer, same_shape, shape_err, start_layer, Fuse,
     Stack, Value,
 };
 use super::self_attn::{chefer_states, RowState};
@@ -160,6 +160,13 @@ struct Cut<'a, T: Value> {
     present: Option<&'a [usize]>,
     /// Every token of the step.
     n: usize,
+}
+
+/// A step cut to the tokens `idx` (increasing): the rows and columns `idx` of every map, in the
+/// input's own type (a masked float16 step stays float16). What [`rows`] computes over, and what
+/// a caller computing one row of a masked step cuts it with.
+pub fn cut_step<T: Value>(a: ArrayView4<T>, idx: &[usize]) -> Array4<T> {
+    cut4(a, idx)
 }
 
 /// Copies the rows and columns `idx` of every map.
@@ -416,7 +423,12 @@ fn fill<T: Value>(
             let mut buf = vec![0.0; m];
             for layer in 0..l {
                 let fuse = if key == RowKey::GradCam {
-                    gradcam_weights(grad.expect("gradcam has its gradient"), layer, &mut w);
+                    gradcam_weights_at(
+                        exec.simd,
+                        grad.expect("gradcam has its gradient"),
+                        layer,
+                        &mut w,
+                    );
                     Fuse::GradCam(&w)
                 } else {
                     Fuse::Mean
@@ -479,6 +491,247 @@ pub fn attention_rows<T: Value>(
         return Err(shape_err("row", format!("row {readout} of {nq} tokens")));
     }
     Ok(attn.index_axis(ndarray::Axis(2), readout).to_owned())
+}
+
+/// The format's version of `steps/reduced` (FORMAT.md).
+pub const FORMAT_VERSION: i64 = 1;
+
+/// The families a file keeps for the readouts besides the main one, by default: Chefer with
+/// head mean and grad-rollout (of each target), raw attention and rollout by mean, each at its
+/// default index (start layer 0; the last layer).
+pub const EXTRA_KEYS: [RowKey; 4] = [
+    RowKey::Chefer(Heads::Mean),
+    RowKey::GradRollout,
+    RowKey::Raw,
+    RowKey::Rollout(Fusion::Mean),
+];
+
+/// The default index of a family over `layers` layers: start layer 0, or the last layer.
+pub fn default_index(key: RowKey, layers: usize) -> usize {
+    if key.by_layer() {
+        layers.saturating_sub(1)
+    } else {
+        0
+    }
+}
+
+/// Where a family's rows of one readout are stored, under `steps/reduced/`:
+/// `readout/<i>/<key>`, or `readout/<i>/<target>/<key>` for a gradient family.
+pub fn row_path(readout: usize, target: Option<&str>, key: RowKey) -> String {
+    match target {
+        Some(t) if key.needs_grad() => format!("readout/{readout}/{t}/{}", key.name()),
+        _ => format!("readout/{readout}/{}", key.name()),
+    }
+}
+
+/// Where the readout's attention rows are stored, under `steps/reduced/`.
+pub fn attention_path(readout: usize) -> String {
+    format!("readout/{readout}/attention")
+}
+
+/// Where the received attention is stored, under `steps/reduced/`.
+pub const RECEIVED_PATH: &str = "received";
+
+/// What a reduced episode holds per step: the datasets under `steps/reduced/` (each `[T, ...]`
+/// with the per-step `shape`), their element type and attributes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetSpec {
+    pub path: String,
+    /// One step's shape.
+    pub shape: Vec<usize>,
+    /// `float32`, or the attention's own type (`float16`, `float32`, `float64`) for the
+    /// readout's attention rows.
+    pub dtype: String,
+    /// Integer attributes: `index` (the start layers, or the layers, of a family's rows).
+    pub index: Option<Vec<usize>>,
+    /// `start_layer` or `layer`: what `index` counts.
+    pub by: Option<&'static str>,
+}
+
+/// The datasets of a reduced episode of `layers` layers, `heads` heads and `tokens` tokens:
+/// for the main readout every family of each target (and of the attention) at every index, and
+/// its attention rows; for each extra readout the families `extra_keys` at their default index;
+/// the received attention. `dtype` is the attention's.
+pub fn layout(
+    layers: usize,
+    heads: usize,
+    tokens: usize,
+    readout: usize,
+    extra_readouts: &[usize],
+    targets: &[&str],
+    extra_keys: &[RowKey],
+    dtype: &str,
+) -> Vec<DatasetSpec> {
+    let mut out = Vec::new();
+    let family = |out: &mut Vec<DatasetSpec>, r: usize, key: RowKey, index: Vec<usize>| {
+        let push = |out: &mut Vec<DatasetSpec>, t: Option<&str>| {
+            out.push(DatasetSpec {
+                path: row_path(r, t, key),
+                shape: vec![index.len(), tokens],
+                dtype: "float32".into(),
+                index: Some(index.clone()),
+                by: Some(if key.by_layer() {
+                    "layer"
+                } else {
+                    "start_layer"
+                }),
+            })
+        };
+        if key.needs_grad() {
+            for t in targets {
+                push(out, Some(t));
+            }
+        } else {
+            push(out, None);
+        }
+    };
+    for key in RowKey::all() {
+        family(&mut out, readout, key, (0..layers).collect());
+    }
+    out.push(DatasetSpec {
+        path: attention_path(readout),
+        shape: vec![layers, heads, tokens],
+        dtype: dtype.into(),
+        index: None,
+        by: None,
+    });
+    for &r in extra_readouts.iter().filter(|&&r| r != readout) {
+        for key in RowKey::all().filter(|k| extra_keys.contains(k)) {
+            family(&mut out, r, key, vec![default_index(key, layers)]);
+        }
+    }
+    out.push(DatasetSpec {
+        path: RECEIVED_PATH.into(),
+        shape: vec![layers, tokens],
+        dtype: "float32".into(),
+        index: None,
+        by: None,
+    });
+    out
+}
+
+/// One dataset's values of one step: float32 (rows, received attention) or the attention's own
+/// type (its rows).
+#[derive(Debug, Clone, PartialEq)]
+pub enum StepValues<T> {
+    F32(ndarray::ArrayD<f32>),
+    Own(ndarray::ArrayD<T>),
+}
+
+/// One step reduced as [`layout`] lays it out: every dataset's values, in the layout's order.
+/// Never refuses a step for its values: where the full path refuses a family (a NaN or Inf in
+/// the attention, or in a target's gradient), its rows are stored as NaN, as the received
+/// attention is where the attention is not finite; a reader shows such a step as refused.
+/// Shapes that do not fit, a readout absent at the step, a present list out of order: errors.
+#[allow(clippy::too_many_arguments)]
+pub fn step<T: Value>(
+    attn: ArrayView4<T>,
+    grads: &[(&str, ArrayView4<T>)],
+    readout: usize,
+    extra_readouts: &[usize],
+    extra_keys: &[RowKey],
+    present: Option<&[usize]>,
+    exec: Exec,
+) -> Result<Vec<(String, StepValues<T>)>, RelevancyError> {
+    let (layers, heads, n, _) = attn.dim();
+    let targets: Vec<&str> = grads.iter().map(|(t, _)| *t).collect();
+    let extras: Vec<usize> = extra_readouts
+        .iter()
+        .copied()
+        .filter(|&r| r != readout)
+        .collect();
+    let specs = layout(
+        layers,
+        heads,
+        n,
+        readout,
+        &extras,
+        &targets,
+        extra_keys,
+        T::NAME,
+    );
+    let mut values: std::collections::HashMap<String, StepValues<T>> = Default::default();
+    let nan_rows = |k: usize| ndarray::ArrayD::<f32>::from_elem(vec![k, n], f32::NAN);
+    let mut keep = |path: String, r: Result<&Rows, &RelevancyError>, ri: usize, index: &[usize]| {
+        let v = match r {
+            Ok(rows) => {
+                let mut out = ndarray::ArrayD::<f32>::zeros(vec![index.len(), n]);
+                for (o, &k) in index.iter().enumerate() {
+                    for j in 0..n {
+                        out[[o, j]] = rows.rows[[ri, k, j]] as f32;
+                    }
+                }
+                out
+            }
+            Err(_) => nan_rows(index.len()),
+        };
+        values.insert(path, StepValues::F32(v));
+    };
+    let all: Vec<usize> = (0..layers).collect();
+    // The families the extra readouts keep are computed with the main readout (one pass each);
+    // the others for the main readout alone.
+    let with_extras: Vec<RowKey> = RowKey::all().filter(|k| extra_keys.contains(k)).collect();
+    let alone: Vec<RowKey> = RowKey::all().filter(|k| !extra_keys.contains(k)).collect();
+    let mut readouts = vec![readout];
+    readouts.extend(&extras);
+    let attention: Vec<RowKey> = RowKey::ATTENTION.to_vec();
+    let run = |keys: &[RowKey], g: Option<ArrayView4<T>>, rs: &[usize]| {
+        rows(attn, g, keys, rs, present, exec)
+    };
+    for (keys, rs) in [(&with_extras, &readouts[..]), (&alone, &readouts[..1])] {
+        let att: Vec<RowKey> = keys
+            .iter()
+            .copied()
+            .filter(|k| attention.contains(k))
+            .collect();
+        let grd: Vec<RowKey> = keys.iter().copied().filter(|k| k.needs_grad()).collect();
+        if !att.is_empty() {
+            for (k, r) in att.iter().zip(run(&att, None, rs)?) {
+                for (ri, &ro) in rs.iter().enumerate() {
+                    let index = if ri == 0 {
+                        all.clone()
+                    } else {
+                        vec![default_index(*k, layers)]
+                    };
+                    keep(row_path(ro, None, *k), r.as_ref(), ri, &index);
+                }
+            }
+        }
+        for (t, g) in grads {
+            if grd.is_empty() {
+                break;
+            }
+            for (k, r) in grd.iter().zip(run(&grd, Some(*g), rs)?) {
+                for (ri, &ro) in rs.iter().enumerate() {
+                    let index = if ri == 0 {
+                        all.clone()
+                    } else {
+                        vec![default_index(*k, layers)]
+                    };
+                    keep(row_path(ro, Some(t), *k), r.as_ref(), ri, &index);
+                }
+            }
+        }
+    }
+    values.insert(
+        attention_path(readout),
+        StepValues::Own(attention_rows(attn, readout)?.into_dyn()),
+    );
+    let rec = match received(attn, present) {
+        Ok(r) => r.mapv(|x| x as f32),
+        Err(RelevancyError::NonFinite { .. }) => Array2::from_elem((layers, n), f32::NAN),
+        Err(e) => return Err(e),
+    };
+    values.insert(RECEIVED_PATH.into(), StepValues::F32(rec.into_dyn()));
+    Ok(specs
+        .into_iter()
+        .map(|s| {
+            let v = values
+                .remove(&s.path)
+                .expect("every dataset of the layout computed");
+            (s.path, v)
+        })
+        .collect())
 }
 
 #[cfg(test)]

@@ -16,8 +16,9 @@
 //! changes a bit of the result.
 
 use super::kernel::{
-    axpy, chefer_layer, chefer_layer_rows_at, fuse_map, fuse_row, gemm, gradnorm_weights, identity,
-    layers_finite, layers_finite_at, multiversion, vecmat, Fuse, Level, Stack, Value,
+    axpy, chefer_layer, chefer_layer_rows_at, fuse_map, fuse_row, gemm, gradnorm_weights,
+    gradnorm_weights_at, identity, layers_finite, layers_finite_at, multiversion, vecmat, Fuse,
+    Level, Stack, Value,
 };
 use super::Heads;
 
@@ -311,8 +312,10 @@ fn chefer_states_par<T: Value>(
     let mut maps = vec![vec![0.0; n * n]; per_wave];
     let mut weights = vec![vec![0.0; hn]; per_wave];
     for wave in layers.chunks(per_wave) {
-        for (&l, w) in wave.iter().zip(weights.iter_mut()) {
-            chefer_fuse(heads, grad, l, w);
+        if heads == Heads::GradNorm {
+            for (&l, w) in wave.iter().zip(weights.iter_mut()) {
+                gradnorm_weights_at(level, grad, l, w);
+            }
         }
         // jobs[t]: thread t's (layer, its weights, its band of that layer's map).
         let mut jobs: Vec<Vec<Band>> = (0..threads).map(|_| Vec::new()).collect();
