@@ -21,6 +21,9 @@
 #
 # Env: ATTNSCOPE_BIN (the attnscope binary for tests/test_rust_cli.py; else target/{debug,release});
 #      ATTNSCOPE_REQUIRE_BIN=1 makes those tests fail, not skip, without a binary.
+#      ATTNSCOPE_CORE_WHEEL: the attnscope_core wheel (python/core, built by scripts/test), installed
+#      into each venv at every run (it changes with the Rust core, which no stamp sees);
+#      ATTNSCOPE_REQUIRE_CORE=1 makes tests/test_core.py fail, not skip, without it.
 set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 REPO="$(cd "$HERE/.." && pwd)"
@@ -28,6 +31,13 @@ VENV="${ATTNSCOPE_TORCH_VENV:-$REPO/.venv-torch}"
 PY=/usr/bin/python3
 PIP_Q=(--quiet --disable-pip-version-check)
 STAMP_ID="$(cat "$HERE/pyproject.toml" "$HERE/ci.sh" | sha1sum | cut -c1-12)"
+
+# The attnscope_core module into a venv, where scripts/test built it.
+install_core() {
+  if [ -n "${ATTNSCOPE_CORE_WHEEL:-}" ]; then
+    "$1/bin/python" -m pip install "${PIP_Q[@]}" --no-deps --force-reinstall "$ATTNSCOPE_CORE_WHEEL"
+  fi
+}
 
 # What BAKU's agent code imports beyond torch, torchvision and numpy (baku/agent/baku.py,
 # networks/policy_head.py -> robomimic, networks/utils/diffusion_policy.py -> diffusers), and
@@ -65,6 +75,7 @@ if [ ! -x "$VENV/bin/python" ] || [ ! -f "$stamp" ]; then
   touch "$stamp"
 fi
 
+install_core "$VENV"
 "$VENV/bin/python" -c "import torch, h5py, numpy; print('ci.sh: torch', torch.__version__, '| h5py', h5py.__version__, '| numpy', numpy.__version__)"
 cd "$HERE"
 # The tests import the package from this checkout (tests/conftest.py), not the installed copy.
@@ -97,6 +108,7 @@ else
     "$VB/bin/python" -m pip install "${PIP_Q[@]}" --no-deps "${BAKU_NODEPS[@]}" "$HERE"
     touch "$stampb"
   fi
+  install_core "$VB"
   set +e
   "$VB/bin/python" -m pytest -q -rs -p no:cacheprovider tests/test_baku_eval.py
   rc=$?
@@ -141,6 +153,7 @@ if [ ! -x "$VENV2/bin/python" ] || [ ! -f "$stamp2" ]; then
   fi
   touch "$stamp2"
 fi
+install_core "$VENV2"
 "$VENV2/bin/python" -c "import torch, h5py, numpy; print('ci.sh: torch', torch.__version__, '| h5py', h5py.__version__, '| numpy', numpy.__version__)"
 set +e
 "$VENV2/bin/python" -m pytest -q -rs -p no:cacheprovider tests "$@"

@@ -552,6 +552,7 @@ pub struct DatasetSpec {
 /// for the main readout every family of each target (and of the attention) at every index, and
 /// its attention rows; for each extra readout the families `extra_keys` at their default index;
 /// the received attention. `dtype` is the attention's.
+#[allow(clippy::too_many_arguments)]
 pub fn layout(
     layers: usize,
     heads: usize,

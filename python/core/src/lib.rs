@@ -155,8 +155,8 @@ fn exec(threads: usize) -> Exec {
     }
 }
 
-/// The tokens a step has: `None`, a 1-d bool or integer mask of length N (non-zero: present),
-/// or a sequence of token indices (increasing).
+/// The tokens a step has: `None`, a mask of length N (bool, or uint8 as `steps/token_mask`
+/// stores it; non-zero: present), or token indices (any other integer type, increasing).
 fn present(obj: Option<&Bound<'_, PyAny>>, n: usize) -> PyResult<Option<Vec<usize>>> {
     let Some(obj) = obj.filter(|o| !o.is_none()) else {
         return Ok(None);
@@ -164,14 +164,18 @@ fn present(obj: Option<&Bound<'_, PyAny>>, n: usize) -> PyResult<Option<Vec<usiz
     let np = obj.py().import("numpy")?;
     let arr = np.call_method1("asarray", (obj,))?;
     let kind: String = arr.getattr("dtype")?.getattr("kind")?.extract()?;
+    let size: usize = arr.getattr("dtype")?.getattr("itemsize")?.extract()?;
     let ndim: usize = arr.getattr("ndim")?.extract()?;
     if ndim != 1 {
         return Err(PyValueError::new_err(format!(
             "present must be 1-d (a mask of the N tokens, or token indices), got {ndim}-d"
         )));
     }
-    if kind == "b" {
-        let mask: Vec<bool> = arr.call_method0("tolist")?.extract()?;
+    if kind == "b" || (kind == "u" && size == 1) {
+        let mask: Vec<i64> = arr
+            .call_method1("astype", ("int64",))?
+            .call_method0("tolist")?
+            .extract()?;
         if mask.len() != n {
             return Err(PyValueError::new_err(format!(
                 "present is a mask of {} tokens, the step has {n}",
@@ -181,24 +185,13 @@ fn present(obj: Option<&Bound<'_, PyAny>>, n: usize) -> PyResult<Option<Vec<usiz
         return Ok(Some(
             mask.iter()
                 .enumerate()
-                .filter(|(_, &m)| m)
+                .filter(|(_, &m)| m != 0)
                 .map(|(i, _)| i)
                 .collect(),
         ));
     }
     if kind == "i" || kind == "u" {
         let v: Vec<i64> = arr.call_method0("tolist")?.extract()?;
-        let len: usize = v.len();
-        // A 0/1 array as long as the step is a mask; anything else names tokens.
-        if len == n && v.iter().all(|&x| x == 0 || x == 1) && !(n == 1) {
-            return Ok(Some(
-                v.iter()
-                    .enumerate()
-                    .filter(|(_, &m)| m == 1)
-                    .map(|(i, _)| i)
-                    .collect(),
-            ));
-        }
         return v
             .into_iter()
             .map(|i| {
@@ -209,7 +202,7 @@ fn present(obj: Option<&Bound<'_, PyAny>>, n: usize) -> PyResult<Option<Vec<usiz
             .map(Some);
     }
     Err(PyTypeError::new_err(format!(
-        "present must be a bool or integer array, got dtype kind {kind:?}"
+        "present must be a bool or uint8 mask or integer token indices, got dtype kind {kind:?}"
     )))
 }
 
@@ -528,6 +521,53 @@ fn reduced_layout<'py>(
     Ok(out)
 }
 
+/// reduced_group_attrs(layers, heads, tokens, readout, extra_readouts=(), targets=(),
+///                     dtype="float16", extra_keys=EXTRA_KEYS) -> dict
+///
+/// The attributes of the `steps/reduced` group (FORMAT.md): format_version, readout, readouts,
+/// layers, heads, tokens, targets, extra_keys, dtype, core.
+#[pyfunction]
+#[pyo3(signature = (layers, heads, tokens, readout, extra_readouts=Vec::new(), targets=Vec::new(), dtype="float16", extra_keys=None))]
+#[allow(clippy::too_many_arguments)]
+fn reduced_group_attrs<'py>(
+    py: Python<'py>,
+    layers: usize,
+    heads: usize,
+    tokens: usize,
+    readout: usize,
+    extra_readouts: Vec<usize>,
+    targets: Vec<String>,
+    dtype: &str,
+    extra_keys: Option<Vec<String>>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let extra_keys = match extra_keys {
+        None => reduce::EXTRA_KEYS.to_vec(),
+        some => keys_arg(some)?,
+    };
+    let mut readouts = vec![readout as i64];
+    readouts.extend(
+        extra_readouts
+            .iter()
+            .filter(|&&r| r != readout)
+            .map(|&r| r as i64),
+    );
+    let d = PyDict::new(py);
+    d.set_item("format_version", reduce::FORMAT_VERSION)?;
+    d.set_item("readout", readout as i64)?;
+    d.set_item("readouts", readouts.into_pyarray(py))?;
+    d.set_item("layers", layers as i64)?;
+    d.set_item("heads", heads as i64)?;
+    d.set_item("tokens", tokens as i64)?;
+    d.set_item("targets", targets)?;
+    d.set_item(
+        "extra_keys",
+        extra_keys.iter().map(|k| k.name()).collect::<Vec<_>>(),
+    )?;
+    d.set_item("dtype", dtype)?;
+    d.set_item("core", env!("CARGO_PKG_VERSION"))?;
+    Ok(d)
+}
+
 #[pymodule]
 fn attnscope_core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
@@ -562,5 +602,6 @@ fn attnscope_core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(received, m)?)?;
     m.add_function(wrap_pyfunction!(reduce_step, m)?)?;
     m.add_function(wrap_pyfunction!(reduced_layout, m)?)?;
+    m.add_function(wrap_pyfunction!(reduced_group_attrs, m)?)?;
     Ok(())
 }
