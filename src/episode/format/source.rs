@@ -1,0 +1,303 @@
+//! The source of an episode file (HDF5, or a pickle of the same tree): steps, blocks of steps,
+//! frames, series, image-space and precomputed maps, read on demand.
+
+use ndarray::{Array2, Array4, ArrayD, Axis, Ix4};
+use std::sync::Arc;
+
+use crate::episode::tree::{join, Node, Sel, Tree};
+use crate::episode::{
+    read_steps_each, BlockData, Camera, EpisodeError, Floats, Frame, Layout, Origin, Precomputed,
+    Series, SeriesInfo, Source, SpatialMap, StepAttn, StepBlock, StepTensors,
+};
+
+use super::frames::read_frame_upright;
+
+/// What the source needs to read a step.
+#[derive(Debug)]
+pub struct FormatSource {
+    pub(super) tree: Arc<dyn Tree>,
+    pub(super) address: String,
+    pub(super) layout: Layout,
+    pub(super) n_tokens: Option<Vec<usize>>,
+    pub(super) token_mask: Option<ndarray::Array2<bool>>,
+    pub(super) targets: Vec<String>,
+    pub(super) cameras: Vec<Camera>,
+    pub(super) series: Vec<SeriesInfo>,
+    pub(super) precomputed: Vec<String>,
+    pub(super) spatial: Vec<SpatialMap>,
+}
+
+fn to4(tree: &dyn Tree, path: &str, a: ArrayD<f64>) -> Result<Array4<f64>, EpisodeError> {
+    let shape = a.shape().to_vec();
+    a.into_dimensionality::<Ix4>().map_err(|_| {
+        EpisodeError::invalid(
+            tree.file(),
+            format!("one step of '{path}'"),
+            "[L, H, *, *]",
+            format!("shape {shape:?}"),
+        )
+    })
+}
+
+/// Cuts padding: rows and columns at or past `n` along the axes given.
+fn cut(a: Array4<f64>, rows: Option<usize>, cols: Option<usize>) -> Array4<f64> {
+    let r = rows.unwrap_or(a.shape()[2]).min(a.shape()[2]);
+    let c = cols.unwrap_or(a.shape()[3]).min(a.shape()[3]);
+    if r == a.shape()[2] && c == a.shape()[3] {
+        return a;
+    }
+    a.slice(ndarray::s![.., .., ..r, ..c]).to_owned()
+}
+
+/// Reads a [T], [T, D] or [T, K, D] series as [T, D] or [T, K * D].
+pub(crate) fn read_series_2d(
+    tree: &dyn Tree,
+    path: &str,
+    info: &SeriesInfo,
+) -> Result<Series, EpisodeError> {
+    let a = tree.read_f64(path, Sel::All)?;
+    let shape = a.shape().to_vec();
+    let t = shape.first().copied().unwrap_or(0);
+    let data: Array2<f64> = a
+        .into_shape_with_order((t, info.rows * info.width))
+        .map_err(|e| EpisodeError::invalid(tree.file(), path, "[T, D]", e.to_string()))?;
+    Ok(Series {
+        info: info.clone(),
+        data,
+    })
+}
+
+impl FormatSource {
+    fn read_attn(&self, base: &str, step: usize) -> Result<StepAttn, EpisodeError> {
+        let tree = self.tree.as_ref();
+        let nt = self.n_tokens.as_ref().map(|v| v[step]);
+        let read = |part: &str| -> Result<Array4<f64>, EpisodeError> {
+            let p = join(base, part);
+            to4(tree, &p, tree.read_f64(&p, Sel::Index(step))?)
+        };
+        Ok(match self.layout {
+            Layout::SelfAttn { .. } => StepAttn::SelfAttn(cut(read("self")?, nt, nt)),
+            Layout::EncDec { .. } => StepAttn::EncDec {
+                encoder: cut(read("encoder")?, nt, nt),
+                decoder: read("decoder")?,
+                cross: cut(read("cross")?, None, nt),
+            },
+        })
+    }
+}
+
+impl FormatSource {
+    /// The tokens `step` has, where `token_mask` says some are absent.
+    fn present(&self, step: usize) -> Option<Vec<usize>> {
+        self.token_mask.as_ref().and_then(|m| {
+            let row = m.row(step);
+            let idx: Vec<usize> = (0..row.len()).filter(|&i| row[i]).collect();
+            (idx.len() < row.len()).then_some(idx)
+        })
+    }
+
+    fn check_target(&self, name: &str) -> Result<(), EpisodeError> {
+        if self.targets.iter().any(|t| t == name) {
+            return Ok(());
+        }
+        Err(EpisodeError::not_found(
+            &self.address,
+            "target",
+            name,
+            self.targets.clone(),
+        ))
+    }
+}
+
+impl Source for FormatSource {
+    fn read_steps(
+        &self,
+        steps: std::ops::Range<usize>,
+        targets: &[&str],
+    ) -> Result<StepBlock, EpisodeError> {
+        let Layout::SelfAttn { layers, heads, n } = self.layout else {
+            return read_steps_each(self, steps, targets);
+        };
+        for t in targets {
+            self.check_target(t)?;
+        }
+        let tree = self.tree.as_ref();
+        let shape = [layers, heads, n, n];
+        let read = |p: &str| -> Result<Floats, EpisodeError> {
+            let (data, got) = tree.read_floats(p, steps.clone())?;
+            if !steps.is_empty() && got != shape {
+                return Err(EpisodeError::invalid(
+                    tree.file(),
+                    format!("one step of '{p}'"),
+                    format!("{shape:?}"),
+                    format!("shape {got:?}"),
+                ));
+            }
+            Ok(data)
+        };
+        let attn = read("steps/attn/self")?;
+        let mut grads = targets
+            .iter()
+            .map(|t| read(&join(&join("steps/grad", t), "self")))
+            .collect::<Result<Vec<_>, _>>()?;
+        // One width for the step: a float64 tensor beside float32 ones widens them.
+        let mut attn = attn;
+        if matches!(attn, Floats::F64(_)) || grads.iter().any(|g| matches!(g, Floats::F64(_))) {
+            attn = widen(attn);
+            grads = grads.into_iter().map(widen).collect();
+        }
+        let n_tokens = match &self.n_tokens {
+            Some(v) => v[steps.clone()].to_vec(),
+            None => vec![n; steps.len()],
+        };
+        let present = steps.clone().map(|s| self.present(s)).collect();
+        Ok(StepBlock {
+            start: steps.start,
+            n_tokens,
+            present,
+            data: BlockData::SelfAttn { shape, attn, grads },
+        })
+    }
+
+    fn close(&self) {
+        self.tree.close();
+    }
+
+    fn read_step(&self, step: usize, target: Option<&str>) -> Result<StepTensors, EpisodeError> {
+        let attn = self.read_attn("steps/attn", step)?;
+        let grad = match target {
+            None => None,
+            Some(name) => {
+                if !self.targets.iter().any(|t| t == name) {
+                    return Err(EpisodeError::not_found(
+                        &self.address,
+                        "target",
+                        name,
+                        self.targets.clone(),
+                    ));
+                }
+                Some(self.read_attn(&join("steps/grad", name), step)?)
+            }
+        };
+        let n_tokens = match (&self.n_tokens, self.layout) {
+            (Some(v), _) => v[step],
+            (None, Layout::SelfAttn { n, .. } | Layout::EncDec { n, .. }) => n,
+        };
+        let present = self.present(step);
+        Ok(StepTensors {
+            step,
+            n_tokens,
+            present,
+            attn,
+            grad,
+        })
+    }
+
+    fn read_frame(&self, camera: &str, step: usize) -> Result<Frame, EpisodeError> {
+        let cam = self
+            .cameras
+            .iter()
+            .find(|c| c.name == camera)
+            .ok_or_else(|| {
+                EpisodeError::not_found(
+                    &self.address,
+                    "camera",
+                    camera,
+                    self.cameras.iter().map(|c| c.name.clone()).collect(),
+                )
+            })?;
+        read_frame_upright(
+            self.tree.as_ref(),
+            &join("frames", camera),
+            camera,
+            step,
+            cam.origin,
+        )
+    }
+
+    fn read_series(&self, name: &str) -> Result<Series, EpisodeError> {
+        let info = self.series.iter().find(|s| s.name == name).ok_or_else(|| {
+            EpisodeError::not_found(
+                &self.address,
+                "series",
+                name,
+                self.series.iter().map(|s| s.name.clone()).collect(),
+            )
+        })?;
+        read_series_2d(self.tree.as_ref(), &join("steps", name), info)
+    }
+
+    fn read_array(&self, path: &str) -> Result<ArrayD<f64>, EpisodeError> {
+        match self.tree.node(path)? {
+            Node::Dataset { .. } => self.tree.read_f64(path, Sel::All),
+            _ => Err(EpisodeError::missing(
+                self.tree.file(),
+                format!("dataset '{path}'"),
+            )),
+        }
+    }
+
+    fn read_spatial(&self, map: &SpatialMap, step: usize) -> Result<Array2<f64>, EpisodeError> {
+        if !self.spatial.contains(map) {
+            return Err(EpisodeError::not_found(
+                &self.address,
+                "image-space map",
+                &format!("{}/{}/{}", map.method, map.target, map.camera),
+                self.spatial
+                    .iter()
+                    .map(|m| format!("{}/{}/{}", m.method, m.target, m.camera))
+                    .collect(),
+            ));
+        }
+        let p = join(
+            &join(&join("steps/spatial", &map.method), &map.target),
+            &map.camera,
+        );
+        let tree = self.tree.as_ref();
+        let a = tree.read_f64(&p, Sel::Index(step))?;
+        let mut a: Array2<f64> = a.into_dimensionality().map_err(|e| {
+            EpisodeError::invalid(
+                tree.file(),
+                format!("one step of '{p}'"),
+                "[h, w]",
+                e.to_string(),
+            )
+        })?;
+        // A map follows its frame's orientation: a camera stored upside down has its maps so.
+        let lower = self
+            .cameras
+            .iter()
+            .find(|c| c.name == map.camera)
+            .is_some_and(|c| c.origin == Origin::Lower);
+        if lower {
+            a.invert_axis(Axis(0));
+            a = a.as_standard_layout().to_owned();
+        }
+        Ok(a)
+    }
+
+    fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError> {
+        if !self.precomputed.iter().any(|p| p == name) {
+            return Err(EpisodeError::not_found(
+                &self.address,
+                "precomputed relevancy",
+                name,
+                self.precomputed.clone(),
+            ));
+        }
+        let data = self
+            .tree
+            .read_f64(&join("steps/relevancy", name), Sel::All)?;
+        Ok(Precomputed {
+            name: name.to_string(),
+            data,
+        })
+    }
+}
+
+fn widen(f: Floats) -> Floats {
+    match f {
+        Floats::F32(v) => Floats::F64(v.into_iter().map(f64::from).collect()),
+        f => f,
+    }
+}
