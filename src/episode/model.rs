@@ -1,0 +1,307 @@
+//! The data model: what an episode is (its kind, metadata, tokens, layout, targets, cameras,
+//! series), and the maps and evaluations a file may hold beside the attention.
+
+use ndarray::{Array2, Array3, ArrayD};
+
+/// What kind of file an episode came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Kind {
+    /// An attnscope episode file (HDF5 or pickle).
+    Episode,
+    /// One `data/demo_<i>` of a LIBERO / robomimic demonstration file.
+    LiberoDemo,
+    /// One demonstration of a BAKU data pickle (`generate_libero.py`), `FILE.pkl#demo_<i>`.
+    BakuDemo,
+}
+
+impl Kind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Kind::Episode => "episode",
+            Kind::LiberoDemo => "libero-demo",
+            Kind::BakuDemo => "baku-demo",
+        }
+    }
+}
+
+/// A metadata value, as stored in an attribute.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(untagged)]
+pub enum MetaValue {
+    Str(String),
+    Int(i64),
+    Float(f64),
+    Bool(bool),
+    /// Anything else (arrays of numbers or strings), shown verbatim.
+    Other(String),
+}
+
+impl std::fmt::Display for MetaValue {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            MetaValue::Str(s) | MetaValue::Other(s) => f.write_str(s),
+            MetaValue::Int(i) => write!(f, "{i}"),
+            MetaValue::Float(x) => write!(f, "{x}"),
+            MetaValue::Bool(b) => write!(f, "{b}"),
+        }
+    }
+}
+
+/// The input modality of a token (FORMAT.md `/tokens/modality`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Modality {
+    Lang,
+    Image,
+    Proprio,
+    Action,
+    Other,
+}
+
+impl Modality {
+    pub fn parse(s: &str) -> Option<Modality> {
+        Some(match s {
+            "lang" => Modality::Lang,
+            "image" => Modality::Image,
+            "proprio" => Modality::Proprio,
+            "action" => Modality::Action,
+            "other" => Modality::Other,
+            _ => return None,
+        })
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Modality::Lang => "lang",
+            Modality::Image => "image",
+            Modality::Proprio => "proprio",
+            Modality::Action => "action",
+            Modality::Other => "other",
+        }
+    }
+}
+
+/// The N tokens of the attention sequence (`/tokens`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tokens {
+    pub label: Vec<String>,
+    pub modality: Vec<Modality>,
+    /// The camera an image token comes from, `""` otherwise.
+    pub camera: Vec<String>,
+    /// (row, col) in the camera's patch grid, `None` for non-patch tokens.
+    pub patch: Vec<Option<(usize, usize)>>,
+    pub patch_grid: Option<(usize, usize)>,
+    pub step_offset: Vec<i64>,
+    /// The token whose row is explained.
+    pub readout: usize,
+    /// `causal`, `none`, or absent.
+    pub mask: Option<String>,
+}
+
+impl Tokens {
+    pub fn len(&self) -> usize {
+        self.label.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.label.is_empty()
+    }
+}
+
+/// The decoder queries of an encoder-decoder model (`/tokens/decoder`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecoderTokens {
+    pub label: Vec<String>,
+    pub readout: usize,
+}
+
+/// The shape of the attention an episode carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// `steps/attn/self` [T, L, H, N, N].
+    SelfAttn {
+        layers: usize,
+        heads: usize,
+        n: usize,
+    },
+    /// `steps/attn/encoder` [T, Le, H, N, N], `decoder` [T, Ld, H, Q, Q], `cross` [T, Ld, H, Q, N].
+    EncDec {
+        enc_layers: usize,
+        dec_layers: usize,
+        heads: usize,
+        n: usize,
+        q: usize,
+    },
+}
+
+impl Layout {
+    /// The number of layers (encoder + decoder for an encoder-decoder model).
+    pub fn layers(&self) -> usize {
+        match *self {
+            Layout::SelfAttn { layers, .. } => layers,
+            Layout::EncDec {
+                enc_layers,
+                dec_layers,
+                ..
+            } => enc_layers + dec_layers,
+        }
+    }
+    pub fn heads(&self) -> usize {
+        match *self {
+            Layout::SelfAttn { heads, .. } | Layout::EncDec { heads, .. } => heads,
+        }
+    }
+}
+
+/// A scalar target whose gradient with respect to the attention was recorded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Target {
+    pub name: String,
+    pub description: Option<String>,
+    /// The recorder's word that the target is degenerate over the episode (constant, or its
+    /// gradients far below another target's): attr `warning` of its group.
+    pub warning: Option<String>,
+}
+
+/// Where a camera's row 0 is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Origin {
+    Upper,
+    Lower,
+}
+
+/// A camera with frames under `/frames/<name>`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Camera {
+    pub name: String,
+    pub height: usize,
+    pub width: usize,
+    /// 3 for RGB, 1 for greyscale.
+    pub channels: usize,
+    pub origin: Origin,
+}
+
+/// A per-step series: `[T, D]` numbers with a name per column, or `[T, K, D]` (a chunk of `K`
+/// rows per step: `action_chunk`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeriesInfo {
+    /// `proprio`, `action`, `action_features`, `reward`, `success`, `action_chunk`,
+    /// `target/<name>` (a target's value), ...
+    pub name: String,
+    /// Columns per row.
+    pub width: usize,
+    /// Rows per step: 1, or the `K` of a chunk.
+    pub rows: usize,
+    /// Column names from the file (attr `names`), or `name[i]` where the file has none.
+    pub columns: Vec<String>,
+}
+
+impl SeriesInfo {
+    /// A plain `[T, D]` series.
+    pub fn plain(name: impl Into<String>, columns: Vec<String>) -> SeriesInfo {
+        SeriesInfo {
+            name: name.into(),
+            width: columns.len(),
+            rows: 1,
+            columns,
+        }
+    }
+}
+
+/// A series read whole: `data[t, d]` (`data[t, k * width + d]` for a chunk).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Series {
+    pub info: SeriesInfo,
+    pub data: Array2<f64>,
+}
+
+/// One frame, upright (row 0 at the top), `[H, W, C]` with C = 1 or 3.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub camera: String,
+    pub step: usize,
+    pub pixels: Array3<u8>,
+}
+
+/// A relevancy computed elsewhere (`steps/relevancy/<name>`): [T, N] or [T, N, N].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Precomputed {
+    pub name: String,
+    pub data: ArrayD<f64>,
+}
+
+/// What a file's faithfulness evaluation holds (FORMAT.md `/faithfulness`): per target and
+/// method key, the episode's means; the per-step arrays are read on demand.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Faithfulness {
+    pub targets: Vec<String>,
+    /// The method keys in order (`chefer_mean`, ..., `relevancy/<name>`, `shapley`).
+    pub methods: Vec<String>,
+    /// Points per curve (K).
+    pub points: usize,
+    pub random_orders: usize,
+    /// What was replayed: a checkpoint, or a random init.
+    pub policy: String,
+    pub steps_evaluated: usize,
+    /// Whether the curves of the action vector (`*_action`) are there.
+    pub action: bool,
+    /// Per target and method key: the means over the evaluated steps.
+    pub means: Vec<FaithMeans>,
+    /// Per target: the method keys by decreasing mean gap.
+    pub ranking: Vec<(String, Vec<String>)>,
+    /// Per target: the random orders' mean area (target value) and its spread.
+    pub random: Vec<(String, f64, f64)>,
+}
+
+/// One method's means over an episode's evaluated steps, for one target.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize)]
+pub struct FaithMeans {
+    pub target: String,
+    pub key: String,
+    pub deletion_area: f64,
+    pub insertion_area: f64,
+    pub gap: f64,
+    pub spearman: f64,
+    pub top1: f64,
+    /// The same areas of the action vector's deviation (NaN where the file has none).
+    pub deletion_area_action: f64,
+    pub insertion_area_action: f64,
+    pub gap_action: f64,
+    /// 1 = the largest mean gap (`shapley` has none).
+    pub rank: Option<i64>,
+}
+
+impl Faithfulness {
+    /// The means of `key` for `target`.
+    pub fn means(&self, target: &str, key: &str) -> Option<&FaithMeans> {
+        self.means
+            .iter()
+            .find(|m| m.target == target && m.key == key)
+    }
+    pub fn ranking(&self, target: &str) -> &[String] {
+        self.ranking
+            .iter()
+            .find(|(t, _)| t == target)
+            .map(|(_, r)| r.as_slice())
+            .unwrap_or(&[])
+    }
+    pub fn random(&self, target: &str) -> Option<(f64, f64)> {
+        self.random
+            .iter()
+            .find(|(t, _, _)| t == target)
+            .map(|(_, m, s)| (*m, *s))
+    }
+}
+
+/// An image-space attribution map of one camera for one target by one method, [T, h, w]
+/// (`steps/spatial/<method>/<target>/<camera>`: `grad_x_act`, `gradcam`, `input_x_grad`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpatialMap {
+    pub method: String,
+    pub target: String,
+    pub camera: String,
+    pub height: usize,
+    pub width: usize,
+    /// The module whose feature map it is (attr `module`), where the file says.
+    pub module: Option<String>,
+}
