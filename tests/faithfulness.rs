@@ -620,7 +620,7 @@ mod app {
     }
 
     fn snap(name: &str, a: &attnscope::tui::App) {
-        let (w, h) = (a.area.width, a.area.height);
+        let (w, h) = (a.area().width, a.area().height);
         insta::assert_snapshot!(format!("{name}_{w}x{h}"), screen(a));
     }
 }

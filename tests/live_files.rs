@@ -78,11 +78,7 @@ fn the_app_says_when_the_open_file_changed_on_disk() {
     );
     let now = std::time::Instant::now();
     a.tick(now + std::time::Duration::from_secs(3));
-    assert!(!a
-        .status
-        .as_deref()
-        .unwrap_or("")
-        .contains("changed on disk"));
+    assert!(!a.status().unwrap_or("").contains("changed on disk"));
     // Append a byte: size and mtime change.
     std::fs::OpenOptions::new()
         .append(true)
@@ -91,7 +87,7 @@ fn the_app_says_when_the_open_file_changed_on_disk() {
         .write_all(b"x")
         .unwrap();
     a.tick(now + std::time::Duration::from_secs(6));
-    let s = a.status.clone().unwrap_or_default();
+    let s = a.status().map(str::to_string).unwrap_or_default();
     assert!(
         s.contains("changed on disk") && s.contains("r to reload"),
         "{s}"

@@ -129,13 +129,13 @@ fn the_app_cycles_to_the_map_and_compares_it() {
     let mut a = app(vec![ep.clone()], 200, 60);
     keys(&mut a, "M");
     assert_eq!(
-        a.choice.params.method.name(),
+        a.choice().params.method.name(),
         "lrp",
         "M from chefer wraps to the last method"
     );
     settle(&mut a);
     let map = a
-        .heatmap("action", a.choice.params)
+        .heatmap("action", a.choice().params)
         .expect("the map's heatmap");
     let want = stored();
     let max = want[3].iter().fold(0.0f64, |m, &x| m.max(x));

@@ -16,7 +16,7 @@ use common::{baku_episode, baku_episode_with, libero_demo};
 const SIZES: [(u16, u16); 3] = [(80, 24), (120, 40), (200, 60)];
 
 fn snap(name: &str, a: &App) {
-    let (w, h) = (a.area.width, a.area.height);
+    let (w, h) = (a.area().width, a.area().height);
     insta::assert_snapshot!(format!("{name}_{w}x{h}"), screen(a));
 }
 
@@ -154,7 +154,7 @@ fn heatmap_cells_are_coloured_by_the_analysis_numbers() {
                 for tok in 0..4 {
                     let x = grid.x + s as u16 * cols.cell_w;
                     let y = grid.y + tok as u16;
-                    let want = a.theme.ramp_color(vals[[s, tok]]);
+                    let want = a.theme().ramp_color(vals[[s, tok]]);
                     assert_eq!(
                         buf[(x, y)].bg,
                         want,
@@ -191,7 +191,7 @@ fn monochrome_cells_are_glyphs_of_the_analysis_numbers() {
             let c = &buf[(x, grid.y + tok as u16)];
             assert_eq!(
                 c.symbol(),
-                a.theme.ramp_glyph(vals[[s, tok]]).to_string(),
+                a.theme().ramp_glyph(vals[[s, tok]]).to_string(),
                 "step {s} token {tok}"
             );
             assert_eq!(c.bg, ratatui::style::Color::Reset);
@@ -273,7 +273,7 @@ fn many_tokens_are_grouped_expandable_and_patches_overlay_the_frame() {
     let mut a = app(vec![common::patch_episode(30)], 120, 40);
     keys(&mut a, "4<enter>");
     settle(&mut a);
-    let d = a.heatmap("action", a.choice.params).expect("heat data");
+    let d = a.heatmap("action", a.choice().params).expect("heat data");
     assert!(d.rows == Rows::Groups);
     assert_eq!(d.labels, ["lang", "agentview", "proprio", "action"]);
     let t = attnscope::tui::snapshot::text(&draw(&a));
@@ -282,7 +282,7 @@ fn many_tokens_are_grouped_expandable_and_patches_overlay_the_frame() {
 
     keys(&mut a, "e");
     settle(&mut a);
-    let d = a.heatmap("action", a.choice.params).unwrap();
+    let d = a.heatmap("action", a.choice().params).unwrap();
     assert!(d.rows != Rows::Groups);
     assert_eq!(d.labels.len(), 19);
     assert_eq!(d.labels[1], "av_00");
@@ -294,7 +294,7 @@ fn many_tokens_are_grouped_expandable_and_patches_overlay_the_frame() {
         Some(FrameState::Ready(_))
     ));
     keys(&mut a, "o");
-    assert!(a.choice.overlay);
+    assert!(a.inspect().overlay.on);
     assert_ne!(a.overlay_id(), 0);
     settle(&mut a);
     assert!(matches!(
@@ -312,12 +312,8 @@ fn many_tokens_are_grouped_expandable_and_patches_overlay_the_frame() {
 fn overlay_needs_patch_tokens() {
     let mut a = app(vec![baku_episode(10)], 120, 40);
     keys(&mut a, "o");
-    assert!(!a.choice.overlay);
-    assert!(a
-        .status
-        .as_deref()
-        .unwrap_or("")
-        .contains("no image-patch tokens"));
+    assert!(!a.inspect().overlay.on);
+    assert!(a.status().unwrap_or("").contains("no image-patch tokens"));
 }
 
 /// The overlay the app lays over a frame is the figure's: the same patches, each the theme's
@@ -348,7 +344,7 @@ fn the_apps_overlay_cells_are_the_figures_overlay() {
     assert_eq!(got.cells.len(), finite, "one cell per patch with a value");
     for ((r, c), rgb, alpha) in &got.cells {
         let v = want[[*r, *c]];
-        assert_eq!(Some(*rgb), a.theme.ramp_rgb(v), "patch ({r}, {c}) = {v}");
+        assert_eq!(Some(*rgb), a.theme().ramp_rgb(v), "patch ({r}, {c}) = {v}");
         assert_eq!(
             *alpha as f64,
             attnscope::analysis::views::overlay::ALPHA as f32 as f64

@@ -6,7 +6,8 @@ use attnscope::analysis::Normalisation;
 use attnscope::relevancy::{Heads, Method};
 use attnscope::tui::keymap::Keymap;
 use attnscope::tui::layout::ColMode;
-use attnscope::tui::state::{Panel, Screen, SuccessFilter};
+use attnscope::tui::screens::browser::SuccessFilter;
+use attnscope::tui::state::{Panel, Screen};
 use attnscope::tui::Action;
 use common::harness::{app, keys};
 use common::{baku_episode, libero_demo};
@@ -14,7 +15,7 @@ use common::{baku_episode, libero_demo};
 #[test]
 fn stepping_keys_move_the_cursor_and_stay_in_range() {
     let mut a = app(vec![baku_episode(40)], 120, 40);
-    assert_eq!(a.screen, Screen::Inspect);
+    assert_eq!(a.screen(), Screen::Inspect);
     assert_eq!(a.step(), 0);
     keys(&mut a, "<right>l");
     assert_eq!(a.step(), 2);
@@ -44,16 +45,16 @@ fn stepping_keys_move_the_cursor_and_stay_in_range() {
 fn digits_then_enter_jump() {
     let mut a = app(vec![baku_episode(40)], 120, 40);
     keys(&mut a, "25");
-    assert_eq!(a.playback.jump, "25");
+    assert_eq!(a.playback().jump, "25");
     assert_eq!(a.step(), 0);
     keys(&mut a, "<enter>");
     assert_eq!(a.step(), 25);
-    assert!(a.playback.jump.is_empty());
+    assert!(a.playback().jump.is_empty());
     keys(&mut a, "999<enter>");
     assert_eq!(a.step(), 39, "a jump past the end lands on the last step");
     keys(&mut a, "12<esc>");
     assert_eq!(a.step(), 39, "esc cancels a jump");
-    assert!(!a.should_quit, "esc with a pending jump does not quit");
+    assert!(!a.should_quit(), "esc with a pending jump does not quit");
     keys(&mut a, "7<backspace>3<enter>");
     assert_eq!(a.step(), 3);
 }
@@ -61,78 +62,83 @@ fn digits_then_enter_jump() {
 #[test]
 fn method_heads_norm_and_columns_switch() {
     let mut a = app(vec![baku_episode(40)], 120, 40);
-    assert_eq!(a.choice.params.method, Method::Chefer);
+    assert_eq!(a.choice().params.method, Method::Chefer);
     keys(&mut a, "m");
-    assert_eq!(a.choice.params.method, Method::Raw);
+    assert_eq!(a.choice().params.method, Method::Raw);
     keys(&mut a, "mmm");
-    assert_eq!(a.choice.params.method, Method::GradCam);
+    assert_eq!(a.choice().params.method, Method::GradCam);
     keys(&mut a, "m");
-    assert_eq!(a.choice.params.method, Method::Chefer, "the methods cycle");
+    assert_eq!(
+        a.choice().params.method,
+        Method::Chefer,
+        "the methods cycle"
+    );
     keys(&mut a, "M");
-    assert_eq!(a.choice.params.method, Method::GradCam);
+    assert_eq!(a.choice().params.method, Method::GradCam);
     keys(&mut a, "w");
-    assert_eq!(a.choice.params.heads, Heads::GradNorm);
+    assert_eq!(a.choice().params.heads, Heads::GradNorm);
     keys(&mut a, "ww");
-    assert_eq!(a.choice.params.heads, Heads::Mean);
+    assert_eq!(a.choice().params.heads, Heads::Mean);
     keys(&mut a, "n");
-    assert_eq!(a.choice.norm, Normalisation::PerEpisode);
+    assert_eq!(a.choice().norm, Normalisation::PerEpisode);
     keys(&mut a, "n");
-    assert_eq!(a.choice.norm, Normalisation::PerStep);
+    assert_eq!(a.choice().norm, Normalisation::PerStep);
     keys(&mut a, "z");
-    assert_eq!(a.choice.columns, ColMode::Zoom);
+    assert_eq!(a.choice().columns, ColMode::Zoom);
     keys(&mut a, "e");
-    assert!(a.choice.every_token);
+    assert!(a.choice().every_token);
 }
 
 #[test]
 fn focus_cycles_with_tab() {
     let mut a = app(vec![baku_episode(40)], 120, 40);
-    assert_eq!(a.focus, Panel::Heatmap(0));
+    assert_eq!(a.focus(), Panel::Heatmap(0));
     keys(&mut a, "<tab>");
-    assert_eq!(a.focus, Panel::Heatmap(1));
+    assert_eq!(a.focus(), Panel::Heatmap(1));
     keys(&mut a, "<tab><tab>");
-    assert_eq!(a.focus, Panel::Cameras);
+    assert_eq!(a.focus(), Panel::Cameras);
     keys(&mut a, "<backtab><backtab><backtab>");
-    assert_eq!(a.focus, Panel::Heatmap(0));
+    assert_eq!(a.focus(), Panel::Heatmap(0));
     keys(&mut a, "<backtab>");
-    assert_eq!(a.focus, Panel::Scrubber);
+    assert_eq!(a.focus(), Panel::Scrubber);
 }
 
 #[test]
 fn views_open_and_esc_goes_back_and_never_quits() {
     let mut a = app(vec![baku_episode(40)], 120, 40);
     keys(&mut a, "c");
-    assert_eq!(a.screen, Screen::Compare);
+    assert_eq!(a.screen(), Screen::Compare);
     keys(&mut a, "<esc>");
-    assert_eq!(a.screen, Screen::Inspect);
+    assert_eq!(a.screen(), Screen::Inspect);
     keys(&mut a, "a");
-    assert_eq!(a.screen, Screen::Attention);
+    assert_eq!(a.screen(), Screen::Attention);
     keys(&mut a, "]]]");
     assert_eq!(a.attention_layer(), 1, "two layers: stops at the last");
     keys(&mut a, "}");
-    assert_eq!(a.choice.attention.head, Some(0));
+    assert_eq!(a.attention().choice.head, Some(0));
     keys(&mut a, "}}");
     assert_eq!(
-        a.choice.attention.head, None,
+        a.attention().choice.head,
+        None,
         "after the last head comes the mean"
     );
     keys(&mut a, "{");
-    assert_eq!(a.choice.attention.head, Some(1));
+    assert_eq!(a.attention().choice.head, Some(1));
     keys(&mut a, "A");
-    assert_eq!(a.screen, Screen::Grid);
+    assert_eq!(a.screen(), Screen::Grid);
     keys(&mut a, "<esc>");
-    assert_eq!(a.screen, Screen::Inspect);
+    assert_eq!(a.screen(), Screen::Inspect);
     keys(&mut a, "?");
-    assert!(a.help.open);
+    assert!(a.help().open);
     keys(&mut a, "<esc>");
-    assert!(!a.help.open);
-    assert!(!a.should_quit);
+    assert!(!a.help().open);
+    assert!(!a.should_quit());
     // Issue 13: esc at the top does not quit (a second esc lost your place); q does.
     keys(&mut a, "<esc><esc>");
-    assert!(!a.should_quit);
-    assert!(a.status.as_deref().unwrap_or("").contains("q quits"));
+    assert!(!a.should_quit());
+    assert!(a.status().unwrap_or("").contains("q quits"));
     keys(&mut a, "q");
-    assert!(a.should_quit);
+    assert!(a.should_quit());
 }
 
 #[test]
@@ -140,12 +146,12 @@ fn q_quits_from_anywhere_but_closes_the_help() {
     for seq in ["q", "cq", "aq", "bq", "?qq"] {
         let mut a = app(vec![baku_episode(40)], 120, 40);
         keys(&mut a, seq);
-        assert!(a.should_quit, "{seq}");
+        assert!(a.should_quit(), "{seq}");
     }
     let mut a = app(vec![baku_episode(40)], 120, 40);
     keys(&mut a, "?q");
     assert!(
-        !a.should_quit && !a.help.open,
+        !a.should_quit() && !a.help().open,
         "q inside the help closes it"
     );
     let mut a = app(vec![baku_episode(40)], 120, 40);
@@ -154,7 +160,7 @@ fn q_quits_from_anywhere_but_closes_the_help() {
         crossterm::event::KeyCode::Char('c'),
         crossterm::event::KeyModifiers::CONTROL,
     ));
-    assert!(a.should_quit, "ctrl-c quits from the help");
+    assert!(a.should_quit(), "ctrl-c quits from the help");
 }
 
 #[test]
@@ -165,38 +171,38 @@ fn browser_filters_and_opens() {
         40,
     );
     assert_eq!(
-        a.screen,
+        a.screen(),
         Screen::Browser,
         "several entries start in the browser"
     );
-    assert_eq!(a.browser.visible, vec![0, 1, 2]);
+    assert_eq!(a.browser().visible, vec![0, 1, 2]);
     keys(&mut a, "j");
-    assert_eq!(a.browser.selected, 1);
+    assert_eq!(a.browser().selected, 1);
     keys(&mut a, "jjj");
-    assert_eq!(a.browser.selected, 2);
+    assert_eq!(a.browser().selected, 2);
     keys(&mut a, "/demo_1<enter>");
-    assert_eq!(a.browser.filter, "demo_1");
-    assert_eq!(a.browser.visible, vec![2]);
-    assert_eq!(a.browser.selected, 0);
+    assert_eq!(a.browser().filter, "demo_1");
+    assert_eq!(a.browser().visible, vec![2]);
+    assert_eq!(a.browser().selected, 0);
     keys(&mut a, "<esc>");
-    assert!(a.browser.filter.is_empty(), "esc clears the filter");
-    assert_eq!(a.browser.visible.len(), 3);
+    assert!(a.browser().filter.is_empty(), "esc clears the filter");
+    assert_eq!(a.browser().visible.len(), 3);
     keys(&mut a, "f");
-    assert_eq!(a.browser.success, SuccessFilter::Success);
+    assert_eq!(a.browser().success, SuccessFilter::Success);
     assert_eq!(
-        a.browser.visible,
+        a.browser().visible,
         vec![0, 1, 2],
         "every synthetic episode succeeds"
     );
     keys(&mut a, "ff");
-    assert_eq!(a.browser.success, SuccessFilter::All);
+    assert_eq!(a.browser().success, SuccessFilter::All);
     keys(&mut a, "k<enter>");
-    assert_eq!(a.screen, Screen::Inspect);
-    assert_eq!(a.current, Some(0));
+    assert_eq!(a.screen(), Screen::Inspect);
+    assert_eq!(a.current(), Some(0));
     keys(&mut a, "b");
-    assert_eq!(a.screen, Screen::Browser);
+    assert_eq!(a.screen(), Screen::Browser);
     keys(&mut a, "j<enter>");
-    assert_eq!(a.current, Some(1));
+    assert_eq!(a.current(), Some(1));
     assert_eq!(a.step(), 0);
 }
 
@@ -204,12 +210,12 @@ fn browser_filters_and_opens() {
 fn demo_without_attention_refuses_attention_views() {
     let mut a = app(vec![libero_demo(30, 0)], 120, 40);
     keys(&mut a, "a");
-    assert_eq!(a.screen, Screen::Inspect);
-    assert!(a.status.as_deref().unwrap_or("").contains("no attention"));
+    assert_eq!(a.screen(), Screen::Inspect);
+    assert!(a.status().unwrap_or("").contains("no attention"));
     keys(&mut a, "l");
     assert_eq!(a.step(), 1);
     keys(&mut a, "mo");
-    assert!(!a.should_quit);
+    assert!(!a.should_quit());
 }
 
 #[test]
@@ -217,7 +223,7 @@ fn play_advances_with_time_and_stops_at_the_end() {
     use std::time::{Duration, Instant};
     let mut a = app(vec![baku_episode(40)], 120, 40);
     keys(&mut a, " ");
-    assert!(a.playback.playing);
+    assert!(a.playing());
     let t0 = Instant::now();
     a.tick(t0);
     a.tick(t0 + Duration::from_millis(1000));
@@ -226,12 +232,12 @@ fn play_advances_with_time_and_stops_at_the_end() {
     a.tick(t0 + Duration::from_millis(1100));
     a.tick(t0 + Duration::from_secs(60));
     assert_eq!(a.step(), 39);
-    assert!(!a.playback.playing, "stops at the end");
+    assert!(!a.playing(), "stops at the end");
     keys(&mut a, " ");
-    assert!(a.playback.playing);
+    assert!(a.playing());
     assert_eq!(a.step(), 0, "play at the end starts over");
     keys(&mut a, "l");
-    assert!(!a.playback.playing, "stepping pauses");
+    assert!(!a.playing(), "stepping pauses");
 }
 
 /// The app over a 40-step BAKU episode at 120 x 40 with these callbacks.
@@ -280,20 +286,20 @@ fn save_and_reload_go_through_the_callbacks() {
     let mut a = app_with(Box::new(opener), Box::new(Rec(saved.clone())));
     keys(&mut a, "Ls");
     // The save runs on a thread of its own; the app says so until it answers.
-    assert_eq!(a.status.as_deref(), Some("saving step 10 ..."));
+    assert_eq!(a.status(), Some("saving step 10 ..."));
     assert!(a.settle(std::time::Duration::from_secs(10)));
     assert_eq!(
         saved.lock().unwrap().as_slice(),
         ["inspect 10 Some(\"action\")"]
     );
-    assert_eq!(a.status.as_deref(), Some("saved: out/10.png"));
+    assert_eq!(a.status(), Some("saved: out/10.png"));
     keys(&mut a, "Lr");
     assert_eq!(*reopened.lock().unwrap(), 1);
-    assert_eq!(a.entries[0].steps, 20);
+    assert_eq!(a.entries()[0].steps, 20);
     assert_eq!(a.step(), 19, "the cursor stays inside the reloaded episode");
-    assert!(a.status.as_deref().unwrap().starts_with("reloaded"));
+    assert!(a.status().unwrap().starts_with("reloaded"));
     a.update(Action::Quit);
-    assert!(a.should_quit);
+    assert!(a.should_quit());
 }
 
 #[test]
@@ -343,7 +349,7 @@ fn mouse_clicks_on_the_timeline_jump() {
         modifiers: KeyModifiers::NONE,
     });
     assert_eq!(a.step(), 0);
-    assert_eq!(a.focus, Panel::Scrubber);
+    assert_eq!(a.focus(), Panel::Scrubber);
     // A heatmap column: 40 steps in a wide panel are 1-3 cells each.
     let (_, hr) = a.areas().heatmaps[1];
     let grid = attnscope::tui::layout::heatmap_grid(hr);
@@ -355,7 +361,7 @@ fn mouse_clicks_on_the_timeline_jump() {
         modifiers: KeyModifiers::NONE,
     });
     assert_eq!(a.step(), 17);
-    assert_eq!(a.focus, Panel::Heatmap(1));
+    assert_eq!(a.focus(), Panel::Heatmap(1));
 }
 
 #[test]
@@ -391,12 +397,12 @@ fn a_slow_or_panicking_save_does_not_hold_the_app() {
         };
     let mut a = app_with(Box::new(no_reopening), Box::new(Slow(Mutex::new(wait))));
     keys(&mut a, "s");
-    assert_eq!(a.status.as_deref(), Some("saving step 0 ..."));
+    assert_eq!(a.status(), Some("saving step 0 ..."));
     keys(&mut a, "ll");
     assert_eq!(a.step(), 2, "the app steps while the save is in flight");
     keys(&mut a, "s");
     assert_eq!(
-        a.status.as_deref(),
+        a.status(),
         Some("still saving the last view: one save at a time")
     );
     std::thread::sleep(Duration::from_millis(50));
@@ -411,13 +417,10 @@ fn a_slow_or_panicking_save_does_not_hold_the_app() {
     // What quitting does: wait for the files.
     assert!(a.wait_save(Duration::from_secs(10)));
     assert!(!a.saving());
-    assert_eq!(a.status.as_deref(), Some("saved: step 0"));
+    assert_eq!(a.status(), Some("saved: step 0"));
     keys(&mut a, "ls");
     assert!(a.settle(Duration::from_secs(10)));
-    assert_eq!(
-        a.status.as_deref(),
-        Some("save failed: internal error: a saver bug")
-    );
+    assert_eq!(a.status(), Some("save failed: internal error: a saver bug"));
 }
 
 /// The attention screen and `attnscope export` share one default (the last layer, head mean),
@@ -503,9 +506,9 @@ fn unreadable_files_are_listed_with_their_reason() {
         a
     };
     let a = make(vec![baku_episode(40)]);
-    assert_eq!(a.screen, Screen::Inspect);
+    assert_eq!(a.screen(), Screen::Inspect);
     assert_eq!(
-        a.status.as_deref(),
+        a.status(),
         Some("did not open bad/x.h5: not an HDF5 file: no HDF5 signature")
     );
     let a = make(vec![baku_episode(40), libero_demo(20, 0)]);
@@ -616,16 +619,21 @@ fn jumps_and_relevancy_settings_in_the_app() {
     assert!(change[a.step()] >= threshold && a.step() < 39);
     // Start layer, fusion, layer.
     keys(&mut a, "}");
-    assert_eq!(a.choice.params.start_layer, 1);
+    assert_eq!(a.choice().params.start_layer, 1);
     keys(&mut a, "}}");
-    assert_eq!(a.choice.params.start_layer, 1, "two layers: 1 is the last");
+    assert_eq!(
+        a.choice().params.start_layer,
+        1,
+        "two layers: 1 is the last"
+    );
     keys(&mut a, "{");
-    assert_eq!(a.choice.params.start_layer, 0);
+    assert_eq!(a.choice().params.start_layer, 0);
     keys(&mut a, "u");
-    assert_eq!(a.choice.params.fusion, attnscope::relevancy::Fusion::Max);
+    assert_eq!(a.choice().params.fusion, attnscope::relevancy::Fusion::Max);
     keys(&mut a, "[");
     assert_eq!(
-        a.choice.params.layer, 0,
+        a.choice().params.layer,
+        0,
         "from the last layer (-1) down one"
     );
     assert!(!common::harness::text(&a).contains("from layer"));
@@ -644,12 +652,12 @@ fn p_pairs_two_episodes_side_by_side() {
     };
     let mut a = app(vec![baku_episode(40), short()], 120, 40);
     keys(&mut a, "<enter>");
-    assert_eq!(a.current, Some(0));
+    assert_eq!(a.current(), Some(0));
     keys(&mut a, "p");
-    assert_eq!(a.screen, Screen::Pair);
-    assert_eq!(a.pair, Some(1));
+    assert_eq!(a.screen(), Screen::Pair);
+    assert_eq!(a.pair(), Some(1));
     common::harness::settle(&mut a);
-    let params = a.choice.params;
+    let params = a.choice().params;
     assert!(a.heatmap("action", params).is_some());
     let b = a
         .pair_heatmap("action", params)
@@ -660,22 +668,22 @@ fn p_pairs_two_episodes_side_by_side() {
     assert!(t.contains("A: ") && t.contains("B: "), "{t}");
     assert!(t.contains("ends at step 24"), "B is shorter: {t}");
     keys(&mut a, "<esc>");
-    assert_eq!(a.screen, Screen::Inspect);
+    assert_eq!(a.screen(), Screen::Inspect);
     // Three episodes: p opens the browser to pick; enter pairs.
     let mut a = app(vec![baku_episode(40), short(), libero_demo(20, 0)], 120, 40);
     keys(&mut a, "<enter>p");
-    assert_eq!(a.screen, Screen::Browser);
-    assert!(a.browser.picking);
+    assert_eq!(a.screen(), Screen::Browser);
+    assert!(a.browser().picking);
     keys(&mut a, "j<enter>");
     assert_eq!(
-        (a.screen, a.pair, a.current),
+        (a.screen(), a.pair(), a.current()),
         (Screen::Pair, Some(1), Some(0))
     );
     // A demo without attention cannot be the pair.
     keys(&mut a, "p");
     keys(&mut a, "jj<enter>");
-    assert_ne!(a.screen, Screen::Pair);
-    assert!(a.status.as_deref().unwrap_or("").contains("no attention"));
+    assert_ne!(a.screen(), Screen::Pair);
+    assert!(a.status().unwrap_or("").contains("no attention"));
 }
 
 /// The pair screen shares one step axis: the cursor runs to the longer episode's end (the
@@ -690,14 +698,10 @@ fn the_pair_screen_runs_to_the_longer_episodes_end() {
     long.address = "/d/long.h5".into();
     let mut a = app(vec![short, long, baku_episode(10)], 120, 40);
     keys(&mut a, "<enter>p");
-    assert!(a
-        .status
-        .as_deref()
-        .unwrap_or("")
-        .contains("pick the episode"));
+    assert!(a.status().unwrap_or("").contains("pick the episode"));
     keys(&mut a, "j<enter>");
-    assert_eq!((a.screen, a.pair), (Screen::Pair, Some(1)));
-    let status = a.status.clone().unwrap_or_default();
+    assert_eq!((a.screen(), a.pair()), (Screen::Pair, Some(1)));
+    let status = a.status().map(str::to_string).unwrap_or_default();
     assert!(status.contains("B: long.h5, aligned by step"), "{status}");
     common::harness::settle(&mut a);
     keys(&mut a, "<end>");
@@ -707,7 +711,7 @@ fn the_pair_screen_runs_to_the_longer_episodes_end() {
     assert_eq!(t.matches("▲39").count(), 2, "both plots mark step 39: {t}");
     assert!(t.contains("39/39"), "{t}");
     keys(&mut a, "<esc>");
-    assert_eq!(a.screen, Screen::Inspect);
+    assert_eq!(a.screen(), Screen::Inspect);
     assert_eq!(a.step(), 24, "back to the open episode's own steps");
 }
 
@@ -718,7 +722,7 @@ fn the_pair_screen_runs_to_the_longer_episodes_end() {
 fn the_episode_panel_scrolls_to_its_last_row_and_back() {
     // The panel's rows as drawn, inside its borders.
     let panel = |a: &attnscope::tui::App| -> Vec<String> {
-        let r = a.areas().meta.expect("the episode panel");
+        let r = a.areas().episode.expect("the episode panel");
         common::harness::text(a)
             .lines()
             .skip(r.y as usize + 1)
@@ -741,7 +745,7 @@ fn the_episode_panel_scrolls_to_its_last_row_and_back() {
     }
     let mut a = app(vec![ep], 80, 24);
     keys(&mut a, "<tab><tab><tab><tab>");
-    assert_eq!(a.focus, Panel::Episode);
+    assert_eq!(a.focus(), Panel::Episode);
     let top = first_shown(&a);
     keys(&mut a, &"J".repeat(60));
     let rows = panel(&a);
@@ -781,7 +785,7 @@ fn time_resizes_and_answers_are_internal_actions() {
     }
     let mut a = app(vec![baku_episode(40)], 120, 40);
     a.update(Action::Resize(80, 24));
-    assert_eq!((a.area.width, a.area.height), (80, 24));
+    assert_eq!((a.area().width, a.area().height), (80, 24));
     a.update(Action::Resize(120, 40));
     keys(&mut a, " ");
     a.update(Action::Tick(now));
@@ -793,10 +797,31 @@ fn time_resizes_and_answers_are_internal_actions() {
         ..Params::default()
     };
     a.update(Action::SetParams(params));
-    assert_eq!(a.choice.params, params);
+    assert_eq!(a.choice().params, params);
     a.update(Action::Saved(Err(SaveError::Export("disk full".into()))));
     assert_eq!(a.status(), Some("save failed: disk full"));
     // Answers come in through pump/settle, each as an action.
     assert!(a.settle(Duration::from_secs(30)));
     assert!(a.heatmap("action", params).is_some());
+}
+
+/// On the pair screen both sides follow the parameters: after m, A's timeline is computed as
+/// well as B's (A's heatmap once waited for a timeline no one asked for).
+#[test]
+fn the_pair_screen_computes_both_sides_for_new_parameters() {
+    let mut b = baku_episode(30);
+    b.address = "paired.h5".into();
+    let mut a = app(vec![baku_episode(40), b], 120, 40);
+    keys(&mut a, "<enter>p");
+    assert_eq!(a.screen(), Screen::Pair);
+    common::harness::settle(&mut a);
+    keys(&mut a, "m");
+    common::harness::settle(&mut a);
+    let params = a.choice().params;
+    assert_eq!(params.method, Method::Raw);
+    assert!(a.heatmap("action", params).is_some(), "A's heatmap");
+    assert!(a.pair_heatmap("action", params).is_some(), "B's heatmap");
+    let t = common::harness::text(&a);
+    assert!(!t.contains("computing…"), "{t}");
+    assert_eq!(t.matches("raw·mean").count(), 2, "{t}");
 }

@@ -31,7 +31,8 @@ pub struct Areas {
     pub heatmaps: Vec<(Option<Panel>, Rect)>,
     pub shares: Option<Rect>,
     pub series: Option<Rect>,
-    pub meta: Option<Rect>,
+    /// The episode panel.
+    pub episode: Option<Rect>,
     pub camera_panel: Option<Rect>,
     /// Each camera's image area (inside the camera panel, under its name).
     pub cameras: Vec<(String, Rect)>,
@@ -199,7 +200,7 @@ fn inspect(shape: &Shape, body: Rect, a: &mut Areas) {
     if has_attn {
         let meta_h = 12.min(remaining / 2).max(remaining.min(6));
         let meta = rows(right, y, meta_h);
-        a.meta = Some(meta);
+        a.episode = Some(meta);
         a.panels.push((Panel::Episode, meta));
         y += meta.height;
         let series = rows(right, y, right.bottom().saturating_sub(y));
@@ -209,7 +210,7 @@ fn inspect(shape: &Shape, body: Rect, a: &mut Areas) {
         }
     } else {
         let meta = rows(right, y, remaining);
-        a.meta = Some(meta);
+        a.episode = Some(meta);
         a.panels.push((Panel::Episode, meta));
     }
 

@@ -1,11 +1,19 @@
-//! The terminal app.
+//! The terminal app. One direction: state -> layout -> widgets -> draw, and
+//! `App::update(action)` the one way the state changes.
 //!
-//! - [`app`]: the `App` and `update(action)`, the one way its state ([`state`]) changes; keys,
-//!   typed text, digits and clicks become an [`action::Action`] (through the [`keymap`] for
-//!   keys), and so do time, resizes and the answers of the [`worker`] threads and the saver
+//! - [`app`]: the `App`: the episodes, the caches, the worker and the dispatch; keys, typed
+//!   text, digits and clicks become an [`action::Action`] (through the [`keymap`] for keys),
+//!   and so do time, resizes and the answers of the [`worker`] threads and the saver
 //!   (`App::pump` turns those into actions);
-//! - [`draw`]: `draw(&App, frame)`, which only reads and hands each widget of [`widgets`] its
-//!   props; [`layout`] is the screen's geometry (drawing and mouse hit-testing share it);
+//! - [`screens`]: one file per screen (browser, inspect, compare, attention, pair, help), each
+//!   with its own state, the actions of its section (`update`), what it needs from the worker
+//!   (`needs`) and its drawing (`draw`), reading a `screens::Ctx`, never the app;
+//! - [`state`]: what the screens share: the screen, the panels, the playback, the choices, and
+//!   what the app holds of each episode;
+//! - [`draw`]: `draw(&App, frame)`: the header, the scrubber, the key bar and the help around
+//!   the screen on view; it only reads;
+//! - [`layout`]: the screen's geometry from a small [`layout::Shape`] (drawing and mouse
+//!   hit-testing share it); [`widgets`]: one per panel, drawn from its props;
 //! - [`theme`]: `themes/*.toml` and the one place colours are converted;
 //! - [`terminal`]: setup, restore, the panic hook, and the graphics protocol;
 //! - [`snapshot`]: a buffer rendering with colours, for tests.
@@ -19,6 +27,7 @@ pub mod app;
 pub mod draw;
 pub mod keymap;
 pub mod layout;
+pub mod screens;
 pub mod snapshot;
 pub mod state;
 pub mod terminal;

@@ -1,13 +1,14 @@
-//! The app's state, in groups: the [`Screen`] and [`Panel`]s, the [`Playback`], the
-//! [`ViewParams`] (what the maps show), the browser's and help's state, and one
-//! [`EpisodeCache`] per episode. `App` (in `app`) holds them; widgets draw from parts of them.
+//! The state the screens share, in groups: the [`Screen`] and [`Panel`]s, the [`Playback`],
+//! the [`Choice`] (what the maps show, the focus, the rows scrolled), and one [`EpisodeCache`]
+//! per episode. `App` (in `app`) holds them, and each screen's own state (in `screens`);
+//! widgets draw from parts of them.
 
 use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Instant;
 
 use super::worker::{FrameImage, FrameKey, StepMaps};
-use crate::analysis::views::{AttentionChoice, Heatmap, Rows, ShareLines};
+use crate::analysis::views::{Heatmap, Rows, ShareLines};
 use crate::analysis::{Normalisation, Timeline};
 use crate::episode::Series;
 use crate::relevancy::Params;
@@ -44,7 +45,7 @@ impl Screen {
 pub enum Panel {
     /// The heatmap of the i-th main target.
     Heatmap(usize),
-    /// The modality plot (shares).
+    /// The share plot.
     Shares,
     Cameras,
     Episode,
@@ -87,24 +88,6 @@ impl ColMode {
         match self {
             ColMode::Fit => ColMode::Zoom,
             ColMode::Zoom => ColMode::Fit,
-        }
-    }
-}
-
-/// Success filter of the browser.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SuccessFilter {
-    All,
-    Success,
-    Failure,
-}
-
-impl SuccessFilter {
-    pub fn name(self) -> &'static str {
-        match self {
-            SuccessFilter::All => "all",
-            SuccessFilter::Success => "success",
-            SuccessFilter::Failure => "failure",
         }
     }
 }
@@ -176,20 +159,6 @@ pub struct EpisodeCache {
     pub stamp: Option<(u64, Option<std::time::SystemTime>)>,
 }
 
-/// Browser state.
-#[derive(Debug, Clone)]
-pub struct BrowserState {
-    pub selected: usize,
-    pub filter: String,
-    /// Typing into the filter: keys are text.
-    pub editing: bool,
-    pub success: SuccessFilter,
-    /// Indices into the entries that pass the filters.
-    pub visible: Vec<usize>,
-    /// Picking the episode to pair the open one with: Enter pairs instead of opening.
-    pub picking: bool,
-}
-
 /// Where the cursor is and how it moves.
 #[derive(Debug, Clone)]
 pub struct Playback {
@@ -211,52 +180,40 @@ impl Playback {
 /// Playback rates, steps per second.
 pub const RATES: [f64; 7] = [1.0, 2.0, 5.0, 10.0, 15.0, 20.0, 30.0];
 
-/// What the maps show: the relevancy parameters and the views' choices.
+/// What the user chose, shared by the screens: the relevancy parameters, how the heatmaps
+/// show them, the focused panel and the rows scrolled.
 #[derive(Debug, Clone, PartialEq)]
-pub struct ViewParams {
+pub struct Choice {
     pub params: Params,
     pub norm: Normalisation,
     pub columns: ColMode,
     /// Every token a row, never grouped.
     pub every_token: bool,
-    pub overlay: bool,
-    /// What the overlay lays over the frames: an index into `views::overlay::sources`.
-    pub overlay_source: usize,
-    pub overlay_scale: crate::analysis::views::OverlayScale,
-    /// The main target of the comparison screen.
-    pub compare_target: usize,
-    /// The comparison screen shows its faithfulness panel alone.
-    pub faith_full: bool,
-    /// The stack of the attention screens (index into [`views::stacks`]).
-    pub stack: usize,
-    pub attention: AttentionChoice,
+    /// The focused panel: its heatmap's target is the one the share plot, the overlay, the
+    /// scrubber and the pair screen follow.
+    pub focus: Panel,
     /// The first row shown of a panel's list that is longer than the panel (token rows of a
-    /// heatmap, the series); the comparison screen's panels share `Heatmap(0)`'s.
+    /// heatmap, the series, the episode panel); the comparison and pair screens' heatmaps
+    /// share `Heatmap(0)`'s.
     pub scroll: HashMap<Panel, usize>,
 }
 
-impl Default for ViewParams {
+impl Default for Choice {
     fn default() -> Self {
-        ViewParams {
+        Choice {
             params: Params::default(),
             norm: Normalisation::PerStep,
             columns: ColMode::Fit,
             every_token: false,
-            overlay: false,
-            overlay_source: 0,
-            overlay_scale: crate::analysis::views::OverlayScale::CameraMax,
-            compare_target: 0,
-            faith_full: false,
-            stack: 0,
-            attention: AttentionChoice::default(),
+            focus: Panel::Heatmap(0),
             scroll: HashMap::new(),
         }
     }
 }
 
-/// The help popup.
-#[derive(Debug, Clone, Default)]
-pub struct HelpState {
-    pub open: bool,
-    pub scroll: u16,
+impl Choice {
+    /// The first row shown of a panel's list.
+    pub fn scroll_of(&self, panel: Panel) -> usize {
+        self.scroll.get(&panel).copied().unwrap_or(0)
+    }
 }

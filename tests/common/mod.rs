@@ -464,7 +464,7 @@ pub mod harness {
     }
 
     pub fn draw(app: &App) -> ratatui::buffer::Buffer {
-        let (w, h) = (app.area.width, app.area.height);
+        let (w, h) = (app.area().width, app.area().height);
         let mut t = Terminal::new(TestBackend::new(w, h)).expect("terminal");
         t.draw(|f| tui::draw(app, f)).expect("draw");
         t.backend().buffer().clone()

@@ -8,8 +8,20 @@ use ratatui::text::{Line, Span};
 use super::util::{fit, fit_middle, panel, put};
 use crate::episode::Episode;
 use crate::tui::layout::{browser_capacity, browser_first_row};
-use crate::tui::state::BrowserState;
 use crate::tui::theme::Theme;
+
+/// What the browser draws besides the entries.
+pub struct BrowserProps<'a> {
+    /// The selected row (an index into `visible`).
+    pub selected: usize,
+    pub filter: &'a str,
+    /// Typing into the filter (its cursor shows).
+    pub editing: bool,
+    /// The success filter's name.
+    pub success: &'a str,
+    /// The entries that pass the filters, in order.
+    pub visible: &'a [usize],
+}
 
 /// Draws the browser: the episodes that pass the filters, then the files that did not open
 /// (`unreadable`: path and why), which cannot be opened.
@@ -19,7 +31,7 @@ pub fn draw(
     th: &Theme,
     entries: &[Episode],
     unreadable: &[(String, String)],
-    b: &BrowserState,
+    b: &BrowserProps,
 ) {
     // Files are named relative to the directory they share (said in the title): the part of a
     // path that tells them apart gets the column.
@@ -137,9 +149,7 @@ pub fn draw(
     let cursor = if b.editing { "_" } else { "" };
     let filter = format!(
         "filter: {}{}   success: {}   (/ text, f success, enter open)",
-        b.filter,
-        cursor,
-        b.success.name()
+        b.filter, cursor, b.success
     );
     put(
         buf,

@@ -8,7 +8,7 @@ use ratatui::layout::Rect;
 use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
-use super::modality::plot;
+use super::shares::plot;
 use super::util::{cell, fit, panel, put};
 use crate::analysis::faith::{FaithStep, SHAPLEY};
 use crate::tui::theme::Theme;

@@ -1,4 +1,4 @@
-//! Modality relevance over time: the share of each input group (lang, agentview, eye_in_hand,
+//! The share plot: the share of each input group (lang, agentview, eye_in_hand,
 //! proprio, ...) of the readout row, a braille line per group, the current step marked.
 
 use ratatui::buffer::Buffer;
@@ -128,8 +128,8 @@ pub fn column_of(step: usize, n: usize, w: usize) -> usize {
     ((step as f64 / (n - 1) as f64 * xd).round() as usize / 2).min(w - 1)
 }
 
-/// What the modality plot draws.
-pub struct ModalityProps<'a> {
+/// What the share plot draws.
+pub struct SharesProps<'a> {
     pub target: String,
     pub shares: Option<&'a ShareLines>,
     pub status: Option<String>,
@@ -146,7 +146,7 @@ pub struct SharedAxis {
     pub range: (f64, f64),
 }
 
-pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &ModalityProps) {
+pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SharesProps) {
     let title = Line::from(vec![
         Span::styled(" modality relevance ", theme.bold()),
         Span::styled(format!("{} ", v.target), theme.accent()),

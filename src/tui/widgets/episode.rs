@@ -1,4 +1,4 @@
-//! The metadata panel: what the episode is, and the goal status at the current step.
+//! The episode panel: what the episode is, and the goal status at the current step.
 
 use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
@@ -20,7 +20,7 @@ const KNOWN: [&str; 6] = [
 ];
 
 /// What the episode panel draws.
-pub struct MetaProps<'a> {
+pub struct EpisodeProps<'a> {
     pub episode: &'a Episode,
     pub step: usize,
     pub focused: bool,
@@ -35,7 +35,7 @@ type Row<'a> = (&'a str, String, Style);
 
 /// Every row the panel would show, in order: the fixed rows, the refused steps, the targets'
 /// warnings, the metadata the fixed rows do not show.
-fn rows<'a>(th: &Theme, p: &MetaProps<'a>) -> Vec<Row<'a>> {
+fn rows<'a>(th: &Theme, p: &EpisodeProps<'a>) -> Vec<Row<'a>> {
     let ep = p.episode;
     let missing = "—".to_string();
     let m = |k: &str| ep.meta_str(k).unwrap_or_else(|| missing.clone());
@@ -112,7 +112,7 @@ fn rows<'a>(th: &Theme, p: &MetaProps<'a>) -> Vec<Row<'a>> {
 }
 
 /// The rows the panel's content takes (it scrolls where the panel has fewer).
-pub fn content_rows(th: &Theme, p: &MetaProps) -> usize {
+pub fn content_rows(th: &Theme, p: &EpisodeProps) -> usize {
     rows(th, p).len()
 }
 
@@ -121,7 +121,7 @@ pub fn capacity(area: Rect) -> usize {
     area.height.saturating_sub(2) as usize
 }
 
-pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &MetaProps) {
+pub fn draw(buf: &mut Buffer, area: Rect, th: &Theme, p: &EpisodeProps) {
     let ep = p.episode;
     let title = Line::from(Span::styled(" episode ", th.bold()));
     let right = Line::from(Span::styled(format!("{} ", ep.kind.as_str()), th.dim()));
