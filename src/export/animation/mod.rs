@@ -8,10 +8,13 @@
 //! picked by NeuQuant from the camera frames of a sample of steps. After the first, each frame
 //! holds only the rectangle that changed, its unchanged pixels transparent: the figures'
 //! paper, axes and legends are written once.
+//!
+//! This file composes the frames; `gif_sink` (the palette and the GIF encoder) and `ffmpeg`
+//! (the MP4 through an ffmpeg process) write them.
 
-use std::borrow::Cow;
-use std::collections::HashMap;
-use std::io::Write;
+mod ffmpeg;
+mod gif_sink;
+
 use std::path::{Path, PathBuf};
 
 use plotters::coord::Shift;
@@ -20,7 +23,7 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::figure::{DrawResult, Figure, FrameFig, HeatmapFig, LinesFig};
 use super::font::FAMILY;
-use super::ramp::{self, Rgb};
+use super::ramp;
 use super::{
     check, chosen_target, create_dir, frame_figure, heatmap_figure, relevancy_key, series_figure,
     share_figure, share_lines, spatial_frame_figure, step_part, timelines, ExportError,
@@ -31,6 +34,10 @@ use crate::analysis::views::format::{self, Cut};
 use crate::analysis::views::{Heatmap, Rows, ShareLines};
 use crate::analysis::Timeline;
 use crate::episode::Episode;
+
+use ffmpeg::Mp4Sink;
+pub use ffmpeg::{find_ffmpeg, no_ffmpeg};
+use gif_sink::GifSink;
 
 /// How an animation is written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -52,13 +59,18 @@ impl AnimationFormat {
 
 /// The default frame rate of an animation, in steps per second.
 pub const DEFAULT_FPS: u32 = 10;
+
 /// The longer side of a camera frame in an animation, about (128 x 128 cameras are drawn at
 /// 256 x 256: two thirds of the PNGs' size, to keep the frames and the file small).
 pub const CAMERA_SIDE: usize = 256;
+
 /// The width the figures of a frame are drawn at.
 const WIDTH: i32 = 960;
+
 const HEADER_H: i32 = 30;
+
 const HEADER_SIZE: f64 = 15.0;
+
 const GAP: i32 = 8;
 
 /// One frame of an animation: the figures of a step, laid out top to bottom: a header line,
@@ -410,6 +422,7 @@ fn fit(rgb: &[u8], w: u32, h: u32, tw: u32, th: u32) -> Vec<u8> {
     out
 }
 
+/// Where an animation's frames go: a GIF, or an ffmpeg.
 trait FrameSink {
     fn frame(&mut self, rgb: &[u8]) -> Result<(), ExportError>;
     fn finish(self: Box<Self>) -> Result<(), ExportError>;
@@ -419,359 +432,6 @@ fn write_err(path: &Path, e: impl std::fmt::Display) -> ExportError {
     ExportError::Write {
         path: path.to_path_buf(),
         message: e.to_string(),
-    }
-}
-
-/// The palette index left transparent (a pixel the frame does not change).
-const TRANSPARENT: u8 = 255;
-/// Colours NeuQuant may add from the camera frames, at most.
-const CAMERA_COLOURS: usize = 128;
-
-/// A GIF palette: the colours, and a lookup from any RGB to its nearest entry (exact for the
-/// entries themselves), filled in as colours are met.
-struct Palette {
-    colours: Vec<Rgb>,
-    exact: HashMap<Rgb, u8>,
-    /// 6 bits a channel: `u16::MAX` where not yet computed.
-    lut: Vec<u16>,
-}
-
-impl Palette {
-    /// The ramp's colours at 64 values, the figures' fixed colours, 16 greys between ink and
-    /// paper, and up to [`CAMERA_COLOURS`] from `samples` (RGB pixels of camera frames).
-    fn new(ramp: &ramp::Ramp, samples: &[u8]) -> Palette {
-        let mut colours: Vec<Rgb> = Vec::with_capacity(255);
-        let add = |c: Rgb, colours: &mut Vec<Rgb>| {
-            if !colours.contains(&c) && colours.len() < 255 {
-                colours.push(c);
-            }
-        };
-        for c in [
-            ramp::PAPER,
-            ramp::INK,
-            ramp::MARK,
-            ramp::INVALID,
-            ramp::INVALID_HATCH,
-            ramp::PADDING,
-            (230, 230, 230),
-            (215, 215, 215),
-        ] {
-            add(c, &mut colours);
-        }
-        for &c in &ramp::PALETTE {
-            add(c, &mut colours);
-        }
-        for &c in ramp.stops {
-            add(c, &mut colours);
-        }
-        for k in 0..64 {
-            add(ramp.rgb(k as f64 / 63.0), &mut colours);
-        }
-        for k in 1..16 {
-            let mix = |a: u8, b: u8| (a as f64 + (b as f64 - a as f64) * k as f64 / 16.0) as u8;
-            let (i, p) = (ramp::INK, ramp::PAPER);
-            add((mix(i.0, p.0), mix(i.1, p.1), mix(i.2, p.2)), &mut colours);
-        }
-        let room = (255 - colours.len()).min(CAMERA_COLOURS);
-        if room > 0 && samples.len() >= 3 * 64 {
-            let rgba: Vec<u8> = samples
-                .chunks_exact(3)
-                .flat_map(|p| [p[0], p[1], p[2], 255])
-                .collect();
-            let nq = color_quant::NeuQuant::new(10, room.max(4), &rgba);
-            for c in nq.color_map_rgb().chunks_exact(3) {
-                add((c[0], c[1], c[2]), &mut colours);
-            }
-        }
-        let exact = colours
-            .iter()
-            .enumerate()
-            .map(|(i, &c)| (c, i as u8))
-            .collect();
-        Palette {
-            colours,
-            exact,
-            lut: vec![u16::MAX; 1 << 18],
-        }
-    }
-
-    fn index(&mut self, c: Rgb) -> u8 {
-        if let Some(&i) = self.exact.get(&c) {
-            return i;
-        }
-        let key = ((c.0 as usize >> 2) << 12) | ((c.1 as usize >> 2) << 6) | (c.2 as usize >> 2);
-        if self.lut[key] == u16::MAX {
-            // The bucket's centre, matched to the nearest colour (squared RGB distance).
-            let centre = |v: u8| (v & !3) as i32 + 2;
-            let (r, g, b) = (centre(c.0), centre(c.1), centre(c.2));
-            let mut best = (0usize, i32::MAX);
-            for (i, p) in self.colours.iter().enumerate() {
-                let d = (p.0 as i32 - r).pow(2) + (p.1 as i32 - g).pow(2) + (p.2 as i32 - b).pow(2);
-                if d < best.1 {
-                    best = (i, d);
-                }
-            }
-            self.lut[key] = best.0 as u16;
-        }
-        self.lut[key] as u8
-    }
-
-    /// The palette as the GIF's global colour table: 256 entries, the last transparent.
-    fn table(&self) -> Vec<u8> {
-        let mut t = Vec::with_capacity(256 * 3);
-        for c in &self.colours {
-            t.extend([c.0, c.1, c.2]);
-        }
-        t.resize(256 * 3, 255);
-        t
-    }
-}
-
-struct GifSink {
-    path: PathBuf,
-    encoder: gif::Encoder<std::io::BufWriter<std::fs::File>>,
-    palette: Palette,
-    prev: Option<Vec<u8>>,
-    w: u32,
-    h: u32,
-    delay: u16,
-}
-
-impl GifSink {
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        ep: &Episode,
-        opts: &ExportOptions,
-        views: &Views,
-        steps: &[usize],
-        path: &Path,
-        w: u32,
-        h: u32,
-        fps: u32,
-    ) -> Result<GifSink, ExportError> {
-        if w > u16::MAX as u32 || h > u16::MAX as u32 {
-            return Err(ExportError::Draw {
-                path: path.to_path_buf(),
-                message: format!("a frame of {w}x{h} pixels is larger than a GIF can hold"),
-            });
-        }
-        // Camera pixels of up to 12 steps spread over the animation, as the frames show them
-        // (overlay blended in).
-        let every = steps.len().div_ceil(12).max(1);
-        let mut samples = Vec::new();
-        for &step in steps.iter().step_by(every) {
-            for cam in &ep.cameras {
-                let f = camera_frame(ep, opts, views, &cam.name, step)?;
-                let (fh, fw, _) = f.pixels.dim();
-                for y in 0..fh {
-                    for x in 0..fw {
-                        let p = f.pixel(y, x);
-                        samples.extend([p.0, p.1, p.2]);
-                    }
-                }
-            }
-        }
-        let palette = Palette::new(&opts.ramp, &samples);
-        let file = std::fs::File::create(path).map_err(|e| write_err(path, e))?;
-        let mut encoder = gif::Encoder::new(
-            std::io::BufWriter::new(file),
-            w as u16,
-            h as u16,
-            &palette.table(),
-        )
-        .map_err(|e| write_err(path, e))?;
-        encoder
-            .set_repeat(gif::Repeat::Infinite)
-            .map_err(|e| write_err(path, e))?;
-        Ok(GifSink {
-            path: path.to_path_buf(),
-            encoder,
-            palette,
-            prev: None,
-            w,
-            h,
-            delay: (100 / fps.max(1)).clamp(2, 65535) as u16,
-        })
-    }
-}
-
-impl FrameSink for GifSink {
-    fn frame(&mut self, rgb: &[u8]) -> Result<(), ExportError> {
-        let (w, h) = (self.w as usize, self.h as usize);
-        let px = |buf: &[u8], i: usize| (buf[3 * i], buf[3 * i + 1], buf[3 * i + 2]);
-        // The rectangle that changed since the last frame (all of it for the first).
-        let (x0, y0, x1, y1) = match &self.prev {
-            None => (0, 0, w, h),
-            Some(prev) => {
-                let (mut x0, mut y0, mut x1, mut y1) = (w, h, 0, 0);
-                for y in 0..h {
-                    let row = &rgb[3 * y * w..3 * (y + 1) * w];
-                    let old = &prev[3 * y * w..3 * (y + 1) * w];
-                    if row == old {
-                        continue;
-                    }
-                    y0 = y0.min(y);
-                    y1 = y + 1;
-                    let first = (0..w).find(|&x| row[3 * x..3 * x + 3] != old[3 * x..3 * x + 3]);
-                    let last = (0..w).rfind(|&x| row[3 * x..3 * x + 3] != old[3 * x..3 * x + 3]);
-                    if let (Some(a), Some(b)) = (first, last) {
-                        x0 = x0.min(a);
-                        x1 = x1.max(b + 1);
-                    }
-                }
-                if y1 == 0 {
-                    // Nothing changed: one transparent pixel keeps the frame (and its delay).
-                    (0, 0, 1, 1)
-                } else {
-                    (x0, y0, x1, y1)
-                }
-            }
-        };
-        let (fw, fh) = (x1 - x0, y1 - y0);
-        let mut indices = Vec::with_capacity(fw * fh);
-        for y in y0..y1 {
-            for x in x0..x1 {
-                let i = y * w + x;
-                let c = px(rgb, i);
-                let same = self.prev.as_ref().is_some_and(|p| px(p, i) == c);
-                indices.push(if same {
-                    TRANSPARENT
-                } else {
-                    self.palette.index(c)
-                });
-            }
-        }
-        let frame = gif::Frame {
-            delay: self.delay,
-            dispose: gif::DisposalMethod::Keep,
-            transparent: self.prev.is_some().then_some(TRANSPARENT),
-            left: x0 as u16,
-            top: y0 as u16,
-            width: fw as u16,
-            height: fh as u16,
-            buffer: Cow::Owned(indices),
-            ..gif::Frame::default()
-        };
-        self.encoder
-            .write_frame(&frame)
-            .map_err(|e| write_err(&self.path, e))?;
-        self.prev = Some(rgb.to_vec());
-        Ok(())
-    }
-
-    fn finish(self: Box<Self>) -> Result<(), ExportError> {
-        let path = self.path.clone();
-        let mut w = self.encoder.into_inner().map_err(|e| write_err(&path, e))?;
-        w.flush().map_err(|e| write_err(&path, e))
-    }
-}
-
-/// The `ffmpeg` on `PATH` (`ATTNSCOPE_FFMPEG` names another), if there is one.
-pub fn find_ffmpeg() -> Option<PathBuf> {
-    if let Some(p) = std::env::var_os("ATTNSCOPE_FFMPEG") {
-        let p = PathBuf::from(p);
-        return p.is_file().then_some(p);
-    }
-    let path = std::env::var_os("PATH")?;
-    std::env::split_paths(&path)
-        .map(|d| d.join("ffmpeg"))
-        .find(|p| is_executable(p))
-}
-
-fn is_executable(p: &Path) -> bool {
-    use std::os::unix::fs::PermissionsExt;
-    std::fs::metadata(p).is_ok_and(|m| m.is_file() && m.permissions().mode() & 0o111 != 0)
-}
-
-/// What is said where `--format mp4` finds no `ffmpeg` ([`RequestError::NoFfmpeg`]).
-pub fn no_ffmpeg() -> String {
-    RequestError::NoFfmpeg.to_string()
-}
-
-/// An `ffmpeg` reading raw RGB frames on its standard input.
-struct Mp4Sink {
-    path: PathBuf,
-    child: std::process::Child,
-    stdin: Option<std::process::ChildStdin>,
-    stderr: Option<std::thread::JoinHandle<String>>,
-}
-
-impl Mp4Sink {
-    fn start(bin: &Path, path: &Path, w: u32, h: u32, fps: u32) -> Result<Mp4Sink, ExportError> {
-        use std::process::{Command, Stdio};
-        let mut child = Command::new(bin)
-            .args(["-hide_banner", "-loglevel", "error", "-y"])
-            .args(["-f", "rawvideo", "-pix_fmt", "rgb24"])
-            .args(["-s", &format!("{w}x{h}")])
-            .args(["-framerate", &fps.to_string()])
-            .args(["-i", "-"])
-            .args(["-pix_fmt", "yuv420p", "-movflags", "+faststart"])
-            .arg(path)
-            .stdin(Stdio::piped())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .map_err(|e| ExportError::Write {
-                path: path.to_path_buf(),
-                message: format!("cannot start {}: {e}", bin.display()),
-            })?;
-        let stdin = child.stdin.take();
-        let stderr = child.stderr.take().map(|mut s| {
-            std::thread::spawn(move || {
-                let mut text = String::new();
-                let _ = std::io::Read::read_to_string(&mut s, &mut text);
-                text
-            })
-        });
-        Ok(Mp4Sink {
-            path: path.to_path_buf(),
-            child,
-            stdin,
-            stderr,
-        })
-    }
-
-    /// ffmpeg's own words, for a failure.
-    fn failed(&mut self, what: String) -> ExportError {
-        self.stdin = None;
-        let _ = self.child.wait();
-        let said = self
-            .stderr
-            .take()
-            .and_then(|h| h.join().ok())
-            .unwrap_or_default();
-        let said = said.trim();
-        ExportError::Write {
-            path: self.path.clone(),
-            message: if said.is_empty() {
-                what
-            } else {
-                format!("{what}: ffmpeg said: {said}")
-            },
-        }
-    }
-}
-
-impl FrameSink for Mp4Sink {
-    fn frame(&mut self, rgb: &[u8]) -> Result<(), ExportError> {
-        let r = match self.stdin.as_mut() {
-            Some(s) => s.write_all(rgb),
-            None => Ok(()),
-        };
-        r.map_err(|e| self.failed(format!("ffmpeg stopped reading frames ({e})")))
-    }
-
-    fn finish(mut self: Box<Self>) -> Result<(), ExportError> {
-        self.stdin = None;
-        let status = self
-            .child
-            .wait()
-            .map_err(|e| write_err(&self.path, format!("waiting for ffmpeg: {e}")))?;
-        if status.success() {
-            return Ok(());
-        }
-        let what = format!("ffmpeg exited with {status}");
-        Err(self.failed(what))
     }
 }
 
