@@ -1,21 +1,48 @@
 """attnscope_recorder: record attention and its gradients from PyTorch policies into attnscope
 episode files (docs/FORMAT.md).
 
-The parts: `capture` (module selection, hooks, the MHA forward), `targets` (targets, series,
-taps), `recording` (`StepRecord`, one step), `writer` (FORMAT.md), `checks` (degenerate
-targets), `recorder` (`Recorder`, which puts them together), `relevancy` (the NumPy reference);
-apart from these, `policies`, `encoders`, `libero` and `baku_repo` (BAKU's own code) use them.
+The layers, lower first; a module imports only modules of its own layer or below, and no two
+modules import each other, directly or round a loop (tests/test_layers.py checks both, and
+imports every module alone in a fresh interpreter):
+
+1. leaves: `errors` (the library errors; the command lines turn them into exit codes),
+   `_version`.
+2. the recorder, knowing no policy family: `capture` (module selection, hooks, the MHA
+   forward), `targets` (targets, series, taps), `recording` (`StepRecord`, one step), `checks`
+   (degenerate targets), `writer` (FORMAT.md), `spatial` (image-space maps), `recorder`
+   (`Recorder`, which puts them together), `relevancy` (the NumPy reference), `replay` (a
+   recorded step run again, with tokens knocked out) and `faithfulness` (which map is right,
+   taking a `Recorder`).
+3. policies and their adapters: `policies` (`baku_arch`, the bundled policy), `encoders`
+   (MiniLM), `baku_repo` (BAKU's own code); each makes the `Recorder` of its policy.
+4. environments and rollouts: `libero` (`env`, the leaf of LIBERO's set-up; `rollout`,
+   `evaluate`, `expert`, `demos`, `train`) and `baku_eval` (BAKU's evaluation, recorded).
+
+The names below are imported on first use (`from attnscope_recorder import Recorder`), so that
+importing one module of a lower layer (`attnscope_recorder.relevancy`, `.errors`) imports only
+what that module needs.
 """
 
-__version__ = "0.1.0"
+from __future__ import annotations
 
-from .errors import RecorderError  # noqa: E402
-from .writer import EpisodeWriter, FormatError, Tokens, FORMAT, FORMAT_VERSION  # noqa: E402
-from .checks import TargetWarning  # noqa: E402
-from .recording import StepRecord  # noqa: E402
-from .targets import Target  # noqa: E402
-from .capture.select import select_modules  # noqa: E402
-from .recorder import Recorder  # noqa: E402
+import importlib
+from typing import Any, List
+
+from ._version import __version__
+from .errors import RecorderError, SetupError, UsageError
+
+_LAZY = {
+    "EpisodeWriter": "writer",
+    "FormatError": "writer",
+    "Tokens": "writer",
+    "FORMAT": "writer",
+    "FORMAT_VERSION": "writer",
+    "TargetWarning": "checks",
+    "StepRecord": "recording",
+    "Target": "targets",
+    "select_modules": "capture.select",
+    "Recorder": "recorder",
+}
 
 __all__ = [
     "EpisodeWriter",
@@ -25,9 +52,24 @@ __all__ = [
     "FORMAT_VERSION",
     "Recorder",
     "RecorderError",
+    "SetupError",
+    "UsageError",
     "StepRecord",
     "Target",
     "TargetWarning",
     "select_modules",
     "__version__",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    where = _LAZY.get(name)
+    if where is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{where}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> List[str]:
+    return sorted(set(globals()) | set(_LAZY))

@@ -38,8 +38,8 @@ import time
 import traceback
 from typing import Any, Dict, List, Optional
 
-
-SNAPSHOT_WORKSPACE_KEYS = ("timer", "_global_step", "_global_episode")  # WorkspaceIL's, not the agent's
+from ._version import __version__
+from .errors import SetupError, UsageError, command
 
 
 # ---- one worker's state -------------------------------------------------------------------------
@@ -63,7 +63,7 @@ def _setup(spec: Dict[str, Any]) -> Dict[str, Any]:
                                             "max_steps", "max_state_dim")}, sort_keys=True)
     if _STATE.get("key") == key:
         return _STATE
-    from .libero.rollout import prepare_libero
+    from .libero.env import prepare_libero
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -92,10 +92,10 @@ def _setup(spec: Dict[str, Any]) -> Dict[str, Any]:
     utils.set_seed_everywhere(cfg.seed)
     dataset = hydra.utils.call(cfg.expert_dataset)
     if data and not dataset._episodes:
-        raise RuntimeError(f"--data {data}: BAKU's BCDataset found no demonstrations of the configured tasks there")
+        raise UsageError(f"--data {data}: BAKU's BCDataset found no demonstrations of the configured tasks there")
     max_len = int(spec["max_steps"] or dataset._max_episode_len)
     if max_len <= 0:
-        raise RuntimeError("no episode length: give --max-steps (or --data)")
+        raise UsageError("no episode length: give --max-steps (or --data)")
     max_state = int(dataset._max_state_dim or spec["max_state_dim"])
     cfg.suite.task_make_fn.max_episode_len = max_len
     cfg.suite.task_make_fn.max_state_dim = max_state
@@ -112,7 +112,7 @@ def _env_for(st: Dict[str, Any], scene: str, task_name: str):
         suite = st["cfg"].suite.task.suite
         if task_name not in benchmark.get_benchmark_dict()[suite]().get_task_names():
             # (BAKU's make() would build every task of the suite for a name it does not know.)
-            raise RuntimeError(f"no task {task_name!r} in LIBERO's {suite}")
+            raise UsageError(f"no task {task_name!r} in LIBERO's {suite}")
         if st["env"] is not None:
             with contextlib.suppress(Exception):
                 st["env"].close()
@@ -129,19 +129,12 @@ def _agent_for(st: Dict[str, Any], env, spec: Dict[str, Any]):
     if st["agent"] is None:
         from . import baku_repo
 
-        torch = st["torch"]
         st["utils"].set_seed_everywhere(st["cfg"].seed)      # the random init is the seed's
         obs_spec, action_spec = env.observation_spec(), env.action_spec()
         shapes = {k: v.shape for k, v in obs_spec.items()}
         agent = baku_repo.make_agent(st["cfg"], shapes, action_spec.shape, st["max_len"], st["max_state"])
         if spec["snapshot"]:
-            with open(spec["snapshot"], "rb") as f:
-                try:
-                    payload = torch.load(f, map_location=spec["device"], weights_only=False)
-                except TypeError:                                     # torch < 1.13: no weights_only
-                    f.seek(0)
-                    payload = torch.load(f, map_location=spec["device"])
-            agent.load_snapshot({k: v for k, v in payload.items() if k not in SNAPSHOT_WORKSPACE_KEYS}, eval=True)
+            baku_repo.load_snapshot(agent, spec["snapshot"], spec["device"])
         st["agent"] = agent
     return st["agent"]
 
@@ -176,7 +169,7 @@ def run_rollout(spec: Dict[str, Any], rollout: Dict[str, Any]) -> Dict[str, Any]
 
 
 def _record(st, env, agent, spec, r) -> Dict[str, Any]:
-    from . import __version__, baku_repo
+    from . import baku_repo
 
     cfg, utils, torch = st["cfg"], st["utils"], st["torch"]
     ext = ".h5" if spec["format"] == "hdf5" else ".pkl"
@@ -221,7 +214,7 @@ def _record(st, env, agent, spec, r) -> Dict[str, Any]:
         while not time_step.last():
             if cfg.prompt == "intermediate_goal":
                 if not spec["data"]:
-                    raise RuntimeError("prompt=intermediate_goal needs --data (the demonstrations' goals)")
+                    raise UsageError("prompt=intermediate_goal needs --data (the demonstrations' goals)")
                 prompt = st["dataset"].sample_test(env_idx, step)
             obs = time_step.observation
             a0 = time.time()
@@ -255,7 +248,7 @@ def _record(st, env, agent, spec, r) -> Dict[str, Any]:
 
 def _text_prompt(cfg, time_step) -> Dict[str, Any]:
     if cfg.prompt != "text":
-        raise RuntimeError(f"prompt={cfg.prompt} needs --data (BAKU samples the prompt from the demonstrations)")
+        raise UsageError(f"prompt={cfg.prompt} needs --data (BAKU samples the prompt from the demonstrations)")
     return {"task_emb": time_step.observation["task_emb"]}
 
 
@@ -264,8 +257,8 @@ def _text_prompt(cfg, time_step) -> Dict[str, Any]:
 def plan(args) -> List[Dict[str, Any]]:
     """The rollouts: each task of --tasks (LIBERO ids or names; default: the configured tasks)
     times --episodes."""
-    from .libero.rollout import prepare_libero
     from . import baku_repo
+    from .libero.env import prepare_libero
 
     prepare_libero()
     from libero.libero import benchmark
@@ -280,9 +273,9 @@ def plan(args) -> List[Dict[str, Any]]:
     for t in (args.tasks or configured):
         name = names[int(t)] if str(t).isdigit() and int(t) < len(names) else str(t)
         if name not in names:
-            raise SystemExit(f"no task {t!r} in {suite} ({len(names)} tasks)")
+            raise UsageError(f"no task {t!r} in {suite} ({len(names)} tasks)")
         if name not in scene_of:
-            raise SystemExit(f"task {name} is not in BAKU's config for {suite} (cfgs/suite/task/{suite}.yaml)")
+            raise UsageError(f"task {name} is not in BAKU's config for {suite} (cfgs/suite/task/{suite}.yaml)")
         chosen.append(name)
     episodes = args.episodes if args.episodes is not None else int(cfg.suite.num_eval_episodes)
     return [dict(suite=suite, task_name=n, task_id=names.index(n), scene=scene_of[n], episode=e)
@@ -344,6 +337,7 @@ def _report(res: Dict[str, Any]) -> Dict[str, Any]:
     return res
 
 
+@command("python -m attnscope_recorder.baku_eval")
 def main(argv: Optional[List[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m attnscope_recorder.baku_eval", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -382,12 +376,12 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     root = baku_repo.locate(args.baku_root)
     if root is None:
-        raise SystemExit(f"no BAKU checkout at {args.baku_root or 'the default places'} (baku/agent/baku.py)")
+        raise SetupError(f"no BAKU checkout at {args.baku_root or 'the default places'} (baku/agent/baku.py)")
     args.baku_root = root
     if args.snapshot and not os.path.isfile(args.snapshot):
-        raise SystemExit(f"--snapshot {args.snapshot}: no such file")
+        raise UsageError(f"--snapshot {args.snapshot}: no such file")
     if args.data and not os.path.isdir(args.data):
-        raise SystemExit(f"--data {args.data}: no such folder")
+        raise UsageError(f"--data {args.data}: no such folder")
     os.makedirs(args.out, exist_ok=True)
     spec = dict(baku_root=root, overrides=list(args.overrides), snapshot=os.path.abspath(args.snapshot) if args.snapshot else None,
                 data=os.path.abspath(args.data) if args.data else None, seed=args.seed, device=args.device,
@@ -396,7 +390,7 @@ def main(argv: Optional[List[str]] = None) -> int:
                 spatial=args.spatial, spatial_pixels=args.spatial_pixels, film=args.film,
                 faithfulness=args.faithfulness)
     if args.faithfulness and args.format != "hdf5":
-        raise SystemExit("--faithfulness reads HDF5 episodes: use --format hdf5")
+        raise UsageError("--faithfulness reads HDF5 episodes: use --format hdf5")
     with contextlib.redirect_stdout(sys.stderr):
         rollouts = plan(args)
     print(f"{len(rollouts)} rollouts ({len({r['task_name'] for r in rollouts})} tasks) -> {spec['out']}",

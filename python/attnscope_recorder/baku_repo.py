@@ -52,7 +52,7 @@ from torch import distributions as _dist
 from torch import nn
 
 from .capture.select import attention_paths
-from .errors import RecorderError
+from .errors import RecorderError, SetupError, UsageError
 from .recorder import Recorder
 from .targets import Target
 from .writer import Tokens
@@ -126,6 +126,69 @@ def make_agent(cfg: Any, obs_shapes: Mapping[str, Sequence[int]], action_shape: 
     cfg.agent.obs_shape = shapes
     cfg.agent.action_shape = tuple(int(x) for x in action_shape)
     return hydra.utils.instantiate(cfg.agent)
+
+
+SNAPSHOT_WORKSPACE_KEYS = ("timer", "_global_step", "_global_episode")  # WorkspaceIL's, not the agent's
+
+
+def load_snapshot(agent: Any, path: str, device: str = "cpu") -> Any:
+    """Loads a BAKU `snapshot.pt` into the agent as `eval.py` does (`bc_weight`): the payload
+    without the workspace's own keys, `load_snapshot(..., eval=True)`. Returns the agent."""
+    import torch
+
+    if not os.path.isfile(path):
+        raise UsageError(f"snapshot {path}: no such file")
+    with open(path, "rb") as f:
+        try:
+            payload = torch.load(f, map_location=device, weights_only=False)
+        except TypeError:                                     # torch < 1.13: no weights_only
+            f.seek(0)
+            payload = torch.load(f, map_location=device)
+    if not isinstance(payload, dict):
+        raise UsageError(f"snapshot {path}: a {type(payload).__name__}, not the dict BAKU's training saves")
+    agent.load_snapshot({k: v for k, v in payload.items() if k not in SNAPSHOT_WORKSPACE_KEYS}, eval=True)
+    return agent
+
+
+def agent_for_episode(f: Any, root: str, overrides: Sequence[str] = (), seed: int = 2, device: str = "cpu",
+                      snapshot: Optional[str] = None, max_state_dim: int = 64, path: str = "episode"):
+    """BAKU's `BCAgent` for an episode it recorded (an open h5py file): the config composed with
+    the overrides, the agent sized by the file's frames, proprio and actions (its pixel keys'
+    frames must be there), seeded as BAKU seeds (`utils.set_seed_everywhere`), the snapshot
+    loaded where given. Returns (agent, cfg)."""
+    cfg = compose(root, [f"device={device}", f"seed={seed}", *overrides])
+    import utils  # BAKU's (compose put its checkout on sys.path)
+
+    shapes = {}
+    for k in cfg.suite.pixel_keys:
+        if f"frames/{k}" not in f:
+            raise UsageError(f"{path}: no frames/{k} (BAKU's pixel key) to size the agent by")
+        _, h, w = f[f"frames/{k}"].shape[:3]
+        shapes[k] = (3, int(h), int(w))
+    shapes[cfg.suite.proprio_key] = (int(f["steps/proprio"].shape[1]),) if "steps/proprio" in f else (9,)
+    act = (int(f["steps/action"].shape[1]),) if "steps/action" in f else (7,)
+    max_len = int(f["meta"].attrs.get("baku_max_episode_len", 600)) if "meta" in f else 600
+    utils.set_seed_everywhere(cfg.seed)
+    agent = make_agent(cfg, shapes, act, max_episode_len=max_len, max_state_dim=max_state_dim)
+    if snapshot:
+        load_snapshot(agent, snapshot, device)
+    return agent, cfg
+
+
+def faithfulness_recorder(f: Any, options: Any):
+    """The `--policy baku` of `python -m attnscope_recorder.faithfulness`: the recorder (with
+    replay) of BAKU's agent for the episode `f` (an open h5py file), from the command line's
+    options (`baku_root`, `overrides`, `seed`, `device`, `snapshot`, `max_state_dim`); and a
+    note naming the weights."""
+    root = locate(getattr(options, "baku_root", None))
+    if root is None:
+        raise SetupError("--policy baku: no BAKU checkout (--baku-root, or $ATTNSCOPE_BAKU_ROOT)")
+    snapshot = getattr(options, "snapshot", None)
+    agent, cfg = agent_for_episode(f, root, list(getattr(options, "overrides", ()) or ()),
+                                   seed=getattr(options, "seed", 2), device=getattr(options, "device", "cpu"),
+                                   snapshot=snapshot, max_state_dim=getattr(options, "max_state_dim", 64),
+                                   path=getattr(f, "filename", "episode"))
+    return recorder(agent, replay=True), (snapshot or f"BAKU BCAgent random init, seed {cfg.seed}")
 
 
 # ---- the agent's layout ---------------------------------------------------------------------

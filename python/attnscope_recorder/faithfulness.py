@@ -52,7 +52,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from . import relevancy as ref
-from .errors import RecorderError
+from .errors import RecorderError, UsageError, command
+from .recorder import Recorder
 
 KEYS: List[Tuple[str, str, str]] = [
     ("chefer_mean", "chefer", "mean"),
@@ -193,22 +194,12 @@ def sampled_shapley(v: Callable[[int], float], m: int, perms: List[List[int]]) -
 # ---- the episode -------------------------------------------------------------------------------
 
 def _recorder_for(module: Any):
-    from .recorder import Recorder
-
     if isinstance(module, Recorder):
         return module
-    from .policies import baku_arch
-
-    if isinstance(module, baku_arch.BAKUPolicy):
-        return baku_arch.recorder(module, replay=True)
-    if hasattr(module, "actor") and hasattr(module, "act") and hasattr(module, "pixel_keys"):
-        from . import baku_repo
-
-        return baku_repo.recorder(module, replay=True)
     raise FaithfulnessError(
-        f"evaluate: a {type(module).__name__} is not a policy faithfulness knows; pass the Recorder the episode "
-        "was recorded with (it names the layers, the targets and the replayed module), a baku_arch.BAKUPolicy, "
-        "or BAKU's BCAgent")
+        f"evaluate: a {type(module).__name__} is not a policy faithfulness knows: it takes the Recorder the episode "
+        "was recorded with (it names the layers, the targets and the replayed module), made by the policy's own "
+        "adapter with replay=True (baku_arch.recorder(policy, replay=True), baku_repo.recorder(agent, replay=True))")
 
 
 def _strs(x) -> List[str]:
@@ -259,15 +250,16 @@ def _prefix_masks(order: Sequence[int], ks: Sequence[int]) -> List[int]:
     return [masks[k] for k in ks]
 
 
-def evaluate(episode_path: str, module: Any, targets: Optional[Sequence[str]] = None,
+def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[str]] = None,
              methods: Optional[Sequence[str]] = None, *, seed: int = 0, random_orders: int = 16,
              shapley_permutations: int = 64, exact_max_tokens: int = EXACT_MAX_TOKENS, batch: int = 64,
              steps: Optional[Sequence[int]] = None, policy: str = "", log=None) -> Dict[str, Any]:
     """Adds `/faithfulness` (FORMAT.md) to the HDF5 episode at `episode_path`, replacing any, and
     returns a summary {target: {key: {deletion_area, insertion_area, gap, spearman, top1, ...}}}.
 
-    module: the `Recorder` the episode was recorded with (detached), or a `baku_arch.BAKUPolicy`,
-        or BAKU's `BCAgent` (their recorders are made here).
+    recorder: the `Recorder` the episode was recorded with (detached; made with `replay=True`):
+        faithfulness knows no policy family, the policy's adapter makes it
+        (`baku_arch.recorder(policy, replay=True)`, `baku_repo.recorder(agent, replay=True)`).
     targets: names (default: every recorded target the file has values for).
     methods: keys (default: every key of `KEYS`, then each precomputed `relevancy/<name>`;
         `shapley` is always computed).
@@ -282,7 +274,7 @@ def evaluate(episode_path: str, module: Any, targets: Optional[Sequence[str]] = 
         raise FaithfulnessError(f"{path}: no such file")
     if path.endswith((".pkl", ".pickle")):
         raise FaithfulnessError(f"{path}: faithfulness reads HDF5 episodes (record with a .h5 path)")
-    rec = _recorder_for(module)
+    rec = _recorder_for(recorder)
     t_start = time.time()
     say = (lambda msg: print(msg, file=log, flush=True)) if log is not None else (lambda msg: None)
     try:
@@ -589,56 +581,38 @@ def _write(path: str, out: Dict[str, np.ndarray], per: Dict[str, Dict[str, np.nd
 
 
 # ---- the command line ----------------------------------------------------------------------------
+# `--policy NAME` names the adapter that makes the recorder of the policy that recorded a file:
+# a `MODULE:FUNCTION` taking (the open h5py file, the parsed options) and returning (the Recorder
+# with replay, a note naming the weights), imported when the command runs. The names below are
+# aliases of the adapters in this package; faithfulness itself imports none of them.
 
-def _baku_arch(args, f) -> Tuple[Any, str]:
-    from .policies import baku_arch as baku
-
-    size = int(f["frames/agentview"].shape[1]) if "frames/agentview" in f else 128
-    policy = baku.build(seed=args.seed, image_size=size, checkpoint=args.checkpoint)
-    return baku.recorder(policy, replay=True), (args.checkpoint or f"baku_arch random init, seed {args.seed}")
-
-
-def _baku(args, f) -> Tuple[Any, str]:
-    import torch
-
-    from . import baku_repo
-
-    root = baku_repo.locate(args.baku_root)
-    if root is None:
-        raise SystemExit("--policy baku: no BAKU checkout (--baku-root, or $ATTNSCOPE_BAKU_ROOT)")
-    cfg = baku_repo.compose(root, [f"device={args.device}", f"seed={args.seed}", *args.overrides])
-    import utils  # BAKU's
-
-    meta = f["meta"].attrs
-    shapes = {}
-    for k in cfg.suite.pixel_keys:
-        if f"frames/{k}" not in f:
-            raise SystemExit(f"--policy baku: the file has no frames/{k} (BAKU's pixel key) to size the agent by")
-        _, h, w = f[f"frames/{k}"].shape[:3]
-        shapes[k] = (3, int(h), int(w))
-    shapes[cfg.suite.proprio_key] = (int(f["steps/proprio"].shape[1]),) if "steps/proprio" in f else (9,)
-    act = (int(f["steps/action"].shape[1]),) if "steps/action" in f else (7,)
-    max_len = int(meta.get("baku_max_episode_len", 600))
-    utils.set_seed_everywhere(cfg.seed)
-    agent = baku_repo.make_agent(cfg, shapes, act, max_episode_len=max_len, max_state_dim=args.max_state_dim)
-    if args.snapshot:
-        from .baku_eval import SNAPSHOT_WORKSPACE_KEYS
-
-        with open(args.snapshot, "rb") as fh:
-            try:
-                payload = torch.load(fh, map_location=args.device, weights_only=False)
-            except TypeError:
-                fh.seek(0)
-                payload = torch.load(fh, map_location=args.device)
-        agent.load_snapshot({k: v for k, v in payload.items() if k not in SNAPSHOT_WORKSPACE_KEYS}, eval=True)
-    return baku_repo.recorder(agent, replay=True), (args.snapshot or f"BAKU BCAgent random init, seed {cfg.seed}")
+POLICIES = {
+    "baku-arch": "attnscope_recorder.policies.baku_arch:faithfulness_recorder",
+    "baku": "attnscope_recorder.baku_repo:faithfulness_recorder",
+}
 
 
+def adapter(name: str) -> Callable[[Any, argparse.Namespace], Tuple[Recorder, str]]:
+    """The function `--policy name` names (an alias of `POLICIES`, or MODULE:FUNCTION)."""
+    import importlib
+
+    spec = POLICIES.get(name, name)
+    mod, sep, fn = spec.partition(":")
+    if not sep or not mod or not fn:
+        raise UsageError(f"--policy {name}: expected one of {', '.join(POLICIES)} or MODULE:FUNCTION")
+    try:
+        return getattr(importlib.import_module(mod), fn)
+    except (ImportError, AttributeError) as e:
+        raise UsageError(f"--policy {name}: cannot import {spec} ({type(e).__name__}: {e})") from e
+
+
+@command("faithfulness")
 def main(argv: Optional[List[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m attnscope_recorder.faithfulness", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("episodes", nargs="+", help="HDF5 episode files recorded with replay inputs")
-    ap.add_argument("--policy", choices=["baku-arch", "baku"], default="baku-arch")
+    ap.add_argument("--policy", default="baku-arch", metavar="NAME",
+                    help=f"the recorder's adapter: {' or '.join(POLICIES)}, or MODULE:FUNCTION (see POLICIES)")
     ap.add_argument("--seed", type=int, default=0, help="the policy's init seed (baku-arch: 0; BAKU: its config's seed)")
     ap.add_argument("--checkpoint", default=None, help="baku-arch: a checkpoint (baku_arch.save or libero.train)")
     ap.add_argument("--baku-root", default=None, help="baku: the BAKU checkout")
@@ -660,12 +634,13 @@ def main(argv: Optional[List[str]] = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    make = adapter(args.policy)
     rc = 0
     results = {}
     for p in eps:
         try:
             with h5py.File(p, "r") as f:
-                rec, note = (_baku if args.policy == "baku" else _baku_arch)(args, f)
+                rec, note = make(f, args)
             summary = evaluate(p, rec, targets=args.targets, methods=args.methods, seed=0,
                                random_orders=args.random_orders, shapley_permutations=args.shapley_permutations,
                                batch=args.batch, policy=note, log=sys.stderr)

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import __version__
+from ._version import __version__
 from .capture.hooks import Capture, Layer, Taps, TapSpec, resolve
 from .capture.inner import CallTap, InnerTaps
 from .capture.select import LayerSpec, as_module, find_module, select_modules

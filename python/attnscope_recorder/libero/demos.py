@@ -44,6 +44,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from ..errors import RecorderError, UsageError, command
 from .render import RENDER_NOTE
 
 CAMERAS = (("agentview_image", "agentview_rgb"), ("robot0_eye_in_hand_image", "eye_in_hand_rgb"))
@@ -232,10 +233,11 @@ def collect_task(task_id: int, n_demos: int, out: str, size: int, seed: int, max
     with a % workers == worker (run one process per worker on the same --out). The demo file
     is the first `n_demos` successful attempts in attempt order, whoever made them, so it is
     the same for any number of workers; the worker that completes the set writes it."""
-    from .expert import EXPERTS, expert_seed, make_env
+    from .env import make_env
+    from .expert import EXPERTS, expert_seed
 
     if task_id not in EXPERTS:
-        raise SystemExit(f"no scripted expert for task {task_id}: have {sorted(EXPERTS)}")
+        raise UsageError(f"no scripted expert for task {task_id}: have {sorted(EXPERTS)}")
     env, task, _, bddl = make_env(task_id, render=True, size=size)
     env_name = type(env.env).__name__
     parts_dir = os.path.join(out, ".parts", task.name)
@@ -246,7 +248,7 @@ def collect_task(task_id: int, n_demos: int, out: str, size: int, seed: int, max
         with open(cfg_path) as fh:
             old = json.load(fh)
         if {k: old.get(k) for k in cfg} != cfg:
-            raise SystemExit(f"{parts_dir} holds parts made with {old}, not {cfg}: use another --out")
+            raise UsageError(f"{parts_dir} holds parts made with {old}, not {cfg}: use another --out")
     else:
         with open(cfg_path + f".{os.getpid()}.tmp", "w") as fh:
             json.dump(cfg, fh)
@@ -266,7 +268,7 @@ def collect_task(task_id: int, n_demos: int, out: str, size: int, seed: int, max
         while attempt in ok or attempt in failed:
             attempt += workers
         if attempt >= max_attempts:
-            raise SystemExit(f"task {task_id}: {len(failed)} failures in {len(ok) + len(failed)} attempts; "
+            raise RecorderError(f"task {task_id}: {len(failed)} failures in {len(ok) + len(failed)} attempts; "
                              f"only {len(ok)} demos (raise --max-attempts)")
         ps = seed * 100000 + task_id * 1000 + attempt
         es = expert_seed(task_id, 1000 + attempt, seed)
@@ -304,6 +306,7 @@ def collect_task(task_id: int, n_demos: int, out: str, size: int, seed: int, max
     return path
 
 
+@command("python -m attnscope_recorder.libero.demos")
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", nargs="+", type=int, default=[7, 20, 30])
@@ -319,9 +322,9 @@ def main(argv=None) -> int:
     ap.add_argument("--worker", type=int, default=0, help="this process's index, 0 .. --workers - 1")
     args = ap.parse_args(argv)
     if args.demos < 1 or args.size < 16:
-        raise SystemExit("--demos must be >= 1 and --size >= 16")
+        raise UsageError("--demos must be >= 1 and --size >= 16")
     if not 0 <= args.worker < args.workers:
-        raise SystemExit(f"--worker must be in 0 .. {args.workers - 1}")
+        raise UsageError(f"--worker must be in 0 .. {args.workers - 1}")
     os.makedirs(args.out, exist_ok=True)
     for t in args.tasks:
         p = collect_task(t, args.demos, args.out, args.size, args.seed, args.max_steps,

@@ -32,27 +32,14 @@ from typing import Dict, List
 
 import numpy as np
 
-
-def describe(meta: Dict, path: str) -> str:
-    """One line for an episode file's `checkpoint` attr: how the policy was trained and did."""
-    parts = [f"{os.path.basename(path)}: BAKU-architecture policy trained here by behaviour cloning "
-             f"(attnscope_recorder.libero.train) on {meta.get('demos')} scripted demos "
-             f"({', '.join(meta.get('tasks', []))}; {meta.get('samples')} samples, "
-             f"{meta.get('image_size')}x{meta.get('image_size')} frames)",
-             f"{meta.get('steps')} steps of batch {meta.get('batch')}, final loss {meta.get('final_loss')}, "
-             f"{meta.get('wall_minutes')} min on CPU, seed {meta.get('seed')}"]
-    succ = meta.get("success")
-    if succ:
-        parts.append("closed-loop success " + ", ".join(
-            f"task {t}: {v['successes']}/{v['episodes']}" for t, v in sorted(succ.items(), key=lambda kv: int(kv[0]))))
-    return "; ".join(parts)
+from ..errors import UsageError, command
+from .env import env_factory, make_env
+from .render import RENDER_NOTE, fast_render
+from .train import describe
 
 
 def evaluate(checkpoint: str, tasks: List[int], episodes: int, seed: int, steps: int, settle: int,
              threads: int, first_init: int = 0, log=sys.stderr) -> Dict:
-    from .expert import make_env
-    from .render import fast_render
-
     import torch
 
     torch.set_num_threads(threads)
@@ -105,74 +92,55 @@ def evaluate(checkpoint: str, tasks: List[int], episodes: int, seed: int, steps:
 
 def record(checkpoint: str, results: Dict, out_dir: str, seed: int, steps: int, settle: int,
            threads: int, log=sys.stderr) -> List[str]:
-    """Re-rolls, through `libero.rollout`, the first success and the first failure per task."""
-    import h5py
+    """Rolls out again, recorded (`rollout.record`, rendering as the evaluation did), the first
+    success and the first failure per task, and checks each file's outcome against the
+    evaluated one."""
     import torch
 
+    from ..policies import baku_arch as baku
     from . import rollout
-    from .render import RENDER_NOTE, fast_render
 
-    rollout.prepare_libero()
-    import libero.libero.envs as envs
-
-    base = envs.OffScreenRenderEnv
-
-    class FastRenderEnv(base):  # the rollout builds its env from libero.libero.envs
-        def reset(self):
-            r = super().reset()
-            fast_render(self)
-            return r
-
+    torch.set_num_threads(threads)
     state = torch.load(checkpoint, map_location="cpu")
     meta = dict(state.get("meta", {}))
-    size = state["config"]["image_size"]
+    policy = baku.build(checkpoint=checkpoint)
+    factory = env_factory(size=int(state["config"]["image_size"]), fast_render=True)
+    note = describe(meta, checkpoint)
     written = []
     os.makedirs(out_dir, exist_ok=True)
-    envs.OffScreenRenderEnv = FastRenderEnv
-    try:
-        for tid, res in sorted(results["results"].items(), key=lambda kv: int(kv[0])):
-            picks = []
-            for want in (True, False):
-                hit = next((r for r in res["rollouts"] if r["success"] == want), None)
-                if hit is not None:
-                    picks.append(hit)
-            for r in picks:
-                tmp = os.path.join(out_dir, f".rec-{tid}-{r['init']}")
-                args = ["--tasks", str(tid), "--episodes", "1", "--init", str(r["init"]), "--steps", str(steps),
-                        "--settle", str(settle), "--seed", str(seed), "--checkpoint", checkpoint,
-                        "--size", str(size), "--out", tmp, "--threads", str(threads)]
-                print(f"[record] task {tid} init {r['init']} ({'success' if r['success'] else 'failure'} "
-                      f"in {r['steps']} steps): rollout {' '.join(args)}", file=log, flush=True)
-                t0 = time.time()
-                rollout.main(args)
-                (src,) = [os.path.join(tmp, f) for f in os.listdir(tmp) if f.endswith(".h5")]
-                outcome = "success" if r["success"] else "failure"
-                name = f"libero_90-task{int(tid):02d}-{res['task']}-init{r['init']}-{outcome}.h5"
-                dst = os.path.join(out_dir, name)
-                with h5py.File(src, "a") as f:
-                    got = bool(np.asarray(f["steps/success"]).any()) if "steps/success" in f else None
-                    n = int(f["steps/action"].shape[0]) if "steps/action" in f else None
-                    same = (n is not None and "first_actions" in r and np.allclose(
-                        np.asarray(f["steps/action"][: len(r["first_actions"])], dtype=np.float64),
-                        np.asarray(r["first_actions"]), atol=1e-4))
-                    f["meta"].attrs["checkpoint"] = describe(meta, checkpoint)
-                    f["meta"].attrs["render"] = RENDER_NOTE
-                    f["meta"].attrs["evaluation"] = (f"init state {r['init']}: {outcome} in {r['steps']} steps "
-                                                     f"in the unrecorded evaluation")
-                if got is not None and (got != r["success"] or n != r["steps"] or not same):
-                    print(f"[record] WARNING: the recorded episode ({'success' if got else 'failure'}, {n} steps) "
-                          f"differs from the evaluated one ({outcome}, {r['steps']} steps; first actions equal: {same})",
-                          file=log, flush=True)
-                os.replace(src, dst)
-                os.rmdir(tmp)
-                print(f"[record] wrote {dst} ({os.path.getsize(dst) / 1e6:.1f} MB, {time.time() - t0:.0f} s)",
+    for tid, res in sorted(results["results"].items(), key=lambda kv: int(kv[0])):
+        picks = []
+        for want in (True, False):
+            hit = next((r for r in res["rollouts"] if r["success"] == want), None)
+            if hit is not None:
+                picks.append(hit)
+        for r in picks:
+            outcome = "success" if r["success"] else "failure"
+            print(f"[record] task {tid} init {r['init']} ({outcome} in {r['steps']} steps): recording it "
+                  f"(seed {seed}, <= {steps} steps, settle {settle})", file=log, flush=True)
+            t0 = time.time()
+            (got,) = rollout.record(
+                policy, [int(tid)], out_dir, env_factory=factory, init=r["init"], steps=steps, settle=settle,
+                seed=seed, checkpoint=note, filename=lambda t, name, ep, _i=r["init"]: f".rec-{t}-{_i}.h5",
+                meta={"render": RENDER_NOTE,
+                      "evaluation": f"init state {r['init']}: {outcome} in {r['steps']} steps in the unrecorded evaluation"},
+                log=log)
+            first = r.get("first_actions")
+            same = first is not None and np.allclose(got.actions[: len(first)], np.asarray(first), atol=1e-4)
+            if got.success != r["success"] or got.steps != r["steps"] or not same:
+                print(f"[record] WARNING: the recorded episode ({'success' if got.success else 'failure'}, {got.steps} "
+                      f"steps) differs from the evaluated one ({outcome}, {r['steps']} steps; first actions equal: {same})",
                       file=log, flush=True)
-                written.append(dst)
-    finally:
-        envs.OffScreenRenderEnv = base
+            name = f"libero_90-task{int(tid):02d}-{res['task']}-init{r['init']}-{outcome}.h5"
+            dst = os.path.join(out_dir, name)
+            os.replace(got.path, dst)
+            print(f"[record] wrote {dst} ({os.path.getsize(dst) / 1e6:.1f} MB, {time.time() - t0:.0f} s)",
+                  file=log, flush=True)
+            written.append(dst)
     return written
 
 
+@command("python -m attnscope_recorder.libero.evaluate")
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="a policy.pt written by libero.train")
@@ -190,7 +158,7 @@ def main(argv=None) -> int:
                     help="skip the evaluation: use these results (merged; --tasks picks what to record)")
     args = ap.parse_args(argv)
     if not os.path.isfile(args.checkpoint):
-        raise SystemExit(f"{args.checkpoint}: no such checkpoint")
+        raise UsageError(f"{args.checkpoint}: no such checkpoint")
     if args.from_results:
         res = None
         for p in args.from_results:
@@ -201,7 +169,7 @@ def main(argv=None) -> int:
             else:
                 for k in ("seed", "steps", "settle"):
                     if r.get(k) != res.get(k):
-                        raise SystemExit(f"{p}: {k} {r.get(k)} differs from {args.from_results[0]}'s {res.get(k)}")
+                        raise UsageError(f"{p}: {k} {r.get(k)} differs from {args.from_results[0]}'s {res.get(k)}")
                 for tid, v in r["results"].items():  # a task split over runs: its rollouts joined
                     if tid in res["results"]:
                         w = res["results"][tid]

@@ -35,6 +35,9 @@ from typing import Callable, Dict, List, Optional
 
 import numpy as np
 
+from ..errors import UsageError, command
+from .env import make_env  # the experts' env (no renderer): make_env(task_id)
+
 POS_SCALE = 0.05  # m per unit of action (robosuite's OSC_POSE output_max)
 ROT_SCALE = 0.5  # rad per unit of action
 OPEN, CLOSE = -1.0, 1.0
@@ -432,28 +435,6 @@ def run_episode(env, task_id: int, init_state: np.ndarray, init_index: int = 0, 
                   time.time() - t0)
 
 
-def make_env(task_id: int, suite_name: str = "libero_90", render: bool = False, size: int = 128):
-    """A LIBERO env for a task (no renderer at all unless `render`), its task and init states."""
-    from .rollout import prepare_libero
-
-    prepare_libero()
-    import os
-
-    from libero.libero import benchmark, get_libero_path
-    from libero.libero.envs.env_wrapper import ControlEnv, OffScreenRenderEnv
-
-    suite = benchmark.get_benchmark_dict()[suite_name]()
-    if not 0 <= task_id < suite.n_tasks:
-        raise SystemExit(f"no task {task_id} in {suite_name} ({suite.n_tasks} tasks)")
-    task = suite.get_task(task_id)
-    bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
-    if render:
-        env = OffScreenRenderEnv(bddl_file_name=bddl, camera_heights=size, camera_widths=size)
-    else:
-        env = ControlEnv(bddl_file_name=bddl, has_offscreen_renderer=False, use_camera_obs=False)
-    return env, task, suite.get_task_init_states(task_id), bddl
-
-
 def parse_range(spec: str) -> List[int]:
     out: List[int] = []
     for part in spec.split(","):
@@ -465,6 +446,7 @@ def parse_range(spec: str) -> List[int]:
     return out
 
 
+@command("python -m attnscope_recorder.libero.expert")
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Measure the scripted experts' success over LIBERO's init states (no rendering).")
     ap.add_argument("--tasks", nargs="+", type=int, default=[7, 20, 30])
@@ -478,7 +460,7 @@ def main(argv=None) -> int:
     summary = {}
     for tid in args.tasks:
         if tid not in EXPERTS:
-            raise SystemExit(f"no scripted expert for task {tid}: have {sorted(EXPERTS)}")
+            raise UsageError(f"no scripted expert for task {tid}: have {sorted(EXPERTS)}")
         env, task, init_states, _ = make_env(tid)
         wins = 0
         for n, i in enumerate(inits):

@@ -36,11 +36,28 @@ from typing import Dict, List
 
 import numpy as np
 
+from ..errors import UsageError, command
+
 CHUNK = 10
 
 
-class DemoError(ValueError):
-    pass
+class DemoError(UsageError, ValueError):
+    """A demonstration file that cannot be trained on (the message names the file and what is wrong)."""
+
+
+def describe(meta: Dict, path: str) -> str:
+    """One line for an episode file's `checkpoint` attr: how the policy was trained and did."""
+    parts = [f"{os.path.basename(path)}: BAKU-architecture policy trained here by behaviour cloning "
+             f"(attnscope_recorder.libero.train) on {meta.get('demos')} scripted demos "
+             f"({', '.join(meta.get('tasks', []))}; {meta.get('samples')} samples, "
+             f"{meta.get('image_size')}x{meta.get('image_size')} frames)",
+             f"{meta.get('steps')} steps of batch {meta.get('batch')}, final loss {meta.get('final_loss')}, "
+             f"{meta.get('wall_minutes')} min on CPU, seed {meta.get('seed')}"]
+    succ = meta.get("success")
+    if succ:
+        parts.append("closed-loop success " + ", ".join(
+            f"task {t}: {v['successes']}/{v['episodes']}" for t, v in sorted(succ.items(), key=lambda kv: int(kv[0]))))
+    return "; ".join(parts)
 
 
 def demo_files(spec: List[str]) -> List[str]:
@@ -140,6 +157,7 @@ def fingerprint(paths: List[str]) -> str:
     return h.hexdigest()[:12]
 
 
+@command("python -m attnscope_recorder.libero.train")
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demos", nargs="+", required=True, help="demo files or directories of *_demo.hdf5")
@@ -191,7 +209,7 @@ def main(argv=None) -> int:
         st = torch.load(state_path, map_location="cpu")
         if st["args"] != run_args:
             diff = {k: (st["args"].get(k), v) for k, v in run_args.items() if st["args"].get(k) != v}
-            raise SystemExit(f"{state_path} was made with other arguments or data {diff}: use another --out")
+            raise UsageError(f"{state_path} was made with other arguments or data {diff}: use another --out")
         policy.load_state_dict(st["model"])
         opt.load_state_dict(st["opt"])
         gen.set_state(st["gen"])

@@ -32,13 +32,14 @@ costs one trunk forward).
 from __future__ import annotations
 
 import math
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..recorder import Recorder
 from ..writer import Tokens
 
 TOKEN_LABELS = ["lang", "agentview", "eye_in_hand", "proprio", "action"]
@@ -317,8 +318,6 @@ def recorder(policy: BAKUPolicy, replay: bool = False, spatial: bool = False, sp
     both cameras' maps (`SPATIAL`), `spatial_pixels` also on the pixels; `film`: the FiLM
     conditioning's gradient x input (`FILM`). The encoder runs inside the policy's forward, so
     inside the recorded step: nothing else is needed."""
-    from ..recorder import Recorder
-
     kw.setdefault("action", network_action)
     if replay:
         kw.setdefault("replay", "actor")
@@ -377,6 +376,17 @@ def build(seed: int = 0, image_size: int = 128, checkpoint: Optional[str] = None
     else:
         policy = BAKUPolicy(image_size=image_size)
     return policy.eval()
+
+
+def faithfulness_recorder(f, options) -> Tuple[Recorder, str]:
+    """The `--policy baku-arch` of `python -m attnscope_recorder.faithfulness`: the recorder (with
+    replay) of the policy that recorded the episode `f` (an open h5py file), from the command
+    line's options (`seed`, `checkpoint`; the random init's image size is the file's agentview
+    frames'); and a note naming the weights."""
+    seed, checkpoint = getattr(options, "seed", 0), getattr(options, "checkpoint", None)
+    size = int(f["frames/agentview"].shape[1]) if "frames/agentview" in f else 128
+    policy = build(seed=seed, image_size=size, checkpoint=checkpoint)
+    return recorder(policy, replay=True), (checkpoint or f"baku_arch random init, seed {seed}")
 
 
 def save(policy: BAKUPolicy, path: str) -> None:
