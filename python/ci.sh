@@ -8,14 +8,18 @@
 #     ../shared/third_party/BAKU beside the repository, else /work/shared/third_party/BAKU);
 #     pytest tests/.
 #  2. $REPO/.venv-baku: the LIBERO stack (python/README.md, "LIBERO rollouts"), BAKU's
-#     evaluation imports (gym, dm_env, ...) and ray; pytest tests/test_baku_eval.py (real LIBERO
-#     rollouts of BAKU's agent through attnscope_recorder.baku_eval, in worker processes and on
-#     a local Ray instance). ATTNSCOPE_BAKU_EVAL=0 skips it.
+#     evaluation imports (gym, dm_env, ...) and ray; the tests that need LIBERO (real LIBERO
+#     rollouts): tests/test_baku_eval.py (BAKU's agent through attnscope_recorder.baku_eval, in
+#     worker processes and on a local Ray instance), tests/test_libero_rollout.py (the bundled
+#     policy through libero.rollout and libero.evaluate) and tests/test_libero_expert.py (the
+#     scripted experts). ATTNSCOPE_BAKU_EVAL=0 skips it.
 #  3. The tests of 1 again on PyPI's torch 2.x (a multi-GB CUDA build, run on the CPU) in
 #     $REPO/.venv-torch2 (see below). ATTNSCOPE_TORCH2=0 skips it.
 #
-# Idempotent: each venv is stamped with a hash of this file and pyproject.toml; a second run
-# installs nothing and goes straight to pytest.
+# Idempotent: each venv is stamped with a hash of this file and pyproject.toml (the lines that
+# end in "not in the stamp", which say which tests run, left out); a second run installs
+# nothing and goes straight to pytest. A new stamp reinstalls into the existing venvs; the
+# torch 2 venv is made anew only when its torch is not the one asked for.
 #
 #   bash python/ci.sh [pytest args...]        (the args go to the pytest runs of 1 and 3)
 #
@@ -30,7 +34,7 @@ REPO="$(cd "$HERE/.." && pwd)"
 VENV="${ATTNSCOPE_TORCH_VENV:-$REPO/.venv-torch}"
 PY=/usr/bin/python3
 PIP_Q=(--quiet --disable-pip-version-check)
-STAMP_ID="$(cat "$HERE/pyproject.toml" "$HERE/ci.sh" | sha1sum | cut -c1-12)"
+STAMP_ID="$(cat "$HERE/pyproject.toml" <(grep -v 'not in the stamp$' "$HERE/ci.sh") | sha1sum | cut -c1-12)"
 
 # The attnscope_core module into a venv, where scripts/test built it.
 install_core() {
@@ -80,7 +84,7 @@ install_core "$VENV"
 cd "$HERE"
 # The tests import the package from this checkout (tests/conftest.py), not the installed copy.
 set +e
-"$VENV/bin/python" -m pytest -q -rs -p no:cacheprovider tests "$@"
+"$VENV/bin/python" -m pytest -q -rs -p no:cacheprovider tests "$@"  # not in the stamp
 rc=$?
 set -e
 if [ "$rc" = 5 ]; then
@@ -110,7 +114,7 @@ else
   fi
   install_core "$VB"
   set +e
-  "$VB/bin/python" -m pytest -q -rs -p no:cacheprovider tests/test_baku_eval.py
+  "$VB/bin/python" -m pytest -q -rs -p no:cacheprovider tests/test_baku_eval.py tests/test_libero_rollout.py tests/test_libero_expert.py  # not in the stamp
   rc=$?
   set -e
   [ "$rc" = 0 ] || exit "$rc"
@@ -129,14 +133,19 @@ if [ "${ATTNSCOPE_TORCH2:-1}" = 0 ]; then
 fi
 stamp2="$VENV2/.attnscope-recorder-$STAMP_ID"
 if [ ! -x "$VENV2/bin/python" ] || [ ! -f "$stamp2" ]; then
-  free_kb=$(df -Pk "$REPO" | awk 'NR == 2 { print $4 }')
-  if [ "${free_kb:-0}" -lt $((12 * 1024 * 1024)) ]; then
-    echo "ci.sh: WARNING: $((free_kb / 1024)) MB free, torch $TORCH2 needs about 12 GB to install: its run is SKIPPED" >&2
-    exit 0
+  have2="$("$VENV2/bin/python" -c 'import torch; print(torch.__version__.split("+")[0])' 2>/dev/null || true)"
+  if [ "$have2" = "$TORCH2" ]; then
+    echo "ci.sh: $VENV2 has torch $TORCH2: installing the rest into it ..." >&2
+  else
+    free_kb=$(df -Pk "$REPO" | awk 'NR == 2 { print $4 }')
+    if [ "${free_kb:-0}" -lt $((12 * 1024 * 1024)) ]; then
+      echo "ci.sh: WARNING: $((free_kb / 1024)) MB free, torch $TORCH2 needs about 12 GB to install: its run is SKIPPED" >&2
+      exit 0
+    fi
+    echo "ci.sh: making $VENV2 with PyPI's torch $TORCH2 ..." >&2
+    rm -rf "$VENV2"
+    "$PY" -m venv "$VENV2"
   fi
-  echo "ci.sh: making $VENV2 with PyPI's torch $TORCH2 ..." >&2
-  rm -rf "$VENV2"
-  "$PY" -m venv "$VENV2"
   if ! "$VENV2/bin/python" -m pip install "${PIP_Q[@]}" --no-cache-dir \
       "torch==$TORCH2" numpy h5py pytest; then
     echo "ci.sh: WARNING: PyPI could not serve torch $TORCH2: its run is SKIPPED" >&2
@@ -156,7 +165,7 @@ fi
 install_core "$VENV2"
 "$VENV2/bin/python" -c "import torch, h5py, numpy; print('ci.sh: torch', torch.__version__, '| h5py', h5py.__version__, '| numpy', numpy.__version__)"
 set +e
-"$VENV2/bin/python" -m pytest -q -rs -p no:cacheprovider tests "$@"
+"$VENV2/bin/python" -m pytest -q -rs -p no:cacheprovider tests "$@"  # not in the stamp
 rc=$?
 set -e
 exit "$rc"

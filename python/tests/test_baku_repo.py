@@ -403,3 +403,43 @@ def test_replay_spatial_and_film_on_bakus_agent(tmp_path, overrides):
             order = g["action/chefer_mean/order"][t]
             assert set(order[:m]) == set(np.flatnonzero(mask[t])) - {mask.shape[1] - 1} and (order[m:] == -1).all()
             assert np.isfinite(g["action/chefer_mean/deletion"][t]).all()
+
+
+def test_faithfulness_command_line_builds_bakus_agent_and_loads_its_snapshot(tmp_path, capsys):
+    """`python -m attnscope_recorder.faithfulness --policy baku`: the adapter
+    (`baku_repo.faithfulness_recorder`) builds BAKU's agent for the file (its config, seeded as
+    BAKU seeds, sized by the file's frames) and loads a snapshot as eval.py does (the workspace's
+    keys left out); the replay reproduces the recording only with the snapshot's weights."""
+    from attnscope_recorder.faithfulness import main as faith_main
+
+    seed = 3
+    cfg = baku_repo.compose(ROOT, ["device=cpu", f"seed={seed}"])
+    import utils   # BAKU's own (compose put it on sys.path)
+
+    utils.set_seed_everywhere(seed)
+    shapes = {"pixels": (3, SIZE, SIZE), "pixels_egocentric": (3, SIZE, SIZE), "proprioceptive": (9,)}
+    agent = baku_repo.make_agent(cfg, shapes, (7,), max_episode_len=40, max_state_dim=64)
+    with torch.no_grad():                     # other weights than the seed's: only the snapshot has them
+        for p in agent.actor.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    snap = tmp_path / "snapshot.pt"
+    torch.save(dict(agent.save_snapshot(), timer=None, _global_step=7, _global_episode=1), snap)
+    p = tmp_path / "ep.h5"
+    agent.buffer_reset()
+    with baku_repo.recorder(agent, replay=True) as rec:
+        rec.begin_episode(str(p))
+        run(agent, 2, path=p, rec=rec)
+        rec.end_episode()
+    before = open(p, "rb").read()
+    args = [str(p), "--policy", "baku", "--baku-root", ROOT, "--seed", str(seed), "--random-orders", "2"]
+    assert faith_main(args) == 1                                   # the seed's weights: refused
+    assert "differs from the recording at step 0" in capsys.readouterr().err
+    assert open(p, "rb").read() == before
+    assert faith_main(args + ["--snapshot", str(snap)]) == 0
+    with h5py.File(p, "r") as f:
+        g = f["faithfulness"]
+        assert g.attrs["replay"] == "passed" and g.attrs["policy"] == str(snap)
+        assert g["action/chefer_mean/deletion"].shape == (2, 5)
+    capsys.readouterr()
+    assert faith_main(args + ["--snapshot", str(tmp_path / "none.pt")]) == 1
+    assert f"snapshot {tmp_path / 'none.pt'}: no such file" in capsys.readouterr().err
