@@ -16,7 +16,7 @@ inside BAKU's unchanged evaluation loop.
         rec.end_episode()
 
 Nothing of BAKU is imported here: the user's checkout is on their `sys.path`, and everything is
-read from the agent itself. What is recorded (python/README.md, "Recording BAKU"):
+read from the agent itself. What is recorded (docs/BAKU.md):
 
 - the entry is `agent.actor` (the GPT trunk and the action head); BAKU's `act()` runs the image,
   proprio and language encoders before it, under the caller's `no_grad`. The gradient with
@@ -31,7 +31,7 @@ read from the agent itself. What is recorded (python/README.md, "Recording BAKU"
 - targets: `action` = 0.5*||a_t||^2 of the first action of the chunk predicted at this step,
   before temporal aggregation, in the network's output space (before BAKU's `post_process`);
   `action_features` = 0.5*||h_t||^2 of the action head's first hidden layer at the current action
-  token (`feature_target="head_hidden"`, the default; see the README for why not the head's
+  token (`feature_target="head_hidden"`, the default; see docs/BAKU.md for why not the head's
   input, which LayerNorm and an orthogonal projection keep at norm 16 at every step).
 - series: `action_chunk` [K, A] (the chunk predicted at this step, network space),
   `action_features` [D] (the action head's input at the current action token) and, from

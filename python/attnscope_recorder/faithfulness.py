@@ -1,11 +1,12 @@
 """Which map is right: faithfulness of each relevancy method, by replay and knockout.
 
     from attnscope_recorder.faithfulness import evaluate
-    summary = evaluate("ep.h5", policy)          # adds /faithfulness to ep.h5 (FORMAT.md)
+    summary = evaluate("ep.h5", rec)    # rec: the Recorder (replay=True) that recorded it; adds /faithfulness
 
     python -m attnscope_recorder.faithfulness EPISODE... --policy baku-arch --seed 0 [--checkpoint P]
     python -m attnscope_recorder.faithfulness EPISODE... --policy baku --baku-root BAKU [--snapshot S] \\
         [--seed 2] [hydra overrides as baku_eval takes them]
+    python -m attnscope_recorder.faithfulness EPISODE... --policy MODULE:FUNCTION   # any policy's adapter (POLICIES)
 
 The episode must have been recorded with replay inputs (`Recorder(..., replay=True)`): each step
 is run again from them (`replay.py`), first with nothing knocked out, which must reproduce each
@@ -193,7 +194,7 @@ def sampled_shapley(v: Callable[[int], float], m: int, perms: List[List[int]]) -
 
 # ---- the episode -------------------------------------------------------------------------------
 
-def _recorder_for(module: Any):
+def _require_recorder(module: Any):
     if isinstance(module, Recorder):
         return module
     raise FaithfulnessError(
@@ -274,7 +275,7 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
         raise FaithfulnessError(f"{path}: no such file")
     if path.endswith((".pkl", ".pickle")):
         raise FaithfulnessError(f"{path}: faithfulness reads HDF5 episodes (record with a .h5 path)")
-    rec = _recorder_for(recorder)
+    rec = _require_recorder(recorder)
     t_start = time.time()
     say = (lambda msg: print(msg, file=log, flush=True)) if log is not None else (lambda msg: None)
     try:

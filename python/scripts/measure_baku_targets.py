@@ -7,7 +7,7 @@ gradient with `action`'s, and the warning the file got.
 
     .venv-baku/bin/python python/scripts/measure_baku_targets.py [--task 20] [--steps 40] [overrides...]
 
-Needs what baku_eval needs (python/README.md, "Recording BAKU")."""
+Needs what baku_eval needs (docs/BAKU.md)."""
 
 import argparse
 import os

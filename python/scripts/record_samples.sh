@@ -13,7 +13,7 @@
 #   extra arguments go to python -m attnscope_recorder.libero.rollout (e.g. --steps 60)
 #
 # Env: ATTNSCOPE_LIBERO_PY (default $REPO/.venv-libero/bin/python: the LIBERO stack of
-# python/README.md); the checkout's package is used (PYTHONPATH), not an installed copy.
+# docs/LIBERO.md); the checkout's package is used (PYTHONPATH), not an installed copy.
 set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 REPO="$(cd "$HERE/../.." && pwd)"

@@ -114,7 +114,7 @@ def test_libero_commands_without_libero_say_what_to_install():
                       ("attnscope_recorder.libero.expert", ["--tasks", "7"])):
         p = _run(mod, *args)
         assert p.returncode == 1, (mod, p.stderr)
-        assert "libero is not installed: see python/README.md" in p.stderr, (mod, p.stderr)
+        assert "libero is not installed: see docs/LIBERO.md" in p.stderr, (mod, p.stderr)
         assert "Traceback" not in p.stderr, (mod, p.stderr)
 
 

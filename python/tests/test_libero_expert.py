@@ -4,7 +4,7 @@ train).
 - The committed fixture (tests/fixtures/libero_scripted/, written by `libero.demos`) holds
   LIBERO demonstrations in the layout LIBERO's create_dataset writes and attnscope's reader
   (src/episode/libero.rs) expects; the trainer's loader reads it into chunks.
-- With the LIBERO stack installed (python/README.md, "LIBERO rollouts"), each scripted expert
+- With the LIBERO stack installed (docs/LIBERO.md), each scripted expert
   succeeds on LIBERO's init state 0 of its task, without rendering; without the stack these
   skip with a message.
 - With an attnscope binary, `attnscope info --json` opens the fixture as LIBERO demos.
@@ -130,7 +130,7 @@ def _need_libero():
     missing = [m for m in ("libero", "robosuite", "mujoco", "torch") if importlib.util.find_spec(m) is None]
     if missing:
         pytest.skip(f"the LIBERO stack is not installed here ({', '.join(missing)} missing): "
-                    "see python/README.md, 'LIBERO rollouts'")
+                    "see docs/LIBERO.md")
 
 
 @pytest.mark.parametrize("task_id", [7, 20, 30])

@@ -39,7 +39,7 @@ def libero_dir() -> str:
     """The installed `libero/libero` folder (its bddl_files, init_files, assets)."""
     spec = importlib.util.find_spec("libero")
     if spec is None or not spec.submodule_search_locations:
-        raise SetupError("libero is not installed: see python/README.md (pip install --no-deps libero==0.1.1)")
+        raise SetupError("libero is not installed: see docs/LIBERO.md (pip install --no-deps libero==0.1.1)")
     return os.path.join(list(spec.submodule_search_locations)[0], "libero")
 
 
