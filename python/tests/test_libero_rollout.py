@@ -51,7 +51,8 @@ def _flags(env):
     return int(scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW]), int(scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION])
 
 
-def test_make_env_fast_render_after_every_reset():
+def test_make_env_fast_render_after_every_reset(monkeypatch):
+    monkeypatch.delenv("ATTNSCOPE_FULL_RENDER", raising=False)     # (it keeps LIBERO's rendering)
     for fast, want in ((True, (0, 0)), (False, (1, 1))):
         te = libero_env.make_env(TASK, render=True, size=SIZE, fast_render=fast)
         try:
