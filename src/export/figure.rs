@@ -501,9 +501,29 @@ pub struct LinesFig {
     pub y_range: Option<(f64, f64)>,
 }
 
+/// The legend's width, at least; wider where a name needs it, up to [`LEGEND_MAX_W`].
 const LEGEND_W: u32 = 190;
+/// The legend's widest: a longer name is cut (`fit_text`).
+const LEGEND_MAX_W: u32 = 420;
+/// The plot's width beside the legend.
+const PLOT_W: u32 = 770;
 
 impl LinesFig {
+    /// The legend's width: its longest entry's (the line sample, the name at 12 px, a margin),
+    /// at least [`LEGEND_W`], at most [`LEGEND_MAX_W`], so that no name is cut that fits.
+    fn legend_w(&self) -> u32 {
+        super::font::ensure();
+        let step = format!("{} {}", self.x_desc, self.step);
+        let widest = self
+            .names
+            .iter()
+            .chain((self.step < self.data.nrows()).then_some(&step))
+            .map(|n| text_width(n, 12.0).max(0) as u32)
+            .max()
+            .unwrap_or(0);
+        (32 + widest + 10).clamp(LEGEND_W, LEGEND_MAX_W)
+    }
+
     fn y_range(&self) -> (f64, f64) {
         if let Some(r) = self.y_range {
             return r;
@@ -529,18 +549,19 @@ impl LinesFig {
 impl Figure for LinesFig {
     fn size(&self) -> (u32, u32) {
         let legend_h = 40 + 18 * self.names.len() as u32;
-        (960, 420u32.max(legend_h))
+        (PLOT_W + self.legend_w(), 420u32.max(legend_h))
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
         root.fill(&col(ramp::PAPER))?;
         let (w, _) = self.size();
-        let (plot, legend) = root.split_horizontally(w - LEGEND_W);
+        let legend_w = self.legend_w();
+        let (plot, legend) = root.split_horizontally(w - legend_w);
         let t_n = self.data.nrows();
         let (ylo, yhi) = self.y_range();
         let xhi = (t_n as f64 - 0.5).max(0.5);
         // A title longer than the plot is wide is cut at its end (centred, it would lose both).
-        let title = fit_text(&self.title, 16.0, (w - LEGEND_W) as i32 - 20);
+        let title = fit_text(&self.title, 16.0, (w - legend_w) as i32 - 20);
         let mut chart = ChartBuilder::on(&plot)
             .caption(&title, text(16.0))
             .margin(10)
@@ -606,7 +627,8 @@ impl Figure for LinesFig {
                 vec![(4, y), (26, y)],
                 ShapeStyle::from(c).stroke_width(3),
             ))?;
-            legend.draw_text(name, &text_at(12.0, HPos::Left, VPos::Center), (32, y))?;
+            let name = fit_text(name, 12.0, legend_w as i32 - 42);
+            legend.draw_text(&name, &text_at(12.0, HPos::Left, VPos::Center), (32, y))?;
             y += 18;
         }
         if self.step < t_n {
@@ -719,7 +741,39 @@ impl Figure for FrameFig {
 
 #[cfg(test)]
 mod tests {
-    use super::{fit_text, text_width};
+    use super::{fit_text, text_width, Figure, LinesFig, LEGEND_MAX_W, PLOT_W};
+
+    fn lines(names: &[&str]) -> LinesFig {
+        LinesFig {
+            title: "t".into(),
+            x_desc: "step",
+            y_desc: "y".into(),
+            names: names.iter().map(|n| n.to_string()).collect(),
+            data: ndarray::Array2::zeros((3, names.len())),
+            step: 1,
+            invalid: Vec::new(),
+            y_range: None,
+        }
+    }
+
+    /// The legend is as wide as its longest name needs (the deletion figure's standings), so
+    /// no name is cut that fits; short names keep the 960-pixel figure; an absurd name is cut.
+    #[test]
+    fn the_legend_fits_its_names() {
+        assert_eq!(lines(&["lang", "agentview"]).size().0, 960);
+        let long = [
+            "chefer_gradnorm #5/7 gap -0.0271",
+            "shapley ground truth gap 0.0213",
+        ];
+        let fig = lines(&long);
+        let legend = fig.size().0 - PLOT_W;
+        assert!(fig.size().0 > 960, "{}", fig.size().0);
+        for n in long {
+            assert!(text_width(n, 12.0) + 42 <= legend as i32, "{n}: {legend}");
+        }
+        let absurd = "x".repeat(400);
+        assert_eq!(lines(&[&absurd]).size().0, PLOT_W + LEGEND_MAX_W);
+    }
 
     #[test]
     fn fit_text_cuts_to_the_room() {
