@@ -240,6 +240,31 @@ fn gradcam_weights_heads_by_mean_gradient() {
 }
 
 #[test]
+fn gradsam_is_attention_times_positive_gradient_over_every_layer_and_head() {
+    // A ⊙ max(0, G) per head:
+    //   layer 0: [[2, 0], [0, 0]] and [[0, 1], [1, 0]];  layer 1: [[1, 0], [0, 2]] and [[0, 0], [1, 0]].
+    // Sum [[3, 1], [2, 2]], over L·H = 4: [[.75, .25], [.5, .5]].
+    let (a, g) = case();
+    check_self(&a, &g, p(Method::GradSam), array![[0.75, 0.25], [0.5, 0.5]]);
+    // The start layer and the layer do not apply: every layer is taken.
+    let params = Params {
+        start_layer: 1,
+        layer: 0,
+        ..p(Method::GradSam)
+    };
+    check_self(&a, &g, params, array![[0.75, 0.25], [0.5, 0.5]]);
+    // The gradient is clamped, not the product: a negative attention (invalid, but finite)
+    // times a positive gradient counts.
+    let mut neg = a.clone();
+    neg[[0, 0, 0, 0]] = -1.0;
+    // layer 0 head 0 row 0: [-1·2, 0·1] = [-2, 0]: the sum's row 0 becomes [-1, 1] / 4.
+    check_self(&neg, &g, p(Method::GradSam), array![[-0.25, 0.25], [0.5, 0.5]]);
+    // All gradients ≤ 0: the map is 0.
+    let negg = g.mapv(|_| -1.0);
+    check_self(&a, &negg, p(Method::GradSam), Array2::<f64>::zeros((2, 2)));
+}
+
+#[test]
 fn methods_without_gradient_ignore_it_and_gradient_methods_need_it() {
     let (a, _) = case();
     for m in Method::ALL {
@@ -381,7 +406,7 @@ fn empty_inputs() {
         let row = relevancy::self_attn_row(a.view(), Some(a.view()), &p(m), 2).unwrap();
         assert_eq!(row.to_vec(), vec![0.0, 0.0, 1.0]);
     }
-    for m in [Method::Raw, Method::GradCam] {
+    for m in [Method::Raw, Method::GradCam, Method::GradSam] {
         let r = relevancy::self_attn_full(a.view(), Some(a.view()), &p(m));
         assert!(matches!(r, Err(RelevancyError::Layer { .. })), "{m:?}");
     }
@@ -495,6 +520,9 @@ fn encdec_baselines() {
     check_ed(&e, p(Method::Raw), array![[0.25, 0.75], [1.0, 0.0]]);
     // gradcam: w = mean G_cross = (4 + 0 + 1 + 1) / 4 = 1.5; map = 1.5 A.
     check_ed(&e, p(Method::GradCam), array![[0.375, 1.125], [1.5, 0.0]]);
+    // gradsam: the cross-attention times its clamped gradient, one layer, one head:
+    // [[.25·4, .75·0], [1·1, 0·1]].
+    check_ed(&e, p(Method::GradSam), array![[1.0, 0.0], [1.0, 0.0]]);
     // rollout: R_ee = (A_e + I) / 2 = [[.75,.25],[.25,.75]];
     // R_dd = ([[1,0],[.5,.5]] + I) / (2, 2) = [[1,0],[.25,.75]]; C = A_cross.
     // C R_ee = [[.375,.625],[.75,.25]]; R_ddᵀ = [[1,.25],[0,.75]];

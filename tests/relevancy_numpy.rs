@@ -266,9 +266,9 @@ fn every_method_matches_the_numpy_reference() {
             k => panic!("unknown kind {k}"),
         }
     }
-    // 4 single-stream and 3 encoder-decoder cases x 5 methods x 3 heads x 3 fusions x
+    // 4 single-stream and 3 encoder-decoder cases x 6 methods x 3 heads x 3 fusions x
     // 3 start layers x 2 layers; 1 bi-modal case x 3 heads.
-    assert_eq!(checked, [4 * 270, 3 * 270, 3], "combinations compared");
+    assert_eq!(checked, [4 * 324, 3 * 324, 3], "combinations compared");
     assert!(rows_checked > 5000, "rows compared: {rows_checked}");
 }
 

@@ -13,6 +13,9 @@ layer 0 first. Layer indices may count from the end (-1 = the last).
     rollout       heads fused (mean, max, min), + I, rows normalised, J = Ahat_{L-1} ... Ahat_start
     grad-rollout  the rollout of max(0, mean_h(A_h * G_h))
     gradcam       max(0, mean_h(w_h A_h)), w_h = the mean of G_h, one layer
+    gradsam       mean over layers and heads of A_lh * max(0, G_lh) (Barkan et al. 2021)
+    attcat        sum_l mean_{h,i} A_l[h, i, j] * c_l[j], c_l = the recorder's block gradient x input
+    value-norm    ||sum_h alpha_h[i, j] f_h(x_j)|| of one layer, the recorder's [L, N, N] norms
     encoder-decoder (rule 10, eqs 8-9) and bi-modal (rules 10-11) Chefer
 
 `readout_row` is the row the views show: the readout's row of a method's map, its own entry set
@@ -30,7 +33,7 @@ import numpy as np
 
 HEADS = ["mean", "gradnorm", "max"]
 FUSIONS = ["mean", "max", "min"]
-METHODS = ["chefer", "raw", "rollout", "grad-rollout", "gradcam"]
+METHODS = ["chefer", "raw", "rollout", "grad-rollout", "gradcam", "gradsam"]
 
 
 def layer_index(k, n_layers):
@@ -133,6 +136,37 @@ def gradcam(A, G, layer=-1):
     return gradcam_layer(A[layer], G[layer])
 
 
+def gradsam(A, G):
+    """Grad-SAM: the attention weighted by its clamped gradient, averaged over every layer and
+    head (N x N; the readout's row is what a view shows)."""
+    A = np.asarray(A, dtype=np.float64)
+    G = np.asarray(G, dtype=np.float64)
+    if A.shape[0] == 0:
+        raise ValueError("Grad-SAM needs a layer")
+    return (A * np.maximum(G, 0.0)).mean(axis=(0, 1))
+
+
+# ---------------------------------------------------------------- over the recorder's reductions
+
+def attcat(A, gxi):
+    """AttCAT (Qiang et al. 2022) of one step: A [L, H, N, N], gxi [L, N] (each block input's
+    gradient x input summed over the features, per token). Signed, one value per token."""
+    A = np.asarray(A, dtype=np.float64)
+    c = np.asarray(gxi, dtype=np.float64)
+    if A.shape[0] == 0:
+        raise ValueError("AttCAT needs a layer")
+    if c.shape != (A.shape[0], A.shape[-1]):
+        raise ValueError(f"gxi must be [L, N] = {(A.shape[0], A.shape[-1])}, not {c.shape}")
+    received = A.mean(axis=(1, 2))          # [L, N]: over heads and queries
+    return (received * c).sum(axis=0)
+
+
+def value_norm(norms, i, layer=-1):
+    """Row i of the norm-based attention of one layer (norms [L, N, N])."""
+    n = np.asarray(norms, dtype=np.float64)
+    return n[layer][i].copy()
+
+
 def self_attn(method, A, G, heads, fusion, start, layer):
     if method == "chefer":
         return chefer(A, G, heads, start)
@@ -144,6 +178,8 @@ def self_attn(method, A, G, heads, fusion, start, layer):
         return grad_rollout(A, G, start)
     if method == "gradcam":
         return gradcam(A, G, layer)
+    if method == "gradsam":
+        return gradsam(A, G)
     raise ValueError(method)
 
 
@@ -185,6 +221,8 @@ def encdec(method, enc, dec, cross, genc, gdec, gcross, heads, fusion, start, la
         return raw(cross, layer)
     if method == "gradcam":
         return gradcam(cross, gcross, layer)
+    if method == "gradsam":
+        return gradsam(cross, gcross)
     if method == "rollout":
         R_ee = rollout(enc, fusion, 0)
         R_dd = rollout(dec, fusion, start)

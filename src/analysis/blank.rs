@@ -31,6 +31,9 @@ fn diagnose(
             "the Shapley values of {target:?} are 0 everywhere: knocking tokens out never moved it"
         ));
     }
+    if let Some(why) = reduction_why(target, params) {
+        return Ok(why);
+    }
     let tensors = read_step(ep, step, target, params)?;
     let layers = |a: &StepAttn| match a {
         StepAttn::SelfAttn(a) => a.clone(),
@@ -73,6 +76,28 @@ fn diagnose(
                 )
             }
         }
+        (Method::GradSam, Some(g)) => {
+            let positive = g.iter().filter(|&&x| x > 0.0).count();
+            if positive == 0 {
+                format!(
+                    "∇A ≤ 0 at every entry of every layer at step {step}: Grad-SAM keeps only \
+                     the positive gradient"
+                )
+            } else {
+                format!(
+                    "∇A is positive at {positive} entries, none of them on the readout's row \
+                     with attention on it"
+                )
+            }
+        }
+        (
+            Method::AttCat
+            | Method::ValueNorm
+            | Method::AttnLrp
+            | Method::CpLrp
+            | Method::IntGrad,
+            _,
+        ) => reduction_why(target, params).unwrap_or_default(),
         (Method::Chefer | Method::GradRollout, Some(g)) => {
             let positive = (&a * &g).iter().filter(|&&x| x > 0.0).count();
             if positive == 0 {
@@ -87,5 +112,26 @@ fn diagnose(
                 )
             }
         }
+    })
+}
+
+/// Why a map of the recorder's reductions or stored attributions is all zero.
+fn reduction_why(target: &str, params: &Params) -> Option<String> {
+    Some(match params.method {
+        Method::AttnLrp | Method::CpLrp | Method::IntGrad => format!(
+            "the file's {} relevance of {target:?} is 0 at every token and step",
+            params.method.name()
+        ),
+        Method::ValueNorm => format!(
+            "the recorder's value norms are 0 on the readout's row at layer {} (the values or \
+             the output projection are 0)",
+            params.layer
+        ),
+        Method::AttCat => format!(
+            "the recorder's block gradient x input of {target:?} is 0 at every token and layer, \
+             or no attention reaches the tokens where it is not (the target does not depend on \
+             the token vectors, or a degenerate one)"
+        ),
+        _ => return None,
     })
 }

@@ -32,11 +32,16 @@ pub fn key_of(params: &Params) -> Option<String> {
         Method::Chefer if at_defaults(false, true, false) => {
             Some(format!("chefer_{}", params.heads.name()))
         }
-        Method::Raw | Method::GradCam if at_defaults(true, false, false) => {
+        Method::Raw | Method::GradCam | Method::ValueNorm if at_defaults(true, false, false) => {
             Some(params.method.name().to_string())
         }
         Method::Rollout if at_defaults(false, true, true) => Some("rollout".into()),
         Method::GradRollout if at_defaults(false, true, false) => Some("grad-rollout".into()),
+        Method::GradSam
+        | Method::AttCat
+        | Method::AttnLrp
+        | Method::CpLrp
+        | Method::IntGrad => Some(params.method.name().to_string()),
         Method::Precomputed(name) => Some(format!("relevancy/{name}")),
         Method::Shapley => Some(SHAPLEY.into()),
         _ => None,
@@ -50,7 +55,12 @@ pub fn not_evaluated(params: &Params) -> String {
     if params.start_layer != d.start_layer {
         why.push(format!("start layer {}", params.start_layer));
     }
-    if params.layer != d.layer && matches!(params.method, Method::Raw | Method::GradCam) {
+    if params.layer != d.layer
+        && matches!(
+            params.method,
+            Method::Raw | Method::GradCam | Method::ValueNorm
+        )
+    {
         why.push(format!("layer {}", params.layer));
     }
     if params.fusion != d.fusion && params.method == Method::Rollout {

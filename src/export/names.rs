@@ -30,8 +30,14 @@ pub fn relevancy_key(target: &str, params: &Params) -> String {
     let m = params.method.name();
     match params.method {
         Method::Chefer => format!("{}_{m}_{}", safe(target), params.heads.name()),
-        Method::GradRollout | Method::GradCam => format!("{}_{m}", safe(target)),
-        Method::Raw | Method::Rollout => m.to_string(),
+        Method::GradRollout
+        | Method::GradCam
+        | Method::GradSam
+        | Method::AttCat
+        | Method::AttnLrp
+        | Method::CpLrp
+        | Method::IntGrad => format!("{}_{m}", safe(target)),
+        Method::Raw | Method::Rollout | Method::ValueNorm => m.to_string(),
         Method::Precomputed(name) => format!("precomputed_{}", safe(name)),
         Method::Shapley => format!("{}_shapley", safe(target)),
     }

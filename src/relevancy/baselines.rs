@@ -10,6 +10,10 @@
 //!   clamp after the mean; `Params.fusion` does not apply).
 //! - `gradcam`: head weights `w_h` = the mean of `∇A_h` over the whole map; the map is
 //!   `max(0, mean_h(w_h·A_h))` of layer `Params.layer`.
+//! - `gradsam` (Barkan et al., CIKM 2021): `mean_{l,h} A_lh ⊙ max(0, ∇A_lh)` over every layer
+//!   and head (the gradient clamped, the attention not: `A ≥ 0`). Barkan et al. then average
+//!   the map over one axis to score tokens; here, as for every method, the readout's row is
+//!   what the views show.
 //!
 //! A row of `F + I` that sums to zero (only negative inputs can do that) becomes an identity
 //! row: never a division by zero.
@@ -17,6 +21,7 @@
 //! Encoder-decoder (as Chefer's DETR code, Transformer-MM-Explainability, does them):
 //! - `raw`: the head mean of the cross-attention of decoder layer `Params.layer`.
 //! - `gradcam`: Grad-CAM of that cross-attention layer.
+//! - `gradsam`: Grad-SAM of the cross-attention, over every decoder layer.
 //! - `rollout` / `grad-rollout`: `R_de = R_ddᵀ · C · R_ee`, with `R_ee` the rollout of every
 //!   encoder layer, `R_dd` the rollout of decoder layers `K..Ld-1`, and `C` the last decoder
 //!   layer's cross-attention fused the same way (without `+ I` or row normalisation, as it is
@@ -75,6 +80,44 @@ pub(crate) fn gradcam_row<T: Value>(
     gradcam_weights_at(super::kernel::Level::best(), grad, l, &mut w);
     let mut out = vec![0.0; attn.nk];
     fuse_row(Fuse::GradCam(&w), attn, Some(grad), l, i, &mut out);
+    out
+}
+
+/// Row `i` of Grad-SAM into `out` (length `Nk`): `Σ_{l,h} A ⊙ max(0, ∇A)`, then `/ (L·H)`.
+#[inline(always)]
+fn gradsam_into<T: Value>(attn: &Stack<T>, grad: &Stack<T>, i: usize, out: &mut [f64]) {
+    out.fill(0.0);
+    for l in 0..attn.layers {
+        for h in 0..attn.heads {
+            for ((o, &a), &d) in out.iter_mut().zip(attn.row(l, h, i)).zip(grad.row(l, h, i)) {
+                let d = d.f();
+                if d > 0.0 {
+                    *o += a.f() * d;
+                }
+            }
+        }
+    }
+    let m = (attn.layers * attn.heads).max(1) as f64;
+    out.iter_mut().for_each(|o| *o /= m);
+}
+
+/// Grad-SAM, `Nq x Nk`.
+pub(crate) fn gradsam_full<T: Value>(attn: &Stack<T>, grad: &Stack<T>) -> Vec<f64> {
+    let nk = attn.nk;
+    let mut out = vec![0.0; attn.nq * nk];
+    if nk == 0 {
+        return out;
+    }
+    for (i, row) in out.chunks_mut(nk).enumerate() {
+        gradsam_into(attn, grad, i, row);
+    }
+    out
+}
+
+/// Row `i` of [`gradsam_full`].
+pub(crate) fn gradsam_row<T: Value>(attn: &Stack<T>, grad: &Stack<T>, i: usize) -> Vec<f64> {
+    let mut out = vec![0.0; attn.nk];
+    gradsam_into(attn, grad, i, &mut out);
     out
 }
 

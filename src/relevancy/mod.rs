@@ -7,12 +7,15 @@
 //! Modules, one per family of rules: [`self_attn`] (Chefer rules 5-6 and head fusion),
 //! [`encdec`] (encoder-decoder, co-attention rule 10 with the normalisation of eqs 8-9),
 //! [`bimodal`] (two-stream co-attention rules 10-11), [`baselines`] (raw attention, rollout,
-//! gradient rollout, attention Grad-CAM). The functions below pick the rule from [`Params`].
+//! gradient rollout, attention Grad-CAM, Grad-SAM), [`tokens`] (the rules over the recorder's
+//! per-token reductions: AttCAT, value-norm attention). The functions below pick the rule from
+//! [`Params`].
 //!
 //! Which parameters apply: `heads` to chefer only; `fusion` to rollout only; `start_layer` to
 //! chefer, rollout and grad-rollout (for encoder-decoder models it selects the decoder layers,
-//! the encoder is always used whole); `layer` to raw and gradcam (for encoder-decoder models:
-//! the decoder layer whose cross-attention is shown).
+//! the encoder is always used whole); `layer` to raw, gradcam and value-norm (for
+//! encoder-decoder models: the decoder layer whose cross-attention is shown). Grad-SAM and
+//! AttCAT take every layer.
 //!
 //! Input checks, all before anything is computed, in this order:
 //! 1. Shapes ([`RelevancyError::Shape`]): maps square where they must be, the gradient exactly
@@ -43,6 +46,7 @@ pub mod encdec;
 mod kernel;
 pub mod reduce;
 pub mod self_attn;
+pub mod tokens;
 
 pub use kernel::Level as SimdLevel;
 pub use kernel::Value;
@@ -83,6 +87,22 @@ pub enum Method {
     GradRollout,
     /// Attention Grad-CAM.
     GradCam,
+    /// Grad-SAM (Barkan et al. 2021): the mean over layers and heads of `A ⊙ max(0, ∇A)`.
+    GradSam,
+    /// AttCAT (Qiang et al. 2022): per layer, the head- and query-mean of the attention each
+    /// token receives times its gradient x input at the block's input, summed over layers.
+    /// Needs the recorder's reduction `steps/block_gxi/<target>` ([`tokens::attcat_row`]).
+    AttCat,
+    /// Norm-based attention (Kobayashi et al. 2020): `‖Σ_h α_h,ij f_h(x_j)‖` of one layer, from
+    /// the recorder's reduction `steps/value_norm` ([`tokens::value_norm_row`]).
+    ValueNorm,
+    /// AttnLRP (Achtibat et al. 2024) of the trunk, per token: read from the file's
+    /// `attribution/attnlrp/<target>` (computed by the recorder's replay), never by the core.
+    AttnLrp,
+    /// CP-LRP (relevance through the values only), per token: `attribution/cp-lrp/<target>`.
+    CpLrp,
+    /// Integrated Gradients over the tokens' input vectors: `attribution/ig/<target>`.
+    IntGrad,
     /// A map computed elsewhere and stored with the episode (FORMAT.md `relevancy/<name>`): read,
     /// never computed by the core. The name is the file's.
     Precomputed(&'static str),
@@ -99,12 +119,24 @@ impl serde::Serialize for Method {
 }
 
 impl Method {
-    pub const ALL: [Method; 5] = [
+    /// The methods the core computes from attention and gradients alone.
+    pub const ALL: [Method; 6] = [
         Method::Chefer,
         Method::Raw,
         Method::Rollout,
         Method::GradRollout,
         Method::GradCam,
+        Method::GradSam,
+    ];
+    /// The methods that need more than attention and gradients: the recorder's reductions
+    /// (AttCAT, value-norm) or maps the recorder's replay stored (AttnLRP, CP-LRP, IG). An
+    /// episode offers those its file holds.
+    pub const EXTRA: [Method; 5] = [
+        Method::AttCat,
+        Method::ValueNorm,
+        Method::AttnLrp,
+        Method::CpLrp,
+        Method::IntGrad,
     ];
     pub const fn name(self) -> &'static str {
         match self {
@@ -113,6 +145,12 @@ impl Method {
             Method::Rollout => "rollout",
             Method::GradRollout => "grad-rollout",
             Method::GradCam => "gradcam",
+            Method::GradSam => "gradsam",
+            Method::AttCat => "attcat",
+            Method::ValueNorm => "value-norm",
+            Method::AttnLrp => "attnlrp",
+            Method::CpLrp => "cp-lrp",
+            Method::IntGrad => "ig",
             Method::Precomputed(name) => name,
             Method::Shapley => "shapley",
         }
@@ -122,18 +160,47 @@ impl Method {
     pub fn parse(s: &str) -> Option<Method> {
         Method::ALL.into_iter().find(|m| m.name() == s)
     }
+    /// Any method with a fixed name: [`Method::ALL`], [`Method::EXTRA`] and `shapley` (whether
+    /// an episode has what it needs is the episode's to say).
+    pub fn parse_any(s: &str) -> Option<Method> {
+        Method::ALL
+            .into_iter()
+            .chain(Method::EXTRA)
+            .chain([Method::Shapley])
+            .find(|m| m.name() == s)
+    }
     /// Whether the map is read from the file rather than computed.
     pub fn is_precomputed(self) -> bool {
-        matches!(self, Method::Precomputed(_) | Method::Shapley)
+        matches!(
+            self,
+            Method::Precomputed(_)
+                | Method::Shapley
+                | Method::AttnLrp
+                | Method::CpLrp
+                | Method::IntGrad
+        )
+    }
+    /// Whether the method is one of the maps the recorder's replay stores per target and token
+    /// (`attribution/<method>/<target>`).
+    pub fn is_attribution(self) -> bool {
+        matches!(self, Method::AttnLrp | Method::CpLrp | Method::IntGrad)
+    }
+    /// Whether the core computes the method from the attention and one of the recorder's
+    /// reductions ([`tokens`]).
+    pub fn needs_reduction(self) -> bool {
+        matches!(self, Method::AttCat | Method::ValueNorm)
     }
     /// Whether the map is of one target (the gradient methods, and the Shapley values);
     /// the others give one map whatever the target.
     pub fn per_target(self) -> bool {
-        self.needs_grad() || self == Method::Shapley
+        self.needs_grad() || self == Method::Shapley || self == Method::AttCat || self.is_attribution()
     }
-    /// Whether the method needs the gradient of a target.
+    /// Whether the method needs the gradient of a target with respect to the attention.
     pub fn needs_grad(self) -> bool {
-        matches!(self, Method::Chefer | Method::GradRollout | Method::GradCam)
+        matches!(
+            self,
+            Method::Chefer | Method::GradRollout | Method::GradCam | Method::GradSam
+        )
     }
 }
 
@@ -189,6 +256,22 @@ fn precomputed(name: &str) -> RelevancyError {
     RelevancyError::Shape {
         what: "method".into(),
         detail: format!("{name} is a precomputed map: it is read from the file, not computed"),
+    }
+}
+
+/// The core was asked for a method that needs a reduction through the attention-only entry.
+fn reduction(m: Method) -> RelevancyError {
+    RelevancyError::Shape {
+        what: "method".into(),
+        detail: format!(
+            "{} needs the recorder's reduction ({}), not only the attention: see relevancy::tokens",
+            m.name(),
+            if m == Method::AttCat {
+                "steps/block_gxi/<target>"
+            } else {
+                "steps/value_norm"
+            }
+        ),
     }
 }
 
@@ -351,6 +434,7 @@ enum Plan {
     GradRollout(usize),
     Raw(usize),
     GradCam(usize),
+    GradSam,
 }
 
 fn plan<T: Value>(s: &Single<T>, p: &Params) -> Result<Plan, RelevancyError> {
@@ -361,8 +445,17 @@ fn plan<T: Value>(s: &Single<T>, p: &Params) -> Result<Plan, RelevancyError> {
         Method::GradRollout => Plan::GradRollout(start_layer("start layer", p.start_layer, l)?),
         Method::Raw => Plan::Raw(one_layer("layer", p.layer, l)?),
         Method::GradCam => Plan::GradCam(one_layer("layer", p.layer, l)?),
-        Method::Precomputed(name) => return Err(precomputed(name)),
-        Method::Shapley => return Err(precomputed("shapley")),
+        Method::GradSam => {
+            // Every layer; at least one.
+            one_layer("layer (Grad-SAM takes every layer)", -1, l)?;
+            Plan::GradSam
+        }
+        Method::AttCat | Method::ValueNorm => return Err(reduction(p.method)),
+        Method::Precomputed(_)
+        | Method::Shapley
+        | Method::AttnLrp
+        | Method::CpLrp
+        | Method::IntGrad => return Err(precomputed(p.method.name())),
     })
 }
 
@@ -396,6 +489,7 @@ pub fn self_attn_full<T: Value>(
         Plan::GradRollout(k) => baselines::rollout_full(a, g, kernel::Fuse::GradMean, k),
         Plan::Raw(l) => baselines::raw_full(a, l),
         Plan::GradCam(l) => baselines::gradcam_full(a, need_grad(p.method, g)?, l),
+        Plan::GradSam => baselines::gradsam_full(a, need_grad(p.method, g)?),
     };
     kernel::to_array2(m, n, n)
 }
@@ -445,6 +539,7 @@ pub fn self_attn_row_with<T: Value>(
         Plan::GradRollout(k) => baselines::rollout_row(a, g, kernel::Fuse::GradMean, k, row),
         Plan::Raw(l) => baselines::raw_row(a, l, row),
         Plan::GradCam(l) => baselines::gradcam_row(a, need_grad(p.method, g)?, l, row),
+        Plan::GradSam => baselines::gradsam_row(a, need_grad(p.method, g)?, row),
     };
     kernel::to_array1(r)
 }
@@ -530,6 +625,7 @@ enum EdPlan<'s, 'a> {
     Rollout(baselines::EdRollout<'s, 'a>),
     Raw(usize),
     GradCam(usize),
+    GradSam,
 }
 
 fn ed_plan<'s, 'a>(
@@ -574,8 +670,16 @@ fn ed_plan<'s, 'a>(
         }
         Method::Raw => EdPlan::Raw(one_layer("layer", p.layer, ld)?),
         Method::GradCam => EdPlan::GradCam(one_layer("layer", p.layer, ld)?),
-        Method::Precomputed(name) => return Err(precomputed(name)),
-        Method::Shapley => return Err(precomputed("shapley")),
+        Method::GradSam => {
+            one_layer("layer (Grad-SAM takes every layer)", -1, ld)?;
+            EdPlan::GradSam
+        }
+        Method::AttCat | Method::ValueNorm => return Err(reduction(p.method)),
+        Method::Precomputed(_)
+        | Method::Shapley
+        | Method::AttnLrp
+        | Method::CpLrp
+        | Method::IntGrad => return Err(precomputed(p.method.name())),
     })
 }
 
@@ -595,6 +699,9 @@ pub fn encdec_full(
         EdPlan::Raw(l) => baselines::raw_full(&a.cross, l),
         EdPlan::GradCam(l) => {
             baselines::gradcam_full(&a.cross, &need_grad(p.method, g.as_ref())?.cross, l)
+        }
+        EdPlan::GradSam => {
+            baselines::gradsam_full(&a.cross, &need_grad(p.method, g.as_ref())?.cross)
         }
     };
     kernel::to_array2(m, q, n)
@@ -623,6 +730,9 @@ pub fn encdec_row(
         EdPlan::Raw(l) => baselines::raw_row(&a.cross, l, query),
         EdPlan::GradCam(l) => {
             baselines::gradcam_row(&a.cross, &need_grad(p.method, g.as_ref())?.cross, l, query)
+        }
+        EdPlan::GradSam => {
+            baselines::gradsam_row(&a.cross, &need_grad(p.method, g.as_ref())?.cross, query)
         }
     };
     kernel::to_array1(r)

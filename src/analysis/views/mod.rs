@@ -36,8 +36,14 @@ pub fn describe(target: &str, params: &Params) -> String {
     match params.method {
         Method::Chefer => s += &format!(" · heads {}", params.heads.name()),
         Method::Rollout => s += &format!(" · fusion {}", params.fusion.name()),
-        Method::Raw | Method::GradCam => s += &format!(" · layer {}", params.layer),
-        Method::GradRollout => {}
+        Method::Raw | Method::GradCam | Method::ValueNorm => {
+            s += &format!(" · layer {}", params.layer)
+        }
+        Method::GradRollout | Method::GradSam => {}
+        Method::AttCat => s += " (|value|; the recorder's block gradient x input)",
+        Method::AttnLrp | Method::CpLrp | Method::IntGrad => {
+            s += " (|value|, by the recorder's replay, from the file)"
+        }
         Method::Precomputed(_) => s += " (precomputed, from the file)",
         Method::Shapley => s += " (|Shapley value| by knockout, from the file)",
     }
