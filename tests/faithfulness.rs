@@ -174,7 +174,7 @@ fn the_areas_equal_the_rust_trapezoid_of_the_curves() {
             assert!((sums[i] / ep.steps as f64 - mean).abs() < 1e-6, "{key}");
         }
     }
-    assert_eq!(checked, 2 * 6 * 8);
+    assert_eq!(checked, 2 * 6 * 9);
 }
 
 /// The orders the evaluation knocked out by are the inspector's own rows (what `relevancy`
@@ -559,14 +559,14 @@ mod app {
         keys(&mut a, "c");
         settle(&mut a);
         let s = text(&a);
-        assert!(s.contains("#1/7 gap") && !s.contains("at this step"), "{s}");
+        assert!(s.contains("#1/8 gap") && !s.contains("at this step"), "{s}");
         keys(&mut a, "F");
         settle(&mut a);
         let s = text(&a);
-        assert!(s.contains("at this step") && !s.contains("#1/7 gap"), "{s}");
+        assert!(s.contains("at this step") && !s.contains("#1/8 gap"), "{s}");
         snap("faith_full", &a);
         keys(&mut a, "F");
-        assert!(text(&a).contains("#1/7 gap"));
+        assert!(text(&a).contains("#1/8 gap"));
         // From the inspector, F goes straight to it.
         keys(&mut a, "<esc>F");
         settle(&mut a);

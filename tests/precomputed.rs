@@ -70,7 +70,7 @@ fn relevancy_and_summary_take_the_maps_name_as_a_method() {
     assert_eq!(o.status.code(), Some(2));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
-        e.contains("unknown method \"nope\"") && e.contains("gradcam, lrp"),
+        e.contains("unknown method \"nope\"") && e.contains("gradsam, lrp"),
         "{e}"
     );
     // A file without that map: summary names what it has.
@@ -125,7 +125,7 @@ fn export_draws_the_map_and_lists_its_rows() {
 #[test]
 fn the_app_cycles_to_the_map_and_compares_it() {
     let ep = attnscope::episode::open_one(&file()).unwrap();
-    assert_eq!(analysis::methods(&ep).len(), 6);
+    assert_eq!(analysis::methods(&ep).len(), 7);
     let mut a = app(vec![ep.clone()], 200, 60);
     keys(&mut a, "M");
     assert_eq!(
@@ -144,7 +144,7 @@ fn the_app_cycles_to_the_map_and_compares_it() {
     settle(&mut a);
     assert_eq!(
         a.areas().heatmaps.len(),
-        6,
+        7,
         "a panel per method, the map's too"
     );
     let t = common::harness::text(&a);

@@ -398,7 +398,7 @@ fn shape_and_layer_errors() {
 
 #[test]
 fn empty_inputs() {
-    // L = 0: chefer and rollout give I; raw and gradcam have no layer to show.
+    // L = 0: chefer and rollout give I; raw and gradcam have no layer to show; gradsam is 0.
     let a = Array4::<f64>::zeros((0, 2, 3, 3));
     for m in [Method::Chefer, Method::Rollout, Method::GradRollout] {
         let r = relevancy::self_attn_full(a.view(), Some(a.view()), &p(m)).unwrap();
@@ -406,10 +406,13 @@ fn empty_inputs() {
         let row = relevancy::self_attn_row(a.view(), Some(a.view()), &p(m), 2).unwrap();
         assert_eq!(row.to_vec(), vec![0.0, 0.0, 1.0]);
     }
-    for m in [Method::Raw, Method::GradCam, Method::GradSam] {
+    for m in [Method::Raw, Method::GradCam] {
         let r = relevancy::self_attn_full(a.view(), Some(a.view()), &p(m));
         assert!(matches!(r, Err(RelevancyError::Layer { .. })), "{m:?}");
     }
+    // Grad-SAM's mean over no layer: 0.
+    let r = relevancy::self_attn_full(a.view(), Some(a.view()), &p(Method::GradSam)).unwrap();
+    assert_eq!(r, Array2::<f64>::zeros((3, 3)));
     // N = 0: an empty matrix, and no valid row.
     let a = Array4::<f64>::zeros((2, 2, 0, 0));
     for m in Method::ALL {

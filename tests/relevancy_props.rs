@@ -258,7 +258,7 @@ proptest! {
         let ld = s.a[1].dim().0;
         let q = s.a[1].dim().2;
         for p in all_params(ld) {
-            let needs_layer = !matches!(p.method, Method::Chefer);
+            let needs_layer = !matches!(p.method, Method::Chefer | Method::GradSam);
             let m = relevancy::encdec_full(&attn, Some(&grad), &p);
             if ld == 0 && needs_layer {
                 prop_assert!(m.is_err());

@@ -68,13 +68,15 @@ fn method_heads_norm_and_columns_switch() {
     keys(&mut a, "mmm");
     assert_eq!(a.choice().params.method, Method::GradCam);
     keys(&mut a, "m");
+    assert_eq!(a.choice().params.method, Method::GradSam);
+    keys(&mut a, "m");
     assert_eq!(
         a.choice().params.method,
         Method::Chefer,
         "the methods cycle"
     );
     keys(&mut a, "M");
-    assert_eq!(a.choice().params.method, Method::GradCam);
+    assert_eq!(a.choice().params.method, Method::GradSam);
     keys(&mut a, "w");
     assert_eq!(a.choice().params.heads, Heads::GradNorm);
     keys(&mut a, "ww");

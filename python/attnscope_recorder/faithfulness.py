@@ -14,7 +14,7 @@ recorded target value and the recorded action to 1e-6 relative (a module with ot
 refused, the difference named), then with tokens knocked out. Per step and target:
 
 - the ordering of each method x heads the inspector offers (`chefer_mean`, `chefer_gradnorm`,
-  `chefer_max`, `raw`, `rollout`, `grad-rollout`, `gradcam`, at the inspector's defaults: fusion
+  `chefer_max`, `raw`, `rollout`, `grad-rollout`, `gradcam`, `gradsam`, at the inspector's defaults: fusion
   mean, start layer 0, the last layer for raw and gradcam) and of each precomputed
   `steps/relevancy/<name>` (`relevancy/<name>`): the readout row as the NumPy reference
   `relevancy.py` computes it (the one tested equal to `attnscope relevancy --json`; a step with
@@ -64,6 +64,7 @@ KEYS: List[Tuple[str, str, str]] = [
     ("rollout", "rollout", "mean"),
     ("grad-rollout", "grad-rollout", "mean"),
     ("gradcam", "gradcam", "mean"),
+    ("gradsam", "gradsam", "mean"),
 ]
 SHAPLEY = "shapley"
 RANDOM = "random"

@@ -75,7 +75,7 @@ def test_start_layer_and_row_form():
         np.testing.assert_allclose(ref.chefer_row(a, g, i, "gradnorm", 1), full[i], rtol=1e-12)
 
 
-@pytest.mark.parametrize("method", ["chefer", "raw", "rollout", "grad-rollout", "gradcam"])
+@pytest.mark.parametrize("method", ["chefer", "raw", "rollout", "grad-rollout", "gradcam", "gradsam"])
 @pytest.mark.parametrize("heads,fusion", [("mean", "mean"), ("gradnorm", "max"), ("max", "min")])
 def test_absent_tokens_in_the_readout_row(method, heads, fusion):
     """A step whose m = 3 tokens sit at some of N = 5 positions, zeros in the rest

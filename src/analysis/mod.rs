@@ -7,6 +7,7 @@
 mod blank;
 mod colour;
 pub mod faith;
+pub mod stats;
 mod groups;
 mod maps;
 mod readout;

@@ -33,7 +33,7 @@
 //!    failure they stop and the error is the same as a check beforehand gives.)
 //!
 //! Edge cases: `L = 0` (or a start layer past every layer) gives the identity for chefer and
-//! rollout, and `R_de = 0` for encoder-decoder chefer; raw, gradcam and the encoder-decoder
+//! rollout, and `R_de = 0` for encoder-decoder chefer; Grad-SAM's mean over no layer is 0; raw, gradcam and the encoder-decoder
 //! rollouts need a layer and give [`RelevancyError::Layer`]. `N = 0` gives a 0 x 0 matrix
 //! (and no valid row). Finite inputs so large that products overflow give `NonFinite` with
 //! tensor `"result (overflow of finite inputs)"`: no NaN or Inf ever leaves the core.
@@ -445,11 +445,7 @@ fn plan<T: Value>(s: &Single<T>, p: &Params) -> Result<Plan, RelevancyError> {
         Method::GradRollout => Plan::GradRollout(start_layer("start layer", p.start_layer, l)?),
         Method::Raw => Plan::Raw(one_layer("layer", p.layer, l)?),
         Method::GradCam => Plan::GradCam(one_layer("layer", p.layer, l)?),
-        Method::GradSam => {
-            // Every layer; at least one.
-            one_layer("layer (Grad-SAM takes every layer)", -1, l)?;
-            Plan::GradSam
-        }
+        Method::GradSam => Plan::GradSam,
         Method::AttCat | Method::ValueNorm => return Err(reduction(p.method)),
         Method::Precomputed(_)
         | Method::Shapley
@@ -670,10 +666,7 @@ fn ed_plan<'s, 'a>(
         }
         Method::Raw => EdPlan::Raw(one_layer("layer", p.layer, ld)?),
         Method::GradCam => EdPlan::GradCam(one_layer("layer", p.layer, ld)?),
-        Method::GradSam => {
-            one_layer("layer (Grad-SAM takes every layer)", -1, ld)?;
-            EdPlan::GradSam
-        }
+        Method::GradSam => EdPlan::GradSam,
         Method::AttCat | Method::ValueNorm => return Err(reduction(p.method)),
         Method::Precomputed(_)
         | Method::Shapley
