@@ -258,7 +258,12 @@ fn gradsam_is_attention_times_positive_gradient_over_every_layer_and_head() {
     let mut neg = a.clone();
     neg[[0, 0, 0, 0]] = -1.0;
     // layer 0 head 0 row 0: [-1·2, 0·1] = [-2, 0]: the sum's row 0 becomes [-1, 1] / 4.
-    check_self(&neg, &g, p(Method::GradSam), array![[-0.25, 0.25], [0.5, 0.5]]);
+    check_self(
+        &neg,
+        &g,
+        p(Method::GradSam),
+        array![[-0.25, 0.25], [0.5, 0.5]],
+    );
     // All gradients ≤ 0: the map is 0.
     let negg = g.mapv(|_| -1.0);
     check_self(&a, &negg, p(Method::GradSam), Array2::<f64>::zeros((2, 2)));

@@ -91,11 +91,7 @@ fn diagnose(
             }
         }
         (
-            Method::AttCat
-            | Method::ValueNorm
-            | Method::AttnLrp
-            | Method::CpLrp
-            | Method::IntGrad,
+            Method::AttCat | Method::ValueNorm | Method::AttnLrp | Method::CpLrp | Method::IntGrad,
             _,
         ) => reduction_why(target, params).unwrap_or_default(),
         (Method::Chefer | Method::GradRollout, Some(g)) => {

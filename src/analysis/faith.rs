@@ -37,11 +37,9 @@ pub fn key_of(params: &Params) -> Option<String> {
         }
         Method::Rollout if at_defaults(false, true, true) => Some("rollout".into()),
         Method::GradRollout if at_defaults(false, true, false) => Some("grad-rollout".into()),
-        Method::GradSam
-        | Method::AttCat
-        | Method::AttnLrp
-        | Method::CpLrp
-        | Method::IntGrad => Some(params.method.name().to_string()),
+        Method::GradSam | Method::AttCat | Method::AttnLrp | Method::CpLrp | Method::IntGrad => {
+            Some(params.method.name().to_string())
+        }
         Method::Precomputed(name) => Some(format!("relevancy/{name}")),
         Method::Shapley => Some(SHAPLEY.into()),
         _ => None,

@@ -7,11 +7,11 @@
 mod blank;
 mod colour;
 pub mod faith;
-pub mod stats;
 mod groups;
 mod maps;
 mod readout;
 pub mod request;
+pub mod stats;
 mod step;
 pub mod stream;
 mod summary;

@@ -193,7 +193,10 @@ impl Method {
     /// Whether the map is of one target (the gradient methods, and the Shapley values);
     /// the others give one map whatever the target.
     pub fn per_target(self) -> bool {
-        self.needs_grad() || self == Method::Shapley || self == Method::AttCat || self.is_attribution()
+        self.needs_grad()
+            || self == Method::Shapley
+            || self == Method::AttCat
+            || self.is_attribution()
     }
     /// Whether the method needs the gradient of a target with respect to the attention.
     pub fn needs_grad(self) -> bool {
