@@ -161,7 +161,7 @@ fn targets_and_methods_by_name() {
     assert_eq!(r.target.as_deref(), Some("action"));
     // Methods: the core's, then the file's maps, listed where a name is none of them.
     let want =
-        format!("{a}: unknown method \"lrp\" (valid: chefer, raw, rollout, grad-rollout, gradcam)");
+        format!("{a}: unknown method \"lrp\" (valid: chefer, raw, rollout, grad-rollout, gradcam, gradsam)");
     for args in [
         vec!["relevancy", &f, "--method", "lrp"],
         vec!["print", &f, "--method", "lrp"],
