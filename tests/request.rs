@@ -160,8 +160,9 @@ fn targets_and_methods_by_name() {
     let r = Request::default().resolve(&ep).unwrap();
     assert_eq!(r.target.as_deref(), Some("action"));
     // Methods: the core's, then the file's maps, listed where a name is none of them.
-    let want =
-        format!("{a}: unknown method \"lrp\" (valid: chefer, raw, rollout, grad-rollout, gradcam, gradsam)");
+    let want = format!(
+        "{a}: unknown method \"lrp\" (valid: chefer, raw, rollout, grad-rollout, gradcam, gradsam)"
+    );
     for args in [
         vec!["relevancy", &f, "--method", "lrp"],
         vec!["print", &f, "--method", "lrp"],
