@@ -124,7 +124,8 @@ impl RowKey {
 
     /// The family and index whose row is the readout row of `params` over `layers` layers
     /// (indices resolved: a negative start layer or layer counts from the end). Precomputed
-    /// maps and Shapley values are read from the file, not reduced: `None`.
+    /// maps and Shapley values are read from the file, not reduced: `None`; so are the methods
+    /// no family reduces (Grad-SAM, AttCAT, value-norm, the replay's attributions).
     pub fn of(params: &Params, layers: usize) -> Option<Result<(RowKey, usize), RelevancyError>> {
         let (key, by_layer) = match params.method {
             Method::Chefer => (RowKey::Chefer(params.heads), false),
@@ -132,7 +133,16 @@ impl RowKey {
             Method::GradRollout => (RowKey::GradRollout, false),
             Method::Raw => (RowKey::Raw, true),
             Method::GradCam => (RowKey::GradCam, true),
-            Method::Precomputed(_) | Method::Shapley => return None,
+            // Read from the file, or (Grad-SAM, AttCAT, value-norm) not among the reduced
+            // families yet.
+            Method::Precomputed(_)
+            | Method::Shapley
+            | Method::GradSam
+            | Method::AttCat
+            | Method::ValueNorm
+            | Method::AttnLrp
+            | Method::CpLrp
+            | Method::IntGrad => return None,
         };
         let index = if by_layer {
             one_layer("layer", params.layer, layers)
