@@ -486,6 +486,7 @@ fn summary_has_the_faithfulness_of_its_map() {
 
 mod app {
     use super::*;
+    use attnscope::analysis::views::format;
     use common::harness::{app, keys, screen, settle, text};
 
     fn open(w: u16, h: u16) -> attnscope::tui::App {
@@ -517,19 +518,20 @@ mod app {
                 }
                 let m = f.means("action", key).unwrap();
                 let n = f.ranking("action").len();
-                let title = format!(
-                    "#{}/{n} gap {:.3} {}·mean",
-                    rank + 1,
-                    m.gap,
-                    p.method.name()
-                );
+                // The standing in the one label function the figures use.
+                let standing = format::standing(Some(rank + 1), n, m.gap, false);
+                assert!(standing.starts_with(&format!("#{}/{n} gap ", rank + 1)));
+                let title = format!("{standing} {}·mean", p.method.name());
                 let pos = s
                     .find(&title)
                     .unwrap_or_else(|| panic!("{title:?} in\n{s}"));
                 assert!(pos >= at, "{title} out of order");
                 at = pos;
             }
-            assert!(s.contains("ground truth shapley·mean"), "{s}");
+            let truth = f.means("action", SHAPLEY).unwrap();
+            let truth = format::standing(None, 0, truth.gap, true);
+            assert!(truth.starts_with("ground truth gap "), "{truth}");
+            assert!(s.contains(&format!("{truth} shapley·mean")), "{s}");
             // The step's table: the methods by this step's gap.
             let st = FaithTarget::load(&ep, "action").unwrap().step(2);
             assert!(s.contains("faithfulness action"));
@@ -549,6 +551,63 @@ mod app {
             }
             assert!(s.contains("random (mean)") && s.contains("exact"));
             snap("compare_faith", &a);
+        }
+    }
+
+    /// The screen labels what a figure labels with the same function: the share plot's axis
+    /// is the view model's words on screen and in the share figure
+    /// (`ShareLines::axis_label`), a heatmap's colour scale ends are `format::number` of the
+    /// view model's range as the heatmap figure's colour bar (`figure::fmt_tick`), the
+    /// comparison's standings are `format::standing`, the deletion figure's legend's function.
+    #[test]
+    fn the_screen_and_the_figures_label_alike() {
+        let ep = episode::open_one(&file()).unwrap();
+        let mut a = open(200, 60);
+        keys(&mut a, "ll");
+        settle(&mut a);
+        let s = text(&a);
+        let params = a.choice().params;
+        let lines = a.shares_of("action", params).expect("the share lines");
+        let fig = attnscope::export::share_figure(&ep, lines, 2);
+        let axis = lines.axis_label();
+        assert!(fig.y_desc.contains(&axis), "{} / {axis}", fig.y_desc);
+        assert!(
+            s.contains(&format!("FiLM: grad×input · {axis}")),
+            "{axis} in\n{s}"
+        );
+        // The heatmap's scale row: its range's ends as the figure's colour bar writes them.
+        let heat = a.heatmap("action", params).expect("the heatmap");
+        let hfig =
+            attnscope::export::heatmap_figure(&ep, heat, 2, attnscope::export::ramp::VIRIDIS);
+        assert_eq!(hfig.range, heat.range);
+        let (lo, hi) = heat.range;
+        let span = (hi - lo).abs();
+        for v in [lo, hi] {
+            assert_eq!(
+                attnscope::export::figure::fmt_tick(v, span),
+                format::number(v)
+            );
+        }
+        let scale = format!("{:>6} ", format::number(lo));
+        let row = s
+            .lines()
+            .find(|l| l.contains(&scale) && l.contains("per step"))
+            .unwrap_or_else(|| panic!("a scale row in\n{s}"));
+        assert!(
+            row.contains(&format!(" {}  per step", format::number(hi))),
+            "{row}"
+        );
+        // The comparison's panels: each standing as `format::standing` words it.
+        keys(&mut a, "c");
+        settle(&mut a);
+        let s = text(&a);
+        let f = ep.faithfulness.as_ref().unwrap();
+        let ranking = f.ranking("action");
+        for key in ranking.iter().filter(|k| params_of(k).heads == Heads::Mean) {
+            let m = f.means("action", key).unwrap();
+            let rank = m.rank.map(|r| r as usize);
+            let want = format::standing(rank, ranking.len(), m.gap, false);
+            assert!(s.contains(&want), "{want:?} in\n{s}");
         }
     }
 
@@ -598,7 +657,7 @@ mod app {
             .lines()
             .find(|l| l.contains("lang via FiLM"))
             .unwrap_or_else(|| panic!("{s}"));
-        let want = attnscope::tui::widgets::util::num(film[3]);
+        let want = attnscope::analysis::views::format::number(film[3]);
         assert!(line.contains(&want), "{line} / {want}");
         assert!(s.contains("FiLM: grad×input"));
     }

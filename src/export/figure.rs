@@ -662,8 +662,6 @@ pub struct FrameFig {
     pub legend: Option<String>,
 }
 
-/// How much of the ramp colour an overlaid pixel takes.
-pub const OVERLAY_ALPHA: f64 = 0.5;
 const CAPTION_H: usize = 24;
 const LEGEND_H: usize = 30;
 
@@ -684,11 +682,7 @@ impl FrameFig {
         let (r, cc) = (y * gr / h.max(1), x * gc / w.max(1));
         match ov.get([r, cc]) {
             Some(&v) if v.is_finite() => {
-                let o = self.ramp.rgb(v);
-                let mix = |a: u8, b: u8| {
-                    (a as f64 * (1.0 - OVERLAY_ALPHA) + b as f64 * OVERLAY_ALPHA).round() as u8
-                };
-                (mix(base.0, o.0), mix(base.1, o.1), mix(base.2, o.2))
+                views::overlay::blend(base, self.ramp.rgb(v), views::overlay::ALPHA)
             }
             _ => base,
         }

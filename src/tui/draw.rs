@@ -14,8 +14,9 @@ use super::app::App;
 use super::layout::{self, Areas, MIN_SIZE};
 use super::screens::inspect::Graphics;
 use super::state::Screen;
-use super::widgets::util::{fit, put};
+use super::widgets::util::put;
 use super::widgets::{keybar, scrubber};
+use crate::analysis::views::format::fit;
 
 /// A test hook: `ATTNSCOPE_TEST_PANIC=draw` in the environment of `attnscope open` makes
 /// drawing panic once the step has left 0 (the first screen draws normally), so that the
@@ -178,23 +179,13 @@ fn header(buf: &mut Buffer, areas: &Areas, app: &App) {
         _ => format!("browser · {} episodes", app.entries().len()),
     };
     let c = app.choice();
-    let mut params = format!(
-        "method {} · heads {}",
-        c.params.method.name(),
-        c.params.heads.name()
+    // The map in the view model's words (the figures' subtitle).
+    let right = format!(
+        " {} · norm {} · {} ",
+        crate::analysis::views::describe_params(&c.params),
+        c.norm.name(),
+        c.columns.name()
     );
-    let p = &c.params;
-    use crate::relevancy::Method as M;
-    if p.start_layer != 0 && matches!(p.method, M::Chefer | M::Rollout | M::GradRollout) {
-        params += &format!(" · from layer {}", p.start_layer);
-    }
-    if p.method == M::Rollout && p.fusion != crate::relevancy::Fusion::Mean {
-        params += &format!(" · fusion {}", p.fusion.name());
-    }
-    if matches!(p.method, M::Raw | M::GradCam) && p.layer != -1 {
-        params += &format!(" · layer {}", p.layer);
-    }
-    let right = format!(" {params} · norm {} · {} ", c.norm.name(), c.columns.name());
     let rw = right.chars().count() as u16;
     let avail = r.right().saturating_sub(x).saturating_sub(rw + 1) as usize;
     x = put(buf, r, x, r.y, &fit(&what, avail), th.bold());

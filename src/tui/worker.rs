@@ -563,9 +563,9 @@ pub fn apply_overlay(img: &mut RgbImage, ov: &Overlay) {
     for (x, y, p) in img.enumerate_pixels_mut() {
         let r = (y as usize * gr / h.max(1)).min(gr - 1);
         let c = (x as usize * gc / w.max(1)).min(gc - 1);
-        if let Some(((cr, cg, cb), a)) = cell[r * gc + c] {
-            let mix = |v: u8, o: u8| (v as f32 * (1.0 - a) + o as f32 * a).round() as u8;
-            p.0 = [mix(p.0[0], cr), mix(p.0[1], cg), mix(p.0[2], cb)];
+        if let Some((rgb, a)) = cell[r * gc + c] {
+            let (r, g, b) = overlay::blend((p.0[0], p.0[1], p.0[2]), rgb, a as f64);
+            p.0 = [r, g, b];
         }
     }
 }

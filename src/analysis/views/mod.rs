@@ -32,6 +32,17 @@ use crate::relevancy::{Method, Params};
 /// What a map is, in words: `target action · method chefer · heads mean` (the target only
 /// where the method uses one; the one parameter besides the method that changes it).
 pub fn describe(target: &str, params: &Params) -> String {
+    let s = describe_params(params);
+    if params.method.per_target() {
+        format!("target {target} · {s}")
+    } else {
+        s
+    }
+}
+
+/// [`describe`] without the target: `method chefer · heads mean` (the terminal's header, over
+/// heatmaps of several targets).
+pub fn describe_params(params: &Params) -> String {
     let mut s = format!("method {}", params.method.name());
     match params.method {
         Method::Chefer => s += &format!(" · heads {}", params.heads.name()),
@@ -54,9 +65,6 @@ pub fn describe(target: &str, params: &Params) -> String {
         )
     {
         s += &format!(" · from layer {}", params.start_layer);
-    }
-    if params.method.per_target() {
-        s = format!("target {target} · {s}");
     }
     s
 }

@@ -61,6 +61,18 @@ impl OverlayScale {
 /// How much of the ramp's colour an overlaid pixel takes.
 pub const ALPHA: f64 = 0.5;
 
+/// A frame's pixel `base` with an overlay's colour `over` laid over it at `alpha` (the screen's
+/// frames and the figures' alike; [`ALPHA`] is the overlays' one).
+pub fn blend(base: (u8, u8, u8), over: (u8, u8, u8), alpha: f64) -> (u8, u8, u8) {
+    let a = alpha.clamp(0.0, 1.0);
+    let mix = |b: u8, o: u8| (b as f64 * (1.0 - a) + o as f64 * a).round() as u8;
+    (
+        mix(base.0, over.0),
+        mix(base.1, over.1),
+        mix(base.2, over.2),
+    )
+}
+
 /// What lies over one camera's frame at one step.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameOverlay {

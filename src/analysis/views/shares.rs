@@ -28,6 +28,16 @@ pub struct ShareLines {
 /// The FiLM line's name.
 pub const FILM_LINE: &str = "lang via FiLM";
 
+/// A share axis's range in words, `axis 0.15–0.38` ([`ShareLines::axis_label`]; also of an
+/// axis two plots share, the pair screen's).
+pub fn axis_label((lo, hi): (f64, f64)) -> String {
+    format!(
+        "axis {}–{}",
+        super::format::number(lo),
+        super::format::number(hi)
+    )
+}
+
 impl ShareLines {
     /// The y range a plot of the shares uses: the data's, padded by a twentieth, within
     /// [0, 1], at least 0.02 tall, so that lines between 0.19 and 0.35 do not overlap in one
@@ -57,12 +67,7 @@ impl ShareLines {
 
     /// The y range in words, as the screen and the figures say it: `axis 0.15–0.38`.
     pub fn axis_label(&self) -> String {
-        let (lo, hi) = self.y_range();
-        format!(
-            "axis {}–{}",
-            super::format::number(lo),
-            super::format::number(hi)
-        )
+        axis_label(self.y_range())
     }
 
     /// The shares of a timeline (`None` for an episode without tokens).

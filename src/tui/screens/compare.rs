@@ -5,6 +5,7 @@
 use ratatui::buffer::Buffer;
 
 use super::{heatmap_props, Ctx, Effect, Need};
+use crate::analysis::views::format;
 use crate::analysis::{self, faith};
 use crate::relevancy::{Method, Params};
 use crate::tui::action::Action;
@@ -129,12 +130,10 @@ impl Compare {
                 .as_ref()
                 .map_or(0, |f| f.ranking(&target).len());
             let title = match means {
-                Some(_) if m == Method::Shapley => "ground truth".to_string(),
-                Some(f) => match f.rank {
-                    Some(r) if ranked > 0 => format!("#{r}/{ranked} gap {:.3}", f.gap),
-                    Some(r) => format!("#{r} gap {:.3}", f.gap),
-                    None => format!("gap {:.3}", f.gap),
-                },
+                Some(f) => {
+                    let rank = f.rank.and_then(|r| usize::try_from(r).ok());
+                    format::standing(rank, ranked, f.gap, m == Method::Shapley)
+                }
                 None => format!("{} →", if target.is_empty() { "—" } else { &target }),
             };
             let p = heatmap::HeatmapProps {

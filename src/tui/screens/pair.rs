@@ -6,10 +6,11 @@ use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
 
 use super::{heatmap_props, Ctx, Need};
+use crate::analysis::views::format::{self, fit};
 use crate::episode::Episode;
 use crate::tui::layout::Areas;
 use crate::tui::state::Panel;
-use crate::tui::widgets::util::{fit, put};
+use crate::tui::widgets::util::put;
 use crate::tui::widgets::{heatmap, shares};
 
 /// Which episode is paired with the open one.
@@ -41,11 +42,7 @@ impl Pair {
         let params = a.choice.params;
         let target = a.focused_target().unwrap_or_default();
         let describe = |ep: &Episode| {
-            let ok = match ep.succeeded() {
-                Some(true) => "success",
-                Some(false) => "failure",
-                None => "?",
-            };
+            let ok = format::outcome(ep.succeeded());
             format!(
                 "{} · {ok} · {} steps",
                 ep.task_name().unwrap_or_else(|| ep.address.clone()),

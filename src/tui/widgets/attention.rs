@@ -7,7 +7,8 @@ use ratatui::layout::Rect;
 use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
-use super::util::{cell, fit, fit as fit_str, num, panel, put};
+use super::util::{cell, panel, put};
+use crate::analysis::views::format::{fit, number};
 use crate::analysis::views::{AttentionMatrix, StackInfo};
 use crate::tui::state::MapsState;
 use crate::tui::theme::Theme;
@@ -229,9 +230,9 @@ pub fn draw_matrix(buf: &mut Buffer, inner: Rect, th: &Theme, am: &AttentionMatr
         x += 1;
     }
     let note = if br > 1 || bc > 1 {
-        format!(" {}   binned ({}×{} per cell, max)", num(mx), br, bc)
+        format!(" {}   binned ({}×{} per cell, max)", number(mx), br, bc)
     } else {
-        format!(" {}", num(mx))
+        format!(" {}", number(mx))
     };
     put(buf, inner, x, y, &note, th.dim());
 }
@@ -283,7 +284,7 @@ pub fn pixel_map(buf: &mut Buffer, r: Rect, th: &Theme, am: &AttentionMatrix) {
                     r,
                     x,
                     y + chh / 2,
-                    &fit_str(&text, cw.saturating_sub(1) as usize),
+                    &fit(&text, cw.saturating_sub(1) as usize),
                     style,
                 );
             }
@@ -364,11 +365,11 @@ fn draw_grid(
     if mr > 0 && cell_w.saturating_sub(2) / mc.max(1) >= 5 && cell_h < mr + 1 && avail > mr {
         cell_h = mr + 1;
     }
-    let fit = (avail / cell_h).max(1).min(layers);
+    let fits = (avail / cell_h).max(1).min(layers);
     let sel_l = p.layer.min(layers - 1);
     let sel_h = p.head.unwrap_or(cols - 1).min(cols - 1);
-    let first = sel_l.saturating_sub(fit / 2).min(layers - fit);
-    for (k, l) in (first..first + fit).enumerate() {
+    let first = sel_l.saturating_sub(fits / 2).min(layers - fits);
+    for (k, l) in (first..first + fits).enumerate() {
         for (h, m) in maps[l].iter().enumerate() {
             let x0 = inner.x + (h * cell_w) as u16;
             let y0 = inner.y + (k * cell_h) as u16;
@@ -383,7 +384,7 @@ fn draw_grid(
             let sel = l == sel_l && h == sel_h;
             let style = if sel { th.cursor() } else { th.dim() };
             let name = if sel { format!("▶ {name}") } else { name };
-            put(buf, inner, x0, y0, &fit_str(&name, cell_w - 1), style);
+            put(buf, inner, x0, y0, &fit(&name, cell_w - 1), style);
             // Below the name, the map; a blank row before the next layer's name where the
             // slot has a row to spare.
             let map_h = if cell_h >= mr + 2 {
@@ -398,10 +399,10 @@ fn draw_grid(
     let y = inner.bottom() - 1;
     let mut foot =
         String::from("each map scaled to its own maximum · [ ] layer · { } head · enter: open");
-    if fit < layers {
+    if fits < layers {
         foot = format!(
             "layers {first}–{} of {layers} shown ([ ] move) · {foot}",
-            first + fit - 1
+            first + fits - 1
         );
     }
     put(
@@ -410,6 +411,6 @@ fn draw_grid(
         inner.x,
         y,
         &foot,
-        if fit < layers { th.warn() } else { th.dim() },
+        if fits < layers { th.warn() } else { th.dim() },
     );
 }

@@ -5,7 +5,8 @@ use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
 use ratatui::text::{Line, Span};
 
-use super::util::{fit, fit_middle, panel, put};
+use super::util::{panel, put};
+use crate::analysis::views::format::{self, fit, fit_middle};
 use crate::episode::Episode;
 use crate::tui::layout::{browser_capacity, browser_first_row};
 use crate::tui::theme::Theme;
@@ -78,19 +79,25 @@ pub fn draw(
         return;
     }
     let w = inner.width as usize;
-    let file_w = w.saturating_sub(4 + 12 + 34 + 7 + 9 + 5).max(8);
+    let file_w = w.saturating_sub(4 + 12 + 34 + 7 + 10 + 5).max(8);
     let header = format!(
-        "{:>3} {:<12} {:<34} {:>6} {:<8} {}",
-        "#", "kind", "task", "steps", "success", "file"
+        "{:>3} {:<12} {:<34} {:>6} {:<9} {}",
+        "#", "kind", "task", "steps", "outcome", "file"
     );
     put(buf, inner, inner.x, inner.y, &header, th.dim());
     for (row, &i) in b.visible.iter().enumerate().skip(first).take(cap) {
         let e = &entries[i];
         let y = inner.y + 1 + (row - first) as u16;
-        let (succ, sst) = match e.succeeded() {
-            Some(true) => ("✓ yes", th.good()),
-            Some(false) => ("✗ no", th.bad()),
-            None => ("?", th.dim()),
+        let outcome = e.succeeded();
+        let succ = format!(
+            "{} {}",
+            format::outcome_mark(outcome),
+            format::outcome(outcome)
+        );
+        let sst = match outcome {
+            Some(true) => th.good(),
+            Some(false) => th.bad(),
+            None => th.dim(),
         };
         let task = e
             .task_name()
@@ -109,7 +116,7 @@ pub fn draw(
             e.steps
         );
         let x = put(buf, inner, inner.x, y, &line, style);
-        let x = put(buf, inner, x, y, &format!("{succ:<8} "), style.patch(sst));
+        let x = put(buf, inner, x, y, &format!("{succ:<9} "), style.patch(sst));
         // Cut in the middle: the end of an address (`#demo_12`) tells entries apart.
         let name = e.address.strip_prefix(dir).unwrap_or(&e.address);
         let mut x = put(buf, inner, x, y, &fit_middle(name, file_w), style);

@@ -7,7 +7,8 @@ use ratatui::text::{Line, Span};
 use ratatui::widgets::Widget;
 use ratatui_image::Image;
 
-use super::util::{fit, panel, put};
+use super::util::{panel, put};
+use crate::analysis::views::format::fit;
 use crate::tui::state::FrameState;
 use crate::tui::theme::Theme;
 

@@ -5,7 +5,8 @@ use ratatui::layout::Rect;
 use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
-use super::util::{fit, panel, put};
+use super::util::{panel, put};
+use crate::analysis::views::format::{self, fit};
 use crate::episode::Episode;
 use crate::tui::theme::Theme;
 
@@ -60,11 +61,11 @@ fn rows<'a>(th: &Theme, p: &EpisodeProps<'a>) -> Vec<Row<'a>> {
     };
     rows.push(("goal", goal.0, goal.1));
     rows.push((
-        "success",
-        match (ep.first_success(), &ep.success) {
-            (Some(s), _) => format!("first at step {s}"),
-            (None, Some(_)) => "never reached".to_string(),
-            (None, None) => "—".to_string(),
+        "outcome",
+        match ep.succeeded() {
+            // `outcome unknown` under its own key: the word alone.
+            None => format::outcome(None).to_string(),
+            s => format::outcome_line(s, ep.first_success()),
         },
         th.text(),
     ));
@@ -99,15 +100,7 @@ fn rows<'a>(th: &Theme, p: &EpisodeProps<'a>) -> Vec<Row<'a>> {
     }
     // Long values (LIBERO's bddl_file_content) are folded to their first line.
     rows.into_iter()
-        .map(|(k, v, st)| {
-            let lines = v.lines().count();
-            if lines > 1 {
-                let first = v.lines().next().unwrap_or_default().to_string();
-                (k, format!("{first} (+{} lines)", lines - 1), st)
-            } else {
-                (k, v, st)
-            }
-        })
+        .map(|(k, v, st)| (k, format::fold(&v), st))
         .collect()
 }
 

@@ -9,8 +9,9 @@ use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
 use super::shares::plot;
-use super::util::{cell, fit, panel, put};
+use super::util::{cell, panel, put};
 use crate::analysis::faith::{FaithStep, SHAPLEY};
+use crate::analysis::views::format::{fit, number as label};
 use crate::tui::theme::Theme;
 
 /// The ranking table's width.
@@ -228,14 +229,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &FaithProps) {
             }
         }
     }
-    put(
-        buf,
-        inner,
-        inner.x,
-        inner.y,
-        &format!("{hi:.2}"),
-        theme.dim(),
-    );
+    put(buf, inner, inner.x, inner.y, &label(hi), theme.dim());
     put(
         buf,
         inner,

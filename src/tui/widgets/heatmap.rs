@@ -7,7 +7,8 @@ use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
 use ratatui::text::{Line, Span};
 
-use super::util::{bar, cell, fit, fit_middle, num, panel, put};
+use super::util::{bar, cell, panel, put};
+use crate::analysis::views::format::{fit, fit_middle, number};
 use crate::analysis::views::heatmap::GROUP_ABOVE;
 use crate::analysis::views::{Heatmap, Rows};
 use crate::analysis::Normalisation;
@@ -116,15 +117,14 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
     let words = "⚠ degenerate target ";
     let warn_w = |w: &str| if v.warned { w.chars().count() } else { 0 };
     // The words where the title has room beside the columns' label; else the mark alone (the
-    // episode panel has the words), then the short label, then the short label alone.
+    // episode panel has the words) and the short label. The mark stays where the label has no
+    // room left (the panel then leaves the label out).
     let (warning, label) = if fits(warn_w(words), &mode_label) {
         (words, mode_label)
     } else if fits(warn_w("⚠ "), &mode_label) {
         ("⚠ ", mode_label)
-    } else if fits(warn_w("⚠ "), &mode_short) {
-        ("⚠ ", mode_short)
     } else {
-        ("", mode_short)
+        ("⚠ ", mode_short)
     };
     if v.warned && !warning.is_empty() {
         title.push(Span::styled(warning, theme.warn()));
@@ -267,7 +267,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
             inner,
             inner.x,
             y,
-            &format!("{:>w$} ", num(lo), w = 6),
+            &format!("{:>w$} ", number(lo), w = 6),
             theme.dim(),
         );
         let n = 12u16.min(inner.right().saturating_sub(x + 30)).max(4);
@@ -281,7 +281,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
             Normalisation::PerStep => "per step",
             Normalisation::PerEpisode => "per episode",
         };
-        let mut text = format!(" {}  {norm}", num(hi));
+        let mut text = format!(" {}  {norm}", number(hi));
         if data.rows == Rows::Groups {
             text.push_str("  grouped (e: expand)");
         } else if v.every_token && nrows > GROUP_ABOVE {

@@ -5,7 +5,8 @@ use ratatui::layout::Rect;
 use ratatui::text::{Line, Span};
 use ratatui::widgets::{Clear, Widget};
 
-use super::util::{fit, panel, put};
+use super::util::{panel, put};
+use crate::analysis::views::format::fit;
 use crate::tui::keymap::Keymap;
 use crate::tui::theme::Theme;
 

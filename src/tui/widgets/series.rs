@@ -7,7 +7,8 @@ use ratatui::layout::Rect;
 use ratatui::style::{Modifier, Style};
 use ratatui::text::{Line, Span};
 
-use super::util::{cell, fit, fit_middle, num, panel, put};
+use super::util::{cell, panel, put};
+use crate::analysis::views::format::{fit, fit_middle, number};
 use crate::episode::Series;
 use crate::tui::layout::{columns, window};
 use crate::tui::state::ColMode;
@@ -208,7 +209,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SeriesProps) {
                     inner,
                     inner.right().saturating_sub(VALUE_W),
                     y,
-                    &format!("{:>w$}", num(val), w = VALUE_W as usize),
+                    &format!("{:>w$}", number(val), w = VALUE_W as usize),
                     theme.text(),
                 );
             }
@@ -312,7 +313,7 @@ fn chunk_dim(
         inner,
         inner.right().saturating_sub(VALUE_W),
         y,
-        &format!("{:>w$}", num(first), w = VALUE_W as usize),
+        &format!("{:>w$}", number(first), w = VALUE_W as usize),
         theme.text(),
     );
 }

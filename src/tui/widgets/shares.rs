@@ -6,11 +6,14 @@ use ratatui::layout::Rect;
 use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
-use super::util::{cell, fit, num, panel, put};
-use crate::analysis::views::ShareLines;
+use super::util::{cell, panel, put};
+use crate::analysis::views::format::{fit, number};
+use crate::analysis::views::{shares, ShareLines};
 use crate::tui::theme::Theme;
 
-const LEGEND_W: u16 = 29;
+/// The legend: a mark, the group's name (13) and its value at the step (7), then the y axis's
+/// labels (5, right-aligned).
+const LEGEND_W: u16 = 30;
 /// Without colours the lines are told apart by a glyph each.
 const MONO_MARKS: [char; 8] = ['●', '○', '◆', '◇', '▲', '△', '■', '□'];
 
@@ -154,11 +157,15 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SharesProps) {
     let right = Line::from(Span::styled(
         match v.shares {
             Some(sh) => {
-                let (lo, hi) = v.axis.map_or_else(|| sh.y_range(), |a| a.range);
+                // The view model's words for its axis (the figure's), or for the one shared.
+                let axis = match v.axis {
+                    Some(a) => shares::axis_label(a.range),
+                    None => sh.axis_label(),
+                };
                 if sh.film.is_some() {
-                    format!("shares · FiLM: grad×input · axis {lo:.2}–{hi:.2} ")
+                    format!("shares · FiLM: grad×input · {axis} ")
                 } else {
-                    format!("share of the readout row · axis {lo:.2}–{hi:.2} ")
+                    format!("share of the readout row · {axis} ")
                 }
             }
             None => "share of the readout row ".to_string(),
@@ -209,7 +216,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SharesProps) {
             inner,
             inner.x + 2,
             y,
-            &format!("{:<13} {:>6}", fit(name, 13), num(val)),
+            &format!("{:<13} {:>7}", fit(name, 13), number(val)),
             theme.text(),
         );
     }
@@ -221,22 +228,12 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SharesProps) {
     }
     // The y axis spans the data's range (said at its ends), not 0..1.
     let (lo, hi) = v.axis.map_or_else(|| sh.y_range(), |a| a.range);
-    put(
-        buf,
-        inner,
-        cx.saturating_sub(5),
-        inner.y,
-        &format!("{hi:.2}"),
-        theme.dim(),
-    );
-    put(
-        buf,
-        inner,
-        cx.saturating_sub(5),
-        inner.y + h as u16 - 1,
-        &format!("{lo:.2}"),
-        theme.dim(),
-    );
+    // Right-aligned against the plot, a column apart.
+    for (y, v) in [(inner.y, hi), (inner.y + h as u16 - 1, lo)] {
+        let label = number(v);
+        let x = cx.saturating_sub(1 + label.chars().count() as u16);
+        put(buf, inner, x, y, &label, theme.dim());
+    }
     let series: Vec<Vec<f64>> = (0..names.len())
         .map(|g| values.column(g).to_vec())
         .collect();

@@ -1,4 +1,5 @@
-//! Small drawing helpers that never write outside their rectangle.
+//! Small drawing helpers that never write outside their rectangle. Numbers and fitted text come
+//! from `analysis::views::format`, as the figures' do.
 
 use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
@@ -6,6 +7,7 @@ use ratatui::style::Style;
 use ratatui::text::Line;
 use ratatui::widgets::{Block, Widget};
 
+use crate::analysis::views::format::fit;
 use crate::tui::theme::Theme;
 
 /// Writes `text` at (x, y), clipped to `clip`. Returns the x after the text.
@@ -65,37 +67,6 @@ pub fn panel(
     inner
 }
 
-/// Truncates to `n` characters, with an ellipsis when cut.
-pub fn fit(s: &str, n: usize) -> String {
-    let count = s.chars().count();
-    if count <= n {
-        s.to_string()
-    } else if n == 0 {
-        String::new()
-    } else {
-        let mut out: String = s.chars().take(n - 1).collect();
-        out.push('…');
-        out
-    }
-}
-
-/// A number in a few characters.
-pub fn num(x: f64) -> String {
-    if !x.is_finite() {
-        return "nan".into();
-    }
-    let a = x.abs();
-    if a != 0.0 && !(1e-3..1e4).contains(&a) {
-        format!("{x:.1e}")
-    } else if a >= 100.0 {
-        format!("{x:.0}")
-    } else if a >= 10.0 {
-        format!("{x:.1}")
-    } else {
-        format!("{x:.3}")
-    }
-}
-
 /// A progress bar of `width` cells.
 pub fn bar(done: usize, total: usize, width: usize) -> String {
     let f = if total == 0 {
@@ -128,23 +99,4 @@ pub fn paragraph(buf: &mut Buffer, area: Rect, lines: &[(String, Style)]) {
             }
         }
     }
-}
-
-/// `s` in at most `n` characters, cut in the middle (`eye_in…nd_03`) so that the end, which
-/// tells rows of one group apart, stays visible.
-pub fn fit_middle(s: &str, n: usize) -> String {
-    let count = s.chars().count();
-    if count <= n {
-        return s.to_string();
-    }
-    if n <= 1 {
-        return "…".chars().take(n).collect();
-    }
-    let tail = (n - 1) / 2;
-    let head = n - 1 - tail;
-    let chars: Vec<char> = s.chars().collect();
-    let mut out: String = chars[..head].iter().collect();
-    out.push('…');
-    out.extend(&chars[count - tail..]);
-    out
 }
