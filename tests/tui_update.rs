@@ -405,7 +405,7 @@ fn a_slow_or_panicking_save_does_not_hold_the_app() {
     keys(&mut a, "s");
     assert_eq!(
         a.status(),
-        Some("still saving the last view: one save at a time")
+        Some("still saving the last screen: one save at a time")
     );
     std::thread::sleep(Duration::from_millis(50));
     a.pump();

@@ -20,7 +20,7 @@ use crate::relevancy::Params;
 pub enum Action {
     // global
     Quit,
-    /// Close a popup, leave a sub-view, clear a filter; quit at the top.
+    /// Close a popup, leave a sub-screen, clear a filter; never quits (q does).
     Back,
     Help,
     Save,
@@ -76,13 +76,13 @@ pub enum Action {
     OverlayNext,
     /// Each camera's map over its own maximum, or scaled by the camera's share.
     OverlayScale,
-    // attention view
+    // attention screens
     StackNext,
     LayerPrev,
     LayerNext,
     HeadPrev,
     HeadNext,
-    /// The grid's selected map in the attention view.
+    /// The grid's selected map in the attention screen.
     OpenMap,
     // browser
     Up,

@@ -1,5 +1,5 @@
 //! `draw(&App, frame)`: reads the state, changes nothing. The frame every screen shares (the
-//! header, the scrubber, the key bar, the help over it) is drawn here; the screen on view
+//! header, the scrubber, the key bar, the help over it) is drawn here; the screen shown
 //! draws the rest from what it reads (`screens::Ctx`), turning it into each widget's props.
 //! Neither the screens nor the widgets see the app.
 

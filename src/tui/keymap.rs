@@ -250,7 +250,12 @@ impl Default for Keymap {
                             None,
                         ),
                         b(A::Help, &["?"], "help: every key", Some("help")),
-                        b(A::Save, &["s"], "save the current view", Some("save")),
+                        b(
+                            A::Save,
+                            &["s"],
+                            "save the current screen's figures",
+                            Some("save"),
+                        ),
                         b(
                             A::Reload,
                             &["r"],
@@ -346,7 +351,12 @@ impl Default for Keymap {
                         ),
                         b(A::BinToggle, &["z"], "long episodes: scroll / bin", None),
                         b(A::ExpandToggle, &["e"], "expand / group tokens", None),
-                        b(A::TargetNext, &["t"], "next target (comparison view)", None),
+                        b(
+                            A::TargetNext,
+                            &["t"],
+                            "next target (comparison screen)",
+                            None,
+                        ),
                         b(
                             A::StartLayerNext,
                             &["}"],

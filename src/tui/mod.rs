@@ -11,7 +11,7 @@
 //! - [`state`]: what the screens share: the screen, the panels, the playback, the choices, and
 //!   what the app holds of each episode;
 //! - [`draw`]: `draw(&App, frame)`: the header, the scrubber, the key bar and the help around
-//!   the screen on view; it only reads;
+//!   the screen shown; it only reads;
 //! - [`layout`]: the screen's geometry from a small [`layout::Shape`] (drawing and mouse
 //!   hit-testing share it); [`widgets`]: one per panel, drawn from its props;
 //! - [`theme`]: `themes/*.toml` and the one place colours are converted;
@@ -92,7 +92,7 @@ impl<F: Fn(&str) -> Result<Vec<Episode>, OpenError>> Opener for F {
     }
 }
 
-/// Why saving the view (`s`) failed; the status line says it after `save failed: `.
+/// Why saving the screen (`s`) failed; the status line says it after `save failed: `.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum SaveError {
     /// No saver here.
@@ -109,7 +109,7 @@ pub enum SaveError {
     Thread(String),
 }
 
-/// What `s` asks to save: the current view, as the export module renders it. Owned, for the
+/// What `s` asks to save: the current screen, as the export module renders it. Owned, for the
 /// saver runs on a thread of its own while the app goes on.
 #[derive(Debug, Clone)]
 pub struct SaveRequest {
@@ -126,7 +126,7 @@ pub struct SaveRequest {
     pub cache: std::sync::Arc<crate::analysis::Cache>,
 }
 
-/// Saves the current view (`s`): filled by the command line with the export module. Returns a
+/// Saves the current screen (`s`): filled by the command line with the export module. Returns a
 /// short message for the status line (e.g. the files written). Called off the UI thread.
 pub trait Saver: Send + Sync {
     fn save(&self, req: &SaveRequest) -> Result<String, SaveError>;

@@ -1,4 +1,4 @@
-//! The worker and the saver: what the screen on view needs, asked for where the app does not
+//! The worker and the saver: what the screen shown needs, asked for where the app does not
 //! hold it; the answers taken in as actions and kept in the episodes' caches.
 
 use super::*;
@@ -89,7 +89,7 @@ impl App {
 
     // ----- requests to the worker -----
 
-    /// What the screen on view needs now.
+    /// What the screen shown needs now.
     pub(super) fn needs(&self) -> Vec<Need> {
         let Some(ctx) = self.ctx() else {
             return Vec::new();
@@ -117,7 +117,7 @@ impl App {
         }
     }
 
-    /// Asks the worker for what the screen on view needs and the app does not hold.
+    /// Asks the worker for what the screen shown needs and the app does not hold.
     pub(super) fn request(&mut self) {
         let Some(ep) = self.episode().cloned() else {
             return;

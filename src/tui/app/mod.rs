@@ -5,7 +5,7 @@
 //! [`App::action_for_mouse`]); time, resizes and the threads' answers arrive as actions
 //! ([`App::pump`]); `update` applies what is the app's (steps, playback, the relevancy
 //! parameters, which screen, opening, saving, reloading) and hands each screen the actions of
-//! its own section. After each, the app asks the screen on view what it needs
+//! its own section. After each, the app asks the screen shown what it needs
 //! ([`screens::Need`]) and sends the worker what it does not hold. Drawing
 //! ([`super::draw`]) only reads, through the accessors.
 //!
@@ -209,7 +209,7 @@ impl App {
         Some(self.ctx()?.of(b, self.caches.get(&b.address)))
     }
 
-    /// The screen on view: the browser while nothing is open.
+    /// The screen shown: the browser while nothing is open.
     pub fn screen(&self) -> Screen {
         if self.episode().is_none() {
             Screen::Browser
@@ -402,7 +402,7 @@ impl App {
         ctx.cache?.frames.get(&key)
     }
 
-    /// The rectangles of the screen on view.
+    /// The rectangles of the screen shown.
     pub fn areas(&self) -> Areas {
         layout::compute(&self.shape(), self.area)
     }

@@ -384,7 +384,7 @@ impl App {
 
     pub(super) fn save(&mut self) {
         if self.saving.is_some() {
-            self.say("still saving the last view: one save at a time");
+            self.say("still saving the last screen: one save at a time");
             return;
         }
         let Some(req) = self.save_request() else {

@@ -1,4 +1,4 @@
-//! The plain attention view: the N×N attention of the current step for one layer and one head
+//! The plain attention screen's matrix: the N×N attention of the current step for one layer and one head
 //! (or the head mean), token labels on both axes; and a layers × heads grid of small maps.
 
 use ndarray::Array2;
