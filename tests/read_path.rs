@@ -62,7 +62,7 @@ fn check_blocks(ep: &Episode) -> usize {
         assert_eq!(block.len(), r.len(), "{}", ep.address);
         assert_eq!(block.start, r.start);
         for (i, s) in r.clone().enumerate() {
-            let want = ep.read_step(s, None).unwrap();
+            let want = absent_zero(ep.read_step(s, None).unwrap());
             let got = block.tensors(i, None);
             let at = format!("{} step {s} (block {r:?})", ep.address);
             assert_eq!(got.step, s, "{at}");
@@ -74,7 +74,7 @@ fn check_blocks(ep: &Episode) -> usize {
             );
             assert!(got.grad.is_none());
             for (k, name) in names.iter().enumerate() {
-                let want = ep.read_step(s, Some(name)).unwrap();
+                let want = absent_zero(ep.read_step(s, Some(name)).unwrap());
                 let got = block.tensors(i, Some(k));
                 let (g, w) = (got.grad.as_ref().unwrap(), want.grad.as_ref().unwrap());
                 assert_eq!(shape(g), shape(w), "{at} {name}");
@@ -84,6 +84,29 @@ fn check_blocks(ep: &Episode) -> usize {
         }
     }
     compared
+}
+
+/// A step with the values of its absent tokens' rows and columns set to 0, as a block gives
+/// them (it cuts such a step to its tokens as it reads it; padding may hold values in its own
+/// rows, which nothing reads).
+fn absent_zero(mut t: episode::StepTensors) -> episode::StepTensors {
+    let Some(idx) = t.present.clone() else {
+        return t;
+    };
+    let zero = |a: &mut StepAttn| {
+        if let StepAttn::SelfAttn(x) = a {
+            let n = x.shape()[2];
+            for j in (0..n).filter(|j| !idx.contains(j)) {
+                x.slice_mut(ndarray::s![.., .., j, ..]).fill(0.0);
+                x.slice_mut(ndarray::s![.., .., .., j]).fill(0.0);
+            }
+        }
+    };
+    zero(&mut t.attn);
+    if let Some(g) = t.grad.as_mut() {
+        zero(g);
+    }
+    t
 }
 
 const METHODS: [(Method, Heads); 7] = [
@@ -151,6 +174,24 @@ fn layouts() -> (tempfile::TempDir, Vec<PathBuf>) {
         .collect();
     files.sort();
     (dir, files)
+}
+
+#[test]
+fn steps_of_many_layer_chunks_read_on_several_threads_read_the_same() {
+    let dir = tempfile::tempdir().unwrap();
+    let st = std::process::Command::new(python::python())
+        .arg(fixtures::path("make_layouts.py"))
+        .arg(dir.path())
+        .arg("--big")
+        .status()
+        .expect("run make_layouts.py --big");
+    assert!(st.success(), "make_layouts.py --big failed");
+    for name in ["f16_big_layer_chunks.h5", "f16_big_layer_chunks_gzip.h5"] {
+        for ep in open(&dir.path().join(name)) {
+            assert_eq!(check_blocks(&ep), 3 + 1 + 2 + 1 + 1, "{name}");
+            check_timelines(&ep);
+        }
+    }
 }
 
 fn open(p: &Path) -> Vec<Episode> {

@@ -185,10 +185,40 @@ pub fn block_row(
     params: &Params,
     readout: &Readout,
 ) -> Result<Array1<f64>, AnalysisError> {
+    if let Some(idx) = block.cut_tokens(i) {
+        // Cut to its tokens in place by the reader: computed over them, in the file's width.
+        let err = |error| AnalysisError::Step {
+            step: block.start + i,
+            error,
+        };
+        let Ok(r) = idx.binary_search(&readout.index) else {
+            return Err(err(RelevancyError::Shape {
+                what: "token_mask".into(),
+                detail: format!("the readout token {} is absent at this step", readout.index),
+            }));
+        };
+        let exec = crate::par::relevancy_exec();
+        let own = match block.step(i, target) {
+            StepRef::F16(a, g) => relevancy::self_attn_row_with(a, g, params, r, exec),
+            StepRef::F32(a, g) => relevancy::self_attn_row_with(a, g, params, r, exec),
+            StepRef::F64(a, g) => relevancy::self_attn_row_with(a, g, params, r, exec),
+            StepRef::Tensors(..) => unreachable!("only single-stream blocks are cut"),
+        }
+        .map_err(err)?;
+        let mut row = Array1::zeros(block.n_tokens[i]);
+        for (j, &t) in idx.iter().enumerate() {
+            row[t] = own[j];
+        }
+        if readout.in_row && readout.index < row.len() {
+            row[readout.index] = 0.0;
+        }
+        return Ok(row);
+    }
     if block.present[i].is_some() {
         return readout_row(&block.tensors(i, target), params, readout);
     }
     let r = match block.step(i, target) {
+        StepRef::F16(a, g) => self_row(a, g, params, readout),
         StepRef::F32(a, g) => self_row(a, g, params, readout),
         StepRef::F64(a, g) => self_row(a, g, params, readout),
         StepRef::Tensors(a, g) => row_of(views_of(a, g), params, readout),

@@ -16,6 +16,10 @@ use super::AnalysisError;
 /// half), unless one step alone is more.
 pub const WINDOW_BYTES: usize = 2 << 20;
 
+/// Steps of at least this many values (attention and gradients) are worked on one at a time,
+/// each with every thread.
+pub const BIG_STEP_VALUES: usize = 32 << 20;
+
 /// One block: the steps read, and where the first one's result goes.
 #[derive(Debug, Clone, PartialEq, Eq)]
 struct Block {
@@ -75,8 +79,16 @@ pub fn map_steps<R: Send>(
     f: impl Fn(&StepBlock, usize) -> R + Sync,
     mut progress: impl FnMut(usize, usize) -> bool,
 ) -> Result<Option<Vec<R>>, AnalysisError> {
-    let threads = threads();
-    let per_step = step_values(ep, grads.len()).saturating_mul(8).max(1);
+    let values = step_values(ep, grads.len());
+    // A step this big (π0's: 217 M values) is read and computed one at a time, on every core
+    // (the reader decodes its chunks in parallel, the core fuses its maps in bands): two in
+    // flight would hold twice its bytes.
+    let threads = if values >= BIG_STEP_VALUES {
+        1
+    } else {
+        threads()
+    };
+    let per_step = values.saturating_mul(8).max(1);
     let mut window = (WINDOW_BYTES / per_step).max(1);
     if threads > 1 {
         // Blocks enough for every worker to have several: an even finish.

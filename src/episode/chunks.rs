@@ -92,8 +92,9 @@ impl std::fmt::Debug for Decoder {
     }
 }
 
-/// Floats decoded into: f32 (from float16 or float32) or f64.
+/// Floats decoded into: float16 kept as float16, f32 (from float16 or float32) or f64.
 pub enum Out<'a> {
+    F16(&'a mut [half::f16]),
     F32(&'a mut [f32]),
     F64(&'a mut [f64]),
 }
@@ -101,6 +102,7 @@ pub enum Out<'a> {
 impl Out<'_> {
     fn len(&self) -> usize {
         match self {
+            Out::F16(o) => o.len(),
             Out::F32(o) => o.len(),
             Out::F64(o) => o.len(),
         }
@@ -258,6 +260,18 @@ fn convert(src: &[u8], elem: Elem, shuffled: bool, elems: usize, out: Out) {
             } else {
                 for (x, b) in o.iter_mut().zip(src.chunks_exact(4)) {
                     *x = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                }
+            }
+        }
+        (Elem::F16, Out::F16(o)) => {
+            if shuffled {
+                let (p0, p1) = src.split_at(elems);
+                for (i, x) in o.iter_mut().enumerate() {
+                    *x = half::f16::from_le_bytes([p0[i], p1[i]]);
+                }
+            } else {
+                for (x, b) in o.iter_mut().zip(src.chunks_exact(2)) {
+                    *x = half::f16::from_le_bytes([b[0], b[1]]);
                 }
             }
         }
@@ -421,7 +435,7 @@ mod tests {
             let mut out = vec![0f32; 300];
             d.decode(
                 &stored,
-                &Pipeline(pipe),
+                &Pipeline(pipe.clone()),
                 0,
                 Elem::F16,
                 300,
@@ -430,6 +444,18 @@ mod tests {
             .unwrap();
             let want: Vec<f32> = h.iter().map(|x| x.to_f32()).collect();
             assert_eq!(out, want);
+            // Kept as float16.
+            let mut kept = vec![half::f16::ZERO; 300];
+            d.decode(
+                &stored,
+                &Pipeline(pipe),
+                0,
+                Elem::F16,
+                300,
+                Out::F16(&mut kept),
+            )
+            .unwrap();
+            assert_eq!(kept, h);
         }
         let w: Vec<f64> = v.iter().map(|&x| x as f64 * 1.000001).collect();
         let raw: Vec<u8> = w.iter().flat_map(|x| x.to_le_bytes()).collect();

@@ -482,11 +482,12 @@ impl H5Tree {
 #[derive(Debug, Clone)]
 enum StepPlan {
     Direct(Arc<DirectPlan>),
-    /// Other layouts (contiguous, compact, chunks that cut a step), filters (fletcher32, szip,
-    /// n-bit, scale-offset, ...), types (big-endian, non-IEEE), chunks never written (fill
-    /// values): HDF5 reads the block, converting to f32 (`narrow`, a float16/32 file) or f64.
+    /// Other layouts (contiguous, compact, chunks that cut a step other than by whole layers),
+    /// filters (fletcher32, szip, n-bit, scale-offset, ...), types (big-endian, non-IEEE),
+    /// chunks never written (fill values): HDF5 reads the block, in the file's width (float16
+    /// kept as float16) or converting to f32 or f64.
     Hdf5 {
-        narrow: bool,
+        width: Elem,
     },
 }
 
@@ -512,8 +513,15 @@ struct DirectPlan {
     /// Values in one step, and steps in one chunk.
     step_elems: usize,
     chunk_steps: usize,
+    /// Chunks per step along the second axis (layers): 1 where a chunk holds whole steps; with
+    /// more (π0-size steps, a layer per chunk), a chunk holds one step (`chunk_steps` = 1).
+    parts: usize,
+    /// Rows of the second axis in one part, and the values of one part (one chunk's share of a
+    /// step).
+    part_rows: usize,
+    part_elems: usize,
     steps: usize,
-    /// By chunk number along the first axis.
+    /// By chunk number: step chunk `k`, part `p` at `k * parts + p`.
     chunks: Vec<ChunkLoc>,
     /// Read with `pread`, without the HDF5 lock. `None`: the addresses did not check out
     /// against `H5Dread_chunk`, which then reads each chunk (under the lock).
@@ -547,8 +555,13 @@ impl H5Tree {
     fn make_plan(&self, path: &str) -> Result<StepPlan, EpisodeError> {
         let ds = self.dataset(path)?;
         let desc = self.type_of(&ds, path)?;
-        let narrow = !matches!(desc, TypeDescriptor::Float(FloatSize::U8));
-        let fallback = StepPlan::Hdf5 { narrow };
+        let width = match desc {
+            TypeDescriptor::Float(FloatSize::U8) => Elem::F64,
+            TypeDescriptor::Float(FloatSize::U4) => Elem::F32,
+            TypeDescriptor::Float(_) => Elem::F16,
+            _ => Elem::F64,
+        };
+        let fallback = StepPlan::Hdf5 { width };
         if self.swmr.load(std::sync::atomic::Ordering::Relaxed) {
             return Ok(fallback);
         }
@@ -574,24 +587,46 @@ impl H5Tree {
         if shape.is_empty() || shape[0] == 0 || chunk.len() != shape.len() || chunk[0] == 0 {
             return Ok(fallback);
         }
-        if chunk[1..] != shape[1..] {
+        // Whole steps per chunk, or one step per chunk cut into whole rows of its first axis
+        // (a layer, or a few, per chunk).
+        let parts = if chunk[1..] == shape[1..] {
+            1
+        } else if shape.len() >= 2 && chunk[0] == 1 && chunk[1] > 0 && chunk[2..] == shape[2..] {
+            shape[1].div_ceil(chunk[1])
+        } else {
             return Ok(fallback);
-        }
+        };
         let Some(pipeline) = Pipeline::of(&ds.filters()) else {
             return Ok(fallback);
         };
         let step_elems: usize = shape[1..].iter().product();
+        let part_rows = if parts == 1 {
+            shape.get(1).copied().unwrap_or(1)
+        } else {
+            chunk[1]
+        };
+        let part_elems = if parts == 1 {
+            step_elems
+        } else {
+            part_rows * shape[2..].iter().product::<usize>()
+        };
         let chunk_steps = chunk[0];
-        let n_chunks = shape[0].div_ceil(chunk_steps);
+        let n_chunks = shape[0].div_ceil(chunk_steps) * parts;
         let mut table: Vec<Option<ChunkLoc>> = vec![None; n_chunks];
         let mut odd = false;
         let file = self.handle()?;
         let small = SmallCache::new(file.id());
         let visited = ds.chunks_visit(|c| {
-            let k = (c.offset[0] as usize) / chunk_steps;
-            let whole = c.offset[1..].iter().all(|&o| o == 0)
-                && (c.offset[0] as usize).is_multiple_of(chunk_steps);
-            match table.get_mut(k) {
+            let o0 = c.offset[0] as usize;
+            let o1 = c.offset.get(1).copied().unwrap_or(0) as usize;
+            let (k, p) = (
+                o0 / chunk_steps,
+                if parts == 1 { 0 } else { o1 / part_rows },
+            );
+            let whole = c.offset.iter().skip(2).all(|&o| o == 0)
+                && o0.is_multiple_of(chunk_steps)
+                && (parts > 1 && o1.is_multiple_of(part_rows) || parts == 1 && o1 == 0);
+            match table.get_mut(k * parts + p) {
                 Some(slot @ None) if whole => {
                     *slot = Some(ChunkLoc {
                         addr: c.addr,
@@ -627,6 +662,9 @@ impl H5Tree {
             step_shape: shape[1..].to_vec(),
             step_elems,
             chunk_steps,
+            parts,
+            part_rows,
+            part_elems,
             steps: shape[0],
             chunks,
             file: None,
@@ -635,7 +673,7 @@ impl H5Tree {
         // The addresses are the library's; the bytes at them must be what H5Dread_chunk reads
         // (a user block, or a library that reports addresses otherwise, would differ).
         let first = plan.chunks[0];
-        let Ok(by_hdf5) = read_chunk_hdf5(&ds, &chunk_offset(shape.len(), 0), first.size) else {
+        let Ok(by_hdf5) = read_chunk_hdf5(&ds, &chunk_offset(shape.len(), 0, 0), first.size) else {
             return Ok(fallback);
         };
         let file = std::fs::File::open(&self.path).map_err(|e| EpisodeError::io(&self.path, e))?;
@@ -654,7 +692,7 @@ impl H5Tree {
         &self,
         path: &str,
         steps: std::ops::Range<usize>,
-        narrow: bool,
+        width: Elem,
     ) -> Result<(Floats, Vec<usize>), EpisodeError> {
         let ds = self.dataset(path)?;
         let shape = ds.shape();
@@ -668,36 +706,39 @@ impl H5Tree {
         }
         let mut out = vec![steps.len()];
         out.extend(&shape[1..]);
-        check_size(
-            &self.path,
-            &format!("reading '{path}'"),
-            &out,
-            if narrow { 4 } else { 8 },
-        )?;
+        check_size(&self.path, &format!("reading '{path}'"), &out, width.size())?;
         let mut parts = vec![SliceOrIndex::from(steps.clone())];
         parts.extend((1..shape.len()).map(|_| SliceOrIndex::from(..)));
         let sel = Selection::from(Hyperslab::from(parts));
         let err = |e| h5err(&self.path, format!("reading dataset '{path}'"), e);
-        let data = if narrow {
-            Floats::F32(
+        let data = match width {
+            Elem::F16 => Floats::F16(
+                ds.read_slice::<half::f16, _, IxDyn>(sel)
+                    .map_err(err)?
+                    .into_raw_vec_and_offset()
+                    .0,
+            ),
+            Elem::F32 => Floats::F32(
                 ds.read_slice::<f32, _, IxDyn>(sel)
                     .map_err(err)?
                     .into_raw_vec_and_offset()
                     .0,
-            )
-        } else {
-            Floats::F64(
+            ),
+            Elem::F64 => Floats::F64(
                 ds.read_slice::<f64, _, IxDyn>(sel)
                     .map_err(err)?
                     .into_raw_vec_and_offset()
                     .0,
-            )
+            ),
         };
         Ok((data, shape[1..].to_vec()))
     }
 
-    /// Steps `steps` of a dataset read by `plan`: the stored bytes of the chunks that hold
-    /// them (adjacent chunks in one read), decoded on this thread.
+    /// Steps `steps` of a dataset read by `plan`, in the file's width (float16 kept): the
+    /// stored bytes of the chunks that hold them (adjacent chunks in one read), decoded outside
+    /// the HDF5 library's lock, runs of chunks on several threads where the read is large and
+    /// the caller is not a worker of a parallel map already. A run of unfiltered chunks is read
+    /// straight into the output (one copy, as h5py's read makes).
     fn read_floats_direct(
         &self,
         path: &str,
@@ -705,22 +746,13 @@ impl H5Tree {
         steps: std::ops::Range<usize>,
     ) -> Result<Floats, EpisodeError> {
         let se = plan.step_elems;
-        let wide = plan.elem == Elem::F64;
         check_size(
             &self.path,
             &format!("reading '{path}'"),
             &[steps.len(), se],
-            if wide { 8 } else { 4 },
+            plan.elem.size(),
         )?;
         let n = steps.len() * se;
-        let mut data = if wide {
-            Floats::F64(vec![0.0; n])
-        } else {
-            Floats::F32(vec![0.0; n])
-        };
-        if steps.is_empty() {
-            return Ok(data);
-        }
         if steps.end > plan.steps {
             return Err(EpisodeError::invalid(
                 &self.path,
@@ -729,107 +761,312 @@ impl H5Tree {
                 format!("{} steps", plan.steps),
             ));
         }
-        let cs = plan.chunk_steps;
-        let chunk_elems = cs * se;
-        let (k0, k1) = (steps.start / cs, (steps.end - 1) / cs);
-        let fail = |c: usize, message: String| EpisodeError::Hdf5 {
-            path: self.path.clone(),
-            what: format!(
-                "reading dataset '{path}' (the chunk of steps {}..{})",
-                c * cs,
-                ((c + 1) * cs).min(plan.steps)
-            ),
-            message,
+        let mut data = match plan.elem {
+            Elem::F16 => Floats::F16(vec![half::f16::ZERO; n]),
+            Elem::F32 => Floats::F32(vec![0.0; n]),
+            Elem::F64 => Floats::F64(vec![0.0; n]),
         };
-        let mut k = k0;
-        while k <= k1 {
-            // A run k..=j of chunks close together in the file: one read.
-            let first = plan.chunks[k];
-            let (start, mut end, mut j) = (first.addr, first.addr + first.size, k);
-            if plan.file.is_some() {
-                while j < k1 {
-                    let next = plan.chunks[j + 1];
-                    let close = next.addr >= end && next.addr - end <= MAX_GAP;
-                    if !close || next.addr + next.size - start > MAX_SPAN {
-                        break;
-                    }
-                    end = next.addr + next.size;
-                    j += 1;
-                }
-            }
-            let bytes = match (&plan.file, &plan.dataset) {
-                (Some(file), _) => {
-                    use std::os::unix::fs::FileExt;
-                    let mut b = vec![0u8; (end - start) as usize];
-                    file.read_exact_at(&mut b, start).map_err(|e| {
-                        fail(
-                            k,
-                            format!(
-                                "its stored bytes could not be read ({e}): is the file truncated?"
-                            ),
-                        )
-                    })?;
-                    b
-                }
-                (None, Some(ds)) => {
-                    read_chunk_hdf5(ds, &chunk_offset(plan.rank, k * cs), first.size)
-                        .map_err(|m| fail(k, m))?
-                }
-                (None, None) => unreachable!("a direct plan reads by pread or by HDF5"),
-            };
-            DECODER.with_borrow_mut(|dec| -> Result<(), EpisodeError> {
-                for c in k..=j {
-                    let loc = plan.chunks[c];
-                    let off = (loc.addr - start) as usize;
-                    let stored = &bytes[off..off + loc.size as usize];
-                    let c_first = c * cs;
-                    let a = steps.start.max(c_first);
-                    let b = steps.end.min(c_first + cs);
-                    let (out_off, len) = ((a - steps.start) * se, (b - a) * se);
-                    let skip = (a - c_first) * se;
-                    let decode = |out: Out| {
-                        dec.decode(
-                            stored,
-                            &plan.pipeline,
-                            loc.mask,
-                            plan.elem,
-                            chunk_elems,
-                            out,
-                        )
-                    };
-                    let res = match &mut data {
-                        Floats::F32(d) => decode_part(
-                            &mut d[out_off..out_off + len],
-                            skip,
-                            |x: &mut [f32]| Out::F32(x),
-                            decode,
-                        ),
-                        Floats::F64(d) => decode_part(
-                            &mut d[out_off..out_off + len],
-                            skip,
-                            |x: &mut [f64]| Out::F64(x),
-                            decode,
-                        ),
-                    };
-                    res.map_err(|e| fail(c, e.0))?;
-                }
-                Ok(())
-            })?;
-            k = j + 1;
+        if steps.is_empty() {
+            return Ok(data);
+        }
+        let runs = plan.runs(&steps);
+        let threads = if crate::par::in_worker() || n * plan.elem.size() < PAR_READ_BYTES {
+            1
+        } else {
+            crate::par::threads().min(runs.len())
+        };
+        match &mut data {
+            Floats::F16(d) => self.read_runs(path, plan, &steps, &runs, d, threads)?,
+            Floats::F32(d) => self.read_runs(path, plan, &steps, &runs, d, threads)?,
+            Floats::F64(d) => self.read_runs(path, plan, &steps, &runs, d, threads)?,
         }
         Ok(data)
     }
+
+    /// Reads and decodes `runs` into `out` (the block's values), on up to `threads` threads.
+    fn read_runs<T: Decoded>(
+        &self,
+        path: &str,
+        plan: &DirectPlan,
+        steps: &std::ops::Range<usize>,
+        runs: &[Run],
+        out: &mut [T],
+        threads: usize,
+    ) -> Result<(), EpisodeError> {
+        // Each run's part of the output: disjoint, in order.
+        let mut parts: Vec<&mut [T]> = Vec::with_capacity(runs.len());
+        let mut rest = out;
+        let mut at = 0;
+        for r in runs {
+            let (_, tail) = rest.split_at_mut(r.out.start - at);
+            let (mine, tail) = tail.split_at_mut(r.out.len());
+            parts.push(mine);
+            rest = tail;
+            at = r.out.end;
+        }
+        if threads <= 1 {
+            for (r, part) in runs.iter().zip(parts) {
+                self.read_run(path, plan, steps, r, part)?;
+            }
+            return Ok(());
+        }
+        let jobs: Vec<std::sync::Mutex<Option<&mut [T]>>> = parts
+            .into_iter()
+            .map(|p| std::sync::Mutex::new(Some(p)))
+            .collect();
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let failed: std::sync::Mutex<Option<(usize, EpisodeError)>> = Default::default();
+        std::thread::scope(|s| {
+            let work = || loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(job) = jobs.get(i) else { break };
+                if failed.lock().unwrap_or_else(|e| e.into_inner()).is_some() {
+                    break;
+                }
+                let part = job
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .take()
+                    .expect("each run taken once");
+                if let Err(e) = self.read_run(path, plan, steps, &runs[i], part) {
+                    let mut f = failed.lock().unwrap_or_else(|e| e.into_inner());
+                    // The first run in order that failed is the one reported.
+                    if f.as_ref().is_none_or(|(j, _)| i < *j) {
+                        *f = Some((i, e));
+                    }
+                }
+            };
+            for _ in 1..threads {
+                // No thread from the system: this one does the work alone.
+                let _ = std::thread::Builder::new().spawn_scoped(s, work);
+            }
+            work();
+        });
+        match failed.into_inner().unwrap_or_else(|e| e.into_inner()) {
+            Some((_, e)) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// One run of adjacent chunks into `out` (its share of the block).
+    fn read_run<T: Decoded>(
+        &self,
+        path: &str,
+        plan: &DirectPlan,
+        steps: &std::ops::Range<usize>,
+        run: &Run,
+        out: &mut [T],
+    ) -> Result<(), EpisodeError> {
+        let cs = plan.chunk_steps;
+        let fail = |c: usize, message: String| {
+            let k = c / plan.parts;
+            let part = if plan.parts > 1 {
+                format!(", part {} of {}", c % plan.parts, plan.parts)
+            } else {
+                String::new()
+            };
+            EpisodeError::Hdf5 {
+                path: self.path.clone(),
+                what: format!(
+                    "reading dataset '{path}' (the chunk of steps {}..{}{part})",
+                    k * cs,
+                    ((k + 1) * cs).min(plan.steps)
+                ),
+                message,
+            }
+        };
+        let first = plan.chunks[run.chunks.start];
+        let last = plan.chunks[run.chunks.end - 1];
+        let (start, end) = (first.addr, last.addr + last.size);
+        let truncated = |c: usize, e: std::io::Error| {
+            fail(
+                c,
+                format!("its stored bytes could not be read ({e}): is the file truncated?"),
+            )
+        };
+        // Unfiltered chunks, one after the other in the file, each holding exactly its share
+        // of the output: read straight into it.
+        if let (Some(file), true) = (&plan.file, run.raw) {
+            use std::os::unix::fs::FileExt;
+            return file
+                .read_exact_at(T::bytes_mut(out), start)
+                .map_err(|e| truncated(run.chunks.start, e));
+        }
+        let bytes = match (&plan.file, &plan.dataset) {
+            (Some(file), _) => {
+                use std::os::unix::fs::FileExt;
+                let mut b = vec![0u8; (end - start) as usize];
+                file.read_exact_at(&mut b, start)
+                    .map_err(|e| truncated(run.chunks.start, e))?;
+                b
+            }
+            (None, Some(ds)) => {
+                let c = run.chunks.start;
+                let (k, p) = (c / plan.parts, c % plan.parts);
+                let row = if plan.parts > 1 {
+                    p * plan.part_rows
+                } else {
+                    0
+                };
+                read_chunk_hdf5(ds, &chunk_offset(plan.rank, k * cs, row), first.size)
+                    .map_err(|m| fail(c, m))?
+            }
+            (None, None) => unreachable!("a direct plan reads by pread or by HDF5"),
+        };
+        let chunk_elems = if plan.parts > 1 {
+            plan.part_elems
+        } else {
+            cs * plan.step_elems
+        };
+        DECODER.with_borrow_mut(|dec| -> Result<(), EpisodeError> {
+            let mut written = 0;
+            for c in run.chunks.clone() {
+                let loc = plan.chunks[c];
+                let off = (loc.addr - start) as usize;
+                let stored = &bytes[off..off + loc.size as usize];
+                let (skip, len) = plan.share(c, steps);
+                let decode = |o: Out| {
+                    dec.decode(stored, &plan.pipeline, loc.mask, plan.elem, chunk_elems, o)
+                };
+                decode_part(&mut out[written..written + len], skip, T::out, decode)
+                    .map_err(|e| fail(c, e.0))?;
+                written += len;
+            }
+            Ok(())
+        })
+    }
 }
+
+/// Reads of at least this many bytes have their runs of chunks read and decoded on several
+/// threads (π0's step: 434 MB; BAKU's blocks of steps, at most 2 MB, stay on their worker).
+const PAR_READ_BYTES: usize = 4 << 20;
+
+/// Chunks read in one call, and the part of the block's output they fill.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Run {
+    /// Chunk numbers (into the plan's table).
+    chunks: std::ops::Range<usize>,
+    /// Values of the block's output.
+    out: std::ops::Range<usize>,
+    /// Every chunk unfiltered, exactly its share of the output, and adjacent in the file: the
+    /// run's bytes are the output's.
+    raw: bool,
+}
+
+impl DirectPlan {
+    /// The chunk numbers that hold `steps`, in order.
+    fn chunk_range(&self, steps: &std::ops::Range<usize>) -> std::ops::Range<usize> {
+        let cs = self.chunk_steps;
+        let (k0, k1) = (steps.start / cs, (steps.end - 1) / cs);
+        k0 * self.parts..(k1 + 1) * self.parts
+    }
+
+    /// Of chunk `c`'s values, how many to skip and how many go to the block of `steps`.
+    fn share(&self, c: usize, steps: &std::ops::Range<usize>) -> (usize, usize) {
+        let se = self.step_elems;
+        if self.parts > 1 {
+            // One step per chunk; the last part of a step may be cut (an edge chunk).
+            let p = c % self.parts;
+            let len = self.part_elems.min(se - p * self.part_elems);
+            return (0, len);
+        }
+        let cs = self.chunk_steps;
+        let c_first = c * cs;
+        let a = steps.start.max(c_first);
+        let b = steps.end.min(c_first + cs);
+        ((a - c_first) * se, (b - a) * se)
+    }
+
+    /// Whether chunk `c` is stored unfiltered (no filter in its pipeline that it did not skip).
+    fn unfiltered(&self, c: usize) -> bool {
+        let mask = self.chunks[c].mask;
+        (0..self.pipeline.0.len()).all(|i| i < 32 && mask & (1 << i) != 0)
+    }
+
+    /// The runs of the block `steps`: adjacent chunks close together in the file (at most
+    /// [`MAX_SPAN`] bytes, gaps of at most [`MAX_GAP`]) in one read each.
+    fn runs(&self, steps: &std::ops::Range<usize>) -> Vec<Run> {
+        let range = self.chunk_range(steps);
+        let es = self.elem.size();
+        let mut out: Vec<Run> = Vec::new();
+        let mut at = 0;
+        let mut c = range.start;
+        while c < range.end {
+            let first = self.chunks[c];
+            let (skip, len) = self.share(c, steps);
+            let exact = |c: usize, skip: usize, len: usize| {
+                skip == 0 && self.unfiltered(c) && self.chunks[c].size == (len * es) as u64
+            };
+            let mut run = Run {
+                chunks: c..c + 1,
+                out: at..at + len,
+                raw: exact(c, skip, len),
+            };
+            let mut end = first.addr + first.size;
+            if self.file.is_some() {
+                while run.chunks.end < range.end {
+                    let j = run.chunks.end;
+                    let next = self.chunks[j];
+                    let close = next.addr >= end && next.addr - end <= MAX_GAP;
+                    if !close || next.addr + next.size - first.addr > MAX_SPAN {
+                        break;
+                    }
+                    let (s, l) = self.share(j, steps);
+                    run.raw = run.raw && next.addr == end && exact(j, s, l);
+                    end = next.addr + next.size;
+                    run.chunks.end += 1;
+                    run.out.end += l;
+                }
+            }
+            at = run.out.end;
+            c = run.chunks.end;
+            out.push(run);
+        }
+        out
+    }
+}
+
+/// An output element type of the decoder.
+trait Decoded: Copy + Default + Send + Sync {
+    fn out(x: &mut [Self]) -> Out<'_>;
+    /// The values' bytes, as the file stores them (little-endian, the machine's order).
+    fn bytes_mut(x: &mut [Self]) -> &mut [u8];
+}
+
+macro_rules! decoded {
+    ($t:ty, $variant:ident) => {
+        impl Decoded for $t {
+            fn out(x: &mut [Self]) -> Out<'_> {
+                Out::$variant(x)
+            }
+            fn bytes_mut(x: &mut [Self]) -> &mut [u8] {
+                let n = std::mem::size_of_val(x);
+                // SAFETY: `$t` is a plain IEEE float (half::f16 is a transparent u16): every
+                // byte pattern is a valid value, it has no padding, and u8 has alignment 1; the
+                // slice covers exactly the values' bytes. Only little-endian targets read here
+                // (`make_plan` takes the direct path for the native float types alone).
+                unsafe { std::slice::from_raw_parts_mut(x.as_mut_ptr().cast::<u8>(), n) }
+            }
+        }
+    };
+}
+decoded!(half::f16, F16);
+decoded!(f32, F32);
+decoded!(f64, F64);
 
 thread_local! {
     /// Each reading thread's inflater and scratch buffers, kept between blocks.
     static DECODER: std::cell::RefCell<Decoder> = std::cell::RefCell::new(Decoder::default());
 }
 
-/// The offset of the chunk that starts at step `first_step`.
-fn chunk_offset(rank: usize, first_step: usize) -> Vec<u64> {
+/// The offset of the chunk that starts at step `first_step` and row `first_row` of the second
+/// axis.
+fn chunk_offset(rank: usize, first_step: usize, first_row: usize) -> Vec<u64> {
     let mut o = vec![0u64; rank];
     o[0] = first_step as u64;
+    if rank > 1 {
+        o[1] = first_row as u64;
+    }
     o
 }
 
@@ -1031,7 +1268,7 @@ impl Tree for H5Tree {
                 self.read_floats_direct(path, &plan, steps)?,
                 plan.step_shape.clone(),
             )),
-            StepPlan::Hdf5 { narrow } => self.read_floats_hdf5(path, steps, narrow),
+            StepPlan::Hdf5 { width } => self.read_floats_hdf5(path, steps, width),
         }
     }
 

@@ -30,10 +30,12 @@ pub struct StepTensors {
     pub grad: Option<StepAttn>,
 }
 
-/// Floats in the width the file stores them: float16 and float32 as f32 (float16 widened
-/// exactly), float64 as f64.
+/// Floats in the width the file stores them (float16, float32, float64): the relevancy core
+/// widens each value exactly as it loads it, so a float16 step stays a quarter of its f64 size
+/// in memory.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Floats {
+    F16(Vec<half::f16>),
     F32(Vec<f32>),
     F64(Vec<f64>),
 }
@@ -41,8 +43,27 @@ pub enum Floats {
 impl Floats {
     pub fn len(&self) -> usize {
         match self {
+            Floats::F16(v) => v.len(),
             Floats::F32(v) => v.len(),
             Floats::F64(v) => v.len(),
+        }
+    }
+    /// Bytes per value.
+    pub fn width(&self) -> usize {
+        match self {
+            Floats::F16(_) => 2,
+            Floats::F32(_) => 4,
+            Floats::F64(_) => 8,
+        }
+    }
+    /// The values in at least `width` bytes each (exactly: every float16 is an f32, every f32
+    /// an f64), to give the tensors of one step one type.
+    pub fn widened(self, width: usize) -> Floats {
+        match (self, width) {
+            (Floats::F16(v), 4) => Floats::F32(v.into_iter().map(f32::from).collect()),
+            (Floats::F16(v), 8) => Floats::F64(v.into_iter().map(f64::from).collect()),
+            (Floats::F32(v), 8) => Floats::F64(v.into_iter().map(f64::from).collect()),
+            (f, _) => f,
         }
     }
     pub fn is_empty(&self) -> bool {
@@ -72,6 +93,9 @@ pub enum BlockData {
         shape: [usize; 4],
         attn: Floats,
         grads: Vec<Floats>,
+        /// Whether the steps with absent tokens (`present`) are stored cut to their tokens
+        /// ([`StepBlock::cut_present`]): `[L, H, m, m]` at the start of the step's place.
+        cut: bool,
     },
     /// Any other layout, step by step as f64, already cut: `grads[target][step]`.
     Steps {
@@ -84,6 +108,7 @@ pub enum BlockData {
 /// tokens.
 #[derive(Debug, Clone)]
 pub enum StepRef<'a> {
+    F16(ArrayView4<'a, half::f16>, Option<ArrayView4<'a, half::f16>>),
     F32(ArrayView4<'a, f32>, Option<ArrayView4<'a, f32>>),
     F64(ArrayView4<'a, f64>, Option<ArrayView4<'a, f64>>),
     /// An encoder-decoder step (or a source that reads step by step).
@@ -103,32 +128,107 @@ impl StepBlock {
     pub fn step(&self, i: usize, target: Option<usize>) -> StepRef<'_> {
         let nt = self.n_tokens[i];
         match &self.data {
-            BlockData::SelfAttn { shape, attn, grads } => match attn {
-                Floats::F32(a) => StepRef::F32(
-                    step_view(a, i, shape, nt),
-                    target.and_then(|t| match grads.get(t) {
-                        Some(Floats::F32(g)) => Some(step_view(g, i, shape, nt)),
-                        _ => None,
-                    }),
-                ),
-                Floats::F64(a) => StepRef::F64(
-                    step_view(a, i, shape, nt),
-                    target.and_then(|t| match grads.get(t) {
-                        Some(Floats::F64(g)) => Some(step_view(g, i, shape, nt)),
-                        _ => None,
-                    }),
-                ),
-            },
+            BlockData::SelfAttn {
+                shape,
+                attn,
+                grads,
+                cut,
+            } => {
+                let m = self.cut_tokens_of(*cut, i).map(<[usize]>::len);
+                match attn {
+                    Floats::F16(a) => StepRef::F16(
+                        step_view(a, i, shape, nt, m),
+                        target.and_then(|t| match grads.get(t) {
+                            Some(Floats::F16(g)) => Some(step_view(g, i, shape, nt, m)),
+                            _ => None,
+                        }),
+                    ),
+                    Floats::F32(a) => StepRef::F32(
+                        step_view(a, i, shape, nt, m),
+                        target.and_then(|t| match grads.get(t) {
+                            Some(Floats::F32(g)) => Some(step_view(g, i, shape, nt, m)),
+                            _ => None,
+                        }),
+                    ),
+                    Floats::F64(a) => StepRef::F64(
+                        step_view(a, i, shape, nt, m),
+                        target.and_then(|t| match grads.get(t) {
+                            Some(Floats::F64(g)) => Some(step_view(g, i, shape, nt, m)),
+                            _ => None,
+                        }),
+                    ),
+                }
+            }
             BlockData::Steps { attn, grads } => {
                 StepRef::Tensors(&attn[i], target.and_then(|t| grads.get(t)).map(|g| &g[i]))
             }
         }
     }
 
-    /// Step `start + i` as [`StepTensors`] (f64, cut), with the `target`-th gradient.
+    /// The tokens of step `start + i` where its views ([`StepBlock::step`]) are cut to them
+    /// (`[L, H, m, m]`, token `idx[k]` at position `k`); `None` where they hold every token.
+    pub fn cut_tokens(&self, i: usize) -> Option<&[usize]> {
+        match &self.data {
+            BlockData::SelfAttn { cut, .. } => self.cut_tokens_of(*cut, i),
+            BlockData::Steps { .. } => None,
+        }
+    }
+
+    fn cut_tokens_of(&self, cut: bool, i: usize) -> Option<&[usize]> {
+        if cut {
+            self.present[i].as_deref()
+        } else {
+            None
+        }
+    }
+
+    /// Cuts, in place, each step with absent tokens (`present`) to the tokens it has: the rows
+    /// and columns of its tokens packed at the start of the step's place, in the file's width,
+    /// so that the core computes over them without a copy of the step (a π0 step with an empty
+    /// camera and a padded prompt: 612 of its 868 tokens). Idempotent.
+    pub fn cut_present(&mut self) {
+        let BlockData::SelfAttn {
+            shape,
+            attn,
+            grads,
+            cut,
+        } = &mut self.data
+        else {
+            return;
+        };
+        if *cut {
+            return;
+        }
+        let m: usize = shape.iter().product();
+        for (i, p) in self.present.iter_mut().enumerate() {
+            let Some(idx) = p else { continue };
+            // Tokens past `n_tokens` are padding too.
+            idx.retain(|&t| t < self.n_tokens[i].min(shape[2]));
+            let region = i * m..(i + 1) * m;
+            for fl in std::iter::once(&mut *attn).chain(grads.iter_mut()) {
+                match fl {
+                    Floats::F16(v) => pack(&mut v[region.clone()], shape, idx),
+                    Floats::F32(v) => pack(&mut v[region.clone()], shape, idx),
+                    Floats::F64(v) => pack(&mut v[region.clone()], shape, idx),
+                }
+            }
+        }
+        *cut = true;
+    }
+
+    /// Step `start + i` as [`StepTensors`] (f64, every token: a cut step's absent tokens 0),
+    /// with the `target`-th gradient.
     pub fn tensors(&self, i: usize, target: Option<usize>) -> StepTensors {
+        if let Some(idx) = self.cut_tokens(i) {
+            return self.uncut_tensors(i, target, idx);
+        }
         let widen32 = |v: ArrayView4<f32>| v.mapv(f64::from);
+        let widen16 = |v: ArrayView4<half::f16>| v.mapv(f64::from);
         let (attn, grad) = match self.step(i, target) {
+            StepRef::F16(a, g) => (
+                StepAttn::SelfAttn(widen16(a)),
+                g.map(|g| StepAttn::SelfAttn(widen16(g))),
+            ),
             StepRef::F32(a, g) => (
                 StepAttn::SelfAttn(widen32(a)),
                 g.map(|g| StepAttn::SelfAttn(widen32(g))),
@@ -149,9 +249,82 @@ impl StepBlock {
     }
 }
 
-/// Step `i` of a block of `[L, H, N, N]` steps, cut to its `nt` valid tokens.
-fn step_view<'a, T>(v: &'a [T], i: usize, shape: &[usize; 4], nt: usize) -> ArrayView4<'a, T> {
+impl StepBlock {
+    /// A cut step put back among every token, as f64, zeros at the absent ones.
+    fn uncut_tensors(&self, i: usize, target: Option<usize>, idx: &[usize]) -> StepTensors {
+        let BlockData::SelfAttn { shape, .. } = &self.data else {
+            unreachable!("only single-stream blocks are cut")
+        };
+        let nt = self.n_tokens[i].min(shape[2]);
+        let spread = |v: ArrayView4<f64>| {
+            let mut out = Array4::<f64>::zeros((shape[0], shape[1], nt, nt));
+            for l in 0..shape[0] {
+                for h in 0..shape[1] {
+                    for (a, &p) in idx.iter().enumerate() {
+                        for (b, &q) in idx.iter().enumerate() {
+                            out[[l, h, p, q]] = v[[l, h, a, b]];
+                        }
+                    }
+                }
+            }
+            out
+        };
+        let (attn, grad) = match self.step(i, target) {
+            StepRef::F16(a, g) => (
+                spread(a.mapv(f64::from).view()),
+                g.map(|g| spread(g.mapv(f64::from).view())),
+            ),
+            StepRef::F32(a, g) => (
+                spread(a.mapv(f64::from).view()),
+                g.map(|g| spread(g.mapv(f64::from).view())),
+            ),
+            StepRef::F64(a, g) => (spread(a), g.map(spread)),
+            StepRef::Tensors(..) => unreachable!("only single-stream blocks are cut"),
+        };
+        StepTensors {
+            step: self.start + i,
+            n_tokens: self.n_tokens[i],
+            present: self.present[i].clone(),
+            attn: StepAttn::SelfAttn(attn),
+            grad: grad.map(StepAttn::SelfAttn),
+        }
+    }
+}
+
+/// The rows and columns `idx` (increasing) of every `[N, N]` map of one `[L, H, N, N]` step,
+/// packed in place at its start: each value moves to an index at or before its own, in
+/// increasing order, so nothing is overwritten before it is read.
+fn pack<T: Copy>(v: &mut [T], shape: &[usize; 4], idx: &[usize]) {
+    let (n, k) = (shape[2], idx.len());
+    let mut w = 0;
+    for map in 0..shape[0] * shape[1] {
+        let base = map * n * n;
+        for &r in idx {
+            let row = base + r * n;
+            for &c in idx {
+                v[w] = v[row + c];
+                w += 1;
+            }
+        }
+    }
+    debug_assert_eq!(w, shape[0] * shape[1] * k * k);
+}
+
+/// Step `i` of a block of `[L, H, N, N]` steps, cut to its `nt` valid tokens; a step packed to
+/// `m` tokens ([`StepBlock::cut_present`]) as `[L, H, m, m]`.
+fn step_view<'a, T>(
+    v: &'a [T],
+    i: usize,
+    shape: &[usize; 4],
+    nt: usize,
+    cut: Option<usize>,
+) -> ArrayView4<'a, T> {
     let m: usize = shape.iter().product();
+    if let Some(k) = cut {
+        let len = shape[0] * shape[1] * k * k;
+        return ArrayView4::from_shape((shape[0], shape[1], k, k), &v[i * m..i * m + len])
+            .expect("a cut step fits its place");
+    }
     let v = ArrayView4::from_shape(
         (shape[0], shape[1], shape[2], shape[3]),
         &v[i * m..(i + 1) * m],

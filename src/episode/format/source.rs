@@ -140,23 +140,29 @@ impl Source for FormatSource {
             .iter()
             .map(|t| read(&join(&join("steps/grad", t), "self")))
             .collect::<Result<Vec<_>, _>>()?;
-        // One width for the step: a float64 tensor beside float32 ones widens them.
-        let mut attn = attn;
-        if matches!(attn, Floats::F64(_)) || grads.iter().any(|g| matches!(g, Floats::F64(_))) {
-            attn = widen(attn);
-            grads = grads.into_iter().map(widen).collect();
-        }
+        // One width for the step: the widest tensor's (a float64 gradient beside float16
+        // attention widens the attention, exactly).
+        let width = grads.iter().map(Floats::width).fold(attn.width(), usize::max);
+        let attn = attn.widened(width);
+        grads = grads.into_iter().map(|g| g.widened(width)).collect();
         let n_tokens = match &self.n_tokens {
             Some(v) => v[steps.clone()].to_vec(),
             None => vec![n; steps.len()],
         };
         let present = steps.clone().map(|s| self.present(s)).collect();
-        Ok(StepBlock {
+        let mut block = StepBlock {
             start: steps.start,
             n_tokens,
             present,
-            data: BlockData::SelfAttn { shape, attn, grads },
-        })
+            data: BlockData::SelfAttn {
+                shape,
+                attn,
+                grads,
+                cut: false,
+            },
+        };
+        block.cut_present();
+        Ok(block)
     }
 
     fn close(&self) {
@@ -295,9 +301,3 @@ impl Source for FormatSource {
     }
 }
 
-fn widen(f: Floats) -> Floats {
-    match f {
-        Floats::F32(v) => Floats::F64(v.into_iter().map(f64::from).collect()),
-        f => f,
-    }
-}
