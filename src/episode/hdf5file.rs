@@ -762,9 +762,9 @@ impl H5Tree {
             ));
         }
         let mut data = match plan.elem {
-            Elem::F16 => Floats::F16(vec![half::f16::ZERO; n]),
-            Elem::F32 => Floats::F32(vec![0.0; n]),
-            Elem::F64 => Floats::F64(vec![0.0; n]),
+            Elem::F16 => Floats::F16(zeroed(n)),
+            Elem::F32 => Floats::F32(zeroed(n)),
+            Elem::F64 => Floats::F64(zeroed(n)),
         };
         if steps.is_empty() {
             return Ok(data);
@@ -1025,6 +1025,39 @@ impl DirectPlan {
         out
     }
 }
+
+/// `n` zero values (all bits 0), from memory the system hands over zeroed (no pass to clear
+/// it); a buffer of [`HUGE_BYTES`] or more asks for transparent huge pages, as NumPy does for
+/// its large arrays: a π0 step's 434 MB then faults in 2 MB at a time instead of 4 KB (about
+/// a fifth of reading it, measured, went to faulting it in page by page).
+fn zeroed<T: Decoded>(n: usize) -> Vec<T> {
+    let bytes = n.saturating_mul(std::mem::size_of::<T>());
+    if n == 0 || bytes < HUGE_BYTES {
+        return vec![T::default(); n];
+    }
+    let layout = std::alloc::Layout::array::<T>(n).expect("a size check_size allowed");
+    // SAFETY: `layout` has a non-zero size; alloc_zeroed returns memory of that layout, all
+    // bits 0 (or null, handled). All-zero bits are a valid value of every Decoded type (0.0),
+    // so the Vec's `n` values are initialised; it owns the allocation with the same layout
+    // (capacity `n`, as Vec's own allocation would have it) and frees it.
+    unsafe {
+        let p = std::alloc::alloc_zeroed(layout);
+        if p.is_null() {
+            std::alloc::handle_alloc_error(layout);
+        }
+        // Advice only: where the kernel does not take it, pages are 4 KB as before.
+        let page = 4096usize;
+        let start = (p as usize).div_ceil(page) * page;
+        let end = (p as usize + bytes) / page * page;
+        if end > start {
+            libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE);
+        }
+        Vec::from_raw_parts(p.cast::<T>(), n, n)
+    }
+}
+
+/// Buffers at least this large ask for huge pages.
+const HUGE_BYTES: usize = 4 << 20;
 
 /// An output element type of the decoder.
 trait Decoded: Copy + Default + Send + Sync {

@@ -296,14 +296,22 @@ impl StepBlock {
 /// increasing order, so nothing is overwritten before it is read.
 fn pack<T: Copy>(v: &mut [T], shape: &[usize; 4], idx: &[usize]) {
     let (n, k) = (shape[2], idx.len());
+    // Runs of consecutive tokens (a camera's patches, the prompt's words): one move each.
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    for &c in idx {
+        match runs.last_mut() {
+            Some((s, len)) if *s + *len == c => *len += 1,
+            _ => runs.push((c, 1)),
+        }
+    }
     let mut w = 0;
     for map in 0..shape[0] * shape[1] {
         let base = map * n * n;
         for &r in idx {
             let row = base + r * n;
-            for &c in idx {
-                v[w] = v[row + c];
-                w += 1;
+            for &(c, len) in &runs {
+                v.copy_within(row + c..row + c + len, w);
+                w += len;
             }
         }
     }

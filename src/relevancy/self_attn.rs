@@ -183,7 +183,7 @@ fn chefer_states_serial<T: Value>(
 pub(crate) const PAR_MIN_VALUES: usize = 1 << 19;
 
 /// The most memory the parallel row path holds in fused maps at once.
-const PAR_MAX_BYTES: usize = 64 << 20;
+const PAR_MAX_BYTES: usize = 16 << 20;
 
 /// How many of the caller's `threads` the row path of this step uses: 1 below
 /// [`PAR_MIN_VALUES`] or with fewer than two layers to fuse.
@@ -303,8 +303,9 @@ fn chefer_states_par<T: Value>(
     }
     let (n, hn) = (attn.nk, attn.heads);
     let layers: Vec<usize> = (k0..attn.layers).rev().collect();
-    // Up to `PAR_MAX_BYTES` of maps at once: every layer for the sizes this is for (N = 256,
-    // 12 layers: 6 MiB), in waves beyond.
+    // Up to `PAR_MAX_BYTES` of maps at once: every layer at N = 256 (12 layers: 6 MiB), in
+    // waves beyond (π0, N = 868: two 6 MiB maps a wave; fresh memory is faulted in page by
+    // page, and more maps cost more than the waves' thread starts).
     let per_wave = (PAR_MAX_BYTES / (8 * n * n).max(1)).clamp(1, layers.len());
     // Each thread fuses one band of rows of every layer of a wave: the same work for each, no
     // barrier until the wave is done.

@@ -1,0 +1,170 @@
+#!/usr/bin/env python3
+"""Issue 22's benchmarks at π0 size, each against its floor or target in one run (the machine is
+shared and noisy: read the ratios). Episodes from benches/make_pi0_episode.py.
+
+    pi0.py full FILE [--steps 1,2] [--reps 5] [--bin target/release/attnscope]
+        The readout row of one step from the full tensors (`attnscope relevancy FILE --step S
+        --json`, the whole process: open, read, compute, print) against one h5py read of the
+        same step's attention and gradient (`f[...][s]` of each, timed alone in a warm
+        process: the floor, what a user's script cannot go below), alternated, best of
+        --reps each; and the process's peak memory (max RSS) against the step's bytes.
+        Targets (issue 22): <= 1.5x the read, <= 1.5x the bytes.
+    pi0.py size FILE
+        Bytes per step of a reduced episode (the file's size over its steps, and per dataset
+        group), and 300 steps of it against 1 GB.
+    pi0.py open FILE [--reps 5] [--bin ...]
+        Open + first screen: `attnscope print FILE --width 200 --height 60 --color always`
+        (the inspector's screen rendered once, timelines of both heatmaps included), the whole
+        process, best of --reps. Target: <= 1 s.
+    pi0.py summary DIR [--reps 3] [--bin ...]
+        `attnscope summary DIR --format json` over the episodes of DIR, the whole process.
+
+Run the episode maker first, e.g. (about 10 s a step here, resumable):
+    .venv/bin/python benches/make_pi0_episode.py /work/data/pi0-read/pi0_full4.h5 --steps 4 --full all
+    .venv/bin/python benches/make_pi0_episode.py /work/data/pi0-read/pi0_reduced300.h5 --steps 300
+"""
+import argparse
+import os
+import resource
+import subprocess
+import sys
+import time
+
+
+def run(cmd):
+    """Wall time, peak RSS (bytes) and CPU time (user + system, s) of one process."""
+    t = time.perf_counter()
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, ru = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t
+    err = p.stderr.read().decode()
+    p.stderr.close()
+    if os.waitstatus_to_exitcode(status) != 0:
+        sys.exit(f"{' '.join(cmd)} failed: {err}")
+    return wall, ru.ru_maxrss * 1024, ru.ru_utime + ru.ru_stime
+
+
+def cpu():
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
+# One h5py read of a step in a fresh process (after import and open): wall and CPU seconds.
+FRESH = """
+import resource, sys, time
+import h5py
+f = h5py.File(sys.argv[1], "r")
+k, target = int(sys.argv[2]), sys.argv[3]
+a, g = f["steps/attn/self"], f[f"steps/grad/{target}/self"]
+ru = resource.getrusage(resource.RUSAGE_SELF)
+c, t = ru.ru_utime + ru.ru_stime, time.perf_counter()
+x = a[k]
+y = g[k]
+w = time.perf_counter() - t
+ru = resource.getrusage(resource.RUSAGE_SELF)
+print(w, ru.ru_utime + ru.ru_stime - c)
+"""
+
+
+def full(a):
+    import h5py
+    import numpy as np
+    f = h5py.File(a.file, "r")
+    st = f["steps"]
+    targets = list(st["grad"].attrs.get("targets", sorted(st["grad"])))
+    target = targets[0]
+    kept = list(st["kept"][()]) if "kept" in st else list(range(st["attn/self"].shape[0]))
+    steps = [int(s) for s in a.steps.split(",")] if a.steps else kept[:2]
+    attn, grad = st["attn/self"], st[f"grad/{target}/self"]
+    step_bytes = int(np.prod(attn.shape[1:])) * attn.dtype.itemsize * 2
+    print(f"{a.file}: attention {attn.dtype} {attn.shape[1:]}, chunks {attn.chunks}, "
+          f"compression {attn.compression}; one step's attention + {target} gradient = "
+          f"{step_bytes / 1e6:.1f} MB")
+    print("wall: best of the reps; CPU: user + system time, best of the reps (what the load on a "
+          "shared machine changes least)")
+    print(f"{'step':>5} {'h5py read wall/CPU (s)':>23} {'attnscope row wall/CPU (s)':>27} "
+          f"{'ratio wall':>10} {'ratio CPU':>10} {'peak RSS (MB)':>14} {'RSS/step':>9}")
+    for s in steps:
+        k = kept.index(s)
+        # The read in a process of its own, as attnscope's is: its first read faults in fresh
+        # memory (a warm process reuses the pages of the read before).
+        fresh = []
+        for _ in range(a.reps):
+            out = subprocess.run([sys.executable, "-c", FRESH, a.file, str(k), target],
+                                 capture_output=True, text=True, check=True).stdout.split()
+            fresh.append((float(out[0]), float(out[1])))
+        fr, fc = min(fresh)
+        reads, rcpu, rows, wcpu, rss = [], [], [], [], []
+        for _ in range(a.reps):
+            c, t = cpu(), time.perf_counter()
+            x = attn[k]
+            y = grad[k]
+            reads.append(time.perf_counter() - t)
+            rcpu.append(cpu() - c)
+            del x, y
+            w, m, c = run([a.bin, "relevancy", a.file, "--step", str(s), "--target", target, "--json"])
+            rows.append(w)
+            wcpu.append(c)
+            rss.append(m)
+        r, w, rc, wc = min(reads), min(rows), min(rcpu), min(wcpu)
+        print(f"{s:>5} {r:>11.3f} / {rc:>9.3f} {w:>13.3f} / {wc:>11.3f} {w / r:>9.2f}x {wc / rc:>9.2f}x "
+              f"{max(rss) / 1e6:>14.0f} {max(rss) / step_bytes:>8.2f}x   (warm h5py process)")
+        print(f"{'':>5} {fr:>11.3f} / {fc:>9.3f} {'':>27} {w / fr:>9.2f}x {wc / fc:>9.2f}x"
+              f"{'':>25}(h5py's first read in a fresh process)")
+    print("targets: row <= 1.5x the read; peak memory <= 1.5x the step's bytes")
+
+
+def size(a):
+    import h5py
+    f = h5py.File(a.file, "r")
+    T = f["steps/t"].shape[0]
+    total = os.path.getsize(a.file)
+    groups = {}
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Dataset):
+            key = "/".join(name.split("/")[:2])
+            if name.startswith("steps/reduced/readout/"):
+                parts = name.split("/")
+                key = "steps/reduced/readout/" + ("main" if int(parts[3]) == f["steps/reduced"].attrs["readout"] else "extra")
+            groups[key] = groups.get(key, 0) + obj.id.get_storage_size()
+    f.visititems(visit)
+    print(f"{a.file}: {T} steps, {total / 1e6:.1f} MB, {total / T / 1e6:.3f} MB per step; "
+          f"300 steps: {300 * total / T / 1e9:.3f} GB (target <= 1 GB)")
+    for k, v in sorted(groups.items(), key=lambda kv: -kv[1]):
+        print(f"  {k:<40} {v / T / 1e3:>10.1f} KB per step")
+
+
+def open_(a):
+    times = []
+    for _ in range(a.reps):
+        w, m, _ = run([a.bin, "print", a.file, "--width", "200", "--height", "60", "--color", "always"])
+        times.append((w, m))
+    w, m = min(times)
+    print(f"open + first screen (attnscope print, 200x60): best {w:.3f} s of {a.reps} "
+          f"(all: {', '.join(f'{t:.2f}' for t, _ in times)}), peak {m / 1e6:.0f} MB; target <= 1 s")
+
+
+def summary(a):
+    n = len([p for p in os.listdir(a.file) if p.endswith(".h5")])
+    times = []
+    for _ in range(a.reps):
+        times.append(run([a.bin, "summary", a.file, "--format", "json"])[:2])
+    w, m = min(times)
+    print(f"summary of {n} episodes: best {w:.3f} s of {a.reps}, {w / n:.3f} s per episode, "
+          f"peak {m / 1e6:.0f} MB")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("what", choices=["full", "size", "open", "summary"])
+    ap.add_argument("file")
+    ap.add_argument("--steps", default="")
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--bin", default=os.path.join(os.path.dirname(__file__), "..", "target", "release", "attnscope"))
+    a = ap.parse_args()
+    {"full": full, "size": size, "open": open_, "summary": summary}[a.what](a)
+
+
+if __name__ == "__main__":
+    main()
