@@ -142,7 +142,10 @@ impl Source for FormatSource {
             .collect::<Result<Vec<_>, _>>()?;
         // One width for the step: the widest tensor's (a float64 gradient beside float16
         // attention widens the attention, exactly).
-        let width = grads.iter().map(Floats::width).fold(attn.width(), usize::max);
+        let width = grads
+            .iter()
+            .map(Floats::width)
+            .fold(attn.width(), usize::max);
         let attn = attn.widened(width);
         grads = grads.into_iter().map(|g| g.widened(width)).collect();
         let n_tokens = match &self.n_tokens {
@@ -300,4 +303,3 @@ impl Source for FormatSource {
         })
     }
 }
-
