@@ -15,8 +15,9 @@ pub struct Entry {
     pub result: Result<Vec<Episode>, EpisodeError>,
 }
 
-/// The files below `dir` that look like episodes or demonstrations, sorted by path.
-/// Hidden directories and symlinked directories are skipped (no cycles).
+/// The files below `dir` that look like episodes or demonstrations, and the LeRobot datasets
+/// (their roots), sorted by path. Hidden directories and symlinked directories are skipped (no
+/// cycles).
 pub fn candidates(dir: &Path) -> Result<Vec<PathBuf>, EpisodeError> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
@@ -30,7 +31,10 @@ pub fn candidates(dir: &Path) -> Result<Vec<PathBuf>, EpisodeError> {
                 .and_then(|n| n.to_str())
                 .is_some_and(|n| n.starts_with('.'));
             if ft.is_dir() {
-                if !hidden {
+                // A LeRobot dataset is one entry: its root.
+                if !hidden && super::lerobot::is_dataset(&p) {
+                    out.push(p);
+                } else if !hidden {
                     stack.push(p);
                 }
             } else if (ft.is_file() || ft.is_symlink()) && format::is_candidate(&p) {
@@ -87,7 +91,7 @@ pub fn expand(paths: &[String]) -> Vec<Entry> {
     let mut out = Vec::new();
     for p in paths {
         let path = Path::new(p);
-        if path.is_dir() {
+        if path.is_dir() && !super::lerobot::is_dataset(path) {
             match scan(path) {
                 Ok(entries) => out.extend(entries),
                 Err(e) => out.push(Entry {

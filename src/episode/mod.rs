@@ -9,6 +9,8 @@
 //!   format over the decoded tree;
 //! - [`libero`]: LIBERO / robomimic demonstration files (`FILE#demo_<i>`);
 //! - [`bakudata`]: BAKU's LIBERO data pickles (`FILE.pkl#demo_<i>`);
+//! - [`lerobot`]: LeRobot datasets, v2.0 to v3.0 (`ROOT#episode_<i>`), their video decoded in
+//!   Rust;
 //! - [`catalog`]: a directory, recursively, as a list of episodes.
 //!
 //! The model itself is in `model` (what an episode is), `step` (a step's tensors, a block of
@@ -21,6 +23,7 @@ pub mod chunks;
 pub mod error;
 pub mod format;
 pub mod hdf5file;
+pub mod lerobot;
 pub mod libero;
 pub mod limits;
 mod model;

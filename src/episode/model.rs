@@ -13,6 +13,8 @@ pub enum Kind {
     LiberoDemo,
     /// One demonstration of a BAKU data pickle (`generate_libero.py`), `FILE.pkl#demo_<i>`.
     BakuDemo,
+    /// One episode of a LeRobot dataset, `ROOT#episode_<i>`.
+    LerobotEpisode,
 }
 
 impl Kind {
@@ -21,6 +23,7 @@ impl Kind {
             Kind::Episode => "episode",
             Kind::LiberoDemo => "libero-demo",
             Kind::BakuDemo => "baku-demo",
+            Kind::LerobotEpisode => "lerobot",
         }
     }
 }

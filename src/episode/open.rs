@@ -13,11 +13,15 @@ pub fn stamp(path: &Path) -> Option<(u64, Option<std::time::SystemTime>)> {
     Some((m.len(), m.modified().ok()))
 }
 
-/// Opens whatever `address` names: an episode file (HDF5 or pickle), `FILE#demo_<i>`, or a
-/// LIBERO demonstration file (every demo in it). Directories go through [`catalog`].
+/// Opens whatever `address` names: an episode file (HDF5 or pickle), `FILE#demo_<i>`, a
+/// LIBERO demonstration file (every demo in it), or a LeRobot dataset root (every episode, or
+/// `ROOT#episode_<i>`). Other directories go through [`catalog`].
 pub fn open(address: &str) -> Result<Vec<Episode>, EpisodeError> {
     let (file, fragment) = split_address(address);
     let path = Path::new(file);
+    if path.is_dir() && super::lerobot::is_dataset(path) {
+        return super::lerobot::open(path, fragment);
+    }
     let kind = sniff(path)?;
     match kind {
         FileKind::Hdf5 => {
@@ -83,11 +87,13 @@ pub fn open_one(address: &str) -> Result<Episode, EpisodeError> {
 }
 
 /// `FILE#frag` -> (`FILE`, Some(`frag`)). A `#` is only a separator when what follows it names
-/// a demo, so paths with `#` in them still open.
+/// a demo or a LeRobot episode, so paths with `#` in them still open.
 pub fn split_address(address: &str) -> (&str, Option<&str>) {
     if let Some(i) = address.rfind('#') {
         let frag = &address[i + 1..];
-        if frag.starts_with("demo_") && !Path::new(address).exists() {
+        if (frag.starts_with("demo_") || frag.starts_with("episode_"))
+            && !Path::new(address).exists()
+        {
             return (&address[..i], Some(frag));
         }
     }
