@@ -15,6 +15,10 @@
 #     scripted experts). ATTNSCOPE_BAKU_EVAL=0 skips it.
 #  3. The tests of 1 again on PyPI's torch 2.x (a multi-GB CUDA build, run on the CPU) in
 #     $REPO/.venv-torch2 (see below). ATTNSCOPE_TORCH2=0 skips it.
+#  4. (run before 3) $REPO/.venv-lerobot by python/lerobot_venv.sh (LeRobot's dataset writers,
+#     lerobot 0.4.4 and 0.3.3, over Debian's torch; $ATTNSCOPE_LEROBOT_VENV to put it elsewhere)
+#     and `cargo test --test lerobot_written`: LeRobot datasets written by LeRobot's own code,
+#     read back by attnscope. ATTNSCOPE_LEROBOT=0 skips it.
 #
 # Idempotent: each venv is stamped with a hash of this file and pyproject.toml (the lines that
 # end in "not in the stamp", which say which tests run, left out); a second run installs
@@ -115,6 +119,23 @@ else
   install_core "$VB"
   set +e
   "$VB/bin/python" -m pytest -q -rs -p no:cacheprovider tests/test_baku_eval.py tests/test_libero_rollout.py tests/test_libero_expert.py  # not in the stamp
+  rc=$?
+  set -e
+  [ "$rc" = 0 ] || exit "$rc"
+fi
+
+# ---- 4. LeRobot datasets written by LeRobot's own writer, read back by attnscope ----------------
+# $REPO/.venv-lerobot (python/lerobot_venv.sh: lerobot 0.4.4 and 0.3.3's dataset writers over
+# Debian's torch 1.13, no PyPI torch), then tests/lerobot_written.rs with it (v3.0 video and
+# images, v2.1 video, compared value by value). Run before 3, which may stop the script early.
+# ATTNSCOPE_LEROBOT=0 skips it.
+if [ "${ATTNSCOPE_LEROBOT:-1}" = 0 ]; then
+  echo "ci.sh: ATTNSCOPE_LEROBOT=0: the datasets written by LeRobot are skipped" >&2
+else
+  LPY="$(bash "$HERE/lerobot_venv.sh")"
+  set +e
+  (cd "$REPO" && ATTNSCOPE_LEROBOT_PYTHON="$LPY" ATTNSCOPE_REQUIRE_LEROBOT=1 \
+    cargo test --quiet --test lerobot_written)
   rc=$?
   set -e
   [ "$rc" = 0 ] || exit "$rc"

@@ -480,7 +480,7 @@ impl EpisodeSource {
                 "none",
             )
         })?;
-        let b = rows.last().unwrap_or(a) + 1;
+        let b = rows.next_back().unwrap_or(a) + 1;
         Ok(a..b)
     }
 

@@ -245,8 +245,22 @@ struct Yuv {
 impl Yuv {
     /// RGB, [H, W, 3]: BT.601 (BT.709 where the stream says so), limited range unless the
     /// stream says full; each chroma sample for its 2x2 pixels (as swscale's unscaled path).
-    fn to_rgb(&self) -> Array3<u8> {
+    fn to_rgb(&self) -> Result<Array3<u8>, String> {
         let (w, h) = (self.width, self.height);
+        let short = |plane: &[u8], stride: usize, rows: usize, cols: usize| {
+            rows > 0 && (stride < cols || plane.len() < (rows - 1) * stride + cols)
+        };
+        let (cw, ch) = match self.chroma {
+            Some((sx, sy)) => ((w + sx) >> sx, (h + sy) >> sy),
+            None => (0, 0),
+        };
+        if short(&self.y, self.y_stride, h, w)
+            || (self.chroma.is_some()
+                && (short(&self.u, self.uv_stride, ch, cw)
+                    || short(&self.v, self.uv_stride, ch, cw)))
+        {
+            return Err(format!("a {w}x{h} picture with planes too small for it"));
+        }
         let mut out = vec![0u8; w * h * 3];
         let (kr, kb) = if self.bt709 {
             (0.2126, 0.0722)
@@ -271,9 +285,9 @@ impl Yuv {
         // nearer its output (0.6 levels on average, 2 at most on the fixtures) than rounding.
         let clamp = |x: i32| (x >> 16).clamp(0, 255) as u8;
         for r in 0..h {
-            let yrow = &self.y[r * self.y_stride..];
-            for c in 0..w {
-                let yy = (yrow[c] as i32 - y0) * cy;
+            let yrow = &self.y[r * self.y_stride..r * self.y_stride + w];
+            for (c, &yv) in yrow.iter().enumerate() {
+                let yy = (yv as i32 - y0) * cy;
                 let (u, v) = match self.chroma {
                     Some((sx, sy)) => {
                         let i = (r >> sy) * self.uv_stride + (c >> sx);
@@ -287,7 +301,7 @@ impl Yuv {
                 out[o + 2] = clamp(yy + cbu * u);
             }
         }
-        Array3::from_shape_vec((h, w, 3), out).expect("h * w * 3 bytes")
+        Array3::from_shape_vec((h, w, 3), out).map_err(|e| e.to_string())
     }
 }
 
@@ -586,7 +600,9 @@ impl VideoDecoder {
                 let at = ix.rank[self.start] + self.outputs;
                 self.outputs += 1;
                 if at + KEEP >= k && at <= k {
-                    let rgb = p.to_rgb();
+                    let rgb = p
+                        .to_rgb()
+                        .map_err(|e| self.decode_err(&format!("frame {at}"), e))?;
                     if at == k {
                         found = Some(rgb.clone());
                     }
