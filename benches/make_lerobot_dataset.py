@@ -5,7 +5,7 @@
 action 7 as LIBERO's, all by LeRobot's own code (lerobot 0.4.4 in python/lerobot_venv.sh's
 venv):
 
-1. `--base` distinct episodes (default 20) written by LeRobotDataset.create / add_frame /
+1. `--base` distinct episodes (default 10) written by LeRobotDataset.create / add_frame /
    save_episode: frames from the scripted LIBERO demonstrations (tests/fixtures/
    libero_scripted, 32x32) turned 180 degrees as LeRobot's LIBERO datasets hold them, scaled
    to 256x256 and given a moving texture so that an AV1 frame costs about what LIBERO's does
@@ -124,8 +124,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="/work/data/lerobot-data/libero_size")
     ap.add_argument("--episodes", type=int, default=1700)
-    ap.add_argument("--base", type=int, default=20)
-    ap.add_argument("--texture", type=float, default=12.0,
+    ap.add_argument("--base", type=int, default=10)
+    ap.add_argument("--texture", type=float, default=7.0,
                     help="amplitude of the moving texture (sets the AV1 bytes a frame)")
     a = ap.parse_args()
     if a.episodes % a.base:

@@ -7,6 +7,9 @@
 //! decoded while the episode still opens, and bad input (a missing video, a cut MP4, a Parquet
 //! without the columns, an info.json of an unknown version) each named in its error.
 
+#[allow(dead_code)]
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -387,4 +390,35 @@ fn info_summary_and_export_on_a_dataset() {
             .any(|f| f.contains("image") && f.ends_with(".png")),
         "{files:?}"
     );
+}
+
+#[test]
+fn the_browser_lists_task_steps_reward_and_success_and_opens_an_episode() {
+    use common::harness::{app, keys, settle, text};
+    let mut a = app(open("v3_av1"), 120, 30);
+    let t = text(&a);
+    assert!(t.contains("reward") && t.contains("outcome"), "{t}");
+    let row = t
+        .lines()
+        .find(|l| l.contains("#episode_0"))
+        .unwrap_or_else(|| panic!("{t}"));
+    assert!(
+        row.contains("lerobot") && row.contains("put the bowl on the plate") && row.contains('5'),
+        "{row}"
+    );
+    assert!(row.contains("1") && row.contains("success"), "{row}");
+    let row1 = t.lines().find(|l| l.contains("#episode_1")).unwrap();
+    assert!(row1.contains("failure"), "{row1}");
+    keys(&mut a, "<enter>");
+    settle(&mut a);
+    keys(&mut a, "<right><right>");
+    settle(&mut a);
+    let t = text(&a);
+    assert!(t.contains("no attention in this episode (lerobot)"), "{t}");
+    assert!(
+        t.contains("image 64×64") && t.contains("wrist_image 8×8"),
+        "{t}"
+    );
+    assert!(!t.contains("decoding"), "the frames were decoded: {t}");
+    assert!(t.contains("proprio") && t.contains("action"), "{t}");
 }

@@ -79,10 +79,23 @@ pub fn draw(
         return;
     }
     let w = inner.width as usize;
-    let file_w = w.saturating_sub(4 + 12 + 34 + 7 + 10 + 5).max(8);
+    // A reward column where some episode has one (a LeRobot dataset's `next.reward`, summed).
+    let rewards = entries.iter().any(|e| e.meta("reward").is_some());
+    let reward_w = if rewards { 8 } else { 0 };
+    let file_w = w.saturating_sub(4 + 12 + 34 + 7 + 10 + 5 + reward_w).max(8);
     let header = format!(
-        "{:>3} {:<12} {:<34} {:>6} {:<9} {}",
-        "#", "kind", "task", "steps", "outcome", "file"
+        "{:>3} {:<12} {:<34} {:>6} {}{:<9} {}",
+        "#",
+        "kind",
+        "task",
+        "steps",
+        if rewards {
+            format!("{:>7} ", "reward")
+        } else {
+            String::new()
+        },
+        "outcome",
+        "file"
     );
     put(buf, inner, inner.x, inner.y, &header, th.dim());
     for (row, &i) in b.visible.iter().enumerate().skip(first).take(cap) {
@@ -115,7 +128,17 @@ pub fn draw(
             fit(&task, 34),
             e.steps
         );
-        let x = put(buf, inner, inner.x, y, &line, style);
+        let mut x = put(buf, inner, inner.x, y, &line, style);
+        if rewards {
+            let r = e
+                .meta("reward")
+                .map(|v| match v {
+                    crate::episode::MetaValue::Float(f) => format::number(*f),
+                    other => other.to_string(),
+                })
+                .unwrap_or_else(|| "—".into());
+            x = put(buf, inner, x, y, &format!("{:>7} ", fit(&r, 7)), style);
+        }
         let x = put(buf, inner, x, y, &format!("{succ:<9} "), style.patch(sst));
         // Cut in the middle: the end of an address (`#demo_12`) tells entries apart.
         let name = e.address.strip_prefix(dir).unwrap_or(&e.address);
