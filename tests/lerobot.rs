@@ -7,7 +7,6 @@
 //! decoded while the episode still opens, and bad input (a missing video, a cut MP4, a Parquet
 //! without the columns, an info.json of an unknown version) each named in its error.
 
-#[allow(dead_code)]
 mod common;
 
 use std::path::{Path, PathBuf};
