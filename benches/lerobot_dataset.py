@@ -19,8 +19,9 @@ LIBERO's size (benches/make_lerobot_dataset.py), both in one run, printing the r
 
     .venv-lerobot/bin/python benches/lerobot_dataset.py [--root DIR] [--episodes 0,850,1699]
 
-The attnscope binaries are built with `cargo build --release` and `cargo bench --no-run`
-first (not timed). Times are wall time on a shared machine: read the ratios.
+The attnscope binaries are built first (not timed): release, or with --debug the dev profile
+(dependencies at opt-level 2, attnscope's own code at 0). Times are wall time on a shared
+machine: read the ratios.
 """
 import argparse
 import json
@@ -34,10 +35,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
 
 
-def cargo_bench_binary():
-    out = subprocess.run(["cargo", "bench", "--no-run", "--bench", "lerobot_open",
-                          "--message-format", "json"], cwd=REPO, check=True,
-                         capture_output=True, text=True).stdout
+def cargo_bench_binary(release):
+    cmd = ["cargo", "build", "--bench", "lerobot_open", "--message-format", "json"]
+    if release:
+        cmd.insert(2, "--release")
+    out = subprocess.run(cmd, cwd=REPO, check=True, capture_output=True, text=True).stdout
     for line in out.splitlines():
         m = json.loads(line)
         if m.get("reason") == "compiler-artifact" and m["target"]["name"] == "lerobot_open" \
@@ -61,12 +63,17 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--root", default="/work/data/lerobot-data/libero_size")
     ap.add_argument("--episodes", default="0,850,1699")
+    ap.add_argument("--debug", action="store_true",
+                    help="the dev profile (dependencies at opt-level 2, attnscope's own code at 0)"
+                         " instead of release")
     a = ap.parse_args()
     eps = [int(x) for x in a.episodes.split(",")]
 
-    subprocess.run(["cargo", "build", "--release", "--quiet"], cwd=REPO, check=True)
-    exe = os.path.join(REPO, "target", "release", "attnscope")
-    bench = cargo_bench_binary()
+    release = not a.debug
+    subprocess.run(["cargo", "build", "--quiet"] + (["--release"] if release else []),
+                   cwd=REPO, check=True)
+    exe = os.path.join(REPO, "target", "release" if release else "debug", "attnscope")
+    bench = cargo_bench_binary(release)
 
     # ---- attnscope ----
     rs = json.loads(subprocess.run([bench, a.root] + [str(e) for e in eps], check=True,
@@ -144,7 +151,8 @@ def main():
                         "python_steps_per_s": (n - 1) / py_step,
                         "pyav_floor_steps_per_s": (got / len(keys)) / pyav_t})
 
-    print(f"dataset: {a.root}: {rs['listed']} episodes")
+    print(f"dataset: {a.root}: {rs['listed']} episodes; attnscope built "
+          f"{'release' if release else 'dev (debug)'}")
     print(f"python imports (not counted): {imports:.2f} s")
     print(f"1. list      attnscope {rs['list'] * 1e3:8.1f} ms (in process), "
           f"{info_proc * 1e3:8.1f} ms (`attnscope info DIR`) | python {py_list_t * 1e3:8.1f} ms"

@@ -10,9 +10,12 @@ venv):
    libero_scripted, 32x32) turned 180 degrees as LeRobot's LIBERO datasets hold them, scaled
    to 256x256 and given a moving texture so that an AV1 frame costs about what LIBERO's does
    (lerobot/libero: 1.9 GB over 2 x 273,465 frames, 3.5 KB a frame; this one's is printed);
-2. LeRobot's aggregate_datasets over that base repeated until 1,700 episodes (its own
-   concatenation of the Parquet files and, by stream copy, of the MP4s into 200 MB files):
-   encoding all 547,000 frames with LeRobot's writer would take hours on two shared cores.
+2. that base repeated until 1,700 episodes in v3's packing, as LeRobot's aggregate_datasets
+   lays it out (`replicate`: MP4s joined by stream copy into files of up to 200 MB, the rows
+   and the episode index re-indexed). Encoding all 547,000 frames with LeRobot's writer would
+   take hours on two shared cores (the base's 1,492 frames took 756 s here under load), and
+   aggregate_datasets remuxes the growing MP4 for every source (quadratic: 12 s a source by
+   the 23rd of 170, growing).
 
 Resumes: a finished step is not done again.  Keep the output out of git (/work/data/...).
 
@@ -120,6 +123,96 @@ def aggregate(base_root, out, n_eps, n_base):
           flush=True)
 
 
+def replicate(base_root, out, n_eps, n_base, video_mb=200):
+    """The base repeated until n_eps episodes, in v3's packing, as LeRobot's aggregate_datasets
+    lays it out: MP4s joined by stream copy (ffmpeg's concat demuxer, moov first) into files of
+    up to `video_mb` MB, the data rows and the episode index re-indexed (episode_index, index,
+    dataset_from/to_index, the video file and from/to_timestamp). aggregate_datasets does the
+    same but remuxes the growing file for every source dataset: 170 sources took 12 s each by
+    the 23rd here, growing, so it is not used for the 1,700."""
+    import subprocess
+    import tempfile
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    info_p = os.path.join(out, "meta", "info.json")
+    if os.path.exists(info_p) and json.load(open(info_p)).get("total_episodes") == n_eps:
+        print(f"replicate: {out} has its {n_eps} episodes", flush=True)
+        return
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.time()
+    copies = n_eps // n_base
+    info = json.load(open(os.path.join(base_root, "meta", "info.json")))
+    keys = [k for k, f in info["features"].items() if f["dtype"] == "video"]
+    eps = pq.read_table(os.path.join(base_root, "meta", "episodes", "chunk-000", "file-000.parquet"))
+    data = pq.read_table(os.path.join(base_root, "data", "chunk-000", "file-000.parquet"))
+    base_frames = data.num_rows
+    # Video: per camera, as many copies a file as fit in video_mb.
+    place = {}  # (key, copy) -> (file_index, time offset of the copy in that file)
+    for k in keys:
+        src = os.path.join(base_root, "videos", k, "chunk-000", "file-000.mp4")
+        per_file = max(1, int(video_mb * 1e6 // os.path.getsize(src)))
+        dur = float(eps[f"videos/{k}/to_timestamp"].to_pylist()[-1])
+        d = os.path.join(out, "videos", k, "chunk-000")
+        os.makedirs(d)
+        for fi, c0 in enumerate(range(0, copies, per_file)):
+            n = min(per_file, copies - c0)
+            with tempfile.NamedTemporaryFile("w", suffix=".txt", delete=False) as f:
+                f.write("".join(f"file '{src}'\n" for _ in range(n)))
+                lst = f.name
+            subprocess.run(["ffmpeg", "-loglevel", "error", "-y", "-f", "concat", "-safe", "0",
+                            "-i", lst, "-c", "copy", "-movflags", "faststart",
+                            os.path.join(d, f"file-{fi:03d}.mp4")], check=True)
+            os.unlink(lst)
+            for j in range(n):
+                place[(k, c0 + j)] = (fi, j * dur)
+        print(f"replicate: {k}: {copies} copies in {fi + 1} files, {time.time() - t0:.0f} s",
+              flush=True)
+    # Data: one file, a row group per episode (as LeRobot's writer appends them).
+    os.makedirs(os.path.join(out, "data", "chunk-000"))
+    ep_col = data["episode_index"].to_numpy()
+    w = pq.ParquetWriter(os.path.join(out, "data", "chunk-000", "file-000.parquet"), data.schema)
+    for c in range(copies):
+        t = data.set_column(data.schema.get_field_index("episode_index"), "episode_index",
+                            pa.array(ep_col + c * n_base, pa.int64()))
+        t = t.set_column(t.schema.get_field_index("index"), "index",
+                         pa.array(data["index"].to_numpy() + c * base_frames, pa.int64()))
+        for e in range(n_base):
+            w.write_table(t.filter(pa.array(ep_col == e)))
+    w.close()
+    # The episode index.
+    cols = {n: [] for n in eps.schema.names}
+    base_cols = eps.to_pydict()
+    for c in range(copies):
+        for e in range(n_base):
+            for n in eps.schema.names:
+                v = base_cols[n][e]
+                if n == "episode_index":
+                    v = v + c * n_base
+                elif n in ("dataset_from_index", "dataset_to_index"):
+                    v = v + c * base_frames
+                for k in keys:
+                    fi, off = place[(k, c)]
+                    if n == f"videos/{k}/file_index":
+                        v = fi
+                    elif n in (f"videos/{k}/from_timestamp", f"videos/{k}/to_timestamp"):
+                        v = base_cols[n][e] + off
+                cols[n].append(v)
+    os.makedirs(os.path.join(out, "meta", "episodes", "chunk-000"))
+    pq.write_table(pa.table(cols, schema=eps.schema),
+                   os.path.join(out, "meta", "episodes", "chunk-000", "file-000.parquet"))
+    for f in ("tasks.parquet", "stats.json"):
+        shutil.copy(os.path.join(base_root, "meta", f), os.path.join(out, "meta", f))
+    info["total_episodes"] = copies * n_base
+    info["total_frames"] = copies * base_frames
+    info["splits"] = {"train": f"0:{copies * n_base}"}
+    with open(info_p, "w") as f:
+        json.dump(info, f, indent=4)
+    print(f"replicate: {copies} copies of {n_base} episodes in {time.time() - t0:.0f} s",
+          flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="/work/data/lerobot-data/libero_size")
@@ -132,7 +225,7 @@ def main():
         sys.exit("--episodes must be a multiple of --base")
     base_root = a.out + "_base"
     base(base_root, a.base, a.texture)
-    aggregate(base_root, a.out, a.episodes, a.base)
+    replicate(base_root, a.out, a.episodes, a.base)
     info = json.load(open(os.path.join(a.out, "meta", "info.json")))
     vbytes = 0
     for dp, _, fs in os.walk(os.path.join(a.out, "videos")):
