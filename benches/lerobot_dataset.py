@@ -66,14 +66,20 @@ def main():
     ap.add_argument("--debug", action="store_true",
                     help="the dev profile (dependencies at opt-level 2, attnscope's own code at 0)"
                          " instead of release")
+    ap.add_argument("--built", nargs=2, metavar=("ATTNSCOPE", "LEROBOT_OPEN"),
+                    help="binaries already built (the attnscope binary and the bench's), "
+                         "instead of building them")
     a = ap.parse_args()
     eps = [int(x) for x in a.episodes.split(",")]
 
     release = not a.debug
-    subprocess.run(["cargo", "build", "--quiet"] + (["--release"] if release else []),
-                   cwd=REPO, check=True)
-    exe = os.path.join(REPO, "target", "release" if release else "debug", "attnscope")
-    bench = cargo_bench_binary(release)
+    if a.built:
+        exe, bench = a.built
+    else:
+        subprocess.run(["cargo", "build", "--quiet"] + (["--release"] if release else []),
+                       cwd=REPO, check=True)
+        exe = os.path.join(REPO, "target", "release" if release else "debug", "attnscope")
+        bench = cargo_bench_binary(release)
 
     # ---- attnscope ----
     rs = json.loads(subprocess.run([bench, a.root] + [str(e) for e in eps], check=True,
