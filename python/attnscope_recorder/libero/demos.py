@@ -31,6 +31,17 @@ whole, then renamed; a failure leaves `attempt_<a>.failed`), and the HDF5 file i
 the first `--demos` successful attempts in attempt order, so a killed run picks up where it
 stopped and `--workers K --worker k` (one process per k, same --out) gives the same file.
 Failed attempts are counted and skipped, never written.
+
+Noise injection (`--noise POS[,ROT]`, DART: Laskey et al. 2017): the arm part of each executed
+action is the expert's plus temporally correlated Gaussian noise (AR(1), coefficient
+`NOISE_RHO`, stationary std POS on the three position dims and ROT, default POS, on the three
+rotation dims; the gripper never), while `actions` keeps the expert's own, clean, action at the
+state it was in. The demonstrations then visit states a little off the expert's path, each
+labelled with the expert's correction: what a cloned policy needs once its own errors take it
+there. The executed actions are kept as `executed_actions` [T, 7] beside `actions`, and the
+demo's attr `action_noise` says what was added (a replay of `actions` does not reproduce
+`states` then; of `executed_actions` it does). The noise is seeded by the expert seed and is
+part of the parts folder's configuration.
 """
 
 from __future__ import annotations
@@ -48,6 +59,38 @@ from ..errors import RecorderError, UsageError, command
 from .render import RENDER_NOTE
 
 CAMERAS = (("agentview_image", "agentview_rgb"), ("robot0_eye_in_hand_image", "eye_in_hand_rgb"))
+NOISE_RHO = 0.7  # AR(1) coefficient of the injected action noise (its correlation over one step)
+
+
+def parse_noise(spec: Optional[str]) -> Optional[tuple]:
+    """'POS' or 'POS,ROT' -> (pos, rot) stds in action units, None for no noise."""
+    if spec in (None, "", "0"):
+        return None
+    try:
+        parts = [float(x) for x in str(spec).split(",")]
+    except ValueError:
+        raise UsageError(f"--noise {spec!r}: expected POS or POS,ROT (stds in action units, e.g. 0.15,0.1)") from None
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or any(not (0 <= x <= 1) for x in parts):
+        raise UsageError(f"--noise {spec!r}: expected one or two stds in [0, 1]")
+    return None if parts == [0.0, 0.0] else (parts[0], parts[1])
+
+
+class ActionNoise:
+    """AR(1) Gaussian noise on the arm dims of an action: n_t = rho n_{t-1} + sqrt(1 - rho^2) s e_t,
+    so each dim's stationary std is s (POS on dims 0-2, ROT on 3-5; the gripper, dim 6, none)."""
+
+    def __init__(self, pos: float, rot: float, rng: np.random.Generator, rho: float = NOISE_RHO):
+        self.std = np.array([pos] * 3 + [rot] * 3)
+        self.rho, self.rng = rho, rng
+        self.n = self.std * rng.standard_normal(6)
+
+    def __call__(self, a: np.ndarray) -> np.ndarray:
+        out = np.array(a, dtype=np.float64)
+        out[:6] = np.clip(out[:6] + self.n, -1.0, 1.0)
+        self.n = self.rho * self.n + np.sqrt(1 - self.rho ** 2) * self.std * self.rng.standard_normal(6)
+        return out
 
 
 def _axisangle(quat: np.ndarray) -> np.ndarray:
@@ -83,9 +126,11 @@ def env_kwargs(bddl: str, size: int) -> Dict:
 
 
 def record_episode(env, task_id: int, placement_seed: int, expert_seed: int, max_steps: int = 300,
-                   settle: int = 5, after_success: int = 10) -> Optional[Dict[str, np.ndarray]]:
+                   settle: int = 5, after_success: int = 10,
+                   noise: Optional[tuple] = None) -> Optional[Dict[str, np.ndarray]]:
     """One expert episode in a rendering env from a fresh placement; the arrays of a demo, or
-    None when the expert did not succeed."""
+    None when the expert did not succeed. `noise` (pos, rot): the executed arm actions get
+    `ActionNoise` (seeded from the expert seed), `actions` stays the expert's."""
     from .expert import EXPERTS, OPEN
 
     from .render import fast_render
@@ -97,9 +142,10 @@ def record_episode(env, task_id: int, placement_seed: int, expert_seed: int, max
     for _ in range(settle):
         obs, _, _, _ = env.step(np.array([0, 0, 0, 0, 0, 0, OPEN]))
     ex = EXPERTS[task_id](env, np.random.default_rng(expert_seed))
+    perturb = ActionNoise(noise[0], noise[1], np.random.default_rng([expert_seed, 7919])) if noise else None
     rec: Dict[str, List] = {k: [] for k in ("agentview_rgb", "eye_in_hand_rgb", "joint_states",
                                             "gripper_states", "ee_states", "actions", "states",
-                                            "robot_states", "reward")}
+                                            "robot_states", "reward", "executed_actions")}
     first = None
     for t in range(max_steps):
         rec["states"].append(env.get_sim_state().copy())
@@ -110,9 +156,11 @@ def record_episode(env, task_id: int, placement_seed: int, expert_seed: int, max
         rec["ee_states"].append(np.r_[obs["robot0_eef_pos"], _axisangle(obs["robot0_eef_quat"])])
         rec["robot_states"].append(np.r_[obs["robot0_gripper_qpos"], obs["robot0_eef_pos"],
                                          obs["robot0_eef_quat"]])
-        a = ex.act()
-        obs, r, _, _ = env.step(a)
+        a = np.array(ex.act(), dtype=np.float64)
+        executed = perturb(a) if perturb is not None else a
+        obs, r, _, _ = env.step(executed)
         rec["actions"].append(a)
+        rec["executed_actions"].append(executed)
         rec["reward"].append(r)
         if first is None and env.check_success():
             first = t
@@ -122,7 +170,12 @@ def record_episode(env, task_id: int, placement_seed: int, expert_seed: int, max
             break
     if first is None:
         return None
-    out = {k: np.stack(v) for k, v in rec.items() if k != "reward"}
+    out = {k: np.stack(v) for k, v in rec.items() if k not in ("reward", "executed_actions")}
+    if perturb is not None:
+        out["executed_actions"] = np.stack(rec["executed_actions"])
+        out["action_noise"] = np.array(f"AR(1) Gaussian on the executed arm actions: std {noise[0]} "
+                                       f"(position), {noise[1]} (rotation), rho {NOISE_RHO}; "
+                                       "actions = the expert's clean actions")
     out["first_success_step"] = np.array(first)
     out["expert_phases"] = np.array(" ".join(ex.log))
     return out
@@ -171,6 +224,9 @@ def assemble(path: str, parts: List[str], task, bddl: str, env_name: str, size: 
             obs.create_dataset("ee_pos", data=d["ee_states"][:, :3])
             obs.create_dataset("ee_ori", data=d["ee_states"][:, 3:])
             g.create_dataset("actions", data=d["actions"])
+            if "executed_actions" in d:
+                g.create_dataset("executed_actions", data=d["executed_actions"])
+                g.attrs["action_noise"] = str(d["action_noise"])
             g.create_dataset("states", data=d["states"])
             g.create_dataset("robot_states", data=d["robot_states"])
             done = np.zeros(T, dtype=np.uint8)
@@ -228,7 +284,7 @@ def _chosen(ok: Dict[int, str], failed: set, n: int) -> Optional[List[int]]:
 
 def collect_task(task_id: int, n_demos: int, out: str, size: int, seed: int, max_steps: int,
                  max_attempts: int, compression: Optional[str] = None, workers: int = 1,
-                 worker: int = 0, log=sys.stderr) -> Optional[str]:
+                 worker: int = 0, log=sys.stderr, noise: Optional[tuple] = None) -> Optional[str]:
     """Collects demos for a task; with `workers` > 1 this process makes only the attempts a
     with a % workers == worker (run one process per worker on the same --out). The demo file
     is the first `n_demos` successful attempts in attempt order, whoever made them, so it is
@@ -244,10 +300,12 @@ def collect_task(task_id: int, n_demos: int, out: str, size: int, seed: int, max
     os.makedirs(parts_dir, exist_ok=True)
     cfg_path = os.path.join(parts_dir, "config.json")
     cfg = {"size": size, "seed": seed, "max_steps": max_steps}
+    if noise:  # absent for clean demos: parts folders of before the option stay valid
+        cfg["noise"] = list(noise)
     if os.path.exists(cfg_path):
         with open(cfg_path) as fh:
             old = json.load(fh)
-        if {k: old.get(k) for k in cfg} != cfg:
+        if {k: old.get(k) for k in set(cfg) | set(old)} != {k: cfg.get(k) for k in set(cfg) | set(old)}:
             raise UsageError(f"{parts_dir} holds parts made with {old}, not {cfg}: use another --out")
     else:
         with open(cfg_path + f".{os.getpid()}.tmp", "w") as fh:
@@ -273,7 +331,7 @@ def collect_task(task_id: int, n_demos: int, out: str, size: int, seed: int, max
         ps = seed * 100000 + task_id * 1000 + attempt
         es = expert_seed(task_id, 1000 + attempt, seed)
         a0 = time.time()
-        d = record_episode(env, task_id, ps, es, max_steps=max_steps)
+        d = record_episode(env, task_id, ps, es, max_steps=max_steps, noise=noise)
         if d is None:
             with open(os.path.join(parts_dir, f"attempt_{attempt}.failed"), "w") as fh:
                 fh.write(f"placement seed {ps}, expert seed {es}\n")
@@ -320,7 +378,10 @@ def main(argv=None) -> int:
                     help="compress the frames (LIBERO's files are not compressed)")
     ap.add_argument("--workers", type=int, default=1, help="processes sharing the work (one per --worker)")
     ap.add_argument("--worker", type=int, default=0, help="this process's index, 0 .. --workers - 1")
+    ap.add_argument("--noise", default=None, metavar="POS[,ROT]",
+                    help="DART noise on the executed arm actions (stds in action units; actions stay the expert's)")
     args = ap.parse_args(argv)
+    noise = parse_noise(args.noise)
     if args.demos < 1 or args.size < 16:
         raise UsageError("--demos must be >= 1 and --size >= 16")
     if not 0 <= args.worker < args.workers:
@@ -328,7 +389,7 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
     for t in args.tasks:
         p = collect_task(t, args.demos, args.out, args.size, args.seed, args.max_steps,
-                         args.max_attempts, args.compression, args.workers, args.worker)
+                         args.max_attempts, args.compression, args.workers, args.worker, noise=noise)
         if p:
             print(p)
     return 0

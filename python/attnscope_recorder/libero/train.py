@@ -32,7 +32,7 @@ import math
 import os
 import sys
 import time
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 
@@ -80,7 +80,8 @@ def load_demos(paths: List[str], max_demos: int = 0) -> Dict:
     import h5py
 
     av, eh, prop, chunks, task_of, instr, names, demo_lens = [], [], [], [], [], [], [], []
-    for ti, path in enumerate(paths):
+    demo_of, demo_file = [], []
+    for fi, path in enumerate(paths):
         with h5py.File(path, "r") as f:
             if "data" not in f:
                 raise DemoError(f"{path}: no 'data' group (not a LIBERO demonstration file)")
@@ -91,6 +92,12 @@ def load_demos(paths: List[str], max_demos: int = 0) -> Dict:
             except (KeyError, ValueError) as e:
                 raise DemoError(f"{path}: attr 'problem_info' of 'data' is not JSON with "
                                 f"'language_instruction' ({e})") from None
+            # Files of the same instruction (e.g. clean and noise-injected demos of one task) are
+            # one task: one embedding, one task index.
+            if lang not in instr:
+                instr.append(lang)
+                names.append(os.path.basename(path).replace("_demo.hdf5", ""))
+            ti = instr.index(lang)
             demos = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k[5:]))
             if max_demos:
                 demos = demos[:max_demos]
@@ -120,15 +127,16 @@ def load_demos(paths: List[str], max_demos: int = 0) -> Dict:
                 prop.append(p)
                 chunks.append(a[idx])
                 task_of.append(np.full(T, ti, dtype=np.int64))
+                demo_of.append(np.full(T, len(demo_lens), dtype=np.int64))
+                demo_file.append(fi)
                 demo_lens.append(T)
-        instr.append(lang)
-        names.append(os.path.basename(path).replace("_demo.hdf5", ""))
     sizes = {x.shape[1:] for x in av + eh}
     if len(sizes) != 1:
         raise DemoError(f"frames of different sizes in {paths}: {sorted(sizes)}")
     return dict(agentview=np.concatenate(av), eye_in_hand=np.concatenate(eh),
                 proprio=np.concatenate(prop), chunks=np.concatenate(chunks),
                 task=np.concatenate(task_of), instructions=instr, task_names=names,
+                demo=np.concatenate(demo_of), demo_file=np.asarray(demo_file, dtype=np.int64),
                 demo_lens=demo_lens, image_size=int(av[0].shape[1]))
 
 
@@ -157,24 +165,88 @@ def fingerprint(paths: List[str]) -> str:
     return h.hexdigest()[:12]
 
 
+def proprio_stats(proprio: np.ndarray) -> Dict[str, np.ndarray]:
+    """Per-dimension mean and std of the training proprio (std floored at 1e-3: the gripper
+    fingers move a few centimetres, the joints a radian)."""
+    return {"mean": proprio.mean(0).astype(np.float32),
+            "std": np.maximum(proprio.std(0), 1e-3).astype(np.float32)}
+
+
+def export_state(policy, norm: Optional[Dict[str, np.ndarray]]) -> Dict:
+    """The policy's state dict as `policies.baku_arch.build` loads it: float16, with the proprio
+    normalisation the training used folded into the first proprio layer (kept in float32), so
+    the policy takes raw proprio as the rollouts feed it: W' = W / std, b' = b - W (mean / std)."""
+    import torch
+
+    sd = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+    first = "proprio_proj.0"
+    if norm is not None:
+        w, b = sd[first + ".weight"].double(), sd[first + ".bias"].double()
+        mean = torch.from_numpy(norm["mean"]).double()
+        std = torch.from_numpy(norm["std"]).double()
+        sd[first + ".weight"] = (w / std[None]).float()
+        sd[first + ".bias"] = (b - w @ (mean / std)).float()
+    return {k: (v.contiguous().half() if v.is_floating_point() and not k.startswith(first) else v.contiguous())
+            for k, v in sd.items()}
+
+
+def lr_at(s: int, lr: float, steps: int, warmup: int, schedule: str, decay_start: int) -> float:
+    """Linear warm-up over `warmup` steps, then `cosine`: a cosine from lr to lr/10 over the rest
+    of `steps`; or `wsd` (warm-up, stable, decay): lr until `decay_start`, then a cosine to lr/10
+    at `steps`. WSD lets a run of unknown length go on at a constant rate and be branched into a
+    decay from any saved state."""
+    if s < warmup:
+        return lr * (s + 1) / warmup
+    a = warmup if schedule == "cosine" else max(warmup, decay_start)
+    if s < a:
+        return lr
+    p = (s - a) / max(1, steps - a)
+    return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+
+# Arguments that may change when a run resumes: how it is run and logged, and the schedule's
+# future (the schedule of every segment is kept in the state's `segments`).
+RESUMABLE_ARGS = ("threads", "log_every", "save_every", "out", "until_step", "steps", "decay_start",
+                  "snapshot_every", "val_every", "pause_file")
+
+
 @command("python -m attnscope_recorder.libero.train")
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demos", nargs="+", required=True, help="demo files or directories of *_demo.hdf5")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--steps", type=int, default=3000, help="the schedule's length (may change on resume)")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--weight-decay", type=float, default=1e-4)
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--schedule", choices=["cosine", "wsd"], default="cosine")
+    ap.add_argument("--decay-start", type=int, default=0,
+                    help="wsd: the step the decay to lr/10 starts (0: 80%% of --steps); may change on resume")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-demos", type=int, default=0, help="per file (0: all)")
+    ap.add_argument("--val-demos", type=int, default=0,
+                    help="per file, the last K demos held out for a validation loss (no augmentation)")
+    ap.add_argument("--val-every", type=int, default=500)
     ap.add_argument("--pad", type=int, default=4, help="random-shift augmentation (0: none)")
+    ap.add_argument("--proprio-norm", action=argparse.BooleanOptionalAction, default=True,
+                    help="train on proprio standardised by the data's mean and std (folded into the saved policy)")
+    ap.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=True,
+                    help="convolutions in channels-last memory format (faster on CPU with oneDNN)")
     ap.add_argument("--save-every", type=int, default=100)
+    ap.add_argument("--snapshot-every", type=int, default=0,
+                    help="also write <out>/snapshots/policy_step<N>.pt every N steps (0: never)")
     ap.add_argument("--log-every", type=int, default=20)
     ap.add_argument("--until-step", type=int, default=0,
                     help="stop at this step (0: --steps) and write policy.pt there; the schedule stays --steps'")
+    ap.add_argument("--pause-file", default=None,
+                    help="while this file exists the run saves its state and waits, the time not counted "
+                         "(default: <out>/PAUSE)")
     args = ap.parse_args(argv)
+    if args.schedule == "wsd" and not args.decay_start:
+        args.decay_start = int(0.8 * args.steps)
+    pause_file = args.pause_file or os.path.join(args.out, "PAUSE")
 
     import torch
 
@@ -185,70 +257,164 @@ def main(argv=None) -> int:
     paths = demo_files(args.demos)
     t_load = time.time()
     D = load_demos(paths, args.max_demos)
-    n = len(D["chunks"])
-    print(f"loaded {len(paths)} files, {len(D['demo_lens'])} demos, {n} samples, "
+    n_all = len(D["chunks"])
+    val_demo = np.zeros(len(D["demo_lens"]), dtype=bool)
+    if args.val_demos:
+        for fi in range(len(paths)):
+            ids = np.flatnonzero(D["demo_file"] == fi)
+            if len(ids) <= args.val_demos:
+                raise DemoError(f"{paths[fi]}: {len(ids)} demos, cannot hold out {args.val_demos} for validation")
+            val_demo[ids[-args.val_demos:]] = True
+    is_val = val_demo[D["demo"]]
+    train_idx = np.flatnonzero(~is_val)
+    val_idx = np.flatnonzero(is_val)
+    n = len(train_idx)
+    print(f"loaded {len(paths)} files, {len(D['demo_lens'])} demos, {n_all} samples "
+          f"({n} for training, {len(val_idx)} of {int(val_demo.sum())} held-out demos for validation), "
           f"{D['image_size']}x{D['image_size']} frames in {time.time() - t_load:.0f} s: "
-          + ", ".join(f"{nm} ({int((D['task'] == i).sum())} samples)" for i, nm in enumerate(D["task_names"])),
+          + ", ".join(f"{nm} ({int((D['task'][train_idx] == i).sum())} samples)" for i, nm in enumerate(D["task_names"])),
           file=sys.stderr, flush=True)
     lm = MiniLM()
     lang = torch.from_numpy(np.stack([np.asarray(lm(s), dtype=np.float32).reshape(-1) for s in D["instructions"]]))
+    norm = proprio_stats(D["proprio"][train_idx]) if args.proprio_norm else None
 
     os.makedirs(args.out, exist_ok=True)
     state_path = os.path.join(args.out, "state.pt")
-    run_args = {k: v for k, v in vars(args).items() if k not in ("threads", "log_every", "save_every", "out", "until_step")}
+    run_args = {k: v for k, v in vars(args).items() if k not in RESUMABLE_ARGS}
     run_args["demos"] = [os.path.abspath(p) for p in paths]
     run_args["data"] = fingerprint(paths)
+    segment = {"steps": args.steps, "schedule": args.schedule, "decay_start": args.decay_start}
 
     torch.manual_seed(args.seed)
     policy = baku.BAKUPolicy(image_size=D["image_size"])
+    fmt = torch.channels_last if args.channels_last else torch.contiguous_format
+    policy = policy.to(memory_format=fmt)
     opt = torch.optim.AdamW(policy.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     gen = torch.Generator().manual_seed(args.seed + 1)
     rng = np.random.default_rng(args.seed + 2)
-    step, log, wall = 0, [], 0.0
+    step, log, val_log, wall, segments, paused = 0, [], [], 0.0, [], 0.0
     if os.path.exists(state_path):
         st = torch.load(state_path, map_location="cpu")
         if st["args"] != run_args:
-            diff = {k: (st["args"].get(k), v) for k, v in run_args.items() if st["args"].get(k) != v}
-            raise UsageError(f"{state_path} was made with other arguments or data {diff}: use another --out")
+            keys = set(run_args) | set(st["args"])
+            diff = {k: (st["args"].get(k), run_args.get(k)) for k in keys if st["args"].get(k) != run_args.get(k)}
+            raise DemoError(f"{state_path} was made with other arguments or data {diff}: use another --out")
         policy.load_state_dict(st["model"])
         opt.load_state_dict(st["opt"])
         gen.set_state(st["gen"])
         rng.bit_generator.state = st["rng"]
         torch.set_rng_state(st["torch_rng"])
         step, log, wall = st["step"], st["log"], st["wall"]
+        val_log, segments, paused = st.get("val_log", []), st.get("segments", []), st.get("paused", 0.0)
         print(f"resumed from {state_path} at step {step}", file=sys.stderr, flush=True)
+    if not segments or {k: segments[-1][k] for k in segment} != segment:
+        segments.append(dict(segment, from_step=step))
 
-    def lr_at(s):
-        if s < 100:
-            return args.lr * (s + 1) / 100
-        p = (s - 100) / max(1, args.steps - 100)
-        return args.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+    def lr(s):
+        return lr_at(s, args.lr, args.steps, args.warmup, args.schedule, args.decay_start)
 
     def save_state():
         tmp = state_path + ".tmp"
         torch.save({"args": run_args, "model": policy.state_dict(), "opt": opt.state_dict(),
                     "gen": gen.get_state(), "rng": rng.bit_generator.state,
-                    "torch_rng": torch.get_rng_state(), "step": step, "log": log, "wall": wall}, tmp)
+                    "torch_rng": torch.get_rng_state(), "step": step, "log": log, "val_log": val_log,
+                    "wall": wall, "segments": segments, "paused": paused}, tmp)
         os.replace(tmp, state_path)
 
     av = torch.from_numpy(D["agentview"])  # [N, H, W, 3] uint8, upright
     eh = torch.from_numpy(D["eye_in_hand"])
     prop = torch.from_numpy(D["proprio"])
+    if norm is not None:
+        prop = (prop - torch.from_numpy(norm["mean"])) / torch.from_numpy(norm["std"])
     chunks = torch.from_numpy(D["chunks"])
     task = torch.from_numpy(D["task"])
+    train_t = torch.from_numpy(train_idx)
 
-    def img(x, idx):
+    def img(x, idx, augment=True):
         b = x[idx].permute(0, 3, 1, 2).float().div_(255.0)
-        return random_shift(b, args.pad, gen) if args.pad else b
+        if augment and args.pad:
+            b = random_shift(b, args.pad, gen)
+        return b.contiguous(memory_format=fmt)
+
+    def validate() -> float:
+        policy.eval()
+        tot, cnt = 0.0, 0
+        with torch.no_grad():
+            for i in range(0, len(val_idx), 64):
+                idx = torch.from_numpy(val_idx[i:i + 64])
+                out = policy(lang[task[idx]], img(av, idx, False), img(eh, idx, False), prop[idx])
+                tot += float(torch.nn.functional.mse_loss(out["action_chunk"], chunks[idx], reduction="sum"))
+                cnt += out["action_chunk"].numel()
+        policy.train()
+        return tot / max(1, cnt)
+
+    def meta_now(final_loss: float) -> Dict:
+        demo_task = np.zeros(len(val_demo), dtype=np.int64)
+        demo_task[D["demo"]] = D["task"]
+        per_task = {nm: {"instruction": D["instructions"][i], "samples": int((D["task"][train_idx] == i).sum()),
+                         "demos": int(((demo_task == i) & ~val_demo).sum())}
+                    for i, nm in enumerate(D["task_names"])}
+        files = []
+        for fi, pth in enumerate(paths):
+            ids = np.flatnonzero(D["demo_file"] == fi)
+            files.append({"file": os.path.basename(pth), "dir": os.path.dirname(os.path.abspath(pth)),
+                          "demos": int((~val_demo[ids]).sum()), "held_out": int(val_demo[ids].sum())})
+        thin = log[:: max(1, len(log) // 100)]
+        if log and thin[-1] is not log[-1]:
+            thin = thin + [log[-1]]
+        return {
+            "trained": "behaviour cloning (MSE on 10-step action chunks) with attnscope_recorder.libero.train",
+            "data": [os.path.basename(p) for p in paths], "data_files": files,
+            "data_dir": os.path.dirname(os.path.abspath(paths[0])),
+            "demos": int((~val_demo).sum()), "held_out_demos": int(val_demo.sum()), "samples": n,
+            "image_size": D["image_size"], "tasks": D["task_names"], "instructions": D["instructions"],
+            "per_task": per_task,
+            "steps": step, "planned_steps": args.steps, "epochs": round(step * args.batch / n, 2),
+            "batch": args.batch, "lr": args.lr, "weight_decay": args.weight_decay, "warmup": args.warmup,
+            "schedule": segments, "seed": args.seed, "augment": f"random shift {args.pad}" if args.pad else "none",
+            "proprio_norm": ({"mean": [round(float(x), 5) for x in norm["mean"]],
+                              "std": [round(float(x), 5) for x in norm["std"]],
+                              "note": "folded into proprio_proj.0: the policy takes raw proprio"} if norm else None),
+            "final_loss": round(final_loss, 5),
+            "loss_log": [[int(x[0]), round(float(x[1]), 5), round(float(x[2]) / 60, 1)] for x in thin],
+            "loss_log_columns": ["step", "train loss (mean since the previous entry)", "wall minutes"],
+            "val_log": [[int(a), round(float(b), 5)] for a, b in val_log],
+            "wall_minutes": round(wall / 60, 1), "paused_minutes": round(paused / 60, 1), "threads": args.threads,
+            "torch": str(torch.__version__),
+            "command": "python -m attnscope_recorder.libero.train " + " ".join(sys.argv[1:] if argv is None else argv),
+        }
+
+    def write_policy(path: str, final_loss: float) -> None:
+        was = policy.training
+        policy.eval()
+        blob = {"config": policy.config, "model": export_state(policy, norm), "meta": meta_now(final_loss)}
+        policy.train(was)
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        torch.save(blob, path + ".tmp")
+        os.replace(path + ".tmp", path)
+
+    def recent_loss() -> float:
+        return float(np.mean([x[1] for x in log[-5:]])) if log else float("nan")
 
     policy.train()
     t0, seen, acc, acc_n = time.time(), 0, 0.0, 0
     wall0 = wall
     stop = min(args.steps, args.until_step) if args.until_step else args.steps
+    if val_idx.size and not val_log:
+        val_log.append([step, validate()])
     while step < stop:
-        idx = torch.from_numpy(rng.integers(0, n, args.batch))
+        if os.path.exists(pause_file):
+            save_state()
+            print(f"paused at step {step} ({pause_file} exists)", file=sys.stderr, flush=True)
+            p0 = time.time()
+            while os.path.exists(pause_file):
+                time.sleep(5)
+            paused += time.time() - p0
+            t0 += time.time() - p0
+            print(f"resumed at step {step} after {(time.time() - p0) / 60:.1f} min", file=sys.stderr, flush=True)
+        idx = train_t[torch.from_numpy(rng.integers(0, n, args.batch))]
         for g in opt.param_groups:
-            g["lr"] = lr_at(step)
+            g["lr"] = lr(step)
         out = policy(lang[task[idx]], img(av, idx), img(eh, idx), prop[idx])
         loss = torch.nn.functional.mse_loss(out["action_chunk"], chunks[idx])
         opt.zero_grad(set_to_none=True)
@@ -260,35 +426,29 @@ def main(argv=None) -> int:
         acc += float(loss)
         acc_n += 1
         wall = wall0 + time.time() - t0
-        if step % args.log_every == 0 or step == args.steps:
+        if step % args.log_every == 0 or step == stop:
             el = time.time() - t0
-            sps = seen / el
-            left = (args.steps - step) * args.batch / sps
+            sps = seen / max(el, 1e-9)
+            left = (stop - step) * args.batch / sps
             log.append([step, acc / acc_n, round(wall, 1)])
-            print(f"step {step}/{args.steps}  loss {acc / acc_n:.4f}  lr {lr_at(step - 1):.2e}  "
+            print(f"step {step}/{args.steps}  loss {acc / acc_n:.4f}  lr {lr(step - 1):.2e}  "
                   f"{sps:.1f} samples/s  epoch {step * args.batch / n:.2f}  "
                   f"{wall / 60:.1f} min, ~{left / 60:.1f} min left", file=sys.stderr, flush=True)
             acc, acc_n = 0.0, 0
-        if step % args.save_every == 0 or step == args.steps:
+        if val_idx.size and (step % args.val_every == 0 or step == stop):
+            val_log.append([step, validate()])
+            print(f"step {step}  validation loss {val_log[-1][1]:.4f} ({len(val_idx)} held-out samples)",
+                  file=sys.stderr, flush=True)
+        if step % args.save_every == 0 or step == stop:
             save_state()
+        if args.snapshot_every and step % args.snapshot_every == 0:
+            snap = os.path.join(args.out, "snapshots", f"policy_step{step}.pt")
+            write_policy(snap, recent_loss())
+            print(f"snapshot {snap}", file=sys.stderr, flush=True)
 
-    final = float(np.mean([l[1] for l in log[-5:]])) if log else float("nan")
-    meta = {
-        "trained": "behaviour cloning (MSE on 10-step action chunks) with attnscope_recorder.libero.train",
-        "data": [os.path.basename(p) for p in paths],
-        "data_dir": os.path.dirname(os.path.abspath(paths[0])),
-        "demos": len(D["demo_lens"]), "samples": n, "image_size": D["image_size"],
-        "tasks": D["task_names"], "instructions": D["instructions"],
-        "steps": step, "planned_steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed, "augment": f"random shift {args.pad}",
-        "final_loss": round(final, 5), "loss_log": [[int(a), round(float(b), 5)] for a, b, _ in log[:: max(1, len(log) // 50)]],
-        "wall_minutes": round(wall / 60, 1), "threads": args.threads,
-        "command": "python -m attnscope_recorder.libero.train " + " ".join(sys.argv[1:] if argv is None else argv),
-    }
-    policy.eval()
-    half = {k: (v.half() if v.is_floating_point() else v) for k, v in policy.state_dict().items()}
+    final = recent_loss()
     path = os.path.join(args.out, "policy.pt")
-    torch.save({"config": policy.config, "model": half, "meta": meta}, path + ".tmp")
-    os.replace(path + ".tmp", path)
+    write_policy(path, final)
     print(f"wrote {path} ({os.path.getsize(path) / 1e6:.1f} MB): final loss {final:.4f}, "
           f"{wall / 60:.1f} min", file=sys.stderr, flush=True)
     print(path)
