@@ -232,8 +232,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pad", type=int, default=4, help="random-shift augmentation (0: none)")
     ap.add_argument("--proprio-norm", action=argparse.BooleanOptionalAction, default=True,
                     help="train on proprio standardised by the data's mean and std (folded into the saved policy)")
-    ap.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=True,
-                    help="convolutions in channels-last memory format (faster on CPU with oneDNN)")
+    ap.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=False,
+                    help="convolutions in channels-last memory format (measured here: no faster)")
     ap.add_argument("--save-every", type=int, default=100)
     ap.add_argument("--snapshot-every", type=int, default=0,
                     help="also write <out>/snapshots/policy_step<N>.pt every N steps (0: never)")
