@@ -3,7 +3,12 @@ the Chefer relevancy map (NumPy reference, `attnscope_recorder.relevancy`), norm
 over the input tokens, averaged over the steps of each phase, for each target; and the plain
 attention of the last layer (head mean) likewise.
 
-    python -m attnscope_recorder.libero.attention_summary FILE.h5 [FILE.h5 ...] [--json]
+    python -m attnscope_recorder.libero.attention_summary FILE.h5|DIR ... [--json] [--aggregate]
+
+`--aggregate`: over the episodes, per task and outcome (success, failure), per map and phase,
+each share's mean over episodes of the episode's phase mean, with its standard deviation over
+episodes, min and max. Files with FiLM attribution (`steps/film`) add `film/<target>`: the
+mean "lang via FiLM" share of the phase.
 
 Phases come from the executed gripper command (`steps/action[:, 6]`, > 0 = closing) and the
 arm's motion: `reach` = before the gripper first closes, `grasp` = the first 10 steps after it
@@ -62,6 +67,8 @@ def summarise(path: str) -> Dict:
         raw = np.stack([np.asarray(A[t][-1], dtype=np.float64).mean(0)[readout] for t in range(T)])
         raw[:, readout] = 0.0
         rows["raw_last_layer"] = raw
+        film = {tg: np.asarray(f[f"steps/film/{tg}/share"], dtype=np.float64)
+                for tg in targets if f"steps/film/{tg}/share" in f}
     inputs = [i for i in range(len(labels)) if i != readout]
     out = {"path": path, "task": str(meta.get("task_name", "")), "steps": T, "success": success,
            "checkpoint": str(meta.get("checkpoint", ""))[:80], "phases": {}}
@@ -81,15 +88,84 @@ def summarise(path: str) -> Dict:
                       "top": labels[inputs[int(np.argmax(m))]],
                       "step_to_step_std": round(float(np.abs(np.diff(share, axis=0)).mean()), 4) if T > 1 else 0.0}
         out["phases"][name] = per
+    # "lang via FiLM": the share of the instruction's first-order effect that goes through the
+    # image encoder's FiLM conditioning, where no attention map sees it (FORMAT.md, /steps/film).
+    for tg, share in film.items():
+        per = {}
+        for p in ("reach", "grasp", "carry", "place", "all"):
+            idx = [t for t in range(T) if ph[t] == p or p == "all"]
+            if idx:
+                per[p] = {"steps": len(idx), "film_share": round(float(share[idx].mean()), 3)}
+        out["phases"][f"film/{tg}"] = per
+    return out
+
+
+def aggregate(summaries: List[Dict]) -> Dict:
+    """Over episodes: per task, outcome (and policy, the checkpoint note's first part, where the
+    files have several), map and phase, the mean of the episodes' phase means
+    of each share, their standard deviation over episodes (ddof 0), min and max, and how many
+    episodes have the phase. An episode counts once per phase, however many steps it has."""
+    groups: Dict = {}
+    for r in summaries:
+        key = (r["task"], "success" if r["success"] else "failure", r["checkpoint"].split(":")[0])
+        g = groups.setdefault(key, {"episodes": 0, "steps": [], "maps": {}})
+        g["episodes"] += 1
+        g["steps"].append(r["steps"])
+        for name, per in r["phases"].items():
+            for p, v in per.items():
+                for k, x in v.items():
+                    if k in ("steps", "top", "step_to_step_std"):
+                        continue
+                    g["maps"].setdefault(name, {}).setdefault(p, {}).setdefault(k, []).append(float(x))
+    out = {}
+    policies = {k[2] for k in groups}
+    for (task, outcome, policy), g in sorted(groups.items()):
+        maps = {}
+        for name, per in g["maps"].items():
+            maps[name] = {}
+            for p in ("reach", "grasp", "carry", "place", "all"):
+                if p not in per:
+                    continue
+                maps[name][p] = {k: {"mean": round(float(np.mean(xs)), 3), "std": round(float(np.std(xs)), 3),
+                                     "min": round(float(np.min(xs)), 3), "max": round(float(np.max(xs)), 3),
+                                     "episodes": len(xs)} for k, xs in per[p].items()}
+        name = f"{task}/{outcome}" + (f" ({policy})" if len(policies) > 1 else "")
+        out[name] = {"task": task, "outcome": outcome, "policy": policy, "episodes": g["episodes"],
+                                    "steps": {"mean": round(float(np.mean(g["steps"])), 1),
+                                              "min": int(min(g["steps"])), "max": int(max(g["steps"]))},
+                                    "maps": maps}
     return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("files", nargs="+")
+    ap.add_argument("files", nargs="+", help="episode files, or directories of them (*.h5)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--aggregate", action="store_true",
+                    help="over the episodes: per task and outcome, each phase's shares as mean +- std over episodes")
     args = ap.parse_args(argv)
-    res = [summarise(p) for p in args.files]
+    import glob
+    import os
+
+    files = []
+    for p in args.files:
+        files += sorted(glob.glob(os.path.join(p, "*.h5"))) if os.path.isdir(p) else [p]
+    res = [summarise(p) for p in files]
+    if args.aggregate:
+        agg = aggregate(res)
+        if args.json:
+            json.dump(agg, sys.stdout, indent=1)
+            print()
+            return 0
+        for key, g in agg.items():
+            st = g["steps"]
+            print(f"{key}: {g['episodes']} episodes, {st['mean']} steps (min {st['min']}, max {st['max']})")
+            for name, per in g["maps"].items():
+                for p, v in per.items():
+                    n = max(x["episodes"] for x in v.values())
+                    toks = "  ".join(f"{k} {x['mean']:.2f}+-{x['std']:.2f}" for k, x in v.items())
+                    print(f"  {name:28s} {p:6s} ({n:2d} ep): {toks}")
+        return 0
     if args.json:
         json.dump(res, sys.stdout, indent=1)
         print()
@@ -100,7 +176,8 @@ def main(argv=None) -> int:
             for p, v in per.items():
                 toks = "  ".join(f"{k} {v[k]:.2f}" for k in v if k not in ("steps", "top", "step_to_step_std"))
                 extra = f"  mean |d share| per step {v['step_to_step_std']}" if "step_to_step_std" in v else ""
-                print(f"  {name:28s} {p:6s} ({v['steps']:3d} steps): {toks}  -> {v['top']}{extra}")
+                top = f"  -> {v['top']}" if "top" in v else ""
+                print(f"  {name:28s} {p:6s} ({v['steps']:3d} steps): {toks}{top}{extra}")
     return 0
 
 
