@@ -300,6 +300,8 @@ def collect_task(task_id: int, n_demos: int, out: str, size: int, seed: int, max
     os.makedirs(parts_dir, exist_ok=True)
     cfg_path = os.path.join(parts_dir, "config.json")
     cfg = {"size": size, "seed": seed, "max_steps": max_steps}
+    if os.environ.get("ATTNSCOPE_FULL_RENDER") != "1":  # how the frames are rendered (absent: LIBERO's)
+        cfg["render"] = RENDER_NOTE
     if noise:  # absent for clean demos: parts folders of before the option stay valid
         cfg["noise"] = list(noise)
     if os.path.exists(cfg_path):
