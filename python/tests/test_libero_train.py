@@ -160,3 +160,25 @@ def test_schedules():
     assert lr_at(79, 1.0, 100, 10, "wsd", 80) == 1.0
     assert lr_at(90, 1.0, 100, 10, "wsd", 80) == pytest.approx(0.55)
     assert lr_at(150, 1.0, 100, 10, "wsd", 80) == pytest.approx(0.1)
+
+
+def test_init_from_goes_on_with_its_weights_and_normalisation(tmp_path):
+    _need_minilm()
+    from attnscope_recorder.libero import train
+
+    first = _run(tmp_path / "a", "--until-step", "3")
+    # A new run from a's state (here on the same data; the use is more data): step, optimiser
+    # and proprio normalisation go on, the lineage says where it came from.
+    st = _run(tmp_path / "b", "--init-from", str(tmp_path / "a" / "state.pt"), steps=5)
+    assert st["step"] == 5 and [x[0] for x in st["log"]][:3] == [1, 2, 3]
+    assert st["norm"] == first["norm"]
+    assert st["lineage"][0]["at_step"] == 3 and st["lineage"][0]["from"].endswith("state.pt")
+    meta = torch.load(tmp_path / "b" / "policy.pt", map_location="cpu")["meta"]
+    assert meta["lineage"][0]["at_step"] == 3 and meta["steps"] == 5
+    # Resuming b needs the same --init-from; a missing source is named.
+    with pytest.raises(train.DemoError, match="init_from"):
+        _run(tmp_path / "b", steps=6)
+    with pytest.raises(train.DemoError, match="no such file"):
+        _run(tmp_path / "c", "--init-from", str(tmp_path / "nothing.pt"))
+    with pytest.raises(train.DemoError, match="same --proprio-norm"):
+        _run(tmp_path / "d", "--init-from", str(tmp_path / "a" / "state.pt"), "--no-proprio-norm")

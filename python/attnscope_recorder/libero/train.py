@@ -240,6 +240,9 @@ def main(argv=None) -> int:
     ap.add_argument("--log-every", type=int, default=20)
     ap.add_argument("--until-step", type=int, default=0,
                     help="stop at this step (0: --steps) and write policy.pt there; the schedule stays --steps'")
+    ap.add_argument("--init-from", default=None, metavar="STATE",
+                    help="start from another run's state.pt: its weights, optimiser, step, proprio normalisation "
+                         "and loss log go on (e.g. with more demonstrations); recorded in the meta's lineage")
     ap.add_argument("--pause-file", default=None,
                     help="while this file exists the run saves its state and waits, the time not counted "
                          "(default: <out>/PAUSE)")
@@ -280,9 +283,12 @@ def main(argv=None) -> int:
 
     os.makedirs(args.out, exist_ok=True)
     state_path = os.path.join(args.out, "state.pt")
+    if args.init_from and not os.path.exists(state_path) and not os.path.isfile(args.init_from):
+        raise DemoError(f"--init-from {args.init_from}: no such file")
     run_args = {k: v for k, v in vars(args).items() if k not in RESUMABLE_ARGS}
     run_args["demos"] = [os.path.abspath(p) for p in paths]
     run_args["data"] = fingerprint(paths)
+    run_args["init_from"] = os.path.abspath(args.init_from) if args.init_from else None
     segment = {"steps": args.steps, "schedule": args.schedule, "decay_start": args.decay_start}
 
     torch.manual_seed(args.seed)
@@ -292,8 +298,24 @@ def main(argv=None) -> int:
     opt = torch.optim.AdamW(policy.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     gen = torch.Generator().manual_seed(args.seed + 1)
     rng = np.random.default_rng(args.seed + 2)
-    step, log, val_log, wall, segments, paused = 0, [], [], 0.0, [], 0.0
-    if os.path.exists(state_path):
+    step, log, val_log, wall, segments, paused, lineage = 0, [], [], 0.0, [], 0.0, []
+    if not os.path.exists(state_path) and args.init_from:
+        # A new run from another's state: the weights and the optimiser go on, on this run's data.
+        st = torch.load(args.init_from, map_location="cpu")
+        policy.load_state_dict(st["model"])
+        opt.load_state_dict(st["opt"])
+        step, log, wall, segments = st["step"], list(st["log"]), st["wall"], list(st.get("segments", []))
+        if (st.get("norm") is None) != (norm is None):
+            raise DemoError(f"--init-from {args.init_from}: its run {'did not standardise' if st.get('norm') is None else 'standardised'} "
+                            f"the proprio; use the same --proprio-norm")
+        if st.get("norm") is not None:
+            norm = {k: np.asarray(v, dtype=np.float32) for k, v in st["norm"].items()}  # what its weights expect
+        lineage = list(st.get("lineage", [])) + [{
+            "from": os.path.abspath(args.init_from), "at_step": int(st["step"]),
+            "data": [os.path.basename(p) for p in st["args"]["demos"]], "data_dirs": sorted({os.path.dirname(p) for p in st["args"]["demos"]}),
+            "batch": st["args"].get("batch"), "lr": st["args"].get("lr")}]
+        print(f"started from {args.init_from} at its step {step}", file=sys.stderr, flush=True)
+    elif os.path.exists(state_path):
         st = torch.load(state_path, map_location="cpu")
         if st["args"] != run_args:
             keys = set(run_args) | set(st["args"])
@@ -301,6 +323,9 @@ def main(argv=None) -> int:
             raise DemoError(f"{state_path} was made with other arguments or data {diff}: use another --out")
         policy.load_state_dict(st["model"])
         opt.load_state_dict(st["opt"])
+        if st.get("norm") is not None:
+            norm = {k: np.asarray(v, dtype=np.float32) for k, v in st["norm"].items()}
+        lineage = list(st.get("lineage", []))
         gen.set_state(st["gen"])
         rng.bit_generator.state = st["rng"]
         torch.set_rng_state(st["torch_rng"])
@@ -318,7 +343,8 @@ def main(argv=None) -> int:
         torch.save({"args": run_args, "model": policy.state_dict(), "opt": opt.state_dict(),
                     "gen": gen.get_state(), "rng": rng.bit_generator.state,
                     "torch_rng": torch.get_rng_state(), "step": step, "log": log, "val_log": val_log,
-                    "wall": wall, "segments": segments, "paused": paused}, tmp)
+                    "wall": wall, "segments": segments, "paused": paused, "lineage": lineage,
+                    "norm": ({k: v.tolist() for k, v in norm.items()} if norm is not None else None)}, tmp)
         os.replace(tmp, state_path)
 
     av = torch.from_numpy(D["agentview"])  # [N, H, W, 3] uint8, upright
@@ -371,7 +397,7 @@ def main(argv=None) -> int:
             "per_task": per_task,
             "steps": step, "planned_steps": args.steps, "epochs": round(step * args.batch / n, 2),
             "batch": args.batch, "lr": args.lr, "weight_decay": args.weight_decay, "warmup": args.warmup,
-            "schedule": segments, "seed": args.seed, "augment": f"random shift {args.pad}" if args.pad else "none",
+            "schedule": segments, "lineage": lineage, "seed": args.seed, "augment": f"random shift {args.pad}" if args.pad else "none",
             "proprio_norm": ({"mean": [round(float(x), 5) for x in norm["mean"]],
                               "std": [round(float(x), 5) for x in norm["std"]],
                               "note": "folded into proprio_proj.0: the policy takes raw proprio"} if norm else None),
@@ -423,7 +449,7 @@ def main(argv=None) -> int:
         opt.step()
         step += 1
         seen += args.batch
-        acc += float(loss)
+        acc += loss.item()
         acc_n += 1
         wall = wall0 + time.time() - t0
         if step % args.log_every == 0 or step == stop:
