@@ -182,3 +182,13 @@ def test_init_from_goes_on_with_its_weights_and_normalisation(tmp_path):
         _run(tmp_path / "c", "--init-from", str(tmp_path / "nothing.pt"))
     with pytest.raises(train.DemoError, match="same --proprio-norm"):
         _run(tmp_path / "d", "--init-from", str(tmp_path / "a" / "state.pt"), "--no-proprio-norm")
+
+
+def test_bf16_channels_last_trains(tmp_path):
+    _need_minilm()
+    st = _run(tmp_path / "a", "--bf16", "--channels-last", steps=3)
+    assert st["step"] == 3 and all(math.isfinite(x[1]) for x in st["log"])
+    meta = torch.load(tmp_path / "a" / "policy.pt", map_location="cpu")["meta"]
+    assert meta["precision"].startswith("bfloat16")
+    assert all(v.dtype in (torch.float16, torch.float32, torch.int64) for v in
+               torch.load(tmp_path / "a" / "policy.pt", map_location="cpu")["model"].values())

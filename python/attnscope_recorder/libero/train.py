@@ -234,6 +234,8 @@ def main(argv=None) -> int:
                     help="train on proprio standardised by the data's mean and std (folded into the saved policy)")
     ap.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=False,
                     help="convolutions in channels-last memory format (measured here: no faster)")
+    ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=False,
+                    help="the forward pass under CPU autocast to bfloat16 (weights, optimiser and loss in float32)")
     ap.add_argument("--save-every", type=int, default=100)
     ap.add_argument("--snapshot-every", type=int, default=0,
                     help="also write <out>/snapshots/policy_step<N>.pt every N steps (0: never)")
@@ -401,7 +403,8 @@ def main(argv=None) -> int:
             "proprio_norm": ({"mean": [round(float(x), 5) for x in norm["mean"]],
                               "std": [round(float(x), 5) for x in norm["std"]],
                               "note": "folded into proprio_proj.0: the policy takes raw proprio"} if norm else None),
-            "final_loss": round(final_loss, 5),
+            "final_loss": round(final_loss, 5), "final_loss_is": "mean training loss over the last 100 steps",
+            "precision": "bfloat16 autocast (forward), float32 weights" if args.bf16 else "float32",
             "loss_log": [[int(x[0]), round(float(x[1]), 5), round(float(x[2]) / 60, 1)] for x in thin],
             "loss_log_columns": ["step", "train loss (mean since the previous entry)", "wall minutes"],
             "val_log": [[int(a), round(float(b), 5)] for a, b in val_log],
@@ -420,7 +423,11 @@ def main(argv=None) -> int:
         os.replace(path + ".tmp", path)
 
     def recent_loss() -> float:
-        return float(np.mean([x[1] for x in log[-5:]])) if log else float("nan")
+        """The mean training loss over the last 100 steps (of the log's entries)."""
+        if not log:
+            return float("nan")
+        last = [x for x in log if x[0] > log[-1][0] - 100] or log[-1:]
+        return float(np.mean([x[1] for x in last]))
 
     policy.train()
     t0, seen, acc, acc_n = time.time(), 0, 0.0, 0
@@ -441,8 +448,9 @@ def main(argv=None) -> int:
         idx = train_t[torch.from_numpy(rng.integers(0, n, args.batch))]
         for g in opt.param_groups:
             g["lr"] = lr(step)
-        out = policy(lang[task[idx]], img(av, idx), img(eh, idx), prop[idx])
-        loss = torch.nn.functional.mse_loss(out["action_chunk"], chunks[idx])
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+            out = policy(lang[task[idx]], img(av, idx), img(eh, idx), prop[idx])
+        loss = torch.nn.functional.mse_loss(out["action_chunk"].float(), chunks[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
