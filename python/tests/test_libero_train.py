@@ -186,6 +186,12 @@ def test_init_from_goes_on_with_its_weights_and_normalisation(tmp_path):
 
 def test_bf16_channels_last_trains(tmp_path):
     _need_minilm()
+    from attnscope_recorder.libero import train
+
+    if int(str(torch.__version__).split(".")[0]) < 2:
+        with pytest.raises(train.DemoError, match="--bf16 needs torch 2"):
+            _run(tmp_path / "a", "--bf16", steps=3)
+        return
     st = _run(tmp_path / "a", "--bf16", "--channels-last", steps=3)
     assert st["step"] == 3 and all(math.isfinite(x[1]) for x in st["log"])
     meta = torch.load(tmp_path / "a" / "policy.pt", map_location="cpu")["meta"]

@@ -259,6 +259,9 @@ def main(argv=None) -> int:
     from ..policies import baku_arch as baku
 
     torch.set_num_threads(args.threads)
+    if args.bf16 and int(str(torch.__version__).split(".")[0]) < 2:
+        raise DemoError(f"--bf16 needs torch 2 (torch {torch.__version__}'s CPU autocast feeds group_norm "
+                        "bfloat16 inputs with float32 weights and fails)")
     paths = demo_files(args.demos)
     t_load = time.time()
     D = load_demos(paths, args.max_demos)
