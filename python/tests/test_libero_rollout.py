@@ -61,6 +61,9 @@ def test_make_env_fast_render_after_every_reset(monkeypatch):
             for _ in range(2):          # a reset builds the render context anew
                 te.env.reset()
                 assert _flags(te.env) == want, fast
+                # No multisampling into a buffer of the cameras' size (robosuite's: 4x into 640 x 480).
+                con = te.env.sim._render_context_offscreen.con
+                assert (con.offSamples, con.offWidth, con.offHeight) == ((0, SIZE, SIZE) if fast else (4, 640, 480))
         finally:
             te.env.close()
     with pytest.raises(UsageError, match="no task 999 in libero_90"):
@@ -114,6 +117,46 @@ def test_evaluate_then_record_repeats_the_evaluation(tmp_path):
         assert m["render"] == RENDER_NOTE and m["init_state"] == 2
         assert m["evaluation"] == f"init state 2: failure in {STEPS} steps in the unrecorded evaluation"
         assert m["checkpoint"].startswith("policy.pt: BAKU-architecture policy trained here")
+
+
+def test_evaluate_resumes_from_its_journal(tmp_path):
+    """With a journal, each finished episode is kept; a rerun runs only what is missing (for the
+    same weights and protocol), a line cut by a kill is run again, other weights run anew."""
+    ck = str(tmp_path / "policy.pt")
+    baku.save(baku.build(seed=0, image_size=SIZE), ck)
+    j = str(tmp_path / "episodes.jsonl")
+    quiet = open(os.devnull, "w")
+    first = evaluate.evaluate(ck, [TASK], episodes=2, seed=0, steps=STEPS, settle=5, threads=1, first_init=4,
+                              log=quiet, journal=j)
+    lines = open(j).read().splitlines()
+    assert len(lines) == 2
+
+    def outcome(res):  # all but the seconds
+        return [(x["init"], x["success"], x["steps"], x["first_actions"]) for x in res["results"][str(TASK)]["rollouts"]]
+
+    made = []
+    real = evaluate.make_env
+
+    def counting(*a, **k):
+        made.append(a)
+        return real(*a, **k)
+
+    evaluate.make_env = counting
+    try:
+        again = evaluate.evaluate(ck, [TASK], episodes=2, seed=0, steps=STEPS, settle=5, threads=1, first_init=4,
+                                  log=quiet, journal=j)
+        assert made == [] and again["results"] == first["results"]      # nothing run again: the journal's
+        with open(j, "w") as fh:                                          # the second line cut mid-write
+            fh.write(lines[0] + "\n" + lines[1][: len(lines[1]) // 2])
+        third = evaluate.evaluate(ck, [TASK], episodes=2, seed=0, steps=STEPS, settle=5, threads=1, first_init=4,
+                                  log=quiet, journal=j)
+        assert len(made) == 1 and outcome(third) == outcome(first)      # the cut episode run again, the same
+        baku.save(baku.build(seed=1, image_size=SIZE), ck)               # other weights: run anew
+        evaluate.evaluate(ck, [TASK], episodes=1, seed=0, steps=STEPS, settle=5, threads=1, first_init=4,
+                          log=quiet, journal=j)
+        assert len(made) == 2
+    finally:
+        evaluate.make_env = real
 
 
 def _run(*args):

@@ -9,7 +9,12 @@ these), env seed `--seed`, `--settle` no-op steps, then up to `--steps` policy s
 10-step chunks executed by BAKU's temporal aggregation (k = 0.01), stopping at LIBERO's
 success check: the same protocol as `libero.rollout`, without recording. Frames are rendered
 as the demonstrations were (`libero.render.fast_render`). Results go to `<out>/results.json`
-and stdout; `--write-meta` also stores them in the checkpoint's `meta["success"]`.
+and stdout; `--write-meta` also stores them in the checkpoint's `meta["success"]` (per task the
+successes, the episodes, the init states and each init state's outcome and steps), and with
+`--heldout-demos DIR...` how near each evaluated init state is to the nearest demonstration start
+(`libero.heldout`). Resumable: with `--out`, each finished episode is appended to
+`<out>/episodes.jsonl` (with the weights' fingerprint, the seed, the step limit and the settle
+steps), and a rerun skips the episodes already there for the same weights and protocol.
 
 Recording (`--record DIR`, after the evaluation or from an earlier `results.json` with
 `--from-results`): per task the first successful and the first failed episode (where both
@@ -28,33 +33,75 @@ import json
 import os
 import sys
 import time
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 
 from ..errors import UsageError, command
-from .env import env_factory, make_env
+from .env import env_factory, make_env, suite as libero_suite
 from .render import RENDER_NOTE, fast_render
 from .train import describe
 
 
+def weights_id(checkpoint: str) -> str:
+    """A fingerprint of a checkpoint's weights (not its meta, which `--write-meta` changes)."""
+    import hashlib
+
+    import torch
+
+    st = torch.load(checkpoint, map_location="cpu")
+    h = hashlib.sha1()
+    for k in sorted(st["model"]):
+        v = st["model"][k]
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def _journal(path: Optional[str], key: Dict) -> Dict:
+    """{(task, init): episode} already in the journal for `key` (weights, seed, steps, settle)."""
+    done: Dict = {}
+    if path and os.path.exists(path):
+        with open(path) as fh:
+            for line in fh:
+                try:
+                    x = json.loads(line)
+                except ValueError:  # a line cut by a kill: the episode is run again
+                    continue
+                if all(x.get(k) == v for k, v in key.items()):
+                    done[(int(x["task"]), int(x["init"]))] = x["episode"]
+    return done
+
+
 def evaluate(checkpoint: str, tasks: List[int], episodes: int, seed: int, steps: int, settle: int,
-             threads: int, first_init: int = 0, log=sys.stderr) -> Dict:
+             threads: int, first_init: int = 0, log=sys.stderr, journal: Optional[str] = None) -> Dict:
+    """Closed-loop success per task over init states first_init .. first_init + episodes - 1.
+    `journal`: a JSON-lines file that gets each finished episode and, read first, gives the
+    episodes already done with these weights and this protocol (they are not run again)."""
     import torch
 
     torch.set_num_threads(threads)
     from ..encoders.minilm import MiniLM
     from ..policies import baku_arch as baku
 
+    key = {"weights": weights_id(checkpoint), "seed": seed, "steps": steps, "settle": settle}
+    done = _journal(journal, key)
     policy = baku.build(checkpoint=checkpoint)
     size = policy.config["image_size"]
-    lm = MiniLM()
+    lm = None
     results: Dict = {}
     for tid in tasks:
-        env, task, init_states, _ = make_env(tid, render=True, size=size)
-        lang = torch.from_numpy(np.asarray(lm(task.language), dtype=np.float32).reshape(1, -1))
+        want = list(range(first_init, first_init + episodes))
+        env = task = None
         eps = []
-        for e in range(first_init, first_init + episodes):
+        for e in want:
+            if (tid, e) in done:
+                eps.append(done[(tid, e)])
+                continue
+            if env is None:
+                env, task, init_states, _ = make_env(tid, render=True, size=size)
+                lm = lm or MiniLM()
+                lang = torch.from_numpy(np.asarray(lm(task.language), dtype=np.float32).reshape(1, -1))
             t0 = time.time()
             env.seed(seed)
             env.reset()
@@ -77,17 +124,29 @@ def evaluate(checkpoint: str, tasks: List[int], episodes: int, seed: int, steps:
                 if env.check_success():
                     success = True
                     break
-            eps.append({"init": e, "success": success, "steps": n, "first_actions": first_actions})
+            ep = {"init": e, "success": success, "steps": n, "first_actions": first_actions,
+                  "seconds": round(time.time() - t0, 1)}
+            eps.append(ep)
+            if journal:
+                with open(journal, "a") as fh:
+                    fh.write(json.dumps(dict(key, task=tid, init=e, task_name=task.name, episode=ep)) + "\n")
+                    fh.flush()
+                    os.fsync(fh.fileno())
             wins = sum(x["success"] for x in eps)
             print(f"[task {tid} init {e}] {'success' if success else 'failure'} in {n} steps, "
                   f"{time.time() - t0:.0f} s ({wins}/{len(eps)})", file=log, flush=True)
-        env.close()
-        results[str(tid)] = {"task": task.name, "episodes": len(eps),
+        if env is not None:
+            env.close()
+            name = task.name
+        else:  # every episode from the journal
+            name = libero_suite("libero_90").get_task(tid).name
+        results[str(tid)] = {"task": name, "episodes": len(eps),
                              "successes": sum(x["success"] for x in eps), "rollouts": eps}
-    return {"checkpoint": os.path.abspath(checkpoint), "seed": seed, "steps": steps, "settle": settle,
+    return {"checkpoint": os.path.abspath(checkpoint), "weights": key["weights"], "seed": seed, "steps": steps,
+            "settle": settle,
             "protocol": "LIBERO init state e (episode index), env.seed(seed), settle no-op steps, "
                         "temporal aggregation k=0.01, stop at success",
-            "render": "fast_render (no shadows, no reflections)", "results": results}
+            "render": RENDER_NOTE, "results": results}
 
 
 def record(checkpoint: str, results: Dict, out_dir: str, seed: int, steps: int, settle: int,
@@ -151,8 +210,10 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=200, help="policy steps at most per episode")
     ap.add_argument("--settle", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--out", help="directory for results.json")
+    ap.add_argument("--out", help="directory for results.json and episodes.jsonl (the resumable journal)")
     ap.add_argument("--write-meta", action="store_true", help="store the success in the checkpoint's meta")
+    ap.add_argument("--heldout-demos", nargs="+", metavar="DIR",
+                    help="with --write-meta: also how near each evaluated init state is to these demos' starts")
     ap.add_argument("--record", metavar="DIR", help="record a success and a failure per task into DIR")
     ap.add_argument("--from-results", metavar="JSON", nargs="+",
                     help="skip the evaluation: use these results (merged; --tasks picks what to record)")
@@ -181,12 +242,16 @@ def main(argv=None) -> int:
                     else:
                         res["results"][tid] = v
     else:
-        res = evaluate(args.checkpoint, args.tasks, args.episodes, args.seed, args.steps, args.settle,
-                       args.threads, args.first_init)
+        journal = None
         if args.out:
             os.makedirs(args.out, exist_ok=True)
-            with open(os.path.join(args.out, "results.json"), "w") as fh:
+            journal = os.path.join(args.out, "episodes.jsonl")
+        res = evaluate(args.checkpoint, args.tasks, args.episodes, args.seed, args.steps, args.settle,
+                       args.threads, args.first_init, journal=journal)
+        if args.out:
+            with open(os.path.join(args.out, "results.json.tmp"), "w") as fh:
                 json.dump(res, fh, indent=1)
+            os.replace(os.path.join(args.out, "results.json.tmp"), os.path.join(args.out, "results.json"))
         for tid, r in res["results"].items():
             print(f"task {tid} {r['task']}: {r['successes']}/{r['episodes']} "
                   f"(init states {r['rollouts'][0]['init']}-{r['rollouts'][-1]['init']}, seed {args.seed}, "
@@ -197,8 +262,26 @@ def main(argv=None) -> int:
         st = torch.load(args.checkpoint, map_location="cpu")
         st.setdefault("meta", {}).setdefault("success", {}).update({
             tid: {"successes": r["successes"], "episodes": r["episodes"],
-                  "init_states": [x["init"] for x in r["rollouts"]]} for tid, r in res["results"].items()})
+                  "init_states": [x["init"] for x in r["rollouts"]],
+                  "per_init": [[x["init"], bool(x["success"]), int(x["steps"])] for x in r["rollouts"]],
+                  "per_init_columns": ["init state", "success", "policy steps"]}
+            for tid, r in res["results"].items()})
         st["meta"]["success_protocol"] = res["protocol"] + f"; <= {res['steps']} steps; seed {res['seed']}"
+        if args.heldout_demos:
+            from . import heldout
+            from .train import demo_files
+
+            paths = demo_files(args.heldout_demos)
+            near = {}
+            for tid, r in res["results"].items():
+                h = heldout.nearest(paths, int(tid), [x["init"] for x in r["rollouts"]])
+                near[tid] = {"demos": h["demos"], "object_cm": h["object_cm"],
+                             "init_to_init_cm_median": h["init_to_init_cm_median"],
+                             "per_init": [[x["init"], x["object_cm"], x["arm_rad"]] for x in h["inits"]]}
+            st["meta"]["heldout"] = {
+                "note": "no demonstration started from a LIBERO init state (fresh placements); per evaluated init "
+                        "state, the nearest demo start's largest object displacement (cm) and arm joint distance (rad)",
+                "tasks": near}
         torch.save(st, args.checkpoint + ".tmp")
         os.replace(args.checkpoint + ".tmp", args.checkpoint)
     if args.record:
