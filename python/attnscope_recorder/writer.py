@@ -202,7 +202,9 @@ def readable_steps(f) -> int:
 
 
 class Tokens:
-    """The /tokens group: labels and, optionally, modality, camera, readout and mask."""
+    """The /tokens group: labels and, optionally, modality, camera, readout and mask; for an
+    encoder-decoder model, `decoder` = {"label": [Q labels], "readout": q} describes its Q decoder
+    queries (`/tokens/decoder`, FORMAT.md)."""
 
     def __init__(
         self,
@@ -214,6 +216,7 @@ class Tokens:
         step_offset: Optional[Sequence[int]] = None,
         patch: Optional[Sequence[Sequence[int]]] = None,
         patch_grid: Optional[Sequence[int]] = None,
+        decoder: Optional[Mapping[str, Any]] = None,
     ):
         self.label = [str(x) for x in label]
         n = len(self.label)
@@ -237,6 +240,18 @@ class Tokens:
         self.step_offset = None if step_offset is None else [int(x) for x in step_offset]
         self.patch = None if patch is None else np.asarray(patch, dtype=np.int64).reshape(n, 2)
         self.patch_grid = None if patch_grid is None else [int(x) for x in patch_grid]
+        self.decoder: Optional[Dict[str, Any]] = None
+        if decoder is not None:
+            unknown = sorted(set(decoder) - {"label", "readout"})
+            if unknown or "label" not in decoder:
+                raise FormatError(f"tokens: decoder takes 'label' (and 'readout'), got {sorted(decoder)}")
+            dl = [str(x) for x in decoder["label"]]
+            if not dl:
+                raise FormatError("tokens: decoder `label` is empty")
+            dr = int(decoder.get("readout", 0))
+            if not 0 <= dr < len(dl):
+                raise FormatError(f"tokens: decoder readout {dr} is outside 0..{len(dl) - 1}")
+            self.decoder = {"label": dl, "readout": dr}
 
     def __len__(self) -> int:
         return len(self.label)
@@ -255,6 +270,8 @@ class Tokens:
             out["patch"] = self.patch
         if self.patch_grid is not None:
             out["patch_grid"] = np.asarray(self.patch_grid, dtype=np.int64)
+        if self.decoder is not None:
+            out["decoder"] = {"label": list(self.decoder["label"]), "readout": self.decoder["readout"]}
         return out
 
 
@@ -530,6 +547,16 @@ class EpisodeWriter:
                     raise FormatError(f"{k}: per-step shape {v.shape}, expected [L, H, {n}, {n}] for {n} tokens")
                 if k.endswith("/encoder") and v.shape[-1] != n:
                     raise FormatError(f"{k}: per-step shape {v.shape}, expected [Le, H, {n}, {n}]")
+                if k.endswith(("/decoder", "/cross")):
+                    dec = self.tokens.decoder
+                    if dec is None:
+                        raise FormatError(f"{k}: an encoder-decoder step needs the decoder queries' labels "
+                                          "(tokens decoder={'label': [...], 'readout': q})")
+                    q = len(dec["label"])
+                    want = (q, q) if k.endswith("/decoder") else (q, n)
+                    if v.shape[-2:] != want:
+                        raise FormatError(f"{k}: per-step shape {v.shape}, expected [Ld, H, {want[0]}, {want[1]}] "
+                                          f"for {q} decoder queries and {n} tokens")
             for name, cols in self.names.items():
                 v = row.get(f"steps/{name}")
                 width = 1 if v is None or v.ndim == 0 else v.shape[0]
@@ -826,6 +853,10 @@ class EpisodeWriter:
                 tok.attrs[k] = v
             elif k == "patch_grid":
                 tok.attrs[k] = v
+            elif k == "decoder":
+                dec = tok.create_group("decoder")
+                dec.create_dataset("label", data=np.array(v["label"], dtype=object), dtype=s)
+                dec.attrs["readout"] = np.int64(v["readout"])
             elif isinstance(v, list):
                 tok.create_dataset(k, data=np.array(v, dtype=object), dtype=s)
             else:

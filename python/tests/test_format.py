@@ -272,3 +272,41 @@ def test_token_mask_places_a_short_step(tmp_path, kind):
     with pytest.raises(FormatError, match="without token_mask"):
         EpisodeWriter(tmp_path / "y.h5", tokens=["a", "b"], targets=["t"]).append(
             {"self": short[:, :, :2, :2]}, {"t": {"self": short[:, :, :2, :2]}}, positions=[0, 1])
+
+
+@pytest.mark.parametrize("kind", ["hdf5", "pickle"])
+def test_encoder_decoder_tokens_written(tmp_path, kind):
+    """An encoder-decoder step (ACT's layout) with `Tokens(decoder=...)`: /tokens/decoder holds
+    the queries' labels and readout, in HDF5 and in the pickle; a step whose decoder or cross
+    shape does not match the queries, or an encoder-decoder step without them, is refused."""
+    from attnscope_recorder.writer import Tokens
+
+    rng = np.random.default_rng(0)
+    n, q = 5, 3
+    step = {"encoder": rng.random((2, 2, n, n)), "decoder": rng.random((1, 2, q, q)),
+            "cross": rng.random((1, 2, q, n))}
+    tok = Tokens(label=[f"e{i}" for i in range(n)], decoder={"label": ["a0", "a1", "a2"], "readout": 1})
+    p = tmp_path / ("ep.h5" if kind == "hdf5" else "ep.pkl")
+    w = EpisodeWriter(str(p), tok, targets=["action"], kind=kind)
+    w.append(step, {"action": step})
+    w.close()
+    if kind == "hdf5":
+        with h5py.File(p, "r") as f:
+            assert [x.decode() for x in f["tokens/decoder/label"][()]] == ["a0", "a1", "a2"]
+            assert f["tokens/decoder"].attrs["readout"] == 1
+            assert f["steps/attn/cross"].shape == (1, 1, 2, q, n)
+    else:
+        with open(p, "rb") as fh:
+            tree = pickle.load(fh)
+        assert tree["tokens"]["decoder"] == {"label": ["a0", "a1", "a2"], "readout": 1}
+    bad = dict(step, cross=rng.random((1, 2, q + 1, n)))
+    w = EpisodeWriter(str(tmp_path / "bad.h5"), tok, targets=["action"], durable=False)
+    with pytest.raises(FormatError, match="3 decoder queries"):
+        w.append(bad, {"action": bad})
+    w.stop()
+    w = EpisodeWriter(str(tmp_path / "bad2.h5"), [f"e{i}" for i in range(n)], targets=["action"], durable=False)
+    with pytest.raises(FormatError, match="decoder queries' labels"):
+        w.append(step, {"action": step})
+    w.stop()
+    with pytest.raises(FormatError, match="readout 3 is outside"):
+        Tokens(label=["e0"], decoder={"label": ["a0", "a1", "a2"], "readout": 3})
