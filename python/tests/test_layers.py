@@ -26,7 +26,7 @@ LAYERS = [
     ("leaves", ["_version", "errors"]),
     ("recorder", ["", "capture", "capture.*", "targets", "recording", "checks", "writer", "spatial",
                   "recorder", "relevancy", "replay", "faithfulness"]),
-    ("policies and adapters", ["policies", "policies.*", "encoders", "encoders.*", "baku_repo"]),
+    ("policies and adapters", ["policies", "policies.*", "encoders", "encoders.*", "baku_repo", "lerobot"]),
     ("environments and rollouts", ["libero", "libero.*", "baku_eval"]),
 ]
 

@@ -1,0 +1,435 @@
+"""The adapter for LeRobot's policies (github.com/huggingface/lerobot): record a policy inside
+LeRobot's own evaluation loop, `policy.select_action` on its batches (as `lerobot-eval`'s
+`rollout()` calls it, under `torch.inference_mode()`, between the policy's preprocessor and
+postprocessor).
+
+    from attnscope_recorder import lerobot as lr
+
+    rec = lr.recorder(policy)                      # policy: LeRobot's ACTPolicy
+    with rec:
+        rec.begin_episode("ep.h5", meta={"task_name": ...})
+        policy.reset()
+        for step in range(T):                      # lerobot_eval.rollout's loop, unchanged
+            observation = preprocess_observation(env_obs)
+            batch = preprocessor(env_preprocessor(add_envs_task(env, observation)))
+            with torch.inference_mode():
+                action = policy.select_action(batch)
+            action = postprocessor(action)
+            env_obs, reward, terminated, truncated, info = env.step(action.numpy())
+            rec.log(observation=observation, action=action, reward=reward, success=...)
+        rec.end_episode()
+
+`lr.record_rollout(...)` runs LeRobot's own `lerobot_eval.rollout` with the recorder attached
+(the loop above is LeRobot's code, not a copy).
+
+Nothing of LeRobot is imported here: everything is read from the policy itself (its `config`
+and modules). Policies: ACT (`policy.name == "act"`). What is recorded (docs/RECORDER.md,
+"LeRobot's policies"):
+
+- one recorded step per call of the model (`policy.model`, the ACT network): ACT predicts a
+  chunk and `select_action` calls the model only when its action queue is empty, every
+  `n_action_steps` environment steps (every step with `n_action_steps=1` or temporal
+  ensembling). `steps/t` is the environment step of each call (`select_action` calls since
+  `begin_episode`); `log()` after an environment step in which the model was not called keeps
+  nothing (the file's series are those of the calls' steps).
+- `select_action` is wrapped while attached: it runs with inference mode off (`lerobot-eval` calls
+  it under `torch.inference_mode()`, whose tensors cannot enter autograd), the batch's inference
+  tensors cloned into plain ones (same values); its result goes back as before.
+- layers: the encoder-decoder layout of docs/FORMAT.md, per head (each `nn.MultiheadAttention`'s
+  softmax as its forward computes it): `attn/encoder` = `model.encoder.layers.<i>.self_attn`,
+  `attn/decoder` = `model.decoder.layers.<i>.self_attn`, `attn/cross` =
+  `model.decoder.layers.<i>.multihead_attn`. The VAE encoder runs only in training, and is not
+  recorded.
+- tokens (encoder side, the order ACT stacks them): `latent` (the VAE latent, zeros at
+  inference), `state` (`observation.state`, where the config has it), `env_state`
+  (`observation.environment_state`), then each camera of `config.image_features`, in that
+  order, one token per cell of its ResNet feature map, row by row (`camera`, `patch` (row, col),
+  `patch_grid` (rows, cols)). Decoder queries: `action_0` .. `action_<chunk_size-1>` (the
+  predicted chunk, query k = action k); the readout is query 0, the action `select_action`
+  executes first.
+- targets: `action` = 0.5*||a_0||^2, the first action of the chunk the model predicts, in the
+  policy's normalised space (before the postprocessor); `action_features` = 0.5*||h||^2, h the
+  last decoder layer's feed-forward hidden (after its activation) at query 0. (The decoder's
+  output and the action head's input end in a LayerNorm, whose output norm is nearly constant:
+  the same reason baku_repo takes the action head's hidden layer.)
+- series: `action_chunk` [chunk_size, A] (normalised), `action_features` [D] (the action head's
+  input at query 0) and, from `log`, the frames of each camera, `proprio` (`observation.state`),
+  the executed `action` (after the postprocessor: pass it), `reward`, `success`; and
+  `policy_action`, what `select_action` returned (normalised).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .errors import RecorderError
+from .recorder import Recorder
+from .targets import Target
+from .writer import Tokens
+
+IMAGE_PREFIX = "observation.images."
+STATE_KEY = "observation.state"
+ENV_STATE_KEY = "observation.environment_state"
+POLICIES = ("act",)
+
+
+def _name(policy: Any) -> str:
+    name = getattr(policy, "name", None) or getattr(type(policy), "name", None)
+    if not isinstance(name, str):
+        raise RecorderError(f"{type(policy).__name__} is not a LeRobot policy: it has no `name` "
+                            f"(lerobot's PreTrainedPolicy subclasses have one; recorded here: {', '.join(POLICIES)})")
+    return name
+
+
+def camera_name(key: str) -> str:
+    """A camera's name in the file: the image feature's key without `observation.images.`
+    (`observation.image` alone: `image`)."""
+    if key.startswith(IMAGE_PREFIX):
+        return key[len(IMAGE_PREFIX):]
+    return key.rsplit(".", 1)[-1]
+
+
+# ---- ACT ------------------------------------------------------------------------------------
+
+def act_layers(policy: nn.Module) -> Dict[str, List[str]]:
+    """The ACT network's attention modules by FORMAT.md kind, layer 0 first."""
+    model = getattr(policy, "model", None)
+    enc = getattr(getattr(model, "encoder", None), "layers", None)
+    dec = getattr(getattr(model, "decoder", None), "layers", None)
+    if enc is None or dec is None:
+        raise RecorderError(f"{type(policy).__name__}.model has no encoder.layers and decoder.layers: "
+                            "not LeRobot's ACT network")
+    return {
+        "encoder": [f"model.encoder.layers.{i}.self_attn" for i in range(len(enc))],
+        "decoder": [f"model.decoder.layers.{i}.self_attn" for i in range(len(dec))],
+        "cross": [f"model.decoder.layers.{i}.multihead_attn" for i in range(len(dec))],
+    }
+
+
+def _feature_grid(policy: nn.Module, shape: Sequence[int]) -> tuple:
+    """The (rows, cols) of the ResNet feature map ACT's backbone gives for an image of `shape`
+    (C, H, W): the backbone run once on zeros (its FrozenBatchNorm keeps no state)."""
+    backbone = policy.model.backbone
+    p = next(backbone.parameters())
+    with torch.no_grad():
+        fm = backbone(torch.zeros((1, *[int(x) for x in shape]), dtype=p.dtype, device=p.device))["feature_map"]
+    return int(fm.shape[-2]), int(fm.shape[-1])
+
+
+class ActLayout:
+    """ACT's encoder tokens and decoder queries, from the policy's config (and its backbone's
+    feature-map size for the configured image shape)."""
+
+    def __init__(self, policy: nn.Module):
+        cfg = policy.config
+        rows: List[tuple] = [("latent", "other", "", (-1, -1))]
+        if getattr(cfg, "robot_state_feature", None):
+            rows.append(("state", "proprio", "", (-1, -1)))
+        if getattr(cfg, "env_state_feature", None):
+            rows.append(("env_state", "other", "", (-1, -1)))
+        self.cameras: Dict[str, str] = {}
+        grids = []
+        for key, feat in (getattr(cfg, "image_features", None) or {}).items():
+            cam = camera_name(key)
+            self.cameras[key] = cam
+            h, w = _feature_grid(policy, feat.shape)
+            grids.append((h, w))
+            rows += [(cam, "image", cam, (r, c)) for r in range(h) for c in range(w)]
+        self.rows = rows
+        self.grid = grids[0] if grids and all(g == grids[0] for g in grids) else None
+        self.n = len(rows)
+        self.q = int(cfg.chunk_size)
+
+    def tokens(self) -> Tokens:
+        has_patch = any(r[3] != (-1, -1) for r in self.rows)
+        return Tokens(label=[r[0] for r in self.rows], modality=[r[1] for r in self.rows],
+                      camera=[r[2] for r in self.rows], readout=0, mask="none",
+                      patch=[r[3] for r in self.rows] if has_patch else None,
+                      patch_grid=list(self.grid) if self.grid and has_patch else None,
+                      decoder={"label": [f"action_{k}" for k in range(self.q)], "readout": 0})
+
+
+def act_targets(policy: nn.Module, batch_index: int) -> Dict[str, Any]:
+    """ACT's two targets, its series and the taps they read."""
+    n_dec = len(policy.model.decoder.layers)
+    hidden = f"model.decoder.layers.{n_dec - 1}.linear2"
+    b = batch_index
+    action = Target(
+        "action",
+        lambda out: 0.5 * out[0][b, 0].pow(2).sum(),
+        "0.5*||a_0||^2 of the first action of the chunk ACT predicts at this call, in the policy's "
+        "normalised action space (before the postprocessor)",
+    )
+    features = Target(
+        "action_features",
+        lambda out, taps: 0.5 * taps["ffn_hidden"][0, b].pow(2).sum(),
+        f"0.5*||h||^2, h = the last decoder layer's feed-forward hidden ({hidden} input, after the "
+        "activation) at query 0 (action 0)",
+    )
+    taps = {"ffn_hidden": (hidden, "input"), "head_input": ("model.action_head", "input")}
+    series = {
+        "action_chunk": lambda out: out[0][b],
+        "action_features": lambda out, taps: taps["head_input"][b, 0],
+    }
+    return {"targets": [action, features], "taps": taps, "series": series}
+
+
+def _config_meta(policy: nn.Module) -> Dict[str, Any]:
+    cfg = policy.config
+    out: Dict[str, Any] = {"agent": f"LeRobot {type(policy).__name__} (huggingface/lerobot)",
+                           "lerobot_policy": _name(policy)}
+    try:
+        import lerobot  # the policy's own package, for its version
+
+        out["lerobot_version"] = str(getattr(lerobot, "__version__", "?"))
+    except Exception:  # noqa: BLE001 - the version is informative only
+        pass
+    keys = ("chunk_size", "n_action_steps", "n_obs_steps", "dim_model", "n_heads", "dim_feedforward",
+            "n_encoder_layers", "n_decoder_layers", "vision_backbone", "pretrained_backbone_weights",
+            "replace_final_stride_with_dilation", "pre_norm", "use_vae", "latent_dim",
+            "temporal_ensemble_coeff")
+    for k in keys:
+        v = getattr(cfg, k, None)
+        if isinstance(v, (bool, int, float, str)):
+            out[f"lerobot_{k}"] = v
+        elif v is None and hasattr(cfg, k):
+            out[f"lerobot_{k}"] = "None"
+    feats = {}
+    for attr in ("input_features", "output_features"):
+        for key, f in (getattr(cfg, attr, None) or {}).items():
+            feats[key] = {"type": str(getattr(getattr(f, "type", None), "name", f)),
+                          "shape": [int(x) for x in getattr(f, "shape", ())]}
+    if feats:
+        out["lerobot_features"] = json.dumps(feats)
+    return out
+
+
+# ---- frames and the environment side --------------------------------------------------------
+
+def _row(x: Any, b: int) -> np.ndarray:
+    a = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    return a[b] if a.ndim >= 1 and a.shape[0] > b else a
+
+
+def _frame(x: Any, b: int, key: str) -> np.ndarray:
+    """An image of the batch as the file stores it, uint8 HWC: LeRobot's CHW float in [0, 1]
+    (what `preprocess_observation` gives) or the environment's HWC uint8."""
+    a = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    if a.ndim == 4:
+        a = a[b]
+    if a.ndim != 3:
+        raise RecorderError(f"{key}: expected an image [B, C, H, W] or [B, H, W, C], got shape {a.shape}")
+    if a.dtype == np.uint8:
+        return np.ascontiguousarray(a if a.shape[-1] in (1, 3) else a.transpose(1, 2, 0))
+    if a.dtype.kind != "f":
+        raise RecorderError(f"{key}: dtype {a.dtype}; expected uint8 or float in [0, 1]")
+    if a.shape[0] in (1, 3) and a.shape[-1] not in (1, 3):
+        a = a.transpose(1, 2, 0)
+    lo, hi = float(np.nanmin(a)), float(np.nanmax(a))
+    if not (np.isfinite(lo) and np.isfinite(hi)) or lo < -1e-3 or hi > 1 + 1e-3:
+        raise RecorderError(f"{key}: float image with values {lo:.3g}..{hi:.3g}, not in [0, 1]: pass the "
+                            "observation before the policy's preprocessor normalises it (lerobot's "
+                            "preprocess_observation output), or frames= yourself")
+    return np.ascontiguousarray(np.clip(np.rint(a * 255.0), 0, 255).astype(np.uint8))
+
+
+def _plain(batch: Any) -> Any:
+    """The batch with its inference tensors (made under torch.inference_mode) cloned into plain
+    ones, which autograd can save: same values."""
+    if isinstance(batch, torch.Tensor):
+        return batch.clone() if batch.is_inference() else batch
+    if isinstance(batch, dict):
+        return {k: _plain(v) for k, v in batch.items()}
+    if isinstance(batch, list):
+        return [_plain(v) for v in batch]
+    if isinstance(batch, tuple):
+        return tuple(_plain(v) for v in batch)
+    return batch
+
+
+# ---- the recorder ---------------------------------------------------------------------------
+
+class LeRobotRecorder(Recorder):
+    """A `Recorder` on a LeRobot policy's model that also wraps `policy.select_action` while
+    attached. See the module docstring."""
+
+    def __init__(self, policy: Any, extra_targets: Optional[Mapping[str, Any]] = None,
+                 extra_series: Optional[Mapping[str, Any]] = None, **options: Any):
+        name = _name(policy)
+        if name not in POLICIES:
+            raise RecorderError(f"LeRobot policy {name!r} ({type(policy).__name__}) is not recorded by this adapter; "
+                                f"it records {', '.join(POLICIES)}")
+        if not isinstance(policy, nn.Module) or not hasattr(policy, "select_action"):
+            raise RecorderError(f"{type(policy).__name__} is not a LeRobot policy module with select_action")
+        self.policy = policy
+        self.layout = ActLayout(policy)
+        b = int(options.get("batch_index", 0))
+        parts = act_targets(policy, b)
+        targets = list(parts["targets"])
+        if extra_targets:
+            from .targets import as_targets
+
+            targets += as_targets(extra_targets)
+        series = dict(parts["series"], **dict(extra_series or {}))
+        options.setdefault("tokens", self.layout.tokens())
+        super().__init__(policy, act_layers(policy), targets, series=series, taps=parts["taps"],
+                         entry=policy.model, **options)
+        self._env_step = -1
+        self._called = False
+        self._policy_action: Optional[np.ndarray] = None
+
+    def attach(self) -> "LeRobotRecorder":
+        if self.attached:
+            return self
+        if "select_action" in vars(self.policy):
+            raise RecorderError("policy.select_action is already wrapped (another recorder attached?)")
+        real = self.policy.select_action
+
+        def select_action(batch, *args, **kwargs):
+            before = self.steps_recorded
+            self._env_step += 1
+            # lerobot-eval calls select_action under torch.inference_mode(): the recorded step
+            # needs autograd, so inference mode is off inside (the values are the same).
+            with torch.inference_mode(False):
+                out = real(_plain(batch), *args, **kwargs)
+            self._called = self.steps_recorded > before
+            if self._called and isinstance(out, torch.Tensor):
+                self._policy_action = _row(out, self.batch_index).astype(np.float32)
+            return out
+
+        self.policy.select_action = select_action
+        try:
+            super().attach()
+        except BaseException:
+            vars(self.policy).pop("select_action", None)
+            raise
+        return self
+
+    def detach(self) -> None:
+        vars(self.policy).pop("select_action", None)
+        super().detach()
+
+    def begin_episode(self, path: str, tokens: Any = None, meta: Optional[Mapping[str, Any]] = None,
+                      names: Optional[Mapping[str, Sequence[str]]] = None, frames_origin: Any = "upper",
+                      kind: Optional[str] = None, attn_dtype: Any = np.float32, **writer: Any):
+        m = dict(_config_meta(self.policy), **dict(meta or {}))
+        self._env_step = -1
+        self._called = False
+        return super().begin_episode(path, tokens=tokens, meta=m, names=names, frames_origin=frames_origin,
+                                     kind=kind, attn_dtype=attn_dtype, **writer)
+
+    def log(self, observation: Optional[Mapping[str, Any]] = None,
+            frames: Optional[Mapping[str, np.ndarray]] = None, t: Optional[int] = None, **series: Any) -> None:
+        """The environment side of the step: `observation` is LeRobot's observation dict of the
+        step before the policy's preprocessor (what `preprocess_observation` returns: the
+        cameras' `observation.images.<cam>` [B, C, H, W] in [0, 1], `observation.state`), or the
+        environment's own (`pixels` {cam: [B, H, W, 3] uint8}, `agent_pos`); `action` (the
+        executed action, after the postprocessor), `reward`, `success`: arrays over the batch or
+        this element's values. A step whose select_action did not call the model keeps nothing."""
+        if self.writer is None or not self._called:
+            return
+        b = self.batch_index
+        frames = dict(frames or {})
+        if observation is not None:
+            # The environment's own keys, as lerobot's preprocess_observation maps them: pixels
+            # {cam: ...} -> observation.images.<cam>, pixels (one array) -> observation.image.
+            px = observation.get("pixels")
+            pixels = dict(px) if isinstance(px, Mapping) else {"image": px} if px is not None else {}
+            for key, cam in self.layout.cameras.items():
+                if cam in frames:
+                    continue
+                if key in observation:
+                    frames[cam] = _frame(observation[key], b, key)
+                elif cam in pixels and (isinstance(px, Mapping) or key == "observation.image"):
+                    frames[cam] = _frame(pixels[cam], b, "pixels" if cam == "image" else f"pixels[{cam!r}]")
+                else:
+                    raise RecorderError(f"log(observation=...): no {key!r} (nor pixels[{cam!r}]) in the observation; "
+                                        f"it has {sorted(observation)}")
+            if "proprio" not in series:
+                for k in (STATE_KEY, "agent_pos"):
+                    if k in observation:
+                        series["proprio"] = _row(observation[k], b).astype(np.float32)
+                        break
+        for k in ("action", "reward", "success"):
+            v = series.get(k)
+            if v is not None and not np.isscalar(v):
+                a = _row(v, b)
+                series[k] = a.item() if k != "action" and np.ndim(a) == 0 else a
+        if self._policy_action is not None:
+            series.setdefault("policy_action", self._policy_action)
+        super().log(frames=frames, t=self._env_step if t is None else t, **series)
+        self._called = False
+
+
+def recorder(policy: Any, **options: Any) -> LeRobotRecorder:
+    """A configured `LeRobotRecorder` for a LeRobot policy (ACTPolicy; see the module docstring).
+    Options: `extra_targets`, `extra_series`, and `Recorder`'s own (`batch_index`: which element
+    of a batched rollout is recorded, `tokens`, `replay`, ...)."""
+    return LeRobotRecorder(policy, **options)
+
+
+def record_rollout(env: Any, policy: Any, path: str, preprocessor: Any, postprocessor: Any,
+                   env_preprocessor: Any = None, env_postprocessor: Any = None, seeds: Any = None,
+                   meta: Optional[Mapping[str, Any]] = None, rec: Optional[LeRobotRecorder] = None,
+                   **options: Any) -> Dict[str, Any]:
+    """One batched rollout of LeRobot's own evaluation loop (`lerobot.scripts.lerobot_eval.rollout`,
+    imported from the installed lerobot) with the policy recorded into `path`, element
+    `batch_index` of the batch. `env` is a gymnasium vector env as lerobot-eval makes them;
+    the env pre/postprocessors default to identity pipelines. The environment side of each step
+    (frames, state, executed action, reward, success) is taken from the env as rollout steps it.
+    Returns rollout's own dict."""
+    from lerobot.processor import PolicyProcessorPipeline  # noqa: F401 - lerobot's, for the defaults
+    from lerobot.scripts import lerobot_eval
+
+    if env_preprocessor is None:
+        env_preprocessor = PolicyProcessorPipeline(steps=[])
+    if env_postprocessor is None:
+        env_postprocessor = PolicyProcessorPipeline(steps=[])
+    rec = rec if rec is not None else recorder(policy, **options)
+    b = rec.batch_index
+    last: Dict[str, Any] = {}
+    real_step, real_reset = env.step, env.reset
+
+    def reset(*args, **kwargs):
+        obs, info = real_reset(*args, **kwargs)
+        last["obs"] = obs
+        return obs, info
+
+    def step(action):
+        obs_before = last.get("obs")
+        out = real_step(action)
+        obs, reward, terminated, truncated, info = out
+        success = False
+        if isinstance(info, Mapping) and "final_info" in info:
+            success = bool(np.asarray(info["final_info"]["is_success"])[b])
+        elif isinstance(info, Mapping) and "is_success" in info:
+            success = bool(np.asarray(info["is_success"])[b])
+        rec.log(observation=obs_before, action=np.asarray(action), reward=float(np.asarray(reward)[b]),
+                success=success)
+        last["obs"] = obs
+        return out
+
+    own = {k: vars(env)[k] for k in ("step", "reset") if k in vars(env)}
+    env.step, env.reset = step, reset
+    try:
+        with rec:
+            rec.begin_episode(path, meta=meta)
+            try:
+                result = lerobot_eval.rollout(env, policy, env_preprocessor, env_postprocessor, preprocessor,
+                                              postprocessor, seeds=seeds)
+            except BaseException as e:
+                rec.stop_episode(e)
+                raise
+            rec.end_episode()
+    finally:
+        for k in ("step", "reset"):
+            if k in own:
+                setattr(env, k, own[k])
+            else:
+                vars(env).pop(k, None)
+    return result
