@@ -74,7 +74,6 @@ from .writer import Tokens
 
 IMAGE_PREFIX = "observation.images."
 STATE_KEY = "observation.state"
-ENV_STATE_KEY = "observation.environment_state"
 POLICIES = ("act",)
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import copy
 import importlib.util
 import math
-import os
 import subprocess
 
 import h5py
