@@ -375,16 +375,20 @@ def recorder(policy: Any, **options: Any) -> LeRobotRecorder:
 def record_rollout(env: Any, policy: Any, path: str, preprocessor: Any, postprocessor: Any,
                    env_preprocessor: Any = None, env_postprocessor: Any = None, seeds: Any = None,
                    meta: Optional[Mapping[str, Any]] = None, rec: Optional[LeRobotRecorder] = None,
+                   rollout: Any = None, return_observations: bool = False, render_callback: Any = None,
                    **options: Any) -> Dict[str, Any]:
-    """One batched rollout of LeRobot's own evaluation loop (`lerobot.scripts.lerobot_eval.rollout`,
-    imported from the installed lerobot) with the policy recorded into `path`, element
-    `batch_index` of the batch. `env` is a gymnasium vector env as lerobot-eval makes them;
-    the env pre/postprocessors default to identity pipelines. The environment side of each step
-    (frames, state, executed action, reward, success) is taken from the env as rollout steps it.
-    Returns rollout's own dict."""
-    from lerobot.processor import PolicyProcessorPipeline  # noqa: F401 - lerobot's, for the defaults
-    from lerobot.scripts import lerobot_eval
+    """One batched rollout of LeRobot's own evaluation loop (`rollout`, by default
+    `lerobot.scripts.lerobot_eval.rollout` from the installed lerobot) with the policy recorded
+    into `path`, element `batch_index` of the batch. `env` is a gymnasium vector env as
+    lerobot-eval makes them; the env pre/postprocessors default to identity pipelines. The
+    environment side of each step (frames, state, executed action, reward, success) is taken from
+    the env as rollout steps it. Returns rollout's own dict."""
+    from lerobot.processor import PolicyProcessorPipeline
 
+    if rollout is None:
+        from lerobot.scripts import lerobot_eval
+
+        rollout = lerobot_eval.rollout
     if env_preprocessor is None:
         env_preprocessor = PolicyProcessorPipeline(steps=[])
     if env_postprocessor is None:
@@ -419,8 +423,9 @@ def record_rollout(env: Any, policy: Any, path: str, preprocessor: Any, postproc
         with rec:
             rec.begin_episode(path, meta=meta)
             try:
-                result = lerobot_eval.rollout(env, policy, env_preprocessor, env_postprocessor, preprocessor,
-                                              postprocessor, seeds=seeds)
+                result = rollout(env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor,
+                                 seeds=seeds, return_observations=return_observations,
+                                 render_callback=render_callback)
             except BaseException as e:
                 rec.stop_episode(e)
                 raise

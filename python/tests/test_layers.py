@@ -27,7 +27,7 @@ LAYERS = [
     ("recorder", ["", "capture", "capture.*", "targets", "recording", "checks", "writer", "spatial",
                   "recorder", "relevancy", "replay", "faithfulness"]),
     ("policies and adapters", ["policies", "policies.*", "encoders", "encoders.*", "baku_repo", "lerobot"]),
-    ("environments and rollouts", ["libero", "libero.*", "baku_eval"]),
+    ("environments and rollouts", ["libero", "libero.*", "baku_eval", "lerobot_eval"]),
 ]
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import importlib.util
 import math
+import os
 import subprocess
 
 import h5py
@@ -356,3 +357,69 @@ def test_refused_with_a_reason(tmp_path):
             rec.log(observation={"observation.state": obs["observation.state"]})
         rec.log(observation=obs)
         rec.end_episode()
+
+
+def _eval_args(policy_dir, out):
+    return [f"--policy.path={policy_dir}", "--env.type=pusht", f"--env.episode_length={EPISODE}",
+            f"--env.observation_height={SIZE}", f"--env.observation_width={SIZE}", "--eval.n_episodes=2",
+            "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}"]
+
+
+def test_lerobot_eval_recorded(tmp_path):
+    """`python -m attnscope_recorder.lerobot_eval --record-dir D <lerobot-eval's flags>`: LeRobot's
+    own command line, on an ACTPolicy saved with save_pretrained (and its processors) and loaded
+    back by lerobot-eval's make_policy: one file per rollout, whose rewards add up to
+    eval_info.json's per-episode sums, with the seeds lerobot-eval used; the episodes' rewards and
+    successes equal those of lerobot-eval run without the recorder."""
+    import json
+    import sys
+
+    policy = policy_for(chunk_size=10, n_action_steps=1)
+    pre, post = processors(policy)
+    pdir = tmp_path / "act_pusht"
+    policy.save_pretrained(str(pdir))
+    pre.save_pretrained(str(pdir))
+    post.save_pretrained(str(pdir))
+    py = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=py + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
+    rec_dir, out_rec, out_plain = tmp_path / "rec", tmp_path / "eval_rec", tmp_path / "eval_plain"
+    p = subprocess.run([sys.executable, "-m", "attnscope_recorder.lerobot_eval", "--record-dir", str(rec_dir),
+                        *_eval_args(pdir, out_rec)], capture_output=True, text=True, env=env, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "2 episode file(s)" in p.stderr
+    p = subprocess.run([sys.executable, "-m", "lerobot.scripts.lerobot_eval", *_eval_args(pdir, out_plain)],
+                       capture_output=True, text=True, env=env, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    (rec_m,) = [t["metrics"] for t in json.loads((out_rec / "eval_info.json").read_text())["per_task"]]
+    (plain_m,) = [t["metrics"] for t in json.loads((out_plain / "eval_info.json").read_text())["per_task"]]
+    assert rec_m["sum_rewards"] == plain_m["sum_rewards"] and rec_m["successes"] == plain_m["successes"]
+    files = sorted(os.listdir(rec_dir))
+    assert files == ["episode_0000.h5", "episode_0001.h5"]
+    binary = find_bin()
+    for k, name in enumerate(files):
+        with h5py.File(rec_dir / name, "r") as f:
+            assert list(f["steps/t"][()]) == list(range(EPISODE))
+            np.testing.assert_allclose(f["steps/reward"][()].astype(np.float64).sum(), rec_m["sum_rewards"][k],
+                                       rtol=1e-6, atol=1e-9)
+            assert f["meta"].attrs["seed"] == 1000 + k          # lerobot-eval's default seed, one per episode
+            assert f["meta"].attrs["episode_index"] == k
+            assert f["meta"].attrs["env_name"] == "pusht"
+            assert f["meta"].attrs["complete"]
+        (info,) = run_json([binary, "info", "--json", str(rec_dir / name)])
+        assert info["steps"] == EPISODE and info["attention"]["kind"] == "encoder-decoder"
+
+
+def test_lerobot_eval_refuses_a_batch_index_outside_the_batch(tmp_path):
+    from attnscope_recorder import lerobot_eval as le
+    from attnscope_recorder.errors import UsageError
+
+    policy = policy_for(chunk_size=10, n_action_steps=1)
+    pre, post = processors(policy)
+    env = make_vec_env(1)
+    try:
+        with pytest.raises(UsageError, match="--record-batch-index 3: the rollout's batch has 1 env"):
+            le.recorded_rollout(lerobot_eval.rollout, str(tmp_path), 3, "pusht")(
+                env, policy, lr_identity(), lr_identity(), pre, post, seeds=[0])
+    finally:
+        env.close()
+    assert os.listdir(tmp_path) == []
