@@ -14,6 +14,10 @@ if [ "${ATTNSCOPE_LEROBOT_POLICY:-1}" = 0 ]; then
   echo "ci.sh: ATTNSCOPE_LEROBOT_POLICY=0: LeRobot's policies recorded: skipped" >&2
   exit 0
 fi
+if ! "$VENV2/bin/python" -c "import torch, torchvision" 2>/dev/null; then
+  echo "ci.sh: WARNING: $VENV2 has no torch with torchvision: LeRobot's policies recorded: SKIPPED" >&2
+  exit 0
+fi
 start=$(date +%s)
 LPY="$(bash "$HERE/lerobot_policy_venv.sh" "" "$VENV2")"
 cd "$HERE"
