@@ -423,3 +423,60 @@ def test_lerobot_eval_refuses_a_batch_index_outside_the_batch(tmp_path):
     finally:
         env.close()
     assert os.listdir(tmp_path) == []
+
+
+def test_two_cameras_and_env_state(tmp_path):
+    """An ACT with two cameras (`observation.images.<cam>`, LIBERO's layout), the state and an
+    environment state, on select_action batches: tokens latent, state, env_state, then each
+    camera's 3 x 3 grid in config order, named without the prefix; the recorded attention equals
+    the independent one; the frames come from LeRobot's observation (float [0, 1]) and from the
+    env's own `pixels` dict, the same bytes."""
+    from lerobot.configs.types import PolicyFeature
+
+    feats_in = {"observation.state": PolicyFeature(FeatureType.STATE, (8,)),
+                "observation.environment_state": PolicyFeature(FeatureType.ENV, (5,)),
+                "observation.images.agentview": PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)),
+                "observation.images.eye_in_hand": PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE))}
+    feats_out = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+
+    def build():
+        torch.manual_seed(1)
+        cfg = ACTConfig(input_features=feats_in, output_features=feats_out, pretrained_backbone_weights=None,
+                        device="cpu", chunk_size=10, n_action_steps=1)
+        return ACTPolicy(cfg).eval()
+
+    policy, ref = build(), Reference(build())
+    rec = lr.recorder(policy)
+    labels = ["latent", "state", "env_state"] + ["agentview"] * 9 + ["eye_in_hand"] * 9
+    assert [r[0] for r in rec.layout.rows] == labels
+    assert [r[2] for r in rec.layout.rows] == ["", "", ""] + ["agentview"] * 9 + ["eye_in_hand"] * 9
+    rng = np.random.default_rng(2)
+    p = tmp_path / "ep.h5"
+    raw_frames = []
+    with rec:
+        rec.begin_episode(str(p))
+        for step in range(2):
+            raw = {"pixels": {c: rng.integers(0, 256, (1, SIZE, SIZE, 3), dtype=np.uint8)
+                              for c in ("agentview", "eye_in_hand")},
+                   "agent_pos": rng.normal(size=(1, 8)), "environment_state": rng.normal(size=(1, 5))}
+            obs = preprocess_observation(raw)        # LeRobot's: observation.images.<cam>, state, env state
+            batch = {k: v for k, v in obs.items()}   # stats-free: the model sees the observation as it is
+            with torch.inference_mode():
+                policy.select_action(batch)
+            _, atts, _ = ref.step(batch)
+            for kind in ("encoder", "decoder", "cross"):
+                for l, a in enumerate(atts[kind]):
+                    _close(rec.last.attn[kind][l], a[0], f"step {step} attn {kind} {l}", atol=1e-6)
+            if step == 0:
+                rec.log(observation=obs)              # frames from LeRobot's float observation
+            else:
+                rec.log(observation=raw)              # frames from the env's pixels dict
+            raw_frames.append(raw)
+        rec.end_episode()
+    with h5py.File(p, "r") as f:
+        assert f["steps/attn/encoder"].shape == (2, 4, 8, 21, 21)
+        assert [x.decode() for x in f["tokens/label"][()]] == labels
+        for step, raw in enumerate(raw_frames):
+            for cam in ("agentview", "eye_in_hand"):
+                np.testing.assert_array_equal(f[f"frames/{cam}"][step], raw["pixels"][cam][0])
+            np.testing.assert_array_equal(f["steps/proprio"][step], raw["agent_pos"][0].astype(np.float32))
