@@ -297,6 +297,8 @@ class LeRobotRecorder(Recorder):
             with torch.inference_mode(False):
                 out = real(_plain(batch), *args, **kwargs)
             self._called = self.steps_recorded > before
+            if self._called:
+                self._check_step()
             if self._called and isinstance(out, torch.Tensor):
                 self._policy_action = _row(out, self.batch_index).astype(np.float32)
             return out
@@ -308,6 +310,20 @@ class LeRobotRecorder(Recorder):
             vars(self.policy).pop("select_action", None)
             raise
         return self
+
+    def _check_step(self) -> None:
+        """The call's token counts against the layout made from the config: a camera whose images
+        are not the config's shape gives another feature-map grid (ACT takes any size)."""
+        a = self.last.attn
+        n, q = a["encoder"].shape[-1], a["cross"].shape[-2]
+        if (n, q) == (self.layout.n, self.layout.q):
+            return
+        self._pending = None            # not written: its tokens are not the file's
+        cams = ", ".join(f"{k} {tuple(f.shape)}" for k, f in (self.policy.config.image_features or {}).items())
+        raise RecorderError(
+            f"ACT saw {n} encoder tokens and {q} decoder queries; the layout made from the policy's config "
+            f"has {self.layout.n} and {self.layout.q} (cameras {cams or 'none'}, feature grid "
+            f"{self.layout.grid}): the images given are not the shape config.image_features says")
 
     def detach(self) -> None:
         vars(self.policy).pop("select_action", None)

@@ -480,3 +480,25 @@ def test_two_cameras_and_env_state(tmp_path):
             for cam in ("agentview", "eye_in_hand"):
                 np.testing.assert_array_equal(f[f"frames/{cam}"][step], raw["pixels"][cam][0])
             np.testing.assert_array_equal(f["steps/proprio"][step], raw["agent_pos"][0].astype(np.float32))
+
+
+def test_images_of_another_shape_than_the_config_refused(tmp_path):
+    """ACT takes images of any size; the file's token layout is made from the config's image
+    shape. Images of another shape (PushT renders 96 x 96 whatever the config says) are refused
+    at the call, saying both counts, and the step is not written."""
+    feats = env_to_policy_features(PushtEnv(observation_height=224, observation_width=224))
+    torch.manual_seed(0)
+    cfg = ACTConfig(input_features={k: v for k, v in feats.items() if v.type != FeatureType.ACTION},
+                    output_features={k: v for k, v in feats.items() if v.type == FeatureType.ACTION},
+                    pretrained_backbone_weights=None, device="cpu", chunk_size=10, n_action_steps=1)
+    policy = ACTPolicy(cfg).eval()
+    rec = lr.recorder(policy)
+    assert rec.layout.n == 2 + 7 * 7
+    obs, batch = batches(1)[0]              # 96 x 96 images
+    p = tmp_path / "ep.h5"
+    with rec:
+        rec.begin_episode(str(p))
+        with pytest.raises(RecorderError, match=r"ACT saw 11 encoder tokens and 10 decoder queries; .* has 51 and 10"):
+            policy.select_action(batch)
+        assert rec.stop_episode() is None    # no step recorded: no file
+    assert not p.exists() and not os.path.exists(str(p) + ".part")
