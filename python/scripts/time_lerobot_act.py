@@ -83,7 +83,7 @@ def main():
             tp.append(t1 - t0)
             tr.append(t2 - t1)
         rec.end_episode()
-        size = os.path.getsize(os.path.join(d, "ep.h5"))
+        nbytes = os.path.getsize(os.path.join(d, "ep.h5"))
     skip = min(3, len(tp) - 1)
     mp, mr = statistics.median(tp[skip:]), statistics.median(tr[skip:])
     per = statistics.median(r / p for p, r in zip(tp[skip:], tr[skip:]))
@@ -92,7 +92,7 @@ def main():
           f"{cfg.chunk_size}), {rec.layout.n} encoder tokens, {size}x{size}, {args.steps} calls, "
           f"load {load:.1f}")
     print(f"select_action plain {mp * 1e3:.1f} ms, recorded (+ log, file) {mr * 1e3:.1f} ms: x{mr / mp:.2f} "
-          f"(median of per-call ratios x{per:.2f}); actions bit-equal; file {size / 1e6:.2f} MB")
+          f"(median of per-call ratios x{per:.2f}); actions bit-equal; file {nbytes / 1e6:.2f} MB")
 
 
 if __name__ == "__main__":
