@@ -8,6 +8,8 @@ use proptest::prelude::*;
 
 #[path = "common/fixtures.rs"]
 mod fixtures;
+#[path = "common/python.rs"]
+mod python;
 use fixtures::episode_path as fixture;
 
 /// Reads every part of an episode, ignoring errors: only panics fail.
@@ -108,4 +110,116 @@ fn truncated_hdf5_is_refused() {
             }
         }
     }
+}
+
+/// Issue 21: a recording cut short (copied while it was written, a disk that filled up), at 50
+/// random byte offsets of the durable writer's files (tests/fixtures/make_durable.py): each
+/// either opens with steps that are, every one, the finished recording's, bit for bit (and says
+/// that it stops short), or is refused with an error naming the file; never a panic, never a step
+/// that differs. Printed: how many steps the cuts kept, against the steps whose chunks lie wholly
+/// before the cut (what a reader could at best recover).
+#[test]
+fn a_recording_cut_anywhere_keeps_whole_steps_only() {
+    use proptest::test_runner::{Config, RngSeed, TestRunner};
+    let whole = episode::open_one(&fixtures::path("durable/complete.h5").to_string_lossy()).unwrap();
+    let names: Vec<&str> = whole.targets.iter().map(|t| t.name.as_str()).collect();
+    let full = whole.read_steps(0..whole.steps, &names).unwrap();
+    let mut runner = TestRunner::new(Config {
+        cases: 50,
+        rng_seed: RngSeed::Fixed(0x21c0_75ed),
+        ..Config::default()
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let stats = std::sync::Mutex::new(Vec::new());
+    let ends = [
+        chunk_ends(&fixtures::path("durable/complete.h5")),
+        chunk_ends(&fixtures::path("durable/killed.h5")),
+    ];
+    runner
+        .run(&(0..2usize, 0.0f64..1.0), |(which, frac)| {
+            let name = ["complete.h5", "killed.h5"][which];
+            let src = std::fs::read(fixtures::path(&format!("durable/{name}"))).unwrap();
+            let cut = (frac * src.len() as f64) as usize;
+            let p = dir.path().join(format!("cut-{cut}-{name}"));
+            std::fs::write(&p, &src[..cut]).unwrap();
+            let best = ends[which]
+                .iter()
+                .position(|&e| e > cut as u64)
+                .unwrap_or(ends[which].len());
+            match episode::open_one(&p.to_string_lossy()) {
+                Ok(ep) => {
+                    assert!(ep.steps <= best, "{name} cut at {cut}: {} steps, {best} before the cut", ep.steps);
+                    assert!(ep.incomplete.is_some(), "{name} cut at {cut}: said to be complete");
+                    let got = ep.read_steps(0..ep.steps, &names).unwrap();
+                    for s in 0..ep.steps {
+                        for t in 0..names.len() {
+                            assert!(
+                                same_step(&got, &full, s, t),
+                                "{name} cut at {cut}: step {s} differs"
+                            );
+                        }
+                        match ep.read_frame("agentview", s) {
+                            Ok(f) => assert_eq!(f, whole.read_frame("agentview", s).unwrap()),
+                            Err(e) => assert!(e.to_string().contains("cut-"), "{e}"),
+                        }
+                    }
+                    exercise(&ep);
+                    stats.lock().unwrap().push((name, cut, ep.steps, best));
+                }
+                Err(e) => {
+                    let msg = e.to_string();
+                    assert!(msg.contains(&format!("cut-{cut}-{name}")), "{msg}");
+                    stats.lock().unwrap().push((name, cut, 0, best));
+                }
+            }
+            Ok(())
+        })
+        .unwrap();
+    let stats = stats.into_inner().unwrap();
+    let kept: usize = stats.iter().map(|s| s.2).sum();
+    let best: usize = stats.iter().map(|s| s.3).sum();
+    eprintln!(
+        "cut files: {} cuts, {kept} steps kept of the {best} whose chunks lie before their cut \
+         ({:.0}%); opened: {}",
+        stats.len(),
+        100.0 * kept as f64 / best.max(1) as f64,
+        stats.iter().filter(|s| s.2 > 0).count()
+    );
+}
+
+fn same_step(a: &episode::StepBlock, b: &episode::StepBlock, s: usize, t: usize) -> bool {
+    match (a.step(s, Some(t)), b.step(s, Some(t))) {
+        (episode::StepRef::F32(x, gx), episode::StepRef::F32(y, gy)) => x == y && gx == gy,
+        (episode::StepRef::F64(x, gx), episode::StepRef::F64(y, gy)) => x == y && gx == gy,
+        _ => false,
+    }
+}
+
+/// For each step of an episode file, the byte its last chunk ends at (over every per-step
+/// dataset: the step is in a copy cut at that byte or later), from h5py's chunk table of the
+/// whole file (the .venv's Python).
+fn chunk_ends(path: &Path) -> Vec<u64> {
+    let code = r#"
+import sys, h5py
+with h5py.File(sys.argv[1], "r", swmr=True) as f:
+    sets = []
+    for top in ("steps", "frames"):
+        f[top].visititems(lambda n, o: sets.append(o) if isinstance(o, h5py.Dataset) and o.ndim > 0 else None)
+    t = min(d.shape[0] for d in sets)
+    ends = [0] * t
+    for d in sets:
+        for k in range(t):
+            c = d.id.get_chunk_info_by_coord((k,) + (0,) * (d.ndim - 1))
+            ends[k] = max(ends[k], 1 << 62 if c.byte_offset is None else c.byte_offset + c.size)
+    print(" ".join(map(str, ends)))
+"#;
+    let out = std::process::Command::new(python::python())
+        .args(["-c", code, &path.to_string_lossy()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout)
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect()
 }

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field, fields
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 import torch
@@ -94,19 +94,6 @@ def detach(x: Any) -> Any:
     return x
 
 
-def place(a: np.ndarray, positions: Sequence[int], n: int) -> np.ndarray:
-    """[..., k, k] -> [..., n, n]: row and column i of `a` go to positions[i]; zeros elsewhere."""
-    k = a.shape[-1]
-    if a.shape[-2] != k or len(positions) != k:
-        raise ValueError(f"{len(positions)} positions for a [..., {a.shape[-2]}, {k}] map")
-    out = np.zeros(a.shape[:-2] + (n, n), dtype=a.dtype)
-    idx = np.asarray(positions, dtype=np.int64)
-    out[..., idx[:, None], idx[None, :]] = a
-    return out
-
-
-def token_mask(positions: Optional[Sequence[int]], n: int) -> np.ndarray:
-    """uint8 [n]: 1 where this step has a token."""
-    m = np.zeros(n, dtype=np.uint8)
-    m[np.arange(n) if positions is None else np.asarray(positions, dtype=np.int64)] = 1
-    return m
+# Where a step's tokens go in the episode's layout: the writer's (torch-free) helpers, here too
+# for scripts that import them from this module.
+from .writer import place, token_mask  # noqa: E402,F401

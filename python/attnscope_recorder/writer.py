@@ -19,6 +19,7 @@ as it is. FORMAT.md, "Recordings that stopped".
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 import socket
@@ -32,7 +33,6 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 
 from .checks import TargetWarning, target_warnings
-from .recording import place, token_mask as _token_mask
 
 FORMAT = "attnscope.episode"
 FORMAT_VERSION = 1
@@ -148,6 +148,24 @@ def _after_fork() -> None:
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(before=_before_fork, after_in_parent=_after_fork, after_in_child=_after_fork)
+
+
+def place(a: np.ndarray, positions: Sequence[int], n: int) -> np.ndarray:
+    """[..., k, k] -> [..., n, n]: row and column i of `a` go to positions[i]; zeros elsewhere."""
+    k = a.shape[-1]
+    if a.shape[-2] != k or len(positions) != k:
+        raise ValueError(f"{len(positions)} positions for a [..., {a.shape[-2]}, {k}] map")
+    out = np.zeros(a.shape[:-2] + (n, n), dtype=a.dtype)
+    idx = np.asarray(positions, dtype=np.int64)
+    out[..., idx[:, None], idx[None, :]] = a
+    return out
+
+
+def token_mask(positions: Optional[Sequence[int]], n: int) -> np.ndarray:
+    """uint8 [n]: 1 where this step has a token."""
+    m = np.zeros(n, dtype=np.uint8)
+    m[np.arange(n) if positions is None else np.asarray(positions, dtype=np.int64)] = 1
+    return m
 
 
 def _stack_padded(arrs: List[np.ndarray]) -> np.ndarray:
@@ -465,7 +483,7 @@ class EpisodeWriter:
             for kind, a in g.items():
                 row[f"steps/grad/{target}/{kind}"] = placed(a)
         if self.token_mask:
-            row["steps/token_mask"] = _token_mask(positions, n)
+            row["steps/token_mask"] = token_mask(positions, n)
         if targets is not None:
             if set(targets) != set(self.targets):
                 raise FormatError(
@@ -798,7 +816,7 @@ class EpisodeWriter:
         """`checks.target_warnings` on what the file stores: the float32 target values and each
         step's gradient RMS (the episode's: the root of the mean of their squares, summed in step
         order), so a reader computes the same from the file."""
-        rms = {t: (sum(r * r for r in v) / len(v)) ** 0.5 if v else 0.0 for t, v in self._rms.items()}
+        rms = {t: math.sqrt(sum(r * r for r in v) / len(v)) if v else 0.0 for t, v in self._rms.items()}
         return target_warnings({t: v for t, v in self._values.items() if v}, rms)
 
     def abort(self) -> None:

@@ -10,7 +10,7 @@ use ndarray::{ArrayD, IxDyn};
 
 use super::chunks::{Decoder, Elem, Out, Pipeline};
 use super::limits::check_size;
-use super::tree::{Attr, Dtype, Node, Sel, Tree};
+use super::tree::{is_per_step, Attr, Dtype, Node, OpenState, Sel, Tree};
 use super::{format, Episode, EpisodeError, Floats};
 
 /// Opens an HDF5 episode file (FORMAT.md).
@@ -23,7 +23,19 @@ pub fn open_tree(tree: Arc<H5Tree>) -> Result<Episode, EpisodeError> {
     let size = tree.file_size;
     let ep = format::parse(tree.clone(), size);
     tree.close();
-    ep
+    match ep {
+        // A file cut short, opened past HDF5's check, that holds no episode it can read: what
+        // HDF5 said of it at first says it best.
+        Err(e) if tree.cut.is_some() => match &tree.refusal {
+            Some((what, message)) => Err(EpisodeError::Hdf5 {
+                path: tree.path.clone(),
+                what: what.clone(),
+                message: message.clone(),
+            }),
+            None => Err(e),
+        },
+        ep => ep,
+    }
 }
 
 /// Values looked up once per key while a file is open, dropped when it closes.
@@ -78,13 +90,25 @@ pub struct H5Tree {
     attrs: Memo<Vec<(String, Attr)>>,
     /// How the steps of each float dataset read so far are read (see [`StepPlan`]).
     plans: Memo<StepPlan>,
-    /// Opened in SWMR read mode (a writer still has it): its chunks are read by HDF5 only,
-    /// since a table of them would go stale as the writer adds steps.
-    swmr: std::sync::atomic::AtomicBool,
+    /// How the file had to be opened (FORMAT.md, "Recordings that stopped"): in SWMR read
+    /// mode (a writer has it, or had it when it died), or past HDF5's checks.
+    state: std::sync::Mutex<OpenState>,
+    /// Per-step datasets look this many steps long ([`Tree::limit_steps`]); `usize::MAX`: as
+    /// they are.
+    limit: std::sync::atomic::AtomicUsize,
     pub file_size: u64,
     /// When the file was last modified as it was opened: a reopen of a changed file is refused
-    /// (its metadata no longer describes it) and the user told to reload.
+    /// (its metadata no longer describes it) and the user told to reload; unless the file is
+    /// one a writer extends (SWMR, steps limited to those it held whole): its steps stay.
     modified: Option<std::time::SystemTime>,
+    /// The file's device and inode as opened: a file replaced under its name is another file.
+    inode: Option<(u64, u64)>,
+    /// How long the file's superblock says it is, where that is more than it is: the file is
+    /// cut short.
+    cut: Option<u64>,
+    /// Why HDF5 refused to open the file as it is, where it did: what was being done, and
+    /// HDF5's words.
+    refusal: Option<(String, String)>,
 }
 
 fn h5err(path: &Path, what: impl Into<String>, e: hdf5::Error) -> EpisodeError {
@@ -226,26 +250,54 @@ impl MemberList {
     }
 }
 
-/// Opens a file read-only; a file a writer still holds (a recorder writing it in SWMR mode, or
-/// with `libver="latest"`) is opened again in HDF5's SWMR read mode, where the file allows it
-/// (the second value: true). Otherwise with HDF5's evict-on-close: an object's metadata leaves
-/// the library's cache when the object is closed, so the chunk index of a step dataset (its
-/// B-tree, about 0.5 KB of memory per chunk, which the cache would keep while the file is
-/// open) goes as soon as the reader has its chunk table, and memory does not grow with an
-/// episode's length. (HDF5 does not allow evict-on-close with SWMR.)
-fn open_file(path: &Path, what: &str) -> Result<(hdf5::File, bool), EpisodeError> {
+/// Opens a file read-only, with HDF5's evict-on-close: an object's metadata leaves the
+/// library's cache when the object is closed, so the chunk index of a step dataset (its B-tree,
+/// about 0.5 KB of memory per chunk, which the cache would keep while the file is open) goes as
+/// soon as the reader has its chunk table, and memory does not grow with an episode's length.
+///
+/// A file HDF5 refuses as it is (FORMAT.md, "Recordings that stopped"): one a writer has open
+/// in SWMR mode (a recorder writing it, or one that died) is opened in SWMR read mode (where
+/// HDF5 does not allow evict-on-close); one a writer that is not SWMR had open when it died, or
+/// that is shorter than its superblock says, is opened past those two checks (still read-only,
+/// still behind HDF5's file lock: a writer that holds the file keeps it). The steps such a file
+/// holds whole are counted by [`Tree::stored_steps`].
+fn open_file(path: &Path, what: &str) -> Result<(hdf5::File, OpenState), EpisodeError> {
+    open_file_why(path, what).map(|(f, s, _)| (f, s))
+}
+
+/// [`open_file`], with why HDF5 refused the file as it is, where it did.
+fn open_file_why(
+    path: &Path,
+    what: &str,
+) -> Result<(hdf5::File, OpenState, Option<(String, String)>), EpisodeError> {
+    let why = |e: &hdf5::Error| match h5err(path, what, e.clone()) {
+        EpisodeError::Hdf5 { what, message, .. } => Some((what, message)),
+        _ => None,
+    };
     let evicting = hdf5::File::with_options()
         .with_fapl(|p| p.evict_on_close(true))
         .open(path);
     match evicting {
-        Ok(f) => Ok((f, false)),
+        Ok(f) => Ok((f, OpenState::Closed, None)),
         Err(e) => {
             let msg = e.to_string();
-            let held =
-                msg.contains("unable to lock file") || msg.contains("already open for write");
-            if held {
-                if let Ok(f) = hdf5::File::open_as(path, hdf5::file::OpenMode::ReadSWMR) {
-                    return Ok((f, true));
+            // (The same file already open here in SWMR read mode: HDF5 shares it, and refuses
+            // an open with other settings.)
+            let held = msg.contains("unable to lock file")
+                || msg.contains("already open for write")
+                || msg.contains("evict-on-close value doesn't match")
+                || msg.contains("SWMR read access flag not the same");
+            let refused = msg.contains("already open for write")
+                || msg.contains("truncated file")
+                || msg.contains("not already open for SWMR");
+            if held || refused {
+                if let Ok(f) = open_refused(path, true) {
+                    return Ok((f, OpenState::Swmr, why(&e)));
+                }
+            }
+            if refused {
+                if let Ok(f) = open_refused(path, false) {
+                    return Ok((f, OpenState::Salvaged, why(&e)));
                 }
             }
             Err(h5err(path, what, e))
@@ -253,10 +305,105 @@ fn open_file(path: &Path, what: &str) -> Result<(hdf5::File, bool), EpisodeError
     }
 }
 
+/// How often HDF5 reads a piece of metadata whose checksum fails in SWMR read mode, before it
+/// says so: a writer in the middle of writing it gives it right on a retry, a file cut short
+/// or corrupt never does. HDF5 sleeps 1 ns before the second read and doubles the sleep before
+/// each next one, so its default, 100, never ends on such a file; 24 sleep 17 ms in all.
+const SWMR_READ_ATTEMPTS: u32 = 24;
+
+/// Opens a file HDF5 refused as it is, read-only, through [`super::vfd`] (which reads past the
+/// file's end as 0xFF, not zeros): `swmr`, in SWMR read mode (a file a SWMR writer has, or had,
+/// open); else past the two checks of its superblock that refuse a file a writer left open or one
+/// cut short, by HDF5's own file-access properties for that, `clear_status_flags` (what `h5clear
+/// -s` sets; read-only, nothing is written) and `skip_eof_check`.
+fn open_refused(path: &Path, swmr: bool) -> Result<hdf5::File, String> {
+    use std::os::unix::ffi::OsStrExt;
+    let name = std::ffi::CString::new(path.as_os_str().as_bytes()).map_err(|e| e.to_string())?;
+    let driver = super::vfd::driver().ok_or("the file driver did not register")?;
+    let _guard = hdf5_sys::LOCK.lock();
+    // SAFETY: the library is initialised (an open was tried before, and the driver registered).
+    // `fapl` is a new file access property list, closed below on every path; the two
+    // properties are registered in the file access class (H5Pfapl.c) with the size of a C bool,
+    // one byte, which `yes` is, and H5Pset copies the value. H5Fopen gets a NUL-terminated name;
+    // its identifier is handed to `from_id`, which takes its one reference.
+    unsafe {
+        use hdf5_sys::{h5f, h5p};
+        let fapl = h5p::H5Pcreate(*h5p::H5P_CLS_FILE_ACCESS);
+        if fapl < 0 {
+            return Err("cannot make a file access property list".into());
+        }
+        let mut yes: u8 = 1;
+        let ok = h5p::H5Pset_driver(fapl, driver, std::ptr::null()) >= 0
+            && if swmr {
+                h5p::H5Pset_metadata_read_attempts(fapl, SWMR_READ_ATTEMPTS) >= 0
+            } else {
+                h5p::H5Pset(fapl, c"clear_status_flags".as_ptr(), (&raw mut yes).cast()) >= 0
+                    && h5p::H5Pset(fapl, c"skip_eof_check".as_ptr(), (&raw mut yes).cast()) >= 0
+                    && h5p::H5Pset_evict_on_close(fapl, 1) >= 0
+            };
+        let flags = if swmr {
+            h5f::H5F_ACC_RDONLY | h5f::H5F_ACC_SWMR_READ
+        } else {
+            h5f::H5F_ACC_RDONLY
+        };
+        let fid = if ok {
+            h5f::H5Fopen(name.as_ptr(), flags, fapl)
+        } else {
+            -1
+        };
+        h5p::H5Pclose(fapl);
+        if fid < 0 {
+            return Err("HDF5 refused it this way too".into());
+        }
+        hdf5::from_id::<hdf5::File>(fid).map_err(|e| e.to_string())
+    }
+}
+
+/// How long a file's HDF5 superblock says the file is (its end-of-file address, plus the base
+/// address), from the superblock's bytes (versions 0 to 3; at 0 or after a user block).
+fn stored_eof(path: &Path) -> Option<u64> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).ok()?;
+    let mut head = vec![0u8; 1 << 16];
+    let n = f.read(&mut head).ok()?;
+    head.truncate(n);
+    let mut at = 0usize;
+    while head.get(at..at + 8)? != super::sniff::HDF5_SIGNATURE {
+        at = if at == 0 { 512 } else { at * 2 };
+    }
+    let sb = head.get(at..)?;
+    let int = |off: usize, len: usize| -> Option<u64> {
+        let b = sb.get(off..off + len)?;
+        Some(b.iter().rev().fold(0u64, |a, &x| (a << 8) | u64::from(x)))
+    };
+    let version = *sb.get(8)?;
+    let (o, base_at) = match version {
+        0 => (usize::from(*sb.get(13)?), 24),
+        1 => (usize::from(*sb.get(13)?), 28),
+        2 | 3 => (usize::from(*sb.get(9)?), 12),
+        _ => return None,
+    };
+    if !matches!(o, 2 | 4 | 8) {
+        return None;
+    }
+    let base = int(base_at, o)?;
+    let eof = if version < 2 {
+        int(base_at + 2 * o, o)?
+    } else {
+        int(base_at + 2 * o, o)?
+    };
+    base.checked_add(eof)
+}
+
 impl H5Tree {
     pub fn open(path: &Path) -> Result<H5Tree, EpisodeError> {
         let meta = std::fs::metadata(path).map_err(|e| EpisodeError::io(path, e))?;
-        let (file, swmr) = open_file(path, "opening the file")?;
+        let (file, state, refusal) = open_file_why(path, "opening the file")?;
+        let cut = match state {
+            OpenState::Closed => None,
+            _ => stored_eof(path).filter(|&want| want > meta.len()),
+        };
+        use std::os::unix::fs::MetadataExt;
         Ok(H5Tree {
             path: path.to_path_buf(),
             file: std::sync::Mutex::new(Some(file)),
@@ -265,10 +412,29 @@ impl H5Tree {
             attrs: Default::default(),
             members: Default::default(),
             plans: Default::default(),
-            swmr: std::sync::atomic::AtomicBool::new(swmr),
+            state: std::sync::Mutex::new(state),
+            limit: std::sync::atomic::AtomicUsize::new(usize::MAX),
             file_size: meta.len(),
             modified: meta.modified().ok(),
+            inode: Some((meta.dev(), meta.ino())),
+            cut,
+            refusal,
         })
+    }
+
+    /// The steps per-step datasets are cut to, if any.
+    fn step_limit(&self) -> Option<usize> {
+        let l = self.limit.load(std::sync::atomic::Ordering::Relaxed);
+        (l != usize::MAX).then_some(l)
+    }
+
+    fn state(&self) -> OpenState {
+        *self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// How long the file's superblock says it is, where that is longer than it is.
+    pub fn cut(&self) -> Option<(u64, u64)> {
+        self.cut.map(|want| (self.file_size, want))
     }
 
     /// The open file, reopened if it was closed.
@@ -283,13 +449,17 @@ impl H5Tree {
             message,
         };
         let now = std::fs::metadata(&self.path).map_err(|e| changed(e.to_string()))?;
-        if now.len() != self.file_size || now.modified().ok() != self.modified {
+        use std::os::unix::fs::MetadataExt;
+        let same_file = self.inode == Some((now.dev(), now.ino()));
+        // A file a writer extends keeps the steps it had (counted whole, and only those read).
+        let extended = same_file && self.step_limit().is_some() && now.len() >= self.file_size;
+        if !extended && (now.len() != self.file_size || now.modified().ok() != self.modified) {
             return Err(changed(
                 "the file changed since it was opened: reload it (r in the inspector)".into(),
             ));
         }
-        let (f, swmr) = open_file(&self.path, "reopening the file")?;
-        self.swmr.store(swmr, std::sync::atomic::Ordering::Relaxed);
+        let (f, state) = open_file(&self.path, "reopening the file")?;
+        *self.state.lock().unwrap_or_else(|e| e.into_inner()) = state;
         *g = Some(f.clone());
         Ok(f)
     }
@@ -391,10 +561,13 @@ impl H5Tree {
                 .and_then(|t| t.to_descriptor())
                 .map(|d| dtype_of(&d))
                 .unwrap_or_else(|e| Dtype::Other(format!("unreadable type: {e}")));
-            return Ok(Node::Dataset {
-                shape: ds.shape(),
-                dtype,
-            });
+            let mut shape = ds.shape();
+            if let (Some(limit), Some(t)) = (self.step_limit(), shape.first_mut()) {
+                if is_per_step(path) {
+                    *t = (*t).min(limit);
+                }
+            }
+            return Ok(Node::Dataset { shape, dtype });
         }
         if kind == hdf5::LocationType::Group {
             return Ok(Node::Group);
@@ -465,15 +638,77 @@ impl H5Tree {
     where
         T: hdf5::H5Type,
     {
-        let shape = ds.shape();
+        let mut shape = ds.shape();
+        let mut selection = self.selection(path, &shape, sel)?;
+        if let (Sel::All, Some(limit)) = (sel, self.step_limit()) {
+            if is_per_step(path) && shape.first().is_some_and(|&t| t > limit) {
+                // The steps the file holds whole, not those a writer had begun.
+                shape[0] = limit;
+                let mut parts = vec![SliceOrIndex::from(0..limit)];
+                parts.extend((1..shape.len()).map(|_| SliceOrIndex::from(..)));
+                selection = Selection::from(Hyperslab::from(parts));
+            }
+        }
         let out: Vec<usize> = match sel {
             Sel::All => shape.clone(),
             Sel::Index(_) => shape.iter().skip(1).copied().collect(),
         };
         check_size(&self.path, &format!("reading '{path}'"), &out, 8)?;
-        let selection = self.selection(path, &shape, sel)?;
         ds.read_slice::<T, _, IxDyn>(selection)
             .map_err(|e| h5err(&self.path, format!("reading dataset '{path}'"), e))
+    }
+}
+
+impl H5Tree {
+    /// [`Tree::stored_steps`] for HDF5: a chunked dataset's chunks listed (`H5Dchunk_iter`; a
+    /// listing cut short by a chunk index past the end of the file keeps the chunks it gave),
+    /// a contiguous one's rows that lie in the file.
+    fn stored_steps_of(&self, path: &str) -> Result<(usize, usize), EpisodeError> {
+        let ds = self.dataset(path)?;
+        let shape = ds.shape();
+        let Some(&t) = shape.first() else {
+            return Ok((0, 0));
+        };
+        if t == 0 || shape[1..].contains(&0) {
+            return Ok((t, t)); // nothing to store per step
+        }
+        let size = self.file_size;
+        match ds.layout() {
+            hdf5::dataset::Layout::Chunked => {
+                let Some(chunk) = ds.chunk() else {
+                    return Ok((t, 0));
+                };
+                let cs = chunk.first().copied().unwrap_or(1).max(1);
+                let mut have = vec![false; t.div_ceil(cs)];
+                let file = self.handle()?;
+                let small = SmallCache::new(file.id());
+                let _ = ds.chunks_visit(|c| {
+                    let first = c.offset.iter().skip(1).all(|&o| o == 0);
+                    let k = (c.offset[0] as usize) / cs;
+                    let inside = c.size > 0 && c.addr.checked_add(c.size).is_some_and(|e| e <= size);
+                    if first && inside {
+                        if let Some(h) = have.get_mut(k) {
+                            *h = true;
+                        }
+                    }
+                    0
+                });
+                drop(small);
+                let whole = have.iter().position(|&h| !h).unwrap_or(have.len());
+                Ok((t, (whole * cs).min(t)))
+            }
+            hdf5::dataset::Layout::Contiguous => {
+                let elem = ds.dtype().map(|d| d.size()).unwrap_or(1).max(1) as u64;
+                let row: u64 = shape[1..].iter().map(|&x| x as u64).product::<u64>() * elem;
+                let rows = match ds.offset() {
+                    Some(at) if at < size => ((size - at) / row.max(1)).min(t as u64) as usize,
+                    Some(_) => 0,
+                    None => t, // never written: the fill value, which HDF5 gives for all
+                };
+                Ok((t, rows))
+            }
+            _ => Ok((t, t)),
+        }
     }
 }
 
@@ -562,7 +797,9 @@ impl H5Tree {
             _ => Elem::F64,
         };
         let fallback = StepPlan::Hdf5 { width };
-        if self.swmr.load(std::sync::atomic::Ordering::Relaxed) {
+        // A file a writer has open: its chunks are read by HDF5, but for the steps it holds
+        // whole (the limit), whose chunks a writer that only extends never moves.
+        if self.state() == OpenState::Swmr && self.step_limit().is_none() {
             return Ok(fallback);
         }
         let Ok(dtype) = ds.dtype() else {
@@ -580,10 +817,13 @@ impl H5Tree {
         } else {
             return Ok(fallback);
         };
-        let shape = ds.shape();
+        let mut shape = ds.shape();
         let Some(chunk) = ds.chunk() else {
             return Ok(fallback);
         };
+        if let (Some(limit), Some(t)) = (self.step_limit(), shape.first_mut()) {
+            *t = (*t).min(limit);
+        }
         if shape.is_empty() || shape[0] == 0 || chunk.len() != shape.len() || chunk[0] == 0 {
             return Ok(fallback);
         }
@@ -612,6 +852,7 @@ impl H5Tree {
         };
         let chunk_steps = chunk[0];
         let n_chunks = shape[0].div_ceil(chunk_steps) * parts;
+        let limit = self.step_limit();
         let mut table: Vec<Option<ChunkLoc>> = vec![None; n_chunks];
         let mut odd = false;
         let file = self.handle()?;
@@ -626,6 +867,9 @@ impl H5Tree {
             let whole = c.offset.iter().skip(2).all(|&o| o == 0)
                 && o0.is_multiple_of(chunk_steps)
                 && (parts > 1 && o1.is_multiple_of(part_rows) || parts == 1 && o1 == 0);
+            if k * parts >= n_chunks && limit.is_some() {
+                return 0; // past the steps held whole
+            }
             match table.get_mut(k * parts + p) {
                 Some(slot @ None) if whole => {
                     *slot = Some(ChunkLoc {
@@ -1307,6 +1551,25 @@ impl Tree for H5Tree {
 
     fn close(&self) {
         H5Tree::close(self)
+    }
+
+    fn open_state(&self) -> Option<OpenState> {
+        Some(self.state())
+    }
+
+    fn stored_steps(&self, path: &str) -> Result<(usize, usize), EpisodeError> {
+        self.stored_steps_of(path)
+    }
+
+    fn limit_steps(&self, t: usize) {
+        self.limit.store(t, std::sync::atomic::Ordering::Relaxed);
+        // Shapes and plans looked up before were the datasets' own.
+        self.nodes.clear();
+        self.plans.clear();
+    }
+
+    fn cut(&self) -> Option<(u64, u64)> {
+        H5Tree::cut(self)
     }
 
     fn read_u8(&self, path: &str, sel: Sel) -> Result<ArrayD<u8>, EpisodeError> {

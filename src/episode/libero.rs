@@ -400,6 +400,7 @@ fn open_demo(
         faithfulness: None,
         film: Vec::new(),
         success,
+        incomplete: None,
         source: Arc::new(source),
     })
 }

@@ -19,6 +19,7 @@
 
 pub mod bakudata;
 pub mod catalog;
+pub mod checks;
 pub mod chunks;
 pub mod error;
 pub mod format;
@@ -34,6 +35,8 @@ mod sniff;
 mod source;
 mod step;
 pub mod tree;
+mod vfd;
+pub mod writer;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -87,7 +90,94 @@ pub struct Episode {
     pub film: Vec<String>,
     /// Goal achieved after each step, where the file says.
     pub success: Option<Vec<bool>>,
+    /// Why the recording stops short, where it does: its writer never closed it (killed, or
+    /// still writing), or closed it after an exception; `None` for a finished one.
+    pub incomplete: Option<Incomplete>,
     pub source: Arc<dyn Source>,
+}
+
+/// A recording that did not finish (FORMAT.md, "Recordings that stopped"): what the file says
+/// of it and what reading it found.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Incomplete {
+    /// The writer's own words (`/meta` attr `stopped`): the exception that ended the episode.
+    /// `None`: the writer did not close the file.
+    pub stopped: Option<String>,
+    /// The last step the writer said it wrote (`/meta` attr `last_step`).
+    pub last_step: Option<i64>,
+    /// The process that wrote the file, where the file names it (root attrs `writer_*`).
+    pub writer: Option<Writer>,
+    /// A dataset that holds more steps than the episode's whole ones (a step the writer had
+    /// begun): its path and its length along T. The longest such.
+    pub partial: Option<(String, usize)>,
+    /// The file is shorter than its HDF5 superblock says: (its bytes, the bytes it says).
+    pub cut: Option<(u64, u64)>,
+    /// The targets' warnings were worked out here, from the steps there are: the writer never
+    /// wrote them.
+    pub warnings_recomputed: bool,
+    /// The writer closed the file (attr `complete` true, or `stopped` written): what is missing
+    /// was lost after (the file cut short).
+    pub closed: bool,
+}
+
+/// The process that writes (or wrote) a file.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct Writer {
+    pub host: String,
+    pub pid: i64,
+    /// Whether it still runs, as far as this machine can tell.
+    pub state: WriterState,
+}
+
+/// Whether the writer of a file still runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WriterState {
+    /// On this machine, and still there (the same process: its boot and start time match).
+    Running,
+    /// On this machine, and gone.
+    Gone,
+    /// On another machine: not known here.
+    Elsewhere,
+}
+
+impl Incomplete {
+    /// Whether the file is still being written: its writer runs (on this machine) and has not
+    /// said it stopped.
+    pub fn is_live(&self) -> bool {
+        self.stopped.is_none()
+            && self
+                .writer
+                .as_ref()
+                .is_some_and(|w| w.state == WriterState::Running)
+    }
+
+    /// Why the steps stop, in a few words: the writer's exception, or what became of it.
+    pub fn reason(&self) -> String {
+        let mut parts = Vec::new();
+        match (&self.stopped, &self.writer) {
+            (Some(s), _) => parts.push(s.clone()),
+            (None, Some(w)) if w.state == WriterState::Running => {
+                parts.push(format!("still being written (pid {} on {})", w.pid, w.host))
+            }
+            _ if self.closed => {}
+            (None, Some(w)) if w.state == WriterState::Elsewhere => parts.push(format!(
+                "the writer did not close the file (pid {} on {}: another machine, where it may \
+                 still be writing)",
+                w.pid, w.host
+            )),
+            (None, _) => parts.push("the writer did not close the file".to_string()),
+        }
+        if let Some((have, want)) = self.cut {
+            parts.push(format!(
+                "the file is cut short ({have} of the {want} bytes its header says)"
+            ));
+        }
+        if parts.is_empty() {
+            parts.push("the file holds fewer steps than were written".into());
+        }
+        parts.join("; ")
+    }
 }
 
 impl Episode {
@@ -104,6 +194,14 @@ impl Episode {
     }
     pub fn language_instruction(&self) -> Option<String> {
         self.meta_str("language_instruction")
+    }
+    /// Whether the recording finished (FORMAT.md: `/meta` attr `complete`, true or absent).
+    pub fn is_complete(&self) -> bool {
+        self.incomplete.is_none()
+    }
+    /// Whether a writer is still adding steps to the file.
+    pub fn is_live(&self) -> bool {
+        self.incomplete.as_ref().is_some_and(Incomplete::is_live)
     }
     /// Whether the goal was reached at any step (`None` where the file does not say).
     pub fn succeeded(&self) -> Option<bool> {

@@ -13,7 +13,7 @@ pub enum FileKind {
 }
 
 /// The HDF5 file signature (at byte 0, or after a user block at 512, 1024, 2048, ...).
-const HDF5_SIGNATURE: &[u8; 8] = b"\x89HDF\r\n\x1a\n";
+pub(super) const HDF5_SIGNATURE: &[u8; 8] = b"\x89HDF\r\n\x1a\n";
 
 /// What a file's name says it is, by its extension.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -189,6 +189,53 @@ pub trait Tree: Send + Sync + std::fmt::Debug {
     fn read_u8(&self, path: &str, sel: Sel) -> Result<ArrayD<u8>, EpisodeError>;
     /// A 1-d dataset of strings (variable-length UTF-8 or fixed-length ASCII).
     fn read_strings(&self, path: &str) -> Result<Vec<String>, EpisodeError>;
+    /// How the file was opened, where that says it may hold steps in part: a writer still had
+    /// it open, or had it when it died, or it is shorter than it says (FORMAT.md, "Recordings
+    /// that stopped"). `None`: a file that was closed (every source but HDF5).
+    fn open_state(&self) -> Option<OpenState> {
+        None
+    }
+    /// Dataset `path` along its first axis: its extent, and how many steps from the first are
+    /// stored (each step's first chunk written and wholly inside the file; the steps after the
+    /// first that is not are not counted). The default: all of them.
+    fn stored_steps(&self, path: &str) -> Result<(usize, usize), EpisodeError> {
+        match self.node(path)? {
+            Node::Dataset { shape, .. } => {
+                let t = shape.first().copied().unwrap_or(0);
+                Ok((t, t))
+            }
+            _ => Ok((0, 0)),
+        }
+    }
+    /// From now on every per-step dataset (under `steps/` and `frames/`) is `t` steps long, to
+    /// [`Tree::node`] and whole reads: the steps a partial file holds whole. Sources that are
+    /// never partial ignore it.
+    fn limit_steps(&self, t: usize) {
+        let _ = t;
+    }
+    /// The file is shorter than it says: (its bytes, the bytes it says it has).
+    fn cut(&self) -> Option<(u64, u64)> {
+        None
+    }
+}
+
+/// How an HDF5 file had to be opened (FORMAT.md, "Recordings that stopped").
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OpenState {
+    /// As any file: a writer closed it.
+    Closed,
+    /// Its superblock says a SWMR writer has it open (one is writing it, or was when it died):
+    /// read in HDF5's SWMR read mode.
+    Swmr,
+    /// HDF5 refused it as it is (a writer that is not SWMR had it open when it died, or the file
+    /// is shorter than its superblock says) and it was opened past those checks, read-only.
+    Salvaged,
+}
+
+/// Whether `path` names a per-step dataset's place in an episode file: under `steps/` or
+/// `frames/`.
+pub fn is_per_step(path: &str) -> bool {
+    path.starts_with("steps/") || path.starts_with("frames/")
 }
 
 /// Joins tree paths.

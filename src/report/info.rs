@@ -4,7 +4,7 @@ use serde::Serialize;
 
 use super::ordered_map;
 use crate::analysis::views::format::{fold, outcome};
-use crate::episode::{Episode, Layout, MetaValue};
+use crate::episode::{Episode, Incomplete, Layout, MetaValue};
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CameraInfo {
@@ -63,6 +63,64 @@ pub enum AttentionInfo {
     },
 }
 
+/// A recording that did not finish (FORMAT.md, "Recordings that stopped").
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct IncompleteInfo {
+    /// Why its steps stop, in words.
+    pub reason: String,
+    /// A writer is still adding steps.
+    pub live: bool,
+    /// The last step it holds whole.
+    pub last_whole_step: usize,
+    #[serde(flatten)]
+    pub detail: Incomplete,
+}
+
+impl IncompleteInfo {
+    pub fn new(ep: &Episode) -> Option<IncompleteInfo> {
+        let inc = ep.incomplete.as_ref()?;
+        Some(IncompleteInfo {
+            reason: inc.reason(),
+            live: inc.is_live(),
+            last_whole_step: ep.steps.saturating_sub(1),
+            detail: inc.clone(),
+        })
+    }
+
+    /// `no, stopped after step 127: the writer did not close the file`, or `no, being written:
+    /// 58 steps so far (pid 4242 on host)`, with the step a writer had begun.
+    pub fn line(&self) -> String {
+        let mut s = if self.live {
+            format!(
+                "no, being written: {} steps so far ({})",
+                self.last_whole_step + 1,
+                self.reason.trim_start_matches("still being written ").trim_matches(['(', ')'])
+            )
+        } else {
+            format!("no, stopped after step {}: {}", self.last_whole_step, self.reason)
+        };
+        if let Some((dataset, n)) = &self.detail.partial {
+            s += &format!(
+                "; {dataset} holds {n} steps (step {} was begun, not finished)",
+                self.last_whole_step + 1
+            );
+        }
+        if self.detail.warnings_recomputed {
+            s += "; the targets' warnings are worked out from the steps there are";
+        }
+        s
+    }
+
+    /// A word for a column: `live` or `no`.
+    pub fn word(&self) -> &'static str {
+        if self.live {
+            "live"
+        } else {
+            "no"
+        }
+    }
+}
+
 /// One episode, as `info` lists it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct EpisodeInfo {
@@ -91,6 +149,9 @@ pub struct EpisodeInfo {
     pub faithfulness: Option<FaithInfo>,
     pub success: Option<bool>,
     pub first_success_step: Option<usize>,
+    /// Whether the recording finished; what is known of one that did not.
+    pub complete: bool,
+    pub incomplete: Option<IncompleteInfo>,
     pub task_name: Option<String>,
     pub language_instruction: Option<String>,
     #[serde(serialize_with = "ordered_map")]
@@ -186,6 +247,8 @@ impl EpisodeInfo {
             }),
             success: ep.succeeded(),
             first_success_step: ep.first_success(),
+            complete: ep.is_complete(),
+            incomplete: IncompleteInfo::new(ep),
             task_name: ep.task_name(),
             language_instruction: ep.language_instruction(),
             meta: ep.meta.clone(),
@@ -209,6 +272,11 @@ impl EpisodeInfo {
         s += &format!("  task          {}\n", or_dash(&self.task_name));
         s += &format!("  instruction   {}\n", or_dash(&self.language_instruction));
         s += &format!("  steps         {}\n", self.steps);
+        match &self.incomplete {
+            Some(inc) => s += &format!("  complete      {}\n", inc.line()),
+            None if self.kind == "episode" => s += "  complete      yes\n",
+            None => {}
+        }
         if !self.tokens.is_empty() {
             s += &format!(
                 "  tokens        {} ({})\n",
@@ -329,8 +397,10 @@ impl EpisodeInfo {
                 s += &format!("  {k:<13} {}\n", fold(&v.to_string()));
             }
         }
+        // (`complete`, `stopped`, `last_step`: said on the `complete` line)
+        let status = ["complete", "stopped", "last_step"];
         for (k, v) in &self.meta {
-            if !known.contains(&k.as_str()) {
+            if !known.contains(&k.as_str()) && !status.contains(&k.as_str()) {
                 s += &format!("  {k:<13} {}\n", fold(&v.to_string()));
             }
         }
@@ -365,29 +435,45 @@ pub fn listing(eps: &[EpisodeInfo], files: usize, bytes: u64, unreadable: usize)
         .unwrap_or(4)
         .max(4);
     let mut s = format!(
-        "{:<pw$} {:<12} {:>6} {:>6} {:<8} {}\n",
-        "path", "kind", "steps", "tokens", "success", "task"
+        "{:<pw$} {:<12} {:>6} {:>6} {:<8} {:<8} {}\n",
+        "path", "kind", "steps", "tokens", "success", "complete", "task"
     );
     for e in eps {
         s += &format!(
-            "{:<pw$} {:<12} {:>6} {:>6} {:<8} {}\n",
+            "{:<pw$} {:<12} {:>6} {:>6} {:<8} {:<8} {}\n",
             e.path,
             e.kind,
             e.steps,
             e.tokens.len(),
             outcome(e.success),
+            match &e.incomplete {
+                Some(inc) => inc.word(),
+                None if e.kind == "episode" => "yes",
+                None => "-",
+            },
             e.task_name.clone().unwrap_or_default()
         );
+    }
+    let stopped: Vec<&EpisodeInfo> = eps.iter().filter(|e| e.incomplete.is_some()).collect();
+    for e in &stopped {
+        if let Some(inc) = &e.incomplete {
+            s += &format!("{}: complete {}\n", e.path, inc.line());
+        }
     }
     let ok = eps.iter().filter(|e| e.success == Some(true)).count();
     let steps: usize = eps.iter().map(|e| e.steps).sum();
     s += &format!(
-        "total: {} episodes in {} files ({}), {} steps, {} succeeded, {} unreadable\n",
+        "total: {} episodes in {} files ({}), {} steps, {} succeeded, {}{} unreadable\n",
         eps.len(),
         files,
         human_size(bytes),
         steps,
         ok,
+        if stopped.is_empty() {
+            String::new()
+        } else {
+            format!("{} incomplete, ", stopped.len())
+        },
         unreadable
     );
     s

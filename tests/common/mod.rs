@@ -341,6 +341,7 @@ pub fn baku_episode_with(steps: usize, nan_step: Option<usize>) -> Episode {
         faithfulness: None,
         film: Vec::new(),
         success: Some((0..steps).map(|s| s >= 30).collect()),
+        incomplete: None,
         source: Arc::new(src),
     }
 }
@@ -393,6 +394,7 @@ pub fn libero_demo(steps: usize, index: usize) -> Episode {
         faithfulness: None,
         film: Vec::new(),
         success: Some((0..steps).map(|s| s + 1 == steps).collect()),
+        incomplete: None,
         source: Arc::new(src),
     }
 }
@@ -553,6 +555,7 @@ pub fn patch_episode(steps: usize) -> Episode {
         faithfulness: None,
         film: Vec::new(),
         success: None,
+        incomplete: None,
         source: Arc::new(src),
     }
 }

@@ -4,10 +4,12 @@
 //!
 //! One file per part of the format: [`checks`] (shapes, types, the step axis), `tokens`,
 //! `attention` (layout and targets), `steps` (the per-step datasets beside the attention),
-//! `frames`, `faithfulness`, and `source` (reading on demand).
+//! `frames`, `faithfulness`, `completeness` (whether the recording finished; the steps a file
+//! that did not holds whole), and `source` (reading on demand).
 
 mod attention;
 mod checks;
+mod completeness;
 mod faithfulness;
 mod frames;
 mod source;
@@ -111,9 +113,15 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         Node::Group => {}
         _ => return Err(EpisodeError::missing(&file, "group '/steps'")),
     }
+    let mut incomplete = completeness::read_completeness(tr, &meta)?;
     let (layout, t, decoder_tokens) = read_layout(tr, &tokens)?;
     check_step_size(&file, &layout)?;
-    let targets = read_targets(tr, &layout, t)?;
+    let mut targets = read_targets(tr, &layout, t)?;
+    if let Some(inc) = incomplete.as_mut() {
+        if !inc.closed {
+            completeness::recompute_warnings(tr, &mut targets, inc)?;
+        }
+    }
     let axis = StepAxis::of(&layout, t);
     let n = tokens.len();
     let n_tokens = steps::read_n_tokens(tr, &axis, n)?;
@@ -159,6 +167,7 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         faithfulness,
         film,
         success,
+        incomplete,
         source: Arc::new(source),
     })
 }
