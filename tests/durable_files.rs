@@ -56,7 +56,9 @@ fn each_file_opens_with_the_steps_it_holds_whole_and_says_why_it_stops() {
     assert_eq!(inc.last_step, e["last_step"].as_i64());
     assert!(inc.closed && !inc.warnings_recomputed && inc.partial.is_none());
     assert_eq!(warnings(&s), e["warnings"]);
-    assert!(inc.reason().starts_with("RuntimeError: the simulation diverged at step 9"));
+    assert!(inc
+        .reason()
+        .starts_with("RuntimeError: the simulation diverged at step 9"));
 
     // Killed inside step 10: 10 whole steps, the dataset that had begun step 10 named, the
     // writer gone (the fixture's process is long dead, or on another machine).
@@ -70,13 +72,20 @@ fn each_file_opens_with_the_steps_it_holds_whole_and_says_why_it_stops() {
     assert_ne!(w.state, WriterState::Running);
     let (dataset, n) = inc.partial.clone().expect("a step begun");
     assert_eq!(n, 11, "{dataset}");
-    assert!(inc.reason().starts_with("the writer did not close the file"));
+    assert!(inc
+        .reason()
+        .starts_with("the writer did not close the file"));
     assert!(inc.warnings_recomputed);
     // Reading past the whole steps is refused, not garbage.
     assert!(k.read_step(10, None).is_err());
     assert!(k.read_frame("agentview", 10).is_err());
     for s in &k.series {
-        assert_eq!(k.read_series(&s.name).unwrap().data.nrows(), 10, "{}", s.name);
+        assert_eq!(
+            k.read_series(&s.name).unwrap().data.nrows(),
+            10,
+            "{}",
+            s.name
+        );
     }
 
     // A writer that was not SWMR, killed: HDF5 (and h5py) refuse it as it is.

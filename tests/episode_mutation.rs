@@ -121,7 +121,8 @@ fn truncated_hdf5_is_refused() {
 #[test]
 fn a_recording_cut_anywhere_keeps_whole_steps_only() {
     use proptest::test_runner::{Config, RngSeed, TestRunner};
-    let whole = episode::open_one(&fixtures::path("durable/complete.h5").to_string_lossy()).unwrap();
+    let whole =
+        episode::open_one(&fixtures::path("durable/complete.h5").to_string_lossy()).unwrap();
     let names: Vec<&str> = whole.targets.iter().map(|t| t.name.as_str()).collect();
     let full = whole.read_steps(0..whole.steps, &names).unwrap();
     let mut runner = TestRunner::new(Config {
@@ -148,8 +149,15 @@ fn a_recording_cut_anywhere_keeps_whole_steps_only() {
                 .unwrap_or(ends[which].len());
             match episode::open_one(&p.to_string_lossy()) {
                 Ok(ep) => {
-                    assert!(ep.steps <= best, "{name} cut at {cut}: {} steps, {best} before the cut", ep.steps);
-                    assert!(ep.incomplete.is_some(), "{name} cut at {cut}: said to be complete");
+                    assert!(
+                        ep.steps <= best,
+                        "{name} cut at {cut}: {} steps, {best} before the cut",
+                        ep.steps
+                    );
+                    assert!(
+                        ep.incomplete.is_some(),
+                        "{name} cut at {cut}: said to be complete"
+                    );
                     let got = ep.read_steps(0..ep.steps, &names).unwrap();
                     for s in 0..ep.steps {
                         for t in 0..names.len() {
@@ -217,7 +225,11 @@ with h5py.File(sys.argv[1], "r", swmr=True) as f:
         .args(["-c", code, &path.to_string_lossy()])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     String::from_utf8_lossy(&out.stdout)
         .split_whitespace()
         .map(|x| x.parse().unwrap())

@@ -6,6 +6,7 @@ the file, and the steps before it stay readable."""
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import signal
@@ -97,7 +98,7 @@ def _same_steps(path, ref_path, t):
 
 def test_sigkill_at_random_moments_keeps_every_flushed_step(tmp_path, reference):
     """20 recordings of the same inputs, each killed at a random moment (a fork of this process:
-    torch imported once): each file opens (h5py in SWMR read mode) with at
+    torch imported once): each file opens (h5py in SWMR read mode, attnscope as it is) with at
     least the steps logged one interval (plus a margin for a loaded machine) before the kill, but
     the step in progress, each equal to the reference's."""
     ref_path, ref_seconds = reference
@@ -148,9 +149,41 @@ def test_sigkill_at_random_moments_keeps_every_flushed_step(tmp_path, reference)
         if t:
             _same_steps(path, ref_path, t)
         results.append((trial, len(times), t))
+        if t:
+            check_with_attnscope(path, ref_path, t, complete)
     # The kills were spread over the recording: some early, some late, some after the end.
     seen = [t for _, _, t in results if t]
     assert len(seen) >= 10 and max(seen) > 60, results
+
+
+def find_bin():
+    from test_rust_cli import find_bin as find
+
+    return find()
+
+
+def check_with_attnscope(path, ref_path, t, complete):
+    """attnscope opens the file as it is, says how many steps it holds and whether it is complete,
+    and its last step's relevancy is the reference's at that step."""
+    exe = find_bin()
+    p = subprocess.run([exe, "info", "--json", str(path)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    info = json.loads(p.stdout)
+    info = info[0] if isinstance(info, list) else info
+    assert info["steps"] == t, info
+    assert info["complete"] == complete, info
+    if not complete:
+        assert info["incomplete"]["reason"].startswith("the writer did not close the file"), info
+    args = ["--step", str(t - 1), "--target", "action", "--json"]
+    got = subprocess.run([exe, "relevancy", str(path), *args], capture_output=True, text=True, timeout=120)
+    want = subprocess.run([exe, "relevancy", str(ref_path), *args], capture_output=True, text=True, timeout=120)
+    assert got.returncode == 0 and want.returncode == 0, (got.stderr, want.stderr)
+    g, w = json.loads(got.stdout), json.loads(want.stdout)
+    for d in (g, w):
+        d.pop("file", None)
+        d.pop("path", None)
+        d.pop("address", None)
+    assert g == w
 
 
 @pytest.mark.parametrize("after_log", [False, True])

@@ -23,8 +23,10 @@ pub struct TargetSteps {
 
 /// `{target: message}` for the targets that are constant or faint, in the order given.
 pub fn target_warnings(targets: &[TargetSteps]) -> Vec<(String, String)> {
-    let mut out: Vec<(String, Vec<String>)> =
-        targets.iter().map(|t| (t.name.clone(), Vec::new())).collect();
+    let mut out: Vec<(String, Vec<String>)> = targets
+        .iter()
+        .map(|t| (t.name.clone(), Vec::new()))
+        .collect();
     for (i, t) in targets.iter().enumerate() {
         let Some(v) = t.values.as_ref().filter(|v| v.len() >= 2) else {
             continue;
@@ -165,7 +167,11 @@ mod tests {
         };
         let w = target_warnings(&[
             t("action", vec![0.1, 0.5, 0.3], vec![10.0, 11.0, 9.0]),
-            t("features", vec![127.99968, 127.999725, 127.9997], vec![0.02, 0.03, 0.02]),
+            t(
+                "features",
+                vec![127.99968, 127.999725, 127.9997],
+                vec![0.02, 0.03, 0.02],
+            ),
             t("dead", vec![1.0, 2.0, 3.0], vec![0.0, 0.0, 0.0]),
         ]);
         // Python's target_warnings on the same numbers (checks.py), word for word.

@@ -106,9 +106,8 @@ pub struct H5Tree {
     /// How long the file's superblock says it is, where that is more than it is: the file is
     /// cut short.
     cut: Option<u64>,
-    /// Why HDF5 refused to open the file as it is, where it did: what was being done, and
-    /// HDF5's words.
-    refusal: Option<(String, String)>,
+    /// Why HDF5 refused to open the file as it is, where it did.
+    refusal: Refusal,
 }
 
 fn h5err(path: &Path, what: impl Into<String>, e: hdf5::Error) -> EpisodeError {
@@ -266,10 +265,13 @@ fn open_file(path: &Path, what: &str) -> Result<(hdf5::File, OpenState), Episode
 }
 
 /// [`open_file`], with why HDF5 refused the file as it is, where it did.
+/// Why HDF5 refused a file as it is: what was being done, and HDF5's words.
+type Refusal = Option<(String, String)>;
+
 fn open_file_why(
     path: &Path,
     what: &str,
-) -> Result<(hdf5::File, OpenState, Option<(String, String)>), EpisodeError> {
+) -> Result<(hdf5::File, OpenState, Refusal), EpisodeError> {
     let why = |e: &hdf5::Error| match h5err(path, what, e.clone()) {
         EpisodeError::Hdf5 { what, message, .. } => Some((what, message)),
         _ => None,
@@ -387,11 +389,9 @@ fn stored_eof(path: &Path) -> Option<u64> {
         return None;
     }
     let base = int(base_at, o)?;
-    let eof = if version < 2 {
-        int(base_at + 2 * o, o)?
-    } else {
-        int(base_at + 2 * o, o)?
-    };
+    // After the base address: the free-space info (v0, v1) or superblock extension (v2, v3)
+    // address, then the end-of-file address.
+    let eof = int(base_at + 2 * o, o)?;
     base.checked_add(eof)
 }
 
@@ -685,7 +685,8 @@ impl H5Tree {
                 let _ = ds.chunks_visit(|c| {
                     let first = c.offset.iter().skip(1).all(|&o| o == 0);
                     let k = (c.offset[0] as usize) / cs;
-                    let inside = c.size > 0 && c.addr.checked_add(c.size).is_some_and(|e| e <= size);
+                    let inside =
+                        c.size > 0 && c.addr.checked_add(c.size).is_some_and(|e| e <= size);
                     if first && inside {
                         if let Some(h) = have.get_mut(k) {
                             *h = true;

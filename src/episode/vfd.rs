@@ -77,7 +77,14 @@ struct Class {
         unsafe extern "C" fn(*mut FdPublic, MemType, hid_t, haddr_t, usize, *mut c_void) -> herr_t,
     >,
     write: Option<
-        unsafe extern "C" fn(*mut FdPublic, MemType, hid_t, haddr_t, usize, *const c_void) -> herr_t,
+        unsafe extern "C" fn(
+            *mut FdPublic,
+            MemType,
+            hid_t,
+            haddr_t,
+            usize,
+            *const c_void,
+        ) -> herr_t,
     >,
     read_vector: Unused,
     write_vector: Unused,
@@ -273,7 +280,11 @@ unsafe extern "C" fn get_eof(f: *const FdPublic, _t: MemType) -> haddr_t {
     fd.file.metadata().map(|m| m.len()).unwrap_or(0)
 }
 
-unsafe extern "C" fn get_handle(f: *mut FdPublic, _fapl: hid_t, handle: *mut *mut c_void) -> herr_t {
+unsafe extern "C" fn get_handle(
+    f: *mut FdPublic,
+    _fapl: hid_t,
+    handle: *mut *mut c_void,
+) -> herr_t {
     if handle.is_null() {
         return -1;
     }
@@ -291,7 +302,8 @@ unsafe extern "C" fn read(
     size: usize,
     buf: *mut c_void,
 ) -> herr_t {
-    if buf.is_null() || addr > MAXADDR || addr.checked_add(size as u64).is_none_or(|e| e > MAXADDR) {
+    if buf.is_null() || addr > MAXADDR || addr.checked_add(size as u64).is_none_or(|e| e > MAXADDR)
+    {
         return -1;
     }
     // SAFETY: an open file of this driver; HDF5 passes `size` writable bytes at `buf`.

@@ -96,7 +96,10 @@ mod tests {
             state(&host, me, boot.as_deref(), Some(start + 1)),
             WriterState::Gone
         );
-        assert_eq!(state(&host, me, Some("another boot"), None), WriterState::Gone);
+        assert_eq!(
+            state(&host, me, Some("another boot"), None),
+            WriterState::Gone
+        );
         assert_eq!(
             state("some-other-machine.example", me, None, None),
             WriterState::Elsewhere

@@ -94,10 +94,15 @@ impl IncompleteInfo {
             format!(
                 "no, being written: {} steps so far ({})",
                 self.last_whole_step + 1,
-                self.reason.trim_start_matches("still being written ").trim_matches(['(', ')'])
+                self.reason
+                    .trim_start_matches("still being written ")
+                    .trim_matches(['(', ')'])
             )
         } else {
-            format!("no, stopped after step {}: {}", self.last_whole_step, self.reason)
+            format!(
+                "no, stopped after step {}: {}",
+                self.last_whole_step, self.reason
+            )
         };
         if let Some((dataset, n)) = &self.detail.partial {
             s += &format!(
