@@ -93,8 +93,24 @@ fn truncated_in_place_after_opening() {
             e.contains("ep.h5") && e.contains("changed since it was opened"),
             "{e}"
         );
-        let err = episode::open(&p.to_string_lossy()).unwrap_err().to_string();
-        assert!(err.contains("truncated"), "{err}");
+        // Opened again: refused as truncated, or (issue 21) with the steps it still holds
+        // whole, each the original's, and saying it is cut short.
+        match episode::open(&p.to_string_lossy()) {
+            Err(e) => assert!(e.to_string().contains("truncated"), "{e}"),
+            Ok(eps) => {
+                let cut = &eps[0];
+                let inc = cut.incomplete.as_ref().expect("a cut file says so");
+                assert_eq!(inc.cut, Some((keep as u64, src.len() as u64)));
+                assert!(cut.steps < ep.steps, "{keep}: {} steps", cut.steps);
+                let whole = open(&fixture("baku_small.h5"));
+                for s in 0..cut.steps {
+                    assert_eq!(
+                        cut.read_step(s, Some("action")).unwrap(),
+                        whole.read_step(s, Some("action")).unwrap()
+                    );
+                }
+            }
+        }
     }
 }
 
