@@ -975,6 +975,7 @@ pub fn open(root: &Path, fragment: Option<&str>) -> Result<Vec<Episode>, Episode
             faithfulness: None,
             film: Vec::new(),
             success: success.filter(|s| s.len() == m.length),
+            incomplete: None,
             source: Arc::new(source),
         });
     }
