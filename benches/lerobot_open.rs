@@ -18,6 +18,17 @@ use attnscope::analysis::{summarise, Cache};
 use attnscope::episode::{self, catalog};
 use attnscope::relevancy::Params;
 
+/// The process's CPU time so far (every thread), seconds.
+fn cpu() -> f64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut t) };
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+}
+
 fn main() {
     let args: Vec<String> = std::env::args()
         .skip(1)
@@ -40,15 +51,20 @@ fn main() {
     for which in &args[1..] {
         let address = format!("{root}#episode_{which}");
         let t = Instant::now();
+        let c0 = cpu();
         let ep = episode::open_one(&address).unwrap_or_else(|e| panic!("{e}"));
+        let open = t.elapsed().as_secs_f64();
         for s in &ep.series {
             ep.read_series(&s.name).unwrap_or_else(|e| panic!("{e}"));
         }
+        let series = t.elapsed().as_secs_f64() - open;
         for c in &ep.cameras {
             ep.read_frame(&c.name, 0).unwrap_or_else(|e| panic!("{e}"));
         }
         let first = t.elapsed().as_secs_f64();
+        let first_cpu = cpu() - c0;
         let t = Instant::now();
+        let c0 = cpu();
         for step in 1..ep.steps {
             for c in &ep.cameras {
                 ep.read_frame(&c.name, step)
@@ -56,10 +72,14 @@ fn main() {
             }
         }
         let step = t.elapsed().as_secs_f64();
+        let step_cpu = cpu() - c0;
         per.push(serde_json::json!({
             "episode": which, "steps": ep.steps, "cameras": ep.cameras.len(),
-            "first": first, "step_total": step,
+            "first": first, "first_open": open, "first_series": series,
+            "first_frames": first - open - series, "step_total": step,
             "steps_per_s": (ep.steps - 1) as f64 / step,
+            "first_cpu": first_cpu, "step_cpu": step_cpu,
+            "steps_per_cpu_s": (ep.steps - 1) as f64 / step_cpu,
         }));
     }
     let t = Instant::now();

@@ -206,6 +206,49 @@ fn h264_frames_with_b_frames_decode_as_ffmpeg_decodes_them() {
     check_video("v3_h264");
 }
 
+/// The cameras' decoders run on threads of their own, decoding ahead of the frames read:
+/// frames read at once from several threads, in different orders, after a close and with a
+/// camera hinted by the other's reads, are the frames read one by one.
+#[test]
+fn frames_read_from_several_threads_at_once_are_those_read_one_by_one() {
+    let eps = open("v3_av1");
+    let mut one_by_one = Vec::new();
+    for ep in &eps {
+        for cam in ["image", "wrist_image"] {
+            for t in 0..ep.steps {
+                one_by_one.push(((ep.address.clone(), cam, t), ep.read_frame(cam, t).unwrap()));
+            }
+        }
+        ep.release();
+    }
+    let eps = open("v3_av1");
+    std::thread::scope(|s| {
+        for (n, order) in [false, true, false, true].into_iter().enumerate() {
+            let (eps, one_by_one) = (&eps, &one_by_one);
+            s.spawn(move || {
+                let mut all: Vec<_> = one_by_one.iter().collect();
+                if order {
+                    all.reverse();
+                }
+                let turn = n * 3 % all.len();
+                all.rotate_left(turn);
+                for ((address, cam, t), want) in all {
+                    let ep = eps.iter().find(|e| &e.address == address).unwrap();
+                    let got = ep.read_frame(cam, *t).unwrap();
+                    assert_eq!(got.pixels, want.pixels, "{address} {cam} {t}");
+                }
+            });
+        }
+    });
+    // Past the last frame: an error, and the camera still reads after it.
+    let ep = &eps[0];
+    assert!(ep.read_frame("image", ep.steps).is_err());
+    assert_eq!(
+        ep.read_frame("image", 1).unwrap().pixels,
+        one_by_one[1].1.pixels
+    );
+}
+
 #[test]
 fn an_hevc_camera_is_named_and_the_rest_still_opens() {
     let eps = open("v3_hevc");

@@ -36,7 +36,7 @@ use serde_json::{json, Value};
 
 use self::info::{Feature, Info, Storage, Version};
 use self::table::Table;
-use self::video::{VideoDecoder, VideoIndex};
+use self::video::{AheadDecoder, VideoIndex};
 use super::{
     Camera, Episode, EpisodeError, Frame, Kind, MetaValue, Origin, Precomputed, Series, SeriesInfo,
     Source, StepTensors,
@@ -433,7 +433,8 @@ struct EpisodeSource {
     ep: usize,
     address: String,
     rows: Mutex<Option<Arc<Rows>>>,
-    decoders: Vec<Mutex<Option<VideoDecoder>>>,
+    /// Each camera's decoder (video cameras), its thread decoding ahead of the frames read.
+    decoders: Vec<Mutex<Option<Arc<AheadDecoder>>>>,
 }
 
 impl EpisodeSource {
@@ -632,15 +633,47 @@ impl EpisodeSource {
             }
         }
         let rows = self.rows()?;
-        let t = from + rows.timestamps[step];
-        let mut dec = lock(&self.decoders[ci]);
-        if dec.as_ref().is_none_or(|d| d.index.path != path) {
-            let index = self.ds.video_index(&path)?;
-            *dec = Some(VideoDecoder::new(index)?);
+        let first = self.decoders.iter().all(|d| lock(d).is_none());
+        let d = self.decoder(ci, &path)?;
+        let k = d.index.frame_at(from + rows.timestamps[step])?;
+        // The other cameras start on the same step (each on its thread) while this one
+        // decodes: the app asks for every camera's frame of a step. At the first frame read
+        // all of them start; after it, those read before.
+        for (oi, other) in self.ds.cameras.iter().enumerate() {
+            if oi == ci || other.video.as_ref().is_none_or(|v| v.is_depth_map) {
+                continue;
+            }
+            let Some((op, of)) = self.meta().videos.get(oi).cloned().flatten() else {
+                continue;
+            };
+            let started = lock(&self.decoders[oi]).clone();
+            let dec = match started {
+                Some(d) if d.index.path == op => Some(d),
+                Some(_) => self.decoder(oi, &op).ok(),
+                None if first => self.decoder(oi, &op).ok(),
+                None => None,
+            };
+            if let Some(dec) = dec {
+                if let Ok(k) = dec.index.frame_at(of + rows.timestamps[step]) {
+                    dec.hint(k);
+                }
+            }
         }
-        let d = dec.as_mut().expect("a decoder");
-        let k = d.index.frame_at(t)?;
         d.frame(k)
+    }
+
+    /// Camera `ci`'s decoder of the video at `path`, started where it is not.
+    fn decoder(&self, ci: usize, path: &Path) -> Result<Arc<AheadDecoder>, EpisodeError> {
+        let mut dec = lock(&self.decoders[ci]);
+        match dec.as_ref() {
+            Some(d) if d.index.path == path => Ok(d.clone()),
+            _ => {
+                let index = self.ds.video_index(path)?;
+                let d = Arc::new(AheadDecoder::new(index)?);
+                *dec = Some(d.clone());
+                Ok(d)
+            }
+        }
     }
 }
 

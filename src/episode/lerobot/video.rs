@@ -618,3 +618,149 @@ impl VideoDecoder {
         }
     }
 }
+
+/// How many frames a camera's thread decodes past the last one asked for.
+pub const AHEAD: usize = 8;
+
+/// What a camera's thread and its askers share.
+#[derive(Default)]
+struct AheadState {
+    /// The frame last asked for (or hinted), `None` before any: decoding goes on from it.
+    want: Option<usize>,
+    /// The frame an asker waits for: decoded first, kept until taken.
+    asked: Option<usize>,
+    /// Decoded frames (and errors) around `want`, by presentation index.
+    done: std::collections::BTreeMap<usize, Result<Arc<Array3<u8>>, EpisodeError>>,
+    stop: bool,
+}
+
+type Shared = Arc<(std::sync::Mutex<AheadState>, std::sync::Condvar)>;
+
+fn lock_state(s: &Shared) -> std::sync::MutexGuard<'_, AheadState> {
+    s.0.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A camera's [`VideoDecoder`] on a thread of its own that decodes from the frame asked for
+/// up to [`AHEAD`] frames past it: stepping finds the next frame decoded, and the cameras of
+/// an episode decode at once (each on its thread) while the app's frame worker encodes.
+/// Dropping it stops the thread.
+pub struct AheadDecoder {
+    pub index: Arc<VideoIndex>,
+    shared: Shared,
+}
+
+impl std::fmt::Debug for AheadDecoder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("AheadDecoder")
+            .field("path", &self.index.path)
+            .finish()
+    }
+}
+
+impl AheadDecoder {
+    pub fn new(index: Arc<VideoIndex>) -> Result<AheadDecoder, EpisodeError> {
+        let mut dec = VideoDecoder::new(index.clone())?;
+        let shared: Shared = Arc::default();
+        let s = shared.clone();
+        let n = index.presentation.len();
+        std::thread::Builder::new()
+            .name("attnscope-video".into())
+            .spawn(move || loop {
+                let k = {
+                    let mut st = lock_state(&s);
+                    loop {
+                        if st.stop {
+                            return;
+                        }
+                        let next = st.asked.filter(|a| !st.done.contains_key(a)).or_else(|| {
+                            st.want.and_then(|w| {
+                                (w..(w + AHEAD + 1).min(n)).find(|k| !st.done.contains_key(k))
+                            })
+                        });
+                        if let Some(k) = next {
+                            break k;
+                        }
+                        st = s.1.wait(st).unwrap_or_else(|e| e.into_inner());
+                    }
+                };
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| dec.frame(k)))
+                    .unwrap_or_else(|_| {
+                        Err(EpisodeError::invalid(
+                            &dec.index.path,
+                            format!("frame {k}"),
+                            "a video stream that decodes",
+                            "the decoder failed on it",
+                        ))
+                    })
+                    .map(Arc::new);
+                let mut st = lock_state(&s);
+                st.done.insert(k, r);
+                if let Some(w) = st.want {
+                    let asked = st.asked;
+                    st.done
+                        .retain(|&i, _| (i + KEEP >= w && i <= w + AHEAD) || Some(i) == asked);
+                }
+                s.1.notify_all();
+            })
+            .map_err(|e| EpisodeError::io(&index.path, e))?;
+        Ok(AheadDecoder { index, shared })
+    }
+
+    /// Starts decoding at frame `k` (and past it) without waiting for it.
+    pub fn hint(&self, k: usize) {
+        let mut st = lock_state(&self.shared);
+        if st.want != Some(k) {
+            st.want = Some(k);
+            self.shared.1.notify_all();
+        }
+    }
+
+    /// The frame at presentation index `k`, RGB [H, W, 3].
+    pub fn frame(&self, k: usize) -> Result<Array3<u8>, EpisodeError> {
+        let n = self.index.presentation.len();
+        if k >= n {
+            return Err(EpisodeError::invalid(
+                &self.index.path,
+                format!("frame {k}"),
+                format!("a frame of the {n} it has"),
+                "past its end",
+            ));
+        }
+        let mut st = lock_state(&self.shared);
+        st.want = Some(k);
+        st.asked = Some(k);
+        self.shared.1.notify_all();
+        loop {
+            match st.done.get(&k) {
+                Some(Ok(f)) => {
+                    let f = f.as_ref().clone();
+                    if st.asked == Some(k) {
+                        st.asked = None;
+                    }
+                    return Ok(f);
+                }
+                Some(Err(_)) => {
+                    if st.asked == Some(k) {
+                        st.asked = None;
+                    }
+                    return Err(st.done.remove(&k).expect("held").expect_err("an error"));
+                }
+                None => {
+                    // Another asker of the same camera may have taken the slot and gone.
+                    if st.asked.is_none() {
+                        st.asked = Some(k);
+                        self.shared.1.notify_all();
+                    }
+                    st = self.shared.1.wait(st).unwrap_or_else(|e| e.into_inner());
+                }
+            }
+        }
+    }
+}
+
+impl Drop for AheadDecoder {
+    fn drop(&mut self) {
+        lock_state(&self.shared).stop = true;
+        self.shared.1.notify_all();
+    }
+}
