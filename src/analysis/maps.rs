@@ -67,16 +67,40 @@ pub fn step_maps(
             address: ep.address.clone(),
         });
     }
+    // A reduced recording's rows, where it holds them (the rows only: a full matrix needs the
+    // step's tensors).
+    if !full && super::reduced::reduced_family(ep, target, params, &ro).is_some() {
+        return reduced_maps(ep, target, params, steps, &ro, n_declared, &mut progress);
+    }
     let grads: Vec<&str> = if params.method.needs_grad() {
         vec![target]
     } else {
         Vec::new()
     };
     let grad = params.method.needs_grad().then_some(0);
+    // A reduced recording computes from the steps that keep their full tensors only.
+    let with_full: Vec<usize> = steps.iter().copied().filter(|&s| ep.has_full(s)).collect();
+    if with_full.is_empty() && !steps.is_empty() {
+        let what = if full {
+            "the whole relevancy matrix (--full)".to_string()
+        } else {
+            format!(
+                "{} for readout {}",
+                super::views::describe(target, params),
+                ro.label
+            )
+        };
+        return Err(AnalysisError::NotHeld {
+            address: ep.address.clone(),
+            what,
+            kept: ep.kept_words(),
+            held: super::reduced::held(ep, ro.index),
+        });
+    }
     let computed = map_steps(
         ep,
         &grads,
-        steps,
+        &with_full,
         |block, i| {
             let nt = block.n_tokens[i];
             let n = (nt != n_declared).then_some(nt);
@@ -100,15 +124,28 @@ pub fn step_maps(
         },
     )?
     .expect("never stopped");
+    let mut computed = computed.into_iter();
     Ok(steps
         .iter()
-        .zip(computed)
-        .map(|(&s, (n_tokens, result))| StepMap {
-            step: s,
-            t: ep.t.get(s).copied(),
-            n_tokens,
-            absent: absent(ep, s, n_declared),
-            result,
+        .map(|&s| {
+            let (n_tokens, result) = if ep.has_full(s) {
+                computed.next().expect("a result per step with full tensors")
+            } else {
+                (
+                    None,
+                    StepResult::Invalid(format!(
+                        "no full tensors at this step ({}), and the reduced rows do not hold this map",
+                        ep.kept_words()
+                    )),
+                )
+            };
+            StepMap {
+                step: s,
+                t: ep.t.get(s).copied(),
+                n_tokens,
+                absent: absent(ep, s, n_declared),
+                result,
+            }
         })
         .collect())
 }
@@ -171,5 +208,38 @@ fn precomputed_maps(
         });
         progress(out.len(), steps.len());
     }
+    Ok(out)
+}
+
+/// [`step_maps`] from a reduced recording's rows: read once, whole.
+fn reduced_maps(
+    ep: &Episode,
+    target: &str,
+    params: &Params,
+    steps: &[usize],
+    ro: &super::Readout,
+    n_declared: usize,
+    progress: &mut impl FnMut(usize, usize),
+) -> Result<Vec<StepMap>, AnalysisError> {
+    let (rows, invalid) = super::reduced::reduced_rows(ep, target, params, ro)
+        .expect("the caller checked the family is held")?;
+    let out = steps
+        .iter()
+        .map(|&s| {
+            let result = match invalid.iter().find(|(t, _)| *t == s) {
+                Some((_, why)) => StepResult::Invalid(why.clone()),
+                None => StepResult::Row(rows.row(s).to_vec()),
+            };
+            let nt = ep.n_tokens.as_ref().and_then(|v| v.get(s)).copied();
+            StepMap {
+                step: s,
+                t: ep.t.get(s).copied(),
+                n_tokens: nt.filter(|&n| n != n_declared),
+                absent: absent(ep, s, n_declared),
+                result,
+            }
+        })
+        .collect();
+    progress(steps.len(), steps.len());
     Ok(out)
 }

@@ -10,6 +10,7 @@ pub mod faith;
 mod groups;
 mod maps;
 mod readout;
+pub mod reduced;
 pub mod request;
 pub mod stats;
 mod step;
@@ -54,4 +55,20 @@ pub enum AnalysisError {
     /// The file has no faithfulness evaluation.
     #[error("{address}: {}", faith::NO_GROUP)]
     NoFaithfulness { address: String },
+    /// A step of a reduced recording with no row: the recorder refused it, or it keeps neither
+    /// its full tensors nor the rows asked for.
+    #[error("step {step} has no row: {reason}")]
+    Refused { step: usize, reason: String },
+    /// A reduced recording without full tensors whose reduced rows do not hold the map asked
+    /// for (FORMAT.md `steps/reduced`: the extra readouts keep few families).
+    #[error(
+        "{address}: the file keeps no full tensors ({kept}), and its reduced rows do not hold \
+         {what} (they hold: {held})"
+    )]
+    NotHeld {
+        address: String,
+        what: String,
+        kept: String,
+        held: String,
+    },
 }

@@ -287,10 +287,14 @@ pub fn step_row(
         }
         return Ok(row);
     }
-    let tensors = read_step(ep, step, target, params)?;
     let readout = readout(ep).ok_or_else(|| AnalysisError::NoAttention {
         address: ep.address.clone(),
     })?;
+    // A reduced recording's row, where it holds it.
+    if let Some(r) = super::reduced::reduced_row(ep, step, target, params, &readout) {
+        return r;
+    }
+    let tensors = read_step(ep, step, target, params)?;
     readout_row(&tensors, params, &readout)
 }
 

@@ -62,7 +62,6 @@ pub fn timelines(
         .map(|t| t.len())
         .ok_or_else(no_attention)?;
     let readout = readout(ep).ok_or_else(no_attention)?;
-    let needs_grad = params.method.needs_grad();
     if params.method.per_target() {
         for target in targets {
             if ep.target(target).is_none() {
@@ -123,9 +122,78 @@ pub fn timelines(
         set_blank(ep, params, &mut out);
         return Ok(Some(out));
     }
+    // A reduced recording's rows, where it holds them: read whole, no step's tensors.
+    let mut served: Vec<Option<Timeline>> = Vec::with_capacity(targets.len());
+    for target in targets {
+        served.push(
+            match super::reduced::reduced_rows(ep, target, params, &readout) {
+                None => None,
+                Some(r) => {
+                    let (rows, invalid) = r?;
+                    Some(Timeline {
+                        target: target.to_string(),
+                        params: *params,
+                        rows,
+                        invalid,
+                        blank: None,
+                    })
+                }
+            },
+        );
+    }
+    if served.iter().all(Option::is_some) {
+        let mut out: Vec<Timeline> = served.into_iter().flatten().collect();
+        let mut progress = progress;
+        progress(ep.steps, ep.steps);
+        set_blank(ep, params, &mut out);
+        return Ok(Some(out));
+    }
+    let rest: Vec<&str> = targets
+        .iter()
+        .zip(&served)
+        .filter(|(_, s)| s.is_none())
+        .map(|(t, _)| *t)
+        .collect();
+    let computed = computed_timelines(ep, &rest, params, &readout, n, progress)?;
+    let Some(computed) = computed else {
+        return Ok(None);
+    };
+    let mut computed = computed.into_iter();
+    let mut out: Vec<Timeline> = served
+        .into_iter()
+        .map(|s| s.unwrap_or_else(|| computed.next().expect("a timeline per target computed")))
+        .collect();
+    set_blank(ep, params, &mut out);
+    Ok(Some(out))
+}
+
+/// The timelines of `targets` computed from the full tensors of every step that keeps them
+/// (every step, but in a reduced recording); a step that keeps none has no row and says why.
+fn computed_timelines(
+    ep: &Episode,
+    targets: &[&str],
+    params: &Params,
+    readout: &super::Readout,
+    n: usize,
+    progress: impl FnMut(usize, usize) -> bool,
+) -> Result<Option<Vec<Timeline>>, AnalysisError> {
+    let readout = readout.clone();
+    let needs_grad = params.method.needs_grad();
     // Methods without a gradient read none, and give every target the same rows.
     let grads: &[&str] = if needs_grad { targets } else { &[] };
-    let steps: Vec<usize> = (0..ep.steps).collect();
+    let steps: Vec<usize> = (0..ep.steps).filter(|&s| ep.has_full(s)).collect();
+    if steps.is_empty() && ep.steps > 0 {
+        return Err(AnalysisError::NotHeld {
+            address: ep.address.clone(),
+            what: format!(
+                "{} for readout {}",
+                super::views::describe(targets.first().copied().unwrap_or(""), params),
+                readout.label
+            ),
+            kept: ep.kept_words(),
+            held: super::reduced::held(ep, readout.index),
+        });
+    }
     let rows = map_steps(
         ep,
         grads,
@@ -157,7 +225,17 @@ pub fn timelines(
             blank: None,
         })
         .collect();
-    for (t, per_target) in rows.into_iter().enumerate() {
+    let no_full = format!(
+        "no full tensors at this step ({}), and the reduced rows do not hold this map",
+        ep.kept_words()
+    );
+    for t in (0..ep.steps).filter(|&s| !ep.has_full(s)) {
+        for timeline in out.iter_mut() {
+            timeline.rows.row_mut(t).fill(f64::NAN);
+            timeline.invalid.push((t, no_full.clone()));
+        }
+    }
+    for (&t, per_target) in steps.iter().zip(rows) {
         for (k, timeline) in out.iter_mut().enumerate() {
             let r = &per_target[if needs_grad { k } else { 0 }];
             match r {
@@ -176,7 +254,9 @@ pub fn timelines(
             }
         }
     }
-    set_blank(ep, params, &mut out);
+    for timeline in out.iter_mut() {
+        timeline.invalid.sort_by_key(|(s, _)| *s);
+    }
     Ok(Some(out))
 }
 

@@ -289,6 +289,8 @@ fn open_demo(
         spatial: Vec::new(),
         faithfulness: None,
         film: Vec::new(),
+        reduced: None,
+        kept: None,
         success,
         incomplete: None,
         source: Arc::new(source),

@@ -99,6 +99,15 @@ pub enum EpisodeError {
     },
     #[error("{address}: {reason}")]
     BadAddress { address: String, reason: String },
+    /// A step whose full tensors the file does not keep (a reduced recording: FORMAT.md
+    /// `steps/reduced`, `steps/kept`).
+    #[error("{address}: step {step} keeps no full tensors ({kept}): what it needs is not in its reduced rows")]
+    NotKept {
+        address: String,
+        step: usize,
+        /// Which steps keep them, in words.
+        kept: String,
+    },
 }
 
 impl EpisodeError {

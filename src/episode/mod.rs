@@ -46,7 +46,7 @@ use ndarray::{Array2, ArrayD};
 pub use error::EpisodeError;
 pub use model::{
     Camera, DecoderTokens, FaithMeans, Faithfulness, Frame, Kind, Layout, MetaValue, Modality,
-    Origin, Precomputed, Series, SeriesInfo, SpatialMap, Target, Tokens,
+    Origin, Precomputed, Reduced, ReducedRows, Series, SeriesInfo, SpatialMap, Target, Tokens,
 };
 pub use open::{open, open_one, split_address, stamp};
 pub use sniff::{sniff, FileKind};
@@ -93,6 +93,11 @@ pub struct Episode {
     /// Why the recording stops short, where it does: its writer never closed it (killed, or
     /// still writing), or closed it after an exception; `None` for a finished one.
     pub incomplete: Option<Incomplete>,
+    /// A reduced recording's rows (`steps/reduced`), where the file has them.
+    pub reduced: Option<Reduced>,
+    /// The steps whose full tensors the file keeps, where it does not keep every step's
+    /// (`steps/kept`; empty: none, a file of reduced rows alone). `None`: every step's.
+    pub kept: Option<Vec<usize>>,
     pub source: Arc<dyn Source>,
 }
 
@@ -260,7 +265,58 @@ impl Episode {
                 steps: self.steps,
             });
         }
+        self.need_full(step)?;
         self.source.read_step(step, target)
+    }
+    /// Whether the file keeps the full tensors of `step` (a reduced recording keeps some, or
+    /// none).
+    pub fn has_full(&self, step: usize) -> bool {
+        self.kept
+            .as_ref()
+            .is_none_or(|k| k.binary_search(&step).is_ok())
+    }
+    /// Which steps keep their full tensors, in words: `every step`, `none: the file holds its
+    /// reduced rows only`, `steps 0, 10, 20, ... (30 of 300)`.
+    pub fn kept_words(&self) -> String {
+        match &self.kept {
+            None => "every step".into(),
+            Some(k) if k.is_empty() => "none: the file holds reduced rows only".into(),
+            Some(k) => {
+                let shown: Vec<String> = k.iter().take(4).map(|s| s.to_string()).collect();
+                let more = if k.len() > 4 { ", ..." } else { "" };
+                format!(
+                    "the file keeps them at steps {}{more} ({} of {})",
+                    shown.join(", "),
+                    k.len(),
+                    self.steps
+                )
+            }
+        }
+    }
+    fn need_full(&self, step: usize) -> Result<(), EpisodeError> {
+        if self.has_full(step) {
+            return Ok(());
+        }
+        Err(EpisodeError::NotKept {
+            address: self.address.clone(),
+            step,
+            kept: self.kept_words(),
+        })
+    }
+    /// A dataset of `steps/reduced` whole, in its own width: (values, shape).
+    pub fn read_reduced(&self, path: &str) -> Result<(Floats, Vec<usize>), EpisodeError> {
+        self.source.read_reduced(path)
+    }
+    /// One step of a dataset of `steps/reduced`, as f64.
+    pub fn read_reduced_step(&self, path: &str, step: usize) -> Result<ArrayD<f64>, EpisodeError> {
+        if step >= self.steps {
+            return Err(EpisodeError::StepOutOfRange {
+                address: self.address.clone(),
+                step,
+                steps: self.steps,
+            });
+        }
+        self.source.read_reduced_step(path, step)
     }
     /// Steps `steps` at once, with the gradient of each of `targets`.
     pub fn read_steps(
@@ -274,6 +330,9 @@ impl Episode {
                 step: steps.end.saturating_sub(1).max(steps.start),
                 steps: self.steps,
             });
+        }
+        for s in steps.clone() {
+            self.need_full(s)?;
         }
         self.source.read_steps(steps, targets)
     }

@@ -296,6 +296,55 @@ impl Faithfulness {
     }
 }
 
+/// A reduced recording's rows and statistics (FORMAT.md `steps/reduced`): what the recorder kept
+/// of each step where the full tensors are too large to keep.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Reduced {
+    /// The main readout (every family at every index), and every readout with rows.
+    pub readout: usize,
+    pub readouts: Vec<usize>,
+    pub layers: usize,
+    pub heads: usize,
+    /// The targets of the gradient families, in the file's order.
+    pub targets: Vec<String>,
+    /// The type the rows were computed from (`float16`, ...).
+    pub dtype: String,
+    /// The `attnscope_core` version that computed them.
+    pub core: Option<String>,
+    /// Every family of rows the file holds.
+    pub rows: Vec<ReducedRows>,
+    /// The readouts whose attention rows (`readout/<i>/attention`, [T, L, H, N]) it holds.
+    pub attention: Vec<usize>,
+    /// Whether it holds the received attention (`received`, [T, L, N]).
+    pub received: bool,
+}
+
+/// One family's rows of one readout (`steps/reduced/readout/<i>[/<target>]/<key>`, [T, K, N]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReducedRows {
+    pub readout: usize,
+    /// `None` for the families of the attention alone.
+    pub target: Option<String>,
+    /// The family's name (`chefer_mean`, `raw`, ...: the relevancy core's `RowKey`).
+    pub key: String,
+    /// The start layers (or layers, `by_layer`) of its K rows.
+    pub index: Vec<usize>,
+    pub by_layer: bool,
+    /// The dataset, from the file's root.
+    pub path: String,
+}
+
+impl Reduced {
+    /// The family `key` of `readout` (and `target`, for a gradient family), if the file holds it.
+    pub fn rows_of(&self, readout: usize, target: Option<&str>, key: &str) -> Option<&ReducedRows> {
+        self.rows.iter().find(|r| {
+            r.readout == readout
+                && r.key == key
+                && (r.target.is_none() || r.target.as_deref() == target)
+        })
+    }
+}
+
 /// An image-space attribution map of one camera for one target by one method, [T, h, w]
 /// (`steps/spatial/<method>/<target>/<camera>`: `grad_x_act`, `gradcam`, `input_x_grad`).
 #[derive(Debug, Clone, PartialEq)]

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use ndarray::{Array2, ArrayD};
 
 use super::{
-    BlockData, EpisodeError, Frame, Precomputed, Series, SpatialMap, StepAttn, StepBlock,
+    BlockData, EpisodeError, Floats, Frame, Precomputed, Series, SpatialMap, StepAttn, StepBlock,
     StepTensors,
 };
 
@@ -36,6 +36,22 @@ pub trait Source: Send + Sync + std::fmt::Debug {
         Err(EpisodeError::Missing {
             path: PathBuf::new(),
             what: format!("dataset '{path}' (this kind of file has none)"),
+        })
+    }
+    /// A dataset of `steps/reduced` (FORMAT.md), whole, in its own width, with its shape.
+    /// Sources without reduced steps have none.
+    fn read_reduced(&self, path: &str) -> Result<(Floats, Vec<usize>), EpisodeError> {
+        Err(EpisodeError::Missing {
+            path: PathBuf::new(),
+            what: format!("dataset 'steps/reduced/{path}' (this kind of file has none)"),
+        })
+    }
+    /// One step of a dataset of `steps/reduced`, as f64.
+    fn read_reduced_step(&self, path: &str, step: usize) -> Result<ArrayD<f64>, EpisodeError> {
+        let _ = step;
+        Err(EpisodeError::Missing {
+            path: PathBuf::new(),
+            what: format!("dataset 'steps/reduced/{path}' (this kind of file has none)"),
         })
     }
     /// One step's image-space map (`steps/spatial/<method>/<target>/<camera>`), [h, w], upright

@@ -190,10 +190,13 @@ pub(super) fn expected_shape(layout: &Layout, t: usize, part: &str) -> Vec<usize
     }
 }
 
+/// `full`: whether the file keeps gradients at all (a file of reduced rows alone names its
+/// targets in `steps/grad/<target>` groups without them, or only in `steps/reduced`).
 pub(super) fn read_targets(
     tree: &dyn Tree,
     layout: &Layout,
     t: usize,
+    full: bool,
 ) -> Result<Vec<Target>, EpisodeError> {
     let file = tree.file();
     match tree.node("steps/grad")? {
@@ -242,7 +245,7 @@ pub(super) fn read_targets(
         if tree.node(&g)? != Node::Group {
             continue;
         }
-        for part in layout_parts(layout) {
+        for part in layout_parts(layout).iter().filter(|_| full) {
             let p = join(&g, part);
             let want = expected_shape(layout, t, part);
             match shape_of(tree, &p)? {

@@ -140,6 +140,11 @@ impl StepAxis {
         }
     }
 
+    /// The step axis of a reduced recording: `T` of `path` (a dataset of `steps/reduced`).
+    pub(super) fn named(t: usize, name: &'static str, shape: Vec<usize>) -> StepAxis {
+        StepAxis { t, name, shape }
+    }
+
     /// That `path`, of `shape`, has the attention's `T` first.
     pub(super) fn check(
         &self,

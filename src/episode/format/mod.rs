@@ -12,6 +12,7 @@ mod checks;
 mod completeness;
 mod faithfulness;
 mod frames;
+mod reduced;
 mod source;
 mod steps;
 mod tokens;
@@ -20,7 +21,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use super::tree::{Attr, Node, Tree};
-use super::{Episode, EpisodeError, Kind, MetaValue};
+use super::{Episode, EpisodeError, Kind, Layout, MetaValue};
 
 pub(crate) use frames::read_frame_upright;
 pub(crate) use source::read_series_2d;
@@ -114,16 +115,75 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         _ => return Err(EpisodeError::missing(&file, "group '/steps'")),
     }
     let mut incomplete = completeness::read_completeness(tr, &meta)?;
-    let (layout, t, decoder_tokens) = read_layout(tr, &tokens)?;
+    let n = tokens.len();
+    // A reduced recording (FORMAT.md `steps/reduced`) may keep no full tensors, or some steps'
+    // (`steps/kept`): the steps are then its T, and the full tensors hold one entry per kept step.
+    let reduced = reduced::read_reduced(tr, n)?;
+    let (layout, entries, decoder_tokens) = match (read_layout(tr, &tokens), &reduced) {
+        (Ok((l, e, d)), _) => (l, Some(e), d),
+        (Err(EpisodeError::Missing { .. }), Some((r, _))) => (reduced::layout_of(r, n), None, None),
+        (Err(e), _) => return Err(e),
+    };
     check_step_size(&file, &layout)?;
-    let mut targets = read_targets(tr, &layout, t)?;
+    let (t, kept, axis) = match (&reduced, entries) {
+        (Some((r, t)), entries) => {
+            if let Layout::SelfAttn { layers, heads, .. } = layout {
+                if (layers, heads) != (r.layers, r.heads) {
+                    return Err(EpisodeError::invalid(
+                        &file,
+                        "attrs 'layers' and 'heads' of 'steps/reduced'",
+                        format!("{layers} and {heads}, as 'steps/attn/self' has them"),
+                        format!("{} and {}", r.layers, r.heads),
+                    ));
+                }
+            }
+            let kept = match (reduced::read_kept(tr, *t, entries)?, entries) {
+                (Some(k), _) => Some(k),
+                (None, None) => Some(Vec::new()),
+                (None, Some(e)) if e == *t => None,
+                (None, Some(e)) => {
+                    return Err(EpisodeError::invalid(
+                        &file,
+                        "dataset 'steps/attn/self'",
+                        format!(
+                            "{t} steps, as 'steps/reduced' has (or 'steps/kept' listing its steps)"
+                        ),
+                        format!("{e} steps"),
+                    ))
+                }
+            };
+            (*t, kept, StepAxis::named(*t, "steps/reduced", vec![*t]))
+        }
+        (None, Some(e)) => {
+            if tr.node("steps/kept")? != Node::Absent {
+                return Err(EpisodeError::missing(
+                    &file,
+                    "group 'steps/reduced' ('steps/kept' lists the steps that keep full tensors \
+                     beside a reduced recording)",
+                ));
+            }
+            (e, None, StepAxis::of(&layout, e))
+        }
+        (None, None) => unreachable!("a layout without attention comes from steps/reduced"),
+    };
+    let full = entries.is_some();
+    let mut targets = read_targets(tr, &layout, entries.unwrap_or(0), full)?;
     if let Some(inc) = incomplete.as_mut() {
         if !inc.closed {
             completeness::recompute_warnings(tr, &mut targets, inc)?;
         }
     }
-    let axis = StepAxis::of(&layout, t);
-    let n = tokens.len();
+    if let Some((r, _)) = &reduced {
+        for name in &r.targets {
+            if !targets.iter().any(|x| &x.name == name) {
+                targets.push(crate::episode::Target {
+                    name: name.clone(),
+                    description: None,
+                    warning: None,
+                });
+            }
+        }
+    }
     let n_tokens = steps::read_n_tokens(tr, &axis, n)?;
     let token_mask = steps::read_token_mask(tr, &axis, n)?;
     let steps_t = steps::read_t(tr, &axis)?;
@@ -145,6 +205,8 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         series: series.clone(),
         precomputed: precomputed.clone(),
         spatial: spatial.clone(),
+        kept: kept.clone(),
+        full,
     };
     Ok(Episode {
         path: file,
@@ -168,6 +230,8 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         film,
         success,
         incomplete,
+        reduced: reduced.map(|(r, _)| r),
+        kept,
         source: Arc::new(source),
     })
 }

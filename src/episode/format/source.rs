@@ -25,6 +25,11 @@ pub struct FormatSource {
     pub(super) series: Vec<SeriesInfo>,
     pub(super) precomputed: Vec<String>,
     pub(super) spatial: Vec<SpatialMap>,
+    /// The steps whose full tensors are kept (`steps/kept`: entry k of `steps/attn` is step
+    /// `kept[k]`), where not every step's are.
+    pub(super) kept: Option<Vec<usize>>,
+    /// Whether the file keeps full tensors at all.
+    pub(super) full: bool,
 }
 
 fn to4(tree: &dyn Tree, path: &str, a: ArrayD<f64>) -> Result<Array4<f64>, EpisodeError> {
@@ -71,9 +76,10 @@ impl FormatSource {
     fn read_attn(&self, base: &str, step: usize) -> Result<StepAttn, EpisodeError> {
         let tree = self.tree.as_ref();
         let nt = self.n_tokens.as_ref().map(|v| v[step]);
+        let entry = self.entries(step..step + 1)?.start;
         let read = |part: &str| -> Result<Array4<f64>, EpisodeError> {
             let p = join(base, part);
-            to4(tree, &p, tree.read_f64(&p, Sel::Index(step))?)
+            to4(tree, &p, tree.read_f64(&p, Sel::Index(entry))?)
         };
         Ok(match self.layout {
             Layout::SelfAttn { .. } => StepAttn::SelfAttn(cut(read("self")?, nt, nt)),
@@ -87,6 +93,39 @@ impl FormatSource {
 }
 
 impl FormatSource {
+    /// The entries of the full tensors that hold `steps` (the steps themselves, unless the file
+    /// keeps some steps' only: then consecutive kept steps, or an error).
+    fn entries(
+        &self,
+        steps: std::ops::Range<usize>,
+    ) -> Result<std::ops::Range<usize>, EpisodeError> {
+        let not_kept = |step| EpisodeError::NotKept {
+            address: self.address.clone(),
+            step,
+            kept: if self.full {
+                "the file keeps them at the steps of 'steps/kept'".into()
+            } else {
+                "none: the file holds reduced rows only".into()
+            },
+        };
+        if !self.full {
+            return Err(not_kept(steps.start));
+        }
+        let Some(kept) = &self.kept else {
+            return Ok(steps);
+        };
+        let mut first = None;
+        for (i, s) in steps.clone().enumerate() {
+            let k = kept.binary_search(&s).map_err(|_| not_kept(s))?;
+            let k0 = *first.get_or_insert(k);
+            if k != k0 + i {
+                return Err(not_kept(s));
+            }
+        }
+        let k0 = first.unwrap_or(0);
+        Ok(k0..k0 + steps.len())
+    }
+
     /// The tokens `step` has, where `token_mask` says some are absent.
     fn present(&self, step: usize) -> Option<Vec<usize>> {
         self.token_mask.as_ref().and_then(|m| {
@@ -121,10 +160,15 @@ impl Source for FormatSource {
         for t in targets {
             self.check_target(t)?;
         }
+        let entries = if steps.is_empty() {
+            0..0
+        } else {
+            self.entries(steps.clone())?
+        };
         let tree = self.tree.as_ref();
         let shape = [layers, heads, n, n];
         let read = |p: &str| -> Result<Floats, EpisodeError> {
-            let (data, got) = tree.read_floats(p, steps.clone())?;
+            let (data, got) = tree.read_floats(p, entries.clone())?;
             if !steps.is_empty() && got != shape {
                 return Err(EpisodeError::invalid(
                     tree.file(),
@@ -283,6 +327,25 @@ impl Source for FormatSource {
             a = a.as_standard_layout().to_owned();
         }
         Ok(a)
+    }
+
+    fn read_reduced(&self, path: &str) -> Result<(Floats, Vec<usize>), EpisodeError> {
+        let p = join("steps/reduced", path);
+        let tree = self.tree.as_ref();
+        let shape = match tree.node(&p)? {
+            Node::Dataset { shape, .. } => shape,
+            _ => return Err(EpisodeError::missing(tree.file(), format!("dataset '{p}'"))),
+        };
+        let t = shape.first().copied().unwrap_or(0);
+        let (data, step) = tree.read_floats(&p, 0..t)?;
+        let mut full = vec![t];
+        full.extend(step);
+        Ok((data, full))
+    }
+
+    fn read_reduced_step(&self, path: &str, step: usize) -> Result<ArrayD<f64>, EpisodeError> {
+        let p = join("steps/reduced", path);
+        self.tree.read_f64(&p, Sel::Index(step))
     }
 
     fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError> {

@@ -1,0 +1,445 @@
+//! Reduced recordings (FORMAT.md `steps/reduced`): a π0-shaped episode with its full tensors
+//! (tests/fixtures/make_reduced_episode.py), its reduced rows written beside them by the core
+//! (`relevancy::reduce::step`, as `attnscope_core.reduce_step` computes them for a recorder),
+//! read back. Every row a view shows equals the full path's to float32 rounding (relative
+//! 2^-24 of each entry), for every family, index, target and readout the file holds; the same
+//! file without its full tensors, or keeping some steps' only (`steps/kept`), serves every map
+//! it holds and says what it cannot.
+
+use std::path::{Path, PathBuf};
+
+use attnscope::analysis::{self, AnalysisError, Readout};
+use attnscope::episode::{self, Episode, EpisodeError};
+use attnscope::relevancy::reduce::{self, RowKey, StepValues};
+use attnscope::relevancy::{Exec, Method, Params};
+use hdf5::types::VarLenUnicode;
+use ndarray::Array5;
+
+#[path = "common/fixtures.rs"]
+mod fixtures;
+#[path = "common/python.rs"]
+mod python;
+
+const TARGETS: [&str; 2] = ["action", "aux"];
+
+/// The fixture with its full tensors, in `dir`.
+fn make(dir: &Path) -> PathBuf {
+    let path = dir.join("pi0.h5");
+    let st = std::process::Command::new(python::python())
+        .arg(fixtures::path("make_reduced_episode.py"))
+        .arg(&path)
+        .status()
+        .expect("run make_reduced_episode.py");
+    assert!(st.success(), "make_reduced_episode.py failed");
+    path
+}
+
+fn read5(f: &hdf5::File, p: &str) -> Array5<half::f16> {
+    f.dataset(p)
+        .unwrap()
+        .read_dyn::<half::f16>()
+        .unwrap()
+        .into_dimensionality()
+        .unwrap()
+}
+
+fn attr_str(loc: &hdf5::Location, name: &str, v: &str) {
+    let s: VarLenUnicode = v.parse().unwrap();
+    loc.new_attr::<VarLenUnicode>()
+        .create(name)
+        .unwrap()
+        .write_scalar(&s)
+        .unwrap();
+}
+
+fn attr_ints(loc: &hdf5::Location, name: &str, v: &[i64]) {
+    loc.new_attr::<i64>()
+        .shape([v.len()])
+        .create(name)
+        .unwrap()
+        .write(v)
+        .unwrap();
+}
+
+fn attr_int(loc: &hdf5::Location, name: &str, v: i64) {
+    loc.new_attr::<i64>()
+        .create(name)
+        .unwrap()
+        .write_scalar(&v)
+        .unwrap();
+}
+
+/// Writes `steps/reduced` into the file from its own full tensors, step by step, as a recorder
+/// writes it (every dataset of `reduce::layout`, its attrs and the group's).
+fn add_reduced(path: &Path, readout: usize, extra: &[usize]) {
+    let f = hdf5::File::open_rw(path).unwrap();
+    let attn = read5(&f, "steps/attn/self");
+    let grads: Vec<Array5<half::f16>> = TARGETS
+        .iter()
+        .map(|t| read5(&f, &format!("steps/grad/{t}/self")))
+        .collect();
+    let mask: ndarray::Array2<u8> = f.dataset("steps/token_mask").unwrap().read_2d().unwrap();
+    let (t, l, h, n, _) = attn.dim();
+    let specs = reduce::layout(
+        l,
+        h,
+        n,
+        readout,
+        extra,
+        &TARGETS,
+        &reduce::EXTRA_KEYS,
+        "float16",
+    );
+    for s in &specs {
+        let mut shape = vec![t];
+        shape.extend(&s.shape);
+        let mut chunk = vec![1];
+        chunk.extend(&s.shape);
+        let p = format!("steps/reduced/{}", s.path);
+        let ds = if s.dtype == "float16" {
+            f.new_dataset::<half::f16>()
+                .shape(shape)
+                .chunk(chunk)
+                .create(p.as_str())
+        } else {
+            f.new_dataset::<f32>()
+                .shape(shape)
+                .chunk(chunk)
+                .deflate(4)
+                .create(p.as_str())
+        }
+        .unwrap();
+        if let Some(index) = &s.index {
+            let v: Vec<i64> = index.iter().map(|&i| i as i64).collect();
+            attr_ints(&ds, "index", &v);
+        }
+        if let Some(by) = s.by {
+            attr_str(&ds, "by", by);
+        }
+    }
+    for step in 0..t {
+        let a = attn.index_axis(ndarray::Axis(0), step);
+        let gs: Vec<(&str, ndarray::ArrayView4<half::f16>)> = TARGETS
+            .iter()
+            .zip(&grads)
+            .map(|(n, g)| (*n, g.index_axis(ndarray::Axis(0), step)))
+            .collect();
+        let present: Vec<usize> = (0..n).filter(|&i| mask[[step, i]] != 0).collect();
+        let values = reduce::step(
+            a,
+            &gs,
+            readout,
+            extra,
+            &reduce::EXTRA_KEYS,
+            Some(&present),
+            Exec::default(),
+        )
+        .unwrap();
+        assert_eq!(values.len(), specs.len());
+        for (path, v) in values {
+            let ds = f.dataset(&format!("steps/reduced/{path}")).unwrap();
+            let at = |ndim: usize| {
+                let mut sel = vec![hdf5::SliceOrIndex::from(step)];
+                sel.extend((0..ndim).map(|_| hdf5::SliceOrIndex::from(..)));
+                hdf5::Selection::from(hdf5::Hyperslab::from(sel))
+            };
+            match v {
+                StepValues::F32(x) => ds.write_slice(&x, at(x.ndim())).unwrap(),
+                StepValues::Own(x) => ds.write_slice(&x, at(x.ndim())).unwrap(),
+            }
+        }
+    }
+    let g = f.group("steps/reduced").unwrap();
+    attr_int(&g, "format_version", reduce::FORMAT_VERSION);
+    attr_int(&g, "readout", readout as i64);
+    let mut rs = vec![readout as i64];
+    rs.extend(extra.iter().map(|&r| r as i64));
+    attr_ints(&g, "readouts", &rs);
+    attr_int(&g, "layers", l as i64);
+    attr_int(&g, "heads", h as i64);
+    attr_int(&g, "tokens", n as i64);
+    let ts: Vec<VarLenUnicode> = TARGETS.iter().map(|t| t.parse().unwrap()).collect();
+    g.new_attr::<VarLenUnicode>()
+        .shape([ts.len()])
+        .create("targets")
+        .unwrap()
+        .write(&ts)
+        .unwrap();
+    attr_str(&g, "dtype", "float16");
+}
+
+/// The file keeping the full tensors of `keep` only (`steps/kept`; none: no `steps/attn`).
+fn keep_only(path: &Path, keep: &[usize]) {
+    let f = hdf5::File::open_rw(path).unwrap();
+    for p in std::iter::once("steps/attn/self".to_string())
+        .chain(TARGETS.iter().map(|t| format!("steps/grad/{t}/self")))
+    {
+        let a = read5(&f, &p);
+        f.unlink(&p).unwrap();
+        if keep.is_empty() {
+            continue;
+        }
+        let sub = a.select(ndarray::Axis(0), keep);
+        let d = sub.dim();
+        f.new_dataset::<half::f16>()
+            .shape([d.0, d.1, d.2, d.3, d.4])
+            .chunk([1, 1, d.2, d.3, d.4])
+            .create(p.as_str())
+            .unwrap()
+            .write(&sub)
+            .unwrap();
+    }
+    if keep.is_empty() {
+        f.unlink("steps/attn").unwrap();
+    } else {
+        let v: Vec<i64> = keep.iter().map(|&s| s as i64).collect();
+        f.new_dataset::<i64>()
+            .shape([v.len()])
+            .create("steps/kept")
+            .unwrap()
+            .write(&v)
+            .unwrap();
+    }
+}
+
+fn open(p: &Path) -> Episode {
+    episode::open_one(&p.to_string_lossy()).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+/// The readout row of `step` by the full path: the step's tensors, read and computed.
+fn full_row(
+    ep: &Episode,
+    step: usize,
+    target: &str,
+    p: &Params,
+    ro: &Readout,
+) -> ndarray::Array1<f64> {
+    let grads: Vec<&str> = if p.method.needs_grad() {
+        vec![target]
+    } else {
+        vec![]
+    };
+    let block = ep.read_steps(step..step + 1, &grads).unwrap();
+    analysis::block_row(&block, 0, p.method.needs_grad().then_some(0), p, ro).unwrap()
+}
+
+fn assert_close(got: &[f64], want: &[f64], at: &str) {
+    assert_eq!(got.len(), want.len(), "{at}");
+    for (j, (&a, &b)) in got.iter().zip(want).enumerate() {
+        // float32 rounding of the core's f64 row.
+        assert!(
+            (a - b).abs() <= b.abs() * f64::powi(2.0, -24),
+            "{at} token {j}: {a} vs {b}"
+        );
+        assert_eq!(a == 0.0, b == 0.0, "{at} token {j}: {a} vs {b}");
+    }
+}
+
+fn readout_at(ep: &Episode, i: usize) -> Readout {
+    Readout {
+        index: i,
+        label: ep.tokens.as_ref().unwrap().label[i].clone(),
+        in_row: true,
+    }
+}
+
+#[test]
+fn every_held_row_is_the_full_paths_to_float32_rounding() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = make(dir.path());
+    let n = 44;
+    let actions: Vec<usize> = (n - 5..n - 1).collect();
+    add_reduced(&path, n - 1, &actions);
+    let ep = open(&path);
+    let r = ep.reduced.as_ref().expect("the reduced rows are read");
+    assert_eq!((r.layers, r.heads, r.readout), (3, 2, n - 1));
+    assert_eq!(r.readouts.len(), 5);
+    assert_eq!(ep.kept, None);
+    let ro = analysis::readout(&ep).unwrap();
+    let mut compared = 0;
+    for key in RowKey::all() {
+        for index in 0..3 {
+            let p = key.params(index);
+            let targets: &[&str] = if key.needs_grad() { &TARGETS } else { &[""] };
+            for &target in targets {
+                // The timeline is the reduced rows (the file holds them).
+                assert!(analysis::reduced::reduced_family(&ep, target, &p, &ro).is_some());
+                let tl = analysis::timeline(&ep, target, &p, |_, _| true)
+                    .unwrap()
+                    .unwrap();
+                assert!(tl.invalid.is_empty(), "{:?}", tl.invalid);
+                for s in 0..ep.steps {
+                    let want = full_row(&ep, s, target, &p, &ro);
+                    let at = format!("{} index {index} {target} step {s}", key.name());
+                    assert_close(
+                        tl.rows.row(s).as_slice().unwrap(),
+                        want.as_slice().unwrap(),
+                        &at,
+                    );
+                    // The single-step path too.
+                    let one = analysis::step_row(&ep, s, target, &p).unwrap();
+                    assert_close(one.as_slice().unwrap(), want.as_slice().unwrap(), &at);
+                    compared += 1;
+                }
+            }
+        }
+    }
+    // The action tokens as readouts: the extra families at their default index.
+    for &a in &actions {
+        let ro = readout_at(&ep, a);
+        for key in reduce::EXTRA_KEYS {
+            let index = reduce::default_index(key, 3);
+            let p = key.params(index);
+            let target = if key.needs_grad() { "action" } else { "" };
+            let (rows, invalid) = analysis::reduced::reduced_rows(&ep, target, &p, &ro)
+                .unwrap()
+                .unwrap();
+            assert!(invalid.is_empty());
+            for s in 0..ep.steps {
+                let want = full_row(&ep, s, target, &p, &ro);
+                let at = format!("readout {a} {} step {s}", key.name());
+                assert_close(
+                    rows.row(s).as_slice().unwrap(),
+                    want.as_slice().unwrap(),
+                    &at,
+                );
+                compared += 1;
+            }
+            // Another index of the family is not held for an extra readout.
+            let other = key.params(if key.by_layer() { 0 } else { 1 });
+            assert!(analysis::reduced::reduced_family(&ep, target, &other, &ro).is_none());
+        }
+    }
+    assert_eq!(compared, (5 * 2 + 4) * 3 * 5 + 4 * 4 * 5);
+    // The padded tokens are 0 in every row, as the full path gives them.
+    let tl = analysis::timeline(&ep, "action", &Params::DEFAULT, |_, _| true)
+        .unwrap()
+        .unwrap();
+    for j in 16..32 {
+        assert!(tl.rows.column(j).iter().all(|&x| x == 0.0));
+    }
+}
+
+#[test]
+fn without_its_full_tensors_a_file_serves_what_it_holds_and_says_what_it_does_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = make(dir.path());
+    let n = 44;
+    let with_full = open(&path);
+    let ro = analysis::readout(&with_full).unwrap();
+    let want: Vec<ndarray::Array1<f64>> = (0..5)
+        .map(|s| full_row(&with_full, s, "action", &Params::DEFAULT, &ro))
+        .collect();
+    drop(with_full);
+    add_reduced(&path, n - 1, &[n - 5]);
+    keep_only(&path, &[]);
+    let ep = open(&path);
+    assert_eq!(ep.kept.as_deref(), Some(&[][..]));
+    assert_eq!(ep.steps, 5);
+    assert_eq!(
+        ep.layout,
+        Some(episode::Layout::SelfAttn {
+            layers: 3,
+            heads: 2,
+            n
+        })
+    );
+    let names: Vec<&str> = ep.targets.iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(names, TARGETS);
+    let tl = analysis::timeline(&ep, "action", &Params::DEFAULT, |_, _| true)
+        .unwrap()
+        .unwrap();
+    for (s, w) in want.iter().enumerate() {
+        assert_close(
+            tl.rows.row(s).as_slice().unwrap(),
+            w.as_slice().unwrap(),
+            &format!("step {s}"),
+        );
+    }
+    // The step's tensors: not kept, said so.
+    let e = ep.read_step(2, None).unwrap_err();
+    assert!(matches!(e, EpisodeError::NotKept { step: 2, .. }), "{e}");
+    assert!(e.to_string().contains("keeps no full tensors"), "{e}");
+    // A map the reduced rows do not hold (Chefer with head max for an action token): the whole
+    // timeline cannot be made, and the message names what the file holds.
+    let ro = readout_at(&ep, n - 5);
+    let p = Params {
+        heads: attnscope::relevancy::Heads::Max,
+        ..Params::DEFAULT
+    };
+    assert!(analysis::reduced::reduced_family(&ep, "action", &p, &ro).is_none());
+    let raw0 = Params {
+        method: Method::Raw,
+        layer: 0,
+        ..Params::DEFAULT
+    };
+    assert!(
+        analysis::step_row(&ep, 0, "action", &raw0).is_ok(),
+        "raw at layer 0 of the main readout is held"
+    );
+    let e = analysis::timeline(
+        &ep,
+        "action",
+        &Params {
+            method: Method::GradSam,
+            ..Params::DEFAULT
+        },
+        |_, _| true,
+    );
+    match e {
+        Err(AnalysisError::NotHeld { held, .. }) => {
+            assert!(
+                held.contains("action/chefer_mean (start layers 0..2)"),
+                "{held}"
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn a_file_that_keeps_some_steps_computes_the_rest_from_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = make(dir.path());
+    let n = 44;
+    add_reduced(&path, n - 1, &[]);
+    let full = open(&path);
+    let gs = Params {
+        method: Method::GradSam,
+        ..Params::DEFAULT
+    };
+    let ro = analysis::readout(&full).unwrap();
+    let want: Vec<ndarray::Array1<f64>> = (0..5)
+        .map(|s| full_row(&full, s, "action", &gs, &ro))
+        .collect();
+    drop(full);
+    keep_only(&path, &[1, 3]);
+    let ep = open(&path);
+    assert_eq!(ep.kept.as_deref(), Some(&[1, 3][..]));
+    assert!(ep.has_full(3) && !ep.has_full(2));
+    // A map the reduced rows do not hold: the kept steps computed, the others say why.
+    let tl = analysis::timeline(&ep, "action", &gs, |_, _| true)
+        .unwrap()
+        .unwrap();
+    for s in [1, 3] {
+        let got = tl.rows.row(s).to_vec();
+        assert_eq!(got, want[s].to_vec(), "step {s}");
+    }
+    let invalid: Vec<usize> = tl.invalid.iter().map(|(s, _)| *s).collect();
+    assert_eq!(invalid, [0, 2, 4]);
+    assert!(
+        tl.invalid[0].1.contains("no full tensors at this step"),
+        "{}",
+        tl.invalid[0].1
+    );
+    // The kept steps read their own entries.
+    let t3 = ep.read_step(3, Some("action")).unwrap();
+    assert_eq!(t3.step, 3);
+    let block = ep.read_steps(3..4, &["action"]).unwrap();
+    let r = analysis::block_row(&block, 0, Some(0), &gs, &ro).unwrap();
+    assert_eq!(r.to_vec(), want[3].to_vec());
+    assert!(matches!(
+        ep.read_steps(1..3, &[]),
+        Err(EpisodeError::NotKept { step: 2, .. })
+    ));
+}
