@@ -92,39 +92,58 @@ def layout():
     return label, modality, camera, np.array(patch, dtype=np.int64), np.array(chunk, dtype=np.int64), present
 
 
+_BASE = {}
+
+
+def base(seed, present):
+    """Per layer, random logits and gradients drawn once (seeded by the layer): a step's
+    tensors are these moved by the step's object (below), which keeps making a step cheap."""
+    if seed not in _BASE:
+        n = len(present)
+        prefix = len(CAMS) * PATCHES + LANG
+        allowed = np.zeros((n, n), dtype=bool)
+        allowed[:, :prefix] = True
+        allowed[prefix:, prefix:] = True
+        allowed[:, ~present] = False
+        layers = []
+        for layer in range(L):
+            rng = np.random.default_rng([seed, 1 << 20, layer])
+            logits = (rng.standard_normal((H, n, n), dtype=np.float32) * 1.2).astype(np.float16)
+            g = (rng.standard_normal((H, n, n), dtype=np.float32) * 1e-2).astype(np.float16)
+            g[:, ~allowed] = 0
+            layers.append((logits, g))
+        _BASE[seed] = (allowed, layers)
+    return _BASE[seed]
+
+
 def step_tensors(seed, t, present):
-    """One step's attention [L, H, N, N] and gradient, float16."""
+    """One step's attention [L, H, N, N] and gradient, float16: softmax over the valid keys of
+    the layer's logits plus the step's object bump (and the sink), the layer's gradient scaled
+    by the same bump."""
     n = len(present)
+    allowed, layers = base(seed, present)
     rng = np.random.default_rng([seed, t])
-    prefix = len(CAMS) * PATCHES + LANG
-    # Who may attend to whom: the prefix to the valid prefix, the suffix to the valid prefix and
-    # the suffix; padded keys never.
-    allowed = np.zeros((n, n), dtype=bool)
-    allowed[:, :prefix] = True
-    allowed[prefix:, prefix:] = True
-    allowed[:, ~present] = False
     # An object the policy looks at, moving across the base camera's grid over the episode.
     obj = np.zeros(n, dtype=np.float32)
     r0, c0 = 4 + (t * 0.03) % 8, 3 + (t * 0.05) % 10
     rr, cc = np.meshgrid(np.arange(GRID), np.arange(GRID), indexing="ij")
     obj[:PATCHES] = 3.0 * np.exp(-((rr - r0) ** 2 + (cc - c0) ** 2) / 6.0).ravel()
     obj[PATCHES:2 * PATCHES] = 1.5 * np.exp(-((rr - 8) ** 2 + (cc - 8) ** 2) / 20.0).ravel()
+    noise = rng.standard_normal(n).astype(np.float32) * 0.3
     attn = np.empty((L, H, n, n), dtype=np.float16)
     grad = np.empty((L, H, n, n), dtype=np.float16)
-    for layer in range(L):
-        logits = rng.standard_normal((H, n, n), dtype=np.float32) * 1.2
-        logits += obj[None, None, :] * (layer / L)
+    for layer, (logits0, g0) in enumerate(layers):
+        bump = obj * (layer / L) + noise
         if layer >= L - SINK_LAYERS:
-            logits[:, :, SINK] += 7.5
-        logits[:, ~allowed] = -np.inf
-        logits -= logits.max(-1, keepdims=True)
-        np.exp(logits, out=logits)
-        logits /= logits.sum(-1, keepdims=True)
-        attn[layer] = logits
-        g = rng.standard_normal((H, n, n), dtype=np.float32)
-        g *= 1e-2 * (1.0 + obj[None, None, :])
-        g[:, ~allowed] = 0
-        grad[layer] = g
+            bump[SINK] += 7.5
+        x = logits0.astype(np.float32)
+        x += bump[None, None, :]
+        x[:, ~allowed] = -np.inf
+        x -= x.max(-1, keepdims=True)
+        np.exp(x, out=x)
+        x /= x.sum(-1, keepdims=True)
+        attn[layer] = x
+        grad[layer] = g0 * (1.0 + obj)[None, None, :].astype(np.float16)
     return attn, grad
 
 
@@ -164,7 +183,7 @@ def main():
         kept = []
     else:
         kept = list(range(0, T, int(a.full)))
-    params = json.dumps([T, a.full, a.reduced, a.chunk, a.compress, a.extra_readouts, a.seed])
+    params = json.dumps([2, T, a.full, a.reduced, a.chunk, a.compress, a.extra_readouts, a.seed])
     if os.path.exists(a.out):
         with h5py.File(a.out, "r") as f:
             if f["meta"].attrs.get("bench_params") == params:

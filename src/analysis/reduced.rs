@@ -35,6 +35,9 @@ pub fn reduced_family<'e>(
     Some((rows, k))
 }
 
+/// Rows `[T, N]` and the steps without one, with the reason.
+pub type Rows = (Array2<f64>, Vec<(usize, String)>);
+
 /// The readout rows `[T, N]` of `params` from the file's reduced rows, each as the full path
 /// gives it (the readout's own entry 0, tokens absent at a step 0), and the steps the recorder
 /// refused; `None` where the file does not hold them ([`reduced_family`]).
@@ -43,7 +46,7 @@ pub fn reduced_rows(
     target: &str,
     params: &Params,
     readout: &Readout,
-) -> Option<Result<(Array2<f64>, Vec<(usize, String)>), AnalysisError>> {
+) -> Option<Result<Rows, AnalysisError>> {
     let (family, k) = reduced_family(ep, target, params, readout)?;
     Some(read_rows(ep, family, k, readout))
 }
@@ -53,7 +56,7 @@ fn read_rows(
     family: &ReducedRows,
     k: usize,
     readout: &Readout,
-) -> Result<(Array2<f64>, Vec<(usize, String)>), AnalysisError> {
+) -> Result<Rows, AnalysisError> {
     let path = family
         .path
         .strip_prefix("steps/reduced/")
