@@ -124,15 +124,13 @@ fn dataset(
     Ok((shape, dtype))
 }
 
-/// One family's rows: shape `[T, K, N]`, attrs `index` int[K] (each below L) and `by`.
+/// One family's rows: shape `[T, K, N]`, attrs `index` int[K] (each below L) and `by`;
+/// `(layers, n)`: the group's layers and tokens.
 fn family(
     tree: &dyn Tree,
     path: &str,
-    readout: usize,
-    target: Option<&str>,
-    key: &str,
-    layers: usize,
-    n: usize,
+    (readout, target, key): (usize, Option<&str>, &str),
+    (layers, n): (usize, usize),
     axis: &mut Axis,
 ) -> Result<ReducedRows, EpisodeError> {
     let (shape, _) = dataset(tree, path, &[None, Some(n)], "[T, K, N] (float)", axis)?;
@@ -268,7 +266,7 @@ pub(super) fn read_reduced(
                     attention.push(r);
                 }
                 Node::Dataset { .. } => {
-                    rows.push(family(tree, &p, r, None, &name, layers, n, &mut axis)?)
+                    rows.push(family(tree, &p, (r, None, &name), (layers, n), &mut axis)?)
                 }
                 Node::Group => {
                     if !targets.contains(&name) {
@@ -281,16 +279,8 @@ pub(super) fn read_reduced(
                     }
                     for key in tree.members(&p)? {
                         let q = join(&p, &key);
-                        rows.push(family(
-                            tree,
-                            &q,
-                            r,
-                            Some(&name),
-                            &key,
-                            layers,
-                            n,
-                            &mut axis,
-                        )?);
+                        let id = (r, Some(name.as_str()), key.as_str());
+                        rows.push(family(tree, &q, id, (layers, n), &mut axis)?);
                     }
                 }
                 Node::Absent => {}
