@@ -1007,6 +1007,8 @@ pub fn open(root: &Path, fragment: Option<&str>) -> Result<Vec<Episode>, Episode
             spatial: Vec::new(),
             faithfulness: None,
             film: Vec::new(),
+            reduced: None,
+            kept: None,
             success: success.filter(|s| s.len() == m.length),
             incomplete: None,
             source: Arc::new(source),
