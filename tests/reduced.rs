@@ -24,6 +24,10 @@ const TARGETS: [&str; 2] = ["action", "aux"];
 
 /// The fixture with its full tensors, in `dir`.
 fn make(dir: &Path) -> PathBuf {
+    // This process writes the file (hdf5, add_reduced) and reads it (attnscope's reader, which
+    // opens files through its own driver): HDF5 would see two opens of one file in one process
+    // and refuse the second's lock.
+    std::env::set_var("HDF5_USE_FILE_LOCKING", "FALSE");
     let path = dir.join("pi0.h5");
     let st = std::process::Command::new(python::python())
         .arg(fixtures::path("make_reduced_episode.py"))
@@ -442,4 +446,84 @@ fn a_file_that_keeps_some_steps_computes_the_rest_from_them() {
         ep.read_steps(1..3, &[]),
         Err(EpisodeError::NotKept { step: 2, .. })
     ));
+}
+
+/// The text of a rendered screen, row by row.
+fn screen_text(buf: &ratatui::buffer::Buffer) -> String {
+    let a = buf.area;
+    let mut s = String::new();
+    for y in 0..a.height {
+        for x in 0..a.width {
+            s.push_str(buf[(x, y)].symbol());
+        }
+        s.push('\n');
+    }
+    s
+}
+
+#[test]
+fn the_sink_report_is_the_same_from_the_reduced_rows_and_from_the_full_tensors() {
+    use attnscope::analysis::sinks::{drop_tokens, sink_report};
+    let dir = tempfile::tempdir().unwrap();
+    let path = make(dir.path());
+    let n = 44;
+    let steps: Vec<usize> = (0..5).collect();
+    let full = open(&path);
+    // The fixture's token 0 takes most of the attention at the last two of its three layers.
+    let share = attnscope::analysis::sinks::DEFAULT_SHARE;
+    let want = sink_report(&full, &steps, share).unwrap();
+    assert_eq!(want.source, "full tensors");
+    assert_eq!(want.steps, steps);
+    assert_eq!(want.indices(), vec![0], "{}", want.text());
+    assert_eq!(want.sinks[0].layers, vec![1, 2], "{}", want.text());
+    // Each layer's received attention sums to 1 over the tokens (every row of the fixture sums
+    // to 1 over its present tokens).
+    for l in 0..3 {
+        let total: f64 = want.top.iter().map(|t| t.per_layer[l]).sum();
+        assert!(total <= 1.0 + 1e-6, "layer {l}: {total}");
+    }
+    // Leaving the sinks out of the timeline: the rest renormalised, the mass said.
+    let tl = analysis::timeline(&full, "action", &Params::DEFAULT, |_, _| true)
+        .unwrap()
+        .unwrap();
+    let mut rows = tl.rows.clone();
+    let sinks = want.indices();
+    let mass = drop_tokens(&mut rows, &sinks);
+    for s in 0..5 {
+        let before: f64 = tl.rows.row(s).sum();
+        let after: f64 = rows.row(s).sum();
+        let out: f64 = sinks.iter().map(|&j| tl.rows[[s, j]]).sum();
+        assert!(
+            (after - before).abs() <= 1e-9 * before.abs().max(1.0),
+            "step {s}"
+        );
+        assert!((mass[s] - out / before).abs() < 1e-12, "step {s}");
+        assert!(sinks.iter().all(|&j| rows[[s, j]] == 0.0));
+    }
+    // The inspector with the sinks left out (`x`) says so, and the mass, in its titles.
+    let buf = attnscope::tui::render_once(
+        full.clone(),
+        1,
+        200,
+        60,
+        attnscope::tui::theme::Theme::builtin("dark", attnscope::tui::ColorDepth::None).unwrap(),
+        &[attnscope::tui::Action::SinksToggle],
+        std::time::Duration::from_secs(120),
+    )
+    .unwrap();
+    let text = screen_text(&buf);
+    drop(full);
+    // The same from the reduced rows alone (steps/reduced/received, to float32 rounding).
+    add_reduced(&path, n - 1, &[n - 5]);
+    keep_only(&path, &[]);
+    let ep = open(&path);
+    let got = sink_report(&ep, &steps, share).unwrap();
+    assert_eq!(got.source, "steps/reduced/received");
+    assert_eq!(got.indices(), want.indices());
+    for (g, w) in got.top.iter().zip(&want.top) {
+        assert_eq!(g.index, w.index);
+        assert_close(&g.per_layer, &w.per_layer, &format!("token {}", g.index));
+    }
+    assert!(text.contains("sinks out ("), "{text}");
+    assert!(text.contains("sinks out: "), "{text}");
 }

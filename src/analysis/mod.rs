@@ -12,6 +12,7 @@ mod maps;
 mod readout;
 pub mod reduced;
 pub mod request;
+pub mod sinks;
 pub mod stats;
 mod step;
 pub mod stream;

@@ -67,6 +67,25 @@ pub enum Command {
     Demo(DemoArgs),
     /// The inspector's screen for one step, printed once (ANSI colours on a terminal).
     Print(PrintArgs),
+    /// The sink report: the tokens that take most of the attention at most layers (mean over
+    /// heads and queries), and the tokens that receive most.
+    Sinks(SinksArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct SinksArgs {
+    /// An episode file with attention (HDF5 or pickle).
+    pub file: String,
+    /// A step to examine; repeat for several (default: every step that holds the attention
+    /// received, `steps/reduced/received`, or its full tensors).
+    #[arg(long)]
+    pub step: Vec<usize>,
+    /// A sink receives at least this share of a layer's attention at more than half of the
+    /// layers.
+    #[arg(long, default_value_t = attnscope::analysis::sinks::DEFAULT_SHARE)]
+    pub share: f64,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -109,6 +128,9 @@ pub struct PrintArgs {
     /// Colour: auto (a terminal, and NO_COLOR unset), always or never.
     #[arg(long, value_enum, default_value = "auto")]
     pub color: ColorArg,
+    /// The attention sinks left out of the heatmaps and shares, renormalised (the key `x`).
+    #[arg(long)]
+    pub sinks_out: bool,
 }
 
 #[derive(Args, Debug, Default)]

@@ -16,6 +16,7 @@ mod open;
 mod print;
 mod relevancy;
 mod request;
+mod sinks;
 mod summary;
 
 use std::io::Write;
@@ -94,6 +95,7 @@ pub fn run(cli: Cli) -> Result<u8, Failure> {
         Some(Command::Open(a)) => open::run(&a.paths, &a.ui),
         Some(Command::Demo(a)) => open::demo(&a),
         Some(Command::Print(a)) => print::run(&a),
+        Some(Command::Sinks(a)) => sinks::run(&a),
         None if !cli.open.paths.is_empty() => open::run(&cli.open.paths, &cli.open.ui),
         None => Err(usage(
             "no command or file given: try `attnscope demo`, `attnscope FILE...` or `attnscope --help`",

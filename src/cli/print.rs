@@ -50,6 +50,9 @@ pub fn run(a: &PrintArgs) -> Result<u8, Failure> {
     if r.params != Params::default() {
         actions.push(Action::SetParams(r.params));
     }
+    if a.sinks_out {
+        actions.push(Action::SinksToggle);
+    }
     let main = attnscope::analysis::main_targets(&ep);
     if let Some(i) = r.target.and_then(|t| main.iter().position(|x| *x == t)) {
         actions.push(Action::Focus(tui::state::Panel::Heatmap(i)));

@@ -59,6 +59,8 @@ pub enum Action {
     NormToggle,
     BinToggle,
     ExpandToggle,
+    /// The attention sinks left out of the heatmaps and shares (renormalised), or back.
+    SinksToggle,
     TargetNext,
     /// Chefer and the rollouts: start one layer later (earlier).
     StartLayerNext,
@@ -172,7 +174,7 @@ impl std::fmt::Debug for Answer {
 
 impl Action {
     /// Every action with the name the keymap file uses (serde's kebab-case names).
-    pub const ALL: [(Action, &'static str); 55] = [
+    pub const ALL: [(Action, &'static str); 56] = [
         (Action::Quit, "quit"),
         (Action::Back, "back"),
         (Action::Help, "help"),
@@ -205,6 +207,7 @@ impl Action {
         (Action::NormToggle, "norm-toggle"),
         (Action::BinToggle, "bin-toggle"),
         (Action::ExpandToggle, "expand-toggle"),
+        (Action::SinksToggle, "sinks-toggle"),
         (Action::TargetNext, "target-next"),
         (Action::StartLayerNext, "start-layer-next"),
         (Action::StartLayerPrev, "start-layer-prev"),

@@ -352,6 +352,12 @@ impl Default for Keymap {
                         b(A::BinToggle, &["z"], "long episodes: scroll / bin", None),
                         b(A::ExpandToggle, &["e"], "expand / group tokens", None),
                         b(
+                            A::SinksToggle,
+                            &["x"],
+                            "attention sinks out (renormalised) / back",
+                            None,
+                        ),
+                        b(
                             A::TargetNext,
                             &["t"],
                             "next target (comparison screen)",

@@ -141,6 +141,17 @@ pub enum SeriesState {
 /// A timeline of an episode: its target and parameters.
 pub type TimelineKey = (String, Params);
 
+/// The episode's attention sinks ([`crate::analysis::sinks`]) and its heatmaps and shares with
+/// them left out, renormalised, per timeline.
+#[derive(Debug)]
+pub struct SinksOut {
+    /// The sinks' token indices, or why there is no report.
+    pub tokens: Result<Vec<usize>, String>,
+    pub labels: Vec<String>,
+    pub heatmaps: HashMap<(TimelineKey, Normalisation, Rows), Heatmap>,
+    pub shares: HashMap<TimelineKey, ShareLines>,
+}
+
 /// What the app holds of one episode; forgetting the episode drops it whole.
 #[derive(Debug, Default)]
 pub struct EpisodeCache {
@@ -148,6 +159,8 @@ pub struct EpisodeCache {
     /// The heatmaps of each ready timeline, per normalisation and kind of rows.
     pub heatmaps: HashMap<(TimelineKey, Normalisation, Rows), Heatmap>,
     pub shares: HashMap<TimelineKey, ShareLines>,
+    /// The sink report and the heatmaps and shares without the sinks (once asked for).
+    pub sinks: Option<SinksOut>,
     pub series: SeriesState,
     /// The faithfulness evaluation and FiLM shares (`None` until read, with the series).
     pub faith: Option<std::sync::Arc<crate::analysis::faith::EpisodeFaith>>,
@@ -189,6 +202,8 @@ pub struct Choice {
     pub columns: ColMode,
     /// Every token a row, never grouped.
     pub every_token: bool,
+    /// The attention sinks left out of the heatmaps and shares, renormalised (`x`).
+    pub sinks_out: bool,
     /// The focused panel: its heatmap's target is the one the share plot, the overlay, the
     /// scrubber and the pair screen follow.
     pub focus: Panel,
@@ -205,6 +220,7 @@ impl Default for Choice {
             norm: Normalisation::PerStep,
             columns: ColMode::Fit,
             every_token: false,
+            sinks_out: false,
             focus: Panel::Heatmap(0),
             scroll: HashMap::new(),
         }

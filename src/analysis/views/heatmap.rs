@@ -72,6 +72,9 @@ pub struct Heatmap {
     pub title: String,
     /// Why every value is 0, where the map is blank.
     pub blank: Option<String>,
+    /// What was done to the rows before they were drawn, where something was (the attention
+    /// sinks left out: `sinks out: 41.2% of the row`), shown beside the colour scale.
+    pub note: Option<String>,
 }
 
 impl Heatmap {
@@ -115,6 +118,7 @@ impl Heatmap {
             invalid: timeline.invalid.iter().map(|(s, _)| *s).collect(),
             present,
             blank: timeline.blank.clone(),
+            note: None,
             title: format!(
                 "relevancy of {} · {}",
                 ro.map(|r| r.label).unwrap_or_default(),

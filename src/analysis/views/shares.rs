@@ -23,6 +23,9 @@ pub struct ShareLines {
     /// the groups as "lang via FiLM": language through the image encoder's conditioning, which
     /// no attention map sees. Gradient x input, not relevancy: a line of its own.
     pub film: Option<Vec<f64>>,
+    /// What was done to the rows first, where something was (the attention sinks left out),
+    /// shown in the plot's title.
+    pub note: Option<String>,
 }
 
 /// The FiLM line's name.
@@ -83,6 +86,7 @@ impl ShareLines {
             invalid: timeline.invalid.iter().map(|(s, _)| *s).collect(),
             title: describe(&timeline.target, &timeline.params),
             film: None,
+            note: None,
         })
     }
 

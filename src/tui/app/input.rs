@@ -62,6 +62,7 @@ impl App {
             | A::HeadsNext
             | A::NormToggle
             | A::ExpandToggle
+            | A::SinksToggle
             | A::StartLayerNext
             | A::StartLayerPrev
             | A::FusionNext

@@ -213,6 +213,9 @@ impl App {
             }
             Done::Timeline { key, result, .. } => match result {
                 Ok(timeline) => {
+                    if self.choice.sinks_out && cache.sinks.is_none() {
+                        cache.sinks = Some(crate::tui::state::SinksOut::of(&ep));
+                    }
                     derive(&ep, cache, &key, &timeline);
                     cache.timelines.insert(key, TimelineState::Ready(timeline));
                     again = self.inspect.overlay.on;
@@ -285,6 +288,11 @@ fn derive(ep: &Episode, cache: &mut EpisodeCache, key: &TimelineKey, timeline: &
             .as_ref()
             .and_then(|f| f.film(&key.0))
             .map(<[f64]>::to_vec);
-        cache.shares.insert(key.clone(), lines.with_film(film));
+        cache
+            .shares
+            .insert(key.clone(), lines.with_film(film.clone()));
+        if let Some(s) = &mut cache.sinks {
+            s.derive(ep, key, timeline, film);
+        }
     }
 }

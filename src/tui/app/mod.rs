@@ -42,6 +42,7 @@ pub use super::screens::inspect::PREFETCH;
 
 mod input;
 mod jobs;
+mod sinks;
 mod update;
 
 /// What a save's thread that stopped without a word says.

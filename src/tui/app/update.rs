@@ -201,6 +201,7 @@ impl App {
             A::NormToggle => self.choice.norm = self.choice.norm.toggled(),
             A::BinToggle => self.choice.columns = self.choice.columns.toggled(),
             A::ExpandToggle => self.choice.every_token = !self.choice.every_token,
+            A::SinksToggle => self.toggle_sinks(),
             // The comparison's.
             A::TargetNext | A::FaithToggle => {
                 let targets = self.main_targets().len();

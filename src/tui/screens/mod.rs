@@ -78,11 +78,27 @@ impl<'a> Ctx<'a> {
     /// The heatmap of a timeline, for the chosen normalisation and rows.
     pub fn heatmap(&self, target: &str, params: Params) -> Option<&'a Heatmap> {
         let key = ((target.to_string(), params), self.choice.norm, self.rows());
-        self.cache?.heatmaps.get(&key)
+        match self.sinks_out() {
+            Some(s) => s.heatmaps.get(&key),
+            None => self.cache?.heatmaps.get(&key),
+        }
     }
 
     pub fn shares(&self, target: &str, params: Params) -> Option<&'a ShareLines> {
-        self.cache?.shares.get(&(target.to_string(), params))
+        let key = (target.to_string(), params);
+        match self.sinks_out() {
+            Some(s) => s.shares.get(&key),
+            None => self.cache?.shares.get(&key),
+        }
+    }
+
+    /// The sinks-out heatmaps and shares, where the sinks are left out (`x`) and this episode
+    /// has some.
+    fn sinks_out(&self) -> Option<&'a super::state::SinksOut> {
+        if !self.choice.sinks_out {
+            return None;
+        }
+        self.cache?.sinks.as_ref().filter(|s| s.some().is_some())
     }
 
     pub fn series(&self) -> Option<&'a SeriesState> {

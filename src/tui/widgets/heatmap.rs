@@ -290,6 +290,9 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &HeatmapProps) {
         if !data.invalid.is_empty() {
             text.push_str(&format!("  × {} invalid", data.invalid.len()));
         }
+        if let Some(note) = &data.note {
+            text.push_str(&format!("  {note}"));
+        }
         put(buf, inner, x, y, &text, theme.dim());
     }
 }

@@ -162,10 +162,15 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SharesProps) {
                     Some(a) => shares::axis_label(a.range),
                     None => sh.axis_label(),
                 };
+                let note = sh
+                    .note
+                    .as_ref()
+                    .map(|n| format!("{n} · "))
+                    .unwrap_or_default();
                 if sh.film.is_some() {
-                    format!("shares · FiLM: grad×input · {axis} ")
+                    format!("{note}shares · FiLM: grad×input · {axis} ")
                 } else {
-                    format!("share of the readout row · {axis} ")
+                    format!("{note}share of the readout row · {axis} ")
                 }
             }
             None => "share of the readout row ".to_string(),
