@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 import json
+import os
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -40,12 +41,13 @@ from .capture.hooks import Capture, Layer, Taps, TapSpec, resolve
 from .capture.inner import CallTap, InnerTaps
 from .capture.select import LayerSpec, as_module, find_module, select_modules
 from .errors import RecorderError
-from .recording import StepRecord, detach, to_numpy
+from .recording import StepRecord, detach, place, to_numpy, token_mask as positions_mask
+from .reduce import Reduce, Worker, as_reduce, layout as reduced_layout, present_of, reduce_step, tensors_to_numpy
 from .spatial import DESCRIPTIONS as SPATIAL_DESCRIPTIONS, SpatialPlan, film_share
 from .targets import Target, as_targets, call as call_fn, series_values
 from .writer import EpisodeWriter
 
-__all__ = ["Recorder", "RecorderError", "Target", "select_modules"]
+__all__ = ["Recorder", "RecorderError", "Reduce", "Target", "select_modules"]
 
 ATTN_KINDS = ("self", "encoder", "decoder", "cross")
 
@@ -87,6 +89,15 @@ class Recorder:
     spatial_pixels: also `input_x_grad` on the pixels (each spec's `pixels=` module).
     film: the FiLM'd module and its conditioning argument (and the trunk's token input):
         gradient x input of each -> `steps/film/<target>/` (see `spatial.py`).
+    token_mask: fn(output) (or fn(output, taps)) -> [N] bool or 0/1: which of the N tokens the
+        step has, for a model whose padding sits among its tokens (π0's empty cameras and padded
+        prompt: 0 there). Written as `steps/token_mask`; every map leaves such tokens out
+        (FORMAT.md). Not with `token_positions`.
+    reduce: `Reduce(...)` (or True, or a dict of its arguments): each step is reduced by
+        attnscope's core to every readout row the inspector offers (FORMAT.md `steps/reduced`,
+        `reduce.py`), on a worker thread, and the full tensors are stored only for the steps
+        `Reduce.keep` names. Single-stream (self) attention, HDF5 files. `last` then holds the
+        step's tensors rounded to `Reduce.dtype` as NumPy arrays, and no torch tensor.
     """
 
     def __init__(
@@ -107,6 +118,8 @@ class Recorder:
         spatial: Optional[Mapping[str, Any]] = None,
         spatial_pixels: bool = False,
         film: Any = None,
+        token_mask: Optional[Callable[..., Any]] = None,
+        reduce: Union[None, bool, Reduce, Mapping[str, Any]] = None,
     ):
         self.model = as_module(model)
         self.targets: List[Target] = as_targets(targets)
@@ -131,6 +144,16 @@ class Recorder:
             found += [resolve(kind, i, n, m, capture) for i, (n, m) in enumerate(mods)]
         if token_positions is not None and set(spec) != {"self"}:
             raise RecorderError("token_positions= is for single-stream (self) attention only")
+        if token_mask is not None and set(spec) != {"self"}:
+            raise RecorderError("token_mask= is for single-stream (self) attention only")
+        if token_mask is not None and token_positions is not None:
+            raise RecorderError("token_mask= and token_positions= both given: a step's tokens are said by one of them")
+        if token_mask is not None and not callable(token_mask):
+            raise RecorderError(f"token_mask: {type(token_mask).__name__} is not callable")
+        self.token_mask_fn = token_mask
+        self.reduce: Optional[Reduce] = as_reduce(reduce)
+        if self.reduce is not None and set(spec) != {"self"}:
+            raise RecorderError(f"reduce= is for single-stream (self) attention; this recorder has {sorted(spec)}")
         self.capture = Capture(found)
         self.layers = found
         self.kinds = list(dict.fromkeys(l.kind for l in found))
@@ -170,6 +193,9 @@ class Recorder:
         self._depth = 0
         self._pending: Optional[StepRecord] = None
         self._orig_entry_forward = None
+        self._worker: Optional[Worker] = None
+        self._submitted = 0  # steps handed to the writer (or its worker) in this episode
+        self._layout: Optional[Dict[str, Any]] = None
 
     # ---- attach / detach ------------------------------------------------------------------
 
@@ -319,6 +345,18 @@ class Recorder:
             raise RecorderError(f"token_positions({n}) gave {pos}: expected {n} distinct positions >= 0")
         return pos
 
+    def _mask(self, out: Any, taps: Mapping[str, torch.Tensor], n: int) -> np.ndarray:
+        """The step's token mask (`token_mask=`): uint8 [n], 0 at padding."""
+        with torch.no_grad():
+            m = np.asarray(to_numpy(call_fn(self.token_mask_fn, out, taps)))
+        if m.shape != (n,) or m.dtype.kind not in "biuf":
+            raise RecorderError(f"token_mask gave {m.dtype} of shape {m.shape}; expected [{n}] bool or 0/1 for the "
+                                f"step's {n} tokens")
+        m = (m != 0).astype(np.uint8)
+        if self.writer is not None and not m[self.writer.tokens.readout]:
+            raise RecorderError(f"token_mask: the readout token {self.writer.tokens.readout} is padding at this step")
+        return m
+
     def _finish(self, out: Any, keep_graph: bool, call: Tuple[tuple, dict] = ((), {})) -> None:
         missing = self.capture.missing()
         if missing:
@@ -355,20 +393,39 @@ class Recorder:
                     film[t.name] = f
         rec_attn: Dict[str, np.ndarray] = {}
         rec_grad: Dict[str, Dict[str, np.ndarray]] = {t.name: {} for t in self.targets}
-        for kind in self.kinds:
-            idx = [i for i, l in enumerate(self.layers) if l.kind == kind]
-            try:
-                rec_attn[kind] = np.stack([to_numpy(attn[i]) for i in idx])
-                for t in self.targets:
-                    rec_grad[t.name][kind] = np.stack([to_numpy(grads[t.name][i]) for i in idx])
-            except ValueError as e:
-                shapes = [tuple(attn[i].shape) for i in idx]
-                raise RecorderError(f"{kind} layers have different attention shapes {shapes}") from e
+        if self.reduce is not None:
+            # Rounded to the stored type at once, layer by layer (no float32 stack of a π0 step);
+            # the torch tensors are let go of (the step holds its NumPy copies only).
+            dt = self.reduce.dtype
+            rec_attn["self"] = tensors_to_numpy(attn, dt)
+            for t in self.targets:
+                rec_grad[t.name]["self"] = tensors_to_numpy(grads[t.name], dt)
+            caps, grads = [], {}
+        else:
+            # Where an episode is open, in the file's type at once (one pass per layer).
+            dt = self.writer.attn_dtype.name if self.writer is not None else None
+            for kind in self.kinds:
+                idx = [i for i, l in enumerate(self.layers) if l.kind == kind]
+                try:
+                    if dt in ("float16", "float64"):
+                        rec_attn[kind] = tensors_to_numpy([attn[i] for i in idx], dt)
+                        for t in self.targets:
+                            rec_grad[t.name][kind] = tensors_to_numpy([grads[t.name][i] for i in idx], dt)
+                        continue
+                    rec_attn[kind] = np.stack([to_numpy(attn[i]) for i in idx])
+                    for t in self.targets:
+                        rec_grad[t.name][kind] = np.stack([to_numpy(grads[t.name][i]) for i in idx])
+                except ValueError as e:
+                    shapes = [tuple(attn[i].shape) for i in idx]
+                    raise RecorderError(f"{kind} layers have different attention shapes {shapes}") from e
+        del attn
         series = {k: to_numpy(v) for k, v in series_values(self.series_fns, out, taps).items()}
         positions = self._positions(rec_attn["self"].shape[-1]) if "self" in rec_attn else None
+        mask = self._mask(out, taps, rec_attn["self"].shape[-1]) if self.token_mask_fn is not None else None
         self.last = StepRecord(attn=rec_attn, grad=rec_grad, targets=values, series=series,
                                positions=positions, tensors=caps, grads=grads, spatial=spatial, film=film,
-                               inputs=replay[0] if replay else {}, replay_action=replay[1] if replay else None)
+                               inputs=replay[0] if replay else {}, replay_action=replay[1] if replay else None,
+                               mask=mask)
         self.steps_recorded += 1
         if self.writer is not None:
             self._pending = self.last
@@ -460,13 +517,48 @@ class Recorder:
         if self._pending is None or self.writer is None:
             return
         p, self._pending = self._pending, None
-        if self.writer.steps == 0:
+        index = self._submitted
+        self._submitted += 1
+        if self._worker is not None:
+            self._worker.submit(lambda: self._write(p, index), what=f" on step {index} of {self.writer.path}")
+        else:
+            self._write(p, index)
+
+    def _write(self, p: StepRecord, index: int) -> None:
+        """Writes step `index` (its reduction first, in a reduced recording): on the worker thread
+        when there is one, in step order."""
+        w = self.writer
+        if index == 0:
             # Before the first step is written: the durable file has every attr from its start.
             self._extra_attrs(p)
         series = dict(p.series)
         series.update(p.env["series"])
-        self.writer.append(p.attn, p.grad, series=series, frames=p.env["frames"], t=p.env["t"],
-                           targets=p.targets, positions=p.positions, extra=self._extra(p))
+        if self.reduce is None:
+            w.append(p.attn, p.grad, series=series, frames=p.env["frames"], t=p.env["t"],
+                     targets=p.targets, positions=p.positions, extra=self._extra(p), mask=p.mask)
+            return
+        n = len(w.tokens)
+        attn, grad = p.attn["self"], {t: g["self"] for t, g in p.grad.items()}
+        if p.positions is not None:
+            attn = place(attn, p.positions, n)
+            grad = {t: place(g, p.positions, n) for t, g in grad.items()}
+        mask = p.mask if p.positions is None else positions_mask(p.positions, n)
+        if attn.shape[-1] != n:
+            raise RecorderError(f"step {index}: attention over {attn.shape[-1]} tokens, the episode's layout has {n}")
+        if index == 0:
+            lay = reduced_layout(attn.shape[0], attn.shape[1], n, w.tokens.readout, [t.name for t in self.targets],
+                                 self.reduce)
+            w.set_attrs("steps/reduced", **lay["group"])
+            for path, attrs in lay["datasets"].items():
+                if attrs:
+                    w.set_attrs(f"steps/reduced/{path}", **attrs)
+            self._layout = lay
+        present = present_of(mask, None)
+        rows = reduce_step(attn, grad, w.tokens.readout, self.reduce, present)
+        keep = self.reduce.keeps(index)
+        w.append({"self": attn}, {t: {"self": g} for t, g in grad.items()}, series=series, frames=p.env["frames"],
+                 t=p.env["t"], targets=p.targets, extra=self._extra(p), reduced=rows, keep=keep,
+                 mask=mask if w.token_mask else None)
 
     def _extra(self, p: StepRecord) -> Dict[str, np.ndarray]:
         """The step's replay inputs, spatial maps and FiLM attribution as writer datasets."""
@@ -492,6 +584,8 @@ class Recorder:
         n = len(w.tokens)
         present = np.zeros(n, dtype=bool)
         present[np.arange(n) if p.positions is None else np.asarray(p.positions)] = True
+        if p.mask is not None:
+            present &= p.mask.astype(bool)
         for target, f in p.film.items():
             out[f"steps/film/{target}/film"] = np.asarray(f["film"], dtype=np.float32)
             if "tokens" in f:
@@ -548,14 +642,15 @@ class Recorder:
         names: Optional[Mapping[str, Sequence[str]]] = None,
         frames_origin: Any = "upper",
         kind: Optional[str] = None,
-        attn_dtype: Any = np.float32,
+        attn_dtype: Any = None,
         durable: bool = True,
         flush_interval: float = 1.0,
         fsync: bool = False,
     ) -> EpisodeWriter:
         """Opens the episode file (`EpisodeWriter`; `durable`, `flush_interval` and `fsync` are
         its durability knobs: by default the file is readable, and survives the process, from
-        the first step on)."""
+        the first step on). `attn_dtype`: the stored type of the tensors (float32 by default;
+        in a reduced recording `Reduce.dtype`, which it must then equal)."""
         if self.writer is not None:
             raise RecorderError(f"an episode is open ({self.writer.path}); end it first")
         tokens = self.tokens if tokens is None else tokens
@@ -563,6 +658,15 @@ class Recorder:
             raise RecorderError("begin_episode: no tokens= given, and the Recorder has no tokens= layout")
         meta = dict(meta or {})
         meta.setdefault("recorder", f"attnscope_recorder {__version__}, torch {torch.__version__}")
+        red = self.reduce
+        if red is not None:
+            if attn_dtype is not None and np.dtype(attn_dtype) != np.dtype(red.dtype):
+                raise RecorderError(f"begin_episode: attn_dtype {np.dtype(attn_dtype)}, but the recorder reduces "
+                                    f"{red.dtype} tensors (Reduce.dtype)")
+            attn_dtype = red.dtype
+            meta.setdefault("reduction", red.describe())
+        elif attn_dtype is None:
+            attn_dtype = np.float32
         self.writer = EpisodeWriter(
             path,
             tokens,
@@ -573,11 +677,25 @@ class Recorder:
             names=names,
             kind=kind,
             attn_dtype=attn_dtype,
-            token_mask=self.token_positions is not None,
+            token_mask=self.token_positions is not None or self.token_mask_fn is not None,
             durable=durable,
             flush_interval=flush_interval,
             fsync=fsync,
+            reduced=red is not None,
+            keep_full=red is not None and red.keeps_any,
+            kept_compression=red.kept_compression if red is not None else "gzip",
         )
+        if red is not None:
+            n = len(self.writer.tokens)
+            bad = [i for i in red.extra_readouts if not 0 <= i < n]
+            if bad:
+                self.writer.abort()
+                self.writer = None
+                raise RecorderError(f"Reduce: extra readouts {bad} outside the episode's {n} tokens")
+            if red.background:
+                self._worker = Worker(red.queue, name=f"attnscope reduce {os.path.basename(path)}")
+        self._submitted = 0
+        self._layout = None
         self._pending = None
         self._replay_consts = {}
         self._replay_layout = None
@@ -589,14 +707,33 @@ class Recorder:
             raise RecorderError("no episode is open")
         try:
             self._flush()
+            self._drain()
             path = self.writer.close()
         except BaseException as e:
+            self._drain(quiet=True)
             self.writer.stop(e)
             raise
         finally:
+            self._close_worker()
             self.writer = None
             self._pending = None
         return path
+
+    def _drain(self, quiet: bool = False) -> None:
+        """Waits for the worker to write every step handed to it (raises its error unless
+        `quiet`)."""
+        if self._worker is None:
+            return
+        try:
+            self._worker.drain()
+        except RecorderError:
+            if not quiet:
+                raise
+
+    def _close_worker(self) -> None:
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
 
     def stop_episode(self, exc: Optional[BaseException] = None, reason: Optional[str] = None) -> Optional[str]:
         """Ends an episode that did not finish (the rollout raised `exc`): the steps recorded stay
@@ -611,8 +748,10 @@ class Recorder:
                     self._flush()
                 except Exception:  # noqa: BLE001 - the step is dropped; the episode stops anyway
                     pass
+            self._drain(quiet=True)
             return w.stop(exc, reason)
         finally:
+            self._close_worker()
             self.writer = None
             self._pending = None
 

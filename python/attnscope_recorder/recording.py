@@ -39,6 +39,8 @@ class StepRecord:
         (tensors) or a plain value.
     replay_action: the action (`Recorder(action=...)`) the step's output gives, network space.
     env: what `Recorder.log` added: frames, per-step series, t.
+    mask: [N] uint8, 0 at the tokens that are padding at this step (`Recorder(token_mask=...)`),
+        or None.
     """
 
     attn: Dict[str, np.ndarray]
@@ -53,6 +55,7 @@ class StepRecord:
     inputs: Dict[str, Any] = field(default_factory=dict, repr=False)
     replay_action: Optional[np.ndarray] = None
     env: Dict[str, Any] = field(default_factory=lambda: {"series": {}, "frames": {}, "t": None})
+    mask: Optional[np.ndarray] = None
 
     def __getitem__(self, key: str) -> Any:
         if key in {f.name for f in fields(self)}:

@@ -181,21 +181,73 @@ def _stack_padded(arrs: List[np.ndarray]) -> np.ndarray:
     return out
 
 
+# A step's dataset larger than this is chunked a layer (its first axis) at a time, one step per
+# chunk along T all the same (FORMAT.md): a π0 step's attention, 18 x 8 x 867 x 867 float16, is
+# 217 MB, a chunk of 12 MB a layer; readers decode the layers in parallel.
+BIG_STEP_BYTES = 16 << 20
+
+
+def step_chunks(shape: Sequence[int], itemsize: int) -> tuple:
+    """The chunk shape of a per-step dataset whose step has `shape`: the whole step, or one
+    entry of its first axis (a layer) where the step is larger than `BIG_STEP_BYTES`."""
+    shape = tuple(max(1, int(x)) for x in shape)
+    size = itemsize
+    for x in shape:
+        size *= x
+    if len(shape) >= 2 and size > BIG_STEP_BYTES:
+        return (1, 1) + shape[1:]
+    return (1,) + shape
+
+
+def _sum_squares(a: np.ndarray) -> tuple:
+    """(sum of the squares of `a`'s entries, in float64; their count), a layer (first axis) at
+    a time where `a` is large, so a π0 step's gradient needs no float64 copy of itself."""
+    a = np.asarray(a)
+    if a.ndim < 2 or a.size * 8 <= BIG_STEP_BYTES:
+        return float(np.square(a.astype(np.float64)).sum()), int(a.size)
+    s2 = 0.0
+    for part in a:
+        x = np.asarray(part, dtype=np.float64).ravel()
+        s2 += float(x @ x)
+    return s2, int(a.size)
+
+
+def kept_axis_datasets(f) -> List[str]:
+    """The paths of a file's datasets along the kept steps (FORMAT.md `steps/kept`): `steps/kept`
+    and the attention and gradient tensors, in a file that has `steps/kept`; none otherwise."""
+    if "steps/kept" not in f:
+        return []
+    out = ["steps/kept"]
+    steps = f["steps"]
+    if "attn" in steps:
+        out += [f"steps/attn/{k}" for k in steps["attn"] if k in _ATTN_KINDS]
+    if "grad" in steps:
+        for t in steps["grad"]:
+            node = steps["grad"][t]
+            if hasattr(node, "keys"):
+                out += [f"steps/grad/{t}/{k}" for k in node if k in _ATTN_KINDS]
+    return out
+
+
 def per_step_datasets(f) -> List[Any]:
     """The [T, ...] datasets of an open episode file (h5py): under /steps (but /steps/inputs'
     attrs-only groups) and /frames."""
     import h5py
 
+    along_k = {"/" + p for p in kept_axis_datasets(f)}
     out: List[Any] = []
     for top in ("steps", "frames"):
         if top in f:
-            f[top].visititems(lambda _, o: out.append(o) if isinstance(o, h5py.Dataset) and o.ndim > 0 else None)
+            f[top].visititems(lambda _, o: out.append(o) if isinstance(o, h5py.Dataset) and o.ndim > 0
+                              and o.name not in along_k else None)
     return out
 
 
 def readable_steps(f) -> int:
     """How many steps an episode file holds whole (h5py, open): the first T steps for which
-    every per-step dataset has stored the chunk of the step's first element. A file whose writer
+    every per-step dataset has stored the chunk of the step's first element (and, for a step of
+    several chunks, of its last). Datasets along the kept steps (`steps/kept`) are not per-step:
+    `readable_kept` counts them. A file whose writer
     closed it holds them all; one whose writer was killed, or whose disk filled up, may have a
     dataset extended past its last stored chunk (which reads as zeros, the fill value).
     FORMAT.md, "Recordings that stopped"."""
@@ -211,18 +263,51 @@ def readable_steps(f) -> int:
             per_step *= -(-n // c)
         if per_step == 1 and ds.chunks[0] == 1 and ds.id.get_num_chunks() >= ds.shape[0]:
             continue  # a chunk per step, all stored
-        zeros = (0,) * (ds.ndim - 1)
-        for k in range(t):
-            if ds.id.get_chunk_info_by_coord((k,) + zeros).byte_offset is None:
-                t = k
-                break
+        t = _first_unstored(ds, t)
     return t
 
 
+def _step_corners(ds) -> List[tuple]:
+    """The chunk coordinates within one step of `ds` that say it is stored: the chunk of the
+    step's first element and, for a step of several chunks (a layer each), of its last chunk
+    (HDF5 writes a step's chunks in order)."""
+    first = (0,) * (ds.ndim - 1)
+    last = tuple(((n - 1) // c) * c for n, c in zip(ds.shape[1:], ds.chunks[1:]))
+    return [first] if last == first else [first, last]
+
+
+def _first_unstored(ds, t: int) -> int:
+    corners = _step_corners(ds)
+    for k in range(t):
+        if any(ds.id.get_chunk_info_by_coord((k,) + c).byte_offset is None for c in corners):
+            return k
+    return t
+
+
+def readable_kept(f, t: Optional[int] = None) -> int:
+    """How many entries along the kept steps (`steps/kept`) an episode file holds whole, among
+    its first `t` readable steps (default `readable_steps(f)`): the first K whose step is below
+    t and whose tensors' chunks are stored. 0 in a file without `steps/kept`."""
+    paths = kept_axis_datasets(f)
+    if not paths:
+        return 0
+    t = readable_steps(f) if t is None else t
+    kept = f["steps/kept"]
+    k = min(f[p].shape[0] for p in paths)
+    idx = kept[:k] if k else np.zeros(0, dtype=np.int64)
+    k = int(np.searchsorted(idx, t)) if k else 0
+    for p in paths:
+        ds = f[p]
+        if ds.chunks is not None and all(x > 0 for x in ds.shape[1:]):
+            k = min(k, _first_unstored(ds, k))
+    return k
+
+
 class Tokens:
-    """The /tokens group: labels and, optionally, modality, camera, readout and mask; for an
-    encoder-decoder model, `decoder` = {"label": [Q labels], "readout": q} describes its Q decoder
-    queries (`/tokens/decoder`, FORMAT.md)."""
+    """The /tokens group: labels and, optionally, modality, camera, readout, mask, step offsets,
+    patches (and the patch grid) and chunk indices (the position of each action token in a
+    predicted chunk, -1 for the others); for an encoder-decoder model, `decoder` = {"label": [Q
+    labels], "readout": q} describes its Q decoder queries (`/tokens/decoder`, FORMAT.md)."""
 
     def __init__(
         self,
@@ -235,6 +320,7 @@ class Tokens:
         patch: Optional[Sequence[Sequence[int]]] = None,
         patch_grid: Optional[Sequence[int]] = None,
         decoder: Optional[Mapping[str, Any]] = None,
+        chunk_index: Optional[Sequence[int]] = None,
     ):
         self.label = [str(x) for x in label]
         n = len(self.label)
@@ -270,6 +356,14 @@ class Tokens:
             if not 0 <= dr < len(dl):
                 raise FormatError(f"tokens: decoder readout {dr} is outside 0..{len(dl) - 1}")
             self.decoder = {"label": dl, "readout": dr}
+        self.chunk_index = None
+        if chunk_index is not None:
+            ci = np.asarray(chunk_index, dtype=np.int64).reshape(-1)
+            if ci.shape != (n,):
+                raise FormatError(f"tokens: `chunk_index` has {ci.size} entries, `label` has {n}")
+            if (ci < -1).any():
+                raise FormatError("tokens: `chunk_index` holds -1 (not an action of the chunk) or positions >= 0")
+            self.chunk_index = ci
 
     def __len__(self) -> int:
         return len(self.label)
@@ -290,6 +384,8 @@ class Tokens:
             out["patch_grid"] = np.asarray(self.patch_grid, dtype=np.int64)
         if self.decoder is not None:
             out["decoder"] = {"label": list(self.decoder["label"]), "readout": self.decoder["readout"]}
+        if self.chunk_index is not None:
+            out["chunk_index"] = self.chunk_index
         return out
 
 
@@ -327,9 +423,21 @@ class EpisodeWriter:
     frames_origin: `upper` or `lower` per camera (a str applies to all cameras).
     names: column names per series, e.g. {"proprio": [...], "action": [...]}.
     attn_dtype: float dtype for attention and gradients (float32 by default).
-    token_mask: steps may have fewer tokens than `tokens` lays out (history that fills up):
-        `append` takes each step's `positions`, writes its attention there (zeros elsewhere) and
-        writes `steps/token_mask`.
+    token_mask: steps may have fewer tokens than `tokens` lays out (history that fills up), or
+        some of them are padding (π0's empty cameras and padded prompt): `append` takes each
+        step's `positions` (its attention is [L, H, k, k] and is written there, zeros elsewhere)
+        or its `mask` ([N], 0 = padding, the attention [L, H, N, N] as it is), and writes
+        `steps/token_mask`.
+    reduced: (HDF5) the file holds reduced steps (FORMAT.md `steps/reduced`): `append` takes each
+        step's reduced datasets (`reduced=`, paths under `steps/reduced/`), and the step's
+        attention and gradients are written only where `keep_full` says so (`append(keep=True)`),
+        into datasets along the kept steps (`steps/kept`). The attrs of `steps/reduced` and of
+        its datasets are given with `set_attrs` before the first step.
+    keep_full: (with `reduced`) some steps keep their full tensors: `steps/kept` and the
+        `attn/<kind>`, `grad/<target>/<kind>` datasets of K entries are made (empty until a step
+        is kept). False: the file holds no attention tensor at all.
+    kept_compression: the filter of the kept full tensors: "gzip" (at `compression_level`),
+        "lzf" (h5py's, several times faster to write), or None.
     durable: (HDF5) write the file under `path` from the start in SWMR mode, readable and
         consistent after every flush (the module's docstring); False: write `path + ".part"`
         and rename it at `close`, nothing readable before (and a killed process leaves nothing
@@ -364,6 +472,9 @@ class EpisodeWriter:
         durable: bool = True,
         flush_interval: float = 1.0,
         fsync: bool = False,
+        reduced: bool = False,
+        keep_full: bool = False,
+        kept_compression: Optional[str] = "gzip",
     ):
         self.path = os.fspath(path)
         if kind is None:
@@ -389,6 +500,18 @@ class EpisodeWriter:
         self.attn_dtype = np.dtype(attn_dtype)
         self.compression_level = compression_level
         self.token_mask = bool(token_mask)
+        self.reduced = bool(reduced)
+        self.keep_full = bool(keep_full)
+        if self.keep_full and not self.reduced:
+            raise FormatError("keep_full is for reduced files (reduced=True); a file of full tensors keeps every step")
+        if self.reduced and kind != "hdf5":
+            raise FormatError(f"{self.path}: reduced steps are written to HDF5 files only (a pickle is written whole "
+                              "at the end, and a π0-size episode does not fit in memory)")
+        if kept_compression not in ("gzip", "lzf", None):
+            raise FormatError(f"kept_compression must be 'gzip', 'lzf' or None, not {kept_compression!r}")
+        self.kept_compression = kept_compression
+        self.kept = 0  # steps whose full tensors are stored (reduced files)
+        self._kept_ds: Dict[str, Any] = {}
         if flush_interval is None or not flush_interval >= 0:
             raise FormatError(f"flush_interval must be a number of seconds >= 0, not {flush_interval!r}")
         self.flush_interval = float(flush_interval)
@@ -437,53 +560,105 @@ class EpisodeWriter:
 
     def append(
         self,
-        attn: Mapping[str, np.ndarray],
-        grad: Mapping[str, Mapping[str, np.ndarray]],
+        attn: Optional[Mapping[str, np.ndarray]],
+        grad: Optional[Mapping[str, Mapping[str, np.ndarray]]],
         series: Optional[Mapping[str, Any]] = None,
         frames: Optional[Mapping[str, np.ndarray]] = None,
         t: Optional[int] = None,
         targets: Optional[Mapping[str, float]] = None,
         positions: Optional[Sequence[int]] = None,
         extra: Optional[Mapping[str, np.ndarray]] = None,
+        reduced: Optional[Mapping[str, np.ndarray]] = None,
+        keep: bool = False,
+        mask: Any = None,
+        grad_rms: Optional[Mapping[str, float]] = None,
     ) -> None:
         """One step. `attn` = {"self": [L, H, N, N]} (or encoder/decoder/cross);
         `grad` = {target: {"self": [L, H, N, N]}}; `series` = {"proprio": [P], "action": [A],
         "action_chunk": [K, A], "action_features": [D], "reward": x, "success": b, ...};
         `frames` = {camera: uint8 [H, W, 3] or [H, W]}; `targets` = {target: its value at this
         step} (-> steps/target/<name>); `positions` (with `token_mask=True`): where this step's
-        k tokens sit among the N, its attention and gradients being [L, H, k, k]."""
+        k tokens sit among the N, its attention and gradients being [L, H, k, k]; `mask` (with
+        `token_mask=True`, instead of `positions`): [N], 0 where the token is padding.
+
+        A reduced file (`reduced=True`): `reduced` = {path under steps/reduced/: this step's
+        array}; `keep` = whether the step's full tensors (`attn`, `grad`, given then) are stored;
+        otherwise `attn` and `grad` may be None, and `grad_rms` = {target: the RMS of the
+        step's gradient entries} says what `steps/grad/<target>/rms` holds (computed from `grad`
+        when it is given)."""
         if self._closed:
             raise FormatError(f"{self.path}: the episode is closed")
         n = len(self.tokens)
         if positions is not None and not self.token_mask:
             raise FormatError(f"step {self.steps}: positions given, but the writer was made without token_mask=True")
-        if self.token_mask and set(attn) != {"self"}:
-            raise FormatError(f"token_mask is for single-stream attention (attn/self), not {sorted(attn)}")
+        if mask is not None and not self.token_mask:
+            raise FormatError(f"step {self.steps}: mask given, but the writer was made without token_mask=True")
+        if mask is not None and positions is not None:
+            raise FormatError(f"step {self.steps}: positions and mask given; a step has one or the other")
         if positions is not None and (len(positions) == 0 or min(positions) < 0 or max(positions) >= n):
             raise FormatError(f"step {self.steps}: positions {list(positions)} outside the {n} tokens 0..{n - 1}")
+        if self.reduced:
+            if reduced is None:
+                raise FormatError(f"step {self.steps}: a reduced file needs each step's reduced datasets (reduced=)")
+            if keep and not self.keep_full:
+                raise FormatError(f"step {self.steps}: keep=True, but the writer was made without keep_full=True")
+            if keep and (attn is None or grad is None):
+                raise FormatError(f"step {self.steps}: keep=True needs the step's attn and grad")
+        elif reduced is not None or keep:
+            raise FormatError(f"step {self.steps}: reduced datasets given, but the writer was made without reduced=True")
+        elif attn is None or grad is None:
+            raise FormatError(f"step {self.steps}: attn and grad are needed (a file of full tensors)")
+        attn = dict(attn or {})
+        grad = dict(grad or {}) if grad is not None else None
+        if self.token_mask and attn and set(attn) != {"self"}:
+            raise FormatError(f"token_mask is for single-stream attention (attn/self), not {sorted(attn)}")
+        if self.reduced and attn and set(attn) != {"self"}:
+            raise FormatError(f"reduced files are of single-stream attention (attn/self), not {sorted(attn)}")
 
         def placed(a):
             a = np.asarray(a, dtype=self.attn_dtype)
             return a if positions is None else place(a, positions, n)
 
         row: Dict[str, np.ndarray] = {}
+        full: Dict[str, np.ndarray] = {}  # the step's attention and gradients, as stored
         for kind, a in attn.items():
             if kind not in _ATTN_KINDS:
                 raise FormatError(f"attn: unknown kind {kind!r}, expected one of {_ATTN_KINDS}")
-            row[f"steps/attn/{kind}"] = placed(a)
-        if set(grad) != set(self.targets):
-            raise FormatError(
-                f"step {self.steps}: gradients for targets {sorted(grad)}, the episode declares {self.targets}"
-            )
-        for target, g in grad.items():
-            if set(g) != set(attn):
+            full[f"steps/attn/{kind}"] = placed(a)
+        if grad is not None:
+            if set(grad) != set(self.targets):
                 raise FormatError(
-                    f"step {self.steps}: grad/{target} has {sorted(g)}, attn has {sorted(attn)}"
+                    f"step {self.steps}: gradients for targets {sorted(grad)}, the episode declares {self.targets}"
                 )
-            for kind, a in g.items():
-                row[f"steps/grad/{target}/{kind}"] = placed(a)
+            for target, g in grad.items():
+                if set(g) != set(attn):
+                    raise FormatError(
+                        f"step {self.steps}: grad/{target} has {sorted(g)}, attn has {sorted(attn)}"
+                    )
+                for kind, a in g.items():
+                    full[f"steps/grad/{target}/{kind}"] = placed(a)
+        if not self.reduced:
+            row.update(full)
+        else:
+            for k, v in reduced.items():
+                parts = str(k).split("/")
+                if "" in parts:
+                    raise FormatError(f"reduced dataset {k!r}: expected a path under steps/reduced/")
+                arr = np.asarray(v)
+                if arr.dtype.kind != "f":
+                    raise FormatError(f"reduced dataset {k!r}: dtype {arr.dtype} is not a float type")
+                row[f"steps/reduced/{k}"] = arr
+            if full:
+                self._check_full(full)
         if self.token_mask:
-            row["steps/token_mask"] = token_mask(positions, n)
+            if mask is not None:
+                m = np.asarray(mask)
+                if m.shape != (n,) or m.dtype.kind not in "biu":
+                    raise FormatError(f"step {self.steps}: mask of shape {m.shape} and dtype {m.dtype}, expected "
+                                      f"[{n}] bool or integer (0 = padding)")
+                row["steps/token_mask"] = (m != 0).astype(np.uint8)
+            else:
+                row["steps/token_mask"] = token_mask(positions, n)
         if targets is not None:
             if set(targets) != set(self.targets):
                 raise FormatError(
@@ -494,7 +669,7 @@ class EpisodeWriter:
         for name, v in (series or {}).items():
             if v is None:
                 continue
-            if name in ("attn", "grad", "relevancy", "target", "token_mask") + EXTRA_GROUPS or (
+            if name in ("attn", "grad", "relevancy", "target", "token_mask", "reduced", "kept") + EXTRA_GROUPS or (
                     "/" in name and not name.startswith("relevancy/")):
                 raise FormatError(f"series name {name!r} is reserved or not a plain name")
             if name == "success":
@@ -533,17 +708,22 @@ class EpisodeWriter:
         # both on a file whose writer never closed it, with the same numbers.
         rms: Dict[str, float] = {}
         for target in self.targets:
-            s2, n_ = 0.0, 0
-            for kind in attn:
-                g = row[f"steps/grad/{target}/{kind}"].astype(np.float64)
-                s2 += float(np.square(g).sum())
-                n_ += g.size
-            rms[target] = (s2 / n_) ** 0.5 if n_ else 0.0
+            if grad_rms is not None and target in grad_rms:
+                rms[target] = float(grad_rms[target])
+            elif grad is not None:
+                s2, n_ = 0.0, 0
+                for kind in attn:
+                    s2_, m_ = _sum_squares(full[f"steps/grad/{target}/{kind}"])
+                    s2 += s2_
+                    n_ += m_
+                rms[target] = (s2 / n_) ** 0.5 if n_ else 0.0
+            else:
+                raise FormatError(f"step {self.steps}: no gradient of target {target!r} and no grad_rms for it")
             row[f"steps/grad/{target}/rms"] = np.asarray(rms[target], dtype=np.float64)
         self._check_row(row)
         if self.kind == "hdf5":
             with self._lock:
-                self._write_row(row)
+                self._write_row(row, full if keep else None)
         else:
             self._rows.append(row)
         for target in self.targets:
@@ -551,8 +731,32 @@ class EpisodeWriter:
                 self._values[target].append(float(row[f"steps/target/{target}"]))
             self._rms[target].append(rms[target])
         self.steps += 1
+        if keep:
+            self.kept += 1
         if self.durable:
             self._maybe_flush()
+
+    def _full_shape(self) -> tuple:
+        """(L, H, N) and the type of a reduced file's full tensors: the `steps/reduced` attrs."""
+        a = self._attrs.get("steps/reduced", {})
+        try:
+            shape = (int(a["layers"]), int(a["heads"]), int(a["tokens"]))
+            dtype = np.dtype(str(a["dtype"]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise FormatError(f"{self.path}: the attrs of steps/reduced (layers, heads, tokens, dtype) are set before "
+                              f"the first step of a reduced file (set_attrs): {e!r} missing") from e
+        return shape, dtype
+
+    def _check_full(self, full: Dict[str, np.ndarray]) -> None:
+        """A reduced file's full tensors have the shape and type its steps/reduced attrs say."""
+        (l, h, n), dtype = self._full_shape()
+        for k, v in full.items():
+            if v.shape != (l, h, n, n):
+                raise FormatError(f"step {self.steps}: {k} has shape {v.shape}; steps/reduced says [L, H, N, N] = "
+                                  f"{[l, h, n, n]}")
+            if v.dtype != dtype:
+                raise FormatError(f"step {self.steps}: {k} is {v.dtype}; steps/reduced says the tensors are {dtype} "
+                                  "(the writer's attn_dtype must be the same)")
 
     def _check_row(self, row: Dict[str, np.ndarray]) -> None:
         keys = tuple(sorted(row))
@@ -598,12 +802,23 @@ class EpisodeWriter:
                     f"step {self.steps}: {k} has per-step shape {v.shape}, earlier steps {self._shapes[k]}"
                 )
 
-    def _write_row(self, row: Dict[str, np.ndarray]) -> None:
+    def _write_row(self, row: Dict[str, np.ndarray], full: Optional[Dict[str, np.ndarray]] = None) -> None:
         if self._failed is not None:
             raise self._failed
         try:
             if not self._ds:
                 self._create(row)
+            if full is not None:
+                # A kept step's full tensors first: where the step is readable (its per-step
+                # datasets stored), so is its entry along the kept steps.
+                k_ = self.kept
+                for k, v in full.items():
+                    ds = self._kept_ds[k]
+                    ds.resize(k_ + 1, axis=0)
+                    ds[k_] = v
+                ds = self._kept_ds["steps/kept"]
+                ds.resize(k_ + 1, axis=0)
+                ds[k_] = self.steps
             for k, v in row.items():
                 ds = self._ds[k]
                 if k.startswith(VARSHAPE_PREFIX) and v.ndim > 0:
@@ -630,12 +845,28 @@ class EpisodeWriter:
                 k,
                 shape=(0,) + v.shape,
                 maxshape=(None,) * (1 + v.ndim) if var else (None,) + v.shape,
-                chunks=(1,) + tuple(max(1, x) for x in v.shape),
+                chunks=step_chunks(v.shape, v.dtype.itemsize),
                 dtype=v.dtype,
                 compression="gzip",
                 compression_opts=self.compression_level,
                 shuffle=True,
             )
+        if self.keep_full:
+            # Along the kept steps (FORMAT.md `steps/kept`): made with the first step, so that a
+            # durable (SWMR) file has them from its start; empty until a step is kept.
+            (l, h, n), dtype = self._full_shape()
+            shape = (l, h, n, n)
+            filt: Dict[str, Any] = {}
+            if self.kept_compression == "gzip":
+                filt = dict(compression="gzip", compression_opts=self.compression_level, shuffle=True)
+            elif self.kept_compression == "lzf":
+                filt = dict(compression="lzf", shuffle=True)
+            names = ["steps/attn/self"] + [f"steps/grad/{t}/self" for t in self.targets]
+            for k in names:
+                self._kept_ds[k] = f.create_dataset(k, shape=(0,) + shape, maxshape=(None,) + shape,
+                                                    chunks=step_chunks(shape, dtype.itemsize), dtype=dtype, **filt)
+            self._kept_ds["steps/kept"] = f.create_dataset("steps/kept", shape=(0,), maxshape=(None,), chunks=(1,),
+                                                           dtype=np.int64)
         if self.durable:
             self._write_statics(f)
 
@@ -741,18 +972,27 @@ class EpisodeWriter:
 
     def set_attrs(self, path: str, **attrs: Any) -> None:
         """Attributes to write on `path` (a group or a dataset of the file, e.g.
-        "steps/spatial"): str, int, float, bool, or a list of str. Given before the first step,
+        "steps/spatial"): str, int, float, bool, a list of str, or a list (or 1-d array) of int. Given before the first step,
         they are written with it (durable HDF5: in every file, a crashed one too); given later,
         at once (durable HDF5: on a group or dataset the file has) or at the end (otherwise)."""
         for k, v in attrs.items():
-            if isinstance(v, (list, tuple)):
+            if isinstance(v, np.ndarray):
+                if v.dtype.kind not in "iu" or v.ndim != 1:
+                    raise FormatError(f"attr {k!r} of {path}: an array attr is a 1-d integer array, not "
+                                      f"{v.ndim}-d {v.dtype}")
+                v = np.asarray(v, dtype=np.int64)
+            elif isinstance(v, (list, tuple)) and v and all(
+                    isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_)) for x in v):
+                v = np.asarray(v, dtype=np.int64)
+            elif isinstance(v, (list, tuple)):
                 if not all(isinstance(x, str) for x in v):
-                    raise FormatError(f"attr {k!r} of {path}: a list attr holds str only")
+                    raise FormatError(f"attr {k!r} of {path}: a list attr holds str only (or int only)")
                 v = [str(x) for x in v]
             elif isinstance(v, (np.integer, np.floating, np.bool_)):
                 v = v.item()
-            elif not isinstance(v, (str, int, float, bool)):
-                raise FormatError(f"attr {k!r} of {path}: {type(v).__name__} is not str, int, float, bool or a list of str")
+            elif not isinstance(v, (str, int, float, bool, np.ndarray)):
+                raise FormatError(f"attr {k!r} of {path}: {type(v).__name__} is not str, int, float, bool, a list of "
+                                  "str or of int")
             self._attrs.setdefault(path, {})[k] = v
         if self.durable and self._ds and not self._closed and self._failed is None:
             # After the first step (SWMR): written at once (HDF5 lets a SWMR writer change
