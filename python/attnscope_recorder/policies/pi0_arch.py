@@ -340,7 +340,8 @@ def time_embedding(t: torch.Tensor, d: int, min_period: float, max_period: float
 
 class Denoise(nn.Module):
     """One flow step as a full pass over all N tokens (the recorded call): the layers of the
-    policy, no parameters of its own."""
+    policy, no parameters of its own. Returns what `Pi0Policy.forward` returns, for the chunk
+    after this step (x + dt * v)."""
 
     def __init__(self, policy: "Pi0Policy"):
         super().__init__()
@@ -359,7 +360,9 @@ class Denoise(nn.Module):
             h_p, h_s = layer(h_p, h_s, bias, rot)
         h_s = pol.expert_norm(h_s)
         v = pol.action_out_proj(h_s[:, -pol.cfg.chunk:])
-        return {"velocity": v, "token_mask": full_pad}
+        actions = x + (-1.0 / pol.cfg.flow_steps) * v
+        a = actions[..., : pol.cfg.env_action_dim]
+        return {"actions": actions, "action_chunk": a, "action": a[:, 0], "velocity": v, "token_mask": full_pad}
 
 
 class Pi0Policy(nn.Module):
@@ -468,23 +471,15 @@ class Pi0Policy(nn.Module):
         prefix, pad, blocks = self.embed_prefix(images, image_masks, lang, lang_mask)
         if self.flow == "last":
             x, t = self._cached_steps(prefix.detach(), pad, blocks, state, noise, cfg.flow_steps - 1)
+            return self.denoise(prefix, pad, blocks, state, x.detach(), t)
+        x = noise
+        t = torch.ones(b, device=state.device)
+        for k in range(cfg.flow_steps):
             out = self.denoise(prefix, pad, blocks, state, x.detach(), t)
-            actions = x.detach() + dt * out["velocity"]
-        else:
-            x = noise
-            t = torch.ones(b, device=state.device)
-            for k in range(cfg.flow_steps):
-                out = self.denoise(prefix, pad, blocks, state, x.detach(), t)
-                actions = x.detach() + dt * out["velocity"]
-                if on_flow_step is not None:
-                    on_flow_step(k, self._result(actions, out))
-                x, t = actions.detach(), t + dt
-        return self._result(actions, out)
-
-    def _result(self, actions, out):
-        a = actions[..., : self.cfg.env_action_dim]
-        return {"actions": actions, "action_chunk": a, "action": a[:, 0], "velocity": out["velocity"],
-                "token_mask": out["token_mask"]}
+            if on_flow_step is not None:
+                on_flow_step(k, out)
+            x, t = out["actions"].detach(), t + dt
+        return out
 
 
 # ---- inputs ----------------------------------------------------------------------------------
