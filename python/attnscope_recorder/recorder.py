@@ -393,7 +393,26 @@ class Recorder:
                     film[t.name] = f
         rec_attn: Dict[str, np.ndarray] = {}
         rec_grad: Dict[str, Dict[str, np.ndarray]] = {t.name: {} for t in self.targets}
-        if self.reduce is not None:
+        fused = None
+        n_tok = int(attn[0].shape[-1]) if attn else 0
+        mask = self._mask(out, taps, n_tok) if self.token_mask_fn is not None else None
+        if self.reduce is not None and self.reduce.fuse == "device":
+            # The heads fused where the tensors are (fuse.py); the full tensors come to the host
+            # only for a step that keeps them.
+            from .fuse import fuse_step
+
+            dt = self.reduce.dtype
+            if self.token_positions is not None:
+                raise RecorderError("Reduce(fuse='device') with token_positions=: not supported (use fuse='core')")
+            ro = self.writer.tokens.readout if self.writer is not None else n_tok - 1
+            fused = fuse_step(attn, {t.name: grads[t.name] for t in self.targets}, ro, dt, mask)
+            # (The previous step was handed on when this one began: this step's index is the count.)
+            if self.writer is not None and self.reduce.keeps(self._submitted):
+                rec_attn["self"] = tensors_to_numpy(attn, dt)
+                for t in self.targets:
+                    rec_grad[t.name]["self"] = tensors_to_numpy(grads[t.name], dt)
+            caps, grads = [], {}
+        elif self.reduce is not None:
             # Rounded to the stored type at once, layer by layer (no float32 stack of a π0 step);
             # the torch tensors are let go of (the step holds its NumPy copies only).
             dt = self.reduce.dtype
@@ -420,12 +439,11 @@ class Recorder:
                     raise RecorderError(f"{kind} layers have different attention shapes {shapes}") from e
         del attn
         series = {k: to_numpy(v) for k, v in series_values(self.series_fns, out, taps).items()}
-        positions = self._positions(rec_attn["self"].shape[-1]) if "self" in rec_attn else None
-        mask = self._mask(out, taps, rec_attn["self"].shape[-1]) if self.token_mask_fn is not None else None
+        positions = self._positions(n_tok) if "self" in self.kinds else None
         self.last = StepRecord(attn=rec_attn, grad=rec_grad, targets=values, series=series,
                                positions=positions, tensors=caps, grads=grads, spatial=spatial, film=film,
                                inputs=replay[0] if replay else {}, replay_action=replay[1] if replay else None,
-                               mask=mask)
+                               mask=mask, fused=fused)
         self.steps_recorded += 1
         if self.writer is not None:
             self._pending = self.last
@@ -538,6 +556,22 @@ class Recorder:
                      targets=p.targets, positions=p.positions, extra=self._extra(p), mask=p.mask)
             return
         n = len(w.tokens)
+        keep = self.reduce.keeps(index)
+        if p.fused is not None:
+            # Heads fused on the policy's device (fuse.py): the core's rows of the fused maps.
+            from .fuse import reduce_fused
+
+            if index == 0:
+                self._set_layout(p.fused.attention_rows.shape[0], p.fused.attention_rows.shape[1], n)
+            if p.fused.n != n:
+                raise RecorderError(f"step {index}: attention over {p.fused.n} tokens, the episode's layout has {n}")
+            rows = reduce_fused(p.fused, w.tokens.readout, self.reduce)
+            full = keep and "self" in p.attn
+            w.append({"self": p.attn["self"]} if full else None,
+                     {t: {"self": g["self"]} for t, g in p.grad.items()} if full else None,
+                     series=series, frames=p.env["frames"], t=p.env["t"], targets=p.targets, extra=self._extra(p),
+                     reduced=rows, keep=full, mask=p.mask if w.token_mask else None, grad_rms=p.fused.rms)
+            return
         attn, grad = p.attn["self"], {t: g["self"] for t, g in p.grad.items()}
         if p.positions is not None:
             attn = place(attn, p.positions, n)
@@ -546,19 +580,21 @@ class Recorder:
         if attn.shape[-1] != n:
             raise RecorderError(f"step {index}: attention over {attn.shape[-1]} tokens, the episode's layout has {n}")
         if index == 0:
-            lay = reduced_layout(attn.shape[0], attn.shape[1], n, w.tokens.readout, [t.name for t in self.targets],
-                                 self.reduce)
-            w.set_attrs("steps/reduced", **lay["group"])
-            for path, attrs in lay["datasets"].items():
-                if attrs:
-                    w.set_attrs(f"steps/reduced/{path}", **attrs)
-            self._layout = lay
-        present = present_of(mask, None)
-        rows = reduce_step(attn, grad, w.tokens.readout, self.reduce, present)
-        keep = self.reduce.keeps(index)
+            self._set_layout(attn.shape[0], attn.shape[1], n)
+        rows = reduce_step(attn, grad, w.tokens.readout, self.reduce, present_of(mask, None))
         w.append({"self": attn}, {t: {"self": g} for t, g in grad.items()}, series=series, frames=p.env["frames"],
                  t=p.env["t"], targets=p.targets, extra=self._extra(p), reduced=rows, keep=keep,
                  mask=mask if w.token_mask else None)
+
+    def _set_layout(self, layers: int, heads: int, n: int) -> None:
+        """The attrs of `steps/reduced` and of its datasets (the core's layout), before step 0."""
+        w = self.writer
+        lay = reduced_layout(layers, heads, n, w.tokens.readout, [t.name for t in self.targets], self.reduce)
+        w.set_attrs("steps/reduced", **lay["group"])
+        for path, attrs in lay["datasets"].items():
+            if attrs:
+                w.set_attrs(f"steps/reduced/{path}", **attrs)
+        self._layout = lay
 
     def _extra(self, p: StepRecord) -> Dict[str, np.ndarray]:
         """The step's replay inputs, spatial maps and FiLM attribution as writer datasets."""

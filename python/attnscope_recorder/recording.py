@@ -41,6 +41,8 @@ class StepRecord:
     env: what `Recorder.log` added: frames, per-step series, t.
     mask: [N] uint8, 0 at the tokens that are padding at this step (`Recorder(token_mask=...)`),
         or None.
+    fused: the step's heads fused on the policy's device (`Reduce(fuse="device")`: a
+        `fuse.FusedStep`), or None.
     """
 
     attn: Dict[str, np.ndarray]
@@ -56,6 +58,7 @@ class StepRecord:
     replay_action: Optional[np.ndarray] = None
     env: Dict[str, Any] = field(default_factory=lambda: {"series": {}, "frames": {}, "t": None})
     mask: Optional[np.ndarray] = None
+    fused: Any = None
 
     def __getitem__(self, key: str) -> Any:
         if key in {f.name for f in fields(self)}:

@@ -24,7 +24,7 @@ ROOT = "attnscope_recorder"
 # name left out; "" is the package's __init__). A new module must be placed here.
 LAYERS = [
     ("leaves", ["_version", "errors"]),
-    ("recorder", ["", "capture", "capture.*", "targets", "recording", "checks", "writer", "spatial", "reduce",
+    ("recorder", ["", "capture", "capture.*", "targets", "recording", "checks", "writer", "spatial", "reduce", "fuse",
                   "recorder", "relevancy", "replay", "faithfulness"]),
     ("policies and adapters", ["policies", "policies.*", "encoders", "encoders.*", "baku_repo", "lerobot"]),
     ("environments and rollouts", ["libero", "libero.*", "baku_eval", "lerobot_eval"]),
