@@ -120,7 +120,7 @@ else
   fi
   install_core "$VB"
   set +e
-  "$VB/bin/python" -m pytest -q -rs -p no:cacheprovider tests/test_baku_eval.py tests/test_libero_rollout.py tests/test_libero_expert.py  # not in the stamp
+  "$VB/bin/python" -m pytest -q -rs -p no:cacheprovider tests/test_baku_eval.py tests/test_libero_rollout.py tests/test_libero_expert.py tests/test_pi0_libero.py  # not in the stamp
   rc=$?
   set -e
   [ "$rc" = 0 ] || exit "$rc"

@@ -9,14 +9,18 @@ imports every module alone in a fresh interpreter):
    `_version`.
 2. the recorder, knowing no policy family: `capture` (module selection, hooks, the MHA
    forward), `targets` (targets, series, taps), `recording` (`StepRecord`, one step), `checks`
-   (degenerate targets), `writer` (FORMAT.md), `spatial` (image-space maps), `recorder`
+   (degenerate targets), `writer` (FORMAT.md), `reduce` (steps reduced by attnscope's core,
+   on a worker thread) and `fuse` (heads fused on the policy's device), `spatial` (image-space
+   maps), `recorder`
    (`Recorder`, which puts them together), `relevancy` (the NumPy reference), `replay` (a
    recorded step run again, with tokens knocked out) and `faithfulness` (which map is right,
    taking a `Recorder`).
-3. policies and their adapters: `policies` (`baku_arch`, the bundled policy), `encoders`
+3. policies and their adapters: `policies` (`baku_arch`, the bundled policy; `pi0_arch`, a
+   π0-shaped one), `encoders`
    (MiniLM), `baku_repo` (BAKU's own code); each makes the `Recorder` of its policy.
 4. environments and rollouts: `libero` (`env`, the leaf of LIBERO's set-up; `rollout`,
-   `evaluate`, `expert`, `demos`, `train`) and `baku_eval` (BAKU's evaluation, recorded).
+   `evaluate`, `expert`, `demos`, `train`; `pi0`, the π0-shaped policy's rollouts, and `remote`,
+   an env in another interpreter) and `baku_eval` (BAKU's evaluation, recorded).
 
 The names below are imported on first use (`from attnscope_recorder import Recorder`), so that
 importing one module of a lower layer (`attnscope_recorder.relevancy`, `.errors`) imports only
@@ -42,6 +46,7 @@ _LAZY = {
     "Target": "targets",
     "select_modules": "capture.select",
     "Recorder": "recorder",
+    "Reduce": "reduce",
 }
 
 __all__ = [
@@ -52,6 +57,7 @@ __all__ = [
     "FORMAT_VERSION",
     "Recorder",
     "RecorderError",
+    "Reduce",
     "SetupError",
     "UsageError",
     "StepRecord",

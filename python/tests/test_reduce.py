@@ -260,3 +260,60 @@ def test_bad_requests_are_refused_by_name(tmp_path):
             with torch.no_grad():
                 pol(torch.randn(1, N, 6))
         rec.stop_episode()
+
+
+def test_a_reduced_recording_killed_at_random_moments_keeps_its_flushed_steps(tmp_path):
+    """A reduced recording (worker thread, kept steps) killed by SIGKILL at random moments: the
+    file opens with the steps it holds whole, each equal to a clean recording's, and the kept
+    entries it holds are the clean recording's."""
+    import random
+    import signal
+    import time
+
+    xs = inputs(steps=30, seed=4)
+    ref_path = record(tmp_path / "ref.h5", Reduce(extra_readouts=[3], keep=3), xs)
+
+    def rollout(path):
+        torch.manual_seed(0)
+        pol = NanoPolicy(n=N)
+        rec = Recorder(pol, layers="blocks.*.attn", targets=TARGETS, reduce=Reduce(extra_readouts=[3], keep=3),
+                       token_mask=lambda out: MASK)
+        with rec:
+            rec.begin_episode(str(path), tokens=LABELS, flush_interval=0.05)
+            for x in xs:
+                with torch.no_grad():
+                    pol(x)
+                rec.log(action=np.zeros(7, dtype=np.float32))
+                time.sleep(0.02)
+            rec.end_episode()
+
+    t0 = time.monotonic()
+    rollout(tmp_path / "timing.h5")
+    seconds = time.monotonic() - t0
+    rnd = random.Random(5)
+    seen = []
+    with h5py.File(ref_path, "r") as ref:
+        for trial in range(8):
+            path = tmp_path / f"kill{trial}.h5"
+            pid = os.fork()
+            if pid == 0:
+                try:
+                    rollout(path)
+                finally:
+                    os._exit(0)
+            time.sleep(rnd.uniform(0.1, seconds))
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            if not path.exists():
+                seen.append(None)
+                continue
+            with h5py.File(path, "r", swmr=True) as f:
+                t, k = readable_steps(f), readable_kept(f)
+                seen.append((t, k))
+                assert k == len([s for s in range(t) if s % 3 == 0]), (trial, t, k)
+                for name in ("readout/5/action/chefer_mean", "readout/3/raw", "received", "readout/5/attention"):
+                    np.testing.assert_array_equal(f["steps/reduced/" + name][:t], ref["steps/reduced/" + name][:t])
+                np.testing.assert_array_equal(f["steps/kept"][:k], ref["steps/kept"][:k])
+                np.testing.assert_array_equal(f["steps/attn/self"][:k], ref["steps/attn/self"][:k])
+                np.testing.assert_array_equal(f["steps/grad/action/self"][:k], ref["steps/grad/action/self"][:k])
+    assert sum(1 for s in seen if s and s[0] > 0) >= 4, seen
