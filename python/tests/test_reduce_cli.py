@@ -2,7 +2,9 @@
 `steps/reduced`), give the same numbers in the inspector: `attnscope relevancy --json` for every
 method, head weighting, fusion, start layer and layer it offers, `summary`, and `diff` of the
 two files, within the stated bound (a reduced row is the core's float64 row rounded to float32:
-at most 2^-24 of each entry, relative, plus the float32 rounding of what is computed from it).
+at most 2^-24 of each entry, relative, plus the float32 rounding of what is computed from it);
+and the inspector's screen (`print`: its relevancy panes, character for character) of every
+step, method and head weighting.
 
 The policy is a π0-shaped one at a small size (3 cameras of 2 x 2 patches, the third empty;
 padded language; a state token; 6 action tokens), so the padding (token mask) and the extra
@@ -155,3 +157,25 @@ def test_summary_and_diff_are_the_same_both_ways(pair):
         d = _run([binary, "diff", full, red, "--format", "json", "--method", method, "--heads", heads])
         diffs = [v for k, v in numbers(d) if k.endswith("_diff")]
         assert diffs and max(abs(v) for v in diffs) <= 1e-6, f"diff {method}/{heads}"
+
+
+def test_the_inspectors_relevancy_panes_are_the_same_both_ways(pair):
+    """`attnscope print`: the inspector's screen of each step, method and head weighting; its
+    relevancy panes (the token heatmap and the modality share plot, the screen's left column)
+    are the same characters both ways. (The right column lists the file: its name and meta.)"""
+    binary, full, red = pair
+    for step, method, heads in itertools.product(range(STEPS), ("chefer", "rollout", "raw", "grad-rollout", "gradcam"),
+                                                 ("mean", "gradnorm", "max")):
+        screens = []
+        for path in (full, red):
+            p = subprocess.run([binary, "print", path, "--step", str(step), "--method", method, "--heads", heads,
+                                "--color", "never", "--width", "160", "--height", "48"],
+                               capture_output=True, text=True, timeout=120)
+            assert p.returncode == 0, p.stderr
+            lines = p.stdout.splitlines()
+            cut = lines[1].index("┐┌") + 1  # the left column's right edge
+            screens.append([line[:cut] for line in lines[1:]])
+        a, b = screens
+        assert len(a) == len(b) > 20
+        bad = [i for i, (x, y) in enumerate(zip(a, b)) if x != y]
+        assert not bad, f"step {step} {method}/{heads}: lines {bad[:5]} differ:\n{a[bad[0]]}\n{b[bad[0]]}"
