@@ -527,3 +527,49 @@ fn the_sink_report_is_the_same_from_the_reduced_rows_and_from_the_full_tensors()
     assert!(text.contains("sinks out ("), "{text}");
     assert!(text.contains("sinks out: "), "{text}");
 }
+
+#[test]
+fn an_action_token_chosen_as_the_readout_is_served_from_its_reduced_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = make(dir.path());
+    let n = 44;
+    let a = n - 5;
+    let full = open(&path);
+    let ro = readout_at(&full, a);
+    let want: Vec<ndarray::Array1<f64>> = (0..5)
+        .map(|s| full_row(&full, s, "action", &Params::DEFAULT, &ro))
+        .collect();
+    let label = analysis::token_labels(&full)[a].clone();
+    drop(full);
+    add_reduced(&path, n - 1, &[a]);
+    keep_only(&path, &[]);
+    let mut ep = open(&path);
+    assert_eq!(analysis::set_readout(&mut ep, &label), Ok(a), "{label}");
+    assert_eq!(analysis::readout_of(&ep), Some(a));
+    let tl = analysis::timeline(&ep, "action", &Params::DEFAULT, |_, _| true)
+        .unwrap()
+        .unwrap();
+    for (s, w) in want.iter().enumerate() {
+        assert_close(
+            tl.rows.row(s).as_slice().unwrap(),
+            w.as_slice().unwrap(),
+            &format!("readout {label} step {s}"),
+        );
+    }
+    // By index too; a map its reduced rows do not hold is said not held.
+    assert_eq!(analysis::set_readout(&mut ep, &a.to_string()), Ok(a));
+    let p = Params {
+        heads: attnscope::relevancy::Heads::Max,
+        ..Params::DEFAULT
+    };
+    assert!(matches!(
+        analysis::timeline(&ep, "action", &p, |_, _| true),
+        Err(AnalysisError::NotHeld { .. })
+    ));
+    // Wrong choices name what would do.
+    let e = analysis::set_readout(&mut ep, "44").unwrap_err();
+    assert!(e.contains("below 44"), "{e}");
+    let e = analysis::set_readout(&mut ep, "no such token").unwrap_err();
+    assert!(e.contains("no token has that label"), "{e}");
+    assert_eq!(analysis::readout_of(&ep), Some(a));
+}

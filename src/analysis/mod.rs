@@ -26,7 +26,7 @@ pub use groups::{modality_shares, token_groups, Shares};
 pub use maps::{step_maps, StepMap, StepResult};
 pub use readout::{
     chosen_target, main_targets, method_named, methods, query_labels, readout, readout_of,
-    token_labels, Readout,
+    set_readout, token_labels, Readout,
 };
 pub use step::{
     block_row, full_matrix, layer_attention, precomputed_rows, read_step, readout_row, step_row,

@@ -59,6 +59,51 @@ pub fn token_labels(ep: &Episode) -> Vec<String> {
         .collect()
 }
 
+/// Makes another token the readout (`--readout`): a token index, or a token's label (`action
+/// 3`: one action index of a predicted chunk). A reduced recording serves the rows it holds for
+/// that readout (its extra readouts: FORMAT.md `steps/reduced`); the rest is computed from the
+/// full tensors where the file keeps them, or said not held. Returns the token's index.
+pub fn set_readout(ep: &mut Episode, spec: &str) -> Result<usize, String> {
+    if ep.decoder_tokens.is_some() {
+        return Err(format!(
+            "--readout {spec}: an encoder-decoder episode's readout is a decoder query; only a \
+             single-stream episode's readout token can be chosen"
+        ));
+    }
+    let labels = token_labels(ep);
+    let Some(t) = ep.tokens.as_mut() else {
+        return Err(format!("--readout {spec}: this episode has no tokens"));
+    };
+    let n = t.len();
+    let i = match spec.trim().parse::<usize>() {
+        Ok(i) if i < n => i,
+        Ok(i) => return Err(format!("--readout {i}: a token index below {n}")),
+        Err(_) => {
+            let found: Vec<usize> = (0..n).filter(|&i| labels[i] == spec.trim()).collect();
+            match found[..] {
+                [i] => i,
+                [] => {
+                    return Err(format!(
+                        "--readout {spec}: no token has that label (a token index 0..{}, or a \
+                         label such as {:?})",
+                        n.saturating_sub(1),
+                        labels.last().cloned().unwrap_or_default()
+                    ))
+                }
+                _ => {
+                    return Err(format!(
+                        "--readout {spec}: {} tokens have that label (give the index: {:?})",
+                        found.len(),
+                        found
+                    ))
+                }
+            }
+        }
+    };
+    t.readout = i;
+    Ok(i)
+}
+
 /// The labels of the rows of a full relevancy matrix: the decoder queries of an
 /// encoder-decoder model, the tokens otherwise.
 pub fn query_labels(ep: &Episode) -> Vec<String> {

@@ -131,6 +131,10 @@ pub struct PrintArgs {
     /// The attention sinks left out of the heatmaps and shares, renormalised (the key `x`).
     #[arg(long)]
     pub sinks_out: bool,
+    /// Another token as the readout: its index, or its label (`action 3`: one action index of
+    /// a predicted chunk).
+    #[arg(long, value_name = "TOKEN")]
+    pub readout: Option<String>,
 }
 
 #[derive(Args, Debug, Default)]
@@ -265,6 +269,10 @@ pub struct RelevancyArgs {
     /// The whole relevancy matrix, untouched, instead of the readout row.
     #[arg(long)]
     pub full: bool,
+    /// Another token as the readout: its index, or its label (`action 3`: one action index of
+    /// a predicted chunk).
+    #[arg(long, value_name = "TOKEN")]
+    pub readout: Option<String>,
     /// Instead: the image-space map of this camera at each step asked for (`--step`).
     #[arg(long, value_name = "CAMERA", conflicts_with = "full")]
     pub spatial: Option<String>,

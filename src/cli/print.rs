@@ -13,7 +13,10 @@ use super::open::theme;
 use super::{out, unreadable, Failure};
 
 pub fn run(a: &PrintArgs) -> Result<u8, Failure> {
-    let ep = episode::open_one(&a.file)?;
+    let mut ep = episode::open_one(&a.file)?;
+    if let Some(r) = &a.readout {
+        attnscope::analysis::set_readout(&mut ep, r).map_err(super::usage)?;
+    }
     let r = Request {
         steps: Steps::Cursor(a.step),
         target: a.target.clone(),

@@ -10,7 +10,10 @@ use super::request::listed;
 use super::{out, warn, Bar, Failure};
 
 pub fn run(a: &RelevancyArgs) -> Result<u8, Failure> {
-    let ep = episode::open_one(&a.file)?;
+    let mut ep = episode::open_one(&a.file)?;
+    if let Some(r) = &a.readout {
+        attnscope::analysis::set_readout(&mut ep, r).map_err(super::usage)?;
+    }
     let spatial = a
         .spatial
         .as_ref()
