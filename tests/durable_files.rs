@@ -252,6 +252,44 @@ fn a_file_a_writer_extends_is_read_as_it_grows() {
         .starts_with("still being written (pid"));
     let s4 = first.read_step(4, Some("action")).unwrap();
     first.release();
+    // `info` and `summary` on it: the steps so far, and that it is being written.
+    let bin = env!("CARGO_BIN_EXE_attnscope");
+    let info = Command::new(bin)
+        .args(["info", "--json"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(info.status.success(), "{info:?}");
+    let v: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
+    let v = if v.is_array() { v[0].clone() } else { v };
+    assert_eq!(v["steps"], 5, "{v}");
+    assert_eq!(v["completeness"], "live", "{v}");
+    assert!(v["incomplete"]["line"]
+        .as_str()
+        .unwrap()
+        .starts_with("no, being written: 5 steps so far (pid"));
+    let text = Command::new(bin).arg("info").arg(&path).output().unwrap();
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(
+        text.contains("complete      no, being written: 5 steps so far"),
+        "{text}"
+    );
+    let summary = Command::new(bin)
+        .arg("summary")
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(summary.status.success(), "{summary:?}");
+    let text = String::from_utf8_lossy(&summary.stdout);
+    let row = text
+        .lines()
+        .find(|l| l.contains("live.h5"))
+        .unwrap_or_default();
+    assert!(
+        row.split_whitespace().nth(1) == Some("5") && row.contains(" live "),
+        "{text}"
+    );
+    assert!(text.contains("1 incomplete (their steps so far)"), "{text}");
     assert_eq!(said("steps 7"), "flushed 12");
     // The episode opened before: its steps, read again after the file grew.
     assert_eq!(first.read_step(4, Some("action")).unwrap(), s4);

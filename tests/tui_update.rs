@@ -827,3 +827,34 @@ fn the_pair_screen_computes_both_sides_for_new_parameters() {
     assert!(!t.contains("computing…"), "{t}");
     assert_eq!(t.matches("raw·mean").count(), 2, "{t}");
 }
+
+/// Recordings that did not finish (FORMAT.md, "Recordings that stopped"): marked in the browser
+/// (`◌` before the task), the selected one's reason at the browser's foot, and a `complete` row
+/// in the episode panel once it is open; a finished one has no mark.
+#[test]
+fn recordings_that_stopped_are_marked_and_say_why() {
+    use common::harness::{settle, text};
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/durable/");
+    let eps: Vec<_> = ["complete.h5", "stopped.h5"]
+        .iter()
+        .map(|n| attnscope::episode::open_one(&format!("{dir}{n}")).unwrap())
+        .collect();
+    let mut a = app(eps, 200, 60);
+    assert_eq!(a.screen(), Screen::Browser);
+    let s = text(&a);
+    assert_eq!(s.matches('◌').count(), 1, "{s}");
+    assert!(s.contains("(/ text, f success, enter open)"), "{s}");
+    keys(&mut a, "j");
+    let s = text(&a);
+    assert!(
+        s.contains("◌ complete: no, stopped after step 8: RuntimeError: the simulation diverged"),
+        "{s}"
+    );
+    keys(&mut a, "<enter>");
+    settle(&mut a);
+    let s = text(&a);
+    assert!(
+        s.contains("│complete no, stopped after step 8: RuntimeError: the simulation"),
+        "{s}"
+    );
+}

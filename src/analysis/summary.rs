@@ -31,6 +31,9 @@ pub struct EpisodeSummary {
     pub steps: usize,
     pub success: Option<bool>,
     pub first_success_step: Option<usize>,
+    /// Whether the recording finished: `yes`, `no`, `live` or `-` (not a recording): the
+    /// steps summarised are those the file holds (FORMAT.md, "Recordings that stopped").
+    pub complete: &'static str,
     pub targets: Vec<TargetSummary>,
 }
 
@@ -90,6 +93,7 @@ pub fn summarise_with(
         steps: ep.steps,
         success: ep.succeeded(),
         first_success_step: ep.first_success(),
+        complete: crate::analysis::views::format::completeness(ep),
         targets,
     }))
 }

@@ -3,7 +3,7 @@
 use serde::Serialize;
 
 use super::ordered_map;
-use crate::analysis::views::format::{fold, outcome};
+use crate::analysis::views::format::{completeness, completeness_line, fold, outcome};
 use crate::episode::{Episode, Incomplete, Layout, MetaValue};
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -66,6 +66,8 @@ pub enum AttentionInfo {
 /// A recording that did not finish (FORMAT.md, "Recordings that stopped").
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct IncompleteInfo {
+    /// The line `info` prints (`no, stopped after step 127: ...`).
+    pub line: String,
     /// Why its steps stop, in words.
     pub reason: String,
     /// A writer is still adding steps.
@@ -80,49 +82,12 @@ impl IncompleteInfo {
     pub fn new(ep: &Episode) -> Option<IncompleteInfo> {
         let inc = ep.incomplete.as_ref()?;
         Some(IncompleteInfo {
+            line: completeness_line(ep).unwrap_or_default(),
             reason: inc.reason(),
             live: inc.is_live(),
             last_whole_step: ep.steps.saturating_sub(1),
             detail: inc.clone(),
         })
-    }
-
-    /// `no, stopped after step 127: the writer did not close the file`, or `no, being written:
-    /// 58 steps so far (pid 4242 on host)`, with the step a writer had begun.
-    pub fn line(&self) -> String {
-        let mut s = if self.live {
-            format!(
-                "no, being written: {} steps so far ({})",
-                self.last_whole_step + 1,
-                self.reason
-                    .trim_start_matches("still being written ")
-                    .trim_matches(['(', ')'])
-            )
-        } else {
-            format!(
-                "no, stopped after step {}: {}",
-                self.last_whole_step, self.reason
-            )
-        };
-        if let Some((dataset, n)) = &self.detail.partial {
-            s += &format!(
-                "; {dataset} holds {n} steps (step {} was begun, not finished)",
-                self.last_whole_step + 1
-            );
-        }
-        if self.detail.warnings_recomputed {
-            s += "; the targets' warnings are worked out from the steps there are";
-        }
-        s
-    }
-
-    /// A word for a column: `live` or `no`.
-    pub fn word(&self) -> &'static str {
-        if self.live {
-            "live"
-        } else {
-            "no"
-        }
     }
 }
 
@@ -156,6 +121,8 @@ pub struct EpisodeInfo {
     pub first_success_step: Option<usize>,
     /// Whether the recording finished; what is known of one that did not.
     pub complete: bool,
+    /// `yes`, `no`, `live` or `-` (not a recording).
+    pub completeness: &'static str,
     pub incomplete: Option<IncompleteInfo>,
     pub task_name: Option<String>,
     pub language_instruction: Option<String>,
@@ -253,6 +220,7 @@ impl EpisodeInfo {
             success: ep.succeeded(),
             first_success_step: ep.first_success(),
             complete: ep.is_complete(),
+            completeness: completeness(ep),
             incomplete: IncompleteInfo::new(ep),
             task_name: ep.task_name(),
             language_instruction: ep.language_instruction(),
@@ -278,7 +246,7 @@ impl EpisodeInfo {
         s += &format!("  instruction   {}\n", or_dash(&self.language_instruction));
         s += &format!("  steps         {}\n", self.steps);
         match &self.incomplete {
-            Some(inc) => s += &format!("  complete      {}\n", inc.line()),
+            Some(inc) => s += &format!("  complete      {}\n", inc.line),
             None if self.kind == "episode" => s += "  complete      yes\n",
             None => {}
         }
@@ -451,18 +419,14 @@ pub fn listing(eps: &[EpisodeInfo], files: usize, bytes: u64, unreadable: usize)
             e.steps,
             e.tokens.len(),
             outcome(e.success),
-            match &e.incomplete {
-                Some(inc) => inc.word(),
-                None if e.kind == "episode" => "yes",
-                None => "-",
-            },
+            e.completeness,
             e.task_name.clone().unwrap_or_default()
         );
     }
     let stopped: Vec<&EpisodeInfo> = eps.iter().filter(|e| e.incomplete.is_some()).collect();
     for e in &stopped {
         if let Some(inc) = &e.incomplete {
-            s += &format!("{}: complete {}\n", e.path, inc.line());
+            s += &format!("{}: complete {}\n", e.path, inc.line);
         }
     }
     let ok = eps.iter().filter(|e| e.success == Some(true)).count();

@@ -47,7 +47,7 @@ impl SummaryReport {
                 }
             }
         }
-        let mut s = String::from("path,kind,task_name,steps,success,first_success_step");
+        let mut s = String::from("path,kind,task_name,steps,success,first_success_step,complete");
         for (t, g) in &cols {
             s += &format!(
                 ",{},{}",
@@ -70,7 +70,7 @@ impl SummaryReport {
         };
         for r in rows {
             s += &format!(
-                "{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{}",
                 csv_field(&r.path),
                 r.kind,
                 csv_field(r.task_name.as_deref().unwrap_or("")),
@@ -78,7 +78,8 @@ impl SummaryReport {
                 r.success.map(|b| b.to_string()).unwrap_or_default(),
                 r.first_success_step
                     .map(|b| b.to_string())
-                    .unwrap_or_default()
+                    .unwrap_or_default(),
+                if r.complete == "-" { "" } else { r.complete }
             );
             for (t, g) in &cols {
                 let cell = r
@@ -134,8 +135,8 @@ impl SummaryReport {
             self.heads.name()
         );
         s += &format!(
-            "{:<pw$} {:>6} {:<8} {:>6}  {}\n",
-            "path", "steps", "success", "first", "target: group mean/final ..."
+            "{:<pw$} {:>6} {:<8} {:>6} {:<8}  {}\n",
+            "path", "steps", "success", "first", "complete", "target: group mean/final ..."
         );
         for r in rows {
             let first = r
@@ -143,11 +144,12 @@ impl SummaryReport {
                 .map(|x| x.to_string())
                 .unwrap_or_else(|| "-".into());
             let lead = format!(
-                "{:<pw$} {:>6} {:<8} {:>6}",
+                "{:<pw$} {:>6} {:<8} {:>6} {:<8}",
                 r.path,
                 r.steps,
                 outcome(r.success),
-                first
+                first,
+                r.complete
             );
             if r.targets.is_empty() {
                 s += &format!("{lead}  (no attention)\n");
@@ -184,7 +186,20 @@ impl SummaryReport {
             }
         }
         let ok = rows.iter().filter(|r| r.success == Some(true)).count();
-        s += &format!("total: {} episodes, {} succeeded\n", rows.len(), ok);
+        let short = rows
+            .iter()
+            .filter(|r| matches!(r.complete, "no" | "live"))
+            .count();
+        s += &format!(
+            "total: {} episodes, {} succeeded{}\n",
+            rows.len(),
+            ok,
+            if short > 0 {
+                format!(", {short} incomplete (their steps so far)")
+            } else {
+                String::new()
+            }
+        );
         s
     }
 }

@@ -7,10 +7,14 @@
 //!   (the screen) or in any other measure (a figure's pixels);
 //! - [`outcome`], [`outcome_mark`] and [`outcome_line`]: whether an episode succeeded;
 //! - [`rank_label`], [`gap_label`] and [`standing`]: a map's place in a faithfulness ranking;
-//! - [`fold`]: a metadata value of several lines as one.
+//! - [`fold`]: a metadata value of several lines as one;
+//! - [`completeness`], [`completeness_mark`] and [`completeness_line`]: whether a recording
+//!   finished, and why not.
 //!
 //! Tables of numbers (the command line's text reports, where columns line up) keep a fixed
 //! number of decimals of their own; everything else that shows one number takes [`number`].
+
+use crate::episode::{Episode, Kind};
 
 /// A number for a label: three significant figures, trailing zeros dropped (`0.0123`, `0.5`,
 /// `12.3`; a whole number below 10 000 whole, `1234`); exponent form below 0.01 and from
@@ -125,6 +129,58 @@ pub fn outcome_line(success: Option<bool>, first_success: Option<usize>) -> Stri
         (None, _) => format!("outcome {}", outcome(None)),
         _ => outcome(success).to_string(),
     }
+}
+
+/// Whether an episode's recording finished, in a word for a column: `yes`, `no` (it stopped
+/// short), `live` (a writer is adding steps), `-` (a source that is not a recording).
+pub fn completeness(ep: &Episode) -> &'static str {
+    match &ep.incomplete {
+        Some(i) if i.is_live() => "live",
+        Some(_) => "no",
+        None if ep.kind == Kind::Episode => "yes",
+        None => "-",
+    }
+}
+
+/// The same as a mark, before a name: `●` a writer is adding steps, `◌` the recording stopped
+/// short, nothing for one that finished.
+pub fn completeness_mark(ep: &Episode) -> &'static str {
+    match &ep.incomplete {
+        Some(i) if i.is_live() => "●",
+        Some(_) => "◌",
+        None => "",
+    }
+}
+
+/// Why a recording stops short, as a phrase of its own: `no, stopped after step 127: the writer
+/// did not close the file` (or the exception that stopped it), `no, being written: 58 steps so
+/// far (pid 4242 on host)`, with a step the writer had begun and whether the targets' warnings
+/// were worked out here. `None` for one that finished.
+pub fn completeness_line(ep: &Episode) -> Option<String> {
+    let inc = ep.incomplete.as_ref()?;
+    let last = ep.steps.saturating_sub(1);
+    let reason = inc.reason();
+    let mut s = if inc.is_live() {
+        format!(
+            "no, being written: {} steps so far ({})",
+            ep.steps,
+            reason
+                .trim_start_matches("still being written ")
+                .trim_matches(['(', ')'])
+        )
+    } else {
+        format!("no, stopped after step {last}: {reason}")
+    };
+    if let Some((dataset, n)) = &inc.partial {
+        s += &format!(
+            "; {dataset} holds {n} steps (step {} was begun, not finished)",
+            last + 1
+        );
+    }
+    if inc.warnings_recomputed {
+        s += "; the targets' warnings are worked out from the steps there are";
+    }
+    Some(s)
 }
 
 /// What the Shapley values are called where maps are ranked against them.

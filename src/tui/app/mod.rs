@@ -54,6 +54,14 @@ const STATUS_FOR: Duration = Duration::from_secs(6);
 /// How often the open episode's file is checked for changes.
 const WATCH_EVERY: Duration = Duration::from_secs(2);
 
+/// How often a recording still being written is checked for new steps (FORMAT.md, "Recordings
+/// that stopped"): a `stat` of its file; read again when it changed.
+const FOLLOW_EVERY: Duration = Duration::from_millis(500);
+
+/// How often the writer of a followed recording whose file has not changed is looked for (is
+/// its process still there?).
+const WRITER_EVERY: Duration = Duration::from_secs(5);
+
 /// Everything the app needs besides the episodes.
 pub struct AppConfig {
     pub theme: Theme,
@@ -109,6 +117,9 @@ pub struct App {
     saving: Option<std::sync::mpsc::Receiver<Result<String, SaveError>>>,
     /// When the open file was last checked.
     watched_at: Option<Instant>,
+    /// When the followed recording's file was last checked, and its writer looked for.
+    followed_at: Option<Instant>,
+    writer_at: Option<Instant>,
 }
 
 impl App {
@@ -149,6 +160,8 @@ impl App {
             saver: Arc::from(cfg.saver),
             saving: None,
             watched_at: None,
+            followed_at: None,
+            writer_at: None,
         };
         if single {
             app.open(0);

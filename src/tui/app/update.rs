@@ -272,6 +272,15 @@ impl App {
                 self.status.at = None;
             }
         }
+        // A recording still being written: followed, its new steps read as they come.
+        if self.episode().is_some_and(follows)
+            && self
+                .followed_at
+                .is_none_or(|t| now.duration_since(t) >= FOLLOW_EVERY)
+        {
+            self.followed_at = Some(now);
+            self.follow(now);
+        }
         // Every two seconds: has the open episode's file changed on disk? Said at once (and
         // until reloaded), before a read fails on it.
         if self
@@ -279,7 +288,7 @@ impl App {
             .is_none_or(|t| now.duration_since(t) >= WATCH_EVERY)
         {
             self.watched_at = Some(now);
-            if let Some(ep) = self.episode() {
+            if let Some(ep) = self.episode().filter(|e| !follows(e)) {
                 let then = self.caches.get(&ep.address).and_then(|c| c.stamp);
                 let changed = then.is_some() && crate::episode::stamp(&ep.path) != then;
                 if changed && !self.status.stale {
@@ -465,6 +474,83 @@ impl App {
         self.say(format!("reloaded {address}"));
     }
 
+    /// The open recording is followed: when its file changed, it is read again (the steps it
+    /// holds whole now), the cursor staying where it was, or at the last step if it was there;
+    /// the status line says `recording: step 57`, and when the writer closed the file, that it
+    /// is complete. A file that did not change: now and then, whether its writer is still there.
+    fn follow(&mut self, now: Instant) {
+        let Some(idx) = self.current else { return };
+        let ep = self.entries[idx].clone();
+        let then = self.caches.get(&ep.address).and_then(|c| c.stamp);
+        let stamp = crate::episode::stamp(&ep.path);
+        if stamp == then {
+            let due = self
+                .writer_at
+                .is_none_or(|t| now.duration_since(t) >= WRITER_EVERY);
+            if due && ep.is_live() {
+                self.writer_at = Some(now);
+                let gone = ep
+                    .incomplete
+                    .as_ref()
+                    .and_then(|i| i.writer.as_ref())
+                    .is_some_and(|w| {
+                        crate::episode::writer::state(&w.host, w.pid, None, None)
+                            != crate::episode::WriterState::Running
+                    });
+                if gone {
+                    let mut e = ep.clone();
+                    if let Some(w) = e.incomplete.as_mut().and_then(|i| i.writer.as_mut()) {
+                        w.state = crate::episode::WriterState::Gone;
+                    }
+                    self.entries[idx] = e;
+                    let line = views::format::completeness_line(&self.entries[idx]);
+                    self.say(line.unwrap_or_default());
+                }
+            }
+            return;
+        }
+        // (HDF5 shares a file open twice in a process, stale metadata and all: the old episode
+        // lets go of it first.)
+        ep.release();
+        let fresh = match self.opener.open(&ep.address) {
+            Ok(eps) => eps.into_iter().find(|e| e.address == ep.address),
+            Err(_) => None, // in the middle of a write, say: the next look
+        };
+        let Some(fresh) = fresh else { return };
+        if fresh.steps < ep.steps && !fresh.is_complete() {
+            return; // a partial view: keep what is shown
+        }
+        let at_end = self.playback.step + 1 >= ep.steps;
+        self.forget(&ep.address);
+        self.status.stale = false;
+        self.entries[idx] = fresh;
+        self.browser.refilter(&self.entries);
+        let fresh = self.entries[idx].clone();
+        self.caches.insert(
+            fresh.address.clone(),
+            EpisodeCache {
+                stamp,
+                ..Default::default()
+            },
+        );
+        self.worker.send(Job::Series { ep: fresh.clone() });
+        if at_end {
+            self.playback.step = fresh.steps.saturating_sub(1);
+        }
+        self.playback.step = self.playback.step.min(self.last_step());
+        self.request();
+        if fresh.is_complete() {
+            self.say(format!(
+                "recording finished: {} steps, complete",
+                fresh.steps
+            ));
+        } else if fresh.is_live() {
+            self.say(format!("recording: step {}", fresh.steps.saturating_sub(1)));
+        } else {
+            self.say(views::format::completeness_line(&fresh).unwrap_or_default());
+        }
+    }
+
     pub(super) fn forget(&mut self, address: &str) {
         self.worker.cache.forget(address);
         self.worker.reloads.bump(address);
@@ -491,4 +577,10 @@ impl App {
             cache: self.worker.cache.clone(),
         })
     }
+}
+
+/// Whether an episode is a recording its writer may still be adding steps to: one that did not
+/// finish and was not closed by its writer (FORMAT.md, "Recordings that stopped").
+fn follows(ep: &Episode) -> bool {
+    ep.incomplete.as_ref().is_some_and(|i| !i.closed)
 }

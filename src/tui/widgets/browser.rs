@@ -6,7 +6,7 @@ use ratatui::layout::Rect;
 use ratatui::text::{Line, Span};
 
 use super::util::{panel, put};
-use crate::analysis::views::format::{self, fit, fit_middle};
+use crate::analysis::views::format::{self, completeness_line, completeness_mark, fit, fit_middle};
 use crate::episode::Episode;
 use crate::tui::layout::{browser_capacity, browser_first_row};
 use crate::tui::theme::Theme;
@@ -116,6 +116,11 @@ pub fn draw(
             .task_name()
             .or_else(|| e.language_instruction())
             .unwrap_or_else(|| "—".into());
+        // A recording that stopped short, or is being written, is marked before its task.
+        let task = match completeness_mark(e) {
+            "" => task,
+            mark => format!("{mark} {task}"),
+        };
         let style = if row == b.selected {
             th.selected()
         } else {
@@ -177,11 +182,8 @@ pub fn draw(
     }
     let y = inner.bottom() - 1;
     let cursor = if b.editing { "_" } else { "" };
-    let filter = format!(
-        "filter: {}{}   success: {}   (/ text, f success, enter open)",
-        b.filter, cursor, b.success
-    );
-    put(
+    let filter = format!("filter: {}{}   success: {}   ", b.filter, cursor, b.success);
+    let x = put(
         buf,
         inner,
         inner.x,
@@ -189,6 +191,26 @@ pub fn draw(
         &filter,
         if b.editing { th.warn() } else { th.dim() },
     );
+    // The selected recording, where it did not finish: why (instead of the keys' reminder).
+    let selected = b.visible.get(b.selected).map(|&i| &entries[i]);
+    match selected.and_then(|e| completeness_line(e).map(|l| (e, l))) {
+        Some((e, line)) => {
+            let room = inner.right().saturating_sub(x) as usize;
+            let text = format!("{} complete: {line}", completeness_mark(e));
+            let st = if e.is_live() { th.good() } else { th.warn() };
+            put(buf, inner, x, y, &fit(&text, room), st);
+        }
+        None => {
+            put(
+                buf,
+                inner,
+                x,
+                y,
+                "(/ text, f success, enter open)",
+                th.dim(),
+            );
+        }
+    }
 }
 
 /// The directory (ending in `/`) every address lies under, or `""`: `/d/a.h5` and `/d/e/b.h5`

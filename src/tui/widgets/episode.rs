@@ -6,7 +6,7 @@ use ratatui::style::Style;
 use ratatui::text::{Line, Span};
 
 use super::util::{panel, put};
-use crate::analysis::views::format::{self, fit};
+use crate::analysis::views::format::{self, completeness_line, fit};
 use crate::episode::Episode;
 use crate::tui::theme::Theme;
 
@@ -19,6 +19,9 @@ const KNOWN: [&str; 6] = [
     "suite",
     "checkpoint",
 ];
+
+/// The recorder's attrs of whether the recording finished (FORMAT.md).
+const STATUS: [&str; 3] = ["complete", "stopped", "last_step"];
 
 /// What the episode panel draws.
 pub struct EpisodeProps<'a> {
@@ -81,6 +84,15 @@ fn rows<'a>(th: &Theme, p: &EpisodeProps<'a>) -> Vec<Row<'a>> {
         None => format!("{} steps · no attention", ep.steps),
     };
     rows.push(("data", layout, th.text()));
+    // A recording that did not finish, or is being written.
+    if let Some(line) = completeness_line(ep) {
+        let (key, style) = if ep.is_live() {
+            ("recording", th.good())
+        } else {
+            ("complete", th.warn())
+        };
+        rows.push((key, line, style));
+    }
     if let Some((n, s, why)) = &p.invalid {
         rows.push((
             "invalid",
@@ -94,7 +106,8 @@ fn rows<'a>(th: &Theme, p: &EpisodeProps<'a>) -> Vec<Row<'a>> {
         }
     }
     for (k, v) in &ep.meta {
-        if !KNOWN.contains(&k.as_str()) {
+        // (`complete`, `stopped`, `last_step`: said on the row above)
+        if !KNOWN.contains(&k.as_str()) && !STATUS.contains(&k.as_str()) {
             rows.push(("", format!("{k} = {v}"), th.dim()));
         }
     }

@@ -1,0 +1,90 @@
+//! The real binary in tmux on a recording still being written (FORMAT.md, "Recordings that
+//! stopped"): a writer in another process (tests/fixtures/live_writer.py, the recorder's own
+//! durable writer) adds steps while `attnscope open` shows the file; the steps appear without a
+//! key, the status line says `recording: step N`, and when the writer closes the file it is read
+//! again as complete. Skipped (with a message) where tmux is not installed, except under CI.
+
+#[path = "common/python.rs"]
+mod python;
+#[path = "common/tmux.rs"]
+mod tmux;
+
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+use tmux::{shell, Tmux};
+
+/// The last step the scrubber shows (` step    0/11 ` says 11), if it is on screen.
+fn last_step(pane: &str) -> Option<usize> {
+    let rest = pane.lines().find_map(|l| l.strip_prefix(" step "))?;
+    let slash = rest.find('/')?;
+    rest[slash + 1..].split_whitespace().next()?.parse().ok()
+}
+
+#[test]
+fn the_inspector_follows_a_recording_as_it_is_written() {
+    if !tmux::available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("live.h5");
+    let script = tmux::root().join("tests/fixtures/live_writer.py");
+    let mut child = Command::new(python::python())
+        .arg(&script)
+        .arg(&path)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("python");
+    let mut stdin = child.stdin.take().unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut said = |cmd: &str| -> String {
+        writeln!(stdin, "{cmd}").unwrap();
+        stdin.flush().unwrap();
+        let mut line = String::new();
+        out.read_line(&mut line).unwrap();
+        line.trim().to_string()
+    };
+    assert_eq!(said("steps 3"), "flushed 3");
+    let t = Tmux::start("e2e-live", 120, 40, &shell());
+    t.command(&format!(
+        "'{}' open --graphics none '{}'; echo EXIT=$?",
+        tmux::bin(),
+        path.display()
+    ));
+    let pane = t.wait_until("the scrubber at 3 steps", |p| last_step(p) == Some(2));
+    assert!(pane.contains("step    0/"), "{pane}");
+    // Steps the writer adds appear without a key: the scrubber grows, the status says so.
+    let mut waits = Vec::new();
+    for (add, total) in [(5, 8), (4, 12), (6, 18)] {
+        assert_eq!(said(&format!("steps {add}")), format!("flushed {total}"));
+        let flushed = Instant::now();
+        let pane = t.wait_until(&format!("the scrubber at {total} steps"), |p| {
+            last_step(p) == Some(total - 1)
+        });
+        waits.push(flushed.elapsed().as_secs_f64());
+        assert!(
+            pane.contains(&format!("recording: step {}", total - 1)),
+            "{pane}"
+        );
+        // The cursor stays where it was (step 0), the episode panel says it is being written.
+        assert!(pane.contains("step    0/"), "{pane}");
+        assert!(pane.contains("being written"), "{pane}");
+    }
+    eprintln!("new steps on screen after the writer's flush: {waits:.2?} s");
+    // At the last step, the cursor follows the new steps.
+    t.send(&["End"]);
+    t.wait_for("step   17/17");
+    assert_eq!(said("steps 2"), "flushed 20");
+    t.wait_for("step   19/19");
+    // The writer closes the file: it is read again, complete.
+    assert_eq!(said("close"), "closed 20");
+    let _ = child.wait();
+    let pane = t.wait_for("recording finished: 20 steps, complete");
+    assert!(!pane.contains("being written"), "{pane}");
+    t.send(&["q"]);
+    let pane = t.wait_until("the exit status", |p| tmux::exit_code(p).is_some());
+    assert_eq!(tmux::exit_code(&pane), Some(0), "{pane}");
+    t.assert_shell_usable();
+}
