@@ -31,6 +31,13 @@ frames (`libero.train`) was.
 (`task_id -> env.TaskEnv`; default `env.env_factory(suite, size)`, the policy's image size),
 and it returns what it wrote (`Recorded`: the path, the steps, the outcome, the executed
 actions, the faithfulness summary).
+
+A rollout that raises (the simulator, the policy, the recorder; not KeyboardInterrupt) does not
+end the run: its file keeps the steps recorded before, marked incomplete with the exception
+(docs/FORMAT.md, "Recordings that stopped"), the run goes on with the other rollouts, and
+`Recorded.crashed` says why. At the end the command prints a table on stderr (rollout, steps,
+outcome: success, failure or crashed: why; file) and exits with 1 when any rollout crashed.
+A process killed outright (SIGKILL, out of memory) leaves its file with the steps flushed before.
 """
 
 from __future__ import annotations
@@ -64,6 +71,26 @@ class Recorded:
     success: bool
     actions: np.ndarray = field(repr=False)  # [steps, 7], as executed
     faithfulness: Optional[Dict[str, Any]] = field(default=None, repr=False)
+    crashed: Optional[str] = None  # the exception that stopped it: "RuntimeError: ..."
+
+    @property
+    def outcome(self) -> str:
+        if self.crashed is not None:
+            return f"crashed: {self.crashed}"
+        return "success" if self.success else "failure"
+
+
+def table(done: Sequence[Recorded]) -> str:
+    """The run's rollouts, a line each: rollout, steps, outcome, file."""
+    rows = [(f"task {r.task_id} ep {r.episode} (init {r.init})", str(r.steps), r.outcome, r.path or "-")
+            for r in done]
+    head = ("rollout", "steps", "outcome", "file")
+    w = [max(len(x[i]) for x in [head, *rows]) for i in range(3)]
+    lines = [f"{a:<{w[0]}}  {b:>{w[1]}}  {c:<{w[2]}}  {d}" for a, b, c, d in [head, *rows]]
+    crashed = sum(r.crashed is not None for r in done)
+    ok = sum(r.success for r in done)
+    lines.append(f"{len(done)} rollouts: {ok} succeeded, {len(done) - ok - crashed} failed, {crashed} crashed")
+    return "\n".join(lines)
 
 
 def untrained_note(seed: int) -> str:
@@ -131,12 +158,22 @@ def record(policy: Any, task_ids: Sequence[int], out: str, *, env_factory: Optio
              f"mujoco {libero_env.version('mujoco')}, torch {torch.__version__}")
 
     for tid in task_ids:
-        env, task, init_states, _ = make(int(tid))
+        try:
+            env, task, init_states, _ = make(int(tid))
+        except Exception as e:  # the task's env did not build: each of its rollouts crashed
+            why = _why(e)
+            if log is not None:
+                print(f"[{suite} task {tid}] the environment failed: {why}", file=log, flush=True)
+            for ep in range(episodes):
+                written.append(Recorded("", int(tid), "", ep, ep if init is None else init, 0, False,
+                                        np.zeros((0, 7)), None, why))
+            continue
         try:
             lang = torch.from_numpy(lm(task.language))
             env_name = type(env.env).__name__
-            for ep in range(episodes):
-                first = ep if init is None else init
+
+            def _one(ep: int, first: int, progress: Dict[str, Any]) -> Recorded:
+                """One rollout; `progress` says how far it got (steps, actions, its file)."""
                 env.seed(seed + ep)
                 env.reset()
                 obs = env.set_init_state(init_states[first % len(init_states)])
@@ -145,6 +182,7 @@ def record(policy: Any, task_ids: Sequence[int], out: str, *, env_factory: Optio
                 agg = baku.TemporalAggregator(policy.num_queries, k=0.01)
                 name = filename(tid, task.name, ep) if filename else default_filename(suite, tid, task.name, ep, ext)
                 path = os.path.join(out, name)
+                progress["path"] = path
                 h, w = obs["agentview_image"].shape[:2]
                 m = {
                     "env_name": env_name,
@@ -168,7 +206,7 @@ def record(policy: Any, task_ids: Sequence[int], out: str, *, env_factory: Optio
                 m.update(meta or {})
                 t_env = t_pol = 0.0
                 success_any = False
-                actions = []
+                actions = progress["actions"]
                 n = 0
                 with baku.recorder(policy, replay=replay, spatial=spatial, spatial_pixels=spatial_pixels,
                                    film=film) as rec:
@@ -195,7 +233,7 @@ def record(policy: Any, task_ids: Sequence[int], out: str, *, env_factory: Optio
                                 t=settle + step)
                         actions.append(action)
                         success_any = success_any or success
-                        n = step + 1
+                        n = progress["n"] = step + 1
                         if log is not None and (n % 20 == 0 or step == 0 or success):
                             print(f"[{suite} task {tid} ep {ep}] step {n}/{steps} "
                                   f"policy+grads {1000 * t_pol / n:.0f} ms/step, env {1000 * t_env / n:.0f} ms/step, "
@@ -216,11 +254,32 @@ def record(policy: Any, task_ids: Sequence[int], out: str, *, env_factory: Optio
                 if log is not None:
                     print(f"wrote {path}: {n} steps, {os.path.getsize(path) / 1e6:.1f} MB, "
                           f"{'success' if success_any else 'failure'}", file=log, flush=True)
-                written.append(Recorded(path, int(tid), task.name, ep, int(first % len(init_states)), n, success_any,
-                                        np.asarray(actions, dtype=np.float64).reshape(n, 7), summary))
+                return Recorded(path, int(tid), task.name, ep, int(first % len(init_states)), n, success_any,
+                                np.asarray(actions, dtype=np.float64).reshape(n, 7), summary)
+
+            for ep in range(episodes):
+                first = ep if init is None else init
+                progress: Dict[str, Any] = {"n": 0, "actions": [], "path": ""}
+                try:
+                    written.append(_one(ep, first, progress))
+                except Exception as e:
+                    why = _why(e)
+                    path = progress["path"] if progress["path"] and os.path.exists(progress["path"]) else ""
+                    if log is not None:
+                        print(f"[{suite} task {tid} ep {ep}] crashed after {progress['n']} steps: {why}"
+                              f"{'; ' + path + ' keeps them' if path else ''}", file=log, flush=True)
+                    n = progress["n"]
+                    written.append(Recorded(path, int(tid), task.name, ep, int(first % len(init_states)), n, False,
+                                            np.asarray(progress["actions"], dtype=np.float64).reshape(n, 7), None,
+                                            why))
         finally:
             env.close()
     return written
+
+
+def _why(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {msg[0]}" if msg else type(e).__name__
 
 
 @command("attnscope-rollout-libero")
@@ -271,8 +330,10 @@ def main(argv: Optional[List[str]] = None) -> int:
                   spatial=args.spatial, spatial_pixels=args.spatial_pixels, film=args.film,
                   faithfulness=args.faithfulness)
     for r in done:
-        print(r.path)
-    return 0
+        if r.path:
+            print(r.path)
+    print(table(done), file=sys.stderr, flush=True)
+    return 1 if any(r.crashed is not None for r in done) else 0
 
 
 if __name__ == "__main__":
