@@ -9,6 +9,7 @@ mod colour;
 pub mod faith;
 mod groups;
 mod maps;
+pub mod palette;
 mod readout;
 pub mod reduced;
 pub mod request;

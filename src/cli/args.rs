@@ -135,6 +135,11 @@ pub struct PrintArgs {
     /// a predicted chunk).
     #[arg(long, value_name = "TOKEN")]
     pub readout: Option<String>,
+    /// The colours to write: 24-bit, the 256-colour palette or 16 colours (default: from
+    /// ATTNSCOPE_COLOR_DEPTH, the theme's color_depth, COLORTERM, TERM and known terminals;
+    /// print does not ask the terminal).
+    #[arg(long, value_enum)]
+    pub color_depth: Option<attnscope::tui::ColorDepth>,
 }
 
 #[derive(Args, Debug, Default)]
@@ -150,9 +155,19 @@ pub struct UiArgs {
     /// A built-in theme (dark, light, viridis, mono) or a theme TOML file.
     #[arg(long, default_value = "dark")]
     pub theme: String,
-    /// How camera frames are drawn.
+    /// How camera frames are drawn: auto asks the terminal (sixel, kitty or iTerm2 where it
+    /// says it can, halfblocks otherwise; the help says what was chosen and why).
     #[arg(long, value_enum, default_value = "auto")]
     pub graphics: attnscope::tui::Graphics,
+    /// The terminal's cell size in pixels, WIDTHxHEIGHT (e.g. 8x16), where it is reported wrong
+    /// or not at all: sixel, kitty and iTerm2 images are sized by it.
+    #[arg(long, value_name = "WxH", value_parser = attnscope::tui::caps::parse_cell_size)]
+    pub cell_size: Option<(u16, u16)>,
+    /// The colours to draw in: truecolor (24-bit), 256 (the xterm palette) or 16 (default:
+    /// ATTNSCOPE_COLOR_DEPTH, the theme's color_depth, else detected: COLORTERM, TERM, tmux's
+    /// client, the terminal's answers, known terminals).
+    #[arg(long, value_enum)]
+    pub color_depth: Option<attnscope::tui::ColorDepth>,
     /// A keymap TOML file: overrides only the actions it lists.
     #[arg(long)]
     pub keymap: Option<PathBuf>,

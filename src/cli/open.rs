@@ -62,6 +62,27 @@ pub fn theme(name: &str, depth: ColorDepth) -> Result<Theme, Failure> {
     Theme::resolve(name, depth).map_err(usage)
 }
 
+/// The variable that sets the colour depth, for a terminal whose depth is detected wrong.
+pub const DEPTH_VAR: &str = "ATTNSCOPE_COLOR_DEPTH";
+
+/// A colour depth configured outside the command line, and where: `ATTNSCOPE_COLOR_DEPTH`
+/// (`auto` or empty: none), else the theme file's `color_depth`.
+pub fn depth_setting(theme: &Theme) -> Result<Option<(ColorDepth, String)>, Failure> {
+    if let Ok(v) = std::env::var(DEPTH_VAR) {
+        if !v.trim().is_empty() && v.trim() != "auto" {
+            let d = ColorDepth::parse(&v).ok_or_else(|| {
+                usage(format!(
+                    "{DEPTH_VAR}={v:?}: expected auto, truecolor, 256, 16 or none"
+                ))
+            })?;
+            return Ok(Some((d, format!("{DEPTH_VAR}={v}"))));
+        }
+    }
+    Ok(theme
+        .color_depth
+        .map(|d| (d, format!("the theme's color_depth = \"{}\"", d.name()))))
+}
+
 /// The default keymap with a keymap file's overrides.
 fn keymap(path: Option<&std::path::Path>) -> Result<Keymap, Failure> {
     let Some(p) = path else {
@@ -73,24 +94,33 @@ fn keymap(path: Option<&std::path::Path>) -> Result<Keymap, Failure> {
 }
 
 pub fn run(paths: &[String], ui: &UiArgs) -> Result<u8, Failure> {
-    let theme = theme(&ui.theme, ColorDepth::from_env())?;
+    // The theme read once to check it and for its colour depth, again below for the depth
+    // decided.
+    let setting = depth_setting(&theme(&ui.theme, ColorDepth::TrueColor)?)?;
     let keymap = keymap(ui.keymap.as_deref())?;
     let (episodes, failed) = expand_failed(paths);
     for (path, why) in &failed {
         warn(&format!("{path}: {why}"));
     }
-    let opts = TuiOptions {
-        theme,
-        keymap,
-        graphics: ui.graphics,
-        unreadable: failed,
-    };
     if episodes.is_empty() {
         return Err(unreadable(format!(
             "nothing to open in {}",
             paths.join(" ")
         )));
     }
+    // Asked of the terminal before the app reads its input.
+    let detected = tui::caps::detect(&tui::caps::Options {
+        graphics: ui.graphics,
+        depth: ui.color_depth,
+        depth_setting: setting,
+        cell: ui.cell_size,
+    });
+    let opts = TuiOptions {
+        theme: theme(&ui.theme, detected.report.depth)?,
+        keymap,
+        terminal: detected,
+        unreadable: failed,
+    };
     let opener = |address: &str| -> Result<Vec<Episode>, OpenError> { Ok(episode::open(address)?) };
     tui::run(
         episodes,

@@ -9,7 +9,7 @@ use attnscope::relevancy::Params;
 use attnscope::tui::{self, Action, ColorDepth};
 
 use super::args::{ColorArg, PrintArgs};
-use super::open::theme;
+use super::open::{depth_setting, theme};
 use super::{out, unreadable, Failure};
 
 pub fn run(a: &PrintArgs) -> Result<u8, Failure> {
@@ -43,8 +43,12 @@ pub fn run(a: &PrintArgs) -> Result<u8, Failure> {
     };
     let width = a.width.unwrap_or(tw).clamp(20, 1000);
     let height = a.height.unwrap_or(th).clamp(10, 1000);
+    // The terminal is not asked (the output may go to a file, and an answer after print
+    // ends would land in the shell): the flag, the settings, tmux's client, the environment.
     let depth = if color {
-        ColorDepth::from_vars(None, std::env::var("COLORTERM").ok().as_deref())
+        let setting = depth_setting(&theme(&a.theme, ColorDepth::TrueColor)?)?;
+        // `--color always` writes colours whatever NO_COLOR says.
+        tui::caps::depth_from_env(a.color_depth, setting, false).0
     } else {
         ColorDepth::None
     };

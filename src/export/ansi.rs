@@ -5,10 +5,13 @@ use ratatui::buffer::Buffer;
 use ratatui::style::{Color, Modifier};
 
 fn colour(c: Color, fg: bool) -> Option<String> {
-    let base = if fg { 30 } else { 40 };
+    let base: i32 = if fg { 30 } else { 40 };
     Some(match c {
         Color::Reset => return None,
         Color::Rgb(r, g, b) => format!("{};2;{r};{g};{b}", base + 8),
+        // The 16 colours as the codes every terminal reads (30-37, 90-97; 40-47, 100-107).
+        Color::Indexed(i) if i < 8 => (base + i as i32).to_string(),
+        Color::Indexed(i) if i < 16 => (base + 60 + i as i32 - 8).to_string(),
         Color::Indexed(i) => format!("{};5;{i}", base + 8),
         Color::Black => (base).to_string(),
         Color::Red => (base + 1).to_string(),

@@ -42,8 +42,9 @@ pub fn draw(app: &App, frame: &mut Frame) {
     draw_buffer(app, area, frame.buffer_mut());
 }
 
-/// Colours that did not come through the theme (halfblock camera frames are true colour):
-/// converted to the terminal's depth, so a 256-colour or NO_COLOR terminal gets what it can show.
+/// Colours that did not come through the theme (none should: halfblock frames come in the
+/// terminal's colours, see [`super::picture`]): converted to the terminal's depth, so a
+/// 256-colour or NO_COLOR terminal gets what it can show.
 fn convert_colours(app: &App, area: Rect, buf: &mut Buffer) {
     let th = app.theme();
     let depth = th.depth;
@@ -98,8 +99,9 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
                 .draw(buf, &areas, th, app.entries(), app.unreadable())
         }
         (Screen::Inspect, Some(ctx)) => {
+            let label = app.terminal().camera_label();
             let graphics = Graphics {
-                name: app.graphics(),
+                name: &label,
                 on: app.has_graphics(),
             };
             app.inspect().draw(buf, &areas, &ctx, &graphics);
@@ -124,7 +126,8 @@ fn draw_screen(app: &App, area: Rect, buf: &mut Buffer) {
             status: app.status(),
         },
     );
-    app.help().draw(buf, area, th, app.keymap());
+    app.help()
+        .draw(buf, area, th, app.keymap(), &app.terminal().lines());
 }
 
 /// The scrubber under every screen but the browser.

@@ -15,7 +15,9 @@
 //! - [`layout`]: the screen's geometry from a small [`layout::Shape`] (drawing and mouse
 //!   hit-testing share it); [`widgets`]: one per panel, drawn from its props;
 //! - [`theme`]: `themes/*.toml` and the one place colours are converted;
-//! - [`terminal`]: setup, restore, the panic hook, and the graphics protocol;
+//! - [`terminal`]: setup, restore, the panic hook; [`caps`]: what the terminal can show (the
+//!   image protocol, the cell size, the colour depth), asked once at start, with why;
+//!   [`picture`]: frames as the terminal shows them;
 //! - [`snapshot`]: a buffer rendering with colours, for tests.
 //!
 //! The app never opens files: it receives [`Episode`]s, reloads through an [`Opener`] and
@@ -24,9 +26,11 @@
 
 pub mod action;
 pub mod app;
+pub mod caps;
 pub mod draw;
 pub mod keymap;
 pub mod layout;
+pub mod picture;
 pub mod screens;
 pub mod snapshot;
 pub mod state;
@@ -145,9 +149,11 @@ impl Saver for NoSaver {
 /// and keymap files; the app reads none).
 #[derive(Debug, Clone)]
 pub struct TuiOptions {
+    /// For the colour depth [`TuiOptions::terminal`] decided.
     pub theme: Theme,
     pub keymap: Keymap,
-    pub graphics: Graphics,
+    /// What [`caps::detect`] decided (before the theme was resolved for its colour depth).
+    pub terminal: caps::Detected,
     /// What was asked for and did not open: (path, why), for the browser and the status line.
     pub unreadable: Vec<(String, String)>,
 }
@@ -168,13 +174,16 @@ pub fn run(
     let TuiOptions {
         theme,
         keymap,
-        graphics,
+        terminal: detected,
         unreadable,
     } = opts;
     draw::arm_test_panic(std::env::var_os(draw::TEST_PANIC_VAR).is_some_and(|v| v == "draw"));
     let watch = terminal::Watch::start()?;
-    // Before raw mode and the event reader: the query reads the terminal's answer from stdin.
-    let (picker, graphics, unanswered) = terminal::pick_graphics(graphics);
+    let caps::Detected {
+        picker,
+        report,
+        unanswered,
+    } = detected;
     let mut replies = terminal::ReplyFilter::after_query(unanswered, Instant::now());
     let mut tui = terminal::Tui::enter()?;
     let size = tui.terminal.size()?;
@@ -184,7 +193,7 @@ pub fn run(
             theme,
             keymap,
             picker,
-            graphics,
+            graphics: report,
             opener,
             saver,
             unreadable,

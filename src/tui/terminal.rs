@@ -1,5 +1,6 @@
-//! The terminal: setup, restore and the panic hook, in one place; and the graphics protocol,
-//! detected once at start with a timeout.
+//! The terminal: setup, restore and the panic hook, in one place; the `--graphics` choice, and
+//! the filter of answers to the start-up query that come too late (the query itself:
+//! [`super::caps`]).
 
 use std::io::{self, IsTerminal, Stdout};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -13,8 +14,6 @@ use crossterm::terminal::{
 };
 use ratatui::backend::CrosstermBackend;
 use ratatui::Terminal;
-use ratatui_image::picker::cap_parser::QueryStdioOptions;
-use ratatui_image::picker::{Picker, ProtocolType};
 
 /// How frames are drawn (`--graphics`).
 #[derive(
@@ -30,7 +29,8 @@ use ratatui_image::picker::{Picker, ProtocolType};
 )]
 #[serde(rename_all = "lowercase")]
 pub enum Graphics {
-    /// Ask the terminal (with a timeout); halfblocks when it does not answer.
+    /// Ask the terminal (with a timeout): sixel, kitty or iTerm2 where it says it can,
+    /// halfblocks otherwise.
     #[default]
     Auto,
     Kitty,
@@ -65,71 +65,10 @@ impl Graphics {
     }
 }
 
-/// How long the terminal may take to answer the graphics query.
-pub const QUERY_TIMEOUT_MS: i32 = 400;
-
-fn protocol_name(p: ProtocolType) -> &'static str {
-    match p {
-        ProtocolType::Halfblocks => "halfblocks",
-        ProtocolType::Sixel => "sixel",
-        ProtocolType::Kitty => "kitty",
-        ProtocolType::Iterm2 => "iterm2",
-    }
-}
-
-/// Picks the image protocol. Must run before the event loop reads stdin. A terminal that
-/// answers nothing gets halfblocks within [`QUERY_TIMEOUT_MS`]. The third value: whether a
-/// query went out and its answer did not come in time (it may still, as input: see
-/// [`ReplyFilter`]).
-pub fn pick_graphics(choice: Graphics) -> (Option<Picker>, String, bool) {
-    if choice == Graphics::None {
-        return (None, "none".into(), false);
-    }
-    if choice == Graphics::Halfblocks {
-        return (Some(Picker::halfblocks()), "halfblocks".into(), false);
-    }
-    let tty = io::stdin().is_terminal() && io::stdout().is_terminal();
-    let (queried, timed_out) = if tty {
-        // The query sets the tty's modes itself and, when nothing answers, returns without
-        // putting them back (no echo, no line editing). Raw mode around it saves the modes
-        // first and restores them after, whatever the query did.
-        let raw = enable_raw_mode().is_ok();
-        let asked = Instant::now();
-        let picker = Picker::from_query_stdio_with_options(QueryStdioOptions {
-            timeout_ms: QUERY_TIMEOUT_MS,
-            ..Default::default()
-        })
-        .ok();
-        if raw {
-            let _ = disable_raw_mode();
-        }
-        // The query ends at the terminal's answer to its last question, or at the timeout;
-        // on a timeout it still returns a (halfblocks) picker, so the clock tells the two
-        // apart.
-        let timed_out = asked.elapsed() >= Duration::from_millis(QUERY_TIMEOUT_MS as u64 - 20);
-        (picker, timed_out)
-    } else {
-        (None, false)
-    };
-    let unanswered = tty && (queried.is_none() || timed_out);
-    let mut picker = queried.unwrap_or_else(Picker::halfblocks);
-    let forced = match choice {
-        Graphics::Kitty => Some(ProtocolType::Kitty),
-        Graphics::Sixel => Some(ProtocolType::Sixel),
-        Graphics::Iterm2 => Some(ProtocolType::Iterm2),
-        _ => None,
-    };
-    if let Some(p) = forced {
-        picker.set_protocol_type(p);
-    }
-    let name = protocol_name(picker.protocol_type()).to_string();
-    (Some(picker), name, unanswered)
-}
-
 /// Drops a terminal's answer that arrives after the graphics query gave up on it.
 ///
 /// Over a slow SSH link the answer to the start-up query (kitty's `ESC _ G ... ESC \`, an OSC
-/// or DCS report) can land after [`QUERY_TIMEOUT_MS`], in the event loop. crossterm reads its
+/// or DCS report) can land after [`super::caps::QUERY_TIMEOUT`], in the event loop. crossterm reads its
 /// `ESC _` as Alt+`_` and the rest as plain keys: `ESC _Gi=31;OK ESC \` would jump to the last
 /// step (`G`), play faster (`=`), start a jump to step 31 ... For [`ReplyFilter::LATE`] after
 /// a query that went unanswered (and never otherwise), this filter swallows everything from

@@ -1,30 +1,71 @@
 //! Colour themes (`themes/*.toml`) and the one place colours are converted for the terminal:
-//! truecolor where `COLORTERM` says so, the 256-colour palette otherwise, nothing under
-//! `NO_COLOR` (the heatmap then draws as a glyph ramp).
+//! 24-bit where the terminal draws it, else the 256-colour palette or the 16 colours, each
+//! colour the nearest entry in CIELAB ([`crate::analysis::palette`]), nothing under
+//! `NO_COLOR` (the heatmap then draws as a glyph ramp). Which depth: [`super::caps`].
 
 use ratatui::style::{Color, Modifier, Style};
 use serde::Deserialize;
 
+use crate::analysis::palette::{self, Palette};
+
 /// An RGB colour, or the terminal's own (`None`).
 pub type Rgb = Option<(u8, u8, u8)>;
 
-/// What the terminal can show.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// What the terminal can show (`--color-depth`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum)]
 pub enum ColorDepth {
+    /// 24-bit colour.
+    #[value(name = "truecolor", alias = "24bit")]
     TrueColor,
+    /// The xterm 256-colour palette (its cube and greys).
+    #[value(name = "256")]
     Ansi256,
+    /// The 16 ANSI colours.
+    #[value(name = "16")]
+    Ansi16,
     /// `NO_COLOR`: no colours at all.
+    #[value(name = "none")]
     None,
 }
 
 impl ColorDepth {
-    /// From the environment: `NO_COLOR` (set and non-empty), then `COLORTERM`.
-    pub fn from_env() -> ColorDepth {
-        Self::from_vars(
-            std::env::var("NO_COLOR").ok().as_deref(),
-            std::env::var("COLORTERM").ok().as_deref(),
-        )
+    /// The name `--color-depth` and the theme's `color_depth` take.
+    pub fn name(self) -> &'static str {
+        match self {
+            ColorDepth::TrueColor => "truecolor",
+            ColorDepth::Ansi256 => "256",
+            ColorDepth::Ansi16 => "16",
+            ColorDepth::None => "none",
+        }
     }
+
+    /// From a name: `truecolor` (or `24bit`), `256`, `16`, `none`.
+    pub fn parse(s: &str) -> Option<ColorDepth> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "truecolor" | "24bit" | "24-bit" => Some(ColorDepth::TrueColor),
+            "256" => Some(ColorDepth::Ansi256),
+            "16" => Some(ColorDepth::Ansi16),
+            "none" => Some(ColorDepth::None),
+            _ => None,
+        }
+    }
+
+    /// The palette colours are mapped to (`None`: 24-bit, or no colours).
+    pub fn palette(self) -> Option<Palette> {
+        match self {
+            ColorDepth::Ansi256 => Some(Palette::Xterm256),
+            ColorDepth::Ansi16 => Some(Palette::Ansi16),
+            ColorDepth::TrueColor | ColorDepth::None => None,
+        }
+    }
+
+    /// From the environment alone: [`super::caps::depth_from_env`] without a flag or a
+    /// setting.
+    pub fn from_env() -> ColorDepth {
+        super::caps::depth_from_env(None, None, true).0
+    }
+
+    /// From `NO_COLOR` and `COLORTERM` only (the rule before the terminal was asked).
     pub fn from_vars(no_color: Option<&str>, colorterm: Option<&str>) -> ColorDepth {
         if no_color.is_some_and(|s| !s.is_empty()) {
             return ColorDepth::None;
@@ -64,6 +105,9 @@ struct ThemeFile {
     palette: Option<Vec<String>>,
     ramp: Option<Vec<String>>,
     glyphs: Option<String>,
+    /// The colour depth to draw in (`auto`, `truecolor`, `256`, `16`, `none`), for a terminal
+    /// whose depth attnscope gets wrong.
+    color_depth: Option<String>,
 }
 
 /// The built-in theme a theme file's missing fields come from.
@@ -90,6 +134,7 @@ impl ThemeFile {
             palette: self.palette.or(base.palette),
             ramp: self.ramp.or(base.ramp),
             glyphs: self.glyphs,
+            color_depth: self.color_depth,
         }
     }
 }
@@ -129,6 +174,8 @@ pub struct Theme {
     pub ramp: Vec<Rgb>,
     /// The glyph ramp of a monochrome heatmap, low to high.
     pub glyphs: Option<Vec<char>>,
+    /// The colour depth the theme file asks for (`color_depth`; `None`: detect).
+    pub color_depth: Option<ColorDepth>,
 }
 
 fn parse_rgb(s: &str, field: &str, source: &str) -> Result<Rgb, String> {
@@ -175,6 +222,12 @@ impl Theme {
             Ok(out)
         };
         let glyphs = f.glyphs.as_ref().map(|g| g.chars().collect::<Vec<_>>());
+        let color_depth = match f.color_depth.as_deref() {
+            None | Some("auto") => None,
+            Some(d) => Some(ColorDepth::parse(d).ok_or_else(|| {
+                format!("{source}: color_depth = {d:?}: expected auto, truecolor, 256, 16 or none")
+            })?),
+        };
         if glyphs.as_ref().is_some_and(|g| g.len() < 2) {
             return Err(format!("{source}: glyphs needs at least two characters"));
         }
@@ -196,6 +249,7 @@ impl Theme {
             palette: list(&f.palette, "palette")?,
             ramp: list(&f.ramp, "ramp")?,
             glyphs,
+            color_depth,
         };
         if depth == ColorDepth::None && t.glyphs.is_none() {
             t.glyphs = Some(" .:-=+*#%@".chars().collect());
@@ -238,7 +292,10 @@ impl Theme {
         match (self.depth, c) {
             (ColorDepth::None, _) | (_, None) => Color::Reset,
             (ColorDepth::TrueColor, Some((r, g, b))) => Color::Rgb(r, g, b),
-            (ColorDepth::Ansi256, Some((r, g, b))) => Color::Indexed(to_ansi256(r, g, b)),
+            (ColorDepth::Ansi256, Some(c)) => {
+                Color::Indexed(palette::nearest(Palette::Xterm256, c))
+            }
+            (ColorDepth::Ansi16, Some(c)) => Color::Indexed(palette::nearest(Palette::Ansi16, c)),
         }
     }
 
@@ -346,33 +403,9 @@ impl Theme {
     }
 }
 
-/// The nearest colour of the xterm 256-colour palette (6x6x6 cube or the grey ramp).
+/// The nearest colour of the xterm 256-colour palette (its cube or its greys), in CIELAB.
 pub fn to_ansi256(r: u8, g: u8, b: u8) -> u8 {
-    const LEVELS: [u8; 6] = [0, 95, 135, 175, 215, 255];
-    let near = |v: u8| {
-        let mut best = 0;
-        for (i, &l) in LEVELS.iter().enumerate() {
-            if (l as i32 - v as i32).abs() < (LEVELS[best] as i32 - v as i32).abs() {
-                best = i;
-            }
-        }
-        best
-    };
-    let (ri, gi, bi) = (near(r), near(g), near(b));
-    let cube = (LEVELS[ri], LEVELS[gi], LEVELS[bi]);
-    let dist = |a: (u8, u8, u8)| {
-        let d = |x: u8, y: u8| (x as i32 - y as i32).pow(2);
-        d(a.0, r) + d(a.1, g) + d(a.2, b)
-    };
-    let avg = (r as u32 + g as u32 + b as u32) / 3;
-    let gi_ = (((avg as i32 - 8).max(0)) / 10).min(23) as u8;
-    let grey_v = 8 + 10 * gi_;
-    let grey = (grey_v, grey_v, grey_v);
-    if dist(grey) < dist(cube) {
-        232 + gi_
-    } else {
-        16 + 36 * ri as u8 + 6 * gi as u8 + bi as u8
-    }
+    palette::nearest(Palette::Xterm256, (r, g, b))
 }
 
 /// The colour of `v` in [0, 1] on a ramp of stops (a theme's `ramp`).
@@ -484,6 +517,24 @@ mod tests {
         );
         let err = Theme::from_toml("ramp = []", "t.toml", ColorDepth::TrueColor).unwrap_err();
         assert_eq!(err, "t.toml: ramp must list at least one colour");
+    }
+
+    #[test]
+    fn a_theme_file_may_set_the_colour_depth() {
+        let t = Theme::from_toml("color_depth = \"256\"", "t.toml", ColorDepth::TrueColor).unwrap();
+        assert_eq!(t.color_depth, Some(ColorDepth::Ansi256));
+        let t =
+            Theme::from_toml("color_depth = \"auto\"", "t.toml", ColorDepth::TrueColor).unwrap();
+        assert_eq!(t.color_depth, None);
+        let err =
+            Theme::from_toml("color_depth = \"8\"", "t.toml", ColorDepth::TrueColor).unwrap_err();
+        assert_eq!(
+            err,
+            "t.toml: color_depth = \"8\": expected auto, truecolor, 256, 16 or none"
+        );
+        // 16 colours: palette indices 0-15.
+        let t = Theme::builtin("dark", ColorDepth::Ansi16).unwrap();
+        assert!(matches!(t.color(Some((250, 10, 10))), Color::Indexed(9)));
     }
 
     #[test]

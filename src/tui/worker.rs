@@ -10,13 +10,13 @@ use std::sync::{Arc, Mutex};
 use std::thread;
 use std::time::{Duration, Instant};
 
-use image::{DynamicImage, RgbImage};
-use ratatui::layout::Size;
+use image::RgbImage;
 use ratatui_image::picker::Picker;
-use ratatui_image::protocol::Protocol;
-use ratatui_image::Resize;
 
+use super::picture::{self, Picture};
 use super::state::TimelineKey;
+use super::theme::ColorDepth;
+use crate::analysis::palette::Quantiser;
 use crate::analysis::views::{self, overlay, PatchOverlay};
 use crate::analysis::{self, Cache, Timeline};
 use crate::episode::{Episode, Series};
@@ -274,7 +274,8 @@ pub(crate) fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
 
 impl Worker {
     /// Starts the threads. `picker` encodes frames; `None` decodes nothing (graphics off).
-    pub fn start(picker: Option<Picker>) -> Worker {
+    /// `depth`: the colours halfblock frames are drawn in.
+    pub fn start(picker: Option<Picker>, depth: ColorDepth) -> Worker {
         let (done_tx, rx) = channel::<Done>();
         let cache = Arc::new(Cache::new());
         let generation = Arc::new(AtomicU64::new(0));
@@ -305,7 +306,7 @@ impl Worker {
             let generation = generation.clone();
             thread::Builder::new()
                 .name("attnscope-frames".into())
-                .spawn(move || frame_loop(frames_rx, tx, picker, generation))
+                .spawn(move || frame_loop(frames_rx, tx, picker, depth, generation))
                 .ok();
         }
         Worker {
@@ -489,8 +490,10 @@ fn frame_loop(
     rx: Receiver<Job>,
     tx: Sender<Done>,
     picker: Option<Picker>,
+    depth: ColorDepth,
     generation: Arc<AtomicU64>,
 ) {
+    let mut quant = depth.palette().map(Quantiser::new);
     while let Ok(job) = rx.recv() {
         let address = job.address().to_string();
         let out = match job {
@@ -502,7 +505,8 @@ fn frame_loop(
             } => {
                 let result = (g >= generation.load(Ordering::Relaxed)).then(|| {
                     let r = catch_unwind(AssertUnwindSafe(|| {
-                        encode_frame(&ep, &key, overlay.as_ref(), picker.as_ref())
+                        let q = quant.as_mut();
+                        encode_frame(&ep, &key, overlay.as_ref(), picker.as_ref(), depth, q)
                     }));
                     match r {
                         Ok(r) => r.map(Arc::new),
@@ -572,7 +576,7 @@ pub fn apply_overlay(img: &mut RgbImage, ov: &Overlay) {
 
 /// A frame encoded for the terminal, and whether an overlay lies over it.
 pub struct FrameImage {
-    pub protocol: Protocol,
+    pub picture: Picture,
     /// The overlay asked for covered this camera's frame (else the camera says why not).
     pub overlaid: bool,
 }
@@ -582,6 +586,8 @@ fn encode_frame(
     key: &FrameKey,
     overlay: Option<&OverlaySpec>,
     picker: Option<&Picker>,
+    depth: ColorDepth,
+    quant: Option<&mut Quantiser>,
 ) -> Result<FrameImage, String> {
     let picker = picker.ok_or("graphics are off")?;
     let frame = ep
@@ -595,13 +601,6 @@ fn encode_frame(
             overlaid = true;
         }
     }
-    let img = DynamicImage::ImageRgb8(img);
-    let protocol = picker
-        .new_protocol(
-            img,
-            Size::new(key.cols, key.rows),
-            Resize::Scale(Some(ratatui_image::FilterType::Nearest)),
-        )
-        .map_err(|e| format!("cannot encode the frame: {e}"))?;
-    Ok(FrameImage { protocol, overlaid })
+    let picture = picture::encode(img, key.cols, key.rows, picker, depth, quant)?;
+    Ok(FrameImage { picture, overlaid })
 }

@@ -23,6 +23,7 @@ use ratatui::layout::Rect;
 use ratatui_image::picker::Picker;
 
 use super::action::{Action, Answer};
+use super::caps::Report;
 use super::keymap::{Keymap, Section};
 use super::layout::{self, Areas};
 use super::screens::{
@@ -68,8 +69,9 @@ pub struct AppConfig {
     pub keymap: Keymap,
     /// Encodes frames; `None` shows no images.
     pub picker: Option<Picker>,
-    /// A label for the graphics in use (`halfblocks`, `kitty`, ..., `none`).
-    pub graphics: String,
+    /// The graphics in use (`halfblocks`, `kitty`, ..., `none`), the cell size and the colour
+    /// depth, each with why (a bare name converts: `"halfblocks".into()`).
+    pub graphics: Report,
     pub opener: Box<dyn Opener>,
     pub saver: Box<dyn Saver>,
     /// What was asked for and did not open: (path, why). The browser lists them.
@@ -105,7 +107,7 @@ pub struct App {
     area: Rect,
     theme: Theme,
     keymap: Keymap,
-    graphics: String,
+    graphics: Report,
     has_picker: bool,
     should_quit: bool,
     /// Per episode, by address.
@@ -126,7 +128,7 @@ impl App {
     /// An app over `entries`: one entry opens straight into it, more start in the browser.
     pub fn new(entries: Vec<Episode>, cfg: AppConfig, area: Rect) -> App {
         let has_picker = cfg.picker.is_some();
-        let worker = Worker::start(cfg.picker);
+        let worker = Worker::start(cfg.picker, cfg.theme.depth);
         let single = entries.len() == 1;
         let mut app = App {
             browser: Browser::new(&entries),
@@ -315,6 +317,11 @@ impl App {
 
     /// The graphics in use (`halfblocks`, `kitty`, ..., `none`).
     pub fn graphics(&self) -> &str {
+        &self.graphics.graphics
+    }
+
+    /// What was decided about the terminal, and why.
+    pub fn terminal(&self) -> &Report {
         &self.graphics
     }
 

@@ -25,7 +25,7 @@ impl App {
             self.say(why);
             return;
         }
-        let max = Help::scroll_max(&self.keymap, self.area);
+        let max = Help::scroll_max(&self.keymap, &self.graphics.lines(), self.area);
         if !self.help.update(&action, max) {
             let effect = self.apply(action);
             if let Some(e) = effect {

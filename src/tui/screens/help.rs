@@ -1,4 +1,5 @@
-//! The help: a popup over any screen listing every key, generated from the keymap (its
+//! The help: a popup over any screen saying what was decided about the terminal (graphics,
+//! cell size, colours, and why) and listing every key, generated from the keymap (its
 //! sections, each with its own key commands), scrolled with the arrows or J/K.
 
 use ratatui::buffer::Buffer;
@@ -23,8 +24,9 @@ pub struct Help {
 
 impl Help {
     /// How far the popup scrolls over a screen of `area`: its lines past what it shows.
-    pub fn scroll_max(keymap: &Keymap, area: Rect) -> u16 {
-        let n = widget::content_rows(keymap);
+    /// `terminal`: the terminal section's lines (what was decided, and why).
+    pub fn scroll_max(keymap: &Keymap, terminal: &[(String, String)], area: Rect) -> u16 {
+        let n = widget::content_rows(keymap, terminal, area);
         layout::window(n, widget::capacity(area), usize::MAX).first as u16
     }
 
@@ -48,9 +50,16 @@ impl Help {
     }
 
     /// The popup over `screen`, where it is open.
-    pub fn draw(&self, buf: &mut Buffer, screen: Rect, th: &Theme, keymap: &Keymap) {
+    pub fn draw(
+        &self,
+        buf: &mut Buffer,
+        screen: Rect,
+        th: &Theme,
+        keymap: &Keymap,
+        terminal: &[(String, String)],
+    ) {
         if self.open {
-            widget::draw(buf, screen, th, keymap, self.scroll);
+            widget::draw(buf, screen, th, keymap, terminal, self.scroll);
         }
     }
 }

@@ -55,7 +55,7 @@ pub struct Inspect {
 
 /// How the camera panel draws frames.
 pub struct Graphics<'a> {
-    /// `halfblocks`, `kitty`, ..., `none`.
+    /// `halfblocks`, `kitty`, ..., `none`, and briefly why.
     pub name: &'a str,
     /// Whether frames can be drawn at all.
     pub on: bool,

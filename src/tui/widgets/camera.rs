@@ -4,8 +4,6 @@
 use ratatui::buffer::Buffer;
 use ratatui::layout::Rect;
 use ratatui::text::{Line, Span};
-use ratatui::widgets::Widget;
-use ratatui_image::Image;
 
 use super::util::{panel, put};
 use crate::analysis::views::format::fit;
@@ -26,7 +24,8 @@ pub struct CameraSlot<'a> {
 /// What the camera panel draws.
 pub struct CameraProps<'a> {
     pub step: usize,
-    /// The graphics in use (`halfblocks`, `kitty`, ...).
+    /// The graphics in use and briefly why (`sixel · DA1 lists sixel`, `halfblocks · no
+    /// answer`): the help says it in full.
     pub graphics: &'a str,
     /// Whether frames can be drawn at all.
     pub has_graphics: bool,
@@ -114,7 +113,7 @@ fn draw_frame(buf: &mut Buffer, r: Rect, th: &Theme, cam: &CameraSlot) {
     }
     {
         match cam.state {
-            Some(FrameState::Ready(frame)) => Image::new(&frame.protocol).render(r, buf),
+            Some(FrameState::Ready(frame)) => frame.picture.render(r, buf),
             Some(FrameState::Failed(e)) => {
                 super::util::paragraph(buf, r, &[(e.clone(), th.warn())]);
             }
