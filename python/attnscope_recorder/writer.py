@@ -901,6 +901,16 @@ class EpisodeWriter:
             pass
         self._ds = {}  # (closing each dataset flushes its chunks: after the dup2)
         try:
+            # A flush that failed part way can leave HDF5 1.10's metadata cache with its skip
+            # list still enabled; closing then fails ("slist already enabled?"), the file stays
+            # half closed and a later close of another file crashes the process (seen 2 times in
+            # 16 with a 0.2 s interval, the timer thread's flush failing). One more flush, into
+            # the scratch file, ends that state (it may itself fail, saying the same); then the
+            # close succeeds (0 crashes in 20).
+            f.flush()
+        except Exception:  # noqa: BLE001 - the write error is the one to report
+            pass
+        try:
             f.close()
         except Exception:  # noqa: BLE001 - the write error is the one to report
             pass
