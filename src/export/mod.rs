@@ -55,5 +55,5 @@ pub use write::write_figure;
 
 pub(crate) use make::share_lines;
 pub(crate) use names::figure_name;
-pub(crate) use steps::timelines;
+pub(crate) use steps::{chosen_timeline, timelines};
 pub(crate) use write::create_dir;

@@ -22,6 +22,21 @@ pub fn chosen_target(ep: &Episode, opts: &ExportOptions) -> String {
     analysis::chosen_target(ep, opts.target.as_deref())
 }
 
+/// The chosen target's timeline among `timelines` (the first where it has none): what the share
+/// plot and the overlay draw, in a step's files and in an animation alike.
+pub(crate) fn chosen_timeline(
+    ep: &Episode,
+    opts: &ExportOptions,
+    timelines: &[std::sync::Arc<Timeline>],
+) -> Option<std::sync::Arc<Timeline>> {
+    let chosen = chosen_target(ep, opts);
+    timelines
+        .iter()
+        .find(|t| t.target == chosen)
+        .or_else(|| timelines.first())
+        .cloned()
+}
+
 /// The targets whose heatmaps are drawn: the main targets and the chosen one; a single entry
 /// (the chosen target) for methods that use no gradient.
 pub fn heatmap_targets(ep: &Episode, opts: &ExportOptions) -> Vec<String> {
@@ -112,12 +127,7 @@ pub fn export_steps(
     check(ep, opts, steps)?;
     create_dir(out)?;
     let timelines = timelines(ep, cache, opts, progress)?;
-    let chosen = chosen_target(ep, opts);
-    let chosen_tl = timelines
-        .iter()
-        .find(|t| t.target == chosen)
-        .or_else(|| timelines.first())
-        .cloned();
+    let chosen_tl = chosen_timeline(ep, opts, &timelines);
     // The faithfulness evaluation, read once for every step.
     let faith: Vec<crate::analysis::faith::FaithTarget> = match &ep.faithfulness {
         Some(f) => f

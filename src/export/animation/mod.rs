@@ -25,9 +25,9 @@ use super::figure::{DrawResult, Figure, FrameFig, HeatmapFig, LinesFig};
 use super::font::FAMILY;
 use super::ramp;
 use super::{
-    check, chosen_target, create_dir, frame_figure, heatmap_figure, relevancy_key, series_figure,
-    share_figure, share_lines, spatial_frame_figure, step_part, timelines, ExportError,
-    ExportOptions, Progress,
+    check, chosen_target, chosen_timeline, create_dir, frame_figure, heatmap_figure, relevancy_key,
+    series_figure, share_figure, share_lines, spatial_frame_figure, step_part, timelines,
+    ExportError, ExportOptions, Progress,
 };
 use crate::analysis::request::RequestError;
 use crate::analysis::views::format::{self, Cut};
@@ -218,12 +218,7 @@ impl Views {
         opts: &ExportOptions,
         timelines: &[std::sync::Arc<Timeline>],
     ) -> Result<Views, ExportError> {
-        let chosen = chosen_target(ep, opts);
-        let chosen_tl = timelines
-            .iter()
-            .find(|t| t.target == chosen)
-            .or_else(|| timelines.first())
-            .cloned();
+        let chosen_tl = chosen_timeline(ep, opts, timelines);
         Ok(Views {
             heatmaps: timelines
                 .iter()
