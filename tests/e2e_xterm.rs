@@ -145,13 +145,46 @@ impl Drop for Display {
     }
 }
 
-/// xterm running the app, killed when dropped.
-struct Xterm(Child);
+/// xterm running the app, killed when dropped. What xterm and the app print on stderr goes to
+/// files in `logs`, so a window that never shows can say why.
+struct Xterm {
+    child: Child,
+    display: String,
+    args: Vec<String>,
+    logs: PathBuf,
+    /// How many times it was started, and the latest start's number among all (its logs').
+    starts: u32,
+    id: u32,
+}
 
 impl Xterm {
     /// `xterm -ti vt340` of COLS x ROWS at the top left, running the app on the sample with
-    /// `args`, in an environment that says nothing of the terminal (TERM is xterm's own).
-    fn start(d: &Display, args: &[&str]) -> Xterm {
+    /// `args`, in an environment that says nothing of the terminal (TERM is xterm's own) and a
+    /// UTF-8 locale (xterm draws UTF-8, the halfblock glyph, only in one).
+    fn start(d: &Display, logs: &Path, args: &[&str]) -> Xterm {
+        let mut x = Xterm {
+            child: Command::new("true").spawn().expect("run true"),
+            display: d.name.clone(),
+            args: args.iter().map(|a| a.to_string()).collect(),
+            logs: logs.to_path_buf(),
+            starts: 0,
+            id: 0,
+        };
+        x.spawn();
+        x
+    }
+
+    fn log(&self, what: &str) -> PathBuf {
+        self.logs.join(format!("{what}-{}.log", self.id))
+    }
+
+    fn spawn(&mut self) {
+        static STARTS: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        self.starts += 1;
+        self.id = STARTS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let xterm_log = std::fs::File::create(self.log("xterm")).expect("xterm's log");
         let mut c = Command::new("xterm");
         c.args([
             "-ti",
@@ -159,15 +192,21 @@ impl Xterm {
             "-geometry",
             &format!("{COLS}x{ROWS}+0+0"),
             "-e",
+            "sh",
+            "-c",
+            "exec \"$@\" 2>>\"$ATTNSCOPE_E2E_APP_LOG\"",
+            "sh",
         ])
         .arg(tmux::bin())
         .arg("open")
-        .args(args)
+        .args(&self.args)
         .arg(sample())
-        .env("DISPLAY", &d.name)
+        .env("DISPLAY", &self.display)
+        .env("ATTNSCOPE_E2E_APP_LOG", self.log("app"))
+        .env("LC_ALL", "C.UTF-8")
         .stdin(Stdio::null())
         .stdout(Stdio::null())
-        .stderr(Stdio::null());
+        .stderr(Stdio::from(xterm_log));
         for k in [
             "COLORTERM",
             "TMUX",
@@ -187,14 +226,40 @@ impl Xterm {
         ] {
             c.env_remove(k);
         }
-        Xterm(c.spawn().expect("start xterm"))
+        self.child = c.spawn().expect("start xterm");
+    }
+
+    /// How xterm ended, if it has.
+    fn exited(&mut self) -> Option<String> {
+        match self.child.try_wait() {
+            Ok(Some(s)) => Some(s.to_string()),
+            Ok(None) => None,
+            Err(e) => Some(e.to_string()),
+        }
+    }
+
+    /// What xterm and the app printed on stderr at the latest start.
+    fn logs(&self) -> String {
+        let read = |w: &str| {
+            let t = std::fs::read_to_string(self.log(w)).unwrap_or_default();
+            if t.trim().is_empty() {
+                "(nothing)".to_string()
+            } else {
+                t.trim().to_string()
+            }
+        };
+        format!(
+            "xterm's stderr: {}; the app's stderr: {}",
+            read("xterm"),
+            read("app")
+        )
     }
 }
 
 impl Drop for Xterm {
     fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }
 
@@ -331,10 +396,25 @@ fn mae(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
     s / (3 * a.len().max(1)) as f64
 }
 
-/// Takes screenshots until `ready` accepts one (the app drawn), or panics at the deadline.
-fn wait_for<T>(d: &Display, dir: &Path, what: &str, ready: impl Fn(&RgbImage) -> Option<T>) -> T {
-    let start = Instant::now();
+/// Takes screenshots until `ready` accepts one (the app drawn), or panics at the deadline
+/// saying what xterm and the app printed. An xterm that ended before the app was drawn (it
+/// did once under CI: a black screen for the whole deadline) is started once more, and said.
+fn wait_for<T>(
+    d: &Display,
+    xterm: &mut Xterm,
+    dir: &Path,
+    what: &str,
+    ready: impl Fn(&RgbImage) -> Option<T>,
+) -> T {
+    let mut start = Instant::now();
     loop {
+        if let Some(status) = xterm.exited() {
+            let why = format!("xterm ended ({status}); {}", xterm.logs());
+            assert!(xterm.starts < 2, "{what}: {why}, at both starts");
+            eprintln!("{what}: {why}; starting it again");
+            xterm.spawn();
+            start = Instant::now();
+        }
         if let Some(shot) = d.screenshot(dir) {
             if let Some(t) = ready(&shot) {
                 return t;
@@ -345,9 +425,13 @@ fn wait_for<T>(d: &Display, dir: &Path, what: &str, ready: impl Fn(&RgbImage) ->
                     what.replace(' ', "-")
                 ));
                 let _ = shot.save(&keep);
+                let state = xterm
+                    .exited()
+                    .map_or("running".into(), |s| format!("ended ({s})"));
                 panic!(
-                    "{what}: not on the screen after {DEADLINE:?} (the last screenshot: {})",
-                    keep.display()
+                    "{what}: not on the screen after {DEADLINE:?} (the last screenshot: {}; xterm {state}; {})",
+                    keep.display(),
+                    xterm.logs()
                 );
             }
         } else if start.elapsed() > DEADLINE {
@@ -399,10 +483,10 @@ fn xterm_vt340_default_settings_shows_sixel_frames() {
     let cells = frame_cells(&buf, "agentview 64×64");
     let ep = episode::open_one(&sample().display().to_string()).unwrap();
     let frame = tui::worker::frame_image(&ep.read_frame("agentview", 0).unwrap().pixels).unwrap();
-    let _xterm = Xterm::start(&d, &["--graphics", "auto"]);
+    let mut xterm = Xterm::start(&d, dir.path(), &["--graphics", "auto"]);
     // The image at its cell, of the size that matches the frame best (a sixel image is
     // scaled to the panel in pixels: the size is not the halfblocks').
-    let (geo, size, err, shot) = wait_for(&d, dir.path(), "a sixel frame", |shot| {
+    let (geo, size, err, shot) = wait_for(&d, &mut xterm, dir.path(), "a sixel frame", |shot| {
         let geo @ (border, (cw, ch)) = geometry(shot)?;
         let x = border + cells.0 as u32 * cw;
         let y = border + cells.1 as u32 * ch;
@@ -468,7 +552,8 @@ fn xterm_vt340_default_settings_shows_sixel_frames() {
 /// computes them, and in 256 colours the table as beige as in the true-colour frame.
 #[test]
 fn xterm_halfblocks_in_truecolor_and_256_colours() {
-    let Some((d, dir)) = start() else { return };
+    let Some((first, dir)) = start() else { return };
+    let mut display = Some(first);
     let truecolor = rendered(ColorDepth::TrueColor);
     let cells = frame_cells(&truecolor, "agentview 64×64");
     let truth = halfblock_pixels(&truecolor, cells);
@@ -476,15 +561,30 @@ fn xterm_halfblocks_in_truecolor_and_256_colours() {
     assert_eq!(frame_cells(&palette, "agentview 64×64"), cells);
     let drawn256 = halfblock_pixels(&palette, cells);
     for (depth, want) in [("truecolor", &truth), ("256", &drawn256)] {
-        let xterm = Xterm::start(&d, &["--graphics", "halfblocks", "--color-depth", depth]);
+        // Each depth in an X server of its own: nothing of the first xterm is left for the second.
+        let Some(d) = display.take().or_else(Display::start) else {
+            eprintln!("skipping {depth}: Xvfb cannot start again");
+            return;
+        };
+        let mut xterm = Xterm::start(
+            &d,
+            dir.path(),
+            &["--graphics", "halfblocks", "--color-depth", depth],
+        );
         // xterm draws what the app sends, to the pixel: 24-bit colour exactly, the palette as
         // xterm's default palette values.
-        let (seen, err) = wait_for(&d, dir.path(), &format!("halfblocks in {depth}"), |shot| {
-            let geo = geometry(shot)?;
-            let seen = screen_halfblocks(shot, geo, cells);
-            let err = mae(&seen, want);
-            (err <= 1.0).then_some((seen, err))
-        });
+        let (seen, err) = wait_for(
+            &d,
+            &mut xterm,
+            dir.path(),
+            &format!("halfblocks in {depth}"),
+            |shot| {
+                let geo = geometry(shot)?;
+                let seen = screen_halfblocks(shot, geo, cells);
+                let err = mae(&seen, want);
+                (err <= 1.0).then_some((seen, err))
+            },
+        );
         eprintln!("{depth}: halfblocks off the app's colours by {err:.2} on average");
         let (want_gb, n) = table_gb(&truth, &truth);
         let (got_gb, _) = table_gb(&truth, &seen);
@@ -495,5 +595,6 @@ fn xterm_halfblocks_in_truecolor_and_256_colours() {
             "{depth}: the table's G - B {got_gb:.1}, true colour {want_gb:.1}"
         );
         drop(xterm);
+        drop(d);
     }
 }
