@@ -1,7 +1,9 @@
-//! Issue 14, the inspector's side: the faithfulness group (FORMAT.md `/faithfulness`) as the
-//! recorder wrote it for a real replay of the bundled policy
-//! (`tests/fixtures/make_faithfulness_episode.py`): read, checked against the inspector's own
-//! maps, printed, shown.
+//! Issues 14 and 24, the inspector's side: the faithfulness group (FORMAT.md `/faithfulness`,
+//! version 2) as the recorder wrote it for a real replay of the bundled policy
+//! (`tests/fixtures/make_faithfulness_episode.py`): read, its means checked against the
+//! inspector's own arithmetic, its orders against the inspector's maps, printed, shown; and the
+//! same recording's version 1 group (`baku_arch_v1.h5`) still read, its derived measures equal
+//! to version 2's.
 
 mod common;
 #[path = "common/python.rs"]
@@ -9,7 +11,7 @@ mod python;
 
 use std::process::Command;
 
-use attnscope::analysis::faith::{self, key_of, trapezoid, FaithTarget, SHAPLEY};
+use attnscope::analysis::faith::{self, key_of, trapezoid, FaithSel, FaithTarget, SHAPLEY};
 use attnscope::analysis::{self, readout, Cache};
 use attnscope::episode;
 use attnscope::relevancy::{Heads, Method, Params};
@@ -18,6 +20,13 @@ use serde_json::Value;
 fn file() -> String {
     format!(
         "{}/tests/fixtures/faithfulness/baku_arch.h5",
+        env!("CARGO_MANIFEST_DIR")
+    )
+}
+
+fn file_v1() -> String {
+    format!(
+        "{}/tests/fixtures/faithfulness/baku_arch_v1.h5",
         env!("CARGO_MANIFEST_DIR")
     )
 }
@@ -33,8 +42,7 @@ fn run(args: &[&str]) -> std::process::Output {
 fn params_of(key: &str) -> Params {
     let method = match key {
         "chefer_mean" | "chefer_gradnorm" | "chefer_max" => Method::Chefer,
-        "shapley" => Method::Shapley,
-        k => Method::parse(k).unwrap(),
+        k => Method::parse_any(k).unwrap(),
     };
     let heads = match key {
         "chefer_gradnorm" => Heads::GradNorm,
@@ -84,26 +92,158 @@ fn spearman(a: &[f64], b: &[f64]) -> f64 {
 fn the_group_is_read_with_its_means_and_ranking() {
     let ep = episode::open_one(&file()).unwrap();
     let f = ep.faithfulness.as_ref().expect("the fixture has the group");
+    assert_eq!(f.version, 2);
     assert_eq!(f.targets, ["action", "action_features"]);
+    assert_eq!(f.strategies, ["knockout", "mean_token", "mean_frame"]);
+    assert_eq!(
+        f.measures,
+        [
+            "action_spread",
+            "target_spread",
+            "target_relative",
+            "action_relative"
+        ]
+    );
     assert_eq!(f.methods.first().map(String::as_str), Some("chefer_mean"));
     assert_eq!(f.methods.last().map(String::as_str), Some(SHAPLEY));
+    for k in ["gradsam", "attcat", "value-norm", "attnlrp", "cp-lrp", "ig"] {
+        assert!(f.methods.iter().any(|m| m == k), "{k}: {:?}", f.methods);
+    }
     assert_eq!(f.points, 5);
     assert!(f.action);
-    // The ranking is by decreasing mean gap, and each method's rank is its place in it.
-    for t in &f.targets {
-        let r = f.ranking(t);
-        assert_eq!(
-            r.len(),
-            f.methods.len() - 1,
-            "every method but shapley is ranked"
-        );
-        let gaps: Vec<f64> = r.iter().map(|k| f.means(t, k).unwrap().gap).collect();
-        assert!(gaps.windows(2).all(|w| w[0] >= w[1]), "{t}: {gaps:?}");
-        for (i, k) in r.iter().enumerate() {
-            assert_eq!(f.means(t, k).unwrap().rank, Some(i as i64 + 1));
+    // The ranking is by decreasing mean gap, and each method's rank is its place in it, under
+    // every strategy and measure.
+    for st in &f.strategies {
+        for t in &f.targets {
+            for meas in &f.measures {
+                let sel = FaithSel::new(st, t, meas);
+                let r = f.ranking_in(&sel);
+                assert_eq!(
+                    r.len(),
+                    f.methods.len() - 1,
+                    "every method but shapley is ranked"
+                );
+                let gaps: Vec<f64> = r.iter().map(|k| f.means_in(&sel, k).unwrap().gap).collect();
+                assert!(gaps.windows(2).all(|w| w[0] >= w[1]), "{sel:?}: {gaps:?}");
+                for (i, k) in r.iter().enumerate() {
+                    assert_eq!(f.means_in(&sel, k).unwrap().rank, Some(i as i64 + 1));
+                }
+            }
         }
     }
+    // The default: knockout, action_spread.
+    assert_eq!(
+        f.ranking("action"),
+        f.ranking_in(&FaithSel::new("knockout", "action", "action_spread"))
+    );
     assert_eq!(ep.film, ["action", "action_features"]);
+    assert_eq!(f.sanity.len(), 2, "the sanity check of both targets");
+}
+
+/// The means the recorder wrote (NumPy: trapezoids of the curves times the measure's factor,
+/// over the evaluated steps) are the inspector's own arithmetic over the stored arrays, for
+/// every strategy, target, measure and method; the areas are the trapezoids of the curves.
+#[test]
+fn the_means_equal_the_inspectors_arithmetic_over_the_arrays() {
+    let ep = episode::open_one(&file()).unwrap();
+    let f = ep.faithfulness.as_ref().unwrap();
+    let mut checked = 0;
+    for st in &f.strategies {
+        for target in &f.targets {
+            for meas in &f.measures {
+                let sel = FaithSel::new(st, target, meas);
+                let data = FaithTarget::load_in(&ep, &sel).unwrap();
+                for m in data.means() {
+                    let want = f.means_in(&sel, &m.key).unwrap();
+                    let close = |a: f64, b: f64| (a - b).abs() <= 1e-5 * (1.0 + b.abs());
+                    assert!(
+                        close(m.deletion_area, want.deletion_area),
+                        "{sel:?} {}",
+                        m.key
+                    );
+                    assert!(
+                        close(m.insertion_area, want.insertion_area),
+                        "{sel:?} {}",
+                        m.key
+                    );
+                    assert!(
+                        close(m.gap, want.gap),
+                        "{sel:?} {}: {} {}",
+                        m.key,
+                        m.gap,
+                        want.gap
+                    );
+                    assert!(close(m.vs_random, want.vs_random), "{sel:?} {}", m.key);
+                    assert!(close(m.gap_min, want.gap_min) && close(m.gap_max, want.gap_max));
+                    assert!(close(m.spearman, want.spearman) && close(m.top1, want.top1));
+                    assert_eq!(m.tie_steps, want.tie_steps);
+                    assert_eq!(m.rank, want.rank, "{sel:?} {}", m.key);
+                    checked += 1;
+                }
+                for t in 0..ep.steps {
+                    let s = data.step(t);
+                    assert_eq!(s.x.first(), Some(&0.0));
+                    assert_eq!(s.x.last(), Some(&1.0), "the last point removes every token");
+                    for m in &s.methods {
+                        assert!((trapezoid(&s.x, &m.deletion) - m.deletion_area).abs() < 1e-12);
+                        let tol = 1e-5 * (1.0 + m.gap.abs());
+                        assert!(
+                            m.gap_min <= m.gap + tol && m.gap <= m.gap_max + tol,
+                            "{m:?}"
+                        );
+                    }
+                    // Every order removes every token at the end: the same last point.
+                    let r = s.random.as_ref().unwrap();
+                    let last = s.methods[0].deletion.last().unwrap();
+                    assert!((r.deletion_mean.last().unwrap() - last).abs() < 1e-6 * (1.0 + last));
+                }
+            }
+        }
+    }
+    assert_eq!(checked, 3 * 2 * 4 * 14);
+}
+
+/// The version 1 group of the same recording is read: one strategy, the measures derived from
+/// its relative curves; for the methods whose rows never tie (the tie rule then chose the one
+/// order there is), the derived means equal version 2's.
+#[test]
+fn a_version_1_group_is_read_and_its_derived_measures_agree_with_version_2() {
+    let v1 = episode::open_one(&file_v1()).unwrap();
+    let v2 = episode::open_one(&file()).unwrap();
+    let (f1, f2) = (
+        v1.faithfulness.as_ref().unwrap(),
+        v2.faithfulness.as_ref().unwrap(),
+    );
+    assert_eq!(f1.version, 1);
+    assert_eq!(f1.strategies, ["knockout"]);
+    assert_eq!(f1.measures, f2.measures);
+    let mut compared = 0;
+    for t in &f1.targets {
+        for meas in &f1.measures {
+            let sel = FaithSel::new("knockout", t, meas);
+            for k in &f1.methods {
+                let (a, b) = (f1.means_in(&sel, k).unwrap(), f2.means_in(&sel, k).unwrap());
+                assert!(a.tie_steps.is_none() && a.gap_min.is_nan());
+                if b.tie_steps == Some(0) {
+                    assert!(
+                        (a.gap - b.gap).abs() <= 1e-4 * (1.0 + b.gap.abs()),
+                        "{sel:?} {k}: v1 {} v2 {}",
+                        a.gap,
+                        b.gap
+                    );
+                    compared += 1;
+                }
+            }
+        }
+    }
+    assert!(compared > 40, "{compared}");
+    let o = run(&["faithfulness", &file_v1(), "--target", "action"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(
+        text.contains("a version 1 group") && text.contains("measure action_spread"),
+        "{text}"
+    );
 }
 
 /// The animation's modality plot, like the step's figure and the app's panel, carries the FiLM
@@ -129,52 +269,6 @@ fn the_animation_frame_has_lang_via_film() {
     for (t, &v) in film.iter().enumerate() {
         assert_eq!(plot.data[[t, i]], v, "step {t}");
     }
-}
-
-/// The areas the recorder stored (NumPy's trapezoid) are the areas of the stored curves over
-/// x = k / M; each gap is deletion minus insertion; the per-step means are the attrs.
-#[test]
-fn the_areas_equal_the_rust_trapezoid_of_the_curves() {
-    let ep = episode::open_one(&file()).unwrap();
-    let f = ep.faithfulness.as_ref().unwrap();
-    let mut checked = 0;
-    for target in &f.targets {
-        let data = FaithTarget::load(&ep, target).unwrap();
-        let mut sums = vec![0.0; f.methods.len()];
-        for t in 0..ep.steps {
-            let st = data.step(t);
-            assert_eq!(st.x.first(), Some(&0.0));
-            assert_eq!(
-                st.x.last(),
-                Some(&1.0),
-                "the last point removes every token"
-            );
-            for (i, m) in st.methods.iter().enumerate() {
-                let d = trapezoid(&st.x, &m.deletion);
-                let ins = trapezoid(&st.x, &m.insertion);
-                assert!((d - m.deletion_area).abs() < 1e-6, "{target} {} {t}", m.key);
-                assert!((ins - m.insertion_area).abs() < 1e-6);
-                assert!((m.gap - (d - ins)).abs() < 1e-6);
-                let a = m
-                    .action
-                    .as_ref()
-                    .expect("the fixture has the action curves");
-                assert!((trapezoid(&st.x, &a.deletion) - a.deletion_area).abs() < 1e-6);
-                sums[i] += m.gap;
-                checked += 1;
-            }
-            let r = st.random.as_ref().unwrap();
-            assert_eq!(r.deletion_mean.len(), st.x.len());
-            // Every order removes every token at the end: the same last point.
-            let last = st.methods[0].deletion.last().unwrap();
-            assert!((r.deletion_mean.last().unwrap() - last).abs() < 1e-6);
-        }
-        for (i, key) in f.methods.iter().enumerate() {
-            let mean = f.means(target, key).unwrap().gap;
-            assert!((sums[i] / ep.steps as f64 - mean).abs() < 1e-6, "{key}");
-        }
-    }
-    assert_eq!(checked, 2 * 6 * 9);
 }
 
 /// The orders the evaluation knocked out by are the inspector's own rows (what `relevancy`
@@ -224,7 +318,9 @@ fn the_orders_are_the_inspectors_maps() {
 fn the_shapley_map_is_the_abs_values_and_they_add_up() {
     let ep = episode::open_one(&file()).unwrap();
     assert!(analysis::methods(&ep).contains(&Method::Shapley));
-    let data = FaithTarget::load(&ep, "action").unwrap();
+    // The target's own change, relative to y0: the curve's last point is |y_M - y_0| / |y_0|.
+    let data =
+        FaithTarget::load_in(&ep, &FaithSel::new("knockout", "action", "target_relative")).unwrap();
     let p = params_of(SHAPLEY);
     let tl = Cache::new().timeline(&ep, "action", &p).unwrap();
     for t in 0..ep.steps {
@@ -394,11 +490,11 @@ fn a_damaged_group_is_named_and_nan_is_no_number() {
     let script = format!(
         "import h5py, numpy as np\n\
          with h5py.File({bad:?}, 'r+') as f:\n\
-         \x20   del f['faithfulness/action/raw/gap']\n\
-         \x20   f['faithfulness/action/raw/gap'] = np.zeros(3, np.float32)\n\
+         \x20   del f['faithfulness/knockout/action/spearman']\n\
+         \x20   f['faithfulness/knockout/action/spearman'] = np.zeros(3, np.float32)\n\
          with h5py.File({nan:?}, 'r+') as f:\n\
-         \x20   f['faithfulness/action/gradcam/deletion'][2, 1] = np.nan\n\
-         \x20   f['faithfulness/action/gradcam/gap'][2] = np.nan\n",
+         \x20   m = list(f['faithfulness'].attrs['methods']).index('gradcam')\n\
+         \x20   f['faithfulness/knockout/action/curves_action'][2, m, 0, 1] = np.nan\n",
         bad = bad.display().to_string(),
         nan = nan.display().to_string()
     );
@@ -411,7 +507,9 @@ fn a_damaged_group_is_named_and_nan_is_no_number() {
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
-        e.contains("faithfulness/action/raw/gap") && e.contains("[6]") && e.contains("[3]"),
+        e.contains("faithfulness/knockout/action/spearman")
+            && e.contains("[6, 14]")
+            && e.contains("[3]"),
         "{e}"
     );
     let o = run(&[
@@ -477,7 +575,11 @@ fn summary_has_the_faithfulness_of_its_map() {
     assert_eq!(gap, f.means("action", "raw").unwrap().gap);
     let o = run(&["summary", &file()]);
     let text = String::from_utf8(o.stdout).unwrap();
-    assert!(text.contains("faithfulness: rank 4 gap"), "{text}");
+    let rank = f.means("action", "chefer_mean").unwrap().rank.unwrap();
+    assert!(
+        text.contains(&format!("faithfulness: rank {rank} gap")),
+        "{text}"
+    );
     // The default map (chefer, heads mean) has its numbers too.
     let o = run(&["summary", &file(), "--format", "json"]);
     let v: Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -534,12 +636,16 @@ mod app {
             assert!(s.contains(&format!("{truth} shapley·mean")), "{s}");
             // The step's table: the methods by this step's gap.
             let st = FaithTarget::load(&ep, "action").unwrap().step(2);
-            assert!(s.contains("faithfulness action"));
+            assert!(
+                s.contains("faithfulness action · knockout · action_spread"),
+                "{s}"
+            );
             assert!(s.contains("step 2 · deletion curves · 4 tokens"), "{s}");
             let mut at = 0;
-            for (i, m) in st.ranked().iter().enumerate() {
+            // The rows the panel has room for (the rest: "+N more rows").
+            for (i, m) in st.ranked().iter().enumerate().take(8) {
                 let row = format!(
-                    "{} {:<15}{:>7.3}{:>7.3}",
+                    "{:>2} {:<15}{:>7.3}{:>7.3}",
                     i + 1,
                     m.key,
                     m.gap,
@@ -549,7 +655,12 @@ mod app {
                 assert!(pos > at);
                 at = pos;
             }
-            assert!(s.contains("random (mean)") && s.contains("exact"));
+            // The references close the table, where it has room for them (else it says how
+            // many rows it left out, and F shows them all).
+            assert!(
+                (s.contains("random (mean)") && s.contains("exact")) || s.contains("more rows (F"),
+                "{s}"
+            );
             snap("compare_faith", &a);
         }
     }
@@ -618,14 +729,20 @@ mod app {
         keys(&mut a, "c");
         settle(&mut a);
         let s = text(&a);
-        assert!(s.contains("#1/8 gap") && !s.contains("at this step"), "{s}");
+        assert!(
+            s.contains("#1/13 gap") && !s.contains("at this step"),
+            "{s}"
+        );
         keys(&mut a, "F");
         settle(&mut a);
         let s = text(&a);
-        assert!(s.contains("at this step") && !s.contains("#1/8 gap"), "{s}");
+        assert!(
+            s.contains("at this step") && !s.contains("#1/13 gap"),
+            "{s}"
+        );
         snap("faith_full", &a);
         keys(&mut a, "F");
-        assert!(text(&a).contains("#1/8 gap"));
+        assert!(text(&a).contains("#1/13 gap"));
         // From the inspector, F goes straight to it.
         keys(&mut a, "<esc>F");
         settle(&mut a);

@@ -237,10 +237,10 @@ def _record(st, env, agent, spec, r) -> Dict[str, Any]:
         rec.writer.meta["outcome"] = "success" if success else f"failure (not solved in {steps} steps)"
     out = {"path": path, "steps": steps, "success": success, "reward": total}
     if spec.get("faithfulness"):
-        from .faithfulness import evaluate
+        from .faithfulness import evaluate, headline
 
-        summary = evaluate(path, baku_repo.recorder(agent, replay=True), policy=checkpoint,
-                           log=sys.stderr if spec["progress"] else None)
+        summary = headline(evaluate(path, baku_repo.recorder(agent, replay=True), policy=checkpoint,
+                                    log=sys.stderr if spec["progress"] else None))
         out["faithfulness"] = {t: {"ranking": s["ranking"], "gap": {k: s[k]["gap"] for k in s["ranking"]}}
                                for t, s in summary.items()}
     return out

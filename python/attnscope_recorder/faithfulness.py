@@ -1,7 +1,9 @@
-"""Which map is right: faithfulness of each relevancy method, by replay and knockout.
+"""Which map is right: faithfulness of each relevancy method, by replay, under three ways of
+removing a token, with ties as the measurement's own uncertainty (FORMAT.md `/faithfulness`,
+version 2).
 
     from attnscope_recorder.faithfulness import evaluate
-    summary = evaluate("ep.h5", rec)    # rec: the Recorder (replay=True) that recorded it; adds /faithfulness
+    summary = evaluate("ep.h5", rec)    # rec: the Recorder (replay=True) that recorded it; adds /faithfulness and /attribution
 
     python -m attnscope_recorder.faithfulness EPISODE... --policy baku-arch --seed 0 [--checkpoint P]
     python -m attnscope_recorder.faithfulness EPISODE... --policy baku --baku-root BAKU [--snapshot S] \\
@@ -9,31 +11,41 @@
     python -m attnscope_recorder.faithfulness EPISODE... --policy MODULE:FUNCTION   # any policy's adapter (POLICIES)
 
 The episode must have been recorded with replay inputs (`Recorder(..., replay=True)`): each step
-is run again from them (`replay.py`), first with nothing knocked out, which must reproduce each
+is run again from them (`replay.py`), first with nothing removed, which must reproduce each
 recorded target value and the recorded action to 1e-6 relative (a module with other weights is
-refused, the difference named), then with tokens knocked out. Per step and target:
+refused, the difference named). That pass also computes, per step and target, the attributions
+a replay gives (`faith/attribution.py`: Integrated Gradients over the tokens' vectors, AttnLRP and
+CP-LRP of the trunk), written to `/attribution/<method>/<target>` and ranked like every map.
 
-- the ordering of each method x heads the inspector offers (`chefer_mean`, `chefer_gradnorm`,
-  `chefer_max`, `raw`, `rollout`, `grad-rollout`, `gradcam`, `gradsam`, at the inspector's defaults: fusion
-  mean, start layer 0, the last layer for raw and gradcam) and of each precomputed
-  `steps/relevancy/<name>` (`relevancy/<name>`): the readout row as the NumPy reference
-  `relevancy.py` computes it (the one tested equal to `attnscope relevancy --json`; a step with
-  `steps/token_mask` over the tokens it has), its tokens sorted most relevant first, ties by token
-  index;
-- deletion curve: the tokens removed in that order, k = 0..M (M = the step's tokens but the
-  readout; for files of more than 32 tokens at 0, 10, ..., 100% of M, k rounded), the deviation
-  ||y_k - y_0|| / ||y_0|| of the target value and of the action at each k; insertion: the reverse
-  order (least relevant first); the areas under both over x = k / M in [0, 1] (trapezoids) and
-  their gap (deletion - insertion: large for a faithful map);
-- random orders: 16 per step (seeded by the seed and the step), the mean and the spread of their
-  curves and areas;
-- Shapley values of the tokens for the target (players: the step's tokens but the readout;
-  value: the target with the other tokens knocked out): exact for steps of at most 10 tokens
-  (every subset: 2^M forwards, 16 for BAKU's 5 tokens), else by permutation sampling (antithetic
-  pairs; the standard error per token stored); the ordering by |phi| is one more key, `shapley`;
-- each method's row against |phi|: Spearman's rank correlation (0 where either is constant) and
-  top-1 agreement (the chance that the most relevant token of each, ties drawn at random, is the
-  same).
+Then tokens are removed, by each strategy (`STRATEGIES`):
+- `knockout`: at every recorded attention layer, the removed tokens' key columns set to 0 and
+  each row renormalised (the readout is never removed);
+- `mean_token`: the removed tokens' vectors at the trunk's token input replaced by the episode's
+  mean vector of that token (over the evaluated steps; a token constant over the episode, such as
+  BAKU's action token, is then not moved by its removal);
+- `mean_frame`: where the policy's adapter gives a frame encoder (`frames=`), a camera token's
+  vector replaced by the encoding of the episode's mean frame of its camera, with the step's own
+  conditioning (FiLM's language), through the image encoder; the other tokens as `mean_token`.
+
+All the variants of a step, every strategy's, run in batched forwards of `batch` variants.
+Per step, target and strategy:
+- the orders: each method's readout row (`relevancy.py`, the reference tested equal to the
+  binary's; the file's reductions and the replay's attributions by |value|) over the removable
+  tokens, most relevant first; where the row ties tokens, every order consistent with it counts
+  (`faith/curves.py`): the curves are their mean (exact where every subset was run: steps of at
+  most `exact_max_tokens` tokens; else over `tie_orders` sampled orders, with the standard error),
+  and the gap's least and largest value over them is kept;
+- the curves: deletion (most relevant first) and insertion (least relevant first), at k = 0..M
+  removed (M = the step's tokens but the readout; for files of more than 32 tokens at 0, 10, ...,
+  100% of M), of the absolute change of the target (|y_k - y_0|) and of the action
+  (||a_k - a_0||); a measure (`faith/measures.py`) scales them: `action_spread`, the default,
+  divides by the spread of the episode's actions;
+- random orders: 16 per step (seeded by the seed and the step), their curves and areas (the mean
+  curve exact, over every subset of each size, where every subset was run);
+- Shapley values of the tokens for the target (players: the step's removable tokens; value: the
+  target with the other tokens removed): exact for steps of at most 10 tokens (every subset), else
+  by permutation sampling (antithetic pairs, the standard error stored); the ordering by |phi| is
+  one more key, `shapley`; each method's row against |phi|: Spearman's rank correlation and top-1.
 
 Everything is written to a temporary file beside the episode, which then replaces it (an atomic
 rename): a reader never sees half a group.
@@ -54,6 +66,11 @@ import numpy as np
 
 from . import relevancy as ref
 from .errors import RecorderError, UsageError, command
+from .faith import attribution as attr
+from .faith import curves as cv
+from .faith import measures as ms
+from .faith.curves import (area, exact_shapley, order_of, permutations, ranks, sampled_shapley,  # noqa: F401
+                           spearman, top1)
 from .recorder import Recorder
 
 KEYS: List[Tuple[str, str, str]] = [
@@ -66,12 +83,23 @@ KEYS: List[Tuple[str, str, str]] = [
     ("gradcam", "gradcam", "mean"),
     ("gradsam", "gradsam", "mean"),
 ]
+ATTRIBUTIONS = list(attr.METHODS)
 SHAPLEY = "shapley"
 RANDOM = "random"
-GROUP_VERSION = 1
+GROUP_VERSION = 2
 TOLERANCE = 1e-6
 EXACT_MAX_TOKENS = 10
 FULL_CURVE_MAX_TOKENS = 32
+TIE_ORDERS = 16
+STRATEGIES = ["knockout", "mean_token", "mean_frame"]
+STRATEGY_DESCRIPTIONS = {
+    "knockout": "the removed tokens' key columns set to 0 in every recorded attention layer's post-softmax "
+                "attention, rows renormalised (a row left without keys stays 0)",
+    "mean_token": "the removed tokens' vectors at the trunk's token input replaced by the episode's mean vector of "
+                  "each (over the evaluated steps)",
+    "mean_frame": "a removed camera token's vector replaced by the image encoder's output on the episode's mean "
+                  "frame of its camera, with the step's own conditioning; other tokens as mean_token",
+}
 
 
 class FaithfulnessError(RecorderError):
@@ -93,104 +121,12 @@ def n_points(n_file: int) -> int:
     return n_file if n_file <= FULL_CURVE_MAX_TOKENS else 11
 
 
-def area(curve: Sequence[float], ks: Sequence[int], m: int) -> float:
-    """The area under a curve over x = k / m in [0, 1], by trapezoids (0 when m is 0)."""
-    if m == 0 or len(ks) < 2:
-        return 0.0
-    x = np.asarray(ks, dtype=np.float64) / m
-    y = np.asarray(curve, dtype=np.float64)
-    return float(np.sum((x[1:] - x[:-1]) * (y[1:] + y[:-1]) / 2.0))
-
-
 def deviation(y: np.ndarray, y0: np.ndarray) -> float:
-    """||y - y0|| / ||y0|| (||y - y0|| where y0 is 0)."""
+    """||y - y0|| / ||y0|| (||y - y0|| where y0 is 0): version 1's deviation."""
     y, y0 = np.asarray(y, dtype=np.float64).reshape(-1), np.asarray(y0, dtype=np.float64).reshape(-1)
     d = float(np.linalg.norm(y - y0))
     n0 = float(np.linalg.norm(y0))
     return d / n0 if n0 > 0 else d
-
-
-def order_of(scores: Sequence[float]) -> List[int]:
-    """Indices most relevant first; ties by index (the lower first)."""
-    s = np.asarray(scores, dtype=np.float64)
-    return sorted(range(len(s)), key=lambda j: (-s[j], j))
-
-
-def ranks(x: Sequence[float]) -> np.ndarray:
-    """Ranks 1..n, ties given their mean rank."""
-    x = np.asarray(x, dtype=np.float64)
-    order = np.argsort(x, kind="mergesort")
-    r = np.empty(len(x))
-    i = 0
-    while i < len(x):
-        j = i
-        while j + 1 < len(x) and x[order[j + 1]] == x[order[i]]:
-            j += 1
-        r[order[i:j + 1]] = (i + j) / 2.0 + 1.0
-        i = j + 1
-    return r
-
-
-def spearman(a: Sequence[float], b: Sequence[float]) -> float:
-    """Spearman's rank correlation (Pearson's of the mean ranks); 0 where either side is constant
-    or has fewer than 2 entries."""
-    if len(a) < 2:
-        return 0.0
-    ra, rb = ranks(a), ranks(b)
-    ra, rb = ra - ra.mean(), rb - rb.mean()
-    den = math.sqrt(float((ra ** 2).sum() * (rb ** 2).sum()))
-    return float((ra * rb).sum() / den) if den > 0 else 0.0
-
-
-def top1(a: Sequence[float], b: Sequence[float]) -> float:
-    """The chance that the top entry of a and the top entry of b are the same, ties at the top of
-    each drawn uniformly: |top(a) & top(b)| / (|top(a)| |top(b)|)."""
-    if len(a) == 0:
-        return 0.0
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    ta, tb = set(np.flatnonzero(a == a.max())), set(np.flatnonzero(b == b.max()))
-    return len(ta & tb) / (len(ta) * len(tb))
-
-
-def exact_shapley(v: Callable[[int], float], m: int) -> np.ndarray:
-    """Shapley values of m players for v(kept bitmask), every subset."""
-    fact = [math.factorial(i) for i in range(m + 1)]
-    phi = np.zeros(m)
-    for j in range(m):
-        bit = 1 << j
-        for kept in range(1 << m):
-            if kept & bit:
-                continue
-            s = bin(kept).count("1")
-            w = fact[s] * fact[m - s - 1] / fact[m]
-            phi[j] += w * (v(kept | bit) - v(kept))
-    return phi
-
-
-def permutations(m: int, n_perm: int, rng: np.random.Generator) -> List[List[int]]:
-    """n_perm orders of m players in antithetic pairs (an order, then its reverse)."""
-    out = []
-    for _ in range(max(1, n_perm // 2)):
-        p = list(rng.permutation(m))
-        out += [p, p[::-1]]
-    return out
-
-
-def sampled_shapley(v: Callable[[int], float], m: int, perms: List[List[int]]) -> Tuple[np.ndarray, np.ndarray]:
-    """Shapley values by permutation sampling and their standard errors (from the antithetic
-    pairs' means: std / sqrt(pairs))."""
-    marg = np.zeros((len(perms), m))
-    for i, p in enumerate(perms):
-        kept, prev = 0, v(0)
-        for j in p:
-            kept |= 1 << j
-            cur = v(kept)
-            marg[i, j] = cur - prev
-            prev = cur
-    pairs = marg.reshape(-1, 2, m).mean(axis=1)
-    phi = pairs.mean(axis=0)
-    se = pairs.std(axis=0, ddof=1) / math.sqrt(len(pairs)) if len(pairs) > 1 else np.zeros(m)
-    return phi, se
 
 
 # ---- the episode -------------------------------------------------------------------------------
@@ -208,20 +144,24 @@ def _strs(x) -> List[str]:
     return [v.decode() if isinstance(v, bytes) else str(v) for v in np.asarray(x).reshape(-1).tolist()]
 
 
-class _Step:
-    """One step's knockouts: the value table by removed-set bitmask over the step's candidates."""
+class _Table:
+    """One step's removals: the value of every target and the action, by (strategy, bitmask over
+    the removable tokens), filled by batched replays of every strategy's variants."""
 
-    def __init__(self, R, inputs, present: np.ndarray, cand: List[int], batch: int):
+    def __init__(self, R, inputs, present: np.ndarray, cand: List[int], batch: int,
+                 replacements: Dict[str, np.ndarray]):
         self.R, self.inputs, self.batch = R, inputs, batch
         self.cand = cand
         self.m = len(cand)
         pos = {int(i): j for j, i in enumerate(present)}
         self.cand_pos = [pos[i] for i in cand]
         self.n = len(present)
-        self.values: Dict[int, Dict[str, float]] = {}
-        self.actions: Dict[int, np.ndarray] = {}
-        self.zero_kept = 0
-        self.zero_removed = 0
+        self.replacements = replacements       # strategy -> [n, D] vectors in place of the removed
+        self.values: Dict[Tuple[str, int], Dict[str, float]] = {}
+        self.actions: Dict[Tuple[str, int], np.ndarray] = {}
+        self.zero_kept: Dict[str, int] = {}
+        self.zero_removed: Dict[str, int] = {}
+        self.forwards: Dict[str, int] = {}
 
     def removed_row(self, mask: int) -> np.ndarray:
         r = np.zeros(self.n, dtype=bool)
@@ -230,42 +170,83 @@ class _Step:
                 r[self.cand_pos[j]] = True
         return r
 
-    def ensure(self, masks) -> None:
-        todo = sorted({int(x) for x in masks} - set(self.values))
+    def ensure(self, need: Dict[str, set]) -> None:
+        """Runs every (strategy, mask) not yet known; mask 0 is the same for every strategy."""
+        todo = []
+        for strat, masks in need.items():
+            for x in sorted({int(v) for v in masks}):
+                if x == 0 and any(k[1] == 0 for k in self.values):
+                    src = next(k for k in self.values if k[1] == 0)
+                    self.values[(strat, 0)] = self.values[src]
+                    if src in self.actions:
+                        self.actions[(strat, 0)] = self.actions[src]
+                    continue
+                if (strat, x) not in self.values:
+                    todo.append((strat, x))
         for i in range(0, len(todo), self.batch):
             chunk = todo[i:i + self.batch]
-            out = self.R.run(self.inputs, np.stack([self.removed_row(x) for x in chunk]))
-            self.zero_kept += out.zero_kept
-            self.zero_removed += out.zero_removed
-            for v, x in enumerate(chunk):
-                self.values[x] = {k: float(a[v]) for k, a in out.values.items()}
+            rows = np.stack([self.removed_row(x) for _, x in chunk])
+            knock = np.stack([r if s == "knockout" else np.zeros_like(r) for (s, _), r in zip(chunk, rows)])
+            repl = np.stack([r if s != "knockout" else np.zeros_like(r) for (s, _), r in zip(chunk, rows)])
+            if repl.any():
+                D = next(iter(self.replacements.values())).shape[-1]
+                vals = np.zeros((len(chunk), self.n, D), dtype=np.float32)
+                for v, (s, _) in enumerate(chunk):
+                    if s != "knockout":
+                        vals[v] = self.replacements[s]
+                out = self.R.run(self.inputs, knock, replace=repl, values=vals)
+            else:
+                out = self.R.run(self.inputs, knock)
+            for s, _ in chunk:
+                self.forwards[s] = self.forwards.get(s, 0) + 1
+            ks = sum(1 for s, _ in chunk if s == "knockout")
+            if ks:
+                self.zero_kept["knockout"] = self.zero_kept.get("knockout", 0) + out.zero_kept
+                self.zero_removed["knockout"] = self.zero_removed.get("knockout", 0) + out.zero_removed
+            for v, key in enumerate(chunk):
+                self.values[key] = {k: float(a[v]) for k, a in out.values.items()}
                 if out.action is not None:
-                    self.actions[x] = out.action[v]
+                    self.actions[key] = out.action[v]
 
 
-def _prefix_masks(order: Sequence[int], ks: Sequence[int]) -> List[int]:
-    """The removed-set bitmasks of the first k of `order`, for each k of ks."""
-    acc, masks = 0, [0]
-    for j in order[: max(ks) if ks else 0]:
-        acc |= 1 << j
-        masks.append(acc)
-    return [masks[k] for k in ks]
+def _present_rows(data: np.ndarray, mask: np.ndarray, readout: int) -> np.ndarray:
+    """A [T, N] (or [T, N, N]: the readout's row) map put at the present tokens, the readout 0."""
+    T, N = mask.shape
+    r = np.zeros((T, N))
+    for s in range(T):
+        row = np.asarray(data[s], dtype=np.float64)
+        row = row[readout] if row.ndim == 2 else row
+        r[s] = np.where(mask[s], row, 0.0)
+        r[s, readout] = 0.0
+    return r
 
 
 def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[str]] = None,
              methods: Optional[Sequence[str]] = None, *, seed: int = 0, random_orders: int = 16,
              shapley_permutations: int = 64, exact_max_tokens: int = EXACT_MAX_TOKENS, batch: int = 64,
-             steps: Optional[Sequence[int]] = None, policy: str = "", log=None) -> Dict[str, Any]:
-    """Adds `/faithfulness` (FORMAT.md) to the HDF5 episode at `episode_path`, replacing any, and
-    returns a summary {target: {key: {deletion_area, insertion_area, gap, spearman, top1, ...}}}.
+             steps: Optional[Sequence[int]] = None, policy: str = "", log=None,
+             strategies: Optional[Sequence[str]] = None, frames: Optional[Callable[..., Any]] = None,
+             attributions: bool = True, ig_steps: int = attr.IG_STEPS, tie_orders: int = TIE_ORDERS,
+             token_input: Optional[str] = None, sanity_steps: int = 0) -> Dict[str, Any]:
+    """Adds `/faithfulness` (FORMAT.md, version 2) and `/attribution` to the HDF5 episode at
+    `episode_path`, replacing any, and returns a summary
+    {strategy: {target: {measure: {key: {deletion_area, insertion_area, gap, ...}, "ranking": [...]}}}}.
 
     recorder: the `Recorder` the episode was recorded with (detached; made with `replay=True`):
         faithfulness knows no policy family, the policy's adapter makes it
         (`baku_arch.recorder(policy, replay=True)`, `baku_repo.recorder(agent, replay=True)`).
     targets: names (default: every recorded target the file has values for).
-    methods: keys (default: every key of `KEYS`, then each precomputed `relevancy/<name>`;
-        `shapley` is always computed).
+    methods: keys (default: every key of `KEYS`, the replay's attributions, then each
+        precomputed `relevancy/<name>`; `shapley` is always computed).
     steps: a subset of the steps (default all); the others' rows are zero, `k` -1.
+    strategies: default `knockout`, `mean_token`, and `mean_frame` where `frames` is given.
+    frames: fn(camera, frame [H, W, 3] float in [0, 1] upright, tokens [n, D] the step's token
+        vectors, present [n] file token indices) -> the camera token's vector at the token input.
+    attributions: compute IG, AttnLRP and CP-LRP (where the trunk's patches apply).
+    token_input: the module whose first input is the token sequence (default: found above the
+        attention layers, `replay.token_input_module`).
+    sanity_steps: the model-parameter randomisation test (`faith/sanity.py`) on this many
+        evaluated steps, evenly spaced (0: not run).
     """
     import h5py
 
@@ -278,7 +259,19 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
         raise FaithfulnessError(f"{path}: faithfulness reads HDF5 episodes (record with a .h5 path)")
     rec = _require_recorder(recorder)
     t_start = time.time()
+    c_start = time.process_time()
     say = (lambda msg: print(msg, file=log, flush=True)) if log is not None else (lambda msg: None)
+    if frames is None:
+        frames = getattr(rec, "frame_encoder", None)
+    asked = strategies is not None
+    if strategies is None:
+        strategies = [s for s in STRATEGIES if s != "mean_frame" or frames is not None]
+    strategies = list(strategies)
+    for st_ in strategies:
+        if st_ not in STRATEGIES:
+            raise FaithfulnessError(f"strategy {st_!r}: expected one of {STRATEGIES}")
+        if st_ == "mean_frame" and frames is None:
+            raise FaithfulnessError("strategy mean_frame needs the policy's frame encoder (frames=)")
     try:
         f = h5py.File(path, "r")
     except OSError as e:
@@ -308,17 +301,39 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
             raise FaithfulnessError(f"{path}: no target to evaluate")
         recorded = {t: f[f"steps/target/{t}"][()].astype(np.float64) for t in valued}
         precomputed = sorted(f["steps/relevancy"]) if "steps/relevancy" in f else []
-        all_keys = [k for k, _, _ in KEYS] + [f"relevancy/{p}" for p in precomputed]
+        cams = _strs(f["tokens/camera"][()]) if "tokens/camera" in f else [""] * N
+        offsets = f["tokens/step_offset"][()].astype(np.int64) if "tokens/step_offset" in f else np.zeros(N, np.int64)
+        sel = list(range(T)) if steps is None else sorted({int(s) for s in steps})
+        if any(not 0 <= s < T for s in sel):
+            raise FaithfulnessError(f"steps {list(steps)}: the episode has steps 0..{T - 1}")
+
+        R = Replayer(rec, token_input)
+        lrp_ok = True
+        if attributions:
+            from .faith import lrp as _lrp
+            try:
+                with _lrp.patched(R.token_input, "attnlrp"):
+                    pass
+            except _lrp.LRPError as e:
+                lrp_ok = False
+                say(f"{path}: no AttnLRP/CP-LRP ({e})")
+        attr_methods = ([m for m in ATTRIBUTIONS if lrp_ok or m == "ig"] if attributions else [])
+        # The methods over the recorder's reductions (steps/layer_tokens), where the file has them.
+        lt = f["steps/layer_tokens"] if "steps/layer_tokens" in f else None
+        red_methods = []
+        if lt is not None and "gxi" in lt and all(t in lt["gxi"] for t in targets):
+            red_methods.append("attcat")
+        if lt is not None and "value_norm" in lt:
+            red_methods.append("value-norm")
+        all_keys = [k for k, _, _ in KEYS] + red_methods + attr_methods + [f"relevancy/{p}" for p in precomputed]
         if methods is None:
             methods = all_keys
         methods = [m for m in methods if m != SHAPLEY]
         for m in methods:
             if m not in all_keys:
                 raise FaithfulnessError(f"method {m!r}: expected one of {all_keys}")
+        attr_methods = [m for m in attr_methods if m in methods]
         pre = {p: f[f"steps/relevancy/{p}"][()] for p in precomputed if f"relevancy/{p}" in methods}
-        sel = list(range(T)) if steps is None else sorted({int(s) for s in steps})
-        if any(not 0 <= s < T for s in sel):
-            raise FaithfulnessError(f"steps {list(steps)}: the episode has steps 0..{T - 1}")
 
         # The rows the inspector shows: relevancy.py, the reference tested equal to the binary's.
         rows: Dict[str, Dict[str, np.ndarray]] = {}
@@ -328,50 +343,59 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
                 if key in methods:
                     rows[t][key] = ref.episode_rows(path, target=t, readout=readout, method=method, heads=heads)
             for p, data in pre.items():
-                r = np.zeros((T, N))
+                rows[t][f"relevancy/{p}"] = _present_rows(data, mask, readout)
+            if "attcat" in methods or "value-norm" in methods:
+                A = f["steps/attn/self"]
+                for key in ("attcat", "value-norm"):
+                    if key in methods:
+                        rows[t][key] = np.zeros((T, N))
                 for s in range(T):
-                    row = np.asarray(data[s], dtype=np.float64)
-                    row = row[readout] if row.ndim == 2 else row
-                    r[s] = np.where(mask[s], row, 0.0)
-                    r[s, readout] = 0.0
-                rows[t][f"relevancy/{p}"] = r
+                    pr = np.flatnonzero(mask[s])
+                    if "attcat" in methods:
+                        a = A[s].astype(np.float64)[:, :, pr[:, None], pr[None, :]]
+                        c = lt[f"gxi/{t}"][s].astype(np.float64)[:, pr]
+                        rows[t]["attcat"][s, pr] = np.abs(ref.attcat(a, c))
+                    if "value-norm" in methods:
+                        rows[t]["value-norm"][s] = ref.value_norm(lt["value_norm"][s], readout)
+                    for key in ("attcat", "value-norm"):
+                        if key in methods:
+                            rows[t][key][s, readout] = 0.0
 
         K = n_points(N)
         has_action = reader.has_action and rec.action_fn is not None
         keys = methods + [SHAPLEY]
-        out: Dict[str, np.ndarray] = {
-            "k": np.full((T, K), -1, np.int32), "n_removable": np.zeros(T, np.int32),
-            "zero_rows": np.zeros(T, np.int64), "zero_rows_removed": np.zeros(T, np.int64),
-            "forwards": np.zeros(T, np.int32), "seconds": np.zeros(T, np.float32)}
-        per: Dict[str, Dict[str, np.ndarray]] = {}
-        kinds = [""] + (["_action"] if has_action else [])
-        for t in targets:
-            per[t] = {"y0": np.zeros(T), "shapley/values": np.zeros((T, N), np.float32),
-                      "shapley/stderr": np.zeros((T, N), np.float32), "shapley/exact": np.zeros(T, np.uint8)}
-            for key in keys:
-                for a in kinds:
-                    for c in ("deletion", "insertion"):
-                        per[t][f"{key}/{c}{a}"] = np.zeros((T, K), np.float32)
-                        per[t][f"{key}/{c}_area{a}"] = np.zeros(T, np.float32)
-                    per[t][f"{key}/gap{a}"] = np.zeros(T, np.float32)
-                per[t][f"{key}/order"] = np.full((T, N), -1, np.int16)
-                per[t][f"{key}/spearman"] = np.zeros(T, np.float32)
-                per[t][f"{key}/top1"] = np.zeros(T, np.float32)
-            for a in kinds:
-                for s_ in ("deletion_mean", "deletion_std"):
-                    per[t][f"{RANDOM}/{s_}{a}"] = np.zeros((T, K), np.float32)
-                for s_ in ("area_mean", "area_std"):
-                    per[t][f"{RANDOM}/{s_}{a}"] = np.zeros(T, np.float32)
+        P = len(keys)
+        frames_data = {}
+        lacking = [c for c in sorted({c for c in cams if c}) if f"frames/{c}" not in f]
+        if "mean_frame" in strategies and (lacking or not any(cams)):
+            why = (f"no frames/{lacking[0]} for the camera token(s) of {lacking[0]}" if lacking
+                   else "no token of the file is a camera's")
+            if asked:
+                raise FaithfulnessError(f"{path}: strategy mean_frame: {why}")
+            say(f"{path}: strategy mean_frame left out: {why}")
+            strategies.remove("mean_frame")
+        if "mean_frame" in strategies:
+            for c in sorted({c for c in cams if c}):
+                fr = f[f"frames/{c}"]
+                origin = str(fr.attrs.get("origin", f["frames"].attrs.get("origin", "upper")))
+                acc = np.zeros(fr.shape[1:], dtype=np.float64)
+                for s in sel:
+                    acc += fr[s]
+                meanf = acc / max(1, len(sel)) / 255.0
+                frames_data[c] = meanf[::-1] if origin == "lower" else meanf
 
-        with Replayer(rec) as R:
-            # 1. Nothing knocked out: the recording, reproduced.
+        with R:
+            # 1. Nothing removed: the recording, reproduced; the tokens' vectors; the attributions.
             worst = {t: (0.0, 0) for t in valued}
             worst_a = (0.0, 0)
-            base_vals: Dict[int, Dict[str, float]] = {}
-            base_act: Dict[int, np.ndarray] = {}
+            a0 = np.zeros((T, 0))
+            tok: Dict[int, np.ndarray] = {}
+            attr_rows = {m: {t: np.zeros((T, N)) for t in targets} for m in attr_methods}
+            ig_err = {t: 0.0 for t in targets}
             for s in sel:
                 o = R.run(reader.step(s))
-                base_vals[s] = {t: float(o.values[t][0]) for t in valued}
+                if R.last_tokens is not None:
+                    tok[s] = R.last_tokens[0].cpu().numpy().astype(np.float64)
                 for t in valued:
                     d = relative_difference(o.values[t][0], recorded[t][s])
                     if d > worst[t][0]:
@@ -381,7 +405,7 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
                             f"{path}: the module's replay differs from the recording at step {s}: target {t!r} "
                             f"recorded {recorded[t][s]:.9g}, replayed {o.values[t][0]:.9g} (relative difference "
                             f"{d:.2e} > {TOLERANCE:g}). Is it the policy, with the weights, that recorded the episode? "
-                            "Refused: no knockout was run")
+                            "Refused: no removal was run")
                 if has_action:
                     a_rec = reader.action(s)
                     d = relative_difference(o.action[0], a_rec)
@@ -392,13 +416,95 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
                             f"{path}: the module's replay differs from the recording at step {s}: the action "
                             f"recorded {np.round(a_rec, 6).tolist()}, replayed {np.round(o.action[0], 6).tolist()} "
                             f"(relative difference {d:.2e} > {TOLERANCE:g}). Is it the policy, with the weights, "
-                            "that recorded the episode? Refused: no knockout was run")
-                    base_act[s] = o.action[0]
+                            "that recorded the episode? Refused: no removal was run")
+                    if a0.shape[1] == 0:
+                        a0 = np.zeros((T, o.action.shape[1]))
+                    a0[s] = o.action[0]
             say(f"{path}: replay reproduces the recording ({len(sel)} steps; largest relative difference: "
                 + ", ".join(f"target {t} {worst[t][0]:.1e}" for t in valued)
                 + (f", the action {worst_a[0]:.1e}" if has_action else "") + ")")
+            if any(st_ != "knockout" for st_ in strategies) and len(tok) != len(sel):
+                raise FaithfulnessError(f"{path}: strategies {strategies} replace tokens at the trunk's token input, and "
+                                        f"{R.token_input_path!r} gave no token sequence")
+            # The episode's mean vector of each token (file position), over the steps it is present.
+            D = next(iter(tok.values())).shape[-1] if tok else 0
+            means = np.zeros((N, D))
+            counts = np.zeros(N)
+            for s, x in tok.items():
+                present = np.flatnonzero(mask[s])
+                if len(present) != x.shape[0]:
+                    raise FaithfulnessError(f"{path}: step {s} has {len(present)} tokens and {x.shape[0]} vectors at "
+                                            f"{R.token_input_path!r}")
+                means[present] += x
+                counts[present] += 1
+            means = means / np.maximum(counts, 1)[:, None]
+            if "mean_frame" in strategies:
+                # The encoder must give back the step's own camera tokens from its own frames.
+                s = sel[0]
+                present = np.flatnonzero(mask[s])
+                for r_, i in enumerate(present):
+                    c = cams[i]
+                    if not c or offsets[i] != 0:
+                        continue
+                    fr = f[f"frames/{c}"]
+                    origin = str(fr.attrs.get("origin", f["frames"].attrs.get("origin", "upper")))
+                    own = fr[s].astype(np.float64) / 255.0
+                    own = own[::-1] if origin == "lower" else own
+                    got = np.asarray(frames(c, own, tok[s], present), dtype=np.float64)
+                    d = relative_difference(got, tok[s][r_])
+                    if d > 1e-4:
+                        raise FaithfulnessError(
+                            f"{path}: strategy mean_frame: the frame encoder does not give back step {s}'s {c} token "
+                            f"from its own frame (relative difference {d:.2e}): the frames on file are not what the "
+                            "policy saw, or the encoder is not the policy's")
+            t_attr = time.time()
+            for s in sel if attr_methods else []:
+                x = tok.get(s)
+                if x is None:
+                    raise FaithfulnessError(f"{path}: attributions need the token vectors at the trunk's input")
+                inp = reader.step(s)
+                present = np.flatnonzero(mask[s])
+                if "ig" in attr_methods:
+                    ig, err = attr.integrated_gradients(R, inp, x, targets, steps=ig_steps, batch=batch)
+                    for t in targets:
+                        attr_rows["ig"][t][s, present] = ig[t]
+                        ig_err[t] = max(ig_err[t], err[t])
+                for rule in ("attnlrp", "cp-lrp"):
+                    if rule in attr_methods:
+                        r = attr.lrp_relevance(R, inp, x, targets, rule)
+                        for t in targets:
+                            attr_rows[rule][t][s, present] = r[t]
+            t_attr = time.time() - t_attr
+            for m_ in attr_methods:
+                for t in targets:
+                    a = np.abs(attr_rows[m_][t])
+                    a[:, readout] = 0.0
+                    rows[t][m_] = a
 
-            # 2. Knockouts, step by step.
+            # 2. Removals, step by step.
+            out: Dict[str, np.ndarray] = {
+                "k": np.full((T, K), -1, np.int32), "n_removable": np.zeros(T, np.int32),
+                "seconds": np.zeros(T, np.float32)}
+            strat: Dict[str, Dict[str, np.ndarray]] = {
+                st_: {"forwards": np.zeros(T, np.int32), "zero_rows": np.zeros(T, np.int64),
+                      "zero_rows_removed": np.zeros(T, np.int64)} for st_ in strategies}
+            quantities = ["target"] + (["action"] if has_action else [])
+            per: Dict[str, Dict[str, Dict[str, np.ndarray]]] = {}
+            for st_ in strategies:
+                per[st_] = {}
+                for t in targets:
+                    d = {"order": np.full((T, P, N), -1, np.int16), "ties": np.zeros((T, P), np.int16),
+                         "spearman": np.zeros((T, P), np.float32), "top1": np.zeros((T, P), np.float32),
+                         "shapley_values": np.zeros((T, N), np.float32), "shapley_stderr": np.zeros((T, N), np.float32),
+                         "shapley_exact": np.zeros(T, np.uint8)}
+                    for q in quantities:
+                        d[f"curves_{q}"] = np.zeros((T, P, 2, K), np.float32)
+                        d[f"curves_se_{q}"] = np.zeros((T, P, 2, K), np.float32)
+                        d[f"gap_range_{q}"] = np.zeros((T, P, 2), np.float32)
+                        d[f"random_{q}"] = np.zeros((T, 2, K), np.float32)
+                        d[f"random_area_{q}"] = np.zeros((T, 2), np.float32)
+                    per[st_][t] = d
+            y0s = {t: np.zeros(T) for t in targets}
             for s in sel:
                 t0 = time.time()
                 present = np.flatnonzero(mask[s])
@@ -409,172 +515,311 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
                 ks = curve_points(N, m)
                 out["k"][s, :len(ks)] = ks
                 out["n_removable"][s] = m
-                st = _Step(R, reader.step(s), present, cand, batch)
+                repl: Dict[str, np.ndarray] = {}
+                if "mean_token" in strategies or "mean_frame" in strategies:
+                    repl["mean_token"] = means[present].astype(np.float32)
+                if "mean_frame" in strategies:
+                    v = means[present].astype(np.float64).copy()
+                    for r_, i in enumerate(present):
+                        if cams[i]:
+                            v[r_] = np.asarray(frames(cams[i], frames_data[cams[i]], tok[s], present), dtype=np.float64)
+                    repl["mean_frame"] = v.astype(np.float32)
+                tab = _Table(R, reader.step(s), present, cand, batch, repl)
                 full = (1 << m) - 1
-                exact = len(present) <= exact_max_tokens
+                complete = len(present) <= exact_max_tokens
                 rng = np.random.default_rng([seed, s])
                 rand_orders = [list(rng.permutation(m)) for _ in range(random_orders)]
-                perms = [] if exact else permutations(m, shapley_permutations, np.random.default_rng([seed, s, 1]))
+                perms = [] if complete else permutations(m, shapley_permutations, np.random.default_rng([seed, s, 1]))
                 need = {0}
-                if exact:
+                if complete:
                     need |= set(range(1 << m))
-                for p in perms:
+                for p_ in perms:
                     kept = 0
-                    for j in p:
+                    for j in p_:
                         kept |= 1 << j
                         need.add(full ^ kept)
                     need.add(full)
-                orders: Dict[str, Dict[str, List[int]]] = {}
+                groups: Dict[str, Dict[str, List[List[int]]]] = {}
+                samp: Dict[str, Dict[str, List[List[int]]]] = {}
+                tie_rng = np.random.default_rng([seed, s, 2])
                 for t in targets:
-                    orders[t] = {}
+                    groups[t], samp[t] = {}, {}
                     for key in methods:
-                        orders[t][key] = order_of(rows[t][key][s][cand])
-                for t in targets:
-                    for key, o in orders[t].items():
-                        need |= set(_prefix_masks(o, ks)) | set(_prefix_masks(o[::-1], ks))
+                        g = cv.tie_groups(rows[t][key][s][cand])
+                        groups[t][key] = g
+                        nd, orders = cv.masks_needed(g, ks, complete, tie_orders, tie_rng)
+                        samp[t][key] = orders
+                        need |= nd
                 for o in rand_orders:
-                    need |= set(_prefix_masks(o, ks))
-                st.ensure(need)
-                # Shapley needs the table; its ordering's prefixes come after.
-                for t in targets:
-                    y0 = st.values[0][t]
-                    per[t]["y0"][s] = y0
+                    need |= set(cv.prefix_masks(o, ks))
+                tab.ensure({st_: need for st_ in strategies})
+                for st_ in strategies:
+                    # Shapley needs the table; its ordering's prefixes come after.
+                    for t in targets:
+                        def v(kept, _t=t, _s=st_):
+                            return tab.values[(_s, full ^ kept)][_t]
 
-                    def v(kept, _t=t):
-                        return st.values[full ^ kept][_t]
-
-                    if exact:
-                        phi, se = exact_shapley(v, m), np.zeros(m)
-                    else:
-                        phi, se = sampled_shapley(v, m, perms)
-                    per[t]["shapley/values"][s, cand] = phi
-                    per[t]["shapley/stderr"][s, cand] = se
-                    per[t]["shapley/exact"][s] = 1 if exact else 0
-                    orders[t][SHAPLEY] = order_of(np.abs(phi))
-                    st.ensure(set(_prefix_masks(orders[t][SHAPLEY], ks)) | set(_prefix_masks(orders[t][SHAPLEY][::-1], ks)))
-                a0 = st.actions.get(0)
-                for t in targets:
-                    y0 = np.asarray([st.values[0][t]])
-                    truth = np.abs(per[t]["shapley/values"][s, cand].astype(np.float64))
-
-                    def curves(order):
-                        res = {}
-                        for c, o in (("deletion", order), ("insertion", order[::-1])):
-                            msk = _prefix_masks(o, ks)
-                            res[c] = [deviation([st.values[x][t]], y0) for x in msk]
-                            if has_action:
-                                res[c + "_action"] = [deviation(st.actions[x], a0) for x in msk]
-                        return res
-
-                    for key in keys:
-                        o = orders[t][key]
-                        cv = curves(o)
-                        for a in kinds:
-                            for c in ("deletion", "insertion"):
-                                per[t][f"{key}/{c}{a}"][s, :len(ks)] = cv[c + a]
-                                per[t][f"{key}/{c}_area{a}"][s] = area(cv[c + a], ks, m)
-                            per[t][f"{key}/gap{a}"][s] = per[t][f"{key}/deletion_area{a}"][s] - per[t][f"{key}/insertion_area{a}"][s]
-                        per[t][f"{key}/order"][s, :m] = [cand[j] for j in o]
-                        score = truth if key == SHAPLEY else rows[t][key][s][cand]
-                        per[t][f"{key}/spearman"][s] = spearman(score, truth)
-                        per[t][f"{key}/top1"][s] = top1(score, truth)
-                    for a in kinds:
-                        cs = []
-                        for o in rand_orders:
-                            msk = _prefix_masks(o, ks)
-                            if a:
-                                cs.append([deviation(st.actions[x], a0) for x in msk])
+                        if complete:
+                            phi, se = exact_shapley(v, m), np.zeros(m)
+                        else:
+                            phi, se = sampled_shapley(v, m, perms)
+                        d = per[st_][t]
+                        d["shapley_values"][s, cand] = phi
+                        d["shapley_stderr"][s, cand] = se
+                        d["shapley_exact"][s] = 1 if complete else 0
+                        g = cv.tie_groups(np.abs(phi))
+                        groups[t][(st_, SHAPLEY)] = g
+                        nd, orders = cv.masks_needed(g, ks, complete, tie_orders, tie_rng)
+                        samp[t][(st_, SHAPLEY)] = orders
+                        if nd:
+                            tab.ensure({st_: nd})
+                for st_ in strategies:
+                    y0 = {t: tab.values[(st_, 0)][t] for t in targets}
+                    a_0 = tab.actions.get((st_, 0))
+                    for t in targets:
+                        y0s[t][s] = y0[t]
+                        d = per[st_][t]
+                        truth = np.abs(d["shapley_values"][s, cand].astype(np.float64))
+                        for q in quantities:
+                            if q == "target":
+                                def val(x, _t=t, _s=st_):
+                                    return abs(tab.values[(_s, x)][_t] - y0[_t])
                             else:
-                                cs.append([deviation([st.values[x][t]], y0) for x in msk])
-                        cs = np.asarray(cs, dtype=np.float64)
-                        ar = np.asarray([area(c, ks, m) for c in cs])
-                        per[t][f"{RANDOM}/deletion_mean{a}"][s, :len(ks)] = cs.mean(axis=0)
-                        per[t][f"{RANDOM}/deletion_std{a}"][s, :len(ks)] = cs.std(axis=0)
-                        per[t][f"{RANDOM}/area_mean{a}"][s] = ar.mean()
-                        per[t][f"{RANDOM}/area_std{a}"][s] = ar.std()
-                out["zero_rows"][s] = st.zero_kept
-                out["zero_rows_removed"][s] = st.zero_removed
-                out["forwards"][s] = len(st.values)
+                                def val(x, _s=st_):
+                                    return float(np.linalg.norm(tab.actions[(_s, x)] - a_0))
+                            for p_i, key in enumerate(keys):
+                                gk = (st_, SHAPLEY) if key == SHAPLEY else key
+                                c = cv.curves(groups[t][gk], ks, m, val, complete, samp[t][gk], tie_rng)
+                                d[f"curves_{q}"][s, p_i, 0, :len(ks)] = c.deletion
+                                d[f"curves_{q}"][s, p_i, 1, :len(ks)] = c.insertion
+                                d[f"curves_se_{q}"][s, p_i, 0, :len(ks)] = c.se_del
+                                d[f"curves_se_{q}"][s, p_i, 1, :len(ks)] = c.se_ins
+                                d[f"gap_range_{q}"][s, p_i] = (c.gap_min, c.gap_max)
+                            rm, rs, am, asd = cv.random_curves(m, ks, val, complete, rand_orders)
+                            d[f"random_{q}"][s, 0, :len(ks)] = rm
+                            d[f"random_{q}"][s, 1, :len(ks)] = rs
+                            d[f"random_area_{q}"][s] = (am, asd)
+                        for p_i, key in enumerate(keys):
+                            gk = (st_, SHAPLEY) if key == SHAPLEY else key
+                            o = [j for g in groups[t][gk] for j in g]
+                            d["order"][s, p_i, :m] = [cand[j] for j in o]
+                            score = truth if key == SHAPLEY else rows[t][key][s][cand]
+                            d["ties"][s, p_i] = cv.tied(score)
+                            d["spearman"][s, p_i] = spearman(score, truth)
+                            d["top1"][s, p_i] = top1(score, truth)
+                    strat[st_]["forwards"][s] = tab.forwards.get(st_, 0)
+                    strat[st_]["zero_rows"][s] = tab.zero_kept.get(st_, 0)
+                    strat[st_]["zero_rows_removed"][s] = tab.zero_removed.get(st_, 0)
+                    if tab.zero_kept.get(st_, 0):
+                        say(f"{path}: step {s}: {tab.zero_kept[st_]} attention rows of kept tokens lost every key to the "
+                            "knockout and were left at 0 (see faithfulness/knockout/zero_rows)")
                 out["seconds"][s] = time.time() - t0
-                if st.zero_kept:
-                    say(f"{path}: step {s}: {st.zero_kept} attention rows of kept tokens lost every key to the "
-                        "knockout and were left at 0 (see faithfulness/zero_rows)")
-        seconds = time.time() - t_start
 
-    # ---- aggregates and the group ----------------------------------------------------------
-    summary: Dict[str, Any] = {}
+            # 3. The sanity check: the maps of a few steps as the layers are randomised from the top.
+            sanity = None
+            t_san = time.time()
+            san_methods = [k for k in methods if not k.startswith("relevancy/")]
+            if sanity_steps > 0 and san_methods:
+                from .faith import sanity as sn
+
+                pick = [sel[int(i)] for i in np.unique(np.linspace(0, len(sel) - 1, min(sanity_steps, len(sel))).round())]
+                blocks = rec.reductions.blocks if getattr(rec, "reductions", None) else []
+                if not blocks:
+                    from .reductions import _parent
+                    blocks = [_parent(rec.model, l.name) for l in rec.layers]
+                levels = sn.layers_from_the_top(rec.model, blocks, lambda: R.run(reader.step(pick[0])))
+                trained = {}
+                for s in pick:
+                    present = np.flatnonzero(mask[s])
+                    rpos = int(np.flatnonzero(present == readout)[0])
+                    trained[s] = sn.method_rows(R, reader.step(s), targets, san_methods, rpos, lrp_ok, ig_steps, batch)
+                rho = np.zeros((len(targets), len(levels), len(san_methods)))
+                for li in range(len(levels)):
+                    with sn.randomised([m for _, m in levels[:li + 1]], seed + li):
+                        for s in pick:
+                            present = np.flatnonzero(mask[s])
+                            rpos = int(np.flatnonzero(present == readout)[0])
+                            keep = [j for j in range(len(present)) if j != rpos]
+                            now = sn.method_rows(R, reader.step(s), targets, san_methods, rpos, lrp_ok, ig_steps, batch)
+                            for ti, t in enumerate(targets):
+                                for mi, k in enumerate(san_methods):
+                                    rho[ti, li, mi] += spearman(now[t][k][keep], trained[s][t][k][keep]) / len(pick)
+                sanity = dict(levels=[n for n, _ in levels], methods=san_methods, steps=pick, spearman=rho,
+                              flagged={t: [k for mi, k in enumerate(san_methods) if rho[ti, -1, mi] >= sn.FLAG]
+                                       for ti, t in enumerate(targets)})
+                say(f"{path}: sanity check over {len(levels)} levels x {len(pick)} steps: "
+                    + "; ".join(f"{t}: flagged {sanity['flagged'][t] or 'none'}" for t in targets))
+            t_san = time.time() - t_san
+        seconds = time.time() - t_start
+        cpu = time.process_time() - c_start
+
+    # ---- measures, means and the group -----------------------------------------------------
     idx = np.asarray(sel, dtype=np.int64)
-    stats = ["deletion_area", "insertion_area", "gap", "spearman", "top1"] + (
-        ["deletion_area_action", "insertion_area_action", "gap_action"] if has_action else [])
-    for t in targets:
-        summary[t] = {}
-        for key in keys:
-            summary[t][key] = {st_: float(np.mean(per[t][f"{key}/{st_}"][idx])) for st_ in stats}
-        summary[t][RANDOM] = {"area_mean": float(np.mean(per[t][f"{RANDOM}/area_mean"][idx])),
-                              "area_std": float(np.mean(per[t][f"{RANDOM}/area_std"][idx]))}
-        if has_action:
-            summary[t][RANDOM].update(area_mean_action=float(np.mean(per[t][f"{RANDOM}/area_mean_action"][idx])),
-                                      area_std_action=float(np.mean(per[t][f"{RANDOM}/area_std_action"][idx])))
-        ranking = sorted(methods, key=lambda k: (-summary[t][k]["gap"], methods.index(k)))
-        summary[t]["ranking"] = ranking
-    _write(path, out, per, summary, dict(
-        format_version=GROUP_VERSION, targets=targets, methods=keys, points=K, random_orders=random_orders,
-        seed=seed, exact_max_tokens=exact_max_tokens, shapley_permutations=shapley_permutations,
-        tie_break="token index", tolerance=TOLERANCE, module=rec.replay_path or "",
+    measures = ms.available(has_action)
+    means_attrs: Dict[Tuple[str, str, str], Dict[str, Any]] = {}
+    summary: Dict[str, Any] = {}
+    x_of = np.zeros((T, K))
+    for s in sel:
+        m = int(out["n_removable"][s])
+        kk = out["k"][s]
+        x_of[s] = np.where(kk >= 0, kk / m if m else 0.0, 0.0)
+    for st_ in strategies:
+        summary[st_] = {}
+        for t in targets:
+            summary[st_][t] = {}
+            d = per[st_][t]
+            for meas in measures:
+                q, _ = ms.MEASURES[meas]
+                fac, scale = ms.factors(meas, y0s[t], a0, sel)
+                c = d[f"curves_{q}"].astype(np.float64)
+                areas = np.zeros((T, P, 2))
+                for s in sel:
+                    npts = int((out["k"][s] >= 0).sum())
+                    xs = x_of[s, :npts]
+                    for p_i in range(P):
+                        for j in range(2):
+                            y = c[s, p_i, j, :npts] * fac[s]
+                            areas[s, p_i, j] = float(np.sum((xs[1:] - xs[:-1]) * (y[1:] + y[:-1]) / 2.0)) if npts > 1 else 0.0
+                gap = areas[..., 0] - areas[..., 1]
+                rand = d[f"random_area_{q}"].astype(np.float64)[:, 0] * fac
+                gr = d[f"gap_range_{q}"].astype(np.float64) * fac[:, None, None]
+                row = {
+                    "deletion_area": areas[idx, :, 0].mean(axis=0), "insertion_area": areas[idx, :, 1].mean(axis=0),
+                    "gap": gap[idx].mean(axis=0), "vs_random": (areas[idx, :, 0] - rand[idx, None]).mean(axis=0),
+                    "gap_min": gr[idx, :, 0].mean(axis=0), "gap_max": gr[idx, :, 1].mean(axis=0),
+                    "spearman": d["spearman"][idx].astype(np.float64).mean(axis=0),
+                    "top1": d["top1"][idx].astype(np.float64).mean(axis=0),
+                    "tie_steps": (d["ties"][idx] > 0).sum(axis=0).astype(np.int64)}
+                ranked = sorted(methods, key=lambda k_: (-row["gap"][keys.index(k_)], methods.index(k_)))
+                rank = np.zeros(P, np.int64)
+                for r_, k_ in enumerate(ranked):
+                    rank[keys.index(k_)] = r_ + 1
+                ra = d[f"random_area_{q}"].astype(np.float64)
+                entry = dict(row, rank=rank, ranking=ranked, scale=scale, description=ms.DESCRIPTIONS[meas],
+                             random_area_mean=float((ra[idx, 0] * fac[idx]).mean()),
+                             random_area_std=float((ra[idx, 1] * fac[idx]).mean()))
+                means_attrs[(st_, t, meas)] = entry
+                summary[st_][t][meas] = {k_: {a: float(row[a][i]) for a in row} for i, k_ in enumerate(keys)}
+                summary[st_][t][meas]["ranking"] = ranked
+                summary[st_][t][meas][RANDOM] = {"area_mean": entry["random_area_mean"],
+                                                 "area_std": entry["random_area_std"]}
+    top = dict(
+        format_version=GROUP_VERSION, targets=targets, methods=keys, strategies=strategies, measures=measures,
+        strategy=strategies[0], measure=measures[0], points=K, random_orders=random_orders,
+        seed=seed, exact_max_tokens=exact_max_tokens, shapley_permutations=shapley_permutations, tie_orders=tie_orders,
+        tie_break="the mean over the orders consistent with the row", tolerance=TOLERANCE,
+        module=rec.replay_path or "", token_input=R.token_input_path or "",
         action="yes" if has_action else "no", policy=policy, steps_evaluated=len(sel),
-        forwards=int(out["forwards"].sum()), seconds=round(seconds, 3),
-        replay="passed", **{f"replay_target_{t}": float(worst[t][0]) for t in valued},
-        **({"replay_action": float(worst_a[0])} if has_action else {})))
-    say(f"{path}: faithfulness of {len(keys)} orderings x {len(targets)} targets over {len(sel)} steps, "
-        f"{int(out['forwards'].sum())} forwards, {seconds:.1f} s")
+        forwards=int(sum(int(strat[st_]["forwards"].sum()) for st_ in strategies)), seconds=round(seconds, 3),
+        cpu_seconds=round(cpu, 3),
+        seconds_attributions=round(t_attr, 3), seconds_sanity=round(t_san, 3), replay="passed",
+        **{f"replay_target_{t}": float(worst[t][0]) for t in valued},
+        **({"replay_action": float(worst_a[0])} if has_action else {}))
+    attribution = {m_: {t: attr_rows[m_][t].astype(np.float32) for t in targets} for m_ in attr_methods}
+    _write(path, top, out, strat, per, means_attrs, y0s, a0 if has_action else None, attribution,
+           {t: ig_err[t] for t in targets}, ig_steps, sanity)
+    say(f"{path}: faithfulness of {len(keys)} orderings x {len(targets)} targets x {len(strategies)} strategies over "
+        f"{len(sel)} steps, {top['forwards']} forwards, {seconds:.1f} s ({t_attr:.1f} s of it the attributions)")
     return summary
 
 
-def _write(path: str, out: Dict[str, np.ndarray], per: Dict[str, Dict[str, np.ndarray]], summary: Dict[str, Any],
-           attrs: Dict[str, Any]) -> None:
+def headline(summary: Dict[str, Any]) -> Dict[str, Any]:
+    """The part of `evaluate`'s summary a log line wants: per target, the default strategy's and
+    measure's numbers ({target: {key: {...}, "ranking": [...], "random": {...}}})."""
+    if not summary:
+        return {}
+    st0 = next(iter(summary))
+    return {t: by_m[next(iter(by_m))] for t, by_m in summary[st0].items()}
+
+
+def _write(path: str, top: Dict[str, Any], out: Dict[str, np.ndarray], strat: Dict[str, Dict[str, np.ndarray]],
+           per: Dict[str, Dict[str, Dict[str, np.ndarray]]], means: Dict[Tuple[str, str, str], Dict[str, Any]],
+           y0s: Dict[str, np.ndarray], a0: Optional[np.ndarray], attribution: Dict[str, Dict[str, np.ndarray]],
+           ig_err: Dict[str, float], ig_steps: int, sanity: Optional[Dict[str, Any]] = None) -> None:
     import h5py
 
     from .writer import LIBVER  # the recorder's file format: the copy's sizes are the original's
 
     s = h5py.string_dtype("utf-8")
+
+    def put_attrs(g, attrs):
+        for k, v in attrs.items():
+            if isinstance(v, (list, tuple)) and (not v or isinstance(v[0], str)):
+                g.attrs[k] = np.array(list(v), dtype=object).astype(s)
+            elif isinstance(v, np.ndarray):
+                g.attrs[k] = v
+            elif isinstance(v, bool):
+                g.attrs[k] = v
+            elif isinstance(v, int):
+                g.attrs[k] = np.int64(v)
+            else:
+                g.attrs[k] = v
+
     tmp = path + ".faithfulness.part"
     try:
         with h5py.File(path, "r") as src:
-            redo = "faithfulness" in src
+            redo = "faithfulness" in src or "attribution" in src
         if redo:
             # Copy everything else into a new file (deleting a group leaves its space behind).
             with h5py.File(path, "r") as src, h5py.File(tmp, "w", libver=LIBVER) as dst:
                 for k, v in src.attrs.items():
                     dst.attrs[k] = v
                 for name in src:
-                    if name != "faithfulness":
+                    if name not in ("faithfulness", "attribution"):
                         src.copy(src[name], dst, name=name)
         else:
             shutil.copyfile(path, tmp)
+        z = dict(compression="gzip", shuffle=True)
         with h5py.File(tmp, "a") as f:
             g = f.create_group("faithfulness")
-            for k, v in attrs.items():
-                if isinstance(v, list):
-                    g.attrs[k] = np.array(v, dtype=object).astype(s)
-                elif isinstance(v, int) and not isinstance(v, bool):
-                    g.attrs[k] = np.int64(v)
-                else:
-                    g.attrs[k] = v
+            put_attrs(g, top)
             for k, v in out.items():
                 g.create_dataset(k, data=v)
-            for t, ds in per.items():
-                tg = g.create_group(t)
+            yg = g.create_group("y0")
+            for t, v in y0s.items():
+                yg.create_dataset(t, data=v)
+            if a0 is not None:
+                g.create_dataset("a0", data=a0)
+            for st_, ds in strat.items():
+                sg = g.create_group(st_)
+                sg.attrs["description"] = STRATEGY_DESCRIPTIONS[st_]
                 for k, v in ds.items():
-                    tg.create_dataset(k, data=v, compression="gzip", shuffle=True)
-                tg.attrs["ranking"] = np.array(summary[t]["ranking"], dtype=object).astype(s)
-                for key, st_ in summary[t].items():
-                    if key == "ranking":
-                        continue
-                    kg = tg[key]
-                    for a, val in st_.items():
-                        kg.attrs[a] = float(val)
-                for r, key in enumerate(summary[t]["ranking"]):
-                    tg[key].attrs["rank"] = np.int64(r + 1)
+                    sg.create_dataset(k, data=v)
+                for t, tds in per[st_].items():
+                    tg = sg.create_group(t)
+                    for k, v in tds.items():
+                        tg.create_dataset(k, data=v, **z)
+                    mg = tg.create_group("measures")
+                    for (st2, t2, meas), e in means.items():
+                        if st2 == st_ and t2 == t:
+                            put_attrs(mg.create_group(meas), e)
+            if sanity is not None:
+                from .faith.sanity import FLAG as sn_flag
+
+                sg = g.create_group("sanity")
+                put_attrs(sg, dict(levels=sanity["levels"], methods=sanity["methods"],
+                                   steps=np.asarray(sanity["steps"], np.int64), flag=float(sn_flag),
+                                   description="Spearman correlation of each method's map (mean over the steps) with "
+                                               "the trained policy's, after re-initialising the replayed module's "
+                                               "layers from the top down to each level (cumulative)"))
+                for ti, t in enumerate(sanity["flagged"]):
+                    tg = sg.create_group(t)
+                    tg.create_dataset("spearman", data=sanity["spearman"][ti].astype(np.float32))
+                    put_attrs(tg, dict(flagged=sanity["flagged"][t]))
+            if attribution:
+                ag = f.create_group("attribution")
+                ag.attrs["methods"] = np.array(list(attribution), dtype=object).astype(s)
+                for m_, by_t in attribution.items():
+                    mg = ag.create_group(m_)
+                    mg.attrs["description"] = attr.DESCRIPTIONS[m_]
+                    mg.attrs["targets"] = np.array(list(by_t), dtype=object).astype(s)
+                    if m_ == "ig":
+                        mg.attrs["steps"] = np.int64(ig_steps)
+                        mg.attrs["baseline"] = "zero"
+                    for t, v in by_t.items():
+                        d = mg.create_dataset(t, data=v, **z)
+                        if m_ == "ig":
+                            d.attrs["completeness_error"] = float(ig_err[t])
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -608,11 +853,26 @@ def adapter(name: str) -> Callable[[Any, argparse.Namespace], Tuple[Recorder, st
         raise UsageError(f"--policy {name}: cannot import {spec} ({type(e).__name__}: {e})") from e
 
 
+def _evaluated(path: str, strategies: Optional[Sequence[str]]) -> bool:
+    """Whether a file already has a version 2 group (of the strategies asked, where given)."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            g = f.get("faithfulness")
+            if g is None or int(g.attrs.get("format_version", 1)) < GROUP_VERSION:
+                return False
+            return strategies is None or set(strategies) <= set(_strs(g.attrs["strategies"]))
+    except OSError:
+        return False
+
+
 @command("faithfulness")
 def main(argv: Optional[List[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m attnscope_recorder.faithfulness", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("episodes", nargs="+", help="HDF5 episode files recorded with replay inputs")
+    ap.add_argument("episodes", nargs="+", help="HDF5 episode files recorded with replay inputs, or directories of them "
+                                                "(searched recursively: then the study over them is printed)")
     ap.add_argument("--policy", default="baku-arch", metavar="NAME",
                     help=f"the recorder's adapter: {' or '.join(POLICIES)}, or MODULE:FUNCTION (see POLICIES)")
     ap.add_argument("--seed", type=int, default=0, help="the policy's init seed (baku-arch: 0; BAKU: its config's seed)")
@@ -623,15 +883,25 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--max-state-dim", type=int, default=64, help="baku: the feature size BAKU's config wants (unused by pixels)")
     ap.add_argument("--targets", nargs="+", default=None)
     ap.add_argument("--methods", nargs="+", default=None)
+    ap.add_argument("--strategies", nargs="+", default=None, choices=STRATEGIES)
     ap.add_argument("--random-orders", type=int, default=16)
     ap.add_argument("--shapley-permutations", type=int, default=64)
+    ap.add_argument("--tie-orders", type=int, default=TIE_ORDERS)
+    ap.add_argument("--sanity-steps", type=int, default=0, help="the randomisation test on this many steps (0: not run)")
     ap.add_argument("--batch", type=int, default=64, help="variants per forward")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--json", action="store_true", help="print each file's summary as JSON on stdout")
+    ap.add_argument("--redo", action="store_true", help="evaluate files that have a version 2 group again "
+                                                         "(a directory's are otherwise skipped: the study resumes)")
+    ap.add_argument("--study-only", action="store_true", help="evaluate nothing: the study of the files as they are")
+    ap.add_argument("--json", action="store_true", help="print each file's summary (a directory: the study) as JSON")
     args = ap.parse_args(argv)
     # BAKU's hydra overrides (suite.history=true ...) may stand among the episodes, as baku_eval takes them.
-    eps = [e for e in args.episodes if "=" not in e]
+    given = [e for e in args.episodes if "=" not in e]
     args.overrides = [e for e in args.episodes if "=" in e]
+    from .faith import study as st
+
+    dirs = any(os.path.isdir(e) for e in given)
+    eps = st.episode_files(given)
     import h5py
     import torch
 
@@ -639,21 +909,38 @@ def main(argv: Optional[List[str]] = None) -> int:
     make = adapter(args.policy)
     rc = 0
     results = {}
-    for p in eps:
+    for i, p in enumerate([] if args.study_only else eps):
+        if dirs and not args.redo and _evaluated(p, args.strategies):
+            print(f"{p}: evaluated already (--redo to evaluate it again)", file=sys.stderr)
+            continue
         try:
             with h5py.File(p, "r") as f:
                 rec, note = make(f, args)
             summary = evaluate(p, rec, targets=args.targets, methods=args.methods, seed=0,
                                random_orders=args.random_orders, shapley_permutations=args.shapley_permutations,
-                               batch=args.batch, policy=note, log=sys.stderr)
+                               batch=args.batch, policy=note, log=sys.stderr, strategies=args.strategies,
+                               tie_orders=args.tie_orders, sanity_steps=args.sanity_steps)
         except (RecorderError, OSError) as e:
             print(f"faithfulness: {e}", file=sys.stderr)
             rc = 1
             continue
         results[p] = summary
-        for t, s in summary.items():
-            print(f"{p}: {t}: most faithful {s['ranking'][0]} (gap {s[s['ranking'][0]]['gap']:.4f}; "
-                  f"random deletion area {s['random']['area_mean']:.4f})", file=sys.stderr)
+        st0 = next(iter(summary))
+        for t, by_m in summary[st0].items():
+            meas = next(iter(by_m))
+            s = by_m[meas]
+            print(f"{p}: {t}: most faithful {s['ranking'][0]} (gap {s[s['ranking'][0]]['gap']:.4f} by {meas}, "
+                  f"{st0}; random deletion area {s['random']['area_mean']:.4f})", file=sys.stderr)
+    if dirs or args.study_only:
+        s = st.study(eps)
+        for e in s["errors"]:
+            print(f"faithfulness: {e}", file=sys.stderr)
+        if args.json:
+            json.dump(s, sys.stdout, indent=1)
+            print()
+        else:
+            sys.stdout.write(st.table(s))
+        return rc
     if args.json:
         json.dump(results, sys.stdout, indent=1)
         print()

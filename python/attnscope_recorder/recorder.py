@@ -43,7 +43,9 @@ from .capture.select import LayerSpec, as_module, find_module, select_modules
 from .errors import RecorderError
 from .recording import StepRecord, detach, place, to_numpy, token_mask as positions_mask
 from .reduce import Reduce, Worker, as_reduce, layout as reduced_layout, present_of, reduce_step, tensors_to_numpy
-from .spatial import DESCRIPTIONS as SPATIAL_DESCRIPTIONS, SpatialPlan, film_share
+from .reductions import Reductions
+from .spatial import DESCRIPTIONS as SPATIAL_DESCRIPTIONS, SpatialPlan, degenerate_words, film_share
+from .spatial import note as spatial_note
 from .targets import Target, as_targets, call as call_fn, series_values
 from .writer import EpisodeWriter
 
@@ -98,6 +100,9 @@ class Recorder:
         `reduce.py`), on a worker thread, and the full tensors are stored only for the steps
         `Reduce.keep` names. Single-stream (self) attention, HDF5 files. `last` then holds the
         step's tensors rounded to `Reduce.dtype` as NumPy arrays, and no torch tensor.
+    reductions: per layer and token, what AttCAT and norm-based attention need
+        (`reductions.py`): each block input's gradient x input per target and the value-vector
+        norms -> `steps/layer_tokens/` (FORMAT.md). True, or "gxi" / "value_norm" for one.
     """
 
     def __init__(
@@ -120,6 +125,7 @@ class Recorder:
         film: Any = None,
         token_mask: Optional[Callable[..., Any]] = None,
         reduce: Union[None, bool, Reduce, Mapping[str, Any]] = None,
+        reductions: Union[bool, str] = False,
     ):
         self.model = as_module(model)
         self.targets: List[Target] = as_targets(targets)
@@ -162,6 +168,10 @@ class Recorder:
         if action is not None and not callable(action):
             raise RecorderError(f"action: {type(action).__name__} is not callable")
         self.plan = SpatialPlan(self.model, spatial, spatial_pixels, film)
+        if reductions not in (False, None, True, "gxi", "value_norm"):
+            raise RecorderError(f"reductions must be True, 'gxi' or 'value_norm', not {reductions!r}")
+        self.reductions = Reductions(self.model, found, value_norm=reductions in (True, "value_norm"),
+                                     gxi=reductions in (True, "gxi")) if reductions else None
         self.inner = InnerTaps(self.plan.wants, self.plan.quiet)
         self.replay_module: Optional[nn.Module] = None
         self.replay_path: Optional[str] = None
@@ -204,6 +214,8 @@ class Recorder:
             return self
         self.capture.attach()
         self.taps.attach()
+        if self.reductions:
+            self.reductions.attach()
         try:
             self.inner.attach()
             if self.replay_tap is not None:
@@ -212,6 +224,8 @@ class Recorder:
             self.inner.detach()
             self.taps.detach()
             self.capture.detach()
+            if self.reductions:
+                self.reductions.detach()
             raise
         self._wrap_entry()
         self.attached = True
@@ -222,6 +236,8 @@ class Recorder:
             return
         self.capture.detach()
         self.taps.detach()
+        if self.reductions:
+            self.reductions.detach()
         self.inner.detach()
         if self.replay_tap is not None:
             self.replay_tap.detach()
@@ -267,6 +283,8 @@ class Recorder:
                 self.inner.begin()
             self.capture.begin()
             self.taps.begin()
+            if self.reductions:
+                self.reductions.begin()
             if self.replay_tap is not None:
                 self.replay_tap.begin()
             self._depth += 1
@@ -281,6 +299,8 @@ class Recorder:
                 with torch.enable_grad():
                     out = inner(*args, **kwargs)
                     self.taps.end()
+                    if self.reductions:
+                        self.reductions.end()
                     if self.replay_tap is not None:
                         self.replay_tap.end()
                     self._finish(out, keep_graph=grad_was, call=(args, kwargs))
@@ -289,6 +309,9 @@ class Recorder:
                 self.capture.end()
                 self.taps.end()
                 self.taps.values = {}
+                if self.reductions:
+                    self.reductions.end()
+                    self.reductions.block_in, self.reductions.values = {}, {}
                 if self.replay_tap is not None:
                     self.replay_tap.end()
                     self.replay_tap.calls = []
@@ -372,7 +395,12 @@ class Recorder:
         grads: Dict[str, List[torch.Tensor]] = {}
         values: Dict[str, float] = {}
         inner_t = self.inner.tensors() if self.plan else []
-        need = list(caps) + inner_t
+        red_t = self.reductions.tensors() if self.reductions else []
+        need = list(caps) + inner_t + red_t
+        layer_tokens: Dict[str, np.ndarray] = {}
+        if self.reductions and self.reductions.value_norm:
+            layer_tokens["value_norm"] = self.reductions.value_norms(
+                [attn[i] for i, l in enumerate(self.layers) if l.kind == "self"], self.batch_index)
         spatial: Dict[str, Dict[str, Dict[str, np.ndarray]]] = {}
         film: Dict[str, Dict[str, Any]] = {}
         for j, t in enumerate(self.targets):
@@ -384,9 +412,13 @@ class Recorder:
                 self._shape(l, torch.zeros_like(p) if gi is None else gi)
                 for l, p, gi in zip(self.layers, caps, g[: len(caps)])
             ]
+            if red_t:
+                layer_tokens[f"gxi/{t.name}"] = self.reductions.gxi_of(
+                    list(g[len(caps) + len(inner_t):]), self.batch_index)
             if self.plan:
-                gx = {id(x): gi for x, gi in zip(inner_t, g[len(caps):])}
+                gx = {id(x): gi for x, gi in zip(inner_t, g[len(caps):len(caps) + len(inner_t)])}
                 maps, f = self.plan.compute(self.inner.kept, gx, self.batch_index)
+                spatial_note(self.plan.checks, t.name, maps, self.plan.zero_weights)
                 for m, cams in maps.items():
                     spatial.setdefault(m, {})[t.name] = cams
                 if f is not None:
@@ -443,7 +475,7 @@ class Recorder:
         self.last = StepRecord(attn=rec_attn, grad=rec_grad, targets=values, series=series,
                                positions=positions, tensors=caps, grads=grads, spatial=spatial, film=film,
                                inputs=replay[0] if replay else {}, replay_action=replay[1] if replay else None,
-                               mask=mask, fused=fused)
+                               mask=mask, fused=fused, layer_tokens=layer_tokens)
         self.steps_recorded += 1
         if self.writer is not None:
             self._pending = self.last
@@ -622,6 +654,15 @@ class Recorder:
         present[np.arange(n) if p.positions is None else np.asarray(p.positions)] = True
         if p.mask is not None:
             present &= p.mask.astype(bool)
+        at = np.arange(n) if p.positions is None else np.asarray(p.positions)
+        for name, v in p.layer_tokens.items():
+            v = np.asarray(v, dtype=np.float64)
+            full = np.zeros(v.shape[:-2] + (n, n) if name == "value_norm" else v.shape[:-1] + (n,))
+            if name == "value_norm":
+                full[..., at[:, None], at[None, :]] = v
+            else:
+                full[..., at] = v
+            out[f"steps/layer_tokens/{name}"] = full.astype(np.float32)
         for target, f in p.film.items():
             out[f"steps/film/{target}/film"] = np.asarray(f["film"], dtype=np.float32)
             if "tokens" in f:
@@ -631,6 +672,23 @@ class Recorder:
                 out[f"steps/film/{target}/share"] = np.asarray(
                     film_share(f["film"], tok, present, w.tokens.readout), dtype=np.float32)
         return out
+
+    def _check_attrs(self) -> None:
+        """What the episode's checks of each map's defining quantity found (spatial.py): attr
+        `zero_steps` on every map, `degenerate` (why) where the map is 0 at every step."""
+        w = self.writer
+        if w is None or w.steps == 0:
+            return
+        for (m, target, cam), (steps_, zero, zw) in self.plan.checks.items():
+            spec = next((s for s in self.plan.specs if s.camera == cam), None)
+            if spec is None:
+                continue
+            module = spec.pixels_path if m == "input_x_grad" else spec.gradcam_path if (
+                m == "gradcam" and spec.gradcam_key) else spec.path
+            a: Dict[str, Any] = {"zero_steps": int(zero)}
+            if steps_ and zero == steps_:
+                a["degenerate"] = degenerate_words(m, zw == steps_, module)
+            w.set_attrs(f"steps/spatial/{m}/{target}/{cam}", **a)
 
     def _extra_attrs(self, p: StepRecord) -> None:
         """The attrs FORMAT.md gives the replay, spatial and FiLM groups, from the first step."""
@@ -652,14 +710,24 @@ class Recorder:
                 for t in self.targets:
                     for s in self.plan.specs:
                         path = f"steps/spatial/{m}/{t.name}/{s.camera}"
-                        a = dict(module=s.pixels_path if m == "input_x_grad" else s.path,
-                                 where="input" if m == "input_x_grad" else s.where, call=s.call, index=s.index,
+                        gc = m == "gradcam" and s.gradcam_key
+                        a = dict(module=s.pixels_path if m == "input_x_grad" else s.gradcam_path if gc else s.path,
+                                 where="input" if m == "input_x_grad" else s.gradcam_where if gc else s.where,
+                                 call=s.gradcam_call if gc else s.call, index=s.gradcam_index if gc else s.index,
                                  origin=w._origin(s.camera), input_origin=s.input_origin, geometry="full-frame")
                         fr = p.env["frames"].get(s.camera)
                         fs = None if fr is None else np.shape(fr)
                         if fs is not None:
                             a.update(frame_height=int(fs[0]), frame_width=int(fs[1]))
                         w.set_attrs(path, **a)
+        if self.reductions:
+            w.set_attrs("steps/layer_tokens", layers=[l.name for l in self.reductions.layers],
+                        blocks=[_path_of(self.model, b) or "" for b in self.reductions.blocks],
+                        targets=[t.name for t in self.targets] if self.reductions.gxi else [],
+                        value_norm="yes" if self.reductions.value_norm else "no",
+                        description="gxi/<target> [T, L, N]: sum_d h * dy/dh of each token's vector at each block's "
+                                    "input; value_norm [T, L, N, N]: ||sum_h alpha_h[i, j] f_h(x_j)||, "
+                                    "f_h(x) = (x W_V,h + b_V,h) W_O,h")
         if self.plan.film is not None:
             fl = self.plan.film
             w.set_attrs("steps/film", module=fl.path, argument=str(fl.arg), tokens_module=fl.tokens_path or "",
@@ -735,6 +803,7 @@ class Recorder:
         self._pending = None
         self._replay_consts = {}
         self._replay_layout = None
+        self.plan.checks = {}
         return self.writer
 
     def end_episode(self) -> str:
@@ -744,6 +813,7 @@ class Recorder:
         try:
             self._flush()
             self._drain()
+            self._check_attrs()
             path = self.writer.close()
         except BaseException as e:
             self._drain(quiet=True)

@@ -38,6 +38,8 @@ class StepRecord:
     inputs: the replayed module's arguments of this step (`Recorder(replay=...)`): name -> array
         (tensors) or a plain value.
     replay_action: the action (`Recorder(action=...)`) the step's output gives, network space.
+    layer_tokens: the step's per-layer, per-token reductions (`Recorder(reductions=True)`,
+        `reductions.py`): "value_norm" [L, n, n] and "gxi/<target>" [L, n].
     env: what `Recorder.log` added: frames, per-step series, t.
     mask: [N] uint8, 0 at the tokens that are padding at this step (`Recorder(token_mask=...)`),
         or None.
@@ -56,6 +58,7 @@ class StepRecord:
     film: Dict[str, Dict[str, Any]] = field(default_factory=dict)
     inputs: Dict[str, Any] = field(default_factory=dict, repr=False)
     replay_action: Optional[np.ndarray] = None
+    layer_tokens: Dict[str, np.ndarray] = field(default_factory=dict)
     env: Dict[str, Any] = field(default_factory=lambda: {"series": {}, "frames": {}, "t": None})
     mask: Optional[np.ndarray] = None
     fused: Any = None

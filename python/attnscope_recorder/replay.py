@@ -14,6 +14,14 @@ Variants of one step (different S) run as one batched forward: every tensor argu
 batch axis of 1 is repeated V times, and the targets (written for batch element 0) are evaluated
 on each element's slice of the output. Nothing is recomputed upstream of the replayed module:
 a replay costs one forward of it.
+
+Besides the knockout, a variant may remove tokens by replacing their vectors at the trunk's token
+input (the first input of `token_input`, the module whose input is the step's token sequence
+[B, n, D]: by default the deepest module above every recorded attention layer that is not a
+container): `replace` [V, n] and `values` [V, n, D] (the episode's mean vector of a token, or a
+camera token's encoding of another frame). Knockout and replacement variants share one forward.
+The same input point gives the tokens' vectors of a plain replay (`token_vectors`) and the
+gradients of the targets with respect to them (`token_gradients`: Integrated Gradients, LRP).
 """
 
 from __future__ import annotations
@@ -132,7 +140,7 @@ class Replayer:
             out = r.run(inputs, removed)      # removed: bool [V, n] over the step's n tokens
     """
 
-    def __init__(self, rec: Recorder):
+    def __init__(self, rec: Recorder, token_input: Optional[str] = None):
         if not isinstance(rec, Recorder):
             raise ReplayError(f"Replayer needs the Recorder the episode was recorded with, not {type(rec).__name__}")
         if rec.replay_module is None:
@@ -149,6 +157,13 @@ class Replayer:
         self._ran: Dict[int, int] = {}
         self.zero_kept = 0
         self.zero_removed = 0
+        self.token_input_path, self.token_input = token_input_module(rec, token_input)
+        self._tok_handle = None
+        # At the token input: rows to replace [V, n] and their values [V, n, D]; or a tensor to
+        # use in place of the whole input (a leaf, for gradients); and the input last seen.
+        self._replace: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
+        self._substitute: Optional[torch.Tensor] = None
+        self.last_tokens: Optional[torch.Tensor] = None
 
     def __enter__(self) -> "Replayer":
         self._modes = [(m, m.training) for m in self.module.modules()]
@@ -156,14 +171,44 @@ class Replayer:
         self.rec.capture.attach()
         self.rec.taps.attach()
         self.rec.capture.edit = self._edit
+        if getattr(self.rec, "reductions", None):
+            self.rec.reductions.attach()
+        if self.token_input is not None:
+            self._tok_handle = self.token_input.register_forward_pre_hook(self._token_hook)
         return self
 
     def __exit__(self, *exc) -> None:
         self.rec.capture.edit = None
         self.rec.capture.detach()
         self.rec.taps.detach()
+        if getattr(self.rec, "reductions", None):
+            self.rec.reductions.detach()
+        if self._tok_handle is not None:
+            self._tok_handle.remove()
+            self._tok_handle = None
         for m, mode in self._modes:
             m.training = mode
+
+    # ---- the token input ------------------------------------------------------------------
+
+    def _token_hook(self, module, args):
+        if not args or not isinstance(args[0], torch.Tensor) or args[0].dim() != 3:
+            raise ReplayError(f"{self.token_input_path or 'the replayed module'}: its first input is not a token "
+                              "sequence [B, n, D]; name the module whose input is (token_input=)")
+        x = args[0]
+        if self._substitute is not None:
+            if self._substitute.shape != x.shape:
+                raise ReplayError(f"token input of shape {tuple(x.shape)}, the substitute is "
+                                  f"{tuple(self._substitute.shape)}")
+            x = self._substitute
+        elif self._replace is not None:
+            rows, values = self._replace
+            if rows.shape != x.shape[:2] or values.shape != x.shape:
+                raise ReplayError(f"token input of shape {tuple(x.shape)}, the replacement is over "
+                                  f"{tuple(rows.shape)} tokens")
+            x = torch.where(rows[..., None], values.to(x.dtype), x)
+        self.last_tokens = x.detach()
+        return (x,) + tuple(args[1:])
 
     # ---- the knockout ---------------------------------------------------------------------
 
@@ -193,18 +238,37 @@ class Replayer:
 
     # ---- a batched replay -----------------------------------------------------------------
 
-    def run(self, inputs: StepInputs, removed: Optional[np.ndarray] = None, n_tokens: Optional[int] = None) -> ReplayOut:
+    def run(self, inputs: StepInputs, removed: Optional[np.ndarray] = None, n_tokens: Optional[int] = None,
+            replace: Optional[np.ndarray] = None, values: Optional[np.ndarray] = None) -> ReplayOut:
         """One forward of the replayed module on the step's inputs, batched over the variants:
-        `removed` bool [V, n] (True = knocked out), or None (V = 1, nothing edited)."""
-        if removed is None:
-            V = 1
-            self._removed = None
-        else:
+        `removed` bool [V, n] (True = knocked out), or None (V = 1, nothing edited); `replace`
+        bool [V, n] and `values` [V, n, D]: the tokens whose vectors at the token input are
+        replaced by `values` (a variant may knock out, replace, or neither)."""
+        V = None
+        if removed is not None:
             removed = np.asarray(removed, dtype=bool)
             if removed.ndim != 2:
                 raise ReplayError(f"removed must be [V, n], not {removed.shape}")
             V = removed.shape[0]
-            self._removed = torch.from_numpy(removed)
+        if replace is not None:
+            replace = np.asarray(replace, dtype=bool)
+            if self.token_input is None and self.token_input_path is None:
+                raise ReplayError("a replacement needs the token input (token_input=)")
+            if replace.ndim != 2 or values is None or np.shape(values)[:2] != replace.shape:
+                raise ReplayError(f"replace must be [V, n] and values [V, n, D], not {replace.shape} and "
+                                  f"{None if values is None else np.shape(values)}")
+            if V is not None and replace.shape[0] != V:
+                raise ReplayError(f"{V} knockout variants and {replace.shape[0]} replacement variants")
+            V = replace.shape[0]
+            if removed is None:
+                removed = np.zeros_like(replace)
+        if V is None:
+            V = 1
+            self._removed = None
+        else:
+            self._removed = torch.from_numpy(removed) if removed.any() else None
+        self._replace = None if replace is None or not replace.any() else (
+            torch.from_numpy(replace), torch.as_tensor(np.asarray(values, dtype=np.float32)))
         args = [self._expand(a, V) for a in inputs.args]
         kwargs = {k: self._expand(a, V) for k, a in inputs.kwargs.items()}
         self._ran = {}
@@ -219,6 +283,7 @@ class Replayer:
             rec.taps.end()
             rec.taps.values = {}
             self._removed = None
+            self._replace = None
         missing = [l.name for l in rec.layers if self._ran.get(id(l), 0) != 1]
         if missing:
             raise ReplayError(
@@ -240,11 +305,139 @@ class Replayer:
                 action[v] = a
         return ReplayOut(values, action, self.zero_kept, self.zero_removed)
 
+    def record(self, inputs: StepInputs, targets: List[str]) -> Tuple[np.ndarray, Dict[str, np.ndarray], Dict[str, np.ndarray]]:
+        """The step recorded again from its inputs with the module's weights as they are now (the
+        sanity check randomises them): the attention [L, H, n, n], each target's gradient with
+        respect to it, and the recorder's reductions (`layer_tokens`, where it makes them)."""
+        rec = self.rec
+        by_name = {t.name: t for t in rec.targets}
+        self._ran = {}
+        red = rec.reductions if getattr(rec, "reductions", None) else None
+        rec.capture.begin()
+        rec.taps.begin()
+        if red:
+            red.begin()
+        try:
+            with torch.enable_grad():
+                out = self.module(*inputs.args, **inputs.kwargs)
+                taps = rec.taps.read() if rec.taps else {}
+                caps = rec.capture.tensors()
+                attn = [rec._shape(l, p) for l, p in zip(rec.layers, caps)]
+                red_t = red.tensors() if red and red.gxi else []
+                lt: Dict[str, np.ndarray] = {}
+                if red and red.value_norm:
+                    lt["value_norm"] = red.value_norms(attn, rec.batch_index)
+                grads = {}
+                for i, name in enumerate(targets):
+                    y = torch.as_tensor(call_fn(by_name[name].fn, out, taps)).reshape(())
+                    g = torch.autograd.grad(y, list(caps) + red_t, retain_graph=i < len(targets) - 1, allow_unused=True)
+                    grads[name] = np.stack([
+                        (torch.zeros_like(a) if gi is None else rec._shape(l, gi)).detach().double().numpy()
+                        for l, a, gi in zip(rec.layers, attn, g[:len(caps)])])
+                    if red_t:
+                        lt[f"gxi/{name}"] = red.gxi_of(list(g[len(caps):]), rec.batch_index)
+        finally:
+            rec.capture.end()
+            rec.taps.end()
+            rec.taps.values = {}
+            if red:
+                red.end()
+                red.block_in, red.values = {}, {}
+        A = np.stack([a.detach().double().numpy() for a in attn])
+        return A, grads, lt
+
+    def token_vectors(self, inputs: StepInputs) -> np.ndarray:
+        """The step's token vectors at the token input, [n, D], from a plain replay."""
+        if self.token_input is None:
+            raise ReplayError("no token input module (token_input=)")
+        self.run(inputs)
+        return self.last_tokens[0].cpu().numpy().astype(np.float64)
+
+    def token_values(self, inputs: StepInputs, x: np.ndarray) -> ReplayOut:
+        """A batched replay with the token input set to `x` [V, n, D]."""
+        if self.token_input is None:
+            raise ReplayError("no token input module (token_input=)")
+        self._substitute = torch.from_numpy(np.ascontiguousarray(np.asarray(x, dtype=np.float32)))
+        try:
+            return self.run(inputs, np.zeros(np.shape(x)[:2], dtype=bool))
+        finally:
+            self._substitute = None
+
+    def token_gradients(self, inputs: StepInputs, x: np.ndarray, targets: List[str]) -> Dict[str, np.ndarray]:
+        """d target / d token vectors at the token input, with the input set to `x` [V, n, D]
+        (one batched forward, a backward per target): {target: [V, n, D]}. What the replay's
+        modules compute in their backward is theirs (LRP patches them, `lrp.py`)."""
+        if self.token_input is None:
+            raise ReplayError("no token input module (token_input=)")
+        x = np.asarray(x, dtype=np.float32)
+        V = x.shape[0]
+        leaf = torch.from_numpy(np.ascontiguousarray(x)).requires_grad_(True)
+        args = [self._expand(a, V) for a in inputs.args]
+        kwargs = {k: self._expand(a, V) for k, a in inputs.kwargs.items()}
+        rec = self.rec
+        by_name = {t.name: t for t in rec.targets}
+        self._ran = {}
+        self._substitute = leaf
+        rec.taps.begin()
+        try:
+            with torch.enable_grad():
+                out = self.module(*args, **kwargs)
+                taps = rec.taps.read() if rec.taps else {}
+                ys = {}
+                for name in targets:
+                    t = by_name[name]
+                    tot = 0.0
+                    for v in range(V):
+                        o = batch_slice(out, v, V) if V > 1 else out
+                        tp = {k: batch_slice(xx, v, V) for k, xx in taps.items()} if V > 1 else taps
+                        tot = tot + torch.as_tensor(call_fn(t.fn, o, tp)).reshape(())
+                    ys[name] = tot
+                grads = {}
+                for i, name in enumerate(targets):
+                    g, = torch.autograd.grad(ys[name], leaf, retain_graph=i < len(targets) - 1, allow_unused=True)
+                    grads[name] = np.zeros(x.shape) if g is None else g.detach().cpu().numpy().astype(np.float64)
+        finally:
+            rec.taps.end()
+            rec.taps.values = {}
+            self._substitute = None
+        return grads
+
     @staticmethod
     def _expand(a: Any, V: int) -> Any:
         if V > 1 and isinstance(a, torch.Tensor) and a.dim() >= 1 and a.shape[0] == 1:
             return a.repeat(V, *([1] * (a.dim() - 1)))
         return a
+
+
+_CONTAINERS = (nn.ModuleList, nn.ModuleDict, nn.Sequential)
+
+
+def token_input_module(rec: Recorder, path: Optional[str] = None) -> Tuple[Optional[str], Optional[nn.Module]]:
+    """The module whose first input is the step's token sequence: `path` (relative to the
+    recorder's model), or the deepest module above every recorded attention layer that is not a
+    container (BAKU's GPT `_policy`, the bundled policy's `trunk`, a model whose layers are its
+    own children: the model)."""
+    from .capture.select import find_module
+
+    model = rec.model
+    if path is not None:
+        return path, find_module(model, path, "token_input")
+    names = [l.name.split(".") for l in rec.layers]
+    common: List[str] = []
+    for parts in zip(*names):
+        if len(set(parts)) != 1:
+            break
+        common.append(parts[0])
+    # Strictly above the layers (a single layer: its parent).
+    if len(common) == min(len(n) for n in names):
+        common = common[:-1]
+    mods = dict(model.named_modules())
+    while common:
+        m = mods.get(".".join(common))
+        if m is not None and not isinstance(m, _CONTAINERS):
+            return ".".join(common), m
+        common = common[:-1]
+    return "", model
 
 
 def check_module(rec: Recorder, reader: InputReader, path: str = "episode") -> None:

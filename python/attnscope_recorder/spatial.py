@@ -9,7 +9,8 @@ projection reads) and, for each target y, dy/dF, and stores per step (FORMAT.md,
     grad_x_act    relu(sum_c dy/dF_c * F_c)              per position (the default; the image-space
                                                            analogue of Chefer's grad x attention)
     gradcam       relu(sum_c w_c F_c), w_c = mean_hw dy/dF_c  (Selvaraju et al.; spreads wherever a
-                                                           channel with a positive weight is active)
+                                                           channel with a positive weight is active),
+                                                           of the spec's `gradcam_module` where given
     input_x_grad  |sum_c x_c * dy/dx_c|                   on the pixels x the encoder got, full
                                                            resolution (`spatial_pixels=True`)
 
@@ -19,6 +20,18 @@ of the conditioning argument of the FiLM'd module (BAKU: `lang` of the image enc
 over its entries and every call in the step, and, with `tokens=`, the gradient x input of each
 token's vector at the trunk's input (the attention path), so that the two paths of the language
 are on one scale (`steps/film/<target>/{film,tokens,share}`).
+
+Where Grad-CAM is defined: its weights are the spatial means of the gradient, and a map that feeds
+a spatial softmax (BAKU's encoder ends in one: a 1x1 convolution to keypoints, a softmax over the
+positions of each) has a gradient that sums to 0 over the positions of every channel, whatever the
+frame (a softmax ignores a constant added to its logits, and the 1x1 convolution is linear): every
+weight is 0 and so is the map. A spec's `gradcam_module` takes Grad-CAM at the encoder's last
+convolution instead (BAKU and the bundled policy: the last residual block's second convolution,
+whose gradient passes the block's ReLU and GroupNorm and does not sum to 0), with its own
+`gradcam_where`, `gradcam_call`, `gradcam_index` (default the spec's). The recorder checks each
+method's defining quantity and says in the file what it found: per map dataset, attr
+`zero_steps` (steps where the map is 0 everywhere) and, where that is every step, attr
+`degenerate` with why (Grad-CAM: whether its channel weights were all 0).
 
 Specs:
     spatial={"agentview": "encoder.layer3"}                     the module's output, call 0, batch 0
@@ -52,6 +65,8 @@ from .capture.select import find_module
 from .errors import RecorderError
 
 METHODS = ("grad_x_act", "gradcam")
+# Grad-CAM weights at or below this fraction of the gradient's mean magnitude are taken as 0.
+ZERO_WEIGHT = 1e-5
 PIXEL_METHOD = "input_x_grad"
 ORIGINS = ("upper", "lower")
 
@@ -83,7 +98,9 @@ class SpatialSpec:
     def __init__(self, camera: str, module: ModuleRef, where: str = "output", call: int = 0, index: int = 0,
                  pixels: Optional[ModuleRef] = None, pixels_arg: Union[int, str] = 0,
                  input_origin: str = "upper", name: Optional[str] = None, pixels_name: Optional[str] = None,
-                 quiet: Sequence[ModuleRef] = ()):
+                 quiet: Sequence[ModuleRef] = (), gradcam_module: Optional[ModuleRef] = None,
+                 gradcam_where: str = "output", gradcam_call: Optional[int] = None,
+                 gradcam_index: Optional[int] = None, gradcam_name: Optional[str] = None):
         if not camera or "/" in camera:
             raise RecorderError(f"spatial: camera name {camera!r} must be non-empty and contain no '/'")
         if where not in ("output", "input"):
@@ -95,10 +112,18 @@ class SpatialSpec:
         self.pixels, self.pixels_arg, self.input_origin = pixels, pixels_arg, input_origin
         self.name, self.pixels_name = name, pixels_name
         self.quiet = list(quiet)
+        if gradcam_where not in ("output", "input"):
+            raise RecorderError(f"spatial[{camera!r}]: gradcam_where must be 'output' or 'input', not {gradcam_where!r}")
+        self.gradcam_module, self.gradcam_where = gradcam_module, gradcam_where
+        self.gradcam_call = self.call if gradcam_call is None else int(gradcam_call)
+        self.gradcam_index = self.index if gradcam_index is None else int(gradcam_index)
+        self.gradcam_name = gradcam_name
         self.path = ""
         self.pixels_path = ""
+        self.gradcam_path = ""
         self.key = ""
         self.pixels_key = ""
+        self.gradcam_key = ""
 
     @classmethod
     def parse(cls, camera: str, spec: Any) -> "SpatialSpec":
@@ -170,6 +195,12 @@ class SpatialPlan:
                 qm, qname = _resolve(model, q, f"spatial[{s.camera!r}] quiet")
                 if all(x is not qm for x, _ in self.quiet):
                     self.quiet.append((qm, qname))
+            if s.gradcam_module is not None:
+                gm, s.gradcam_path = _resolve(model, s.gradcam_module, f"spatial[{s.camera!r}] gradcam_module",
+                                              s.gradcam_name)
+                s.gradcam_key = want(gm, s.gradcam_path, OUTPUT if s.gradcam_where == "output" else 0)
+                # The convolution is inside the encoder: its graph is needed.
+                self.cut = False
             if self.pixels:
                 if s.pixels is None:
                     raise RecorderError(f"spatial[{s.camera!r}]: spatial_pixels=True needs pixels= (the module "
@@ -183,6 +214,15 @@ class SpatialPlan:
             if self.film.tokens is not None:
                 tm, self.film.tokens_path = _resolve(model, self.film.tokens, "film tokens", self.film.tokens_name)
                 self.tokens_key = want(tm, self.film.tokens_path, 0)
+        if any(s.gradcam_module is not None for s in self.specs):
+            # A Grad-CAM inside the encoder needs its graph: nothing is cut or quiet.
+            for w in wants.values():
+                w.cut = False
+            self.quiet = []
+        # Per (method, target, camera): steps seen, steps whose map is 0 everywhere, and (Grad-CAM)
+        # steps whose channel weights are all 0.
+        self.checks: Dict[Tuple[str, str, str], List[int]] = {}
+        self.zero_weights: Dict[str, bool] = {}
         self.wants = list(wants.values())
         if self.pixels and not self.specs:
             raise RecorderError("spatial_pixels=True without spatial=: name the cameras' modules")
@@ -211,6 +251,7 @@ class SpatialPlan:
         """For one target: ({method: {camera: [h, w] float64}}, film) from the kept tensors and
         the target's gradients with respect to them (by tensor id)."""
         maps: Dict[str, Dict[str, np.ndarray]] = {m: {} for m in self.methods}
+        self.zero_weights: Dict[str, bool] = {}
         for s in self.specs:
             X = self._pick(kept, s.key, s.call, s.index, s.camera, s.path)
             G = grads.get(id(X))
@@ -219,8 +260,22 @@ class SpatialPlan:
             if F.dim() != 3:
                 raise RecorderError(f"spatial[{s.camera!r}]: {s.path} gave {tuple(X.shape)}; expected [B, C, h, w]")
             maps["grad_x_act"][s.camera] = torch.relu((g * F).sum(0)).numpy()
-            w = g.mean(dim=(1, 2))
-            maps["gradcam"][s.camera] = torch.relu((w[:, None, None] * F).sum(0)).numpy()
+            if s.gradcam_key:
+                XC = self._pick(kept, s.gradcam_key, s.gradcam_call, s.gradcam_index, s.camera, s.gradcam_path)
+                GC = grads.get(id(XC))
+                FC = XC[s.gradcam_index].detach().double()
+                gc = torch.zeros_like(FC) if GC is None else GC[s.gradcam_index].double()
+            else:
+                FC, gc = F, g
+            w = gc.mean(dim=(1, 2))
+            # Grad-CAM's defining quantity: its channel weights, against the gradient's own size.
+            # Weights below 1e-5 of the gradient's mean magnitude are float32 rounding of sums that
+            # are 0 (a spatial softmax's input): the map is then 0, not that rounding.
+            scale = float(gc.abs().mean()) if gc.numel() else 0.0
+            zw = bool(float(w.abs().max()) <= ZERO_WEIGHT * scale) if scale > 0 else True
+            self.zero_weights[s.camera] = zw
+            cam = torch.zeros_like(FC[0]) if zw else torch.relu((w[:, None, None] * FC).sum(0))
+            maps["gradcam"][s.camera] = cam.numpy()
             if self.pixels:
                 P = self._pick(kept, s.pixels_key, s.call, s.index, s.camera, s.pixels_path)
                 GP = grads.get(id(P))
@@ -252,6 +307,33 @@ class SpatialPlan:
                 gb = torch.zeros_like(xb) if gx is None else gx[batch_index].double()
                 film["tokens"] = (gb * xb).sum(-1).numpy()
         return maps, film
+
+
+def note(checks: Dict[Tuple[str, str, str], List[int]], target: str, maps: Dict[str, Dict[str, np.ndarray]],
+         zero_weights: Dict[str, bool]) -> None:
+    """Counts, per (method, target, camera): [steps, steps 0 everywhere, steps with every Grad-CAM
+    weight 0]."""
+    for m, cams in maps.items():
+        for cam, a in cams.items():
+            c = checks.setdefault((m, target, cam), [0, 0, 0])
+            c[0] += 1
+            c[1] += int(not np.any(np.asarray(a) != 0))
+            c[2] += int(m == "gradcam" and zero_weights.get(cam, False))
+
+
+def degenerate_words(method: str, zero_weights_all: bool, module: str) -> str:
+    """Why a map that is 0 at every step is, in words for the file."""
+    if method == "gradcam" and zero_weights_all:
+        return (f"Grad-CAM's channel weights (the spatial mean of dy/dF_c of {module}) are 0 at every step: F feeds a "
+                "spatial softmax, which ignores a constant added to a channel, so each channel's gradient sums to 0 "
+                "over the positions; take Grad-CAM before it (the spec's gradcam_module, the encoder's last "
+                "convolution)")
+    if method == "gradcam":
+        return ("Grad-CAM's weighted sum of the channels is <= 0 everywhere at every step: its clamp leaves nothing "
+                "(the channels with positive weights are inactive)")
+    if method == "grad_x_act":
+        return "the gradient times the feature map is <= 0 at every position and step: the clamp leaves nothing"
+    return "the gradient at the pixels is 0 at every step: the target does not depend on this camera's image"
 
 
 def film_share(film: float, tokens: np.ndarray, present: np.ndarray, readout: int) -> float:

@@ -43,7 +43,7 @@ MODALITIES = ("lang", "image", "proprio", "action", "other")
 _ATTN_KINDS = ("self", "encoder", "decoder", "cross")
 # Groups under /steps that `append(extra=...)` writes (the recorder's replay inputs, spatial maps
 # and FiLM attribution); a series may not take their names.
-EXTRA_GROUPS = ("inputs", "spatial", "film")
+EXTRA_GROUPS = ("inputs", "spatial", "film", "layer_tokens")
 # /meta attrs the writer sets: whether the recording finished (FORMAT.md).
 _STATUS_KEYS = ("complete", "stopped", "last_step")
 # Per-step datasets under this prefix may change size from step to step (not rank): they are

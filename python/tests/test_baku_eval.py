@@ -91,7 +91,7 @@ def test_cli_random_init_one_rollout(tmp_path):
         assert f["steps/inputs/obs"].shape == (STEPS, 1, 4, 512)
         g = f["faithfulness"]
         assert g.attrs["replay"] == "passed" and g.attrs["replay_target_action"] <= 1e-6
-        assert g["action/chefer_mean/deletion"].shape == (STEPS, 5)
+        assert g["knockout/action/curves_action"].shape[0] == STEPS and g.attrs["format_version"] == 2
     assert set(res[0]["faithfulness"]) == {"action", "action_features"}
     # BAKU's make() writes task_names_env.txt into its working folder: not into the caller's.
     assert not (tmp_path / "task_names_env.txt").exists()

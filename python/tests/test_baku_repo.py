@@ -398,11 +398,13 @@ def test_replay_spatial_and_film_on_bakus_agent(tmp_path, overrides):
         n = len(f["tokens/label"])
         mask = f["steps/token_mask"][()] if "steps/token_mask" in f else np.ones((steps, n), np.uint8)
         np.testing.assert_array_equal(g["n_removable"][()], mask.sum(1) - 1)
-        for t in range(steps):
-            m = int(g["n_removable"][t])
-            order = g["action/chefer_mean/order"][t]
-            assert set(order[:m]) == set(np.flatnonzero(mask[t])) - {mask.shape[1] - 1} and (order[m:] == -1).all()
-            assert np.isfinite(g["action/chefer_mean/deletion"][t]).all()
+        c = list(g.attrs["methods"]).index("chefer_mean")
+        for st in g.attrs["strategies"]:
+            for t in range(steps):
+                m = int(g["n_removable"][t])
+                order = g[f"{st}/action/order"][t, c]
+                assert set(order[:m]) == set(np.flatnonzero(mask[t])) - {mask.shape[1] - 1} and (order[m:] == -1).all()
+                assert np.isfinite(g[f"{st}/action/curves_action"][t, c]).all()
 
 
 def test_faithfulness_command_line_builds_bakus_agent_and_loads_its_snapshot(tmp_path, capsys):
@@ -439,7 +441,7 @@ def test_faithfulness_command_line_builds_bakus_agent_and_loads_its_snapshot(tmp
     with h5py.File(p, "r") as f:
         g = f["faithfulness"]
         assert g.attrs["replay"] == "passed" and g.attrs["policy"] == str(snap)
-        assert g["action/chefer_mean/deletion"].shape == (2, 5)
+        assert g["knockout/action/curves_action"].shape[0] == 2
     capsys.readouterr()
     assert faith_main(args + ["--snapshot", str(tmp_path / "none.pt")]) == 1
     assert f"snapshot {tmp_path / 'none.pt'}: no such file" in capsys.readouterr().err

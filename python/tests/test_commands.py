@@ -85,7 +85,7 @@ def test_faithfulness_policy_names_an_adapter(tmp_path, capsys):
     with h5py.File(p, "r") as f:
         g = f["faithfulness"]
         assert g.attrs["replay"] == "passed" and g.attrs["policy"] == "NanoPolicy, seed 0"
-        assert g["action/chefer_mean/deletion"].shape == (2, 5)
+        assert g["knockout/action/curves_action"].shape[:2] == (2, len(g.attrs["methods"]))
     capsys.readouterr()
     # Another seed is another policy: the replay refuses it, per file, exit code 1.
     assert faith_main([str(p), "--policy", "test_commands:nano_adapter", "--seed", "3"]) == 1

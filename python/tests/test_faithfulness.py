@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from attnscope_recorder import Recorder, relevancy as ref
-from attnscope_recorder.faithfulness import FaithfulnessError, KEYS, evaluate
+from attnscope_recorder.faithfulness import ATTRIBUTIONS, FaithfulnessError, KEYS, evaluate
 from attnscope_recorder.faithfulness import main as faith_main
 from attnscope_recorder.policies import baku_arch as baku
 from attnscope_recorder.replay import InputReader, Replayer, ReplayError
@@ -83,19 +83,26 @@ def test_replay_inputs_on_file_and_replay_reproduces_the_recording(tmp_path):
     summary = evaluate(str(p), nano_recorder(policy))
     with h5py.File(p, "r") as f:
         g = f["faithfulness"]
-        assert g.attrs["replay"] == "passed"
+        assert g.attrs["replay"] == "passed" and g.attrs["format_version"] == 2
         for t in ("action", "action_features"):
             assert 0 <= g.attrs[f"replay_target_{t}"] <= 1e-6
         assert g.attrs["replay_action"] <= 1e-6
-        assert list(g.attrs["methods"]) == [k for k, _, _ in KEYS] + ["shapley"]
+        keys = [k for k, _, _ in KEYS] + ATTRIBUTIONS + ["shapley"]
+        assert list(g.attrs["methods"]) == keys
+        assert list(g.attrs["strategies"]) == ["knockout", "mean_token"]
+        assert list(g.attrs["measures"]) == ["action_spread", "target_spread", "target_relative", "action_relative"]
         assert g["k"].shape == (3, 5) and (g["k"][()] == np.arange(5)).all()
-        for t in ("action", "action_features"):
-            for key in list(g.attrs["methods"]):
-                for c in ("deletion", "insertion", "deletion_action", "insertion_action"):
-                    d = g[f"{t}/{key}/{c}"][()]
-                    assert d.shape == (3, 5) and np.isfinite(d).all() and (d[:, 0] == 0).all()
-            assert set(g[t].attrs["ranking"]) == {k for k, _, _ in KEYS}
-    assert set(summary) == {"action", "action_features"}
+        for st in ("knockout", "mean_token"):
+            for t in ("action", "action_features"):
+                for q in ("target", "action"):
+                    d = g[f"{st}/{t}/curves_{q}"][()]
+                    assert d.shape == (3, len(keys), 2, 5) and np.isfinite(d).all() and (d[..., 0] == 0).all()
+                for meas in g.attrs["measures"]:
+                    a = g[f"{st}/{t}/measures/{meas}"].attrs
+                    assert set(a["ranking"]) == set(keys) - {"shapley"}
+                    assert len(a["gap"]) == len(keys)
+    assert set(summary) == {"knockout", "mean_token"}
+    assert set(summary["knockout"]) == {"action", "action_features"}
 
 
 def test_knockout_equals_a_masked_softmax_forward_and_batched_equals_unbatched(tmp_path):
@@ -124,7 +131,15 @@ def test_knockout_equals_a_masked_softmax_forward_and_batched_equals_unbatched(t
             assert all(np.isfinite(v).all() for v in o.values.values())
 
 
+def _trapz(y, x):
+    trapz = getattr(np, "trapezoid", None) or np.trapz
+    return trapz(y, x)
+
+
 def test_areas_curves_and_shapley_against_plain_numpy(tmp_path):
+    """The knockout's curves against NanoPolicy written out with -inf logits (no hooks), every
+    measure's means against the trapezoid of the stored curves times the measure's factor, and
+    the Shapley values against the definition over every coalition."""
     p = tmp_path / "ep.h5"
     policy, rec, xs = record_nano(p, steps=2)
     evaluate(str(p), nano_recorder(policy))
@@ -136,29 +151,28 @@ def test_areas_curves_and_shapley_against_plain_numpy(tmp_path):
 
     with h5py.File(p, "r") as f:
         g = f["faithfulness"]
+        keys = list(g.attrs["methods"])
+        ci = keys.index("chefer_mean")
         k = g["k"][()]
+        d = g["knockout/action"]
         for t in range(2):
             ks = k[t][k[t] >= 0]
             m = int(g["n_removable"][t])
             assert m == 4 and list(ks) == [0, 1, 2, 3, 4]
             row = ref.episode_rows(str(p), "action", method="chefer", heads="mean")[t][:4]
             order = sorted(range(4), key=lambda j: (-row[j], j))
-            np.testing.assert_array_equal(g["action/chefer_mean/order"][t][:4], order)
+            np.testing.assert_array_equal(d["order"][t, ci, :4], order)
+            assert d["ties"][t, ci] == 0
             y0, a0 = y(t, [False] * 4, "target"), y(t, [False] * 4, "action")
+            assert g["y0/action"][t] == pytest.approx(y0, rel=1e-5)
+            np.testing.assert_allclose(g["a0"][t], a0, rtol=1e-5, atol=1e-7)
             dele, dele_a = [], []
             for kk in ks:
                 rem = [j in order[:kk] for j in range(4)]
-                dele.append(abs(y(t, rem, "target") - y0) / abs(y0))
-                dele_a.append(np.linalg.norm(y(t, rem, "action") - a0) / np.linalg.norm(a0))
-            np.testing.assert_allclose(g["action/chefer_mean/deletion"][t], dele, rtol=1e-4, atol=1e-6)
-            np.testing.assert_allclose(g["action/chefer_mean/deletion_action"][t], dele_a, rtol=1e-4, atol=1e-6)
-            x = ks / m
-            trapz = getattr(np, "trapezoid", None) or np.trapz
-            for key in [kk for kk, _, _ in KEYS] + ["shapley"]:
-                for c in ("deletion", "insertion"):
-                    np.testing.assert_allclose(g[f"action/{key}/{c}_area"][t], trapz(g[f"action/{key}/{c}"][t], x), rtol=1e-6)
-                np.testing.assert_allclose(g[f"action/{key}/gap"][t],
-                                           g[f"action/{key}/deletion_area"][t] - g[f"action/{key}/insertion_area"][t], atol=1e-6)
+                dele.append(abs(y(t, rem, "target") - y0))
+                dele_a.append(np.linalg.norm(y(t, rem, "action") - a0))
+            np.testing.assert_allclose(d["curves_target"][t, ci, 0], dele, rtol=1e-4, atol=1e-7)
+            np.testing.assert_allclose(d["curves_action"][t, ci, 0], dele_a, rtol=1e-4, atol=1e-7)
             # Shapley by the definition, every coalition, from the independent forward.
             v = {S: y(t, [j not in S for j in range(4)], "target") for r in range(5) for S in itertools.combinations(range(4), r)}
             phi = np.zeros(4)
@@ -168,25 +182,51 @@ def test_areas_curves_and_shapley_against_plain_numpy(tmp_path):
                         continue
                     S2 = tuple(sorted(S + (j,)))
                     phi[j] += math.factorial(len(S)) * math.factorial(4 - len(S) - 1) / math.factorial(4) * (v[S2] - val)
-            np.testing.assert_allclose(g["action/shapley/values"][t][:4], phi, rtol=1e-4, atol=1e-7)
-            assert g["action/shapley/values"][t][4] == 0 and g["action/shapley/exact"][t] == 1
+            np.testing.assert_allclose(d["shapley_values"][t][:4], phi, rtol=1e-4, atol=1e-7)
+            assert d["shapley_values"][t][4] == 0 and d["shapley_exact"][t] == 1
             np.testing.assert_allclose(phi.sum(), y0 - v[()], rtol=1e-5)
-            # The random baseline: 16 orders; its area is the mean of theirs.
-            assert g["action/random/area_std"][t] >= 0
-            assert g["action/random/deletion_mean"][t][0] == 0
+            # The random baseline's mean curve: exact (every subset of each size).
+            for kk in ks:
+                want = np.mean([abs(v[tuple(sorted(set(range(4)) - set(S)))] - y0)
+                                for S in itertools.combinations(range(4), kk)])
+                assert d["random_target"][t, 0, kk] == pytest.approx(want, rel=1e-4, abs=1e-7)
+        # Every measure's means: the trapezoid of the curves over x = k / M, times its factor.
+        x = np.arange(5) / 4
+        a = g["a0"][()]
+        for t_ in ("action", "action_features"):
+            y0s = g[f"y0/{t_}"][()]
+            for meas, (q, kind) in {"action_spread": ("action", "spread"), "target_spread": ("target", "spread"),
+                                    "target_relative": ("target", "relative"),
+                                    "action_relative": ("action", "relative")}.items():
+                c = g[f"knockout/{t_}/curves_{q}"][()].astype(np.float64)
+                base = a if q == "action" else y0s[:, None]
+                if kind == "relative":
+                    fac = 1.0 / np.linalg.norm(base, axis=1)
+                else:
+                    sd = np.sqrt(((base - base.mean(0)) ** 2).sum(1).mean())
+                    fac = np.full(2, 1.0 / sd)
+                    assert g[f"knockout/{t_}/measures/{meas}"].attrs["scale"] == pytest.approx(sd, rel=1e-9)
+                dl = np.array([[_trapz(c[s, p_, 0] * fac[s], x) for p_ in range(len(keys))] for s in range(2)])
+                il = np.array([[_trapz(c[s, p_, 1] * fac[s], x) for p_ in range(len(keys))] for s in range(2)])
+                at = g[f"knockout/{t_}/measures/{meas}"].attrs
+                np.testing.assert_allclose(at["deletion_area"], dl.mean(0), rtol=1e-5, atol=1e-9)
+                np.testing.assert_allclose(at["gap"], (dl - il).mean(0), rtol=1e-5, atol=1e-9)
+                gaps = {kk: at["gap"][i] for i, kk in enumerate(keys) if kk != "shapley"}
+                assert list(at["ranking"]) == sorted(gaps, key=lambda kk: (-gaps[kk], keys.index(kk)))
 
 
 def test_sampled_shapley_agrees_with_exact_within_its_stated_error(tmp_path):
     p = tmp_path / "ep.h5"
     policy, rec, xs = record_nano(p, steps=2)
-    evaluate(str(p), nano_recorder(policy), methods=["raw"])
+    evaluate(str(p), nano_recorder(policy), methods=["raw"], strategies=["knockout"])
     with h5py.File(p, "r") as f:
-        exact = f["faithfulness/action/shapley/values"][()]
-    evaluate(str(p), nano_recorder(policy), methods=["raw"], exact_max_tokens=0, shapley_permutations=400)
+        exact = f["faithfulness/knockout/action/shapley_values"][()]
+    evaluate(str(p), nano_recorder(policy), methods=["raw"], exact_max_tokens=0, shapley_permutations=400,
+             strategies=["knockout"])
     with h5py.File(p, "r") as f:
-        g = f["faithfulness/action/shapley"]
-        assert (g["exact"][()] == 0).all() and f["faithfulness"].attrs["shapley_permutations"] == 400
-        est, se = g["values"][()], g["stderr"][()]
+        g = f["faithfulness/knockout/action"]
+        assert (g["shapley_exact"][()] == 0).all() and f["faithfulness"].attrs["shapley_permutations"] == 400
+        est, se = g["shapley_values"][()], g["shapley_stderr"][()]
     assert (se[:, :4] > 0).all() and (se[:, 4] == 0).all()
     assert (np.abs(est - exact) <= 4 * se + 1e-9).all(), (est, exact, se)
     # Efficiency holds for every permutation, so for their mean: sum phi = y(all) - y(none).
@@ -200,24 +240,32 @@ def test_a_model_whose_output_depends_on_one_token(tmp_path):
     summary = evaluate(str(p), rec)
     good = [k for k, _, _ in KEYS]
     with h5py.File(p, "r") as f:
-        g = f["faithfulness/action"]
-        for t in range(2):
-            phi = g["shapley/values"][t]
-            assert abs(phi[2]) > 0 and np.abs(np.delete(phi, 2)).max() <= 1e-6 * abs(phi[2])
-            for key in good:
-                assert g[f"{key}/order"][t][0] == 2, key
-                assert g[f"{key}/top1"][t] == 1.0, key
-                # Token 2 first: the whole deviation at k = 1; last in the insertion order.
-                dele = g[f"{key}/deletion"][t]
-                np.testing.assert_allclose(dele[1:], dele[-1], rtol=1e-5)
-                ins = g[f"{key}/insertion"][t]
-                assert np.allclose(ins[:-1], 0, atol=1e-6) and ins[-1] > 0
-            assert g["shapley/top1"][t] == 1.0
-    s = summary["action"]
-    for key in good:
-        assert s[key]["gap"] == pytest.approx(s["shapley"]["gap"], rel=1e-5)
-        assert s[key]["deletion_area"] > s["random"]["area_mean"] + s["random"]["area_std"], key
-    assert s["random"]["area_std"] > 0
+        keys = list(f["faithfulness"].attrs["methods"])
+        # Both steps are the same input: the episode's mean of every token is the token itself,
+        # so replacing it by its mean moves nothing (a constant token carries nothing the
+        # episode's other steps do not).
+        assert np.abs(f["faithfulness/mean_token/action/shapley_values"][()]).max() == 0.0
+        for st in ["knockout"]:
+            g = f[f"faithfulness/{st}/action"]
+            for t in range(2):
+                phi = g["shapley_values"][t]
+                assert abs(phi[2]) > 0 and np.abs(np.delete(phi, 2)).max() <= 1e-6 * abs(phi[2])
+                for key in good + ["ig"]:
+                    i = keys.index(key)
+                    assert g["order"][t, i, 0] == 2, key
+                    assert g["top1"][t, i] == 1.0, key
+                    # Token 2 first: the whole change at k = 1; last in the insertion order.
+                    dele = g["curves_target"][t, i, 0]
+                    np.testing.assert_allclose(dele[1:], dele[-1], rtol=1e-5)
+                    ins = g["curves_target"][t, i, 1]
+                    assert np.allclose(ins[:-1], 0, atol=1e-6) and ins[-1] > 0
+                assert g["top1"][t, keys.index("shapley")] == 1.0
+    for st in ["knockout"]:
+        s = summary[st]["action"]["target_spread"]
+        for key in good:
+            assert s[key]["gap"] == pytest.approx(s["shapley"]["gap"], rel=1e-5), (st, key)
+            assert s[key]["deletion_area"] > s["random"]["area_mean"] + s["random"]["area_std"], (st, key)
+        assert s["random"]["area_std"] > 0
 
 
 def test_a_model_where_attention_and_gradient_disagree(tmp_path):
@@ -229,12 +277,15 @@ def test_a_model_where_attention_and_gradient_disagree(tmp_path):
     chefer = ref.episode_rows(str(p), "action", method="chefer")[0]
     assert int(np.argmax(raw[:4])) == 1 and int(np.argmax(chefer[:4])) == 3   # they disagree
     with h5py.File(p, "r") as f:
-        g = f["faithfulness/action"]
-        phi = np.abs(g["shapley/values"][0][:4])
+        keys = list(f["faithfulness"].attrs["methods"])
+        c, r = keys.index("chefer_mean"), keys.index("raw")
+        g = f["faithfulness/knockout/action"]
+        phi = np.abs(g["shapley_values"][0][:4])
         assert int(np.argmax(phi)) == 3                                          # the truth: token 3
-        assert g["chefer_mean/top1"][0] == 1.0 and g["raw/top1"][0] == 0.0
-        assert g["chefer_mean/spearman"][0] > 0.9 > g["raw/spearman"][0]
-        assert g["chefer_mean"].attrs["top1"] == 1.0 and g["raw"].attrs["top1"] == 0.0
+        assert g["top1"][0, c] == 1.0 and g["top1"][0, r] == 0.0
+        assert g["spearman"][0, c] > 0.9 > g["spearman"][0, r]
+        a = g["measures/action_spread"].attrs
+        assert a["top1"][c] == 1.0 and a["top1"][r] == 0.0
 
 
 def test_the_bundled_policy_command_line_and_a_rerun_replaces_the_group(tmp_path, capsys):
@@ -259,7 +310,8 @@ def test_the_bundled_policy_command_line_and_a_rerun_replaces_the_group(tmp_path
     assert os.path.getsize(p) < size1 + 4096
     with h5py.File(p, "r") as f:
         assert f["faithfulness"].attrs["module"] == "actor"
-        assert f["faithfulness/action/chefer_mean/deletion"].shape == (2, 5)
+        assert f["faithfulness/knockout/action/curves_action"].shape[0] == 2
+        assert list(f["attribution"].attrs["methods"]) == ["attnlrp", "cp-lrp", "ig"]
     # Another seed is another policy: refused, the difference named, the file untouched.
     before = open(p, "rb").read()
     assert faith_main([str(p), "--policy", "baku-arch", "--seed", "1"]) == 1
@@ -331,5 +383,113 @@ def test_replay_inputs_of_a_growing_window(tmp_path, kind):
             g = f["faithfulness"]
             np.testing.assert_array_equal(g["n_removable"][()], mask.sum(1) - 1)
             assert list(g["k"][0]) == [0, 1, 2, -1, -1]
-            assert set(g["action/raw/order"][0][:2]) == {2, 3} and g["action/raw/order"][0][2] == -1
-            assert (g["action/shapley/values"][0][:2] == 0).all()
+            r = list(g.attrs["methods"]).index("raw")
+            for st in g.attrs["strategies"]:
+                assert set(g[f"{st}/action/order"][0, r, :2]) == {2, 3} and g[f"{st}/action/order"][0, r, 2] == -1
+                assert (g[f"{st}/action/shapley_values"][0][:2] == 0).all()
+
+
+def test_mean_token_removal_equals_a_forward_on_the_mean_vectors(tmp_path):
+    """mean_token: the removed tokens' vectors at the token input (NanoPolicy's own input x)
+    replaced by the episode's mean of each, against a plain forward of the policy on an x built
+    by hand; the readout is never replaced."""
+    p = tmp_path / "ep.h5"
+    policy, rec, xs = record_nano(p, steps=3)
+    evaluate(str(p), nano_recorder(policy), methods=["raw"], strategies=["mean_token"])
+    mean = torch.cat(xs).mean(0)                                             # [5, 6]
+    with h5py.File(p, "r") as f:
+        g = f["faithfulness"]
+        assert g.attrs["token_input"] == ""                                  # the model itself
+        d = g["mean_token/action"]
+        r = list(g.attrs["methods"]).index("raw")
+        for t in range(3):
+            order = list(d["order"][t, r, :4])
+            with torch.no_grad():
+                y0 = float(0.5 * policy(xs[t])["action"][0].pow(2).sum())
+            for kk in range(5):
+                x = xs[t].clone()
+                for j in order[:kk]:
+                    x[0, j] = mean[j]
+                with torch.no_grad():
+                    y = float(0.5 * policy(x)["action"][0].pow(2).sum())
+                assert d["curves_target"][t, r, 0, kk] == pytest.approx(abs(y - y0), rel=1e-3, abs=1e-6 * abs(y0))
+
+
+def test_ties_are_averaged_over_every_consistent_order(tmp_path):
+    """A row with ties (raw attention of a model whose readout attends uniformly): the stored
+    curve is the mean over every order of the tied tokens, computed here by enumerating them
+    against the independent forward; the gap's range is the least and largest of those orders'
+    gaps; ties are counted."""
+    n, d = 5, 4
+    logits = torch.zeros(1, n, n)                      # uniform attention: raw's row ties all 4
+    from faith_models import FixedPolicy
+
+    pol = FixedPolicy(logits, d)
+    g_ = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        pol.head.weight.copy_(torch.randn(pol.head.weight.shape, generator=g_))
+    x = torch.randn(1, n, d, generator=g_)
+    pol = pol.eval()
+    p = tmp_path / "tie.h5"
+    rec = record_fixed(p, pol, x, steps=1)
+    evaluate(str(p), rec, methods=["raw"], strategies=["knockout"])
+
+    def y(removed):
+        with torch.no_grad():
+            keep = torch.tensor([not r for r in removed] + [True])
+            att = torch.softmax(logits[0, -1].masked_fill(~keep, float("-inf")), -1)
+            z = x[0, -1] + att @ x[0]
+            return float(0.5 * pol.head(z).pow(2).sum())
+
+    y0 = y([False] * 4)
+    orders = list(itertools.permutations(range(4)))
+    curves = np.array([[abs(y([j in o[:k] for j in range(4)]) - y0) for k in range(5)] for o in orders])
+    ins = np.array([[abs(y([j in o[::-1][:k] for j in range(4)]) - y0) for k in range(5)] for o in orders])
+    xk = np.arange(5) / 4
+    gaps = [_trapz(a, xk) - _trapz(b, xk) for a, b in zip(curves, ins)]
+    with h5py.File(p, "r") as f:
+        dd = f["faithfulness/knockout/action"]
+        r = list(f["faithfulness"].attrs["methods"]).index("raw")
+        assert dd["ties"][0, r] == 4
+        np.testing.assert_allclose(dd["curves_target"][0, r, 0], curves.mean(0), rtol=1e-4, atol=1e-8)
+        np.testing.assert_allclose(dd["curves_target"][0, r, 1], ins.mean(0), rtol=1e-4, atol=1e-8)
+        np.testing.assert_allclose(dd["curves_se_target"][0, r], 0.0)
+        lo, hi = dd["gap_range_target"][0, r]
+        assert lo == pytest.approx(min(gaps), rel=1e-4, abs=1e-8) and hi == pytest.approx(max(gaps), rel=1e-4, abs=1e-8)
+        assert lo < hi
+        a = dd["measures/target_spread"].attrs
+        assert a["tie_steps"][r] == 1
+
+
+def test_integrated_gradients_on_a_model_whose_answer_is_known(tmp_path):
+    """A model linear in its token vectors (fixed attention, linear head), target 0.5 ||a||^2: the
+    target is a quadratic form of x, so with the zero baseline IG_j = 0.5 sum_d x_jd dy/dx_jd
+    exactly (Gauss-Legendre integrates the linear gradient path exactly), and IG sums to y(x)."""
+    from faith_models import FixedPolicy
+
+    n, d = 5, 4
+    g_ = torch.Generator().manual_seed(4)
+    logits = torch.randn(2, n, n, generator=g_)
+    pol = FixedPolicy(logits, d)
+    with torch.no_grad():
+        pol.head.weight.copy_(torch.randn(pol.head.weight.shape, generator=g_))
+    pol = pol.eval()
+    x = torch.randn(1, n, d, generator=g_)
+    p = tmp_path / "lin.h5"
+    rec = record_fixed(p, pol, x, steps=1)
+    evaluate(str(p), rec, methods=["ig"], strategies=["knockout"])
+    xx = x.clone().requires_grad_(True)
+    yv = 0.5 * pol(xx)["action"][0].pow(2).sum()
+    (gx,) = torch.autograd.grad(yv, xx)
+    want = 0.5 * (x * gx).sum(-1)[0].numpy()
+    with h5py.File(p, "r") as f:
+        ig = f["attribution/ig/action"][0]
+        assert f["attribution/ig"].attrs["baseline"] == "zero" and f["attribution/ig"].attrs["steps"] == 50
+        np.testing.assert_allclose(ig, want, rtol=1e-4, atol=1e-7)
+        assert ig.sum() == pytest.approx(float(yv), rel=1e-4)
+        assert f["attribution/ig/action"].attrs["completeness_error"] < 1e-4
+        # The map the ordering used is |IG| with the readout's entry at 0.
+        r = list(f["faithfulness"].attrs["methods"]).index("ig")
+        m = int(f["faithfulness/n_removable"][0])
+        order = list(f["faithfulness/knockout/action/order"][0, r, :m])
+        assert order == sorted(range(4), key=lambda j: (-abs(want[j]), j))

@@ -25,7 +25,7 @@ ROOT = "attnscope_recorder"
 LAYERS = [
     ("leaves", ["_version", "errors"]),
     ("recorder", ["", "capture", "capture.*", "targets", "recording", "checks", "writer", "spatial", "reduce", "fuse",
-                  "recorder", "relevancy", "replay", "faithfulness"]),
+                  "recorder", "relevancy", "replay", "faithfulness", "reductions", "faith", "faith.*"]),
     ("policies and adapters", ["policies", "policies.*", "encoders", "encoders.*", "baku_repo", "lerobot"]),
     ("environments and rollouts", ["libero", "libero.*", "baku_eval", "lerobot_eval"]),
 ]

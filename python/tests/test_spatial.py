@@ -217,3 +217,52 @@ def test_bundled_policy_maps_film_and_unchanged_action(tmp_path):
             for h in hs:
                 h.remove()
         assert f["steps/film"].attrs["module"] == "encoder" and f["steps/film"].attrs["tokens_module"] == "trunk"
+
+
+def test_gradcam_at_the_spatial_softmax_is_zero_by_construction_and_said_so(tmp_path):
+    """BAKU's encoder ends in a spatial softmax: at its input every Grad-CAM weight is 0 (a
+    softmax over positions ignores a constant per channel), so the map is 0 at every step, and
+    the file says why; at the last convolution (the bundled policy's default) the weights are not
+    0, and the map equals Grad-CAM computed with plain autograd from a hook on that convolution."""
+    import h5py
+
+    from attnscope_recorder.policies import baku_arch as baku
+
+    torch.manual_seed(0)
+    policy = baku.build(seed=0, image_size=32)
+    rng = np.random.default_rng(0)
+    xs = [(torch.randn(1, 384), torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32), torch.randn(1, 9)) for _ in range(2)]
+    at_softmax = {c: {k: v for k, v in s.items() if not k.startswith("gradcam")} for c, s in baku.SPATIAL.items()}
+    for name, spec in (("conv", baku.SPATIAL), ("softmax", at_softmax)):
+        rec = Recorder(policy, baku.ATTENTION_LAYERS, baku.TARGETS, series=baku.SERIES, spatial=spec)
+        with rec:
+            rec.begin_episode(str(tmp_path / f"{name}.h5"), tokens=baku.tokens())
+            for x in xs:
+                with torch.no_grad():
+                    policy(*x)
+                rec.log(frames={"agentview": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)})
+            rec.end_episode()
+    with h5py.File(tmp_path / "softmax.h5", "r") as f:
+        d = f["steps/spatial/gradcam/action/agentview"]
+        assert (d[()] == 0).all() and d.attrs["zero_steps"] == 2
+        assert "spatial softmax" in d.attrs["degenerate"] and "channel weights" in d.attrs["degenerate"]
+        assert "degenerate" not in f["steps/spatial/grad_x_act/action/agentview"].attrs
+    with h5py.File(tmp_path / "conv.h5", "r") as f:
+        d = f["steps/spatial/gradcam/action/agentview"]
+        assert d.attrs["module"] == "encoder.blocks.3.conv2" and "degenerate" not in d.attrs
+        got = d[()].astype(np.float64)
+    assert (got > 0).any()
+    # Plain autograd: keep conv2's output with a forward hook, Grad-CAM by hand.
+    kept = []
+    h = policy.encoder.blocks[3].conv2.register_forward_hook(lambda m, a, o: kept.append(o))
+    try:
+        for t, x in enumerate(xs):
+            kept.clear()
+            out = policy(*x)
+            y = 0.5 * out["action"][0].pow(2).sum()
+            (g,) = torch.autograd.grad(y, kept[0])
+            F_, g_ = kept[0][0].detach().double(), g[0].double()              # agentview: batch element 0
+            want = torch.relu((g_.mean(dim=(1, 2))[:, None, None] * F_).sum(0)).numpy()
+            np.testing.assert_allclose(got[t], want, rtol=2e-3, atol=1e-3 * want.max())
+    finally:
+        h.remove()

@@ -12,6 +12,8 @@ use ndarray::{Array1, Array2, ArrayD};
 use super::AnalysisError;
 use crate::episode::{Episode, EpisodeError, Faithfulness};
 use crate::relevancy::{Method, Params};
+#[allow(unused_imports)]
+use ndarray::Array4;
 
 /// The key of the Shapley values (the ground truth, not a map of the core).
 pub const SHAPLEY: &str = "shapley";
@@ -74,41 +76,34 @@ pub fn not_evaluated(params: &Params) -> String {
     )
 }
 
-/// The trapezoid area under a curve over `x` (FORMAT.md: x = k / M in [0, 1]).
-pub fn trapezoid(x: &[f64], y: &[f64]) -> f64 {
-    x.windows(2)
-        .zip(y.windows(2))
-        .map(|(x, y)| (x[1] - x[0]) * (y[0] + y[1]) / 2.0)
-        .sum()
-}
+pub use crate::episode::faithgroup::{measure_words, trapezoid, FaithArrays};
+pub use crate::episode::FaithSel;
 
-/// One method's numbers at one step.
+/// One method's numbers at one step, in the selection's measure.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct MethodStep {
     pub key: String,
-    /// d_k at the step's points (`FaithStep::k`), of the target value.
+    /// The curves at the step's points (`FaithStep::k`): the mean over the orders consistent
+    /// with the method's row (version 2; version 1: the tie rule's order).
     pub deletion: Vec<f64>,
     pub insertion: Vec<f64>,
+    /// The standard errors of those means where they were sampled (0 where exact; empty for
+    /// version 1).
+    pub deletion_se: Vec<f64>,
+    pub insertion_se: Vec<f64>,
     pub deletion_area: f64,
     pub insertion_area: f64,
     pub gap: f64,
+    /// The least and largest gap over the orders consistent with the row (NaN: not known).
+    pub gap_min: f64,
+    pub gap_max: f64,
     /// Rank correlation with |Shapley| and top-1 agreement (FORMAT.md).
     pub spearman: f64,
     pub top1: f64,
-    /// The same of the action vector, where the file has it.
-    pub action: Option<ActionStep>,
-    /// Token indices in deletion order (the removable tokens).
+    /// Removable tokens the row ties (`None`: not counted, version 1).
+    pub ties: Option<usize>,
+    /// Token indices in the tie rule's deletion order (the removable tokens).
     pub order: Vec<usize>,
-}
-
-/// A method's curves of the action vector at one step.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct ActionStep {
-    pub deletion: Vec<f64>,
-    pub insertion: Vec<f64>,
-    pub deletion_area: f64,
-    pub insertion_area: f64,
-    pub gap: f64,
 }
 
 /// The random orders at one step: the mean deletion curve, its spread, and their areas.
@@ -129,17 +124,19 @@ pub struct ShapleyStep {
     pub exact: bool,
 }
 
-/// Everything the file says of one target at one step.
+/// Everything the file says of one target at one step, under one strategy and measure.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct FaithStep {
     pub target: String,
+    pub strategy: String,
+    pub measure: String,
     pub step: usize,
     /// M: the removable tokens.
     pub n_removable: usize,
-    /// The points' k (tokens knocked out), and x = k / M.
+    /// The points' k (tokens removed), and x = k / M.
     pub k: Vec<usize>,
     pub x: Vec<f64>,
-    /// The target's value with nothing knocked out.
+    /// The target's value with nothing removed.
     pub y0: f64,
     /// Attention rows of kept queries a knockout left all zero (non-zero: the step's numbers
     /// rest on such rows).
@@ -165,38 +162,18 @@ impl FaithStep {
     }
 }
 
-/// One method's arrays over the episode.
-#[derive(Debug, Clone)]
-struct MethodArrays {
-    key: String,
-    deletion: Array2<f64>,
-    insertion: Array2<f64>,
-    deletion_area: Array1<f64>,
-    insertion_area: Array1<f64>,
-    gap: Array1<f64>,
-    spearman: Array1<f64>,
-    top1: Array1<f64>,
-    action: Option<[Array2<f64>; 2]>,
-    action_areas: Option<[Array1<f64>; 3]>,
-    order: Array2<f64>,
-}
-
-/// The faithfulness of one target over the episode, read whole (a few arrays of T x K).
+/// The faithfulness of one target over the episode under one strategy and measure, read
+/// whole (a few arrays of T x P x K).
 #[derive(Debug, Clone)]
 pub struct FaithTarget {
     pub target: String,
+    pub sel: FaithSel,
     pub steps: usize,
-    k: Array2<f64>,
-    n_removable: Array1<f64>,
-    zero_rows: Array1<f64>,
-    y0: Array1<f64>,
-    methods: Vec<MethodArrays>,
-    random: Option<[Array2<f64>; 2]>,
-    random_areas: Option<[Array1<f64>; 2]>,
-    shapley: Option<(Array2<f64>, Array2<f64>, Array1<f64>)>,
+    a: FaithArrays,
 }
 
-/// |Shapley value| of each token at each step for `target`, [T, N]: the ground truth as a map.
+/// |Shapley value| of each token at each step for `target` (the default strategy), [T, N]: the
+/// ground truth as a map.
 pub fn shapley_rows(ep: &Episode, target: &str) -> Result<Array2<f64>, AnalysisError> {
     let f = faithfulness(ep)?;
     if !f.targets.iter().any(|t| t == target) {
@@ -209,12 +186,15 @@ pub fn shapley_rows(ep: &Episode, target: &str) -> Result<Array2<f64>, AnalysisE
         .into());
     }
     let n = ep.tokens.as_ref().map(|t| t.len()).unwrap_or(0);
-    let v = read2(
-        ep,
-        &format!("faithfulness/{target}/{SHAPLEY}/values"),
-        ep.steps,
-        n,
-    )?;
+    let path = if f.version == 1 {
+        format!("faithfulness/{target}/{SHAPLEY}/values")
+    } else {
+        format!(
+            "faithfulness/{}/{target}/shapley_values",
+            f.default_sel(target).strategy
+        )
+    };
+    let v = read2(ep, &path, ep.steps, n)?;
     Ok(v.mapv(f64::abs))
 }
 
@@ -269,186 +249,169 @@ fn read2(ep: &Episode, path: &str, t: usize, k: usize) -> Result<Array2<f64>, An
 }
 
 impl FaithTarget {
-    /// Reads a target's arrays. Errors name the dataset that is missing or misshapen.
+    /// Reads a target's arrays under the file's default strategy and measure. Errors name the
+    /// dataset that is missing or misshapen.
     pub fn load(ep: &Episode, target: &str) -> Result<FaithTarget, AnalysisError> {
         let f = faithfulness(ep)?;
-        if !f.targets.iter().any(|t| t == target) {
-            return Err(EpisodeError::not_found(
-                ep.address.clone(),
-                "faithfulness target",
-                target,
-                f.targets.clone(),
+        FaithTarget::load_in(ep, &f.default_sel(target))
+    }
+
+    /// Reads a target's arrays under `sel`.
+    pub fn load_in(ep: &Episode, sel: &FaithSel) -> Result<FaithTarget, AnalysisError> {
+        let f = faithfulness(ep)?;
+        let read = |p: &str| ep.read_array(p);
+        let a = crate::episode::faithgroup::load(&ep.path, &read, f, sel).map_err(|e| match e {
+            EpisodeError::NotFound {
+                what, name, valid, ..
+            } => EpisodeError::NotFound {
+                address: ep.address.clone(),
+                what,
+                name,
+                valid,
+            },
+            e => e,
+        })?;
+        if a.steps != ep.steps {
+            return Err(EpisodeError::invalid(
+                &ep.path,
+                "dataset 'faithfulness/k'".to_string(),
+                format!("{} steps (the episode's)", ep.steps),
+                format!("{}", a.steps),
             )
             .into());
         }
-        let t = ep.steps;
-        let kk = read(ep, "faithfulness/k", &[t, 0])?;
-        let points = kk.shape()[1];
-        let k: Array2<f64> = kk.into_dimensionality().expect("checked: two axes");
-        let n = ep.tokens.as_ref().map(|t| t.len()).unwrap_or(0);
-        let g = format!("faithfulness/{target}");
-        let mut methods = Vec::new();
-        for key in &f.methods {
-            let m = format!("{g}/{key}");
-            let r2 = |name: &str| read2(ep, &format!("{m}/{name}"), t, points);
-            let r1 = |name: &str| read1(ep, &format!("{m}/{name}"), t);
-            let has_action = f.action;
-            methods.push(MethodArrays {
-                key: key.clone(),
-                deletion: r2("deletion")?,
-                insertion: r2("insertion")?,
-                deletion_area: r1("deletion_area")?,
-                insertion_area: r1("insertion_area")?,
-                gap: r1("gap")?,
-                spearman: r1("spearman")?,
-                top1: r1("top1")?,
-                action: if has_action {
-                    Some([r2("deletion_action")?, r2("insertion_action")?])
-                } else {
-                    None
-                },
-                action_areas: if has_action {
-                    Some([
-                        r1("deletion_area_action")?,
-                        r1("insertion_area_action")?,
-                        r1("gap_action")?,
-                    ])
-                } else {
-                    None
-                },
-                order: read2(ep, &format!("{m}/order"), t, 0)?,
-            });
-        }
-        let rg = format!("{g}/random");
-        let random = match ep.read_array(&format!("{rg}/deletion_mean")) {
-            Ok(_) => Some([
-                read2(ep, &format!("{rg}/deletion_mean"), t, points)?,
-                read2(ep, &format!("{rg}/deletion_std"), t, points)?,
-            ]),
-            Err(_) => None,
-        };
-        let random_areas = match random {
-            Some(_) => Some([
-                read1(ep, &format!("{rg}/area_mean"), t)?,
-                read1(ep, &format!("{rg}/area_std"), t)?,
-            ]),
-            None => None,
-        };
-        let shapley = if f.methods.iter().any(|m| m == SHAPLEY) {
-            let sg = format!("{g}/{SHAPLEY}");
-            let want = if n > 0 { n } else { 0 };
-            Some((
-                read2(ep, &format!("{sg}/values"), t, want)?,
-                read2(ep, &format!("{sg}/stderr"), t, want)?,
-                read1(ep, &format!("{sg}/exact"), t)?,
-            ))
-        } else {
-            None
-        };
         Ok(FaithTarget {
-            target: target.to_string(),
-            steps: t,
-            k,
-            n_removable: read1(ep, "faithfulness/n_removable", t)?,
-            zero_rows: read1(ep, "faithfulness/zero_rows", t)?,
-            y0: read1(ep, &format!("{g}/y0"), t)?,
-            methods,
-            random,
-            random_areas,
-            shapley,
+            target: sel.target.clone(),
+            sel: sel.clone(),
+            steps: a.steps,
+            a,
         })
     }
 
     /// The method keys, in the file's order.
     pub fn keys(&self) -> Vec<&str> {
-        self.methods.iter().map(|m| m.key.as_str()).collect()
+        self.a.keys.iter().map(String::as_str).collect()
+    }
+
+    /// The measure's scale (NaN: relative) and its definition.
+    pub fn scale(&self) -> (f64, &str) {
+        (self.a.scale, &self.a.description)
     }
 
     /// The gap of `key` at every step (NaN where the file has none).
     pub fn gaps(&self, key: &str) -> Option<Vec<f64>> {
-        self.methods
-            .iter()
-            .find(|m| m.key == key)
-            .map(|m| m.gap.to_vec())
+        let p = self.a.keys.iter().position(|k| k == key)?;
+        Some(
+            (0..self.steps)
+                .map(|t| {
+                    let (d, i) = self.a.areas(t, p);
+                    d - i
+                })
+                .collect(),
+        )
+    }
+
+    /// The means over the evaluated steps, recomputed from the arrays (the file's attrs hold
+    /// the same numbers: tested).
+    pub fn means(&self) -> Vec<crate::episode::FaithMeans> {
+        self.a.means()
+    }
+
+    /// Per key: the steps whose row tied removable tokens (`None`: not counted, version 1).
+    pub fn tie_steps(&self, key: &str) -> Option<Vec<usize>> {
+        let p = self.a.keys.iter().position(|k| k == key)?;
+        let ties = self.a.ties.as_ref()?;
+        Some(
+            (0..self.steps)
+                .filter(|&t| self.a.evaluated(t) && ties[[t, p]] > 0.0)
+                .collect(),
+        )
     }
 
     /// |Shapley| per token and step, [T, N]: the ground truth as a map.
     pub fn shapley_abs(&self) -> Option<Array2<f64>> {
-        self.shapley.as_ref().map(|(v, _, _)| v.mapv(f64::abs))
+        self.a.shapley.as_ref().map(|(v, _, _)| v.mapv(f64::abs))
     }
 
     /// Zero rows at each step (kept queries left with no keys by a knockout).
     pub fn zero_rows(&self) -> Vec<i64> {
-        self.zero_rows.iter().map(|&x| x as i64).collect()
+        self.a.zero_rows.iter().map(|&x| x as i64).collect()
     }
 
     /// Everything at step `t` (clamped to the episode).
     pub fn step(&self, t: usize) -> FaithStep {
+        let a = &self.a;
         let t = t.min(self.steps.saturating_sub(1));
         // The points that exist at this step (k = -1 past them).
-        let cols: Vec<usize> = (0..self.k.ncols())
-            .filter(|&j| self.k[[t, j]] >= 0.0)
-            .collect();
-        let m = self.n_removable.get(t).copied().unwrap_or(0.0).max(0.0) as usize;
-        let k: Vec<usize> = cols.iter().map(|&j| self.k[[t, j]] as usize).collect();
-        let x: Vec<f64> = k
+        let cols: Vec<usize> = (0..a.k.ncols()).filter(|&j| a.k[[t, j]] >= 0.0).collect();
+        let m = a.n_removable.get(t).copied().unwrap_or(0.0).max(0.0) as usize;
+        let k: Vec<usize> = cols.iter().map(|&j| a.k[[t, j]] as usize).collect();
+        let x = a.xs(t);
+        let methods = a
+            .keys
             .iter()
-            .map(|&k| if m == 0 { 0.0 } else { k as f64 / m as f64 })
-            .collect();
-        let at = |a: &Array2<f64>| -> Vec<f64> { cols.iter().map(|&j| a[[t, j]]).collect() };
-        let methods = self
-            .methods
-            .iter()
-            .map(|a| MethodStep {
-                key: a.key.clone(),
-                deletion: at(&a.deletion),
-                insertion: at(&a.insertion),
-                deletion_area: a.deletion_area[t],
-                insertion_area: a.insertion_area[t],
-                gap: a.gap[t],
-                spearman: a.spearman[t],
-                top1: a.top1[t],
-                action: match (&a.action, &a.action_areas) {
-                    (Some([d, i]), Some([da, ia, g])) => Some(ActionStep {
-                        deletion: at(d),
-                        insertion: at(i),
-                        deletion_area: da[t],
-                        insertion_area: ia[t],
-                        gap: g[t],
-                    }),
-                    _ => None,
-                },
-                order: a
-                    .order
-                    .row(t)
-                    .iter()
-                    .take_while(|&&i| i >= 0.0)
-                    .map(|&i| i as usize)
-                    .collect(),
+            .enumerate()
+            .map(|(p, key)| {
+                let c = |j: usize| -> Vec<f64> {
+                    cols.iter().map(|&i| a.curves[[t, p, j, i]]).collect()
+                };
+                let se = |j: usize| -> Vec<f64> {
+                    a.curves_se
+                        .as_ref()
+                        .map(|s| cols.iter().map(|&i| s[[t, p, j, i]]).collect())
+                        .unwrap_or_default()
+                };
+                let (d, i) = a.areas(t, p);
+                let (lo, hi) = a
+                    .gap_range
+                    .as_ref()
+                    .map_or((f64::NAN, f64::NAN), |g| (g[[t, p, 0]], g[[t, p, 1]]));
+                MethodStep {
+                    key: key.clone(),
+                    deletion: c(0),
+                    insertion: c(1),
+                    deletion_se: se(0),
+                    insertion_se: se(1),
+                    deletion_area: d,
+                    insertion_area: i,
+                    gap: d - i,
+                    gap_min: lo,
+                    gap_max: hi,
+                    spearman: a.spearman[[t, p]],
+                    top1: a.top1[[t, p]],
+                    ties: a.ties.as_ref().map(|x| x[[t, p]].max(0.0) as usize),
+                    order: a
+                        .order
+                        .index_axis(ndarray::Axis(0), t)
+                        .row(p)
+                        .iter()
+                        .take_while(|&&i| i >= 0.0)
+                        .map(|&i| i as usize)
+                        .collect(),
+                }
             })
             .collect();
-        let random = match (&self.random, &self.random_areas) {
-            (Some([mean, std]), Some([am, asd])) => Some(RandomStep {
-                deletion_mean: at(mean),
-                deletion_std: at(std),
-                area_mean: am[t],
-                area_std: asd[t],
-            }),
-            _ => None,
-        };
-        let shapley = self.shapley.as_ref().map(|(v, e, x)| ShapleyStep {
+        let random = a.random.as_ref().map(|(c, ar)| RandomStep {
+            deletion_mean: cols.iter().map(|&i| c[[t, 0, i]]).collect(),
+            deletion_std: cols.iter().map(|&i| c[[t, 1, i]]).collect(),
+            area_mean: ar[[t, 0]],
+            area_std: ar[[t, 1]],
+        });
+        let shapley = a.shapley.as_ref().map(|(v, e, x)| ShapleyStep {
             values: v.row(t).to_vec(),
             stderr: e.row(t).to_vec(),
             exact: x[t] != 0.0,
         });
         FaithStep {
             target: self.target.clone(),
+            strategy: self.sel.strategy.clone(),
+            measure: self.sel.measure.clone(),
             step: t,
             n_removable: m,
             k,
             x,
-            y0: self.y0[t],
-            zero_rows: self.zero_rows[t] as i64,
+            y0: a.y0[t],
+            zero_rows: a.zero_rows[t] as i64,
             methods,
             random,
             shapley,

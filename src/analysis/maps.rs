@@ -59,7 +59,7 @@ pub fn step_maps(
         address: ep.address.clone(),
     })?;
     let n_declared = ep.tokens.as_ref().map(|t| t.len()).unwrap_or(0);
-    if params.method.is_precomputed() {
+    if params.method.is_precomputed() || params.method.needs_reduction() {
         return precomputed_maps(ep, target, params, steps, full, &mut progress);
     }
     if ep.layout.is_none() {
@@ -166,8 +166,31 @@ fn precomputed_maps(
         (Method::Precomputed(name), true) => Some(ep.read_precomputed(name)?.data),
         _ => None,
     };
+    // The rows of the methods over the reductions and of the replay's attributions: computed
+    // (or read) once for every step asked.
+    let whole: Option<(ndarray::Array2<f64>, Vec<(usize, String)>)> = match params.method {
+        Method::AttCat => Some(super::extra::attcat_rows(ep, target)?),
+        m if m == Method::ValueNorm || m.is_attribution() => {
+            super::extra::held_rows(ep, target, params)?.map(|(r, _)| (r, Vec::new()))
+        }
+        _ => None,
+    };
     for &s in steps {
         let computed = match &precomputed_full {
+            _ if full && (params.method == Method::Shapley || whole.is_some()) => Ok((
+                None,
+                StepResult::Invalid(format!(
+                    "{} is one value per token: rows only, no full matrix",
+                    params.method.name()
+                )),
+            )),
+            _ if whole.is_some() => {
+                let (rows, invalid) = whole.as_ref().expect("checked");
+                match invalid.iter().find(|(t, _)| *t == s) {
+                    Some((_, why)) => Ok((None, StepResult::Invalid(why.clone()))),
+                    None => Ok((None, StepResult::Row(rows.row(s).to_vec()))),
+                }
+            }
             _ if full && params.method == Method::Shapley => Ok((
                 None,
                 StepResult::Invalid(

@@ -6,6 +6,7 @@
 
 mod blank;
 mod colour;
+mod extra;
 pub mod faith;
 mod groups;
 mod maps;
@@ -17,6 +18,7 @@ pub mod sinks;
 pub mod stats;
 mod step;
 pub mod stream;
+pub mod study;
 mod summary;
 mod timeline;
 pub mod views;
@@ -73,4 +75,7 @@ pub enum AnalysisError {
         kept: String,
         held: String,
     },
+    /// An episode a faithfulness study cannot take.
+    #[error("{address}: {reason}")]
+    Study { address: String, reason: String },
 }

@@ -142,6 +142,23 @@ pub fn chosen_target(ep: &Episode, chosen: Option<&str>) -> String {
 pub fn methods(ep: &Episode) -> Vec<crate::relevancy::Method> {
     use crate::relevancy::Method;
     let mut out = Method::ALL.to_vec();
+    if let Some(lt) = &ep.layer_tokens {
+        if !lt.gxi.is_empty() {
+            out.push(Method::AttCat);
+        }
+        if lt.value_norm {
+            out.push(Method::ValueNorm);
+        }
+    }
+    for m in [Method::AttnLrp, Method::CpLrp, Method::IntGrad] {
+        if ep
+            .attributions
+            .iter()
+            .any(|(x, t)| x == m.name() && !t.is_empty())
+        {
+            out.push(m);
+        }
+    }
     out.extend(
         ep.precomputed
             .iter()

@@ -268,7 +268,20 @@ pub fn step_row(
             super::faith::shapley_rows(ep, target)?,
             format!("faithfulness/{target}/shapley/values"),
         )),
-        _ => None,
+        crate::relevancy::Method::AttCat => {
+            let (rows, invalid) = super::extra::attcat_rows(ep, target)?;
+            if let Some((_, why)) = invalid.iter().find(|(t, _)| *t == step) {
+                return Err(AnalysisError::Step {
+                    step,
+                    error: RelevancyError::Shape {
+                        what: "attcat".into(),
+                        detail: why.clone(),
+                    },
+                });
+            }
+            Some((rows, format!("steps/layer_tokens/gxi/{target}")))
+        }
+        _ => super::extra::held_rows(ep, target, params)?,
     };
     if let Some((rows, name)) = file_rows {
         let row = rows

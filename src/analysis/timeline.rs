@@ -86,10 +86,27 @@ pub fn timelines(
                 super::faith::shapley_rows(ep, target)?,
                 format!("faithfulness/{target}/shapley/values"),
             )),
-            _ => None,
+            _ => super::extra::held_rows(ep, target, params)?,
         })
     };
-    if params.method.is_precomputed() {
+    if params.method == crate::relevancy::Method::AttCat {
+        let mut out = Vec::new();
+        for target in targets {
+            let (rows, invalid) = super::extra::attcat_rows(ep, target)?;
+            out.push(Timeline {
+                target: target.to_string(),
+                params: *params,
+                rows,
+                invalid,
+                blank: None,
+            });
+        }
+        let mut progress = progress;
+        progress(ep.steps, ep.steps);
+        set_blank(ep, params, &mut out);
+        return Ok(Some(out));
+    }
+    if params.method.is_precomputed() || params.method == crate::relevancy::Method::ValueNorm {
         let mut out = Vec::new();
         for target in targets {
             let Some((pre, name)) = file_rows(target)? else {

@@ -200,8 +200,11 @@ pub struct SummaryArgs {
 
 #[derive(Args, Debug)]
 pub struct FaithArgs {
-    /// An episode file with a faithfulness group (HDF5).
-    pub file: String,
+    /// An episode file with a faithfulness group (HDF5); several files, or a directory
+    /// (searched recursively): the study over them (per-method means with 95% bootstrap
+    /// intervals over episodes, per task and overall, under every strategy).
+    #[arg(required = true)]
+    pub paths: Vec<String>,
     /// One target (default: every evaluated target).
     #[arg(long)]
     pub target: Option<String>,
@@ -209,6 +212,14 @@ pub struct FaithArgs {
     /// step's gap, no curves).
     #[arg(long)]
     pub step: Vec<usize>,
+    /// The removal strategy whose numbers rank the methods (default: the file's first,
+    /// `knockout`).
+    #[arg(long)]
+    pub strategy: Option<String>,
+    /// The deviation the curves are drawn in (default: the file's first, `action_spread`;
+    /// also `target_spread`, `target_relative`, `action_relative`).
+    #[arg(long)]
+    pub measure: Option<String>,
     #[arg(long, value_enum, default_value = "table")]
     pub format: FaithFormat,
 }

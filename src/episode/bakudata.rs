@@ -291,6 +291,8 @@ fn open_demo(
         film: Vec::new(),
         reduced: None,
         kept: None,
+        layer_tokens: None,
+        attributions: Vec::new(),
         success,
         incomplete: None,
         source: Arc::new(source),

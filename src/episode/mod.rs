@@ -44,9 +44,12 @@ use std::sync::Arc;
 use ndarray::{Array2, ArrayD};
 
 pub use error::EpisodeError;
+/// The faithfulness group's reader (FORMAT.md `/faithfulness`): its metadata and one selection's arrays.
+pub use format::faithfulness as faithgroup;
 pub use model::{
-    Camera, DecoderTokens, FaithMeans, Faithfulness, Frame, Kind, Layout, MetaValue, Modality,
-    Origin, Precomputed, Reduced, ReducedRows, Series, SeriesInfo, SpatialMap, Target, Tokens,
+    Camera, DecoderTokens, FaithMeans, FaithSel, Faithfulness, Frame, Kind, LayerTokens, Layout,
+    MetaValue, Modality, Origin, Precomputed, Reduced, ReducedRows, Series, SeriesInfo, SpatialMap,
+    Target, Tokens,
 };
 pub use open::{open, open_one, split_address, stamp};
 pub use sniff::{sniff, FileKind};
@@ -88,6 +91,10 @@ pub struct Episode {
     pub faithfulness: Option<Faithfulness>,
     /// Targets with a FiLM attribution (`/steps/film/<target>`).
     pub film: Vec<String>,
+    /// The recorder's per-layer, per-token reductions (`/steps/layer_tokens`), where recorded.
+    pub layer_tokens: Option<LayerTokens>,
+    /// The replay's attributions (`/attribution/<method>/<target>`): per method, its targets.
+    pub attributions: Vec<(String, Vec<String>)>,
     /// Goal achieved after each step, where the file says.
     pub success: Option<Vec<bool>>,
     /// Why the recording stops short, where it does: its writer never closed it (killed, or
@@ -357,12 +364,22 @@ impl Episode {
     pub fn read_precomputed(&self, name: &str) -> Result<Precomputed, EpisodeError> {
         self.source.read_precomputed(name)
     }
-    /// A dataset of `faithfulness/` or `steps/film/`, whole.
+    /// A dataset of the additive groups a viewer reads whole: `faithfulness/`, `attribution/`,
+    /// `steps/film/`, the recorder's reductions (`steps/layer_tokens/`) and the recorded action
+    /// a version 1 faithfulness group's measures are derived from (`steps/inputs/_action`).
     pub fn read_array(&self, path: &str) -> Result<ArrayD<f64>, EpisodeError> {
-        if !(path.starts_with("faithfulness/") || path.starts_with("steps/film/")) {
+        let whole = [
+            "faithfulness/",
+            "attribution/",
+            "steps/film/",
+            "steps/layer_tokens/",
+        ];
+        if !(whole.iter().any(|p| path.starts_with(p)) || path == "steps/inputs/_action") {
             return Err(EpisodeError::BadAddress {
                 address: self.address.clone(),
-                reason: format!("'{path}' is not a faithfulness or FiLM dataset"),
+                reason: format!(
+                    "'{path}' is not a faithfulness, attribution, FiLM or reduction dataset"
+                ),
             });
         }
         self.source.read_array(path)

@@ -233,66 +233,147 @@ pub struct Precomputed {
     pub data: ArrayD<f64>,
 }
 
-/// What a file's faithfulness evaluation holds (FORMAT.md `/faithfulness`): per target and
-/// method key, the episode's means; the per-step arrays are read on demand.
+/// Which of a faithfulness evaluation's numbers: a removal strategy (`knockout`,
+/// `mean_token`, `mean_frame`), a target and a measure (`action_spread`, ..., FORMAT.md).
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Default, serde::Serialize)]
+pub struct FaithSel {
+    pub strategy: String,
+    pub target: String,
+    pub measure: String,
+}
+
+/// What a file's faithfulness evaluation holds (FORMAT.md `/faithfulness`, versions 1 and 2):
+/// per strategy, target, measure and method key, the episode's means; the per-step arrays are
+/// read on demand (`analysis::faith`). A version 1 file has one strategy (`knockout`); its
+/// measures are its own relative deviations and the spread measures derived from them.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Faithfulness {
+    /// The group's `format_version` (1 or 2).
+    pub version: i64,
     pub targets: Vec<String>,
     /// The method keys in order (`chefer_mean`, ..., `relevancy/<name>`, `shapley`).
     pub methods: Vec<String>,
+    /// The removal strategies, the default first.
+    pub strategies: Vec<String>,
+    /// The measures, the default first.
+    pub measures: Vec<String>,
     /// Points per curve (K).
     pub points: usize,
     pub random_orders: usize,
     /// What was replayed: a checkpoint, or a random init.
     pub policy: String,
     pub steps_evaluated: usize,
-    /// Whether the curves of the action vector (`*_action`) are there.
+    /// Whether the action's curves are there.
     pub action: bool,
-    /// Per target and method key: the means over the evaluated steps.
+    /// Per strategy, target, measure and method key: the means over the evaluated steps.
     pub means: Vec<FaithMeans>,
-    /// Per target: the method keys by decreasing mean gap.
-    pub ranking: Vec<(String, Vec<String>)>,
-    /// Per target: the random orders' mean area (target value) and its spread.
-    pub random: Vec<(String, f64, f64)>,
+    /// Per selection: the method keys by decreasing mean gap.
+    pub ranking: Vec<(FaithSel, Vec<String>)>,
+    /// Per selection: the random orders' mean deletion area and its spread.
+    pub random: Vec<(FaithSel, f64, f64)>,
+    /// Per selection: the measure's scale (the episode's spread; NaN for a relative measure)
+    /// and its definition.
+    pub scales: Vec<(FaithSel, f64, String)>,
+    /// The sanity check, where the evaluation ran it: per target, each method's correlation
+    /// with the trained map once every layer is random.
+    pub sanity: Vec<(String, Vec<(String, f64)>)>,
+    /// The methods the sanity check flagged, per target.
+    pub sanity_flagged: Vec<(String, Vec<String>)>,
 }
 
-/// One method's means over an episode's evaluated steps, for one target.
+/// What `/steps/layer_tokens` holds (FORMAT.md): AttCAT's per-layer gradient x input per
+/// target, and the value-vector norms.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct LayerTokens {
+    /// Targets with `gxi/<target>` [T, L, N].
+    pub gxi: Vec<String>,
+    /// Whether `value_norm` [T, L, N, N] is there.
+    pub value_norm: bool,
+}
+
+/// One method's means over an episode's evaluated steps, for one strategy, target and measure.
 #[derive(Debug, Clone, PartialEq, Default, serde::Serialize)]
 pub struct FaithMeans {
+    pub strategy: String,
     pub target: String,
+    pub measure: String,
     pub key: String,
     pub deletion_area: f64,
     pub insertion_area: f64,
+    /// Deletion - insertion: the area between the curves (large: faithful; 0: random).
     pub gap: f64,
+    /// Deletion area - the random orders' mean deletion area (> 0: better than random).
+    pub vs_random: f64,
+    /// The mean over steps of the least and the largest gap over the orders consistent with
+    /// each step's row (its ties): equal to `gap` where no row ties; NaN where not known
+    /// (version 1 files, whose tie rule chose one order).
+    pub gap_min: f64,
+    pub gap_max: f64,
     pub spearman: f64,
     pub top1: f64,
-    /// The same areas of the action vector's deviation (NaN where the file has none).
-    pub deletion_area_action: f64,
-    pub insertion_area_action: f64,
-    pub gap_action: f64,
+    /// Steps whose row tied removable tokens (`None`: not counted, version 1).
+    pub tie_steps: Option<i64>,
     /// 1 = the largest mean gap (`shapley` has none).
     pub rank: Option<i64>,
 }
 
-impl Faithfulness {
-    /// The means of `key` for `target`.
-    pub fn means(&self, target: &str, key: &str) -> Option<&FaithMeans> {
-        self.means
-            .iter()
-            .find(|m| m.target == target && m.key == key)
+impl FaithSel {
+    pub fn new(strategy: &str, target: &str, measure: &str) -> FaithSel {
+        FaithSel {
+            strategy: strategy.into(),
+            target: target.into(),
+            measure: measure.into(),
+        }
     }
+}
+
+impl Faithfulness {
+    /// The default strategy and measure for `target`.
+    pub fn default_sel(&self, target: &str) -> FaithSel {
+        FaithSel::new(
+            self.strategies.first().map_or("knockout", |s| s.as_str()),
+            target,
+            self.measures.first().map_or("", |s| s.as_str()),
+        )
+    }
+    /// The means of `key` for `target` under the default strategy and measure.
+    pub fn means(&self, target: &str, key: &str) -> Option<&FaithMeans> {
+        self.means_in(&self.default_sel(target), key)
+    }
+    pub fn means_in(&self, sel: &FaithSel, key: &str) -> Option<&FaithMeans> {
+        self.means.iter().find(|m| {
+            m.target == sel.target
+                && m.key == key
+                && m.strategy == sel.strategy
+                && m.measure == sel.measure
+        })
+    }
+    /// The ranking for `target` under the default strategy and measure.
     pub fn ranking(&self, target: &str) -> &[String] {
+        self.ranking_in(&self.default_sel(target))
+    }
+    pub fn ranking_in(&self, sel: &FaithSel) -> &[String] {
         self.ranking
             .iter()
-            .find(|(t, _)| t == target)
+            .find(|(s, _)| s == sel)
             .map(|(_, r)| r.as_slice())
             .unwrap_or(&[])
     }
     pub fn random(&self, target: &str) -> Option<(f64, f64)> {
+        self.random_in(&self.default_sel(target))
+    }
+    pub fn random_in(&self, sel: &FaithSel) -> Option<(f64, f64)> {
         self.random
             .iter()
-            .find(|(t, _, _)| t == target)
+            .find(|(s, _, _)| s == sel)
             .map(|(_, m, s)| (*m, *s))
+    }
+    /// The measure's scale and definition under `sel`.
+    pub fn scale_in(&self, sel: &FaithSel) -> Option<(f64, &str)> {
+        self.scales
+            .iter()
+            .find(|(s, _, _)| s == sel)
+            .map(|(_, x, d)| (*x, d.as_str()))
     }
 }
 

@@ -102,6 +102,16 @@ impl Attr {
             _ => None,
         }
     }
+    /// Numbers (an int or float array, or one number).
+    pub fn as_floats(&self) -> Option<Vec<f64>> {
+        match self {
+            Attr::Floats(v) => Some(v.clone()),
+            Attr::Ints(v) => Some(v.iter().map(|&i| i as f64).collect()),
+            Attr::Float(f) => Some(vec![*f]),
+            Attr::Int(i) => Some(vec![*i as f64]),
+            _ => None,
+        }
+    }
     pub fn as_strs(&self) -> Option<Vec<String>> {
         match self {
             Attr::Strs(v) => Some(v.clone()),

@@ -28,7 +28,10 @@ pub struct FaithInfo {
     pub policy: String,
     pub steps_evaluated: usize,
     pub methods: Vec<String>,
-    /// Per target, the method keys by decreasing mean gap.
+    /// The removal strategies and measures, the default first.
+    pub strategies: Vec<String>,
+    pub measures: Vec<String>,
+    /// Per target, the method keys by decreasing mean gap (the default strategy and measure).
     pub ranking: Vec<(String, Vec<String>)>,
 }
 
@@ -215,7 +218,13 @@ impl EpisodeInfo {
                 policy: f.policy.clone(),
                 steps_evaluated: f.steps_evaluated,
                 methods: f.methods.clone(),
-                ranking: f.ranking.clone(),
+                strategies: f.strategies.clone(),
+                measures: f.measures.clone(),
+                ranking: f
+                    .targets
+                    .iter()
+                    .map(|t| (t.clone(), f.ranking(t).to_vec()))
+                    .collect(),
             }),
             success: ep.succeeded(),
             first_success_step: ep.first_success(),
@@ -338,10 +347,14 @@ impl EpisodeInfo {
                 .map(|(t, r)| format!("{t}: {}", r.first().map(String::as_str).unwrap_or("-")))
                 .collect();
             s += &format!(
-                "  faithfulness  {} steps, {} methods; most faithful {} (attnscope faithfulness)\n",
+                "  faithfulness  {} steps, {} methods, strategies {}; most faithful {} (by {}, \
+                 {}; attnscope faithfulness)\n",
                 f.steps_evaluated,
                 f.methods.len(),
-                best.join(", ")
+                f.strategies.join(", "),
+                best.join(", "),
+                f.measures.first().map_or("-", String::as_str),
+                f.strategies.first().map_or("-", String::as_str),
             );
         }
         s += &format!(

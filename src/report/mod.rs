@@ -15,6 +15,7 @@ pub mod info;
 pub mod relevancy;
 pub mod spatial;
 pub mod step;
+pub mod study;
 pub mod summary;
 
 pub use diff::DiffReport;

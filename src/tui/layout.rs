@@ -106,12 +106,20 @@ pub fn compute(shape: &Shape, area: Rect) -> Areas {
                 return a;
             }
             // The methods side by side where the width allows, in rows otherwise: every
-            // method on screen, as many token rows as fit (the rest scroll).
+            // method on screen, as many token rows as fit (the rest scroll). With an
+            // evaluation, its panel keeps a third of the height (at least FAITH_MIN_H rows)
+            // however many methods there are: the ranking is what the screen is for.
             let n = shape.methods.max(1) as u16;
             let per_row = (body.width / COMPARE_MIN_W).clamp(1, n);
             let nrows = n.div_ceil(per_row);
             let need = heat_rows(shape) + HEATMAP_CHROME;
-            let h = (body.height / nrows).min(need).max(HEATMAP_CHROME + 1);
+            let reserve = if faith {
+                (body.height / 3).max(FAITH_MIN_H).min(body.height)
+            } else {
+                0
+            };
+            let room = (body.height - reserve).max(nrows.saturating_mul(HEATMAP_CHROME + 1));
+            let h = (room / nrows).min(need).max(HEATMAP_CHROME + 1);
             let w = body.width / per_row;
             for i in 0..n {
                 let (r, c) = (i / per_row, i % per_row);

@@ -246,7 +246,9 @@ def record(policy: Any, task_ids: Sequence[int], out: str, *, env_factory: Optio
                 summary = None
                 if faithfulness:
                     summary = evaluate_faithfulness(path, baku.recorder(policy, replay=True), policy=checkpoint, log=log)
-                    for tname, sm in summary.items():
+                    from ..faithfulness import headline
+
+                    for tname, sm in headline(summary).items():
                         best = sm["ranking"][0]
                         if log is not None:
                             print(f"[{suite} task {tid} ep {ep}] faithfulness, {tname}: most faithful {best} "

@@ -302,9 +302,13 @@ def network_action(out) -> torch.Tensor:
 # Per camera: the FiLM-conditioned map the spatial softmax reads ([128, 16, 16] for 128 x 128
 # images), from the encoder's one batched call (agentview at batch element 0, eye_in_hand at 1:
 # a rollout's batch of one); the pixels are the encoder's input. The policy sees upright images.
+# Grad-CAM is taken at the last convolution (the last residual block's conv2, [128, 16, 16]): at
+# the spatial softmax's input its weights are 0 by construction (spatial.py).
 SPATIAL = {
-    "agentview": dict(module="encoder.spatial", where="input", call=0, index=0, pixels="encoder"),
-    "eye_in_hand": dict(module="encoder.spatial", where="input", call=0, index=1, pixels="encoder"),
+    "agentview": dict(module="encoder.spatial", where="input", call=0, index=0, pixels="encoder",
+                      gradcam_module="encoder.blocks.3.conv2"),
+    "eye_in_hand": dict(module="encoder.spatial", where="input", call=0, index=1, pixels="encoder",
+                        gradcam_module="encoder.blocks.3.conv2"),
 }
 # FiLM: the encoder's language argument (the projected instruction, as the encoder sees it); the
 # trunk's input is the token sequence.
@@ -319,6 +323,8 @@ def recorder(policy: BAKUPolicy, replay: bool = False, spatial: bool = False, sp
     conditioning's gradient x input (`FILM`). The encoder runs inside the policy's forward, so
     inside the recorded step: nothing else is needed."""
     kw.setdefault("action", network_action)
+    # AttCAT's and norm-based attention's per-layer reductions (steps/layer_tokens).
+    kw.setdefault("reductions", True)
     if replay:
         kw.setdefault("replay", "actor")
     if spatial or spatial_pixels:
@@ -326,7 +332,27 @@ def recorder(policy: BAKUPolicy, replay: bool = False, spatial: bool = False, sp
         kw.setdefault("spatial_pixels", spatial_pixels)
     if film:
         kw.setdefault("film", FILM)
-    return Recorder(policy, ATTENTION_LAYERS, TARGETS, series=SERIES, **kw)
+    rec = Recorder(policy, ATTENTION_LAYERS, TARGETS, series=SERIES, **kw)
+    # What faithfulness's input-level removal of a camera token runs (strategy mean_frame).
+    rec.frame_encoder = frame_encoder(policy)
+    return rec
+
+
+def frame_encoder(policy: BAKUPolicy):
+    """fn(camera, frame, tokens, present) -> the camera token's vector at the trunk's input for
+    `frame` ([H, W, 3] in [0, 1], upright) with the step's own language conditioning: the
+    encoder is FiLM'd on the projected instruction, which is the lang token's vector (`tokens`:
+    the step's token vectors, `present`: their file token indices; lang is token 0)."""
+    def encode(camera: str, frame: np.ndarray, tokens: np.ndarray, present) -> np.ndarray:
+        present = list(present)
+        if 0 not in present or TOKEN_LABELS[0] != "lang":
+            raise ValueError("the lang token (token 0) is not among the step's tokens")
+        lf = torch.from_numpy(np.asarray(tokens[present.index(0)], dtype=np.float32))[None]
+        img = torch.from_numpy(np.ascontiguousarray(frame, dtype=np.float32)).permute(2, 0, 1)[None]
+        with torch.no_grad():
+            return policy.encoder(img, lf)[0].double().numpy()
+
+    return encode
 
 
 class TemporalAggregator:

@@ -10,7 +10,7 @@
 mod attention;
 mod checks;
 mod completeness;
-mod faithfulness;
+pub mod faithfulness;
 mod frames;
 mod reduced;
 mod source;
@@ -192,6 +192,8 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
     let spatial = steps::read_spatial(tr, &axis)?;
     let faithfulness = faithfulness::read_faithfulness(tr)?;
     let film = steps::read_film(tr, &axis)?;
+    let layer_tokens = faithfulness::read_layer_tokens(tr, t, n)?;
+    let attributions = faithfulness::read_attributions(tr, t, n)?;
     let cameras = frames::read_cameras(tr, &axis)?;
     let address = file.display().to_string();
     let source = FormatSource {
@@ -228,6 +230,8 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         spatial,
         faithfulness,
         film,
+        layer_tokens,
+        attributions,
         success,
         incomplete,
         reduced: reduced.map(|(r, _)| r),

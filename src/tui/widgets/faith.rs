@@ -1,5 +1,5 @@
 //! The comparison screen's faithfulness panel: at the current step, each method's deletion
-//! curve (the output's deviation as its most relevant tokens are knocked out) and the random
+//! curve (the output's deviation as its most relevant tokens are removed) and the random
 //! orders' mean, and beside them the methods ranked by this step's gap with their agreement
 //! with the Shapley values.
 
@@ -45,10 +45,18 @@ fn number(x: f64) -> String {
 }
 
 pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &FaithProps) {
-    let title = Line::from(vec![
+    let mut spans = vec![
         Span::styled(" faithfulness ", theme.bold()),
         Span::styled(format!("{} ", v.target), theme.accent()),
-    ]);
+    ];
+    // What the ranking is in: the removal strategy and the measure of the curves.
+    if let Some(s) = v.step {
+        spans.push(Span::styled(
+            format!("· {} · {} ", s.strategy, s.measure),
+            theme.dim(),
+        ));
+    }
+    let title = Line::from(spans);
     let right = Line::from(Span::styled(
         match v.step {
             Some(s) => format!(
@@ -97,7 +105,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &FaithProps) {
     let mut lines: Vec<(String, Style, Option<Style>)> = Vec::new();
     lines.push((
         format!(
-            "   {:<15}{:>7}{:>7}{:>7}",
+            "    {:<15}{:>7}{:>7}{:>7}",
             "at this step", "gap", "del", "ρ"
         ),
         theme.dim(),
@@ -111,7 +119,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &FaithProps) {
         };
         lines.push((
             format!(
-                "{mark}{:<2}{:<15}{}{}{}",
+                "{mark}{:>2} {:<15}{}{}{}",
                 i + 1,
                 fit(&m.key, 15),
                 number(m.gap),
@@ -125,7 +133,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &FaithProps) {
     if let Some(r) = &st.random {
         lines.push((
             format!(
-                "   {:<15}{:>7}{}  ±{:.3}",
+                "    {:<15}{:>7}{}  ±{:.3}",
                 "random (mean)",
                 "",
                 number(r.area_mean),
@@ -138,7 +146,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &FaithProps) {
     if let (Some(sh), Some(m)) = (&st.shapley, st.method(SHAPLEY)) {
         lines.push((
             format!(
-                "   {:<15}{}{}  {}",
+                "    {:<15}{}{}  {}",
                 "shapley",
                 number(m.gap),
                 number(m.deletion_area),
@@ -187,9 +195,14 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &FaithProps) {
             table,
             table.x + 1,
             y,
+            // Padded to the table's width: the row drawn there before is covered whole.
             &format!(
-                "+{} more rows (F: this panel alone)",
-                lines.len() - shown + 1
+                "{:<w$}",
+                format!(
+                    "+{} more rows (F: this panel alone)",
+                    lines.len() - shown + 1
+                ),
+                w = table.width.saturating_sub(1) as usize
             ),
             theme.warn(),
         );
@@ -240,7 +253,7 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &FaithProps) {
     );
     let y = inner.y + h as u16;
     put(buf, inner, cx, y, "0", theme.dim());
-    let label = format!("{} knocked out", st.n_removable);
+    let label = format!("{} removed", st.n_removable);
     put(
         buf,
         inner,
