@@ -914,3 +914,90 @@ fn the_share_figure_says_the_axis_of_the_view_model() {
     assert!(axis.starts_with("axis ") && axis.contains('–'), "{axis}");
     assert_eq!(fig.y_desc, format!("share of the readout row ({axis})"));
 }
+
+/// The study over a directory (`attnscope faithfulness DIR --format json`) against the recorder's
+/// own study of the same files (python/attnscope_recorder/faith/study.py, written apart, drawing
+/// the same bootstrap resamples): every cell's mean, interval, counts and rank, the strategies'
+/// Kendall's tau, the sanity check's cells.
+#[test]
+fn the_study_agrees_with_the_recorders_study() {
+    let dir = format!(
+        "{}/tests/fixtures/faithfulness/study",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let o = run(&["faithfulness", &dir, "--format", "json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rust: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let script = format!(
+        "import json, sys\nsys.path.insert(0, {:?})\nfrom attnscope_recorder.faith import study\n\
+         print(json.dumps(study.study([{dir:?}])))\n",
+        format!("{}/python", env!("CARGO_MANIFEST_DIR"))
+    );
+    let py = Command::new(python::python())
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(py.status.success(), "{}", String::from_utf8_lossy(&py.stderr));
+    // Python writes NaN as NaN; serde_json reads it as no number: compare as text first.
+    let text = String::from_utf8(py.stdout).unwrap().replace("NaN", "null");
+    let want: Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(rust["episodes"], 4);
+    assert_eq!(rust["episodes"], want["episodes"]);
+    assert_eq!(rust["tasks"], want["tasks"]);
+    assert_eq!(rust["strategies"], want["strategies"]);
+    let num = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
+    let same = |a: &Value, b: &Value, what: &str| {
+        let (x, y) = (num(a), num(b));
+        assert!(
+            (x.is_nan() && y.is_nan()) || (x - y).abs() <= 1e-12 * (1.0 + y.abs()),
+            "{what}: {x} vs {y}"
+        );
+    };
+    let key = |c: &Value| {
+        format!(
+            "{}/{}/{}/{}/{}",
+            c["strategy"], c["target"], c["measure"], c["key"], c["scope"]
+        )
+    };
+    let cells = rust["cells"].as_array().unwrap();
+    let wcells = want["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), wcells.len());
+    assert!(cells.len() >= 2 * 2 * 4 * 14 * 3, "{}", cells.len());
+    for w in wcells {
+        let k = key(w);
+        let c = cells.iter().find(|c| key(c) == k).unwrap_or_else(|| panic!("{k}"));
+        for stat in ["gap", "deletion_area", "vs_random", "spearman", "gap_min", "gap_max"] {
+            for part in ["mean", "lo", "hi"] {
+                same(&c[stat][part], &w[stat][part], &format!("{k} {stat} {part}"));
+            }
+            assert_eq!(c[stat]["n"], w[stat]["n"], "{k} {stat}");
+        }
+        for field in ["episodes", "tie_steps", "steps", "rank"] {
+            assert_eq!(c[field], w[field], "{k} {field}");
+        }
+    }
+    let ag = rust["agreement"].as_array().unwrap();
+    let wag = want["agreement"].as_array().unwrap();
+    assert_eq!(ag.len(), wag.len());
+    for (a, w) in ag.iter().zip(wag) {
+        assert_eq!((&a["a"], &a["b"], &a["target"]), (&w["a"], &w["b"], &w["target"]));
+        same(&a["tau"], &w["tau"], "tau");
+        for part in ["mean", "lo", "hi"] {
+            same(&a["tau_episodes"][part], &w["tau_episodes"][part], "tau_episodes");
+        }
+    }
+    assert_eq!(
+        rust["sanity"].as_array().unwrap().len(),
+        want["sanity"].as_array().unwrap().len()
+    );
+    assert!(!rust["sanity"].as_array().unwrap().is_empty());
+    // The table says what the files' default measure is, and what holds across strategies.
+    let o = run(&["faithfulness", &dir]);
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(text.contains("faithfulness study: 4 episodes (study_task0: 2, study_task1: 2)"), "{text}");
+    assert!(text.contains("measure action_spread") && text.contains("holds across strategies"), "{text}");
+    assert!(text.contains("Kendall's tau knockout vs mean_token") && text.contains("sanity check"), "{text}");
+    // A step is one episode's: refused for a study.
+    let o = run(&["faithfulness", &dir, "--step", "1"]);
+    assert_eq!(o.status.code(), Some(2));
+}

@@ -26,6 +26,7 @@ pub struct EpisodeMeans {
     pub steps: usize,
     pub keys: Vec<String>,
     pub strategies: Vec<String>,
+    pub measures: Vec<String>,
     pub means: Vec<FaithMeans>,
     /// Per target: each method's correlation with the trained map once every layer is random.
     pub sanity: Vec<(String, Vec<(String, f64)>)>,
@@ -53,6 +54,7 @@ impl EpisodeMeans {
             steps: f.steps_evaluated,
             keys: f.methods.clone(),
             strategies: f.strategies.clone(),
+            measures: f.measures.clone(),
             means: f.means.clone(),
             sanity: f.sanity.clone(),
         })
@@ -121,6 +123,9 @@ pub struct Study {
     pub errors: Vec<String>,
     pub resamples: usize,
     pub level: f64,
+    /// The first episode's strategies and measures, its defaults first.
+    pub strategies: Vec<String>,
+    pub measures: Vec<String>,
     /// Episodes per task.
     pub tasks: BTreeMap<String, usize>,
     pub cells: Vec<Cell>,
@@ -141,6 +146,8 @@ impl Study {
             errors,
             resamples: RESAMPLES,
             level: 0.95,
+            strategies: eps.first().map(|e| e.strategies.clone()).unwrap_or_default(),
+            measures: eps.first().map(|e| e.measures.clone()).unwrap_or_default(),
             tasks: BTreeMap::new(),
             cells: Vec::new(),
             agreement: Vec::new(),

@@ -58,7 +58,10 @@ pub fn table(
                 python -m attnscope_recorder.faithfulness DIR)\n";
         return out;
     };
-    let meas = measure.unwrap_or(&first.measure).to_string();
+    let meas = measure
+        .or(s.measures.first().map(String::as_str))
+        .unwrap_or(&first.measure)
+        .to_string();
     let mut strategies: Vec<String> = Vec::new();
     let mut targets: Vec<String> = Vec::new();
     for c in &s.cells {
@@ -69,9 +72,8 @@ pub fn table(
             targets.push(c.target.clone());
         }
     }
-    // The file's strategy order (knockout first) where the cells are alphabetical.
-    let order = ["knockout", "mean_token", "mean_frame"];
-    strategies.sort_by_key(|s| order.iter().position(|o| o == s).unwrap_or(order.len()));
+    // The files' strategy order (the default first) where the cells are alphabetical.
+    strategies.sort_by_key(|x| s.strategies.iter().position(|o| o == x).unwrap_or(usize::MAX));
     out += &format!(
         "measure {meas}: {}; gap = deletion - insertion area (> 0: the map's most relevant \
          tokens move the output more than its least relevant; 0: random); [lo, hi] its 95% \

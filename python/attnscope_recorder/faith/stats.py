@@ -53,22 +53,41 @@ def quantile_sorted(v: Sequence[float], q: float) -> float:
     return v[lo] + (v[hi] - v[lo]) * (pos - lo)
 
 
+_INDEX_CACHE: dict = {}
+
+
+def draws(seed: int, count: int, n: int):
+    """The first `count` draws of SplitMix64(seed) as indices in 0..n, at once: its state is a
+    counter (seed + i * 0x9E3779B97F4A7C15), so every output is a function of i alone."""
+    import numpy as np
+
+    key = (seed, count, n)
+    if key not in _INDEX_CACHE:
+        with np.errstate(over="ignore"):
+            i = np.arange(1, count + 1, dtype=np.uint64)
+            z = np.uint64(seed & _M) + i * np.uint64(0x9E3779B97F4A7C15)
+            z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+            z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+            z = z ^ (z >> np.uint64(31))
+        u = (z >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
+        _INDEX_CACHE[key] = np.minimum((u * n).astype(np.int64), n - 1)
+    return _INDEX_CACHE[key]
+
+
 def bootstrap_mean(xs: Sequence[float], resamples: int = RESAMPLES, level: float = 0.95,
                    seed: int = 0) -> Tuple[float, float, float, int]:
-    """(mean, lo, hi, n) over the finite values; one value: (x, x, x, 1)."""
+    """(mean, lo, hi, n) over the finite values; one value: (x, x, x, 1). The resamples are the
+    draws of SplitMix64(seed) in order, n per resample (what src/analysis/stats.rs draws)."""
+    import numpy as np
+
     v = finite(xs)
     n = len(v)
     m = mean(v)
     if n < 2 or resamples == 0:
         return m, m, m, n
-    rng = SplitMix64(seed)
-    means = []
-    for _ in range(resamples):
-        s = 0.0
-        for _ in range(n):
-            s += v[rng.below(n)]
-        means.append(s / n)
-    means.sort()
+    idx = draws(seed, resamples * n, n).reshape(resamples, n)
+    # Summed left to right, as the inspector sums (cumsum is sequential).
+    means = np.sort(np.cumsum(np.asarray(v, dtype=np.float64)[idx], axis=1)[:, -1] / n).tolist()
     a = (1.0 - level) / 2.0
     return m, quantile_sorted(means, a), quantile_sorted(means, 1.0 - a), n
 

@@ -97,6 +97,7 @@ def study(paths: Sequence[str]) -> Dict[str, Any]:
         except (ValueError, OSError, KeyError) as e:
             errors.append(str(e))
     out: Dict[str, Any] = {"episodes": len(eps), "errors": errors, "resamples": stats.RESAMPLES, "level": 0.95,
+                           "strategies": eps[0].strategies if eps else [], "measures": eps[0].measures if eps else [],
                            "tasks": {}, "cells": [], "agreement": [], "sanity": []}
     if not eps:
         return out
@@ -167,7 +168,7 @@ def table(s: Dict[str, Any], measure: Optional[str] = None) -> str:
     cells = s["cells"]
     if not cells:
         return "\n".join(out + ["no evaluated episode"]) + "\n"
-    meas = measure or cells[0]["measure"]
+    meas = measure or (s["measures"][0] if s["measures"] else cells[0]["measure"])
     for st in dict.fromkeys(c["strategy"] for c in cells):
         for t in dict.fromkeys(c["target"] for c in cells):
             rows = [c for c in cells if c["strategy"] == st and c["target"] == t and c["measure"] == meas
