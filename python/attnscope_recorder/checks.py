@@ -5,8 +5,13 @@
   (max - min) / max |value| below `CONSTANT_SPREAD`. Its gradients then say nothing about the
   input: BAKU's 0.5*||f||^2 after LayerNorm and an orthogonal projection is 128 at every step,
   and its gradient is LayerNorm's epsilon at work.
-- faint: its gradient's RMS (over every step, layer, head and entry) is `FAINT_RATIO` times or
-  more below another target's. Per-step normalisation in a viewer hides this.
+- faint: its gradient, relative to its own size, is `FAINT_RATIO` times or more below another
+  target's: r = RMS of the gradient (over every step, layer, head and entry) / RMS of the
+  target's value (over the steps). A target's gradient scales with the target (0.5 ||a||^2 of a
+  trained policy's small actions has small gradients, and its maps are as well conditioned as
+  any: no warning); r does not, so a low r says the target hardly responds to the attention for
+  its size: its maps rest on gradients that are numerically negligible (BAKU's 0.5 ||f||^2 after
+  LayerNorm: r is 1e6 times below the action's). Per-step normalisation in a viewer hides this.
 """
 
 from __future__ import annotations
@@ -38,16 +43,27 @@ def target_warnings(values: Mapping[str, Sequence[float]], grad_rms: Mapping[str
                 f"constant over the episode: {lo:.9g} to {hi:.9g} over {v.size} steps (relative spread "
                 f"{spread:.2g} < {CONSTANT_SPREAD:g}); its gradients do not follow the input"
             )
+    # The gradient relative to the target's own size (see the module docstring).
+    rel: Dict[str, float] = {}
     for name, g in grad_rms.items():
-        others = {k: r for k, r in grad_rms.items() if k != name and r > 0}
+        v = np.asarray(values.get(name, []), dtype=np.float64)
+        size = float(np.sqrt(np.mean(v ** 2))) if v.size else 0.0
+        if size > 0:
+            rel[name] = g / size
+    for name, g in grad_rms.items():
+        others = {k: r for k, r in rel.items() if k != name and r > 0}
         if not others:
             continue
         best = max(others, key=others.get)
         if g == 0:
-            out.setdefault(name, []).append(f"its gradients are all zero; {best}'s RMS is {others[best]:.3g}")
-        elif others[best] / g >= FAINT_RATIO:
             out.setdefault(name, []).append(
-                f"its gradients (RMS {g:.3g}) are {others[best] / g:.0f}x below {best}'s "
-                f"(RMS {others[best]:.3g}; warned at >= {FAINT_RATIO:g}x)"
+                f"its gradients are all zero (its maps are 0: the target does not depend on the attention); "
+                f"{best}'s are not")
+        elif name in rel and others[best] / rel[name] >= FAINT_RATIO:
+            out.setdefault(name, []).append(
+                f"its gradients, for its size (gradient RMS {g:.3g} / value RMS {g / rel[name]:.3g} = "
+                f"{rel[name]:.3g}), are {others[best] / rel[name]:.0f}x below {best}'s ({others[best]:.3g}; warned "
+                f"at >= {FAINT_RATIO:g}x): the target hardly responds to the attention, and its maps rest on "
+                "gradients that are numerically negligible"
             )
     return {k: "; ".join(v) for k, v in out.items() if v}

@@ -165,7 +165,25 @@ def test_warning_on_constant_and_faint_targets(tmp_path):
         assert "constant over the episode" in w and f"{lo:.9g}" in w and f"{spread:.2g}" in w
         ga = np.sqrt(np.mean(f["steps/grad/action/self"][()].astype(np.float64) ** 2))
         gf = np.sqrt(np.mean(f["steps/grad/action_features/self"][()].astype(np.float64) ** 2))
-        assert ga / gf >= 100 and f"{ga / gf:.0f}x below action's" in w
+        ya = np.sqrt(np.mean(np.asarray(f["steps/target/action"][()], dtype=np.float64) ** 2))
+        rel = (ga / ya) / (gf / np.sqrt(np.mean(feats ** 2)))
+        assert rel >= 100 and f"{rel:.0f}x below action's" in w and "for its size" in w
+
+
+def test_a_small_target_is_not_a_faint_one(tmp_path):
+    """A target whose gradients are small because the target is small (a trained policy's small
+    actions: 0.5 ||a||^2 scaled down) is not warned: its gradient for its size is the other's."""
+    p = tmp_path / "ep.h5"
+    targets = {"action": TARGETS["action"],
+               "small": (lambda out: 1e-4 * 0.5 * out["action"][0].pow(2).sum(), "1e-4 * 0.5*||a||^2")}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TargetWarning)
+        _record(p, targets, steps=5)
+    with h5py.File(p, "r") as f:
+        assert "warning" not in f["steps/grad/small"].attrs
+        gs = np.sqrt(np.mean(f["steps/grad/small/self"][()].astype(np.float64) ** 2))
+        ga = np.sqrt(np.mean(f["steps/grad/action/self"][()].astype(np.float64) ** 2))
+        assert ga / gs > 1000                       # 10^4 smaller gradients, as the old check warned of
 
 
 def test_no_warning_on_healthy_targets(tmp_path):
