@@ -937,7 +937,11 @@ fn the_study_agrees_with_the_recorders_study() {
         .args(["-c", &script])
         .output()
         .unwrap();
-    assert!(py.status.success(), "{}", String::from_utf8_lossy(&py.stderr));
+    assert!(
+        py.status.success(),
+        "{}",
+        String::from_utf8_lossy(&py.stderr)
+    );
     // Python writes NaN as NaN; serde_json reads it as no number: compare as text first.
     let text = String::from_utf8(py.stdout).unwrap().replace("NaN", "null");
     let want: Value = serde_json::from_str(&text).unwrap();
@@ -965,10 +969,24 @@ fn the_study_agrees_with_the_recorders_study() {
     assert!(cells.len() >= 2 * 2 * 4 * 14 * 3, "{}", cells.len());
     for w in wcells {
         let k = key(w);
-        let c = cells.iter().find(|c| key(c) == k).unwrap_or_else(|| panic!("{k}"));
-        for stat in ["gap", "deletion_area", "vs_random", "spearman", "gap_min", "gap_max"] {
+        let c = cells
+            .iter()
+            .find(|c| key(c) == k)
+            .unwrap_or_else(|| panic!("{k}"));
+        for stat in [
+            "gap",
+            "deletion_area",
+            "vs_random",
+            "spearman",
+            "gap_min",
+            "gap_max",
+        ] {
             for part in ["mean", "lo", "hi"] {
-                same(&c[stat][part], &w[stat][part], &format!("{k} {stat} {part}"));
+                same(
+                    &c[stat][part],
+                    &w[stat][part],
+                    &format!("{k} {stat} {part}"),
+                );
             }
             assert_eq!(c[stat]["n"], w[stat]["n"], "{k} {stat}");
         }
@@ -980,10 +998,17 @@ fn the_study_agrees_with_the_recorders_study() {
     let wag = want["agreement"].as_array().unwrap();
     assert_eq!(ag.len(), wag.len());
     for (a, w) in ag.iter().zip(wag) {
-        assert_eq!((&a["a"], &a["b"], &a["target"]), (&w["a"], &w["b"], &w["target"]));
+        assert_eq!(
+            (&a["a"], &a["b"], &a["target"]),
+            (&w["a"], &w["b"], &w["target"])
+        );
         same(&a["tau"], &w["tau"], "tau");
         for part in ["mean", "lo", "hi"] {
-            same(&a["tau_episodes"][part], &w["tau_episodes"][part], "tau_episodes");
+            same(
+                &a["tau_episodes"][part],
+                &w["tau_episodes"][part],
+                "tau_episodes",
+            );
         }
     }
     assert_eq!(
@@ -994,9 +1019,18 @@ fn the_study_agrees_with_the_recorders_study() {
     // The table says what the files' default measure is, and what holds across strategies.
     let o = run(&["faithfulness", &dir]);
     let text = String::from_utf8(o.stdout).unwrap();
-    assert!(text.contains("faithfulness study: 4 episodes (study_task0: 2, study_task1: 2)"), "{text}");
-    assert!(text.contains("measure action_spread") && text.contains("holds across strategies"), "{text}");
-    assert!(text.contains("Kendall's tau knockout vs mean_token") && text.contains("sanity check"), "{text}");
+    assert!(
+        text.contains("faithfulness study: 4 episodes (study_task0: 2, study_task1: 2)"),
+        "{text}"
+    );
+    assert!(
+        text.contains("measure action_spread") && text.contains("holds across strategies"),
+        "{text}"
+    );
+    assert!(
+        text.contains("Kendall's tau knockout vs mean_token") && text.contains("sanity check"),
+        "{text}"
+    );
     // A step is one episode's: refused for a study.
     let o = run(&["faithfulness", &dir, "--step", "1"]);
     assert_eq!(o.status.code(), Some(2));

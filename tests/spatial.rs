@@ -307,3 +307,107 @@ fn the_animation_carries_the_map_over_the_frames() {
         "{e}"
     );
 }
+
+/// A map that is 0 at every position (Grad-CAM at a spatial softmax's input: the recorder's
+/// attr `degenerate` says so) is not drawn as a map: `relevancy --spatial` prints "zero
+/// everywhere:" and the file's words in place of the grid (JSON: `zero`), the overlay is none,
+/// the export's spatial frame is the plain frame with the words as its legend, and the app's
+/// camera panel says it.
+#[test]
+fn a_map_zero_everywhere_says_why_instead_of_being_drawn() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("zero.h5");
+    std::fs::copy(file(), &path).unwrap();
+    let p = path.to_string_lossy().into_owned();
+    let why = "Grad-CAM at the spatial softmax's input: its weights are 0";
+    let script = format!(
+        "import h5py\n\
+         f = h5py.File({p:?}, 'r+')\n\
+         d = f['steps/spatial/gradcam/action/agentview']\n\
+         d[...] = 0\n\
+         d.attrs['degenerate'] = {why:?}\n"
+    );
+    let o = Command::new(python::python())
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let args = [
+        "relevancy",
+        &p,
+        "--spatial",
+        "agentview",
+        "--spatial-method",
+        "gradcam",
+        "--step",
+        "2",
+    ];
+    let o = run(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t = String::from_utf8_lossy(&o.stdout);
+    assert!(t.contains(&format!("zero everywhere: {why}")), "{t}");
+    assert!(!t.contains("0.000e0"), "no grid of zeros: {t}");
+    let mut json = args.to_vec();
+    json.push("--json");
+    let o = run(&json);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["zero"], format!("zero everywhere: {why}"));
+    // The other camera's map is untouched: no words.
+    let o = run(&[
+        "relevancy",
+        &p,
+        "--spatial",
+        "agentview",
+        "--step",
+        "2",
+        "--json",
+    ]);
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["zero"].is_null(), "{v}");
+
+    let ep = attnscope::episode::open_one(&p).unwrap();
+    let src = OverlaySource::Spatial(attnscope::episode::intern("gradcam"));
+    let ov = frame_overlay(
+        &ep,
+        None,
+        src,
+        OverlayScale::CameraMax,
+        "action",
+        "agentview",
+        2,
+    )
+    .unwrap();
+    assert!(ov.is_none(), "no overlay for a map of zeros");
+    let fig = export::spatial_frame_figure(
+        &ep,
+        "agentview",
+        "gradcam",
+        "action",
+        &ExportOptions::default(),
+        2,
+    )
+    .unwrap()
+    .expect("the frame with the words");
+    assert!(fig.overlay.is_none());
+    assert_eq!(
+        fig.legend.as_deref(),
+        Some(format!("zero everywhere: {why}").as_str())
+    );
+    let out = tempfile::tempdir().unwrap();
+    let d = out.path().to_string_lossy().into_owned();
+    let o = run(&["export", &p, "--step", "2", "--out", &d]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out
+        .path()
+        .join("frame_agentview_spatial_gradcam_action_step0002.png")
+        .exists());
+
+    let mut a = app(vec![ep], 200, 60);
+    settle(&mut a);
+    keys(&mut a, "oO");
+    assert_eq!(a.overlay_source(), Some(OverlaySource::Spatial("gradcam")));
+    settle(&mut a);
+    let t = common::harness::text(&a);
+    assert!(t.contains("zero everywhere"), "{t}");
+}

@@ -146,7 +146,10 @@ impl Study {
             errors,
             resamples: RESAMPLES,
             level: 0.95,
-            strategies: eps.first().map(|e| e.strategies.clone()).unwrap_or_default(),
+            strategies: eps
+                .first()
+                .map(|e| e.strategies.clone())
+                .unwrap_or_default(),
             measures: eps.first().map(|e| e.measures.clone()).unwrap_or_default(),
             tasks: BTreeMap::new(),
             cells: Vec::new(),

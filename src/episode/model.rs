@@ -437,4 +437,6 @@ pub struct SpatialMap {
     pub width: usize,
     /// The module whose feature map it is (attr `module`), where the file says.
     pub module: Option<String>,
+    /// Why the map is 0 at every step, where the recorder found it so (attr `degenerate`).
+    pub degenerate: Option<String>,
 }

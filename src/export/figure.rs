@@ -689,11 +689,53 @@ impl FrameFig {
     }
 }
 
+impl FrameFig {
+    /// The width the figure is drawn at.
+    fn width(&self) -> usize {
+        let (_, w, _) = self.pixels.dim();
+        let min_w = if self.legend.is_some() { 460 } else { 160 };
+        (w * self.scale.max(1)).max(min_w)
+    }
+    /// Without an overlay, the legend is words (why there is no map: "zero everywhere: ..."),
+    /// wrapped to the figure's width, in place of a colour bar.
+    fn note_lines(&self) -> Vec<String> {
+        let (Some(label), None) = (&self.legend, &self.overlay) else {
+            return Vec::new();
+        };
+        let room = self.width() as i32 - 8;
+        let mut lines: Vec<String> = Vec::new();
+        let mut cur = String::new();
+        for word in label.split(' ') {
+            let next = if cur.is_empty() {
+                word.to_string()
+            } else {
+                format!("{cur} {word}")
+            };
+            if !cur.is_empty() && text_width(&next, 11.0) > room {
+                lines.push(std::mem::take(&mut cur));
+                cur = word.to_string();
+            } else {
+                cur = next;
+            }
+        }
+        if !cur.is_empty() {
+            lines.push(cur);
+        }
+        lines
+            .into_iter()
+            .map(|l| fit_text(&l, 11.0, room))
+            .collect()
+    }
+}
+
 impl Figure for FrameFig {
     fn size(&self) -> (u32, u32) {
         let (h, w, _) = self.pixels.dim();
         let s = self.scale.max(1);
-        let (legend, min_w) = if self.legend.is_some() {
+        let notes = self.note_lines().len();
+        let (legend, min_w) = if notes > 0 {
+            (8 + 15 * notes, 460)
+        } else if self.legend.is_some() {
             (LEGEND_H, 460)
         } else {
             (0, 160)
@@ -717,7 +759,13 @@ impl Figure for FrameFig {
                 fill_rect(root, (x0, y0, x0 + s, y0 + s), self.pixel(y, x))?;
             }
         }
-        if let Some(label) = &self.legend {
+        let notes = self.note_lines();
+        if !notes.is_empty() {
+            let y0 = (h as i32) * s + CAPTION_H as i32 + 6;
+            for (i, l) in notes.iter().enumerate() {
+                root.draw_text(l, &text(11.0), (4, y0 + 15 * i as i32))?;
+            }
+        } else if let Some(label) = &self.legend {
             // The colour bar: 0 to 1 of the overlay's scale, blended as over the frame.
             let y0 = (h as i32) * s + CAPTION_H as i32 + 6;
             let bar_w = 160;

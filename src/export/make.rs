@@ -240,7 +240,20 @@ pub fn spatial_frame_figure(
         step,
     )?
     else {
-        return Ok(None);
+        // A map that is 0 everywhere: the frame, and the words of why in place of a map.
+        let Some(why) = views::spatial_zero_why(ep, method, target, camera, step) else {
+            return Ok(None);
+        };
+        let f = ep.read_frame(camera, step).map_err(AnalysisError::from)?;
+        let (h, w, _) = f.pixels.dim();
+        return Ok(Some(FrameFig {
+            caption: format!("{camera} · {} · {method} of {target}", step_desc(ep, step)),
+            pixels: f.pixels,
+            scale: FrameFig::scale_for(h, w),
+            overlay: None,
+            ramp: opts.ramp,
+            legend: Some(why),
+        }));
     };
     let f = ep.read_frame(camera, step).map_err(AnalysisError::from)?;
     let (h, w, _) = f.pixels.dim();

@@ -19,6 +19,8 @@ pub struct SpatialReport {
     pub module: Option<String>,
     /// [height][width], row 0 at the top of the frame as it is shown.
     pub map: Vec<Vec<f64>>,
+    /// Where the map is 0 at every position: "zero everywhere: why".
+    pub zero: Option<String>,
 }
 
 impl SpatialReport {
@@ -39,6 +41,13 @@ impl SpatialReport {
             width: info.width,
             module: info.module.clone(),
             map: a.rows().into_iter().map(|r| r.to_vec()).collect(),
+            zero: crate::analysis::views::spatial_zero_why(
+                ep,
+                &info.method,
+                &info.target,
+                &info.camera,
+                step,
+            ),
         })
     }
 
@@ -57,6 +66,11 @@ impl SpatialReport {
                 .map(|m| format!(" · module {m}"))
                 .unwrap_or_default()
         );
+        if let Some(why) = &self.zero {
+            s += why;
+            s.push('\n');
+            return s;
+        }
         for row in &self.map {
             let cells: Vec<String> = row.iter().map(|x| format!("{x:9.3e}")).collect();
             s += &cells.join(" ");

@@ -73,7 +73,12 @@ pub fn table(
         }
     }
     // The files' strategy order (the default first) where the cells are alphabetical.
-    strategies.sort_by_key(|x| s.strategies.iter().position(|o| o == x).unwrap_or(usize::MAX));
+    strategies.sort_by_key(|x| {
+        s.strategies
+            .iter()
+            .position(|o| o == x)
+            .unwrap_or(usize::MAX)
+    });
     out += &format!(
         "measure {meas}: {}; gap = deletion - insertion area (> 0: the map's most relevant \
          tokens move the output more than its least relevant; 0: random); [lo, hi] its 95% \

@@ -176,6 +176,12 @@ pub fn frame_overlay(
     if !values.iter().any(|x| x.is_finite()) {
         return Ok(None);
     }
+    // A map that is 0 everywhere is not drawn as if it were a map ([`spatial_zero_why`] says
+    // why).
+    if matches!(source, OverlaySource::Spatial(_)) && values.iter().all(|&x| x == 0.0 || x.is_nan())
+    {
+        return Ok(None);
+    }
     over_max(&mut values);
     let factor = match (scale, timeline) {
         (OverlayScale::Share, Some(t)) => camera_share_factor(ep, t, camera, step),
@@ -192,6 +198,30 @@ pub fn frame_overlay(
         values,
         factor,
     }))
+}
+
+/// Why the image-space map of `method` and `target` over `camera` is not drawn at `step`,
+/// where the file has the map and it is 0 at every position: the recorder's finding (attr
+/// `degenerate`: Grad-CAM at a spatial softmax's input, ...) or that this step's map is 0.
+/// `None` where the map is not 0 everywhere, or the file has none.
+pub fn spatial_zero_why(
+    ep: &Episode,
+    method: &str,
+    target: &str,
+    camera: &str,
+    step: usize,
+) -> Option<String> {
+    let map = ep.spatial_map(method, target, camera)?;
+    let values = ep.read_spatial(map, step).ok()?;
+    if !values.iter().all(|&x| x == 0.0 || x.is_nan()) {
+        return None;
+    }
+    Some(format!(
+        "zero everywhere: {}",
+        map.degenerate.clone().unwrap_or_else(|| format!(
+            "the {method} map of {target} is 0 at every position of this step (the file says no more)"
+        ))
+    ))
 }
 
 /// The patch overlay of `camera` at `step` from `timeline`, scaled to the camera's largest

@@ -257,6 +257,9 @@ pub(super) fn read_spatial(
                     let module = tr
                         .attr(&p, "module")?
                         .and_then(|a| a.as_str().map(str::to_string));
+                    let degenerate = tr
+                        .attr(&p, "degenerate")?
+                        .and_then(|a| a.as_str().map(str::to_string));
                     spatial.push(SpatialMap {
                         method: method.clone(),
                         target: target.clone(),
@@ -264,6 +267,7 @@ pub(super) fn read_spatial(
                         height: shape[1],
                         width: shape[2],
                         module,
+                        degenerate,
                     });
                 }
             }

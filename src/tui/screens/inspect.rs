@@ -214,8 +214,12 @@ impl Inspect {
                     note: match source {
                         Some(src) if bare && ready => Some(match src {
                             OverlaySource::Patches => "no patch tokens".to_string(),
-                            // The panel's title names the source.
-                            OverlaySource::Spatial(_) => "no map".to_string(),
+                            // The panel's title names the source; a map that is 0 everywhere
+                            // says why instead of being drawn.
+                            OverlaySource::Spatial(m) => ctx
+                                .focused_target()
+                                .and_then(|t| views::spatial_zero_why(ep, m, &t, name, ctx.step))
+                                .unwrap_or_else(|| "no map".to_string()),
                         }),
                         _ => None,
                     },
