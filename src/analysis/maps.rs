@@ -168,7 +168,7 @@ fn precomputed_maps(
     };
     // The rows of the methods over the reductions and of the replay's attributions: computed
     // (or read) once for every step asked.
-    let whole: Option<(ndarray::Array2<f64>, Vec<(usize, String)>)> = match params.method {
+    let whole: Option<super::extra::RowsWhy> = match params.method {
         Method::AttCat => Some(super::extra::attcat_rows(ep, target)?),
         m if m == Method::ValueNorm || m.is_attribution() => {
             super::extra::held_rows(ep, target, params)?.map(|(r, _)| (r, Vec::new()))

@@ -475,7 +475,7 @@ fn v1_factor(
         let n = evaluated.len().max(1) as f64;
         let mean = evaluated
             .iter()
-            .fold(Array1::<f64>::zeros(a.ncols()), |acc, &t| acc + &a.row(t))
+            .fold(Array1::<f64>::zeros(a.ncols()), |acc, &t| acc + a.row(t))
             / n;
         let sd = (evaluated
             .iter()
@@ -677,7 +677,7 @@ fn load_v2(
     let Some((quantity, relative)) = measure_parts(&sel.measure) else {
         return Err(unknown_measure(file, f, &sel.measure));
     };
-    if !f.measures.iter().any(|m| *m == sel.measure) {
+    if !f.measures.contains(&sel.measure) {
         return Err(unknown_measure(file, f, &sel.measure));
     }
     let kk = read("faithfulness/k")?;
