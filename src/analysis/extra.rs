@@ -141,10 +141,7 @@ pub type RowsWhy = (Array2<f64>, Vec<(usize, String)>);
 
 /// AttCAT's readout rows, [T, N] (NaN at a step the core refused, with why): the attention of
 /// each step with the recorder's block gradient x input of `target`.
-pub fn attcat_rows(
-    ep: &Episode,
-    target: &str,
-) -> Result<RowsWhy, AnalysisError> {
+pub fn attcat_rows(ep: &Episode, target: &str) -> Result<RowsWhy, AnalysisError> {
     if !ep
         .layer_tokens
         .as_ref()
