@@ -673,12 +673,16 @@ class Recorder:
                     film_share(f["film"], tok, present, w.tokens.readout), dtype=np.float32)
         return out
 
-    def _check_attrs(self) -> None:
+    def _check_attrs(self) -> Dict[str, Dict[str, Any]]:
         """What the episode's checks of each map's defining quantity found (spatial.py): attr
-        `zero_steps` on every map, `degenerate` (why) where the map is 0 at every step."""
+        `zero_steps` on every map, `degenerate` (why) where the map is 0 at every step. A durable
+        file gets them after its SWMR session is closed (returned, path -> attrs: HDF5's SWMR
+        writer cannot always add an attribute to a chunked dataset, "Parent entry isn't pinned");
+        the others through the writer, written at its end."""
         w = self.writer
+        later: Dict[str, Dict[str, Any]] = {}
         if w is None or w.steps == 0:
-            return
+            return later
         for (m, target, cam), (steps_, zero, zw) in self.plan.checks.items():
             spec = next((s for s in self.plan.specs if s.camera == cam), None)
             if spec is None:
@@ -688,7 +692,11 @@ class Recorder:
             a: Dict[str, Any] = {"zero_steps": int(zero)}
             if steps_ and zero == steps_:
                 a["degenerate"] = degenerate_words(m, zw == steps_, module)
-            w.set_attrs(f"steps/spatial/{m}/{target}/{cam}", **a)
+            if w.durable:
+                later[f"steps/spatial/{m}/{target}/{cam}"] = a
+            else:
+                w.set_attrs(f"steps/spatial/{m}/{target}/{cam}", **a)
+        return later
 
     def _extra_attrs(self, p: StepRecord) -> None:
         """The attrs FORMAT.md gives the replay, spatial and FiLM groups, from the first step."""
@@ -813,7 +821,7 @@ class Recorder:
         try:
             self._flush()
             self._drain()
-            self._check_attrs()
+            later = self._check_attrs()
             path = self.writer.close()
         except BaseException as e:
             self._drain(quiet=True)
@@ -823,6 +831,13 @@ class Recorder:
             self._close_worker()
             self.writer = None
             self._pending = None
+        if later:
+            import h5py
+
+            with h5py.File(path, "r+") as f:
+                for where, a in later.items():
+                    if where in f:
+                        f[where].attrs.update(a)
         return path
 
     def _drain(self, quiet: bool = False) -> None:

@@ -1009,6 +1009,8 @@ pub fn open(root: &Path, fragment: Option<&str>) -> Result<Vec<Episode>, Episode
             film: Vec::new(),
             reduced: None,
             kept: None,
+            layer_tokens: None,
+            attributions: Vec::new(),
             success: success.filter(|s| s.len() == m.length),
             incomplete: None,
             source: Arc::new(source),
