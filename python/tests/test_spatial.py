@@ -263,6 +263,7 @@ def test_gradcam_at_the_spatial_softmax_is_zero_by_construction_and_said_so(tmp_
             (g,) = torch.autograd.grad(y, kept[0])
             F_, g_ = kept[0][0].detach().double(), g[0].double()              # agentview: batch element 0
             want = torch.relu((g_.mean(dim=(1, 2))[:, None, None] * F_).sum(0)).numpy()
-            np.testing.assert_allclose(got[t], want, rtol=2e-3, atol=1e-3 * want.max())
+            # Stored as float16: below 2^-14 its spacing is 2^-24 (subnormals).
+            np.testing.assert_allclose(got[t], want, rtol=2e-3, atol=1e-3 * want.max() + 2.0 ** -24)
     finally:
         h.remove()
