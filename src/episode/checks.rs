@@ -5,7 +5,9 @@
 //!
 //! - constant: relative spread (max - min) / max |value| of the values below [`CONSTANT_SPREAD`];
 //! - faint: the gradient's RMS over the episode (the root of the mean of the steps' squared
-//!   RMS, summed in step order) [`FAINT_RATIO`] times or more below another target's.
+//!   RMS, summed in step order) divided by the RMS of the target's values, [`FAINT_RATIO`] times
+//!   or more below another target's (relative to its size: a trained policy's small actions have
+//!   small gradients and are not faint).
 
 /// Below this relative spread a target is constant.
 pub const CONSTANT_SPREAD: f64 = 1e-5;
@@ -61,27 +63,43 @@ pub fn target_warnings(targets: &[TargetSteps]) -> Vec<(String, String)> {
             Some((i, mean.sqrt()))
         })
         .collect();
+    // The gradient relative to the target's own size: RMS of the gradient / RMS of the values
+    // (a target's gradient scales with the target; a trained policy's small actions are not
+    // faint), where the values are stored and not all 0.
+    let rel: Vec<(usize, f64)> = rms
+        .iter()
+        .filter_map(|&(i, gi)| {
+            let v = targets[i].values.as_ref().filter(|v| !v.is_empty())?;
+            let size = (v.iter().fold(0.0, |a, x| a + x * x) / v.len() as f64).sqrt();
+            (size > 0.0).then_some((i, gi / size))
+        })
+        .collect();
     for &(i, gi) in &rms {
         // The largest of the others (the first of equal ones, as Python's max does).
         let mut best: Option<(usize, f64)> = None;
-        for &(j, gj) in &rms {
-            if j != i && gj > 0.0 && best.is_none_or(|(_, b)| gj > b) {
-                best = Some((j, gj));
+        for &(j, rj) in &rel {
+            if j != i && rj > 0.0 && best.is_none_or(|(_, b)| rj > b) {
+                best = Some((j, rj));
             }
         }
-        let Some((j, gj)) = best else { continue };
+        let Some((j, rj)) = best else { continue };
         let other = &targets[j].name;
+        let ri = rel.iter().find(|&&(k, _)| k == i).map(|&(_, r)| r);
         if gi == 0.0 {
             out[i].1.push(format!(
-                "its gradients are all zero; {other}'s RMS is {}",
-                g(gj, 3)
+                "its gradients are all zero (its maps are 0: the target does not depend on the \
+                 attention); {other}'s are not"
             ));
-        } else if gj / gi >= FAINT_RATIO {
+        } else if let Some(ri) = ri.filter(|&ri| rj / ri >= FAINT_RATIO) {
             out[i].1.push(format!(
-                "its gradients (RMS {}) are {:.0}x below {other}'s (RMS {}; warned at >= {}x)",
+                "its gradients, for its size (gradient RMS {} / value RMS {} = {}), are {:.0}x \
+                 below {other}'s ({}; warned at >= {}x): the target hardly responds to the \
+                 attention, and its maps rest on gradients that are numerically negligible",
                 g(gi, 3),
-                gj / gi,
-                g(gj, 3),
+                g(gi / ri, 3),
+                g(ri, 3),
+                rj / ri,
+                g(rj, 3),
                 g(FAINT_RATIO, 6)
             ));
         }
@@ -180,10 +198,16 @@ mod tests {
         assert_eq!(
             w[0].1,
             "constant over the episode: 127.99968 to 127.999725 over 3 steps (relative spread \
-             3.5e-07 < 1e-05); its gradients do not follow the input; its gradients (RMS 0.0238) \
-             are 421x below action's (RMS 10; warned at >= 100x)"
+             3.5e-07 < 1e-05); its gradients do not follow the input; its gradients, for its \
+             size (gradient RMS 0.0238 / value RMS 128 = 0.000186), are 157948x below action's \
+             (29.4; warned at >= 100x): the target hardly responds to the attention, and its maps \
+             rest on gradients that are numerically negligible"
         );
         assert_eq!(w[1].0, "dead");
-        assert_eq!(w[1].1, "its gradients are all zero; action's RMS is 10");
+        assert_eq!(
+            w[1].1,
+            "its gradients are all zero (its maps are 0: the target does not depend on the \
+             attention); action's are not"
+        );
     }
 }
