@@ -505,6 +505,7 @@ fn a_range_of_steps_writes_each_step_and_reports_progress() {
         &mut |p| match p {
             export::Progress::Timeline { .. } => timeline_calls += 1,
             export::Progress::Step { done, total } => step_done.push((done, total)),
+            export::Progress::NotExported { what, .. } => panic!("not exported: {what}"),
         },
     )
     .unwrap();

@@ -573,3 +573,238 @@ fn an_action_token_chosen_as_the_readout_is_served_from_its_reduced_rows() {
     assert!(e.contains("no token has that label"), "{e}");
     assert_eq!(analysis::readout_of(&ep), Some(a));
 }
+
+/// The readout rows of a step's JSON export, by (target, method): the row, or why not.
+fn exported_rows(dir: &Path, step: &str) -> Vec<(String, String, Result<Vec<f64>, String>)> {
+    let text = std::fs::read_to_string(dir.join(format!("{step}.json"))).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            let target = r["target"].as_str().unwrap_or("").to_string();
+            let method = r["method"].as_str().unwrap().to_string();
+            let row = match r.get("row") {
+                Some(row) => Ok(row
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect()),
+                None => Err(r["invalid"].as_str().unwrap().to_string()),
+            };
+            (target, method, row)
+        })
+        .collect()
+}
+
+/// Files of an export, and what it said it could not export (step, what, why).
+fn export_all(ep: &Episode, out: &Path) -> (Vec<String>, Vec<(usize, String, String)>) {
+    let mut not = Vec::new();
+    let steps: Vec<usize> = (0..ep.steps).collect();
+    let files = attnscope::export::export_steps(
+        ep,
+        &analysis::Cache::new(),
+        &attnscope::export::ExportOptions::default(),
+        &steps,
+        out,
+        &mut |p| {
+            if let attnscope::export::Progress::NotExported { step, what, why } = p {
+                not.push((step, what.to_string(), why.to_string()));
+            }
+        },
+    )
+    .unwrap_or_else(|e| panic!("export: {e}"));
+    let names = files
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    (names, not)
+}
+
+#[test]
+fn export_writes_what_the_reduced_rows_serve_and_names_what_they_cannot() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = make(dir.path());
+    let n = 44;
+    let full_out = dir.path().join("full");
+    let (full_files, full_not) = export_all(&open(&path), &full_out);
+    assert!(full_not.is_empty(), "{full_not:?}");
+    let attention = |s: usize| format!("attention_layer2_headmean_step{s:04}.png");
+    assert!(full_files.contains(&attention(2)), "{full_files:?}");
+
+    // No full tensors at all: every file but the attention figures, and those named.
+    add_reduced(&path, n - 1, &[n - 5]);
+    keep_only(&path, &[]);
+    let ep = open(&path);
+    let out = dir.path().join("reduced");
+    let (files, not) = export_all(&ep, &out);
+    let want: Vec<&String> = full_files
+        .iter()
+        .filter(|f| !f.starts_with("attention_"))
+        .collect();
+    let got: Vec<&String> = files.iter().collect();
+    assert_eq!(got, want);
+    let steps: Vec<usize> = not.iter().map(|(s, ..)| *s).collect();
+    assert_eq!(steps, [0, 1, 2, 3, 4]);
+    for (_, what, why) in &not {
+        assert_eq!(
+            what,
+            "the attention figure (attention · layer 2 · head mean)"
+        );
+        assert_eq!(
+            why,
+            "the file keeps no full tensors (it holds reduced rows only)"
+        );
+    }
+    // The step's rows: those the reduced rows hold equal the full export's (to float32
+    // rounding, printed as JSON numbers); Grad-SAM, which no reduced family holds, says why.
+    for s in 0..5 {
+        let step = format!("step{s:04}");
+        let want = exported_rows(&full_out, &step);
+        let got = exported_rows(&out, &step);
+        assert_eq!(got.len(), want.len());
+        for ((t, m, g), (wt, wm, w)) in got.iter().zip(&want) {
+            assert_eq!((t, m), (wt, wm));
+            let w = w.as_ref().unwrap();
+            match (m.as_str(), g) {
+                ("gradsam", Err(e)) => assert!(
+                    e.contains(&format!("step {s} keeps no full tensors")),
+                    "{e}"
+                ),
+                (_, Ok(g)) => assert_close(g, w, &format!("{step} {t} {m}")),
+                (_, Err(e)) => panic!("{step} {t} {m}: {e}"),
+            }
+        }
+    }
+    // The command says so on stderr, after the files, and exits 0.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_attnscope"))
+        .args(["export", &path.to_string_lossy(), "--all-steps", "--out"])
+        .arg(dir.path().join("cli"))
+        .env("HDF5_USE_FILE_LOCKING", "FALSE")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains(
+            "not exported: the attention figure (attention · layer 2 · head mean) at 5 steps \
+             (0 to 4): the file keeps no full tensors (it holds reduced rows only)"
+        ),
+        "{err}"
+    );
+    let out_text = String::from_utf8_lossy(&o.stdout);
+    assert!(out_text.contains("step0004.json"), "{out_text}");
+
+    // Keeping steps 1 and 3: their attention figures are written, the others' named.
+    drop(ep);
+    std::fs::remove_file(&path).unwrap();
+    let path = make(dir.path());
+    add_reduced(&path, n - 1, &[n - 5]);
+    keep_only(&path, &[1, 3]);
+    let ep = open(&path);
+    let (files, not) = export_all(&ep, &dir.path().join("kept"));
+    for s in 0..5 {
+        assert_eq!(files.contains(&attention(s)), s == 1 || s == 3, "step {s}");
+    }
+    let steps: Vec<usize> = not.iter().map(|(s, ..)| *s).collect();
+    assert_eq!(steps, [0, 2, 4]);
+    assert_eq!(
+        not[1].2,
+        "step 2 keeps no full tensors (the file keeps them at steps 1, 3 (2 of 5))"
+    );
+    // A map the reduced rows do not hold, asked at a step that keeps no full tensors: the
+    // message says which steps the file keeps, without contradicting itself.
+    let gs = Params {
+        method: Method::GradSam,
+        ..Params::DEFAULT
+    };
+    let Err(e) = analysis::step_maps(&ep, "action", &gs, &[2, 4], false, |_, _| {}) else {
+        panic!("Grad-SAM at steps 2 and 4 is not held");
+    };
+    let msg = e.to_string();
+    assert!(
+        msg.contains(
+            "the 2 steps asked for (2 to 4) keep no full tensors (the file keeps them at \
+             steps 1, 3 (2 of 5)), and its reduced rows do not hold"
+        ),
+        "{msg}"
+    );
+    assert!(!msg.contains("the file keeps no full tensors"), "{msg}");
+}
+
+#[test]
+fn info_summarises_the_tokens_by_group_and_says_what_a_reduced_file_holds() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = make(dir.path());
+    let n = 44;
+    add_reduced(&path, n - 1, &[n - 5, n - 4]);
+    keep_only(&path, &[]);
+    let info = |json: bool| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_attnscope"));
+        c.arg("info")
+            .arg(&path)
+            .env("HDF5_USE_FILE_LOCKING", "FALSE");
+        if json {
+            c.arg("--json");
+        }
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    let text = info(false);
+    let line = |key: &str| -> String {
+        text.lines()
+            .find(|l| l.starts_with(&format!("  {key}")))
+            .unwrap_or_else(|| panic!("no {key} line in\n{text}"))
+            .to_string()
+    };
+    assert_eq!(
+        line("tokens"),
+        "  tokens        44 in 6 groups: base_0_rgb 16 (0-15), right_wrist_0_rgb 16 (16-31), \
+         lang 6 (32-37: <bos> pick up <pad> <pad> <pad>), state (38), action 4 (39-42), \
+         readout (43)"
+    );
+    assert_eq!(
+        line("full tensors"),
+        "  full tensors  none: the file holds reduced rows only"
+    );
+    let reduced = line("reduced");
+    assert!(
+        reduced.contains("readout readout (43): 9 families at every index (")
+            && reduced.contains("2 extra readouts action[0] to action[1] (39-40): ")
+            && reduced.contains("the attention each token receives"),
+        "{reduced}"
+    );
+    let v: serde_json::Value = serde_json::from_str(&info(true)).unwrap();
+    let e = if v.is_array() { &v[0] } else { &v };
+    assert_eq!(
+        e["tokens"].as_array().unwrap().len(),
+        44,
+        "every label in the JSON"
+    );
+    assert_eq!(e["token_groups"][2]["name"], "lang");
+    assert_eq!(e["token_groups"][2]["count"], 6);
+    assert_eq!(e["token_groups"][4]["first"], 39);
+    assert_eq!(e["token_groups"][4]["last"], 42);
+    assert_eq!(e["kept"], serde_json::json!([]));
+
+    // Keeping steps 1 and 3: said so.
+    drop(text);
+    std::fs::remove_file(&path).unwrap();
+    let path = make(dir.path());
+    add_reduced(&path, n - 1, &[]);
+    keep_only(&path, &[1, 3]);
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_attnscope"))
+        .arg("info")
+        .arg(&path)
+        .env("HDF5_USE_FILE_LOCKING", "FALSE")
+        .output()
+        .unwrap();
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(
+        text.contains("  full tensors  steps 1, 3 (2 of 5)\n"),
+        "{text}"
+    );
+}

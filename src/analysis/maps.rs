@@ -93,7 +93,7 @@ pub fn step_maps(
         return Err(AnalysisError::NotHeld {
             address: ep.address.clone(),
             what,
-            kept: ep.kept_words(),
+            no_full: ep.no_full_words(steps),
             held: super::reduced::held(ep, ro.index),
         });
     }

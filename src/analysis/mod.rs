@@ -65,14 +65,13 @@ pub enum AnalysisError {
     Refused { step: usize, reason: String },
     /// A reduced recording without full tensors whose reduced rows do not hold the map asked
     /// for (FORMAT.md `steps/reduced`: the extra readouts keep few families).
-    #[error(
-        "{address}: the file keeps no full tensors ({kept}), and its reduced rows do not hold \
-         {what} (they hold: {held})"
-    )]
+    #[error("{address}: {no_full}, and its reduced rows do not hold {what} (they hold: {held})")]
     NotHeld {
         address: String,
         what: String,
-        kept: String,
+        /// Which steps asked for keep no full tensors, and which the file keeps
+        /// ([`crate::episode::Episode::no_full_words`]).
+        no_full: String,
         held: String,
     },
     /// An episode a faithfulness study cannot take.

@@ -198,10 +198,21 @@ pub fn mean_received(
         }
     }
     let Some(mut sum) = sum else {
+        if reduced || steps.iter().any(|&s| ep.has_full(s)) {
+            // Rows or tensors there were, but none finite.
+            return Err(AnalysisError::Refused {
+                step: steps.first().copied().unwrap_or(0),
+                reason: format!(
+                    "the attention each token receives holds NaN or Inf at every step asked for ({} steps, from {})",
+                    steps.len(),
+                    if reduced { "steps/reduced/received" } else { "the full tensors" }
+                ),
+            });
+        }
         return Err(AnalysisError::NotHeld {
             address: ep.address.clone(),
             what: "the attention each token receives (the sink report)".into(),
-            kept: ep.kept_words(),
+            no_full: ep.no_full_words(steps),
             held: "no steps/reduced/received".into(),
         });
     };

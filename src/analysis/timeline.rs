@@ -207,7 +207,7 @@ fn computed_timelines(
                 super::views::describe(targets.first().copied().unwrap_or(""), params),
                 readout.label
             ),
-            kept: ep.kept_words(),
+            no_full: ep.no_full_words(&[]),
             held: super::reduced::held(ep, readout.index),
         });
     }

@@ -10,7 +10,7 @@ use attnscope::export::animation::{self, AnimationFormat};
 use attnscope::export::{self, ExportFormat, ExportOptions, FigureFormat, Progress};
 
 use super::args::ExportArgs;
-use super::{out, Bar, Failure};
+use super::{out, warn, Bar, Failure};
 
 pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
     let animation = match a.format {
@@ -63,6 +63,8 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
     } else {
         "writing steps"
     };
+    // What the episode cannot serve, with the steps it was asked at (said after the files).
+    let mut not_exported: Vec<(String, Vec<usize>)> = Vec::new();
     let mut progress = |p: Progress| match p {
         Progress::Timeline {
             target,
@@ -70,6 +72,10 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
             total,
         } => bar.show(&format!("relevancy {target}"), done, total),
         Progress::Step { done, total } => bar.show(what, done, total),
+        Progress::NotExported { step, what, .. } => match not_exported.last_mut() {
+            Some((w, steps)) if *w == what => steps.push(step),
+            _ => not_exported.push((what.to_string(), vec![step])),
+        },
     };
     let written = match animation {
         Some(f) => {
@@ -84,5 +90,17 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
         s += &format!("{}\n", p.display());
     }
     out(&s);
+    for (what, steps) in &not_exported {
+        let at = match steps.as_slice() {
+            [s] => format!("step {s}"),
+            [first, .., last] => format!("{} steps ({first} to {last})", steps.len()),
+            [] => continue,
+        };
+        warn(&format!(
+            "{}: not exported: {what} at {at}: {}",
+            ep.address,
+            ep.no_full_words(steps)
+        ));
+    }
     Ok(0)
 }

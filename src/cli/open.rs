@@ -51,9 +51,25 @@ impl Saver for ExportSaver {
             norm: req.norm,
             ..Default::default()
         };
-        let files = export::export_step(&req.episode, &req.cache, &opts, req.step, &self.out)
-            .map_err(|e| SaveError::Export(e.to_string()))?;
-        Ok(format!("{} files in {}", files.len(), self.out.display()))
+        let mut not_exported = Vec::new();
+        let files = export::export_steps(
+            &req.episode,
+            &req.cache,
+            &opts,
+            &[req.step],
+            &self.out,
+            &mut |p| {
+                if let export::Progress::NotExported { what, why, .. } = p {
+                    not_exported.push(format!("{what}: {why}"));
+                }
+            },
+        )
+        .map_err(|e| SaveError::Export(e.to_string()))?;
+        let mut said = format!("{} files in {}", files.len(), self.out.display());
+        if !not_exported.is_empty() {
+            said += &format!("; not exported: {}", not_exported.join("; "));
+        }
+        Ok(said)
     }
 }
 

@@ -300,6 +300,30 @@ impl Episode {
             }
         }
     }
+    /// That `steps` (asked for, none of them keeping its full tensors) have no full tensors, in
+    /// words that agree with what the file keeps: `the file keeps no full tensors (it holds
+    /// reduced rows only)`, or `step 3 keeps no full tensors (the file keeps them at steps 0,
+    /// 10 (2 of 20))`, or `the 5 steps asked for (1 to 9) keep no full tensors (...)`.
+    pub fn no_full_words(&self, steps: &[usize]) -> String {
+        match &self.kept {
+            Some(k) if k.is_empty() => {
+                "the file keeps no full tensors (it holds reduced rows only)".into()
+            }
+            _ => {
+                let which = match steps {
+                    [s] => format!("step {s} keeps"),
+                    [first, .., last] => {
+                        format!(
+                            "the {} steps asked for ({first} to {last}) keep",
+                            steps.len()
+                        )
+                    }
+                    [] => "no step asked for keeps".into(),
+                };
+                format!("{which} no full tensors ({})", self.kept_words())
+            }
+        }
+    }
     fn need_full(&self, step: usize) -> Result<(), EpisodeError> {
         if self.has_full(step) {
             return Ok(());

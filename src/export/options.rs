@@ -122,4 +122,12 @@ pub enum Progress<'a> {
     },
     /// Writing the files of `done` of `total` steps.
     Step { done: usize, total: usize },
+    /// A file of `step` that the episode cannot serve and that was not written: `what` (the
+    /// figure), `why` (e.g. a reduced recording's step without its full tensors, FORMAT.md
+    /// "Reduced steps").
+    NotExported {
+        step: usize,
+        what: &'a str,
+        why: &'a str,
+    },
 }

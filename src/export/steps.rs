@@ -148,6 +148,7 @@ pub fn export_steps(
             &faith,
             step,
             out,
+            progress,
         )?);
         progress(Progress::Step {
             done: k + 1,
@@ -157,6 +158,7 @@ pub fn export_steps(
     Ok(written)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn write_step(
     ep: &Episode,
     opts: &ExportOptions,
@@ -165,6 +167,7 @@ fn write_step(
     faith: &[crate::analysis::faith::FaithTarget],
     step: usize,
     out: &Path,
+    progress: &mut dyn FnMut(Progress),
 ) -> Result<Vec<PathBuf>, ExportError> {
     let mut w = Vec::new();
     let sp = step_part(step, ep.steps);
@@ -209,7 +212,22 @@ fn write_step(
             }
         }
     }
-    if ep.layout.is_some() {
+    if ep.layout.is_some() && !ep.has_full(step) {
+        // A reduced recording's step without its full tensors: its rows serve every other
+        // figure, but not a layer's N x N attention.
+        for (info, layer) in request::attention_layers(ep, &opts.attention)? {
+            let head = opts.attention.head;
+            let what = format!(
+                "the attention figure ({})",
+                views::AttentionMatrix::describe_choice(info.stack, layer, head)
+            );
+            progress(Progress::NotExported {
+                step,
+                what: &what,
+                why: &ep.no_full_words(&[step]),
+            });
+        }
+    } else if ep.layout.is_some() {
         let tensors = ep.read_step(step, None).map_err(AnalysisError::from)?;
         for (info, layer) in request::attention_layers(ep, &opts.attention)? {
             let head = opts.attention.head;

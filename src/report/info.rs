@@ -94,6 +94,82 @@ impl IncompleteInfo {
     }
 }
 
+/// One group of tokens: its name, how many, the first and last token's index, and the
+/// first labels (a language group's word pieces).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TokenGroup {
+    pub name: String,
+    pub count: usize,
+    pub first: usize,
+    pub last: usize,
+    #[serde(skip)]
+    labels: Vec<String>,
+}
+
+/// The groups of `labels` by `of` (each token's group), in order of first appearance.
+fn token_groups(names: Vec<String>, of: &[usize], labels: &[String]) -> Vec<TokenGroup> {
+    let mut out: Vec<TokenGroup> = names
+        .into_iter()
+        .map(|name| TokenGroup {
+            name,
+            count: 0,
+            first: usize::MAX,
+            last: 0,
+            labels: Vec::new(),
+        })
+        .collect();
+    for (i, &g) in of.iter().enumerate() {
+        let grp = &mut out[g];
+        grp.count += 1;
+        grp.first = grp.first.min(i);
+        grp.last = i;
+        if grp.labels.len() < 8 {
+            grp.labels.push(labels.get(i).cloned().unwrap_or_default());
+        }
+    }
+    out
+}
+
+impl TokenGroup {
+    /// `base_0_rgb 256 (0-255)`, `state (816)`, `lang 48 (768-815: put the black ...)`.
+    fn describe(&self) -> String {
+        let span = if self.count == 1 {
+            format!("{}", self.first)
+        } else {
+            format!("{}-{}", self.first, self.last)
+        };
+        let holes = if self.count != self.last + 1 - self.first {
+            ", not contiguous"
+        } else {
+            ""
+        };
+        // A group of distinct labels that are not its name with an index (word pieces):
+        // its first labels.
+        let words = self.count > 1
+            && !self.labels.iter().any(|l| l.starts_with(&self.name))
+            && !self.labels.iter().all(|l| l == &self.labels[0]);
+        let shown = if words {
+            let more = if self.count > self.labels.len() {
+                " ..."
+            } else {
+                ""
+            };
+            let words: Vec<&str> = self.labels.iter().map(|l| l.trim()).collect();
+            format!(": {}{more}", words.join(" "))
+        } else {
+            String::new()
+        };
+        if self.count == 1 {
+            format!("{} ({span}{shown})", self.name)
+        } else {
+            format!("{} {} ({span}{holes}{shown})", self.name, self.count)
+        }
+    }
+}
+
+/// The tokens line of `info`: the labels where there are few, else the groups.
+const TOKENS_LISTED: usize = 16;
+
 /// One episode, as `info` lists it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct EpisodeInfo {
@@ -102,6 +178,14 @@ pub struct EpisodeInfo {
     pub steps: usize,
     /// The tokens' labels as the file gives them.
     pub tokens: Vec<String>,
+    /// The tokens by group, as the inspector groups them (each camera's patches, the language
+    /// tokens, the state, the action chunk, ...; [`crate::analysis::token_groups`]).
+    pub token_groups: Vec<TokenGroup>,
+    /// A reduced recording (FORMAT.md "Reduced steps"): the steps that keep their full tensors
+    /// (`steps/kept`; empty: none). `None`: every step keeps them.
+    pub kept: Option<Vec<usize>>,
+    /// A reduced recording's rows, in words (what readouts, families and indices it holds).
+    pub reduced: Option<String>,
     /// Layers (encoder + decoder for an encoder-decoder model) and heads.
     pub layers: Option<usize>,
     pub heads: Option<usize>,
@@ -153,6 +237,16 @@ impl EpisodeInfo {
                 .as_ref()
                 .map(|t| t.label.clone())
                 .unwrap_or_default(),
+            token_groups: ep
+                .tokens
+                .as_ref()
+                .map(|t| {
+                    let (names, of) = crate::analysis::token_groups(t);
+                    token_groups(names, &of, &crate::analysis::token_labels(ep))
+                })
+                .unwrap_or_default(),
+            kept: ep.kept.clone(),
+            reduced: ep.reduced.as_ref().map(|r| reduced_words(ep, r)),
             layers: ep.layout.map(|l| l.layers()),
             heads: ep.layout.map(|l| l.heads()),
             attention: ep.layout.map(|l| match l {
@@ -238,6 +332,24 @@ impl EpisodeInfo {
         }
     }
 
+    /// The steps that keep their full tensors, in words (a reduced recording's line).
+    fn kept_line(&self) -> Option<String> {
+        let k = self.kept.as_ref()?;
+        Some(match k.as_slice() {
+            [] => "none: the file holds reduced rows only".into(),
+            _ => {
+                let shown: Vec<String> = k.iter().take(6).map(|s| s.to_string()).collect();
+                let more = if k.len() > 6 { ", ..." } else { "" };
+                format!(
+                    "steps {}{more} ({} of {})",
+                    shown.join(", "),
+                    k.len(),
+                    self.steps
+                )
+            }
+        })
+    }
+
     /// The block `info FILE` prints for one episode.
     pub fn block(&self) -> String {
         let mut s = String::new();
@@ -259,7 +371,20 @@ impl EpisodeInfo {
             None if self.kind == "episode" => s += "  complete      yes\n",
             None => {}
         }
-        if !self.tokens.is_empty() {
+        if self.tokens.len() > TOKENS_LISTED && !self.token_groups.is_empty() {
+            let groups: Vec<String> = self.token_groups.iter().map(|g| g.describe()).collect();
+            s += &format!(
+                "  tokens        {} in {} group{}: {}\n",
+                self.tokens.len(),
+                self.token_groups.len(),
+                if self.token_groups.len() == 1 {
+                    ""
+                } else {
+                    "s"
+                },
+                groups.join(", ")
+            );
+        } else if !self.tokens.is_empty() {
             s += &format!(
                 "  tokens        {} ({})\n",
                 self.tokens.len(),
@@ -279,7 +404,13 @@ impl EpisodeInfo {
         }
         match &self.attention {
             Some(AttentionInfo::SelfAttn { layers, heads }) => {
-                s += &format!("  attention     self: {layers} layers x {heads} heads\n")
+                s += &format!("  attention     self: {layers} layers x {heads} heads\n");
+                if let Some(r) = &self.reduced {
+                    s += &format!("  reduced       {r}\n");
+                }
+                if let Some(k) = self.kept_line() {
+                    s += &format!("  full tensors  {k}\n");
+                }
             }
             Some(AttentionInfo::EncoderDecoder {
                 encoder_layers,
@@ -459,4 +590,60 @@ pub fn listing(eps: &[EpisodeInfo], files: usize, bytes: u64, unreadable: usize)
         unreadable
     );
     s
+}
+
+/// What a reduced recording's rows hold, in a line: `readout 817: 10 families at every index
+/// (chefer_mean, ...); 49 extra readouts (818-866): chefer_mean, ... at their default index;
+/// the readout's attention row at every layer and head; received attention`.
+fn reduced_words(ep: &Episode, r: &crate::episode::Reduced) -> String {
+    let keys_of = |readout: usize| -> Vec<String> {
+        let mut v: Vec<String> = Vec::new();
+        for f in r.rows.iter().filter(|f| f.readout == readout) {
+            if !v.contains(&f.key) {
+                v.push(f.key.clone());
+            }
+        }
+        v
+    };
+    let main = keys_of(r.readout);
+    let label = |i: usize| {
+        ep.tokens
+            .as_ref()
+            .and_then(|t| t.label.get(i).cloned())
+            .unwrap_or_default()
+    };
+    let mut parts = vec![format!(
+        "readout {} ({}): {} famil{} at every index ({})",
+        label(r.readout),
+        r.readout,
+        main.len(),
+        if main.len() == 1 { "y" } else { "ies" },
+        main.join(", ")
+    )];
+    let extra: Vec<usize> = r
+        .readouts
+        .iter()
+        .copied()
+        .filter(|&i| i != r.readout)
+        .collect();
+    if let (Some(&a), Some(&b)) = (extra.first(), extra.last()) {
+        let span = if extra.len() == 1 {
+            format!("{} ({a})", label(a))
+        } else {
+            format!("{} to {} ({a}-{b})", label(a), label(b))
+        };
+        parts.push(format!(
+            "{} extra readout{} {span}: {} at their default index",
+            extra.len(),
+            if extra.len() == 1 { "" } else { "s" },
+            keys_of(a).join(", ")
+        ));
+    }
+    if r.attention.contains(&r.readout) {
+        parts.push("the readout's attention row at every layer and head".into());
+    }
+    if r.received {
+        parts.push("the attention each token receives".into());
+    }
+    parts.join("; ")
 }

@@ -152,15 +152,18 @@ impl AttentionMatrix {
     /// `attention · layer 3 · head mean` (a single-stream model), `cross attention · layer 0 ·
     /// head 2` (a stack of an encoder-decoder).
     pub fn describe(&self) -> String {
-        let head = self
-            .head
+        Self::describe_choice(self.stack, self.layer, self.head)
+    }
+    /// [`AttentionMatrix::describe`] of a matrix not (or not yet) read.
+    pub fn describe_choice(stack: Stack, layer: usize, head: Option<usize>) -> String {
+        let head = head
             .map(|h| format!("head {h}"))
             .unwrap_or_else(|| "head mean".into());
-        let stack = match self.stack {
+        let stack = match stack {
             Stack::SelfAttn => String::new(),
             s => format!("{} ", s.name()),
         };
-        format!("{stack}attention · layer {} · {head}", self.layer)
+        format!("{stack}attention · layer {layer} · {head}")
     }
     /// Values over their maximum, in [0, 1].
     pub fn scaled(&self) -> Array2<f64> {

@@ -47,6 +47,13 @@ pub fn readout_rows(
         let row = match step_row(ep, step, target.unwrap_or(""), &p) {
             Ok(r) => Ok(r.to_vec()),
             Err(AnalysisError::Step { error, .. }) => Err(error.to_string()),
+            // A reduced recording's step without its full tensors, for a method its rows do
+            // not hold (FORMAT.md "Reduced steps"): that row says so; the others are served.
+            Err(
+                e @ (AnalysisError::Episode(crate::episode::EpisodeError::NotKept { .. })
+                | AnalysisError::NotHeld { .. }
+                | AnalysisError::Refused { .. }),
+            ) => Err(e.to_string()),
             Err(e) => return Err(e),
         };
         rows.push(ReadoutRow {
