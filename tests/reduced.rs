@@ -808,3 +808,274 @@ fn info_summarises_the_tokens_by_group_and_says_what_a_reduced_file_holds() {
         "{text}"
     );
 }
+
+/// One cell of a screen read from ANSI text: its character, foreground and background (SGR
+/// parameters as written: `38;2;r;g;b`, `5;n`, a basic code, or "" for the default).
+#[derive(Debug, Clone, PartialEq)]
+struct Cell {
+    ch: char,
+    fg: String,
+    bg: String,
+}
+
+/// The rows of cells of ANSI text (`tmux capture-pane -e`, `print --color always`): SGR colour
+/// codes kept per cell, other escapes skipped.
+fn cells(ansi: &str) -> Vec<Vec<Cell>> {
+    let mut out = Vec::new();
+    let (mut fg, mut bg) = (String::new(), String::new());
+    for line in ansi.lines() {
+        let mut row = Vec::new();
+        let mut it = line.chars().peekable();
+        while let Some(c) = it.next() {
+            if c != '\x1b' {
+                row.push(Cell {
+                    ch: c,
+                    fg: fg.clone(),
+                    bg: bg.clone(),
+                });
+                continue;
+            }
+            if it.peek() != Some(&'[') {
+                continue;
+            }
+            it.next();
+            let mut params = String::new();
+            let mut end = ' ';
+            for d in it.by_ref() {
+                if d.is_ascii_alphabetic() || d == '~' {
+                    end = d;
+                    break;
+                }
+                params.push(d);
+            }
+            if end != 'm' {
+                continue;
+            }
+            let p: Vec<&str> = params.split(';').collect();
+            let mut i = 0;
+            while i < p.len() {
+                match p[i] {
+                    "" | "0" => {
+                        fg.clear();
+                        bg.clear();
+                    }
+                    "38" | "48" => {
+                        let n = if p.get(i + 1) == Some(&"2") { 5 } else { 3 };
+                        let v = p[i + 1..(i + n).min(p.len())].join(";");
+                        if p[i] == "38" {
+                            fg = v;
+                        } else {
+                            bg = v;
+                        }
+                        i += n - 1;
+                    }
+                    "39" => fg.clear(),
+                    "49" => bg.clear(),
+                    c if c.len() == 2 && (c.starts_with('3') || c.starts_with('9')) => {
+                        fg = c.to_string()
+                    }
+                    c if (c.len() == 2 && c.starts_with('4')) || c.starts_with("10") => {
+                        bg = c.to_string()
+                    }
+                    _ => {}
+                }
+                i += 1;
+            }
+        }
+        out.push(row);
+    }
+    out
+}
+
+/// The heatmap panel of the inspector's screen (top left: from its top border to its bottom
+/// one), cells with their colours.
+fn heatmap_panel(screen: &[Vec<Cell>]) -> Vec<Vec<Cell>> {
+    let top = screen
+        .iter()
+        .position(|r| r.first().is_some_and(|c| c.ch == '┌'))
+        .expect("a panel's top border");
+    let right = screen[top]
+        .iter()
+        .position(|c| c.ch == '┐')
+        .expect("its right corner");
+    let bottom = (top..screen.len())
+        .find(|&y| screen[y].first().is_some_and(|c| c.ch == '└'))
+        .expect("its bottom border");
+    screen[top..=bottom]
+        .iter()
+        .map(|r| r.iter().take(right + 1).cloned().collect())
+        .collect()
+}
+
+fn text_of(panel: &[Vec<Cell>]) -> String {
+    panel
+        .iter()
+        .map(|r| r.iter().map(|c| c.ch).collect::<String>() + "\n")
+        .collect()
+}
+
+/// The inspector in tmux: `.` makes the next action of the chunk the readout. The screen says
+/// which (the heatmap's title, the episode panel, the status line), and the heatmap, colours
+/// and all, is the one `print --readout` draws of that token from the file's reduced rows;
+/// `,` goes back to the file's readout and its colours. `open --readout` starts there.
+#[test]
+fn the_inspector_picks_an_action_of_the_chunk_as_the_readout() {
+    #[path = "common/tmux.rs"]
+    mod tmux;
+    if !tmux::available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = make(dir.path());
+    let n = 44;
+    add_reduced(&path, n - 1, &[n - 5, n - 4]);
+    keep_only(&path, &[]);
+    let (w, h) = (120u16, 40u16);
+    let printed = |readout: Option<&str>| {
+        let mut c = std::process::Command::new(tmux::bin());
+        c.arg("print").arg(&path).args([
+            "--width",
+            &w.to_string(),
+            "--height",
+            &h.to_string(),
+            "--color",
+            "always",
+        ]);
+        if let Some(r) = readout {
+            c.args(["--readout", r]);
+        }
+        let o = c
+            .env("ATTNSCOPE_COLOR_DEPTH", "truecolor")
+            .env("HDF5_USE_FILE_LOCKING", "FALSE")
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        heatmap_panel(&cells(&String::from_utf8_lossy(&o.stdout)))
+    };
+    let own = printed(None);
+    let action0 = printed(Some("action[0]"));
+    assert_ne!(own, action0, "another readout, other colours");
+    assert!(
+        action0.iter().flatten().any(|c| c.bg.starts_with("2;")),
+        "the heatmap's cells have 24-bit backgrounds"
+    );
+    let t = tmux::Tmux::start("readout", w, h, &tmux::shell());
+    let open = |extra: &str| {
+        format!(
+            "ATTNSCOPE_COLOR_DEPTH=truecolor HDF5_USE_FILE_LOCKING=FALSE '{}' open --graphics none \
+             {extra} '{}'",
+            tmux::bin(),
+            path.display()
+        )
+    };
+    t.command(&open(""));
+    t.wait_for("step    0/");
+    // The app's heatmap equals print's, once its timeline is drawn.
+    let wait_panel = |want: &[Vec<Cell>], what: &str| {
+        let deadline = std::time::Instant::now() + tmux::DEADLINE;
+        loop {
+            let got = heatmap_panel(&cells(&t.capture_colours()));
+            if got == want {
+                return;
+            }
+            if std::time::Instant::now() > deadline {
+                panic!(
+                    "{what}: the app's heatmap is not print's;\napp:\n{}\nprint:\n{}",
+                    text_of(&got),
+                    text_of(want)
+                );
+            }
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+    };
+    wait_panel(&own, "the file's readout");
+    let pane = t.capture();
+    assert!(pane.contains("readout (token 43, the file's)"), "{pane}");
+    t.send(&["."]);
+    let pane = t.wait_for("readout: action[0] (token 39, chunk action 0 of 4)");
+    assert!(
+        pane.contains("┌ action[0] · action → chefer·mean"),
+        "{pane}"
+    );
+    wait_panel(&action0, "action[0]");
+    t.send(&["."]);
+    t.wait_for("readout: action[1] (token 40, chunk action 1 of 4)");
+    t.send(&[","]);
+    t.wait_for("readout: action[0] (token 39");
+    t.send(&[","]);
+    t.wait_for("readout: readout (token 43, the file's)");
+    wait_panel(&own, "back to the file's readout");
+    // A token whose rows the file does not hold: said, not drawn as zeros.
+    t.send(&[".", ".", "."]);
+    t.wait_for("readout: action[2]");
+    t.wait_for("do not hold target action · method chefer · heads mean for readout action[2]");
+    t.send(&["q"]);
+    t.wait_gone("step    0/");
+    // open --readout starts at that token.
+    t.command(&open("--readout 'action[0]'"));
+    let pane = t.wait_for("step    0/");
+    assert!(pane.contains("┌ action[0] · action →"), "{pane}");
+    wait_panel(&action0, "open --readout action[0]");
+    t.send(&["q"]);
+    t.wait_gone("step    0/");
+    t.assert_shell_usable();
+}
+
+#[test]
+fn the_action_chunk_is_read_as_a_group_and_its_tokens_are_the_readouts_offered() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = make(dir.path());
+    let ep = open(&path);
+    let t = ep.tokens.as_ref().unwrap();
+    assert_eq!(t.chunk(), [39, 40, 41, 42]);
+    assert_eq!(analysis::readout_choices(&ep), [43, 39, 40, 41, 42]);
+    let (groups, of) = analysis::token_groups(t);
+    assert_eq!(groups[of[39]], "action");
+    assert!((39..43).all(|i| of[i] == of[39]));
+    assert_eq!(
+        analysis::readout_words(&ep).unwrap(),
+        "readout (token 43, the file's)"
+    );
+    let mut ep2 = open(&path);
+    analysis::set_readout(&mut ep2, "action[2]").unwrap();
+    assert_eq!(
+        analysis::readout_words(&ep2).unwrap(),
+        "action[2] (token 41, chunk action 2 of 4)"
+    );
+    drop((ep, ep2));
+    // Chunk tokens of no known modality are still one group.
+    {
+        let f = hdf5::File::open_rw(&path).unwrap();
+        let m = f.dataset("tokens/modality").unwrap();
+        let mut v: Vec<VarLenUnicode> = m.read_raw().unwrap();
+        for x in &mut v[39..43] {
+            *x = "other".parse().unwrap();
+        }
+        f.unlink("tokens/modality").unwrap();
+        f.new_dataset_builder()
+            .with_data(&v)
+            .create("tokens/modality")
+            .unwrap();
+    }
+    let ep = open(&path);
+    let (groups, of) = analysis::token_groups(ep.tokens.as_ref().unwrap());
+    assert_eq!(groups[of[40]], "action chunk");
+    assert!((39..43).all(|i| of[i] == of[39]));
+    drop(ep);
+    // A chunk index below -1 is refused, naming the dataset.
+    {
+        let f = hdf5::File::open_rw(&path).unwrap();
+        let mut v: Vec<i64> = f.dataset("tokens/chunk_index").unwrap().read_raw().unwrap();
+        v[39] = -2;
+        f.unlink("tokens/chunk_index").unwrap();
+        f.new_dataset_builder()
+            .with_data(&v)
+            .create("tokens/chunk_index")
+            .unwrap();
+    }
+    let e = episode::open_one(&path.to_string_lossy()).unwrap_err();
+    assert!(
+        e.to_string().contains("tokens/chunk_index") && e.to_string().contains("-2"),
+        "{e}"
+    );
+}

@@ -19,8 +19,10 @@ pub struct Shares {
 }
 
 /// The group a token belongs to: its camera for image tokens, its modality otherwise, with
-/// single-token modalities keeping the token's own label.
+/// single-token modalities keeping the token's own label; the tokens of a predicted action
+/// chunk (`tokens/chunk_index`) are one group (their modality's, or `action chunk`).
 pub fn token_groups(tokens: &Tokens) -> (Vec<String>, Vec<usize>) {
+    let in_chunk = |i: usize| tokens.chunk_index.get(i).is_some_and(|&k| k >= 0);
     let mut count: HashMap<(Modality, &str), usize> = HashMap::new();
     for i in 0..tokens.len() {
         *count
@@ -31,7 +33,12 @@ pub fn token_groups(tokens: &Tokens) -> (Vec<String>, Vec<usize>) {
     let mut of = Vec::with_capacity(tokens.len());
     for i in 0..tokens.len() {
         let key = (tokens.modality[i], tokens.camera[i].as_str());
-        let name = if count[&key] == 1 || tokens.modality[i] == Modality::Other {
+        let name = if in_chunk(i) {
+            match tokens.modality[i] {
+                Modality::Other => "action chunk".to_string(),
+                m => m.as_str().to_string(),
+            }
+        } else if count[&key] == 1 || tokens.modality[i] == Modality::Other {
             tokens.label[i].clone()
         } else if !tokens.camera[i].is_empty() {
             tokens.camera[i].clone()

@@ -28,8 +28,8 @@ pub use colour::{ramp_mix, ramp_position};
 pub use groups::{modality_shares, token_groups, Shares};
 pub use maps::{step_maps, StepMap, StepResult};
 pub use readout::{
-    chosen_target, main_targets, method_named, methods, query_labels, readout, readout_of,
-    set_readout, token_labels, Readout,
+    chosen_target, main_targets, method_named, methods, query_labels, readout, readout_choices,
+    readout_of, readout_words, set_readout, token_labels, Readout,
 };
 pub use step::{
     block_row, full_matrix, layer_attention, precomputed_rows, read_step, readout_row, step_row,

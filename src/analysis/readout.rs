@@ -104,6 +104,46 @@ pub fn set_readout(ep: &mut Episode, spec: &str) -> Result<usize, String> {
     Ok(i)
 }
 
+/// The tokens the inspector lets be the readout (`,` and `.`): the file's own readout, then
+/// the predicted action chunk's tokens in chunk order (FORMAT.md `tokens/chunk_index`: π0's 50
+/// action tokens), the file's readout not twice. One entry (or none): nothing to choose.
+pub fn readout_choices(ep: &Episode) -> Vec<usize> {
+    if ep.decoder_tokens.is_some() || ep.layout.is_none() {
+        return Vec::new();
+    }
+    let Some(t) = &ep.tokens else {
+        return Vec::new();
+    };
+    let chunk = t.chunk();
+    let mut v = Vec::with_capacity(chunk.len() + 1);
+    if !chunk.contains(&t.file_readout) {
+        v.push(t.file_readout);
+    }
+    v.extend(chunk);
+    v
+}
+
+/// The readout in words, for a screen: `action[3] (token 820, chunk action 3 of 50)`,
+/// `readout (token 867)`.
+pub fn readout_words(ep: &Episode) -> Option<String> {
+    let t = ep.tokens.as_ref()?;
+    let i = t.readout;
+    let label = token_labels(ep).get(i).cloned().unwrap_or_default();
+    let chunk = t.chunk();
+    let own = if i == t.file_readout {
+        ", the file's"
+    } else {
+        ""
+    };
+    Some(match chunk.iter().position(|&c| c == i) {
+        Some(k) => format!(
+            "{label} (token {i}, chunk action {k} of {}{own})",
+            chunk.len()
+        ),
+        None => format!("{label} (token {i}{own})"),
+    })
+}
+
 /// The labels of the rows of a full relevancy matrix: the decoder queries of an
 /// encoder-decoder model, the tokens otherwise.
 pub fn query_labels(ep: &Episode) -> Vec<String> {

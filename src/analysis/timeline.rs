@@ -379,22 +379,36 @@ fn scale(max: f64) -> f64 {
     }
 }
 
-/// Timelines computed once per (episode, target, params) and shared.
+/// Timelines computed once per (episode, readout, target, params) and shared.
 #[derive(Debug, Default)]
 pub struct Cache {
-    map: Mutex<HashMap<(String, String, Params), Arc<Timeline>>>,
+    map: Mutex<HashMap<CacheKey, Arc<Timeline>>>,
 }
+
+/// (address, readout token, target, params).
+type CacheKey = (String, Option<usize>, String, Params);
 
 impl Cache {
     pub fn new() -> Self {
         Self::default()
     }
     pub fn get(&self, ep: &Episode, target: &str, params: &Params) -> Option<Arc<Timeline>> {
-        let key = (ep.address.clone(), target.to_string(), *params);
+        let key = (
+            ep.address.clone(),
+            super::readout_of(ep),
+            target.to_string(),
+            *params,
+        );
         self.map.lock().ok()?.get(&key).cloned()
     }
+    /// Keeps `timeline`, computed from `ep` (with its readout).
     pub fn insert(&self, ep: &Episode, timeline: Timeline) -> Arc<Timeline> {
-        let key = (ep.address.clone(), timeline.target.clone(), timeline.params);
+        let key = (
+            ep.address.clone(),
+            super::readout_of(ep),
+            timeline.target.clone(),
+            timeline.params,
+        );
         let timeline = Arc::new(timeline);
         if let Ok(mut m) = self.map.lock() {
             m.insert(key, timeline.clone());

@@ -174,6 +174,10 @@ pub struct UiArgs {
     /// Where `s` saves the current screen's files.
     #[arg(long, default_value = "attnscope-export")]
     pub out: PathBuf,
+    /// Another token as the readout: its index, or its label (`action 3`: one action index of
+    /// π0's chunk); `,` and `.` change it in the app.
+    #[arg(long, value_name = "TOKEN")]
+    pub readout: Option<String>,
 }
 
 #[derive(Copy, Clone, Debug, ValueEnum)]

@@ -114,7 +114,7 @@ pub fn run(paths: &[String], ui: &UiArgs) -> Result<u8, Failure> {
     // decided.
     let setting = depth_setting(&theme(&ui.theme, ColorDepth::TrueColor)?)?;
     let keymap = keymap(ui.keymap.as_deref())?;
-    let (episodes, failed) = expand_failed(paths);
+    let (mut episodes, failed) = expand_failed(paths);
     for (path, why) in &failed {
         warn(&format!("{path}: {why}"));
     }
@@ -123,6 +123,18 @@ pub fn run(paths: &[String], ui: &UiArgs) -> Result<u8, Failure> {
             "nothing to open in {}",
             paths.join(" ")
         )));
+    }
+    if let Some(r) = &ui.readout {
+        // One episode: a readout it does not have is an error; several: each that has it.
+        let one = episodes.len() == 1;
+        for ep in episodes.iter_mut() {
+            if let Err(e) = attnscope::analysis::set_readout(ep, r) {
+                if one {
+                    return Err(usage(e));
+                }
+                warn(&format!("{}: {e}: its own readout is shown", ep.address));
+            }
+        }
     }
     // Asked of the terminal before the app reads its input.
     let detected = tui::caps::detect(&tui::caps::Options {

@@ -95,8 +95,15 @@ pub struct Tokens {
     pub patch: Vec<Option<(usize, usize)>>,
     pub patch_grid: Option<(usize, usize)>,
     pub step_offset: Vec<i64>,
-    /// The token whose row is explained.
+    /// The position of the token's action in a predicted action chunk (`tokens/chunk_index`: π0's
+    /// 50 action tokens, 0 = the first action), -1 for every other token (all -1 where the file
+    /// has none).
+    pub chunk_index: Vec<i64>,
+    /// The token whose row is explained (the file's, or another chosen: `--readout`, the
+    /// inspector's `,` and `.`).
     pub readout: usize,
+    /// The file's own readout (attr `readout`), whichever is chosen now.
+    pub file_readout: usize,
     /// `causal`, `none`, or absent.
     pub mask: Option<String>,
 }
@@ -107,6 +114,25 @@ impl Tokens {
     }
     pub fn is_empty(&self) -> bool {
         self.label.is_empty()
+    }
+    /// The tokens of the predicted action chunk, by their action's position in it
+    /// (`chunk_index`); where the file has no chunk index, its action tokens if there are
+    /// several. Empty: no chunk.
+    pub fn chunk(&self) -> Vec<usize> {
+        let mut v: Vec<usize> = (0..self.len())
+            .filter(|&i| self.chunk_index.get(i).is_some_and(|&k| k >= 0))
+            .collect();
+        if v.is_empty() {
+            v = (0..self.len())
+                .filter(|&i| self.modality[i] == Modality::Action)
+                .collect();
+            if v.len() < 2 {
+                v.clear();
+            }
+            return v;
+        }
+        v.sort_by_key(|&i| (self.chunk_index[i], i));
+        v
     }
 }
 

@@ -61,6 +61,10 @@ pub enum Action {
     ExpandToggle,
     /// The attention sinks left out of the heatmaps and shares (renormalised), or back.
     SinksToggle,
+    /// Another token as the readout: the next (previous) of the file's readout and the action
+    /// chunk's tokens.
+    ReadoutNext,
+    ReadoutPrev,
     TargetNext,
     /// Chefer and the rollouts: start one layer later (earlier).
     StartLayerNext,
@@ -174,7 +178,7 @@ impl std::fmt::Debug for Answer {
 
 impl Action {
     /// Every action with the name the keymap file uses (serde's kebab-case names).
-    pub const ALL: [(Action, &'static str); 56] = [
+    pub const ALL: [(Action, &'static str); 58] = [
         (Action::Quit, "quit"),
         (Action::Back, "back"),
         (Action::Help, "help"),
@@ -208,6 +212,8 @@ impl Action {
         (Action::BinToggle, "bin-toggle"),
         (Action::ExpandToggle, "expand-toggle"),
         (Action::SinksToggle, "sinks-toggle"),
+        (Action::ReadoutNext, "readout-next"),
+        (Action::ReadoutPrev, "readout-prev"),
         (Action::TargetNext, "target-next"),
         (Action::StartLayerNext, "start-layer-next"),
         (Action::StartLayerPrev, "start-layer-prev"),

@@ -358,6 +358,13 @@ impl Default for Keymap {
                             None,
                         ),
                         b(
+                            A::ReadoutNext,
+                            &["."],
+                            "readout: the next token of the action chunk",
+                            None,
+                        ),
+                        b(A::ReadoutPrev, &[","], "readout: the previous one", None),
+                        b(
                             A::TargetNext,
                             &["t"],
                             "next target (comparison screen)",

@@ -165,6 +165,9 @@ pub enum Done {
         address: String,
         key: TimelineKey,
         result: Result<Arc<Timeline>, String>,
+        /// The episode's reload count the job was sent at ([`Reloads`]): an answer for the
+        /// episode as it was before a reload (or another readout) is dropped.
+        generation: u64,
     },
     /// The episode's series, and its faithfulness evaluation and FiLM shares (read with
     /// them, once per opening).
@@ -413,6 +416,7 @@ fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, r
                     address,
                     key,
                     result,
+                    generation: sent_at,
                 }
             }
             Job::Series { ep } => {

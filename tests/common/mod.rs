@@ -270,7 +270,9 @@ pub fn baku_episode_with(steps: usize, nan_step: Option<usize>) -> Episode {
         patch: vec![None; 5],
         patch_grid: None,
         step_offset: vec![0; 5],
+        chunk_index: vec![-1; 5],
         readout: 4,
+        file_readout: 4,
         mask: Some("causal".into()),
     };
     let meta = vec![
@@ -531,7 +533,9 @@ pub fn patch_episode(steps: usize) -> Episode {
         patch,
         patch_grid: Some((4, 4)),
         step_offset: vec![0; n],
+        chunk_index: vec![-1; n],
         readout: n - 1,
+        file_readout: n - 1,
         mask: Some("causal".into()),
     };
     Episode {

@@ -123,6 +123,12 @@ impl Tmux {
         String::from_utf8_lossy(&o.stdout).into_owned()
     }
 
+    /// The pane with its colours and attributes (`capture-pane -e`: SGR escapes).
+    pub fn capture_colours(&self) -> String {
+        let o = self.run(&["capture-pane", "-p", "-e", "-t", "e2e"]);
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    }
+
     /// A tmux format of the pane (`#{alternate_on}`, `#{cursor_flag}`, ...).
     pub fn format(&self, f: &str) -> String {
         let o = self.run(&["display-message", "-p", "-t", "e2e", f]);

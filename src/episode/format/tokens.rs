@@ -110,6 +110,31 @@ pub(super) fn read_tokens(tree: &dyn Tree) -> Result<Tokens, EpisodeError> {
             v
         }
     };
+    let chunk_index = match shape_of(tree, "tokens/chunk_index")? {
+        None => vec![-1; n],
+        Some((shape, _)) => {
+            let v = read_ints(tree, "tokens/chunk_index")?;
+            if v.len() != n {
+                return Err(mismatch(
+                    tree,
+                    "tokens/chunk_index",
+                    &shape,
+                    "tokens/label",
+                    &[n],
+                    "one per token",
+                ));
+            }
+            if let Some(&bad) = v.iter().find(|&&k| k < -1) {
+                return Err(EpisodeError::invalid(
+                    file,
+                    "dataset '/tokens/chunk_index'",
+                    "a position in the chunk (0, 1, ...) or -1",
+                    bad.to_string(),
+                ));
+            }
+            v
+        }
+    };
     let readout = read_readout(tree, "tokens", n)?;
     let mask = tree
         .attr("tokens", "mask")?
@@ -121,7 +146,9 @@ pub(super) fn read_tokens(tree: &dyn Tree) -> Result<Tokens, EpisodeError> {
         patch,
         patch_grid,
         step_offset,
+        chunk_index,
         readout,
+        file_readout: readout,
         mask,
     })
 }

@@ -75,6 +75,16 @@ impl App {
             {
                 Some("this episode has no attention: no relevancy to change")
             }
+            A::ReadoutNext | A::ReadoutPrev => match ep {
+                None => Some("open an episode first"),
+                Some(e) if e.layout.is_none() => {
+                    Some("this episode has no attention: no readout to choose")
+                }
+                Some(e) if analysis::readout_choices(e).len() < 2 => Some(
+                    "one readout in this episode: no action chunk to choose from (FORMAT.md                      tokens/chunk_index)",
+                ),
+                _ => None,
+            },
             A::FirstSuccess => (ep.is_some_and(|e| e.first_success().is_none()))
                 .then_some("the goal is never achieved in this episode"),
             A::TargetNext => (self.main_targets().len() < 2)

@@ -211,6 +211,9 @@ impl App {
                     }
                 }
             }
+            Done::Timeline { generation, .. } if generation != self.worker.reloads.of(&address) => {
+                // Computed for the episode before a reload or another readout: asked again.
+            }
             Done::Timeline { key, result, .. } => match result {
                 Ok(timeline) => {
                     if self.choice.sinks_out && cache.sinks.is_none() {

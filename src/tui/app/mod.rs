@@ -43,6 +43,7 @@ pub use super::screens::inspect::PREFETCH;
 
 mod input;
 mod jobs;
+mod readout;
 mod sinks;
 mod update;
 

@@ -202,6 +202,8 @@ impl App {
             A::BinToggle => self.choice.columns = self.choice.columns.toggled(),
             A::ExpandToggle => self.choice.every_token = !self.choice.every_token,
             A::SinksToggle => self.toggle_sinks(),
+            A::ReadoutNext => self.switch_readout(true),
+            A::ReadoutPrev => self.switch_readout(false),
             // The comparison's.
             A::TargetNext | A::FaithToggle => {
                 let targets = self.main_targets().len();
@@ -457,6 +459,8 @@ impl App {
             self.say(format!("reload: {address} holds no episode now"));
             return;
         };
+        let mut ep = ep;
+        readout::carry_readout(&self.entries[idx], &mut ep);
         self.forget(&address);
         self.status.stale = false;
         self.entries[idx] = ep;
@@ -516,7 +520,8 @@ impl App {
             Ok(eps) => eps.into_iter().find(|e| e.address == ep.address),
             Err(_) => None, // in the middle of a write, say: the next look
         };
-        let Some(fresh) = fresh else { return };
+        let Some(mut fresh) = fresh else { return };
+        readout::carry_readout(&ep, &mut fresh);
         if fresh.steps < ep.steps && !fresh.is_complete() {
             return; // a partial view: keep what is shown
         }

@@ -6,6 +6,7 @@ use ratatui::buffer::Buffer;
 use ratatui::text::{Line, Span};
 
 use super::{heatmap_props, Ctx, Need};
+use crate::analysis;
 use crate::analysis::views::{self, OverlayScale, OverlaySource};
 use crate::episode::Episode;
 use crate::tui::action::Action;
@@ -264,11 +265,17 @@ pub fn episode_props<'a>(ctx: &Ctx<'a>) -> episode::EpisodeProps<'a> {
 fn draw_heatmaps(buf: &mut Buffer, areas: &Areas, ctx: &Ctx) {
     let params = ctx.choice.params;
     let targets = ctx.main_targets();
+    // Where another token can be the readout (an action of π0's chunk: `,` `.`), each title
+    // says whose row it explains.
+    let whose = (analysis::readout_choices(ctx.episode).len() > 1)
+        .then(|| analysis::readout(ctx.episode).map(|r| r.label))
+        .flatten();
     for ((panel, r), target) in areas.heatmaps.iter().zip(targets.iter()) {
-        let title = if target.is_empty() {
-            "no target".into()
-        } else {
-            format!("{target} →")
+        let title = match (&whose, target.is_empty()) {
+            (None, true) => "no target".into(),
+            (None, false) => format!("{target} →"),
+            (Some(w), true) => format!("{w} →"),
+            (Some(w), false) => format!("{w} · {target} →"),
         };
         let focused = Some(ctx.choice.focus) == *panel;
         let p = heatmap::HeatmapProps {

@@ -84,6 +84,12 @@ fn rows<'a>(th: &Theme, p: &EpisodeProps<'a>) -> Vec<Row<'a>> {
         None => format!("{} steps · no attention", ep.steps),
     };
     rows.push(("data", layout, th.text()));
+    // Where another token can be the readout (`,` `.`): which one the maps explain.
+    if crate::analysis::readout_choices(ep).len() > 1 {
+        if let Some(w) = crate::analysis::readout_words(ep) {
+            rows.push(("readout", format!("{w} · , . another"), th.accent()));
+        }
+    }
     // A recording that did not finish, or is being written.
     if let Some(line) = completeness_line(ep) {
         let (key, style) = if ep.is_live() {
