@@ -1008,7 +1008,23 @@ fn the_inspector_picks_an_action_of_the_chunk_as_the_readout() {
     // A token whose rows the file does not hold: said, not drawn as zeros.
     t.send(&[".", ".", "."]);
     t.wait_for("readout: action[2]");
-    t.wait_for("do not hold target action · method chefer · heads mean for readout action[2]");
+    // The heatmap panel's text, its lines joined (the message wraps).
+    let inner = |pane: &str| -> String {
+        pane.lines()
+            .map(|l| {
+                l.chars()
+                    .skip(1)
+                    .take_while(|&c| c != '│')
+                    .collect::<String>()
+            })
+            .collect()
+    };
+    t.wait_until("the heatmap to say what the file holds", |p| {
+        inner(p).contains(
+            "its reduced rows do not hold target action · method chefer · heads mean for \
+             readout action[2] (they hold: none for this readout)",
+        )
+    });
     t.send(&["q"]);
     t.wait_gone("step    0/");
     // open --readout starts at that token.
