@@ -10,6 +10,7 @@ ATTNSCOPE_REQUIRE_CORE=1.
 
 from __future__ import annotations
 
+import json
 import os
 
 import h5py
@@ -262,10 +263,53 @@ def test_bad_requests_are_refused_by_name(tmp_path):
         rec.stop_episode()
 
 
+def _attnscope():
+    """The attnscope binary ($ATTNSCOPE_BIN, else the repository's target/debug or release), or
+    None."""
+    env = os.environ.get("ATTNSCOPE_BIN")
+    if env:
+        return env
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    for kind in ("debug", "release"):
+        p = os.path.join(repo, "target", kind, "attnscope")
+        if os.access(p, os.X_OK):
+            return p
+    return None
+
+
+def _run(args):
+    """Exit code, stdout as JSON (None where it is not) and stdout + stderr."""
+    import subprocess
+    p = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    try:
+        out = json.loads(p.stdout)
+    except ValueError:
+        out = None
+    return p.returncode, out, p.stdout + p.stderr
+
+
 def test_a_reduced_recording_killed_at_random_moments_keeps_its_flushed_steps(tmp_path):
     """A reduced recording (worker thread, kept steps) killed by SIGKILL at random moments: the
     file opens with the steps it holds whole, each equal to a clean recording's, and the kept
-    entries it holds are the clean recording's."""
+    entries it holds are the clean recording's; attnscope (where the binary is built) reads it
+    cut to those steps and kept entries, said incomplete, its rows and a kept step's map the
+    clean recording's."""
+    import random
+    import signal
+    import time
+
+    # A fork of a process whose torch ran its thread pool hangs at its first parallel operation
+    # (GNU OpenMP, torch 2's wheels): one thread, for the reference as for the forks (a thread
+    # count of its own would change the policy's last bits).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _killed_at_random_moments(tmp_path)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _killed_at_random_moments(tmp_path):
     import random
     import signal
     import time
@@ -292,6 +336,26 @@ def test_a_reduced_recording_killed_at_random_moments_keeps_its_flushed_steps(tm
     seconds = time.monotonic() - t0
     rnd = random.Random(5)
     seen = []
+    exe = _attnscope()
+    rows_of = lambda p, *a: _run([exe, "relevancy", str(p), "--json", *a])  # noqa: E731
+    ref_rows = {a: rows_of(ref_path, *a)[1] for a in [("--readout", "3", "--method", "raw"), ()]} if exe else {}
+    ref_kept0 = rows_of(ref_path, "--readout", "3", "--heads", "max", "--step", "0")[1] if exe else None
+
+    def check_binary(path, t, kept):
+        code, info, err = _run([exe, "info", "--json", str(path)])
+        if t == 0:
+            assert code != 0 and "whole step" in err, (path, code, err)
+            return
+        assert code == 0, (path, err)
+        (e,) = info
+        assert e["steps"] == t and e["complete"] is False and e["kept"] == kept, (path, t, kept, e)
+        for a, want in ref_rows.items():
+            code, got, err = rows_of(path, *a)
+            assert code == 0, (path, a, err)
+            assert got["steps"] == want["steps"][:t], (path, a)
+        if kept and kept[0] == 0:
+            code, got, err = rows_of(path, "--readout", "3", "--heads", "max", "--step", "0")
+            assert code == 0 and got == ref_kept0, (path, err)
     with h5py.File(ref_path, "r") as ref:
         for trial in range(8):
             path = tmp_path / f"kill{trial}.h5"
@@ -316,4 +380,7 @@ def test_a_reduced_recording_killed_at_random_moments_keeps_its_flushed_steps(tm
                 np.testing.assert_array_equal(f["steps/kept"][:k], ref["steps/kept"][:k])
                 np.testing.assert_array_equal(f["steps/attn/self"][:k], ref["steps/attn/self"][:k])
                 np.testing.assert_array_equal(f["steps/grad/action/self"][:k], ref["steps/grad/action/self"][:k])
+                kept = [int(x) for x in f["steps/kept"][:k]]
+            if exe:
+                check_binary(path, t, kept)
     assert sum(1 for s in seen if s and s[0] > 0) >= 4, seen

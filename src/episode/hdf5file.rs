@@ -10,7 +10,7 @@ use ndarray::{ArrayD, IxDyn};
 
 use super::chunks::{Decoder, Elem, Out, Pipeline};
 use super::limits::check_size;
-use super::tree::{is_per_step, Attr, Dtype, Node, OpenState, Sel, Tree};
+use super::tree::{is_kept_axis, is_per_step, Attr, Dtype, Node, OpenState, Sel, Tree};
 use super::{format, Episode, EpisodeError, Floats};
 
 /// Opens an HDF5 episode file (FORMAT.md).
@@ -96,6 +96,9 @@ pub struct H5Tree {
     /// Per-step datasets look this many steps long ([`Tree::limit_steps`]); `usize::MAX`: as
     /// they are.
     limit: std::sync::atomic::AtomicUsize,
+    /// A reduced recording's datasets along its kept steps (`steps/kept`, the full tensors)
+    /// look this many entries long ([`Tree::limit_kept`]); `usize::MAX`: as the step limit.
+    kept_limit: std::sync::atomic::AtomicUsize,
     pub file_size: u64,
     /// When the file was last modified as it was opened: a reopen of a changed file is refused
     /// (its metadata no longer describes it) and the user told to reload; unless the file is
@@ -414,6 +417,7 @@ impl H5Tree {
             plans: Default::default(),
             state: std::sync::Mutex::new(state),
             limit: std::sync::atomic::AtomicUsize::new(usize::MAX),
+            kept_limit: std::sync::atomic::AtomicUsize::new(usize::MAX),
             file_size: meta.len(),
             modified: meta.modified().ok(),
             inode: Some((meta.dev(), meta.ino())),
@@ -426,6 +430,19 @@ impl H5Tree {
     fn step_limit(&self) -> Option<usize> {
         let l = self.limit.load(std::sync::atomic::Ordering::Relaxed);
         (l != usize::MAX).then_some(l)
+    }
+
+    /// The length dataset `path`'s first axis is cut to, if any: the kept entries a reduced
+    /// recording holds whole for its datasets along `steps/kept`, the steps for the others.
+    fn limit_of(&self, path: &str) -> Option<usize> {
+        if !is_per_step(path) {
+            return None;
+        }
+        let k = self.kept_limit.load(std::sync::atomic::Ordering::Relaxed);
+        if k != usize::MAX && is_kept_axis(path) {
+            return Some(k);
+        }
+        self.step_limit()
     }
 
     fn state(&self) -> OpenState {
@@ -562,10 +579,8 @@ impl H5Tree {
                 .map(|d| dtype_of(&d))
                 .unwrap_or_else(|e| Dtype::Other(format!("unreadable type: {e}")));
             let mut shape = ds.shape();
-            if let (Some(limit), Some(t)) = (self.step_limit(), shape.first_mut()) {
-                if is_per_step(path) {
-                    *t = (*t).min(limit);
-                }
+            if let (Some(limit), Some(t)) = (self.limit_of(path), shape.first_mut()) {
+                *t = (*t).min(limit);
             }
             return Ok(Node::Dataset { shape, dtype });
         }
@@ -640,8 +655,8 @@ impl H5Tree {
     {
         let mut shape = ds.shape();
         let mut selection = self.selection(path, &shape, sel)?;
-        if let (Sel::All, Some(limit)) = (sel, self.step_limit()) {
-            if is_per_step(path) && shape.first().is_some_and(|&t| t > limit) {
+        if let (Sel::All, Some(limit)) = (sel, self.limit_of(path)) {
+            if shape.first().is_some_and(|&t| t > limit) {
                 // The steps the file holds whole, not those a writer had begun.
                 shape[0] = limit;
                 let mut parts = vec![SliceOrIndex::from(0..limit)];
@@ -822,7 +837,7 @@ impl H5Tree {
         let Some(chunk) = ds.chunk() else {
             return Ok(fallback);
         };
-        if let (Some(limit), Some(t)) = (self.step_limit(), shape.first_mut()) {
+        if let (Some(limit), Some(t)) = (self.limit_of(path), shape.first_mut()) {
             *t = (*t).min(limit);
         }
         if shape.is_empty() || shape[0] == 0 || chunk.len() != shape.len() || chunk[0] == 0 {
@@ -853,7 +868,7 @@ impl H5Tree {
         };
         let chunk_steps = chunk[0];
         let n_chunks = shape[0].div_ceil(chunk_steps) * parts;
-        let limit = self.step_limit();
+        let limit = self.limit_of(path);
         let mut table: Vec<Option<ChunkLoc>> = vec![None; n_chunks];
         let mut odd = false;
         let file = self.handle()?;
@@ -1565,6 +1580,13 @@ impl Tree for H5Tree {
     fn limit_steps(&self, t: usize) {
         self.limit.store(t, std::sync::atomic::Ordering::Relaxed);
         // Shapes and plans looked up before were the datasets' own.
+        self.nodes.clear();
+        self.plans.clear();
+    }
+
+    fn limit_kept(&self, k: usize) {
+        self.kept_limit
+            .store(k, std::sync::atomic::Ordering::Relaxed);
         self.nodes.clear();
         self.plans.clear();
     }

@@ -223,6 +223,11 @@ pub trait Tree: Send + Sync + std::fmt::Debug {
     fn limit_steps(&self, t: usize) {
         let _ = t;
     }
+    /// From now on a reduced recording's datasets along its kept steps ([`is_kept_axis`]) are
+    /// `k` entries long: the kept entries a partial file holds whole, of steps it holds whole.
+    fn limit_kept(&self, k: usize) {
+        let _ = k;
+    }
     /// The file is shorter than it says: (its bytes, the bytes it says it has).
     fn cut(&self) -> Option<(u64, u64)> {
         None
@@ -246,6 +251,19 @@ pub enum OpenState {
 /// `frames/`.
 pub fn is_per_step(path: &str) -> bool {
     path.starts_with("steps/") || path.starts_with("frames/")
+}
+
+/// Whether `path` names, in a reduced recording (FORMAT.md `steps/reduced`), a dataset along
+/// its kept steps rather than its steps: `steps/kept` and the full tensors (`steps/attn/*`,
+/// `steps/grad/<target>/{self,encoder,decoder,cross}`), one entry per kept step.
+pub fn is_kept_axis(path: &str) -> bool {
+    path == "steps/kept"
+        || path.starts_with("steps/attn/")
+        || (path.starts_with("steps/grad/")
+            && matches!(
+                path.rsplit('/').next(),
+                Some("self" | "encoder" | "decoder" | "cross")
+            ))
 }
 
 /// Joins tree paths.

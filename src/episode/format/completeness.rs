@@ -4,7 +4,7 @@
 //! never wrote, worked out as the recorder works them out.
 
 use super::super::checks::{target_warnings, TargetSteps};
-use super::super::tree::{is_per_step, join, Node, OpenState, Sel, Tree};
+use super::super::tree::{is_kept_axis, is_per_step, join, Node, OpenState, Sel, Tree};
 use super::super::{EpisodeError, Incomplete, MetaValue, Target};
 use super::meta_value;
 
@@ -39,8 +39,16 @@ pub(super) fn read_completeness(
     per_step_datasets(tr, "frames", 0, &mut sets)?;
     let mut whole = usize::MAX;
     let mut longest: Option<(String, usize)> = None;
+    // A reduced recording's full tensors and `steps/kept` run along its kept steps, not its
+    // steps: the kept entries held whole, counted apart.
+    let reduced = tr.node("steps/reduced")? == Node::Group;
+    let mut kept_whole = usize::MAX;
     for p in &sets {
         let (extent, stored) = tr.stored_steps(p)?;
+        if reduced && is_kept_axis(p) {
+            kept_whole = kept_whole.min(stored);
+            continue;
+        }
         whole = whole.min(stored);
         if longest.as_ref().is_none_or(|(_, n)| extent > *n) {
             longest = Some((p.clone(), extent));
@@ -79,6 +87,19 @@ pub(super) fn read_completeness(
         ));
     }
     tr.limit_steps(whole);
+    if kept_whole != usize::MAX {
+        // The kept entries stored whole, and of those the ones of steps held whole (a kept
+        // step's entry is written with its step, which may be the step in progress).
+        tr.limit_kept(kept_whole);
+        let k = match tr.node("steps/kept")? {
+            Node::Dataset { .. } => super::checks::read_ints(tr, "steps/kept")?
+                .iter()
+                .take_while(|&&s| s >= 0 && (s as usize) < whole)
+                .count(),
+            _ => kept_whole,
+        };
+        tr.limit_kept(k);
+    }
     let partial = longest.filter(|(_, n)| *n > whole);
     if complete == Some(true) && partial.is_none() && cut.is_none() {
         return Ok(None); // a writer that had closed it, and every step there
