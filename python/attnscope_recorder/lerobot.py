@@ -74,7 +74,7 @@ from .writer import Tokens
 
 IMAGE_PREFIX = "observation.images."
 STATE_KEY = "observation.state"
-POLICIES = ("act",)
+POLICIES = ("act", "smolvla")
 
 
 def _name(policy: Any) -> str:
@@ -205,6 +205,10 @@ def _config_meta(policy: nn.Module) -> Dict[str, Any]:
                           "shape": [int(x) for x in getattr(f, "shape", ())]}
     if feats:
         out["lerobot_features"] = json.dumps(feats)
+    if out["lerobot_policy"] == "smolvla":
+        from .lerobot_smolvla import config_meta
+
+        out.update(config_meta(policy))
     return out
 
 
@@ -258,7 +262,7 @@ class LeRobotRecorder(Recorder):
     attached. See the module docstring."""
 
     def __init__(self, policy: Any, extra_targets: Optional[Mapping[str, Any]] = None,
-                 extra_series: Optional[Mapping[str, Any]] = None, **options: Any):
+                 extra_series: Optional[Mapping[str, Any]] = None, flow: Any = "last", **options: Any):
         name = _name(policy)
         if name not in POLICIES:
             raise RecorderError(f"LeRobot policy {name!r} ({type(policy).__name__}) is not recorded by this adapter; "
@@ -266,21 +270,62 @@ class LeRobotRecorder(Recorder):
         if not isinstance(policy, nn.Module) or not hasattr(policy, "select_action"):
             raise RecorderError(f"{type(policy).__name__} is not a LeRobot policy module with select_action")
         self.policy = policy
-        self.layout = ActLayout(policy)
+        self.kind = name
         b = int(options.get("batch_index", 0))
-        parts = act_targets(policy, b)
+        self._deferred: Optional[Dict[str, Any]] = None
+        flow_cap = None
+        if name == "act":
+            if flow != "last":
+                raise RecorderError("flow= is SmolVLA's (which flow step's action attention is recorded); ACT has none")
+            if options.get("reduce"):
+                raise RecorderError("reduce= with ACT: a reduced recording (FORMAT.md steps/reduced) is for "
+                                    "single-stream attention, and ACT's is encoder-decoder (attn/encoder, decoder, "
+                                    "cross); ACT's steps are small (0.33 MB a call at chunk 100): record them whole")
+            self.layout: Any = ActLayout(policy)
+            parts = act_targets(policy, b)
+            layers: Any = act_layers(policy)
+            options.setdefault("tokens", self.layout.tokens())
+            kw: Dict[str, Any] = dict(taps=parts["taps"], entry=policy.model)
+        else:
+            from . import lerobot_smolvla as sv
+
+            sv.check_supported(policy)
+            for k in ("replay", "token_mask", "token_positions", "taps", "spatial", "film", "entry", "capture"):
+                if options.get(k):
+                    raise RecorderError(f"{k}= is not offered for SmolVLA by this adapter (its capture is its own: "
+                                        "lerobot_smolvla.py)")
+            self.layout = None          # made at the episode's first call, from its batch
+            flow_cap = sv.FlowCapture(policy, [], flow)
+            parts = sv.targets(policy, flow_cap, b)
+            layers = {"self": sv.layer_paths(policy)}
+            kw = dict(entry=policy.model, entry_method="sample_actions", token_mask=self._smolvla_mask)
         targets = list(parts["targets"])
         if extra_targets:
             from .targets import as_targets
 
             targets += as_targets(extra_targets)
         series = dict(parts["series"], **dict(extra_series or {}))
-        options.setdefault("tokens", self.layout.tokens())
-        super().__init__(policy, act_layers(policy), targets, series=series, taps=parts["taps"],
-                         entry=policy.model, **options)
+        super().__init__(policy, layers, targets, series=series, **kw, **options)
+        if flow_cap is not None:
+            flow_cap.layers = list(self.layers)
+            self.capture = flow_cap
+        self._flow = flow_cap
         self._env_step = -1
         self._called = False
         self._policy_action: Optional[np.ndarray] = None
+
+    def _smolvla_mask(self, out: Any) -> Any:
+        """SmolVLA's token mask of the step: the model's own prefix pad masks (language padding,
+        empty cameras, prefix padding) of the recorded element, then the action tokens (all
+        present); the call's token counts checked against the episode's layout first."""
+        cap = self._flow
+        if cap.pad is None:
+            raise RecorderError("SmolVLA: embed_prefix did not run in the call")
+        pad = cap.pad[self.batch_index].detach().to(torch.bool)
+        q = int(cap.actions[0].shape[-2])
+        if self.layout is not None:
+            self.layout.check_call(int(pad.shape[0]) + q, q)
+        return torch.cat([pad, torch.ones(q, dtype=torch.bool, device=pad.device)])
 
     def attach(self) -> "LeRobotRecorder":
         if self.attached:
@@ -291,13 +336,14 @@ class LeRobotRecorder(Recorder):
 
         def select_action(batch, *args, **kwargs):
             before = self.steps_recorded
+            self._before_call(batch)
             self._env_step += 1
             # lerobot-eval calls select_action under torch.inference_mode(): the recorded step
             # needs autograd, so inference mode is off inside (the values are the same).
             with torch.inference_mode(False):
                 out = real(_plain(batch), *args, **kwargs)
             self._called = self.steps_recorded > before
-            if self._called:
+            if self._called and self.kind == "act":
                 self._check_step()
             if self._called and isinstance(out, torch.Tensor):
                 self._policy_action = _row(out, self.batch_index).astype(np.float32)
@@ -325,18 +371,63 @@ class LeRobotRecorder(Recorder):
             f"has {self.layout.n} and {self.layout.q} (cameras {cams or 'none'}, feature grid "
             f"{self.layout.grid}): the images given are not the shape config.image_features says")
 
+    def _before_call(self, batch: Any) -> None:
+        """SmolVLA: the episode's file is opened at its first call, whose batch gives the token
+        layout (the language pieces); a later call's language must be the episode's."""
+        if self.kind != "smolvla" or not isinstance(batch, Mapping):
+            return
+        from . import lerobot_smolvla as sv
+
+        b = self.batch_index
+        if self._deferred is not None:
+            d, self._deferred = self._deferred, None
+            self.layout = sv.SmolVLALayout(self.policy, batch, b)
+            super().begin_episode(d.pop("path"), tokens=self.layout.tokens(), **d)
+        elif self.writer is not None and self.layout is not None:
+            self.layout.check_batch(batch, b)
+
     def detach(self) -> None:
         vars(self.policy).pop("select_action", None)
+        self._deferred = None
         super().detach()
 
     def begin_episode(self, path: str, tokens: Any = None, meta: Optional[Mapping[str, Any]] = None,
                       names: Optional[Mapping[str, Sequence[str]]] = None, frames_origin: Any = "upper",
-                      kind: Optional[str] = None, attn_dtype: Any = np.float32, **writer: Any):
-        m = dict(_config_meta(self.policy), **dict(meta or {}))
+                      kind: Optional[str] = None, attn_dtype: Any = None, **writer: Any):
+        """Opens the episode file. ACT: at once (its layout is the config's). SmolVLA: at the
+        policy's first call in the episode (the layout needs the batch's language tokens), unless
+        `tokens` are given; returns None then."""
+        if self._deferred is not None:
+            raise RecorderError(f"an episode is open ({self._deferred['path']}); end it first")
+        m = _config_meta(self.policy)
+        if self._flow is not None:
+            f = self._flow
+            m["smolvla_flow_step"] = (f"{f.flow} of {f.num_steps} (flow time {1 - f.flow / f.num_steps:.3g}): the "
+                                      "action tokens' rows; the prefix tokens' rows from the prefix pass")
+        m.update(dict(meta or {}))
+        if attn_dtype is None and self.reduce is None:
+            attn_dtype = np.float32
         self._env_step = -1
         self._called = False
-        return super().begin_episode(path, tokens=tokens, meta=m, names=names, frames_origin=frames_origin,
-                                     kind=kind, attn_dtype=attn_dtype, **writer)
+        args = dict(meta=m, names=names, frames_origin=frames_origin, kind=kind, attn_dtype=attn_dtype, **writer)
+        if self.kind == "smolvla" and tokens is None:
+            if self.writer is not None:
+                raise RecorderError(f"an episode is open ({self.writer.path}); end it first")
+            self._deferred = dict(path=path, **args)
+            return None
+        return super().begin_episode(path, tokens=tokens, **args)
+
+    def end_episode(self) -> Optional[str]:
+        """Closes the episode; SmolVLA's episode with no call of the model (no file opened):
+        None, nothing written."""
+        if self.writer is None and self._deferred is not None:
+            self._deferred = None
+            return None
+        return super().end_episode()
+
+    def stop_episode(self, exc: Optional[BaseException] = None, reason: Optional[str] = None) -> Optional[str]:
+        self._deferred = None
+        return super().stop_episode(exc, reason)
 
     def log(self, observation: Optional[Mapping[str, Any]] = None,
             frames: Optional[Mapping[str, np.ndarray]] = None, t: Optional[int] = None, **series: Any) -> None:

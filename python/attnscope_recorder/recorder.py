@@ -70,6 +70,8 @@ class Recorder:
     taps: {name: "module.path"} (its output) or {name: ("module.path", "input" | "output")}:
         inner tensors handed to two-parameter target and series functions.
     entry: the module (or its path) whose call is one step; the model by default.
+    entry_method: the entry's method whose call is one step ("forward" by default; LeRobot's
+        SmolVLA samples its actions by `model.sample_actions`, not its training `forward`).
     capture: "auto", "input", "output" or "mha" (see `capture.hooks`).
     heads: the head count, for modules whose probabilities are [B*H, N, N].
     batch_index: the batch element recorded (a rollout has batch 1).
@@ -126,6 +128,7 @@ class Recorder:
         token_mask: Optional[Callable[..., Any]] = None,
         reduce: Union[None, bool, Reduce, Mapping[str, Any]] = None,
         reductions: Union[bool, str] = False,
+        entry_method: str = "forward",
     ):
         self.model = as_module(model)
         self.targets: List[Target] = as_targets(targets)
@@ -135,6 +138,9 @@ class Recorder:
         elif isinstance(entry, str):
             entry = find_module(self.model, entry, "entry")
         self.entry = entry
+        if not isinstance(entry_method, str) or not callable(getattr(entry, entry_method, None)):
+            raise RecorderError(f"entry_method {entry_method!r}: {type(entry).__name__} has no such method")
+        self.entry_method = entry_method
         self.heads = heads
         self.batch_index = batch_index
         self.tokens = tokens
@@ -241,9 +247,9 @@ class Recorder:
         self.inner.detach()
         if self.replay_tap is not None:
             self.replay_tap.detach()
-        self.entry.__dict__.pop("forward", None)
+        self.entry.__dict__.pop(self.entry_method, None)
         if self._orig_entry_forward is not None:
-            self.entry.forward = self._orig_entry_forward
+            setattr(self.entry, self.entry_method, self._orig_entry_forward)
         self.attached = False
 
     def __enter__(self) -> "Recorder":
@@ -261,8 +267,8 @@ class Recorder:
 
     def _wrap_entry(self) -> None:
         e = self.entry
-        self._orig_entry_forward = e.__dict__.get("forward")
-        inner = e.forward
+        self._orig_entry_forward = e.__dict__.get(self.entry_method)
+        inner = getattr(e, self.entry_method)
         if self.replay_module is e:
             self._replay_sig = _signature(inner)
         elif self.replay_tap is not None:
@@ -322,7 +328,7 @@ class Recorder:
                     mha_backend.set_fastpath_enabled(fast)
             return out if grad_was else detach(out)
 
-        e.forward = forward
+        setattr(e, self.entry_method, forward)
 
     @contextlib.contextmanager
     def outer_step(self):
@@ -360,6 +366,16 @@ class Recorder:
             return p.view(b, self.heads, *p.shape[1:])[self.batch_index]
         raise RecorderError(f"{l.name}: attention of shape {tuple(p.shape)}, expected [B, H, N, N]")
 
+    def _assemble(self, parts: Sequence[torch.Tensor]) -> List[torch.Tensor]:
+        """Each layer's attention (or gradient) of the recorded batch element, [H, N, N], from the
+        tensors the capture differentiates: one per layer, or, for a capture whose layers run
+        several times a step (LeRobot's SmolVLA: the prefix pass and the flow steps), what its
+        `assemble` makes of its parts."""
+        assemble = getattr(self.capture, "assemble", None)
+        if assemble is not None:
+            return assemble(parts, self.batch_index)
+        return [self._shape(l, p) for l, p in zip(self.layers, parts)]
+
     def _positions(self, n: int) -> Optional[List[int]]:
         if self.token_positions is None:
             return None
@@ -390,7 +406,7 @@ class Recorder:
             )
         caps = self.capture.tensors()
         taps = self.taps.read() if self.taps else {}
-        attn = [self._shape(l, p) for l, p in zip(self.layers, caps)]
+        attn = self._assemble(caps)
         replay = self._replay_step(out, call, taps) if self.replay_module is not None else None
         grads: Dict[str, List[torch.Tensor]] = {}
         values: Dict[str, float] = {}
@@ -408,10 +424,8 @@ class Recorder:
             values[t.name] = float(y.detach())
             last = j == len(self.targets) - 1
             g = torch.autograd.grad(y, need, retain_graph=keep_graph or not last, allow_unused=True)
-            grads[t.name] = [
-                self._shape(l, torch.zeros_like(p) if gi is None else gi)
-                for l, p, gi in zip(self.layers, caps, g[: len(caps)])
-            ]
+            grads[t.name] = self._assemble([torch.zeros_like(p) if gi is None else gi
+                                            for p, gi in zip(caps, g[: len(caps)])])
             if red_t:
                 layer_tokens[f"gxi/{t.name}"] = self.reductions.gxi_of(
                     list(g[len(caps) + len(inner_t):]), self.batch_index)
