@@ -19,8 +19,8 @@
 #     lerobot 0.4.4 and 0.3.3, over Debian's torch; $ATTNSCOPE_LEROBOT_VENV to put it elsewhere)
 #     and `cargo test --test lerobot_written`: LeRobot datasets written by LeRobot's own code,
 #     read back by attnscope. ATTNSCOPE_LEROBOT=0 skips it.
-#  5. (after 3, in python/lerobot_policy_tests.sh) LeRobot's policies recorded: tests/test_lerobot_act.py  not in the stamp
-#     in the venv of python/lerobot_policy_venv.sh, over 3's torch 2. ATTNSCOPE_LEROBOT_POLICY=0 skips it.  not in the stamp
+#  5. (after 3, in python/lerobot_policy_tests.sh) LeRobot's policies recorded: tests/test_lerobot_act.py and  not in the stamp
+#     tests/test_lerobot_smolvla.py in the venv of python/lerobot_policy_venv.sh, over 3's torch 2. ATTNSCOPE_LEROBOT_POLICY=0 skips it.  not in the stamp
 #
 # Idempotent: each venv is stamped with a hash of this file and pyproject.toml (the lines that
 # end in "not in the stamp", which say which tests run, left out); a second run installs

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # python/ci.sh part 5: LeRobot's policies recorded by attnscope_recorder.lerobot. Makes (or
 # reuses) the venv of python/lerobot_policy_venv.sh, layered over the torch 2 venv of ci.sh
-# part 3 (no other torch), and runs tests/test_lerobot_act.py in it: LeRobot's ACTPolicy at
-# random initialisation in lerobot_eval.rollout on LeRobot's PushT env. It installs nothing into
+# part 3 (no other torch), and runs tests/test_lerobot_act.py and tests/test_lerobot_smolvla.py in
+# it: LeRobot's ACTPolicy and SmolVLAPolicy at random initialisation, in select_action and in
+# lerobot_eval.rollout on LeRobot's PushT env. It installs nothing into
 # ci.sh's venvs (so ci.sh's stamp leaves it out). ATTNSCOPE_LEROBOT_POLICY=0 skips it.
 #
 #   bash python/lerobot_policy_tests.sh TORCH2_VENV [pytest args...]
@@ -21,5 +22,5 @@ fi
 start=$(date +%s)
 LPY="$(bash "$HERE/lerobot_policy_venv.sh" "" "$VENV2")"
 cd "$HERE"
-"$LPY" -m pytest -q -rs -p no:cacheprovider tests/test_lerobot_act.py "$@"
+"$LPY" -m pytest -q -rs -p no:cacheprovider tests/test_lerobot_act.py tests/test_lerobot_smolvla.py "$@"
 echo "ci.sh: part 5 (LeRobot's policies) took $(( $(date +%s) - start )) s" >&2

@@ -7,7 +7,8 @@
 # on the torch 2.15 there; Debian's torch 1.13 lacks torch.optim.lr_scheduler.LRScheduler, which
 # lerobot's policy configs import), and the packages lerobot's policies and lerobot_eval import,
 # with PushT (gym-pusht, pymunk, pygame, headless OpenCV: a real LeRobot env that renders without
-# a display or a system GL library).
+# a display or a system GL library), and what lerobot's smolvla extra adds (transformers 4.57,
+# num2words, safetensors: SmolVLA's VLM is transformers' SmolVLM, built from a local config).
 #
 #   bash python/lerobot_policy_venv.sh [VENV [TORCH2_VENV]]
 #     VENV default $ATTNSCOPE_LEROBOT_POLICY_VENV, else $REPO/.venv-lerobot-policy;
@@ -43,11 +44,12 @@ if [ ! -x "$VP/bin/python" ] || [ ! -f "$stamp" ]; then
     "diffusers>=0.30,<0.36" "accelerate>=1.10,<2" "draccus==0.10.0" "imageio[ffmpeg]>=2.34,<3" \
     "av>=15,<16" "jsonlines>=4,<5" "pyserial>=3.5,<4" "deepdiff>=7.0.1,<9" "termcolor>=2.4,<4" \
     "gymnasium>=1.1.1,<2" "opencv-python-headless>=4.9,<4.13" "pygame>=2.5.2,<2.7" "pymunk>=6.6,<7" \
-    "shapely>=2.0.3,<3"
+    "shapely>=2.0.3,<3" "transformers>=4.57.1,<5" "num2words>=0.5.14,<0.6" "safetensors>=0.4.3,<1"
   # PushT without its opencv-python (which needs the system's libGL.so.1): the headless build
   # lerobot itself asks for serves its cv2 calls.
   "$VP/bin/python" -m pip install "${PIP_Q[@]}" --no-deps "gym-pusht==0.1.8"
   "$VP/bin/python" -c "import lerobot.scripts.lerobot_eval, lerobot.policies.act.modeling_act, gym_pusht" >&2
+  "$VP/bin/python" -c "import lerobot.policies.smolvla.modeling_smolvla, num2words" >&2
   touch "$stamp"
   echo "lerobot_policy_venv.sh: made $VP in $(( $(date +%s) - start )) s" >&2
 fi
