@@ -488,8 +488,10 @@ def record_rollout(env: Any, policy: Any, path: str, preprocessor: Any, postproc
     `lerobot.scripts.lerobot_eval.rollout` from the installed lerobot) with the policy recorded
     into `path`, element `batch_index` of the batch. `env` is a gymnasium vector env as
     lerobot-eval makes them; the env pre/postprocessors default to identity pipelines. The
-    environment side of each step (frames, state, executed action, reward, success) is taken from
-    the env as rollout steps it. Returns rollout's own dict."""
+    environment side of each step is taken as rollout steps the env: the frames and the state
+    from the observation the env preprocessor returned (what the policy's preprocessor gets:
+    LIBERO's images as LeRobot turns them, its flattened state), the executed action, reward and
+    success from the env's step. Returns rollout's own dict."""
     from lerobot.processor import PolicyProcessorPipeline
 
     if rollout is None:
@@ -504,6 +506,15 @@ def record_rollout(env: Any, policy: Any, path: str, preprocessor: Any, postproc
     b = rec.batch_index
     last: Dict[str, Any] = {}
     real_step, real_reset = env.step, env.reset
+    real_env_pre = env_preprocessor
+
+    def env_pre(observation):
+        # What rollout hands the policy's preprocessor: the env's observation as LeRobot's
+        # preprocess_observation and the env's own processors made it (LIBERO's: the images
+        # turned 180 degrees, the state flattened), before the policy normalises it.
+        out = real_env_pre(observation)
+        last["seen"] = out
+        return out
 
     def reset(*args, **kwargs):
         obs, info = real_reset(*args, **kwargs)
@@ -511,7 +522,8 @@ def record_rollout(env: Any, policy: Any, path: str, preprocessor: Any, postproc
         return obs, info
 
     def step(action):
-        obs_before = last.get("obs")
+        seen = last.pop("seen", None)
+        obs_before = seen if isinstance(seen, Mapping) else last.get("obs")
         out = real_step(action)
         obs, reward, terminated, truncated, info = out
         success = False
@@ -530,7 +542,7 @@ def record_rollout(env: Any, policy: Any, path: str, preprocessor: Any, postproc
         with rec:
             rec.begin_episode(path, meta=meta)
             try:
-                result = rollout(env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor,
+                result = rollout(env, policy, env_pre, env_postprocessor, preprocessor, postprocessor,
                                  seeds=seeds, return_observations=return_observations,
                                  render_callback=render_callback)
             except BaseException as e:

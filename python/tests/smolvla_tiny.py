@@ -24,7 +24,7 @@ import torch
 SPECIAL = ["<unk>", "<pad>", "<|im_start|>", "<end_of_utterance>", "<fake_token_around_image>", "<image>",
            "<global-img>"]
 WORDS = ("push the block to the target pick up put a bowl on plate open drawer top of cabinet and "
-         "black in basket").split()
+         "black in basket alphabet soup place it").split()
 IMAGE = 64
 PATCH = 8
 SCALE = 2
