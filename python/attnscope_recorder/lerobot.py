@@ -262,7 +262,8 @@ class LeRobotRecorder(Recorder):
     attached. See the module docstring."""
 
     def __init__(self, policy: Any, extra_targets: Optional[Mapping[str, Any]] = None,
-                 extra_series: Optional[Mapping[str, Any]] = None, flow: Any = "last", **options: Any):
+                 extra_series: Optional[Mapping[str, Any]] = None, flow: Any = "last",
+                 reduce_actions: bool = False, **options: Any):
         name = _name(policy)
         if name not in POLICIES:
             raise RecorderError(f"LeRobot policy {name!r} ({type(policy).__name__}) is not recorded by this adapter; "
@@ -310,6 +311,10 @@ class LeRobotRecorder(Recorder):
             flow_cap.layers = list(self.layers)
             self.capture = flow_cap
         self._flow = flow_cap
+        if reduce_actions and (self.reduce is None or name != "smolvla"):
+            raise RecorderError("reduce_actions=True: the action tokens as extra readouts of a reduced recording "
+                                "(reduce=...) of SmolVLA")
+        self._reduce_actions = bool(reduce_actions)
         self._env_step = -1
         self._called = False
         self._policy_action: Optional[np.ndarray] = None
@@ -382,6 +387,9 @@ class LeRobotRecorder(Recorder):
         if self._deferred is not None:
             d, self._deferred = self._deferred, None
             self.layout = sv.SmolVLALayout(self.policy, batch, b)
+            if self._reduce_actions:
+                lay = self.layout
+                self.reduce.extra_readouts = [lay.prefix + k for k in range(lay.q) if lay.prefix + k != lay.readout]
             super().begin_episode(d.pop("path"), tokens=self.layout.tokens(), **d)
         elif self.writer is not None and self.layout is not None:
             self.layout.check_batch(batch, b)

@@ -6,7 +6,12 @@ from the installed lerobot), run unchanged, with each of its rollouts recorded b
         --policy.path=outputs/train/act_pusht/checkpoints/last/pretrained_model \\
         --env.type=pusht --eval.n_episodes=10 --eval.batch_size=1 --policy.device=cpu
 
-Every argument but `--record-dir` and `--record-batch-index` goes to lerobot-eval as it is (its
+`--record-reduce` records SmolVLA's steps reduced (FORMAT.md `steps/reduced`: every readout
+row attnscope offers, the other action tokens as extra readouts, by attnscope_core; about 0.6 MB
+a call at SmolVLA's real size with two cameras, against 74 MB of float16 tensors),
+`--record-keep K` keeping every K-th call's full tensors beside them.
+
+Every argument but the `--record-*` ones goes to lerobot-eval as it is (its
 draccus flags, its `--output_dir`, videos and `eval_info.json`). lerobot-eval runs its episodes
 in batches of `--eval.batch_size` environments, one `rollout()` per batch: each rollout is one
 file, `rec/episode_<k>.h5` (k counts the rollouts from 0, over every task), recording batch
@@ -41,7 +46,8 @@ def _task(env: Any, b: int) -> Optional[str]:
     return None
 
 
-def recorded_rollout(real: Any, out_dir: str, batch_index: int, env_type: Optional[str]):
+def recorded_rollout(real: Any, out_dir: str, batch_index: int, env_type: Optional[str],
+                     options: Optional[dict] = None):
     """A stand-in for lerobot_eval.rollout (same signature) that records each call into
     `out_dir/episode_<k>.h5` through `lerobot.record_rollout`, running `real` inside."""
     counter = itertools.count()
@@ -65,9 +71,21 @@ def recorded_rollout(real: Any, out_dir: str, batch_index: int, env_type: Option
         return lr.record_rollout(env, policy, path, preprocessor, postprocessor, env_preprocessor,
                                  env_postprocessor, seeds=seeds, meta=meta, rollout=real,
                                  return_observations=return_observations, render_callback=render_callback,
-                                 batch_index=batch_index)
+                                 batch_index=batch_index, **_options(options))
 
     return rollout
+
+
+def _options(options: Optional[dict]) -> dict:
+    """The recorder's options for one rollout (a reduced recording's Reduce is per episode: its
+    extra readouts are set from the episode's layout)."""
+    out = dict(options or {})
+    if out.get("reduce") is not None:
+        from .reduce import Reduce
+
+        out["reduce"] = Reduce(**out["reduce"])
+        out["reduce_actions"] = True
+    return out
 
 
 def _env_type(args: List[str]) -> Optional[str]:
@@ -87,8 +105,15 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--record-dir", required=True, help="where the episode files go (episode_<k>.h5)")
     ap.add_argument("--record-batch-index", type=int, default=0,
                     help="which env of each batch is recorded (default 0)")
+    ap.add_argument("--record-reduce", action="store_true",
+                    help="SmolVLA: reduced steps (every readout row, the action tokens as extra readouts)")
+    ap.add_argument("--record-keep", type=int, default=0,
+                    help="with --record-reduce: keep every K-th call's full tensors too (default none)")
     ap.add_argument("--record-help", action="help", help="this help (lerobot-eval's: --help)")
     ours, rest = ap.parse_known_args(argv)
+    if ours.record_keep and not ours.record_reduce:
+        raise UsageError("--record-keep is for --record-reduce")
+    options = {"reduce": {"keep": ours.record_keep or None}} if ours.record_reduce else None
     try:
         from lerobot.scripts import lerobot_eval
     except ImportError as e:
@@ -96,7 +121,7 @@ def main(argv: Optional[List[str]] = None) -> int:
                          "makes a venv where it does") from e
     os.makedirs(ours.record_dir, exist_ok=True)
     real = lerobot_eval.rollout
-    lerobot_eval.rollout = recorded_rollout(real, ours.record_dir, ours.record_batch_index, _env_type(rest))
+    lerobot_eval.rollout = recorded_rollout(real, ours.record_dir, ours.record_batch_index, _env_type(rest), options)
     saved = sys.argv
     sys.argv = ["lerobot-eval", *rest]   # draccus (and its --policy.path) read sys.argv
     try:

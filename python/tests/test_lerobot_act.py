@@ -344,6 +344,11 @@ def test_refused_with_a_reason(tmp_path):
     with pytest.raises(RecorderError, match="not a LeRobot policy"):
         lr.recorder(torch.nn.Linear(2, 2))
     policy = policy_for(chunk_size=10, n_action_steps=1)
+    # A reduced recording (FORMAT.md steps/reduced) is single-stream; ACT's attention is not.
+    with pytest.raises(RecorderError, match="reduce= with ACT: .* encoder-decoder"):
+        lr.recorder(policy, reduce=True)
+    with pytest.raises(RecorderError, match="flow= is SmolVLA's"):
+        lr.recorder(policy, flow=0)
     rec = lr.recorder(policy)
     with rec:
         with pytest.raises(RecorderError, match="already wrapped"):

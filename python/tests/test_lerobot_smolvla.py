@@ -463,56 +463,83 @@ def test_a_rollout_in_lerobots_eval_loop(tmp_path):
     assert row.shape == (33,) and (row[16:22] == 0).all() and np.isfinite(row).all()
 
 
-def test_a_reduced_recording_gives_the_full_ones_numbers(tmp_path):
+REDUCED_CALLS = 4
+
+
+@pytest.fixture(scope="module")
+def reduced_pair(tmp_path_factory):
     """The same calls recorded twice, full tensors (float16) and reduced (Reduce: every readout
-    row by attnscope's core, the other action tokens as extra readouts, no full tensors kept):
-    `attnscope relevancy` gives the same rows for every method, head weighting and start layer,
-    within the reduced format's bound (a float32 rounding of the core's row)."""
+    row by attnscope's core, the other action tokens as extra readouts, no full tensors kept)."""
     pytest.importorskip("attnscope_core")
     from attnscope_recorder.reduce import Reduce
-    from test_reduce_cli import _close, _run
 
+    d = tmp_path_factory.mktemp("reduced")
+    readout = 2 * G * G + 8
     paths = {}
-    for name, reduce in (("full", None), ("reduced", True)):
+    for name, reduce in (("full", None), ("reduced", Reduce(extra_readouts=list(range(readout + 1, readout + 10)),
+                                                          background=False))):
         pol = policy_for()
-        bs = batches(pol, 3, seed=4)
-        lay = None
-        kw = {}
-        if reduce:
-            P = 2 * G * G + 8
-            kw["reduce"] = Reduce(extra_readouts=list(range(P + 1, P + 10)), background=False)
-        rec = lr.recorder(pol, **kw)
-        paths[name] = str(tmp_path / f"{name}.h5")
+        bs = batches(pol, REDUCED_CALLS, seed=4)
+        rec = lr.recorder(pol, reduce=reduce)
+        paths[name] = str(d / f"{name}.h5")
         with rec:
             rec.begin_episode(paths[name], attn_dtype=None if reduce else np.float16)
             for s, b in enumerate(bs):
                 call(pol, b, seed=s)
-                rec.log(observation=observation(b))
-            lay = rec.layout
-        assert lay.readout == 2 * G * G + 8
+                rec.log(observation=observation(b), success=s == REDUCED_CALLS - 1)
+            assert rec.layout.readout == readout
     with h5py.File(paths["reduced"], "r") as f:
         assert "attn" not in f["steps"] and "reduced" in f["steps"]
-    binary = find_bin()
+        assert list(f["steps/reduced"].attrs["readouts"]) == list(range(readout, readout + 10))
+    return find_bin(), paths["full"], paths["reduced"]
+
+
+def test_a_reduced_recording_gives_the_full_ones_relevancy(reduced_pair):
+    """`attnscope relevancy`: the same rows from both files for every method, head weighting,
+    fusion, start layer and layer it offers, and for another action's row (`--readout action_4`,
+    an extra readout), within the reduced format's bound (a float32 rounding of the core's row)."""
+    from test_reduce_cli import _close, _run
+
+    binary, full, red = reduced_pair
+    reqs = [["--method", "chefer", "--heads", h, "--start-layer", str(k)] for h in ("mean", "gradnorm", "max")
+            for k in range(4)]
+    reqs += [["--method", "rollout", "--fusion", f, "--start-layer", str(k)] for f in ("mean", "max", "min")
+             for k in range(4)]
+    reqs += [["--method", m, "--start-layer", str(k)] for m in ("grad-rollout",) for k in range(4)]
+    reqs += [["--method", m, "--layer", str(k)] for m in ("raw", "gradcam") for k in range(4)]
+    reqs += [["--readout", "action_4"], ["--readout", "action_9", "--method", "raw"]]
     n = 0
-    for req in (["--method", "chefer", "--heads", h, "--start-layer", str(k)] for h in ("mean", "gradnorm", "max")
-                for k in range(4)):
-        a = _run([binary, "relevancy", paths["full"], "--json"] + req)
-        b = _run([binary, "relevancy", paths["reduced"], "--json"] + req)
+    for req in reqs:
+        a = _run([binary, "relevancy", full, "--json"] + req)
+        b = _run([binary, "relevancy", red, "--json"] + req)
+        assert a["readout"] == b["readout"]
+        assert [s["step"] for s in a["steps"]] == [s["step"] for s in b["steps"]] == list(range(REDUCED_CALLS))
         for sa, sb in zip(a["steps"], b["steps"]):
             _close(sa["row"], sb["row"], f"{req} step {sa['step']}")
             n += 1
-    for req in (["--method", m, "--start-layer", "0"] for m in ("rollout", "grad-rollout")):
-        a = _run([binary, "relevancy", paths["full"], "--json"] + req)
-        b = _run([binary, "relevancy", paths["reduced"], "--json"] + req)
-        for sa, sb in zip(a["steps"], b["steps"]):
-            _close(sa["row"], sb["row"], f"{req} step {sa['step']}")
-            n += 1
-    a = _run([binary, "relevancy", paths["full"], "--json", "--readout", "action_4"])
-    b = _run([binary, "relevancy", paths["reduced"], "--json", "--readout", "action_4"])
-    for sa, sb in zip(a["steps"], b["steps"]):
-        _close(sa["row"], sb["row"], f"readout action_4 step {sa['step']}")
-        n += 1
-    assert n == 3 * (12 + 2 + 1)
+    assert n == REDUCED_CALLS * len(reqs)
+
+
+def test_a_reduced_recording_gives_the_full_ones_summary_diff_and_screen(reduced_pair):
+    """`summary` and `diff` (tests/test_reduce_cli.py's comparison of every number), and the
+    inspector's relevancy panes (`print`, character for character) of each step."""
+    import test_reduce_cli as C
+
+    binary, full, red = reduced_pair
+    C.test_summary_and_diff_are_the_same_both_ways((binary, full, red))
+    for step in range(REDUCED_CALLS):
+        for method in ("chefer", "rollout", "raw"):
+            screens = []
+            for path in (full, red):
+                p = subprocess.run([binary, "print", path, "--step", str(step), "--method", method,
+                                    "--color", "never", "--width", "160", "--height", "48"],
+                                   capture_output=True, text=True, timeout=120)
+                assert p.returncode == 0, p.stderr
+                lines = p.stdout.splitlines()
+                cut = lines[1].index("┐┌") + 1
+                screens.append([line[:cut] for line in lines[1:]])
+            a, b = screens
+            assert len(a) == len(b) > 20 and a == b, f"step {step} {method}"
 
 
 def test_another_flow_step_recorded(tmp_path):
@@ -607,6 +634,8 @@ def test_lerobot_eval_on_libero_recorded(tmp_path):
     whose steps are the model's calls (every 4th env step), tokens the two cameras' grids and the
     LIBERO task's words, frames from the observation LeRobot's env processors made (what the policy saw),
     the state LeRobot's processor flattened (8); lerobot-eval's own eval_info.json beside it.
+    Recorded reduced (`--record-reduce --record-keep 2`): the action tokens' rows kept, and call
+    0's full tensors.
     (Recorded and unrecorded actions are compared bit for bit on PushT above: a LIBERO env costs
     half a minute to build here.)"""
     why = _libero_ready()
@@ -638,7 +667,8 @@ def test_lerobot_eval_on_libero_recorded(tmp_path):
     env["PYTHONPATH"] = py + os.pathsep + os.environ.get("PYTHONPATH", "")
     rec_dir, out_rec = tmp_path / "rec", tmp_path / "eval_rec"
     p = subprocess.run([sys.executable, "-m", "attnscope_recorder.lerobot_eval", "--record-dir", str(rec_dir),
-                        *_libero_args(pdir, out_rec)], capture_output=True, text=True, env=env, timeout=900)
+                        "--record-reduce", "--record-keep", "2", *_libero_args(pdir, out_rec)],
+                       capture_output=True, text=True, env=env, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "1 episode file(s)" in p.stderr
     (rec_m,) = [t["metrics"] for t in json.loads((out_rec / "eval_info.json").read_text())["per_task"]]
@@ -658,6 +688,15 @@ def test_lerobot_eval_on_libero_recorded(tmp_path):
         assert f["meta"].attrs["env_name"] == "libero" and f["meta"].attrs["complete"]
         assert f["meta"].attrs["language_instruction"] == " ".join(words)
         assert bool(f["steps/success"][()].any()) == bool(rec_m["successes"][0])
+        # --record-reduce: reduced steps, every action token a readout, call 0's tensors kept.
+        ro = 2 * G * G + len(words) + 1
+        assert list(f["steps/reduced"].attrs["readouts"]) == list(range(ro, ro + 10))
+        assert list(f["steps/kept"][()]) == [0] and f["steps/attn/self"].shape[0] == 1
     binary = find_bin()
     (info,) = run_json([binary, "info", "--json", path])
-    assert info["steps"] == 2 and info["readout"] == 2 * G * G + len(words) + 1
+    assert info["steps"] == 2 and info["readout"] == ro
+    p = subprocess.run([binary, "relevancy", path, "--json", "--readout", "action_3"], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr
+    rows = [s["row"] for s in json.loads(p.stdout)["steps"]]
+    assert len(rows) == 2 and all(np.isfinite(r).all() for r in rows)
