@@ -23,8 +23,11 @@ postprocessor).
 (the loop above is LeRobot's code, not a copy).
 
 Nothing of LeRobot is imported here: everything is read from the policy itself (its `config`
-and modules). Policies: ACT (`policy.name == "act"`). What is recorded (docs/RECORDER.md,
-"LeRobot's policies"):
+and modules). Policies: ACT (`policy.name == "act"`, below) and SmolVLA (`"smolvla"`: its own
+capture, `lerobot_smolvla.py`; one single-stream step per call, the prefix pass's rows and the
+action expert's at one flow step, `flow=`; its file is opened at the episode's first call, whose
+batch gives the language tokens; `reduce=` and `reduce_actions=True` for a reduced recording).
+What is recorded of ACT (docs/RECORDER.md, "LeRobot's policies"):
 
 - one recorded step per call of the model (`policy.model`, the ACT network): ACT predicts a
   chunk and `select_action` calls the model only when its action queue is empty, every
@@ -481,9 +484,10 @@ class LeRobotRecorder(Recorder):
 
 
 def recorder(policy: Any, **options: Any) -> LeRobotRecorder:
-    """A configured `LeRobotRecorder` for a LeRobot policy (ACTPolicy; see the module docstring).
-    Options: `extra_targets`, `extra_series`, and `Recorder`'s own (`batch_index`: which element
-    of a batched rollout is recorded, `tokens`, `replay`, ...)."""
+    """A configured `LeRobotRecorder` for a LeRobot policy (ACTPolicy, SmolVLAPolicy; see the
+    module docstring). Options: `extra_targets`, `extra_series`, SmolVLA's `flow` ("last" or a
+    flow step) and `reduce_actions`, and `Recorder`'s own (`batch_index`: which element of a
+    batched rollout is recorded, `tokens`, `reduce`, ...)."""
     return LeRobotRecorder(policy, **options)
 
 

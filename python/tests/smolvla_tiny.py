@@ -36,10 +36,11 @@ def vocab() -> Dict[str, int]:
     return {t: i for i, t in enumerate(toks)}
 
 
-def write_vlm(path: str) -> str:
+def write_vlm(path: str, vision: Optional[Dict[str, Any]] = None, text: Optional[Dict[str, Any]] = None) -> str:
     """The VLM folder `SmolVLAConfig.vlm_model_name` names: config.json, the tokenizer and the
     processor, by transformers' own save_pretrained (no weights: SmolVLA builds the VLM from the
-    config at random initialisation)."""
+    config at random initialisation). `vision`, `text`: other sizes than the ones above (the
+    timing script's)."""
     from tokenizers import Tokenizer, models, pre_tokenizers
     from transformers import (PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor,
                               SmolVLMVideoProcessor)
@@ -60,13 +61,13 @@ def write_vlm(path: str) -> str:
     proc = SmolVLMProcessor(image_processor=ip, tokenizer=fast, video_processor=SmolVLMVideoProcessor(),
                             image_seq_len=GRID * GRID)
     proc.save_pretrained(path)
-    cfg = SmolVLMConfig(
-        image_token_id=v["<image>"], scale_factor=SCALE,
-        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-                           image_size=IMAGE, patch_size=PATCH),
-        text_config=dict(model_type="llama", hidden_size=64, intermediate_size=128, num_hidden_layers=4,
-                         num_attention_heads=4, num_key_value_heads=2, head_dim=16, vocab_size=len(v),
-                         max_position_embeddings=512))
+    vc = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2, image_size=IMAGE,
+              patch_size=PATCH)
+    vc.update(vision or {})
+    tc = dict(model_type="llama", hidden_size=64, intermediate_size=128, num_hidden_layers=4, num_attention_heads=4,
+              num_key_value_heads=2, head_dim=16, vocab_size=len(v), max_position_embeddings=512)
+    tc.update(text or {})
+    cfg = SmolVLMConfig(image_token_id=v["<image>"], scale_factor=SCALE, vision_config=vc, text_config=tc)
     cfg.save_pretrained(path)
     return path
 

@@ -26,7 +26,8 @@ LAYERS = [
     ("leaves", ["_version", "errors"]),
     ("recorder", ["", "capture", "capture.*", "targets", "recording", "checks", "writer", "spatial", "reduce", "fuse",
                   "recorder", "relevancy", "replay", "faithfulness", "reductions", "faith", "faith.*"]),
-    ("policies and adapters", ["policies", "policies.*", "encoders", "encoders.*", "baku_repo", "lerobot"]),
+    ("policies and adapters", ["policies", "policies.*", "encoders", "encoders.*", "baku_repo", "lerobot",
+                               "lerobot_smolvla"]),
     ("environments and rollouts", ["libero", "libero.*", "baku_eval", "lerobot_eval"]),
 ]
 
