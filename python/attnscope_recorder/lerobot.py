@@ -294,7 +294,8 @@ class LeRobotRecorder(Recorder):
             from . import lerobot_smolvla as sv
 
             sv.check_supported(policy)
-            for k in ("replay", "token_mask", "token_positions", "taps", "spatial", "film", "entry", "capture"):
+            for k in ("replay", "token_mask", "token_positions", "taps", "spatial", "film", "entry", "capture",
+                      "reductions"):
                 if options.get(k):
                     raise RecorderError(f"{k}= is not offered for SmolVLA by this adapter (its capture is its own: "
                                         "lerobot_smolvla.py)")
