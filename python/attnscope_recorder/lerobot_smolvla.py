@@ -390,7 +390,7 @@ class SmolVLALayout:
         empties = missing[: int(cfg.empty_cameras)]
         rows: List[Tuple[str, str, str, Tuple[int, int], int]] = []  # label, modality, camera, patch, chunk
         self.cameras: Dict[str, str] = {}
-        self.grid: Optional[Tuple[int, int]] = None
+        grids: List[Tuple[int, int]] = []
         special = bool(cfg.add_image_special_tokens)
         fake = _piece(tok, tok.fake_image_token_id) if special else ""
         glob = _piece(tok, tok.global_image_token_id) if special else ""
@@ -405,7 +405,7 @@ class SmolVLALayout:
             empty = key not in batch
             if not empty:
                 self.cameras[key] = cam
-                self.grid = g if self.grid in (None, g) else self.grid
+                grids.append(g)
             if special:
                 rows += [(fake, "other", "", (-1, -1), -1), (glob, "other", "", (-1, -1), -1)]
             for r in range(g[0]):
@@ -413,6 +413,8 @@ class SmolVLALayout:
                     rows.append((cam, "image", "" if empty else cam, (-1, -1) if empty else (r, c), -1))
             if special:
                 rows.append((fake, "other", "", (-1, -1), -1))
+        # patch_grid where every camera has the same grid (as ACT's layout)
+        self.grid: Optional[Tuple[int, int]] = grids[0] if grids and all(x == grids[0] for x in grids) else None
         ids = batch.get(LANG_TOKENS)
         if ids is None or batch.get(LANG_MASK) is None:
             raise RecorderError(f"SmolVLA: the batch has no {LANG_TOKENS} / {LANG_MASK} (the policy's preprocessor "
