@@ -111,6 +111,13 @@ def stopped_reason(exc: BaseException) -> str:
     return out
 
 
+def _same(a: Any, b: Any) -> bool:
+    try:
+        return bool(np.all(np.asarray(a) == np.asarray(b))) and type(a) is type(b)
+    except Exception:  # noqa: BLE001 - not comparable: written again
+        return False
+
+
 def _process_identity() -> Dict[str, Any]:
     """Root attrs that say which process writes the file, so a reader on the same machine can
     tell a recording still being written from one whose writer died: host name, pid, and on
@@ -527,6 +534,10 @@ class EpisodeWriter:
         self._keys: Optional[tuple] = None
         self._shapes: Dict[str, tuple] = {}
         self._attrs: Dict[str, Dict[str, Any]] = {}
+        # Attrs of datasets given after the first step of a durable file: written after its SWMR
+        # session (`set_attrs`), path -> attrs. And the /meta attrs as written with the header.
+        self._late: Dict[str, Dict[str, Any]] = {}
+        self._meta_written: Dict[str, Any] = {}
         self._closed = False
         self._failed: Optional[WriteError] = None
         self._swmr = False
@@ -982,9 +993,14 @@ class EpisodeWriter:
 
     def set_attrs(self, path: str, **attrs: Any) -> None:
         """Attributes to write on `path` (a group or a dataset of the file, e.g.
-        "steps/spatial"): str, int, float, bool, a list of str, or a list (or 1-d array) of int. Given before the first step,
-        they are written with it (durable HDF5: in every file, a crashed one too); given later,
-        at once (durable HDF5: on a group or dataset the file has) or at the end (otherwise)."""
+        "steps/spatial"): str, int, float, bool, a list of str, or a list (or 1-d array) of int.
+        Given before the first step, they are written with it (durable HDF5: in every file, a
+        crashed one too). Given later: at the end (not durable), or, durable HDF5, on a group at
+        once, and on a dataset at the end, after the SWMR session is closed (a file that stops
+        without an end lacks them). HDF5's SWMR writer cannot always add an attribute to a
+        chunked dataset ("Parent entry isn't pinned or protected": when its object header must
+        grow); after that failure the library can neither close the file nor exit cleanly (it
+        hangs in its metadata cache's retries or crashes), so the writer never asks."""
         for k, v in attrs.items():
             if isinstance(v, np.ndarray):
                 if v.dtype.kind not in "iu" or v.ndim != 1:
@@ -1005,11 +1021,14 @@ class EpisodeWriter:
                                   "str or of int")
             self._attrs.setdefault(path, {})[k] = v
         if self.durable and self._ds and not self._closed and self._failed is None:
-            # After the first step (SWMR): written at once (HDF5 lets a SWMR writer change
-            # attributes; a reader sees them at its next open).
+            # After the first step (SWMR). A group's: written at once (a reader sees them at its
+            # next open). A dataset's: after the SWMR session (the docstring).
             if path not in self._f:
                 raise FormatError(f"attrs of {path}: the file has no such group or dataset, and a SWMR writer "
                                   "creates none after the first step; set them before it")
+            if isinstance(self._f[path], self._h5py.Dataset):
+                self._late.setdefault(path, {}).update({k: self._attrs[path][k] for k in attrs})
+                return
             with self._lock:
                 try:
                     self._write_attrs(self._f, {path: {k: self._attrs[path][k] for k in attrs}})
@@ -1111,6 +1130,7 @@ class EpisodeWriter:
         m = f.require_group("meta")
         for k, v in self.meta.items():
             m.attrs[k] = np.int64(v) if isinstance(v, int) and not isinstance(v, bool) else v
+        self._meta_written = dict(self.meta)
         if self.durable:
             m.attrs["complete"] = False
         tok = f.create_group("tokens")
@@ -1169,7 +1189,17 @@ class EpisodeWriter:
                     node.attrs[k] = v
 
     def _write_finals(self, f, stopped: Optional[str]) -> None:
-        """What only the end knows: the targets' warnings and whether the episode finished."""
+        """What only the end knows: /meta attrs given after the header (`writer.meta[k] = v`
+        during the episode: the outcome, timings), the targets' warnings and whether the episode
+        finished."""
+        for k, v in self.meta.items():
+            try:
+                v = _meta_value(k, v)
+            except FormatError:  # (at the end, kept as words rather than refused)
+                v = str(v)
+            if v is None or k in _STATUS_KEYS or (k in self._meta_written and _same(self._meta_written[k], v)):
+                continue
+            f["meta"].attrs[k] = np.int64(v) if isinstance(v, int) and not isinstance(v, bool) else v
         for t in self.targets:
             if t in self.warnings:
                 f["steps/grad"][t].attrs["warning"] = self.warnings[t]
@@ -1200,6 +1230,16 @@ class EpisodeWriter:
                     os.replace(self._tmp, self.path)
             except _IO_ERRORS as e:
                 raise self._fail(e, "marking the episode " + ("complete" if stopped is None else "stopped")) from e
+            if self._late:
+                # Datasets' attrs given after the first step: in a short session after the SWMR
+                # one (set_attrs), the file already marked.
+                try:
+                    with self._h5py.File(self.path, "r+") as f:
+                        self._write_attrs(f, self._late)
+                except _IO_ERRORS as e:
+                    raise WriteError(f"{self.path}: writing the attrs of {', '.join(sorted(self._late))} after the "
+                                     f"episode failed: {_why(e)}; the file keeps its {self.steps} steps",
+                                     _errno_of(e), self.steps) from e
 
     def _end_plain(self, stopped: Optional[str]) -> None:
         """durable=False: everything is written at the end, then the file renamed into place."""

@@ -334,3 +334,89 @@ def test_a_full_disk_names_the_file_and_keeps_the_steps(tmp_path, reference, int
         _same_steps(p, ref_path, min(t, 120))
     finally:
         subprocess.run(["umount", str(mnt)], check=False)
+
+
+_LATE_ATTRS = r'''
+import os, sys
+import numpy as np
+sys.path.insert(0, sys.argv[3])
+from attnscope_recorder.writer import EpisodeWriter
+path, how = sys.argv[1], sys.argv[2]
+w = EpisodeWriter(path, [f"t{i}" for i in range(12)], targets=["x", "y"], flush_interval=1.0)
+for k in range(3):
+    w.set_attrs(f"steps/spatial/m{k}", description="a map")
+rng = np.random.default_rng(0)
+attn = rng.random((2, 4, 12, 12)).astype(np.float32)
+for i in range(60):
+    extra = {f"steps/spatial/m{k}/x/cam": rng.random((16, 16)).astype(np.float32) for k in range(3)}
+    w.append({"self": attn}, {"x": {"self": attn}, "y": {"self": attn}}, targets={"x": 1.0 + i, "y": 2.0 * i},
+             extra=extra, frames={"cam": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)})
+w.meta["outcome"] = "failure (not solved in 60 steps)"
+why = "the map is 0 at every step: " + "its module's output is 0 " * 10
+if how == "raw":
+    # What the writer no longer does: the attribute added to the chunked dataset during SWMR.
+    try:
+        w._f["steps/spatial/m0/x/cam"].attrs["zero_steps"] = 60
+        w._f["steps/spatial/m0/x/cam"].attrs["degenerate"] = why
+        print("raw: written", flush=True)
+    except Exception as e:
+        print("raw: failed:", e, flush=True)
+    os._exit(0)   # (HDF5 would hang or crash closing the file now)
+for k in range(3):
+    w.set_attrs(f"steps/spatial/m{k}/x/cam", zero_steps=60, degenerate=why)
+if how == "stop":
+    w.stop(reason="RuntimeError: stopped after the maps")
+else:
+    w.close()
+print("done", flush=True)
+'''
+
+
+@pytest.mark.parametrize("how", ["close", "stop"])
+def test_attrs_given_to_a_dataset_after_the_first_step_neither_fail_nor_hang(tmp_path, how):
+    """HDF5's SWMR writer refuses some attributes added to a chunked dataset ("Parent entry isn't
+    pinned or protected": a long one, the object header has to grow), and after that failure
+    closing the file hangs in its metadata cache's retries (HDF5 1.10) or crashes (2.0): in this
+    HDF5 the raw write fails, so the case is the one seen. Through the writer such attrs are
+    written after the SWMR session: the process ends at once, the file has them and the /meta
+    attrs set during the episode, complete or stopped."""
+    script = tmp_path / "late.py"
+    script.write_text(_LATE_ATTRS)
+    pkg = os.path.dirname(HERE)
+    raw = subprocess.run([sys.executable, str(script), str(tmp_path / "raw.h5"), "raw", pkg],
+                         capture_output=True, text=True, timeout=120)
+    assert "raw: failed:" in raw.stdout and "pinned" in raw.stdout, raw.stdout + raw.stderr[-2000:]
+    path = tmp_path / "late.h5"
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, str(script), str(path), how, pkg], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0 and "done" in p.stdout, p.stderr[-3000:]
+    with h5py.File(path, "r") as f:
+        for k in range(3):
+            a = f[f"steps/spatial/m{k}/x/cam"].attrs
+            assert int(a["zero_steps"]) == 60 and a["degenerate"].startswith("the map is 0 at every step")
+        assert f[f"steps/spatial/m0"].attrs["description"] == "a map"
+        m = f["meta"].attrs
+        assert m["outcome"] == "failure (not solved in 60 steps)"
+        assert bool(m["complete"]) == (how == "close")
+        if how == "stop":
+            assert m["stopped"] == "RuntimeError: stopped after the maps" and int(m["last_step"]) == 59
+        assert readable_steps(f) == 60
+    print(f"late attrs ({how}): {time.monotonic() - t0:.2f} s")
+
+
+def test_meta_set_during_the_episode_is_in_a_durable_file(tmp_path):
+    """`writer.meta[k] = v` after the first step (the rollouts' outcome and timings) is written
+    at the end, as the pickle and durable=False writers do."""
+    path = tmp_path / "m.h5"
+    w = EpisodeWriter(str(path), ["a", "b"], meta={"seed": 3})
+    a = np.full((1, 1, 2, 2), 0.5, np.float32)
+    w.append({"self": a}, {})
+    w.meta["outcome"] = "success"
+    w.meta["mean_policy_ms_per_step"] = 12.5
+    w.meta["seed"] = 4
+    w.close()
+    with h5py.File(path, "r") as f:
+        m = dict(f["meta"].attrs)
+    assert m["outcome"] == "success" and m["mean_policy_ms_per_step"] == 12.5 and int(m["seed"]) == 4
+    assert bool(m["complete"])
