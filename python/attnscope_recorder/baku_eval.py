@@ -16,9 +16,16 @@ The language prompt is BAKU's (`prompt=text`: the task embedding; with --data, t
 `sample_test`, as eval.py).
 
 Rollouts are (task, episode) pairs; each writes `<out>/<suite>-task<id>-<task name>-ep<i>.h5`
-(or .pkl). `--workers N` runs them in N processes, `--ray` on a Ray cluster as BAKU's
-eval_ray.py does (`local`: a Ray instance started here). A rollout that fails is reported with
-its error and the others go on; the exit code is 1 when any failed.
+(or .pkl). They run in `--workers N` worker processes (default 1; 0: in this process), or on a
+Ray cluster as BAKU's eval_ray.py does (`--ray`; `local`: a Ray instance started here).
+
+A rollout that crashes (an exception: the simulator, the policy, the recorder) or whose worker
+dies (killed, out of memory, a segfault in the simulator) does not end the run: its file keeps
+the steps recorded before (an exception: every step, marked incomplete with it; a killed worker:
+the steps flushed before, FORMAT.md "Recordings that stopped"), a worker that died is replaced,
+and the other rollouts go on. At the end a table on stderr says each rollout's steps, outcome
+(success, failure, crashed: why) and file; stdout lists the files (a crashed one's too), and the
+exit code is 1 when any rollout crashed.
 
 BAKU's suite/libero.py encodes the instruction with sentence-transformers' all-MiniLM-L6-v2 at
 import; where that package is not installed, `encoders.sentence_transformers_minilm` stands in
@@ -146,35 +153,57 @@ def _task_index(cfg, task_name: str) -> int:
     return names.index(task_name)
 
 
-def run_rollout(spec: Dict[str, Any], rollout: Dict[str, Any]) -> Dict[str, Any]:
-    """One rollout, recorded; never raises: the result says ok or the error."""
+def rollout_path(spec: Dict[str, Any], r: Dict[str, Any]) -> str:
+    """The file a rollout writes."""
+    ext = ".h5" if spec["format"] == "hdf5" else ".pkl"
+    return os.path.join(spec["out"], f"{r['suite']}-task{r['task_id']:02d}-{r['task_name']}-ep{r['episode']}{ext}")
+
+
+def _why(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {msg[0]}" if msg else type(e).__name__
+
+
+def run_rollout(spec: Dict[str, Any], rollout: Dict[str, Any], record=None) -> Dict[str, Any]:
+    """One rollout, recorded; never raises: the result says its outcome ("success", "failure",
+    or "crashed: why", with the file that keeps the steps before and how many). `record`:
+    `(spec, rollout, progress) -> {path, steps, success, reward}` in place of BAKU's loop (it
+    sets progress["steps"] as it logs; a module-level function, for a worker process)."""
     t0 = time.time()
-    out = dict(rollout, ok=False, path=None, pid=os.getpid(), code=os.path.abspath(__file__))
+    out = dict(rollout, ok=False, path=None, steps=0, pid=os.getpid(), code=os.path.abspath(__file__))
+    progress = {"steps": 0}
     try:
         # BAKU prints as it builds (parameters, environments): to stderr, so that stdout holds
         # only the paths written.
         with contextlib.redirect_stdout(sys.stderr):
-            st = _setup(spec)
-            env = _env_for(st, rollout["scene"], rollout["task_name"])
-            agent = _agent_for(st, env, spec)
-            out.update(_record(st, env, agent, spec, rollout))
+            if record is None:
+                st = _setup(spec)
+                env = _env_for(st, rollout["scene"], rollout["task_name"])
+                agent = _agent_for(st, env, spec)
+                out.update(_record(st, env, agent, spec, rollout, progress))
+            else:
+                out.update(record(spec, rollout, progress))
         out["ok"] = True
+        out["outcome"] = "success" if out["success"] else "failure"
     except BaseException as e:  # noqa: BLE001 - reported, the other rollouts go on
         if isinstance(e, KeyboardInterrupt):
             raise
         out["error"] = f"{type(e).__name__}: {e}"
+        out["outcome"] = f"crashed: {_why(e)}"
         out["traceback"] = traceback.format_exc()
+        path = rollout_path(spec, rollout)
+        if os.path.exists(path):   # the recorder kept the steps, marked with the exception
+            out["path"], out["steps"] = path, progress["steps"]
     out["seconds"] = round(time.time() - t0, 1)
     return out
 
 
-def _record(st, env, agent, spec, r) -> Dict[str, Any]:
+def _record(st, env, agent, spec, r, progress) -> Dict[str, Any]:
     from . import baku_repo
 
     cfg, utils, torch = st["cfg"], st["utils"], st["torch"]
-    ext = ".h5" if spec["format"] == "hdf5" else ".pkl"
     os.makedirs(spec["out"], exist_ok=True)
-    path = os.path.join(spec["out"], f"{r['suite']}-task{r['task_id']:02d}-{r['task_name']}-ep{r['episode']}{ext}")
+    path = rollout_path(spec, r)
     utils.set_seed_everywhere(cfg.seed + r["episode"])
     env.seed(cfg.seed + r["episode"])
     env_idx = _task_index(cfg, r["task_name"])
@@ -228,6 +257,7 @@ def _record(st, env, agent, spec, r) -> Dict[str, Any]:
             success = bool(time_step.observation["goal_achieved"])
             rec.log(obs=obs, action=action, reward=float(time_step.reward), success=success)
             step += 1
+            progress["steps"] = step
             if spec["progress"] and (step % 20 == 0 or step == 1):
                 print(f"[{r['task_name']} ep {r['episode']}] step {step}: policy+grads {1000 * t_pol / step:.0f} "
                       f"ms/step, env {1000 * t_env / step:.0f} ms/step", file=sys.stderr, flush=True)
@@ -282,25 +312,130 @@ def plan(args) -> List[Dict[str, Any]]:
             for n in chosen for e in range(episodes)]
 
 
-def run_local(spec, rollouts, workers: int) -> List[Dict[str, Any]]:
-    if workers <= 1:
-        return [_report(run_rollout(spec, r)) for r in rollouts]
-    import concurrent.futures as cf
-    import multiprocessing as mp
+def _worker(conn) -> None:
+    """A worker process: runs the rollouts it is sent, one at a time, until it is sent None."""
+    while True:
+        try:
+            job = conn.recv()
+        except EOFError:
+            return
+        if job is None:
+            return
+        spec, r, record = job
+        conn.send(run_rollout(spec, r, record))
 
-    results = []
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(run_rollout, spec, r): r for r in rollouts}
-        for f in cf.as_completed(futures):
+
+def kept_steps(path: str) -> int:
+    """The steps a rollout's file holds (a file whose writer died: those flushed before)."""
+    if not path.endswith(".h5"):
+        return 0
+    import h5py
+
+    from .writer import readable_steps
+
+    try:
+        with h5py.File(path, "r", swmr=True) as f:
+            return readable_steps(f)
+    except Exception:  # noqa: BLE001 - a file HDF5 cannot open keeps nothing we can count
+        return 0
+
+
+def died(spec: Dict[str, Any], r: Dict[str, Any], why: str, pid: Optional[int] = None) -> Dict[str, Any]:
+    """The result of a rollout whose worker died under it: its file as the worker left it."""
+    path = rollout_path(spec, r)
+    out = dict(r, ok=False, path=None, steps=0, pid=pid, error=why, outcome=f"crashed: {why}")
+    if os.path.exists(path):
+        out["path"], out["steps"] = path, kept_steps(path)
+    elif os.path.exists(path + ".part"):   # killed before its first step was flushed
+        out["outcome"] += f" (nothing flushed: {os.path.basename(path)}.part)"
+    return out
+
+
+def _exit_words(code: Optional[int]) -> str:
+    if code is not None and code < 0:
+        import signal
+
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"the worker process was killed by {name}" + (" (out of memory?)" if name == "SIGKILL" else "")
+    return f"the worker process exited with code {code}"
+
+
+def run_local(spec, rollouts, workers: int, record=None) -> List[Dict[str, Any]]:
+    """The rollouts in `workers` worker processes (spawned; 0: in this process), results in
+    the rollouts' order. A worker that dies (killed, a segfault) costs the rollout it ran: its
+    result says so, with the file as the worker left it, and a new worker takes the others.
+    `record`: as run_rollout's."""
+    if workers <= 0:
+        return [_report(run_rollout(spec, r, record)) for r in rollouts]
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")
+    todo = list(range(len(rollouts)))[::-1]
+    results: List[Optional[Dict[str, Any]]] = [None] * len(rollouts)
+    live: List[list] = []   # [conn, process, index of the rollout it runs or None]
+
+    def spawn() -> list:
+        conn, child = ctx.Pipe()
+        p = ctx.Process(target=_worker, args=(child,), name="attnscope baku_eval worker", daemon=True)
+        p.start()
+        child.close()
+        return [conn, p, None]
+
+    try:
+        while todo or any(w[2] is not None for w in live):
+            while todo and len(live) < workers:
+                live.append(spawn())
+            for w in live:
+                if w[2] is None and todo:
+                    i = todo.pop()
+                    try:
+                        w[0].send((spec, rollouts[i], record))
+                        w[2] = i
+                    except OSError:   # it died idle: put the rollout back, the loop replaces it
+                        todo.append(i)
+            ready = wait([w[0] for w in live] + [w[1].sentinel for w in live])
+            for w in list(live):
+                conn, p, i = w
+                if conn not in ready and p.sentinel not in ready:
+                    continue
+                res = None
+                try:
+                    if conn.poll():
+                        res = conn.recv()
+                except (EOFError, OSError):
+                    res = None
+                if res is not None:
+                    results[i] = _report(res)
+                    w[2] = None
+                    continue
+                p.join(timeout=10)
+                if p.is_alive():
+                    continue
+                conn.close()
+                live.remove(w)
+                if i is not None:
+                    results[i] = _report(died(spec, rollouts[i], _exit_words(p.exitcode), p.pid))
+    finally:
+        for conn, p, _ in live:
             try:
-                results.append(_report(f.result()))
-            except Exception as e:   # the worker process died (a crash in the simulator, say)
-                results.append(_report(dict(futures[f], ok=False, path=None, error=f"worker died: {type(e).__name__}: {e}")))
-    return results
+                conn.send(None)
+            except OSError:
+                pass
+        for conn, p, _ in live:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+                p.join()
+    return [r for r in results if r is not None]
 
 
 def run_ray(spec, rollouts, address: str, cpus: float, gpus: float, local_cpus: Optional[int]) -> List[Dict[str, Any]]:
-    """As BAKU's eval_ray.py: ray.init(), one remote task per rollout, results gathered."""
+    """As BAKU's eval_ray.py: ray.init(), one remote task per rollout, results gathered. A task
+    whose worker dies costs that rollout only (max_retries=0: a rollout is not run twice)."""
     import ray
 
     # The workers import this package from where the driver did (the nodes of a cluster need
@@ -319,7 +454,7 @@ def run_ray(spec, rollouts, address: str, cpus: float, gpus: float, local_cpus: 
             try:
                 results.append(_report(ray.get(f)))
             except Exception as e:   # the task's worker died
-                results.append(_report(dict(r, ok=False, path=None, error=f"ray task failed: {type(e).__name__}: {e}")))
+                results.append(_report(died(spec, r, f"the Ray worker died: {_why(e)}")))
         return results
     finally:
         ray.shutdown()
@@ -331,10 +466,20 @@ def _report(res: Dict[str, Any]) -> Dict[str, Any]:
         print(f"wrote {res['path']}: {res['steps']} steps, {'success' if res['success'] else 'failure'}, "
               f"{res.get('seconds', '?')} s", file=sys.stderr, flush=True)
     else:
-        print(f"FAILED {what}: {res.get('error')}", file=sys.stderr, flush=True)
+        kept = f"; {res['path']} keeps {res['steps']} steps" if res.get("path") else ""
+        print(f"CRASHED {what}: {res.get('error')}{kept}", file=sys.stderr, flush=True)
         if res.get("traceback"):
             print(res["traceback"], file=sys.stderr, flush=True)
     return res
+
+
+def table(results: List[Dict[str, Any]]) -> str:
+    """The run's rollouts, a line each: rollout, steps, outcome, file (libero.rollout's table)."""
+    from .libero.rollout import outcome_table
+
+    return outcome_table([(f"task {r['task_id']} ep {r['episode']}", r.get("steps", 0),
+                           r.get("outcome") or f"crashed: {r.get('error')}", r.get("path") or "")
+                          for r in results])
 
 
 @command("python -m attnscope_recorder.baku_eval")
@@ -356,7 +501,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--format", choices=["hdf5", "pickle"], default="hdf5")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per rollout process")
     p = ap.add_mutually_exclusive_group()
-    p.add_argument("--workers", type=int, default=1, help="parallel rollout processes on this machine")
+    p.add_argument("--workers", type=int, default=1,
+                   help="rollout processes on this machine (0: in this process; a worker that dies costs its rollout only)")
     p.add_argument("--ray", metavar="ADDRESS", default=None,
                    help="run on Ray: 'local' (start one here), 'auto' or a cluster address")
     ap.add_argument("--ray-cpus", type=float, default=1.0, help="CPUs per rollout on Ray")
@@ -399,15 +545,15 @@ def main(argv: Optional[List[str]] = None) -> int:
         results = run_ray(spec, rollouts, args.ray, args.ray_cpus, args.ray_gpus, args.ray_local_cpus)
     else:
         results = run_local(spec, rollouts, args.workers)
-    failed = [r for r in results if not r["ok"]]
-    print(f"{len(results)} rollouts: {len(results) - len(failed)} written, {len(failed)} failed", file=sys.stderr)
+    crashed = [r for r in results if not r["ok"]]
+    print(table(results), file=sys.stderr, flush=True)
     if args.report:
         with open(args.report, "w") as f:
             json.dump(results, f, indent=1, default=str)
     for r in results:
-        if r["ok"]:
+        if r.get("path"):
             print(r["path"])
-    return 1 if failed else 0
+    return 1 if crashed else 0
 
 
 if __name__ == "__main__":

@@ -140,3 +140,53 @@ def test_ray_local_instance(tmp_path):
         assert r["pid"] != os.getpid() and r["code"] == baku_eval.__file__   # a Ray worker, this checkout's code
     (f,) = [r for r in results if not r["ok"]]
     assert "no task 'KITCHEN_SCENE3_no_such_task'" in f["error"]
+
+
+def test_a_killed_worker_keeps_its_file_and_the_run_goes_on(tmp_path):
+    """The command as a user runs it, one worker process: episode 0's worker is killed with
+    SIGKILL (found by the pid its file names) while BAKU's loop records; its file keeps the steps
+    flushed before and opens; a new worker records episode 1 to its end; the table on stderr says
+    each outcome, stdout lists both files, and the exit code is 1."""
+    import signal
+    import time
+
+    from attnscope_recorder.writer import readable_steps
+
+    out = tmp_path / "eps"
+    steps = 30
+    p = subprocess.Popen([sys.executable, "-m", "attnscope_recorder.baku_eval", "--baku-root", ROOT, "--random-init",
+                          "--tasks", "7", "--episodes", "2", "--max-steps", str(steps), "--out", str(out),
+                          "--workers", "1", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         cwd=str(tmp_path), env=dict(os.environ, PYTHONPATH=PKG + os.pathsep + os.environ.get("PYTHONPATH", "")))
+    victim = out / f"libero_90-task07-{TASKS[0]}-ep0.h5"
+    deadline = time.monotonic() + 600
+    pid = kept = 0
+    while time.monotonic() < deadline and p.poll() is None:
+        if victim.exists():
+            try:
+                with h5py.File(victim, "r", swmr=True) as f:
+                    pid, kept = int(f.attrs["writer_pid"]), readable_steps(f)
+            except (OSError, KeyError):
+                kept = 0
+            if kept >= 2:
+                break
+        time.sleep(0.1)
+    assert kept >= 2, "episode 0 never got 2 steps on disk"
+    os.kill(pid, signal.SIGKILL)
+    stdout, stderr = p.communicate(timeout=900)
+    assert p.returncode == 1, stderr[-4000:]
+    ep1 = out / f"libero_90-task07-{TASKS[0]}-ep1.h5"
+    assert stdout.split() == [str(victim), str(ep1)]
+    lines = stderr.strip().splitlines()
+    assert lines[-1] == "2 rollouts: 0 succeeded, 1 failed, 1 crashed", stderr[-3000:]
+    row0, row1 = lines[-3], lines[-2]
+    assert "crashed: the worker process was killed by SIGKILL" in row0 and str(victim) in row0
+    with h5py.File(victim, "r", swmr=True) as f:
+        n = readable_steps(f)
+        assert n >= kept and f"  {n}  crashed" in row0
+        assert not f["meta"].attrs["complete"]
+        np.testing.assert_allclose(f["steps/attn/self"][:n].sum(-1), 1.0, atol=1e-5)
+    assert "failure" in row1 and str(ep1) in row1
+    with h5py.File(ep1, "r") as f:
+        assert f["meta"].attrs["complete"] and f["steps/t"].shape[0] == steps
+        assert f["meta"].attrs["outcome"] == f"failure (not solved in {steps} steps)"

@@ -82,14 +82,20 @@ class Recorded:
 
 def table(done: Sequence[Recorded]) -> str:
     """The run's rollouts, a line each: rollout, steps, outcome, file."""
-    rows = [(f"task {r.task_id} ep {r.episode} (init {r.init})", str(r.steps), r.outcome, r.path or "-")
-            for r in done]
+    return outcome_table([(f"task {r.task_id} ep {r.episode} (init {r.init})", r.steps, r.outcome, r.path)
+                          for r in done])
+
+
+def outcome_table(rows: Sequence[tuple]) -> str:
+    """(rollout, steps, outcome, file) a line each, columns aligned, and a count of the outcomes
+    (an outcome is "success", "failure ..." or "crashed: why"; a file "" is shown as "-")."""
+    rows = [(str(a), str(b), str(c), str(d) or "-") for a, b, c, d in rows]
     head = ("rollout", "steps", "outcome", "file")
     w = [max(len(x[i]) for x in [head, *rows]) for i in range(3)]
     lines = [f"{a:<{w[0]}}  {b:>{w[1]}}  {c:<{w[2]}}  {d}" for a, b, c, d in [head, *rows]]
-    crashed = sum(r.crashed is not None for r in done)
-    ok = sum(r.success for r in done)
-    lines.append(f"{len(done)} rollouts: {ok} succeeded, {len(done) - ok - crashed} failed, {crashed} crashed")
+    crashed = sum(r[2].startswith("crashed") for r in rows)
+    ok = sum(r[2] == "success" for r in rows)
+    lines.append(f"{len(rows)} rollouts: {ok} succeeded, {len(rows) - ok - crashed} failed, {crashed} crashed")
     return "\n".join(lines)
 
 
