@@ -173,6 +173,7 @@ def test_a_killed_worker_keeps_its_file_and_the_run_goes_on(tmp_path):
         time.sleep(0.1)
     assert kept >= 2, "episode 0 never got 2 steps on disk"
     os.kill(pid, signal.SIGKILL)
+    t_kill = time.monotonic()
     stdout, stderr = p.communicate(timeout=900)
     assert p.returncode == 1, stderr[-4000:]
     ep1 = out / f"libero_90-task07-{TASKS[0]}-ep1.h5"
@@ -186,6 +187,7 @@ def test_a_killed_worker_keeps_its_file_and_the_run_goes_on(tmp_path):
         assert n >= kept and f"  {n}  crashed" in row0
         assert not f["meta"].attrs["complete"]
         np.testing.assert_allclose(f["steps/attn/self"][:n].sum(-1), 1.0, atol=1e-5)
+    print(f"killed with {kept} steps on disk, {n} readable after; episode 1: {time.monotonic() - t_kill:.1f} s")
     assert "failure" in row1 and str(ep1) in row1
     with h5py.File(ep1, "r") as f:
         assert f["meta"].attrs["complete"] and f["steps/t"].shape[0] == steps
