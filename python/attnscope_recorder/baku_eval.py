@@ -341,11 +341,21 @@ def kept_steps(path: str) -> int:
 
 
 def died(spec: Dict[str, Any], r: Dict[str, Any], why: str, pid: Optional[int] = None) -> Dict[str, Any]:
-    """The result of a rollout whose worker died under it: its file as the worker left it."""
+    """The result of a rollout whose worker died under it: its file as the worker left it (the
+    steps flushed before), marked stopped with why (`writer.mark_stopped`: `info` says
+    "stopped after step N: the worker process was killed by SIGKILL ...")."""
     path = rollout_path(spec, r)
     out = dict(r, ok=False, path=None, steps=0, pid=pid, error=why, outcome=f"crashed: {why}")
     if os.path.exists(path):
-        out["path"], out["steps"] = path, kept_steps(path)
+        out["path"] = path
+        try:
+            from .writer import mark_stopped
+
+            out["steps"] = mark_stopped(path, why) if path.endswith(".h5") else 0
+        except OSError as e:   # left as the worker left it: readers say its writer did not close it
+            out["steps"] = kept_steps(path)
+            out["marking"] = str(e)
+            print(f"{path}: not marked stopped: {e}", file=sys.stderr, flush=True)
     elif os.path.exists(path + ".part"):   # killed before its first step was flushed
         out["outcome"] += f" (nothing flushed: {os.path.basename(path)}.part)"
     return out

@@ -19,6 +19,7 @@ as it is. FORMAT.md, "Recordings that stopped".
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import pickle
@@ -308,6 +309,84 @@ def readable_kept(f, t: Optional[int] = None) -> int:
         if ds.chunks is not None and all(x > 0 for x in ds.shape[1:]):
             k = min(k, _first_unstored(ds, k))
     return k
+
+
+def _hdf5_library():
+    """The HDF5 library h5py runs on (ctypes), or None where it cannot be found."""
+    import ctypes
+    import re
+
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = {line.split()[-1] for line in maps if "/" in line}
+    except OSError:
+        return None
+    for p in sorted(paths):
+        if re.match(r"libhdf5(_serial|_openmpi|_mpich)?([-.]|$)", os.path.basename(p)):
+            try:
+                return ctypes.CDLL(p)
+            except OSError:
+                continue
+    return None
+
+
+def mark_stopped(path: str | os.PathLike, reason: str) -> int:
+    """Marks an HDF5 episode whose writer died without closing it (killed: its worker process
+    gone) as stopped, with `reason` (`stopped`; `last_step`, the last readable step), so every
+    reader says why. The marking is made on a copy, checked (the same steps, the last one
+    equal), then put in place of the file: a marking that fails leaves the file as it was.
+    HDF5 refuses to open such a file for writing (its superblock says a writer has it); the copy
+    is opened as `h5clear -s --increment=0` does (the file access property `clear_status_flags`,
+    then the end of the file's space set to its length). Returns the
+    steps the file holds; raises OSError (the file unchanged) where it cannot mark it."""
+    import ctypes
+    import shutil
+
+    import h5py
+
+    path = os.fspath(path)
+    with h5py.File(path, "r", swmr=True) as f:
+        n = readable_steps(f)
+        if f["meta"].attrs.get("complete", False) or "stopped" in f["meta"].attrs:
+            return n
+        last = {d.name: d[n - 1] for d in per_step_datasets(f)} if n else {}
+    lib = _hdf5_library()
+    if lib is None:
+        raise OSError(f"{path}: cannot find the HDF5 library to mark the file")
+    tmp = path + ".marking"
+    try:
+        shutil.copyfile(path, tmp)
+        fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
+        fapl.set_libver_bounds(h5py.h5f.LIBVER_V110, h5py.h5f.LIBVER_LATEST)
+        clear = ctypes.c_uint32(1)  # (an hbool_t of 1 or 4 bytes reads it as true)
+        lib.H5Pset.argtypes = [ctypes.c_int64, ctypes.c_char_p, ctypes.c_void_p]
+        lib.H5Pset.restype = ctypes.c_int
+        if lib.H5Pset(fapl.id, b"clear_status_flags", ctypes.byref(clear)) < 0:
+            raise OSError(f"{path}: HDF5 has no clear_status_flags property")
+        fid = h5py.h5f.open(os.fsencode(tmp), h5py.h5f.ACC_RDWR, fapl=fapl)
+        # A SWMR writer's superblock may name an end of file short of what its flushed metadata
+        # points to (the file is longer); HDF5 would cut the file there at the close. The end is
+        # set to the file's length first, as `h5clear --increment=0` does.
+        lib.H5Fincrement_filesize.argtypes = [ctypes.c_int64, ctypes.c_uint64]
+        lib.H5Fincrement_filesize.restype = ctypes.c_int
+        if lib.H5Fincrement_filesize(fid.id, 0) < 0:
+            fid.close()
+            raise OSError(f"{path}: HDF5 could not set the file's end")
+        with h5py.File(fid) as f:
+            f["meta"].attrs["stopped"] = str(reason)
+            if n:
+                f["meta"].attrs["last_step"] = np.int64(n - 1)
+        with h5py.File(tmp, "r") as f:
+            if readable_steps(f) != n or any(not np.array_equal(f[k][n - 1], v) for k, v in last.items()):
+                raise OSError(f"{path}: the marked copy does not hold the same steps")
+        os.replace(tmp, path)
+    except Exception as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        if isinstance(e, OSError):
+            raise
+        raise OSError(f"{path}: marking it stopped failed: {_why(e)}") from e
+    return n
 
 
 class Tokens:

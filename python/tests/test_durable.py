@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from attnscope_recorder import EpisodeWriter, Recorder
-from attnscope_recorder.writer import WriteError, per_step_datasets, readable_steps
+from attnscope_recorder.writer import WriteError, mark_stopped, per_step_datasets, readable_steps
 
 from models import TARGETS, NanoPolicy
 
@@ -105,6 +105,7 @@ def test_sigkill_at_random_moments_keeps_every_flushed_step(tmp_path, reference)
     interval, margin = 0.1, 0.5
     rnd = random.Random(21)
     results = []
+    marked = 0
     for trial in range(20):
         path = tmp_path / f"kill{trial}.h5"
         r, w = os.pipe()
@@ -143,7 +144,9 @@ def test_sigkill_at_random_moments_keeps_every_flushed_step(tmp_path, reference)
             complete = bool(f["meta"].attrs["complete"])
             assert "stopped" not in f["meta"].attrs
             assert f.attrs["writer_pid"] == pid
-        assert complete == done, f"trial {trial}: complete={complete}, done={done}"
+        # (killed between the file's close and the "done" line: complete, every step logged)
+        assert complete == done or (complete and len(times) == 120), \
+            f"trial {trial}: complete={complete}, done={done}, {len(times)} steps logged"
         assert t >= sure, f"trial {trial}: {t} steps in the file, {sure} were logged more than {interval + margin} s before the kill"
         assert t <= len(times)
         if t:
@@ -151,9 +154,20 @@ def test_sigkill_at_random_moments_keeps_every_flushed_step(tmp_path, reference)
         results.append((trial, len(times), t))
         if t:
             check_with_attnscope(path, ref_path, t, complete)
+        if t and not complete:
+            # Marked stopped afterwards (as baku_eval marks a dead worker's file): the same steps,
+            # opened plainly, the reason said.
+            assert mark_stopped(path, "killed by the test") == t
+            with h5py.File(path, "r") as f:
+                assert f["meta"].attrs["stopped"] == "killed by the test"
+                assert int(f["meta"].attrs["last_step"]) == t - 1 and not f["meta"].attrs["complete"]
+            _same_steps(path, ref_path, t)
+            assert not os.path.exists(str(path) + ".marking")
+            marked += 1
     # The kills were spread over the recording: some early, some late, some after the end.
     seen = [t for _, _, t in results if t]
     assert len(seen) >= 10 and max(seen) > 60, results
+    assert marked >= 5, results
 
 
 def find_bin():
@@ -420,3 +434,18 @@ def test_meta_set_during_the_episode_is_in_a_durable_file(tmp_path):
         m = dict(f["meta"].attrs)
     assert m["outcome"] == "success" and m["mean_policy_ms_per_step"] == 12.5 and int(m["seed"]) == 4
     assert bool(m["complete"])
+
+
+def test_marking_leaves_a_complete_or_stopped_file_alone_and_a_failure_changes_nothing(tmp_path, reference):
+    ref_path, _ = reference
+    before = open(ref_path, "rb").read()
+    assert mark_stopped(ref_path, "x") == 120      # complete: nothing written
+    assert open(ref_path, "rb").read() == before
+    path = tmp_path / "stopped.h5"
+    with pytest.raises(RuntimeError):
+        rollout(path, 10, raise_at=4)
+    before = open(path, "rb").read()
+    assert mark_stopped(path, "x") == 4            # stopped by its exception already: kept
+    assert open(path, "rb").read() == before
+    with pytest.raises(OSError):
+        mark_stopped(tmp_path / "none.h5", "x")

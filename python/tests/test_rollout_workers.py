@@ -97,9 +97,14 @@ def test_a_killed_worker_costs_its_rollout_only(tmp_path, capsys):
     # the one killed: the steps flushed before the kill, in a file that opens
     assert not killed["ok"] and killed["outcome"] == "crashed: the worker process was killed by SIGKILL (out of memory?)"
     assert killed["path"] == victim and killed["pid"] == pid
-    with h5py.File(victim, "r", swmr=True) as f:
-        assert readable_steps(f) == killed["steps"] >= 8
-        assert not f["meta"].attrs["complete"] and "stopped" not in f["meta"].attrs
+    # marked stopped with why, by the parent (the worker could not): the file opens plainly
+    with h5py.File(victim, "r") as f:
+        n = readable_steps(f)
+        assert n == killed["steps"] >= 8
+        m = f["meta"].attrs
+        assert not m["complete"] and int(m["last_step"]) == n - 1
+        assert m["stopped"] == "the worker process was killed by SIGKILL (out of memory?)"
+    assert "marking" not in killed
     # the rollout after it ran in a new worker, to its end
     assert ok3["ok"] and ok3["steps"] == 5 and ok3["pid"] not in (pid, os.getpid())
     with h5py.File(ok3["path"], "r") as f:
@@ -119,7 +124,7 @@ def test_a_killed_worker_costs_its_rollout_only(tmp_path, capsys):
     info = json.loads(p.stdout)
     info = info[0] if isinstance(info, list) else info
     assert info["steps"] == killed["steps"] and not info["complete"], info
-    assert info["incomplete"]["reason"].startswith("the writer did not close the file"), info
+    assert info["incomplete"]["reason"] == "the worker process was killed by SIGKILL (out of memory?)", info
 
 
 def test_a_worker_killed_before_its_first_flush_says_so(tmp_path):

@@ -51,7 +51,7 @@ pub use model::{
     MetaValue, Modality, Origin, Precomputed, Reduced, ReducedRows, Series, SeriesInfo, SpatialMap,
     Target, Tokens,
 };
-pub use open::{open, open_one, split_address, stamp};
+pub use open::{open, open_one, split_address, stamp, Stamp};
 pub use sniff::{sniff, FileKind};
 pub use source::{read_steps_each, Source};
 pub use step::{BlockData, Floats, StepAttn, StepBlock, StepRef, StepTensors};

@@ -8,10 +8,13 @@ use super::{bakudata, hdf5file, libero, pytree, Episode, EpisodeError};
 
 /// What a file is on disk now: its size and modification time (`None` where it cannot be
 /// read). Compared to tell a file that changed since it was opened.
-pub fn stamp(path: &Path) -> Option<(u64, Option<std::time::SystemTime>)> {
+pub fn stamp(path: &Path) -> Option<Stamp> {
     let m = std::fs::metadata(path).ok()?;
     Some((m.len(), m.modified().ok()))
 }
+
+/// A file as `stamp` saw it: its length and modification time.
+pub type Stamp = (u64, Option<std::time::SystemTime>);
 
 /// Opens whatever `address` names: an episode file (HDF5 or pickle), `FILE#demo_<i>`, a
 /// LIBERO demonstration file (every demo in it), or a LeRobot dataset root (every episode, or

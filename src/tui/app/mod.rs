@@ -64,6 +64,10 @@ const FOLLOW_EVERY: Duration = Duration::from_millis(500);
 /// its process still there?).
 const WRITER_EVERY: Duration = Duration::from_secs(5);
 
+/// How often the browser's other recordings still being written are looked at (a `stat` each;
+/// one whose file changed is read again: its step count, its mark).
+const LISTED_EVERY: Duration = Duration::from_secs(2);
+
 /// Everything the app needs besides the episodes.
 pub struct AppConfig {
     pub theme: Theme,
@@ -123,6 +127,10 @@ pub struct App {
     /// When the followed recording's file was last checked, and its writer looked for.
     followed_at: Option<Instant>,
     writer_at: Option<Instant>,
+    /// When the browser's other live recordings were last looked at, and each one's file as
+    /// seen then (by address).
+    listed_at: Option<Instant>,
+    listed: HashMap<String, Option<crate::episode::Stamp>>,
 }
 
 impl App {
@@ -165,6 +173,8 @@ impl App {
             watched_at: None,
             followed_at: None,
             writer_at: None,
+            listed_at: None,
+            listed: HashMap::new(),
         };
         if single {
             app.open(0);

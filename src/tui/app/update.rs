@@ -283,6 +283,14 @@ impl App {
             self.followed_at = Some(now);
             self.follow(now);
         }
+        // The browser's other recordings still being written: their step counts and marks.
+        if self
+            .listed_at
+            .is_none_or(|t| now.duration_since(t) >= LISTED_EVERY)
+        {
+            self.listed_at = Some(now);
+            self.refresh_listed();
+        }
         // Every two seconds: has the open episode's file changed on disk? Said at once (and
         // until reloaded), before a read fails on it.
         if self
@@ -553,6 +561,62 @@ impl App {
             self.say(format!("recording: step {}", fresh.steps.saturating_sub(1)));
         } else {
             self.say(views::format::completeness_line(&fresh).unwrap_or_default());
+        }
+    }
+
+    /// The entries other than the open one whose writer may still be adding steps: each one
+    /// whose file changed since it was last seen is read again (the steps it holds now, complete
+    /// when its writer closed it); one whose file did not change, whether its writer is still
+    /// there. A `stat` per such entry, a read only of those that changed.
+    fn refresh_listed(&mut self) {
+        let mut changed = false;
+        for idx in 0..self.entries.len() {
+            if Some(idx) == self.current || !follows(&self.entries[idx]) {
+                continue;
+            }
+            let ep = &self.entries[idx];
+            let stamp = crate::episode::stamp(&ep.path);
+            let seen = self.listed.insert(ep.address.clone(), stamp);
+            if seen.is_none() || seen == Some(stamp) {
+                // First look (the entry was read just now, or is as it was): is its writer there?
+                if ep.is_live() && seen.is_some() {
+                    let gone = ep
+                        .incomplete
+                        .as_ref()
+                        .and_then(|i| i.writer.as_ref())
+                        .is_some_and(|w| {
+                            crate::episode::writer::state(&w.host, w.pid, None, None)
+                                != crate::episode::WriterState::Running
+                        });
+                    if gone {
+                        let e = &mut self.entries[idx];
+                        if let Some(w) = e.incomplete.as_mut().and_then(|i| i.writer.as_mut()) {
+                            w.state = crate::episode::WriterState::Gone;
+                        }
+                        changed = true;
+                    }
+                }
+                continue;
+            }
+            let address = ep.address.clone();
+            ep.release();
+            let fresh = match self.opener.open(&address) {
+                Ok(eps) => eps.into_iter().find(|e| e.address == address),
+                Err(_) => None, // in the middle of a write, say: the next look
+            };
+            let Some(fresh) = fresh else {
+                self.listed.remove(&address);
+                continue;
+            };
+            if fresh.steps < self.entries[idx].steps && !fresh.is_complete() {
+                continue; // a partial view: keep what is listed
+            }
+            self.forget(&address);
+            self.entries[idx] = fresh;
+            changed = true;
+        }
+        if changed {
+            self.browser.refilter(&self.entries);
         }
     }
 
