@@ -88,3 +88,89 @@ fn the_inspector_follows_a_recording_as_it_is_written() {
     assert_eq!(tmux::exit_code(&pane), Some(0), "{pane}");
     t.assert_shell_usable();
 }
+
+/// The browser row of `name`, if it is on screen.
+fn browser_row<'a>(pane: &'a str, name: &str) -> Option<&'a str> {
+    pane.lines().find(|l| l.contains(name))
+}
+
+/// The step count of a browser row (the number before the outcome).
+fn row_steps(row: &str) -> Option<usize> {
+    let words: Vec<&str> = row.split_whitespace().collect();
+    let at = words
+        .iter()
+        .position(|w| *w == "…" || *w == "✗" || *w == "✓" || *w == "?")?;
+    words.get(at.checked_sub(1)?)?.parse().ok()
+}
+
+#[test]
+fn the_browser_lists_a_recording_being_written_as_it_grows() {
+    if !tmux::available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    // Two recordings in the folder: the one the writer extends is not the one selected.
+    let done = dir.path().join("a_done.h5");
+    let path = dir.path().join("b_live.h5");
+    let script = tmux::root().join("tests/fixtures/live_writer.py");
+    let st = Command::new(python::python())
+        .arg(&script)
+        .arg(&done)
+        .args(["--every", "0", "--steps", "4"])
+        .stdout(Stdio::null())
+        .status()
+        .expect("python");
+    assert!(st.success());
+    let mut child = Command::new(python::python())
+        .arg(&script)
+        .arg(&path)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("python");
+    let mut stdin = child.stdin.take().unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut said = |cmd: &str| -> String {
+        writeln!(stdin, "{cmd}").unwrap();
+        stdin.flush().unwrap();
+        let mut line = String::new();
+        out.read_line(&mut line).unwrap();
+        line.trim().to_string()
+    };
+    assert_eq!(said("steps 3"), "flushed 3");
+    let t = Tmux::start("e2e-live-browser", 120, 40, &shell());
+    t.command(&format!(
+        "'{}' --graphics none '{}'; echo EXIT=$?",
+        tmux::bin(),
+        dir.path().display()
+    ));
+    let pane = t.wait_until("the live row at 3 steps", |p| {
+        browser_row(p, "b_live.h5").and_then(row_steps) == Some(3)
+    });
+    let row = browser_row(&pane, "b_live.h5").unwrap();
+    // Marked as being written, and no outcome yet.
+    assert!(
+        row.contains("● live") && row.contains("… running"),
+        "{pane}"
+    );
+    for total in [9, 15] {
+        assert_eq!(said("steps 6"), format!("flushed {total}"));
+        t.wait_until(&format!("the live row at {total} steps"), |p| {
+            browser_row(p, "b_live.h5").and_then(row_steps) == Some(total)
+        });
+    }
+    // The writer closes it: the mark goes, the outcome is the file's.
+    assert_eq!(said("close"), "closed 15");
+    let _ = child.wait();
+    let pane = t.wait_until("the row complete", |p| {
+        browser_row(p, "b_live.h5").is_some_and(|r| !r.contains('●') && r.contains("failure"))
+    });
+    assert_eq!(
+        browser_row(&pane, "b_live.h5").and_then(row_steps),
+        Some(15)
+    );
+    t.send(&["q"]);
+    let pane = t.wait_until("the exit status", |p| tmux::exit_code(p).is_some());
+    assert_eq!(tmux::exit_code(&pane), Some(0), "{pane}");
+    t.assert_shell_usable();
+}

@@ -211,6 +211,9 @@ pub fn run(
             dirty = true;
         }
         app.update(Action::Tick(Instant::now()));
+        if app.take_redraw() {
+            dirty = true;
+        }
         if dirty {
             tui.terminal.draw(|f| draw(&app, f))?;
             dirty = false;

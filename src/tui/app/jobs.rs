@@ -25,6 +25,12 @@ impl App {
         }
     }
 
+    /// Whether the screen is to be drawn again for a change of the app's own (a listed recording
+    /// read again); asking clears it.
+    pub fn take_redraw(&mut self) -> bool {
+        std::mem::take(&mut self.redraw)
+    }
+
     /// Takes in whatever the worker and the saver have finished, as actions
     /// ([`Action::Done`], [`Action::Saved`]). Returns whether anything changed.
     pub fn pump(&mut self) -> bool {

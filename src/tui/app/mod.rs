@@ -131,6 +131,9 @@ pub struct App {
     /// seen then (by address).
     listed_at: Option<Instant>,
     listed: HashMap<String, Option<crate::episode::Stamp>>,
+    /// Something the screen shows changed without an action of the user's or an answer of a
+    /// thread (a listed recording read again): drawn at the next turn of the loop.
+    redraw: bool,
 }
 
 impl App {
@@ -175,6 +178,7 @@ impl App {
             writer_at: None,
             listed_at: None,
             listed: HashMap::new(),
+            redraw: false,
         };
         if single {
             app.open(0);

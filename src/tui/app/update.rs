@@ -617,6 +617,7 @@ impl App {
         }
         if changed {
             self.browser.refilter(&self.entries);
+            self.redraw = true;
         }
     }
 

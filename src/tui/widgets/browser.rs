@@ -102,12 +102,19 @@ pub fn draw(
         let e = &entries[i];
         let y = inner.y + 1 + (row - first) as u16;
         let outcome = e.succeeded();
-        let succ = format!(
-            "{} {}",
-            format::outcome_mark(outcome),
-            format::outcome(outcome)
-        );
+        // A recording still being written has not failed yet: not reached so far.
+        let running = e.is_live() && outcome != Some(true);
+        let succ = if running {
+            "… running".to_string()
+        } else {
+            format!(
+                "{} {}",
+                format::outcome_mark(outcome),
+                format::outcome(outcome)
+            )
+        };
         let sst = match outcome {
+            _ if running => th.dim(),
             Some(true) => th.good(),
             Some(false) => th.bad(),
             None => th.dim(),

@@ -68,6 +68,8 @@ fn rows<'a>(th: &Theme, p: &EpisodeProps<'a>) -> Vec<Row<'a>> {
         match ep.succeeded() {
             // `outcome unknown` under its own key: the word alone.
             None => format::outcome(None).to_string(),
+            // Still being written: not reached so far.
+            Some(false) if ep.is_live() => "not reached so far (being recorded)".to_string(),
             s => format::outcome_line(s, ep.first_success()),
         },
         th.text(),
@@ -90,14 +92,14 @@ fn rows<'a>(th: &Theme, p: &EpisodeProps<'a>) -> Vec<Row<'a>> {
             rows.push(("readout", format!("{w} · , . another"), th.accent()));
         }
     }
-    // A recording that did not finish, or is being written.
+    // A recording that did not finish, or is being written: the first row, seen at any size.
     if let Some(line) = completeness_line(ep) {
         let (key, style) = if ep.is_live() {
-            ("recording", th.good())
+            ("writing", th.good())
         } else {
             ("complete", th.warn())
         };
-        rows.push((key, line, style));
+        rows.insert(0, (key, line, style));
     }
     if let Some((n, s, why)) = &p.invalid {
         rows.push((
