@@ -490,7 +490,11 @@ impl EpisodeInfo {
         }
         s += &format!(
             "  success       {}{}\n",
-            outcome(self.success),
+            match self.success {
+                // Still being written: no outcome yet.
+                Some(false) if self.completeness == "live" => "not reached so far (being recorded)",
+                s => outcome(s),
+            },
             self.first_success_step
                 .map(|t| format!(" (first at step {t})"))
                 .unwrap_or_default()
@@ -562,7 +566,10 @@ pub fn listing(eps: &[EpisodeInfo], files: usize, bytes: u64, unreadable: usize)
             e.kind,
             e.steps,
             e.tokens.len(),
-            outcome(e.success),
+            match e.success {
+                Some(false) if e.completeness == "live" => "so far",
+                s => outcome(s),
+            },
             e.completeness,
             e.task_name.clone().unwrap_or_default()
         );

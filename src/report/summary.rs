@@ -147,7 +147,11 @@ impl SummaryReport {
                 "{:<pw$} {:>6} {:<8} {:>6} {:<8}",
                 r.path,
                 r.steps,
-                outcome(r.success),
+                match r.success {
+                    // Still being written: no outcome yet.
+                    Some(false) if r.complete == "live" => "so far",
+                    s => outcome(s),
+                },
                 first,
                 r.complete
             );
