@@ -311,8 +311,10 @@ def readable_kept(f, t: Optional[int] = None) -> int:
     return k
 
 
-def _hdf5_library():
-    """The HDF5 library h5py runs on (ctypes), or None where it cannot be found."""
+def _hdf5_library(probe: int):
+    """The HDF5 library h5py runs on (ctypes), or None where it cannot be found: of the HDF5
+    libraries the process has loaded (another package may bring its own), the one to which
+    `probe`, an identifier h5py made, is valid."""
     import ctypes
     import re
 
@@ -322,11 +324,16 @@ def _hdf5_library():
     except OSError:
         return None
     for p in sorted(paths):
-        if re.match(r"libhdf5(_serial|_openmpi|_mpich)?([-.]|$)", os.path.basename(p)):
-            try:
-                return ctypes.CDLL(p)
-            except OSError:
-                continue
+        if not re.match(r"libhdf5(_serial|_openmpi|_mpich)?([-.]|$)", os.path.basename(p)):
+            continue
+        try:
+            lib = ctypes.CDLL(p)
+            lib.H5Iis_valid.argtypes = [ctypes.c_int64]
+            lib.H5Iis_valid.restype = ctypes.c_int
+            if lib.H5Iis_valid(probe) > 0:
+                return lib
+        except (OSError, AttributeError):
+            continue
     return None
 
 
@@ -350,13 +357,13 @@ def mark_stopped(path: str | os.PathLike, reason: str) -> int:
         if f["meta"].attrs.get("complete", False) or "stopped" in f["meta"].attrs:
             return n
         last = {d.name: d[n - 1] for d in per_step_datasets(f)} if n else {}
-    lib = _hdf5_library()
+    fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
+    lib = _hdf5_library(fapl.id)
     if lib is None:
         raise OSError(f"{path}: cannot find the HDF5 library to mark the file")
     tmp = path + ".marking"
     try:
         shutil.copyfile(path, tmp)
-        fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
         fapl.set_libver_bounds(h5py.h5f.LIBVER_V110, h5py.h5f.LIBVER_LATEST)
         clear = ctypes.c_uint32(1)  # (an hbool_t of 1 or 4 bytes reads it as true)
         lib.H5Pset.argtypes = [ctypes.c_int64, ctypes.c_char_p, ctypes.c_void_p]

@@ -182,10 +182,11 @@ def test_a_killed_worker_keeps_its_file_and_the_run_goes_on(tmp_path):
     assert lines[-1] == "2 rollouts: 0 succeeded, 1 failed, 1 crashed", stderr[-3000:]
     row0, row1 = lines[-3], lines[-2]
     assert "crashed: the worker process was killed by SIGKILL" in row0 and str(victim) in row0
-    with h5py.File(victim, "r", swmr=True) as f:
+    with h5py.File(victim, "r") as f:   # marked stopped by the parent: a plain open
         n = readable_steps(f)
         assert n >= kept and f"  {n}  crashed" in row0
-        assert not f["meta"].attrs["complete"]
+        assert not f["meta"].attrs["complete"] and int(f["meta"].attrs["last_step"]) == n - 1
+        assert f["meta"].attrs["stopped"] == "the worker process was killed by SIGKILL (out of memory?)"
         np.testing.assert_allclose(f["steps/attn/self"][:n].sum(-1), 1.0, atol=1e-5)
     print(f"killed with {kept} steps on disk, {n} readable after; episode 1: {time.monotonic() - t_kill:.1f} s")
     assert "failure" in row1 and str(ep1) in row1
