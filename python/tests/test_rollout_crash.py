@@ -112,3 +112,53 @@ def test_the_command_exits_1_when_a_rollout_crashed(tmp_path, monkeypatch, capsy
     assert err.strip().splitlines()[-1] == "2 rollouts: 0 succeeded, 1 failed, 1 crashed"
     monkeypatch.setattr(rollout.libero_env, "env_factory", lambda *a, **k: _factory(None, 0))
     assert rollout.main(["--tasks", "3", "--steps", "2", "--settle", "0", "--out", str(tmp_path / "b")]) == 0
+
+
+class FakePi0Env(FakeEnv):
+    """The observations libero.pi0 reads."""
+
+    def _obs(self):
+        o = super()._obs()
+        o.update(robot0_eef_pos=np.zeros(3), robot0_eef_quat=np.array([0.0, 0.0, 0.0, 1.0]))
+        return {k: (np.zeros((28, 28, 3), np.uint8) if k.endswith("_image") else v) for k, v in o.items()}
+
+
+def test_libero_pi0_a_rollout_that_raises_keeps_its_calls_and_the_run_goes_on(tmp_path, monkeypatch, capsys):
+    """The same for the π0-shaped policy's rollouts (libero.pi0; its env usually in another
+    interpreter, which may die): the file keeps the calls before, marked, the others run, the
+    command's table and exit code."""
+    from attnscope_recorder.libero import pi0
+    from attnscope_recorder.policies import pi0_arch as P
+
+    cfg = P.Pi0Config(image_size=28, patch=14, vision_width=16, vision_layers=1, vision_heads=2, vision_mlp=32,
+                      width=32, mlp=64, layers=2, heads=4, head_dim=8, expert_width=16, expert_mlp=32, max_lang=16,
+                      chunk=8, flow_steps=2)
+    policy = P.build(0, cfg)
+
+    def make(tid):
+        if tid == 5:
+            raise OSError("the remote interpreter exited")
+        task = types.SimpleNamespace(name=f"TASK_{tid}", language="do it", bddl_file="x.bddl")
+        return FakePi0Env(1, 5), task, [0, 1], None   # episode 1 raises at its 5th env step: call 3
+
+    done = pi0.record(policy, [3, 5], str(tmp_path), env_factory=make, episodes=3, steps=3, replan=2, settle=0,
+                      reduce=False, log=None)
+    assert [(r.task_id, r.episode) for r in done] == [(3, 0), (3, 1), (3, 2), (5, 0), (5, 1), (5, 2)]
+    ok, bad, after = done[:3]
+    assert ok.crashed is None and ok.steps == 3 and after.crashed is None and after.steps == 3
+    assert bad.crashed == "RuntimeError: the simulation diverged" and bad.steps == 2
+    with h5py.File(bad.path, "r") as f:
+        assert not f["meta"].attrs["complete"] and f["steps/t"].shape[0] == 2
+        assert f["meta"].attrs["stopped"].startswith("RuntimeError: the simulation diverged")
+    assert all(r.crashed == "OSError: the remote interpreter exited" and r.path == "" for r in done[3:])
+    monkeypatch.setattr(P, "build", lambda *a, **k: policy)
+    monkeypatch.setattr(pi0.libero_env, "prepare_libero", lambda: None)
+    monkeypatch.setattr(pi0.libero_env, "task_ids", lambda suite, tasks: [int(t) for t in tasks])
+    monkeypatch.setattr(pi0.libero_env, "env_factory", lambda *a, **k: make)
+    capsys.readouterr()
+    code = pi0.main(["--tasks", "3", "--episodes", "2", "--steps", "3", "--replan", "2", "--settle", "0", "--full",
+                     "--out", str(tmp_path / "cli")])
+    out, err = capsys.readouterr()
+    assert code == 1 and len(out.split()) == 2
+    assert err.strip().splitlines()[-1] == "2 rollouts: 0 succeeded, 1 failed, 1 crashed"
+    assert "crashed: RuntimeError: the simulation diverged" in err
