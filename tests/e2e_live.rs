@@ -22,6 +22,63 @@ fn last_step(pane: &str) -> Option<usize> {
     rest[slash + 1..].split_whitespace().next()?.parse().ok()
 }
 
+/// The steps the first heatmap's `label` row shows, from a pane captured with its colours: its
+/// cells drawn with a background colour over the width of the cursor's column (`┃` cells; each
+/// step is as wide while the steps fit the panel).
+fn heatmap_cells(colours: &str, label: &str) -> usize {
+    let Some(line) = colours.lines().find(|l| l.contains(&format!(" {label} "))) else {
+        return 0;
+    };
+    let at = line.find(&format!(" {label} ")).unwrap() + label.len() + 2;
+    let (mut bg, mut n, mut cursor, mut rest) = (false, 0, 0, &line[at..]);
+    while let Some(c) = rest.chars().next() {
+        if let Some(sgr) = rest.strip_prefix("\x1b[") {
+            let end = sgr.find('m').unwrap_or(sgr.len());
+            for code in sgr[..end].split(';').collect::<Vec<_>>().windows(2) {
+                if code[0] == "48" && (code[1] == "5" || code[1] == "2") {
+                    bg = true;
+                }
+            }
+            if sgr[..end].split(';').any(|c| c == "49" || c == "0") && !sgr[..end].contains("48;") {
+                bg = false;
+            }
+            rest = &sgr[(end + 1).min(sgr.len())..];
+            continue;
+        }
+        if c == '│' {
+            break;
+        }
+        if bg {
+            n += 1;
+            cursor += usize::from(c == '┃');
+        }
+        rest = &rest[c.len_utf8()..];
+    }
+    if cursor == 0 || n % cursor != 0 {
+        return 0;
+    }
+    n / cursor
+}
+
+/// Waits (10 s at most) for the first heatmap's `label` row to show `n` steps; the pane with
+/// its colours.
+fn wait_heatmap(t: &Tmux, label: &str, n: usize) -> String {
+    let start = Instant::now();
+    loop {
+        let pane = t.capture_colours();
+        if heatmap_cells(&pane, label) == n {
+            return pane;
+        }
+        if start.elapsed().as_secs() >= 10 {
+            panic!(
+                "the heatmap's {label} row shows {} steps, not {n}:\n{pane}",
+                heatmap_cells(&pane, label)
+            );
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+}
+
 #[test]
 fn the_inspector_follows_a_recording_as_it_is_written() {
     if !tmux::available() {
@@ -55,6 +112,8 @@ fn the_inspector_follows_a_recording_as_it_is_written() {
     ));
     let pane = t.wait_until("the scrubber at 3 steps", |p| last_step(p) == Some(2));
     assert!(pane.contains("step    0/"), "{pane}");
+    // The heatmap: a column a step.
+    wait_heatmap(&t, "lang", 3);
     // Steps the writer adds appear without a key: the scrubber grows, the status says so.
     let mut waits = Vec::new();
     for (add, total) in [(5, 8), (4, 12), (6, 18)] {
@@ -71,6 +130,9 @@ fn the_inspector_follows_a_recording_as_it_is_written() {
         // The cursor stays where it was (step 0), the episode panel says it is being written.
         assert!(pane.contains("step    0/"), "{pane}");
         assert!(pane.contains("being written"), "{pane}");
+        // The heatmaps extend: a coloured column for each step.
+        wait_heatmap(&t, "lang", total);
+        wait_heatmap(&t, "agentview", total);
     }
     eprintln!("new steps on screen after the writer's flush: {waits:.2?} s");
     // At the last step, the cursor follows the new steps.
