@@ -888,6 +888,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--shapley-permutations", type=int, default=64)
     ap.add_argument("--tie-orders", type=int, default=TIE_ORDERS)
     ap.add_argument("--sanity-steps", type=int, default=0, help="the randomisation test on this many steps (0: not run)")
+    ap.add_argument("--every", type=int, default=1, metavar="N",
+                    help="evaluate every N-th step (0, N, 2N, ...; the others' rows stay zero, k -1): the episode's "
+                         "means are over the steps evaluated (default 1: every step)")
     ap.add_argument("--batch", type=int, default=64, help="variants per forward")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--redo", action="store_true", help="evaluate files that have a version 2 group again "
@@ -895,6 +898,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--study-only", action="store_true", help="evaluate nothing: the study of the files as they are")
     ap.add_argument("--json", action="store_true", help="print each file's summary (a directory: the study) as JSON")
     args = ap.parse_args(argv)
+    if args.every < 1:
+        ap.error(f"--every {args.every}: expected >= 1")
     # BAKU's hydra overrides (suite.history=true ...) may stand among the episodes, as baku_eval takes them.
     given = [e for e in args.episodes if "=" not in e]
     args.overrides = [e for e in args.episodes if "=" in e]
@@ -916,10 +921,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         try:
             with h5py.File(p, "r") as f:
                 rec, note = make(f, args)
+                n_steps = int(f["steps/attn/self"].shape[0]) if "steps/attn/self" in f else 0
             summary = evaluate(p, rec, targets=args.targets, methods=args.methods, seed=0,
                                random_orders=args.random_orders, shapley_permutations=args.shapley_permutations,
                                batch=args.batch, policy=note, log=sys.stderr, strategies=args.strategies,
-                               tie_orders=args.tie_orders, sanity_steps=args.sanity_steps)
+                               tie_orders=args.tie_orders, sanity_steps=args.sanity_steps,
+                               steps=None if args.every == 1 or not n_steps else range(0, n_steps, args.every))
         except (RecorderError, OSError) as e:
             print(f"faithfulness: {e}", file=sys.stderr)
             rc = 1
