@@ -13,7 +13,7 @@ use std::process::Command;
 
 use attnscope::analysis::faith::{self, key_of, trapezoid, FaithSel, FaithTarget, SHAPLEY};
 use attnscope::analysis::{self, readout, Cache};
-use attnscope::episode;
+use attnscope::episode::{self, FaithAxis};
 use attnscope::relevancy::{Heads, Method, Params};
 use serde_json::Value;
 
@@ -577,13 +577,128 @@ fn summary_has_the_faithfulness_of_its_map() {
     let text = String::from_utf8(o.stdout).unwrap();
     let rank = f.means("action", "chefer_mean").unwrap().rank.unwrap();
     assert!(
-        text.contains(&format!("faithfulness: rank {rank} gap")),
+        text.contains(&format!(
+            "faithfulness (knockout, action_spread): rank {rank} gap"
+        )),
         "{text}"
     );
     // The default map (chefer, heads mean) has its numbers too.
     let o = run(&["summary", &file(), "--format", "json"]);
     let v: Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["episodes"][0]["targets"][0]["faithfulness"].is_object());
+}
+
+/// `--strategy` and `--measure` pick the summary's faithfulness numbers, and every format says
+/// which: the table in words, the JSON and the CSV in fields of their own.
+#[test]
+fn summary_takes_the_strategy_and_measure_and_says_them() {
+    let ep = episode::open_one(&file()).unwrap();
+    let f = ep.faithfulness.as_ref().unwrap();
+    let mut changed = 0;
+    for (st, meas) in [
+        ("mean_token", "target_spread"),
+        ("mean_frame", "action_spread"),
+        ("knockout", "target_relative"),
+    ] {
+        let sel = FaithSel::new(st, "action", meas);
+        let want = f.means_in(&sel, "raw").unwrap();
+        let dflt = f.means("action", "raw").unwrap();
+        changed += usize::from(want.rank != dflt.rank || want.gap != dflt.gap);
+        let args = [
+            "summary",
+            &file(),
+            "--method",
+            "raw",
+            "--strategy",
+            st,
+            "--measure",
+            meas,
+        ];
+        let o = run(&[&args[..], &["--format", "json"]].concat());
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+        let t = &v["episodes"][0]["targets"][0];
+        assert_eq!(t["target"], "action");
+        assert_eq!(t["faithfulness"]["strategy"], st);
+        assert_eq!(t["faithfulness"]["measure"], meas);
+        assert_eq!(t["faithfulness"]["gap"].as_f64(), Some(want.gap));
+        assert_eq!(t["faithfulness"]["rank"].as_i64(), want.rank);
+        let o = run(&args);
+        let text = String::from_utf8(o.stdout).unwrap();
+        assert!(
+            text.contains(&format!(
+                "faithfulness ({st}, {meas}): rank {} gap",
+                want.rank.unwrap()
+            )),
+            "{text}"
+        );
+        let o = run(&[&args[..], &["--format", "csv"]].concat());
+        let csv = String::from_utf8(o.stdout).unwrap();
+        let mut lines = csv.lines();
+        let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let row: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let col = |name: &str| head.iter().position(|h| *h == name).unwrap();
+        assert_eq!(row[col("action.faithfulness.strategy")], st);
+        assert_eq!(row[col("action.faithfulness.measure")], meas);
+        let gap: f64 = row[col("action.faithfulness.gap")].parse().unwrap();
+        assert_eq!(gap, want.gap);
+    }
+    assert!(
+        changed > 0,
+        "the fixture's numbers differ between strategies"
+    );
+    // A strategy the file lacks: an error naming what it has; exit 1, nothing summarised.
+    let o = run(&["summary", &file(), "--strategy", "ablation"]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("no strategy \"ablation\"")
+            && err.contains("knockout, mean_token, mean_frame"),
+        "{err}"
+    );
+    // A version 1 file has one strategy.
+    let o = run(&["summary", &file_v1(), "--strategy", "mean_token"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("(it has: knockout)"));
+}
+
+/// `Faithfulness::choose` makes a strategy or measure the default every view reads, keeping
+/// the others' cyclic order; `choose_next` cycles through all of them.
+#[test]
+fn choosing_the_default_strategy_and_measure() {
+    let mut ep = episode::open_one(&file()).unwrap();
+    let f = ep.faithfulness.as_mut().unwrap();
+    let before = f
+        .ranking_in(&FaithSel::new("mean_frame", "action", "target_spread"))
+        .to_vec();
+    f.choose(FaithAxis::Strategy, "mean_frame").unwrap();
+    f.choose(FaithAxis::Measure, "target_spread").unwrap();
+    assert_eq!(f.strategies, ["mean_frame", "knockout", "mean_token"]);
+    assert_eq!(
+        f.default_sel("action"),
+        FaithSel::new("mean_frame", "action", "target_spread")
+    );
+    assert_eq!(f.ranking("action"), &before[..]);
+    let e = f.choose(FaithAxis::Measure, "nope").unwrap_err();
+    assert!(
+        e.contains("no measure \"nope\"") && e.contains("action_spread"),
+        "{e}"
+    );
+    let mut seen = vec![f.strategies[0].clone()];
+    for _ in 0..3 {
+        seen.push(f.choose_next(FaithAxis::Strategy).unwrap().to_string());
+    }
+    assert_eq!(seen, ["mean_frame", "knockout", "mean_token", "mean_frame"]);
+    let t = FaithTarget::load(&ep, "action").unwrap();
+    assert_eq!(t.sel.strategy, "mean_frame");
+    let mut v1 = episode::open_one(&file_v1()).unwrap();
+    assert_eq!(
+        v1.faithfulness
+            .as_mut()
+            .unwrap()
+            .choose_next(FaithAxis::Strategy),
+        None
+    );
 }
 
 mod app {
@@ -722,6 +837,61 @@ mod app {
         }
     }
 
+    /// S and D: the comparison's ranking, its panels' standings and the step's panel under the
+    /// next strategy and measure, each said in the panel's title and the status line.
+    #[test]
+    fn s_and_d_pick_the_strategy_and_measure_on_screen() {
+        let ep = episode::open_one(&file()).unwrap();
+        let f = ep.faithfulness.as_ref().unwrap();
+        let mut a = open(120, 40);
+        keys(&mut a, "cll");
+        settle(&mut a);
+        assert!(text(&a).contains("faithfulness action · knockout · action_spread"));
+        keys(&mut a, "S");
+        settle(&mut a);
+        let s = text(&a);
+        assert!(
+            s.contains("faithfulness action · mean_token · action_spread"),
+            "{s}"
+        );
+        assert!(
+            s.contains("faithfulness by action_spread, mean_token"),
+            "{s}"
+        );
+        keys(&mut a, "D");
+        settle(&mut a);
+        let s = text(&a);
+        assert!(
+            s.contains("faithfulness action · mean_token · target_spread"),
+            "{s}"
+        );
+        // The heatmaps' standings are the chosen strategy's and measure's.
+        let sel = FaithSel::new("mean_token", "action", "target_spread");
+        let ranking = f.ranking_in(&sel);
+        let m = f.means_in(&sel, &ranking[0]).unwrap();
+        let p = params_of(&ranking[0]);
+        if p.heads == Heads::Mean {
+            let want = format::standing(Some(1), ranking.len(), m.gap, false);
+            assert!(
+                s.contains(&format!("{want} {}·mean", p.method.name())),
+                "{want} in\n{s}"
+            );
+        }
+        // The step's rows: that strategy's numbers.
+        let mut chosen = ep.clone();
+        let cf = chosen.faithfulness.as_mut().unwrap();
+        cf.choose(FaithAxis::Strategy, "mean_token").unwrap();
+        cf.choose(FaithAxis::Measure, "target_spread").unwrap();
+        let st = FaithTarget::load(&chosen, "action").unwrap().step(2);
+        let top = st.ranked()[0];
+        let row = format!("{:>2} {:<15}{:>7.3}", 1, top.key, top.gap);
+        assert!(s.contains(&row), "{row:?} in\n{s}");
+        // Round: knockout again after mean_frame.
+        keys(&mut a, "SS");
+        settle(&mut a);
+        assert!(text(&a).contains("faithfulness action · knockout · target_spread"));
+    }
+
     /// F shows the panel alone (where the heatmaps leave no room, at 80x24), and back.
     #[test]
     fn f_shows_the_faithfulness_panel_alone() {
@@ -858,11 +1028,86 @@ fn export_writes_the_curves_and_the_table() {
         "{text}"
     );
     assert!(text.contains("shapley values (exact)"));
+    assert!(
+        text.contains("## faithfulness of action (strategy knockout, measure action_spread:"),
+        "{text}"
+    );
     // The Shapley values are a readout row of the step, as `relevancy --method shapley`.
     assert!(text
         .lines()
         .any(|l| l.starts_with("action             shapley")));
     let _ = std::fs::remove_dir_all(&dir);
+    // --strategy / --measure: the step's table and figure are theirs, and say so.
+    let o = run(&[
+        "export",
+        &file(),
+        "--step",
+        "2",
+        "--strategy",
+        "mean_frame",
+        "--measure",
+        "target_spread",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut chosen = ep.clone();
+    let cf = chosen.faithfulness.as_mut().unwrap();
+    cf.choose(FaithAxis::Strategy, "mean_frame").unwrap();
+    cf.choose(FaithAxis::Measure, "target_spread").unwrap();
+    let st = FaithTarget::load(&chosen, "action").unwrap().step(2);
+    let fig = attnscope::export::faithfulness_figure(&chosen, &st);
+    assert!(
+        fig.title.contains("mean_frame, target_spread"),
+        "{}",
+        fig.title
+    );
+    assert!(
+        fig.y_desc.starts_with("target_spread: |y_k - y_0| / s_y"),
+        "{}",
+        fig.y_desc
+    );
+    assert!(fig.x_desc.contains("replaced"), "{}", fig.x_desc);
+    let text = std::fs::read_to_string(dir.join("step0002.txt")).unwrap();
+    assert!(
+        text.contains("## faithfulness of action (strategy mean_frame, measure target_spread:"),
+        "{text}"
+    );
+    let first = st.ranked()[0];
+    assert!(
+        text.contains(&format!(
+            "1     {:<20} {:>10.6}",
+            first.key, first.deletion_area
+        )),
+        "{text}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+    // One the file lacks, or a file without an evaluation: a usage error naming it.
+    let o = run(&[
+        "export",
+        &file(),
+        "--strategy",
+        "ablation",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no strategy \"ablation\""));
+    let spatial = format!(
+        "{}/tests/fixtures/spatial/spatial.h5",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let o = run(&[
+        "export",
+        &spatial,
+        "--measure",
+        "target_spread",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no faithfulness group"));
+    assert!(!dir.exists());
 }
 
 /// The figure's legend words each map's standing with the one label function the screen uses

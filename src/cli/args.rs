@@ -200,6 +200,14 @@ pub struct SummaryArgs {
     pub method: String,
     #[arg(long, value_parser = heads(), default_value_t = DEFAULT.heads)]
     pub heads: Heads,
+    /// The removal strategy of the faithfulness numbers (rank, gap) where the file has an
+    /// evaluation (default: the file's first, `knockout`; also `mean_token`, `mean_frame`).
+    #[arg(long)]
+    pub strategy: Option<String>,
+    /// The deviation of those numbers (default: the file's first, `action_spread`; also
+    /// `target_spread`, `target_relative`, `action_relative`).
+    #[arg(long)]
+    pub measure: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -354,4 +362,12 @@ pub struct ExportArgs {
     /// tokens) or the plain frame.
     #[arg(long, value_name = "METHOD|none", default_value = attnscope::export::DEFAULT_FRAME_MAP)]
     pub frame_map: String,
+    /// The removal strategy of the faithfulness numbers (the deletion curves' figure and text) where the file has an
+    /// evaluation (default: the file's first, `knockout`; also `mean_token`, `mean_frame`).
+    #[arg(long)]
+    pub strategy: Option<String>,
+    /// The deviation of those numbers (default: the file's first, `action_spread`; also
+    /// `target_spread`, `target_relative`, `action_relative`).
+    #[arg(long)]
+    pub measure: Option<String>,
 }

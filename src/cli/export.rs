@@ -10,7 +10,7 @@ use attnscope::export::animation::{self, AnimationFormat};
 use attnscope::export::{self, ExportFormat, ExportOptions, FigureFormat, Progress};
 
 use super::args::ExportArgs;
-use super::{out, warn, Bar, Failure};
+use super::{choose_faith, out, usage, warn, Bar, Failure};
 
 pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
     let animation = match a.format {
@@ -20,7 +20,16 @@ pub fn run(a: &ExportArgs) -> Result<u8, Failure> {
     if animation == Some(AnimationFormat::Mp4) && animation::find_ffmpeg().is_none() {
         return Err(RequestError::NoFfmpeg.into());
     }
-    let ep = episode::open_one(&a.file)?;
+    let mut ep = episode::open_one(&a.file)?;
+    let asked = a.strategy.is_some() || a.measure.is_some();
+    if !choose_faith(&mut ep, a.strategy.as_deref(), a.measure.as_deref()).map_err(usage)? && asked
+    {
+        return Err(usage(format!(
+            "{}: --strategy/--measure: no faithfulness group: {}",
+            ep.address,
+            attnscope::analysis::faith::NO_GROUP.trim_start_matches("no faithfulness group: ")
+        )));
+    }
     // An animation is of every step unless told otherwise; figures of step 0.
     let steps = if a.all_steps || (animation.is_some() && a.steps.is_none() && a.step.is_none()) {
         Steps::All

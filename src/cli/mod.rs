@@ -75,6 +75,29 @@ pub fn usage(message: impl Into<String>) -> Failure {
     }
 }
 
+/// `--strategy` / `--measure`: makes them the episode's faithfulness defaults (what every
+/// view of its numbers reads). An episode without an evaluation is left as it is (`Ok(false)`);
+/// one without the strategy or measure asked for is an error naming what it has.
+pub fn choose_faith(
+    ep: &mut Episode,
+    strategy: Option<&str>,
+    measure: Option<&str>,
+) -> Result<bool, String> {
+    let address = ep.address.clone();
+    let Some(f) = ep.faithfulness.as_mut() else {
+        return Ok(false);
+    };
+    for (axis, v) in [
+        (attnscope::episode::FaithAxis::Strategy, strategy),
+        (attnscope::episode::FaithAxis::Measure, measure),
+    ] {
+        if let Some(v) = v {
+            f.choose(axis, v).map_err(|e| format!("{address}: {e}"))?;
+        }
+    }
+    Ok(true)
+}
+
 /// Unreadable input (exit 1).
 pub fn unreadable(message: impl Into<String>) -> Failure {
     Failure {

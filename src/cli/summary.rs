@@ -7,10 +7,34 @@ use attnscope::relevancy::Params;
 use attnscope::report::SummaryReport;
 
 use super::args::{SummaryArgs, SummaryFormat};
-use super::{expand, out, warn, Bar, Failure};
+use super::{choose_faith, expand, out, warn, Bar, Failure};
 
 pub fn run(a: &SummaryArgs) -> Result<u8, Failure> {
     let (episodes, mut errors) = expand(&a.paths);
+    // --strategy / --measure: the faithfulness numbers of each episode that has them in.
+    let asked = a.strategy.is_some() || a.measure.is_some();
+    let mut episodes = episodes;
+    if asked {
+        let mut kept = Vec::new();
+        let mut evaluated = 0;
+        for mut ep in episodes {
+            match choose_faith(&mut ep, a.strategy.as_deref(), a.measure.as_deref()) {
+                Ok(has) => {
+                    evaluated += usize::from(has);
+                    kept.push(ep);
+                }
+                Err(e) => errors.push(e),
+            }
+        }
+        if evaluated == 0 && errors.is_empty() {
+            errors.push(
+                "--strategy/--measure: no episode has a faithfulness evaluation \
+                 (python -m attnscope_recorder.faithfulness FILE makes one)"
+                    .to_string(),
+            );
+        }
+        episodes = kept;
+    }
     // One method by name for every episode (a core method, the Shapley values of a
     // faithfulness group, or a precomputed map), resolved against each: an episode without it
     // is an error of its own.

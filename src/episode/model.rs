@@ -353,7 +353,58 @@ impl FaithSel {
     }
 }
 
+/// Which removal strategy or measure to make the default (`Faithfulness::choose`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FaithAxis {
+    Strategy,
+    Measure,
+}
+
+impl FaithAxis {
+    pub fn name(self) -> &'static str {
+        match self {
+            FaithAxis::Strategy => "strategy",
+            FaithAxis::Measure => "measure",
+        }
+    }
+}
+
 impl Faithfulness {
+    fn axis_mut(&mut self, axis: FaithAxis) -> &mut Vec<String> {
+        match axis {
+            FaithAxis::Strategy => &mut self.strategies,
+            FaithAxis::Measure => &mut self.measures,
+        }
+    }
+
+    /// Makes `name` the default strategy or measure (what `default_sel`, `means`, `ranking`
+    /// and every view read), keeping the others' cyclic order. Errors list the valid names.
+    pub fn choose(&mut self, axis: FaithAxis, name: &str) -> Result<(), String> {
+        let v = self.axis_mut(axis);
+        match v.iter().position(|s| s == name) {
+            Some(i) => {
+                v.rotate_left(i);
+                Ok(())
+            }
+            None => Err(format!(
+                "no {} {name:?} in its faithfulness group (it has: {})",
+                axis.name(),
+                v.join(", ")
+            )),
+        }
+    }
+
+    /// The next strategy or measure becomes the default (round); returns it, `None` where
+    /// the file has only one.
+    pub fn choose_next(&mut self, axis: FaithAxis) -> Option<&str> {
+        let v = self.axis_mut(axis);
+        if v.len() < 2 {
+            return None;
+        }
+        v.rotate_left(1);
+        v.first().map(|s| s.as_str())
+    }
+
     /// The default strategy and measure for `target`.
     pub fn default_sel(&self, target: &str) -> FaithSel {
         FaithSel::new(

@@ -87,17 +87,38 @@ pub fn faithfulness_figure(ep: &Episode, st: &crate::analysis::faith::FaithStep)
     let every_k = st.k.iter().enumerate().all(|(i, &k)| i == k);
     LinesFig {
         title: format!(
-            "deletion curves · target {} · {} · legend: rank and gap at the step · {}",
+            "deletion curves · target {} · {}, {} · {} · legend: rank, gap · {}",
             st.target,
+            st.strategy,
+            st.measure,
             step_desc(ep, st.step),
             figure_name(ep)
         ),
-        x_desc: if every_k {
-            "tokens knocked out, most relevant first"
-        } else {
-            "tenths of the tokens knocked out, most relevant first"
+        x_desc: match (every_k, st.strategy.as_str()) {
+            (true, "knockout") => "tokens knocked out, most relevant first",
+            (false, "knockout") => "tenths of the tokens knocked out, most relevant first",
+            (true, _) => "tokens replaced (by the strategy's mean), most relevant first",
+            (false, _) => {
+                "tenths of the tokens replaced (by the strategy's mean), most relevant first"
+            }
         },
-        y_desc: "output deviation |y_k - y_0| / |y_0|".to_string(),
+        y_desc: ep
+            .faithfulness
+            .as_ref()
+            .and_then(|f| {
+                f.scales
+                    .iter()
+                    .find(|(s, _, _)| {
+                        s.target == st.target
+                            && s.strategy == st.strategy
+                            && s.measure == st.measure
+                    })
+                    // The formula, without its scale's definition (the text export has it).
+                    .map(|(_, _, d)| {
+                        format!("{}: {}", st.measure, d.split(", ").next().unwrap_or(d))
+                    })
+            })
+            .unwrap_or_else(|| format!("output deviation ({})", st.measure)),
         names,
         data,
         step: usize::MAX,

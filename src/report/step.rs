@@ -251,9 +251,11 @@ fn faith_text(f: &crate::analysis::faith::FaithStep) -> String {
         }
     };
     let mut s = format!(
-        "\n## faithfulness of {} (knockout: {} removable tokens, y0 {}; gap = deletion - \
-         insertion area)\n",
+        "\n## faithfulness of {} (strategy {}, measure {}: {} removable tokens, y0 {}; gap = \
+         deletion - insertion area)\n",
         f.target,
+        f.strategy,
+        f.measure,
         f.n_removable,
         n(f.y0)
     );

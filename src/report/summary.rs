@@ -103,7 +103,9 @@ impl SummaryReport {
                 match m {
                     Some(m) => {
                         s += &format!(
-                            ",{},{},{},{},{},{}",
+                            ",{},{},{},{},{},{},{},{}",
+                            csv_field(&m.strategy),
+                            csv_field(&m.measure),
                             m.rank.map(|r| r.to_string()).unwrap_or_default(),
                             full(m.gap),
                             full(m.deletion_area),
@@ -178,7 +180,9 @@ impl SummaryReport {
                 };
                 let faith = match &t.faithfulness {
                     Some(m) => format!(
-                        "  | faithfulness: rank {} gap {} spearman {} top1 {}",
+                        "  | faithfulness ({}, {}): rank {} gap {} spearman {} top1 {}",
+                        m.strategy,
+                        m.measure,
                         m.rank.map(|r| r.to_string()).unwrap_or_else(|| "-".into()),
                         share_cell(m.gap),
                         share_cell(m.spearman),
@@ -209,7 +213,9 @@ impl SummaryReport {
 }
 
 /// The faithfulness columns of the CSV, after `<target>.faithfulness.`.
-const FAITH_COLUMNS: [&str; 6] = [
+const FAITH_COLUMNS: [&str; 8] = [
+    "strategy",
+    "measure",
     "rank",
     "gap",
     "deletion_area",

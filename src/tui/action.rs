@@ -76,6 +76,10 @@ pub enum Action {
     MethodLayerPrev,
     /// The comparison screen's faithfulness panel alone, or with the heatmaps.
     FaithToggle,
+    /// The faithfulness numbers under the next removal strategy (knockout, mean_token,
+    /// mean_frame) or the next deviation measure, where the file has several.
+    FaithStrategyNext,
+    FaithMeasureNext,
     // camera
     OverlayToggle,
     /// The next thing to lay over the frames: patch tokens, each method of image-space maps.
@@ -221,6 +225,8 @@ impl Action {
         (Action::MethodLayerNext, "method-layer-next"),
         (Action::MethodLayerPrev, "method-layer-prev"),
         (Action::FaithToggle, "faith-toggle"),
+        (Action::FaithStrategyNext, "faith-strategy-next"),
+        (Action::FaithMeasureNext, "faith-measure-next"),
         (Action::OverlayToggle, "overlay-toggle"),
         (Action::OverlayNext, "overlay-next"),
         (Action::OverlayScale, "overlay-scale"),

@@ -397,6 +397,20 @@ impl Default for Keymap {
                              the comparison's heatmaps",
                             Some("faith"),
                         ),
+                        b(
+                            A::FaithStrategyNext,
+                            &["S"],
+                            "faithfulness: the next removal strategy (knockout, mean_token, \
+                             mean_frame) ranks the methods",
+                            None,
+                        ),
+                        b(
+                            A::FaithMeasureNext,
+                            &["D"],
+                            "faithfulness: the next deviation measure (action_spread, \
+                             target_spread, ...)",
+                            None,
+                        ),
                     ],
                 ),
                 (

@@ -42,10 +42,12 @@ impl App {
             A::Browser => {
                 (screen == Screen::Browser && !self.help.open).then_some("this is the browser")
             }
-            A::FaithToggle => ep.is_none_or(|e| e.faithfulness.is_none()).then_some(
-                "no faithfulness evaluation in this episode: record it with replay inputs and \
+            A::FaithToggle | A::FaithStrategyNext | A::FaithMeasureNext => {
+                ep.is_none_or(|e| e.faithfulness.is_none()).then_some(
+                    "no faithfulness evaluation in this episode: record it with replay inputs and \
                  run python -m attnscope_recorder.faithfulness (python/README.md)",
-            ),
+                )
+            }
             A::OverlayToggle | A::OverlayNext | A::OverlayScale => ep
                 .is_none_or(|e| views::overlay::sources(e).is_empty())
                 .then_some(

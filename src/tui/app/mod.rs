@@ -36,7 +36,7 @@ use super::worker::{Done, Job, OverlaySpec, Worker};
 use super::{Opener, SaveError, SaveRequest, Saver};
 use crate::analysis::views::{self, Heatmap, Rows, ShareLines, StackInfo};
 use crate::analysis::{self, Normalisation, Timeline};
-use crate::episode::Episode;
+use crate::episode::{Episode, FaithAxis};
 use crate::relevancy::{Heads, Params};
 
 pub use super::screens::inspect::PREFETCH;
@@ -117,6 +117,8 @@ pub struct App {
     should_quit: bool,
     /// Per episode, by address.
     caches: HashMap<String, EpisodeCache>,
+    /// The faithfulness strategy and measure picked with `S` / `D` (`None`: the file's).
+    faith_pick: (Option<String>, Option<String>),
     worker: Worker,
     opener: Box<dyn Opener>,
     saver: Arc<dyn Saver>,
@@ -169,6 +171,7 @@ impl App {
             has_picker,
             should_quit: false,
             caches: HashMap::new(),
+            faith_pick: (None, None),
             worker,
             opener: cfg.opener,
             saver: Arc::from(cfg.saver),

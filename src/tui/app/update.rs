@@ -205,6 +205,14 @@ impl App {
             A::ReadoutNext => self.switch_readout(true),
             A::ReadoutPrev => self.switch_readout(false),
             // The comparison's.
+            A::FaithStrategyNext | A::FaithMeasureNext => {
+                let axis = if action == A::FaithStrategyNext {
+                    FaithAxis::Strategy
+                } else {
+                    FaithAxis::Measure
+                };
+                self.faith_next(axis);
+            }
             A::TargetNext | A::FaithToggle => {
                 let targets = self.main_targets().len();
                 let shown = self.screen == Screen::Compare;
@@ -326,6 +334,59 @@ impl App {
     }
 
     /// Puts `msg` on the status line.
+    /// `S` / `D`: the open episode's faithfulness numbers under its next strategy or measure
+    /// (kept for the episodes opened or reloaded after), read again off the UI thread.
+    fn faith_next(&mut self, axis: FaithAxis) {
+        let Some(i) = self.current else { return };
+        let Some(f) = self.entries[i].faithfulness.as_mut() else {
+            return;
+        };
+        let Some(name) = f.choose_next(axis).map(str::to_string) else {
+            let one = match axis {
+                FaithAxis::Strategy => f.strategies.first(),
+                FaithAxis::Measure => f.measures.first(),
+            };
+            let msg = format!(
+                "this evaluation has one {}: {}",
+                axis.name(),
+                one.map_or("—", |s| s.as_str())
+            );
+            self.say(msg);
+            return;
+        };
+        match axis {
+            FaithAxis::Strategy => self.faith_pick.0 = Some(name),
+            FaithAxis::Measure => self.faith_pick.1 = Some(name),
+        }
+        let (strategy, measure) = (f.strategies[0].clone(), f.measures[0].clone());
+        let ep = self.entries[i].clone();
+        if let Some(c) = self.caches.get_mut(&ep.address) {
+            c.faith = None;
+        }
+        self.worker.send(Job::Series { ep });
+        self.say(format!(
+            "faithfulness by {measure}, {strategy} (S: next strategy, D: next measure)"
+        ));
+    }
+
+    /// The strategy and measure picked with `S` / `D`, made entry `i`'s defaults where its
+    /// evaluation has them.
+    pub(super) fn apply_faith_pick(&mut self, i: usize) {
+        let Some(f) = self
+            .entries
+            .get_mut(i)
+            .and_then(|e| e.faithfulness.as_mut())
+        else {
+            return;
+        };
+        if let Some(s) = &self.faith_pick.0 {
+            let _ = f.choose(FaithAxis::Strategy, s);
+        }
+        if let Some(m) = &self.faith_pick.1 {
+            let _ = f.choose(FaithAxis::Measure, m);
+        }
+    }
+
     pub(super) fn say(&mut self, msg: impl Into<String>) {
         self.status.text = Some(msg.into());
         self.status.at = Some(Instant::now());
@@ -358,6 +419,7 @@ impl App {
         self.compare.opened();
         self.attention.opened();
         self.inspect.opened();
+        self.apply_faith_pick(i);
         let ep = self.entries[i].clone();
         if !self.caches.contains_key(&ep.address) {
             let cache = EpisodeCache {
@@ -537,6 +599,7 @@ impl App {
         self.forget(&ep.address);
         self.status.stale = false;
         self.entries[idx] = fresh;
+        self.apply_faith_pick(idx);
         self.browser.refilter(&self.entries);
         let fresh = self.entries[idx].clone();
         self.caches.insert(
