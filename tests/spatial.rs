@@ -212,6 +212,131 @@ fn the_app_overlays_the_map_and_says_where_there_is_none() {
     let _ = ExportOptions::default();
 }
 
+/// A GIF whose map is 0 everywhere at one step only, with the recorder's long words of why:
+/// that frame says them whole under its camera ("zero everywhere: ..." in lines of their own),
+/// and is not cut to the first frame's size: every frame has the same layout, the camera row
+/// as tall as the words need, and the frame written is the frame drawn, to its last row.
+#[test]
+fn the_animation_says_zero_everywhere_whole_and_cuts_no_frame() {
+    use attnscope::analysis::Cache;
+    use attnscope::export::animation::{self, AnimationFormat};
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("zero2.h5");
+    std::fs::copy(file(), &path).unwrap();
+    let p = path.to_string_lossy().into_owned();
+    let why = "Grad-CAM's channel weights (the spatial mean of dy/dF_c of encoder.net.4) are 0 at \
+               every step: F feeds a spatial softmax, which ignores a constant added to a channel, \
+               so each channel's gradient sums to 0 over the positions; take Grad-CAM before it \
+               (the spec's gradcam_module, the encoder's last convolution)";
+    let script = format!(
+        "import h5py\n\
+         f = h5py.File({p:?}, 'r+')\n\
+         d = f['steps/spatial/gradcam/action/agentview']\n\
+         d[2] = 0\n\
+         d.attrs['degenerate'] = {why:?}\n"
+    );
+    let o = Command::new(python::python())
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ep = attnscope::episode::open_one(&p).unwrap();
+    let cache = Cache::new();
+    let opts = ExportOptions {
+        frame_map: Some("gradcam".into()),
+        ..Default::default()
+    };
+    let steps: Vec<usize> = (0..ep.steps).collect();
+    let gif_path = animation::export_animation(
+        &ep,
+        &cache,
+        &opts,
+        &steps,
+        dir.path(),
+        AnimationFormat::Gif,
+        10,
+        &mut |_| {},
+    )
+    .unwrap();
+    let frames = gif::decode_gif(&gif_path);
+    let figs: Vec<_> = steps
+        .iter()
+        .map(|&k| animation::episode_frame(&ep, &cache, &opts, k).unwrap())
+        .collect();
+    let cam = ep
+        .cameras
+        .iter()
+        .position(|c| c.name == "agentview")
+        .unwrap();
+    assert_eq!(
+        figs[2].cameras[cam].legend.as_deref(),
+        Some(format!("zero everywhere: {why}").as_str())
+    );
+    assert!(figs[2].cameras[cam].overlay.is_none());
+    assert!(figs[0].cameras[cam].overlay.is_some(), "step 0 has its map");
+    let l0 = figs[0].layout();
+    for (k, (fig, frame)) in figs.iter().zip(&frames).enumerate() {
+        let l = fig.layout();
+        assert_eq!(l, l0, "step {k}: the layout of every frame is the first's");
+        let (w, h, rgb) = animation::render_rgb(fig).unwrap();
+        assert_eq!((w, h), (l.width, l.height));
+        let img = frame.buffer();
+        assert_eq!(
+            img.dimensions(),
+            (w, h),
+            "step {k}: the GIF's frame is the frame drawn"
+        );
+        // The GIF's pixels are the drawing's (within its palette), to the last row.
+        let mut err = 0u64;
+        let rows = 40;
+        for y in h - rows..h {
+            for x in 0..w {
+                let i = (y * w + x) as usize * 3;
+                let g = img.get_pixel(x, y);
+                err += (0..3)
+                    .map(|c| rgb[i + c].abs_diff(g[c]) as u64)
+                    .sum::<u64>();
+            }
+        }
+        let mean = err as f64 / (rows * w * 3) as f64;
+        assert!(
+            mean < 4.0,
+            "step {k}: the bottom rows differ by {mean} on average"
+        );
+    }
+    // Frame 2's words: ink in each of the lines under the camera, the last one too.
+    let (cx, cy) = l0.cameras[cam];
+    let f = &figs[2].cameras[cam];
+    let (fh, _, _) = f.pixels.dim();
+    let (fw, total_h) = {
+        use attnscope::export::figure::Figure;
+        f.size()
+    };
+    let below = cy + 24 + (fh * f.scale) as i32;
+    let bottom = cy + total_h as i32;
+    let img = frames[2].buffer();
+    let ink = |y0: i32, y1: i32| {
+        (y0..y1)
+            .flat_map(|y| (cx..cx + fw as i32).map(move |x| (x, y)))
+            .filter(|&(x, y)| {
+                let (r, g, b) = gif::rgb_at(img, x, y);
+                (r as u32 + g as u32 + b as u32) < 300
+            })
+            .count()
+    };
+    let lines = ((bottom - below - 8) / 15) as usize;
+    assert!(lines >= 3, "the words take several lines: {lines}");
+    for i in 0..lines as i32 {
+        let y0 = below + 6 + 15 * i;
+        assert!(ink(y0, y0 + 14) > 30, "line {i} of the words is drawn");
+    }
+    // Frame 0 under the same camera: its colour bar, no words.
+    assert!(figs[0].cameras[cam]
+        .legend
+        .as_deref()
+        .is_some_and(|l| !l.starts_with("zero")));
+}
+
 /// The GIF of an episode carries the image-space map over its frames (issue 15): each camera of
 /// an animation frame is the spatial figure of that step (the stored map over the frame, the
 /// export's one view), nearer to it than to the plain frame; `--frame-map none` draws the plain

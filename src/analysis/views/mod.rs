@@ -22,8 +22,8 @@ pub use attention::{
 };
 pub use heatmap::{Heatmap, Rows};
 pub use overlay::{
-    frame_overlay, patch_overlay, spatial_zero_why, FrameOverlay, OverlayScale, OverlaySource,
-    PatchOverlay,
+    frame_overlay, patch_overlay, spatial_zero_why, spatial_zero_words, FrameOverlay, OverlayScale,
+    OverlaySource, PatchOverlay,
 };
 pub use readout_rows::{readout_rows, ReadoutRow};
 pub use shares::ShareLines;

@@ -216,6 +216,18 @@ pub fn spatial_zero_why(
     if !values.iter().all(|&x| x == 0.0 || x.is_nan()) {
         return None;
     }
+    spatial_zero_words(ep, method, target, camera)
+}
+
+/// The words [`spatial_zero_why`] says for a step where the map is 0 everywhere (the same at
+/// every step of a map: an animation keeps room for them), without reading the map.
+pub fn spatial_zero_words(
+    ep: &Episode,
+    method: &str,
+    target: &str,
+    camera: &str,
+) -> Option<String> {
+    let map = ep.spatial_map(method, target, camera)?;
     Some(format!(
         "zero everywhere: {}",
         map.degenerate.clone().unwrap_or_else(|| format!(

@@ -81,6 +81,10 @@ pub struct EpisodeFrameFig {
     /// `file · task · step k of T · outcome`.
     pub header: String,
     pub cameras: Vec<FrameFig>,
+    /// The camera row's height at least: the tallest a camera's figure is at any step (a
+    /// step whose image-space map is 0 everywhere has lines of words in place of its colour
+    /// bar), so every frame has the same layout and none is cut to the first's size.
+    pub camera_row_h: u32,
     pub heatmaps: Vec<HeatmapFig>,
     /// The share plot, then (without attention) the series plots.
     pub lines: Vec<LinesFig>,
@@ -104,7 +108,7 @@ impl EpisodeFrameFig {
         let mut y = HEADER_H;
         let mut x = 0;
         let mut cameras = Vec::new();
-        let mut row_h = 0;
+        let mut row_h = self.camera_row_h as i32;
         for c in &self.cameras {
             let (w, h) = c.size();
             cameras.push((x, y));
@@ -250,10 +254,26 @@ fn frame_of(
     step: usize,
 ) -> Result<EpisodeFrameFig, ExportError> {
     let mut cameras = Vec::new();
+    let mut camera_row_h = 0;
     for cam in &ep.cameras {
         let mut f = camera_frame(ep, opts, views, &cam.name, step)?;
         let (h, w, _) = f.pixels.dim();
         f.scale = (CAMERA_SIDE / h.max(w).max(1)).clamp(1, 64);
+        // The figure as a step where its map is 0 everywhere draws it: its words' lines.
+        let target = chosen_target(ep, opts);
+        let zero = opts
+            .frame_map
+            .as_deref()
+            .and_then(|m| crate::analysis::views::spatial_zero_words(ep, m, &target, &cam.name));
+        if let Some(words) = zero {
+            let as_zero = FrameFig {
+                overlay: None,
+                legend: Some(words),
+                ..f.clone()
+            };
+            camera_row_h = camera_row_h.max(as_zero.size().1);
+        }
+        camera_row_h = camera_row_h.max(f.size().1);
         cameras.push(f);
     }
     let heatmaps = views
@@ -276,6 +296,7 @@ fn frame_of(
     let mut fig = EpisodeFrameFig {
         header: String::new(),
         cameras,
+        camera_row_h,
         heatmaps,
         lines,
     };
