@@ -182,7 +182,7 @@ impl std::fmt::Debug for Answer {
 
 impl Action {
     /// Every action with the name the keymap file uses (serde's kebab-case names).
-    pub const ALL: [(Action, &'static str); 58] = [
+    pub const ALL: [(Action, &'static str); 60] = [
         (Action::Quit, "quit"),
         (Action::Back, "back"),
         (Action::Help, "help"),
