@@ -320,6 +320,30 @@ def test_the_bundled_policy_command_line_and_a_rerun_replaces_the_group(tmp_path
     assert open(p, "rb").read() == before
 
 
+def test_every_nth_step_from_the_command_line(tmp_path):
+    """--every N evaluates steps 0, N, 2N, ...: the others' rows stay empty (k -1) and the
+    episode's means are over the steps evaluated."""
+    torch.manual_seed(0)
+    policy = baku.build(seed=0, image_size=32)
+    p = tmp_path / "e.h5"
+    rng = np.random.default_rng(0)
+    with baku.recorder(policy, replay=True) as rec:
+        rec.begin_episode(str(p), tokens=baku.tokens())
+        for _ in range(3):
+            with torch.no_grad():
+                policy(torch.randn(1, 384), torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32), torch.randn(1, 9))
+            rec.log(frames={"agentview": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)})
+        rec.end_episode()
+    assert faith_main([str(p), "--policy", "baku-arch", "--seed", "0", "--every", "2", "--strategies", "knockout"]) == 0
+    with h5py.File(p, "r") as f:
+        g = f["faithfulness"]
+        assert g.attrs["steps_evaluated"] == 2
+        k = g["k"][()]
+        assert (k[1] == -1).all() and (k[0] >= 0).any() and (k[2] >= 0).any()
+    with pytest.raises(SystemExit):
+        faith_main([str(p), "--every", "0"])
+
+
 def test_messages(tmp_path):
     from test_format import record
 
