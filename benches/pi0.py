@@ -17,7 +17,10 @@ shared and noisy: read the ratios). Episodes from benches/make_pi0_episode.py.
         (the inspector's screen rendered once, timelines of both heatmaps included), the whole
         process, best of --reps. Target: <= 1 s.
     pi0.py summary DIR [--reps 3] [--bin ...]
-        `attnscope summary DIR --format json` over the episodes of DIR, the whole process.
+        `attnscope summary DIR --format json` over the reduced episodes of DIR (e.g. 20 made by
+        benches/make_pi0_reduced_set.py), the whole process, against h5py + NumPy computing the
+        same shares from the stored rows (checked equal) and against the floor (h5py reading
+        the tokens and the one dataset of each file).
 
 Run the episode maker first, e.g. (about 10 s a step here, resumable):
     .venv/bin/python benches/make_pi0_episode.py /work/data/pi0-read/pi0_full4.h5 --steps 4 --full all
@@ -145,14 +148,80 @@ def open_(a):
           f"(all: {', '.join(f'{t:.2f}' for t, _ in times)}), peak {m / 1e6:.0f} MB; target <= 1 s")
 
 
+def numpy_summary(paths, compute=True):
+    """What a user writes with h5py and NumPy for `summary`'s numbers on reduced files: per file
+    the stored Chefer rows of the main readout at start layer 0 (one bulk read of
+    steps/reduced/readout/<r>/<target>/chefer_mean), the readout's entry zeroed, each input
+    group's share per step (the inspector's groups), its mean and last. `compute=False`: the
+    reads alone (the floor: open, tokens, the one dataset)."""
+    import h5py
+    import numpy as np
+    out = []
+    for p in paths:
+        with h5py.File(p, "r") as f:
+            lab = [x.decode() if isinstance(x, bytes) else x for x in f["tokens/label"][()]]
+            mod = [x.decode() if isinstance(x, bytes) else x for x in f["tokens/modality"][()]]
+            cam = [x.decode() if isinstance(x, bytes) else x for x in f["tokens/camera"][()]]
+            r = int(f["steps/reduced"].attrs["readout"])
+            t = f["steps/reduced"].attrs["targets"][0]
+            t = t.decode() if isinstance(t, bytes) else t
+            rows = f[f"steps/reduced/readout/{r}/{t}/chefer_mean"][:, 0, :]
+        if not compute:
+            out.append(rows.shape)
+            continue
+        names, of = [], []
+        count = {}
+        for i in range(len(lab)):
+            count[(mod[i], cam[i])] = count.get((mod[i], cam[i]), 0) + 1
+        for i in range(len(lab)):
+            # The inspector's groups: a camera's patches, a modality's tokens; a token alone (or
+            # of no modality) by its label.
+            alone = count[(mod[i], cam[i])] == 1 or mod[i] == "other"
+            key = lab[i] if alone else (cam[i] if cam[i] else mod[i])
+            if key not in names:
+                names.append(key)
+            of.append(names.index(key))
+        of = np.array(of)
+        x = rows.astype(np.float64)
+        x[:, r] = 0.0
+        sums = np.stack([x[:, of == k].sum(axis=1) for k in range(len(names))], axis=1)
+        shares = sums / sums.sum(axis=1, keepdims=True)
+        out.append((names, shares.mean(axis=0), shares[-1]))
+    return out
+
+
 def summary(a):
-    n = len([p for p in os.listdir(a.file) if p.endswith(".h5")])
-    times = []
+    import json
+    import numpy as np
+    paths = sorted(os.path.join(a.file, p) for p in os.listdir(a.file) if p.endswith(".h5"))
+    n = len(paths)
+    times, np_times, floor_times = [], [], []
     for _ in range(a.reps):
-        times.append(run([a.bin, "summary", a.file, "--format", "json"])[:2])
-    w, m = min(times)
-    print(f"summary of {n} episodes: best {w:.3f} s of {a.reps}, {w / n:.3f} s per episode, "
-          f"peak {m / 1e6:.0f} MB")
+        times.append(run([a.bin, "summary", a.file, "--format", "json"]))
+        c, t = cpu(), time.perf_counter()
+        mine = numpy_summary(paths)
+        np_times.append((time.perf_counter() - t, cpu() - c))
+        c, t = cpu(), time.perf_counter()
+        numpy_summary(paths, compute=False)
+        floor_times.append((time.perf_counter() - t, cpu() - c))
+    # The same numbers both ways (float32 rows summed in float64: to 1e-6).
+    got = json.loads(subprocess.run([a.bin, "summary", a.file, "--format", "json"], capture_output=True,
+                                    text=True, check=True).stdout)["episodes"]
+    for e, (names, mean, final) in zip(sorted(got, key=lambda e: e["path"]), mine):
+        g = e["targets"][0]
+        assert g["groups"] == names, (g["groups"], names)
+        assert np.allclose(g["mean_share"], mean, atol=1e-6) and np.allclose(g["final_share"], final, atol=1e-6)
+    w = min(x[0] for x in times)
+    wc = min(x[2] for x in times)
+    m = max(x[1] for x in times)
+    nw, nc = min(x[0] for x in np_times), min(x[1] for x in np_times)
+    fw, fc = min(x[0] for x in floor_times), min(x[1] for x in floor_times)
+    print(f"summary of {n} reduced episodes ({a.file}), best of {a.reps}; the numbers checked equal (1e-6)")
+    print(f"  attnscope summary --format json (whole process): {w:.3f} s wall, {wc:.3f} s CPU, peak {m / 1e6:.0f} MB")
+    print(f"  h5py + NumPy, bulk read of the stored rows, vectorised shares (in a warm process): "
+          f"{nw:.3f} s wall, {nc:.3f} s CPU: attnscope {nw / w:.2f}x as fast (CPU {nc / wc:.2f}x)")
+    print(f"  the floor, h5py opening each file and reading the tokens and the one dataset: {fw:.3f} s wall, "
+          f"{fc:.3f} s CPU: attnscope at {w / fw:.2f}x the floor (CPU {wc / fc:.2f}x)")
 
 
 def main():
