@@ -2,8 +2,10 @@
 """What following a live recording costs the inspector while nothing is written (issue 21): the
 CPU time of `attnscope open` on a file a writer holds open and does not extend (followed: a
 `stat` every 0.5 s, the writer's process looked for every 5 s), against the same binary on a
-finished file (not followed), each in a tmux pane of its own for `--seconds`, measured from
-/proc/<pid>/stat (user + system, the process and its threads) after a warm-up.
+finished file (not followed), and the browser over a folder of three idle live files and a
+finished one (each live entry looked at every 2 s), each in a tmux pane of its own for
+`--seconds`, measured from /proc/<pid>/stat (user + system, the process and its threads) after a
+warm-up.
 
     .venv/bin/python benches/follow_idle.py [--bin target/release/attnscope] [--seconds 30]
 
@@ -38,12 +40,13 @@ def tmux(sock: str, *args: str) -> str:
 
 def measure(binary: str, path: str, seconds: float, name: str) -> float:
     sock = f"follow-idle-{name}-{os.getpid()}"
+    what = "" if os.path.isdir(path) else "open "
     tmux(sock, "new-session", "-d", "-s", "b", "-x", "120", "-y", "40",
-         f"exec '{binary}' open --graphics none '{path}'")
+         f"exec '{binary}' {what}--graphics none '{path}'")
     try:
         pid = int(tmux(sock, "display-message", "-p", "-t", "b", "#{pane_pid}").strip())
         deadline = time.time() + 60
-        while " step " not in tmux(sock, "capture-pane", "-p", "-t", "b"):
+        while not any(w in tmux(sock, "capture-pane", "-p", "-t", "b") for w in (" step ", "episodes in")):
             if time.time() > deadline:
                 raise SystemExit(f"{name}: the inspector did not show the file")
             time.sleep(0.1)
@@ -63,21 +66,29 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=2)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
-        live, done = os.path.join(d, "live.h5"), os.path.join(d, "done.h5")
+        folder = os.path.join(d, "folder")
+        os.makedirs(folder)
+        live, done = os.path.join(folder, "live0.h5"), os.path.join(folder, "done.h5")
         writer = os.path.join(ROOT, "tests", "fixtures", "live_writer.py")
-        w = subprocess.Popen([sys.executable, writer, live], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        w.stdin.write("steps 20\n")
-        w.stdin.flush()
-        assert w.stdout.readline().strip() == "flushed 20"
+        writers = []
+        for i in range(3):
+            w = subprocess.Popen([sys.executable, writer, os.path.join(folder, f"live{i}.h5")], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, text=True)
+            w.stdin.write("steps 20\n")
+            w.stdin.flush()
+            assert w.stdout.readline().strip() == "flushed 20"
+            writers.append(w)
         subprocess.run([sys.executable, writer, done, "--every", "0", "--steps", "20"], check=True,
                        stdout=subprocess.DEVNULL)
         rows = []
         for r in range(args.reps):
-            for name, path in (("followed (live, idle)", live), ("finished (not followed)", done)):
+            for name, path in (("followed (live, idle)", live), ("finished (not followed)", done),
+                               ("browser (3 idle live)", folder)):
                 rows.append((name, measure(args.bin, path, args.seconds, f"{r}{len(rows)}")))
-        w.stdin.write("close\n")
-        w.stdin.flush()
-        w.wait()
+        for w in writers:
+            w.stdin.write("close\n")
+            w.stdin.flush()
+            w.wait()
     for name, share in rows:
         print(f"{name:<26} {100 * share:.2f}% of a core over {args.seconds:.0f} s")
     return 0
