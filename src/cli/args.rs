@@ -110,8 +110,9 @@ pub struct PrintArgs {
     /// The scalar target of the shares and overlay (default: the first target).
     #[arg(long)]
     pub target: Option<String>,
-    /// A relevancy method (chefer, raw, rollout, grad-rollout, gradcam) or the name of a map
-    /// the file holds (`relevancy/<name>`).
+    /// A relevancy method (chefer, raw, rollout, grad-rollout, gradcam, gradsam; shapley
+    /// where the file holds a faithfulness evaluation) or the name of a map the file holds
+    /// (`relevancy/<name>`: a map computed elsewhere, such as LRP).
     #[arg(long, default_value = DEFAULT.method.name())]
     pub method: String,
     #[arg(long, value_parser = heads(), default_value_t = DEFAULT.heads)]
@@ -194,8 +195,9 @@ pub struct SummaryArgs {
     pub paths: Vec<String>,
     #[arg(long, value_enum, default_value = "table")]
     pub format: SummaryFormat,
-    /// A relevancy method (chefer, raw, rollout, grad-rollout, gradcam) or the name of a map
-    /// the file holds (`relevancy/<name>`).
+    /// A relevancy method (chefer, raw, rollout, grad-rollout, gradcam, gradsam; shapley
+    /// where the file holds a faithfulness evaluation) or the name of a map the file holds
+    /// (`relevancy/<name>`: a map computed elsewhere, such as LRP).
     #[arg(long, default_value = DEFAULT.method.name())]
     pub method: String,
     #[arg(long, value_parser = heads(), default_value_t = DEFAULT.heads)]
@@ -271,8 +273,9 @@ pub struct InfoArgs {
 /// What picks one relevancy map (`relevancy` and `export`).
 #[derive(Args, Debug)]
 pub struct MethodArgs {
-    /// A relevancy method (chefer, raw, rollout, grad-rollout, gradcam) or the name of a map
-    /// the file holds (`relevancy/<name>`).
+    /// A relevancy method (chefer, raw, rollout, grad-rollout, gradcam, gradsam; shapley
+    /// where the file holds a faithfulness evaluation) or the name of a map the file holds
+    /// (`relevancy/<name>`: a map computed elsewhere, such as LRP).
     #[arg(long, default_value = DEFAULT.method.name())]
     pub method: String,
     /// Head weighting of the Chefer rules.
