@@ -26,7 +26,9 @@ Nothing of LeRobot is imported here: everything is read from the policy itself (
 and modules). Policies: ACT (`policy.name == "act"`, below) and SmolVLA (`"smolvla"`: its own
 capture, `lerobot_smolvla.py`; one single-stream step per call, the prefix pass's rows and the
 action expert's at one flow step, `flow=`; its file is opened at the episode's first call, whose
-batch gives the language tokens; `reduce=` and `reduce_actions=True` for a reduced recording).
+batch gives the language tokens; reduced (FORMAT.md steps/reduced, the other action tokens as
+extra readouts) where a call's full tensors exceed `auto_reduce_bytes`, 16 MB: `reduce="auto"`,
+the default; `reduce=None` records them whole, `reduce=Reduce(...)` as it says).
 What is recorded of ACT (docs/RECORDER.md, "LeRobot's policies"):
 
 - one recorded step per call of the model (`policy.model`, the ACT network): ACT predicts a
@@ -266,7 +268,7 @@ class LeRobotRecorder(Recorder):
 
     def __init__(self, policy: Any, extra_targets: Optional[Mapping[str, Any]] = None,
                  extra_series: Optional[Mapping[str, Any]] = None, flow: Any = "last",
-                 reduce_actions: bool = False, **options: Any):
+                 reduce_actions: bool = False, auto_reduce_bytes: int = 16_000_000, **options: Any):
         name = _name(policy)
         if name not in POLICIES:
             raise RecorderError(f"LeRobot policy {name!r} ({type(policy).__name__}) is not recorded by this adapter; "
@@ -277,10 +279,14 @@ class LeRobotRecorder(Recorder):
         self.kind = name
         b = int(options.get("batch_index", 0))
         self._deferred: Optional[Dict[str, Any]] = None
+        self._auto_reduce = False
+        self.auto_reduce_bytes = int(auto_reduce_bytes)
         flow_cap = None
         if name == "act":
             if flow != "last":
                 raise RecorderError("flow= is SmolVLA's (which flow step's action attention is recorded); ACT has none")
+            if options.get("reduce") == "auto":
+                options["reduce"] = None        # ACT's steps are small: 0.33 MB a call at chunk 100
             if options.get("reduce"):
                 raise RecorderError("reduce= with ACT: a reduced recording (FORMAT.md steps/reduced) is for "
                                     "single-stream attention, and ACT's is encoder-decoder (attn/encoder, decoder, "
@@ -294,6 +300,13 @@ class LeRobotRecorder(Recorder):
             from . import lerobot_smolvla as sv
 
             sv.check_supported(policy)
+            # reduce="auto" (the default): the steps are reduced where a call's tensors (its
+            # attention and one gradient per target, float16) exceed auto_reduce_bytes, decided
+            # at the episode's first call, when the token count is known (SmolVLA's real size
+            # with two cameras: 74 MB a call; the tests' tiny one: 0.3 MB).
+            self._auto_reduce = options.get("reduce", "auto") == "auto"
+            if self._auto_reduce:
+                options["reduce"] = None
             for k in ("replay", "token_mask", "token_positions", "taps", "spatial", "film", "entry", "capture",
                       "reductions"):
                 if options.get(k):
@@ -315,7 +328,7 @@ class LeRobotRecorder(Recorder):
             flow_cap.layers = list(self.layers)
             self.capture = flow_cap
         self._flow = flow_cap
-        if reduce_actions and (self.reduce is None or name != "smolvla"):
+        if reduce_actions and (name != "smolvla" or (self.reduce is None and not self._auto_reduce)):
             raise RecorderError("reduce_actions=True: the action tokens as extra readouts of a reduced recording "
                                 "(reduce=...) of SmolVLA")
         self._reduce_actions = bool(reduce_actions)
@@ -391,12 +404,34 @@ class LeRobotRecorder(Recorder):
         if self._deferred is not None:
             d, self._deferred = self._deferred, None
             self.layout = sv.SmolVLALayout(self.policy, batch, b)
-            if self._reduce_actions:
+            if self._auto_reduce:
+                self.reduce = self._auto(self.layout)
+                if self.reduce is not None:
+                    self._reduce_actions = True
+            if d.get("attn_dtype") is None and self.reduce is None:
+                d["attn_dtype"] = np.float32
+            if self._reduce_actions and self.reduce is not None:
                 lay = self.layout
                 self.reduce.extra_readouts = [lay.prefix + k for k in range(lay.q) if lay.prefix + k != lay.readout]
             super().begin_episode(d.pop("path"), tokens=self.layout.tokens(), **d)
         elif self.writer is not None and self.layout is not None:
             self.layout.check_batch(batch, b)
+
+    def step_bytes(self, n: int) -> int:
+        """What one call's full tensors take in float16 (attention and one gradient per target)
+        over `n` tokens."""
+        L = len(self.layers)
+        heads = int(self._flow.vlm.num_attention_heads)
+        return 2 * L * heads * n * n * (1 + len(self.targets))
+
+    def _auto(self, layout: Any) -> Any:
+        """reduce="auto": a `Reduce` (the defaults; the other action tokens as extra readouts)
+        where a call's full tensors exceed `auto_reduce_bytes`, else None (the full tensors)."""
+        if self.step_bytes(layout.n) <= self.auto_reduce_bytes:
+            return None
+        from .reduce import Reduce
+
+        return Reduce()
 
     def detach(self) -> None:
         vars(self.policy).pop("select_action", None)
@@ -417,8 +452,8 @@ class LeRobotRecorder(Recorder):
             m["smolvla_flow_step"] = (f"{f.flow} of {f.num_steps} (flow time {1 - f.flow / f.num_steps:.3g}): the "
                                       "action tokens' rows; the prefix tokens' rows from the prefix pass")
         m.update(dict(meta or {}))
-        if attn_dtype is None and self.reduce is None:
-            attn_dtype = np.float32
+        if attn_dtype is None and self.reduce is None and not (self.kind == "smolvla" and tokens is None):
+            attn_dtype = np.float32             # (SmolVLA's episode: decided when it opens)
         self._env_step = -1
         self._called = False
         args = dict(meta=m, names=names, frames_origin=frames_origin, kind=kind, attn_dtype=attn_dtype, **writer)
@@ -487,8 +522,9 @@ class LeRobotRecorder(Recorder):
 def recorder(policy: Any, **options: Any) -> LeRobotRecorder:
     """A configured `LeRobotRecorder` for a LeRobot policy (ACTPolicy, SmolVLAPolicy; see the
     module docstring). Options: `extra_targets`, `extra_series`, SmolVLA's `flow` ("last" or a
-    flow step) and `reduce_actions`, and `Recorder`'s own (`batch_index`: which element of a
-    batched rollout is recorded, `tokens`, `reduce`, ...)."""
+    flow step), `reduce` ("auto", the default: reduced where a call's float16 tensors exceed
+    `auto_reduce_bytes`), `reduce_actions`, and `Recorder`'s own (`batch_index`: which element
+    of a batched rollout is recorded, `tokens`, ...)."""
     return LeRobotRecorder(policy, **options)
 
 

@@ -6,10 +6,12 @@ from the installed lerobot), run unchanged, with each of its rollouts recorded b
         --policy.path=outputs/train/act_pusht/checkpoints/last/pretrained_model \\
         --env.type=pusht --eval.n_episodes=10 --eval.batch_size=1 --policy.device=cpu
 
-`--record-reduce` records SmolVLA's steps reduced (FORMAT.md `steps/reduced`: every readout
-row attnscope offers, the other action tokens as extra readouts, by attnscope_core; about 0.6 MB
-a call at SmolVLA's real size with two cameras, against 74 MB of float16 tensors),
-`--record-keep K` keeping every K-th call's full tensors beside them.
+SmolVLA's steps are recorded reduced (FORMAT.md `steps/reduced`: every readout row attnscope
+offers, the other action tokens as extra readouts, by attnscope_core; about 0.6 MB a call at
+SmolVLA's real size with two cameras, against 74 MB of float16 tensors) where a call's full
+tensors would exceed 16 MB (`lerobot.recorder`'s reduce="auto"); `--record-reduce` reduces them
+whatever their size, `--record-full` never, `--record-keep K` keeps every K-th call's full
+tensors beside the reduced rows.
 
 Every argument but the `--record-*` ones goes to lerobot-eval as it is (its
 draccus flags, its `--output_dir`, videos and `eval_info.json`). lerobot-eval runs its episodes
@@ -80,7 +82,7 @@ def _options(options: Optional[dict]) -> dict:
     """The recorder's options for one rollout (a reduced recording's Reduce is per episode: its
     extra readouts are set from the episode's layout)."""
     out = dict(options or {})
-    if out.get("reduce") is not None:
+    if out.get("reduce") is not None and not isinstance(out["reduce"], str):
         from .reduce import Reduce
 
         out["reduce"] = Reduce(**out["reduce"])
@@ -107,13 +109,18 @@ def main(argv: Optional[List[str]] = None) -> int:
                     help="which env of each batch is recorded (default 0)")
     ap.add_argument("--record-reduce", action="store_true",
                     help="SmolVLA: reduced steps (every readout row, the action tokens as extra readouts)")
+    ap.add_argument("--record-full", action="store_true",
+                    help="SmolVLA: the full tensors of every call, whatever their size (no reduction)")
     ap.add_argument("--record-keep", type=int, default=0,
                     help="with --record-reduce: keep every K-th call's full tensors too (default none)")
     ap.add_argument("--record-help", action="help", help="this help (lerobot-eval's: --help)")
     ours, rest = ap.parse_known_args(argv)
     if ours.record_keep and not ours.record_reduce:
         raise UsageError("--record-keep is for --record-reduce")
-    options = {"reduce": {"keep": ours.record_keep or None}} if ours.record_reduce else None
+    if ours.record_full and ours.record_reduce:
+        raise UsageError("--record-full and --record-reduce: one or the other")
+    options = ({"reduce": {"keep": ours.record_keep or None}} if ours.record_reduce
+               else {"reduce": None} if ours.record_full else None)
     try:
         from lerobot.scripts import lerobot_eval
     except ImportError as e:

@@ -542,6 +542,35 @@ def test_a_reduced_recording_gives_the_full_ones_summary_diff_and_screen(reduced
             assert len(a) == len(b) > 20 and a == b, f"step {step} {method}"
 
 
+def test_reduced_where_the_size_calls_for_it(tmp_path):
+    """reduce="auto" (the default): a call's full tensors (float16, attention and one gradient
+    per target) above auto_reduce_bytes are reduced, the other action tokens as extra readouts;
+    below it (the tests' tiny SmolVLA: 4 layers x 4 heads x 54^2 x 2 bytes x 3 = 140 KB) the
+    full tensors are kept; reduce=None keeps them whatever the size."""
+    pytest.importorskip("attnscope_core")
+    out = {}
+    for name, kw in (("small", {}), ("over", {"auto_reduce_bytes": 100_000}),
+                     ("none", {"auto_reduce_bytes": 100_000, "reduce": None})):
+        pol = policy_for()
+        bs = batches(pol, 2, seed=6)
+        rec = lr.recorder(pol, **kw)
+        path = str(tmp_path / f"{name}.h5")
+        with rec:
+            rec.begin_episode(path)
+            for s, b in enumerate(bs):
+                call(pol, b, seed=s)
+                rec.log(observation=observation(b))
+            n, ro = rec.layout.n, rec.layout.readout
+            assert rec.step_bytes(n) == 2 * 4 * 4 * n * n * 3
+        with h5py.File(path, "r") as f:
+            out[name] = ("reduced" in f["steps"], "attn" in f["steps"],
+                         list(f["steps/reduced"].attrs["readouts"]) if "reduced" in f["steps"] else None,
+                         f["steps/attn/self"].dtype if "attn" in f["steps"] else None)
+    assert out["small"] == (False, True, None, np.float32)
+    assert out["over"] == (True, False, list(range(ro, ro + 10)), None)
+    assert out["none"] == (False, True, None, np.float32)
+
+
 def test_another_flow_step_recorded(tmp_path):
     """flow=0 records the first flow step's action rows: the prefix rows are the same as with the
     last (one prefix pass), the action rows differ; flow outside the steps is refused."""
