@@ -9,6 +9,10 @@ full tensors (`steps/attn`, `steps/grad/*/self`, `steps/kept`) are left out, as 
 reduced recording has none.
 
     make_pi0_reduced_set.py SOURCE.h5 OUT_DIR [--episodes 20] [--steps T] [--seed 0]
+        [--in-order --name NAME.h5]
+
+--in-order: the source's first T steps in their order (one episode, named NAME: how
+samples/untrained-pi0_shaped-*.h5 is made, `--episodes 1 --steps 10 --in-order`).
 
 --steps: the steps of each episode (default: the source's; more repeat its steps). Resumable: an
 episode already in OUT_DIR with the same arguments is left as it is (written as NAME.part, then
@@ -62,9 +66,14 @@ def write(src, out, order, params):
         src.visititems(copy)
         m = dst.require_group("meta")
         m.attrs["bench_params"] = params
-        m.attrs["bench_note"] = ("benches/make_pi0_reduced_set.py: the steps of "
-                                 f"{os.path.basename(src.filename)} in a seeded order, for timing")
+        m.attrs["bench_note"] = (f"benches/make_pi0_reduced_set.py: {len(order)} steps of "
+                                 f"{os.path.basename(src.filename)}, "
+                                 + ("its first, in order" if params.endswith("true]")
+                                    else "in a seeded order, for timing"))
         m.attrs["complete"] = True
+        if "reduction" in m.attrs:
+            m.attrs["reduction"] = (str(m.attrs["reduction"]) + "; this copy keeps no step's full "
+                                    "tensors (benches/make_pi0_reduced_set.py)")
 
 
 def main():
@@ -74,6 +83,8 @@ def main():
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--steps", type=int, default=0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--in-order", action="store_true")
+    ap.add_argument("--name", default="")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     with h5py.File(a.source, "r") as src:
@@ -82,14 +93,17 @@ def main():
         t_src = src["steps/t"].shape[0]
         T = a.steps or t_src
         for e in range(a.episodes):
-            name = os.path.join(a.out, f"pi0_reduced_{T}steps_ep{e:02d}.h5")
-            params = json.dumps([1, os.path.abspath(a.source), T, a.seed, e])
+            name = os.path.join(a.out, a.name or f"pi0_reduced_{T}steps_ep{e:02d}.h5")
+            params = json.dumps([1, os.path.basename(a.source), T, a.seed, e, a.in_order])
             if os.path.exists(name):
                 with h5py.File(name, "r") as f:
                     if f["meta"].attrs.get("bench_params") == params:
                         continue
             rng = np.random.default_rng([a.seed, e])
-            order = np.concatenate([rng.permutation(t_src) for _ in range(-(-T // t_src))])[:T]
+            if a.in_order:
+                order = np.arange(min(T, t_src))
+            else:
+                order = np.concatenate([rng.permutation(t_src) for _ in range(-(-T // t_src))])[:T]
             write(src, name + ".part", order, params)
             os.replace(name + ".part", name)
             print(f"{name}: {T} steps, {os.path.getsize(name) / 1e6:.1f} MB", file=sys.stderr)

@@ -231,6 +231,12 @@ fn every_committed_fixture_reads_the_same_in_blocks() {
     let mut with_attention = 0;
     for f in &files {
         for ep in open(f) {
+            if ep.kept.as_ref().is_some_and(|k| k.is_empty()) {
+                // A reduced recording without full tensors (samples/untrained-pi0_shaped-*):
+                // no block to read (tests/reduced.rs reads its rows).
+                assert!(ep.read_steps(0..1, &[]).is_err());
+                continue;
+            }
             if ep.layout.is_none() {
                 // A LIBERO demonstration: no attention, and the block read says so.
                 assert!(ep.read_steps(0..1, &[]).is_err());

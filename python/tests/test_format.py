@@ -200,6 +200,18 @@ def test_committed_samples_follow_format():
     tasks = set()
     total = 0
     for p in paths:
+        with h5py.File(p, "r") as f:
+            reduced = "steps/reduced" in f
+        if reduced:
+            # The π0-shaped sample: a reduced recording (FORMAT.md "Reduced steps") of 867
+            # tokens, 18 layers, 8 heads, no full tensors kept.
+            with h5py.File(p, "r") as f:
+                r = f["steps/reduced"].attrs
+                assert (int(r["layers"]), int(r["heads"]), int(r["tokens"])) == (18, 8, 867), p
+                assert "steps/attn" not in f and f["steps/reduced/received"].shape[0] >= 10, p
+                assert f["meta"].attrs["suite"] == "libero_90" and f["meta"].attrs["checkpoint"]
+            total += os.path.getsize(p)
+            continue
         T, L, H, N = check_episode(p)
         # A rollout ends at its success (the trained policy's stove episode: 82 steps).
         assert (L, H, N) == (8, 4, 5) and T >= 50, (p, T, L, H, N)
