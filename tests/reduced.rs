@@ -1095,3 +1095,37 @@ fn the_action_chunk_is_read_as_a_group_and_its_tokens_are_the_readouts_offered()
         "{e}"
     );
 }
+
+/// The attention screen and grid at a step without full tensors: of each layer and head, the
+/// readout's own row from `steps/reduced/readout/<i>/attention`, equal to that row of the full
+/// map (the same tokens, float16 widened alike).
+#[test]
+fn the_attention_screen_of_a_reduced_step_shows_the_readouts_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = make(dir.path());
+    let n = 44;
+    add_reduced(&path, n - 1, &[]);
+    let full = attnscope::tui::worker::step_maps(&open(&path), 2).unwrap();
+    keep_only(&path, &[]);
+    let ep = open(&path);
+    let got = attnscope::tui::worker::step_maps(&ep, 2).unwrap();
+    assert_eq!(got.maps.len(), 1);
+    assert_eq!(got.maps[0].len(), 3, "every layer");
+    for (l, (g, w)) in got.maps[0].iter().zip(&full.maps[0]).enumerate() {
+        assert_eq!(g.len(), 3, "each head and the mean");
+        for (k, (gm, wm)) in g.iter().zip(w).enumerate() {
+            assert_eq!(gm.rows, ["readout row only"]);
+            assert_eq!(gm.cols, wm.cols, "layer {l} head {k}: the same tokens");
+            let r = wm.rows.iter().position(|x| x == "readout").unwrap();
+            let want = wm.values.row(r);
+            let got = gm.values.row(0);
+            for (j, (a, b)) in got.iter().zip(want.iter()).enumerate() {
+                assert!(
+                    (a - b).abs() <= 1e-12 * b.abs().max(1e-300),
+                    "layer {l} head {k} token {j}: {a} vs {b}"
+                );
+            }
+            assert_eq!((gm.layer, gm.head, gm.step), (wm.layer, wm.head, 2));
+        }
+    }
+}

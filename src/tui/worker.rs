@@ -472,7 +472,13 @@ fn compute_loop(rx: Receiver<(u64, Job)>, tx: Sender<Done>, cache: Arc<Cache>, r
 
 /// Every stack's and layer's maps of one step: each head, then the head mean.
 pub fn step_maps(ep: &Episode, step: usize) -> Result<StepMaps, String> {
-    let tensors = ep.read_step(step, None).map_err(|e| e.to_string())?;
+    let tensors = match ep.read_step(step, None) {
+        Ok(t) => t,
+        Err(e @ crate::episode::EpisodeError::NotKept { .. }) => {
+            return readout_rows_only(ep, step).unwrap_or_else(|| Err(e.to_string()));
+        }
+        Err(e) => return Err(e.to_string()),
+    };
     let mut maps = Vec::new();
     for info in views::stacks(ep) {
         let mut layers = Vec::with_capacity(info.layers);
@@ -488,6 +494,76 @@ pub fn step_maps(ep: &Episode, step: usize) -> Result<StepMaps, String> {
         maps.push(layers);
     }
     Ok(StepMaps { step, maps })
+}
+
+/// A reduced recording's step without its full tensors (FORMAT.md "Reduced steps"): of each
+/// layer and head, the readout's own attention row (`steps/reduced/readout/<i>/attention`), as
+/// one-row maps whose row label says so, over every token as a full map is.
+/// `None` where the file holds no such rows for the readout shown.
+fn readout_rows_only(ep: &Episode, step: usize) -> Option<Result<StepMaps, String>> {
+    let r = ep.reduced.as_ref()?;
+    let ro = crate::analysis::readout(ep)?;
+    if !r.attention.contains(&ro.index) {
+        return None;
+    }
+    let info = views::stacks(ep).into_iter().next()?;
+    Some((|| {
+        let a = ep
+            .read_reduced_step(&format!("readout/{}/attention", ro.index), step)
+            .map_err(|e| e.to_string())?;
+        let &[l, h, n] = a.shape() else {
+            return Err(format!(
+                "steps/reduced/readout/{}/attention: a step of {:?}, not [L, H, N]",
+                ro.index,
+                a.shape()
+            ));
+        };
+        // Every token, as the full map has them (padded ones 0).
+        let present: Vec<usize> = (0..n).collect();
+        let labels = crate::analysis::token_labels(ep);
+        let cols: Vec<String> = present
+            .iter()
+            .map(|&j| labels.get(j).cloned().unwrap_or_default())
+            .collect();
+        // The row's label says it is the readout's alone (the screen has no other row).
+        let row = format!("{} row only", ro.label);
+        let matrix = |layer: usize, head: Option<usize>| {
+            let values = ndarray::Array2::from_shape_fn((1, present.len()), |(_, k)| {
+                let j = present[k];
+                match head {
+                    Some(hd) => a[[layer, hd, j]],
+                    None => (0..h).map(|hd| a[[layer, hd, j]]).sum::<f64>() / h.max(1) as f64,
+                }
+            });
+            let max = values
+                .iter()
+                .filter(|x| x.is_finite())
+                .fold(0.0f64, |m, &b| m.max(b));
+            views::AttentionMatrix {
+                stack: info.stack,
+                layer,
+                head,
+                step,
+                rows: vec![row.clone()],
+                cols: cols.clone(),
+                values,
+                max: if max > 0.0 { max } else { 1.0 },
+            }
+        };
+        let layers = (0..l)
+            .map(|layer| {
+                (0..h)
+                    .map(Some)
+                    .chain([None])
+                    .map(|hd| matrix(layer, hd))
+                    .collect()
+            })
+            .collect();
+        Ok(StepMaps {
+            step,
+            maps: vec![layers],
+        })
+    })())
 }
 
 fn frame_loop(
