@@ -596,16 +596,31 @@ impl App {
             return; // a partial view: keep what is shown
         }
         let at_end = self.playback.step + 1 >= ep.steps;
+        // What is shown of the steps there were stays on screen until the grown episode's own
+        // comes (a grown file's earlier steps are the same bytes): the heatmaps (drawn blank past
+        // their last step) and the decoded frames. The timelines are computed again.
+        let kept = self.caches.get(&ep.address).map(|c| {
+            let frames = c
+                .frames
+                .iter()
+                .filter(|(k, f)| k.step < ep.steps && matches!(f, FrameState::Ready(_)))
+                .map(|(k, f)| (k.clone(), f.clone()))
+                .collect();
+            (c.heatmaps.clone(), frames)
+        });
         self.forget(&ep.address);
         self.status.stale = false;
         self.entries[idx] = fresh;
         self.apply_faith_pick(idx);
         self.browser.refilter(&self.entries);
         let fresh = self.entries[idx].clone();
+        let (heatmaps, frames) = kept.unwrap_or_default();
         self.caches.insert(
             fresh.address.clone(),
             EpisodeCache {
                 stamp,
+                heatmaps,
+                frames,
                 ..Default::default()
             },
         );
