@@ -198,3 +198,60 @@ def test_no_warning_on_healthy_targets(tmp_path):
         tree = pickle.load(fh)
     assert "warning" not in tree["steps"]["grad"]["action"] and "warning" not in tree["steps"]["grad"]["first"]
     assert tree["steps"]["target"]["first"].shape == (4,)
+
+
+def test_the_checks_redone_on_a_file_and_a_stale_warning_rewritten(tmp_path, capsys):
+    """`checks.file_warnings` makes on what a file stores the warnings its writer made (both
+    ways: a faint target warned, a small one not), also from the gradient tensors where the file
+    has no per-step RMS (files written before it was stored); `--rewrite` replaces a stale warning
+    (a file recorded under an older rule) and leaves a current one as it is."""
+    from attnscope_recorder import checks
+
+    p = tmp_path / "ep.h5"
+    targets = {"action": TARGETS["action"],
+               "action_features": (lambda out: 0.5 * out["features"][0].pow(2).sum() + 1000.0, ""),
+               "small": (lambda out: 1e-4 * 0.5 * out["action"][0].pow(2).sum(), "1e-4 * 0.5*||a||^2")}
+    with pytest.warns(TargetWarning):
+        _record(p, targets, steps=5)
+    with h5py.File(p, "r") as f:
+        stored = {t: f[f"steps/grad/{t}"].attrs["warning"] for t in targets if "warning" in f[f"steps/grad/{t}"].attrs}
+    assert set(stored) == {"action_features"}
+    assert checks.file_warnings(str(p)) == stored
+    # Without steps/grad/<t>/rms: the same from the gradient tensors.
+    old = tmp_path / "old.h5"
+    with h5py.File(p, "r") as src, h5py.File(old, "w") as dst:
+        for k in src:
+            src.copy(src[k], dst, name=k)
+        for k, v in src.attrs.items():
+            dst.attrs[k] = v
+        for t in targets:
+            del dst[f"steps/grad/{t}/rms"]
+        dst["steps/grad/small"].attrs["warning"] = "its gradients (RMS 1e-05) are 10000x below action's (the old rule)"
+    assert checks.file_warnings(str(old)) == stored
+    assert checks.main([str(old), "--rewrite"]) == 0
+    out = capsys.readouterr().out
+    assert "target 'small': was: its gradients (RMS 1e-05)" in out and "now: no warning" in out
+    with h5py.File(old, "r") as f:
+        assert "warning" not in f["steps/grad/small"].attrs
+        assert f["steps/grad/action_features"].attrs["warning"] == stored["action_features"]
+    assert checks.main([str(old), "--rewrite"]) == 0
+    assert "the warnings are current" in capsys.readouterr().out
+
+
+def test_the_committed_samples_warnings_are_current():
+    """The bundled samples' stored warnings are what the checks say today (a rule changed after
+    a recording: `python -m attnscope_recorder.checks FILE --rewrite`)."""
+    import glob
+    import os
+
+    from attnscope_recorder import checks
+
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    paths = sorted(glob.glob(os.path.join(repo, "samples", "*.h5")))
+    if not paths:
+        pytest.skip("no samples/*.h5 in the checkout")
+    for p in paths:
+        with h5py.File(p, "r") as f:
+            stored = {t: f[f"steps/grad/{t}"].attrs["warning"] for t in f["steps/grad"]
+                      if "warning" in f[f"steps/grad/{t}"].attrs}
+        assert checks.file_warnings(p) == stored, p
