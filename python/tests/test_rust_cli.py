@@ -81,9 +81,15 @@ def check_info(binary, path, ref=None):
     assert isinstance(info, list) and len(info) == 1, info
     e = info[0]
     with h5py.File(ref or path, "r") as f:
-        T, L, H, N, _ = f["steps/attn/self"].shape
+        if "steps/attn/self" in f:
+            T, L, H, N, _ = f["steps/attn/self"].shape
+            targets = f["steps/grad"].attrs["targets"]
+        else:  # a reduced recording without full tensors (FORMAT.md: /steps/reduced)
+            r = f["steps/reduced"]
+            T, L, H, N = len(f["steps/t"]), int(r.attrs["layers"]), int(r.attrs["heads"]), int(r.attrs["tokens"])
+            targets = r.attrs["targets"]
         labels = [x.decode() if isinstance(x, bytes) else x for x in f["tokens/label"][()]]
-        targets = [x.decode() if isinstance(x, bytes) else x for x in f["steps/grad"].attrs["targets"]]
+        targets = [x.decode() if isinstance(x, bytes) else x for x in targets]
         cams = sorted(f["frames"].keys()) if "frames" in f else []
         success = bool(f["steps/success"][()].any()) if "steps/success" in f else None
         task = f["meta"].attrs.get("task_name")
@@ -116,9 +122,24 @@ def check_relevancy(binary, path, target=None, ref=None):
         tgt = out["target"]
         if target is not None:
             assert tgt == target
+        assert out["tokens"] == labels and out["readout"] == readout
+        if "steps/attn/self" not in f:
+            # A reduced recording: the row is the stored Chefer-mean row of start layer 0,
+            # which the recorder computed with the same core (float32), its own entry 0 as
+            # readout_row sets it.
+            rows = f[f"steps/reduced/readout/{readout}/{tgt}/chefer_mean"]
+            k = list(rows.attrs["index"]).index(0)
+            assert [s["step"] for s in out["steps"]] == list(range(rows.shape[0]))
+            for s in out["steps"]:
+                want = rows[s["step"], k].astype(np.float64)
+                want[readout] = 0.0
+                got = np.asarray(s["row"], dtype=np.float64)
+                assert got.shape == want.shape
+                np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7 * np.abs(want).max(),
+                                           err_msg=f"{path} step {s['step']} target {tgt}")
+            return out
         a = f["steps/attn/self"]
         g = f[f"steps/grad/{tgt}/self"]
-        assert out["tokens"] == labels and out["readout"] == readout
         assert [s["step"] for s in out["steps"]] == list(range(a.shape[0]))
         for s in out["steps"]:
             want = readout_row(a[s["step"]], g[s["step"]], readout)
