@@ -215,25 +215,12 @@ pub const NO_GROUP: &str = "no faithfulness group: record the episode with repla
 
 fn read(ep: &Episode, path: &str, dims: &[usize]) -> Result<ArrayD<f64>, AnalysisError> {
     let a = ep.read_array(path)?;
-    let ok = a.ndim() == dims.len()
-        && a.shape()
-            .iter()
-            .zip(dims)
-            .all(|(&got, &want)| want == 0 || got == want);
-    if !ok {
-        let want: Vec<String> = dims
-            .iter()
-            .map(|&d| if d == 0 { "*".into() } else { d.to_string() })
-            .collect();
-        return Err(EpisodeError::invalid(
-            &ep.path,
-            format!("dataset '{path}'"),
-            format!("shape [{}]", want.join(", ")),
-            format!("shape {:?}", a.shape()),
-        )
-        .into());
-    }
-    Ok(a)
+    Ok(crate::episode::format::faithfulness::shaped(
+        std::path::Path::new(&ep.path),
+        path,
+        a,
+        dims,
+    )?)
 }
 
 fn read1(ep: &Episode, path: &str, t: usize) -> Result<Array1<f64>, AnalysisError> {

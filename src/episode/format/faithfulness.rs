@@ -61,7 +61,9 @@ const SHAPLEY: &str = "shapley";
 /// Reads a dataset whole as f64 (a closure over the tree at open, or the episode's source).
 type Read<'a> = dyn Fn(&str) -> Result<ArrayD<f64>, EpisodeError> + 'a;
 
-fn shaped<D: ndarray::Dimension>(
+/// `a`, read from dataset `path` of `file`, in `D` if its shape is `dims` (0: any length), else
+/// the error naming both shapes.
+pub fn shaped<D: ndarray::Dimension>(
     file: &std::path::Path,
     path: &str,
     a: ArrayD<f64>,
