@@ -89,43 +89,40 @@ pub fn timelines(
             _ => super::extra::held_rows(ep, target, params)?,
         })
     };
-    if params.method == crate::relevancy::Method::AttCat {
-        let mut out = Vec::new();
-        for target in targets {
-            let (rows, invalid) = super::extra::attcat_rows(ep, target)?;
-            out.push(Timeline {
-                target: target.to_string(),
-                params: *params,
-                rows,
-                invalid,
-                blank: None,
-            });
+    // Methods whose rows the file holds, or that are computed from it whole (AttCAT): the rows
+    // of every step at once, a step with a value that is not finite invalid.
+    let whole_rows = |target: &str| -> Result<Option<super::extra::RowsWhy>, AnalysisError> {
+        if params.method == crate::relevancy::Method::AttCat {
+            return Ok(Some(super::extra::attcat_rows(ep, target)?));
         }
-        let mut progress = progress;
-        progress(ep.steps, ep.steps);
-        set_blank(ep, params, &mut out);
-        return Ok(Some(out));
-    }
-    if params.method.is_precomputed() || params.method == crate::relevancy::Method::ValueNorm {
+        let Some((pre, name)) = file_rows(target)? else {
+            return Ok(None);
+        };
+        let mut rows = Array2::<f64>::zeros((ep.steps, n));
+        let mut invalid = Vec::new();
+        for t in 0..ep.steps.min(pre.nrows()) {
+            let row = pre.row(t);
+            if let Some(i) = row.iter().position(|x| !x.is_finite()) {
+                rows.row_mut(t).fill(f64::NAN);
+                invalid.push((t, format!("{} in {name} at token {i}", row[i])));
+            } else {
+                let m = row.len().min(n);
+                rows.row_mut(t)
+                    .slice_mut(ndarray::s![..m])
+                    .assign(&row.slice(ndarray::s![..m]));
+            }
+        }
+        Ok(Some((rows, invalid)))
+    };
+    if params.method == crate::relevancy::Method::AttCat
+        || params.method.is_precomputed()
+        || params.method == crate::relevancy::Method::ValueNorm
+    {
         let mut out = Vec::new();
         for target in targets {
-            let Some((pre, name)) = file_rows(target)? else {
+            let Some((rows, invalid)) = whole_rows(target)? else {
                 continue;
             };
-            let mut rows = Array2::<f64>::zeros((ep.steps, n));
-            let mut invalid = Vec::new();
-            for t in 0..ep.steps.min(pre.nrows()) {
-                let row = pre.row(t);
-                if let Some(i) = row.iter().position(|x| !x.is_finite()) {
-                    rows.row_mut(t).fill(f64::NAN);
-                    invalid.push((t, format!("{} in {name} at token {i}", row[i])));
-                } else {
-                    let m = row.len().min(n);
-                    rows.row_mut(t)
-                        .slice_mut(ndarray::s![..m])
-                        .assign(&row.slice(ndarray::s![..m]));
-                }
-            }
             out.push(Timeline {
                 target: target.to_string(),
                 params: *params,

@@ -215,6 +215,18 @@ impl Episode {
     pub fn is_live(&self) -> bool {
         self.incomplete.as_ref().is_some_and(Incomplete::is_live)
     }
+    /// A recording's writer marked gone where its process no longer runs (asked of the system
+    /// now); whether it was.
+    pub fn notice_writer_gone(&mut self) -> bool {
+        let Some(w) = self.incomplete.as_mut().and_then(|i| i.writer.as_mut()) else {
+            return false;
+        };
+        if writer::state(&w.host, w.pid, None, None) == WriterState::Running {
+            return false;
+        }
+        w.state = WriterState::Gone;
+        true
+    }
     /// Whether the goal was reached at any step (`None` where the file does not say).
     pub fn succeeded(&self) -> Option<bool> {
         self.success.as_ref().map(|s| s.iter().any(|&b| b))

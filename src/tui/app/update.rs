@@ -563,20 +563,7 @@ impl App {
                 .is_none_or(|t| now.duration_since(t) >= WRITER_EVERY);
             if due && ep.is_live() {
                 self.writer_at = Some(now);
-                let gone = ep
-                    .incomplete
-                    .as_ref()
-                    .and_then(|i| i.writer.as_ref())
-                    .is_some_and(|w| {
-                        crate::episode::writer::state(&w.host, w.pid, None, None)
-                            != crate::episode::WriterState::Running
-                    });
-                if gone {
-                    let mut e = ep.clone();
-                    if let Some(w) = e.incomplete.as_mut().and_then(|i| i.writer.as_mut()) {
-                        w.state = crate::episode::WriterState::Gone;
-                    }
-                    self.entries[idx] = e;
+                if self.entries[idx].notice_writer_gone() {
                     let line = views::format::completeness_line(&self.entries[idx]);
                     self.say(line.unwrap_or_default());
                 }
@@ -657,22 +644,8 @@ impl App {
             let seen = self.listed.insert(ep.address.clone(), stamp);
             if seen.is_none() || seen == Some(stamp) {
                 // First look (the entry was read just now, or is as it was): is its writer there?
-                if ep.is_live() && seen.is_some() {
-                    let gone = ep
-                        .incomplete
-                        .as_ref()
-                        .and_then(|i| i.writer.as_ref())
-                        .is_some_and(|w| {
-                            crate::episode::writer::state(&w.host, w.pid, None, None)
-                                != crate::episode::WriterState::Running
-                        });
-                    if gone {
-                        let e = &mut self.entries[idx];
-                        if let Some(w) = e.incomplete.as_mut().and_then(|i| i.writer.as_mut()) {
-                            w.state = crate::episode::WriterState::Gone;
-                        }
-                        changed = true;
-                    }
+                if ep.is_live() && seen.is_some() && self.entries[idx].notice_writer_gone() {
+                    changed = true;
                 }
                 continue;
             }
