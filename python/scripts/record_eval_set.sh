@@ -20,7 +20,10 @@
 #
 # Env: ATTNSCOPE_LIBERO_PY (default $REPO/.venv-baku/bin/python, else $REPO/.venv-libero/bin/python:
 # the LIBERO stack of python/README.md); ATTNSCOPE_REDO_FAITHFULNESS=1 evaluates every file again;
-# ATTNSCOPE_NICE (default 10). The checkout's package is used (PYTHONPATH), not an installed copy.
+# ATTNSCOPE_NICE (default 10); ATTNSCOPE_FAITH_STEPS=N evaluates about N evenly spaced steps an episode
+# (faithfulness --every ceil(T/N), T the episode's steps; default: every step); ATTNSCOPE_FAITH_ARGS adds
+# arguments to the evaluation (split on spaces, e.g. "--sanity-steps 2"). The checkout's package is used
+# (PYTHONPATH), not an installed copy.
 set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 REPO="$(cd "$HERE/../.." && pwd)"
@@ -56,6 +59,9 @@ fi
 [ -x "$PY" ] || { echo "record_eval_set.sh: no LIBERO python at $PY (set ATTNSCOPE_LIBERO_PY)" >&2; exit 2; }
 export PYTHONPATH="$REPO/python${PYTHONPATH:+:$PYTHONPATH}"
 NICE="${ATTNSCOPE_NICE:-10}"
+FAITH_STEPS="${ATTNSCOPE_FAITH_STEPS:-}"
+[ -z "$FAITH_STEPS" ] || [[ "$FAITH_STEPS" =~ ^[1-9][0-9]*$ ]] || { echo "record_eval_set.sh: ATTNSCOPE_FAITH_STEPS=N (N >= 1), got $FAITH_STEPS" >&2; exit 2; }
+read -r -a FAITH_ARGS <<< "${ATTNSCOPE_FAITH_ARGS:-}"
 mkdir -p "$OUT"
 TIMINGS="$OUT/timings.tsv"
 [ -f "$TIMINGS" ] || printf 'task\tinit\twhat\tseconds\n' > "$TIMINGS"
@@ -90,9 +96,15 @@ for i in $(seq "$I0" "$I1"); do          # init states outermost: a partial set 
     fi
     f="${have[0]}"
     if [ "${ATTNSCOPE_REDO_FAITHFULNESS:-0}" = 1 ] || ! has_faithfulness "$f"; then
-      echo "record_eval_set.sh: task $t init $i: faithfulness" >&2
+      every=()
+      if [ -n "$FAITH_STEPS" ]; then
+        n=$("$PY" -c 'import sys, h5py; print(h5py.File(sys.argv[1], "r")["steps/attn/self"].shape[0])' "$f")
+        every=(--every "$(( (n + FAITH_STEPS - 1) / FAITH_STEPS ))")
+      fi
+      echo "record_eval_set.sh: task $t init $i: faithfulness ${every[*]} ${FAITH_ARGS[*]}" >&2
       t0=$(date +%s)
-      nice -n "$NICE" "$PY" -m attnscope_recorder.faithfulness "$f" --policy baku-arch --checkpoint "$CKPT" --seed 0 >&2
+      nice -n "$NICE" "$PY" -m attnscope_recorder.faithfulness "$f" --policy baku-arch --checkpoint "$CKPT" --seed 0 \
+        "${every[@]}" "${FAITH_ARGS[@]}" >&2
       printf '%s\t%s\tfaithfulness\t%s\n' "$t" "$i" "$(( $(date +%s) - t0 ))" >> "$TIMINGS"
     fi
   done
