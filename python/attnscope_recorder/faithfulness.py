@@ -738,7 +738,7 @@ def _write(path: str, top: Dict[str, Any], out: Dict[str, np.ndarray], strat: Di
            ig_err: Dict[str, float], ig_steps: int, sanity: Optional[Dict[str, Any]] = None) -> None:
     import h5py
 
-    from .writer import LIBVER  # the recorder's file format: the copy's sizes are the original's
+    from .writer import LIBVER, copy_attrs, copy_object  # the recorder's file format: the copy's sizes are the original's
 
     s = h5py.string_dtype("utf-8")
 
@@ -760,13 +760,13 @@ def _write(path: str, top: Dict[str, Any], out: Dict[str, np.ndarray], strat: Di
         with h5py.File(path, "r") as src:
             redo = "faithfulness" in src or "attribution" in src
         if redo:
-            # Copy everything else into a new file (deleting a group leaves its space behind).
+            # Copy everything else into a new file (deleting a group leaves its space behind),
+            # not by HDF5's copy of the attributes, which segfaults before HDF5 1.14.4 (copy_object).
             with h5py.File(path, "r") as src, h5py.File(tmp, "w", libver=LIBVER) as dst:
-                for k, v in src.attrs.items():
-                    dst.attrs[k] = v
+                copy_attrs(src, dst)
                 for name in src:
                     if name not in ("faithfulness", "attribution"):
-                        src.copy(src[name], dst, name=name)
+                        copy_object(src[name], dst, name)
         else:
             shutil.copyfile(path, tmp)
         z = dict(compression="gzip", shuffle=True)

@@ -75,6 +75,36 @@ class WriteError(OSError):
 # feature needs it (so HDF5 1.10 and later read the files).
 LIBVER = ("v110", "latest")
 
+def copy_object(src, dst, name: str) -> None:
+    """Copy the h5py group or dataset `src` (with everything under it) into the group `dst` as
+    `name`: the data by HDF5's object copy, the attributes read and written again.
+
+    HDF5 before 1.14.4 (Debian's 1.10.8, under .venv-torch's h5py 3.7) segfaults copying an object
+    whose attributes are in dense storage (more than 8 of them, as a recorder's groups have) and
+    hold variable-length strings (HDFGroup/hdf5 issues 2414 and 3214, fixed by pull request 3967:
+    the copy converted the strings without knowing they were on disk). The object copy is therefore
+    told to leave the attributes out, and they are copied here, each with its stored type."""
+    import h5py
+
+    src.file.copy(src, dst, name=name, without_attrs=True)
+    out = dst[name]
+    copy_attrs(src, out)
+    if isinstance(src, h5py.Group):
+        src.visititems(lambda path, obj: copy_attrs(obj, out[path]))
+
+
+def copy_attrs(src, dst) -> None:
+    """Copy the attributes of the h5py object `src` onto `dst`, each with its stored type."""
+    import h5py
+
+    for k in src.attrs:
+        v = src.attrs[k]
+        if isinstance(v, h5py.Empty):
+            dst.attrs[k] = v
+        else:
+            dst.attrs.create(k, data=v, dtype=src.attrs.get_id(k).dtype)
+
+
 # What h5py raises when HDF5 cannot write (OSError, or RuntimeError from a flush or a close).
 _IO_ERRORS = (OSError, RuntimeError)
 

@@ -312,6 +312,18 @@ def test_the_bundled_policy_command_line_and_a_rerun_replaces_the_group(tmp_path
         assert f["faithfulness"].attrs["module"] == "actor"
         assert f["faithfulness/knockout/action/curves_action"].shape[0] == 2
         assert list(f["attribution"].attrs["methods"]) == ["attnlrp", "cp-lrp", "ig"]
+    # Attributes in dense storage (more than 8) holding variable-length strings, as a LIBERO
+    # rollout's meta has: HDF5 before 1.14.4 segfaulted copying them (writer.copy_object).
+    with h5py.File(p, "r+") as f:
+        for i in range(12):
+            f["meta"].attrs[f"extra_{i:02d}"] = f"words {i} " * i
+        f["meta"].attrs["names"] = np.array(["a", "bb", "ccc"], dtype=h5py.string_dtype())
+        f["steps/inputs/obs_tokens"].attrs.update({f"note_{i}": f"n{i}" for i in range(10)})
+        meta_before = {k: (f["meta"].attrs.get_id(k).dtype, np.asarray(f["meta"].attrs[k]).tolist()) for k in f["meta"].attrs}
+    assert faith_main([str(p), "--policy", "baku-arch", "--seed", "0"]) == 0
+    with h5py.File(p, "r") as f:
+        assert {k: (f["meta"].attrs.get_id(k).dtype, np.asarray(f["meta"].attrs[k]).tolist()) for k in f["meta"].attrs} == meta_before
+        assert f["steps/inputs/obs_tokens"].attrs["note_9"] == "n9" and "faithfulness" in f
     # Another seed is another policy: refused, the difference named, the file untouched.
     before = open(p, "rb").read()
     assert faith_main([str(p), "--policy", "baku-arch", "--seed", "1"]) == 1
