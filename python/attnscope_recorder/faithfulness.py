@@ -911,6 +911,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    from .faith import blas
+
+    slow = blas.warning()
+    if slow and not args.study_only:
+        print(f"faithfulness: {slow}", file=sys.stderr)
     make = adapter(args.policy)
     rc = 0
     results = {}
