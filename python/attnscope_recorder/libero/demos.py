@@ -42,6 +42,12 @@ there. The executed actions are kept as `executed_actions` [T, 7] beside `action
 demo's attr `action_noise` says what was added (a replay of `actions` does not reproduce
 `states` then; of `executed_actions` it does). The noise is seeded by the expert seed and is
 part of the parts folder's configuration.
+
+`--noise-phases NAME[,NAME]` injects the noise only while the expert is in the named phases
+(e.g. `above_handle` for task 7: the approach is perturbed, the touch-down and the grasp are the
+expert's own, so the expert still succeeds where noise on every phase makes it fail, and the
+demonstrations show the descent correcting a lateral error); the other steps execute the clean
+action (`executed_actions` equals `actions` there).
 """
 
 from __future__ import annotations
@@ -127,10 +133,12 @@ def env_kwargs(bddl: str, size: int) -> Dict:
 
 def record_episode(env, task_id: int, placement_seed: int, expert_seed: int, max_steps: int = 300,
                    settle: int = 5, after_success: int = 10,
-                   noise: Optional[tuple] = None) -> Optional[Dict[str, np.ndarray]]:
+                   noise: Optional[tuple] = None,
+                   noise_phases: Optional[tuple] = None) -> Optional[Dict[str, np.ndarray]]:
     """One expert episode in a rendering env from a fresh placement; the arrays of a demo, or
     None when the expert did not succeed. `noise` (pos, rot): the executed arm actions get
-    `ActionNoise` (seeded from the expert seed), `actions` stays the expert's."""
+    `ActionNoise` (seeded from the expert seed), `actions` stays the expert's; with
+    `noise_phases`, only while the expert is in one of those phases."""
     from .expert import EXPERTS, OPEN
 
     from .render import fast_render
@@ -156,8 +164,9 @@ def record_episode(env, task_id: int, placement_seed: int, expert_seed: int, max
         rec["ee_states"].append(np.r_[obs["robot0_eef_pos"], _axisangle(obs["robot0_eef_quat"])])
         rec["robot_states"].append(np.r_[obs["robot0_gripper_qpos"], obs["robot0_eef_pos"],
                                          obs["robot0_eef_quat"]])
+        noisy = perturb is not None and (not noise_phases or ex.phase in noise_phases)
         a = np.array(ex.act(), dtype=np.float64)
-        executed = perturb(a) if perturb is not None else a
+        executed = perturb(a) if noisy else a
         obs, r, _, _ = env.step(executed)
         rec["actions"].append(a)
         rec["executed_actions"].append(executed)
@@ -174,8 +183,9 @@ def record_episode(env, task_id: int, placement_seed: int, expert_seed: int, max
     if perturb is not None:
         out["executed_actions"] = np.stack(rec["executed_actions"])
         out["action_noise"] = np.array(f"AR(1) Gaussian on the executed arm actions: std {noise[0]} "
-                                       f"(position), {noise[1]} (rotation), rho {NOISE_RHO}; "
-                                       "actions = the expert's clean actions")
+                                       f"(position), {noise[1]} (rotation), rho {NOISE_RHO}"
+                                       + (f", only in the phases {', '.join(noise_phases)}" if noise_phases else "")
+                                       + "; actions = the expert's clean actions")
     out["first_success_step"] = np.array(first)
     out["expert_phases"] = np.array(" ".join(ex.log))
     return out
@@ -284,7 +294,8 @@ def _chosen(ok: Dict[int, str], failed: set, n: int) -> Optional[List[int]]:
 
 def collect_task(task_id: int, n_demos: int, out: str, size: int, seed: int, max_steps: int,
                  max_attempts: int, compression: Optional[str] = None, workers: int = 1,
-                 worker: int = 0, log=sys.stderr, noise: Optional[tuple] = None) -> Optional[str]:
+                 worker: int = 0, log=sys.stderr, noise: Optional[tuple] = None,
+                 noise_phases: Optional[tuple] = None) -> Optional[str]:
     """Collects demos for a task; with `workers` > 1 this process makes only the attempts a
     with a % workers == worker (run one process per worker on the same --out). The demo file
     is the first `n_demos` successful attempts in attempt order, whoever made them, so it is
@@ -304,6 +315,8 @@ def collect_task(task_id: int, n_demos: int, out: str, size: int, seed: int, max
         cfg["render"] = RENDER_NOTE
     if noise:  # absent for clean demos: parts folders of before the option stay valid
         cfg["noise"] = list(noise)
+        if noise_phases:
+            cfg["noise_phases"] = list(noise_phases)
     if os.path.exists(cfg_path):
         with open(cfg_path) as fh:
             old = json.load(fh)
@@ -333,7 +346,7 @@ def collect_task(task_id: int, n_demos: int, out: str, size: int, seed: int, max
         ps = seed * 100000 + task_id * 1000 + attempt
         es = expert_seed(task_id, 1000 + attempt, seed)
         a0 = time.time()
-        d = record_episode(env, task_id, ps, es, max_steps=max_steps, noise=noise)
+        d = record_episode(env, task_id, ps, es, max_steps=max_steps, noise=noise, noise_phases=noise_phases)
         if d is None:
             with open(os.path.join(parts_dir, f"attempt_{attempt}.failed"), "w") as fh:
                 fh.write(f"placement seed {ps}, expert seed {es}\n")
@@ -382,8 +395,13 @@ def main(argv=None) -> int:
     ap.add_argument("--worker", type=int, default=0, help="this process's index, 0 .. --workers - 1")
     ap.add_argument("--noise", default=None, metavar="POS[,ROT]",
                     help="DART noise on the executed arm actions (stds in action units; actions stay the expert's)")
+    ap.add_argument("--noise-phases", default=None, metavar="NAME[,NAME]",
+                    help="inject --noise only while the expert is in these phases (e.g. above_handle)")
     args = ap.parse_args(argv)
     noise = parse_noise(args.noise)
+    phases = tuple(x for x in (args.noise_phases or "").split(",") if x) or None
+    if phases and not noise:
+        raise UsageError("--noise-phases needs --noise")
     if args.demos < 1 or args.size < 16:
         raise UsageError("--demos must be >= 1 and --size >= 16")
     if not 0 <= args.worker < args.workers:
@@ -391,7 +409,8 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
     for t in args.tasks:
         p = collect_task(t, args.demos, args.out, args.size, args.seed, args.max_steps,
-                         args.max_attempts, args.compression, args.workers, args.worker, noise=noise)
+                         args.max_attempts, args.compression, args.workers, args.worker, noise=noise,
+                         noise_phases=phases)
         if p:
             print(p)
     return 0
