@@ -198,6 +198,8 @@ def test_committed_samples_follow_format():
     if not paths:
         pytest.skip("no samples/*.h5 in the checkout")
     tasks = set()
+    outcomes = {}  # task -> the outcomes of the trained policy's samples of it
+    untrained = 0
     total = 0
     for p in paths:
         with h5py.File(p, "r") as f:
@@ -220,8 +222,17 @@ def test_committed_samples_follow_format():
             assert f["meta"].attrs["task_name"].startswith("KITCHEN_SCENE")
             assert f["meta"].attrs["checkpoint"]
             tasks.add(f["meta"].attrs["task_name"])
+            if str(f["meta"].attrs["checkpoint"]).startswith("none"):
+                untrained += 1
+            else:
+                outcomes.setdefault(str(f["meta"].attrs["task_name"]), set()).add(
+                    bool(np.asarray(f["steps/success"]).any()))
         total += os.path.getsize(p)
     assert len(paths) >= 3 and len(tasks) >= 2
+    # The trained policy's samples show a success and a failure of the same task; the untrained
+    # policy's contrast is among them.
+    assert any(o == {True, False} for o in outcomes.values()), outcomes
+    assert untrained >= 1
     assert total < 40e6, f"samples/ holds {total / 1e6:.1f} MB"
 
 
