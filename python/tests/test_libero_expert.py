@@ -149,6 +149,32 @@ def test_expert_succeeds_on_init_state_0(task_id):
     assert np.all(np.abs(r.actions) <= 1.0)
 
 
+def test_noise_only_in_the_named_phases():
+    """`libero.demos --noise-phases above_handle`: the executed actions carry the DART noise while
+    the expert approaches the handle and are the expert's own from its touch-down on; the labels
+    (`actions`) are the clean ones throughout, and the expert still opens the drawer."""
+    _need_libero()
+    from attnscope_recorder.libero import demos
+    from attnscope_recorder.libero.env import make_env
+    from attnscope_recorder.libero.expert import expert_seed
+
+    env, _, _, _ = make_env(7, render=True, size=32)
+    try:
+        d = demos.record_episode(env, 7, 2 * 100000 + 7 * 1000, expert_seed(7, 1000, 2), noise=(0.15, 0.1),
+                                 noise_phases=("above_handle",))
+    finally:
+        env.close()
+    assert d is not None, "the expert failed with noise in its approach only"
+    phases = str(d["expert_phases"]).split()
+    assert phases[0].startswith("above_handle:"), phases
+    n = int(phases[0].split(":")[1].rstrip("~!"))  # the approach's steps
+    diff = np.abs(d["executed_actions"] - d["actions"])
+    assert 0 < n < len(diff)
+    assert (diff[:n, :6].max(1) > 0).mean() > 0.9 and diff[:n, 6].max() == 0
+    assert diff[n:].max() == 0, "noise after the approach"
+    assert "only in the phases above_handle" in str(d["action_noise"])
+
+
 def test_expert_refuses_unknown_task():
     from attnscope_recorder.libero import expert
 
