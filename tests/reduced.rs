@@ -172,6 +172,29 @@ fn add_reduced(path: &Path, readout: usize, extra: &[usize]) {
     attr_str(&g, "dtype", "float16");
 }
 
+/// The file as a recorder wrote it before the family `key` existed (Grad-SAM's `gradsam`): its
+/// datasets of every readout and target unlinked.
+fn drop_family(path: &Path, key: &str) {
+    let f = hdf5::File::open_rw(path).unwrap();
+    let g = f.group("steps/reduced/readout").unwrap();
+    let mut gone = 0;
+    for r in g.member_names().unwrap() {
+        let rg = g.group(&r).unwrap();
+        for t in rg.member_names().unwrap() {
+            if let Ok(tg) = rg.group(&t) {
+                if tg.link_exists(key) {
+                    tg.unlink(key).unwrap();
+                    gone += 1;
+                }
+            } else if t == key {
+                rg.unlink(key).unwrap();
+                gone += 1;
+            }
+        }
+    }
+    assert!(gone > 0, "no {key} in {}", path.display());
+}
+
 /// The file keeping the full tensors of `keep` only (`steps/kept`; none: no `steps/attn`).
 fn keep_only(path: &Path, keep: &[usize]) {
     let f = hdf5::File::open_rw(path).unwrap();
@@ -263,7 +286,12 @@ fn every_held_row_is_the_full_paths_to_float32_rounding() {
     let mut compared = 0;
     for key in RowKey::all() {
         for index in 0..3 {
-            let p = key.params(index);
+            let mut p = key.params(index);
+            if key == RowKey::GradSam {
+                // Grad-SAM takes none of these: its one row serves each.
+                p.layer = index as i64 - 1;
+                p.heads = attnscope::relevancy::Heads::ALL[index];
+            }
             let targets: &[&str] = if key.needs_grad() { &TARGETS } else { &[""] };
             for &target in targets {
                 // The timeline is the reduced rows (the file holds them).
@@ -314,7 +342,9 @@ fn every_held_row_is_the_full_paths_to_float32_rounding() {
             assert!(analysis::reduced::reduced_family(&ep, target, &other, &ro).is_none());
         }
     }
-    assert_eq!(compared, (5 * 2 + 4) * 3 * 5 + 4 * 4 * 5);
+    // 6 gradient families (Grad-SAM's one row asked with each start layer) of 2 targets, 4 of
+    // the attention; 3 indices; 5 steps. The extra readouts: 4 families, 4 readouts, 5 steps.
+    assert_eq!(compared, (6 * 2 + 4) * 3 * 5 + 4 * 4 * 5);
     // The padded tokens are 0 in every row, as the full path gives them.
     let tl = analysis::timeline(&ep, "action", &Params::DEFAULT, |_, _| true)
         .unwrap()
@@ -333,6 +363,13 @@ fn without_its_full_tensors_a_file_serves_what_it_holds_and_says_what_it_does_no
     let ro = analysis::readout(&with_full).unwrap();
     let want: Vec<ndarray::Array1<f64>> = (0..5)
         .map(|s| full_row(&with_full, s, "action", &Params::DEFAULT, &ro))
+        .collect();
+    let gs = Params {
+        method: Method::GradSam,
+        ..Params::DEFAULT
+    };
+    let want_gs: Vec<ndarray::Array1<f64>> = (0..5)
+        .map(|s| full_row(&with_full, s, "aux", &gs, &ro))
         .collect();
     drop(with_full);
     add_reduced(&path, n - 1, &[n - 5]);
@@ -381,24 +418,45 @@ fn without_its_full_tensors_a_file_serves_what_it_holds_and_says_what_it_does_no
         analysis::step_row(&ep, 0, "action", &raw0).is_ok(),
         "raw at layer 0 of the main readout is held"
     );
-    let e = analysis::timeline(
-        &ep,
-        "action",
-        &Params {
-            method: Method::GradSam,
-            ..Params::DEFAULT
-        },
-        |_, _| true,
-    );
+    // Grad-SAM from its own family, whole and a step at a time.
+    let tl = analysis::timeline(&ep, "aux", &gs, |_, _| true)
+        .unwrap()
+        .unwrap();
+    assert!(tl.invalid.is_empty(), "{:?}", tl.invalid);
+    for (s, w) in want_gs.iter().enumerate() {
+        let at = format!("gradsam step {s}");
+        assert_close(
+            tl.rows.row(s).as_slice().unwrap(),
+            w.as_slice().unwrap(),
+            &at,
+        );
+        let one = analysis::step_row(&ep, s, "aux", &gs).unwrap();
+        assert_close(one.as_slice().unwrap(), w.as_slice().unwrap(), &at);
+    }
+    // Not for an extra readout (the default extra_keys leave it out), said so.
+    assert!(analysis::reduced::reduced_family(&ep, "aux", &gs, &readout_at(&ep, n - 5)).is_none());
+
+    // A file written before the Grad-SAM family existed: it opens, serves every other family,
+    // and of Grad-SAM says it is not among the families it holds, naming those.
+    drop(ep);
+    drop_family(&path, "gradsam");
+    let ep = open(&path);
+    let r = ep.reduced.as_ref().unwrap();
+    assert!(r.rows.iter().all(|f| f.key != "gradsam"));
+    assert!(analysis::step_row(&ep, 1, "action", &Params::DEFAULT).is_ok());
+    let e = analysis::timeline(&ep, "action", &gs, |_, _| true);
     match e {
         Err(AnalysisError::NotHeld { held, .. }) => {
             assert!(
                 held.contains("action/chefer_mean (start layers 0..2)"),
                 "{held}"
             );
+            assert!(!held.contains("gradsam"), "{held}");
         }
         other => panic!("{other:?}"),
     }
+    let e = analysis::step_row(&ep, 2, "action", &gs).unwrap_err();
+    assert!(e.to_string().contains("keeps no full tensors"), "{e}");
 }
 
 #[test]
@@ -418,6 +476,23 @@ fn a_file_that_keeps_some_steps_computes_the_rest_from_them() {
         .collect();
     drop(full);
     keep_only(&path, &[1, 3]);
+    // Grad-SAM from its family at every step, kept or not.
+    let ep = open(&path);
+    let tl = analysis::timeline(&ep, "action", &gs, |_, _| true)
+        .unwrap()
+        .unwrap();
+    assert!(tl.invalid.is_empty(), "{:?}", tl.invalid);
+    for (s, w) in want.iter().enumerate() {
+        let at = format!("gradsam step {s}");
+        assert_close(
+            tl.rows.row(s).as_slice().unwrap(),
+            w.as_slice().unwrap(),
+            &at,
+        );
+    }
+    drop(ep);
+    // A file without the family (written before it existed).
+    drop_family(&path, "gradsam");
     let ep = open(&path);
     assert_eq!(ep.kept.as_deref(), Some(&[1, 3][..]));
     assert!(ep.has_full(3) && !ep.has_full(2));
@@ -658,8 +733,9 @@ fn export_writes_what_the_reduced_rows_serve_and_names_what_they_cannot() {
             "the file keeps no full tensors (it holds reduced rows only)"
         );
     }
-    // The step's rows: those the reduced rows hold equal the full export's (to float32
-    // rounding, printed as JSON numbers); Grad-SAM, which no reduced family holds, says why.
+    // The step's rows, Grad-SAM's among them: each equals the full export's (to float32
+    // rounding, printed as JSON numbers).
+    let mut sam = 0;
     for s in 0..5 {
         let step = format!("step{s:04}");
         let want = exported_rows(&full_out, &step);
@@ -668,12 +744,32 @@ fn export_writes_what_the_reduced_rows_serve_and_names_what_they_cannot() {
         for ((t, m, g), (wt, wm, w)) in got.iter().zip(&want) {
             assert_eq!((t, m), (wt, wm));
             let w = w.as_ref().unwrap();
+            match g {
+                Ok(g) => assert_close(g, w, &format!("{step} {t} {m}")),
+                Err(e) => panic!("{step} {t} {m}: {e}"),
+            }
+            sam += usize::from(m == "gradsam");
+        }
+    }
+    assert!(sam >= 5, "Grad-SAM's rows are among those exported");
+    // A file without the Grad-SAM family (written before it existed): its rows are marked
+    // invalid with the reason; the others are as before.
+    drop(ep);
+    drop_family(&path, "gradsam");
+    let ep = open(&path);
+    let (_, not_old) = export_all(&ep, &dir.path().join("old"));
+    assert_eq!(not_old.len(), not.len());
+    for s in 0..5 {
+        let step = format!("step{s:04}");
+        let got = exported_rows(&dir.path().join("old"), &step);
+        for (t, m, g) in &got {
             match (m.as_str(), g) {
                 ("gradsam", Err(e)) => assert!(
                     e.contains(&format!("step {s} keeps no full tensors")),
                     "{e}"
                 ),
-                (_, Ok(g)) => assert_close(g, w, &format!("{step} {t} {m}")),
+                ("gradsam", Ok(_)) => panic!("{step} {t}: Grad-SAM from a file without it"),
+                (_, Ok(_)) => {}
                 (_, Err(e)) => panic!("{step} {t} {m}: {e}"),
             }
         }
@@ -714,8 +810,12 @@ fn export_writes_what_the_reduced_rows_serve_and_names_what_they_cannot() {
         not[1].2,
         "step 2 keeps no full tensors (the file keeps them at steps 1, 3 (2 of 5))"
     );
-    // A map the reduced rows do not hold, asked at a step that keeps no full tensors: the
-    // message says which steps the file keeps, without contradicting itself.
+    // A map the reduced rows do not hold (Grad-SAM in a file without its family), asked at a
+    // step that keeps no full tensors: the message says which steps the file keeps, without
+    // contradicting itself.
+    drop(ep);
+    drop_family(&path, "gradsam");
+    let ep = open(&path);
     let gs = Params {
         method: Method::GradSam,
         ..Params::DEFAULT
@@ -772,7 +872,8 @@ fn info_summarises_the_tokens_by_group_and_says_what_a_reduced_file_holds() {
     );
     let reduced = line("reduced");
     assert!(
-        reduced.contains("readout readout (43): 9 families at every index (")
+        reduced.contains("readout readout (43): 10 families at every index (")
+            && reduced.contains(", gradcam, gradsam, raw, ")
             && reduced.contains("2 extra readouts action[0] to action[1] (39-40): ")
             && reduced.contains("the attention each token receives"),
         "{reduced}"

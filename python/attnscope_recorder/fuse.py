@@ -14,13 +14,19 @@ default) and widened to float64, as the core widens them (src/relevancy/kernel.r
 - `gradcam`: max(0, mean_h w_h A_h), w_h = the mean of G_h over the map;
 - `raw` and `rollout_mean`: mean_h A_h; `rollout_max`, `rollout_min`: max_h, min_h A_h.
 
+Grad-SAM (`gradsam`: mean over every layer and head of A * max(0, G)) has no matrix part: its
+readout rows are computed here whole, on the device, for the readouts the file keeps it for (the
+main one, and the extra ones where `gradsam` is among `extra_keys`): the readout's row of A and G
+at each layer and head, added up in the core's order (layer by layer, head by head, in float64:
+kernel.rs's `gradsam_into`), divided by L * H. Only those rows cross to the host.
+
 Each fused map goes to the core as a step of one head ([L, 1, m, m], float64), with a gradient
 of ones where the family takes one: the core's fusion of a single head with those is the
 identity, so the core's rows of the fused maps are its rows of the full tensors, computed by the
 same row path. What is checked against the core (`tests/test_fuse.py`), on the CPU (and on CUDA
 where there is one):
 
-- bit for bit, `chefer_max`, `grad-rollout`, `raw`, `rollout_mean`, `rollout_max`,
+- bit for bit, `chefer_max`, `grad-rollout`, `gradsam`, `raw`, `rollout_mean`, `rollout_max`,
   `rollout_min`: the same operations in the same order, in float64; `chefer_mean` too where the
   head count is a power of two (π0's 8): the core fuses a whole layer as sum_h (1/H) max(0, .)
   (as here) and a single row, where its row path needs few, as (sum_h max(0, .)) / H, which
@@ -56,8 +62,9 @@ TORCH_DTYPES = {"float16": torch.float16, "float32": torch.float32, "float64": t
 class FusedStep:
     """One step's fused maps, on the host: `attention[kind]` and `gradient[target][key]` float64
     [L, 1, m, m] over the step's m present tokens `idx` (of n), the readout's attention rows
-    [L, H, n] in the stored type, and each target's gradient RMS (over every entry of the
-    step's tensors, as the writer computes it)."""
+    [L, H, n] in the stored type, each target's gradient RMS (over every entry of the step's
+    tensors, as the writer computes it), and `gradsam[target][readout]`: Grad-SAM's readout row,
+    float64 [n] (0 at absent tokens), of each readout asked for that the step has."""
 
     attention: Dict[str, np.ndarray]
     gradient: Dict[str, Dict[str, np.ndarray]]
@@ -67,6 +74,7 @@ class FusedStep:
     rms: Dict[str, float] = field(default_factory=dict)
     finite: bool = True
     finite_grad: Dict[str, bool] = field(default_factory=dict)
+    gradsam: Dict[str, Dict[int, np.ndarray]] = field(default_factory=dict)
 
 
 def _pos(x: torch.Tensor) -> torch.Tensor:
@@ -154,10 +162,12 @@ def _cut(t: torch.Tensor, idx: Optional[torch.Tensor]) -> torch.Tensor:
 
 
 def fuse_step(attn: Sequence[torch.Tensor], grads: Mapping[str, Sequence[torch.Tensor]], readout: int, dtype: str,
-              present: Optional[np.ndarray] = None, keys: Optional[Sequence[str]] = None) -> FusedStep:
+              present: Optional[np.ndarray] = None, keys: Optional[Sequence[str]] = None,
+              extra_readouts: Sequence[int] = ()) -> FusedStep:
     """The fused maps of one step: `attn` the L layers' [H, n, n] tensors (any device), `grads`
     each target's, `present` the step's token mask [n] (or None: every token), `dtype` the
-    stored type the tensors are rounded to first. `keys`: the gradient families (default all)."""
+    stored type the tensors are rounded to first. `keys`: the gradient families (default all).
+    Grad-SAM's rows are computed for `readout` and `extra_readouts` (those the step has)."""
     if not attn:
         raise RecorderError("fuse_step: no layer")
     dev = attn[0].device
@@ -178,6 +188,10 @@ def fuse_step(attn: Sequence[torch.Tensor], grads: Mapping[str, Sequence[torch.T
     finite_grad = {t: True for t in grads}
     sq = {t: 0.0 for t in grads}
     count = {t: 0 for t in grads}
+    where = {int(t): i for i, t in enumerate(idx_np)}
+    sam_ro = [r for r in dict.fromkeys([int(readout)] + [int(r) for r in extra_readouts]) if r in where]
+    sam_pos = torch.tensor([where[r] for r in sam_ro], dtype=torch.int64, device=dev)
+    sam = {t: torch.zeros((len(sam_ro), len(idx_np)), dtype=torch.float64, device=dev) for t in grads}
     with torch.no_grad():
         for l in range(L):
             a16 = attn[l].detach().to(tdt)
@@ -195,8 +209,21 @@ def fuse_step(attn: Sequence[torch.Tensor], grads: Mapping[str, Sequence[torch.T
                 finite_grad[t] = finite_grad[t] and bool(torch.isfinite(g).all())
                 for k in keys:
                     fused_g[t][k].append(fuse_gradient(a, g, k))
+                # Grad-SAM's rows: sum over layers, then heads, of A * max(0, G), in that order.
+                ar, gr = a.index_select(1, sam_pos), g.index_select(1, sam_pos)
+                for h in range(a.shape[0]):
+                    sam[t] = sam[t] + ar[h] * _pos(gr[h])
     for t in grads:
         rms[t] = (sq[t] / count[t]) ** 0.5 if count[t] else 0.0
+    heads = int(attn[0].shape[0])
+    gradsam: Dict[str, Dict[int, np.ndarray]] = {}
+    for t, acc in sam.items():
+        rows_t = (acc / float(max(L * heads, 1))).to("cpu").numpy()
+        gradsam[t] = {}
+        for i, r in enumerate(sam_ro):
+            full = np.zeros(n, dtype=np.float64)
+            full[idx_np] = rows_t[i]
+            gradsam[t][r] = full
 
     def host(maps: List[torch.Tensor]) -> np.ndarray:
         return torch.stack(maps)[:, None].to("cpu").numpy()
@@ -206,7 +233,7 @@ def fuse_step(attn: Sequence[torch.Tensor], grads: Mapping[str, Sequence[torch.T
                  "rollout_min": host(fused_a["min"])}
     gradient = {t: {k: host(v) for k, v in by.items()} for t, by in fused_g.items()}
     arow = torch.stack(rows).numpy()
-    return FusedStep(attention, gradient, arow, idx_np, n, rms, finite, finite_grad)
+    return FusedStep(attention, gradient, arow, idx_np, n, rms, finite, finite_grad, gradsam)
 
 
 _ONES: Dict[tuple, np.ndarray] = {}
@@ -258,9 +285,18 @@ def reduce_fused(fs: FusedStep, readout: int, opts: Reduce) -> Dict[str, np.ndar
                 out[path_of(ro, key)] = full[i, default:default + 1].astype(np.float32)
 
     for t, by in fs.gradient.items():
+        ok = fs.finite and fs.finite_grad.get(t, True)
         for key, fused in by.items():
-            ok = fs.finite and fs.finite_grad.get(t, True)
             put(lambda ro, k, t=t: f"readout/{ro}/{t}/{k}", key, fused, _ones(fused.shape), ok)
+        # Grad-SAM's rows, computed whole on the device: one row (index 0) per readout.
+        sam = fs.gradsam.get(t, {})
+        for ro in [readout] + (extras if "gradsam" in extra_keys else []):
+            row = sam.get(ro)
+            if row is None:
+                raise RecorderError(f"fuse_step computed no Grad-SAM row of readout {ro} (pass it in extra_readouts)")
+            if not ok or not np.isfinite(row).all():
+                row = np.full(n, np.nan)
+            out[f"readout/{ro}/{t}/gradsam"] = row[None].astype(np.float32)
     for key, fused in fs.attention.items():
         put(lambda ro, k: f"readout/{ro}/{k}", key, fused, None, fs.finite)
     out[f"readout/{readout}/attention"] = fs.attention_rows

@@ -451,7 +451,8 @@ class Recorder:
             if self.token_positions is not None:
                 raise RecorderError("Reduce(fuse='device') with token_positions=: not supported (use fuse='core')")
             ro = self.writer.tokens.readout if self.writer is not None else n_tok - 1
-            fused = fuse_step(attn, {t.name: grads[t.name] for t in self.targets}, ro, dt, mask)
+            fused = fuse_step(attn, {t.name: grads[t.name] for t in self.targets}, ro, dt, mask,
+                              extra_readouts=self.reduce.extra_readouts)
             # (The previous step was handed on when this one began: this step's index is the count.)
             if self.writer is not None and self.reduce.keeps(self._submitted):
                 rec_attn["self"] = tensors_to_numpy(attn, dt)

@@ -35,11 +35,17 @@ KEYS = {
     "chefer_max": ("chefer", "max", "mean", False),
     "grad-rollout": ("grad-rollout", "mean", "mean", False),
     "gradcam": ("gradcam", "mean", "mean", True),
+    "gradsam": ("gradsam", "mean", "mean", False),
     "raw": ("raw", "mean", "mean", True),
     "rollout_mean": ("rollout", "mean", "mean", False),
     "rollout_max": ("rollout", "mean", "max", False),
     "rollout_min": ("rollout", "mean", "min", False),
 }
+
+
+def indices(key, L):
+    """The indices of a family's rows: every start layer (or layer); Grad-SAM's one row."""
+    return [0] if key == "gradsam" else list(range(L))
 
 
 def step(L, H, N, seed=0):
@@ -79,9 +85,9 @@ def test_every_row_of_every_family_matches_the_reference(dtype):
     rows = core.rows(A, G, readouts=readouts)
     assert sorted(rows) == sorted(KEYS)
     for key, got in rows.items():
-        assert got.shape == (len(readouts), L, N) and got.dtype == np.float64
+        assert got.shape == (len(readouts), len(indices(key, L)), N) and got.dtype == np.float64
         for r, ro in enumerate(readouts):
-            for k in range(L):
+            for k in indices(key, L):
                 close(got[r, k], ref_row(A64, G64, key, k, ro), f"{key} k={k} readout {ro}")
                 # One row on its own is the same row, bit for bit.
                 method, heads, fusion, by_layer = KEYS[key]
@@ -89,6 +95,11 @@ def test_every_row_of_every_family_matches_the_reference(dtype):
                                        start_layer=0 if by_layer else k,
                                        layer=k if by_layer else -1, row=ro)
                 assert np.array_equal(one, got[r, k]), f"{key} k={k} readout {ro}"
+            if key == "gradsam":
+                # Grad-SAM takes no start layer, layer or heads: its one row is each's.
+                for k, heads in zip(range(L), ("mean", "gradnorm", "max")):
+                    one = core.readout_row(A, G, method="gradsam", heads=heads, start_layer=k, layer=k, row=ro)
+                    assert np.array_equal(one, got[r, 0]), f"gradsam start layer / layer {k} readout {ro}"
 
 
 def test_a_masked_step_is_computed_over_its_own_tokens():
@@ -106,7 +117,7 @@ def test_a_masked_step_is_computed_over_its_own_tokens():
     for key in KEYS:
         assert np.array_equal(rows[key], rows_idx[key])
         assert np.array_equal(rows[key], rows_u8[key])
-        for k in range(L):
+        for k in indices(key, L):
             want = np.zeros(N)
             want[idx] = ref_row(Ac, Gc, key, k, len(idx) - 1)
             close(rows[key][0, k], want, f"{key} k={k}")

@@ -1,6 +1,7 @@
 """Head fusion on the policy's device (attnscope_recorder/fuse.py, `Reduce(fuse="device")`)
 against attnscope's core reducing the full tensors (`attnscope_core.reduce_step`): bit for bit
-for chefer_max, grad-rollout, raw and the three rollouts, and chefer_mean where the head count
+for chefer_max, grad-rollout, gradsam (at any head count), raw and the three rollouts, and
+chefer_mean where the head count
 is a power of two (π0's 8; else within 1e-12 of the row's largest magnitude); chefer_gradnorm and
 gradcam within 1e-9 of the row's largest magnitude (their head weights are sums the core adds in
 eight lanes); the received attention within 1e-12, relative. On the CPU here, and on CUDA where
@@ -31,7 +32,7 @@ from models import TARGETS, NanoPolicy
 pytestmark = [pytest.mark.skipif(core is None, reason="attnscope_core is not installed (scripts/test builds it)"),
               pytest.mark.filterwarnings("ignore::attnscope_recorder.checks.TargetWarning")]
 
-EXACT = {"chefer_mean", "chefer_max", "grad-rollout", "raw", "rollout_mean", "rollout_max", "rollout_min"}
+EXACT = {"chefer_mean", "chefer_max", "grad-rollout", "gradsam", "raw", "rollout_mean", "rollout_max", "rollout_min"}
 WEIGHTED = {"chefer_gradnorm", "gradcam"}
 CLOSE = {"chefer_mean": 1e-12, "chefer_gradnorm": 1e-9, "gradcam": 1e-9}
 
@@ -154,7 +155,7 @@ def test_the_fused_maps_give_the_cores_float64_rows(device, H):
     fs = fuse_step([x.to(device) for x in a], {"action": [x.to(device) for x in d]}, N - 1, "float16", present)
     A, G = a.numpy().astype(np.float16), d.numpy().astype(np.float16)
     readouts = [len(idx) - 1, 2]
-    for key in sorted(EXACT | WEIGHTED):
+    for key in sorted((EXACT | WEIGHTED) - {"gradsam"}):
         fused = fs.attention[key] if key in fs.attention else fs.gradient["action"][key]
         ones = np.ones_like(fused)
         got = core.rows(fused, ones, keys=[key], readouts=readouts)[key]
@@ -163,3 +164,37 @@ def test_the_fused_maps_give_the_cores_float64_rows(device, H):
             assert np.array_equal(got, want), (key, np.abs(got - want).max())
         else:
             assert np.abs(got - want).max() <= CLOSE[key] * np.abs(want).max(), key
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("H", [8, 5, 3])
+def test_gradsam_rows_on_the_device_are_the_cores_bit_for_bit(device, H):
+    """Grad-SAM's rows are computed whole on the device (no fused map): in float64, before the
+    rounding to float32, each equals the core's row of the full tensors bit for bit, at any head
+    count, masked or not, for the main readout and the extra ones; written for the extra
+    readouts where `gradsam` is among `extra_keys`."""
+    L, N = 4, 10
+    a, d = step(L, H, N, 11)
+    d[0, 1] = -d[0, 1].abs()  # a head whose gradient is all negative (Grad-SAM keeps nothing of it)
+    A, G = a.numpy().astype(np.float16), d.numpy().astype(np.float16)
+    for present in (None, np.array([1, 1, 0, 1, 1, 0, 1, 1, 1, 1], dtype=np.uint8)):
+        extra = [3, 7]
+        fs = fuse_step([x.to(device) for x in a], {"action": [x.to(device) for x in d]}, N - 1, "float16", present,
+                       extra_readouts=extra)
+        want = core.rows(A, G, keys=["gradsam"], readouts=[N - 1] + extra, present=present)["gradsam"]
+        assert want.shape == (3, 1, N)
+        for i, ro in enumerate([N - 1] + extra):
+            got = fs.gradsam["action"][ro]
+            assert np.array_equal(got, want[i, 0]), (ro, present, np.abs(got - want[i, 0]).max())
+            assert got.view(np.int64).tolist() == want[i, 0].view(np.int64).tolist()
+        # Every family, the extra readouts' Grad-SAM too, as the core lays the step out.
+        keys = list(core.EXTRA_KEYS) + ["gradsam"]
+        opts = Reduce(extra_readouts=extra, extra_keys=keys)
+        got = reduce_fused(fs, N - 1, opts)
+        full = core.reduce_step(A, {"action": G}, N - 1, extra, present=present, extra_keys=keys)
+        assert f"readout/{extra[0]}/action/gradsam" in full
+        compare(got, full, f"{device} H {H} present {present is not None}", H)
+    # A readout fuse_step was not asked for: said, not guessed.
+    fs = fuse_step(list(a), {"action": list(d)}, N - 1, "float16")
+    with pytest.raises(Exception, match="no Grad-SAM row of readout 3"):
+        reduce_fused(fs, N - 1, Reduce(extra_readouts=[3], extra_keys=["gradsam"]))

@@ -47,6 +47,7 @@ KEYS = {
     "chefer_max": ("chefer", "max", "mean", False),
     "grad-rollout": ("grad-rollout", "mean", "mean", False),
     "gradcam": ("gradcam", "mean", "mean", True),
+    "gradsam": ("gradsam", "mean", "mean", False),
     "raw": ("raw", "mean", "mean", True),
     "rollout_mean": ("rollout", "mean", "mean", False),
     "rollout_max": ("rollout", "mean", "max", False),
@@ -116,8 +117,9 @@ def test_reduced_rows_match_the_numpy_reference_over_the_steps_tokens(tmp_path):
             for key, (method, heads, fusion, by_layer) in KEYS.items():
                 path = f"readout/{N - 1}/action/{key}" if key in core.GRADIENT_KEYS else f"readout/{N - 1}/{key}"
                 rows = red[path][s]
-                assert rows.shape == (3, N)
-                for k in range(3):
+                ks = [0] if key == "gradsam" else list(range(3))  # Grad-SAM: one row
+                assert rows.shape == (len(ks), N)
+                for k in ks:
                     start, layer = (0, k) if by_layer else (k, -1)
                     want = np.zeros(N)
                     want[idx] = ref.method_map(method, Ac, Gc, heads, fusion, start, layer)[len(idx) - 1]

@@ -1,6 +1,7 @@
 """The same steps recorded both ways, full tensors (float16) and reduced (FORMAT.md
 `steps/reduced`), give the same numbers in the inspector: `attnscope relevancy --json` for every
-method, head weighting, fusion, start layer and layer it offers, `summary`, and `diff` of the
+method (Grad-SAM's among them), head weighting, fusion, start layer and layer it offers, `summary`,
+`diff` and `export` (each step's rows) of the
 two files, within the stated bound (a reduced row is the core's float64 row rounded to float32:
 at most 2^-24 of each entry, relative, plus the float32 rounding of what is computed from it);
 and the inspector's screen (`print`: its relevancy panes, character for character) of every
@@ -107,6 +108,14 @@ def requests():
         yield ["--method", "gradcam", "--layer", str(k)]
     yield ["--method", "chefer", "--start-layer", "-1"]
     yield ["--method", "raw", "--layer", "-2"]
+    # Grad-SAM takes no head weighting, start layer or layer, but is offered with each: its one
+    # stored row must be what the full tensors give under every one.
+    yield ["--method", "gradsam"]
+    for heads in ("mean", "gradnorm", "max"):
+        yield ["--method", "gradsam", "--heads", heads]
+    for k in list(range(L)) + [-1]:
+        yield ["--method", "gradsam", "--start-layer", str(k)]
+        yield ["--method", "gradsam", "--layer", str(k)]
 
 
 def test_relevancy_of_every_request_is_the_same_both_ways(pair):
@@ -130,7 +139,7 @@ def test_relevancy_of_every_request_is_the_same_both_ways(pair):
 def test_summary_and_diff_are_the_same_both_ways(pair):
     binary, full, red = pair
     for method, heads in (("chefer", "mean"), ("chefer", "gradnorm"), ("chefer", "max"), ("rollout", "mean"),
-                          ("raw", "mean"), ("grad-rollout", "mean"), ("gradcam", "mean")):
+                          ("raw", "mean"), ("grad-rollout", "mean"), ("gradcam", "mean"), ("gradsam", "mean")):
         a = _run([binary, "summary", full, "--format", "json", "--method", method, "--heads", heads])
         b = _run([binary, "summary", red, "--format", "json", "--method", method, "--heads", heads])
         assert len(a["episodes"]) == len(b["episodes"]) == 1
@@ -164,7 +173,8 @@ def test_the_inspectors_relevancy_panes_are_the_same_both_ways(pair):
     relevancy panes (the token heatmap and the modality share plot, the screen's left column)
     are the same characters both ways. (The right column lists the file: its name and meta.)"""
     binary, full, red = pair
-    for step, method, heads in itertools.product(range(STEPS), ("chefer", "rollout", "raw", "grad-rollout", "gradcam"),
+    for step, method, heads in itertools.product(range(STEPS),
+                                                 ("chefer", "rollout", "raw", "grad-rollout", "gradcam", "gradsam"),
                                                  ("mean", "gradnorm", "max")):
         screens = []
         for path in (full, red):
@@ -179,3 +189,32 @@ def test_the_inspectors_relevancy_panes_are_the_same_both_ways(pair):
         assert len(a) == len(b) > 20
         bad = [i for i, (x, y) in enumerate(zip(a, b)) if x != y]
         assert not bad, f"step {step} {method}/{heads}: lines {bad[:5]} differ:\n{a[bad[0]]}\n{b[bad[0]]}"
+
+
+def test_export_writes_the_same_rows_both_ways(pair, tmp_path):
+    """`attnscope export --all-steps`: each step's JSON holds the readout row of every method
+    (Grad-SAM's among them) and target; the reduced file's are the full file's within the bound
+    (the reduced file keeps no full tensors, so it writes no attention figure and says so)."""
+    binary, full, red = pair
+    for method in ("gradsam", "chefer"):
+        outs = []
+        for path, name in ((full, "full"), (red, "reduced")):
+            out = tmp_path / f"{name}-{method}"
+            p = subprocess.run([binary, "export", path, "--all-steps", "--method", method, "--out", str(out)],
+                               capture_output=True, text=True, timeout=300)
+            assert p.returncode == 0, p.stderr
+            if path == red:
+                assert "not exported: the attention figure" in p.stderr, p.stderr
+            outs.append(out)
+        seen = set()
+        for s in range(STEPS):
+            a, b = (json.loads((o / f"step{s:04d}.json").read_text()) for o in outs)
+            assert len(a["rows"]) == len(b["rows"]) > 0
+            for ra, rb in zip(a["rows"], b["rows"]):
+                what = f"{method} step {s} {ra.get('target')} {ra['method']}"
+                assert (ra.get("target"), ra["method"]) == (rb.get("target"), rb["method"]), what
+                assert "row" in ra, what
+                assert "row" in rb, f"{what}: {rb.get('invalid')}"
+                _close(ra["row"], rb["row"], what)
+                seen.add(ra["method"])
+        assert "gradsam" in seen, seen

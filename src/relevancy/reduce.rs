@@ -13,11 +13,13 @@
 //!
 //! Families ([`RowKey`]): `chefer_mean`, `chefer_gradnorm`, `chefer_max`, `grad-rollout`,
 //! `rollout_mean`, `rollout_max`, `rollout_min`, indexed by start layer; `raw`, `gradcam`,
-//! indexed by layer. Single-stream models only.
+//! indexed by layer; `gradsam` (Grad-SAM: the mean over every layer and head, which no start
+//! layer or layer changes), one row, index 0 (start layer 0: it runs over layers 0..L-1).
+//! Single-stream models only.
 
 use ndarray::{Array2, Array3, Array4, ArrayView4};
 
-use super::baselines::{rollout_fuse, rollout_vecs_at};
+use super::baselines::{gradsam_row, rollout_fuse, rollout_vecs_at};
 use super::kernel::{
     fuse_row, gradcam_weights_at, need_heads, one_layer, same_shape, shape_err, start_layer, Fuse,
     Stack, Value,
@@ -32,18 +34,21 @@ pub enum RowKey {
     Chefer(Heads),
     GradRollout,
     GradCam,
+    /// Grad-SAM: one row (`mean_{l,h} A ⊙ max(0, ∇A)` over every layer and head).
+    GradSam,
     Raw,
     Rollout(Fusion),
 }
 
 impl RowKey {
     /// The families that need a target's gradient, in the order the format lists them.
-    pub const GRADIENT: [RowKey; 5] = [
+    pub const GRADIENT: [RowKey; 6] = [
         RowKey::Chefer(Heads::Mean),
         RowKey::Chefer(Heads::GradNorm),
         RowKey::Chefer(Heads::Max),
         RowKey::GradRollout,
         RowKey::GradCam,
+        RowKey::GradSam,
     ];
     /// The families of the attention alone.
     pub const ATTENTION: [RowKey; 4] = [
@@ -66,6 +71,7 @@ impl RowKey {
             RowKey::Chefer(Heads::Max) => "chefer_max",
             RowKey::GradRollout => "grad-rollout",
             RowKey::GradCam => "gradcam",
+            RowKey::GradSam => "gradsam",
             RowKey::Raw => "raw",
             RowKey::Rollout(Fusion::Mean) => "rollout_mean",
             RowKey::Rollout(Fusion::Max) => "rollout_max",
@@ -81,7 +87,7 @@ impl RowKey {
     pub fn needs_grad(self) -> bool {
         matches!(
             self,
-            RowKey::Chefer(_) | RowKey::GradRollout | RowKey::GradCam
+            RowKey::Chefer(_) | RowKey::GradRollout | RowKey::GradCam | RowKey::GradSam
         )
     }
 
@@ -91,12 +97,22 @@ impl RowKey {
         matches!(self, RowKey::Raw | RowKey::GradCam)
     }
 
+    /// The indices of a main readout's rows over `layers` layers: every start layer (or layer),
+    /// or for `gradsam`, which no start layer changes, start layer 0 alone.
+    pub fn indices(self, layers: usize) -> Vec<usize> {
+        match self {
+            RowKey::GradSam => vec![0],
+            _ => (0..layers).collect(),
+        }
+    }
+
     /// The method, with the defaults for what the family does not fix.
     pub fn method(self) -> Method {
         match self {
             RowKey::Chefer(_) => Method::Chefer,
             RowKey::GradRollout => Method::GradRollout,
             RowKey::GradCam => Method::GradCam,
+            RowKey::GradSam => Method::GradSam,
             RowKey::Raw => Method::Raw,
             RowKey::Rollout(_) => Method::Rollout,
         }
@@ -125,7 +141,8 @@ impl RowKey {
     /// The family and index whose row is the readout row of `params` over `layers` layers
     /// (indices resolved: a negative start layer or layer counts from the end). Precomputed
     /// maps and Shapley values are read from the file, not reduced: `None`; so are the methods
-    /// no family reduces (Grad-SAM, AttCAT, value-norm, the replay's attributions).
+    /// no family reduces (AttCAT, value-norm, the replay's attributions). Grad-SAM's one row
+    /// (index 0) serves every start layer and layer, as the core's Grad-SAM takes neither.
     pub fn of(params: &Params, layers: usize) -> Option<Result<(RowKey, usize), RelevancyError>> {
         let (key, by_layer) = match params.method {
             Method::Chefer => (RowKey::Chefer(params.heads), false),
@@ -133,11 +150,10 @@ impl RowKey {
             Method::GradRollout => (RowKey::GradRollout, false),
             Method::Raw => (RowKey::Raw, true),
             Method::GradCam => (RowKey::GradCam, true),
-            // Read from the file, or (Grad-SAM, AttCAT, value-norm) not among the reduced
-            // families yet.
+            Method::GradSam => return Some(Ok((RowKey::GradSam, 0))),
+            // Read from the file, or (AttCAT, value-norm) not among the reduced families.
             Method::Precomputed(_)
             | Method::Shapley
-            | Method::GradSam
             | Method::AttCat
             | Method::ValueNorm
             | Method::AttnLrp
@@ -154,7 +170,8 @@ impl RowKey {
 }
 
 /// One family's rows for several readouts: `rows[[r, k, j]]`, for readout `r`, index `k` (the
-/// start layer, or the layer) and token `j` (over every token of the step, 0 at absent ones).
+/// start layer, or the layer: [`RowKey::indices`], one for `gradsam`) and token `j` (over every
+/// token of the step, 0 at absent ones).
 /// A row that overflowed from finite inputs (the full path refuses it) is all NaN.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Rows {
@@ -360,14 +377,13 @@ fn family<T: Value>(
     pos: &[usize],
     exec: Exec,
 ) -> Rows {
-    let a = &cut.attn;
-    let l = a.layers;
-    let mut out = Array3::<f64>::zeros((pos.len(), l, cut.n));
+    let k = key.indices(cut.attn.layers).len();
+    let mut out = Array3::<f64>::zeros((pos.len(), k, cut.n));
     fill(cut, grad, key, pos, exec, &mut out);
     Rows { key, rows: out }
 }
 
-/// [`family`] into `out` ([R, L, N]).
+/// [`family`] into `out` ([R, K, N]).
 fn fill<T: Value>(
     cut: &Cut<T>,
     grad: Option<&Stack<T>>,
@@ -427,6 +443,13 @@ fn fill<T: Value>(
                 }
             };
             rollout_vecs_at(exec.simd, a, g, fuse, 0, &mut rs, &mut after);
+        }
+        RowKey::GradSam => {
+            // The row path's own function: the same operations in the same order.
+            let g = grad.expect("gradsam has its gradient");
+            for (r, &i) in pos.iter().enumerate() {
+                put(r, 0, &gradsam_row(a, g, i));
+            }
         }
         RowKey::Raw | RowKey::GradCam => {
             let mut w = vec![0.0; a.heads];
@@ -516,7 +539,8 @@ pub const EXTRA_KEYS: [RowKey; 4] = [
     RowKey::Rollout(Fusion::Mean),
 ];
 
-/// The default index of a family over `layers` layers: start layer 0, or the last layer.
+/// The default index of a family over `layers` layers: start layer 0, or the last layer
+/// (`gradsam`: 0, its one row).
 pub fn default_index(key: RowKey, layers: usize) -> usize {
     if key.by_layer() {
         layers.saturating_sub(1)
@@ -559,7 +583,8 @@ pub struct DatasetSpec {
 }
 
 /// The datasets of a reduced episode of `layers` layers, `heads` heads and `tokens` tokens:
-/// for the main readout every family of each target (and of the attention) at every index, and
+/// for the main readout every family of each target (and of the attention) at every index
+/// ([`RowKey::indices`]), and
 /// its attention rows; for each extra readout the families `extra_keys` at their default index;
 /// the received attention. `dtype` is the attention's.
 #[allow(clippy::too_many_arguments)]
@@ -597,7 +622,7 @@ pub fn layout(
         }
     };
     for key in RowKey::all() {
-        family(&mut out, readout, key, (0..layers).collect());
+        family(&mut out, readout, key, key.indices(layers));
     }
     out.push(DatasetSpec {
         path: attention_path(readout),
@@ -678,7 +703,6 @@ pub fn step<T: Value>(
         };
         values.insert(path, StepValues::F32(v));
     };
-    let all: Vec<usize> = (0..layers).collect();
     // The families the extra readouts keep are computed with the main readout (one pass each);
     // the others for the main readout alone.
     let with_extras: Vec<RowKey> = RowKey::all().filter(|k| extra_keys.contains(k)).collect();
@@ -700,7 +724,7 @@ pub fn step<T: Value>(
             for (k, r) in att.iter().zip(run(&att, None, rs)?) {
                 for (ri, &ro) in rs.iter().enumerate() {
                     let index = if ri == 0 {
-                        all.clone()
+                        k.indices(layers)
                     } else {
                         vec![default_index(*k, layers)]
                     };
@@ -715,7 +739,7 @@ pub fn step<T: Value>(
             for (k, r) in grd.iter().zip(run(&grd, Some(*g), rs)?) {
                 for (ri, &ro) in rs.iter().enumerate() {
                     let index = if ri == 0 {
-                        all.clone()
+                        k.indices(layers)
                     } else {
                         vec![default_index(*k, layers)]
                     };
@@ -797,7 +821,8 @@ mod tests {
             assert_eq!(r.key, *k);
             for (ri, &ro) in readouts.iter().enumerate() {
                 let p = idx.iter().position(|&i| i == ro).unwrap();
-                for index in 0..a.shape()[0] {
+                assert_eq!(r.rows.shape()[1], k.indices(a.shape()[0]).len());
+                for (pos, index) in k.indices(a.shape()[0]).into_iter().enumerate() {
                     let want =
                         self_attn_row_with(ca.view(), Some(cg.view()), &k.params(index), p, exec)
                             .unwrap();
@@ -805,7 +830,7 @@ mod tests {
                     for (&i, &v) in idx.iter().zip(want.iter()) {
                         full[i] = v;
                     }
-                    let have = r.rows.slice(ndarray::s![ri, index, ..]).to_vec();
+                    let have = r.rows.slice(ndarray::s![ri, pos, ..]).to_vec();
                     assert_eq!(
                         have.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
                         full.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
@@ -904,7 +929,13 @@ mod tests {
                 method: Method::Chefer
             })
         ));
-        assert!(r[5].is_ok());
+        assert!(matches!(
+            r[5],
+            Err(RelevancyError::NoGradient {
+                method: Method::GradSam
+            })
+        ));
+        assert!(r[6].is_ok());
         // An Inf in the attention refuses every family.
         let mut bad = a.clone();
         bad[[0, 1, 0, 0]] = f64::INFINITY;
@@ -997,9 +1028,20 @@ mod tests {
     fn keys_name_parse_and_map_to_params() {
         for k in RowKey::all() {
             assert_eq!(RowKey::parse(k.name()), Some(k));
-            for i in 0..4 {
+            for i in k.indices(4) {
                 assert_eq!(RowKey::of(&k.params(i), 4).unwrap().unwrap(), (k, i));
             }
+        }
+        // Grad-SAM takes no start layer or layer: its one row serves every one.
+        assert_eq!(RowKey::GradSam.indices(18), vec![0]);
+        for (start_layer, layer) in [(0, -1), (3, 2), (-1, 0), (40, 40)] {
+            let p = Params {
+                method: Method::GradSam,
+                start_layer,
+                layer,
+                ..Params::DEFAULT
+            };
+            assert_eq!(RowKey::of(&p, 4).unwrap().unwrap(), (RowKey::GradSam, 0));
         }
         // Negative indices count from the end; out of range is the core's own error.
         let p = Params {

@@ -234,8 +234,8 @@ fn last_token(shape: &[usize]) -> usize {
 ///
 /// The readout rows of the families `keys` (default: all of ROW_KEYS; the gradient ones need
 /// `grad`) for the readouts `readouts` (token indices; default: the last token), every index:
-/// `{key: float64 [R, L, N]}`, row `[r, k]` the readout row of readout r at start layer k (or
-/// layer k for raw and gradcam), untouched (the readout's own entry as computed), 0 at tokens
+/// `{key: float64 [R, K, N]}`, row `[r, k]` the readout row of readout r at start layer k (or
+/// layer k for raw and gradcam; K = L), or for gradsam its one row (K = 1), untouched (the readout's own entry as computed), 0 at tokens
 /// not in `present`. Each equals `readout_row` of its parameters bit for bit. A family the core
 /// refuses (a NaN in the gradient) raises ValueError.
 #[pyfunction]
@@ -276,9 +276,9 @@ fn rows<'py>(
 ///             layer=-1, row=None, present=None, threads=0) -> float64 [N]
 ///
 /// One readout row, as `attnscope relevancy` computes it: the core's row `row` (default the
-/// last token) of the map of `method` (chefer, raw, rollout, grad-rollout, gradcam) with those
-/// parameters, untouched; a masked step (`present`) cut to its tokens first and the row put back
-/// among all N (0 at the absent ones).
+/// last token) of the map of `method` (chefer, raw, rollout, grad-rollout, gradcam, gradsam)
+/// with those parameters, untouched; a masked step (`present`) cut to its tokens first and the
+/// row put back among all N (0 at the absent ones).
 #[pyfunction]
 #[pyo3(signature = (attn, grad=None, method="chefer", heads="mean", fusion="mean", start_layer=0, layer=-1, row=None, present=None, threads=0))]
 #[allow(clippy::too_many_arguments)]
