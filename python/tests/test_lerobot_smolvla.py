@@ -495,8 +495,8 @@ def reduced_pair(tmp_path_factory):
 
 
 def test_a_reduced_recording_gives_the_full_ones_relevancy(reduced_pair):
-    """`attnscope relevancy`: the same rows from both files for every method, head weighting,
-    fusion, start layer and layer it offers, and for another action's row (`--readout action_4`,
+    """`attnscope relevancy`: the same rows from both files for every method (Grad-SAM's
+    among them), head weighting, fusion, start layer and layer it offers, and for another action's row (`--readout action_4`,
     an extra readout), within the reduced format's bound (a float32 rounding of the core's row)."""
     from test_reduce_cli import _close, _run
 
@@ -507,6 +507,7 @@ def test_a_reduced_recording_gives_the_full_ones_relevancy(reduced_pair):
              for k in range(4)]
     reqs += [["--method", m, "--start-layer", str(k)] for m in ("grad-rollout",) for k in range(4)]
     reqs += [["--method", m, "--layer", str(k)] for m in ("raw", "gradcam") for k in range(4)]
+    reqs += [["--method", "gradsam"], ["--method", "gradsam", "--start-layer", "2", "--heads", "max"]]
     reqs += [["--readout", "action_4"], ["--readout", "action_9", "--method", "raw"]]
     n = 0
     for req in reqs:
