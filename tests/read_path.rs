@@ -194,6 +194,136 @@ fn steps_of_many_layer_chunks_read_on_several_threads_read_the_same() {
     }
 }
 
+/// A parameter set of each method the streamed row path computes, each head weighting, a
+/// start layer past the first, a layer before the last.
+fn streamed_params() -> Vec<Params> {
+    let p = |method, heads, start_layer, layer| Params {
+        method,
+        heads,
+        start_layer,
+        layer,
+        ..Params::DEFAULT
+    };
+    vec![
+        p(Method::Chefer, Heads::Mean, 0, -1),
+        p(Method::Chefer, Heads::Max, 2, -1),
+        p(Method::Chefer, Heads::GradNorm, -1, -1),
+        p(Method::Rollout, Heads::Mean, 0, -1),
+        p(Method::GradRollout, Heads::Mean, 3, -1),
+        p(Method::Raw, Heads::Mean, 0, 2),
+        p(Method::GradCam, Heads::Mean, 0, -1),
+        p(Method::GradSam, Heads::Mean, 0, -1),
+    ]
+}
+
+/// The readout row of every step and parameter set, read a run of layers at a time
+/// (`analysis::streamed_row`), against the row from the step read whole (`block_row`, what
+/// `attnscope relevancy` computed before): the same bits. Returns how many rows were compared.
+fn check_streamed(ep: &Episode) -> usize {
+    let last = analysis::readout(ep).unwrap();
+    // The file's readout (the last token, absent at a masked step) and a token every step has.
+    let early = analysis::Readout {
+        index: 10,
+        ..last.clone()
+    };
+    let mut compared = 0;
+    for s in 0..ep.steps {
+        for p in streamed_params() {
+            for (target, ro) in [("action", &last), ("aux", &early)] {
+                let grads: Vec<&str> = if p.method.needs_grad() {
+                    vec![target]
+                } else {
+                    Vec::new()
+                };
+                let block = ep.read_steps(s..s + 1, &grads).unwrap();
+                let grad = p.method.needs_grad().then_some(0);
+                let want = match analysis::block_row(&block, 0, grad, &p, ro) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        // The readout absent at this step: the whole-step way says so.
+                        assert!(e.to_string().contains("absent"), "{e}");
+                        assert!(analysis::streamed_row(ep, s, target, &p, ro).is_none());
+                        continue;
+                    }
+                };
+                let got = analysis::streamed_row(ep, s, target, &p, ro)
+                    .unwrap_or_else(|| panic!("{}: step {s} {p:?}: not streamed", ep.address))
+                    .unwrap();
+                let b =
+                    |r: &ndarray::Array1<f64>| r.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(b(&got), b(&want), "{}: step {s} {p:?} {target}", ep.address);
+                compared += 1;
+                if ep.token_mask.is_some() && s == 1 {
+                    // The masked step is computed over its tokens: 0 at the absent ones.
+                    assert!(got.iter().skip(200).all(|&x| x == 0.0));
+                }
+            }
+        }
+    }
+    compared
+}
+
+#[test]
+fn readout_rows_read_a_run_of_layers_at_a_time_equal_the_whole_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let st = std::process::Command::new(python::python())
+        .arg(fixtures::path("make_layouts.py"))
+        .arg(dir.path())
+        .arg("--big")
+        .status()
+        .expect("run make_layouts.py --big");
+    assert!(st.success(), "make_layouts.py --big failed");
+    let per_file = |masked: bool| (3 * 2 - masked as usize) * streamed_params().len();
+    // A chunk of 3 layers (the last cut to 2) with a masked step; a layer per chunk, shuffled
+    // and gzipped; a whole step per chunk, unfiltered, float16 (masked) and float32.
+    for name in [
+        "f16_big_layer_chunks.h5",
+        "f16_big_layer_chunks_gzip.h5",
+        "f16_big_step_chunks_raw.h5",
+        "f32_big_step_chunks_raw.h5",
+    ] {
+        for ep in open(&dir.path().join(name)) {
+            assert!(
+                !analysis::streams_steps(&ep, &Params::DEFAULT),
+                "{name}: small steps"
+            );
+            // The reader on a thread of its own, and (inside a worker) on this one.
+            let want = per_file(ep.token_mask.is_some());
+            assert_eq!(check_streamed(&ep), want, "{name}");
+            if name == "f16_big_layer_chunks.h5" {
+                let inside = attnscope::par::map(&[0, 1], 2, |_| check_streamed(&ep));
+                assert_eq!(inside, vec![want; 2], "{name}");
+            }
+        }
+    }
+    // A value that is not finite: the streamed path gives up, and the whole step's check
+    // names it (the first in order) as before.
+    let p = dir.path().join("f16_big_layer_chunks_gzip.h5");
+    let script = r#"
+import sys, h5py, numpy as np
+with h5py.File(sys.argv[1], "r+") as f:
+    f["steps/grad/action/self"][1, 3, 2, 7, 9] = np.nan
+    f["steps/attn/self"][1, 4, 0, 0, 0] = np.inf
+"#;
+    let st = std::process::Command::new(python::python())
+        .args(["-c", script])
+        .arg(&p)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let ep = episode::open_one(&p.to_string_lossy()).unwrap();
+    let ro = analysis::readout(&ep).unwrap();
+    assert!(analysis::streamed_row(&ep, 1, "action", &Params::DEFAULT, &ro).is_none());
+    assert!(
+        analysis::streamed_row(&ep, 0, "action", &Params::DEFAULT, &ro).is_some_and(|r| r.is_ok())
+    );
+    let e = analysis::step_row(&ep, 1, "action", &Params::DEFAULT).unwrap_err();
+    assert!(
+        e.to_string().contains("attn") && e.to_string().contains("layer 4"),
+        "{e}"
+    );
+}
+
 fn open(p: &Path) -> Vec<Episode> {
     episode::open(&p.to_string_lossy()).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }

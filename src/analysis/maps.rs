@@ -97,33 +97,57 @@ pub fn step_maps(
             held: super::reduced::held(ep, ro.index),
         });
     }
-    let computed = map_steps(
-        ep,
-        &grads,
-        &with_full,
-        |block, i| {
-            let nt = block.n_tokens[i];
-            let n = (nt != n_declared).then_some(nt);
-            let r = if full {
-                full_matrix(&block.tensors(i, grad), params)
-                    .map(|m| StepResult::Matrix(m.rows().into_iter().map(|r| r.to_vec()).collect()))
-            } else {
-                block_row(block, i, grad, params, &ro).map(|r| StepResult::Row(r.to_vec()))
-            };
-            match r {
-                Ok(r) => (n, r),
-                Err(AnalysisError::Step { error, .. }) => {
+    let compute = |block: &crate::episode::StepBlock, i: usize| {
+        let nt = block.n_tokens[i];
+        let n = (nt != n_declared).then_some(nt);
+        let r = if full {
+            full_matrix(&block.tensors(i, grad), params)
+                .map(|m| StepResult::Matrix(m.rows().into_iter().map(|r| r.to_vec()).collect()))
+        } else {
+            block_row(block, i, grad, params, &ro).map(|r| StepResult::Row(r.to_vec()))
+        };
+        match r {
+            Ok(r) => (n, r),
+            Err(AnalysisError::Step { error, .. }) => {
+                (None, StepResult::Invalid(error.to_string()))
+            }
+            Err(other) => (None, StepResult::Invalid(other.to_string())),
+        }
+    };
+    let computed = if !full && super::step::streams_steps(ep, params) {
+        // π0-size steps: each read a run of layers at a time, never whole (the whole-step way
+        // where that path does not apply).
+        let mut out = Vec::with_capacity(with_full.len());
+        for &s in &with_full {
+            let r = match super::step::streamed_row(ep, s, target, params, &ro) {
+                Some(Ok(row)) => {
+                    let n = ep.layout.and_then(|l| match l {
+                        crate::episode::Layout::SelfAttn { n, .. } => {
+                            (n != n_declared).then_some(n)
+                        }
+                        _ => None,
+                    });
+                    (n, StepResult::Row(row.to_vec()))
+                }
+                Some(Err(AnalysisError::Step { error, .. })) => {
                     (None, StepResult::Invalid(error.to_string()))
                 }
-                Err(other) => (None, StepResult::Invalid(other.to_string())),
-            }
-        },
-        |d, t| {
+                Some(Err(other)) => return Err(other),
+                None => map_steps(ep, &grads, &[s], compute, |_, _| true)?
+                    .and_then(|mut v| v.pop())
+                    .expect("one step, never stopped"),
+            };
+            out.push(r);
+            progress(out.len(), with_full.len());
+        }
+        out
+    } else {
+        map_steps(ep, &grads, &with_full, compute, |d, t| {
             progress(d, t);
             true
-        },
-    )?
-    .expect("never stopped");
+        })?
+        .expect("never stopped")
+    };
     let mut computed = computed.into_iter();
     Ok(steps
         .iter()

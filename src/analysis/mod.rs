@@ -33,6 +33,7 @@ pub use readout::{
 };
 pub use step::{
     block_row, full_matrix, layer_attention, precomputed_rows, read_step, readout_row, step_row,
+    streamed_row, streams_steps, STREAM_STEP_VALUES,
 };
 pub use stream::map_steps;
 pub use summary::{summarise, summarise_target, summarise_with, EpisodeSummary, TargetSummary};

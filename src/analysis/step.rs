@@ -5,6 +5,7 @@ use ndarray::{Array1, Array2, Array4, ArrayView4};
 
 use super::views::Stack;
 use super::{readout, AnalysisError, Readout};
+use crate::episode::chunks::Out;
 use crate::episode::{Episode, StepAttn, StepBlock, StepRef, StepTensors};
 use crate::relevancy::{self, EncDec, Params, RelevancyError, Value};
 
@@ -253,6 +254,192 @@ fn self_row<T: Value>(
     Ok(row)
 }
 
+/// Steps of at least this many values (attention and gradient) are read a run of layers at
+/// a time for a readout row ([`streamed_row`]), never whole: π0's 217 M values.
+pub const STREAM_STEP_VALUES: usize = super::stream::BIG_STEP_VALUES;
+
+/// Whether the readout rows of `params` go [`streamed_row`]'s way in `ep`: steps of at least
+/// [`STREAM_STEP_VALUES`] (π0 size) of a method the streamed path computes.
+pub fn streams_steps(ep: &Episode, params: &Params) -> bool {
+    let Some(crate::episode::Layout::SelfAttn { layers, heads, n }) = ep.layout else {
+        return false;
+    };
+    let grads = 1 + params.method.needs_grad() as usize;
+    relevancy::stream::streams(params.method)
+        && layers * heads * n * n * grads >= STREAM_STEP_VALUES
+}
+
+/// The readout row of `step` from its layers read a run at a time (a reused buffer per run,
+/// the next run read on another thread while this one is computed), by the functions and in
+/// the order of the whole-step path: the same bits as [`block_row`] gives. Peak memory is a
+/// few runs of layers, not the step. Meant for π0-size steps ([`streams_steps`]); any size
+/// works. `None` where this path does not apply (a source that reads whole steps, a method over other data, padding by `n_tokens`) or gives up
+/// (a value that is not finite, a part that must be read with its step): the caller reads
+/// the step whole, and its error, if any, is the one reported.
+pub fn streamed_row(
+    ep: &Episode,
+    step: usize,
+    target: &str,
+    params: &Params,
+    readout: &Readout,
+) -> Option<Result<Array1<f64>, AnalysisError>> {
+    use crate::episode::chunks::Elem;
+    if !relevancy::stream::streams(params.method) {
+        return None;
+    }
+    let crate::episode::Layout::SelfAttn { n, .. } = ep.layout? else {
+        return None;
+    };
+    let grad = params.method.needs_grad().then_some(target);
+    let sl = ep.step_layers(step, grad).ok()??;
+    let err = |error| AnalysisError::Step { step, error };
+    let (row, m) = match &sl.present {
+        Some(idx) => (idx.binary_search(&readout.index).ok()?, idx.len()),
+        None => (readout.index.min(n.saturating_sub(1)), n),
+    };
+    let exec = crate::par::relevancy_exec();
+    let got = match sl.elem {
+        Elem::F16 => stream_layers::<half::f16>(&sl, params, row, m, exec, out_f16),
+        Elem::F32 => stream_layers::<f32>(&sl, params, row, m, exec, out_f32),
+        Elem::F64 => stream_layers::<f64>(&sl, params, row, m, exec, out_f64),
+    };
+    let own = match got {
+        Err(e) => return Some(Err(e.into())),
+        Ok(relevancy::stream::Streamed::Row(r)) => r,
+        Ok(relevancy::stream::Streamed::Refused(e)) => return Some(Err(err(e))),
+        Ok(relevancy::stream::Streamed::Recheck) => return None,
+    };
+    let mut out = match &sl.present {
+        Some(idx) => {
+            let mut full = Array1::zeros(n);
+            for (j, &t) in idx.iter().enumerate() {
+                full[t] = own[j];
+            }
+            full
+        }
+        None => own,
+    };
+    let at = if sl.present.is_some() {
+        readout.index
+    } else {
+        row
+    };
+    if readout.in_row && at < out.len() {
+        out[at] = 0.0;
+    }
+    Some(Ok(out))
+}
+
+fn out_f16(v: &mut [half::f16]) -> Out<'_> {
+    Out::F16(v)
+}
+fn out_f32(v: &mut [f32]) -> Out<'_> {
+    Out::F32(v)
+}
+fn out_f64(v: &mut [f64]) -> Out<'_> {
+    Out::F64(v)
+}
+
+/// One layer run's buffers: the attention and the gradient.
+type RunBuffers<T> = (Vec<T>, Option<Vec<T>>);
+
+/// [`streamed_row`]'s reading and computing, in type `T` (the file's width): the runs read into
+/// reused buffers (three, so that the reader never waits for the computation while a run is
+/// ready) on a thread of their own where `exec` has more than one, cut to the step's present
+/// tokens, handed to the core's streamed row path.
+fn stream_layers<T: Value + Default>(
+    sl: &crate::episode::StepLayers,
+    params: &Params,
+    row: usize,
+    m: usize,
+    exec: relevancy::Exec,
+    wrap: fn(&mut [T]) -> Out<'_>,
+) -> Result<relevancy::stream::Streamed, crate::episode::EpisodeError> {
+    use relevancy::stream::{self_attn_row_streamed, LayerRun, Streamed};
+    let [layers, heads, n, _] = sl.shape;
+    let per = sl.unit.max(1) * heads * n * n;
+    let grad = sl.has_grad();
+    let fresh = || -> RunBuffers<T> {
+        (
+            vec![T::default(); per],
+            grad.then(|| vec![T::default(); per]),
+        )
+    };
+    // One run read and cut: `None` when it cannot be read on its own.
+    let read = |run: std::ops::Range<usize>,
+                (mut a, mut g): RunBuffers<T>|
+     -> Result<Option<LayerRun<T>>, crate::episode::EpisodeError> {
+        let len = run.len() * heads * n * n;
+        a.resize(len, T::default());
+        if let Some(g) = g.as_mut() {
+            g.resize(len, T::default());
+        }
+        if !sl.read(run.clone(), wrap(&mut a), g.as_mut().map(|g| wrap(g)))? {
+            return Ok(None);
+        }
+        if let Some(idx) = &sl.present {
+            for v in std::iter::once(&mut a).chain(g.as_mut()) {
+                crate::episode::pack_layers(v, run.len(), heads, n, idx);
+                v.truncate(run.len() * heads * m * m);
+            }
+        }
+        Ok(Some(LayerRun {
+            layers: run,
+            attn: a,
+            grad: g,
+        }))
+    };
+    let shape = [layers, heads, m, m];
+    let runs = sl.runs();
+    if exec.threads <= 1 {
+        // On this thread alone: one set of buffers, read then computed run by run.
+        let spare = std::cell::RefCell::new(Some(fresh()));
+        let mut runs = runs.into_iter();
+        let mut next = || {
+            let run = runs.next()?;
+            let bufs = spare.borrow_mut().take().unwrap_or_else(fresh);
+            read(run, bufs).transpose()
+        };
+        let mut back = |r: LayerRun<T>| *spare.borrow_mut() = Some((r.attn, r.grad));
+        return self_attn_row_streamed(shape, params, row, exec, &mut next, &mut back);
+    }
+    type Sent<T> = Result<Option<LayerRun<T>>, crate::episode::EpisodeError>;
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Sent<T>>(1);
+    let (free_tx, free_rx) = std::sync::mpsc::channel::<RunBuffers<T>>();
+    for _ in 0..runs.len().min(3) {
+        let _ = free_tx.send(fresh());
+    }
+    std::thread::scope(|s| {
+        let reader = std::thread::Builder::new().spawn_scoped(s, move || {
+            for run in runs {
+                let Ok(bufs) = free_rx.recv() else { return };
+                let got = read(run, bufs);
+                let stop = !matches!(got, Ok(Some(_)));
+                if tx.send(got).is_err() || stop {
+                    return;
+                }
+            }
+        });
+        if reader.is_err() {
+            // No thread from the system: the whole-step path.
+            return Ok(Streamed::Recheck);
+        }
+        let mut next = move || match rx.recv() {
+            Ok(Ok(Some(run))) => Some(Ok(run)),
+            Ok(Ok(None)) | Err(_) => None,
+            Ok(Err(e)) => Some(Err(e)),
+        };
+        let mut back = move |r: LayerRun<T>| {
+            let _ = free_tx.send((r.attn, r.grad));
+        };
+        let r = self_attn_row_streamed(shape, params, row, exec, &mut next, &mut back);
+        // The reader stops at its next send or wait for buffers.
+        drop(next);
+        drop(back);
+        r
+    })
+}
+
 /// The readout row of `step` of an episode, read and computed.
 pub fn step_row(
     ep: &Episode,
@@ -306,6 +493,11 @@ pub fn step_row(
     // A reduced recording's row, where it holds it.
     if let Some(r) = super::reduced::reduced_row(ep, step, target, params, &readout) {
         return r;
+    }
+    if ep.has_full(step) && streams_steps(ep, params) {
+        if let Some(r) = streamed_row(ep, step, target, params, &readout) {
+            return r;
+        }
     }
     let tensors = read_step(ep, step, target, params)?;
     readout_row(&tensors, params, &readout)

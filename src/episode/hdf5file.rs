@@ -1043,6 +1043,90 @@ impl H5Tree {
         Ok(data)
     }
 
+    /// [`Tree::row_reads`]: datasets read by a direct plan, in parts of whole chunks (a chunk
+    /// per layer or few layers), or, stored unfiltered with whole steps per chunk, in runs of
+    /// layers of at least [`ROW_READ_BYTES`] read by `pread`.
+    fn row_reads_of(&self, path: &str) -> Result<Option<(Elem, usize)>, EpisodeError> {
+        let StepPlan::Direct(plan) = self.step_plan(path)? else {
+            return Ok(None);
+        };
+        let rows = plan.step_shape.first().copied().unwrap_or(0);
+        if plan.rank < 2 || rows == 0 {
+            return Ok(None);
+        }
+        if plan.parts > 1 {
+            return Ok(Some((plan.elem, plan.part_rows)));
+        }
+        if plan.file.is_none() || !plan.pipeline.0.is_empty() {
+            return Ok(None);
+        }
+        let row_bytes = (plan.step_elems / rows) * plan.elem.size();
+        let per = (ROW_READ_BYTES / row_bytes.max(1)).clamp(1, rows);
+        Ok(Some((plan.elem, per)))
+    }
+
+    /// [`Tree::read_rows`] by a direct plan.
+    fn read_rows_direct<T: Decoded>(
+        &self,
+        path: &str,
+        entry: usize,
+        rows: std::ops::Range<usize>,
+        out: &mut [T],
+    ) -> Result<bool, EpisodeError> {
+        let StepPlan::Direct(plan) = self.step_plan(path)? else {
+            return Ok(false);
+        };
+        let all = plan.step_shape.first().copied().unwrap_or(0);
+        let row_elems = plan.step_elems / all.max(1);
+        if plan.rank < 2
+            || entry >= plan.steps
+            || rows.start >= rows.end
+            || rows.end > all
+            || out.len() != rows.len() * row_elems
+            || std::mem::size_of::<T>() != plan.elem.size()
+        {
+            return Ok(false);
+        }
+        let steps = entry..entry + 1;
+        if plan.parts > 1 {
+            let pr = plan.part_rows;
+            if rows.start % pr != 0 || (rows.end % pr != 0 && rows.end != all) {
+                return Ok(false);
+            }
+            let first = entry * plan.parts;
+            let range = first + rows.start / pr..first + rows.end.div_ceil(pr);
+            let runs = plan.runs_in(range, &steps);
+            self.read_runs(path, plan.as_ref(), &steps, &runs, out, 1)?;
+            return Ok(true);
+        }
+        // Whole steps per chunk, unfiltered: the rows' bytes straight from the file.
+        let k = entry / plan.chunk_steps;
+        let loc = plan.chunks[k];
+        let es = plan.elem.size() as u64;
+        let (Some(file), true) = (&plan.file, plan.unfiltered(k)) else {
+            return Ok(false);
+        };
+        if loc.size != (plan.chunk_steps * plan.step_elems) as u64 * es {
+            return Ok(false);
+        }
+        let within =
+            ((entry - k * plan.chunk_steps) * plan.step_elems + rows.start * row_elems) as u64 * es;
+        use std::os::unix::fs::FileExt;
+        file.read_exact_at(T::bytes_mut(out), loc.addr + within)
+            .map_err(|e| EpisodeError::Hdf5 {
+                path: self.path.clone(),
+                what: format!(
+                    "reading dataset '{path}' (the chunk of steps {}..{})",
+                    k * plan.chunk_steps,
+                    ((k + 1) * plan.chunk_steps).min(plan.steps)
+                ),
+                message: format!(
+                    "its stored bytes could not be read ({e}): is the file truncated?"
+                ),
+            })?;
+        Ok(true)
+    }
+
     /// Reads and decodes `runs` into `out` (the block's values), on up to `threads` threads.
     fn read_runs<T: Decoded>(
         &self,
@@ -1201,6 +1285,10 @@ impl H5Tree {
 /// threads (π0's step: 434 MB; BAKU's blocks of steps, at most 2 MB, stay on their worker).
 const PAR_READ_BYTES: usize = 4 << 20;
 
+/// A part of a step read on its own ([`Tree::read_rows`]) from whole-step unfiltered chunks
+/// spans at least this many bytes (a π0 layer of attention: 12 MB, one layer a read).
+const ROW_READ_BYTES: usize = 1 << 20;
+
 /// Chunks read in one call, and the part of the block's output they fill.
 #[derive(Debug, Clone, PartialEq, Eq)]
 struct Run {
@@ -1246,7 +1334,11 @@ impl DirectPlan {
     /// The runs of the block `steps`: adjacent chunks close together in the file (at most
     /// [`MAX_SPAN`] bytes, gaps of at most [`MAX_GAP`]) in one read each.
     fn runs(&self, steps: &std::ops::Range<usize>) -> Vec<Run> {
-        let range = self.chunk_range(steps);
+        self.runs_in(self.chunk_range(steps), steps)
+    }
+
+    /// The runs of chunks `range` (of the block `steps`), filling an output from its start.
+    fn runs_in(&self, range: std::ops::Range<usize>, steps: &std::ops::Range<usize>) -> Vec<Run> {
         let es = self.elem.size();
         let mut out: Vec<Run> = Vec::new();
         let mut at = 0;
@@ -1562,6 +1654,24 @@ impl Tree for H5Tree {
                 plan.step_shape.clone(),
             )),
             StepPlan::Hdf5 { width } => self.read_floats_hdf5(path, steps, width),
+        }
+    }
+
+    fn row_reads(&self, path: &str) -> Result<Option<(Elem, usize)>, EpisodeError> {
+        self.row_reads_of(path)
+    }
+
+    fn read_rows(
+        &self,
+        path: &str,
+        entry: usize,
+        rows: std::ops::Range<usize>,
+        out: Out<'_>,
+    ) -> Result<bool, EpisodeError> {
+        match out {
+            Out::F16(o) => self.read_rows_direct(path, entry, rows, o),
+            Out::F32(o) => self.read_rows_direct(path, entry, rows, o),
+            Out::F64(o) => self.read_rows_direct(path, entry, rows, o),
         }
     }
 

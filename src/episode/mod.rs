@@ -54,7 +54,9 @@ pub use model::{
 pub use open::{open, open_one, split_address, stamp, Stamp};
 pub use sniff::{sniff, FileKind};
 pub use source::{read_steps_each, Source};
-pub use step::{BlockData, Floats, StepAttn, StepBlock, StepRef, StepTensors};
+pub use step::{
+    pack_layers, BlockData, Floats, StepAttn, StepBlock, StepLayers, StepRef, StepTensors,
+};
 
 /// One episode: what it is, from metadata only, and a source for the rest.
 #[derive(Debug, Clone)]
@@ -286,6 +288,20 @@ impl Episode {
         }
         self.need_full(step)?;
         self.source.read_step(step, target)
+    }
+    /// Step `step` to be read a run of layers at a time, with `target`'s gradient: where the
+    /// source reads parts of steps (HDF5 files whose chunks hold a layer or a few, or whole
+    /// unfiltered steps) and the step is stored as a single-stream model's. `Ok(None)`: read it
+    /// whole ([`Episode::read_steps`]).
+    pub fn step_layers(
+        &self,
+        step: usize,
+        target: Option<&str>,
+    ) -> Result<Option<StepLayers>, EpisodeError> {
+        if step >= self.steps || !self.has_full(step) {
+            return Ok(None);
+        }
+        self.source.step_layers(step, target)
     }
     /// Whether the file keeps the full tensors of `step` (a reduced recording keeps some, or
     /// none).

@@ -6,7 +6,7 @@ use ndarray::{Array2, ArrayD};
 
 use super::{
     BlockData, EpisodeError, Floats, Frame, Precomputed, Series, SpatialMap, StepAttn, StepBlock,
-    StepTensors,
+    StepLayers, StepTensors,
 };
 
 /// How an episode reads what it does not hold: implemented once per kind of source.
@@ -21,6 +21,16 @@ pub trait Source: Send + Sync + std::fmt::Debug {
         targets: &[&str],
     ) -> Result<StepBlock, EpisodeError> {
         read_steps_each(self, steps, targets)
+    }
+    /// Step `step` read a run of layers at a time ([`super::Episode::step_layers`]); `None`
+    /// where the source reads whole steps only (the default).
+    fn step_layers(
+        &self,
+        step: usize,
+        target: Option<&str>,
+    ) -> Result<Option<StepLayers>, EpisodeError> {
+        let _ = (step, target);
+        Ok(None)
     }
     /// Lets go of what the source holds open (files, caches) until the next read.
     fn close(&self) {}

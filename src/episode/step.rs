@@ -1,7 +1,13 @@
 //! One step's tensors and a block of steps, as the sources read them and the relevancy core
 //! takes them.
 
+use std::sync::Arc;
+
 use ndarray::{Array4, ArrayView4};
+
+use super::chunks::{Elem, Out};
+use super::tree::Tree;
+use super::EpisodeError;
 
 /// The attention (or its gradient) of one step, in the layout of the episode, as f64.
 #[derive(Debug, Clone, PartialEq)]
@@ -343,4 +349,70 @@ fn step_view<'a, T>(
     } else {
         v
     }
+}
+
+/// One step of a single-stream file read a run of layers at a time ([`super::Episode::step_layers`]):
+/// the attention and one target's gradient, in the file's width, never the whole step at once.
+#[derive(Debug)]
+pub struct StepLayers {
+    pub(super) tree: Arc<dyn Tree>,
+    pub(super) attn: String,
+    pub(super) grad: Option<String>,
+    /// The entry of the full tensors that holds the step.
+    pub(super) entry: usize,
+    pub step: usize,
+    /// `[L, H, N, N]` as the file stores the step.
+    pub shape: [usize; 4],
+    /// The width both tensors are stored in.
+    pub elem: Elem,
+    /// Layers per read: runs start at multiples of it (the last may be shorter).
+    pub unit: usize,
+    /// The tokens the step has, where some are absent (`token_mask`): relevancy is computed
+    /// over these, as for a block ([`StepBlock::cut_present`]).
+    pub present: Option<Vec<usize>>,
+}
+
+impl StepLayers {
+    /// Whether the gradient is read.
+    pub fn has_grad(&self) -> bool {
+        self.grad.is_some()
+    }
+
+    /// Layers `layers` (`[len, H, N, N]` each, `len·H·N²` values) of the attention and, where
+    /// one is read, the gradient. `Ok(false)`: this part cannot be read on its own; read the
+    /// step whole.
+    pub fn read(
+        &self,
+        layers: std::ops::Range<usize>,
+        attn: Out<'_>,
+        grad: Option<Out<'_>>,
+    ) -> Result<bool, EpisodeError> {
+        if !self
+            .tree
+            .read_rows(&self.attn, self.entry, layers.clone(), attn)?
+        {
+            return Ok(false);
+        }
+        match (&self.grad, grad) {
+            (Some(p), Some(g)) => self.tree.read_rows(p, self.entry, layers, g),
+            (None, None) => Ok(true),
+            _ => Ok(false),
+        }
+    }
+
+    /// The runs of layers, last first, as [`StepLayers::read`] takes them.
+    pub fn runs(&self) -> Vec<std::ops::Range<usize>> {
+        let (l, u) = (self.shape[0], self.unit.max(1));
+        let mut out: Vec<std::ops::Range<usize>> = (0..l.div_ceil(u))
+            .map(|i| i * u..((i + 1) * u).min(l))
+            .collect();
+        out.reverse();
+        out
+    }
+}
+
+/// [`StepBlock::cut_present`]'s packing of one run of layers (`[len, H, N, N]`) to the tokens
+/// `idx`, in place: `[len, H, m, m]` at the start of `v`.
+pub fn pack_layers<T: Copy>(v: &mut [T], layers: usize, heads: usize, n: usize, idx: &[usize]) {
+    pack(v, &[layers, heads, n, n], idx);
 }

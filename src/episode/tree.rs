@@ -6,6 +6,7 @@ use std::path::Path;
 
 use ndarray::ArrayD;
 
+use super::chunks::{Elem, Out};
 use super::{EpisodeError, Floats};
 
 /// The element type of a dataset.
@@ -192,6 +193,28 @@ pub trait Tree: Send + Sync + std::fmt::Debug {
             data.extend(a.iter().copied());
         }
         Ok((Floats::F64(data), shape))
+    }
+    /// Of a float dataset whose steps this tree reads in parts: its element type and how many
+    /// rows of its second axis (layers) one read of part of a step best takes (a chunk's, or
+    /// enough for a few MB). `None`: the tree reads whole steps only ([`Tree::read_floats`]).
+    fn row_reads(&self, path: &str) -> Result<Option<(Elem, usize)>, EpisodeError> {
+        let _ = path;
+        Ok(None)
+    }
+    /// Rows `rows` of the second axis (a run of layers) of entry `entry` of a float dataset,
+    /// in the file's width, into `out` (exactly their values; of the type
+    /// [`Tree::row_reads`] gives). `Ok(false)`: this part cannot be read on its own (a chunk
+    /// stored otherwise than the others, rows that cut a chunk): the caller reads the step
+    /// whole.
+    fn read_rows(
+        &self,
+        path: &str,
+        entry: usize,
+        rows: std::ops::Range<usize>,
+        out: Out<'_>,
+    ) -> Result<bool, EpisodeError> {
+        let _ = (path, entry, rows, out);
+        Ok(false)
     }
     /// Closes what the tree holds open until the next read.
     fn close(&self) {}

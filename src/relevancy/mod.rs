@@ -46,6 +46,7 @@ pub mod encdec;
 mod kernel;
 pub mod reduce;
 pub mod self_attn;
+pub mod stream;
 pub mod tokens;
 
 pub use kernel::Level as SimdLevel;

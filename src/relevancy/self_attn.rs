@@ -211,12 +211,16 @@ pub(crate) struct RowState {
 
 impl RowState {
     pub(crate) fn new<T: Value>(attn: &Stack<T>, r: Vec<f64>) -> RowState {
-        let n = attn.nk;
+        RowState::of(attn.nk, attn.heads, r)
+    }
+
+    /// The state of a step of `n` tokens and `heads` heads, starting at `r`.
+    pub(crate) fn of(n: usize, heads: usize, r: Vec<f64>) -> RowState {
         RowState {
             r,
             acc: vec![0.0; n],
             buf: vec![0.0; n],
-            w: vec![0.0; attn.heads],
+            w: vec![0.0; heads],
             f: Vec::new(),
         }
     }
@@ -391,6 +395,25 @@ fn row_layer_body<T: Value>(
     map: &[f64],
 ) -> bool {
     row.layer(heads, attn, grad, l, check, Some(map))
+}
+
+multiversion! {
+    /// One layer of the streamed row path ([`super::stream`]): `r ← r + r·Ā` for the layer of
+    /// the one-layer stacks `attn` and `grad`, checked as it is fused; `false` on a value that
+    /// is not finite. The operations [`chefer_states_at`] makes on that layer: the same bits.
+    pub(crate) fn row_layer_streamed_at (
+        row: &mut RowState, heads: Heads, attn: &Stack<T>, grad: &Stack<T>,
+    ) -> bool = row_layer_streamed_body;
+}
+
+#[inline(always)]
+fn row_layer_streamed_body<T: Value>(
+    row: &mut RowState,
+    heads: Heads,
+    attn: &Stack<T>,
+    grad: &Stack<T>,
+) -> bool {
+    row.layer(heads, attn, grad, 0, true, None)
 }
 
 /// Row `i` of [`chefer_full_at`], compiled for `level`, on up to `threads` threads.

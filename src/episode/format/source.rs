@@ -7,7 +7,7 @@ use std::sync::Arc;
 use crate::episode::tree::{join, Node, Sel, Tree};
 use crate::episode::{
     read_steps_each, BlockData, Camera, EpisodeError, Floats, Frame, Layout, Origin, Precomputed,
-    Series, SeriesInfo, Source, SpatialMap, StepAttn, StepBlock, StepTensors,
+    Series, SeriesInfo, Source, SpatialMap, StepAttn, StepBlock, StepLayers, StepTensors,
 };
 
 use super::frames::read_frame_upright;
@@ -210,6 +210,63 @@ impl Source for FormatSource {
         };
         block.cut_present();
         Ok(block)
+    }
+
+    fn step_layers(
+        &self,
+        step: usize,
+        target: Option<&str>,
+    ) -> Result<Option<StepLayers>, EpisodeError> {
+        let Layout::SelfAttn { layers, heads, n } = self.layout else {
+            return Ok(None);
+        };
+        // Padding cut by `n_tokens` goes the whole-step way.
+        if self.n_tokens.as_ref().is_some_and(|v| v[step] != n) {
+            return Ok(None);
+        }
+        if let Some(t) = target {
+            self.check_target(t)?;
+        }
+        let entry = self.entries(step..step + 1)?.start;
+        let tree = self.tree.as_ref();
+        let attn = "steps/attn/self".to_string();
+        let grad = target.map(|t| join(&join("steps/grad", t), "self"));
+        let shape = [layers, heads, n, n];
+        let mut unit = None;
+        for p in std::iter::once(&attn).chain(grad.as_ref()) {
+            // The stored shape of one entry must be the layout's.
+            match tree.node(p)? {
+                Node::Dataset { shape: s, .. } if s.len() == 5 && s[1..] == shape => {}
+                _ => return Ok(None),
+            }
+            let Some((elem, u)) = tree.row_reads(p)? else {
+                return Ok(None);
+            };
+            match unit {
+                None => unit = Some((elem, u)),
+                // Both tensors in one width and cut alike, or the whole-step way.
+                Some(seen) if seen == (elem, u) => {}
+                Some(_) => return Ok(None),
+            }
+        }
+        let Some((elem, unit)) = unit else {
+            return Ok(None);
+        };
+        let present = self.present(step).map(|mut idx| {
+            idx.retain(|&t| t < n);
+            idx
+        });
+        Ok(Some(StepLayers {
+            tree: self.tree.clone(),
+            attn,
+            grad,
+            entry,
+            step,
+            shape,
+            elem,
+            unit,
+            present,
+        }))
     }
 
     fn close(&self) {
