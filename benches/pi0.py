@@ -34,17 +34,30 @@ import sys
 import time
 
 
+# Starts a command and reports its wall time, peak RSS and CPU time. It runs in a small
+# process of its own: a child's peak RSS (ru_maxrss) counts the memory of the process it was
+# forked from, and this script holds a whole step after an h5py read (a child forked from it
+# directly reports this script's 450 MB as its own peak).
+LAUNCH = """
+import os, subprocess, sys, time
+t = time.perf_counter()
+p = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+_, status, ru = os.wait4(p.pid, 0)
+wall = time.perf_counter() - t
+err = p.stderr.read().decode()
+if os.waitstatus_to_exitcode(status) != 0:
+    sys.exit(err)
+print(wall, ru.ru_maxrss * 1024, ru.ru_utime + ru.ru_stime)
+"""
+
+
 def run(cmd):
     """Wall time, peak RSS (bytes) and CPU time (user + system, s) of one process."""
-    t = time.perf_counter()
-    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, ru = os.wait4(p.pid, 0)
-    wall = time.perf_counter() - t
-    err = p.stderr.read().decode()
-    p.stderr.close()
-    if os.waitstatus_to_exitcode(status) != 0:
-        sys.exit(f"{' '.join(cmd)} failed: {err}")
-    return wall, ru.ru_maxrss * 1024, ru.ru_utime + ru.ru_stime
+    p = subprocess.run([sys.executable, "-c", LAUNCH] + cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        sys.exit(f"{' '.join(cmd)} failed: {p.stderr}")
+    wall, rss, c = p.stdout.split()
+    return float(wall), int(rss), float(c)
 
 
 def cpu():
@@ -97,7 +110,11 @@ def full(a):
                                  capture_output=True, text=True, check=True).stdout.split()
             fresh.append((float(out[0]), float(out[1])))
         fr, fc = min(fresh)
-        reads, rcpu, rows, wcpu, rss = [], [], [], [], []
+        # The floor: the step's stored bytes (its chunks, where they are unfiltered) read
+        # into fresh memory with one pread each, no HDF5.
+        spans = chunk_spans(attn, k) + chunk_spans(grad, k)
+        reads, rcpu, rows, wcpu, rss, floor, fcpu = [], [], [], [], [], [], []
+        fd = os.open(a.file, os.O_RDONLY)
         for _ in range(a.reps):
             c, t = cpu(), time.perf_counter()
             x = attn[k]
@@ -105,16 +122,45 @@ def full(a):
             reads.append(time.perf_counter() - t)
             rcpu.append(cpu() - c)
             del x, y
+            if spans:
+                c, t = cpu(), time.perf_counter()
+                buf = np.empty(sum(n for _, n in spans), dtype=np.uint8)
+                at = 0
+                for off, n in spans:
+                    got = os.preadv(fd, [memoryview(buf)[at:at + n]], off)
+                    assert got == n
+                    at += n
+                floor.append(time.perf_counter() - t)
+                fcpu.append(cpu() - c)
+                del buf
             w, m, c = run([a.bin, "relevancy", a.file, "--step", str(s), "--target", target, "--json"])
             rows.append(w)
             wcpu.append(c)
             rss.append(m)
+        os.close(fd)
         r, w, rc, wc = min(reads), min(rows), min(rcpu), min(wcpu)
         print(f"{s:>5} {r:>11.3f} / {rc:>9.3f} {w:>13.3f} / {wc:>11.3f} {w / r:>9.2f}x {wc / rc:>9.2f}x "
-              f"{max(rss) / 1e6:>14.0f} {max(rss) / step_bytes:>8.2f}x   (warm h5py process)")
+              f"{max(rss) / 1e6:>14.0f} {max(rss) / step_bytes:>8.2f}x   (one h5py read, warm process)")
         print(f"{'':>5} {fr:>11.3f} / {fc:>9.3f} {'':>27} {w / fr:>9.2f}x {wc / fc:>9.2f}x"
               f"{'':>25}(h5py's first read in a fresh process)")
+        if floor:
+            flw, flc = min(floor), min(fcpu)
+            print(f"{'':>5} {flw:>11.3f} / {flc:>9.3f} {'':>27} {w / flw:>9.2f}x {wc / flc:>9.2f}x"
+                  f"{'':>25}(the floor: the chunks' bytes, one pread each, warm process)")
     print("targets: row <= 1.5x the read; peak memory <= 1.5x the step's bytes")
+
+
+def chunk_spans(ds, k):
+    """(offset, size) of each stored chunk of entry k of a [T, ...] dataset, where every chunk is
+    unfiltered (their bytes are the values); [] otherwise."""
+    if ds.chunks is None or ds.compression is not None or ds.shuffle:
+        return []
+    spans = []
+    for i in range(ds.id.get_num_chunks()):
+        info = ds.id.get_chunk_info(i)
+        if info.chunk_offset[0] <= k < info.chunk_offset[0] + ds.chunks[0]:
+            spans.append((info.byte_offset, info.size))
+    return sorted(spans)
 
 
 def size(a):

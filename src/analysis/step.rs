@@ -5,7 +5,7 @@ use ndarray::{Array1, Array2, Array4, ArrayView4};
 
 use super::views::Stack;
 use super::{readout, AnalysisError, Readout};
-use crate::episode::chunks::Out;
+use crate::episode::hdf5file::{zeroed, Decoded};
 use crate::episode::{Episode, StepAttn, StepBlock, StepRef, StepTensors};
 use crate::relevancy::{self, EncDec, Params, RelevancyError, Value};
 
@@ -299,9 +299,9 @@ pub fn streamed_row(
     };
     let exec = crate::par::relevancy_exec();
     let got = match sl.elem {
-        Elem::F16 => stream_layers::<half::f16>(&sl, params, row, m, exec, out_f16),
-        Elem::F32 => stream_layers::<f32>(&sl, params, row, m, exec, out_f32),
-        Elem::F64 => stream_layers::<f64>(&sl, params, row, m, exec, out_f64),
+        Elem::F16 => stream_layers::<half::f16>(&sl, params, row, m, exec),
+        Elem::F32 => stream_layers::<f32>(&sl, params, row, m, exec),
+        Elem::F64 => stream_layers::<f64>(&sl, params, row, m, exec),
     };
     let own = match got {
         Err(e) => return Some(Err(e.into())),
@@ -330,57 +330,38 @@ pub fn streamed_row(
     Some(Ok(out))
 }
 
-fn out_f16(v: &mut [half::f16]) -> Out<'_> {
-    Out::F16(v)
-}
-fn out_f32(v: &mut [f32]) -> Out<'_> {
-    Out::F32(v)
-}
-fn out_f64(v: &mut [f64]) -> Out<'_> {
-    Out::F64(v)
-}
-
 /// One layer run's buffers: the attention and the gradient.
 type RunBuffers<T> = (Vec<T>, Option<Vec<T>>);
 
 /// [`streamed_row`]'s reading and computing, in type `T` (the file's width): the runs read into
-/// reused buffers (three, so that the reader never waits for the computation while a run is
-/// ready) on a thread of their own where `exec` has more than one, cut to the step's present
+/// two reused buffers (one read while the other is computed) on a thread of their own where `exec` has more than one, cut to the step's present
 /// tokens, handed to the core's streamed row path.
-fn stream_layers<T: Value + Default>(
+fn stream_layers<T: Value + Decoded>(
     sl: &crate::episode::StepLayers,
     params: &Params,
     row: usize,
     m: usize,
     exec: relevancy::Exec,
-    wrap: fn(&mut [T]) -> Out<'_>,
 ) -> Result<relevancy::stream::Streamed, crate::episode::EpisodeError> {
     use relevancy::stream::{self_attn_row_streamed, LayerRun, Streamed};
     let [layers, heads, n, _] = sl.shape;
     let per = sl.unit.max(1) * heads * n * n;
     let grad = sl.has_grad();
-    let fresh = || -> RunBuffers<T> {
-        (
-            vec![T::default(); per],
-            grad.then(|| vec![T::default(); per]),
-        )
-    };
+    // Fresh memory, zero without a pass to clear it (huge pages where the system gives them).
+    let fresh = || -> RunBuffers<T> { (zeroed(per), grad.then(|| zeroed(per))) };
     // One run read and cut: `None` when it cannot be read on its own.
     let read = |run: std::ops::Range<usize>,
                 (mut a, mut g): RunBuffers<T>|
      -> Result<Option<LayerRun<T>>, crate::episode::EpisodeError> {
+        // The buffers keep their length (the core reads the run's values at their start).
         let len = run.len() * heads * n * n;
-        a.resize(len, T::default());
-        if let Some(g) = g.as_mut() {
-            g.resize(len, T::default());
-        }
-        if !sl.read(run.clone(), wrap(&mut a), g.as_mut().map(|g| wrap(g)))? {
+        let g_out = g.as_mut().map(|g| T::out(&mut g[..len]));
+        if !sl.read(run.clone(), T::out(&mut a[..len]), g_out)? {
             return Ok(None);
         }
         if let Some(idx) = &sl.present {
             for v in std::iter::once(&mut a).chain(g.as_mut()) {
-                crate::episode::pack_layers(v, run.len(), heads, n, idx);
-                v.truncate(run.len() * heads * m * m);
+                crate::episode::pack_layers(&mut v[..len], run.len(), heads, n, idx);
             }
         }
         Ok(Some(LayerRun {
@@ -406,7 +387,7 @@ fn stream_layers<T: Value + Default>(
     type Sent<T> = Result<Option<LayerRun<T>>, crate::episode::EpisodeError>;
     let (tx, rx) = std::sync::mpsc::sync_channel::<Sent<T>>(1);
     let (free_tx, free_rx) = std::sync::mpsc::channel::<RunBuffers<T>>();
-    for _ in 0..runs.len().min(3) {
+    for _ in 0..runs.len().min(2) {
         let _ = free_tx.send(fresh());
     }
     std::thread::scope(|s| {

@@ -932,12 +932,22 @@ impl H5Tree {
         };
         // The addresses are the library's; the bytes at them must be what H5Dread_chunk reads
         // (a user block, or a library that reports addresses otherwise, would differ).
+        // An unfiltered chunk is checked by its first values (a row of a π0 layer, 1.7 KB, where
+        // its whole stored bytes are 12 MB): the chunk starts with them.
         let first = plan.chunks[0];
-        let Ok(by_hdf5) = read_chunk_hdf5(&ds, &chunk_offset(shape.len(), 0, 0), first.size) else {
+        let es = elem.size() as u64;
+        let chunk_elems: usize = chunk.iter().product();
+        let by_hdf5 = if plan.unfiltered(0) && first.size == chunk_elems as u64 * es {
+            let k = chunk[chunk.len() - 1].min(shape[shape.len() - 1]);
+            first_values(&ds, elem, k)
+        } else {
+            read_chunk_hdf5(&ds, &chunk_offset(shape.len(), 0, 0), first.size)
+        };
+        let Ok(by_hdf5) = by_hdf5 else {
             return Ok(fallback);
         };
         let file = std::fs::File::open(&self.path).map_err(|e| EpisodeError::io(&self.path, e))?;
-        let mut by_pread = vec![0u8; first.size as usize];
+        let mut by_pread = vec![0u8; by_hdf5.len()];
         use std::os::unix::fs::FileExt;
         if file.read_exact_at(&mut by_pread, first.addr).is_ok() && by_pread == by_hdf5 {
             plan.file = Some(file);
@@ -1382,7 +1392,7 @@ impl DirectPlan {
 /// it); a buffer of [`HUGE_BYTES`] or more asks for transparent huge pages, as NumPy does for
 /// its large arrays: a π0 step's 434 MB then faults in 2 MB at a time instead of 4 KB (about
 /// a fifth of reading it, measured, went to faulting it in page by page).
-fn zeroed<T: Decoded>(n: usize) -> Vec<T> {
+pub fn zeroed<T: Decoded>(n: usize) -> Vec<T> {
     let bytes = n.saturating_mul(std::mem::size_of::<T>());
     if n == 0 || bytes < HUGE_BYTES {
         return vec![T::default(); n];
@@ -1411,8 +1421,8 @@ fn zeroed<T: Decoded>(n: usize) -> Vec<T> {
 /// Buffers at least this large ask for huge pages.
 const HUGE_BYTES: usize = 4 << 20;
 
-/// An output element type of the decoder.
-trait Decoded: Copy + Default + Send + Sync {
+/// An output element type of the decoder: float16, f32, f64.
+pub trait Decoded: Copy + Default + Send + Sync {
     fn out(x: &mut [Self]) -> Out<'_>;
     /// The values' bytes, as the file stores them (little-endian, the machine's order).
     fn bytes_mut(x: &mut [Self]) -> &mut [u8];
@@ -1504,6 +1514,33 @@ impl Drop for SmallCache {
             }
         }
     }
+}
+
+/// The first `k` values along the last axis at index 0 of every other axis, as HDF5 reads
+/// them, as bytes (native little-endian floats of type `elem`: the file's bytes of an
+/// unfiltered chunk that starts there).
+fn first_values(ds: &hdf5::Dataset, elem: Elem, k: usize) -> Result<Vec<u8>, String> {
+    let rank = ds.ndim();
+    let mut parts: Vec<SliceOrIndex> = (0..rank.saturating_sub(1))
+        .map(|_| SliceOrIndex::from(0..1))
+        .collect();
+    parts.push(SliceOrIndex::from(0..k));
+    let sel = Selection::from(Hyperslab::from(parts));
+    let e = |e: hdf5::Error| e.to_string();
+    Ok(match elem {
+        Elem::F16 => {
+            let v = ds.read_slice::<half::f16, _, IxDyn>(sel).map_err(e)?;
+            v.iter().flat_map(|x| x.to_le_bytes()).collect()
+        }
+        Elem::F32 => {
+            let v = ds.read_slice::<f32, _, IxDyn>(sel).map_err(e)?;
+            v.iter().flat_map(|x| x.to_le_bytes()).collect()
+        }
+        Elem::F64 => {
+            let v = ds.read_slice::<f64, _, IxDyn>(sel).map_err(e)?;
+            v.iter().flat_map(|x| x.to_le_bytes()).collect()
+        }
+    })
 }
 
 /// A chunk's stored bytes as `H5Dread_chunk` reads them (no filter undone).

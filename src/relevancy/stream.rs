@@ -19,8 +19,9 @@ use super::kernel::{layers_finite_at, one_layer, shape_err, start_layer, Fuse, S
 use super::self_attn::{row_layer_streamed_at, RowState};
 use super::{baselines, Exec, Method, Params, RelevancyError};
 
-/// Layers `layers` of a step (`[len, H, N, N]` each, standard order): the attention, and the
-/// gradient where the method needs it.
+/// Layers `layers` of a step (`[len, H, N, N]` each, standard order, at the start of each
+/// buffer: a reused buffer may be longer): the attention, and the gradient where the method
+/// needs it.
 #[derive(Debug)]
 pub struct LayerRun<T> {
     pub layers: std::ops::Range<usize>,
@@ -138,12 +139,12 @@ pub fn self_attn_row_streamed<T: Value, E>(
         let run = got?;
         let sizes_ok = run.layers.end == below
             && run.layers.start < run.layers.end
-            && run.attn.len() == run.layers.len() * m
+            && run.attn.len() >= run.layers.len() * m
             && (!grad_needed
                 || run
                     .grad
                     .as_ref()
-                    .is_some_and(|g| g.len() == run.layers.len() * m));
+                    .is_some_and(|g| g.len() >= run.layers.len() * m));
         if !sizes_ok {
             give_back(run);
             return Ok(Streamed::Recheck);
