@@ -334,8 +334,9 @@ pub fn streamed_row(
 type RunBuffers<T> = (Vec<T>, Option<Vec<T>>);
 
 /// [`streamed_row`]'s reading and computing, in type `T` (the file's width): the runs read into
-/// two reused buffers (one read while the other is computed) on a thread of their own where `exec` has more than one, cut to the step's present
-/// tokens, handed to the core's streamed row path.
+/// two reused buffers (one read while the other is computed) on a thread of their own where
+/// `exec` has more than one (only the present tokens' rows where the file's chunks are
+/// unfiltered), cut to the step's present tokens, handed to the core's streamed row path.
 fn stream_layers<T: Value + Decoded>(
     sl: &crate::episode::StepLayers,
     params: &Params,
@@ -349,20 +350,15 @@ fn stream_layers<T: Value + Decoded>(
     let grad = sl.has_grad();
     // Fresh memory, zero without a pass to clear it (huge pages where the system gives them).
     let fresh = || -> RunBuffers<T> { (zeroed(per), grad.then(|| zeroed(per))) };
-    // One run read and cut: `None` when it cannot be read on its own.
-    let read = |run: std::ops::Range<usize>,
+    // One run read: `None` when it cannot be read on its own.
+    let load = |run: std::ops::Range<usize>,
                 (mut a, mut g): RunBuffers<T>|
      -> Result<Option<LayerRun<T>>, crate::episode::EpisodeError> {
         // The buffers keep their length (the core reads the run's values at their start).
-        let len = run.len() * heads * n * n;
+        let len = sl.read_len(run.len());
         let g_out = g.as_mut().map(|g| T::out(&mut g[..len]));
         if !sl.read(run.clone(), T::out(&mut a[..len]), g_out)? {
             return Ok(None);
-        }
-        if let Some(idx) = &sl.present {
-            for v in std::iter::once(&mut a).chain(g.as_mut()) {
-                crate::episode::pack_layers(&mut v[..len], run.len(), heads, n, idx);
-            }
         }
         Ok(Some(LayerRun {
             layers: run,
@@ -370,6 +366,23 @@ fn stream_layers<T: Value + Decoded>(
             grad: g,
         }))
     };
+    // A run cut to the step's present tokens, in place (on the computing thread: the reader's
+    // copy from the file is the longer task).
+    let cut = |mut r: LayerRun<T>| -> LayerRun<T> {
+        if let Some(idx) = &sl.present {
+            let maps = r.layers.len() * heads;
+            let len = sl.read_len(r.layers.len());
+            for v in std::iter::once(&mut r.attn).chain(r.grad.as_mut()) {
+                if sl.rows_cut() {
+                    crate::episode::pack_cols(&mut v[..len], maps, m, n, idx);
+                } else {
+                    crate::episode::pack_layers(&mut v[..len], r.layers.len(), heads, n, idx);
+                }
+            }
+        }
+        r
+    };
+    let read = |run, bufs| Ok(load(run, bufs)?.map(cut));
     let shape = [layers, heads, m, m];
     let runs = sl.runs();
     if exec.threads <= 1 {
@@ -394,7 +407,7 @@ fn stream_layers<T: Value + Decoded>(
         let reader = std::thread::Builder::new().spawn_scoped(s, move || {
             for run in runs {
                 let Ok(bufs) = free_rx.recv() else { return };
-                let got = read(run, bufs);
+                let got = load(run, bufs);
                 let stop = !matches!(got, Ok(Some(_)));
                 if tx.send(got).is_err() || stop {
                     return;
@@ -406,7 +419,7 @@ fn stream_layers<T: Value + Decoded>(
             return Ok(Streamed::Recheck);
         }
         let mut next = move || match rx.recv() {
-            Ok(Ok(Some(run))) => Some(Ok(run)),
+            Ok(Ok(Some(run))) => Some(Ok(cut(run))),
             Ok(Ok(None)) | Err(_) => None,
             Ok(Err(e)) => Some(Err(e)),
         };

@@ -10,7 +10,7 @@ use ndarray::{ArrayD, IxDyn};
 
 use super::chunks::{Decoder, Elem, Out, Pipeline};
 use super::limits::check_size;
-use super::tree::{is_kept_axis, is_per_step, Attr, Dtype, Node, OpenState, Sel, Tree};
+use super::tree::{is_kept_axis, is_per_step, Attr, Dtype, Node, OpenState, RowReads, Sel, Tree};
 use super::{format, Episode, EpisodeError, Floats};
 
 /// Opens an HDF5 episode file (FORMAT.md).
@@ -1055,24 +1055,43 @@ impl H5Tree {
 
     /// [`Tree::row_reads`]: datasets read by a direct plan, in parts of whole chunks (a chunk
     /// per layer or few layers), or, stored unfiltered with whole steps per chunk, in runs of
-    /// layers of at least [`ROW_READ_BYTES`] read by `pread`.
-    fn row_reads_of(&self, path: &str) -> Result<Option<(Elem, usize)>, EpisodeError> {
+    /// layers of at least [`ROW_READ_BYTES`] read by `pread`. Some rows of each map alone where
+    /// every chunk is unfiltered and read by `pread`.
+    fn row_reads_of(&self, path: &str) -> Result<Option<RowReads>, EpisodeError> {
         let StepPlan::Direct(plan) = self.step_plan(path)? else {
             return Ok(None);
         };
         let rows = plan.step_shape.first().copied().unwrap_or(0);
-        if plan.rank < 2 || rows == 0 {
+        if plan.rank != 5 || rows == 0 || plan.step_shape[2] != plan.step_shape[3] {
             return Ok(None);
         }
+        let es = plan.elem.size() as u64;
+        let chunk_elems = if plan.parts > 1 {
+            plan.part_elems
+        } else {
+            plan.chunk_steps * plan.step_elems
+        };
+        let raw = plan.file.is_some()
+            && (0..plan.chunks.len()).all(|c| {
+                // An edge part (cut short) is stored at the full chunk's size.
+                plan.unfiltered(c) && plan.chunks[c].size == chunk_elems as u64 * es
+            });
         if plan.parts > 1 {
-            return Ok(Some((plan.elem, plan.part_rows)));
+            return Ok(Some(RowReads {
+                elem: plan.elem,
+                unit: plan.part_rows,
+                token_rows: raw,
+            }));
         }
-        if plan.file.is_none() || !plan.pipeline.0.is_empty() {
+        if !raw {
             return Ok(None);
         }
         let row_bytes = (plan.step_elems / rows) * plan.elem.size();
-        let per = (ROW_READ_BYTES / row_bytes.max(1)).clamp(1, rows);
-        Ok(Some((plan.elem, per)))
+        Ok(Some(RowReads {
+            elem: plan.elem,
+            unit: (ROW_READ_BYTES / row_bytes.max(1)).clamp(1, rows),
+            token_rows: true,
+        }))
     }
 
     /// [`Tree::read_rows`] by a direct plan.
@@ -1081,6 +1100,7 @@ impl H5Tree {
         path: &str,
         entry: usize,
         rows: std::ops::Range<usize>,
+        tokens: Option<&[usize]>,
         out: &mut [T],
     ) -> Result<bool, EpisodeError> {
         let StepPlan::Direct(plan) = self.step_plan(path)? else {
@@ -1088,52 +1108,111 @@ impl H5Tree {
         };
         let all = plan.step_shape.first().copied().unwrap_or(0);
         let row_elems = plan.step_elems / all.max(1);
-        if plan.rank < 2
+        let n = plan.step_shape.get(3).copied().unwrap_or(0);
+        let k = tokens.map_or(n, <[usize]>::len);
+        let want = rows.len() * row_elems / n.max(1) * k;
+        if plan.rank != 5
             || entry >= plan.steps
             || rows.start >= rows.end
             || rows.end > all
-            || out.len() != rows.len() * row_elems
+            || out.len() != want
             || std::mem::size_of::<T>() != plan.elem.size()
+            || tokens.is_some_and(|t| t.iter().any(|&i| i >= n))
         {
             return Ok(false);
         }
         let steps = entry..entry + 1;
-        if plan.parts > 1 {
-            let pr = plan.part_rows;
-            if rows.start % pr != 0 || (rows.end % pr != 0 && rows.end != all) {
+        let es = plan.elem.size() as u64;
+        let fail = |k0: usize, e: std::io::Error| EpisodeError::Hdf5 {
+            path: self.path.clone(),
+            what: format!(
+                "reading dataset '{path}' (the chunk of steps {}..{})",
+                k0 * plan.chunk_steps,
+                ((k0 + 1) * plan.chunk_steps).min(plan.steps)
+            ),
+            message: format!("its stored bytes could not be read ({e}): is the file truncated?"),
+        };
+        // Where each layer of the run starts in the file, where chunks are unfiltered.
+        let raw_at = |l: usize| -> Option<u64> {
+            if plan.parts > 1 {
+                let c = entry * plan.parts + l / plan.part_rows;
+                let loc = plan.chunks[c];
+                let exact = plan.unfiltered(c) && loc.size == (plan.part_elems as u64) * es;
+                exact.then(|| loc.addr + ((l % plan.part_rows) * row_elems) as u64 * es)
+            } else {
+                let c = entry / plan.chunk_steps;
+                let loc = plan.chunks[c];
+                let whole = (plan.chunk_steps * plan.step_elems) as u64 * es;
+                let within = (entry - c * plan.chunk_steps) * plan.step_elems + l * row_elems;
+                (plan.unfiltered(c) && loc.size == whole).then(|| loc.addr + within as u64 * es)
+            }
+        };
+        let Some(file) = &plan.file else {
+            if tokens.is_some() || plan.parts == 1 {
                 return Ok(false);
             }
-            let first = entry * plan.parts;
-            let range = first + rows.start / pr..first + rows.end.div_ceil(pr);
-            let runs = plan.runs_in(range, &steps);
-            self.read_runs(path, plan.as_ref(), &steps, &runs, out, 1)?;
+            return self.read_parts(path, &plan, &steps, &rows, out);
+        };
+        use std::os::unix::fs::FileExt;
+        if let Some(idx) = tokens {
+            // The rows of the tokens of each map, runs of consecutive ones in one read each.
+            let mut runs: Vec<(usize, usize)> = Vec::new();
+            for &t in idx {
+                match runs.last_mut() {
+                    Some((s, len)) if *s + *len == t => *len += 1,
+                    _ => runs.push((t, 1)),
+                }
+            }
+            let maps = row_elems / (n * n).max(1);
+            let bytes = T::bytes_mut(out);
+            let mut w = 0;
+            for l in rows.clone() {
+                let Some(at) = raw_at(l) else {
+                    return Ok(false);
+                };
+                for h in 0..maps {
+                    let map = at + (h * n * n) as u64 * es;
+                    for &(s, len) in &runs {
+                        let nb = len * n * es as usize;
+                        file.read_exact_at(&mut bytes[w..w + nb], map + (s * n) as u64 * es)
+                            .map_err(|e| fail(entry / plan.chunk_steps, e))?;
+                        w += nb;
+                    }
+                }
+            }
             return Ok(true);
         }
+        if plan.parts > 1 {
+            return self.read_parts(path, &plan, &steps, &rows, out);
+        }
         // Whole steps per chunk, unfiltered: the rows' bytes straight from the file.
-        let k = entry / plan.chunk_steps;
-        let loc = plan.chunks[k];
-        let es = plan.elem.size() as u64;
-        let (Some(file), true) = (&plan.file, plan.unfiltered(k)) else {
+        let Some(at) = raw_at(rows.start) else {
             return Ok(false);
         };
-        if loc.size != (plan.chunk_steps * plan.step_elems) as u64 * es {
+        file.read_exact_at(T::bytes_mut(out), at)
+            .map_err(|e| fail(entry / plan.chunk_steps, e))?;
+        Ok(true)
+    }
+
+    /// Layers `rows` of entry `steps.start`, a part (chunk) per layer or few, read and decoded;
+    /// `false` for layers that cut a chunk.
+    fn read_parts<T: Decoded>(
+        &self,
+        path: &str,
+        plan: &DirectPlan,
+        steps: &std::ops::Range<usize>,
+        rows: &std::ops::Range<usize>,
+        out: &mut [T],
+    ) -> Result<bool, EpisodeError> {
+        let pr = plan.part_rows;
+        let all = plan.step_shape.first().copied().unwrap_or(0);
+        if rows.start % pr != 0 || (rows.end % pr != 0 && rows.end != all) {
             return Ok(false);
         }
-        let within =
-            ((entry - k * plan.chunk_steps) * plan.step_elems + rows.start * row_elems) as u64 * es;
-        use std::os::unix::fs::FileExt;
-        file.read_exact_at(T::bytes_mut(out), loc.addr + within)
-            .map_err(|e| EpisodeError::Hdf5 {
-                path: self.path.clone(),
-                what: format!(
-                    "reading dataset '{path}' (the chunk of steps {}..{})",
-                    k * plan.chunk_steps,
-                    ((k + 1) * plan.chunk_steps).min(plan.steps)
-                ),
-                message: format!(
-                    "its stored bytes could not be read ({e}): is the file truncated?"
-                ),
-            })?;
+        let first = steps.start * plan.parts;
+        let range = first + rows.start / pr..first + rows.end.div_ceil(pr);
+        let runs = plan.runs_in(range, steps);
+        self.read_runs(path, plan, steps, &runs, out, 1)?;
         Ok(true)
     }
 
@@ -1694,7 +1773,7 @@ impl Tree for H5Tree {
         }
     }
 
-    fn row_reads(&self, path: &str) -> Result<Option<(Elem, usize)>, EpisodeError> {
+    fn row_reads(&self, path: &str) -> Result<Option<RowReads>, EpisodeError> {
         self.row_reads_of(path)
     }
 
@@ -1703,12 +1782,13 @@ impl Tree for H5Tree {
         path: &str,
         entry: usize,
         rows: std::ops::Range<usize>,
+        tokens: Option<&[usize]>,
         out: Out<'_>,
     ) -> Result<bool, EpisodeError> {
         match out {
-            Out::F16(o) => self.read_rows_direct(path, entry, rows, o),
-            Out::F32(o) => self.read_rows_direct(path, entry, rows, o),
-            Out::F64(o) => self.read_rows_direct(path, entry, rows, o),
+            Out::F16(o) => self.read_rows_direct(path, entry, rows, tokens, o),
+            Out::F32(o) => self.read_rows_direct(path, entry, rows, tokens, o),
+            Out::F64(o) => self.read_rows_direct(path, entry, rows, tokens, o),
         }
     }
 

@@ -55,7 +55,8 @@ pub use open::{open, open_one, split_address, stamp, Stamp};
 pub use sniff::{sniff, FileKind};
 pub use source::{read_steps_each, Source};
 pub use step::{
-    pack_layers, BlockData, Floats, StepAttn, StepBlock, StepLayers, StepRef, StepTensors,
+    pack_cols, pack_layers, BlockData, Floats, StepAttn, StepBlock, StepLayers, StepRef,
+    StepTensors,
 };
 
 /// One episode: what it is, from metadata only, and a source for the rest.

@@ -370,6 +370,8 @@ pub struct StepLayers {
     /// The tokens the step has, where some are absent (`token_mask`): relevancy is computed
     /// over these, as for a block ([`StepBlock::cut_present`]).
     pub present: Option<Vec<usize>>,
+    /// Whether [`StepLayers::read`] reads only the present tokens' rows of each map.
+    pub(super) token_rows: bool,
 }
 
 impl StepLayers {
@@ -378,23 +380,45 @@ impl StepLayers {
         self.grad.is_some()
     }
 
-    /// Layers `layers` (`[len, H, N, N]` each, `len·H·N²` values) of the attention and, where
-    /// one is read, the gradient. `Ok(false)`: this part cannot be read on its own; read the
-    /// step whole.
+    /// Whether [`StepLayers::read`] gives the present tokens' rows only (`[len, H, m, N]`):
+    /// the columns are left to cut ([`pack_cols`]).
+    pub fn rows_cut(&self) -> bool {
+        self.token_rows && self.present.is_some()
+    }
+
+    /// The values one read of `layers` gives: `len·H·N²`, or `len·H·m·N` where
+    /// [`StepLayers::rows_cut`].
+    pub fn read_len(&self, layers: usize) -> usize {
+        let [_, h, n, _] = self.shape;
+        let rows = match (&self.present, self.token_rows) {
+            (Some(idx), true) => idx.len(),
+            _ => n,
+        };
+        layers * h * rows * n
+    }
+
+    /// Layers `layers` of the attention and, where one is read, the gradient, each
+    /// [`StepLayers::read_len`] values. `Ok(false)`: this part cannot be read on its own; read
+    /// the step whole.
     pub fn read(
         &self,
         layers: std::ops::Range<usize>,
         attn: Out<'_>,
         grad: Option<Out<'_>>,
     ) -> Result<bool, EpisodeError> {
+        let tokens = if self.token_rows {
+            self.present.as_deref()
+        } else {
+            None
+        };
         if !self
             .tree
-            .read_rows(&self.attn, self.entry, layers.clone(), attn)?
+            .read_rows(&self.attn, self.entry, layers.clone(), tokens, attn)?
         {
             return Ok(false);
         }
         match (&self.grad, grad) {
-            (Some(p), Some(g)) => self.tree.read_rows(p, self.entry, layers, g),
+            (Some(p), Some(g)) => self.tree.read_rows(p, self.entry, layers, tokens, g),
             (None, None) => Ok(true),
             _ => Ok(false),
         }
@@ -415,4 +439,26 @@ impl StepLayers {
 /// `idx`, in place: `[len, H, m, m]` at the start of `v`.
 pub fn pack_layers<T: Copy>(v: &mut [T], layers: usize, heads: usize, n: usize, idx: &[usize]) {
     pack(v, &[layers, heads, n, n], idx);
+}
+
+/// The columns `idx` of each of `maps` maps of `m` rows and `n` columns (`[maps, m, n]`, the
+/// rows cut already), packed in place at the start of `v`: `[maps, m, m]`, each value moved to
+/// an index at or before its own, in increasing order.
+pub fn pack_cols<T: Copy>(v: &mut [T], maps: usize, m: usize, n: usize, idx: &[usize]) {
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    for &c in idx {
+        match runs.last_mut() {
+            Some((s, len)) if *s + *len == c => *len += 1,
+            _ => runs.push((c, 1)),
+        }
+    }
+    let mut w = 0;
+    for r in 0..maps * m {
+        let row = r * n;
+        for &(c, len) in &runs {
+            v.copy_within(row + c..row + c + len, w);
+            w += len;
+        }
+    }
+    debug_assert_eq!(w, maps * m * idx.len());
 }

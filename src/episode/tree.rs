@@ -194,26 +194,27 @@ pub trait Tree: Send + Sync + std::fmt::Debug {
         }
         Ok((Floats::F64(data), shape))
     }
-    /// Of a float dataset whose steps this tree reads in parts: its element type and how many
-    /// rows of its second axis (layers) one read of part of a step best takes (a chunk's, or
-    /// enough for a few MB). `None`: the tree reads whole steps only ([`Tree::read_floats`]).
-    fn row_reads(&self, path: &str) -> Result<Option<(Elem, usize)>, EpisodeError> {
+    /// Of a float dataset whose steps this tree reads in parts ([`Tree::read_rows`]): how.
+    /// `None`: the tree reads whole steps only ([`Tree::read_floats`]).
+    fn row_reads(&self, path: &str) -> Result<Option<RowReads>, EpisodeError> {
         let _ = path;
         Ok(None)
     }
     /// Rows `rows` of the second axis (a run of layers) of entry `entry` of a float dataset,
-    /// in the file's width, into `out` (exactly their values; of the type
-    /// [`Tree::row_reads`] gives). `Ok(false)`: this part cannot be read on its own (a chunk
-    /// stored otherwise than the others, rows that cut a chunk): the caller reads the step
-    /// whole.
+    /// in the file's width, into `out` (of the type [`Tree::row_reads`] gives). With `tokens`
+    /// (where [`RowReads::token_rows`] says so), only those rows of each `[N, N]` map, packed:
+    /// each map `[k, N]`; else every value. `Ok(false)`: this part cannot be read on its own (a
+    /// chunk stored otherwise than the others, rows that cut a chunk): the caller reads the
+    /// step whole.
     fn read_rows(
         &self,
         path: &str,
         entry: usize,
         rows: std::ops::Range<usize>,
+        tokens: Option<&[usize]>,
         out: Out<'_>,
     ) -> Result<bool, EpisodeError> {
-        let _ = (path, entry, rows, out);
+        let _ = (path, entry, rows, tokens, out);
         Ok(false)
     }
     /// Closes what the tree holds open until the next read.
@@ -255,6 +256,17 @@ pub trait Tree: Send + Sync + std::fmt::Debug {
     fn cut(&self) -> Option<(u64, u64)> {
         None
     }
+}
+
+/// How a tree reads parts of the steps of a dataset ([`Tree::row_reads`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RowReads {
+    /// The element type the values are read in.
+    pub elem: Elem,
+    /// Rows of the second axis (layers) one read best takes: a chunk's, or enough for a few MB.
+    pub unit: usize,
+    /// Whether a read can take some rows of each map alone (unfiltered chunks, read by `pread`).
+    pub token_rows: bool,
 }
 
 /// How an HDF5 file had to be opened (FORMAT.md, "Recordings that stopped").

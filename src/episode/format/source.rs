@@ -4,7 +4,7 @@
 use ndarray::{Array2, Array4, ArrayD, Axis, Ix4};
 use std::sync::Arc;
 
-use crate::episode::tree::{join, Node, Sel, Tree};
+use crate::episode::tree::{join, Node, RowReads, Sel, Tree};
 use crate::episode::{
     read_steps_each, BlockData, Camera, EpisodeError, Floats, Frame, Layout, Origin, Precomputed,
     Series, SeriesInfo, Source, SpatialMap, StepAttn, StepBlock, StepLayers, StepTensors,
@@ -239,17 +239,22 @@ impl Source for FormatSource {
                 Node::Dataset { shape: s, .. } if s.len() == 5 && s[1..] == shape => {}
                 _ => return Ok(None),
             }
-            let Some((elem, u)) = tree.row_reads(p)? else {
+            let Some(how) = tree.row_reads(p)? else {
                 return Ok(None);
             };
             match unit {
-                None => unit = Some((elem, u)),
+                None => unit = Some(how),
                 // Both tensors in one width and cut alike, or the whole-step way.
-                Some(seen) if seen == (elem, u) => {}
+                Some(seen) if seen == how => {}
                 Some(_) => return Ok(None),
             }
         }
-        let Some((elem, unit)) = unit else {
+        let Some(RowReads {
+            elem,
+            unit,
+            token_rows,
+        }) = unit
+        else {
             return Ok(None);
         };
         let present = self.present(step).map(|mut idx| {
@@ -266,6 +271,7 @@ impl Source for FormatSource {
             elem,
             unit,
             present,
+            token_rows,
         }))
     }
 
