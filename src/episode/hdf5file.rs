@@ -1206,7 +1206,7 @@ impl H5Tree {
     ) -> Result<bool, EpisodeError> {
         let pr = plan.part_rows;
         let all = plan.step_shape.first().copied().unwrap_or(0);
-        if rows.start % pr != 0 || (rows.end % pr != 0 && rows.end != all) {
+        if !rows.start.is_multiple_of(pr) || (!rows.end.is_multiple_of(pr) && rows.end != all) {
             return Ok(false);
         }
         let first = steps.start * plan.parts;
