@@ -246,9 +246,10 @@ fn check_streamed(ep: &Episode) -> usize {
                         continue;
                     }
                 };
-                let got = analysis::streamed_row(ep, s, target, &p, ro)
-                    .unwrap_or_else(|| panic!("{}: step {s} {p:?}: not streamed", ep.address))
-                    .unwrap();
+                let Some(got) = analysis::streamed_row(ep, s, target, &p, ro) else {
+                    panic!("{}: step {s} {p:?}: not streamed", ep.address)
+                };
+                let got = got.unwrap();
                 let b =
                     |r: &ndarray::Array1<f64>| r.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                 assert_eq!(b(&got), b(&want), "{}: step {s} {p:?} {target}", ep.address);
