@@ -71,6 +71,14 @@ if [ "$need_apt" = 1 ]; then
   apt-get update -q
   apt-get install -y -q --no-install-recommends python3-torch python3-torchvision python3-h5py python3-venv python3-pytest
 fi
+# Debian's torch and NumPy multiply through the system's libblas.so.3, which --no-install-recommends  not in the stamp
+# leaves as netlib's reference BLAS: 15x slower than OpenBLAS here (attnscope_recorder/faith/blas.py).  not in the stamp
+# The serial OpenBLAS (one thread, as the tests run). No venv changes: the stamp leaves these lines out.  not in the stamp
+if ! dpkg-query -W -f='${Status}' libopenblas0-serial 2>/dev/null | grep -q "install ok installed"; then  # not in the stamp
+  echo "ci.sh: installing libopenblas0-serial ..." >&2  # not in the stamp
+  export DEBIAN_FRONTEND=noninteractive  # not in the stamp
+  apt-get install -y -q --no-install-recommends libopenblas0-serial || { apt-get update -q && apt-get install -y -q --no-install-recommends libopenblas0-serial; }  # not in the stamp
+fi  # not in the stamp
 
 stamp="$VENV/.attnscope-recorder-$STAMP_ID"
 if [ ! -x "$VENV/bin/python" ] || [ ! -f "$stamp" ]; then
