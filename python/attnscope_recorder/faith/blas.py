@@ -21,10 +21,13 @@ _OPTIMISED = ("openblas_get_config", "bli_info_get_version_str", "MKL_Get_Versio
 def mapped_libblas(maps: Optional[Iterable[str]] = None) -> Optional[str]:
     """The resolved path of the libblas.so* this process has mapped (/proc/self/maps), or None
     (none mapped, or no /proc)."""
-    try:
-        lines = list(maps) if maps is not None else open("/proc/self/maps").read().splitlines()
-    except OSError:
-        return None
+    if maps is None:
+        try:
+            with open("/proc/self/maps") as fh:
+                maps = fh.read().splitlines()
+        except OSError:
+            return None
+    lines = list(maps)
     for line in lines:
         parts = line.split()
         if len(parts) >= 6 and os.path.basename(parts[-1]).startswith("libblas.so"):
