@@ -911,12 +911,13 @@ def main(argv: Optional[List[str]] = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    # The adapter first: a usage error (exit 2) is the first line on stderr, before any note of the BLAS.
+    make = adapter(args.policy)
     from .faith import blas
 
     slow = blas.warning()
     if slow and not args.study_only:
         print(f"faithfulness: {slow}", file=sys.stderr)
-    make = adapter(args.policy)
     rc = 0
     results = {}
     for i, p in enumerate([] if args.study_only else eps):
