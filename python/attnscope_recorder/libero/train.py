@@ -9,7 +9,8 @@ sample conditioned on the all-MiniLM-L6-v2 embedding of its file's `language_ins
 the rollouts feed them), proprio = `obs/joint_states` + `obs/gripper_states` (9 values, raw, as
 the rollouts feed them). The target at step t is the chunk of the demo's next 10 actions
 (`actions[t:t+10]`, the last action repeated past the end); the loss is the mean squared error
-over the chunk. Images get a random shift (pad 4, random crop: DrQ's augmentation, as BAKU).
+over the chunk. Images get a random shift (pad 4, random crop: DrQ's augmentation, as BAKU);
+`--proprio-noise STD` adds Gaussian noise to the training batches' (standardised) proprio.
 AdamW, lr `--lr` with a linear warm-up over 100 steps and a cosine decay to a tenth over
 `--steps`; gradients clipped to norm 1.
 
@@ -232,6 +233,9 @@ def main(argv=None) -> int:
     ap.add_argument("--pad", type=int, default=4, help="random-shift augmentation (0: none)")
     ap.add_argument("--proprio-norm", action=argparse.BooleanOptionalAction, default=True,
                     help="train on proprio standardised by the data's mean and std (folded into the saved policy)")
+    ap.add_argument("--proprio-noise", type=float, default=0.0, metavar="STD",
+                    help="Gaussian noise of this std added to the training batches' proprio (in standardised units "
+                         "with --proprio-norm), so the policy cannot place the arm from proprio alone (0: none)")
     ap.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=False,
                     help="convolutions in channels-last memory format (measured here: no faster)")
     ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=False,
@@ -291,6 +295,8 @@ def main(argv=None) -> int:
     if args.init_from and not os.path.exists(state_path) and not os.path.isfile(args.init_from):
         raise DemoError(f"--init-from {args.init_from}: no such file")
     run_args = {k: v for k, v in vars(args).items() if k not in RESUMABLE_ARGS}
+    if not args.proprio_noise:  # absent when off: runs of before the option resume
+        run_args.pop("proprio_noise")
     run_args["demos"] = [os.path.abspath(p) for p in paths]
     run_args["data"] = fingerprint(paths)
     run_args["init_from"] = os.path.abspath(args.init_from) if args.init_from else None
@@ -402,7 +408,8 @@ def main(argv=None) -> int:
             "per_task": per_task,
             "steps": step, "planned_steps": args.steps, "epochs": round(step * args.batch / n, 2),
             "batch": args.batch, "lr": args.lr, "weight_decay": args.weight_decay, "warmup": args.warmup,
-            "schedule": segments, "lineage": lineage, "seed": args.seed, "augment": f"random shift {args.pad}" if args.pad else "none",
+            "schedule": segments, "lineage": lineage, "seed": args.seed, "augment": (f"random shift {args.pad}" if args.pad else "none")
+            + (f"; proprio + N(0, {args.proprio_noise}^2)" if args.proprio_noise else ""),
             "proprio_norm": ({"mean": [round(float(x), 5) for x in norm["mean"]],
                               "std": [round(float(x), 5) for x in norm["std"]],
                               "note": "folded into proprio_proj.0: the policy takes raw proprio"} if norm else None),
@@ -452,7 +459,10 @@ def main(argv=None) -> int:
         for g in opt.param_groups:
             g["lr"] = lr(step)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
-            out = policy(lang[task[idx]], img(av, idx), img(eh, idx), prop[idx])
+            pb = prop[idx]
+            if args.proprio_noise:
+                pb = pb + args.proprio_noise * torch.randn(pb.shape, generator=gen)
+            out = policy(lang[task[idx]], img(av, idx), img(eh, idx), pb)
         loss = torch.nn.functional.mse_loss(out["action_chunk"].float(), chunks[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
