@@ -215,3 +215,21 @@ def test_bf16_channels_last_trains(tmp_path):
     assert meta["precision"].startswith("bfloat16")
     assert all(v.dtype in (torch.float16, torch.float32, torch.int64) for v in
                torch.load(tmp_path / "a" / "policy.pt", map_location="cpu")["model"].values())
+
+
+def test_proprio_noise_changes_the_training_and_is_in_the_meta(tmp_path):
+    """`--proprio-noise STD`: the same run with noise on the batches' proprio ends with other
+    weights (the noise reaches the training), says so in the meta, and resumes to the step as a
+    run without it does; without the option the run's arguments are those of before it."""
+    _need_minilm()
+    # No image shift: the generator the noise draws from then serves nothing else.
+    plain = _run(tmp_path / "a", "--pad", "0", steps=3)
+    noisy = _run(tmp_path / "b", "--pad", "0", "--proprio-noise", "0.5", steps=3)
+    assert not torch.equal(plain["model"]["proprio_proj.0.weight"], noisy["model"]["proprio_proj.0.weight"])
+    assert "proprio_noise" not in plain["args"] and noisy["args"]["proprio_noise"] == 0.5
+    meta = torch.load(tmp_path / "b" / "policy.pt", map_location="cpu")["meta"]
+    assert meta["augment"] == "none; proprio + N(0, 0.5^2)"
+    _run(tmp_path / "c", "--pad", "0", "--proprio-noise", "0.5", "--until-step", "2", steps=3)
+    resumed = _run(tmp_path / "c", "--pad", "0", "--proprio-noise", "0.5", steps=3)
+    for k, v in noisy["model"].items():
+        assert torch.equal(v, resumed["model"][k]), f"{k} differs after resuming"
