@@ -233,3 +233,6 @@ def test_proprio_noise_changes_the_training_and_is_in_the_meta(tmp_path):
     resumed = _run(tmp_path / "c", "--pad", "0", "--proprio-noise", "0.5", steps=3)
     for k, v in noisy["model"].items():
         assert torch.equal(v, resumed["model"][k]), f"{k} differs after resuming"
+    from attnscope_recorder.libero import train
+
+    assert train.main(_args(tmp_path / "d", "--proprio-noise", "-1")) == 2

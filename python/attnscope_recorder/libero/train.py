@@ -253,6 +253,8 @@ def main(argv=None) -> int:
                     help="while this file exists the run saves its state and waits, the time not counted "
                          "(default: <out>/PAUSE)")
     args = ap.parse_args(argv)
+    if not (args.proprio_noise >= 0 and math.isfinite(args.proprio_noise)):
+        raise UsageError(f"--proprio-noise {args.proprio_noise}: expected a std >= 0")
     if args.schedule == "wsd" and not args.decay_start:
         args.decay_start = int(0.8 * args.steps)
     pause_file = args.pause_file or os.path.join(args.out, "PAUSE")
