@@ -3,6 +3,9 @@
 
 use std::process::Command;
 
+#[path = "common/python.rs"]
+mod python;
+
 fn run(args: &[&str]) -> (Option<i32>, String, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_attnscope"))
         .args(args)
@@ -216,4 +219,58 @@ fn a_file_is_reported_by_its_name_and_its_bytes() {
     let (code, _, err) = run(&["info", &cut]);
     assert_eq!(code, Some(1));
     assert!(err.contains("pickle") && !err.contains("HDF5"), "{err}");
+}
+
+/// A reduced recording's readouts other than the main one are read and checked when a command
+/// first asks for them (a π0 file has 49): the main readout's commands do not read them, and a
+/// readout whose dataset breaks the format is refused when asked for, naming the dataset.
+#[test]
+fn a_broken_extra_readout_is_refused_when_asked_for_naming_its_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let sample = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(
+        "samples/untrained-pi0_shaped-libero_90-task30-KITCHEN_SCENE5_put_the_black_bowl_on_the_plate-ep0.h5",
+    );
+    let p = dir.path().join("pi0.h5");
+    std::fs::copy(&sample, &p).unwrap();
+    let script = r#"
+import sys, h5py, numpy as np
+with h5py.File(sys.argv[1], "r+") as f:
+    f["steps/reduced/readout/830/action/chefer_mean"].attrs["index"] = np.array([99], dtype=np.int64)
+"#;
+    let st = Command::new(python::python())
+        .args(["-c", script])
+        .arg(&p)
+        .status()
+        .expect("run python");
+    assert!(st.success());
+    let f = p.to_str().unwrap();
+    // The machine's own memory limit (a π0 step is more than `run`'s fixed 1 GB).
+    let run = |args: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_attnscope"))
+            .args(args)
+            .output()
+            .expect("run attnscope");
+        (
+            o.status.code(),
+            String::from_utf8_lossy(&o.stdout).into_owned(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    // The main readout's numbers, and another readout's, as before.
+    let (code, out, err) = run(&["summary", f, "--format", "json"]);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(out.contains("\"groups\""), "{out}");
+    let (code, _, err) = run(&["relevancy", f, "--readout", "831", "--json"]);
+    assert_eq!(code, Some(0), "{err}");
+    // The broken one: refused, naming the dataset and what is wrong.
+    let (code, _, err) = run(&["relevancy", f, "--readout", "830", "--json"]);
+    assert_ne!(code, Some(0));
+    assert!(
+        err.contains("attr 'index' of 'steps/reduced/readout/830/action/chefer_mean'")
+            && err.contains("[99]"),
+        "{err}"
+    );
+    // `info` names it too where it lists that readout's families, and opens the file.
+    let (code, _, err) = run(&["info", f]);
+    assert_eq!(code, Some(0), "{err}");
 }

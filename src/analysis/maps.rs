@@ -69,6 +69,11 @@ pub fn step_maps(
     }
     // A reduced recording's rows, where it holds them (the rows only: a full matrix needs the
     // step's tensors).
+    if !full {
+        if let Some(Err(e)) = super::reduced::reduced_family(ep, target, params, &ro) {
+            return Err(e);
+        }
+    }
     if !full && super::reduced::reduced_family(ep, target, params, &ro).is_some() {
         return reduced_maps(ep, target, params, steps, &ro, n_declared, &mut progress);
     }

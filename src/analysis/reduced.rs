@@ -17,22 +17,26 @@ pub const REFUSED: &str =
     "the recorder's reduction refused this step (a NaN or Inf in its attention or gradient)";
 
 /// The family and row index of the file that hold the rows of `params`, `target` and `readout`:
-/// `None` where the file has no reduced rows, or not these.
+/// `None` where the file has no reduced rows, or not these; an error where the readout's
+/// datasets, read now for the first time, are not as FORMAT.md says.
 pub fn reduced_family<'e>(
     ep: &'e Episode,
     target: &str,
     params: &Params,
     readout: &Readout,
-) -> Option<(&'e ReducedRows, usize)> {
+) -> Option<Result<(&'e ReducedRows, usize), AnalysisError>> {
     let r = ep.reduced.as_ref()?;
     if ep.decoder_tokens.is_some() {
         return None;
     }
     let (key, index) = RowKey::of(params, r.layers)?.ok()?;
     let t = key.needs_grad().then_some(target);
-    let rows = r.rows_of(readout.index, t, key.name())?;
+    let rows = match r.rows_of(readout.index, t, key.name()) {
+        Ok(rows) => rows?,
+        Err(e) => return Some(Err(e.into())),
+    };
     let k = rows.index.iter().position(|&i| i == index)?;
-    Some((rows, k))
+    Some(Ok((rows, k)))
 }
 
 /// Rows `[T, N]` and the steps without one, with the reason.
@@ -47,8 +51,10 @@ pub fn reduced_rows(
     params: &Params,
     readout: &Readout,
 ) -> Option<Result<Rows, AnalysisError>> {
-    let (family, k) = reduced_family(ep, target, params, readout)?;
-    Some(read_rows(ep, family, k, readout))
+    Some(
+        reduced_family(ep, target, params, readout)?
+            .and_then(|(f, k)| read_rows(ep, f, k, readout)),
+    )
 }
 
 fn read_rows(
@@ -105,7 +111,10 @@ pub fn reduced_row(
     params: &Params,
     readout: &Readout,
 ) -> Option<Result<ndarray::Array1<f64>, AnalysisError>> {
-    let (family, k) = reduced_family(ep, target, params, readout)?;
+    let (family, k) = match reduced_family(ep, target, params, readout)? {
+        Ok(x) => x,
+        Err(e) => return Some(Err(e)),
+    };
     let path = family
         .path
         .strip_prefix("steps/reduced/")
@@ -137,8 +146,12 @@ pub fn held(ep: &Episode, readout: usize) -> String {
     let Some(r) = &ep.reduced else {
         return "none".into();
     };
+    let families = match r.families(readout) {
+        Ok(f) => f,
+        Err(e) => return format!("none readable ({e})"),
+    };
     let mut out: Vec<String> = Vec::new();
-    for f in r.rows.iter().filter(|f| f.readout == readout) {
+    for f in families {
         let what = if f.by_layer { "layer" } else { "start layer" };
         let idx = match (f.index.first(), f.index.last()) {
             (Some(a), Some(b)) if f.index.len() > 1 => format!("{what}s {a}..{b}"),

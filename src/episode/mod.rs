@@ -47,9 +47,9 @@ pub use error::EpisodeError;
 /// The faithfulness group's reader (FORMAT.md `/faithfulness`): its metadata and one selection's arrays.
 pub use format::faithfulness as faithgroup;
 pub use model::{
-    Camera, DecoderTokens, FaithAxis, FaithMeans, FaithSel, Faithfulness, Frame, Kind, LayerTokens,
-    Layout, MetaValue, Modality, Origin, Precomputed, Reduced, ReducedRows, Series, SeriesInfo,
-    SpatialMap, Target, Tokens,
+    Camera, DecoderTokens, ExtraReadouts, FaithAxis, FaithMeans, FaithSel, Faithfulness, Frame,
+    Kind, LayerTokens, Layout, LoadReadout, MetaValue, Modality, Origin, Precomputed, ReadoutRows,
+    Reduced, ReducedRows, Series, SeriesInfo, SpatialMap, Target, Tokens,
 };
 pub use open::{open, open_one, split_address, stamp, Stamp};
 pub use sniff::{sniff, FileKind};

@@ -1,7 +1,11 @@
 //! The data model: what an episode is (its kind, metadata, tokens, layout, targets, cameras,
 //! series), and the maps and evaluations a file may hold beside the attention.
 
+use std::sync::Arc;
+
 use ndarray::{Array2, Array3, ArrayD};
+
+use super::EpisodeError;
 
 /// What kind of file an episode came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -455,8 +459,11 @@ impl Faithfulness {
 }
 
 /// A reduced recording's rows and statistics (FORMAT.md `steps/reduced`): what the recorder kept
-/// of each step where the full tensors are too large to keep.
-#[derive(Debug, Clone, PartialEq, Default)]
+/// of each step where the full tensors are too large to keep. The main readout's families are
+/// read and checked when the file is opened; another readout's when first asked for
+/// ([`Reduced::families`]): a π0 recording holds 4 families for each of 49 extra readouts, and
+/// most commands read none of them.
+#[derive(Debug, Clone, Default)]
 pub struct Reduced {
     /// The main readout (every family at every index), and every readout with rows.
     pub readout: usize,
@@ -469,12 +476,88 @@ pub struct Reduced {
     pub dtype: String,
     /// The `attnscope_core` version that computed them.
     pub core: Option<String>,
-    /// Every family of rows the file holds.
+    /// The main readout's families of rows.
     pub rows: Vec<ReducedRows>,
-    /// The readouts whose attention rows (`readout/<i>/attention`, [T, L, H, N]) it holds.
-    pub attention: Vec<usize>,
+    /// Whether it holds the main readout's attention row (`readout/<i>/attention`, [T, L, H, N]).
+    pub attention: bool,
     /// Whether it holds the received attention (`received`, [T, L, N]).
     pub received: bool,
+    /// The other readouts' families, read and checked when first asked for.
+    pub extra: Arc<ExtraReadouts>,
+}
+
+impl PartialEq for Reduced {
+    fn eq(&self, o: &Self) -> bool {
+        (
+            self.readout,
+            &self.readouts,
+            self.layers,
+            self.heads,
+            &self.targets,
+            &self.dtype,
+            &self.core,
+            &self.rows,
+            self.attention,
+            self.received,
+        ) == (
+            o.readout,
+            &o.readouts,
+            o.layers,
+            o.heads,
+            &o.targets,
+            &o.dtype,
+            &o.core,
+            &o.rows,
+            o.attention,
+            o.received,
+        )
+    }
+}
+
+/// What one readout of a reduced recording holds: its families and whether its attention row.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ReadoutRows {
+    pub rows: Vec<ReducedRows>,
+    pub attention: bool,
+}
+
+/// Reads and checks a readout's part of `steps/reduced` (the format's reader implements it).
+pub trait LoadReadout: Send + Sync + std::fmt::Debug {
+    fn load(&self, readout: usize) -> Result<ReadoutRows, EpisodeError>;
+}
+
+/// The readouts other than the main one, each read (and its sizes checked) once, when first
+/// asked for. A readout whose datasets are wrong gives the error naming the dataset each time
+/// it is asked for.
+#[derive(Debug, Default)]
+pub struct ExtraReadouts {
+    loader: Option<Arc<dyn LoadReadout>>,
+    cells: Vec<(usize, std::sync::OnceLock<ReadoutRows>)>,
+}
+
+impl ExtraReadouts {
+    pub fn new(loader: Arc<dyn LoadReadout>, readouts: &[usize]) -> ExtraReadouts {
+        ExtraReadouts {
+            loader: Some(loader),
+            cells: readouts
+                .iter()
+                .map(|&r| (r, std::sync::OnceLock::new()))
+                .collect(),
+        }
+    }
+
+    /// What `readout` holds; `None` where it is not one of these readouts.
+    pub fn get(&self, readout: usize) -> Option<Result<&ReadoutRows, EpisodeError>> {
+        let (_, cell) = self.cells.iter().find(|(r, _)| *r == readout)?;
+        if let Some(held) = cell.get() {
+            return Some(Ok(held));
+        }
+        let loader = self.loader.as_ref()?;
+        Some(loader.load(readout).map(|held| {
+            let _ = cell.set(held);
+            cell.get().expect("set just now")
+        }))
+    }
 }
 
 /// One family's rows of one readout (`steps/reduced/readout/<i>[/<target>]/<key>`, [T, K, N]).
@@ -493,13 +576,42 @@ pub struct ReducedRows {
 }
 
 impl Reduced {
+    /// The families of `readout` (none where the file holds no rows for it): the main
+    /// readout's, or another's, read and checked now if not before (an error names the
+    /// dataset that is wrong).
+    pub fn families(&self, readout: usize) -> Result<&[ReducedRows], EpisodeError> {
+        if readout == self.readout {
+            return Ok(&self.rows);
+        }
+        match self.extra.get(readout) {
+            Some(held) => held.map(|h| h.rows.as_slice()),
+            None => Ok(&[]),
+        }
+    }
+
+    /// Whether the file holds `readout`'s attention row at every layer and head.
+    pub fn has_attention(&self, readout: usize) -> Result<bool, EpisodeError> {
+        if readout == self.readout {
+            return Ok(self.attention);
+        }
+        match self.extra.get(readout) {
+            Some(held) => held.map(|h| h.attention),
+            None => Ok(false),
+        }
+    }
+
     /// The family `key` of `readout` (and `target`, for a gradient family), if the file holds it.
-    pub fn rows_of(&self, readout: usize, target: Option<&str>, key: &str) -> Option<&ReducedRows> {
-        self.rows.iter().find(|r| {
+    pub fn rows_of(
+        &self,
+        readout: usize,
+        target: Option<&str>,
+        key: &str,
+    ) -> Result<Option<&ReducedRows>, EpisodeError> {
+        Ok(self.families(readout)?.iter().find(|r| {
             r.readout == readout
                 && r.key == key
                 && (r.target.is_none() || r.target.as_deref() == target)
-        })
+        }))
     }
 }
 

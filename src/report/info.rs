@@ -605,7 +605,11 @@ pub fn listing(eps: &[EpisodeInfo], files: usize, bytes: u64, unreadable: usize)
 fn reduced_words(ep: &Episode, r: &crate::episode::Reduced) -> String {
     let keys_of = |readout: usize| -> Vec<String> {
         let mut v: Vec<String> = Vec::new();
-        for f in r.rows.iter().filter(|f| f.readout == readout) {
+        let families = match r.families(readout) {
+            Ok(f) => f,
+            Err(e) => return vec![format!("none readable ({e})")],
+        };
+        for f in families {
             if !v.contains(&f.key) {
                 v.push(f.key.clone());
             }
@@ -646,7 +650,7 @@ fn reduced_words(ep: &Episode, r: &crate::episode::Reduced) -> String {
             keys_of(a).join(", ")
         ));
     }
-    if r.attention.contains(&r.readout) {
+    if r.attention {
         parts.push("the readout's attention row at every layer and head".into());
     }
     if r.received {

@@ -503,8 +503,10 @@ pub fn step_maps(ep: &Episode, step: usize) -> Result<StepMaps, String> {
 fn readout_rows_only(ep: &Episode, step: usize) -> Option<Result<StepMaps, String>> {
     let r = ep.reduced.as_ref()?;
     let ro = crate::analysis::readout(ep)?;
-    if !r.attention.contains(&ro.index) {
-        return None;
+    match r.has_attention(ro.index) {
+        Ok(true) => {}
+        Ok(false) => return None,
+        Err(e) => return Some(Err(e.to_string())),
     }
     let info = views::stacks(ep).into_iter().next()?;
     Some((|| {

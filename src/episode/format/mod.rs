@@ -118,7 +118,7 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
     let n = tokens.len();
     // A reduced recording (FORMAT.md `steps/reduced`) may keep no full tensors, or some steps'
     // (`steps/kept`): the steps are then its T, and the full tensors hold one entry per kept step.
-    let reduced = reduced::read_reduced(tr, n)?;
+    let reduced = reduced::read_reduced(&tree, n)?;
     let (layout, entries, decoder_tokens) = match (read_layout(tr, &tokens), &reduced) {
         (Ok((l, e, d)), _) => (l, Some(e), d),
         (Err(EpisodeError::Missing { .. }), Some((r, _))) => (reduced::layout_of(r, n), None, None),

@@ -2,8 +2,12 @@
 //! step where the full tensors are too large to keep, and which steps keep them all the same.
 //! Every size is checked here, against the tokens, the layers and the step axis.
 
+use std::sync::Arc;
+
 use crate::episode::tree::{join, Attr, Dtype, Node, Tree};
-use crate::episode::{EpisodeError, Layout, Reduced, ReducedRows};
+use crate::episode::{
+    EpisodeError, ExtraReadouts, Layout, LoadReadout, ReadoutRows, Reduced, ReducedRows,
+};
 
 use super::checks::{read_ints, require_float, shape_of};
 
@@ -73,6 +77,7 @@ fn strs(tree: &dyn Tree, path: &str, name: &str) -> Result<Vec<String>, EpisodeE
 }
 
 /// The steps' datasets' common first axis, checked as each is met.
+#[derive(Debug, Clone)]
 struct Axis {
     t: Option<(usize, String)>,
 }
@@ -172,9 +177,10 @@ fn family(
 /// `steps/reduced`, where the file has it: its rows and statistics, checked against the `n`
 /// tokens, and its steps (T).
 pub(super) fn read_reduced(
-    tree: &dyn Tree,
+    shared: &Arc<dyn Tree>,
     n: usize,
 ) -> Result<Option<(Reduced, usize)>, EpisodeError> {
+    let tree = shared.as_ref();
     match tree.node(GROUP)? {
         Node::Absent => return Ok(None),
         Node::Dataset { .. } => {
@@ -242,8 +248,6 @@ pub(super) fn read_reduced(
         .attr(GROUP, "core")?
         .and_then(|a| a.as_str().map(str::to_string));
     let mut axis = Axis { t: None };
-    let mut rows = Vec::new();
-    let mut attention = Vec::new();
     for &r in &readouts {
         let g = format!("{GROUP}/readout/{r}");
         if tree.node(&g)? != Node::Group {
@@ -252,41 +256,15 @@ pub(super) fn read_reduced(
                 format!("group '{g}' (readout {r}, listed in attr 'readouts' of '{GROUP}')"),
             ));
         }
-        for name in tree.members(&g)? {
-            let p = join(&g, &name);
-            match tree.node(&p)? {
-                Node::Dataset { .. } if name == "attention" => {
-                    dataset(
-                        tree,
-                        &p,
-                        &[Some(layers), Some(heads), Some(n)],
-                        &format!("[T, {layers}, {heads}, {n}] (L, H, N)"),
-                        &mut axis,
-                    )?;
-                    attention.push(r);
-                }
-                Node::Dataset { .. } => {
-                    rows.push(family(tree, &p, (r, None, &name), (layers, n), &mut axis)?)
-                }
-                Node::Group => {
-                    if !targets.contains(&name) {
-                        return Err(EpisodeError::invalid(
-                            tree.file(),
-                            format!("group '{p}'"),
-                            format!("a target listed in attr 'targets' of '{GROUP}' ({targets:?})"),
-                            format!("{name:?}"),
-                        ));
-                    }
-                    for key in tree.members(&p)? {
-                        let q = join(&p, &key);
-                        let id = (r, Some(name.as_str()), key.as_str());
-                        rows.push(family(tree, &q, id, (layers, n), &mut axis)?);
-                    }
-                }
-                Node::Absent => {}
-            }
-        }
     }
+    let sizes = Sizes {
+        layers,
+        heads,
+        n,
+        targets: targets.clone(),
+    };
+    // The main readout's datasets now; the others' when first asked for (`Reduced::families`).
+    let main = readout_rows(tree, &sizes, readout, &mut axis)?;
     let received_path = format!("{GROUP}/received");
     let received = shape_of(tree, &received_path)?.is_some();
     if received {
@@ -298,11 +276,23 @@ pub(super) fn read_reduced(
             &mut axis,
         )?;
     }
-    let Some((t, _)) = axis.t else {
+    let extra: Vec<usize> = readouts.iter().copied().filter(|&r| r != readout).collect();
+    if axis.t.is_none() {
+        // Nothing of the main readout's to give the steps: the other readouts say it.
+        for &r in &extra {
+            readout_rows(tree, &sizes, r, &mut axis)?;
+        }
+    }
+    let Some((t, _)) = axis.t.clone() else {
         return Err(EpisodeError::missing(
             tree.file(),
             format!("a dataset under '{GROUP}' (the group holds none)"),
         ));
+    };
+    let loader = Lazy {
+        tree: shared.clone(),
+        sizes,
+        axis,
     };
     Ok(Some((
         Reduced {
@@ -313,12 +303,93 @@ pub(super) fn read_reduced(
             targets,
             dtype,
             core,
-            rows,
-            attention,
+            rows: main.rows,
+            attention: main.attention,
             received,
+            extra: Arc::new(ExtraReadouts::new(Arc::new(loader), &extra)),
         },
         t,
     )))
+}
+
+/// What a readout's datasets are checked against: the group's layers, heads, tokens, targets.
+#[derive(Debug, Clone)]
+struct Sizes {
+    layers: usize,
+    heads: usize,
+    n: usize,
+    targets: Vec<String>,
+}
+
+/// One readout's group, `steps/reduced/readout/<r>`: its families and attention row, each
+/// dataset's size checked (its steps against `axis`).
+fn readout_rows(
+    tree: &dyn Tree,
+    sizes: &Sizes,
+    r: usize,
+    axis: &mut Axis,
+) -> Result<ReadoutRows, EpisodeError> {
+    let Sizes {
+        layers,
+        heads,
+        n,
+        targets,
+    } = sizes;
+    let (layers, heads, n) = (*layers, *heads, *n);
+    let g = format!("{GROUP}/readout/{r}");
+    let mut out = ReadoutRows::default();
+    for name in tree.members(&g)? {
+        let p = join(&g, &name);
+        match tree.node(&p)? {
+            Node::Dataset { .. } if name == "attention" => {
+                dataset(
+                    tree,
+                    &p,
+                    &[Some(layers), Some(heads), Some(n)],
+                    &format!("[T, {layers}, {heads}, {n}] (L, H, N)"),
+                    axis,
+                )?;
+                out.attention = true;
+            }
+            Node::Dataset { .. } => {
+                out.rows
+                    .push(family(tree, &p, (r, None, &name), (layers, n), axis)?)
+            }
+            Node::Group => {
+                if !targets.contains(&name) {
+                    return Err(EpisodeError::invalid(
+                        tree.file(),
+                        format!("group '{p}'"),
+                        format!("a target listed in attr 'targets' of '{GROUP}' ({targets:?})"),
+                        format!("{name:?}"),
+                    ));
+                }
+                for key in tree.members(&p)? {
+                    let q = join(&p, &key);
+                    let id = (r, Some(name.as_str()), key.as_str());
+                    out.rows.push(family(tree, &q, id, (layers, n), axis)?);
+                }
+            }
+            Node::Absent => {}
+        }
+    }
+    Ok(out)
+}
+
+/// The other readouts' groups, read when first asked for, checked as at open (their steps
+/// against those of the datasets read then).
+#[derive(Debug)]
+struct Lazy {
+    tree: Arc<dyn Tree>,
+    sizes: Sizes,
+    axis: Axis,
+}
+
+impl LoadReadout for Lazy {
+    fn load(&self, readout: usize) -> Result<ReadoutRows, EpisodeError> {
+        let mut axis = self.axis.clone();
+        readout_rows(self.tree.as_ref(), &self.sizes, readout, &mut axis)
+    }
 }
 
 /// `steps/kept`: the steps whose full tensors the file keeps (increasing, each below `t`), and
