@@ -1123,7 +1123,8 @@ fn the_inspector_picks_an_action_of_the_chunk_as_the_readout() {
     t.wait_until("the heatmap to say what the file holds", |p| {
         inner(p).contains(
             "its reduced rows do not hold target action · method chefer · heads mean for \
-             readout action[2] (they hold: none for this readout)",
+             readout action[2] (they hold: none for this readout; rows for 3 readouts: \
+             readout (43), action[0] (39), action[1] (40))",
         )
     });
     t.send(&["q"]);

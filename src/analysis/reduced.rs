@@ -168,8 +168,36 @@ pub fn held(ep: &Episode, readout: usize) -> String {
         }
     }
     if out.is_empty() {
-        "none for this readout".into()
+        format!("none for this readout; {}", readouts_held(ep, &r.readouts))
     } else {
         out.join(", ")
+    }
+}
+
+/// The readouts a reduced file holds rows for, in words: `rows for one readout only, readout
+/// (867)`, `rows for 3 readouts: readout (43), action[0] (39), action[1] (40)`, or, for many,
+/// `rows for 50 readouts: action[0] (817) and action[1] (818) to action[49] (866)`.
+fn readouts_held(ep: &Episode, readouts: &[usize]) -> String {
+    let labels = super::token_labels(ep);
+    let name = |i: usize| format!("{} ({i})", labels.get(i).cloned().unwrap_or_default());
+    match readouts {
+        [] => "rows for no readout".into(),
+        [one] => format!("rows for one readout only, {}", name(*one)),
+        few if few.len() <= 4 => format!(
+            "rows for {} readouts: {}",
+            few.len(),
+            few.iter().map(|&i| name(i)).collect::<Vec<_>>().join(", ")
+        ),
+        [first, rest @ ..] => {
+            let mut extra = rest.to_vec();
+            extra.sort_unstable();
+            format!(
+                "rows for {} readouts: {} and {} to {}",
+                readouts.len(),
+                name(*first),
+                name(extra[0]),
+                name(extra[extra.len() - 1])
+            )
+        }
     }
 }

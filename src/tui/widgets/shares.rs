@@ -182,14 +182,9 @@ pub fn draw(buf: &mut Buffer, area: Rect, theme: &Theme, v: &SharesProps) {
         return;
     }
     let Some(sh) = v.shares else {
-        put(
-            buf,
-            inner,
-            inner.x,
-            inner.y,
-            v.status.as_deref().unwrap_or("computing…"),
-            theme.warn(),
-        );
+        // Wrapped: a message of why there are no shares is said whole.
+        let status = v.status.as_deref().unwrap_or("computing…").to_string();
+        super::util::paragraph(buf, inner, &[(status, theme.warn())]);
         return;
     };
     let t = v.cursor.min(sh.values.nrows().saturating_sub(1));
