@@ -325,6 +325,60 @@ with h5py.File(sys.argv[1], "r+") as f:
     );
 }
 
+/// Through the binary: `relevancy` over every step, `summary` and the inspector's screen
+/// (`print`, its timelines computed) give the same output with every step read a run of layers
+/// at a time (`ATTNSCOPE_STREAM_STEP_VALUES=1`) as with each step read whole.
+#[test]
+fn the_commands_give_the_same_output_with_steps_read_a_layer_at_a_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let st = std::process::Command::new(python::python())
+        .arg(fixtures::path("make_layouts.py"))
+        .arg(dir.path())
+        .arg("--big")
+        .status()
+        .expect("run make_layouts.py --big");
+    assert!(st.success(), "make_layouts.py --big failed");
+    for name in ["f16_big_layer_chunks.h5", "f32_big_step_chunks_raw.h5"] {
+        let f = dir.path().join(name);
+        let f = f.to_str().unwrap();
+        let commands: [&[&str]; 4] = [
+            &["relevancy", f, "--json"],
+            &[
+                "relevancy",
+                f,
+                "--json",
+                "--method",
+                "rollout",
+                "--start-layer",
+                "1",
+            ],
+            &["summary", f, "--format", "json"],
+            &[
+                "print", f, "--width", "120", "--height", "40", "--color", "always",
+            ],
+        ];
+        for args in commands {
+            let run = |stream: bool| {
+                let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_attnscope"));
+                c.args(args).env("ATTNSCOPE_COLOR_DEPTH", "truecolor");
+                if stream {
+                    c.env("ATTNSCOPE_STREAM_STEP_VALUES", "1");
+                }
+                let o = c.output().unwrap();
+                assert!(
+                    o.status.success(),
+                    "{args:?}: {}",
+                    String::from_utf8_lossy(&o.stderr)
+                );
+                o.stdout
+            };
+            let (whole, streamed) = (run(false), run(true));
+            assert!(!whole.is_empty());
+            assert!(whole == streamed, "{name} {args:?}: the outputs differ");
+        }
+    }
+}
+
 fn open(p: &Path) -> Vec<Episode> {
     episode::open(&p.to_string_lossy()).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }

@@ -266,7 +266,19 @@ pub fn streams_steps(ep: &Episode, params: &Params) -> bool {
     };
     let grads = 1 + params.method.needs_grad() as usize;
     relevancy::stream::streams(params.method)
-        && layers * heads * n * n * grads >= STREAM_STEP_VALUES
+        && layers * heads * n * n * grads >= stream_step_values()
+}
+
+/// [`STREAM_STEP_VALUES`], or `ATTNSCOPE_STREAM_STEP_VALUES` where it is set (the tests run
+/// small steps the streamed way through the binary with it: the same numbers either way).
+fn stream_step_values() -> usize {
+    static V: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *V.get_or_init(|| {
+        std::env::var("ATTNSCOPE_STREAM_STEP_VALUES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(STREAM_STEP_VALUES)
+    })
 }
 
 /// The readout row of `step` from its layers read a run at a time (a reused buffer per run,

@@ -208,11 +208,8 @@ fn computed_timelines(
             held: super::reduced::held(ep, readout.index),
         });
     }
-    let rows = map_steps(
-        ep,
-        grads,
-        &steps,
-        |block, i| -> Vec<Result<Array1<f64>, String>> {
+    let per_block =
+        |block: &crate::episode::StepBlock, i: usize| -> Vec<Result<Array1<f64>, String>> {
             let row = |t| match block_row(block, i, t, params, &readout) {
                 Ok(r) => Ok(r),
                 Err(AnalysisError::Step { error, .. }) => Err(error.to_string()),
@@ -223,9 +220,48 @@ fn computed_timelines(
             } else {
                 vec![row(None)]
             }
-        },
-        progress,
-    )?;
+        };
+    let rows = if super::step::streams_steps(ep, params) {
+        // π0-size steps: each row read a run of layers at a time, never the step whole (the
+        // whole-step way for a step where that path does not apply).
+        let mut progress = progress;
+        let mut rows = Vec::with_capacity(steps.len());
+        let mut stopped = false;
+        for (k, &s) in steps.iter().enumerate() {
+            let names: Vec<&str> = if needs_grad {
+                targets.to_vec()
+            } else {
+                vec![""]
+            };
+            let mut per_target = Vec::with_capacity(names.len());
+            for t in names {
+                match super::step::streamed_row(ep, s, t, params, &readout) {
+                    Some(Ok(r)) => per_target.push(Ok(r)),
+                    Some(Err(AnalysisError::Step { error, .. })) => {
+                        per_target.push(Err(error.to_string()))
+                    }
+                    Some(Err(other)) => return Err(other),
+                    None => {
+                        per_target.clear();
+                        break;
+                    }
+                }
+            }
+            if per_target.is_empty() {
+                per_target = map_steps(ep, grads, &[s], per_block, |_, _| true)?
+                    .and_then(|mut v| v.pop())
+                    .expect("one step, never stopped");
+            }
+            rows.push(per_target);
+            if !progress(k + 1, steps.len()) {
+                stopped = true;
+                break;
+            }
+        }
+        (!stopped).then_some(rows)
+    } else {
+        map_steps(ep, grads, &steps, per_block, progress)?
+    };
     let Some(rows) = rows else {
         return Ok(None);
     };
