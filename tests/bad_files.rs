@@ -244,18 +244,8 @@ with h5py.File(sys.argv[1], "r+") as f:
         .expect("run python");
     assert!(st.success());
     let f = p.to_str().unwrap();
-    // The machine's own memory limit (a π0 step is more than `run`'s fixed 1 GB).
-    let run = |args: &[&str]| {
-        let o = Command::new(env!("CARGO_BIN_EXE_attnscope"))
-            .args(args)
-            .output()
-            .expect("run attnscope");
-        (
-            o.status.code(),
-            String::from_utf8_lossy(&o.stdout).into_owned(),
-            String::from_utf8_lossy(&o.stderr).into_owned(),
-        )
-    };
+    // `run`'s fixed 1 GB: less than one π0 step's full tensors, which this file does not hold
+    // (a reduced file without them opens under any limit its rows fit in).
     // The main readout's numbers, and another readout's, as before.
     let (code, out, err) = run(&["summary", f, "--format", "json"]);
     assert_eq!(code, Some(0), "{err}");

@@ -124,7 +124,11 @@ pub fn parse(tree: Arc<dyn Tree>, file_size: u64) -> Result<Episode, EpisodeErro
         (Err(EpisodeError::Missing { .. }), Some((r, _))) => (reduced::layout_of(r, n), None, None),
         (Err(e), _) => return Err(e),
     };
-    check_step_size(&file, &layout)?;
+    // One step's full tensors must fit in memory where the file holds them; a reduced file
+    // without them never reads a whole step (its rows are checked as they are read).
+    if entries.is_some() {
+        check_step_size(&file, &layout)?;
+    }
     let (t, kept, axis) = match (&reduced, entries) {
         (Some((r, t)), entries) => {
             if let Layout::SelfAttn { layers, heads, .. } = layout {
