@@ -159,15 +159,22 @@ fn check_timelines(ep: &Episode) {
     }
 }
 
-fn layouts() -> (tempfile::TempDir, Vec<PathBuf>) {
+/// tests/fixtures/make_layouts.py into a new directory, with `args` after it (`--big`: the
+/// steps of many layer chunks).
+fn make_layouts(args: &[&str]) -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
-    let script = fixtures::path("make_layouts.py");
     let st = std::process::Command::new(python::python())
-        .arg(&script)
+        .arg(fixtures::path("make_layouts.py"))
         .arg(dir.path())
+        .args(args)
         .status()
         .expect("run make_layouts.py");
-    assert!(st.success(), "make_layouts.py failed");
+    assert!(st.success(), "make_layouts.py {args:?} failed");
+    dir
+}
+
+fn layouts() -> (tempfile::TempDir, Vec<PathBuf>) {
+    let dir = make_layouts(&[]);
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir.path())
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -178,14 +185,7 @@ fn layouts() -> (tempfile::TempDir, Vec<PathBuf>) {
 
 #[test]
 fn steps_of_many_layer_chunks_read_on_several_threads_read_the_same() {
-    let dir = tempfile::tempdir().unwrap();
-    let st = std::process::Command::new(python::python())
-        .arg(fixtures::path("make_layouts.py"))
-        .arg(dir.path())
-        .arg("--big")
-        .status()
-        .expect("run make_layouts.py --big");
-    assert!(st.success(), "make_layouts.py --big failed");
+    let dir = make_layouts(&["--big"]);
     for name in ["f16_big_layer_chunks.h5", "f16_big_layer_chunks_gzip.h5"] {
         for ep in open(&dir.path().join(name)) {
             assert_eq!(check_blocks(&ep), 3 + 1 + 2 + 1 + 1, "{name}");
@@ -266,14 +266,7 @@ fn check_streamed(ep: &Episode) -> usize {
 
 #[test]
 fn readout_rows_read_a_run_of_layers_at_a_time_equal_the_whole_steps() {
-    let dir = tempfile::tempdir().unwrap();
-    let st = std::process::Command::new(python::python())
-        .arg(fixtures::path("make_layouts.py"))
-        .arg(dir.path())
-        .arg("--big")
-        .status()
-        .expect("run make_layouts.py --big");
-    assert!(st.success(), "make_layouts.py --big failed");
+    let dir = make_layouts(&["--big"]);
     let per_file = |masked: bool| (3 * 2 - masked as usize) * streamed_params().len();
     // A chunk of 3 layers (the last cut to 2) with a masked step; a layer per chunk, shuffled
     // and gzipped; a whole step per chunk, unfiltered, float16 (masked) and float32.
@@ -330,14 +323,7 @@ with h5py.File(sys.argv[1], "r+") as f:
 /// at a time (`ATTNSCOPE_STREAM_STEP_VALUES=1`) as with each step read whole.
 #[test]
 fn the_commands_give_the_same_output_with_steps_read_a_layer_at_a_time() {
-    let dir = tempfile::tempdir().unwrap();
-    let st = std::process::Command::new(python::python())
-        .arg(fixtures::path("make_layouts.py"))
-        .arg(dir.path())
-        .arg("--big")
-        .status()
-        .expect("run make_layouts.py --big");
-    assert!(st.success(), "make_layouts.py --big failed");
+    let dir = make_layouts(&["--big"]);
     for name in ["f16_big_layer_chunks.h5", "f32_big_step_chunks_raw.h5"] {
         let f = dir.path().join(name);
         let f = f.to_str().unwrap();

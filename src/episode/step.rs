@@ -297,12 +297,9 @@ impl StepBlock {
     }
 }
 
-/// The rows and columns `idx` (increasing) of every `[N, N]` map of one `[L, H, N, N]` step,
-/// packed in place at its start: each value moves to an index at or before its own, in
-/// increasing order, so nothing is overwritten before it is read.
-fn pack<T: Copy>(v: &mut [T], shape: &[usize; 4], idx: &[usize]) {
-    let (n, k) = (shape[2], idx.len());
-    // Runs of consecutive tokens (a camera's patches, the prompt's words): one move each.
+/// Runs of consecutive indices of `idx` (increasing), as (start, length): a camera's patches,
+/// the prompt's words, one move each.
+fn runs(idx: &[usize]) -> Vec<(usize, usize)> {
     let mut runs: Vec<(usize, usize)> = Vec::new();
     for &c in idx {
         match runs.last_mut() {
@@ -310,6 +307,15 @@ fn pack<T: Copy>(v: &mut [T], shape: &[usize; 4], idx: &[usize]) {
             _ => runs.push((c, 1)),
         }
     }
+    runs
+}
+
+/// The rows and columns `idx` (increasing) of every `[N, N]` map of one `[L, H, N, N]` step,
+/// packed in place at its start: each value moves to an index at or before its own, in
+/// increasing order, so nothing is overwritten before it is read.
+fn pack<T: Copy>(v: &mut [T], shape: &[usize; 4], idx: &[usize]) {
+    let (n, k) = (shape[2], idx.len());
+    let runs = runs(idx);
     let mut w = 0;
     for map in 0..shape[0] * shape[1] {
         let base = map * n * n;
@@ -445,13 +451,7 @@ pub fn pack_layers<T: Copy>(v: &mut [T], layers: usize, heads: usize, n: usize, 
 /// rows cut already), packed in place at the start of `v`: `[maps, m, m]`, each value moved to
 /// an index at or before its own, in increasing order.
 pub fn pack_cols<T: Copy>(v: &mut [T], maps: usize, m: usize, n: usize, idx: &[usize]) {
-    let mut runs: Vec<(usize, usize)> = Vec::new();
-    for &c in idx {
-        match runs.last_mut() {
-            Some((s, len)) if *s + *len == c => *len += 1,
-            _ => runs.push((c, 1)),
-        }
-    }
+    let runs = runs(idx);
     let mut w = 0;
     for r in 0..maps * m {
         let row = r * n;
