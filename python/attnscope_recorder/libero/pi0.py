@@ -17,8 +17,9 @@ saw them (upright, origin upper), so a patch (r, c) of a camera's grid lies over
 cell (r, c); the empty camera's frame is black.
 
 `--libero-python`: run LIBERO's env in that interpreter (`libero.remote`), the policy here: the
-policy wants torch 2 (PyPI's, with MKL: Debian's torch 1.13 does its matrix products with the
-reference BLAS, about ten times slower), LIBERO's venv has torch 1.13 and NumPy 1.
+policy wants torch 2 (PyPI's, with MKL: Debian's torch 1.13 multiplies on the system's BLAS,
+about ten times slower where that is netlib's reference BLAS; python/ci.sh installs OpenBLAS),
+LIBERO's venv has torch 1.13 and NumPy 1.
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
 """A LIBERO env in another Python interpreter: for a policy whose venv is not LIBERO's.
 
 LIBERO's stack pins NumPy 1 and runs on Debian's torch 1.13 (docs/LIBERO.md); a policy that
-needs torch 2 (its MKL matrix products are about ten times faster than Debian's reference BLAS
-here), or LeRobot's, runs in another venv. `remote_factory(python)` is an `env.EnvFactory` whose
-envs live in a child process of that interpreter (`python -m attnscope_recorder.libero.remote`,
+needs torch 2 (its MKL matrix products are about ten times faster than netlib's reference BLAS,
+which Debian's torch uses where no optimised BLAS is installed), or LeRobot's, runs in another
+venv. `remote_factory(python)` is an `env.EnvFactory` whose envs live in a child process of that
+interpreter (`python -m attnscope_recorder.libero.remote`,
 this package taken from the same checkout): the rollout calls `reset`, `seed`,
 `set_init_state`, `step`, `check_success` and `close` as on LIBERO's env, and the observations
 come back as NumPy arrays.
