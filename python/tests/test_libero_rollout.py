@@ -179,3 +179,25 @@ def test_command_line(tmp_path):
     p = _run("--tasks", "7", "999", "--out", str(out))
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert p.stderr.strip().splitlines()[-1] == "attnscope-rollout-libero: no task '999' in libero_90 (90 tasks)"
+
+
+def test_from_results_writes_the_meta_of_those_weights_only(tmp_path):
+    """`--from-results R --write-meta`: the success of R goes into the checkpoint's meta when R was
+    measured with its weights; results of other weights are refused, naming both fingerprints, and
+    the checkpoint is left as it was."""
+    ck, other = str(tmp_path / "policy.pt"), str(tmp_path / "other.pt")
+    baku.save(baku.build(seed=0, image_size=SIZE), ck)
+    baku.save(baku.build(seed=1, image_size=SIZE), other)
+    out = tmp_path / "ev"
+    base = ["--tasks", str(TASK), "--episodes", "1", "--first-init", "3", "--steps", str(STEPS)]
+    assert evaluate.main.__wrapped__(["--checkpoint", ck, *base, "--out", str(out)]) == 0
+    res = str(out / "results.json")
+    before = open(other, "rb").read()
+    with pytest.raises(UsageError, match=rf"results.json: results of the weights {evaluate.weights_id(ck)}, "
+                                         rf"not of .*other.pt's \({evaluate.weights_id(other)}\)"):
+        evaluate.main.__wrapped__(["--checkpoint", other, "--from-results", res, "--write-meta", *base])
+    assert open(other, "rb").read() == before
+    assert evaluate.main.__wrapped__(["--checkpoint", ck, "--from-results", res, "--write-meta", *base]) == 0
+    meta = torch.load(ck, map_location="cpu")["meta"]
+    assert meta["success"][str(TASK)]["init_states"] == [3]
+    assert meta["success"][str(TASK)]["per_init"] == [[3, False, STEPS]]

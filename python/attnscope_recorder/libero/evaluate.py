@@ -222,9 +222,13 @@ def main(argv=None) -> int:
         raise UsageError(f"{args.checkpoint}: no such checkpoint")
     if args.from_results:
         res = None
+        mine = weights_id(args.checkpoint)
         for p in args.from_results:
             with open(p) as fh:
                 r = json.load(fh)
+            if r.get("weights") != mine:  # results of other weights would be written as this policy's
+                raise UsageError(f"{p}: results of the weights {r.get('weights')}, not of {args.checkpoint}'s "
+                                 f"({mine})")
             if res is None:
                 res = r
             else:

@@ -54,6 +54,11 @@ def describe(meta: Dict, path: str) -> str:
              f"{meta.get('image_size')}x{meta.get('image_size')} frames)",
              f"{meta.get('steps')} steps of batch {meta.get('batch')}, final loss {meta.get('final_loss')}, "
              f"{meta.get('wall_minutes')} min on CPU, seed {meta.get('seed')}"]
+    avg = meta.get("averaged")
+    if avg:
+        parts.append(f"weights averaged over {len(avg)} checkpoints of its lineage (libero.average; steps "
+                     + ", ".join(str(x.get("steps")) for x in avg) + ", weights "
+                     + ", ".join(f"{x.get('weight'):g}" for x in avg) + ")")
     succ = meta.get("success")
     if succ:
         parts.append("closed-loop success " + ", ".join(
