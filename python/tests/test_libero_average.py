@@ -30,7 +30,7 @@ def runs(tmp_path_factory):
     _need_minilm()
     d = tmp_path_factory.mktemp("avg")
     _run(d / "a", steps=3)
-    _run(d / "b", "--init-from", str(d / "a" / "state.pt"), steps=6)
+    _run(d / "b", "--init-from", str(d / "a" / "state.pt"), "--snapshot-every", "3", steps=6)
     _run(d / "c", "--seed", "1", steps=3)  # an unrelated run
     return d
 
@@ -112,3 +112,24 @@ def test_refusals(runs, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("attnscope_recorder.libero.average: ") and "lineage" in err
     assert not os.path.exists(tmp_path / "x.pt")
+
+
+def test_lineage_from_where_the_files_lie(runs, tmp_path):
+    """A copy of a run's policy under another name is still known by the --out its meta names; a
+    snapshot of the last run counts as that run; an unrelated checkpoint copied beside the last one
+    is not related by lying in the same folder."""
+    import shutil
+
+    from attnscope_recorder.libero import average
+
+    shutil.copy(runs / "a" / "policy.pt", tmp_path / "a_copy.pt")
+    assert average.average([str(tmp_path / "a_copy.pt"), str(runs / "b" / "policy.pt")])["meta"]["averaged"]
+    snaps = sorted((runs / "b" / "snapshots").iterdir())
+    assert snaps, "the fixture run takes snapshots"
+    assert average.average([str(snaps[0]), str(runs / "b" / "policy.pt")])["meta"]["averaged"][0]["steps"] <= 6
+    side = tmp_path / "side"
+    side.mkdir()
+    shutil.copy(runs / "b" / "policy.pt", side / "b.pt")
+    shutil.copy(runs / "c" / "policy.pt", side / "c.pt")
+    with pytest.raises(average.AverageError, match="c.pt: not of .*b.pt's lineage"):
+        average.average([str(side / "c.pt"), str(side / "b.pt")])

@@ -55,13 +55,21 @@ def _load(path: str) -> Dict:
     return blob
 
 
-def _run_dir(meta: Optional[Dict]) -> Optional[str]:
-    """The `--out` of the training run a checkpoint came from (from its meta's command)."""
+def _run_dirs(path: str, meta: Optional[Dict]) -> set:
+    """Where a checkpoint's training run wrote: the `--out` of its meta's command (when absolute), and
+    the run folder it lies in when it lies where `train` writes (<out>/policy.pt, <out>/snapshots/*)."""
+    dirs = set()
+    here = os.path.dirname(os.path.abspath(path))
+    if os.path.basename(path) == "policy.pt":
+        dirs.add(os.path.normpath(here))
+    elif os.path.basename(here) == "snapshots":
+        dirs.add(os.path.normpath(os.path.dirname(here)))
     words = str((meta or {}).get("command", "")).split()
-    for a, b in zip(words, words[1:]):
-        if a == "--out":
-            return os.path.normpath(b)
-    return None
+    for a, b in zip(words, words[1:] + [""]):
+        out = b if a == "--out" else (a[len("--out="):] if a.startswith("--out=") else None)
+        if out and os.path.isabs(out):
+            dirs.add(os.path.normpath(out))
+    return dirs
 
 
 def _ancestors(meta: Optional[Dict]) -> List[str]:
@@ -102,13 +110,13 @@ def average(paths: List[str], weights: Optional[List[float]] = None, any_lineage
     if not any_lineage:
         # one lineage: each earlier input comes from the last one's run or from a run it continued from
         last_meta = last.get("meta") or {}
-        related = set(_ancestors(last_meta)) | {_run_dir(last_meta)}
+        related = set(_ancestors(last_meta)) | _run_dirs(paths[-1], last_meta)
         for p, b in zip(paths[:-1], blobs[:-1]):
-            mine = _run_dir(b.get("meta"))
-            if mine is None or mine not in related:
+            mine = _run_dirs(p, b.get("meta"))
+            if not b.get("meta") or not mine & related:
                 raise AverageError(
-                    f"{p}: not of {paths[-1]}'s lineage (its run {mine}; the last one's run and those it continued "
-                    f"from: {sorted(x for x in related if x)}); weights of unrelated runs are not averaged "
+                    f"{p}: not of {paths[-1]}'s lineage (its run {sorted(mine)}; the last one's run and those it "
+                    f"continued from: {sorted(related)}); weights of unrelated runs are not averaged "
                     "(--any-lineage to do it anyway)")
     model = {}
     for k, v in last["model"].items():
