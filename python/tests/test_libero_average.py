@@ -110,7 +110,7 @@ def test_refusals(runs, tmp_path, capsys):
         average.average([a])
     assert average.main([c, b, "--out", str(tmp_path / "x.pt")]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("attnscope_recorder.libero.average: ") and "lineage" in err
+    assert err.startswith("python -m attnscope_recorder.libero.average: ") and "lineage" in err
     assert not os.path.exists(tmp_path / "x.pt")
 
 

@@ -134,7 +134,7 @@ def average(paths: List[str], weights: Optional[List[float]] = None, any_lineage
     return {"config": copy.deepcopy(last["config"]), "model": model, "meta": meta}
 
 
-@command("attnscope_recorder.libero.average")
+@command("python -m attnscope_recorder.libero.average")
 def main(argv=None) -> int:
     import torch
 
