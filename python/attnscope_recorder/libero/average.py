@@ -24,6 +24,7 @@ import copy
 import hashlib
 import math
 import os
+import sys
 from typing import Dict, List, Optional
 
 from ..errors import UsageError, command
@@ -154,4 +155,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())
