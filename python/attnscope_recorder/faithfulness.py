@@ -44,8 +44,13 @@ Per step, target and strategy:
   curve exact, over every subset of each size, where every subset was run);
 - Shapley values of the tokens for the target (players: the step's removable tokens; value: the
   target with the other tokens removed): exact for steps of at most 10 tokens (every subset), else
-  by permutation sampling (antithetic pairs, the standard error stored); the ordering by |phi| is
-  one more key, `shapley`; each method's row against |phi|: Spearman's rank correlation and top-1.
+  by permutation sampling (antithetic pairs, the standard error stored); each method's row against
+  |phi|: Spearman's rank correlation and top-1;
+- the `shapley` key, one more row of the curves: for each quantity, the order by the Shapley values
+  of the deviation that curve measures (v(S) = -|y_S - y_0| or -||a_S - a_0||, from the same
+  forwards; `deviation_shapley_<q>`, `deviation_order_<q>`): a curve of the action's change is
+  ordered by the action's change, not by |phi| of the target, which need not follow it (a removal
+  can turn the action without changing 0.5 ||a||^2); its `order` row is |phi|'s.
 
 Everything is written to a temporary file beside the episode, which then replaces it (an atomic
 rename): a reader never sees half a group.
@@ -85,6 +90,8 @@ KEYS: List[Tuple[str, str, str]] = [
 ]
 ATTRIBUTIONS = list(attr.METHODS)
 SHAPLEY = "shapley"
+SHAPLEY_CURVES = ("the shapley key's curves of each quantity q follow deviation_order_q: the tokens by their Shapley "
+                  "values for the deviation the curve measures (deviation_shapley_q), largest first")
 RANDOM = "random"
 GROUP_VERSION = 2
 TOLERANCE = 1e-6
@@ -142,6 +149,19 @@ def _require_recorder(module: Any):
 
 def _strs(x) -> List[str]:
     return [v.decode() if isinstance(v, bytes) else str(v) for v in np.asarray(x).reshape(-1).tolist()]
+
+
+def _deviation_game(tab: "_Table", strategy: str, target: str, q: str, full: int) -> Callable[[int], float]:
+    """The game whose Shapley values order the `shapley` row of quantity q's curves: v(kept) = minus
+    the deviation that curve measures with every removable token outside `kept` removed
+    (-|y - y_0| for the target, -||a - a_0|| for the action), so v(all) = 0, the values sum to the
+    deviation with every token removed, and a token's value is the mean rise of the deviation its
+    removal adds (Covert, Lundberg and Lee 2021's prediction-loss game, the loss the deviation)."""
+    if q == "target":
+        y0 = tab.values[(strategy, 0)][target]
+        return lambda kept: -abs(tab.values[(strategy, full ^ kept)][target] - y0)
+    a0 = tab.actions[(strategy, 0)]
+    return lambda kept: -float(np.linalg.norm(tab.actions[(strategy, full ^ kept)] - a0))
 
 
 class _Table:
@@ -498,6 +518,9 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
                          "shapley_values": np.zeros((T, N), np.float32), "shapley_stderr": np.zeros((T, N), np.float32),
                          "shapley_exact": np.zeros(T, np.uint8)}
                     for q in quantities:
+                        d[f"deviation_shapley_{q}"] = np.zeros((T, N), np.float32)
+                        d[f"deviation_shapley_stderr_{q}"] = np.zeros((T, N), np.float32)
+                        d[f"deviation_order_{q}"] = np.full((T, N), -1, np.int16)
                         d[f"curves_{q}"] = np.zeros((T, P, 2, K), np.float32)
                         d[f"curves_se_{q}"] = np.zeros((T, P, 2, K), np.float32)
                         d[f"gap_range_{q}"] = np.zeros((T, P, 2), np.float32)
@@ -553,6 +576,7 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
                 for o in rand_orders:
                     need |= set(cv.prefix_masks(o, ks))
                 tab.ensure({st_: need for st_ in strategies})
+                dev_phi: Dict[Tuple[str, str], Tuple[np.ndarray, np.ndarray]] = {}
                 for st_ in strategies:
                     # Shapley needs the table; its ordering's prefixes come after.
                     for t in targets:
@@ -573,6 +597,27 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
                         samp[t][(st_, SHAPLEY)] = orders
                         if nd:
                             tab.ensure({st_: nd})
+                        # The `shapley` row of each quantity's curves: the Shapley values of the deviation that
+                        # curve measures (v(kept) = -|y - y_0| or -||a - a_0|| with the others removed), from the
+                        # same table; the action's are the same for every target.
+                        for q in quantities:
+                            if q == "action" and (st_, q) in dev_phi:
+                                phi_q, se_q = dev_phi[(st_, q)]
+                            else:
+                                vq = _deviation_game(tab, st_, t, q, full)
+                                phi_q, se_q = (exact_shapley(vq, m), np.zeros(m)) if complete else \
+                                    sampled_shapley(vq, m, perms)
+                                if q == "action":
+                                    dev_phi[(st_, q)] = (phi_q, se_q)
+                            d[f"deviation_shapley_{q}"][s, cand] = phi_q
+                            d[f"deviation_shapley_stderr_{q}"][s, cand] = se_q
+                            g = cv.tie_groups(phi_q)
+                            groups[t][(st_, SHAPLEY, q)] = g
+                            d[f"deviation_order_{q}"][s, :m] = [cand[j] for g_ in g for j in g_]
+                            nd, orders = cv.masks_needed(g, ks, complete, tie_orders, tie_rng)
+                            samp[t][(st_, SHAPLEY, q)] = orders
+                            if nd:
+                                tab.ensure({st_: nd})
                 for st_ in strategies:
                     y0 = {t: tab.values[(st_, 0)][t] for t in targets}
                     a_0 = tab.actions.get((st_, 0))
@@ -588,7 +633,7 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
                                 def val(x, _s=st_):
                                     return float(np.linalg.norm(tab.actions[(_s, x)] - a_0))
                             for p_i, key in enumerate(keys):
-                                gk = (st_, SHAPLEY) if key == SHAPLEY else key
+                                gk = (st_, SHAPLEY, q) if key == SHAPLEY else key
                                 c = cv.curves(groups[t][gk], ks, m, val, complete, samp[t][gk], tie_rng)
                                 d[f"curves_{q}"][s, p_i, 0, :len(ks)] = c.deletion
                                 d[f"curves_{q}"][s, p_i, 1, :len(ks)] = c.insertion
@@ -708,6 +753,7 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
         strategy=strategies[0], measure=measures[0], points=K, random_orders=random_orders,
         seed=seed, exact_max_tokens=exact_max_tokens, shapley_permutations=shapley_permutations, tie_orders=tie_orders,
         tie_break="the mean over the orders consistent with the row", tolerance=TOLERANCE,
+        shapley_curves=SHAPLEY_CURVES,
         module=rec.replay_path or "", token_input=R.token_input_path or "",
         action="yes" if has_action else "no", policy=policy, steps_evaluated=len(sel),
         forwards=int(sum(int(strat[st_]["forwards"].sum()) for st_ in strategies)), seconds=round(seconds, 3),

@@ -529,3 +529,85 @@ def test_integrated_gradients_on_a_model_whose_answer_is_known(tmp_path):
         m = int(f["faithfulness/n_removable"][0])
         order = list(f["faithfulness/knockout/action/order"][0, r, :m])
         assert order == sorted(range(4), key=lambda j: (-abs(want[j]), j))
+
+
+def test_the_shapley_row_orders_by_the_shapley_values_of_the_deviation_it_measures(tmp_path):
+    """A model whose answer is known by enumeration: one attention layer in which the readout
+    attends uniformly to three tokens (t0 = (-2, -2), t1 = (-1, -1), t2 = (1, 2)) and the action is
+    the attention output, a = the mean of the kept tokens (0 with all removed). The target is
+    0.5 ||a||^2, the action curve measures ||a_k - a_0||. Ordered by |phi| of the target the tokens
+    are t0, t2, t1, and that order's gap by the action's change is below random (-0.23); the
+    Shapley values of the deviation itself order t1, t0, t2, which is the best of the 6 orders
+    (+0.35). The `shapley` row of each quantity's curves must follow the Shapley values of the
+    deviation that curve measures (computed here from the definition and an independent forward);
+    its `order` row stays the target's |phi| order (the reference Spearman and top-1 use)."""
+    from faith_models import FixedPolicy
+
+    n, d = 4, 2
+    logits = torch.zeros(1, n, n)
+    logits[0, n - 1, n - 1] = -30.0                      # the readout attends to t0, t1, t2 alike
+    pol = FixedPolicy(logits, d, a=2)
+    with torch.no_grad():
+        pol.head.weight.copy_(torch.eye(2))
+    pol = pol.eval()
+    vec = np.array([[-2.0, -2.0], [-1.0, -1.0], [1.0, 2.0]])
+    x = torch.zeros(1, n, d)
+    x[0, :3] = torch.tensor(vec, dtype=torch.float32)
+    p = tmp_path / "dev.h5"
+    rec = record_fixed(p, pol, x, steps=1)
+    evaluate(str(p), rec, methods=["raw"], strategies=["knockout"])
+
+    def a(kept):                                         # the model written out: the kept tokens' mean
+        return vec[sorted(kept)].mean(0) if kept else np.zeros(2)
+
+    everyone = {0, 1, 2}
+    a0 = a(everyone)
+    y = {q: (lambda R: abs(0.5 * a(everyone - R) @ a(everyone - R) - 0.5 * a0 @ a0)) if q == "target"
+         else (lambda R: float(np.linalg.norm(a(everyone - R) - a0))) for q in ("target", "action")}
+
+    def shapley(v):                                      # v(kept), every coalition
+        phi = np.zeros(3)
+        for j in range(3):
+            for r in range(3):
+                for K in itertools.combinations(sorted(everyone - {j}), r):
+                    w = math.factorial(r) * math.factorial(3 - r - 1) / math.factorial(3)
+                    phi[j] += w * (v(set(K) | {j}) - v(set(K)))
+        return phi
+
+    def gap(o, dev):
+        xk = np.arange(4) / 3
+        dl = [dev(set(o[:k])) for k in range(4)]
+        il = [dev(set(o[::-1][:k])) for k in range(4)]
+        return _trapz(dl, xk) - _trapz(il, xk)
+
+    phi_y = shapley(lambda K: 0.5 * a(K) @ a(K))
+    by_abs = sorted(range(3), key=lambda j: -abs(phi_y[j]))
+    assert by_abs == [0, 2, 1]
+    with h5py.File(p, "r") as f:
+        g = f["faithfulness/knockout/action"]
+        si = list(f["faithfulness"].attrs["methods"]).index("shapley")
+        assert "deviation" in f["faithfulness"].attrs["shapley_curves"]
+        np.testing.assert_allclose(g["shapley_values"][0, :3], phi_y, rtol=1e-4, atol=1e-6)
+        assert list(g["order"][0, si, :3]) == by_abs       # the reference's order: |phi| of the target
+        for q in ("target", "action"):
+            dev = y[q]
+            want = shapley(lambda K, _d=dev: -_d(everyone - K))
+            np.testing.assert_allclose(g[f"deviation_shapley_{q}"][0, :3], want, rtol=1e-4, atol=1e-6)
+            assert g[f"deviation_shapley_{q}"][0, 3] == 0.0
+            assert sum(want) == pytest.approx(dev(everyone))       # efficiency: the deviation with all removed
+            o = sorted(range(3), key=lambda j: -want[j])
+            assert list(g[f"deviation_order_{q}"][0, :3]) == o and g[f"deviation_order_{q}"][0, 3] == -1
+            np.testing.assert_allclose(g[f"curves_{q}"][0, si, 0, :4], [dev(set(o[:k])) for k in range(4)],
+                                       rtol=1e-4, atol=1e-6)
+            np.testing.assert_allclose(g[f"curves_{q}"][0, si, 1, :4], [dev(set(o[::-1][:k])) for k in range(4)],
+                                       rtol=1e-4, atol=1e-6)
+        # The action: the deviation's order is t1, t0, t2, the best of the 6 orders; |phi| of the target's is
+        # below random.
+        dev = y["action"]
+        o = list(g["deviation_order_action"][0, :3])
+        gaps = {perm: gap(list(perm), dev) for perm in itertools.permutations(range(3))}
+        assert o == [1, 0, 2] and gap(o, dev) == pytest.approx(max(gaps.values()))
+        assert gap(by_abs, dev) < 0 < gap(o, dev)
+        assert gap(o, dev) == pytest.approx(0.3537, abs=1e-3) and gap(by_abs, dev) == pytest.approx(-0.2315, abs=1e-3)
+        lo, hi = g["gap_range_action"][0, si]
+        assert lo == pytest.approx(hi) == pytest.approx(gap(o, dev), rel=1e-4)
