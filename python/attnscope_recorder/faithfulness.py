@@ -591,12 +591,7 @@ def evaluate(episode_path: str, recorder: Recorder, targets: Optional[Sequence[s
                         d["shapley_values"][s, cand] = phi
                         d["shapley_stderr"][s, cand] = se
                         d["shapley_exact"][s] = 1 if complete else 0
-                        g = cv.tie_groups(np.abs(phi))
-                        groups[t][(st_, SHAPLEY)] = g
-                        nd, orders = cv.masks_needed(g, ks, complete, tie_orders, tie_rng)
-                        samp[t][(st_, SHAPLEY)] = orders
-                        if nd:
-                            tab.ensure({st_: nd})
+                        groups[t][(st_, SHAPLEY)] = cv.tie_groups(np.abs(phi))    # its `order` row
                         # The `shapley` row of each quantity's curves: the Shapley values of the deviation that
                         # curve measures (v(kept) = -|y - y_0| or -||a - a_0|| with the others removed), from the
                         # same table; the action's are the same for every target.

@@ -219,14 +219,22 @@ def test_sampled_shapley_agrees_with_exact_within_its_stated_error(tmp_path):
     p = tmp_path / "ep.h5"
     policy, rec, xs = record_nano(p, steps=2)
     evaluate(str(p), nano_recorder(policy), methods=["raw"], strategies=["knockout"])
+    dev = ["deviation_shapley_target", "deviation_shapley_action"]
     with h5py.File(p, "r") as f:
         exact = f["faithfulness/knockout/action/shapley_values"][()]
+        exact_dev = {k: f[f"faithfulness/knockout/action/{k}"][()] for k in dev}
     evaluate(str(p), nano_recorder(policy), methods=["raw"], exact_max_tokens=0, shapley_permutations=400,
              strategies=["knockout"])
     with h5py.File(p, "r") as f:
         g = f["faithfulness/knockout/action"]
         assert (g["shapley_exact"][()] == 0).all() and f["faithfulness"].attrs["shapley_permutations"] == 400
         est, se = g["shapley_values"][()], g["shapley_stderr"][()]
+        # The deviations' Shapley values by the same permutations, within their stated error too.
+        for k in dev:
+            e, s_ = g[k][()], g[k.replace("shapley_", "shapley_stderr_")][()]
+            assert (s_[:, :4] > 0).all() and (s_[:, 4] == 0).all()
+            assert (np.abs(e - exact_dev[k]) <= 4 * s_ + 1e-9).all(), (k, e, exact_dev[k], s_)
+            np.testing.assert_allclose(e.sum(1), exact_dev[k].sum(1), rtol=1e-4)
     assert (se[:, :4] > 0).all() and (se[:, 4] == 0).all()
     assert (np.abs(est - exact) <= 4 * se + 1e-9).all(), (est, exact, se)
     # Efficiency holds for every permutation, so for their mean: sum phi = y(all) - y(none).
