@@ -531,6 +531,76 @@ fn a_damaged_group_is_named_and_nan_is_no_number() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A file with the deviations' Shapley values (`deviation_shapley_<q>`, `deviation_order_<q>`):
+/// the `shapley` row's order under a measure of that quantity is the file's deviation order, the
+/// step's Shapley values carry them, and the step's table prints them; under a measure of the
+/// other quantity (no dataset for it here) and in a file from before them, neither.
+#[test]
+fn the_shapley_row_follows_the_deviations_shapley_values_where_the_file_has_them() {
+    let dir = std::env::temp_dir().join(format!("attnscope-faith-dev-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let dev = dir.join("dev.h5");
+    std::fs::copy(file(), &dev).unwrap();
+    let script = format!(
+        "import h5py, numpy as np\n\
+         with h5py.File({dev:?}, 'r+') as f:\n\
+         \x20   g = f['faithfulness/knockout/action']\n\
+         \x20   T, N = g['shapley_values'].shape\n\
+         \x20   v = np.zeros((T, N), np.float32); v[:, :4] = [0.25, -0.5, 1.0, 0.125]\n\
+         \x20   g['deviation_shapley_action'] = v\n\
+         \x20   o = np.full((T, N), -1, np.int16); o[:, :4] = [2, 0, 3, 1]\n\
+         \x20   g['deviation_order_action'] = o\n\
+         \x20   f['faithfulness'].attrs['shapley_curves'] = 'deviation'\n",
+        dev = dev.display().to_string()
+    );
+    let st = Command::new(python::python())
+        .args(["-c", &script])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let ep = episode::open_one(dev.to_str().unwrap()).unwrap();
+    let old = episode::open_one(&file()).unwrap();
+    let sel = FaithSel::new("knockout", "action", "action_spread");
+    let data = FaithTarget::load_in(&ep, &sel).unwrap();
+    let before = FaithTarget::load_in(&old, &sel).unwrap();
+    for t in 0..ep.steps {
+        let (s, b) = (data.step(t), before.step(t));
+        let sh = s.shapley.as_ref().unwrap();
+        assert_eq!(
+            sh.deviation.as_deref(),
+            Some(&[0.25, -0.5, 1.0, 0.125, 0.0][..])
+        );
+        assert_eq!(s.method(SHAPLEY).unwrap().order, vec![2, 0, 3, 1]);
+        // The values |phi| of the target and every other row are the file's as before.
+        assert_eq!(sh.values, b.shapley.as_ref().unwrap().values);
+        assert_eq!(b.shapley.as_ref().unwrap().deviation, None);
+        for (m, n) in s.methods.iter().zip(&b.methods) {
+            if m.key != SHAPLEY {
+                assert_eq!(m, n);
+            }
+        }
+    }
+    let other = FaithTarget::load_in(&ep, &FaithSel::new("knockout", "action", "target_spread"))
+        .unwrap()
+        .step(2);
+    assert_eq!(other.shapley.as_ref().unwrap().deviation, None);
+    let line = "shapley values of the deviation (the shapley row's order): ";
+    let o = run(&[
+        "faithfulness",
+        dev.to_str().unwrap(),
+        "--target",
+        "action",
+        "--step",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(text.contains(line), "{text}");
+    let o = run(&["faithfulness", &file(), "--target", "action", "--step", "2"]);
+    assert!(!String::from_utf8(o.stdout).unwrap().contains(line));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `summary` gains the evaluation of the map it summarises: the rank, gap and agreement of
 /// that method for each target, in the table, the CSV and the JSON.
 #[test]

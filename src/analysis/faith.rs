@@ -122,6 +122,11 @@ pub struct ShapleyStep {
     /// 0 where exact.
     pub stderr: Vec<f64>,
     pub exact: bool,
+    /// The Shapley values of the measure's deviation (-||a_S - a_0|| or -|y_S - y_0|), which
+    /// order the `shapley` row's curves; `None` in files from before them (the row follows
+    /// |values|).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub deviation: Option<Vec<f64>>,
 }
 
 /// Everything the file says of one target at one step, under one strategy and measure.
@@ -388,6 +393,7 @@ impl FaithTarget {
             values: v.row(t).to_vec(),
             stderr: e.row(t).to_vec(),
             exact: x[t] != 0.0,
+            deviation: a.shapley_deviation.as_ref().map(|d| d.row(t).to_vec()),
         });
         FaithStep {
             target: self.target.clone(),

@@ -437,6 +437,12 @@ impl FaithReport {
                                 .collect::<Vec<_>>()
                                 .join(" ")
                         );
+                        if let Some(d) = &sh.deviation {
+                            s += &format!(
+                                "shapley values of the deviation (the shapley row's order): {}\n",
+                                d.iter().map(|v| num(*v)).collect::<Vec<_>>().join(" ")
+                            );
+                        }
                     }
                 }
             }

@@ -315,6 +315,12 @@ fn faith_text(f: &crate::analysis::faith::FaithStep) -> String {
         if !sh.exact {
             s += &format!("shapley stderr: {}\n", curve(&sh.stderr));
         }
+        if let Some(d) = &sh.deviation {
+            s += &format!(
+                "shapley values of the deviation (the shapley row's order): {}\n",
+                curve(d)
+            );
+        }
     }
     s
 }

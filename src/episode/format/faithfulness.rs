@@ -120,6 +120,10 @@ pub struct FaithArrays {
     pub random: Option<(Array3<f64>, Array2<f64>)>,
     /// [T, N] values, [T, N] standard errors, [T] exact.
     pub shapley: Option<(Array2<f64>, Array2<f64>, Array1<f64>)>,
+    /// [T, N] the Shapley values of the measure's deviation, which order the `shapley` row's
+    /// curves (`deviation_shapley_<q>`: files with the attr `shapley_curves`; else `None` and the
+    /// row follows |`shapley_values`|).
+    pub shapley_deviation: Option<Array2<f64>>,
     /// The measure's scale (NaN: relative) and its definition.
     pub scale: f64,
     pub description: String,
@@ -664,6 +668,7 @@ fn load_v1(
         order: order_all.unwrap_or_else(|| Array3::zeros((steps, p, 0))),
         random,
         shapley,
+        shapley_deviation: None,
         scale,
         description,
     })
@@ -744,6 +749,24 @@ fn load_v2(
         ra.row_mut(t).mapv_inplace(|x| x * fac[t]);
     }
     let zp = format!("faithfulness/{}/zero_rows", sel.strategy);
+    let mut order: Array3<f64> = shaped(file, &format!("{tg}/order"), r("order")?, &[steps, p, 0])?;
+    // Files with the deviations' Shapley values: the `shapley` row's curves follow them, and so
+    // does its order here (the file's `order` keeps |phi| of the target, Spearman's reference).
+    let dp = format!("deviation_shapley_{quantity}");
+    let shapley_deviation: Option<Array2<f64>> = match r(&dp) {
+        Ok(a) => Some(shaped(
+            file,
+            &format!("{tg}/{dp}"),
+            a,
+            &[steps, order.shape()[2]],
+        )?),
+        Err(_) => None,
+    };
+    let op = format!("deviation_order_{quantity}");
+    if let (Ok(o), Some(si)) = (r(&op), f.methods.iter().position(|m| m == SHAPLEY)) {
+        let o: Array2<f64> = shaped(file, &format!("{tg}/{op}"), o, &[steps, order.shape()[2]])?;
+        order.index_axis_mut(Axis(1), si).assign(&o);
+    }
     Ok(FaithArrays {
         sel: sel.clone(),
         version: 2,
@@ -769,7 +792,7 @@ fn load_v2(
             r("ties")?,
             &[steps, p],
         )?),
-        order: shaped(file, &format!("{tg}/order"), r("order")?, &[steps, p, 0])?,
+        order,
         random: Some((rc, ra)),
         shapley: Some((
             shaped(
@@ -791,6 +814,7 @@ fn load_v2(
                 &[steps],
             )?,
         )),
+        shapley_deviation,
         scale,
         description,
     })
