@@ -343,14 +343,16 @@ def _killed_at_random_moments(tmp_path):
     ref_rows = {a: rows_of(ref_path, *a)[1] for a in [("--readout", "3", "--method", "raw"), ()]} if exe else {}
     ref_kept0 = rows_of(ref_path, "--readout", "3", "--heads", "max", "--step", "0")[1] if exe else None
 
-    def check_binary(path, t, kept):
+    def check_binary(path, t, kept, finished):
         code, info, err = _run([exe, "info", "--json", str(path)])
         if t == 0:
             assert code != 0 and "whole step" in err, (path, code, err)
             return
         assert code == 0, (path, err)
         (e,) = info
-        assert e["steps"] == t and e["complete"] is False and e["kept"] == kept, (path, t, kept, e)
+        # A fork that ended its episode before the kill (the timing run can be slower than a fork,
+        # on a loaded machine) left a complete file; every other file is said incomplete.
+        assert e["steps"] == t and e["complete"] is finished and e["kept"] == kept, (path, t, kept, finished, e)
         for a, want in ref_rows.items():
             code, got, err = rows_of(path, *a)
             assert code == 0, (path, a, err)
@@ -369,7 +371,8 @@ def _killed_at_random_moments(tmp_path):
                     os._exit(0)
             time.sleep(rnd.uniform(0.1, seconds))
             os.kill(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
+            _, status = os.waitpid(pid, 0)
+            finished = not os.WIFSIGNALED(status)  # it had exited (os._exit(0)) before the kill
             if not path.exists():
                 seen.append(None)
                 continue
@@ -383,6 +386,8 @@ def _killed_at_random_moments(tmp_path):
                 np.testing.assert_array_equal(f["steps/attn/self"][:k], ref["steps/attn/self"][:k])
                 np.testing.assert_array_equal(f["steps/grad/action/self"][:k], ref["steps/grad/action/self"][:k])
                 kept = [int(x) for x in f["steps/kept"][:k]]
+            if finished:
+                assert t == len(xs), (trial, t)
             if exe:
-                check_binary(path, t, kept)
+                check_binary(path, t, kept, finished)
     assert sum(1 for s in seen if s and s[0] > 0) >= 4, seen
