@@ -5,7 +5,9 @@
 
 use serde::Serialize;
 
-use super::{block_row, full_matrix, map_steps, readout, step_row, AnalysisError};
+use super::{
+    block_row, full_matrix, map_steps, map_steps_streamed, readout, step_row, AnalysisError,
+};
 use crate::episode::Episode;
 use crate::relevancy::{Method, Params};
 
@@ -122,30 +124,25 @@ pub fn step_maps(
     let computed = if !full && super::step::streams_steps(ep, params) {
         // π0-size steps: each read a run of layers at a time, never whole (the whole-step way
         // where that path does not apply).
-        let mut out = Vec::with_capacity(with_full.len());
-        for &s in &with_full {
-            let r = match super::step::streamed_row(ep, s, target, params, &ro) {
-                Some(Ok(row)) => {
-                    let n = ep.layout.and_then(|l| match l {
-                        crate::episode::Layout::SelfAttn { n, .. } => {
-                            (n != n_declared).then_some(n)
-                        }
-                        _ => None,
-                    });
-                    (n, StepResult::Row(row.to_vec()))
-                }
-                Some(Err(AnalysisError::Step { error, .. })) => {
-                    (None, StepResult::Invalid(error.to_string()))
-                }
-                Some(Err(other)) => return Err(other),
-                None => map_steps(ep, &grads, &[s], compute, |_, _| true)?
-                    .and_then(|mut v| v.pop())
-                    .expect("one step, never stopped"),
-            };
-            out.push(r);
-            progress(out.len(), with_full.len());
-        }
-        out
+        let streamed = |s| match super::step::streamed_row(ep, s, target, params, &ro) {
+            Some(Ok(row)) => {
+                let n = ep.layout.and_then(|l| match l {
+                    crate::episode::Layout::SelfAttn { n, .. } => (n != n_declared).then_some(n),
+                    _ => None,
+                });
+                Ok(Some((n, StepResult::Row(row.to_vec()))))
+            }
+            Some(Err(AnalysisError::Step { error, .. })) => {
+                Ok(Some((None, StepResult::Invalid(error.to_string()))))
+            }
+            Some(Err(other)) => Err(other),
+            None => Ok(None),
+        };
+        map_steps_streamed(ep, &grads, &with_full, compute, streamed, |d, t| {
+            progress(d, t);
+            true
+        })?
+        .expect("never stopped")
     } else {
         map_steps(ep, &grads, &with_full, compute, |d, t| {
             progress(d, t);

@@ -35,7 +35,7 @@ pub use step::{
     block_row, full_matrix, layer_attention, precomputed_rows, read_step, readout_row, step_row,
     streamed_row, streams_steps, STREAM_STEP_VALUES,
 };
-pub use stream::map_steps;
+pub use stream::{map_steps, map_steps_streamed};
 pub use summary::{summarise, summarise_target, summarise_with, EpisodeSummary, TargetSummary};
 pub use timeline::{
     big_changes, group_columns, normalised, normalised_row, row_changes, timeline, timelines,

@@ -137,6 +137,34 @@ pub fn map_steps<R: Send>(
     ))
 }
 
+/// [`map_steps`] for steps that are read a run of layers at a time (π0-size steps): one step
+/// after another, `streamed(step)` gives its result, or `Ok(None)` where that path does not
+/// apply, and then the step is read whole through `f` as [`map_steps`] reads it. `progress`
+/// as [`map_steps`]'s.
+pub fn map_steps_streamed<R: Send>(
+    ep: &Episode,
+    grads: &[&str],
+    steps: &[usize],
+    f: impl Fn(&StepBlock, usize) -> R + Sync,
+    mut streamed: impl FnMut(usize) -> Result<Option<R>, AnalysisError>,
+    mut progress: impl FnMut(usize, usize) -> bool,
+) -> Result<Option<Vec<R>>, AnalysisError> {
+    let mut out = Vec::with_capacity(steps.len());
+    for (k, &s) in steps.iter().enumerate() {
+        let r = match streamed(s)? {
+            Some(r) => r,
+            None => map_steps(ep, grads, &[s], &f, |_, _| true)?
+                .and_then(|mut v| v.pop())
+                .expect("one step, never stopped"),
+        };
+        out.push(r);
+        if !progress(k + 1, steps.len()) {
+            return Ok(None);
+        }
+    }
+    Ok(Some(out))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 
 use ndarray::{Array1, Array2};
 
-use super::{block_row, map_steps, readout, AnalysisError};
+use super::{block_row, map_steps, map_steps_streamed, readout, AnalysisError};
 use crate::episode::{Episode, EpisodeError};
 use crate::relevancy::Params;
 
@@ -224,41 +224,26 @@ fn computed_timelines(
     let rows = if super::step::streams_steps(ep, params) {
         // π0-size steps: each row read a run of layers at a time, never the step whole (the
         // whole-step way for a step where that path does not apply).
-        let mut progress = progress;
-        let mut rows = Vec::with_capacity(steps.len());
-        let mut stopped = false;
-        for (k, &s) in steps.iter().enumerate() {
-            let names: Vec<&str> = if needs_grad {
-                targets.to_vec()
-            } else {
-                vec![""]
-            };
+        let names: Vec<&str> = if needs_grad {
+            targets.to_vec()
+        } else {
+            vec![""]
+        };
+        let streamed = |s| {
             let mut per_target = Vec::with_capacity(names.len());
-            for t in names {
+            for &t in &names {
                 match super::step::streamed_row(ep, s, t, params, &readout) {
                     Some(Ok(r)) => per_target.push(Ok(r)),
                     Some(Err(AnalysisError::Step { error, .. })) => {
                         per_target.push(Err(error.to_string()))
                     }
                     Some(Err(other)) => return Err(other),
-                    None => {
-                        per_target.clear();
-                        break;
-                    }
+                    None => return Ok(None),
                 }
             }
-            if per_target.is_empty() {
-                per_target = map_steps(ep, grads, &[s], per_block, |_, _| true)?
-                    .and_then(|mut v| v.pop())
-                    .expect("one step, never stopped");
-            }
-            rows.push(per_target);
-            if !progress(k + 1, steps.len()) {
-                stopped = true;
-                break;
-            }
-        }
-        (!stopped).then_some(rows)
+            Ok(Some(per_target))
+        };
+        map_steps_streamed(ep, grads, &steps, per_block, streamed, progress)?
     } else {
         map_steps(ep, grads, &steps, per_block, progress)?
     };
